@@ -1,0 +1,34 @@
+// Shared declarations: the light and material tables, the fog box, shadow lookups.
+// Names follow the thesis: sigma_t extinction, rho albedo, L_m ambient.
+
+const float PI = 3.14159265358979;
+const float INV_4PI = 0.0795774715459477;  // isotropic phase function f
+
+const int LIGHT_SPHERE = 0;
+const int LIGHT_DISTANT = 1;
+
+struct Light {
+    vec4 position_kind;     // xyz world position; w LIGHT_* kind
+    vec4 axis_radius;       // xyz world emission axis (the light's -Z); w sphere radius, or a
+                            // distant light's shadow-map half width
+    vec4 intensity_slot;    // rgb radiant intensity I (sphere) or illuminance E (distant); w shadow slot, -1 none
+    vec4 shaping;           // x cone angle (rad), y softness, z focus, w 1 when ShapingAPI applies
+    vec4 focus_tint;        // rgb focus tint
+    mat4 light_from_world;  // distant lights: world -> (shadow u, v in [0,1], depth along the axis)
+};
+
+struct Material {
+    vec4 kd;                // rgb diffuse albedo
+    vec4 ks_shininess;      // rgb specular albedo, w Phong exponent n
+};
+
+layout(std430, binding = 1) readonly buffer Lights { Light lights[]; };
+layout(std430, binding = 2) readonly buffer Materials { Material materials[]; };
+
+// Cube shadow-map faces: forward, right, up. The shadow pass and the lookup both read this table.
+const vec3 FACE_FORWARD[6] = vec3[6](vec3(1, 0, 0), vec3(-1, 0, 0), vec3(0, 1, 0),
+                                     vec3(0, -1, 0), vec3(0, 0, 1), vec3(0, 0, -1));
+const vec3 FACE_RIGHT[6] = vec3[6](vec3(0, 0, 1), vec3(0, 0, -1), vec3(1, 0, 0),
+                                   vec3(1, 0, 0), vec3(-1, 0, 0), vec3(1, 0, 0));
+const vec3 FACE_UP[6] = vec3[6](vec3(0, 1, 0), vec3(0, 1, 0), vec3(0, 0, -1),
+                                vec3(0, 0, 1), vec3(0, 1, 0), vec3(0, 1, 0));

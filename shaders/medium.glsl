@@ -1,0 +1,85 @@
+// The homogeneous fog box and light visibility.
+
+uniform bool has_medium;
+uniform mat4 box_from_world;
+uniform vec3 box_min;
+uniform vec3 box_max;
+uniform float sigma_t;
+uniform float rho;
+uniform float L_m;
+
+uniform bool shadows;
+uniform sampler2D shadow_atlas;   // 6 columns of square faces, one row per light
+uniform int shadow_size;          // texels per face side
+
+// Parametric interval [enter, exit] of the line o + t d inside the box (empty when enter > exit).
+// Affine maps keep the line parameter, so d need not be unit length in box space.
+vec2 box_interval(vec3 o, vec3 d) {
+    vec3 ob = (box_from_world * vec4(o, 1.0)).xyz;
+    vec3 db = mat3(box_from_world) * d;
+    vec3 s = vec3(greaterThanEqual(db, vec3(0.0))) * 2.0 - 1.0;
+    vec3 inv = 1.0 / (s * max(abs(db), vec3(1e-20)));
+    vec3 t0 = (box_min - ob) * inv;
+    vec3 t1 = (box_max - ob) * inv;
+    vec3 lo = min(t0, t1);
+    vec3 hi = max(t0, t1);
+    return vec2(max(max(lo.x, lo.y), lo.z), min(min(hi.x, hi.y), hi.z));
+}
+
+// Length of the segment a -> b that lies inside the fog box.
+float length_in_box(vec3 a, vec3 b) {
+    if (!has_medium) return 0.0;
+    vec2 s = box_interval(a, b - a);
+    return max(min(s.y, 1.0) - max(s.x, 0.0), 0.0) * length(b - a);
+}
+
+// Length of the half-line a + s w (s >= 0, w unit) inside the fog box.
+float ray_length_in_box(vec3 a, vec3 w) {
+    if (!has_medium) return 0.0;
+    vec2 s = box_interval(a, w);
+    return max(s.y - max(s.x, 0.0), 0.0);
+}
+
+// UsdLux.ShapingAPI: cone with smoothstep softness, and focus with its tint.
+vec3 shaping_factor(Light light, vec3 emission_dir) {
+    if (light.shaping.w < 0.5) return vec3(1.0);
+    float cos_off = dot(emission_dir, light.axis_radius.xyz);
+    float theta = acos(clamp(cos_off, -1.0, 1.0));
+    float cutoff = light.shaping.x;
+    if (theta > cutoff) return vec3(0.0);
+    float softness = clamp(light.shaping.y, 0.0, 1.0);
+    float cone = softness > 0.0 ? 1.0 - smoothstep(cutoff * (1.0 - softness), cutoff, theta) : 1.0;
+    vec3 focus = vec3(1.0);
+    if (light.shaping.z > 0.0) {
+        float f = pow(abs(cos_off), light.shaping.z);
+        focus = mix(light.focus_tint.rgb, vec3(1.0), f);
+    }
+    return focus * cone;
+}
+
+// Shadow-map visibility of x from light i: 1 lit, 0 occluded. The bias covers one texel's
+// depth spread at x's distance.
+float visibility(int i, vec3 x) {
+    int slot = int(lights[i].intensity_slot.w);
+    if (!shadows || slot < 0) return 1.0;
+    ivec2 texel;
+    float depth;
+    float texel_tan = 2.0 / float(shadow_size);
+    if (int(lights[i].position_kind.w) == LIGHT_SPHERE) {
+        vec3 v = x - lights[i].position_kind.xyz;
+        vec3 a = abs(v);
+        int face = a.x >= a.y && a.x >= a.z ? (v.x >= 0.0 ? 0 : 1)
+                 : a.y >= a.z ? (v.y >= 0.0 ? 2 : 3) : (v.z >= 0.0 ? 4 : 5);
+        float z = dot(v, FACE_FORWARD[face]);
+        vec2 uv = vec2(dot(v, FACE_RIGHT[face]), dot(v, FACE_UP[face])) / z * 0.5 + 0.5;
+        texel = ivec2(clamp(uv, 0.0, 0.999999) * float(shadow_size)) + ivec2(face, slot) * shadow_size;
+        depth = length(v);
+        depth -= 2.0 * depth * texel_tan;
+    } else {
+        vec3 p = (lights[i].light_from_world * vec4(x, 1.0)).xyz;
+        if (any(lessThan(p.xy, vec2(0.0))) || any(greaterThan(p.xy, vec2(1.0)))) return 1.0;
+        texel = ivec2(p.xy * 0.999999 * float(shadow_size)) + ivec2(0, slot) * shadow_size;
+        depth = p.z - 2.0 * lights[i].axis_radius.w * texel_tan;  // w: the map's half width
+    }
+    return texelFetch(shadow_atlas, texel, 0).r >= depth ? 1.0 : 0.0;
+}

@@ -1,0 +1,168 @@
+"""The plain scene the renderer and the fit see: frozen records, no pxr.
+
+Frames are in the names (`world_from_camera` maps camera-space points to
+world space, column-vector convention: p_world = M @ p_camera). Lengths are
+scene units; emission follows UsdLux (nits), see `Light`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+
+def _rgb(value) -> tuple[float, float, float]:
+    r, g, b = (float(c) for c in value)
+    return (r, g, b)
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    path: str
+    world_from_camera: np.ndarray          # 4x4, rigid (scale removed)
+    projection: str                        # "perspective" | "orthographic"
+    focal_length: float                    # tenths of a scene unit, like the apertures
+    horizontal_aperture: float
+    vertical_aperture: float
+    horizontal_aperture_offset: float = 0.0
+    vertical_aperture_offset: float = 0.0
+    clipping_range: tuple[float, float] = (1.0, 1.0e6)
+    conform_policy: str = "expandAperture"  # UsdRender aspectRatioConformPolicy
+
+    @property
+    def aperture_aspect(self) -> float:
+        return self.horizontal_aperture / self.vertical_aperture
+
+
+@dataclasses.dataclass(frozen=True)
+class Light:
+    """A UsdLux light reduced to what the renderer needs.
+
+    `emission` is the UsdLux luminance L = intensity * 2^exposure * color *
+    (normalised blackbody). `radiant_intensity` is what the renderer uses:
+    for "sphere" lights the far-field intensity I = geometry_factor * L
+    (pi r^2 L, or L/4 with inputs:normalize), for "distant" lights the
+    illuminance on a surface facing the light, E = geometry_factor * L.
+    """
+
+    path: str
+    kind: str                              # "sphere" | "distant"
+    position: np.ndarray                   # world; unused for distant lights
+    axis: np.ndarray                       # world unit vector of the light's -Z
+    radius: float                          # world radius of the sphere
+    intensity: float
+    exposure: float
+    color: tuple[float, float, float]
+    temperature_rgb: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    geometry_factor: float = 1.0
+    shaping: bool = False                  # UsdLux.ShapingAPI applied
+    cone_angle: float = 90.0               # degrees off the axis
+    cone_softness: float = 0.0
+    focus: float = 0.0
+    focus_tint: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def emission(self) -> np.ndarray:
+        scale = self.intensity * 2.0 ** self.exposure
+        return scale * np.asarray(self.color) * np.asarray(self.temperature_rgb)
+
+    @property
+    def radiant_intensity(self) -> np.ndarray:
+        return self.geometry_factor * self.emission
+
+    def with_emission(self, intensity: float, color) -> "Light":
+        return dataclasses.replace(self, intensity=float(intensity), color=_rgb(color))
+
+    def shaping_factor(self, directions: np.ndarray) -> np.ndarray:
+        """UsdLux.ShapingAPI cone and focus for unit emission directions (N, 3).
+
+        Returns (N, 3): the focus tint makes the factor coloured.
+        """
+        directions = np.atleast_2d(directions)
+        cos_off = directions @ self.axis
+        if not self.shaping:
+            return np.ones((len(directions), 3))
+        theta = np.arccos(np.clip(cos_off, -1.0, 1.0))
+        cutoff = math.radians(self.cone_angle)
+        softness = min(max(self.cone_softness, 0.0), 1.0)
+        start = cutoff * (1.0 - softness)
+        if softness > 0.0:
+            s = np.clip((theta - start) / (cutoff - start), 0.0, 1.0)
+            cone = 1.0 - s * s * (3.0 - 2.0 * s)
+        else:
+            cone = np.ones_like(theta)
+        cone = np.where(theta > cutoff, 0.0, cone)
+        factor = np.ones((len(directions), 3))
+        if self.focus > 0.0:
+            f = np.abs(cos_off) ** self.focus
+            tint = np.asarray(self.focus_tint)
+            factor = tint + f[:, None] * (1.0 - tint)
+        return factor * cone[:, None]
+
+
+@dataclasses.dataclass(frozen=True)
+class Material:
+    """Normalised Phong: f = kd/pi + ks (n+2)/(2 pi) cos^n(alpha)."""
+
+    path: str
+    kd: tuple[float, float, float]
+    ks: tuple[float, float, float]
+    shininess: float
+    source: str                            # "UsdPreviewSurface" | "displayColor" | "default"
+
+
+DEFAULT_MATERIAL = Material("", (0.18, 0.18, 0.18), (0.0, 0.0, 0.0), 1.0, "default")
+
+
+@dataclasses.dataclass(frozen=True)
+class Mesh:
+    path: str
+    positions: np.ndarray                  # (T, 3, 3) float32 world-space triangles
+    normals: np.ndarray                    # (T, 3, 3) float32 world-space unit normals
+    material: Material
+
+
+@dataclasses.dataclass(frozen=True)
+class Medium:
+    """A homogeneous fog box: `box_min`..`box_max` in the Volume's local space."""
+
+    path: str
+    extinction: float                      # sigma_t per scene unit
+    albedo: float                          # rho
+    ambient: float                         # L_m, nits
+    world_from_box: np.ndarray             # 4x4 affine
+    box_min: np.ndarray
+    box_max: np.ndarray
+
+    @property
+    def box_from_world(self) -> np.ndarray:
+        return np.linalg.inv(self.world_from_box)
+
+    def with_values(self, extinction: float, albedo: float, ambient: float) -> "Medium":
+        return dataclasses.replace(self, extinction=float(extinction), albedo=float(albedo),
+                                   ambient=float(ambient))
+
+
+@dataclasses.dataclass(frozen=True)
+class Skipped:
+    path: str
+    reason: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    source: str                            # the stage's root layer path
+    time: float | None                     # the time code read, None for Default
+    camera: Camera
+    lights: tuple[Light, ...]
+    meshes: tuple[Mesh, ...]
+    medium: Medium | None
+    skipped: tuple[Skipped, ...] = ()
+    meters_per_unit: float = 0.01
+    up_axis: str = "Y"
+
+    @property
+    def triangle_count(self) -> int:
+        return sum(len(m.positions) for m in self.meshes)
