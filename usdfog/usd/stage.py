@@ -11,12 +11,12 @@ from ..errors import InputError
 
 
 def _first_line(exc: Exception) -> str:
-    text = str(exc)
-    # Tf.ErrorException text looks like "\n\tError in '...' at line N ...: <message>"
-    for line in text.splitlines():
+    """The message of a Tf.ErrorException without its C++ location."""
+    # The text looks like "Error in 'func' at line N in file F : 'message'".
+    for line in str(exc).splitlines():
         line = line.strip()
         if line:
-            return line.split(" -- ")[-1]
+            return line.rsplit(" : ", 1)[-1].strip("'")
     return type(exc).__name__
 
 

@@ -1,0 +1,69 @@
+"""Human and JSON descriptions of a scene (`usdfog inspect`)."""
+
+from __future__ import annotations
+
+from .scene import Scene
+
+
+def _round(values, digits=6):
+    return [round(float(v), digits) for v in values]
+
+
+def describe(scene: Scene) -> dict:
+    c = scene.camera
+    return {
+        "stage": scene.source,
+        "time": scene.time,
+        "metersPerUnit": scene.meters_per_unit,
+        "upAxis": scene.up_axis,
+        "camera": {
+            "path": c.path, "projection": c.projection, "focalLength": c.focal_length,
+            "aperture": [c.horizontal_aperture, c.vertical_aperture],
+            "apertureOffset": [c.horizontal_aperture_offset, c.vertical_aperture_offset],
+            "clippingRange": list(c.clipping_range), "conformPolicy": c.conform_policy,
+            "position": _round(c.world_from_camera[:3, 3]),
+        },
+        "lights": [{
+            "path": l.path, "kind": l.kind,
+            "position": _round(l.position) if l.kind == "sphere" else None,
+            "axis": _round(l.axis),
+            "radius": l.radius if l.kind == "sphere" else None,
+            "intensity": l.intensity, "exposure": l.exposure, "color": _round(l.color),
+            "temperatureRgb": _round(l.temperature_rgb),
+            "emission": _round(l.emission),
+            # The unit of what the renderer uses: W/sr-like intensity (sphere) or illuminance (distant).
+            ("radiantIntensity" if l.kind == "sphere" else "illuminance"): _round(l.radiant_intensity),
+            "spot": ({"coneAngle": l.cone_angle, "coneSoftness": l.cone_softness, "focus": l.focus,
+                      "focusTint": _round(l.focus_tint)} if l.shaping else None),
+        } for l in scene.lights],
+        "medium": None if scene.medium is None else {
+            "path": scene.medium.path, "extinction": scene.medium.extinction,
+            "albedo": scene.medium.albedo, "ambient": scene.medium.ambient,
+            "extent": [_round(scene.medium.box_min), _round(scene.medium.box_max)],
+        },
+        "geometry": {"meshes": len(scene.meshes), "triangles": scene.triangle_count},
+        "skipped": [{"path": s.path, "reason": s.reason} for s in scene.skipped],
+    }
+
+
+def text(scene: Scene) -> str:
+    d = describe(scene)
+    c = d["camera"]
+    lines = [f"stage     {d['stage']}" + (f" @ time {d['time']}" if d["time"] is not None else ""),
+             f"camera    {c['path']}  {c['projection']}, focal {c['focalLength']:g}, aperture "
+             f"{c['aperture'][0]:g} x {c['aperture'][1]:g}, clipping {c['clippingRange'][0]:g}..{c['clippingRange'][1]:g}"]
+    for l in d["lights"]:
+        key = "radiantIntensity" if l["kind"] == "sphere" else "illuminance"
+        what = "I" if l["kind"] == "sphere" else "E"
+        spot = f", spot cone {l['spot']['coneAngle']:g} deg softness {l['spot']['coneSoftness']:g}" if l["spot"] else ""
+        lines.append(f"light     {l['path']}  {l['kind']}, L = {l['emission']} nits, {what} = {l[key]}{spot}")
+    m = d["medium"]
+    if m:
+        lines.append(f"medium    {m['path']}  sigma_t {m['extinction']:g}/unit, albedo {m['albedo']:g}, "
+                     f"L_m {m['ambient']:g} nits, box {m['extent'][0]}..{m['extent'][1]}")
+    else:
+        lines.append("medium    none: no Volume with FogMediumAPI, rendering without fog")
+    lines.append(f"geometry  {d['geometry']['meshes']} meshes, {d['geometry']['triangles']} triangles")
+    for s in d["skipped"]:
+        lines.append(f"skipped   {s['path']}: {s['reason']}")
+    return "\n".join(lines)
