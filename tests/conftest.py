@@ -1,0 +1,101 @@
+"""Shared helpers: real .usda stages written to tmp_path, and renders through the real GL context."""
+
+import textwrap
+
+import numpy as np
+import pytest
+
+from usdfog import camera as cam
+from usdfog.render import Renderer, RenderOptions
+from usdfog.usd.read import read_scene
+
+HEADER = """#usda 1.0
+(
+    defaultPrim = "World"
+    metersPerUnit = 1
+    upAxis = "Y"
+)
+"""
+
+
+def camera_usda(translate=(0, 0, 0), rotate=(0, 0, 0), focal=20, aperture=(36, 24), clipping=(0.01, 1000)):
+    return f"""
+    def Camera "Camera" {{
+        float focalLength = {focal}
+        float horizontalAperture = {aperture[0]}
+        float verticalAperture = {aperture[1]}
+        float2 clippingRange = {tuple(clipping)}
+        double3 xformOp:translate = {tuple(translate)}
+        float3 xformOp:rotateXYZ = {tuple(rotate)}
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
+    }}"""
+
+
+def fog_usda(extinction, albedo, ambient=0.0, lo=(-10, -10, -10), hi=(10, 10, 10)):
+    return f"""
+    def Volume "Fog" (prepend apiSchemas = ["FogMediumAPI"]) {{
+        float usdfog:extinction = {extinction}
+        float usdfog:albedo = {albedo}
+        float usdfog:ambient = {ambient}
+        float3[] extent = [{_t(lo)}, {_t(hi)}]
+    }}"""
+
+
+def _t(values):
+    return "(" + ", ".join(repr(float(v)) for v in values) + ")"
+
+
+def sphere_light_usda(name, position, intensity, radius=0.01, color=(1, 1, 1), extra=""):
+    position = _t(position)
+    return f"""
+    def SphereLight "{name}" {{
+        float inputs:intensity = {intensity}
+        float inputs:radius = {radius}
+        color3f inputs:color = {tuple(color)}
+        bool treatAsPoint = 1
+        double3 xformOp:translate = {position}
+        uniform token[] xformOpOrder = ["xformOp:translate"]
+        {extra}
+    }}"""
+
+
+def quad_usda(name, corners, color=(0.5, 0.5, 0.5)):
+    pts = ", ".join(str(tuple(c)) for c in corners)
+    return f"""
+    def Mesh "{name}" {{
+        int[] faceVertexCounts = [4]
+        int[] faceVertexIndices = [0, 1, 2, 3]
+        point3f[] points = [{pts}]
+        color3f[] primvars:displayColor = [{tuple(color)}]
+    }}"""
+
+
+@pytest.fixture
+def stage_file(tmp_path):
+    """write(body, name='scene.usda') -> path of a stage whose /World holds `body`."""
+    def write(body: str, name: str = "scene.usda"):
+        path = tmp_path / name
+        path.write_text(HEADER + 'def Xform "World" {\n' + textwrap.indent(textwrap.dedent(body), "    ") + "\n}\n")
+        return path
+    return write
+
+
+def render(path, width, height, layers=(), **options):
+    scene = read_scene(path, layers=layers)
+    with Renderer(scene, width, height, RenderOptions(**options)) as renderer:
+        return scene, renderer.render()
+
+
+def pixel_rays(scene, width, height):
+    """Origins, directions (H*W, 3) through pixel centres, row-major like render()."""
+    ys, xs = np.mgrid[0:height, 0:width]
+    centres = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1)
+    return cam.primary_rays(scene.camera, width, height, centres)
+
+
+def box_exit(origins, dirs, lo, hi):
+    """Exit distance of rays starting inside the axis-aligned box lo..hi (an independent slab test)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    with np.errstate(divide="ignore"):
+        t_hi = np.where(dirs > 0, (hi - origins) / dirs, np.where(dirs < 0, (lo - origins) / dirs, np.inf))
+    return t_hi.min(axis=1)
