@@ -17,8 +17,10 @@ from .errors import UsdFogError
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Make a USD shot's fog and lights look like a reference image.")
 
-StageArg = Annotated[Path, typer.Argument(help="The USD stage (never modified).", metavar="STAGE", show_default=False)]
-LayerOpt = Annotated[list[Path], typer.Option("--layer", help="Extra layer composed over the stage, "
+StageArg = Annotated[Path, typer.Argument(help="The USD stage (never modified).", metavar="STAGE", show_default=False,
+                                              readable=False)]
+# readable=False: usdfog's own checks give the one-line error and exit code.
+LayerOpt = Annotated[list[Path], typer.Option("--layer", readable=False, help="Extra layer composed over the stage, "
                                               "strongest first (in a session layer; no file is touched).")]
 CameraOpt = Annotated[Optional[str], typer.Option("--camera", help="Camera prim path (default: the stage's only camera).")]
 TimeOpt = Annotated[Optional[float], typer.Option("--time", help="Time code to read every value at (default: Default).")]
@@ -44,7 +46,7 @@ def _note(message: str):
 def render(
     stage: StageArg,
     output: Annotated[Path, typer.Option("-o", "--output", help="Image to write: .exr (linear) or .png (sRGB display).",
-                                         show_default=False)],
+                                         show_default=False, readable=False)],
     layer: LayerOpt = [],
     camera: CameraOpt = None,
     resolution: Annotated[Optional[str], typer.Option(help="WxH (default: 600 wide at the camera's aperture aspect).")] = None,

@@ -57,24 +57,32 @@ def check_output(path: str | os.PathLike, formats=OUTPUT_FORMATS) -> pathlib.Pat
     parent = path.parent if str(path.parent) else pathlib.Path(".")
     if not parent.is_dir():
         raise OutputError(f"{path}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+    if path.exists() and not os.access(path, os.W_OK):
         raise OutputError(f"{path}: not writable")
+    # os.access says yes to root everywhere; creating the sibling temp file is the real test.
+    with atomic_path(path, replace=False):
+        pass
     return path
 
 
 @contextlib.contextmanager
-def atomic_path(path: pathlib.Path):
+def atomic_path(path: pathlib.Path, replace: bool = True):
     """A temporary sibling of `path` (same suffix) that replaces `path` only on success."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+        os.close(fd)
+    except OSError as exc:
+        raise OutputError(f"{path}: not writable ({exc.strerror})") from None
     try:
         yield tmp
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
+        if replace:
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, path)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write ({exc.strerror})") from None
+    finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        raise
 
 
 def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, view: str = DEFAULT_VIEW,
