@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import os
 import sys
 import time
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -89,6 +92,166 @@ def inspect(
 
     scene = read_scene(stage, layers=layer, camera=camera, time=time_code)
     print(json.dumps(report.describe(scene), indent=2) if as_json else report.text(scene))
+
+
+pattern_app = typer.Typer(no_args_is_help=True, help="Control patterns stored in the stage (or a layer).")
+app.add_typer(pattern_app, name="pattern")
+
+
+class Kind(str, Enum):
+    glow = "glow"
+    fog = "fog"
+    ray = "ray"
+
+
+def _points(value: Optional[str], count: int, option: str) -> Optional[list[tuple[float, float]]]:
+    """'X0,Y0:X1,Y1' (count 2) or 'X,Y' (count 1) -> points."""
+    if value is None:
+        return None
+    try:
+        points = [tuple(float(c) for c in part.split(",")) for part in value.split(":")]
+    except ValueError:
+        points = []
+    if len(points) != count or any(len(p) != 2 for p in points) or not all(map(math.isfinite, sum(points, ()))):
+        shape = "X0,Y0:X1,Y1" if count == 2 else "X,Y"
+        raise typer.BadParameter(f"{value!r} is not {shape} (pixels)", param_hint=option)
+    return points
+
+
+PatternLayerOpt = Annotated[Optional[Path], typer.Option("--layer", readable=False,
+                            help="Write into this layer (created when missing) instead of the stage's root layer.")]
+
+
+@pattern_app.command("add")
+def pattern_add(
+    stage: StageArg,
+    kind: Annotated[Kind, typer.Argument(help="glow, fog or ray.")],
+    scene: Annotated[str, typer.Option("--scene", help="Scene-image pixels: CX,CY:EX,EY (glow), X0,Y0:X1,Y1 "
+                                       "(fog), EX,EY (ray: it starts at the light).", show_default=False)],
+    target: Annotated[str, typer.Option("--target", help="Target-image pixels: CX,CY:EX,EY or X0,Y0:X1,Y1.",
+                                        show_default=False)],
+    light: Annotated[Optional[str], typer.Option("--light", help="ray: the light prim the ray starts from.")] = None,
+    rings: Annotated[int, typer.Option(min=1, help="glow: concentric circles.")] = 4,
+    samples: Annotated[int, typer.Option(min=1, help="Samples per circle (glow) or along the line.")] = 16,
+    weight: Annotated[float, typer.Option(min=0.0, help="Relative weight of the pattern's samples.")] = 1.0,
+    name: Annotated[Optional[str], typer.Option(help="Prim name (default: kind and a number).")] = None,
+    layer: PatternLayerOpt = None,
+):
+    """Add a control pattern pair (scene image, target image)."""
+    from .usd.write import add_pattern
+
+    if kind is Kind.ray:
+        if light is None:
+            raise typer.BadParameter("a ray pattern needs --light PRIM", param_hint="--light")
+        end = _points(scene, 1, "--scene")[0]
+        scene_points = [end, end]
+    else:
+        scene_points = _points(scene, 2, "--scene")
+    target_points = _points(target, 2, "--target")
+    path = add_pattern(stage, kind.value, scene_points, target_points, light=light, rings=rings, samples=samples,
+                       weight=weight, name=name, layer=layer)
+    print(path)
+
+
+@pattern_app.command("list")
+def pattern_list(stage: StageArg, layer: LayerOpt = [],
+                 as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False):
+    """List the stage's fit settings and control patterns."""
+    from .usd.read import read_fit_settings
+    from .usd.stage import open_stage
+
+    settings = read_fit_settings(open_stage(stage, layer))
+    data = dataclasses.asdict(settings) if settings else {"patterns": []}
+    if as_json:
+        print(json.dumps(data, indent=2))
+        return
+    if settings is None:
+        print("no fit settings and no patterns")
+        return
+    print(f"target {settings.target or '(none)'}  camera {settings.camera or '(the only one)'}  "
+          f"scene resolution {settings.scene_resolution or '(default)'}  alpha {settings.alpha:g} beta {settings.beta:g}")
+    def xy(point):
+        return f"{point[0]:g},{point[1]:g}"
+
+    for p in settings.patterns:
+        scene = xy(p.scene_end) if p.kind == "ray" else f"{xy(p.scene_start)}:{xy(p.scene_end)}"
+        extra = f"  light {p.light}" if p.light else ""
+        print(f"{p.name:12s} {p.kind:4s}  scene {scene}  target {xy(p.target_start)}:{xy(p.target_end)}  "
+              f"rings {p.rings}  samples {p.samples}  weight {p.weight:g}{extra}")
+
+
+@pattern_app.command("remove")
+def pattern_remove(stage: StageArg, name: Annotated[str, typer.Argument(help="The pattern's name.")],
+                   layer: PatternLayerOpt = None):
+    """Remove a control pattern."""
+    from .usd.write import remove_pattern
+
+    print(remove_pattern(stage, name, layer))
+
+
+@pattern_app.command("settings")
+def pattern_settings(
+    stage: StageArg,
+    target: Annotated[Optional[Path], typer.Option("--target-image", readable=False,
+                                                   help="The target image (stored relative to the layer).")] = None,
+    colorspace: Annotated[Optional[str], typer.Option("--target-colorspace", help="OCIO colour space of the target.")] = None,
+    camera: CameraOpt = None,
+    scene_resolution: Annotated[Optional[str], typer.Option(help="WxH of the scene image the patterns are drawn on.")] = None,
+    alpha: Annotated[Optional[float], typer.Option(min=0.0, help="Weight of E_fog.")] = None,
+    beta: Annotated[Optional[float], typer.Option(min=0.0, help="Weight of E_light.")] = None,
+    fit_light: Annotated[Optional[list[str]], typer.Option("--fit-light", help="A light to fit (repeat; default all).")] = None,
+    layer: PatternLayerOpt = None,
+):
+    """Set what `usdfog fit` matches: target image, camera, scene resolution, alpha, beta, lights."""
+    from .usd.write import configure
+
+    print(configure(stage, layer=layer, target=target, colorspace=colorspace, camera=camera,
+                    scene_resolution=_resolution(scene_resolution), alpha=alpha, beta=beta, lights=fit_light))
+
+
+@app.command()
+def fit(
+    stage: StageArg,
+    target: Annotated[Optional[Path], typer.Option("--target", readable=False, help="Target image (default: the stage's "
+                                                   "usdfog:fit:target).")] = None,
+    target_colorspace: Annotated[Optional[str], typer.Option(help="OCIO colour space of the target's pixels.")] = None,
+    layer: LayerOpt = [],
+    out: Annotated[Optional[Path], typer.Option("--out", readable=False,
+                                                help="Override layer to write (default: <stem>.fogfit.usda next to the stage).")] = None,
+    into: Annotated[Optional[Path], typer.Option("--into", readable=False,
+                                                 help="Insert the layer as this shot's strongest sublayer.")] = None,
+    max_evals: Annotated[int, typer.Option(min=1, help="Evaluation budget.")] = 3000,
+    method: Annotated[str, typer.Option(help="Optimiser.")] = "nelder-mead",
+    steps: Annotated[int, typer.Option(min=1, help="Ray-march samples per light per ray in trials.")] = 400,
+    time_code: TimeOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object with the result.")] = False,
+    report: Annotated[Optional[Path], typer.Option("--report", readable=False,
+                                                   help="Write a contact sheet and the convergence curve here.")] = None,
+):
+    """Fit STAGE's fog and lights to a target image; write the result as an override layer."""
+    from .job import FitJob, run_fit
+
+    job = FitJob(stage=stage, target=target, target_colorspace=target_colorspace, layers=tuple(layer), out=out,
+                 into=into, max_evals=max_evals, method=method, steps=steps, time=time_code, report=report)
+    progress = None
+    if sys.stderr.isatty() and not as_json:
+        def progress(n, f, _z):
+            print(f"\rusdfog: {n:5d} evaluations, objective {f:.6g}", end="", file=sys.stderr, flush=True)
+    summary = run_fit(job, progress=progress)
+    if progress:
+        print(file=sys.stderr)
+    for warning in summary["warnings"]:
+        _note(f"warning: {warning}")
+    if as_json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"{summary['output']}: objective {summary['objective']['initial']:.6g} -> "
+              f"{summary['objective']['final']:.6g} in {summary['evaluations']} evaluations, "
+              f"{summary['seconds']:.2f} s ({summary['status']})")
+        for name, value in summary["parameters"].items():
+            print(f"  {name} = {value}")
+        for name, value in summary["undetermined"].items():
+            print(f"  {name}: undetermined by the patterns; kept at {value:g}")
 
 
 @app.command()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import os
 import pathlib
@@ -117,3 +118,111 @@ def read_exr(path: str | os.PathLike) -> np.ndarray:
         if "RGB" in channels:
             return np.asarray(channels["RGB"].pixels, dtype=np.float32)
         return np.stack([np.asarray(channels[c].pixels, dtype=np.float32) for c in "RGB"], axis=-1)
+
+
+# -- target images ----------------------------------------------------------------------------------
+
+DEFAULT_LDR_COLORSPACE = "sRGB Encoded Rec.709 (sRGB)"
+CLIP_LEVEL = 250.0 / 255.0       # an LDR channel at or above this is taken as clipped
+_CHROMATICITIES = {              # EXR chromaticities (red x, y) -> colour space
+    (0.64, 0.33): SCENE_LINEAR,
+    (0.7347, 0.2653): "ACES2065-1",
+    (0.713, 0.293): "ACEScg",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Target:
+    path: str
+    display: np.ndarray          # (H, W, 3) display-referred RGB in [0, 1], as `display_encode` gives
+    clipped: np.ndarray          # (H, W) bool: a channel at the format's ceiling (LDR sources only)
+    colorspace: str
+    hdr: bool
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.display.shape[1], self.display.shape[0]
+
+
+def _exr_colorspace(header: dict) -> str | None:
+    for key in ("colorSpace", "oiio:ColorSpace", "colorspace"):
+        value = header.get(key)
+        if isinstance(value, bytes):
+            value = value.decode(errors="replace")
+        if isinstance(value, str) and value:
+            return value
+    chroma = header.get("chromaticities")
+    if chroma is not None:
+        red = tuple(round(float(c), 4) for c in list(chroma)[:2])
+        for key, name in _CHROMATICITIES.items():
+            if abs(red[0] - key[0]) < 2e-3 and abs(red[1] - key[1]) < 2e-3:
+                return name
+    return None
+
+
+def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAULT_VIEW) -> Target:
+    """Read a target image and bring it to the display encoding renders are compared in."""
+    from .errors import InputError
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise InputError(f"target image {path}: {'is a directory' if path.is_dir() else 'no such file'}")
+    hdr = path.suffix.lower() == ".exr"
+    try:
+        if hdr:
+            with OpenEXR.File(str(path)) as exr:
+                header = exr.header()
+                channels = exr.channels()
+                if "RGB" in channels or "RGBA" in channels:
+                    pixels = np.asarray((channels.get("RGB") or channels["RGBA"]).pixels, dtype=np.float32)[..., :3]
+                elif all(c in channels for c in "RGB"):
+                    pixels = np.stack([np.asarray(channels[c].pixels, dtype=np.float32) for c in "RGB"], -1)
+                elif "Y" in channels:
+                    pixels = np.repeat(np.asarray(channels["Y"].pixels, dtype=np.float32)[..., None], 3, -1)
+                else:
+                    raise InputError(f"target image {path}: no RGB or Y channels ({', '.join(channels)})")
+            source = colorspace or _exr_colorspace(header) or SCENE_LINEAR
+            clipped = np.zeros(pixels.shape[:2], dtype=bool)
+        else:
+            image = oiio.ImageInput.open(str(path))
+            if image is None:
+                raise InputError(f"target image {path}: cannot read ({oiio.geterror() or 'unknown format'})")
+            spec = image.spec()
+            data = image.read_image(format=oiio.FLOAT)
+            image.close()
+            if data is None:
+                raise InputError(f"target image {path}: cannot read pixels ({oiio.geterror()})")
+            data = np.asarray(data, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+            pixels = np.repeat(data[..., :1], 3, -1) if spec.nchannels < 3 else data[..., :3]
+            integer = spec.format.basetype in (oiio.UINT8, oiio.UINT16, oiio.UINT32, oiio.INT8, oiio.INT16)
+            clipped = (pixels >= CLIP_LEVEL).any(axis=-1) if integer else np.zeros(pixels.shape[:2], bool)
+            source = colorspace or DEFAULT_LDR_COLORSPACE
+    except InputError:
+        raise
+    except Exception as exc:  # OpenEXR raises plain exceptions for damaged files
+        raise InputError(f"target image {path}: cannot read ({' '.join(str(exc).split())[:200]})") from None
+    if not np.isfinite(pixels).all():
+        raise InputError(f"target image {path}: contains non-finite pixel values")
+    if not (pixels > 0).any():
+        raise InputError(f"target image {path}: is all black")
+    config = _config()
+    if not config.getColorSpace(source):
+        raise InputError(f"target image {path}: unknown colour space {source!r} (an OCIO CG-config name, "
+                         f"e.g. {SCENE_LINEAR!r} or {DEFAULT_LDR_COLORSPACE!r})")
+    transform = ocio.DisplayViewTransform(src=source, display=DISPLAY, view=view)
+    display = np.ascontiguousarray(pixels, dtype=np.float32).copy()
+    config.getProcessor(transform).getDefaultCPUProcessor().applyRGB(display)
+    return Target(str(path), np.clip(display, 0.0, 1.0), clipped, source, hdr)
+
+
+@functools.cache
+def _linearize_processor(view: str):
+    transform = ocio.DisplayViewTransform(src=SCENE_LINEAR, display=DISPLAY, view=view,
+                                          direction=ocio.TRANSFORM_DIR_INVERSE)
+    return _config().getProcessor(transform).getDefaultCPUProcessor()
+
+
+def display_decode(display_rgb: np.ndarray, view: str = DEFAULT_VIEW) -> np.ndarray:
+    """Display-referred RGB back to scene-linear (the inverse of `display_encode` below its clip)."""
+    pixels = np.ascontiguousarray(display_rgb, dtype=np.float32).copy()
+    _linearize_processor(view).applyRGB(pixels)
+    return pixels

@@ -17,6 +17,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdVol
 
 from ..errors import SceneError
+from ..patterns import KINDS, FitSettings, Pattern
 from ..scene import DEFAULT_MATERIAL, Camera, Light, Material, Medium, Mesh, Scene, Skipped
 from . import stage as stage_io
 
@@ -453,3 +454,91 @@ def _cylinder(radius: float, height: float, axis: str):
     # Built along Z; rotate the axis into place (cyclic permutations keep handedness).
     order = {"X": [2, 0, 1], "Y": [1, 2, 0], "Z": [0, 1, 2]}[axis]
     return tris[..., order], normals[..., order]
+
+
+# -- fit settings and control patterns ---------------------------------------------------------------
+
+SETTINGS_PATH = "/UsdFogFit"
+SETTINGS_TYPE = "FogFitSettings"
+PATTERN_TYPE = "FogControlPattern"
+
+
+def read_fit_settings(stage: Usd.Stage) -> FitSettings | None:
+    """The stage's /UsdFogFit settings and its patterns, or None when it has none."""
+    prim = stage.GetPrimAtPath(SETTINGS_PATH)
+    if not prim:
+        return None
+    where = str(prim.GetPath())
+    if prim.GetTypeName() != SETTINGS_TYPE:
+        raise SceneError(f"{where}: is a {prim.GetTypeName() or 'typeless prim'}, not a {SETTINGS_TYPE}")
+
+    def value(name):
+        attr = prim.GetAttribute(name)
+        v = attr.Get()
+        if isinstance(v, float):
+            _finite(v, f"{where}.{name}")
+        return v
+
+    def targets(name):
+        rel = prim.GetRelationship(name)
+        return [str(p) for p in rel.GetForwardedTargets()] if rel else []
+
+    target = None
+    attr = prim.GetAttribute("usdfog:fit:target")
+    if attr and attr.HasAuthoredValue():
+        asset = attr.Get()
+        target = asset.resolvedPath or _anchor(attr, asset.path)
+    resolution = tuple(int(v) for v in value("usdfog:fit:sceneResolution"))
+    if resolution != (0, 0) and min(resolution) < 1:
+        raise SceneError(f"{where}.usdfog:fit:sceneResolution: needs positive width and height (is {resolution})")
+    alpha, beta = float(value("usdfog:fit:alpha")), float(value("usdfog:fit:beta"))
+    if alpha < 0 or beta < 0 or alpha + beta == 0:
+        raise SceneError(f"{where}: usdfog:fit:alpha and usdfog:fit:beta must be >= 0, not both 0")
+    cameras = targets("usdfog:fit:camera")
+    patterns = tuple(_pattern(child) for child in prim.GetChildren() if child.GetTypeName() == PATTERN_TYPE)
+    return FitSettings(
+        path=where, target=target, target_colorspace=str(value("usdfog:fit:targetColorSpace") or ""),
+        camera=cameras[0] if cameras else None,
+        scene_resolution=None if resolution == (0, 0) else resolution,
+        alpha=alpha, beta=beta, lights=tuple(targets("usdfog:fit:lights")), patterns=patterns)
+
+
+def _anchor(attr: Usd.Attribute, path: str) -> str:
+    """An asset path anchored to the layer that authors it, for a file that does not resolve."""
+    for spec in attr.GetPropertyStack():
+        if spec.default is not None:
+            return Sdf.ComputeAssetPathRelativeToLayer(spec.layer, path)
+    return path
+
+
+def _pattern(prim) -> Pattern:
+    where = str(prim.GetPath())
+
+    def get(name):
+        v = prim.GetAttribute("usdfog:pattern:" + name).Get()
+        if v is not None and not isinstance(v, str):
+            _finite(v, f"{where}.usdfog:pattern:{name}")
+        return v
+
+    kind = str(get("kind"))
+    if kind not in KINDS:
+        raise SceneError(f"{where}.usdfog:pattern:kind: {kind!r} is not one of {', '.join(KINDS)}")
+    rings, samples, weight = int(get("rings")), int(get("samples")), float(get("weight"))
+    if rings < 1 or samples < 1:
+        raise SceneError(f"{where}: a pattern needs at least one ring and one sample (rings {rings}, samples {samples})")
+    if weight < 0:
+        raise SceneError(f"{where}.usdfog:pattern:weight: must be >= 0 (is {weight})")
+    light = None
+    if kind == "ray":
+        rel = prim.GetRelationship("usdfog:pattern:light")
+        lights = [str(p) for p in rel.GetForwardedTargets()] if rel else []
+        if len(lights) != 1:
+            raise SceneError(f"{where}.usdfog:pattern:light: a ray pattern needs exactly one light")
+        light = lights[0]
+
+    def point(name):
+        return tuple(float(c) for c in get(name))
+
+    return Pattern(path=where, kind=kind, scene_start=point("scene:start"), scene_end=point("scene:end"),
+                   target_start=point("target:start"), target_end=point("target:end"),
+                   rings=rings, samples=samples, weight=weight, light=light)

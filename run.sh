@@ -1,0 +1,172 @@
+#!/usr/bin/env bash
+# usdfog's two entry points for a fresh Debian machine with Python 3.11+:
+#   ./run.sh example [RENDER-OPTIONS...]   set up, then render the bundled example
+#   ./run.sh test [PYTEST-ARGS...]         set up, then run the test suite
+# Set-up is idempotent and quiet when there is nothing to do: it installs Mesa's
+# headless EGL through apt-get when missing, and keeps a virtual environment in
+# .venv that is re-installed only when pyproject.toml changes.
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+cd "$ROOT"
+VENV="$ROOT/.venv"
+STAMP="$VENV/.usdfog-install-stamp"
+MESA_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1"
+EXAMPLE="examples/street_lamps/street_lamps.usda"
+EXAMPLE_OUT="out/street_lamps.png"
+
+say() { echo "run.sh: $*" >&2; }
+die() { say "$*"; exit 1; }
+
+usage() {
+    cat >&2 <<EOF
+usage: ./run.sh example [render options...]   set up, then render $EXAMPLE to $EXAMPLE_OUT
+       ./run.sh test [pytest args...]         set up, then run the test suite (python -m pytest -q)
+EOF
+    exit 2
+}
+
+# --- system packages --------------------------------------------------------------------------
+
+# apt_install PKG...: install Debian packages as root, or through passwordless sudo.
+apt_install() {
+    local runner=()
+    if [ "$(id -u)" -ne 0 ]; then
+        if command -v sudo >/dev/null 2>&1 && sudo -n true 2>/dev/null; then
+            runner=(sudo -n)
+        else
+            die "missing system packages and no root or passwordless sudo; install them with: apt-get install $*"
+        fi
+    fi
+    command -v apt-get >/dev/null 2>&1 || die "missing system packages and no apt-get; install: $*"
+    say "installing $* (apt-get)"
+    local log
+    log="$(mktemp)"
+    if ! { "${runner[@]}" env DEBIAN_FRONTEND=noninteractive apt-get update -qq &&
+           "${runner[@]}" env DEBIAN_FRONTEND=noninteractive \
+               apt-get install -y -qq --no-install-recommends "$@"; } </dev/null >"$log" 2>&1; then
+        tail -n 20 "$log" >&2
+        rm -f "$log"
+        die "apt-get could not install: $*"
+    fi
+    rm -f "$log"
+}
+
+ldconfig_cache() {
+    local ldconfig
+    ldconfig="$(command -v ldconfig || true)"
+    [ -n "$ldconfig" ] || for ldconfig in /sbin/ldconfig /usr/sbin/ldconfig; do [ -x "$ldconfig" ] && break; done
+    "$ldconfig" -p 2>/dev/null || true
+}
+
+mesa_missing() {
+    local cache lib found
+    cache="$(ldconfig_cache)"
+    for lib in libEGL.so.1 libEGL_mesa.so.0 libgbm.so.1; do
+        grep -q "^[[:space:]]*${lib//./\\.} " <<<"$cache" || { echo "$lib"; return 0; }
+    done
+    # Mesa's software rasteriser (llvmpipe), from libgl1-mesa-dri: classic DRI drivers,
+    # or the single gallium library of Mesa 24.2 and later.
+    found=no
+    for lib in /usr/lib/*/dri/swrast_dri.so /usr/lib/*/dri/kms_swrast_dri.so /usr/lib/dri/swrast_dri.so \
+               /usr/lib/*/dri/libgallium_dri.so /usr/lib/*/libgallium-*.so /usr/lib64/dri/swrast_dri.so; do
+        [ -e "$lib" ] && { found=yes; break; }
+    done
+    [ "$found" = yes ] || { echo "swrast_dri.so"; return 0; }
+    return 1
+}
+
+ensure_mesa() {
+    local missing
+    missing="$(mesa_missing)" || return 0
+    say "Mesa's headless EGL is not installed ($missing missing)"
+    apt_install $MESA_PACKAGES
+    missing="$(mesa_missing)" && die "still missing $missing after installing $MESA_PACKAGES"
+    return 0
+}
+
+# --- Python environment -------------------------------------------------------------------------
+
+find_python() {
+    local cand
+    if [ -n "${PYTHON:-}" ]; then
+        set -- "$PYTHON"
+    else
+        set -- python3 python3.14 python3.13 python3.12 python3.11
+    fi
+    for cand in "$@"; do
+        command -v "$cand" >/dev/null 2>&1 || continue
+        if "$cand" -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else 1)' 2>/dev/null; then
+            echo "$cand"
+            return 0
+        fi
+    done
+    return 1
+}
+
+# pip's "Location ... is ignored" lines (missing local indexes of this machine's pip config) are noise.
+filter_pip() { grep -Ev "^WARNING: (Location|Url) .* is ignored" "$1" >&2 || true; }
+
+ensure_venv() {
+    local py version log want
+    if [ -x "$VENV/bin/python" ] && ! "$VENV/bin/python" -c 'import sys' >/dev/null 2>&1; then
+        say "$VENV is broken (its Python is gone); re-creating it"
+        rm -rf "$VENV"
+    fi
+    if [ ! -x "$VENV/bin/python" ]; then
+        py="$(find_python)" || die "no Python 3.11 or newer found (looked for python3, python3.11..3.14); install python3 (>= 3.11) or set PYTHON"
+        version="$("$py" -c 'import sys; print("%d.%d" % sys.version_info[:2])')"
+        if ! "$py" -c 'import ensurepip, venv' >/dev/null 2>&1; then
+            # Debian splits venv/ensurepip off into python3.X-venv.
+            apt_install "python${version}-venv"
+        fi
+        say "creating $VENV with $py (Python $version)"
+        rm -rf "$VENV"
+        "$py" -m venv "$VENV" || die "could not create $VENV with $py"
+    fi
+    want="$(sha256sum pyproject.toml | cut -d' ' -f1) $("$VENV/bin/python" -c 'import sys; print(sys.version)' | head -n1)"
+    if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ]; then
+        return 0
+    fi
+    say "installing usdfog and its dependencies into .venv (pip install -e '.[test]')"
+    log="$(mktemp)"
+    rm -f "$STAMP"
+    if ! "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e ".[test]" </dev/null >"$log" 2>&1; then
+        filter_pip "$log"
+        rm -f "$log"
+        die "pip install -e '.[test]' failed"
+    fi
+    filter_pip "$log"
+    rm -f "$log"
+    echo "$want" >"$STAMP"
+}
+
+setup() {
+    ensure_mesa
+    ensure_venv
+}
+
+# --- commands -----------------------------------------------------------------------------------
+
+[ $# -ge 1 ] || usage
+command="$1"
+shift
+case "$command" in
+    example)
+        setup
+        mkdir -p "$(dirname "$EXAMPLE_OUT")"
+        "$VENV/bin/usdfog" render "$EXAMPLE" -o "$EXAMPLE_OUT" "$@"
+        echo "wrote $ROOT/$EXAMPLE_OUT"
+        ;;
+    test)
+        setup
+        exec "$VENV/bin/python" -m pytest -q "$@"
+        ;;
+    -h|--help|help)
+        usage
+        ;;
+    *)
+        say "unknown command: $command"
+        usage
+        ;;
+esac

@@ -1,0 +1,98 @@
+"""Optimisers over the internal parameter vector, each returning an `Outcome`.
+
+`nelder-mead` is scipy's, with Gao & Han's adaptive coefficients (they keep the simplex from
+collapsing in higher dimension), a simplex sized in internal units (each about one natural step of
+its parameter, see params.py), an evaluation budget, and Kelley-style restarts: when a run stops
+(converged or stagnated), a fresh, smaller simplex is built around the best vertex, until a
+restart no longer improves the objective. Deterministic for the same inputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import numpy as np
+from scipy import optimize
+
+STATUS = {
+    0: "converged: the simplex shrank below the tolerances and a restart found nothing better",
+    1: "stopped: the evaluation budget is spent",
+    2: "stopped by the callback",
+}
+
+
+@dataclasses.dataclass
+class Outcome:
+    z: np.ndarray
+    fun: float
+    nfev: int
+    status: int
+    history: list[tuple[int, float]]     # (evaluations so far, best objective so far), at improvements
+    restarts: int = 0
+
+    @property
+    def message(self) -> str:
+        return STATUS[self.status]
+
+
+class _Budget(Exception):
+    pass
+
+
+class _Abort(Exception):
+    pass
+
+
+class _Counter:
+    """Counts evaluations, keeps the best point, and ends the run when the budget is spent."""
+
+    def __init__(self, fun, budget: int, callback=None, start: int = 0):
+        self.fun, self.budget, self.callback = fun, budget, callback
+        self.nfev, self.best_f, self.best_z = start, np.inf, None
+        self.history: list[tuple[int, float]] = []
+
+    def __call__(self, z):
+        if self.nfev >= self.budget:
+            raise _Budget
+        f = float(self.fun(z))
+        self.nfev += 1
+        if f < self.best_f:
+            self.best_f, self.best_z = f, np.array(z, dtype=np.float64)
+            self.history.append((self.nfev, f))
+            if self.callback is not None and self.callback(self.nfev, f, self.best_z) is False:
+                raise _Abort
+        return f
+
+
+def nelder_mead(fun: Callable[[np.ndarray], float], z0: np.ndarray, *, step: float = 0.5, max_evals: int = 2000,
+                xatol: float = 1e-4, fatol: float = 1e-12, max_restarts: int = 4,
+                callback=None) -> Outcome:
+    z0 = np.asarray(z0, dtype=np.float64)
+    counter = _Counter(fun, max_evals, callback)
+    n = len(z0)
+    if n == 0:
+        counter(z0)
+        return Outcome(z0, counter.best_f, counter.nfev, 0, counter.history)
+    status, restarts, size, centre = 0, 0, step, z0
+    previous = np.inf
+    try:
+        while True:
+            simplex = np.vstack([centre, centre + size * np.eye(n)])
+            optimize.minimize(counter, centre, method="Nelder-Mead",
+                              options=dict(adaptive=True, initial_simplex=simplex, xatol=xatol, fatol=fatol,
+                                           maxfev=max_evals, maxiter=max_evals))
+            improved = previous - counter.best_f
+            if restarts >= max_restarts or improved <= max(fatol, 1e-9 * abs(counter.best_f)):
+                break
+            previous, centre = counter.best_f, counter.best_z
+            size *= 0.5
+            restarts += 1
+    except _Budget:
+        status = 1
+    except _Abort:
+        status = 2
+    return Outcome(counter.best_z, counter.best_f, counter.nfev, status, counter.history, restarts)
+
+
+METHODS = {"nelder-mead": nelder_mead}

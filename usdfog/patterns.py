@@ -1,0 +1,101 @@
+"""Control patterns as plain data, and the sample points they produce.
+
+Coordinates are pixels of their own image: x to the right, y down, origin at the top-left corner of
+the top-left pixel. A pattern's scene-image and target-image samples correspond one to one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+KINDS = ("glow", "fog", "ray")
+
+
+@dataclasses.dataclass(frozen=True)
+class Pattern:
+    path: str                               # the FogControlPattern prim
+    kind: str                               # "glow" | "fog" | "ray"
+    scene_start: tuple[float, float]        # ray: the light's projected position, filled in by the fit
+    scene_end: tuple[float, float]
+    target_start: tuple[float, float]
+    target_end: tuple[float, float]
+    rings: int = 4
+    samples: int = 16
+    weight: float = 1.0
+    light: str | None = None                # ray: the light prim it starts from
+
+    @property
+    def name(self) -> str:
+        return self.path.rsplit("/", 1)[-1]
+
+
+@dataclasses.dataclass(frozen=True)
+class FitSettings:
+    path: str                               # the FogFitSettings prim
+    target: str | None                      # resolved absolute path of the target image
+    target_colorspace: str = ""
+    camera: str | None = None
+    scene_resolution: tuple[int, int] | None = None
+    alpha: float = 1.0
+    beta: float = 1.0
+    lights: tuple[str, ...] = ()            # empty: every light
+    patterns: tuple[Pattern, ...] = ()
+
+
+def _line(start, end, count: int) -> np.ndarray:
+    f = np.linspace(0.0, 1.0, count) if count > 1 else np.array([0.5])
+    return np.asarray(start, float) + f[:, None] * (np.asarray(end, float) - np.asarray(start, float))
+
+
+def _circles(centre, edge, rings: int, samples: int) -> np.ndarray:
+    """`rings` circles out to radius |edge - centre|, `samples` points each, starting towards `edge`."""
+    centre, edge = np.asarray(centre, float), np.asarray(edge, float)
+    radius = float(np.linalg.norm(edge - centre))
+    start = math.atan2(edge[1] - centre[1], edge[0] - centre[0])
+    radii = radius * np.arange(1, rings + 1) / rings
+    angles = start + 2.0 * np.pi * np.arange(samples) / samples
+    r, a = np.meshgrid(radii, angles, indexing="ij")
+    return centre + np.stack([r.ravel() * np.cos(a.ravel()), r.ravel() * np.sin(a.ravel())], axis=1)
+
+
+def sample_points(pattern: Pattern) -> tuple[np.ndarray, np.ndarray]:
+    """(scene points, target points), each (N, 2), in corresponding order."""
+    if pattern.kind == "glow":
+        return (_circles(pattern.scene_start, pattern.scene_end, pattern.rings, pattern.samples),
+                _circles(pattern.target_start, pattern.target_end, pattern.rings, pattern.samples))
+    return (_line(pattern.scene_start, pattern.scene_end, pattern.samples),
+            _line(pattern.target_start, pattern.target_end, pattern.samples))
+
+
+def inside(points: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Whether continuous pixel positions can be sampled bilinearly (between pixel centres or on the
+    edge pixels' outer halves, which clamp)."""
+    w, h = size
+    return (points[:, 0] >= 0) & (points[:, 0] <= w) & (points[:, 1] >= 0) & (points[:, 1] <= h)
+
+
+def bilinear_taps(points: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The 4 integer pixels (N, 4, 2) around each point and their weights (N, 4).
+
+    Pixel (i, j) has its centre at (i + 0.5, j + 0.5); positions beyond the outer centres clamp.
+    """
+    w, h = size
+    u = np.clip(points[:, 0] - 0.5, 0.0, w - 1.0)
+    v = np.clip(points[:, 1] - 0.5, 0.0, h - 1.0)
+    i0 = np.minimum(np.floor(u).astype(np.int64), max(w - 2, 0))
+    j0 = np.minimum(np.floor(v).astype(np.int64), max(h - 2, 0))
+    fu, fv = u - i0, v - j0
+    i1, j1 = np.minimum(i0 + 1, w - 1), np.minimum(j0 + 1, h - 1)
+    taps = np.stack([np.stack([i0, j0], 1), np.stack([i1, j0], 1), np.stack([i0, j1], 1), np.stack([i1, j1], 1)], 1)
+    weights = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], 1)
+    return taps, weights
+
+
+def bilinear(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Sample an (H, W, C) image at continuous pixel positions (N, 2)."""
+    h, w = image.shape[:2]
+    taps, weights = bilinear_taps(points, (w, h))
+    return np.einsum("nk,nkc->nc", weights, image[taps[..., 1], taps[..., 0]])
