@@ -98,6 +98,13 @@ pattern_app = typer.Typer(no_args_is_help=True, help="Control patterns stored in
 app.add_typer(pattern_app, name="pattern")
 
 
+class TrialMode(str, Enum):
+    table = "table"
+    exact = "exact"
+    pixels = "pixels"
+    full = "full"
+
+
 class Kind(str, Enum):
     glow = "glow"
     fog = "fog"
@@ -220,9 +227,11 @@ def fit(
                                                 help="Override layer to write (default: <stem>.fogfit.usda next to the stage).")] = None,
     into: Annotated[Optional[Path], typer.Option("--into", readable=False,
                                                  help="Insert the layer as this shot's strongest sublayer.")] = None,
-    max_evals: Annotated[int, typer.Option(min=1, help="Evaluation budget.")] = 3000,
+    max_evals: Annotated[int, typer.Option(min=1, help="Evaluation budget.")] = 6000,
     method: Annotated[str, typer.Option(help="Optimiser.")] = "nelder-mead",
     steps: Annotated[int, typer.Option(min=1, help="Ray-march samples per light per ray in trials.")] = 400,
+    trials: Annotated[TrialMode, typer.Option(help="How a trial is evaluated: table, exact (decomposed "
+                                              "once on the GPU), pixels, full (the GL ray caster per trial).")] = "table",
     time_code: TimeOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object with the result.")] = False,
     report: Annotated[Optional[Path], typer.Option("--report", readable=False,
@@ -232,7 +241,8 @@ def fit(
     from .job import FitJob, run_fit
 
     job = FitJob(stage=stage, target=target, target_colorspace=target_colorspace, layers=tuple(layer), out=out,
-                 into=into, max_evals=max_evals, method=method, steps=steps, time=time_code, report=report)
+                 into=into, max_evals=max_evals, method=method, steps=steps, trials=TrialMode(trials).value,
+                 time=time_code, report=report)
     progress = None
     if sys.stderr.isatty() and not as_json:
         def progress(n, f, _z):
@@ -250,8 +260,8 @@ def fit(
               f"{summary['seconds']:.2f} s ({summary['status']})")
         for name, value in summary["parameters"].items():
             print(f"  {name} = {value}")
-        for name, value in summary["undetermined"].items():
-            print(f"  {name}: undetermined by the patterns; kept at {value:g}")
+        for name, u in summary["undetermined"].items():
+            print(f"  {name}: undetermined by the patterns; kept at {u['value']:g} ({u['kept']} value)")
 
 
 @app.command()

@@ -1,7 +1,7 @@
 """Inverse transfer: fit fog and light parameters so the scene's pattern samples match the target's.
 
 `fit(problem, options) -> FitResult`, shaped like scipy's OptimizeResult. A trial renders only the
-pixels the pattern samples read (4 bilinear taps each); geometry, G-buffer and shadow maps are built
+pixels the pattern samples read (bilinear taps, through a small filter for 8-bit targets); geometry, G-buffer and shadow maps are built
 once, when the `Problem` is made.
 """
 
@@ -11,31 +11,42 @@ import dataclasses
 import time
 
 import numpy as np
+from scipy import ndimage
 
 from . import camera as cam
 from .errors import SceneError
 from .images import Target, display_decode, display_encode
 from .objective import Objective
-from .optimize import METHODS, Outcome
-from .params import ParameterSpace
-from .patterns import FitSettings, Pattern, bilinear, bilinear_taps, inside, sample_points
+from .optimize import METHODS, STATUS, Outcome
+from .params import ParameterSpace, extinction_range
+from .patterns import FitSettings, Pattern, Sampler, inside, sample_points
 from .render import Renderer, RenderOptions
 from .scene import Light, Medium, Scene
+from .trials import Trials
 
 NOISE = 1.0 / 255.0          # the display-value noise the determinacy check assumes (8-bit quantisation)
 UNDETERMINED = 0.05          # a parameter whose 1-sigma relative uncertainty exceeds this is undetermined
+CLIP_MARGIN = 3              # pixels around an 8-bit target's clipped pixels that count as clipped
+UNSEEN = 1.0                 # ... and one beyond this at the start is one the patterns cannot see at all
+
+
+TRIALS = {
+    "table": "decomposed once on the GPU, sigma_t tabulated: a trial is a spline lookup and a sum",
+    "exact": "decomposed once on the GPU, the quadrature sums re-evaluated in float64 per trial",
+    "pixels": "the GL ray caster marches only the pixels the samples read, every trial",
+    "full": "the GL ray caster renders the whole frame every trial (the thesis' way)",
+}
 
 
 @dataclasses.dataclass(frozen=True)
 class FitOptions:
     """method: optimiser name (optimize.METHODS). max_evals: evaluation budget for the whole fit.
-    steps: ray-march samples per light per ray in trials. step: initial simplex size (internal units).
-    xatol: simplex size at convergence (internal units, ~relative). determinacy: check which
-    parameters the patterns determine at the solution, and hold the others."""
+    step: initial simplex size (internal units). xatol: simplex size at convergence (internal
+    units, ~relative). determinacy: check which parameters the patterns determine at the solution,
+    and hold the others."""
 
     method: str = "nelder-mead"
-    max_evals: int = 3000
-    steps: int = 400
+    max_evals: int = 6000
     step: float = 0.5
     xatol: float = 1e-4
     determinacy: bool = True
@@ -43,9 +54,11 @@ class FitOptions:
 
 @dataclasses.dataclass
 class FitResult:
-    x: dict[str, object]                 # written attribute -> value, determined parameters only
+    x: dict[str, object]                 # attribute -> value, for what the patterns determine
     parameters: dict[str, float]         # every internal parameter's physical value at the solution
-    undetermined: dict[str, float]       # parameters the patterns do not pin down, and the value they keep
+    undetermined: dict[str, dict]        # internal parameter -> {"value", "kept": "stage" | "fit"}
+    written: dict[str, object]           # what the override layer gets: x, plus undetermined values
+                                         # kept where the fit left them (the look needs them)
     objective: float
     initial_objective: float
     evaluations: int
@@ -66,7 +79,10 @@ class Problem:
     """The scene, the target and the patterns, with everything that does not depend on the fitted
     values computed once."""
 
-    def __init__(self, scene: Scene, settings: FitSettings, target: Target, steps: int = 400, view=None):
+    def __init__(self, scene: Scene, settings: FitSettings, target: Target, steps: int = 400,
+                 trials: str = "table", view=None):
+        if trials not in TRIALS:
+            raise ValueError(f"unknown trial mode {trials!r} ({', '.join(TRIALS)})")
         if not settings.patterns:
             raise SceneError(f"{settings.path}: no control patterns (add some with `usdfog pattern add`)")
         self.scene, self.settings, self.target = scene, settings, target
@@ -91,15 +107,25 @@ class Problem:
         self.scene_points = np.concatenate(scene_pts)
         self.target_points = np.concatenate(target_pts)
         self.owner = np.concatenate(owner)
-        target_samples = bilinear(target.display, self.target_points)
-        clipped = bilinear(target.clipped[..., None].astype(np.float64), self.target_points)[:, 0] > 0
+        filtered = not target.hdr
+        target_sampler = Sampler.build(self.target_points, target.size, filtered)
+        target_samples = target_sampler.sample(target.display)
+        # JPEG smears a clipped core's edge by a few pixels (ringing, chroma at half resolution):
+        # samples that near a clipped pixel only say "bright", like the clipped ones.
+        mask = ndimage.binary_dilation(target.clipped, iterations=CLIP_MARGIN) if filtered else target.clipped
+        clipped = target_sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0] > 0
         self.objective = Objective(np.concatenate(fog), np.concatenate(weights), target_samples, clipped,
                                    settings.alpha, settings.beta)
-        taps, self._weights = bilinear_taps(self.scene_points, self.size)
+        self._sampler = Sampler.build(self.scene_points, self.size, filtered)
+        taps = self._sampler.taps
         self.pixels, self._inverse = np.unique(taps.reshape(-1, 2), axis=0, return_inverse=True)
         self._inverse = self._inverse.reshape(taps.shape[:2])
         self.renderer = Renderer(scene, *self.size, RenderOptions(steps=steps))
-        self.view = view
+        self.view, self.trials = view, trials
+        self._trials = None
+        if trials in ("table", "exact"):
+            scale, upper = extinction_range(scene.medium) if scene.medium else (1.0, 1.0)
+            self._trials = Trials(self.renderer.decompose(self.pixels), trials, sigma_upper=upper, sigma_scale=scale)
 
     def _resolve(self, pattern: Pattern, light_paths) -> Pattern:
         w, h = self.size
@@ -126,9 +152,14 @@ class Problem:
 
     def samples(self, medium: Medium | None, lights: tuple[Light, ...]) -> np.ndarray:
         """Display-referred scene colours at the pattern samples, for these values."""
-        radiance = self.renderer.render_pixels(self.pixels, lights, medium)
+        if self._trials is not None:
+            radiance = self._trials.radiance(medium, lights)
+        elif self.trials == "pixels":
+            radiance = self.renderer.render_pixels(self.pixels, lights, medium)
+        else:
+            radiance = self.renderer.render(lights, medium)[self.pixels[:, 1], self.pixels[:, 0]]
         display = display_encode(radiance, **({"view": self.view} if self.view else {}))
-        return np.einsum("nk,nkc->nc", self._weights, display[self._inverse])
+        return self._sampler.apply(display[self._inverse])
 
     def target_colors(self) -> dict[str, np.ndarray]:
         """Linear colour of the target's glow and ray samples per light, to start each light's
@@ -165,26 +196,67 @@ def _residuals(problem: Problem, space: ParameterSpace, z) -> np.ndarray:
     return problem.objective.residuals(problem.samples(medium, lights))
 
 
-def uncertainty(problem: Problem, space: ParameterSpace, z: np.ndarray, h: float = 1e-3) -> tuple[np.ndarray, int]:
-    """1-sigma uncertainty of each varying internal coordinate under NOISE in the target samples
-    (Gauss-Newton covariance from a central-difference Jacobian); for asinh and linear parameters
-    away from 0 this is a relative error. Returns (sigmas, evaluations used)."""
+def jacobian(problem: Problem, space: ParameterSpace, z: np.ndarray, h: float = 1e-3) -> np.ndarray:
+    """Central-difference Jacobian of the residuals in internal coordinates (2n evaluations)."""
     columns = []
     for k in range(len(z)):
         dz = np.zeros_like(z)
         dz[k] = h
         columns.append((_residuals(problem, space, z + dz) - _residuals(problem, space, z - dz)) / (2 * h))
-    J = np.stack(columns, axis=1)
-    # Residuals carry sqrt(weight / total weight); per-sample noise NOISE scales the same way.
-    count = max(len(J), 1)
-    eigval, eigvec = np.linalg.eigh(J.T @ J * count)
-    inv = np.where(eigval > 1e-300, 1.0 / np.maximum(eigval, 1e-300), np.inf)
-    variance = (eigvec ** 2) @ np.where(np.isfinite(inv), inv, 1e300)
-    return NOISE * np.sqrt(variance), 2 * len(z)
+    return np.stack(columns, axis=1) if columns else np.zeros((0, 0))
+
+
+def determinacy(J: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Per-parameter 1-sigma uncertainty under NOISE in the target samples, and the weak directions.
+
+    Gauss-Newton covariance NOISE^2 (J^T J / w)^-1, with w the residuals' mean weight (each residual
+    carries sqrt(weight / total weight)); in internal units, which for asinh and linear parameters
+    away from 0 are relative. A parameter is undetermined when its sigma exceeds UNDETERMINED; the
+    weak directions (sigma above UNDETERMINED too) say which combinations are, weakest first.
+    """
+    if J.size == 0:
+        return np.zeros(0), []
+    eigval, eigvec = np.linalg.eigh(J.T @ J * len(J))
+    sigma_dir = NOISE / np.sqrt(np.maximum(eigval, 1e-300))
+    sigma = np.sqrt((eigvec ** 2) @ (sigma_dir ** 2))
+    weak = [eigvec[:, j] for j in np.argsort(-sigma_dir) if sigma_dir[j] > UNDETERMINED]
+    return sigma, weak
+
+
+def _to_hold(names: list[str], J: np.ndarray, threshold: float = UNDETERMINED) -> list[str]:
+    """The parameters to hold so that the rest are known to `threshold`: greedy backward
+    elimination, each round holding the one with the largest uncertainty given those already held
+    (deleting its Jacobian column conditions on it)."""
+    keep = list(range(len(names)))
+    hold: list[str] = []
+    while keep:
+        sigma, _ = determinacy(J[:, keep])
+        worst = int(np.argmax(sigma))
+        if sigma[worst] <= threshold:
+            break
+        hold.append(names[keep.pop(worst)])
+    return hold
+
+
+def _visible_fog(space: ParameterSpace) -> ParameterSpace:
+    """The start with fog thick enough to see (optical depth >= 1 across the box) and albedo >= 0.5."""
+    medium = space.scene.medium
+    if medium is None:
+        return space
+    values = space.values(space.initial())
+    ext, alb = f"{medium.path}.usdfog:extinction", f"{medium.path}.usdfog:albedo"
+    scale = next(p.scale for p in space.parameters if p.name == ext)
+    return space.with_values({ext: max(values[ext], 10.0 * scale), alb: max(values[alb], 0.5)})
 
 
 def fit(problem: Problem, options: FitOptions = FitOptions(), callback=None) -> FitResult:
-    """Fit the scene's fog and the chosen lights to the target (see FitOptions)."""
+    """Fit the scene's fog and the chosen lights to the target (see FitOptions).
+
+    After the optimiser stops, the Jacobian at the solution shows which parameter combinations the
+    patterns leave undetermined. For each weak direction one parameter is held (the one that moves
+    most along it): at the stage's value when the rest can still reproduce the fit, else where the
+    fit left it; the rest are refitted and checked again.
+    """
     started = time.perf_counter()
     if options.method not in METHODS:
         raise ValueError(f"unknown method {options.method!r} ({', '.join(METHODS)})")
@@ -196,47 +268,60 @@ def fit(problem: Problem, options: FitOptions = FitOptions(), callback=None) -> 
     f0 = _objective(problem, initial_space)(initial_space.initial())
     evaluations, history = 1, [(1, f0)]
 
-    def run(space: ParameterSpace, z0, budget):
+    def run(space: ParameterSpace, budget):
         nonlocal evaluations
-        outcome: Outcome = method(_objective(problem, space), z0, step=options.step, max_evals=budget,
-                                  xatol=options.xatol, callback=callback)
+        outcome: Outcome = method(_objective(problem, space), space.initial(), step=options.step,
+                                  max_evals=max(budget, 1), xatol=options.xatol, callback=callback)
         history.extend((evaluations + n, f) for n, f in outcome.history)
         evaluations += outcome.nfev
-        return outcome
+        return space.with_values(space.values(outcome.z)), outcome
 
-    outcome = run(space, space.initial(), options.max_evals)
-    space = space.with_values(space.values(outcome.z))
-    undetermined: dict[str, float] = {}
-    sigmas: dict[str, float] = {}
-    while options.determinacy and outcome.status != 2 and space.varying:
-        sigma, used = uncertainty(problem, space, space.initial())
-        evaluations += used
-        sigmas = {p.name: float(s) for p, s in zip(space.varying, sigma)}
-        worst = int(np.argmax(sigma))
-        if sigma[worst] <= UNDETERMINED:
+    undetermined: dict[str, dict] = {}
+    if options.determinacy:
+        # Rank check at the start: what the patterns cannot see at all (every light's brightness,
+        # from fog lines alone) is held at the stage's value before the simplex can drift along it.
+        # Evaluated where the fog is visible, so that albedo is not blind just because sigma_t
+        # starts at 0.
+        probe = _visible_fog(space)
+        J = jacobian(problem, probe, probe.initial())
+        evaluations += 2 * J.shape[1]
+        hold = _to_hold([p.name for p in probe.varying], J, UNSEEN)
+        if hold:
+            space = space.hold(set(hold), {n: initial_values[n] for n in hold if n in initial_values})
+            undetermined.update({n: {"value": space.values(space.initial())[n], "kept": "stage"} for n in hold})
+    # Keep a third of the budget for the check at the solution and the refits it may ask for.
+    space, outcome = run(space, (2 * options.max_evals) // 3 - evaluations)
+    sigma = np.zeros(0)
+    for _ in range(len(space.parameters)):
+        if not options.determinacy or outcome.status == 2 or not space.varying:
             break
-        # Hold the least determined parameter: at the stage's value when the look survives that,
-        # else where the fit left it on its flat valley; refit the rest.
-        name = space.varying[worst].name
-        best = None
-        for value in (initial_values.get(name), space.values(space.initial())[name]):
-            held = space.hold({name}, {name: value})
-            trial = run(held, held.initial(), max(options.max_evals - evaluations, 50))
-            if best is None or trial.fun < best[1].fun:
-                best = (held, trial)
-            if trial.fun <= outcome.fun * 1.02 + 1e-12:
-                break
-        space, outcome = best[0].with_values(best[0].values(best[1].z)), best[1]
-        undetermined[name] = space.values(space.initial())[name]
-        sigmas.pop(name, None)
+        J = jacobian(problem, space, space.initial())
+        evaluations += 2 * J.shape[1]
+        sigma, _ = determinacy(J)
+        hold = _to_hold([p.name for p in space.varying], J)
+        if not hold:
+            break
+        at_stage = space.hold(set(hold), {n: initial_values[n] for n in hold if n in initial_values})
+        refit, trial = run(at_stage, options.max_evals - evaluations)
+        kept = "stage"
+        # The stage's values stay when the samples cannot tell them from the fitted ones: the
+        # objective (a mean squared display difference) grows by less than one 8-bit step squared.
+        if trial.fun <= outcome.fun + NOISE ** 2:
+            space, outcome = refit, trial
+        else:  # the stage's values cannot carry the look: keep them where the fit found them
+            space, kept = space.hold(set(hold)), "fit"
+        values_now = space.values(space.initial())
+        undetermined.update({n: {"value": values_now[n], "kept": kept} for n in hold})
     values = space.values(space.initial())
     medium, lights = space.scene_values(values)
-    written = _written(problem, space, values, medium, lights, set(undetermined))
+    determined = _attributes(space, values, medium, lights, set(undetermined))
+    written = _attributes(space, values, medium, lights, {n for n, u in undetermined.items() if u["kept"] == "stage"})
+    status = 1 if evaluations >= options.max_evals and outcome.status == 0 else outcome.status
     return FitResult(
-        x=written, parameters=values, undetermined=undetermined, objective=outcome.fun,
-        initial_objective=f0, evaluations=evaluations, status=outcome.status, message=outcome.message,
+        x=determined, parameters=values, undetermined=undetermined, written=written, objective=outcome.fun,
+        initial_objective=f0, evaluations=evaluations, status=status, message=STATUS[status],
         history=_monotone(history), seconds=time.perf_counter() - started, medium=medium, lights=lights,
-        uncertainty=sigmas)
+        uncertainty={p.name: float(s) for p, s in zip(space.varying, sigma)})
 
 
 def _ambient_scale(problem: Problem) -> float:
@@ -254,21 +339,19 @@ def _monotone(history):
     return out
 
 
-def _written(problem, space, values, medium, lights, undetermined) -> dict[str, object]:
-    """The attributes the override layer gets: determined fog values, and each fitted light's
-    intensity and colour (unless its emission is undetermined)."""
+def _attributes(space, values, medium, lights, excluded) -> dict[str, object]:
+    """USD attributes for the fitted values, leaving out what depends on an `excluded` parameter:
+    fog attributes one to one, and a light's intensity and colour together (its colour is normalised
+    to a largest channel of 1, so both depend on all three of its emission parameters)."""
     out: dict[str, object] = {}
     if medium is not None:
         for attr in ("extinction", "albedo", "ambient"):
             name = f"{medium.path}.usdfog:{attr}"
-            if name in values and name not in undetermined:
+            if name in values and name not in excluded:
                 out[name] = values[name]
     for i in space.fitted_lights:
         light = lights[i]
-        names = {f"{light.path}.emission", f"{light.path}.emission:r/g", f"{light.path}.emission:b/g"}
-        if not names & undetermined:
+        if not {f"{light.path}.emission", f"{light.path}.emission:r/g", f"{light.path}.emission:b/g"} & excluded:
             out[f"{light.path}.inputs:intensity"] = light.intensity
             out[f"{light.path}.inputs:color"] = list(light.color)
-        elif f"{light.path}.emission" not in undetermined:
-            out[f"{light.path}.inputs:intensity"] = light.intensity
     return out

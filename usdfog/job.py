@@ -35,9 +35,10 @@ class FitJob:
     layers: tuple[pathlib.Path, ...] = ()
     out: pathlib.Path | None = None
     into: pathlib.Path | None = None
-    max_evals: int = 3000
+    max_evals: int = 6000
     method: str = "nelder-mead"
     steps: int = 400
+    trials: str = "table"
     time: float | None = None
     report: pathlib.Path | None = None
 
@@ -72,7 +73,7 @@ def _check_outputs(job: FitJob, inputs: list[pathlib.Path]) -> pathlib.Path:
 def _overrides(result) -> dict[str, dict[str, tuple]]:
     types = {"inputs:intensity": Sdf.ValueTypeNames.Float, "inputs:color": Sdf.ValueTypeNames.Color3f}
     out: dict[str, dict[str, tuple]] = {}
-    for name, value in result.x.items():
+    for name, value in result.written.items():
         prim, attr = name.split(".", 1)
         type_name = types.get(attr, Sdf.ValueTypeNames.Float)
         out.setdefault(prim, {})[attr] = (type_name, tuple(value) if isinstance(value, list) else float(value))
@@ -97,16 +98,17 @@ def run_fit(job: FitJob, progress=None) -> dict:
 
     scene = usd_read.read_stage(stage, camera=settings.camera, time=job.time)
     target = read_target(target_path, job.target_colorspace or settings.target_colorspace)
-    problem = Problem(scene, settings, target, steps=job.steps)
+    problem = Problem(scene, settings, target, steps=job.steps, trials=job.trials)
     try:
-        result = fit(problem, FitOptions(method=job.method, max_evals=job.max_evals, steps=job.steps),
+        result = fit(problem, FitOptions(method=job.method, max_evals=job.max_evals),
                      callback=progress)
         seconds = time.perf_counter() - started
-        warnings = [f"{name}: the patterns do not determine it; kept at {value:g}"
-                    for name, value in result.undetermined.items()]
+        warnings = [f"{name}: the patterns do not determine it; kept at {u['value']:g} "
+                    f"({'the stage value' if u['kept'] == 'stage' else 'where the fit left it, written'})"
+                    for name, u in result.undetermined.items()]
         for light in scene.lights:
             attr = stage.GetPrimAtPath(light.path).GetAttribute("inputs:intensity")
-            if f"{light.path}.inputs:intensity" in result.x and attr.GetNumTimeSamples():
+            if f"{light.path}.inputs:intensity" in result.written and attr.GetNumTimeSamples():
                 warnings.append(f"{light.path}.inputs:intensity is animated; the fitted value overrides every frame")
         provenance = {
             "version": __version__,
@@ -119,17 +121,19 @@ def run_fit(job: FitJob, progress=None) -> dict:
             "time": "default" if job.time is None else job.time,
             "method": job.method,
             "steps": job.steps,
+            "trials": job.trials,
             "objectiveInitial": result.initial_objective,
             "objectiveFinal": result.objective,
             "evaluations": result.evaluations,
             "seconds": round(seconds, 3),
             "status": result.message,
-            "undetermined": {k: v for k, v in result.undetermined.items()},
+            "undetermined": {k: f"{u['value']:.9g} (kept at the {u['kept']} value)"
+                             for k, u in result.undetermined.items()},
             "lightUnits": LIGHT_UNITS,
         }
         usd_write.write_fit_layer(out, stage, _overrides(result), provenance)
         if shot is not None:
-            warnings += usd_write.insert_sublayer(shot, out, list(result.x))
+            warnings += usd_write.insert_sublayer(shot, out, list(result.written))
         if job.report is not None:
             from .fit_report import write_report
             write_report(pathlib.Path(job.report), problem, result)

@@ -8,7 +8,9 @@ O = |r|^2, on display-referred colours. What it fixes in the thesis, and why:
 - Clipped highlights in LDR targets: a clipped target sample says only "at least this bright". Its
   residual is min(V_s - V_t, 0) (one-sided, no chroma term); clipped fog-line samples are dropped,
   since their saturation is unknown.
-- Black fog-line samples (V < 1/255) have no saturation either and are dropped.
+- Saturation noise: S = C / V amplifies a pixel's noise by 1/V, so dark fog-line samples (a night
+  road) would outweigh everything. Each saturation difference is weighted by the target's V (its
+  inverse noise); a sample at V = 1 counts as in the thesis. Black ones (V < 1/255) are dropped.
 Each term is a weighted mean (pattern weights), so alpha and beta weigh the two terms, not their
 sample counts.
 """
@@ -86,7 +88,7 @@ class Objective:
     def residuals(self, scene: np.ndarray) -> np.ndarray:
         """r (fog samples first, then 3 per light sample) for display-referred scene samples (N, 3)."""
         _, s, v = hsv(scene)
-        r_fog = (self._sqrt_fog * (s - self._target_s))[self._fog_ok]
+        r_fog = (self._sqrt_fog * self._target_v * (s - self._target_s))[self._fog_ok]
         diff = light_features(scene) - self._target_light
         clipped = self.clipped & ~self.fog
         diff[clipped, 0] = np.minimum(v[clipped] - self._target_v[clipped], 0.0)

@@ -16,7 +16,7 @@ import numpy as np
 from scipy import optimize
 
 STATUS = {
-    0: "converged: the simplex shrank below the tolerances and a restart found nothing better",
+    0: "converged: the simplex shrank below the tolerances or stagnated, and a restart found nothing better",
     1: "stopped: the evaluation budget is spent",
     2: "stopped by the callback",
 }
@@ -44,17 +44,30 @@ class _Abort(Exception):
     pass
 
 
-class _Counter:
-    """Counts evaluations, keeps the best point, and ends the run when the budget is spent."""
+class _Stagnated(Exception):
+    pass
 
-    def __init__(self, fun, budget: int, callback=None, start: int = 0):
+
+class _Counter:
+    """Counts evaluations, keeps the best point, ends the run when the budget is spent, and detects
+    stagnation (Kelley): over the last `window` evaluations the best value fell by less than
+    `rtol` of itself, as happens when the simplex drifts along a flat valley and never shrinks."""
+
+    def __init__(self, fun, budget: int, callback=None, window: int = 0, rtol: float = 1e-4):
         self.fun, self.budget, self.callback = fun, budget, callback
-        self.nfev, self.best_f, self.best_z = start, np.inf, None
+        self.window, self.rtol = window, rtol
+        self.nfev, self.best_f, self.best_z = 0, np.inf, None
         self.history: list[tuple[int, float]] = []
+        self._mark = (0, np.inf)       # (evaluation, best value) at the start of the window
 
     def __call__(self, z):
         if self.nfev >= self.budget:
             raise _Budget
+        if self.window and self.nfev - self._mark[0] >= self.window:
+            if self._mark[1] - self.best_f <= self.rtol * abs(self.best_f):
+                self._mark = (self.nfev, self.best_f)
+                raise _Stagnated
+            self._mark = (self.nfev, self.best_f)
         f = float(self.fun(z))
         self.nfev += 1
         if f < self.best_f:
@@ -69,8 +82,8 @@ def nelder_mead(fun: Callable[[np.ndarray], float], z0: np.ndarray, *, step: flo
                 xatol: float = 1e-4, fatol: float = 1e-12, max_restarts: int = 4,
                 callback=None) -> Outcome:
     z0 = np.asarray(z0, dtype=np.float64)
-    counter = _Counter(fun, max_evals, callback)
     n = len(z0)
+    counter = _Counter(fun, max_evals, callback, window=30 * (n + 1))
     if n == 0:
         counter(z0)
         return Outcome(z0, counter.best_f, counter.nfev, 0, counter.history)
@@ -79,9 +92,12 @@ def nelder_mead(fun: Callable[[np.ndarray], float], z0: np.ndarray, *, step: flo
     try:
         while True:
             simplex = np.vstack([centre, centre + size * np.eye(n)])
-            optimize.minimize(counter, centre, method="Nelder-Mead",
-                              options=dict(adaptive=True, initial_simplex=simplex, xatol=xatol, fatol=fatol,
-                                           maxfev=max_evals, maxiter=max_evals))
+            try:
+                optimize.minimize(counter, centre, method="Nelder-Mead",
+                                  options=dict(adaptive=True, initial_simplex=simplex, xatol=xatol, fatol=fatol,
+                                               maxfev=max_evals, maxiter=max_evals))
+            except _Stagnated:
+                pass
             improved = previous - counter.best_f
             if restarts >= max_restarts or improved <= max(fatol, 1e-9 * abs(counter.best_f)):
                 break

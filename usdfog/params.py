@@ -25,6 +25,14 @@ RATIO_BOUND = math.log(1e4)     # colour channels within 1e4 of each other
 COLOR_FLOOR = 1e-4              # a zero channel is taken as this fraction of the largest
 
 
+def extinction_range(medium: Medium) -> tuple[float, float]:
+    """(asinh scale, upper bound) of sigma_t for a fog box: optical depth 0.1 and 50 across its
+    diagonal, so the map is the same whatever the scene's units."""
+    corners = medium.world_from_box[:3, :3] @ (medium.box_max - medium.box_min)
+    diagonal = float(np.linalg.norm(corners))
+    return 0.1 / diagonal, 50.0 / diagonal
+
+
 @dataclasses.dataclass(frozen=True)
 class Parameter:
     name: str                   # "<prim path>.<attribute>"
@@ -87,11 +95,10 @@ class ParameterSpace:
         params: list[Parameter] = []
         medium = scene.medium
         if medium is not None:
-            corners = np.array([medium.box_min, medium.box_max])
-            diagonal = float(np.linalg.norm((medium.world_from_box[:3, :3] @ (corners[1] - corners[0]))))
+            scale, upper = extinction_range(medium)
             p = medium.path
             params += [
-                Parameter(f"{p}.usdfog:extinction", medium.extinction, 0.0, 50.0 / diagonal, "asinh", 0.1 / diagonal),
+                Parameter(f"{p}.usdfog:extinction", medium.extinction, 0.0, upper, "asinh", scale),
                 Parameter(f"{p}.usdfog:albedo", medium.albedo, 0.0, 1.0, "sin"),
                 Parameter(f"{p}.usdfog:ambient", medium.ambient, 0.0, 1e9, "asinh", ambient_scale),
             ]

@@ -94,6 +94,59 @@ def bilinear_taps(points: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray
     return taps, weights
 
 
+# 8-bit targets are compared after a filter, applied to both sides alike: luma through a 3x3
+# binomial, chroma through a 5x5 one. JPEG keeps chroma at half resolution (4:2:0) and quantises it in
+# 8x8 blocks; without the filter its smeared glow colours pull the fit along the albedo-intensity
+# valley. Luma is BT.601's, as JPEG's YCbCr uses.
+_B3 = {-1: 1, 0: 2, 1: 1}
+_B5 = {-2: 1, -1: 4, 0: 6, 1: 4, 2: 1}
+LUMA = [((dx, dy), _B3.get(dx, 0) * _B3.get(dy, 0) / 16.0) for dy in _B5 for dx in _B5]
+CHROMA = [((dx, dy), _B5[dx] * _B5[dy] / 256.0) for dy in _B5 for dx in _B5]
+BT601 = np.array([0.299, 0.587, 0.114])
+
+
+def filter_taps(points: np.ndarray, size: tuple[int, int], stencil=None) -> tuple[np.ndarray, np.ndarray]:
+    """Integer pixels (N, K, 2) and weights (N, K) of bilinear sampling at `points`, through an
+    optional stencil of (offset, weight) pairs (offsets in pixels)."""
+    stencil = stencil or [((0, 0), 1.0)]
+    taps, weights = [], []
+    for (dx, dy), w in stencil:
+        t, k = bilinear_taps(points + (dx, dy), size)
+        taps.append(t)
+        weights.append(k * w)
+    return np.concatenate(taps, axis=1), np.concatenate(weights, axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Sampler:
+    """Bilinear samples at fixed points of an image, optionally through the luma/chroma filter.
+    `taps` (N, K, 2) are the pixels it reads."""
+
+    taps: np.ndarray
+    luma: np.ndarray             # (N, K) weights
+    chroma: np.ndarray | None    # (N, K) weights, None when unfiltered
+
+    @classmethod
+    def build(cls, points: np.ndarray, size: tuple[int, int], filtered: bool) -> "Sampler":
+        if not filtered:
+            taps, weights = filter_taps(points, size)
+            return cls(taps, weights, None)
+        taps, luma = filter_taps(points, size, LUMA)
+        _, chroma = filter_taps(points, size, CHROMA)
+        return cls(taps, luma, chroma)
+
+    def apply(self, values: np.ndarray) -> np.ndarray:
+        """Combine tap values (N, K, 3): chroma-filtered colour with the luma-filtered luma."""
+        luma = np.einsum("nk,nkc->nc", self.luma, values)
+        if self.chroma is None:
+            return luma
+        chroma = np.einsum("nk,nkc->nc", self.chroma, values)
+        return chroma + ((luma - chroma) @ BT601)[:, None]
+
+    def sample(self, image: np.ndarray) -> np.ndarray:
+        return self.apply(image[self.taps[..., 1], self.taps[..., 0]])
+
+
 def bilinear(image: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Sample an (H, W, C) image at continuous pixel positions (N, 2)."""
     h, w = image.shape[:2]

@@ -28,6 +28,21 @@ _KINDS = {"sphere": 0, "distant": 1}
 
 
 @dataclasses.dataclass(frozen=True)
+class Parts:
+    """What a pixel's radiance is made of, per shaders/decompose.glsl (P pixels, L lights, N nodes):
+
+    L = sum_l I_l [rho sigma_t sum_k nodes[l, k] exp(-sigma_t node_path[l, k])
+                   + surface[l] exp(-sigma_t surface_path[l])] + rho L_m (1 - exp(-sigma_t path_in_fog))
+    """
+
+    path_in_fog: np.ndarray       # (P,) the view ray's length inside the fog box
+    surface: np.ndarray           # (P, L, 3) surface response per unit intensity, before fog
+    surface_path: np.ndarray      # (P, L) fog length of view plus light path to the surface
+    nodes: np.ndarray             # (P, L, N, 3) in-scatter quadrature weights per unit intensity
+    node_path: np.ndarray         # (P, L, N) fog length of light path plus view path per node
+
+
+@dataclasses.dataclass(frozen=True)
 class RenderOptions:
     """steps: ray-march samples per light per ray (the thesis used 400 per ray).
     shadows: shadow maps for god rays and cast shadows; off, every light sees every point.
@@ -84,8 +99,9 @@ class Renderer:
         self._lights_buffer = self._keep(self.ctx.buffer(self._light_table(scene.lights).tobytes()))
         self._render_shadows()
         self._march = self._keep(gl.compute(self.ctx, "march.glsl"))
+        self._decompose = None
         self._pixel_buffer = None
-        self._radiance_buffer = None
+        self._out_buffer = None
 
     # -- set-up, once per scene -------------------------------------------------------------------
 
@@ -211,50 +227,71 @@ class Renderer:
         `lights` replaces the scene's lights (same prims, same order: only emission and shaping
         values may differ). `medium` replaces the scene's medium; True keeps it, None removes it.
         """
+        out = self._dispatch(self._march, pixels, 4, lights, medium)
+        radiance = out.reshape(-1, 4)[:, :3].copy()
+        if not np.isfinite(radiance).all():
+            raise RenderError(f"{self.scene.source}: the render produced non-finite values")
+        return radiance
+
+    def decompose(self, pixels: np.ndarray, medium: Medium | None | bool = True) -> "Parts":
+        """The parameter-independent parts of the march at `pixels` (shaders/decompose.glsl)."""
+        if self._decompose is None:
+            self._decompose = self._keep(gl.compute(self.ctx, "decompose.glsl"))
+        n_lights, steps = len(self.scene.lights), self.options.steps
+        stride = 1 + n_lights + n_lights * steps
+        raw = self._dispatch(self._decompose, pixels, 4 * stride, None, medium).reshape(-1, stride, 4)
+        return Parts(path_in_fog=raw[:, 0, 0].astype(np.float64),
+                     surface=raw[:, 1:1 + n_lights, :3].astype(np.float64),
+                     surface_path=raw[:, 1:1 + n_lights, 3].astype(np.float64),
+                     nodes=raw[:, 1 + n_lights:, :3].reshape(-1, n_lights, steps, 3).astype(np.float64),
+                     node_path=raw[:, 1 + n_lights:, 3].reshape(-1, n_lights, steps).astype(np.float64))
+
+    def _dispatch(self, program, pixels, floats_per_pixel, lights, medium) -> np.ndarray:
         lights = self.scene.lights if lights is None else tuple(lights)
         if len(lights) != len(self.scene.lights):
             raise ValueError("lights must match the scene's lights one to one")
         medium = self.scene.medium if medium is True else medium
         pixels = np.ascontiguousarray(pixels, dtype=np.int32).reshape(-1, 2)
-        if len(pixels) == 0:
-            return np.zeros((0, 3), dtype=np.float32)
+        count = len(pixels)
+        if count == 0:
+            return np.zeros((0, floats_per_pixel), dtype=np.float32)
         if pixels.min() < 0 or (pixels[:, 0] >= self.width).any() or (pixels[:, 1] >= self.height).any():
             raise ValueError("pixel outside the image")
-        self._ensure_buffers(len(pixels))
-        self._pixel_buffer.write(pixels.tobytes())
-        self._lights_buffer.write(self._light_table(lights).tobytes())
-        self._set_uniforms(medium, len(lights))
-
-        self._pixel_buffer.bind_to_storage_buffer(0)
-        self._lights_buffer.bind_to_storage_buffer(1)
-        self._materials_buffer.bind_to_storage_buffer(2)
-        self._radiance_buffer.bind_to_storage_buffer(3)
-        self._gbuffer[0].use(0)
-        self._gbuffer[1].use(1)
-        self._atlas.use(2)
-        count = len(pixels)
-        self._march["pixel_count"] = count
         groups = -(-count // _GROUP)
         if groups > _MAX_GROUPS:
             raise RenderError(f"{count} pixels exceed one dispatch ({_MAX_GROUPS * _GROUP}); render in tiles")
-        self._march.run(groups)
-        out = np.frombuffer(self._radiance_buffer.read(size=count * 16), dtype=np.float32).reshape(count, 4)
-        radiance = out[:, :3].copy()
-        if not np.isfinite(radiance).all():
-            raise RenderError(f"{self.scene.source}: the render produced non-finite values")
-        return radiance
+        self._ensure_buffers(count, floats_per_pixel)
+        self._pixel_buffer.write(pixels.tobytes())
+        self._lights_buffer.write(self._light_table(lights).tobytes())
+        self._set_uniforms(program, medium, len(lights))
+        program["pixel_count"] = count
+        self._pixel_buffer.bind_to_storage_buffer(0)
+        self._lights_buffer.bind_to_storage_buffer(1)
+        self._materials_buffer.bind_to_storage_buffer(2)
+        self._out_buffer.bind_to_storage_buffer(3)
+        self._gbuffer[0].use(0)
+        self._gbuffer[1].use(1)
+        self._atlas.use(2)
+        program.run(groups)
+        size = count * floats_per_pixel * 4
+        return np.frombuffer(self._out_buffer.read(size=size), dtype=np.float32).reshape(count, floats_per_pixel)
 
-    def _ensure_buffers(self, count: int):
+    def _ensure_buffers(self, count: int, floats_per_pixel: int):
+        """Grow the pixel and output buffers when a dispatch needs more (they are reused)."""
         if self._pixel_buffer is None or self._pixel_buffer.size < count * 8:
-            for buf in (self._pixel_buffer, self._radiance_buffer):
-                if buf is not None:
-                    self._resources.remove(buf)
-                    buf.release()
+            if self._pixel_buffer is not None:
+                self._resources.remove(self._pixel_buffer)
+                self._pixel_buffer.release()
             self._pixel_buffer = self._keep(self.ctx.buffer(reserve=count * 8))
-            self._radiance_buffer = self._keep(self.ctx.buffer(reserve=count * 16))
+        size = count * floats_per_pixel * 4
+        if self._out_buffer is None or self._out_buffer.size < size:
+            if self._out_buffer is not None:
+                self._resources.remove(self._out_buffer)
+                self._out_buffer.release()
+            self._out_buffer = self._keep(self.ctx.buffer(reserve=size))
 
-    def _set_uniforms(self, medium: Medium | None, light_count: int):
-        prog, scene = self._march, self.scene
+    def _set_uniforms(self, prog, medium: Medium | None, light_count: int):
+        scene = self.scene
         c = scene.camera
         _set(prog, "gbuffer_position", 0)
         _set(prog, "gbuffer_normal", 1)

@@ -197,7 +197,8 @@ def check_shot(shot_path, stage: Usd.Stage, out_path) -> Sdf.Layer:
         raise InputError(f"--into {shot_path}: is the stage itself; usdfog never modifies its input stage")
     if not os.access(shot.realPath, os.W_OK):
         raise OutputError(f"--into {shot_path}: not writable")
-    used = {os.path.realpath(l.realPath) for l in Usd.Stage.Open(shot).GetUsedLayers() if l.realPath}
+    composed = Usd.Stage.Open(shot)  # keep it alive: its layers expire with it
+    used = {os.path.realpath(l.realPath) for l in composed.GetUsedLayers() if l.realPath}
     if stage_real not in used:
         raise InputError(f"--into {shot_path}: does not compose the stage {stage.GetRootLayer().realPath}")
     return shot
@@ -210,7 +211,7 @@ def insert_sublayer(shot: Sdf.Layer, layer_path, fitted: list[str]) -> list[str]
     relative = _dot_relative(os.path.relpath(layer_real, os.path.dirname(shot.realPath)))
     keep = [p for p in shot.subLayerPaths
             if os.path.realpath(Sdf.ComputeAssetPathRelativeToLayer(shot, p)) != layer_real]
-    shot.subLayerPaths[:] = [relative] + keep
+    shot.subLayerPaths = [relative] + keep
     if not shot.Save():
         raise OutputError(f"{shot.realPath}: cannot save")
     warnings = []

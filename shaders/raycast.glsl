@@ -1,0 +1,115 @@
+// What the march and the decomposition share: camera rays, the surface response to one light,
+// and the in-scatter integrand at one quadrature node. Both passes call these same functions, so
+// the decomposition reproduces the march exactly.
+
+uniform sampler2D gbuffer_position;   // xyz, w 1 on a hit
+uniform sampler2D gbuffer_normal;     // xyz, w material index
+uniform mat4 world_from_camera;
+uniform vec4 window;                  // x_min, x_max, y_min, y_max
+uniform ivec2 resolution;
+uniform bool orthographic;
+uniform int light_count;
+uniform int steps;
+uniform float near_field;             // smallest light distance the 1/d^2 law is evaluated at,
+                                      // for lights of zero radius
+
+// Camera ray through the centre of `pixel`.
+void camera_ray(ivec2 pixel, out vec3 o, out vec3 d) {
+    vec2 uv = (vec2(pixel) + 0.5) / vec2(resolution);
+    vec2 s = vec2(mix(window.x, window.y, uv.x), mix(window.w, window.z, uv.y));
+    if (orthographic) {
+        o = (world_from_camera * vec4(s, 0.0, 1.0)).xyz;
+        d = normalize(mat3(world_from_camera) * vec3(0.0, 0.0, -1.0));
+    } else {
+        o = world_from_camera[3].xyz;
+        d = normalize(mat3(world_from_camera) * vec3(s, -1.0));
+    }
+}
+
+// The part of the ray inside the fog box, [ta, tb] (empty when tb <= ta), before a hit at t_hit.
+vec2 medium_span(vec3 o, vec3 d, float t_hit) {
+    if (!has_medium) return vec2(0.0);
+    vec2 span = box_interval(o, d);
+    return vec2(max(span.x, 0.0), min(span.y, t_hit));
+}
+
+// Normalised Phong (Eq. 4.8 with energy-conserving lobes) for light i per unit of its intensity:
+// f * E cos * V with 1/d^2 falloff and shadows. light_path: the light path's length in the fog.
+vec3 surface_term(int i, vec3 x, vec3 n, vec3 wo, Material m, out float light_path) {
+    if (dot(n, wo) < 0.0) n = -n;
+    Light light = lights[i];
+    vec3 wl;          // unit direction to the light
+    vec3 E;           // irradiance per unit intensity on a surface facing the light
+    float texel;      // world size of a shadow-map texel at x, for the normal offset
+    if (int(light.position_kind.w) == LIGHT_SPHERE) {
+        vec3 to_light = light.position_kind.xyz - x;
+        float dist = max(length(to_light), max(light.axis_radius.w, near_field));
+        wl = to_light / length(to_light);
+        E = shaping_factor(light, -wl) / (dist * dist);
+        light_path = length_in_box(x, light.position_kind.xyz);
+        texel = 2.0 * dist / float(shadow_size);
+    } else {
+        wl = -light.axis_radius.xyz;
+        E = vec3(1.0);
+        light_path = ray_length_in_box(x, wl);
+        texel = 2.0 * light.axis_radius.w / float(shadow_size);
+    }
+    float cos_l = dot(n, wl);
+    if (cos_l <= 0.0) return vec3(0.0);
+    float V = visibility(i, x + n * 1.5 * texel);
+    vec3 r = reflect(-wl, n);
+    float n_s = m.ks_shininess.w;
+    vec3 f = m.kd.rgb / PI + m.ks_shininess.rgb * (n_s + 2.0) / (2.0 * PI) * pow(max(dot(r, wo), 0.0), n_s);
+    return f * E * cos_l * V;
+}
+
+// In-scatter quadrature for light i over [ta, tb]: `steps` nodes with weights. For a sphere light
+// the nodes are equally spaced in the angle seen from the light, t = b + h tan(theta), which cancels
+// the 1/d^2 peak exactly (dt / d^2 = dtheta / h): the deterministic form of equiangular sampling.
+// For a distant light they are equally spaced in t.
+struct Nodes {
+    float b;          // sphere: ray parameter closest to the light
+    float h;          // sphere: distance of the ray from the light (clamped, see below)
+    float start;      // theta_a (sphere) or ta (distant)
+    float delta;      // node spacing in theta or t
+    float weight;     // integration weight per node, times the phase function
+};
+
+Nodes nodes(int i, vec3 o, vec3 d, float ta, float tb) {
+    Light light = lights[i];
+    Nodes q;
+    if (int(light.position_kind.w) == LIGHT_SPHERE) {
+        vec3 p = light.position_kind.xyz;
+        q.b = dot(p - o, d);
+        // Rays through the lamp's sphere see its glow as if they grazed it: bright but finite.
+        q.h = max(length(o + q.b * d - p), max(light.axis_radius.w, near_field));
+        q.start = atan((ta - q.b) / q.h);
+        q.delta = (atan((tb - q.b) / q.h) - q.start) / float(steps);
+        q.weight = q.delta / q.h * INV_4PI;
+    } else {
+        q.b = 0.0;
+        q.h = 0.0;
+        q.start = ta;
+        q.delta = (tb - ta) / float(steps);
+        q.weight = q.delta * INV_4PI;
+    }
+    return q;
+}
+
+// Node k: the integrand's colour factor V * shaping, and the fog path length the light travels
+// to the camera through it, (t - ta) + (the light path inside the box).
+vec3 node(int i, vec3 o, vec3 d, float ta, Nodes q, int k, out float path) {
+    Light light = lights[i];
+    if (int(light.position_kind.w) == LIGHT_SPHERE) {
+        float t = q.b + q.h * tan(q.start + (float(k) + 0.5) * q.delta);
+        vec3 x = o + t * d;
+        vec3 to_x = x - light.position_kind.xyz;
+        float dist = length(to_x);
+        path = (t - ta) + min(ray_length_in_box(x, -to_x / dist), dist);
+        return visibility(i, x) * shaping_factor(light, to_x / dist);
+    }
+    float t = q.start + (float(k) + 0.5) * q.delta;
+    vec3 x = o + t * d;
+    path = (t - ta) + ray_length_in_box(x, -light.axis_radius.xyz);
+    return vec3(visibility(i, x));
+}

@@ -1,0 +1,65 @@
+"""Synthetic fit set-ups: a copy of an example stage, a target rendered from hidden values, patterns."""
+
+import json
+import pathlib
+import shutil
+
+import numpy as np
+
+from usdfog import camera as cam
+from usdfog.cli import main
+from usdfog.usd.read import read_scene
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+W, H = 120, 80          # the scene image and the target, small to keep the suite fast
+STEPS = 48
+
+
+def run(capsys, *args) -> tuple[int, str, str]:
+    code = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def setup(tmp_path, example: str, truth: str, capsys, target_name="target.exr", size=(W, H)) -> pathlib.Path:
+    """Copy examples/<example>, write the truth layer, render the target from it, set the fit up."""
+    src = REPO / "examples" / example / f"{example}.usda"
+    stage = tmp_path / src.name
+    shutil.copyfile(src, stage)
+    (tmp_path / "truth.usda").write_text("#usda 1.0\n" + truth)
+    code, _, err = run(capsys, "render", stage, "--layer", tmp_path / "truth.usda", "-o", tmp_path / target_name,
+                       "--resolution", f"{size[0]}x{size[1]}", "--steps", STEPS)
+    assert code == 0, err
+    code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", tmp_path / target_name,
+                       "--scene-resolution", f"{size[0]}x{size[1]}")
+    assert code == 0, err
+    return stage
+
+
+def light_pixels(stage, size=(W, H)) -> dict[str, np.ndarray]:
+    scene = read_scene(stage)
+    return {l.path: cam.project(scene.camera, *size, l.position[None])[0][0] for l in scene.lights if l.kind == "sphere"}
+
+
+def add(capsys, stage, kind, scene, target=None, *extra):
+    def fmt(points):
+        return ":".join(f"{x:.3f},{y:.3f}" for x, y in points)
+    args = ["pattern", "add", stage, kind, "--scene", fmt(scene), "--target", fmt(target or scene), *extra]
+    code, out, err = run(capsys, *args)
+    assert code == 0, err
+    return out.strip()
+
+
+def fit(capsys, stage, *extra) -> dict:
+    code, out, err = run(capsys, "fit", stage, "--steps", STEPS, "--json", *extra)
+    assert code == 0, err
+    return json.loads(out)
+
+
+def emissions(stage, layers=()) -> dict[str, np.ndarray]:
+    return {l.path: l.emission for l in read_scene(stage, layers=layers).lights}
+
+
+def medium(stage, layers=()):
+    m = read_scene(stage, layers=layers).medium
+    return np.array([m.extinction, m.albedo, m.ambient])

@@ -1,0 +1,206 @@
+"""Fits against known truth: targets rendered from hidden values, recovered from the stage's own."""
+
+import hashlib
+import math
+
+import numpy as np
+import OpenImageIO as oiio
+from pxr import Sdf, Usd, UsdValidation
+
+from usdfog import images
+
+from fitting import W, H, add, emissions, fit, light_pixels, medium, run, setup
+
+LAMPS_TRUTH = """
+over "World" {
+    over "Lights" {
+        over "LampLeft" {
+            float inputs:intensity = 420
+            color3f inputs:color = (1.0, 0.55, 0.3)
+        }
+        over "LampCentre" {
+            float inputs:intensity = 220
+            color3f inputs:color = (0.6, 0.8, 1.0)
+        }
+    }
+    over "Fog" {
+        float usdfog:extinction = 0.09
+        float usdfog:albedo = 0.75
+        float usdfog:ambient = 0.05
+    }
+}
+"""
+
+
+def _lamp_patterns(capsys, stage, glow=True, fog=True, size=(W, H), rings=3, samples=12):
+    w, h = size
+    s = w / W
+    if glow:
+        for centre in light_pixels(stage, size).values():
+            add(capsys, stage, "glow", [centre, centre + (12 * s, 0)], None, "--rings", rings, "--samples", samples)
+    if fog:  # along the road, near to far, and across the far kerb
+        add(capsys, stage, "fog", [(w / 2, h - 1), (w / 2, h * 0.55)], None, "--samples", 16 * (samples // 12))
+        add(capsys, stage, "fog", [(4 * s, h - 4 * s), (w * 0.4, h * 0.6)], None, "--samples", 16 * (samples // 12))
+
+
+def _sha(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_glow_and_fog_lines_recover_every_parameter(tmp_path, capsys):
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
+    _lamp_patterns(capsys, stage)
+    before = {p: _sha(p) for p in (stage, tmp_path / "target.exr", tmp_path / "truth.usda")}
+    result = fit(capsys, stage)
+    out = tmp_path / "street_lamps.fogfit.usda"
+    assert result["output"] == str(out) and out.exists()
+    assert result["undetermined"] == {}
+    truth, fitted = emissions(stage, [tmp_path / "truth.usda"]), emissions(stage, [out])
+    for path in truth:
+        assert np.allclose(fitted[path], truth[path], rtol=0.02), (path, fitted[path], truth[path])
+    assert np.allclose(medium(stage, [out]), medium(stage, [tmp_path / "truth.usda"]), rtol=0.02)
+    assert result["objective"]["final"] < 1e-3 * result["objective"]["initial"]
+    assert {p: _sha(p) for p in before} == before            # inputs untouched
+
+
+def test_fit_layer_is_a_clean_override(tmp_path, capsys):
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
+    _lamp_patterns(capsys, stage)
+    result = fit(capsys, stage, "--max-evals", 400)
+    layer = Sdf.Layer.FindOrOpen(result["output"])
+    specs = []
+    layer.Traverse(layer.pseudoRoot.path, lambda p: specs.append(layer.GetObjectAtPath(p)))
+    prims = [s for s in specs if isinstance(s, Sdf.PrimSpec)]
+    assert prims and all(p.specifier == Sdf.SpecifierOver for p in prims)
+    written = {str(s.path) for s in specs if isinstance(s, Sdf.AttributeSpec)}
+    assert written >= set(result["parameters"]) and "/World/Fog.usdfog:extinction" in written
+    source = Usd.Stage.Open(str(stage))
+    assert layer.defaultPrim == "World"
+    assert layer.pseudoRoot.GetInfo("metersPerUnit") == 1 and layer.pseudoRoot.GetInfo("upAxis") == "Y"
+    assert layer.pseudoRoot.GetInfo("timeCodesPerSecond") == source.GetTimeCodesPerSecond()
+    info = layer.customLayerData["usdfog"]
+    assert info["evaluations"] == result["evaluations"] and math.isclose(info["objectiveFinal"],
+                                                                         result["objective"]["final"])
+    assert str(stage.resolve()) in info["sha256"] and "lightUnits" in info
+
+
+SHOT = """#usda 1.0
+(
+    defaultPrim = "World"
+    metersPerUnit = 1
+    upAxis = "Y"
+    subLayers = [@./lighting.usda@, @./street_lamps.usda@]
+)
+over "World" {
+    over "Lights" {
+        over "LampRight" {
+            float inputs:intensity = 123
+        }
+    }
+}
+"""
+
+
+def test_into_a_shot_inserts_the_layer_strongest_once_and_validates(tmp_path, capsys):
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
+    _lamp_patterns(capsys, stage)
+    (tmp_path / "lighting.usda").write_text('#usda 1.0\nover "World" {}\n')
+    shot = tmp_path / "shot.usda"
+    shot.write_text(SHOT)
+    for _ in range(2):  # idempotent
+        code, out, err = run(capsys, "fit", stage, "--into", shot, "--max-evals", 300, "--steps", 48)
+        assert code == 0, err
+    layer = Sdf.Layer.FindOrOpen(str(shot))
+    layer.Reload()
+    assert list(layer.subLayerPaths) == ["./street_lamps.fogfit.usda", "./lighting.usda", "./street_lamps.usda"]
+    # The shot's own opinion on LampRight still wins, and usdfog says so.
+    assert "LampRight.inputs:intensity" in err and "still wins" in err
+    composed = Usd.Stage.Open(str(shot))
+    fog = composed.GetPrimAtPath("/World/Fog")
+    stack = fog.GetAttribute("usdfog:extinction").GetPropertyStack()
+    assert stack[0].layer.realPath == str(tmp_path / "street_lamps.fogfit.usda")
+    ctx = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators())
+    errors = [e for e in ctx.Validate(composed) if e.GetType() == UsdValidation.ValidationErrorType.Error]
+    assert errors == [], [e.GetMessage() for e in errors]
+
+
+def test_glow_lines_against_the_sky_leave_albedo_undetermined(tmp_path, capsys, stage_file):
+    """Where the glow samples see only airlight, rho scales every light and L_m alike: the fit must
+    say rho is undetermined, and still recover what is determined, the products rho * emission."""
+    from conftest import camera_usda, fog_usda, sphere_light_usda
+    body = camera_usda(aperture=(36, 24)) + fog_usda(0.05, 0.9, 0.0, (-20, -20, -40), (20, 20, 5)) \
+        + sphere_light_usda("A", (-2, 0.5, -8), 300, color=(1, 0.8, 0.6), extra="bool inputs:normalize = 1") \
+        + sphere_light_usda("B", (2.5, -0.5, -12), 200, color=(0.7, 0.8, 1.0), extra="bool inputs:normalize = 1")
+    stage = stage_file(body, "sky.usda")
+    truth = ('over "World" {\n over "A" {\n float inputs:intensity = 450\n }\n'
+             ' over "Fog" {\n float usdfog:extinction = 0.12\n float usdfog:albedo = 0.6\n }\n}\n')
+    (tmp_path / "truth.usda").write_text("#usda 1.0\n" + truth)
+    code, _, err = run(capsys, "render", stage, "--layer", tmp_path / "truth.usda", "-o", tmp_path / "t.exr",
+                       "--resolution", f"{W}x{H}", "--steps", 48)
+    assert code == 0, err
+    run(capsys, "pattern", "settings", stage, "--target-image", tmp_path / "t.exr", "--scene-resolution", f"{W}x{H}")
+    for centre in light_pixels(stage).values():
+        add(capsys, stage, "glow", [centre, centre + (14, 0)], None, "--rings", 4, "--samples", 12)
+    result = fit(capsys, stage)
+    assert "/World/Fog.usdfog:albedo" in result["undetermined"]
+    assert "/World/Fog.usdfog:albedo" not in result["parameters"]
+    out = tmp_path / "sky.fogfit.usda"
+    truth_rho, fit_rho = medium(stage, [tmp_path / "truth.usda"])[1], medium(stage, [out])[1]
+    truth_e, fit_e = emissions(stage, [tmp_path / "truth.usda"]), emissions(stage, [out])
+    for path in truth_e:
+        assert np.allclose(fit_rho * fit_e[path], truth_rho * truth_e[path], rtol=0.02), (result["undetermined"], result["parameters"], result["uncertainty"])
+    assert math.isclose(medium(stage, [out])[0], 0.12, rel_tol=0.02)
+
+
+PIER_TRUTH = """
+over "World" {
+    over "Fog" {
+        float usdfog:extinction = 0.032
+    }
+}
+"""
+
+
+def test_fog_lines_alone_fit_the_fog_and_hold_what_they_cannot_see(tmp_path, capsys):
+    """Saturation barely changes when the lights are scaled, and albedo and ambient trade off in it:
+    fog lines alone cannot tell those apart. The fit must say so, keep them at the stage's values,
+    and fit sigma_t given them (the stage's values are the truth here, so sigma_t must come out)."""
+    stage = setup(tmp_path, "foggy_pier", PIER_TRUTH, capsys)
+    s = W / 600
+    for a, b in [((150, 280), (300, 185)), ((445, 280), (300, 185)), ((300, 399), (300, 180))]:
+        add(capsys, stage, "fog", [(a[0] * s, a[1] * s), (b[0] * s, b[1] * s)], None, "--samples", 32)
+    result = fit(capsys, stage)
+    held = result["undetermined"]
+    assert any(name.endswith(".emission") for name in held)
+    for name, u in held.items():
+        assert name not in result["parameters"] and u["kept"] == "stage"
+    assert math.isclose(result["parameters"]["/World/Fog.usdfog:extinction"], 0.032, rel_tol=0.02)
+    out = tmp_path / "foggy_pier.fogfit.usda"
+    stage_e, fitted = emissions(stage), emissions(stage, [out])
+    for path in stage_e:
+        if any(n.startswith(path + ".emission") for n in held):
+            assert np.allclose(fitted[path], stage_e[path], rtol=1e-6)
+
+
+def test_jpeg_target_with_clipped_lamp_cores(tmp_path, capsys):
+    """A JPEG (quality 90, 4:2:0 chroma) of the target at the default 600-pixel width: clipped lamp
+    cores, 8-bit quantisation and block artefacts. Every parameter within 5% of the truth."""
+    size = (600, 400)
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys, size=size)
+    encoded = images.display_encode(images.read_exr(tmp_path / "target.exr"))
+    jpeg = tmp_path / "target.jpg"
+    buf = oiio.ImageBuf(oiio.ImageSpec(*size, 3, oiio.FLOAT))
+    buf.set_pixels(oiio.ROI(), encoded)
+    buf.specmod().attribute("Compression", "jpeg:90")
+    assert buf.write(str(jpeg), "uint8")
+    target = images.read_target(jpeg)
+    assert target.clipped.any()                               # the lamp cores clip
+    _lamp_patterns(capsys, stage, size=size, rings=5, samples=24)
+    result = fit(capsys, stage, "--target", jpeg)
+    assert result["undetermined"] == {}
+    out = tmp_path / "street_lamps.fogfit.usda"
+    truth, fitted = emissions(stage, [tmp_path / "truth.usda"]), emissions(stage, [out])
+    for path in truth:
+        assert np.allclose(fitted[path], truth[path], rtol=0.05), (path, fitted[path] / truth[path] - 1)
+    got, want = medium(stage, [out]), medium(stage, [tmp_path / "truth.usda"])
+    assert np.allclose(got, want, rtol=0.05), got / want - 1
