@@ -270,7 +270,6 @@ def run_row(scene, width, height, steps, shadows, ref, mask):
             image = renderer.render()  # returns after reading the radiance back: synchronous
             times.append(time.perf_counter() - started)
         cpu1, busy1, total1 = cpu_sample()
-        info = ctx.info
     finally:
         renderer.release()
     rel = relative_errors(image, ref, mask)
@@ -280,7 +279,7 @@ def run_row(scene, width, height, steps, shadows, ref, mask):
     return dict(build=build, first=first, median=statistics.median(times), lo=min(times), hi=max(times),
                 cpu=(cpu1 - cpu0) / REPEATS, others=others,
                 rel_median=float(np.median(rel)), rel_p99=float(np.percentile(rel, 99)),
-                rel_max=float(rel.max()), scored=int(mask.sum()), info=info)
+                rel_max=float(rel.max()), scored=int(mask.sum()))
 
 
 def fmt_s(seconds: float) -> str:

@@ -38,9 +38,12 @@ def _lamp_patterns(capsys, stage, glow=True, fog=True, size=(W, H), rings=3, sam
     if glow:
         for centre in light_pixels(stage, size).values():
             add(capsys, stage, "glow", [centre, centre + (12 * s, 0)], None, "--rings", rings, "--samples", samples)
-    if fog:  # along the road, near to far, and across the far kerb
-        add(capsys, stage, "fog", [(w / 2, h - 1), (w / 2, h * 0.55)], None, "--samples", 16 * (samples // 12))
-        add(capsys, stage, "fog", [(4 * s, h - 4 * s), (w * 0.4, h * 0.6)], None, "--samples", 16 * (samples // 12))
+    if fog:  # along the road, near to far; across the far kerb; across the sky, where the fog's
+        # ambient glow is seen against the lamps' airlight
+        count = 16 * (samples // 12)
+        add(capsys, stage, "fog", [(w / 2, h - 1), (w / 2, h * 0.55)], None, "--samples", count)
+        add(capsys, stage, "fog", [(4 * s, h - 4 * s), (w * 0.4, h * 0.6)], None, "--samples", count)
+        add(capsys, stage, "fog", [(2 * s, 6 * s), (w - 2 * s, 6 * s)], None, "--samples", count)
 
 
 def _sha(path):
@@ -204,3 +207,39 @@ def test_jpeg_target_with_clipped_lamp_cores(tmp_path, capsys):
         assert np.allclose(fitted[path], truth[path], rtol=0.05), (path, fitted[path] / truth[path] - 1)
     got, want = medium(stage, [out]), medium(stage, [tmp_path / "truth.usda"])
     assert np.allclose(got, want, rtol=0.05), got / want - 1
+
+
+RAYS_TRUTH = """
+over "World" {
+    over "Lights" {
+        over "Spot" {
+            float inputs:intensity = 8500
+            color3f inputs:color = (1.0, 0.8, 0.6)
+        }
+    }
+    over "Fog" {
+        float usdfog:extinction = 0.13
+    }
+}
+"""
+
+
+def test_ray_lines_recover_the_light_and_extinction(tmp_path, capsys):
+    """Ray lines start at the light's projected position (computed, not clicked) and run along the
+    shafts and the shadows between them, out to the lit floor."""
+    stage = setup(tmp_path, "god_rays", RAYS_TRUTH, capsys)
+    s = W / 600  # end points picked on a 600 x 400 render: along lit shafts, between them, on the floor
+    ends = [(90, 280), (150, 280), (215, 282), (300, 285), (480, 292), (120, 300), (260, 300), (590, 200),
+            (590, 90), (420, 330)]
+    light = "/World/Lights/Spot"
+    lx, ly = light_pixels(stage)[light]
+    for x, y in ends:
+        code, out, err = run(capsys, "pattern", "add", stage, "ray", "--light", light, "--scene",
+                             f"{x * s},{y * s}", "--target", f"{lx},{ly}:{x * s},{y * s}", "--samples", 24)
+        assert code == 0, err
+    result = fit(capsys, stage)
+    out = tmp_path / "god_rays.fogfit.usda"
+    truth, fitted = emissions(stage, [tmp_path / "truth.usda"]), emissions(stage, [out])
+    assert f"{light}.inputs:intensity" in result["parameters"]
+    assert np.allclose(fitted[light], truth[light], rtol=0.02), fitted[light] / truth[light] - 1
+    assert math.isclose(result["parameters"]["/World/Fog.usdfog:extinction"], 0.13, rel_tol=0.02)

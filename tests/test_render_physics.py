@@ -354,3 +354,16 @@ def test_usdlux_distant_light_angle_without_normalize(stage_file, tmp_path):
     _, base = render(path, W, H)
     _, changed = render(path, W, H, layers=[layer])
     assert np.allclose(changed, base * math.pi * math.sin(math.radians(5)) ** 2, rtol=2e-5, atol=1e-9)
+
+
+def test_a_single_large_triangle_casts_its_whole_shadow(stage_file):
+    """Regression: the shadow map once interpolated the distance to the light across each triangle,
+    which overestimates it inside a large one, so a two-triangle floor let light leak below it."""
+    body = camera_usda(translate=(0, -3, 0)) + fog_usda(0.1, 0.9) \
+        + sphere_light_usda("Lamp", (0, 0, -5), 300, extra="bool inputs:normalize = 1") \
+        + quad_usda("Floor", [(-10, -1, -10), (10, -1, -10), (10, -1, 10), (-10, -1, 10)])
+    path = stage_file(body)
+    _, lit = render(path, W, H, shadows=False)
+    _, shadowed = render(path, W, H)
+    below = slice(H // 2 + 2, None)          # rows whose rays stay under the floor
+    assert lit[below].min() > 0 and np.all(shadowed[below] == 0.0)

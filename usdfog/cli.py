@@ -229,7 +229,8 @@ def fit(
                                                  help="Insert the layer as this shot's strongest sublayer.")] = None,
     max_evals: Annotated[int, typer.Option(min=1, help="Evaluation budget.")] = 6000,
     method: Annotated[str, typer.Option(help="Optimiser.")] = "nelder-mead",
-    steps: Annotated[int, typer.Option(min=1, help="Ray-march samples per light per ray in trials.")] = 400,
+    steps: Annotated[Optional[int], typer.Option(min=1, help="Ray-march samples per light per ray in trials "
+                                                 "(default: the fewest that meet the tolerance; 400 for --trials full).")] = None,
     trials: Annotated[TrialMode, typer.Option(help="How a trial is evaluated: table, exact (decomposed "
                                               "once on the GPU), pixels, full (the GL ray caster per trial).")] = "table",
     time_code: TimeOpt = None,

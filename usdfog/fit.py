@@ -26,7 +26,9 @@ from .trials import Trials
 
 NOISE = 1.0 / 255.0          # the display-value noise the determinacy check assumes (8-bit quantisation)
 UNDETERMINED = 0.05          # a parameter whose 1-sigma relative uncertainty exceeds this is undetermined
-CLIP_MARGIN = 3              # pixels around an 8-bit target's clipped pixels that count as clipped
+STEP_TOLERANCE = 0.25 / 255  # step counts are chosen so that doubling them moves the samples' display
+MAX_STEPS = 512              # values by less than a quarter of an 8-bit step (RMS)
+CLIP_MARGIN = 2              # pixels around an 8-bit target's clipped pixels that count as clipped
 UNSEEN = 1.0                 # ... and one beyond this at the start is one the patterns cannot see at all
 
 
@@ -79,8 +81,8 @@ class Problem:
     """The scene, the target and the patterns, with everything that does not depend on the fitted
     values computed once."""
 
-    def __init__(self, scene: Scene, settings: FitSettings, target: Target, steps: int = 400,
-                 trials: str = "table", view=None):
+    def __init__(self, scene: Scene, settings: FitSettings, target: Target, steps: int | None = None,
+                 trials: str = "table", view=None, tolerance: float = STEP_TOLERANCE):
         if trials not in TRIALS:
             raise ValueError(f"unknown trial mode {trials!r} ({', '.join(TRIALS)})")
         if not settings.patterns:
@@ -107,11 +109,11 @@ class Problem:
         self.scene_points = np.concatenate(scene_pts)
         self.target_points = np.concatenate(target_pts)
         self.owner = np.concatenate(owner)
-        filtered = not target.hdr
+        filtered = target.subsampling is not None
         target_sampler = Sampler.build(self.target_points, target.size, filtered)
         target_samples = target_sampler.sample(target.display)
-        # JPEG smears a clipped core's edge by a few pixels (ringing, chroma at half resolution):
-        # samples that near a clipped pixel only say "bright", like the clipped ones.
+        # JPEG rings around a clipped core for a few pixels: samples that near a clipped pixel only
+        # say "bright", like the clipped ones.
         mask = ndimage.binary_dilation(target.clipped, iterations=CLIP_MARGIN) if filtered else target.clipped
         clipped = target_sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0] > 0
         self.objective = Objective(np.concatenate(fog), np.concatenate(weights), target_samples, clipped,
@@ -120,12 +122,21 @@ class Problem:
         taps = self._sampler.taps
         self.pixels, self._inverse = np.unique(taps.reshape(-1, 2), axis=0, return_inverse=True)
         self._inverse = self._inverse.reshape(taps.shape[:2])
-        self.renderer = Renderer(scene, *self.size, RenderOptions(steps=steps))
         self.view, self.trials = view, trials
+        self.renderer = Renderer(scene, *self.size, RenderOptions(steps=steps or 400))
+        # The step count: as asked, the thesis' 400 for full-frame trials, else the smallest that
+        # meets the tolerance on these samples.
+        self.step_error = None
+        if steps is None and trials != "full":
+            steps, self.step_error = self._choose_steps(tolerance)
+        self.steps = steps or 400
         self._trials = None
         if trials in ("table", "exact"):
             scale, upper = extinction_range(scene.medium) if scene.medium else (1.0, 1.0)
-            self._trials = Trials(self.renderer.decompose(self.pixels), trials, sigma_upper=upper, sigma_scale=scale)
+            parts = self.renderer.decompose(self.pixels, steps=self.steps)
+            self._trials = Trials(parts, trials, sigma_upper=upper, sigma_scale=scale)
+        self.lights_used = (tuple(scene.lights[i].path for i in self._trials.active) if self._trials
+                            else tuple(l.path for l in scene.lights))
 
     def _resolve(self, pattern: Pattern, light_paths) -> Pattern:
         w, h = self.size
@@ -155,11 +166,31 @@ class Problem:
         if self._trials is not None:
             radiance = self._trials.radiance(medium, lights)
         elif self.trials == "pixels":
-            radiance = self.renderer.render_pixels(self.pixels, lights, medium)
+            radiance = self.renderer.render_pixels(self.pixels, lights, medium, self.steps)
         else:
             radiance = self.renderer.render(lights, medium)[self.pixels[:, 1], self.pixels[:, 0]]
         display = display_encode(radiance, **({"view": self.view} if self.view else {}))
         return self._sampler.apply(display[self._inverse])
+
+    def _choose_steps(self, tolerance: float) -> tuple[int, float]:
+        """Double the step count until N and 2N differ by less than `tolerance` (RMS over the samples'
+        pixels) in display values, with the fog made visible (its start may be clear air); returns
+        2N and that difference. The RMS, not the maximum: along a shadow edge the midpoint rule
+        converges only as 1/N, in a handful of pixels."""
+        medium = self.scene.medium
+        if medium is None:
+            return 1, 0.0
+        scale, _ = extinction_range(medium)
+        probes = [medium.with_values(max(medium.extinction, 10 * scale), max(medium.albedo, 0.5), medium.ambient)]
+        probes.append(probes[0].with_values(5 * probes[0].extinction, probes[0].albedo, probes[0].ambient))
+        n, previous = 16, None
+        while True:
+            current = [display_encode(self.renderer.render_pixels(self.pixels, None, m, n)) for m in probes]
+            if previous is not None:
+                error = max(float(np.sqrt(np.mean((a - b) ** 2))) for a, b in zip(current, previous))
+                if error < tolerance or n >= MAX_STEPS:
+                    return n, error
+            previous, n = current, 2 * n
 
     def target_colors(self) -> dict[str, np.ndarray]:
         """Linear colour of the target's glow and ray samples per light, to start each light's

@@ -138,6 +138,7 @@ class Target:
     clipped: np.ndarray          # (H, W) bool: a channel at the format's ceiling (LDR sources only)
     colorspace: str
     hdr: bool
+    subsampling: str | None = None   # a JPEG's chroma layout ("4:2:0", ...); None for other files
 
     @property
     def size(self) -> tuple[int, int]:
@@ -182,11 +183,14 @@ def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAU
                     raise InputError(f"target image {path}: no RGB or Y channels ({', '.join(channels)})")
             source = colorspace or _exr_colorspace(header) or SCENE_LINEAR
             clipped = np.zeros(pixels.shape[:2], dtype=bool)
+            subsampling = None
         else:
             image = oiio.ImageInput.open(str(path))
             if image is None:
                 raise InputError(f"target image {path}: cannot read ({oiio.geterror() or 'unknown format'})")
             spec = image.spec()
+            subsampling = spec.get_string_attribute("jpeg:subsampling") or (
+                "4:2:0" if image.format_name() == "jpeg" else None)
             data = image.read_image(format=oiio.FLOAT)
             image.close()
             if data is None:
@@ -211,7 +215,7 @@ def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAU
     transform = ocio.DisplayViewTransform(src=source, display=DISPLAY, view=view)
     display = np.ascontiguousarray(pixels, dtype=np.float32).copy()
     config.getProcessor(transform).getDefaultCPUProcessor().applyRGB(display)
-    return Target(str(path), np.clip(display, 0.0, 1.0), clipped, source, hdr)
+    return Target(str(path), np.clip(display, 0.0, 1.0), clipped, source, hdr, subsampling)
 
 
 @functools.cache

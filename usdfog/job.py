@@ -37,7 +37,7 @@ class FitJob:
     into: pathlib.Path | None = None
     max_evals: int = 6000
     method: str = "nelder-mead"
-    steps: int = 400
+    steps: int | None = None       # None: chosen from the tolerance (400 for --trials full)
     trials: str = "table"
     time: float | None = None
     report: pathlib.Path | None = None
@@ -80,6 +80,21 @@ def _overrides(result) -> dict[str, dict[str, tuple]]:
     return out
 
 
+def model_report(problem) -> dict:
+    """What the fit chose to model, for --json and the layer's provenance."""
+    return {
+        "trials": problem.trials,
+        "steps": problem.steps,
+        "stepError": problem.step_error,
+        "shadows": bool(problem.renderer._shadowed),
+        "lightsUsed": list(problem.lights_used),
+        "pixels": int(len(problem.pixels)),
+        "samples": int(problem.objective.size),
+        "filter": (f"JPEG ({problem.target.subsampling}): luma 3x3, chroma 5x5 binomial"
+                   if problem.target.subsampling else "bilinear"),
+    }
+
+
 def run_fit(job: FitJob, progress=None) -> dict:
     started = time.perf_counter()
     stage_path = pathlib.Path(job.stage)
@@ -120,7 +135,7 @@ def run_fit(job: FitJob, progress=None) -> dict:
             "camera": scene.camera.path,
             "time": "default" if job.time is None else job.time,
             "method": job.method,
-            "steps": job.steps,
+            "steps": problem.steps,
             "trials": job.trials,
             "objectiveInitial": result.initial_objective,
             "objectiveFinal": result.objective,
@@ -130,6 +145,8 @@ def run_fit(job: FitJob, progress=None) -> dict:
             "undetermined": {k: f"{u['value']:.9g} (kept at the {u['kept']} value)"
                              for k, u in result.undetermined.items()},
             "lightUnits": LIGHT_UNITS,
+            "model": {k: (Vt.StringArray(v) if isinstance(v, list) else "none" if v is None else v)
+                      for k, v in model_report(problem).items()},
         }
         usd_write.write_fit_layer(out, stage, _overrides(result), provenance)
         if shot is not None:
@@ -152,6 +169,7 @@ def run_fit(job: FitJob, progress=None) -> dict:
         "parameters": result.x,
         "undetermined": result.undetermined,
         "uncertainty": result.uncertainty,
+        "model": model_report(problem),
         "into": str(job.into) if job.into else None,
         "report": str(job.report) if job.report else None,
         "warnings": warnings,

@@ -94,10 +94,11 @@ def bilinear_taps(points: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray
     return taps, weights
 
 
-# 8-bit targets are compared after a filter, applied to both sides alike: luma through a 3x3
-# binomial, chroma through a 5x5 one. JPEG keeps chroma at half resolution (4:2:0) and quantises it in
-# 8x8 blocks; without the filter its smeared glow colours pull the fit along the albedo-intensity
-# valley. Luma is BT.601's, as JPEG's YCbCr uses.
+# JPEG targets are compared after a filter, applied to both sides alike: luma through a 3x3
+# binomial, chroma through a 5x5 one. JPEG quantises chroma coarsely, in 8x8 blocks of a plane often
+# kept at half resolution (4:2:0); without the filter those errors around the glows pull the fit
+# along the albedo-intensity valley. (Emulating the 4:2:0 resampling itself was tried: it removed
+# little, the quantisation dominates.) Luma is BT.601's, as JPEG's YCbCr uses.
 _B3 = {-1: 1, 0: 2, 1: 1}
 _B5 = {-2: 1, -1: 4, 0: 6, 1: 4, 2: 1}
 LUMA = [((dx, dy), _B3.get(dx, 0) * _B3.get(dy, 0) / 16.0) for dy in _B5 for dx in _B5]
@@ -119,24 +120,24 @@ def filter_taps(points: np.ndarray, size: tuple[int, int], stencil=None) -> tupl
 
 @dataclasses.dataclass(frozen=True)
 class Sampler:
-    """Bilinear samples at fixed points of an image, optionally through the luma/chroma filter.
-    `taps` (N, K, 2) are the pixels it reads."""
+    """Bilinear samples at fixed points of an image, optionally through the JPEG filter above.
+    `taps` (N, K, 2) are the pixels it reads; `luma` and `chroma` weigh them (N, K)."""
 
     taps: np.ndarray
-    luma: np.ndarray             # (N, K) weights
-    chroma: np.ndarray | None    # (N, K) weights, None when unfiltered
+    luma: np.ndarray
+    chroma: np.ndarray | None    # None: unfiltered, colour as sampled
 
     @classmethod
-    def build(cls, points: np.ndarray, size: tuple[int, int], filtered: bool) -> "Sampler":
+    def build(cls, points: np.ndarray, size: tuple[int, int], filtered: bool = False) -> "Sampler":
         if not filtered:
             taps, weights = filter_taps(points, size)
             return cls(taps, weights, None)
-        taps, luma = filter_taps(points, size, LUMA)
+        taps, luma = filter_taps(points, size, LUMA)   # one 5x5 stencil: the same taps for both
         _, chroma = filter_taps(points, size, CHROMA)
         return cls(taps, luma, chroma)
 
     def apply(self, values: np.ndarray) -> np.ndarray:
-        """Combine tap values (N, K, 3): chroma-filtered colour with the luma-filtered luma."""
+        """Combine tap values (N, K, 3): the chroma-weighted colour with the luma-weighted luma."""
         luma = np.einsum("nk,nkc->nc", self.luma, values)
         if self.chroma is None:
             return luma

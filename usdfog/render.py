@@ -95,6 +95,9 @@ class Renderer:
         self._render_gbuffer()
         self._frames = {i: self._distant_frame(l) for i, l in enumerate(scene.lights) if l.kind == "distant"}
         self._shadowed = options.shadows and self._vbo is not None
+        # One atlas holds every light's maps: 6 faces across, a row per light, within GL's limit.
+        limit = self.ctx.info["GL_MAX_TEXTURE_SIZE"]
+        self._shadow_size = min(options.shadow_size, limit // max(6, len(scene.lights)))
         self._slots = list(range(len(scene.lights))) if self._shadowed else [-1] * len(scene.lights)
         self._lights_buffer = self._keep(self.ctx.buffer(self._light_table(scene.lights).tobytes()))
         self._render_shadows()
@@ -154,7 +157,7 @@ class Renderer:
     def _render_shadows(self):
         """One atlas row per light: 6 cube faces of distance for a sphere light, one face of depth
         along the axis for a distant light. Without occluders the atlas is a dummy texel."""
-        n, lights = self.options.shadow_size, self.scene.lights
+        n, lights = self._shadow_size, self.scene.lights
         size = (6 * n, n * len(lights)) if self._shadowed else (1, 1)
         self._atlas = self._keep(self.ctx.texture(size, 1, dtype="f4"))
         self._atlas.filter = (moderngl.NEAREST, moderngl.NEAREST)
@@ -221,32 +224,33 @@ class Renderer:
         return self.render_pixels(pixels, lights, medium).reshape(self.height, self.width, 3)
 
     def render_pixels(self, pixels: np.ndarray, lights: tuple[Light, ...] | None = None,
-                      medium: Medium | None | bool = True) -> np.ndarray:
+                      medium: Medium | None | bool = True, steps: int | None = None) -> np.ndarray:
         """Radiance (N, 3) at integer pixels (N, 2) given as (x, y).
 
         `lights` replaces the scene's lights (same prims, same order: only emission and shaping
         values may differ). `medium` replaces the scene's medium; True keeps it, None removes it.
+        `steps` overrides the options' step count.
         """
-        out = self._dispatch(self._march, pixels, 4, lights, medium)
+        out = self._dispatch(self._march, pixels, 4, lights, medium, steps)
         radiance = out.reshape(-1, 4)[:, :3].copy()
         if not np.isfinite(radiance).all():
             raise RenderError(f"{self.scene.source}: the render produced non-finite values")
         return radiance
 
-    def decompose(self, pixels: np.ndarray, medium: Medium | None | bool = True) -> "Parts":
+    def decompose(self, pixels: np.ndarray, medium: Medium | None | bool = True, steps: int | None = None) -> "Parts":
         """The parameter-independent parts of the march at `pixels` (shaders/decompose.glsl)."""
         if self._decompose is None:
             self._decompose = self._keep(gl.compute(self.ctx, "decompose.glsl"))
-        n_lights, steps = len(self.scene.lights), self.options.steps
+        n_lights, steps = len(self.scene.lights), steps or self.options.steps
         stride = 1 + n_lights + n_lights * steps
-        raw = self._dispatch(self._decompose, pixels, 4 * stride, None, medium).reshape(-1, stride, 4)
+        raw = self._dispatch(self._decompose, pixels, 4 * stride, None, medium, steps).reshape(-1, stride, 4)
         return Parts(path_in_fog=raw[:, 0, 0].astype(np.float64),
                      surface=raw[:, 1:1 + n_lights, :3].astype(np.float64),
                      surface_path=raw[:, 1:1 + n_lights, 3].astype(np.float64),
                      nodes=raw[:, 1 + n_lights:, :3].reshape(-1, n_lights, steps, 3).astype(np.float64),
                      node_path=raw[:, 1 + n_lights:, 3].reshape(-1, n_lights, steps).astype(np.float64))
 
-    def _dispatch(self, program, pixels, floats_per_pixel, lights, medium) -> np.ndarray:
+    def _dispatch(self, program, pixels, floats_per_pixel, lights, medium, steps=None) -> np.ndarray:
         lights = self.scene.lights if lights is None else tuple(lights)
         if len(lights) != len(self.scene.lights):
             raise ValueError("lights must match the scene's lights one to one")
@@ -264,6 +268,7 @@ class Renderer:
         self._pixel_buffer.write(pixels.tobytes())
         self._lights_buffer.write(self._light_table(lights).tobytes())
         self._set_uniforms(program, medium, len(lights))
+        _set(program, "steps", steps or self.options.steps)
         program["pixel_count"] = count
         self._pixel_buffer.bind_to_storage_buffer(0)
         self._lights_buffer.bind_to_storage_buffer(1)
@@ -304,7 +309,7 @@ class Renderer:
         _set(prog, "steps", self.options.steps)
         _set(prog, "near_field", self._near_field)
         _set(prog, "shadows", self._shadowed)
-        _set(prog, "shadow_size", self.options.shadow_size)
+        _set(prog, "shadow_size", self._shadow_size)
         _set(prog, "has_medium", medium is not None)
         if medium is not None:
             _set(prog, "box_from_world", medium.box_from_world.T.astype("f4").tobytes())

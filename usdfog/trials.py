@@ -34,12 +34,19 @@ class SigmaTable:
     spline: CubicSpline
 
     @classmethod
-    def build(cls, parts: Parts, upper: float, scale: float, size: int = 96) -> "SigmaTable":
+    def build(cls, parts: Parts, upper: float, scale: float, size: int = 48) -> "SigmaTable":
         grid = np.linspace(0.0, np.arcsinh(upper / scale), size)
         sigma = scale * np.sinh(grid)
-        nodes = parts.nodes
-        values = np.stack([np.einsum("plkc,plk->plc", nodes, np.exp(-s * parts.node_path)) for s in sigma])
-        return cls(scale, upper, CubicSpline(grid, values, axis=0))
+        # float32 exponentials, summed in float64: the table is built once and read thousands of times.
+        p, l, n, _ = parts.nodes.shape
+        channels = [np.ascontiguousarray(parts.nodes[..., c].reshape(p * l, n), dtype=np.float32) for c in range(3)]
+        path = parts.node_path.reshape(p * l, n).astype(np.float32)
+        values = np.empty((size, p * l, 3))
+        for j, s in enumerate(sigma):
+            weights = np.exp(np.float32(-s) * path)
+            for c, nodes in enumerate(channels):
+                values[j, :, c] = np.einsum("qn,qn->q", weights, nodes)
+        return cls(scale, upper, CubicSpline(grid, values.reshape(size, p, l, 3), axis=0))
 
     def __call__(self, sigma_t: float) -> np.ndarray:
         return self.spline(np.arcsinh(min(sigma_t, self.upper) / self.scale))
@@ -48,7 +55,8 @@ class SigmaTable:
 class Trials:
     """Radiance at the decomposed pixels for any fitted values, without the GPU."""
 
-    def __init__(self, parts: Parts, mode: str = "table", sigma_upper: float = 1.0, sigma_scale: float = 0.01):
+    def __init__(self, parts: Parts, mode: str = "table", sigma_upper: float = 1.0, sigma_scale: float = 0.01,
+                 size: int = 48):
         if mode not in ("exact", "table"):
             raise ValueError(f"unknown trial evaluation {mode!r}")
         self.parts, self.mode = parts, mode
@@ -59,7 +67,7 @@ class Trials:
             self.parts = parts = Parts(parts.path_in_fog, parts.surface[:, self.active],
                                        parts.surface_path[:, self.active], parts.nodes[:, self.active],
                                        parts.node_path[:, self.active])
-        self.table = SigmaTable.build(parts, sigma_upper, sigma_scale) if mode == "table" else None
+        self.table = SigmaTable.build(parts, sigma_upper, sigma_scale, size) if mode == "table" else None
 
     def inscatter_sums(self, sigma_t: float) -> np.ndarray:
         if self.table is not None and sigma_t <= self.table.upper:

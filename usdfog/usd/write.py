@@ -98,7 +98,8 @@ def add_pattern(stage_path, kind: str, scene, target, *, light: str | None = Non
     _set(spec, "usdfog:pattern:scene:end", _F.Float2, tuple(scene[1]))
     _set(spec, "usdfog:pattern:target:start", _F.Float2, tuple(target[0]))
     _set(spec, "usdfog:pattern:target:end", _F.Float2, tuple(target[1]))
-    _set(spec, "usdfog:pattern:rings", _F.Int, int(rings))
+    if kind == "glow":
+        _set(spec, "usdfog:pattern:rings", _F.Int, int(rings))
     _set(spec, "usdfog:pattern:samples", _F.Int, int(samples))
     _set(spec, "usdfog:pattern:weight", _F.Float, float(weight))
     if kind == "ray":
