@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # usdfog's two entry points for a fresh Debian machine with Python 3.11+:
-#   ./run.sh example [RENDER-OPTIONS...]   set up, then render the bundled example
+#   ./run.sh example [FIT-OPTIONS...]      set up, then fit the bundled street-lamps example to its
+#                                          target and render the result
 #   ./run.sh test [PYTEST-ARGS...]         set up, then run the test suite
 # Set-up is idempotent and quiet when there is nothing to do: it installs Mesa's
 # headless EGL through apt-get when missing, and keeps a virtual environment in
@@ -12,15 +13,16 @@ cd "$ROOT"
 VENV="$ROOT/.venv"
 STAMP="$VENV/.usdfog-install-stamp"
 MESA_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1"
-EXAMPLE="examples/street_lamps/street_lamps.usda"
-EXAMPLE_OUT="out/street_lamps.png"
+EXAMPLE_DIR="examples/street_lamps"
+EXAMPLE="$EXAMPLE_DIR/street_lamps.usda"
+OUT="out/street_lamps"
 
 say() { echo "run.sh: $*" >&2; }
 die() { say "$*"; exit 1; }
 
 usage() {
     cat >&2 <<EOF
-usage: ./run.sh example [render options...]   set up, then render $EXAMPLE to $EXAMPLE_OUT
+usage: ./run.sh example [fit options...]      set up, fit $EXAMPLE to its target, write $OUT/
        ./run.sh test [pytest args...]         set up, then run the test suite (python -m pytest -q)
 EOF
     exit 2
@@ -154,9 +156,13 @@ shift
 case "$command" in
     example)
         setup
-        mkdir -p "$(dirname "$EXAMPLE_OUT")"
-        "$VENV/bin/usdfog" render "$EXAMPLE" -o "$EXAMPLE_OUT" "$@"
-        echo "wrote $ROOT/$EXAMPLE_OUT"
+        mkdir -p "$OUT"
+        # The fit: patterns and target come from the example's fit.usda; the stage is not touched.
+        "$VENV/bin/usdfog" fit "$EXAMPLE" --layer "$EXAMPLE_DIR/fit.usda" \
+            --out "$OUT/street_lamps.fogfit.usda" --report "$OUT/report" "$@"
+        # The fitted shot: the stage with the override layer over it.
+        "$VENV/bin/usdfog" render "$EXAMPLE" --layer "$OUT/street_lamps.fogfit.usda" -o "$OUT/fitted.png"
+        echo "wrote $ROOT/$OUT/: street_lamps.fogfit.usda (the override layer), fitted.png, report/"
         ;;
     test)
         setup

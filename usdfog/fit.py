@@ -14,7 +14,7 @@ import numpy as np
 from scipy import ndimage
 
 from . import camera as cam
-from .errors import SceneError
+from .errors import RenderError, SceneError
 from .images import Target, display_decode, display_encode
 from .objective import Objective
 from .optimize import METHODS, STATUS, Outcome
@@ -44,13 +44,14 @@ TRIALS = {
 class FitOptions:
     """method: optimiser name (optimize.METHODS). max_evals: evaluation budget for the whole fit.
     step: initial simplex size (internal units). xatol: simplex size at convergence (internal
-    units, ~relative). determinacy: check which parameters the patterns determine at the solution,
+    units, ~relative). fatol: objective changes that do not matter. determinacy: check which parameters the patterns determine at the solution,
     and hold the others."""
 
     method: str = "nelder-mead"
     max_evals: int = 6000
     step: float = 0.5
     xatol: float = 1e-4
+    fatol: float = 1e-3 * NOISE ** 2     # a thousandth of an 8-bit step squared: below any target's noise
     determinacy: bool = True
 
 
@@ -169,6 +170,10 @@ class Problem:
             radiance = self.renderer.render_pixels(self.pixels, lights, medium, self.steps)
         else:
             radiance = self.renderer.render(lights, medium)[self.pixels[:, 1], self.pixels[:, 0]]
+        # Non-finite, or beyond float32, which the GL renderer and the image files use.
+        if not np.isfinite(radiance).all() or np.abs(radiance).max(initial=0.0) > np.finfo(np.float32).max:
+            raise RenderError(f"{self.scene.source}: a trial render produced non-finite values "
+                              "(an emission beyond float range?)")
         display = display_encode(radiance, **({"view": self.view} if self.view else {}))
         return self._sampler.apply(display[self._inverse])
 
@@ -302,7 +307,8 @@ def fit(problem: Problem, options: FitOptions = FitOptions(), callback=None) -> 
     def run(space: ParameterSpace, budget):
         nonlocal evaluations
         outcome: Outcome = method(_objective(problem, space), space.initial(), step=options.step,
-                                  max_evals=max(budget, 1), xatol=options.xatol, callback=callback)
+                                  max_evals=max(budget, 1), xatol=options.xatol, fatol=options.fatol,
+                                  callback=callback)
         history.extend((evaluations + n, f) for n, f in outcome.history)
         evaluations += outcome.nfev
         return space.with_values(space.values(outcome.z)), outcome

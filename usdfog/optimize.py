@@ -51,11 +51,12 @@ class _Stagnated(Exception):
 class _Counter:
     """Counts evaluations, keeps the best point, ends the run when the budget is spent, and detects
     stagnation (Kelley): over the last `window` evaluations the best value fell by less than
-    `rtol` of itself, as happens when the simplex drifts along a flat valley and never shrinks."""
+    `rtol` of itself (or `atol`), as happens when the simplex drifts along a flat valley and never
+    shrinks."""
 
-    def __init__(self, fun, budget: int, callback=None, window: int = 0, rtol: float = 1e-4):
+    def __init__(self, fun, budget: int, callback=None, window: int = 0, rtol: float = 1e-4, atol: float = 0.0):
         self.fun, self.budget, self.callback = fun, budget, callback
-        self.window, self.rtol = window, rtol
+        self.window, self.rtol, self.atol = window, rtol, atol
         self.nfev, self.best_f, self.best_z = 0, np.inf, None
         self.history: list[tuple[int, float]] = []
         self._mark = (0, np.inf)       # (evaluation, best value) at the start of the window
@@ -64,7 +65,7 @@ class _Counter:
         if self.nfev >= self.budget:
             raise _Budget
         if self.window and self.nfev - self._mark[0] >= self.window:
-            if self._mark[1] - self.best_f <= self.rtol * abs(self.best_f):
+            if self._mark[1] - self.best_f <= max(self.rtol * abs(self.best_f), self.atol):
                 self._mark = (self.nfev, self.best_f)
                 raise _Stagnated
             self._mark = (self.nfev, self.best_f)
@@ -81,9 +82,10 @@ class _Counter:
 def nelder_mead(fun: Callable[[np.ndarray], float], z0: np.ndarray, *, step: float = 0.5, max_evals: int = 2000,
                 xatol: float = 1e-4, fatol: float = 1e-12, max_restarts: int = 4,
                 callback=None) -> Outcome:
+    """fatol: objective changes below this do not matter (it also ends a stagnating run)."""
     z0 = np.asarray(z0, dtype=np.float64)
     n = len(z0)
-    counter = _Counter(fun, max_evals, callback, window=30 * (n + 1))
+    counter = _Counter(fun, max_evals, callback, window=30 * (n + 1), atol=fatol)
     if n == 0:
         counter(z0)
         return Outcome(z0, counter.best_f, counter.nfev, 0, counter.history)

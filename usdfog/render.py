@@ -205,6 +205,12 @@ class Renderer:
 
     def _light_table(self, lights) -> np.ndarray:
         table = np.zeros((max(1, len(lights)), _LIGHT_FLOATS), dtype=np.float32)
+        # An emission beyond float32 becomes inf here; the render's finiteness check reports it.
+        with np.errstate(over="ignore"):
+            self._fill_light_table(table, lights)
+        return table
+
+    def _fill_light_table(self, table, lights):
         for i, light in enumerate(lights):
             frame, half_width = self._frames.get(i, (np.zeros((4, 4)), 0.0))
             radius = light.radius if light.kind == "sphere" else half_width
@@ -215,7 +221,6 @@ class Renderer:
                                1.0 if light.shaping else 0.0)
             table[i, 16:20] = (*light.focus_tint, 0.0)
             table[i, 20:36] = frame.T.reshape(-1)  # GLSL mat4 is column-major
-        return table
 
     def render(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True) -> np.ndarray:
         """Linear RGB radiance, (height, width, 3) float32, row 0 at the top of the image."""

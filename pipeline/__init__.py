@@ -1,0 +1,1 @@
+"""Batch fits over many shots, through usdfog's Python API (not the CLI in a subprocess)."""
