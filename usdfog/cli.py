@@ -16,6 +16,7 @@ import typer
 
 from . import __version__
 from .errors import UsdFogError
+from .optimize import METHODS
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Make a USD shot's fog and lights look like a reference image.")
@@ -96,6 +97,9 @@ def inspect(
 
 pattern_app = typer.Typer(no_args_is_help=True, help="Control patterns stored in the stage (or a layer).")
 app.add_typer(pattern_app, name="pattern")
+
+
+Method = Enum("Method", {name.replace("-", "_"): name for name in METHODS}, type=str)
 
 
 class TrialMode(str, Enum):
@@ -228,7 +232,7 @@ def fit(
     into: Annotated[Optional[Path], typer.Option("--into", readable=False,
                                                  help="Insert the layer as this shot's strongest sublayer.")] = None,
     max_evals: Annotated[int, typer.Option(min=1, help="Evaluation budget.")] = 6000,
-    method: Annotated[str, typer.Option(help="Optimiser.")] = "nelder-mead",
+    method: Annotated[Method, typer.Option(help="Optimiser (docs/stability.md compares them).")] = "least-squares",
     steps: Annotated[Optional[int], typer.Option(min=1, help="Ray-march samples per light per ray in trials "
                                                  "(default: the fewest that meet the tolerance; 400 for --trials full).")] = None,
     trials: Annotated[TrialMode, typer.Option(help="How a trial is evaluated: table, exact (decomposed "
@@ -242,7 +246,7 @@ def fit(
     from .job import FitJob, run_fit
 
     job = FitJob(stage=stage, target=target, target_colorspace=target_colorspace, layers=tuple(layer), out=out,
-                 into=into, max_evals=max_evals, method=method, steps=steps, trials=TrialMode(trials).value,
+                 into=into, max_evals=max_evals, method=Method(method).value, steps=steps, trials=TrialMode(trials).value,
                  time=time_code, report=report)
     progress = None
     if sys.stderr.isatty() and not as_json:

@@ -29,7 +29,8 @@ UNDETERMINED = 0.05          # a parameter whose 1-sigma relative uncertainty ex
 STEP_TOLERANCE = 0.25 / 255  # step counts are chosen so that doubling them moves the samples' display
 MAX_STEPS = 512              # values by less than a quarter of an 8-bit step (RMS)
 CLIP_MARGIN = 2              # pixels around an 8-bit target's clipped pixels that count as clipped
-UNSEEN = 1.0                 # ... and one beyond this at the start is one the patterns cannot see at all
+UNSEEN = 1e3                 # at the start, one this many times less determined than the best one is
+                             # one the patterns cannot see at all (a bad start makes every one look weak)
 
 
 TRIALS = {
@@ -47,7 +48,7 @@ class FitOptions:
     units, ~relative). fatol: objective changes that do not matter. determinacy: check which parameters the patterns determine at the solution,
     and hold the others."""
 
-    method: str = "nelder-mead"
+    method: str = "least-squares"        # chosen from the stability suite (docs/stability.md)
     max_evals: int = 6000
     step: float = 0.5
     xatol: float = 1e-4
@@ -220,11 +221,11 @@ class Problem:
 
 
 def _objective(problem: Problem, space: ParameterSpace):
-    def f(z):
+    """The residual function the optimisers see: the objective's residuals and the bounds' penalty."""
+    def r(z):
         medium, lights = space.scene_values(space.values(z))
-        r = problem.objective.residuals(problem.samples(medium, lights))
-        return float(r @ r) + space.penalty(z) ** 2
-    return f
+        return np.append(problem.objective.residuals(problem.samples(medium, lights)), space.penalty(z))
+    return r
 
 
 def _residuals(problem: Problem, space: ParameterSpace, z) -> np.ndarray:
@@ -259,16 +260,17 @@ def determinacy(J: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
     return sigma, weak
 
 
-def _to_hold(names: list[str], J: np.ndarray, threshold: float = UNDETERMINED) -> list[str]:
-    """The parameters to hold so that the rest are known to `threshold`: greedy backward
-    elimination, each round holding the one with the largest uncertainty given those already held
-    (deleting its Jacobian column conditions on it)."""
+def _to_hold(names: list[str], J: np.ndarray, relative: bool = False) -> list[str]:
+    """The parameters to hold so that the rest are determined: greedy backward elimination, each
+    round holding the one with the largest uncertainty given those already held (deleting its
+    Jacobian column conditions on it), until every sigma is below UNDETERMINED, or with `relative`,
+    below UNSEEN times the smallest."""
     keep = list(range(len(names)))
     hold: list[str] = []
     while keep:
         sigma, _ = determinacy(J[:, keep])
         worst = int(np.argmax(sigma))
-        if sigma[worst] <= threshold:
+        if sigma[worst] <= (UNSEEN * sigma.min() if relative else UNDETERMINED):
             break
         hold.append(names[keep.pop(worst)])
     return hold
@@ -301,7 +303,8 @@ def fit(problem: Problem, options: FitOptions = FitOptions(), callback=None) -> 
                                  ambient_scale=_ambient_scale(problem))
     initial_space = ParameterSpace.build(problem.scene, problem.fit_lights)
     initial_values = {p.name: p.value for p in initial_space.parameters}
-    f0 = _objective(problem, initial_space)(initial_space.initial())
+    r0 = _objective(problem, initial_space)(initial_space.initial())
+    f0 = float(r0 @ r0)
     evaluations, history = 1, [(1, f0)]
 
     def run(space: ParameterSpace, budget):
@@ -314,15 +317,16 @@ def fit(problem: Problem, options: FitOptions = FitOptions(), callback=None) -> 
         return space.with_values(space.values(outcome.z)), outcome
 
     undetermined: dict[str, dict] = {}
+    # The search starts where the fog is visible: in clear air (sigma_t = 0) or with albedo 0 nothing
+    # in the objective responds to albedo or ambient, and Gauss-Newton steps from there go astray.
+    space = _visible_fog(space)
     if options.determinacy:
         # Rank check at the start: what the patterns cannot see at all (every light's brightness,
-        # from fog lines alone) is held at the stage's value before the simplex can drift along it.
-        # Evaluated where the fog is visible, so that albedo is not blind just because sigma_t
-        # starts at 0.
-        probe = _visible_fog(space)
+        # from fog lines alone) is held at the stage's value before the optimiser can drift along it.
+        probe = space
         J = jacobian(problem, probe, probe.initial())
         evaluations += 2 * J.shape[1]
-        hold = _to_hold([p.name for p in probe.varying], J, UNSEEN)
+        hold = _to_hold([p.name for p in probe.varying], J, relative=True)
         if hold:
             space = space.hold(set(hold), {n: initial_values[n] for n in hold if n in initial_values})
             undetermined.update({n: {"value": space.values(space.initial())[n], "kept": "stage"} for n in hold})
@@ -332,8 +336,11 @@ def fit(problem: Problem, options: FitOptions = FitOptions(), callback=None) -> 
     for _ in range(len(space.parameters)):
         if not options.determinacy or outcome.status == 2 or not space.varying:
             break
-        J = jacobian(problem, space, space.initial())
-        evaluations += 2 * J.shape[1]
+        if outcome.jacobian is not None and outcome.jacobian.shape[1] == len(space.varying):
+            J = outcome.jacobian[:-1]                     # least squares brings its own (less the penalty row)
+        else:
+            J = jacobian(problem, space, space.initial())
+            evaluations += 2 * J.shape[1]
         sigma, _ = determinacy(J)
         hold = _to_hold([p.name for p in space.varying], J)
         if not hold:

@@ -36,7 +36,7 @@ class FitJob:
     out: pathlib.Path | None = None
     into: pathlib.Path | None = None
     max_evals: int = 6000
-    method: str = "nelder-mead"
+    method: str = "least-squares"
     steps: int | None = None       # None: chosen from the tolerance (400 for --trials full)
     trials: str = "table"
     time: float | None = None

@@ -100,7 +100,9 @@ class ParameterSpace:
             params += [
                 Parameter(f"{p}.usdfog:extinction", medium.extinction, 0.0, upper, "asinh", scale),
                 Parameter(f"{p}.usdfog:albedo", medium.albedo, 0.0, 1.0, "sin"),
-                Parameter(f"{p}.usdfog:ambient", medium.ambient, 0.0, 1e9, "asinh", ambient_scale),
+                # Up to 100 times the target's mean brightness (ambient_scale is 1% of it).
+                Parameter(f"{p}.usdfog:ambient", medium.ambient, 0.0, max(1e4 * ambient_scale, 10 * medium.ambient),
+                          "asinh", ambient_scale),
             ]
         indices = tuple(i for i, l in enumerate(scene.lights) if l.path in fit_lights)
         for i in indices:
@@ -111,8 +113,8 @@ class ParameterSpace:
                 emission = c / max(c.mean(), 1e-30) * max(float(np.mean(emission)), 0.0)
             mean, rg, bg = _ratios(emission)
             scale = 1e-2 * mean if mean > 0 else 1.0
-            params += [
-                Parameter(f"{light.path}.emission", mean, 0.0, 1e12, "asinh", scale),
+            params += [  # up to a thousand times the stage's emission
+                Parameter(f"{light.path}.emission", mean, 0.0, 1e5 * scale, "asinh", scale),
                 Parameter(f"{light.path}.emission:r/g", rg, -RATIO_BOUND, RATIO_BOUND, "linear"),
                 Parameter(f"{light.path}.emission:b/g", bg, -RATIO_BOUND, RATIO_BOUND, "linear"),
             ]

@@ -1,0 +1,193 @@
+"""Stability where methods fail: many randomised fit problems per family, each optimiser on each.
+
+    python benchmarks/stability.py [--cases N] [--jobs N] [--methods m1,m2] [--families f1,f2] [--out-dir docs]
+
+A case draws hidden values (the truth) and different starting values for a row of lamps in fog
+(benchmarks/scenes.py), renders the target from the truth, draws glow and fog lines, and fits from
+the start. Families vary one thing each: random starts; target noise (8-bit, +-1/255 Gaussian);
+LDR targets with clipped lamp cores; 1 to 8 lights (6 to 27 fitted numbers; the thesis' 7 to 35);
+very thin and very thick fog; a fog that starts at sigma_t = 0; and patterns that leave parameters
+undetermined (glow lines against the sky only, where albedo scales every light alike; fog lines only,
+which cannot see the lamps' brightness).
+
+Whether a case is determined is decided at the truth, not by the fit: the Jacobian there, with the
+fit's own criterion (usdfog.fit.determinacy: 1-sigma above 5% under 8-bit noise), says which
+parameters the patterns cannot pin down. A determined case is solved when the fit reports nothing
+undetermined and every fog parameter and every light's emission per channel is within 2% of the
+truth. An undetermined case is solved when the fit names undetermined parameters (and, for the
+families built to be undetermined, the ones they were built to hide). Writes stability.md (success rate, median
+evaluations and seconds per method and family) and stability.json (every case) into --out-dir.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import json
+import multiprocessing
+import os
+import pathlib
+import platform
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import scenes  # noqa: E402
+
+METHODS = ["least-squares", "nelder-mead", "nelder-mead-adaptive", "nelder-mead-plain", "powell"]
+FAMILIES = {
+    "random-start": dict(lights=3),
+    "noise": dict(lights=3, ldr=True, noise=1 / 255),
+    "ldr-clipped": dict(lights=3, ldr=True, brightness=4.0),
+    "lights-1": dict(lights=1),
+    "lights-2": dict(lights=2),
+    "lights-4": dict(lights=4),
+    "lights-8": dict(lights=8),
+    "thin-fog": dict(lights=3, extinction=(0.004, 0.012)),
+    "thick-fog": dict(lights=3, extinction=(0.25, 0.5)),
+    "zero-fog-start": dict(lights=3, zero_start=True),
+    "undetermined-glow-sky": dict(lights=2, patterns="glow", expect={"usdfog:albedo"}),
+    "undetermined-fog-only": dict(lights=3, patterns="fog", expect={".emission"}),
+}
+TOLERANCE = 0.02
+MAX_EVALS = 6000
+
+
+def run_case(family: str, seed: int, method: str) -> dict:
+    from usdfog.job import FitJob, run_fit
+    from usdfog.usd.read import read_scene
+
+    spec = FAMILIES[family]
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = pathlib.Path(tmp)
+        stage, truth_layer, truth_scene = scenes.build_case(folder, family, spec, seed)
+        hidden = truth_holds(stage, truth_layer)
+        out = folder / "fit.usda"
+        started = time.perf_counter()
+        try:
+            summary = run_fit(FitJob(stage=stage, method=method, steps=scenes.STEPS, out=out, max_evals=MAX_EVALS))
+        except Exception as exc:  # a method that crashes is a failure of that method, recorded
+            return dict(family=family, seed=seed, method=method, success=False, consistent=False,
+                        error=f"{type(exc).__name__}: {exc}",
+                        seconds=time.perf_counter() - started, evaluations=0, max_error=None, undetermined=[],
+                        determined=not hidden, hidden=hidden)
+        fitted = read_scene(stage, layers=[out])
+    errors = [abs(getattr(fitted.medium, a) / getattr(truth_scene.medium, a) - 1)
+              for a in ("extinction", "albedo", "ambient")]
+    for got, want in zip(fitted.lights, truth_scene.lights):
+        errors += list(np.abs(got.emission / want.emission - 1))
+    held = sorted(summary["undetermined"])
+    sigma = max(summary["uncertainty"].values(), default=0.0)
+    if hidden:
+        success = bool(held) and all(any(e in name for name in held) for e in spec.get("expect", ()))
+        consistent = success
+    else:
+        success = not held and max(errors) <= TOLERANCE
+        # Under target noise no estimator beats its own uncertainty: within 3 sigma of what it reports.
+        consistent = not held and max(errors) <= max(TOLERANCE, 3 * sigma)
+    return dict(family=family, seed=seed, method=method, success=bool(success), consistent=bool(consistent),
+                max_sigma=float(sigma), max_error=float(max(errors)),
+                evaluations=summary["evaluations"], seconds=summary["seconds"], undetermined=held,
+                status=summary["status"], steps=summary["model"]["steps"], determined=not hidden, hidden=hidden)
+
+
+def truth_holds(stage, truth_layer) -> list[str]:
+    """The parameters the patterns leave undetermined at the truth (what a perfect fit should hold)."""
+    from usdfog import fit as F
+    from usdfog.images import read_target
+    from usdfog.usd import read
+    from usdfog.usd.stage import open_stage
+
+    composed = open_stage(stage, [truth_layer])
+    scene = read.read_stage(composed)
+    settings = read.read_fit_settings(composed)
+    problem = F.Problem(scene, settings, read_target(settings.target), steps=scenes.STEPS)
+    try:
+        space = F.ParameterSpace.build(scene, problem.fit_lights, ambient_scale=F._ambient_scale(problem))
+        J = F.jacobian(problem, space, space.initial())
+        return F._to_hold([p.name for p in space.varying], J)
+    finally:
+        problem.close()
+
+
+def _run(args):
+    return run_case(*args)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--cases", type=int, default=8, help="cases per family for the default method")
+    parser.add_argument("--other-cases", type=int, default=2, help="cases per family for the other methods")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--families", default=",".join(FAMILIES))
+    parser.add_argument("--out-dir", type=pathlib.Path, default=pathlib.Path("docs"))
+    args = parser.parse_args(argv)
+    methods, families = args.methods.split(","), args.families.split(",")
+    from usdfog.fit import FitOptions
+    default = FitOptions().method
+    work = [(f, seed, m) for f in families for m in methods
+            for seed in range(args.cases if m == default else args.other_cases)]
+    started = time.perf_counter()
+    with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        results = list(pool.map(_run, work))
+    elapsed = time.perf_counter() - started
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    (args.out_dir / "stability.json").write_text(json.dumps(results, indent=1) + "\n")
+    text = report(results, methods, families, elapsed, args)
+    (args.out_dir / "stability.md").write_text(text)
+    print(text)
+    return 0
+
+
+def report(results, methods, families, elapsed, args) -> str:
+    from usdfog import gl
+    cell = {}
+    for r in results:
+        cell.setdefault((r["family"], r["method"]), []).append(r)
+    lines = ["# Stability suite", "",
+             f"{args.cases} random cases per family for the default method, {args.other_cases} for the others; "
+             f"{len(results)} fits in "
+             f"{elapsed:.0f} s on {os.cpu_count()} CPUs ({platform.machine()}, GL `{gl.create_context().info['GL_RENDERER']}`), "
+             f"{args.jobs} worker processes. Success: determined families, every fog parameter and light emission "
+             f"channel within {TOLERANCE:.0%} of the truth and nothing reported undetermined; undetermined families, "
+             "the parameters the patterns cannot see named as undetermined. Cells: successes/cases, median "
+             "evaluations, median seconds per fit (the whole job, stage loading included).", "",
+             "| family | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    for f in families:
+        row = [f]
+        for m in methods:
+            rs = cell.get((f, m), [])
+            ok = sum(r["success"] for r in rs)
+            row.append(f"{ok}/{len(rs)}, {np.median([r['evaluations'] for r in rs]):.0f} ev, "
+                       f"{np.median([r['seconds'] for r in rs]):.2f} s" if rs else "")
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "| method | determined cases solved | ... or within 3 sigma of their reported uncertainty | "
+              "undetermined cases named | median evaluations | median s |", "|---|---:|---:|---:|---:|---:|"]
+    for m in methods:
+        det = [r for r in results if r["method"] == m and r["determined"]]
+        und = [r for r in results if r["method"] == m and not r["determined"]]
+        def rate(rs, key="success"):
+            ok = sum(r[key] for r in rs)
+            return f"{ok}/{len(rs)} ({100 * ok / max(len(rs), 1):.0f}%)"
+        everything = det + und
+        lines.append(f"| {m} | {rate(det)} | {rate(det, 'consistent')} | {rate(und)} | "
+                     f"{np.median([r['evaluations'] for r in everything]):.0f} | "
+                     f"{np.median([r['seconds'] for r in everything]):.2f} |")
+    failures = [r for r in results if not r["success"]]
+    lines += ["", f"## Failures ({len(failures)})", "",
+              "| family | seed | method | case | max error | fit held | truth holds | status |",
+              "|---|---:|---|---|---:|---|---|---|"]
+    short = lambda names: ", ".join(n.replace("/World/", "") for n in names)
+    for r in failures:
+        err = f"{r['max_error']:.3g}" if r.get("max_error") is not None else r.get("error", "")
+        lines.append(f"| {r['family']} | {r['seed']} | {r['method']} | {'determined' if r['determined'] else 'undetermined'} "
+                     f"| {err} | {short(r['undetermined'])} | {short(r['hidden'])} | {r.get('status', '')} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,59 @@
+"""Failures the stability suite (benchmarks/stability.py) found, kept as regression tests: each
+builds one of its synthetic cases and checks the behaviour that now handles it."""
+
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+import scenes  # noqa: E402
+import stability  # noqa: E402
+
+from usdfog.job import FitJob, run_fit
+from usdfog.usd.read import read_scene
+
+
+def _case(tmp_path, family, seed):
+    stage, _, truth = scenes.build_case(tmp_path, family, stability.FAMILIES[family], seed)
+    return stage, truth
+
+
+def _errors(stage, out, truth):
+    fitted = read_scene(stage, layers=[out])
+    errors = [abs(getattr(fitted.medium, a) / getattr(truth.medium, a) - 1) for a in ("extinction", "albedo", "ambient")]
+    for got, want in zip(fitted.lights, truth.lights):
+        errors += list(np.abs(got.emission / want.emission - 1))
+    return max(errors)
+
+
+@pytest.mark.parametrize("method", ["least-squares", "nelder-mead"])
+def test_fog_that_starts_as_clear_air_fits(tmp_path, method):
+    """sigma_t = 0 at the start: asinh coordinates leave 0, and the start's rank check probes a
+    visible fog, so albedo (blind while sigma_t = 0) is not held for it."""
+    stage, truth = _case(tmp_path, "zero-fog-start", 1)
+    out = tmp_path / "fit.usda"
+    summary = run_fit(FitJob(stage=stage, method=method, steps=scenes.STEPS, out=out))
+    assert summary["undetermined"] == {}
+    assert _errors(stage, out, truth) < 0.02
+
+
+def test_nelder_mead_stops_when_it_stagnates_on_a_flat_valley(tmp_path):
+    """Fog lines only: the lights' brightness is a flat valley. Plain Nelder-Mead drifted along it
+    until the budget ran out; stagnation detection ends the run and the check names the valley."""
+    stage, _ = _case(tmp_path, "undetermined-fog-only", 1)
+    budget = 6000
+    summary = run_fit(FitJob(stage=stage, method="nelder-mead", steps=scenes.STEPS, out=tmp_path / "f.usda",
+                             max_evals=budget))
+    assert summary["status"] == "converged" and summary["evaluations"] < budget
+    assert any(name.endswith(".emission") for name in summary["undetermined"])
+
+
+def test_least_squares_recovers_four_lights(tmp_path):
+    """15 fitted numbers (the thesis' 19): where plain Nelder-Mead and Powell failed in the suite."""
+    stage, truth = _case(tmp_path, "lights-4", 0)
+    out = tmp_path / "fit.usda"
+    summary = run_fit(FitJob(stage=stage, steps=scenes.STEPS, out=out))
+    assert summary["undetermined"] == {} and summary["evaluations"] < 1000
+    assert _errors(stage, out, truth) < 0.02
