@@ -393,7 +393,7 @@ def main(argv=None):
 
 def measure(args) -> dict:
     cases = args.cases or (["street_lamps"] if args.quick else list(CASES))
-    began, load_before = time.perf_counter(), os.getloadavg()
+    began, load_before, code_before = time.perf_counter(), os.getloadavg(), git_state()
     from usdfog import gl
     started = time.perf_counter()
     ctx = gl.default_context()
@@ -407,14 +407,17 @@ def measure(args) -> dict:
         for name in cases:
             results.append(run_case(name, runs, args.stride, pathlib.Path(tmp), baseline=not args.quick))
     total = time.perf_counter() - began
-    load_after = os.getloadavg()
+    load_after, code_after = os.getloadavg(), git_state()
+    code = f"git {code_before}" + ("" if code_after == code_before else
+                                   f" at the start, {code_after} at the end: the sources changed during the run "
+                                   "(the Python modules were imported at the start; shaders are read per renderer)")
 
     date = datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
     held = "; ".join(f"{c['name']} {c['rendered']} rendered of {c['held_count']}" for c in results)
     header = [
         f"- machine: {os.cpu_count()} CPUs ({platform.machine()}, Python {platform.python_version()}), "
         f"GL_RENDERER `{renderer}`; {date}",
-        f"- code: git {git_state()}",
+        f"- code: {code}",
         f"- load average (1 min, all processes, {os.cpu_count()} CPUs) {load_before[0]:.2f} at the start, "
         f"{load_after[0]:.2f} at the end: anything well above this script's own ~1-2 means other programs "
         "inflated the wall times",

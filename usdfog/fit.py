@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 from scipy import ndimage
+from threadpoolctl import threadpool_limits
 
 from . import camera as cam
 from .errors import RenderError, SceneError
@@ -26,8 +27,11 @@ from .trials import Trials
 
 NOISE = 1.0 / 255.0          # the display-value noise the determinacy check assumes (8-bit quantisation)
 UNDETERMINED = 0.05          # a parameter whose 1-sigma relative uncertainty exceeds this is undetermined
-STEP_TOLERANCE = 0.25 / 255  # step counts are chosen so that doubling them moves the samples' display
-MAX_STEPS = 512              # values by less than a quarter of an 8-bit step (RMS)
+STEP_TOLERANCE = {           # step counts are chosen so that doubling them moves the samples' display
+    "ldr": 0.25 / 255,       # values (RMS) by less than a quarter of an 8-bit step for an 8-bit target,
+    "hdr": 0.1 / 255,        # and by a tenth of one for a float target, which can tell finer ones
+}
+MAX_STEPS = 1024
 CLIP_MARGIN = 2              # pixels around an 8-bit target's clipped pixels that count as clipped
 UNSEEN = 1e3                 # at the start, one this many times less determined than the best one is
                              # one the patterns cannot see at all (a bad start makes every one look weak)
@@ -84,7 +88,7 @@ class Problem:
     values computed once."""
 
     def __init__(self, scene: Scene, settings: FitSettings, target: Target, steps: int | None = None,
-                 trials: str = "table", view=None, tolerance: float = STEP_TOLERANCE):
+                 trials: str = "table", view=None, tolerance: float | None = None):
         if trials not in TRIALS:
             raise ValueError(f"unknown trial mode {trials!r} ({', '.join(TRIALS)})")
         if not settings.patterns:
@@ -129,13 +133,15 @@ class Problem:
         # The step count: as asked, the thesis' 400 for full-frame trials, else the smallest that
         # meets the tolerance on these samples.
         self.step_error = None
-        if steps is None and trials != "full":
-            steps, self.step_error = self._choose_steps(tolerance)
-        self.steps = steps or 400
         self._trials = None
+        parts = None
+        if steps is None and trials != "full":
+            tolerance = tolerance or STEP_TOLERANCE["hdr" if target.hdr else "ldr"]
+            steps, self.step_error, parts = self._choose_steps(tolerance, decomposed=trials in ("table", "exact"))
+        self.steps = steps or 400
         if trials in ("table", "exact"):
             scale, upper = extinction_range(scene.medium) if scene.medium else (1.0, 1.0)
-            parts = self.renderer.decompose(self.pixels, steps=self.steps)
+            parts = parts or self.renderer.decompose(self.pixels, steps=self.steps)
             self._trials = Trials(parts, trials, sigma_upper=upper, sigma_scale=scale)
         self.lights_used = (tuple(scene.lights[i].path for i in self._trials.active) if self._trials
                             else tuple(l.path for l in scene.lights))
@@ -178,24 +184,32 @@ class Problem:
         display = display_encode(radiance, **({"view": self.view} if self.view else {}))
         return self._sampler.apply(display[self._inverse])
 
-    def _choose_steps(self, tolerance: float) -> tuple[int, float]:
+    def _choose_steps(self, tolerance: float, decomposed: bool):
         """Double the step count until N and 2N differ by less than `tolerance` (RMS over the samples'
-        pixels) in display values, with the fog made visible (its start may be clear air); returns
-        2N and that difference. The RMS, not the maximum: along a shadow edge the midpoint rule
-        converges only as 1/N, in a handful of pixels."""
+        pixels) in display values, with the fog made visible (its start may be clear air). Returns
+        2N, that difference, and (when `decomposed`) the parts at 2N, which the trials then use:
+        the comparison runs on decompositions, so the last one is the one kept. The RMS, not the
+        maximum: along a shadow edge the midpoint rule converges only as 1/N, in a handful of pixels."""
         medium = self.scene.medium
         if medium is None:
-            return 1, 0.0
+            return 1, 0.0, None
         scale, _ = extinction_range(medium)
-        probes = [medium.with_values(max(medium.extinction, 10 * scale), max(medium.albedo, 0.5), medium.ambient)]
-        probes.append(probes[0].with_values(5 * probes[0].extinction, probes[0].albedo, probes[0].ambient))
-        n, previous = 16, None
+        probe = medium.with_values(max(medium.extinction, 10 * scale), max(medium.albedo, 0.5), medium.ambient)
+        lights = self.scene.lights
+
+        def look(n):
+            if decomposed:
+                parts = self.renderer.decompose(self.pixels, steps=n)
+                return display_encode(Trials(parts, "exact").radiance(probe, lights)), parts
+            return display_encode(self.renderer.render_pixels(self.pixels, None, probe, n)), None
+
+        n = 64
+        previous, _ = look(n)
         while True:
-            current = [display_encode(self.renderer.render_pixels(self.pixels, None, m, n)) for m in probes]
-            if previous is not None:
-                error = max(float(np.sqrt(np.mean((a - b) ** 2))) for a, b in zip(current, previous))
-                if error < tolerance or n >= MAX_STEPS:
-                    return n, error
+            current, parts = look(2 * n)
+            error = float(np.sqrt(np.mean((current - previous) ** 2)))
+            if error < tolerance or 2 * n >= MAX_STEPS:
+                return 2 * n, error, parts
             previous, n = current, 2 * n
 
     def target_colors(self) -> dict[str, np.ndarray]:
@@ -288,6 +302,14 @@ def _visible_fog(space: ParameterSpace) -> ParameterSpace:
 
 
 def fit(problem: Problem, options: FitOptions = FitOptions(), callback=None) -> FitResult:
+    """Fit the scene's fog and the chosen lights to the target (see FitOptions and _fit)."""
+    # The fit's matrices are small (samples x 3 + 3L): BLAS threads only cost there, up to 200x
+    # for an SVD when the cores are busy (measured on the 2-core machine).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fit(problem, options, callback)
+
+
+def _fit(problem: Problem, options: FitOptions, callback) -> FitResult:
     """Fit the scene's fog and the chosen lights to the target (see FitOptions).
 
     After the optimiser stops, the Jacobian at the solution shows which parameter combinations the
