@@ -74,8 +74,9 @@ def log(*args):
     print(*args, file=sys.stderr, flush=True)
 
 
-def grid(quick: bool) -> list[tuple[str, str, int | None]]:
-    """(method, trials, steps) of every run, cheapest trial modes first."""
+def grid(quick: bool, full: bool = False) -> list[tuple[str, str, int | None]]:
+    """(method, trials, steps) of every run, cheapest trial modes first. `full`: Nelder-Mead on exact
+    trials at every step count too (about 1.5 minutes more on 2 idle cores; by default only at 400)."""
     if quick:
         return [("least-squares", mode, steps) for mode in ("table", "exact") for steps in (64, None)]
     runs = []
@@ -84,6 +85,9 @@ def grid(quick: bool) -> list[tuple[str, str, int | None]]:
             for method in METHODS:
                 # Pixels trials march on llvmpipe every trial: only the cheap step counts, least squares.
                 if mode == "pixels" and (steps not in (32, 64, None) or method != "least-squares"):
+                    continue
+                # Nelder-Mead on exact trials is slow; keep the 400-step run, the baseline's stand-in.
+                if mode == "exact" and method == "nelder-mead" and steps != 400 and not full:
                     continue
                 runs.append((method, mode, steps))
     return runs
@@ -156,7 +160,7 @@ def pareto(times, errors) -> list[int]:
 
 def run_case(name: str, runs, stride: int, tmp: pathlib.Path, baseline: bool) -> dict:
     from usdfog import images
-    from usdfog.fit import Problem
+    from usdfog.problem import Problem
     from usdfog.job import FitJob, run_fit
     from usdfog.render import Renderer, RenderOptions
     from usdfog.usd.read import read_fit_settings, read_scene, read_stage
@@ -371,6 +375,8 @@ def main(argv=None):
     parser.add_argument("--stride", type=int, default=4,
                         help="render every STRIDE-th held-out pixel in x and y (1: all of them)")
     parser.add_argument("--cases", nargs="+", choices=list(CASES), default=None)
+    parser.add_argument("--full-grid", action="store_true",
+                        help="also run nelder-mead on exact trials at every step count (default: only at 400)")
     parser.add_argument("--json", type=pathlib.Path, help="also write the raw measurements here")
     parser.add_argument("--replot", type=pathlib.Path, metavar="FILE.json",
                         help="redraw the chart and table from a --json file, without fitting")
@@ -401,7 +407,7 @@ def measure(args) -> dict:
     renderer = ctx.info["GL_RENDERER"]
     log(f"GL context ({renderer}) created in {context_seconds:.2f} s: excluded from every timing")
 
-    runs = grid(args.quick)
+    runs = grid(args.quick, args.full_grid)
     results = []
     with tempfile.TemporaryDirectory(prefix="usdfog-chart-") as tmp:
         for name in cases:

@@ -16,7 +16,6 @@ import platform
 import sys
 import tempfile
 
-import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # The thesis' Table 5.1 rows closest to each example: (figure, lights, seconds).

@@ -14,8 +14,8 @@ Whether a case is determined is decided at the truth, not by the fit: the Jacobi
 fit's own criterion (usdfog.fit.determinacy: 1-sigma above 5% under 8-bit noise), says which
 parameters the patterns cannot pin down. A determined case is solved when the fit reports nothing
 undetermined and every fog parameter and every light's emission per channel is within 2% of the
-truth. An undetermined case is solved when the fit names undetermined parameters (and, for the
-families built to be undetermined, the ones they were built to hide). Writes stability.md (success rate, median
+truth. An undetermined case is solved when the fit names as undetermined a parameter that the
+truth's check holds too. Writes stability.md (success rate, median
 evaluations and seconds per method and family) and stability.json (every case) into --out-dir.
 """
 
@@ -82,7 +82,7 @@ def run_case(family: str, seed: int, method: str) -> dict:
     held = sorted(summary["undetermined"])
     sigma = max(summary["uncertainty"].values(), default=0.0)
     if hidden:
-        success = bool(held) and all(any(e in name for name in held) for e in spec.get("expect", ()))
+        success = bool(set(held) & set(hidden))
         consistent = success
     else:
         success = not held and max(errors) <= TOLERANCE
@@ -96,19 +96,21 @@ def run_case(family: str, seed: int, method: str) -> dict:
 
 def truth_holds(stage, truth_layer) -> list[str]:
     """The parameters the patterns leave undetermined at the truth (what a perfect fit should hold)."""
-    from usdfog import fit as F
+    from usdfog.determinacy import jacobian, to_hold
     from usdfog.images import read_target
+    from usdfog.params import ParameterSpace
+    from usdfog.problem import Problem, ambient_scale
     from usdfog.usd import read
     from usdfog.usd.stage import open_stage
 
     composed = open_stage(stage, [truth_layer])
     scene = read.read_stage(composed)
     settings = read.read_fit_settings(composed)
-    problem = F.Problem(scene, settings, read_target(settings.target), steps=scenes.STEPS)
+    problem = Problem(scene, settings, read_target(settings.target), steps=scenes.STEPS)
     try:
-        space = F.ParameterSpace.build(scene, problem.fit_lights, ambient_scale=F._ambient_scale(problem))
-        J = F.jacobian(problem, space, space.initial())
-        return F._to_hold([p.name for p in space.varying], J)
+        space = ParameterSpace.build(scene, problem.fit_lights, ambient_scale=ambient_scale(problem))
+        J = jacobian(problem, space, space.initial())
+        return to_hold([p.name for p in space.varying], J)
     finally:
         problem.close()
 

@@ -1,9 +1,8 @@
 """pipeline.batch: many shots in worker processes, one result line each, failures reported."""
 
 import json
-import sys
 
-from fitting import add, setup
+from fitting import setup
 from test_fit import LAMPS_TRUTH, _lamp_patterns
 
 from pipeline import batch

@@ -16,7 +16,7 @@ from usdfog.errors import SceneError
 from usdfog.render import Renderer, RenderOptions
 from usdfog.usd.read import read_scene
 
-from conftest import camera_usda, fog_usda, quad_usda, sphere_light_usda
+from conftest import camera_usda, fog_usda, sphere_light_usda
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 LAMP = sphere_light_usda("Lamp", (0, 3, 0), 100, extra="bool inputs:normalize = 1")

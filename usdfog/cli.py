@@ -248,10 +248,10 @@ def fit(
     job = FitJob(stage=stage, target=target, target_colorspace=target_colorspace, layers=tuple(layer), out=out,
                  into=into, max_evals=max_evals, method=Method(method).value, steps=steps, trials=TrialMode(trials).value,
                  time=time_code, report=report)
-    progress = None
-    if sys.stderr.isatty() and not as_json:
-        def progress(n, f, _z):
-            print(f"\rusdfog: {n:5d} evaluations, objective {f:.6g}", end="", file=sys.stderr, flush=True)
+    def show(n, f, _z):
+        print(f"\rusdfog: {n:5d} evaluations, objective {f:.6g}", end="", file=sys.stderr, flush=True)
+
+    progress = show if sys.stderr.isatty() and not as_json else None
     summary = run_fit(job, progress=progress)
     if progress:
         print(file=sys.stderr)

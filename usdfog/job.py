@@ -16,8 +16,9 @@ from pxr import Sdf, Vt
 
 from . import __version__
 from .errors import InputError, OutputError, SceneError
-from .fit import FitOptions, Problem, fit
+from .fit import FitOptions, fit
 from .images import check_output, read_target
+from .problem import Problem
 from .usd import read as usd_read
 from .usd import write as usd_write
 from .usd.stage import open_stage

@@ -11,6 +11,8 @@ objective is |r|^2) and returns an `Outcome`. All are deterministic for the same
 - `powell`: scipy's Powell, from the same start and first step.
 - `least-squares`: scipy's trust-region reflective on the residual vector, with a 2-point
   finite-difference Jacobian: it keeps the sum-of-squares structure that the others throw away.
+  When it converges to a point that does not fit (objective above `good_enough`), it restarts from
+  fixed kicks off the start, keeping the best.
 """
 
 from __future__ import annotations
@@ -36,7 +38,6 @@ class Outcome:
     status: int
     history: list[tuple[int, float]]     # (evaluations so far, best objective so far), at improvements
     restarts: int = 0
-    jacobian: np.ndarray | None = None   # of the residuals at z, where the method has one
 
     @property
     def message(self) -> str:
@@ -158,25 +159,32 @@ def powell(residuals, z0, *, step: float = 0.5, max_evals: int = 2000, xatol: fl
 
 
 def least_squares(residuals, z0, *, step: float = 0.5, max_evals: int = 2000, xatol: float = 1e-4,
-                  fatol: float = 1e-12, callback=None) -> Outcome:
+                  fatol: float = 1e-12, good_enough: float = 0.0, max_restarts: int = 3, callback=None) -> Outcome:
     """Trust-region reflective Gauss-Newton. Its tolerances are relative: ftol/gtol on the cost,
     xtol on the step (internal units are ~relative already). Its first trust region is |z0| wide,
     so the parameters' upper bounds (a penalty residual, params.py) are what keeps a first step
     from jumping to where every sample has clipped to white."""
     z0 = np.asarray(z0, dtype=np.float64)
     counter = _Counter(residuals, max_evals, callback)
-    result = {}
+    state = {"restarts": 0}
+    # Fixed directions for the restarts, so a fit is deterministic.
+    kicks = np.random.default_rng(0).normal(size=(max_restarts, len(z0)))
 
     def body():
-        result["r"] = optimize.least_squares(counter.residuals, z0, method="trf", jac="2-point", diff_step=1e-4,
-                                             x_scale=1.0, xtol=xatol * 1e-2, ftol=1e-10, gtol=1e-12,
-                                             max_nfev=max_evals)
+        start = z0
+        while True:
+            optimize.least_squares(counter.residuals, start, method="trf", jac="2-point", diff_step=1e-4,
+                                   x_scale=1.0, xtol=xatol * 1e-2, ftol=1e-10, gtol=1e-12,
+                                   max_nfev=max_evals)
+            # A local minimum that does not fit the target: start again, a few steps off the start.
+            if counter.best_f <= good_enough or state["restarts"] >= max_restarts:
+                return
+            start = z0 + 2.0 * step * kicks[state["restarts"]]
+            state["restarts"] += 1
 
     status = _run(counter, body)
-    # The Jacobian where it ended is the one at its best point (trf only moves downhill).
-    jac = result["r"].jac if "r" in result else None
     return Outcome(counter.best_z if counter.best_z is not None else z0, counter.best_f, counter.nfev, status,
-                   counter.history, jacobian=jac)
+                   counter.history, state["restarts"])
 
 
 METHODS = {
