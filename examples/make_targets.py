@@ -90,7 +90,7 @@ def god_rays():
             (590, 90), (420, 330)]
     for k, (x, y) in enumerate(ends):
         cli("pattern", "add", stage, "ray", "--light", light, "--scene", f"{x},{y}",
-            "--target", f"{lx:.1f},{ly:.1f}:{x},{y}", "--samples", 32, "--name", f"ray{k + 1}", "--layer", layer)
+            "--target", f"{float(lx)!r},{float(ly)!r}:{x},{y}", "--samples", 32, "--name", f"ray{k + 1}", "--layer", layer)
 
 
 if __name__ == "__main__":
