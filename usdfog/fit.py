@@ -18,7 +18,9 @@ from .params import ParameterSpace
 from .problem import Problem, ambient_scale, residual_function
 from .scene import Light, Medium
 
-GOOD_ENOUGH = NOISE ** 2     # an objective above this (about an 8-bit step, RMS) does not fit: restart
+# An objective above this does not fit the target: least squares restarts. About an 8-bit step (RMS)
+# for a float target; an 8-bit one, JPEG above all, leaves more than that where the fit is right.
+GOOD_ENOUGH = {"hdr": NOISE ** 2, "ldr": 10 * NOISE ** 2}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +102,8 @@ def _fit(problem: Problem, options: FitOptions, callback) -> FitResult:
 
     def run(space: ParameterSpace, budget):
         nonlocal evaluations
-        extra = {"good_enough": GOOD_ENOUGH} if options.method == "least-squares" else {}
+        good = GOOD_ENOUGH["hdr" if problem.target.hdr else "ldr"]
+        extra = {"good_enough": good} if options.method == "least-squares" else {}
         outcome: Outcome = method(residual_function(problem, space), space.initial(), step=options.step,
                                   max_evals=max(budget, 1), xatol=options.xatol, fatol=options.fatol,
                                   callback=callback, **extra)
