@@ -12,8 +12,6 @@ import os
 import pathlib
 import time
 
-from pxr import Sdf, Vt
-
 from . import __version__
 from .errors import InputError, OutputError, SceneError
 from .fit import FitOptions, fit
@@ -71,13 +69,12 @@ def _check_outputs(job: FitJob, inputs: list[pathlib.Path]) -> pathlib.Path:
     return out
 
 
-def _overrides(result) -> dict[str, dict[str, tuple]]:
-    types = {"inputs:intensity": Sdf.ValueTypeNames.Float, "inputs:color": Sdf.ValueTypeNames.Color3f}
-    out: dict[str, dict[str, tuple]] = {}
+def _overrides(result) -> dict[str, dict[str, object]]:
+    """prim path -> {attribute: value} for what the layer writes."""
+    out: dict[str, dict[str, object]] = {}
     for name, value in result.written.items():
         prim, attr = name.split(".", 1)
-        type_name = types.get(attr, Sdf.ValueTypeNames.Float)
-        out.setdefault(prim, {})[attr] = (type_name, tuple(value) if isinstance(value, list) else float(value))
+        out.setdefault(prim, {})[attr] = value
     return out
 
 
@@ -87,7 +84,7 @@ def model_report(problem) -> dict:
         "trials": problem.trials,
         "steps": problem.steps,
         "stepError": problem.step_error,
-        "shadows": bool(problem.renderer._shadowed),
+        "shadows": problem.renderer.shadowed,
         "lightsUsed": list(problem.lights_used),
         "pixels": int(len(problem.pixels)),
         "samples": int(problem.objective.size),
@@ -129,15 +126,13 @@ def run_fit(job: FitJob, progress=None) -> dict:
         provenance = {
             "version": __version__,
             "stage": str(stage_path.resolve()),
-            "layers": Vt.StringArray([str(p.resolve()) for p in map(pathlib.Path, job.layers)]),
+            "layers": [str(p.resolve()) for p in map(pathlib.Path, job.layers)],
             "target": str(target_path.resolve()),
             "targetColorSpace": target.colorspace,
             "sha256": hashes,
             "camera": scene.camera.path,
             "time": "default" if job.time is None else job.time,
             "method": job.method,
-            "steps": problem.steps,
-            "trials": job.trials,
             "objectiveInitial": result.initial_objective,
             "objectiveFinal": result.objective,
             "evaluations": result.evaluations,
@@ -146,8 +141,7 @@ def run_fit(job: FitJob, progress=None) -> dict:
             "undetermined": {k: f"{u['value']:.9g} (kept at the {u['kept']} value)"
                              for k, u in result.undetermined.items()},
             "lightUnits": LIGHT_UNITS,
-            "model": {k: (Vt.StringArray(v) if isinstance(v, list) else "none" if v is None else v)
-                      for k, v in model_report(problem).items()},
+            "model": model_report(problem),
         }
         usd_write.write_fit_layer(out, stage, _overrides(result), provenance)
         if shot is not None:

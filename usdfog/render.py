@@ -106,6 +106,11 @@ class Renderer:
         self._pixel_buffer = None
         self._out_buffer = None
 
+    @property
+    def shadowed(self) -> bool:
+        """Whether shadow maps were made (shadows asked for, and geometry to cast them)."""
+        return self._shadowed
+
     # -- set-up, once per scene -------------------------------------------------------------------
 
     def _keep(self, resource):

@@ -7,7 +7,7 @@ import os
 import pathlib
 import re
 
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, Vt
 
 from ..errors import InputError, OutputError, SceneError
 from ..images import atomic_path
@@ -153,11 +153,23 @@ def _dot_relative(relative: str) -> str:
 
 # -- the fit's override layer -----------------------------------------------------------------------
 
-def write_fit_layer(path, stage: Usd.Stage, overrides: dict[str, dict[str, tuple[object, object]]],
-                    provenance: dict) -> pathlib.Path:
+# The fitted attributes' schema types; anything else the fit writes is a float.
+_FIT_TYPES = {"inputs:color": _F.Color3f}
+
+
+def _vt(value):
+    """Provenance values as USD dictionaries take them: lists of strings as string arrays, None as "none"."""
+    if isinstance(value, dict):
+        return {k: _vt(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return Vt.StringArray([str(v) for v in value])
+    return "none" if value is None else value
+
+
+def write_fit_layer(path, stage: Usd.Stage, overrides: dict[str, dict[str, object]], provenance: dict) -> pathlib.Path:
     """An anonymous layer of `over` opinions, exported atomically to `path`.
 
-    overrides: prim path -> {attribute name: (Sdf value type, value)}. Lights inside instances get
+    overrides: prim path -> {attribute name: value}. Lights inside instances get
     `instanceable = false` on their instance root, since opinions under an instance are ignored.
     """
     path = pathlib.Path(path)
@@ -171,9 +183,11 @@ def write_fit_layer(path, stage: Usd.Stage, overrides: dict[str, dict[str, tuple
                     root = root.GetParent()
                 Sdf.CreatePrimInLayer(layer, root.GetPath()).instanceable = False
             spec = Sdf.CreatePrimInLayer(layer, prim_path)
-            for name, (type_name, value) in attrs.items():
+            for name, value in attrs.items():
+                type_name = _FIT_TYPES.get(name, _F.Float)
+                value = Gf.Vec3f(*value) if type_name == _F.Color3f else float(value)
                 Sdf.AttributeSpec(spec, name, type_name).default = value
-    layer.customLayerData = {"usdfog": provenance}
+    layer.customLayerData = {"usdfog": _vt(provenance)}
     layer.comment = "usdfog fit: sublayer this into the shot (strongest first) to apply the fitted fog and lights."
     metadata = layer.pseudoRoot
     metadata.SetInfo("metersPerUnit", UsdGeom.GetStageMetersPerUnit(stage))
