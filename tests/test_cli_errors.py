@@ -195,9 +195,8 @@ def _unprivileged_prefix() -> list[str]:
     nobody = pwd.getpwnam("nobody")
     if shutil.which("setpriv"):
         return ["setpriv", f"--reuid={nobody.pw_uid}", f"--regid={nobody.pw_gid}", "--clear-groups"]
-    if shutil.which("runuser"):
-        return ["runuser", "-u", "nobody", "--"]
-    pytest.skip("running as root without setpriv or runuser: cannot make a file unreadable/unwritable")
+    # Both come with util-linux, which Debian marks required.
+    return ["runuser", "-u", "nobody", "--"]
 
 
 def run_unprivileged(*args, cwd: Path) -> tuple[int, str, str]:
