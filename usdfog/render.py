@@ -104,6 +104,7 @@ class Renderer:
         self._march = self._keep(gl.compute(self.ctx, "march.glsl"))
         self._decompose = None
         self._pixel_buffer = None
+        self._pixels = np.zeros((0, 2), dtype=np.int32)
         self._out_buffer = None
 
     @property
@@ -274,8 +275,9 @@ class Renderer:
         groups = -(-count // _GROUP)
         if groups > _MAX_GROUPS:
             raise RenderError(f"{count} pixels exceed one dispatch ({_MAX_GROUPS * _GROUP}); render in tiles")
-        self._ensure_buffers(count, floats_per_pixel)
-        self._pixel_buffer.write(pixels.tobytes())
+        if self._ensure_buffers(count, floats_per_pixel) or not np.array_equal(pixels, self._pixels):
+            self._pixel_buffer.write(pixels.tobytes())  # a fit's trials read the same pixels: once
+            self._pixels = pixels.copy()
         self._lights_buffer.write(self._light_table(lights).tobytes())
         self._set_uniforms(program, medium, len(lights))
         _set(program, "steps", steps or self.options.steps)
@@ -291,9 +293,11 @@ class Renderer:
         size = count * floats_per_pixel * 4
         return np.frombuffer(self._out_buffer.read(size=size), dtype=np.float32).reshape(count, floats_per_pixel)
 
-    def _ensure_buffers(self, count: int, floats_per_pixel: int):
-        """Grow the pixel and output buffers when a dispatch needs more (they are reused)."""
-        if self._pixel_buffer is None or self._pixel_buffer.size < count * 8:
+    def _ensure_buffers(self, count: int, floats_per_pixel: int) -> bool:
+        """Grow the pixel and output buffers when a dispatch needs more (they are reused); True when
+        the pixel buffer is new."""
+        new = self._pixel_buffer is None or self._pixel_buffer.size < count * 8
+        if new:
             if self._pixel_buffer is not None:
                 self._resources.remove(self._pixel_buffer)
                 self._pixel_buffer.release()
@@ -304,6 +308,7 @@ class Renderer:
                 self._resources.remove(self._out_buffer)
                 self._out_buffer.release()
             self._out_buffer = self._keep(self.ctx.buffer(reserve=size))
+        return new
 
     def _set_uniforms(self, prog, medium: Medium | None, light_count: int):
         scene = self.scene
