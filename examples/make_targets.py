@@ -54,6 +54,13 @@ def projected(stage: pathlib.Path) -> dict[str, np.ndarray]:
             for l in scene.lights if l.kind == "sphere"}
 
 
+def fog_lines(stage: pathlib.Path, layer: pathlib.Path, **lines: str):
+    """Fog lines drawn at the same place on the scene image and the target (same camera)."""
+    for name, line in lines.items():
+        cli("pattern", "add", stage, "fog", "--scene", line, "--target", line, "--samples", 32,
+            "--name", name, "--layer", layer)
+
+
 def street_lamps():
     example = HERE / "street_lamps"
     stage = example / "street_lamps.usda"
@@ -63,9 +70,7 @@ def street_lamps():
         c = f"{x:.1f},{y:.1f}:{x + 60:.1f},{y:.1f}"
         cli("pattern", "add", stage, "glow", "--scene", c, "--target", c, "--rings", 5, "--samples", 24,
             "--name", "glow_" + path.rsplit("/", 1)[-1], "--layer", layer)
-    for name, line in (("fog_road", "300,399:300,220"), ("fog_kerb", "20,380:240,240"), ("fog_sky", "10,30:590,30")):
-        cli("pattern", "add", stage, "fog", "--scene", line, "--target", line, "--samples", 32,
-            "--name", name, "--layer", layer)
+    fog_lines(stage, layer, fog_road="300,399:300,220", fog_kerb="20,380:240,240", fog_sky="10,30:590,30")
 
 
 def foggy_pier():
@@ -73,10 +78,7 @@ def foggy_pier():
     stage = example / "foggy_pier.usda"
     render_target(example, stage)
     layer = fresh_layer(example, stage)
-    for name, line in (("fog_left", "150,280:300,185"), ("fog_right", "445,280:300,185"),
-                       ("fog_deck", "300,399:300,180")):
-        cli("pattern", "add", stage, "fog", "--scene", line, "--target", line, "--samples", 32,
-            "--name", name, "--layer", layer)
+    fog_lines(stage, layer, fog_left="150,280:300,185", fog_right="445,280:300,185", fog_deck="300,399:300,180")
 
 
 def god_rays():

@@ -24,21 +24,18 @@ def jacobian(problem: Problem, space: ParameterSpace, z: np.ndarray, h: float = 
     return np.stack(columns, axis=1) if columns else np.zeros((0, 0))
 
 
-def determinacy(J: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Per-parameter 1-sigma uncertainty under NOISE in the target samples, and the weak directions.
+def determinacy(J: np.ndarray) -> np.ndarray:
+    """Per-parameter 1-sigma uncertainty under NOISE in the target samples.
 
     Gauss-Newton covariance NOISE^2 (J^T J / w)^-1, with w the residuals' mean weight (each residual
     carries sqrt(weight / total weight)); in internal units, which for asinh and linear parameters
-    away from 0 are relative. A parameter is undetermined when its sigma exceeds UNDETERMINED; the
-    weak directions (sigma above UNDETERMINED too) say which combinations are, weakest first.
+    away from 0 are relative. A parameter is undetermined when its sigma exceeds UNDETERMINED.
     """
     if J.size == 0:
-        return np.zeros(0), []
+        return np.zeros(0)
     eigval, eigvec = np.linalg.eigh(J.T @ J * len(J))
     sigma_dir = NOISE / np.sqrt(np.maximum(eigval, 1e-300))
-    sigma = np.sqrt((eigvec ** 2) @ (sigma_dir ** 2))
-    weak = [eigvec[:, j] for j in np.argsort(-sigma_dir) if sigma_dir[j] > UNDETERMINED]
-    return sigma, weak
+    return np.sqrt((eigvec ** 2) @ (sigma_dir ** 2))
 
 
 def to_hold(names: list[str], J: np.ndarray, relative: bool = False) -> list[str]:
@@ -49,7 +46,7 @@ def to_hold(names: list[str], J: np.ndarray, relative: bool = False) -> list[str
     keep = list(range(len(names)))
     hold: list[str] = []
     while keep:
-        sigma, _ = determinacy(J[:, keep])
+        sigma = determinacy(J[:, keep])
         worst = int(np.argmax(sigma))
         if sigma[worst] <= (UNSEEN * sigma.min() if relative else UNDETERMINED):
             break

@@ -14,7 +14,7 @@ from threadpoolctl import threadpool_limits
 
 from .determinacy import NOISE, determinacy, jacobian, to_hold
 from .optimize import METHODS, STATUS, Outcome
-from .params import ParameterSpace
+from .params import ParameterSpace, visible
 from .problem import Problem, ambient_scale, residual_function
 from .scene import Light, Medium
 
@@ -62,14 +62,13 @@ class FitResult:
 
 
 def _visible_fog(space: ParameterSpace) -> ParameterSpace:
-    """The start with fog thick enough to see (optical depth >= 1 across the box) and albedo >= 0.5."""
-    medium = space.scene.medium
+    """The start with its fog made visible (params.visible)."""
+    medium, _ = space.scene_values(space.values(space.initial()))
     if medium is None:
         return space
-    values = space.values(space.initial())
-    ext, alb = f"{medium.path}.usdfog:extinction", f"{medium.path}.usdfog:albedo"
-    scale = next(p.scale for p in space.parameters if p.name == ext)
-    return space.with_values({ext: max(values[ext], 10.0 * scale), alb: max(values[alb], 0.5)})
+    probe = visible(medium)
+    return space.with_values({f"{medium.path}.usdfog:extinction": probe.extinction,
+                              f"{medium.path}.usdfog:albedo": probe.albedo})
 
 
 def fit(problem: Problem, options: FitOptions = FitOptions(), callback=None) -> FitResult:
@@ -83,10 +82,9 @@ def fit(problem: Problem, options: FitOptions = FitOptions(), callback=None) -> 
 def _fit(problem: Problem, options: FitOptions, callback) -> FitResult:
     """Fit the scene's fog and the chosen lights to the target (see FitOptions).
 
-    After the optimiser stops, the Jacobian at the solution shows which parameter combinations the
-    patterns leave undetermined. For each weak direction one parameter is held (the one that moves
-    most along it): at the stage's value when the rest can still reproduce the fit, else where the
-    fit left it; the rest are refitted and checked again.
+    At the start and after the optimiser stops, the Jacobian shows which parameters the patterns
+    leave undetermined (determinacy.to_hold). Those are held: at the stage's value when the rest can
+    still reproduce the fit, else where the fit left it; the rest are refitted and checked again.
     """
     started = time.perf_counter()
     if options.method not in METHODS:
@@ -133,7 +131,7 @@ def _fit(problem: Problem, options: FitOptions, callback) -> FitResult:
             break
         J = jacobian(problem, space, space.initial())
         evaluations += 2 * J.shape[1]
-        sigma, _ = determinacy(J)
+        sigma = determinacy(J)
         hold = to_hold([p.name for p in space.varying], J)
         if not hold:
             break

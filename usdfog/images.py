@@ -14,7 +14,7 @@ import OpenEXR
 import OpenImageIO as oiio
 import PyOpenColorIO as ocio
 
-from .errors import OutputError
+from .errors import InputError, OutputError
 
 OCIO_CONFIG = "ocio://cg-config-latest"     # OCIO's built-in CG config
 SCENE_LINEAR = "Linear Rec.709 (sRGB)"      # the rendering colour space: UsdLux colours are Rec.709 primaries
@@ -28,16 +28,12 @@ def _config() -> ocio.Config:
     return ocio.Config.CreateFromFile(OCIO_CONFIG)
 
 
-def views() -> list[str]:
-    return list(_config().getViews(DISPLAY))
-
-
 @functools.cache
-def _display_processor(view: str):
+def _display_processor(view: str, source: str = SCENE_LINEAR):
     config = _config()
     if view not in config.getViews(DISPLAY):
         raise OutputError(f"--view {view!r}: not a view of {DISPLAY!r} ({', '.join(config.getViews(DISPLAY))})")
-    transform = ocio.DisplayViewTransform(src=SCENE_LINEAR, display=DISPLAY, view=view)
+    transform = ocio.DisplayViewTransform(src=source, display=DISPLAY, view=view)
     return config.getProcessor(transform).getDefaultCPUProcessor()
 
 
@@ -112,12 +108,21 @@ def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, view: str = 
     return path
 
 
+def _exr_rgb(channels: dict) -> np.ndarray | None:
+    """RGB (H, W, 3) float32 from OpenEXR channels: RGB(A) interleaved, R G B, or Y; None if none."""
+    for name in ("RGB", "RGBA"):
+        if name in channels:
+            return np.asarray(channels[name].pixels, dtype=np.float32)[..., :3]
+    if all(c in channels for c in "RGB"):
+        return np.stack([np.asarray(channels[c].pixels, dtype=np.float32) for c in "RGB"], axis=-1)
+    if "Y" in channels:
+        return np.repeat(np.asarray(channels["Y"].pixels, dtype=np.float32)[..., None], 3, axis=-1)
+    return None
+
+
 def read_exr(path: str | os.PathLike) -> np.ndarray:
     with OpenEXR.File(str(path)) as exr:
-        channels = exr.channels()
-        if "RGB" in channels:
-            return np.asarray(channels["RGB"].pixels, dtype=np.float32)
-        return np.stack([np.asarray(channels[c].pixels, dtype=np.float32) for c in "RGB"], axis=-1)
+        return _exr_rgb(exr.channels())
 
 
 # -- target images ----------------------------------------------------------------------------------
@@ -163,7 +168,6 @@ def _exr_colorspace(header: dict) -> str | None:
 
 def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAULT_VIEW) -> Target:
     """Read a target image and bring it to the display encoding renders are compared in."""
-    from .errors import InputError
     path = pathlib.Path(path)
     if not path.is_file():
         raise InputError(f"target image {path}: {'is a directory' if path.is_dir() else 'no such file'}")
@@ -172,15 +176,9 @@ def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAU
         if hdr:
             with OpenEXR.File(str(path)) as exr:
                 header = exr.header()
-                channels = exr.channels()
-                if "RGB" in channels or "RGBA" in channels:
-                    pixels = np.asarray((channels.get("RGB") or channels["RGBA"]).pixels, dtype=np.float32)[..., :3]
-                elif all(c in channels for c in "RGB"):
-                    pixels = np.stack([np.asarray(channels[c].pixels, dtype=np.float32) for c in "RGB"], -1)
-                elif "Y" in channels:
-                    pixels = np.repeat(np.asarray(channels["Y"].pixels, dtype=np.float32)[..., None], 3, -1)
-                else:
-                    raise InputError(f"target image {path}: no RGB or Y channels ({', '.join(channels)})")
+                pixels = _exr_rgb(exr.channels())
+                if pixels is None:
+                    raise InputError(f"target image {path}: no RGB or Y channels ({', '.join(exr.channels())})")
             source = colorspace or _exr_colorspace(header) or SCENE_LINEAR
             clipped = np.zeros(pixels.shape[:2], dtype=bool)
             subsampling = None
@@ -208,13 +206,11 @@ def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAU
         raise InputError(f"target image {path}: contains non-finite pixel values")
     if not (pixels > 0).any():
         raise InputError(f"target image {path}: is all black")
-    config = _config()
-    if not config.getColorSpace(source):
+    if not _config().getColorSpace(source):
         raise InputError(f"target image {path}: unknown colour space {source!r} (an OCIO CG-config name, "
                          f"e.g. {SCENE_LINEAR!r} or {DEFAULT_LDR_COLORSPACE!r})")
-    transform = ocio.DisplayViewTransform(src=source, display=DISPLAY, view=view)
     display = np.ascontiguousarray(pixels, dtype=np.float32).copy()
-    config.getProcessor(transform).getDefaultCPUProcessor().applyRGB(display)
+    _display_processor(view, source).applyRGB(display)
     return Target(str(path), np.clip(display, 0.0, 1.0), clipped, source, hdr, subsampling)
 
 

@@ -106,7 +106,7 @@ def run_fit(job: FitJob, progress=None) -> dict:
     if target_path is None:
         raise InputError(f"{stage_path}: no target image: give --target or set it with `usdfog pattern settings`")
     inputs.append(target_path)
-    shot = usd_write.check_shot(job.into, stage, out) if job.into else None
+    shot = usd_write.check_shot(job.into, stage) if job.into else None
     hashes = {str(p.resolve()): _sha256(p) for p in inputs if p.is_file()}
 
     scene = usd_read.read_stage(stage, camera=settings.camera, time=job.time)

@@ -33,6 +33,13 @@ def extinction_range(medium: Medium) -> tuple[float, float]:
     return 0.1 / diagonal, 50.0 / diagonal
 
 
+def visible(medium: Medium) -> Medium:
+    """The medium with fog thick enough to see (optical depth >= 1 across its box) and albedo >= 0.5:
+    in clear air nothing responds to albedo or ambient, so starts and probes are made here."""
+    scale, _ = extinction_range(medium)
+    return medium.with_values(max(medium.extinction, 10.0 * scale), max(medium.albedo, 0.5), medium.ambient)
+
+
 @dataclasses.dataclass(frozen=True)
 class Parameter:
     name: str                   # "<prim path>.<attribute>"
@@ -121,10 +128,6 @@ class ParameterSpace:
         return cls(scene, params, indices)
 
     # -- the named map -----------------------------------------------------------------------------
-
-    @property
-    def names(self) -> list[str]:
-        return [p.name for p in self.parameters]
 
     @property
     def varying(self) -> list[Parameter]:

@@ -146,10 +146,3 @@ class Sampler:
 
     def sample(self, image: np.ndarray) -> np.ndarray:
         return self.apply(image[self.taps[..., 1], self.taps[..., 0]])
-
-
-def bilinear(image: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Sample an (H, W, C) image at continuous pixel positions (N, 2)."""
-    h, w = image.shape[:2]
-    taps, weights = bilinear_taps(points, (w, h))
-    return np.einsum("nk,nkc->nc", weights, image[taps[..., 1], taps[..., 0]])

@@ -17,7 +17,7 @@ from . import camera as cam
 from .errors import RenderError, SceneError
 from .images import Target, display_decode, display_encode
 from .objective import Objective
-from .params import ParameterSpace, extinction_range
+from .params import ParameterSpace, extinction_range, visible
 from .patterns import FitSettings, Pattern, Sampler, inside, sample_points
 from .render import Renderer, RenderOptions
 from .scene import Light, Medium, Scene
@@ -148,8 +148,7 @@ class Problem:
         medium = self.scene.medium
         if medium is None:
             return 1, 0.0, None
-        scale, _ = extinction_range(medium)
-        probe = medium.with_values(max(medium.extinction, 10 * scale), max(medium.albedo, 0.5), medium.ambient)
+        probe = visible(medium)
         lights = self.scene.lights
 
         def look(n):
@@ -189,17 +188,15 @@ class Problem:
         self.renderer.release()
 
 
-def residual_function(problem: Problem, space: ParameterSpace):
-    """The residual function the optimisers see: the objective's residuals and the bounds' penalty."""
-    def r(z):
-        medium, lights = space.scene_values(space.values(z))
-        return np.append(problem.objective.residuals(problem.samples(medium, lights)), space.penalty(z))
-    return r
-
-
 def residuals(problem: Problem, space: ParameterSpace, z) -> np.ndarray:
+    """The objective's residuals for the internal vector z of `space`."""
     medium, lights = space.scene_values(space.values(z))
     return problem.objective.residuals(problem.samples(medium, lights))
+
+
+def residual_function(problem: Problem, space: ParameterSpace):
+    """The residual function the optimisers see: the objective's residuals and the bounds' penalty."""
+    return lambda z: np.append(residuals(problem, space, z), space.penalty(z))
 
 
 def ambient_scale(problem: Problem) -> float:

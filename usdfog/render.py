@@ -105,6 +105,7 @@ class Renderer:
         self._decompose = None
         self._pixel_buffer = None
         self._pixels = np.zeros((0, 2), dtype=np.int32)
+        self._frame = None
         self._out_buffer = None
 
     @property
@@ -230,9 +231,10 @@ class Renderer:
 
     def render(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True) -> np.ndarray:
         """Linear RGB radiance, (height, width, 3) float32, row 0 at the top of the image."""
-        ys, xs = np.mgrid[0:self.height, 0:self.width]
-        pixels = np.stack([xs.ravel(), ys.ravel()], axis=1)
-        return self.render_pixels(pixels, lights, medium).reshape(self.height, self.width, 3)
+        if self._frame is None:  # the whole frame's pixel list, made once
+            ys, xs = np.mgrid[0:self.height, 0:self.width]
+            self._frame = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+        return self.render_pixels(self._frame, lights, medium).reshape(self.height, self.width, 3)
 
     def render_pixels(self, pixels: np.ndarray, lights: tuple[Light, ...] | None = None,
                       medium: Medium | None | bool = True, steps: int | None = None) -> np.ndarray:

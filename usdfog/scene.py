@@ -8,7 +8,6 @@ scene units; emission follows UsdLux (nits), see `Light`.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 
@@ -74,32 +73,6 @@ class Light:
 
     def with_emission(self, intensity: float, color) -> "Light":
         return dataclasses.replace(self, intensity=float(intensity), color=_rgb(color))
-
-    def shaping_factor(self, directions: np.ndarray) -> np.ndarray:
-        """UsdLux.ShapingAPI cone and focus for unit emission directions (N, 3).
-
-        Returns (N, 3): the focus tint makes the factor coloured.
-        """
-        directions = np.atleast_2d(directions)
-        cos_off = directions @ self.axis
-        if not self.shaping:
-            return np.ones((len(directions), 3))
-        theta = np.arccos(np.clip(cos_off, -1.0, 1.0))
-        cutoff = math.radians(self.cone_angle)
-        softness = min(max(self.cone_softness, 0.0), 1.0)
-        start = cutoff * (1.0 - softness)
-        if softness > 0.0:
-            s = np.clip((theta - start) / (cutoff - start), 0.0, 1.0)
-            cone = 1.0 - s * s * (3.0 - 2.0 * s)
-        else:
-            cone = np.ones_like(theta)
-        cone = np.where(theta > cutoff, 0.0, cone)
-        factor = np.ones((len(directions), 3))
-        if self.focus > 0.0:
-            f = np.abs(cos_off) ** self.focus
-            tint = np.asarray(self.focus_tint)
-            factor = tint + f[:, None] * (1.0 - tint)
-        return factor * cone[:, None]
 
 
 @dataclasses.dataclass(frozen=True)

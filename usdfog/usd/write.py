@@ -204,7 +204,7 @@ def write_fit_layer(path, stage: Usd.Stage, overrides: dict[str, dict[str, objec
     return path
 
 
-def check_shot(shot_path, stage: Usd.Stage, out_path) -> Sdf.Layer:
+def check_shot(shot_path, stage: Usd.Stage) -> Sdf.Layer:
     """The shot layer `--into` will edit; refuse one that does not compose the stage."""
     shot = open_layer(shot_path, "shot")
     stage_real = os.path.realpath(stage.GetRootLayer().realPath)
