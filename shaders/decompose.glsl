@@ -1,8 +1,12 @@
 // The march of march.glsl taken apart into what does not depend on the fitted values, so a trial
 // can be evaluated on the CPU for any sigma_t, rho, L_m and light emission (see usdfog/trials.py):
-//   L = sum_l I_l [ rho sigma_t sum_k c_lk exp(-sigma_t tau_lk) + s_l exp(-sigma_t tau_l) ]
-//       + rho L_m (1 - exp(-sigma_t D))
-// Record per pixel: D, then per light (s_l.rgb, tau_l), then per light and node (c_lk.rgb, tau_lk).
+//   L = sum_l I_l [ rho sigma_t A_l(sigma_t) + s_l exp(-sigma_t tau_l) ] + rho L_m (1 - exp(-sigma_t D))
+//   A_l(sigma_t) = sum_k c_lk exp(-sigma_t tau_lk)
+// Record per pixel: D, then per light (s_l.rgb, tau_l), then per light either every node
+// (c_lk.rgb, tau_lk), or with TABULATE defined A_l at the 48 sigma_grid values (rgb): the table's
+// exponentials are taken here, in the march, instead of reading back and re-summing every node.
+// The 48 sums are written out, not looped over: llvmpipe stops a shader's loops after 65535
+// iterations in all (gallivm's loop limiter), which a loop per node would reach at 3 lights x 440 steps.
 
 #include "common.glsl"
 #include "medium.glsl"
@@ -14,12 +18,19 @@ layout(std430, binding = 0) readonly buffer Pixels { ivec2 pixels[]; };
 layout(std430, binding = 3) writeonly buffer Parts { vec4 parts[]; };
 
 uniform int pixel_count;
+#ifdef TABULATE
+const int PER_LIGHT = 48;
+uniform vec4 sigma_grid[12];
+#define ADD(m) { vec4 w = exp(-sigma_grid[m] * path); r[m] += c.r * w; g[m] += c.g * w; b[m] += c.b * w; }
+#else
+#define PER_LIGHT steps
+#endif
 
 void main() {
     int index = int(gl_GlobalInvocationID.x);
     if (index >= pixel_count) return;
     ivec2 pixel = pixels[index];
-    int stride = 1 + light_count + light_count * steps;
+    int stride = 1 + light_count + light_count * PER_LIGHT;
     int base = index * stride;
     vec3 o, d;
     camera_ray(pixel, o, d);
@@ -35,11 +46,31 @@ void main() {
         vec3 s = hit.w > 0.5 ? surface_term(i, hit.xyz, normalize(nm.xyz), -d, materials[int(nm.w)], light_path)
                              : vec3(0.0);
         parts[base + 1 + i] = vec4(s, D + light_path);
-        Nodes q = nodes(i, o, d, span.x, span.y);
-        for (int k = 0; k < steps; ++k) {
-            float path = 0.0;
-            vec3 c = D > 0.0 ? node(i, o, d, span.x, q, k, path) * q.weight : vec3(0.0);
-            parts[base + 1 + light_count + i * steps + k] = vec4(c, path);
+        int out_base = base + 1 + light_count + i * PER_LIGHT;
+#ifdef TABULATE
+        vec4 r[12], g[12], b[12];
+        r[0] = r[1] = r[2] = r[3] = r[4] = r[5] = r[6] = r[7] = r[8] = r[9] = r[10] = r[11] = vec4(0.0);
+        g = r;
+        b = r;
+#endif
+        if (D > 0.0) {
+            Nodes q = nodes(i, o, d, span.x, span.y);
+            float v_lo = 1.0;
+            for (int k = 0; k < steps; ++k) {
+                float path = 0.0;
+                vec3 c = node(i, o, d, span.x, q, k, v_lo, path) * q.weight;
+#ifdef TABULATE
+                ADD(0) ADD(1) ADD(2) ADD(3) ADD(4) ADD(5) ADD(6) ADD(7) ADD(8) ADD(9) ADD(10) ADD(11)
+#else
+                parts[out_base + k] = vec4(c, path);
+#endif
+            }
         }
+#ifdef TABULATE
+        for (int m = 0; m < 12; ++m)
+            for (int e = 0; e < 4; ++e) parts[out_base + 4 * m + e] = vec4(r[m][e], g[m][e], b[m][e], 0.0);
+#else
+        else for (int k = 0; k < steps; ++k) parts[out_base + k] = vec4(0.0);
+#endif
     }
 }

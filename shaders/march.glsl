@@ -42,9 +42,10 @@ void main() {
         for (int i = 0; i < light_count; ++i) {
             Nodes q = nodes(i, o, d, span.x, span.y);
             vec3 sum = vec3(0.0);
+            float v_lo = 1.0;
             for (int k = 0; k < steps; ++k) {
                 float path;
-                vec3 c = node(i, o, d, span.x, q, k, path);
+                vec3 c = node(i, o, d, span.x, q, k, v_lo, path);
                 sum += c * exp(-sigma_t * path);
             }
             L += rho * sigma_t * q.weight * lights[i].intensity_slot.rgb * sum;

@@ -11,6 +11,9 @@ import pytest
 from pxr import UsdLux
 from scipy.integrate import quad
 
+from usdfog.render import Renderer, RenderOptions
+from usdfog.usd.read import read_scene
+
 from conftest import box_exit, camera_usda, fog_usda, pixel_rays, quad_usda, render, sphere_light_usda
 
 W, H = 48, 32
@@ -367,3 +370,53 @@ def test_a_single_large_triangle_casts_its_whole_shadow(stage_file):
     _, shadowed = render(path, W, H)
     below = slice(H // 2 + 2, None)          # rows whose rays stay under the floor
     assert lit[below].min() > 0 and np.all(shadowed[below] == 0.0)
+
+
+def test_inscatter_converges_across_shadow_edges_like_without_them(stage_file):
+    """The march weighs each node by the lit fraction of its cell (edges found by bisection), not by
+    the visibility at the node, which the midpoint rule integrates to only half a cell per edge. On
+    every ray that crosses the shadow volume's edge: at 24 steps within 1% of the quadrature with
+    exact visibility (the shadow map's texels allow that much, as in the test above); and at 24, 48
+    and 96 steps the quadrature error (RMS against the renderer's own 1536 steps, which share its
+    texels) is under an eighth of the midpoint rule's with exact visibility (against quad)."""
+    sigma_t, albedo = 0.2, 0.9
+    path, lo, hi = _ground_scene(stage_file, sigma_t, albedo, sphere_light_usda(
+        "Lamp", tuple(LIGHT_P), 400, extra="bool inputs:normalize = 1"), OCCLUDER)
+    scene = read_scene(path)
+    I = scene.lights[0].radiant_intensity
+    o, w, t, x, on_ground = _ground_hits(scene)
+    # Rays to ground in the shadow, or lit beyond it, that cross the shadow volume's edge: the
+    # surface term, clear of the edge there, is the fog-free render times the fog's transmittance.
+    clear = np.array([_occluded(p, margin=0.06) or not _occluded(p, margin=-0.06) for p in x])
+    crossing = [i for i in np.flatnonzero(on_ground & clear & ~_blocked_by_occluder(o, w))
+                if any(_occluded(o[i] + s * w[i]) for s in np.linspace(0, t[i], 400))]
+    assert len(crossing) > 20
+    fog = {}
+    with Renderer(scene, W, H, RenderOptions(steps=24)) as renderer:
+        bare = renderer.render(medium=scene.medium.with_values(0.0, albedo, 0.0)).reshape(-1, 3)[crossing]
+        for steps in (24, 48, 96, 1536):
+            fog[steps] = renderer.render_pixels(np.stack([np.array(crossing) % W, np.array(crossing) // W], 1),
+                                                steps=steps)
+    d = np.linalg.norm(LIGHT_P - x[crossing], axis=1)
+    inscatter = fog[24] - bare * np.exp(-sigma_t * (t[crossing] + d))[:, None]
+    expected = np.array([inscatter_quad(o[i], w[i], LIGHT_P, sigma_t, albedo, 0.0, t[i], lo, hi,
+                                        visible=lambda p: not _occluded(p)) for i in crossing])[:, None] * I
+    assert np.max(np.abs(inscatter / expected - 1)) < 0.01
+    error = {n: np.sqrt(np.mean((fog[n] - fog[1536]) ** 2)) for n in (24, 48, 96)}
+    midpoint = {n: np.sqrt(np.mean([(_equiangular_midpoint(o[i], w[i], sigma_t, albedo, t[i], lo, hi, n) - e) ** 2
+                                    for i, e in zip(crossing, expected[:, 0] / I[0])])) * I[0] for n in (24, 48, 96)}
+    assert all(error[n] < midpoint[n] / 8 for n in error), (error, midpoint)
+
+
+def _equiangular_midpoint(o, w, sigma_t, albedo, tb, lo, hi, n):
+    """The in-scatter by the midpoint rule in the angle seen from the light, with exact visibility."""
+    b = float(np.dot(LIGHT_P - o, w))
+    h = float(np.linalg.norm(o + b * w - LIGHT_P))
+    a0, a1 = math.atan((0.0 - b) / h), math.atan((tb - b) / h)
+    theta = a0 + (np.arange(n) + 0.5) * (a1 - a0) / n
+    total = 0.0
+    for t in b + h * np.tan(theta):
+        x = o + t * w
+        if not _occluded(x):
+            total += math.exp(-sigma_t * (t + segment_in_box(x, LIGHT_P, lo, hi)))
+    return albedo * sigma_t * INV_4PI * total * (a1 - a0) / n / h

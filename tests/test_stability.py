@@ -42,7 +42,7 @@ def test_fog_that_starts_as_clear_air_fits(tmp_path, method):
 def test_nelder_mead_stops_when_it_stagnates_on_a_flat_valley(tmp_path):
     """Fog lines only: the lights' brightness is a flat valley. Plain Nelder-Mead drifted along it
     until the budget ran out; stagnation detection ends the run and the check names the valley."""
-    stage, _ = _case(tmp_path, "undetermined-fog-only", 1)
+    stage, _ = _case(tmp_path, "undetermined-fog-only", 0)
     budget = 6000
     summary = run_fit(FitJob(stage=stage, method="nelder-mead", steps=scenes.STEPS, out=tmp_path / "f.usda",
                              max_evals=budget))

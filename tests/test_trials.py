@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
+from usdfog.errors import RenderError
 from usdfog.params import extinction_range
 from usdfog.render import Renderer, RenderOptions
-from usdfog.trials import Trials
+from usdfog.trials import Trials, sigma_grid
 from usdfog.usd.read import read_scene
 
 from conftest import camera_usda, fog_usda, quad_usda, sphere_light_usda
@@ -50,7 +51,9 @@ def test_decomposed_trials_match_the_full_render(scene, mode):
     pixels = np.stack([xs.ravel(), ys.ravel()], axis=1)[rng.choice(W * H, 300, replace=False)]
     with Renderer(scene, W, H, RenderOptions(steps=STEPS)) as renderer:
         scale, upper = extinction_range(scene.medium)
-        trials = Trials(renderer.decompose(pixels), mode, sigma_upper=upper, sigma_scale=scale)
+        grid = sigma_grid(upper, scale) if mode == "table" else None
+        trials = Trials(renderer.decompose(pixels, sigma=grid), sigma_scale=scale)
+        assert trials.mode == mode
         for _ in range(4):
             medium, lights = _values(scene, rng)
             full = renderer.render(lights, medium)[pixels[:, 1], pixels[:, 0]]
@@ -82,7 +85,31 @@ def test_lights_that_add_nothing_are_left_out(stage_file):
     scene = read_scene(stage_file(body))
     pixels = np.array([[10, 30], [32, 35], [50, 25]])
     with Renderer(scene, W, H, RenderOptions(steps=8)) as renderer:
-        trials = Trials(renderer.decompose(pixels), "exact")
+        trials = Trials(renderer.decompose(pixels))
         full = renderer.render()[pixels[:, 1], pixels[:, 0]]
     assert [scene.lights[i].path for i in trials.active] == ["/World/Lamp"]
     assert np.allclose(trials.radiance(None, scene.lights), full, rtol=1e-5) and full.min() > 0
+
+
+def test_table_holds_where_llvmpipe_would_stop_a_loop(scene):
+    """Regression: summing the 48-value table in a loop per node hit llvmpipe's 65535 loop iterations
+    per invocation at 3 lights x 440 steps, and the last light's sums came back near 0."""
+    pixels = np.array([[x, y] for x in range(4, W, 9) for y in range(3, H, 7)])
+    with Renderer(scene, W, H, RenderOptions(steps=600)) as renderer:
+        scale, upper = extinction_range(scene.medium)
+        grid = sigma_grid(upper, scale)
+        table, nodes = renderer.decompose(pixels, sigma=grid), renderer.decompose(pixels)
+    exact = np.stack([np.einsum("plkc,plk->plc", nodes.nodes, np.exp(-s * nodes.node_path)) for s in grid], axis=2)
+    assert exact[:, -1].max() > 0                      # the last light scatters into these pixels
+    assert np.allclose(table.table, exact, rtol=1e-4, atol=1e-7 * exact.max())
+
+
+def test_steps_beyond_llvmpipe_loop_limit_are_refused_not_wrong(scene):
+    with Renderer(scene, W, H, RenderOptions(steps=8)) as renderer:
+        if "llvmpipe" not in renderer.ctx.info["GL_RENDERER"]:
+            assert renderer.render_pixels(np.array([[1, 1]]), steps=30000).shape == (1, 3)
+            return
+        with pytest.raises(RenderError) as error:
+            renderer.render_pixels(np.array([[1, 1]]), steps=30000)
+    assert str(error.value) == (f"{scene.source}: 3 lights x 30000 steps exceed llvmpipe's 65535 loop "
+                                "iterations per ray; use fewer steps")

@@ -18,9 +18,21 @@ from .params import ParameterSpace, visible
 from .problem import Problem, ambient_scale, residual_function
 from .scene import Light, Medium
 
-# An objective above this does not fit the target: least squares restarts. About an 8-bit step (RMS)
-# for a float target; an 8-bit one, JPEG above all, leaves more than that where the fit is right.
-GOOD_ENOUGH = {"hdr": NOISE ** 2, "ldr": 10 * NOISE ** 2}
+# The samples' noise floor: float targets carry the model's own error (float32, the step count),
+# 8-bit ones at least their quantisation (1/sqrt(12) of a step).
+NOISE_FLOOR = {"hdr": 0.05 / 255, "ldr": NOISE / np.sqrt(12)}
+JPEG_GOOD_ENOUGH = 10 * NOISE ** 2   # JPEG's block errors leave this much where the fit is right
+
+
+def good_enough(problem: Problem) -> float:
+    """An objective above this does not fit the target: least squares restarts from elsewhere.
+    At the truth each term of the objective is a weighted mean over about three components (V and
+    the chroma vector) of sigma^2 each, sigma the samples' noise: this allows three sigma in each."""
+    if problem.target.subsampling is not None:
+        return JPEG_GOOD_ENOUGH
+    sigma = max(problem.sample_noise, problem.step_error or 0.0, NOISE_FLOOR["hdr" if problem.target.hdr else "ldr"])
+    objective = problem.objective
+    return (objective.alpha + objective.beta) * 3 * (3 * sigma) ** 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,8 +112,7 @@ def _fit(problem: Problem, options: FitOptions, callback) -> FitResult:
 
     def run(space: ParameterSpace, budget):
         nonlocal evaluations
-        good = GOOD_ENOUGH["hdr" if problem.target.hdr else "ldr"]
-        extra = {"good_enough": good} if options.method == "least-squares" else {}
+        extra = {"good_enough": good_enough(problem)} if options.method == "least-squares" else {}
         outcome: Outcome = method(residual_function(problem, space), space.initial(), step=options.step,
                                   max_evals=max(budget, 1), xatol=options.xatol, fatol=options.fatol,
                                   callback=callback, **extra)

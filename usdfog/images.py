@@ -13,6 +13,7 @@ import numpy as np
 import OpenEXR
 import OpenImageIO as oiio
 import PyOpenColorIO as ocio
+from scipy import ndimage
 
 from .errors import InputError, OutputError
 
@@ -144,6 +145,7 @@ class Target:
     colorspace: str
     hdr: bool
     subsampling: str | None = None   # a JPEG's chroma layout ("4:2:0", ...); None for other files
+    noise: float = 0.0               # estimated per-pixel noise of `display` (noise_level)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -211,7 +213,29 @@ def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAU
                          f"e.g. {SCENE_LINEAR!r} or {DEFAULT_LDR_COLORSPACE!r})")
     display = np.ascontiguousarray(pixels, dtype=np.float32).copy()
     _display_processor(view, source).applyRGB(display)
-    return Target(str(path), np.clip(display, 0.0, 1.0), clipped, source, hdr, subsampling)
+    display = np.clip(display, 0.0, 1.0)
+    return Target(str(path), display, clipped, source, hdr, subsampling, noise_level(display, clipped))
+
+
+def noise_level(display: np.ndarray, clipped: np.ndarray | None = None) -> float:
+    """The standard deviation of the per-pixel noise in a display-referred image, Immerkaer's
+    estimator made robust: the image through the 3x3 mask [1 -2 1; -2 4 -2; 1 -2 1], which cancels
+    every locally planar or quadratic image and keeps white noise with gain 6, then the median
+    absolute response (0.6745 sigma for Gaussian noise) instead of the mean, so that edges and glow
+    cores do not count. Unclipped pixels, the median over the channels. 0 for a clean render, about
+    0.3/255 or less for 8-bit quantisation alone (many responses are exactly 0)."""
+    mask = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]])
+    if min(display.shape[:2]) < 3:
+        return 0.0
+    keep = np.ones(display.shape[:2], bool) if clipped is None else ~ndimage.binary_dilation(clipped, iterations=1)
+    keep = keep[1:-1, 1:-1]
+    if not keep.any():
+        return 0.0
+    levels = []
+    for c in range(display.shape[2]):
+        response = ndimage.correlate(display[..., c].astype(np.float64), mask, mode="nearest")[1:-1, 1:-1]
+        levels.append(np.median(np.abs(response[keep])) / (0.6745 * 6.0))
+    return float(np.median(levels))
 
 
 @functools.cache

@@ -16,6 +16,7 @@ from . import __version__
 from .errors import InputError, OutputError, SceneError
 from .fit import FitOptions, fit
 from .images import check_output, read_target
+from .patterns import NOISE_GOAL
 from .problem import Problem
 from .usd import read as usd_read
 from .usd import write as usd_write
@@ -88,9 +89,21 @@ def model_report(problem) -> dict:
         "lightsUsed": list(problem.lights_used),
         "pixels": int(len(problem.pixels)),
         "samples": int(problem.objective.size),
-        "filter": (f"JPEG ({problem.target.subsampling}): luma 3x3, chroma 5x5 binomial"
-                   if problem.target.subsampling else "bilinear"),
+        "targetNoise": problem.target.noise,
+        "filter": _filter_name(problem),
     }
+
+
+def _filter_name(problem) -> str:
+    luma, chroma = problem.filter
+    if not luma and not chroma:
+        return "bilinear"
+    why = [f"JPEG ({problem.target.subsampling})"] if problem.target.subsampling else []
+    if problem.target.noise > NOISE_GOAL:
+        why.append(f"noise {255 * problem.target.noise:.2g}/255")
+    kernels = (f"{luma + 1}x{luma + 1} binomial" if luma == chroma else
+               f"luma {luma + 1}x{luma + 1}, chroma {chroma + 1}x{chroma + 1} binomial")
+    return f"{' and '.join(why)}: {kernels}"
 
 
 def run_fit(job: FitJob, progress=None) -> dict:

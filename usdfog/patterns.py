@@ -94,16 +94,35 @@ def bilinear_taps(points: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray
     return taps, weights
 
 
-# JPEG targets are compared after a filter, applied to both sides alike: luma through a 3x3
-# binomial, chroma through a 5x5 one. JPEG quantises chroma coarsely, in 8x8 blocks of a plane often
-# kept at half resolution (4:2:0); without the filter those errors around the glows pull the fit
-# along the albedo-intensity valley. (Emulating the 4:2:0 resampling itself was tried: it removed
-# little, the quantisation dominates.) Luma is BT.601's, as JPEG's YCbCr uses.
-_B3 = {-1: 1, 0: 2, 1: 1}
-_B5 = {-2: 1, -1: 4, 0: 6, 1: 4, 2: 1}
-LUMA = [((dx, dy), _B3.get(dx, 0) * _B3.get(dy, 0) / 16.0) for dy in _B5 for dx in _B5]
-CHROMA = [((dx, dy), _B5[dx] * _B5[dy] / 256.0) for dy in _B5 for dx in _B5]
+# Filters applied to both sides alike, binomial kernels of an even order n ((n+1) x (n+1) pixels):
+# - JPEG targets: luma through order 2, chroma through order 4. JPEG quantises chroma coarsely, in
+#   8x8 blocks of a plane often kept at half resolution (4:2:0); without the filter those errors
+#   around the glows pull the fit along the albedo-intensity valley. (Emulating the 4:2:0
+#   resampling itself was tried: it removed little, the quantisation dominates.) Luma is BT.601's,
+#   as JPEG's YCbCr uses.
+# - Noisy targets (grain, sensor noise): luma and chroma through the order that brings the
+#   estimated noise down to NOISE_GOAL: an order-n kernel keeps 1/sqrt(pi n) of white noise.
 BT601 = np.array([0.299, 0.587, 0.114])
+JPEG_ORDERS = (2, 4)
+NOISE_GOAL = 0.25 / 255      # per-sample noise the filter aims for: a quarter of an 8-bit step
+MAX_ORDER = 8
+
+
+def filter_orders(noise: float, jpeg: bool) -> tuple[int, int]:
+    """(luma, chroma) binomial orders for a target with this estimated noise (0: bilinear only)."""
+    ratio = noise / NOISE_GOAL
+    order = 0 if ratio <= 1 else min(MAX_ORDER, 2 * int(np.ceil(ratio ** 2 / np.pi / 2)))
+    luma, chroma = JPEG_ORDERS if jpeg else (0, 0)
+    return max(luma, order), max(chroma, order)
+
+
+def binomial(order: int, size: int) -> list[tuple[tuple[int, int], float]]:
+    """A 2D binomial kernel of `order` as (offset, weight) pairs on the (size+1)^2 offsets of a
+    kernel of order `size` (zero weight outside its own), so kernels can share their taps."""
+    row = {k - order // 2: math.comb(order, k) / 2.0 ** order for k in range(order + 1)}
+    half = size // 2
+    return [((dx, dy), row.get(dx, 0.0) * row.get(dy, 0.0)) for dy in range(-half, half + 1)
+            for dx in range(-half, half + 1)]
 
 
 def filter_taps(points: np.ndarray, size: tuple[int, int], stencil=None) -> tuple[np.ndarray, np.ndarray]:
@@ -120,20 +139,21 @@ def filter_taps(points: np.ndarray, size: tuple[int, int], stencil=None) -> tupl
 
 @dataclasses.dataclass(frozen=True)
 class Sampler:
-    """Bilinear samples at fixed points of an image, optionally through the JPEG filter above.
+    """Bilinear samples at fixed points of an image, optionally through binomial filters (above).
     `taps` (N, K, 2) are the pixels it reads; `luma` and `chroma` weigh them (N, K)."""
 
     taps: np.ndarray
     luma: np.ndarray
-    chroma: np.ndarray | None    # None: unfiltered, colour as sampled
+    chroma: np.ndarray | None    # None: one filter for the whole colour
 
     @classmethod
-    def build(cls, points: np.ndarray, size: tuple[int, int], filtered: bool = False) -> "Sampler":
-        if not filtered:
-            taps, weights = filter_taps(points, size)
-            return cls(taps, weights, None)
-        taps, luma = filter_taps(points, size, LUMA)   # one 5x5 stencil: the same taps for both
-        _, chroma = filter_taps(points, size, CHROMA)
+    def build(cls, points: np.ndarray, size: tuple[int, int], orders: tuple[int, int] = (0, 0)) -> "Sampler":
+        luma_order, chroma_order = orders
+        widest = max(orders)
+        taps, luma = filter_taps(points, size, binomial(luma_order, widest))
+        if luma_order == chroma_order:
+            return cls(taps, luma, None)
+        _, chroma = filter_taps(points, size, binomial(chroma_order, widest))
         return cls(taps, luma, chroma)
 
     def apply(self, values: np.ndarray) -> np.ndarray:

@@ -1,8 +1,8 @@
 """The fit's problem: the scene, the target and the patterns' samples, with everything that does not
 depend on the fitted values computed once, and the residuals of a trial.
 
-A trial evaluates only the pixels the samples read (bilinear taps, through a small filter for JPEG
-targets); geometry, G-buffer, shadow maps and, for decomposed trials, the march's parts are made
+A trial evaluates only the pixels the samples read (bilinear taps, through binomial filters for
+JPEG and noisy targets, patterns.filter_orders); geometry, G-buffer, shadow maps and, for decomposed trials, the march's parts are made
 when the `Problem` is.
 """
 
@@ -18,16 +18,17 @@ from .errors import RenderError, SceneError
 from .images import Target, display_decode, display_encode
 from .objective import Objective
 from .params import ParameterSpace, extinction_range, visible
-from .patterns import FitSettings, Pattern, Sampler, inside, sample_points
+from .patterns import FitSettings, Pattern, Sampler, filter_orders, inside, sample_points
 from .render import Renderer, RenderOptions
 from .scene import Light, Medium, Scene
-from .trials import Trials
+from .trials import Trials, sigma_grid
 
 STEP_TOLERANCE = {           # step counts are chosen so that doubling them moves the samples' display
     "ldr": 0.25 / 255,       # values (RMS) by less than a quarter of an 8-bit step for an 8-bit target,
     "hdr": 0.1 / 255,        # and by a tenth of one for a float target, which can tell finer ones
 }
 MAX_STEPS = 1024
+PROBE_PIXELS = 512       # the step choice looks at this many of the samples' pixels, evenly spread
 CLIP_MARGIN = 2              # pixels around an 8-bit target's clipped pixels that count as clipped
 
 TRIALS = {
@@ -70,16 +71,20 @@ class Problem:
         self.scene_points = np.concatenate(scene_pts)
         self.target_points = np.concatenate(target_pts)
         self.owner = np.concatenate(owner)
-        filtered = target.subsampling is not None
-        target_sampler = Sampler.build(self.target_points, target.size, filtered)
+        jpeg = target.subsampling is not None
+        # The filter both sides are sampled through: JPEG's, and/or one that averages the target's noise away.
+        self.filter = filter_orders(target.noise, jpeg)
+        order = min(self.filter)
+        self.sample_noise = target.noise / np.sqrt(np.pi * order) if order else target.noise
+        target_sampler = Sampler.build(self.target_points, target.size, self.filter)
         target_samples = target_sampler.sample(target.display)
         # JPEG rings around a clipped core for a few pixels: samples that near a clipped pixel only
-        # say "bright", like the clipped ones.
-        mask = ndimage.binary_dilation(target.clipped, iterations=CLIP_MARGIN) if filtered else target.clipped
+        # say "bright", like the clipped ones (and so does any sample whose filter reads a clipped pixel).
+        mask = ndimage.binary_dilation(target.clipped, iterations=CLIP_MARGIN) if jpeg else target.clipped
         clipped = target_sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0] > 0
         self.objective = Objective(np.concatenate(fog), np.concatenate(weights), target_samples, clipped,
                                    settings.alpha, settings.beta)
-        self._sampler = Sampler.build(self.scene_points, self.size, filtered)
+        self._sampler = Sampler.build(self.scene_points, self.size, self.filter)
         taps = self._sampler.taps
         self.pixels, self._inverse = np.unique(taps.reshape(-1, 2), axis=0, return_inverse=True)
         self._inverse = self._inverse.reshape(taps.shape[:2])
@@ -88,16 +93,14 @@ class Problem:
         # The step count: as asked, the thesis' 400 for full-frame trials, else the smallest that
         # meets the tolerance on these samples.
         self.step_error = None
-        self._trials = None
-        parts = None
         if steps is None and trials != "full":
-            tolerance = tolerance or STEP_TOLERANCE["hdr" if target.hdr else "ldr"]
-            steps, self.step_error, parts = self._choose_steps(tolerance, decomposed=trials in ("table", "exact"))
+            steps, self.step_error = self._choose_steps(tolerance or STEP_TOLERANCE["hdr" if target.hdr else "ldr"])
         self.steps = steps or 400
+        self._trials = None
         if trials in ("table", "exact"):
             scale, upper = extinction_range(scene.medium) if scene.medium else (1.0, 1.0)
-            parts = parts or self.renderer.decompose(self.pixels, steps=self.steps)
-            self._trials = Trials(parts, trials, sigma_upper=upper, sigma_scale=scale)
+            grid = sigma_grid(upper, scale) if trials == "table" else None
+            self._trials = Trials(self.renderer.decompose(self.pixels, steps=self.steps, sigma=grid), sigma_scale=scale)
         self.lights_used = (tuple(scene.lights[i].path for i in self._trials.active) if self._trials
                             else tuple(l.path for l in scene.lights))
 
@@ -139,31 +142,27 @@ class Problem:
         display = display_encode(radiance, **({"view": self.view} if self.view else {}))
         return self._sampler.apply(display[self._inverse])
 
-    def _choose_steps(self, tolerance: float, decomposed: bool):
+    def _choose_steps(self, tolerance: float) -> tuple[int, float]:
         """Double the step count until N and 2N differ by less than `tolerance` (RMS over the samples'
-        pixels) in display values, with the fog made visible (its start may be clear air). Returns
-        2N, that difference, and (when `decomposed`) the parts at 2N, which the trials then use:
-        the comparison runs on decompositions, so the last one is the one kept. The RMS, not the
-        maximum: along a shadow edge the midpoint rule converges only as 1/N, in a handful of pixels."""
+        pixels, at most PROBE_PIXELS of them) in display values, with the fog made visible (its
+        start may be clear air). Returns 2N and that difference. The RMS, not the maximum: along a
+        shadow edge the midpoint rule converges only as 1/N, in a handful of pixels."""
         medium = self.scene.medium
         if medium is None:
-            return 1, 0.0, None
+            return 1, 0.0
         probe = visible(medium)
-        lights = self.scene.lights
+        pixels = self.pixels[::-(-len(self.pixels) // PROBE_PIXELS)]
 
         def look(n):
-            if decomposed:
-                parts = self.renderer.decompose(self.pixels, steps=n)
-                return display_encode(Trials(parts, "exact").radiance(probe, lights)), parts
-            return display_encode(self.renderer.render_pixels(self.pixels, None, probe, n)), None
+            return display_encode(self.renderer.render_pixels(pixels, None, probe, n))
 
         n = 64
-        previous, _ = look(n)
+        previous = look(n)
         while True:
-            current, parts = look(2 * n)
+            current = look(2 * n)
             error = float(np.sqrt(np.mean((current - previous) ** 2)))
             if error < tolerance or 2 * n >= MAX_STEPS:
-                return 2 * n, error, parts
+                return 2 * n, error
             previous, n = current, 2 * n
 
     def target_colors(self) -> dict[str, np.ndarray]:

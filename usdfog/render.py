@@ -23,6 +23,10 @@ from .scene import DEFAULT_MATERIAL, Light, Medium, Scene
 
 _GROUP = 64                 # local_size_x of march.glsl
 _MAX_GROUPS = 65535         # GL's guaranteed work-group count per dispatch
+# llvmpipe ends a shader invocation's loops, all of them together, after 65535 iterations (gallivm's
+# loop limiter) and carries on with wrong sums; the march loops about lights x (steps + 64) times.
+LLVMPIPE_LOOP_LIMIT = 65535
+TABLE_SIZE = 48             # sigma_t values a tabulating decompose.glsl sums at (fixed there)
 _LIGHT_FLOATS = 36          # std430 size of `Light` in common.glsl
 _KINDS = {"sphere": 0, "distant": 1}
 
@@ -31,15 +35,25 @@ _KINDS = {"sphere": 0, "distant": 1}
 class Parts:
     """What a pixel's radiance is made of, per shaders/decompose.glsl (P pixels, L lights, N nodes):
 
-    L = sum_l I_l [rho sigma_t sum_k nodes[l, k] exp(-sigma_t node_path[l, k])
-                   + surface[l] exp(-sigma_t surface_path[l])] + rho L_m (1 - exp(-sigma_t path_in_fog))
+    L = sum_l I_l [rho sigma_t A_l(sigma_t) + surface[l] exp(-sigma_t surface_path[l])]
+        + rho L_m (1 - exp(-sigma_t path_in_fog)),   A_l(sigma_t) = sum_k nodes[l, k] exp(-sigma_t node_path[l, k])
+
+    with either the nodes themselves or A_l on a grid of sigma_t (`sigma`, `table`).
     """
 
-    path_in_fog: np.ndarray       # (P,) the view ray's length inside the fog box
-    surface: np.ndarray           # (P, L, 3) surface response per unit intensity, before fog
-    surface_path: np.ndarray      # (P, L) fog length of view plus light path to the surface
-    nodes: np.ndarray             # (P, L, N, 3) in-scatter quadrature weights per unit intensity
-    node_path: np.ndarray         # (P, L, N) fog length of light path plus view path per node
+    path_in_fog: np.ndarray              # (P,) the view ray's length inside the fog box
+    surface: np.ndarray                  # (P, L, 3) surface response per unit intensity, before fog
+    surface_path: np.ndarray             # (P, L) fog length of view plus light path to the surface
+    nodes: np.ndarray | None = None      # (P, L, N, 3) in-scatter quadrature weights per unit intensity
+    node_path: np.ndarray | None = None  # (P, L, N) fog length of light path plus view path per node
+    sigma: np.ndarray | None = None      # (J,) the sigma_t grid of `table`
+    table: np.ndarray | None = None      # (P, L, J, 3) A_l at each grid value
+
+    def lights(self, keep: np.ndarray) -> "Parts":
+        """The parts of the lights `keep` (indices) only."""
+        pick = lambda a: None if a is None else a[:, keep]
+        return Parts(self.path_in_fog, self.surface[:, keep], self.surface_path[:, keep], pick(self.nodes),
+                     pick(self.node_path), self.sigma, pick(self.table))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,7 +116,7 @@ class Renderer:
         self._lights_buffer = self._keep(self.ctx.buffer(self._light_table(scene.lights).tobytes()))
         self._render_shadows()
         self._march = self._keep(gl.compute(self.ctx, "march.glsl"))
-        self._decompose = None
+        self._decompose: dict = {}     # tabulating or not -> program
         self._pixel_buffer = None
         self._pixels = np.zeros((0, 2), dtype=np.int32)
         self._frame = None
@@ -250,24 +264,39 @@ class Renderer:
             raise RenderError(f"{self.scene.source}: the render produced non-finite values")
         return radiance
 
-    def decompose(self, pixels: np.ndarray, medium: Medium | None | bool = True, steps: int | None = None) -> "Parts":
-        """The parameter-independent parts of the march at `pixels` (shaders/decompose.glsl)."""
-        if self._decompose is None:
-            self._decompose = self._keep(gl.compute(self.ctx, "decompose.glsl"))
+    def decompose(self, pixels: np.ndarray, medium: Medium | None | bool = True, steps: int | None = None,
+                  sigma: np.ndarray | None = None) -> "Parts":
+        """The parameter-independent parts of the march at `pixels` (shaders/decompose.glsl): every
+        node, or with `sigma` (a grid of sigma_t values) the in-scatter sums tabulated on it."""
         n_lights, steps = len(self.scene.lights), steps or self.options.steps
-        stride = 1 + n_lights + n_lights * steps
-        raw = self._dispatch(self._decompose, pixels, 4 * stride, None, medium, steps).reshape(-1, stride, 4)
-        return Parts(path_in_fog=raw[:, 0, 0].astype(np.float64),
-                     surface=raw[:, 1:1 + n_lights, :3].astype(np.float64),
-                     surface_path=raw[:, 1:1 + n_lights, 3].astype(np.float64),
-                     nodes=raw[:, 1 + n_lights:, :3].reshape(-1, n_lights, steps, 3).astype(np.float64),
-                     node_path=raw[:, 1 + n_lights:, 3].reshape(-1, n_lights, steps).astype(np.float64))
+        tabulate = sigma is not None
+        if tabulate not in self._decompose:
+            defines = {"TABULATE": 1} if tabulate else {}
+            self._decompose[tabulate] = self._keep(gl.compute(self.ctx, "decompose.glsl", defines))
+        program = self._decompose[tabulate]
+        if tabulate:
+            if len(sigma) != TABLE_SIZE:
+                raise ValueError(f"the sigma_t grid has {TABLE_SIZE} values (shaders/decompose.glsl)")
+            program["sigma_grid"].write(np.asarray(sigma, dtype="f4").tobytes())
+        per_light = TABLE_SIZE if tabulate else steps
+        stride = 1 + n_lights + n_lights * per_light
+        raw = self._dispatch(program, pixels, 4 * stride, None, medium, steps).reshape(-1, stride, 4)
+        body = raw[:, 1 + n_lights:].reshape(-1, n_lights, per_light, 4).astype(np.float64)
+        common = dict(path_in_fog=raw[:, 0, 0].astype(np.float64), surface=raw[:, 1:1 + n_lights, :3].astype(np.float64),
+                      surface_path=raw[:, 1:1 + n_lights, 3].astype(np.float64))
+        if sigma is None:
+            return Parts(**common, nodes=body[..., :3], node_path=body[..., 3])
+        return Parts(**common, sigma=np.asarray(sigma, dtype=np.float64), table=body[..., :3])
 
     def _dispatch(self, program, pixels, floats_per_pixel, lights, medium, steps=None) -> np.ndarray:
         lights = self.scene.lights if lights is None else tuple(lights)
         if len(lights) != len(self.scene.lights):
             raise ValueError("lights must match the scene's lights one to one")
         medium = self.scene.medium if medium is True else medium
+        steps = steps or self.options.steps
+        if "llvmpipe" in self.ctx.info["GL_RENDERER"] and len(lights) * (steps + 64) > LLVMPIPE_LOOP_LIMIT:
+            raise RenderError(f"{self.scene.source}: {len(lights)} lights x {steps} steps exceed llvmpipe's "
+                              f"{LLVMPIPE_LOOP_LIMIT} loop iterations per ray; use fewer steps")
         pixels = np.ascontiguousarray(pixels, dtype=np.int32).reshape(-1, 2)
         count = len(pixels)
         if count == 0:
@@ -282,7 +311,7 @@ class Renderer:
             self._pixels = pixels.copy()
         self._lights_buffer.write(self._light_table(lights).tobytes())
         self._set_uniforms(program, medium, len(lights))
-        _set(program, "steps", steps or self.options.steps)
+        _set(program, "steps", steps)
         program["pixel_count"] = count
         self._pixel_buffer.bind_to_storage_buffer(0)
         self._lights_buffer.bind_to_storage_buffer(1)

@@ -10,8 +10,9 @@ The GL ray caster computes the parts once per fit (geometry, shadows and visibil
 then a trial is a few numpy operations. Two ways to evaluate A_l:
 
 - "exact": the sums themselves, float64: the same quadrature as the ray caster, to its float32 precision.
-- "table": A_l tabulated once on a grid of sigma_t (uniform in asinh(sigma_t / s), the same map the fit
-  uses) and interpolated with a cubic spline: no exponentials in the trial at all.
+- "table": A_l tabulated once, by the GL march itself, on a grid of sigma_t (uniform in
+  asinh(sigma_t / s), the same map the fit uses) and interpolated with a cubic spline: no
+  exponentials in the trial at all, and no per-node read-back.
 """
 
 from __future__ import annotations
@@ -21,56 +22,51 @@ import dataclasses
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from .render import Parts
+from .render import TABLE_SIZE, Parts
 from .scene import Light, Medium
+
+
+
+def sigma_grid(upper: float, scale: float, size: int = TABLE_SIZE) -> np.ndarray:
+    """The table's sigma_t values: uniform in asinh(sigma_t / scale) over [0, upper]."""
+    return scale * np.sinh(np.linspace(0.0, np.arcsinh(upper / scale), size))
 
 
 @dataclasses.dataclass
 class SigmaTable:
-    """A_l(sigma_t) for all pixels and lights on a grid of sigma_t, with a cubic spline through it."""
+    """A_l(sigma_t) for all pixels and lights, a cubic spline through the tabulated parts."""
 
     scale: float
     upper: float
     spline: CubicSpline
 
     @classmethod
-    def build(cls, parts: Parts, upper: float, scale: float, size: int = 48) -> "SigmaTable":
-        grid = np.linspace(0.0, np.arcsinh(upper / scale), size)
-        sigma = scale * np.sinh(grid)
-        # float32 exponentials, summed in float64: the table is built once and read thousands of times.
-        p, l, n, _ = parts.nodes.shape
-        channels = [np.ascontiguousarray(parts.nodes[..., c].reshape(p * l, n), dtype=np.float32) for c in range(3)]
-        path = parts.node_path.reshape(p * l, n).astype(np.float32)
-        values = np.empty((size, p * l, 3))
-        for j, s in enumerate(sigma):
-            weights = np.exp(np.float32(-s) * path)
-            for c, nodes in enumerate(channels):
-                values[j, :, c] = np.einsum("qn,qn->q", weights, nodes)
-        return cls(scale, upper, CubicSpline(grid, values.reshape(size, p, l, 3), axis=0))
+    def build(cls, parts: Parts, scale: float) -> "SigmaTable":
+        grid = np.arcsinh(parts.sigma / scale)
+        return cls(scale, float(parts.sigma[-1]), CubicSpline(grid, parts.table, axis=2))
 
     def __call__(self, sigma_t: float) -> np.ndarray:
+        # Beyond the grid (the fit's upper bound, where its penalty takes over) the sums stay at the edge.
         return self.spline(np.arcsinh(min(sigma_t, self.upper) / self.scale))
 
 
 class Trials:
-    """Radiance at the decomposed pixels for any fitted values, without the GPU."""
+    """Radiance at the decomposed pixels for any fitted values, without the GPU: `exact` from parts
+    with every node, `table` from tabulated parts (Renderer.decompose with a sigma_grid)."""
 
-    def __init__(self, parts: Parts, mode: str = "table", sigma_upper: float = 1.0, sigma_scale: float = 0.01,
-                 size: int = 48):
-        if mode not in ("exact", "table"):
-            raise ValueError(f"unknown trial evaluation {mode!r}")
-        self.parts, self.mode = parts, mode
+    def __init__(self, parts: Parts, sigma_scale: float = 0.01):
+        self.mode = "exact" if parts.table is None else "table"
+        sums = parts.nodes if parts.table is None else parts.table
         # Lights that add nothing to any sample are left out of the trials.
-        contributes = (np.abs(parts.surface).sum(axis=(0, 2)) > 0) | (np.abs(parts.nodes).sum(axis=(0, 2, 3)) > 0)
+        contributes = (np.abs(parts.surface).sum(axis=(0, 2)) > 0) | (np.abs(sums).sum(axis=(0, 2, 3)) > 0)
         self.active = np.flatnonzero(contributes)
         if len(self.active) < parts.surface.shape[1]:
-            self.parts = parts = Parts(parts.path_in_fog, parts.surface[:, self.active],
-                                       parts.surface_path[:, self.active], parts.nodes[:, self.active],
-                                       parts.node_path[:, self.active])
-        self.table = SigmaTable.build(parts, sigma_upper, sigma_scale, size) if mode == "table" else None
+            parts = parts.lights(self.active)
+        self.parts = parts
+        self.table = SigmaTable.build(parts, sigma_scale) if self.mode == "table" else None
 
     def inscatter_sums(self, sigma_t: float) -> np.ndarray:
-        if self.table is not None and sigma_t <= self.table.upper:
+        if self.table is not None:
             return self.table(sigma_t)
         p = self.parts
         return np.einsum("plkc,plk->plc", p.nodes, np.exp(-sigma_t * p.node_path))
