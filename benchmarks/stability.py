@@ -15,7 +15,8 @@ fit's own criterion (usdfog.fit.determinacy: 1-sigma above 5% under 8-bit noise)
 parameters the patterns cannot pin down. A determined case is solved when the fit reports nothing
 undetermined and every fog parameter and every light's emission per channel is within 2% of the
 truth. An undetermined case is solved when the fit names as undetermined a parameter that the
-truth's check holds too. Writes stability.md (success rate, median
+truth's check holds too, held or as one it trades against (a valley of albedo and a lamp's
+brightness is named whichever of the two the fit holds). Writes stability.md (success rate, median
 evaluations and seconds per method and family) and stability.json (every case) into --out-dir.
 """
 
@@ -80,9 +81,10 @@ def run_case(family: str, seed: int, method: str) -> dict:
     for got, want in zip(fitted.lights, truth_scene.lights):
         errors += list(np.abs(got.emission / want.emission - 1))
     held = sorted(summary["undetermined"])
+    trades = sorted({n for u in summary["undetermined"].values() for n in u["with"]} - set(held))
     sigma = max(summary["uncertainty"].values(), default=0.0)
     if hidden:
-        success = bool(set(held) & set(hidden))
+        success = bool(set(held + trades) & set(hidden))
         consistent = success
     else:
         success = not held and max(errors) <= TOLERANCE
@@ -90,7 +92,7 @@ def run_case(family: str, seed: int, method: str) -> dict:
         consistent = not held and max(errors) <= max(TOLERANCE, 3 * sigma)
     return dict(family=family, seed=seed, method=method, success=bool(success), consistent=bool(consistent),
                 max_sigma=float(sigma), max_error=float(max(errors)),
-                evaluations=summary["evaluations"], seconds=summary["seconds"], undetermined=held,
+                evaluations=summary["evaluations"], seconds=summary["seconds"], undetermined=held, trades=trades,
                 status=summary["status"], steps=summary["model"]["steps"], determined=not hidden, hidden=hidden)
 
 
@@ -110,7 +112,7 @@ def truth_holds(stage, truth_layer) -> list[str]:
     try:
         space = ParameterSpace.build(scene, problem.fit_lights, ambient_scale=ambient_scale(problem))
         J = jacobian(problem, space, space.initial())
-        return to_hold([p.name for p in space.varying], J)
+        return list(to_hold([p.name for p in space.varying], J))
     finally:
         problem.close()
 
@@ -181,13 +183,14 @@ def report(results, methods, families, elapsed, args) -> str:
                      f"{np.median([r['seconds'] for r in everything]):.2f} |")
     failures = [r for r in results if not r["success"]]
     lines += ["", f"## Failures ({len(failures)})", "",
-              "| family | seed | method | case | max error | fit held | truth holds | status |",
+              "| family | seed | method | case | max error | fit held (trades against) | truth holds | status |",
               "|---|---:|---|---|---:|---|---|---|"]
     short = lambda names: ", ".join(n.replace("/World/", "") for n in names)
     for r in failures:
         err = f"{r['max_error']:.3g}" if r.get("max_error") is not None else r.get("error", "")
+        trades = f" ({short(r['trades'])})" if r.get("trades") else ""
         lines.append(f"| {r['family']} | {r['seed']} | {r['method']} | {'determined' if r['determined'] else 'undetermined'} "
-                     f"| {err} | {short(r['undetermined'])} | {short(r['hidden'])} | {r.get('status', '')} |")
+                     f"| {err} | {short(r['undetermined'])}{trades} | {short(r['hidden'])} | {r.get('status', '')} |")
     return "\n".join(lines) + "\n"
 
 

@@ -57,3 +57,38 @@ def test_least_squares_recovers_four_lights(tmp_path):
     summary = run_fit(FitJob(stage=stage, steps=scenes.STEPS, out=out))
     assert summary["undetermined"] == {} and summary["evaluations"] < 1000
     assert _errors(stage, out, truth) < 0.02
+
+
+def test_a_clean_target_restarts_from_a_local_minimum_under_an_8_bit_step(tmp_path):
+    """lights-4 seed 4: least squares stopped at an objective of 8e-7 (0.9% of an 8-bit step squared)
+    with 10% errors, which the old fixed threshold (one 8-bit step squared) took as a fit. A float
+    target's threshold now follows its noise (none): the restarts find the truth."""
+    stage, truth = _case(tmp_path, "lights-4", 4)
+    out = tmp_path / "fit.usda"
+    summary = run_fit(FitJob(stage=stage, steps=scenes.STEPS, out=out))
+    assert summary["undetermined"] == {} and summary["model"]["targetNoise"] < 0.01 / 255
+    assert _errors(stage, out, truth) < 0.02
+
+
+def test_a_noisy_target_is_filtered_and_its_glows_stay_two_sided(tmp_path):
+    """noise seed 0 (8-bit target with 1/255 Gaussian noise): the noise is estimated, the samples are
+    filtered to a quarter of an 8-bit step, and pixels that the noise pushed to the ceiling do not
+    make every filtered glow sample one-sided. The largest error was 4.3% with bilinear samples, and
+    6.3% with the filter while any clipped tap made a sample one-sided."""
+    stage, truth = _case(tmp_path, "noise", 0)
+    out = tmp_path / "fit.usda"
+    summary = run_fit(FitJob(stage=stage, steps=scenes.STEPS, out=out))
+    model = summary["model"]
+    assert 0.9 / 255 < model["targetNoise"] < 1.1 / 255 and model["filter"] == "noise 0.99/255: 7x7 binomial"
+    assert summary["undetermined"] == {}
+    assert _errors(stage, out, truth) < 0.02
+
+
+def test_a_valley_is_named_with_what_it_trades_against(tmp_path):
+    """ldr-clipped seed 2: the fit holds Lamp2's brightness, where the check at the truth holds the
+    albedo; both pin the same valley, and the fit now says so."""
+    stage, _ = _case(tmp_path, "ldr-clipped", 2)
+    summary = run_fit(FitJob(stage=stage, steps=scenes.STEPS, out=tmp_path / "fit.usda"))
+    held = summary["undetermined"]
+    assert list(held) == ["/World/Lamp2.emission"]
+    assert "/World/Fog.usdfog:albedo" in held["/World/Lamp2.emission"]["with"]

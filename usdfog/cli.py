@@ -266,7 +266,8 @@ def fit(
         for name, value in summary["parameters"].items():
             print(f"  {name} = {value}")
         for name, u in summary["undetermined"].items():
-            print(f"  {name}: undetermined by the patterns; kept at {u['value']:g} ({u['kept']} value)")
+            trades = f"; trades against {', '.join(u['with'])}" if u["with"] else ""
+            print(f"  {name}: undetermined by the patterns{trades}; kept at {u['value']:g} ({u['kept']} value)")
 
 
 @app.command()

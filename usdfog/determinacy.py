@@ -38,17 +38,22 @@ def determinacy(J: np.ndarray) -> np.ndarray:
     return np.sqrt((eigvec ** 2) @ (sigma_dir ** 2))
 
 
-def to_hold(names: list[str], J: np.ndarray, relative: bool = False) -> list[str]:
-    """The parameters to hold so that the rest are determined: greedy backward elimination, each
-    round holding the one with the largest uncertainty given those already held (deleting its
-    Jacobian column conditions on it), until every sigma is below UNDETERMINED, or with `relative`,
-    below UNSEEN times the smallest."""
+def to_hold(names: list[str], J: np.ndarray, relative: bool = False) -> dict[str, list[str]]:
+    """The parameters to hold so that the rest are determined, each with the parameters it trades
+    against (those undetermined until it is held: a valley along which they change together, so
+    holding any one of them would do). Greedy backward elimination: each round holds the one with
+    the largest uncertainty given those already held (deleting its Jacobian column conditions on
+    it), until every sigma is below UNDETERMINED, or with `relative`, below UNSEEN times the smallest."""
     keep = list(range(len(names)))
-    hold: list[str] = []
+    hold: dict[str, list[str]] = {}
+    sigma = determinacy(J[:, keep])
     while keep:
-        sigma = determinacy(J[:, keep])
+        limit = UNSEEN * sigma.min() if relative else UNDETERMINED
         worst = int(np.argmax(sigma))
-        if sigma[worst] <= (UNSEEN * sigma.min() if relative else UNDETERMINED):
+        if sigma[worst] <= limit:
             break
-        hold.append(names[keep.pop(worst)])
+        weak = {keep[k] for k in np.flatnonzero(sigma > limit)} - {keep[worst]}
+        name = names[keep.pop(worst)]
+        sigma = determinacy(J[:, keep])
+        hold[name] = [names[k] for k, s in zip(keep, sigma) if k in weak and s <= limit]
     return hold

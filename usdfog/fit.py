@@ -20,7 +20,7 @@ from .scene import Light, Medium
 
 # The samples' noise floor: float targets carry the model's own error (float32, the step count),
 # 8-bit ones at least their quantisation (1/sqrt(12) of a step).
-NOISE_FLOOR = {"hdr": 0.05 / 255, "ldr": NOISE / np.sqrt(12)}
+NOISE_FLOOR = {"hdr": 0.01 / 255, "ldr": NOISE / np.sqrt(12)}
 JPEG_GOOD_ENOUGH = 10 * NOISE ** 2   # JPEG's block errors leave this much where the fit is right
 
 
@@ -54,7 +54,8 @@ class FitOptions:
 class FitResult:
     x: dict[str, object]                 # attribute -> value, for what the patterns determine
     parameters: dict[str, float]         # every internal parameter's physical value at the solution
-    undetermined: dict[str, dict]        # internal parameter -> {"value", "kept": "stage" | "fit"}
+    undetermined: dict[str, dict]        # internal parameter -> {"value", "kept": "stage" | "fit",
+                                         #   "with": the parameters it trades against}
     written: dict[str, object]           # what the override layer gets: x, plus undetermined values
                                          # kept where the fit left them (the look needs them)
     objective: float
@@ -133,7 +134,8 @@ def _fit(problem: Problem, options: FitOptions, callback) -> FitResult:
         hold = to_hold([p.name for p in probe.varying], J, relative=True)
         if hold:
             space = space.hold(set(hold), {n: initial_values[n] for n in hold if n in initial_values})
-            undetermined.update({n: {"value": space.values(space.initial())[n], "kept": "stage"} for n in hold})
+            undetermined.update({n: {"value": space.values(space.initial())[n], "kept": "stage", "with": w}
+                                 for n, w in hold.items()})
     # Keep a third of the budget for the check at the solution and the refits it may ask for.
     space, outcome = run(space, (2 * options.max_evals) // 3 - evaluations)
     sigma = np.zeros(0)
@@ -156,7 +158,7 @@ def _fit(problem: Problem, options: FitOptions, callback) -> FitResult:
         else:  # the stage's values cannot carry the look: keep them where the fit found them
             space, kept = space.hold(set(hold)), "fit"
         values_now = space.values(space.initial())
-        undetermined.update({n: {"value": values_now[n], "kept": kept} for n in hold})
+        undetermined.update({n: {"value": values_now[n], "kept": kept, "with": w} for n, w in hold.items()})
     values = space.values(space.initial())
     medium, lights = space.scene_values(values)
     determined = _attributes(space, values, medium, lights, set(undetermined))

@@ -94,6 +94,10 @@ def model_report(problem) -> dict:
     }
 
 
+def _trades(undetermined: dict) -> str:
+    return f" (it trades against {', '.join(undetermined['with'])})" if undetermined["with"] else ""
+
+
 def _filter_name(problem) -> str:
     luma, chroma = problem.filter
     if not luma and not chroma:
@@ -129,7 +133,7 @@ def run_fit(job: FitJob, progress=None) -> dict:
         result = fit(problem, FitOptions(method=job.method, max_evals=job.max_evals),
                      callback=progress)
         seconds = time.perf_counter() - started
-        warnings = [f"{name}: the patterns do not determine it; kept at {u['value']:g} "
+        warnings = [f"{name}: the patterns do not determine it{_trades(u)}; kept at {u['value']:g} "
                     f"({'the stage value' if u['kept'] == 'stage' else 'where the fit left it, written'})"
                     for name, u in result.undetermined.items()]
         for light in scene.lights:
@@ -151,7 +155,7 @@ def run_fit(job: FitJob, progress=None) -> dict:
             "evaluations": result.evaluations,
             "seconds": round(seconds, 3),
             "status": result.message,
-            "undetermined": {k: f"{u['value']:.9g} (kept at the {u['kept']} value)"
+            "undetermined": {k: f"{u['value']:.9g} (kept at the {u['kept']} value){_trades(u)}"
                              for k, u in result.undetermined.items()},
             "lightUnits": LIGHT_UNITS,
             "model": model_report(problem),

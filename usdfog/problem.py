@@ -29,7 +29,8 @@ STEP_TOLERANCE = {           # step counts are chosen so that doubling them move
 }
 MAX_STEPS = 1024
 PROBE_PIXELS = 512       # the step choice looks at this many of the samples' pixels, evenly spread
-CLIP_MARGIN = 2              # pixels around an 8-bit target's clipped pixels that count as clipped
+CLIP_MARGIN = 2              # pixels around a JPEG target's clipped pixels that count as clipped
+NOISE_CLIP_SHARE = 0.5       # noise-filtered samples with this share of clipped pixels count as clipped
 
 TRIALS = {
     "table": "decomposed once on the GPU, sigma_t tabulated: a trial is a spline lookup and a sum",
@@ -78,10 +79,14 @@ class Problem:
         self.sample_noise = target.noise / np.sqrt(np.pi * order) if order else target.noise
         target_sampler = Sampler.build(self.target_points, target.size, self.filter)
         target_samples = target_sampler.sample(target.display)
-        # JPEG rings around a clipped core for a few pixels: samples that near a clipped pixel only
-        # say "bright", like the clipped ones (and so does any sample whose filter reads a clipped pixel).
+        # A sample that reads a clipped pixel only says "at least this bright". JPEG rings around a
+        # clipped core for a few pixels, so there the pixels near one count too. Noise clips pixels
+        # just under the ceiling at random, which would make a wide noise filter's samples near every
+        # glow one-sided: there a sample counts as clipped when half its filter weight is, and
+        # otherwise compares as it is (the scene's display values clip at the same ceiling).
         mask = ndimage.binary_dilation(target.clipped, iterations=CLIP_MARGIN) if jpeg else target.clipped
-        clipped = target_sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0] > 0
+        share = target_sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0]
+        clipped = share >= NOISE_CLIP_SHARE if self.filter[0] and not jpeg else share > 0
         self.objective = Objective(np.concatenate(fog), np.concatenate(weights), target_samples, clipped,
                                    settings.alpha, settings.beta)
         self._sampler = Sampler.build(self.scene_points, self.size, self.filter)

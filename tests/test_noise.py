@@ -1,0 +1,64 @@
+"""Target noise: the estimate against noise of known level on real renders, the filters it picks,
+and a noisy target's fit against the truth."""
+
+import numpy as np
+import pytest
+
+from usdfog import images
+from usdfog.patterns import NOISE_GOAL, Sampler, filter_orders
+
+from conftest import camera_usda, fog_usda, quad_usda, render, sphere_light_usda
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    """A display-referred render with glows, fog, a lit floor and a hard-edged box: structure that a
+    naive noise estimate (the image's own variation) would count as noise."""
+    path = tmp_path_factory.mktemp("noise") / "scene.usda"
+    body = (camera_usda(translate=(0, 1, 4)) + fog_usda(0.15, 0.8, 0.05, (-10, -1, -20), (10, 8, 6))
+            + sphere_light_usda("Lamp", (-1.0, 1.5, -3.0), 200, color=(1, 0.7, 0.4))
+            + sphere_light_usda("Blue", (1.5, 1.0, -5.0), 150, color=(0.4, 0.6, 1.0))
+            + quad_usda("Floor", [(-10, -1, -20), (10, -1, -20), (10, -1, 5), (-10, -1, 5)])
+            + quad_usda("Wall", [(0.5, -1, -6), (3, -1, -6), (3, 2, -6), (0.5, 2, -6)], color=(0.8, 0.1, 0.1)))
+    from conftest import HEADER
+    path.write_text(HEADER + 'def Xform "World" {\n' + body + "\n}\n")
+    _, linear = render(path, 240, 160, steps=64)
+    return images.display_encode(linear)
+
+
+def test_a_clean_render_has_no_noise(clean):
+    assert images.noise_level(clean) < 0.05 / 255
+    assert images.noise_level(np.round(clean * 255) / 255) < 0.3 / 255    # quantisation alone
+
+
+@pytest.mark.parametrize("sigma", [0.5, 1.0, 2.0, 4.0])
+def test_noise_of_known_level_is_estimated_within_10_percent(clean, sigma):
+    rng = np.random.default_rng(int(sigma * 10))
+    noisy = np.clip(clean + rng.normal(0.0, sigma / 255, clean.shape), 0, 1)
+    eight_bit = np.round(noisy * 255) / 255
+    total = np.hypot(sigma, 1 / np.sqrt(12)) / 255       # with the quantisation's own noise
+    assert images.noise_level(noisy) == pytest.approx(sigma / 255, rel=0.1)
+    # Quantised, between the added noise and the total (the median counts exact zeros too).
+    assert 0.9 * sigma / 255 <= images.noise_level(eight_bit) <= 1.1 * total
+
+
+def test_filters_follow_the_noise_and_jpeg():
+    assert filter_orders(0.0, jpeg=False) == (0, 0)
+    assert filter_orders(NOISE_GOAL, jpeg=False) == (0, 0)
+    assert filter_orders(0.0, jpeg=True) == (2, 4)
+    luma, chroma = filter_orders(1 / 255, jpeg=False)
+    assert luma == chroma and 1 / 255 / np.sqrt(np.pi * luma) <= NOISE_GOAL     # brought to the goal
+    assert filter_orders(1 / 255, jpeg=True) == (luma, chroma)
+    assert filter_orders(1.0, jpeg=False) == (8, 8)                                # capped
+
+
+def test_the_filter_brings_white_noise_to_the_goal():
+    """The sampled noise of a flat noisy image through the filter the estimate picks."""
+    rng = np.random.default_rng(5)
+    sigma = 1.5 / 255
+    image = 0.5 + rng.normal(0.0, sigma, (300, 300, 3))
+    points = rng.uniform(20, 280, (400, 2))
+    orders = filter_orders(images.noise_level(image), jpeg=False)
+    samples = Sampler.build(points, (300, 300), orders).sample(image)
+    bilinear = Sampler.build(points, (300, 300)).sample(image)
+    assert np.std(samples) <= NOISE_GOAL * 1.15 < np.std(bilinear)
