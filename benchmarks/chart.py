@@ -3,8 +3,11 @@
     python benchmarks/chart.py [--quick] [--out-dir docs] [--stride 4]
 
 Each case is a bundled example fitted to a clean synthetic target with known truth: the stage with
-`examples/<ex>/look.usda` over it, rendered at 600x400 with 400 steps into an EXR (no JPEG, no
-noise), fitted with the example's patterns (`examples/<ex>/fit.usda`). Every run is one
+`examples/<ex>/look.usda` over it, rendered at 600x400 with 1024 steps into an EXR (no JPEG, no
+noise), fitted with the example's patterns (`examples/<ex>/fit.usda`). The target's step count is
+above every fit's, so that no fit is compared with its own quadrature (the "inverse crime": a
+target rendered at 400 steps is reproduced exactly by 400-step trials and by nothing else, which
+flatters the baseline); a photograph has no step count at all. Every run is one
 `run_fit(FitJob(...))` over a grid of trial mode x steps x method; per run it records
 
 - wall time: `summary["seconds"]`, the whole job (stage loading, target reading, trial set-up,
@@ -17,15 +20,17 @@ noise), fitted with the example's patterns (`examples/<ex>/fit.usda`). Every run
   (a light's three channels are left out when any of its emission parameters is);
 - held-out error: RMS over pixels and channels of the display-encoded (`images.display_encode`)
   difference between the fitted scene and the truth, both rendered by the GL ray caster at 600x400,
-  400 steps, over held-out pixels: those whose centre is at least 8 px from every pattern sample
+  400 steps (the same quadrature on both sides: what differs is the parameters), over held-out pixels: those whose centre is at least 8 px from every pattern sample
   (`Problem.scene_points`, ray patterns starting at the light's projected position). To fit the
   time budget only every `--stride`-th pixel of them in x and y is rendered (a regular lattice;
   `--stride 1` renders every held-out pixel). Reported in 8-bit steps (x 255).
 
 The thesis' baseline, `--trials full --steps 400` with Nelder-Mead (the whole frame rendered every
-trial), takes hours here, so it is estimated: 3 trials of a full-frame `Problem` are timed and
-multiplied by the evaluation count of the `exact` Nelder-Mead run at 400 steps, which evaluates
-numerically the same trials (so its errors are the baseline's too). The speed-up of the default
+trial), takes hours here, so it is estimated: one trial of a full-frame `Problem` is timed and
+multiplied by the evaluation count of the Nelder-Mead run on `table` trials at 400 steps, which
+evaluates the same trials up to rounding (within about 1e-6 of the full render; its errors stand
+for the baseline's; Nelder-Mead's path depends on rounding either way, `exact` and `table` runs
+differ by as much as two full-frame runs would). The speed-up of the default
 configuration (least-squares, table trials, automatic steps) over that estimate is printed; both
 are measured in the same process, on the same machine, minutes apart.
 
@@ -52,14 +57,15 @@ import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SIZE = (600, 400)            # the examples' scene resolution, and the held-out frame
-TRUTH_STEPS = 400            # the target, the held-out renders and the baseline's trials
+REFERENCE_STEPS = 1024       # the target: finer than any fit's trials, so none fits its own quadrature
+TRUTH_STEPS = 400            # the held-out renders (fitted and truth alike) and the baseline's trials
 HELD_OUT_DISTANCE = 8.0      # pixels from the nearest pattern sample
-BASELINE_TRIALS = 3
+BASELINE_TRIALS = 1          # a full-frame trial takes about a minute here
 MODES = ("table", "exact", "pixels")
 STEPS = (32, 64, 128, 400, None)
 METHODS = ("least-squares", "nelder-mead")
 DEFAULT = ("least-squares", "table", None)     # (method, trials, steps) of the default configuration
-BASELINE_PROXY = ("nelder-mead", "exact", 400)
+BASELINE_PROXY = ("nelder-mead", "table", 400)
 # Table 5.1 of the thesis: fit times on a Xeon E3-1230 + GTX 670 (600x600, 400 samples per ray).
 THESIS = [(2.33, "1 light"), (6.69, "2 lights"), (14.72, "4 lights"), (46.23, "complex scene")]
 CASES = {
@@ -76,18 +82,18 @@ def log(*args):
 
 def grid(quick: bool, full: bool = False) -> list[tuple[str, str, int | None]]:
     """(method, trials, steps) of every run, cheapest trial modes first. `full`: Nelder-Mead on exact
-    trials at every step count too (about 1.5 minutes more on 2 idle cores; by default only at 400)."""
+    trials too (about 3 minutes more on 2 idle cores; it lands close to Nelder-Mead on table trials)."""
     if quick:
         return [("least-squares", mode, steps) for mode in ("table", "exact") for steps in (64, None)]
     runs = []
     for mode in MODES:
         for steps in STEPS:
             for method in METHODS:
-                # Pixels trials march on llvmpipe every trial: only the cheap step counts, least squares.
-                if mode == "pixels" and (steps not in (32, 64, None) or method != "least-squares"):
+                # Pixels trials march on llvmpipe every trial: the cheapest step count and auto, least squares.
+                if mode == "pixels" and (steps not in (32, None) or method != "least-squares"):
                     continue
-                # Nelder-Mead on exact trials is slow; keep the 400-step run, the baseline's stand-in.
-                if mode == "exact" and method == "nelder-mead" and steps != 400 and not full:
+                # Nelder-Mead on exact trials is slow (a minute at 400 steps) and adds little.
+                if mode == "exact" and method == "nelder-mead" and not full:
                     continue
                 runs.append((method, mode, steps))
     return runs
@@ -171,10 +177,9 @@ def run_case(name: str, runs, stride: int, tmp: pathlib.Path, baseline: bool) ->
     truth = read_scene(stage_path, layers=[look])
     started = time.perf_counter()
     truth_renderer = Renderer(truth, *SIZE, RenderOptions(steps=TRUTH_STEPS))
-    truth_image = truth_renderer.render()
     target = tmp / f"{name}_truth.exr"
-    images.write_image(target, truth_image)
-    log(f"{name}: truth rendered at {SIZE[0]}x{SIZE[1]}, {TRUTH_STEPS} steps, in {time.perf_counter() - started:.1f} s")
+    images.write_image(target, truth_renderer.render(steps=REFERENCE_STEPS))
+    log(f"{name}: target rendered at {SIZE[0]}x{SIZE[1]}, {REFERENCE_STEPS} steps, in {time.perf_counter() - started:.1f} s")
 
     # The baseline's trials (whole frame, 400 steps, every trial), and the samples' scene points.
     stage = open_stage(stage_path, [patterns])
@@ -201,7 +206,7 @@ def run_case(name: str, runs, stride: int, tmp: pathlib.Path, baseline: bool) ->
     log(f"{name}: warm-up fit (not counted) {time.perf_counter() - started:.2f} s")
 
     pixels, held_count = held_out_pixels(scene_points, stride)
-    truth_display = images.display_encode(truth_image[pixels[:, 1], pixels[:, 0]])
+    truth_display = images.display_encode(truth_renderer.render_pixels(pixels))
     rows = []
     for k, (method, mode, steps) in enumerate(runs):
         out = tmp / f"{name}_{mode}_{steps}_{method}.usda"
@@ -262,10 +267,10 @@ def markdown(cases, header: list[str]) -> str:
         trials = ", ".join(f"{s:.2f}" for s in case["trial_seconds"])
         if b:
             lines.append(f"- **{case['name']}** baseline (`--trials full --steps 400`, nelder-mead, whole frame "
-                         f"every trial): {b['per_trial']:.2f} s per trial (mean of {len(case['trial_seconds'])} "
+                         f"every trial): {b['per_trial']:.2f} s per trial ({len(case['trial_seconds'])} "
                          f"timed: {trials}; the full-frame set-up took {case['setup']:.2f} s more, not counted) "
-                         f"x {b['evaluations']} evaluations (those of the `exact` nelder-mead run at 400 steps, "
-                         f"the same trials numerically) = **{b['seconds']:.0f} s, estimated (trials timed x "
+                         f"x {b['evaluations']} evaluations (those of the nelder-mead run on table trials at 400 "
+                         f"steps, the same trials up to rounding) = **{b['seconds']:.0f} s, estimated (trials timed x "
                          f"evaluations)**; param error {100 * b['param_error']:.3g}%, held-out "
                          f"{255 * b['held_out']:.3g}/255.")
         if b and d:
@@ -295,7 +300,7 @@ def chart(cases, path: pathlib.Path, title: str):
         for ax, key, label in ((row_axes[0], "held_out", "held-out RMS error (8-bit steps)"),
                                (row_axes[1], "param_error", "parameter error (max relative, %)")):
             scale = 255.0 if key == "held_out" else 100.0
-            # A log axis has no 0: exact answers (fits at the truth's own 400 steps) sit at a floor, drawn hollow.
+            # A log axis has no 0: an exact answer would sit at a floor, drawn in a grey band.
             everything = [r[key] * scale for r in rows + ([b] if b else [])]
             positive = [v for v in everything if v > 0]
             floor = min(positive) / 4 if positive else 1e-6
@@ -376,7 +381,7 @@ def main(argv=None):
                         help="render every STRIDE-th held-out pixel in x and y (1: all of them)")
     parser.add_argument("--cases", nargs="+", choices=list(CASES), default=None)
     parser.add_argument("--full-grid", action="store_true",
-                        help="also run nelder-mead on exact trials at every step count (default: only at 400)")
+                        help="also run nelder-mead on exact trials (default: on table trials only)")
     parser.add_argument("--json", type=pathlib.Path, help="also write the raw measurements here")
     parser.add_argument("--replot", type=pathlib.Path, metavar="FILE.json",
                         help="redraw the chart and table from a --json file, without fitting")
@@ -428,7 +433,8 @@ def measure(args) -> dict:
         f"{load_after[0]:.2f} at the end: anything well above this script's own ~1-2 means other programs "
         "inflated the wall times",
         f"- cases: clean synthetic targets, each example's stage + `look.usda` rendered at {SIZE[0]}x{SIZE[1]} "
-        f"with {TRUTH_STEPS} steps (EXR), fitted with the example's `fit.usda` patterns"
+        f"with {REFERENCE_STEPS} steps (EXR; finer than any fit's trials, so that none is compared with its "
+        "own quadrature), fitted with the example's `fit.usda` patterns"
         + (" (`--quick` subset, no baseline)" if args.quick else ""),
         f"- wall s: `run_fit`'s `seconds` (stage loading to the written layer), one run each, after one "
         f"discarded warm-up fit per case; the GL context is created once per process beforehand and "

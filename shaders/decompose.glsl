@@ -3,8 +3,10 @@
 //   L = sum_l I_l [ rho sigma_t A_l(sigma_t) + s_l exp(-sigma_t tau_l) ] + rho L_m (1 - exp(-sigma_t D))
 //   A_l(sigma_t) = sum_k c_lk exp(-sigma_t tau_lk)
 // Record per pixel: D, then per light (s_l.rgb, tau_l), then per light either every node
-// (c_lk.rgb, tau_lk), or with TABULATE defined A_l at the 48 sigma_grid values (rgb): the table's
-// exponentials are taken here, in the march, instead of reading back and re-summing every node.
+// (c_lk.rgb, tau_lk), or with TABULATE defined A_l at the 48 sigma_grid values (rgb), then
+// -dA_l/dsigma_t = sum_k c_lk tau_lk exp(-sigma_t tau_lk) at the same values (rgb), for a cubic
+// Hermite table that needs no spline solve: the table's exponentials are taken here, in the
+// march, instead of reading back and re-summing every node.
 // The 48 sums are written out, not looped over: llvmpipe stops a shader's loops after 65535
 // iterations in all (gallivm's loop limiter), which a loop per node would reach at 3 lights x 440 steps.
 
@@ -19,9 +21,10 @@ layout(std430, binding = 3) writeonly buffer Parts { vec4 parts[]; };
 
 uniform int pixel_count;
 #ifdef TABULATE
-const int PER_LIGHT = 48;
+const int PER_LIGHT = 96;
 uniform vec4 sigma_grid[12];
-#define ADD(m) { vec4 w = exp(-sigma_grid[m] * path); r[m] += c.r * w; g[m] += c.g * w; b[m] += c.b * w; }
+#define ADD(m) { vec4 w = exp(-sigma_grid[m] * path), wt = w * path; \
+    r[m] += c.r * w; g[m] += c.g * w; b[m] += c.b * w; rt[m] += c.r * wt; gt[m] += c.g * wt; bt[m] += c.b * wt; }
 #else
 #define PER_LIGHT steps
 #endif
@@ -48,10 +51,9 @@ void main() {
         parts[base + 1 + i] = vec4(s, D + light_path);
         int out_base = base + 1 + light_count + i * PER_LIGHT;
 #ifdef TABULATE
-        vec4 r[12], g[12], b[12];
+        vec4 r[12], g[12], b[12], rt[12], gt[12], bt[12];
         r[0] = r[1] = r[2] = r[3] = r[4] = r[5] = r[6] = r[7] = r[8] = r[9] = r[10] = r[11] = vec4(0.0);
-        g = r;
-        b = r;
+        g = b = rt = gt = bt = r;
 #endif
         if (D > 0.0) {
             Nodes q = nodes(i, o, d, span.x, span.y);
@@ -68,7 +70,10 @@ void main() {
         }
 #ifdef TABULATE
         for (int m = 0; m < 12; ++m)
-            for (int e = 0; e < 4; ++e) parts[out_base + 4 * m + e] = vec4(r[m][e], g[m][e], b[m][e], 0.0);
+            for (int e = 0; e < 4; ++e) {
+                parts[out_base + 4 * m + e] = vec4(r[m][e], g[m][e], b[m][e], 0.0);
+                parts[out_base + 48 + 4 * m + e] = vec4(rt[m][e], gt[m][e], bt[m][e], 0.0);
+            }
 #else
         else for (int k = 0; k < steps; ++k) parts[out_base + k] = vec4(0.0);
 #endif

@@ -92,7 +92,8 @@ def test_lights_that_add_nothing_are_left_out(stage_file):
 
 
 def test_table_holds_where_llvmpipe_would_stop_a_loop(scene):
-    """Regression: summing the 48-value table in a loop per node hit llvmpipe's 65535 loop iterations
+    """The GPU's table (sums and their derivatives) against the sums of the read-back nodes.
+    Regression: summing the 48-value table in a loop per node hit llvmpipe's 65535 loop iterations
     per invocation at 3 lights x 440 steps, and the last light's sums came back near 0."""
     pixels = np.array([[x, y] for x in range(4, W, 9) for y in range(3, H, 7)])
     with Renderer(scene, W, H, RenderOptions(steps=600)) as renderer:
@@ -100,8 +101,11 @@ def test_table_holds_where_llvmpipe_would_stop_a_loop(scene):
         grid = sigma_grid(upper, scale)
         table, nodes = renderer.decompose(pixels, sigma=grid), renderer.decompose(pixels)
     exact = np.stack([np.einsum("plkc,plk->plc", nodes.nodes, np.exp(-s * nodes.node_path)) for s in grid], axis=2)
+    slope = np.stack([np.einsum("plkc,plk->plc", nodes.nodes, -nodes.node_path * np.exp(-s * nodes.node_path))
+                      for s in grid], axis=2)
     assert exact[:, -1].max() > 0                      # the last light scatters into these pixels
     assert np.allclose(table.table, exact, rtol=1e-4, atol=1e-7 * exact.max())
+    assert np.allclose(table.slope, slope, rtol=1e-4, atol=1e-7 * np.abs(slope).max())
 
 
 def test_steps_beyond_llvmpipe_loop_limit_are_refused_not_wrong(scene):

@@ -28,7 +28,7 @@ STEP_TOLERANCE = {           # step counts are chosen so that doubling them move
     "hdr": 0.1 / 255,        # and by a tenth of one for a float target, which can tell finer ones
 }
 MAX_STEPS = 1024
-PROBE_PIXELS = 512       # the step choice looks at this many of the samples' pixels, evenly spread
+PROBE_PIXELS = 256       # the step choice looks at this many of the samples' pixels, evenly spread
 CLIP_MARGIN = 2              # pixels around a JPEG target's clipped pixels that count as clipped
 NOISE_CLIP_SHARE = 0.5       # noise-filtered samples with this share of clipped pixels count as clipped
 

@@ -48,12 +48,13 @@ class Parts:
     node_path: np.ndarray | None = None  # (P, L, N) fog length of light path plus view path per node
     sigma: np.ndarray | None = None      # (J,) the sigma_t grid of `table`
     table: np.ndarray | None = None      # (P, L, J, 3) A_l at each grid value
+    slope: np.ndarray | None = None      # (P, L, J, 3) dA_l / dsigma_t there
 
     def lights(self, keep: np.ndarray) -> "Parts":
         """The parts of the lights `keep` (indices) only."""
         pick = lambda a: None if a is None else a[:, keep]
         return Parts(self.path_in_fog, self.surface[:, keep], self.surface_path[:, keep], pick(self.nodes),
-                     pick(self.node_path), self.sigma, pick(self.table))
+                     pick(self.node_path), self.sigma, pick(self.table), pick(self.slope))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,12 +244,14 @@ class Renderer:
             table[i, 16:20] = (*light.focus_tint, 0.0)
             table[i, 20:36] = frame.T.reshape(-1)  # GLSL mat4 is column-major
 
-    def render(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True) -> np.ndarray:
-        """Linear RGB radiance, (height, width, 3) float32, row 0 at the top of the image."""
+    def render(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True,
+               steps: int | None = None) -> np.ndarray:
+        """Linear RGB radiance, (height, width, 3) float32, row 0 at the top of the image (arguments
+        as for render_pixels)."""
         if self._frame is None:  # the whole frame's pixel list, made once
             ys, xs = np.mgrid[0:self.height, 0:self.width]
             self._frame = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
-        return self.render_pixels(self._frame, lights, medium).reshape(self.height, self.width, 3)
+        return self.render_pixels(self._frame, lights, medium, steps).reshape(self.height, self.width, 3)
 
     def render_pixels(self, pixels: np.ndarray, lights: tuple[Light, ...] | None = None,
                       medium: Medium | None | bool = True, steps: int | None = None) -> np.ndarray:
@@ -278,7 +281,7 @@ class Renderer:
             if len(sigma) != TABLE_SIZE:
                 raise ValueError(f"the sigma_t grid has {TABLE_SIZE} values (shaders/decompose.glsl)")
             program["sigma_grid"].write(np.asarray(sigma, dtype="f4").tobytes())
-        per_light = TABLE_SIZE if tabulate else steps
+        per_light = 2 * TABLE_SIZE if tabulate else steps
         stride = 1 + n_lights + n_lights * per_light
         raw = self._dispatch(program, pixels, 4 * stride, None, medium, steps).reshape(-1, stride, 4)
         body = raw[:, 1 + n_lights:].reshape(-1, n_lights, per_light, 4).astype(np.float64)
@@ -286,7 +289,8 @@ class Renderer:
                       surface_path=raw[:, 1:1 + n_lights, 3].astype(np.float64))
         if sigma is None:
             return Parts(**common, nodes=body[..., :3], node_path=body[..., 3])
-        return Parts(**common, sigma=np.asarray(sigma, dtype=np.float64), table=body[..., :3])
+        return Parts(**common, sigma=np.asarray(sigma, dtype=np.float64), table=body[:, :, :TABLE_SIZE, :3],
+                     slope=-body[:, :, TABLE_SIZE:, :3])
 
     def _dispatch(self, program, pixels, floats_per_pixel, lights, medium, steps=None) -> np.ndarray:
         lights = self.scene.lights if lights is None else tuple(lights)

@@ -10,9 +10,9 @@ The GL ray caster computes the parts once per fit (geometry, shadows and visibil
 then a trial is a few numpy operations. Two ways to evaluate A_l:
 
 - "exact": the sums themselves, float64: the same quadrature as the ray caster, to its float32 precision.
-- "table": A_l tabulated once, by the GL march itself, on a grid of sigma_t (uniform in
-  asinh(sigma_t / s), the same map the fit uses) and interpolated with a cubic spline: no
-  exponentials in the trial at all, and no per-node read-back.
+- "table": A_l and its derivative tabulated once, by the GL march itself, on a grid of sigma_t
+  (uniform in asinh(sigma_t / s), the same map the fit uses) and interpolated with a cubic Hermite
+  spline: no exponentials in the trial at all, and no per-node read-back.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import CubicHermiteSpline
 
 from .render import TABLE_SIZE, Parts
 from .scene import Light, Medium
@@ -34,16 +34,19 @@ def sigma_grid(upper: float, scale: float, size: int = TABLE_SIZE) -> np.ndarray
 
 @dataclasses.dataclass
 class SigmaTable:
-    """A_l(sigma_t) for all pixels and lights, a cubic spline through the tabulated parts."""
+    """A_l(sigma_t) for all pixels and lights: a cubic Hermite spline through the tabulated sums and
+    their derivatives (both from the GPU), in u = asinh(sigma_t / scale): C1, fourth order, and
+    nothing to solve."""
 
     scale: float
     upper: float
-    spline: CubicSpline
+    spline: CubicHermiteSpline
 
     @classmethod
     def build(cls, parts: Parts, scale: float) -> "SigmaTable":
-        grid = np.arcsinh(parts.sigma / scale)
-        return cls(scale, float(parts.sigma[-1]), CubicSpline(grid, parts.table, axis=2))
+        u = np.arcsinh(parts.sigma / scale)
+        slope = parts.slope * (scale * np.cosh(u))[:, None]           # dA/du = dA/dsigma dsigma/du
+        return cls(scale, float(parts.sigma[-1]), CubicHermiteSpline(u, parts.table, slope, axis=2))
 
     def __call__(self, sigma_t: float) -> np.ndarray:
         # Beyond the grid (the fit's upper bound, where its penalty takes over) the sums stay at the edge.
