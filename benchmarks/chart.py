@@ -31,8 +31,9 @@ multiplied by the evaluation count of the Nelder-Mead run on `table` trials at 4
 evaluates the same trials up to rounding (within about 1e-6 of the full render; its errors stand
 for the baseline's; Nelder-Mead's path depends on rounding either way, `exact` and `table` runs
 differ by as much as two full-frame runs would). The speed-up of the default
-configuration (least-squares, table trials, automatic steps) over that estimate is printed; both
-are measured in the same process, on the same machine, minutes apart.
+configuration (least-squares, table trials, automatic steps; its median wall time over 7 runs)
+over that estimate is printed; both are measured in the same process, on the same machine,
+minutes apart.
 
 Outputs (into `--out-dir`): `speed_accuracy.png` (wall time against held-out and parameter error,
 one row per case, log-log, with the Pareto front and the thesis' Table 5.1 times) and
@@ -66,6 +67,7 @@ STEPS = (32, 64, 128, 400, None)
 METHODS = ("least-squares", "nelder-mead")
 DEFAULT = ("least-squares", "table", None)     # (method, trials, steps) of the default configuration
 BASELINE_PROXY = ("nelder-mead", "table", 400)
+DEFAULT_REPEATS = 7          # the default configuration's runs, for its median wall time
 # Table 5.1 of the thesis: fit times on a Xeon E3-1230 + GTX 670 (600x600, 400 samples per ray).
 THESIS = [(2.33, "1 light"), (6.69, "2 lights"), (14.72, "4 lights"), (46.23, "complex scene")]
 CASES = {
@@ -240,6 +242,12 @@ def run_case(name: str, runs, stride: int, tmp: pathlib.Path, baseline: bool) ->
         result["baseline"] = dict(per_trial=per_trial, evaluations=proxy["evaluations"],
                                   seconds=per_trial * proxy["evaluations"], param_error=proxy["param_error"],
                                   held_out=proxy["held_out"], undetermined=proxy["undetermined"])
+    if default is not None:   # the default's wall time again, for a median (one run is one draw of the load)
+        default = dict(default, repeats=[default["seconds"]] + [
+            run_fit(FitJob(stage=stage_path, layers=(patterns,), target=target, out=tmp / f"{name}_default.usda",
+                           method=DEFAULT[0], trials=DEFAULT[1], steps=DEFAULT[2]))["seconds"]
+            for _ in range(DEFAULT_REPEATS - 1)])
+        log(f"{name}: default wall times {', '.join(f'{t:.2f}' for t in default['repeats'])} s")
     result["default"] = default
     return result
 
@@ -274,10 +282,14 @@ def markdown(cases, header: list[str]) -> str:
                          f"evaluations)**; param error {100 * b['param_error']:.3g}%, held-out "
                          f"{255 * b['held_out']:.3g}/255.")
         if b and d:
+            repeats = d.get("repeats", [d["seconds"]])
+            median = float(np.median(repeats))
             lines.append(f"  Default (least-squares, table trials, automatic steps = {d['steps']}): "
-                         f"**{d['seconds']:.2f} s measured**, {d['evaluations']} evaluations, param error "
-                         f"{100 * d['param_error']:.3g}%, held-out {255 * d['held_out']:.3g}/255: "
-                         f"**{b['seconds'] / d['seconds']:.0f}x faster** than the estimated baseline.")
+                         f"**{median:.2f} s median wall time** over {len(repeats)} runs "
+                         f"({min(repeats):.2f}-{max(repeats):.2f} s), {d['evaluations']} evaluations, "
+                         f"param error {100 * d['param_error']:.3g}%, held-out {255 * d['held_out']:.3g}/255: "
+                         f"**{b['seconds'] / median:.0f}x faster** than the estimated baseline, held-out error "
+                         f"{b['held_out'] / d['held_out']:.3g}x lower.")
         elif not b:
             lines.append(f"- **{case['name']}**: no baseline in this run (`--quick`, or its exact "
                          "nelder-mead 400-step run is not in the grid).")
@@ -326,7 +338,7 @@ def chart(cases, path: pathlib.Path, title: str):
                 bv = max(b[key] * scale, floor)
                 ax.scatter(b["seconds"], bv, s=260, marker="*", color="black", zorder=4, clip_on=False)
                 ax.annotate(f"thesis' way: full-frame trials,\n400 steps, nelder-mead\n(estimated: "
-                            f"{BASELINE_TRIALS} trials timed x {b['evaluations']} evals)",
+                            f"{BASELINE_TRIALS} trial{'s' * (BASELINE_TRIALS != 1)} timed x {b['evaluations']} evals)",
                             (b["seconds"], bv), xytext=(-12, 14), textcoords="offset points", ha="right",
                             fontsize=8)
             d = case["default"]

@@ -3,8 +3,9 @@
     python examples/make_targets.py
 
 For each example this renders `look.usda` (the hidden values the target shows) over the stage into
-`target.jpg`, 600 pixels wide, as a JPEG like a plate or photo would come, and writes `fit.usda`: the
-fit settings and control patterns, in a layer of their own so the stage file stays as written.
+`target.jpg`, 600 pixels wide, at 1024 steps (more than any fit uses), as a JPEG like a plate or
+photo would come, and writes `fit.usda`: the fit settings and control patterns, in a layer of their
+own so the stage file stays as written.
 usdfog never reads look.usda when fitting; it is here so that the fitted values can be checked.
 """
 
@@ -21,6 +22,7 @@ from usdfog.usd.read import read_scene
 
 HERE = pathlib.Path(__file__).resolve().parent
 SIZE = (600, 400)
+STEPS = 1024      # finer than any fit's trials: a photograph has no step count
 
 
 def cli(*args):
@@ -31,7 +33,8 @@ def cli(*args):
 
 def render_target(example: pathlib.Path, stage: pathlib.Path):
     exr = example / "target.exr"
-    cli("render", stage, "--layer", example / "look.usda", "-o", exr, "--resolution", f"{SIZE[0]}x{SIZE[1]}")
+    cli("render", stage, "--layer", example / "look.usda", "-o", exr, "--resolution", f"{SIZE[0]}x{SIZE[1]}",
+        "--steps", STEPS)
     encoded = images.display_encode(images.read_exr(exr))
     exr.unlink()
     buf = oiio.ImageBuf(oiio.ImageSpec(*SIZE, 3, oiio.FLOAT))

@@ -101,7 +101,7 @@ float node_t(int i, Nodes q, float u) {
     return int(lights[i].position_kind.w) == LIGHT_SPHERE ? q.b + q.h * tan(u) : u;
 }
 
-// Where visibility changes between u_a (visibility v_a) and u_b: 5 halvings, to 1/32 of the span.
+// Where visibility changes between u_a (visibility v_a) and u_b: 4 halvings, to 1/16 of the span.
 // Written out, not looped: llvmpipe counts every loop iteration of an invocation (render.py).
 #define HALVE { float um = 0.5 * (lo + hi); if (visibility(i, o + node_t(i, q, um) * d) == v_a) lo = um; else hi = um; }
 float shadow_edge(int i, vec3 o, vec3 d, Nodes q, float u_a, float v_a, float u_b) {
@@ -113,11 +113,12 @@ float shadow_edge(int i, vec3 o, vec3 d, Nodes q, float u_a, float v_a, float u_
 // Node k: the integrand's colour factor V * shaping, and the fog path length the light travels
 // to the camera through it, (t - ta) + (the light path inside the box).
 // V is the lit fraction of the node's cell, not the visibility at the node: visibility is a step
-// along the ray, which the midpoint rule integrates only to O(1/N), so a few pixels along every
-// shadow edge would set the step count. It is looked up at the cell's ends instead (v_lo carries
-// the lower end from node k - 1; k = 0 sets it), and where they differ the edge between them is
-// found by bisection: O(1/N^2) across shadow edges too, for the same one lookup per node elsewhere.
-// A shadow thinner than a cell that neither end sees is missed, as the midpoint rule misses one
+// along the ray, which the midpoint rule integrates only to half a cell, so a few pixels along
+// every shadow edge would set the step count. It is looked up at the cell's ends instead (v_lo
+// carries the lower end from node k - 1; k = 0 sets it), and where they differ the edge between
+// them is found by bisection, to 1/32 of a cell: the same one lookup per node away from edges,
+// 4 more at each, and about 20x less error at equal steps (tests/test_render_physics.py). A
+// shadow thinner than a cell that neither end sees is missed, as the midpoint rule misses one
 // between its nodes.
 vec3 node(int i, vec3 o, vec3 d, float ta, Nodes q, int k, inout float v_lo, out float path) {
     Light light = lights[i];

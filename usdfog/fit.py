@@ -30,9 +30,9 @@ def good_enough(problem: Problem) -> float:
     the chroma vector) of sigma^2 each, sigma the samples' noise: this allows three sigma in each."""
     if problem.target.subsampling is not None:
         return JPEG_GOOD_ENOUGH
-    sigma = max(problem.sample_noise, problem.step_error or 0.0, NOISE_FLOOR["hdr" if problem.target.hdr else "ldr"])
-    objective = problem.objective
-    return (objective.alpha + objective.beta) * 3 * (3 * sigma) ** 2
+    floor = NOISE_FLOOR["hdr" if problem.target.hdr else "ldr"]
+    sigma = max(problem.sample_noise, problem.step_error or 0.0, floor)
+    return (problem.objective.alpha + problem.objective.beta) * 3 * (3 * sigma) ** 2
 
 
 @dataclasses.dataclass(frozen=True)

@@ -125,10 +125,9 @@ def binomial(order: int, size: int) -> list[tuple[tuple[int, int], float]]:
             for dx in range(-half, half + 1)]
 
 
-def filter_taps(points: np.ndarray, size: tuple[int, int], stencil=None) -> tuple[np.ndarray, np.ndarray]:
-    """Integer pixels (N, K, 2) and weights (N, K) of bilinear sampling at `points`, through an
-    optional stencil of (offset, weight) pairs (offsets in pixels)."""
-    stencil = stencil or [((0, 0), 1.0)]
+def filter_taps(points: np.ndarray, size: tuple[int, int], stencil) -> tuple[np.ndarray, np.ndarray]:
+    """Integer pixels (N, K, 2) and weights (N, K) of bilinear sampling at `points`, through a
+    stencil of (offset, weight) pairs (offsets in pixels)."""
     taps, weights = [], []
     for (dx, dy), w in stencil:
         t, k = bilinear_taps(points + (dx, dy), size)

@@ -2,8 +2,8 @@
 depend on the fitted values computed once, and the residuals of a trial.
 
 A trial evaluates only the pixels the samples read (bilinear taps, through binomial filters for
-JPEG and noisy targets, patterns.filter_orders); geometry, G-buffer, shadow maps and, for decomposed trials, the march's parts are made
-when the `Problem` is.
+JPEG and noisy targets, patterns.filter_orders); geometry, G-buffer, shadow maps and, for
+decomposed trials, the march's parts are made when the `Problem` is.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ STEP_TOLERANCE = {           # step counts are chosen so that doubling them move
     "hdr": 0.1 / 255,        # and by a tenth of one for a float target, which can tell finer ones
 }
 MAX_STEPS = 1024
-PROBE_PIXELS = 256       # the step choice looks at this many of the samples' pixels, evenly spread
+PROBE_PIXELS = 256           # the step choice looks at this many of the samples' pixels, evenly spread
 CLIP_MARGIN = 2              # pixels around a JPEG target's clipped pixels that count as clipped
 NOISE_CLIP_SHARE = 0.5       # noise-filtered samples with this share of clipped pixels count as clipped
 
@@ -73,7 +73,7 @@ class Problem:
         self.target_points = np.concatenate(target_pts)
         self.owner = np.concatenate(owner)
         jpeg = target.subsampling is not None
-        # The filter both sides are sampled through: JPEG's, and/or one that averages the target's noise away.
+        # The filter both sides are sampled through: JPEG's, and/or one that averages the noise away.
         self.filter = filter_orders(target.noise, jpeg)
         order = min(self.filter)
         self.sample_noise = target.noise / np.sqrt(np.pi * order) if order else target.noise
@@ -150,8 +150,8 @@ class Problem:
     def _choose_steps(self, tolerance: float) -> tuple[int, float]:
         """Double the step count until N and 2N differ by less than `tolerance` (RMS over the samples'
         pixels, at most PROBE_PIXELS of them) in display values, with the fog made visible (its
-        start may be clear air). Returns 2N and that difference. The RMS, not the maximum: along a
-        shadow edge the midpoint rule converges only as 1/N, in a handful of pixels."""
+        start may be clear air). Returns 2N and that difference. The RMS, not the maximum: a handful
+        of pixels along shadow edges converge more slowly than the rest (shaders/raycast.glsl)."""
         medium = self.scene.medium
         if medium is None:
             return 1, 0.0

@@ -38,7 +38,7 @@ class Parts:
     L = sum_l I_l [rho sigma_t A_l(sigma_t) + surface[l] exp(-sigma_t surface_path[l])]
         + rho L_m (1 - exp(-sigma_t path_in_fog)),   A_l(sigma_t) = sum_k nodes[l, k] exp(-sigma_t node_path[l, k])
 
-    with either the nodes themselves or A_l on a grid of sigma_t (`sigma`, `table`).
+    with either the nodes themselves or A_l and its derivative on a grid of sigma_t (`sigma`, `table`, `slope`).
     """
 
     path_in_fog: np.ndarray              # (P,) the view ray's length inside the fog box
@@ -285,9 +285,10 @@ class Renderer:
         stride = 1 + n_lights + n_lights * per_light
         raw = self._dispatch(program, pixels, 4 * stride, None, medium, steps).reshape(-1, stride, 4)
         body = raw[:, 1 + n_lights:].reshape(-1, n_lights, per_light, 4).astype(np.float64)
-        common = dict(path_in_fog=raw[:, 0, 0].astype(np.float64), surface=raw[:, 1:1 + n_lights, :3].astype(np.float64),
+        common = dict(path_in_fog=raw[:, 0, 0].astype(np.float64),
+                      surface=raw[:, 1:1 + n_lights, :3].astype(np.float64),
                       surface_path=raw[:, 1:1 + n_lights, 3].astype(np.float64))
-        if sigma is None:
+        if not tabulate:
             return Parts(**common, nodes=body[..., :3], node_path=body[..., 3])
         return Parts(**common, sigma=np.asarray(sigma, dtype=np.float64), table=body[:, :, :TABLE_SIZE, :3],
                      slope=-body[:, :, TABLE_SIZE:, :3])

@@ -26,7 +26,6 @@ from .render import TABLE_SIZE, Parts
 from .scene import Light, Medium
 
 
-
 def sigma_grid(upper: float, scale: float, size: int = TABLE_SIZE) -> np.ndarray:
     """The table's sigma_t values: uniform in asinh(sigma_t / scale) over [0, upper]."""
     return scale * np.sinh(np.linspace(0.0, np.arcsinh(upper / scale), size))
