@@ -5,7 +5,7 @@
 Runs, one after the other in fresh processes: the speed-against-accuracy chart (chart.py:
 docs/speed_accuracy.png and .md), the stability suite (stability.py: docs/stability.md and
 .json) and the example fits beside the thesis' Table 5.1 (fit_examples.py:
-docs/fit_examples.md). About 12 minutes on the 2-core CPU with llvmpipe (711 s measured).
+docs/fit_examples.md). About 13 minutes on the 2-core CPU with llvmpipe (711 and 767 s measured).
 """
 
 import pathlib
