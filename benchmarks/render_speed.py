@@ -323,7 +323,7 @@ def main(argv=None) -> int:
                           f"others {r['others'] or 0:.0f}%", file=sys.stderr, flush=True)
 
     info = ctx.info
-    changed = code_version() != version
+    changed = code_version()[1] != version[1]   # the sources, not HEAD (a commit of docs moves HEAD)
     if changed:
         print("WARNING: usdfog's rendering sources changed during the run; rows may mix versions", file=sys.stderr)
     lines = [

@@ -7,7 +7,7 @@ import pytest
 from usdfog import images
 from usdfog.patterns import NOISE_GOAL, Sampler, filter_orders
 
-from conftest import camera_usda, fog_usda, quad_usda, render, sphere_light_usda
+from conftest import HEADER, camera_usda, fog_usda, quad_usda, render, sphere_light_usda
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +20,6 @@ def clean(tmp_path_factory):
             + sphere_light_usda("Blue", (1.5, 1.0, -5.0), 150, color=(0.4, 0.6, 1.0))
             + quad_usda("Floor", [(-10, -1, -20), (10, -1, -20), (10, -1, 5), (-10, -1, 5)])
             + quad_usda("Wall", [(0.5, -1, -6), (3, -1, -6), (3, 2, -6), (0.5, 2, -6)], color=(0.8, 0.1, 0.1)))
-    from conftest import HEADER
     path.write_text(HEADER + 'def Xform "World" {\n' + body + "\n}\n")
     _, linear = render(path, 240, 160, steps=64)
     return images.display_encode(linear)
