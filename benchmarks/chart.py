@@ -203,8 +203,11 @@ def run_case(name: str, runs, stride: int, tmp: pathlib.Path, baseline: bool) ->
 
     # One discarded fit first, so that no timed run pays the one-off shader compilation (llvmpipe JIT).
     started = time.perf_counter()
-    run_fit(FitJob(stage=stage_path, layers=(patterns,), target=target, out=tmp / f"{name}_warm-up.usda",
-                   method="least-squares", trials="table", steps=32, max_evals=100))
+    def fit_case(out, method, trials, steps, **options) -> dict:
+        return run_fit(FitJob(stage=stage_path, layers=(patterns,), target=target, out=out,
+                              method=method, trials=trials, steps=steps, **options))
+
+    fit_case(tmp / f"{name}_warm-up.usda", "least-squares", "table", 32, max_evals=100)
     log(f"{name}: warm-up fit (not counted) {time.perf_counter() - started:.2f} s")
 
     pixels, held_count = held_out_pixels(scene_points, stride)
@@ -212,8 +215,7 @@ def run_case(name: str, runs, stride: int, tmp: pathlib.Path, baseline: bool) ->
     rows = []
     for k, (method, mode, steps) in enumerate(runs):
         out = tmp / f"{name}_{mode}_{steps}_{method}.usda"
-        summary = run_fit(FitJob(stage=stage_path, layers=(patterns,), target=target, out=out,
-                                 method=method, trials=mode, steps=steps))
+        summary = fit_case(out, method, mode, steps)
         fitted = read_scene(stage_path, layers=[out])
         assert [l.path for l in fitted.lights] == [l.path for l in truth.lights]
         undetermined = set(summary["undetermined"])
@@ -244,8 +246,7 @@ def run_case(name: str, runs, stride: int, tmp: pathlib.Path, baseline: bool) ->
                                   held_out=proxy["held_out"], undetermined=proxy["undetermined"])
     if default is not None:   # the default's wall time again, for a median (one run is one draw of the load)
         default = dict(default, repeats=[default["seconds"]] + [
-            run_fit(FitJob(stage=stage_path, layers=(patterns,), target=target, out=tmp / f"{name}_default.usda",
-                           method=DEFAULT[0], trials=DEFAULT[1], steps=DEFAULT[2]))["seconds"]
+            fit_case(tmp / f"{name}_default.usda", *DEFAULT)["seconds"]
             for _ in range(DEFAULT_REPEATS - 1)])
         log(f"{name}: default wall times {', '.join(f'{t:.2f}' for t in default['repeats'])} s")
     result["default"] = default

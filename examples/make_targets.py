@@ -43,6 +43,14 @@ def render_target(example: pathlib.Path, stage: pathlib.Path):
     buf.write(str(example / "target.jpg"), "uint8")
 
 
+def start(name: str) -> tuple[pathlib.Path, pathlib.Path]:
+    """The example's stage, with its target rendered and an empty fit layer: (stage, layer)."""
+    example = HERE / name
+    stage = example / f"{name}.usda"
+    render_target(example, stage)
+    return stage, fresh_layer(example, stage)
+
+
 def fresh_layer(example: pathlib.Path, stage: pathlib.Path) -> pathlib.Path:
     layer = example / "fit.usda"
     layer.unlink(missing_ok=True)
@@ -65,10 +73,7 @@ def fog_lines(stage: pathlib.Path, layer: pathlib.Path, **lines: str):
 
 
 def street_lamps():
-    example = HERE / "street_lamps"
-    stage = example / "street_lamps.usda"
-    render_target(example, stage)
-    layer = fresh_layer(example, stage)
+    stage, layer = start("street_lamps")
     for path, (x, y) in projected(stage).items():   # the target was rendered from this camera
         c = f"{x:.1f},{y:.1f}:{x + 60:.1f},{y:.1f}"
         cli("pattern", "add", stage, "glow", "--scene", c, "--target", c, "--rings", 5, "--samples", 24,
@@ -77,18 +82,12 @@ def street_lamps():
 
 
 def foggy_pier():
-    example = HERE / "foggy_pier"
-    stage = example / "foggy_pier.usda"
-    render_target(example, stage)
-    layer = fresh_layer(example, stage)
+    stage, layer = start("foggy_pier")
     fog_lines(stage, layer, fog_left="150,280:300,185", fog_right="445,280:300,185", fog_deck="300,399:300,180")
 
 
 def god_rays():
-    example = HERE / "god_rays"
-    stage = example / "god_rays.usda"
-    render_target(example, stage)
-    layer = fresh_layer(example, stage)
+    stage, layer = start("god_rays")
     (lx, ly), = projected(stage).values()
     light = "/World/Lights/Spot"
     ends = [(90, 280), (150, 280), (215, 282), (300, 285), (480, 292), (120, 300), (260, 300), (590, 200),

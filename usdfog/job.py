@@ -16,7 +16,7 @@ from . import __version__
 from .errors import InputError, OutputError, SceneError
 from .fit import FitOptions, fit
 from .images import check_output, read_target
-from .patterns import NOISE_GOAL
+from .patterns import filter_orders
 from .problem import Problem
 from .usd import read as usd_read
 from .usd import write as usd_write
@@ -102,8 +102,9 @@ def _filter_name(problem) -> str:
     luma, chroma = problem.filter
     if not luma and not chroma:
         return "bilinear"
-    why = [f"JPEG ({problem.target.subsampling})"] if problem.target.subsampling else []
-    if problem.target.noise > NOISE_GOAL:
+    jpeg = problem.target.subsampling is not None
+    why = [f"JPEG ({problem.target.subsampling})"] if jpeg else []
+    if problem.filter != filter_orders(0.0, jpeg):     # the noise widened the filter
         why.append(f"noise {255 * problem.target.noise:.2g}/255")
     kernels = (f"{luma + 1}x{luma + 1} binomial" if luma == chroma else
                f"luma {luma + 1}x{luma + 1}, chroma {chroma + 1}x{chroma + 1} binomial")

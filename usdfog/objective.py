@@ -77,14 +77,6 @@ class Objective:
     def size(self) -> int:
         return len(self.weights)
 
-    @property
-    def has_fog_terms(self) -> bool:
-        return bool(self._sqrt_fog.any())
-
-    @property
-    def has_light_terms(self) -> bool:
-        return bool(self._sqrt_light.any())
-
     def residuals(self, scene: np.ndarray) -> np.ndarray:
         """r (fog samples first, then 3 per light sample) for display-referred scene samples (N, 3)."""
         _, s, v = hsv(scene)
@@ -95,7 +87,3 @@ class Objective:
         diff[clipped, 1:] = 0.0
         r_light = (self._sqrt_light[:, None] * diff)[~self.fog].ravel()
         return np.concatenate([r_fog, r_light])
-
-    def value(self, scene: np.ndarray) -> float:
-        r = self.residuals(scene)
-        return float(r @ r)

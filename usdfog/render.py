@@ -103,6 +103,7 @@ class Renderer:
             raise ValueError("resolution must be at least 1x1")
         self.scene, self.width, self.height, self.options = scene, width, height, options
         self.ctx = ctx or gl.default_context()
+        self._loop_limited = "llvmpipe" in self.ctx.info["GL_RENDERER"]
         self._resources: list = []
         self._centre, self._radius = _scene_bounds(scene)
         self._near_field = 1e-4 * self._radius
@@ -299,7 +300,7 @@ class Renderer:
             raise ValueError("lights must match the scene's lights one to one")
         medium = self.scene.medium if medium is True else medium
         steps = steps or self.options.steps
-        if "llvmpipe" in self.ctx.info["GL_RENDERER"] and len(lights) * (steps + 64) > LLVMPIPE_LOOP_LIMIT:
+        if self._loop_limited and len(lights) * (steps + 64) > LLVMPIPE_LOOP_LIMIT:
             raise RenderError(f"{self.scene.source}: {len(lights)} lights x {steps} steps exceed llvmpipe's "
                               f"{LLVMPIPE_LOOP_LIMIT} loop iterations per ray; use fewer steps")
         pixels = np.ascontiguousarray(pixels, dtype=np.int32).reshape(-1, 2)
