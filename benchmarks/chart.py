@@ -168,8 +168,9 @@ def pareto(times, errors) -> list[int]:
 
 def run_case(name: str, runs, stride: int, tmp: pathlib.Path, baseline: bool) -> dict:
     from usdfog import images
-    from usdfog.problem import Problem
-    from usdfog.job import FitJob, run_fit
+    from usdfog.fit.evaluator import Evaluator, TrialOptions
+    from usdfog.fit.problem import Problem
+    from usdfog.job import job_from_fields, run_fit
     from usdfog.render import Renderer, RenderOptions
     from usdfog.usd.read import read_fit_settings, read_scene, read_stage
     from usdfog.usd.stage import open_stage
@@ -188,24 +189,22 @@ def run_case(name: str, runs, stride: int, tmp: pathlib.Path, baseline: bool) ->
     settings = read_fit_settings(stage)
     scene = read_stage(stage, camera=settings.camera)
     started = time.perf_counter()
-    problem = Problem(scene, settings, images.read_target(target), steps=TRUTH_STEPS, trials="full")
-    setup = time.perf_counter() - started
+    problem = Problem(scene, settings, images.read_target(target))
+    scene_points, fit_lights = problem.scene_points.copy(), set(problem.fit_lights)
     trial_seconds = []
-    try:
-        scene_points, fit_lights = problem.scene_points.copy(), set(problem.fit_lights)
+    with Evaluator(problem, TrialOptions(mode="full", steps=TRUTH_STEPS)) as evaluator:
+        setup = time.perf_counter() - started
         for _ in range(BASELINE_TRIALS if baseline else 0):
             started = time.perf_counter()
-            problem.samples(scene.medium, scene.lights)
+            problem.residuals(evaluator.radiance(scene.medium, scene.lights))
             trial_seconds.append(time.perf_counter() - started)
             log(f"{name}: full-frame trial {len(trial_seconds)}/{BASELINE_TRIALS}: {trial_seconds[-1]:.2f} s")
-    finally:
-        problem.close()
 
     # One discarded fit first, so that no timed run pays the one-off shader compilation (llvmpipe JIT).
     started = time.perf_counter()
     def fit_case(out, method, trials, steps, **options) -> dict:
-        return run_fit(FitJob(stage=stage_path, layers=(patterns,), target=target, out=out,
-                              method=method, trials=trials, steps=steps, **options))
+        return run_fit(job_from_fields(dict(stage=stage_path, layers=(patterns,), target=target, out=out,
+                                            method=method, trials=trials, steps=steps, **options))).to_json()
 
     fit_case(tmp / f"{name}_warm-up.usda", "least-squares", "table", 32, max_evals=100)
     log(f"{name}: warm-up fit (not counted) {time.perf_counter() - started:.2f} s")

@@ -31,7 +31,7 @@ def main(argv=None):
     parser.add_argument("--trials", default="table")
     parser.add_argument("--out", type=pathlib.Path)
     args = parser.parse_args(argv)
-    from usdfog.job import FitJob, run_fit
+    from usdfog.job import job_from_fields, run_fit
     from usdfog.usd.read import read_scene
     from usdfog import gl
 
@@ -46,7 +46,8 @@ def main(argv=None):
         stage = folder / f"{name}.usda"
         with tempfile.TemporaryDirectory() as tmp:
             out = pathlib.Path(tmp) / "fit.usda"
-            summary = run_fit(FitJob(stage=stage, layers=(folder / "fit.usda",), out=out, trials=args.trials))
+            summary = run_fit(job_from_fields(dict(stage=stage, layers=(folder / "fit.usda",), out=out,
+                                                     trials=args.trials))).to_json()
             fitted = read_scene(stage, layers=[out])
         truth = read_scene(stage, layers=[folder / "look.usda"])
         lights = len(truth.lights)

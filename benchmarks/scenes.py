@@ -11,6 +11,22 @@ import numpy as np
 WIDTH, HEIGHT = 200, 130
 STEPS = 32
 
+# The stability suite's families (benchmarks/stability.py): each varies one thing.
+FAMILIES = {
+    "random-start": dict(lights=3),
+    "noise": dict(lights=3, ldr=True, noise=1 / 255),
+    "ldr-clipped": dict(lights=3, ldr=True, brightness=4.0),
+    "lights-1": dict(lights=1),
+    "lights-2": dict(lights=2),
+    "lights-4": dict(lights=4),
+    "lights-8": dict(lights=8),
+    "thin-fog": dict(lights=3, extinction=(0.004, 0.012)),
+    "thick-fog": dict(lights=3, extinction=(0.25, 0.5)),
+    "zero-fog-start": dict(lights=3, zero_start=True),
+    "undetermined-glow-sky": dict(lights=2, patterns="glow", expect={"usdfog:albedo"}),
+    "undetermined-fog-only": dict(lights=3, patterns="fog", expect={".emission"}),
+}
+
 HEADER = """#usda 1.0
 (
     defaultPrim = "World"

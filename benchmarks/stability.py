@@ -39,26 +39,13 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import scenes  # noqa: E402
 
 METHODS = ["least-squares", "nelder-mead", "nelder-mead-adaptive", "nelder-mead-plain", "powell"]
-FAMILIES = {
-    "random-start": dict(lights=3),
-    "noise": dict(lights=3, ldr=True, noise=1 / 255),
-    "ldr-clipped": dict(lights=3, ldr=True, brightness=4.0),
-    "lights-1": dict(lights=1),
-    "lights-2": dict(lights=2),
-    "lights-4": dict(lights=4),
-    "lights-8": dict(lights=8),
-    "thin-fog": dict(lights=3, extinction=(0.004, 0.012)),
-    "thick-fog": dict(lights=3, extinction=(0.25, 0.5)),
-    "zero-fog-start": dict(lights=3, zero_start=True),
-    "undetermined-glow-sky": dict(lights=2, patterns="glow", expect={"usdfog:albedo"}),
-    "undetermined-fog-only": dict(lights=3, patterns="fog", expect={".emission"}),
-}
+FAMILIES = scenes.FAMILIES
 TOLERANCE = 0.02
 MAX_EVALS = 6000
 
 
 def run_case(family: str, seed: int, method: str) -> dict:
-    from usdfog.job import FitJob, run_fit
+    from usdfog.job import job_from_fields, run_fit
     from usdfog.usd.read import read_scene
 
     spec = FAMILIES[family]
@@ -69,7 +56,8 @@ def run_case(family: str, seed: int, method: str) -> dict:
         out = folder / "fit.usda"
         started = time.perf_counter()
         try:
-            summary = run_fit(FitJob(stage=stage, method=method, steps=scenes.STEPS, out=out, max_evals=MAX_EVALS))
+            summary = run_fit(job_from_fields(dict(stage=stage, method=method, steps=scenes.STEPS, out=out,
+                                                    max_evals=MAX_EVALS))).to_json()
         except Exception as exc:  # a method that crashes is a failure of that method, recorded
             return dict(family=family, seed=seed, method=method, success=False, consistent=False,
                         error=f"{type(exc).__name__}: {exc}",
@@ -98,23 +86,24 @@ def run_case(family: str, seed: int, method: str) -> dict:
 
 def truth_holds(stage, truth_layer) -> list[str]:
     """The parameters the patterns leave undetermined at the truth (what a perfect fit should hold)."""
-    from usdfog.determinacy import jacobian, to_hold
+    from usdfog.fit.determinacy import jacobian, to_hold
+    from usdfog.fit.evaluator import Evaluator, TrialOptions
+    from usdfog.fit.params import ParameterSpace
+    from usdfog.fit.problem import Problem
+    from usdfog.fit.solve import TrialCounter
     from usdfog.images import read_target
-    from usdfog.params import ParameterSpace
-    from usdfog.problem import Problem, ambient_scale
     from usdfog.usd import read
     from usdfog.usd.stage import open_stage
 
     composed = open_stage(stage, [truth_layer])
     scene = read.read_stage(composed)
     settings = read.read_fit_settings(composed)
-    problem = Problem(scene, settings, read_target(settings.target), steps=scenes.STEPS)
-    try:
-        space = ParameterSpace.build(scene, problem.fit_lights, ambient_scale=ambient_scale(problem))
-        J = jacobian(problem, space, space.initial())
-        return list(to_hold([p.name for p in space.varying], J))
-    finally:
-        problem.close()
+    problem = Problem(scene, settings, read_target(settings.target))
+    with Evaluator(problem, TrialOptions(steps=scenes.STEPS)) as evaluator:
+        space = ParameterSpace.build(scene, problem.fit_lights, ambient_scale=problem.ambient_scale())
+        residuals = TrialCounter(problem, evaluator, 10 ** 9, None).residual_function(space)
+        J = jacobian(residuals, space.initial(), space.bounds())
+        return list(to_hold(space.names, J))
 
 
 def _run(args):
@@ -131,7 +120,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out-dir", type=pathlib.Path, default=pathlib.Path("docs"))
     args = parser.parse_args(argv)
     methods, families = args.methods.split(","), args.families.split(",")
-    from usdfog.fit import FitOptions
+    from usdfog.fit.solve import FitOptions
     default = FitOptions().method
     work = [(f, seed, m) for f in families for m in methods
             for seed in range(args.cases if m == default else args.other_cases)]

@@ -15,28 +15,15 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
-import dataclasses
 import json
 import os
 import pathlib
 import sys
 
-PATH_FIELDS = {"stage", "target", "out", "into", "report"}
-
-
 def parse_job(entry: dict):
-    from usdfog.job import FitJob
+    from usdfog.job import job_from_fields
 
-    known = {f.name for f in dataclasses.fields(FitJob)}
-    unknown = set(entry) - known
-    if unknown:
-        raise ValueError(f"unknown fields {sorted(unknown)} (known: {sorted(known)})")
-    if "stage" not in entry:
-        raise ValueError("no \"stage\"")
-    values = {k: (pathlib.Path(v) if k in PATH_FIELDS and v is not None else v) for k, v in entry.items()}
-    if "layers" in values:
-        values["layers"] = tuple(pathlib.Path(p) for p in values["layers"])
-    return FitJob(**values)
+    return job_from_fields(entry)
 
 
 def fit_one(entry: dict) -> dict:
@@ -51,7 +38,7 @@ def fit_one(entry: dict) -> dict:
         return {"stage": stage, "error": str(exc), "exit_code": exc.exit_code}
     except (ValueError, TypeError) as exc:
         return {"stage": stage, "error": f"bad manifest entry: {exc}", "exit_code": 2}
-    return {"stage": stage, **summary}
+    return {"stage": stage, **summary.to_json()}
 
 
 def main(argv=None) -> int:

@@ -11,8 +11,12 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks
 import scenes  # noqa: E402
 import stability  # noqa: E402
 
-from usdfog.job import FitJob, run_fit
+from usdfog.job import job_from_fields, run_fit
 from usdfog.usd.read import read_scene
+
+
+def _fit(**fields) -> dict:
+    return run_fit(job_from_fields(fields)).to_json()
 
 
 def _case(tmp_path, family, seed):
@@ -34,7 +38,7 @@ def test_fog_that_starts_as_clear_air_fits(tmp_path, method):
     visible fog, so albedo (blind while sigma_t = 0) is not held for it."""
     stage, truth = _case(tmp_path, "zero-fog-start", 1)
     out = tmp_path / "fit.usda"
-    summary = run_fit(FitJob(stage=stage, method=method, steps=scenes.STEPS, out=out))
+    summary = _fit(stage=stage, method=method, steps=scenes.STEPS, out=out)
     assert summary["undetermined"] == {}
     assert _errors(stage, out, truth) < 0.02
 
@@ -44,8 +48,8 @@ def test_nelder_mead_stops_when_it_stagnates_on_a_flat_valley(tmp_path):
     until the budget ran out; stagnation detection ends the run and the check names the valley."""
     stage, _ = _case(tmp_path, "undetermined-fog-only", 0)
     budget = 6000
-    summary = run_fit(FitJob(stage=stage, method="nelder-mead", steps=scenes.STEPS, out=tmp_path / "f.usda",
-                             max_evals=budget))
+    summary = _fit(stage=stage, method="nelder-mead", steps=scenes.STEPS, out=tmp_path / "f.usda",
+                max_evals=budget)
     assert summary["status"] == "converged" and summary["evaluations"] < budget
     assert any(name.endswith(".emission") for name in summary["undetermined"])
 
@@ -54,7 +58,7 @@ def test_least_squares_recovers_four_lights(tmp_path):
     """15 fitted numbers (the thesis' 19): where plain Nelder-Mead and Powell failed in the suite."""
     stage, truth = _case(tmp_path, "lights-4", 0)
     out = tmp_path / "fit.usda"
-    summary = run_fit(FitJob(stage=stage, steps=scenes.STEPS, out=out))
+    summary = _fit(stage=stage, steps=scenes.STEPS, out=out)
     assert summary["undetermined"] == {} and summary["evaluations"] < 1000
     assert _errors(stage, out, truth) < 0.02
 
@@ -65,7 +69,7 @@ def test_a_clean_target_restarts_from_a_local_minimum_under_an_8_bit_step(tmp_pa
     target's threshold now follows its noise (none): the restarts find the truth."""
     stage, truth = _case(tmp_path, "lights-4", 4)
     out = tmp_path / "fit.usda"
-    summary = run_fit(FitJob(stage=stage, steps=scenes.STEPS, out=out))
+    summary = _fit(stage=stage, steps=scenes.STEPS, out=out)
     assert summary["undetermined"] == {} and summary["model"]["targetNoise"] < 0.01 / 255
     assert _errors(stage, out, truth) < 0.02
 
@@ -77,18 +81,18 @@ def test_a_noisy_target_is_filtered_and_its_glows_stay_two_sided(tmp_path):
     6.3% with the filter while any clipped tap made a sample one-sided."""
     stage, truth = _case(tmp_path, "noise", 0)
     out = tmp_path / "fit.usda"
-    summary = run_fit(FitJob(stage=stage, steps=scenes.STEPS, out=out))
+    summary = _fit(stage=stage, steps=scenes.STEPS, out=out)
     model = summary["model"]
     assert 0.9 / 255 < model["targetNoise"] < 1.1 / 255 and model["filter"] == "noise 0.99/255: 7x7 binomial"
     assert summary["undetermined"] == {}
     assert _errors(stage, out, truth) < 0.02
 
 
-def test_a_valley_is_named_with_what_it_trades_against(tmp_path):
-    """ldr-clipped seed 2: the fit holds Lamp2's brightness, where the check at the truth holds the
-    albedo; both pin the same valley, and the fit now says so."""
+def test_a_valley_is_named_where_the_truth_names_it(tmp_path):
+    """ldr-clipped seed 2: with Lamp2's core clipped, its brightness and the albedo share a valley. The
+    check at the truth holds the albedo; the fit once held Lamp2's brightness instead (and named the
+    albedo as what it trades against). Judged in working units, the fit now holds the albedo too."""
     stage, _ = _case(tmp_path, "ldr-clipped", 2)
-    summary = run_fit(FitJob(stage=stage, steps=scenes.STEPS, out=tmp_path / "fit.usda"))
-    held = summary["undetermined"]
-    assert list(held) == ["/World/Lamp2.emission"]
-    assert "/World/Fog.usdfog:albedo" in held["/World/Lamp2.emission"]["with"]
+    summary = _fit(stage=stage, steps=scenes.STEPS, out=tmp_path / "fit.usda")
+    assert list(summary["undetermined"]) == ["/World/Fog.usdfog:albedo"]
+    assert summary["status"] == "converged"

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from usdfog.errors import RenderError
-from usdfog.params import extinction_range
+from usdfog.fit.params import extinction_range
 from usdfog.render import Renderer, RenderOptions
-from usdfog.trials import Trials, sigma_grid
+from usdfog.fit.trials import Trials, sigma_grid
 from usdfog.usd.read import read_scene
 
 from conftest import camera_usda, fog_usda, quad_usda, sphere_light_usda

@@ -15,8 +15,10 @@ from typing import Annotated, Optional
 import typer
 
 from . import __version__
-from .errors import UsdFogError
-from .optimize import METHODS
+from .errors import NotConverged, UsdFogError
+from .fit.evaluator import MODES, TrialOptions
+from .fit.optimize import METHODS
+from .fit.solve import STARTS, FitOptions
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Make a USD shot's fog and lights look like a reference image.")
@@ -102,11 +104,8 @@ app.add_typer(pattern_app, name="pattern")
 Method = Enum("Method", {name.replace("-", "_"): name for name in METHODS}, type=str)
 
 
-class TrialMode(str, Enum):
-    table = "table"
-    exact = "exact"
-    pixels = "pixels"
-    full = "full"
+TrialMode = Enum("TrialMode", {name: name for name in MODES}, type=str)
+Start = Enum("Start", {name: name for name in STARTS}, type=str)
 
 
 class Kind(str, Enum):
@@ -231,43 +230,55 @@ def fit(
                                                 help="Override layer to write (default: <stem>.fogfit.usda next to the stage).")] = None,
     into: Annotated[Optional[Path], typer.Option("--into", readable=False,
                                                  help="Insert the layer as this shot's strongest sublayer.")] = None,
-    max_evals: Annotated[int, typer.Option(min=1, help="Evaluation budget.")] = 6000,
-    method: Annotated[Method, typer.Option(help="Optimiser (docs/stability.md compares them).")] = "least-squares",
-    steps: Annotated[Optional[int], typer.Option(min=1, help="Ray-march samples per light per ray in trials "
-                                                 "(default: the fewest that meet the tolerance; 400 for --trials full).")] = None,
-    trials: Annotated[TrialMode, typer.Option(help="How a trial is evaluated: table, exact (decomposed "
-                                              "once on the GPU), pixels, full (the GL ray caster per trial).")] = "table",
+    max_evals: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="Hard cap on trials, every one "
+                                                     f"counted (default: {FitOptions.max_evals}).")] = None,
+    method: Annotated[Optional[Method], typer.Option(show_default=False, help="Optimiser (docs/stability.md compares "
+                                                     f"them; default: {FitOptions.method}).")] = None,
+    start: Annotated[Optional[Start], typer.Option(show_default=False, help="Where the search starts: scan (variable "
+                                                   "projection, whatever the stage's values) or stage (its values, "
+                                                   f"as the thesis did; default: {FitOptions.start}).")] = None,
+    steps: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="Ray-march steps per light per ray "
+                                                 "in trials (default: the fewest that meet the tolerance; the "
+                                                 "renderer's default for --trials full).")] = None,
+    trials: Annotated[Optional[TrialMode], typer.Option(show_default=False, help="How a trial is evaluated: table, "
+                                                        "exact (decomposed once on the GPU), pixels, full (the GL ray "
+                                                        f"caster per trial; default: {TrialOptions.mode}).")] = None,
     time_code: TimeOpt = None,
+    require_converged: Annotated[bool, typer.Option("--require-converged", help="Exit 7 and write nothing when the "
+                                                    "fit does not converge.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object with the result.")] = False,
     report: Annotated[Optional[Path], typer.Option("--report", readable=False,
                                                    help="Write a contact sheet and the convergence curve here.")] = None,
 ):
     """Fit STAGE's fog and lights to a target image; write the result as an override layer."""
-    from .job import FitJob, run_fit
+    from .job import job_from_fields, run_fit
 
-    job = FitJob(stage=stage, target=target, target_colorspace=target_colorspace, layers=tuple(layer), out=out,
-                 into=into, max_evals=max_evals, method=Method(method).value, steps=steps, trials=TrialMode(trials).value,
-                 time=time_code, report=report)
-    def show(n, f, _z):
+    job = job_from_fields(dict(stage=stage, target=target, target_colorspace=target_colorspace, layers=layer, out=out,
+                               into=into, time=time_code, report=report, require_converged=require_converged,
+                               method=method and method.value, max_evals=max_evals, start=start and start.value,
+                               trials=trials and trials.value, steps=steps))
+
+    def show(n, f):
         print(f"\rusdfog: {n:5d} evaluations, objective {f:.6g}", end="", file=sys.stderr, flush=True)
 
     progress = show if sys.stderr.isatty() and not as_json else None
     summary = run_fit(job, progress=progress)
     if progress:
         print(file=sys.stderr)
-    for warning in summary["warnings"]:
+    for warning in summary.warnings:
         _note(f"warning: {warning}")
     if as_json:
-        print(json.dumps(summary, indent=2))
+        print(json.dumps(summary.to_json(), indent=2))
     else:
-        print(f"{summary['output']}: objective {summary['objective']['initial']:.6g} -> "
-              f"{summary['objective']['final']:.6g} in {summary['evaluations']} evaluations, "
-              f"{summary['seconds']:.2f} s ({summary['status']})")
-        for name, value in summary["parameters"].items():
+        where = summary.output if summary.output is not None else "nothing written"
+        print(f"{where}: objective {summary.objective_initial:.6g} -> {summary.objective_final:.6g} in "
+              f"{summary.evaluations} evaluations, {summary.seconds:.2f} s ({summary.status})")
+        for name, value in summary.parameters.items():
             print(f"  {name} = {value}")
-        for name, u in summary["undetermined"].items():
-            trades = f"; trades against {', '.join(u['with'])}" if u["with"] else ""
-            print(f"  {name}: undetermined by the patterns{trades}; kept at {u['value']:g} ({u['kept']} value)")
+        for name, held in summary.undetermined.items():
+            print(f"  {name}: undetermined by the patterns{held.trade_note}; kept at {held.value:g} ({held.kept} value)")
+    if job.require_converged and not summary.converged:
+        raise NotConverged(f"{stage}: {summary.message} (status {summary.status}; --require-converged: nothing written)")
 
 
 @app.command()

@@ -35,6 +35,12 @@ class RenderError(UsdFogError):
     exit_code = 6
 
 
+class NotConverged(UsdFogError):
+    """A fit that did not converge, where the job required it (`--require-converged`)."""
+
+    exit_code = 7
+
+
 EXIT_CODES = {
     0: "success",
     1: "unexpected internal error (a bug: please report it)",
@@ -43,4 +49,5 @@ EXIT_CODES = {
     SceneError.exit_code: "stage content unusable: camera, lights or fog medium",
     OutputError.exit_code: "output cannot be written",
     RenderError.exit_code: "GL device unavailable or render not finite",
+    NotConverged.exit_code: "the fit did not converge and --require-converged was given (nothing written)",
 }

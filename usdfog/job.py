@@ -1,7 +1,8 @@
 """A fit job end to end, as the CLI and pipeline/ run it: read, fit, write, report.
 
 Inputs are never modified: their content hashes are taken before and checked after. Outputs are
-validated before any work, and each is written whole or not at all.
+validated before any work, and each is written whole or not at all; with `require_converged`, a fit
+that did not converge writes nothing.
 """
 
 from __future__ import annotations
@@ -12,35 +13,134 @@ import os
 import pathlib
 import time
 
-from . import __version__
 from .errors import InputError, OutputError, SceneError
-from .fit import FitOptions, fit
+from .fit.evaluator import Evaluator, TrialOptions
+from .fit.problem import Problem
+from .fit.solve import FitOptions, FitResult, Held, fit
 from .images import check_output, read_target
 from .patterns import filter_orders
-from .problem import Problem
 from .usd import read as usd_read
 from .usd import write as usd_write
 from .usd.stage import open_stage
 
 LAYER_FORMATS = (".usda", ".usdc", ".usd")
-LIGHT_UNITS = ("SphereLight: radiant intensity I = pi r^2 L (L/4 with inputs:normalize), "
-               "L = intensity * 2^exposure * color; DistantLight: illuminance E = L (normalize or angle 0)")
 
 
 @dataclasses.dataclass(frozen=True)
 class FitJob:
+    """One shot's fit. The search and the trials are the options objects' own (their defaults are
+    the only ones)."""
+
     stage: pathlib.Path
     target: pathlib.Path | None = None
     target_colorspace: str | None = None
     layers: tuple[pathlib.Path, ...] = ()
     out: pathlib.Path | None = None
     into: pathlib.Path | None = None
-    max_evals: int = 6000
-    method: str = "least-squares"
-    steps: int | None = None       # None: chosen from the tolerance (400 for --trials full)
-    trials: str = "table"
     time: float | None = None
     report: pathlib.Path | None = None
+    require_converged: bool = False
+    options: FitOptions = FitOptions()
+    trials: TrialOptions = TrialOptions()
+
+
+OPTION_FIELDS = {"method": ("options", "method"), "max_evals": ("options", "max_evals"),
+                 "start": ("options", "start"), "trials": ("trials", "mode"), "steps": ("trials", "steps")}
+PATH_FIELDS = {"stage", "target", "out", "into", "report"}
+
+
+def job_from_fields(fields: dict) -> FitJob:
+    """A job from flat fields, as `usdfog fit` names its options (manifests use the same names).
+    None means "the default". Raises ValueError or TypeError naming the field."""
+    known = {f.name for f in dataclasses.fields(FitJob)} - {"options", "trials"} | set(OPTION_FIELDS)
+    unknown = sorted(set(fields) - known)
+    if unknown:
+        raise ValueError(f"unknown field {unknown[0]!r} (known: {', '.join(sorted(known))})")
+    if fields.get("stage") is None:
+        raise ValueError("no \"stage\"")
+    direct, nested = {}, {"options": {}, "trials": {}}
+    for name, value in fields.items():
+        if value is None:
+            continue
+        if name in PATH_FIELDS:
+            value = pathlib.Path(value)
+        elif name == "layers":
+            value = tuple(pathlib.Path(p) for p in value)
+        if name in OPTION_FIELDS:
+            group, key = OPTION_FIELDS[name]
+            nested[group][key] = value
+        else:
+            direct[name] = value
+    return FitJob(**direct, options=FitOptions(**nested["options"]), trials=TrialOptions(**nested["trials"]))
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelChoice:
+    """What the fit chose to model."""
+
+    trials: str
+    steps: int
+    step_error: float
+    shadows: bool
+    lights_used: tuple[str, ...]
+    pixels: int
+    samples: int
+    target_noise: float
+    filter: str
+    starts: int                      # candidates the variable-projection scan found (0: the stage's values)
+
+    def to_json(self) -> dict:
+        return {"trials": self.trials, "steps": self.steps, "stepError": self.step_error, "shadows": self.shadows,
+                "lightsUsed": list(self.lights_used), "pixels": self.pixels, "samples": self.samples,
+                "targetNoise": self.target_noise, "filter": self.filter, "starts": self.starts}
+
+
+@dataclasses.dataclass(frozen=True)
+class FitSummary:
+    """A finished job: what `fit --json` prints, what the batch runner streams, what the layer's
+    provenance records (usd/write.py)."""
+
+    stage: pathlib.Path
+    output: pathlib.Path | None      # None: nothing written (require_converged and not converged)
+    method: str
+    status: str                      # a key of usdfog.fit.solve.STATUS
+    message: str
+    objective_initial: float
+    objective_final: float
+    threshold: float
+    evaluations: int
+    seconds: float
+    parameters: dict[str, object]    # USD attribute -> value, what the patterns determine
+    undetermined: dict[str, Held]
+    uncertainty: dict[str, float]
+    model: ModelChoice
+    into: pathlib.Path | None
+    report: pathlib.Path | None
+    warnings: tuple[str, ...]
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
+
+    def to_json(self) -> dict:
+        return {
+            "output": None if self.output is None else str(self.output),
+            "status": self.status,
+            "message": self.message,
+            "method": self.method,
+            "objective": {"initial": self.objective_initial, "final": self.objective_final,
+                          "threshold": self.threshold},
+            "evaluations": self.evaluations,
+            "seconds": self.seconds,
+            "parameters": self.parameters,
+            "undetermined": {n: {"value": h.value, "kept": h.kept, "with": list(h.trades)}
+                             for n, h in self.undetermined.items()},
+            "uncertainty": self.uncertainty,
+            "model": self.model.to_json(),
+            "into": None if self.into is None else str(self.into),
+            "report": None if self.report is None else str(self.report),
+            "warnings": list(self.warnings),
+        }
 
 
 def _sha256(path) -> str:
@@ -70,35 +170,16 @@ def _check_outputs(job: FitJob, inputs: list[pathlib.Path]) -> pathlib.Path:
     return out
 
 
-def _overrides(result) -> dict[str, dict[str, object]]:
+def _overrides(written: dict[str, object]) -> dict[str, dict[str, object]]:
     """prim path -> {attribute: value} for what the layer writes."""
     out: dict[str, dict[str, object]] = {}
-    for name, value in result.written.items():
+    for name, value in written.items():
         prim, attr = name.split(".", 1)
         out.setdefault(prim, {})[attr] = value
     return out
 
 
-def model_report(problem) -> dict:
-    """What the fit chose to model, for --json and the layer's provenance."""
-    return {
-        "trials": problem.trials,
-        "steps": problem.steps,
-        "stepError": problem.step_error,
-        "shadows": problem.renderer.shadowed,
-        "lightsUsed": list(problem.lights_used),
-        "pixels": int(len(problem.pixels)),
-        "samples": int(problem.objective.size),
-        "targetNoise": problem.target.noise,
-        "filter": _filter_name(problem),
-    }
-
-
-def _trades(undetermined: dict) -> str:
-    return f" (it trades against {', '.join(undetermined['with'])})" if undetermined["with"] else ""
-
-
-def _filter_name(problem) -> str:
+def _filter_name(problem: Problem) -> str:
     luma, chroma = problem.filter
     if not luma and not chroma:
         return "bilinear"
@@ -111,7 +192,20 @@ def _filter_name(problem) -> str:
     return f"{' and '.join(why)}: {kernels}"
 
 
-def run_fit(job: FitJob, progress=None) -> dict:
+def model_choice(problem: Problem, evaluator: Evaluator, result: FitResult) -> ModelChoice:
+    return ModelChoice(trials=evaluator.options.mode, steps=evaluator.steps, step_error=evaluator.step_error,
+                       shadows=evaluator.renderer.shadowed, lights_used=evaluator.lights_used,
+                       pixels=int(len(problem.pixels)), samples=int(problem.objective.size),
+                       target_noise=problem.target.noise, filter=_filter_name(problem), starts=result.candidates)
+
+
+def _held_warning(name: str, held: Held) -> str:
+    where = "the stage value" if held.kept == "stage" else "where the fit left it, written"
+    return f"{name}: the patterns do not determine it{held.trade_note}; kept at {held.value:g} ({where})"
+
+
+def run_fit(job: FitJob, progress=None) -> FitSummary:
+    """Read, fit, write. `progress(n, objective)` sees each improvement."""
     started = time.perf_counter()
     stage_path = pathlib.Path(job.stage)
     stage = open_stage(stage_path, job.layers)
@@ -129,61 +223,31 @@ def run_fit(job: FitJob, progress=None) -> dict:
 
     scene = usd_read.read_stage(stage, camera=settings.camera, time=job.time)
     target = read_target(target_path, job.target_colorspace or settings.target_colorspace)
-    problem = Problem(scene, settings, target, steps=job.steps, trials=job.trials)
-    try:
-        result = fit(problem, FitOptions(method=job.method, max_evals=job.max_evals),
-                     callback=progress)
-        seconds = time.perf_counter() - started
-        warnings = [f"{name}: the patterns do not determine it{_trades(u)}; kept at {u['value']:g} "
-                    f"({'the stage value' if u['kept'] == 'stage' else 'where the fit left it, written'})"
-                    for name, u in result.undetermined.items()]
-        for light in scene.lights:
-            attr = stage.GetPrimAtPath(light.path).GetAttribute("inputs:intensity")
-            if f"{light.path}.inputs:intensity" in result.written and attr.GetNumTimeSamples():
-                warnings.append(f"{light.path}.inputs:intensity is animated; the fitted value overrides every frame")
-        provenance = {
-            "version": __version__,
-            "stage": str(stage_path.resolve()),
-            "layers": [str(p.resolve()) for p in map(pathlib.Path, job.layers)],
-            "target": str(target_path.resolve()),
-            "targetColorSpace": target.colorspace,
-            "sha256": hashes,
-            "camera": scene.camera.path,
-            "time": "default" if job.time is None else job.time,
-            "method": job.method,
-            "objectiveInitial": result.initial_objective,
-            "objectiveFinal": result.objective,
-            "evaluations": result.evaluations,
-            "seconds": round(seconds, 3),
-            "status": result.message,
-            "undetermined": {k: f"{u['value']:.9g} (kept at the {u['kept']} value){_trades(u)}"
-                             for k, u in result.undetermined.items()},
-            "lightUnits": LIGHT_UNITS,
-            "model": model_report(problem),
-        }
-        usd_write.write_fit_layer(out, stage, _overrides(result), provenance)
-        if shot is not None:
-            warnings += usd_write.insert_sublayer(shot, out, list(result.written))
-        if job.report is not None:
-            from .fit_report import write_report
-            write_report(pathlib.Path(job.report), problem, result)
-    finally:
-        problem.close()
+    problem = Problem(scene, settings, target)
+    with Evaluator(problem, job.trials) as evaluator:
+        result = fit(problem, evaluator, job.options, callback=progress)
+        warnings = [_held_warning(name, held) for name, held in result.held.items()]
+        if not result.converged:
+            warnings.append(f"not converged ({result.status}): {result.message}")
+        warnings += usd_read.animated_overrides(stage, result.written)
+        write = result.converged or not job.require_converged
+        summary = FitSummary(
+            stage=stage_path, output=out if write else None, method=job.options.method, status=result.status,
+            message=result.message, objective_initial=result.initial_objective, objective_final=result.objective,
+            threshold=result.threshold, evaluations=result.evaluations, seconds=time.perf_counter() - started,
+            parameters=result.x, undetermined=result.held, uncertainty=result.uncertainty,
+            model=model_choice(problem, evaluator, result), into=job.into if write else None,
+            report=job.report if write else None, warnings=tuple(warnings))
+        if write:
+            usd_write.write_fit_layer(out, stage, _overrides(result.written),
+                                      usd_write.provenance(summary, scene, target, job, hashes))
+            if shot is not None:
+                summary = dataclasses.replace(summary, warnings=summary.warnings + tuple(
+                    usd_write.insert_sublayer(shot, out, list(result.written))))
+            if job.report is not None:
+                from .fit.report import write_report
+                write_report(pathlib.Path(job.report), problem, evaluator, result)
     for path, digest in hashes.items():
         if _sha256(path) != digest:  # a bug, never expected: say so loudly
             raise RuntimeError(f"input {path} changed during the fit")
-    return {
-        "output": str(out),
-        "status": "converged" if result.status == 0 else "budget" if result.status == 1 else "stopped",
-        "message": result.message,
-        "objective": {"initial": result.initial_objective, "final": result.objective},
-        "evaluations": result.evaluations,
-        "seconds": time.perf_counter() - started,
-        "parameters": result.x,
-        "undetermined": result.undetermined,
-        "uncertainty": result.uncertainty,
-        "model": model_report(problem),
-        "into": str(job.into) if job.into else None,
-        "report": str(job.report) if job.report else None,
-        "warnings": warnings,
-    }
+    return dataclasses.replace(summary, seconds=time.perf_counter() - started)

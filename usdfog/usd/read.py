@@ -542,3 +542,14 @@ def _pattern(prim) -> Pattern:
     return Pattern(path=where, kind=kind, scene_start=point("scene:start"), scene_end=point("scene:end"),
                    target_start=point("target:start"), target_end=point("target:end"),
                    rings=rings, samples=samples, weight=weight, light=light)
+
+
+def animated_overrides(stage: Usd.Stage, attributes) -> list[str]:
+    """Warnings for the attributes ("prim.attr") that are animated in the stage: a default opinion
+    from the fit overrides every frame."""
+    warnings = []
+    for name in attributes:
+        attr = stage.GetAttributeAtPath(name)
+        if attr and attr.GetNumTimeSamples():
+            warnings.append(f"{name} is animated; the fitted value overrides every frame")
+    return warnings

@@ -166,6 +166,38 @@ def _vt(value):
     return "none" if value is None else value
 
 
+LIGHT_UNITS = ("SphereLight: radiant intensity I = pi r^2 L (L/4 with inputs:normalize), "
+               "L = intensity * 2^exposure * color; DistantLight: illuminance E = L (normalize or angle 0)")
+
+
+def provenance(summary, scene, target, job, hashes: dict[str, str]) -> dict:
+    """The layer's record of how it was made, from the job's typed summary (usdfog.job.FitSummary)."""
+    from .. import __version__
+    return {
+        "version": __version__,
+        "stage": str(pathlib.Path(job.stage).resolve()),
+        "layers": [str(pathlib.Path(p).resolve()) for p in job.layers],
+        "target": str(pathlib.Path(target.path).resolve()),
+        "targetColorSpace": target.colorspace,
+        "sha256": hashes,
+        "camera": scene.camera.path,
+        "time": "default" if job.time is None else job.time,
+        "method": summary.method,
+        "start": job.options.start,
+        "objectiveInitial": summary.objective_initial,
+        "objectiveFinal": summary.objective_final,
+        "objectiveThreshold": summary.threshold,
+        "evaluations": summary.evaluations,
+        "seconds": round(summary.seconds, 3),
+        "status": summary.status,
+        "message": summary.message,
+        "undetermined": {k: f"{h.value:.9g} (kept at the {h.kept} value){h.trade_note}"
+                         for k, h in summary.undetermined.items()},
+        "lightUnits": LIGHT_UNITS,
+        "model": summary.model.to_json(),
+    }
+
+
 def write_fit_layer(path, stage: Usd.Stage, overrides: dict[str, dict[str, object]], provenance: dict) -> pathlib.Path:
     """An anonymous layer of `over` opinions, exported atomically to `path`.
 

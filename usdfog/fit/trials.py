@@ -22,8 +22,8 @@ import dataclasses
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
 
-from .render import TABLE_SIZE, Parts
-from .scene import Light, Medium
+from ..render import TABLE_SIZE, Parts
+from ..scene import Light, Medium
 
 
 def sigma_grid(upper: float, scale: float, size: int = TABLE_SIZE) -> np.ndarray:

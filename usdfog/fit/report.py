@@ -7,8 +7,8 @@ import pathlib
 import numpy as np
 import OpenImageIO as oiio
 
-from .images import atomic_path, display_encode
-from .patterns import sample_points
+from ..images import atomic_path, display_encode
+from ..patterns import sample_points
 
 COLORS = {"glow": (1.0, 0.85, 0.1), "fog": (0.2, 0.9, 1.0), "ray": (1.0, 0.3, 0.9)}
 
@@ -31,10 +31,9 @@ def _draw(buf: oiio.ImageBuf, problem, side: str):
             oiio.ImageBufAlgo.render_line(buf, int(x0), int(y0), int(x1), int(y1), color)
 
 
-def contact_sheet(problem, result) -> np.ndarray:
-    renderer = problem.renderer
-    initial = display_encode(renderer.render())
-    fitted = display_encode(renderer.render(result.lights, result.medium))
+def contact_sheet(problem, evaluator, result) -> np.ndarray:
+    initial = display_encode(evaluator.render())
+    fitted = display_encode(evaluator.render(result.medium, result.lights))
     h = initial.shape[0]
     target = problem.target.display
     # The target is shown at the scene image's height, so the three panels line up.
@@ -54,13 +53,13 @@ def contact_sheet(problem, result) -> np.ndarray:
     return sheet.get_pixels(oiio.FLOAT)
 
 
-def write_report(directory: pathlib.Path, problem, result):
+def write_report(directory: pathlib.Path, problem, evaluator, result):
     import matplotlib
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
     directory.mkdir(parents=True, exist_ok=True)
-    sheet = contact_sheet(problem, result)
+    sheet = contact_sheet(problem, evaluator, result)
     path = directory / "contact_sheet.png"
     with atomic_path(path) as tmp:
         out = oiio.ImageBuf(oiio.ImageSpec(sheet.shape[1], sheet.shape[0], 3, oiio.FLOAT))

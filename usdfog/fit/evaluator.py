@@ -1,0 +1,130 @@
+"""The trial evaluator: owns the GL ray caster for a `Problem`, picks the step count, and renders
+trials at the problem's pixels.
+
+The step count is settled first (as asked, or from the tolerance), and then every render this
+evaluator makes uses it: the decomposition, pixel and full-frame trials, and the report's images.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ..images import display_encode
+from ..render import Renderer, RenderOptions
+from ..scene import Light, Medium
+from .params import extinction_range, visible
+from .problem import Problem
+from .trials import Trials, sigma_grid
+
+MODES = {
+    "table": "decomposed once on the GPU, sigma_t tabulated: a trial is a spline lookup and a sum",
+    "exact": "decomposed once on the GPU, the quadrature sums re-evaluated in float64 per trial",
+    "pixels": "the GL ray caster marches only the pixels the samples read, every trial",
+    "full": "the GL ray caster renders the whole frame every trial (the thesis' way)",
+}
+STEP_TOLERANCE = {           # step counts are chosen so that doubling them moves the samples' display
+    "ldr": 0.25 / 255,       # values (RMS) by less than a quarter of an 8-bit step for an 8-bit target,
+    "hdr": 0.1 / 255,        # and by a tenth of one for a float target, which can tell finer ones
+}
+MIN_STEPS, MAX_STEPS = 128, 1024
+PROBE_PIXELS = 256           # the step choice looks at this many of the samples' pixels, evenly spread
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialOptions:
+    """How trials are rendered.
+
+    | option    | default | meaning |
+    |-----------|---------|---------|
+    | mode      | table   | one of MODES |
+    | steps     | None    | ray-march steps per light per ray; None: the fewest from MIN_STEPS up that meet `tolerance` (the renderer's default, the thesis' 400, for `full`) |
+    | tolerance | None    | display-value RMS change on doubling the steps that is small enough; None: STEP_TOLERANCE by target depth |
+    """
+
+    mode: str = "table"
+    steps: int | None = None
+    tolerance: float | None = None
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"unknown trial mode {self.mode!r} ({', '.join(MODES)})")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError("steps must be at least 1")
+
+
+class Evaluator:
+    """Renders trials of a problem's scene at its pixels."""
+
+    def __init__(self, problem: Problem, options: TrialOptions = TrialOptions()):
+        self.problem, self.options = problem, options
+        scene = problem.scene
+        self.renderer = Renderer(scene, *problem.size)
+        try:
+            self.step_error = 0.0
+            if options.steps is not None:
+                self.steps = options.steps
+            elif options.mode == "full":
+                self.steps = RenderOptions().steps
+            else:
+                tolerance = options.tolerance or STEP_TOLERANCE["hdr" if problem.target.hdr else "ldr"]
+                self.steps, self.step_error = self._choose_steps(tolerance)
+            # The decomposition: the trials themselves, or (pixels, full) the variable-projection start's model.
+            scale, upper = extinction_range(scene.medium) if scene.medium else (1.0, 1.0)
+            grid = sigma_grid(upper, scale) if options.mode != "exact" else None
+            self.trials = Trials(self.renderer.decompose(problem.pixels, steps=self.steps, sigma=grid),
+                                 sigma_scale=scale)
+        except BaseException:
+            self.renderer.release()
+            raise
+
+    @property
+    def lights_used(self) -> tuple[str, ...]:
+        """The lights that reach any sample (the trials leave the others out)."""
+        return tuple(self.problem.scene.lights[i].path for i in self.trials.active)
+
+    def radiance(self, medium: Medium | None, lights: tuple[Light, ...]) -> np.ndarray:
+        """Linear radiance at the problem's pixels for these values."""
+        if self.options.mode in ("table", "exact"):
+            return self.trials.radiance(medium, lights)
+        if self.options.mode == "pixels":
+            return self.renderer.render_pixels(self.problem.pixels, lights, medium, self.steps)
+        pixels = self.problem.pixels
+        return self.render(medium, lights)[pixels[:, 1], pixels[:, 0]]
+
+    def render(self, medium: Medium | None | bool = True, lights: tuple[Light, ...] | None = None) -> np.ndarray:
+        """The whole scene image at the fit's step count (True: the stage's medium)."""
+        return self.renderer.render(lights, medium, self.steps)
+
+    def _choose_steps(self, tolerance: float) -> tuple[int, float]:
+        """Double the step count until N and 2N differ by less than `tolerance` (RMS over the samples'
+        pixels, at most PROBE_PIXELS of them) in display values, with the fog made visible (its
+        start may be clear air). Returns 2N and that difference. The RMS, not the maximum: a handful
+        of pixels along shadow edges converge more slowly than the rest (shaders/raycast.glsl)."""
+        medium = self.problem.scene.medium
+        if medium is None:
+            return 1, 0.0
+        probe = visible(medium)
+        pixels = self.problem.pixels[::-(-len(self.problem.pixels) // PROBE_PIXELS)]
+
+        def look(n):
+            return display_encode(self.renderer.render_pixels(pixels, None, probe, n))
+
+        n = MIN_STEPS // 2
+        previous = look(n)
+        while True:
+            current = look(2 * n)
+            error = float(np.sqrt(np.mean((current - previous) ** 2)))
+            if error < tolerance or 2 * n >= MAX_STEPS:
+                return 2 * n, error
+            previous, n = current, 2 * n
+
+    def close(self):
+        self.renderer.release()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

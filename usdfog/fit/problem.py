@@ -1,0 +1,144 @@
+"""The fit's problem without GL: the scene, the target and the patterns' samples, the filters and clip
+masks they are read through, the objective, and the objective level that counts as a fit.
+
+The trial evaluator (evaluator.py) renders radiance at `Problem.pixels`; `Problem.residuals` turns
+that into the objective's residuals. Everything here is plain numpy and can be tested alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy import ndimage, sparse
+
+from .. import camera as cam
+from ..errors import RenderError, SceneError
+from ..images import Target, display_decode, display_encode
+from ..patterns import FitSettings, Pattern, Sampler, filter_orders, inside, sample_points
+from ..scene import Scene
+from .objective import Objective
+
+NOISE = 1.0 / 255.0          # one 8-bit display step
+CLIP_MARGIN = 2              # pixels around a JPEG target's clipped pixels that count as clipped
+NOISE_CLIP_SHARE = 0.5       # noise-filtered samples with this share of clipped pixels count as clipped
+# The samples' noise floor: float targets carry the model's own error (float32, the step count),
+# 8-bit ones at least their quantisation (1/sqrt(12) of a step).
+NOISE_FLOOR = {"hdr": 0.01 / 255, "ldr": NOISE / np.sqrt(12)}
+JPEG_GOOD_ENOUGH = 10 * NOISE ** 2   # JPEG's block errors leave this much where the fit is right
+
+
+class Problem:
+    """The scene, the target and the patterns, with everything that does not depend on the fitted
+    values computed once."""
+
+    def __init__(self, scene: Scene, settings: FitSettings, target: Target, view: str | None = None):
+        if not settings.patterns:
+            raise SceneError(f"{settings.path}: no control patterns (add some with `usdfog pattern add`)")
+        self.scene, self.settings, self.target, self.view = scene, settings, target, view
+        self.size = settings.scene_resolution or cam.default_resolution(scene.camera)
+        light_paths = {l.path: i for i, l in enumerate(scene.lights)}
+        for path in settings.lights:
+            if path not in light_paths:
+                raise SceneError(f"{settings.path}.usdfog:fit:lights: {path} is not a light usdfog renders")
+        self.fit_lights = settings.lights or tuple(light_paths)
+        self.patterns = tuple(self._resolve(p, light_paths) for p in settings.patterns)
+        scene_pts, target_pts, fog, weights, owner = [], [], [], [], []
+        for k, pattern in enumerate(self.patterns):
+            s, t = sample_points(pattern)
+            keep = inside(s, self.size) & inside(t, target.size)
+            if not keep.any():
+                raise SceneError(f"{pattern.path}: none of its samples lies inside both images")
+            scene_pts.append(s[keep])
+            target_pts.append(t[keep])
+            fog.append(np.full(keep.sum(), pattern.kind == "fog"))
+            weights.append(np.full(keep.sum(), pattern.weight))
+            owner.append(np.full(keep.sum(), k))
+        self.scene_points = np.concatenate(scene_pts)
+        self.target_points = np.concatenate(target_pts)
+        self.owner = np.concatenate(owner)
+        jpeg = target.subsampling is not None
+        # The filter both sides are sampled through: JPEG's, and/or one that averages the noise away.
+        self.filter = filter_orders(target.noise, jpeg)
+        order = min(self.filter)
+        self.sample_noise = target.noise / np.sqrt(np.pi * order) if order else target.noise
+        target_sampler = Sampler.build(self.target_points, target.size, self.filter)
+        target_samples = target_sampler.sample(target.display)
+        # A sample that reads a clipped pixel only says "at least this bright". JPEG rings around a
+        # clipped core for a few pixels, so there the pixels near one count too. Noise clips pixels
+        # just under the ceiling at random, which would make a wide noise filter's samples near every
+        # glow one-sided: there a sample counts as clipped when half its filter weight is, and
+        # otherwise compares as it is (the scene's display values clip at the same ceiling).
+        mask = ndimage.binary_dilation(target.clipped, iterations=CLIP_MARGIN) if jpeg else target.clipped
+        share = target_sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0]
+        clipped = share >= NOISE_CLIP_SHARE if self.filter[0] and not jpeg else share > 0
+        self.objective = Objective(np.concatenate(fog), np.concatenate(weights), target_samples, clipped,
+                                   settings.alpha, settings.beta)
+        self.sampler = Sampler.build(self.scene_points, self.size, self.filter)
+        taps = self.sampler.taps
+        # The pixels a trial renders, and where each of the sampler's taps reads among them.
+        self.pixels, inverse = np.unique(taps.reshape(-1, 2), axis=0, return_inverse=True)
+        self.tap_pixels = inverse.reshape(taps.shape[:2])
+        n, k = self.tap_pixels.shape
+        self._luma = sparse.csr_matrix((self.sampler.luma.ravel(), (np.repeat(np.arange(n), k), self.tap_pixels.ravel())),
+                                       shape=(n, len(self.pixels)))
+
+    def _resolve(self, pattern: Pattern, light_paths) -> Pattern:
+        w, h = self.size
+        tw, th = self.target.size
+        if pattern.kind == "ray":
+            if pattern.light not in light_paths:
+                raise SceneError(f"{pattern.path}.usdfog:pattern:light: {pattern.light} is not a light usdfog renders")
+            light = self.scene.lights[light_paths[pattern.light]]
+            if light.kind != "sphere":
+                raise SceneError(f"{pattern.path}: a ray pattern needs a light with a position, "
+                                 f"{light.path} is a distant light")
+            start, in_front = cam.project(self.scene.camera, w, h, light.position[None])
+            if not in_front[0]:
+                raise SceneError(f"{pattern.path}: light {light.path} is behind the camera")
+            pattern = dataclasses.replace(pattern, scene_start=tuple(float(c) for c in start[0]))
+        marks = [("scene", pattern.scene_end, (w, h)), ("target", pattern.target_start, (tw, th)),
+                 ("target", pattern.target_end, (tw, th))]
+        if pattern.kind != "ray":
+            marks.append(("scene", pattern.scene_start, (w, h)))
+        for side, point, (iw, ih) in marks:
+            if not (0 <= point[0] <= iw and 0 <= point[1] <= ih):
+                raise SceneError(f"{pattern.path}: {side} point {point} lies outside the {side} image ({iw}x{ih})")
+        return pattern
+
+    # -- trials ------------------------------------------------------------------------------------
+
+    def samples(self, radiance: np.ndarray) -> np.ndarray:
+        """Display-referred scene colours at the pattern samples, from linear radiance at `pixels`."""
+        # Non-finite, or beyond float32, which the GL renderer and the image files use.
+        if not np.isfinite(radiance).all() or np.abs(radiance).max(initial=0.0) > np.finfo(np.float32).max:
+            raise RenderError(f"{self.scene.source}: a trial render produced non-finite values "
+                              "(an emission beyond float range?)")
+        display = display_encode(radiance, **({"view": self.view} if self.view else {}))
+        return self.sampler.apply(display[self.tap_pixels])
+
+    def residuals(self, radiance: np.ndarray) -> np.ndarray:
+        """The objective's residuals (O = |r|^2) for linear radiance at `pixels`."""
+        return self.objective.residuals(self.samples(radiance))
+
+    def linear_samples(self, values: np.ndarray) -> np.ndarray:
+        """Per-pixel values (P, ...) at the samples, through the luma filter: a linear map, so the
+        variable-projection start (scan.py) can sample the radiance's linear parts."""
+        values = np.asarray(values)
+        return (self._luma @ values.reshape(len(values), -1)).reshape(self._luma.shape[0], *values.shape[1:])
+
+    # -- what counts as a fit ----------------------------------------------------------------------
+
+    def threshold(self, step_error: float = 0.0) -> float:
+        """The objective the target's noise and the step error explain: a fit above it does not fit.
+        At the truth each term of the objective is a weighted mean over about three components (V and
+        the chroma vector) of sigma^2 each, sigma the samples' noise: this allows three sigma in each."""
+        if self.target.subsampling is not None:
+            return JPEG_GOOD_ENOUGH
+        floor = NOISE_FLOOR["hdr" if self.target.hdr else "ldr"]
+        sigma = max(self.sample_noise, step_error, floor)
+        return float((self.objective.alpha + self.objective.beta) * 3 * (3 * sigma) ** 2)
+
+    def ambient_scale(self) -> float:
+        """L_m's working scale: 1% of the target's mean linear brightness at the samples."""
+        return max(float(display_decode(self.objective.target).mean()) * 1e-2, 1e-6)

@@ -1,0 +1,275 @@
+"""Inverse transfer: fit fog and light parameters so the scene's pattern samples match the target's.
+
+`fit(problem, evaluator, options) -> FitResult`, shaped like scipy's OptimizeResult:
+
+1. Start: the variable-projection scan (scan.py) gives candidates that do not depend on the stage's
+   values (`start="stage"` starts from the stage instead, as the thesis did).
+2. Polish: the chosen optimiser on the thesis' objective from the best candidate, then from the next
+   ones while the result is above the objective that the target's noise and the step error explain
+   (Problem.threshold), keeping the best.
+3. Determinacy at the solution (determinacy.py): every parameter, held ones included, is judged in its
+   working units; the undetermined are held (at the stage's value when the samples cannot tell it
+   from the fitted one, else where the fit left it), the rest refitted, and held ones that have become
+   visible freed, until the held set settles.
+4. Status from one table (STATUS): `converged` only at or below the threshold.
+
+Every trial, the scan's candidates, Jacobians and refits included, counts against `max_evals`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from .determinacy import jacobian, to_hold, uncertainty
+from .evaluator import Evaluator
+from .optimize import METHODS, Outcome, Stop
+from .params import ParameterSpace, emission_names, medium_names
+from .problem import NOISE, Problem
+from .scan import scan
+from ..scene import Light, Medium
+
+STARTS = ("scan", "stage")
+MAX_ROUNDS = 3               # determinacy rounds at the solution (hold, refit, re-test)
+
+STATUS = {   # status -> message; formatted with the fit's numbers
+    "converged": "{method} reached an objective of {final:.3g}, within the {threshold:.3g} that the "
+                 "target's noise and the step error explain",
+    "local-minimum": "{method} stopped at an objective of {final:.3g}, above the {threshold:.3g} that the "
+                     "target's noise and the step error explain: a local minimum, or a look the model "
+                     "cannot reproduce",
+    "budget": "the evaluation budget ({max_evals}) is spent, at an objective of {final:.3g} "
+              "(a fit is at most {threshold:.3g})",
+    "stopped": "stopped by the callback at an objective of {final:.3g}",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    """How the fit searches.
+
+    | option      | default       | meaning |
+    |-------------|---------------|---------|
+    | method      | least-squares | optimiser (optimize.METHODS), chosen from the stability suite |
+    | max_evals   | 6000          | hard cap on trials: scan candidates, optimiser steps, Jacobians and refits |
+    | start       | scan          | "scan": variable projection (scan.py); "stage": the stage's values (the thesis) |
+    | determinacy | True          | hold what the patterns leave undetermined (and name it) |
+    | step        | 0.5           | Nelder-Mead's initial simplex and Powell's first steps (internal units); least squares ignores it |
+    | xatol       | 1e-4          | step size at convergence (internal units, ~relative) |
+    | fatol       | 1e-3 / 255^2  | objective changes that do not matter (Nelder-Mead): a thousandth of an 8-bit step squared |
+    """
+
+    method: str = "least-squares"
+    max_evals: int = 6000
+    start: str = "scan"
+    determinacy: bool = True
+    step: float = 0.5
+    xatol: float = 1e-4
+    fatol: float = 1e-3 * NOISE ** 2
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r} ({', '.join(METHODS)})")
+        if self.start not in STARTS:
+            raise ValueError(f"unknown start {self.start!r} ({', '.join(STARTS)})")
+        if self.max_evals < 1:
+            raise ValueError("max_evals must be at least 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class Held:
+    """A parameter the patterns leave undetermined."""
+
+    value: float
+    kept: str                        # "stage": at the stage's value; "fit": where the fit left it (written)
+    trades: tuple[str, ...] = ()     # the parameters undetermined until it was held (one valley)
+
+    @property
+    def trade_note(self) -> str:
+        return f" (it trades against {', '.join(self.trades)})" if self.trades else ""
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    x: dict[str, object]             # USD attribute -> value, for what the patterns determine
+    parameters: dict[str, float]     # every parameter's physical value at the solution
+    held: dict[str, Held]
+    written: dict[str, object]       # what the override layer gets: x, plus held values kept where the
+                                     # fit left them (the look needs them)
+    objective: float
+    initial_objective: float
+    threshold: float
+    evaluations: int
+    status: str                      # a key of STATUS
+    message: str
+    history: tuple[tuple[int, float], ...]   # (evaluations, best objective so far) at improvements
+    seconds: float
+    medium: Medium | None
+    lights: tuple[Light, ...]
+    candidates: int                  # starts the scan found
+    uncertainty: dict[str, float]    # 1-sigma per fitted parameter, working units
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
+
+
+class TrialCounter:
+    """The fit's one evaluation counter: every trial goes through it, against the hard budget, with the
+    best point seen (as physical values) and the history for the convergence plot."""
+
+    def __init__(self, problem: Problem, evaluator: Evaluator, max_evals: int, callback):
+        self.problem, self.evaluator, self.max_evals, self.callback = problem, evaluator, max_evals, callback
+        self.count, self.best_f, self.best_values = 0, np.inf, None
+        self.history: list[tuple[int, float]] = []
+
+    @property
+    def left(self) -> int:
+        return self.max_evals - self.count
+
+    def residual_function(self, space: ParameterSpace):
+        def residuals(z) -> np.ndarray:
+            if self.count >= self.max_evals:
+                raise Stop("budget")
+            values = space.values(z)
+            r = self.problem.residuals(self.evaluator.radiance(*space.scene_values(values)))
+            self.count += 1
+            f = float(r @ r)
+            if f < self.best_f:
+                self.best_f, self.best_values = f, values
+                self.history.append((self.count, f))
+                if self.callback is not None and self.callback(self.count, f) is False:
+                    raise Stop("callback")
+            return r
+        return residuals
+
+    def objective(self, space: ParameterSpace) -> float:
+        r = self.residual_function(space)(space.initial())
+        return float(r @ r)
+
+
+def fit(problem: Problem, evaluator: Evaluator, options: FitOptions = FitOptions(), callback=None) -> FitResult:
+    """Fit the scene's fog and the chosen lights to the target (module docstring). `callback(n, f)`
+    sees each improvement; returning False stops the fit."""
+    # The fit's matrices are small (samples x 3 + 3L): BLAS threads only cost there, up to 200x
+    # for an SVD when the cores are busy (measured on the 2-core machine).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _Fit(problem, evaluator, options, callback).run()
+
+
+class _Fit:
+    def __init__(self, problem, evaluator, options: FitOptions, callback):
+        self.problem, self.evaluator, self.options = problem, evaluator, options
+        self.method = METHODS[options.method]
+        self.trials = TrialCounter(problem, evaluator, options.max_evals, callback)
+        self.threshold = problem.threshold(evaluator.step_error)
+        self.held: dict[str, Held] = {}
+        self.candidates = 0
+
+    def run(self) -> FitResult:
+        started = time.perf_counter()
+        problem, options = self.problem, self.options
+        stage = ParameterSpace.build(problem.scene, problem.fit_lights, ambient_scale=problem.ambient_scale())
+        self.stage_values = stage.values()
+        space, outcome, status, sigma = stage, None, "stopped", {}
+        f0 = np.nan
+        try:
+            f0 = self.trials.objective(stage)
+            space, outcome = self._start_and_polish(stage)
+            if options.determinacy:
+                space, outcome, sigma = self._settle(space, outcome)
+            status = "converged" if outcome.fun <= self.threshold else "local-minimum"
+            values, final = space.values(), outcome.fun
+        except Stop as stop:
+            status = "budget" if stop.reason == "budget" else "stopped"
+            values, final = self.trials.best_values or self.stage_values, self.trials.best_f
+        medium, lights = stage.scene_values(values)
+        stage_kept = {n for n, h in self.held.items() if h.kept == "stage"}
+        message = STATUS[status].format(method=options.method, final=final, threshold=self.threshold,
+                                        max_evals=options.max_evals)
+        return FitResult(
+            x=_attributes(stage, values, medium, lights, set(self.held)), parameters=values, held=dict(self.held),
+            written=_attributes(stage, values, medium, lights, stage_kept), objective=float(final),
+            initial_objective=float(f0), threshold=self.threshold, evaluations=self.trials.count, status=status,
+            message=message, history=tuple(self.trials.history), seconds=time.perf_counter() - started,
+            medium=medium, lights=lights, candidates=self.candidates, uncertainty=sigma)
+
+    def _polish(self, space: ParameterSpace) -> tuple[ParameterSpace, Outcome]:
+        """The optimiser from `space`'s values; the space moved to where it ended."""
+        o = self.options
+        outcome = self.method(self.trials.residual_function(space), space.initial(), space.bounds(),
+                              max_evals=max(self.trials.left, 1), step=o.step, xatol=o.xatol, fatol=o.fatol)
+        if outcome.ended != "done":
+            raise Stop(outcome.ended)
+        return space.with_values(space.values(outcome.z)), outcome
+
+    def _start_and_polish(self, stage: ParameterSpace) -> tuple[ParameterSpace, Outcome]:
+        if self.options.start == "stage":
+            return self._polish(stage)
+        candidates = scan(self.problem, self.evaluator.trials, stage)
+        self.candidates = len(candidates)
+        # Emission working scales from the brightness the target shows (1% of the best start's).
+        best = candidates[0].values
+        scales = {}
+        for i in stage.fitted_lights:
+            mean = best[emission_names(stage.scene.lights[i].path)[0]]
+            if mean > 0:
+                scales[stage.scene.lights[i].path] = 1e-2 * mean
+        space = ParameterSpace.build(self.problem.scene, self.problem.fit_lights,
+                                     ambient_scale=self.problem.ambient_scale(), emission_scales=scales)
+        starts = sorted((space.with_values(c.values) for c in candidates), key=self.trials.objective)
+        result = None
+        for start in starts:
+            polished = self._polish(start)
+            if result is None or polished[1].fun < result[1].fun:
+                result = polished
+            if result[1].fun <= self.threshold:
+                break
+        return result
+
+    def _settle(self, space: ParameterSpace, outcome: Outcome):
+        """Hold what the patterns leave undetermined at the solution, refit the rest, and free held
+        parameters that have become determined, until the held set settles (module docstring, 3)."""
+        sigma = np.zeros(0)
+        for _ in range(MAX_ROUNDS):
+            free = space.hold(set())
+            J = jacobian(self.trials.residual_function(free), free.initial(), free.bounds())
+            hold = to_hold(free.names, J)
+            varying = [n for n in free.names if n not in hold]
+            sigma = uncertainty(J[:, [free.names.index(n) for n in varying]])
+            if set(hold) == set(self.held):
+                break
+            new = {n: self.stage_values[n] for n in hold if n not in self.held}
+            refit, trial = self._polish(space.hold(set(hold), new))
+            kept = "stage"
+            # The stage's values stay when the samples cannot tell them from the fitted ones: the
+            # objective (a mean squared display difference) grows by less than one 8-bit step squared.
+            if trial.fun > outcome.fun + NOISE ** 2:
+                refit, trial = self._polish(space.hold(set(hold)))
+                kept = "fit"
+            space, outcome = refit, trial
+            values = space.values()
+            self.held = {n: self.held[n] if n in self.held else Held(values[n], kept, tuple(w))
+                         for n, w in hold.items()}
+        varying = [p.name for p in space.varying]
+        return space, outcome, {n: float(s) for n, s in zip(varying, sigma)} if len(sigma) == len(varying) else {}
+
+
+def _attributes(space, values, medium, lights, excluded) -> dict[str, object]:
+    """USD attributes for the fitted values, leaving out what depends on an `excluded` parameter:
+    fog attributes one to one, and a light's intensity and colour together (its colour is normalised
+    to a largest channel of 1, so both depend on all three of its emission parameters)."""
+    out: dict[str, object] = {}
+    if medium is not None:
+        for name in medium_names(medium.path):
+            if name in values and name not in excluded:
+                out[name] = values[name]
+    for i in space.fitted_lights:
+        light = lights[i]
+        if not set(emission_names(light.path)) & excluded:
+            out[f"{light.path}.inputs:intensity"] = light.intensity
+            out[f"{light.path}.inputs:color"] = list(light.color)
+    return out
