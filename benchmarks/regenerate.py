@@ -4,8 +4,8 @@
 
 Runs, one after the other in fresh processes: the speed-against-accuracy chart (chart.py:
 docs/speed_accuracy.png and .md), the stability suite (stability.py: docs/stability.md and
-.json) and the example fits beside the thesis' Table 5.1 (fit_examples.py:
-docs/fit_examples.md). About 13 minutes on the 2-core CPU with llvmpipe (711 and 767 s measured).
+.json), the example fits beside the thesis' Table 5.1 (fit_examples.py: docs/fit_examples.md), and
+the default fit against the commit before the fit package, side by side (versus.py: docs/versus.md).
 """
 
 import pathlib
@@ -19,6 +19,7 @@ STEPS = [
     ["chart.py", "--out-dir", str(DOCS)],
     ["stability.py", "--out-dir", str(DOCS)],
     ["fit_examples.py", "--out", str(DOCS / "fit_examples.md")],
+    ["versus.py", "--out", str(DOCS / "versus.md")],
 ]
 
 

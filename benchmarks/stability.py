@@ -1,25 +1,32 @@
 """Stability where methods fail: many randomised fit problems per family, each optimiser on each.
 
-    python benchmarks/stability.py [--cases N] [--jobs N] [--methods m1,m2] [--families f1,f2] [--out-dir docs]
+    python benchmarks/stability.py [--cases N] [--other-cases N] [--jobs N] [--methods m1,m2] [--families f1,f2] [--out-dir docs]
 
 A case draws hidden values (the truth) and different starting values for a row of lamps in fog
-(benchmarks/scenes.py), renders the target from the truth, draws glow and fog lines, and fits from
-the start. Families vary one thing each: random starts; target noise (8-bit, +-1/255 Gaussian);
-LDR targets with clipped lamp cores; 1 to 8 lights (6 to 27 fitted numbers; the thesis' 7 to 35);
-very thin and very thick fog; a fog that starts at sigma_t = 0; and patterns that leave parameters
-undetermined (glow lines against the sky only, where albedo scales every light alike; fog lines only,
-which cannot see the lamps' brightness).
+(benchmarks/scenes.py, which lists the families), renders the target from the truth, draws glow and
+fog lines, and fits from the start; each case is built once and fitted by every method that runs
+on it (the default on --cases seeds, the others on --other-cases). Families vary one thing each:
+random starts; target noise (8-bit, +-1/255 Gaussian); LDR targets with clipped lamp cores; 1 to 8
+lights (6 to 27 fitted numbers; the thesis' 7 to 35); lights of mixed kinds (sphere, spot through
+ShapingAPI, a distant moon); very thin and very thick fog; starts as users leave a stage (every
+`usdfog:` value at its schema fallback, the lamps alike), on each bound, and far off (extinction over
+three decades, intensities 0.1x to 10x); patterns that leave parameters undetermined (glow lines
+against the sky only, where albedo scales every light alike; fog lines only, which cannot see the
+lamps' brightness); and targets from an independent path tracer with multiple scattering
+(usdfog.pathtrace on Mitsuba 3), where no parameter is "true".
 
 Whether a case is determined is decided at the truth, not by the fit: the Jacobian there, with the
-fit's own criterion (usdfog.fit.determinacy: 1-sigma above 5% under 8-bit noise), says which
-parameters the patterns cannot pin down. A determined case is solved when the fit reports nothing
-undetermined and every fog parameter and every light's emission per channel is within 2% of the
-truth. An undetermined case is solved when the fit names as undetermined a parameter that the
-truth's check holds too, held or as one it trades against (a valley of albedo and a lamp's
-brightness is named whichever of the two the fit holds). Writes stability.md (success rate, median
-evaluations and seconds per method and family) and stability.json (every case) into --out-dir.
+fit's own criterion (usdfog.fit.determinacy: 1-sigma above 5% of the working scale under 8-bit
+noise), says which parameters the patterns cannot pin down. A determined case is solved when the fit
+reports nothing undetermined and every fog parameter and every light's emission per channel is within
+2% of the truth. An undetermined case is solved when the fit names as undetermined a parameter that
+the truth's check holds too, held or as one it trades against (a valley of albedo and a lamp's
+brightness is named whichever of the two the fit holds). A truth-free case is solved when the fit
+halves the held-out pixels' error (pixels 8 px or more from every sample) of the stage as it
+started. Every case records the fit's status, and the report counts the cases that say "converged"
+with an error above 2%. Writes stability.md (success rate, median evaluations and seconds per method
+and family) and stability.json (every case) into --out-dir.
 """
-
 from __future__ import annotations
 
 import argparse
@@ -42,46 +49,102 @@ METHODS = ["least-squares", "nelder-mead", "nelder-mead-adaptive", "nelder-mead-
 FAMILIES = scenes.FAMILIES
 TOLERANCE = 0.02
 MAX_EVALS = 6000
+HELD_OUT_DISTANCE = 8.0      # pixels from the nearest pattern sample
+HELD_OUT_GAIN = 0.5          # truth-free families: solved when the fit halves the held-out error
 
 
-def run_case(family: str, seed: int, method: str) -> dict:
+def run_seed(family: str, seed: int, methods: list[str]) -> list[dict]:
+    """One case of `family` (built once), fitted by each of `methods`."""
     from usdfog.job import job_from_fields, run_fit
     from usdfog.usd.read import read_scene
 
     spec = FAMILIES[family]
+    known = spec.get("truth_known", True)
+    records = []
     with tempfile.TemporaryDirectory() as tmp:
         folder = pathlib.Path(tmp)
         stage, truth_layer, truth_scene = scenes.build_case(folder, family, spec, seed)
-        hidden = truth_holds(stage, truth_layer)
-        out = folder / "fit.usda"
-        started = time.perf_counter()
-        try:
-            summary = run_fit(job_from_fields(dict(stage=stage, method=method, steps=scenes.STEPS, out=out,
-                                                    max_evals=MAX_EVALS))).to_json()
-        except Exception as exc:  # a method that crashes is a failure of that method, recorded
-            return dict(family=family, seed=seed, method=method, success=False, consistent=False,
-                        error=f"{type(exc).__name__}: {exc}",
-                        seconds=time.perf_counter() - started, evaluations=0, max_error=None, undetermined=[],
-                        determined=not hidden, hidden=hidden)
-        fitted = read_scene(stage, layers=[out])
-    errors = [abs(getattr(fitted.medium, a) / getattr(truth_scene.medium, a) - 1)
-              for a in ("extinction", "albedo", "ambient")]
-    for got, want in zip(fitted.lights, truth_scene.lights):
+        hidden = truth_holds(stage, truth_layer) if known else []
+        held_out = None if known else HeldOut(stage)
+        for method in methods:
+            out = folder / f"fit-{method}.usda"
+            record = dict(family=family, seed=seed, method=method, determined=not hidden, hidden=hidden,
+                          truth_known=known)
+            started = time.perf_counter()
+            try:
+                summary = run_fit(job_from_fields(dict(stage=stage, method=method, steps=scenes.STEPS, out=out,
+                                                        max_evals=MAX_EVALS))).to_json()
+            except Exception as exc:  # a method that crashes is a failure of that method, recorded
+                records.append(dict(record, success=False, consistent=False, error=f"{type(exc).__name__}: {exc}",
+                                    seconds=time.perf_counter() - started, evaluations=0, max_error=None,
+                                    undetermined=[], trades=[], status="crashed"))
+                continue
+            held = sorted(summary["undetermined"])
+            trades = sorted({n for u in summary["undetermined"].values() for n in u["with"]} - set(held))
+            sigma = max(summary["uncertainty"].values(), default=0.0)
+            record.update(evaluations=summary["evaluations"], seconds=summary["seconds"], undetermined=held,
+                          trades=trades, status=summary["status"], steps=summary["model"]["steps"],
+                          max_sigma=float(sigma), objective=summary["objective"]["final"],
+                          threshold=summary["objective"]["threshold"])
+            fitted = read_scene(stage, layers=[out])
+            if not known:
+                before, after = held_out.error(None), held_out.error(fitted)
+                record.update(held_out_before=before, held_out_after=after, max_error=None,
+                              success=bool(after <= HELD_OUT_GAIN * before), consistent=bool(after < before))
+            else:
+                error = max_error(fitted, truth_scene)
+                if hidden:
+                    success = consistent = bool(set(held + trades) & set(hidden))
+                else:
+                    success = not held and error <= TOLERANCE
+                    # Under target noise no estimator beats its own uncertainty: within 3 sigma of what it reports.
+                    consistent = not held and error <= max(TOLERANCE, 3 * sigma)
+                record.update(max_error=float(error), success=bool(success), consistent=bool(consistent))
+            records.append(record)
+    return records
+
+
+def max_error(fitted, truth) -> float:
+    """The largest relative error over the fog's three values and every light's emission channels."""
+    errors = [abs(getattr(fitted.medium, a) / getattr(truth.medium, a) - 1) for a in ("extinction", "albedo", "ambient")]
+    for got, want in zip(fitted.lights, truth.lights):
         errors += list(np.abs(got.emission / want.emission - 1))
-    held = sorted(summary["undetermined"])
-    trades = sorted({n for u in summary["undetermined"].values() for n in u["with"]} - set(held))
-    sigma = max(summary["uncertainty"].values(), default=0.0)
-    if hidden:
-        success = bool(set(held + trades) & set(hidden))
-        consistent = success
-    else:
-        success = not held and max(errors) <= TOLERANCE
-        # Under target noise no estimator beats its own uncertainty: within 3 sigma of what it reports.
-        consistent = not held and max(errors) <= max(TOLERANCE, 3 * sigma)
-    return dict(family=family, seed=seed, method=method, success=bool(success), consistent=bool(consistent),
-                max_sigma=float(sigma), max_error=float(max(errors)),
-                evaluations=summary["evaluations"], seconds=summary["seconds"], undetermined=held, trades=trades,
-                status=summary["status"], steps=summary["model"]["steps"], determined=not hidden, hidden=hidden)
+    return float(max(errors))
+
+
+class HeldOut:
+    """Display-referred RMS difference from the target over the pixels no pattern sample reads (at
+    least HELD_OUT_DISTANCE px from every sample), for the stage's values or fitted ones. The target
+    is a path tracer's, with Monte Carlo noise and fireflies that would otherwise dominate both
+    errors alike: it is compared through a 5x5 median per channel."""
+
+    def __init__(self, stage):
+        from scipy import ndimage
+        from scipy.spatial import cKDTree
+
+        from usdfog.fit.problem import Problem
+        from usdfog.images import read_target
+        from usdfog.usd import read
+        from usdfog.usd.stage import open_stage
+
+        composed = open_stage(stage)
+        self.settings = read.read_fit_settings(composed)
+        self.scene = read.read_stage(composed)
+        self.target = read_target(self.settings.target)
+        self.reference = ndimage.median_filter(self.target.display, size=(5, 5, 1))
+        points = Problem(self.scene, self.settings, self.target).scene_points
+        w, h = self.target.size
+        ys, xs = np.mgrid[0:h, 0:w]
+        distance, _ = cKDTree(points).query(np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1))
+        self.mask = (distance >= HELD_OUT_DISTANCE).reshape(h, w)
+
+    def error(self, fitted) -> float:
+        from usdfog.images import display_encode
+        from usdfog.render import Renderer, RenderOptions
+        scene = self.scene if fitted is None else fitted
+        with Renderer(scene, *self.target.size, RenderOptions(steps=scenes.STEPS)) as renderer:
+            display = display_encode(renderer.render())
+        return float(np.sqrt(np.mean((display[self.mask] - self.reference[self.mask]) ** 2)))
 
 
 def truth_holds(stage, truth_layer) -> list[str]:
@@ -107,12 +170,12 @@ def truth_holds(stage, truth_layer) -> list[str]:
 
 
 def _run(args):
-    return run_case(*args)
+    return run_seed(*args)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--cases", type=int, default=8, help="cases per family for the default method")
+    parser.add_argument("--cases", type=int, default=10, help="cases per family for the default method")
     parser.add_argument("--other-cases", type=int, default=2, help="cases per family for the other methods")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--methods", default=",".join(METHODS))
@@ -122,11 +185,11 @@ def main(argv=None) -> int:
     methods, families = args.methods.split(","), args.families.split(",")
     from usdfog.fit.solve import FitOptions
     default = FitOptions().method
-    work = [(f, seed, m) for f in families for m in methods
-            for seed in range(args.cases if m == default else args.other_cases)]
+    work = [(f, seed, [m for m in methods if m == default or seed < args.other_cases])
+            for f in families for seed in range(max(args.cases, args.other_cases))]
     started = time.perf_counter()
     with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        results = list(pool.map(_run, work))
+        results = [r for records in pool.map(_run, work) for r in records]
     elapsed = time.perf_counter() - started
     args.out_dir.mkdir(parents=True, exist_ok=True)
     (args.out_dir / "stability.json").write_text(json.dumps(results, indent=1) + "\n")
@@ -147,7 +210,8 @@ def report(results, methods, families, elapsed, args) -> str:
              f"{elapsed:.0f} s on {os.cpu_count()} CPUs ({platform.machine()}, GL `{gl.create_context().info['GL_RENDERER']}`), "
              f"{args.jobs} worker processes. Success: determined families, every fog parameter and light emission "
              f"channel within {TOLERANCE:.0%} of the truth and nothing reported undetermined; undetermined families, "
-             "the parameters the patterns cannot see named as undetermined. Cells: successes/cases, median "
+             "the parameters the patterns cannot see named as undetermined; truth-free families, the held-out "
+             f"pixels' error at most {HELD_OUT_GAIN:g} of the unfitted stage's. Cells: successes/cases, median "
              "evaluations, median seconds per fit (the whole job, stage loading included).", "",
              "| family | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     for f in families:
@@ -159,17 +223,31 @@ def report(results, methods, families, elapsed, args) -> str:
                        f"{np.median([r['seconds'] for r in rs]):.2f} s" if rs else "")
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", "| method | determined cases solved | ... or within 3 sigma of their reported uncertainty | "
-              "undetermined cases named | median evaluations | median s |", "|---|---:|---:|---:|---:|---:|"]
+              "undetermined cases named | truth-free cases whose held-out error halved | converged with an error "
+              f"above {TOLERANCE:.0%} | median evaluations | median s |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for m in methods:
-        det = [r for r in results if r["method"] == m and r["determined"]]
-        und = [r for r in results if r["method"] == m and not r["determined"]]
+        mine = [r for r in results if r["method"] == m]
+        det = [r for r in mine if r["truth_known"] and r["determined"]]
+        und = [r for r in mine if r["truth_known"] and not r["determined"]]
+        free = [r for r in mine if not r["truth_known"]]
+        wrong = [r for r in det if r["status"] == "converged" and (r["max_error"] or 0) > TOLERANCE]
         def rate(rs, key="success"):
             ok = sum(r[key] for r in rs)
             return f"{ok}/{len(rs)} ({100 * ok / max(len(rs), 1):.0f}%)"
-        everything = det + und
-        lines.append(f"| {m} | {rate(det)} | {rate(det, 'consistent')} | {rate(und)} | "
-                     f"{np.median([r['evaluations'] for r in everything]):.0f} | "
-                     f"{np.median([r['seconds'] for r in everything]):.2f} |")
+        lines.append(f"| {m} | {rate(det)} | {rate(det, 'consistent')} | {rate(und)} | {rate(free)} | {len(wrong)} | "
+                     f"{np.median([r['evaluations'] for r in mine]):.0f} | "
+                     f"{np.median([r['seconds'] for r in mine]):.2f} |")
+    free = [r for r in results if not r["truth_known"]]
+    if free:
+        lines += ["", "## Truth-free cases: held-out error against the target (display RMS, /255)", "",
+                  "Targets path-traced with multiple scattering (usdfog.pathtrace, Mitsuba 3); the truth's parameters "
+                  "are not what the model's single scattering plus ambient needs, so the score is the held-out "
+                  "pixels' error of the stage as it started and as fitted.", "",
+                  "| seed | method | before | after | status |", "|---:|---|---:|---:|---|"]
+        for r in free:
+            if "held_out_after" in r:
+                lines.append(f"| {r['seed']} | {r['method']} | {255 * r['held_out_before']:.2f} "
+                             f"| {255 * r['held_out_after']:.2f} | {r['status']} |")
     failures = [r for r in results if not r["success"]]
     lines += ["", f"## Failures ({len(failures)})", "",
               "| family | seed | method | case | max error | fit held (trades against) | truth holds | status |",

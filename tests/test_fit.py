@@ -1,6 +1,7 @@
 """Fits against known truth: targets rendered from hidden values, recovered from the stage's own."""
 
 import hashlib
+import json
 import math
 
 import numpy as np
@@ -243,3 +244,64 @@ def test_ray_lines_recover_the_light_and_extinction(tmp_path, capsys):
     assert f"{light}.inputs:intensity" in result["parameters"]
     assert np.allclose(fitted[light], truth[light], rtol=0.02), fitted[light] / truth[light] - 1
     assert math.isclose(result["parameters"]["/World/Fog.usdfog:extinction"], 0.13, rel_tol=0.02)
+
+
+def _from_fallbacks(stage):
+    """The stage as a user would leave it: fog extinction 0, albedo and ambient not authored (their
+    schema fallbacks, 1 and 0); every lamp as the example authors it (one intensity, one colour)."""
+    text = stage.read_text()
+    for line in ("float usdfog:extinction = 0.15", "float usdfog:albedo = 0.9", "float usdfog:ambient = 0.03"):
+        assert line in text
+    text = text.replace("float usdfog:extinction = 0.15", "float usdfog:extinction = 0")
+    stage.write_text(text.replace("float usdfog:albedo = 0.9", "").replace("float usdfog:ambient = 0.03", ""))
+
+
+def test_a_fit_from_the_schema_fallbacks_finds_the_truth(tmp_path, capsys):
+    """Issue 8's outside report: from extinction 0 and unauthored albedo and ambient, the fit stopped
+    in a basin 20,000 times above the truth, held albedo and ambient, and said "converged". The
+    variable-projection start does not depend on those values."""
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
+    _from_fallbacks(stage)
+    _lamp_patterns(capsys, stage)
+    result = fit(capsys, stage)
+    assert result["status"] == "converged" and result["undetermined"] == {}
+    assert result["objective"]["final"] <= result["objective"]["threshold"]
+    out = tmp_path / "street_lamps.fogfit.usda"
+    truth_e = emissions(stage, [tmp_path / "truth.usda"])
+    for path, e in emissions(stage, [out]).items():
+        assert np.allclose(e, truth_e[path], rtol=0.01), path
+    assert np.allclose(medium(stage, [out]), [0.09, 0.75, 0.05], rtol=0.01)
+
+
+def test_a_fit_above_what_the_noise_explains_is_not_called_converged(tmp_path, capsys):
+    """The thesis' way (plain Nelder-Mead from the stage's values) from clear air ends in a local
+    minimum. Its status says so, with both numbers, in --json, the warnings and the layer's
+    provenance; --require-converged makes it exit 7 and write nothing."""
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
+    _from_fallbacks(stage)
+    _lamp_patterns(capsys, stage)
+    thesis = ["--steps", 48, "--start", "stage", "--method", "nelder-mead-plain"]
+    code, out, err = run(capsys, "fit", stage, "--json", *thesis)
+    assert code == 0
+    result = json.loads(out)
+    final, threshold = result["objective"]["final"], result["objective"]["threshold"]
+    assert result["status"] == "local-minimum" and final > 100 * threshold
+    assert f"{final:.3g}" in result["message"] and f"{threshold:.3g}" in result["message"]
+    assert f"usdfog: warning: not converged (local-minimum): {result['message']}" in err.splitlines()
+    info = Sdf.Layer.FindOrOpen(result["output"]).customLayerData["usdfog"]
+    assert info["status"] == "local-minimum" and info["objectiveThreshold"] == threshold
+
+    layer = tmp_path / "strict.usda"
+    code, out, err = run(capsys, "fit", stage, *thesis, "--out", layer, "--require-converged")
+    lines = err.strip().splitlines()
+    assert code == 7 and not layer.exists()
+    assert lines[-1].startswith(f"usdfog: error: {stage}: nelder-mead-plain stopped at an objective of")
+    assert lines[-1].endswith("(status local-minimum; --require-converged: nothing written)")
+
+
+def test_max_evals_caps_every_trial(tmp_path, capsys):
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
+    _lamp_patterns(capsys, stage)
+    result = fit(capsys, stage, "--max-evals", 5)
+    assert result["evaluations"] == 5 and result["status"] == "budget"
+    assert "the evaluation budget (5) is spent" in result["message"]

@@ -96,3 +96,26 @@ def test_a_valley_is_named_where_the_truth_names_it(tmp_path):
     summary = _fit(stage=stage, steps=scenes.STEPS, out=tmp_path / "fit.usda")
     assert list(summary["undetermined"]) == ["/World/Fog.usdfog:albedo"]
     assert summary["status"] == "converged"
+
+
+@pytest.mark.parametrize("family, seed", [("schema-fallbacks", 7), ("mixed-lights-4", 8)])
+def test_glow_cores_beyond_the_display_range_do_not_mislead_the_start(tmp_path, family, seed):
+    """Float targets whose lamp cores lie beyond the display range (display value 1): the start's
+    linear solve compared them with the model's unclipped radiance, found an ambient ten times the
+    truth, and the fit ended in a local minimum 8% (4.6%) off. They are left out of the solve now."""
+    stage, truth = _case(tmp_path, family, seed)
+    out = tmp_path / "fit.usda"
+    summary = _fit(stage=stage, steps=scenes.STEPS, out=out)
+    assert summary["status"] == "converged" and summary["undetermined"] == {}
+    assert _errors(stage, out, truth) < 0.02
+
+
+def test_a_held_parameter_is_kept_at_the_stage_only_within_the_threshold(tmp_path):
+    """mixed-lights-8 seed 6: the fit reached the truth (objective 2e-14), then held two parameters the
+    patterns cannot see at the stage's values, which raised the objective to 1e-6, 13 times what the
+    target explains, and ended "local-minimum" after oscillating. The stage's values are kept only
+    where the fit stays within the threshold; here the fitted ones stay."""
+    stage, _ = _case(tmp_path, "mixed-lights-8", 6)
+    summary = _fit(stage=stage, steps=scenes.STEPS, out=tmp_path / "fit.usda")
+    assert summary["status"] == "converged"
+    assert summary["undetermined"] and all(u["kept"] == "fit" for u in summary["undetermined"].values())

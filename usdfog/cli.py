@@ -19,6 +19,7 @@ from .errors import NotConverged, UsdFogError
 from .fit.evaluator import MODES, TrialOptions
 from .fit.optimize import METHODS
 from .fit.solve import STARTS, FitOptions
+from .render import RenderOptions
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Make a USD shot's fog and lights look like a reference image.")
@@ -56,7 +57,8 @@ def render(
     layer: LayerOpt = [],
     camera: CameraOpt = None,
     resolution: Annotated[Optional[str], typer.Option(help="WxH (default: 600 wide at the camera's aperture aspect).")] = None,
-    steps: Annotated[int, typer.Option(min=1, help="Ray-march samples per light per ray.")] = 400,
+    steps: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="Ray-march samples per light per "
+                                                 f"ray (default: {RenderOptions.steps}).")] = None,
     time_code: TimeOpt = None,
     shadows: Annotated[bool, typer.Option(help="Shadow maps for god rays and cast shadows.")] = True,
     view: Annotated[str, typer.Option(help="OpenColorIO view of the sRGB display, for .png.")] = "Un-tone-mapped",
@@ -64,7 +66,7 @@ def render(
     """Render STAGE's fog and lights with usdfog's ray caster."""
     from . import camera as cam
     from .images import check_output, write_image
-    from .render import Renderer, RenderOptions
+    from .render import Renderer
     from .usd.read import read_scene
 
     size = _resolution(resolution)
@@ -74,11 +76,12 @@ def render(
     if scene.medium is None:
         _note(f"{stage}: no Volume with FogMediumAPI; rendering without fog")
     width, height = size or cam.default_resolution(scene.camera)
-    with Renderer(scene, width, height, RenderOptions(steps=steps, shadows=shadows)) as renderer:
+    options = RenderOptions(**({} if steps is None else {"steps": steps}), shadows=shadows)
+    with Renderer(scene, width, height, options) as renderer:
         image = renderer.render()
     write_image(output, image, view=view)
     if sys.stderr.isatty():
-        _note(f"wrote {output} ({width}x{height}, {steps} steps, {time.perf_counter() - started:.2f} s)")
+        _note(f"wrote {output} ({width}x{height}, {options.steps} steps, {time.perf_counter() - started:.2f} s)")
 
 
 @app.command()
@@ -141,9 +144,12 @@ def pattern_add(
     target: Annotated[str, typer.Option("--target", help="Target-image pixels: CX,CY:EX,EY or X0,Y0:X1,Y1.",
                                         show_default=False)],
     light: Annotated[Optional[str], typer.Option("--light", help="ray: the light prim the ray starts from.")] = None,
-    rings: Annotated[int, typer.Option(min=1, help="glow: concentric circles.")] = 4,
-    samples: Annotated[int, typer.Option(min=1, help="Samples per circle (glow) or along the line.")] = 16,
-    weight: Annotated[float, typer.Option(min=0.0, help="Relative weight of the pattern's samples.")] = 1.0,
+    rings: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="glow: concentric circles "
+                                                 "(default: the schema's, 4).")] = None,
+    samples: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="Samples per circle (glow) or "
+                                                   "along the line (default: the schema's, 16).")] = None,
+    weight: Annotated[Optional[float], typer.Option(min=0.0, show_default=False, help="Relative weight of the "
+                                                    "pattern's samples (default: the schema's, 1).")] = None,
     name: Annotated[Optional[str], typer.Option(help="Prim name (default: kind and a number).")] = None,
     layer: PatternLayerOpt = None,
 ):

@@ -22,9 +22,9 @@ class Pattern:
     scene_end: tuple[float, float]
     target_start: tuple[float, float]
     target_end: tuple[float, float]
-    rings: int = 4
-    samples: int = 16
-    weight: float = 1.0
+    rings: int                              # defaults: the schema's fallbacks (usd/read.py reads them)
+    samples: int
+    weight: float
     light: str | None = None                # ray: the light prim it starts from
 
     @property

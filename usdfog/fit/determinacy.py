@@ -43,7 +43,10 @@ def uncertainty(J: np.ndarray) -> np.ndarray:
     if J.size == 0:
         return np.zeros(J.shape[1] if J.ndim == 2 else 0)
     eigval, eigvec = np.linalg.eigh(J.T @ J * len(J))
-    sigma_dir = NOISE / np.sqrt(np.maximum(eigval, 1e-300))
+    # Directions the residuals do not see at all (to rounding) get eigenvalues at the floor, so that
+    # rounding's leak of them into a well-seen parameter's eigenvector stays negligible.
+    floor = max(1e-14 * eigval.max(initial=0.0), 1e-300)
+    sigma_dir = NOISE / np.sqrt(np.maximum(eigval, floor))
     return np.sqrt((eigvec ** 2) @ (sigma_dir ** 2))
 
 

@@ -70,7 +70,7 @@ class Evaluator:
             else:
                 tolerance = options.tolerance or STEP_TOLERANCE["hdr" if problem.target.hdr else "ldr"]
                 self.steps, self.step_error = self._choose_steps(tolerance)
-            # The decomposition: the trials themselves, or (pixels, full) the variable-projection start's model.
+            # The decomposition: the trials themselves, and the variable-projection start's model.
             scale, upper = extinction_range(scene.medium) if scene.medium else (1.0, 1.0)
             grid = sigma_grid(upper, scale) if options.mode != "exact" else None
             self.trials = Trials(self.renderer.decompose(problem.pixels, steps=self.steps, sigma=grid),

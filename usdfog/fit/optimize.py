@@ -11,8 +11,10 @@ its bound and leave it).
 | `nelder-mead-plain` | scipy's defaults (fixed coefficients, its 5% initial simplex), as the thesis ran it |
 | `powell` | scipy's Powell, from the same start and first step |
 
-The residual function may raise `Stop` (the fit's budget is spent, or its callback asked to stop):
-the run ends there with the best point it saw.
+Each takes `good_enough`, the objective below which a fit needs nothing more (least squares runs
+again from where it stopped above it; the others ignore it). The residual function may raise `Stop`
+(the fit's budget is spent, or its callback asked to stop): the run ends there with the best point
+it saw.
 """
 
 from __future__ import annotations
@@ -77,6 +79,8 @@ class _Counter:
 
     def outcome(self, z0, ended: str, restarts: int = 0) -> Outcome:
         z = self.best_z if self.best_z is not None else np.asarray(z0, dtype=np.float64)
+        if ended == "done" and self.nfev >= self.budget:   # scipy's own maxfev ended it
+            ended = "budget"
         return Outcome(z, self.best_f, self.nfev, ended, restarts)
 
 
@@ -92,9 +96,10 @@ Residuals = Callable[[np.ndarray], np.ndarray]
 
 
 def nelder_mead(residuals: Residuals, z0, bounds, *, max_evals: int, step: float = 0.5, xatol: float = 1e-4,
-                fatol: float = 1e-12, max_restarts: int = 4, adaptive: bool = True,
+                fatol: float = 1e-12, good_enough: float = 0.0, max_restarts: int = 4, adaptive: bool = True,
                 scaled_simplex: bool = True) -> Outcome:
-    """fatol: objective changes below this do not matter (it also ends a stagnating run)."""
+    """fatol: objective changes below this do not matter (it also ends a stagnating run). Its
+    restarts run while they improve, whatever `good_enough` says."""
     z0 = np.asarray(z0, dtype=np.float64)
     n = len(z0)
     counter = _Counter(residuals, max_evals, window=30 * (n + 1) if max_restarts else 0, atol=fatol)
@@ -136,7 +141,8 @@ def nelder_mead_plain(residuals, z0, bounds, **kw) -> Outcome:
 
 
 def powell(residuals, z0, bounds, *, max_evals: int, step: float = 0.5, xatol: float = 1e-4,
-           fatol: float = 1e-12) -> Outcome:
+           fatol: float = 1e-12, good_enough: float = 0.0) -> Outcome:
+    """`good_enough` is not used: scipy's Powell stops by its own tolerances."""
     z0 = np.asarray(z0, dtype=np.float64)
     counter = _Counter(residuals, max_evals)
     lo, hi = bounds
@@ -151,24 +157,40 @@ def powell(residuals, z0, bounds, *, max_evals: int, step: float = 0.5, xatol: f
     return counter.outcome(z0, _run(body))
 
 
+# Least squares' finite-difference Jacobians, one per run (below): forward, then central (a central
+# difference across a kink averages its two sides), then forward with a smaller step.
+JACOBIANS = (("2-point", 1e-3), ("3-point", 1e-3), ("2-point", 1e-4))
+
+
 def least_squares(residuals, z0, bounds, *, max_evals: int, step: float = 0.5, xatol: float = 1e-4,
-                  fatol: float = 1e-12) -> Outcome:
-    """Trust-region reflective Gauss-Newton. Its tolerances are relative: ftol/gtol on the cost,
-    xtol on the step (internal units are ~relative already); its first trust region is |z0| wide,
-    within the bounds."""
+                  fatol: float = 1e-12, good_enough: float = 0.0) -> Outcome:
+    """Trust-region reflective Gauss-Newton with a 2-point Jacobian; tolerances relative (internal
+    units are ~relative already); its first trust region is |z0| wide, within the bounds.
+
+    The objective has kinks (HSV's max and min switch channels; display values clip at 1): where a
+    finite-difference step straddles one, the Jacobian is wrong, the trust region collapses and the
+    run stops short. Ended above `good_enough`, it runs again from where it stopped with the next of
+    JACOBIANS, while each run at least halves the objective."""
     z0 = np.asarray(z0, dtype=np.float64)
     counter = _Counter(residuals, max_evals)
     lo, hi = bounds
+    state = {"restarts": 0}
 
     def body():
         if len(z0) == 0:
             counter(z0)
             return
-        optimize.least_squares(counter.residuals, np.clip(z0, lo, hi), bounds=(lo, hi), method="trf",
-                               jac="2-point", diff_step=1e-4, x_scale=1.0, xtol=xatol * 1e-2, ftol=1e-10,
-                               gtol=1e-12, max_nfev=max_evals)
+        start, previous = np.clip(z0, lo, hi), np.inf
+        for jac, diff_step in JACOBIANS:
+            optimize.least_squares(counter.residuals, start, bounds=(lo, hi), method="trf", jac=jac,
+                                   diff_step=diff_step, x_scale=1.0, xtol=xatol * 1e-4, ftol=1e-12, gtol=1e-14,
+                                   max_nfev=max_evals)
+            if counter.best_f <= good_enough or counter.best_f > 0.5 * previous:
+                return
+            start, previous = counter.best_z, counter.best_f
+            state["restarts"] += 1
 
-    return counter.outcome(z0, _run(body))
+    return counter.outcome(z0, _run(body), state["restarts"])
 
 
 METHODS = {

@@ -5,7 +5,7 @@ For a fixed sigma_t and rho the radiance of every sample is linear in the rest (
     L_c = sum_l E_lc g_l [S_lc exp(-sigma_t tau_l) + rho sigma_t A_lc(sigma_t)] + rho L_m (1 - exp(-sigma_t D))
 
 (E_lc each fitted light's emission per channel, g_l its geometry factor, lights not fitted fixed at
-the stage's). So on a grid of (sigma_t, rho) the best non-negative emissions and ambient come from one
+the stage's). So on a grid of (sigma_t, rho) (sigma_t: the trial table's grid) the best non-negative emissions and ambient come from one
 small linear least-squares solve (scipy's NNLS) on the unclipped samples, weighted by the slope of the
 display encoding at the target so that it approximates display-value differences. The grid's local
 minima, best first, are the candidates the fit polishes with the thesis' objective; none of them
@@ -20,12 +20,13 @@ import numpy as np
 from scipy.optimize import nnls
 
 from ..images import display_decode, display_encode
-from .params import ParameterSpace, emission_names, medium_names, ratios
+from .params import ParameterSpace, emission_names, extinction_range, medium_names, ratios
 from .problem import Problem
-from .trials import Trials
+from .trials import Trials, sigma_grid
 
 RHO_GRID = np.array([0.05, 0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 1.0])
 CANDIDATES = 4          # local minima of the scan handed to the polish, at most
+CEILING = 1.0 - 0.5 / 255
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,7 +50,9 @@ def scan(problem: Problem, trials: Trials, space: ParameterSpace) -> list[Candid
     active = [int(i) for i in trials.active]
     fitted = [k for k, i in enumerate(active) if scene.lights[i].path in problem.fit_lights]
     fixed = [k for k in range(len(active)) if k not in fitted]
-    keep = ~objective.clipped
+    # Samples at the display's ceiling (an LDR target's clipped ones, or an HDR target's beyond the
+    # display range) say only "at least this bright": the linear solve leaves them out.
+    keep = ~objective.clipped & (objective.target.max(axis=1) < CEILING)
     kw = {"view": problem.view} if problem.view else {}
     target = display_decode(objective.target[keep], **kw).astype(np.float64)          # (N, 3)
     # Row weights: the objective's term weights (alpha, beta over their patterns' weights) times the
@@ -62,15 +65,14 @@ def scan(problem: Problem, trials: Trials, space: ParameterSpace) -> list[Candid
     geometry = np.array([scene.lights[i].geometry_factor for i in active])               # (L,)
     fixed_intensity = np.array([scene.lights[active[k]].radiant_intensity for k in fixed]).reshape(-1, 3)
     medium = scene.medium
-    if medium is None or parts.table is None:
+    if medium is None:
         sigmas, rhos = np.zeros(1), np.zeros(1)
     else:
-        sigmas, rhos = parts.sigma, RHO_GRID
+        sigmas, rhos = sigma_grid(*reversed(extinction_range(medium))), RHO_GRID
     # The linear parts at the samples, for every sigma_t of the grid: (N, L, J, 3) and (N, J).
     decay = np.exp(-sigmas[None, None, :] * parts.surface_path[:, :, None])              # (P, L, J)
     surface = problem.linear_samples(parts.surface[:, :, None, :] * decay[..., None])[keep]
-    inscatter = (problem.linear_samples(parts.table)[keep] if parts.table is not None
-                 else np.zeros_like(surface))
+    inscatter = problem.linear_samples(np.stack([trials.inscatter_sums(s) for s in sigmas], axis=2))[keep]
     ambient = problem.linear_samples(1.0 - np.exp(-sigmas[None, :] * parts.path_in_fog[:, None]))[keep]
 
     n, n_fit = len(target), len(fitted)

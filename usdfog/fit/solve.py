@@ -201,7 +201,8 @@ class _Fit:
         """The optimiser from `space`'s values; the space moved to where it ended."""
         o = self.options
         outcome = self.method(self.trials.residual_function(space), space.initial(), space.bounds(),
-                              max_evals=max(self.trials.left, 1), step=o.step, xatol=o.xatol, fatol=o.fatol)
+                              max_evals=max(self.trials.left, 1), step=o.step, xatol=o.xatol, fatol=o.fatol,
+                              good_enough=self.threshold)
         if outcome.ended != "done":
             raise Stop(outcome.ended)
         return space.with_values(space.values(outcome.z)), outcome
@@ -245,9 +246,9 @@ class _Fit:
             new = {n: self.stage_values[n] for n in hold if n not in self.held}
             refit, trial = self._polish(space.hold(set(hold), new))
             kept = "stage"
-            # The stage's values stay when the samples cannot tell them from the fitted ones: the
-            # objective (a mean squared display difference) grows by less than one 8-bit step squared.
-            if trial.fun > outcome.fun + NOISE ** 2:
+            # The stage's values stay when the samples cannot tell them from the fitted ones: the fit
+            # stays within what the target's noise explains (and no worse than it was).
+            if trial.fun > max(self.threshold, outcome.fun):
                 refit, trial = self._polish(space.hold(set(hold)))
                 kept = "fit"
             space, outcome = refit, trial

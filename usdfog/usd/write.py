@@ -70,9 +70,10 @@ def _composed(stage_path, layer_path, new: bool) -> Usd.Stage:
     return open_stage(stage_path, [] if (layer_path is None or new) else [layer_path])
 
 
-def add_pattern(stage_path, kind: str, scene, target, *, light: str | None = None, rings: int = 4,
-                samples: int = 16, weight: float = 1.0, name: str | None = None, layer=None) -> str:
-    """Author a FogControlPattern under /UsdFogFit; returns its prim path."""
+def add_pattern(stage_path, kind: str, scene, target, *, light: str | None = None, rings: int | None = None,
+                samples: int | None = None, weight: float | None = None, name: str | None = None, layer=None) -> str:
+    """Author a FogControlPattern under /UsdFogFit; returns its prim path. rings, samples and weight
+    are authored only when given: otherwise the schema's fallbacks apply."""
     edit, path, new = _edit_layer(stage_path, layer)
     composed = _composed(stage_path, layer, new)
     if name is None:
@@ -98,10 +99,12 @@ def add_pattern(stage_path, kind: str, scene, target, *, light: str | None = Non
     _set(spec, "usdfog:pattern:scene:end", _F.Float2, tuple(scene[1]))
     _set(spec, "usdfog:pattern:target:start", _F.Float2, tuple(target[0]))
     _set(spec, "usdfog:pattern:target:end", _F.Float2, tuple(target[1]))
-    if kind == "glow":
+    if kind == "glow" and rings is not None:
         _set(spec, "usdfog:pattern:rings", _F.Int, int(rings))
-    _set(spec, "usdfog:pattern:samples", _F.Int, int(samples))
-    _set(spec, "usdfog:pattern:weight", _F.Float, float(weight))
+    if samples is not None:
+        _set(spec, "usdfog:pattern:samples", _F.Int, int(samples))
+    if weight is not None:
+        _set(spec, "usdfog:pattern:weight", _F.Float, float(weight))
     if kind == "ray":
         _set_targets(spec, "usdfog:pattern:light", [light])
     _save(edit, path, new)
