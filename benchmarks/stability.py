@@ -149,7 +149,7 @@ class HeldOut:
 
 def truth_holds(stage, truth_layer) -> list[str]:
     """The parameters the patterns leave undetermined at the truth (what a perfect fit should hold)."""
-    from usdfog.fit.determinacy import jacobian, to_hold
+    from usdfog.fit.determinacy import to_hold
     from usdfog.fit.evaluator import Evaluator, TrialOptions
     from usdfog.fit.params import ParameterSpace
     from usdfog.fit.problem import Problem
@@ -164,8 +164,7 @@ def truth_holds(stage, truth_layer) -> list[str]:
     problem = Problem(scene, settings, read_target(settings.target))
     with Evaluator(problem, TrialOptions(steps=scenes.STEPS)) as evaluator:
         space = ParameterSpace.build(scene, problem.fit_lights, ambient_scale=problem.ambient_scale())
-        residuals = TrialCounter(problem, evaluator, 10 ** 9, None).residual_function(space)
-        J = jacobian(residuals, space.initial(), space.bounds())
+        J = TrialCounter(problem, evaluator, 10 ** 9, None).jacobian_function(space)(space.initial())
         return list(to_hold(space.names, J))
 
 

@@ -214,3 +214,35 @@ def test_the_problem_samples_without_gl():
     assert problem.linear_samples(np.ones((len(problem.pixels), 2, 3))).shape == (problem.objective.size, 2, 3)
     assert np.allclose(problem.linear_samples(np.ones(len(problem.pixels))), 1.0)
     assert TABLE_SIZE == len(sigma_grid(1.0, 0.01))
+
+
+def test_the_analytic_jacobian_matches_finite_differences():
+    """The chain (emission and fog quantities, radiance from the parts, display slope, sampler,
+    objective) against central differences of the residuals. Steps of 1e-3: smaller ones drown in
+    the float32 of the display transform. Rows whose sample sits on a kink (two channels equal, as
+    at the display's ceiling) differ by construction; the rest agree to 1%."""
+    rng = np.random.default_rng(5)
+    scene = _scene()
+    pixels = _problem(scene, np.zeros((H, W, 3))).pixels
+    parts, scale = _parts(pixels, 2, scene.medium, rng)
+    trials = Trials(parts, sigma_scale=scale)
+    lights = tuple(l.with_emission(1.0, e) for l, e in zip(scene.lights, ([300.0, 200, 90], [80.0, 160, 240])))
+    truth = scene.medium.with_values(0.12, 0.7, 0.03)
+    display = np.zeros((H, W, 3))
+    display[pixels[:, 1], pixels[:, 0]] = display_encode(trials.radiance(truth, lights))
+    problem = _problem(scene, display)
+    space = ParameterSpace.build(scene, problem.fit_lights, ambient_scale=problem.ambient_scale())
+    z = space.initial() + rng.uniform(-0.2, 0.2, len(space.initial()))
+    z[1] = min(z[1], 1.9)
+
+    def residuals(z):
+        return problem.residuals(trials.radiance(*space.scene_values(space.values(z))))
+
+    medium, fitted = space.scene_values(space.values(z))
+    analytic = problem.residual_jacobian(trials.radiance(medium, fitted),
+                                         trials.jacobian(medium, fitted, space.fitted_lights)) @ space.quantity_jacobian(z)
+    numeric = jacobian(residuals, z, space.bounds())
+    scale_k = np.abs(numeric).max(axis=0)
+    bad = (np.abs(analytic - numeric) > 0.01 * scale_k).any(axis=1)
+    assert bad.mean() < 0.05
+    np.testing.assert_allclose(analytic[~bad], numeric[~bad], atol=0.01 * scale_k.max())

@@ -156,12 +156,13 @@ class Sampler:
         return cls(taps, luma, chroma)
 
     def apply(self, values: np.ndarray) -> np.ndarray:
-        """Combine tap values (N, K, 3): the chroma-weighted colour with the luma-weighted luma."""
-        luma = np.einsum("nk,nkc->nc", self.luma, values)
+        """Combine tap values (N, K, 3, ...): the chroma-weighted colour with the luma-weighted luma
+        (a linear map, so it applies to derivatives too, trailing axes kept)."""
+        luma = np.einsum("nk,nkc...->nc...", self.luma, values)
         if self.chroma is None:
             return luma
-        chroma = np.einsum("nk,nkc->nc", self.chroma, values)
-        return chroma + ((luma - chroma) @ BT601)[:, None]
+        chroma = np.einsum("nk,nkc...->nc...", self.chroma, values)
+        return chroma + np.einsum("nc...,c->n...", luma - chroma, BT601)[:, None]
 
     def sample(self, image: np.ndarray) -> np.ndarray:
         return self.apply(image[self.taps[..., 1], self.taps[..., 0]])

@@ -80,13 +80,18 @@ class Evaluator:
             raise
 
     @property
+    def decomposed(self) -> bool:
+        """Whether trials come from the decomposition (and so have analytic derivatives)."""
+        return self.options.mode in ("table", "exact")
+
+    @property
     def lights_used(self) -> tuple[str, ...]:
         """The lights that reach any sample (the trials leave the others out)."""
         return tuple(self.problem.scene.lights[i].path for i in self.trials.active)
 
     def radiance(self, medium: Medium | None, lights: tuple[Light, ...]) -> np.ndarray:
         """Linear radiance at the problem's pixels for these values."""
-        if self.options.mode in ("table", "exact"):
+        if self.decomposed:
             return self.trials.radiance(medium, lights)
         if self.options.mode == "pixels":
             return self.renderer.render_pixels(self.problem.pixels, lights, medium, self.steps)

@@ -77,6 +77,21 @@ class Objective:
     def size(self) -> int:
         return len(self.weights)
 
+    @property
+    def owners(self) -> np.ndarray:
+        """The sample each residual belongs to, in `residuals`' order."""
+        return np.concatenate([np.flatnonzero(self._fog_ok), np.repeat(np.flatnonzero(~self.fog), 3)])
+
+    def sample_derivatives(self, scene: np.ndarray, h: float = 1e-7) -> np.ndarray:
+        """d residual / d its own sample's display R, G, B: (R, 3), by central differences (every
+        residual reads one sample, so one perturbation per channel serves them all)."""
+        out = np.empty((len(self.owners), 3))
+        for c in range(3):
+            step = np.zeros(3)
+            step[c] = h
+            out[:, c] = (self.residuals(scene + step) - self.residuals(scene - step)) / (2 * h)
+        return out
+
     def residuals(self, scene: np.ndarray) -> np.ndarray:
         """r (fog samples first, then 3 per light sample) for display-referred scene samples (N, 3)."""
         _, s, v = hsv(scene)

@@ -96,10 +96,10 @@ Residuals = Callable[[np.ndarray], np.ndarray]
 
 
 def nelder_mead(residuals: Residuals, z0, bounds, *, max_evals: int, step: float = 0.5, xatol: float = 1e-4,
-                fatol: float = 1e-12, good_enough: float = 0.0, max_restarts: int = 4, adaptive: bool = True,
-                scaled_simplex: bool = True) -> Outcome:
+                fatol: float = 1e-12, good_enough: float = 0.0, jacobian=None, max_restarts: int = 4,
+                adaptive: bool = True, scaled_simplex: bool = True) -> Outcome:
     """fatol: objective changes below this do not matter (it also ends a stagnating run). Its
-    restarts run while they improve, whatever `good_enough` says."""
+    restarts run while they improve, whatever `good_enough` says; it uses no derivatives."""
     z0 = np.asarray(z0, dtype=np.float64)
     n = len(z0)
     counter = _Counter(residuals, max_evals, window=30 * (n + 1) if max_restarts else 0, atol=fatol)
@@ -141,8 +141,9 @@ def nelder_mead_plain(residuals, z0, bounds, **kw) -> Outcome:
 
 
 def powell(residuals, z0, bounds, *, max_evals: int, step: float = 0.5, xatol: float = 1e-4,
-           fatol: float = 1e-12, good_enough: float = 0.0) -> Outcome:
-    """`good_enough` is not used: scipy's Powell stops by its own tolerances."""
+           fatol: float = 1e-12, good_enough: float = 0.0, jacobian=None) -> Outcome:
+    """`good_enough` and `jacobian` are not used: scipy's Powell stops by its own tolerances and
+    uses no derivatives."""
     z0 = np.asarray(z0, dtype=np.float64)
     counter = _Counter(residuals, max_evals)
     lo, hi = bounds
@@ -157,15 +158,17 @@ def powell(residuals, z0, bounds, *, max_evals: int, step: float = 0.5, xatol: f
     return counter.outcome(z0, _run(body))
 
 
-# Least squares' finite-difference Jacobians, one per run (below): forward, then central (a central
-# difference across a kink averages its two sides), then forward with a smaller step.
+# Least squares' Jacobians, one per run (below): the analytic one where the trials give it, then
+# finite differences, forward, central (across a kink it averages the two sides), and forward with a
+# smaller step.
 JACOBIANS = (("2-point", 1e-3), ("3-point", 1e-3), ("2-point", 1e-4))
 
 
 def least_squares(residuals, z0, bounds, *, max_evals: int, step: float = 0.5, xatol: float = 1e-4,
-                  fatol: float = 1e-12, good_enough: float = 0.0) -> Outcome:
-    """Trust-region reflective Gauss-Newton with a 2-point Jacobian; tolerances relative (internal
-    units are ~relative already); its first trust region is |z0| wide, within the bounds.
+                  fatol: float = 1e-12, good_enough: float = 0.0, jacobian=None) -> Outcome:
+    """Trust-region reflective Gauss-Newton; tolerances relative (internal units are ~relative
+    already); its first trust region is |z0| wide, within the bounds. `jacobian(z)`: the residuals'
+    derivative, else finite differences.
 
     The objective has kinks (HSV's max and min switch channels; display values clip at 1): where a
     finite-difference step straddles one, the Jacobian is wrong, the trust region collapses and the
@@ -175,13 +178,14 @@ def least_squares(residuals, z0, bounds, *, max_evals: int, step: float = 0.5, x
     counter = _Counter(residuals, max_evals)
     lo, hi = bounds
     state = {"restarts": 0}
+    runs = ([(jacobian, None)] if jacobian is not None else []) + list(JACOBIANS)
 
     def body():
         if len(z0) == 0:
             counter(z0)
             return
         start, previous = np.clip(z0, lo, hi), np.inf
-        for jac, diff_step in JACOBIANS:
+        for jac, diff_step in runs:
             optimize.least_squares(counter.residuals, start, bounds=(lo, hi), method="trf", jac=jac,
                                    diff_step=diff_step, x_scale=1.0, xtol=xatol * 1e-4, ftol=1e-12, gtol=1e-14,
                                    max_nfev=max_evals)

@@ -66,6 +66,13 @@ class Parameter:
         x = self.scale * (math.sinh(min(max(z, -700.0), 700.0)) if self.transform == "asinh" else z)
         return min(max(x, self.lower), self.upper)
 
+    def derivative(self, z: float) -> float:
+        """dx/dz (0 where from_internal clamps)."""
+        x = self.scale * (math.sinh(min(max(z, -700.0), 700.0)) if self.transform == "asinh" else z)
+        if not self.lower <= x <= self.upper:
+            return 0.0
+        return self.scale * math.cosh(min(max(z, -700.0), 700.0)) if self.transform == "asinh" else self.scale
+
     @property
     def bounds(self) -> tuple[float, float]:
         """The bounds in internal coordinates."""
@@ -88,6 +95,19 @@ def ratios(emission: np.ndarray) -> tuple[float, float, float]:
 def _emission(mean: float, log_rg: float, log_bg: float) -> np.ndarray:
     rgb = np.array([math.exp(log_rg), 1.0, math.exp(log_bg)])
     return rgb * (mean / rgb.mean())
+
+
+def _emission_jacobian(mean: float, log_rg: float, log_bg: float) -> np.ndarray:
+    """d emission (RGB) / d (mean, log r/g, log b/g): (3, 3)."""
+    rgb = np.array([math.exp(log_rg), 1.0, math.exp(log_bg)])
+    m = rgb.mean()
+    J = np.empty((3, 3))
+    J[:, 0] = rgb / m
+    for column, channel in ((1, 0), (2, 2)):      # d rgb / d log: rgb[channel] in that channel
+        d_rgb = np.zeros(3)
+        d_rgb[channel] = rgb[channel]
+        J[:, column] = mean * (d_rgb * m - rgb * rgb[channel] / 3.0) / m ** 2
+    return J
 
 
 def emission_names(light_path: str) -> tuple[str, str, str]:
@@ -171,6 +191,25 @@ class ParameterSpace:
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = zip(*(p.bounds for p in self.varying)) if self.varying else ((), ())
         return np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64)
+
+    def quantity_jacobian(self, z: np.ndarray) -> np.ndarray:
+        """d (sigma_t, rho, L_m, then each fitted light's emission R, G, B) / dz, the quantities
+        trials.Trials.jacobian differentiates the radiance by: (3 + 3 len(fitted_lights), len(z))."""
+        values = self.values(z)
+        column = {p.name: k for k, p in enumerate(self.varying)}
+        dx = {p.name: p.derivative(zi) for p, zi in zip(self.varying, z)}
+        J = np.zeros((3 + 3 * len(self.fitted_lights), len(z)))
+        if self.scene.medium is not None:
+            for row, name in enumerate(medium_names(self.scene.medium.path)):
+                if name in column:
+                    J[row, column[name]] = dx[name]
+        for a, i in enumerate(self.fitted_lights):
+            names = emission_names(self.scene.lights[i].path)
+            block = _emission_jacobian(*(values[n] for n in names))
+            for k, name in enumerate(names):
+                if name in column:
+                    J[3 + 3 * a:6 + 3 * a, column[name]] = block[:, k] * dx[name]
+        return J
 
     def scene_values(self, values: dict[str, float]) -> tuple[Medium | None, tuple[Light, ...]]:
         """The medium and the lights the renderer takes, for physical parameter values."""

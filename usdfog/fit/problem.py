@@ -28,6 +28,15 @@ NOISE_FLOOR = {"hdr": 0.01 / 255, "ldr": NOISE / np.sqrt(12)}
 JPEG_GOOD_ENOUGH = 10 * NOISE ** 2   # JPEG's block errors leave this much where the fit is right
 
 
+def display_slope(linear: np.ndarray, view: str | None = None) -> np.ndarray:
+    """d(display)/d(linear) per value, by central differences through the display transform (0 where
+    the display clips)."""
+    kw = {"view": view} if view else {}
+    h = np.maximum(1e-3 * np.abs(linear), 1e-6)
+    low = np.maximum(linear - h, 0.0)
+    return (display_encode(linear + h, **kw) - display_encode(low, **kw)) / (linear + h - low)
+
+
 class Problem:
     """The scene, the target and the patterns, with everything that does not depend on the fitted
     values computed once."""
@@ -120,6 +129,15 @@ class Problem:
     def residuals(self, radiance: np.ndarray) -> np.ndarray:
         """The objective's residuals (O = |r|^2) for linear radiance at `pixels`."""
         return self.objective.residuals(self.samples(radiance))
+
+    def residual_jacobian(self, radiance: np.ndarray, d_radiance: np.ndarray) -> np.ndarray:
+        """d residuals / d q for radiance at `pixels` and its derivative d_radiance (P, 3, K) by K
+        quantities q: through the display encoding's slope, the (linear) sampler and each residual's
+        derivative by its own sample's colour. (R, K)."""
+        d_display = display_slope(radiance, self.view)[..., None] * d_radiance
+        d_samples = self.sampler.apply(d_display[self.tap_pixels])                         # (N, 3, K)
+        per_sample = self.objective.sample_derivatives(self.samples(radiance))             # (R, 3)
+        return np.einsum("rc,rck->rk", per_sample, d_samples[self.objective.owners])
 
     def linear_samples(self, values: np.ndarray) -> np.ndarray:
         """Per-pixel values (P, ...) at the samples, through the luma filter: a linear map, so the

@@ -19,9 +19,9 @@ import dataclasses
 import numpy as np
 from scipy.optimize import nnls
 
-from ..images import display_decode, display_encode
+from ..images import display_decode
 from .params import ParameterSpace, emission_names, extinction_range, medium_names, ratios
-from .problem import Problem
+from .problem import Problem, display_slope
 from .trials import Trials, sigma_grid
 
 RHO_GRID = np.array([0.05, 0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 1.0])
@@ -33,14 +33,6 @@ CEILING = 1.0 - 0.5 / 255
 class Candidate:
     values: dict[str, float]     # parameter name -> physical value (every parameter of the space)
     cost: float                  # the scan's weighted linear least-squares cost
-
-
-def _display_slope(linear: np.ndarray, view: str | None) -> np.ndarray:
-    """d(display)/d(linear) per value, by central differences through the display transform."""
-    kw = {"view": view} if view else {}
-    h = np.maximum(1e-3 * np.abs(linear), 1e-6)
-    return (display_encode(linear + h, **kw) - display_encode(np.maximum(linear - h, 0.0), **kw)) / \
-        (linear + h - np.maximum(linear - h, 0.0))
 
 
 def scan(problem: Problem, trials: Trials, space: ParameterSpace) -> list[Candidate]:
@@ -60,7 +52,7 @@ def scan(problem: Problem, trials: Trials, space: ParameterSpace) -> list[Candid
     fog = objective.fog[keep]
     w = objective.weights[keep]
     term = np.where(fog, objective.alpha / max(w[fog].sum(), 1e-30), objective.beta / max(w[~fog].sum(), 1e-30))
-    rows = np.sqrt(w * term)[:, None] * _display_slope(target, problem.view)             # (N, 3)
+    rows = np.sqrt(w * term)[:, None] * display_slope(target, problem.view)             # (N, 3)
 
     geometry = np.array([scene.lights[i].geometry_factor for i in active])               # (L,)
     fixed_intensity = np.array([scene.lights[active[k]].radiant_intensity for k in fixed]).reshape(-1, 3)

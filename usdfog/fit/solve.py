@@ -146,6 +146,23 @@ class TrialCounter:
             return r
         return residuals
 
+    def jacobian_function(self, space: ParameterSpace):
+        """d residuals / dz from the decomposition (trials.py) and the chain through the display, the
+        sampler and the objective (problem.py), counted as one trial; None for trials the GL ray
+        caster marches (pixels, full), which get finite differences."""
+        if not self.evaluator.decomposed:
+            return None
+
+        def jacobian(z) -> np.ndarray:
+            if self.count >= self.max_evals:
+                raise Stop("budget")
+            medium, lights = space.scene_values(space.values(z))
+            radiance = self.evaluator.radiance(medium, lights)
+            d_radiance = self.evaluator.trials.jacobian(medium, lights, space.fitted_lights)
+            self.count += 1
+            return self.problem.residual_jacobian(radiance, d_radiance) @ space.quantity_jacobian(z)
+        return jacobian
+
     def objective(self, space: ParameterSpace) -> float:
         r = self.residual_function(space)(space.initial())
         return float(r @ r)
@@ -202,7 +219,7 @@ class _Fit:
         o = self.options
         outcome = self.method(self.trials.residual_function(space), space.initial(), space.bounds(),
                               max_evals=max(self.trials.left, 1), step=o.step, xatol=o.xatol, fatol=o.fatol,
-                              good_enough=self.threshold)
+                              good_enough=self.threshold, jacobian=self.trials.jacobian_function(space))
         if outcome.ended != "done":
             raise Stop(outcome.ended)
         return space.with_values(space.values(outcome.z)), outcome
@@ -237,7 +254,9 @@ class _Fit:
         sigma = np.zeros(0)
         for _ in range(MAX_ROUNDS):
             free = space.hold(set())
-            J = jacobian(self.trials.residual_function(free), free.initial(), free.bounds())
+            analytic = self.trials.jacobian_function(free)
+            J = analytic(free.initial()) if analytic else jacobian(self.trials.residual_function(free),
+                                                                     free.initial(), free.bounds())
             hold = to_hold(free.names, J)
             varying = [n for n in free.names if n not in hold]
             sigma = uncertainty(J[:, [free.names.index(n) for n in varying]])

@@ -48,8 +48,15 @@ class SigmaTable:
         return cls(scale, float(parts.sigma[-1]), CubicHermiteSpline(u, parts.table, slope, axis=2))
 
     def __call__(self, sigma_t: float) -> np.ndarray:
-        # Beyond the grid (the fit's upper bound, where its penalty takes over) the sums stay at the edge.
+        # Beyond the grid (the fit's upper bound) the sums stay at the edge.
         return self.spline(np.arcsinh(min(sigma_t, self.upper) / self.scale))
+
+    def slope(self, sigma_t: float) -> np.ndarray:
+        """dA/dsigma_t (zero beyond the grid, where the sums stay at the edge)."""
+        if sigma_t > self.upper:
+            return np.zeros_like(self(sigma_t))
+        u = np.arcsinh(sigma_t / self.scale)
+        return self.spline(u, 1) / (self.scale * np.cosh(u))
 
 
 class Trials:
@@ -72,6 +79,35 @@ class Trials:
             return self.table(sigma_t)
         p = self.parts
         return np.einsum("plkc,plk->plc", p.nodes, np.exp(-sigma_t * p.node_path))
+
+    def inscatter_slope(self, sigma_t: float) -> np.ndarray:
+        if self.table is not None:
+            return self.table.slope(sigma_t)
+        p = self.parts
+        return -np.einsum("plkc,plk->plc", p.nodes, p.node_path * np.exp(-sigma_t * p.node_path))
+
+    def jacobian(self, medium: Medium | None, lights: tuple[Light, ...], fitted: tuple[int, ...]) -> np.ndarray:
+        """d radiance / d (sigma_t, rho, L_m, then per light of `fitted` (scene indices) its emission
+        R, G, B): (P, 3, 3 + 3 len(fitted)). The radiance is linear in all but sigma_t (module docstring)."""
+        p = self.parts
+        sigma_t, rho, L_m = (medium.extinction, medium.albedo, medium.ambient) if medium else (0.0, 0.0, 0.0)
+        intensity = np.array([lights[i].radiant_intensity for i in self.active]).reshape(-1, 3)      # (L, 3)
+        decay = np.exp(-sigma_t * p.surface_path)[..., None]                                     # (P, L, 1)
+        surface = p.surface * decay
+        sums, slope = self.inscatter_sums(sigma_t), self.inscatter_slope(sigma_t)
+        fog_decay = np.exp(-sigma_t * p.path_in_fog)
+        J = np.zeros((len(p.path_in_fog), 3, 3 + 3 * len(fitted)))
+        d_sigma = -p.surface_path[..., None] * surface + rho * (sums + sigma_t * slope)
+        J[:, :, 0] = np.einsum("plc,lc->pc", d_sigma, intensity) + (rho * L_m * p.path_in_fog * fog_decay)[:, None]
+        J[:, :, 1] = np.einsum("plc,lc->pc", sigma_t * sums, intensity) + (L_m * (1.0 - fog_decay))[:, None]
+        J[:, :, 2] = (rho * (1.0 - fog_decay))[:, None]
+        per_unit = surface + rho * sigma_t * sums                                                 # (P, L, 3)
+        column = {int(i): k for k, i in enumerate(self.active)}
+        for a, i in enumerate(fitted):
+            if i in column:
+                for c in range(3):
+                    J[:, c, 3 + 3 * a + c] = lights[i].geometry_factor * per_unit[:, column[i], c]
+        return J
 
     def radiance(self, medium: Medium | None, lights: tuple[Light, ...]) -> np.ndarray:
         p = self.parts
