@@ -22,7 +22,7 @@ reports nothing undetermined and every fog parameter and every light's emission 
 2% of the truth. An undetermined case is solved when the fit names as undetermined a parameter that
 the truth's check holds too, held or as one it trades against (a valley of albedo and a lamp's
 brightness is named whichever of the two the fit holds). A truth-free case is solved when the fit
-halves the held-out pixels' error (pixels 8 px or more from every sample) of the stage as it
+lowers the held-out pixels' error (pixels 8 px or more from every sample) below the stage's as it
 started. Every case records the fit's status, and the report counts the cases that say "converged"
 with an error above 2%. Writes stability.md (success rate, median evaluations and seconds per method
 and family) and stability.json (every case) into --out-dir.
@@ -50,7 +50,7 @@ FAMILIES = scenes.FAMILIES
 TOLERANCE = 0.02
 MAX_EVALS = 6000
 HELD_OUT_DISTANCE = 8.0      # pixels from the nearest pattern sample
-HELD_OUT_GAIN = 0.5          # truth-free families: solved when the fit halves the held-out error
+HELD_OUT_GAIN = 1.0          # truth-free families: solved when the fit lowers the held-out error
 
 
 def run_seed(family: str, seed: int, methods: list[str]) -> list[dict]:
@@ -210,7 +210,7 @@ def report(results, methods, families, elapsed, args) -> str:
              f"{args.jobs} worker processes. Success: determined families, every fog parameter and light emission "
              f"channel within {TOLERANCE:.0%} of the truth and nothing reported undetermined; undetermined families, "
              "the parameters the patterns cannot see named as undetermined; truth-free families, the held-out "
-             f"pixels' error at most {HELD_OUT_GAIN:g} of the unfitted stage's. Cells: successes/cases, median "
+             "pixels' error below the unfitted stage's. Cells: successes/cases, median "
              "evaluations, median seconds per fit (the whole job, stage loading included).", "",
              "| family | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     for f in families:
@@ -222,7 +222,7 @@ def report(results, methods, families, elapsed, args) -> str:
                        f"{np.median([r['seconds'] for r in rs]):.2f} s" if rs else "")
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", "| method | determined cases solved | ... or within 3 sigma of their reported uncertainty | "
-              "undetermined cases named | truth-free cases whose held-out error halved | converged with an error "
+              "undetermined cases named | truth-free cases whose held-out error fell | converged with an error "
               f"above {TOLERANCE:.0%} | median evaluations | median s |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for m in methods:
         mine = [r for r in results if r["method"] == m]

@@ -6,7 +6,9 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from enum import Enum
 from pathlib import Path
@@ -33,15 +35,15 @@ CameraOpt = Annotated[Optional[str], typer.Option("--camera", help="Camera prim 
 TimeOpt = Annotated[Optional[float], typer.Option("--time", help="Time code to read every value at (default: Default).")]
 
 
-def _resolution(value: Optional[str]) -> Optional[tuple[int, int]]:
+def _resolution(value: Optional[str], option: str) -> Optional[tuple[int, int]]:
     if value is None:
         return None
     try:
         w, h = (int(v) for v in value.lower().split("x"))
     except ValueError:
-        raise typer.BadParameter(f"{value!r} is not WxH, e.g. 600x400") from None
+        raise typer.BadParameter(f"{value!r} is not WxH, e.g. 600x400", param_hint=option) from None
     if w < 1 or h < 1:
-        raise typer.BadParameter(f"{value!r}: width and height must be at least 1")
+        raise typer.BadParameter(f"{value!r}: width and height must be at least 1", param_hint=option)
     return w, h
 
 
@@ -69,7 +71,7 @@ def render(
     from .render import Renderer
     from .usd.read import read_scene
 
-    size = _resolution(resolution)
+    size = _resolution(resolution, "--resolution")
     check_output(output)
     started = time.perf_counter()
     scene = read_scene(stage, layers=layer, camera=camera, time=time_code)
@@ -222,7 +224,7 @@ def pattern_settings(
     from .usd.write import configure
 
     print(configure(stage, layer=layer, target=target, colorspace=colorspace, camera=camera,
-                    scene_resolution=_resolution(scene_resolution), alpha=alpha, beta=beta, lights=fit_light))
+                    scene_resolution=_resolution(scene_resolution, "--scene-resolution"), alpha=alpha, beta=beta, lights=fit_light))
 
 
 @app.command()
@@ -293,24 +295,64 @@ def version():
     print(__version__)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Python runs next so that every `with` block cleans up on its way out."""
+
+
+def _terminate(signum, frame):
+    raise Terminated()
+
+
+def _usage_line(exc: typer.TyperException) -> str:
+    """A usage error (typer's, from its click) as one line naming the option."""
+    kind = type(exc).__name__
+    if kind == "NoSuchOption":
+        maybe = f" (did you mean {', '.join(exc.possibilities)}?)" if exc.possibilities else ""
+        return f"{exc.option_name}: no such option{maybe}"
+    param = getattr(exc, "param", None)
+    hint = getattr(exc, "param_hint", None) or (param.opts[0] if param is not None and param.opts else None)
+    hint = hint if isinstance(hint, str) or hint is None else " / ".join(hint)
+    if kind == "MissingParameter":
+        return f"{hint or 'an argument'}: missing (see --help)"
+    message = getattr(exc, "message", None) or exc.format_message()
+    return f"{hint}: {message}" if hint else message
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; the one place where errors become exit codes (README, "Exit codes")."""
+    for stream in (sys.stdout, sys.stderr):   # file names that are not UTF-8 print escaped
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
+    previous = signal.signal(signal.SIGTERM, _terminate) if threading.current_thread() is threading.main_thread() else None
     try:
-        app(args=argv, prog_name="usdfog")
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 0 if exc.code is None else 1
-    except UsdFogError as exc:
-        print(f"usdfog: error: {exc}", file=sys.stderr)
+        result = app(args=argv, prog_name="usdfog", standalone_mode=False)
+        return result if isinstance(result, int) else 0
+    except typer.Exit as exc:
         return exc.exit_code
-    except KeyboardInterrupt:
+    except typer.Abort:
         print("usdfog: interrupted", file=sys.stderr)
+        return 130
+    except typer.TyperException as exc:   # usage errors
+        print(f"usdfog: error: {' '.join(_usage_line(exc).split())}", file=sys.stderr)
+        return getattr(exc, "exit_code", 2)
+    except UsdFogError as exc:
+        print(f"usdfog: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return exc.exit_code
+    except Terminated:
+        print("usdfog: terminated (SIGTERM)", file=sys.stderr)
+        return 128 + signal.SIGTERM
+    except KeyboardInterrupt:
+        print("usdfog: interrupted (SIGINT)", file=sys.stderr)
         return 130
     except Exception as exc:  # a bug: one line, with the traceback on request
         if os.environ.get("USDFOG_DEBUG"):
             raise
-        print(f"usdfog: internal error: {type(exc).__name__}: {exc} (set USDFOG_DEBUG=1 for a traceback)",
-              file=sys.stderr)
+        print(f"usdfog: internal error: {type(exc).__name__}: {' '.join(str(exc).split())} "
+              "(set USDFOG_DEBUG=1 for a traceback)", file=sys.stderr)
         return 1
-    return 0
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import os
 import pathlib
-import tempfile
 
 import numpy as np
 import OpenEXR
@@ -16,6 +14,7 @@ import PyOpenColorIO as ocio
 from scipy import ndimage
 
 from .errors import InputError, OutputError
+from .outputs import atomic_path, check_writable
 
 OCIO_CONFIG = "ocio://cg-config-latest"     # OCIO's built-in CG config
 SCENE_LINEAR = "Linear Rec.709 (sRGB)"      # the rendering colour space: UsdLux colours are Rec.709 primaries
@@ -55,32 +54,8 @@ def check_output(path: str | os.PathLike, formats=OUTPUT_FORMATS) -> pathlib.Pat
     parent = path.parent if str(path.parent) else pathlib.Path(".")
     if not parent.is_dir():
         raise OutputError(f"{path}: directory {parent} does not exist")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise OutputError(f"{path}: not writable")
-    # os.access says yes to root everywhere; creating the sibling temp file is the real test.
-    with atomic_path(path, replace=False):
-        pass
+    check_writable(path)
     return path
-
-
-@contextlib.contextmanager
-def atomic_path(path: pathlib.Path, replace: bool = True):
-    """A temporary sibling of `path` (same suffix) that replaces `path` only on success."""
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-        os.close(fd)
-    except OSError as exc:
-        raise OutputError(f"{path}: not writable ({exc.strerror})") from None
-    try:
-        yield tmp
-        if replace:
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-    except OSError as exc:
-        raise OutputError(f"{path}: cannot write ({exc.strerror})") from None
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
 
 
 def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, view: str = DEFAULT_VIEW,

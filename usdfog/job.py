@@ -18,12 +18,14 @@ from .fit.evaluator import Evaluator, TrialOptions
 from .fit.problem import Problem
 from .fit.solve import FitOptions, FitResult, Held, fit
 from .images import check_output, read_target
+from .outputs import Outputs, check_writable
 from .patterns import filter_orders
 from .usd import read as usd_read
 from .usd import write as usd_write
-from .usd.stage import open_stage
+from .usd.stage import open_stage, used_files
 
 LAYER_FORMATS = (".usda", ".usdc", ".usd")
+REPORT_FILES = ("contact_sheet.png", "convergence.png")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,19 +157,31 @@ def default_output(stage: pathlib.Path) -> pathlib.Path:
     return stage.with_name(f"{stage.name.rsplit('.', 1)[0]}.fogfit.usda")
 
 
-def _check_outputs(job: FitJob, inputs: list[pathlib.Path]) -> pathlib.Path:
+def _check_outputs(job: FitJob, inputs: dict[str, str]) -> tuple[pathlib.Path, pathlib.Path | None]:
+    """The job's outputs (the layer, the report directory), refused before any work when one is an
+    input (`inputs`: real path -> what it is) or cannot be written."""
     out = pathlib.Path(job.out) if job.out else default_output(pathlib.Path(job.stage))
     check_output(out, LAYER_FORMATS)
-    real_inputs = {os.path.realpath(p) for p in inputs}
-    if os.path.realpath(out) in real_inputs:
-        raise OutputError(f"--out {out}: is one of the inputs; usdfog never overwrites its inputs")
-    if job.report is not None:
-        report = pathlib.Path(job.report)
+    real = os.path.realpath(out)
+    if real in inputs:
+        raise OutputError(f"--out {out}: is an input ({inputs[real]}); usdfog never overwrites its inputs")
+    if job.into is not None and real == os.path.realpath(job.into):
+        raise OutputError(f"--out {out}: is the --into shot; the layer must be a file of its own")
+    report = None if job.report is None else pathlib.Path(job.report)
+    if report is not None:
         if report.exists() and not report.is_dir():
             raise OutputError(f"--report {report}: exists and is not a directory")
-        if not (report if report.exists() else report.parent if str(report.parent) else pathlib.Path(".")).is_dir():
+        parent = report.parent if str(report.parent) else pathlib.Path(".")
+        if not report.exists() and not parent.is_dir():
             raise OutputError(f"--report {report}: its parent directory does not exist")
-    return out
+        for name in REPORT_FILES:
+            if os.path.realpath(report / name) in inputs:
+                raise OutputError(f"--report {report}: its {name} would overwrite an input")
+        try:
+            check_writable(report / REPORT_FILES[0] if report.exists() else report)
+        except OutputError:
+            raise OutputError(f"--report {report}: not writable") from None
+    return out, report
 
 
 def _overrides(written: dict[str, object]) -> dict[str, dict[str, object]]:
@@ -205,21 +219,28 @@ def _held_warning(name: str, held: Held) -> str:
 
 
 def run_fit(job: FitJob, progress=None) -> FitSummary:
-    """Read, fit, write. `progress(n, objective)` sees each improvement."""
+    """Read, fit, write. `progress(n, objective)` sees each improvement. Every file the stage
+    composes, the target, and the `--into` shot with what it composes are inputs: never written,
+    hashed before and checked after. Every output is checked before the fit and written after it,
+    all together (outputs.Outputs)."""
     started = time.perf_counter()
     stage_path = pathlib.Path(job.stage)
     stage = open_stage(stage_path, job.layers)
-    inputs = [stage_path, *map(pathlib.Path, job.layers)]
-    out = _check_outputs(job, inputs)
+    inputs = {real: f"a layer of the stage, {name}" for real, name in used_files(stage).items()}
     settings = usd_read.read_fit_settings(stage)
     if settings is None or not settings.patterns:
         raise SceneError(f"{stage_path}: no control patterns (add some with `usdfog pattern add`)")
     target_path = pathlib.Path(job.target) if job.target else (pathlib.Path(settings.target) if settings.target else None)
     if target_path is None:
         raise InputError(f"{stage_path}: no target image: give --target or set it with `usdfog pattern settings`")
-    inputs.append(target_path)
-    shot = usd_write.check_shot(job.into, stage) if job.into else None
-    hashes = {str(p.resolve()): _sha256(p) for p in inputs if p.is_file()}
+    inputs.setdefault(os.path.realpath(target_path), "the target image")
+    if job.into is not None:   # the shot's root layer is an output; what it composes are inputs
+        _, shot_files = usd_write.check_shot(job.into, stage)
+        shot_files.pop(os.path.realpath(job.into), None)
+        inputs.update({real: f"a layer of the --into shot, {name}" for real, name in shot_files.items()
+                       if real not in inputs})
+    out, report = _check_outputs(job, inputs)
+    hashes = {real: _sha256(real) for real in inputs if os.path.isfile(real)}
 
     scene = usd_read.read_stage(stage, camera=settings.camera, time=job.time)
     target = read_target(target_path, job.target_colorspace or settings.target_colorspace)
@@ -237,17 +258,24 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
             threshold=result.threshold, evaluations=result.evaluations, seconds=time.perf_counter() - started,
             parameters=result.x, undetermined=result.held, uncertainty=result.uncertainty,
             model=model_choice(problem, evaluator, result), into=job.into if write else None,
-            report=job.report if write else None, warnings=tuple(warnings))
+            report=report if write else None, warnings=tuple(warnings))
         if write:
-            usd_write.write_fit_layer(out, stage, _overrides(result.written),
-                                      usd_write.provenance(summary, scene, target, job, hashes))
-            if shot is not None:
-                summary = dataclasses.replace(summary, warnings=summary.warnings + tuple(
-                    usd_write.insert_sublayer(shot, out, list(result.written))))
-            if job.report is not None:
-                from .fit.report import write_report
-                write_report(pathlib.Path(job.report), problem, evaluator, result)
-    for path, digest in hashes.items():
-        if _sha256(path) != digest:  # a bug, never expected: say so loudly
-            raise RuntimeError(f"input {path} changed during the fit")
+            layer = usd_write.fit_layer(stage, _overrides(result.written),
+                                        usd_write.provenance(summary, scene, target, job, hashes))
+            with Outputs() as outputs:
+                usd_write.export(layer, outputs.stage(out), out)
+                if report is not None:
+                    from .fit.report import write_report
+                    write_report(outputs, report, problem, evaluator, result)
+                if job.into is None:
+                    outputs.commit()
+                else:   # re-read, edit and replace the shot under its lock: no other job's edit is lost
+                    with usd_write.shot_lock(job.into):
+                        shot_warnings = usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)),
+                                                                  out, list(result.written))
+                        outputs.commit()
+                    summary = dataclasses.replace(summary, warnings=summary.warnings + tuple(shot_warnings))
+    for real, digest in hashes.items():
+        if _sha256(real) != digest:  # a bug, never expected: say so loudly
+            raise RuntimeError(f"input {real} changed during the fit")
     return dataclasses.replace(summary, seconds=time.perf_counter() - started)

@@ -7,7 +7,8 @@ import pathlib
 import numpy as np
 import OpenImageIO as oiio
 
-from ..images import atomic_path, display_encode
+from ..errors import OutputError
+from ..images import display_encode
 from ..patterns import sample_points
 
 COLORS = {"glow": (1.0, 0.85, 0.1), "fog": (0.2, 0.9, 1.0), "ray": (1.0, 0.3, 0.9)}
@@ -53,18 +54,18 @@ def contact_sheet(problem, evaluator, result) -> np.ndarray:
     return sheet.get_pixels(oiio.FLOAT)
 
 
-def write_report(directory: pathlib.Path, problem, evaluator, result):
+def write_report(outputs, directory: pathlib.Path, problem, evaluator, result):
+    """The report's files (job.REPORT_FILES), staged in `outputs` (usdfog.outputs.Outputs)."""
     import matplotlib
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    directory.mkdir(parents=True, exist_ok=True)
+    outputs.directory(directory)
     sheet = contact_sheet(problem, evaluator, result)
-    path = directory / "contact_sheet.png"
-    with atomic_path(path) as tmp:
-        out = oiio.ImageBuf(oiio.ImageSpec(sheet.shape[1], sheet.shape[0], 3, oiio.FLOAT))
-        out.set_pixels(oiio.ROI(), np.ascontiguousarray(sheet))
-        out.write(tmp, "uint8")
+    out = oiio.ImageBuf(oiio.ImageSpec(sheet.shape[1], sheet.shape[0], 3, oiio.FLOAT))
+    out.set_pixels(oiio.ROI(), np.ascontiguousarray(sheet))
+    if not out.write(str(outputs.stage(directory / "contact_sheet.png")), "uint8"):
+        raise OutputError(f"{directory / 'contact_sheet.png'}: cannot write ({out.geterror()})")
     evals, values = zip(*result.history) if result.history else ((0,), (result.objective,))
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
     ax.step(evals, values, where="post")
@@ -74,6 +75,5 @@ def write_report(directory: pathlib.Path, problem, evaluator, result):
     ax.set_title("usdfog fit: convergence")
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    with atomic_path(directory / "convergence.png") as tmp:
-        fig.savefig(tmp, format="png")
+    fig.savefig(outputs.stage(directory / "convergence.png"), format="png")
     plt.close(fig)

@@ -1,9 +1,17 @@
-"""Opening stages: the checks that turn USD's diagnostics into one-line errors."""
+"""Opening stages: the checks that turn USD's diagnostics into one-line errors.
+
+USD reports what it cannot compose (a missing or garbage sublayer, a reference or payload to
+nothing, a cycle) as warnings on stderr and composes the rest. For usdfog those are input errors:
+stages are opened inside a Tf.DiagnosticTrap, so nothing of USD's reaches the terminal raw, and the
+first composition error becomes an InputError naming the layer and the arc.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pathlib
+import stat
 
 from pxr import Sdf, Tf, Usd
 
@@ -20,21 +28,47 @@ def _first_line(exc: Exception) -> str:
     return type(exc).__name__
 
 
+def one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+@contextlib.contextmanager
+def quiet():
+    """USD's diagnostics trapped and dropped: callers turn what matters into errors of their own."""
+    with Tf.DiagnosticTrap() as trap:
+        try:
+            yield trap
+        finally:
+            trap.Clear()
+
+
+def check_readable(path: pathlib.Path, what: str):
+    """A regular, readable file, or an InputError naming it (a FIFO would block the reader)."""
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such {what} file") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the {what} file ({exc.strerror})") from None
+    if stat.S_ISDIR(mode):
+        raise InputError(f"{path}: is a directory, not a {what} file")
+    if not stat.S_ISREG(mode):
+        raise InputError(f"{path}: is not a regular file (a {what} file must be one)")
+    if not os.access(path, os.R_OK):
+        raise InputError(f"{path}: {what} file is not readable")
+
+
 def open_layer(path: str | os.PathLike, what: str = "stage") -> Sdf.Layer:
     """Open a USD layer read-only, or raise InputError naming the file."""
     path = pathlib.Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: no such {what} file")
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory, not a {what} file")
-    if not os.access(path, os.R_OK):
-        raise InputError(f"{path}: {what} file is not readable")
+    check_readable(path, what)
     if not Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".")):
         raise InputError(f"{path}: not a USD file (unknown extension {path.suffix or '(none)'})")
-    try:
-        layer = Sdf.Layer.FindOrOpen(str(path))
-    except Tf.ErrorException as exc:
-        raise InputError(f"{path}: not a readable USD file ({_first_line(exc)})") from None
+    with quiet():
+        try:
+            layer = Sdf.Layer.FindOrOpen(str(path))
+        except Tf.ErrorException as exc:
+            raise InputError(f"{path}: not a readable USD file ({_first_line(exc)})") from None
     if layer is None:
         raise InputError(f"{path}: not a readable USD file")
     return layer
@@ -42,12 +76,27 @@ def open_layer(path: str | os.PathLike, what: str = "stage") -> Sdf.Layer:
 
 def open_stage(path: str | os.PathLike, layers=()) -> Usd.Stage:
     """The stage at `path`, with `layers` as the strongest sublayers of an anonymous session layer
-    (first is strongest). Payloads are loaded. Nothing is written to disk."""
+    (first is strongest). Payloads are loaded. Nothing is written to disk. A stage that does not
+    compose whole (composition errors) is an InputError."""
     root = open_layer(path)
     session = Sdf.Layer.CreateAnonymous("usdfog-session")
     for extra in layers:
         session.subLayerPaths.append(open_layer(extra, "layer").identifier)
-    try:
-        return Usd.Stage.Open(root, session, Usd.Stage.LoadAll)
-    except Tf.ErrorException as exc:
-        raise InputError(f"{path}: cannot compose the stage ({_first_line(exc)})") from None
+    with quiet():
+        try:
+            stage = Usd.Stage.Open(root, session, Usd.Stage.LoadAll)
+        except Tf.ErrorException as exc:
+            raise InputError(f"{path}: cannot compose the stage ({_first_line(exc)})") from None
+        errors = stage.GetCompositionErrors()
+    if errors:
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        raise InputError(f"{path}: does not compose: {one_line(errors[0])}{more}")
+    return stage
+
+
+def used_files(stage: Usd.Stage) -> dict[str, str]:
+    """Every file the stage composes (root, sublayers, references, payloads, at any depth, and the
+    session layer's), real path -> the layer's identifier."""
+    with quiet():
+        layers = stage.GetUsedLayers()
+    return {os.path.realpath(layer.realPath): layer.identifier for layer in layers if layer.realPath}

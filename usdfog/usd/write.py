@@ -7,12 +7,13 @@ import os
 import pathlib
 import re
 
+import filelock
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, Vt
 
 from ..errors import InputError, OutputError, SceneError
-from ..images import atomic_path
+from ..outputs import atomic_path, check_writable
 from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE
-from .stage import open_layer, open_stage
+from .stage import open_layer, open_stage, quiet, used_files
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _F = Sdf.ValueTypeNames
@@ -38,10 +39,9 @@ def _edit_layer(stage_path, layer_path) -> tuple[Sdf.Layer, pathlib.Path, bool]:
 
 
 def _save(layer: Sdf.Layer, path: pathlib.Path, new: bool):
-    if new or layer.anonymous:
-        _export(layer, path)
-    elif not layer.Save():
-        raise OutputError(f"{path}: cannot save the layer")
+    """Write the edited layer atomically (Sdf's Save writes in place)."""
+    check_writable(path)
+    _export(layer, path)
 
 
 def _settings_spec(layer: Sdf.Layer, composed: Usd.Stage) -> Sdf.PrimSpec:
@@ -201,13 +201,12 @@ def provenance(summary, scene, target, job, hashes: dict[str, str]) -> dict:
     }
 
 
-def write_fit_layer(path, stage: Usd.Stage, overrides: dict[str, dict[str, object]], provenance: dict) -> pathlib.Path:
-    """An anonymous layer of `over` opinions, exported atomically to `path`.
+def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provenance: dict) -> Sdf.Layer:
+    """An anonymous layer of `over` opinions (`export` writes it).
 
     overrides: prim path -> {attribute name: value}. Lights inside instances get
     `instanceable = false` on their instance root, since opinions under an instance are ignored.
     """
-    path = pathlib.Path(path)
     layer = Sdf.Layer.CreateAnonymous(".usda")
     with Sdf.ChangeBlock():
         for prim_path, attrs in overrides.items():
@@ -235,40 +234,65 @@ def write_fit_layer(path, stage: Usd.Stage, overrides: dict[str, dict[str, objec
         layer.defaultPrim = default.GetName()
     elif roots:
         layer.defaultPrim = roots[0]
-    _export(layer, path)
-    return path
+    return layer
 
 
-def check_shot(shot_path, stage: Usd.Stage) -> Sdf.Layer:
-    """The shot layer `--into` will edit; refuse one that does not compose the stage."""
+def export(layer: Sdf.Layer, path: pathlib.Path, target: pathlib.Path | None = None):
+    """Write `layer` to `path` as it stands (a staged temporary file; `target` names the file it will
+    become, for messages)."""
+    if not layer.Export(str(path)):
+        raise OutputError(f"{target or path}: cannot write the layer")
+
+
+def check_shot(shot_path, stage: Usd.Stage) -> tuple[Sdf.Layer, dict[str, str]]:
+    """The shot layer `--into` will edit and the files it composes (real path -> identifier) but
+    earlier fit layers; refuse a shot that is the stage, cannot be written, or does not compose the
+    stage."""
     shot = open_layer(shot_path, "shot")
     stage_real = os.path.realpath(stage.GetRootLayer().realPath)
     if os.path.realpath(shot.realPath) == stage_real:
         raise InputError(f"--into {shot_path}: is the stage itself; usdfog never modifies its input stage")
-    if not os.access(shot.realPath, os.W_OK):
-        raise OutputError(f"--into {shot_path}: not writable")
-    composed = Usd.Stage.Open(shot)  # keep it alive: its layers expire with it
-    used = {os.path.realpath(l.realPath) for l in composed.GetUsedLayers() if l.realPath}
+    try:
+        check_writable(pathlib.Path(shot.realPath))
+    except OutputError:
+        raise OutputError(f"--into {shot_path}: not writable") from None
+    composed = open_stage(shot_path)
+    used = used_files(composed)
     if stage_real not in used:
         raise InputError(f"--into {shot_path}: does not compose the stage {stage.GetRootLayer().realPath}")
-    return shot
+    # Earlier fit layers the shot lists (usdfog provenance in their layer data) are its own outputs:
+    # a re-fit may replace one. The rest of what it composes is input.
+    with quiet():
+        fits = {os.path.realpath(l.realPath) for l in composed.GetUsedLayers()
+                if l.realPath and "usdfog" in l.customLayerData}
+    return shot, {real: name for real, name in used.items() if real not in fits}
 
 
-def insert_sublayer(shot: Sdf.Layer, layer_path, fitted: list[str]) -> list[str]:
-    """Make `layer_path` the shot's strongest sublayer (idempotent); return warnings about opinions in
-    the shot's root layer that still win over fitted attributes (`fitted`: "prim.attr" paths)."""
+def shot_lock(shot_path) -> filelock.FileLock:
+    """The lock every `--into` of this shot takes while it re-reads, edits and replaces it: a hidden
+    sibling, `.<name>.usdfog-lock` (it stays; holding it is what counts)."""
+    path = pathlib.Path(os.path.realpath(shot_path))
+    return filelock.FileLock(str(path.with_name(f".{path.name}.usdfog-lock")))
+
+
+def insert_sublayer(shot_path, staged: pathlib.Path, layer_path, fitted: list[str]) -> list[str]:
+    """Write to `staged` the shot as it is on disk now (call it under `shot_lock`) with `layer_path` as
+    its strongest sublayer (idempotent); return warnings about opinions in the shot's root layer that
+    still win over fitted attributes (`fitted`: "prim.attr" paths)."""
+    shot_real = os.path.realpath(shot_path)
+    with quiet():
+        shot = Sdf.Layer.OpenAsAnonymous(shot_real)   # fresh from disk, not the registry's copy
+    if shot is None:
+        raise InputError(f"--into {shot_path}: not a readable USD file")
     layer_real = os.path.realpath(layer_path)
-    relative = _dot_relative(os.path.relpath(layer_real, os.path.dirname(shot.realPath)))
+    relative = _dot_relative(os.path.relpath(layer_real, os.path.dirname(shot_real)))
     keep = [p for p in shot.subLayerPaths
-            if os.path.realpath(Sdf.ComputeAssetPathRelativeToLayer(shot, p)) != layer_real]
+            if os.path.realpath(os.path.join(os.path.dirname(shot_real), p)) != layer_real]
     shot.subLayerPaths = [relative] + keep
-    if not shot.Save():
-        raise OutputError(f"{shot.realPath}: cannot save")
+    export(shot, staged, pathlib.Path(shot_path))
     warnings = []
-    composed = Usd.Stage.Open(shot)
     for attr_path in fitted:
-        attr = composed.GetAttributeAtPath(attr_path)
-        stack = attr.GetPropertyStack() if attr else []
-        if stack and stack[0].layer == shot:
-            warnings.append(f"{shot.realPath}: its own opinion on {attr_path} still wins over the fitted value")
+        spec = shot.GetAttributeAtPath(attr_path)
+        if spec and (spec.HasDefaultValue() or shot.GetNumTimeSamplesForPath(attr_path)):
+            warnings.append(f"{shot_real}: its own opinion on {attr_path} still wins over the fitted value")
     return warnings
