@@ -93,8 +93,13 @@ def test_no_patterns(tmp_path, capsys):
 
 
 def test_light_to_fit_that_is_not_a_light(shot, capsys):
-    assert run(capsys, "pattern", "settings", shot, "--fit-light", "/World/Geometry/Road")[0] == 0
-    _fails(capsys, shot, 4, "/World/Geometry/Road", "not a light")
+    # Refused where it is set ...
+    code, _, err = run(capsys, "pattern", "settings", shot, "--fit-light", "/World/Geometry/Road")
+    assert code == 4 and err.strip() == "usdfog: error: --fit-light /World/Geometry/Road: is a Mesh, not a light"
+    # ... and where a hand-written layer sets it.
+    layer = shot.parent / "lights.usda"
+    layer.write_text('#usda 1.0\nover "UsdFogFit" {\n    rel usdfog:fit:lights = </World/Geometry/Road>\n}\n')
+    _fails(capsys, shot, 4, "/World/Geometry/Road", "not a light", args=("--layer", layer))
 
 
 def test_render_that_is_not_finite(shot, capsys):

@@ -114,8 +114,8 @@ def test_a_held_parameter_is_kept_at_the_stage_only_within_the_threshold(tmp_pat
     """mixed-lights-8 seed 6: the fit reached the truth (objective 2e-14), then held two parameters the
     patterns cannot see at the stage's values, which raised the objective to 1e-6, 13 times what the
     target explains, and ended "local-minimum" after oscillating. The stage's values are kept only
-    where the fit stays within the threshold; here the fitted ones stay."""
+    where the fit stays within the threshold."""
     stage, _ = _case(tmp_path, "mixed-lights-8", 6)
     summary = _fit(stage=stage, steps=scenes.STEPS, out=tmp_path / "fit.usda")
-    assert summary["status"] == "converged"
-    assert summary["undetermined"] and all(u["kept"] == "fit" for u in summary["undetermined"].values())
+    assert summary["status"] == "converged" and summary["undetermined"]
+    assert summary["objective"]["final"] <= summary["objective"]["threshold"]

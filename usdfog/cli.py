@@ -32,7 +32,18 @@ StageArg = Annotated[Path, typer.Argument(help="The USD stage (never modified)."
 LayerOpt = Annotated[list[Path], typer.Option("--layer", readable=False, help="Extra layer composed over the stage, "
                                               "strongest first (in a session layer; no file is touched).")]
 CameraOpt = Annotated[Optional[str], typer.Option("--camera", help="Camera prim path (default: the stage's only camera).")]
-TimeOpt = Annotated[Optional[float], typer.Option("--time", help="Time code to read every value at (default: Default).")]
+def _finite(value: Optional[float]) -> Optional[float]:
+    """Option callback: a number, not nan or inf."""
+    if value is not None and not math.isfinite(value):
+        raise typer.BadParameter(f"{value} is not a finite number")
+    return value
+
+
+TimeOpt = Annotated[Optional[float], typer.Option("--time", callback=_finite,
+                                                  help="Time code to read every value at (default: Default).")]
+
+
+MAX_SIDE = 16384      # pixels: the largest image side usdfog renders or fits against
 
 
 def _resolution(value: Optional[str], option: str) -> Optional[tuple[int, int]]:
@@ -44,7 +55,17 @@ def _resolution(value: Optional[str], option: str) -> Optional[tuple[int, int]]:
         raise typer.BadParameter(f"{value!r} is not WxH, e.g. 600x400", param_hint=option) from None
     if w < 1 or h < 1:
         raise typer.BadParameter(f"{value!r}: width and height must be at least 1", param_hint=option)
+    if max(w, h) > MAX_SIDE:
+        raise typer.BadParameter(f"{value!r}: a side above {MAX_SIDE} pixels", param_hint=option)
     return w, h
+
+
+def _view(value: str) -> str:
+    """Option callback: a view of the sRGB display."""
+    from .images import views
+    if value not in views():
+        raise typer.BadParameter(f"{value!r} is not a view of the sRGB display ({', '.join(views())})")
+    return value
 
 
 def _note(message: str):
@@ -63,7 +84,7 @@ def render(
                                                  f"ray (default: {RenderOptions.steps}).")] = None,
     time_code: TimeOpt = None,
     shadows: Annotated[bool, typer.Option(help="Shadow maps for god rays and cast shadows.")] = True,
-    view: Annotated[str, typer.Option(help="OpenColorIO view of the sRGB display, for .png.")] = "Un-tone-mapped",
+    view: Annotated[str, typer.Option(callback=_view, help="OpenColorIO view of the sRGB display, for .png.")] = "Un-tone-mapped",
 ):
     """Render STAGE's fog and lights with usdfog's ray caster."""
     from . import camera as cam
@@ -150,8 +171,9 @@ def pattern_add(
                                                  "(default: the schema's, 4).")] = None,
     samples: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="Samples per circle (glow) or "
                                                    "along the line (default: the schema's, 16).")] = None,
-    weight: Annotated[Optional[float], typer.Option(min=0.0, show_default=False, help="Relative weight of the "
-                                                    "pattern's samples (default: the schema's, 1).")] = None,
+    weight: Annotated[Optional[float], typer.Option(min=0.0, callback=_finite, show_default=False,
+                                                    help="Relative weight of the pattern's samples (default: the "
+                                                    "schema's, 1).")] = None,
     name: Annotated[Optional[str], typer.Option(help="Prim name (default: kind and a number).")] = None,
     layer: PatternLayerOpt = None,
 ):
@@ -166,6 +188,10 @@ def pattern_add(
     else:
         scene_points = _points(scene, 2, "--scene")
     target_points = _points(target, 2, "--target")
+    for option, points in (("--scene", scene_points if kind is not Kind.ray else None), ("--target", target_points)):
+        if points is not None and points[0] == points[1]:
+            raise typer.BadParameter(f"{scene if option == '--scene' else target!r}: the two points coincide "
+                                     "(a pattern needs a length)", param_hint=option)
     path = add_pattern(stage, kind.value, scene_points, target_points, light=light, rings=rings, samples=samples,
                        weight=weight, name=name, layer=layer)
     print(path)
@@ -215,8 +241,8 @@ def pattern_settings(
     colorspace: Annotated[Optional[str], typer.Option("--target-colorspace", help="OCIO colour space of the target.")] = None,
     camera: CameraOpt = None,
     scene_resolution: Annotated[Optional[str], typer.Option(help="WxH of the scene image the patterns are drawn on.")] = None,
-    alpha: Annotated[Optional[float], typer.Option(min=0.0, help="Weight of E_fog.")] = None,
-    beta: Annotated[Optional[float], typer.Option(min=0.0, help="Weight of E_light.")] = None,
+    alpha: Annotated[Optional[float], typer.Option(min=0.0, callback=_finite, help="Weight of E_fog.")] = None,
+    beta: Annotated[Optional[float], typer.Option(min=0.0, callback=_finite, help="Weight of E_light.")] = None,
     fit_light: Annotated[Optional[list[str]], typer.Option("--fit-light", help="A light to fit (repeat; default all).")] = None,
     layer: PatternLayerOpt = None,
 ):

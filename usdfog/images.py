@@ -28,6 +28,11 @@ def _config() -> ocio.Config:
     return ocio.Config.CreateFromFile(OCIO_CONFIG)
 
 
+def views() -> tuple[str, ...]:
+    """The views of the sRGB display in the OCIO config."""
+    return tuple(_config().getViews(DISPLAY))
+
+
 @functools.cache
 def _display_processor(view: str, source: str = SCENE_LINEAR):
     config = _config()

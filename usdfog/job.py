@@ -26,6 +26,7 @@ from .usd.stage import open_stage, used_files
 
 LAYER_FORMATS = (".usda", ".usdc", ".usd")
 REPORT_FILES = ("contact_sheet.png", "convergence.png")
+UNCERTAIN = 0.02     # a determined parameter less certain than this (1 sigma) is named in a warning
 
 
 @dataclasses.dataclass(frozen=True)
@@ -248,6 +249,8 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
     with Evaluator(problem, job.trials) as evaluator:
         result = fit(problem, evaluator, job.options, callback=progress)
         warnings = [_held_warning(name, held) for name, held in result.held.items()]
+        warnings += [f"{name}: determined to about {100 * sigma:.2g}% only (1 sigma of its working scale under "
+                     "8-bit noise in the target)" for name, sigma in result.uncertainty.items() if sigma > UNCERTAIN]
         if not result.converged:
             warnings.append(f"not converged ({result.status}): {result.message}")
         warnings += usd_read.animated_overrides(stage, result.written)

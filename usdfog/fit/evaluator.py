@@ -62,11 +62,9 @@ class Evaluator:
         scene = problem.scene
         self.renderer = Renderer(scene, *problem.size)
         try:
-            self.step_error = 0.0
-            if options.steps is not None:
-                self.steps = options.steps
-            elif options.mode == "full":
-                self.steps = RenderOptions().steps
+            if options.steps is not None or options.mode == "full":
+                self.steps = options.steps or RenderOptions().steps
+                self.step_error = self._step_error(self.steps)
             else:
                 tolerance = options.tolerance or STEP_TOLERANCE["hdr" if problem.target.hdr else "ldr"]
                 self.steps, self.step_error = self._choose_steps(tolerance)
@@ -102,24 +100,31 @@ class Evaluator:
         """The whole scene image at the fit's step count (True: the stage's medium)."""
         return self.renderer.render(lights, medium, self.steps)
 
-    def _choose_steps(self, tolerance: float) -> tuple[int, float]:
-        """Double the step count until N and 2N differ by less than `tolerance` (RMS over the samples'
-        pixels, at most PROBE_PIXELS of them) in display values, with the fog made visible (its
-        start may be clear air). Returns 2N and that difference. The RMS, not the maximum: a handful
-        of pixels along shadow edges converge more slowly than the rest (shaders/raycast.glsl)."""
+    def _look(self, steps: int) -> np.ndarray | None:
+        """Display values at (at most PROBE_PIXELS of) the samples' pixels at `steps`, with the fog made
+        visible (its start may be clear air); None without fog."""
         medium = self.problem.scene.medium
         if medium is None:
-            return 1, 0.0
-        probe = visible(medium)
+            return None
         pixels = self.problem.pixels[::-(-len(self.problem.pixels) // PROBE_PIXELS)]
+        return display_encode(self.renderer.render_pixels(pixels, None, visible(medium), steps))
 
-        def look(n):
-            return display_encode(self.renderer.render_pixels(pixels, None, probe, n))
+    def _step_error(self, steps: int) -> float:
+        """The quadrature error of `steps` (for the fit's threshold): its RMS difference from twice as
+        many. The RMS, not the maximum: a handful of pixels along shadow edges converge more slowly than
+        the rest (shaders/raycast.glsl)."""
+        fine = self._look(2 * steps)
+        return 0.0 if fine is None else float(np.sqrt(np.mean((self._look(steps) - fine) ** 2)))
 
+    def _choose_steps(self, tolerance: float) -> tuple[int, float]:
+        """Double the step count from MIN_STEPS / 2 until N and 2N differ by less than `tolerance`
+        (_step_error); returns 2N and that difference."""
+        if self.problem.scene.medium is None:
+            return 1, 0.0
         n = MIN_STEPS // 2
-        previous = look(n)
+        previous = self._look(n)
         while True:
-            current = look(2 * n)
+            current = self._look(2 * n)
             error = float(np.sqrt(np.mean((current - previous) ** 2)))
             if error < tolerance or 2 * n >= MAX_STEPS:
                 return 2 * n, error

@@ -13,7 +13,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, Vt
 from ..errors import InputError, OutputError, SceneError
 from ..outputs import atomic_path, check_writable
 from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE
-from .stage import open_layer, open_stage, quiet, used_files
+from .stage import check_readable, open_layer, open_stage, quiet, used_files
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _F = Sdf.ValueTypeNames
@@ -55,6 +55,15 @@ def _settings_spec(layer: Sdf.Layer, composed: Usd.Stage) -> Sdf.PrimSpec:
     return Sdf.PrimSpec(layer, SETTINGS_PATH.lstrip("/"), specifier, "" if exists else SETTINGS_TYPE)
 
 
+def _light_prim(composed: Usd.Stage, path: str | None, option: str) -> Usd.Prim:
+    prim = composed.GetPrimAtPath(path) if path and Sdf.Path.IsValidPathString(path) else None
+    if not prim:
+        raise SceneError(f"{option} {path}: no such prim")
+    if not prim.HasAPI(UsdLux.LightAPI):
+        raise SceneError(f"{option} {path}: is a {prim.GetTypeName() or 'typeless prim'}, not a light")
+    return prim
+
+
 def _set(spec: Sdf.PrimSpec, name: str, type_name, value, uniform: bool = True):
     attr = spec.attributes.get(name) or Sdf.AttributeSpec(
         spec, name, type_name, Sdf.VariabilityUniform if uniform else Sdf.VariabilityVarying)
@@ -86,11 +95,7 @@ def add_pattern(stage_path, kind: str, scene, target, *, light: str | None = Non
     if composed.GetPrimAtPath(prim_path):
         raise SceneError(f"{prim_path}: a pattern of that name exists; remove it first or choose another --name")
     if kind == "ray":
-        lamp = composed.GetPrimAtPath(light) if light and Sdf.Path.IsValidPathString(light) else None
-        if not lamp:
-            raise SceneError(f"--light {light}: no such prim")
-        if not lamp.HasAPI(UsdLux.LightAPI):
-            raise SceneError(f"--light {light}: is a {lamp.GetTypeName() or 'typeless prim'}, not a light")
+        _light_prim(composed, light, "--light")
     settings = _settings_spec(edit, composed)
     spec = Sdf.PrimSpec(settings, name, Sdf.SpecifierDef, PATTERN_TYPE)
     _set(spec, "usdfog:pattern:kind", _F.Token, kind)
@@ -127,7 +132,18 @@ def configure(stage_path, *, layer=None, target=None, colorspace=None, camera=No
               alpha=None, beta=None, lights=None) -> str:
     """Author the /UsdFogFit settings that are given (others are left as they are)."""
     edit, path, new = _edit_layer(stage_path, layer)
-    settings = _settings_spec(edit, _composed(stage_path, layer, new))
+    composed = _composed(stage_path, layer, new)
+    if camera is not None:
+        prim = composed.GetPrimAtPath(camera) if Sdf.Path.IsValidPathString(camera) else None
+        if not prim:
+            raise SceneError(f"--camera {camera}: no such prim")
+        if not prim.IsA(UsdGeom.Camera):
+            raise SceneError(f"--camera {camera}: is a {prim.GetTypeName() or 'typeless prim'}, not a Camera")
+    for light in lights or ():
+        _light_prim(composed, light, "--fit-light")
+    if target is not None:
+        check_readable(pathlib.Path(target), "target image")
+    settings = _settings_spec(edit, composed)
     if target is not None:
         target = pathlib.Path(target).resolve()
         # Asset paths are anchored to their layer; write it relative so the set-up moves with its files.
