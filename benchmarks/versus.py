@@ -2,9 +2,9 @@
 
     python benchmarks/versus.py [--rev REV] [--repeats 7] [--out docs/versus.md]
 
-REV (default: the commit before the fit package, 61956a9) is checked out into a temporary worktree
-and installed there (`pip install --no-deps --target`), so both versions run on this interpreter's
-dependencies. Each version gets one long-lived worker process that imports it, fits once to warm up
+REV (default: the commit before the fit package, 61956a9) and HEAD are each checked out into a
+temporary worktree and installed from there (`pip install --no-deps --target`), so both versions
+run on this interpreter's dependencies and neither sees uncommitted changes. Each version gets one long-lived worker process that imports it, fits once to warm up
 (shader compilation on llvmpipe), then runs the fits it is sent; the two are sent the same fits in
 turn (old, new, old, new, ...), so that both see the same machine load. The cases are the examples'
 clean targets, as in chart.py: the stage with `look.usda` over it rendered at 600x400 with 1024
@@ -110,7 +110,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = pathlib.Path(tmp_name)
         log(f"installing {args.rev} ...")
-        workers = {args.rev: Worker(install(args.rev, tmp / "old")), "HEAD": Worker(str(ROOT))}
+        workers = {args.rev: Worker(install(args.rev, tmp / "old")), "HEAD": Worker(install("HEAD", tmp / "new"))}
         for name in args.cases.split(","):
             folder = tmp / name
             shutil.copytree(ROOT / "examples" / name, folder)
