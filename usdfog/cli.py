@@ -349,7 +349,14 @@ def main(argv: list[str] | None = None) -> int:
     for stream in (sys.stdout, sys.stderr):   # file names that are not UTF-8 print escaped
         if hasattr(stream, "reconfigure"):
             stream.reconfigure(errors="backslashreplace")
-    previous = signal.signal(signal.SIGTERM, _terminate) if threading.current_thread() is threading.main_thread() else None
+    # What the commands import, imported before the handlers go in: an interrupt inside an import
+    # would have pxr print a traceback of its own.
+    from . import job, render  # noqa: F401
+    from .usd import read, write  # noqa: F401
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        handlers = {signal.SIGTERM: signal.signal(signal.SIGTERM, _terminate),
+                    signal.SIGINT: signal.signal(signal.SIGINT, signal.default_int_handler)}
     try:
         result = app(args=argv, prog_name="usdfog", standalone_mode=False)
         return result if isinstance(result, int) else 0
@@ -377,8 +384,8 @@ def main(argv: list[str] | None = None) -> int:
               "(set USDFOG_DEBUG=1 for a traceback)", file=sys.stderr)
         return 1
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
 
 
 if __name__ == "__main__":
