@@ -26,6 +26,28 @@ from .render import RenderOptions
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Make a USD shot's fog and lights look like a reference image.")
 
+
+class _Verbosity:
+    """-q / -v for this invocation (main resets it)."""
+
+    level = 0           # -1 quiet: errors only; 0: warnings and notes; 1: more
+
+
+def _print_version(value: bool):
+    if value:
+        print(__version__)
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(
+    version: Annotated[bool, typer.Option("--version", callback=_print_version, is_eager=True,
+                                          help="Print usdfog's version and exit.")] = False,
+    verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Say more: the model the fit chose.")] = False,
+    quiet: Annotated[bool, typer.Option("-q", "--quiet", help="Errors only: no warnings, notes or progress.")] = False,
+):
+    _Verbosity.level = -1 if quiet else 1 if verbose else 0
+
 StageArg = Annotated[Path, typer.Argument(help="The USD stage (never modified).", metavar="STAGE", show_default=False,
                                               readable=False)]
 # readable=False: usdfog's own checks give the one-line error and exit code.
@@ -69,7 +91,8 @@ def _view(value: str) -> str:
 
 
 def _note(message: str):
-    print(f"usdfog: {message}", file=sys.stderr)
+    if _Verbosity.level >= 0:
+        print(f"usdfog: {message}", file=sys.stderr)
 
 
 @app.command()
@@ -292,15 +315,17 @@ def fit(
                                method=method and method.value, max_evals=max_evals, start=start and start.value,
                                trials=trials and trials.value, steps=steps))
 
-    def show(n, f):
-        print(f"\rusdfog: {n:5d} evaluations, objective {f:.6g}", end="", file=sys.stderr, flush=True)
+    from .progress import Progress
 
-    progress = show if sys.stderr.isatty() and not as_json else None
-    summary = run_fit(job, progress=progress)
-    if progress:
-        print(file=sys.stderr)
+    progress = Progress("fit", quiet=_Verbosity.level < 0)
+    try:
+        summary = run_fit(job, progress=lambda n, f: progress.update(f"{n} evaluations, objective {f:.6g}"))
+    finally:
+        progress.close()
     for warning in summary.warnings:
         _note(f"warning: {warning}")
+    if _Verbosity.level > 0:
+        _note(f"model: {json.dumps(summary.model.to_json())}")
     if as_json:
         print(json.dumps(summary.to_json(), indent=2))
     else:
@@ -344,6 +369,16 @@ def _usage_line(exc: typer.TyperException) -> str:
     return f"{hint}: {message}" if hint else message
 
 
+def _error(message: str, code: int, argv) -> int:
+    """One line on stderr; with --json also a JSON object on stdout (message, exit code, and what it
+    names: the text before the message's first ': ')."""
+    message = " ".join(message.split())
+    print(f"usdfog: error: {message}", file=sys.stderr)
+    if "--json" in (sys.argv[1:] if argv is None else argv):
+        print(json.dumps({"error": message, "exit_code": code, "subject": message.split(": ", 1)[0]}))
+    return code
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; the one place where errors become exit codes (README, "Exit codes")."""
     for stream in (sys.stdout, sys.stderr):   # file names that are not UTF-8 print escaped
@@ -353,6 +388,7 @@ def main(argv: list[str] | None = None) -> int:
     # would have pxr print a traceback of its own.
     from . import job, render  # noqa: F401
     from .usd import read, write  # noqa: F401
+    _Verbosity.level = 0
     handlers = {}
     if threading.current_thread() is threading.main_thread():
         handlers = {signal.SIGTERM: signal.signal(signal.SIGTERM, _terminate),
@@ -366,11 +402,9 @@ def main(argv: list[str] | None = None) -> int:
         print("usdfog: interrupted", file=sys.stderr)
         return 130
     except typer.TyperException as exc:   # usage errors
-        print(f"usdfog: error: {' '.join(_usage_line(exc).split())}", file=sys.stderr)
-        return getattr(exc, "exit_code", 2)
+        return _error(_usage_line(exc), getattr(exc, "exit_code", 2), argv)
     except UsdFogError as exc:
-        print(f"usdfog: error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return exc.exit_code
+        return _error(str(exc), exc.exit_code, argv)
     except Terminated:
         print("usdfog: terminated (SIGTERM)", file=sys.stderr)
         return 128 + signal.SIGTERM

@@ -1,0 +1,47 @@
+"""What a TD expects of a command-line tool: --version, -q and -v, progress in a farm log, and errors
+as JSON objects under --json."""
+
+import io
+import json
+
+from usdfog import __version__
+from usdfog.cli import main
+from usdfog.progress import Progress
+
+from fitting import run, setup
+from test_fit import LAMPS_TRUTH, _lamp_patterns
+
+
+def test_version(capsys):
+    assert run(capsys, "--version") == (0, f"{__version__}\n", "")
+
+
+def test_an_error_under_json_is_also_a_json_object(capsys, tmp_path):
+    code, out, err = run(capsys, "fit", tmp_path / "nope.usda", "--json")
+    assert code == 3 and err == f"usdfog: error: {tmp_path / 'nope.usda'}: no such stage file\n"
+    assert json.loads(out) == {"error": f"{tmp_path / 'nope.usda'}: no such stage file", "exit_code": 3,
+                               "subject": str(tmp_path / "nope.usda")}
+
+
+def test_quiet_leaves_only_the_result_and_verbose_adds_the_model(capsys, tmp_path):
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
+    _lamp_patterns(capsys, stage, fog=False)          # glow lines alone: the albedo is held, with a warning
+    code, out, err = run(capsys, "fit", stage, "--steps", 48)
+    assert code == 0 and "usdfog: warning: /World/Fog.usdfog:albedo" in err
+    code, out, err = run(capsys, "-q", "fit", stage, "--steps", 48)
+    assert code == 0 and err == "" and out.startswith(str(stage.with_name("street_lamps.fogfit.usda")))
+    code, out, err = run(capsys, "-v", "fit", stage, "--steps", 48)
+    model = next(l for l in err.splitlines() if l.startswith("usdfog: model: "))
+    assert json.loads(model[len("usdfog: model: "):])["steps"] == 48
+
+
+def test_progress_in_a_log_is_a_line_every_few_seconds():
+    log = io.StringIO()
+    progress = Progress("fit", stream=log, every=0.0)
+    progress.update("10 evaluations, objective 0.5")
+    progress.close()
+    line = log.getvalue().strip()
+    assert line.startswith("usdfog: fit: 10 evaluations, objective 0.5, ") and line.endswith(" s")
+    quiet = io.StringIO()
+    Progress("fit", quiet=True, stream=quiet, every=0.0).update("x")
+    assert quiet.getvalue() == ""
