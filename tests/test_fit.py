@@ -85,7 +85,10 @@ def test_fit_layer_is_a_clean_override(tmp_path, capsys):
     info = layer.customLayerData["usdfog"]
     assert info["evaluations"] == result["evaluations"] and math.isclose(info["objectiveFinal"],
                                                                          result["objective"]["final"])
-    assert str(stage.resolve()) in info["sha256"] and "lightUnits" in info
+    # Paths relative to the layer, with who made it, where and when, and the medium's units.
+    assert info["stage"] == "./street_lamps.usda" and "./street_lamps.usda" in info["sha256"]
+    assert "lightUnits" in info and info["user"] and info["host"] and info["date"].endswith("+00:00")
+    assert info["mediumUnits"]["usdfog:extinction"] == "per scene unit (metersPerUnit 1: x / 1 per metre)"
 
 
 SHOT = """#usda 1.0
@@ -305,3 +308,26 @@ def test_max_evals_caps_every_trial(tmp_path, capsys):
     result = fit(capsys, stage, "--max-evals", 5)
     assert result["evaluations"] == 5 and result["status"] == "budget"
     assert "the evaluation budget (5) is spent" in result["message"]
+
+
+def test_an_animated_light_keeps_its_animation_and_units_are_written_only_where_authored(tmp_path, capsys):
+    """A fit at --time 12 of an intensity animated over 1..24: the layer carries the stage's samples
+    with the one at 12 replaced (one sample alone would hold for every frame). The stage authors no
+    metersPerUnit: the layer writes none either."""
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
+    text = stage.read_text()
+    assert "    metersPerUnit = 1\n" in text
+    text = text.replace("    metersPerUnit = 1\n", "")
+    anim = tmp_path / "anim.usda"
+    anim.write_text('#usda 1.0\nover "World" {\n over "Lights" {\n  over "LampRight" {\n'
+                    "   float inputs:intensity.timeSamples = {\n    1: 250,\n    24: 350,\n   }\n  }\n }\n}\n")
+    stage.write_text(text)
+    _lamp_patterns(capsys, stage)
+    result = fit(capsys, stage, "--layer", anim, "--time", 12)
+    layer = Sdf.Layer.FindOrOpen(result["output"])
+    assert not layer.pseudoRoot.HasInfo("metersPerUnit")
+    path = Sdf.Path("/World/Lights/LampRight.inputs:intensity")
+    assert list(layer.ListTimeSamplesForPath(path)) == [1.0, 12.0, 24.0]
+    assert layer.QueryTimeSample(path, 1) == 250 and layer.QueryTimeSample(path, 24) == 350
+    assert math.isclose(layer.QueryTimeSample(path, 12), result["parameters"][str(path)], rel_tol=1e-6)
+    assert layer.customLayerData["usdfog"]["time"] == 12

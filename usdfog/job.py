@@ -243,7 +243,8 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
     out, report = _check_outputs(job, inputs)
     hashes = {real: _sha256(real) for real in inputs if os.path.isfile(real)}
 
-    scene = usd_read.read_stage(stage, camera=settings.camera, time=job.time)
+    when = usd_write.fit_time(stage, job.time)
+    scene = usd_read.read_stage(stage, camera=settings.camera, time=when)
     target = read_target(target_path, job.target_colorspace or settings.target_colorspace)
     problem = Problem(scene, settings, target)
     with Evaluator(problem, job.trials) as evaluator:
@@ -253,7 +254,6 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
                      "8-bit noise in the target)" for name, sigma in result.uncertainty.items() if sigma > UNCERTAIN]
         if not result.converged:
             warnings.append(f"not converged ({result.status}): {result.message}")
-        warnings += usd_read.animated_overrides(stage, result.written)
         write = result.converged or not job.require_converged
         summary = FitSummary(
             stage=stage_path, output=out if write else None, method=job.options.method, status=result.status,
@@ -263,8 +263,10 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
             model=model_choice(problem, evaluator, result), into=job.into if write else None,
             report=report if write else None, warnings=tuple(warnings))
         if write:
-            layer = usd_write.fit_layer(stage, _overrides(result.written),
-                                        usd_write.provenance(summary, scene, target, job, hashes))
+            layer, layer_warnings = usd_write.fit_layer(
+                stage, _overrides(result.written), usd_write.provenance(summary, scene, target, job, hashes, out, when),
+                when)
+            summary = dataclasses.replace(summary, warnings=summary.warnings + tuple(layer_warnings))
             with Outputs() as outputs:
                 usd_write.export(layer, outputs.stage(out), out)
                 if report is not None:

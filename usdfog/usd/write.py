@@ -3,9 +3,12 @@ insertion into a shot. Files are written whole or not at all (a temporary siblin
 
 from __future__ import annotations
 
+import datetime
+import getpass
 import os
 import pathlib
 import re
+import socket
 
 import filelock
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, Vt
@@ -189,18 +192,37 @@ LIGHT_UNITS = ("SphereLight: radiant intensity I = pi r^2 L (L/4 with inputs:nor
                "L = intensity * 2^exposure * color; DistantLight: illuminance E = L (normalize or angle 0)")
 
 
-def provenance(summary, scene, target, job, hashes: dict[str, str]) -> dict:
-    """The layer's record of how it was made, from the job's typed summary (usdfog.job.FitSummary)."""
+def _relative(path, base: pathlib.Path) -> str:
+    """`path` relative to the directory `base` where it can be (the same file system), else absolute."""
+    real = os.path.realpath(path)
+    try:
+        if os.stat(real).st_dev == os.stat(base).st_dev:
+            return _dot_relative(os.path.relpath(real, base))
+    except OSError:
+        pass
+    return real
+
+
+def provenance(summary, scene, target, job, hashes: dict[str, str], out: pathlib.Path, time: float | None) -> dict:
+    """The layer's record of how it was made, from the job's typed summary (usdfog.job.FitSummary);
+    paths relative to the layer's directory where they can be."""
     from .. import __version__
+    base = pathlib.Path(os.path.realpath(out)).parent
+    mpu = scene.meters_per_unit
     return {
         "version": __version__,
-        "stage": str(pathlib.Path(job.stage).resolve()),
-        "layers": [str(pathlib.Path(p).resolve()) for p in job.layers],
-        "target": str(pathlib.Path(target.path).resolve()),
+        "user": getpass.getuser(),
+        "host": socket.gethostname(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "stage": _relative(job.stage, base),
+        "layers": [_relative(p, base) for p in job.layers],
+        "target": _relative(target.path, base),
         "targetColorSpace": target.colorspace,
-        "sha256": hashes,
+        "sha256": {_relative(p, base): digest for p, digest in hashes.items()},
         "camera": scene.camera.path,
-        "time": "default" if job.time is None else job.time,
+        "time": "default" if time is None else time,
+        "mediumUnits": {"usdfog:extinction": f"per scene unit (metersPerUnit {mpu:g}: x / {mpu:g} per metre)",
+                        "usdfog:albedo": "ratio", "usdfog:ambient": "nits"},
         "method": summary.method,
         "start": job.options.start,
         "objectiveInitial": summary.objective_initial,
@@ -217,13 +239,27 @@ def provenance(summary, scene, target, job, hashes: dict[str, str]) -> dict:
     }
 
 
-def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provenance: dict) -> Sdf.Layer:
-    """An anonymous layer of `over` opinions (`export` writes it).
+def fit_time(stage: Usd.Stage, time: float | None) -> float | None:
+    """The time code a fit reads and writes at: `time`, else the stage's start time code where it
+    authors a time range, else None (Default)."""
+    if time is None and stage.HasAuthoredTimeCodeRange():
+        return stage.GetStartTimeCode()
+    return time
 
-    overrides: prim path -> {attribute name: value}. Lights inside instances get
-    `instanceable = false` on their instance root, since opinions under an instance are ignored.
+
+def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provenance: dict,
+              time: float | None = None) -> tuple[Sdf.Layer, list[str]]:
+    """An anonymous layer of `over` opinions (`export` writes it), and warnings.
+
+    overrides: prim path -> {attribute name: value}. An attribute the stage animates gets, at a fit
+    `time`, the stage's time samples with the one at `time` replaced (a single sample in a stronger
+    layer would hold for every frame); without a time, a default value, which does (warned). Lights
+    inside instances get `instanceable = false` on their instance root, since opinions under an
+    instance are ignored (warned). The stage's metersPerUnit and upAxis are written where it authors
+    them.
     """
     layer = Sdf.Layer.CreateAnonymous(".usda")
+    warnings = []
     with Sdf.ChangeBlock():
         for prim_path, attrs in overrides.items():
             prim = stage.GetPrimAtPath(prim_path)
@@ -232,16 +268,31 @@ def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provena
                 while not root.IsInstance():
                     root = root.GetParent()
                 Sdf.CreatePrimInLayer(layer, root.GetPath()).instanceable = False
+                warnings.append(f"{root.GetPath()}: is instanceable; the layer sets instanceable = false on it "
+                                f"so that the fitted values under it ({prim_path}) apply")
             spec = Sdf.CreatePrimInLayer(layer, prim_path)
             for name, value in attrs.items():
                 type_name = _FIT_TYPES.get(name, _F.Float)
                 value = Gf.Vec3f(*value) if type_name == _F.Color3f else float(value)
-                Sdf.AttributeSpec(spec, name, type_name).default = value
+                attr_spec = Sdf.AttributeSpec(spec, name, type_name)
+                source = prim.GetAttribute(name) if prim else None
+                samples = source.GetTimeSamples() if source else []
+                if samples and time is not None:
+                    for t in samples:
+                        layer.SetTimeSample(attr_spec.path, t, source.Get(t))
+                    layer.SetTimeSample(attr_spec.path, time, value)
+                else:
+                    attr_spec.default = value
+                    if samples:
+                        warnings.append(f"{prim_path}.{name} is animated; the fitted value (read at Default "
+                                        "time) overrides every frame: fit with --time to keep the animation")
     layer.customLayerData = {"usdfog": _vt(provenance)}
     layer.comment = "usdfog fit: sublayer this into the shot (strongest first) to apply the fitted fog and lights."
     metadata = layer.pseudoRoot
-    metadata.SetInfo("metersPerUnit", UsdGeom.GetStageMetersPerUnit(stage))
-    metadata.SetInfo("upAxis", UsdGeom.GetStageUpAxis(stage))
+    root_layer = stage.GetRootLayer()
+    for key, value in (("metersPerUnit", UsdGeom.GetStageMetersPerUnit(stage)), ("upAxis", UsdGeom.GetStageUpAxis(stage))):
+        if root_layer.pseudoRoot.HasInfo(key):
+            metadata.SetInfo(key, value)
     metadata.SetInfo("timeCodesPerSecond", stage.GetTimeCodesPerSecond())
     metadata.SetInfo("framesPerSecond", stage.GetFramesPerSecond())
     default = stage.GetDefaultPrim()
@@ -250,7 +301,7 @@ def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provena
         layer.defaultPrim = default.GetName()
     elif roots:
         layer.defaultPrim = roots[0]
-    return layer
+    return layer, warnings
 
 
 def export(layer: Sdf.Layer, path: pathlib.Path, target: pathlib.Path | None = None):
