@@ -108,6 +108,30 @@ over "World" {
 """
 
 
+def test_into_a_shot_that_references_the_stage_writes_the_overs_where_it_does(tmp_path, capsys):
+    """The shot holds the stage under /Shot/Env (a reference): the layer's overs go there, and the
+    composed shot shows the fitted values. Two references are refused, naming both places."""
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
+    _lamp_patterns(capsys, stage)
+    shot = tmp_path / "shot.usda"
+    shot.write_text('#usda 1.0\ndef Xform "Shot" {\n    def Xform "Env" (references = @./street_lamps.usda@</World>) {}\n}\n')
+    result = fit(capsys, stage, "--into", shot)
+    layer = Sdf.Layer.FindOrOpen(result["output"])
+    assert layer.GetPrimAtPath("/Shot/Env/Fog") and not layer.GetPrimAtPath("/World")
+    composed = Usd.Stage.Open(str(shot))
+    extinction = composed.GetAttributeAtPath("/Shot/Env/Fog.usdfog:extinction").Get()
+    assert math.isclose(extinction, result["parameters"]["/World/Fog.usdfog:extinction"], rel_tol=1e-6)
+
+    twice = tmp_path / "twice.usda"
+    twice.write_text('#usda 1.0\ndef Xform "A" (references = @./street_lamps.usda@</World>) {}\n'
+                     'def Xform "B" (references = @./street_lamps.usda@</World>) {}\n')
+    code, _, err = run(capsys, "fit", stage, "--steps", 48, "--into", twice, "--out", tmp_path / "b.usda")
+    assert code == 4 and err.strip() == (f"usdfog: error: --into {twice}: brings the stage in at /A, /B; a fit layer "
+                                         "can follow one sublayer, reference or payload of it (fit into the asset's "
+                                         "own layer stack instead)")
+    assert not (tmp_path / "b.usda").exists()
+
+
 def test_into_a_shot_inserts_the_layer_strongest_once_and_validates(tmp_path, capsys):
     stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
     _lamp_patterns(capsys, stage)

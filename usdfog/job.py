@@ -235,8 +235,9 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
     if target_path is None:
         raise InputError(f"{stage_path}: no target image: give --target or set it with `usdfog pattern settings`")
     inputs.setdefault(os.path.realpath(target_path), "the target image")
+    place = None
     if job.into is not None:   # the shot's root layer is an output; what it composes are inputs
-        _, shot_files = usd_write.check_shot(job.into, stage)
+        _, shot_files, place = usd_write.check_shot(job.into, stage)
         shot_files.pop(os.path.realpath(job.into), None)
         inputs.update({real: f"a layer of the --into shot, {name}" for real, name in shot_files.items()
                        if real not in inputs})
@@ -265,7 +266,7 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
         if write:
             layer, layer_warnings = usd_write.fit_layer(
                 stage, _overrides(result.written), usd_write.provenance(summary, scene, target, job, hashes, out, when),
-                when)
+                when, place)
             summary = dataclasses.replace(summary, warnings=summary.warnings + tuple(layer_warnings))
             with Outputs() as outputs:
                 usd_write.export(layer, outputs.stage(out), out)
@@ -277,8 +278,9 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
                 else:   # re-read, edit and replace the shot under its lock: no other job's edit is lost
                     with usd_write.shot_lock(job.into):
                         shot_warnings = usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)),
-                                                                  out, list(result.written))
+                                                                  out, [place.map(n) for n in result.written])
                         outputs.commit()
+                    usd_write.check_applied(job.into, result.written, place, when)
                     summary = dataclasses.replace(summary, warnings=summary.warnings + tuple(shot_warnings))
     for real, digest in hashes.items():
         if _sha256(real) != digest:  # a bug, never expected: say so loudly

@@ -3,6 +3,7 @@ insertion into a shot. Files are written whole or not at all (a temporary siblin
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import getpass
 import os
@@ -11,7 +12,7 @@ import re
 import socket
 
 import filelock
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, Vt
+from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdLux, Vt
 
 from ..errors import InputError, OutputError, SceneError
 from ..outputs import atomic_path, check_writable
@@ -248,10 +249,11 @@ def fit_time(stage: Usd.Stage, time: float | None) -> float | None:
 
 
 def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provenance: dict,
-              time: float | None = None) -> tuple[Sdf.Layer, list[str]]:
+              time: float | None = None, place: "ShotPlace | None" = None) -> tuple[Sdf.Layer, list[str]]:
     """An anonymous layer of `over` opinions (`export` writes it), and warnings.
 
-    overrides: prim path -> {attribute name: value}. An attribute the stage animates gets, at a fit
+    overrides: prim path -> {attribute name: value}, authored where `place` puts the stage's prims
+    (a shot that references the stage under another prim). An attribute the stage animates gets, at a fit
     `time`, the stage's time samples with the one at `time` replaced (a single sample in a stronger
     layer would hold for every frame); without a time, a default value, which does (warned). Lights
     inside instances get `instanceable = false` on their instance root, since opinions under an
@@ -259,6 +261,7 @@ def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provena
     them.
     """
     layer = Sdf.Layer.CreateAnonymous(".usda")
+    where = place.map if place is not None else (lambda path: path)
     warnings = []
     with Sdf.ChangeBlock():
         for prim_path, attrs in overrides.items():
@@ -267,10 +270,10 @@ def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provena
                 root = prim
                 while not root.IsInstance():
                     root = root.GetParent()
-                Sdf.CreatePrimInLayer(layer, root.GetPath()).instanceable = False
+                Sdf.CreatePrimInLayer(layer, where(str(root.GetPath()))).instanceable = False
                 warnings.append(f"{root.GetPath()}: is instanceable; the layer sets instanceable = false on it "
                                 f"so that the fitted values under it ({prim_path}) apply")
-            spec = Sdf.CreatePrimInLayer(layer, prim_path)
+            spec = Sdf.CreatePrimInLayer(layer, where(prim_path))
             for name, value in attrs.items():
                 type_name = _FIT_TYPES.get(name, _F.Float)
                 value = Gf.Vec3f(*value) if type_name == _F.Color3f else float(value)
@@ -311,10 +314,50 @@ def export(layer: Sdf.Layer, path: pathlib.Path, target: pathlib.Path | None = N
         raise OutputError(f"{target or path}: cannot write the layer")
 
 
-def check_shot(shot_path, stage: Usd.Stage) -> tuple[Sdf.Layer, dict[str, str]]:
-    """The shot layer `--into` will edit and the files it composes (real path -> identifier) but
-    earlier fit layers; refuse a shot that is the stage, cannot be written, or does not compose the
-    stage."""
+@dataclasses.dataclass(frozen=True)
+class ShotPlace:
+    """Where the stage's prims appear in a shot: `stage_root` (a prim path of the stage, "/" for the
+    whole stage in the shot's own layer stack) at `shot_root`."""
+
+    stage_root: str = "/"
+    shot_root: str = "/"
+
+    def map(self, path: str) -> str:
+        """The shot's path of the stage's prim or property `path`."""
+        if self.stage_root == "/":
+            return path if self.shot_root == "/" else self.shot_root + path
+        if path != self.stage_root and not path.startswith(self.stage_root + "/") \
+                and not path.startswith(self.stage_root + "."):
+            raise SceneError(f"{path}: is not under {self.stage_root}, which the --into shot brings in at {self.shot_root}")
+        return self.shot_root + path[len(self.stage_root):]
+
+
+def _shot_place(composed: Usd.Stage, stage: Usd.Stage, shot_path) -> ShotPlace:
+    """How the shot brings the stage in: in its layer stack (sublayers: paths as they are), or by one
+    reference or payload (paths under the prim that holds it). Several places, or only deeper in
+    another asset, are refused: a layer of overs cannot follow them."""
+    stage_real = os.path.realpath(stage.GetRootLayer().realPath)
+    if stage_real in {os.path.realpath(l.realPath) for l in composed.GetLayerStack() if l.realPath}:
+        return ShotPlace()
+    places = []
+    for prim in Usd.PrimRange.Stage(composed, Usd.TraverseInstanceProxies()):
+        for arc in Usd.PrimCompositionQuery(prim).GetCompositionArcs():
+            if arc.GetArcType() not in (Pcp.ArcTypeReference, Pcp.ArcTypePayload) or arc.IsAncestral():
+                continue
+            root = arc.GetTargetNode().layerStack.identifier.rootLayer
+            if root.realPath and os.path.realpath(root.realPath) == stage_real:
+                places.append(ShotPlace(str(arc.GetTargetPrimPath()), str(prim.GetPath())))
+    if len(places) != 1:
+        where = ", ".join(p.shot_root for p in places) or "no prim of its own"
+        raise SceneError(f"--into {shot_path}: brings the stage in at {where}; a fit layer can follow one "
+                         "sublayer, reference or payload of it (fit into the asset's own layer stack instead)")
+    return places[0]
+
+
+def check_shot(shot_path, stage: Usd.Stage) -> tuple[Sdf.Layer, dict[str, str], ShotPlace]:
+    """The shot layer `--into` will edit, the files it composes (real path -> identifier) but earlier
+    fit layers, and where the stage's prims appear in it; refuse a shot that is the stage, cannot be
+    written, or does not compose the stage."""
     shot = open_layer(shot_path, "shot")
     stage_real = os.path.realpath(stage.GetRootLayer().realPath)
     if os.path.realpath(shot.realPath) == stage_real:
@@ -332,7 +375,29 @@ def check_shot(shot_path, stage: Usd.Stage) -> tuple[Sdf.Layer, dict[str, str]]:
     with quiet():
         fits = {os.path.realpath(l.realPath) for l in composed.GetUsedLayers()
                 if l.realPath and "usdfog" in l.customLayerData}
-    return shot, {real: name for real, name in used.items() if real not in fits}
+    return shot, {real: name for real, name in used.items() if real not in fits}, _shot_place(composed, stage, shot_path)
+
+
+def check_applied(shot_path, fitted: dict[str, object], place: ShotPlace, time: float | None):
+    """After writing: the composed shot shows the fitted values at `time` (`fitted`: the stage's
+    "prim.attr" -> value), but where its root layer has an opinion of its own (warned), or an
+    OutputError names the first attribute where it does not."""
+    composed = open_stage(shot_path)
+    with quiet():
+        composed.Reload()            # this process may hold the shot and an earlier layer as they were
+    own = composed.GetRootLayer()
+    for name, value in fitted.items():
+        if own.GetAttributeAtPath(place.map(name)):
+            continue
+        attr = composed.GetAttributeAtPath(place.map(name))
+        got = attr.Get(Usd.TimeCode.Default() if time is None else time) if attr else None
+        if got is None or not all(abs(float(a) - float(b)) <= 1e-5 * max(1.0, abs(float(b)))
+                                  for a, b in zip(_flat(got), _flat(value))):
+            raise OutputError(f"--into {shot_path}: {place.map(name)} composes to {got}, not the fitted {value}")
+
+
+def _flat(value):
+    return list(value) if hasattr(value, "__len__") else [value]
 
 
 def shot_lock(shot_path) -> filelock.FileLock:
