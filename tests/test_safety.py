@@ -117,6 +117,7 @@ def test_a_rerun_writes_the_same_layer_but_its_timing(case, tmp_path):
     def layer_text():
         job = _usdfog("fit", stage, *FIT, "--out", tmp_path / "fit.usda")
         assert job.wait(timeout=300) == 0
-        return [l for l in (tmp_path / "fit.usda").read_text().splitlines() if "seconds" not in l]
+        timing = ("double seconds = ", "string date = ")
+        return [l for l in (tmp_path / "fit.usda").read_text().splitlines() if not l.strip().startswith(timing)]
 
     assert layer_text() == layer_text()
