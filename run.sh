@@ -143,6 +143,15 @@ ensure_venv() {
     echo "$want" >"$STAMP"
 }
 
+# Debian's chromium: the browser tests/test_draw.py drives (through Playwright; browser downloads
+# of Playwright's own are not used).
+ensure_chromium() {
+    [ -x /usr/bin/chromium ] && return 0
+    say "Debian's chromium is not installed (the draw page's browser tests need it)"
+    apt_install chromium
+    [ -x /usr/bin/chromium ] || die "still no /usr/bin/chromium after installing chromium"
+}
+
 setup() {
     ensure_mesa
     ensure_venv
@@ -166,6 +175,7 @@ case "$command" in
         ;;
     test)
         setup
+        ensure_chromium
         exec "$VENV/bin/python" -m pytest -q "$@"
         ;;
     -h|--help|help)

@@ -276,6 +276,28 @@ def pattern_settings(
                     scene_resolution=_resolution(scene_resolution, "--scene-resolution"), alpha=alpha, beta=beta, lights=fit_light))
 
 
+DrawStageArg = Annotated[Path, typer.Argument(help="The USD stage (Save writes its root layer unless --layer).",
+                                              metavar="STAGE", show_default=False, readable=False)]
+
+
+@app.command()
+def draw(
+    stage: DrawStageArg,
+    target: Annotated[Optional[Path], typer.Option("--target", readable=False, help="Target image (default: the "
+                                                   "stage's usdfog:fit:target; Save stores it).")] = None,
+    layer: PatternLayerOpt = None,
+    camera: CameraOpt = None,
+    port: Annotated[int, typer.Option(min=0, max=65535, help="Port on 127.0.0.1 (0: a free one).")] = 0,
+    no_browser: Annotated[bool, typer.Option("--no-browser", help="Only print the page's URL.")] = False,
+):
+    """Draw the control patterns on the scene image and the target in a browser: save, fit, compare.
+
+    Serves a page on 127.0.0.1 until Ctrl-C; the first line printed is its URL (with its token)."""
+    from .draw import serve
+
+    return serve(stage, target=target, layer=layer, camera=camera, port=port, open_browser=not no_browser)
+
+
 @app.command()
 def fit(
     stage: StageArg,

@@ -1,0 +1,84 @@
+"""`usdfog draw`: draw the control patterns on the scene image and the target in a browser, see the
+samples the fit reads, save them, fit and compare.
+
+`serve` is the whole command: it reads the stage, listens on 127.0.0.1, prints the page's URL (with
+its token) as the first line on stdout, opens the browser and serves until Ctrl-C. The server is in
+`app.py`, what the page holds and how Save writes it in `session.py`, the GL thread in `worker.py`,
+the page in `static/` (plain HTML, CSS and JavaScript modules).
+"""
+
+from __future__ import annotations
+
+import pathlib
+import secrets
+import socket
+import sys
+import threading
+import webbrowser
+
+from ..errors import UsdFogError
+
+
+class PortError(UsdFogError):
+    """The port cannot be listened on (in use, or not allowed)."""
+
+    exit_code = 2
+
+
+def listen(port: int) -> socket.socket:
+    """A socket listening on 127.0.0.1:`port` (0: a free port)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(("127.0.0.1", port))
+        sock.listen(64)
+    except OSError as exc:
+        sock.close()
+        raise PortError(f"--port {port}: cannot listen on 127.0.0.1:{port} ({exc.strerror})") from None
+    sock.set_inheritable(True)
+    return sock
+
+
+def serve(stage: pathlib.Path, *, target: pathlib.Path | None = None, layer: pathlib.Path | None = None,
+          camera: str | None = None, port: int = 0, open_browser: bool = True, ready=None) -> int:
+    """Serve the draw page for `stage` until interrupted; returns the exit status (0).
+
+    target: the target image (default: the stage's usdfog:fit:target; Save then stores it).
+    layer: the layer Save writes (created when missing) instead of the stage's root layer; it is
+    composed over the stage, as `pattern list --layer` does. camera: the camera prim (default: the
+    settings' camera, else the stage's only one). port: 0 picks a free one. `ready(url)` is called
+    once the server accepts requests (after the URL is printed).
+    Errors reading the stage or the target are raised (usdfog.errors) before anything listens."""
+    import uvicorn
+
+    from .app import DrawServer, build_app
+    from .session import Session
+
+    session = Session(stage, target=target, layer=layer, camera=camera)
+    sock = listen(port)
+    server = DrawServer(session, secrets.token_urlsafe(24), sock.getsockname()[1])
+
+    def on_ready():
+        print(server.url, flush=True)
+        print(f"usdfog: drawing on {stage} (Save writes {session.writes}); Ctrl-C to stop", file=sys.stderr,
+              flush=True)
+        if open_browser:
+            threading.Thread(target=webbrowser.open, args=(server.url,), daemon=True).start()
+        if ready is not None:
+            ready(server.url)
+
+    server.on_ready = on_ready
+    config = uvicorn.Config(build_app(server), log_level="warning", access_log=False, lifespan="on",
+                            timeout_graceful_shutdown=2)
+    try:
+        uvicorn.Server(config).run(sockets=[sock])
+    except KeyboardInterrupt as exc:   # Ctrl-C is how a server stops (uvicorn re-raises it once shut down)
+        if type(exc) is not KeyboardInterrupt:
+            raise
+    finally:
+        sock.close()
+        server.close()
+    return 0
+
+
+__all__ = ["serve", "PortError"]
