@@ -63,3 +63,13 @@ def emissions(stage, layers=()) -> dict[str, np.ndarray]:
 def medium(stage, layers=()):
     m = read_scene(stage, layers=layers).medium
     return np.array([m.extinction, m.albedo, m.ambient])
+
+
+def validation_errors(stage) -> list[str]:
+    """UsdValidation's errors on a composed stage, less one that is the installation's: usd-core ships
+    without UsdMtlx, so Sdr knows no MaterialX node (ND_*) of the fog material (MaterialX itself
+    validates that network, tests/test_materialx.py)."""
+    from pxr import UsdValidation
+    ctx = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators())
+    errors = [e.GetMessage() for e in ctx.Validate(stage) if e.GetType() == UsdValidation.ValidationErrorType.Error]
+    return [m for m in errors if not ("shaderId 'ND_" in m and "not found in sdrRegistry" in m)]

@@ -6,11 +6,11 @@ import math
 
 import numpy as np
 import OpenImageIO as oiio
-from pxr import Sdf, Usd, UsdValidation
+from pxr import Sdf, Usd
 
 from usdfog import images
 
-from fitting import W, H, add, emissions, fit, light_pixels, medium, run, setup
+from fitting import W, H, add, emissions, fit, light_pixels, medium, run, setup, validation_errors
 
 LAMPS_TRUTH = """
 over "World" {
@@ -75,10 +75,12 @@ def test_fit_layer_is_a_clean_override(tmp_path, capsys):
     specs = []
     layer.Traverse(layer.pseudoRoot.path, lambda p: specs.append(layer.GetObjectAtPath(p)))
     prims = [s for s in specs if isinstance(s, Sdf.PrimSpec)]
-    assert prims and all(p.specifier == Sdf.SpecifierOver for p in prims)
+    source = Usd.Stage.Open(str(stage))
+    # Only overs on the stage's prims; new prims are the fog's box and material for other renderers.
+    assert prims and all(p.specifier == Sdf.SpecifierOver for p in prims if source.GetPrimAtPath(p.path))
+    assert {str(p.path) for p in prims if not source.GetPrimAtPath(p.path)} >= {"/World/UsdFogBox", "/World/UsdFogMaterial"}
     written = {str(s.path) for s in specs if isinstance(s, Sdf.AttributeSpec)}
     assert written >= set(result["parameters"]) and "/World/Fog.usdfog:extinction" in written
-    source = Usd.Stage.Open(str(stage))
     assert layer.defaultPrim == "World"
     assert layer.pseudoRoot.GetInfo("metersPerUnit") == 1 and layer.pseudoRoot.GetInfo("upAxis") == "Y"
     assert layer.pseudoRoot.GetInfo("timeCodesPerSecond") == source.GetTimeCodesPerSecond()
@@ -150,9 +152,7 @@ def test_into_a_shot_inserts_the_layer_strongest_once_and_validates(tmp_path, ca
     fog = composed.GetPrimAtPath("/World/Fog")
     stack = fog.GetAttribute("usdfog:extinction").GetPropertyStack()
     assert stack[0].layer.realPath == str(tmp_path / "street_lamps.fogfit.usda")
-    ctx = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators())
-    errors = [e for e in ctx.Validate(composed) if e.GetType() == UsdValidation.ValidationErrorType.Error]
-    assert errors == [], [e.GetMessage() for e in errors]
+    assert validation_errors(composed) == []
 
 
 def test_glow_lines_against_the_sky_leave_albedo_undetermined(tmp_path, capsys, stage_file):

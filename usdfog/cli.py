@@ -325,6 +325,8 @@ def fit(
     time_code: TimeOpt = None,
     require_converged: Annotated[bool, typer.Option("--require-converged", help="Exit 7 and write nothing when the "
                                                     "fit does not converge.")] = False,
+    fog_material: Annotated[bool, typer.Option(help="Also write the fog as a box with a MaterialX volume material "
+                                               "(renderers read it; --no-fog-material for a studio's own).")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object with the result.")] = False,
     report: Annotated[Optional[Path], typer.Option("--report", readable=False,
                                                    help="Write a contact sheet and the convergence curve here.")] = None,
@@ -334,6 +336,7 @@ def fit(
 
     job = job_from_fields(dict(stage=stage, target=target, target_colorspace=target_colorspace, layers=layer, out=out,
                                into=into, time=time_code, report=report, require_converged=require_converged,
+                               fog_material=fog_material,
                                method=method and method.value, max_evals=max_evals, start=start and start.value,
                                trials=trials and trials.value, steps=steps))
 
@@ -360,6 +363,23 @@ def fit(
             print(f"  {name}: undetermined by the patterns{held.trade_note}; kept at {held.value:g} ({held.kept} value)")
     if job.require_converged and not summary.converged:
         raise NotConverged(f"{stage}: {summary.message} (status {summary.status}; --require-converged: nothing written)")
+
+
+@app.command()
+def export(
+    stage: StageArg,
+    output: Annotated[Path, typer.Option("-o", "--output", help="Layer to write (.usda, .usdc, .usd).",
+                                         show_default=False, readable=False)],
+    layer: LayerOpt = [],
+    time_code: TimeOpt = None,
+):
+    """Write STAGE's fog as renderers read it: a box with a MaterialX volume material, to sublayer."""
+    from .images import check_output
+    from .job import LAYER_FORMATS
+    from .usd.write import export_fog
+
+    check_output(output, LAYER_FORMATS)
+    print(export_fog(stage, layer, output, time_code))
 
 
 @app.command()

@@ -43,6 +43,7 @@ class FitJob:
     time: float | None = None
     report: pathlib.Path | None = None
     require_converged: bool = False
+    fog_material: bool = True        # the medium also as a box with a MaterialX volume material
     options: FitOptions = FitOptions()
     trials: TrialOptions = TrialOptions()
 
@@ -267,6 +268,8 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
             layer, layer_warnings = usd_write.fit_layer(
                 stage, _overrides(result.written), usd_write.provenance(summary, scene, target, job, hashes, out, when),
                 when, place)
+            if job.fog_material and result.medium is not None:
+                usd_write.add_fog_material(layer, stage, result.medium, scene.meters_per_unit, place, when)
             summary = dataclasses.replace(summary, warnings=summary.warnings + tuple(layer_warnings))
             with Outputs() as outputs:
                 usd_write.export(layer, outputs.stage(out), out)

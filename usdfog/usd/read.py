@@ -21,6 +21,7 @@ from ..patterns import KINDS, FitSettings, Pattern
 from ..scene import DEFAULT_MATERIAL, Camera, Light, Material, Medium, Mesh, Scene, Skipped
 from . import stage as stage_io
 
+FOG_CONTAINER = "usdfog:fogContainer"   # usd/materialx.py's box: the medium in renderers' terms
 FOG_API = "FogMediumAPI"
 FOG_PROPERTIES = {  # name: (low, high) of the valid range
     "usdfog:extinction": (0.0, math.inf),
@@ -110,6 +111,9 @@ class _Reader:
             elif prim.IsA(UsdGeom.PointInstancer):
                 self.skip(prim, "PointInstancer is not supported: its prototypes are not rendered")
                 it.PruneChildren()
+            elif prim.GetAttribute(FOG_CONTAINER).Get() is True:
+                self.skip(prim, "the fog medium for other renderers (a box with a MaterialX volume material), "
+                                "not a surface")
             elif prim.IsA(UsdGeom.Mesh) or prim.IsA(UsdGeom.Cube) or prim.IsA(UsdGeom.Sphere) \
                     or prim.IsA(UsdGeom.Cylinder):
                 self.meshes.append(prim)
@@ -543,13 +547,3 @@ def _pattern(prim) -> Pattern:
                    target_start=point("target:start"), target_end=point("target:end"),
                    rings=rings, samples=samples, weight=weight, light=light)
 
-
-def animated_overrides(stage: Usd.Stage, attributes) -> list[str]:
-    """Warnings for the attributes ("prim.attr") that are animated in the stage: a default opinion
-    from the fit overrides every frame."""
-    warnings = []
-    for name in attributes:
-        attr = stage.GetAttributeAtPath(name)
-        if attr and attr.GetNumTimeSamples():
-            warnings.append(f"{name} is animated; the fitted value overrides every frame")
-    return warnings

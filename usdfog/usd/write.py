@@ -12,6 +12,7 @@ import re
 import socket
 
 import filelock
+import numpy as np
 from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdLux, Vt
 
 from ..errors import InputError, OutputError, SceneError
@@ -305,6 +306,38 @@ def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provena
     elif roots:
         layer.defaultPrim = roots[0]
     return layer, warnings
+
+
+def add_fog_material(layer: Sdf.Layer, stage: Usd.Stage, medium, meters_per_unit: float,
+                     place: "ShotPlace | None" = None, time: float | None = None):
+    """The medium in renderers' terms (materialx.py) into `layer`, beside the fog Volume of `stage`
+    (where `place` puts it in a shot)."""
+    from . import materialx
+    volume = stage.GetPrimAtPath(medium.path)
+    local = UsdGeom.Xformable(volume).GetLocalTransformation(Usd.TimeCode.Default() if time is None else time)
+    path = Sdf.Path(place.map(medium.path) if place else medium.path)
+    materialx.author(Usd.Stage.Open(layer), medium, meters_per_unit, str(path), np.array(local).T)
+    # Defining the new prims defined their ancestors in this layer too: they are the stage's (or the
+    # shot's) prims, which the layer only overrides.
+    for ancestor in path.GetParentPath().GetPrefixes():
+        layer.GetPrimAtPath(ancestor).specifier = Sdf.SpecifierOver
+
+
+def export_fog(stage_path, layers, out: pathlib.Path, time: float | None = None) -> pathlib.Path:
+    """`usdfog export`: a layer with the stage's medium as a box and a MaterialX volume material."""
+    from .read import read_stage
+    stage = open_stage(stage_path, layers)
+    if os.path.realpath(out) in used_files(stage):
+        raise OutputError(f"{out}: is a layer of the stage; usdfog never overwrites its inputs")
+    scene = read_stage(stage, time=fit_time(stage, time))
+    if scene.medium is None:
+        raise SceneError(f"{stage_path}: no Volume with FogMediumAPI to export")
+    layer = Sdf.Layer.CreateAnonymous(".usda")
+    layer.comment = "usdfog export: the fog medium as a box with a MaterialX volume material; sublayer it."
+    add_fog_material(layer, stage, scene.medium, scene.meters_per_unit, time=fit_time(stage, time))
+    with atomic_path(out) as tmp:
+        export(layer, pathlib.Path(tmp), out)
+    return out
 
 
 def export(layer: Sdf.Layer, path: pathlib.Path, target: pathlib.Path | None = None):

@@ -1,0 +1,101 @@
+"""The fitted fog in the terms production renderers read: a box gprim over the fog Volume's extent with
+a bound UsdShade material whose MaterialX network is the same homogeneous medium.
+
+    <volumematerial>  <-  <volume vdf=...>  <-  <add_vdf> of
+        <absorption_vdf absorption = (1 - rho) sigma_t>
+        <anisotropic_vdf scattering = rho sigma_t, anisotropy = 0>      (isotropic, as usdfog's model)
+
+MaterialX's coefficients are rates per metre (MaterialX PBR spec, "Volumes"); usdfog's sigma_t is per
+scene unit, so both are divided by metersPerUnit. usdfog's ambient term L_m has no counterpart: a
+renderer that traces multiple scattering computes what it stands for. In USD the Material prim plays
+the volumematerial (its `outputs:mtlx:volume` terminal, as UsdMtlx translates MaterialX documents);
+`document` builds the same network as a MaterialX document, which the MaterialX library validates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade
+
+from ..scene import Medium
+from .read import FOG_CONTAINER
+
+BOX = "UsdFogBox"                 # the box gprim, beside the fog Volume, with its transform and extent
+MATERIAL = "UsdFogMaterial"       # the material, beside them
+
+
+def coefficients(medium: Medium, meters_per_unit: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(absorption, scattering) per metre, RGB."""
+    per_metre = medium.extinction / meters_per_unit
+    absorption = (1.0 - medium.albedo) * per_metre
+    scattering = medium.albedo * per_metre
+    return (absorption,) * 3, (scattering,) * 3
+
+
+_NODES = (  # name, MaterialX node definition, inputs from the coefficients (set below)
+    ("absorption", "ND_absorption_vdf"),
+    ("scattering", "ND_anisotropic_vdf"),
+    ("medium", "ND_add_vdf"),
+    ("volume", "ND_volume"),
+)
+
+
+def author(stage: Usd.Stage, medium: Medium, meters_per_unit: float, volume_path: str,
+           parent_from_volume: np.ndarray):
+    """Define the box and its material beside the fog Volume `volume_path` (a gprim may not hold
+    another) in `stage`'s edit target: the box carries the Volume's transform `parent_from_volume`
+    (4x4, column vectors) and spans its extent."""
+    parent = Sdf.Path(volume_path).GetParentPath()
+    absorption, scattering = coefficients(medium, meters_per_unit)
+    lo, hi = np.asarray(medium.box_min, float), np.asarray(medium.box_max, float)
+    box = UsdGeom.Cube.Define(stage, parent.AppendChild(BOX))
+    box.CreateSizeAttr(2.0)
+    box.AddTransformOp().Set(Gf.Matrix4d(*np.asarray(parent_from_volume, float).T.ravel()))
+    box.AddTranslateOp().Set(Gf.Vec3d(*((lo + hi) / 2)))
+    box.AddScaleOp().Set(Gf.Vec3f(*((hi - lo) / 2)))
+    box.CreateExtentAttr([(-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)])
+    box.GetPrim().CreateAttribute(FOG_CONTAINER, Sdf.ValueTypeNames.Bool, custom=False).Set(True)  # usdfog skips it
+    material = UsdShade.Material.Define(stage, parent.AppendChild(MATERIAL))
+    shaders = {}
+    for name, node in _NODES:
+        shader = UsdShade.Shader.Define(stage, material.GetPath().AppendChild(name))
+        shader.CreateIdAttr(node)
+        shaders[name] = shader
+    shaders["absorption"].CreateInput("absorption", Sdf.ValueTypeNames.Vector3f).Set(Gf.Vec3f(*absorption))
+    shaders["scattering"].CreateInput("absorption", Sdf.ValueTypeNames.Vector3f).Set(Gf.Vec3f(0.0, 0.0, 0.0))
+    shaders["scattering"].CreateInput("scattering", Sdf.ValueTypeNames.Vector3f).Set(Gf.Vec3f(*scattering))
+    shaders["scattering"].CreateInput("anisotropy", Sdf.ValueTypeNames.Float).Set(0.0)
+    vdf = Sdf.ValueTypeNames.Token     # UsdMtlx's type for VDF, EDF and shader connections
+    for name in ("absorption", "scattering", "medium"):
+        shaders[name].CreateOutput("out", vdf)
+    shaders["medium"].CreateInput("in1", vdf).ConnectToSource(shaders["absorption"].GetOutput("out"))
+    shaders["medium"].CreateInput("in2", vdf).ConnectToSource(shaders["scattering"].GetOutput("out"))
+    shaders["volume"].CreateInput("vdf", vdf).ConnectToSource(shaders["medium"].GetOutput("out"))
+    out = shaders["volume"].CreateOutput("out", vdf)
+    material.CreateVolumeOutput("mtlx").ConnectToSource(out)
+    UsdShade.MaterialBindingAPI.Apply(box.GetPrim()).Bind(material)
+    return box, material
+
+
+def document(medium: Medium, meters_per_unit: float):
+    """The same network as a MaterialX document (`doc.validate()` checks it against the libraries)."""
+    import MaterialX as mx
+
+    absorption, scattering = coefficients(medium, meters_per_unit)
+    library = mx.createDocument()
+    mx.loadLibraries(mx.getDefaultDataLibraryFolders(), mx.getDefaultDataSearchPath(), library)
+    doc = mx.createDocument()
+    doc.importLibrary(library)
+    nodes = {name: doc.addNodeInstance(doc.getNodeDef(node), name) for name, node in _NODES}
+    nodes["absorption"].setInputValue("absorption", mx.Vector3(*absorption))
+    nodes["scattering"].setInputValue("absorption", mx.Vector3(0.0, 0.0, 0.0))
+    nodes["scattering"].setInputValue("scattering", mx.Vector3(*scattering))
+    nodes["scattering"].setInputValue("anisotropy", 0.0)
+    nodes["medium"].setConnectedNode("in1", nodes["absorption"])
+    nodes["medium"].setConnectedNode("in2", nodes["scattering"])
+    nodes["volume"].setConnectedNode("vdf", nodes["medium"])
+    material = doc.addMaterialNode("usdfog_fog", None)
+    material.setCategory("volumematerial")
+    material.setType("material")
+    material.addInput("volumeshader", "volumeshader").setConnectedNode(nodes["volume"])
+    return doc
