@@ -1,34 +1,32 @@
-"""Render speed and accuracy of usdfog's ray caster against the closed-form airlight.
+"""Render speed and accuracy of usdfog's ray caster: the quadrature to a tolerance against the fixed
+400-step march it replaces for full frames, both measured in one run on one machine.
 
-    python benchmarks/render_speed.py [--quick] [--out FILE.md]
+    python benchmarks/render_speed.py [--quick] [--baseline TREE] [--out FILE.md]
 
-For full-frame renders (600x600; 200x200 with --quick) of a camera inside a homogeneous fog box lit
-by 1, 2 or 4 small sphere lights, it times `Renderer(...)` (G-buffer, shadow maps, shader builds)
-and `Renderer.render()` (median of 3 after one warm-up render), and compares every frame with the
-exact single-scattering reference of `usdfog.analytic.airlight`. See benchmarks/README.md for what
-each column means. The table (markdown) goes to stdout and, with --out, to a file; progress goes
-to stderr.
+`--baseline TREE` is a checkout of the commit to compare with (`git worktree add /tmp/render-base
+HEAD`): its renderer runs in a subprocess with TREE first on PYTHONPATH, on the same stages, in the
+same run. Without it the "before" columns are this tree's own fixed-step march (the same code while
+march.glsl and raycast.glsl are unchanged).
 
-The scene is chosen so that the reference is exact for every row:
-- the camera sits inside the box (the march and the reference both start at t = 0), ambient is 0
-  and nothing is in view, so a pixel's radiance is only the lights' in-scattering;
-- the lights are (nearly) points inside the box: the renderer's light-path transmittance is then
-  exp(-sigma_t d), as in the closed form. Pixels whose ray passes within EXCLUDE of a light are
-  left out of the error statistics, because the renderer clamps a ray's distance from a light at
-  max(radius, near_field) while the closed form diverges there;
-- the shadows-on rows add a Cube behind the camera (+Z, out of view). Its shadows fall on z > 5.5
-  where no camera ray goes (they all have z <= 0), so the shadow maps are built and looked up at
-  every march sample, yet the exact answer is unchanged: the error columns show only shadow-map
-  artefacts (and the march's own error).
+Two parts:
+1. Analytic scenes (camera inside a fog box, 1, 3, 10 and 100 point-like sphere lights, shadows off
+   and on; the shadows-on stages add a Cube behind the camera that shadows no camera ray, so the
+   shadow maps are built and scanned yet the closed form stays exact), at 600x400 and 2048x1080:
+   time, and error against `usdfog.analytic.airlight` (every pixel whose ray passes >= EXCLUDE from
+   every light) and against a 4096-step march (on PROBE pixels). A "before" render whose estimated
+   time is above BEFORE_BUDGET seconds is timed on a band of rows and scaled to the frame (marked ~).
+2. The street example (examples/street_lamps, shadowed lamps, posts and railings): the default
+   600x400 render before and after, with the largest error of each against a 4096-step march on
+   every STREET_STRIDE-th row and column; 4096x2160 after; 200 lamps after.
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
+import dataclasses
+import json
 import os
 import platform
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -37,27 +35,19 @@ from pathlib import Path
 
 import numpy as np
 
-import usdfog
-from usdfog import camera as cam
-from usdfog import gl
-from usdfog.analytic import airlight
-from usdfog.render import Renderer, RenderOptions
-from usdfog.usd.read import read_scene
-
+ROOT = Path(__file__).resolve().parents[1]
 BOX_MIN, BOX_MAX = (-10.0, -10.0, -10.0), (10.0, 10.0, 10.0)
-SIGMA_T, ALBEDO, AMBIENT = 0.15, 0.85, 0.0
+SIGMA_T, ALBEDO = 0.15, 0.85
 EXCLUDE = 0.1           # pixels whose ray passes closer than this to a light are not scored
-REPEATS = 3             # timed renders per row, after one warm-up render
-
-# (position, colour, intensity): in front of the camera at different depths and offsets, all in
-# frame (|x|, |y| < 0.9 |z| for focal 20 over a 36 aperture) and inside the box.
-LIGHTS = [
-    ((0.8, 0.5, -4.0), (1.0, 0.85, 0.6), 400.0),
-    ((-2.0, -1.0, -6.5), (0.4, 0.6, 1.0), 500.0),
-    ((2.5, -1.8, -8.0), (0.5, 1.0, 0.45), 600.0),
-    ((-1.2, 2.2, -3.0), (1.0, 0.4, 0.8), 300.0),
-]
-OCCLUDER = ((0.0, 0.0, 6.0), 1.0)   # Cube centre and size: behind the camera, out of view
+PROBE = 512             # pixels compared with a 4096-step march in part 1
+BEFORE_BUDGET = 20.0    # seconds: above this (estimated), a "before" render is timed on a band of rows
+NS_PER_NODE = 130e-9    # the fixed-step march's cost per pixel, step and light, for that estimate
+STREET_STRIDE = 3
+FINE_STEPS = 4096
+RESOLUTIONS = ((600, 400), (2048, 1080))
+LIGHT_COUNTS = (1, 3, 10, 100)
+BIG_LIGHTS = 10         # light counts above this are not run at 2048x1080 (minutes per row on 2 cores)
+MANY = (200, 300, 200)  # the many-lamps row: lamps, width, height
 
 STAGE = """#usda 1.0
 (
@@ -72,8 +62,7 @@ def Xform "World"
     {{
         float focalLength = 20
         float horizontalAperture = 36
-        float verticalAperture = 36
-        token projection = "perspective"
+        float verticalAperture = 24
     }}
 
     def Volume "Fog" (
@@ -83,7 +72,7 @@ def Xform "World"
         float3[] extent = [{box_min}, {box_max}]
         float usdfog:extinction = {sigma_t}
         float usdfog:albedo = {albedo}
-        float usdfog:ambient = {ambient}
+        float usdfog:ambient = 0
     }}
 {lights}{occluder}}}
 """
@@ -103,261 +92,319 @@ LIGHT = """
 
 CUBE = """
     def Cube "Occluder"
-    {{
-        double size = {size}
+    {
+        double size = 1
         color3f[] primvars:displayColor = [(0.5, 0.5, 0.5)]
-        double3 xformOp:translate = {position}
+        double3 xformOp:translate = (0, 0, 6)
         uniform token[] xformOpOrder = ["xformOp:translate"]
-    }}
+    }
 """
 
 
-def write_stage(folder: Path, light_count: int, occluder: bool) -> Path:
+def lights_for(count: int):
+    """`count` lights in front of the camera, in frame and inside the box, the same for every run."""
+    rng = np.random.default_rng(7)
+    out = []
+    for _ in range(count):
+        z = rng.uniform(-9.0, -2.5)
+        x, y = rng.uniform(-0.8, 0.8) * -z, rng.uniform(-0.5, 0.5) * -z
+        out.append(((round(float(x), 3), round(float(y), 3), round(float(z), 3)),
+                    tuple(round(float(c), 3) for c in rng.uniform(0.3, 1.0, 3)),
+                    round(float(rng.uniform(200, 600)) * 3 / max(3, count), 3)))
+    return out
+
+
+def write_stage(folder: Path, count: int, occluder: bool) -> Path:
     lights = "".join(LIGHT.format(index=i, position=p, color=c, intensity=s)
-                     for i, (p, c, s) in enumerate(LIGHTS[:light_count]))
-    cube = CUBE.format(position=OCCLUDER[0], size=OCCLUDER[1]) if occluder else ""
-    text = STAGE.format(box_min=BOX_MIN, box_max=BOX_MAX, sigma_t=SIGMA_T, albedo=ALBEDO,
-                        ambient=AMBIENT, lights=lights, occluder=cube)
-    path = folder / f"fog_{light_count}lights{'_occluder' if occluder else ''}.usda"
+                     for i, (p, c, s) in enumerate(lights_for(count)))
+    text = STAGE.format(box_min=BOX_MIN, box_max=BOX_MAX, sigma_t=SIGMA_T, albedo=ALBEDO, lights=lights,
+                        occluder=CUBE if occluder else "")
+    path = folder / f"fog_{count}{'_occluder' if occluder else ''}.usda"
     path.write_text(text)
     return path
 
 
-# -- what is measured ---------------------------------------------------------------------------------
+# -- a worker: runs with either tree on sys.path ------------------------------------------------------
 
-RENDER_SOURCES = ("render.py", "camera.py", "gl.py", "scene.py", "analytic.py", "usd/read.py", "usd/stage.py")
+def worker(spec: dict) -> dict:
+    """Time a fixed-step render of spec's stage: the whole frame, or rows [y0, y1) scaled to it."""
+    from usdfog import gl
+    from usdfog.render import Renderer, RenderOptions
+    from usdfog.usd.read import read_scene
 
-
-def code_version() -> tuple[str, str]:
-    """(git commit, "+dirty" when the rendering sources differ from it; sha256 prefix of those sources).
-
-    The rendering sources are RENDER_SOURCES and the shaders. The shaders are read when a Renderer
-    is built, so an edit during a run changes later rows; main() compares before and after.
-    """
-    package = Path(usdfog.__file__).resolve().parent
-    shaders = Path(str(gl.shader_dir()))
-    files = [package / name for name in RENDER_SOURCES] + sorted(shaders.glob("*.glsl"))
-    digest = hashlib.sha256()
-    for f in files:
-        if f.exists():
-            digest.update(f.name.encode() + b"\0" + f.read_bytes())
-    try:
-        paths = [str(f) for f in files]
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=package, capture_output=True,
-                                text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", *paths, str(shaders)], cwd=package,
-                               capture_output=True, text=True, check=True).stdout.strip()
-        commit += "+dirty" if dirty else ""
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
-    return commit, digest.hexdigest()[:12]
-
-
-# -- the analytic reference ------------------------------------------------------------------------
-
-def pixel_rays(scene, width, height):
-    """Origins and unit directions through every pixel centre, in render() order (row-major, y down)."""
-    ys, xs = np.mgrid[0:height, 0:width]
-    centres = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1)
-    return cam.primary_rays(scene.camera, width, height, centres)
-
-
-def box_exit(medium, origins, dirs):
-    """Ray parameter where each ray (origin inside the box) leaves it."""
-    m = medium.box_from_world
-    ob = origins @ m[:3, :3].T + m[:3, 3]
-    db = dirs @ m[:3, :3].T
-    with np.errstate(divide="ignore"):
-        inv = 1.0 / db
-    t0, t1 = (medium.box_min - ob) * inv, (medium.box_max - ob) * inv
-    enter = np.minimum(t0, t1).max(axis=1)
-    exit_ = np.maximum(t0, t1).min(axis=1)
-    if (enter > 0).any() or (exit_ <= 0).any():
-        raise SystemExit("benchmark scene: the camera must be inside the fog box")
-    return exit_
-
-
-def reference(scene, width, height):
-    """Exact radiance (N, 3), and the mask of pixels whose ray passes >= EXCLUDE from every light."""
-    medium = scene.medium
-    o, d = pixel_rays(scene, width, height)
-    t_exit = box_exit(medium, o, d)
-    zeros = np.zeros(len(o))
-    L = np.zeros((len(o), 3))
-    far_enough = np.ones(len(o), dtype=bool)
-    for light in scene.lights:
-        L += airlight(medium.extinction, medium.albedo, light.radiant_intensity, o, d, light.position,
-                      zeros, t_exit)
-        # Distance from the light to the segment o + t d, t in [0, t_exit].
-        t = np.clip(np.einsum("ij,ij->i", light.position - o, d), 0.0, t_exit)
-        far_enough &= np.linalg.norm(o + t[:, None] * d - light.position, axis=1) >= EXCLUDE
-    L += medium.albedo * medium.ambient * (1.0 - np.exp(-medium.extinction * t_exit))[:, None]
-    return L, far_enough
-
-
-def check_reference(scene, width, height, samples=200_000):
-    """Guard against a wrong reference: the closed form against dense float64 quadrature on a few rays.
-
-    Midpoints equally spaced in the angle seen from the light (t = b + h tan theta) make dt/d^2
-    constant, so the 1/d^2 peak needs no special care; 2e5 of them are far below 1e-6 relative.
-    """
-    medium = scene.medium
-    o, d = pixel_rays(scene, width, height)
-    pick = np.linspace(0, len(o) - 1, 7).astype(int)
-    o, d = o[pick], d[pick]
-    t_exit = box_exit(medium, o, d)
-    ref, _ = reference(scene, width, height)
-    ref = ref[pick]
-    s_t, rho = medium.extinction, medium.albedo
-    quad = np.zeros_like(ref)
-    for light in scene.lights:
-        p = light.position
-        for k in range(len(o)):
-            b = (p - o[k]) @ d[k]
-            h = np.linalg.norm(o[k] + b * d[k] - p)
-            ta, tb = np.arctan((0.0 - b) / h), np.arctan((t_exit[k] - b) / h)
-            dth = (tb - ta) / samples
-            theta = ta + (np.arange(samples) + 0.5) * dth
-            t = b + h * np.tan(theta)
-            dist = np.linalg.norm(o[k] + t[:, None] * d[k] - p, axis=1)
-            integral = np.exp(-s_t * (t + dist)).sum() * dth / h
-            quad[k] += rho * s_t / (4 * np.pi) * light.radiant_intensity * integral
-    worst = float(np.max(np.abs(quad - ref) / ref))
-    if worst > 1e-5:
-        raise SystemExit(f"analytic reference disagrees with quadrature (relative {worst:.2e})")
-    return worst
-
-
-def relative_errors(image, ref, mask):
-    """Per pixel: the largest relative error over the three channels, for the scored pixels."""
-    img = image.reshape(-1, 3).astype(np.float64)
-    rel = (np.abs(img - ref) / ref).max(axis=1)
-    return rel[mask]
-
-
-# -- timing --------------------------------------------------------------------------------------------
-
-def cpu_sample():
-    """(this process's CPU seconds, all threads; machine busy and total seconds, None off Linux)."""
-    t = os.times()
-    try:
-        with open("/proc/stat") as f:
-            jiffies = [int(v) for v in f.readline().split()[1:9]]  # user nice system idle iowait irq softirq steal
-        hz = os.sysconf("SC_CLK_TCK")
-        busy, total = (sum(jiffies) - jiffies[3] - jiffies[4]) / hz, sum(jiffies) / hz
-    except (OSError, IndexError, ValueError):
-        busy = total = None
-    return t.user + t.system, busy, total
-
-
-def run_row(scene, width, height, steps, shadows, ref, mask):
+    if spec.get("shaders"):
+        # An editable install maps usdfog.shaders to the installed tree's shaders/ whatever
+        # PYTHONPATH says: read the baseline's own.
+        gl.shader_dir = lambda: Path(spec["shaders"])
+    scene = read_scene(spec["stage"])
+    w, h = spec["size"]
     ctx = gl.default_context()
-    ctx.finish()
-    started = time.perf_counter()
-    renderer = Renderer(scene, width, height, RenderOptions(steps=steps, shadows=shadows), ctx=ctx)
-    ctx.finish()                       # GL is asynchronous: wait for the G-buffer and shadow passes
-    build = time.perf_counter() - started
-    try:
-        if shadows and getattr(renderer, "_shadowed", True) is False:
-            raise SystemExit("benchmark scene: shadows were asked for but no shadow maps were built")
+    with Renderer(scene, w, h, RenderOptions(steps=spec["steps"], shadows=spec["shadows"]), ctx=ctx) as r:
+        y0, y1 = spec.get("rows", (0, h))
+        ys, xs = np.mgrid[y0:y1, 0:w]
+        pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+        r.render_pixels(pixels[:64])                    # warm-up: llvmpipe compiles on first dispatch
+        started, cpu = time.perf_counter(), sum(os.times()[:2])
+        try:
+            image = r.render_pixels(pixels)
+        except Exception as exc:  # the baseline refuses lights x steps above llvmpipe's loop limit
+            return {"error": str(exc).split(": ", 1)[-1]}
+        seconds = (time.perf_counter() - started) * h / (y1 - y0)
+        cpu = (sum(os.times()[:2]) - cpu) * h / (y1 - y0)
+        if spec.get("save"):
+            np.save(spec["save"], image.reshape(y1 - y0, w, 3))
+    return {"seconds": seconds, "cpu": cpu, "scaled": (y1 - y0) != h}
+
+
+def run_worker(spec: dict, tree: Path | None) -> dict:
+    env = dict(os.environ)
+    if tree is not None:
+        env["PYTHONPATH"] = str(tree) + os.pathsep + env.get("PYTHONPATH", "")
+        spec = dict(spec, shaders=str(Path(tree) / "shaders"))
+    done = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], env=env, capture_output=True,
+                          text=True, cwd=tree or ROOT)
+    if done.returncode:
+        raise SystemExit(f"worker failed: {done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+# -- references ------------------------------------------------------------------------------------
+
+def closed_form(scene, width, height):
+    from usdfog import camera as cam
+    from usdfog.analytic import airlight
+
+    ys, xs = np.mgrid[0:height, 0:width]
+    o, d = cam.primary_rays(scene.camera, width, height, np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1))
+    m = scene.medium
+    with np.errstate(divide="ignore"):
+        inv = 1.0 / d
+    t_exit = np.maximum((np.array(BOX_MIN) - o) * inv, (np.array(BOX_MAX) - o) * inv).min(axis=1)
+    L = np.zeros((len(o), 3))
+    keep = np.ones(len(o), dtype=bool)
+    for light in scene.lights:
+        L += airlight(m.extinction, m.albedo, light.radiant_intensity, o, d, light.position, np.zeros(len(o)), t_exit)
+        t = np.clip(np.einsum("ij,ij->i", light.position - o, d), 0.0, t_exit)
+        keep &= np.linalg.norm(o + t[:, None] * d - light.position, axis=1) >= EXCLUDE
+    return L, keep
+
+
+def fine_march(scene, width, height, pixels, shadows=True):
+    """A FINE_STEPS fixed-step march at `pixels`, in groups of lights under llvmpipe's loop limit."""
+    from usdfog.render import Renderer, RenderOptions
+
+    total = np.zeros((len(pixels), 3))
+    group = max(1, 60000 // (FINE_STEPS + 64))
+    for k in range(0, max(1, len(scene.lights)), group):
+        part = dataclasses.replace(scene, lights=scene.lights[k:k + group])
+        medium = scene.medium if k == 0 else scene.medium.with_values(scene.medium.extinction,
+                                                                      scene.medium.albedo, 0.0)
+        with Renderer(part, width, height, RenderOptions(steps=FINE_STEPS, shadows=shadows)) as r:
+            total += r.render_pixels(pixels, medium=medium)
+    return total
+
+
+# -- part 1 ------------------------------------------------------------------------------------------
+
+def after_row(scene, width, height, shadows):
+    from usdfog.render import DEFAULT_TOLERANCE, Quadrature, Renderer, RenderOptions
+
+    with Renderer(scene, width, height, RenderOptions(shadows=shadows)) as r:
+        r.render_frame_pixels(r.probe_pixels(64), Quadrature())      # warm-up: llvmpipe compiles here
+        started, cpu = time.perf_counter(), sum(os.times()[:2])
+        q, change = r.choose_quadrature(DEFAULT_TOLERANCE)
+        choose = time.perf_counter() - started
+        parts = r.render_frame(q, change=change)
+        stats = dataclasses.replace(r.last_frame, tolerance=sum(os.times()[:2]) - cpu)   # (cpu s, carried here)
+    return parts.beauty, q, change, choose, stats.seconds, stats
+
+
+def part1(folder: Path, tree: Path | None, resolutions, counts, log) -> list[dict]:
+    from usdfog.usd.read import read_scene
+
+    rows = []
+    for width, height in resolutions:
+        for count in counts:
+            if width * height > 600 * 400 and count > BIG_LIGHTS:
+                continue
+            for shadows in (False, True):
+                path = write_stage(folder, count, shadows)
+                scene = read_scene(path)
+                ref, keep = closed_form(scene, width, height)
+                image, q, change, choose, seconds, stats = after_row(scene, width, height, shadows)
+                rel = (np.abs(image.reshape(-1, 3) - ref) / ref).max(axis=1)[keep]
+                rng = np.random.default_rng(3)
+                pick = rng.choice(np.flatnonzero(keep), size=min(PROBE, int(keep.sum())), replace=False)
+                pixels = np.stack([pick % width, pick // width], axis=1).astype(np.int32)
+                fine = fine_march(scene, width, height, pixels, shadows)
+                scale = np.abs(fine).max()
+                err_fine = float(np.abs(image.reshape(-1, 3)[pick] - fine).max() / scale)
+                estimate = width * height * count * 400 * NS_PER_NODE
+                spec = {"stage": str(path), "size": [width, height], "steps": 400, "shadows": shadows}
+                if estimate > BEFORE_BUDGET:
+                    band = max(1, int(height * BEFORE_BUDGET / estimate))
+                    spec["rows"] = [height // 2 - band // 2, height // 2 - band // 2 + band]
+                else:
+                    spec["save"] = str(folder / "before.npy")
+                before = run_worker(spec, tree)
+                row = dict(size=f"{width}x{height}", lights=count, shadows=shadows, choose=choose, seconds=seconds,
+                           quadrature=q, change=change, batches=stats.batches, tiles=stats.tiles,
+                           rel_median=float(np.median(rel)), rel_max=float(rel.max()), err_fine=err_fine,
+                           before=before)
+                if "save" in spec and "seconds" in before:
+                    old = np.load(spec["save"]).reshape(-1, 3)
+                    row["before_rel_max"] = float((np.abs(old - ref) / ref).max(axis=1)[keep].max())
+                    row["before_err_fine"] = float(np.abs(old[pick] - fine).max() / scale)
+                row["cpu"] = stats.tolerance
+                rows.append(row)
+                log(f"{width}x{height} {count} lights shadows {'on' if shadows else 'off'}: after {choose:.2f}+"
+                    f"{seconds:.2f} s ({q.describe()}), before {before}")
+    return rows
+
+
+# -- part 2 ------------------------------------------------------------------------------------------
+
+def part2(folder: Path, tree: Path | None, log, big=True) -> dict:
+    from usdfog.render import DEFAULT_TOLERANCE, Quadrature, Renderer, RenderOptions
+    from usdfog.usd.read import read_scene
+
+    stage = ROOT / "examples/street_lamps/street_lamps.usda"
+    scene = read_scene(stage)
+    from usdfog import camera as cam
+    w, h = cam.default_resolution(scene.camera)
+    out = {"size": f"{w}x{h}"}
+    before = run_worker({"stage": str(stage), "size": [w, h], "steps": 400, "shadows": True,
+                         "save": str(folder / "street_before.npy")}, tree)
+    old = np.load(folder / "street_before.npy")
+    out["before"], out["before_cpu"] = before["seconds"], before["cpu"]
+    with Renderer(scene, w, h, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as r:
+        r.render_frame_pixels(r.probe_pixels(64), Quadrature())
+        started, cpu = time.perf_counter(), sum(os.times()[:2])
+        image = r.render()
+        out["after"] = time.perf_counter() - started
+        out["after_cpu"] = sum(os.times()[:2]) - cpu
+        out["quadrature"], out["change"] = r.last_frame.quadrature.describe(), r.last_frame.change
+        ys, xs = np.mgrid[0:h:STREET_STRIDE, 0:w:STREET_STRIDE]
+        pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
         started = time.perf_counter()
-        renderer.render()              # warm-up: first dispatch (llvmpipe JITs the shader here)
-        first = time.perf_counter() - started
-        times = []
-        cpu0, busy0, total0 = cpu_sample()
-        for _ in range(REPEATS):
+        fine = r.render_pixels(pixels, steps=FINE_STEPS)
+        out["fine_seconds"] = time.perf_counter() - started
+    sub = lambda img: img[pixels[:, 1], pixels[:, 0]].astype(np.float64)
+    out["err_before"] = float(np.abs(sub(old) - fine).max())
+    out["err_after"] = float(np.abs(sub(image) - fine).max())
+    out["rms_before"] = float(np.sqrt(np.mean((sub(old) - fine) ** 2)))
+    out["rms_after"] = float(np.sqrt(np.mean((sub(image) - fine) ** 2)))
+    out["peak"] = float(fine.max())
+    log(f"street: {out}")
+    if big:
+        with Renderer(scene, 4096, 2160, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as r:
             started = time.perf_counter()
-            image = renderer.render()  # returns after reading the radiance back: synchronous
-            times.append(time.perf_counter() - started)
-        cpu1, busy1, total1 = cpu_sample()
-    finally:
-        renderer.release()
-    rel = relative_errors(image, ref, mask)
-    # The share of the machine that other processes kept busy while this row's renders ran.
-    others = (None if busy0 is None or total1 <= total0
-              else 100.0 * max(0.0, (busy1 - busy0) - (cpu1 - cpu0)) / (total1 - total0))
-    return dict(build=build, first=first, median=statistics.median(times), lo=min(times), hi=max(times),
-                cpu=(cpu1 - cpu0) / REPEATS, others=others,
-                rel_median=float(np.median(rel)), rel_p99=float(np.percentile(rel, 99)),
-                rel_max=float(rel.max()), scored=int(mask.sum()))
+            r.render()
+            out["4k"] = time.perf_counter() - started
+            out["4k_quadrature"] = r.last_frame.quadrature.describe()
+            out["4k_tiles"] = r.last_frame.tiles
+        log(f"4096x2160: {out['4k']:.1f} s")
+    # 200 lamps along the street's fog, shadowed by its geometry
+    rng = np.random.default_rng(5)
+    lo, hi = scene.medium.box_min, scene.medium.box_max
+    lamps = tuple(dataclasses.replace(scene.lights[i % len(scene.lights)],
+                                      path=f"/World/Lights/Lamp{i}",
+                                      position=np.array([rng.uniform(lo[0], hi[0]), rng.uniform(lo[1], hi[1]),
+                                                         rng.uniform(lo[2], hi[2])]),
+                                      intensity=scene.lights[i % len(scene.lights)].intensity / 20)
+                  for i in range(MANY[0]))
+    many = dataclasses.replace(scene, lights=lamps[:MANY[0]])
+    with Renderer(many, MANY[1], MANY[2], RenderOptions(tolerance=DEFAULT_TOLERANCE)) as r:
+        started = time.perf_counter()
+        image = r.render()
+        out["200"] = time.perf_counter() - started
+        out["200_batches"] = r.last_frame.batches
+        out["200_quadrature"] = r.last_frame.quadrature.describe()
+        out["200_finite"] = bool(np.isfinite(image).all())
+    log(f"200 lamps: {out['200']:.1f} s")
+    return out
 
 
-def fmt_s(seconds: float) -> str:
-    return f"{seconds:.3f}" if seconds < 10 else f"{seconds:.2f}"
+def table(rows, street, tree, info) -> str:
+    lines = [
+        "## usdfog render speed: the quadrature to a tolerance against the fixed 400-step march",
+        "",
+        f"- GL_RENDERER: `{info['GL_RENDERER']}`; GL_VERSION: `{info['GL_VERSION']}`",
+        f"- CPUs: {os.cpu_count()}; {platform.machine()}, {platform.system()} {platform.release()}; "
+        f"Python {platform.python_version()}; other processes shared the machine",
+        f"- before: {'the baseline tree ' + str(tree) if tree else 'this tree'}'s `render_pixels` at 400 steps "
+        f"(the default before); ~: timed on a band of rows and scaled to the frame (its error columns then empty)",
+        f"- after: `render()` at the default tolerance: `choose_quadrature` (choose s) then `render_frame` (render s)",
+        f"- errors: per-pixel max-over-RGB relative error against `usdfog.analytic.airlight` (pixels whose ray "
+        f"passes >= {EXCLUDE} from every light); fine: the largest absolute difference from a {FINE_STEPS}-step "
+        f"march over {PROBE} of those pixels, relative to the largest value there",
+        "",
+        "| size | lights | shadows | before s | before CPU s | after choose s | after render s | after CPU s | speed-up (wall) | speed-up (CPU) | quadrature | batches "
+        "| rel err median | rel err max | before rel err max | fine err | before fine err |",
+        "|---|---:|:---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        b = r["before"]
+        if "error" in b:
+            before, before_cpu, speed, speed_cpu = f"refused ({b['error'][:40]}...)", "-", "-", "-"
+        else:
+            before = ("~" if b["scaled"] else "") + f"{b['seconds']:.2f}"
+            before_cpu = ("~" if b["scaled"] else "") + f"{b['cpu']:.2f}"
+            speed = f"{b['seconds'] / (r['choose'] + r['seconds']):.1f}x"
+            speed_cpu = f"{b['cpu'] / r['cpu']:.1f}x"
+        q = r["quadrature"]
+        lines.append(f"| {r['size']} | {r['lights']} | {'on' if r['shadows'] else 'off'} | {before} | {before_cpu} "
+                     f"| {r['choose']:.2f} | {r['seconds']:.2f} | {r['cpu']:.2f} | {speed} | {speed_cpu} "
+                     f"| {q.panels}x{q.order} GL, scan {q.scan if r['shadows'] else '-'} "
+                     f"| {r['batches']} | {r['rel_median']:.1e} | {r['rel_max']:.1e} "
+                     f"| {r.get('before_rel_max', float('nan')):.1e} | {r['err_fine']:.1e} "
+                     f"| {r.get('before_err_fine', float('nan')):.1e} |")
+    if street:
+        s = street
+        lines += [
+            "",
+            f"### The street example (examples/street_lamps, {s['size']}, 3 shadowed lamps)",
+            "",
+            f"- before (400 steps): {s['before']:.2f} s ({s['before_cpu']:.2f} CPU s); after (default tolerance, "
+            f"{s['quadrature']}, the last doubling changed the probe {s['change']:.2g}/255; choice included): "
+            f"{s['after']:.2f} s ({s['after_cpu']:.2f} CPU s): **{s['before'] / s['after']:.1f}x** wall, "
+            f"**{s['before_cpu'] / s['after_cpu']:.1f}x** CPU",
+            f"- against a {FINE_STEPS}-step march on every {STREET_STRIDE}rd row and column ({s['fine_seconds']:.0f} s): "
+            f"max abs error before {s['err_before']:.3g}, after {s['err_after']:.3g}; RMS before {s['rms_before']:.3g}, "
+            f"after {s['rms_after']:.3g} (largest value {s['peak']:.3g})",
+        ]
+        if "4k" in s:
+            lines.append(f"- 4096x2160 at the default tolerance: {s['4k']:.1f} s ({s['4k_quadrature']}, {s['4k_tiles']} tiles)")
+        lines.append(f"- {MANY[0]} lamps in the street's fog, {MANY[1]}x{MANY[2]}: {s['200']:.1f} s ({s['200_batches']} light batches, "
+                     f"{s['200_quadrature']}, finite: {s['200_finite']}); before: refused (200 x 464 loop "
+                     "iterations exceed llvmpipe's 65535)")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="steps 100, 1 light, 200x200 only (smoke check)")
-    parser.add_argument("--out", type=Path, help="also write the markdown table to this file")
+    parser.add_argument("--quick", action="store_true", help="600x400, 1 and 3 lights, no 4096x2160")
+    parser.add_argument("--baseline", type=Path, help="a checkout of the commit to compare with")
+    parser.add_argument("--out", type=Path, help="also write the markdown to this file")
+    parser.add_argument("--no-street", action="store_true")
+    parser.add_argument("--lights", default=",".join(map(str, LIGHT_COUNTS)), help="light counts of part 1")
+    parser.add_argument("--big-lights", type=int, default=BIG_LIGHTS, help="largest light count run at 2048x1080")
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-
-    if args.quick:
-        width = height = 200
-        step_list, light_list = [100], [1]
-    else:
-        width = height = 600
-        step_list, light_list = [100, 200, 400], [1, 2, 4]
-
-    ctx = gl.default_context()        # context creation (~0.5 s over EGL) is not part of any row
-    version = code_version()
-    rows = []
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return 0
+    from usdfog import gl
+    log = lambda text: print(text, file=sys.stderr, flush=True)
+    resolutions = RESOLUTIONS[:1] if args.quick else RESOLUTIONS
+    counts = LIGHT_COUNTS[:2] if args.quick else tuple(int(c) for c in args.lights.split(","))
+    globals()["BIG_LIGHTS"] = args.big_lights
     with tempfile.TemporaryDirectory(prefix="usdfog-bench-") as tmp:
-        for light_count in light_list:
-            scenes = {shadows: read_scene(write_stage(Path(tmp), light_count, occluder=shadows))
-                      for shadows in (False, True)}
-            ref, mask = reference(scenes[False], width, height)
-            ref_on, mask_on = reference(scenes[True], width, height)
-            assert np.array_equal(mask, mask_on) and np.allclose(ref, ref_on, rtol=1e-12, atol=0)
-            quad = check_reference(scenes[False], width, height)
-            print(f"{light_count} light(s): reference checked against quadrature (max rel {quad:.1e}), "
-                  f"{mask.sum()}/{mask.size} pixels scored", file=sys.stderr)
-            for steps in step_list:
-                for shadows in (False, True):
-                    r = run_row(scenes[shadows], width, height, steps, shadows, ref, mask)
-                    r.update(steps=steps, lights=light_count, shadows=shadows)
-                    rows.append(r)
-                    print(f"  steps {steps:3d} shadows {'on ' if shadows else 'off'}: build {r['build']:.3f} s, "
-                          f"render {r['median']:.3f} s, rel err median {r['rel_median']:.2e} "
-                          f"p99 {r['rel_p99']:.2e} max {r['rel_max']:.2e}, CPU {r['cpu']:.3f} s, "
-                          f"others {r['others'] or 0:.0f}%", file=sys.stderr, flush=True)
-
-    info = ctx.info
-    changed = code_version()[1] != version[1]   # the sources, not HEAD (a commit of docs moves HEAD)
-    if changed:
-        print("WARNING: usdfog's rendering sources changed during the run; rows may mix versions", file=sys.stderr)
-    lines = [
-        f"## usdfog render speed ({width}x{height}{', --quick' if args.quick else ''})",
-        "",
-        f"- GL_RENDERER: `{info['GL_RENDERER']}`; GL_VERSION: `{info['GL_VERSION']}`",
-        f"- CPUs: {os.cpu_count()} (`os.cpu_count()`); {platform.machine()}, {platform.system()} "
-        f"{platform.release()}; Python {platform.python_version()}",
-        f"- code: git `{version[0]}`, rendering sources (usdfog render/camera/gl/scene/analytic/usd, "
-        f"shaders) sha256 `{version[1]}`"
-        + (" (**changed during the run: rows may mix versions**)" if changed else ""),
-        f"- scene: camera at the origin inside a fog box {BOX_MIN}..{BOX_MAX}, sigma_t {SIGMA_T}, "
-        f"albedo {ALBEDO}, ambient {AMBIENT}; point-like SphereLights (radius 0.01, normalize); "
-        f"shadows-on rows add a Cube behind the camera that shadows no camera ray",
-        f"- render: median of {REPEATS} `render()` calls after one warm-up; build: `Renderer(...)` "
-        f"plus `ctx.finish()`; errors: per-pixel max-over-RGB relative error against "
-        f"`usdfog.analytic.airlight`, over the pixels whose ray passes >= {EXCLUDE} from every light",
-        "",
-        "| steps | lights | shadows | build s | first render s | render s (median) | min-max s "
-        "| ns / (px·step·light) | CPU s / render | others' CPU % | scored px | rel err median | rel err p99 | rel err max |",
-        "|---:|---:|:---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for r in rows:
-        per = r["median"] / (width * height * r["steps"] * r["lights"]) * 1e9
-        others = "n/a" if r["others"] is None else f"{r['others']:.0f}"
-        lines.append(
-            f"| {r['steps']} | {r['lights']} | {'on' if r['shadows'] else 'off'} | {fmt_s(r['build'])} "
-            f"| {fmt_s(r['first'])} | {fmt_s(r['median'])} | {fmt_s(r['lo'])}-{fmt_s(r['hi'])} | {per:.2f} "
-            f"| {fmt_s(r['cpu'])} | {others} | {r['scored']} "
-            f"| {r['rel_median']:.2e} | {r['rel_p99']:.2e} | {r['rel_max']:.2e} |")
-    text = "\n".join(lines) + "\n"
+        rows = part1(Path(tmp), args.baseline, resolutions, counts, log)
+        street = None if args.no_street else part2(Path(tmp), args.baseline, log, big=not args.quick)
+    text = table(rows, street, args.baseline, gl.default_context().info)
     print(text, end="")
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
     return 0
 

@@ -57,29 +57,34 @@ vec3 shaping_factor(Light light, vec3 emission_dir) {
     return focus * cone;
 }
 
+// Cube-map visibility of the point at v from a sphere light whose maps are in atlas row `slot`.
+float cube_visibility(vec3 v, int slot) {
+    vec3 a = abs(v);
+    int face = a.x >= a.y && a.x >= a.z ? (v.x >= 0.0 ? 0 : 1)
+             : a.y >= a.z ? (v.y >= 0.0 ? 2 : 3) : (v.z >= 0.0 ? 4 : 5);
+    // dot(v, FACE_FORWARD[face]), dot(v, FACE_RIGHT[face]), dot(v, FACE_UP[face]) written as
+    // selects of v's components (the same values exactly): llvmpipe gathers a constant array
+    // indexed per lane one lane at a time, nine times per lookup.
+    float z = face == 0 ? v.x : face == 1 ? -v.x : face == 2 ? v.y : face == 3 ? -v.y : face == 4 ? v.z : -v.z;
+    float r = face == 0 ? v.z : face == 1 ? -v.z : face == 4 ? -v.x : v.x;
+    float w = face == 2 ? -v.z : face == 3 ? v.z : v.y;
+    vec2 uv = vec2(r, w) / z * 0.5 + 0.5;
+    ivec2 texel = ivec2(clamp(uv, 0.0, 0.999999) * float(shadow_size)) + ivec2(face, slot) * shadow_size;
+    float depth = length(v);
+    depth -= 2.0 * depth * (2.0 / float(shadow_size));
+    return texelFetch(shadow_atlas, texel, 0).r >= depth ? 1.0 : 0.0;
+}
+
 // Shadow-map visibility of x from light i: 1 lit, 0 occluded. The bias covers one texel's
 // depth spread at x's distance.
 float visibility(int i, vec3 x) {
     int slot = int(lights[i].intensity_slot.w);
     if (!shadows || slot < 0) return 1.0;
-    ivec2 texel;
-    float depth;
+    if (int(lights[i].position_kind.w) == LIGHT_SPHERE) return cube_visibility(x - lights[i].position_kind.xyz, slot);
     float texel_tan = 2.0 / float(shadow_size);
-    if (int(lights[i].position_kind.w) == LIGHT_SPHERE) {
-        vec3 v = x - lights[i].position_kind.xyz;
-        vec3 a = abs(v);
-        int face = a.x >= a.y && a.x >= a.z ? (v.x >= 0.0 ? 0 : 1)
-                 : a.y >= a.z ? (v.y >= 0.0 ? 2 : 3) : (v.z >= 0.0 ? 4 : 5);
-        float z = dot(v, FACE_FORWARD[face]);
-        vec2 uv = vec2(dot(v, FACE_RIGHT[face]), dot(v, FACE_UP[face])) / z * 0.5 + 0.5;
-        texel = ivec2(clamp(uv, 0.0, 0.999999) * float(shadow_size)) + ivec2(face, slot) * shadow_size;
-        depth = length(v);
-        depth -= 2.0 * depth * texel_tan;
-    } else {
-        vec3 p = (lights[i].light_from_world * vec4(x, 1.0)).xyz;
-        if (any(lessThan(p.xy, vec2(0.0))) || any(greaterThan(p.xy, vec2(1.0)))) return 1.0;
-        texel = ivec2(p.xy * 0.999999 * float(shadow_size)) + ivec2(0, slot) * shadow_size;
-        depth = p.z - 2.0 * lights[i].axis_radius.w * texel_tan;  // w: the map's half width
-    }
+    vec3 p = (lights[i].light_from_world * vec4(x, 1.0)).xyz;
+    if (any(lessThan(p.xy, vec2(0.0))) || any(greaterThan(p.xy, vec2(1.0)))) return 1.0;
+    ivec2 texel = ivec2(p.xy * 0.999999 * float(shadow_size)) + ivec2(0, slot) * shadow_size;
+    float depth = p.z - 2.0 * lights[i].axis_radius.w * texel_tan;  // w: the map's half width
     return texelFetch(shadow_atlas, texel, 0).r >= depth ? 1.0 : 0.0;
 }

@@ -11,13 +11,30 @@ import pytest
 from pxr import UsdLux
 from scipy.integrate import quad
 
-from usdfog.render import Renderer, RenderOptions
+from usdfog.render import DEFAULT_TOLERANCE, Renderer, RenderOptions
 from usdfog.usd.read import read_scene
 
-from conftest import box_exit, camera_usda, fog_usda, pixel_rays, quad_usda, render, sphere_light_usda
+import conftest
+from conftest import box_exit, camera_usda, fog_usda, pixel_rays, quad_usda, sphere_light_usda
 
 W, H = 48, 32
 INV_4PI = 1.0 / (4.0 * math.pi)
+QUADRATURE = "steps"
+
+
+@pytest.fixture(autouse=True, params=["steps", "tolerance"])
+def quadrature(request):
+    """Every test here holds for both quadratures: the fits' default 400 fixed steps, and the
+    quadrature to the `render` command's default tolerance (shaders/frame.glsl)."""
+    global QUADRATURE
+    QUADRATURE = request.param
+    return request.param
+
+
+def render(path, width, height, layers=(), **options):
+    if QUADRATURE == "tolerance":
+        options.setdefault("tolerance", DEFAULT_TOLERANCE)
+    return conftest.render(path, width, height, layers, **options)
 
 
 def segment_in_box(a, b, lo, hi):

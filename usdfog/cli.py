@@ -21,7 +21,7 @@ from .errors import NotConverged, UsdFogError
 from .fit.evaluator import MODES, TrialOptions
 from .fit.optimize import METHODS
 from .fit.solve import STARTS, FitOptions
-from .render import RenderOptions
+from .render import DEFAULT_TOLERANCE, RenderOptions
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Make a USD shot's fog and lights look like a reference image.")
@@ -103,19 +103,29 @@ def render(
     layer: LayerOpt = [],
     camera: CameraOpt = None,
     resolution: Annotated[Optional[str], typer.Option(help="WxH (default: 600 wide at the camera's aperture aspect).")] = None,
-    steps: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="Ray-march samples per light per "
-                                                 f"ray (default: {RenderOptions.steps}).")] = None,
+    steps: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="Fixed ray-march samples per light "
+                                                 "per ray, as the fits use (default: the quadrature to --tolerance).")] = None,
+    tolerance: Annotated[Optional[float], typer.Option(min=1e-6, show_default=False, help="Largest change, in display "
+                                                       "steps of 1/255, that doubling the quadrature's nodes may make "
+                                                       f"(default: {DEFAULT_TOLERANCE}).")] = None,
     time_code: TimeOpt = None,
     shadows: Annotated[bool, typer.Option(help="Shadow maps for god rays and cast shadows.")] = True,
     view: Annotated[str, typer.Option(callback=_view, help="OpenColorIO view of the sRGB display, for .png.")] = "Un-tone-mapped",
+    aovs: Annotated[bool, typer.Option("--aovs", help="Write a multi-layer .exr: beauty, surface, fog (per light "
+                                       "and ambient), transmittance.")] = False,
 ):
     """Render STAGE's fog and lights with usdfog's ray caster."""
+    from . import aovs as frames
     from . import camera as cam
     from .images import check_output, write_image
     from .render import Renderer
     from .usd.read import read_scene
 
     size = _resolution(resolution, "--resolution")
+    if steps is not None and tolerance is not None:
+        raise typer.BadParameter("give --steps or --tolerance, not both", param_hint="--tolerance")
+    if aovs and (steps is not None or output.suffix.lower() != ".exr"):
+        raise typer.BadParameter("--aovs writes .exr with the quadrature to a tolerance (no --steps)", param_hint="--aovs")
     check_output(output)
     started = time.perf_counter()
     scene = read_scene(stage, layers=layer, camera=camera, time=time_code)
@@ -124,10 +134,15 @@ def render(
     width, height = size or cam.default_resolution(scene.camera)
     options = RenderOptions(**({} if steps is None else {"steps": steps}), shadows=shadows)
     with Renderer(scene, width, height, options) as renderer:
-        image = renderer.render()
-    write_image(output, image, view=view)
+        result = frames.render_frame(renderer, steps=steps, tolerance=tolerance, aovs=aovs,
+                                     progress=frames.Progress() if _Verbosity.level >= 0 else None)
+    if aovs:
+        frames.write_aovs(output, result.parts, scene, result.stats)
+    else:
+        write_image(output, result.image, view=view, metadata=frames.metadata(scene, result.stats, steps)
+                    if output.suffix.lower() == ".exr" else None)
     if sys.stderr.isatty():
-        _note(f"wrote {output} ({width}x{height}, {options.steps} steps, {time.perf_counter() - started:.2f} s)")
+        _note(frames.summary(output, width, height, result, time.perf_counter() - started))
 
 
 @app.command()

@@ -6,12 +6,23 @@ rasterises primary visibility (world position, normal, material per pixel)
 and renders one shadow map per light. A render then only uploads the light
 table and the medium's three numbers and runs the ray march
 (shaders/march.glsl) over a list of pixels, the whole frame or a few.
+
+Two quadratures of the same integral (README, "Rendering model"):
+- fixed steps (`RenderOptions.steps`, march.glsl and decompose.glsl): what the fits use, the
+  trials reproducing the full render to float precision;
+- to a tolerance (`RenderOptions.tolerance`, frame.glsl, `Quadrature`): each ray's lit intervals,
+  located by a visibility scan and bisection, integrated by Gauss-Legendre panels; the node counts
+  are the fewest whose doubling changes a sparse probe of the frame by less than the tolerance. A
+  frame renders in tiles of pixels and batches of lights, so its size and its light count are
+  bounded only by host memory (and the G-buffer by GL's texture size).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import time
+from typing import Callable
 
 import moderngl
 import numpy as np
@@ -29,6 +40,13 @@ LLVMPIPE_LOOP_LIMIT = 65535
 TABLE_SIZE = 48             # sigma_t values a tabulating decompose.glsl sums at (fixed there)
 _LIGHT_FLOATS = 36          # std430 size of `Light` in common.glsl
 _KINDS = {"sphere": 0, "distant": 1}
+DEFAULT_TOLERANCE = 0.03    # display steps (of 255): the largest change the last doubling of the nodes may make
+TILE_PIXELS = 1 << 16       # pixels per dispatch of a frame render (bounded GPU buffers)
+_LOOP_BUDGET = 60000        # loop iterations a frame dispatch may plan for, under LLVMPIPE_LOOP_LIMIT
+_MAX_EDGES = 32             # MAX_EDGES of frame.glsl
+BLOCK = 8                   # texels per side of frame.glsl's shadow blocks, and scan samples per group
+BLOCK2 = 8                  # blocks per side of its coarse blocks, and groups per coarse group
+_AOV_RECORD_LIMIT = 129     # vec4 records per pixel of an AOV dispatch (1 + 2 lights each)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,19 +77,92 @@ class Parts:
 
 @dataclasses.dataclass(frozen=True)
 class RenderOptions:
-    """steps: ray-march samples per light per ray (the thesis used 400 per ray).
-    shadows: shadow maps for god rays and cast shadows; off, every light sees every point.
-    shadow_size: texels per shadow-map face side."""
+    """| option      | default | meaning |
+    |---|---|---|
+    | steps       | 400     | fixed-step ray-march samples per light per ray (the thesis used 400); the fits' quadrature |
+    | shadows     | True    | shadow maps for god rays and cast shadows; off, every light sees every point |
+    | shadow_size | 1024    | texels per shadow-map face side |
+    | tolerance   | None    | display steps (of 255): `render()` without `steps` then uses the quadrature to a tolerance (`Quadrature`, frame.glsl) chosen for it; None: fixed steps. `DEFAULT_TOLERANCE` is the `render` command's |
+    """
 
     steps: int = 400
     shadows: bool = True
     shadow_size: int = 1024
+    tolerance: float | None = None
 
     def __post_init__(self):
+        if self.tolerance is not None and not self.tolerance > 0:
+            raise ValueError("tolerance must be positive")
         if self.steps < 1:
             raise ValueError("steps must be at least 1")
         if self.shadow_size < 16:
             raise ValueError("shadow_size must be at least 16")
+
+
+@dataclasses.dataclass(frozen=True)
+class Quadrature:
+    """The node counts of frame.glsl's quadrature (per light per ray):
+
+    | field    | meaning |
+    |---|---|
+    | panels   | Gauss-Legendre panels across the ray's span in the fog; a lit interval gets at least one |
+    | order    | Gauss-Legendre nodes per panel (2, 3, 4 or 6) |
+    | scan     | visibility samples across the span, for lights that something shadows |
+    | halvings | bisection steps per shadow edge found by the scan (to 1/2^halvings of a scan cell) |
+    """
+
+    panels: int = 1
+    order: int = 4
+    scan: int = 64
+    halvings: int = 8
+
+    def __post_init__(self):
+        if self.order not in (2, 3, 4, 6):
+            raise ValueError("order must be 2, 3, 4 or 6")
+        if self.panels < 1 or self.scan < BLOCK * BLOCK2 or self.scan % (BLOCK * BLOCK2) or self.halvings < 0:
+            raise ValueError(f"panels must be at least 1, scan a multiple of {BLOCK * BLOCK2}, halvings at least 0")
+
+
+    def loop_iterations(self, shadowed: bool) -> int:
+        """An upper bound on frame.glsl's loop iterations per light (the Gauss-Legendre loop counted
+        as if not unrolled)."""
+        intervals = _MAX_EDGES // 2 + 1 if shadowed else 1
+        work = (16 * self.panels + 2 * intervals) * (self.order + 1) + intervals + 1
+        scan = self.scan + self.scan // BLOCK + self.scan // (BLOCK * BLOCK2) + 2
+        return work + (scan + _MAX_EDGES * (self.halvings + 1) if shadowed else 0)
+
+    def describe(self) -> str:
+        return (f"Gauss-Legendre {self.panels} panels x {self.order} nodes, "
+                f"visibility scan {self.scan} + {self.halvings} halvings per edge")
+
+
+LEVELS = 7                  # quadratures a tolerance is sought among: Quadrature(), doubled 6 times
+DISPLAY_CLIP = 8.0          # radiance above which choose_quadrature compares no more (3 stops over white)
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameParts:
+    """A frame and what it is made of (H, W image rows, L lights), all float32:
+    beauty = ambient + sum_l (surface[l] + fog[l]), in that order, as frame.glsl adds them."""
+
+    beauty: np.ndarray           # (H, W, 3)
+    ambient: np.ndarray          # (H, W, 3) rho L_m (1 - exp(-sigma_t D)): the multiple-scattering part
+    transmittance: np.ndarray    # (H, W) exp(-sigma_t D) of the view ray to its surface (or through the fog)
+    fog: np.ndarray              # (L, H, W, 3) single-scattered in-scatter per light
+    surface: np.ndarray          # (L, H, W, 3) surface term per light, view transmittance included
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameStats:
+    """What a frame render chose and cost."""
+
+    quadrature: Quadrature
+    change: float | None         # display steps the chosen quadrature's doubling changed the probe by
+    tolerance: float | None
+    tiles: int
+    batches: int                 # dispatches per tile (batches of lights)
+    seconds: float
+    unshadowed: tuple[int, ...]  # lights that skip visibility (nothing in their shadow maps reaches the fog)
 
 
 def _scene_bounds(scene: Scene) -> tuple[np.ndarray, float]:
@@ -115,9 +206,13 @@ class Renderer:
         limit = self.ctx.info["GL_MAX_TEXTURE_SIZE"]
         self._shadow_size = min(options.shadow_size, limit // max(6, len(scene.lights)))
         self._slots = list(range(len(scene.lights))) if self._shadowed else [-1] * len(scene.lights)
+        self._fog_shadowed = [False] * len(scene.lights)
         self._lights_buffer = self._keep(self.ctx.buffer(self._light_table(scene.lights).tobytes()))
         self._render_shadows()
+        self._fog_shadowed_measured = False
         self._march = self._keep(gl.compute(self.ctx, "march.glsl"))
+        self._frame_programs: dict = {}   # (order, aovs) -> frame.glsl
+        self.last_frame: FrameStats | None = None
         self._decompose: dict = {}     # tabulating or not -> program
         self._pixel_buffer = None
         self._pixels = np.zeros((0, 2), dtype=np.int32)
@@ -212,6 +307,103 @@ class Renderer:
                 vao.render(moderngl.TRIANGLES)
         self.ctx.disable(moderngl.DEPTH_TEST)
 
+    def _shadows_reaching_fog(self) -> list[bool]:
+        """Per light, whether anything in its shadow map lies in front of some fog: a texel whose
+        occluder distance is below where the texel's ray from the light leaves the fog box. Where
+        none does, no fog is in its shadow and frame.glsl's in-scatter skips visibility (surfaces
+        still look it up). Measured once, on the first frame render."""
+        medium = self.scene.medium
+        lights = self.scene.lights
+        self._blocks = self._keep(self.ctx.texture((1, 1), 2, dtype="f4"))
+        self._blocks2 = self._keep(self.ctx.texture((1, 1), 2, dtype="f4"))
+        if not self._shadowed or medium is None:
+            return [False] * len(lights)
+        for texture in (self._blocks, self._blocks2):
+            self._resources.remove(texture)
+            texture.release()
+        n = self._shadow_size
+        atlas = np.frombuffer(self._atlas.read(), dtype=np.float32).reshape(n * len(lights), 6 * n)
+        box_from_world = medium.box_from_world
+        lo, hi = np.asarray(medium.box_min, np.float64), np.asarray(medium.box_max, np.float64)
+        faces = [((1, 0, 0), (0, 0, 1), (0, 1, 0)), ((-1, 0, 0), (0, 0, -1), (0, 1, 0)),
+                 ((0, 1, 0), (1, 0, 0), (0, 0, -1)), ((0, -1, 0), (1, 0, 0), (0, 0, 1)),
+                 ((0, 0, 1), (-1, 0, 0), (0, 1, 0)), ((0, 0, -1), (1, 0, 0), (0, 1, 0))]  # common.glsl's FACE_*
+
+        def exits(origins, dirs):
+            """Where rays (world, |dirs| = 1) leave the box, or -inf where they miss it."""
+            ob = origins @ box_from_world[:3, :3].T + box_from_world[:3, 3]
+            db = dirs @ box_from_world[:3, :3].T
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t0, t1 = (lo - ob) / db, (hi - ob) / db
+            t0, t1 = np.nan_to_num(t0, nan=-np.inf), np.nan_to_num(t1, nan=np.inf)
+            enter, leave = np.minimum(t0, t1).max(axis=1), np.maximum(t0, t1).min(axis=1)
+            return np.where((leave > np.maximum(enter, 0.0)), leave, -np.inf)
+
+        # Blocks of texels: the nearest occluder in the block against the farthest exit of the
+        # rays through its corners and centre (the exit distance is smooth across a block; 1% spare).
+        block = max(1, n // 32)
+        m = -(-n // block)
+        edges = np.minimum(np.arange(m + 1) * block, n) / n * 2 - 1        # block edges in s
+        corners = [(edges[:-1], edges[:-1]), (edges[1:], edges[:-1]), (edges[:-1], edges[1:]), (edges[1:], edges[1:]),
+                   ((edges[:-1] + edges[1:]) / 2, (edges[:-1] + edges[1:]) / 2)]
+        # frame.glsl's scan: per BLOCK x BLOCK texels of a sphere light's face, the nearest and the
+        # farthest occluder over the block and its 8 neighbours in the face (a ray segment whose ends
+        # fall within one block of each other stays inside them: the cube's faces are gnomonic).
+        nb = -(-n // BLOCK)
+        nb2 = -(-nb // BLOCK2)
+        bounds = np.zeros((nb * len(lights), 6 * nb, 2), dtype=np.float32)
+        bounds2 = np.zeros((nb2 * len(lights), 6 * nb2, 2), dtype=np.float32)
+
+        def dilate(lo_b, hi_b, size):
+            lo_p = np.pad(lo_b, ((1, 1), (0, 0), (1, 1)), mode="edge")
+            hi_p = np.pad(hi_b, ((1, 1), (0, 0), (1, 1)), mode="edge")
+            lo_d = np.min([lo_p[1 + a:1 + a + size, :, 1 + c:1 + c + size] for a in (-1, 0, 1) for c in (-1, 0, 1)], axis=0)
+            hi_d = np.max([hi_p[1 + a:1 + a + size, :, 1 + c:1 + c + size] for a in (-1, 0, 1) for c in (-1, 0, 1)], axis=0)
+            return lo_d.reshape(size, 6 * size), hi_d.reshape(size, 6 * size)
+        big = np.finfo(np.float32).max
+        shadowed = []
+        for i, light in enumerate(lights):
+            if light.kind == "sphere":
+                faces_v = np.full((nb * BLOCK, 6, nb * BLOCK), big, dtype=np.float32)
+                faces_v[:n, :, :n] = atlas[i * n:(i + 1) * n].reshape(n, 6, n)
+                blocks = faces_v.reshape(nb, BLOCK, 6, nb, BLOCK)
+                lo_b, hi_b = blocks.min(axis=(1, 4)), blocks.max(axis=(1, 4))       # (v, face, u)
+                bounds[i * nb:(i + 1) * nb, :, 0], bounds[i * nb:(i + 1) * nb, :, 1] = dilate(lo_b, hi_b, nb)
+                lo_2 = np.full((nb2 * BLOCK2, 6, nb2 * BLOCK2), big, dtype=np.float32)
+                hi_2 = np.full((nb2 * BLOCK2, 6, nb2 * BLOCK2), big, dtype=np.float32)
+                lo_2[:nb, :, :nb], hi_2[:nb, :, :nb] = lo_b, hi_b
+                lo_2 = lo_2.reshape(nb2, BLOCK2, 6, nb2, BLOCK2).min(axis=(1, 4))
+                hi_2 = hi_2.reshape(nb2, BLOCK2, 6, nb2, BLOCK2).max(axis=(1, 4))
+                bounds2[i * nb2:(i + 1) * nb2, :, 0], bounds2[i * nb2:(i + 1) * nb2, :, 1] = dilate(lo_2, hi_2, nb2)
+            count = 6 if light.kind == "sphere" else 1
+            maps = atlas[i * n:(i + 1) * n, :count * n].reshape(n, count, n)         # (v, face, u); clear: FLT_MAX
+            if n % block:
+                padded = np.full((m * block, count, m * block), np.finfo(np.float32).max, dtype=np.float32)
+                padded[:n, :, :n] = maps
+                maps = padded
+            nearest = maps.reshape(m, block, count, m, block).min(axis=(1, 4)).transpose(1, 0, 2)  # (face, v, u)
+            farthest = np.full((count, m, m), -np.inf)
+            for su, sv in corners:
+                u, v = np.meshgrid(su, sv)                                          # (v block, u block)
+                for f in range(count):
+                    if light.kind == "sphere":
+                        fwd, right, up = (np.array(a, dtype=np.float64) for a in faces[f])
+                        dirs = fwd + u.reshape(-1, 1) * right + v.reshape(-1, 1) * up
+                        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+                        leave = exits(np.broadcast_to(light.position, dirs.shape), dirs)
+                    else:
+                        world_from_light = np.linalg.inv(self._frames[i][0])
+                        uv = np.stack([(u.ravel() + 1) / 2, (v.ravel() + 1) / 2, np.zeros(u.size), np.ones(u.size)], 1)
+                        origins = (uv @ world_from_light.T)[:, :3]
+                        leave = exits(origins, np.broadcast_to(light.axis, origins.shape))
+                    farthest[f] = np.maximum(farthest[f], leave.reshape(m, m))
+            shadowed.append(bool((nearest < farthest * 1.01 + 1e-6 * self._radius).any()))
+        self._blocks = self._keep(self.ctx.texture((6 * nb, nb * len(lights)), 2, bounds.tobytes(), dtype="f4"))
+        self._blocks.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self._blocks2 = self._keep(self.ctx.texture((6 * nb2, nb2 * len(lights)), 2, bounds2.tobytes(), dtype="f4"))
+        self._blocks2.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        return shadowed
+
     def _distant_frame(self, light: Light) -> tuple[np.ndarray, float]:
         """World -> (u, v, depth) for a distant light's orthographic shadow map, and its half width."""
         forward = light.axis
@@ -242,13 +434,18 @@ class Renderer:
             table[i, 8:12] = (*light.radiant_intensity, self._slots[i])
             table[i, 12:16] = (math.radians(light.cone_angle), light.cone_softness, light.focus,
                                1.0 if light.shaping else 0.0)
-            table[i, 16:20] = (*light.focus_tint, 0.0)
+            # w: whether anything in the light's shadow map can shadow the fog (frame.glsl only)
+            table[i, 16:20] = (*light.focus_tint, 1.0 if self._fog_shadowed[i] else 0.0)
             table[i, 20:36] = frame.T.reshape(-1)  # GLSL mat4 is column-major
 
     def render(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True,
                steps: int | None = None) -> np.ndarray:
         """Linear RGB radiance, (height, width, 3) float32, row 0 at the top of the image (arguments
-        as for render_pixels)."""
+        as for render_pixels). With the options' `tolerance` and no `steps`, the frame is rendered
+        by `render_frame` at the quadrature `choose_quadrature` finds for it."""
+        if steps is None and self.options.tolerance is not None:
+            quadrature, change = self.choose_quadrature(self.options.tolerance, lights, medium)
+            return self.render_frame(quadrature, lights, medium, change=change).beauty
         if self._frame is None:  # the whole frame's pixel list, made once
             ys, xs = np.mgrid[0:self.height, 0:self.width]
             self._frame = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
@@ -267,6 +464,194 @@ class Renderer:
         if not np.isfinite(radiance).all():
             raise RenderError(f"{self.scene.source}: the render produced non-finite values")
         return radiance
+
+    # -- frames to a tolerance (frame.glsl) ----------------------------------------------------------
+
+    def probe_pixels(self, count: int = 2048) -> np.ndarray:
+        """A regular grid of about `count` pixels over the frame, for choosing the quadrature."""
+        stride = max(1, int(math.sqrt(self.width * self.height / count)))
+        ys, xs = np.mgrid[stride // 2:self.height:stride, stride // 2:self.width:stride]
+        return np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+
+    def choose_quadrature(self, tolerance: float = DEFAULT_TOLERANCE, lights: tuple[Light, ...] | None = None,
+                          medium: Medium | None | bool = True) -> tuple[Quadrature, float]:
+        """The quadrature for a frame, and the change its last doubling made: the scan resolves the
+        shadow maps (`map_scan`), and from Quadrature()'s panels they are doubled until a doubling
+        changes the probe pixels' display values by at most `tolerance` anywhere; the doubled count
+        is kept, so its error is below that change. Display values: the sRGB
+        encoding, in steps of 1/255, of the radiance clipped at DISPLAY_CLIP (so that a lamp's core
+        does not set the node count, its relative change is what counts there). The fits choose
+        their step count the same way (README, "Model no more than the scene needs"). At most
+        LEVELS - 1 doublings each."""
+        pixels = self.probe_pixels()
+        def display(q):
+            linear = np.clip(self.render_frame_pixels(pixels, q, lights, medium), 0.0, DISPLAY_CLIP)
+            return 255.0 * np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
+        def refine(quadrature, current, finer):
+            change = 0.0
+            for _ in range(LEVELS - 1):
+                candidate = finer(quadrature)
+                shown = display(candidate)
+                change = float(np.abs(shown - current).max()) if len(pixels) else 0.0
+                quadrature, current = candidate, shown
+                if change <= tolerance:
+                    break
+            return quadrature, current, change
+        quadrature = dataclasses.replace(Quadrature(), scan=self.map_scan())
+        current = display(quadrature)
+        quadrature, current, change = refine(quadrature, current, lambda q: dataclasses.replace(q, panels=2 * q.panels))
+        return quadrature, change
+
+    def map_scan(self) -> int:
+        """The visibility scan that resolves the shadow maps: samples no farther apart than two
+        texels at a face's centre (2 / shadow_size radians each) across the widest span, pi, as a
+        power of two (at least BLOCK * BLOCK2). A shadow thinner than that is below what the map
+        itself resolves reliably; the scan's other error, where edges are, is the halvings'."""
+        need = math.pi / (4.0 / self._shadow_size)
+        return max(BLOCK * BLOCK2, 1 << math.ceil(math.log2(need)))
+
+    def render_frame_pixels(self, pixels: np.ndarray, quadrature: Quadrature, lights=None, medium=True) -> np.ndarray:
+        """Radiance (N, 3) at pixels (N, 2) by frame.glsl's quadrature: what render_frame gives there."""
+        return self._frame_dispatch(np.ascontiguousarray(pixels, dtype=np.int32).reshape(-1, 2), quadrature,
+                                    lights, medium, aovs=False)[0]
+
+    def render_frame(self, quadrature: Quadrature = Quadrature(), lights: tuple[Light, ...] | None = None,
+                     medium: Medium | None | bool = True, aovs: bool = False,
+                     progress: Callable[[int, int], None] | None = None, tile_pixels: int = TILE_PIXELS,
+                     change: float | None = None) -> FrameParts:
+        """The whole frame by frame.glsl's quadrature, in tiles of at most `tile_pixels` pixels (rows
+        of the image, in order) and batches of lights; a pixel's value does not depend on either.
+        `progress(done, total)` is called after each tile. With `aovs` the parts are kept (fog and
+        surface per light: L x H x W x 3 floats each); without, only `beauty` is filled. The render's
+        choices and time are left in `last_frame`."""
+        started = time.perf_counter()
+        w, h = self.width, self.height
+        rows = max(1, min(h, tile_pixels // w)) if w <= tile_pixels else 1
+        n = len(self.scene.lights)
+        beauty = np.zeros((h, w, 3), dtype=np.float32)
+        parts = None
+        if aovs:
+            parts = dict(ambient=np.zeros((h, w, 3), np.float32), transmittance=np.zeros((h, w), np.float32),
+                         fog=np.zeros((n, h, w, 3), np.float32), surface=np.zeros((n, h, w, 3), np.float32))
+        # Tiles: bands of whole rows, or pieces of one row when a row alone is above tile_pixels.
+        tiles = []
+        for y0 in range(0, h, rows):
+            y1 = min(h, y0 + rows)
+            if w <= tile_pixels:
+                tiles.append((y0, y1, 0, w))
+            else:
+                tiles += [(y0, y1, x0, min(w, x0 + tile_pixels)) for x0 in range(0, w, tile_pixels)]
+        batches = 0
+        for done, (y0, y1, x0, x1) in enumerate(tiles, start=1):
+            ys, xs = np.mgrid[y0:y1, x0:x1]
+            pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+            radiance, tile_parts, batches = self._frame_dispatch(pixels, quadrature, lights, medium, aovs)
+            beauty[y0:y1, x0:x1] = radiance.reshape(y1 - y0, x1 - x0, 3)
+            if aovs:
+                parts["ambient"][y0:y1, x0:x1] = tile_parts["ambient"].reshape(y1 - y0, x1 - x0, 3)
+                parts["transmittance"][y0:y1, x0:x1] = tile_parts["transmittance"].reshape(y1 - y0, x1 - x0)
+                for key in ("fog", "surface"):
+                    parts[key][:, y0:y1, x0:x1] = tile_parts[key].reshape(n, y1 - y0, x1 - x0, 3)
+            if progress is not None:
+                progress(done, len(tiles))
+        self.last_frame = FrameStats(quadrature, change, self.options.tolerance, len(tiles), batches,
+                                     time.perf_counter() - started,
+                                     tuple(i for i, s in enumerate(self._fog_shadowed) if not s))
+        if aovs:
+            return FrameParts(beauty=beauty, **parts)
+        empty = np.zeros((0,), np.float32)
+        return FrameParts(beauty, empty, empty, empty, empty)
+
+    def _frame_batches(self, quadrature: Quadrature, aovs: bool) -> list[tuple[int, int]]:
+        """Light batches [begin, end) whose loop iterations stay under llvmpipe's limit."""
+        n = len(self.scene.lights)
+        batches, begin, spent = [], 0, 0
+        limit = _LOOP_BUDGET if self._loop_limited else math.inf
+        most = (_AOV_RECORD_LIMIT - 1) // 2 if aovs else n
+        for i in range(n):
+            cost = quadrature.loop_iterations(self._shadowed and self._fog_shadowed[i])
+            if cost >= limit:
+                raise RenderError(f"{self.scene.source}: {quadrature.describe()} needs {cost} loop iterations "
+                                  f"per light, over llvmpipe's {LLVMPIPE_LOOP_LIMIT}; use a larger tolerance")
+            if i > begin and (spent + cost >= limit or i - begin >= most):
+                batches.append((begin, i))
+                begin, spent = i, 0
+            spent += cost
+        batches.append((begin, n))
+        return batches
+
+    def _frame_dispatch(self, pixels, quadrature: Quadrature, lights, medium, aovs: bool):
+        """(radiance (N, 3), parts or None, batch count) at pixels by frame.glsl, batch after batch."""
+        lights = self.scene.lights if lights is None else tuple(lights)
+        if len(lights) != len(self.scene.lights):
+            raise ValueError("lights must match the scene's lights one to one")
+        medium = self.scene.medium if medium is True else medium
+        count = len(pixels)
+        if count and (pixels.min() < 0 or (pixels[:, 0] >= self.width).any() or (pixels[:, 1] >= self.height).any()):
+            raise ValueError("pixel outside the image")
+        if not self._fog_shadowed_measured:
+            self._fog_shadowed = self._shadows_reaching_fog()
+            self._fog_shadowed_measured = True
+        key = (quadrature.order, aovs)
+        if key not in self._frame_programs:
+            defines = {"ORDER": quadrature.order, **({"AOVS": 1} if aovs else {})}
+            self._frame_programs[key] = self._keep(gl.compute(self.ctx, "frame.glsl", defines))
+        program = self._frame_programs[key]
+        batches = self._frame_batches(quadrature, aovs) if lights else [(0, 0)]
+        radiance = np.zeros((count, 3), dtype=np.float32)
+        n = len(lights)
+        parts = None
+        if aovs:
+            parts = dict(ambient=np.zeros((count, 3), np.float32), transmittance=np.zeros((count,), np.float32),
+                         fog=np.zeros((n, count, 3), np.float32), surface=np.zeros((n, count, 3), np.float32))
+        if count == 0:
+            return radiance, parts, len(batches)
+        groups = -(-count // _GROUP)
+        if groups > _MAX_GROUPS:
+            raise RenderError(f"{count} pixels exceed one dispatch ({_MAX_GROUPS * _GROUP}); render in tiles")
+        most_records = max(1 + 2 * (e - b) for b, e in batches) if aovs else 1
+        if self._ensure_buffers(count, 4 * most_records) or not np.array_equal(pixels, self._pixels):
+            self._pixel_buffer.write(pixels.tobytes())
+            self._pixels = pixels.copy()
+        self._lights_buffer.write(self._light_table(lights).tobytes())
+        self._set_uniforms(program, medium, len(lights))
+        _set(program, "steps", 1)
+        _set(program, "panels", quadrature.panels)
+        _set(program, "scan", quadrature.scan)
+        _set(program, "halvings", quadrature.halvings)
+        program["pixel_count"] = count
+        self._pixel_buffer.bind_to_storage_buffer(0)
+        self._lights_buffer.bind_to_storage_buffer(1)
+        self._materials_buffer.bind_to_storage_buffer(2)
+        self._out_buffer.bind_to_storage_buffer(3)
+        self._gbuffer[0].use(0)
+        self._gbuffer[1].use(1)
+        self._atlas.use(2)
+        self._blocks.use(3)
+        self._blocks2.use(4)
+        _set(program, "shadow_blocks", 3)
+        _set(program, "shadow_blocks2", 4)
+        for begin, end in batches:
+            _set(program, "light_begin", begin)
+            _set(program, "light_end", end)
+            program.run(groups)
+            records = 1 + 2 * (end - begin) if aovs else 1
+            out = np.frombuffer(self._out_buffer.read(size=count * records * 16), dtype=np.float32)
+            out = out.reshape(count, records, 4)
+            if not aovs:
+                radiance += out[:, 0, :3]      # batch after batch, in light order
+                continue
+            if begin == 0:
+                parts["ambient"][:] = out[:, 0, :3]
+                parts["transmittance"][:] = out[:, 0, 3]
+                radiance += out[:, 0, :3]
+            for j in range(end - begin):
+                parts["fog"][begin + j] = out[:, 1 + 2 * j, :3]
+                parts["surface"][begin + j] = out[:, 2 + 2 * j, :3]
+                radiance += out[:, 2 + 2 * j, :3] + out[:, 1 + 2 * j, :3]   # L += surface + fog, as the shader
+        if not np.isfinite(radiance).all():
+            raise RenderError(f"{self.scene.source}: the render produced non-finite values")
+        return radiance, parts, len(batches)
 
     def decompose(self, pixels: np.ndarray, medium: Medium | None | bool = True, steps: int | None = None,
                   sigma: np.ndarray | None = None) -> "Parts":

@@ -1,0 +1,107 @@
+"""The quadrature to a tolerance (shaders/frame.glsl): tiles, light batches, the choice of nodes, and
+its accuracy against a very fine fixed-step march."""
+
+import numpy as np
+import pytest
+
+import usdfog.render as render_module
+from usdfog.render import DEFAULT_TOLERANCE, Quadrature, Renderer, RenderOptions
+from usdfog.usd.read import read_scene
+
+from conftest import camera_usda, fog_usda, quad_usda, sphere_light_usda
+
+W, H = 60, 40
+
+
+@pytest.fixture
+def scene(stage_file):
+    """A point light, a spot, a distant light, a slat casting god rays, a floor."""
+    spot = sphere_light_usda("Spot", (1.0, 3.0, -6.0), 900, extra="""bool inputs:normalize = 1
+        float inputs:shaping:cone:angle = 35
+        float inputs:shaping:cone:softness = 0.3
+        float3 xformOp:rotateXYZ = (-70, 0, 0)
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]""")
+    spot = spot.replace('def SphereLight "Spot" {', 'def SphereLight "Spot" (prepend apiSchemas = ["ShapingAPI"]) {')
+    spot = spot.replace('uniform token[] xformOpOrder = ["xformOp:translate"]\n', "", 1)
+    body = (camera_usda(translate=(0, 1, 2)) + fog_usda(0.15, 0.8, 0.05, (-10, -1, -20), (10, 8, 5)) + spot
+            + sphere_light_usda("Lamp", (-2.0, 1.5, -8.0), 300, color=(1, 0.7, 0.4), extra="bool inputs:normalize = 1")
+            + """
+    def DistantLight "Sun" {
+        float inputs:intensity = 0.5
+        bool inputs:normalize = 1
+        float3 xformOp:rotateXYZ = (-50, 20, 0)
+        uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
+    }"""
+            + quad_usda("Floor", [(-10, -1, -20), (10, -1, -20), (10, -1, 5), (-10, -1, 5)])
+            + quad_usda("Slat", [(-1, 2, -7), (2, 2, -7), (2, 2.3, -6), (-1, 2.3, -6)], color=(0.3, 0.3, 0.3)))
+    return read_scene(stage_file(body))
+
+
+def test_tiles_are_bit_identical_to_one_dispatch(scene):
+    with Renderer(scene, W, H) as renderer:
+        q = Quadrature(panels=4, scan=64)
+        whole = renderer.render_frame(q, tile_pixels=W * H).beauty
+        assert renderer.last_frame.tiles == 1
+        bands = renderer.render_frame(q, tile_pixels=7 * W).beauty          # bands of 7 rows
+        pieces = renderer.render_frame(q, tile_pixels=W // 3 + 1).beauty   # pieces of rows
+        assert renderer.last_frame.tiles > H
+    assert whole.max() > 0
+    assert np.array_equal(whole, bands) and np.array_equal(whole, pieces)
+
+
+def test_light_batches_add_up_to_one_batch(scene, monkeypatch):
+    with Renderer(scene, W, H) as renderer:
+        q = Quadrature(panels=4, scan=64)
+        one = renderer.render_frame(q).beauty
+        assert renderer.last_frame.batches == 1
+        monkeypatch.setattr(render_module, "_LOOP_BUDGET", q.loop_iterations(True) + 1)  # a light per batch
+        split = renderer.render_frame(q).beauty
+        assert renderer.last_frame.batches == len(scene.lights)
+    assert np.allclose(split, one, rtol=1e-6, atol=1e-7 * one.max())
+
+
+def test_tolerance_render_matches_a_fine_march(scene):
+    """At the default tolerance the frame is as close to a 4096-step march as the 400-step one is."""
+    with Renderer(scene, W, H, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as renderer:
+        fast = renderer.render()
+        chosen = renderer.last_frame
+        fine = renderer.render(steps=4096)
+        default = renderer.render(steps=400)
+    assert chosen.change <= DEFAULT_TOLERANCE
+    err_fast, err_default = np.abs(fast - fine).max(), np.abs(default - fine).max()
+    assert err_fast <= max(err_default, 1e-4 * fine.max()), (err_fast, err_default, chosen)
+
+
+def test_unshadowed_lights_skip_visibility(stage_file):
+    """A floor below the fog box cannot shadow the fog: the light's in-scatter does no visibility
+    scan, and the frame is the same as with shadows off."""
+    body = (camera_usda(translate=(0, 1, 2)) + fog_usda(0.2, 0.8, 0.0, (-10, 0, -20), (10, 8, 5))
+            + sphere_light_usda("Lamp", (0.0, 3.0, -8.0), 300, extra="bool inputs:normalize = 1")
+            + quad_usda("Floor", [(-10, -1, -20), (10, -1, -20), (10, -1, 5), (-10, -1, 5)]))
+    scene = read_scene(stage_file(body))
+    with Renderer(scene, W, H) as on, Renderer(scene, W, H, RenderOptions(shadows=False)) as off:
+        q = Quadrature()
+        a = on.render_frame(q).beauty
+        assert on.last_frame.unshadowed == (0,)
+        b = off.render_frame(q).beauty
+    assert np.allclose(a, b, rtol=1e-5, atol=1e-6 * b.max())
+
+
+def test_many_lights_render(stage_file):
+    """200 lamps: light batches keep every dispatch under llvmpipe's loop limit, and the frame is
+    the sum of the lights' frames."""
+    rng = np.random.default_rng(1)
+    lamps = "".join(sphere_light_usda(f"Lamp{i}", (rng.uniform(-8, 8), rng.uniform(0, 6), rng.uniform(-18, -2)),
+                                      rng.uniform(5, 50), extra="bool inputs:normalize = 1") for i in range(200))
+    body = (camera_usda(translate=(0, 1, 2)) + fog_usda(0.1, 0.8, 0.0, (-10, -1, -20), (10, 8, 5)) + lamps
+            + quad_usda("Floor", [(-10, -1, -20), (10, -1, -20), (10, -1, 5), (-10, -1, 5)]))
+    scene = read_scene(stage_file(body))
+    with Renderer(scene, 24, 16) as renderer:
+        q = Quadrature()
+        parts = renderer.render_frame(q, aovs=True)
+        assert renderer.last_frame.batches >= 1
+        single = renderer.render_frame_pixels(np.array([[5, 9]]), q)
+    total = parts.ambient + parts.fog.sum(axis=0) + parts.surface.sum(axis=0)
+    assert np.isfinite(parts.beauty).all() and parts.beauty.min() > 0
+    assert np.allclose(total, parts.beauty, rtol=1e-5)
+    assert np.allclose(single[0], parts.beauty[9, 5], rtol=1e-5)

@@ -1,0 +1,170 @@
+"""What the `render` command does around the renderer: the quadrature's choice, tiles with a
+progress bar, the fog as compositing AOVs in a multi-layer OpenEXR, and the final line.
+
+The AOV file is one scanline part whose layers a compositor splits by the channel names' prefix
+(Nuke's and OpenEXR's "layer.channel" convention):
+
+| layer                        | channels      | what it holds |
+|---|---|---|
+| (none)                       | R G B         | the beauty: `surface` + `fog` |
+| `surface`                    | R G B         | every light's surface term, view transmittance included |
+| `fog`                        | R G B         | all in-scatter: the lights' single scattering plus `fog_ambient` |
+| `fog_ambient`                | R G B         | rho L_m (1 - exp(-sigma_t D)): the multiple-scattering part |
+| `fog_<light>`, `surface_<light>` | R G B     | one light's parts (its prim name; a number added when two share one) |
+| `transmittance`              | Y             | exp(-sigma_t D) of the view ray: a plate behind the fog is seen times this |
+
+so that beauty = surface + fog, fog = fog_ambient + sum of fog_<light>, surface = sum of
+surface_<light>, each to float precision (tests/test_aovs.py). The header carries the camera, the
+stage, the usdfog version and the quadrature (or steps) with its tolerance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import pathlib
+import re
+import sys
+import time
+from typing import Callable, TextIO
+
+import numpy as np
+import OpenEXR
+
+from . import __version__
+from .errors import OutputError, RenderError
+from .outputs import atomic_path
+from .render import DEFAULT_TOLERANCE, FrameParts, FrameStats, Quadrature, Renderer
+from .scene import Scene
+
+PROGRESS_AFTER = 1.0            # seconds before a progress bar appears on a terminal
+AOV_MEMORY_LIMIT = 4 << 30      # bytes of per-light layers kept in memory (2 x lights x pixels x 12)
+
+
+def layer_names(scene: Scene) -> list[str]:
+    """One AOV layer suffix per light: its prim name, with _2, _3 ... where names repeat."""
+    names, seen = [], {}
+    for light in scene.lights:
+        base = re.sub(r"[^A-Za-z0-9_]", "_", light.path.rsplit("/", 1)[-1]) or "light"
+        seen[base] = seen.get(base, 0) + 1
+        names.append(base if seen[base] == 1 else f"{base}_{seen[base]}")
+    return names
+
+
+def aov_channels(parts: FrameParts, scene: Scene) -> dict[str, np.ndarray]:
+    """Channel name -> (H, W) float32 of the AOV file (the module's table)."""
+    channels: dict[str, np.ndarray] = {}
+
+    def put(layer: str, rgb: np.ndarray):
+        prefix = f"{layer}." if layer else ""
+        for k, c in enumerate("RGB"):
+            channels[prefix + c] = np.ascontiguousarray(rgb[..., k], dtype=np.float32)
+
+    fog = parts.ambient.copy()
+    for f in parts.fog:
+        fog += f
+    surface = np.zeros_like(parts.beauty)
+    for s in parts.surface:
+        surface += s
+    put("", parts.beauty)
+    put("surface", surface)
+    put("fog", fog)
+    put("fog_ambient", parts.ambient)
+    for name, f, s in zip(layer_names(scene), parts.fog, parts.surface):
+        put(f"fog_{name}", f)
+        put(f"surface_{name}", s)
+    channels["transmittance.Y"] = np.ascontiguousarray(parts.transmittance, dtype=np.float32)
+    return channels
+
+
+def metadata(scene: Scene, stats: FrameStats | None, steps: int | None) -> dict[str, str]:
+    quadrature = stats.quadrature.describe() if stats is not None else f"{steps} fixed steps"
+    data = {"usdfogVersion": __version__, "usdfogStage": str(scene.source), "usdfogCamera": scene.camera.path,
+            "usdfogQuadrature": quadrature}
+    if stats is not None and stats.tolerance is not None:
+        data["usdfogTolerance"] = f"{stats.tolerance:g}/255 display (doubling changed the probe {stats.change:.3g}/255)"
+    return data
+
+
+def write_aovs(path: str | os.PathLike, parts: FrameParts, scene: Scene, stats: FrameStats | None,
+               steps: int | None = None) -> pathlib.Path:
+    """The multi-layer OpenEXR of the module's table, atomically."""
+    path = pathlib.Path(path)
+    if path.suffix.lower() != ".exr":
+        raise OutputError(f"{path}: --aovs writes OpenEXR (.exr), not {path.suffix or '(none)'}")
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+              "worldToCamera": np.linalg.inv(scene.camera.world_from_camera).T.astype(np.float32)}
+    header.update(metadata(scene, stats, steps))
+    with atomic_path(path) as tmp:
+        with OpenEXR.File(header, aov_channels(parts, scene)) as exr:
+            exr.write(tmp)
+    return path
+
+
+class Progress:
+    """A one-line progress bar on `stream` (tiles done, time left), shown only on a terminal and
+    only once the render has run for PROGRESS_AFTER seconds; erased when done."""
+
+    def __init__(self, stream: TextIO | None = None, after: float = PROGRESS_AFTER):
+        self.stream = sys.stderr if stream is None else stream
+        self.after, self.started, self.shown = after, time.perf_counter(), False
+        self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def __call__(self, done: int, total: int):
+        elapsed = time.perf_counter() - self.started
+        if not self.enabled or elapsed < self.after or done >= total:
+            if self.shown and done >= total:
+                self.stream.write("\r\033[K")
+                self.stream.flush()
+            return
+        left = elapsed / done * (total - done)
+        bar = "#" * (30 * done // total)
+        self.stream.write(f"\rusdfog: rendering [{bar:30s}] {done}/{total} tiles, {left:.0f} s left\033[K")
+        self.stream.flush()
+        self.shown = True
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameResult:
+    image: np.ndarray                 # (H, W, 3) linear beauty
+    parts: FrameParts | None          # with aovs
+    stats: FrameStats | None          # None for a fixed-step render
+    steps: int | None                 # the fixed step count, or None
+    seconds: float
+
+
+def render_frame(renderer: Renderer, steps: int | None = None, tolerance: float | None = None, aovs: bool = False,
+                 progress: Callable[[int, int], None] | None = None) -> FrameResult:
+    """The `render` command's frame: with `steps`, the fits' fixed-step march (no AOVs); else the
+    quadrature chosen for `tolerance` (display steps, DEFAULT_TOLERANCE when None), in tiles."""
+    started = time.perf_counter()
+    if steps is not None:
+        if aovs:
+            raise RenderError("--aovs needs the quadrature to a tolerance: leave out --steps")
+        image = renderer.render(steps=steps)
+        return FrameResult(image, None, None, steps, time.perf_counter() - started)
+    tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
+    if aovs:
+        pixels = renderer.width * renderer.height
+        need = 2 * len(renderer.scene.lights) * pixels * 12
+        if need > AOV_MEMORY_LIMIT:
+            raise RenderError(f"{renderer.scene.source}: per-light AOVs of {len(renderer.scene.lights)} lights at "
+                              f"{renderer.width}x{renderer.height} need {need / 2**30:.1f} GiB (limit "
+                              f"{AOV_MEMORY_LIMIT / 2**30:.0f} GiB); render a smaller plate or fewer lights")
+    quadrature, change = renderer.choose_quadrature(tolerance)
+    parts = renderer.render_frame(quadrature, aovs=aovs, progress=progress, change=change)
+    stats = dataclasses.replace(renderer.last_frame, tolerance=tolerance)
+    return FrameResult(parts.beauty, parts if aovs else None, stats, None, time.perf_counter() - started)
+
+
+def summary(output, width: int, height: int, result: FrameResult, seconds: float) -> str:
+    """The `render` command's final line."""
+    if result.stats is None:
+        how = f"{result.steps} fixed steps"
+    else:
+        s = result.stats
+        unshadowed = f", {len(s.unshadowed)} lights skip visibility" if s.unshadowed else ""
+        how = (f"{s.quadrature.describe()} (tolerance {s.tolerance:g}/255, doubling changes "
+               f"{s.change:.2g}/255){unshadowed}, {s.tiles} tiles x {s.batches} light batches")
+    return f"wrote {output} ({width}x{height}, {how}, {seconds:.2f} s)"
