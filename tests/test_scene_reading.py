@@ -274,7 +274,7 @@ def test_materials_map_to_phong(stage_file):
 
 def test_several_fog_volumes_are_refused(stage_file):
     body = camera_usda() + LAMP + fog_usda(0.1, 0.9) + fog_usda(0.1, 0.9).replace('"Fog"', '"Fog2"')
-    with pytest.raises(SceneError, match="several fog Volumes.*/World/Fog.*/World/Fog2"):
+    with pytest.raises(SceneError, match="^/World/Fog, /World/Fog2: several fog Volumes"):
         read_scene(stage_file(body))
 
 

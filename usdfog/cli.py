@@ -82,6 +82,14 @@ def _resolution(value: Optional[str], option: str) -> Optional[tuple[int, int]]:
     return w, h
 
 
+def _colorspace(value: Optional[str]) -> Optional[str]:
+    """Option callback: a colour space of the OCIO config."""
+    from .images import is_colorspace
+    if value is not None and not is_colorspace(value):
+        raise typer.BadParameter(f"{value!r} is not a colour space of the OCIO config")
+    return value
+
+
 def _view(value: str) -> str:
     """Option callback: a view of the sRGB display."""
     from .images import views
@@ -189,6 +197,8 @@ def _points(value: Optional[str], count: int, option: str) -> Optional[list[tupl
     if len(points) != count or any(len(p) != 2 for p in points) or not all(map(math.isfinite, sum(points, ()))):
         shape = "X0,Y0:X1,Y1" if count == 2 else "X,Y"
         raise typer.BadParameter(f"{value!r} is not {shape} (pixels)", param_hint=option)
+    if min(sum(points, ())) < 0:
+        raise typer.BadParameter(f"{value!r}: pixel coordinates are >= 0 (origin at the top-left)", param_hint=option)
     return points
 
 
@@ -276,7 +286,8 @@ def pattern_settings(
     stage: StageArg,
     target: Annotated[Optional[Path], typer.Option("--target-image", readable=False,
                                                    help="The target image (stored relative to the layer).")] = None,
-    colorspace: Annotated[Optional[str], typer.Option("--target-colorspace", help="OCIO colour space of the target.")] = None,
+    colorspace: Annotated[Optional[str], typer.Option("--target-colorspace", callback=_colorspace,
+                                                      help="OCIO colour space of the target.")] = None,
     camera: CameraOpt = None,
     scene_resolution: Annotated[Optional[str], typer.Option(help="WxH of the scene image the patterns are drawn on.")] = None,
     alpha: Annotated[Optional[float], typer.Option(min=0.0, callback=_finite, help="Weight of E_fog.")] = None,
@@ -318,7 +329,8 @@ def fit(
     stage: StageArg,
     target: Annotated[Optional[Path], typer.Option("--target", readable=False, help="Target image (default: the stage's "
                                                    "usdfog:fit:target).")] = None,
-    target_colorspace: Annotated[Optional[str], typer.Option(help="OCIO colour space of the target's pixels.")] = None,
+    target_colorspace: Annotated[Optional[str], typer.Option(callback=_colorspace,
+                                                             help="OCIO colour space of the target's pixels.")] = None,
     layer: LayerOpt = [],
     out: Annotated[Optional[Path], typer.Option("--out", readable=False,
                                                 help="Override layer to write (default: <stem>.fogfit.usda next to the stage).")] = None,

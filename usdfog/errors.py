@@ -11,6 +11,12 @@ class UsdFogError(Exception):
     exit_code = 1
 
 
+class UsageError(UsdFogError):
+    """A malformed command line that only the inputs reveal (the same --layer twice)."""
+
+    exit_code = 2
+
+
 class InputError(UsdFogError):
     """A stage or layer that cannot be opened: missing, unreadable, not USD."""
 

@@ -28,6 +28,11 @@ def _config() -> ocio.Config:
     return ocio.Config.CreateFromFile(OCIO_CONFIG)
 
 
+def is_colorspace(name: str) -> bool:
+    """Whether the OCIO config knows the colour space `name`."""
+    return _config().getColorSpace(name) is not None
+
+
 def views() -> tuple[str, ...]:
     """The views of the sRGB display in the OCIO config."""
     return tuple(_config().getViews(DISPLAY))
@@ -148,42 +153,168 @@ def _exr_colorspace(header: dict) -> str | None:
     return None
 
 
-def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAULT_VIEW) -> Target:
-    """Read a target image and bring it to the display encoding renders are compared in."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise InputError(f"target image {path}: {'is a directory' if path.is_dir() else 'no such file'}")
-    hdr = path.suffix.lower() == ".exr"
+MAX_TARGET_PIXELS = 1 << 28      # 16384 x 16384: larger targets are refused before their pixels are read
+
+
+class _Unreadable(Exception):
+    """What is wrong with a target image, to be worded by read_target."""
+
+
+def _check_target_file(path: pathlib.Path):
+    """A regular, readable, non-empty file (a FIFO would block the reader)."""
+    import stat
+
     try:
-        if hdr:
-            with OpenEXR.File(str(path)) as exr:
-                header = exr.header()
-                pixels = _exr_rgb(exr.channels())
-                if pixels is None:
-                    raise InputError(f"target image {path}: no RGB or Y channels ({', '.join(exr.channels())})")
-            source = colorspace or _exr_colorspace(header) or SCENE_LINEAR
-            clipped = np.zeros(pixels.shape[:2], dtype=bool)
-            subsampling = None
-        else:
-            image = oiio.ImageInput.open(str(path))
-            if image is None:
-                raise InputError(f"target image {path}: cannot read ({oiio.geterror() or 'unknown format'})")
-            spec = image.spec()
-            subsampling = spec.get_string_attribute("jpeg:subsampling") or (
-                "4:2:0" if image.format_name() == "jpeg" else None)
-            data = image.read_image(format=oiio.FLOAT)
-            image.close()
-            if data is None:
-                raise InputError(f"target image {path}: cannot read pixels ({oiio.geterror()})")
-            data = np.asarray(data, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
-            pixels = np.repeat(data[..., :1], 3, -1) if spec.nchannels < 3 else data[..., :3]
-            integer = spec.format.basetype in (oiio.UINT8, oiio.UINT16, oiio.UINT32, oiio.INT8, oiio.INT16)
-            clipped = (pixels >= CLIP_LEVEL).any(axis=-1) if integer else np.zeros(pixels.shape[:2], bool)
-            source = colorspace or DEFAULT_LDR_COLORSPACE
-    except InputError:
+        info = path.stat()
+    except FileNotFoundError:
+        raise InputError(f"target image {path}: no such file") from None
+    except OSError as exc:
+        raise InputError(f"target image {path}: cannot read ({exc.strerror})") from None
+    if stat.S_ISDIR(info.st_mode):
+        raise InputError(f"target image {path}: is a directory")
+    if not stat.S_ISREG(info.st_mode):
+        raise InputError(f"target image {path}: is not a regular file")
+    if not os.access(path, os.R_OK):
+        raise InputError(f"target image {path}: is not readable")
+    if info.st_size == 0:
+        raise InputError(f"target image {path}: is empty")
+
+
+class _CStderr:
+    """fd 1 and fd 2 redirected to an unlinked temporary file while image libraries run, so that what
+    libpng, libjpeg or OpenEXR print there (C code, past Python's sys.stdout and sys.stderr; OpenEXR
+    prints some warnings on stdout) becomes part of usdfog's own message instead of lines before it.
+    `text` holds what they said once the block is left."""
+
+    def __enter__(self):
+        import io
+        import sys
+        import tempfile
+
+        self.text = ""
+        sys.stdout.flush()
+        sys.stderr.flush()
+        self._file = tempfile.TemporaryFile()
+        self._saved = [os.dup(1), os.dup(2)]
+        for fd in (1, 2):
+            os.dup2(self._file.fileno(), fd)
+        # Bindings print through Python's streams (pybind's print), which may not be fds 1 and 2.
+        self._streams = (sys.stdout, sys.stderr)
+        self._python = io.StringIO()
+        sys.stdout = sys.stderr = self._python
+        return self
+
+    def __exit__(self, *exc):
+        import sys
+
+        sys.stdout, sys.stderr = self._streams
+        for fd, saved in zip((1, 2), self._saved):
+            os.dup2(saved, fd)
+            os.close(saved)
+        self._file.seek(0)
+        self.text = self._file.read().decode(errors="replace") + self._python.getvalue()
+        self._file.close()
+        return False
+
+
+def _reader_said(text: str, path: pathlib.Path) -> str:
+    """A library's message as part of one line: without the file name (the line names it already),
+    whitespace collapsed, at most 200 characters."""
+    for name in {str(path), str(path.resolve()), os.path.abspath(path)}:
+        text = text.replace(f'"{name}"', "").replace(f"'{name}'", "").replace(name, "")
+    text = " ".join(text.replace("()", "").split()).replace("( ", "(").replace(" )", ")").strip(" :;,")
+    return text[:200]
+
+
+# Decoder messages that mean the pixels it returned are not the file's (libjpeg fills the rest grey).
+_DAMAGED = ("premature end", "corrupt", "truncated", "read error", "not enough", "unexpected end", "crc error")
+# ... but not libjpeg's note about bytes after the image data, common in files that decode whole.
+_EXTRANEOUS = r"corrupt jpeg data: \d+ extraneous bytes before marker 0x[0-9a-f]+"
+
+
+def _damaged(text: str) -> bool:
+    import re
+
+    return any(word in re.sub(_EXTRANEOUS, "", text.lower()) for word in _DAMAGED)
+
+
+def _read_exr_pixels(path: pathlib.Path, colorspace: str):
+    try:
+        with OpenEXR.File(str(path), header_only=True) as exr:
+            low, high = (np.asarray(v, dtype=np.int64) for v in exr.header()["dataWindow"])
+        width, height = (high - low + 1).tolist()
+        if width < 1 or height < 1 or width * height > MAX_TARGET_PIXELS:
+            raise _Unreadable(f"{width}x{height} pixels is not a size usdfog reads (at most {MAX_TARGET_PIXELS} pixels)")
+    except (TypeError, KeyError, ValueError):
+        pass   # no header-only reading, or an unusual header: the full read below says what is wrong
+    with OpenEXR.File(str(path)) as exr:
+        header = exr.header()
+        channels = exr.channels()
+        pixels = _exr_rgb(channels)
+        if pixels is None:
+            names = ", ".join(channels)
+            raise _Unreadable(f"no RGB or Y channels ({names[:120]})")
+    source = colorspace or _exr_colorspace(header) or SCENE_LINEAR
+    return pixels, source, np.zeros(pixels.shape[:2], dtype=bool), None
+
+
+def _read_ldr_pixels(path: pathlib.Path, colorspace: str):
+    oiio.geterror()                      # a stale message from an earlier call must not be this file's
+    image = oiio.ImageInput.open(str(path))
+    if image is None:
+        raise _Unreadable(f"cannot read ({oiio.geterror() or 'unknown format'})")
+    try:
+        spec = image.spec()
+        if spec.width < 1 or spec.height < 1 or spec.width * spec.height > MAX_TARGET_PIXELS:
+            raise _Unreadable(f"{spec.width}x{spec.height} pixels is not a size usdfog reads "
+                              f"(at most {MAX_TARGET_PIXELS} pixels)")
+        if spec.nchannels < 1:
+            raise _Unreadable("has no channels")
+        jpeg = image.format_name() == "jpeg"
+        subsampling = spec.get_string_attribute("jpeg:subsampling") or ("4:2:0" if jpeg else None)
+        data = image.read_image(format=oiio.FLOAT)
+        error = image.geterror() if image.has_error else ""
+    finally:
+        image.close()
+    if data is None:
+        raise _Unreadable(f"cannot read pixels ({error or oiio.geterror() or 'the decoder failed'})")
+    if error and (_damaged(error) or "extraneous bytes" not in error.lower()):
+        raise _Unreadable(f"is damaged ({error})")
+    data = np.asarray(data, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    pixels = np.repeat(data[..., :1], 3, -1) if spec.nchannels < 3 else data[..., :3]
+    integer = spec.format.basetype in (oiio.UINT8, oiio.UINT16, oiio.UINT32, oiio.INT8, oiio.INT16)
+    clipped = (pixels >= CLIP_LEVEL).any(axis=-1) if integer else np.zeros(pixels.shape[:2], bool)
+    return pixels, colorspace or DEFAULT_LDR_COLORSPACE, clipped, subsampling
+
+
+def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAULT_VIEW) -> Target:
+    """Read a target image and bring it to the display encoding renders are compared in.
+
+    A file that is missing, not a regular file, empty, damaged (a truncated PNG, EXR or JPEG:
+    libjpeg returns a truncated file's missing rows grey without failing), all black, non-finite or
+    in an unknown colour space is an InputError naming it; what the decoders print on stderr is
+    folded into that one line."""
+    path = pathlib.Path(path)
+    _check_target_file(path)
+    hdr = path.suffix.lower() == ".exr"
+    c_stderr = _CStderr()
+    try:
+        with c_stderr:
+            pixels, source, clipped, subsampling = (_read_exr_pixels if hdr else _read_ldr_pixels)(path, colorspace)
+    except (InputError, KeyboardInterrupt):
         raise
+    except _Unreadable as exc:
+        said = _reader_said(c_stderr.text, path)
+        raise InputError(f"target image {path}: {_reader_said(str(exc), path)}{f'; {said}' if said else ''}") from None
     except Exception as exc:  # OpenEXR raises plain exceptions for damaged files
-        raise InputError(f"target image {path}: cannot read ({' '.join(str(exc).split())[:200]})") from None
+        said = _reader_said(c_stderr.text, path)
+        why = _reader_said(str(exc), path) or type(exc).__name__
+        raise InputError(f"target image {path}: cannot read ({why}){f'; {said}' if said else ''}") from None
+    said = _reader_said(c_stderr.text, path)
+    # What a decoder says about a file that read whole (an sRGB profile note, extraneous bytes
+    # after the image) is dropped: a warning line would break the one-line contract of a later error.
+    if said and _damaged(said):
+        raise InputError(f"target image {path}: is damaged or truncated ({said})")
     if not np.isfinite(pixels).all():
         raise InputError(f"target image {path}: contains non-finite pixel values")
     if not (pixels > 0).any():
@@ -192,7 +323,12 @@ def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAU
         raise InputError(f"target image {path}: unknown colour space {source!r} (an OCIO CG-config name, "
                          f"e.g. {SCENE_LINEAR!r} or {DEFAULT_LDR_COLORSPACE!r})")
     display = np.ascontiguousarray(pixels, dtype=np.float32).copy()
-    _display_processor(view, source).applyRGB(display)
+    try:
+        processor = _display_processor(view, source)
+    except ocio.Exception as exc:
+        raise InputError(f"target image {path}: cannot convert colour space {source!r} to the display "
+                         f"({' '.join(str(exc).split())[:160]})") from None
+    processor.applyRGB(display)
     display = np.clip(display, 0.0, 1.0)
     return Target(str(path), display, clipped, source, hdr, subsampling, noise_level(display, clipped))
 

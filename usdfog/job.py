@@ -149,9 +149,12 @@ class FitSummary:
 
 def _sha256(path) -> str:
     digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
     return digest.hexdigest()
 
 
@@ -228,7 +231,7 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
     started = time.perf_counter()
     stage_path = pathlib.Path(job.stage)
     stage = open_stage(stage_path, job.layers)
-    inputs = {real: f"a layer of the stage, {name}" for real, name in used_files(stage).items()}
+    inputs = {real: "a layer of the stage" for real in used_files(stage)}
     settings = usd_read.read_fit_settings(stage)
     if settings is None or not settings.patterns:
         raise SceneError(f"{stage_path}: no control patterns (add some with `usdfog pattern add`)")
@@ -240,8 +243,7 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
     if job.into is not None:   # the shot's root layer is an output; what it composes are inputs
         _, shot_files, place = usd_write.check_shot(job.into, stage)
         shot_files.pop(os.path.realpath(job.into), None)
-        inputs.update({real: f"a layer of the --into shot, {name}" for real, name in shot_files.items()
-                       if real not in inputs})
+        inputs.update({real: "a layer of the --into shot" for real in shot_files if real not in inputs})
     out, report = _check_outputs(job, inputs)
     hashes = {real: _sha256(real) for real in inputs if os.path.isfile(real)}
 

@@ -7,15 +7,25 @@ Conventions it fixes (documented in README "Scene conventions"):
 - DistantLight: illuminance E = L with normalize on or angle 0, else pi sin^2(angle/2) L (UsdLux).
 - UsdPreviewSurface -> normalised Phong: kd = diffuseColor (1 - metallic), ks = specularColor
   (specular workflow) or lerp(0.04, diffuseColor, metallic), n = 2 / alpha^2 - 2, alpha = roughness^2.
+
+Reading is strict (pbrt's "unused parameter" spirit): every attribute usdfog consumes goes through
+one typed getter, `_read`, which checks every authored opinion's type against the schema's (or the
+one usdfog expects), the value's finiteness and, for tokens, the schema's allowedTokens, and names
+the attribute and the layer at fault. Topology is checked before it is indexed, transforms before
+they are used, and a `usdfog:` property that no schema defines is an error naming it. USD's own
+diagnostics never reach stderr raw: reading runs inside a Tf.DiagnosticTrap and the first one
+becomes a SceneError naming the prim being read.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdVol
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdVol
 
+from ..camera import CONFORM_POLICIES
 from ..errors import SceneError
 from ..patterns import KINDS, FitSettings, Pattern
 from ..scene import DEFAULT_MATERIAL, Camera, Light, Material, Medium, Mesh, Scene, Skipped
@@ -31,6 +41,181 @@ FOG_PROPERTIES = {  # name: (low, high) of the valid range
 SPHERE_SEGMENTS = (48, 24)      # longitude x latitude of tessellated Sphere gprims
 CYLINDER_SEGMENTS = 48
 
+_F = Sdf.ValueTypeNames
+# Value types of the xformOps, by op type (UsdGeomXformOp's table).
+_VEC3 = (_F.Double3, _F.Float3, _F.Half3)
+_SCALAR = (_F.Double, _F.Float, _F.Half)
+XFORM_OP_TYPES = {
+    **{name: _VEC3 for name in ("translate", "scale", "rotateXYZ", "rotateXZY", "rotateYXZ", "rotateYZX",
+                                "rotateZXY", "rotateZYX")},
+    **{name: _SCALAR for name in ("rotateX", "rotateY", "rotateZ", "translateX", "translateY", "translateZ",
+                                  "scaleX", "scaleY", "scaleZ")},
+    "orient": (_F.Quatd, _F.Quatf, _F.Quath),
+    "transform": (_F.Matrix4d,),
+}
+# UsdPreviewSurface inputs usdfog reads, with their types (Sdr's, not a prim definition's).
+PREVIEW_INPUTS = {"diffuseColor": (_F.Color3f,), "specularColor": (_F.Color3f,), "roughness": (_F.Float,),
+                  "metallic": (_F.Float,), "useSpecularWorkflow": (_F.Int,)}
+INTERPOLATIONS = ("constant", "uniform", "varying", "vertex", "faceVarying")
+_NON_NUMERIC = (str, bool, Sdf.AssetPath)
+
+
+# -- messages -------------------------------------------------------------------------------------
+
+def _fmt(value) -> str:
+    """A value for a message: floats to 7 significant digits, so float32 values print as authored
+    (-0.3, not -0.30000001192092896); vectors as (x, y, z); long arrays by their length."""
+    if isinstance(value, (bool, np.bool_, str)):
+        return str(value)
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        return f"{float(value):.7g}"
+    try:
+        array = np.asarray(_plain(value), dtype=np.float64)
+    except (TypeError, ValueError):
+        return str(value)
+    if array.ndim == 0:
+        return f"{float(array):.7g}"
+    if array.size > 16:
+        return f"{array.shape[0]} values"
+    if array.ndim == 1:
+        return "(" + ", ".join(f"{v:.7g}" for v in array) + ")"
+    return "[" + ", ".join(_fmt(row) for row in array) + "]"
+
+
+def _plain(value):
+    """Gf quaternions as (real, i, j, k); everything else as it is (numpy reads Gf and Vt values)."""
+    if hasattr(value, "GetReal") and hasattr(value, "GetImaginary"):
+        return (value.GetReal(), *value.GetImaginary())
+    return value
+
+
+def _layer_name(layer: Sdf.Layer) -> str:
+    return layer.realPath or layer.identifier
+
+
+def _diagnostic(trap) -> str | None:
+    """The first error or warning a Tf.DiagnosticTrap caught since the last call, as one line."""
+    found = list(trap.GetErrors()) + list(trap.GetWarnings())
+    trap.Clear()
+    if not found:
+        return None
+    return stage_io.one_line(getattr(found[0], "commentary", "") or found[0]) or "USD reported an error"
+
+
+# -- the typed getter -------------------------------------------------------------------------------
+
+def _float32(array: np.ndarray, where: str, what: str) -> np.ndarray:
+    """`array` as the renderer's 32-bit floats, or a SceneError when it does not fit them (a cast
+    would print numpy's overflow warning and give inf)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = np.asarray(array).astype(np.float32)
+    if not np.isfinite(out).all():
+        raise SceneError(f"{where}: {what} out of the 32-bit float range (|value| > {np.finfo(np.float32).max:.4g})")
+    return out
+
+
+def _schema_type(attr: Usd.Attribute):
+    """The type the prim's definition (its typed and applied schemas) gives the attribute, or None."""
+    definition = attr.GetPrim().GetPrimDefinition().GetAttributeDefinition(attr.GetName())
+    return definition.GetTypeName() if definition else None
+
+
+def _type_list(types) -> str:
+    names = [str(t) for t in types]
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
+
+
+def _check_finite(value, where: str, is_array: bool):
+    array = np.asarray(_plain(value), dtype=np.float64)
+    bad = ~np.isfinite(array)
+    if not bad.any():
+        return
+    if is_array and array.ndim >= 1:
+        i = int(np.argwhere(bad)[0][0])
+        raise SceneError(f"{where}: element {i}, {_fmt(array[i])}, is not finite")
+    raise SceneError(f"{where}: {_fmt(array)} is not finite")
+
+
+def _read(attr: Usd.Attribute, time: Usd.TimeCode, types=None, *, required: bool = False, where: str | None = None):
+    """`attr`'s value at `time`, or None when it has none (or the attribute does not exist).
+
+    Strict: every authored opinion (in every layer) must be an attribute of one of `types` (default:
+    the schema's type; role-free, so a float3 serves for a color3f), a numeric value must be finite,
+    and a token must be one of the schema's allowedTokens. Errors name the attribute and the layer.
+    """
+    where = where or str(attr.GetPath()) if attr else where
+    if not attr:
+        if required:
+            raise SceneError(f"{where}: has no value")
+        return None
+    if types is None:
+        schema = _schema_type(attr)
+        types = (schema,) if schema else None
+    wanted = {t.type for t in types} if types else None
+    for spec in attr.GetPropertyStack(time):
+        type_name = getattr(spec, "typeName", None)
+        if type_name is None:
+            raise SceneError(f"{where}: is a relationship in {_layer_name(spec.layer)}; it must be an attribute")
+        if wanted is not None and type_name.type not in wanted:
+            raise SceneError(f"{where}: must be {_type_list(types)}, is {type_name} in {_layer_name(spec.layer)}")
+    value = attr.Get(time)
+    if value is None:
+        if required:
+            raise SceneError(f"{where}: has no value (blocked, or no opinion and no fallback)")
+        return None
+    # The value itself must be of the type too: usda takes `float x = </Path>` under a float.
+    if types and not any(isinstance(value, type(t.defaultValue)) for t in types):
+        raise SceneError(f"{where}: must be {_type_list(types)}, holds a {type(value).__name__} "
+                         f"({stage_io.one_line(value)[:60]})")
+    if not isinstance(value, _NON_NUMERIC) and not _is_text(value):
+        try:
+            _check_finite(value, where, bool(types) and types[0].isArray)
+        except (TypeError, ValueError):
+            pass   # not numbers (tokens, paths): nothing to check
+    if isinstance(value, str) and not isinstance(value, bool):
+        allowed = attr.GetMetadata("allowedTokens")
+        if allowed and attr.GetTypeName().type == _F.Token.type and value not in allowed:
+            raise SceneError(f"{where}: {value!r} is not one of {', '.join(allowed)}")
+    return value
+
+
+def _is_text(value) -> bool:
+    """Token and string arrays (xformOpOrder, ...)."""
+    try:
+        return len(value) > 0 and isinstance(value[0], str)
+    except TypeError:
+        return False
+
+
+def _prim_path(path: str) -> Sdf.Path | None:
+    """An absolute prim path, or None for anything else (a relative path, a property path, junk)."""
+    if not Sdf.Path.IsValidPathString(path):
+        return None
+    p = Sdf.Path(path)
+    return p if p.IsAbsolutePath() and p.IsPrimPath() else None
+
+
+def _check_namespace(prim: Usd.Prim, namespace: str, kind: str, allowed):
+    """Every authored property in `namespace` is one `allowed` names, authored in every layer as the
+    definition's kind of property (attribute or relationship)."""
+    definition = prim.GetPrimDefinition()
+    where = str(prim.GetPath())
+    for prop in prim.GetAuthoredProperties():
+        name = prop.GetName()
+        if not name.startswith(namespace):
+            continue
+        if name not in allowed:
+            raise SceneError(f"{where}.{name}: not a {kind} property ({', '.join(sorted(allowed))})")
+        want_rel = definition.GetSpecType(name) == Sdf.SpecTypeRelationship
+        for spec in prop.GetPropertyStack(Usd.TimeCode.Default()):
+            if isinstance(spec, Sdf.RelationshipSpec) != want_rel:
+                if want_rel:
+                    raise SceneError(f"{where}.{name}: must be a relationship (rel {name} = </Path>), is an "
+                                     f"attribute in {_layer_name(spec.layer)}")
+                raise SceneError(f"{where}.{name}: must be an attribute, is a relationship in {_layer_name(spec.layer)}")
+
 
 def read_scene(path, *, layers=(), camera: str | None = None, time: float | None = None) -> Scene:
     """Open `path` (with `layers` composed over it in a session layer) and read its scene."""
@@ -39,69 +224,135 @@ def read_scene(path, *, layers=(), camera: str | None = None, time: float | None
 
 def read_stage(stage: Usd.Stage, *, camera: str | None = None, time: float | None = None) -> Scene:
     reader = _Reader(stage, Usd.TimeCode(time) if time is not None else Usd.TimeCode.Default())
-    return reader.scene(camera, time)
-
-
-def _finite(value, what: str):
-    array = np.asarray(value, dtype=np.float64)
-    if not np.isfinite(array).all():
-        raise SceneError(f"{what}: value is not finite ({value})")
-    return value
+    with stage_io.quiet() as trap:
+        reader.trap = trap
+        return reader.scene(camera, time)
 
 
 class _Reader:
     def __init__(self, stage: Usd.Stage, time: Usd.TimeCode):
         self.stage, self.time = stage, time
+        self.trap = None
         self.xforms = UsdGeom.XformCache(time)
+        self.checked_xforms: set = set()
         self.skipped: list[Skipped] = []
         self.cameras, self.lights, self.meshes, self.volumes = [], [], [], []
+
+    @property
+    def root(self) -> str:
+        return self.stage.GetRootLayer().identifier
 
     def skip(self, prim, reason: str):
         self.skipped.append(Skipped(str(prim.GetPath()), reason))
 
-    def get(self, attr: Usd.Attribute, what: str | None = None):
-        """An attribute's value at the read time, checked for finiteness."""
-        value = attr.Get(self.time)
-        if value is not None and not isinstance(value, (str, bool, Sdf.AssetPath)):
-            _finite(value, what or str(attr.GetPath()))
-        return value
+    def get(self, attr: Usd.Attribute, what: str | None = None, types=None, required: bool = False):
+        """An attribute's value at the read time, typed and checked (`_read`)."""
+        return _read(attr, self.time, types, required=required, where=what)
+
+    def number(self, attr, types=None) -> float:
+        return float(self.get(attr, types=types, required=True))
+
+    def vector(self, attr, types=None) -> tuple[float, ...]:
+        return tuple(float(c) for c in self.get(attr, types=types, required=True))
+
+    @contextlib.contextmanager
+    def reading(self, where: str):
+        """Turn what USD says while `where` is read (a trapped diagnostic, a Tf.ErrorException) into
+        a SceneError naming it."""
+        try:
+            yield
+        except Tf.ErrorException as exc:
+            raise SceneError(f"{where}: {stage_io._first_line(exc)}") from None
+        if self.trap is not None:
+            problem = _diagnostic(self.trap)
+            if problem:
+                raise SceneError(f"{where}: {problem}")
+
+    # -- transforms ----------------------------------------------------------------------------------
+
+    def _check_xform_ops(self, prim):
+        """The xformOps of `prim` and its ancestors, typed and finite, before USD combines them (USD
+        would print a coding error and use the identity)."""
+        chain = []
+        p = prim
+        while p and not p.IsPseudoRoot() and p.GetPath() not in self.checked_xforms:
+            chain.append(p)
+            p = p.GetParent()
+        for p in chain:
+            self.checked_xforms.add(p.GetPath())
+            if not p.IsA(UsdGeom.Xformable):
+                continue
+            where = str(p.GetPath())
+            order = self.get(UsdGeom.Xformable(p).GetXformOpOrderAttr()) or []
+            for name in order:
+                name = str(name)
+                if name == "!resetXformStack!":
+                    continue
+                op_name = name[len("!invert!"):] if name.startswith("!invert!") else name
+                parts = op_name.split(":")
+                if len(parts) < 2 or parts[0] != "xformOp" or parts[1] not in XFORM_OP_TYPES:
+                    raise SceneError(f"{where}.xformOpOrder: {name!r} is not an xformOp "
+                                     "(xformOp:<type>[:suffix], e.g. xformOp:translate, xformOp:rotateXYZ)")
+                attr = p.GetAttribute(op_name)
+                if not attr or not attr.HasValue():
+                    raise SceneError(f"{where}.xformOpOrder: names {op_name}, which has no value")
+                self.get(attr, types=XFORM_OP_TYPES[parts[1]], required=True)
 
     def world_from(self, prim) -> np.ndarray:
-        return np.array(self.xforms.GetLocalToWorldTransform(prim)).T
+        where = str(prim.GetPath())
+        self._check_xform_ops(prim)
+        with self.reading(where):
+            m = np.array(self.xforms.GetLocalToWorldTransform(prim)).T
+        if not np.isfinite(m).all():
+            raise SceneError(f"{where}: its world transform is not finite")
+        return m
 
     # -- traversal ---------------------------------------------------------------------------------
 
     def scene(self, camera_path: str | None, time: float | None) -> Scene:
-        self._traverse()
-        lights = [l for l in (self._light(p) for p in self.lights) if l is not None]
+        with self.reading(self.root):
+            self._traverse()
+        lights = []
+        for prim in self.lights:
+            with self.reading(str(prim.GetPath())):
+                light = self._light(prim)
+            if light is not None:
+                lights.append(light)
         if not lights:
-            raise SceneError(f"{self.stage.GetRootLayer().identifier}: no supported light "
-                             "(usdfog renders SphereLight and DistantLight)")
+            raise SceneError(f"{self.root}: no supported light (usdfog renders SphereLight and DistantLight)")
+        camera = self._camera(camera_path)
+        meshes = []
+        for prim in self.meshes:
+            with self.reading(str(prim.GetPath())):
+                mesh = self._mesh(prim)
+            if mesh is not None:
+                meshes.append(mesh)
+        medium = self._medium()
+        with self.reading(self.root):
+            meters_per_unit = UsdGeom.GetStageMetersPerUnit(self.stage)
+            up_axis = str(UsdGeom.GetStageUpAxis(self.stage))
+        if not (math.isfinite(meters_per_unit) and meters_per_unit > 0):
+            raise SceneError(f"{self.root}: metersPerUnit must be > 0 (is {_fmt(meters_per_unit)})")
         return Scene(
-            source=self.stage.GetRootLayer().identifier,
-            time=time,
-            camera=self._camera(camera_path),
-            lights=tuple(lights),
-            meshes=tuple(m for m in (self._mesh(p) for p in self.meshes) if m is not None),
-            medium=self._medium(),
-            skipped=tuple(self.skipped),
-            meters_per_unit=UsdGeom.GetStageMetersPerUnit(self.stage),
-            up_axis=str(UsdGeom.GetStageUpAxis(self.stage)),
-        )
+            source=self.root, time=time, camera=camera, lights=tuple(lights), meshes=tuple(meshes),
+            medium=medium, skipped=tuple(self.skipped), meters_per_unit=meters_per_unit, up_axis=up_axis)
 
     def _traverse(self):
         it = iter(Usd.PrimRange.Stage(self.stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
         for prim in it:
+            if FOG_API in prim.GetAppliedSchemas() and not prim.IsA(UsdVol.Volume):
+                raise SceneError(f"{prim.GetPath()}: {FOG_API} applies to a UsdVol Volume, not a "
+                                 f"{prim.GetTypeName() or 'typeless prim'}")
             if prim.IsA(UsdGeom.Camera):
                 self.cameras.append(prim)
                 continue
             if prim.IsA(UsdGeom.Imageable):
                 imageable = UsdGeom.Imageable(prim)
-                if imageable.GetVisibilityAttr().Get(self.time) == UsdGeom.Tokens.invisible:
+                if self.get(imageable.GetVisibilityAttr()) == UsdGeom.Tokens.invisible:
                     self.skip(prim, "invisible")
                     it.PruneChildren()
                     continue
-                purpose = imageable.GetPurposeAttr().Get(self.time)
+                purpose = self.get(imageable.GetPurposeAttr())
                 if purpose in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
                     self.skip(prim, f"purpose {purpose}")
                     it.PruneChildren()
@@ -111,7 +362,7 @@ class _Reader:
             elif prim.IsA(UsdGeom.PointInstancer):
                 self.skip(prim, "PointInstancer is not supported: its prototypes are not rendered")
                 it.PruneChildren()
-            elif prim.GetAttribute(FOG_CONTAINER).Get() is True:
+            elif self.get(prim.GetAttribute(FOG_CONTAINER), types=(_F.Bool,)) is True:
                 self.skip(prim, "the fog medium for other renderers (a box with a MaterialX volume material), "
                                 "not a surface")
             elif prim.IsA(UsdGeom.Mesh) or prim.IsA(UsdGeom.Cube) or prim.IsA(UsdGeom.Sphere) \
@@ -119,6 +370,8 @@ class _Reader:
                 self.meshes.append(prim)
             elif prim.IsA(UsdGeom.Gprim) and not prim.IsA(UsdVol.Volume):
                 self.skip(prim, f"{prim.GetTypeName()} is not supported geometry (Mesh, Cube, Sphere, Cylinder)")
+            elif prim.GetTypeName() and prim.GetPrimTypeInfo().GetSchemaType() == Tf.Type.Unknown:
+                self.skip(prim, f"unknown prim type {prim.GetTypeName()!r}: not read")
             if prim.IsA(UsdVol.Volume):
                 self.volumes.append(prim)
 
@@ -126,44 +379,60 @@ class _Reader:
 
     def _camera(self, path: str | None) -> Camera:
         if path is not None:
-            prim = self.stage.GetPrimAtPath(path) if Sdf.Path.IsValidPathString(path) else None
+            sdf_path = _prim_path(path)
+            prim = self.stage.GetPrimAtPath(sdf_path) if sdf_path else None
             if not prim:
                 raise SceneError(f"--camera {path}: no such prim")
             if not prim.IsA(UsdGeom.Camera):
                 raise SceneError(f"--camera {path}: is a {prim.GetTypeName() or 'typeless prim'}, not a Camera")
         elif not self.cameras:
-            raise SceneError(f"{self.stage.GetRootLayer().identifier}: no camera")
+            raise SceneError(f"{self.root}: no camera")
         elif len(self.cameras) > 1:
             names = ", ".join(str(p.GetPath()) for p in self.cameras)
-            raise SceneError(f"{self.stage.GetRootLayer().identifier}: several cameras ({names}); choose one with --camera")
+            raise SceneError(f"{names}: several cameras in {self.root}; choose one with --camera")
         else:
             prim = self.cameras[0]
-        gf = UsdGeom.Camera(prim).GetCamera(self.time)
         where = str(prim.GetPath())
-        for name in ("focalLength", "horizontalAperture", "verticalAperture"):
-            value = _finite(getattr(gf, name), f"{where}.{name}")
-            if value <= 0:
-                raise SceneError(f"{where}.{name}: must be > 0 (is {value})")
-        near, far = _finite((gf.clippingRange.min, gf.clippingRange.max), f"{where}.clippingRange")
+        with self.reading(where):
+            return self._read_camera(prim, where)
+
+    def _read_camera(self, prim, where: str) -> Camera:
+        cam = UsdGeom.Camera(prim)
+        lens = {}
+        for name, attr in (("focalLength", cam.GetFocalLengthAttr()),
+                           ("horizontalAperture", cam.GetHorizontalApertureAttr()),
+                           ("verticalAperture", cam.GetVerticalApertureAttr())):
+            lens[name] = self.number(attr)
+            if lens[name] <= 0:
+                raise SceneError(f"{where}.{name}: must be > 0 (is {_fmt(lens[name])})")
+        near, far = self.vector(cam.GetClippingRangeAttr())
         if not 0 < near < far:
-            raise SceneError(f"{where}.clippingRange: needs 0 < near < far (is {near}, {far})")
-        m = np.array(gf.transform).T
+            raise SceneError(f"{where}.clippingRange: needs 0 < near < far (is {_fmt(near)}, {_fmt(far)})")
+        projection = str(self.get(cam.GetProjectionAttr(), required=True))
+        m = self.world_from(prim)
         # Rays want a rigid frame: drop the scale a camera's transform may carry.
-        m[:3, :3] /= np.linalg.norm(m[:3, :3], axis=0)
+        norms = np.linalg.norm(m[:3, :3], axis=0)
+        if not (norms > 1e-12).all():
+            raise SceneError(f"{where}: its transform is singular (a zero scale)")
+        m[:3, :3] /= norms
+        _float32(m, where, "transform")
         return Camera(
             path=where, world_from_camera=m,
-            projection="perspective" if gf.projection == Gf.Camera.Perspective else "orthographic",
-            focal_length=gf.focalLength, horizontal_aperture=gf.horizontalAperture,
-            vertical_aperture=gf.verticalAperture,
-            horizontal_aperture_offset=_finite(gf.horizontalApertureOffset, f"{where}.horizontalApertureOffset"),
-            vertical_aperture_offset=_finite(gf.verticalApertureOffset, f"{where}.verticalApertureOffset"),
+            projection="orthographic" if projection == UsdGeom.Tokens.orthographic else "perspective",
+            focal_length=lens["focalLength"], horizontal_aperture=lens["horizontalAperture"],
+            vertical_aperture=lens["verticalAperture"],
+            horizontal_aperture_offset=self.number(cam.GetHorizontalApertureOffsetAttr()),
+            vertical_aperture_offset=self.number(cam.GetVerticalApertureOffsetAttr()),
             clipping_range=(near, far), conform_policy=self._conform_policy())
 
     def _conform_policy(self) -> str:
         settings = UsdRender.Settings.GetStageRenderSettings(self.stage)
         if settings:
-            policy = settings.GetAspectRatioConformPolicyAttr().Get(self.time)
+            attr = settings.GetAspectRatioConformPolicyAttr()
+            policy = self.get(attr)
             if policy:
+                if str(policy) not in CONFORM_POLICIES:
+                    raise SceneError(f"{attr.GetPath()}: {str(policy)!r} is not one of {', '.join(CONFORM_POLICIES)}")
                 return str(policy)
         return "expandAperture"
 
@@ -179,77 +448,98 @@ class _Reader:
             self.skip(prim, f"{prim.GetTypeName() or 'MeshLightAPI'} light is not supported (SphereLight, DistantLight)")
             return None
         api = UsdLux.LightAPI(prim)
-        intensity = float(self.get(api.GetIntensityAttr()))
-        exposure = float(self.get(api.GetExposureAttr()))
-        color = tuple(float(c) for c in self.get(api.GetColorAttr()))
+        intensity = self.number(api.GetIntensityAttr())
+        exposure = self.number(api.GetExposureAttr())
+        color = self.vector(api.GetColorAttr())
         if intensity < 0:
-            raise SceneError(f"{where}.inputs:intensity: must be >= 0 (is {intensity})")
+            raise SceneError(f"{where}.inputs:intensity: must be >= 0 (is {_fmt(intensity)})")
         if min(color) < 0:
-            raise SceneError(f"{where}.inputs:color: components must be >= 0 (is {color})")
+            raise SceneError(f"{where}.inputs:color: components must be >= 0 (is {_fmt(color)})")
         temperature_rgb = (1.0, 1.0, 1.0)
         if self.get(api.GetEnableColorTemperatureAttr()):
-            kelvin = float(self.get(api.GetColorTemperatureAttr()))
+            kelvin = self.number(api.GetColorTemperatureAttr())
+            if kelvin <= 0:
+                raise SceneError(f"{where}.inputs:colorTemperature: must be > 0 kelvin (is {_fmt(kelvin)})")
             # The spec normalises 6500 K to white; pxr's blackbody table does not (USD.md 1).
             rgb = np.array(UsdLux.BlackbodyTemperatureAsRgb(kelvin)) / np.array(UsdLux.BlackbodyTemperatureAsRgb(6500.0))
             temperature_rgb = tuple(float(c) for c in rgb)
         normalize = bool(self.get(api.GetNormalizeAttr()))
         world = self.world_from(prim)
         axis = -world[:3, 2]
-        axis = axis / np.linalg.norm(axis)
+        length = np.linalg.norm(axis)
+        if not length > 1e-12:
+            raise SceneError(f"{where}: its transform is singular (no direction for the light's -Z)")
+        axis = axis / length
         if kind == "sphere":
             # A uniformly scaled transform scales the sphere; |det|^(1/3) is that scale.
             scale = abs(np.linalg.det(world[:3, :3])) ** (1.0 / 3.0)
-            radius = float(self.get(UsdLux.SphereLight(prim).GetRadiusAttr())) * scale
-            if radius < 0:
-                raise SceneError(f"{where}.inputs:radius: must be >= 0 (is {radius})")
+            authored_radius = self.number(UsdLux.SphereLight(prim).GetRadiusAttr())
+            if authored_radius < 0:
+                raise SceneError(f"{where}.inputs:radius: must be >= 0 (is {_fmt(authored_radius)})")
+            radius = authored_radius * scale
             factor = 0.25 if normalize else math.pi * radius * radius
         else:
             radius = 0.0
-            angle = float(self.get(UsdLux.DistantLight(prim).GetAngleAttr()))
+            angle = self.number(UsdLux.DistantLight(prim).GetAngleAttr())
             theta_max = min(max(math.radians(angle) / 2, 0.0), math.pi / 2)
             factor = 1.0 if normalize or theta_max == 0 else math.pi * math.sin(theta_max) ** 2
+        # 2^exposure must be a number at all (Python's floats stop at 2^1024); an emission past what
+        # the renderer's 32-bit floats hold renders non-finite, which the renderer reports (exit 6).
+        if exposure >= 1024:
+            raise SceneError(f"{where}.inputs:exposure: 2^{_fmt(exposure)} overflows (must be < 1024)")
         shaping = {}
         if prim.HasAPI(UsdLux.ShapingAPI):
             api_s = UsdLux.ShapingAPI(prim)
             shaping = dict(
                 shaping=True,
-                cone_angle=float(self.get(api_s.GetShapingConeAngleAttr())),
-                cone_softness=float(self.get(api_s.GetShapingConeSoftnessAttr())),
-                focus=max(float(self.get(api_s.GetShapingFocusAttr())), 0.0),
-                focus_tint=tuple(float(c) for c in self.get(api_s.GetShapingFocusTintAttr())))
-            if api_s.GetShapingIesFileAttr().Get(self.time):
+                cone_angle=self.number(api_s.GetShapingConeAngleAttr()),
+                cone_softness=self.number(api_s.GetShapingConeSoftnessAttr()),
+                focus=max(self.number(api_s.GetShapingFocusAttr()), 0.0),
+                focus_tint=self.vector(api_s.GetShapingFocusTintAttr()))
+            if self.get(api_s.GetShapingIesFileAttr()):
                 self.skip(prim, "inputs:shaping:ies:file is not supported; the cone and focus are used")
+        _float32(world[:3, 3], where, "position")
         return Light(path=where, kind=kind, position=world[:3, 3].copy(), axis=axis, radius=radius,
                      intensity=intensity, exposure=exposure, color=color,
                      temperature_rgb=temperature_rgb, geometry_factor=factor, **shaping)
 
     # -- geometry ------------------------------------------------------------------------------------
 
+    def _size(self, attr) -> float:
+        value = self.number(attr)
+        if value < 0:
+            raise SceneError(f"{attr.GetPath()}: must be >= 0 (is {_fmt(value)})")
+        return value
+
     def _mesh(self, prim) -> Mesh | None:
         where = str(prim.GetPath())
         if prim.IsA(UsdGeom.Mesh):
             local = self._polygon_mesh(prim)
         elif prim.IsA(UsdGeom.Cube):
-            size = float(self.get(UsdGeom.Cube(prim).GetSizeAttr()))
-            local = _cube(size)
+            local = _cube(self._size(UsdGeom.Cube(prim).GetSizeAttr()))
         elif prim.IsA(UsdGeom.Sphere):
-            local = _sphere(float(self.get(UsdGeom.Sphere(prim).GetRadiusAttr())))
+            local = _sphere(self._size(UsdGeom.Sphere(prim).GetRadiusAttr()))
         else:
             cyl = UsdGeom.Cylinder(prim)
-            local = _cylinder(float(self.get(cyl.GetRadiusAttr())), float(self.get(cyl.GetHeightAttr())),
-                              str(cyl.GetAxisAttr().Get(self.time)))
+            local = _cylinder(self._size(cyl.GetRadiusAttr()), self._size(cyl.GetHeightAttr()),
+                              str(self.get(cyl.GetAxisAttr(), required=True)))
         if local is None:
             return None
         positions, normals = local
         world = self.world_from(prim)
         positions = positions @ world[:3, :3].T + world[:3, 3]
-        normal_matrix = np.linalg.inv(world[:3, :3]).T
-        normals = normals @ normal_matrix.T
+        # Normals go through the cofactor matrix, det * inverse-transpose: defined for a singular
+        # transform too (a cube flattened to a plane), and the determinant's sign fixed below.
+        a, b, c = world[:3, 0], world[:3, 1], world[:3, 2]
+        cofactor = np.stack([np.cross(b, c), np.cross(c, a), np.cross(a, b)], axis=1)
+        det = np.linalg.det(world[:3, :3])
+        normals = normals @ (cofactor * (-1.0 if det < 0 else 1.0)).T
         normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-30)
-        if np.linalg.det(world[:3, :3]) < 0:  # a mirroring transform flips the winding
+        if det < 0:  # a mirroring transform flips the winding
             positions = positions[:, ::-1]
             normals = normals[:, ::-1]
-        return Mesh(where, positions.astype(np.float32), normals.astype(np.float32), self._material(prim))
+        return Mesh(where, _float32(positions, where, "world-space points"), normals.astype(np.float32),
+                    self._material(prim))
 
     def _polygon_mesh(self, prim):
         where = str(prim.GetPath())
@@ -257,21 +547,31 @@ class _Reader:
         points = self.get(mesh.GetPointsAttr())
         counts = self.get(mesh.GetFaceVertexCountsAttr())
         indices = self.get(mesh.GetFaceVertexIndicesAttr())
-        if not points or not counts or not indices:
+        if points is None or counts is None or indices is None or not len(points) or not len(counts) \
+                or not len(indices):
             self.skip(prim, "empty mesh")
             return None
-        points = np.asarray(points, dtype=np.float64)
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         counts = np.asarray(counts, dtype=np.int64)
         indices = np.asarray(indices, dtype=np.int64)
-        if counts.sum() != len(indices) or (counts < 0).any():
+        if (counts < 0).any():
+            face = int(np.argmax(counts < 0))
+            raise SceneError(f"{where}.faceVertexCounts: face {face} has a negative count ({counts[face]})")
+        if counts.sum() != len(indices):
             raise SceneError(f"{where}.faceVertexCounts: sum {counts.sum()} != {len(indices)} faceVertexIndices")
-        if indices.min() < 0 or indices.max() >= len(points):
-            raise SceneError(f"{where}.faceVertexIndices: index out of range for {len(points)} points")
+        bad = (indices < 0) | (indices >= len(points))
+        if bad.any():
+            raise SceneError(f"{where}.faceVertexIndices: index {indices[bad][0]} is out of range for "
+                             f"{len(points)} points")
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         keep = counts >= 3
-        holes = self.get(mesh.GetHoleIndicesAttr()) or []
-        if len(holes):
-            keep[np.asarray(holes, dtype=np.int64)] = False
+        holes = self.get(mesh.GetHoleIndicesAttr())
+        if holes is not None and len(holes):
+            holes = np.asarray(holes, dtype=np.int64)
+            bad = (holes < 0) | (holes >= len(counts))
+            if bad.any():
+                raise SceneError(f"{where}.holeIndices: face {holes[bad][0]} is out of range for {len(counts)} faces")
+            keep[holes] = False
         # Fan triangulation: face f with c corners -> (s, s+k, s+k+1), k = 1..c-2.
         tri_counts = np.where(keep, counts - 2, 0)
         face_of_tri = np.repeat(np.arange(len(counts)), tri_counts)
@@ -281,51 +581,80 @@ class _Reader:
         if self.get(mesh.GetOrientationAttr()) == UsdGeom.Tokens.leftHanded:
             corners = corners[:, ::-1]
         tris = points[indices[corners]]
-        normals = self._authored_normals(mesh, points, indices, corners, face_of_tri)
-        if normals is None:
-            normals = np.repeat(_face_normals(tris)[:, None, :], 3, axis=1)
-        good = np.isfinite(normals).all(axis=(1, 2)) & (np.linalg.norm(
-            np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1) > 0)
+        normals = self._authored_normals(mesh, points, counts, indices, corners, face_of_tri)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            if normals is None:
+                normals = np.repeat(_face_normals(tris)[:, None, :], 3, axis=1)
+            good = np.isfinite(normals).all(axis=(1, 2)) & (np.linalg.norm(
+                np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1) > 0)
         return tris[good], normals[good]
 
-    def _authored_normals(self, mesh, points, indices, corners, face_of_tri):
-        primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("normals")
-        if primvar and primvar.HasAuthoredValue():
-            values, interpolation = primvar.ComputeFlattened(self.time), primvar.GetInterpolation()
-        elif mesh.GetNormalsAttr().HasAuthoredValue():
-            values, interpolation = mesh.GetNormalsAttr().Get(self.time), mesh.GetNormalsInterpolation()
-        else:
+    def _primvar(self, primvar: UsdGeom.Primvar, types):
+        """A primvar's values, flattened through its indices (checked), as float64, or None."""
+        values = self.get(primvar.GetAttr(), types=types)
+        if values is None:
             return None
         values = np.asarray(values, dtype=np.float64)
-        if interpolation in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying) and len(values) == len(points):
-            n = values[indices[corners]]
-        elif interpolation == UsdGeom.Tokens.faceVarying and len(values) == len(indices):
-            n = values[corners]
-        elif interpolation == UsdGeom.Tokens.uniform and len(values) > face_of_tri.max(initial=-1):
-            n = np.repeat(values[face_of_tri][:, None, :], 3, axis=1)
-        elif interpolation == UsdGeom.Tokens.constant and len(values) >= 1:
-            n = np.broadcast_to(values[0], corners.shape + (3,)).copy()
+        indices_attr = primvar.GetIndicesAttr()
+        if indices_attr and indices_attr.HasAuthoredValue():
+            indices = self.get(indices_attr, types=(_F.IntArray,))
+            if indices is not None:
+                indices = np.asarray(indices, dtype=np.int64)
+                bad = (indices < 0) | (indices >= len(values))
+                if bad.any():
+                    raise SceneError(f"{indices_attr.GetPath()}: index {indices[bad][0]} is out of range for "
+                                     f"{len(values)} values")
+                values = values[indices]
+        return values
+
+    def _authored_normals(self, mesh, points, counts, indices, corners, face_of_tri):
+        primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("normals")
+        if primvar and primvar.HasAuthoredValue():
+            values = self._primvar(primvar, (_F.Normal3fArray, _F.Double3Array))
+            interpolation, attr = primvar.GetInterpolation(), primvar.GetAttr()
+        elif mesh.GetNormalsAttr().HasAuthoredValue():
+            attr = mesh.GetNormalsAttr()
+            values, interpolation = self.get(attr), mesh.GetNormalsInterpolation()
         else:
-            self.skip(mesh.GetPrim(), f"normals ignored: {len(values)} {interpolation} values do not fit the mesh; "
-                      "using face normals")
             return None
+        if values is None:
+            return None
+        values = np.asarray(values, dtype=np.float64).reshape(-1, 3)
+        needs = {"vertex": len(points), "varying": len(points), "faceVarying": len(indices),
+                 "uniform": len(counts), "constant": 1}
+        if interpolation not in needs:
+            raise SceneError(f"{attr.GetPath()}: interpolation {interpolation!r} is not one of {', '.join(INTERPOLATIONS)}")
+        if len(values) != needs[interpolation]:
+            raise SceneError(f"{attr.GetPath()}: {len(values)} {interpolation} normals do not fit the mesh "
+                             f"(it needs {needs[interpolation]})")
+        if interpolation in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
+            n = values[indices[corners]]
+        elif interpolation == UsdGeom.Tokens.faceVarying:
+            n = values[corners]
+        elif interpolation == UsdGeom.Tokens.uniform:
+            n = np.repeat(values[face_of_tri][:, None, :], 3, axis=1)
+        else:
+            n = np.broadcast_to(values[0], corners.shape + (3,)).copy()
         return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
 
     def _material(self, prim) -> Material:
+        where = str(prim.GetPath())
         material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
         if material:
             shader = material.ComputeSurfaceSource()[0]
-            if shader and shader.GetIdAttr().Get() == "UsdPreviewSurface":
+            if shader and self.get(shader.GetIdAttr()) == "UsdPreviewSurface":
                 return self._preview_surface(shader)
             if shader:
                 self.skip(prim, f"material {material.GetPath()}: surface {shader.GetPath()} is not a "
                                 "UsdPreviewSurface; using displayColor or the default")
         color = UsdGeom.Gprim(prim).GetDisplayColorPrimvar()
         if color and color.HasAuthoredValue():
-            values = np.asarray(color.ComputeFlattened(self.time), dtype=np.float64)
-            if len(values):
-                kd = tuple(float(c) for c in _finite(values.mean(axis=0), f"{prim.GetPath()}.primvars:displayColor"))
-                return Material(str(prim.GetPath()), kd, (0.0, 0.0, 0.0), 1.0, "displayColor")
+            values = self._primvar(color, (_F.Color3fArray,))
+            if values is not None and len(values):
+                kd = values.reshape(-1, 3).mean(axis=0)
+                if kd.min() < 0:
+                    raise SceneError(f"{where}.primvars:displayColor: components must be >= 0 (is {_fmt(kd)})")
+                return Material(where, tuple(float(c) for c in kd), (0.0, 0.0, 0.0), 1.0, "displayColor")
         return DEFAULT_MATERIAL
 
     def _preview_surface(self, shader: UsdShade.Shader) -> Material:
@@ -338,19 +667,25 @@ class _Reader:
                     self.skip(shader.GetPrim(), f"inputs:{name} is connected to {attr.GetPath()}; "
                               "textures are not supported, using the fallback")
                     return fallback
-                v = self.get(attr)
+                v = self.get(attr, types=PREVIEW_INPUTS[name])
                 return fallback if v is None else v
             return fallback
 
+        where = str(shader.GetPath())
         diffuse = np.array(value("diffuseColor", (0.18, 0.18, 0.18)), dtype=np.float64)
         roughness = min(max(float(value("roughness", 0.5)), 0.0), 1.0)
         if int(value("useSpecularWorkflow", 0)):
-            kd, ks = diffuse, np.array(value("specularColor", (0.0, 0.0, 0.0)), dtype=np.float64)
+            specular = np.array(value("specularColor", (0.0, 0.0, 0.0)), dtype=np.float64)
+            if specular.min() < 0:
+                raise SceneError(f"{where}.inputs:specularColor: components must be >= 0 (is {_fmt(specular)})")
+            kd, ks = diffuse, specular
         else:
             metallic = min(max(float(value("metallic", 0.0)), 0.0), 1.0)
             kd, ks = diffuse * (1.0 - metallic), 0.04 + (diffuse - 0.04) * metallic
+        if diffuse.min() < 0:
+            raise SceneError(f"{where}.inputs:diffuseColor: components must be >= 0 (is {_fmt(diffuse)})")
         alpha = max(roughness * roughness, 1e-2)
-        return Material(str(shader.GetPath()), tuple(map(float, kd)), tuple(map(float, ks)),
+        return Material(where, tuple(map(float, kd)), tuple(map(float, ks)),
                         2.0 / (alpha * alpha) - 2.0, "UsdPreviewSurface")
 
     # -- medium --------------------------------------------------------------------------------------
@@ -360,39 +695,38 @@ class _Reader:
         for prim in self.volumes:
             if FOG_API in prim.GetAppliedSchemas():
                 fog.append(prim)
-            else:
-                self.skip(prim, f"Volume without {FOG_API}: not a fog medium")
+                continue
+            ours = [p.GetName() for p in prim.GetAuthoredProperties() if p.GetName().startswith("usdfog:")]
+            if ours:
+                raise SceneError(f"{prim.GetPath()}.{ours[0]}: the Volume does not apply {FOG_API} "
+                                 f"(prepend apiSchemas = [\"{FOG_API}\"])")
+            self.skip(prim, f"Volume without {FOG_API}: not a fog medium")
         if not fog:
             return None
         if len(fog) > 1:
-            raise SceneError(f"several fog Volumes ({', '.join(str(p.GetPath()) for p in fog)}); "
+            raise SceneError(f"{', '.join(str(p.GetPath()) for p in fog)}: several fog Volumes; "
                              "usdfog renders one homogeneous medium")
         prim = fog[0]
         where = str(prim.GetPath())
-        for attr in prim.GetAuthoredAttributes():
-            name = attr.GetName()
-            if name.startswith("usdfog:") and name not in FOG_PROPERTIES:
-                raise SceneError(f"{where}.{name}: not a {FOG_API} property "
-                                 f"({', '.join(FOG_PROPERTIES)})")
-        values = {}
-        for name, (low, high) in FOG_PROPERTIES.items():
-            attr = prim.GetAttribute(name)
-            for spec in attr.GetPropertyStack(self.time):
-                if spec.typeName != Sdf.ValueTypeNames.Float:
-                    raise SceneError(f"{where}.{name}: must be float, is {spec.typeName} in {spec.layer.identifier}")
-            value = self.get(attr, f"{where}.{name}")
-            if not low <= value <= high:
-                raise SceneError(f"{where}.{name}: {value} is outside [{low}, {high}]")
-            values[name] = float(value)
-        extent_attr = UsdGeom.Boundable(prim).GetExtentAttr()
-        if not extent_attr.HasAuthoredValue():
-            raise SceneError(f"{where}: fog Volume has no authored extent (the fog box)")
-        extent = np.asarray(self.get(extent_attr, f"{where}.extent"), dtype=np.float64)
-        if extent.shape != (2, 3) or not (extent[0] < extent[1]).all():
-            raise SceneError(f"{where}.extent: needs min < max on every axis (is {extent.tolist()})")
-        world = self.world_from(prim)
+        with self.reading(where):
+            _check_namespace(prim, "usdfog:", FOG_API, FOG_PROPERTIES)
+            values = {}
+            for name, (low, high) in FOG_PROPERTIES.items():
+                value = self.number(prim.GetAttribute(name))
+                if not low <= value <= high:
+                    raise SceneError(f"{where}.{name}: {_fmt(value)} is outside [{low:g}, {high:g}]")
+                values[name] = value
+            extent_attr = UsdGeom.Boundable(prim).GetExtentAttr()
+            if not extent_attr.HasAuthoredValue():
+                raise SceneError(f"{where}: fog Volume has no authored extent (the fog box)")
+            extent = np.asarray(self.get(extent_attr, required=True), dtype=np.float64)
+            if extent.shape != (2, 3) or not (extent[0] < extent[1]).all():
+                raise SceneError(f"{where}.extent: needs [min, max] with min < max on every axis (is {_fmt(extent)})")
+            world = self.world_from(prim)
         if abs(np.linalg.det(world[:3, :3])) < 1e-12:
             raise SceneError(f"{where}: the fog Volume's transform is singular")
+        _float32(world, where, "transform")
+        _float32(extent, where + ".extent", "the fog box")
         return Medium(where, values["usdfog:extinction"], values["usdfog:albedo"], values["usdfog:ambient"],
                       world, extent[0].copy(), extent[1].copy())
 
@@ -467,44 +801,91 @@ SETTINGS_TYPE = "FogFitSettings"
 PATTERN_TYPE = "FogControlPattern"
 
 
+def _schema_properties(prim: Usd.Prim) -> set[str]:
+    """The `usdfog:` properties the prim's schema defines (schemas/ holds them, once)."""
+    return {name for name in prim.GetPrimDefinition().GetPropertyNames() if name.startswith("usdfog:")}
+
+
+def _short(value: float) -> float:
+    """A float32 value as the shortest decimal that reads back as it (129.2, not 129.1999969...), so
+    that every message that prints it shows what was authored."""
+    return float(str(np.float32(value))) if math.isfinite(value) else float(value)
+
+
 def read_fit_settings(stage: Usd.Stage) -> FitSettings | None:
-    """The stage's /UsdFogFit settings and its patterns, or None when it has none."""
+    """The stage's /UsdFogFit settings and its patterns, or None when it has none. Strict like the
+    medium: typed values, no `usdfog:` property the schema does not define, relationship targets that
+    exist, every child prim a FogControlPattern."""
+    with stage_io.quiet() as trap:
+        try:
+            return _fit_settings(stage, trap)
+        except Tf.ErrorException as exc:
+            raise SceneError(f"{SETTINGS_PATH}: {stage_io._first_line(exc)}") from None
+
+
+def _fit_settings(stage: Usd.Stage, trap) -> FitSettings | None:
     prim = stage.GetPrimAtPath(SETTINGS_PATH)
     if not prim:
         return None
     where = str(prim.GetPath())
     if prim.GetTypeName() != SETTINGS_TYPE:
         raise SceneError(f"{where}: is a {prim.GetTypeName() or 'typeless prim'}, not a {SETTINGS_TYPE}")
+    _check_namespace(prim, "usdfog:", SETTINGS_TYPE, _schema_properties(prim))
+    time = Usd.TimeCode.Default()
 
     def value(name):
-        attr = prim.GetAttribute(name)
-        v = attr.Get()
-        if isinstance(v, float):
-            _finite(v, f"{where}.{name}")
-        return v
+        return _read(prim.GetAttribute(name), time, required=True)
 
-    def targets(name):
+    def targets(name, want=None) -> list[str]:
         rel = prim.GetRelationship(name)
-        return [str(p) for p in rel.GetForwardedTargets()] if rel else []
+        paths = [p for p in rel.GetForwardedTargets()] if rel else []
+        for path in paths:
+            target = stage.GetPrimAtPath(path) if path.IsPrimPath() else None
+            if not target:
+                raise SceneError(f"{where}.{name}: target {path} is not a prim of the stage")
+            if want is not None and not target.IsA(want):
+                raise SceneError(f"{where}.{name}: target {path} is a {target.GetTypeName() or 'typeless prim'}, "
+                                 f"not a {want.__name__}")
+        return [str(p) for p in paths]
 
     target = None
     attr = prim.GetAttribute("usdfog:fit:target")
     if attr and attr.HasAuthoredValue():
-        asset = attr.Get()
-        target = asset.resolvedPath or _anchor(attr, asset.path)
+        asset = _read(attr, time)
+        if asset is not None and asset.path:
+            target = asset.resolvedPath or _anchor(attr, asset.path)
     resolution = tuple(int(v) for v in value("usdfog:fit:sceneResolution"))
     if resolution != (0, 0) and min(resolution) < 1:
-        raise SceneError(f"{where}.usdfog:fit:sceneResolution: needs positive width and height (is {resolution})")
-    alpha, beta = float(value("usdfog:fit:alpha")), float(value("usdfog:fit:beta"))
-    if alpha < 0 or beta < 0 or alpha + beta == 0:
-        raise SceneError(f"{where}: usdfog:fit:alpha and usdfog:fit:beta must be >= 0, not both 0")
-    cameras = targets("usdfog:fit:camera")
-    patterns = tuple(_pattern(child) for child in prim.GetChildren() if child.GetTypeName() == PATTERN_TYPE)
+        raise SceneError(f"{where}.usdfog:fit:sceneResolution: needs positive width and height "
+                         f"(is {resolution[0]}x{resolution[1]})")
+    alpha, beta = _short(float(value("usdfog:fit:alpha"))), _short(float(value("usdfog:fit:beta")))
+    for name, weight in (("alpha", alpha), ("beta", beta)):
+        if weight < 0:
+            raise SceneError(f"{where}.usdfog:fit:{name}: must be >= 0 (is {_fmt(weight)})")
+    if alpha + beta == 0:
+        raise SceneError(f"{where}: usdfog:fit:alpha and usdfog:fit:beta must not both be 0")
+    cameras = targets("usdfog:fit:camera", UsdGeom.Camera)
+    if len(cameras) > 1:
+        raise SceneError(f"{where}.usdfog:fit:camera: names {len(cameras)} cameras ({', '.join(cameras)}); "
+                         "it takes one")
+    lights = targets("usdfog:fit:lights")
+    colorspace = str(value("usdfog:fit:targetColorSpace") or "")
+    problem = _diagnostic(trap)
+    if problem:
+        raise SceneError(f"{where}: {problem}")
+    patterns = []
+    for child in prim.GetChildren():
+        if child.GetTypeName() != PATTERN_TYPE:
+            raise SceneError(f"{child.GetPath()}: is a {child.GetTypeName() or 'typeless prim'}, not a "
+                             f"{PATTERN_TYPE} (the children of {SETTINGS_PATH} are its patterns)")
+        patterns.append(_pattern(child, stage))
+        problem = _diagnostic(trap)
+        if problem:
+            raise SceneError(f"{child.GetPath()}: {problem}")
     return FitSettings(
-        path=where, target=target, target_colorspace=str(value("usdfog:fit:targetColorSpace") or ""),
-        camera=cameras[0] if cameras else None,
+        path=where, target=target, target_colorspace=colorspace, camera=cameras[0] if cameras else None,
         scene_resolution=None if resolution == (0, 0) else resolution,
-        alpha=alpha, beta=beta, lights=tuple(targets("usdfog:fit:lights")), patterns=patterns)
+        alpha=alpha, beta=beta, lights=tuple(lights), patterns=tuple(patterns))
 
 
 def _anchor(attr: Usd.Attribute, path: str) -> str:
@@ -515,35 +896,41 @@ def _anchor(attr: Usd.Attribute, path: str) -> str:
     return path
 
 
-def _pattern(prim) -> Pattern:
+def _pattern(prim, stage: Usd.Stage) -> Pattern:
     where = str(prim.GetPath())
+    _check_namespace(prim, "usdfog:", PATTERN_TYPE, _schema_properties(prim))
+    time = Usd.TimeCode.Default()
 
     def get(name):
-        v = prim.GetAttribute("usdfog:pattern:" + name).Get()
-        if v is not None and not isinstance(v, str):
-            _finite(v, f"{where}.usdfog:pattern:{name}")
-        return v
+        return _read(prim.GetAttribute("usdfog:pattern:" + name), time, required=True)
 
     kind = str(get("kind"))
     if kind not in KINDS:
         raise SceneError(f"{where}.usdfog:pattern:kind: {kind!r} is not one of {', '.join(KINDS)}")
-    rings, samples, weight = int(get("rings")), int(get("samples")), float(get("weight"))
-    if rings < 1 or samples < 1:
-        raise SceneError(f"{where}: a pattern needs at least one ring and one sample (rings {rings}, samples {samples})")
+    rings, samples, weight = int(get("rings")), int(get("samples")), _short(float(get("weight")))
+    if rings < 1:
+        raise SceneError(f"{where}.usdfog:pattern:rings: needs at least one ring (is {rings})")
+    if samples < 1:
+        raise SceneError(f"{where}.usdfog:pattern:samples: needs at least one sample (is {samples})")
     if weight < 0:
-        raise SceneError(f"{where}.usdfog:pattern:weight: must be >= 0 (is {weight})")
+        raise SceneError(f"{where}.usdfog:pattern:weight: must be >= 0 (is {_fmt(weight)})")
     light = None
     if kind == "ray":
         rel = prim.GetRelationship("usdfog:pattern:light")
         lights = [str(p) for p in rel.GetForwardedTargets()] if rel else []
         if len(lights) != 1:
-            raise SceneError(f"{where}.usdfog:pattern:light: a ray pattern needs exactly one light")
+            raise SceneError(f"{where}.usdfog:pattern:light: a ray pattern needs exactly one light "
+                             f"(has {len(lights)})")
         light = lights[0]
+        target = stage.GetPrimAtPath(light) if _prim_path(light) else None
+        if not target or not target.HasAPI(UsdLux.LightAPI):
+            what = "not a prim of the stage" if not target else \
+                f"a {target.GetTypeName() or 'typeless prim'}, not a light"
+            raise SceneError(f"{where}.usdfog:pattern:light: {light} is {what}")
 
     def point(name):
-        return tuple(float(c) for c in get(name))
+        return tuple(_short(float(c)) for c in get(name))
 
     return Pattern(path=where, kind=kind, scene_start=point("scene:start"), scene_end=point("scene:end"),
                    target_start=point("target:start"), target_end=point("target:end"),
                    rings=rings, samples=samples, weight=weight, light=light)
-

@@ -11,11 +11,12 @@ from __future__ import annotations
 import contextlib
 import os
 import pathlib
+import re
 import stat
 
 from pxr import Sdf, Tf, Usd
 
-from ..errors import InputError
+from ..errors import InputError, UsageError
 
 
 def _first_line(exc: Exception) -> str:
@@ -30,6 +31,25 @@ def _first_line(exc: Exception) -> str:
 
 def one_line(text: str) -> str:
     return " ".join(str(text).split())
+
+
+def _without(text: str, path) -> str:
+    """USD's message about `path` without the path itself (the error line names it once, first)."""
+    real = os.path.realpath(path)
+    for name in {str(path), real, os.path.basename(str(path))}:
+        for quoted in (f"@{name}@", f"<{name}>", f"'{name}'"):
+            text = text.replace(quoted, "the file" if quoted.startswith("<") else "the stage")
+    text = re.sub(r",?\s*@anon:[^@]*@", "", text)
+    # A path USD names twice (an arc's layer as @x@ and then <x>, a cycle's prim) is named once.
+    seen = set()
+
+    def once(match):
+        path = match.group(2)
+        if path in seen:
+            return "it"
+        seen.add(path)
+        return match.group(0)
+    return re.sub(r"(@|<|the stage<)(/[^@<>\s]+)[@>]", once, text)
 
 
 @contextlib.contextmanager
@@ -62,13 +82,13 @@ def open_layer(path: str | os.PathLike, what: str = "stage") -> Sdf.Layer:
     """Open a USD layer read-only, or raise InputError naming the file."""
     path = pathlib.Path(path)
     check_readable(path, what)
-    if not Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".")):
+    if not path.suffix.lstrip(".") or not Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".")):
         raise InputError(f"{path}: not a USD file (unknown extension {path.suffix or '(none)'})")
     with quiet():
         try:
             layer = Sdf.Layer.FindOrOpen(str(path))
         except Tf.ErrorException as exc:
-            raise InputError(f"{path}: not a readable USD file ({_first_line(exc)})") from None
+            raise InputError(f"{path}: not a readable USD file ({_without(_first_line(exc), path)})") from None
     if layer is None:
         raise InputError(f"{path}: not a readable USD file")
     return layer
@@ -81,16 +101,19 @@ def open_stage(path: str | os.PathLike, layers=()) -> Usd.Stage:
     root = open_layer(path)
     session = Sdf.Layer.CreateAnonymous("usdfog-session")
     for extra in layers:
-        session.subLayerPaths.append(open_layer(extra, "layer").identifier)
+        identifier = open_layer(extra, "layer").identifier
+        if identifier in session.subLayerPaths or identifier == root.identifier:
+            raise UsageError(f"--layer {extra}: given twice (or it is the stage)")
+        session.subLayerPaths.append(identifier)
     with quiet():
         try:
             stage = Usd.Stage.Open(root, session, Usd.Stage.LoadAll)
         except Tf.ErrorException as exc:
-            raise InputError(f"{path}: cannot compose the stage ({_first_line(exc)})") from None
+            raise InputError(f"{path}: cannot compose the stage ({_without(_first_line(exc), path)})") from None
         errors = stage.GetCompositionErrors()
     if errors:
         more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-        raise InputError(f"{path}: does not compose: {one_line(errors[0])}{more}")
+        raise InputError(f"{path}: does not compose: {_without(one_line(errors[0]), path)}{more}")
     return stage
 
 

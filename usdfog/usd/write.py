@@ -38,7 +38,7 @@ def _edit_layer(stage_path, layer_path) -> tuple[Sdf.Layer, pathlib.Path, bool]:
     path = pathlib.Path(layer_path)
     if path.exists():
         return open_layer(path, "layer"), path, False
-    if not Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".")):
+    if not path.suffix.lstrip(".") or not Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".")):
         raise OutputError(f"{path}: not a USD layer name (use .usda, .usdc or .usd)")
     return Sdf.Layer.CreateAnonymous(path.suffix), path, True
 
