@@ -62,8 +62,18 @@ def test_target_with_nan(shot, capsys):
 
 
 def test_pattern_outside_its_image(shot, capsys):
-    add(capsys, shot, "fog", [(10, 10), (W + 40, 10)], [(10, 10), (20, 10)])
-    _fails(capsys, shot, 4, "/UsdFogFit/fog", "outside the scene image")
+    # Refused where it is drawn ...
+    code, _, err = run(capsys, "pattern", "add", shot, "fog", "--scene", f"10,10:{W + 40},10", "--target", "10,10:20,10")
+    assert code == 2 and err.strip() == f"usdfog: error: --scene: point {W + 40},10 lies outside its image ({W}x{H})"
+    # ... and where a hand-written layer holds it.
+    layer = shot.parent / "outside.usda"
+    layer.write_text('#usda 1.0\nover "UsdFogFit" {\n    def FogControlPattern "fog" {\n'
+                     '        uniform token usdfog:pattern:kind = "fog"\n'
+                     f'        uniform float2 usdfog:pattern:scene:start = (10, 10)\n'
+                     f'        uniform float2 usdfog:pattern:scene:end = ({W + 40}, 10)\n'
+                     '        uniform float2 usdfog:pattern:target:start = (10, 10)\n'
+                     '        uniform float2 usdfog:pattern:target:end = (20, 10)\n    }\n}\n')
+    _fails(capsys, shot, 4, "/UsdFogFit/fog", "outside the scene image", args=("--layer", layer))
 
 
 def test_pattern_with_zero_samples(shot, capsys):

@@ -28,6 +28,17 @@ def _config() -> ocio.Config:
     return ocio.Config.CreateFromFile(OCIO_CONFIG)
 
 
+def image_size(path) -> tuple[int, int] | None:
+    """(width, height) from an image file's header, None when it cannot be read."""
+    image = oiio.ImageInput.open(str(path))
+    if image is None:
+        oiio.geterror()
+        return None
+    spec = image.spec()
+    image.close()
+    return spec.width, spec.height
+
+
 def is_colorspace(name: str) -> bool:
     """Whether the OCIO config knows the colour space `name`."""
     return _config().getColorSpace(name) is not None

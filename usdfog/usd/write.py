@@ -15,7 +15,7 @@ import filelock
 import numpy as np
 from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdLux, Vt
 
-from ..errors import InputError, OutputError, SceneError
+from ..errors import InputError, OutputError, SceneError, UsageError
 from ..outputs import atomic_path, check_writable
 from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE
 from .stage import check_readable, open_layer, open_stage, quiet, used_files
@@ -101,6 +101,7 @@ def add_pattern(stage_path, kind: str, scene, target, *, light: str | None = Non
         raise SceneError(f"{prim_path}: a pattern of that name exists; remove it first or choose another --name")
     if kind == "ray":
         _light_prim(composed, light, "--light")
+    _check_inside(composed, scene[1:] if kind == "ray" else scene, target)
     settings = _settings_spec(edit, composed)
     spec = Sdf.PrimSpec(settings, name, Sdf.SpecifierDef, PATTERN_TYPE)
     _set(spec, "usdfog:pattern:kind", _F.Token, kind)
@@ -119,6 +120,26 @@ def add_pattern(stage_path, kind: str, scene, target, *, light: str | None = Non
         _set_targets(spec, "usdfog:pattern:light", [light])
     _save(edit, path, new)
     return prim_path
+
+
+def _check_inside(composed: Usd.Stage, scene, target):
+    """Pattern points inside their images: the scene image at the fit's scene resolution (or the
+    camera's default), the target when the settings name one that can be read."""
+    from .. import camera as cam
+    from ..images import image_size
+    from .read import read_fit_settings, read_stage
+    settings = read_fit_settings(composed)
+    size = settings.scene_resolution if settings and settings.scene_resolution else \
+        cam.default_resolution(read_stage(composed, camera=settings.camera if settings else None).camera)
+    sides = [("--scene", scene, size)]
+    if settings and settings.target and os.path.isfile(settings.target):
+        target_size = image_size(settings.target)
+        if target_size is not None:
+            sides.append(("--target", target, target_size))
+    for option, points, (w, h) in sides:
+        for x, y in points:
+            if not (0 <= x <= w and 0 <= y <= h):
+                raise UsageError(f"{option}: point {x:g},{y:g} lies outside its image ({w}x{h})")
 
 
 def remove_pattern(stage_path, name: str, layer=None) -> str:
