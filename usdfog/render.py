@@ -620,13 +620,7 @@ class Renderer:
         _set(program, "scan", quadrature.scan)
         _set(program, "halvings", quadrature.halvings)
         program["pixel_count"] = count
-        self._pixel_buffer.bind_to_storage_buffer(0)
-        self._lights_buffer.bind_to_storage_buffer(1)
-        self._materials_buffer.bind_to_storage_buffer(2)
-        self._out_buffer.bind_to_storage_buffer(3)
-        self._gbuffer[0].use(0)
-        self._gbuffer[1].use(1)
-        self._atlas.use(2)
+        self._bind()
         self._blocks.use(3)
         self._blocks2.use(4)
         _set(program, "shadow_blocks", 3)
@@ -704,6 +698,13 @@ class Renderer:
         self._set_uniforms(program, medium, len(lights))
         _set(program, "steps", steps)
         program["pixel_count"] = count
+        self._bind()
+        program.run(groups)
+        size = count * floats_per_pixel * 4
+        return np.frombuffer(self._out_buffer.read(size=size), dtype=np.float32).reshape(count, floats_per_pixel)
+
+    def _bind(self):
+        """The buffers and textures every pass reads, at the bindings common.glsl declares."""
         self._pixel_buffer.bind_to_storage_buffer(0)
         self._lights_buffer.bind_to_storage_buffer(1)
         self._materials_buffer.bind_to_storage_buffer(2)
@@ -711,9 +712,6 @@ class Renderer:
         self._gbuffer[0].use(0)
         self._gbuffer[1].use(1)
         self._atlas.use(2)
-        program.run(groups)
-        size = count * floats_per_pixel * 4
-        return np.frombuffer(self._out_buffer.read(size=size), dtype=np.float32).reshape(count, floats_per_pixel)
 
     def _ensure_buffers(self, count: int, floats_per_pixel: int) -> bool:
         """Grow the pixel and output buffers when a dispatch needs more (they are reused); True when
