@@ -334,7 +334,7 @@ def table(rows, street, tree, info) -> str:
         f"Python {platform.python_version()}; other processes shared the machine",
         f"- before: {'the baseline tree ' + str(tree) if tree else 'this tree'}'s `render_pixels` at 400 steps "
         f"(the default before); ~: timed on a band of rows and scaled to the frame (its error columns then empty)",
-        f"- after: `render()` at the default tolerance: `choose_quadrature` (choose s) then `render_frame` (render s)",
+        "- after: `render()` at the default tolerance: `choose_quadrature` (choose s) then `render_frame` (render s)",
         f"- errors: per-pixel max-over-RGB relative error against `usdfog.analytic.airlight` (pixels whose ray "
         f"passes >= {EXCLUDE} from every light); fine: the largest absolute difference from a {FINE_STEPS}-step "
         f"march over {PROBE} of those pixels, relative to the largest value there",

@@ -5,7 +5,6 @@ import io
 import json
 
 from usdfog import __version__
-from usdfog.cli import main
 from usdfog.progress import Progress
 
 from fitting import run, setup

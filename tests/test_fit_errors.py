@@ -8,7 +8,7 @@ import pytest
 
 from usdfog import images
 
-from fitting import W, H, add, run, setup
+from fitting import W, H, run, setup
 from test_fit import LAMPS_TRUTH, _lamp_patterns
 
 

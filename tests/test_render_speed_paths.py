@@ -2,39 +2,15 @@
 its accuracy against a very fine fixed-step march."""
 
 import numpy as np
-import pytest
 
 import usdfog.render as render_module
 from usdfog.render import DEFAULT_TOLERANCE, Quadrature, Renderer, RenderOptions
 from usdfog.usd.read import read_scene
 
 from conftest import camera_usda, fog_usda, quad_usda, sphere_light_usda
+from test_trials import scene  # noqa: F401  (the same mixed-light scene)
 
 W, H = 60, 40
-
-
-@pytest.fixture
-def scene(stage_file):
-    """A point light, a spot, a distant light, a slat casting god rays, a floor."""
-    spot = sphere_light_usda("Spot", (1.0, 3.0, -6.0), 900, extra="""bool inputs:normalize = 1
-        float inputs:shaping:cone:angle = 35
-        float inputs:shaping:cone:softness = 0.3
-        float3 xformOp:rotateXYZ = (-70, 0, 0)
-        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]""")
-    spot = spot.replace('def SphereLight "Spot" {', 'def SphereLight "Spot" (prepend apiSchemas = ["ShapingAPI"]) {')
-    spot = spot.replace('uniform token[] xformOpOrder = ["xformOp:translate"]\n', "", 1)
-    body = (camera_usda(translate=(0, 1, 2)) + fog_usda(0.15, 0.8, 0.05, (-10, -1, -20), (10, 8, 5)) + spot
-            + sphere_light_usda("Lamp", (-2.0, 1.5, -8.0), 300, color=(1, 0.7, 0.4), extra="bool inputs:normalize = 1")
-            + """
-    def DistantLight "Sun" {
-        float inputs:intensity = 0.5
-        bool inputs:normalize = 1
-        float3 xformOp:rotateXYZ = (-50, 20, 0)
-        uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
-    }"""
-            + quad_usda("Floor", [(-10, -1, -20), (10, -1, -20), (10, -1, 5), (-10, -1, 5)])
-            + quad_usda("Slat", [(-1, 2, -7), (2, 2, -7), (2, 2.3, -6), (-1, 2.3, -6)], color=(0.3, 0.3, 0.3)))
-    return read_scene(stage_file(body))
 
 
 def test_tiles_are_bit_identical_to_one_dispatch(scene):

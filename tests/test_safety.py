@@ -5,7 +5,6 @@ at worst a temporary file that the next run removes), inputs byte-identical, and
 the same layer but for its timing."""
 
 import hashlib
-import os
 import pathlib
 import signal
 import subprocess

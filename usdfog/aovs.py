@@ -21,7 +21,6 @@ stage, the usdfog version and the quadrature (or steps) with its tolerance.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import pathlib
 import re
@@ -35,7 +34,7 @@ import OpenEXR
 from . import __version__
 from .errors import OutputError, RenderError
 from .outputs import atomic_path
-from .render import DEFAULT_TOLERANCE, FrameParts, FrameStats, Quadrature, Renderer
+from .render import DEFAULT_TOLERANCE, FrameParts, FrameStats, Renderer
 from .scene import Scene
 
 PROGRESS_AFTER = 1.0            # seconds before a progress bar appears on a terminal
