@@ -24,6 +24,7 @@ from usdfog.render import Renderer, RenderOptions
 from usdfog.usd.read import read_scene
 
 from conftest import camera_usda, fog_usda, pixel_rays, quad_usda, sphere_light_usda
+from test_render_physics import DISTANT
 
 KD = np.array([0.5, 0.4, 0.3])
 GROUND = quad_usda("Ground", [(-5, 0, -5), (5, 0, -5), (5, 0, 5), (-5, 0, 5)], color=(0.5, 0.4, 0.3))
@@ -93,14 +94,7 @@ def test_single_scattering_matches_usdfog(stage_file):
 def test_distant_light_in_fog_matches_usdfog(stage_file):
     """A DistantLight through the fog box: its irradiance in the fog, attenuated along the axis to
     the box's side, single-scattered towards the camera, and the lit ground behind the fog."""
-    sun = """
-    def DistantLight "Sun" {
-        float inputs:intensity = 3
-        bool inputs:normalize = 1
-        color3f inputs:color = (1, 0.9, 0.8)
-        float3 xformOp:rotateXYZ = (-60, 20, 0)
-        uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
-    }"""
+    sun = DISTANT.replace("(-60, 0, 0)", "(-60, 20, 0)")    # the sun of test_render_physics, turned
     scene = read_scene(stage_file(camera_usda(**CAMERA) + GROUND + sun + fog_usda(0.15, 0.9, 0.0, FOG_LO, FOG_HI)))
     rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, 48, 32, 512, 100, (7, 8))
     print(f"distant light in fog: RMS z {rms_z:.3f}, |z| > 4 at {beyond:.2%}, means {means}, "
@@ -152,14 +146,7 @@ def test_absorbing_fog_dims_surfaces_by_both_transmittances(stage_file):
 
 
 def _distant_scene(stage_file, projection):
-    sun = """
-    def DistantLight "Sun" {
-        float inputs:intensity = 3
-        bool inputs:normalize = 1
-        color3f inputs:color = (1, 0.9, 0.8)
-        float3 xformOp:rotateXYZ = (-60, 0, 0)
-        uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
-    }"""
+    sun = DISTANT
     if projection == "perspective":
         camera = camera_usda(**CAMERA)
         extra = "float horizontalApertureOffset = 4\n    float verticalApertureOffset = -3"
