@@ -30,7 +30,9 @@ FAMILIES = {
     "thick-fog": dict(lights=3, extinction=(0.25, 0.5)),
     "zero-fog-start": dict(lights=3, zero_start=True),
     "undetermined-glow-sky": dict(lights=2, patterns="glow", expect={"usdfog:albedo"}),
-    "undetermined-fog-only": dict(lights=3, patterns="fog", expect={".emission"}),
+    # Fog lines compared by saturation (the thesis' objective): blind to the lamps' brightness. (Under
+    # rgb, the default for these targets, the fog lines' lit ground determines it.)
+    "undetermined-fog-only": dict(lights=3, patterns="fog", expect={".emission"}, objective="hsv"),
     # Starts as a user leaves a stage: no usdfog: attribute on the Volume (schema fallbacks
     # extinction 0, albedo 1, ambient 0), every lamp at one intensity, white.
     "schema-fallbacks": dict(lights=3, start="fallbacks", start_intensity=300.0),
@@ -350,7 +352,7 @@ def build_case(folder: pathlib.Path, family: str, spec: dict, seed: int):
     else:
         target = folder / "target.exr"
         images.write_image(target, linear)
-    write.configure(stage, target=target, scene_resolution=(WIDTH, HEIGHT))
+    write.configure(stage, target=target, scene_resolution=(WIDTH, HEIGHT), objective=spec.get("objective"))
     kinds = spec.get("patterns", "glow+fog")
     patterns = (glow_patterns(stage, count) if "glow" in kinds else []) + (fog_patterns() if "fog" in kinds else [])
     for kind, points, rings, samples in patterns:

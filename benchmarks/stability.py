@@ -45,7 +45,11 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import scenes  # noqa: E402
 
-METHODS = ["least-squares", "nelder-mead", "nelder-mead-adaptive", "nelder-mead-plain", "powell"]
+# Optimisers, and "METHOD/OBJECTIVE" for one with the objective forced (the default is the stage's
+# usdfog:fit:objective, "auto": rgb on these targets, which show the scene's own view).
+METHODS = ["least-squares", "nelder-mead", "nelder-mead-adaptive", "nelder-mead-plain", "powell", "least-squares/hsv"]
+# The thesis' objective runs on every case of these families too, to compare the two objectives.
+COMPARE_OBJECTIVES = ("noise",)
 FAMILIES = scenes.FAMILIES
 TOLERANCE = 0.02
 MAX_EVALS = 6000
@@ -64,16 +68,21 @@ def run_seed(family: str, seed: int, methods: list[str]) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         folder = pathlib.Path(tmp)
         stage, truth_layer, truth_scene = scenes.build_case(folder, family, spec, seed)
-        hidden = truth_holds(stage, truth_layer) if known else []
         held_out = None if known else HeldOut(stage)
-        for method in methods:
-            out = folder / f"fit-{method}.usda"
-            record = dict(family=family, seed=seed, method=method, determined=not hidden, hidden=hidden,
+        holds = {}
+        for label in methods:
+            method, _, objective = label.partition("/")
+            objective = objective or None
+            if objective not in holds:
+                holds[objective] = truth_holds(stage, truth_layer, objective) if known else []
+            hidden = holds[objective]
+            out = folder / f"fit-{label.replace('/', '-')}.usda"
+            record = dict(family=family, seed=seed, method=label, determined=not hidden, hidden=hidden,
                           truth_known=known)
             started = time.perf_counter()
             try:
-                summary = run_fit(job_from_fields(dict(stage=stage, method=method, steps=scenes.STEPS, out=out,
-                                                        max_evals=MAX_EVALS))).to_json()
+                summary = run_fit(job_from_fields(dict(stage=stage, method=method, objective=objective, steps=scenes.STEPS,
+                                                        out=out, max_evals=MAX_EVALS))).to_json()
             except Exception as exc:  # a method that crashes is a failure of that method, recorded
                 records.append(dict(record, success=False, consistent=False, error=f"{type(exc).__name__}: {exc}",
                                     seconds=time.perf_counter() - started, evaluations=0, max_error=None,
@@ -81,7 +90,7 @@ def run_seed(family: str, seed: int, methods: list[str]) -> list[dict]:
                 continue
             held = sorted(summary["undetermined"])
             trades = sorted({n for u in summary["undetermined"].values() for n in u["with"]} - set(held))
-            sigma = max(summary["uncertainty"].values(), default=0.0)
+            sigma = max((u["relative"] for u in summary["uncertainty"].values()), default=0.0)
             record.update(evaluations=summary["evaluations"], seconds=summary["seconds"], undetermined=held,
                           trades=trades, status=summary["status"], steps=summary["model"]["steps"],
                           max_sigma=float(sigma), objective=summary["objective"]["final"],
@@ -99,7 +108,8 @@ def run_seed(family: str, seed: int, methods: list[str]) -> list[dict]:
                     success = not held and error <= TOLERANCE
                     # Under target noise no estimator beats its own uncertainty: within 3 sigma of what it reports.
                     consistent = not held and error <= max(TOLERANCE, 3 * sigma)
-                record.update(max_error=float(error), success=bool(success), consistent=bool(consistent))
+                record.update(max_error=float(error), success=bool(success), consistent=bool(consistent),
+                              max_z=max_z(fitted, truth_scene, summary["uncertainty"]))
             records.append(record)
     return records
 
@@ -110,6 +120,22 @@ def max_error(fitted, truth) -> float:
     for got, want in zip(fitted.lights, truth.lights):
         errors += list(np.abs(got.emission / want.emission - 1))
     return float(max(errors))
+
+
+def max_z(fitted, truth, uncertainty: dict) -> float:
+    """The largest |fitted - truth| / sigma over the fitted parameters, sigma as the fit reports it
+    from the target's noise (in each parameter's own terms: emission mean and colour log-ratios)."""
+    from usdfog.fit.params import emission_names, medium_names, ratios
+
+    def values(scene):
+        out = dict(zip(medium_names(scene.medium.path), (scene.medium.extinction, scene.medium.albedo,
+                                                           scene.medium.ambient)))
+        for light in scene.lights:
+            out.update(zip(emission_names(light.path), ratios(light.emission)))
+        return out
+    got, want = values(fitted), values(truth)
+    return float(max((abs(got[n] - want[n]) / u["sigma"] for n, u in uncertainty.items() if u["sigma"] > 0),
+                     default=np.nan))
 
 
 class HeldOut:
@@ -147,8 +173,11 @@ class HeldOut:
         return float(np.sqrt(np.mean((display[self.mask] - self.reference[self.mask]) ** 2)))
 
 
-def truth_holds(stage, truth_layer) -> list[str]:
-    """The parameters the patterns leave undetermined at the truth (what a perfect fit should hold)."""
+def truth_holds(stage, truth_layer, objective: str | None = None) -> list[str]:
+    """The parameters the patterns leave undetermined at the truth (what a perfect fit should hold),
+    under the stage's objective or `objective`."""
+    import dataclasses
+
     from usdfog.fit.determinacy import to_hold
     from usdfog.fit.evaluator import Evaluator, TrialOptions
     from usdfog.fit.params import ParameterSpace
@@ -161,6 +190,8 @@ def truth_holds(stage, truth_layer) -> list[str]:
     composed = open_stage(stage, [truth_layer])
     scene = read.read_stage(composed)
     settings = read.read_fit_settings(composed)
+    if objective:
+        settings = dataclasses.replace(settings, objective=objective)
     problem = Problem(scene, settings, read_target(settings.target))
     with Evaluator(problem, TrialOptions(steps=scenes.STEPS)) as evaluator:
         space = ParameterSpace.build(scene, problem.fit_lights, ambient_scale=problem.ambient_scale())
@@ -184,7 +215,11 @@ def main(argv=None) -> int:
     methods, families = args.methods.split(","), args.families.split(",")
     from usdfog.fit.solve import FitOptions
     default = FitOptions().method
-    work = [(f, seed, [m for m in methods if m == default or seed < args.other_cases])
+    def runs(method, family, seed):
+        if method == default or seed < args.other_cases:
+            return True
+        return "/" in method and family in COMPARE_OBJECTIVES and seed < args.cases
+    work = [(f, seed, [m for m in methods if runs(m, f, seed)])
             for f in families for seed in range(max(args.cases, args.other_cases))]
     started = time.perf_counter()
     with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
@@ -236,6 +271,27 @@ def report(results, methods, families, elapsed, args) -> str:
         lines.append(f"| {m} | {rate(det)} | {rate(det, 'consistent')} | {rate(und)} | {rate(free)} | {len(wrong)} | "
                      f"{np.median([r['evaluations'] for r in mine]):.0f} | "
                      f"{np.median([r['seconds'] for r in mine]):.2f} |")
+    from usdfog.fit.solve import FitOptions
+    default = FitOptions().method
+    compared = [r for r in results if r["family"] in COMPARE_OBJECTIVES and r["method"].startswith(default)]
+    if any("/" in r["method"] for r in compared):
+        lines += ["", "## The objectives on noisy targets", "",
+                  f"The {', '.join(COMPARE_OBJECTIVES)} family fitted by {default} under the default objective (the "
+                  "stage's `auto`: rgb, since these targets show the scene's own view) and under the thesis' (hsv), "
+                  "case by case. sigma: the largest 1-sigma the fit reports from the target's noise (relative); "
+                  "error / sigma: the largest over the case's parameters (about 2 for a calibrated sigma over "
+                  "a case's 12 parameters).", "",
+                  "| objective | solved | median max error | largest max error | median sigma | median of the largest "
+                  "error / sigma | median evaluations |", "|---|---:|---:|---:|---:|---:|---:|"]
+        for label in sorted({r["method"] for r in compared}):
+            rs = [r for r in compared if r["method"] == label]
+            name = label.partition("/")[2] or "auto (rgb)"
+            lines.append(f"| {name} | {sum(r['success'] for r in rs)}/{len(rs)} | "
+                         f"{100 * np.median([r['max_error'] for r in rs]):.2f}% | "
+                         f"{100 * max(r['max_error'] for r in rs):.2f}% | "
+                         f"{100 * np.median([r['max_sigma'] for r in rs]):.2f}% | "
+                         f"{np.median([r.get('max_z', np.nan) for r in rs]):.2f} | "
+                         f"{np.median([r['evaluations'] for r in rs]):.0f} |")
     free = [r for r in results if not r["truth_known"]]
     if free:
         lines += ["", "## Truth-free cases: held-out error against the target (display RMS, /255)", "",

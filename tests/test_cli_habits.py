@@ -24,10 +24,11 @@ def test_an_error_under_json_is_also_a_json_object(capsys, tmp_path):
 
 def test_quiet_leaves_only_the_result_and_verbose_adds_the_model(capsys, tmp_path):
     stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
-    _lamp_patterns(capsys, stage, fog=False)          # glow lines alone: the albedo is held, with a warning
-    code, out, err = run(capsys, "fit", stage, "--steps", 48)
-    assert code == 0 and "usdfog: warning: /World/Fog.usdfog:albedo" in err
-    code, out, err = run(capsys, "-q", "fit", stage, "--steps", 48)
+    _lamp_patterns(capsys, stage, fog=False)
+    # A budget too small to converge: the fit warns, and -q keeps only the result.
+    code, out, err = run(capsys, "fit", stage, "--steps", 48, "--max-evals", 3)
+    assert code == 0 and "usdfog: warning: not converged (budget)" in err
+    code, out, err = run(capsys, "-q", "fit", stage, "--steps", 48, "--max-evals", 3)
     assert code == 0 and err == "" and out.startswith(str(stage.with_name("street_lamps.fogfit.usda")))
     code, out, err = run(capsys, "-v", "fit", stage, "--steps", 48)
     model = next(l for l in err.splitlines() if l.startswith("usdfog: model: "))

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from usdfog.fit.determinacy import UNDETERMINED, jacobian, to_hold, uncertainty
+from usdfog.fit.determinacy import UNDETERMINED, jacobian, noise_uncertainty, to_hold, uncertainty
 from usdfog.fit.objective import Objective
 from usdfog.fit.optimize import METHODS, Stop
 from usdfog.fit.params import Parameter, ParameterSpace, emission_names, extinction_range, medium_names
@@ -246,3 +246,65 @@ def test_the_analytic_jacobian_matches_finite_differences():
     bad = (np.abs(analytic - numeric) > 0.01 * scale_k).any(axis=1)
     assert bad.mean() < 0.05
     np.testing.assert_allclose(analytic[~bad], numeric[~bad], atol=0.01 * scale_k.max())
+
+
+# -- what the target's noise leaves ----------------------------------------------------------------
+
+def _noisy_problem(scene, display, noise, objective):
+    problem = _problem(scene, display)
+    settings = dataclasses.replace(problem.settings, objective=objective)
+    return Problem(scene, settings, dataclasses.replace(problem.target, noise=noise))
+
+
+@pytest.mark.parametrize("objective", ["hsv", "rgb"])
+def test_the_reported_uncertainty_is_the_spread_that_noise_draws_give(objective):
+    """The sandwich of determinacy.noise_uncertainty against the spread of the Gauss-Newton step from
+    the truth over 80 targets with white noise of 1/255 per pixel: the filters overlap, so
+    neighbouring samples share noise, and the objective's weighting is not the noise's; the spread's
+    own sampling error is about 8%. The rgb objective leaves less uncertainty than the thesis'."""
+    rng = np.random.default_rng(11)
+    scene = _scene()
+    noise = 1.0 / 255
+    pixels = _noisy_problem(scene, np.zeros((H, W, 3)), noise, objective).pixels      # the noise filter's taps
+    parts, scale = _parts(pixels, 2, scene.medium, rng)
+    trials = Trials(parts, sigma_scale=scale)
+    lights = tuple(l.with_emission(1.0, e) for l, e in zip(scene.lights, ([300.0, 200, 90], [80.0, 160, 240])))
+    truth_medium = scene.medium.with_values(0.12, 0.7, 0.03)
+    truth = dataclasses.replace(scene, medium=truth_medium, lights=lights)
+    clean = np.full((H, W, 3), 0.2)
+    clean[pixels[:, 1], pixels[:, 0]] = display_encode(trials.radiance(truth_medium, lights))
+    problem = _noisy_problem(truth, clean, noise, objective)
+    assert problem.colour == objective and problem.filter[0] > 0
+    space = ParameterSpace.build(truth, problem.fit_lights, ambient_scale=problem.ambient_scale())
+    z = space.initial()
+    radiance = trials.radiance(*space.scene_values(space.values(z)))
+    J = problem.residual_jacobian(radiance, trials.jacobian(truth_medium, lights, space.fitted_lights)) @ \
+        space.quantity_jacobian(z)
+    predicted = noise_uncertainty(J, problem.residual_noise(radiance))
+    steps = []
+    for _ in range(80):
+        noisy = _noisy_problem(truth, clean + rng.normal(0.0, noise, clean.shape), noise, objective)
+        r = noisy.residuals(radiance)
+        steps.append(-np.linalg.lstsq(J, r, rcond=None)[0])
+    spread = np.std(steps, axis=0)
+    ratio = spread / predicted
+    assert 0.8 < np.median(ratio) < 1.25 and ((0.6 < ratio) & (ratio < 1.6)).all(), ratio
+    if objective == "rgb":
+        hsv_problem = _noisy_problem(truth, clean, noise, "hsv")
+        J_hsv = hsv_problem.residual_jacobian(radiance, trials.jacobian(truth_medium, lights, space.fitted_lights)) @ \
+            space.quantity_jacobian(z)
+        assert (predicted < noise_uncertainty(J_hsv, hsv_problem.residual_noise(radiance))).mean() > 0.7
+
+
+def test_auto_compares_rgb_only_where_the_target_shows_the_scene_s_own_view():
+    scene = _scene(1)
+    same = _problem(scene, np.full((H, W, 3), 0.25))
+    assert same.colour == "rgb" and "own view" in same.colour_reason
+    moved = dataclasses.replace(same.settings.patterns[1], target_end=(30.0, 5.0))
+    other = Problem(scene, dataclasses.replace(same.settings, patterns=(same.settings.patterns[0], moved)), same.target)
+    assert other.colour == "hsv" and "another view" in other.colour_reason
+    forced = Problem(scene, dataclasses.replace(same.settings, objective="hsv"), same.target)
+    assert (forced.colour, forced.colour_reason) == ("hsv", "usdfog:fit:objective")
+    # rgb compares each fog sample's three channels, hsv its saturation.
+    assert same.objective.size == other.objective.size
+    assert len(same.objective.owners) == 3 * 36 + 3 * 24 and len(forced.objective.owners) == 3 * 36 + 24

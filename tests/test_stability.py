@@ -93,7 +93,8 @@ def test_a_valley_is_named_where_the_truth_names_it(tmp_path):
     check at the truth holds the albedo; the fit once held Lamp2's brightness instead (and named the
     albedo as what it trades against). Judged in working units, the fit now holds the albedo too."""
     stage, _ = _case(tmp_path, "ldr-clipped", 2)
-    summary = _fit(stage=stage, steps=scenes.STEPS, out=tmp_path / "fit.usda")
+    # Under the thesis' objective, as found (rgb sees the albedo in the unclipped colours around the core).
+    summary = _fit(stage=stage, steps=scenes.STEPS, out=tmp_path / "fit.usda", objective="hsv")
     assert list(summary["undetermined"]) == ["/World/Fog.usdfog:albedo"]
     assert summary["status"] == "converged"
 
@@ -116,6 +117,26 @@ def test_a_held_parameter_is_kept_at_the_stage_only_within_the_threshold(tmp_pat
     target explains, and ended "local-minimum" after oscillating. The stage's values are kept only
     where the fit stays within the threshold."""
     stage, _ = _case(tmp_path, "mixed-lights-8", 6)
-    summary = _fit(stage=stage, steps=scenes.STEPS, out=tmp_path / "fit.usda")
+    # Under the thesis' objective, as found (under rgb the patterns see both parameters).
+    summary = _fit(stage=stage, steps=scenes.STEPS, out=tmp_path / "fit.usda", objective="hsv")
     assert summary["status"] == "converged" and summary["undetermined"]
     assert summary["objective"]["final"] <= summary["objective"]["threshold"]
+
+
+def test_a_noisy_plate_of_the_shot_s_own_view_is_fitted_within_2_percent(tmp_path):
+    """noise seed 8, which the thesis' objective (fog lines by saturation alone) left 3.8% off: the
+    samples carried no more under it (its reported 1-sigma was 2.4%). The default objective on a
+    target that shows the scene's own view compares every sample's RGB: within 2%, and the hsv
+    fit's error stays within 3 sigma of what it reports."""
+    stage, truth = _case(tmp_path, "noise", 8)
+    for objective, most in ((None, 0.02), ("hsv", None)):
+        out = tmp_path / f"fit-{objective}.usda"
+        summary = _fit(stage=stage, steps=scenes.STEPS, out=out, objective=objective)
+        assert summary["model"]["objective"].startswith(objective or "rgb (auto")
+        assert summary["status"] == "converged" and summary["undetermined"] == {}
+        error = _errors(stage, out, truth)
+        sigma = max(u["relative"] for u in summary["uncertainty"].values())
+        if most is not None:
+            assert error < most and sigma < most / 3
+        else:
+            assert error > 0.02 and error < 3 * sigma

@@ -17,10 +17,11 @@ from typing import Annotated, Optional
 import typer
 
 from . import __version__
-from .errors import NotConverged, UsdFogError
+from .errors import NotConverged, UsageError, UsdFogError
 from .fit.evaluator import MODES, TrialOptions
 from .fit.optimize import METHODS
 from .fit.solve import STARTS, FitOptions
+from .patterns import OBJECTIVES
 from .render import DEFAULT_TOLERANCE, RenderOptions
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -178,6 +179,7 @@ Method = Enum("Method", {name.replace("-", "_"): name for name in METHODS}, type
 
 TrialMode = Enum("TrialMode", {name: name for name in MODES}, type=str)
 Start = Enum("Start", {name: name for name in STARTS}, type=str)
+Objective = Enum("Objective", {name: name for name in OBJECTIVES}, type=str)
 
 
 class Kind(str, Enum):
@@ -292,14 +294,16 @@ def pattern_settings(
     scene_resolution: Annotated[Optional[str], typer.Option(help="WxH of the scene image the patterns are drawn on.")] = None,
     alpha: Annotated[Optional[float], typer.Option(min=0.0, callback=_finite, help="Weight of E_fog.")] = None,
     beta: Annotated[Optional[float], typer.Option(min=0.0, callback=_finite, help="Weight of E_light.")] = None,
+    objective: Annotated[Optional[Objective], typer.Option(help="What the samples compare (schemas/README.md).")] = None,
     fit_light: Annotated[Optional[list[str]], typer.Option("--fit-light", help="A light to fit (repeat; default all).")] = None,
     layer: PatternLayerOpt = None,
 ):
-    """Set what `usdfog fit` matches: target image, camera, scene resolution, alpha, beta, lights."""
+    """Set what `usdfog fit` matches: target image, camera, scene resolution, alpha, beta, objective, lights."""
     from .usd.write import configure
 
     print(configure(stage, layer=layer, target=target, colorspace=colorspace, camera=camera,
-                    scene_resolution=_resolution(scene_resolution, "--scene-resolution"), alpha=alpha, beta=beta, lights=fit_light))
+                    scene_resolution=_resolution(scene_resolution, "--scene-resolution"), alpha=alpha, beta=beta,
+                    objective=objective and objective.value, lights=fit_light))
 
 
 DrawStageArg = Annotated[Path, typer.Argument(help="The USD stage (Save writes its root layer unless --layer).",
@@ -349,7 +353,15 @@ def fit(
     trials: Annotated[Optional[TrialMode], typer.Option(show_default=False, help="How a trial is evaluated: table, "
                                                         "exact (decomposed once on the GPU), pixels, full (the GL ray "
                                                         f"caster per trial; default: {TrialOptions.mode}).")] = None,
+    objective: Annotated[Optional[Objective], typer.Option(show_default=False, help="What the samples compare "
+                                                           "(default: the stage's usdfog:fit:objective).")] = None,
     time_code: TimeOpt = None,
+    frames: Annotated[Optional[str], typer.Option(show_default=False, help="Fit a sequence: FIRST-LAST[xSTEP] "
+                                                  "(or a comma list), frame F at time code F, the --target's "
+                                                  "#### or %04d filled in; one layer of time samples.")] = None,
+    smooth: Annotated[Optional[float], typer.Option(min=0.0, callback=_finite, show_default=False,
+                                                    help="A sequence's temporal smoothness: the previous frame "
+                                                    "weighs as this many frames of evidence (default 0: none).")] = None,
     require_converged: Annotated[bool, typer.Option("--require-converged", help="Exit 7 and write nothing when the "
                                                     "fit does not converge.")] = False,
     fog_material: Annotated[bool, typer.Option(help="Also write the fog as a box with a MaterialX volume material "
@@ -361,11 +373,18 @@ def fit(
     """Fit STAGE's fog and lights to a target image; write the result as an override layer."""
     from .job import job_from_fields, run_fit
 
-    job = job_from_fields(dict(stage=stage, target=target, target_colorspace=target_colorspace, layers=layer, out=out,
+    fields = dict(stage=stage, target=target, target_colorspace=target_colorspace, layers=layer, out=out,
                                into=into, time=time_code, report=report, require_converged=require_converged,
                                fog_material=fog_material,
+                               objective=objective and objective.value, frames=frames, smooth=smooth,
                                method=method and method.value, max_evals=max_evals, start=start and start.value,
-                               trials=trials and trials.value, steps=steps))
+                               trials=trials and trials.value, steps=steps)
+    try:
+        job = job_from_fields(fields)
+    except ValueError as exc:   # the field the message names is the option of the same name
+        field, _, why = str(exc).partition(": ")
+        option = {"time": "--time"}.get(field, "--" + field.replace("_", "-"))
+        raise UsageError(f"{option}: {why}" if field in fields else str(exc)) from None
 
     from .progress import Progress
 
@@ -380,6 +399,12 @@ def fit(
         _note(f"model: {json.dumps(summary.model.to_json())}")
     if as_json:
         print(json.dumps(summary.to_json(), indent=2))
+    elif job.frames:
+        where = summary.output if summary.output is not None else "nothing written"
+        print(f"{where}: {summary.message}, {summary.evaluations} evaluations, {summary.seconds:.2f} s ({summary.status})")
+        for frame, s in summary.frames:
+            print(f"  frame {frame}: objective {s.objective_final:.3g} in {s.evaluations} evaluations, "
+                  f"{s.seconds:.2f} s ({s.status})")
     else:
         where = summary.output if summary.output is not None else "nothing written"
         print(f"{where}: objective {summary.objective_initial:.6g} -> {summary.objective_final:.6g} in "

@@ -171,7 +171,7 @@ class _Unreadable(Exception):
     """What is wrong with a target image, to be worded by read_target."""
 
 
-def _check_target_file(path: pathlib.Path):
+def check_target_file(path: pathlib.Path):
     """A regular, readable, non-empty file (a FIFO would block the reader)."""
     import stat
 
@@ -306,7 +306,7 @@ def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAU
     in an unknown colour space is an InputError naming it; what the decoders print on stderr is
     folded into that one line."""
     path = pathlib.Path(path)
-    _check_target_file(path)
+    check_target_file(path)
     hdr = path.suffix.lower() == ".exr"
     c_stderr = _CStderr()
     try:

@@ -13,13 +13,14 @@ import os
 import pathlib
 import time
 
+from . import frames
 from .errors import InputError, OutputError, SceneError
 from .fit.evaluator import Evaluator, TrialOptions
 from .fit.problem import Problem
-from .fit.solve import FitOptions, FitResult, Held, fit
-from .images import check_output, read_target
+from .fit.solve import FitOptions, FitResult, Held, Prior, Uncertainty, fit
+from .images import check_output, check_target_file, read_target
 from .outputs import Outputs, check_writable
-from .patterns import filter_orders
+from .patterns import OBJECTIVES, filter_orders
 from .usd import read as usd_read
 from .usd import write as usd_write
 from .usd.stage import open_stage, used_files
@@ -44,8 +45,21 @@ class FitJob:
     report: pathlib.Path | None = None
     require_converged: bool = False
     fog_material: bool = True        # the medium also as a box with a MaterialX volume material
+    objective: str | None = None     # overrides the stage's usdfog:fit:objective
+    frames: tuple[int, ...] = ()     # a sequence: frame F at time code F, the target's frame token filled in
+    smooth: float = 0.0              # a sequence's temporal smoothness (solve.Prior's weight); 0: none
     options: FitOptions = FitOptions()
     trials: TrialOptions = TrialOptions()
+
+    def __post_init__(self):
+        if self.objective is not None and self.objective not in OBJECTIVES:
+            raise ValueError(f"objective: {self.objective!r} is not one of {', '.join(OBJECTIVES)}")
+        if self.frames and self.time is not None:
+            raise ValueError("time: a sequence's frames give its times (leave time out with frames)")
+        if not 0.0 <= self.smooth < float("inf"):
+            raise ValueError(f"smooth: must be finite and >= 0 (is {self.smooth})")
+        if self.smooth and len(self.frames) < 2:
+            raise ValueError("smooth: smooths a sequence; give frames")
 
 
 OPTION_FIELDS = {"method": ("options", "method"), "max_evals": ("options", "max_evals"),
@@ -70,6 +84,11 @@ def job_from_fields(fields: dict) -> FitJob:
             value = pathlib.Path(value)
         elif name == "layers":
             value = tuple(pathlib.Path(p) for p in value)
+        elif name == "frames":
+            try:
+                value = frames.parse(value) if isinstance(value, str) else tuple(int(f) for f in value)
+            except ValueError as exc:
+                raise ValueError(f"frames: {exc}") from None
         if name in OPTION_FIELDS:
             group, key = OPTION_FIELDS[name]
             nested[group][key] = value
@@ -91,12 +110,16 @@ class ModelChoice:
     samples: int
     target_noise: float
     filter: str
-    starts: int                      # candidates the variable-projection scan found (0: the stage's values)
+    objective: str                   # what the samples compare, and why (Problem._colour)
+    starts: int                      # candidates the variable-projection scan found (0: the stage's values,
+                                     # or a sequence's previous frame)
+    reused: bool = False             # the decomposition was a sequence's earlier frame's
 
     def to_json(self) -> dict:
         return {"trials": self.trials, "steps": self.steps, "stepError": self.step_error, "shadows": self.shadows,
                 "lightsUsed": list(self.lights_used), "pixels": self.pixels, "samples": self.samples,
-                "targetNoise": self.target_noise, "filter": self.filter, "starts": self.starts}
+                "targetNoise": self.target_noise, "filter": self.filter,
+                "objective": self.objective, "starts": self.starts, "reused": self.reused}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,7 +139,7 @@ class FitSummary:
     seconds: float
     parameters: dict[str, object]    # USD attribute -> value, what the patterns determine
     undetermined: dict[str, Held]
-    uncertainty: dict[str, float]
+    uncertainty: dict[str, Uncertainty]
     model: ModelChoice
     into: pathlib.Path | None
     report: pathlib.Path | None
@@ -139,7 +162,7 @@ class FitSummary:
             "parameters": self.parameters,
             "undetermined": {n: {"value": h.value, "kept": h.kept, "with": list(h.trades)}
                              for n, h in self.undetermined.items()},
-            "uncertainty": self.uncertainty,
+            "uncertainty": {n: {"sigma": u.sigma, "relative": u.relative} for n, u in self.uncertainty.items()},
             "model": self.model.to_json(),
             "into": None if self.into is None else str(self.into),
             "report": None if self.report is None else str(self.report),
@@ -215,7 +238,9 @@ def model_choice(problem: Problem, evaluator: Evaluator, result: FitResult) -> M
     return ModelChoice(trials=evaluator.options.mode, steps=evaluator.steps, step_error=evaluator.step_error,
                        shadows=evaluator.renderer.shadowed, lights_used=evaluator.lights_used,
                        pixels=int(len(problem.pixels)), samples=int(problem.objective.size),
-                       target_noise=problem.target.noise, filter=_filter_name(problem), starts=result.candidates)
+                       target_noise=problem.target.noise, filter=_filter_name(problem),
+                       objective=f"{problem.colour} ({problem.colour_reason})", starts=result.candidates,
+                       reused=evaluator.reused)
 
 
 def _held_warning(name: str, held: Held) -> str:
@@ -223,11 +248,90 @@ def _held_warning(name: str, held: Held) -> str:
     return f"{name}: the patterns do not determine it{held.trade_note}; kept at {held.value:g} ({where})"
 
 
-def run_fit(job: FitJob, progress=None) -> FitSummary:
+@dataclasses.dataclass(frozen=True)
+class SequenceSummary:
+    """A finished sequence (`frames`): each frame's summary, and the one layer that holds them all."""
+
+    stage: pathlib.Path
+    output: pathlib.Path | None
+    frames: tuple[tuple[int, FitSummary], ...]
+    smooth: float
+    seconds: float
+    into: pathlib.Path | None
+    warnings: tuple[str, ...]
+
+    @property
+    def status(self) -> str:
+        """converged when every frame did, else the first other status."""
+        return next((s.status for _, s in self.frames if not s.converged), "converged")
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
+
+    @property
+    def message(self) -> str:
+        bad = [f for f, s in self.frames if not s.converged]
+        return (f"{len(self.frames)} frames converged" if not bad else
+                f"{len(bad)} of {len(self.frames)} frames did not converge (first: {bad[0]}: "
+                f"{dict(self.frames)[bad[0]].message})")
+
+    @property
+    def evaluations(self) -> int:
+        return sum(s.evaluations for _, s in self.frames)
+
+    def to_json(self) -> dict:
+        shared = ("output", "into", "report")
+        return {"output": None if self.output is None else str(self.output), "status": self.status,
+                "message": self.message, "evaluations": self.evaluations, "seconds": self.seconds,
+                "smooth": self.smooth, "into": None if self.into is None else str(self.into),
+                "frames": [{"frame": f, **{k: v for k, v in s.to_json().items() if k not in shared}}
+                           for f, s in self.frames],
+                "warnings": list(self.warnings)}
+
+
+@dataclasses.dataclass(frozen=True)
+class _Frame:
+    frame: int | None
+    time: float | None
+    path: pathlib.Path
+
+
+@dataclasses.dataclass(frozen=True)
+class _Fitted:
+    plate: _Frame
+    summary: FitSummary
+    result: FitResult
+    scene: object
+    target: object
+
+
+def _plates(job: FitJob, stage, name: str) -> list[_Frame]:
+    """The frames to fit and each one's target: one at the fit's time, or `job.frames` with the
+    target name's frame token filled in."""
+    if not job.frames:
+        if frames.numbered(name):
+            raise InputError(f"--target {name}: names a numbered sequence; give --frames to fit it")
+        return [_Frame(None, usd_write.fit_time(stage, job.time), pathlib.Path(name))]
+    if not frames.numbered(name):
+        raise InputError(f"--target {name}: --frames needs a numbered sequence (plate.####.exr or plate.%04d.exr)")
+    return [_Frame(f, float(f), pathlib.Path(frames.path_for(name, f))) for f in job.frames]
+
+
+def _prior(job: FitJob, previous: FitResult | None) -> Prior | None:
+    if not job.smooth or previous is None or not previous.uncertainty:
+        return None
+    return Prior(previous.parameters, {n: u.sigma for n, u in previous.uncertainty.items()}, job.smooth,
+                 previous.residual_noise)
+
+
+def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
     """Read, fit, write. `progress(n, objective)` sees each improvement. Every file the stage
-    composes, the target, and the `--into` shot with what it composes are inputs: never written,
+    composes, the targets, and the `--into` shot with what it composes are inputs: never written,
     hashed before and checked after. Every output is checked before the fit and written after it,
-    all together (outputs.Outputs)."""
+    all together (outputs.Outputs). A sequence (`job.frames`) fits frame after frame, each from the
+    one before (warm: the scan runs only where that does not converge) and, where the scene differs
+    only in the fitted values, with the same decomposition; it writes one layer of time samples."""
     started = time.perf_counter()
     stage_path = pathlib.Path(job.stage)
     stage = open_stage(stage_path, job.layers)
@@ -235,10 +339,13 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
     settings = usd_read.read_fit_settings(stage)
     if settings is None or not settings.patterns:
         raise SceneError(f"{stage_path}: no control patterns (add some with `usdfog pattern add`)")
-    target_path = pathlib.Path(job.target) if job.target else (pathlib.Path(settings.target) if settings.target else None)
-    if target_path is None:
+    name = str(job.target) if job.target else settings.target
+    if name is None:
         raise InputError(f"{stage_path}: no target image: give --target or set it with `usdfog pattern settings`")
-    inputs.setdefault(os.path.realpath(target_path), "the target image")
+    plates = _plates(job, stage, name)
+    for plate in plates:
+        check_target_file(plate.path)
+        inputs.setdefault(os.path.realpath(plate.path), "a target image")
     place = None
     if job.into is not None:   # the shot's root layer is an output; what it composes are inputs
         _, shot_files, place = usd_write.check_shot(job.into, stage)
@@ -246,48 +353,86 @@ def run_fit(job: FitJob, progress=None) -> FitSummary:
         inputs.update({real: "a layer of the --into shot" for real in shot_files if real not in inputs})
     out, report = _check_outputs(job, inputs)
     hashes = {real: _sha256(real) for real in inputs if os.path.isfile(real)}
+    if job.objective is not None:
+        settings = dataclasses.replace(settings, objective=job.objective)
 
-    when = usd_write.fit_time(stage, job.time)
-    scene = usd_read.read_stage(stage, camera=settings.camera, time=when)
-    target = read_target(target_path, job.target_colorspace or settings.target_colorspace)
-    problem = Problem(scene, settings, target)
-    with Evaluator(problem, job.trials) as evaluator:
-        result = fit(problem, evaluator, job.options, callback=progress)
-        warnings = [_held_warning(name, held) for name, held in result.held.items()]
-        warnings += [f"{name}: determined to about {100 * sigma:.2g}% only (1 sigma of its working scale under "
-                     "8-bit noise in the target)" for name, sigma in result.uncertainty.items() if sigma > UNCERTAIN]
-        if not result.converged:
-            warnings.append(f"not converged ({result.status}): {result.message}")
-        write = result.converged or not job.require_converged
-        summary = FitSummary(
-            stage=stage_path, output=out if write else None, method=job.options.method, status=result.status,
-            message=result.message, objective_initial=result.initial_objective, objective_final=result.objective,
-            threshold=result.threshold, evaluations=result.evaluations, seconds=time.perf_counter() - started,
-            parameters=result.x, undetermined=result.held, uncertainty=result.uncertainty,
-            model=model_choice(problem, evaluator, result), into=job.into if write else None,
-            report=report if write else None, warnings=tuple(warnings))
-        if write:
-            layer, layer_warnings = usd_write.fit_layer(
-                stage, _overrides(result.written), usd_write.provenance(summary, scene, target, job, hashes, out, when),
-                when, place)
-            if job.fog_material and result.medium is not None:
-                usd_write.add_fog_material(layer, stage, result.medium, scene.meters_per_unit, place, when)
-            summary = dataclasses.replace(summary, warnings=summary.warnings + tuple(layer_warnings))
-            with Outputs() as outputs:
-                usd_write.export(layer, outputs.stage(out), out)
-                if report is not None:
+    done: list[_Fitted] = []
+    evaluator = None
+    with Outputs() as outputs:
+        try:
+            for plate in plates:
+                frame_started = time.perf_counter()     # a frame's time: its reading and set-up too
+                scene = usd_read.read_stage(stage, camera=settings.camera, time=plate.time)
+                target = read_target(plate.path, job.target_colorspace or settings.target_colorspace)
+                problem = Problem(scene, settings, target)
+                if evaluator is None or not evaluator.rebind(problem):
+                    if evaluator is not None:
+                        evaluator.close()
+                    evaluator = Evaluator(problem, job.trials)
+                previous = done[-1].result if done else None
+                result = fit(problem, evaluator, job.options, callback=progress,
+                             warm=previous.parameters if previous else None, prior=_prior(job, previous))
+                summary = _summary(job, stage_path, out, report, problem, evaluator, result,
+                                   time.perf_counter() - frame_started)
+                if report is not None and not done:
                     from .fit.report import write_report
                     write_report(outputs, report, problem, evaluator, result)
-                if job.into is None:
+                done.append(_Fitted(plate, summary, result, scene, target))
+        finally:
+            if evaluator is not None:
+                evaluator.close()
+        summaries = [d.summary for d in done]
+        write = all(s.converged for s in summaries) or not job.require_converged
+        if not write:
+            summaries = [dataclasses.replace(s, output=None, into=None, report=None) for s in summaries]
+        else:
+            first = done[0]
+            record = usd_write.provenance(first.summary, first.scene, first.target, job, hashes, out, first.plate.time)
+            if job.frames:
+                record.update(usd_write.sequence_provenance([(d.plate.frame, d.summary) for d in done], job.smooth,
+                                                            time.perf_counter() - started))
+            layer, layer_warnings = usd_write.fit_layer(
+                stage, {d.plate.time: _overrides(d.result.written) for d in done}, record, place)
+            if job.fog_material and first.result.medium is not None:
+                usd_write.add_fog_material(layer, stage, {d.plate.time: d.result.medium for d in done},
+                                           first.scene.meters_per_unit, place)
+            extra = list(layer_warnings)
+            usd_write.export(layer, outputs.stage(out), out)
+            if job.into is None:
+                outputs.commit()
+            else:   # re-read, edit and replace the shot under its lock: no other job's edit is lost
+                with usd_write.shot_lock(job.into):
+                    fitted = sorted({place.map(n) for d in done for n in d.result.written})
+                    extra += usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)), out, fitted)
                     outputs.commit()
-                else:   # re-read, edit and replace the shot under its lock: no other job's edit is lost
-                    with usd_write.shot_lock(job.into):
-                        shot_warnings = usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)),
-                                                                  out, [place.map(n) for n in result.written])
-                        outputs.commit()
-                    usd_write.check_applied(job.into, result.written, place, when)
-                    summary = dataclasses.replace(summary, warnings=summary.warnings + tuple(shot_warnings))
+                for d in done:
+                    usd_write.check_applied(job.into, d.result.written, place, d.plate.time)
+            # The layer's and the shot's warnings go with the last frame (the only one, for one fit).
+            summaries[-1] = dataclasses.replace(summaries[-1], warnings=summaries[-1].warnings + tuple(extra))
     for real, digest in hashes.items():
         if _sha256(real) != digest:  # a bug, never expected: say so loudly
             raise RuntimeError(f"input {real} changed during the fit")
-    return dataclasses.replace(summary, seconds=time.perf_counter() - started)
+    seconds = time.perf_counter() - started
+    if not job.frames:
+        return dataclasses.replace(summaries[0], seconds=seconds)
+    return SequenceSummary(stage=stage_path, output=out if write else None,
+                           frames=tuple((d.plate.frame, s) for d, s in zip(done, summaries)), smooth=job.smooth,
+                           seconds=seconds, into=job.into if write else None,
+                           warnings=tuple(f"frame {d.plate.frame}: {w}" for d, s in zip(done, summaries)
+                                          for w in s.warnings))
+
+
+def _summary(job: FitJob, stage_path, out, report, problem: Problem, evaluator: Evaluator, result: FitResult,
+             seconds: float) -> FitSummary:
+    warnings = [_held_warning(name, held) for name, held in result.held.items()]
+    warnings += [f"{name}: the target's noise ({255 * problem.pixel_noise:.2g}/255 per pixel) leaves it uncertain "
+                 f"by about {100 * u.relative:.2g}% (1 sigma)" for name, u in result.uncertainty.items()
+                 if u.relative > UNCERTAIN]
+    if not result.converged:
+        warnings.append(f"not converged ({result.status}): {result.message}")
+    return FitSummary(
+        stage=stage_path, output=out, method=job.options.method, status=result.status,
+        message=result.message, objective_initial=result.initial_objective, objective_final=result.objective,
+        threshold=result.threshold, evaluations=result.evaluations, seconds=seconds,
+        parameters=result.x, undetermined=result.held, uncertainty=result.uncertainty,
+        model=model_choice(problem, evaluator, result), into=job.into, report=report, warnings=tuple(warnings))

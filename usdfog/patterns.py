@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 KINDS = ("glow", "fog", "ray")
+OBJECTIVES = ("auto", "hsv", "rgb")     # usdfog:fit:objective (schemas/schema.usda says what each compares)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +42,7 @@ class FitSettings:
     scene_resolution: tuple[int, int] | None = None
     alpha: float = 1.0
     beta: float = 1.0
+    objective: str = "auto"                 # a key of OBJECTIVES
     lights: tuple[str, ...] = ()            # empty: every light
     patterns: tuple[Pattern, ...] = ()
 

@@ -50,6 +50,18 @@ def uncertainty(J: np.ndarray) -> np.ndarray:
     return np.sqrt((eigvec ** 2) @ (sigma_dir ** 2))
 
 
+def noise_uncertainty(J: np.ndarray, residual_noise: np.ndarray) -> np.ndarray:
+    """Per-parameter 1-sigma uncertainty (working units) that the target's own noise leaves in a
+    least-squares fit, for residual noise of covariance `residual_noise` (Problem.residual_noise):
+    the sandwich H^-1 J^T C J H^-1 with H = J^T J, which holds for any objective's weighting and for
+    samples whose noise is shared (filters that overlap)."""
+    if J.size == 0:
+        return np.zeros(J.shape[1] if J.ndim == 2 else 0)
+    H_inv = np.linalg.pinv(J.T @ J)
+    cov = H_inv @ (J.T @ residual_noise @ J) @ H_inv
+    return np.sqrt(np.clip(np.diag(cov), 0.0, None))
+
+
 def to_hold(names: list[str], J: np.ndarray) -> dict[str, list[str]]:
     """The parameters to hold so that the rest are determined, each with the parameters it trades
     against (those undetermined until it is held: a valley along which they change together, so

@@ -8,12 +8,13 @@ evaluator makes uses it: the decomposition, pixel and full-frame trials, and the
 from __future__ import annotations
 
 import dataclasses
+import pickle
 
 import numpy as np
 
 from ..images import display_encode
 from ..render import Renderer, RenderOptions
-from ..scene import Light, Medium
+from ..scene import Light, Medium, Scene
 from .params import extinction_range, visible
 from .problem import Problem
 from .trials import Trials, sigma_grid
@@ -54,11 +55,21 @@ class TrialOptions:
             raise ValueError("steps must be at least 1")
 
 
+def static_key(scene: Scene) -> bytes:
+    """What the decomposition depends on: the scene with the fitted values (fog coefficients, light
+    emission) set aside, as bytes to compare."""
+    medium = scene.medium.with_values(0.0, 0.0, 0.0) if scene.medium else None
+    lights = tuple(dataclasses.replace(l, intensity=0.0, exposure=0.0, color=(0.0, 0.0, 0.0),
+                                       temperature_rgb=(0.0, 0.0, 0.0)) for l in scene.lights)
+    return pickle.dumps(dataclasses.replace(scene, medium=medium, lights=lights, source="", time=None))
+
+
 class Evaluator:
     """Renders trials of a problem's scene at its pixels."""
 
     def __init__(self, problem: Problem, options: TrialOptions = TrialOptions()):
         self.problem, self.options = problem, options
+        self.reused = False          # serving a later frame with what an earlier one built (rebind)
         scene = problem.scene
         self.renderer = Renderer(scene, *problem.size)
         try:
@@ -76,6 +87,18 @@ class Evaluator:
         except BaseException:
             self.renderer.release()
             raise
+
+    def rebind(self, problem: Problem) -> bool:
+        """Serve another frame's problem with what this evaluator has built (the renderer, the step
+        count, the decomposition), where that is the same: True when the scene differs only in the
+        fitted values and the samples read the same pixels, else False (and nothing changes)."""
+        if problem.size != self.problem.size or not np.array_equal(problem.pixels, self.problem.pixels):
+            return False
+        if static_key(problem.scene) != static_key(self.problem.scene):
+            return False
+        self.problem = problem
+        self.reused = True
+        return True
 
     @property
     def decomposed(self) -> bool:

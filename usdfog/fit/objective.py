@@ -13,6 +13,13 @@ O = |r|^2, on display-referred colours. What it fixes in the thesis, and why:
   inverse noise); a sample at V = 1 counts as in the thesis. Black ones (V < 1/255) are dropped.
 Each term is a weighted mean (pattern weights), so alpha and beta weigh the two terms, not their
 sample counts.
+
+The thesis compares features that carry over from a reference of another scene: a fog line's
+saturation says how much haze there is whatever the surfaces' brightness. A target that shows this
+shot's own view (a plate, a render) carries more: colour `rgb` compares the display RGB of every
+sample (clipped ones one-sided, as above), least squares under the target's pixel noise. On the
+stability suite's noisy targets that leaves 3-4x less uncertainty in every parameter
+(docs/stability.md).
 """
 
 from __future__ import annotations
@@ -58,10 +65,13 @@ class Objective:
     clipped: np.ndarray
     alpha: float = 1.0
     beta: float = 1.0
+    colour: str = "hsv"          # "hsv": the thesis' features; "rgb": display RGB on every sample
 
     def __post_init__(self):
         h, s, v = hsv(self.target)
-        fog_ok = self.fog & ~self.clipped & (v >= DARK)
+        # rgb compares every unclipped fog sample's colour (the dark ones' too: its noise is uniform);
+        # hsv their saturation, which is noise where V is black.
+        fog_ok = self.fog & ~self.clipped & ((v >= DARK) if self.colour == "hsv" else True)
         object.__setattr__(self, "_fog_ok", fog_ok)
         object.__setattr__(self, "_target_s", s)
         object.__setattr__(self, "_target_v", v)
@@ -80,7 +90,8 @@ class Objective:
     @property
     def owners(self) -> np.ndarray:
         """The sample each residual belongs to, in `residuals`' order."""
-        return np.concatenate([np.flatnonzero(self._fog_ok), np.repeat(np.flatnonzero(~self.fog), 3)])
+        per_fog = 1 if self.colour == "hsv" else 3
+        return np.concatenate([np.repeat(np.flatnonzero(self._fog_ok), per_fog), np.repeat(np.flatnonzero(~self.fog), 3)])
 
     def sample_derivatives(self, scene: np.ndarray, h: float = 1e-7) -> np.ndarray:
         """d residual / d its own sample's display R, G, B: (R, 3), by central differences (every
@@ -95,8 +106,12 @@ class Objective:
     def residuals(self, scene: np.ndarray) -> np.ndarray:
         """r (fog samples first, then 3 per light sample) for display-referred scene samples (N, 3)."""
         _, s, v = hsv(scene)
-        r_fog = (self._sqrt_fog * self._target_v * (s - self._target_s))[self._fog_ok]
-        diff = light_features(scene) - self._target_light
+        if self.colour == "rgb":
+            r_fog = (self._sqrt_fog[:, None] * (scene - self.target))[self._fog_ok].ravel()
+            diff = scene - self.target
+        else:
+            r_fog = (self._sqrt_fog * self._target_v * (s - self._target_s))[self._fog_ok]
+            diff = light_features(scene) - self._target_light
         clipped = self.clipped & ~self.fog
         diff[clipped, 0] = np.minimum(v[clipped] - self._target_v[clipped], 0.0)
         diff[clipped, 1:] = 0.0

@@ -57,6 +57,7 @@ class Parameter:
     transform: str              # "asinh" | "linear"
     scale: float = 1.0          # the working scale s (see the module's docstring)
     vary: bool = True
+    log: bool = False           # the value is a logarithm (a colour ratio's): its sigma is relative already
 
     def to_internal(self, x: float) -> float:
         x = min(max(float(x), self.lower), self.upper)
@@ -65,6 +66,12 @@ class Parameter:
     def from_internal(self, z: float) -> float:
         x = self.scale * (math.sinh(min(max(z, -700.0), 700.0)) if self.transform == "asinh" else z)
         return min(max(x, self.lower), self.upper)
+
+    def relative(self, sigma: float) -> float:
+        """A physical 1-sigma as a fraction of the value (inf at 0)."""
+        if self.log:
+            return sigma
+        return sigma / abs(self.value) if self.value else math.inf
 
     def derivative(self, z: float) -> float:
         """dx/dz (0 where from_internal clamps)."""
@@ -149,8 +156,8 @@ class ParameterSpace:
             scale = (emission_scales or {}).get(light.path) or (1e-2 * mean if mean > 0 else 1.0)
             names = emission_names(light.path)
             params += [Parameter(names[0], mean, 0.0, max(EMISSION_RANGE * scale, 10 * mean), "asinh", scale),
-                       Parameter(names[1], rg, -RATIO_BOUND, RATIO_BOUND, "linear"),
-                       Parameter(names[2], bg, -RATIO_BOUND, RATIO_BOUND, "linear")]
+                       Parameter(names[1], rg, -RATIO_BOUND, RATIO_BOUND, "linear", log=True),
+                       Parameter(names[2], bg, -RATIO_BOUND, RATIO_BOUND, "linear", log=True)]
         return cls(scene, tuple(params), indices)
 
     # -- the named map -----------------------------------------------------------------------------

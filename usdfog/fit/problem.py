@@ -15,7 +15,7 @@ from scipy import ndimage, sparse
 from .. import camera as cam
 from ..errors import RenderError, SceneError
 from ..images import Target, display_decode, display_encode
-from ..patterns import FitSettings, Pattern, Sampler, filter_orders, inside, sample_points
+from ..patterns import BT601, FitSettings, Pattern, Sampler, filter_orders, inside, sample_points
 from ..scene import Scene
 from .objective import Objective
 
@@ -35,6 +35,18 @@ def display_slope(linear: np.ndarray, view: str | None = None) -> np.ndarray:
     h = np.maximum(1e-3 * np.abs(linear), 1e-6)
     low = np.maximum(linear - h, 0.0)
     return (display_encode(linear + h, **kw) - display_encode(low, **kw)) / (linear + h - low)
+
+
+def _weight_matrices(sampler: Sampler) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
+    """The sampler's luma and chroma weights as sparse (samples x pixels) matrices (the same object
+    twice where one filter serves the whole colour)."""
+    n, k = sampler.luma.shape
+    _, inverse = np.unique(sampler.taps.reshape(-1, 2), axis=0, return_inverse=True)
+    rows, cols = np.repeat(np.arange(n), k), inverse.ravel()
+    luma = sparse.csr_matrix((sampler.luma.ravel(), (rows, cols)))
+    if sampler.chroma is None:
+        return luma, luma
+    return luma, sparse.csr_matrix((sampler.chroma.ravel(), (rows, cols)), shape=luma.shape)
 
 
 class Problem:
@@ -73,6 +85,8 @@ class Problem:
         self.sample_noise = target.noise / np.sqrt(np.pi * order) if order else target.noise
         target_sampler = Sampler.build(self.target_points, target.size, self.filter)
         target_samples = target_sampler.sample(target.display)
+        self._target_weights = _weight_matrices(target_sampler)
+        self.pixel_noise = max(target.noise, NOISE_FLOOR["hdr" if target.hdr else "ldr"])
         # A sample that reads a clipped pixel only says "at least this bright". JPEG rings around a
         # clipped core for a few pixels, so there the pixels near one count too. Noise clips pixels
         # just under the ceiling at random, which would make a wide noise filter's samples near every
@@ -81,8 +95,9 @@ class Problem:
         mask = ndimage.binary_dilation(target.clipped, iterations=CLIP_MARGIN) if jpeg else target.clipped
         share = target_sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0]
         clipped = share >= NOISE_CLIP_SHARE if self.filter[0] and not jpeg else share > 0
+        self.colour, self.colour_reason = self._colour()
         self.objective = Objective(np.concatenate(fog), np.concatenate(weights), target_samples, clipped,
-                                   settings.alpha, settings.beta)
+                                   settings.alpha, settings.beta, self.colour)
         self.sampler = Sampler.build(self.scene_points, self.size, self.filter)
         taps = self.sampler.taps
         # The pixels a trial renders, and where each of the sampler's taps reads among them.
@@ -91,6 +106,19 @@ class Problem:
         n, k = self.tap_pixels.shape
         self._luma = sparse.csr_matrix((self.sampler.luma.ravel(), (np.repeat(np.arange(n), k), self.tap_pixels.ravel())),
                                        shape=(n, len(self.pixels)))
+
+    def _colour(self) -> tuple[str, str]:
+        """What the objective compares (usdfog:fit:objective), and why."""
+        chosen = self.settings.objective
+        if chosen != "auto":
+            return chosen, "usdfog:fit:objective"
+        # A ray pattern's scene start is the light's projection, computed: its end marks must agree.
+        same = self.target.size == tuple(self.size) and all(
+            p.target_end == p.scene_end and (p.kind == "ray" or p.target_start == p.scene_start)
+            for p in self.patterns)
+        if same:
+            return "rgb", "auto: the target shows the scene's own view (every pattern's marks agree)"
+        return "hsv", "auto: the target is another view (the patterns' marks differ between the images)"
 
     def _resolve(self, pattern: Pattern, light_paths) -> Pattern:
         w, h = self.size
@@ -138,6 +166,28 @@ class Problem:
         d_samples = self.sampler.apply(d_display[self.tap_pixels])                         # (N, 3, K)
         per_sample = self.objective.sample_derivatives(self.samples(radiance))             # (R, 3)
         return np.einsum("rc,rck->rk", per_sample, d_samples[self.objective.owners])
+
+    def residual_noise(self, radiance: np.ndarray) -> np.ndarray:
+        """The covariance (R, R) of the residuals that the target's pixel noise causes, at the fit
+        whose radiance at `pixels` this is: white noise of `pixel_noise` per pixel and channel, through
+        the target's sampler (whose filters overlap, so neighbouring samples share noise) and each
+        residual's derivative by its target sample (to first order the negative of its derivative by
+        the scene sample where the two agree)."""
+        G = -self.objective.sample_derivatives(self.samples(radiance))                    # (R, 3)
+        owners = self.objective.owners
+        luma, chroma = self._target_weights
+        one_filter = luma is chroma
+        luma, chroma = luma[owners], chroma[owners]
+        gram = lambda a, b: (a @ b.T).toarray()
+        cov = (G @ G.T) * gram(chroma, chroma)
+        if not one_filter:
+            # Chroma through its own filter, luma (BT.601) through the luma one (patterns.Sampler.apply):
+            # sample = C v_c + D (b . v), D = luma - chroma weights.
+            D = luma - chroma
+            u, s = G @ BT601, G.sum(axis=1)
+            cross = np.outer(u, s) * gram(chroma, D)
+            cov += cross + cross.T + (BT601 @ BT601) * np.outer(s, s) * gram(D, D)
+        return self.pixel_noise ** 2 * cov
 
     def linear_samples(self, values: np.ndarray) -> np.ndarray:
         """Per-pixel values (P, ...) at the samples, through the luma filter: a linear map, so the

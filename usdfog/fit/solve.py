@@ -24,7 +24,7 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from .determinacy import jacobian, to_hold, uncertainty
+from .determinacy import jacobian, noise_uncertainty, to_hold
 from .evaluator import Evaluator
 from .optimize import METHODS, Outcome, Stop
 from .params import ParameterSpace, emission_names, medium_names
@@ -93,6 +93,45 @@ class Held:
 
 
 @dataclasses.dataclass(frozen=True)
+class Uncertainty:
+    """What the target's own noise leaves of a fitted parameter: its 1-sigma in the parameter's
+    units, and as a fraction of its value (a colour log-ratio's sigma is one already)."""
+
+    sigma: float
+    relative: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Prior:
+    """Temporal smoothness for a frame of a sequence: a penalty on the change from the previous
+    frame's values, each in units of its 1-sigma there, weighted so that the previous frame counts as
+    `weight` frames of this one's evidence (moving a parameter by one sigma raises the objective by
+    about one residual's noise variance, `noise`; the penalty charges `weight` times that)."""
+
+    values: dict[str, float]
+    sigma: dict[str, float]
+    weight: float
+    noise: float
+
+    def residuals(self, space: ParameterSpace, z: np.ndarray) -> np.ndarray:
+        terms = self._terms(space)
+        x = space.values(z)
+        return np.array([c * (x[p.name] - self.values[p.name]) / self.sigma[p.name] for _, p, c in terms])
+
+    def jacobian(self, space: ParameterSpace, z: np.ndarray) -> np.ndarray:
+        terms = self._terms(space)
+        J = np.zeros((len(terms), len(z)))
+        for row, (k, p, c) in enumerate(terms):
+            J[row, k] = c * p.derivative(z[k]) / self.sigma[p.name]
+        return J
+
+    def _terms(self, space: ParameterSpace):
+        c = float(np.sqrt(self.weight * self.noise))
+        return [(k, p, c) for k, p in enumerate(space.varying)
+                if p.name in self.values and self.sigma.get(p.name, 0.0) > 0]
+
+
+@dataclasses.dataclass(frozen=True)
 class FitResult:
     x: dict[str, object]             # USD attribute -> value, for what the patterns determine
     parameters: dict[str, float]     # every parameter's physical value at the solution
@@ -110,7 +149,8 @@ class FitResult:
     medium: Medium | None
     lights: tuple[Light, ...]
     candidates: int                  # starts the scan found
-    uncertainty: dict[str, float]    # 1-sigma per fitted parameter, working units
+    uncertainty: dict[str, "Uncertainty"]    # per determined parameter, from the target's noise
+    residual_noise: float            # the residuals' mean noise variance there (a Prior's `noise`)
 
     @property
     def converged(self) -> bool:
@@ -121,8 +161,9 @@ class TrialCounter:
     """The fit's one evaluation counter: every trial goes through it, against the hard budget, with the
     best point seen (as physical values) and the history for the convergence plot."""
 
-    def __init__(self, problem: Problem, evaluator: Evaluator, max_evals: int, callback):
+    def __init__(self, problem: Problem, evaluator: Evaluator, max_evals: int, callback, prior: Prior | None = None):
         self.problem, self.evaluator, self.max_evals, self.callback = problem, evaluator, max_evals, callback
+        self.prior = prior
         self.count, self.best_f, self.best_values = 0, np.inf, None
         self.history: list[tuple[int, float]] = []
 
@@ -130,13 +171,21 @@ class TrialCounter:
     def left(self) -> int:
         return self.max_evals - self.count
 
-    def residual_function(self, space: ParameterSpace):
+    def radiance(self, space: ParameterSpace, z) -> np.ndarray:
+        """One trial's radiance at the problem's pixels, counted against the budget."""
+        if self.count >= self.max_evals:
+            raise Stop("budget")
+        radiance = self.evaluator.radiance(*space.scene_values(space.values(z)))
+        self.count += 1
+        return radiance
+
+    def residual_function(self, space: ParameterSpace, prior: bool = True):
+        """The optimiser's residuals: the objective's, then the prior's (with `prior` and a Prior)."""
         def residuals(z) -> np.ndarray:
-            if self.count >= self.max_evals:
-                raise Stop("budget")
             values = space.values(z)
-            r = self.problem.residuals(self.evaluator.radiance(*space.scene_values(values)))
-            self.count += 1
+            r = self.problem.residuals(self.radiance(space, z))
+            if prior and self.prior is not None:
+                r = np.concatenate([r, self.prior.residuals(space, z)])
             f = float(r @ r)
             if f < self.best_f:
                 self.best_f, self.best_values = f, values
@@ -146,7 +195,7 @@ class TrialCounter:
             return r
         return residuals
 
-    def jacobian_function(self, space: ParameterSpace):
+    def jacobian_function(self, space: ParameterSpace, prior: bool = True):
         """d residuals / dz from the decomposition (trials.py) and the chain through the display, the
         sampler and the objective (problem.py), counted as one trial; None for trials the GL ray
         caster marches (pixels, full), which get finite differences."""
@@ -160,28 +209,33 @@ class TrialCounter:
             radiance = self.evaluator.radiance(medium, lights)
             d_radiance = self.evaluator.trials.jacobian(medium, lights, space.fitted_lights)
             self.count += 1
-            return self.problem.residual_jacobian(radiance, d_radiance) @ space.quantity_jacobian(z)
+            J = self.problem.residual_jacobian(radiance, d_radiance) @ space.quantity_jacobian(z)
+            return J if not prior or self.prior is None else np.vstack([J, self.prior.jacobian(space, z)])
         return jacobian
 
     def objective(self, space: ParameterSpace) -> float:
-        r = self.residual_function(space)(space.initial())
+        """The objective alone (no prior) at `space`'s values."""
+        r = self.residual_function(space, prior=False)(space.initial())
         return float(r @ r)
 
 
-def fit(problem: Problem, evaluator: Evaluator, options: FitOptions = FitOptions(), callback=None) -> FitResult:
+def fit(problem: Problem, evaluator: Evaluator, options: FitOptions = FitOptions(), callback=None, *,
+        warm: dict[str, float] | None = None, prior: Prior | None = None) -> FitResult:
     """Fit the scene's fog and the chosen lights to the target (module docstring). `callback(n, f)`
-    sees each improvement; returning False stops the fit."""
+    sees each improvement; returning False stops the fit. `warm`: values to polish from first (a
+    sequence's previous frame); the scan runs only if that polish does not converge. `prior`: a
+    temporal smoothness penalty; the status judges the objective without it."""
     # The fit's matrices are small (samples x 3 + 3L): BLAS threads only cost there, up to 200x
     # for an SVD when the cores are busy (measured on the 2-core machine).
     with threadpool_limits(limits=1, user_api="blas"):
-        return _Fit(problem, evaluator, options, callback).run()
+        return _Fit(problem, evaluator, options, callback, warm, prior).run()
 
 
 class _Fit:
-    def __init__(self, problem, evaluator, options: FitOptions, callback):
-        self.problem, self.evaluator, self.options = problem, evaluator, options
+    def __init__(self, problem, evaluator, options: FitOptions, callback, warm=None, prior=None):
+        self.problem, self.evaluator, self.options, self.warm = problem, evaluator, options, warm
         self.method = METHODS[options.method]
-        self.trials = TrialCounter(problem, evaluator, options.max_evals, callback)
+        self.trials = TrialCounter(problem, evaluator, options.max_evals, callback, prior)
         self.threshold = problem.threshold(evaluator.step_error)
         self.held: dict[str, Held] = {}
         self.candidates = 0
@@ -191,15 +245,16 @@ class _Fit:
         problem, options = self.problem, self.options
         stage = ParameterSpace.build(problem.scene, problem.fit_lights, ambient_scale=problem.ambient_scale())
         self.stage_values = stage.values()
-        space, outcome, status, sigma = stage, None, "stopped", {}
+        space, outcome, status, sigma, noise = stage, None, "stopped", {}, 0.0
         f0 = np.nan
         try:
             f0 = self.trials.objective(stage)
             space, outcome = self._start_and_polish(stage)
             if options.determinacy:
-                space, outcome, sigma = self._settle(space, outcome)
-            status = "converged" if outcome.fun <= self.threshold else "local-minimum"
-            values, final = space.values(), outcome.fun
+                space, outcome, sigma, noise = self._settle(space, outcome)
+            final = outcome.fun if self.trials.prior is None else self.trials.objective(space)
+            status = "converged" if final <= self.threshold else "local-minimum"
+            values = space.values()
         except Stop as stop:
             status = "budget" if stop.reason == "budget" else "stopped"
             values, final = self.trials.best_values or self.stage_values, self.trials.best_f
@@ -212,7 +267,7 @@ class _Fit:
             written=_attributes(stage, values, medium, lights, stage_kept), objective=float(final),
             initial_objective=float(f0), threshold=self.threshold, evaluations=self.trials.count, status=status,
             message=message, history=tuple(self.trials.history), seconds=time.perf_counter() - started,
-            medium=medium, lights=lights, candidates=self.candidates, uncertainty=sigma)
+            medium=medium, lights=lights, candidates=self.candidates, uncertainty=sigma, residual_noise=noise)
 
     def _polish(self, space: ParameterSpace) -> tuple[ParameterSpace, Outcome]:
         """The optimiser from `space`'s values; the space moved to where it ended."""
@@ -227,39 +282,50 @@ class _Fit:
     def _start_and_polish(self, stage: ParameterSpace) -> tuple[ParameterSpace, Outcome]:
         if self.options.start == "stage":
             return self._polish(stage)
+        if self.warm is not None:
+            warm = self._polish(self._scaled(self.warm).with_values(self.warm))
+            if self._fits(warm):
+                return warm
         candidates = scan(self.problem, self.evaluator.trials, stage)
         self.candidates = len(candidates)
-        # Emission working scales from the brightness the target shows (1% of the best start's).
-        best = candidates[0].values
-        scales = {}
-        for i in stage.fitted_lights:
-            mean = best[emission_names(stage.scene.lights[i].path)[0]]
-            if mean > 0:
-                scales[stage.scene.lights[i].path] = 1e-2 * mean
-        space = ParameterSpace.build(self.problem.scene, self.problem.fit_lights,
-                                     ambient_scale=self.problem.ambient_scale(), emission_scales=scales)
+        space = self._scaled(candidates[0].values)
         starts = sorted((space.with_values(c.values) for c in candidates), key=self.trials.objective)
         result = None
         for start in starts:
             polished = self._polish(start)
             if result is None or polished[1].fun < result[1].fun:
                 result = polished
-            if result[1].fun <= self.threshold:
+            if self._fits(result):
                 break
         return result
+
+    def _scaled(self, values: dict[str, float]) -> ParameterSpace:
+        """The stage's space with emission working scales from the brightness `values` show (1% of
+        each light's mean emission there): the scan's best start, or the previous frame's fit."""
+        stage = ParameterSpace.build(self.problem.scene, self.problem.fit_lights, ambient_scale=self.problem.ambient_scale())
+        scales = {}
+        for i in stage.fitted_lights:
+            path = stage.scene.lights[i].path
+            if values.get(emission_names(path)[0], 0.0) > 0:
+                scales[path] = 1e-2 * values[emission_names(path)[0]]
+        return ParameterSpace.build(self.problem.scene, self.problem.fit_lights,
+                                    ambient_scale=self.problem.ambient_scale(), emission_scales=scales)
+
+    def _fits(self, polished: tuple[ParameterSpace, Outcome]) -> bool:
+        """Whether the objective alone (without a prior) is within the threshold there."""
+        space, outcome = polished
+        return (outcome.fun if self.trials.prior is None else self.trials.objective(space)) <= self.threshold
 
     def _settle(self, space: ParameterSpace, outcome: Outcome):
         """Hold what the patterns leave undetermined at the solution, refit the rest, and free held
         parameters that have become determined, until the held set settles (module docstring, 3)."""
-        sigma = np.zeros(0)
         for _ in range(MAX_ROUNDS):
             free = space.hold(set())
-            analytic = self.trials.jacobian_function(free)
-            J = analytic(free.initial()) if analytic else jacobian(self.trials.residual_function(free),
+            # What the samples determine, without the prior (which would make everything look determined).
+            analytic = self.trials.jacobian_function(free, prior=False)
+            J = analytic(free.initial()) if analytic else jacobian(self.trials.residual_function(free, prior=False),
                                                                      free.initial(), free.bounds())
             hold = to_hold(free.names, J)
-            varying = [n for n in free.names if n not in hold]
-            sigma = uncertainty(J[:, [free.names.index(n) for n in varying]])
             if set(hold) == set(self.held):
                 break
             new = {n: self.stage_values[n] for n in hold if n not in self.held}
@@ -274,8 +340,15 @@ class _Fit:
             values = space.values()
             self.held = {n: self.held[n] if n in self.held else Held(values[n], kept, tuple(w))
                          for n, w in hold.items()}
-        varying = [p.name for p in space.varying]
-        return space, outcome, {n: float(s) for n, s in zip(varying, sigma)} if len(sigma) == len(varying) else {}
+        # What the target's noise leaves of each determined parameter, at the last Jacobian (the
+        # solution's, unless the held set did not settle within MAX_ROUNDS: then the one before).
+        z = dict(zip(free.names, free.initial()))
+        varying = [p for p in free.varying if p.name not in hold]
+        noise = self.problem.residual_noise(self.trials.radiance(free, free.initial()))
+        sigma = noise_uncertainty(J[:, [free.names.index(p.name) for p in varying]], noise)
+        physical = [float(s * p.derivative(z[p.name])) for p, s in zip(varying, sigma)]
+        return (space, outcome, {p.name: Uncertainty(s, p.relative(s)) for p, s in zip(varying, physical)},
+                float(np.mean(np.diag(noise))) if noise.size else 0.0)
 
 
 def _attributes(space, values, medium, lights, excluded) -> dict[str, object]:

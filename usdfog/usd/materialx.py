@@ -77,6 +77,18 @@ def author(stage: Usd.Stage, medium: Medium, meters_per_unit: float, volume_path
     return box, material
 
 
+def animate(stage: Usd.Stage, volume_path: str, media: dict, meters_per_unit: float):
+    """Time samples of the coefficients that `author` set, one per time code of `media` (time code ->
+    Medium): a sequence's fitted fog."""
+    material = Sdf.Path(volume_path).GetParentPath().AppendChild(MATERIAL)
+    absorption = UsdShade.Shader.Get(stage, material.AppendChild("absorption")).GetInput("absorption")
+    scattering = UsdShade.Shader.Get(stage, material.AppendChild("scattering")).GetInput("scattering")
+    for time, medium in media.items():
+        a, s = coefficients(medium, meters_per_unit)
+        absorption.Set(Gf.Vec3f(*a), time)
+        scattering.Set(Gf.Vec3f(*s), time)
+
+
 def document(medium: Medium, meters_per_unit: float):
     """The same network as a MaterialX document (`doc.validate()` checks it against the libraries)."""
     import MaterialX as mx

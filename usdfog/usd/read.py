@@ -27,7 +27,7 @@ from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdVol
 
 from ..camera import CONFORM_POLICIES
 from ..errors import SceneError
-from ..patterns import KINDS, FitSettings, Pattern
+from ..patterns import KINDS, OBJECTIVES, FitSettings, Pattern
 from ..scene import DEFAULT_MATERIAL, Camera, Light, Material, Medium, Mesh, Scene, Skipped
 from . import stage as stage_io
 
@@ -869,6 +869,9 @@ def _fit_settings(stage: Usd.Stage, trap) -> FitSettings | None:
         raise SceneError(f"{where}.usdfog:fit:camera: names {len(cameras)} cameras ({', '.join(cameras)}); "
                          "it takes one")
     lights = targets("usdfog:fit:lights")
+    objective = str(value("usdfog:fit:objective"))
+    if objective not in OBJECTIVES:
+        raise SceneError(f"{where}.usdfog:fit:objective: {objective!r} is not one of {', '.join(OBJECTIVES)}")
     colorspace = str(value("usdfog:fit:targetColorSpace") or "")
     problem = _diagnostic(trap)
     if problem:
@@ -885,7 +888,7 @@ def _fit_settings(stage: Usd.Stage, trap) -> FitSettings | None:
     return FitSettings(
         path=where, target=target, target_colorspace=colorspace, camera=cameras[0] if cameras else None,
         scene_resolution=None if resolution == (0, 0) else resolution,
-        alpha=alpha, beta=beta, lights=tuple(lights), patterns=tuple(patterns))
+        alpha=alpha, beta=beta, objective=objective, lights=tuple(lights), patterns=tuple(patterns))
 
 
 def _anchor(attr: Usd.Attribute, path: str) -> str:

@@ -155,7 +155,7 @@ def remove_pattern(stage_path, name: str, layer=None) -> str:
 
 
 def configure(stage_path, *, layer=None, target=None, colorspace=None, camera=None, scene_resolution=None,
-              alpha=None, beta=None, lights=None) -> str:
+              alpha=None, beta=None, objective=None, lights=None) -> str:
     """Author the /UsdFogFit settings that are given (others are left as they are)."""
     edit, path, new = _edit_layer(stage_path, layer)
     composed = _composed(stage_path, layer, new)
@@ -185,6 +185,8 @@ def configure(stage_path, *, layer=None, target=None, colorspace=None, camera=No
         _set(settings, "usdfog:fit:alpha", _F.Float, float(alpha))
     if beta is not None:
         _set(settings, "usdfog:fit:beta", _F.Float, float(beta))
+    if objective is not None:
+        _set(settings, "usdfog:fit:objective", _F.Token, objective)
     if lights is not None:
         _set_targets(settings, "usdfog:fit:lights", lights)
     _save(edit, path, new)
@@ -262,6 +264,22 @@ def provenance(summary, scene, target, job, hashes: dict[str, str], out: pathlib
     }
 
 
+def sequence_provenance(frames, smooth: float, seconds: float) -> dict:
+    """What a sequence adds to the provenance (`frames`: (frame, FitSummary) in order): the overall
+    status, and each frame's."""
+    bad = [f for f, s in frames if not s.converged]
+    return {
+        "frames": {str(f): {"status": s.status, "objectiveFinal": s.objective_final, "evaluations": s.evaluations,
+                            "seconds": round(s.seconds, 3)} for f, s in frames},
+        "frameRange": f"{frames[0][0]}-{frames[-1][0]} ({len(frames)} frames)",
+        "smooth": smooth,
+        "status": "converged" if not bad else dict(frames)[bad[0]].status,
+        "message": f"{len(frames) - len(bad)} of {len(frames)} frames converged",
+        "evaluations": sum(s.evaluations for _, s in frames),
+        "seconds": round(seconds, 3),
+    }
+
+
 def fit_time(stage: Usd.Stage, time: float | None) -> float | None:
     """The time code a fit reads and writes at: `time`, else the stage's start time code where it
     authors a time range, else None (Default)."""
@@ -270,14 +288,16 @@ def fit_time(stage: Usd.Stage, time: float | None) -> float | None:
     return time
 
 
-def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provenance: dict,
-              time: float | None = None, place: "ShotPlace | None" = None) -> tuple[Sdf.Layer, list[str]]:
+def fit_layer(stage: Usd.Stage, frames: dict[float | None, dict[str, dict[str, object]]], provenance: dict,
+              place: "ShotPlace | None" = None) -> tuple[Sdf.Layer, list[str]]:
     """An anonymous layer of `over` opinions (`export` writes it), and warnings.
 
-    overrides: prim path -> {attribute name: value}, authored where `place` puts the stage's prims
-    (a shot that references the stage under another prim). An attribute the stage animates gets, at a fit
-    `time`, the stage's time samples with the one at `time` replaced (a single sample in a stronger
-    layer would hold for every frame); without a time, a default value, which does (warned). Lights
+    frames: time code (None: Default) -> prim path -> {attribute name: value}, authored where `place`
+    puts the stage's prims (a shot that references the stage under another prim). One fit at one time
+    writes a default value, unless the stage animates the attribute: then the stage's time samples
+    with the one at the fit's time replaced (a single sample in a stronger layer would hold for every
+    frame); without a time such an attribute gets a default, which does (warned). A sequence writes a
+    time sample at every frame it fitted, over the stage's own samples where it has them. Lights
     inside instances get `instanceable = false` on their instance root, since opinions under an
     instance are ignored (warned). The stage's metersPerUnit and upAxis are written where it authors
     them.
@@ -285,8 +305,14 @@ def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provena
     layer = Sdf.Layer.CreateAnonymous(".usda")
     where = place.map if place is not None else (lambda path: path)
     warnings = []
-    with Sdf.ChangeBlock():
+    by_attribute: dict[str, dict[str, dict[float | None, object]]] = {}
+    for time, overrides in frames.items():
         for prim_path, attrs in overrides.items():
+            for name, value in attrs.items():
+                by_attribute.setdefault(prim_path, {}).setdefault(name, {})[time] = value
+    sequence = len(frames) > 1
+    with Sdf.ChangeBlock():
+        for prim_path, attrs in by_attribute.items():
             prim = stage.GetPrimAtPath(prim_path)
             if prim and prim.IsInstanceProxy():
                 root = prim
@@ -296,18 +322,20 @@ def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provena
                 warnings.append(f"{root.GetPath()}: is instanceable; the layer sets instanceable = false on it "
                                 f"so that the fitted values under it ({prim_path}) apply")
             spec = Sdf.CreatePrimInLayer(layer, where(prim_path))
-            for name, value in attrs.items():
+            for name, values in attrs.items():
                 type_name = _FIT_TYPES.get(name, _F.Float)
-                value = Gf.Vec3f(*value) if type_name == _F.Color3f else float(value)
+                convert = (lambda v: Gf.Vec3f(*v)) if type_name == _F.Color3f else float
                 attr_spec = Sdf.AttributeSpec(spec, name, type_name)
                 source = prim.GetAttribute(name) if prim else None
                 samples = source.GetTimeSamples() if source else []
-                if samples and time is not None:
+                time, value = next(iter(values.items()))
+                if (samples or sequence) and time is not None:
                     for t in samples:
                         layer.SetTimeSample(attr_spec.path, t, source.Get(t))
-                    layer.SetTimeSample(attr_spec.path, time, value)
+                    for t, v in values.items():
+                        layer.SetTimeSample(attr_spec.path, t, convert(v))
                 else:
-                    attr_spec.default = value
+                    attr_spec.default = convert(value)
                     if samples:
                         warnings.append(f"{prim_path}.{name} is animated; the fitted value (read at Default "
                                         "time) overrides every frame: fit with --time to keep the animation")
@@ -329,15 +357,20 @@ def fit_layer(stage: Usd.Stage, overrides: dict[str, dict[str, object]], provena
     return layer, warnings
 
 
-def add_fog_material(layer: Sdf.Layer, stage: Usd.Stage, medium, meters_per_unit: float,
-                     place: "ShotPlace | None" = None, time: float | None = None):
+def add_fog_material(layer: Sdf.Layer, stage: Usd.Stage, media: dict, meters_per_unit: float,
+                     place: "ShotPlace | None" = None):
     """The medium in renderers' terms (materialx.py) into `layer`, beside the fog Volume of `stage`
-    (where `place` puts it in a shot)."""
+    (where `place` puts it in a shot). `media`: time code (None: Default) -> the fitted medium; a
+    sequence's coefficients are time samples at its frames."""
     from . import materialx
+    time, medium = next(iter(media.items()))
     volume = stage.GetPrimAtPath(medium.path)
     local = UsdGeom.Xformable(volume).GetLocalTransformation(Usd.TimeCode.Default() if time is None else time)
     path = Sdf.Path(place.map(medium.path) if place else medium.path)
-    materialx.author(Usd.Stage.Open(layer), medium, meters_per_unit, str(path), np.array(local).T)
+    edit = Usd.Stage.Open(layer)
+    materialx.author(edit, medium, meters_per_unit, str(path), np.array(local).T)
+    if len(media) > 1:
+        materialx.animate(edit, str(path), media, meters_per_unit)
     # Defining the new prims defined their ancestors in this layer too: they are the stage's (or the
     # shot's) prims, which the layer only overrides.
     for ancestor in path.GetParentPath().GetPrefixes():
@@ -355,7 +388,7 @@ def export_fog(stage_path, layers, out: pathlib.Path, time: float | None = None)
         raise SceneError(f"{stage_path}: no Volume with FogMediumAPI to export")
     layer = Sdf.Layer.CreateAnonymous(".usda")
     layer.comment = "usdfog export: the fog medium as a box with a MaterialX volume material; sublayer it."
-    add_fog_material(layer, stage, scene.medium, scene.meters_per_unit, time=fit_time(stage, time))
+    add_fog_material(layer, stage, {fit_time(stage, time): scene.medium}, scene.meters_per_unit)
     with atomic_path(out) as tmp:
         export(layer, pathlib.Path(tmp), out)
     return out

@@ -1,0 +1,115 @@
+"""Sequences: `usdfog fit --frames` over numbered plates, into one layer of time samples."""
+
+import json
+
+import numpy as np
+import pytest
+from pxr import Sdf, Usd
+
+from fitting import REPO, H, STEPS, W, run
+from test_fit import _lamp_patterns
+
+from usdfog import frames
+from usdfog.usd.read import read_scene
+
+# A lamp that brightens and fog that thickens over frames 1-12 (linear between the samples).
+RAMP = """#usda 1.0
+over "World" {
+    over "Lights" {
+        over "LampLeft" {
+            float inputs:intensity.timeSamples = { 1: 300, 12: 520 }
+            color3f inputs:color = (1.0, 0.55, 0.3)
+        }
+        over "LampCentre" {
+            float inputs:intensity = 220
+            color3f inputs:color = (0.6, 0.8, 1.0)
+        }
+    }
+    over "Fog" {
+        float usdfog:extinction.timeSamples = { 1: 0.06, 12: 0.12 }
+        float usdfog:albedo = 0.75
+        float usdfog:ambient = 0.05
+    }
+}
+"""
+FRAMES = range(1, 13)
+
+
+def test_frame_ranges_and_numbered_names():
+    assert frames.parse("1001-1004") == (1001, 1002, 1003, 1004)
+    assert frames.parse("1-9x4,20") == (1, 5, 9, 20)
+    assert frames.parse("3,1-3") == (3, 1, 2)
+    for bad, why in (("1-x", "is not a frame"), ("5-1", "comes before"), ("1-5x0", "at least 1")):
+        with pytest.raises(ValueError, match=why):
+            frames.parse(bad)
+    assert frames.path_for("plate.####.exr", 7) == "plate.0007.exr"
+    assert frames.path_for("plate.%04d.exr", 1001) == "plate.1001.exr"
+    assert frames.path_for("p.%d.#.exr", 12) == "p.12.12.exr"
+    assert frames.numbered("plate.##.exr") and not frames.numbered("plate.exr")
+
+
+@pytest.fixture
+def ramp(tmp_path, capsys):
+    """The street example with a ramp layer and its 12 plates, rendered with `usdfog render --time F`."""
+    stage = tmp_path / "street_lamps.usda"
+    stage.write_text((REPO / "examples/street_lamps/street_lamps.usda").read_text())
+    truth = tmp_path / "ramp.usda"
+    truth.write_text(RAMP)
+    for f in FRAMES:
+        code, _, err = run(capsys, "render", stage, "--layer", truth, "-o", tmp_path / f"plate.{f:04d}.exr",
+                           "--resolution", f"{W}x{H}", "--steps", STEPS, "--time", f)
+        assert code == 0, err
+    code, _, err = run(capsys, "pattern", "settings", stage, "--scene-resolution", f"{W}x{H}")
+    assert code == 0, err
+    _lamp_patterns(capsys, stage)
+    return stage, truth
+
+
+def test_a_ramp_is_fitted_frame_by_frame_into_one_layer_of_time_samples(tmp_path, capsys, ramp):
+    stage, truth = ramp
+    shot = tmp_path / "shot.usda"
+    shot.write_text("#usda 1.0\n(\n    subLayers = [@./street_lamps.usda@]\n)\n")
+    code, out, err = run(capsys, "fit", stage, "--target", tmp_path / "plate.####.exr", "--frames", "1-12",
+                         "--steps", STEPS, "--into", shot, "--json")
+    assert code == 0, err
+    result = json.loads(out)
+    assert result["status"] == "converged" and [f["frame"] for f in result["frames"]] == list(FRAMES)
+    layer_path = tmp_path / "street_lamps.fogfit.usda"
+    assert result["output"] == str(layer_path)
+    # Every frame within 2% of the truth at its time, read back through the layer and through the shot.
+    composed = Usd.Stage.Open(str(shot))
+    for f in FRAMES:
+        want = read_scene(stage, layers=[truth], time=f)
+        got = read_scene(stage, layers=[layer_path], time=f)
+        for a, b in zip(got.lights, want.lights):
+            assert np.allclose(a.emission, b.emission, rtol=0.02), (f, a.path, a.emission, b.emission)
+        for name in ("extinction", "albedo", "ambient"):
+            assert getattr(got.medium, name) == pytest.approx(getattr(want.medium, name), rel=0.02), (f, name)
+        ext = composed.GetAttributeAtPath("/World/Fog.usdfog:extinction").Get(f)
+        assert ext == pytest.approx(want.medium.extinction, rel=0.02)
+    # One sample per frame, not a default that would flatten the ramp.
+    spec = Sdf.Layer.FindOrOpen(str(layer_path)).GetAttributeAtPath("/World/Fog.usdfog:extinction")
+    assert sorted(spec.GetInfo("timeSamples")) == [float(f) for f in FRAMES] and not spec.HasDefaultValue()
+    # The frames after the first start from their neighbour (no scan) on the first frame's decomposition.
+    models = [f["model"] for f in result["frames"]]
+    assert not models[0]["reused"] and all(m["reused"] for m in models[1:])
+    assert models[0]["starts"] > 0 and all(m["starts"] == 0 for m in models[1:])
+    provenance = Sdf.Layer.FindOrOpen(str(layer_path)).customLayerData["usdfog"]
+    assert provenance["frameRange"] == "1-12 (12 frames)" and provenance["status"] == "converged"
+
+
+def test_sequence_options_are_checked_before_any_work(tmp_path, capsys, ramp):
+    stage, _ = ramp
+    cases = [
+        (["--frames", "1-x"], 2, "--frames: '1-x' is not a frame, FIRST-LAST or FIRST-LASTxSTEP"),
+        (["--frames", "1-3", "--time", "2"], 2, "--time: a sequence's frames give its times (leave time out with frames)"),
+        (["--smooth", "1"], 2, "--smooth: smooths a sequence; give frames"),
+        (["--frames", "1-3", "--target", tmp_path / "plate.0001.exr"], 3,
+         f"--target {tmp_path / 'plate.0001.exr'}: --frames needs a numbered sequence (plate.####.exr or plate.%04d.exr)"),
+        (["--frames", "1-13", "--target", tmp_path / "plate.####.exr"], 3,
+         f"target image {tmp_path / 'plate.0013.exr'}: no such file"),
+    ]
+    for extra, code_want, message in cases:
+        code, out, err = run(capsys, "fit", stage, *extra)
+        assert (code, err.strip()) == (code_want, f"usdfog: error: {message}"), extra
+    assert not (tmp_path / "street_lamps.fogfit.usda").exists()
