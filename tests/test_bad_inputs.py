@@ -888,8 +888,11 @@ add_case("layer-garbage", INPUT, "patterns.usda", layer=False, more={"patterns.u
 add_case("layer-read-only", OUTPUT, "patterns.usda", layer=False,
          more={"patterns.usda": lambda p: (p.write_text(GOOD_LAYER), p.chmod(0o444))},
          args=("--layer", lambda d: d / "patterns.usda"))
-add_case("stage-read-only", OUTPUT, "shot.usda", layer=False,
+add_case("stage-read-only", OUTPUT, "shot.usda", layer=False, args=("--in-root",),
          more={"shot.usda": lambda p: (p.write_text(shot()), p.chmod(0o444))})
+add_case("sidecar-read-only", OUTPUT, "shot.patterns.usda", layer=False,
+         more={"shot.patterns.usda": lambda p: (p.write_text(GOOD_LAYER), p.chmod(0o444))})
+add_case("layer-and-in-root", USAGE, "--in-root", args=("--in-root",))
 add_case("stage-bad-settings-type", SCENE, "/UsdFogFit", text=shot(root='def Xform "UsdFogFit"\n{\n}\n'))
 add_case("stage-garbage", INPUT, "shot.usda", text="garbage\n")
 

@@ -21,7 +21,10 @@ CONFORM_POLICIES = ("expandAperture", "cropAperture", "adjustApertureWidth",
 
 
 def default_resolution(camera: Camera, width: int = 600) -> tuple[int, int]:
-    """`width` pixels wide at the camera's aperture aspect."""
+    """The stage's RenderSettings resolution where it authors one, else `width` pixels wide at the
+    camera's aperture aspect."""
+    if camera.render_resolution is not None:
+        return camera.render_resolution
     return width, max(1, round(width / camera.aperture_aspect))
 
 

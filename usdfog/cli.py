@@ -49,11 +49,20 @@ def _options(
 ):
     _Verbosity.level = -1 if quiet else 1 if verbose else 0
 
-StageArg = Annotated[Path, typer.Argument(help="The USD stage (never modified).", metavar="STAGE", show_default=False,
-                                              readable=False)]
+def _resolved(value):
+    """Paths as the asset resolver finds them (usd.stage.resolve: search paths too), one or a list."""
+    from .usd.stage import resolve
+
+    return [resolve(v) for v in value] if isinstance(value, list) else resolve(value)
+
+
+StageArg = Annotated[Path, typer.Argument(help="The USD stage (never modified; an asset identifier, as usdview "
+                                          "resolves it).", metavar="STAGE", show_default=False, readable=False,
+                                          callback=_resolved)]
 # readable=False: usdfog's own checks give the one-line error and exit code.
-LayerOpt = Annotated[list[Path], typer.Option("--layer", readable=False, help="Extra layer composed over the stage, "
-                                              "strongest first (in a session layer; no file is touched).")]
+LayerOpt = Annotated[list[Path], typer.Option("--layer", readable=False, callback=_resolved,
+                                              help="Extra layer composed over the stage, strongest first (in a "
+                                              "session layer; no file is touched).")]
 CameraOpt = Annotated[Optional[str], typer.Option("--camera", help="Camera prim path (default: the stage's only camera).")]
 def _finite(value: Optional[float]) -> Optional[float]:
     """Option callback: a number, not nan or inf."""
@@ -205,7 +214,19 @@ def _points(value: Optional[str], count: int, option: str) -> Optional[list[tupl
 
 
 PatternLayerOpt = Annotated[Optional[Path], typer.Option("--layer", readable=False,
-                            help="Write into this layer (created when missing) instead of the stage's root layer.")]
+                            help="Write into this layer (created when missing; default: the stage's sidecar, "
+                            "<stem>.patterns.usda beside it, which every command composes).")]
+InRootOpt = Annotated[bool, typer.Option("--in-root", help="Write the stage's root layer itself instead (it is "
+                                         "re-serialised: its comments and formatting go).")]
+
+
+def _pattern_layer(stage: Path, layer: Optional[Path], in_root: bool) -> Optional[Path]:
+    """The layer a pattern command writes: --layer, the root layer (None) with --in-root, else the sidecar."""
+    from .usd.stage import sidecar_path
+
+    if layer is not None and in_root:
+        raise UsageError("--in-root: writes the root layer; leave out --layer")
+    return None if in_root else layer or sidecar_path(stage)
 
 
 @pattern_app.command("add")
@@ -226,6 +247,7 @@ def pattern_add(
                                                     "schema's, 1).")] = None,
     name: Annotated[Optional[str], typer.Option(help="Prim name (default: kind and a number).")] = None,
     layer: PatternLayerOpt = None,
+    in_root: InRootOpt = False,
 ):
     """Add a control pattern pair (scene image, target image)."""
     from .usd.write import add_pattern
@@ -243,7 +265,7 @@ def pattern_add(
             raise typer.BadParameter(f"{scene if option == '--scene' else target!r}: the two points coincide "
                                      "(a pattern needs a length)", param_hint=option)
     path = add_pattern(stage, kind.value, scene_points, target_points, light=light, rings=rings, samples=samples,
-                       weight=weight, name=name, layer=layer)
+                       weight=weight, name=name, layer=_pattern_layer(stage, layer, in_root))
     print(path)
 
 
@@ -276,11 +298,11 @@ def pattern_list(stage: StageArg, layer: LayerOpt = [],
 
 @pattern_app.command("remove")
 def pattern_remove(stage: StageArg, name: Annotated[str, typer.Argument(help="The pattern's name.")],
-                   layer: PatternLayerOpt = None):
+                   layer: PatternLayerOpt = None, in_root: InRootOpt = False):
     """Remove a control pattern."""
     from .usd.write import remove_pattern
 
-    print(remove_pattern(stage, name, layer))
+    print(remove_pattern(stage, name, layer=_pattern_layer(stage, layer, in_root)))
 
 
 @pattern_app.command("settings")
@@ -297,25 +319,28 @@ def pattern_settings(
     objective: Annotated[Optional[Objective], typer.Option(help="What the samples compare (schemas/README.md).")] = None,
     fit_light: Annotated[Optional[list[str]], typer.Option("--fit-light", help="A light to fit (repeat; default all).")] = None,
     layer: PatternLayerOpt = None,
+    in_root: InRootOpt = False,
 ):
     """Set what `usdfog fit` matches: target image, camera, scene resolution, alpha, beta, objective, lights."""
     from .usd.write import configure
 
-    print(configure(stage, layer=layer, target=target, colorspace=colorspace, camera=camera,
+    print(configure(stage, layer=_pattern_layer(stage, layer, in_root), target=target, colorspace=colorspace, camera=camera,
                     scene_resolution=_resolution(scene_resolution, "--scene-resolution"), alpha=alpha, beta=beta,
                     objective=objective and objective.value, lights=fit_light))
 
 
-DrawStageArg = Annotated[Path, typer.Argument(help="The USD stage (Save writes its root layer unless --layer).",
+DrawStageArg = Annotated[Path, typer.Argument(help="The USD stage (Save writes its sidecar, or --layer, or with "
+                                              "--in-root its root layer).", callback=_resolved,
                                               metavar="STAGE", show_default=False, readable=False)]
 
 
 @app.command()
 def draw(
     stage: DrawStageArg,
-    target: Annotated[Optional[Path], typer.Option("--target", readable=False, help="Target image (default: the "
+    target: Annotated[Optional[Path], typer.Option("--target", readable=False, callback=_resolved, help="Target image (default: the "
                                                    "stage's usdfog:fit:target; Save stores it).")] = None,
     layer: PatternLayerOpt = None,
+    in_root: InRootOpt = False,
     camera: CameraOpt = None,
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port on 127.0.0.1 (0: a free one).")] = 0,
     no_browser: Annotated[bool, typer.Option("--no-browser", help="Only print the page's URL.")] = False,
@@ -325,20 +350,21 @@ def draw(
     Serves a page on 127.0.0.1 until Ctrl-C; the first line printed is its URL (with its token)."""
     from .draw import serve
 
-    return serve(stage, target=target, layer=layer, camera=camera, port=port, open_browser=not no_browser)
+    return serve(stage, target=target, layer=_pattern_layer(stage, layer, in_root), camera=camera, port=port,
+                 open_browser=not no_browser)
 
 
 @app.command()
 def fit(
     stage: StageArg,
-    target: Annotated[Optional[Path], typer.Option("--target", readable=False, help="Target image (default: the stage's "
+    target: Annotated[Optional[Path], typer.Option("--target", readable=False, callback=_resolved, help="Target image (default: the stage's "
                                                    "usdfog:fit:target).")] = None,
     target_colorspace: Annotated[Optional[str], typer.Option(callback=_colorspace,
                                                              help="OCIO colour space of the target's pixels.")] = None,
     layer: LayerOpt = [],
     out: Annotated[Optional[Path], typer.Option("--out", readable=False,
                                                 help="Override layer to write (default: <stem>.fogfit.usda next to the stage).")] = None,
-    into: Annotated[Optional[Path], typer.Option("--into", readable=False,
+    into: Annotated[Optional[Path], typer.Option("--into", readable=False, callback=_resolved,
                                                  help="Insert the layer as this shot's strongest sublayer.")] = None,
     max_evals: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="Hard cap on trials, every one "
                                                      f"counted (default: {FitOptions.max_evals}).")] = None,

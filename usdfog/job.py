@@ -401,7 +401,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
             if job.into is None:
                 outputs.commit()
             else:   # re-read, edit and replace the shot under its lock: no other job's edit is lost
-                with usd_write.shot_lock(job.into):
+                with usd_write.edit_lock(job.into):
                     fitted = sorted({place.map(n) for d in done for n in d.result.written})
                     extra += usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)), out, fitted)
                     outputs.commit()

@@ -29,6 +29,7 @@ class Camera:
     vertical_aperture_offset: float = 0.0
     clipping_range: tuple[float, float] = (1.0, 1.0e6)
     conform_policy: str = "expandAperture"  # UsdRender aspectRatioConformPolicy
+    render_resolution: tuple[int, int] | None = None   # the stage's RenderSettings resolution, where authored
 
     @property
     def aperture_aspect(self) -> float:

@@ -2,9 +2,10 @@
 `usdfog pattern add` and `pattern settings` check them, and written back through the same functions
 (usdfog.usd.write) on Save only.
 
-Save edits a copy of the one layer it writes (the stage's root layer, or `--layer`) in a temporary
-sibling, through `add_pattern`, `remove_pattern` and `configure`, and renames it over the layer when
-every edit has succeeded: the layer changes whole or not at all, and no other file is touched.
+Save edits a copy of the one layer it writes (the stage's sidecar, `--layer`, or with `--in-root`
+the root layer) in a temporary sibling, under that layer's lock, through `add_pattern`,
+`remove_pattern` and `configure`, and renames it over the layer when every edit has succeeded: the
+layer changes whole or not at all, and no other file is touched.
 
 A fit from the page fits what the page holds, saved or not: the same edits go to a layer in a
 temporary directory, composed over the stage (see `Session.fit_layers`).
@@ -443,20 +444,21 @@ class Session:
         return edits
 
     def _apply(self, stage, layer, remove, add, settings):
-        """The page's edits through `pattern remove`, `pattern add` and `pattern settings`' code."""
+        """The page's edits through `pattern remove`, `pattern add` and `pattern settings`' code,
+        without their locks: they edit a staged copy of this session's own (Save holds the lock)."""
         for name in remove:
-            usd_write.remove_pattern(stage, name, layer)
+            usd_write.remove_pattern.__wrapped__(stage, name, layer=layer)
         for d in add:
             scene = [d.scene[0], d.scene[0]] if d.kind == "ray" else list(d.scene)
-            usd_write.add_pattern(stage, d.kind, scene, list(d.target), light=d.light,
-                                  rings=d.rings if d.kind == "glow" else None, samples=d.samples, weight=d.weight,
-                                  name=d.name, layer=layer)
+            usd_write.add_pattern.__wrapped__(stage, d.kind, scene, list(d.target), light=d.light,
+                                              rings=d.rings if d.kind == "glow" else None, samples=d.samples,
+                                              weight=d.weight, name=d.name, layer=layer)
         if settings:
-            usd_write.configure(stage, layer=layer, **settings)
+            usd_write.configure.__wrapped__(stage, layer=layer, **settings)
 
     def save(self) -> dict:
-        """Write the page's patterns and settings to the root layer or `--layer`, whole or not at all;
-        returns what was done."""
+        """Write the page's patterns and settings to the layer the page writes (the sidecar, `--layer`
+        or the root layer), whole or not at all; returns what was done."""
         with self.lock:
             remove, add = self._pattern_edits()
             settings = self._settings_edits()
@@ -465,23 +467,29 @@ class Session:
                 return {"written": None, "removed": [], "added": [], "settings": []}
             check_writable(real)
             staged = temporary_sibling(real)    # a hidden sibling: relative asset paths resolve as in `real`
-            try:
-                if real.exists():
-                    shutil.copyfile(real, staged)
-                    shutil.copymode(real, staged)
-                else:
-                    staged.unlink()             # a new layer: add_pattern creates it
-                if self.layer is None:
-                    self._apply(staged, None, remove, add, settings)
-                else:
-                    self._apply(self.stage, staged, remove, add, settings)
-                os.replace(staged, real)
-            finally:
-                if staged.exists():
-                    staged.unlink()
+            # Under the layer's lock, as `pattern` commands take it: an edit of theirs meanwhile is kept.
+            with usd_write.edit_lock(real):
+                self._write(real, staged, remove, add, settings)
             self.load_keeping_target()
             return {"written": str(real.resolve()), "removed": remove, "added": [d.name for d in add],
                     "settings": sorted(settings)}
+
+    def _write(self, real: pathlib.Path, staged: pathlib.Path, remove, add, settings):
+        """The edits on a staged copy of `real`, renamed over it when every one has succeeded."""
+        try:
+            if real.exists():
+                shutil.copyfile(real, staged)
+                shutil.copymode(real, staged)
+            else:
+                staged.unlink()             # a new layer: add_pattern creates it
+            if self.layer is None:
+                self._apply(staged, None, remove, add, settings)
+            else:
+                self._apply(self.stage, staged, remove, add, settings)
+            os.replace(staged, real)
+        finally:
+            if staged.exists():
+                staged.unlink()
 
     def load_keeping_target(self):
         colorspace = self.settings["target_colorspace"]

@@ -423,10 +423,31 @@ class _Reader:
             vertical_aperture=lens["verticalAperture"],
             horizontal_aperture_offset=self.number(cam.GetHorizontalApertureOffsetAttr()),
             vertical_aperture_offset=self.number(cam.GetVerticalApertureOffsetAttr()),
-            clipping_range=(near, far), conform_policy=self._conform_policy())
+            clipping_range=(near, far), conform_policy=self._conform_policy(),
+            render_resolution=self._render_resolution())
+
+    def _render_settings(self) -> UsdRender.Settings | None:
+        """The stage's RenderSettings: the prim its renderSettingsPrimPath names, else the only one
+        under /Render (where UsdRender puts them)."""
+        settings = UsdRender.Settings.GetStageRenderSettings(self.stage)
+        if settings:
+            return settings
+        render = self.stage.GetPrimAtPath("/Render")
+        found = [p for p in Usd.PrimRange(render) if p.IsA(UsdRender.Settings)] if render else []
+        return UsdRender.Settings(found[0]) if len(found) == 1 else None
+
+    def _render_resolution(self) -> tuple[int, int] | None:
+        settings = self._render_settings()
+        attr = settings.GetResolutionAttr() if settings else None
+        if not attr or not attr.HasAuthoredValue():
+            return None
+        width, height = (int(v) for v in self.get(attr))
+        if width < 1 or height < 1:
+            raise SceneError(f"{attr.GetPath()}: needs a positive width and height (is {width}x{height})")
+        return width, height
 
     def _conform_policy(self) -> str:
-        settings = UsdRender.Settings.GetStageRenderSettings(self.stage)
+        settings = self._render_settings()
         if settings:
             attr = settings.GetAspectRatioConformPolicyAttr()
             policy = self.get(attr)

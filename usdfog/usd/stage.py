@@ -14,7 +14,7 @@ import pathlib
 import re
 import stat
 
-from pxr import Sdf, Tf, Usd
+from pxr import Ar, Sdf, Tf, Usd
 
 from ..errors import InputError, UsageError
 
@@ -78,6 +78,17 @@ def check_readable(path: pathlib.Path, what: str):
         raise InputError(f"{path}: {what} file is not readable")
 
 
+def resolve(path: str | os.PathLike | None) -> pathlib.Path | None:
+    """The file an identifier names, as usdview finds it: the path itself where it exists, else what
+    the asset resolver makes of it (the default resolver's search paths, PXR_AR_DEFAULT_SEARCH_PATH,
+    for a relative path that is not ./ or ../ anchored), else the path as given (its errors name it)."""
+    if path is None or os.path.lexists(path):
+        return None if path is None else pathlib.Path(path)
+    with quiet():
+        resolved = str(Ar.GetResolver().Resolve(str(path)))
+    return pathlib.Path(resolved) if resolved else pathlib.Path(path)
+
+
 def open_layer(path: str | os.PathLike, what: str = "stage") -> Sdf.Layer:
     """Open a USD layer read-only, or raise InputError naming the file."""
     path = pathlib.Path(path)
@@ -94,10 +105,21 @@ def open_layer(path: str | os.PathLike, what: str = "stage") -> Sdf.Layer:
     return layer
 
 
-def open_stage(path: str | os.PathLike, layers=()) -> Usd.Stage:
+SIDECAR = ".patterns.usda"     # the pattern commands' layer beside a stage: <stem>.patterns.usda
+
+
+def sidecar_path(stage_path: str | os.PathLike) -> pathlib.Path:
+    """The layer `usdfog pattern` writes beside a stage unless told otherwise, which every command
+    that opens the stage composes (the weakest of its extra layers) where it exists."""
+    path = pathlib.Path(stage_path)
+    return path.with_name(path.name.rsplit(".", 1)[0] + SIDECAR)
+
+
+def open_stage(path: str | os.PathLike, layers=(), sidecar: bool = True) -> Usd.Stage:
     """The stage at `path`, with `layers` as the strongest sublayers of an anonymous session layer
-    (first is strongest). Payloads are loaded. Nothing is written to disk. A stage that does not
-    compose whole (composition errors) is an InputError."""
+    (first is strongest), then its sidecar where it exists and `sidecar` (sidecar_path). Payloads
+    are loaded. Nothing is written to disk. A stage that does not compose whole (composition
+    errors) is an InputError."""
     root = open_layer(path)
     session = Sdf.Layer.CreateAnonymous("usdfog-session")
     for extra in layers:
@@ -105,6 +127,9 @@ def open_stage(path: str | os.PathLike, layers=()) -> Usd.Stage:
         if identifier in session.subLayerPaths or identifier == root.identifier:
             raise UsageError(f"--layer {extra}: given twice (or it is the stage)")
         session.subLayerPaths.append(identifier)
+    side = sidecar_path(path)
+    if sidecar and side.exists() and os.path.realpath(side) not in {os.path.realpath(p) for p in layers}:
+        session.subLayerPaths.append(open_layer(side, "pattern layer").identifier)
     with quiet():
         try:
             stage = Usd.Stage.Open(root, session, Usd.Stage.LoadAll)

@@ -3,7 +3,9 @@ insertion into a shot. Files are written whole or not at all (a temporary siblin
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
+import functools
 import datetime
 import getpass
 import os
@@ -30,22 +32,46 @@ def _export(layer: Sdf.Layer, path: pathlib.Path):
             raise OutputError(f"{path}: cannot write the layer")
 
 
+_CHECKING = contextvars.ContextVar("usdfog_pattern_check", default=False)
+
+
+def _locked(edit):
+    """A pattern edit under its layer's lock (edit_lock), read afresh from disk: two at once both land.
+    It runs once without writing first, so that input it refuses leaves no lock file behind."""
+    @functools.wraps(edit)
+    def run(stage_path, *args, layer=None, **kwargs):
+        token = _CHECKING.set(True)
+        try:
+            edit(stage_path, *args, layer=layer, **kwargs)
+        finally:
+            _CHECKING.reset(token)
+        with edit_lock(layer if layer is not None else stage_path):
+            return edit(stage_path, *args, layer=layer, **kwargs)
+    return run
+
+
 def _edit_layer(stage_path, layer_path) -> tuple[Sdf.Layer, pathlib.Path, bool]:
-    """The layer patterns are written to: the stage's root layer, or `layer_path` (new when missing)."""
+    """The layer patterns are written to: the stage's root layer, or `layer_path` (new when missing),
+    as it is on disk now (another process may have edited it since this one opened it)."""
     if layer_path is None:
         layer = open_layer(stage_path)
+        layer.Reload(force=True)     # also drops a check's or a failed edit's changes in memory
         return layer, pathlib.Path(layer.realPath), False
     path = pathlib.Path(layer_path)
     if path.exists():
-        return open_layer(path, "layer"), path, False
+        layer = open_layer(path, "layer")
+        layer.Reload(force=True)     # also drops a check's or a failed edit's changes in memory
+        return layer, path, False
     if not path.suffix.lstrip(".") or not Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".")):
         raise OutputError(f"{path}: not a USD layer name (use .usda, .usdc or .usd)")
     return Sdf.Layer.CreateAnonymous(path.suffix), path, True
 
 
 def _save(layer: Sdf.Layer, path: pathlib.Path, new: bool):
-    """Write the edited layer atomically (Sdf's Save writes in place)."""
+    """Write the edited layer atomically (Sdf's Save writes in place); nothing while _locked checks."""
     check_writable(path)
+    if _CHECKING.get():
+        return
     _export(layer, path)
 
 
@@ -84,6 +110,7 @@ def _composed(stage_path, layer_path, new: bool) -> Usd.Stage:
     return open_stage(stage_path, [] if (layer_path is None or new) else [layer_path])
 
 
+@_locked
 def add_pattern(stage_path, kind: str, scene, target, *, light: str | None = None, rings: int | None = None,
                 samples: int | None = None, weight: float | None = None, name: str | None = None, layer=None) -> str:
     """Author a FogControlPattern under /UsdFogFit; returns its prim path. rings, samples and weight
@@ -142,6 +169,7 @@ def _check_inside(composed: Usd.Stage, scene, target):
                 raise UsageError(f"{option}: point {x:g},{y:g} lies outside its image ({w}x{h})")
 
 
+@_locked
 def remove_pattern(stage_path, name: str, layer=None) -> str:
     edit, path, new = _edit_layer(stage_path, layer)
     prim_path = Sdf.Path(f"{SETTINGS_PATH}/{name}") if _NAME.match(name) else None
@@ -154,6 +182,7 @@ def remove_pattern(stage_path, name: str, layer=None) -> str:
     return str(prim_path)
 
 
+@_locked
 def configure(stage_path, *, layer=None, target=None, colorspace=None, camera=None, scene_resolution=None,
               alpha=None, beta=None, objective=None, lights=None) -> str:
     """Author the /UsdFogFit settings that are given (others are left as they are)."""
@@ -487,15 +516,16 @@ def _flat(value):
     return list(value) if hasattr(value, "__len__") else [value]
 
 
-def shot_lock(shot_path) -> filelock.FileLock:
-    """The lock every `--into` of this shot takes while it re-reads, edits and replaces it: a hidden
-    sibling, `.<name>.usdfog-lock` (it stays; holding it is what counts)."""
-    path = pathlib.Path(os.path.realpath(shot_path))
+def edit_lock(path) -> filelock.FileLock:
+    """The lock every usdfog edit of this file (an `--into` shot, a pattern layer) takes while it
+    re-reads, edits and replaces it: a hidden sibling, `.<name>.usdfog-lock` (it stays; holding it
+    is what counts)."""
+    path = pathlib.Path(os.path.realpath(path))
     return filelock.FileLock(str(path.with_name(f".{path.name}.usdfog-lock")))
 
 
 def insert_sublayer(shot_path, staged: pathlib.Path, layer_path, fitted: list[str]) -> list[str]:
-    """Write to `staged` the shot as it is on disk now (call it under `shot_lock`) with `layer_path` as
+    """Write to `staged` the shot as it is on disk now (call it under `edit_lock`) with `layer_path` as
     its strongest sublayer (idempotent); return warnings about opinions in the shot's root layer that
     still win over fitted attributes (`fitted`: "prim.attr" paths)."""
     shot_real = os.path.realpath(shot_path)

@@ -1,0 +1,47 @@
+"""Asset identifiers as the resolver finds them, and the stage's RenderSettings resolution."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+from fitting import REPO, run
+from usdfog.usd.read import read_scene
+
+STAGE = REPO / "examples/street_lamps/street_lamps.usda"
+
+
+def test_the_stage_argument_is_found_on_the_resolver_s_search_path(tmp_path):
+    """A bare name, not in the working directory, found in PXR_AR_DEFAULT_SEARCH_PATH as usdview
+    finds it; a fit's layer goes beside the file it found."""
+    assets, work = tmp_path / "assets", tmp_path / "work"
+    assets.mkdir(), work.mkdir()
+    shutil.copyfile(STAGE, assets / "street_lamps.usda")
+    env = dict(os.environ, PXR_AR_DEFAULT_SEARCH_PATH=str(assets))
+    done = subprocess.run([sys.executable, "-m", "usdfog", "inspect", "street_lamps.usda", "--json"], cwd=work,
+                          env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["camera"]["path"] == "/World/Camera"
+    done = subprocess.run([sys.executable, "-m", "usdfog", "inspect", "nowhere.usda"], cwd=work, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert (done.returncode, done.stderr) == (3, "usdfog: error: nowhere.usda: no such stage file\n")
+
+
+def test_render_settings_resolution_is_the_default(tmp_path, capsys):
+    stage = tmp_path / "shot.usda"
+    shutil.copyfile(STAGE, tmp_path / "street_lamps.usda")
+    stage.write_text('#usda 1.0\n(\n    subLayers = [@./street_lamps.usda@]\n    renderSettingsPrimPath = "/Render/Main"\n)\n'
+                     'def Scope "Render" {\n    def RenderSettings "Main" {\n        uniform int2 resolution = (96, 54)\n'
+                     '    }\n}\n')
+    assert read_scene(stage).camera.render_resolution == (96, 54)
+    code, _, err = run(capsys, "render", stage, "-o", tmp_path / "a.exr", "--steps", 8)
+    assert code == 0, err
+    import OpenImageIO as oiio
+    spec = oiio.ImageInput.open(str(tmp_path / "a.exr")).spec()
+    assert (spec.width, spec.height) == (96, 54)
+    # Without renderSettingsPrimPath, the only RenderSettings under /Render serves; a bad one is named.
+    stage.write_text(stage.read_text().replace('    renderSettingsPrimPath = "/Render/Main"\n', "")
+                     .replace("(96, 54)", "(0, 54)"))
+    code, _, err = run(capsys, "render", stage, "-o", tmp_path / "b.exr", "--steps", 8)
+    assert (code, err) == (4, "usdfog: error: /Render/Main.resolution: needs a positive width and height (is 0x54)\n")
