@@ -17,6 +17,22 @@ class UsageError(UsdFogError):
     exit_code = 2
 
 
+class FieldError(UsageError, ValueError):
+    """A job field (a `usdfog fit` option, a manifest field) of the wrong type or value, or unknown.
+    A ValueError too, as job_from_fields' callers have always caught."""
+
+    def __init__(self, field: str, problem: str):
+        super().__init__(f'field "{field}": {problem}')
+        self.field, self.problem = field, problem
+
+    def __reduce__(self):      # picklable with its two arguments (Dask sends errors between processes)
+        return type(self), (self.field, self.problem)
+
+
+class ManifestError(UsageError):
+    """A batch manifest that cannot be run as written: refused whole, before any shot runs."""
+
+
 class InputError(UsdFogError):
     """A stage or layer that cannot be opened: missing, unreadable, not USD."""
 
@@ -47,13 +63,27 @@ class NotConverged(UsdFogError):
     exit_code = 7
 
 
+class ShotsFailed(UsdFogError):
+    """A batch in which some shots failed; every other shot was fitted (`usdfog batch`)."""
+
+    exit_code = 8
+
+
+class ClusterError(UsdFogError):
+    """The Dask cluster cannot be started or reached, or its workers cannot run usdfog's shots."""
+
+    exit_code = 9
+
+
 EXIT_CODES = {
     0: "success",
     1: "unexpected internal error (a bug: please report it)",
-    2: "usage error: unknown option, malformed value",
+    2: "usage error: unknown option, malformed value, a batch manifest that cannot be run as written",
     InputError.exit_code: "input file missing, unreadable or not a USD file",
     SceneError.exit_code: "stage content unusable: camera, lights or fog medium",
     OutputError.exit_code: "output cannot be written",
     RenderError.exit_code: "GL device unavailable or render not finite",
     NotConverged.exit_code: "the fit did not converge and --require-converged was given (nothing written)",
+    ShotsFailed.exit_code: "some shots of the batch failed (the others were fitted)",
+    ClusterError.exit_code: "the Dask cluster cannot be started or reached, or its workers cannot run usdfog",
 }

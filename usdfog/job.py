@@ -8,15 +8,20 @@ that did not converge writes nothing.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import hashlib
+import json
+import math
+import numbers
 import os
 import pathlib
 import time
 
-from .errors import InputError, OutputError, SceneError
-from .fit.evaluator import Evaluator, TrialOptions
+from .errors import FieldError, InputError, OutputError, SceneError
+from .fit.evaluator import MODES, Evaluator, TrialOptions
+from .fit.optimize import METHODS
 from .fit.problem import Problem
-from .fit.solve import FitOptions, FitResult, Held, fit
+from .fit.solve import STARTS, FitOptions, FitResult, Held, fit
 from .images import check_output, read_target
 from .outputs import Outputs, check_writable
 from .patterns import filter_orders
@@ -51,25 +56,69 @@ class FitJob:
 OPTION_FIELDS = {"method": ("options", "method"), "max_evals": ("options", "max_evals"),
                  "start": ("options", "start"), "trials": ("trials", "mode"), "steps": ("trials", "steps")}
 PATH_FIELDS = {"stage", "target", "out", "into", "report"}
+# What each field takes, checked before anything runs (a manifest's wrong type is refused whole):
+# "path" a string or path, "paths" a list of them, "text", "number" (finite), "flag" (true/false),
+# "count" (an integer >= 1), or a tuple of the allowed strings.
+FIELD_KINDS = {**dict.fromkeys(PATH_FIELDS, "path"), "layers": "paths", "target_colorspace": "text",
+               "time": "number", "require_converged": "flag", "fog_material": "flag", "max_evals": "count",
+               "steps": "count", "method": tuple(METHODS), "start": STARTS, "trials": tuple(MODES)}
+_EXPECTED = {"path": "a path (a string)", "paths": "a list of paths", "text": "a string", "number": "a number",
+             "flag": "true or false", "count": "an integer"}
+
+
+def _shown(value) -> str:
+    try:
+        return json.dumps(value if not isinstance(value, os.PathLike) else os.fspath(value))
+    except (TypeError, ValueError):
+        return repr(value)
+
+
+def _field_value(name: str, value):
+    """`value` as FitJob takes field `name`, or a FieldError saying what the field takes."""
+    kind = FIELD_KINDS[name]
+    if isinstance(kind, tuple):
+        if not isinstance(value, str) or value not in kind:
+            raise FieldError(name, f"expected one of {', '.join(map(json.dumps, kind))}, got {_shown(value)}")
+        return value
+    if kind == "path" and isinstance(value, (str, os.PathLike)) and os.fspath(value):
+        return pathlib.Path(value)
+    if kind == "paths" and isinstance(value, (list, tuple)):
+        bad = [v for v in value if not isinstance(v, (str, os.PathLike)) or not os.fspath(v)]
+        if not bad:
+            return tuple(pathlib.Path(v) for v in value)
+        raise FieldError(name, f"expected a list of paths, got {_shown(bad[0])} in it")
+    if kind == "text" and isinstance(value, str):
+        return value
+    # bool is an int to Python, never a number or a count to a user
+    if kind == "number" and isinstance(value, numbers.Real) and not isinstance(value, bool):
+        if not math.isfinite(value):
+            raise FieldError(name, f"expected a finite number, got {_shown(value)}")
+        return float(value)
+    if kind == "flag" and isinstance(value, bool):
+        return value
+    if kind == "count" and isinstance(value, numbers.Integral) and not isinstance(value, bool):
+        if value < 1:
+            raise FieldError(name, f"expected an integer of at least 1, got {value}")
+        return int(value)
+    raise FieldError(name, f"expected {_EXPECTED[kind]}, got {_shown(value)}")
 
 
 def job_from_fields(fields: dict) -> FitJob:
     """A job from flat fields, as `usdfog fit` names its options (manifests use the same names).
-    None means "the default". Raises ValueError or TypeError naming the field."""
-    known = {f.name for f in dataclasses.fields(FitJob)} - {"options", "trials"} | set(OPTION_FIELDS)
-    unknown = sorted(set(fields) - known)
+    None means "the default". Every field is checked here, before anything runs: an unknown field, a
+    wrong type or value, or no stage raises FieldError (a UsageError and a ValueError) naming it."""
+    unknown = sorted(set(fields) - set(FIELD_KINDS))
     if unknown:
-        raise ValueError(f"unknown field {unknown[0]!r} (known: {', '.join(sorted(known))})")
+        close = difflib.get_close_matches(unknown[0], FIELD_KINDS, n=1)
+        hint = f"did you mean {json.dumps(close[0])}?" if close else f"known: {', '.join(sorted(FIELD_KINDS))}"
+        raise FieldError(unknown[0], f"unknown ({hint})")
     if fields.get("stage") is None:
-        raise ValueError("no \"stage\"")
+        raise FieldError("stage", "missing (every job names its stage)")
     direct, nested = {}, {"options": {}, "trials": {}}
     for name, value in fields.items():
         if value is None:
             continue
-        if name in PATH_FIELDS:
-            value = pathlib.Path(value)
-        elif name == "layers":
-            value = tuple(pathlib.Path(p) for p in value)
+        value = _field_value(name, value)
         if name in OPTION_FIELDS:
             group, key = OPTION_FIELDS[name]
             nested[group][key] = value
