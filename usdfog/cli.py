@@ -393,6 +393,41 @@ def fit(
 
 
 @app.command()
+def batch(
+    manifest: Annotated[Path, typer.Argument(help="The shots: a .jsonl file (a JSON object per line) or a .toml "
+                                             "file ([[shot]] tables), with fit's options as fields.",
+                                             metavar="MANIFEST", show_default=False, readable=False)],
+    workers: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="Worker processes of the "
+                                                   "LocalCluster on this machine (default: the CPU count).")] = None,
+    scheduler: Annotated[Optional[str], typer.Option(help="Run on an existing Dask cluster: its scheduler's "
+                                                     "address, tcp://HOST:PORT.")] = None,
+    results: Annotated[Optional[Path], typer.Option("--results", readable=False, help="Append a JSON line per "
+                                                    "shot to this file as each finishes.")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Skip shots whose layer exists and was made from the "
+                                         "inputs as they are now.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON line per shot and one with the summary.")] = False,
+):
+    """Fit every shot of MANIFEST on Dask: a result per shot as it finishes, then a summary."""
+    import logging
+
+    from .batch import BatchOptions, run_batch, shot_line
+    from .errors import ShotsFailed
+    from .progress import Progress
+
+    options = BatchOptions(workers=workers, scheduler=scheduler, results=results, resume=resume,
+                           logs={-1: logging.ERROR, 0: logging.WARNING}.get(_Verbosity.level, logging.INFO))
+    progress = Progress("batch", quiet=_Verbosity.level < 0 or not sys.stderr.isatty())
+    try:
+        tally = run_batch(manifest, options, emit=lambda r: print(json.dumps(r) if as_json else shot_line(r), flush=True),
+                          progress=progress.update)
+    finally:
+        progress.close()
+    print(json.dumps({"summary": tally.to_json()}) if as_json else f"usdfog: batch: {tally.text()}", flush=True)
+    if tally.failed:
+        raise ShotsFailed(f"{manifest}: {tally.failed} of {tally.shots} shots failed (exit codes in their lines)")
+
+
+@app.command()
 def export(
     stage: StageArg,
     output: Annotated[Path, typer.Option("-o", "--output", help="Layer to write (.usda, .usdc, .usd).",

@@ -1,0 +1,151 @@
+"""The batch on Dask distributed: a cluster to run on, every shot submitted, results as they finish.
+
+The cluster is a LocalCluster of worker processes on this machine, every server on 127.0.0.1, or an
+existing one at a scheduler's address (a farm's `dask scheduler` and `dask worker`s; see
+pipeline/README.md). Each worker is one process with one thread and one GL context (worker.GLContext).
+
+| option    | default         | meaning |
+|-----------|-----------------|---------|
+| workers   | the CPU count   | LocalCluster worker processes (not with `scheduler`) |
+| scheduler | None            | address of an existing cluster's scheduler, e.g. tcp://farm01:8786 |
+| results   | None            | results file: a JSON line per shot appended as each finishes (results.ResultsFile) |
+| resume    | False           | skip shots whose layer is up to date with their inputs (resume.py) |
+| logs      | logging.WARNING | level of Dask's own log messages (distributed's logger) |
+
+Retries: a shot whose worker dies under it (killed, out of memory) runs again on another worker, up
+to ALLOWED_FAILURES deaths; after that it is reported with exit code 137. On a LocalCluster usdfog
+sets this; a farm's scheduler takes it from its own Dask configuration (pipeline/README.md).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import os
+import pathlib
+import signal
+import time
+from collections.abc import Callable, Iterator
+
+import dask
+from distributed import Client, KilledWorker, LocalCluster, as_completed
+
+from ..errors import ClusterError, OutputError, UsageError, UsdFogError
+from .manifest import Shot, read_manifest
+from .results import ResultsFile, Tally
+from .worker import GLContext, fit_shot
+
+ALLOWED_FAILURES = 2       # worker deaths a shot survives: it runs at most 3 times
+LOST_SHOT = 128 + signal.SIGKILL   # a shot's exit code when its workers kept dying, as a SIGKILLed fit's
+CONFIG = {
+    "distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
+    # One shot per worker thread at a time, the rest wait at the scheduler: a worker that dies then
+    # takes only the shot it was running with it (and only that shot's retry count goes up).
+    "distributed.scheduler.worker-saturation": 1.0,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchOptions:
+    """How a batch runs (the table in the module's docstring)."""
+
+    workers: int | None = None
+    scheduler: str | None = None
+    results: pathlib.Path | None = None
+    resume: bool = False
+    logs: int = logging.WARNING
+
+    def __post_init__(self):
+        if self.workers is not None and self.scheduler is not None:
+            raise UsageError("--workers: a cluster at --scheduler has the workers it has; give one or the other")
+        if self.workers is not None and self.workers < 1:
+            raise UsageError(f"--workers {self.workers}: at least 1")
+
+
+def cpu_count() -> int:
+    """The CPUs this process may run on (its affinity: what a farm slot or a container grants)."""
+    return len(os.sched_getaffinity(0))
+
+
+@contextlib.contextmanager
+def connect(scheduler: str | None = None, workers: int | None = None,
+            logs: int = logging.WARNING) -> Iterator[Client]:
+    """A client of the cluster at `scheduler`, or of a LocalCluster of `workers` processes (default: the
+    CPU count) made for the batch and closed after it; every worker has its GL context."""
+    logging.getLogger("distributed").setLevel(logs)
+    with dask.config.set(CONFIG), contextlib.ExitStack() as stack:
+        try:
+            if scheduler is None:
+                cluster = stack.enter_context(LocalCluster(
+                    n_workers=workers or cpu_count(), threads_per_worker=1, processes=True, host="127.0.0.1",
+                    scheduler_port=0, dashboard_address="127.0.0.1:0", silence_logs=logs))
+                client = stack.enter_context(Client(cluster))
+            else:
+                client = stack.enter_context(Client(scheduler))
+        except ValueError as exc:
+            raise UsageError(f"--scheduler {scheduler}: not a scheduler address ({exc})") from None
+        except (OSError, TimeoutError) as exc:
+            where = f"--scheduler {scheduler}: cannot connect" if scheduler else "cannot start a LocalCluster"
+            raise ClusterError(f"{where} ({' '.join(str(exc).split()) or type(exc).__name__})") from None
+        try:
+            client.register_plugin(GLContext())
+        except UsdFogError:
+            raise
+        except Exception as exc:      # a worker that cannot even load usdfog's plugin
+            raise ClusterError(f"the workers cannot run usdfog ({type(exc).__name__}: {exc})") from None
+        yield client
+
+
+def dashboard(client: Client) -> str | None:
+    """The Dask dashboard's address, where the scheduler serves one."""
+    try:
+        return client.dashboard_link or None
+    except (KeyError, AttributeError):
+        return None
+
+
+def _lost(shot: Shot, exc: BaseException) -> dict:
+    """The result of a shot that the cluster, not the fit, failed."""
+    stage = str(shot.job.stage)
+    if isinstance(exc, KilledWorker):
+        return {"stage": stage, "error": f"{stage}: {exc.allowed_failures + 1} workers died while fitting it "
+                f"(killed, or out of memory; the last {exc.last_worker.address}); not retried again",
+                "exit_code": LOST_SHOT}
+    text = " ".join(str(exc).split())
+    return {"stage": stage, "error": f"{stage}: lost by the cluster ({type(exc).__name__}{': ' + text if text else ''})",
+            "exit_code": ClusterError.exit_code}
+
+
+def stream(client: Client, shots: list[Shot], resume: bool = False) -> Iterator[dict]:
+    """Submit every shot at once (the scheduler queues them); yield each result line as it finishes."""
+    futures = {client.submit(fit_shot, shot.job, resume, pure=False): shot for shot in shots}
+    for future, result in as_completed(futures, with_results=True, raise_errors=False):
+        shot = futures.pop(future)         # dropping the future releases its result on the cluster
+        yield {"line": shot.line, **(_lost(shot, result) if isinstance(result, BaseException) else result)}
+
+
+def run_batch(manifest, options: BatchOptions = BatchOptions(), emit: Callable[[dict], None] = lambda r: None,
+              progress: Callable[[str], None] | None = None) -> Tally:
+    """Fit every shot of `manifest`: each result goes to `emit` (and the results file) as it finishes,
+    `progress` sees the progress line; returns the tally. The manifest is checked whole first: a bad
+    one raises ManifestError before any cluster starts."""
+    tally_started = time.monotonic()
+    shots = read_manifest(manifest)
+    if options.results is not None and os.path.realpath(options.results) == os.path.realpath(manifest):
+        raise OutputError(f"--results {options.results}: is the manifest")
+    with contextlib.ExitStack() as stack:
+        results = stack.enter_context(ResultsFile(options.results)) if options.results is not None else None
+        client = stack.enter_context(connect(options.scheduler, options.workers, options.logs))
+        tally = Tally(len(shots), started=tally_started, ready=time.monotonic())
+        link = dashboard(client)
+        if progress is not None:
+            progress(tally.progress(link))
+        for result in stream(client, shots, options.resume):
+            tally.add(result)
+            if results is not None:
+                results.write(result)
+            emit(result)
+            if progress is not None:
+                progress(tally.progress(link))
+    return tally

@@ -1,0 +1,122 @@
+"""A batch's results: the results file, streamed a line per shot, and the tally that sums them up.
+
+The results file is appended to, never replaced: each shot's line goes out in one write() and is
+flushed to disk as the shot finishes, so a batch that is killed keeps every line it finished (a
+rerun with --resume appends after them). It is not written atomically, by design: what matters is
+that no finished line is lost. A batch holds `.<name>.usdfog-lock` beside it while it writes, so two
+batches never interleave their lines in one file; a second one is refused at once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import time
+
+import filelock
+
+from ..errors import OutputError
+
+
+class ResultsFile:
+    """`--results FILE`: JSON lines appended and synced one by one, under the file's lock."""
+
+    def __init__(self, path):
+        self.path = pathlib.Path(path)
+        real = pathlib.Path(os.path.realpath(self.path))
+        self._lock = filelock.FileLock(str(real.with_name(f".{real.name}.usdfog-lock")))
+        self._fd = None
+
+    def __enter__(self) -> "ResultsFile":
+        try:
+            self._lock.acquire(timeout=0)
+        except filelock.Timeout:
+            raise OutputError(f"--results {self.path}: another usdfog batch is writing it") from None
+        except OSError as exc:
+            raise OutputError(f"--results {self.path}: cannot lock it ({exc.strerror})") from None
+        try:
+            self._fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
+            # A line cut short (a machine that went down mid-write) is ended before the next is added.
+            size = os.fstat(self._fd).st_size
+            if size and os.pread(self._fd, 1, size - 1) != b"\n":
+                os.write(self._fd, b"\n")
+        except IsADirectoryError:
+            self._lock.release()
+            raise OutputError(f"--results {self.path}: is a directory") from None
+        except OSError as exc:
+            self._lock.release()
+            raise OutputError(f"--results {self.path}: cannot write ({exc.strerror})") from None
+        return self
+
+    def write(self, result: dict):
+        data = (json.dumps(result) + "\n").encode()
+        while data:          # one write() for any line a regular file takes whole
+            data = data[os.write(self._fd, data):]
+        os.fsync(self._fd)
+
+    def __exit__(self, *exc):
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+        self._lock.release()
+
+
+@dataclasses.dataclass
+class Tally:
+    """What the batch did so far: the progress line and the summary at the end."""
+
+    shots: int
+    done: int = 0              # fitted and written (or skipped by --resume: done before)
+    failed: int = 0            # with an "error" and its exit code
+    not_converged: int = 0     # a status other than "converged", written or (--require-converged) not
+    skipped: int = 0           # --resume: done before, from the same inputs
+    started: float = dataclasses.field(default_factory=time.monotonic)
+    ready: float | None = None   # when the cluster took the first shot: the rate counts from here
+
+    def add(self, result: dict):
+        if "error" in result:
+            self.failed += 1
+        else:
+            self.done += 1
+        self.skipped += "skipped" in result
+        self.not_converged += result.get("status") not in (None, "converged")
+
+    @property
+    def finished(self) -> int:
+        return self.done + self.failed
+
+    @property
+    def rate(self) -> float:
+        """Shots fitted (or failed) per minute since the cluster was ready; skipped ones are free."""
+        minutes = (time.monotonic() - (self.ready or self.started)) / 60
+        return (self.finished - self.skipped) / minutes if minutes > 0 else 0.0
+
+    def progress(self, dashboard: str | None, width: int = 24) -> str:
+        filled = round(width * self.finished / self.shots)
+        bar = "#" * filled + "-" * (width - filled)
+        where = f", dashboard {dashboard}" if dashboard else ""
+        return f"[{bar}] {self.finished}/{self.shots} shots, {self.failed} failed, {self.rate:.1f} shots/min{where}"
+
+    def to_json(self) -> dict:
+        return {"shots": self.shots, "done": self.done, "failed": self.failed, "notConverged": self.not_converged,
+                "skipped": self.skipped, "seconds": round(time.monotonic() - self.started, 3),
+                "shotsPerMinute": round(self.rate, 3)}
+
+    def text(self) -> str:
+        s = self.to_json()
+        return (f"{s['shots']} shots: {s['done']} done ({s['notConverged']} not converged, {s['skipped']} skipped), "
+                f"{s['failed']} failed, {s['seconds']:.1f} s, {s['shotsPerMinute']:.1f} shots/min")
+
+
+def shot_line(result: dict) -> str:
+    """One shot's result for a person (without --json)."""
+    where = f"{result['stage']} (line {result['line']})"
+    if "error" in result:
+        return f"failed  {where}: exit {result['exit_code']}: {result['error']}"
+    if "skipped" in result:
+        return f"skipped {where}: {result['output']} is up to date (--resume)"
+    warned = f", {len(result['warnings'])} warnings" if result.get("warnings") else ""
+    return (f"done    {where}: {result['status']}, objective {result['objective']['final']:.3g} in "
+            f"{result['evaluations']} evaluations, {result['seconds']:.1f} s{warned} -> {result['output']}")
