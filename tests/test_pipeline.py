@@ -1,29 +1,58 @@
-"""pipeline.batch: many shots in worker processes, one result line each, failures reported."""
+"""pipeline/: the farm recipes, run here. shot.py as a per-task manager runs it (a process per shot,
+the exit code the shot's), and farm.py's commands as pipeline/README.md prints them (tests/test_batch.py
+starts its cluster with them)."""
 
 import json
+import pathlib
+import subprocess
+import sys
 
-from fitting import setup
+from fitting import REPO, setup
 from test_fit import LAMPS_TRUTH, _lamp_patterns
 
-from pipeline import batch
+from pipeline import farm
 
 
-def test_batch_fits_every_shot_and_reports_the_bad_one(tmp_path, capsys):
-    shots = []
-    for name in ("a", "b"):
-        folder = tmp_path / name
-        folder.mkdir()
-        stage = setup(folder, "street_lamps", LAMPS_TRUTH, capsys)
-        _lamp_patterns(capsys, stage)
-        shots.append({"stage": str(stage), "steps": 32, "max_evals": 300})
-    shots.append({"stage": str(tmp_path / "missing.usda")})
+def _shot(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pipeline.shot", *map(str, args)], cwd=REPO,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_a_task_per_shot_fits_its_shot_and_exits_with_its_code(tmp_path, capsys):
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
+    _lamp_patterns(capsys, stage)
     manifest = tmp_path / "shots.jsonl"
-    manifest.write_text("".join(json.dumps(s) + "\n" for s in shots))
-    out = tmp_path / "results.jsonl"
-    assert batch.main([str(manifest), "--jobs", "2", "--out", str(out)]) == 1
-    results = [json.loads(line) for line in out.read_text().splitlines()]
-    assert [r["stage"] for r in results] == [s["stage"] for s in shots]
-    for r, s in zip(results[:2], shots):
-        assert r["output"].endswith("street_lamps.fogfit.usda") and r["evaluations"] <= 300 + 60
-        assert r["objective"]["final"] < r["objective"]["initial"]
-    assert results[2]["exit_code"] == 3 and "missing.usda" in results[2]["error"]
+    manifest.write_text(json.dumps({"stage": stage.name, "steps": 32, "max_evals": 300}) + "\n"
+                        + json.dumps({"stage": "missing.usda"}) + "\n")
+    results = tmp_path / "results.jsonl"
+
+    done = _shot(manifest, 1, "--results", results)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    line = json.loads(done.stdout)
+    assert line["line"] == 1 and line["stage"] == str(stage) and line["status"] == "converged"
+    assert pathlib.Path(line["output"]).is_file() and "worker" not in line
+
+    again = _shot(manifest, 1, "--results", results, "--resume")      # a retry of a finished task
+    assert again.returncode == 0 and json.loads(again.stdout)["skipped"] == "resume"
+
+    failed = _shot(manifest, 2, "--results", results)
+    assert failed.returncode == 3
+    assert json.loads(failed.stdout) == {"line": 2, "stage": str(tmp_path / "missing.usda"),
+                                         "error": f"{tmp_path / 'missing.usda'}: no such stage file", "exit_code": 3}
+    assert [json.loads(l)["line"] for l in results.read_text().splitlines()] == [1, 1, 2]
+
+    beyond = _shot(manifest, 3)
+    assert beyond.returncode == 2 and beyond.stderr == f"pipeline.shot: error: {manifest}: no shot 3 (it has 2)\n"
+    manifest.write_text('{"stage": "a.usda", "steps": 0}\n')
+    bad = _shot(manifest, 1)
+    assert bad.returncode == 2
+    assert bad.stderr == f'pipeline.shot: error: {manifest}:1: field "steps": expected an integer of at least 1, got 0\n'
+
+
+def test_the_readme_shows_farm_py_commands():
+    printed = subprocess.run([sys.executable, "-m", "pipeline.farm", "farm01"], cwd=REPO, capture_output=True,
+                             text=True, timeout=60, check=True).stdout.splitlines()
+    readme = (REPO / "pipeline" / "README.md").read_text().splitlines()
+    assert len(printed) == 2 and all(line in readme for line in printed), printed
+    assert farm.scheduler_env() == {"DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "2",
+                                    "DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION": "1.0"}

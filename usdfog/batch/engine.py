@@ -26,6 +26,7 @@ import os
 import pathlib
 import signal
 import time
+import uuid
 from collections.abc import Callable, Iterator
 
 import dask
@@ -119,7 +120,10 @@ def _lost(shot: Shot, exc: BaseException) -> dict:
 
 def stream(client: Client, shots: list[Shot], resume: bool = False) -> Iterator[dict]:
     """Submit every shot at once (the scheduler queues them); yield each result line as it finishes."""
-    futures = {client.submit(fit_shot, shot.job, resume, pure=False): shot for shot in shots}
+    # Keys name the manifest line (the dashboard groups them as "fit"); the uuid keeps two batches of
+    # one manifest on one cluster apart.
+    futures = {client.submit(fit_shot, shot.job, resume, key=f"fit-{shot.line}-{uuid.uuid4().hex}"): shot
+               for shot in shots}
     for future, result in as_completed(futures, with_results=True, raise_errors=False):
         shot = futures.pop(future)         # dropping the future releases its result on the cluster
         yield {"line": shot.line, **(_lost(shot, result) if isinstance(result, BaseException) else result)}

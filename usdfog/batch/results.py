@@ -21,17 +21,19 @@ from ..errors import OutputError
 
 
 class ResultsFile:
-    """`--results FILE`: JSON lines appended and synced one by one, under the file's lock."""
+    """`--results FILE`: JSON lines appended and synced one by one, under the file's lock. `wait`:
+    seconds to wait for the lock (0: refuse at once, as a batch does; a per-shot task that appends one
+    line waits for the others' single lines)."""
 
-    def __init__(self, path):
-        self.path = pathlib.Path(path)
+    def __init__(self, path, wait: float = 0):
+        self.path, self.wait = pathlib.Path(path), wait
         real = pathlib.Path(os.path.realpath(self.path))
         self._lock = filelock.FileLock(str(real.with_name(f".{real.name}.usdfog-lock")))
         self._fd = None
 
     def __enter__(self) -> "ResultsFile":
         try:
-            self._lock.acquire(timeout=0)
+            self._lock.acquire(timeout=self.wait)
         except filelock.Timeout:
             raise OutputError(f"--results {self.path}: another usdfog batch is writing it") from None
         except OSError as exc:
@@ -95,9 +97,9 @@ class Tally:
 
     def progress(self, dashboard: str | None, width: int = 24) -> str:
         filled = round(width * self.finished / self.shots)
-        bar = "#" * filled + "-" * (width - filled)
+        bar = "#" * filled + "-" * (width - filled)       # no brackets: rich would read them as markup
         where = f", dashboard {dashboard}" if dashboard else ""
-        return f"[{bar}] {self.finished}/{self.shots} shots, {self.failed} failed, {self.rate:.1f} shots/min{where}"
+        return f"{bar} {self.finished}/{self.shots} shots, {self.failed} failed, {self.rate:.1f} shots/min{where}"
 
     def to_json(self) -> dict:
         return {"shots": self.shots, "done": self.done, "failed": self.failed, "notConverged": self.not_converged,

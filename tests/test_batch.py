@@ -1,0 +1,359 @@
+"""`usdfog batch` for real: the CLI in its own process on a LocalCluster, the same manifest on a
+`dask scheduler` and two `dask worker`s started here on 127.0.0.1 (farm.py's commands), a worker
+SIGKILLed in the middle of a shot, a batch SIGKILLed and resumed. Shots are copies of the examples
+with targets rendered from known values, small enough that a fit takes about a second."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import pty
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import psutil
+import pytest
+from distributed import Client
+
+from fitting import REPO, add, run, setup
+from test_fit import LAMPS_TRUTH, PIER_TRUTH, W, _lamp_patterns
+
+from pipeline import farm
+from usdfog import job
+from usdfog.batch.results import ResultsFile
+
+FAST = {"steps": 32, "max_evals": 300}
+# A shot of a few seconds, to be killed in the middle: every trial marched on the GL device.
+SLOW = {"steps": 64, "max_evals": 120, "trials": "pixels"}
+
+
+class _Captured:
+    """fitting.run's capsys for module-scoped set-ups (pytest captures the output anyway)."""
+
+    def readouterr(self):
+        return "", ""
+
+
+@pytest.fixture(scope="module")
+def templates(tmp_path_factory) -> dict[str, pathlib.Path]:
+    """One fit set-up of each kind, copied into every test's shots: street lamps (glows and fog
+    lines), the foggy pier (fog lines only)."""
+    out, quiet = {}, _Captured()
+    folder = tmp_path_factory.mktemp("street")
+    out["street"] = setup(folder, "street_lamps", LAMPS_TRUTH, quiet)
+    _lamp_patterns(quiet, out["street"])
+    folder = tmp_path_factory.mktemp("pier")
+    out["pier"] = setup(folder, "foggy_pier", PIER_TRUTH, quiet)
+    s = W / 600
+    for a, b in [((150, 280), (300, 185)), ((445, 280), (300, 185)), ((300, 399), (300, 180))]:
+        add(quiet, out["pier"], "fog", [(a[0] * s, a[1] * s), (b[0] * s, b[1] * s)], None, "--samples", 32)
+    return out
+
+
+def _copy(template: pathlib.Path, folder: pathlib.Path) -> pathlib.Path:
+    folder.mkdir(parents=True)
+    for name in (template.name, "target.exr", "truth.usda"):
+        shutil.copyfile(template.parent / name, folder / name)
+    return folder / template.name
+
+
+def _shots(templates, folder: pathlib.Path, count: int, options: dict) -> list[dict]:
+    """`count` good shots, street and pier alternating, with paths relative to `folder` (the
+    manifest's folder)."""
+    kinds = ("street", "pier")
+    return [{"stage": str(_copy(templates[kinds[k % 2]], folder / f"shot{k}").relative_to(folder)), **options}
+            for k in range(count)]
+
+
+def _broken(folder: pathlib.Path) -> list[dict]:
+    """Two shots broken in different ways: a stage that is not there (exit 3), and an example stage
+    without its fit.usda, so without patterns (exit 4)."""
+    bare = folder / "bare"
+    bare.mkdir()
+    shutil.copyfile(REPO / "examples/street_lamps/street_lamps.usda", bare / "street_lamps.usda")
+    return [{"stage": "gone/street_lamps.usda"}, {"stage": "bare/street_lamps.usda", **FAST}]
+
+
+def _manifest(path: pathlib.Path, entries: list[dict]) -> pathlib.Path:
+    path.write_text("".join(json.dumps(e) + "\n" for e in entries))
+    return path
+
+
+def _usdfog(*args, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "usdfog", *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=kwargs.pop("stderr", subprocess.PIPE), text=True, **kwargs)
+
+
+def _lines(path: pathlib.Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def _check_eight(folder: pathlib.Path, entries: list[dict], results: list[dict]):
+    """The 8-shot batch's results: every good shot fitted and written, each broken one with its
+    message and exit code, each line naming its manifest line."""
+    assert sorted(r["line"] for r in results) == list(range(1, len(entries) + 1))
+    by_line = {r["line"]: r for r in results}
+    for line, entry in enumerate(entries, start=1):
+        result = by_line[line]
+        assert result["stage"] == str(folder / entry["stage"])
+        if entry["stage"].startswith("shot"):
+            assert "error" not in result, result
+            assert pathlib.Path(result["output"]).is_file() and result["status"] == "converged"
+            assert result["objective"]["final"] < result["objective"]["initial"]
+    gone, bare = by_line[len(entries) - 1], by_line[len(entries)]
+    assert gone["exit_code"] == 3 and gone["error"] == f"{folder / 'gone/street_lamps.usda'}: no such stage file"
+    assert bare["exit_code"] == 4 and "no control patterns" in bare["error"]
+
+
+# -- the manifest, refused before anything runs ------------------------------------------------------
+
+@pytest.mark.parametrize("name, text, line", [
+    ("shots.jsonl", '{"stage": "a.usda"}\n\n{"stage": "b.usda", "steps": "x"}\n',
+     'shots.jsonl:3: field "steps": expected an integer, got "x"'),
+    ("shots.jsonl", '{"stage": "a.usda", "max-evals": 5}\n',
+     'shots.jsonl:1: field "max-evals": unknown (did you mean "max_evals"?)'),
+    ("shots.jsonl", '{"stage": "a.usda"}\n{"target": "t.exr"}\n',
+     'shots.jsonl:2: field "stage": missing (every job names its stage)'),
+    ("shots.jsonl", '{"stage": "a.usda", "layers": "l.usda"}\n',
+     'shots.jsonl:1: field "layers": expected a list of paths, got "l.usda"'),
+    ("shots.jsonl", '{"stage": "a.usda", "method": "simplex"}\n',
+     'shots.jsonl:1: field "method": expected one of "least-squares", "nelder-mead", '
+     '"nelder-mead-adaptive", "nelder-mead-plain", "powell", got "simplex"'),
+    ("shots.jsonl", '{"stage": "a.usda", "require_converged": "yes"}\n',
+     'shots.jsonl:1: field "require_converged": expected true or false, got "yes"'),
+    ("shots.jsonl", '{"stage": "a.usda",}\n', "shots.jsonl:1: not JSON (Expecting property name"),
+    ("shots.jsonl", '["a.usda"]\n', "shots.jsonl:1: expected a JSON object, got list"),
+    ("shots.jsonl", '{"stage": "a.usda"}\n{"stage": "./a.usda"}\n',
+     "shots.jsonl:2: writes the same layer as line 1"),
+    ("shots.jsonl", "\n\n", "shots.jsonl: no shots"),
+    ("shots.toml", '[[shot]]\nstage = "a.usda"\n\n[[shot]]\nstage = "b.usda"\n# a comment\nsteps = true\n',
+     'shots.toml:7: field "steps": expected an integer, got true'),
+    ("shots.toml", '[[shot]]\nstage = "a.usda"\ntime = "1"\n', 'shots.toml:3: field "time": expected a number, got "1"'),
+    ("shots.toml", '[shots]\nstage = "a.usda"\n', 'shots.toml: unknown key "shots" (a manifest holds [[shot]] tables)'),
+    ("shots.toml", '[[shot]]\nstage = \n', "shots.toml: not TOML (Invalid value (at line 2, column 9))"),
+    ("shots.json", "{}", "shots.json: not a manifest (.jsonl or .toml)"),
+])
+def test_a_bad_manifest_is_refused_whole_before_anything_runs(tmp_path, capsys, name, text, line):
+    manifest = tmp_path / name
+    manifest.write_text(text)
+    results = tmp_path / "results.jsonl"
+    code, out, err = run(capsys, "batch", manifest, "--results", results)
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and err.startswith(f"usdfog: error: {tmp_path}/{line}"), err
+    assert not results.exists()       # opened after the manifest is read, before the cluster starts
+
+
+def test_other_refusals(tmp_path, capsys):
+    code, _, err = run(capsys, "batch", tmp_path / "none.jsonl")
+    assert code == 3 and err == f"usdfog: error: {tmp_path}/none.jsonl: no such manifest file\n"
+    manifest = _manifest(tmp_path / "shots.jsonl", [{"stage": "a.usda"}])
+    code, _, err = run(capsys, "batch", manifest, "--workers", 2, "--scheduler", "tcp://127.0.0.1:1")
+    assert code == 2 and "--workers: a cluster at --scheduler has the workers it has" in err
+    code, _, err = run(capsys, "batch", manifest, "--results", manifest)
+    assert code == 5 and err == f"usdfog: error: --results {manifest}: is the manifest\n"
+    results = tmp_path / "results.jsonl"
+    with ResultsFile(results):            # what a batch holds while it writes there
+        code, _, err = run(capsys, "batch", manifest, "--results", results)
+    assert code == 5 and err == f"usdfog: error: --results {results}: another usdfog batch is writing it\n"
+
+
+def test_the_manifest_knows_every_field_of_the_job():
+    """A field added to FitJob (part 2's frames) must say what it takes, or manifests refuse it."""
+    fields = {f.name for f in job.dataclasses.fields(job.FitJob)} - {"options", "trials"}
+    assert set(job.FIELD_KINDS) == fields | set(job.OPTION_FIELDS)
+
+
+# -- on a LocalCluster ---------------------------------------------------------------------------------
+
+def test_a_batch_on_a_local_cluster_fits_the_good_shots_and_reports_the_broken(templates, tmp_path):
+    entries = _shots(templates, tmp_path, 6, FAST) + _broken(tmp_path)
+    manifest = _manifest(tmp_path / "shots.jsonl", entries)
+    results = tmp_path / "results.jsonl"
+    started = time.perf_counter()
+    batch = _usdfog("batch", manifest, "--workers", 2, "--results", results, "--json", cwd=tmp_path.parent)
+    out, err = batch.communicate(timeout=300)
+    seconds = time.perf_counter() - started
+    assert batch.returncode == 8, err
+    # Quiet without a terminal: no progress, none of Dask's log lines; only the error saying so.
+    assert err == f"usdfog: error: {manifest}: 2 of 8 shots failed (exit codes in their lines)\n"
+    lines = [json.loads(l) for l in out.splitlines()]
+    assert lines[:8] == _lines(results)       # the file has what stdout streamed, in the same order
+    _check_eight(tmp_path, entries, lines[:8])
+    summary = lines[8]["summary"]
+    assert (summary["shots"], summary["done"], summary["failed"], summary["skipped"]) == (8, 6, 2, 0)
+    assert 0 < summary["seconds"] < seconds and summary["shotsPerMinute"] > 0
+    assert lines[9] == {"error": f"{manifest}: 2 of 8 shots failed (exit codes in their lines)", "exit_code": 8,
+                        "subject": str(manifest)}
+    workers = {r["worker"] for r in lines[:8]}
+    assert len(workers) == 2 and all(w.startswith("tcp://127.0.0.1:") for w in workers)
+
+
+# -- on a farm's cluster: dask scheduler and dask worker, started here ---------------------------------
+
+def _dask(command: list[str]) -> list[str]:
+    return [str(pathlib.Path(sys.executable).with_name("dask")), *command[1:]]
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """A `dask scheduler` and two `dask worker`s on 127.0.0.1 with free ports, as pipeline/farm.py
+    starts them on a farm; the scheduler's address. Torn down after, whatever happened."""
+    folder = tmp_path_factory.mktemp("cluster")
+    address_file = folder / "scheduler.json"
+    env = {**os.environ, **farm.scheduler_env()}
+    processes = []
+    try:
+        with open(folder / "scheduler.log", "w") as log:
+            processes.append(subprocess.Popen(_dask(farm.scheduler_command(
+                "127.0.0.1", port=0, dashboard_port=0, scheduler_file=str(address_file))), env=env,
+                stdout=log, stderr=log, stdin=subprocess.DEVNULL))
+        deadline = time.monotonic() + 60
+        while not address_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        address = json.loads(address_file.read_text())["address"]
+        for k in range(2):
+            with open(folder / f"worker{k}.log", "w") as log:
+                processes.append(subprocess.Popen(_dask(farm.worker_command(address, "127.0.0.1")),
+                                                  stdout=log, stderr=log, stdin=subprocess.DEVNULL))
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=120)
+        yield address
+    finally:
+        for process in reversed(processes):
+            process.terminate()
+        for process in processes:
+            try:
+                process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+
+def test_the_same_batch_on_a_dask_scheduler_and_two_workers(templates, tmp_path, cluster):
+    entries = _shots(templates, tmp_path, 6, FAST) + _broken(tmp_path)
+    manifest = _manifest(tmp_path / "shots.jsonl", entries)
+    results = tmp_path / "results.jsonl"
+    batch = _usdfog("batch", manifest, "--scheduler", cluster, "--results", results)
+    out, err = batch.communicate(timeout=300)
+    assert batch.returncode == 8, err
+    _check_eight(tmp_path, entries, _lines(results))
+    assert out.splitlines()[-1].startswith("usdfog: batch: 8 shots: 6 done (0 not converged, 0 skipped), 2 failed")
+    # One GL context per worker process, made once (by the plugin) and reused by every shot there.
+    ran = {}
+    for r in _lines(results):
+        ran[r["worker"]] = ran.get(r["worker"], 0) + ("error" not in r)
+    with Client(cluster) as client:
+        made = client.run(lambda: __import__("usdfog.gl").gl.default_context.cache_info()._asdict())
+    assert set(ran) <= set(made) and max(ran.values()) >= 2
+    for address, shots in ran.items():
+        assert made[address]["misses"] == 1 and made[address]["hits"] >= shots, (address, made, ran)
+
+
+def _executing(client: Client) -> dict[str, list[str]]:
+    return client.run(lambda dask_worker: [str(ts.key) for ts in dask_worker.state.executing])
+
+
+def test_a_worker_killed_during_a_shot_has_the_shot_retried_and_the_batch_completes(templates, tmp_path, cluster):
+    entries = _shots(templates, tmp_path, 4, SLOW)
+    manifest = _manifest(tmp_path / "shots.jsonl", entries)
+    results = tmp_path / "results.jsonl"
+    batch = _usdfog("batch", manifest, "--scheduler", cluster, "--results", results)
+    try:
+        with Client(cluster) as client:
+            deadline, victim = time.monotonic() + 120, None
+            while victim is None and time.monotonic() < deadline:
+                for address, keys in _executing(client).items():
+                    if keys and keys[0].startswith("fit-"):
+                        time.sleep(0.5)                  # well inside the shot, not at its start
+                        if _executing(client).get(address) == keys:
+                            victim = address, keys[0]
+                            break
+                time.sleep(0.1)
+            assert victim is not None, "no shot ran"
+            address, key = victim
+            os.kill(client.run(os.getpid, workers=[address])[address], signal.SIGKILL)
+        out, err = batch.communicate(timeout=300)
+    finally:
+        batch.kill()
+        batch.wait()
+    assert batch.returncode == 0, err
+    lines = _lines(results)
+    assert sorted(r["line"] for r in lines) == [1, 2, 3, 4] and not any("error" in r for r in lines)
+    retried = next(r for r in lines if r["line"] == int(key.split("-")[1]))
+    assert retried["worker"] != address and pathlib.Path(retried["output"]).is_file()
+
+
+# -- a killed batch, resumed --------------------------------------------------------------------------
+
+def _listening(process: psutil.Process) -> list[str]:
+    return [c.laddr.ip for p in [process, *process.children(recursive=True)]
+            for c in p.net_connections("inet") if c.status == psutil.CONN_LISTEN]
+
+
+def test_resume_after_a_killed_batch_redoes_only_the_unfinished_shots(templates, tmp_path):
+    entries = _shots(templates, tmp_path, 6, FAST)
+    manifest = _manifest(tmp_path / "shots.jsonl", entries)
+    results = tmp_path / "results.jsonl"
+    batch = _usdfog("batch", manifest, "--workers", 2, "--results", results)
+    try:
+        deadline = time.monotonic() + 120
+        while len(_lines(results)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        process = psutil.Process(batch.pid)
+        workers = process.children(recursive=True)
+        listening = _listening(process)
+        os.kill(batch.pid, signal.SIGKILL)
+        batch.wait(timeout=30)
+    finally:
+        batch.kill()
+        batch.wait()
+    finished = _lines(results)
+    assert 2 <= len(finished) < 6
+    # Every server the batch ran (scheduler, dashboard, workers, nannies) listened on loopback only.
+    assert listening and set(listening) == {"127.0.0.1"}
+    # The workers went with the batch: no shot goes on fitting (and writing) behind the rerun's back.
+    _, alive = psutil.wait_procs(workers, timeout=20)
+    assert alive == []
+
+    layers = {line for line, e in enumerate(entries, start=1) if job.default_output(tmp_path / e["stage"]).exists()}
+    assert {r["line"] for r in finished} <= layers
+    changed = min(layers)                         # an input edited since: that shot is redone
+    stage = tmp_path / entries[changed - 1]["stage"]
+    stage.write_text(stage.read_text() + "# edited\n")
+
+    leader, follower = pty.openpty()              # a terminal for the progress bar
+    screen = bytearray()
+    rerun = _usdfog("batch", manifest, "--workers", 2, "--results", results, "--resume", stderr=follower,
+                    env={**os.environ, "COLUMNS": "200"})
+    os.close(follower)
+    reader = threading.Thread(target=_drain, args=(leader, screen))
+    reader.start()
+    out, _ = rerun.communicate(timeout=300)
+    reader.join(timeout=10)
+    assert rerun.returncode == 0, screen.decode(errors="replace")
+    rerun_lines = _lines(results)[len(finished):]
+    assert sorted(r["line"] for r in rerun_lines) == [1, 2, 3, 4, 5, 6]
+    skipped = {r["line"] for r in rerun_lines if r.get("skipped") == "resume"}
+    assert skipped == layers - {changed}
+    assert all("error" not in r and pathlib.Path(r["output"]).is_file() for r in rerun_lines)
+    text = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", screen.decode(errors="replace"))    # without rich's colours
+    assert re.search(r"usdfog: batch: #+-* \d/6 shots, 0 failed, [\d.]+ shots/min, dashboard http://127\.0\.0\.1:\d+/status", text), text
+    assert re.match(rf"usdfog: batch: 6 shots: 6 done \(\d not converged, {len(skipped)} skipped\), 0 failed", out.splitlines()[-1])
+
+
+def _drain(fd: int, into: bytearray):
+    while True:
+        try:
+            data = os.read(fd, 4096)
+        except OSError:          # the terminal's other end closed
+            break
+        if not data:
+            break
+        into += data
+    os.close(fd)
