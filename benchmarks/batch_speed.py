@@ -1,7 +1,7 @@
 """`usdfog batch` throughput with 1 and 2 LocalCluster workers side by side, and the scheduler's cost
 per task, for the farm plan in pipeline/README.md.
 
-    python benchmarks/batch_speed.py [--copies 4] [--rounds 2] [--out benchmarks/results/batch_speed.md]
+    python benchmarks/batch_speed.py [--copies 4] [--rounds 5] [--out benchmarks/results/batch_speed.md]
 
 The shots are the bundled examples as they are fitted by `./run.sh example` (each stage with its
 fit.usda and JPEG target), `--copies` of each, every one writing its own layer in a temporary folder.
@@ -87,7 +87,7 @@ def _overhead() -> float:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--copies", type=int, default=4, help="copies of each example (shots: 3 x copies)")
-    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--out", type=pathlib.Path)
     args = parser.parse_args(argv)
     from usdfog import gl
@@ -105,6 +105,8 @@ def main(argv=None) -> int:
     by = {n: [r for r in runs if r["workers"] == n] for n in (1, 2)}
     rate = {n: statistics.median(r["rate"] for r in rs) for n, rs in by.items()}
     ratios = [b["rate"] / a["rate"] for a, b in zip(by[1], by[2])]
+    cpu = {n: statistics.median(r["cpu"] for r in rs) for n, rs in by.items()}
+    cores = {n: statistics.median(r["cores"] for r in rs) for n, rs in by.items()}
 
     lines = ["## `usdfog batch` throughput: 1 and 2 LocalCluster workers", "",
              f"- machine: {len(os.sched_getaffinity(0))} CPUs ({platform.machine()}), GL "
@@ -125,6 +127,10 @@ def main(argv=None) -> int:
     lines += ["", f"2 workers against 1: **{statistics.median(ratios):.2f}x** the shots per minute (median of "
               f"{len(ratios)} rounds: {', '.join(f'{r:.2f}x' for r in ratios)}); acceptance: at least 1.5x.",
               f"Median shots per minute: {rate[1]:.1f} with 1 worker, {rate[2]:.1f} with 2.", "",
+              # What other jobs leave the batch shows in the cores its workers kept busy: where 2 workers
+              # keep no more busy than 1, the machine had no more to give, whatever the batch does.
+              f"Worker CPU per shot (median): {cpu[1]:.2f} s with 1 worker, {cpu[2]:.2f} s with 2; cores kept busy "
+              f"(median): {cores[1]:.2f} with 1 worker, {cores[2]:.2f} with 2.", "",
               f"Scheduler and worker cost per task ({EMPTY_TASKS} empty tasks, 1 worker): "
               f"{1000 * overhead:.2f} ms.", ""]
     text = "\n".join(lines)

@@ -19,7 +19,8 @@ import time
 
 import psutil
 import pytest
-from distributed import Client
+import dask
+from distributed import Client, LocalCluster
 
 from fitting import REPO, add, run, setup
 from test_fit import LAMPS_TRUTH, PIER_TRUTH, W, _lamp_patterns
@@ -161,6 +162,21 @@ def test_other_refusals(tmp_path, capsys):
     with ResultsFile(results):            # what a batch holds while it writes there
         code, _, err = run(capsys, "batch", manifest, "--results", results)
     assert code == 5 and err == f"usdfog: error: --results {results}: another usdfog batch is writing it\n"
+
+
+def test_a_cluster_that_cannot_be_used_exits_9(tmp_path, capsys):
+    manifest = _manifest(tmp_path / "shots.jsonl", [{"stage": "a.usda"}])
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):   # nothing listens on port 1
+        code, _, err = run(capsys, "batch", manifest, "--scheduler", "tcp://127.0.0.1:1")
+    assert code == 9 and err.startswith("usdfog: error: --scheduler tcp://127.0.0.1:1: cannot connect (")
+    assert err.count("\n") == 1
+    # A worker of two threads would share the process's one GL context between them: refused.
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp", host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        code, _, err = run(capsys, "batch", manifest, "--scheduler", cluster.scheduler_address)
+    assert code == 9 and err.startswith("usdfog: error: worker tcp://127.0.0.1:") and err.count("\n") == 1
+    assert "has 2 threads; usdfog's GL context is one per process and not thread-safe: start workers with " \
+           "--nthreads 1" in err
 
 
 def test_the_manifest_knows_every_field_of_the_job():
