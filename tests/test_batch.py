@@ -27,6 +27,7 @@ from test_fit import LAMPS_TRUTH, PIER_TRUTH, W, _lamp_patterns
 
 from pipeline import farm
 from usdfog import job
+from usdfog.batch import read_manifest
 from usdfog.batch.results import ResultsFile
 
 FAST = {"steps": 32, "max_evals": 300}
@@ -177,6 +178,18 @@ def test_a_cluster_that_cannot_be_used_exits_9(tmp_path, capsys):
     assert code == 9 and err.startswith("usdfog: error: worker tcp://127.0.0.1:") and err.count("\n") == 1
     assert "has 2 threads; usdfog's GL context is one per process and not thread-safe: start workers with " \
            "--nthreads 1" in err
+
+
+def test_a_toml_manifest_names_its_shots_by_their_lines_with_paths_from_its_folder(tmp_path):
+    manifest = tmp_path / "show" / "shots.toml"
+    manifest.parent.mkdir()
+    manifest.write_text('# the show\n[[shot]]\nstage = "sh010/shot.usda"\nlayers = ["sh010/fit.usda"]\n\n'
+                        '[[shot]]\nstage = "/abs/sh020.usda"\nout = "../out/sh020.fogfit.usda"\nsteps = 64\n')
+    first, second = read_manifest(manifest)
+    assert (first.line, second.line) == (2, 6)
+    assert first.job.stage == tmp_path / "show/sh010/shot.usda" and first.job.layers == (tmp_path / "show/sh010/fit.usda",)
+    assert second.job.stage == pathlib.Path("/abs/sh020.usda") and second.job.out == tmp_path / "out/sh020.fogfit.usda"
+    assert second.job.trials.steps == 64
 
 
 def test_the_manifest_knows_every_field_of_the_job():
