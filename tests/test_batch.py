@@ -157,6 +157,9 @@ def test_other_refusals(tmp_path, capsys):
     manifest = _manifest(tmp_path / "shots.jsonl", [{"stage": "a.usda"}])
     code, _, err = run(capsys, "batch", manifest, "--workers", 2, "--scheduler", "tcp://127.0.0.1:1")
     assert code == 2 and "--workers: a cluster at --scheduler has the workers it has" in err
+    code, _, err = run(capsys, "batch", manifest, "--scheduler", "farm01")
+    assert code == 2 and err == ("usdfog: error: --scheduler farm01: not a scheduler address (missing port number "
+                                 "in address 'farm01')\n")
     code, _, err = run(capsys, "batch", manifest, "--results", manifest)
     assert code == 5 and err == f"usdfog: error: --results {manifest}: is the manifest\n"
     results = tmp_path / "results.jsonl"

@@ -76,19 +76,21 @@ def connect(scheduler: str | None = None, workers: int | None = None,
     CPU count) made for the batch and closed after it; every worker has its GL context."""
     logging.getLogger("distributed").setLevel(logs)
     with dask.config.set(CONFIG), contextlib.ExitStack() as stack:
-        try:
-            if scheduler is None:
+        if scheduler is None:
+            try:
                 cluster = stack.enter_context(LocalCluster(
                     n_workers=workers or cpu_count(), threads_per_worker=1, processes=True, host="127.0.0.1",
                     scheduler_port=0, dashboard_address="127.0.0.1:0", silence_logs=logs))
-                client = stack.enter_context(Client(cluster))
-            else:
+            except (OSError, RuntimeError, TimeoutError) as exc:    # Dask's "Cluster failed to start"
+                raise ClusterError(f"cannot start a LocalCluster ({_one_line(exc)})") from None
+            client = stack.enter_context(Client(cluster))
+        else:
+            try:
                 client = stack.enter_context(Client(scheduler))
-        except ValueError as exc:
-            raise UsageError(f"--scheduler {scheduler}: not a scheduler address ({exc})") from None
-        except (OSError, TimeoutError) as exc:
-            where = f"--scheduler {scheduler}: cannot connect" if scheduler else "cannot start a LocalCluster"
-            raise ClusterError(f"{where} ({' '.join(str(exc).split()) or type(exc).__name__})") from None
+            except ValueError as exc:
+                raise UsageError(f"--scheduler {scheduler}: not a scheduler address ({_one_line(exc)})") from None
+            except (OSError, TimeoutError) as exc:
+                raise ClusterError(f"--scheduler {scheduler}: cannot connect ({_one_line(exc)})") from None
         try:
             client.register_plugin(GLContext())
         except UsdFogError:
@@ -96,6 +98,10 @@ def connect(scheduler: str | None = None, workers: int | None = None,
         except Exception as exc:      # a worker that cannot even load usdfog's plugin
             raise ClusterError(f"the workers cannot run usdfog ({type(exc).__name__}: {exc})") from None
         yield client
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def dashboard(client: Client) -> str | None:
