@@ -130,9 +130,15 @@ def stream(client: Client, shots: list[Shot], resume: bool = False) -> Iterator[
     # one manifest on one cluster apart.
     futures = {client.submit(fit_shot, shot.job, resume, key=f"fit-{shot.line}-{uuid.uuid4().hex}"): shot
                for shot in shots}
-    for future, result in as_completed(futures, with_results=True, raise_errors=False):
-        shot = futures.pop(future)         # dropping the future releases its result on the cluster
-        yield {"line": shot.line, **(_lost(shot, result) if isinstance(result, BaseException) else result)}
+    finished = as_completed(futures, with_results=True, raise_errors=False)
+    try:
+        for future, result in finished:
+            shot = futures.pop(future)         # dropping the future releases its result on the cluster
+            yield {"line": shot.line, **(_lost(shot, result) if isinstance(result, BaseException) else result)}
+    finally:
+        if futures:     # interrupted: cancel the rest first, so that nothing still waits on a closing cluster
+            finished.clear()
+            client.cancel(list(futures))
 
 
 def run_batch(manifest, options: BatchOptions = BatchOptions(), emit: Callable[[dict], None] = lambda r: None,
@@ -151,7 +157,7 @@ def run_batch(manifest, options: BatchOptions = BatchOptions(), emit: Callable[[
         link = dashboard(client)
         if progress is not None:
             progress(tally.progress(link))
-        for result in stream(client, shots, options.resume):
+        for result in stack.enter_context(contextlib.closing(stream(client, shots, options.resume))):
             tally.add(result)
             if results is not None:
                 results.write(result)
