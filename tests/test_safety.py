@@ -95,6 +95,13 @@ def test_a_killed_fit_leaves_no_partial_output(case, tmp_path, signum):
             assert _layer_is_whole(out)
         else:
             assert not out.exists() or _layer_is_whole(out)
+        # Before the CLI's handlers are in, the signal ends the process at once; after, it says so.
+        said = {signal.SIGTERM: (143, "usdfog: terminated (SIGTERM)\n"),
+                signal.SIGINT: (130, "usdfog: interrupted (SIGINT)\n")}.get(signum)
+        if said and job.returncode > 0:
+            assert (job.returncode, err[-len(said[1]):]) == said, err
+        elif job.returncode != 0:
+            assert job.returncode == -signum
         listed = _sublayers(shot)
         assert listed in (["./street_lamps.usda"], ["./fit.usda", "./street_lamps.usda"])
         assert ("./fit.usda" in listed) == out.exists()

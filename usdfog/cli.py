@@ -503,8 +503,17 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, raised where Python runs next so that every `with` block cleans up on its way out."""
 
 
+_SIGNALLED: list[int] = []   # the signals that interrupted this run (typer returns 130 for any)
+
+
 def _terminate(signum, frame):
+    _SIGNALLED.append(signum)
     raise Terminated()
+
+
+def _interrupt(signum, frame):
+    _SIGNALLED.append(signum)
+    raise KeyboardInterrupt()
 
 
 def _usage_line(exc: typer.TyperException) -> str:
@@ -545,9 +554,12 @@ def main(argv: list[str] | None = None) -> int:
     handlers = {}
     if threading.current_thread() is threading.main_thread():
         handlers = {signal.SIGTERM: signal.signal(signal.SIGTERM, _terminate),
-                    signal.SIGINT: signal.signal(signal.SIGINT, signal.default_int_handler)}
+                    signal.SIGINT: signal.signal(signal.SIGINT, _interrupt)}
+    _SIGNALLED.clear()
     try:
         result = app(args=argv, prog_name="usdfog", standalone_mode=False)
+        if _SIGNALLED:     # typer (0.2x) turned the interrupt into a plain exit status 130
+            raise Terminated() if _SIGNALLED[0] == signal.SIGTERM else KeyboardInterrupt()
         return result if isinstance(result, int) else 0
     except typer.Exit as exc:
         return exc.exit_code
