@@ -46,8 +46,14 @@ def _options(
                                           help="Print usdfog's version and exit.")] = False,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Say more: the model the fit chose.")] = False,
     quiet: Annotated[bool, typer.Option("-q", "--quiet", help="Errors only: no warnings, notes or progress.")] = False,
+    ocio_config: Annotated[Optional[str], typer.Option("--ocio-config", metavar="CONFIG", help="OpenColorIO config "
+                                                       "(a file, or a built-in's ocio:// URI; default: $OCIO, else "
+                                                       "the built-in CG config).")] = None,
 ):
+    from .images import use_config
+
     _Verbosity.level = -1 if quiet else 1 if verbose else 0
+    use_config(ocio_config)
 
 def _resolved(value):
     """Paths as the asset resolver finds them (usd.stage.resolve: search paths too), one or a list."""
@@ -100,11 +106,11 @@ def _colorspace(value: Optional[str]) -> Optional[str]:
     return value
 
 
-def _view(value: str) -> str:
-    """Option callback: a view of the sRGB display."""
-    from .images import views
-    if value not in views():
-        raise typer.BadParameter(f"{value!r} is not a view of the sRGB display ({', '.join(views())})")
+def _view(value: Optional[str]) -> Optional[str]:
+    """Option callback: a view of the OCIO config's display."""
+    from .images import display, views
+    if value is not None and value not in views():
+        raise typer.BadParameter(f"{value!r} is not a view of the display {display()!r} ({', '.join(views())})")
     return value
 
 
@@ -128,7 +134,9 @@ def render(
                                                        f"(default: {DEFAULT_TOLERANCE}).")] = None,
     time_code: TimeOpt = None,
     shadows: Annotated[bool, typer.Option(help="Shadow maps for god rays and cast shadows.")] = True,
-    view: Annotated[str, typer.Option(callback=_view, help="OpenColorIO view of the sRGB display, for .png.")] = "Un-tone-mapped",
+    view: Annotated[Optional[str], typer.Option(callback=_view, show_default=False, help="OpenColorIO view of the "
+                                                "display, for .png (default: Un-tone-mapped, or the config's "
+                                                "default view where it has none such).")] = None,
     aovs: Annotated[bool, typer.Option("--aovs", help="Write a multi-layer .exr: beauty, surface, fog (per light "
                                        "and ambient), transmittance.")] = False,
 ):

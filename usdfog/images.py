@@ -16,16 +16,83 @@ from scipy import ndimage
 from .errors import InputError, OutputError
 from .outputs import atomic_path, check_writable
 
-OCIO_CONFIG = "ocio://cg-config-latest"     # OCIO's built-in CG config
-SCENE_LINEAR = "Linear Rec.709 (sRGB)"      # the rendering colour space: UsdLux colours are Rec.709 primaries
+# Colour goes through one OCIO config: `--ocio-config` (use_config), else $OCIO, else OCIO's built-in
+# CG config. usdfog renders in linear Rec.709 (UsdLux colours are Rec.709 primaries): the config's
+# colour space that is the built-in one's SCENE_LINEAR. Display-referred values are the config's
+# DISPLAY where it has one, else its default display, through DEFAULT_VIEW where that display has it, else
+# the display's default view.
+BUILTIN_CONFIG = "ocio://cg-config-latest"
+SCENE_LINEAR = "Linear Rec.709 (sRGB)"      # the built-in config's name for the rendering colour space
 DISPLAY = "sRGB - Display"
 DEFAULT_VIEW = "Un-tone-mapped"             # the plain sRGB encoding; "ACES 2.0 - SDR 100 nits (Rec.709)" tone-maps
 OUTPUT_FORMATS = (".exr", ".png")
+_CHOSEN: list[tuple[str, str] | None] = [None]     # (config, where it came from), set by use_config
+
+
+def use_config(config: str | None):
+    """Make `config` (a file path or an ocio:// URI; None: $OCIO, else the built-in config) the one
+    every colour conversion uses; a given one is checked now (InputError naming it), $OCIO when a
+    conversion first needs it."""
+    _CHOSEN[0] = (config, "--ocio-config") if config else None
+    if config:
+        scene_linear()
+
+
+def config_source() -> tuple[str, str]:
+    """(the config in use, where it came from: --ocio-config, $OCIO or built-in)."""
+    if _CHOSEN[0] is not None:
+        return _CHOSEN[0]
+    if os.environ.get("OCIO"):
+        return os.environ["OCIO"], "$OCIO"
+    return BUILTIN_CONFIG, "built-in"
+
+
+def _config() -> ocio.Config:
+    return _load(*config_source())
 
 
 @functools.cache
-def _config() -> ocio.Config:
-    return ocio.Config.CreateFromFile(OCIO_CONFIG)
+def _load(name: str, where: str) -> ocio.Config:
+    try:
+        return ocio.Config.CreateFromFile(name)
+    except (ocio.Exception, ocio.ExceptionMissingFile) as exc:
+        raise InputError(f"OCIO config {name} ({where}): cannot be read ({' '.join(str(exc).split())[:200]})") from None
+
+
+@functools.cache
+def _builtin() -> ocio.Config:
+    return ocio.Config.CreateFromFile(BUILTIN_CONFIG)
+
+
+def as_config_space(builtin_name: str) -> str | None:
+    """The config's name for a colour space of the built-in config (the same one by name, else the
+    one OCIO identifies as equivalent), None where it has none."""
+    config = _config()
+    if config.getColorSpace(builtin_name) is not None:
+        return config.getColorSpace(builtin_name).getName()
+    try:
+        return ocio.Config.IdentifyBuiltinColorSpace(config, _builtin(), builtin_name) or None
+    except ocio.Exception:
+        return None
+
+
+def scene_linear() -> str:
+    """The config's linear Rec.709 colour space, which renders are in."""
+    name = as_config_space(SCENE_LINEAR)
+    if name is None:
+        config, where = config_source()
+        raise InputError(f"OCIO config {config} ({where}): has no linear Rec.709 colour space (usdfog renders "
+                         f"in one; OCIO identifies none as the built-in {SCENE_LINEAR!r})")
+    return name
+
+
+def display() -> str:
+    config = _config()
+    return DISPLAY if DISPLAY in config.getDisplays() else config.getDefaultDisplay()
+
+
+def default_view() -> str:
+    return DEFAULT_VIEW if DEFAULT_VIEW in views() else _config().getDefaultView(display())
 
 
 def image_size(path) -> tuple[int, int] | None:
@@ -45,21 +112,29 @@ def is_colorspace(name: str) -> bool:
 
 
 def views() -> tuple[str, ...]:
-    """The views of the sRGB display in the OCIO config."""
-    return tuple(_config().getViews(DISPLAY))
+    """The views of the display (display()) in the OCIO config."""
+    return tuple(_config().getViews(display()))
+
+
+def _display_processor(view: str | None, source: str | None = None):
+    return _processor(config_source(), view, source, False)
 
 
 @functools.cache
-def _display_processor(view: str, source: str = SCENE_LINEAR):
-    config = _config()
-    if view not in config.getViews(DISPLAY):
-        raise OutputError(f"--view {view!r}: not a view of {DISPLAY!r} ({', '.join(config.getViews(DISPLAY))})")
-    transform = ocio.DisplayViewTransform(src=source, display=DISPLAY, view=view)
+def _processor(config_key, view: str | None, source: str | None, inverse: bool):
+    """A CPU processor from `source` (default: scene_linear()) to the display's `view` (default:
+    default_view()), or back; cached per config."""
+    config, shown = _config(), display()
+    view, source = view or default_view(), source or scene_linear()
+    if view not in config.getViews(shown):
+        raise OutputError(f"--view {view!r}: not a view of {shown!r} ({', '.join(config.getViews(shown))})")
+    transform = ocio.DisplayViewTransform(src=source, display=shown, view=view,
+                                          direction=ocio.TRANSFORM_DIR_INVERSE if inverse else ocio.TRANSFORM_DIR_FORWARD)
     return config.getProcessor(transform).getDefaultCPUProcessor()
 
 
-def display_encode(linear_rgb: np.ndarray, view: str = DEFAULT_VIEW) -> np.ndarray:
-    """Scene-linear RGB -> display-referred RGB in [0, 1] for the sRGB display."""
+def display_encode(linear_rgb: np.ndarray, view: str | None = None) -> np.ndarray:
+    """Scene-linear RGB -> display-referred RGB in [0, 1] for the display (default: its view)."""
     pixels = np.ascontiguousarray(linear_rgb, dtype=np.float32).copy()
     _display_processor(view).applyRGB(pixels)
     return np.clip(pixels, 0.0, 1.0)
@@ -79,7 +154,7 @@ def check_output(path: str | os.PathLike, formats=OUTPUT_FORMATS) -> pathlib.Pat
     return path
 
 
-def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, view: str = DEFAULT_VIEW,
+def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, view: str | None = None,
                 metadata: dict[str, str] | None = None) -> pathlib.Path:
     """Write (H, W, 3) scene-linear RGB as EXR (linear, 32-bit float) or PNG (display-referred, 8 bit)."""
     path = check_output(path)
@@ -126,7 +201,7 @@ def read_exr(path: str | os.PathLike) -> np.ndarray:
 
 DEFAULT_LDR_COLORSPACE = "sRGB Encoded Rec.709 (sRGB)"
 CLIP_LEVEL = 250.0 / 255.0       # an LDR channel at or above this is taken as clipped
-_CHROMATICITIES = {              # EXR chromaticities (red x, y) -> colour space
+_CHROMATICITIES = {              # EXR chromaticities (red x, y) -> colour space (the built-in config's name)
     (0.64, 0.33): SCENE_LINEAR,
     (0.7347, 0.2653): "ACES2065-1",
     (0.713, 0.293): "ACEScg",
@@ -160,7 +235,7 @@ def _exr_colorspace(header: dict) -> str | None:
         red = tuple(round(float(c), 4) for c in list(chroma)[:2])
         for key, name in _CHROMATICITIES.items():
             if abs(red[0] - key[0]) < 2e-3 and abs(red[1] - key[1]) < 2e-3:
-                return name
+                return as_config_space(name) or name
     return None
 
 
@@ -265,7 +340,7 @@ def _read_exr_pixels(path: pathlib.Path, colorspace: str):
         if pixels is None:
             names = ", ".join(channels)
             raise _Unreadable(f"no RGB or Y channels ({names[:120]})")
-    source = colorspace or _exr_colorspace(header) or SCENE_LINEAR
+    source = colorspace or _exr_colorspace(header) or scene_linear()
     return pixels, source, np.zeros(pixels.shape[:2], dtype=bool), None
 
 
@@ -295,10 +370,10 @@ def _read_ldr_pixels(path: pathlib.Path, colorspace: str):
     pixels = np.repeat(data[..., :1], 3, -1) if spec.nchannels < 3 else data[..., :3]
     integer = spec.format.basetype in (oiio.UINT8, oiio.UINT16, oiio.UINT32, oiio.INT8, oiio.INT16)
     clipped = (pixels >= CLIP_LEVEL).any(axis=-1) if integer else np.zeros(pixels.shape[:2], bool)
-    return pixels, colorspace or DEFAULT_LDR_COLORSPACE, clipped, subsampling
+    return pixels, colorspace or as_config_space(DEFAULT_LDR_COLORSPACE) or DEFAULT_LDR_COLORSPACE, clipped, subsampling
 
 
-def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAULT_VIEW) -> Target:
+def read_target(path: str | os.PathLike, colorspace: str = "", view: str | None = None) -> Target:
     """Read a target image and bring it to the display encoding renders are compared in.
 
     A file that is missing, not a regular file, empty, damaged (a truncated PNG, EXR or JPEG:
@@ -331,8 +406,9 @@ def read_target(path: str | os.PathLike, colorspace: str = "", view: str = DEFAU
     if not (pixels > 0).any():
         raise InputError(f"target image {path}: is all black")
     if not _config().getColorSpace(source):
-        raise InputError(f"target image {path}: unknown colour space {source!r} (an OCIO CG-config name, "
-                         f"e.g. {SCENE_LINEAR!r} or {DEFAULT_LDR_COLORSPACE!r})")
+        config, where = config_source()
+        raise InputError(f"target image {path}: unknown colour space {source!r} (a colour space of the OCIO "
+                         f"config {config} ({where}), e.g. {scene_linear()!r})")
     display = np.ascontiguousarray(pixels, dtype=np.float32).copy()
     try:
         processor = _display_processor(view, source)
@@ -365,15 +441,8 @@ def noise_level(display: np.ndarray, clipped: np.ndarray | None = None) -> float
     return float(np.median(levels))
 
 
-@functools.cache
-def _linearize_processor(view: str):
-    transform = ocio.DisplayViewTransform(src=SCENE_LINEAR, display=DISPLAY, view=view,
-                                          direction=ocio.TRANSFORM_DIR_INVERSE)
-    return _config().getProcessor(transform).getDefaultCPUProcessor()
-
-
-def display_decode(display_rgb: np.ndarray, view: str = DEFAULT_VIEW) -> np.ndarray:
+def display_decode(display_rgb: np.ndarray, view: str | None = None) -> np.ndarray:
     """Display-referred RGB back to scene-linear (the inverse of `display_encode` below its clip)."""
     pixels = np.ascontiguousarray(display_rgb, dtype=np.float32).copy()
-    _linearize_processor(view).applyRGB(pixels)
+    _processor(config_source(), view, None, True).applyRGB(pixels)
     return pixels

@@ -1,0 +1,43 @@
+"""The OCIO config: --ocio-config over $OCIO over the built-in one, any display and view of it."""
+
+import numpy as np
+import OpenImageIO as oiio
+import PyOpenColorIO as ocio
+
+from fitting import REPO, run
+
+STAGE = REPO / "examples/street_lamps/street_lamps.usda"
+RENDER = ["render", STAGE, "--resolution", "60x40", "--steps", "8"]
+
+
+def _renamed_config(path):
+    """The built-in studio config with its sRGB display and its linear Rec.709 colour space renamed,
+    as a studio's own config names them: usdfog must find them by what they are, not by name."""
+    text = ocio.Config.CreateFromFile("ocio://studio-config-latest").serialize()
+    text = text.replace("sRGB - Display", "Studio Monitor").replace("Linear Rec.709 (sRGB)", "Linear BT.709")
+    path.write_text(text)
+    return path
+
+
+def _pixels(path):
+    return oiio.ImageBuf(str(path)).get_pixels(oiio.FLOAT)
+
+
+def test_ocio_is_honoured_and_ocio_config_overrides_it(tmp_path, capsys, monkeypatch):
+    assert run(capsys, *RENDER, "-o", tmp_path / "builtin.png")[0] == 0
+    config = _renamed_config(tmp_path / "studio.ocio")
+    monkeypatch.setenv("OCIO", str(config))
+    code, _, err = run(capsys, *RENDER, "-o", tmp_path / "studio.png")
+    assert code == 0, err
+    # The same sRGB encoding of the same linear Rec.709, found under other names.
+    assert np.abs(_pixels(tmp_path / "studio.png") - _pixels(tmp_path / "builtin.png")).max() <= 1 / 255
+    code, _, err = run(capsys, *RENDER, "-o", tmp_path / "raw.png", "--view", "Raw")
+    assert code == 0, err
+    code, _, err = run(capsys, *RENDER, "-o", tmp_path / "x.png", "--view", "Nope")
+    assert code == 2 and "'Nope' is not a view of the display 'Studio Monitor'" in err
+    monkeypatch.setenv("OCIO", str(tmp_path / "missing.ocio"))
+    code, _, err = run(capsys, *RENDER, "-o", tmp_path / "y.png")
+    assert code == 3 and err.startswith(f"usdfog: error: OCIO config {tmp_path / 'missing.ocio'} ($OCIO): cannot be read")
+    code, _, err = run(capsys, "--ocio-config", "ocio://cg-config-latest", *RENDER, "-o", tmp_path / "z.png")
+    assert code == 0, err
+    assert np.array_equal(_pixels(tmp_path / "z.png"), _pixels(tmp_path / "builtin.png"))
