@@ -340,9 +340,9 @@ def test_no_supported_light(capfd, tmp_path, out, lights):
 
 
 def test_unknown_output_format(capfd, base, tmp_path):
-    output = tmp_path / "out.jpg"
+    output = tmp_path / "out.bmp"
     guard = Untouched(base, output)
-    assert_one_line_error(*run(capfd, "render", base, "-o", output, *FAST), OutputError.exit_code, "out.jpg")
+    assert_one_line_error(*run(capfd, "render", base, "-o", output, *FAST), OutputError.exit_code, "out.bmp")
     guard.check()
 
 

@@ -41,3 +41,23 @@ def test_ocio_is_honoured_and_ocio_config_overrides_it(tmp_path, capsys, monkeyp
     code, _, err = run(capsys, "--ocio-config", "ocio://cg-config-latest", *RENDER, "-o", tmp_path / "z.png")
     assert code == 0, err
     assert np.array_equal(_pixels(tmp_path / "z.png"), _pixels(tmp_path / "builtin.png"))
+
+
+def test_every_output_format_and_the_exr_s_colour_metadata(tmp_path, capsys):
+    """EXR linear float with Rec.709 chromaticities and the colour space; PNG, JPEG, TIFF (16 bit)
+    and DPX (10 bit) display-referred, all through OpenImageIO."""
+    bits = {"png": 8, "jpg": 8, "tif": 16, "dpx": 10}
+    for ext in ("exr", *bits):
+        code, _, err = run(capsys, *RENDER, "-o", tmp_path / f"a.{ext}")
+        assert code == 0, (ext, err)
+    spec = oiio.ImageInput.open(str(tmp_path / "a.exr")).spec()
+    assert spec.format == oiio.FLOAT and spec.getattribute("oiio:ColorSpace")
+    assert np.allclose(spec.getattribute("chromaticities"), (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290))
+    png = _pixels(tmp_path / "a.png")
+    for ext, depth in bits.items():
+        image = oiio.ImageInput.open(str(tmp_path / f"a.{ext}"))
+        spec = image.spec()
+        assert spec.get_int_attribute("oiio:BitsPerSample", 8 * spec.format.size()) == depth, ext
+        image.close()
+        # The same display values, to the coarser of the two quantisations (JPEG: its compression).
+        assert np.abs(_pixels(tmp_path / f"a.{ext}") - png).mean() < (3 if ext == "jpg" else 0.6) / 255, ext

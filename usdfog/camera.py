@@ -92,6 +92,12 @@ def project(camera: Camera, width: int, height: int, points: np.ndarray):
 
 def clip_from_world(camera: Camera, width: int, height: int) -> np.ndarray:
     """GL clip matrix whose NDC y runs down the image, so framebuffer row j is image row j."""
+    return np.diag([1.0, -1.0, 1.0, 1.0]) @ ndc_from_world(camera, width, height)
+
+
+def ndc_from_world(camera: Camera, width: int, height: int) -> np.ndarray:
+    """The camera's projection (column vectors, homogeneous): the image window to x, y in [-1, 1],
+    y up, the clipping range to z in [-1, 1] (OpenEXR's worldToNDC is its transpose)."""
     x0, x1, y0, y1 = window(camera, width, height)
     near, far = camera.clipping_range
     if camera.projection == "perspective":
@@ -107,5 +113,4 @@ def clip_from_world(camera: Camera, width: int, height: int) -> np.ndarray:
             [0, 2 / (y1 - y0), 0, -(y1 + y0) / (y1 - y0)],
             [0, 0, -2 / (far - near), -(far + near) / (far - near)],
             [0, 0, 0, 1]])
-    flip_y = np.diag([1.0, -1.0, 1.0, 1.0])
-    return flip_y @ proj @ np.linalg.inv(camera.world_from_camera)
+    return proj @ np.linalg.inv(camera.world_from_camera)

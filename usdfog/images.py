@@ -25,7 +25,7 @@ BUILTIN_CONFIG = "ocio://cg-config-latest"
 SCENE_LINEAR = "Linear Rec.709 (sRGB)"      # the built-in config's name for the rendering colour space
 DISPLAY = "sRGB - Display"
 DEFAULT_VIEW = "Un-tone-mapped"             # the plain sRGB encoding; "ACES 2.0 - SDR 100 nits (Rec.709)" tone-maps
-OUTPUT_FORMATS = (".exr", ".png")
+OUTPUT_FORMATS = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".dpx")
 _CHOSEN: list[tuple[str, str] | None] = [None]     # (config, where it came from), set by use_config
 
 
@@ -154,29 +154,45 @@ def check_output(path: str | os.PathLike, formats=OUTPUT_FORMATS) -> pathlib.Pat
     return path
 
 
+# Output formats: EXR is scene-linear 32-bit float; the others display-referred, in these bits.
+_DISPLAY_FORMATS = {".png": (oiio.UINT8, 8), ".jpg": (oiio.UINT8, 8), ".jpeg": (oiio.UINT8, 8),
+                    ".tif": (oiio.UINT16, 16), ".tiff": (oiio.UINT16, 16), ".dpx": (oiio.UINT16, 10)}
+REC709_CHROMATICITIES = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)   # R, G, B, white (D65) x, y
+
+
 def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, view: str | None = None,
-                metadata: dict[str, str] | None = None) -> pathlib.Path:
-    """Write (H, W, 3) scene-linear RGB as EXR (linear, 32-bit float) or PNG (display-referred, 8 bit)."""
+                metadata: dict | None = None) -> pathlib.Path:
+    """Write (H, W, 3) scene-linear RGB through OpenImageIO, atomically: EXR as linear 32-bit float
+    with its chromaticities and colour space, the other formats (OUTPUT_FORMATS) display-referred
+    through the display's `view`. `metadata`: attributes (strings, numbers; 4x4 arrays as matrices,
+    as EXR's worldToCamera and worldToNDC are)."""
     path = check_output(path)
+    suffix = path.suffix.lower()
     rgb = np.ascontiguousarray(linear_rgb, dtype=np.float32)
-    with atomic_path(path) as tmp:
-        if path.suffix.lower() == ".exr":
-            header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-            header.update(metadata or {})
-            with OpenEXR.File(header, {"RGB": rgb}) as exr:
-                exr.write(tmp)
+    if suffix == ".exr":
+        pixels, spec = rgb, oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 3, oiio.FLOAT)
+        spec.attribute("compression", "zip")
+        spec.attribute("chromaticities", oiio.TypeDesc("float[8]"), REC709_CHROMATICITIES)
+        spec.attribute("oiio:ColorSpace", scene_linear())
+    else:
+        kind, bits = _DISPLAY_FORMATS[suffix]
+        pixels, spec = display_encode(rgb, view), oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 3, kind)
+        if bits != 8 * (2 if kind == oiio.UINT16 else 1):
+            spec.attribute("oiio:BitsPerSample", bits)
+        spec.attribute("oiio:ColorSpace", f"{display()} / {view or default_view()}")
+    for key, value in (metadata or {}).items():
+        if isinstance(value, np.ndarray):
+            spec.attribute(key, oiio.TypeDesc("matrix"), tuple(np.asarray(value, dtype=np.float32).ravel()))
         else:
-            encoded = display_encode(rgb, view)
-            spec = oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 3, oiio.UINT8)
-            for key, value in (metadata or {}).items():
-                spec.attribute(key, value)
-            out = oiio.ImageOutput.create(tmp)
-            if out is None or not out.open(tmp, spec):
-                raise OutputError(f"{path}: cannot write PNG ({oiio.geterror() or 'no writer'})")
-            ok = out.write_image(encoded)
-            out.close()
-            if not ok:
-                raise OutputError(f"{path}: cannot write PNG ({oiio.geterror()})")
+            spec.attribute(key, value)
+    with atomic_path(path) as tmp:
+        out = oiio.ImageOutput.create(suffix.lstrip("."))
+        if out is None or not out.open(str(tmp), spec):
+            raise OutputError(f"{path}: cannot write ({oiio.geterror() or 'no writer for ' + suffix})")
+        ok = out.write_image(pixels)
+        out.close()
+        if not ok:
+            raise OutputError(f"{path}: cannot write ({oiio.geterror()})")
     return path
 
 
