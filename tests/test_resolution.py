@@ -45,3 +45,17 @@ def test_render_settings_resolution_is_the_default(tmp_path, capsys):
                      .replace("(96, 54)", "(0, 54)"))
     code, _, err = run(capsys, "render", stage, "-o", tmp_path / "b.exr", "--steps", 8)
     assert (code, err) == (4, "usdfog: error: /Render/Main.resolution: needs a positive width and height (is 0x54)\n")
+
+
+def test_inspect_says_the_time_it_read_and_the_medium_s_units(tmp_path, capsys):
+    stage = tmp_path / "shot.usda"
+    shutil.copyfile(STAGE, tmp_path / "street_lamps.usda")
+    stage.write_text('#usda 1.0\n(\n    metersPerUnit = 0.01\n    subLayers = [@./street_lamps.usda@]\n)\n'
+                     'over "World" {\n    over "Fog" {\n        float usdfog:extinction.timeSamples = { 1: 0.1, 3: 0.3 }\n'
+                     '    }\n}\n')
+    code, out, _ = run(capsys, "inspect", stage, "--time", 2)
+    assert code == 0 and out.splitlines()[0] == f"stage     {stage}  at time 2, metersPerUnit 0.01, upAxis Y"
+    assert "sigma_t 0.2 per scene unit (20 per metre)" in out
+    code, out, _ = run(capsys, "inspect", stage, "--json")
+    data = json.loads(out)
+    assert data["time"] is None and data["medium"]["units"]["extinctionPerMetre"] == "per metre (metersPerUnit 0.01)"

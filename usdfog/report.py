@@ -39,6 +39,9 @@ def describe(scene: Scene) -> dict:
         "medium": None if scene.medium is None else {
             "path": scene.medium.path, "extinction": scene.medium.extinction,
             "albedo": scene.medium.albedo, "ambient": scene.medium.ambient,
+            "extinctionPerMetre": scene.medium.extinction / scene.meters_per_unit,
+            "units": {"extinction": "per scene unit", "extinctionPerMetre": f"per metre (metersPerUnit "
+                      f"{scene.meters_per_unit:g})", "albedo": "ratio", "ambient": "nits"},
             "extent": [_round(scene.medium.box_min), _round(scene.medium.box_max)],
         },
         "geometry": {"meshes": len(scene.meshes), "triangles": scene.triangle_count},
@@ -49,7 +52,8 @@ def describe(scene: Scene) -> dict:
 def text(scene: Scene) -> str:
     d = describe(scene)
     c = d["camera"]
-    lines = [f"stage     {d['stage']}" + (f" @ time {d['time']}" if d["time"] is not None else ""),
+    lines = [f"stage     {d['stage']}  at time " + ("Default" if d["time"] is None else f"{d['time']:g}")
+             + f", metersPerUnit {d['metersPerUnit']:g}, upAxis {d['upAxis']}",
              f"camera    {c['path']}  {c['projection']}, focal {c['focalLength']:g}, aperture "
              f"{c['aperture'][0]:g} x {c['aperture'][1]:g}, clipping {c['clippingRange'][0]:g}..{c['clippingRange'][1]:g}"]
     for l in d["lights"]:
@@ -59,8 +63,9 @@ def text(scene: Scene) -> str:
         lines.append(f"light     {l['path']}  {l['kind']}, L = {l['emission']} nits, {what} = {l[key]}{spot}")
     m = d["medium"]
     if m:
-        lines.append(f"medium    {m['path']}  sigma_t {m['extinction']:g}/unit, albedo {m['albedo']:g}, "
-                     f"L_m {m['ambient']:g} nits, box {m['extent'][0]}..{m['extent'][1]}")
+        lines.append(f"medium    {m['path']}  sigma_t {m['extinction']:g} per scene unit ({m['extinctionPerMetre']:g} "
+                     f"per metre), albedo {m['albedo']:g}, L_m {m['ambient']:g} nits, box "
+                     f"{m['extent'][0]}..{m['extent'][1]}")
     else:
         lines.append("medium    none: no Volume with FogMediumAPI, rendering without fog")
     lines.append(f"geometry  {d['geometry']['meshes']} meshes, {d['geometry']['triangles']} triangles")
