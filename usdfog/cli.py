@@ -20,6 +20,7 @@ from . import __version__
 from .errors import NotConverged, UsageError, UsdFogError
 from .fit.evaluator import MODES, TrialOptions
 from .fit.optimize import METHODS
+from .fit.polish import POLISHES
 from .fit.solve import STARTS, FitOptions
 from .patterns import OBJECTIVES
 from .render import DEFAULT_TOLERANCE, RenderOptions
@@ -180,6 +181,7 @@ Method = Enum("Method", {name.replace("-", "_"): name for name in METHODS}, type
 TrialMode = Enum("TrialMode", {name: name for name in MODES}, type=str)
 Start = Enum("Start", {name: name for name in STARTS}, type=str)
 Objective = Enum("Objective", {name: name for name in OBJECTIVES}, type=str)
+Polish = Enum("Polish", {name: name for name in POLISHES}, type=str)
 
 
 class Kind(str, Enum):
@@ -362,6 +364,10 @@ def fit(
     smooth: Annotated[Optional[float], typer.Option(min=0.0, callback=_finite, show_default=False,
                                                     help="A sequence's temporal smoothness: the previous frame "
                                                     "weighs as this many frames of evidence (default 0: none).")] = None,
+    polish: Annotated[Optional[Polish], typer.Option(show_default=False, help="Then refit with a path tracer in "
+                                                     "the loop, for renderers that trace multiple scattering: "
+                                                     "pathtrace (Mitsuba 3, pip install 'usdfog[pathtrace]'); "
+                                                     "writes ambient 0 (default: none).")] = None,
     require_converged: Annotated[bool, typer.Option("--require-converged", help="Exit 7 and write nothing when the "
                                                     "fit does not converge.")] = False,
     fog_material: Annotated[bool, typer.Option(help="Also write the fog as a box with a MaterialX volume material "
@@ -378,7 +384,7 @@ def fit(
                                fog_material=fog_material,
                                objective=objective and objective.value, frames=frames, smooth=smooth,
                                method=method and method.value, max_evals=max_evals, start=start and start.value,
-                               trials=trials and trials.value, steps=steps)
+                               trials=trials and trials.value, steps=steps, polish=polish and polish.value)
     try:
         job = job_from_fields(fields)
     except ValueError as exc:   # the field the message names is the option of the same name
@@ -413,6 +419,12 @@ def fit(
             print(f"  {name} = {value}")
         for name, held in summary.undetermined.items():
             print(f"  {name}: undetermined by the patterns{held.trade_note}; kept at {held.value:g} ({held.kept} value)")
+        if summary.polish is not None:
+            p = summary.polish
+            held_out = ("" if p.held_out_initial is None else
+                        f", held-out error {255 * p.held_out_initial:.1f}/255 -> {255 * p.held_out_final:.1f}/255")
+            print(f"  path-traced polish: objective {p.objective_initial:.4g} -> {p.objective_final:.4g}{held_out}, "
+                  f"{p.renders} renders ({p.resolution[0]}x{p.resolution[1]}, {p.spp} spp), {p.seconds:.1f} s")
     if job.require_converged and not summary.converged:
         raise NotConverged(f"{stage}: {summary.message} (status {summary.status}; --require-converged: nothing written)")
 

@@ -16,6 +16,7 @@ import time
 from . import frames
 from .errors import InputError, OutputError, SceneError
 from .fit.evaluator import Evaluator, TrialOptions
+from .fit.polish import POLISHES, PolishOptions, PolishResult, apply, polish
 from .fit.problem import Problem
 from .fit.solve import FitOptions, FitResult, Held, Prior, Uncertainty, fit
 from .images import check_output, check_target_file, read_target
@@ -48,8 +49,10 @@ class FitJob:
     objective: str | None = None     # overrides the stage's usdfog:fit:objective
     frames: tuple[int, ...] = ()     # a sequence: frame F at time code F, the target's frame token filled in
     smooth: float = 0.0              # a sequence's temporal smoothness (solve.Prior's weight); 0: none
+    polish: str | None = None        # "pathtrace": refit with a path tracer in the loop (fit/polish.py); None: none
     options: FitOptions = FitOptions()
     trials: TrialOptions = TrialOptions()
+    polish_options: PolishOptions = PolishOptions()
 
     def __post_init__(self):
         if self.objective is not None and self.objective not in OBJECTIVES:
@@ -60,6 +63,10 @@ class FitJob:
             raise ValueError(f"smooth: must be finite and >= 0 (is {self.smooth})")
         if self.smooth and len(self.frames) < 2:
             raise ValueError("smooth: smooths a sequence; give frames")
+        if self.polish is not None and self.polish not in POLISHES:
+            raise ValueError(f"polish: {self.polish!r} is not one of {', '.join(POLISHES)}")
+        if self.polish is not None and self.frames:
+            raise ValueError("polish: polishes one frame (leave out frames)")
 
 
 OPTION_FIELDS = {"method": ("options", "method"), "max_evals": ("options", "max_evals"),
@@ -70,7 +77,7 @@ PATH_FIELDS = {"stage", "target", "out", "into", "report"}
 def job_from_fields(fields: dict) -> FitJob:
     """A job from flat fields, as `usdfog fit` names its options (manifests use the same names).
     None means "the default". Raises ValueError or TypeError naming the field."""
-    known = {f.name for f in dataclasses.fields(FitJob)} - {"options", "trials"} | set(OPTION_FIELDS)
+    known = {f.name for f in dataclasses.fields(FitJob)} - {"options", "trials", "polish_options"} | set(OPTION_FIELDS)
     unknown = sorted(set(fields) - known)
     if unknown:
         raise ValueError(f"unknown field {unknown[0]!r} (known: {', '.join(sorted(known))})")
@@ -144,10 +151,15 @@ class FitSummary:
     into: pathlib.Path | None
     report: pathlib.Path | None
     warnings: tuple[str, ...]
+    polish: PolishResult | None = None         # the path-traced polish, when the job asked for one:
+    fast: dict[str, object] | None = None      # then `parameters` are its values, these the fast fit's
 
     @property
     def converged(self) -> bool:
         return self.status == "converged"
+
+    def polish_json(self) -> dict | None:
+        return None if self.polish is None else {**self.polish.to_json(), "fast": self.fast}
 
     def to_json(self) -> dict:
         return {
@@ -166,6 +178,7 @@ class FitSummary:
             "model": self.model.to_json(),
             "into": None if self.into is None else str(self.into),
             "report": None if self.report is None else str(self.report),
+            "polish": self.polish_json(),
             "warnings": list(self.warnings),
         }
 
@@ -352,6 +365,9 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
         shot_files.pop(os.path.realpath(job.into), None)
         inputs.update({real: "a layer of the --into shot" for real in shot_files if real not in inputs})
     out, report = _check_outputs(job, inputs)
+    if job.polish is not None:       # before any work: the path tracer must be there
+        from . import pathtrace
+        pathtrace.require()
     hashes = {real: _sha256(real) for real in inputs if os.path.isfile(real)}
     if job.objective is not None:
         settings = dataclasses.replace(settings, objective=job.objective)
@@ -372,11 +388,16 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 previous = done[-1].result if done else None
                 result = fit(problem, evaluator, job.options, callback=progress,
                              warm=previous.parameters if previous else None, prior=_prior(job, previous))
-                summary = _summary(job, stage_path, out, report, problem, evaluator, result,
-                                   time.perf_counter() - frame_started)
-                if report is not None and not done:
+                if report is not None and not done:     # the fast fit's (its renders are usdfog's)
                     from .fit.report import write_report
                     write_report(outputs, report, problem, evaluator, result)
+                polished = fast = None
+                if job.polish is not None:
+                    polished, fast = polish(problem, result.parameters, result.held, job.polish_options,
+                                            callback=progress), result.x
+                    result = apply(problem, result, polished)
+                summary = _summary(job, stage_path, out, report, problem, evaluator, result,
+                                   time.perf_counter() - frame_started, polished, fast)
                 done.append(_Fitted(plate, summary, result, scene, target))
         finally:
             if evaluator is not None:
@@ -423,16 +444,19 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
 
 
 def _summary(job: FitJob, stage_path, out, report, problem: Problem, evaluator: Evaluator, result: FitResult,
-             seconds: float) -> FitSummary:
+             seconds: float, polished: PolishResult | None = None, fast: dict | None = None) -> FitSummary:
     warnings = [_held_warning(name, held) for name, held in result.held.items()]
     warnings += [f"{name}: the target's noise ({255 * problem.pixel_noise:.2g}/255 per pixel) leaves it uncertain "
                  f"by about {100 * u.relative:.2g}% (1 sigma)" for name, u in result.uncertainty.items()
                  if u.relative > UNCERTAIN]
     if not result.converged:
         warnings.append(f"not converged ({result.status}): {result.message}")
+    if polished is not None and polished.status != "done":
+        warnings.append(f"path-traced polish: {polished.message}")
     return FitSummary(
         stage=stage_path, output=out, method=job.options.method, status=result.status,
         message=result.message, objective_initial=result.initial_objective, objective_final=result.objective,
         threshold=result.threshold, evaluations=result.evaluations, seconds=seconds,
         parameters=result.x, undetermined=result.held, uncertainty=result.uncertainty,
-        model=model_choice(problem, evaluator, result), into=job.into, report=report, warnings=tuple(warnings))
+        model=model_choice(problem, evaluator, result), into=job.into, report=report, warnings=tuple(warnings),
+        polish=polished, fast=fast)

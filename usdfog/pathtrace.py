@@ -104,6 +104,12 @@ def available() -> bool:
     return True
 
 
+def require() -> None:
+    """RenderError (`MISSING`, or the variant's problem) unless Mitsuba can render here: for a job
+    to fail before its work."""
+    _mitsuba()
+
+
 def _mitsuba():
     """The mitsuba module with the variant set (scalar_rgb, or $USDFOG_MITSUBA_VARIANT)."""
     try:

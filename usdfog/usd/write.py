@@ -234,6 +234,7 @@ def provenance(summary, scene, target, job, hashes: dict[str, str], out: pathlib
     from .. import __version__
     base = pathlib.Path(os.path.realpath(out)).parent
     mpu = scene.meters_per_unit
+    polish = {} if getattr(summary, "polish", None) is None else {"polish": summary.polish_json()}
     return {
         "version": __version__,
         "user": getpass.getuser(),
@@ -261,6 +262,7 @@ def provenance(summary, scene, target, job, hashes: dict[str, str], out: pathlib
                          for k, h in summary.undetermined.items()},
         "lightUnits": LIGHT_UNITS,
         "model": summary.model.to_json(),
+        **polish,       # the path-traced polish's record, the fast fit's values among it
     }
 
 
