@@ -54,6 +54,6 @@ EXIT_CODES = {
     InputError.exit_code: "input file missing, unreadable or not a USD file",
     SceneError.exit_code: "stage content unusable: camera, lights or fog medium",
     OutputError.exit_code: "output cannot be written",
-    RenderError.exit_code: "GL device unavailable or render not finite",
+    RenderError.exit_code: "GL device or path tracer unavailable, or render not finite",
     NotConverged.exit_code: "the fit did not converge and --require-converged was given (nothing written)",
 }
