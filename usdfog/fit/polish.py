@@ -8,7 +8,7 @@ traces the multiply scattered light that L_m stands for, and has no L_m: rendere
 with are far off that target (docs/polish.md measures it), the fog brighter where multiple
 scattering adds to it and darker where L_m stood for more. So the polish sets L_m to 0 and refits
 sigma_t, rho and the fitted lights' emissions to the same patterns, with the path tracer rendering
-every trial. Plain data in (Problem, the fit's values, what it held), no pxr, no GL.
+every trial. Plain data in (Problem, the fit's values, what it held); no pxr, no GL context.
 
 How (variable projection, as scan.py does for the fast model):
 
