@@ -21,6 +21,7 @@ from . import frames
 from .errors import FieldError, InputError, OutputError, SceneError
 from .fit.evaluator import MODES, Evaluator, TrialOptions
 from .fit.optimize import METHODS
+from .fit.polish import POLISHES, PolishOptions, PolishResult, apply, polish
 from .fit.problem import Problem
 from .fit.solve import STARTS, FitOptions, FitResult, Held, Prior, Uncertainty, fit
 from .images import check_output, check_target_file, read_target
@@ -53,8 +54,10 @@ class FitJob:
     objective: str | None = None     # overrides the stage's usdfog:fit:objective
     frames: tuple[int, ...] = ()     # a sequence: frame F at time code F, the target's frame token filled in
     smooth: float = 0.0              # a sequence's temporal smoothness (solve.Prior's weight); 0: none
+    polish: str | None = None        # "pathtrace": refit with a path tracer in the loop (fit/polish.py); None: none
     options: FitOptions = FitOptions()
     trials: TrialOptions = TrialOptions()
+    polish_options: PolishOptions = PolishOptions()
 
     def __post_init__(self):
         if self.objective is not None and self.objective not in OBJECTIVES:
@@ -65,6 +68,10 @@ class FitJob:
             raise FieldError("smooth", f"must be finite and >= 0 (is {self.smooth})")
         if self.smooth and len(self.frames) < 2:
             raise FieldError("smooth", "smooths a sequence; give frames")
+        if self.polish is not None and self.polish not in POLISHES:
+            raise FieldError("polish", f"{self.polish!r} is not one of {', '.join(POLISHES)}")
+        if self.polish is not None and self.frames:
+            raise FieldError("polish", "polishes one frame (leave out frames)")
 
 
 OPTION_FIELDS = {"method": ("options", "method"), "max_evals": ("options", "max_evals"),
@@ -76,7 +83,7 @@ PATH_FIELDS = {"stage", "target", "out", "into", "report"}
 FIELD_KINDS = {**dict.fromkeys(PATH_FIELDS, "path"), "layers": "paths", "target_colorspace": "text",
                "time": "number", "require_converged": "flag", "fog_material": "flag", "max_evals": "count",
                "steps": "count", "method": tuple(METHODS), "start": STARTS, "trials": tuple(MODES),
-               "objective": OBJECTIVES, "frames": "frames", "smooth": "number"}
+               "objective": OBJECTIVES, "frames": "frames", "smooth": "number", "polish": tuple(POLISHES)}
 _EXPECTED = {"path": "a path (a string)", "paths": "a list of paths", "text": "a string", "number": "a number",
              "flag": "true or false", "count": "an integer",
              "frames": "frames as FIRST-LAST[xSTEP] (a string) or a list of frame numbers"}
@@ -199,10 +206,15 @@ class FitSummary:
     into: pathlib.Path | None
     report: pathlib.Path | None
     warnings: tuple[str, ...]
+    polish: PolishResult | None = None         # the path-traced polish, when the job asked for one:
+    fast: dict[str, object] | None = None      # then `parameters` are its values, these the fast fit's
 
     @property
     def converged(self) -> bool:
         return self.status == "converged"
+
+    def polish_json(self) -> dict | None:
+        return None if self.polish is None else {**self.polish.to_json(), "fast": self.fast}
 
     def to_json(self) -> dict:
         return {
@@ -221,6 +233,7 @@ class FitSummary:
             "model": self.model.to_json(),
             "into": None if self.into is None else str(self.into),
             "report": None if self.report is None else str(self.report),
+            "polish": self.polish_json(),
             "warnings": list(self.warnings),
         }
 
@@ -407,6 +420,9 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
         shot_files.pop(os.path.realpath(job.into), None)
         inputs.update({real: "a layer of the --into shot" for real in shot_files if real not in inputs})
     out, report = _check_outputs(job, inputs)
+    if job.polish is not None:       # before any work: the path tracer must be there
+        from . import pathtrace
+        pathtrace.require()
     hashes = {real: _sha256(real) for real in inputs if os.path.isfile(real)}
     if job.objective is not None:
         settings = dataclasses.replace(settings, objective=job.objective)
@@ -427,11 +443,16 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 previous = done[-1].result if done else None
                 result = fit(problem, evaluator, job.options, callback=progress,
                              warm=previous.parameters if previous else None, prior=_prior(job, previous))
-                summary = _summary(job, stage_path, out, report, problem, evaluator, result,
-                                   time.perf_counter() - frame_started)
-                if report is not None and not done:
+                if report is not None and not done:     # the fast fit's (its renders are usdfog's)
                     from .fit.report import write_report
                     write_report(outputs, report, problem, evaluator, result)
+                polished = fast = None
+                if job.polish is not None:
+                    polished, fast = polish(problem, result.parameters, result.held, job.polish_options,
+                                            callback=progress), result.x
+                    result = apply(problem, result, polished)
+                summary = _summary(job, stage_path, out, report, problem, evaluator, result,
+                                   time.perf_counter() - frame_started, polished, fast)
                 done.append(_Fitted(plate, summary, result, scene, target))
         finally:
             if evaluator is not None:
@@ -478,16 +499,19 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
 
 
 def _summary(job: FitJob, stage_path, out, report, problem: Problem, evaluator: Evaluator, result: FitResult,
-             seconds: float) -> FitSummary:
+             seconds: float, polished: PolishResult | None = None, fast: dict | None = None) -> FitSummary:
     warnings = [_held_warning(name, held) for name, held in result.held.items()]
     warnings += [f"{name}: the target's noise ({255 * problem.pixel_noise:.2g}/255 per pixel) leaves it uncertain "
                  f"by about {100 * u.relative:.2g}% (1 sigma)" for name, u in result.uncertainty.items()
                  if u.relative > UNCERTAIN]
     if not result.converged:
         warnings.append(f"not converged ({result.status}): {result.message}")
+    if polished is not None and polished.status != "done":
+        warnings.append(f"path-traced polish: {polished.message}")
     return FitSummary(
         stage=stage_path, output=out, method=job.options.method, status=result.status,
         message=result.message, objective_initial=result.initial_objective, objective_final=result.objective,
         threshold=result.threshold, evaluations=result.evaluations, seconds=seconds,
         parameters=result.x, undetermined=result.held, uncertainty=result.uncertainty,
-        model=model_choice(problem, evaluator, result), into=job.into, report=report, warnings=tuple(warnings))
+        model=model_choice(problem, evaluator, result), into=job.into, report=report, warnings=tuple(warnings),
+        polish=polished, fast=fast)
