@@ -23,6 +23,16 @@ struct Material {
 };
 
 layout(std430, binding = 1) readonly buffer Lights { Light lights[]; };
+
+// The kind of light i (LIGHT_*). frame.glsl is built per kind (LIGHT_KIND), so that its branches
+// on the kind fold away: llvmpipe runs both sides of every `if`, uniform or not.
+int light_kind(int i) {
+#ifdef LIGHT_KIND
+    return LIGHT_KIND;
+#else
+    return int(lights[i].position_kind.w);
+#endif
+}
 layout(std430, binding = 2) readonly buffer Materials { Material materials[]; };
 
 // Cube shadow-map faces: forward, right, up. The shadow pass and the lookup both read this table.

@@ -41,7 +41,13 @@ float ray_length_in_box(vec3 a, vec3 w) {
 }
 
 // UsdLux.ShapingAPI: cone with smoothstep softness, and focus with its tint.
+// frame.glsl built with SHAPING 0 (lights without ShapingAPI) skips it at compile time.
 vec3 shaping_factor(Light light, vec3 emission_dir) {
+#ifdef SHAPING
+#if SHAPING == 0
+    return vec3(1.0);
+#endif
+#endif
     if (light.shaping.w < 0.5) return vec3(1.0);
     float cos_off = dot(emission_dir, light.axis_radius.xyz);
     float theta = acos(clamp(cos_off, -1.0, 1.0));
@@ -80,7 +86,7 @@ float cube_visibility(vec3 v, int slot) {
 float visibility(int i, vec3 x) {
     int slot = int(lights[i].intensity_slot.w);
     if (!shadows || slot < 0) return 1.0;
-    if (int(lights[i].position_kind.w) == LIGHT_SPHERE) return cube_visibility(x - lights[i].position_kind.xyz, slot);
+    if (light_kind(i) == LIGHT_SPHERE) return cube_visibility(x - lights[i].position_kind.xyz, slot);
     float texel_tan = 2.0 / float(shadow_size);
     vec3 p = (lights[i].light_from_world * vec4(x, 1.0)).xyz;
     if (any(lessThan(p.xy, vec2(0.0))) || any(greaterThan(p.xy, vec2(1.0)))) return 1.0;

@@ -41,7 +41,7 @@ vec3 surface_term(int i, vec3 x, vec3 n, vec3 wo, Material m, out float light_pa
     vec3 wl;          // unit direction to the light
     vec3 E;           // irradiance per unit intensity on a surface facing the light
     float texel;      // world size of a shadow-map texel at x, for the normal offset
-    if (int(light.position_kind.w) == LIGHT_SPHERE) {
+    if (light_kind(i) == LIGHT_SPHERE) {
         vec3 to_light = light.position_kind.xyz - x;
         float dist = max(length(to_light), max(light.axis_radius.w, near_field));
         wl = to_light / length(to_light);
@@ -78,7 +78,7 @@ struct Nodes {
 Nodes nodes(int i, vec3 o, vec3 d, float ta, float tb) {
     Light light = lights[i];
     Nodes q;
-    if (int(light.position_kind.w) == LIGHT_SPHERE) {
+    if (light_kind(i) == LIGHT_SPHERE) {
         vec3 p = light.position_kind.xyz;
         q.b = dot(p - o, d);
         // Rays through the lamp's sphere see its glow as if they grazed it: bright but finite.
@@ -98,7 +98,7 @@ Nodes nodes(int i, vec3 o, vec3 d, float ta, float tb) {
 
 // The ray parameter t at quadrature coordinate u (theta for a sphere light, t for a distant one).
 float node_t(int i, Nodes q, float u) {
-    return int(lights[i].position_kind.w) == LIGHT_SPHERE ? q.b + q.h * tan(u) : u;
+    return light_kind(i) == LIGHT_SPHERE ? q.b + q.h * tan(u) : u;
 }
 
 // Where visibility changes between u_a (visibility v_a) and u_b: 4 halvings, to 1/16 of the span.
@@ -137,7 +137,7 @@ vec3 node(int i, vec3 o, vec3 d, float ta, Nodes q, int k, inout float v_lo, out
         }
         v_lo = v_hi;
     }
-    if (int(light.position_kind.w) == LIGHT_SPHERE) {
+    if (light_kind(i) == LIGHT_SPHERE) {
         vec3 to_x = x - light.position_kind.xyz;
         float dist = length(to_x);
         path = (t - ta) + min(ray_length_in_box(x, -to_x / dist), dist);

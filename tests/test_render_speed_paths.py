@@ -29,7 +29,7 @@ def test_light_batches_add_up_to_one_batch(scene, monkeypatch):
     with Renderer(scene, W, H) as renderer:
         q = Quadrature(panels=4, scan=64)
         one = renderer.render_frame(q).beauty
-        assert renderer.last_frame.batches == 1
+        assert renderer.last_frame.batches == len(set(renderer.light_paths()))   # a batch per kind of light
         monkeypatch.setattr(render_module, "_LOOP_BUDGET", q.loop_iterations(True) + 1)  # a light per batch
         split = renderer.render_frame(q).beauty
         assert renderer.last_frame.batches == len(scene.lights)

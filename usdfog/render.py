@@ -43,9 +43,11 @@ _KINDS = {"sphere": 0, "distant": 1}
 DEFAULT_TOLERANCE = 0.03    # display steps (of 255): the largest change the last doubling of the nodes may make
 TILE_PIXELS = 1 << 16       # pixels per dispatch of a frame render (bounded GPU buffers)
 _LOOP_BUDGET = 60000        # loop iterations a frame dispatch may plan for, under LLVMPIPE_LOOP_LIMIT
-_MAX_EDGES = 32             # MAX_EDGES of frame.glsl
-BLOCK = 8                   # texels per side of frame.glsl's shadow blocks, and scan samples per group
-BLOCK2 = 8                  # blocks per side of its coarse blocks, and groups per coarse group
+# scan.glsl's constants, passed to it as defines:
+_MAX_EDGES = 32             # shadow edges a ray keeps per light
+BLOCK_SHIFT = 3             # log2 of the texels per side of its shadow blocks (and cells per group)
+BLOCK2_SHIFT = 3            # log2 of the blocks per side of its coarse blocks (and groups per coarse group)
+BLOCK, BLOCK2 = 1 << BLOCK_SHIFT, 1 << BLOCK2_SHIFT
 _AOV_RECORD_LIMIT = 129     # vec4 records per pixel of an AOV dispatch (1 + 2 lights each)
 
 
@@ -123,13 +125,14 @@ class Quadrature:
             raise ValueError(f"panels must be at least 1, scan a multiple of {BLOCK * BLOCK2}, halvings at least 0")
 
 
-    def loop_iterations(self, shadowed: bool) -> int:
+    def loop_iterations(self, scanned: bool) -> int:
         """An upper bound on frame.glsl's loop iterations per light (the Gauss-Legendre loop counted
-        as if not unrolled)."""
-        intervals = _MAX_EDGES // 2 + 1 if shadowed else 1
-        work = (16 * self.panels + 2 * intervals) * (self.order + 1) + intervals + 1
-        scan = self.scan + self.scan // BLOCK + self.scan // (BLOCK * BLOCK2) + 2
-        return work + (scan + _MAX_EDGES * (self.halvings + 1) if shadowed else 0)
+        as if not unrolled): its panels, and for a light whose visibility is scanned scan.glsl's
+        walk (a step per cell, group or coarse group) and halvings."""
+        panels = 16 * self.panels + (_MAX_EDGES // 2 + 1 if scanned else 1)
+        work = panels * (self.order + 1) + 1
+        walk = self.scan + self.scan // BLOCK + self.scan // (BLOCK * BLOCK2) + 1
+        return work + (walk + _MAX_EDGES * (self.halvings + 1) + 1 if scanned else 0)
 
     def describe(self) -> str:
         return (f"Gauss-Legendre {self.panels} panels x {self.order} nodes, "
@@ -165,6 +168,32 @@ class FrameStats:
     unshadowed: tuple[int, ...]  # lights that skip visibility (nothing in their shadow maps reaches the fog)
 
 
+@dataclasses.dataclass(frozen=True, order=True)
+class LightPath:
+    """How frame.glsl integrates one light's in-scatter: the defines of the program built for it
+    (llvmpipe runs both sides of every branch, so what a light does not need is compiled out).
+
+    | field   | meaning |
+    |---|---|
+    | kind    | `_KINDS`: 0 sphere, 1 distant |
+    | scan    | its visibility is scanned along each ray (something in its shadow maps is in front of fog) |
+    | shaping | ShapingAPI applies (sphere lights) |
+    | in_fog  | a sphere light inside the fog box: its path to any point of fog lies in the fog |
+    """
+
+    kind: int
+    scan: bool
+    shaping: bool
+    in_fog: bool
+
+    def defines(self) -> dict[str, int]:
+        return {"LIGHT_KIND": self.kind, "SCAN": int(self.scan), "SHAPING": int(self.shaping),
+                "IN_FOG": int(self.in_fog)}
+
+    def name(self) -> str:
+        return "visibility scan" if self.scan else "no visibility"
+
+
 def _scene_bounds(scene: Scene) -> tuple[np.ndarray, float]:
     """Centre and radius of a sphere around the geometry, the fog box and the lights."""
     points = [m.positions.reshape(-1, 3) for m in scene.meshes]
@@ -178,6 +207,15 @@ def _scene_bounds(scene: Scene) -> tuple[np.ndarray, float]:
     lo, hi = allp.min(axis=0), allp.max(axis=0)
     centre = (lo + hi) / 2
     return centre, max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
+
+
+def _inside_box(point: np.ndarray, medium: Medium) -> bool:
+    """Whether `point` lies inside the fog box by more than float32 can blur (1e-4 of its size), so
+    that every segment from it to a point of fog lies in the fog."""
+    p = medium.box_from_world[:3, :3] @ np.asarray(point, np.float64) + medium.box_from_world[:3, 3]
+    lo, hi = np.asarray(medium.box_min, np.float64), np.asarray(medium.box_max, np.float64)
+    margin = 1e-4 * float(np.max(hi - lo))
+    return bool(np.all(p > lo + margin) and np.all(p < hi - margin))
 
 
 def _orthonormal_frame(forward: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -315,12 +353,11 @@ class Renderer:
         medium = self.scene.medium
         lights = self.scene.lights
         self._blocks = self._keep(self.ctx.texture((1, 1), 2, dtype="f4"))
-        self._blocks2 = self._keep(self.ctx.texture((1, 1), 2, dtype="f4"))
+        self._blocks2_row = 0
         if not self._shadowed or medium is None:
             return [False] * len(lights)
-        for texture in (self._blocks, self._blocks2):
-            self._resources.remove(texture)
-            texture.release()
+        self._resources.remove(self._blocks)
+        self._blocks.release()
         n = self._shadow_size
         atlas = np.frombuffer(self._atlas.read(), dtype=np.float32).reshape(n * len(lights), 6 * n)
         box_from_world = medium.box_from_world
@@ -398,10 +435,13 @@ class Renderer:
                         leave = exits(origins, np.broadcast_to(light.axis, origins.shape))
                     farthest[f] = np.maximum(farthest[f], leave.reshape(m, m))
             shadowed.append(bool((nearest < farthest * 1.01 + 1e-6 * self._radius).any()))
-        self._blocks = self._keep(self.ctx.texture((6 * nb, nb * len(lights)), 2, bounds.tobytes(), dtype="f4"))
+        # One texture, the coarse blocks below the fine ones: scan.glsl reads either with one lookup.
+        stacked = np.zeros((nb * len(lights) + nb2 * len(lights), 6 * nb, 2), dtype=np.float32)
+        stacked[:nb * len(lights)] = bounds
+        stacked[nb * len(lights):, :6 * nb2] = bounds2
+        self._blocks2_row = nb * len(lights)
+        self._blocks = self._keep(self.ctx.texture((6 * nb, len(stacked)), 2, stacked.tobytes(), dtype="f4"))
         self._blocks.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        self._blocks2 = self._keep(self.ctx.texture((6 * nb2, nb2 * len(lights)), 2, bounds2.tobytes(), dtype="f4"))
-        self._blocks2.filter = (moderngl.NEAREST, moderngl.NEAREST)
         return shadowed
 
     def _distant_frame(self, light: Light) -> tuple[np.ndarray, float]:
@@ -562,26 +602,49 @@ class Renderer:
         empty = np.zeros((0,), np.float32)
         return FrameParts(beauty, empty, empty, empty, empty)
 
-    def _frame_batches(self, quadrature: Quadrature, aovs: bool) -> list[tuple[int, int]]:
-        """Light batches [begin, end) whose loop iterations stay under llvmpipe's limit."""
-        n = len(self.scene.lights)
-        batches, begin, spent = [], 0, 0
+    def light_paths(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True) -> list[LightPath]:
+        """Per light, how frame.glsl integrates its in-scatter (`LightPath`)."""
+        lights = self.scene.lights if lights is None else tuple(lights)
+        medium = self.scene.medium if medium is True else medium
+        if not self._fog_shadowed_measured:
+            self._fog_shadowed = self._shadows_reaching_fog()
+            self._fog_shadowed_measured = True
+        paths = []
+        for i, light in enumerate(lights):
+            sphere = light.kind == "sphere"
+            paths.append(LightPath(kind=_KINDS[light.kind],
+                                   scan=medium is not None and self._shadowed and self._fog_shadowed[i],
+                                   shaping=sphere and light.shaping,
+                                   in_fog=sphere and medium is not None and _inside_box(light.position, medium)))
+        return paths
+
+    def _frame_batches(self, quadrature: Quadrature, aovs: bool, paths: list[LightPath]) -> list[tuple[LightPath, list[int]]]:
+        """Batches of lights that share a LightPath (in order of first appearance, lights in scene
+        order within one), each under llvmpipe's loop limit."""
         limit = _LOOP_BUDGET if self._loop_limited else math.inf
-        most = (_AOV_RECORD_LIMIT - 1) // 2 if aovs else n
-        for i in range(n):
-            cost = quadrature.loop_iterations(self._shadowed and self._fog_shadowed[i])
+        most = (_AOV_RECORD_LIMIT - 1) // 2 if aovs else len(paths)
+        batches = []
+        for path in dict.fromkeys(paths):
+            cost = quadrature.loop_iterations(path.scan)
             if cost >= limit:
                 raise RenderError(f"{self.scene.source}: {quadrature.describe()} needs {cost} loop iterations "
                                   f"per light, over llvmpipe's {LLVMPIPE_LOOP_LIMIT}; use a larger tolerance")
-            if i > begin and (spent + cost >= limit or i - begin >= most):
-                batches.append((begin, i))
-                begin, spent = i, 0
-            spent += cost
-        batches.append((begin, n))
+            members = [i for i, p in enumerate(paths) if p == path]
+            per_batch = max(1, min(most, int((limit - 1) // cost) if limit < math.inf else most))
+            batches += [(path, members[k:k + per_batch]) for k in range(0, len(members), per_batch)]
         return batches
 
+    def _frame_program(self, quadrature: Quadrature, aovs: bool, path: LightPath):
+        key = (quadrature.order, aovs, path)
+        if key not in self._frame_programs:
+            defines = {"ORDER": quadrature.order, **path.defines(), "MAX_EDGES": _MAX_EDGES,
+                       "BLOCK_SHIFT": BLOCK_SHIFT, "BLOCK2_SHIFT": BLOCK2_SHIFT, **({"AOVS": 1} if aovs else {})}
+            self._frame_programs[key] = self._keep(gl.compute(self.ctx, "frame.glsl", defines))
+        return self._frame_programs[key]
+
     def _frame_dispatch(self, pixels, quadrature: Quadrature, lights, medium, aovs: bool):
-        """(radiance (N, 3), parts or None, batch count) at pixels by frame.glsl, batch after batch."""
+        """(radiance (N, 3), parts or None, batch count) at pixels by frame.glsl, batch after batch.
+        The light table is uploaded in batch order, so that each batch is a range of it."""
         lights = self.scene.lights if lights is None else tuple(lights)
         if len(lights) != len(self.scene.lights):
             raise ValueError("lights must match the scene's lights one to one")
@@ -589,15 +652,8 @@ class Renderer:
         count = len(pixels)
         if count and (pixels.min() < 0 or (pixels[:, 0] >= self.width).any() or (pixels[:, 1] >= self.height).any()):
             raise ValueError("pixel outside the image")
-        if not self._fog_shadowed_measured:
-            self._fog_shadowed = self._shadows_reaching_fog()
-            self._fog_shadowed_measured = True
-        key = (quadrature.order, aovs)
-        if key not in self._frame_programs:
-            defines = {"ORDER": quadrature.order, **({"AOVS": 1} if aovs else {})}
-            self._frame_programs[key] = self._keep(gl.compute(self.ctx, "frame.glsl", defines))
-        program = self._frame_programs[key]
-        batches = self._frame_batches(quadrature, aovs) if lights else [(0, 0)]
+        paths = self.light_paths(lights, medium)
+        batches = self._frame_batches(quadrature, aovs, paths) if lights else [(LightPath(0, False, False, False), [])]
         radiance = np.zeros((count, 3), dtype=np.float32)
         n = len(lights)
         parts = None
@@ -609,40 +665,44 @@ class Renderer:
         groups = -(-count // _GROUP)
         if groups > _MAX_GROUPS:
             raise RenderError(f"{count} pixels exceed one dispatch ({_MAX_GROUPS * _GROUP}); render in tiles")
-        most_records = max(1 + 2 * (e - b) for b, e in batches) if aovs else 1
+        most_records = max(1 + 2 * len(members) for _, members in batches) if aovs else 1
         if self._ensure_buffers(count, 4 * most_records) or not np.array_equal(pixels, self._pixels):
             self._pixel_buffer.write(pixels.tobytes())
             self._pixels = pixels.copy()
-        self._lights_buffer.write(self._light_table(lights).tobytes())
-        self._set_uniforms(program, medium, len(lights))
-        _set(program, "steps", 1)
-        _set(program, "panels", quadrature.panels)
-        _set(program, "scan", quadrature.scan)
-        _set(program, "halvings", quadrature.halvings)
-        program["pixel_count"] = count
+        order = [i for _, members in batches for i in members]
+        self._lights_buffer.write(self._light_table(lights)[order or [0]].tobytes())
         self._bind()
         self._blocks.use(3)
-        self._blocks2.use(4)
-        _set(program, "shadow_blocks", 3)
-        _set(program, "shadow_blocks2", 4)
-        for begin, end in batches:
+        begin = 0
+        for path, members in batches:
+            program = self._frame_program(quadrature, aovs, path)
+            self._set_uniforms(program, medium, len(lights))
+            _set(program, "steps", 1)
+            _set(program, "panels", quadrature.panels)
+            _set(program, "scan", quadrature.scan)
+            _set(program, "halvings", quadrature.halvings)
+            _set(program, "shadow_blocks", 3)
+            _set(program, "blocks2_row", self._blocks2_row)
+            program["pixel_count"] = count
+            end = begin + len(members)
             _set(program, "light_begin", begin)
             _set(program, "light_end", end)
             program.run(groups)
-            records = 1 + 2 * (end - begin) if aovs else 1
+            records = 1 + 2 * len(members) if aovs else 1
             out = np.frombuffer(self._out_buffer.read(size=count * records * 16), dtype=np.float32)
             out = out.reshape(count, records, 4)
             if not aovs:
-                radiance += out[:, 0, :3]      # batch after batch, in light order
-                continue
-            if begin == 0:
-                parts["ambient"][:] = out[:, 0, :3]
-                parts["transmittance"][:] = out[:, 0, 3]
-                radiance += out[:, 0, :3]
-            for j in range(end - begin):
-                parts["fog"][begin + j] = out[:, 1 + 2 * j, :3]
-                parts["surface"][begin + j] = out[:, 2 + 2 * j, :3]
-                radiance += out[:, 2 + 2 * j, :3] + out[:, 1 + 2 * j, :3]   # L += surface + fog, as the shader
+                radiance += out[:, 0, :3]      # batch after batch
+            else:
+                if begin == 0:
+                    parts["ambient"][:] = out[:, 0, :3]
+                    parts["transmittance"][:] = out[:, 0, 3]
+                    radiance += out[:, 0, :3]
+                for j, light in enumerate(members):
+                    parts["fog"][light] = out[:, 1 + 2 * j, :3]
+                    parts["surface"][light] = out[:, 2 + 2 * j, :3]
+                    radiance += out[:, 2 + 2 * j, :3] + out[:, 1 + 2 * j, :3]   # L += surface + fog, as the shader
+            begin = end
         if not np.isfinite(radiance).all():
             raise RenderError(f"{self.scene.source}: the render produced non-finite values")
         return radiance, parts, len(batches)
