@@ -27,6 +27,7 @@
 #include "medium.glsl"
 #include "raycast.glsl"
 #include "scan.glsl"
+#include "airlight.glsl"
 
 layout(local_size_x = 64) in;
 
@@ -82,6 +83,17 @@ vec3 smooth_part(int i, vec3 o, vec3 d, float ta, Nodes q, float u) {
 // t it falls on the scale 1/sigma_t. A panel is at least width / 16 wide, so the lit intervals
 // take at most 16 panels, plus one cut short at each interval's end (render.py's loop bound):
 // one loop over panels, interval after interval.
+#if CLOSED
+// The same integral in closed form (airlight.glsl), for an isotropic sphere light inside the fog
+// box that nothing shadows in the fog, and through whose sphere no pixel's ray passes (render.py
+// `LightPath.closed`: then h is the ray's true distance from the light, as the closed form needs).
+vec3 inscatter(int i, vec3 o, vec3 d, float ta, float tb) {
+    vec3 p = lights[i].position_kind.xyz;
+    float b = dot(p - o, d);
+    float h = max(length(o + b * d - p), max(lights[i].axis_radius.w, near_field));
+    return vec3(tb > ta ? airlight(h, ta - b, tb - b) : 0.0);
+}
+#else
 vec3 inscatter(int i, vec3 o, vec3 d, float ta, float tb) {
     Nodes q = nodes(i, o, d, ta, tb);                 // b, h, start; delta is of no use here
     float ua = q.start;
@@ -129,6 +141,7 @@ vec3 inscatter(int i, vec3 o, vec3 d, float ta, float tb) {
     }
     return jacobian * sum;
 }
+#endif
 
 void main() {
     int index = int(gl_GlobalInvocationID.x);

@@ -78,7 +78,7 @@ def aov_channels(parts: FrameParts, scene: Scene) -> dict[str, np.ndarray]:
 
 
 def metadata(scene: Scene, stats: FrameStats | None, steps: int | None) -> dict[str, str]:
-    quadrature = stats.quadrature.describe() if stats is not None else f"{steps} fixed steps"
+    quadrature = stats.describe() if stats is not None else f"{steps} fixed steps"
     data = {"usdfogVersion": __version__, "usdfogStage": str(scene.source), "usdfogCamera": scene.camera.path,
             "usdfogQuadrature": quadrature}
     if stats is not None and stats.tolerance is not None:
@@ -152,7 +152,7 @@ def render_frame(renderer: Renderer, steps: int | None = None, tolerance: float 
                               f"{renderer.width}x{renderer.height} need {need / 2**30:.1f} GiB (limit "
                               f"{AOV_MEMORY_LIMIT / 2**30:.0f} GiB); render a smaller plate or fewer lights")
     quadrature, change = renderer.choose_quadrature(tolerance)
-    parts = renderer.render_frame(quadrature, aovs=aovs, progress=progress, change=change)
+    parts = renderer.render_frame(quadrature, aovs=aovs, progress=progress, change=change, cull=tolerance)
     stats = dataclasses.replace(renderer.last_frame, tolerance=tolerance)
     return FrameResult(parts.beauty, parts if aovs else None, stats, None, time.perf_counter() - started)
 
@@ -163,7 +163,6 @@ def summary(output, width: int, height: int, result: FrameResult, seconds: float
         how = f"{result.steps} fixed steps"
     else:
         s = result.stats
-        unshadowed = f", {len(s.unshadowed)} lights skip visibility" if s.unshadowed else ""
-        how = (f"{s.quadrature.describe()} (tolerance {s.tolerance:g}/255, doubling changes "
-               f"{s.change:.2g}/255){unshadowed}, {s.tiles} tiles x {s.batches} light batches")
+        how = (f"{s.describe()} (tolerance {s.tolerance:g}/255, doubling changes "
+               f"{s.change:.2g}/255), {s.tiles} tiles x {s.batches} light batches")
     return f"wrote {output} ({width}x{height}, {how}, {seconds:.2f} s)"

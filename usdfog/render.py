@@ -29,6 +29,7 @@ import numpy as np
 
 from . import camera as cam
 from . import gl
+from . import reach
 from .errors import RenderError
 from .scene import DEFAULT_MATERIAL, Light, Medium, Scene
 
@@ -84,13 +85,15 @@ class RenderOptions:
     | steps       | 400     | fixed-step ray-march samples per light per ray (the thesis used 400); the fits' quadrature |
     | shadows     | True    | shadow maps for god rays and cast shadows; off, every light sees every point |
     | shadow_size | 1024    | texels per shadow-map face side |
-    | tolerance   | None    | display steps (of 255): `render()` without `steps` then uses the quadrature to a tolerance (`Quadrature`, frame.glsl) chosen for it; None: fixed steps. `DEFAULT_TOLERANCE` is the `render` command's |
+    | tolerance   | None    | display steps (of 255): `render()` without `steps` then uses the quadrature to a tolerance (`Quadrature`, frame.glsl) chosen for it, and leaves out the lights that cannot change the image by more than half of it (usdfog/reach.py); None: fixed steps. `DEFAULT_TOLERANCE` is the `render` command's |
+    | closed_form | True    | frame renders integrate the lights where it holds in closed form (`LightPath.closed`); False: by the quadrature (for comparisons) |
     """
 
     steps: int = 400
     shadows: bool = True
     shadow_size: int = 1024
     tolerance: float | None = None
+    closed_form: bool = True
 
     def __post_init__(self):
         if self.tolerance is not None and not self.tolerance > 0:
@@ -139,6 +142,7 @@ class Quadrature:
                 f"visibility scan {self.scan} + {self.halvings} halvings per edge")
 
 
+CLOSED_FORM_LOOPS = 2 * (12 + 20) + 1   # airlight.glsl's loop iterations per light (two U(z), if not unrolled)
 LEVELS = 7                  # quadratures a tolerance is sought among: Quadrature(), doubled 6 times
 DISPLAY_CLIP = 8.0          # radiance above which choose_quadrature compares no more (3 stops over white)
 
@@ -166,6 +170,14 @@ class FrameStats:
     batches: int                 # dispatches per tile (batches of lights)
     seconds: float
     unshadowed: tuple[int, ...]  # lights that skip visibility (nothing in their shadow maps reaches the fog)
+    methods: tuple[str, ...] = ()   # per light: "visibility scan", "quadrature", "closed form" or "culled"
+    culled: tuple[int, ...] = ()    # lights left out: below the tolerance everywhere on screen (reach.py)
+
+    def describe(self) -> str:
+        """The quadrature, and how many lights took each way."""
+        counts = {m: self.methods.count(m) for m in dict.fromkeys(self.methods)}
+        ways = ", ".join(f"{n} {m}" for m, n in counts.items())
+        return self.quadrature.describe() + (f"; lights: {ways}" if ways else "")
 
 
 @dataclasses.dataclass(frozen=True, order=True)
@@ -179,43 +191,21 @@ class LightPath:
     | scan    | its visibility is scanned along each ray (something in its shadow maps is in front of fog) |
     | shaping | ShapingAPI applies (sphere lights) |
     | in_fog  | a sphere light inside the fog box: its path to any point of fog lies in the fog |
+    | closed  | the closed form of Sun et al. 2005 (airlight.glsl) instead of the quadrature: an isotropic sphere light in the fog that nothing shadows there, and through whose sphere no pixel's ray passes |
     """
 
     kind: int
     scan: bool
     shaping: bool
     in_fog: bool
+    closed: bool = False
 
     def defines(self) -> dict[str, int]:
         return {"LIGHT_KIND": self.kind, "SCAN": int(self.scan), "SHAPING": int(self.shaping),
-                "IN_FOG": int(self.in_fog)}
+                "IN_FOG": int(self.in_fog), "CLOSED": int(self.closed)}
 
     def name(self) -> str:
-        return "visibility scan" if self.scan else "no visibility"
-
-
-def _scene_bounds(scene: Scene) -> tuple[np.ndarray, float]:
-    """Centre and radius of a sphere around the geometry, the fog box and the lights."""
-    points = [m.positions.reshape(-1, 3) for m in scene.meshes]
-    if scene.medium is not None:
-        lo, hi = scene.medium.box_min, scene.medium.box_max
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        points.append(corners @ scene.medium.world_from_box[:3, :3].T + scene.medium.world_from_box[:3, 3])
-    points += [l.position[None, :] for l in scene.lights if l.kind == "sphere"]
-    points.append(scene.camera.world_from_camera[None, :3, 3])
-    allp = np.concatenate(points)
-    lo, hi = allp.min(axis=0), allp.max(axis=0)
-    centre = (lo + hi) / 2
-    return centre, max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
-
-
-def _inside_box(point: np.ndarray, medium: Medium) -> bool:
-    """Whether `point` lies inside the fog box by more than float32 can blur (1e-4 of its size), so
-    that every segment from it to a point of fog lies in the fog."""
-    p = medium.box_from_world[:3, :3] @ np.asarray(point, np.float64) + medium.box_from_world[:3, 3]
-    lo, hi = np.asarray(medium.box_min, np.float64), np.asarray(medium.box_max, np.float64)
-    margin = 1e-4 * float(np.max(hi - lo))
-    return bool(np.all(p > lo + margin) and np.all(p < hi - margin))
+        return "closed form" if self.closed else "visibility scan" if self.scan else "quadrature"
 
 
 def _orthonormal_frame(forward: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -234,8 +224,8 @@ class Renderer:
         self.ctx = ctx or gl.default_context()
         self._loop_limited = "llvmpipe" in self.ctx.info["GL_RENDERER"]
         self._resources: list = []
-        self._centre, self._radius = _scene_bounds(scene)
-        self._near_field = 1e-4 * self._radius
+        self._centre, self._radius = reach.scene_bounds(scene)
+        self._near_field = reach.NEAR_FIELD * self._radius
         self._build_geometry()
         self._render_gbuffer()
         self._frames = {i: self._distant_frame(l) for i, l in enumerate(scene.lights) if l.kind == "distant"}
@@ -249,7 +239,9 @@ class Renderer:
         self._render_shadows()
         self._fog_shadowed_measured = False
         self._march = self._keep(gl.compute(self.ctx, "march.glsl"))
-        self._frame_programs: dict = {}   # (order, aovs) -> frame.glsl
+        self._frame_programs: dict = {}   # (order, aovs, LightPath) -> frame.glsl
+        self._core: dict[int, bool] = {}   # light index -> whether pixel rays pass through its sphere
+        self._culls: dict = {}             # the last culling's key -> culled lights
         self.last_frame: FrameStats | None = None
         self._decompose: dict = {}     # tabulating or not -> program
         self._pixel_buffer = None
@@ -485,7 +477,7 @@ class Renderer:
         by `render_frame` at the quadrature `choose_quadrature` finds for it."""
         if steps is None and self.options.tolerance is not None:
             quadrature, change = self.choose_quadrature(self.options.tolerance, lights, medium)
-            return self.render_frame(quadrature, lights, medium, change=change).beauty
+            return self.render_frame(quadrature, lights, medium, change=change, cull=self.options.tolerance).beauty
         if self._frame is None:  # the whole frame's pixel list, made once
             ys, xs = np.mgrid[0:self.height, 0:self.width]
             self._frame = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
@@ -522,10 +514,11 @@ class Renderer:
         encoding, in steps of 1/255, of the radiance clipped at DISPLAY_CLIP (so that a lamp's core
         does not set the node count, its relative change is what counts there). The fits choose
         their step count the same way (README, "Model no more than the scene needs"). At most
-        LEVELS - 1 doublings each."""
+        LEVELS - 1 doublings each. The lights that a render at `tolerance` leaves out (`cull`) are
+        left out here too."""
         pixels = self.probe_pixels()
         def display(q):
-            linear = np.clip(self.render_frame_pixels(pixels, q, lights, medium), 0.0, DISPLAY_CLIP)
+            linear = np.clip(self.render_frame_pixels(pixels, q, lights, medium, cull=tolerance), 0.0, DISPLAY_CLIP)
             return 255.0 * np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
         def refine(quadrature, current, finer):
             change = 0.0
@@ -550,17 +543,20 @@ class Renderer:
         need = math.pi / (4.0 / self._shadow_size)
         return max(BLOCK * BLOCK2, 1 << math.ceil(math.log2(need)))
 
-    def render_frame_pixels(self, pixels: np.ndarray, quadrature: Quadrature, lights=None, medium=True) -> np.ndarray:
+    def render_frame_pixels(self, pixels: np.ndarray, quadrature: Quadrature, lights=None, medium=True,
+                            cull: float | None = None) -> np.ndarray:
         """Radiance (N, 3) at pixels (N, 2) by frame.glsl's quadrature: what render_frame gives there."""
         return self._frame_dispatch(np.ascontiguousarray(pixels, dtype=np.int32).reshape(-1, 2), quadrature,
-                                    lights, medium, aovs=False)[0]
+                                    lights, medium, aovs=False, cull=cull)[0]
 
     def render_frame(self, quadrature: Quadrature = Quadrature(), lights: tuple[Light, ...] | None = None,
                      medium: Medium | None | bool = True, aovs: bool = False,
                      progress: Callable[[int, int], None] | None = None, tile_pixels: int = TILE_PIXELS,
-                     change: float | None = None) -> FrameParts:
+                     change: float | None = None, cull: float | None = None) -> FrameParts:
         """The whole frame by frame.glsl's quadrature, in tiles of at most `tile_pixels` pixels (rows
         of the image, in order) and batches of lights; a pixel's value does not depend on either.
+        With `cull` (display steps), the lights that cannot change any pixel's display value by
+        more than half of it together are left out (usdfog/reach.py; their AOVs are zero).
         `progress(done, total)` is called after each tile. With `aovs` the parts are kept (fog and
         surface per light: L x H x W x 3 floats each); without, only `beauty` is filled. The render's
         choices and time are left in `last_frame`."""
@@ -585,7 +581,7 @@ class Renderer:
         for done, (y0, y1, x0, x1) in enumerate(tiles, start=1):
             ys, xs = np.mgrid[y0:y1, x0:x1]
             pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
-            radiance, tile_parts, batches = self._frame_dispatch(pixels, quadrature, lights, medium, aovs)
+            radiance, tile_parts, batches = self._frame_dispatch(pixels, quadrature, lights, medium, aovs, cull)
             beauty[y0:y1, x0:x1] = radiance.reshape(y1 - y0, x1 - x0, 3)
             if aovs:
                 parts["ambient"][y0:y1, x0:x1] = tile_parts["ambient"].reshape(y1 - y0, x1 - x0, 3)
@@ -594,9 +590,12 @@ class Renderer:
                     parts[key][:, y0:y1, x0:x1] = tile_parts[key].reshape(n, y1 - y0, x1 - x0, 3)
             if progress is not None:
                 progress(done, len(tiles))
+        culled = self._culled(cull, lights, medium)
+        methods = tuple("culled" if i in culled else path.name() for i, path in enumerate(self.light_paths(lights, medium)))
         self.last_frame = FrameStats(quadrature, change, self.options.tolerance, len(tiles), batches,
                                      time.perf_counter() - started,
-                                     tuple(i for i, s in enumerate(self._fog_shadowed) if not s))
+                                     tuple(i for i, s in enumerate(self._fog_shadowed) if not s), methods,
+                                     tuple(sorted(culled)))
         if aovs:
             return FrameParts(beauty=beauty, **parts)
         empty = np.zeros((0,), np.float32)
@@ -615,21 +614,44 @@ class Renderer:
             paths.append(LightPath(kind=_KINDS[light.kind],
                                    scan=medium is not None and self._shadowed and self._fog_shadowed[i],
                                    shaping=sphere and light.shaping,
-                                   in_fog=sphere and medium is not None and _inside_box(light.position, medium)))
+                                   in_fog=sphere and medium is not None and reach.inside_box(light.position, medium)))
+            if self.options.closed_form and medium is not None and medium.extinction > 0:
+                path = paths[-1]
+                if sphere and path.in_fog and not (path.scan or path.shaping) and not self._core_rays(i):
+                    paths[-1] = dataclasses.replace(path, closed=True)
         return paths
 
-    def _frame_batches(self, quadrature: Quadrature, aovs: bool, paths: list[LightPath]) -> list[tuple[LightPath, list[int]]]:
+    def _core_rays(self, i: int) -> bool:
+        """Whether a pixel's ray passes through light i's sphere (reach.core_rays), once per light."""
+        if i not in self._core:
+            self._core[i] = reach.core_rays(self.scene, self.width, self.height, self.scene.lights[i])
+        return self._core[i]
+
+    def _culled(self, cull: float | None, lights, medium) -> dict:
+        """The lights a render at `cull` display steps leaves out (reach.culled), for these values."""
+        if cull is None:
+            return {}
+        lights = self.scene.lights if lights is None else tuple(lights)
+        medium = self.scene.medium if medium is True else medium
+        key = (cull, tuple((tuple(l.radiant_intensity), l.shaping, tuple(l.focus_tint)) for l in lights),
+               None if medium is None else (medium.extinction, medium.albedo))
+        if key not in self._culls:
+            self._culls = {key: reach.culled(self.scene, cull, lights, medium)}
+        return self._culls[key]
+
+    def _frame_batches(self, quadrature: Quadrature, aovs: bool, paths: list[LightPath],
+                       culled=()) -> list[tuple[LightPath, list[int]]]:
         """Batches of lights that share a LightPath (in order of first appearance, lights in scene
-        order within one), each under llvmpipe's loop limit."""
+        order within one), each under llvmpipe's loop limit; the `culled` lights in none."""
         limit = _LOOP_BUDGET if self._loop_limited else math.inf
         most = (_AOV_RECORD_LIMIT - 1) // 2 if aovs else len(paths)
         batches = []
-        for path in dict.fromkeys(paths):
-            cost = quadrature.loop_iterations(path.scan)
+        for path in dict.fromkeys(p for i, p in enumerate(paths) if i not in culled):
+            cost = quadrature.loop_iterations(path.scan) + (CLOSED_FORM_LOOPS if path.closed else 0)
             if cost >= limit:
                 raise RenderError(f"{self.scene.source}: {quadrature.describe()} needs {cost} loop iterations "
                                   f"per light, over llvmpipe's {LLVMPIPE_LOOP_LIMIT}; use a larger tolerance")
-            members = [i for i, p in enumerate(paths) if p == path]
+            members = [i for i, p in enumerate(paths) if p == path and i not in culled]
             per_batch = max(1, min(most, int((limit - 1) // cost) if limit < math.inf else most))
             batches += [(path, members[k:k + per_batch]) for k in range(0, len(members), per_batch)]
         return batches
@@ -642,7 +664,7 @@ class Renderer:
             self._frame_programs[key] = self._keep(gl.compute(self.ctx, "frame.glsl", defines))
         return self._frame_programs[key]
 
-    def _frame_dispatch(self, pixels, quadrature: Quadrature, lights, medium, aovs: bool):
+    def _frame_dispatch(self, pixels, quadrature: Quadrature, lights, medium, aovs: bool, cull: float | None = None):
         """(radiance (N, 3), parts or None, batch count) at pixels by frame.glsl, batch after batch.
         The light table is uploaded in batch order, so that each batch is a range of it."""
         lights = self.scene.lights if lights is None else tuple(lights)
@@ -653,7 +675,9 @@ class Renderer:
         if count and (pixels.min() < 0 or (pixels[:, 0] >= self.width).any() or (pixels[:, 1] >= self.height).any()):
             raise ValueError("pixel outside the image")
         paths = self.light_paths(lights, medium)
-        batches = self._frame_batches(quadrature, aovs, paths) if lights else [(LightPath(0, False, False, False), [])]
+        batches = self._frame_batches(quadrature, aovs, paths, self._culled(cull, lights, medium))
+        if not batches:      # no lights, or none left: one dispatch for the ambient term
+            batches = [(LightPath(0, False, False, False), [])]
         radiance = np.zeros((count, 3), dtype=np.float32)
         n = len(lights)
         parts = None

@@ -2,15 +2,27 @@
 
 from __future__ import annotations
 
+from . import reach
 from .scene import Scene
+
+# the render command's default tolerance, in display steps (usdfog/render.py DEFAULT_TOLERANCE;
+# render.py imports moderngl, which inspect does not need)
+from .render import DEFAULT_TOLERANCE  # noqa: E402
 
 
 def _round(values, digits=6):
     return [round(float(v), digits) for v in values]
 
 
+def _culled(scene: Scene) -> dict:
+    """Lights a render at the default tolerance leaves out, by index: {tolerance, reason}."""
+    return {i: {"tolerance": DEFAULT_TOLERANCE, "reason": r.reason()}
+            for i, r in reach.culled(scene, DEFAULT_TOLERANCE).items()}
+
+
 def describe(scene: Scene) -> dict:
     c = scene.camera
+    culled = _culled(scene)
     return {
         "stage": scene.source,
         "time": scene.time,
@@ -35,7 +47,9 @@ def describe(scene: Scene) -> dict:
             ("radiantIntensity" if l.kind == "sphere" else "illuminance"): _round(l.radiant_intensity),
             "spot": ({"coneAngle": l.cone_angle, "coneSoftness": l.cone_softness, "focus": l.focus,
                       "focusTint": _round(l.focus_tint)} if l.shaping else None),
-        } for l in scene.lights],
+            # left out of renders at the default tolerance: below it everywhere on screen (usdfog/reach.py)
+            "culled": culled.get(i),
+        } for i, l in enumerate(scene.lights)],
         "medium": None if scene.medium is None else {
             "path": scene.medium.path, "extinction": scene.medium.extinction,
             "albedo": scene.medium.albedo, "ambient": scene.medium.ambient,
@@ -57,6 +71,9 @@ def text(scene: Scene) -> str:
         what = "I" if l["kind"] == "sphere" else "E"
         spot = f", spot cone {l['spot']['coneAngle']:g} deg softness {l['spot']['coneSoftness']:g}" if l["spot"] else ""
         lines.append(f"light     {l['path']}  {l['kind']}, L = {l['emission']} nits, {what} = {l[key]}{spot}")
+        if l["culled"]:
+            lines.append(f"culled    {l['path']}: left out of renders at tolerance {l['culled']['tolerance']:g}/255: "
+                         f"{l['culled']['reason']}")
     m = d["medium"]
     if m:
         lines.append(f"medium    {m['path']}  sigma_t {m['extinction']:g}/unit, albedo {m['albedo']:g}, "
