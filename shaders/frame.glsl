@@ -57,9 +57,8 @@ const float GL_W[6] = float[6](0.1713244923791704, 0.3607615730481386, 0.4679139
 #error "ORDER must be 2, 3, 4 or 6"
 #endif
 
-// The smooth part of the integrand at u: shaping times the transmittance of light plus view path.
-vec3 smooth_part(int i, vec3 o, vec3 d, float ta, Nodes q, float u) {
-    float t = node_t(i, q, u);
+// The smooth part of the integrand at t: shaping times the transmittance of light plus view path.
+vec3 smooth_part(int i, vec3 o, vec3 d, float ta, float t) {
     vec3 x = o + t * d;
 #if LIGHT_KIND == 0   // LIGHT_SPHERE
     vec3 to_x = x - lights[i].position_kind.xyz;
@@ -75,14 +74,6 @@ vec3 smooth_part(int i, vec3 o, vec3 d, float ta, Nodes q, float u) {
 #endif
 }
 
-// sigma_s f integral of V shaping T / d^2 dt over the ray's span [ta, tb] for light i, per unit
-// intensity and per unit sigma_s (the caller multiplies rho sigma_t I): the integral of
-// smooth_part over the lit intervals of u (all of [ua, ub] without SCAN), in panels of ORDER
-// Gauss-Legendre nodes no wider than width = the span / `panels`, nor (sphere lights) longer than
-// `reach` in t: in u the transmittance exp(-sigma_t (t + d)) falls steeply towards u = +-pi/2, in
-// t it falls on the scale 1/sigma_t. A panel is at least width / 16 wide, so the lit intervals
-// take at most 16 panels, plus one cut short at each interval's end (render.py's loop bound):
-// one loop over panels, interval after interval.
 #if CLOSED
 // The same integral in closed form (airlight.glsl), for an isotropic sphere light inside the fog
 // box that nothing shadows in the fog, and through whose sphere no pixel's ray passes (render.py
@@ -94,6 +85,27 @@ vec3 inscatter(int i, vec3 o, vec3 d, float ta, float tb) {
     return vec3(tb > ta ? airlight(h, ta - b, tb - b) : 0.0);
 }
 #else
+// sigma_s f integral of V shaping T / d^2 dt over the ray's span [ta, tb] for light i, per unit
+// intensity and per unit sigma_s (the caller multiplies rho sigma_t I): smooth_part over the lit
+// intervals (all of the span without SCAN), in panels of ORDER Gauss-Legendre nodes, in one loop
+// over panels, interval after interval. The panels are equal in a coordinate where the integrand
+// is smooth:
+// - sphere lights without shaping: w = asinh((t - b) / h) = asinh(tan u), where t = b + h sinh w,
+//   d = h cosh w and dt / d^2 = dw / (h cosh w): the integrand exp(-sigma_t h e^w) sech w times
+//   exp(-sigma_t (b - ta)) (the light in the fog) is analytic and bounded in the strip
+//   |Im w| < pi / 2, so equal panels converge at one rate along the whole ray; in u it has an
+//   essential singularity at u = +-pi/2, just beyond the span's ends;
+// - sphere lights with shaping: u, which spaces the cone's edges (kinks in the direction from the
+//   light) evenly, with panels no longer than `reach` in t (the transmittance falls steeply
+//   towards u = +-pi/2 in u, on the scale 1 / sigma_t in t);
+// - distant lights: t.
+// A panel is at least width / 16 wide (width = the span / `panels`), so the lit intervals take at
+// most 16 panels, plus one cut short at each interval's end (render.py's loop bound).
+#if LIGHT_KIND == 0 && SHAPING == 0
+#define IN_W 1
+#else
+#define IN_W 0
+#endif
 vec3 inscatter(int i, vec3 o, vec3 d, float ta, float tb) {
     Nodes q = nodes(i, o, d, ta, tb);                 // b, h, start; delta is of no use here
     float ua = q.start;
@@ -104,39 +116,51 @@ vec3 inscatter(int i, vec3 o, vec3 d, float ta, float tb) {
     float ub = tb;
     float jacobian = INV_4PI;
 #endif
-    float width = (ub - ua) / float(panels);
-    float reach = sigma_t > 0.0 ? 16.0 / (sigma_t * float(panels)) : 1e30;
     float edge[MAX_EDGES];
     float v0 = 1.0;
     int n = 0;
 #if SCAN
     n = scan_edges(i, o, d, q, ua, ub, v0, edge);
 #endif
-    // the lit intervals [bound(2j), bound(2j + 1)] of the list ua (when lit at ua), the edges, ub
-    // (when lit at ub)
+#if IN_W
+    float wa = asinh((ta - q.b) / q.h), wb = asinh((tb - q.b) / q.h);
+    for (int e = 0; e < n; ++e) edge[e] = asinh(tan(edge[e]));
+#else
+    float wa = ua, wb = ub;
+#endif
+    float width = (wb - wa) / float(panels);
+    float reach = sigma_t > 0.0 ? 16.0 / (sigma_t * float(panels)) : 1e30;
+    // the lit intervals [bound(2j), bound(2j + 1)] of the list wa (when lit there), the edges, wb
+    // (when lit there)
     int first = v0 > 0.5 ? 1 : 0;
     int intervals = (n + first + ((n & 1) == 0 ? first : 1 - first)) / 2;
-    float u = first == 1 ? ua : edge[0];
-    float e = 1 - first < n ? edge[1 - first] : ub;
+    float w = first == 1 ? wa : edge[0];
+    float e = 1 - first < n ? edge[1 - first] : wb;
     vec3 sum = vec3(0.0);
     int j = 0;
     for (int p = 0; p < 16 * panels + MAX_EDGES / 2 + 1 && j < intervals; ++p) {
-        float next = u + width;
-#if LIGHT_KIND == 0
-        next = min(next, atan((q.h * tan(u) + reach) / q.h));
+        float next = w + width;
+#if LIGHT_KIND == 0 && !IN_W
+        next = min(next, atan((q.h * tan(w) + reach) / q.h));
 #endif
-        next = min(e, max(next, u + width / 16.0));
-        float mid = 0.5 * (u + next), half_h = 0.5 * (next - u);
+        next = min(e, max(next, w + width / 16.0));
+        float mid = 0.5 * (w + next), half_h = 0.5 * (next - w);
         vec3 panel = vec3(0.0);
-        for (int g = 0; g < ORDER; ++g)
-            panel += GL_W[g] * smooth_part(i, o, d, ta, q, mid + half_h * GL_X[g]);
+        for (int g = 0; g < ORDER; ++g) {
+            float x = mid + half_h * GL_X[g];
+#if IN_W
+            panel += GL_W[g] / cosh(x) * smooth_part(i, o, d, ta, q.b + q.h * sinh(x));
+#else
+            panel += GL_W[g] * smooth_part(i, o, d, ta, node_t(i, q, x));
+#endif
+        }
         sum += half_h * panel;
-        u = next;
-        if (u >= e) {     // on to the next lit interval
+        w = next;
+        if (w >= e) {     // on to the next lit interval
             ++j;
             int a = 2 * j - first, b = 2 * j + 1 - first;
-            u = a < 0 ? ua : edge[clamp(a, 0, MAX_EDGES - 1)];
-            e = b < n ? edge[clamp(b, 0, MAX_EDGES - 1)] : ub;
+            w = a < 0 ? wa : edge[clamp(a, 0, MAX_EDGES - 1)];
+            e = b < n ? edge[clamp(b, 0, MAX_EDGES - 1)] : wb;
         }
     }
     return jacobian * sum;
