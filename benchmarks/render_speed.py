@@ -1,23 +1,28 @@
 """Render speed and accuracy of usdfog's ray caster: the quadrature to a tolerance against the fixed
 400-step march it replaces for full frames, both measured in one run on one machine.
 
-    python benchmarks/render_speed.py [--quick] [--baseline TREE] [--out FILE.md]
+    python benchmarks/render_speed.py [--quick] [--no-street] [--baseline TREE] [--out FILE.md]
 
-`--baseline TREE` is a checkout of the commit to compare with (`git worktree add /tmp/render-base
-HEAD`): its renderer runs in a subprocess with TREE first on PYTHONPATH, on the same stages, in the
-same run. Without it the "before" columns are this tree's own fixed-step march (the same code while
-march.glsl and raycast.glsl are unchanged).
+`--baseline TREE` is a checkout of the commit to compare with (`git archive 98a75f6 | tar -x -C
+/tmp/render-base`, or a worktree): its renderer runs in a subprocess with TREE first on
+PYTHONPATH, on the same stages, in the same run. Without it the "before" columns are this tree's
+own fixed-step march.
 
-Two parts:
-1. Analytic scenes (camera inside a fog box, 1, 3, 10 and 100 point-like sphere lights, shadows off
-   and on; the shadows-on stages add a Cube behind the camera that shadows no camera ray, so the
-   shadow maps are built and scanned yet the closed form stays exact), at 600x400 and 2048x1080:
-   time, and error against `usdfog.analytic.airlight` (every pixel whose ray passes >= EXCLUDE from
-   every light) and against a 4096-step march (on PROBE pixels). A "before" render whose estimated
-   time is above BEFORE_BUDGET seconds is timed on a band of rows and scaled to the frame (marked ~).
-2. The street example (examples/street_lamps, shadowed lamps, posts and railings): the default
-   600x400 render before and after, with the largest error of each against a 4096-step march on
-   every STREET_STRIDE-th row and column; 4096x2160 after; 200 lamps after.
+Three parts:
+1. Analytic scenes (camera inside a fog box, 1, 3, 10 and 100 point-like sphere lights, shadows
+   off and on; the shadows-on stages add a Cube behind the camera that shadows no camera ray, so
+   the shadow maps are built and scanned yet the closed form stays exact), at 600x400 and
+   2048x1080: time, and error against `usdfog.analytic.airlight` (pixels whose ray passes >=
+   EXCLUDE from every light, a random subset beyond REFERENCE_BUDGET evaluations) and against a
+   4096-step march (on PROBE pixels). A "before" render whose estimated time is above
+   BEFORE_BUDGET seconds, and an "after" whose probe says it would take over AFTER_BUDGET, is
+   timed on a band of rows and scaled to the frame (marked ~).
+2. The shadows-off stages at 600x400 three ways: the closed form where it is exact (the
+   default), the quadrature only, the closed form for every light it could take.
+3. The street example (examples/street_lamps, shadowed lamps, posts and railings): the default
+   600x400 render before and after, in turn STREET_ROUNDS times, with the largest error of each
+   against a 4096-step march on every STREET_STRIDE-th row and column; 4096x2160 after; 200 lamps
+   at 600x400 after.
 """
 
 from __future__ import annotations
@@ -42,12 +47,15 @@ EXCLUDE = 0.1           # pixels whose ray passes closer than this to a light ar
 PROBE = 512             # pixels compared with a 4096-step march in part 1
 BEFORE_BUDGET = 20.0    # seconds: above this (estimated), a "before" render is timed on a band of rows
 NS_PER_NODE = 130e-9    # the fixed-step march's cost per pixel, step and light, for that estimate
+AFTER_BUDGET = 60.0     # seconds: above this (estimated from the probe), an "after" render is timed on a band
+REFERENCE_BUDGET = 4e6  # pixel x light closed-form evaluations per row; above, a random subset of pixels is scored
 STREET_STRIDE = 3
+STREET_ROUNDS = 2       # the street's before and after, in turn
 FINE_STEPS = 4096
 RESOLUTIONS = ((600, 400), (2048, 1080))
 LIGHT_COUNTS = (1, 3, 10, 100)
-BIG_LIGHTS = 10         # light counts above this are not run at 2048x1080 (minutes per row on 2 cores)
-MANY = (200, 300, 200)  # the many-lamps row: lamps, width, height
+BIG_LIGHTS = 100        # light counts above this are not run at 2048x1080
+MANY = (200, 600, 400)  # the many-lamps row: lamps, width, height
 
 STAGE = """#usda 1.0
 (
@@ -170,12 +178,14 @@ def run_worker(spec: dict, tree: Path | None) -> dict:
 
 # -- references ------------------------------------------------------------------------------------
 
-def closed_form(scene, width, height):
+def closed_form(scene, width, height, index=None):
+    """The closed form at every pixel, or at the flat pixel indices `index`, and which are scored."""
     from usdfog import camera as cam
     from usdfog.analytic import airlight
 
-    ys, xs = np.mgrid[0:height, 0:width]
-    o, d = cam.primary_rays(scene.camera, width, height, np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1))
+    index = np.arange(width * height) if index is None else np.asarray(index)
+    xs, ys = index % width, index // width
+    o, d = cam.primary_rays(scene.camera, width, height, np.stack([xs + 0.5, ys + 0.5], axis=1))
     m = scene.medium
     with np.errstate(divide="ignore"):
         inv = 1.0 / d
@@ -206,17 +216,56 @@ def fine_march(scene, width, height, pixels, shadows=True):
 
 # -- part 1 ------------------------------------------------------------------------------------------
 
-def after_row(scene, width, height, shadows):
+def after_row(scene, width, height, shadows, options=None, patch=None):
+    """The default render: the quadrature's choice, then the frame, or a band of rows scaled to it
+    where the probe pixels say the frame would take over AFTER_BUDGET (the probe's own render is
+    not counted). Returns (image or band, its first row, quadrature, change, choose s, render s,
+    CPU s, {methods, batches}, scaled)."""
     from usdfog.render import DEFAULT_TOLERANCE, Quadrature, Renderer, RenderOptions
 
-    with Renderer(scene, width, height, RenderOptions(shadows=shadows)) as r:
+    with Renderer(scene, width, height, options or RenderOptions(shadows=shadows)) as r:
+        if patch:
+            patch(r)
         r.render_frame_pixels(r.probe_pixels(64), Quadrature())      # warm-up: llvmpipe compiles here
         started, cpu = time.perf_counter(), sum(os.times()[:2])
         q, change = r.choose_quadrature(DEFAULT_TOLERANCE)
-        choose = time.perf_counter() - started
-        parts = r.render_frame(q, change=change)
-        stats = dataclasses.replace(r.last_frame, tolerance=sum(os.times()[:2]) - cpu)   # (cpu s, carried here)
-    return parts.beauty, q, change, choose, stats.seconds, stats
+        choose, cpu = time.perf_counter() - started, sum(os.times()[:2]) - cpu
+        probe = r.probe_pixels()
+        t0 = time.perf_counter()
+        r.render_frame_pixels(probe, q, cull=DEFAULT_TOLERANCE)
+        estimate = (time.perf_counter() - t0) * width * height / len(probe)
+        started, cpu0 = time.perf_counter(), sum(os.times()[:2])
+        if estimate <= AFTER_BUDGET:
+            image, y0, scale = r.render_frame(q, change=change, cull=DEFAULT_TOLERANCE).beauty, 0, 1.0
+        else:
+            band = max(1, int(height * AFTER_BUDGET / estimate))
+            y0, scale = height // 2 - band // 2, height / band
+            ys, xs = np.mgrid[y0:y0 + band, 0:width]
+            pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+            image = r.render_frame_pixels(pixels, q, cull=DEFAULT_TOLERANCE).reshape(band, width, 3)
+        seconds = (time.perf_counter() - started) * scale
+        cpu += (sum(os.times()[:2]) - cpu0) * scale
+        culled = r._culled(DEFAULT_TOLERANCE, None, True)
+        paths = r.light_paths()
+        stats = dict(methods=tuple("culled" if i in culled else p.name() for i, p in enumerate(paths)),
+                     batches=len(r._frame_batches(q, False, paths, culled)))
+    return image, y0, q, change, choose, seconds, cpu, stats, scale != 1.0
+
+
+def _describe_methods(methods) -> str:
+    counts = {m: methods.count(m) for m in dict.fromkeys(methods)}
+    return ", ".join(f"{n} {m}" for m, n in counts.items())
+
+
+def _scored(scene, width, height, y0, rows):
+    """Closed form and flat pixel indices scored in rows [y0, y0 + rows): every pixel, or a
+    random subset within REFERENCE_BUDGET evaluations."""
+    index = np.arange(y0 * width, (y0 + rows) * width)
+    most = int(REFERENCE_BUDGET / max(1, len(scene.lights)))
+    if len(index) > most:
+        index = np.sort(np.random.default_rng(11).choice(index, size=most, replace=False))
+    ref, keep = closed_form(scene, width, height, index)
+    return index[keep], ref[keep]
 
 
 def part1(folder: Path, tree: Path | None, resolutions, counts, log) -> list[dict]:
@@ -230,15 +279,16 @@ def part1(folder: Path, tree: Path | None, resolutions, counts, log) -> list[dic
             for shadows in (False, True):
                 path = write_stage(folder, count, shadows)
                 scene = read_scene(path)
-                ref, keep = closed_form(scene, width, height)
-                image, q, change, choose, seconds, stats = after_row(scene, width, height, shadows)
-                rel = (np.abs(image.reshape(-1, 3) - ref) / ref).max(axis=1)[keep]
+                image, y0, q, change, choose, seconds, cpu, stats, scaled = after_row(scene, width, height, shadows)
+                index, ref = _scored(scene, width, height, y0, image.shape[0])
+                mine = image.reshape(-1, 3)[index - y0 * width]
+                rel = (np.abs(mine - ref) / ref).max(axis=1)
                 rng = np.random.default_rng(3)
-                pick = rng.choice(np.flatnonzero(keep), size=min(PROBE, int(keep.sum())), replace=False)
-                pixels = np.stack([pick % width, pick // width], axis=1).astype(np.int32)
+                pick = rng.choice(len(index), size=min(PROBE, len(index)), replace=False)
+                pixels = np.stack([index[pick] % width, index[pick] // width], axis=1).astype(np.int32)
                 fine = fine_march(scene, width, height, pixels, shadows)
                 scale = np.abs(fine).max()
-                err_fine = float(np.abs(image.reshape(-1, 3)[pick] - fine).max() / scale)
+                err_fine = float(np.abs(mine[pick] - fine).max() / scale)
                 estimate = width * height * count * 400 * NS_PER_NODE
                 spec = {"stage": str(path), "size": [width, height], "steps": 400, "shadows": shadows}
                 if estimate > BEFORE_BUDGET:
@@ -248,18 +298,49 @@ def part1(folder: Path, tree: Path | None, resolutions, counts, log) -> list[dic
                     spec["save"] = str(folder / "before.npy")
                 before = run_worker(spec, tree)
                 row = dict(size=f"{width}x{height}", lights=count, shadows=shadows, choose=choose, seconds=seconds,
-                           quadrature=q, change=change, batches=stats.batches, tiles=stats.tiles,
-                           rel_median=float(np.median(rel)), rel_max=float(rel.max()), err_fine=err_fine,
-                           before=before)
+                           quadrature=q, change=change, batches=stats["batches"], methods=stats["methods"],
+                           scaled=scaled, rel_median=float(np.median(rel)), rel_max=float(rel.max()),
+                           err_fine=err_fine, before=before, cpu=cpu)
                 if "save" in spec and "seconds" in before:
-                    old = np.load(spec["save"]).reshape(-1, 3)
-                    row["before_rel_max"] = float((np.abs(old - ref) / ref).max(axis=1)[keep].max())
+                    old = np.load(spec["save"]).reshape(-1, 3)[index]
+                    row["before_rel_max"] = float((np.abs(old - ref) / ref).max(axis=1).max())
                     row["before_err_fine"] = float(np.abs(old[pick] - fine).max() / scale)
-                row["cpu"] = stats.tolerance
                 rows.append(row)
                 log(f"{width}x{height} {count} lights shadows {'on' if shadows else 'off'}: after {choose:.2f}+"
-                    f"{seconds:.2f} s ({q.describe()}), before {before}")
+                    f"{seconds:.2f} s{' (band, scaled)' if scaled else ''} ({q.describe()}; "
+                    f"{_describe_methods(stats['methods'])}), before {before}")
     return rows
+
+
+def closed_form_rows(folder: Path, counts, log, size=(600, 400)) -> list[dict]:
+    """The unshadowed stages three ways: the closed form where it holds exactly (the default),
+    the quadrature for every light, and the closed form for every light it could take if rays
+    through a lamp's sphere did not count (they are not scored: EXCLUDE)."""
+    from usdfog.render import RenderOptions
+    from usdfog.usd.read import read_scene
+
+    width, height = size
+    out = []
+    ways = (("default (closed form where exact)", RenderOptions(shadows=False), None),
+            ("quadrature only", RenderOptions(shadows=False, closed_form=False), None),
+            ("closed form, rays through lamps too", RenderOptions(shadows=False),
+             lambda r: setattr(r, "_core_rays", lambda i: False)))
+    for count in counts:
+        scene = read_scene(write_stage(folder, count, False))
+        scored = None
+        for name, options, patch in ways:
+            image, y0, q, change, choose, seconds, cpu, stats, scaled = after_row(scene, width, height, False,
+                                                                                  options, patch)
+            if scored is None or scored[0] != (y0, image.shape[0]):
+                scored = ((y0, image.shape[0]), *_scored(scene, width, height, y0, image.shape[0]))
+            _, index, ref = scored
+            rel = (np.abs(image.reshape(-1, 3)[index - y0 * width] - ref) / ref).max(axis=1)
+            out.append(dict(lights=count, way=name, choose=choose, seconds=seconds, cpu=cpu, scaled=scaled,
+                            quadrature=q, methods=_describe_methods(stats["methods"]),
+                            rel_median=float(np.median(rel)), rel_max=float(rel.max())))
+            log(f"closed form {count} lights, {name}: {choose:.2f}+{seconds:.2f} s, {out[-1]['methods']}, "
+                f"rel max {rel.max():.2e}")
+    return out
 
 
 # -- part 2 ------------------------------------------------------------------------------------------
@@ -272,23 +353,29 @@ def part2(folder: Path, tree: Path | None, log, big=True) -> dict:
     scene = read_scene(stage)
     from usdfog import camera as cam
     w, h = cam.default_resolution(scene.camera)
-    out = {"size": f"{w}x{h}"}
-    before = run_worker({"stage": str(stage), "size": [w, h], "steps": 400, "shadows": True,
-                         "save": str(folder / "street_before.npy")}, tree)
+    out = {"size": f"{w}x{h}", "rounds": []}
+    # before and after in turn, STREET_ROUNDS times: the machine's other load falls on both alike
+    for k in range(STREET_ROUNDS):
+        before = run_worker({"stage": str(stage), "size": [w, h], "steps": 400, "shadows": True,
+                             "save": str(folder / "street_before.npy")}, tree)
+        with Renderer(scene, w, h, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as r:
+            r.render_frame_pixels(r.probe_pixels(64), Quadrature())
+            started, cpu = time.perf_counter(), sum(os.times()[:2])
+            image = r.render()
+            out["rounds"].append(dict(before=before["seconds"], before_cpu=before["cpu"],
+                                      after=time.perf_counter() - started, after_cpu=sum(os.times()[:2]) - cpu))
+            log(f"street round {k + 1}: {out['rounds'][-1]}")
+            if k < STREET_ROUNDS - 1:
+                continue
+            out["quadrature"], out["change"] = r.last_frame.describe(), r.last_frame.change
+            ys, xs = np.mgrid[0:h:STREET_STRIDE, 0:w:STREET_STRIDE]
+            pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+            started = time.perf_counter()
+            fine = r.render_pixels(pixels, steps=FINE_STEPS)
+            out["fine_seconds"] = time.perf_counter() - started
     old = np.load(folder / "street_before.npy")
-    out["before"], out["before_cpu"] = before["seconds"], before["cpu"]
-    with Renderer(scene, w, h, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as r:
-        r.render_frame_pixels(r.probe_pixels(64), Quadrature())
-        started, cpu = time.perf_counter(), sum(os.times()[:2])
-        image = r.render()
-        out["after"] = time.perf_counter() - started
-        out["after_cpu"] = sum(os.times()[:2]) - cpu
-        out["quadrature"], out["change"] = r.last_frame.quadrature.describe(), r.last_frame.change
-        ys, xs = np.mgrid[0:h:STREET_STRIDE, 0:w:STREET_STRIDE]
-        pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
-        started = time.perf_counter()
-        fine = r.render_pixels(pixels, steps=FINE_STEPS)
-        out["fine_seconds"] = time.perf_counter() - started
+    for key in ("before", "before_cpu", "after", "after_cpu"):
+        out[key] = min(r[key] for r in out["rounds"])
     sub = lambda img: img[pixels[:, 1], pixels[:, 0]].astype(np.float64)
     out["err_before"] = float(np.abs(sub(old) - fine).max())
     out["err_after"] = float(np.abs(sub(image) - fine).max())
@@ -301,7 +388,7 @@ def part2(folder: Path, tree: Path | None, log, big=True) -> dict:
             started = time.perf_counter()
             r.render()
             out["4k"] = time.perf_counter() - started
-            out["4k_quadrature"] = r.last_frame.quadrature.describe()
+            out["4k_quadrature"] = r.last_frame.describe()
             out["4k_tiles"] = r.last_frame.tiles
         log(f"4096x2160: {out['4k']:.1f} s")
     # 200 lamps along the street's fog, shadowed by its geometry
@@ -319,34 +406,43 @@ def part2(folder: Path, tree: Path | None, log, big=True) -> dict:
         image = r.render()
         out["200"] = time.perf_counter() - started
         out["200_batches"] = r.last_frame.batches
-        out["200_quadrature"] = r.last_frame.quadrature.describe()
+        out["200_quadrature"] = r.last_frame.describe()
         out["200_finite"] = bool(np.isfinite(image).all())
     log(f"200 lamps: {out['200']:.1f} s")
     return out
 
 
-def table(rows, street, tree, info) -> str:
+def table(rows, closed, street, tree, info, command) -> str:
     lines = [
+        f"<!-- {command} -->",
         "## usdfog render speed: the quadrature to a tolerance against the fixed 400-step march",
         "",
         f"- GL_RENDERER: `{info['GL_RENDERER']}`; GL_VERSION: `{info['GL_VERSION']}`",
         f"- CPUs: {os.cpu_count()}; {platform.machine()}, {platform.system()} {platform.release()}; "
-        f"Python {platform.python_version()}; other processes shared the machine",
+        f"Python {platform.python_version()}; other processes (two other engineers' work) shared the machine",
         f"- before: {'the baseline tree ' + str(tree) if tree else 'this tree'}'s `render_pixels` at 400 steps "
-        f"(the default before); ~: timed on a band of rows and scaled to the frame (its error columns then empty)",
-        "- after: `render()` at the default tolerance: `choose_quadrature` (choose s) then `render_frame` (render s)",
+        f"(the default before), in a subprocess in the same run; ~: timed on a band of rows and scaled to the "
+        f"frame (its error columns then empty); refused: the baseline's llvmpipe loop limit (lights x 464 "
+        f"iterations over 65535)",
+        "- after: this tree at the default tolerance (0.03/255): `choose_quadrature` (choose s) then "
+        "`render_frame` with the lights below the tolerance left out (render s); ~: the probe pixels said "
+        f"the frame would take over {AFTER_BUDGET:.0f} s, so a band of rows through the middle was timed and "
+        "scaled to the frame, and the errors are the band's; ways: how many lights took the closed form, the "
+        "quadrature without visibility, the visibility scan, or were culled",
         f"- errors: per-pixel max-over-RGB relative error against `usdfog.analytic.airlight` (pixels whose ray "
-        f"passes >= {EXCLUDE} from every light); fine: the largest absolute difference from a {FINE_STEPS}-step "
+        f"passes >= {EXCLUDE} from every light; a random subset where pixels x lights exceed "
+        f"{REFERENCE_BUDGET:.0e}); fine: the largest absolute difference from a {FINE_STEPS}-step "
         f"march over {PROBE} of those pixels, relative to the largest value there",
         "",
-        "| size | lights | shadows | before s | before CPU s | after choose s | after render s | after CPU s | speed-up (wall) | speed-up (CPU) | quadrature | batches "
+        "| size | lights | shadows | before s | before CPU s | after choose s | after render s | after CPU s | speed-up (wall) | speed-up (CPU) | quadrature | ways | batches "
         "| rel err median | rel err max | before rel err max | fine err | before fine err |",
-        "|---|---:|:---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|",
+        "|---|---:|:---:|---:|---:|---:|---:|---:|---:|---:|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         b = r["before"]
+        mark = "~" if r["scaled"] else ""
         if "error" in b:
-            before, before_cpu, speed, speed_cpu = f"refused ({b['error'][:40]}...)", "-", "-", "-"
+            before, before_cpu, speed, speed_cpu = "refused", "-", "-", "-"
         else:
             before = ("~" if b["scaled"] else "") + f"{b['seconds']:.2f}"
             before_cpu = ("~" if b["scaled"] else "") + f"{b['cpu']:.2f}"
@@ -354,23 +450,47 @@ def table(rows, street, tree, info) -> str:
             speed_cpu = f"{b['cpu'] / r['cpu']:.1f}x"
         q = r["quadrature"]
         lines.append(f"| {r['size']} | {r['lights']} | {'on' if r['shadows'] else 'off'} | {before} | {before_cpu} "
-                     f"| {r['choose']:.2f} | {r['seconds']:.2f} | {r['cpu']:.2f} | {speed} | {speed_cpu} "
+                     f"| {r['choose']:.2f} | {mark}{r['seconds']:.2f} | {mark}{r['cpu']:.2f} | {speed} | {speed_cpu} "
                      f"| {q.panels}x{q.order} GL, scan {q.scan if r['shadows'] else '-'} "
+                     f"| {_describe_methods(r['methods'])} "
                      f"| {r['batches']} | {r['rel_median']:.1e} | {r['rel_max']:.1e} "
                      f"| {r.get('before_rel_max', float('nan')):.1e} | {r['err_fine']:.1e} "
                      f"| {r.get('before_err_fine', float('nan')):.1e} |")
+    if closed:
+        lines += [
+            "",
+            "### Closed form against quadrature (the shadows-off stages, 600x400)",
+            "",
+            "The closed form (shaders/airlight.glsl) takes a light only where it is exact: an isotropic sphere "
+            "light in the fog that nothing shadows there, and through whose sphere (radius 0.01 here) no pixel's "
+            "ray passes (the quadrature treats those rays as grazing the sphere, as the fits' march does). "
+            "The third way gives it every such light regardless, to time it; rays that pass that close are "
+            f"not scored (>= {EXCLUDE}).",
+            "",
+            "| lights | way | choose s | render s | CPU s | quadrature | ways | rel err median | rel err max |",
+            "|---:|---|---:|---:|---:|---|---|---:|---:|",
+        ]
+        for c in closed:
+            mark = "~" if c["scaled"] else ""
+            lines.append(f"| {c['lights']} | {c['way']} | {c['choose']:.2f} | {mark}{c['seconds']:.2f} | {mark}{c['cpu']:.2f} "
+                         f"| {'-' if c['methods'].endswith(' closed form') and ',' not in c['methods'] else str(c['quadrature'].panels) + 'x' + str(c['quadrature'].order) + ' GL'} | {c['methods']} "
+                         f"| {c['rel_median']:.1e} | {c['rel_max']:.1e} |")
     if street:
         s = street
+        rounds = "; ".join(f"round {k + 1}: before {r['before']:.2f} s ({r['before_cpu']:.2f} CPU s), after "
+                           f"{r['after']:.2f} s ({r['after_cpu']:.2f} CPU s), {r['before'] / r['after']:.1f}x wall, "
+                           f"{r['before_cpu'] / r['after_cpu']:.1f}x CPU" for k, r in enumerate(s["rounds"]))
         lines += [
             "",
             f"### The street example (examples/street_lamps, {s['size']}, 3 shadowed lamps)",
             "",
-            f"- before (400 steps): {s['before']:.2f} s ({s['before_cpu']:.2f} CPU s); after (default tolerance, "
-            f"{s['quadrature']}, the last doubling changed the probe {s['change']:.2g}/255; choice included): "
-            f"{s['after']:.2f} s ({s['after_cpu']:.2f} CPU s): **{s['before'] / s['after']:.1f}x** wall, "
+            f"- before (400 steps) and after (default tolerance, {s['quadrature']}, the last doubling changed the "
+            f"probe {s['change']:.2g}/255; choice included), in turn: {rounds}",
+            f"- best of each: before {s['before']:.2f} s ({s['before_cpu']:.2f} CPU s), after {s['after']:.2f} s "
+            f"({s['after_cpu']:.2f} CPU s): **{s['before'] / s['after']:.1f}x** wall, "
             f"**{s['before_cpu'] / s['after_cpu']:.1f}x** CPU",
             f"- against a {FINE_STEPS}-step march on every {STREET_STRIDE}rd row and column ({s['fine_seconds']:.0f} s): "
-            f"max abs error before {s['err_before']:.3g}, after {s['err_after']:.3g}; RMS before {s['rms_before']:.3g}, "
+            f"max abs error before {s['err_before']:.4g}, after {s['err_after']:.4g}; RMS before {s['rms_before']:.3g}, "
             f"after {s['rms_after']:.3g} (largest value {s['peak']:.3g})",
         ]
         if "4k" in s:
@@ -401,8 +521,10 @@ def main(argv=None) -> int:
     globals()["BIG_LIGHTS"] = args.big_lights
     with tempfile.TemporaryDirectory(prefix="usdfog-bench-") as tmp:
         rows = part1(Path(tmp), args.baseline, resolutions, counts, log)
+        closed = closed_form_rows(Path(tmp), counts, log)
         street = None if args.no_street else part2(Path(tmp), args.baseline, log, big=not args.quick)
-    text = table(rows, street, args.baseline, gl.default_context().info)
+    command = "python benchmarks/render_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    text = table(rows, closed, street, args.baseline, gl.default_context().info, command)
     print(text, end="")
     if args.out:
         args.out.write_text(text)

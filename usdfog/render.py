@@ -11,10 +11,12 @@ Two quadratures of the same integral (README, "Rendering model"):
 - fixed steps (`RenderOptions.steps`, march.glsl and decompose.glsl): what the fits use, the
   trials reproducing the full render to float precision;
 - to a tolerance (`RenderOptions.tolerance`, frame.glsl, `Quadrature`): each ray's lit intervals,
-  located by a visibility scan and bisection, integrated by Gauss-Legendre panels; the node counts
-  are the fewest whose doubling changes a sparse probe of the frame by less than the tolerance. A
-  frame renders in tiles of pixels and batches of lights, so its size and its light count are
-  bounded only by host memory (and the G-buffer by GL's texture size).
+  located by a visibility scan (scan.glsl) and halvings, integrated by Gauss-Legendre panels, or
+  in closed form (airlight.glsl) where that is exact (`LightPath`); the node counts are the fewest
+  whose doubling changes a sparse probe of the frame by less than the tolerance, and lights that
+  cannot change the image by more than half of it are left out (usdfog/reach.py). A frame
+  renders in tiles of pixels and batches of lights, one program per kind of light, so its size and
+  its light count are bounded only by host memory (and the G-buffer by GL's texture size).
 """
 
 from __future__ import annotations
