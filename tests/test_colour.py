@@ -61,3 +61,24 @@ def test_every_output_format_and_the_exr_s_colour_metadata(tmp_path, capsys):
         image.close()
         # The same display values, to the coarser of the two quantisations (JPEG: its compression).
         assert np.abs(_pixels(tmp_path / f"a.{ext}") - png).mean() < (3 if ext == "jpg" else 0.6) / 255, ext
+
+
+def test_an_exr_carries_the_camera_as_nuke_reads_it_and_the_time(tmp_path, capsys):
+    """worldToCamera and worldToNDC, row-vector matrices (p_row @ M): the camera's position maps to
+    the origin, and a point on the optical axis in front of it to NDC x = y = 0."""
+    from usdfog import camera as cam
+    from usdfog.usd.read import read_scene
+
+    out = tmp_path / "a.exr"
+    assert run(capsys, *RENDER, "-o", out, "--time", 3)[0] == 0
+    spec = oiio.ImageInput.open(str(out)).spec()
+    to_camera = np.array(spec.getattribute("worldToCamera")).reshape(4, 4)
+    to_ndc = np.array(spec.getattribute("worldToNDC")).reshape(4, 4)
+    assert spec.getattribute("usdfogTime") == "3"
+    camera = read_scene(STAGE).camera
+    eye = np.append(camera.world_from_camera[:3, 3], 1.0)
+    assert np.allclose(eye @ to_camera, [0, 0, 0, 1], atol=1e-4)
+    ahead = camera.world_from_camera @ np.array([0.0, 0.0, -10.0, 1.0])
+    x, y, _, w = ahead @ to_ndc
+    x0, x1, y0, y1 = cam.window(camera, 60, 40)
+    assert np.allclose([x / w, y / w], [-(x1 + x0) / (x1 - x0), -(y1 + y0) / (y1 - y0)], atol=1e-4)

@@ -32,6 +32,7 @@ import numpy as np
 import OpenEXR
 
 from . import __version__
+from . import camera as cam
 from .errors import OutputError, RenderError
 from .outputs import atomic_path
 from .render import DEFAULT_TOLERANCE, FrameParts, FrameStats, Renderer
@@ -77,10 +78,14 @@ def aov_channels(parts: FrameParts, scene: Scene) -> dict[str, np.ndarray]:
     return channels
 
 
-def metadata(scene: Scene, stats: FrameStats | None, steps: int | None) -> dict[str, str]:
+def metadata(scene: Scene, stats: FrameStats | None, steps: int | None, width: int, height: int) -> dict:
+    """The render's EXR header: how it was made, and the camera as Nuke reads it (worldToCamera,
+    worldToNDC: row-vector matrices, so the transposes of usdfog's column-vector ones)."""
     quadrature = stats.describe() if stats is not None else f"{steps} fixed steps"
     data = {"usdfogVersion": __version__, "usdfogStage": str(scene.source), "usdfogCamera": scene.camera.path,
-            "usdfogQuadrature": quadrature}
+            "usdfogTime": "Default" if scene.time is None else f"{scene.time:g}", "usdfogQuadrature": quadrature,
+            "worldToCamera": np.linalg.inv(scene.camera.world_from_camera).T.astype(np.float32),
+            "worldToNDC": cam.ndc_from_world(scene.camera, width, height).T.astype(np.float32)}
     if stats is not None and stats.tolerance is not None:
         data["usdfogTolerance"] = f"{stats.tolerance:g}/255 display (doubling changed the probe {stats.change:.3g}/255)"
     return data
@@ -92,9 +97,9 @@ def write_aovs(path: str | os.PathLike, parts: FrameParts, scene: Scene, stats: 
     path = pathlib.Path(path)
     if path.suffix.lower() != ".exr":
         raise OutputError(f"{path}: --aovs writes OpenEXR (.exr), not {path.suffix or '(none)'}")
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
-              "worldToCamera": np.linalg.inv(scene.camera.world_from_camera).T.astype(np.float32)}
-    header.update(metadata(scene, stats, steps))
+    height, width = parts.beauty.shape[:2]
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    header.update(metadata(scene, stats, steps, width, height))
     with atomic_path(path) as tmp:
         with OpenEXR.File(header, aov_channels(parts, scene)) as exr:
             exr.write(tmp)
@@ -157,7 +162,7 @@ def render_frame(renderer: Renderer, steps: int | None = None, tolerance: float 
     return FrameResult(parts.beauty, parts if aovs else None, stats, None, time.perf_counter() - started)
 
 
-def summary(output, width: int, height: int, result: FrameResult, seconds: float) -> str:
+def summary(output, width: int, height: int, result: FrameResult, seconds: float, result_time=None) -> str:
     """The `render` command's final line."""
     if result.stats is None:
         how = f"{result.steps} fixed steps"
@@ -165,4 +170,5 @@ def summary(output, width: int, height: int, result: FrameResult, seconds: float
         s = result.stats
         how = (f"{s.describe()} (tolerance {s.tolerance:g}/255, doubling changes "
                f"{s.change:.2g}/255), {s.tiles} tiles x {s.batches} light batches")
-    return f"wrote {output} ({width}x{height}, {how}, {seconds:.2f} s)"
+    time = "Default" if result_time is None else f"{result_time:g}"
+    return f"wrote {output} ({width}x{height} at time {time}, {how}, {seconds:.2f} s)"

@@ -166,10 +166,10 @@ def render(
     if aovs:
         frames.write_aovs(output, result.parts, scene, result.stats)
     else:
-        write_image(output, result.image, view=view, metadata=frames.metadata(scene, result.stats, steps)
+        write_image(output, result.image, view=view, metadata=frames.metadata(scene, result.stats, steps, width, height)
                     if output.suffix.lower() == ".exr" else None)
     if sys.stderr.isatty():
-        _note(frames.summary(output, width, height, result, time.perf_counter() - started))
+        _note(frames.summary(output, width, height, result, time.perf_counter() - started, scene.time))
 
 
 @app.command()

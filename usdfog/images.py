@@ -182,7 +182,7 @@ def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, view: str | 
         spec.attribute("oiio:ColorSpace", f"{display()} / {view or default_view()}")
     for key, value in (metadata or {}).items():
         if isinstance(value, np.ndarray):
-            spec.attribute(key, oiio.TypeDesc("matrix"), tuple(np.asarray(value, dtype=np.float32).ravel()))
+            spec.attribute(key, oiio.TypeMatrix, tuple(float(v) for v in np.asarray(value).ravel()))
         else:
             spec.attribute(key, value)
     with atomic_path(path) as tmp:
