@@ -3,11 +3,12 @@ as JSON objects under --json."""
 
 import io
 import json
+import shutil
 
 from usdfog import __version__
 from usdfog.progress import Progress
 
-from fitting import run, setup
+from fitting import REPO, run, setup
 from test_fit import LAMPS_TRUTH, _lamp_patterns
 
 
@@ -45,3 +46,13 @@ def test_progress_in_a_log_is_a_line_every_few_seconds():
     quiet = io.StringIO()
     Progress("fit", quiet=True, stream=quiet, every=0.0).update("x")
     assert quiet.getvalue() == ""
+
+
+def test_a_light_usdfog_cannot_render_is_named_in_a_warning(capsys, tmp_path):
+    shutil.copyfile(REPO / "examples/street_lamps/street_lamps.usda", tmp_path / "street_lamps.usda")
+    shot = tmp_path / "shot.usda"
+    shot.write_text('#usda 1.0\n(\n    subLayers = [@./street_lamps.usda@]\n)\ndef RectLight "Panel" {\n'
+                    '    float inputs:intensity = 10\n}\n')
+    code, _, err = run(capsys, "render", shot, "-o", tmp_path / "a.exr", "--resolution", "30x20", "--steps", 4)
+    assert code == 0
+    assert "usdfog: warning: /Panel: RectLight light is not supported (SphereLight, DistantLight); not rendered" in err
