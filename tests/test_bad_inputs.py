@@ -972,8 +972,8 @@ option_case("fit-time-nan", lambda d: ["fit", d / "shot.usda", "--time", "nan", 
 # --- outputs --------------------------------------------------------------------------------------
 
 for name, out, code, names, more in [
-    ("format-jpg", "out.jpg", OUTPUT, ("out.jpg",), {}),
-    ("format-tif", "out.tif", OUTPUT, ("out.tif",), {}),
+    ("format-bmp", "out.bmp", OUTPUT, ("out.bmp",), {}),
+    ("format-gif", "out.gif", OUTPUT, ("out.gif",), {}),
     ("format-none", "out", OUTPUT, ("out",), {}),
     ("format-usda", "out.usda", OUTPUT, ("out.usda",), {}),
     ("directory", "render.png", OUTPUT, ("render.png",), {"render.png/keep": "x"}),
