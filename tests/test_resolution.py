@@ -6,6 +6,8 @@ import shutil
 import subprocess
 import sys
 
+import OpenImageIO as oiio
+
 from fitting import REPO, run
 from usdfog.usd.read import read_scene
 
@@ -28,16 +30,21 @@ def test_the_stage_argument_is_found_on_the_resolver_s_search_path(tmp_path):
     assert (done.returncode, done.stderr) == (3, "usdfog: error: nowhere.usda: no such stage file\n")
 
 
-def test_render_settings_resolution_is_the_default(tmp_path, capsys):
-    stage = tmp_path / "shot.usda"
+def _shot(tmp_path, metadata: str, body: str):
+    """A shot that sublayers a copy of the street example, with its own metadata and prims."""
     shutil.copyfile(STAGE, tmp_path / "street_lamps.usda")
-    stage.write_text('#usda 1.0\n(\n    subLayers = [@./street_lamps.usda@]\n    renderSettingsPrimPath = "/Render/Main"\n)\n'
-                     'def Scope "Render" {\n    def RenderSettings "Main" {\n        uniform int2 resolution = (96, 54)\n'
-                     '    }\n}\n')
+    stage = tmp_path / "shot.usda"
+    stage.write_text(f"#usda 1.0\n(\n{metadata}    subLayers = [@./street_lamps.usda@]\n)\n{body}")
+    return stage
+
+
+def test_render_settings_resolution_is_the_default(tmp_path, capsys):
+    stage = _shot(tmp_path, '    renderSettingsPrimPath = "/Render/Main"\n',
+                  'def Scope "Render" {\n    def RenderSettings "Main" {\n        uniform int2 resolution = (96, 54)\n'
+                  '    }\n}\n')
     assert read_scene(stage).camera.render_resolution == (96, 54)
     code, _, err = run(capsys, "render", stage, "-o", tmp_path / "a.exr", "--steps", 8)
     assert code == 0, err
-    import OpenImageIO as oiio
     spec = oiio.ImageInput.open(str(tmp_path / "a.exr")).spec()
     assert (spec.width, spec.height) == (96, 54)
     # Without renderSettingsPrimPath, the only RenderSettings under /Render serves; a bad one is named.
@@ -48,11 +55,9 @@ def test_render_settings_resolution_is_the_default(tmp_path, capsys):
 
 
 def test_inspect_says_the_time_it_read_and_the_medium_s_units(tmp_path, capsys):
-    stage = tmp_path / "shot.usda"
-    shutil.copyfile(STAGE, tmp_path / "street_lamps.usda")
-    stage.write_text('#usda 1.0\n(\n    metersPerUnit = 0.01\n    subLayers = [@./street_lamps.usda@]\n)\n'
-                     'over "World" {\n    over "Fog" {\n        float usdfog:extinction.timeSamples = { 1: 0.1, 3: 0.3 }\n'
-                     '    }\n}\n')
+    stage = _shot(tmp_path, "    metersPerUnit = 0.01\n",
+                  'over "World" {\n    over "Fog" {\n        float usdfog:extinction.timeSamples = { 1: 0.1, 3: 0.3 }\n'
+                  '    }\n}\n')
     code, out, _ = run(capsys, "inspect", stage, "--time", 2)
     assert code == 0 and out.splitlines()[0] == f"stage     {stage}  at time 2, metersPerUnit 0.01, upAxis Y"
     assert "sigma_t 0.2 per scene unit (20 per metre)" in out
