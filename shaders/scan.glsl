@@ -65,6 +65,26 @@ vec2 turn_by(vec2 cs, vec2 turn) {   // (cos, sin) of u + du from those of u and
 //      lookups of a loop do not wait for one another (llvmpipe runs each loop for its slowest SIMD
 //      lane, with masks, so a walk whose next step depends on the last lookup waits on memory).
 //   2. edges: each such cell halved `halvings` times, to where visibility changes.
+// A point of the ray at equiangular (cos, sin) of u: t = b + h tan(u), its offset from the light's
+// distance, and the shadow-map face and texel it falls in.
+struct RayPoint { vec2 cs; float t; float dist; int face; ivec2 texel; };
+
+RayPoint ray_point(vec2 cs, Nodes q, vec3 from_light, vec3 d) {
+    RayPoint p;
+    p.cs = cs;
+    p.t = q.b + q.h * cs.y / max(cs.x, 1e-7);
+    vec3 b = from_light + p.t * d;
+    p.dist = length(b);
+    p.texel = face_texel(b, p.face);
+    return p;
+}
+
+// stretch_visibility between two points, nearest the light where the stretch passes its closest point.
+float stretch_between(RayPoint a, RayPoint b, Nodes q, int slot, int shift, int per_side, int row) {
+    float near = q.b > a.t && q.b < b.t ? q.h : min(a.dist, b.dist);
+    return stretch_visibility(a.face, a.texel, b.face, b.texel, max(a.dist, b.dist), near, slot, shift, per_side, row);
+}
+
 int scan_edges(int i, vec3 o, vec3 d, Nodes q, float ua, float ub, out float v0, out float edge[MAX_EDGES]) {
     float cell = (ub - ua) / float(scan);
     int cells[MAX_EDGES];
@@ -81,45 +101,24 @@ int scan_edges(int i, vec3 o, vec3 d, Nodes q, float ua, float ub, out float v0,
     vec2 turn1 = vec2(cos(cell), sin(cell));
     vec2 turn_group = vec2(cos(float(BLOCK) * cell), sin(float(BLOCK) * cell));
     vec2 turn_coarse = vec2(cos(float(BLOCK * BLOCK2) * cell), sin(float(BLOCK * BLOCK2) * cell));
-    // a stretch's start: (cos, sin) of u, t, its offset's distance from the light, face and texel
-    vec2 cs = vec2(cos(ua), sin(ua));
-    float t0 = q.b + q.h * cs.y / max(cs.x, 1e-7);
-    float dist0 = length(from_light + t0 * d);
-    int face0;
-    ivec2 texel0 = face_texel(from_light + t0 * d, face0);
+    // a stretch's start, then each stretch's end from the one before it, by the loop's own turn
+    RayPoint p0 = ray_point(vec2(cos(ua), sin(ua)), q, from_light, d);
     for (int G = 0; G < scan / (BLOCK * BLOCK2); ++G) {
-        vec2 cs1 = turn_by(cs, turn_coarse);
-        float t1 = q.b + q.h * cs1.y / max(cs1.x, 1e-7);
-        vec3 b1 = from_light + t1 * d;
-        float dist1 = length(b1);
-        int face1;
-        ivec2 texel1 = face_texel(b1, face1);
-        float near = q.b > t0 && q.b < t1 ? q.h : min(dist0, dist1);
-        float v_coarse = stretch_visibility(face0, texel0, face1, texel1, max(dist0, dist1), near, slot,
-                                            BLOCK_SHIFT + BLOCK2_SHIFT, blocks2, blocks2_row);
+        RayPoint p1 = ray_point(turn_by(p0.cs, turn_coarse), q, from_light, d);
+        float v_coarse = stretch_between(p0, p1, q, slot, BLOCK_SHIFT + BLOCK2_SHIFT, blocks2, blocks2_row);
         if (v_coarse >= 0.0) {
             if (v_coarse != v_prev && n < MAX_EDGES) { cells[n] = G * BLOCK * BLOCK2; ++n; }
             v_prev = v_coarse;
         }
-        vec2 cs_g = cs;
-        float t_g = t0, dist_g = dist0;
-        int face_g = face0;
-        ivec2 texel_g = texel0;
+        RayPoint pg = p0;
         for (int g = 0; g < (v_coarse >= 0.0 ? 0 : BLOCK2); ++g) {
-            vec2 cs_h = turn_by(cs_g, turn_group);
-            float t_h = q.b + q.h * cs_h.y / max(cs_h.x, 1e-7);
-            vec3 b_h = from_light + t_h * d;
-            float dist_h = length(b_h);
-            int face_h;
-            ivec2 texel_h = face_texel(b_h, face_h);
-            float near_h = q.b > t_g && q.b < t_h ? q.h : min(dist_g, dist_h);
-            float v_group = stretch_visibility(face_g, texel_g, face_h, texel_h, max(dist_g, dist_h), near_h,
-                                               slot, BLOCK_SHIFT, blocks, 0);
+            RayPoint ph = ray_point(turn_by(pg.cs, turn_group), q, from_light, d);
+            float v_group = stretch_between(pg, ph, q, slot, BLOCK_SHIFT, blocks, 0);
             if (v_group >= 0.0) {
                 if (v_group != v_prev && n < MAX_EDGES) { cells[n] = (G * BLOCK2 + g) * BLOCK; ++n; }
                 v_prev = v_group;
             }
-            vec2 cs_k = cs_g;
+            vec2 cs_k = pg.cs;
             for (int k = 0; k < (v_group >= 0.0 ? 0 : BLOCK); ++k) {
                 cs_k = turn_by(cs_k, turn1);
                 vec3 b_k = from_light + (q.b + q.h * cs_k.y / max(cs_k.x, 1e-7)) * d;
@@ -129,9 +128,9 @@ int scan_edges(int i, vec3 o, vec3 d, Nodes q, float ua, float ub, out float v0,
                 if (v != v_prev && n < MAX_EDGES) { cells[n] = (G * BLOCK2 + g) * BLOCK + k; ++n; }
                 v_prev = v;
             }
-            cs_g = cs_h; t_g = t_h; dist_g = dist_h; face_g = face_h; texel_g = texel_h;
+            pg = ph;
         }
-        cs = cs1; t0 = t1; dist0 = dist1; face0 = face1; texel0 = texel1;
+        p0 = p1;
     }
 #else
     for (int k = 0; k < scan; ++k) {

@@ -59,6 +59,18 @@ def sphere_light_usda(name, position, intensity, radius=0.01, color=(1, 1, 1), e
     }}"""
 
 
+def distant_light_usda(name, intensity, color, rotate):
+    """A normalized DistantLight along its -Z turned by `rotate` (XYZ degrees)."""
+    return f"""
+    def DistantLight "{name}" {{
+        float inputs:intensity = {intensity}
+        bool inputs:normalize = 1
+        color3f inputs:color = {tuple(color)}
+        float3 xformOp:rotateXYZ = {tuple(rotate)}
+        uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
+    }}"""
+
+
 def quad_usda(name, corners, color=(0.5, 0.5, 0.5)):
     pts = ", ".join(str(tuple(c)) for c in corners)
     return f"""

@@ -28,7 +28,7 @@ from usdfog.job import FitJob, job_from_fields
 from usdfog.usd.read import read_fit_settings, read_scene, read_stage
 from usdfog.usd.stage import open_stage
 
-from conftest import HEADER, camera_usda, fog_usda, quad_usda, sphere_light_usda
+from conftest import HEADER, camera_usda, distant_light_usda, fog_usda, quad_usda, sphere_light_usda
 
 W, H = 96, 64
 NORMALIZE = "bool inputs:normalize = 1"
@@ -37,14 +37,7 @@ BODY = (camera_usda(translate=(0, 1.6, 6), rotate=(-8, 0, 0))
         + quad_usda("Ground", [(-12, 0, -25), (12, 0, -25), (12, 0, 8), (-12, 0, 8)], color=(0.45, 0.42, 0.38))
         + quad_usda("Wall", [(-12, 0, -14), (12, 0, -14), (12, 9, -14), (-12, 9, -14)], color=(0.3, 0.35, 0.45))
         + sphere_light_usda("LampA", (-2.5, 2.4, -3), 120, color=(1.0, 0.7, 0.4), extra=NORMALIZE)
-        + """
-    def DistantLight "Moon" {
-        float inputs:intensity = 2.5
-        bool inputs:normalize = 1
-        color3f inputs:color = (0.6, 0.75, 1.0)
-        float3 xformOp:rotateXYZ = (-35, 30, 0)
-        uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
-    }"""
+        + distant_light_usda("Moon", 2.5, (0.6, 0.75, 1.0), (-35, 30, 0))
         + fog_usda(TRUTH["extinction"], TRUTH["albedo"], 0.0, (-14, -1, -26), (14, 10, 9)))
 
 

@@ -15,7 +15,7 @@ from usdfog.render import DEFAULT_TOLERANCE, Renderer, RenderOptions
 from usdfog.usd.read import read_scene
 
 import conftest
-from conftest import box_exit, camera_usda, fog_usda, pixel_rays, quad_usda, sphere_light_usda
+from conftest import box_exit, camera_usda, distant_light_usda, fog_usda, pixel_rays, quad_usda, sphere_light_usda
 
 W, H = 48, 32
 INV_4PI = 1.0 / (4.0 * math.pi)
@@ -286,14 +286,7 @@ def test_spot_cone_on_a_plane(stage_file, angle, softness, focus, tint):
     assert np.all(err <= 0.005 * np.abs(expected[away]) + 1e-7)
 
 
-DISTANT = """
-    def DistantLight "Sun" {
-        float inputs:intensity = 3
-        bool inputs:normalize = 1
-        color3f inputs:color = (1, 0.9, 0.8)
-        float3 xformOp:rotateXYZ = (-60, 0, 0)
-        uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
-    }"""
+DISTANT = distant_light_usda("Sun", 3, (1, 0.9, 0.8), (-60, 0, 0))
 SUN_DIR = np.array([0.0, -math.sin(math.radians(60)), -math.cos(math.radians(60))])  # -Z rotated by -60 about X
 
 
