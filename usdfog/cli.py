@@ -158,8 +158,9 @@ def render(
     scene = read_scene(stage, layers=layer, camera=camera, time=time_code)
     if scene.medium is None:
         _note(f"{stage}: no Volume with FogMediumAPI; rendering without fog")
-    for skipped in scene.skipped:    # a light, a texture, a prim usdfog cannot render: never silently
-        _note(f"warning: {skipped.path}: {skipped.reason}; not rendered")
+    for skipped in scene.skipped:    # a light or geometry usdfog cannot render: never silently
+        if skipped.changes_image:
+            _note(f"warning: {skipped.path}: {skipped.reason}; not rendered")
     width, height = size or cam.default_resolution(scene.camera)
     options = RenderOptions(**({} if steps is None else {"steps": steps}), shadows=shadows)
     with Renderer(scene, width, height, options) as renderer:

@@ -500,7 +500,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
 
 def _summary(job: FitJob, stage_path, out, report, problem: Problem, evaluator: Evaluator, result: FitResult,
              seconds: float, polished: PolishResult | None = None, fast: dict | None = None) -> FitSummary:
-    warnings = [f"{s.path}: {s.reason}; not in the fit" for s in problem.scene.skipped]
+    warnings = [f"{s.path}: {s.reason}; not in the fit" for s in problem.scene.skipped if s.changes_image]
     warnings += [_held_warning(name, held) for name, held in result.held.items()]
     warnings += [f"{name}: the target's noise ({255 * problem.pixel_noise:.2g}/255 per pixel) leaves it uncertain "
                  f"by about {100 * u.relative:.2g}% (1 sigma)" for name, u in result.uncertainty.items()

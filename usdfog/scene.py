@@ -123,6 +123,7 @@ class Medium:
 class Skipped:
     path: str
     reason: str
+    changes_image: bool = False     # something the scene shows that usdfog leaves out (warned), not a choice of the stage's
 
 
 @dataclasses.dataclass(frozen=True)

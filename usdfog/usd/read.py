@@ -242,8 +242,8 @@ class _Reader:
     def root(self) -> str:
         return self.stage.GetRootLayer().identifier
 
-    def skip(self, prim, reason: str):
-        self.skipped.append(Skipped(str(prim.GetPath()), reason))
+    def skip(self, prim, reason: str, changes_image: bool = False):
+        self.skipped.append(Skipped(str(prim.GetPath()), reason, changes_image))
 
     def get(self, attr: Usd.Attribute, what: str | None = None, types=None, required: bool = False):
         """An attribute's value at the read time, typed and checked (`_read`)."""
@@ -360,7 +360,7 @@ class _Reader:
             if prim.HasAPI(UsdLux.LightAPI):
                 self.lights.append(prim)
             elif prim.IsA(UsdGeom.PointInstancer):
-                self.skip(prim, "PointInstancer is not supported: its prototypes are not rendered")
+                self.skip(prim, "PointInstancer is not supported: its prototypes are not rendered", changes_image=True)
                 it.PruneChildren()
             elif self.get(prim.GetAttribute(FOG_CONTAINER), types=(_F.Bool,)) is True:
                 self.skip(prim, "the fog medium for other renderers (a box with a MaterialX volume material), "
@@ -369,7 +369,7 @@ class _Reader:
                     or prim.IsA(UsdGeom.Cylinder):
                 self.meshes.append(prim)
             elif prim.IsA(UsdGeom.Gprim) and not prim.IsA(UsdVol.Volume):
-                self.skip(prim, f"{prim.GetTypeName()} is not supported geometry (Mesh, Cube, Sphere, Cylinder)")
+                self.skip(prim, f"{prim.GetTypeName()} is not supported geometry (Mesh, Cube, Sphere, Cylinder)", changes_image=True)
             elif prim.GetTypeName() and prim.GetPrimTypeInfo().GetSchemaType() == Tf.Type.Unknown:
                 self.skip(prim, f"unknown prim type {prim.GetTypeName()!r}: not read")
             if prim.IsA(UsdVol.Volume):
@@ -466,7 +466,7 @@ class _Reader:
         elif prim.IsA(UsdLux.DistantLight):
             kind = "distant"
         else:
-            self.skip(prim, f"{prim.GetTypeName() or 'MeshLightAPI'} light is not supported (SphereLight, DistantLight)")
+            self.skip(prim, f"{prim.GetTypeName() or 'MeshLightAPI'} light is not supported (SphereLight, DistantLight)", changes_image=True)
             return None
         api = UsdLux.LightAPI(prim)
         intensity = self.number(api.GetIntensityAttr())
