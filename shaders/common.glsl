@@ -14,6 +14,9 @@ struct Light {
     vec4 intensity_slot;    // rgb radiant intensity I (sphere) or illuminance E (distant); w shadow slot, -1 none
     vec4 shaping;           // x cone angle (rad), y softness, z focus, w 1 when ShapingAPI applies
     vec4 focus_tint;        // rgb focus tint
+    vec4 lobe;              // w 1: a cell of an area light (usdfog/emitters.py), xyz its surface's world
+                            // normal: emission falls off as the cosine to it, none behind;
+                            // w 2: a direction of a dome, seen where view rays meet no geometry
     mat4 light_from_world;  // distant lights: world -> (shadow u, v in [0,1], depth along the axis)
 };
 

@@ -47,7 +47,7 @@ void main() {
     for (int i = 0; i < light_count; ++i) {
         float light_path = 0.0;
         vec3 s = hit.w > 0.5 ? surface_term(i, hit.xyz, normalize(nm.xyz), -d, materials[int(nm.w)], light_path)
-                             : vec3(0.0);
+                             : background_term(i);
         parts[base + 1 + i] = vec4(s, D + light_path);
         int out_base = base + 1 + light_count + i * PER_LIGHT;
 #ifdef TABULATE

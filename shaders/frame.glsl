@@ -192,6 +192,8 @@ void main() {
             float light_path;
             vec3 s = surface_term(i, hit.xyz, normalize(nm.xyz), -d, m, light_path);
             surface = lights[i].intensity_slot.rgb * s * exp(-sigma_t * (D + light_path));
+        } else {
+            surface = lights[i].intensity_slot.rgb * background_term(i) * exp(-sigma_t * D);
         }
         if (D > 0.0)
             fog = rho * sigma_t * lights[i].intensity_slot.rgb * inscatter(i, o, d, span.x, span.y);

@@ -36,6 +36,9 @@ void main() {
             vec3 s = surface_term(i, hit.xyz, normalize(nm.xyz), -d, m, light_path);
             L += lights[i].intensity_slot.rgb * s * exp(-sigma_t * (D + light_path));
         }
+    } else {
+        for (int i = 0; i < light_count; ++i)
+            L += lights[i].intensity_slot.rgb * background_term(i) * exp(-sigma_t * D);
     }
     if (D > 0.0) {
         L += rho * L_m * (1.0 - exp(-sigma_t * D));

@@ -9,7 +9,8 @@ uniform float rho;
 uniform float L_m;
 
 uniform bool shadows;
-uniform sampler2D shadow_atlas;   // 6 columns of square faces, one row per light
+uniform sampler2D shadow_atlas;   // 6 columns of square maps: a row per sphere light (its cube faces),
+                                  // a row per six distant lights (render.py `_atlas_cells`)
 uniform int shadow_size;          // texels per face side
 
 // Parametric interval [enter, exit] of the line o + t d inside the box (empty when enter > exit).
@@ -40,15 +41,17 @@ float ray_length_in_box(vec3 a, vec3 w) {
     return max(s.y - max(s.x, 0.0), 0.0);
 }
 
-// UsdLux.ShapingAPI: cone with smoothstep softness, and focus with its tint.
-// frame.glsl built with SHAPING 0 (lights without ShapingAPI) skips it at compile time.
+// UsdLux.ShapingAPI: cone with smoothstep softness, and focus with its tint; and an area light's
+// cell, the Lambertian cosine of its surface. frame.glsl built with SHAPING 0 (lights with neither)
+// skips it at compile time.
 vec3 shaping_factor(Light light, vec3 emission_dir) {
 #ifdef SHAPING
 #if SHAPING == 0
     return vec3(1.0);
 #endif
 #endif
-    if (light.shaping.w < 0.5) return vec3(1.0);
+    float lobe = light.lobe.w > 0.5 ? max(dot(emission_dir, light.lobe.xyz), 0.0) : 1.0;
+    if (light.shaping.w < 0.5) return vec3(lobe);
     float cos_off = dot(emission_dir, light.axis_radius.xyz);
     float theta = acos(clamp(cos_off, -1.0, 1.0));
     float cutoff = light.shaping.x;
@@ -60,7 +63,7 @@ vec3 shaping_factor(Light light, vec3 emission_dir) {
         float f = pow(abs(cos_off), light.shaping.z);
         focus = mix(light.focus_tint.rgb, vec3(1.0), f);
     }
-    return focus * cone;
+    return lobe * focus * cone;
 }
 
 // Cube-map visibility of the point at v from a sphere light whose maps are in atlas row `slot`.
@@ -90,7 +93,7 @@ float visibility(int i, vec3 x) {
     float texel_tan = 2.0 / float(shadow_size);
     vec3 p = (lights[i].light_from_world * vec4(x, 1.0)).xyz;
     if (any(lessThan(p.xy, vec2(0.0))) || any(greaterThan(p.xy, vec2(1.0)))) return 1.0;
-    ivec2 texel = ivec2(p.xy * 0.999999 * float(shadow_size)) + ivec2(0, slot) * shadow_size;
+    ivec2 texel = ivec2(p.xy * 0.999999 * float(shadow_size)) + ivec2(slot % 6, slot / 6) * shadow_size;
     float depth = p.z - 2.0 * lights[i].axis_radius.w * texel_tan;  // w: the map's half width
     return texelFetch(shadow_atlas, texel, 0).r >= depth ? 1.0 : 0.0;
 }

@@ -63,6 +63,12 @@ vec3 surface_term(int i, vec3 x, vec3 n, vec3 wo, Material m, out float light_pa
     return f * E * cos_l * V;
 }
 
+// Light i where the view ray meets no geometry, per unit intensity, before the fog: a dome's
+// direction (usdfog/emitters.py; lobe.w 2) is seen as the background, L / K = intensity / (4 pi).
+vec3 background_term(int i) {
+    return vec3(lights[i].lobe.w > 1.5 ? INV_4PI : 0.0);
+}
+
 // In-scatter quadrature for light i over [ta, tb]: `steps` nodes with weights. For a sphere light
 // the nodes are equally spaced in the angle seen from the light, t = b + h tan(theta), which cancels
 // the 1/d^2 peak exactly (dt / d^2 = dtheta / h): the deterministic form of equiangular sampling.

@@ -21,11 +21,14 @@ def run(capsys, *args) -> tuple[int, str, str]:
     return code, out, err
 
 
-def setup(tmp_path, example: str, truth: str, capsys, target_name="target.exr", size=(W, H)) -> pathlib.Path:
-    """Copy examples/<example>, write the truth layer, render the target from it, set the fit up."""
+def setup(tmp_path, example: str, truth: str, capsys, target_name="target.exr", size=(W, H), edit=None) -> pathlib.Path:
+    """Copy examples/<example> (its text through `edit`, when given), write the truth layer, render
+    the target from it, set the fit up."""
     src = REPO / "examples" / example / f"{example}.usda"
     stage = tmp_path / src.name
     shutil.copyfile(src, stage)
+    if edit is not None:
+        stage.write_text(edit(stage.read_text()))
     (tmp_path / "truth.usda").write_text("#usda 1.0\n" + truth)
     code, _, err = run(capsys, "render", stage, "--layer", tmp_path / "truth.usda", "-o", tmp_path / target_name,
                        "--resolution", f"{size[0]}x{size[1]}", "--steps", STEPS)
@@ -38,7 +41,7 @@ def setup(tmp_path, example: str, truth: str, capsys, target_name="target.exr", 
 
 def light_pixels(stage, size=(W, H)) -> dict[str, np.ndarray]:
     scene = read_scene(stage)
-    return {l.path: cam.project(scene.camera, *size, l.position[None])[0][0] for l in scene.lights if l.kind == "sphere"}
+    return {l.path: cam.project(scene.camera, *size, l.position[None])[0][0] for l in scene.lights if l.local}
 
 
 def add(capsys, stage, kind, scene, target=None, *extra):

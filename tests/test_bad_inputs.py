@@ -31,7 +31,7 @@ import pytest
 
 from usdfog.cli import main
 
-from test_cli_errors import RECT_LIGHT, run_unprivileged
+from test_cli_errors import TEXTURED_DOME, run_unprivileged
 
 USAGE, INPUT, SCENE, OUTPUT, RENDER = 2, 3, 4, 5, 6
 FAST = ["--resolution", "16x12", "--steps", "4"]
@@ -551,7 +551,7 @@ stage_case("light-emission-beyond-float32-render", shot(lights=lamp(intensity="f
                                                                   exposure="float inputs:exposure = 60")),
            RENDER, "non-finite")
 stage_case("light-none", shot(lights=""), SCENE, "shot.usda", "no supported light")
-stage_case("light-only-rect", shot(lights=RECT_LIGHT), SCENE, "shot.usda", "no supported light")
+stage_case("light-only-textured-dome", shot(lights=TEXTURED_DOME), SCENE, "shot.usda", "no supported light")
 stage_case("light-intensity-string-inspect", shot(lights=lamp(intensity='string inputs:intensity = "x"')), SCENE,
            "/World/Lamp.inputs:intensity", command="inspect-json")
 stage_case("light-intensity-string-fit", shot(lights=lamp(intensity='string inputs:intensity = "x"'), root=settings()),

@@ -74,14 +74,11 @@ SPHERE_LIGHT = '''
     }
 '''
 
-RECT_LIGHT = '''
-    def RectLight "Panel"
+TEXTURED_DOME = '''
+    def DomeLight "Sky"
     {
-        float inputs:intensity = 300
-        float inputs:width = 1
-        float inputs:height = 1
-        double3 xformOp:translate = (0, 2, 0)
-        uniform token[] xformOpOrder = ["xformOp:translate"]
+        float inputs:intensity = 3
+        asset inputs:texture:file = @sky.exr@
     }
 '''
 
@@ -327,7 +324,7 @@ def test_fog_medium_errors_in_inspect_too(capfd, tmp_path):
 # -- lights ----------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("lights", ["", RECT_LIGHT], ids=["no-light", "only-rect-light"])
+@pytest.mark.parametrize("lights", ["", TEXTURED_DOME], ids=["no-light", "only-textured-dome"])
 def test_no_supported_light(capfd, tmp_path, out, lights):
     stage = write(tmp_path / "shot.usda", stage_text(lights=lights))
     guard = Untouched(stage, out)

@@ -5,6 +5,9 @@ import io
 import json
 import shutil
 
+import numpy as np
+import OpenImageIO as oiio
+
 from usdfog import __version__
 from usdfog.progress import Progress
 
@@ -51,8 +54,32 @@ def test_progress_in_a_log_is_a_line_every_few_seconds():
 def test_a_light_usdfog_cannot_render_is_named_in_a_warning(capsys, tmp_path):
     shutil.copyfile(REPO / "examples/street_lamps/street_lamps.usda", tmp_path / "street_lamps.usda")
     shot = tmp_path / "shot.usda"
-    shot.write_text('#usda 1.0\n(\n    subLayers = [@./street_lamps.usda@]\n)\ndef RectLight "Panel" {\n'
-                    '    float inputs:intensity = 10\n}\n')
+    shot.write_text('#usda 1.0\n(\n    subLayers = [@./street_lamps.usda@]\n)\ndef DomeLight "Sky" {\n'
+                    '    asset inputs:texture:file = @sky.exr@\n}\n')
     code, _, err = run(capsys, "render", shot, "-o", tmp_path / "a.exr", "--resolution", "30x20", "--steps", 4)
     assert code == 0
-    assert "usdfog: warning: /Panel: RectLight light is not supported (SphereLight, DistantLight); not rendered" in err
+    assert ("usdfog: warning: /Sky: DomeLight with inputs:texture:file is not supported (a dome of uniform "
+            "colour is); not rendered") in err
+
+
+def test_inspect_names_an_area_lights_cells_and_render_takes_other_counts(capsys, tmp_path):
+    from test_area_lights import CAMERA, GROUND, light_usda
+    from conftest import HEADER
+    stage = tmp_path / "panel.usda"
+    stage.write_text(HEADER + 'def Xform "World" {\n' + CAMERA + GROUND
+                     + light_usda("RectLight", (0.5, 1.2, -0.5), width=2, height=1) + "\n}\n")
+    code, out, _ = run(capsys, "inspect", stage)
+    assert code == 0 and ("light     /World/Light  rect, width 2 x height 1, area 2; L = [5.0, 5.0, 5.0] nits, "
+                          "L A = [10.0, 10.0, 10.0], rendered as 18 cells") in out
+    code, out, _ = run(capsys, "inspect", stage, "--json")
+    light = json.loads(out)["lights"][0]
+    assert (light["size"], light["area"], light["emitters"], light["emissionTimesArea"]) == (
+        {"width": 2.0, "height": 1.0}, 2.0, 18, [10.0, 10.0, 10.0])
+    images = {}
+    for cells in (1, 64):
+        out_path = tmp_path / f"cells{cells}.exr"
+        assert run(capsys, "render", stage, "-o", out_path, "--resolution", "24x16", "--steps", 8,
+                   "--area-samples", cells)[0] == 0
+        images[cells] = oiio.ImageBuf(str(out_path)).get_pixels(oiio.FLOAT)
+    # One cell is a point light at the panel's centre: brighter right under it, dimmer to the sides.
+    assert not np.allclose(images[1], images[64], rtol=0.02)

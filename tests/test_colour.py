@@ -82,3 +82,25 @@ def test_an_exr_carries_the_camera_as_nuke_reads_it_and_the_time(tmp_path, capsy
     x, y, _, w = ahead @ to_ndc
     x0, x1, y0, y1 = cam.window(camera, 60, 40)
     assert np.allclose([x / w, y / w], [-(x1 + x0) / (x1 - x0), -(y1 + y0) / (y1 - y0)], atol=1e-4)
+
+
+def test_any_display_of_the_config_and_its_views(tmp_path, capsys):
+    """--display picks another display of the config; --view then accepts that display's views."""
+    p3 = ["--display", "Display P3 - Display"]
+    assert run(capsys, *RENDER, "-o", tmp_path / "srgb.png")[0] == 0
+    code, _, err = run(capsys, *p3, *RENDER, "-o", tmp_path / "p3.png")
+    assert code == 0, err
+    # P3's primaries are wider: the same linear Rec.709 image encodes to other, less saturated values.
+    assert np.abs(_pixels(tmp_path / "p3.png") - _pixels(tmp_path / "srgb.png")).max() > 4 / 255
+    tone_mapped = ["--view", "ACES 2.0 - SDR 100 nits (P3 D65)"]   # a view of the P3 display only
+    code, _, err = run(capsys, *p3, *RENDER, *tone_mapped, "-o", tmp_path / "aces.png")
+    assert code == 0, err
+    code, _, err = run(capsys, *RENDER, *tone_mapped, "-o", tmp_path / "no.png")
+    assert code == 2 and "is not a view of the display 'sRGB - Display'" in err
+    code, _, err = run(capsys, "--display", "Nope", *RENDER, "-o", tmp_path / "no.png")
+    assert code == 3 and err.strip() == ("usdfog: error: --display 'Nope': not a display of the OCIO config "
+                                         "ocio://cg-config-latest (built-in: sRGB - Display, Display P3 - Display, "
+                                         "Display P3 HDR - Display, Gamma 2.2 Rec.709 - Display, Gamma 2.6 P3-D65 - "
+                                         "Display, Rec.1886 Rec.709 - Display, Rec.2100-PQ - Display, "
+                                         "ST2084-P3-D65 - Display)")
+    assert not (tmp_path / "no.png").exists()

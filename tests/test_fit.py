@@ -9,6 +9,7 @@ import OpenImageIO as oiio
 from pxr import Sdf, Usd
 
 from usdfog import images
+from usdfog.usd.read import read_scene
 
 from fitting import W, H, add, emissions, fit, light_pixels, medium, run, setup, validation_errors
 
@@ -293,6 +294,34 @@ def test_a_fit_from_the_schema_fallbacks_finds_the_truth(tmp_path, capsys):
     result = fit(capsys, stage)
     assert result["status"] == "converged" and result["undetermined"] == {}
     assert result["objective"]["final"] <= result["objective"]["threshold"]
+    out = tmp_path / "street_lamps.fogfit.usda"
+    truth_e = emissions(stage, [tmp_path / "truth.usda"])
+    for path, e in emissions(stage, [out]).items():
+        assert np.allclose(e, truth_e[path], rtol=0.01), path
+    assert np.allclose(medium(stage, [out]), [0.09, 0.75, 0.05], rtol=0.01)
+
+
+def _centre_lamp_as_a_panel(text: str) -> str:
+    """The street with its centre lamp a RectLight of 1.2 x 0.4 facing down, normalize off."""
+    sphere = text[text.index('def SphereLight "LampCentre"'):text.index('def SphereLight "LampRight"')]
+    panel = (sphere.replace('def SphereLight "LampCentre"', 'def RectLight "LampCentre"')
+             .replace("float inputs:radius = 0.15", "float inputs:width = 1.2\n            float inputs:height = 0.4")
+             .replace("            bool inputs:normalize = 1\n", "")
+             .replace('["xformOp:translate"]', '["xformOp:translate", "xformOp:rotateXYZ"]\n'
+                      '            float3 xformOp:rotateXYZ = (-90, 0, 0)'))
+    return text.replace(sphere, panel)
+
+
+def test_a_fit_finds_an_area_lights_emission(tmp_path, capsys):
+    """Issue 10, point 7: the centre lamp a RectLight (16 cells); its emission and the fog found
+    from the fallbacks as for the point lights."""
+    truth = LAMPS_TRUTH.replace("float inputs:intensity = 220", "float inputs:intensity = 70")
+    stage = setup(tmp_path, "street_lamps", truth, capsys, edit=_centre_lamp_as_a_panel)
+    assert [l.kind for l in read_scene(stage).lights] == ["sphere", "rect", "sphere"]
+    _from_fallbacks(stage)
+    _lamp_patterns(capsys, stage)
+    result = fit(capsys, stage)
+    assert result["status"] == "converged"
     out = tmp_path / "street_lamps.fogfit.usda"
     truth_e = emissions(stage, [tmp_path / "truth.usda"])
     for path, e in emissions(stage, [out]).items():

@@ -106,6 +106,25 @@ def test_distant_light_in_fog_matches_usdfog(stage_file):
     assert beyond < 0.01
 
 
+def test_area_lights_and_the_dome_match_usdfog(stage_file):
+    """A RectLight and a DiskLight facing the ground in fog, and a uniform DomeLight: Mitsuba's
+    rectangle, disk and constant emitters against usdfog's cells and directions (usdfog/emitters.py).
+    The lights sit above the frame (Mitsuba would show their surfaces, usdfog does not)."""
+    from test_area_lights import dome_usda, light_usda
+    lights = (light_usda("RectLight", (-1.0, 3.2, 0.0), width=2, height=1, intensity=30)
+              + light_usda("DiskLight", (1.5, 3.0, 1.0), radius=0.6, intensity=20).replace('"Light"', '"Disk"')
+              + dome_usda(0.2))
+    scene = read_scene(stage_file(camera_usda(**CAMERA) + GROUND + lights + fog_usda(0.1, 0.8, 0.0, FOG_LO, FOG_HI)))
+    assert [l.kind for l in scene.lights] == ["rect", "disk", "dome"]
+    rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, 48, 32, 256, 100, (3, 4))
+    print(f"area lights and dome in fog: RMS z {rms_z:.3f}, |z| > 4 at {beyond:.2%}, means {means}, "
+          f"worst 8x8 block {np.abs(blocks).max():.4f}, median noise {noise:.4f}")
+    # usdfog's cells and 64 directions are approximations (test_area_lights.py measures them
+    # against the integrals): the whole image within 1.5%, blocks within 4%.
+    assert np.abs(means).max() < 0.015
+    assert np.abs(blocks).max() < 0.04
+
+
 def test_absorbing_fog_dims_surfaces_by_both_transmittances(stage_file):
     """Albedo 0: the ground alone, exp(-sigma_t (t + d)) kd/pi I cos/d^2, through the fog on the view
     path and on the shadow ray (volpath keeps the fog as the medium at the opaque ground)."""
@@ -288,7 +307,7 @@ def test_scene_dict_media_ambient_and_refusals(stage_file):
     outside = dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, world_from_camera=moved))
     assert "medium" not in pathtrace.scene_dict(outside, 8, 6)["sensor"]
     assert pathtrace.scene_dict(scene, 8, 6)["fog_box"]["interior"] == {"type": "ref", "id": "fog"}
-    assert "ambient" not in pathtrace.scene_dict(dataclasses.replace(
+    assert "environment" not in pathtrace.scene_dict(dataclasses.replace(
         scene, medium=scene.medium.with_values(0.1, 0.8, 0.3)), 8, 6)
     # ambient=True: L_m as a uniform environment; through fog of zero extinction it is seen as is.
     import mitsuba as mi

@@ -175,7 +175,7 @@ def test_invisible_guide_proxy_and_unsupported_prims_are_skipped_and_reported(st
         uniform token purpose = "proxy"
     }
     def Capsule "Pill" {}
-    def RectLight "Panel" {}
+    def PortalLight "Panel" {}
     def Volume "Cloud" {
         float3[] extent = [(-1,-1,-1), (1,1,1)]
     }
@@ -186,7 +186,8 @@ def test_invisible_guide_proxy_and_unsupported_prims_are_skipped_and_reported(st
     assert reasons["/World/Hidden"] == "invisible" and "/World/Hidden/Child" not in reasons
     assert reasons["/World/Guide"] == "purpose guide" and reasons["/World/Proxy"] == "purpose proxy"
     assert "Capsule" in reasons["/World/Pill"]
-    assert "RectLight" in reasons["/World/Panel"]
+    assert reasons["/World/Panel"] == ("PortalLight light is not supported (SphereLight, DistantLight, "
+                                       "RectLight, DiskLight, CylinderLight, DomeLight)")
     assert "FogMediumAPI" in reasons["/World/Cloud"] and scene.medium is None
     assert [l.path for l in scene.lights] == ["/World/Lamp"]
 

@@ -1,4 +1,10 @@
-"""Closed-form single scattering ("airlight") of an isotropic point light in a homogeneous medium.
+"""Closed forms the renderer is checked against.
+
+Lambert's polygon formula (`polygon_cosine`): the irradiance a uniform Lambertian polygon of
+luminance L gives a point, E = L x (the integral of cos over the polygon's solid angle); the tests
+and benchmarks/area_lights.py check rect lights and a dome's shadows against it.
+
+Closed-form single scattering ("airlight") of an isotropic point light in a homogeneous medium.
 
 Sun, Ramamoorthi, Narasimhan & Nayar, "A Practical Analytic Single Scattering Model for Real Time
 Rendering", SIGGRAPH 2005, with the thesis' (sigma_t, rho): for a ray o + t w (|w| = 1) and a light
@@ -18,6 +24,21 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import special
+
+
+def polygon_cosine(points, normal, corners) -> np.ndarray:
+    """Lambert's formula: the integral of cos (to `normal`) over the solid angle of the polygon
+    `corners` (K, 3), seen from each of `points` (N, 3), the polygon wholly above their tangent
+    plane: 1/2 |sum over edges of angle_i (normal . unit(g_i x g_i+1))|, g_i unit vectors to the corners."""
+    g = np.asarray(corners, np.float64)[None, :, :] - np.asarray(points, np.float64)[:, None, :]
+    g /= np.linalg.norm(g, axis=2, keepdims=True)
+    total = np.zeros(len(g))
+    for i in range(g.shape[1]):
+        a, b = g[:, i], g[:, (i + 1) % g.shape[1]]
+        c = np.cross(a, b)
+        c /= np.linalg.norm(c, axis=1, keepdims=True)
+        total += np.arccos(np.clip((a * b).sum(axis=1), -1.0, 1.0)) * (c @ np.asarray(normal, np.float64))
+    return np.abs(total) / 2
 
 
 def F(u, v):

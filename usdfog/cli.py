@@ -23,6 +23,7 @@ from .fit.optimize import METHODS
 from .fit.polish import POLISHES
 from .fit.solve import STARTS, FitOptions
 from .patterns import OBJECTIVES
+from .emitters import AREA_SAMPLES, DOME_SAMPLES
 from .render import DEFAULT_TOLERANCE, RenderOptions
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -50,11 +51,15 @@ def _options(
     ocio_config: Annotated[Optional[str], typer.Option("--ocio-config", metavar="CONFIG", help="OpenColorIO config "
                                                        "(a file, or a built-in's ocio:// URI; default: $OCIO, else "
                                                        "the built-in CG config).")] = None,
+    display: Annotated[Optional[str], typer.Option("--display", metavar="DISPLAY", help="OpenColorIO display that "
+                                                   "display-referred images (.png, .jpg, .tif, .dpx, targets) are for "
+                                                   "(default: 'sRGB - Display', else the config's default).")] = None,
 ):
-    from .images import use_config
+    from .images import use_config, use_display
 
     _Verbosity.level = -1 if quiet else 1 if verbose else 0
     use_config(ocio_config)
+    use_display(display)
 
 def _resolved(value):
     """Paths as the asset resolver finds them (usd.stage.resolve: search paths too), one or a list."""
@@ -140,6 +145,10 @@ def render(
                                                 "default view where it has none such).")] = None,
     aovs: Annotated[bool, typer.Option("--aovs", help="Write a multi-layer .exr: beauty, surface, fog (per light "
                                        "and ambient), transmittance.")] = False,
+    area_samples: Annotated[int, typer.Option(min=1, help="Cells a rect or disk light is rendered as, each a point "
+                                              "emitter with its own shadow map (benchmarks/results/area_lights.md).")] = AREA_SAMPLES,
+    dome_samples: Annotated[int, typer.Option(min=1, help="Directions a dome light is rendered as, each a distant "
+                                              "emitter with its own shadow map.")] = DOME_SAMPLES,
 ):
     """Render STAGE's fog and lights with usdfog's ray caster."""
     from . import aovs as frames
@@ -162,7 +171,8 @@ def render(
         if skipped.changes_image:
             _note(f"warning: {skipped.path}: {skipped.reason}; not rendered")
     width, height = size or cam.default_resolution(scene.camera)
-    options = RenderOptions(**({} if steps is None else {"steps": steps}), shadows=shadows)
+    options = RenderOptions(**({} if steps is None else {"steps": steps}), shadows=shadows, area_samples=area_samples,
+                            dome_samples=dome_samples)
     with Renderer(scene, width, height, options) as renderer:
         result = frames.render_frame(renderer, steps=steps, tolerance=tolerance, aovs=aovs,
                                      progress=frames.Progress() if _Verbosity.level >= 0 else None)

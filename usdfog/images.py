@@ -19,14 +19,15 @@ from .outputs import atomic_path, check_writable
 # Colour goes through one OCIO config: `--ocio-config` (use_config), else $OCIO, else OCIO's built-in
 # CG config. usdfog renders in linear Rec.709 (UsdLux colours are Rec.709 primaries): the config's
 # colour space that is the built-in one's SCENE_LINEAR. Display-referred values are the config's
-# DISPLAY where it has one, else its default display, through DEFAULT_VIEW where that display has it, else
-# the display's default view.
+# `--display` (use_display), else DISPLAY where it has one, else its default display, through `--view`,
+# else DEFAULT_VIEW where that display has it, else the display's default view.
 BUILTIN_CONFIG = "ocio://cg-config-latest"
 SCENE_LINEAR = "Linear Rec.709 (sRGB)"      # the built-in config's name for the rendering colour space
 DISPLAY = "sRGB - Display"
 DEFAULT_VIEW = "Un-tone-mapped"             # the plain sRGB encoding; "ACES 2.0 - SDR 100 nits (Rec.709)" tone-maps
 OUTPUT_FORMATS = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".dpx")
 _CHOSEN: list[tuple[str, str] | None] = [None]     # (config, where it came from), set by use_config
+_DISPLAY: list[str | None] = [None]                  # `--display`, set by use_display
 
 
 def use_config(config: str | None):
@@ -36,6 +37,19 @@ def use_config(config: str | None):
     _CHOSEN[0] = (config, "--ocio-config") if config else None
     if config:
         scene_linear()
+
+
+def use_display(name: str | None):
+    """Make `name` (a display of the config in use; None: DISPLAY, else the config's default) the
+    display every display-referred value is for; checked now (InputError naming the config)."""
+    _DISPLAY[0] = None
+    if name is not None:
+        displays = tuple(_config().getDisplays())
+        if name not in displays:
+            config, where = config_source()
+            raise InputError(f"--display {name!r}: not a display of the OCIO config {config} ({where}: "
+                             f"{', '.join(displays)})")
+        _DISPLAY[0] = name
 
 
 def config_source() -> tuple[str, str]:
@@ -88,6 +102,8 @@ def scene_linear() -> str:
 
 def display() -> str:
     config = _config()
+    if _DISPLAY[0] is not None:
+        return _DISPLAY[0]
     return DISPLAY if DISPLAY in config.getDisplays() else config.getDefaultDisplay()
 
 
@@ -117,13 +133,13 @@ def views() -> tuple[str, ...]:
 
 
 def _display_processor(view: str | None, source: str | None = None):
-    return _processor(config_source(), view, source, False)
+    return _processor((config_source(), display()), view, source, False)
 
 
 @functools.cache
 def _processor(config_key, view: str | None, source: str | None, inverse: bool):
     """A CPU processor from `source` (default: scene_linear()) to the display's `view` (default:
-    default_view()), or back; cached per config."""
+    default_view()), or back; cached per config and display."""
     config, shown = _config(), display()
     view, source = view or default_view(), source or scene_linear()
     if view not in config.getViews(shown):
@@ -460,5 +476,5 @@ def noise_level(display: np.ndarray, clipped: np.ndarray | None = None) -> float
 def display_decode(display_rgb: np.ndarray, view: str | None = None) -> np.ndarray:
     """Display-referred RGB back to scene-linear (the inverse of `display_encode` below its clip)."""
     pixels = np.ascontiguousarray(display_rgb, dtype=np.float32).copy()
-    _processor(config_source(), view, None, True).applyRGB(pixels)
+    _processor((config_source(), display()), view, None, True).applyRGB(pixels)
     return pixels

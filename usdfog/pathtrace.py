@@ -29,6 +29,13 @@ What maps exactly onto Mitsuba:
   usdfog ignores it beyond clamping 1/d^2 inside the sphere).
 - Distant lights: `directional` emitters, `irradiance` = `light.radiant_intensity` (the illuminance
   on a surface facing the light, usdfog's E), `direction` = `light.axis`.
+- Rect, disk and cylinder lights: `rectangle`, `disk` and `cylinder` shapes on the light's
+  transform with an `area` emitter of radiance L (`radiant_intensity / area`: one-sided, Lambertian,
+  as UsdLux), and a `null` BSDF, so that they cast no shadow and reflect nothing, as in usdfog. One
+  difference: a camera ray that meets one sees its surface here; usdfog draws no light's surface.
+  ShapingAPI on them raises SceneError (an area emitter has no cone).
+- Dome lights: a `constant` environment of radiance L (with `ambient`, L_m added to it: Mitsuba
+  takes one environment emitter).
 - Fog: a `cube` mapped onto the fog box (`world_from_box` @ box_min..box_max) with a `null` BSDF
   and `interior` = a `homogeneous` medium (`sigma_t` = extinction, `albedo` = albedo, `isotropic`
   phase, i.e. sigma_s = albedo * sigma_t and 1/(4 pi), as shaders/march.glsl). The sensor gets the
@@ -85,7 +92,7 @@ import numpy as np
 
 from . import camera as cam
 from .errors import RenderError, SceneError
-from .scene import Light, Material, Mesh, Scene
+from .scene import AREA_KINDS, Light, Material, Mesh, Scene
 
 DEFAULT_VARIANT = "scalar_rgb"
 VARIANT_ENV = "USDFOG_MITSUBA_VARIANT"
@@ -195,12 +202,29 @@ def _camera_in_fog(scene: Scene, width: int, height: int) -> bool:
 
 # -- lights, materials, geometry --------------------------------------------------------------------
 
+# Mitsuba's shapes for UsdLux's area lights, from UsdLux's local frame: the rectangle and disk span
+# [-1, 1]^2 and the unit disk in XY facing +Z (UsdLux's emit along -Z: flip_normals), the cylinder
+# runs along +Z from 0 to 1 (UsdLux's along X, centred).
+def _area_shape(light: Light) -> tuple[str, np.ndarray, bool]:
+    if light.kind == "rect":
+        return "rectangle", np.diag([light.width / 2, light.height / 2, 1.0, 1.0]), True
+    if light.kind == "disk":
+        return "disk", np.diag([light.radius, light.radius, 1.0, 1.0]), True
+    r, h = light.radius, light.length
+    return "cylinder", np.array([[0, 0, h, -h / 2], [r, 0, 0, 0], [0, r, 0, 0], [0, 0, 0, 1.0]]), False
+
+
 def _light(mi, light: Light) -> dict | None:
     intensity = _rgb(light.radiant_intensity)
     if light.kind == "distant":
         return {"type": "directional", "direction": [float(c) for c in light.axis], "irradiance": intensity}
-    if light.kind != "sphere":
-        raise SceneError(f"{light.path}: light kind {light.kind!r} is not path traced")
+    if light.kind in AREA_KINDS:
+        if light.shaping:
+            raise SceneError(f"{light.path}: ShapingAPI on a {light.kind} light is not path traced "
+                             "(Mitsuba's area emitters have no cone)")
+        shape, local, flip = _area_shape(light)
+        return {"type": shape, "to_world": _transform(mi, light.world_from_light @ local), "flip_normals": flip,
+                "bsdf": {"type": "null"}, "emitter": {"type": "area", "radiance": _rgb(light.radiant_intensity / light.area)}}
     position = [float(c) for c in light.position]
     if not light.shaping or light.cone_angle >= 180.0:
         return {"type": "point", "position": position, "intensity": intensity}
@@ -296,9 +320,15 @@ def scene_dict(scene: Scene, width: int, height: int, *, spp: int = 64, max_dept
         result[_FOG_ID] = {"type": "homogeneous", "sigma_t": float(medium.extinction),
                            "albedo": float(medium.albedo), "phase": {"type": "isotropic"}}
         result["fog_box"] = _fog_box(mi, scene)
-        if ambient and medium.ambient > 0.0:
-            result["ambient"] = {"type": "constant", "radiance": _rgb([medium.ambient] * 3)}
+    # One environment emitter at most (Mitsuba): the domes' radiance, and L_m where asked for.
+    environment = sum((l.radiant_intensity / (4.0 * math.pi) for l in scene.lights if l.kind == "dome"), np.zeros(3))
+    if medium is not None and ambient:
+        environment = environment + medium.ambient
+    if np.max(environment) > 0.0:
+        result["environment"] = {"type": "constant", "radiance": _rgb(environment)}
     for i, light in enumerate(scene.lights):
+        if light.kind == "dome":
+            continue
         emitter = _light(mi, light)
         if emitter is not None:
             result[f"light_{i}"] = emitter

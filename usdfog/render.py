@@ -32,6 +32,7 @@ import numpy as np
 from . import camera as cam
 from . import gl
 from . import reach
+from .emitters import AREA_SAMPLES, DOME_SAMPLES, Emitters
 from .errors import RenderError
 from .scene import DEFAULT_MATERIAL, Light, Medium, Scene
 
@@ -41,7 +42,7 @@ _MAX_GROUPS = 65535         # GL's guaranteed work-group count per dispatch
 # loop limiter) and carries on with wrong sums; the march loops about lights x (steps + 64) times.
 LLVMPIPE_LOOP_LIMIT = 65535
 TABLE_SIZE = 48             # sigma_t values a tabulating decompose.glsl sums at (fixed there)
-_LIGHT_FLOATS = 36          # std430 size of `Light` in common.glsl
+_LIGHT_FLOATS = 40          # std430 size of `Light` in common.glsl
 _KINDS = {"sphere": 0, "distant": 1}
 DEFAULT_TOLERANCE = 0.03    # display steps (of 255): the largest change the last doubling of the nodes may make
 TILE_PIXELS = 1 << 16       # pixels per dispatch of a frame render (bounded GPU buffers)
@@ -52,6 +53,7 @@ BLOCK_SHIFT = 3             # log2 of the texels per side of its shadow blocks (
 BLOCK2_SHIFT = 3            # log2 of the blocks per side of its coarse blocks (and groups per coarse group)
 BLOCK, BLOCK2 = 1 << BLOCK_SHIFT, 1 << BLOCK2_SHIFT
 _AOV_RECORD_LIMIT = 129     # vec4 records per pixel of an AOV dispatch (1 + 2 lights each)
+ATLAS_TEXELS = 1 << 25      # the shadow atlas's most texels (128 MiB of float32, and as much depth)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +64,7 @@ class Parts:
         + rho L_m (1 - exp(-sigma_t path_in_fog)),   A_l(sigma_t) = sum_k nodes[l, k] exp(-sigma_t node_path[l, k])
 
     with either the nodes themselves or A_l and its derivative on a grid of sigma_t (`sigma`, `table`, `slope`).
+    The lights l are emitters (usdfog/emitters.py): I_l = share[l] * radiant_intensity of scene light owner[l].
     """
 
     path_in_fog: np.ndarray              # (P,) the view ray's length inside the fog box
@@ -72,12 +75,22 @@ class Parts:
     sigma: np.ndarray | None = None      # (J,) the sigma_t grid of `table`
     table: np.ndarray | None = None      # (P, L, J, 3) A_l at each grid value
     slope: np.ndarray | None = None      # (P, L, J, 3) dA_l / dsigma_t there
+    owner: np.ndarray | None = None      # (L,) the scene light each emitter belongs to (None: emitter l is light l)
+    share: np.ndarray | None = None      # (L,) its share of that light's radiant intensity (None: all 1)
+
+    def __post_init__(self):
+        count = self.surface.shape[1]
+        if self.owner is None:
+            object.__setattr__(self, "owner", np.arange(count))
+        if self.share is None:
+            object.__setattr__(self, "share", np.ones(count))
 
     def lights(self, keep: np.ndarray) -> "Parts":
-        """The parts of the lights `keep` (indices) only."""
+        """The parts of the emitters `keep` (indices) only."""
         pick = lambda a: None if a is None else a[:, keep]
         return Parts(self.path_in_fog, self.surface[:, keep], self.surface_path[:, keep], pick(self.nodes),
-                     pick(self.node_path), self.sigma, pick(self.table), pick(self.slope))
+                     pick(self.node_path), self.sigma, pick(self.table), pick(self.slope),
+                     self.owner[keep], self.share[keep])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,6 +102,8 @@ class RenderOptions:
     | shadow_size | 1024    | texels per shadow-map face side |
     | tolerance   | None    | display steps (of 255): `render()` without `steps` then uses the quadrature to a tolerance (`Quadrature`, frame.glsl) chosen for it, and leaves out the lights that cannot change the image by more than half of it (usdfog/reach.py); None: fixed steps. `DEFAULT_TOLERANCE` is the `render` command's |
     | closed_form | True    | frame renders integrate the lights where it holds in closed form (`LightPath.closed`); False: by the quadrature (for comparisons) |
+    | area_samples | 16     | cells of a rect or disk light, each a point emitter with its own shadow map (usdfog/emitters.py; a cylinder has 12 around, up to 8 along) |
+    | dome_samples | 64     | directions of a dome light, each a distant emitter with its own shadow map |
     """
 
     steps: int = 400
@@ -96,6 +111,8 @@ class RenderOptions:
     shadow_size: int = 1024
     tolerance: float | None = None
     closed_form: bool = True
+    area_samples: int = AREA_SAMPLES
+    dome_samples: int = DOME_SAMPLES
 
     def __post_init__(self):
         if self.tolerance is not None and not self.tolerance > 0:
@@ -104,6 +121,8 @@ class RenderOptions:
             raise ValueError("steps must be at least 1")
         if self.shadow_size < 16:
             raise ValueError("shadow_size must be at least 16")
+        if self.area_samples < 1 or self.dome_samples < 1:
+            raise ValueError("area_samples and dome_samples must be at least 1")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,6 +163,11 @@ class Quadrature:
                 f"visibility scan {self.scan} + {self.halvings} halvings per edge")
 
 
+# A dome's direction stands for a cell of 4 pi / 64 sr: its shadow in the fog is blurred over that
+# cell in truth, so finding its hard edge finely buys nothing. Measured (a wall and a rect light in
+# fog under a dome, 120x80, against 256 directions at the full scan): 64 directions are within 20.15%
+# at worst, 0.88% median, at the full scan (512 + 8 halvings) and at this one, 3-4x faster.
+COARSE_SCAN = {"scan": BLOCK * BLOCK2, "halvings": 2}
 CLOSED_FORM_LOOPS = 2 * (12 + 20) + 1   # airlight.glsl's loop iterations per light (two U(z), if not unrolled)
 LEVELS = 7                  # quadratures a tolerance is sought among: Quadrature(), doubled 6 times
 DISPLAY_CLIP = 8.0          # radiance above which choose_quadrature compares no more (3 stops over white)
@@ -163,7 +187,8 @@ class FrameParts:
 
 @dataclasses.dataclass(frozen=True)
 class FrameStats:
-    """What a frame render chose and cost."""
+    """What a frame render chose and cost. Light indices are emitters' (Renderer.emitters: the
+    scene's lights, an area light or dome as its cells)."""
 
     quadrature: Quadrature
     change: float | None         # display steps the chosen quadrature's doubling changed the probe by
@@ -179,7 +204,7 @@ class FrameStats:
         """The quadrature, and how many lights took each way."""
         counts = {m: self.methods.count(m) for m in dict.fromkeys(self.methods)}
         ways = ", ".join(f"{n} {m}" for m, n in counts.items())
-        return self.quadrature.describe() + (f"; lights: {ways}" if ways else "")
+        return self.quadrature.describe() + (f"; emitters: {ways}" if ways else "")
 
 
 @dataclasses.dataclass(frozen=True, order=True)
@@ -194,6 +219,7 @@ class LightPath:
     | shaping | ShapingAPI applies (sphere lights) |
     | in_fog  | a sphere light inside the fog box: its path to any point of fog lies in the fog |
     | closed  | the closed form of Sun et al. 2005 (airlight.glsl) instead of the quadrature: an isotropic sphere light in the fog that nothing shadows there, and through whose sphere no pixel's ray passes |
+    | coarse  | a direction of a dome: its visibility is scanned at `COARSE_SCAN` (see there) |
     """
 
     kind: int
@@ -201,6 +227,11 @@ class LightPath:
     shaping: bool
     in_fog: bool
     closed: bool = False
+    coarse: bool = False
+
+    def quadrature(self, frame: "Quadrature") -> "Quadrature":
+        """The quadrature this light's batches run: the frame's, with COARSE_SCAN for a coarse one."""
+        return dataclasses.replace(frame, **COARSE_SCAN) if self.coarse else frame
 
     def defines(self) -> dict[str, int]:
         return {"LIGHT_KIND": self.kind, "SCAN": int(self.scan), "SHAPING": int(self.shaping),
@@ -208,6 +239,26 @@ class LightPath:
 
     def name(self) -> str:
         return "closed form" if self.closed else "visibility scan" if self.scan else "quadrature"
+
+
+def _atlas_cells(lights) -> list[tuple[int, int]]:
+    """Per light, the (row, column) of the shadow atlas its maps start at: a sphere light's six
+    faces fill a row, distant lights' single maps share rows six at a time."""
+    cells, row, column = [], -1, 6
+    for light in lights:
+        if light.kind == "sphere":
+            row, column = row + 1, 6
+            cells.append((row, 0))
+        else:
+            if column == 6:
+                row, column = row + 1, 0
+            cells.append((row, column))
+            column += 1
+    return cells
+
+
+class _EmitterLights(tuple):
+    """A light table already in emitters (Renderer._emitted), passed between the public methods."""
 
 
 def _orthonormal_frame(forward: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -223,21 +274,31 @@ class Renderer:
         if width < 1 or height < 1:
             raise ValueError("resolution must be at least 1x1")
         self.scene, self.width, self.height, self.options = scene, width, height, options
+        # The shaders see emitters: the scene's sphere and distant lights, and its area lights and
+        # domes as cells (usdfog/emitters.py). Light arguments and per-light results are the scene's.
+        self.emitters = Emitters.of(scene.lights, options.area_samples, options.dome_samples)
+        self._gpu = dataclasses.replace(scene, lights=self.emitters.lights)
         self.ctx = ctx or gl.default_context()
         self._loop_limited = "llvmpipe" in self.ctx.info["GL_RENDERER"]
         self._resources: list = []
-        self._centre, self._radius = reach.scene_bounds(scene)
+        self._centre, self._radius = reach.scene_bounds(self._gpu)
         self._near_field = reach.NEAR_FIELD * self._radius
         self._build_geometry()
         self._render_gbuffer()
-        self._frames = {i: self._distant_frame(l) for i, l in enumerate(scene.lights) if l.kind == "distant"}
+        self._frames = {i: self._distant_frame(l) for i, l in enumerate(self._gpu.lights) if l.kind == "distant"}
         self._shadowed = options.shadows and self._vbo is not None
-        # One atlas holds every light's maps: 6 faces across, a row per light, within GL's limit.
+        # One atlas holds every light's maps, 6 faces across: a row per sphere light, six distant
+        # lights' maps to a row (a dome's 64 directions in 11 rows), within GL's limit and ATLAS_TEXELS.
+        self._cells = _atlas_cells(self._gpu.lights)
+        rows = 1 + max((row for row, _ in self._cells), default=0)
         limit = self.ctx.info["GL_MAX_TEXTURE_SIZE"]
-        self._shadow_size = min(options.shadow_size, limit // max(6, len(scene.lights)))
-        self._slots = list(range(len(scene.lights))) if self._shadowed else [-1] * len(scene.lights)
-        self._fog_shadowed = [False] * len(scene.lights)
-        self._lights_buffer = self._keep(self.ctx.buffer(self._light_table(scene.lights).tobytes()))
+        self._shadow_size = min(options.shadow_size, limit // max(6, rows), math.isqrt(ATLAS_TEXELS // (6 * rows)))
+        self._atlas_rows = rows
+        # the shaders' slot: a sphere light's row, a distant light's 6 row + column; -1 without maps
+        self._slots = [(r if l.kind == "sphere" else 6 * r + c) if self._shadowed else -1
+                       for l, (r, c) in zip(self._gpu.lights, self._cells)]
+        self._fog_shadowed = [False] * len(self._gpu.lights)
+        self._lights_buffer = self._keep(self.ctx.buffer(self._light_table(self._gpu.lights).tobytes()))
         self._render_shadows()
         self._fog_shadowed_measured = False
         self._march = self._keep(gl.compute(self.ctx, "march.glsl"))
@@ -263,7 +324,7 @@ class Renderer:
         return resource
 
     def _build_geometry(self):
-        scene = self.scene
+        scene = self._gpu
         materials = []
         index = {}
         attrs = []
@@ -297,7 +358,7 @@ class Renderer:
         if not self._vbo:
             return
         prog = self._keep(gl.program(ctx, "gbuffer.glsl"))
-        prog["clip_from_world"].write(cam.clip_from_world(self.scene.camera, w, h).T.astype("f4").tobytes())
+        prog["clip_from_world"].write(cam.clip_from_world(self._gpu.camera, w, h).T.astype("f4").tobytes())
         vao = self._keep(ctx.vertex_array(prog, [(self._vbo, "3f 3f 1f", "in_position", "in_normal", "in_material")]))
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE)
@@ -305,10 +366,10 @@ class Renderer:
         ctx.disable(moderngl.DEPTH_TEST)
 
     def _render_shadows(self):
-        """One atlas row per light: 6 cube faces of distance for a sphere light, one face of depth
-        along the axis for a distant light. Without occluders the atlas is a dummy texel."""
-        n, lights = self._shadow_size, self.scene.lights
-        size = (6 * n, n * len(lights)) if self._shadowed else (1, 1)
+        """The atlas (`_atlas_cells`): a row of 6 cube faces of distance per sphere light, one map of
+        depth along the axis per distant light, six to a row. Without occluders a dummy texel."""
+        n, lights = self._shadow_size, self._gpu.lights
+        size = (6 * n, n * self._atlas_rows) if self._shadowed else (1, 1)
         self._atlas = self._keep(self.ctx.texture(size, 1, dtype="f4"))
         self._atlas.filter = (moderngl.NEAREST, moderngl.NEAREST)
         if not self._shadowed:
@@ -323,19 +384,19 @@ class Renderer:
         self.ctx.enable(moderngl.DEPTH_TEST)
         self.ctx.disable(moderngl.CULL_FACE)
         reach = 2.0 * self._radius
-        for i, light in enumerate(lights):
+        for i, (light, (row, column)) in enumerate(zip(lights, self._cells)):
             prog["light_index"] = i
             if light.kind == "sphere":
                 _set(prog, "near", self._near_field)
                 _set(prog, "far", reach + float(np.linalg.norm(light.position - self._centre)))
                 for face in range(6):
                     prog["face"] = face
-                    fbo.viewport = (face * n, i * n, n, n)
+                    fbo.viewport = (face * n, row * n, n, n)
                     vao.render(moderngl.TRIANGLES)
             else:
                 _set(prog, "near", 0.0)
                 _set(prog, "far", 2.0 * reach)
-                fbo.viewport = (0, i * n, n, n)
+                fbo.viewport = (column * n, row * n, n, n)
                 vao.render(moderngl.TRIANGLES)
         self.ctx.disable(moderngl.DEPTH_TEST)
 
@@ -344,8 +405,8 @@ class Renderer:
         occluder distance is below where the texel's ray from the light leaves the fog box. Where
         none does, no fog is in its shadow and frame.glsl's in-scatter skips visibility (surfaces
         still look it up). Measured once, on the first frame render."""
-        medium = self.scene.medium
-        lights = self.scene.lights
+        medium = self._gpu.medium
+        lights = self._gpu.lights
         self._blocks = self._keep(self.ctx.texture((1, 1), 2, dtype="f4"))
         self._blocks2_row = 0
         if not self._shadowed or medium is None:
@@ -353,7 +414,8 @@ class Renderer:
         self._resources.remove(self._blocks)
         self._blocks.release()
         n = self._shadow_size
-        atlas = np.frombuffer(self._atlas.read(), dtype=np.float32).reshape(n * len(lights), 6 * n)
+        rows = self._atlas_rows
+        atlas = np.frombuffer(self._atlas.read(), dtype=np.float32).reshape(n * rows, 6 * n)
         box_from_world = medium.box_from_world
         lo, hi = np.asarray(medium.box_min, np.float64), np.asarray(medium.box_max, np.float64)
         faces = [((1, 0, 0), (0, 0, 1), (0, 1, 0)), ((-1, 0, 0), (0, 0, -1), (0, 1, 0)),
@@ -382,8 +444,8 @@ class Renderer:
         # fall within one block of each other stays inside them: the cube's faces are gnomonic).
         nb = -(-n // BLOCK)
         nb2 = -(-nb // BLOCK2)
-        bounds = np.zeros((nb * len(lights), 6 * nb, 2), dtype=np.float32)
-        bounds2 = np.zeros((nb2 * len(lights), 6 * nb2, 2), dtype=np.float32)
+        bounds = np.zeros((nb * rows, 6 * nb, 2), dtype=np.float32)
+        bounds2 = np.zeros((nb2 * rows, 6 * nb2, 2), dtype=np.float32)
 
         def dilate(lo_b, hi_b, size):
             lo_p = np.pad(lo_b, ((1, 1), (0, 0), (1, 1)), mode="edge")
@@ -393,21 +455,22 @@ class Renderer:
             return lo_d.reshape(size, 6 * size), hi_d.reshape(size, 6 * size)
         big = np.finfo(np.float32).max
         shadowed = []
-        for i, light in enumerate(lights):
+        for i, (light, (row, column)) in enumerate(zip(lights, self._cells)):
             if light.kind == "sphere":
                 faces_v = np.full((nb * BLOCK, 6, nb * BLOCK), big, dtype=np.float32)
-                faces_v[:n, :, :n] = atlas[i * n:(i + 1) * n].reshape(n, 6, n)
+                faces_v[:n, :, :n] = atlas[row * n:(row + 1) * n].reshape(n, 6, n)
                 blocks = faces_v.reshape(nb, BLOCK, 6, nb, BLOCK)
                 lo_b, hi_b = blocks.min(axis=(1, 4)), blocks.max(axis=(1, 4))       # (v, face, u)
-                bounds[i * nb:(i + 1) * nb, :, 0], bounds[i * nb:(i + 1) * nb, :, 1] = dilate(lo_b, hi_b, nb)
+                bounds[row * nb:(row + 1) * nb, :, 0], bounds[row * nb:(row + 1) * nb, :, 1] = dilate(lo_b, hi_b, nb)
                 lo_2 = np.full((nb2 * BLOCK2, 6, nb2 * BLOCK2), big, dtype=np.float32)
                 hi_2 = np.full((nb2 * BLOCK2, 6, nb2 * BLOCK2), big, dtype=np.float32)
                 lo_2[:nb, :, :nb], hi_2[:nb, :, :nb] = lo_b, hi_b
                 lo_2 = lo_2.reshape(nb2, BLOCK2, 6, nb2, BLOCK2).min(axis=(1, 4))
                 hi_2 = hi_2.reshape(nb2, BLOCK2, 6, nb2, BLOCK2).max(axis=(1, 4))
-                bounds2[i * nb2:(i + 1) * nb2, :, 0], bounds2[i * nb2:(i + 1) * nb2, :, 1] = dilate(lo_2, hi_2, nb2)
+                bounds2[row * nb2:(row + 1) * nb2, :, 0], bounds2[row * nb2:(row + 1) * nb2, :, 1] = dilate(lo_2, hi_2, nb2)
             count = 6 if light.kind == "sphere" else 1
-            maps = atlas[i * n:(i + 1) * n, :count * n].reshape(n, count, n)         # (v, face, u); clear: FLT_MAX
+            first = column * n
+            maps = atlas[row * n:(row + 1) * n, first:first + count * n].reshape(n, count, n)   # (v, face, u); clear: FLT_MAX
             if n % block:
                 padded = np.full((m * block, count, m * block), np.finfo(np.float32).max, dtype=np.float32)
                 padded[:n, :, :n] = maps
@@ -430,10 +493,10 @@ class Renderer:
                     farthest[f] = np.maximum(farthest[f], leave.reshape(m, m))
             shadowed.append(bool((nearest < farthest * 1.01 + 1e-6 * self._radius).any()))
         # One texture, the coarse blocks below the fine ones: scan.glsl reads either with one lookup.
-        stacked = np.zeros((nb * len(lights) + nb2 * len(lights), 6 * nb, 2), dtype=np.float32)
-        stacked[:nb * len(lights)] = bounds
-        stacked[nb * len(lights):, :6 * nb2] = bounds2
-        self._blocks2_row = nb * len(lights)
+        stacked = np.zeros((nb * rows + nb2 * rows, 6 * nb, 2), dtype=np.float32)
+        stacked[:nb * rows] = bounds
+        stacked[nb * rows:, :6 * nb2] = bounds2
+        self._blocks2_row = nb * rows
         self._blocks = self._keep(self.ctx.texture((6 * nb, len(stacked)), 2, stacked.tobytes(), dtype="f4"))
         self._blocks.filter = (moderngl.NEAREST, moderngl.NEAREST)
         return shadowed
@@ -470,13 +533,17 @@ class Renderer:
                                1.0 if light.shaping else 0.0)
             # w: whether anything in the light's shadow map can shadow the fog (frame.glsl only)
             table[i, 16:20] = (*light.focus_tint, 1.0 if self._fog_shadowed[i] else 0.0)
-            table[i, 20:36] = frame.T.reshape(-1)  # GLSL mat4 is column-major
+            # common.glsl's lobe: w 1 an area light's cell, 2 a dome's direction (seen as the background)
+            table[i, 20:24] = ((*light.lobe, 1.0) if light.lobe is not None else
+                               (0.0, 0.0, 0.0, 2.0 if light.background else 0.0))
+            table[i, 24:40] = frame.T.reshape(-1)  # GLSL mat4 is column-major
 
     def render(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True,
                steps: int | None = None) -> np.ndarray:
         """Linear RGB radiance, (height, width, 3) float32, row 0 at the top of the image (arguments
         as for render_pixels). With the options' `tolerance` and no `steps`, the frame is rendered
         by `render_frame` at the quadrature `choose_quadrature` finds for it."""
+        lights = self._emitted(lights)
         if steps is None and self.options.tolerance is not None:
             quadrature, change = self.choose_quadrature(self.options.tolerance, lights, medium)
             return self.render_frame(quadrature, lights, medium, change=change, cull=self.options.tolerance).beauty
@@ -493,11 +560,21 @@ class Renderer:
         values may differ). `medium` replaces the scene's medium; True keeps it, None removes it.
         `steps` overrides the options' step count.
         """
+        lights = self._emitted(lights)
         out = self._dispatch(self._march, pixels, 4, lights, medium, steps)
         radiance = out.reshape(-1, 4)[:, :3].copy()
         if not np.isfinite(radiance).all():
-            raise RenderError(f"{self.scene.source}: the render produced non-finite values")
+            raise RenderError(f"{self._gpu.source}: the render produced non-finite values")
         return radiance
+
+    def _emitted(self, lights):
+        """The emitters for `lights` (the scene's lights, new values), None for the scene's own."""
+        if lights is None or isinstance(lights, _EmitterLights):
+            return lights
+        lights = tuple(lights)
+        if len(lights) != len(self.scene.lights):
+            raise ValueError("lights must match the scene's lights one to one")
+        return _EmitterLights(self.emitters.with_values(lights))
 
     # -- frames to a tolerance (frame.glsl) ----------------------------------------------------------
 
@@ -518,6 +595,7 @@ class Renderer:
         their step count the same way (README, "Model no more than the scene needs"). At most
         LEVELS - 1 doublings each. The lights that a render at `tolerance` leaves out (`cull`) are
         left out here too."""
+        lights = self._emitted(lights)
         pixels = self.probe_pixels()
         def display(q):
             linear = np.clip(self.render_frame_pixels(pixels, q, lights, medium, cull=tolerance), 0.0, DISPLAY_CLIP)
@@ -548,6 +626,7 @@ class Renderer:
     def render_frame_pixels(self, pixels: np.ndarray, quadrature: Quadrature, lights=None, medium=True,
                             cull: float | None = None) -> np.ndarray:
         """Radiance (N, 3) at pixels (N, 2) by frame.glsl's quadrature: what render_frame gives there."""
+        lights = self._emitted(lights)
         return self._frame_dispatch(np.ascontiguousarray(pixels, dtype=np.int32).reshape(-1, 2), quadrature,
                                     lights, medium, aovs=False, cull=cull)[0]
 
@@ -562,10 +641,11 @@ class Renderer:
         `progress(done, total)` is called after each tile. With `aovs` the parts are kept (fog and
         surface per light: L x H x W x 3 floats each); without, only `beauty` is filled. The render's
         choices and time are left in `last_frame`."""
+        lights = self._emitted(lights)
         started = time.perf_counter()
         w, h = self.width, self.height
         rows = max(1, min(h, tile_pixels // w)) if w <= tile_pixels else 1
-        n = len(self.scene.lights)
+        n = len(self.scene.lights)      # AOVs per scene light: its emitters' summed per tile
         beauty = np.zeros((h, w, 3), dtype=np.float32)
         parts = None
         if aovs:
@@ -589,7 +669,8 @@ class Renderer:
                 parts["ambient"][y0:y1, x0:x1] = tile_parts["ambient"].reshape(y1 - y0, x1 - x0, 3)
                 parts["transmittance"][y0:y1, x0:x1] = tile_parts["transmittance"].reshape(y1 - y0, x1 - x0)
                 for key in ("fog", "surface"):
-                    parts[key][:, y0:y1, x0:x1] = tile_parts[key].reshape(n, y1 - y0, x1 - x0, 3)
+                    per_light = self.emitters.gather(tile_parts[key], n)
+                    parts[key][:, y0:y1, x0:x1] = per_light.reshape(n, y1 - y0, x1 - x0, 3)
             if progress is not None:
                 progress(done, len(tiles))
         culled = self._culled(cull, lights, medium)
@@ -605,8 +686,9 @@ class Renderer:
 
     def light_paths(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True) -> list[LightPath]:
         """Per light, how frame.glsl integrates its in-scatter (`LightPath`)."""
-        lights = self.scene.lights if lights is None else tuple(lights)
-        medium = self.scene.medium if medium is True else medium
+        lights = self._emitted(lights)
+        lights = _EmitterLights(self._gpu.lights if lights is None else lights)
+        medium = self._gpu.medium if medium is True else medium
         if not self._fog_shadowed_measured:
             self._fog_shadowed = self._shadows_reaching_fog()
             self._fog_shadowed_measured = True
@@ -615,8 +697,9 @@ class Renderer:
             sphere = light.kind == "sphere"
             paths.append(LightPath(kind=_KINDS[light.kind],
                                    scan=medium is not None and self._shadowed and self._fog_shadowed[i],
-                                   shaping=sphere and light.shaping,
-                                   in_fog=sphere and medium is not None and reach.inside_box(light.position, medium)))
+                                   shaping=sphere and (light.shaping or light.lobe is not None),
+                                   in_fog=sphere and medium is not None and reach.inside_box(light.position, medium),
+                                   coarse=light.background))
             if self.options.closed_form and medium is not None and medium.extinction > 0:
                 path = paths[-1]
                 if sphere and path.in_fog and not (path.scan or path.shaping) and not self._core_rays(i):
@@ -626,19 +709,19 @@ class Renderer:
     def _core_rays(self, i: int) -> bool:
         """Whether a pixel's ray passes through light i's sphere (reach.core_rays), once per light."""
         if i not in self._core:
-            self._core[i] = reach.core_rays(self.scene, self.width, self.height, self.scene.lights[i])
+            self._core[i] = reach.core_rays(self._gpu, self.width, self.height, self._gpu.lights[i])
         return self._core[i]
 
     def _culled(self, cull: float | None, lights, medium) -> dict:
         """The lights a render at `cull` display steps leaves out (reach.culled), for these values."""
         if cull is None:
             return {}
-        lights = self.scene.lights if lights is None else tuple(lights)
-        medium = self.scene.medium if medium is True else medium
+        lights = _EmitterLights(self._gpu.lights if lights is None else lights)
+        medium = self._gpu.medium if medium is True else medium
         key = (cull, tuple((tuple(l.radiant_intensity), l.shaping, tuple(l.focus_tint)) for l in lights),
                None if medium is None else (medium.extinction, medium.albedo))
         if key not in self._culls:
-            self._culls = {key: reach.culled(self.scene, cull, lights, medium)}
+            self._culls = {key: reach.culled(self._gpu, cull, lights, medium)}
         return self._culls[key]
 
     def _frame_batches(self, quadrature: Quadrature, aovs: bool, paths: list[LightPath],
@@ -649,9 +732,9 @@ class Renderer:
         most = (_AOV_RECORD_LIMIT - 1) // 2 if aovs else len(paths)
         batches = []
         for path in dict.fromkeys(p for i, p in enumerate(paths) if i not in culled):
-            cost = quadrature.loop_iterations(path.scan) + (CLOSED_FORM_LOOPS if path.closed else 0)
+            cost = path.quadrature(quadrature).loop_iterations(path.scan) + (CLOSED_FORM_LOOPS if path.closed else 0)
             if cost >= limit:
-                raise RenderError(f"{self.scene.source}: {quadrature.describe()} needs {cost} loop iterations "
+                raise RenderError(f"{self._gpu.source}: {quadrature.describe()} needs {cost} loop iterations "
                                   f"per light, over llvmpipe's {LLVMPIPE_LOOP_LIMIT}; use a larger tolerance")
             members = [i for i, p in enumerate(paths) if p == path and i not in culled]
             per_batch = max(1, min(most, int((limit - 1) // cost) if limit < math.inf else most))
@@ -669,10 +752,10 @@ class Renderer:
     def _frame_dispatch(self, pixels, quadrature: Quadrature, lights, medium, aovs: bool, cull: float | None = None):
         """(radiance (N, 3), parts or None, batch count) at pixels by frame.glsl, batch after batch.
         The light table is uploaded in batch order, so that each batch is a range of it."""
-        lights = self.scene.lights if lights is None else tuple(lights)
-        if len(lights) != len(self.scene.lights):
+        lights = _EmitterLights(self._gpu.lights if lights is None else lights)
+        if len(lights) != len(self._gpu.lights):
             raise ValueError("lights must match the scene's lights one to one")
-        medium = self.scene.medium if medium is True else medium
+        medium = self._gpu.medium if medium is True else medium
         count = len(pixels)
         if count and (pixels.min() < 0 or (pixels[:, 0] >= self.width).any() or (pixels[:, 1] >= self.height).any()):
             raise ValueError("pixel outside the image")
@@ -705,8 +788,8 @@ class Renderer:
             self._set_uniforms(program, medium, len(lights))
             _set(program, "steps", 1)
             _set(program, "panels", quadrature.panels)
-            _set(program, "scan", quadrature.scan)
-            _set(program, "halvings", quadrature.halvings)
+            _set(program, "scan", path.quadrature(quadrature).scan)
+            _set(program, "halvings", path.quadrature(quadrature).halvings)
             _set(program, "shadow_blocks", 3)
             _set(program, "blocks2_row", self._blocks2_row)
             program["pixel_count"] = count
@@ -730,14 +813,14 @@ class Renderer:
                     radiance += out[:, 2 + 2 * j, :3] + out[:, 1 + 2 * j, :3]   # L += surface + fog, as the shader
             begin = end
         if not np.isfinite(radiance).all():
-            raise RenderError(f"{self.scene.source}: the render produced non-finite values")
+            raise RenderError(f"{self._gpu.source}: the render produced non-finite values")
         return radiance, parts, len(batches)
 
     def decompose(self, pixels: np.ndarray, medium: Medium | None | bool = True, steps: int | None = None,
                   sigma: np.ndarray | None = None) -> "Parts":
         """The parameter-independent parts of the march at `pixels` (shaders/decompose.glsl): every
         node, or with `sigma` (a grid of sigma_t values) the in-scatter sums tabulated on it."""
-        n_lights, steps = len(self.scene.lights), steps or self.options.steps
+        n_lights, steps = len(self._gpu.lights), steps or self.options.steps
         tabulate = sigma is not None
         if tabulate not in self._decompose:
             defines = {"TABULATE": 1} if tabulate else {}
@@ -753,20 +836,21 @@ class Renderer:
         body = raw[:, 1 + n_lights:].reshape(-1, n_lights, per_light, 4).astype(np.float64)
         common = dict(path_in_fog=raw[:, 0, 0].astype(np.float64),
                       surface=raw[:, 1:1 + n_lights, :3].astype(np.float64),
-                      surface_path=raw[:, 1:1 + n_lights, 3].astype(np.float64))
+                      surface_path=raw[:, 1:1 + n_lights, 3].astype(np.float64),
+                      owner=self.emitters.owner, share=self.emitters.share)
         if not tabulate:
             return Parts(**common, nodes=body[..., :3], node_path=body[..., 3])
         return Parts(**common, sigma=np.asarray(sigma, dtype=np.float64), table=body[:, :, :TABLE_SIZE, :3],
                      slope=-body[:, :, TABLE_SIZE:, :3])
 
     def _dispatch(self, program, pixels, floats_per_pixel, lights, medium, steps=None) -> np.ndarray:
-        lights = self.scene.lights if lights is None else tuple(lights)
-        if len(lights) != len(self.scene.lights):
+        lights = _EmitterLights(self._gpu.lights if lights is None else lights)
+        if len(lights) != len(self._gpu.lights):
             raise ValueError("lights must match the scene's lights one to one")
-        medium = self.scene.medium if medium is True else medium
+        medium = self._gpu.medium if medium is True else medium
         steps = steps or self.options.steps
         if self._loop_limited and len(lights) * (steps + 64) > LLVMPIPE_LOOP_LIMIT:
-            raise RenderError(f"{self.scene.source}: {len(lights)} lights x {steps} steps exceed llvmpipe's "
+            raise RenderError(f"{self._gpu.source}: {len(lights)} lights x {steps} steps exceed llvmpipe's "
                               f"{LLVMPIPE_LOOP_LIMIT} loop iterations per ray; use fewer steps")
         pixels = np.ascontiguousarray(pixels, dtype=np.int32).reshape(-1, 2)
         count = len(pixels)
@@ -817,7 +901,7 @@ class Renderer:
         return new
 
     def _set_uniforms(self, prog, medium: Medium | None, light_count: int):
-        scene = self.scene
+        scene = self._gpu
         c = scene.camera
         _set(prog, "gbuffer_position", 0)
         _set(prog, "gbuffer_normal", 1)

@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from . import reach
-from .scene import Scene
+from .emitters import Emitters
+from .scene import AREA_KINDS, Scene
+
+# What the renderer scales by (scene.Light.radiant_intensity), per kind of light: JSON key, symbol.
+MEASURES = {"sphere": ("radiantIntensity", "I"), "distant": ("illuminance", "E"), "dome": ("emissionOverSphere", "4 pi L"),
+            **{k: ("emissionTimesArea", "L A") for k in AREA_KINDS}}
 
 # the render command's default tolerance, in display steps (usdfog/render.py DEFAULT_TOLERANCE;
 # render.py imports moderngl, which inspect does not need)
@@ -20,9 +27,32 @@ def _culled(scene: Scene) -> dict:
             for i, r in reach.culled(scene, DEFAULT_TOLERANCE).items()}
 
 
+def _light(l, culled, samples: int) -> dict:
+    size = {"rect": {"width": l.width, "height": l.height}, "disk": {"radius": l.radius},
+            "cylinder": {"radius": l.radius, "length": l.length}}.get(l.kind)
+    return {
+        "path": l.path, "kind": l.kind,
+        "position": _round(l.position) if l.local else None,
+        "axis": _round(l.axis),
+        "radius": l.radius if l.kind == "sphere" else None,
+        "size": size, "area": l.area if size else None,
+        # the point or distant emitters it is rendered as (usdfog/emitters.py), at the default counts
+        "emitters": int(samples),
+        "intensity": l.intensity, "exposure": l.exposure, "color": _round(l.color),
+        "temperatureRgb": _round(l.temperature_rgb),
+        "emission": _round(l.emission),
+        MEASURES[l.kind][0]: _round(l.radiant_intensity),
+        "spot": ({"coneAngle": l.cone_angle, "coneSoftness": l.cone_softness, "focus": l.focus,
+                  "focusTint": _round(l.focus_tint)} if l.shaping else None),
+        # left out of renders at the default tolerance: below it everywhere on screen (usdfog/reach.py)
+        "culled": culled,
+    }
+
+
 def describe(scene: Scene) -> dict:
     c = scene.camera
     culled = _culled(scene)
+    samples = np.bincount(Emitters.of(scene.lights).owner, minlength=len(scene.lights))
     return {
         "stage": scene.source,
         "time": scene.time,
@@ -35,21 +65,7 @@ def describe(scene: Scene) -> dict:
             "clippingRange": list(c.clipping_range), "conformPolicy": c.conform_policy,
             "position": _round(c.world_from_camera[:3, 3]),
         },
-        "lights": [{
-            "path": l.path, "kind": l.kind,
-            "position": _round(l.position) if l.kind == "sphere" else None,
-            "axis": _round(l.axis),
-            "radius": l.radius if l.kind == "sphere" else None,
-            "intensity": l.intensity, "exposure": l.exposure, "color": _round(l.color),
-            "temperatureRgb": _round(l.temperature_rgb),
-            "emission": _round(l.emission),
-            # The unit of what the renderer uses: W/sr-like intensity (sphere) or illuminance (distant).
-            ("radiantIntensity" if l.kind == "sphere" else "illuminance"): _round(l.radiant_intensity),
-            "spot": ({"coneAngle": l.cone_angle, "coneSoftness": l.cone_softness, "focus": l.focus,
-                      "focusTint": _round(l.focus_tint)} if l.shaping else None),
-            # left out of renders at the default tolerance: below it everywhere on screen (usdfog/reach.py)
-            "culled": culled.get(i),
-        } for i, l in enumerate(scene.lights)],
+        "lights": [_light(l, culled.get(i), samples[i]) for i, l in enumerate(scene.lights)],
         "medium": None if scene.medium is None else {
             "path": scene.medium.path, "extinction": scene.medium.extinction,
             "albedo": scene.medium.albedo, "ambient": scene.medium.ambient,
@@ -71,10 +87,12 @@ def text(scene: Scene) -> str:
              f"camera    {c['path']}  {c['projection']}, focal {c['focalLength']:g}, aperture "
              f"{c['aperture'][0]:g} x {c['aperture'][1]:g}, clipping {c['clippingRange'][0]:g}..{c['clippingRange'][1]:g}"]
     for l in d["lights"]:
-        key = "radiantIntensity" if l["kind"] == "sphere" else "illuminance"
-        what = "I" if l["kind"] == "sphere" else "E"
+        key, what = MEASURES[l["kind"]]
         spot = f", spot cone {l['spot']['coneAngle']:g} deg softness {l['spot']['coneSoftness']:g}" if l["spot"] else ""
-        lines.append(f"light     {l['path']}  {l['kind']}, L = {l['emission']} nits, {what} = {l[key]}{spot}")
+        size = " x ".join(f"{k} {v:g}" for k, v in l["size"].items()) + f", area {l['area']:g}; " if l["size"] else ""
+        sampled = (f", rendered as {l['emitters']} {'directions' if l['kind'] == 'dome' else 'cells'}"
+                   if l["size"] or l["kind"] == "dome" else "")
+        lines.append(f"light     {l['path']}  {l['kind']}, {size}L = {l['emission']} nits, {what} = {l[key]}{spot}{sampled}")
         if l["culled"]:
             lines.append(f"culled    {l['path']}: left out of renders at tolerance {l['culled']['tolerance']:g}/255: "
                          f"{l['culled']['reason']}")

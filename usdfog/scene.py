@@ -36,22 +36,31 @@ class Camera:
         return self.horizontal_aperture / self.vertical_aperture
 
 
+LOCAL_KINDS = ("sphere", "rect", "disk", "cylinder")   # lights with a place in the scene (not distant, not dome)
+AREA_KINDS = ("rect", "disk", "cylinder")
+
+
 @dataclasses.dataclass(frozen=True)
 class Light:
     """A UsdLux light reduced to what the renderer needs.
 
     `emission` is the UsdLux luminance L = intensity * 2^exposure * color *
-    (normalised blackbody). `radiant_intensity` is what the renderer uses:
-    for "sphere" lights the far-field intensity I = geometry_factor * L
-    (pi r^2 L, or L/4 with inputs:normalize), for "distant" lights the
-    illuminance on a surface facing the light, E = geometry_factor * L.
+    (normalised blackbody). `radiant_intensity` = geometry_factor * L is what the
+    renderer uses:
+    - "sphere": the far-field intensity I (pi r^2 L, or L/4 with inputs:normalize);
+    - "distant": the illuminance on a surface facing the light, E;
+    - "rect", "disk", "cylinder": L times the emitting area A (L with inputs:normalize), which
+      usdfog/emitters.py shares out among point samples of the surface;
+    - "dome": 4 pi L, the dome's L integrated over the sphere, shared out among directions.
+    Area lights also carry `world_from_light` and their size: `width` x `height` (rect),
+    `radius` (disk, cylinder), `length` (cylinder, along local X), all in the light's own units.
     """
 
     path: str
-    kind: str                              # "sphere" | "distant"
-    position: np.ndarray                   # world; unused for distant lights
+    kind: str                              # "sphere" | "distant" | "rect" | "disk" | "cylinder" | "dome"
+    position: np.ndarray                   # world; unused for distant and dome lights
     axis: np.ndarray                       # world unit vector of the light's -Z
-    radius: float                          # world radius of the sphere
+    radius: float                          # world radius of a sphere; local radius of a disk or cylinder
     intensity: float
     exposure: float
     color: tuple[float, float, float]
@@ -62,6 +71,19 @@ class Light:
     cone_softness: float = 0.0
     focus: float = 0.0
     focus_tint: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    world_from_light: np.ndarray | None = None   # 4x4, area lights
+    width: float = 0.0
+    height: float = 0.0
+    length: float = 0.0
+    area: float = 0.0                      # an area light's emitting area, world units^2
+    lobe: np.ndarray | None = None         # a cell of an area light: its surface's world normal
+                                           # (emission falls off as the cosine to it, none behind)
+    background: bool = False               # a direction of a dome: seen where view rays meet no geometry
+
+    @property
+    def local(self) -> bool:
+        """Whether the light has a place in the scene (a position patterns and the renderer use)."""
+        return self.kind in LOCAL_KINDS
 
     @property
     def emission(self) -> np.ndarray:

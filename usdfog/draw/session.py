@@ -228,7 +228,7 @@ class Session:
             self.target = read_target(self.target_path, self.settings["target_colorspace"])
 
     def _light_info(self, light) -> LightInfo:
-        if light.kind != "sphere":
+        if not light.local:
             return LightInfo(light.path, light.kind, None)
         pixel, in_front = cam.project(self.scene.camera, *self.size, light.position[None])
         return LightInfo(light.path, light.kind, tuple(float(c) for c in pixel[0]) if in_front[0] else None)
@@ -329,9 +329,9 @@ class Session:
                 raise RequestError(f"--light {light}: not a light usdfog renders ({skipped[light]})")
             raise RequestError(f"--light {light}: no such prim")
         info = kinds[light]
-        if info.kind != "sphere":
+        if info.kind in ("distant", "dome"):
             raise RequestError(f"{SETTINGS_PATH}/{name}: a ray pattern needs a light with a position, "
-                               f"{light} is a distant light")
+                               f"{light} is a {info.kind} light")
         if info.pixel is None:
             raise RequestError(f"{SETTINGS_PATH}/{name}: light {light} is behind the camera")
 

@@ -127,9 +127,9 @@ class Problem:
             if pattern.light not in light_paths:
                 raise SceneError(f"{pattern.path}.usdfog:pattern:light: {pattern.light} is not a light usdfog renders")
             light = self.scene.lights[light_paths[pattern.light]]
-            if light.kind != "sphere":
+            if not light.local:
                 raise SceneError(f"{pattern.path}: a ray pattern needs a light with a position, "
-                                 f"{light.path} is a distant light")
+                                 f"{light.path} is a {light.kind} light")
             start, in_front = cam.project(self.scene.camera, w, h, light.position[None])
             if not in_front[0]:
                 raise SceneError(f"{pattern.path}: light {light.path} is behind the camera")

@@ -62,8 +62,8 @@ def scan(problem: Problem, trials: Trials, space: ParameterSpace) -> list[Candid
     else:
         sigmas, rhos = sigma_grid(*reversed(extinction_range(medium))), RHO_GRID
     # The linear parts at the samples, for every sigma_t of the grid: (N, L, J, 3) and (N, J).
-    decay = np.exp(-sigmas[None, None, :] * parts.surface_path[:, :, None])              # (P, L, J)
-    surface = problem.linear_samples(parts.surface[:, :, None, :] * decay[..., None])[keep]
+    decay = np.exp(-sigmas[None, None, :] * parts.surface_path[:, :, None])              # (P, E, J)
+    surface = problem.linear_samples(trials.per_light(parts.surface[:, :, None, :] * decay[..., None]))[keep]
     inscatter = problem.linear_samples(np.stack([trials.inscatter_sums(s) for s in sigmas], axis=2))[keep]
     ambient = problem.linear_samples(1.0 - np.exp(-sigmas[None, :] * parts.path_in_fog[:, None]))[keep]
 

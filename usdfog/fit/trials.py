@@ -42,10 +42,11 @@ class SigmaTable:
     spline: CubicHermiteSpline
 
     @classmethod
-    def build(cls, parts: Parts, scale: float) -> "SigmaTable":
-        u = np.arcsinh(parts.sigma / scale)
-        slope = parts.slope * (scale * np.cosh(u))[:, None]           # dA/du = dA/dsigma dsigma/du
-        return cls(scale, float(parts.sigma[-1]), CubicHermiteSpline(u, parts.table, slope, axis=2))
+    def build(cls, sigma: np.ndarray, table: np.ndarray, slope: np.ndarray, scale: float) -> "SigmaTable":
+        """From A (P, L, J, 3) and dA/dsigma_t at the grid `sigma` (J,)."""
+        u = np.arcsinh(sigma / scale)
+        slope = slope * (scale * np.cosh(u))[:, None]                  # dA/du = dA/dsigma dsigma/du
+        return cls(scale, float(sigma[-1]), CubicHermiteSpline(u, table, slope, axis=2))
 
     def __call__(self, sigma_t: float) -> np.ndarray:
         # Beyond the grid (the fit's upper bound) the sums stay at the edge.
@@ -61,47 +62,63 @@ class SigmaTable:
 
 class Trials:
     """Radiance at the decomposed pixels for any fitted values, without the GPU: `exact` from parts
-    with every node, `table` from tabulated parts (Renderer.decompose with a sigma_grid)."""
+    with every node, `table` from tabulated parts (Renderer.decompose with a sigma_grid).
+
+    The parts are per emitter (usdfog/emitters.py: an area light's cells, a dome's directions); the
+    surfaces stay so (each cell its own light path), the in-scatter sums are added up per scene light
+    (`per_light`), so that a dome's 64 directions cost a trial one spline, not 64."""
 
     def __init__(self, parts: Parts, sigma_scale: float = 0.01):
         self.mode = "exact" if parts.table is None else "table"
         sums = parts.nodes if parts.table is None else parts.table
-        # Lights that add nothing to any sample are left out of the trials.
+        # Emitters that add nothing to any sample are left out of the trials.
         contributes = (np.abs(parts.surface).sum(axis=(0, 2)) > 0) | (np.abs(sums).sum(axis=(0, 2, 3)) > 0)
-        self.active = np.flatnonzero(contributes)
-        if len(self.active) < parts.surface.shape[1]:
-            parts = parts.lights(self.active)
+        keep = np.flatnonzero(contributes)
+        if len(keep) < parts.surface.shape[1]:
+            parts = parts.lights(keep)
         self.parts = parts
-        self.table = SigmaTable.build(parts, sigma_scale) if self.mode == "table" else None
+        self.active = np.unique(parts.owner)          # the scene lights that add to some sample
+        # per_light's weights: emitter e adds share[e] of scene light owner[e]'s radiant intensity
+        self._gather = (parts.owner[None, :] == self.active[:, None]) * parts.share[None, :]   # (L, E)
+        self.table = None
+        if self.mode == "table":
+            self.table = SigmaTable.build(parts.sigma, self.per_light(parts.table), self.per_light(parts.slope),
+                                          sigma_scale)
+
+    def per_light(self, per_emitter: np.ndarray) -> np.ndarray:
+        """(P, E, ...) per unit of each emitter's intensity -> (P, L, ...) per unit of each active
+        scene light's radiant intensity."""
+        return np.moveaxis(np.tensordot(self._gather, per_emitter, axes=([1], [1])), 0, 1)
 
     def inscatter_sums(self, sigma_t: float) -> np.ndarray:
+        """A_l(sigma_t) per active scene light: (P, L, 3)."""
         if self.table is not None:
             return self.table(sigma_t)
         p = self.parts
-        return np.einsum("plkc,plk->plc", p.nodes, np.exp(-sigma_t * p.node_path))
+        return self.per_light(np.einsum("plkc,plk->plc", p.nodes, np.exp(-sigma_t * p.node_path)))
 
     def inscatter_slope(self, sigma_t: float) -> np.ndarray:
         if self.table is not None:
             return self.table.slope(sigma_t)
         p = self.parts
-        return -np.einsum("plkc,plk->plc", p.nodes, p.node_path * np.exp(-sigma_t * p.node_path))
+        return -self.per_light(np.einsum("plkc,plk->plc", p.nodes, p.node_path * np.exp(-sigma_t * p.node_path)))
 
     def jacobian(self, medium: Medium | None, lights: tuple[Light, ...], fitted: tuple[int, ...]) -> np.ndarray:
         """d radiance / d (sigma_t, rho, L_m, then per light of `fitted` (scene indices) its emission
         R, G, B): (P, 3, 3 + 3 len(fitted)). The radiance is linear in all but sigma_t (module docstring)."""
         p = self.parts
         sigma_t, rho, L_m = (medium.extinction, medium.albedo, medium.ambient) if medium else (0.0, 0.0, 0.0)
-        intensity = np.array([lights[i].radiant_intensity for i in self.active]).reshape(-1, 3)      # (L, 3)
-        decay = np.exp(-sigma_t * p.surface_path)[..., None]                                     # (P, L, 1)
-        surface = p.surface * decay
-        sums, slope = self.inscatter_sums(sigma_t), self.inscatter_slope(sigma_t)
+        emitted, intensity = self._intensities(lights)                                           # (E, 3), (L, 3)
+        surface = p.surface * np.exp(-sigma_t * p.surface_path)[..., None]                       # (P, E, 3)
+        sums, slope = self.inscatter_sums(sigma_t), self.inscatter_slope(sigma_t)                # (P, L, 3)
         fog_decay = np.exp(-sigma_t * p.path_in_fog)
         J = np.zeros((len(p.path_in_fog), 3, 3 + 3 * len(fitted)))
-        d_sigma = -p.surface_path[..., None] * surface + rho * (sums + sigma_t * slope)
-        J[:, :, 0] = np.einsum("plc,lc->pc", d_sigma, intensity) + (rho * L_m * p.path_in_fog * fog_decay)[:, None]
+        J[:, :, 0] = (np.einsum("plc,lc->pc", -p.surface_path[..., None] * surface, emitted)
+                      + np.einsum("plc,lc->pc", rho * (sums + sigma_t * slope), intensity)
+                      + (rho * L_m * p.path_in_fog * fog_decay)[:, None])
         J[:, :, 1] = np.einsum("plc,lc->pc", sigma_t * sums, intensity) + (L_m * (1.0 - fog_decay))[:, None]
         J[:, :, 2] = (rho * (1.0 - fog_decay))[:, None]
-        per_unit = surface + rho * sigma_t * sums                                                 # (P, L, 3)
+        per_unit = self.per_light(surface) + rho * sigma_t * sums                                # (P, L, 3)
         column = {int(i): k for k, i in enumerate(self.active)}
         for a, i in enumerate(fitted):
             if i in column:
@@ -109,11 +126,19 @@ class Trials:
                     J[:, c, 3 + 3 * a + c] = lights[i].geometry_factor * per_unit[:, column[i], c]
         return J
 
+    def _intensities(self, lights: tuple[Light, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """The radiant intensities for the scene's `lights` of each emitter (E, 3) and of each
+        active light (L, 3)."""
+        p = self.parts
+        per_light = np.array([l.radiant_intensity for l in lights]).reshape(-1, 3)
+        return p.share[:, None] * per_light[p.owner], per_light[self.active]
+
     def radiance(self, medium: Medium | None, lights: tuple[Light, ...]) -> np.ndarray:
         p = self.parts
         sigma_t, rho, L_m = (medium.extinction, medium.albedo, medium.ambient) if medium else (0.0, 0.0, 0.0)
-        intensity = np.array([lights[i].radiant_intensity for i in self.active])        # (L, 3)
-        surface = p.surface * np.exp(-sigma_t * p.surface_path)[..., None]            # (P, L, 3)
-        total = surface if sigma_t == 0 else surface + rho * sigma_t * self.inscatter_sums(sigma_t)
-        L = np.einsum("plc,lc->pc", total, intensity)
+        emitted, intensity = self._intensities(lights)
+        surface = p.surface * np.exp(-sigma_t * p.surface_path)[..., None]            # (P, E, 3)
+        L = np.einsum("plc,lc->pc", surface, emitted)
+        if sigma_t != 0:
+            L += np.einsum("plc,lc->pc", rho * sigma_t * self.inscatter_sums(sigma_t), intensity)
         return L + (rho * L_m * (1.0 - np.exp(-sigma_t * p.path_in_fog)))[:, None]

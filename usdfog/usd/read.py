@@ -5,6 +5,9 @@ Conventions it fixes (documented in README "Scene conventions"):
   sphere's far field whatever `treatAsPoint` says; L = intensity * 2^exposure * color
   (* blackbody(T) / blackbody(6500) when enabled).
 - DistantLight: illuminance E = L with normalize on or angle 0, else pi sin^2(angle/2) L (UsdLux).
+- RectLight, DiskLight, CylinderLight: Lambertian emitters of luminance L (L / area with normalize,
+  the area in world units), one-sided along -Z for rect and disk, outwards from a cylinder's side;
+  DomeLight (and DomeLight_1): a uniform dome of luminance L (normalize ignored), none with a texture.
 - UsdPreviewSurface -> normalised Phong: kd = diffuseColor (1 - metallic), ks = specularColor
   (specular workflow) or lerp(0.04, diffuseColor, metallic), n = 2 / alpha^2 - 2, alpha = roughness^2.
 
@@ -42,6 +45,12 @@ SPHERE_SEGMENTS = (48, 24)      # longitude x latitude of tessellated Sphere gpr
 CYLINDER_SEGMENTS = 48
 
 _F = Sdf.ValueTypeNames
+# The lights usdfog renders, by schema (the first that matches); usdfog/emitters.py samples the area
+# lights and the dome.
+_LIGHT_KINDS = ((UsdLux.SphereLight, "sphere"), (UsdLux.DistantLight, "distant"), (UsdLux.RectLight, "rect"),
+                (UsdLux.DiskLight, "disk"), (UsdLux.CylinderLight, "cylinder"), (UsdLux.DomeLight, "dome"),
+                (UsdLux.DomeLight_1, "dome"))
+SUPPORTED_LIGHTS = "SphereLight, DistantLight, RectLight, DiskLight, CylinderLight, DomeLight"
 # Value types of the xformOps, by op type (UsdGeomXformOp's table).
 _VEC3 = (_F.Double3, _F.Float3, _F.Half3)
 _SCALAR = (_F.Double, _F.Float, _F.Half)
@@ -319,7 +328,7 @@ class _Reader:
             if light is not None:
                 lights.append(light)
         if not lights:
-            raise SceneError(f"{self.root}: no supported light (usdfog renders SphereLight and DistantLight)")
+            raise SceneError(f"{self.root}: no supported light (usdfog renders {SUPPORTED_LIGHTS})")
         camera = self._camera(camera_path)
         meshes = []
         for prim in self.meshes:
@@ -461,12 +470,14 @@ class _Reader:
 
     def _light(self, prim) -> Light | None:
         where = str(prim.GetPath())
-        if prim.IsA(UsdLux.SphereLight):
-            kind = "sphere"
-        elif prim.IsA(UsdLux.DistantLight):
-            kind = "distant"
-        else:
-            self.skip(prim, f"{prim.GetTypeName() or 'MeshLightAPI'} light is not supported (SphereLight, DistantLight)", changes_image=True)
+        kind = next((k for schema, k in _LIGHT_KINDS if prim.IsA(schema)), None)
+        if kind is None:
+            self.skip(prim, f"{prim.GetTypeName() or 'MeshLightAPI'} light is not supported ({SUPPORTED_LIGHTS})",
+                      changes_image=True)
+            return None
+        if kind == "dome" and self.get(prim.GetAttribute("inputs:texture:file")):
+            self.skip(prim, "DomeLight with inputs:texture:file is not supported (a dome of uniform colour is)",
+                      changes_image=True)
             return None
         api = UsdLux.LightAPI(prim)
         intensity = self.number(api.GetIntensityAttr())
@@ -491,19 +502,9 @@ class _Reader:
         if not length > 1e-12:
             raise SceneError(f"{where}: its transform is singular (no direction for the light's -Z)")
         axis = axis / length
-        if kind == "sphere":
-            # A uniformly scaled transform scales the sphere; |det|^(1/3) is that scale.
-            scale = abs(np.linalg.det(world[:3, :3])) ** (1.0 / 3.0)
-            authored_radius = self.number(UsdLux.SphereLight(prim).GetRadiusAttr())
-            if authored_radius < 0:
-                raise SceneError(f"{where}.inputs:radius: must be >= 0 (is {_fmt(authored_radius)})")
-            radius = authored_radius * scale
-            factor = 0.25 if normalize else math.pi * radius * radius
-        else:
-            radius = 0.0
-            angle = self.number(UsdLux.DistantLight(prim).GetAngleAttr())
-            theta_max = min(max(math.radians(angle) / 2, 0.0), math.pi / 2)
-            factor = 1.0 if normalize or theta_max == 0 else math.pi * math.sin(theta_max) ** 2
+        shape = self._light_shape(prim, kind, world, normalize)
+        if shape is None:
+            return None
         # 2^exposure must be a number at all (Python's floats stop at 2^1024); an emission past what
         # the renderer's 32-bit floats hold renders non-finite, which the renderer reports (exit 6).
         if exposure >= 1024:
@@ -520,9 +521,45 @@ class _Reader:
             if self.get(api_s.GetShapingIesFileAttr()):
                 self.skip(prim, "inputs:shaping:ies:file is not supported; the cone and focus are used")
         _float32(world[:3, 3], where, "position")
-        return Light(path=where, kind=kind, position=world[:3, 3].copy(), axis=axis, radius=radius,
-                     intensity=intensity, exposure=exposure, color=color,
-                     temperature_rgb=temperature_rgb, geometry_factor=factor, **shaping)
+        return Light(path=where, kind=kind, position=world[:3, 3].copy(), axis=axis, intensity=intensity,
+                     exposure=exposure, color=color, temperature_rgb=temperature_rgb, **shape, **shaping)
+
+    def _light_shape(self, prim, kind: str, world: np.ndarray, normalize: bool) -> dict | None:
+        """The light's size and geometry_factor (scene.Light), per its kind (module docstring); None
+        for an area light of no area."""
+        if kind == "distant":
+            angle = self.number(UsdLux.DistantLight(prim).GetAngleAttr())
+            theta_max = min(max(math.radians(angle) / 2, 0.0), math.pi / 2)
+            return dict(radius=0.0, geometry_factor=1.0 if normalize or theta_max == 0 else math.pi * math.sin(theta_max) ** 2)
+        if kind == "dome":      # DomeLight ignores normalize (UsdLux)
+            return dict(radius=0.0, geometry_factor=4.0 * math.pi)
+        if kind == "sphere":
+            # A uniformly scaled transform scales the sphere; |det|^(1/3) is that scale.
+            scale = abs(np.linalg.det(world[:3, :3])) ** (1.0 / 3.0)
+            radius = self._size(UsdLux.SphereLight(prim).GetRadiusAttr()) * scale
+            return dict(radius=radius, geometry_factor=0.25 if normalize else math.pi * radius * radius)
+        x, y, z = (world[:3, k] for k in range(3))
+        size = dict(world_from_light=world.copy(), radius=0.0)
+        if kind == "rect":
+            light = UsdLux.RectLight(prim)
+            size.update(width=self._size(light.GetWidthAttr()), height=self._size(light.GetHeightAttr()))
+            area = size["width"] * size["height"] * float(np.linalg.norm(np.cross(x, y)))
+            if self.get(light.GetTextureFileAttr()):
+                self.skip(prim, "inputs:texture:file is not supported; the light emits its colour uniformly",
+                          changes_image=True)
+        elif kind == "disk":
+            size.update(radius=self._size(UsdLux.DiskLight(prim).GetRadiusAttr()))
+            area = math.pi * size["radius"] ** 2 * float(np.linalg.norm(np.cross(x, y)))
+        else:
+            light = UsdLux.CylinderLight(prim)
+            size.update(radius=self._size(light.GetRadiusAttr()), length=self._size(light.GetLengthAttr()))
+            # the side's area, its circumference as the transform scales the YZ circle
+            area = 2.0 * math.pi * size["radius"] * size["length"] * float(np.linalg.norm(x)) * math.sqrt(
+                float(np.linalg.norm(np.cross(y, z))))
+        if not area > 0:
+            self.skip(prim, "the light has no area (its size or its transform is zero): it emits nothing")
+            return None
+        return dict(size, area=area, geometry_factor=1.0 if normalize else area)
 
     # -- geometry ------------------------------------------------------------------------------------
 

@@ -1,0 +1,147 @@
+"""Area lights and the dome: what each cell or direction costs against what it buys.
+
+    python benchmarks/area_lights.py [--out benchmarks/results/area_lights.md]
+
+usdfog renders an area light as cells of its surface and a dome as directions (usdfog/emitters.py).
+For each count, one 240x160 render at the `render` command's default tolerance (time, wall and
+CPU) and its error against the integral UsdLux defines (usdfog.analytic.polygon_cosine, Lambert's
+formula), on the ground of a 10 x 10 plane (kd 0.5) seen from above:
+
+- a 2 x 1 RectLight 1.2 above the ground (the near field) and 4.0 above it (farther);
+- a uniform DomeLight over the open ground, and with a wall 3 high behind (its shadow).
+
+Errors are relative, over the ground's pixels (its edges left out): the largest and the median.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import pathlib
+import platform
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from usdfog import camera as cam
+from usdfog.analytic import polygon_cosine
+from usdfog.render import DEFAULT_TOLERANCE, Renderer, RenderOptions
+from usdfog.usd.read import read_scene
+
+W, H = 240, 160
+HEADER = '#usda 1.0\n(\n    defaultPrim = "World"\n    metersPerUnit = 1\n    upAxis = "Y"\n)\ndef Xform "World" {\n'
+CAMERA = """
+    def Camera "Camera" {
+        float focalLength = 20
+        float horizontalAperture = 36
+        float verticalAperture = 24
+        double3 xformOp:translate = (0, 3, 4)
+        float3 xformOp:rotateXYZ = (-40, 0, 0)
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
+    }"""
+
+
+def quad(name, corners):
+    points = ", ".join(str(tuple(c)) for c in corners)
+    return f"""
+    def Mesh "{name}" {{
+        int[] faceVertexCounts = [4]
+        int[] faceVertexIndices = [0, 1, 2, 3]
+        point3f[] points = [{points}]
+        color3f[] primvars:displayColor = [(0.5, 0.5, 0.5)]
+    }}"""
+
+
+GROUND = quad("Ground", [(-5, 0, -5), (5, 0, -5), (5, 0, 5), (-5, 0, 5)])
+WALL_CORNERS = [(-5, 0, -2), (5, 0, -2), (5, 3, -2), (-5, 3, -2)]
+UP = np.array([0.0, 1.0, 0.0])
+EVERYWHERE = lambda x: np.ones(len(x), dtype=bool)      # noqa: E731
+
+
+def rect(height):
+    return f"""
+    def RectLight "Panel" {{
+        float inputs:intensity = 5
+        float inputs:width = 2
+        float inputs:height = 1
+        double3 xformOp:translate = (0.5, {height}, -0.5)
+        float3 xformOp:rotateXYZ = (-90, 0, 0)
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
+    }}"""
+
+
+DOME = '\n    def DomeLight "Sky" {\n        float inputs:intensity = 2\n    }'
+
+
+def ground(scene):
+    centres = np.stack(np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5), axis=-1).reshape(-1, 2)
+    o, w = cam.primary_rays(scene.camera, W, H, centres)
+    t = -o[:, 1] / w[:, 1]
+    x = o + t[:, None] * w
+    return x, (t > 0) & (np.abs(x[:, 0]) < 4.8) & (np.abs(x[:, 2]) < 4.8)
+
+
+def measure(path, expected_E, mask_of, option, counts):
+    scene = read_scene(path)
+    x, on_ground = ground(scene)
+    mask = mask_of(x) & on_ground
+    expected = 0.5 / math.pi * expected_E(x)
+    rows = []
+    for count in counts:
+        options = RenderOptions(tolerance=DEFAULT_TOLERANCE, **{option: count})
+        wall, cpu = time.perf_counter(), time.process_time()
+        with Renderer(scene, W, H, options) as renderer:
+            image = renderer.render()
+            emitters = len(renderer.emitters.lights)
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        rel = np.abs(image.reshape(-1, 3)[mask, 0] / expected[mask] - 1)
+        rows.append((count, emitters, wall, cpu, float(rel.max()), float(np.median(rel))))
+        print(f"{path.stem} {option}={count}: {wall:.2f} s, worst {rel.max():.4f}", file=sys.stderr)
+    return rows
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=pathlib.Path)
+    args = parser.parse_args()
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="usdfog-area-"))
+    cases = []
+    for height in (1.2, 4.0):
+        path = tmp / f"rect_{height}.usda"
+        path.write_text(HEADER + CAMERA + GROUND + rect(height) + "\n}\n")
+        corners = np.array([(-0.5, height, -1.0), (1.5, height, -1.0), (1.5, height, 0.0), (-0.5, height, 0.0)])
+        cases.append((f"RectLight 2 x 1, {height} above the ground", "area_samples",
+                      measure(path, lambda x, c=corners: 5.0 * polygon_cosine(x, UP, c), EVERYWHERE,
+                              "area_samples", [1, 4, 16, 64])))
+    open_path, wall_path = tmp / "dome_open.usda", tmp / "dome_wall.usda"
+    open_path.write_text(HEADER + CAMERA + GROUND + DOME + "\n}\n")
+    wall_path.write_text(HEADER + CAMERA + GROUND + quad("Wall", WALL_CORNERS) + DOME + "\n}\n")
+    domes = [16, 32, 64, 128, 256]
+    cases.append(("DomeLight over open ground", "dome_samples",
+                  measure(open_path, lambda x: np.full(len(x), 2.0 * math.pi), EVERYWHERE,
+                          "dome_samples", domes)))
+    wall = np.array(WALL_CORNERS, dtype=float)
+    cases.append(("DomeLight, a wall 3 high behind", "dome_samples",
+                  measure(wall_path, lambda x: 2.0 * (math.pi - polygon_cosine(x, UP, wall)), lambda x: x[:, 2] > -1.9,
+                          "dome_samples", domes)))
+    lines = ["python benchmarks/area_lights.py" + (f" --out {args.out}" if args.out else ""), "",
+             "# Area lights and the dome: cells and directions against accuracy", "",
+             f"{platform.processor() or platform.machine()}, {W}x{H} at the default tolerance "
+             f"({DEFAULT_TOLERANCE}/255); errors relative to Lambert's formula over the ground's pixels. "
+             "Defaults: 16 cells (rect, disk), 64 directions (dome).", ""]
+    for title, option, rows in cases:
+        lines += [f"## {title}", "", f"| {option} | emitters | wall s | CPU s | worst error | median error |",
+                  "|---:|---:|---:|---:|---:|---:|"]
+        lines += [f"| {c} | {e} | {w:.2f} | {u:.2f} | {worst:.2%} | {median:.2%} |" for c, e, w, u, worst, median in rows]
+        lines.append("")
+    text = "\n".join(lines)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

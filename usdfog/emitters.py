@@ -1,0 +1,126 @@
+"""Area lights and domes as the point and distant emitters the shaders render.
+
+A RectLight, DiskLight or CylinderLight of luminance L is a Lambertian emitter (UsdLux): an element
+dA of its surface, normal n, sends I(w) = L dA max(0, n.w) towards w, times the light's shaping. Its
+surface is cut into cells of equal area, and each cell becomes a point emitter at its centre with
+that cosine lobe (`Light.lobe`) and I = L A_cell: the midpoint rule of the area integral, so the
+surfaces and the fog see the light's extent, its one-sidedness and its shaping, each cell with its
+own shadow map. The rule's error falls as (cell size / distance)^2: it is exact in the far field of
+a rect or disk and within a few per cent from one light size away (tests/test_area_lights.py).
+
+A DomeLight of uniform luminance L is the integral over directions of a distant light of radiance
+L: the sphere is cut into `dome_samples` cells of equal solid angle (a spherical Fibonacci set), each
+a distant light of illuminance E = 4 pi L / K towards its centre, with its own shadow map; where a
+view ray meets no geometry each adds L / K, so the dome is the background, as renderers show it.
+
+`Emitters` keeps which scene light each emitter belongs to and its share of that light's
+`radiant_intensity`, so that a trial's emission values reach every emitter, and renders and fits
+can sum per-emitter parts back per light.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .scene import AREA_KINDS, Light
+
+AREA_SAMPLES = 16           # cells of a rect or disk light
+AROUND = 12                 # cells around a cylinder light: its far field within 2% (module tests)
+MAX_ALONG = 8               # cells along a cylinder light, at most
+DOME_SAMPLES = 64           # directions of a dome light: irradiance within 1.6% of pi L for any normal
+
+
+@dataclasses.dataclass(frozen=True)
+class Emitters:
+    """The emitters of a scene's lights: `lights[e]` belongs to scene light `owner[e]` and carries
+    `share[e]` of its radiant_intensity (1 for a sphere or distant light, its own emitter)."""
+
+    lights: tuple[Light, ...]
+    owner: np.ndarray           # (E,) int, index into the scene's lights
+    share: np.ndarray           # (E,) float
+
+    @classmethod
+    def of(cls, lights: tuple[Light, ...], area_samples: int = AREA_SAMPLES,
+           dome_samples: int = DOME_SAMPLES) -> "Emitters":
+        emitters, owner, share = [], [], []
+        for i, light in enumerate(lights):
+            if light.kind in AREA_KINDS:
+                points, normals = _area_cells(light, area_samples)
+                radius = 0.5 * math.sqrt(light.area / len(points))   # the near-field clamp: half a cell
+                parts = [dataclasses.replace(light, kind="sphere", position=p, lobe=n, radius=radius,
+                                             world_from_light=None, geometry_factor=light.geometry_factor / len(points))
+                         for p, n in zip(points, normals)]
+            elif light.kind == "dome":
+                directions = fibonacci_sphere(dome_samples)
+                parts = [dataclasses.replace(light, kind="distant", axis=-d, shaping=False, background=True,
+                                             geometry_factor=light.geometry_factor / len(directions))
+                         for d in directions]
+            else:
+                parts = [light]
+            emitters += parts
+            owner += [i] * len(parts)
+            share += [1.0 / len(parts)] * len(parts)
+        return cls(tuple(emitters), np.array(owner, dtype=int), np.array(share))
+
+    def with_values(self, lights: tuple[Light, ...]) -> tuple[Light, ...]:
+        """The emitters for `lights`, the scene's lights with other emission or shaping values."""
+        if all(l.kind in ("sphere", "distant") for l in lights):
+            return tuple(lights)        # each its own emitter
+        keep = ("intensity", "exposure", "color", "temperature_rgb", "cone_angle", "cone_softness", "focus",
+                "focus_tint")
+        return tuple(dataclasses.replace(e, **{k: getattr(lights[o], k) for k in keep},
+                                         geometry_factor=lights[o].geometry_factor * s)
+                     for e, o, s in zip(self.lights, self.owner, self.share))
+
+    def gather(self, per_emitter: np.ndarray, count: int) -> np.ndarray:
+        """Per-emitter values (E, ...) summed per scene light: (count, ...)."""
+        out = np.zeros((count, *per_emitter.shape[1:]), dtype=per_emitter.dtype)
+        np.add.at(out, self.owner, per_emitter)
+        return out
+
+
+def fibonacci_sphere(count: int) -> np.ndarray:
+    """`count` unit vectors, one per cell of equal solid angle (the spherical Fibonacci set)."""
+    i = np.arange(count) + 0.5
+    z = 1.0 - 2.0 * i / count
+    phi = math.pi * (1.0 + math.sqrt(5.0)) * i
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def _area_cells(light: Light, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (world) and emitting normals (world, unit) of `light`'s cells of equal area."""
+    m = light.world_from_light
+    if light.kind == "rect":
+        sx = light.width * np.linalg.norm(m[:3, 0])
+        sy = light.height * np.linalg.norm(m[:3, 1])
+        nx = max(1, round(math.sqrt(count * sx / sy))) if sy > 0 else count
+        ny = max(1, round(count / nx))
+        u, v = np.meshgrid((np.arange(nx) + 0.5) / nx - 0.5, (np.arange(ny) + 0.5) / ny - 0.5)
+        local = np.stack([u.ravel() * light.width, v.ravel() * light.height, np.zeros(u.size)], axis=1)
+        normals = np.broadcast_to([0.0, 0.0, -1.0], local.shape)
+    elif light.kind == "disk":
+        # rings of equal area, ring j of 2j + 1 cells: rings^2 cells of equal area
+        rings = max(1, round(math.sqrt(count)))
+        local = []
+        for j in range(rings):
+            r = light.radius * math.sqrt((j * j + (j + 1) ** 2) / 2) / rings if j else 0.0
+            a = 2 * math.pi * (np.arange(2 * j + 1) + 0.5 * (j % 2)) / (2 * j + 1)
+            local += [np.stack([r * np.cos(a), r * np.sin(a), np.zeros_like(a)], axis=1)]
+        local = np.concatenate(local)
+        normals = np.broadcast_to([0.0, 0.0, -1.0], local.shape)
+    else:   # cylinder: the side, along local X; AROUND cells round, as many along as keep them near square
+        along = max(1, min(MAX_ALONG, round(light.length / (2 * math.pi * light.radius / AROUND)))) if light.radius else 1
+        x = ((np.arange(along) + 0.5) / along - 0.5) * light.length
+        a = 2 * math.pi * (np.arange(AROUND) + 0.5) / AROUND
+        x, a = np.meshgrid(x, a)
+        normals = np.stack([np.zeros(a.size), np.cos(a.ravel()), np.sin(a.ravel())], axis=1)
+        local = np.stack([x.ravel(), np.zeros(a.size), np.zeros(a.size)], axis=1) + light.radius * normals
+    points = local @ m[:3, :3].T + m[:3, 3]
+    # normals transform by the inverse transpose (a non-uniform scale keeps them normal to the surface)
+    world_normals = normals @ np.linalg.inv(m[:3, :3])
+    world_normals /= np.linalg.norm(world_normals, axis=1, keepdims=True)
+    return points, world_normals
