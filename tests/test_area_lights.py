@@ -81,11 +81,11 @@ def surface_irradiance(points, normal, cells, cell_normals, areas, L):
     return L * E
 
 
-def check(rendered, expected, mask, bound, what, median=1.0):
+def check(rendered, expected, mask, bound, what, median=1.0, least=300):
     rel = np.abs(rendered[mask] / expected[mask] - 1)
     print(f"{what} ({QUADRATURE}): worst relative error {rel.max():.4f}, median {np.median(rel):.4f} "
           f"over {mask.sum()} pixels")
-    assert mask.sum() > 300
+    assert mask.sum() > least
     assert rel.max() < bound and np.median(rel) < median
 
 
@@ -246,3 +246,35 @@ def test_dome_light_inscatter_in_fog_is_the_sphere_integral(stage_file):
         worst = max(worst, abs(rendered[i] / expected - 1))
     print(f"dome in fog ({QUADRATURE}): worst relative error {worst:.4f}")
     assert worst < 0.02
+
+
+def test_a_shaped_rect_light_lights_its_cone(stage_file):
+    """ShapingAPI on a RectLight: each point of the surface emits only within 60 degrees of -Z (the
+    cone's edge blurred over its width). The reference masks a 120 x 60 midpoint rule of the area
+    integral by that cone; inside the cone from every point the two agree pixel by pixel, outside
+    it from every point both are 0, and the ground's whole irradiance agrees."""
+    cone = 60.0
+    shaped = light_usda("RectLight", (0.5, 1.2, -0.5), width=2, height=1).replace(
+        '"Light" {', f'"Light" (prepend apiSchemas = ["ShapingAPI"]) {{\n        float inputs:shaping:cone:angle = {cone}')
+    scene, image = render(stage_file(CAMERA + GROUND + shaped))
+    u, v = np.meshgrid((np.arange(120) + 0.5) / 120 * 2 - 1.5, (np.arange(60) + 0.5) / 60 - 1.0)
+    cells = np.stack([u.ravel() + 1.0, np.full(u.size, 1.2), v.ravel()], axis=1)      # x in [-0.5, 1.5], z in [-1, 0]
+    down = np.broadcast_to([0.0, -1.0, 0.0], cells.shape)
+    areas = np.full(len(cells), 2.0 / len(cells))
+    x, on_ground = ground_points(scene)
+    d = x[:, None, :] - cells[None]
+    inside = (-d[..., 1] / np.linalg.norm(d, axis=2)) > math.cos(math.radians(cone))      # (P, cells)
+    E = np.zeros(len(x))
+    for k in range(len(x)):
+        if inside[k].any():
+            E[k] = surface_irradiance(x[k:k + 1], np.array([0.0, 1.0, 0.0]), cells[inside[k]], down[inside[k]],
+                                      areas[inside[k]], 5.0)[0]
+    expected = E[:, None] * KD / math.pi
+    rendered = image.reshape(-1, 3)
+    lit_from_all, dark = on_ground & inside.all(axis=1), on_ground & ~inside.any(axis=1)
+    assert lit_from_all.sum() > 20 and dark.sum() > 300
+    assert np.all(rendered[dark] == 0.0)
+    check(rendered, expected, lit_from_all, 0.03, "shaped rect light, inside its cone", least=20)
+    total = rendered[on_ground].sum() / expected[on_ground].sum() - 1
+    print(f"shaped rect light ({QUADRATURE}): the ground's whole irradiance {total:+.4f}")
+    assert abs(total) < 0.03
