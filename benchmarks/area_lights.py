@@ -11,6 +11,11 @@ formula), on the ground of a 10 x 10 plane (kd 0.5) seen from above:
 - a uniform DomeLight over the open ground, and with a wall 3 high behind (its shadow).
 
 Errors are relative, over the ground's pixels (its edges left out): the largest and the median.
+
+Then the dome in fog (the wall, fog of sigma_t 0.1 and albedo 0.8 over the ground): frame renders
+scan a dome's directions' visibility coarsely (render.COARSE_SCAN); against the frame's own scan
+(`RenderOptions(coarse_dome=False)`), both against 256 directions at the frame's scan, over every
+pixel, relative and in display steps (sRGB, of 255).
 """
 
 from __future__ import annotations
@@ -73,6 +78,12 @@ def rect(height):
 
 
 DOME = '\n    def DomeLight "Sky" {\n        float inputs:intensity = 2\n    }'
+FOG = """
+    def Volume "Fog" (prepend apiSchemas = ["FogMediumAPI"]) {
+        float usdfog:extinction = 0.1
+        float usdfog:albedo = 0.8
+        float3[] extent = [(-6, -1, -6), (6, 6, 6)]
+    }"""
 
 
 def ground(scene):
@@ -102,6 +113,36 @@ def measure(path, expected_E, mask_of, option, counts):
     return rows
 
 
+SCAN_NAMES = {True: "coarse (the default)", False: "the frame's"}
+
+
+def srgb(linear):
+    x = np.clip(linear, 0.0, 1.0)
+    return 255.0 * np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+
+
+def dome_in_fog(path):
+    """Rows (dome_samples, coarse, wall s, CPU s, worst relative, median relative, worst display steps)."""
+    scene = read_scene(path)
+
+    def frame(count, coarse):
+        options = RenderOptions(tolerance=DEFAULT_TOLERANCE, dome_samples=count, coarse_dome=coarse)
+        wall, cpu = time.perf_counter(), time.process_time()
+        with Renderer(scene, W, H, options) as renderer:
+            image = renderer.render()
+        return image, time.perf_counter() - wall, time.process_time() - cpu
+    reference, _, _ = frame(256, False)
+    rows = []
+    for count in (64, 128):
+        for coarse in (False, True):
+            image, wall, cpu = frame(count, coarse)
+            rel = np.abs(image / np.maximum(reference, 1e-6) - 1)
+            rows.append((count, coarse, wall, cpu, float(rel.max()), float(np.median(rel)),
+                         float(np.abs(srgb(image) - srgb(reference)).max())))
+            print(f"dome in fog {count} coarse={coarse}: {wall:.2f} s", file=sys.stderr)
+    return rows
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=pathlib.Path)
@@ -126,6 +167,9 @@ def main() -> int:
     cases.append(("DomeLight, a wall 3 high behind", "dome_samples",
                   measure(wall_path, lambda x: 2.0 * (math.pi - polygon_cosine(x, UP, wall)), lambda x: x[:, 2] > -1.9,
                           "dome_samples", domes)))
+    fog_path = tmp / "dome_fog.usda"
+    fog_path.write_text(HEADER + CAMERA + GROUND + quad("Wall", WALL_CORNERS) + DOME + FOG + "\n}\n")
+    fog_rows = dome_in_fog(fog_path)
     lines = ["python benchmarks/area_lights.py" + (f" --out {args.out}" if args.out else ""), "",
              "# Area lights and the dome: cells and directions against accuracy", "",
              f"{platform.processor() or platform.machine()}, {W}x{H} at the default tolerance "
@@ -136,6 +180,13 @@ def main() -> int:
                   "|---:|---:|---:|---:|---:|---:|"]
         lines += [f"| {c} | {e} | {w:.2f} | {u:.2f} | {worst:.2%} | {median:.2%} |" for c, e, w, u, worst, median in rows]
         lines.append("")
+    lines += ["## DomeLight and a wall in fog: the coarse scan of a dome's directions", "",
+              "Against 256 directions at the frame's scan, every pixel.", "",
+              "| dome_samples | scan | wall s | CPU s | worst error | median error | worst display steps |",
+              "|---:|---|---:|---:|---:|---:|---:|"]
+    lines += [f"| {c} | {SCAN_NAMES[coarse]} | {w:.2f} | {u:.2f} | {worst:.2%} | {median:.2%} | {steps:.2f} |"
+              for c, coarse, w, u, worst, median, steps in fog_rows]
+    lines.append("")
     text = "\n".join(lines)
     print(text)
     if args.out:

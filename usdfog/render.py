@@ -104,6 +104,7 @@ class RenderOptions:
     | closed_form | True    | frame renders integrate the lights where it holds in closed form (`LightPath.closed`); False: by the quadrature (for comparisons) |
     | area_samples | 16     | cells of a rect or disk light, each a point emitter with its own shadow map (usdfog/emitters.py; a cylinder has 12 around, up to 8 along) |
     | dome_samples | 64     | directions of a dome light, each a distant emitter with its own shadow map |
+    | coarse_dome | True    | frame renders scan a dome's directions' visibility at `COARSE_SCAN`; False: at the frame's scan (for comparisons) |
     """
 
     steps: int = 400
@@ -113,6 +114,7 @@ class RenderOptions:
     closed_form: bool = True
     area_samples: int = AREA_SAMPLES
     dome_samples: int = DOME_SAMPLES
+    coarse_dome: bool = True
 
     def __post_init__(self):
         if self.tolerance is not None and not self.tolerance > 0:
@@ -164,9 +166,8 @@ class Quadrature:
 
 
 # A dome's direction stands for a cell of 4 pi / 64 sr: its shadow in the fog is blurred over that
-# cell in truth, so finding its hard edge finely buys nothing. Measured (a wall and a rect light in
-# fog under a dome, 120x80, against 256 directions at the full scan): 64 directions are within 20.15%
-# at worst, 0.88% median, at the full scan (512 + 8 halvings) and at this one, 3-4x faster.
+# cell in truth, so finding its hard edge finely buys nothing: the error against 256 directions is
+# the same at the frame's scan and at this one, which is 3-4x faster (benchmarks/area_lights.py).
 COARSE_SCAN = {"scan": BLOCK * BLOCK2, "halvings": 2}
 CLOSED_FORM_LOOPS = 2 * (12 + 20) + 1   # airlight.glsl's loop iterations per light (two U(z), if not unrolled)
 LEVELS = 7                  # quadratures a tolerance is sought among: Quadrature(), doubled 6 times
@@ -699,7 +700,7 @@ class Renderer:
                                    scan=medium is not None and self._shadowed and self._fog_shadowed[i],
                                    shaping=sphere and (light.shaping or light.lobe is not None),
                                    in_fog=sphere and medium is not None and reach.inside_box(light.position, medium),
-                                   coarse=light.background))
+                                   coarse=light.background and self.options.coarse_dome))
             if self.options.closed_form and medium is not None and medium.extinction > 0:
                 path = paths[-1]
                 if sphere and path.in_fog and not (path.scan or path.shaping) and not self._core_rays(i):
