@@ -181,7 +181,8 @@ def main() -> int:
         lines += [f"| {c} | {e} | {w:.2f} | {u:.2f} | {worst:.2%} | {median:.2%} |" for c, e, w, u, worst, median in rows]
         lines.append("")
     lines += ["## DomeLight and a wall in fog: the coarse scan of a dome's directions", "",
-              "Against 256 directions at the frame's scan, every pixel.", "",
+              "Against 256 directions at the frame's scan, every pixel. The worst pixels lie along the crease where "
+              "the wall meets the ground (a row of pixels: the shadow maps' bias there).", "",
               "| dome_samples | scan | wall s | CPU s | worst error | median error | worst display steps |",
               "|---:|---|---:|---:|---:|---:|---:|"]
     lines += [f"| {c} | {SCAN_NAMES[coarse]} | {w:.2f} | {u:.2f} | {worst:.2%} | {median:.2%} | {steps:.2f} |"
