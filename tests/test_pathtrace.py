@@ -107,15 +107,18 @@ def test_distant_light_in_fog_matches_usdfog(stage_file):
 
 
 def test_area_lights_and_the_dome_match_usdfog(stage_file):
-    """A RectLight and a DiskLight facing the ground in fog, and a uniform DomeLight: Mitsuba's
-    rectangle, disk and constant emitters against usdfog's cells and directions (usdfog/emitters.py).
+    """A RectLight and a DiskLight facing the ground in fog, a CylinderLight, and a uniform DomeLight:
+    Mitsuba's rectangle, disk, cylinder and constant emitters against usdfog's cells and directions
+    (usdfog/emitters.py).
     The lights sit above the frame (Mitsuba would show their surfaces, usdfog does not)."""
     from test_area_lights import dome_usda, light_usda
     lights = (light_usda("RectLight", (-1.0, 3.2, 0.0), width=2, height=1, intensity=30)
               + light_usda("DiskLight", (1.5, 3.0, 1.0), radius=0.6, intensity=20).replace('"Light"', '"Disk"')
+              + light_usda("CylinderLight", (0.0, 3.4, 2.0), rotate="(0, 30, 0)", radius=0.1, length=2,
+                           intensity=20).replace('"Light"', '"Tube"')
               + dome_usda(0.2))
     scene = read_scene(stage_file(camera_usda(**CAMERA) + GROUND + lights + fog_usda(0.1, 0.8, 0.0, FOG_LO, FOG_HI)))
-    assert [l.kind for l in scene.lights] == ["rect", "disk", "dome"]
+    assert [l.kind for l in scene.lights] == ["rect", "disk", "cylinder", "dome"]
     rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, 48, 32, 256, 100, (3, 4))
     print(f"area lights and dome in fog: RMS z {rms_z:.3f}, |z| > 4 at {beyond:.2%}, means {means}, "
           f"worst 8x8 block {np.abs(blocks).max():.4f}, median noise {noise:.4f}")
