@@ -322,6 +322,7 @@ def test_a_fit_finds_an_area_lights_emission(tmp_path, capsys):
     _lamp_patterns(capsys, stage)
     result = fit(capsys, stage)
     assert result["status"] == "converged"
+    assert result["model"]["emitters"] == {"/World/Lights/LampCentre": 14}     # 7 x 2 cells of 0.17 x 0.2
     out = tmp_path / "street_lamps.fogfit.usda"
     truth_e = emissions(stage, [tmp_path / "truth.usda"])
     for path, e in emissions(stage, [out]).items():

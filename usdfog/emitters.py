@@ -75,6 +75,11 @@ class Emitters:
                                          geometry_factor=lights[o].geometry_factor * s)
                      for e, o, s in zip(self.lights, self.owner, self.share))
 
+    def sampled(self, lights: tuple[Light, ...]) -> dict[str, int]:
+        """The emitters each area light or dome of `lights` (the scene's) is rendered as, by path."""
+        counts = np.bincount(self.owner, minlength=len(lights))
+        return {l.path: int(counts[i]) for i, l in enumerate(lights) if l.kind in AREA_KINDS or l.kind == "dome"}
+
     def gather(self, per_emitter: np.ndarray, count: int) -> np.ndarray:
         """Per-emitter values (E, ...) summed per scene light: (count, ...)."""
         out = np.zeros((count, *per_emitter.shape[1:]), dtype=per_emitter.dtype)

@@ -168,6 +168,7 @@ class ModelChoice:
     step_error: float
     shadows: bool
     lights_used: tuple[str, ...]
+    emitters: dict[str, int]         # the sampled lights' cells or directions (usdfog/emitters.py), by path
     pixels: int
     samples: int
     target_noise: float
@@ -179,7 +180,8 @@ class ModelChoice:
 
     def to_json(self) -> dict:
         return {"trials": self.trials, "steps": self.steps, "stepError": self.step_error, "shadows": self.shadows,
-                "lightsUsed": list(self.lights_used), "pixels": self.pixels, "samples": self.samples,
+                "lightsUsed": list(self.lights_used), "emitters": dict(self.emitters), "pixels": self.pixels,
+                "samples": self.samples,
                 "targetNoise": self.target_noise, "filter": self.filter,
                 "objective": self.objective, "starts": self.starts, "reused": self.reused}
 
@@ -305,6 +307,7 @@ def _filter_name(problem: Problem) -> str:
 def model_choice(problem: Problem, evaluator: Evaluator, result: FitResult) -> ModelChoice:
     return ModelChoice(trials=evaluator.options.mode, steps=evaluator.steps, step_error=evaluator.step_error,
                        shadows=evaluator.renderer.shadowed, lights_used=evaluator.lights_used,
+                       emitters=evaluator.renderer.emitters.sampled(problem.scene.lights),
                        pixels=int(len(problem.pixels)), samples=int(problem.objective.size),
                        target_noise=problem.target.noise, filter=_filter_name(problem),
                        objective=f"{problem.colour} ({problem.colour_reason})", starts=result.candidates,

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from . import reach
 from .emitters import Emitters
 from .scene import AREA_KINDS, Scene
@@ -37,7 +35,7 @@ def _light(l, culled, samples: int) -> dict:
         "radius": l.radius if l.kind == "sphere" else None,
         "size": size, "area": l.area if size else None,
         # the point or distant emitters it is rendered as (usdfog/emitters.py), at the default counts
-        "emitters": int(samples),
+        "emitters": samples,
         "intensity": l.intensity, "exposure": l.exposure, "color": _round(l.color),
         "temperatureRgb": _round(l.temperature_rgb),
         "emission": _round(l.emission),
@@ -52,7 +50,7 @@ def _light(l, culled, samples: int) -> dict:
 def describe(scene: Scene) -> dict:
     c = scene.camera
     culled = _culled(scene)
-    samples = np.bincount(Emitters.of(scene.lights).owner, minlength=len(scene.lights))
+    samples = Emitters.of(scene.lights).sampled(scene.lights)
     return {
         "stage": scene.source,
         "time": scene.time,
@@ -65,7 +63,7 @@ def describe(scene: Scene) -> dict:
             "clippingRange": list(c.clipping_range), "conformPolicy": c.conform_policy,
             "position": _round(c.world_from_camera[:3, 3]),
         },
-        "lights": [_light(l, culled.get(i), samples[i]) for i, l in enumerate(scene.lights)],
+        "lights": [_light(l, culled.get(i), samples.get(l.path, 1)) for i, l in enumerate(scene.lights)],
         "medium": None if scene.medium is None else {
             "path": scene.medium.path, "extinction": scene.medium.extinction,
             "albedo": scene.medium.albedo, "ambient": scene.medium.ambient,
