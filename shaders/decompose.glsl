@@ -20,6 +20,8 @@ layout(std430, binding = 0) readonly buffer Pixels { ivec2 pixels[]; };
 layout(std430, binding = 3) writeonly buffer Parts { vec4 parts[]; };
 
 uniform int pixel_count;
+uniform int light_begin;      // this dispatch's lights, whose records it writes (render.py batches them)
+uniform int light_end;
 #ifdef TABULATE
 const int PER_LIGHT = 96;
 uniform vec4 sigma_grid[12];
@@ -44,7 +46,7 @@ void main() {
     parts[base] = vec4(D, hit.w, 0.0, 0.0);
 
     vec4 nm = texelFetch(gbuffer_normal, pixel, 0);
-    for (int i = 0; i < light_count; ++i) {
+    for (int i = light_begin; i < light_end; ++i) {
         float light_path = 0.0;
         vec3 s = hit.w > 0.5 ? surface_term(i, hit.xyz, normalize(nm.xyz), -d, materials[int(nm.w)], light_path)
                              : background_term(i);

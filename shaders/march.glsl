@@ -15,6 +15,8 @@ layout(std430, binding = 0) readonly buffer Pixels { ivec2 pixels[]; };
 layout(std430, binding = 3) writeonly buffer Radiance { vec4 radiance[]; };
 
 uniform int pixel_count;
+uniform int light_begin;      // this dispatch's lights (render.py batches them under llvmpipe's loop limit)
+uniform int light_end;
 
 void main() {
     int index = int(gl_GlobalInvocationID.x);
@@ -31,18 +33,18 @@ void main() {
     if (hit.w > 0.5) {
         vec4 nm = texelFetch(gbuffer_normal, pixel, 0);
         Material m = materials[int(nm.w)];
-        for (int i = 0; i < light_count; ++i) {
+        for (int i = light_begin; i < light_end; ++i) {
             float light_path;
             vec3 s = surface_term(i, hit.xyz, normalize(nm.xyz), -d, m, light_path);
             L += lights[i].intensity_slot.rgb * s * exp(-sigma_t * (D + light_path));
         }
     } else {
-        for (int i = 0; i < light_count; ++i)
+        for (int i = light_begin; i < light_end; ++i)
             L += lights[i].intensity_slot.rgb * background_term(i) * exp(-sigma_t * D);
     }
     if (D > 0.0) {
-        L += rho * L_m * (1.0 - exp(-sigma_t * D));
-        for (int i = 0; i < light_count; ++i) {
+        if (light_begin == 0) L += rho * L_m * (1.0 - exp(-sigma_t * D));
+        for (int i = light_begin; i < light_end; ++i) {
             Nodes q = nodes(i, o, d, span.x, span.y);
             vec3 sum = vec3(0.0);
             float v_lo = 1.0;

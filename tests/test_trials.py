@@ -109,11 +109,24 @@ def test_table_holds_where_llvmpipe_would_stop_a_loop(scene):
 
 
 def test_steps_beyond_llvmpipe_loop_limit_are_refused_not_wrong(scene):
+    """llvmpipe stops an invocation's loops after 65535 iterations and goes on with wrong sums: more
+    lights x steps than that run in batches of lights, summed as one dispatch would (to float32
+    rounding); more steps than that for one light are refused."""
     with Renderer(scene, W, H, RenderOptions(steps=8)) as renderer:
+        pixels = np.array([[1, 1], [W // 2, H // 2]])
+        many = renderer.render_pixels(pixels, steps=30000)        # 3 lights x 30064: three batches
+        alone = [renderer.render_pixels(pixels, lights=tuple(l if i == k else l.with_emission(0.0, l.color)
+                                                             for i, l in enumerate(scene.lights)), steps=30000)
+                 for k in range(len(scene.lights))]
+        medium_only = renderer.render_pixels(pixels, lights=tuple(l.with_emission(0.0, l.color) for l in scene.lights),
+                                             steps=30000)
+        assert np.allclose(many, sum(alone) - 2 * medium_only, rtol=1e-5)
+        # the decomposition in batches too: each writes its own lights' records
+        trials = Trials(renderer.decompose(pixels, steps=30000))
+        assert np.allclose(trials.radiance(scene.medium, scene.lights), many, rtol=1e-4)
         if "llvmpipe" not in renderer.ctx.info["GL_RENDERER"]:
-            assert renderer.render_pixels(np.array([[1, 1]]), steps=30000).shape == (1, 3)
             return
         with pytest.raises(RenderError) as error:
-            renderer.render_pixels(np.array([[1, 1]]), steps=30000)
-    assert str(error.value) == (f"{scene.source}: 3 lights x 30000 steps exceed llvmpipe's 65535 loop "
+            renderer.render_pixels(pixels, steps=70000)
+    assert str(error.value) == (f"{scene.source}: 70000 steps exceed llvmpipe's 65535 loop "
                                 "iterations per ray; use fewer steps")

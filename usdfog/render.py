@@ -562,7 +562,7 @@ class Renderer:
         `steps` overrides the options' step count.
         """
         lights = self._emitted(lights)
-        out = self._dispatch(self._march, pixels, 4, lights, medium, steps)
+        out = self._dispatch(self._march, pixels, 4, lights, medium, steps, accumulate=True)
         radiance = out.reshape(-1, 4)[:, :3].copy()
         if not np.isfinite(radiance).all():
             raise RenderError(f"{self._gpu.source}: the render produced non-finite values")
@@ -844,15 +844,22 @@ class Renderer:
         return Parts(**common, sigma=np.asarray(sigma, dtype=np.float64), table=body[:, :, :TABLE_SIZE, :3],
                      slope=-body[:, :, TABLE_SIZE:, :3])
 
-    def _dispatch(self, program, pixels, floats_per_pixel, lights, medium, steps=None) -> np.ndarray:
+    def _dispatch(self, program, pixels, floats_per_pixel, lights, medium, steps=None, accumulate=False) -> np.ndarray:
+        """Run march.glsl or decompose.glsl at `pixels`, in batches of lights that stay under
+        llvmpipe's loop limit (about lights x (steps + 64) iterations per invocation): `accumulate`
+        sums the batches' records (the march's radiance), else each batch writes its own lights'
+        records (the decomposition's)."""
         lights = _EmitterLights(self._gpu.lights if lights is None else lights)
         if len(lights) != len(self._gpu.lights):
             raise ValueError("lights must match the scene's lights one to one")
         medium = self._gpu.medium if medium is True else medium
         steps = steps or self.options.steps
-        if self._loop_limited and len(lights) * (steps + 64) > LLVMPIPE_LOOP_LIMIT:
-            raise RenderError(f"{self._gpu.source}: {len(lights)} lights x {steps} steps exceed llvmpipe's "
-                              f"{LLVMPIPE_LOOP_LIMIT} loop iterations per ray; use fewer steps")
+        per_batch = max(1, len(lights))
+        if self._loop_limited:
+            per_batch = min(per_batch, LLVMPIPE_LOOP_LIMIT // (steps + 64))
+            if per_batch < 1:
+                raise RenderError(f"{self._gpu.source}: {steps} steps exceed llvmpipe's {LLVMPIPE_LOOP_LIMIT} "
+                                  "loop iterations per ray; use fewer steps")
         pixels = np.ascontiguousarray(pixels, dtype=np.int32).reshape(-1, 2)
         count = len(pixels)
         if count == 0:
@@ -870,9 +877,16 @@ class Renderer:
         _set(program, "steps", steps)
         program["pixel_count"] = count
         self._bind()
-        program.run(groups)
         size = count * floats_per_pixel * 4
-        return np.frombuffer(self._out_buffer.read(size=size), dtype=np.float32).reshape(count, floats_per_pixel)
+        read = lambda: np.frombuffer(self._out_buffer.read(size=size), dtype=np.float32).reshape(count, floats_per_pixel)
+        total = None
+        for begin in range(0, max(1, len(lights)), per_batch):
+            _set(program, "light_begin", begin)
+            _set(program, "light_end", min(len(lights), begin + per_batch))
+            program.run(groups)
+            if accumulate:
+                total = read() if total is None else total + read()
+        return total if accumulate else read()
 
     def _bind(self):
         """The buffers and textures every pass reads, at the bindings common.glsl declares."""
