@@ -1,3 +1,4 @@
+import os
 import signal
 import sys
 
@@ -8,9 +9,19 @@ signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 from .cli import main  # noqa: E402
 
+SIGNALLED = (128 + signal.SIGINT, 128 + signal.SIGTERM)   # cli.main's exit codes after a signal
+
 
 def run():
-    sys.exit(main())
+    code = main()
+    if code in SIGNALLED:
+        # main has removed what the run had begun to write and said so on one line; the
+        # interpreter's teardown after an interrupt can only add noise (nanobind's leak report for
+        # OpenImageIO objects the interrupted frames held, seen once in a CI run), so end here.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
 
 
 if __name__ == "__main__":
