@@ -390,3 +390,14 @@ def _drain(fd: int, into: bytearray):
             break
         into += data
     os.close(fd)
+
+
+def test_the_workers_compare_colour_as_the_batch_was_told(templates, tmp_path, cluster):
+    """`usdfog --display ... batch`: the workers (other processes, their own environment) fit in the
+    display the submitter chose, and each result says which config, display and view it used."""
+    manifest = _manifest(tmp_path / "shots.jsonl", _shots(templates, tmp_path, 1, FAST))
+    batch = _usdfog("--display", "Display P3 - Display", "batch", manifest, "--scheduler", cluster, "--json")
+    out, err = batch.communicate(timeout=300)
+    assert batch.returncode == 0, err
+    assert json.loads(out.splitlines()[0])["model"]["colour"] == {
+        "config": "ocio://cg-config-latest (built-in)", "display": "Display P3 - Display", "view": "Un-tone-mapped"}

@@ -52,6 +52,25 @@ def use_display(name: str | None):
         _DISPLAY[0] = name
 
 
+def colour_choice() -> tuple[str | None, str | None]:
+    """The `--ocio-config` and `--display` this process was given (None where not), for the worker
+    processes of a batch to use the same (usdfog/batch/worker.py)."""
+    return (_CHOSEN[0][0] if _CHOSEN[0] else None), _DISPLAY[0]
+
+
+def colour_used(view: str | None = None) -> dict[str, str]:
+    """The config (and where it came from), display and view that display-referred values are in."""
+    config, where = config_source()
+    return {"config": f"{config} ({where})", "display": display(), "view": view or default_view()}
+
+
+def use_colour_choice(choice: tuple[str | None, str | None]):
+    """Use another process's colour_choice(): its config (None: this process's $OCIO, else the
+    built-in), then its display."""
+    use_config(choice[0])
+    use_display(choice[1])
+
+
 def config_source() -> tuple[str, str]:
     """(the config in use, where it came from: --ocio-config, $OCIO or built-in)."""
     if _CHOSEN[0] is not None:

@@ -17,7 +17,7 @@ import os
 import pathlib
 import time
 
-from . import frames
+from . import frames, images
 from .errors import FieldError, InputError, OutputError, SceneError
 from .fit.evaluator import MODES, Evaluator, TrialOptions
 from .fit.optimize import METHODS
@@ -169,6 +169,7 @@ class ModelChoice:
     shadows: bool
     lights_used: tuple[str, ...]
     emitters: dict[str, int]         # the sampled lights' cells or directions (usdfog/emitters.py), by path
+    colour: dict[str, str]           # the OCIO config, display and view the samples compare in (images.colour_used)
     pixels: int
     samples: int
     target_noise: float
@@ -180,7 +181,8 @@ class ModelChoice:
 
     def to_json(self) -> dict:
         return {"trials": self.trials, "steps": self.steps, "stepError": self.step_error, "shadows": self.shadows,
-                "lightsUsed": list(self.lights_used), "emitters": dict(self.emitters), "pixels": self.pixels,
+                "lightsUsed": list(self.lights_used), "emitters": dict(self.emitters), "colour": dict(self.colour),
+                "pixels": self.pixels,
                 "samples": self.samples,
                 "targetNoise": self.target_noise, "filter": self.filter,
                 "objective": self.objective, "starts": self.starts, "reused": self.reused}
@@ -308,6 +310,7 @@ def model_choice(problem: Problem, evaluator: Evaluator, result: FitResult) -> M
     return ModelChoice(trials=evaluator.options.mode, steps=evaluator.steps, step_error=evaluator.step_error,
                        shadows=evaluator.renderer.shadowed, lights_used=evaluator.lights_used,
                        emitters=evaluator.renderer.emitters.sampled(problem.scene.lights),
+                       colour=images.colour_used(problem.view),
                        pixels=int(len(problem.pixels)), samples=int(problem.objective.size),
                        target_noise=problem.target.noise, filter=_filter_name(problem),
                        objective=f"{problem.colour} ({problem.colour_reason})", starts=result.candidates,

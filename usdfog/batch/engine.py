@@ -32,6 +32,7 @@ from collections.abc import Callable, Iterator
 import dask
 from distributed import Client, KilledWorker, LocalCluster, as_completed
 
+from .. import images
 from ..errors import ClusterError, OutputError, UsageError, UsdFogError
 from .manifest import Shot, read_manifest
 from .results import ResultsFile, Tally
@@ -128,7 +129,8 @@ def stream(client: Client, shots: list[Shot], resume: bool = False) -> Iterator[
     """Submit every shot at once (the scheduler queues them); yield each result line as it finishes."""
     # Keys name the manifest line (the dashboard groups them as "fit"); the uuid keeps two batches of
     # one manifest on one cluster apart.
-    futures = {client.submit(fit_shot, shot.job, resume, key=f"fit-{shot.line}-{uuid.uuid4().hex}"): shot
+    colour = images.colour_choice()     # the workers convert colour as this process was told to
+    futures = {client.submit(fit_shot, shot.job, resume, colour, key=f"fit-{shot.line}-{uuid.uuid4().hex}"): shot
                for shot in shots}
     finished = as_completed(futures, with_results=True, raise_errors=False)
     try:
