@@ -92,7 +92,7 @@ import numpy as np
 
 from . import camera as cam
 from .errors import RenderError, SceneError
-from .scene import AREA_KINDS, Light, Material, Mesh, Scene
+from .scene import AREA_KINDS, Light, Material, Medium, Mesh, Scene
 
 DEFAULT_VARIANT = "scalar_rgb"
 VARIANT_ENV = "USDFOG_MITSUBA_VARIANT"
@@ -339,6 +339,34 @@ def scene_dict(scene: Scene, width: int, height: int, *, spp: int = 64, max_dept
     return result
 
 
+class Loaded:
+    """`scene` loaded into Mitsuba once (its meshes, BSDFs, lights and sensor); `render(medium)`
+    renders it with the fog's sigma_t and albedo replaced, which is all a polish trial changes."""
+
+    def __init__(self, scene: Scene, width: int, height: int, *, spp: int = 64, max_depth: int = 64, seed: int = 0):
+        self._mi = _mitsuba()
+        self.scene, self.width, self.height, self.spp, self.seed = scene, width, height, int(spp), int(seed)
+        self._loaded = self._mi.load_dict(scene_dict(scene, width, height, spp=spp, max_depth=max_depth, seed=seed))
+        # The fog's two values, found where the traversal reaches the medium first (the sensor's, or
+        # the box's interior): one object, so setting them once sets them everywhere.
+        params = self._mi.traverse(self._loaded)
+        self._fog = {name: next((k for k in params.keys() if k.endswith(f"{name}.value.value")), None)
+                     for name in ("sigma_t", "albedo")}
+        self._params = params
+
+    def render(self, medium: Medium | None = None) -> np.ndarray:
+        """Linear RGB radiance as `render()`, with `medium`'s extinction and albedo (None: the scene's)."""
+        if medium is not None and self._fog["sigma_t"] is not None:
+            self._params[self._fog["sigma_t"]] = float(medium.extinction)
+            self._params[self._fog["albedo"]] = float(medium.albedo)
+            self._params.update()
+        image = np.array(self._mi.render(self._loaded, spp=self.spp, seed=self.seed), dtype=np.float32)
+        image = image.reshape(self.height, self.width, -1)[..., :3]
+        if not np.isfinite(image).all():
+            raise RenderError(f"{self.scene.source}: the path-traced render produced non-finite values")
+        return np.ascontiguousarray(image)
+
+
 def render(scene: Scene, width: int, height: int, *, spp: int = 64, max_depth: int = 64,
            seed: int = 0) -> np.ndarray:
     """Linear RGB radiance, (height, width, 3) float32, row 0 at the top: usdfog's pixel grid.
@@ -346,10 +374,4 @@ def render(scene: Scene, width: int, height: int, *, spp: int = 64, max_depth: i
     `max_depth=SINGLE_SCATTER_DEPTH` gives usdfog's single-scattering model (without L_m); more
     adds multiple scattering. `seed` seeds the independent sampler.
     """
-    mi = _mitsuba()
-    loaded = mi.load_dict(scene_dict(scene, width, height, spp=spp, max_depth=max_depth, seed=seed))
-    image = np.array(mi.render(loaded, spp=int(spp), seed=int(seed)), dtype=np.float32)
-    image = image.reshape(height, width, -1)[..., :3]
-    if not np.isfinite(image).all():
-        raise RenderError(f"{scene.source}: the path-traced render produced non-finite values")
-    return np.ascontiguousarray(image)
+    return Loaded(scene, width, height, spp=spp, max_depth=max_depth, seed=seed).render()

@@ -245,8 +245,8 @@ class _Trials:
     """Renders (sigma_t, rho) points, solves the emissions at each, and counts renders against the budget."""
 
     def __init__(self, problem: Problem, space: ParameterSpace, values: dict[str, float], held: set[str],
-                 options: PolishOptions, render, callback=None):
-        self.problem, self.space, self.options, self.render = problem, space, options, render
+                 options: PolishOptions, callback=None):
+        self.problem, self.space, self.options = problem, space, options
         self.callback = callback
         W, H = problem.size
         self.width = min(int(options.width), W)
@@ -254,6 +254,10 @@ class _Trials:
         self.grid = Grid(problem, self.width, self.height)
         self.medium, self.lights = space.scene_values(values)
         self.groups = _groups(space, held)
+        # Each group's scene is loaded into the path tracer once; a trial changes only the fog's values.
+        o = options
+        self.loaded = [pathtrace.Loaded(self._scene(self.medium, g), self.width, self.height, spp=o.spp,
+                                        max_depth=o.max_depth, seed=o.seed) for g in self.groups]
         self.renders, self.cache = 0, {}
         # Each group's start coefficients (its emission, or its colour's scale 1).
         self.c0 = np.concatenate([self.lights[g.light].emission if g.mode == "rgb" else [1.0]
@@ -281,9 +285,7 @@ class _Trials:
         if self.renders + len(self.groups) > self.options.max_renders:
             raise _Budget()
         medium = self.medium.with_values(extinction, albedo, 0.0)
-        o = self.options
-        images = [self.render(self._scene(medium, g), self.width, self.height, spp=o.spp, max_depth=o.max_depth,
-                              seed=o.seed) for g in self.groups]
+        images = [loaded.render(medium) for loaded in self.loaded]
         self.renders += len(images)
         fixed = np.zeros((self.height, self.width, 3))
         columns = []
@@ -352,20 +354,18 @@ def _with_emission(light: Light, emission) -> Light:
 
 
 def polish(problem: Problem, values: dict[str, float], held=(), options: PolishOptions = PolishOptions(),
-           callback=None, render=None) -> PolishResult:
+           callback=None) -> PolishResult:
     """Refit the fast fit's `values` (FitResult.parameters) with the path tracer in the loop (module
     docstring), keeping the parameters in `held` (FitResult.held) where they are. `callback(renders, f)`
-    sees each improvement. `render`: the renderer, pathtrace.render's signature (default: it;
-    RenderError without Mitsuba)."""
+    sees each improvement. RenderError without Mitsuba."""
     started = time.perf_counter()
     if problem.scene.medium is None:
         from ..errors import SceneError
         raise SceneError(f"{problem.scene.source}: no fog Volume: the path-traced polish refits the fog")
-    render = render or pathtrace.render
     held = set(held)
     space = ParameterSpace.build(problem.scene, problem.fit_lights, ambient_scale=problem.ambient_scale())
     space = space.with_values(values)
-    trials = _Trials(problem, space, space.values(), held, options, render, callback)
+    trials = _Trials(problem, space, space.values(), held, options, callback)
     ext, alb, _ = medium_names(problem.scene.medium.path)
     outer = [p for p in space.parameters if p.name in (ext, alb) and p.name not in held]
     start = {p.name: p.value for p in space.parameters if p.name in (ext, alb)}

@@ -171,9 +171,10 @@ class TrialCounter:
     def left(self) -> int:
         return self.max_evals - self.count
 
-    def radiance(self, space: ParameterSpace, z) -> np.ndarray:
-        """One trial's radiance at the problem's pixels, counted against the budget."""
-        if self.count >= self.max_evals:
+    def radiance(self, space: ParameterSpace, z, budget: bool = True) -> np.ndarray:
+        """One trial's radiance at the problem's pixels, counted against the budget (with `budget`;
+        without, counted only: for what is measured after the fit has settled)."""
+        if budget and self.count >= self.max_evals:
             raise Stop("budget")
         radiance = self.evaluator.radiance(*space.scene_values(space.values(z)))
         self.count += 1
@@ -206,8 +207,7 @@ class TrialCounter:
             if self.count >= self.max_evals:
                 raise Stop("budget")
             medium, lights = space.scene_values(space.values(z))
-            radiance = self.evaluator.radiance(medium, lights)
-            d_radiance = self.evaluator.trials.jacobian(medium, lights, space.fitted_lights)
+            radiance, d_radiance = self.evaluator.trials.radiance_and_jacobian(medium, lights, space.fitted_lights)
             self.count += 1
             J = self.problem.residual_jacobian(radiance, d_radiance) @ space.quantity_jacobian(z)
             return J if not prior or self.prior is None else np.vstack([J, self.prior.jacobian(space, z)])
@@ -344,7 +344,7 @@ class _Fit:
         # solution's, unless the held set did not settle within MAX_ROUNDS: then the one before).
         z = dict(zip(free.names, free.initial()))
         varying = [p for p in free.varying if p.name not in hold]
-        noise = self.problem.residual_noise(self.trials.radiance(free, free.initial()))
+        noise = self.problem.residual_noise(self.trials.radiance(free, free.initial(), budget=False))
         sigma = noise_uncertainty(J[:, [free.names.index(p.name) for p in varying]], noise)
         physical = [float(s * p.derivative(z[p.name])) for p, s in zip(varying, sigma)]
         return (space, outcome, {p.name: Uncertainty(s, p.relative(s)) for p, s in zip(varying, physical)},

@@ -106,6 +106,12 @@ class Trials:
     def jacobian(self, medium: Medium | None, lights: tuple[Light, ...], fitted: tuple[int, ...]) -> np.ndarray:
         """d radiance / d (sigma_t, rho, L_m, then per light of `fitted` (scene indices) its emission
         R, G, B): (P, 3, 3 + 3 len(fitted)). The radiance is linear in all but sigma_t (module docstring)."""
+        return self.radiance_and_jacobian(medium, lights, fitted)[1]
+
+    def radiance_and_jacobian(self, medium: Medium | None, lights: tuple[Light, ...],
+                              fitted: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """`radiance` and `jacobian` at one point, from the terms they share (the fit's analytic
+        Jacobian trials need both)."""
         p = self.parts
         sigma_t, rho, L_m = (medium.extinction, medium.albedo, medium.ambient) if medium else (0.0, 0.0, 0.0)
         emitted, intensity = self._intensities(lights)                                           # (E, 3), (L, 3)
@@ -124,7 +130,7 @@ class Trials:
             if i in column:
                 for c in range(3):
                     J[:, c, 3 + 3 * a + c] = lights[i].geometry_factor * per_unit[:, column[i], c]
-        return J
+        return self._radiance(surface, emitted, sums, intensity, sigma_t, rho, L_m), J
 
     def _intensities(self, lights: tuple[Light, ...]) -> tuple[np.ndarray, np.ndarray]:
         """The radiant intensities for the scene's `lights` of each emitter (E, 3) and of each
@@ -138,7 +144,11 @@ class Trials:
         sigma_t, rho, L_m = (medium.extinction, medium.albedo, medium.ambient) if medium else (0.0, 0.0, 0.0)
         emitted, intensity = self._intensities(lights)
         surface = p.surface * np.exp(-sigma_t * p.surface_path)[..., None]            # (P, E, 3)
+        sums = self.inscatter_sums(sigma_t) if sigma_t != 0 else None
+        return self._radiance(surface, emitted, sums, intensity, sigma_t, rho, L_m)
+
+    def _radiance(self, surface, emitted, sums, intensity, sigma_t, rho, L_m) -> np.ndarray:
         L = np.einsum("plc,lc->pc", surface, emitted)
         if sigma_t != 0:
-            L += np.einsum("plc,lc->pc", rho * sigma_t * self.inscatter_sums(sigma_t), intensity)
-        return L + (rho * L_m * (1.0 - np.exp(-sigma_t * p.path_in_fog)))[:, None]
+            L += np.einsum("plc,lc->pc", rho * sigma_t * sums, intensity)
+        return L + (rho * L_m * (1.0 - np.exp(-sigma_t * self.parts.path_in_fog)))[:, None]
