@@ -6,6 +6,8 @@ const float INV_4PI = 0.0795774715459477;  // isotropic phase function f
 
 const int LIGHT_SPHERE = 0;
 const int LIGHT_DISTANT = 1;
+const float LOBE_CELL = 1.0;    // Light.lobe.w (render.py LOBE_CELL, LOBE_DOME)
+const float LOBE_DOME = 2.0;
 
 struct Light {
     vec4 position_kind;     // xyz world position; w LIGHT_* kind
@@ -14,9 +16,9 @@ struct Light {
     vec4 intensity_slot;    // rgb radiant intensity I (sphere) or illuminance E (distant); w shadow slot, -1 none
     vec4 shaping;           // x cone angle (rad), y softness, z focus, w 1 when ShapingAPI applies
     vec4 focus_tint;        // rgb focus tint
-    vec4 lobe;              // w 1: a cell of an area light (usdfog/emitters.py), xyz its surface's world
-                            // normal: emission falls off as the cosine to it, none behind;
-                            // w 2: a direction of a dome, seen where view rays meet no geometry
+    vec4 lobe;              // w LOBE_CELL: a cell of an area light (usdfog/emitters.py), xyz its surface's
+                            // world normal: emission falls off as the cosine to it, none behind;
+                            // w LOBE_DOME: a direction of a dome, seen where view rays meet no geometry
     mat4 light_from_world;  // distant lights: world -> (shadow u, v in [0,1], depth along the axis)
 };
 

@@ -46,10 +46,10 @@ void main() {
     parts[base] = vec4(D, hit.w, 0.0, 0.0);
 
     vec4 nm = texelFetch(gbuffer_normal, pixel, 0);
+    Material m = materials[int(nm.w)];
     for (int i = light_begin; i < light_end; ++i) {
-        float light_path = 0.0;
-        vec3 s = hit.w > 0.5 ? surface_term(i, hit.xyz, normalize(nm.xyz), -d, materials[int(nm.w)], light_path)
-                             : background_term(i);
+        float light_path;
+        vec3 s = view_term(i, hit, nm, m, -d, light_path);
         parts[base + 1 + i] = vec4(s, D + light_path);
         int out_base = base + 1 + light_count + i * PER_LIGHT;
 #ifdef TABULATE

@@ -187,14 +187,10 @@ void main() {
 #endif
     vec3 L = ambient;
     for (int i = light_begin; i < light_end; ++i) {
-        vec3 surface = vec3(0.0), fog = vec3(0.0);
-        if (hit.w > 0.5) {
-            float light_path;
-            vec3 s = surface_term(i, hit.xyz, normalize(nm.xyz), -d, m, light_path);
-            surface = lights[i].intensity_slot.rgb * s * exp(-sigma_t * (D + light_path));
-        } else {
-            surface = lights[i].intensity_slot.rgb * background_term(i) * exp(-sigma_t * D);
-        }
+        float light_path;
+        vec3 surface = lights[i].intensity_slot.rgb * view_term(i, hit, nm, m, -d, light_path)
+                       * exp(-sigma_t * (D + light_path));
+        vec3 fog = vec3(0.0);
         if (D > 0.0)
             fog = rho * sigma_t * lights[i].intensity_slot.rgb * inscatter(i, o, d, span.x, span.y);
 #ifdef AOVS

@@ -30,17 +30,12 @@ void main() {
     float D = max(span.y - span.x, 0.0);          // the view ray's length in the fog
 
     vec3 L = vec3(0.0);
-    if (hit.w > 0.5) {
-        vec4 nm = texelFetch(gbuffer_normal, pixel, 0);
-        Material m = materials[int(nm.w)];
-        for (int i = light_begin; i < light_end; ++i) {
-            float light_path;
-            vec3 s = surface_term(i, hit.xyz, normalize(nm.xyz), -d, m, light_path);
-            L += lights[i].intensity_slot.rgb * s * exp(-sigma_t * (D + light_path));
-        }
-    } else {
-        for (int i = light_begin; i < light_end; ++i)
-            L += lights[i].intensity_slot.rgb * background_term(i) * exp(-sigma_t * D);
+    vec4 nm = texelFetch(gbuffer_normal, pixel, 0);
+    Material m = materials[int(nm.w)];
+    for (int i = light_begin; i < light_end; ++i) {
+        float light_path;
+        vec3 s = view_term(i, hit, nm, m, -d, light_path);
+        L += lights[i].intensity_slot.rgb * s * exp(-sigma_t * (D + light_path));
     }
     if (D > 0.0) {
         if (light_begin == 0) L += rho * L_m * (1.0 - exp(-sigma_t * D));

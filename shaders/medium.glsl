@@ -50,7 +50,7 @@ vec3 shaping_factor(Light light, vec3 emission_dir) {
     return vec3(1.0);
 #endif
 #endif
-    float lobe = light.lobe.w > 0.5 ? max(dot(emission_dir, light.lobe.xyz), 0.0) : 1.0;
+    float lobe = light.lobe.w == LOBE_CELL ? max(dot(emission_dir, light.lobe.xyz), 0.0) : 1.0;
     if (light.shaping.w < 0.5) return vec3(lobe);
     float cos_off = dot(emission_dir, light.axis_radius.xyz);
     float theta = acos(clamp(cos_off, -1.0, 1.0));

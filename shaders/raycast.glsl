@@ -63,10 +63,14 @@ vec3 surface_term(int i, vec3 x, vec3 n, vec3 wo, Material m, out float light_pa
     return f * E * cos_l * V;
 }
 
-// Light i where the view ray meets no geometry, per unit intensity, before the fog: a dome's
-// direction (usdfog/emitters.py; lobe.w 2) is seen as the background, L / K = intensity / (4 pi).
-vec3 background_term(int i) {
-    return vec3(lights[i].lobe.w > 1.5 ? INV_4PI : 0.0);
+// What the view ray's end shows of light i, per unit intensity, before the fog: the surface it hits
+// (surface_term), or where it meets no geometry a dome's direction (usdfog/emitters.py, LOBE_DOME)
+// as the background, L / K = intensity / (4 pi), with no light path. march.glsl, decompose.glsl and
+// frame.glsl all call this one.
+vec3 view_term(int i, vec4 hit, vec4 nm, Material m, vec3 wo, out float light_path) {
+    if (hit.w > 0.5) return surface_term(i, hit.xyz, normalize(nm.xyz), wo, m, light_path);
+    light_path = 0.0;
+    return vec3(lights[i].lobe.w == LOBE_DOME ? INV_4PI : 0.0);
 }
 
 // In-scatter quadrature for light i over [ta, tb]: `steps` nodes with weights. For a sphere light

@@ -44,6 +44,7 @@ LLVMPIPE_LOOP_LIMIT = 65535
 TABLE_SIZE = 48             # sigma_t values a tabulating decompose.glsl sums at (fixed there)
 _LIGHT_FLOATS = 40          # std430 size of `Light` in common.glsl
 _KINDS = {"sphere": 0, "distant": 1}
+LOBE_CELL, LOBE_DOME = 1.0, 2.0   # common.glsl's Light.lobe.w: an area light's cell, a dome's direction
 DEFAULT_TOLERANCE = 0.03    # display steps (of 255): the largest change the last doubling of the nodes may make
 TILE_PIXELS = 1 << 16       # pixels per dispatch of a frame render (bounded GPU buffers)
 _LOOP_BUDGET = 60000        # loop iterations a frame dispatch may plan for, under LLVMPIPE_LOOP_LIMIT
@@ -303,7 +304,7 @@ class Renderer:
         self._render_shadows()
         self._fog_shadowed_measured = False
         self._march = self._keep(gl.compute(self.ctx, "march.glsl"))
-        self._frame_programs: dict = {}   # (order, aovs, LightPath) -> frame.glsl
+        self._frame_programs: dict = {}   # (order, aovs, LightPath's defines) -> frame.glsl
         self._core: dict[int, bool] = {}   # light index -> whether pixel rays pass through its sphere
         self._culls: dict = {}             # the last culling's key -> culled lights
         self.last_frame: FrameStats | None = None
@@ -533,10 +534,9 @@ class Renderer:
             table[i, 12:16] = (math.radians(light.cone_angle), light.cone_softness, light.focus,
                                1.0 if light.shaping else 0.0)
             # w: whether anything in the light's shadow map can shadow the fog (frame.glsl only)
-            table[i, 16:20] = (*light.focus_tint, 1.0 if self._fog_shadowed[i] else 0.0)
-            # common.glsl's lobe: w 1 an area light's cell, 2 a dome's direction (seen as the background)
-            table[i, 20:24] = ((*light.lobe, 1.0) if light.lobe is not None else
-                               (0.0, 0.0, 0.0, 2.0 if light.background else 0.0))
+            table[i, 16:20] = (*light.focus_tint, 0.0)
+            table[i, 20:24] = ((*light.lobe, LOBE_CELL) if light.lobe is not None else
+                               (0.0, 0.0, 0.0, LOBE_DOME if light.background else 0.0))
             table[i, 24:40] = frame.T.reshape(-1)  # GLSL mat4 is column-major
 
     def render(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True,
@@ -568,14 +568,20 @@ class Renderer:
             raise RenderError(f"{self._gpu.source}: the render produced non-finite values")
         return radiance
 
-    def _emitted(self, lights):
-        """The emitters for `lights` (the scene's lights, new values), None for the scene's own."""
-        if lights is None or isinstance(lights, _EmitterLights):
+    def _emitted(self, lights) -> "_EmitterLights":
+        """The emitters for `lights` (the scene's lights with new values; None: the scene's own)."""
+        if isinstance(lights, _EmitterLights):
             return lights
+        if lights is None:
+            return _EmitterLights(self._gpu.lights)
         lights = tuple(lights)
         if len(lights) != len(self.scene.lights):
             raise ValueError("lights must match the scene's lights one to one")
         return _EmitterLights(self.emitters.with_values(lights))
+
+    def _medium(self, medium: Medium | None | bool) -> Medium | None:
+        """The medium a call renders: True the scene's, None none, else the one given."""
+        return self._gpu.medium if medium is True else medium
 
     # -- frames to a tolerance (frame.glsl) ----------------------------------------------------------
 
@@ -687,9 +693,7 @@ class Renderer:
 
     def light_paths(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True) -> list[LightPath]:
         """Per light, how frame.glsl integrates its in-scatter (`LightPath`)."""
-        lights = self._emitted(lights)
-        lights = _EmitterLights(self._gpu.lights if lights is None else lights)
-        medium = self._gpu.medium if medium is True else medium
+        lights, medium = self._emitted(lights), self._medium(medium)
         if not self._fog_shadowed_measured:
             self._fog_shadowed = self._shadows_reaching_fog()
             self._fog_shadowed_measured = True
@@ -717,8 +721,7 @@ class Renderer:
         """The lights a render at `cull` display steps leaves out (reach.culled), for these values."""
         if cull is None:
             return {}
-        lights = _EmitterLights(self._gpu.lights if lights is None else lights)
-        medium = self._gpu.medium if medium is True else medium
+        lights, medium = self._emitted(lights), self._medium(medium)
         key = (cull, tuple((tuple(l.radiant_intensity), l.shaping, tuple(l.focus_tint)) for l in lights),
                None if medium is None else (medium.extinction, medium.albedo))
         if key not in self._culls:
@@ -743,7 +746,7 @@ class Renderer:
         return batches
 
     def _frame_program(self, quadrature: Quadrature, aovs: bool, path: LightPath):
-        key = (quadrature.order, aovs, path)
+        key = (quadrature.order, aovs, tuple(sorted(path.defines().items())))   # the program is its defines
         if key not in self._frame_programs:
             defines = {"ORDER": quadrature.order, **path.defines(), "MAX_EDGES": _MAX_EDGES,
                        "BLOCK_SHIFT": BLOCK_SHIFT, "BLOCK2_SHIFT": BLOCK2_SHIFT, **({"AOVS": 1} if aovs else {})}
@@ -753,10 +756,7 @@ class Renderer:
     def _frame_dispatch(self, pixels, quadrature: Quadrature, lights, medium, aovs: bool, cull: float | None = None):
         """(radiance (N, 3), parts or None, batch count) at pixels by frame.glsl, batch after batch.
         The light table is uploaded in batch order, so that each batch is a range of it."""
-        lights = _EmitterLights(self._gpu.lights if lights is None else lights)
-        if len(lights) != len(self._gpu.lights):
-            raise ValueError("lights must match the scene's lights one to one")
-        medium = self._gpu.medium if medium is True else medium
+        lights, medium = self._emitted(lights), self._medium(medium)
         count = len(pixels)
         if count and (pixels.min() < 0 or (pixels[:, 0] >= self.width).any() or (pixels[:, 1] >= self.height).any()):
             raise ValueError("pixel outside the image")
@@ -849,10 +849,7 @@ class Renderer:
         llvmpipe's loop limit (about lights x (steps + 64) iterations per invocation): `accumulate`
         sums the batches' records (the march's radiance), else each batch writes its own lights'
         records (the decomposition's)."""
-        lights = _EmitterLights(self._gpu.lights if lights is None else lights)
-        if len(lights) != len(self._gpu.lights):
-            raise ValueError("lights must match the scene's lights one to one")
-        medium = self._gpu.medium if medium is True else medium
+        lights, medium = self._emitted(lights), self._medium(medium)
         steps = steps or self.options.steps
         per_batch = max(1, len(lights))
         if self._loop_limited:
