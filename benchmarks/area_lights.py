@@ -30,65 +30,33 @@ import time
 
 import numpy as np
 
-from usdfog import camera as cam
 from usdfog.analytic import polygon_cosine
+from usdfog.emitters import AREA_SAMPLES, DOME_SAMPLES
 from usdfog.render import DEFAULT_TOLERANCE, Renderer, RenderOptions
 from usdfog.usd.read import read_scene
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
+from conftest import HEADER, camera_usda, fog_usda, pixel_rays, quad_usda  # noqa: E402
+from test_area_lights import dome_usda, light_usda  # noqa: E402
+
 W, H = 240, 160
-HEADER = '#usda 1.0\n(\n    defaultPrim = "World"\n    metersPerUnit = 1\n    upAxis = "Y"\n)\ndef Xform "World" {\n'
-CAMERA = """
-    def Camera "Camera" {
-        float focalLength = 20
-        float horizontalAperture = 36
-        float verticalAperture = 24
-        double3 xformOp:translate = (0, 3, 4)
-        float3 xformOp:rotateXYZ = (-40, 0, 0)
-        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
-    }"""
-
-
-def quad(name, corners):
-    points = ", ".join(str(tuple(c)) for c in corners)
-    return f"""
-    def Mesh "{name}" {{
-        int[] faceVertexCounts = [4]
-        int[] faceVertexIndices = [0, 1, 2, 3]
-        point3f[] points = [{points}]
-        color3f[] primvars:displayColor = [(0.5, 0.5, 0.5)]
-    }}"""
-
-
-GROUND = quad("Ground", [(-5, 0, -5), (5, 0, -5), (5, 0, 5), (-5, 0, 5)])
+HEADER += 'def Xform "World" {\n'
+CAMERA = camera_usda(translate=(0, 3, 4), rotate=(-40, 0, 0), clipping=(1, 1e6))
+GROUND = quad_usda("Ground", [(-5, 0, -5), (5, 0, -5), (5, 0, 5), (-5, 0, 5)])
 WALL_CORNERS = [(-5, 0, -2), (5, 0, -2), (5, 3, -2), (-5, 3, -2)]
+WALL = quad_usda("Wall", WALL_CORNERS)
 UP = np.array([0.0, 1.0, 0.0])
 EVERYWHERE = lambda x: np.ones(len(x), dtype=bool)      # noqa: E731
+DOME = dome_usda(2)
+FOG = fog_usda(0.1, 0.8, lo=(-6, -1, -6), hi=(6, 6, 6))
 
 
 def rect(height):
-    return f"""
-    def RectLight "Panel" {{
-        float inputs:intensity = 5
-        float inputs:width = 2
-        float inputs:height = 1
-        double3 xformOp:translate = (0.5, {height}, -0.5)
-        float3 xformOp:rotateXYZ = (-90, 0, 0)
-        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
-    }}"""
-
-
-DOME = '\n    def DomeLight "Sky" {\n        float inputs:intensity = 2\n    }'
-FOG = """
-    def Volume "Fog" (prepend apiSchemas = ["FogMediumAPI"]) {
-        float usdfog:extinction = 0.1
-        float usdfog:albedo = 0.8
-        float3[] extent = [(-6, -1, -6), (6, 6, 6)]
-    }"""
+    return light_usda("RectLight", (0.5, height, -0.5), width=2, height=1)
 
 
 def ground(scene):
-    centres = np.stack(np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5), axis=-1).reshape(-1, 2)
-    o, w = cam.primary_rays(scene.camera, W, H, centres)
+    o, w = pixel_rays(scene, W, H)
     t = -o[:, 1] / w[:, 1]
     x = o + t[:, None] * w
     return x, (t > 0) & (np.abs(x[:, 0]) < 4.8) & (np.abs(x[:, 2]) < 4.8)
@@ -158,7 +126,7 @@ def main() -> int:
                               "area_samples", [1, 4, 16, 64])))
     open_path, wall_path = tmp / "dome_open.usda", tmp / "dome_wall.usda"
     open_path.write_text(HEADER + CAMERA + GROUND + DOME + "\n}\n")
-    wall_path.write_text(HEADER + CAMERA + GROUND + quad("Wall", WALL_CORNERS) + DOME + "\n}\n")
+    wall_path.write_text(HEADER + CAMERA + GROUND + WALL + DOME + "\n}\n")
     domes = [16, 32, 64, 128, 256]
     cases.append(("DomeLight over open ground", "dome_samples",
                   measure(open_path, lambda x: np.full(len(x), 2.0 * math.pi), EVERYWHERE,
@@ -168,13 +136,13 @@ def main() -> int:
                   measure(wall_path, lambda x: 2.0 * (math.pi - polygon_cosine(x, UP, wall)), lambda x: x[:, 2] > -1.9,
                           "dome_samples", domes)))
     fog_path = tmp / "dome_fog.usda"
-    fog_path.write_text(HEADER + CAMERA + GROUND + quad("Wall", WALL_CORNERS) + DOME + FOG + "\n}\n")
+    fog_path.write_text(HEADER + CAMERA + GROUND + WALL + DOME + FOG + "\n}\n")
     fog_rows = dome_in_fog(fog_path)
     lines = ["python benchmarks/area_lights.py" + (f" --out {args.out}" if args.out else ""), "",
              "# Area lights and the dome: cells and directions against accuracy", "",
              f"{platform.processor() or platform.machine()}, {W}x{H} at the default tolerance "
              f"({DEFAULT_TOLERANCE}/255); errors relative to Lambert's formula over the ground's pixels. "
-             "Defaults: 16 cells (rect, disk), 64 directions (dome).", ""]
+             f"Defaults: {AREA_SAMPLES} cells (rect, disk), {DOME_SAMPLES} directions (dome).", ""]
     for title, option, rows in cases:
         lines += [f"## {title}", "", f"| {option} | emitters | wall s | CPU s | worst error | median error |",
                   "|---:|---:|---:|---:|---:|---:|"]

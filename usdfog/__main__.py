@@ -7,14 +7,12 @@ import sys
 signal.signal(signal.SIGINT, signal.SIG_DFL)
 signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
-from .cli import main  # noqa: E402
-
-SIGNALLED = (128 + signal.SIGINT, 128 + signal.SIGTERM)   # cli.main's exit codes after a signal
+from .cli import interrupted, main  # noqa: E402
 
 
 def run():
     code = main()
-    if code in SIGNALLED:
+    if interrupted():
         # main has removed what the run had begun to write and said so on one line; the
         # interpreter's teardown after an interrupt can only add noise (nanobind's leak report for
         # OpenImageIO objects the interrupted frames held, seen once in a CI run), so end here.

@@ -539,6 +539,11 @@ class Terminated(KeyboardInterrupt):
 _SIGNALLED: list[int] = []   # the signals that interrupted this run (typer returns 130 for any)
 
 
+def interrupted() -> bool:
+    """Whether a signal ended the last main()."""
+    return bool(_SIGNALLED)
+
+
 def _terminate(signum, frame):
     _SIGNALLED.append(signum)
     raise Terminated()

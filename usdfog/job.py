@@ -25,7 +25,7 @@ from .fit.polish import POLISHES, PolishOptions, PolishResult, apply, polish
 from .fit.problem import Problem
 from .fit.solve import STARTS, FitOptions, FitResult, Held, Prior, Uncertainty, fit
 from .images import check_output, check_target_file, read_target
-from .outputs import Outputs, check_writable
+from .outputs import Outputs, check_writable, edit_lock
 from .patterns import OBJECTIVES, filter_orders
 from .usd import read as usd_read
 from .usd import write as usd_write
@@ -112,15 +112,14 @@ def _field_value(name: str, value):
         raise FieldError(name, f"expected a list of paths, got {_shown(bad[0])} in it")
     if kind == "text" and isinstance(value, str):
         return value
-    if kind == "frames":      # "1001-1024x2" as --frames takes it, or a list of frame numbers
-        if isinstance(value, str):
+    if kind == "frames":      # "1001-1024x2" as --frames takes it, or a list of frame numbers: one parse
+        listed = isinstance(value, (list, tuple)) and value and all(
+            isinstance(f, numbers.Integral) and not isinstance(f, bool) for f in value)
+        if isinstance(value, str) or listed:
             try:
-                return frames.parse(value)
+                return frames.parse(value if isinstance(value, str) else ",".join(str(int(f)) for f in value))
             except ValueError as exc:
                 raise FieldError(name, str(exc)) from None
-        if isinstance(value, (list, tuple)) and value and all(
-                isinstance(f, numbers.Integral) and not isinstance(f, bool) for f in value):
-            return tuple(int(f) for f in value)
     # bool is an int to Python, never a number or a count to a user
     if kind == "number" and isinstance(value, numbers.Real) and not isinstance(value, bool):
         if not math.isfinite(value):
@@ -483,7 +482,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
             if job.into is None:
                 outputs.commit()
             else:   # re-read, edit and replace the shot under its lock: no other job's edit is lost
-                with usd_write.edit_lock(job.into):
+                with edit_lock(job.into):
                     fitted = sorted({place.map(n) for d in done for n in d.result.written})
                     extra += usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)), out, fitted)
                     outputs.commit()

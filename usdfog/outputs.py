@@ -15,6 +15,8 @@ import pathlib
 import re
 import tempfile
 
+import filelock
+
 from .errors import OutputError
 
 _OWNER = re.compile(r"\.usdfog-(\d+)-")
@@ -131,3 +133,11 @@ class Outputs:
                 made.rmdir()
         self._staged.clear()
         self._made.clear()
+
+
+def edit_lock(path) -> filelock.FileLock:
+    """The lock every usdfog writer of this file (an `--into` shot, a pattern layer, a batch's
+    results) takes while it re-reads, edits and replaces or appends to it: a hidden sibling,
+    `.<name>.usdfog-lock` (it stays; holding it is what counts)."""
+    path = pathlib.Path(os.path.realpath(path))
+    return filelock.FileLock(str(path.with_name(f".{path.name}.usdfog-lock")))

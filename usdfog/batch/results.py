@@ -18,6 +18,7 @@ import time
 import filelock
 
 from ..errors import OutputError
+from ..outputs import edit_lock
 
 
 class ResultsFile:
@@ -27,8 +28,7 @@ class ResultsFile:
 
     def __init__(self, path, wait: float = 0):
         self.path, self.wait = pathlib.Path(path), wait
-        real = pathlib.Path(os.path.realpath(self.path))
-        self._lock = filelock.FileLock(str(real.with_name(f".{real.name}.usdfog-lock")))
+        self._lock = edit_lock(self.path)
         self._fd = None
 
     def __enter__(self) -> "ResultsFile":

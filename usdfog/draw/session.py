@@ -26,8 +26,9 @@ import numpy as np
 from .. import camera as cam
 from ..errors import InputError, UsdFogError
 from ..images import read_target
-from ..outputs import check_writable, temporary_sibling
+from ..outputs import check_writable, edit_lock, temporary_sibling
 from ..patterns import KINDS, FitSettings, Pattern, inside, sample_points
+from ..scene import LOCAL_KINDS
 from ..usd import read as usd_read
 from ..usd import write as usd_write
 from ..usd.stage import open_stage
@@ -329,7 +330,7 @@ class Session:
                 raise RequestError(f"--light {light}: not a light usdfog renders ({skipped[light]})")
             raise RequestError(f"--light {light}: no such prim")
         info = kinds[light]
-        if info.kind in ("distant", "dome"):
+        if info.kind not in LOCAL_KINDS:
             raise RequestError(f"{SETTINGS_PATH}/{name}: a ray pattern needs a light with a position, "
                                f"{light} is a {info.kind} light")
         if info.pixel is None:
@@ -468,7 +469,7 @@ class Session:
             check_writable(real)
             staged = temporary_sibling(real)    # a hidden sibling: relative asset paths resolve as in `real`
             # Under the layer's lock, as `pattern` commands take it: an edit of theirs meanwhile is kept.
-            with usd_write.edit_lock(real):
+            with edit_lock(real):
                 self._write(real, staged, remove, add, settings)
             self.load_keeping_target()
             return {"written": str(real.resolve()), "removed": remove, "added": [d.name for d in add],

@@ -30,7 +30,7 @@ from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdVol
 
 from ..camera import CONFORM_POLICIES
 from ..errors import SceneError
-from ..patterns import KINDS, OBJECTIVES, FitSettings, Pattern
+from ..patterns import KINDS, FitSettings, Pattern
 from ..scene import DEFAULT_MATERIAL, Camera, Light, Material, Medium, Mesh, Scene, Skipped
 from . import stage as stage_io
 
@@ -50,7 +50,7 @@ _F = Sdf.ValueTypeNames
 _LIGHT_KINDS = ((UsdLux.SphereLight, "sphere"), (UsdLux.DistantLight, "distant"), (UsdLux.RectLight, "rect"),
                 (UsdLux.DiskLight, "disk"), (UsdLux.CylinderLight, "cylinder"), (UsdLux.DomeLight, "dome"),
                 (UsdLux.DomeLight_1, "dome"))
-SUPPORTED_LIGHTS = "SphereLight, DistantLight, RectLight, DiskLight, CylinderLight, DomeLight"
+SUPPORTED_LIGHTS = ", ".join(dict.fromkeys(schema.__name__.split("_")[0] for schema, _ in _LIGHT_KINDS))
 # Value types of the xformOps, by op type (UsdGeomXformOp's table).
 _VEC3 = (_F.Double3, _F.Float3, _F.Half3)
 _SCALAR = (_F.Double, _F.Float, _F.Half)
@@ -927,9 +927,7 @@ def _fit_settings(stage: Usd.Stage, trap) -> FitSettings | None:
         raise SceneError(f"{where}.usdfog:fit:camera: names {len(cameras)} cameras ({', '.join(cameras)}); "
                          "it takes one")
     lights = targets("usdfog:fit:lights")
-    objective = str(value("usdfog:fit:objective"))
-    if objective not in OBJECTIVES:
-        raise SceneError(f"{where}.usdfog:fit:objective: {objective!r} is not one of {', '.join(OBJECTIVES)}")
+    objective = str(value("usdfog:fit:objective"))     # _read checks it against the schema's allowedTokens
     colorspace = str(value("usdfog:fit:targetColorSpace") or "")
     problem = _diagnostic(trap)
     if problem:

@@ -13,12 +13,11 @@ import pathlib
 import re
 import socket
 
-import filelock
 import numpy as np
 from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdLux, Vt
 
 from ..errors import InputError, OutputError, SceneError, UsageError
-from ..outputs import atomic_path, check_writable
+from ..outputs import atomic_path, check_writable, edit_lock
 from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE
 from .stage import check_readable, open_layer, open_stage, quiet, used_files
 
@@ -516,14 +515,6 @@ def check_applied(shot_path, fitted: dict[str, object], place: ShotPlace, time: 
 
 def _flat(value):
     return list(value) if hasattr(value, "__len__") else [value]
-
-
-def edit_lock(path) -> filelock.FileLock:
-    """The lock every usdfog edit of this file (an `--into` shot, a pattern layer) takes while it
-    re-reads, edits and replaces it: a hidden sibling, `.<name>.usdfog-lock` (it stays; holding it
-    is what counts)."""
-    path = pathlib.Path(os.path.realpath(path))
-    return filelock.FileLock(str(path.with_name(f".{path.name}.usdfog-lock")))
 
 
 def insert_sublayer(shot_path, staged: pathlib.Path, layer_path, fitted: list[str]) -> list[str]:
