@@ -150,6 +150,12 @@ def test_normalize_divides_by_the_world_area(stage_file):
     assert light.area == pytest.approx(6.0) and light.geometry_factor == 1.0      # L A = intensity
     plain = read_scene(stage_file(CAMERA + GROUND + scaled.replace("bool inputs:normalize = 1", ""))).lights[0]
     assert plain.geometry_factor == pytest.approx(6.0)
+    # A light of no area is left out, and the image's warning names it (changes_image).
+    flat = read_scene(stage_file(CAMERA + GROUND + light_usda("RectLight", (0, 1, 0), width=0, height=1)
+                                 + light_usda("DiskLight", (0, 1, 0), radius=0.5).replace('"Light"', '"Disk"')))
+    assert [l.path for l in flat.lights] == ["/World/Disk"]
+    assert [(s.path, s.reason, s.changes_image) for s in flat.skipped] == [
+        ("/World/Light", "the light has no area (its size or its transform is zero)", True)]
 
 
 NEAR = 1.0     # three of the light's cells (2/6 x 1/3)

@@ -52,6 +52,11 @@ def test_render_settings_resolution_is_the_default(tmp_path, capsys):
                      .replace("(96, 54)", "(0, 54)"))
     code, _, err = run(capsys, "render", stage, "-o", tmp_path / "b.exr", "--steps", 8)
     assert (code, err) == (4, "usdfog: error: /Render/Main.resolution: needs a positive width and height (is 0x54)\n")
+    # One past what --resolution takes would reach the GL allocation: refused, named, nothing written.
+    stage.write_text(stage.read_text().replace("(0, 54)", "(200000, 100000)"))
+    code, _, err = run(capsys, "render", stage, "-o", tmp_path / "c.exr", "--steps", 8)
+    assert (code, err) == (4, "usdfog: error: /Render/Main.resolution: a side above 16384 pixels (is 200000x100000)\n")
+    assert not (tmp_path / "c.exr").exists()
 
 
 def test_inspect_says_the_time_it_read_and_the_medium_s_units(tmp_path, capsys):

@@ -16,6 +16,8 @@ from .scene import Camera
 # Lens and filmback values are in tenths of a scene unit (UsdGeom_CameraUnits).
 APERTURE_UNIT = 0.1
 
+MAX_SIDE = 16384      # pixels: the largest image side usdfog renders or fits against
+
 CONFORM_POLICIES = ("expandAperture", "cropAperture", "adjustApertureWidth",
                     "adjustApertureHeight", "adjustPixelAspectRatio")
 

@@ -23,6 +23,7 @@ from .fit.optimize import METHODS
 from .fit.polish import POLISHES
 from .fit.solve import STARTS, FitOptions
 from .patterns import OBJECTIVES
+from .camera import MAX_SIDE
 from .emitters import AREA_SAMPLES, DOME_SAMPLES
 from .render import DEFAULT_TOLERANCE, RenderOptions
 
@@ -87,9 +88,6 @@ TimeOpt = Annotated[Optional[float], typer.Option("--time", callback=_finite,
                                                   help="Time code to read every value at (default: Default).")]
 
 
-MAX_SIDE = 16384      # pixels: the largest image side usdfog renders or fits against
-
-
 def _resolution(value: Optional[str], option: str) -> Optional[tuple[int, int]]:
     if value is None:
         return None
@@ -99,7 +97,7 @@ def _resolution(value: Optional[str], option: str) -> Optional[tuple[int, int]]:
         raise typer.BadParameter(f"{value!r} is not WxH, e.g. 600x400", param_hint=option) from None
     if w < 1 or h < 1:
         raise typer.BadParameter(f"{value!r}: width and height must be at least 1", param_hint=option)
-    if max(w, h) > MAX_SIDE:
+    if max(w, h) > MAX_SIDE:    # as read.py checks a stage's resolutions
         raise typer.BadParameter(f"{value!r}: a side above {MAX_SIDE} pixels", param_hint=option)
     return w, h
 

@@ -28,7 +28,7 @@ import math
 import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdVol
 
-from ..camera import CONFORM_POLICIES
+from ..camera import CONFORM_POLICIES, MAX_SIDE
 from ..errors import SceneError
 from ..patterns import KINDS, FitSettings, Pattern
 from ..scene import DEFAULT_MATERIAL, Camera, Light, Material, Medium, Mesh, Scene, Skipped
@@ -453,6 +453,7 @@ class _Reader:
         width, height = (int(v) for v in self.get(attr))
         if width < 1 or height < 1:
             raise SceneError(f"{attr.GetPath()}: needs a positive width and height (is {width}x{height})")
+        _check_side(str(attr.GetPath()), (width, height))
         return width, height
 
     def _conform_policy(self) -> str:
@@ -557,7 +558,7 @@ class _Reader:
             area = 2.0 * math.pi * size["radius"] * size["length"] * float(np.linalg.norm(x)) * math.sqrt(
                 float(np.linalg.norm(np.cross(y, z))))
         if not area > 0:
-            self.skip(prim, "the light has no area (its size or its transform is zero): it emits nothing")
+            self.skip(prim, "the light has no area (its size or its transform is zero)", changes_image=True)
             return None
         return dict(size, area=area, geometry_factor=1.0 if normalize else area)
 
@@ -916,6 +917,7 @@ def _fit_settings(stage: Usd.Stage, trap) -> FitSettings | None:
     if resolution != (0, 0) and min(resolution) < 1:
         raise SceneError(f"{where}.usdfog:fit:sceneResolution: needs positive width and height "
                          f"(is {resolution[0]}x{resolution[1]})")
+    _check_side(f"{where}.usdfog:fit:sceneResolution", resolution)
     alpha, beta = _short(float(value("usdfog:fit:alpha"))), _short(float(value("usdfog:fit:beta")))
     for name, weight in (("alpha", alpha), ("beta", beta)):
         if weight < 0:
@@ -993,3 +995,9 @@ def _pattern(prim, stage: Usd.Stage) -> Pattern:
     return Pattern(path=where, kind=kind, scene_start=point("scene:start"), scene_end=point("scene:end"),
                    target_start=point("target:start"), target_end=point("target:end"),
                    rings=rings, samples=samples, weight=weight, light=light)
+
+
+def _check_side(where: str, resolution) -> None:
+    """A stage's resolution within what usdfog renders (camera.MAX_SIDE), as `--resolution` is."""
+    if max(resolution) > MAX_SIDE:
+        raise SceneError(f"{where}: a side above {MAX_SIDE} pixels (is {resolution[0]}x{resolution[1]})")
