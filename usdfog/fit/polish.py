@@ -46,9 +46,8 @@ from .. import pathtrace
 from ..images import display_decode, display_encode
 from ..patterns import Sampler
 from ..scene import Light, Medium, Scene
-from .objective import Objective
 from .params import ParameterSpace, emission_names, medium_names, ratios, with_emission
-from .problem import Problem, display_slope
+from .problem import Problem, display_slope, tap_pixels
 from .solve import FitResult
 from .solve import _attributes as attributes   # the fit's own mapping of values to USD attributes
 
@@ -163,15 +162,12 @@ class Grid:
         W, H = problem.size
         sx, sy = self.width / W, self.height / H
         self.sampler = Sampler.build(problem.scene_points * (sx, sy), (self.width, self.height))
-        taps = self.sampler.taps
-        self.pixels, inverse = np.unique(taps.reshape(-1, 2), axis=0, return_inverse=True)
-        self.tap_pixels = inverse.reshape(taps.shape[:2])
+        self.pixels, self.tap_pixels = tap_pixels(self.sampler)
         tw, th = problem.target.size
         tw_, th_ = max(1, round(tw * sx)), max(1, round(th * sy))
         self.target = self._encode(area_resample(display_decode(problem.target.display, **self.view), tw_, th_))
         target_samples = Sampler.build(problem.target_points * (tw_ / tw, th_ / th), (tw_, th_)).sample(self.target)
-        o = problem.objective
-        self.objective = Objective(o.fog, o.weights, target_samples, o.clipped, o.alpha, o.beta, o.colour)
+        self.objective = dataclasses.replace(problem.objective, target=target_samples)
         self.held_out = HeldOut(problem, self.width, self.height, self.target) if _same_view(problem) else None
 
     def _encode(self, linear: np.ndarray) -> np.ndarray:
@@ -274,7 +270,7 @@ class _Trials:
         else:
             light = self.lights[group.light]
             unit = np.ones(3) if group.mode == "rgb" else light.emission
-            lights = (_with_emission(light, unit),)
+            lights = (with_emission(light, unit),)
         return dataclasses.replace(scene, lights=lights, medium=medium)
 
     def evaluate(self, extinction: float, albedo: float):
@@ -336,10 +332,10 @@ class _Trials:
         lights, k = list(self.lights), 0
         for g in self.groups:
             if g.mode == "rgb":
-                lights[g.light] = _with_emission(lights[g.light], c[k:k + 3])
+                lights[g.light] = with_emission(lights[g.light], c[k:k + 3])
                 k += 3
             elif g.mode == "scale":
-                lights[g.light] = _with_emission(lights[g.light], c[k] * lights[g.light].emission)
+                lights[g.light] = with_emission(lights[g.light], c[k] * lights[g.light].emission)
                 k += 1
         values = self.space.values()
         ext, alb, amb = medium_names(medium.path)
@@ -347,10 +343,6 @@ class _Trials:
         for i in self.space.fitted_lights:
             values.update(zip(emission_names(lights[i].path), ratios(lights[i].emission)))
         return values, medium, tuple(lights)
-
-
-def _with_emission(light: Light, emission) -> Light:
-    return with_emission(light, np.asarray(emission, dtype=np.float64))
 
 
 def polish(problem: Problem, values: dict[str, float], held=(), options: PolishOptions = PolishOptions(),
@@ -363,7 +355,7 @@ def polish(problem: Problem, values: dict[str, float], held=(), options: PolishO
         from ..errors import SceneError
         raise SceneError(f"{problem.scene.source}: no fog Volume: the path-traced polish refits the fog")
     held = set(held)
-    space = ParameterSpace.build(problem.scene, problem.fit_lights, ambient_scale=problem.ambient_scale())
+    space = problem.space()
     space = space.with_values(values)
     trials = _Trials(problem, space, space.values(), held, options, callback)
     ext, alb, _ = medium_names(problem.scene.medium.path)
@@ -423,7 +415,7 @@ def apply(problem: Problem, result: FitResult, polished: PolishResult) -> FitRes
     held (the polish sets it)."""
     ambient = medium_names(problem.scene.medium.path)[2]
     held = {n: h for n, h in result.held.items() if n != ambient}
-    stage = ParameterSpace.build(problem.scene, problem.fit_lights, ambient_scale=problem.ambient_scale())
+    stage = problem.space()
     values, medium, lights = polished.parameters, polished.medium, polished.lights
     kept = {n for n, h in held.items() if h.kept == "stage"}
     return dataclasses.replace(

@@ -18,6 +18,7 @@ from ..images import Target, display_decode, display_encode
 from ..patterns import BT601, FitSettings, Pattern, Sampler, filter_orders, inside, sample_points
 from ..scene import Scene
 from .objective import Objective
+from .params import ParameterSpace
 
 NOISE = 1.0 / 255.0          # one 8-bit display step
 CLIP_MARGIN = 2              # pixels around a JPEG target's clipped pixels that count as clipped
@@ -37,13 +38,19 @@ def display_slope(linear: np.ndarray, view: str | None = None) -> np.ndarray:
     return (display_encode(linear + h, **kw) - display_encode(low, **kw)) / (linear + h - low)
 
 
+def tap_pixels(sampler: Sampler) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels a sampler's taps read, each once (P, 2), and where each tap reads among them (N, K)."""
+    pixels, inverse = np.unique(sampler.taps.reshape(-1, 2), axis=0, return_inverse=True)
+    return pixels, inverse.reshape(sampler.taps.shape[:2])
+
+
 def _weight_matrices(sampler: Sampler) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
     """The sampler's luma and chroma weights as sparse (samples x pixels) matrices (the same object
     twice where one filter serves the whole colour)."""
     n, k = sampler.luma.shape
-    _, inverse = np.unique(sampler.taps.reshape(-1, 2), axis=0, return_inverse=True)
-    rows, cols = np.repeat(np.arange(n), k), inverse.ravel()
-    luma = sparse.csr_matrix((sampler.luma.ravel(), (rows, cols)))
+    pixels, taps = tap_pixels(sampler)
+    rows, cols = np.repeat(np.arange(n), k), taps.ravel()
+    luma = sparse.csr_matrix((sampler.luma.ravel(), (rows, cols)), shape=(n, len(pixels)))
     if sampler.chroma is None:
         return luma, luma
     return luma, sparse.csr_matrix((sampler.chroma.ravel(), (rows, cols)), shape=luma.shape)
@@ -99,13 +106,9 @@ class Problem:
         self.objective = Objective(np.concatenate(fog), np.concatenate(weights), target_samples, clipped,
                                    settings.alpha, settings.beta, self.colour)
         self.sampler = Sampler.build(self.scene_points, self.size, self.filter)
-        taps = self.sampler.taps
         # The pixels a trial renders, and where each of the sampler's taps reads among them.
-        self.pixels, inverse = np.unique(taps.reshape(-1, 2), axis=0, return_inverse=True)
-        self.tap_pixels = inverse.reshape(taps.shape[:2])
-        n, k = self.tap_pixels.shape
-        self._luma = sparse.csr_matrix((self.sampler.luma.ravel(), (np.repeat(np.arange(n), k), self.tap_pixels.ravel())),
-                                       shape=(n, len(self.pixels)))
+        self.pixels, self.tap_pixels = tap_pixels(self.sampler)
+        self._luma = _weight_matrices(self.sampler)[0]
 
     def _colour(self) -> tuple[str, str]:
         """What the objective compares (usdfog:fit:objective), and why."""
@@ -206,6 +209,11 @@ class Problem:
         floor = NOISE_FLOOR["hdr" if self.target.hdr else "ldr"]
         sigma = max(self.sample_noise, step_error, floor)
         return float((self.objective.alpha + self.objective.beta) * 3 * (3 * sigma) ** 2)
+
+    def space(self, emission_scales: dict[str, float] | None = None) -> ParameterSpace:
+        """The fit's parameters at the stage's values (params.ParameterSpace), L_m at ambient_scale."""
+        return ParameterSpace.build(self.scene, self.fit_lights, ambient_scale=self.ambient_scale(),
+                                    emission_scales=emission_scales)
 
     def ambient_scale(self) -> float:
         """L_m's working scale: 1% of the target's mean linear brightness at the samples."""

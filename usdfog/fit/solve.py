@@ -185,14 +185,14 @@ class TrialCounter:
         def residuals(z) -> np.ndarray:
             values = space.values(z)
             r = self.problem.residuals(self.radiance(space, z))
-            if prior and self.prior is not None:
-                r = np.concatenate([r, self.prior.residuals(space, z)])
-            f = float(r @ r)
+            f = float(r @ r)     # the best point and the history are the objective's alone, on one scale
             if f < self.best_f:
                 self.best_f, self.best_values = f, values
                 self.history.append((self.count, f))
                 if self.callback is not None and self.callback(self.count, f) is False:
                     raise Stop("callback")
+            if prior and self.prior is not None:
+                r = np.concatenate([r, self.prior.residuals(space, z)])
             return r
         return residuals
 
@@ -243,7 +243,7 @@ class _Fit:
     def run(self) -> FitResult:
         started = time.perf_counter()
         problem, options = self.problem, self.options
-        stage = ParameterSpace.build(problem.scene, problem.fit_lights, ambient_scale=problem.ambient_scale())
+        stage = problem.space()
         self.stage_values = stage.values()
         space, outcome, status, sigma, noise = stage, None, "stopped", {}, 0.0
         f0 = np.nan
@@ -302,14 +302,13 @@ class _Fit:
     def _scaled(self, values: dict[str, float]) -> ParameterSpace:
         """The stage's space with emission working scales from the brightness `values` show (1% of
         each light's mean emission there): the scan's best start, or the previous frame's fit."""
-        stage = ParameterSpace.build(self.problem.scene, self.problem.fit_lights, ambient_scale=self.problem.ambient_scale())
+        stage = self.problem.space()
         scales = {}
         for i in stage.fitted_lights:
             path = stage.scene.lights[i].path
             if values.get(emission_names(path)[0], 0.0) > 0:
                 scales[path] = 1e-2 * values[emission_names(path)[0]]
-        return ParameterSpace.build(self.problem.scene, self.problem.fit_lights,
-                                    ambient_scale=self.problem.ambient_scale(), emission_scales=scales)
+        return self.problem.space(emission_scales=scales)
 
     def _fits(self, polished: tuple[ParameterSpace, Outcome]) -> bool:
         """Whether the objective alone (without a prior) is within the threshold there."""
