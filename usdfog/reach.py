@@ -116,29 +116,47 @@ class Reach:
                 f"fog <= {self.fog:.3g} (through {self.fog_path:.3g} units of fog or more)")
 
 
-def reach(scene: Scene, light: Light, medium: Medium | None | bool = True) -> Reach | None:
-    """The bound of the module's docstring for a sphere light, None for a distant light."""
+@dataclasses.dataclass(frozen=True)
+class _SceneFacts:
+    """What every light's bound reads of the scene and the medium, found once per culling."""
+
+    radius: float                # scene_bounds' radius
+    f: float                     # the brightest material's largest BRDF value
+    enclosed: bool               # every mesh vertex lies in the fog box (within its float margin)
+
+    @classmethod
+    def of(cls, scene: Scene, medium: Medium | None) -> "_SceneFacts":
+        materials = {id(m.material): m.material for m in scene.meshes}.values()
+        f = max((max(m.kd) / math.pi + max(m.ks) * (m.shininess + 2) / (2 * math.pi) for m in materials), default=0.0)
+        enclosed = False
+        if medium is not None:
+            lo, hi = np.asarray(medium.box_min, np.float64), np.asarray(medium.box_max, np.float64)
+            margin = 1e-4 * float(np.max(hi - lo))
+            enclosed = all(((q >= lo - margin) & (q <= hi + margin)).all()
+                           for q in (_box_coordinates(m.positions.reshape(-1, 3), medium) for m in scene.meshes))
+        return cls(scene_bounds(scene)[1], f, enclosed)
+
+
+def reach(scene: Scene, light: Light, medium: Medium | None | bool = True, facts: _SceneFacts | None = None) -> Reach | None:
+    """The bound of the module's docstring for a sphere light, None for a distant light (`facts`:
+    the scene's, when the caller has them for all its lights)."""
     if light.kind != "sphere":
         return None
     medium = scene.medium if medium is True else medium
-    _, radius = scene_bounds(scene)
-    clamp = max(light.radius, NEAR_FIELD * radius)
+    facts = facts or _SceneFacts.of(scene, medium)
+    clamp = max(light.radius, NEAR_FIELD * facts.radius)
     intensity = float(np.max(light.radiant_intensity))
     shaping = max(1.0, float(np.max(light.focus_tint))) if light.shaping else 1.0
-    materials = {id(m.material): m.material for m in scene.meshes}.values()
-    f = max((max(m.kd) / math.pi + max(m.ks) * (m.shininess + 2) / (2 * math.pi) for m in materials), default=0.0)
+    f = facts.f
     distance = min((_triangle_distance(light.position, m.positions) for m in scene.meshes), default=math.inf)
     fog, fog_path, surface_path = 0.0, 0.0, 0.0
     if medium is not None and medium.extinction > 0:
         eye = scene.camera.world_from_camera[:3, 3]
         if scene.camera.projection == "perspective" and inside_box(eye, medium) and inside_box(light.position, medium):
             fog_path = float(np.linalg.norm(light.position - eye))
-            lo, hi = np.asarray(medium.box_min, np.float64), np.asarray(medium.box_max, np.float64)
-            margin = 1e-4 * float(np.max(hi - lo))
-            enclosed = all(((q >= lo - margin) & (q <= hi + margin)).all()
-                           for q in (_box_coordinates(m.positions.reshape(-1, 3), medium) for m in scene.meshes))
+            margin = 1e-4 * float(np.max(np.asarray(medium.box_max, np.float64) - np.asarray(medium.box_min, np.float64)))
             surface_path = (fog_path - 4 * margin * float(np.linalg.norm(medium.world_from_box[:3, :3], 2))
-                            if enclosed else _face_distance(eye, medium) + _face_distance(light.position, medium))
+                            if facts.enclosed else _face_distance(eye, medium) + _face_distance(light.position, medium))
             surface_path = max(0.0, min(fog_path, surface_path))
         fog = (medium.albedo * medium.extinction * intensity * shaping
                * math.exp(-medium.extinction * fog_path) / (4.0 * clamp))
@@ -152,7 +170,9 @@ def culled(scene: Scene, tolerance: float, lights: tuple[Light, ...] | None = No
     """The lights to leave out of a render at `tolerance` display steps: the least bounds first,
     while together they stay within half of it (the other half is the quadrature's)."""
     lights = scene.lights if lights is None else lights
-    bounds = [(r.bound, i, r) for i, r in ((i, reach(scene, l, medium)) for i, l in enumerate(lights)) if r is not None]
+    facts = _SceneFacts.of(scene, scene.medium if medium is True else medium)
+    bounds = [(r.bound, i, r) for i, r in ((i, reach(scene, l, medium, facts)) for i, l in enumerate(lights))
+              if r is not None]
     out, spent = {}, 0.0
     for bound, i, r in sorted(bounds, key=lambda x: (x[0], x[1])):
         if spent + bound > tolerance / 2:
@@ -162,10 +182,11 @@ def culled(scene: Scene, tolerance: float, lights: tuple[Light, ...] | None = No
     return out
 
 
-def core_rays(scene: Scene, width: int, height: int, light: Light) -> bool:
+def core_rays(scene: Scene, width: int, height: int, light: Light, radius: float | None = None) -> bool:
     """Whether the line of some pixel's camera ray (through its centre) passes within the light's
-    clamped radius (the renderer's h clamp), conservatively: True where unsure."""
-    _, radius = scene_bounds(scene)
+    clamped radius (the renderer's h clamp), conservatively: True where unsure. `radius`: the
+    scene's (scene_bounds), when the caller has it."""
+    radius = scene_bounds(scene)[1] if radius is None else radius
     r = max(light.radius, NEAR_FIELD * radius) * 1.001 + 1e-9 * radius
     c = scene.camera
     camera_from_world = np.linalg.inv(c.world_from_camera)

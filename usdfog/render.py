@@ -714,7 +714,7 @@ class Renderer:
     def _core_rays(self, i: int) -> bool:
         """Whether a pixel's ray passes through light i's sphere (reach.core_rays), once per light."""
         if i not in self._core:
-            self._core[i] = reach.core_rays(self._gpu, self.width, self.height, self._gpu.lights[i])
+            self._core[i] = reach.core_rays(self._gpu, self.width, self.height, self._gpu.lights[i], self._radius)
         return self._core[i]
 
     def _culled(self, cull: float | None, lights, medium) -> dict:
