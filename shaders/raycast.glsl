@@ -68,9 +68,9 @@ vec3 surface_term(int i, vec3 x, vec3 n, vec3 wo, Material m, out float light_pa
 // as the background, L / K = intensity / (4 pi), with no light path. march.glsl, decompose.glsl and
 // frame.glsl all call this one.
 vec3 view_term(int i, vec4 hit, vec4 nm, Material m, vec3 wo, out float light_path) {
-    if (hit.w > 0.5) return surface_term(i, hit.xyz, normalize(nm.xyz), wo, m, light_path);
     light_path = 0.0;
-    return vec3(lights[i].lobe.w == LOBE_DOME ? INV_4PI : 0.0);
+    return hit.w > 0.5 ? surface_term(i, hit.xyz, normalize(nm.xyz), wo, m, light_path)
+                       : vec3(lights[i].lobe.w == LOBE_DOME ? INV_4PI : 0.0);
 }
 
 // In-scatter quadrature for light i over [ta, tb]: `steps` nodes with weights. For a sphere light
