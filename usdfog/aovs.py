@@ -9,12 +9,13 @@ The AOV file is one scanline part whose layers a compositor splits by the channe
 | (none)                       | R G B         | the beauty: `surface` + `fog` |
 | `surface`                    | R G B         | every light's surface term, view transmittance included |
 | `fog`                        | R G B         | all in-scatter: the lights' single scattering plus `fog_ambient` |
-| `fog_ambient`                | R G B         | rho L_m (1 - exp(-sigma_t D)): the multiple-scattering part |
+| `fog_ambient`                | R G B         | rho L_m (1 - exp(-sigma_t D)): the thesis' multiple-scattering part (`usdfog:scattering` single) |
+| `fog_indirect`, `surface_indirect` | R G B   | with `usdfog:scattering` multiple: the multiply scattered light in the fog, and the fog's light the surface seen reflects |
 | `fog_<light>`, `surface_<light>` | R G B     | one light's parts (its prim name; a number added when two share one) |
 | `transmittance`              | Y             | exp(-sigma_t D) of the view ray: a plate behind the fog is seen times this |
 
-so that beauty = surface + fog, fog = fog_ambient + sum of fog_<light>, surface = sum of
-surface_<light>, each to float precision (tests/test_aovs.py). The header carries the camera, the
+so that beauty = surface + fog, fog = fog_ambient + sum of fog_<light> (+ fog_indirect), surface = sum
+of surface_<light> (+ surface_indirect), each to float precision (tests/test_aovs.py). The header carries the camera, the
 stage, the usdfog version and the quadrature (or steps) with its tolerance.
 """
 
@@ -67,10 +68,16 @@ def aov_channels(parts: FrameParts, scene: Scene) -> dict[str, np.ndarray]:
     surface = np.zeros_like(parts.beauty)
     for s in parts.surface:
         surface += s
+    if parts.fog_indirect is not None:
+        fog += parts.fog_indirect
+        surface += parts.surface_indirect
     put("", parts.beauty)
     put("surface", surface)
     put("fog", fog)
     put("fog_ambient", parts.ambient)
+    if parts.fog_indirect is not None:
+        put("fog_indirect", parts.fog_indirect)
+        put("surface_indirect", parts.surface_indirect)
     for name, f, s in zip(layer_names(scene), parts.fog, parts.surface):
         put(f"fog_{name}", f)
         put(f"surface_{name}", s)

@@ -22,7 +22,7 @@ from .fit.evaluator import MODES, TrialOptions
 from .fit.optimize import METHODS
 from .fit.polish import POLISHES
 from .fit.solve import STARTS, FitOptions
-from .patterns import OBJECTIVES
+from .patterns import OBJECTIVES, SCATTERING_MODELS
 from .camera import MAX_SIDE
 from .emitters import AREA_SAMPLES, DOME_SAMPLES
 from .render import DEFAULT_TOLERANCE, RenderOptions
@@ -209,6 +209,7 @@ Method = Enum("Method", {name.replace("-", "_"): name for name in METHODS}, type
 TrialMode = Enum("TrialMode", {name: name for name in MODES}, type=str)
 Start = Enum("Start", {name: name for name in STARTS}, type=str)
 Objective = Enum("Objective", {name: name for name in OBJECTIVES}, type=str)
+Scattering = Enum("Scattering", {name: name for name in SCATTERING_MODELS}, type=str)
 Polish = Enum("Polish", {name: name for name in POLISHES}, type=str)
 
 
@@ -338,16 +339,19 @@ def pattern_settings(
     alpha: Annotated[Optional[float], typer.Option(min=0.0, callback=_finite, help="Weight of E_fog.")] = None,
     beta: Annotated[Optional[float], typer.Option(min=0.0, callback=_finite, help="Weight of E_light.")] = None,
     objective: Annotated[Optional[Objective], typer.Option(help="What the samples compare (schemas/README.md).")] = None,
+    scattering: Annotated[Optional[Scattering], typer.Option(help="The transport the fit's values are for "
+                                                             "(schemas/README.md).")] = None,
     fit_light: Annotated[Optional[list[str]], typer.Option("--fit-light", help="A light to fit (repeat; default all).")] = None,
     layer: PatternLayerOpt = None,
     in_root: InRootOpt = False,
 ):
-    """Set what `usdfog fit` matches: target image, camera, scene resolution, alpha, beta, objective, lights."""
+    """Set what `usdfog fit` matches: target image, camera, scene resolution, alpha, beta, objective, scattering, lights."""
     from .usd.write import configure
 
     print(configure(stage, layer=_pattern_layer(stage, layer, in_root), target=target, colorspace=colorspace, camera=camera,
                     scene_resolution=_resolution(scene_resolution, "--scene-resolution"), alpha=alpha, beta=beta,
-                    objective=objective and objective.value, lights=fit_light))
+                    objective=objective and objective.value, scattering=scattering and scattering.value,
+                    lights=fit_light))
 
 
 DrawStageArg = Annotated[Path, typer.Argument(help="The USD stage (Save writes its sidecar, or --layer, or with "
@@ -402,6 +406,11 @@ def fit(
                                                         f"caster per trial; default: {TrialOptions.mode}).")] = None,
     objective: Annotated[Optional[Objective], typer.Option(show_default=False, help="What the samples compare "
                                                            "(default: the stage's usdfog:fit:objective).")] = None,
+    scattering: Annotated[Optional[Scattering], typer.Option(show_default=False, help="The transport the values are "
+                                                             "for: multiple (path tracers; no ambient), single (the "
+                                                             "thesis' single scattering plus ambient L_m), auto "
+                                                             "(default: the stage's usdfog:fit:scattering, auto: "
+                                                             "multiple).")] = None,
     time_code: TimeOpt = None,
     frames: Annotated[Optional[str], typer.Option(show_default=False, help="Fit a sequence: FIRST-LAST[xSTEP] "
                                                   "(or a comma list), frame F at time code F, the --target's "
@@ -427,7 +436,8 @@ def fit(
     fields = dict(stage=stage, target=target, target_colorspace=target_colorspace, layers=layer, out=out,
                                into=into, time=time_code, report=report, require_converged=require_converged,
                                fog_material=fog_material,
-                               objective=objective and objective.value, frames=frames, smooth=smooth,
+                               objective=objective and objective.value, scattering=scattering and scattering.value,
+                               frames=frames, smooth=smooth,
                                method=method and method.value, max_evals=max_evals, start=start and start.value,
                                trials=trials and trials.value, steps=steps, polish=polish and polish.value)
     try:

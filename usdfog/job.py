@@ -26,7 +26,7 @@ from .fit.problem import Problem
 from .fit.solve import STARTS, FitOptions, FitResult, Held, Prior, Uncertainty, fit
 from .images import check_output, check_target_file, read_target
 from .outputs import Outputs, check_writable, edit_lock
-from .patterns import OBJECTIVES, filter_orders
+from .patterns import OBJECTIVES, SCATTERING_MODELS, filter_orders
 from .usd import read as usd_read
 from .usd import write as usd_write
 from .usd.stage import open_stage, used_files
@@ -52,6 +52,7 @@ class FitJob:
     require_converged: bool = False
     fog_material: bool = True        # the medium also as a box with a MaterialX volume material
     objective: str | None = None     # overrides the stage's usdfog:fit:objective
+    scattering: str | None = None    # overrides the stage's usdfog:fit:scattering
     frames: tuple[int, ...] = ()     # a sequence: frame F at time code F, the target's frame token filled in
     smooth: float = 0.0              # a sequence's temporal smoothness (solve.Prior's weight); 0: none
     polish: str | None = None        # "pathtrace": refit with a path tracer in the loop (fit/polish.py); None: none
@@ -62,6 +63,8 @@ class FitJob:
     def __post_init__(self):
         if self.objective is not None and self.objective not in OBJECTIVES:
             raise FieldError("objective", f"{self.objective!r} is not one of {', '.join(OBJECTIVES)}")
+        if self.scattering is not None and self.scattering not in SCATTERING_MODELS:
+            raise FieldError("scattering", f"{self.scattering!r} is not one of {', '.join(SCATTERING_MODELS)}")
         if self.frames and self.time is not None:
             raise FieldError("time", "a sequence's frames give its times (leave time out with frames)")
         if not 0.0 <= self.smooth < float("inf"):
@@ -83,7 +86,8 @@ PATH_FIELDS = {"stage", "target", "out", "into", "report"}
 FIELD_KINDS = {**dict.fromkeys(PATH_FIELDS, "path"), "layers": "paths", "target_colorspace": "text",
                "time": "number", "require_converged": "flag", "fog_material": "flag", "max_evals": "count",
                "steps": "count", "method": tuple(METHODS), "start": STARTS, "trials": tuple(MODES),
-               "objective": OBJECTIVES, "frames": "frames", "smooth": "number", "polish": tuple(POLISHES)}
+               "objective": OBJECTIVES, "scattering": SCATTERING_MODELS, "frames": "frames", "smooth": "number",
+               "polish": tuple(POLISHES)}
 _EXPECTED = {"path": "a path (a string)", "paths": "a list of paths", "text": "a string", "number": "a number",
              "flag": "true or false", "count": "an integer",
              "frames": "frames as FIRST-LAST[xSTEP] (a string) or a list of frame numbers"}
@@ -177,6 +181,8 @@ class ModelChoice:
     starts: int                      # candidates the variable-projection scan found (0: the stage's values,
                                      # or a sequence's previous frame)
     reused: bool = False             # the decomposition was a sequence's earlier frame's
+    scattering: dict | None = None   # the transport the values are for, why, and the indirect light's
+                                     # model (fit/solve.Scattering)
 
     def to_json(self) -> dict:
         return {"trials": self.trials, "steps": self.steps, "stepError": self.step_error, "shadows": self.shadows,
@@ -184,7 +190,8 @@ class ModelChoice:
                 "pixels": self.pixels,
                 "samples": self.samples,
                 "targetNoise": self.target_noise, "filter": self.filter,
-                "objective": self.objective, "starts": self.starts, "reused": self.reused}
+                "objective": self.objective, "starts": self.starts, "reused": self.reused,
+                "scattering": self.scattering}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -313,7 +320,8 @@ def model_choice(problem: Problem, evaluator: Evaluator, result: FitResult) -> M
                        pixels=int(len(problem.pixels)), samples=int(problem.objective.size),
                        target_noise=problem.target.noise, filter=_filter_name(problem),
                        objective=f"{problem.colour} ({problem.colour_reason})", starts=result.candidates,
-                       reused=evaluator.reused)
+                       reused=evaluator.reused,
+                       scattering=result.scattering.to_json() if result.scattering is not None else None)
 
 
 def _held_warning(name: str, held: Held) -> str:
@@ -431,6 +439,8 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
     hashes = {real: _sha256(real) for real in inputs if os.path.isfile(real)}
     if job.objective is not None:
         settings = dataclasses.replace(settings, objective=job.objective)
+    if job.scattering is not None:
+        settings = dataclasses.replace(settings, scattering=job.scattering)
 
     done: list[_Fitted] = []
     evaluator = None

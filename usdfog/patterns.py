@@ -13,6 +13,7 @@ import numpy as np
 
 KINDS = ("glow", "fog", "ray")
 OBJECTIVES = ("auto", "hsv", "rgb")     # usdfog:fit:objective (schemas/schema.usda says what each compares)
+SCATTERING_MODELS = ("auto", "single", "multiple")     # usdfog:fit:scattering (likewise)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +44,7 @@ class FitSettings:
     alpha: float = 1.0
     beta: float = 1.0
     objective: str = "auto"                 # a key of OBJECTIVES
+    scattering: str = "single"              # a key of SCATTERING_MODELS (the schema's fallback)
     lights: tuple[str, ...] = ()            # empty: every light
     patterns: tuple[Pattern, ...] = ()
 

@@ -181,10 +181,12 @@ class FrameParts:
     beauty = ambient + sum_l (surface[l] + fog[l]), in that order, as frame.glsl adds them."""
 
     beauty: np.ndarray           # (H, W, 3)
-    ambient: np.ndarray          # (H, W, 3) rho L_m (1 - exp(-sigma_t D)): the multiple-scattering part
+    ambient: np.ndarray          # (H, W, 3) rho L_m (1 - exp(-sigma_t D)): the thesis' multiple-scattering part
     transmittance: np.ndarray    # (H, W) exp(-sigma_t D) of the view ray to its surface (or through the fog)
     fog: np.ndarray              # (L, H, W, 3) single-scattered in-scatter per light
     surface: np.ndarray          # (L, H, W, 3) surface term per light, view transmittance included
+    fog_indirect: np.ndarray | None = None       # (H, W, 3) multiply scattered light (usdfog/indirect), or None
+    surface_indirect: np.ndarray | None = None   # (H, W, 3) the fog's light reflected by the surface seen
 
 
 @dataclasses.dataclass(frozen=True)
@@ -287,6 +289,7 @@ class Renderer:
         self._near_field = reach.NEAR_FIELD * self._radius
         self._build_geometry()
         self._render_gbuffer()
+        self._gbuffer_data = None       # the G-buffer read back, once (`surfaces`)
         self._frames = {i: self._distant_frame(l) for i, l in enumerate(self._gpu.lights) if l.kind == "distant"}
         self._shadowed = options.shadows and self._vbo is not None
         # One atlas holds every light's maps, 6 faces across: a row per sphere light, six distant
@@ -313,6 +316,8 @@ class Renderer:
         self._pixels = np.zeros((0, 2), dtype=np.int32)
         self._frame = None
         self._out_buffer = None
+        self._indirect = None          # usdfog/indirect's model of this scene, made on first need
+        self._indirect_fields = None   # (key, SSBO) of the last values' fields
 
     @property
     def shadowed(self) -> bool:
@@ -564,6 +569,9 @@ class Renderer:
         lights = self._emitted(lights)
         out = self._dispatch(self._march, pixels, 4, lights, medium, steps, accumulate=True)
         radiance = out.reshape(-1, 4)[:, :3].copy()
+        indirect = self.indirect_radiance(pixels, lights, medium)
+        if indirect is not None:
+            radiance += indirect.sum(axis=0)
         if not np.isfinite(radiance).all():
             raise RenderError(f"{self._gpu.source}: the render produced non-finite values")
         return radiance
@@ -658,6 +666,8 @@ class Renderer:
         if aovs:
             parts = dict(ambient=np.zeros((h, w, 3), np.float32), transmittance=np.zeros((h, w), np.float32),
                          fog=np.zeros((n, h, w, 3), np.float32), surface=np.zeros((n, h, w, 3), np.float32))
+            if self.indirect_radiance(np.zeros((0, 2), np.int32), lights, medium) is not None:
+                parts.update(fog_indirect=np.zeros((h, w, 3), np.float32), surface_indirect=np.zeros((h, w, 3), np.float32))
         # Tiles: bands of whole rows, or pieces of one row when a row alone is above tile_pixels.
         tiles = []
         for y0 in range(0, h, rows):
@@ -675,6 +685,9 @@ class Renderer:
             if aovs:
                 parts["ambient"][y0:y1, x0:x1] = tile_parts["ambient"].reshape(y1 - y0, x1 - x0, 3)
                 parts["transmittance"][y0:y1, x0:x1] = tile_parts["transmittance"].reshape(y1 - y0, x1 - x0)
+                for key in ("fog_indirect", "surface_indirect"):
+                    if key in parts:
+                        parts[key][y0:y1, x0:x1] = tile_parts[key].reshape(y1 - y0, x1 - x0, 3)
                 for key in ("fog", "surface"):
                     per_light = self.emitters.gather(tile_parts[key], n)
                     parts[key][:, y0:y1, x0:x1] = per_light.reshape(n, y1 - y0, x1 - x0, 3)
@@ -813,6 +826,11 @@ class Renderer:
                     parts["surface"][light] = out[:, 2 + 2 * j, :3]
                     radiance += out[:, 2 + 2 * j, :3] + out[:, 1 + 2 * j, :3]   # L += surface + fog, as the shader
             begin = end
+        indirect = self.indirect_radiance(pixels, lights, medium)
+        if indirect is not None:
+            radiance += indirect.sum(axis=0)
+            if aovs:
+                parts["fog_indirect"], parts["surface_indirect"] = indirect
         if not np.isfinite(radiance).all():
             raise RenderError(f"{self._gpu.source}: the render produced non-finite values")
         return radiance, parts, len(batches)
@@ -843,6 +861,173 @@ class Renderer:
             return Parts(**common, nodes=body[..., :3], node_path=body[..., 3])
         return Parts(**common, sigma=np.asarray(sigma, dtype=np.float64), table=body[:, :, :TABLE_SIZE, :3],
                      slope=-body[:, :, TABLE_SIZE:, :3])
+
+    # -- the indirect light (usdfog/indirect/, shaders/indirect.glsl) ------------------------------
+
+    @property
+    def near_field(self) -> float:
+        """The smallest light distance the shaders evaluate the 1/d^2 law at (a zero radius's clamp)."""
+        return self._near_field
+
+    def occluded(self, i: int, distance: float) -> float:
+        """The share of the sphere around sphere emitter i (by solid angle) that its shadow maps
+        hold something closer than `distance` in (0 without maps)."""
+        if not self._shadowed or self._gpu.lights[i].kind != "sphere":
+            return 0.0
+        n = self._shadow_size
+        atlas = np.frombuffer(self._atlas.read(), dtype=np.float32).reshape(n * self._atlas_rows, 6 * n)
+        row = self._cells[i][0]
+        faces = atlas[row * n:(row + 1) * n].reshape(n, 6, n)
+        s = (np.arange(n) + 0.5) / n * 2.0 - 1.0
+        solid = (1.0 + s[:, None] ** 2 + s[None, :] ** 2) ** -1.5          # a cube texel's solid angle, relative
+        return float((solid[:, None, :] * (faces < distance)).sum() / (6.0 * solid.sum()))
+
+    def indirect(self, sigma_t: float):
+        """usdfog/indirect's model of this scene (grid, surfels, the direct light at both) for fog of
+        about this extinction, made once (again only where sigma_t is far from the last one's)."""
+        if self._indirect is None or not self._indirect.serves(sigma_t):
+            from .indirect.model import Indirect
+            self._indirect = Indirect(self, sigma_t)
+            self._indirect_fields = self._release_fields()
+        return self._indirect
+
+    def _release_fields(self):
+        if self._indirect_fields is not None:
+            self._resources.remove(self._indirect_fields[1])
+            self._indirect_fields[1].release()
+        return None
+
+    def indirect_radiance(self, pixels: np.ndarray, lights=None, medium: Medium | None | bool = True) -> np.ndarray | None:
+        """The indirect light at integer pixels (N, 2): (2, N, 3), the fog's in-scatter of it and its
+        reflection by the surface seen, float32; None unless the medium traces multiple scattering."""
+        lights, medium = self._emitted(lights), self._medium(medium)
+        if medium is None or not medium.multiple or medium.extinction <= 0 or medium.albedo <= 0 or not len(lights):
+            return None
+        indirect = self.indirect(medium.extinction)
+        owner, share = self.emitters.owner, self.emitters.share
+        first = [int(np.flatnonzero(owner == l)[0]) for l in range(len(self.scene.lights))]
+        intensity = np.array([lights[e].radiant_intensity / share[e] for e in first], np.float64)   # per scene light
+        key = (medium.extinction, medium.albedo, intensity.tobytes())
+        if self._indirect_fields is None or self._indirect_fields[0] != key:
+            phi, fog, flux = indirect.solve(medium.extinction, medium.albedo).fields(medium.albedo)
+            channel = (lambda f: f[:, [0, 0, 0]]) if phi.shape[1] == 1 else (lambda f: f)
+            total = lambda f: np.einsum("lc,lcx->cx", intensity, channel(f).reshape(len(first), 3, -1))
+            cells = np.stack([total(phi), total(fog)] + [total(flux[k]) for k in range(3)], axis=1)   # (3, 5, C)
+            packed = np.zeros((cells.shape[2], 5, 4), np.float32)
+            packed[..., :3] = cells.transpose(2, 1, 0)
+            self._release_fields()
+            self._indirect_fields = (key, self._keep(self.ctx.buffer(packed.tobytes())))
+        if "indirect" not in self._decompose:
+            self._decompose["indirect"] = self._keep(gl.compute(self.ctx, "indirect.glsl"))
+        program = self._decompose["indirect"]
+        grid = indirect.grid
+        scale = np.eye(4)
+        scale[:3, :3] = np.diag(1.0 / grid.cell)
+        scale[:3, 3] = -grid.lo / grid.cell
+        grid_from_world = scale @ np.linalg.inv(grid.world_from_box)
+        pixels = np.ascontiguousarray(pixels, dtype=np.int32).reshape(-1, 2)
+        out = np.zeros((2, len(pixels), 3), np.float32)
+        from .indirect.grid import MOST_NODES
+        from .indirect.transport import OFFSET
+        for begin in range(0, len(pixels), _MAX_GROUPS * _GROUP):
+            part = pixels[begin:begin + _MAX_GROUPS * _GROUP]
+            self._ensure_buffers(len(part), 8)
+            self._pixel_buffer.write(part.tobytes())
+            self._pixels = part.copy()
+            self._bind()
+            self._indirect_fields[1].bind_to_storage_buffer(4)
+            self._set_uniforms(program, medium, len(lights))
+            _set(program, "grid_from_world", grid_from_world.T.astype("f4").tobytes())
+            _set(program, "grid_shape", tuple(int(n) for n in grid.shape))
+            _set(program, "spacing", grid.spacing)
+            _set(program, "offset", OFFSET * grid.spacing)
+            _set(program, "most_nodes", MOST_NODES)
+            self._core_uniforms(program, indirect, medium, intensity)
+            program["pixel_count"] = len(part)
+            program.run(-(-len(part) // _GROUP))
+            records = np.frombuffer(self._out_buffer.read(size=len(part) * 32), np.float32).reshape(len(part), 2, 4)
+            out[:, begin:begin + len(part)] = records[..., :3].transpose(1, 0, 2)
+        return out
+
+    def _core_uniforms(self, program, indirect, medium: Medium, intensity: np.ndarray):
+        """indirect.glsl's cores (usdfog/indirect/nearfield.py) for these values."""
+        from .indirect.nearfield import TABLE
+        core = indirect.core
+        _set(program, "core_count", len(core))
+        if not len(core):
+            return
+        rho, sigma_t = medium.albedo, medium.extinction
+        weight = np.zeros((16, 4), np.float32)
+        position = np.zeros((16, 4), np.float32)
+        weight[:len(core), :3] = rho * rho * sigma_t / (4.0 * math.pi) * intensity[indirect.core_owner]
+        position[:len(core), :3] = core.position
+        _set(program, "core_position", position.tobytes())
+        _set(program, "core_weight", weight.tobytes())
+        _set(program, "core_table", indirect.table(sigma_t)[:TABLE].astype("f4").tobytes())
+        _set(program, "core_span", core.span)
+        _set(program, "core_reach", core.reach)
+        grid = indirect.grid
+        world_from_grid = grid.world_from_box.copy()
+        world_from_grid[:3, :3] = grid.world_from_box[:3, :3] * grid.cell[None, :]
+        world_from_grid[:3, 3] = grid.world_from_box[:3, :3] @ grid.lo + grid.world_from_box[:3, 3]
+        _set(program, "world_from_grid", world_from_grid.T.astype("f4").tobytes())
+
+    def surfaces(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """What the G-buffer holds at integer pixels (N, 2) as (x, y): whether a surface is hit, its
+        world position (N, 3), its unit normal as rasterised (N, 3; either side) and its diffuse
+        albedo kd (N, 3)."""
+        if self._gbuffer_data is None:
+            read = lambda t: np.frombuffer(t.read(), np.float32).reshape(self.height, self.width, 4)
+            self._gbuffer_data = (read(self._gbuffer[0]), read(self._gbuffer[1]))
+        position, normal = self._gbuffer_data
+        pixels = np.asarray(pixels, np.int64).reshape(-1, 2)
+        p, n = position[pixels[:, 1], pixels[:, 0]], normal[pixels[:, 1], pixels[:, 0]]
+        kd = np.array([m.kd for m in self.materials], np.float64)[n[:, 3].astype(np.int64)]
+        unit = n[:, :3] / np.maximum(np.linalg.norm(n[:, :3], axis=1, keepdims=True), 1e-30)
+        return p[:, 3] > 0.5, p[:, :3].astype(np.float64), unit.astype(np.float64), kd
+
+    def direct_light(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+        """Each emitter's direct light at world `points` (N, 3), per unit of its intensity
+        (shaders/points.glsl): (N, E, 4), rgb the fluence factor, or with `normals` (N, 3) the
+        irradiance factor of a surface facing that way, and w the light path's length in the fog (the
+        scene's box). Shadows as the renders have them."""
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        count, emitters = len(points), len(self._gpu.lights)
+        out = np.zeros((count, emitters, 4), np.float32)
+        if count == 0 or emitters == 0:
+            return out
+        if "points" not in self._decompose:
+            self._decompose["points"] = self._keep(gl.compute(self.ctx, "points.glsl"))
+        program = self._decompose["points"]
+        records = np.zeros((count, 2, 4), np.float32)
+        records[:, 0, :3] = points
+        if normals is not None:
+            records[:, 1, :3] = np.asarray(normals, np.float64).reshape(-1, 3)
+            records[:, 1, 3] = 1.0
+        chunk = min(_MAX_GROUPS * _GROUP, max(_GROUP, (64 << 20) // (16 * emitters)))   # <= 64 MiB out
+        self._lights_buffer.write(self._light_table(self._gpu.lights).tobytes())
+        self._set_uniforms(program, self._gpu.medium, emitters)
+        _set(program, "light_begin", 0)
+        _set(program, "light_end", emitters)
+        for begin in range(0, count, chunk):
+            part = records[begin:begin + chunk]
+            n = len(part)
+            points_buffer = self.ctx.buffer(part.tobytes())
+            out_buffer = self.ctx.buffer(reserve=n * emitters * 16)
+            try:
+                points_buffer.bind_to_storage_buffer(0)
+                self._lights_buffer.bind_to_storage_buffer(1)
+                out_buffer.bind_to_storage_buffer(3)
+                self._atlas.use(2)
+                program["point_count"] = n
+                program.run(-(-n // _GROUP))
+                out[begin:begin + n] = np.frombuffer(out_buffer.read(), np.float32).reshape(n, emitters, 4)
+            finally:
+                points_buffer.release()
+                out_buffer.release()
+        if not np.isfinite(out).all():
+            raise RenderError(f"{self._gpu.source}: the direct light at the indirect light's points is not finite")
+        return out
 
     def _dispatch(self, program, pixels, floats_per_pixel, lights, medium, steps=None, accumulate=False) -> np.ndarray:
         """Run march.glsl or decompose.glsl at `pixels`, in batches of lights that stay under
@@ -934,7 +1119,7 @@ class Renderer:
             _set(prog, "box_max", tuple(medium.box_max))
         _set(prog, "sigma_t", medium.extinction if medium else 0.0)
         _set(prog, "rho", medium.albedo if medium else 0.0)
-        _set(prog, "L_m", medium.ambient if medium else 0.0)
+        _set(prog, "L_m", medium.ambient_term if medium else 0.0)
 
     def release(self):
         for resource in reversed(self._resources):

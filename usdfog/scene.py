@@ -120,9 +120,16 @@ class Mesh:
     material: Material
 
 
+SCATTERING = ("single", "multiple")         # usdfog:scattering (schemas/schema.usda says what each renders)
+
+
 @dataclasses.dataclass(frozen=True)
 class Medium:
-    """A homogeneous fog box: `box_min`..`box_max` in the Volume's local space."""
+    """A homogeneous fog box: `box_min`..`box_max` in the Volume's local space.
+
+    `scattering` is the light transport its values are for: "single", single scattering plus the
+    thesis' ambient L_m for the light scattered more than once; "multiple", that light traced
+    (usdfog/indirect/, as a path tracer does), and `ambient` not rendered."""
 
     path: str
     extinction: float                      # sigma_t per scene unit
@@ -131,14 +138,28 @@ class Medium:
     world_from_box: np.ndarray             # 4x4 affine
     box_min: np.ndarray
     box_max: np.ndarray
+    scattering: str = "single"             # a key of SCATTERING
 
     @property
     def box_from_world(self) -> np.ndarray:
         return np.linalg.inv(self.world_from_box)
 
+    @property
+    def multiple(self) -> bool:
+        return self.scattering == "multiple"
+
+    @property
+    def ambient_term(self) -> float:
+        """The L_m the renderer adds: `ambient` with single scattering, none where multiple
+        scattering is traced (it stands for that light)."""
+        return 0.0 if self.multiple else self.ambient
+
     def with_values(self, extinction: float, albedo: float, ambient: float) -> "Medium":
         return dataclasses.replace(self, extinction=float(extinction), albedo=float(albedo),
                                    ambient=float(ambient))
+
+    def with_scattering(self, scattering: str) -> "Medium":
+        return dataclasses.replace(self, scattering=scattering)
 
 
 @dataclasses.dataclass(frozen=True)

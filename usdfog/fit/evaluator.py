@@ -70,6 +70,7 @@ class Evaluator:
     def __init__(self, problem: Problem, options: TrialOptions = TrialOptions()):
         self.problem, self.options = problem, options
         self.reused = False          # serving a later frame with what an earlier one built (rebind)
+        self._receivers = None       # (indirect model, its receivers at the problem's pixels)
         scene = problem.scene
         self.renderer = Renderer(scene, *problem.size)
         try:
@@ -109,6 +110,17 @@ class Evaluator:
     def lights_used(self) -> tuple[str, ...]:
         """The lights that reach any sample (the trials leave the others out)."""
         return tuple(self.problem.scene.lights[i].path for i in self.trials.active)
+
+    def stencil(self, sigma_t: float, rho: float):
+        """The indirect light at the problem's pixels around (sigma_t, rho) (indirect/stencil.py),
+        which the trials then add for media that trace multiple scattering."""
+        from ..indirect.stencil import Stencil
+        indirect = self.renderer.indirect(sigma_t)
+        if self._receivers is None or self._receivers[0] is not indirect:
+            self._receivers = (indirect, indirect.receivers(self.problem.pixels))
+        stencil = Stencil(indirect, self._receivers[1], sigma_t, rho)
+        self.trials.stencil = stencil
+        return stencil
 
     def radiance(self, medium: Medium | None, lights: tuple[Light, ...]) -> np.ndarray:
         """Linear radiance at the problem's pixels for these values."""

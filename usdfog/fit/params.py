@@ -139,16 +139,18 @@ class ParameterSpace:
         """The space of `scene`'s medium and `fit_lights`, valued at the stage. Working scales:
         sigma_t from the fog box (extinction_range), L_m `ambient_scale`, each light's emission
         `emission_scales[path]` where given (the brightness the target shows), else 1% of the
-        stage's; none depends on a value that may be 0."""
+        stage's; none depends on a value that may be 0. A medium that traces multiple scattering has
+        no L_m to fit (scene.Medium.ambient_term)."""
         params: list[Parameter] = []
         medium = scene.medium
         if medium is not None:
             scale, upper = extinction_range(medium)
             ext, alb, amb = medium_names(medium.path)
             params += [Parameter(ext, medium.extinction, 0.0, upper, "asinh", scale),
-                       Parameter(alb, medium.albedo, 0.0, 1.0, "linear", 0.5),
-                       Parameter(amb, medium.ambient, 0.0, max(AMBIENT_RANGE * ambient_scale, 10 * medium.ambient),
-                                 "asinh", ambient_scale)]
+                       Parameter(alb, medium.albedo, 0.0, 1.0, "linear", 0.5)]
+            if not medium.multiple:
+                params.append(Parameter(amb, medium.ambient, 0.0, max(AMBIENT_RANGE * ambient_scale, 10 * medium.ambient),
+                                        "asinh", ambient_scale))
         indices = tuple(i for i, l in enumerate(scene.lights) if l.path in fit_lights)
         for i in indices:
             light = scene.lights[i]
@@ -222,7 +224,8 @@ class ParameterSpace:
         """The medium and the lights the renderer takes, for physical parameter values."""
         medium = self.scene.medium
         if medium is not None:
-            medium = medium.with_values(*(values[n] for n in medium_names(medium.path)))
+            ext, alb, amb = medium_names(medium.path)
+            medium = medium.with_values(values[ext], values[alb], values.get(amb, 0.0 if medium.multiple else medium.ambient))
         lights = list(self.scene.lights)
         for i in self.fitted_lights:
             lights[i] = with_emission(lights[i], _emission(*(values[n] for n in emission_names(lights[i].path))))

@@ -7,6 +7,7 @@ that into the objective's residuals. Everything here is plain numpy and can be t
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -209,6 +210,12 @@ class Problem:
         floor = NOISE_FLOOR["hdr" if self.target.hdr else "ldr"]
         sigma = max(self.sample_noise, step_error, floor)
         return float((self.objective.alpha + self.objective.beta) * 3 * (3 * sigma) ** 2)
+
+    def with_scattering(self, scattering: str) -> "Problem":
+        """The same problem for a medium whose values are for `scattering` (scene.Medium)."""
+        other = copy.copy(self)
+        other.scene = dataclasses.replace(self.scene, medium=self.scene.medium.with_scattering(scattering))
+        return other
 
     def space(self, emission_scales: dict[str, float] | None = None) -> ParameterSpace:
         """The fit's parameters at the stage's values (params.ParameterSpace), L_m at ambient_scale."""

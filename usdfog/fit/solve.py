@@ -34,6 +34,8 @@ from ..scene import Light, Medium
 
 STARTS = ("scan", "stage")
 MAX_ROUNDS = 3               # determinacy rounds at the solution (hold, refit, re-test)
+MAX_CENTRES = 4              # stencils of the indirect light a fit may move through
+MULTIPLE_DEPTH = 0.02        # optical depth across the image's fog below which auto does not trace multiple scattering
 
 STATUS = {   # status -> message; formatted with the fit's numbers
     "converged": "{method} reached an objective of {final:.3g}, within the {threshold:.3g} that the "
@@ -132,6 +134,25 @@ class Prior:
 
 
 @dataclasses.dataclass(frozen=True)
+class Scattering:
+    """The transport a fit's values are for (scene.SCATTERING), why, and the indirect light's
+    stencils the trials read (indirect/stencil.py; none where it was not traced)."""
+
+    model: str
+    reason: str
+    stencils: tuple = ()
+
+    def to_json(self) -> dict:
+        out = {"model": self.model, "why": self.reason}
+        if self.stencils:
+            indirect = self.stencils[-1].indirect
+            out.update(grid=indirect.grid.describe(), surfels=len(indirect.surfels),
+                       stencils=[s.describe() for s in self.stencils],
+                       solves=sum(s.solves for s in self.stencils))
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
 class FitResult:
     x: dict[str, object]             # USD attribute -> value, for what the patterns determine
     parameters: dict[str, float]     # every parameter's physical value at the solution
@@ -151,6 +172,7 @@ class FitResult:
     candidates: int                  # starts the scan found
     uncertainty: dict[str, "Uncertainty"]    # per determined parameter, from the target's noise
     residual_noise: float            # the residuals' mean noise variance there (a Prior's `noise`)
+    scattering: "Scattering | None" = None   # the transport the values are for, and how it was fitted
 
     @property
     def converged(self) -> bool:
@@ -239,6 +261,9 @@ class _Fit:
         self.threshold = problem.threshold(evaluator.step_error)
         self.held: dict[str, Held] = {}
         self.candidates = 0
+        self.limits: dict[str, tuple[float, float]] = {}     # the stencil's, once multiple scattering is fitted
+        self.stencils: list = []
+        self.scattering, self.scattering_reason = "single", ""
 
     def run(self) -> FitResult:
         started = time.perf_counter()
@@ -250,6 +275,11 @@ class _Fit:
         try:
             f0 = self.trials.objective(stage)
             space, outcome = self._start_and_polish(stage)
+            self.scattering, trace = self._scattering(space)
+            if self.scattering == "multiple":
+                space, outcome = self._multiple(space, trace)
+                stage = self.problem.space()
+                self.stage_values = {**stage.values(), **{n: v for n, v in self.stage_values.items() if n in stage.names}}
             if options.determinacy:
                 space, outcome, sigma, noise = self._settle(space, outcome)
             final = outcome.fun if self.trials.prior is None else self.trials.objective(space)
@@ -262,17 +292,84 @@ class _Fit:
         stage_kept = {n for n, h in self.held.items() if h.kept == "stage"}
         message = STATUS[status].format(method=options.method, final=final, threshold=self.threshold,
                                         max_evals=options.max_evals)
+        written = _attributes(stage, values, medium, lights, stage_kept)
+        if medium is not None and medium.multiple:
+            # What a renderer of multiple scattering needs: no ambient, and the transport said.
+            written[f"{medium.path}.usdfog:ambient"] = 0.0
+            written[f"{medium.path}.usdfog:scattering"] = "multiple"
         return FitResult(
             x=_attributes(stage, values, medium, lights, set(self.held)), parameters=values, held=dict(self.held),
-            written=_attributes(stage, values, medium, lights, stage_kept), objective=float(final),
+            written=written, objective=float(final),
             initial_objective=float(f0), threshold=self.threshold, evaluations=self.trials.count, status=status,
             message=message, history=tuple(self.trials.history), seconds=time.perf_counter() - started,
-            medium=medium, lights=lights, candidates=self.candidates, uncertainty=sigma, residual_noise=noise)
+            medium=medium, lights=lights, candidates=self.candidates, uncertainty=sigma, residual_noise=noise,
+            scattering=Scattering(self.scattering, self.scattering_reason, tuple(self.stencils)))
+
+    def _scattering(self, space: ParameterSpace) -> tuple[str, bool]:
+        """The transport the values are fitted for (usdfog:fit:scattering, or `--scattering`), whether
+        the trials trace the multiply scattered light, and in `self.scattering_reason` what chose
+        them: auto fits for multiple scattering, and traces it unless the fog the image shows is
+        too thin to scatter light twice (MULTIPLE_DEPTH across), where single scattering with no
+        ambient is what a path tracer renders."""
+        choice = self.problem.settings.scattering
+        medium = self.problem.scene.medium
+        if medium is None:
+            self.scattering_reason = "no fog"
+            return "single", False
+        if choice == "single":
+            self.scattering_reason = "usdfog:fit:scattering single: the thesis' single scattering plus ambient L_m"
+            return "single", False
+        if choice == "multiple":
+            self.scattering_reason = "usdfog:fit:scattering multiple: multiple scattering traced, as path tracers render it"
+            return "multiple", True
+        from ..indirect.grid import Grid
+        sigma_t = space.values()[medium_names(medium.path)[0]]
+        grid = Grid.for_scene(self.problem.scene, sigma_t=sigma_t or None)
+        depth = sigma_t * float(np.linalg.norm(grid.edges @ np.asarray(grid.shape, float)))
+        if depth < MULTIPLE_DEPTH:
+            self.scattering_reason = (f"auto: the fog is {depth:.2g} optical depths across what the image shows, "
+                                      "too thin to scatter light twice: single scattering with no ambient, as "
+                                      "path tracers render it")
+            return "multiple", False
+        self.scattering_reason = (f"auto: the fog is {depth:.2g} optical depths across what the image shows; "
+                                  "multiple scattering traced, as path tracers render it")
+        return "multiple", True
+
+    def _multiple(self, space: ParameterSpace, trace: bool) -> tuple[ParameterSpace, Outcome]:
+        """From the fast fit's values (single scattering plus L_m), the values for a medium that
+        traces multiple scattering, with no L_m. With `trace`, the trials add the indirect light's
+        stencil (indirect/stencil.py) around the current extinction and albedo, the optimiser stays
+        inside it, and the stencil moves to where the optimiser ended until it ends well inside
+        (MAX_CENTRES stencils at most)."""
+        values = space.values()
+        self.problem = self.problem.with_scattering("multiple")
+        self.trials.problem = self.problem
+        ext, alb, _ = medium_names(self.problem.scene.medium.path)
+        space = self._scaled(values).with_values(values)
+        if not trace:
+            return self._polish(space)
+        outcome = None
+        for _ in range(MAX_CENTRES):
+            stencil = self.evaluator.stencil(values[ext], values[alb])
+            self.stencils.append(stencil)
+            self.limits = {ext: stencil.bounds[:2], alb: stencil.bounds[2:]}
+            space, outcome = self._polish(space)
+            values = space.values()
+            if stencil.inside(values[ext], values[alb]):
+                break
+        return space, outcome
 
     def _polish(self, space: ParameterSpace) -> tuple[ParameterSpace, Outcome]:
-        """The optimiser from `space`'s values; the space moved to where it ended."""
+        """The optimiser from `space`'s values, within `self.limits` (the stencil's box, where one
+        is set); the space moved to where it ended."""
         o = self.options
-        outcome = self.method(self.trials.residual_function(space), space.initial(), space.bounds(),
+        lo, hi = (b.copy() for b in space.bounds())
+        for k, p in enumerate(space.varying):
+            if p.name in self.limits:
+                a, b = self.limits[p.name]
+                lo[k], hi[k] = max(lo[k], p.to_internal(a)), min(hi[k], p.to_internal(b))
+        bounds = (lo, hi)
+        outcome = self.method(self.trials.residual_function(space), space.initial(), bounds,
                               max_evals=max(self.trials.left, 1), step=o.step, xatol=o.xatol, fatol=o.fatol,
                               good_enough=self.threshold, jacobian=self.trials.jacobian_function(space))
         if outcome.ended != "done":

@@ -84,6 +84,9 @@ class Trials:
         if self.mode == "table":
             self.table = SigmaTable.build(parts.sigma, self.per_light(parts.table), self.per_light(parts.slope),
                                           sigma_scale)
+        # The indirect light for media that trace multiple scattering (indirect/stencil.py): radiance
+        # per unit of each scene light's radiant intensity near the stencil's centre; set by the fit.
+        self.stencil = None
 
     def per_light(self, per_emitter: np.ndarray) -> np.ndarray:
         """(P, E, ...) per unit of each emitter's intensity -> (P, L, ...) per unit of each active
@@ -113,7 +116,7 @@ class Trials:
         """`radiance` and `jacobian` at one point, from the terms they share (the fit's analytic
         Jacobian trials need both)."""
         p = self.parts
-        sigma_t, rho, L_m = (medium.extinction, medium.albedo, medium.ambient) if medium else (0.0, 0.0, 0.0)
+        sigma_t, rho, L_m = (medium.extinction, medium.albedo, medium.ambient_term) if medium else (0.0, 0.0, 0.0)
         emitted, intensity = self._intensities(lights)                                           # (E, 3), (L, 3)
         surface = p.surface * np.exp(-sigma_t * p.surface_path)[..., None]                       # (P, E, 3)
         sums, slope = self.inscatter_sums(sigma_t), self.inscatter_slope(sigma_t)                # (P, L, 3)
@@ -123,14 +126,33 @@ class Trials:
                       + np.einsum("plc,lc->pc", rho * (sums + sigma_t * slope), intensity)
                       + (rho * L_m * p.path_in_fog * fog_decay)[:, None])
         J[:, :, 1] = np.einsum("plc,lc->pc", sigma_t * sums, intensity) + (L_m * (1.0 - fog_decay))[:, None]
-        J[:, :, 2] = (rho * (1.0 - fog_decay))[:, None]
+        if not (medium is not None and medium.multiple):
+            J[:, :, 2] = (rho * (1.0 - fog_decay))[:, None]
         per_unit = self.per_light(surface) + rho * sigma_t * sums                                # (P, L, 3)
         column = {int(i): k for k, i in enumerate(self.active)}
         for a, i in enumerate(fitted):
             if i in column:
                 for c in range(3):
                     J[:, c, 3 + 3 * a + c] = lights[i].geometry_factor * per_unit[:, column[i], c]
-        return self._radiance(surface, emitted, sums, intensity, sigma_t, rho, L_m), J
+        radiance = self._radiance(surface, emitted, sums, intensity, sigma_t, rho, L_m)
+        indirect = self._indirect(medium)
+        if indirect is not None:
+            unit, d_sigma, d_rho = indirect                                                      # (P, scene lights, 3)
+            scene_intensity = np.array([l.radiant_intensity for l in lights]).reshape(-1, 3)
+            radiance += np.einsum("plc,lc->pc", unit, scene_intensity)
+            J[:, :, 0] += np.einsum("plc,lc->pc", d_sigma, scene_intensity)
+            J[:, :, 1] += np.einsum("plc,lc->pc", d_rho, scene_intensity)
+            for a, i in enumerate(fitted):
+                for c in range(3):
+                    J[:, c, 3 + 3 * a + c] += lights[i].geometry_factor * unit[:, i, c]
+        return radiance, J
+
+    def _indirect(self, medium: Medium | None):
+        """The stencil's radiance per unit intensity and its derivatives, for a medium that traces
+        multiple scattering (None otherwise, or without fog)."""
+        if self.stencil is None or medium is None or not medium.multiple or medium.extinction <= 0:
+            return None
+        return self.stencil(medium.extinction, medium.albedo)
 
     def _intensities(self, lights: tuple[Light, ...]) -> tuple[np.ndarray, np.ndarray]:
         """The radiant intensities for the scene's `lights` of each emitter (E, 3) and of each
@@ -141,11 +163,16 @@ class Trials:
 
     def radiance(self, medium: Medium | None, lights: tuple[Light, ...]) -> np.ndarray:
         p = self.parts
-        sigma_t, rho, L_m = (medium.extinction, medium.albedo, medium.ambient) if medium else (0.0, 0.0, 0.0)
+        sigma_t, rho, L_m = (medium.extinction, medium.albedo, medium.ambient_term) if medium else (0.0, 0.0, 0.0)
         emitted, intensity = self._intensities(lights)
         surface = p.surface * np.exp(-sigma_t * p.surface_path)[..., None]            # (P, E, 3)
         sums = self.inscatter_sums(sigma_t) if sigma_t != 0 else None
-        return self._radiance(surface, emitted, sums, intensity, sigma_t, rho, L_m)
+        radiance = self._radiance(surface, emitted, sums, intensity, sigma_t, rho, L_m)
+        indirect = self._indirect(medium)
+        if indirect is not None:
+            scene_intensity = np.array([l.radiant_intensity for l in lights]).reshape(-1, 3)
+            radiance += np.einsum("plc,lc->pc", indirect[0], scene_intensity)
+        return radiance
 
     def _radiance(self, surface, emitted, sums, intensity, sigma_t, rho, L_m) -> np.ndarray:
         L = np.einsum("plc,lc->pc", surface, emitted)

@@ -41,6 +41,7 @@ FOG_PROPERTIES = {  # name: (low, high) of the valid range
     "usdfog:albedo": (0.0, 1.0),
     "usdfog:ambient": (0.0, math.inf),
 }
+FOG_SCATTERING = "usdfog:scattering"     # the transport the values are for (scene.SCATTERING)
 SPHERE_SEGMENTS = (48, 24)      # longitude x latitude of tessellated Sphere gprims
 CYLINDER_SEGMENTS = 48
 
@@ -768,7 +769,8 @@ class _Reader:
         prim = fog[0]
         where = str(prim.GetPath())
         with self.reading(where):
-            _check_namespace(prim, "usdfog:", FOG_API, FOG_PROPERTIES)
+            _check_namespace(prim, "usdfog:", FOG_API, (*FOG_PROPERTIES, FOG_SCATTERING))
+            scattering = str(self.get(prim.GetAttribute(FOG_SCATTERING), required=True))   # allowedTokens checked
             values = {}
             for name, (low, high) in FOG_PROPERTIES.items():
                 value = self.number(prim.GetAttribute(name))
@@ -787,7 +789,7 @@ class _Reader:
         _float32(world, where, "transform")
         _float32(extent, where + ".extent", "the fog box")
         return Medium(where, values["usdfog:extinction"], values["usdfog:albedo"], values["usdfog:ambient"],
-                      world, extent[0].copy(), extent[1].copy())
+                      world, extent[0].copy(), extent[1].copy(), scattering)
 
 
 # -- tessellation of implicit gprims (local space, outward normals, counter-clockwise) --------------
@@ -930,6 +932,7 @@ def _fit_settings(stage: Usd.Stage, trap) -> FitSettings | None:
                          "it takes one")
     lights = targets("usdfog:fit:lights")
     objective = str(value("usdfog:fit:objective"))     # _read checks it against the schema's allowedTokens
+    scattering = str(value("usdfog:fit:scattering"))
     colorspace = str(value("usdfog:fit:targetColorSpace") or "")
     problem = _diagnostic(trap)
     if problem:
@@ -946,7 +949,8 @@ def _fit_settings(stage: Usd.Stage, trap) -> FitSettings | None:
     return FitSettings(
         path=where, target=target, target_colorspace=colorspace, camera=cameras[0] if cameras else None,
         scene_resolution=None if resolution == (0, 0) else resolution,
-        alpha=alpha, beta=beta, objective=objective, lights=tuple(lights), patterns=tuple(patterns))
+        alpha=alpha, beta=beta, objective=objective, scattering=scattering, lights=tuple(lights),
+        patterns=tuple(patterns))
 
 
 def _anchor(attr: Usd.Attribute, path: str) -> str:

@@ -183,7 +183,7 @@ def remove_pattern(stage_path, name: str, layer=None) -> str:
 
 @_locked
 def configure(stage_path, *, layer=None, target=None, colorspace=None, camera=None, scene_resolution=None,
-              alpha=None, beta=None, objective=None, lights=None) -> str:
+              alpha=None, beta=None, objective=None, scattering=None, lights=None) -> str:
     """Author the /UsdFogFit settings that are given (others are left as they are)."""
     edit, path, new = _edit_layer(stage_path, layer)
     composed = _composed(stage_path, layer, new)
@@ -215,6 +215,8 @@ def configure(stage_path, *, layer=None, target=None, colorspace=None, camera=No
         _set(settings, "usdfog:fit:beta", _F.Float, float(beta))
     if objective is not None:
         _set(settings, "usdfog:fit:objective", _F.Token, objective)
+    if scattering is not None:
+        _set(settings, "usdfog:fit:scattering", _F.Token, scattering)
     if lights is not None:
         _set_targets(settings, "usdfog:fit:lights", lights)
     _save(edit, path, new)
@@ -229,7 +231,7 @@ def _dot_relative(relative: str) -> str:
 # -- the fit's override layer -----------------------------------------------------------------------
 
 # The fitted attributes' schema types; anything else the fit writes is a float.
-_FIT_TYPES = {"inputs:color": _F.Color3f}
+_FIT_TYPES = {"inputs:color": _F.Color3f, "usdfog:scattering": _F.Token}
 
 
 def _vt(value):
@@ -354,11 +356,14 @@ def fit_layer(stage: Usd.Stage, frames: dict[float | None, dict[str, dict[str, o
             spec = Sdf.CreatePrimInLayer(layer, where(prim_path))
             for name, values in attrs.items():
                 type_name = _FIT_TYPES.get(name, _F.Float)
+                time, value = next(iter(values.items()))
+                if type_name == _F.Token:      # uniform: one value for every frame
+                    Sdf.AttributeSpec(spec, name, type_name, Sdf.VariabilityUniform).default = value
+                    continue
                 convert = (lambda v: Gf.Vec3f(*v)) if type_name == _F.Color3f else float
                 attr_spec = Sdf.AttributeSpec(spec, name, type_name)
                 source = prim.GetAttribute(name) if prim else None
                 samples = source.GetTimeSamples() if source else []
-                time, value = next(iter(values.items()))
                 if (samples or sequence) and time is not None:
                     for t in samples:
                         layer.SetTimeSample(attr_spec.path, t, source.Get(t))

@@ -1,0 +1,264 @@
+"""The indirect light (usdfog/indirect/): multiple scattering in the fog and the light surfaces and fog
+pass each other, against independent integrals, its own fixed point, the GL pass, and Mitsuba 3's
+multiple scattering; and the fits it serves (`usdfog:scattering` multiple)."""
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy import integrate, special
+
+from usdfog import pathtrace
+from usdfog.emitters import fibonacci_sphere
+from usdfog.indirect.grid import Grid
+from usdfog.indirect.kernels import Convolution, cell_kernels
+from usdfog.indirect.nearfield import first_scattering
+from usdfog.indirect.surfels import Surfels
+from usdfog.indirect.transport import solve
+from usdfog.render import Renderer, RenderOptions
+from usdfog.usd.read import read_scene
+
+from conftest import camera_usda, fog_usda, quad_usda, sphere_light_usda
+from fitting import REPO, run
+
+
+def _grid(shape=(9, 7, 8), cell=(0.5, 0.5, 0.5), lo=(-2.0, -1.5, -2.0)):
+    return Grid(np.eye(4), np.asarray(lo, float), np.asarray(cell, float), shape)
+
+
+@pytest.mark.parametrize("sigma_t", [0.0, 0.3, 2.0])
+def test_the_cell_kernels_integrate_the_point_kernel_over_the_grid(sigma_t):
+    """Summed over every cell, W0 seen from the centre cell is the integral of exp(-sigma_t r) / r^2 over
+    the grid's box: along each direction (1 - exp(-sigma_t R)) / sigma_t, R the distance to the box's
+    boundary (an independent quadrature: 20000 directions)."""
+    grid = _grid(shape=(9, 9, 9))
+    W0, W1 = cell_kernels(grid, sigma_t)
+    centre = np.array(grid.shape) // 2
+    window = tuple(slice(n - 1 - c, 2 * n - 1 - c) for n, c in zip(grid.shape, centre))
+    summed = W0[window].sum()
+    directions = fibonacci_sphere(20000)
+    half = grid.cell * np.asarray(grid.shape) / 2
+    R = np.min(half / np.maximum(np.abs(directions), 1e-12), axis=1)
+    radial = R if sigma_t == 0 else -np.expm1(-sigma_t * R) / sigma_t
+    exact = 4 * math.pi * radial.mean()
+    # Measured: within 0.03% (the midpoint rule's error far from the centre, the directions' here).
+    assert summed == pytest.approx(exact, rel=2e-3)
+    # The flux kernel is odd: seen from the centre of a symmetric grid it sums to nothing.
+    assert np.abs(W1[window].sum(axis=(0, 1, 2))).max() < 1e-9 * summed
+
+
+def test_the_convolution_is_the_direct_sum():
+    """The FFT convolution against the sum over cells, at every cell, for a random source."""
+    grid = _grid()
+    conv = Convolution(grid, 0.4)
+    rng = np.random.default_rng(1)
+    source = rng.random(grid.shape)
+    W0, W1 = cell_kernels(grid, 0.4)
+    n = np.array(grid.shape)
+    direct = np.zeros(grid.shape)
+    flux = np.zeros((3,) + grid.shape)
+    for a in np.ndindex(grid.shape):
+        for b in np.ndindex(grid.shape):
+            index = tuple(np.array(a) - np.array(b) + n - 1)
+            direct[a] += W0[index] * source[b]
+            flux[(slice(None),) + a] += W1[index] * source[b]
+    spectrum = conv.spectrum(source[None])
+    assert np.allclose(conv.fluence(spectrum)[0], direct, rtol=1e-5)
+    assert np.allclose(conv.flux(spectrum)[:, 0], flux, atol=1e-5 * np.abs(flux).max())
+
+
+def test_the_orders_sum_to_the_transport_equations_solution():
+    """phi = K * (rho sigma_t / (4 pi) (phi_0 + phi)) solved directly (dense matrix) against the orders'
+    sum at three albedos: the orders are exact in the albedo."""
+    grid = _grid(shape=(5, 4, 5), cell=(0.6, 0.6, 0.6))
+    sigma_t = 0.7
+    conv = Convolution(grid, sigma_t)
+    rng = np.random.default_rng(2)
+    phi0 = rng.random((1, 1, grid.count))
+    orders = solve(conv, phi0, Surfels.none(), None, None, rho_max=1.0, tolerance=1e-9)
+    W0, _ = cell_kernels(grid, sigma_t)
+    n = np.array(grid.shape)
+    cells = list(np.ndindex(grid.shape))
+    K = np.array([[W0[tuple(np.array(a) - np.array(b) + n - 1)] for b in cells] for a in cells])
+    for rho in (0.3, 0.8, 1.0):
+        a1 = rho * sigma_t / (4 * math.pi)
+        exact = np.linalg.solve(np.eye(len(cells)) - a1 * K, a1 * K @ phi0.ravel())
+        phi, _, _ = orders.fields(rho)
+        assert np.allclose(phi.ravel(), exact, rtol=2e-4), rho
+
+
+@pytest.mark.parametrize("sigma_t", [0.0, 0.2, 1.5])
+def test_the_first_scattering_near_a_lamp_is_the_volume_integral(sigma_t):
+    """nearfield.first_scattering (the bipolar form) against the volume integral in spherical
+    coordinates about the receiver, by scipy's nquad."""
+    R = 1.0
+    from usdfog.indirect.nearfield import taper
+    for r in (0.3, 1.0, 2.5):
+        def integrand(s, mu):   # source at distance s from the receiver, direction cosine mu to the lamp
+            r1 = math.sqrt(max(r * r + s * s - 2 * r * s * mu, 1e-300))
+            return 2 * math.pi * taper(r1, R) * math.exp(-sigma_t * (r1 + s)) / (r1 * r1)
+        value, _ = integrate.nquad(integrand, [[0, r + R], [-1, 1]], opts=[{"points": [r], "limit": 200}, {"limit": 200}])
+        expected = sigma_t / (4 * math.pi) * value
+        assert first_scattering(np.array([r]), R, sigma_t)[0] == pytest.approx(expected, rel=2e-3, abs=1e-12)
+
+
+# -- the scene: a point light above the view in a fog box ------------------------------------------
+
+CAMERA = dict(translate=(0, 0, 8), focal=50)
+
+
+def _box_scene(stage_file, tau, half=2.0, lamp=(0, 2.4, 0.5), body=""):
+    light = sphere_light_usda("Lamp", lamp, 400, extra="bool inputs:normalize = 1")
+    scene = read_scene(stage_file(camera_usda(**CAMERA) + light + body
+                                  + fog_usda(tau / 4, 0.9, 0.0, (-half,) * 3, (half,) * 3)))
+    return dataclasses.replace(scene, medium=scene.medium.with_scattering("multiple"))
+
+
+def test_the_gl_pass_is_what_the_trials_read(stage_file):
+    """shaders/indirect.glsl against the CPU's Receivers (what a fit's trials read), a ground and a
+    wall in the fog and the lamp's core in closed form, to float32 precision."""
+    ground = quad_usda("Ground", [(-5, -1.5, -5), (5, -1.5, -5), (5, -1.5, 5), (-5, -1.5, 5)], color=(0.5, 0.4, 0.3))
+    scene = _box_scene(stage_file, 1.0, half=4.0, lamp=(0, 1.7, 1.5), body=ground)
+    with Renderer(scene, 40, 28) as renderer:
+        ys, xs = np.mgrid[0:28, 0:40]
+        pixels = np.stack([xs.ravel(), ys.ravel()], 1)
+        gl = renderer.indirect_radiance(pixels).sum(axis=0)
+        medium = scene.medium
+        indirect = renderer.indirect(medium.extinction)
+        assert len(indirect.core) == 1 and len(indirect.surfels) > 0
+        receivers = indirect.receivers(pixels)
+        per_unit = receivers.radiance(indirect.solve(medium.extinction, medium.albedo).fields(medium.albedo),
+                                      medium.extinction, medium.albedo)
+    cpu = np.einsum("plc,lc->pc", per_unit, np.array([l.radiant_intensity for l in scene.lights]))
+    assert np.abs(gl - cpu).max() <= 1e-5 * np.abs(cpu).max()
+    assert cpu.min() >= 0 and cpu.max() > 0
+
+
+@pytest.mark.parametrize("tau", [0.1, 1.0, 5.0])
+def test_a_fog_box_lit_by_a_point_light_is_the_path_tracers_multiple_scattering(stage_file, tau):
+    """usdfog's render with multiple scattering against Mitsuba 3 (volpath, max_depth 64): a fog box of
+    optical depth tau across, lit by a point light just above it (inside fog, a path tracer's samples
+    near a point light have unbounded variance: one render's mean then scatters by several per cent),
+    whole-image means. Measured: +0.0%, +0.0%, +1.8% (single scattering alone: -5%, -38%, -64%)."""
+    scene = _box_scene(stage_file, tau)
+    with Renderer(scene, 48, 32, RenderOptions(tolerance=0.03)) as renderer:
+        ours = renderer.render().reshape(16, 2, 24, 2, 3).mean(axis=(1, 3)).mean()
+    # Four seeds of 2048 samples: their means agree within 0.5%.
+    reference = np.mean([pathtrace.render(scene, 24, 16, spp=2048, max_depth=64, seed=s).mean() for s in range(4)])
+    print(f"tau {tau}: usdfog {ours:.5f}, Mitsuba {reference:.5f} ({ours / reference - 1:+.2%})")
+    assert ours == pytest.approx(float(reference), rel=0.03)
+
+
+def _infinite_medium_collided(r, sigma_t, albedo):
+    """The collided fluence per unit source power of an isotropic point source in an infinite medium of
+    isotropic scattering, exact: G0(k) = atan(k / sigma_t) / k is the uncollided point kernel's Fourier
+    transform, G = G0 / (1 - albedo sigma_t G0) the whole fluence's, and G(r) = 1 / (2 pi^2 r) integral
+    k sin(k r) G(k) dk (Case, de Hoffmann & Placzek; scipy's oscillatory quad)."""
+    def collided(k):
+        if k <= 0:          # k G_c(k) -> 0 (G_c is finite at k = 0 for albedo < 1)
+            return 0.0
+        g0 = math.atan(k / sigma_t) / k
+        return k * (g0 / (1 - albedo * sigma_t * g0) - g0)
+    return np.array([integrate.quad(collided, 0, np.inf, weight="sin", wvar=x, limlst=200)[0] / (2 * math.pi ** 2 * x)
+                     for x in r])
+
+
+@pytest.mark.parametrize("tau, half", [(0.1, 400.0), (5.0, 40.0)])
+def test_a_point_light_in_unbounded_fog_is_the_exact_multiple_scattering(stage_file, tau, half):
+    """A point light inside a fog box reaching 10 and more optical depths beyond the view (unbounded, in
+    effect): the multiply scattered light at every pixel against the exact infinite-medium solution,
+    rho sigma_t I integral exp(-sigma_t t) G_c(|x(t) - light|) dt; the whole image's mean (single
+    scattering, exact in usdfog, added to both) within 3%. Measured: -2.3% and -1.8%; at tau 1 usdfog's
+    is 7% below (benchmarks/multiple.py: the second scattering near the lamp, finer than its grid)."""
+    scene = _box_scene(stage_file, tau, half=half, lamp=(0, 1.7, 1.5))
+    sigma_t, albedo = scene.medium.extinction, scene.medium.albedo
+    W, H = 32, 22
+    with Renderer(scene, W, H) as renderer:
+        ys, xs = np.mgrid[0:H, 0:W]
+        pixels = np.stack([xs.ravel(), ys.ravel()], 1)
+        ours = renderer.indirect_radiance(pixels).sum(axis=0)[:, 0]
+        single = renderer.render(medium=scene.medium.with_scattering("single"))[..., 0].ravel()
+    from usdfog import camera as cam
+    light = scene.lights[0]
+    radii = np.geomspace(1e-4, 60 / sigma_t, 300)
+    table = np.log(_infinite_medium_collided(radii, sigma_t, albedo))
+    origins, directions = cam.primary_rays(scene.camera, W, H, pixels + 0.5)
+    exact = np.zeros(len(origins))
+    for i, (o, d) in enumerate(zip(origins, directions)):
+        b = np.dot(light.position - o, d)
+        h = np.linalg.norm(o + b * d - light.position)
+        theta = np.linspace(np.arctan(-b / h), np.arctan((30 / sigma_t - b) / h), 4001)   # equiangular
+        t = b + h * np.tan(theta)
+        G = np.exp(np.interp(np.log(np.hypot(h, t - b)), np.log(radii), table))
+        exact[i] = integrate.trapezoid(np.exp(-sigma_t * t) * G * h / np.cos(theta) ** 2, theta)
+    exact *= albedo * sigma_t * light.radiant_intensity[0]
+    total = (single + ours).mean() / (single + exact).mean() - 1
+    print(f"tau {tau}: multiple scattering {ours.mean():.5f} against {exact.mean():.5f}; image mean {total:+.2%}")
+    assert abs(total) < 0.03
+
+
+def _fit_stage(tmp_path, capsys, scattering):
+    """The street example at 120x80 with its target rendered with multiple scattering from the truth."""
+    from fitting import setup
+    truth = """over "World" {
+    over "Lights" {
+        over "LampLeft" {
+            float inputs:intensity = 420
+            color3f inputs:color = (1, 0.55, 0.3)
+        }
+    }
+    over "Fog" {
+        float usdfog:extinction = 0.09
+        float usdfog:albedo = 0.75
+        float usdfog:ambient = 0
+        uniform token usdfog:scattering = "multiple"
+    }
+}
+"""
+    stage = setup(tmp_path, "street_lamps", truth, capsys)
+    code, _, err = run(capsys, "pattern", "settings", stage, "--scattering", scattering)
+    assert code == 0, err
+    return stage
+
+
+def test_a_fit_for_multiple_scattering_recovers_the_values_that_made_the_target(tmp_path, capsys):
+    """A target rendered with multiple scattering, fitted with it: the values within 1%, the layer says
+    the transport, writes no ambient, and usdfog renders it with multiple scattering again."""
+    from fitting import emissions, fit, medium
+    from test_fit import _lamp_patterns
+    stage = _fit_stage(tmp_path, capsys, "multiple")
+    _lamp_patterns(capsys, stage)
+    result = fit(capsys, stage)
+    assert result["model"]["scattering"]["model"] == "multiple"
+    assert result["model"]["scattering"]["solves"] >= 3
+    out = tmp_path / "street_lamps.fogfit.usda"
+    fitted = read_scene(stage, layers=[out])
+    assert fitted.medium.scattering == "multiple" and fitted.medium.ambient == 0.0
+    assert medium(stage, [out])[:2] == pytest.approx([0.09, 0.75], rel=0.01)
+    assert emissions(stage, [out])["/World/Lights/LampLeft"] == pytest.approx(
+        emissions(stage, [tmp_path / "truth.usda"])["/World/Lights/LampLeft"], rel=0.01)
+    assert result["status"] == "converged"
+
+
+def test_auto_traces_no_multiple_scattering_in_fog_too_thin_for_it(tmp_path, capsys):
+    """auto in fog of optical depth about 0.01 across: single scattering with no ambient, said so."""
+    from fitting import fit, setup
+    from test_fit import _lamp_patterns
+    truth = """over "World" {
+    over "Fog" {
+        float usdfog:extinction = 0.0002
+        float usdfog:ambient = 0
+    }
+}
+"""
+    stage = setup(tmp_path, "street_lamps", truth, capsys)
+    code, _, err = run(capsys, "pattern", "settings", stage, "--scattering", "auto")
+    assert code == 0, err
+    _lamp_patterns(capsys, stage)
+    result = fit(capsys, stage)
+    scattering = result["model"]["scattering"]
+    assert scattering["model"] == "multiple" and "too thin to scatter light twice" in scattering["why"]
+    assert "solves" not in scattering
+    assert read_scene(stage, layers=[tmp_path / "street_lamps.fogfit.usda"]).medium.ambient == 0.0

@@ -1,0 +1,189 @@
+"""The indirect light of one scene, on the renderer that renders its direct light.
+
+`Indirect(renderer)` builds, once, what does not depend on the fitted values: the grid, the surfels,
+and every emitter's direct light at both (the GPU, render.Renderer.direct_light), with its light
+path's length in the fog so that any sigma_t's transmittance is a product. `solve(sigma_t,
+rho_max)` then gives the orders of transport.py for every scene light per unit of its radiant
+intensity, and `Receivers` turn fields into radiance at pixels:
+
+    L_indirect = rho sigma_t / (4 pi) integral T(x_o, x_t) phi(x_t) dt           (the view ray in the fog)
+               + T(x_o, x_s) kd / pi (phi_v / 4 + n . F_v / 2)(x_s)                 (the surface it meets)
+
+the second the diffuse reflection of the light the fog scatters onto the surface the pixel shows
+(its specular part is left out). The view integral is the midpoint rule at about two nodes per
+cell, reading the field by trilinear interpolation: what the renders and the fits' trials both
+evaluate, so that they agree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from scipy import sparse
+
+from .. import camera as cam
+from .grid import MAX_CELLS, Grid, ray_nodes
+from .kernels import Convolution
+from .nearfield import Core, view as core_view
+from .surfels import Surfels
+from .transport import OFFSET, Orders, SurfelMaps, solve
+
+SUBSAMPLES = 2              # per axis: a cell's direct fluence is the mean of 2^3 points
+RESERVE = 2.0               # a grid serves extinctions within this factor of the one it was placed for
+
+
+class Indirect:
+    """What the indirect light of `renderer.scene` needs, built once (module docstring)."""
+
+    def __init__(self, renderer, sigma_t: float | None = None, max_cells: int = MAX_CELLS):
+        scene = renderer.scene
+        self.renderer, self.scene, self.sigma_t = renderer, scene, sigma_t
+        self.grid = Grid.for_scene(scene, max_cells, sigma_t)
+        self.surfels = Surfels.of(scene, self.grid)
+        self.maps = SurfelMaps.of(self.grid, self.surfels) if len(self.surfels) else None
+        owner, share = renderer.emitters.owner, renderer.emitters.share
+        # Emitter -> scene light, with the emitter's share of the light's radiant intensity.
+        self._to_light = np.zeros((len(scene.lights), len(owner)))
+        self._to_light[owner, np.arange(len(owner))] = share
+        points = self.grid.subsamples(SUBSAMPLES)
+        cells = renderer.direct_light(points.reshape(-1, 3)).reshape(self.grid.count, points.shape[1], len(owner), 4)
+        self._cells, self._points = cells, points
+        # Point lights whose first scattering near them is taken in closed form (nearfield.py).
+        self.core = Core.of(self.grid, renderer.emitters.lights, scene.medium, renderer.occluded,
+                            renderer.near_field)
+        self.core_owner = owner[self.core.emitters]
+        self._tables: dict[float, np.ndarray] = {}
+        self._surfels = (renderer.direct_light(self.surfels.position, self.surfels.normal)
+                         if len(self.surfels) else None)
+        self._grey = bool(np.all(cells[..., 0] == cells[..., 1]) and np.all(cells[..., 1] == cells[..., 2]))
+        self._convolutions: dict[float, Convolution] = {}
+
+    def serves(self, sigma_t: float) -> bool:
+        """Whether the grid, placed for the extinction it was made with, serves `sigma_t` (within a
+        factor RESERVE of it): in denser fog it may be too coarse, in thinner too small."""
+        return self.sigma_t is None or self.sigma_t / RESERVE <= sigma_t <= self.sigma_t * RESERVE
+
+    def convolution(self, sigma_t: float) -> Convolution:
+        key = float(sigma_t)
+        if key not in self._convolutions:
+            if len(self._convolutions) > 8:
+                self._convolutions.clear()
+            self._convolutions[key] = Convolution(self.grid, key)
+        return self._convolutions[key]
+
+    def direct(self, sigma_t: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """phi_0 (lights, channels, cells), the cell means, and E_0 (lights, channels, surfels) per
+        unit of each scene light's radiant intensity at sigma_t."""
+        channels = 1 if self._grey else 3
+        decay = np.exp(-sigma_t * self._cells[..., 3])                          # (C, sub, E)
+        per_emitter = np.einsum("csek,cse->eck", self._cells[..., :channels], decay) / self._cells.shape[1]
+        if len(self.core):      # the cores' split-off part scatters in closed form (nearfield.py)
+            per_emitter[self.core.emitters] -= self.core.direct(self._points, sigma_t).mean(axis=2)[:, :, None]
+        phi0 = np.einsum("le,eck->lkc", self._to_light, per_emitter)
+        E0 = None
+        if self._surfels is not None:
+            s = self._surfels
+            per_emitter = s[..., :channels] * np.exp(-sigma_t * s[..., 3])[..., None]      # (S, E, ch)
+            E0 = np.einsum("le,sek->lks", self._to_light, per_emitter)
+        return phi0, E0
+
+    def table(self, sigma_t: float) -> np.ndarray:
+        """The cores' r phi_1(r) table at sigma_t (nearfield.Core.table), made once per sigma_t."""
+        key = float(sigma_t)
+        if key not in self._tables:
+            if len(self._tables) > 8:
+                self._tables.clear()
+            self._tables[key] = self.core.table(key)
+        return self._tables[key]
+
+    def solve(self, sigma_t: float, rho_max: float = 1.0) -> Orders:
+        """The orders of the indirect light of every scene light at sigma_t (transport.solve)."""
+        phi0, E0 = self.direct(sigma_t)
+        near = None
+        if len(self.core):
+            table, centres = self.table(sigma_t), self.grid.centres()
+            near = np.zeros((len(self.scene.lights), 1, self.grid.count))
+            for light, position in zip(self.core_owner, self.core.position):
+                near[light, 0] += self.core.fluence(table, np.linalg.norm(centres - position, axis=1))
+        return solve(self.convolution(sigma_t), phi0, self.surfels, self.maps, E0, rho_max, near=near)
+
+    def receivers(self, pixels: np.ndarray) -> "Receivers":
+        return Receivers.of(self, pixels)
+
+
+@dataclasses.dataclass(frozen=True)
+class Receivers:
+    """Where pixels read the indirect light (module docstring): the nodes of each pixel's view
+    integral through the grid, as a sparse (pixels, cells) structure whose values are dt times the
+    trilinear weight (times exp(-sigma_t fog) at a sigma_t: `view`), and the surfaces hit."""
+
+    indirect: "Indirect"
+    count: int
+    indices: np.ndarray         # the view structure's CSR indices
+    indptr: np.ndarray
+    base: np.ndarray            # dt * trilinear weight per entry
+    fog: np.ndarray             # fog length from the camera per entry
+    hit: np.ndarray             # (P,) bool: a surface is hit inside (or behind) the fog
+    surface: sparse.csr_matrix  # (H, cells) trilinear weights at the hit points
+    normal: np.ndarray          # (H, 3) facing the camera
+    kd: np.ndarray              # (H, 3)
+    path: np.ndarray            # (H,) the view ray's fog length to the hit
+    cells: int
+    rays: tuple                 # (origins, directions, t0, t1, fog start) per pixel, for the cores' correction
+
+    @classmethod
+    def of(cls, indirect: Indirect, pixels: np.ndarray) -> "Receivers":
+        r, grid, medium = indirect.renderer, indirect.grid, indirect.scene.medium
+        pixels = np.asarray(pixels, np.int64).reshape(-1, 2)
+        origins, directions = cam.primary_rays(indirect.scene.camera, r.width, r.height, pixels + 0.5)
+        hit, position, normal, kd = r.surfaces(pixels)
+        t_hit = np.where(hit, np.einsum("ij,ij->i", position - origins, directions), np.inf)
+        # The fog's span on the ray (shaders/raycast.glsl medium_span).
+        box_from_world = medium.box_from_world
+        o = origins @ box_from_world[:3, :3].T + box_from_world[:3, 3]
+        d = directions @ box_from_world[:3, :3].T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a, b = (medium.box_min - o) / d, (medium.box_max - o) / d
+        a, b = np.nan_to_num(a, nan=-np.inf), np.nan_to_num(b, nan=np.inf)
+        enter = np.maximum(np.minimum(a, b).max(axis=1), 0.0)
+        leave = np.minimum(np.maximum(a, b).min(axis=1), t_hit)
+        ray, t, dt = ray_nodes(grid, origins, directions, enter, leave)
+        index, weight = grid.trilinear(origins[ray] + t[:, None] * directions[ray])      # nodes in ray order
+        indptr = np.concatenate([[0], np.cumsum(8 * np.bincount(ray, minlength=len(pixels)))])
+        base = (dt[:, None] * weight).ravel()
+        fog = np.repeat(t - enter[ray], 8)
+        seen = hit & (t_hit > 0)
+        n = normal[seen] * np.where(np.einsum("ij,ij->i", normal[seen], directions[seen]) > 0, -1.0, 1.0)[:, None]
+        path = np.maximum(np.minimum(t_hit, leave)[seen] - enter[seen], 0.0)
+        t0, t1 = grid.span(origins, directions)
+        rays = (origins, directions, np.maximum(t0, enter), np.minimum(t1, leave), enter)
+        return cls(indirect, len(pixels), index.ravel(), indptr, base, fog, seen,
+                   grid.gather(position[seen] + OFFSET * grid.spacing * n), n, kd[seen], path, grid.count, rays)
+
+    def view(self, sigma_t: float) -> sparse.csr_matrix:
+        data = self.base * np.exp(-sigma_t * self.fog)
+        return sparse.csr_matrix((data, self.indices, self.indptr), shape=(self.count, self.cells))
+
+    def radiance(self, fields: tuple[np.ndarray, np.ndarray, np.ndarray], sigma_t: float, rho: float) -> np.ndarray:
+        """(pixels, lights, 3) per unit radiant intensity of each light, from Orders.fields(rho)."""
+        phi, fog, flux = fields
+        L, ch = phi.shape[:2]
+        C = self.cells
+        view = (self.view(sigma_t) @ phi.reshape(L * ch, C).T) * (rho * sigma_t / (4.0 * math.pi))   # (P, L*ch)
+        out = np.zeros((self.count, L, 3))
+        out += view.reshape(self.count, L, ch)
+        core = self.indirect.core
+        if len(core):       # what the grid's cells leave of the cores' first scattering (nearfield.py)
+            table = self.indirect.table(sigma_t)
+            near = core_view(core, table, self.indirect.grid, *self.rays, sigma_t)                  # (P, cores)
+            for k, light in enumerate(self.indirect.core_owner):
+                out[:, light, :] += (rho * rho * sigma_t / (4.0 * math.pi)) * near[:, k, None]
+        if self.hit.any():
+            E = (self.surface @ fog.reshape(L * ch, C).T) / 4.0
+            for k in range(3):
+                E += 0.5 * self.normal[:, k:k + 1] * (self.surface @ flux[k].reshape(L * ch, C).T)
+            E = E.reshape(-1, L, ch)
+            out[self.hit] += (np.exp(-sigma_t * self.path)[:, None, None] * self.kd[:, None, :] / math.pi) * E
+        return out

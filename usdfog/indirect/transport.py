@@ -1,0 +1,146 @@
+"""The indirect light's transport on the grid, order by order in the albedo.
+
+Per unit of one light's radiant intensity, with phi_0 its direct (unscattered) fluence, the fog's
+radiance per unit length emitted by scattering is j = rho sigma_t / (4 pi) (phi_0 + phi), phi the
+fluence of indirect light: light that has scattered in the fog, or been reflected by a surface, at
+least once. Surfels (surfels.py) reflect what reaches them diffusely: their radiosity is
+B = kd (E_0 + E), E_0 the lights' direct irradiance and E the fog's, in the P1 approximation
+E = phi_v / 4 + n . F_v / 2 of the field phi_v, F_v that the fog's emission alone makes
+(kernels.py); their emission (B / pi) max(n.w, 0) enters the grid as its P1 part,
+(B / pi)(1/4 + n.w / 2). phi is the field of both emissions, and
+
+    phi = sum_k rho^k psi_k,
+
+each order psi_k one more scattering in the fog (with the surface reflections between them): psi_0
+is the first flight of the surfaces' reflection of direct light, psi_1 the first scattering of
+phi_0 and of psi_0, and so on. The orders are independent of rho, so one solve serves every albedo,
+exactly; they fall geometrically (the fog keeps a fraction lambda < 1 of each order), and the sum is
+taken until an order adds less than `TOLERANCE` of the total at the largest albedo asked for, with
+the geometric tail of the last ratio beyond it.
+
+What this leaves out: geometry does not occlude the indirect light (it passes through walls as the
+fog does not) and surfaces do not light one another without the fog between them (a surface's
+reflection reaches another surface only after scattering). benchmarks/multiple.py measures the
+model against Mitsuba 3's multiple scattering.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from scipy import sparse
+
+from .kernels import Convolution
+from .surfels import Surfels
+
+TOLERANCE = 1e-4            # an order's share of the total at which the sum stops
+MAX_ORDERS = 80
+OFFSET = 0.5                # cells out from a surface at which it meets the grid (SurfelMaps)
+
+
+@dataclasses.dataclass
+class Orders:
+    """The orders of one solve, float32: `psi` (orders, lights, channels, nx, ny, nz) the indirect
+    fluence's; `fog` the same shape and `flux` (orders, 3, ...) the fluence and flux of the fog's
+    emission alone, what surfaces receive (order k holds rho^k's part; order 0 is zero). `ratio`:
+    (lights, channels) the last orders' ratio, for the geometric tail. Channels are 3 with surfaces
+    (their albedos colour the light) and 1 without (grey)."""
+
+    psi: np.ndarray
+    fog: np.ndarray
+    flux: np.ndarray
+    ratio: np.ndarray
+
+    def fields(self, rho: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """phi, phi_v and F_v (3, ...) at albedo rho: (lights, channels, nx, ny, nz) each."""
+        K = len(self.psi)
+        powers = rho ** np.arange(K, dtype=np.float64)
+        # The tail: order K - 1 + m is about ratio^m times order K - 1.
+        q = np.clip(rho * self.ratio, 0.0, 0.999)
+        tail = (powers[-1] * q / (1.0 - q))[..., None, None, None]          # (lights, channels, 1, 1, 1)
+        phi = np.tensordot(powers, self.psi, axes=(0, 0)) + tail * self.psi[-1]
+        fog = np.tensordot(powers, self.fog, axes=(0, 0)) + tail * self.fog[-1]
+        flux = np.tensordot(powers, self.flux, axes=(0, 0)) + tail[None] * self.flux[-1]
+        return phi, fog, flux
+
+
+@dataclasses.dataclass(frozen=True)
+class SurfelMaps:
+    """The sparse maps between the grid and a set of surfels (built once per grid). A surfel meets
+    the grid half a cell out on its side (`OFFSET`): a cell centre within half a cell of a surface
+    averages fog on both sides of it, where the grid's field also fills solids and the ground's
+    underside, which the surface itself hides from its fog side."""
+
+    gather: sparse.csr_matrix      # (S, cells): trilinear weights at the surfels
+    splat: sparse.csr_matrix       # (cells, S): its transpose over the cell volume (point -> density)
+
+    @classmethod
+    def of(cls, grid, surfels: Surfels) -> "SurfelMaps":
+        g = grid.gather(surfels.position + OFFSET * grid.spacing * surfels.normal)
+        return cls(g, (g.T / grid.volume).tocsr())
+
+
+def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMaps | None, E0: np.ndarray | None,
+          rho_max: float = 1.0, tolerance: float = TOLERANCE, near: np.ndarray | None = None) -> Orders:
+    """The orders for lights whose direct fluence at the cells is phi0 (lights, 1 or 3 channels,
+    cells) and whose direct irradiance at the surfels is E0 (lights, channels, surfels), both per
+    unit radiant intensity at conv's sigma_t (module docstring). `near` (lights, 1, cells): first
+    scattering taken in closed form (nearfield.py; phi0 lacks its source), added to order 1."""
+    grid, sigma_t = conv.grid, conv.sigma_t
+    L, c0, C = phi0.shape
+    a1 = sigma_t / (4.0 * math.pi)                  # rho sigma_t / (4 pi) per unit albedo
+    surfaces = maps is not None and len(surfels) > 0 and E0 is not None
+    channels = 3 if surfaces or c0 == 3 else 1
+    shape = (L, channels) + tuple(grid.shape)
+    rows = L * channels
+
+    def emission(B: np.ndarray):
+        """The P1 sources of radiosities B (lights * channels, S): the isotropic part's spectrum and
+        the dipoles' (3, ...)."""
+        A = surfels.area
+        iso = maps.splat @ (B * (A / (4.0 * math.pi))).T                   # (cells, rows)
+        dip = [maps.splat @ (B * (A * surfels.normal[:, k] / (2.0 * math.pi))).T for k in range(3)]
+        as_grid = lambda f: np.ascontiguousarray(f.T).reshape(shape)
+        return conv.spectrum(as_grid(iso)), conv.spectrum(np.stack([as_grid(d) for d in dip]))
+
+    def at_surfels(field: np.ndarray) -> np.ndarray:
+        return (maps.gather @ field.reshape(rows, C).T).T                   # (rows, S)
+
+    zero = np.zeros(shape, np.float32)
+    psi, fog, flux = [zero], [zero], [np.zeros((3,) + shape, np.float32)]
+    if surfaces:
+        kd = np.tile(surfels.kd.T, (L, 1))                                   # (rows, S): light-major
+        B0 = kd * np.broadcast_to(E0, (L, channels, len(surfels))).reshape(rows, -1)
+        psi[0] = conv.fluence(*emission(B0)).astype(np.float32)
+    direct = np.broadcast_to(phi0.reshape((L, c0) + tuple(grid.shape)), shape)
+    total = psi[0].astype(np.float64)
+    previous, ratio = None, np.zeros((L, channels))
+    for k in range(1, MAX_ORDERS):
+        j = a1 * (psi[-1] + (direct if k == 1 else 0.0))
+        spectrum = conv.spectrum(j)
+        phi_v, F_v = conv.fluence(spectrum), conv.flux(spectrum)
+        extra = near.reshape((L, 1) + tuple(grid.shape)) if k == 1 and near is not None else 0.0
+        phi_v = phi_v + extra
+        if surfaces:
+            E = at_surfels(phi_v) / 4.0 + 0.5 * sum(surfels.normal[:, m] * at_surfels(F_v[m]) for m in range(3))
+            iso, dip = emission(kd * E)
+            order = conv.fluence(spectrum + iso, dip) + extra
+        else:
+            order = phi_v
+        psi.append(order.astype(np.float32))
+        fog.append(phi_v.astype(np.float32))
+        flux.append(F_v.astype(np.float32))
+        weight = rho_max ** k
+        total += weight * order
+        norm = np.sqrt(np.sum(np.square(order, dtype=np.float64), axis=(2, 3, 4)))
+        if previous is not None:
+            ratio = np.where(previous > 0, norm / np.maximum(previous, 1e-300), 0.0)
+        previous = norm
+        size = np.sqrt(np.sum(np.square(total), axis=(2, 3, 4)))
+        q = np.clip(rho_max * ratio, 0.0, 0.999)
+        left = weight * norm * q / (1.0 - q)
+        if k > 2 and np.all(left <= tolerance * np.maximum(size, 1e-300)):
+            break
+    return Orders(np.stack(psi), np.stack(fog), np.stack(flux), np.minimum(ratio, 0.999))
