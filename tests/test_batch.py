@@ -227,6 +227,127 @@ def test_a_batch_on_a_local_cluster_fits_the_good_shots_and_reports_the_broken(t
     assert len(workers) == 2 and all(w.startswith("tcp://127.0.0.1:") for w in workers)
 
 
+# -- every process a batch starts ends with it, whatever ends the batch -------------------------------
+
+class _Busy:
+    """`count` busy processes (a Python loop each) loading the machine while the block runs."""
+
+    def __init__(self, count: int):
+        self.count = count
+
+    def __enter__(self):
+        self.processes = [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL,
+                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                          for _ in range(self.count)]
+        return self
+
+    def __exit__(self, *exc):
+        for process in self.processes:
+            process.kill()
+        for process in self.processes:
+            process.wait()
+
+
+class _Descendants:
+    """Every process descended from the batch (this process's child whose command line names
+    `manifest`) while the block runs, polled every 50 ms: {pid: its start time}."""
+
+    def __init__(self, manifest: pathlib.Path):
+        self.manifest, self.seen, self.batch = str(manifest), {}, None
+        self._stop = threading.Event()
+
+    def _poll(self):
+        while not self._stop.wait(0.05):
+            try:
+                if self.batch is None:
+                    self.batch = next((c for c in psutil.Process().children()
+                                       if self.manifest in c.cmdline() and "batch" in c.cmdline()), None)
+                if self.batch is not None:
+                    for child in self.batch.children(recursive=True):
+                        self.seen.setdefault(child.pid, (child.create_time(), " ".join(child.cmdline()[2:4])))
+            except psutil.Error:        # exited meanwhile: the next round sees what is left
+                pass
+
+    def __enter__(self):
+        self._thread = threading.Thread(target=self._poll, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+    def alive(self) -> list[str]:
+        """Those still there (zombies too: a process nobody reaped is left over as well)."""
+        left = []
+        for pid, (created, command) in self.seen.items():
+            try:
+                process = psutil.Process(pid)
+                if process.create_time() == created:
+                    left.append(f"{pid} {process.status()} {command}")
+            except psutil.NoSuchProcess:
+                pass
+        return left
+
+    def wait_for(self, word: str, timeout: float = 180):
+        """Until a descendant's command line has `word` (e.g. the LocalCluster's workers are up)."""
+        deadline = time.monotonic() + timeout
+        while not any(word in command for _, command in self.seen.values()):
+            assert time.monotonic() < deadline, f"no process with {word!r} in {timeout} s: {self.seen}"
+            time.sleep(0.05)
+
+
+def test_a_batch_under_load_returns_to_a_caller_that_captures_its_output_and_leaves_no_process(templates, tmp_path):
+    """A farm wrapper's subprocess.run(capture_output=True) returns once the batch exits: none of the
+    processes the batch started (the LocalCluster's process, its worker, multiprocessing's resource
+    tracker) is left, none held the batch's stdout or stderr, and Dask's nanny never had to kill a
+    worker ("Worker process still alive after 4.0 seconds, killing"), on a machine loaded with a
+    busy process per CPU. (benchmarks/batch_exit.py times it: 20 batches, 2 busy processes per CPU.)"""
+    entries = _shots(templates, tmp_path, 2, FAST) + _broken(tmp_path)[:1]
+    manifest = _manifest(tmp_path / "shots.jsonl", entries)
+    with _Busy(len(os.sched_getaffinity(0))), _Descendants(manifest) as batch:
+        done = subprocess.run([sys.executable, "-m", "usdfog", "batch", str(manifest), "--workers", "1", "--json"],
+                              capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode == 8, done.stderr
+    assert done.stderr == f"usdfog: error: {manifest}: 1 of 3 shots failed (exit codes in their lines)\n"
+    lines = [json.loads(line) for line in done.stdout.splitlines()]
+    assert sorted(r["line"] for r in lines[:3]) == [1, 2, 3] and lines[3]["summary"]["done"] == 2
+    assert any("multiprocessing.spawn" in command for _, command in batch.seen.values()), batch.seen
+    assert batch.alive() == []
+
+
+@pytest.mark.parametrize("signum, code, line", [(signal.SIGINT, 130, "usdfog: interrupted (SIGINT)"),
+                                                (signal.SIGTERM, 143, "usdfog: terminated (SIGTERM)")])
+def test_an_interrupted_batch_leaves_no_process(templates, tmp_path, signum, code, line):
+    manifest = _manifest(tmp_path / "shots.jsonl", _shots(templates, tmp_path, 3, SLOW))
+    with _Descendants(manifest) as batch:
+        process = _usdfog("batch", manifest, "--workers", 1, cwd=tmp_path)
+        try:
+            batch.wait_for("multiprocessing.spawn")       # the LocalCluster's worker is up
+            time.sleep(1.0)
+            process.send_signal(signum)
+            out, err = process.communicate(timeout=120)
+        finally:
+            process.kill()
+            process.wait()
+    assert process.returncode == code and err == line + "\n", err
+    assert batch.alive() == []
+
+
+def test_a_batch_that_fails_after_its_cluster_started_leaves_no_process(templates, tmp_path):
+    """The workers cannot make their GL context (no EGL vendor library for them to find): exit 6 once
+    the cluster is up, and the cluster goes with the batch."""
+    manifest = _manifest(tmp_path / "shots.jsonl", _shots(templates, tmp_path, 1, FAST))
+    with _Descendants(manifest) as batch:
+        done = subprocess.run([sys.executable, "-m", "usdfog", "batch", str(manifest), "--workers", "1"],
+                              capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                              env={**os.environ, "__EGL_VENDOR_LIBRARY_DIRS": str(tmp_path / "no-egl")})
+    assert done.returncode == 6, done.stderr
+    assert done.stderr.splitlines()[-1].startswith("usdfog: error: cannot create a headless OpenGL 4.3 context")
+    assert any("multiprocessing.spawn" in command for _, command in batch.seen.values()), batch.seen
+    assert batch.alive() == []
+
+
 # -- on a farm's cluster: dask scheduler and dask worker, started here ---------------------------------
 
 def _dask(command: list[str]) -> list[str]:

@@ -22,6 +22,7 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 
 from usdfog.cli import main as cli
@@ -350,3 +351,43 @@ def _listed(capsys, server) -> list[dict]:
     capsys.readouterr()
     assert cli(["pattern", "list", str(server.stage), "--layer", str(server.layer), "--json"]) == 0
     return json.loads(capsys.readouterr().out)["patterns"]
+
+
+def _ended(processes: list[psutil.Process], timeout: float) -> list[str]:
+    """Those of `processes` neither gone nor a zombie (dead, waiting for init to reap it: a server
+    killed outright cannot reap its child) after `timeout` seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        left = []
+        for process in processes:
+            try:
+                if process.is_running() and process.status() != psutil.STATUS_ZOMBIE:
+                    left.append(f"{process.pid} {process.status()}")
+            except psutil.NoSuchProcess:
+                pass
+        if not left or time.monotonic() > deadline:
+            return left
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGKILL])
+def test_the_gl_process_ends_with_the_server_and_never_holds_its_output(tmp_path, signum):
+    """`usdfog draw` as a wrapper runs it, its stdout and stderr read to their end: stopped with
+    Ctrl-C, or killed outright in the middle of the first render (SIGKILL: nothing of ours runs),
+    its GL process goes with it (the kernel's parent-death signal) and the pipes close at once."""
+    stage, layer = example(tmp_path / "shot")
+    draw = subprocess.Popen([sys.executable, "-m", "usdfog", "draw", str(stage), "--layer", str(layer), "--no-browser"],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert draw.stdout.readline().startswith("http://127.0.0.1:")
+        children = psutil.Process(draw.pid).children(recursive=True)
+        assert [" ".join(c.cmdline()[1:3]) for c in children] == ["-m usdfog.draw.worker"]
+        time.sleep(1.0)                   # the scene image is rendering in the GL process
+        draw.send_signal(signum)
+        draw.communicate(timeout=60)      # both pipes at their end: nothing else holds them
+    finally:
+        draw.kill()
+        draw.wait()
+    assert draw.returncode == (130 if signum == signal.SIGINT else -signal.SIGKILL)
+    assert _ended(children, timeout=30) == []
+

@@ -1,8 +1,10 @@
 """The batch on Dask distributed: a cluster to run on, every shot submitted, results as they finish.
 
-The cluster is a LocalCluster of worker processes on this machine, every server on 127.0.0.1, or an
-existing one at a scheduler's address (a farm's `dask scheduler` and `dask worker`s; see
-pipeline/README.md). Each worker is one process with one thread and one GL context (worker.GLContext).
+The cluster is a LocalCluster of worker processes on this machine, every server on 127.0.0.1, run in
+a process of its own that the batch ends, with every process it started, whatever ends the batch
+(local.py), or an existing one at a scheduler's address (a farm's `dask scheduler` and `dask
+worker`s; see pipeline/README.md). Each worker is one process with one thread and one GL context
+(worker.GLContext).
 
 | option    | default         | meaning |
 |-----------|-----------------|---------|
@@ -29,23 +31,17 @@ import time
 import uuid
 from collections.abc import Callable, Iterator
 
-import dask
-from distributed import Client, KilledWorker, LocalCluster, as_completed
+from distributed import Client, KilledWorker, as_completed
 
 from .. import images
 from ..errors import ClusterError, OutputError, UsageError, UsdFogError
+from .local import ALLOWED_FAILURES, CONFIG, local_cluster, one_line as _one_line, sealed
 from .manifest import Shot, read_manifest
 from .results import ResultsFile, Tally
 from .worker import GLContext, fit_shot
 
-ALLOWED_FAILURES = 2       # worker deaths a shot survives: it runs at most 3 times
 LOST_SHOT = 128 + signal.SIGKILL   # a shot's exit code when its workers kept dying, as a SIGKILLed fit's
-CONFIG = {
-    "distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
-    # One shot per worker thread at a time, the rest wait at the scheduler: a worker that dies then
-    # takes only the shot it was running with it (and only that shot's retry count goes up).
-    "distributed.scheduler.worker-saturation": 1.0,
-}
+CLOSE_TIMEOUT = 5.0        # seconds the client may take to say goodbye to the scheduler
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,24 +70,23 @@ def cpu_count() -> int:
 def connect(scheduler: str | None = None, workers: int | None = None,
             logs: int = logging.WARNING) -> Iterator[Client]:
     """A client of the cluster at `scheduler`, or of a LocalCluster of `workers` processes (default: the
-    CPU count) made for the batch and closed after it; every worker has its GL context."""
+    CPU count) made for the batch and ended after it (local.local_cluster: every process of it ended
+    and reaped, whatever ends the block); every worker has its GL context."""
     logging.getLogger("distributed").setLevel(logs)
-    with dask.config.set(CONFIG), contextlib.ExitStack() as stack:
+    with contextlib.ExitStack() as stack:
         if scheduler is None:
-            try:
-                cluster = stack.enter_context(LocalCluster(
-                    n_workers=workers or cpu_count(), threads_per_worker=1, processes=True, host="127.0.0.1",
-                    scheduler_port=0, dashboard_address="127.0.0.1:0", silence_logs=logs))
-            except (OSError, RuntimeError, TimeoutError) as exc:    # Dask's "Cluster failed to start"
-                raise ClusterError(f"cannot start a LocalCluster ({_one_line(exc)})") from None
-            client = stack.enter_context(Client(cluster))
+            address = stack.enter_context(local_cluster(workers or cpu_count(), logs))
+            client = Client(address)
         else:
             try:
-                client = stack.enter_context(Client(scheduler))
+                client = Client(scheduler)
             except ValueError as exc:
                 raise UsageError(f"--scheduler {scheduler}: not a scheduler address ({_one_line(exc)})") from None
             except (OSError, TimeoutError) as exc:
                 raise ClusterError(f"--scheduler {scheduler}: cannot connect ({_one_line(exc)})") from None
+        # Closed before the LocalCluster ends (the stack unwinds in turn, even past an interrupt here),
+        # and in bounded time: Client's own exit waits twice its connect timeout.
+        stack.callback(_close, client)
         try:
             client.register_plugin(GLContext())
         except UsdFogError:
@@ -101,8 +96,9 @@ def connect(scheduler: str | None = None, workers: int | None = None,
         yield client
 
 
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
+def _close(client: Client):
+    with contextlib.suppress(Exception):    # a scheduler already gone, or too slow to answer
+        client.close(timeout=CLOSE_TIMEOUT)
 
 
 def dashboard(client: Client) -> str | None:
@@ -130,7 +126,7 @@ def stream(client: Client, shots: list[Shot], resume: bool = False) -> Iterator[
     # Keys name the manifest line (the dashboard groups them as "fit"); the uuid keeps two batches of
     # one manifest on one cluster apart.
     colour = images.colour_choice()     # the workers convert colour as this process was told to
-    futures = {client.submit(fit_shot, shot.job, resume, colour, key=f"fit-{shot.line}-{uuid.uuid4().hex}"): shot
+    futures = {client.submit(*sealed(fit_shot, shot.job, resume, colour), key=f"fit-{shot.line}-{uuid.uuid4().hex}"): shot
                for shot in shots}
     finished = as_completed(futures, with_results=True, raise_errors=False)
     try:

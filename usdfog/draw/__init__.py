@@ -12,9 +12,9 @@ from __future__ import annotations
 import pathlib
 import secrets
 import socket
+import subprocess
 import sys
 import threading
-import webbrowser
 
 from ..errors import UsdFogError
 
@@ -37,6 +37,17 @@ def listen(port: int) -> socket.socket:
         raise PortError(f"--port {port}: cannot listen on 127.0.0.1:{port} ({exc.strerror})") from None
     sock.set_inheritable(True)
     return sock
+
+
+def browse(url: str) -> None:
+    """Open `url` in the user's browser. The browser is the user's and outlives the server, so it
+    must hold none of our standard streams (a caller waiting for our output to end would wait for
+    the browser): Python's webbrowser runs in a helper process whose streams are /dev/null, in a
+    session of its own, and the browser it starts inherits those. The helper is reaped here."""
+    helper = subprocess.Popen([sys.executable, "-c", "import sys, webbrowser; webbrowser.open(sys.argv[1])", url],
+                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    threading.Thread(target=helper.wait, daemon=True, name="usdfog: browser helper").start()
 
 
 def serve(stage: pathlib.Path, *, target: pathlib.Path | None = None, layer: pathlib.Path | None = None,
@@ -63,7 +74,7 @@ def serve(stage: pathlib.Path, *, target: pathlib.Path | None = None, layer: pat
         print(f"usdfog: drawing on {stage} (Save writes {session.writes}); Ctrl-C to stop", file=sys.stderr,
               flush=True)
         if open_browser:
-            threading.Thread(target=webbrowser.open, args=(server.url,), daemon=True).start()
+            browse(server.url)
         if ready is not None:
             ready(server.url)
 

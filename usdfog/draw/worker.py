@@ -3,22 +3,24 @@
 usdfog's GL context (`usdfog.gl.default_context`) is one per process and not thread-safe, and a
 render on llvmpipe holds the interpreter for its whole dispatch (seconds for a 600x400 frame), which
 would freeze the web server's event loop. So every render and fit runs in one child process
-(`GLProcess`, spawned once, a daemon: Ctrl-C ends it even in the middle of a fit), called in order
-from one thread (`Worker`); the server's event loop only waits on futures.
+(`GLProcess`: `python -m usdfog.draw.worker`, a usdfog.processes.Child), called in order from one
+thread (`Worker`); the server's event loop only waits on futures. The child has its own process
+group (Ctrl-C reaches the server, which ends it even in the middle of a fit), none of the server's
+standard streams, and the kernel kills it when the server dies, however the server went.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import io
-import multiprocessing
 import pickle
 import queue
-import signal
 import threading
 
 import numpy as np
 
+from .. import processes
 from ..render import RenderOptions
 
 PREVIEW = RenderOptions(steps=16)      # the first, quick scene image (rendered at half size)
@@ -50,27 +52,25 @@ class Worker:
 
 
 class GLProcess:
-    """The child process that owns the GL context; `call` runs one task there (one at a time)."""
+    """The child process that owns the GL context; `call` runs one task there (one at a time).
+    `cancel.set()` asks a running fit to stop, `cancel.clear()` takes that back (in order with
+    the tasks: a clear before a fit is seen before the fit starts)."""
 
     def __init__(self):
-        context = multiprocessing.get_context("spawn")
-        self._tasks, self._results = context.Queue(), context.Queue()
-        self.cancel = context.Event()
-        self._process = context.Process(target=_serve, args=(self._tasks, self._results, self.cancel),
-                                        name="usdfog-draw-gl", daemon=True)
-        self._process.start()
+        self._child = processes.Child(__name__, name="the draw page's GL process")
         self._lock = threading.Lock()
+        self.cancel = _Flag(self._child)
 
     def call(self, task: str, *args, progress=None):
         with self._lock:
-            self._tasks.put((task, args))
+            self._send(("task", task, args))
             while True:
                 try:
-                    kind, payload = self._results.get(timeout=1.0)
-                except queue.Empty:
-                    if not self._process.is_alive():
-                        raise RuntimeError(f"the GL process ended (exit code {self._process.exitcode})") from None
+                    kind, payload = self._child.receive(timeout=1.0)
+                except TimeoutError:
                     continue
+                except processes.ChildGone as exc:
+                    raise RuntimeError(f"the GL process ended ({exc})") from None
                 if kind == "progress":
                     if progress is not None:
                         progress(*payload)
@@ -79,27 +79,56 @@ class GLProcess:
                 else:
                     raise payload
 
+    def _send(self, message):
+        try:
+            self._child.send(message)
+        except processes.ChildGone as exc:
+            raise RuntimeError(f"the GL process ended ({exc})") from None
+
     def close(self):
-        if self._process.is_alive():
-            self._process.terminate()
-            self._process.join(5)
+        self._child.end()
+
+
+class _Flag:
+    """GLProcess.cancel: set and clear go to the GL process as messages."""
+
+    def __init__(self, child: processes.Child):
+        self._child = child
+
+    def set(self):
+        with contextlib.suppress(processes.ChildGone):
+            self._child.send(("cancel", True))
+
+    def clear(self):
+        with contextlib.suppress(processes.ChildGone):
+            self._child.send(("cancel", False))
 
 
 # -- in the GL process ----------------------------------------------------------------------------------
 
-def _serve(tasks, results, cancel):
-    # Ctrl-C reaches the whole process group: the server stops this process itself (terminate).
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+def _serve():
+    # The kernel's death signal, not a thread: a dispatch holds the interpreter for seconds.
+    receive, send = processes.adopted(death_signal=True)
+    tasks: queue.Queue = queue.Queue()
+    cancel = threading.Event()
+
+    def on_message(message):
+        if message[0] == "cancel":
+            (cancel.set if message[1] else cancel.clear)()
+        else:
+            tasks.put(message[1:])
+
+    processes.lifeline(receive, on_message)   # the server closed its end (or is gone): end here
     while True:
         task, args = tasks.get()
         try:
-            results.put(("ok", _TASKS[task](*args, results=results, cancel=cancel)))
+            send.send(("ok", _TASKS[task](*args, results=send, cancel=cancel)))
         except BaseException as exc:  # sent back whole when it pickles (usdfog's errors do)
             try:
                 pickle.dumps(exc)
             except Exception:
                 exc = RuntimeError(f"{type(exc).__name__}: {exc}")
-            results.put(("error", exc))
+            send.send(("error", exc))
 
 
 def _render(stage, layers, camera, size, steps, scale, *, results, cancel) -> bytes:
@@ -121,10 +150,9 @@ def _fit(fields, *, results, cancel) -> dict:
     from ..job import job_from_fields, run_fit
 
     def progress(n, objective):
-        results.put(("progress", (int(n), float(objective))))
+        results.send(("progress", (int(n), float(objective))))
         return False if cancel.is_set() else None
 
-    cancel.clear()
     return run_fit(job_from_fields(fields), progress=progress).to_json()
 
 
@@ -139,3 +167,7 @@ def png_bytes(display: np.ndarray) -> bytes:
     buffer = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(rgb), "RGB").save(buffer, format="PNG", compress_level=3)
     return buffer.getvalue()
+
+
+if __name__ == "__main__":
+    _serve()
