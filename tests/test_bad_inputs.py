@@ -792,6 +792,46 @@ stage_case("pattern-outside-scene-image",
 stage_case("pattern-outside-target-image",
            shot(root=settings(patterns=pattern(**{"target:start": "uniform float2 usdfog:pattern:target:start = (-3, 2)"}))),
            SCENE, "/UsdFogFit/fog1", "outside", command="fit", more={"target.png": lambda p: image(p, "good")})
+# A pattern without a length authored in USD (a glow's centre on its edge, a fog line's two ends at one
+# point) is refused by the reader as `pattern add` refuses it: one rule, patterns.coinciding.
+GLOW_AT_A_POINT = pattern("glow1", kind='uniform token usdfog:pattern:kind = "glow"',
+                          **{"scene:end": "uniform float2 usdfog:pattern:scene:end = (2, 2)"})
+FOG_AT_A_POINT = pattern(**{"target:end": "uniform float2 usdfog:pattern:target:end = (2, 2)"})
+for command in ("fit", "list"):
+    stage_case(f"pattern-glow-centre-is-edge-{command}", shot(root=settings(patterns=GLOW_AT_A_POINT)), SCENE,
+               "/UsdFogFit/glow1", "usdfog:pattern:scene:start", "coincide", command=command,
+               more={"target.png": lambda p: image(p, "good")})
+    stage_case(f"pattern-fog-points-coincide-{command}", shot(root=settings(patterns=FOG_AT_A_POINT)), SCENE,
+               "/UsdFogFit/fog1", "usdfog:pattern:target:start", "coincide", command=command,
+               more={"target.png": lambda p: image(p, "good")})
+for kind, scene_points in [("glow", "3,3:3,3"), ("fog", "4,5:4,5")]:
+    case(f"add-{kind}-no-length", lambda d, k=kind, sp=scene_points: (files(d, {"shot.usda": shot()}), [
+        "pattern", "add", d / "shot.usda", k, "--scene", sp, "--target", "1,1:5,5", "--layer", d / "patterns.usda"])[-1],
+         USAGE, "--scene", "coincide")
+
+# A name that is not UTF-8 (a byte 0xff, as a Latin-1 file system gives it; Python holds it as the
+# surrogate \udcff) that a layer would have to record: refused naming the file, printed escaped.
+# (Rendering such a stage, and the pattern commands, work: test_a_stage_whose_name_is_not_utf8_renders.)
+LATIN1 = "st\udcffage.usda"
+case("fit-stage-name-not-utf8", lambda d: (files(d, {LATIN1: shot(root=settings()), "target.png": lambda p: image(p, "good")}),
+                                           ["fit", d / LATIN1, *FIT_FAST])[-1], INPUT, "st\\udcffage.usda", "not UTF-8")
+
+
+def latin1_image(path: Path):
+    """A good target at `path`, whose name is not UTF-8 (written under another name: OpenImageIO
+    cannot be handed this one)."""
+    image(path.with_name("t.png"), "good")
+    path.with_name("t.png").rename(path)
+
+
+case("fit-target-name-not-utf8", lambda d: (files(d, {"shot.usda": shot(root=settings()), "t\udcff.png": latin1_image}),
+                                            ["fit", d / "shot.usda", "--target", d / "t\udcff.png", *FIT_FAST])[-1],
+     INPUT, "t\\udcff.png", "not UTF-8")
+case("settings-target-name-not-utf8", lambda d: (files(d, {"shot.usda": shot(), "t\udcff.png": latin1_image}),
+                                                 ["pattern", "settings", d / "shot.usda", "--target-image",
+                                                  d / "t\udcff.png", "--layer", d / "fit.usda"])[-1],
+     INPUT, "t\\udcff.png", "not UTF-8")
+
 stage_case("fit-no-patterns", shot(root=settings(patterns="")), SCENE, "no control patterns", command="fit",
            more={"target.png": lambda p: image(p, "good")})
 stage_case("fit-no-settings", shot(), SCENE, "no control patterns", command="fit")
@@ -1081,6 +1121,59 @@ def test_bad_input(case: Case, case_dir: Path, capfd):
     words = [w.strip("(),;:'\"@<>") for w in line[len("usdfog: error: "):].split()]
     paths = [w for w in words if w.count("/") >= 2]
     assert len(paths) == len(set(paths)), f"a path is named twice: {line!r}"
+
+
+# -- inputs that once ended in an internal error or a refusal, and are good ----------------------------
+
+def _pixels(path: Path) -> np.ndarray:
+    image = oiio.ImageInput.open(str(path))
+    pixels = image.read_image("uint8")
+    image.close()
+    return pixels
+
+
+def test_a_stage_whose_name_is_not_utf8_renders(case_dir, capfd):
+    """A byte 0xff in the stage's name: USD opens it under a stand-in that anchors its asset paths
+    where it is (usd/stage.py), so it renders as the same stage under a UTF-8 name does; inspect
+    prints its name escaped, and the pattern commands write its sidecar, named after it."""
+    over_base = '#usda 1.0\n(\n    subLayers = [@./base.usda@]\n)\n'
+    files(case_dir, {"base.usda": shot(), LATIN1: over_base, "stage.usda": over_base})
+    stage = case_dir / LATIN1
+    for name, out in ((LATIN1, "latin1.png"), ("stage.usda", "utf8.png")):
+        assert main(["render", str(case_dir / name), "-o", str(case_dir / out), *FAST]) == 0
+    assert capfd.readouterr() == ("", "")
+    assert np.array_equal(_pixels(case_dir / "latin1.png"), _pixels(case_dir / "utf8.png"))
+    assert main(["inspect", str(stage)]) == 0
+    assert capfd.readouterr().out.splitlines()[0].startswith(f"stage     {case_dir}/st\\udcffage.usda  at time")
+    assert main(["pattern", "add", str(stage), "fog", "--scene", "2,2:12,10", "--target", "2,2:12,10"]) == 0
+    assert main(["pattern", "list", str(stage)]) == 0
+    assert capfd.readouterr().out.splitlines()[-1].startswith("fog1         fog   scene 2,2:12,10")
+    assert b"st\xffage.patterns.usda" in os.listdir(os.fsencode(case_dir))
+
+
+def test_a_fit_in_a_folder_whose_name_is_not_utf8(case_dir, capfd):
+    """The folder's name is not UTF-8, the files' are: USD reaches them through /proc/self/fd
+    (paths.py), and the fit records them relative to its layer, so it runs whole."""
+    folder = case_dir / "sh\udcff010"
+    files(folder, {"shot.usda": FIT_READY["shot.usda"]})
+    image(case_dir / "target.png", "good")          # the test's writer cannot be handed the folder
+    (case_dir / "target.png").rename(folder / "target.png")
+    assert main(["fit", str(folder / "shot.usda"), *FIT_FAST, "--json"]) == 0
+    result = json.loads(capfd.readouterr().out)
+    assert result["output"] == str(folder / "shot.fogfit.usda") and (folder / "shot.fogfit.usda").is_file()
+    assert main(["render", str(folder / "shot.usda"), "--layer", str(folder / "shot.fogfit.usda"), "-o",
+                 str(folder / "fitted.png"), *FAST]) == 0
+    assert (folder / "fitted.png").is_file()
+
+
+def test_render_steps_beyond_one_dispatch(case_dir, capfd):
+    """`--steps` at 3000x2000 (6,000,000 pixels, more than one dispatch's 4,194,240): the fixed-step
+    march goes in tiles, as the quadrature's frame does (test_render_speed_paths: bit-identical)."""
+    files(case_dir, {"shot.usda": shot()})
+    assert main(["render", str(case_dir / "shot.usda"), "-o", str(case_dir / "big.jpg"), "--resolution", "3000x2000",
+                 "--steps", "1"]) == 0
+    assert capfd.readouterr() == ("", "")
+    assert _pixels(case_dir / "big.jpg").shape == (2000, 3000, 3)
 
 
 def test_the_corpus_is_large_and_covers_every_exit_code():

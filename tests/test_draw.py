@@ -179,6 +179,11 @@ def test_api_needs_token_and_own_host_and_writes_only_on_save(server, capsys):
          add + ["ray", "--light", "/World/Lights/Nope", "--scene", "5,5", "--target", "1,2:3,4", "--layer", layer]),
         ({"kind": "ray", "scene": [[5, 5]], "target": [[1, 2], [3, 4]]},
          add + ["ray", "--scene", "5,5", "--target", "1,2:3,4", "--layer", layer]),
+        # No length: what the stage reader refuses too (patterns.coinciding).
+        ({"kind": "glow", "scene": [[3, 4], [3, 4]], "target": [[1, 2], [3, 4]]},
+         add + ["glow", "--scene", "3,4:3,4", "--target", "1,2:3,4", "--layer", layer]),
+        ({"kind": "fog", "scene": [[1, 2], [3, 4]], "target": [[6, 6], [6, 6]]},
+         add + ["fog", "--scene", "1,2:3,4", "--target", "6,6:6,6", "--layer", layer]),
     ]
     for pattern, argv in cases:
         status, body = server.request("POST", "/api/patterns", pattern)

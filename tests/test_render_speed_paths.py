@@ -25,6 +25,19 @@ def test_tiles_are_bit_identical_to_one_dispatch(scene):
     assert np.array_equal(whole, bands) and np.array_equal(whole, pieces)
 
 
+def test_the_fixed_step_march_in_tiles_is_bit_identical_to_one_dispatch(scene):
+    """`render --steps N` goes in render_frame's tiles (a frame beyond one dispatch's 4,194,240
+    pixels renders); a pixel's value does not depend on them."""
+    with Renderer(scene, W, H, RenderOptions(steps=16)) as renderer:
+        ys, xs = np.mgrid[0:H, 0:W]
+        whole = renderer.render_pixels(np.stack([xs.ravel(), ys.ravel()], axis=1)).reshape(H, W, 3)  # one dispatch
+        tiled = renderer.render()                                       # W x H fits one tile
+        bands = renderer.march_frame(tile_pixels=7 * W)                 # bands of 7 rows
+        pieces = renderer.march_frame(tile_pixels=W // 3 + 1)           # pieces of rows
+    assert whole.max() > 0
+    assert np.array_equal(whole, tiled) and np.array_equal(whole, bands) and np.array_equal(whole, pieces)
+
+
 def test_light_batches_add_up_to_one_batch(scene, monkeypatch):
     with Renderer(scene, W, H) as renderer:
         q = Quadrature(panels=4, scan=64)

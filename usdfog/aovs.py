@@ -35,6 +35,7 @@ from . import __version__
 from . import camera as cam
 from .errors import OutputError, RenderError
 from .outputs import atomic_path
+from .paths import printable
 from .render import DEFAULT_TOLERANCE, FrameParts, FrameStats, Renderer
 from .scene import Scene
 
@@ -82,7 +83,7 @@ def metadata(scene: Scene, stats: FrameStats | None, steps: int | None, width: i
     """The render's EXR header: how it was made, and the camera as Nuke reads it (worldToCamera,
     worldToNDC: row-vector matrices, so the transposes of usdfog's column-vector ones)."""
     quadrature = stats.describe() if stats is not None else f"{steps} fixed steps"
-    data = {"usdfogVersion": __version__, "usdfogStage": str(scene.source), "usdfogCamera": scene.camera.path,
+    data = {"usdfogVersion": __version__, "usdfogStage": printable(scene.source), "usdfogCamera": scene.camera.path,
             "usdfogTime": "Default" if scene.time is None else f"{scene.time:g}", "usdfogQuadrature": quadrature,
             "worldToCamera": np.linalg.inv(scene.camera.world_from_camera).T.astype(np.float32),
             "worldToNDC": cam.ndc_from_world(scene.camera, width, height).T.astype(np.float32)}

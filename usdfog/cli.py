@@ -271,6 +271,7 @@ def pattern_add(
     in_root: InRootOpt = False,
 ):
     """Add a control pattern pair (scene image, target image)."""
+    from .patterns import NO_LENGTH, coinciding
     from .usd.write import add_pattern
 
     if kind is Kind.ray:
@@ -281,10 +282,9 @@ def pattern_add(
     else:
         scene_points = _points(scene, 2, "--scene")
     target_points = _points(target, 2, "--target")
-    for option, points in (("--scene", scene_points if kind is not Kind.ray else None), ("--target", target_points)):
-        if points is not None and points[0] == points[1]:
-            raise typer.BadParameter(f"{scene if option == '--scene' else target!r}: the two points coincide "
-                                     "(a pattern needs a length)", param_hint=option)
+    side = coinciding(kind.value, scene_points, target_points)
+    if side is not None:
+        raise typer.BadParameter(f"{scene if side == 'scene' else target!r}: {NO_LENGTH}", param_hint=f"--{side}")
     path = add_pattern(stage, kind.value, scene_points, target_points, light=light, rings=rings, samples=samples,
                        weight=weight, name=name, layer=_pattern_layer(stage, layer, in_root))
     print(path)

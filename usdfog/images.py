@@ -13,6 +13,7 @@ import OpenImageIO as oiio
 import PyOpenColorIO as ocio
 from scipy import ndimage
 
+from . import paths
 from .errors import InputError, OutputError
 from .outputs import atomic_path, check_writable
 
@@ -132,7 +133,10 @@ def default_view() -> str:
 
 def image_size(path) -> tuple[int, int] | None:
     """(width, height) from an image file's header, None when it cannot be read."""
-    image = oiio.ImageInput.open(str(path))
+    try:
+        image = oiio.ImageInput.open(paths.library_path(path))
+    except ValueError:          # a name that is not UTF-8
+        return None
     if image is None:
         oiio.geterror()
         return None
@@ -244,7 +248,7 @@ def _exr_rgb(channels: dict) -> np.ndarray | None:
 
 
 def read_exr(path: str | os.PathLike) -> np.ndarray:
-    with OpenEXR.File(str(path)) as exr:
+    with OpenEXR.File(paths.library_path(path)) as exr:
         return _exr_rgb(exr.channels())
 
 
@@ -315,6 +319,9 @@ def check_target_file(path: pathlib.Path):
         raise InputError(f"target image {path}: is not readable")
     if info.st_size == 0:
         raise InputError(f"target image {path}: is empty")
+    if not paths.is_utf8(path.name):     # paths.library_path gives any other path a form they can open
+        raise InputError(f"target image {path}: the name is not UTF-8, which the image libraries cannot "
+                         "be handed; rename it")
 
 
 class _CStderr:
@@ -377,14 +384,14 @@ def _damaged(text: str) -> bool:
 
 def _read_exr_pixels(path: pathlib.Path, colorspace: str):
     try:
-        with OpenEXR.File(str(path), header_only=True) as exr:
+        with OpenEXR.File(paths.library_path(path), header_only=True) as exr:
             low, high = (np.asarray(v, dtype=np.int64) for v in exr.header()["dataWindow"])
         width, height = (high - low + 1).tolist()
         if width < 1 or height < 1 or width * height > MAX_TARGET_PIXELS:
             raise _Unreadable(f"{width}x{height} pixels is not a size usdfog reads (at most {MAX_TARGET_PIXELS} pixels)")
     except (TypeError, KeyError, ValueError):
         pass   # no header-only reading, or an unusual header: the full read below says what is wrong
-    with OpenEXR.File(str(path)) as exr:
+    with OpenEXR.File(paths.library_path(path)) as exr:
         header = exr.header()
         channels = exr.channels()
         pixels = _exr_rgb(channels)
@@ -397,7 +404,7 @@ def _read_exr_pixels(path: pathlib.Path, colorspace: str):
 
 def _read_ldr_pixels(path: pathlib.Path, colorspace: str):
     oiio.geterror()                      # a stale message from an earlier call must not be this file's
-    image = oiio.ImageInput.open(str(path))
+    image = oiio.ImageInput.open(paths.library_path(path))
     if image is None:
         raise _Unreadable(f"cannot read ({oiio.geterror() or 'unknown format'})")
     try:

@@ -425,6 +425,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
         shot_files.pop(os.path.realpath(job.into), None)
         inputs.update({real: "a layer of the --into shot" for real in shot_files if real not in inputs})
     out, report = _check_outputs(job, inputs)
+    usd_write.check_recordable(out, [*inputs, *(p.path for p in plates), job.stage, *job.layers], job.into)
     if job.polish is not None:       # before any work: the path tracer must be there
         from . import pathtrace
         pathtrace.require()

@@ -2,9 +2,12 @@
 
 Every file usdfog writes goes first to a temporary sibling, `.<stem>.usdfog-<pid>-<random><suffix>`
 (the suffix kept, so that USD and OpenImageIO pick the format), and is renamed over the target only
-when complete. A job with several outputs stages them all in one `Outputs` and renames them together
-at the end, so a failure, Ctrl-C or SIGTERM anywhere before leaves none of them. SIGKILL can leave a
-temporary sibling behind: the next write of the same file removes those whose process is gone.
+when complete. The sibling's name is UTF-8 whatever the target's (a byte of the stem that is not
+UTF-8 becomes U+FFFD) and its path one that USD and OpenImageIO can be handed (paths.py): the
+rename gives the file its name. A job with several outputs stages them all in one `Outputs` and
+renames them together at the end, so a failure, Ctrl-C or SIGTERM anywhere before leaves none of
+them. SIGKILL can leave a temporary sibling behind: the next write of the same file removes those
+whose process is gone.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import tempfile
 import filelock
 
 from .errors import OutputError
+from .paths import library_path, utf8_name
 
 _OWNER = re.compile(r"\.usdfog-(\d+)-")
 
@@ -33,30 +37,31 @@ def _alive(pid: int) -> bool:
 
 
 def _prefix(path: pathlib.Path) -> str:
-    return f".{path.stem}.usdfog-"
+    return f".{utf8_name(path.stem)}.usdfog-"
 
 
 def clean_stale(path: pathlib.Path):
     """Remove temporary siblings of `path` left by processes that no longer run."""
+    prefix, suffix = _prefix(path), utf8_name(path.suffix)
     with contextlib.suppress(OSError):
         for entry in os.scandir(path.parent if str(path.parent) else "."):
-            if entry.name.startswith(_prefix(path)) and entry.name.endswith(path.suffix):
-                owner = _OWNER.search(entry.name[len(f".{path.stem}"):])
+            if entry.name.startswith(prefix) and entry.name.endswith(suffix):
+                owner = _OWNER.match(entry.name[len(prefix) - len(".usdfog-"):])
                 if owner and not _alive(int(owner.group(1))):
                     with contextlib.suppress(OSError):
                         os.unlink(entry.path)
 
 
 def temporary_sibling(path: pathlib.Path) -> pathlib.Path:
-    """A new, empty temporary sibling of `path`."""
+    """A new, empty temporary sibling of `path`, as USD and OpenImageIO can be handed it."""
     clean_stale(path)
     try:
         fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".",
-                                   prefix=f"{_prefix(path)}{os.getpid()}-", suffix=path.suffix)
+                                   prefix=f"{_prefix(path)}{os.getpid()}-", suffix=utf8_name(path.suffix))
         os.close(fd)
     except OSError as exc:
         raise OutputError(f"{path}: not writable ({exc.strerror})") from None
-    return pathlib.Path(tmp)
+    return pathlib.Path(library_path(tmp))
 
 
 def _replace(tmp: pathlib.Path, path: pathlib.Path):

@@ -47,6 +47,21 @@ class FitSettings:
     patterns: tuple[Pattern, ...] = ()
 
 
+NO_LENGTH = "the two points coincide (a pattern needs a length)"
+
+
+def coinciding(kind: str, scene: tuple, target: tuple) -> str | None:
+    """The rule that a pattern has a length on each image: "scene" or "target", the first side whose
+    two points are one point (a glow's centre and edge, a fog or ray line's ends), else None. A ray's
+    scene line starts at its light's projection, which the fit puts there, so only its end is its
+    own: its scene side is not checked. `pattern add` and the stage reader (usd/read.py) both ask
+    this, and word the refusal with NO_LENGTH."""
+    for side, (start, end) in (("scene", scene), ("target", target)):
+        if not (side == "scene" and kind == "ray") and tuple(map(float, start)) == tuple(map(float, end)):
+            return side
+    return None
+
+
 def _line(start, end, count: int) -> np.ndarray:
     f = np.linspace(0.0, 1.0, count) if count > 1 else np.array([0.5])
     return np.asarray(start, float) + f[:, None] * (np.asarray(end, float) - np.asarray(start, float))

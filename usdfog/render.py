@@ -263,6 +263,15 @@ class _EmitterLights(tuple):
     """A light table already in emitters (Renderer._emitted), passed between the public methods."""
 
 
+def _tiles(width: int, height: int, tile_pixels: int) -> list[tuple[int, int, int, int]]:
+    """A frame's tiles (y0, y1, x0, x1) in order: bands of whole rows of at most `tile_pixels`
+    pixels, or pieces of one row where a row alone is more."""
+    if width > tile_pixels:
+        return [(y, y + 1, x0, min(width, x0 + tile_pixels)) for y in range(height) for x0 in range(0, width, tile_pixels)]
+    rows = max(1, min(height, tile_pixels // width))
+    return [(y0, min(height, y0 + rows), 0, width) for y0 in range(0, height, rows)]
+
+
 def _orthonormal_frame(forward: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     helper = np.array([0.0, 1.0, 0.0]) if abs(forward[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
     right = np.cross(forward, helper)
@@ -311,7 +320,6 @@ class Renderer:
         self._decompose: dict = {}     # tabulating or not -> program
         self._pixel_buffer = None
         self._pixels = np.zeros((0, 2), dtype=np.int32)
-        self._frame = None
         self._out_buffer = None
 
     @property
@@ -548,10 +556,21 @@ class Renderer:
         if steps is None and self.options.tolerance is not None:
             quadrature, change = self.choose_quadrature(self.options.tolerance, lights, medium)
             return self.render_frame(quadrature, lights, medium, change=change, cull=self.options.tolerance).beauty
-        if self._frame is None:  # the whole frame's pixel list, made once
-            ys, xs = np.mgrid[0:self.height, 0:self.width]
-            self._frame = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
-        return self.render_pixels(self._frame, lights, medium, steps).reshape(self.height, self.width, 3)
+        return self.march_frame(lights, medium, steps)
+
+    def march_frame(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True,
+                    steps: int | None = None, tile_pixels: int = TILE_PIXELS) -> np.ndarray:
+        """The whole frame by the fixed-step march (arguments as for render_pixels), in the tiles that
+        render_frame renders in (`_tiles`): GPU buffers of `tile_pixels` pixels at most, any frame
+        size. A pixel's value does not depend on the tiles (one invocation each, the light batches
+        summed per pixel), so the frame is bit-identical to one dispatch of all its pixels."""
+        lights = self._emitted(lights)
+        image = np.zeros((self.height, self.width, 3), dtype=np.float32)
+        for y0, y1, x0, x1 in _tiles(self.width, self.height, tile_pixels):
+            ys, xs = np.mgrid[y0:y1, x0:x1]
+            pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+            image[y0:y1, x0:x1] = self.render_pixels(pixels, lights, medium, steps).reshape(y1 - y0, x1 - x0, 3)
+        return image
 
     def render_pixels(self, pixels: np.ndarray, lights: tuple[Light, ...] | None = None,
                       medium: Medium | None | bool = True, steps: int | None = None) -> np.ndarray:
@@ -651,21 +670,13 @@ class Renderer:
         lights = self._emitted(lights)
         started = time.perf_counter()
         w, h = self.width, self.height
-        rows = max(1, min(h, tile_pixels // w)) if w <= tile_pixels else 1
         n = len(self.scene.lights)      # AOVs per scene light: its emitters' summed per tile
         beauty = np.zeros((h, w, 3), dtype=np.float32)
         parts = None
         if aovs:
             parts = dict(ambient=np.zeros((h, w, 3), np.float32), transmittance=np.zeros((h, w), np.float32),
                          fog=np.zeros((n, h, w, 3), np.float32), surface=np.zeros((n, h, w, 3), np.float32))
-        # Tiles: bands of whole rows, or pieces of one row when a row alone is above tile_pixels.
-        tiles = []
-        for y0 in range(0, h, rows):
-            y1 = min(h, y0 + rows)
-            if w <= tile_pixels:
-                tiles.append((y0, y1, 0, w))
-            else:
-                tiles += [(y0, y1, x0, min(w, x0 + tile_pixels)) for x0 in range(0, w, tile_pixels)]
+        tiles = _tiles(w, h, tile_pixels)
         batches = 0
         for done, (y0, y1, x0, x1) in enumerate(tiles, start=1):
             ys, xs = np.mgrid[y0:y1, x0:x1]

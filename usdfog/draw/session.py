@@ -27,7 +27,7 @@ from .. import camera as cam
 from ..errors import InputError, UsdFogError
 from ..images import read_target
 from ..outputs import check_writable, edit_lock, temporary_sibling
-from ..patterns import KINDS, FitSettings, Pattern, inside, sample_points
+from ..patterns import KINDS, NO_LENGTH, FitSettings, Pattern, coinciding, inside, sample_points
 from ..scene import LOCAL_KINDS
 from ..usd import read as usd_read
 from ..usd import write as usd_write
@@ -304,6 +304,9 @@ class Session:
             light = None
             scene = _points(body.get("scene"), 2, "--scene")
         target = _points(body.get("target"), 2, "--target")
+        side = coinciding(kind, (scene[0], scene[-1]), target)
+        if side is not None:
+            raise RequestError(f"--{side}: {_cli_points(body.get(side))!r}: {NO_LENGTH}")
         rings = _int(body, "rings", 1, self.defaults["rings"])
         samples = _int(body, "samples", 1, self.defaults["samples"])
         weight = _float(body.get("weight"), "--weight", 0.0, self.defaults["weight"])

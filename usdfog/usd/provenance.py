@@ -8,6 +8,7 @@ import pathlib
 
 from pxr import Sdf, Tf
 
+from .. import paths
 from .stage import quiet
 
 
@@ -15,8 +16,10 @@ def _fresh(path) -> Sdf.Layer | None:
     """The layer as it is on disk now (not a copy the layer registry may hold), or None."""
     with quiet():
         try:
-            return Sdf.Layer.OpenAsAnonymous(str(path))
+            return Sdf.Layer.OpenAsAnonymous(paths.library_path(path))
         except Tf.ErrorException:    # a damaged layer is one to redo, not an error of the batch
+            return None
+        except ValueError:           # a name that is not UTF-8: no fit wrote it (write.check_recordable)
             return None
 
 

@@ -30,7 +30,7 @@ from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdVol
 
 from ..camera import CONFORM_POLICIES, MAX_SIDE
 from ..errors import SceneError
-from ..patterns import KINDS, FitSettings, Pattern
+from ..patterns import KINDS, NO_LENGTH, FitSettings, Pattern, coinciding
 from ..scene import DEFAULT_MATERIAL, Camera, Light, Material, Medium, Mesh, Scene, Skipped
 from . import stage as stage_io
 
@@ -101,7 +101,7 @@ def _plain(value):
 
 
 def _layer_name(layer: Sdf.Layer) -> str:
-    return layer.realPath or layer.identifier
+    return stage_io.named(layer.realPath or layer.identifier)
 
 
 def _diagnostic(trap) -> str | None:
@@ -249,7 +249,7 @@ class _Reader:
 
     @property
     def root(self) -> str:
-        return self.stage.GetRootLayer().identifier
+        return stage_io.named(self.stage.GetRootLayer().identifier)
 
     def skip(self, prim, reason: str, changes_image: bool = False):
         self.skipped.append(Skipped(str(prim.GetPath()), reason, changes_image))
@@ -992,8 +992,13 @@ def _pattern(prim, stage: Usd.Stage) -> Pattern:
     def point(name):
         return tuple(_short(float(c)) for c in get(name))
 
-    return Pattern(path=where, kind=kind, scene_start=point("scene:start"), scene_end=point("scene:end"),
-                   target_start=point("target:start"), target_end=point("target:end"),
+    points = {name: point(name) for name in ("scene:start", "scene:end", "target:start", "target:end")}
+    side = coinciding(kind, (points["scene:start"], points["scene:end"]), (points["target:start"], points["target:end"]))
+    if side is not None:       # as `pattern add` refuses it
+        raise SceneError(f"{where}: usdfog:pattern:{side}:start and usdfog:pattern:{side}:end are both "
+                         f"{_fmt(points[side + ':start'])}: {NO_LENGTH}")
+    return Pattern(path=where, kind=kind, scene_start=points["scene:start"], scene_end=points["scene:end"],
+                   target_start=points["target:start"], target_end=points["target:end"],
                    rings=rings, samples=samples, weight=weight, light=light)
 
 

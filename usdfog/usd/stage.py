@@ -16,6 +16,7 @@ import stat
 
 from pxr import Ar, Sdf, Tf, Usd
 
+from .. import paths
 from ..errors import InputError, UsageError
 
 
@@ -84,6 +85,8 @@ def resolve(path: str | os.PathLike | None) -> pathlib.Path | None:
     for a relative path that is not ./ or ../ anchored), else the path as given (its errors name it)."""
     if path is None or os.path.lexists(path):
         return None if path is None else pathlib.Path(path)
+    if not paths.is_utf8(os.path.abspath(path)):   # no asset resolver can be asked about it
+        return pathlib.Path(path)
     with quiet():
         resolved = str(Ar.GetResolver().Resolve(str(path)))
     return pathlib.Path(resolved) if resolved else pathlib.Path(path)
@@ -97,12 +100,53 @@ def open_layer(path: str | os.PathLike, what: str = "stage") -> Sdf.Layer:
         raise InputError(f"{path}: not a USD file (unknown extension {path.suffix or '(none)'})")
     with quiet():
         try:
-            layer = Sdf.Layer.FindOrOpen(str(path))
+            layer = Sdf.Layer.FindOrOpen(str(path)) if paths.is_utf8(os.path.abspath(path)) else _alias(path)
         except Tf.ErrorException as exc:
             raise InputError(f"{path}: not a readable USD file ({_without(_first_line(exc), path)})") from None
     if layer is None:
         raise InputError(f"{path}: not a readable USD file")
     return layer
+
+
+# -- file names that are not UTF-8 (usdfog/paths.py) -------------------------------------------------
+# A layer whose path is not UTF-8 opens under a stand-in identifier that USD can take and that
+# anchors the layer's relative asset paths where the file is: its folder as paths.library_folder
+# gives it, and its name, where that is not UTF-8 either, with U+FFFD for each byte that is not (the
+# layer is then an in-memory copy of the file under that identifier, read afresh at each open).
+# Messages and records name the real file (`named`).
+
+_ALIASES: dict[str, tuple[str, Sdf.Layer]] = {}   # stand-in identifier -> (real path, in-memory layer)
+
+
+def _alias(path: pathlib.Path) -> Sdf.Layer | None:
+    """The layer at `path`, whose path is not UTF-8, under its stand-in identifier (above)."""
+    folder, name = os.path.split(os.path.abspath(path))
+    if paths.is_utf8(name):
+        return Sdf.Layer.FindOrOpen(paths.library_path(path))
+    identifier = f"{paths.library_folder(folder)}/{paths.utf8_name(name)}"
+    # New refuses an identifier the registry has (a real file of that name, opened): not one to read into.
+    layer = _ALIASES[identifier][1] if identifier in _ALIASES else Sdf.Layer.New(
+        Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".")), identifier)
+    if layer is None or not layer.Import(os.fsencode(os.path.abspath(path))):
+        return None
+    _ALIASES[identifier] = (os.path.abspath(path), layer)   # kept alive: USD's registry holds layers weakly
+    return layer
+
+
+def named(identifier: str) -> str:
+    """A layer's identifier or path as messages and records name it: a stand-in's real path, else
+    itself."""
+    if identifier in _ALIASES:
+        return _ALIASES[identifier][0]
+    return paths.real(identifier)
+
+
+def reload(layer: Sdf.Layer) -> None:
+    """The layer as its file is now (a stand-in: read again), dropping edits in memory."""
+    if layer.identifier in _ALIASES:
+        layer.Import(os.fsencode(_ALIASES[layer.identifier][0]))
+    else:
+        layer.Reload(force=True)
 
 
 SIDECAR = ".patterns.usda"     # the pattern commands' layer beside a stage: <stem>.patterns.usda
@@ -147,4 +191,4 @@ def used_files(stage: Usd.Stage) -> dict[str, str]:
     session layer's), real path -> the layer's identifier."""
     with quiet():
         layers = stage.GetUsedLayers()
-    return {os.path.realpath(layer.realPath): layer.identifier for layer in layers if layer.realPath}
+    return {os.path.realpath(named(layer.realPath)): layer.identifier for layer in layers if layer.realPath}

@@ -16,10 +16,11 @@ import socket
 import numpy as np
 from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdLux, Vt
 
+from .. import paths
 from ..errors import InputError, OutputError, SceneError, UsageError
 from ..outputs import atomic_path, check_writable, edit_lock
 from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE
-from .stage import check_readable, open_layer, open_stage, quiet, used_files
+from .stage import check_readable, named, open_layer, open_stage, quiet, reload, used_files
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _F = Sdf.ValueTypeNames
@@ -54,12 +55,12 @@ def _edit_layer(stage_path, layer_path) -> tuple[Sdf.Layer, pathlib.Path, bool]:
     as it is on disk now (another process may have edited it since this one opened it)."""
     if layer_path is None:
         layer = open_layer(stage_path)
-        layer.Reload(force=True)     # also drops a check's or a failed edit's changes in memory
-        return layer, pathlib.Path(layer.realPath), False
+        reload(layer)                # also drops a check's or a failed edit's changes in memory
+        return layer, pathlib.Path(named(layer.realPath)), False
     path = pathlib.Path(layer_path)
     if path.exists():
         layer = open_layer(path, "layer")
-        layer.Reload(force=True)     # also drops a check's or a failed edit's changes in memory
+        reload(layer)                # also drops a check's or a failed edit's changes in memory
         return layer, path, False
     if not path.suffix.lstrip(".") or not Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".")):
         raise OutputError(f"{path}: not a USD layer name (use .usda, .usdc or .usd)")
@@ -202,6 +203,9 @@ def configure(stage_path, *, layer=None, target=None, colorspace=None, camera=No
         target = pathlib.Path(target).resolve()
         # Asset paths are anchored to their layer; write it relative so the set-up moves with its files.
         relative = os.path.relpath(target, path.resolve().parent)
+        if not paths.is_utf8(relative):    # an asset path is UTF-8 text in the layer
+            raise InputError(f"{target}: the name is not UTF-8, and the layer stores the target by name "
+                             "(USD's text is UTF-8); rename it")
         _set(settings, "usdfog:fit:target", _F.Asset, Sdf.AssetPath(_dot_relative(relative)), uniform=False)
     if colorspace is not None:
         _set(settings, "usdfog:fit:targetColorSpace", _F.String, colorspace)
@@ -254,6 +258,22 @@ def _relative(path, base: pathlib.Path) -> str:
     except OSError:
         pass
     return real
+
+
+def check_recordable(out: pathlib.Path, inputs, into: pathlib.Path | None = None):
+    """Refuse, before a fit, an input whose name the fit layer's provenance cannot hold: it records
+    every input by its path relative to the layer (`provenance`), and USD's text is UTF-8, which a
+    name from a Latin-1 file system is not (paths.py). The same for the layer's own path relative to
+    an `--into` shot, which lists it. (Rendering, inspecting and the pattern commands take such
+    names; they record none.)"""
+    base = pathlib.Path(os.path.realpath(out)).parent
+    for path in inputs:
+        if not paths.is_utf8(_relative(path, base)):
+            raise InputError(f"{path}: the name is not UTF-8, and a fit records its inputs by name in its "
+                             "layer (USD's text is UTF-8); rename it")
+    if into is not None and not paths.is_utf8(_relative(out, pathlib.Path(os.path.realpath(into)).parent)):
+        raise OutputError(f"{out}: the name is not UTF-8, and --into lists the layer by name in "
+                          f"{into} (USD's text is UTF-8); give --out a UTF-8 name")
 
 
 def provenance(summary, scene, target, job, hashes: dict[str, str], out: pathlib.Path, time: float | None) -> dict:
@@ -523,7 +543,8 @@ def insert_sublayer(shot_path, staged: pathlib.Path, layer_path, fitted: list[st
     still win over fitted attributes (`fitted`: "prim.attr" paths)."""
     shot_real = os.path.realpath(shot_path)
     with quiet():
-        shot = Sdf.Layer.OpenAsAnonymous(shot_real)   # fresh from disk, not the registry's copy
+        # Fresh from disk, not the registry's copy; its name is UTF-8 (check_recordable), its folder may not be.
+        shot = Sdf.Layer.OpenAsAnonymous(paths.library_path(shot_real))
     if shot is None:
         raise InputError(f"--into {shot_path}: not a readable USD file")
     layer_real = os.path.realpath(layer_path)
