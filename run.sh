@@ -13,6 +13,10 @@ cd "$ROOT"
 VENV="$ROOT/.venv"
 STAMP="$VENV/.usdfog-install-stamp"
 MESA_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1"
+# What bpy (Blender as a module, for tests/test_blender.py and usdfog blender) links to, by soname and
+# the Debian package that has it.
+BPY_LIBS="libX11.so.6:libx11-6 libXrender.so.1:libxrender1 libXfixes.so.3:libxfixes3 libXi.so.6:libxi6
+          libxkbcommon.so.0:libxkbcommon0 libSM.so.6:libsm6 libXext.so.6:libxext6 libGL.so.1:libgl1"
 EXAMPLE_DIR="examples/street_lamps"
 EXAMPLE="$EXAMPLE_DIR/street_lamps.usda"
 OUT="out/street_lamps"
@@ -87,6 +91,28 @@ ensure_mesa() {
     return 0
 }
 
+# bpy's shared libraries (X11 client libraries and libGL; it opens no display): the packages of
+# those missing.
+bpy_missing() {
+    local cache entry packages=()
+    cache="$(ldconfig_cache)"
+    for entry in $BPY_LIBS; do
+        grep -q "^[[:space:]]*${entry%%:*}" <<<"$cache" || packages+=("${entry#*:}")
+    done
+    echo "${packages[*]}"
+}
+
+ensure_bpy_libs() {
+    local missing
+    missing="$(bpy_missing)"
+    [ -n "$missing" ] || return 0
+    say "the libraries Blender's bpy links to are not installed ($missing)"
+    # shellcheck disable=SC2086 # one word per package
+    apt_install $missing
+    missing="$(bpy_missing)"
+    [ -z "$missing" ] || die "still missing $missing after installing them"
+}
+
 # --- Python environment -------------------------------------------------------------------------
 
 find_python() {
@@ -94,7 +120,8 @@ find_python() {
     if [ -n "${PYTHON:-}" ]; then
         set -- "$PYTHON"
     else
-        set -- python3 python3.14 python3.13 python3.12 python3.11
+        # 3.11 first where there is one: bpy 5.0 (the Blender tests, usdfog blender) has wheels for it alone.
+        set -- python3.11 python3 python3.14 python3.13 python3.12
     fi
     for cand in "$@"; do
         command -v "$cand" >/dev/null 2>&1 || continue
@@ -176,6 +203,7 @@ case "$command" in
     test)
         setup
         ensure_chromium
+        ensure_bpy_libs
         exec "$VENV/bin/python" -m pytest -q "$@"
         ;;
     -h|--help|help)

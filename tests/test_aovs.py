@@ -5,6 +5,7 @@ import OpenEXR
 import pytest
 
 from usdfog import aovs
+from usdfog.cli import main
 from usdfog.render import Quadrature, Renderer
 from usdfog.usd.read import read_scene
 
@@ -12,13 +13,18 @@ from conftest import camera_usda, fog_usda, quad_usda, sphere_light_usda
 
 
 @pytest.fixture
-def scene(stage_file):
+def stage(stage_file):
     body = (camera_usda(translate=(0, 1, 2)) + fog_usda(0.15, 0.8, 0.05, (-10, -1, -20), (10, 8, 5))
             + sphere_light_usda("Lamp", (-2.0, 1.5, -8.0), 300, color=(1, 0.7, 0.4), extra="bool inputs:normalize = 1")
             + sphere_light_usda("Other", (2.0, 3.5, -5.0), 200, extra="bool inputs:normalize = 1")
             + quad_usda("Floor", [(-10, -1, -20), (10, -1, -20), (10, -1, 5), (-10, -1, 5)])
             + quad_usda("Slat", [(-1, 2, -7), (2, 2, -7), (2, 2.3, -6), (-1, 2.3, -6)], color=(0.3, 0.3, 0.3)))
-    return read_scene(stage_file(body))
+    return stage_file(body)
+
+
+@pytest.fixture
+def scene(stage):
+    return read_scene(stage)
 
 
 def test_aov_layers_add_up_to_the_beauty(scene, tmp_path):
@@ -52,3 +58,45 @@ def test_progress_is_quiet_off_a_terminal(scene, capsys):
     with Renderer(scene, 48, 32) as renderer:
         renderer.render_frame(Quadrature(), progress=progress, tile_pixels=48 * 4)
     assert stream.getvalue() == ""
+
+
+FIT = """#usda 1.0
+over "World" {
+    over "Fog" {
+        float usdfog:extinction = 0.3
+        float usdfog:albedo = 0.7
+        float usdfog:ambient = 0.2
+    }
+}
+"""
+
+
+def _channels(path):
+    exr = OpenEXR.File(str(path), separate_channels=True)
+    return {k: v.pixels.astype(np.float64) for k, v in exr.channels().items()}
+
+
+def test_the_fog_of_a_layer_named_on_the_command_line_as_an_element_over_a_plate(stage, tmp_path, capsys):
+    """`render --layer FIT --aovs`: the fog that FIT sets, alone, as a premultiplied element (A = 1 - T):
+    over the plate seen through it (here usdfog's own, the surface layer / T) it is the beauty, the
+    README's Nuke merge (Shuffle fog to rgba, Merge over)."""
+    fit = tmp_path / "fit.usda"
+    fit.write_text(FIT)
+    out, plain = tmp_path / "fog.exr", tmp_path / "plain.exr"
+    assert main(["render", str(stage), "--layer", str(fit), "--aovs", "-o", str(out), "--resolution", "48x32"]) == 0
+    assert main(["render", str(stage), "--aovs", "-o", str(plain), "--resolution", "48x32"]) == 0
+    c = _channels(out)
+    rgb = lambda layer: np.stack([c[f"{layer}{k}"] for k in "RGB"], axis=-1)
+    T, alpha = c["transmittance.Y"], c["fog.A"]
+    assert np.abs(alpha - (1 - T)).max() <= 1e-6
+    seen = T > 1e-3
+    plate = rgb("surface.")[seen] / T[seen, None]
+    comp = rgb("fog.")[seen] + (1 - alpha[seen, None]) * plate      # Nuke's over: A + B (1 - a)
+    beauty = rgb("")[seen]
+    assert np.abs(comp - beauty).max() <= 1e-5 * np.abs(beauty).max()
+    # The element is the layer's fog, not the stage's: its ambient part is rho L_m (1 - T) with the
+    # layer's values, and it is thicker than the stage's own.
+    m = read_scene(stage, layers=[fit]).medium
+    assert (m.extinction, m.albedo, m.ambient) == pytest.approx((0.3, 0.7, 0.2))
+    assert np.allclose(c["fog_ambient.G"], m.albedo * m.ambient * (1 - T), rtol=1e-5, atol=1e-8)
+    assert (T <= _channels(plain)["transmittance.Y"] + 1e-7).all() and T.min() < _channels(plain)["transmittance.Y"].min()

@@ -193,14 +193,19 @@ over "World" {
 """
 
 
+def _pier_patterns(capsys, stage):
+    """Fog lines down the pier's sides and its deck, picked on a 600 x 400 render."""
+    s = W / 600
+    for a, b in [((150, 280), (300, 185)), ((445, 280), (300, 185)), ((300, 399), (300, 180))]:
+        add(capsys, stage, "fog", [(a[0] * s, a[1] * s), (b[0] * s, b[1] * s)], None, "--samples", 32)
+
+
 def test_fog_lines_alone_fit_the_fog_and_hold_what_they_cannot_see(tmp_path, capsys):
     """Saturation barely changes when the lights are scaled, and albedo and ambient trade off in it:
     fog lines alone cannot tell those apart. The fit must say so, keep them at the stage's values,
     and fit sigma_t given them (the stage's values are the truth here, so sigma_t must come out)."""
     stage = setup(tmp_path, "foggy_pier", PIER_TRUTH, capsys)
-    s = W / 600
-    for a, b in [((150, 280), (300, 185)), ((445, 280), (300, 185)), ((300, 399), (300, 180))]:
-        add(capsys, stage, "fog", [(a[0] * s, a[1] * s), (b[0] * s, b[1] * s)], None, "--samples", 32)
+    _pier_patterns(capsys, stage)
     result = fit(capsys, stage)
     held = result["undetermined"]
     assert any(name.endswith(".emission") for name in held)
@@ -253,11 +258,10 @@ over "World" {
 """
 
 
-def test_ray_lines_recover_the_light_and_extinction(tmp_path, capsys):
-    """Ray lines start at the light's projected position (computed, not clicked) and run along the
-    shafts and the shadows between them, out to the lit floor."""
-    stage = setup(tmp_path, "god_rays", RAYS_TRUTH, capsys)
-    s = W / 600  # end points picked on a 600 x 400 render: along lit shafts, between them, on the floor
+def _ray_patterns(capsys, stage) -> str:
+    """Ray lines from the spot's projected position (computed, not clicked) to end points picked on a
+    600 x 400 render: along lit shafts, between them, on the floor. Returns the spot's path."""
+    s = W / 600
     ends = [(90, 280), (150, 280), (215, 282), (300, 285), (480, 292), (120, 300), (260, 300), (590, 200),
             (590, 90), (420, 330)]
     light = "/World/Lights/Spot"
@@ -266,6 +270,14 @@ def test_ray_lines_recover_the_light_and_extinction(tmp_path, capsys):
         code, out, err = run(capsys, "pattern", "add", stage, "ray", "--light", light, "--scene",
                              f"{x * s},{y * s}", "--target", f"{lx},{ly}:{x * s},{y * s}", "--samples", 24)
         assert code == 0, err
+    return light
+
+
+def test_ray_lines_recover_the_light_and_extinction(tmp_path, capsys):
+    """Ray lines start at the light's projected position (computed, not clicked) and run along the
+    shafts and the shadows between them, out to the lit floor."""
+    stage = setup(tmp_path, "god_rays", RAYS_TRUTH, capsys)
+    light = _ray_patterns(capsys, stage)
     result = fit(capsys, stage)
     out = tmp_path / "god_rays.fogfit.usda"
     truth, fitted = emissions(stage, [tmp_path / "truth.usda"]), emissions(stage, [out])

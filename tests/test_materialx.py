@@ -1,5 +1,6 @@
 """The fitted fog as renderers read it: a box over the fog Volume's extent with a MaterialX volume
-material, checked by the MaterialX library's validation, by UsdValidation, and by its numbers."""
+material (L_m as its emission) and a surface that renders as nothing, checked by the MaterialX
+library's validation and node definitions, by UsdValidation, and by its numbers."""
 
 import math
 
@@ -24,7 +25,16 @@ def test_the_fit_layer_carries_the_medium_as_a_box_with_a_materialx_volume(tmp_p
     composed = Usd.Stage.Open(str(stage))
     composed.GetSessionLayer().subLayerPaths.append(result["output"])
     box = composed.GetPrimAtPath(f"/World/{materialx.BOX}")
-    assert box and box.IsA(UsdGeom.Cube)
+    # A closed mesh (Blender's importer drops a Cube gprim's binding): six quads, normals outward.
+    assert box and box.IsA(UsdGeom.Mesh)
+    mesh = UsdGeom.Mesh(box)
+    points = np.array(mesh.GetPointsAttr().Get(), dtype=float)
+    assert list(mesh.GetFaceVertexCountsAttr().Get()) == [4] * 6
+    faces = np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(6, 4)
+    for face in faces:
+        a, b, c = points[face[:3]]
+        assert np.dot(np.cross(b - a, c - b), points[face].mean(axis=0)) > 0     # counter-clockwise from outside
+    assert sorted(map(tuple, points)) == sorted((x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1))
     # The box is the fog Volume's extent in world space.
     bounds = UsdGeom.BBoxCache(Usd.TimeCode.Default(), ["default", "render"]).ComputeWorldBound(box).ComputeAlignedRange()
     volume = UsdGeom.Boundable(composed.GetPrimAtPath("/World/Fog"))
@@ -43,14 +53,45 @@ def test_the_fit_layer_carries_the_medium_as_a_box_with_a_materialx_volume(tmp_p
     assert np.allclose(_shader_input(composed, root.AppendChild("scattering"), "scattering"), rho * sigma, rtol=1e-5)
     assert _shader_input(composed, root.AppendChild("scattering"), "anisotropy") == 0
     assert material.GetVolumeOutput("mtlx").GetConnectedSources()[0][0].source.GetPath() == root.AppendChild("volume")
+    # L_m as the volume's emission: the radiance rho sigma_t L_m that it adds per metre of view ray.
+    ambient = result["parameters"]["/World/Fog.usdfog:ambient"]
+    assert ambient > 0
+    assert np.allclose(_shader_input(composed, root.AppendChild("emission"), "color"), rho * sigma * ambient, rtol=1e-5)
+    volume = UsdShade.Shader(composed.GetPrimAtPath(root.AppendChild("volume")))
+    assert volume.GetInput("edf").GetConnectedSources()[0][0].source.GetPath() == root.AppendChild("emission")
+    # The surface that renders as nothing.
+    surface = material.ComputeSurfaceSource()[0]
+    assert surface.GetIdAttr().Get() == "UsdPreviewSurface" and surface.GetInput("opacity").Get() == 0.0
     # Validated by UsdValidation, and by MaterialX on the same network.
     assert validation_errors(composed) == []
     fitted = read_scene(stage, layers=[result["output"]])
     valid, message = materialx.document(fitted.medium, fitted.meters_per_unit).validate()
     assert valid, message
+    _in_the_standard_library(material)
     # usdfog's own reader leaves the box out: the fitted scene has the stage's geometry.
     assert fitted.triangle_count == read_scene(stage).triangle_count
     assert any(s.path.endswith(materialx.BOX) for s in fitted.skipped)
+
+
+def _in_the_standard_library(material):
+    """Every shader of the material's networks is a node of MaterialX's standard libraries, with every
+    input it sets and the output it connects: the MaterialX volume by its nodedef id, the surface by
+    the library's UsdPreviewSurface definition."""
+    import MaterialX as mx
+
+    library = mx.createDocument()
+    mx.loadLibraries(mx.getDefaultDataLibraryFolders(), mx.getDefaultDataSearchPath(), library)
+    shaders = [UsdShade.Shader(p) for p in material.GetPrim().GetChildren()]
+    assert {s.GetIdAttr().Get() for s in shaders} == {"ND_absorption_vdf", "ND_anisotropic_vdf", "ND_add_vdf",
+                                                       "ND_uniform_edf", "ND_volume", "UsdPreviewSurface"}
+    for shader in shaders:
+        node = shader.GetIdAttr().Get()
+        definition = library.getNodeDef("ND_UsdPreviewSurface_surfaceshader" if node == "UsdPreviewSurface" else node)
+        assert definition is not None, node
+        for put in shader.GetInputs():
+            assert definition.getActiveInput(put.GetBaseName()) is not None, (node, put.GetBaseName())
+        for put in shader.GetOutputs():
+            assert definition.getActiveOutput("out") is not None, node
 
 
 def test_no_fog_material_and_export(tmp_path, capsys):
@@ -68,5 +109,7 @@ def test_no_fog_material_and_export(tmp_path, capsys):
     medium = read_scene(cm).medium
     shader = layer.GetAttributeAtPath(f"/World/{materialx.MATERIAL}/scattering.inputs:scattering")
     assert math.isclose(shader.default[0], medium.albedo * medium.extinction / 0.01, rel_tol=1e-6)
+    emission = layer.GetAttributeAtPath(f"/World/{materialx.MATERIAL}/emission.inputs:color")
+    assert math.isclose(emission.default[0], medium.albedo * medium.extinction / 0.01 * medium.ambient, rel_tol=1e-6)
     code, _, err = run(capsys, "export", cm, "-o", cm)
     assert code == 5 and err.strip() == f"usdfog: error: {cm}: is a layer of the stage; usdfog never overwrites its inputs"

@@ -17,13 +17,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from usdfog import blender
 from usdfog import camera as cam
 from usdfog import pathtrace
 from usdfog.cli import main
 from usdfog.fit.params import ParameterSpace, emission_names, medium_names
 from usdfog.fit.polish import HeldOut, PolishOptions, area_resample, polish
 from usdfog.fit.problem import Problem
-from usdfog.images import read_target, write_image
+from usdfog.images import read_exr, read_target, write_image
 from usdfog.job import FitJob, job_from_fields
 from usdfog.usd.read import read_fit_settings, read_scene, read_stage
 from usdfog.usd.stage import open_stage
@@ -32,6 +33,8 @@ from conftest import HEADER, camera_usda, distant_light_usda, fog_usda, quad_usd
 
 W, H = 96, 64
 NORMALIZE = "bool inputs:normalize = 1"
+CYCLES_SAMPLES = 64             # Cycles' render of the polished layer (adaptive)
+CYCLES_NOISE = 1.0              # 8-bit steps: its held-out error's allowance over the polish's (measured: 0.5 below it)
 TRUTH = dict(extinction=0.06, albedo=0.8)
 BODY = (camera_usda(translate=(0, 1.6, 6), rotate=(-8, 0, 0))
         + quad_usda("Ground", [(-12, 0, -25), (12, 0, -25), (12, 0, 8), (-12, 0, 8)], color=(0.45, 0.42, 0.38))
@@ -149,6 +152,20 @@ def test_fit_polish_writes_the_polished_values_and_records_them(shot, tmp_path, 
     from pxr import Sdf
     record = Sdf.Layer.FindOrOpen(str(out)).customLayerData["usdfog"]
     assert record["polish"]["renders"] == p["renders"] and "fast" in record["polish"]
+    # Cycles renders the polished layer as the polish's path tracer does: `usdfog blender` takes multiple
+    # scattering (64 bounces, no L_m) from the layer's provenance, and the render's held-out error
+    # against the target is the polish's own (Mitsuba at the loop's seed), within the renders' noise.
+    blend = tmp_path / "shot.blend"
+    assert main(["blender", str(stage), "--layer", str(out), "-o", str(blend)]) == 0
+    held = blender.describe(blend)
+    assert held["settings"]["volume_bounces"] == held["settings"]["diffuse_bounces"] == blender.MULTIPLE_BOUNCES
+    assert "ShaderNodeEmission" not in held["fog"]
+    exr = tmp_path / "cycles.exr"
+    blender.render_blend(blend, exr, width=W, height=H, samples=CYCLES_SAMPLES)
+    error = 255 * HeldOut(_problem(stage), W, H).error(read_exr(exr))       # 8-bit steps, as heldOut
+    print(f"held-out error against the target: Cycles {error:.2f}/255, the polish's {p['heldOut']['final']:.2f}/255 "
+          f"(before it {p['heldOut']['initial']:.2f}/255)")
+    assert error <= p["heldOut"]["final"] + CYCLES_NOISE
 
 
 def test_an_unknown_polish_is_a_usage_error(shot, capsys):

@@ -8,13 +8,16 @@ The AOV file is one scanline part whose layers a compositor splits by the channe
 |---|---|---|
 | (none)                       | R G B         | the beauty: `surface` + `fog` |
 | `surface`                    | R G B         | every light's surface term, view transmittance included |
-| `fog`                        | R G B         | all in-scatter: the lights' single scattering plus `fog_ambient` |
+| `fog`                        | R G B A       | all in-scatter: the lights' single scattering plus `fog_ambient`; A = 1 - `transmittance` |
 | `fog_ambient`                | R G B         | rho L_m (1 - exp(-sigma_t D)): the multiple-scattering part |
 | `fog_<light>`, `surface_<light>` | R G B     | one light's parts (its prim name; a number added when two share one) |
 | `transmittance`              | Y             | exp(-sigma_t D) of the view ray: a plate behind the fog is seen times this |
 
 so that beauty = surface + fog, fog = fog_ambient + sum of fog_<light>, surface = sum of
-surface_<light>, each to float precision (tests/test_aovs.py). The header carries the camera, the
+surface_<light>, each to float precision (tests/test_aovs.py). The `fog` layer is the fog alone as a
+premultiplied element: over a plate P seen through the fog (no fog of its own), fog + (1 - A) P =
+fog + T P, which is a compositor's plain "over" (Nuke: Shuffle the `fog` layer to rgba, Merge over
+the plate); the fog's extinction is grey, so one alpha serves the three channels. The header carries the camera, the
 stage, the usdfog version and the quadrature (or steps) with its tolerance.
 """
 
@@ -74,6 +77,7 @@ def aov_channels(parts: FrameParts, scene: Scene) -> dict[str, np.ndarray]:
     for name, f, s in zip(layer_names(scene), parts.fog, parts.surface):
         put(f"fog_{name}", f)
         put(f"surface_{name}", s)
+    channels["fog.A"] = np.ascontiguousarray(1.0 - parts.transmittance, dtype=np.float32)
     channels["transmittance.Y"] = np.ascontiguousarray(parts.transmittance, dtype=np.float32)
     return channels
 

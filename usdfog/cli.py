@@ -23,6 +23,7 @@ from .fit.optimize import METHODS
 from .fit.polish import POLISHES
 from .fit.solve import STARTS, FitOptions
 from .patterns import OBJECTIVES
+from .blender import SCATTERING, Settings as BlenderSettings
 from .camera import MAX_SIDE
 from .emitters import AREA_SAMPLES, DOME_SAMPLES
 from .render import DEFAULT_TOLERANCE, RenderOptions
@@ -210,6 +211,7 @@ TrialMode = Enum("TrialMode", {name: name for name in MODES}, type=str)
 Start = Enum("Start", {name: name for name in STARTS}, type=str)
 Objective = Enum("Objective", {name: name for name in OBJECTIVES}, type=str)
 Polish = Enum("Polish", {name: name for name in POLISHES}, type=str)
+Scattering = Enum("Scattering", {"auto": "auto", **{name: name for name in SCATTERING}}, type=str)
 
 
 class Kind(str, Enum):
@@ -522,6 +524,50 @@ def export(
 
     check_output(output, LAYER_FORMATS)
     print(export_fog(stage, layer, output, time_code))
+
+
+@app.command()
+def blender(
+    stage: StageArg,
+    output: Annotated[Path, typer.Option("-o", "--output", help="The Blender file to write (.blend).",
+                                         show_default=False, readable=False)],
+    layer: LayerOpt = [],
+    camera: CameraOpt = None,
+    resolution: Annotated[Optional[str], typer.Option(help="WxH (default: as render's).")] = None,
+    time_code: TimeOpt = None,
+    scattering: Annotated[Scattering, typer.Option(help="What the fog's values are for: single (usdfog's model: "
+                                                   "volume bounces 0, L_m as emission), multiple (a path "
+                                                   "tracer's: 64 bounces, no L_m), or auto: multiple for a "
+                                                   "layer of fit --polish pathtrace, else single.")] = Scattering.auto,
+    samples: Annotated[int, typer.Option(min=1, help="Cycles' samples per pixel (adaptive).")] = BlenderSettings.samples,
+):
+    """Build STAGE as a Blender shot for Cycles: geometry, camera, lights, materials, the fog box with its
+    volume material and the render settings the fit needs (bpy: pip install 'usdfog[blender]')."""
+    from . import blender as shot
+    from . import camera as cam
+    from .images import check_output
+    from .outputs import atomic_path
+    from .usd.provenance import fit_record
+    from .usd.read import read_stage
+    from .usd.stage import open_stage
+
+    size = _resolution(resolution, "--resolution")
+    shot.require()       # before any work: exit 6 without bpy
+    check_output(output, (".blend",))
+    composed = open_stage(stage, layer)
+    scene = read_stage(composed, camera=camera, time=time_code)
+    for skipped in scene.skipped:
+        if skipped.changes_image:
+            _note(f"warning: {skipped.path}: {skipped.reason}; not built")
+    look = shot.scattering_for(fit_record(composed)) if scattering is Scattering.auto else scattering.value
+    width, height = size or cam.default_resolution(scene.camera)
+    with atomic_path(output) as tmp:
+        notes = shot.save(scene, shot.settings(look, width, height, samples=samples), tmp)
+    for note in notes:
+        _note(f"warning: {note}")
+    print(output)
+    if sys.stderr.isatty():
+        _note(f"wrote {output} ({width}x{height}, {look} scattering, {samples} samples)")
 
 
 @app.command()

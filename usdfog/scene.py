@@ -120,6 +120,12 @@ class Mesh:
     material: Material
 
 
+# The fog box as a closed mesh for other renderers (usd/materialx.py, blender.py): the corners of
+# [-1, 1]^3 (x, y, z from the bits of the index) and six quads, counter-clockwise seen from outside.
+BOX_POINTS = tuple((2.0 * (i & 1) - 1.0, 1.0 * (i & 2) - 1.0, 0.5 * (i & 4) - 1.0) for i in range(8))
+BOX_FACES = ((0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5))
+
+
 @dataclasses.dataclass(frozen=True)
 class Medium:
     """A homogeneous fog box: `box_min`..`box_max` in the Volume's local space."""

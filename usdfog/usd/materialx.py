@@ -1,15 +1,25 @@
-"""The fitted fog in the terms production renderers read: a box gprim over the fog Volume's extent with
-a bound UsdShade material whose MaterialX network is the same homogeneous medium.
+"""The fitted fog in the terms production renderers read: a closed box mesh over the fog Volume's extent
+with a bound UsdShade material whose MaterialX network is the same homogeneous medium.
 
-    <volumematerial>  <-  <volume vdf=...>  <-  <add_vdf> of
-        <absorption_vdf absorption = (1 - rho) sigma_t>
-        <anisotropic_vdf scattering = rho sigma_t, anisotropy = 0>      (isotropic, as usdfog's model)
+    <volumematerial>  <-  <volume vdf=... edf=...>  <-
+        vdf: <add_vdf> of
+            <absorption_vdf absorption = (1 - rho) sigma_t>
+            <anisotropic_vdf scattering = rho sigma_t, anisotropy = 0>   (isotropic, as usdfog's model)
+        edf: <uniform_edf color = rho sigma_t L_m>                       (L_m as emission, below)
 
 MaterialX's coefficients are rates per metre (MaterialX PBR spec, "Volumes"); usdfog's sigma_t is per
-scene unit, so both are divided by metersPerUnit. usdfog's ambient term L_m has no counterpart: a
-renderer that traces multiple scattering computes what it stands for. In USD the Material prim plays
-the volumematerial (its `outputs:mtlx:volume` terminal, as UsdMtlx translates MaterialX documents);
-`document` builds the same network as a MaterialX document, which the MaterialX library validates.
+scene unit, so all three are divided by metersPerUnit. usdfog's ambient term L_m, the multiply
+scattered light, adds sigma_s L_m per unit length along a view ray, attenuated on the way to the
+camera: exactly a uniform volume emission of radiance rho sigma_t L_m per metre. With it, a renderer
+in single scattering reproduces usdfog's look; one that traces multiple scattering should leave it
+out (it computes what L_m stands for). In USD the Material prim plays the volumematerial (its
+`outputs:mtlx:volume` terminal, as UsdMtlx translates MaterialX documents); `document` builds the
+same network as a MaterialX document, which the MaterialX library validates.
+
+The box is a Mesh (not a Cube gprim: Blender 5.0's USD importer drops a gprim's material binding and
+renders the box as an opaque grey wall), and the material also has a surface that renders as
+nothing, a UsdPreviewSurface of opacity 0 on `outputs:surface`, for every importer that reads only
+surfaces (Blender's: the imported box is a transparent Principled BSDF; tests/test_blender.py).
 """
 
 from __future__ import annotations
@@ -17,27 +27,30 @@ from __future__ import annotations
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade
 
-from ..scene import Medium
+from ..scene import BOX_FACES, BOX_POINTS, Medium
 from .read import FOG_CONTAINER
 
 BOX = "UsdFogBox"                 # the box gprim, beside the fog Volume, with its transform and extent
 MATERIAL = "UsdFogMaterial"       # the material, beside them
 
 
-def coefficients(medium: Medium, meters_per_unit: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """(absorption, scattering) per metre, RGB."""
+def coefficients(medium: Medium, meters_per_unit: float) -> tuple[tuple[float, ...], ...]:
+    """(absorption, scattering, emission) per metre, RGB: the emission is the radiance that L_m adds
+    per metre of view ray, rho sigma_t L_m."""
     per_metre = medium.extinction / meters_per_unit
     absorption = (1.0 - medium.albedo) * per_metre
     scattering = medium.albedo * per_metre
-    return (absorption,) * 3, (scattering,) * 3
+    return (absorption,) * 3, (scattering,) * 3, (scattering * medium.ambient,) * 3
 
 
 _NODES = (  # name, MaterialX node definition, inputs from the coefficients (set below)
     ("absorption", "ND_absorption_vdf"),
     ("scattering", "ND_anisotropic_vdf"),
     ("medium", "ND_add_vdf"),
+    ("emission", "ND_uniform_edf"),
     ("volume", "ND_volume"),
 )
+SURFACE = "surface"              # the UsdPreviewSurface that renders as nothing (module docstring)
 
 
 def author(stage: Usd.Stage, medium: Medium, meters_per_unit: float, volume_path: str,
@@ -46,10 +59,13 @@ def author(stage: Usd.Stage, medium: Medium, meters_per_unit: float, volume_path
     another) in `stage`'s edit target: the box carries the Volume's transform `parent_from_volume`
     (4x4, column vectors) and spans its extent."""
     parent = Sdf.Path(volume_path).GetParentPath()
-    absorption, scattering = coefficients(medium, meters_per_unit)
+    absorption, scattering, emission = coefficients(medium, meters_per_unit)
     lo, hi = np.asarray(medium.box_min, float), np.asarray(medium.box_max, float)
-    box = UsdGeom.Cube.Define(stage, parent.AppendChild(BOX))
-    box.CreateSizeAttr(2.0)
+    box = UsdGeom.Mesh.Define(stage, parent.AppendChild(BOX))
+    box.CreatePointsAttr([Gf.Vec3f(*p) for p in BOX_POINTS])
+    box.CreateFaceVertexCountsAttr([4] * len(BOX_FACES))
+    box.CreateFaceVertexIndicesAttr([i for face in BOX_FACES for i in face])
+    box.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
     box.AddTransformOp().Set(Gf.Matrix4d(*np.asarray(parent_from_volume, float).T.ravel()))
     box.AddTranslateOp().Set(Gf.Vec3d(*((lo + hi) / 2)))
     box.AddScaleOp().Set(Gf.Vec3f(*((hi - lo) / 2)))
@@ -65,14 +81,21 @@ def author(stage: Usd.Stage, medium: Medium, meters_per_unit: float, volume_path
     shaders["scattering"].CreateInput("absorption", Sdf.ValueTypeNames.Vector3f).Set(Gf.Vec3f(0.0, 0.0, 0.0))
     shaders["scattering"].CreateInput("scattering", Sdf.ValueTypeNames.Vector3f).Set(Gf.Vec3f(*scattering))
     shaders["scattering"].CreateInput("anisotropy", Sdf.ValueTypeNames.Float).Set(0.0)
+    shaders["emission"].CreateInput("color", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*emission))
     vdf = Sdf.ValueTypeNames.Token     # UsdMtlx's type for VDF, EDF and shader connections
-    for name in ("absorption", "scattering", "medium"):
+    for name in ("absorption", "scattering", "medium", "emission"):
         shaders[name].CreateOutput("out", vdf)
     shaders["medium"].CreateInput("in1", vdf).ConnectToSource(shaders["absorption"].GetOutput("out"))
     shaders["medium"].CreateInput("in2", vdf).ConnectToSource(shaders["scattering"].GetOutput("out"))
     shaders["volume"].CreateInput("vdf", vdf).ConnectToSource(shaders["medium"].GetOutput("out"))
+    shaders["volume"].CreateInput("edf", vdf).ConnectToSource(shaders["emission"].GetOutput("out"))
     out = shaders["volume"].CreateOutput("out", vdf)
     material.CreateVolumeOutput("mtlx").ConnectToSource(out)
+    # The surface that renders as nothing, for importers that read only surfaces.
+    surface = UsdShade.Shader.Define(stage, material.GetPath().AppendChild(SURFACE))
+    surface.CreateIdAttr("UsdPreviewSurface")
+    surface.CreateInput("opacity", Sdf.ValueTypeNames.Float).Set(0.0)
+    material.CreateSurfaceOutput().ConnectToSource(surface.CreateOutput("surface", Sdf.ValueTypeNames.Token))
     UsdShade.MaterialBindingAPI.Apply(box.GetPrim()).Bind(material)
     return box, material
 
@@ -83,17 +106,19 @@ def animate(stage: Usd.Stage, volume_path: str, media: dict, meters_per_unit: fl
     material = Sdf.Path(volume_path).GetParentPath().AppendChild(MATERIAL)
     absorption = UsdShade.Shader.Get(stage, material.AppendChild("absorption")).GetInput("absorption")
     scattering = UsdShade.Shader.Get(stage, material.AppendChild("scattering")).GetInput("scattering")
+    emission = UsdShade.Shader.Get(stage, material.AppendChild("emission")).GetInput("color")
     for time, medium in media.items():
-        a, s = coefficients(medium, meters_per_unit)
+        a, s, e = coefficients(medium, meters_per_unit)
         absorption.Set(Gf.Vec3f(*a), time)
         scattering.Set(Gf.Vec3f(*s), time)
+        emission.Set(Gf.Vec3f(*e), time)
 
 
 def document(medium: Medium, meters_per_unit: float):
     """The same network as a MaterialX document (`doc.validate()` checks it against the libraries)."""
     import MaterialX as mx
 
-    absorption, scattering = coefficients(medium, meters_per_unit)
+    absorption, scattering, emission = coefficients(medium, meters_per_unit)
     library = mx.createDocument()
     mx.loadLibraries(mx.getDefaultDataLibraryFolders(), mx.getDefaultDataSearchPath(), library)
     doc = mx.createDocument()
@@ -103,9 +128,11 @@ def document(medium: Medium, meters_per_unit: float):
     nodes["scattering"].setInputValue("absorption", mx.Vector3(0.0, 0.0, 0.0))
     nodes["scattering"].setInputValue("scattering", mx.Vector3(*scattering))
     nodes["scattering"].setInputValue("anisotropy", 0.0)
+    nodes["emission"].setInputValue("color", mx.Color3(*emission))
     nodes["medium"].setConnectedNode("in1", nodes["absorption"])
     nodes["medium"].setConnectedNode("in2", nodes["scattering"])
     nodes["volume"].setConnectedNode("vdf", nodes["medium"])
+    nodes["volume"].setConnectedNode("edf", nodes["emission"])
     material = doc.addMaterialNode("usdfog_fog", None)
     material.setCategory("volumematerial")
     material.setType("material")
