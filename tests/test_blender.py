@@ -12,6 +12,7 @@ glossy lobes (usdfog's Phong against Cycles' GGX: 0.7/255 on the street) and sha
 import dataclasses
 import json
 import math
+import re
 import subprocess
 import sys
 import textwrap
@@ -20,9 +21,12 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from usdfog import blender
+from usdfog import aovs, blender
+from usdfog.images import write_image
+from usdfog.render import Renderer
 from usdfog.usd.read import read_scene
 
+from conftest import camera_usda, distant_light_usda, fog_usda, quad_usda
 from fitting import fit, run, setup
 from test_fit import LAMPS_TRUTH, PIER_TRUTH, RAYS_TRUTH, _lamp_patterns, _pier_patterns, _ray_patterns
 
@@ -53,14 +57,20 @@ def _pixels(path) -> np.ndarray:
 # -- Blender's USD importer on a fit layer --------------------------------------------------------------
 
 IMPORT = textwrap.dedent('''
+    # argv: FOLDER BOUNCES SAMPLES SEED NAME=SHOT...: each SHOT imported with Blender's defaults and
+    # rendered by Cycles to FOLDER/NAME.png (48x32, view Standard; BOUNCES: Cycles' max bounces, or
+    # "default", the importer's scene's); the shot named "fit" also without its fog box, to none.png.
     import json, sys
     import bpy
-    import numpy as np
+
+    folder, bounces, samples, seed = sys.argv[1:5]
 
     def render(path):
         scene = bpy.context.scene
         scene.render.engine = "CYCLES"
-        scene.cycles.samples, scene.cycles.seed, scene.cycles.use_denoising = 16, 0, False
+        scene.cycles.samples, scene.cycles.seed, scene.cycles.use_denoising = int(samples), int(seed), False
+        if bounces != "default":
+            scene.cycles.max_bounces = int(bounces)
         scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 48, 32, 100
         scene.view_settings.view_transform = "Standard"
         scene.render.image_settings.file_format = "PNG"
@@ -68,9 +78,9 @@ IMPORT = textwrap.dedent('''
         bpy.ops.render.render(write_still=True)
 
     result = {}
-    for name in ("fit", "cube"):
+    for name, shot in (a.split("=", 1) for a in sys.argv[5:]):
         bpy.ops.wm.read_factory_settings(use_empty=True)
-        bpy.ops.wm.usd_import(filepath=sys.argv[1 if name == "fit" else 2])   # Blender's defaults
+        bpy.ops.wm.usd_import(filepath=shot)          # Blender's defaults
         scene = bpy.context.scene
         scene.camera = next(o for o in scene.objects if o.type == "CAMERA")
         box = bpy.data.objects["UsdFogBox"]
@@ -78,43 +88,57 @@ IMPORT = textwrap.dedent('''
         principled = [n for m in materials for n in m.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled"]
         result[name] = {"materials": [m.name for m in materials],
                         "alpha": [n.inputs["Alpha"].default_value for n in principled]}
-        render(f"{sys.argv[3]}/{name}.png")
+        render(f"{folder}/{name}.png")
         if name == "fit":
             bpy.data.objects.remove(box)
-            render(f"{sys.argv[3]}/none.png")
+            render(f"{folder}/none.png")
     print("RESULT " + json.dumps(result))
 ''')
 
 
-def test_blenders_usd_importer_sees_the_fog_box_as_nothing(capsys, tmp_path_factory, tmp_path):
+
+
+@pytest.mark.parametrize("example, bounces", [("street_lamps", "default"), ("god_rays", "0")])
+def test_blenders_usd_importer_sees_the_fog_box_as_nothing(example, bounces, capsys, tmp_path_factory, tmp_path):
     """Issue 23: Blender's USD importer drops the usdfog: attributes and MaterialX volumes, so the fog
     box must render as nothing there: a Mesh (the importer drops a Cube gprim's binding) bound to a
     material whose UsdPreviewSurface has opacity 0. A Cycles render of the imported shot is the render
-    without the box (the acceptance asked for 10%; measured 0.0%); the box written as a Cube gprim,
-    the writer's old way, is the opaque grey wall the issue saw."""
-    stage, layer = _fast_fit("street_lamps", capsys, tmp_path_factory)
-    shot = tmp_path / "shot.usda"
+    without the box (the acceptance asked for 10%; measured 0.00%); the box written as a Cube gprim,
+    the writer's old way, is the opaque grey wall the issue saw. god_rays' end wall lies in the plane
+    of the fog's extent: the box is grown by materialx.BOX_MARGIN, and exactly on the extent its
+    transparent face z-fights the wall. The street renders with the importer's bounces (the Cube box
+    lights it back: +8.9%); god_rays with direct light only: there, the importer's 12 bounces leave
+    +-2% of Monte Carlo noise between seeds, with nothing systematic (the mean of three seeds within
+    0.4%, benchmarks/blender.py)."""
+    stage, layer = _fast_fit(example, capsys, tmp_path_factory)
+    text = open(layer).read()
+    assert 'def Mesh "UsdFogBox"' in text
+    medium = read_scene(stage, layers=[layer]).medium
+    scale = re.search(r"float3 xformOp:scale = \(.*\)", text).group(0)
+    layers = {"fit": text, "cube": text.replace('def Mesh "UsdFogBox"', 'def Cube "UsdFogBox"'),
+              "exact": text.replace(scale, "float3 xformOp:scale = ({}, {}, {})".format(*(medium.box_max - medium.box_min) / 2))}
     # A shot as a user writes one (the fit layer over the stage): its root layer says the units, which
     # the importer takes from the root layer alone.
     head = '#usda 1.0\n(\n    metersPerUnit = 1\n    upAxis = "Y"\n    subLayers = [@{}@, @{}@]\n)\n'
-    shot.write_text(head.format(layer, stage))
-    text = open(layer).read()
-    assert 'def Mesh "UsdFogBox"' in text
-    cube = tmp_path / "cube.usda"
-    (tmp_path / "cube_fit.usda").write_text(text.replace('def Mesh "UsdFogBox"', 'def Cube "UsdFogBox"'))
-    cube.write_text(head.format(tmp_path / "cube_fit.usda", stage))
-    done = subprocess.run([sys.executable, "-c", IMPORT, str(shot), str(cube), str(tmp_path)], capture_output=True,
-                          text=True, timeout=300)
+    shots = []
+    for name, body in layers.items():
+        (tmp_path / f"{name}_fit.usda").write_text(body)
+        (tmp_path / f"{name}.usda").write_text(head.format(tmp_path / f"{name}_fit.usda", stage))
+        shots.append(f"{name}={tmp_path / f'{name}.usda'}")
+    done = subprocess.run([sys.executable, "-c", IMPORT, str(tmp_path), bounces, "16", "0", *shots],
+                          capture_output=True, text=True, timeout=300)
     lines = [l for l in done.stdout.splitlines() if l.startswith("RESULT ")]
     assert done.returncode == 0 and lines, done.stderr[-2000:]
     result = json.loads(lines[-1][len("RESULT "):])
     assert result["fit"] == {"materials": ["UsdFogMaterial"], "alpha": [0.0]}
     assert result["cube"]["materials"] == []          # the importer's loss that the Mesh avoids
-    with_box, without, wall = (_pixels(tmp_path / f"{n}.png").mean() for n in ("fit", "none", "cube"))
-    print(f"imported shot: image mean {with_box:.3f} with the fog box, {without:.3f} without it, "
-          f"{wall:.3f} with a Cube box")
-    assert abs(with_box / without - 1) <= 0.005
-    assert abs(wall / without - 1) >= 0.05
+    mean = {n: _pixels(tmp_path / f"{n}.png").mean() for n in ("fit", "none", "cube", "exact")}
+    print(f"{example}, imported: image mean {mean['fit']:.3f} with the fog box, {mean['none']:.3f} without it, "
+          f"{mean['cube']:.3f} with a Cube box, {mean['exact']:.3f} with the box exactly on the extent")
+    assert abs(mean["fit"] / mean["none"] - 1) <= 0.005
+    assert abs(mean["cube"] / mean["none"] - 1) >= 0.05
+    if example == "god_rays":
+        assert mean["exact"] / mean["none"] - 1 <= -0.05
 
 
 # -- usdfog blender -------------------------------------------------------------------------------------
@@ -214,3 +238,76 @@ def test_without_bpy_usdfog_blender_fails_first_with_one_line(capsys, monkeypatc
     code, out, err = run(capsys, "blender", "no-such-stage.usda", "-o", blend)
     assert code == 6 and out == "" and err == f"usdfog: error: {blender.MISSING}\n"
     assert not blend.exists()
+
+
+# -- the lights the examples do not have ----------------------------------------------------------------
+
+LIGHTS = '''
+    def RectLight "Rect" {
+        float inputs:intensity = 20
+        float inputs:width = 2
+        float inputs:height = 1
+        double3 xformOp:translate = (-1.5, 2.5, -3)
+        float3 xformOp:rotateXYZ = (-90, 0, 0)
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
+    }
+    def DiskLight "Disk" {
+        float inputs:intensity = 30
+        float inputs:radius = 0.4
+        bool inputs:normalize = 1
+        double3 xformOp:translate = (2, 2, -4)
+        float3 xformOp:rotateXYZ = (-70, 0, 0)
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
+    }
+    def DomeLight "Sky" {
+        float inputs:intensity = 0.1
+        color3f inputs:color = (0.6, 0.7, 1.0)
+    }
+    def SphereLight "Spot" (prepend apiSchemas = ["ShapingAPI"]) {
+        float inputs:intensity = 400
+        float inputs:radius = 0.05
+        bool inputs:normalize = 1
+        float inputs:shaping:cone:angle = 30
+        float inputs:shaping:cone:softness = 0.5
+        double3 xformOp:translate = (0, 4, -2)
+        float3 xformOp:rotateXYZ = (-80, 0, 0)
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
+    }'''
+
+
+def test_area_lights_a_dome_a_sun_and_a_soft_spot_in_blender(stage_file, tmp_path):
+    """Each light kind's mapping (the module's table) against usdfog's render of a ground and a wall in
+    thin fog: rect and disk lights as area lights of P = pi L A, a uniform dome as the world, a sun of
+    E, a spot whose blend fits UsdLux's soft cone. Measured alone, each within 1.8% of usdfog in the
+    image mean (the rect's in-scatter near it: usdfog's 16 cells); together within 1%."""
+    body = (camera_usda(translate=(0, 2, 6), rotate=(-12, 0, 0))
+            + quad_usda("Ground", [(-6, 0, -12), (6, 0, -12), (6, 0, 4), (-6, 0, 4)])
+            + quad_usda("Wall", [(-6, 0, -8), (6, 0, -8), (6, 5, -8), (-6, 5, -8)], color=(0.4, 0.45, 0.5))
+            + LIGHTS + distant_light_usda("Sun", 1.5, (1, 0.9, 0.8), (-50, 30, 0))
+            + fog_usda(0.08, 0.8, 0.02, (-8, -1, -14), (8, 8, 8)))
+    scene = read_scene(stage_file(body))
+    assert {l.kind for l in scene.lights} == {"rect", "disk", "dome", "sphere", "distant"}
+    cycles = tmp_path / "cycles.png"
+    blender.render(scene, blender.settings("single", *SIZE, samples=SAMPLES, filter_width=0.01), cycles)
+    with Renderer(scene, *SIZE) as renderer:
+        write_image(tmp_path / "usdfog.png", aovs.render_frame(renderer).image)
+    a, b = _pixels(cycles), _pixels(tmp_path / "usdfog.png")
+    mean, mae = a.mean() / b.mean() - 1, np.abs(a - b).mean()
+    print(f"every light kind: Cycles image mean {a.mean():.2f}, usdfog's {b.mean():.2f} ({100 * mean:+.2f}%), "
+          f"mean absolute error {mae:.2f}/255")
+    assert abs(mean) <= 0.02 and mae <= 3.0
+
+
+def test_what_blender_cannot_hold_is_refused_before_any_work(stage_file, capsys, tmp_path):
+    body = (camera_usda() + quad_usda("Ground", [(-6, 0, -12), (6, 0, -12), (6, 0, 4), (-6, 0, 4)]) + '''
+    def CylinderLight "Tube" {
+        float inputs:intensity = 20
+        float inputs:radius = 0.1
+        float inputs:length = 2
+    }''')
+    stage, blend = stage_file(body), tmp_path / "shot.blend"
+    code, out, err = run(capsys, "blender", stage, "-o", blend)
+    assert code == 4 and out == ""
+    assert err == ("usdfog: error: /World/Tube: a CylinderLight is not built in Blender (it has no light of that "
+                   "shape)\n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.usda"]

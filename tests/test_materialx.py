@@ -42,8 +42,10 @@ def test_the_fit_layer_carries_the_medium_as_a_box_with_a_materialx_volume(tmp_p
     lo, hi = (np.array(v, dtype=float) for v in volume.GetExtentAttr().Get())
     corners = np.array([world.Transform(Gf.Vec3d(float(x), float(y), float(z))) for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                         for z in (lo[2], hi[2])])
-    assert np.allclose(bounds.GetMin(), corners.min(axis=0), atol=1e-4)
-    assert np.allclose(bounds.GetMax(), corners.max(axis=0), atol=1e-4)
+    # (grown by BOX_MARGIN of its largest half-size on every side: no face in a bounding wall's plane)
+    margin = materialx.BOX_MARGIN * (hi - lo).max() / 2
+    assert np.allclose(bounds.GetMin(), corners.min(axis=0) - margin, atol=1e-5)
+    assert np.allclose(bounds.GetMax(), corners.max(axis=0) + margin, atol=1e-5)
     # The material: absorption (1 - rho) sigma_t and scattering rho sigma_t per metre (metersPerUnit 1).
     material, _ = UsdShade.MaterialBindingAPI(box).ComputeBoundMaterial()
     assert material.GetPath() == f"/World/{materialx.MATERIAL}"

@@ -16,7 +16,7 @@ and illuminance do not change.
 |---|---|---|
 | Camera | camera object, the scene's camera | `sensor_fit` HORIZONTAL: `lens` = `sensor_width` / (x1 - x0) of usdfog's conformed window (camera.py) for the shot's resolution, `shift_x/y` = its centre / (x1 - x0); orthographic `ortho_scale` = (x1 - x0) m; clipping range in metres; transform `world_from_camera` (both look down -Z, +Y up). Non-square pixels raise SceneError. |
 | sphere light | point light, radius 0 | power P = 4 pi I mpu^2 W (Cycles' point light of P W has intensity P / (4 pi) W/sr; measured); `energy` = the largest channel, `color` the rest |
-| sphere light with ShapingAPI | spot light, radius 0 | P as a point light (Cycles' spot has the point light's intensity inside its cone); `spot_size` = 2 x cone angle; `spot_blend` b = (cos(c (1 - s)) - cos c) / (1 - cos c), so that the ramp ends where UsdLux's smoothstep in the angle ends (Cycles ramps smoothstep in the cosine: they differ inside the ramp only). `shaping:focus` has no counterpart: left out, with a note. A cone of 0 emits nothing (left out); of 180 degrees or more it is a point light; between 90 and 180 degrees SceneError (Blender's widest spot is 180 degrees across). |
+| sphere light with ShapingAPI | spot light, radius 0 | P as a point light (Cycles' spot has the point light's intensity inside its cone); `spot_size` = 2 x cone angle; `spot_blend` the least-squares fit of Cycles' ramp (smoothstep in the cosine) to UsdLux's (smoothstep in the angle) (`spot_blend()`: the power within 0.6% for softness up to 0.5; they differ inside the ramp). `shaping:focus` has no counterpart: left out, with a note. A cone of 0 emits nothing (left out); of 180 degrees or more it is a point light; between 90 and 180 degrees SceneError (Blender's widest spot is 180 degrees across). |
 | distant light | sun, angle 0 | `energy` = E (W/m^2, a surface facing the sun gets E) |
 | rect, disk light | area light (RECTANGLE, DISK) | P = pi x (L A) mpu^2 W (Cycles' area light of P W and area A m^2 has radiance P / (pi A); measured); `size` = width, `size_y` = height, a disk's `size` = 2 r; transform `world_from_light` with its scale; invisible to the camera, as in usdfog. ShapingAPI on them raises SceneError (Blender's area lights have a spread, not a cone). |
 | cylinder light | none | SceneError (Blender has no cylinder light) |
@@ -165,15 +165,38 @@ def _run(request: dict) -> dict:
     return result
 
 
+def check(scene: Scene, options: Settings) -> None:
+    """SceneError, naming the prim, for what the shot cannot hold (the module's table): before any work."""
+    camera = scene.camera
+    if camera.projection not in ("perspective", "orthographic"):
+        raise SceneError(f"{camera.path}: projection {camera.projection!r} is not built in Blender")
+    x0, x1, y0, y1 = cam.window(camera, options.width, options.height)
+    if not math.isclose((x1 - x0) / (y1 - y0), options.width / options.height, rel_tol=1e-6):
+        raise SceneError(f"{camera.path}: non-square pixels (conform policy {camera.conform_policy!r} with "
+                         f"aperture aspect {camera.aperture_aspect:.4g} at {options.width}x{options.height}); the "
+                         "Blender shot is built for square pixels")
+    for light in scene.lights:
+        if light.kind == "cylinder":
+            raise SceneError(f"{light.path}: a CylinderLight is not built in Blender (it has no light of that shape)")
+        if light.kind in AREA_KINDS and light.shaping:
+            raise SceneError(f"{light.path}: ShapingAPI on a {light.kind} light is not built in Blender (its area "
+                             "lights have a spread, not a cone)")
+        if light.kind == "sphere" and light.shaping and 90.0 < light.cone_angle < 180.0:
+            raise SceneError(f"{light.path}: a cone angle of {light.cone_angle:g} degrees has no Blender spot (at "
+                             "most 90 degrees off the axis)")
+
+
 def save(scene: Scene, options: Settings, path: str | os.PathLike) -> list[str]:
     """Build `scene` in Blender with `options` and save it as the .blend `path` (written whole: the
     caller passes a temporary sibling). Returns the notes (what was left out or approximated)."""
+    check(scene, options)
     return _run({"task": "save", "scene": scene, "settings": options, "path": str(path)})["notes"]
 
 
 def render(scene: Scene, options: Settings, path: str | os.PathLike) -> list[str]:
     """Build `scene` and render it with Cycles to `path`: .png through the view transform (Standard),
     .exr scene-linear. Returns the notes, as `save`."""
+    check(scene, options)
     return _run({"task": "render", "scene": scene, "settings": options, "path": str(path)})["notes"]
 
 
@@ -219,11 +242,21 @@ def _aim(position, axis, metres: float) -> np.ndarray:
 
 
 def spot_blend(cone_angle: float, softness: float) -> float:
-    """Cycles' spot_blend whose ramp (smoothstep in the cosine, from cos c up to cos c + (1 - cos c) b)
-    ends where UsdLux's (smoothstep in the angle, from c (1 - s) to c) does."""
-    c = math.radians(cone_angle)
-    s = min(max(softness, 0.0), 1.0)
-    return float((math.cos(c * (1.0 - s)) - math.cos(c)) / (1.0 - math.cos(c)))
+    """Cycles' spot_blend b for UsdLux's cone c and softness s: Cycles ramps smoothstep in the cosine
+    (from cos c up to cos c + (1 - cos c) b), UsdLux 1 - smoothstep in the angle (from c (1 - s) to c),
+    so no b gives the same profile; b is the least-squares fit of the two, weighted by solid angle
+    (the emitted power then agrees within 0.6% for s up to 0.5; at s = 1 Cycles' widest ramp still
+    emits 1.6x UsdLux's in the ramp)."""
+    c, s = math.radians(cone_angle), min(max(softness, 0.0), 1.0)
+    if s <= 0.0:
+        return 0.0
+    theta = np.linspace(0.0, c, 2001)
+    t = np.clip((theta - c * (1.0 - s)) / (c * s), 0.0, 1.0)
+    usd = 1.0 - t * t * (3.0 - 2.0 * t)
+    blends = np.linspace(1e-3, 1.0, 1000)[:, None]
+    u = np.clip((np.cos(theta) - math.cos(c)) / ((1.0 - math.cos(c)) * blends), 0.0, 1.0)
+    error = (np.sin(theta) * (u * u * (3.0 - 2.0 * u) - usd) ** 2).sum(axis=1)
+    return float(blends[int(np.argmin(error)), 0])
 
 
 class _Builder:
@@ -275,10 +308,6 @@ class _Builder:
     def camera(self):
         camera, o = self.scene.camera, self.options
         x0, x1, y0, y1 = cam.window(camera, o.width, o.height)
-        if not math.isclose((x1 - x0) / (y1 - y0), o.width / o.height, rel_tol=1e-6):
-            raise SceneError(f"{camera.path}: non-square pixels (conform policy {camera.conform_policy!r} with "
-                             f"aperture aspect {camera.aperture_aspect:.4g} at {o.width}x{o.height}); the Blender "
-                             "shot is built for square pixels")
         data = self.bpy.data.cameras.new(self.name(camera.path))
         data.sensor_fit = "HORIZONTAL"
         data.sensor_width = SENSOR_WIDTH
@@ -286,11 +315,9 @@ class _Builder:
         if camera.projection == "perspective":
             data.type = "PERSP"
             data.lens = SENSOR_WIDTH / span
-        elif camera.projection == "orthographic":
+        else:
             data.type = "ORTHO"
             data.ortho_scale = span * self.metres
-        else:
-            raise SceneError(f"{camera.path}: projection {camera.projection!r} is not built in Blender")
         # Blender's shift is in units of the fitted (here: horizontal) side of the frame.
         data.shift_x = (x0 + x1) / 2 / span
         data.shift_y = (y0 + y1) / 2 / span
@@ -310,12 +337,6 @@ class _Builder:
             data.energy, data.color = _rgb_energy(light.radiant_intensity)
             matrix = _aim(np.zeros(3), light.axis, self.metres)
         elif light.kind in AREA_KINDS:
-            if light.kind == "cylinder":
-                raise SceneError(f"{light.path}: a CylinderLight is not built in Blender (it has no light of "
-                                 "that shape)")
-            if light.shaping:
-                raise SceneError(f"{light.path}: ShapingAPI on a {light.kind} light is not built in Blender "
-                                 "(its area lights have a spread, not a cone)")
             data = bpy.data.lights.new(name, "AREA")
             if light.kind == "rect":
                 data.shape, data.size, data.size_y = "RECTANGLE", light.width, light.height
@@ -330,12 +351,9 @@ class _Builder:
                 self.notes.append(f"{light.path}: a cone angle of 0 emits nothing; left out")
                 return
             if light.shaping and light.cone_angle < 180.0:
-                if light.cone_angle > 90.0:
-                    raise SceneError(f"{light.path}: a cone angle of {light.cone_angle:g} degrees has no Blender "
-                                     "spot (at most 90 degrees off the axis)")
                 data = bpy.data.lights.new(name, "SPOT")
                 data.spot_size = 2.0 * math.radians(light.cone_angle)
-                data.spot_blend = spot_blend(light.cone_angle, light.cone_softness) if light.cone_softness > 0 else 0.0
+                data.spot_blend = spot_blend(light.cone_angle, light.cone_softness)
                 if light.focus > 0.0:
                     self.notes.append(f"{light.path}: inputs:shaping:focus {light.focus:g} has no Blender "
                                       "counterpart; left out")

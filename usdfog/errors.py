@@ -52,7 +52,7 @@ class OutputError(UsdFogError):
 
 
 class RenderError(UsdFogError):
-    """The GL device failed, or a render produced non-finite values."""
+    """The GL device failed, a renderer (Mitsuba, Blender) is missing, or a render produced non-finite values."""
 
     exit_code = 6
 
@@ -82,7 +82,7 @@ EXIT_CODES = {
     InputError.exit_code: "input file missing, unreadable or not a USD file",
     SceneError.exit_code: "stage content unusable: camera, lights or fog medium",
     OutputError.exit_code: "output cannot be written",
-    RenderError.exit_code: "GL device or path tracer unavailable, or render not finite",
+    RenderError.exit_code: "GL device, path tracer or Blender unavailable, or render not finite",
     NotConverged.exit_code: "the fit did not converge and --require-converged was given (nothing written)",
     ShotsFailed.exit_code: "some shots of the batch failed (the others were fitted)",
     ClusterError.exit_code: "the Dask cluster cannot be started or reached, or its workers cannot run usdfog",

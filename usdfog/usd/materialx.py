@@ -51,13 +51,17 @@ _NODES = (  # name, MaterialX node definition, inputs from the coefficients (set
     ("volume", "ND_volume"),
 )
 SURFACE = "surface"              # the UsdPreviewSurface that renders as nothing (module docstring)
+# The box is the extent grown by this fraction of its largest half-size on every side, so that no face
+# lies in the plane of a wall that bounds the fog: a transparent face there z-fights the wall (Blender's
+# import of the god_rays shot rendered 27% darker with the box exactly on the end wall).
+BOX_MARGIN = 1e-4
 
 
 def author(stage: Usd.Stage, medium: Medium, meters_per_unit: float, volume_path: str,
            parent_from_volume: np.ndarray):
     """Define the box and its material beside the fog Volume `volume_path` (a gprim may not hold
     another) in `stage`'s edit target: the box carries the Volume's transform `parent_from_volume`
-    (4x4, column vectors) and spans its extent."""
+    (4x4, column vectors) and spans its extent (and BOX_MARGIN)."""
     parent = Sdf.Path(volume_path).GetParentPath()
     absorption, scattering, emission = coefficients(medium, meters_per_unit)
     lo, hi = np.asarray(medium.box_min, float), np.asarray(medium.box_max, float)
@@ -68,7 +72,8 @@ def author(stage: Usd.Stage, medium: Medium, meters_per_unit: float, volume_path
     box.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
     box.AddTransformOp().Set(Gf.Matrix4d(*np.asarray(parent_from_volume, float).T.ravel()))
     box.AddTranslateOp().Set(Gf.Vec3d(*((lo + hi) / 2)))
-    box.AddScaleOp().Set(Gf.Vec3f(*((hi - lo) / 2)))
+    half = (hi - lo) / 2
+    box.AddScaleOp().Set(Gf.Vec3f(*(half + BOX_MARGIN * half.max())))
     box.CreateExtentAttr([(-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)])
     box.GetPrim().CreateAttribute(FOG_CONTAINER, Sdf.ValueTypeNames.Bool, custom=False).Set(True)  # usdfog skips it
     material = UsdShade.Material.Define(stage, parent.AppendChild(MATERIAL))
