@@ -21,7 +21,7 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from usdfog import aovs, blender
+from usdfog import blender
 from usdfog.images import write_image
 from usdfog.render import Renderer
 from usdfog.usd.read import read_scene
@@ -289,8 +289,10 @@ def test_area_lights_a_dome_a_sun_and_a_soft_spot_in_blender(stage_file, tmp_pat
     assert {l.kind for l in scene.lights} == {"rect", "disk", "dome", "sphere", "distant"}
     cycles = tmp_path / "cycles.png"
     blender.render(scene, blender.settings("single", *SIZE, samples=SAMPLES, filter_width=0.01), cycles)
+    # usdfog's fixed-step march (the fits'): to a tolerance, the dome's 64 directions in fog take 5x the
+    # time for the same image (9e-5 apart at most).
     with Renderer(scene, *SIZE) as renderer:
-        write_image(tmp_path / "usdfog.png", aovs.render_frame(renderer).image)
+        write_image(tmp_path / "usdfog.png", renderer.render(steps=64))
     a, b = _pixels(cycles), _pixels(tmp_path / "usdfog.png")
     mean, mae = a.mean() / b.mean() - 1, np.abs(a - b).mean()
     print(f"every light kind: Cycles image mean {a.mean():.2f}, usdfog's {b.mean():.2f} ({100 * mean:+.2f}%), "
