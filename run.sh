@@ -11,6 +11,7 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 cd "$ROOT"
 VENV="$ROOT/.venv"
+BLENDER_VENV="$ROOT/.venv-blender"
 STAMP="$VENV/.usdfog-install-stamp"
 MESA_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1"
 # What bpy (Blender as a module, for tests/test_blender.py and usdfog blender) links to, by soname and
@@ -102,6 +103,41 @@ bpy_missing() {
     echo "${packages[*]}"
 }
 
+# Blender as a Python module for tests/test_blender.py, in an environment of its own: bpy 5.0 has
+# wheels for Python 3.11 alone and pins numpy < 2, which .venv does not take. usdfog runs bpy in a
+# child process, with the interpreter $USDFOG_BLENDER_PYTHON names.
+ensure_blender_venv() {
+    local py log want
+    py=""
+    for cand in python3.11 python3; do
+        if command -v "$cand" >/dev/null 2>&1 &&
+           "$cand" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null; then
+            py="$(command -v "$cand")"
+            break
+        fi
+    done
+    [ -n "$py" ] || die "the Blender tests need Python 3.11 (bpy 5.0 has wheels for it alone); install python3.11"
+    if [ ! -x "$BLENDER_VENV/bin/python" ] || ! "$BLENDER_VENV/bin/python" -c 'import sys' >/dev/null 2>&1; then
+        rm -rf "$BLENDER_VENV"
+        "$py" -m venv "$BLENDER_VENV" || die "could not create $BLENDER_VENV with $py"
+    fi
+    want="$(sha256sum pyproject.toml | cut -d' ' -f1)"
+    if ! [ -f "$BLENDER_VENV/.usdfog-install-stamp" ] || [ "$(cat "$BLENDER_VENV/.usdfog-install-stamp")" != "$want" ]; then
+        say "installing bpy (Blender as a module) into .venv-blender"
+        log="$(mktemp)"
+        if ! { "$BLENDER_VENV/bin/python" -m pip install -q --disable-pip-version-check "bpy>=5.0,<5.1" &&
+               "$BLENDER_VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps -e .; } </dev/null >"$log" 2>&1; then
+            filter_pip "$log"
+            rm -f "$log"
+            die "pip could not install bpy into .venv-blender"
+        fi
+        filter_pip "$log"
+        rm -f "$log"
+        echo "$want" >"$BLENDER_VENV/.usdfog-install-stamp"
+    fi
+    export USDFOG_BLENDER_PYTHON="$BLENDER_VENV/bin/python"
+}
+
 ensure_bpy_libs() {
     local missing
     missing="$(bpy_missing)"
@@ -120,8 +156,7 @@ find_python() {
     if [ -n "${PYTHON:-}" ]; then
         set -- "$PYTHON"
     else
-        # 3.11 first where there is one: bpy 5.0 (the Blender tests, usdfog blender) has wheels for it alone.
-        set -- python3.11 python3 python3.14 python3.13 python3.12
+        set -- python3 python3.14 python3.13 python3.12 python3.11
     fi
     for cand in "$@"; do
         command -v "$cand" >/dev/null 2>&1 || continue
@@ -204,6 +239,7 @@ case "$command" in
         setup
         ensure_chromium
         ensure_bpy_libs
+        ensure_blender_venv
         exec "$VENV/bin/python" -m pytest -q "$@"
         ;;
     -h|--help|help)

@@ -99,7 +99,7 @@ def run(size: tuple[int, int], samples: int) -> list[dict]:
             for seed in IMPORT_SEEDS:
                 images = folder / f"{example}.{seed}"
                 images.mkdir()
-                done = subprocess.run([sys.executable, "-c", IMPORT, str(images), "default", str(IMPORT_SAMPLES), str(seed),
+                done = subprocess.run([blender.python(), "-c", IMPORT, str(images), "default", str(IMPORT_SAMPLES), str(seed),
                                        *shots], capture_output=True, text=True)
                 if done.returncode:
                     raise SystemExit(f"{example}: the importer script failed: {done.stderr[-2000:]}")

@@ -125,7 +125,7 @@ def test_blenders_usd_importer_sees_the_fog_box_as_nothing(example, bounces, cap
         (tmp_path / f"{name}_fit.usda").write_text(body)
         (tmp_path / f"{name}.usda").write_text(head.format(tmp_path / f"{name}_fit.usda", stage))
         shots.append(f"{name}={tmp_path / f'{name}.usda'}")
-    done = subprocess.run([sys.executable, "-c", IMPORT, str(tmp_path), bounces, "16", "0", *shots],
+    done = subprocess.run([blender.python(), "-c", IMPORT, str(tmp_path), bounces, "16", "0", *shots],
                           capture_output=True, text=True, timeout=300)
     lines = [l for l in done.stdout.splitlines() if l.startswith("RESULT ")]
     assert done.returncode == 0 and lines, done.stderr[-2000:]
@@ -233,7 +233,8 @@ def test_the_shot_holds_the_fit_in_blender_units_and_the_settings_it_needs(capsy
 
 
 def test_without_bpy_usdfog_blender_fails_first_with_one_line(capsys, monkeypatch, tmp_path):
-    monkeypatch.setitem(sys.modules, "bpy", None)     # what Python does for a package that is not installed
+    monkeypatch.setenv(blender.PYTHON_ENV, sys.executable)     # bpy looked for here, where it is
+    monkeypatch.setitem(sys.modules, "bpy", None)              # not installed (what Python does then)
     blend = tmp_path / "shot.blend"
     code, out, err = run(capsys, "blender", "no-such-stage.usda", "-o", blend)
     assert code == 6 and out == "" and err == f"usdfog: error: {blender.MISSING}\n"

@@ -46,6 +46,7 @@ instead, as usdfog does, for comparisons pixel by pixel.)
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.util
 import json
 import math
@@ -63,7 +64,9 @@ from . import errors
 from .errors import RenderError, SceneError
 from .scene import AREA_KINDS, BOX_FACES, BOX_POINTS, Light, Material, Medium, Mesh, Scene
 
-MISSING = "Blender needs bpy: pip install 'usdfog[blender]' (bpy 5.0, on Python 3.11)"
+MISSING = ("Blender needs bpy: pip install 'usdfog[blender]' (bpy 5.0, on Python 3.11), or name a Python "
+           "that has it in $USDFOG_BLENDER_PYTHON")
+PYTHON_ENV = "USDFOG_BLENDER_PYTHON"
 SENSOR_WIDTH = 36.0             # mm; only lens / sensor_width matters
 NEAR_CLIP_FRACTION = 1e-3       # the camera's near plane, as a fraction of the stage's (Camera below)
 MULTIPLE_BOUNCES = 64           # bounces of every kind for multiple scattering (the polish's max_depth)
@@ -126,12 +129,30 @@ def scattering_for(record: dict | None) -> str:
     return MULTIPLE if record is not None and record.get("polish") else SINGLE
 
 
+def python() -> str:
+    """The interpreter that runs bpy: $USDFOG_BLENDER_PYTHON where set (a Python 3.11 environment
+    with bpy and usdfog, beside one whose numpy bpy's pin of numpy < 2 would hold back), else this one."""
+    return os.environ.get(PYTHON_ENV) or sys.executable
+
+
 def available() -> bool:
-    """Whether bpy can be imported (found, not imported: see the module docstring)."""
+    """Whether bpy can be imported there (found, not imported: see the module docstring)."""
+    if python() != sys.executable:
+        return _finds_bpy(python())
     try:
         return importlib.util.find_spec("bpy") is not None
     except (ImportError, ValueError):     # ValueError: an import blocked by sys.modules["bpy"] = None
         return False
+
+
+@functools.lru_cache(maxsize=4)
+def _finds_bpy(interpreter: str) -> bool:
+    try:
+        done = subprocess.run([interpreter, "-c", "import importlib.util, sys; import usdfog.blender; "
+                               "sys.exit(importlib.util.find_spec('bpy') is None)"], capture_output=True, timeout=120)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0
 
 
 def require() -> None:
@@ -149,7 +170,7 @@ def _run(request: dict) -> dict:
     with tempfile.TemporaryDirectory(prefix="usdfog-blender-") as folder:
         result_path = os.path.join(folder, "result.json")
         request = dict(request, result=result_path)
-        done = subprocess.run([sys.executable, "-m", "usdfog.blender"], input=pickle.dumps(request),
+        done = subprocess.run([python(), "-m", "usdfog.blender"], input=pickle.dumps(request),
                               capture_output=True)
         try:
             with open(result_path, encoding="utf-8") as f:
