@@ -23,16 +23,18 @@ uniform ivec3 grid_shape;
 uniform float spacing;            // the longest world edge of a cell
 uniform float offset;             // world distance out from a surface at which it reads the grid
 uniform int most_nodes;
-// Point lights whose first scattering near them is in closed form (usdfog/indirect/nearfield.py):
-// the ray's part within core_reach of one adds exp(-sigma_t (t - t_fog)) [phi_1 - its trilinear
-// interpolation from the cell centres], phi_1(r) = core_table(r) / r, times core_weight.
+// Point lights whose first scatterings near them are in closed form (usdfog/indirect/nearfield.py):
+// the ray's part within core_reach of one adds, per order k, exp(-sigma_t (t - t_fog)) [phi_k - its
+// trilinear interpolation from the cell centres], phi_k(r) = (its table at r) / r, times core_weight.
 const int MAX_CORES = 16;         // nearfield.MAX_CORES
+const int ORDERS = 5;             // nearfield.ORDERS
 const int CORE_TABLE = 96;        // nearfield.TABLE
 const int CORE_NODES = 48;        // nearfield.VIEW_NODES
+layout(std430, binding = 5) readonly buffer CoreTables { float core_tables[]; };   // [core][order][CORE_TABLE]:
+                                                                                  // r phi_k(r), radii even over [0, core_span]
 uniform int core_count;
 uniform vec4 core_position[MAX_CORES];
-uniform vec4 core_weight[MAX_CORES];       // rgb: rho^2 sigma_t / (4 pi) times the light's intensity
-uniform float core_table[CORE_TABLE];      // r phi_1(r) at radii spaced evenly over [0, core_span]
+uniform vec4 core_weight[MAX_CORES * ORDERS];   // rgb: rho^(k + 2) sigma_t / (4 pi) times the light's intensity
 uniform float core_span;
 uniform float core_reach;
 uniform mat4 world_from_grid;
@@ -56,15 +58,16 @@ vec3 field(int f, vec3 x) {
     return sum;
 }
 
-float core_fluence(float r) {
+float core_fluence(int table, float r) {
     float u = clamp(r / core_span, 0.0, 1.0) * float(CORE_TABLE - 1);
     int i = min(int(u), CORE_TABLE - 2);
-    float f = mix(core_table[i], core_table[i + 1], u - float(i));
+    int at = table * CORE_TABLE + i;
+    float f = mix(core_tables[at], core_tables[at + 1], u - float(i));
     return f / max(r, 1e-6 * core_reach);
 }
 
-// phi_1 of the core at p interpolated as the grid holds it: from its 8 cell centres around x.
-float core_cells(vec3 p, vec3 x) {
+// The table's phi_k of the core at p interpolated as the grid holds it: from its 8 cell centres around x.
+float core_cells(int table, vec3 p, vec3 x) {
     vec3 u = clamp((grid_from_world * vec4(x, 1.0)).xyz - 0.5, vec3(0.0), vec3(grid_shape - 1));
     ivec3 low = min(ivec3(u), max(grid_shape - 2, ivec3(0)));
     vec3 t = mix(vec3(0.0), u - vec3(low), greaterThan(grid_shape, ivec3(1)));
@@ -75,7 +78,7 @@ float core_cells(vec3 p, vec3 x) {
         ivec3 cell = low + pick * (high - low);
         vec3 w = mix(1.0 - t, t, vec3(pick));
         vec3 centre = (world_from_grid * vec4(vec3(cell) + 0.5, 1.0)).xyz;
-        sum += w.x * w.y * w.z * core_fluence(length(centre - p));
+        sum += w.x * w.y * w.z * core_fluence(table, length(centre - p));
     }
     return sum;
 }
@@ -92,15 +95,18 @@ vec3 cores(vec3 o, vec3 d, float t0, float t1, float t_fog) {
         if (!(c > a && h < core_reach)) continue;
         float hh = max(h, 1e-6 * core_reach);
         float lo = atan((a - b) / hh), hi = atan((c - b) / hh);
-        float sum = 0.0;
+        float sum[ORDERS];
+        for (int j = 0; j < ORDERS; ++j) sum[j] = 0.0;
         for (int n = 0; n < CORE_NODES; ++n) {
             float theta = lo + (hi - lo) * (float(n) + 0.5) / float(CORE_NODES);
             float t = b + hh * tan(theta);
             float dt = hh * (hi - lo) / float(CORE_NODES) / (cos(theta) * cos(theta));
             vec3 x = o + t * d;
-            sum += dt * exp(-sigma_t * (t - t_fog)) * (core_fluence(length(x - p)) - core_cells(p, x));
+            float decay = dt * exp(-sigma_t * (t - t_fog));
+            for (int j = 0; j < ORDERS; ++j)
+                sum[j] += decay * (core_fluence(k * ORDERS + j, length(x - p)) - core_cells(k * ORDERS + j, p, x));
         }
-        total += core_weight[k].rgb * sum;
+        for (int j = 0; j < ORDERS; ++j) total += core_weight[k * ORDERS + j].rgb * sum[j];
     }
     return total;
 }

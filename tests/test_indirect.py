@@ -141,7 +141,7 @@ def test_a_fog_box_lit_by_a_point_light_is_the_path_tracers_multiple_scattering(
     """usdfog's render with multiple scattering against Mitsuba 3 (volpath, max_depth 64): a fog box of
     optical depth tau across, lit by a point light just above it (inside fog, a path tracer's samples
     near a point light have unbounded variance: one render's mean then scatters by several per cent),
-    whole-image means. Measured: +0.0%, +0.0%, +1.8% (single scattering alone: -5%, -38%, -64%)."""
+    whole-image means. Measured: +0.2%, +0.1%, +1.9% (single scattering alone: -4%, -32%, -76%)."""
     scene = _box_scene(stage_file, tau)
     with Renderer(scene, 48, 32, RenderOptions(tolerance=0.03)) as renderer:
         ours = renderer.render().reshape(16, 2, 24, 2, 3).mean(axis=(1, 3)).mean()
@@ -165,13 +165,13 @@ def _infinite_medium_collided(r, sigma_t, albedo):
                      for x in r])
 
 
-@pytest.mark.parametrize("tau, half", [(0.1, 400.0), (5.0, 40.0)])
+@pytest.mark.parametrize("tau, half", [(0.1, 400.0), (1.0, 40.0), (5.0, 40.0)])
 def test_a_point_light_in_unbounded_fog_is_the_exact_multiple_scattering(stage_file, tau, half):
     """A point light inside a fog box reaching 10 and more optical depths beyond the view (unbounded, in
     effect): the multiply scattered light at every pixel against the exact infinite-medium solution,
     rho sigma_t I integral exp(-sigma_t t) G_c(|x(t) - light|) dt; the whole image's mean (single
-    scattering, exact in usdfog, added to both) within 3%. Measured: -2.3% and -1.8%; at tau 1 usdfog's
-    is 7% below (benchmarks/multiple.py: the second scattering near the lamp, finer than its grid)."""
+    scattering, exact in usdfog, added to both) within 3%. Measured: -0.03%, -2.6% and +0.3% (with the
+    first scattering alone in closed form near the lamp: -2.3%, -7.2% and -1.8%; benchmarks/multiple.py)."""
     scene = _box_scene(stage_file, tau, half=half, lamp=(0, 1.7, 1.5))
     sigma_t, albedo = scene.medium.extinction, scene.medium.albedo
     W, H = 32, 22

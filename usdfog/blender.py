@@ -31,7 +31,8 @@ Render settings (`Settings`; `SCATTERING` names the two that usdfog's layers nee
   glossy bounces 0 (the camera ray's scatter and surface hit get their direct light, nothing
   more), L_m as the volume emission rho sigma_t L_m per metre, which a view ray integrates to
   exactly usdfog's rho L_m (1 - exp(-tau)).
-- `multiple` (a path tracer's layer: `fit --polish pathtrace`, whose L_m is 0): `MULTIPLE_BOUNCES`
+- `multiple` (a path tracer's layer: `usdfog:scattering` multiple, as `fit --scattering multiple` and
+  `fit --polish pathtrace` write it, L_m 0): `MULTIPLE_BOUNCES`
   bounces of every kind (Mitsuba's max_depth 64 in the polish), no emission: the traced multiple
   scattering is what L_m stood for.
 
@@ -122,11 +123,10 @@ def settings(scattering: str, width: int, height: int, **fields) -> Settings:
     return Settings(width=width, height=height, **{**SCATTERING[scattering], **fields})
 
 
-def scattering_for(record: dict | None) -> str:
-    """The scattering a fit layer's values are for, from its provenance (usd/provenance.fit_record):
-    a path-traced polish's values are for multiple scattering with no L_m, every other fit's for
-    usdfog's model (single scattering plus L_m); no fit layer: single."""
-    return MULTIPLE if record is not None and record.get("polish") else SINGLE
+def scattering_for(scene: Scene) -> str:
+    """The scattering the scene's fog values are for: its medium's usdfog:scattering (scene.Medium;
+    a fit writes it, `multiple` for a path tracer's layer with no L_m); no fog: single."""
+    return MULTIPLE if scene.medium is not None and scene.medium.multiple else SINGLE
 
 
 def python() -> str:

@@ -546,8 +546,8 @@ def blender(
     time_code: TimeOpt = None,
     scattering: Annotated[Scattering, typer.Option(help="What the fog's values are for: single (usdfog's model: "
                                                    "volume bounces 0, L_m as emission), multiple (a path "
-                                                   "tracer's: 64 bounces, no L_m), or auto: multiple for a "
-                                                   "layer of fit --polish pathtrace, else single.")] = Scattering.auto,
+                                                   "tracer's: 64 bounces, no L_m), or auto: what the fog's "
+                                                   "usdfog:scattering says.")] = Scattering.auto,
     samples: Annotated[int, typer.Option(min=1, help="Cycles' samples per pixel (adaptive).")] = BlenderSettings.samples,
 ):
     """Build STAGE as a Blender shot for Cycles: geometry, camera, lights, materials, the fog box with its
@@ -556,7 +556,6 @@ def blender(
     from . import camera as cam
     from .images import check_output
     from .outputs import atomic_path
-    from .usd.provenance import fit_record
     from .usd.read import read_stage
     from .usd.stage import open_stage
 
@@ -568,7 +567,7 @@ def blender(
     for skipped in scene.skipped:
         if skipped.changes_image:
             _note(f"warning: {skipped.path}: {skipped.reason}; not built")
-    look = shot.scattering_for(fit_record(composed)) if scattering is Scattering.auto else scattering.value
+    look = shot.scattering_for(scene) if scattering is Scattering.auto else scattering.value
     width, height = size or cam.default_resolution(scene.camera)
     with atomic_path(output) as tmp:
         notes = shot.save(scene, shot.settings(look, width, height, samples=samples), tmp)

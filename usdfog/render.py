@@ -326,6 +326,7 @@ class Renderer:
         self._out_buffer = None
         self._indirect = None          # usdfog/indirect's model of this scene, made on first need
         self._indirect_fields = None   # (key, SSBO) of the last values' fields
+        self._core_tables = None       # the cores' tables (SSBO) of the last render
 
     @property
     def shadowed(self) -> bool:
@@ -962,19 +963,25 @@ class Renderer:
 
     def _core_uniforms(self, program, indirect, medium: Medium, intensity: np.ndarray):
         """indirect.glsl's cores (usdfog/indirect/nearfield.py) for these values."""
-        from .indirect.nearfield import TABLE
+        from .indirect.nearfield import MAX_CORES, ORDERS, TABLE
         core = indirect.core
         _set(program, "core_count", len(core))
         if not len(core):
             return
         rho, sigma_t = medium.albedo, medium.extinction
-        weight = np.zeros((16, 4), np.float32)
-        position = np.zeros((16, 4), np.float32)
-        weight[:len(core), :3] = rho * rho * sigma_t / (4.0 * math.pi) * intensity[indirect.core_owner]
+        weight = np.zeros((MAX_CORES, ORDERS, 4), np.float32)
+        position = np.zeros((MAX_CORES, 4), np.float32)
+        for k in range(ORDERS):
+            weight[:len(core), k, :3] = rho ** (k + 2) * sigma_t / (4.0 * math.pi) * intensity[indirect.core_owner]
         position[:len(core), :3] = core.position
         _set(program, "core_position", position.tobytes())
         _set(program, "core_weight", weight.tobytes())
-        _set(program, "core_table", indirect.table(sigma_t)[:TABLE].astype("f4").tobytes())
+        tables = np.ascontiguousarray(indirect.table(sigma_t)[..., :TABLE], dtype=np.float32)
+        if self._core_tables is not None:
+            self._resources.remove(self._core_tables)
+            self._core_tables.release()
+        self._core_tables = self._keep(self.ctx.buffer(tables.tobytes()))
+        self._core_tables.bind_to_storage_buffer(5)
         _set(program, "core_span", core.span)
         _set(program, "core_reach", core.reach)
         grid = indirect.grid

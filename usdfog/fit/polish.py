@@ -409,15 +409,18 @@ def polish(problem: Problem, values: dict[str, float], held=(), options: PolishO
 
 
 def apply(problem: Problem, result: FitResult, polished: PolishResult) -> FitResult:
-    """The fit's result with the polish's values: what the layer writes (L_m 0 included: the values
-    are for a renderer that traces multiple scattering) and reports. The fast fit's objective and
+    """The fit's result with the polish's values: what the layer writes (L_m 0 and usdfog:scattering
+    multiple included: the values are for a renderer that traces multiple scattering) and reports. The fast fit's objective and
     status stay (they are its own); its uncertainty goes (it was the fast model's); L_m is no longer
     held (the polish sets it)."""
     ambient = medium_names(problem.scene.medium.path)[2]
     held = {n: h for n, h in result.held.items() if n != ambient}
     stage = problem.space()
-    values, medium, lights = polished.parameters, polished.medium, polished.lights
+    values, lights = polished.parameters, polished.lights
+    medium = polished.medium.with_scattering("multiple")      # the path tracer's transport, L_m 0
     kept = {n for n, h in held.items() if h.kept == "stage"}
+    written = attributes(stage, values, medium, lights, kept)
+    written[f"{medium.path}.usdfog:scattering"] = "multiple"
     return dataclasses.replace(
         result, x=attributes(stage, values, medium, lights, set(held)), parameters=dict(values), held=held,
-        written=attributes(stage, values, medium, lights, kept), medium=medium, lights=lights, uncertainty={})
+        written=written, medium=medium, lights=lights, uncertainty={})

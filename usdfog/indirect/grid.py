@@ -29,6 +29,7 @@ MOST_NODES = 256            # and at most this many per ray
 _GROW = 1.0                 # the region of interest is grown by this fraction of its size on every side
 SEEN_DEPTH = 8.0            # optical depth along the view rays beyond which the grid need not reach
 GROW_DEPTH = 4.0            # mean free paths the region grows by, at most
+GROUND_SHARE = 0.2          # of the upward-facing area, that a ground the grid starts at holds
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +69,7 @@ class Grid:
         seen_lo, seen_hi = np.clip(inside.min(axis=0), lo, hi), np.clip(inside.max(axis=0), lo, hi)
         grow = min(_GROW * (seen_hi - seen_lo).max(), GROW_DEPTH / sigma_t if sigma_t else np.inf)
         region_lo, region_hi = np.maximum(lo, seen_lo - grow), np.minimum(hi, seen_hi + grow)
+        region_lo = _above_ground(scene, region_lo, region_hi)
         size = region_hi - region_lo
         # World length of a box-space unit along each box axis: cells near-cubic in the world.
         stretch = np.linalg.norm(medium.world_from_box[:3, :3], axis=0)
@@ -184,6 +186,53 @@ def near_cubic(world: np.ndarray, cells: int) -> tuple[int, int, int]:
     """Cells per axis for a box of world extents `world` with about `cells` cells of near-cubic shape."""
     side = (float(np.prod(world)) / cells) ** (1.0 / 3.0)
     return tuple(int(max(1, math.floor(w / side))) for w in world)
+
+
+def _above_ground(scene: Scene, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The region's lower corner raised to the ground where it has one: the lowest horizontal
+    surface, facing up, that holds GROUND_SHARE of the geometry's upward-facing area, with the
+    camera and the lights above it. Fog below a ground is fog no light reaches (the ground shadows it
+    from everything above), and cells that straddle the ground would average its lit side with it:
+    the fog a camera sees at a grazing angle just above a lit ground is where a grid is coarsest."""
+    medium = scene.medium
+    box_from_world = medium.box_from_world
+    up_world = np.array([0.0, 0.0, 1.0]) if scene.up_axis == "Z" else np.array([0.0, 1.0, 0.0])
+    up_box = box_from_world[:3, :3] @ up_world
+    axis = int(np.argmax(np.abs(up_box)))
+    if abs(up_box[axis]) < 0.999 * np.linalg.norm(up_box):
+        return lo                                   # the box is not upright: no axis to cut along
+    sign = np.sign(up_box[axis])
+    heights, areas = [], []
+    for mesh in scene.meshes:
+        if not len(mesh.positions):
+            continue
+        tris = mesh.positions.astype(np.float64)
+        n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+        area = 0.5 * np.linalg.norm(n, axis=1)
+        facing = (np.abs(n @ up_world) >= 0.999 * 2 * area) & (area > 0)
+        if facing.any():
+            box = (tris[facing].reshape(-1, 3) @ box_from_world[:3, :3].T + box_from_world[:3, 3]).reshape(-1, 3, 3)
+            heights.append(box[:, :, axis].mean(axis=1))
+            areas.append(area[facing])
+    if not heights:
+        return lo
+    heights, areas = np.concatenate(heights), np.concatenate(areas)
+    inside = (heights > lo[axis]) & (heights < hi[axis])
+    if not inside.any():
+        return lo
+    level = np.round(heights * sign / (1e-3 * (hi[axis] - lo[axis]))) * (1e-3 * (hi[axis] - lo[axis])) * sign
+    levels, which = np.unique(level[inside], return_inverse=True)
+    share = np.bincount(which, areas[inside]) / areas.sum()
+    big = levels[share >= GROUND_SHARE]
+    if not len(big) or sign < 0:
+        return lo
+    ground = float(big.min())
+    above = [scene.camera.world_from_camera[:3, 3]] + [l.position for l in scene.lights if l.local]
+    if any((box_from_world[:3, :3] @ p + box_from_world[:3, 3])[axis] <= ground for p in above):
+        return lo
+    out = lo.copy()
+    out[axis] = max(lo[axis], ground)
+    return out
 
 
 def _seen(scene: Scene, reach: float = np.inf, rays: int = 9) -> np.ndarray:

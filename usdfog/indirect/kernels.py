@@ -25,6 +25,8 @@ is below 0.2% (h^2 / (12 r^2)).
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from scipy import fft
 
@@ -33,6 +35,7 @@ from .grid import Grid
 
 SELF_DIRECTIONS = 4096       # directions of the own cell's radial integral
 NEAR, MIDDLE = 2, 6          # index distances (max norm) up to which 4^3 and 2^3 Gauss points are used
+WORKERS = max(1, min(4, len(os.sched_getaffinity(0))))   # FFT threads: the CPUs this process may use
 
 
 def _gauss(order: int) -> tuple[np.ndarray, np.ndarray]:
@@ -89,7 +92,7 @@ def cell_kernels(grid: Grid, sigma_t: float) -> tuple[np.ndarray, np.ndarray]:
 class Convolution:
     """W0 and W1 of one sigma_t on one grid, applied by FFT to stacks of fields (R, nx, ny, nz)."""
 
-    def __init__(self, grid: Grid, sigma_t: float, workers: int = 1):
+    def __init__(self, grid: Grid, sigma_t: float, workers: int = WORKERS):
         self.grid, self.sigma_t, self.workers = grid, float(sigma_t), workers
         self.shape = grid.shape
         self.size = tuple(fft.next_fast_len(2 * n - 1, real=True) for n in grid.shape)

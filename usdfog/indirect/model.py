@@ -26,7 +26,7 @@ from scipy import sparse
 from .. import camera as cam
 from .grid import MAX_CELLS, Grid, ray_nodes
 from .kernels import Convolution
-from .nearfield import Core, view as core_view
+from .nearfield import ORDERS, Core, view as core_view
 from .surfels import Surfels
 from .transport import OFFSET, Orders, SurfelMaps, solve
 
@@ -90,7 +90,7 @@ class Indirect:
         return phi0, E0
 
     def table(self, sigma_t: float) -> np.ndarray:
-        """The cores' r phi_1(r) table at sigma_t (nearfield.Core.table), made once per sigma_t."""
+        """The cores' r phi_k(r) tables at sigma_t (nearfield.Core.table), made once per sigma_t."""
         key = float(sigma_t)
         if key not in self._tables:
             if len(self._tables) > 8:
@@ -102,11 +102,16 @@ class Indirect:
         """The orders of the indirect light of every scene light at sigma_t (transport.solve)."""
         phi0, E0 = self.direct(sigma_t)
         near = None
-        if len(self.core):
+        if len(self.core):      # the cores' scatterings in closed form (nearfield.py), per order
             table, centres = self.table(sigma_t), self.grid.centres()
-            near = np.zeros((len(self.scene.lights), 1, self.grid.count))
-            for light, position in zip(self.core_owner, self.core.position):
-                near[light, 0] += self.core.fluence(table, np.linalg.norm(centres - position, axis=1))
+            near = np.zeros((ORDERS, 2, len(self.scene.lights), 1, self.grid.count))   # (order, add / keep out)
+            for n, (light, position) in enumerate(zip(self.core_owner, self.core.position)):
+                r = np.linalg.norm(centres - position, axis=1)
+                for k in range(ORDERS):
+                    phi = self.core.fluence(table[n, k], r)
+                    near[k, 0, light, 0] += phi
+                    if k + 1 < ORDERS:   # within the limit its next scattering is the next order's: the grid scatters the rest
+                        near[k, 1, light, 0] += np.where(r < self.core.limit[n], phi, 0.0)
         return solve(self.convolution(sigma_t), phi0, self.surfels, self.maps, E0, rho_max, near=near)
 
     def receivers(self, pixels: np.ndarray) -> "Receivers":
@@ -132,6 +137,7 @@ class Receivers:
     path: np.ndarray            # (H,) the view ray's fog length to the hit
     cells: int
     rays: tuple                 # (origins, directions, t0, t1, fog start) per pixel, for the cores' correction
+    _cores: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def of(cls, indirect: Indirect, pixels: np.ndarray) -> "Receivers":
@@ -162,6 +168,16 @@ class Receivers:
         return cls(indirect, len(pixels), index.ravel(), indptr, base, fog, seen,
                    grid.gather(position[seen] + OFFSET * grid.spacing * n), n, kd[seen], path, grid.count, rays)
 
+    def core(self, sigma_t: float) -> np.ndarray:
+        """(pixels, cores): nearfield.view of every core at sigma_t, per unit albedo squared, once per sigma_t."""
+        key = float(sigma_t)
+        if key not in self._cores:
+            if len(self._cores) > 8:
+                self._cores.clear()
+            self._cores[key] = core_view(self.indirect.core, self.indirect.table(key), self.indirect.grid,
+                                         *self.rays, key)
+        return self._cores[key]
+
     def view(self, sigma_t: float) -> sparse.csr_matrix:
         data = self.base * np.exp(-sigma_t * self.fog)
         return sparse.csr_matrix((data, self.indices, self.indptr), shape=(self.count, self.cells))
@@ -174,12 +190,11 @@ class Receivers:
         view = (self.view(sigma_t) @ phi.reshape(L * ch, C).T) * (rho * sigma_t / (4.0 * math.pi))   # (P, L*ch)
         out = np.zeros((self.count, L, 3))
         out += view.reshape(self.count, L, ch)
-        core = self.indirect.core
-        if len(core):       # what the grid's cells leave of the cores' first scattering (nearfield.py)
-            table = self.indirect.table(sigma_t)
-            near = core_view(core, table, self.indirect.grid, *self.rays, sigma_t)                  # (P, cores)
-            for k, light in enumerate(self.indirect.core_owner):
-                out[:, light, :] += (rho * rho * sigma_t / (4.0 * math.pi)) * near[:, k, None]
+        if len(self.indirect.core):      # what the grid's cells leave of the cores' scatterings
+            near = self.core(sigma_t)                                                  # (P, cores, orders)
+            for n, light in enumerate(self.indirect.core_owner):
+                for k in range(ORDERS):    # order k + 1 of rho, seen: rho^(k + 2) sigma_t / (4 pi)
+                    out[:, light, :] += (rho ** (k + 2) * sigma_t / (4.0 * math.pi)) * near[:, n, k, None]
         if self.hit.any():
             E = (self.surface @ fog.reshape(L * ch, C).T) / 4.0
             for k in range(3):

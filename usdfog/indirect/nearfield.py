@@ -1,10 +1,10 @@
-"""The first scattering near a point light, in closed form: what the grid cannot resolve.
+"""The first scatterings near a point light, in closed form: what the grid cannot resolve.
 
 A point light's direct fluence I exp(-sigma_t r) / r^2 peaks without bound at the light, and so does
-the fluence of its first scattering (as 1/r), which a view ray passing the lamp integrates into
-the tight glow a path tracer shows. Cells of the grid average it away. So, for an isotropic point
-light whose surroundings within the core radius R are fog (inside the box and the grid, nothing in
-its shadow maps there), the direct light is split:
+the fluence of its first scattering (as 1/r) and of its second (as ln r), which a view ray passing
+the lamp integrates into the tight glow a path tracer shows. Cells of the grid average them away.
+So, for an isotropic point light whose surroundings within the core radius R are fog (inside the box,
+little of it in its shadow maps), the direct light is split:
 
     phi_0 = w(r) I exp(-sigma_t r) / r^2  +  the rest,        w = 1 within R/2, cos^2 down to 0 at R,
 
@@ -14,11 +14,13 @@ the source's distance to it, r2 the receiver's; the bipolar form of the volume i
     phi_1(r) = rho sigma_t / (4 pi) (2 pi / r) integral_0^R w(r1) exp(-sigma_t r1) / r1
                [E1(sigma_t |r - r1|) - E1(sigma_t (r + r1))] dr1.
 
-The grid solves the rest, and holds phi_1 as its values at the cell centres; what a view ray adds
-beyond that is phi_1 minus its trilinear interpolation from those values, integrated along the
-part of the ray within R + 2 cells of the light (`Core.view`, and shaders/indirect.glsl), where the
-two differ. The flux of phi_1 is not added (surfaces within two cells of a lamp receive the cells'
-fluence only).
+The second scattering of phi_1 within the largest ball about the light inside the fog box is a
+function of r too, by the same integral with the source rho sigma_t / (4 pi) phi_1 (ORDERS). The grid
+solves the rest (and scatters phi_1 only beyond that ball), and holds phi_1 and phi_2 as their values
+at the cell centres; what a view ray adds beyond that is each minus its trilinear interpolation from
+those values, integrated along the part of the ray within R + 2 cells of the light (`view`, and
+shaders/indirect.glsl), where the two differ. Their flux is not added (surfaces within two cells of a
+lamp receive the cells' fluence only).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import dataclasses
 import math
 
 import numpy as np
-from scipy import integrate, special
+from scipy import special
 
 CORE_CELLS = 1.5            # the core radius R, in cells
 REACH_CELLS = 2.0           # the correction reaches this many cells beyond R
@@ -36,6 +38,8 @@ FAR_TABLE = 48              # and beyond it, to the grid's diagonal
 MAX_CORES = 16              # point lights that get a core (the rest: the grid alone)
 OCCLUDED = 0.25             # the most of the sphere that geometry within the core radius may shadow
 VIEW_NODES = 48             # equiangular nodes of a ray's correction
+QUADRATURE = 48             # Gauss-Legendre nodes on each side of first_scattering's singularity
+ORDERS = 5                  # the scatterings near a core taken in closed form: the first to the fifth
 
 
 def taper(r: np.ndarray, R: float) -> np.ndarray:
@@ -44,23 +48,56 @@ def taper(r: np.ndarray, R: float) -> np.ndarray:
 
 
 def first_scattering(r: np.ndarray, R: float, sigma_t: float) -> np.ndarray:
-    """phi_1(r) per unit radiant intensity and unit albedo (module docstring)."""
-    def inner(r1, r):
-        if sigma_t > 0:
-            a, b = sigma_t * abs(r - r1), sigma_t * (r + r1)
-            log = special.exp1(a) - special.exp1(b) if a > 0 else np.inf
-        else:
-            log = math.log((r + r1) / abs(r - r1)) if r != r1 else np.inf
-        return taper(r1, R) * math.exp(-sigma_t * r1) / r1 * log
+    """phi_1(r) per unit radiant intensity and unit albedo (module docstring), at radii r > 0. The
+    integrand's logarithmic singularity at r1 = r is split off: each side of it by Gauss-Legendre
+    in u, r1 = r -+ (distance to the end) u^2, which leaves the integrand smooth in u."""
+    r = np.asarray(r, np.float64)
+    u, w = np.polynomial.legendre.leggauss(QUADRATURE)
+    u, w = (u + 1) / 2, w / 2
 
-    out = np.zeros(len(r))
-    for k, radius in enumerate(np.asarray(r, np.float64)):
-        if radius <= 0:
-            continue
-        points = [radius] if radius < R else None
-        value, _ = integrate.quad(inner, 0.0, R, args=(radius,), points=points, limit=200)
-        out[k] = sigma_t / (4.0 * math.pi) * 2.0 * math.pi / radius * value
-    return out
+    def integrand(r1, radius):
+        near, far = sigma_t * np.abs(radius - r1), sigma_t * (radius + r1)
+        if sigma_t > 0:
+            log = special.exp1(np.maximum(near, 1e-300)) - special.exp1(far)
+        else:
+            log = np.log((radius + r1) / np.maximum(np.abs(radius - r1), 1e-300))
+        return taper(r1, R) * np.exp(-sigma_t * r1) / np.maximum(r1, 1e-300) * log
+
+    total = np.zeros(len(r))
+    for lo, hi in ((np.zeros_like(r), np.minimum(r, R)), (np.minimum(r, R), np.full_like(r, R))):
+        width = hi - lo
+        # The singular end is r (where it lies in [lo, hi]): lo's side for the upper piece, hi's for the lower.
+        lower = lo == 0
+        r1 = np.where(lower[:, None], hi[:, None] - width[:, None] * u ** 2, lo[:, None] + width[:, None] * u ** 2)
+        jacobian = 2 * width[:, None] * u
+        with np.errstate(invalid="ignore", over="ignore"):
+            piece = np.sum(w * jacobian * integrand(r1, r[:, None]), axis=1)
+        total += np.where(width > 0, piece, 0.0)
+    return sigma_t / (4.0 * math.pi) * 2.0 * math.pi / np.maximum(r, 1e-300) * total
+
+
+def next_scattering(r: np.ndarray, radii: np.ndarray, first: np.ndarray, limit: float, sigma_t: float) -> np.ndarray:
+    """phi_(k+1)(r), the next scattering per unit radiant intensity and unit albedo to the k + 1, of
+    the k-th r1 phi_k(r1) = `first` (tabulated at `radii`) within `limit` of the light: the same
+    bipolar integral with the source rho sigma_t / (4 pi) phi_k (module docstring)."""
+    r = np.asarray(r, np.float64)
+    u, w = np.polynomial.legendre.leggauss(QUADRATURE)
+    u, w = (u + 1) / 2, w / 2
+
+    def integrand(r1, radius):
+        near, far = sigma_t * np.abs(radius - r1), sigma_t * (radius + r1)
+        log = special.exp1(np.maximum(near, 1e-300)) - special.exp1(far)
+        return np.interp(r1, radii, first) * log
+
+    total = np.zeros(len(r))
+    for lo, hi in ((np.zeros_like(r), np.minimum(r, limit)), (np.minimum(r, limit), np.full_like(r, limit))):
+        width = hi - lo
+        lower = lo == 0
+        r1 = np.where(lower[:, None], hi[:, None] - width[:, None] * u ** 2, lo[:, None] + width[:, None] * u ** 2)
+        with np.errstate(invalid="ignore", over="ignore"):
+            piece = np.sum(w * 2 * width[:, None] * u * integrand(r1, r[:, None]), axis=1)
+        total += np.where(width > 0, piece, 0.0)
+    return sigma_t / (4.0 * math.pi) * 2.0 * math.pi / np.maximum(r, 1e-300) * total
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +112,8 @@ class Core:
     span: float                 # the table's even part, to `reach` + two cells (the 8 cell centres
                                 # around any point within `reach`)
     far: float                  # the grid's diagonal: the table reaches every cell centre
+    limit: np.ndarray           # (N,) the largest ball about each light inside the fog box: its second
+                                # scattering of phi_1 within it is in closed form too (ORDERS)
 
     @classmethod
     def of(cls, grid, emitters, medium, occluded, near_field: float) -> "Core":
@@ -83,24 +122,27 @@ class Core:
         exact whatever shadows there are, nearer shadows leave the grid a sharper part to resolve)."""
         R = CORE_CELLS * grid.spacing
         reach = R + REACH_CELLS * grid.spacing
-        pick, clamp = [], []
+        pick, clamp, limit = [], [], []
         lo, hi = grid.lo, grid.lo + grid.cell * np.asarray(grid.shape)
         for i, light in enumerate(emitters):
             if light.kind != "sphere" or light.shaping or light.lobe is not None or occluded(i, R) > OCCLUDED:
                 continue
-            # Its core inside the grid and the fog box (box space: the grid's axes), so that what
-            # scatters there is fog and reaches any point of the box in a straight line through fog.
+            # Its core inside the fog box (box space: the grid's axes), so that what scatters there is
+            # fog and reaches any point of the box in a straight line through fog, and the part of it
+            # where w is 1 inside the grid (its rim may reach below a ground the grid starts at).
             centre = grid.box(light.position[None])[0]
             half = R / np.linalg.norm(grid.world_from_box[:3, :3], axis=0)
-            inside = np.all(centre - half >= np.maximum(lo, medium.box_min)) and np.all(
-                centre + half <= np.minimum(hi, medium.box_max))
+            inside = (np.all(centre - half >= medium.box_min) and np.all(centre + half <= medium.box_max)
+                      and np.all(centre - half / 2 >= lo) and np.all(centre + half / 2 <= hi))
             if inside:
                 pick.append(i)
                 clamp.append(max(light.radius, near_field))
+                stretch = np.linalg.norm(grid.world_from_box[:3, :3], axis=0)
+                limit.append(float(np.min(np.minimum(centre - medium.box_min, medium.box_max - centre) * stretch)))
         far = float(np.linalg.norm(grid.edges @ np.asarray(grid.shape, np.float64)))
-        pick, clamp = pick[:MAX_CORES], clamp[:MAX_CORES]
+        pick, clamp, limit = pick[:MAX_CORES], clamp[:MAX_CORES], limit[:MAX_CORES]
         return cls(np.asarray(pick, np.int64), np.array([emitters[i].position for i in pick]).reshape(-1, 3),
-                   np.asarray(clamp), R, reach, reach + 2.0 * grid.spacing, far)
+                   np.asarray(clamp), R, reach, reach + 2.0 * grid.spacing, far, np.minimum(np.asarray(limit), far))
 
     def __len__(self) -> int:
         return len(self.emitters)
@@ -123,26 +165,35 @@ class Core:
                                                               FAR_TABLE + 1)[1:]])
 
     def table(self, sigma_t: float) -> np.ndarray:
-        """r phi_1(r) at `radii` (finite at 0), per unit radiant intensity and unit albedo."""
+        """(cores, ORDERS, radii): r phi_k(r) at `radii` (finite at 0), per unit radiant intensity and
+        unit albedo to the k: phi_1 the same for every core, phi_2 within each one's `limit`."""
         r = self.radii()
-        values = r * first_scattering(r, self.radius, sigma_t)
-        values[0] = 2.0 * values[1] - values[2]          # the limit at 0
-        return values
+        first = r * first_scattering(r, self.radius, sigma_t)
+        first[0] = 2.0 * first[1] - first[2]          # the limit at 0
+        out = np.zeros((len(self), ORDERS, len(r)))
+        out[:, 0] = first
+        for n, limit in enumerate(self.limit):
+            for k in range(1, ORDERS):
+                nxt = r * next_scattering(r, r, out[n, k - 1], limit, sigma_t)
+                nxt[0] = nxt[1]                       # r phi_k -> 0 for k >= 2 (phi_2 is logarithmic at 0)
+                out[n, k] = nxt
+        return out
 
     def fluence(self, table: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """phi_1 at distances r, from the table."""
+        """phi_k at distances r, from one row of the table (its last axis: radii)."""
         r = np.asarray(r, np.float64)
         return np.interp(r, self.radii(), table) / np.maximum(r, 1e-6 * self.reach)
 
 
 def view(core: Core, table: np.ndarray, grid, origins: np.ndarray, directions: np.ndarray, t0: np.ndarray,
          t1: np.ndarray, fog_start: np.ndarray, sigma_t: float) -> np.ndarray:
-    """Per ray (P) and core (N): the integral of exp(-sigma_t (t - fog_start)) [phi_1 - its trilinear
-    interpolation from the cell centres] over the ray's part of [t0, t1] within `reach` of the core,
-    by VIEW_NODES midpoints equally spaced in the angle seen from the core (module docstring)."""
-    out = np.zeros((len(origins), len(core)))
+    """Per ray (P), core (N) and order (ORDERS): the integral of exp(-sigma_t (t - fog_start)) [phi_k -
+    its trilinear interpolation from the cell centres] over the ray's part of [t0, t1] within `reach`
+    of the core, by VIEW_NODES midpoints equally spaced in the angle seen from the core (module
+    docstring)."""
+    out = np.zeros((len(origins), len(core), ORDERS))
     centres = grid.centres()
-    k = (np.arange(VIEW_NODES) + 0.5) / VIEW_NODES
+    fraction = (np.arange(VIEW_NODES) + 0.5) / VIEW_NODES
     for n, s in enumerate(core.position):
         b = np.einsum("ij,ij->i", s - origins, directions)
         h = np.linalg.norm(origins + b[:, None] * directions - s, axis=1)
@@ -153,13 +204,15 @@ def view(core: Core, table: np.ndarray, grid, origins: np.ndarray, directions: n
             continue
         hh = np.maximum(h[rays], 1e-6 * core.reach)
         lo, hi = np.arctan((a[rays] - b[rays]) / hh), np.arctan((c[rays] - b[rays]) / hh)
-        theta = lo[:, None] + (hi - lo)[:, None] * k[None]
+        theta = lo[:, None] + (hi - lo)[:, None] * fraction[None]
         t = b[rays, None] + hh[:, None] * np.tan(theta)
         dt = hh[:, None] * (hi - lo)[:, None] / VIEW_NODES / np.cos(theta) ** 2
         x = origins[rays, None] + t[..., None] * directions[rays, None]
-        exact = core.fluence(table, np.linalg.norm(x - s, axis=-1))
+        distance = np.linalg.norm(x - s, axis=-1)
         index, weight = grid.trilinear(x.reshape(-1, 3))
-        cell = core.fluence(table, np.linalg.norm(centres[index] - s, axis=-1))
-        smooth = np.sum(weight * cell, axis=1).reshape(t.shape)
-        out[rays, n] = np.sum(dt * np.exp(-sigma_t * (t - fog_start[rays, None])) * (exact - smooth), axis=1)
+        to_centres = np.linalg.norm(centres[index] - s, axis=-1)
+        decay = dt * np.exp(-sigma_t * (t - fog_start[rays, None]))
+        for k in range(ORDERS):
+            smooth = np.sum(weight * core.fluence(table[n, k], to_centres), axis=1).reshape(t.shape)
+            out[rays, n, k] = np.sum(decay * (core.fluence(table[n, k], distance) - smooth), axis=1)
     return out

@@ -15,9 +15,9 @@ from __future__ import annotations
 import numpy as np
 
 SIGMA_NODES = 3
-SIGMA_STEP = 0.15           # ln sigma_t between nodes: the stencil spans sigma_t x exp(+-0.15)
+SIGMA_STEP = 0.25           # ln sigma_t between nodes: the stencil spans sigma_t x exp(+-0.25)
 RHO_NODES = 4
-RHO_HALF = 0.12             # albedos within this of the centre's
+RHO_HALF = 0.2              # albedos within this of the centre's
 INSIDE = 0.6                # a fit that ends within this share of the half-width needs no new stencil
 
 

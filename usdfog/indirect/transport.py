@@ -35,7 +35,7 @@ from scipy import sparse
 from .kernels import Convolution
 from .surfels import Surfels
 
-TOLERANCE = 1e-4            # an order's share of the total at which the sum stops
+TOLERANCE = 3e-4            # an order's share of the total at which the sum stops
 MAX_ORDERS = 80
 OFFSET = 0.5                # cells out from a surface at which it meets the grid (SurfelMaps)
 
@@ -86,8 +86,10 @@ def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMap
           rho_max: float = 1.0, tolerance: float = TOLERANCE, near: np.ndarray | None = None) -> Orders:
     """The orders for lights whose direct fluence at the cells is phi0 (lights, 1 or 3 channels,
     cells) and whose direct irradiance at the surfels is E0 (lights, channels, surfels), both per
-    unit radiant intensity at conv's sigma_t (module docstring). `near` (lights, 1, cells): first
-    scattering taken in closed form (nearfield.py; phi0 lacks its source), added to order 1."""
+    unit radiant intensity at conv's sigma_t (module docstring). `near` (orders, 2, lights, 1, cells):
+    scatterings taken in closed form (nearfield.py; phi0 lacks their source): near[k, 0] is added to
+    order k + 1, and near[k, 1], the part of it whose next scattering is in near[k + 1], is kept out of
+    that order's emission."""
     grid, sigma_t = conv.grid, conv.sigma_t
     L, c0, C = phi0.shape
     a1 = sigma_t / (4.0 * math.pi)                  # rho sigma_t / (4 pi) per unit albedo
@@ -117,11 +119,13 @@ def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMap
     direct = np.broadcast_to(phi0.reshape((L, c0) + tuple(grid.shape)), shape)
     total = psi[0].astype(np.float64)
     previous, ratio = None, np.zeros((L, channels))
+    grid_shape = (L, 1) + tuple(grid.shape)
     for k in range(1, MAX_ORDERS):
-        j = a1 * (psi[-1] + (direct if k == 1 else 0.0))
+        kept_out = near[k - 2, 1].reshape(grid_shape) if near is not None and 2 <= k <= len(near) + 1 else 0.0
+        j = a1 * (psi[-1] - kept_out + (direct if k == 1 else 0.0))
         spectrum = conv.spectrum(j)
         phi_v, F_v = conv.fluence(spectrum), conv.flux(spectrum)
-        extra = near.reshape((L, 1) + tuple(grid.shape)) if k == 1 and near is not None else 0.0
+        extra = near[k - 1, 0].reshape(grid_shape) if near is not None and k <= len(near) else 0.0
         phi_v = phi_v + extra
         if surfaces:
             E = at_surfels(phi_v) / 4.0 + 0.5 * sum(surfels.normal[:, m] * at_surfels(F_v[m]) for m in range(3))

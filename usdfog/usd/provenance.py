@@ -46,26 +46,3 @@ def lists_sublayer(shot_path, layer_path) -> bool:
         return False
     where, layer = os.path.dirname(os.path.realpath(shot_path)), os.path.realpath(layer_path)
     return any(os.path.realpath(os.path.join(where, p)) == layer for p in shot.subLayerPaths)
-
-
-def fit_record(stage) -> dict | None:
-    """The usdfog record of the strongest fit layer in `stage`'s layer stack (its session layer's
-    sublayers, the `--layer`s, first): what a fit wrote there (write.provenance), as plain values; None
-    where no layer of the stack is a fit layer."""
-    for layer in stage.GetLayerStack(includeSessionLayers=True):
-        data = layer.customLayerData.get("usdfog")
-        if data and "status" in data:
-            return {key: _plain(value) for key, value in dict(data).items()}
-    return None
-
-
-def _plain(value):
-    """A VtDictionary's values as Python's own: dicts, lists (of a Vt array), numbers, strings."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if value is None or isinstance(value, (str, bytes, bool, int, float)):
-        return value
-    try:
-        return [_plain(v) for v in value]
-    except TypeError:
-        return value

@@ -1,0 +1,404 @@
+"""Multiple scattering (usdfog/indirect/, `usdfog:scattering multiple`) against path tracers: does the
+fast fit give values that a path tracer renders as the target shows, and at what cost?
+
+    python benchmarks/multiple.py [--parts forward,targets,examples,time] [--width 300] [--spp 2048]
+                                  [--cache DIR] [--out benchmarks/results/multiple.md]
+
+Mitsuba 3 renders every reference (usdfog.pathtrace: `volpath`, max_depth 64); its `llvm_ad_rgb`
+variant is several times faster than the default `scalar_rgb` where drjit finds an LLVM it can use
+(Debian's libllvm19: `USDFOG_MITSUBA_VARIANT=llvm_ad_rgb DRJIT_LIBLLVM_PATH=/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1`).
+Path-traced targets are kept in --cache between runs.
+
+Parts:
+- forward: a fog box lit by a point light above it, optical depth 0.1, 1 and 5 across (Mitsuba, eight
+  seeds), and a point light inside unbounded fog at the same depths per 4 units (the exact infinite-
+  medium solution: tests/test_indirect.py's), image means of usdfog's render with multiple scattering.
+- targets: path-traced targets of known values on four scenes (the three examples' stages, their
+  patterns at --width, and a courtyard with a spot and a rect light), fitted from the schema's fallbacks
+  (no fog, white lights of intensity 1) for multiple scattering and, beside it, for single scattering
+  plus L_m (today's): every determined parameter's error against the truth, the status, and the
+  held-out error of the fitted values path traced again (two seeds, their noise taken out in
+  quadrature), in 8-bit steps.
+- examples: the examples as bundled (their JPEG targets: the thesis' single scattering plus L_m
+  looks), the fast fit for multiple scattering and for single scattering, each layer path traced
+  (held-out error as above), beside the polish's figures in docs/polish.md.
+- time: each example's default fit, for single and for multiple scattering, in turn in this process
+  (the GL context warm), the median of --repeats runs each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import pathlib
+import platform
+import re
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+EXAMPLES = ("street_lamps", "foggy_pier", "god_rays")
+SEEDS = (2024, 2025)             # the check renders' seeds (targets use TARGET_SEED)
+TARGET_SEED = 11
+
+
+def _load():
+    global pathtrace, images, cli_main, read_scene, Renderer, RenderOptions
+    from usdfog import images, pathtrace  # noqa: F401
+    from usdfog.cli import main as cli_main  # noqa: F401
+    from usdfog.render import Renderer, RenderOptions  # noqa: F401
+    from usdfog.usd.read import read_scene  # noqa: F401
+
+
+def cli(*args) -> int:
+    return cli_main([str(a) for a in args])
+
+
+# -- forward ----------------------------------------------------------------------------------------
+
+def forward(folder: pathlib.Path) -> list[str]:
+    from test_indirect import _infinite_medium_collided
+    from conftest import HEADER, camera_usda, fog_usda, sphere_light_usda
+    from usdfog import camera as cam
+    from scipy import integrate
+    rows = ["| case | optical depth | usdfog, multiple | reference | difference | single scattering alone | seconds (usdfog) |",
+            "|---|---:|---:|---:|---:|---:|---:|"]
+    for label, half, lamp in (("fog box, lamp above it (Mitsuba, 8 seeds x 2048)", 2.0, (0, 2.4, 0.5)),
+                              ("unbounded fog, lamp inside (exact)", None, (0, 1.7, 1.5))):
+        for tau in (0.1, 1.0, 5.0):
+            box = half or (400.0 if tau < 0.5 else 40.0)
+            body = camera_usda(translate=(0, 0, 8), focal=50) + sphere_light_usda(
+                "Lamp", lamp, 400, extra="bool inputs:normalize = 1") + fog_usda(tau / 4, 0.9, 0.0, (-box,) * 3, (box,) * 3)
+            path = folder / "forward.usda"
+            path.write_text(HEADER + 'def Xform "World" {\n' + body + "\n}\n")
+            scene = read_scene(path)
+            scene = dataclasses.replace(scene, medium=scene.medium.with_scattering("multiple"))
+            W, H = 32, 22
+            started = time.perf_counter()
+            with Renderer(scene, 2 * W, 2 * H) as renderer:
+                ours = renderer.render().reshape(H, 2, W, 2, 3).mean(axis=(1, 3))
+                single = renderer.render(medium=scene.medium.with_scattering("single")).reshape(H, 2, W, 2, 3).mean(axis=(1, 3))
+            seconds = time.perf_counter() - started
+            if half:
+                reference = float(np.mean([pathtrace.render(scene, W, H, spp=2048, max_depth=64, seed=s).mean()
+                                           for s in range(8)]))
+            else:
+                sigma_t, albedo, light = scene.medium.extinction, scene.medium.albedo, scene.lights[0]
+                radii = np.geomspace(1e-4, 60 / sigma_t, 300)
+                table = np.log(_infinite_medium_collided(radii, sigma_t, albedo))
+                ys, xs = np.mgrid[0:H, 0:W]
+                pixels = np.stack([xs.ravel(), ys.ravel()], 1)
+                origins, directions = cam.primary_rays(scene.camera, W, H, pixels + 0.5)
+                exact = []
+                for o, d in zip(origins, directions):
+                    b = np.dot(light.position - o, d)
+                    h = np.linalg.norm(o + b * d - light.position)
+                    theta = np.linspace(np.arctan(-b / h), np.arctan((30 / sigma_t - b) / h), 4001)
+                    t = b + h * np.tan(theta)
+                    G = np.exp(np.interp(np.log(np.hypot(h, t - b)), np.log(radii), table))
+                    exact.append(integrate.trapezoid(np.exp(-sigma_t * t) * G * h / np.cos(theta) ** 2, theta))
+                reference = float(single.mean() + albedo * sigma_t * light.radiant_intensity[0] * np.mean(exact))
+            rows.append(f"| {label} | {tau:g} | {ours.mean():.5f} | {reference:.5f} | {ours.mean() / reference - 1:+.2%} | "
+                        f"{single.mean() / reference - 1:+.1%} | {seconds:.2f} |")
+            print(rows[-1], file=sys.stderr, flush=True)
+    return rows
+
+
+# -- path-traced targets of known values ---------------------------------------------------------------
+
+COURTYARD = '''
+    def Camera "Camera" {
+        float focalLength = 18
+        float horizontalAperture = 36
+        float verticalAperture = 24
+        float2 clippingRange = (0.05, 500)
+        double3 xformOp:translate = (0, 1.6, 8)
+        float3 xformOp:rotateXYZ = (-6, 0, 0)
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
+    }
+    def Xform "Lights" {
+        def SphereLight "Spot" (prepend apiSchemas = ["ShapingAPI"]) {
+            float inputs:intensity = 3000
+            float inputs:radius = 0.05
+            bool inputs:normalize = 1
+            color3f inputs:color = (1, 0.8, 0.6)
+            float inputs:shaping:cone:angle = 35
+            float inputs:shaping:cone:softness = 0.3
+            double3 xformOp:translate = (-2.5, 4.5, -2)
+            float3 xformOp:rotateXYZ = (-80, -15, 0)
+            uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
+        }
+        def RectLight "Panel" {
+            float inputs:intensity = 40
+            float inputs:width = 2
+            float inputs:height = 1
+            color3f inputs:color = (0.6, 0.8, 1)
+            double3 xformOp:translate = (3, 3.5, -3)
+            float3 xformOp:rotateXYZ = (-90, 0, 0)
+            uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
+        }
+    }
+    def Mesh "Ground" {
+        int[] faceVertexCounts = [4]
+        int[] faceVertexIndices = [0, 1, 2, 3]
+        point3f[] points = [(-12, 0, -12), (12, 0, -12), (12, 0, 12), (-12, 0, 12)]
+        color3f[] primvars:displayColor = [(0.35, 0.33, 0.3)]
+    }
+    def Cube "Wall" {
+        double size = 1
+        double3 xformOp:translate = (0, 4, -7)
+        double3 xformOp:scale = (20, 8, 0.4)
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:scale"]
+        color3f[] primvars:displayColor = [(0.5, 0.45, 0.4)]
+    }
+    def Cube "Crate" {
+        double size = 1
+        double3 xformOp:translate = (-1, 0.6, -2)
+        double3 xformOp:scale = (1.2, 1.2, 1.2)
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:scale"]
+        color3f[] primvars:displayColor = [(0.6, 0.3, 0.15)]
+    }
+    def Volume "Fog" (prepend apiSchemas = ["FogMediumAPI"]) {
+        float usdfog:extinction = 0.12
+        float usdfog:albedo = 0.8
+        float usdfog:ambient = 0
+        float3[] extent = [(-12, 0, -12), (12, 9, 12)]
+    }
+'''
+
+
+def _scale_patterns(text: str, factor: float, target: str) -> str:
+    def scale(match):
+        values = ", ".join(f"{float(v) * factor:g}" for v in match.group(2).split(","))
+        return f"float2 {match.group(1)} = ({values})"
+    text = re.sub(r"float2 (usdfog:pattern:[a-z:]+) = \(([^)]*)\)", scale, text)
+    text = re.sub(r"uniform int2 usdfog:fit:sceneResolution = \([^)]*\)", "", text)
+    return re.sub(r"asset usdfog:fit:target = @[^@]*@", f"asset usdfog:fit:target = @./{target}@", text)
+
+
+def _fallbacks(scene) -> str:
+    """A layer that puts the fog and the lights at the schema's fallbacks (what a user leaves)."""
+    lines = ["#usda 1.0", ""]
+    def over(path: str, body: list[str]):
+        parts = path.strip("/").split("/")
+        text = "\n".join(body)
+        for name in reversed(parts):
+            text = f'over "{name}" {{\n{text}\n}}'
+        lines.append(text)
+    over(scene.medium.path, ["float usdfog:extinction = 0", "float usdfog:albedo = 1", "float usdfog:ambient = 0"])
+    for light in scene.lights:
+        over(light.path, ["float inputs:intensity = 1", "color3f inputs:color = (1, 1, 1)"])
+    return "\n".join(lines) + "\n"
+
+
+def build_case(name: str, folder: pathlib.Path, width: int) -> tuple[pathlib.Path, pathlib.Path, pathlib.Path]:
+    """(stage, patterns layer, truth layer) of a case in `folder`, patterns at `width`."""
+    from conftest import HEADER
+    folder.mkdir(parents=True, exist_ok=True)
+    if name == "courtyard":
+        stage = folder / "courtyard.usda"
+        stage.write_text(HEADER + 'def Xform "World" {\n' + COURTYARD + "\n}\n")
+        truth = folder / "truth.usda"
+        truth.write_text("#usda 1.0\n")
+        patterns = folder / "fit.usda"
+        if not patterns.exists():
+            scene = read_scene(stage)
+            from usdfog import camera as cam
+            height = round(width / scene.camera.aperture_aspect)
+            cli("pattern", "settings", stage, "--layer", patterns, "--scene-resolution", f"{width}x{height}")
+            spot = cam.project(scene.camera, width, height, scene.lights[0].position[None])[0][0]
+            panel = cam.project(scene.camera, width, height, scene.lights[1].position[None])[0][0]
+            s = width / 300
+            for args in (["ray", "--light", "/World/Lights/Spot", "--scene", f"{spot[0] + 10 * s:.1f},{height - 20 * s:.1f}",
+                          "--target", f"{spot[0]:.1f},{spot[1]:.1f}:{spot[0] + 10 * s:.1f},{height - 20 * s:.1f}"],
+                         ["glow", "--scene", f"{panel[0]:.1f},{panel[1]:.1f}:{panel[0] + 25 * s:.1f},{panel[1]:.1f}"],
+                         ["fog", "--scene", f"{width / 2:.1f},{height - 2:.1f}:{width / 2:.1f},{height * 0.55:.1f}"],
+                         ["fog", "--scene", f"{4 * s:.1f},{12 * s:.1f}:{width - 4 * s:.1f},{12 * s:.1f}"]):
+                kind, rest = args[0], args[1:]
+                if kind != "ray":
+                    rest = rest + ["--target", rest[1]]
+                code = cli("pattern", "add", stage, kind, *rest, "--samples", "24", "--layer", patterns)
+                assert code == 0, args
+        return stage, patterns, truth
+    example = ROOT / "examples" / name
+    stage = folder / f"{name}.usda"
+    shutil.copyfile(example / f"{name}.usda", stage)
+    factor = width / 600
+    patterns = folder / "fit.usda"
+    patterns.write_text(_scale_patterns((example / "fit.usda").read_text(), factor, "target.exr"))
+    truth = folder / "truth.usda"
+    truth.write_text(re.sub(r"float usdfog:ambient = [0-9.eE+-]+", "float usdfog:ambient = 0",
+                            (example / "look.usda").read_text()))
+    return stage, patterns, truth
+
+
+def _held_out(stage, layers, target_path: pathlib.Path, width: int, spp: int) -> tuple[float, float]:
+    """The fitted values' path-traced held-out error against the target (display RMS x 255 on the
+    pixels 8 px from every sample, fitted-side): (noise-corrected, the two renders' noise)."""
+    from usdfog.fit.polish import HeldOut
+    from usdfog.fit.problem import Problem
+    from usdfog.images import display_encode, read_target
+    from usdfog.usd.read import read_fit_settings, read_stage
+    from usdfog.usd.stage import open_stage
+    composed = open_stage(stage, layers)
+    settings = read_fit_settings(composed)
+    target = read_target(target_path)
+    problem = Problem(read_stage(composed), settings, target)
+    W, H = problem.size
+    height = round(H * width / W)
+    held = HeldOut(problem, width, height)
+    scene = read_scene(stage, layers=layers)
+    a, b = (pathtrace.render(scene, width, height, spp=spp, max_depth=64, seed=s) for s in SEEDS)
+    mask, reference = held.mask, held.target[held.mask]
+    plain = float(np.sqrt(np.mean((display_encode((a + b) / 2)[mask] - reference) ** 2)))
+    noise = float(np.sqrt(np.mean((display_encode(a) - display_encode(b))[mask] ** 2))) / 2
+    return 255 * float(np.sqrt(max(plain ** 2 - noise ** 2, 0.0))), 255 * noise
+
+
+def _errors(stage, fitted_layer, truth_layer, result) -> dict[str, float]:
+    """Relative errors of the determined fog values and every fitted light's emission (largest channel)."""
+    fitted, truth = read_scene(stage, layers=[fitted_layer]), read_scene(stage, layers=[truth_layer])
+    out = {}
+    undetermined = result.get("undetermined", {})
+    for name, f, t in (("extinction", fitted.medium.extinction, truth.medium.extinction),
+                       ("albedo", fitted.medium.albedo, truth.medium.albedo)):
+        if not any(k.endswith(name) for k in undetermined):
+            out[name] = f / t - 1
+    for fl, tl in zip(fitted.lights, truth.lights):
+        if not any(k.startswith(fl.path + ".emission") for k in undetermined):
+            out[fl.path.rsplit("/", 1)[-1]] = float(np.max(np.abs(fl.emission / tl.emission - 1)))
+    return out
+
+
+def targets(folder: pathlib.Path, width: int, spp: int, names) -> list[str]:
+    rows = ["| scene | model | status | largest parameter error (which) | extinction, albedo errors | held-out error (/255, noise) | fit s |",
+            "|---|---|---|---|---|---:|---:|"]
+    for name in names:
+        case = folder / name
+        stage, patterns, truth = build_case(name, case, width)
+        target = case / "target.exr"
+        composed = read_scene(stage, layers=[patterns, truth])
+        from usdfog import camera as cam
+        size = cam.default_resolution(composed.camera, width)
+        if not target.exists():
+            started = time.perf_counter()
+            image = pathtrace.render(composed, size[0], size[1], spp=spp, max_depth=64, seed=TARGET_SEED)
+            images.write_image(target, image)
+            print(f"{name}: target {time.perf_counter() - started:.0f} s", file=sys.stderr, flush=True)
+        cli("pattern", "settings", stage, "--layer", patterns, "--target-image", target,
+            "--scene-resolution", f"{size[0]}x{size[1]}")
+        start = case / "fallbacks.usda"
+        start.write_text(_fallbacks(read_scene(stage)))
+        for model in ("multiple", "single"):
+            out = case / f"fit_{model}.usda"
+            started = time.perf_counter()
+            from usdfog.job import job_from_fields, run_fit
+            summary = run_fit(job_from_fields(dict(stage=stage, layers=[start, patterns], out=out, scattering=model)))
+            seconds = time.perf_counter() - started
+            result = summary.to_json()
+            errors = _errors(stage, out, truth, result)
+            worst = max(errors.items(), key=lambda kv: abs(kv[1]))
+            error, noise = _held_out(stage, [start, patterns, out], target, width, spp // 2)
+            rows.append(f"| {name} | {model} | {result['status']} | {abs(worst[1]):.1%} ({worst[0]}) | "
+                        f"{errors.get('extinction', float('nan')):+.1%}, {errors.get('albedo', float('nan')):+.1%} | "
+                        f"{error:.1f} ({noise:.1f}) | {seconds:.1f} |")
+            print(rows[-1], file=sys.stderr, flush=True)
+    return rows
+
+
+# -- the examples as bundled ---------------------------------------------------------------------------
+
+POLISH = {"street_lamps": 8.4, "foggy_pier": 7.7, "god_rays": 24.2}    # docs/polish.md, held-out, 300x200
+
+
+def examples(folder: pathlib.Path, width: int, spp: int) -> list[str]:
+    rows = ["| example | model | status | path-traced held-out error (/255, noise) | fit s | the polish (docs/polish.md) |",
+            "|---|---|---|---:|---:|---:|"]
+    from usdfog.job import job_from_fields, run_fit
+    for name in EXAMPLES:
+        example = ROOT / "examples" / name
+        stage, patterns = example / f"{name}.usda", example / "fit.usda"
+        for model in ("single", "multiple"):
+            out = folder / f"{name}.{model}.usda"
+            started = time.perf_counter()
+            summary = run_fit(job_from_fields(dict(stage=stage, layers=[patterns], out=out, scattering=model)))
+            seconds = time.perf_counter() - started
+            error, noise = _held_out(stage, [patterns, out], example / "target.jpg", width, spp)
+            rows.append(f"| {name} | {model} | {summary.status} | {error:.1f} ({noise:.1f}) | {seconds:.1f} | {POLISH[name]} |")
+            print(rows[-1], file=sys.stderr, flush=True)
+    return rows
+
+
+# -- time ----------------------------------------------------------------------------------------------
+
+def fit_time(folder: pathlib.Path, repeats: int) -> list[str]:
+    from usdfog.job import job_from_fields, run_fit
+    rows = ["| example | single (s, median) | multiple (s, median) | ratio | multiple: solves |", "|---|---:|---:|---:|---:|"]
+    for name in EXAMPLES:
+        example = ROOT / "examples" / name
+        stage, patterns = example / f"{name}.usda", example / "fit.usda"
+        runs = {"single": [], "multiple": []}
+        solves = 0
+        for _ in range(repeats + 1):           # the first of each discarded (warm-up)
+            for model in runs:
+                summary = run_fit(job_from_fields(dict(stage=stage, layers=[patterns], out=folder / "t.usda",
+                                                       scattering=model)))
+                runs[model].append(summary.seconds)
+                if model == "multiple":
+                    solves = (summary.model.scattering or {}).get("solves", 0)
+        single, multiple = (statistics.median(v[1:]) for v in runs.values())
+        rows.append(f"| {name} | {single:.2f} | {multiple:.2f} | {multiple / single:.1f}x | {solves} |")
+        print(rows[-1], file=sys.stderr, flush=True)
+    return rows
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--parts", default="forward,targets,examples,time")
+    parser.add_argument("--width", type=int, default=300)
+    parser.add_argument("--spp", type=int, default=2048)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--scenes", default="street_lamps,foggy_pier,god_rays,courtyard")
+    parser.add_argument("--cache", type=pathlib.Path, default=pathlib.Path(tempfile.gettempdir()) / "usdfog-multiple")
+    parser.add_argument("--out", type=pathlib.Path, default=ROOT / "benchmarks" / "results" / "multiple.md")
+    args = parser.parse_args(argv)
+    _load()
+    from usdfog import gl
+    gl.default_context()
+    args.cache.mkdir(parents=True, exist_ok=True)
+    parts = args.parts.split(",")
+    started, loads = time.perf_counter(), [os.getloadavg()[0]]
+    sections = [f"# Multiple scattering against path tracers\n",
+                f"`python benchmarks/multiple.py --parts {args.parts} --width {args.width} --spp {args.spp}` "
+                f"({datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC; {platform.machine()}, "
+                f"{os.cpu_count()} CPUs; Mitsuba variant {os.environ.get('USDFOG_MITSUBA_VARIANT') or 'scalar_rgb'}).\n"]
+    if "forward" in parts:
+        sections += ["## Forward: image means\n"] + forward(args.cache) + [""]
+    if "targets" in parts:
+        sections += ["## Path-traced targets of known values, fitted from the schema's fallbacks\n"]
+        sections += targets(args.cache / "targets", args.width, args.spp, args.scenes.split(",")) + [""]
+    if "examples" in parts:
+        sections += ["## The examples as bundled (targets: single scattering plus L_m looks)\n"]
+        sections += examples(args.cache, args.width, args.spp // 4) + [""]
+    if "time" in parts:
+        sections += ["## Fit time\n"] + fit_time(args.cache, args.repeats) + [""]
+    loads.append(os.getloadavg()[0])
+    sections.append(f"Total {time.perf_counter() - started:.0f} s; load average (1 min) {loads[0]:.1f} at the start, "
+                    f"{loads[1]:.1f} at the end (2 CPUs: above ~2 other programs inflated the times).")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(sections) + "\n")
+    print("\n".join(sections))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
