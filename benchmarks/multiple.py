@@ -24,6 +24,8 @@ Parts:
   (held-out error as above), beside the polish's figures in docs/polish.md.
 - time: each example's default fit, for single and for multiple scattering, in turn in this process
   (the GL context warm), the median of --repeats runs each.
+- cells: the grid's cell budget (RenderOptions.indirect_cells) against the forward cases, the street
+  example's look path traced at 90x60 (with its surfaces, and with them black), and the solve's time.
 """
 
 from __future__ import annotations
@@ -65,51 +67,112 @@ def cli(*args) -> int:
 
 # -- forward ----------------------------------------------------------------------------------------
 
-def forward(folder: pathlib.Path) -> list[str]:
+FORWARD = {"box": ("fog box, lamp above it (Mitsuba, 8 seeds x 2048)", 2.0, (0, 2.4, 0.5)),
+           "unbounded": ("unbounded fog, lamp inside (exact)", None, (0, 1.7, 1.5))}
+_REFERENCES: dict = {}
+
+
+def _forward_case(folder: pathlib.Path, kind: str, tau: float, budget: int | None = None):
+    """(usdfog with multiple scattering, usdfog single scattering alone, the reference, usdfog's
+    seconds): image means of a point light's fog, optical depth tau per 4 units (tests/test_indirect.py)."""
     from test_indirect import _infinite_medium_collided
     from conftest import HEADER, camera_usda, fog_usda, sphere_light_usda
     from usdfog import camera as cam
     from scipy import integrate
+    _, half, lamp = FORWARD[kind]
+    box = half or (400.0 if tau < 0.5 else 40.0)
+    body = camera_usda(translate=(0, 0, 8), focal=50) + sphere_light_usda(
+        "Lamp", lamp, 400, extra="bool inputs:normalize = 1") + fog_usda(tau / 4, 0.9, 0.0, (-box,) * 3, (box,) * 3)
+    path = folder / "forward.usda"
+    path.write_text(HEADER + 'def Xform "World" {\n' + body + "\n}\n")
+    scene = read_scene(path)
+    scene = dataclasses.replace(scene, medium=scene.medium.with_scattering("multiple"))
+    W, H = 32, 22
+    options = RenderOptions(tolerance=0.03, **({"indirect_cells": budget} if budget else {}))
+    started = time.perf_counter()
+    with Renderer(scene, 2 * W, 2 * H, options) as renderer:
+        ours = float(renderer.render().reshape(H, 2, W, 2, 3).mean(axis=(1, 3)).mean())
+        single = renderer.render(medium=scene.medium.with_scattering("single")).reshape(H, 2, W, 2, 3).mean(axis=(1, 3))
+    seconds = time.perf_counter() - started
+    if (kind, tau) not in _REFERENCES:
+        if half:
+            _REFERENCES[kind, tau] = float(np.mean([pathtrace.render(scene, W, H, spp=2048, max_depth=64, seed=s).mean()
+                                                    for s in range(8)]))
+        else:
+            sigma_t, albedo, light = scene.medium.extinction, scene.medium.albedo, scene.lights[0]
+            radii = np.geomspace(1e-4, 60 / sigma_t, 300)
+            table = np.log(_infinite_medium_collided(radii, sigma_t, albedo))
+            ys, xs = np.mgrid[0:H, 0:W]
+            origins, directions = cam.primary_rays(scene.camera, W, H, np.stack([xs.ravel(), ys.ravel()], 1) + 0.5)
+            exact = []
+            for o, d in zip(origins, directions):
+                b = np.dot(light.position - o, d)
+                h = np.linalg.norm(o + b * d - light.position)
+                theta = np.linspace(np.arctan(-b / h), np.arctan((30 / sigma_t - b) / h), 4001)
+                t = b + h * np.tan(theta)
+                G = np.exp(np.interp(np.log(np.hypot(h, t - b)), np.log(radii), table))
+                exact.append(integrate.trapezoid(np.exp(-sigma_t * t) * G * h / np.cos(theta) ** 2, theta))
+            _REFERENCES[kind, tau] = float(single.mean() + albedo * sigma_t * light.radiant_intensity[0] * np.mean(exact))
+    return ours, float(single.mean()), _REFERENCES[kind, tau], seconds
+
+
+def forward(folder: pathlib.Path) -> list[str]:
     rows = ["| case | optical depth | usdfog, multiple | reference | difference | single scattering alone | seconds (usdfog) |",
             "|---|---:|---:|---:|---:|---:|---:|"]
-    for label, half, lamp in (("fog box, lamp above it (Mitsuba, 8 seeds x 2048)", 2.0, (0, 2.4, 0.5)),
-                              ("unbounded fog, lamp inside (exact)", None, (0, 1.7, 1.5))):
+    for kind, (label, _, _) in FORWARD.items():
         for tau in (0.1, 1.0, 5.0):
-            box = half or (400.0 if tau < 0.5 else 40.0)
-            body = camera_usda(translate=(0, 0, 8), focal=50) + sphere_light_usda(
-                "Lamp", lamp, 400, extra="bool inputs:normalize = 1") + fog_usda(tau / 4, 0.9, 0.0, (-box,) * 3, (box,) * 3)
-            path = folder / "forward.usda"
-            path.write_text(HEADER + 'def Xform "World" {\n' + body + "\n}\n")
-            scene = read_scene(path)
-            scene = dataclasses.replace(scene, medium=scene.medium.with_scattering("multiple"))
-            W, H = 32, 22
-            started = time.perf_counter()
-            with Renderer(scene, 2 * W, 2 * H) as renderer:
-                ours = renderer.render().reshape(H, 2, W, 2, 3).mean(axis=(1, 3))
-                single = renderer.render(medium=scene.medium.with_scattering("single")).reshape(H, 2, W, 2, 3).mean(axis=(1, 3))
-            seconds = time.perf_counter() - started
-            if half:
-                reference = float(np.mean([pathtrace.render(scene, W, H, spp=2048, max_depth=64, seed=s).mean()
-                                           for s in range(8)]))
-            else:
-                sigma_t, albedo, light = scene.medium.extinction, scene.medium.albedo, scene.lights[0]
-                radii = np.geomspace(1e-4, 60 / sigma_t, 300)
-                table = np.log(_infinite_medium_collided(radii, sigma_t, albedo))
-                ys, xs = np.mgrid[0:H, 0:W]
-                pixels = np.stack([xs.ravel(), ys.ravel()], 1)
-                origins, directions = cam.primary_rays(scene.camera, W, H, pixels + 0.5)
-                exact = []
-                for o, d in zip(origins, directions):
-                    b = np.dot(light.position - o, d)
-                    h = np.linalg.norm(o + b * d - light.position)
-                    theta = np.linspace(np.arctan(-b / h), np.arctan((30 / sigma_t - b) / h), 4001)
-                    t = b + h * np.tan(theta)
-                    G = np.exp(np.interp(np.log(np.hypot(h, t - b)), np.log(radii), table))
-                    exact.append(integrate.trapezoid(np.exp(-sigma_t * t) * G * h / np.cos(theta) ** 2, theta))
-                reference = float(single.mean() + albedo * sigma_t * light.radiant_intensity[0] * np.mean(exact))
-            rows.append(f"| {label} | {tau:g} | {ours.mean():.5f} | {reference:.5f} | {ours.mean() / reference - 1:+.2%} | "
-                        f"{single.mean() / reference - 1:+.1%} | {seconds:.2f} |")
+            ours, single, reference, seconds = _forward_case(folder, kind, tau)
+            rows.append(f"| {label} | {tau:g} | {ours:.5f} | {reference:.5f} | {ours / reference - 1:+.2%} | "
+                        f"{single / reference - 1:+.1%} | {seconds:.2f} |")
             print(rows[-1], file=sys.stderr, flush=True)
+    return rows
+
+
+# -- the grid's size: time against accuracy -----------------------------------------------------------
+
+CELLS = (1500, 3000, 6000, 12000, 24000)
+
+
+def cells(folder: pathlib.Path, spp: int) -> list[str]:
+    """usdfog's render with multiple scattering at each grid budget against the references: the
+    unbounded lamp at optical depth 1 (exact), the box at 5 (Mitsuba), the street example's look
+    (Mitsuba, 90x60, with its surfaces and with them black): image means and the worst 10x10 block."""
+    from usdfog.scene import Material
+    rows = ["| cells | grid (street) | unbounded, depth 1 | box, depth 5 | street: mean, worst block | street, black surfaces: mean, worst block | street: solve s |",
+            "|---:|---|---:|---:|---|---|---:|"]
+    references = {}
+    example = ROOT / "examples" / "street_lamps"
+    look = folder / "street_look.usda"
+    look.write_text(re.sub(r"float usdfog:ambient = [0-9.eE+-]+", "float usdfog:ambient = 0",
+                           (example / "look.usda").read_text()))
+    street = read_scene(example / "street_lamps.usda", layers=[look])
+    street = dataclasses.replace(street, medium=street.medium.with_scattering("multiple"))
+    black = Material("", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.0, "default")
+    dark = dataclasses.replace(street, meshes=tuple(dataclasses.replace(m, material=black) for m in street.meshes))
+    W, H = 90, 60
+    for label, scene in (("full", street), ("black", dark)):
+        cache = folder / f"street_{label}_{spp}.npy"
+        if not cache.exists():
+            np.save(cache, pathtrace.render(scene, W, H, spp=spp, max_depth=64, seed=21))
+        references[label] = np.load(cache)
+    blocks = lambda a: a.reshape(H // 10, 10, W // 10, 10, 3).mean(axis=(1, 3))
+    for budget in CELLS:
+        options = RenderOptions(tolerance=0.03, indirect_cells=budget)
+        figures = []
+        for scene, reference in ((street, references["full"]), (dark, references["black"])):
+            with Renderer(scene, 4 * W, 4 * H, options) as renderer:
+                started = time.perf_counter()
+                indirect = renderer.indirect(scene.medium.extinction)
+                indirect.solve(scene.medium.extinction, scene.medium.albedo)
+                seconds = time.perf_counter() - started
+                image = renderer.render().reshape(H, 4, W, 4, 3).mean(axis=(1, 3))
+                grid = indirect.grid.describe()
+            ratio = blocks(image)[..., 1] / blocks(reference)[..., 1] - 1
+            figures.append((f"{image.mean() / reference.mean() - 1:+.1%}, {np.abs(ratio).max():.0%}", seconds, grid))
+        unbounded, box = (ours / reference - 1 for ours, _, reference, _ in
+                           (_forward_case(folder, "unbounded", 1.0, budget), _forward_case(folder, "box", 5.0, budget)))
+        rows.append(f"| {budget} | {figures[0][2]} | {unbounded:+.2%} | {box:+.2%} | {figures[0][0]} | {figures[1][0]} | {figures[0][1]:.2f} |")
+        print(rows[-1], file=sys.stderr, flush=True)
     return rows
 
 
@@ -187,17 +250,24 @@ def _scale_patterns(text: str, factor: float, target: str) -> str:
 
 def _fallbacks(scene) -> str:
     """A layer that puts the fog and the lights at the schema's fallbacks (what a user leaves)."""
-    lines = ["#usda 1.0", ""]
-    def over(path: str, body: list[str]):
-        parts = path.strip("/").split("/")
-        text = "\n".join(body)
-        for name in reversed(parts):
-            text = f'over "{name}" {{\n{text}\n}}'
-        lines.append(text)
-    over(scene.medium.path, ["float usdfog:extinction = 0", "float usdfog:albedo = 1", "float usdfog:ambient = 0"])
+    tree: dict = {}
+    def put(path: str, lines: list[str]):
+        node = tree
+        for name in path.strip("/").split("/"):
+            node = node.setdefault(name, {})
+        node[None] = lines
+    put(scene.medium.path, ["float usdfog:extinction = 0", "float usdfog:albedo = 1", "float usdfog:ambient = 0"])
     for light in scene.lights:
-        over(light.path, ["float inputs:intensity = 1", "color3f inputs:color = (1, 1, 1)"])
-    return "\n".join(lines) + "\n"
+        put(light.path, ["float inputs:intensity = 1", "color3f inputs:color = (1, 1, 1)"])
+
+    def emit(node: dict, depth: int) -> list[str]:
+        pad = "    " * depth
+        out = [pad + line for line in node.get(None, [])]
+        for name, child in node.items():
+            if name is not None:
+                out += [f'{pad}over "{name}"', pad + "{"] + emit(child, depth + 1) + [pad + "}"]
+        return out
+    return "#usda 1.0\n\n" + "\n".join(emit(tree, 0)) + "\n"
 
 
 def build_case(name: str, folder: pathlib.Path, width: int) -> tuple[pathlib.Path, pathlib.Path, pathlib.Path]:
@@ -307,7 +377,7 @@ def targets(folder: pathlib.Path, width: int, spp: int, names) -> list[str]:
             result = summary.to_json()
             errors = _errors(stage, out, truth, result)
             worst = max(errors.items(), key=lambda kv: abs(kv[1]))
-            error, noise = _held_out(stage, [start, patterns, out], target, width, spp // 2)
+            error, noise = _held_out(stage, [out, start, patterns], target, width, spp // 2)
             rows.append(f"| {name} | {model} | {result['status']} | {abs(worst[1]):.1%} ({worst[0]}) | "
                         f"{errors.get('extinction', float('nan')):+.1%}, {errors.get('albedo', float('nan')):+.1%} | "
                         f"{error:.1f} ({noise:.1f}) | {seconds:.1f} |")
@@ -332,7 +402,7 @@ def examples(folder: pathlib.Path, width: int, spp: int) -> list[str]:
             started = time.perf_counter()
             summary = run_fit(job_from_fields(dict(stage=stage, layers=[patterns], out=out, scattering=model)))
             seconds = time.perf_counter() - started
-            error, noise = _held_out(stage, [patterns, out], example / "target.jpg", width, spp)
+            error, noise = _held_out(stage, [out, patterns], example / "target.jpg", width, spp)
             rows.append(f"| {name} | {model} | {summary.status} | {error:.1f} ({noise:.1f}) | {seconds:.1f} | {POLISH[name]} |")
             print(rows[-1], file=sys.stderr, flush=True)
     return rows
@@ -363,7 +433,7 @@ def fit_time(folder: pathlib.Path, repeats: int) -> list[str]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--parts", default="forward,targets,examples,time")
+    parser.add_argument("--parts", default="forward,targets,examples,time,cells")
     parser.add_argument("--width", type=int, default=300)
     parser.add_argument("--spp", type=int, default=2048)
     parser.add_argument("--repeats", type=int, default=3)
@@ -391,6 +461,8 @@ def main(argv=None) -> int:
         sections += examples(args.cache, args.width, args.spp // 4) + [""]
     if "time" in parts:
         sections += ["## Fit time\n"] + fit_time(args.cache, args.repeats) + [""]
+    if "cells" in parts:
+        sections += ["## The grid's size: time against accuracy\n"] + cells(args.cache, args.spp) + [""]
     loads.append(os.getloadavg()[0])
     sections.append(f"Total {time.perf_counter() - started:.0f} s; load average (1 min) {loads[0]:.1f} at the start, "
                     f"{loads[1]:.1f} at the end (2 CPUs: above ~2 other programs inflated the times).")

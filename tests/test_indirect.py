@@ -183,7 +183,8 @@ def test_a_point_light_in_unbounded_fog_is_the_exact_multiple_scattering(stage_f
     from usdfog import camera as cam
     light = scene.lights[0]
     radii = np.geomspace(1e-4, 60 / sigma_t, 300)
-    table = np.log(_infinite_medium_collided(radii, sigma_t, albedo))
+    # far out the oscillatory quadrature's last digits can dip below zero, where the fluence is nil anyway
+    table = np.log(np.maximum(_infinite_medium_collided(radii, sigma_t, albedo), np.finfo(float).tiny))
     origins, directions = cam.primary_rays(scene.camera, W, H, pixels + 0.5)
     exact = np.zeros(len(origins))
     for i, (o, d) in enumerate(zip(origins, directions)):

@@ -33,6 +33,7 @@ from . import camera as cam
 from . import gl
 from . import reach
 from .emitters import AREA_SAMPLES, DOME_SAMPLES, Emitters
+from .indirect.grid import MAX_CELLS as INDIRECT_CELLS
 from .errors import RenderError
 from .scene import DEFAULT_MATERIAL, Light, Medium, Scene
 
@@ -106,6 +107,7 @@ class RenderOptions:
     | area_samples | 16     | cells of a rect or disk light, each a point emitter with its own shadow map (usdfog/emitters.py; a cylinder has 12 around, up to 8 along) |
     | dome_samples | 64     | directions of a dome light, each a distant emitter with its own shadow map |
     | coarse_dome | True    | frame renders scan a dome's directions' visibility at `COARSE_SCAN`; False: at the frame's scan (for comparisons) |
+    | indirect_cells | 6000 | the most cells of the grid multiple scattering is solved on (media with `usdfog:scattering` multiple; usdfog/indirect/grid.py) |
     """
 
     steps: int = 400
@@ -116,6 +118,7 @@ class RenderOptions:
     area_samples: int = AREA_SAMPLES
     dome_samples: int = DOME_SAMPLES
     coarse_dome: bool = True
+    indirect_cells: int = INDIRECT_CELLS
 
     def __post_init__(self):
         if self.tolerance is not None and not self.tolerance > 0:
@@ -126,6 +129,8 @@ class RenderOptions:
             raise ValueError("shadow_size must be at least 16")
         if self.area_samples < 1 or self.dome_samples < 1:
             raise ValueError("area_samples and dome_samples must be at least 1")
+        if self.indirect_cells < 1:
+            raise ValueError("indirect_cells must be at least 1")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -899,7 +904,7 @@ class Renderer:
         about this extinction, made once (again only where sigma_t is far from the last one's)."""
         if self._indirect is None or not self._indirect.serves(sigma_t):
             from .indirect.model import Indirect
-            self._indirect = Indirect(self, sigma_t)
+            self._indirect = Indirect(self, sigma_t, self.options.indirect_cells)
             self._indirect_fields = self._release_fields()
         return self._indirect
 

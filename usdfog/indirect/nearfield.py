@@ -184,6 +184,15 @@ class Core:
         r = np.asarray(r, np.float64)
         return np.interp(r, self.radii(), table) / np.maximum(r, 1e-6 * self.reach)
 
+    def fluences(self, tables: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """phi_k for every row k of `tables` (orders, radii) at distances r: (orders, *r.shape), one
+        lookup of the radii for all of them."""
+        r = np.asarray(r, np.float64)
+        radii = self.radii()
+        i = np.clip(np.searchsorted(radii, r) - 1, 0, len(radii) - 2)
+        f = np.clip((r - radii[i]) / (radii[i + 1] - radii[i]), 0.0, 1.0)
+        return (tables[:, i] * (1.0 - f) + tables[:, i + 1] * f) / np.maximum(r, 1e-6 * self.reach)
+
 
 def view(core: Core, table: np.ndarray, grid, origins: np.ndarray, directions: np.ndarray, t0: np.ndarray,
          t1: np.ndarray, fog_start: np.ndarray, sigma_t: float) -> np.ndarray:
@@ -208,11 +217,10 @@ def view(core: Core, table: np.ndarray, grid, origins: np.ndarray, directions: n
         t = b[rays, None] + hh[:, None] * np.tan(theta)
         dt = hh[:, None] * (hi - lo)[:, None] / VIEW_NODES / np.cos(theta) ** 2
         x = origins[rays, None] + t[..., None] * directions[rays, None]
-        distance = np.linalg.norm(x - s, axis=-1)
         index, weight = grid.trilinear(x.reshape(-1, 3))
-        to_centres = np.linalg.norm(centres[index] - s, axis=-1)
+        exact = core.fluences(table[n], np.linalg.norm(x - s, axis=-1))                    # (orders, rays, nodes)
+        cells = core.fluences(table[n], np.linalg.norm(centres[index] - s, axis=-1))      # (orders, nodes, 8)
+        smooth = np.einsum("knc,nc->kn", cells, weight).reshape(exact.shape)
         decay = dt * np.exp(-sigma_t * (t - fog_start[rays, None]))
-        for k in range(ORDERS):
-            smooth = np.sum(weight * core.fluence(table[n, k], to_centres), axis=1).reshape(t.shape)
-            out[rays, n, k] = np.sum(decay * (core.fluence(table[n, k], distance) - smooth), axis=1)
+        out[rays, n] = np.einsum("rn,krn->rk", decay, exact - smooth)
     return out
