@@ -162,6 +162,15 @@ def _png_size(path: Path) -> tuple[int, int]:
     return struct.unpack(">II", data[16:24])
 
 
+def test_every_subpackage_is_in_the_wheel():
+    """pyproject lists its packages by hand (shaders/ and schemas/ are mapped in), so a new
+    subpackage must be named there; this says so in a second rather than after a wheel build."""
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(init.parent.relative_to(ROOT).parts)
+             for init in (ROOT / "usdfog").rglob("__init__.py")}
+    assert found <= listed, f"pyproject.toml [tool.setuptools] packages lacks {sorted(found - listed)}"
+
+
 def test_wheel_installs_and_renders_outside_the_repository(tmp_path):
     assert not _inside(tmp_path, ROOT), "pytest's tmp_path must lie outside the repository"
     src, wheels, env_dir, work = (tmp_path / n for n in ("src", "wheels", "env", "work"))
