@@ -26,7 +26,7 @@ from scipy import sparse
 from .. import camera as cam
 from .grid import MAX_CELLS, Grid, ray_nodes
 from .kernels import Convolution
-from .nearfield import ORDERS, Core, view as core_view
+from .nearfield import ORDERS, Core, Views
 from .surfels import Surfels
 from .transport import OFFSET, Orders, SurfelMaps, solve
 
@@ -136,7 +136,7 @@ class Receivers:
     kd: np.ndarray              # (H, 3)
     path: np.ndarray            # (H,) the view ray's fog length to the hit
     cells: int
-    rays: tuple                 # (origins, directions, t0, t1, fog start) per pixel, for the cores' correction
+    views: Views | None         # what the rays add near the cores (nearfield.py)
     _cores: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
@@ -164,18 +164,18 @@ class Receivers:
         n = normal[seen] * np.where(np.einsum("ij,ij->i", normal[seen], directions[seen]) > 0, -1.0, 1.0)[:, None]
         path = np.maximum(np.minimum(t_hit, leave)[seen] - enter[seen], 0.0)
         t0, t1 = grid.span(origins, directions)
-        rays = (origins, directions, np.maximum(t0, enter), np.minimum(t1, leave), enter)
+        views = (Views(indirect.core, grid, origins, directions, np.maximum(t0, enter), np.minimum(t1, leave), enter)
+                 if len(indirect.core) else None)
         return cls(indirect, len(pixels), index.ravel(), indptr, base, fog, seen,
-                   grid.gather(position[seen] + OFFSET * grid.spacing * n), n, kd[seen], path, grid.count, rays)
+                   grid.gather(position[seen] + OFFSET * grid.spacing * n), n, kd[seen], path, grid.count, views)
 
     def core(self, sigma_t: float) -> np.ndarray:
-        """(pixels, cores): nearfield.view of every core at sigma_t, per unit albedo squared, once per sigma_t."""
+        """(pixels, cores, orders): nearfield.Views at sigma_t, per unit albedo squared, once per sigma_t."""
         key = float(sigma_t)
         if key not in self._cores:
             if len(self._cores) > 8:
                 self._cores.clear()
-            self._cores[key] = core_view(self.indirect.core, self.indirect.table(key), self.indirect.grid,
-                                         *self.rays, key)
+            self._cores[key] = self.views(self.indirect.table(key), key)
         return self._cores[key]
 
     def view(self, sigma_t: float) -> sparse.csr_matrix:

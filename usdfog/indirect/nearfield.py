@@ -18,7 +18,7 @@ The second scattering of phi_1 within the largest ball about the light inside th
 function of r too, by the same integral with the source rho sigma_t / (4 pi) phi_1 (ORDERS). The grid
 solves the rest (and scatters phi_1 only beyond that ball), and holds phi_1 and phi_2 as their values
 at the cell centres; what a view ray adds beyond that is each minus its trilinear interpolation from
-those values, integrated along the part of the ray within R + 2 cells of the light (`view`, and
+those values, integrated along the part of the ray within R + 2 cells of the light (`Views`, and
 shaders/indirect.glsl), where the two differ. Their flux is not added (surfaces within two cells of a
 lamp receive the cells' fluence only).
 """
@@ -29,7 +29,7 @@ import dataclasses
 import math
 
 import numpy as np
-from scipy import special
+from scipy import sparse, special
 
 CORE_CELLS = 1.5            # the core radius R, in cells
 REACH_CELLS = 2.0           # the correction reaches this many cells beyond R
@@ -184,43 +184,57 @@ class Core:
         r = np.asarray(r, np.float64)
         return np.interp(r, self.radii(), table) / np.maximum(r, 1e-6 * self.reach)
 
-    def fluences(self, tables: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """phi_k for every row k of `tables` (orders, radii) at distances r: (orders, *r.shape), one
-        lookup of the radii for all of them."""
-        r = np.asarray(r, np.float64)
+    def lookup(self, r: np.ndarray) -> sparse.csr_matrix:
+        """(len(r), radii): the linear map from a table row to phi_k at distances r (`fluence`'s)."""
+        r = np.asarray(r, np.float64).ravel()
         radii = self.radii()
         i = np.clip(np.searchsorted(radii, r) - 1, 0, len(radii) - 2)
         f = np.clip((r - radii[i]) / (radii[i + 1] - radii[i]), 0.0, 1.0)
-        return (tables[:, i] * (1.0 - f) + tables[:, i + 1] * f) / np.maximum(r, 1e-6 * self.reach)
+        inverse = 1.0 / np.maximum(r, 1e-6 * self.reach)
+        return _rows(np.stack([(1.0 - f) * inverse, f * inverse], 1), np.stack([i, i + 1], 1), len(radii))
 
 
-def view(core: Core, table: np.ndarray, grid, origins: np.ndarray, directions: np.ndarray, t0: np.ndarray,
-         t1: np.ndarray, fog_start: np.ndarray, sigma_t: float) -> np.ndarray:
-    """Per ray (P), core (N) and order (ORDERS): the integral of exp(-sigma_t (t - fog_start)) [phi_k -
-    its trilinear interpolation from the cell centres] over the ray's part of [t0, t1] within `reach`
-    of the core, by VIEW_NODES midpoints equally spaced in the angle seen from the core (module
-    docstring)."""
-    out = np.zeros((len(origins), len(core), ORDERS))
-    centres = grid.centres()
-    fraction = (np.arange(VIEW_NODES) + 0.5) / VIEW_NODES
-    for n, s in enumerate(core.position):
-        b = np.einsum("ij,ij->i", s - origins, directions)
-        h = np.linalg.norm(origins + b[:, None] * directions - s, axis=1)
-        half = np.sqrt(np.maximum(core.reach ** 2 - h ** 2, 0.0))
-        a, c = np.maximum(t0, b - half), np.minimum(t1, b + half)
-        rays = np.flatnonzero((c > a) & (h < core.reach))
-        if not len(rays):
-            continue
-        hh = np.maximum(h[rays], 1e-6 * core.reach)
-        lo, hi = np.arctan((a[rays] - b[rays]) / hh), np.arctan((c[rays] - b[rays]) / hh)
-        theta = lo[:, None] + (hi - lo)[:, None] * fraction[None]
-        t = b[rays, None] + hh[:, None] * np.tan(theta)
-        dt = hh[:, None] * (hi - lo)[:, None] / VIEW_NODES / np.cos(theta) ** 2
-        x = origins[rays, None] + t[..., None] * directions[rays, None]
-        index, weight = grid.trilinear(x.reshape(-1, 3))
-        exact = core.fluences(table[n], np.linalg.norm(x - s, axis=-1))                    # (orders, rays, nodes)
-        cells = core.fluences(table[n], np.linalg.norm(centres[index] - s, axis=-1))      # (orders, nodes, 8)
-        smooth = np.einsum("knc,nc->kn", cells, weight).reshape(exact.shape)
-        decay = dt * np.exp(-sigma_t * (t - fog_start[rays, None]))
-        out[rays, n] = np.einsum("rn,krn->rk", decay, exact - smooth)
-    return out
+def _rows(values: np.ndarray, columns: np.ndarray, width: int) -> sparse.csr_matrix:
+    """The sparse matrix whose row i holds values[i] at columns[i] (both (rows, k))."""
+    rows, k = values.shape
+    return sparse.csr_matrix((values.ravel(), columns.ravel(), np.arange(0, rows * k + 1, k)), shape=(rows, width))
+
+class Views:
+    """What view rays add near the cores (module docstring): per ray (P), core (N) and order
+    (ORDERS), the integral of exp(-sigma_t (t - fog_start)) [phi_k - its trilinear interpolation from
+    the cell centres] over the ray's part of [t0, t1] within `reach` of the core, by VIEW_NODES
+    midpoints equally spaced in the angle seen from the core. The nodes and the linear maps from a
+    core's table to phi_k at them and at the cell centres depend on no fitted value: they are made
+    once, and a call at a sigma_t is three sparse products."""
+
+    def __init__(self, core: Core, grid, origins: np.ndarray, directions: np.ndarray, t0: np.ndarray,
+                 t1: np.ndarray, fog_start: np.ndarray):
+        self.count, self.parts = len(origins), []
+        centres = grid.centres()
+        fraction = (np.arange(VIEW_NODES) + 0.5) / VIEW_NODES
+        for s in core.position:
+            b = np.einsum("ij,ij->i", s - origins, directions)
+            h = np.linalg.norm(origins + b[:, None] * directions - s, axis=1)
+            half = np.sqrt(np.maximum(core.reach ** 2 - h ** 2, 0.0))
+            a, c = np.maximum(t0, b - half), np.minimum(t1, b + half)
+            rays = np.flatnonzero((c > a) & (h < core.reach))
+            hh = np.maximum(h[rays], 1e-6 * core.reach)
+            lo, hi = np.arctan((a[rays] - b[rays]) / hh), np.arctan((c[rays] - b[rays]) / hh)
+            theta = lo[:, None] + (hi - lo)[:, None] * fraction[None]
+            t = b[rays, None] + hh[:, None] * np.tan(theta)
+            dt = hh[:, None] * (hi - lo)[:, None] / VIEW_NODES / np.cos(theta) ** 2
+            x = (origins[rays, None] + t[..., None] * directions[rays, None]).reshape(-1, 3)
+            index, weight = grid.trilinear(x)
+            self.parts.append((rays, core.lookup(np.linalg.norm(x - s, axis=-1)), _rows(weight, index, grid.count),
+                               core.lookup(np.linalg.norm(centres - s, axis=-1)), dt.ravel(),
+                               (t - fog_start[rays, None]).ravel()))
+
+    def __call__(self, table: np.ndarray, sigma_t: float) -> np.ndarray:
+        """(P, N, ORDERS) at sigma_t, from the cores' tables at it (Core.table)."""
+        out = np.zeros((self.count, len(self.parts), ORDERS))
+        for n, (rays, exact, trilinear, cells, dt, depth) in enumerate(self.parts):
+            if len(rays):
+                nodes = exact @ table[n].T - trilinear @ (cells @ table[n].T)
+                nodes *= (dt * np.exp(-sigma_t * depth))[:, None]
+                out[rays, n] = nodes.reshape(len(rays), VIEW_NODES, ORDERS).sum(axis=1)
+        return out
