@@ -118,7 +118,7 @@ class Evaluator:
         indirect = self.renderer.indirect(sigma_t)
         if self._receivers is None or self._receivers[0] is not indirect:
             self._receivers = (indirect, indirect.receivers(self.problem.pixels))
-        stencil = Stencil(indirect, self._receivers[1], sigma_t, rho)
+        stencil = Stencil(self._receivers[1], sigma_t, rho)
         self.trials.stencil = stencil
         return stencil
 

@@ -55,6 +55,8 @@ class Indirect:
                             renderer.near_field)
         self.core_owner = owner[self.core.emitters]
         self._tables: dict[float, np.ndarray] = {}
+        self._orders: dict[float, tuple[float, Orders]] = {}
+        self.solves = 0
         self._surfels = (renderer.direct_light(self.surfels.position, self.surfels.normal)
                          if len(self.surfels) else None)
         self._grey = bool(np.all(cells[..., 0] == cells[..., 1]) and np.all(cells[..., 1] == cells[..., 2]))
@@ -99,11 +101,17 @@ class Indirect:
         return self._tables[key]
 
     def solve(self, sigma_t: float, rho_max: float = 1.0) -> Orders:
-        """The orders of the indirect light of every scene light at sigma_t (transport.solve)."""
-        phi0, E0 = self.direct(sigma_t)
+        """The orders of the indirect light of every scene light at sigma_t (transport.solve), made
+        once per sigma_t: a solve for a larger albedo serves every smaller one (its sum only runs on)."""
+        key = float(sigma_t)
+        if key in self._orders and self._orders[key][0] >= rho_max:
+            return self._orders[key][1]
+        if len(self._orders) > 8:
+            self._orders.clear()
+        phi0, E0 = self.direct(key)
         near = None
         if len(self.core):      # the cores' scatterings in closed form (nearfield.py), per order
-            table, centres = self.table(sigma_t), self.grid.centres()
+            table, centres = self.table(key), self.grid.centres()
             near = np.zeros((ORDERS, 2, len(self.scene.lights), 1, self.grid.count))   # (order, add / keep out)
             for n, (light, position) in enumerate(zip(self.core_owner, self.core.position)):
                 r = np.linalg.norm(centres - position, axis=1)
@@ -112,7 +120,10 @@ class Indirect:
                     near[k, 0, light, 0] += phi
                     if k + 1 < ORDERS:   # within the limit its next scattering is the next order's: the grid scatters the rest
                         near[k, 1, light, 0] += np.where(r < self.core.limit[n], phi, 0.0)
-        return solve(self.convolution(sigma_t), phi0, self.surfels, self.maps, E0, rho_max, near=near)
+        orders = solve(self.convolution(key), phi0, self.surfels, self.maps, E0, rho_max, near=near)
+        self.solves += 1
+        self._orders[key] = (rho_max, orders)
+        return orders
 
     def receivers(self, pixels: np.ndarray) -> "Receivers":
         return Receivers.of(self, pixels)
@@ -138,6 +149,7 @@ class Receivers:
     cells: int
     views: Views | None         # what the rays add near the cores (nearfield.py)
     _cores: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
+    _radiance: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def of(cls, indirect: Indirect, pixels: np.ndarray) -> "Receivers":
@@ -177,6 +189,17 @@ class Receivers:
                 self._cores.clear()
             self._cores[key] = self.views(self.indirect.table(key), key)
         return self._cores[key]
+
+    def at(self, sigma_t: float, rho: float, rho_max: float | None = None) -> np.ndarray:
+        """`radiance` at (sigma_t, rho) from the indirect light's solve there (for albedos up to
+        `rho_max`, which one solve then serves), made once per (sigma_t, rho)."""
+        key = (float(sigma_t), float(rho))
+        if key not in self._radiance:
+            if len(self._radiance) > 64:
+                self._radiance.clear()
+            orders = self.indirect.solve(key[0], max(key[1], rho_max or 0.0))
+            self._radiance[key] = self.radiance(orders.fields(key[1]), *key)
+        return self._radiance[key]
 
     def view(self, sigma_t: float) -> sparse.csr_matrix:
         data = self.base * np.exp(-sigma_t * self.fog)

@@ -4,7 +4,9 @@ A solve (transport.py) is exact in the albedo and costs an FFT per order; a tria
 numpy operations. So the radiance per unit of each light's radiant intensity is solved on a stencil,
 `SIGMA_NODES` extinctions spaced by `SIGMA_STEP` in ln sigma_t around the centre by `RHO_NODES`
 albedos (Chebyshev nodes over the centre +- `RHO_HALF`), and a trial interpolates it: a Lagrange
-polynomial in ln sigma_t and in rho, with its derivatives for the Jacobian. The fit keeps its
+polynomial in ln sigma_t and in rho, with its derivatives for the Jacobian. The centres lie on a
+lattice (whole steps in ln sigma_t, `RHO_SNAP` in rho), so that a stencil moved by a step reuses
+the solves and radiances of the nodes it shares with the last (indirect/model.py keeps them). The fit keeps its
 trials inside the stencil and moves the centre to where it ended until that settles
 (fit/solve.py), so that at the solution the model is the solve's to within its interpolation
 error there, which is smallest at the centre.
@@ -18,6 +20,7 @@ SIGMA_NODES = 3
 SIGMA_STEP = 0.25           # ln sigma_t between nodes: the stencil spans sigma_t x exp(+-0.25)
 RHO_NODES = 4
 RHO_HALF = 0.2              # albedos within this of the centre's
+RHO_SNAP = 0.05            # the albedo centre's lattice
 INSIDE = 0.6                # a fit that ends within this share of the half-width needs no new stencil
 
 
@@ -37,23 +40,22 @@ class Stencil:
     """Radiance (pixels, lights, 3) per unit radiant intensity of each scene light, on the stencil
     around (sigma_t, rho) (module docstring)."""
 
-    def __init__(self, indirect, receivers, sigma_t: float, rho: float):
-        self.centre, self.indirect = (float(sigma_t), float(rho)), indirect
-        self.u = np.log(sigma_t) + SIGMA_STEP * (np.arange(SIGMA_NODES) - (SIGMA_NODES - 1) / 2)
+    def __init__(self, receivers, sigma_t: float, rho: float):
+        self.centre, self.indirect = (float(sigma_t), float(rho)), receivers.indirect
+        centre = SIGMA_STEP * round(np.log(sigma_t) / SIGMA_STEP)
+        self.u = centre + SIGMA_STEP * (np.arange(SIGMA_NODES) - (SIGMA_NODES - 1) / 2)
+        rho = RHO_SNAP * round(rho / RHO_SNAP)
         lo, hi = max(0.0, rho - RHO_HALF), min(1.0, rho + RHO_HALF)
         if hi - lo < RHO_HALF:      # at a bound: the full width inwards
             lo, hi = (0.0, RHO_HALF) if lo == 0.0 else (1.0 - RHO_HALF, 1.0)
         k = np.arange(RHO_NODES)
         self.rho = (lo + hi) / 2 + (hi - lo) / 2 * np.cos((2 * k + 1) * np.pi / (2 * RHO_NODES))[::-1]
         self.bounds = (float(np.exp(self.u[0])), float(np.exp(self.u[-1])), float(lo), float(hi))
-        self.solves = 0
-        table = []
-        for u in self.u:
-            sigma = float(np.exp(u))
-            orders = indirect.solve(sigma, float(self.rho.max()))
-            self.solves += 1
-            table.append(np.stack([receivers.radiance(orders.fields(float(r)), sigma, float(r)) for r in self.rho]))
-        self.table = np.stack(table)          # (sigma nodes, rho nodes, pixels, lights, 3)
+        solves = self.indirect.solves
+        self.table = np.stack([[receivers.at(float(np.exp(u)), float(r), float(self.rho.max())) for r in self.rho]
+                               for u in self.u])          # (sigma nodes, rho nodes, pixels, lights, 3)
+        self.solves = self.indirect.solves - solves
+        self._flat = self.table.reshape(SIGMA_NODES * RHO_NODES, -1)
 
     def inside(self, sigma_t: float, rho: float) -> bool:
         """Whether (sigma_t, rho) lies well inside the stencil (INSIDE of the way from its centre to
@@ -69,9 +71,8 @@ class Stencil:
         u = np.log(max(sigma_t, 1e-30))
         a, da = _lagrange(self.u, u)
         b, db = _lagrange(self.rho, rho)
-        value = np.einsum("i,j,ijplc->plc", a, b, self.table)
-        d_sigma = np.einsum("i,j,ijplc->plc", da, b, self.table) / max(sigma_t, 1e-30)
-        d_rho = np.einsum("i,j,ijplc->plc", a, db, self.table)
+        weights = np.stack([np.outer(a, b), np.outer(da, b) / max(sigma_t, 1e-30), np.outer(a, db)])
+        value, d_sigma, d_rho = (weights.reshape(3, -1) @ self._flat).reshape((3,) + self.table.shape[2:])
         return value, d_sigma, d_rho
 
     def describe(self) -> str:
