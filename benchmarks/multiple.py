@@ -350,7 +350,7 @@ def _errors(stage, fitted_layer, truth_layer, result) -> dict[str, float]:
 
 
 def targets(folder: pathlib.Path, width: int, spp: int, names) -> list[str]:
-    rows = ["| scene | model | status | largest parameter error (which) | extinction, albedo errors | held-out error (/255, noise) | fit s |",
+    rows = ["| scene | model | status | largest parameter error (which; its reported 1-sigma) | extinction, albedo errors | held-out error (/255, noise) | fit s |",
             "|---|---|---|---|---|---:|---:|"]
     for name in names:
         case = folder / name
@@ -377,8 +377,9 @@ def targets(folder: pathlib.Path, width: int, spp: int, names) -> list[str]:
             result = summary.to_json()
             errors = _errors(stage, out, truth, result)
             worst = max(errors.items(), key=lambda kv: abs(kv[1]))
+            sigma = max((u["relative"] for n, u in result.get("uncertainty", {}).items() if worst[0] in n), default=0.0)
             error, noise = _held_out(stage, [out, start, patterns], target, width, spp // 2)
-            rows.append(f"| {name} | {model} | {result['status']} | {abs(worst[1]):.1%} ({worst[0]}) | "
+            rows.append(f"| {name} | {model} | {result['status']} | {abs(worst[1]):.1%} ({worst[0]}; {sigma:.1%}) | "
                         f"{errors.get('extinction', float('nan')):+.1%}, {errors.get('albedo', float('nan')):+.1%} | "
                         f"{error:.1f} ({noise:.1f}) | {seconds:.1f} |")
             print(rows[-1], file=sys.stderr, flush=True)

@@ -24,7 +24,7 @@ struct Light {
 
 struct Material {
     vec4 kd;                // rgb diffuse albedo
-    vec4 ks_shininess;      // rgb specular albedo, w Phong exponent n
+    vec4 ks_alpha;          // rgb specular albedo, w GGX roughness alpha
 };
 
 layout(std430, binding = 1) readonly buffer Lights { Light lights[]; };

@@ -33,8 +33,22 @@ vec2 medium_span(vec3 o, vec3 d, float t_hit) {
     return vec2(max(span.x, 0.0), min(span.y, t_hit));
 }
 
-// Normalised Phong (Eq. 4.8 with energy-conserving lobes) for light i per unit of its intensity:
-// f * E cos * V with 1/d^2 falloff and shadows. light_path: the light path's length in the fog.
+// GGX microfacet lobe of roughness a, UsdPreviewSurface's (scene.Material): D G / (4 cos_i cos_o)
+// with Smith's separable masking-shadowing, as Mitsuba's roughconductor evaluates it.
+float ggx_lobe(vec3 n, vec3 wi, vec3 wo, float a) {
+    float ci = dot(n, wi), co = dot(n, wo);
+    if (ci <= 0.0 || co <= 0.0) return 0.0;
+    float a2 = a * a;
+    float ch = dot(n, normalize(wi + wo));
+    float t = ch * ch * (a2 - 1.0) + 1.0;
+    float gi = 2.0 * ci / (ci + sqrt(a2 + (1.0 - a2) * ci * ci));
+    float go = 2.0 * co / (co + sqrt(a2 + (1.0 - a2) * co * co));
+    return a2 / (PI * t * t) * gi * go / (4.0 * ci * co);
+}
+
+// Lambert plus GGX (the thesis' Eq. 4.8 has Phong; path tracers render UsdPreviewSurface with GGX)
+// for light i per unit of its intensity: f * E cos * V with 1/d^2 falloff and shadows.
+// light_path: the light path's length in the fog.
 vec3 surface_term(int i, vec3 x, vec3 n, vec3 wo, Material m, out float light_path) {
     if (dot(n, wo) < 0.0) n = -n;
     Light light = lights[i];
@@ -57,9 +71,7 @@ vec3 surface_term(int i, vec3 x, vec3 n, vec3 wo, Material m, out float light_pa
     float cos_l = dot(n, wl);
     if (cos_l <= 0.0) return vec3(0.0);
     float V = visibility(i, x + n * 1.5 * texel);
-    vec3 r = reflect(-wl, n);
-    float n_s = m.ks_shininess.w;
-    vec3 f = m.kd.rgb / PI + m.ks_shininess.rgb * (n_s + 2.0) / (2.0 * PI) * pow(max(dot(r, wo), 0.0), n_s);
+    vec3 f = m.kd.rgb / PI + m.ks_alpha.rgb * ggx_lobe(n, wl, wo, m.ks_alpha.w);
     return f * E * cos_l * V;
 }
 

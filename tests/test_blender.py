@@ -6,7 +6,8 @@ Cycles is deterministic for a seed and a sample count, so each number below is t
 run; the renders are tiny (60 x 40, 64 samples, pixel centres as usdfog samples them) to keep the
 suite quick. Measured there: image means within 0.6% of usdfog's and mean absolute errors of
 0.6-2.3/255, of which about 0.8/255 is Cycles' noise at 64 samples (1.6/255 at 256) and the rest the
-glossy lobes (usdfog's Phong against Cycles' GGX: 0.7/255 on the street) and shadow edges.
+glossy lobes (measured when usdfog's was Phong, against Cycles' GGX: 0.7/255 on the street) and shadow
+edges.
 """
 
 import dataclasses

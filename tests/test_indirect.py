@@ -293,3 +293,54 @@ def test_the_stencil_interpolates_the_solve_and_a_moved_one_reuses_its_nodes(sta
         moved = Stencil(receivers, sigma * math.exp(SIGMA_STEP), rho)
         assert moved.solves == 1 and moved.bounds[0] == pytest.approx(stencil.bounds[0] * math.exp(SIGMA_STEP))
         assert Stencil(receivers, sigma, rho).solves == 0
+
+
+def test_surfaces_exchange_the_form_factor_of_parallel_plates():
+    """exchange.py against the closed form: two 4 x 4 plates 2 apart, the lower of radiosity 1; the
+    irradiance at the upper's centre is the point-to-square form factor (four corner rectangles)."""
+    from usdfog.indirect.exchange import Exchange
+
+    def corner(x, y):       # the form factor from a point to a parallel x by y rectangle at its corner, distance 1
+        return (x / math.hypot(1, x) * math.atan(y / math.hypot(1, x))
+                + y / math.hypot(1, y) * math.atan(x / math.hypot(1, y))) / (2 * math.pi)
+
+    side, gap, n = 4.0, 2.0, 80
+    grid = Grid(np.eye(4), np.array([-3.0, -0.5, -3.0]), np.full(3, 0.5), (12, 6, 12))
+    s = (np.arange(n) + 0.5) / n * side - side / 2
+    x, z = (a.ravel() for a in np.meshgrid(s, s))
+    plate = lambda y: np.stack([x, np.full_like(x, y), z], 1)
+    up, down = np.tile([0.0, 1.0, 0.0], (len(x), 1)), np.tile([0.0, -1.0, 0.0], (len(x), 1))
+    surfels = Surfels(np.concatenate([plate(0.0), plate(gap)]), np.concatenate([up, down]),
+                      np.zeros((2 * len(x), 3)), np.full(2 * len(x), (side / n) ** 2))
+    exchange = Exchange.of_surfels(grid, surfels, 0.5)
+    B = np.zeros((3, len(surfels)))
+    B[:, :len(x)] = 1.0
+    E = (exchange.member @ B.T).T.astype(np.float32) @ exchange.at(0.0)
+    centre = exchange.of[len(x) + np.argmin(np.hypot(x, z))]
+    exact = 4 * corner(side / 2 / gap, side / 2 / gap)
+    # Measured: -2.2% (the centre cluster's mean over its cell, not the centre point).
+    assert E[0, centre] == pytest.approx(exact, rel=0.03)
+    # Through fog, each pair's transmittance: the sum falls, but by no more than the nearest pair's.
+    assert exact * math.exp(-0.3 * 2 * math.sqrt(3)) < ((exchange.member @ B.T).T.astype(np.float32)
+                                                      @ exchange.at(0.3))[0, centre] < E[0, centre] * math.exp(-0.3 * gap)
+
+
+def test_a_wall_lights_the_ground_as_the_path_tracers_inter_reflection(stage_file):
+    """A lamp between a wall and the ground (kd 0.6, no specular) in fog too thin to scatter: the
+    ground's light from the wall (exchange.py) against Mitsuba 3's inter-reflection (max_depth 64).
+    Measured: -0.3% (without the exchange: -12.4%)."""
+    ground = quad_usda("Ground", [(-6, -1.5, -6), (-6, -1.5, 6), (6, -1.5, 6), (6, -1.5, -6)], color=(0.6, 0.6, 0.6))
+    wall = quad_usda("Wall", [(-6, -1.5, -1), (6, -1.5, -1), (6, 4, -1), (-6, 4, -1)], color=(0.6, 0.6, 0.6))
+    light = sphere_light_usda("Lamp", (0, 1.0, 0.0), 400, extra="bool inputs:normalize = 1")
+    scene = read_scene(stage_file(camera_usda(translate=(0, 1.0, 8), focal=35) + light + ground + wall
+                                  + fog_usda(1e-5, 0.9, 0.0, (-7, -2, -7), (7, 5, 7))))
+    multiple = dataclasses.replace(scene, medium=scene.medium.with_scattering("multiple"))
+    with Renderer(multiple, 48, 32) as renderer:
+        ours = renderer.render().reshape(16, 2, 24, 2, 3).mean(axis=(1, 3))
+    with Renderer(scene, 48, 32) as renderer:
+        direct = renderer.render().reshape(16, 2, 24, 2, 3).mean(axis=(1, 3))
+    reference = np.mean([pathtrace.render(scene, 24, 16, spp=256, max_depth=64, seed=s) for s in range(2)], axis=0)
+    print(f"usdfog {ours.mean() / reference.mean() - 1:+.2%} of Mitsuba's mean, without the exchange "
+          f"{direct.mean() / reference.mean() - 1:+.2%}")
+    assert ours.mean() == pytest.approx(float(reference.mean()), rel=0.03)
+    assert direct.mean() < 0.95 * reference.mean()

@@ -267,7 +267,7 @@ def test_materials_map_to_phong(stage_file):
     def Cube "D" {}"""
     a, b, c, d = (m.material for m in read_scene(stage_file(body)).meshes)
     assert a.source == "UsdPreviewSurface" and a.kd == pytest.approx((0.6, 0.3, 0.1))
-    assert a.ks == pytest.approx((0.2, 0.2, 0.2)) and a.shininess == pytest.approx(2 / 0.25 ** 2 - 2)
+    assert a.ks == pytest.approx((0.2, 0.2, 0.2)) and a.alpha == pytest.approx(0.25)
     assert b.kd == pytest.approx((0, 0, 0)) and b.ks == pytest.approx((0.9, 0.5, 0.2))  # metals: colour is specular
     assert c.source == "displayColor" and c.kd == pytest.approx((0.1, 0.7, 0.2)) and c.ks == (0, 0, 0)
     assert d.source == "default" and d.kd == pytest.approx((0.18, 0.18, 0.18))

@@ -21,7 +21,7 @@ and illuminance do not change.
 | rect, disk light | area light (RECTANGLE, DISK) | P = pi x (L A) mpu^2 W (Cycles' area light of P W and area A m^2 has radiance P / (pi A); measured); `size` = width, `size_y` = height, a disk's `size` = 2 r; transform `world_from_light` with its scale; invisible to the camera, as in usdfog. ShapingAPI on them raises SceneError (Blender's area lights have a spread, not a cone). |
 | cylinder light | none | SceneError (Blender has no cylinder light) |
 | dome light (uniform) | the world's Background | colour L, strength 1 (seen as the background, as in usdfog) |
-| Material (normalised Phong) | Diffuse BSDF (kd, roughness 0) + Glossy BSDF | Glossy: GGX, colour ks, Roughness sqrt(alpha) with alpha = sqrt(2 / (n + 2)) (the UsdPreviewSurface roughness read.py made n from; as pathtrace.py maps it); ks = 0: the Diffuse BSDF alone |
+| Material (Lambert plus GGX) | Diffuse BSDF (kd, roughness 0) + Glossy BSDF | Glossy: GGX, colour ks, Roughness sqrt(alpha) (Blender squares it; the UsdPreviewSurface roughness); ks = 0: the Diffuse BSDF alone |
 | Mesh | mesh object per prim | usdfog's world-space triangles (gprims tessellated as usdfog renders them) in metres, per-corner normals as custom normals, named by the prim (custom property `usdfog_prim`: its path) |
 | Medium | a box mesh `UsdFogBox` with a volume-only material `UsdFogMaterial` | Volume Scatter (white, density rho sigma_t / mpu, anisotropy 0) + Volume Absorption (BLACK: Cycles absorbs density x (1 - colour), so density (1 - rho) sigma_t / mpu) + Emission (white, strength rho sigma_t L_m / mpu, radiance per metre; measured) when `Settings.emission`; no surface, so the box itself is invisible |
 
@@ -413,8 +413,7 @@ class _Builder:
             glossy = nodes.new("ShaderNodeBsdfGlossy")
             glossy.distribution = "GGX"
             glossy.inputs["Color"].default_value = (*material.ks, 1.0)
-            alpha = math.sqrt(2.0 / (max(float(material.shininess), 0.0) + 2.0))
-            glossy.inputs["Roughness"].default_value = math.sqrt(alpha)
+            glossy.inputs["Roughness"].default_value = math.sqrt(material.alpha)
             add = nodes.new("ShaderNodeAddShader")
             links.new(diffuse.outputs[0], add.inputs[0])
             links.new(glossy.outputs[0], add.inputs[1])

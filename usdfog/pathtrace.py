@@ -63,18 +63,11 @@ What maps only approximately:
   `focusTint` are ignored (Mitsuba's spot has no cos^focus profile): usdfog scales a focused
   light by focusTint + (1 - focusTint) |cos|^focus, this adapter by 1. A shaped light with a cone
   angle of 0 emits nothing and is left out; one of 180 degrees or more is a point light.
-- Specular: usdfog's normalised Phong lobe ks (n+2)/(2 pi) cos^n(alpha) about the mirror direction
-  has no Mitsuba counterpart. It becomes the UsdPreviewSurface lobe the exponent was made from: a
-  GGX microfacet mirror (`roughconductor`, material "none", i.e. Fresnel 1) of roughness
-  alpha = sqrt(2 / (n + 2)) (the inverse of usdfog/usd/read.py's n = 2/alpha^2 - 2), blended with
+- Specular: usdfog's GGX lobe (scene.Material) is a GGX microfacet mirror (`roughconductor`,
+  material "none", i.e. Fresnel 1, Mitsuba's separable Smith G) of the same alpha, blended with
   the diffuse lobe by `blendbsdf` (weight w = max ks / (max kd + max ks), reflectances kd/(1-w) and
-  ks/w, so f = kd/pi + ks * lobe). The diffuse part stays exact; the glossy lobes differ: usdfog's
-  is round and narrower (read.py's conversion is the half-vector, Blinn-Phong one, applied about
-  the mirror direction) and its albedo falls as cos(theta_o) at oblique views, where the
-  microfacet lobe stretches towards grazing and keeps an albedo near ks. On a plane seen at
-  40-60 degrees with ks 0.3 the highlights differ up to 3x per pixel and the whole image by 0-18%
-  (roughness 0.8-0.25). Materials with max kd + max ks > 1 raise SceneError: Mitsuba's reflectances
-  are bounded by 1. Materials with ks = 0 are exact.
+  ks/w, so f = kd/pi + ks * lobe): the same BSDF. Materials with max kd + max ks > 1 raise
+  SceneError: Mitsuba's reflectances are bounded by 1.
 - The ambient term L_m (medium.ambient) has no counterpart in a path tracer, where multiply
   scattered light is traced (max_depth > SINGLE_SCATTER_DEPTH): it is ignored by default. With
   `scene_dict(..., ambient=True)` it becomes the radiance of a uniform environment around the
@@ -253,7 +246,7 @@ def _bsdf(material: Material) -> dict:
     # every reflectance within [0, 1] when max kd + max ks <= 1.
     w = float(ks.max() / (kd.max() + ks.max()))
     glossy = {"type": "roughconductor", "material": "none", "distribution": "ggx",
-              "alpha": math.sqrt(2.0 / (max(float(material.shininess), 0.0) + 2.0)),
+              "alpha": float(material.alpha),
               "specular_reflectance": _rgb(np.minimum(ks / w, 1.0))}
     if w >= 1.0:
         return {"type": "twosided", "bsdf": glossy}

@@ -6,8 +6,9 @@ form does not reproduce).
 
 The bound, per sphere light of radiant intensity I (its largest channel) and shaping factor at
 most s (1, or the focus tint where that is larger), in a fog of sigma_t and rho:
-- surfaces: normalised Phong (README, "Rendering model") is at most f = kd/pi + ks (n + 2)/(2 pi)
-  (the largest channel, the largest over the materials), the irradiance at most I s / r^2 with r
+- surfaces: Lambert plus GGX (README, "Rendering model") times the light's cosine is at most
+  f = kd/pi + ks / (2 pi alpha^3) (D <= 1/(pi alpha^2), G <= G1(o) and G1(o) / (4 cos_o) <= 1/(2 alpha);
+  the largest channel, the largest over the materials), the irradiance at most I s / r^2 with r
   the light's distance from the nearest triangle (no less than the renderer's clamp), and the
   transmittance of view plus light path at most exp(-sigma_t D_s): with the camera, the light and
   every triangle inside the fog box D_s is the camera's distance from the light (a path from the
@@ -121,13 +122,13 @@ class _SceneFacts:
     """What every light's bound reads of the scene and the medium, found once per culling."""
 
     radius: float                # scene_bounds' radius
-    f: float                     # the brightest material's largest BRDF value
+    f: float                     # the brightest material's largest BRDF value times the light's cosine
     enclosed: bool               # every mesh vertex lies in the fog box (within its float margin)
 
     @classmethod
     def of(cls, scene: Scene, medium: Medium | None) -> "_SceneFacts":
         materials = {id(m.material): m.material for m in scene.meshes}.values()
-        f = max((max(m.kd) / math.pi + max(m.ks) * (m.shininess + 2) / (2 * math.pi) for m in materials), default=0.0)
+        f = max((max(m.kd) / math.pi + max(m.ks) / (2 * math.pi * m.alpha ** 3) for m in materials), default=0.0)
         enclosed = False
         if medium is not None:
             lo, hi = np.asarray(medium.box_min, np.float64), np.asarray(medium.box_max, np.float64)

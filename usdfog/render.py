@@ -359,7 +359,7 @@ class Renderer:
                 mesh.positions.reshape(-1, 3), mesh.normals.reshape(-1, 3),
                 np.full((count, 1), index[key], dtype=np.float32)], axis=1))
         self.materials = tuple(materials) or (DEFAULT_MATERIAL,)
-        table = np.array([[*m.kd, 0.0, *m.ks, m.shininess] for m in self.materials], dtype=np.float32)
+        table = np.array([[*m.kd, 0.0, *m.ks, m.alpha] for m in self.materials], dtype=np.float32)
         self._materials_buffer = self._keep(self.ctx.buffer(table.tobytes()))
         self._vertex_count = sum(len(a) for a in attrs)
         self._vbo = None

@@ -100,16 +100,19 @@ class Light:
 
 @dataclasses.dataclass(frozen=True)
 class Material:
-    """Normalised Phong: f = kd/pi + ks (n+2)/(2 pi) cos^n(alpha)."""
+    """Lambert plus a GGX microfacet lobe, UsdPreviewSurface's: f = kd/pi + ks D G / (4 cos_i cos_o),
+    D the GGX distribution of roughness alpha, G Smith's masking-shadowing (separable), no Fresnel
+    factor (ks is the lobe's albedo at normal incidence): what path tracers render the material as
+    (shaders/raycast.glsl, pathtrace.py, blender.py)."""
 
     path: str
     kd: tuple[float, float, float]
     ks: tuple[float, float, float]
-    shininess: float
+    alpha: float                           # GGX roughness: UsdPreviewSurface roughness squared
     source: str                            # "UsdPreviewSurface" | "displayColor" | "default"
 
 
-DEFAULT_MATERIAL = Material("", (0.18, 0.18, 0.18), (0.0, 0.0, 0.0), 1.0, "default")
+DEFAULT_MATERIAL = Material("", (0.18, 0.18, 0.18), (0.0, 0.0, 0.0), 0.25, "default")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -10,7 +10,7 @@ intensity, and `Receivers` turn fields into radiance at pixels:
                + T(x_o, x_s) kd / pi (phi_v / 4 + n . F_v / 2)(x_s)                 (the surface it meets)
 
 the second the diffuse reflection of the light the fog scatters onto the surface the pixel shows
-(its specular part is left out). The view integral is the midpoint rule at about two nodes per
+and of what other surfaces reflect onto it (exchange.py; its specular part is left out). The view integral is the midpoint rule at about two nodes per
 cell, reading the field by trilinear interpolation: what the renders and the fits' trials both
 evaluate, so that they agree.
 """
@@ -24,6 +24,7 @@ import numpy as np
 from scipy import sparse
 
 from .. import camera as cam
+from .exchange import Exchange
 from .grid import MAX_CELLS, Grid, ray_nodes
 from .kernels import Convolution
 from .nearfield import ORDERS, Core, Views
@@ -43,6 +44,7 @@ class Indirect:
         self.grid = Grid.for_scene(scene, max_cells, sigma_t)
         self.surfels = Surfels.of(scene, self.grid)
         self.maps = SurfelMaps.of(self.grid, self.surfels) if len(self.surfels) else None
+        self.exchange = Exchange.of_surfels(self.grid, self.surfels, OFFSET)
         owner, share = renderer.emitters.owner, renderer.emitters.share
         # Emitter -> scene light, with the emitter's share of the light's radiant intensity.
         self._to_light = np.zeros((len(scene.lights), len(owner)))
@@ -120,7 +122,8 @@ class Indirect:
                     near[k, 0, light, 0] += phi
                     if k + 1 < ORDERS:   # within the limit its next scattering is the next order's: the grid scatters the rest
                         near[k, 1, light, 0] += np.where(r < self.core.limit[n], phi, 0.0)
-        orders = solve(self.convolution(key), phi0, self.surfels, self.maps, E0, rho_max, near=near)
+        orders = solve(self.convolution(key), phi0, self.surfels, self.maps, E0, rho_max, near=near,
+                       exchange=self.exchange)
         self.solves += 1
         self._orders[key] = (rho_max, orders)
         return orders

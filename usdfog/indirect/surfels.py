@@ -39,7 +39,10 @@ class Surfels:
     def of(cls, scene: Scene, grid: Grid, most: int = MOST) -> "Surfels":
         """Area-uniform samples of every triangle that lies in the grid's region."""
         tris, normals, kd, sides = [], [], [], []
-        lo, hi = grid.lo, grid.lo + grid.cell * np.asarray(grid.shape)
+        # Within half a cell of the grid (a ground it starts at, whose fog region may end just
+        # above it): the grid's edge cells hold their light.
+        margin = 0.5 * grid.cell
+        lo, hi = grid.lo - margin, grid.lo + grid.cell * np.asarray(grid.shape) + margin
         for mesh in scene.meshes:
             if not len(mesh.positions):
                 continue

@@ -18,9 +18,12 @@ exactly; they fall geometrically (the fog keeps a fraction lambda < 1 of each or
 taken until an order adds less than `TOLERANCE` of the total at the largest albedo asked for, with
 the geometric tail of the last ratio beyond it.
 
+Surfaces also light one another directly, through the fog's transmittance (exchange.py): every
+order's surface radiosity bounces between them before it enters the grid, and what they receive of
+it joins the fields they read.
+
 What this leaves out: geometry does not occlude the indirect light (it passes through walls as the
-fog does not) and surfaces do not light one another without the fog between them (a surface's
-reflection reaches another surface only after scattering). benchmarks/multiple.py measures the
+fog does not). benchmarks/multiple.py measures the
 model against Mitsuba 3's multiple scattering.
 """
 
@@ -32,6 +35,7 @@ import math
 import numpy as np
 from scipy import sparse
 
+from .exchange import Exchange
 from .kernels import Convolution
 from .surfels import Surfels
 
@@ -44,7 +48,8 @@ OFFSET = 0.5                # cells out from a surface at which it meets the gri
 class Orders:
     """The orders of one solve, float32: `psi` (orders, lights, channels, nx, ny, nz) the indirect
     fluence's; `fog` the same shape and `flux` (orders, 3, ...) the fluence and flux of the fog's
-    emission alone, what surfaces receive (order k holds rho^k's part; order 0 is zero). `ratio`:
+    emission alone plus the surfaces' inter-reflection, what surfaces receive (order k holds
+    rho^k's part; order 0 the inter-reflection of the direct light only). `ratio`:
     (lights, channels) the last orders' ratio, for the geometric tail. Channels are 3 with surfaces
     (their albedos colour the light) and 1 without (grey)."""
 
@@ -83,13 +88,15 @@ class SurfelMaps:
 
 
 def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMaps | None, E0: np.ndarray | None,
-          rho_max: float = 1.0, tolerance: float = TOLERANCE, near: np.ndarray | None = None) -> Orders:
+          rho_max: float = 1.0, tolerance: float = TOLERANCE, near: np.ndarray | None = None,
+          exchange: Exchange | None = None) -> Orders:
     """The orders for lights whose direct fluence at the cells is phi0 (lights, 1 or 3 channels,
     cells) and whose direct irradiance at the surfels is E0 (lights, channels, surfels), both per
     unit radiant intensity at conv's sigma_t (module docstring). `near` (orders, 2, lights, 1, cells):
     scatterings taken in closed form (nearfield.py; phi0 lacks their source): near[k, 0] is added to
     order k + 1, and near[k, 1], the part of it whose next scattering is in near[k + 1], is kept out of
-    that order's emission."""
+    that order's emission. `exchange`: the surfaces' inter-reflection (exchange.py), added to every
+    order's surface radiosity and to what surfaces receive."""
     grid, sigma_t = conv.grid, conv.sigma_t
     L, c0, C = phi0.shape
     a1 = sigma_t / (4.0 * math.pi)                  # rho sigma_t / (4 pi) per unit albedo
@@ -110,12 +117,23 @@ def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMap
     def at_surfels(field: np.ndarray) -> np.ndarray:
         return (maps.gather @ field.reshape(rows, C).T).T                   # (rows, S)
 
+    transfer = exchange.at(sigma_t) if surfaces and exchange is not None else None
+
+    def reflected(B: np.ndarray):
+        """B with what surfaces pass one another (exchange.py), and what they receive of it as
+        fields (phi_v, F_v) read as phi_v / 4 + n . F_v / 2; zeros without an exchange."""
+        if transfer is None:
+            return B, 0.0, 0.0
+        gained, a, b = exchange(transfer, B)
+        return B + gained, (4.0 * a).reshape(shape), (2.0 * b).reshape((3,) + shape)
+
     zero = np.zeros(shape, np.float32)
     psi, fog, flux = [zero], [zero], [np.zeros((3,) + shape, np.float32)]
     if surfaces:
         kd = np.tile(surfels.kd.T, (L, 1))                                   # (rows, S): light-major
-        B0 = kd * np.broadcast_to(E0, (L, channels, len(surfels))).reshape(rows, -1)
+        B0, fog0, flux0 = reflected(kd * np.broadcast_to(E0, (L, channels, len(surfels))).reshape(rows, -1))
         psi[0] = conv.fluence(*emission(B0)).astype(np.float32)
+        fog[0], flux[0] = (zero + fog0).astype(np.float32), (flux[0] + flux0).astype(np.float32)
     direct = np.broadcast_to(phi0.reshape((L, c0) + tuple(grid.shape)), shape)
     total = psi[0].astype(np.float64)
     previous, ratio = None, np.zeros((L, channels))
@@ -127,15 +145,17 @@ def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMap
         phi_v, F_v = conv.fluence(spectrum), conv.flux(spectrum)
         extra = near[k - 1, 0].reshape(grid_shape) if near is not None and k <= len(near) else 0.0
         phi_v = phi_v + extra
+        received, received_flux = 0.0, 0.0
         if surfaces:
             E = at_surfels(phi_v) / 4.0 + 0.5 * sum(surfels.normal[:, m] * at_surfels(F_v[m]) for m in range(3))
-            iso, dip = emission(kd * E)
+            B, received, received_flux = reflected(kd * E)
+            iso, dip = emission(B)
             order = conv.fluence(spectrum + iso, dip) + extra
         else:
             order = phi_v
         psi.append(order.astype(np.float32))
-        fog.append(phi_v.astype(np.float32))
-        flux.append(F_v.astype(np.float32))
+        fog.append((phi_v + received).astype(np.float32))
+        flux.append((F_v + received_flux).astype(np.float32))
         weight = rho_max ** k
         total += weight * order
         norm = np.sqrt(np.sum(np.square(order, dtype=np.float64), axis=(2, 3, 4)))

@@ -8,8 +8,8 @@ Conventions it fixes (documented in README "Scene conventions"):
 - RectLight, DiskLight, CylinderLight: Lambertian emitters of luminance L (L / area with normalize,
   the area in world units), one-sided along -Z for rect and disk, outwards from a cylinder's side;
   DomeLight (and DomeLight_1): a uniform dome of luminance L (normalize ignored), none with a texture.
-- UsdPreviewSurface -> normalised Phong: kd = diffuseColor (1 - metallic), ks = specularColor
-  (specular workflow) or lerp(0.04, diffuseColor, metallic), n = 2 / alpha^2 - 2, alpha = roughness^2.
+- UsdPreviewSurface -> Lambert plus GGX (scene.Material): kd = diffuseColor (1 - metallic), ks =
+  specularColor (specular workflow) or lerp(0.04, diffuseColor, metallic), alpha = roughness^2.
 
 Reading is strict (pbrt's "unused parameter" spirit): every attribute usdfog consumes goes through
 one typed getter, `_read`, which checks every authored opinion's type against the schema's (or the
@@ -745,8 +745,7 @@ class _Reader:
         if diffuse.min() < 0:
             raise SceneError(f"{where}.inputs:diffuseColor: components must be >= 0 (is {_fmt(diffuse)})")
         alpha = max(roughness * roughness, 1e-2)
-        return Material(where, tuple(map(float, kd)), tuple(map(float, ks)),
-                        2.0 / (alpha * alpha) - 2.0, "UsdPreviewSurface")
+        return Material(where, tuple(map(float, kd)), tuple(map(float, ks)), alpha, "UsdPreviewSurface")
 
     # -- medium --------------------------------------------------------------------------------------
 
