@@ -116,15 +116,14 @@ vec3 inscatter(int i, vec3 o, vec3 d, float ta, float tb) {
     float ub = tb;
     float jacobian = INV_4PI;
 #endif
-    float edge[MAX_EDGES];
     float v0 = 1.0;
     int n = 0;
 #if SCAN
-    n = scan_edges(i, o, d, q, ua, ub, v0, edge);
+    n = scan_edges(i, o, d, q, ua, ub, v0);
 #endif
 #if IN_W
     float wa = asinh((ta - q.b) / q.h), wb = asinh((tb - q.b) / q.h);
-    for (int e = 0; e < n; ++e) edge[e] = asinh(tan(edge[e]));
+    for (int e = 0; e < n; ++e) EDGE(e) = asinh(tan(EDGE(e)));
 #else
     float wa = ua, wb = ub;
 #endif
@@ -134,8 +133,8 @@ vec3 inscatter(int i, vec3 o, vec3 d, float ta, float tb) {
     // (when lit there)
     int first = v0 > 0.5 ? 1 : 0;
     int intervals = (n + first + ((n & 1) == 0 ? first : 1 - first)) / 2;
-    float w = first == 1 ? wa : edge[0];
-    float e = 1 - first < n ? edge[1 - first] : wb;
+    float w = first == 1 ? wa : EDGE(0);
+    float e = 1 - first < n ? EDGE(1 - first) : wb;
     vec3 sum = vec3(0.0);
     int j = 0;
     for (int p = 0; p < 16 * panels + MAX_EDGES / 2 + 1 && j < intervals; ++p) {
@@ -159,8 +158,8 @@ vec3 inscatter(int i, vec3 o, vec3 d, float ta, float tb) {
         if (w >= e) {     // on to the next lit interval
             ++j;
             int a = 2 * j - first, b = 2 * j + 1 - first;
-            w = a < 0 ? wa : edge[clamp(a, 0, MAX_EDGES - 1)];
-            e = b < n ? edge[clamp(b, 0, MAX_EDGES - 1)] : wb;
+            w = a < 0 ? wa : EDGE(clamp(a, 0, MAX_EDGES - 1));
+            e = b < n ? EDGE(clamp(b, 0, MAX_EDGES - 1)) : wb;
         }
     }
     return jacobian * sum;
@@ -202,5 +201,8 @@ void main() {
     }
 #ifndef AOVS
     radiance[index] = vec4(L, 1.0);
+#endif
+#ifdef SCAN_STATS
+    radiance[index] = scan_stats;
 #endif
 }

@@ -43,7 +43,8 @@ def test_light_batches_add_up_to_one_batch(scene, monkeypatch):
         q = Quadrature(panels=4, scan=64)
         one = renderer.render_frame(q).beauty
         assert renderer.last_frame.batches == len(set(renderer.light_paths()))   # a batch per kind of light
-        monkeypatch.setattr(render_module, "_LOOP_BUDGET", q.loop_iterations(True) + 1)  # a light per batch
+        most = max(renderer._light_cost(path, q) for path in renderer.light_paths())
+        monkeypatch.setattr(render_module, "_LOOP_BUDGET", most + 1)  # a light per batch
         split = renderer.render_frame(q).beauty
         assert renderer.last_frame.batches == len(scene.lights)
     assert np.allclose(split, one, rtol=1e-6, atol=1e-7 * one.max())
@@ -94,3 +95,40 @@ def test_many_lights_render(stage_file):
     assert np.isfinite(parts.beauty).all() and parts.beauty.min() > 0
     assert np.allclose(total, parts.beauty, rtol=1e-5)
     assert np.allclose(single[0], parts.beauty[9, 5], rtol=1e-5)
+
+
+def _display(linear):
+    """choose_quadrature's display values: sRGB in steps of 1/255, clipped at DISPLAY_CLIP."""
+    x = np.clip(linear, 0.0, render_module.DISPLAY_CLIP)
+    return 255.0 * np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+
+
+def _strip(name, centre, along, across, length, width):
+    """A flat strip (a quad) `length` along unit `along` and `width` along unit `across`."""
+    c, a, b = np.array(centre), np.array(along) * length / 2, np.array(across) * width / 2
+    return quad_usda(name, [tuple(round(float(v), 5) for v in p) for p in (c - a - b, c + a - b, c + a + b, c - a + b)])
+
+
+def test_thin_occluders_are_not_stepped_over(stage_file):
+    """A fence of 24 slats 1.5 cm wide, 2.5 m in front of a lamp, turned 0-75 degrees about the
+    vertical and leaning 0-30: their shadows in the fog are sheets thinner than a cell of the
+    visibility scan, seen nearly edge-on. The frame at the default tolerance stays within it of a
+    4096-step march (the scan bounds every texel a cell's image crosses; looking at the cells'
+    ends only, it stepped over them)."""
+    lamp = np.array([0.0, 2.5, -12.0])
+    body = (camera_usda(translate=(0, 1.7, 2), rotate=(4, 0, 0), focal=18)
+            + fog_usda(0.08, 0.85, 0.0, (-20, -0.5, -40), (20, 15, 8))
+            + sphere_light_usda("Lamp", tuple(lamp), 400, radius=0.1, extra="bool inputs:normalize = 1"))
+    for k in range(24):
+        turn, lean = np.radians(75.0 * ((k * 7) % 24) / 23), np.radians(30.0 * ((k * 5) % 24) / 23)
+        centre = lamp + (-6.0 + 12.0 * k / 23, 1.2 - lamp[1], 2.5)
+        body += _strip(f"Slat{k}", centre, (-np.sin(lean), np.cos(lean), 0.0), (np.cos(turn), 0.0, np.sin(turn)), 2.2, 0.015)
+    scene = read_scene(stage_file(body))
+    with Renderer(scene, W, H, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as renderer:
+        fast = renderer.render()
+        fine = renderer.render(steps=4096)
+    with Renderer(scene, W, H, RenderOptions(shadows=False)) as unshadowed:
+        open_fog = unshadowed.render(steps=4096)
+    assert np.abs(_display(open_fog) - _display(fine)).max() > 1.0      # the shadows show
+    err = np.abs(_display(fast) - _display(fine)).max()
+    assert err <= DEFAULT_TOLERANCE, err

@@ -136,8 +136,8 @@ class Quadrature:
     |---|---|
     | panels   | Gauss-Legendre panels across the ray's span in the fog; a lit interval gets at least one |
     | order    | Gauss-Legendre nodes per panel (2, 3, 4 or 6) |
-    | scan     | visibility samples across the span, for lights that something shadows |
-    | halvings | bisection steps per shadow edge found by the scan (to 1/2^halvings of a scan cell) |
+    | scan     | cells of the visibility scan across the span, for lights that something shadows: it finds the shadow maps' visibility exactly whatever their number (scan.glsl), which sets only how much is decided at once |
+    | halvings | bisection steps per shadow edge of the coarse scan of a dome's directions (`COARSE_SCAN`, to 1/2^halvings of a cell) |
     """
 
     panels: int = 1
@@ -152,18 +152,35 @@ class Quadrature:
             raise ValueError(f"panels must be at least 1, scan a multiple of {BLOCK * BLOCK2}, halvings at least 0")
 
 
-    def loop_iterations(self, scanned: bool) -> int:
+    def loop_iterations(self, scanned: bool, walk: int = 0) -> int:
         """An upper bound on frame.glsl's loop iterations per light (the Gauss-Legendre loop counted
         as if not unrolled): its panels, and for a light whose visibility is scanned scan.glsl's
-        walk (a step per cell, group or coarse group) and halvings."""
+        stretches (a step per coarse group, group and cell) and, with `walk` (the exact scan's steps
+        per cell, `walk_steps`), a walk of every cell, else the coarse scan's cells and halvings."""
         panels = 16 * self.panels + (_MAX_EDGES // 2 + 1 if scanned else 1)
         work = panels * (self.order + 1) + 1
-        walk = self.scan + self.scan // BLOCK + self.scan // (BLOCK * BLOCK2) + 1
-        return work + (walk + _MAX_EDGES * (self.halvings + 1) + 1 if scanned else 0)
+        if not scanned:
+            return work
+        if walk:
+            return work + self.scan // (BLOCK * BLOCK2) + self.scan // BLOCK + self.scan * (1 + walk) + _MAX_EDGES + 1
+        return work + self.scan + _MAX_EDGES * (self.halvings + 1) + 1
 
     def describe(self) -> str:
         return (f"Gauss-Legendre {self.panels} panels x {self.order} nodes, "
-                f"visibility scan {self.scan} + {self.halvings} halvings per edge")
+                f"visibility scan {self.scan} cells (exact to the shadow maps' texels)")
+
+
+def walk_steps(kind: int, scan: int, shadow_size: int) -> int:
+    """The most texels one cell of scan.glsl's exact scan crosses: its steps per walk. A sphere
+    light's cell subtends at most pi / scan (the scan goes in the angle seen from the light), and a
+    cube face's gnomonic map stretches an angle by at most 3 (radially at a corner), of which
+    3 / sqrt(2) along one axis: at most 2.12 pi / scan * shadow_size / 2 texel lines of each axis,
+    one more for each of the three faces it can touch, and one to start. A distant light's cell is at
+    most the scene's diameter / scan long, and its map's texels 1.01 of the scene's diameter /
+    shadow_size wide: at most shadow_size / scan + 1 lines of each axis."""
+    if kind == _KINDS["sphere"]:
+        return math.ceil(2.12 * math.pi * shadow_size / scan) + 7
+    return 2 * math.ceil(shadow_size / scan) + 3
 
 
 # A dome's direction stands for a cell of 4 pi / 64 sr: its shadow in the fog is blurred over that
@@ -239,7 +256,7 @@ class LightPath:
 
     def defines(self) -> dict[str, int]:
         return {"LIGHT_KIND": self.kind, "SCAN": int(self.scan), "SHAPING": int(self.shaping),
-                "IN_FOG": int(self.in_fog), "CLOSED": int(self.closed)}
+                "IN_FOG": int(self.in_fog), "CLOSED": int(self.closed), "EXACT": int(self.scan and not self.coarse)}
 
     def name(self) -> str:
         return "closed form" if self.closed else "visibility scan" if self.scan else "quadrature"
@@ -324,6 +341,7 @@ class Renderer:
         self._pixel_buffer = None
         self._pixels = np.zeros((0, 2), dtype=np.int32)
         self._out_buffer = None
+        self._scratch = [None, None]   # scan.glsl's scratch buffers: edges, undecided cells
         self._indirect = None          # usdfog/indirect's model of this scene, made on first need
         self._indirect_fields = None   # (key, SSBO) of the last values' fields
 
@@ -422,12 +440,11 @@ class Renderer:
         still look it up). Measured once, on the first frame render."""
         medium = self._gpu.medium
         lights = self._gpu.lights
-        self._blocks = self._keep(self.ctx.texture((1, 1), 2, dtype="f4"))
-        self._blocks2_row = 0
+        self._bounds, self._bound_levels, self._bounds_width = self._keep(self.ctx.buffer(reserve=8)), 1, 8
         if not self._shadowed or medium is None:
             return [False] * len(lights)
-        self._resources.remove(self._blocks)
-        self._blocks.release()
+        self._resources.remove(self._bounds)
+        self._bounds.release()
         n = self._shadow_size
         rows = self._atlas_rows
         atlas = np.frombuffer(self._atlas.read(), dtype=np.float32).reshape(n * rows, 6 * n)
@@ -454,35 +471,9 @@ class Renderer:
         edges = np.minimum(np.arange(m + 1) * block, n) / n * 2 - 1        # block edges in s
         corners = [(edges[:-1], edges[:-1]), (edges[1:], edges[:-1]), (edges[:-1], edges[1:]), (edges[1:], edges[1:]),
                    ((edges[:-1] + edges[1:]) / 2, (edges[:-1] + edges[1:]) / 2)]
-        # frame.glsl's scan: per BLOCK x BLOCK texels of a sphere light's face, the nearest and the
-        # farthest occluder over the block and its 8 neighbours in the face (a ray segment whose ends
-        # fall within one block of each other stays inside them: the cube's faces are gnomonic).
-        nb = -(-n // BLOCK)
-        nb2 = -(-nb // BLOCK2)
-        bounds = np.zeros((nb * rows, 6 * nb, 2), dtype=np.float32)
-        bounds2 = np.zeros((nb2 * rows, 6 * nb2, 2), dtype=np.float32)
-
-        def dilate(lo_b, hi_b, size):
-            lo_p = np.pad(lo_b, ((1, 1), (0, 0), (1, 1)), mode="edge")
-            hi_p = np.pad(hi_b, ((1, 1), (0, 0), (1, 1)), mode="edge")
-            lo_d = np.min([lo_p[1 + a:1 + a + size, :, 1 + c:1 + c + size] for a in (-1, 0, 1) for c in (-1, 0, 1)], axis=0)
-            hi_d = np.max([hi_p[1 + a:1 + a + size, :, 1 + c:1 + c + size] for a in (-1, 0, 1) for c in (-1, 0, 1)], axis=0)
-            return lo_d.reshape(size, 6 * size), hi_d.reshape(size, 6 * size)
         big = np.finfo(np.float32).max
         shadowed = []
         for i, (light, (row, column)) in enumerate(zip(lights, self._cells)):
-            if light.kind == "sphere":
-                faces_v = np.full((nb * BLOCK, 6, nb * BLOCK), big, dtype=np.float32)
-                faces_v[:n, :, :n] = atlas[row * n:(row + 1) * n].reshape(n, 6, n)
-                blocks = faces_v.reshape(nb, BLOCK, 6, nb, BLOCK)
-                lo_b, hi_b = blocks.min(axis=(1, 4)), blocks.max(axis=(1, 4))       # (v, face, u)
-                bounds[row * nb:(row + 1) * nb, :, 0], bounds[row * nb:(row + 1) * nb, :, 1] = dilate(lo_b, hi_b, nb)
-                lo_2 = np.full((nb2 * BLOCK2, 6, nb2 * BLOCK2), big, dtype=np.float32)
-                hi_2 = np.full((nb2 * BLOCK2, 6, nb2 * BLOCK2), big, dtype=np.float32)
-                lo_2[:nb, :, :nb], hi_2[:nb, :, :nb] = lo_b, hi_b
-                lo_2 = lo_2.reshape(nb2, BLOCK2, 6, nb2, BLOCK2).min(axis=(1, 4))
-                hi_2 = hi_2.reshape(nb2, BLOCK2, 6, nb2, BLOCK2).max(axis=(1, 4))
-                bounds2[row * nb2:(row + 1) * nb2, :, 0], bounds2[row * nb2:(row + 1) * nb2, :, 1] = dilate(lo_2, hi_2, nb2)
             count = 6 if light.kind == "sphere" else 1
             first = column * n
             maps = atlas[row * n:(row + 1) * n, first:first + count * n].reshape(n, count, n)   # (v, face, u); clear: FLT_MAX
@@ -507,14 +498,38 @@ class Renderer:
                         leave = exits(origins, np.broadcast_to(light.axis, origins.shape))
                     farthest[f] = np.maximum(farthest[f], leave.reshape(m, m))
             shadowed.append(bool((nearest < farthest * 1.01 + 1e-6 * self._radius).any()))
-        # One texture, the coarse blocks below the fine ones: scan.glsl reads either with one lookup.
-        stacked = np.zeros((nb * rows + nb2 * rows, 6 * nb, 2), dtype=np.float32)
-        stacked[:nb * rows] = bounds
-        stacked[nb * rows:, :6 * nb2] = bounds2
-        self._blocks2_row = nb * rows
-        self._blocks = self._keep(self.ctx.texture((6 * nb, len(stacked)), 2, stacked.tobytes(), dtype="f4"))
-        self._blocks.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self._bounds, self._bound_levels, self._bounds_width = self._bounds_buffer(atlas, n)
         return shadowed
+
+    def _bounds_buffer(self, atlas: np.ndarray, n: int):
+        """scan.glsl's `Bounds`: levels m = 0, 1, ... of a pyramid over the whole atlas, where level m
+        holds, per block of 2^(m+1) x 2^(m+1) texels, the nearest and the farthest occluder distance
+        over the block (scan.glsl reads 2 x 2 of them), up to blocks of 2^L >= n texels (a stretch's image
+        within one face spans fewer than n texels a side). The atlas is padded to whole blocks of
+        the coarsest level with the clear value (FLT_MAX: no occluder), so that every level covers
+        all of it. The levels lie side by side in a grid of the padded atlas's width, level m from
+        column width - width / 2^m on, stored in tiles of 8 x 8 (2 x 2 neighbours are then mostly one
+        cache line: on llvmpipe a lookup that misses the cache costs several that do not). Returns
+        the buffer, L and the grid's width."""
+        levels = max(1, (n - 1).bit_length())
+        unit = max(1 << levels, 16)
+        rows, columns = atlas.shape
+        big = np.finfo(np.float32).max
+        lo = np.full((-(-rows // unit) * unit, -(-columns // unit) * unit), big, np.float32)
+        lo[:rows, :columns] = atlas
+        hi = lo
+        width = lo.shape[1]
+        packed = np.zeros((lo.shape[0] // 2, width, 2), np.float32)
+        for m in range(levels):
+            h, w = lo.shape[0] // 2, lo.shape[1] // 2
+            lo = lo.reshape(h, 2, w, 2).min(axis=(1, 3))
+            hi = hi.reshape(h, 2, w, 2).max(axis=(1, 3))
+            first = width - (width >> m)
+            packed[:h, first:first + w, 0] = lo
+            packed[:h, first:first + w, 1] = hi
+        tiled = packed.reshape(packed.shape[0] // 8, 8, width // 8, 8, 2).transpose(0, 2, 1, 3, 4)
+        buffer = self._keep(self.ctx.buffer(np.ascontiguousarray(tiled).tobytes()))
+        return buffer, levels, width
 
     def _distant_frame(self, light: Light) -> tuple[np.ndarray, float]:
         """World -> (u, v, depth) for a distant light's orthographic shadow map, and its half width."""
@@ -760,7 +775,7 @@ class Renderer:
         most = (_AOV_RECORD_LIMIT - 1) // 2 if aovs else len(paths)
         batches = []
         for path in dict.fromkeys(p for i, p in enumerate(paths) if i not in culled):
-            cost = path.quadrature(quadrature).loop_iterations(path.scan) + (CLOSED_FORM_LOOPS if path.closed else 0)
+            cost = self._light_cost(path, quadrature)
             if cost >= limit:
                 raise RenderError(f"{self._gpu.source}: {quadrature.describe()} needs {cost} loop iterations "
                                   f"per light, over llvmpipe's {LLVMPIPE_LOOP_LIMIT}; use a larger tolerance")
@@ -769,11 +784,22 @@ class Renderer:
             batches += [(path, members[k:k + per_batch]) for k in range(0, len(members), per_batch)]
         return batches
 
+    def _light_cost(self, path: LightPath, quadrature: Quadrature) -> int:
+        """frame.glsl's loop iterations per light of this path at most (llvmpipe's limit counts them)."""
+        return (path.quadrature(quadrature).loop_iterations(path.scan, self._walk(path, quadrature))
+                + (CLOSED_FORM_LOOPS if path.closed else 0))
+
+    def _walk(self, path: LightPath, quadrature: Quadrature) -> int:
+        """scan.glsl's steps per walk for this light's batches (0: no walk, the coarse scan or none)."""
+        if not path.scan or path.coarse:
+            return 0
+        return walk_steps(path.kind, path.quadrature(quadrature).scan, self._shadow_size)
+
     def _frame_program(self, quadrature: Quadrature, aovs: bool, path: LightPath):
         key = (quadrature.order, aovs, tuple(sorted(path.defines().items())))   # the program is its defines
         if key not in self._frame_programs:
             defines = {"ORDER": quadrature.order, **path.defines(), "MAX_EDGES": _MAX_EDGES,
-                       "BLOCK_SHIFT": BLOCK_SHIFT, "BLOCK2_SHIFT": BLOCK2_SHIFT, **({"AOVS": 1} if aovs else {})}
+                       "BOUND_LEVELS": self._bound_levels, "BLOCK_SHIFT": BLOCK_SHIFT, "BLOCK2_SHIFT": BLOCK2_SHIFT, **({"AOVS": 1} if aovs else {})}
             self._frame_programs[key] = self._keep(gl.compute(self.ctx, "frame.glsl", defines))
         return self._frame_programs[key]
 
@@ -806,7 +832,8 @@ class Renderer:
         order = [i for _, members in batches for i in members]
         self._lights_buffer.write(self._light_table(lights)[order or [0]].tobytes())
         self._bind()
-        self._blocks.use(3)
+        self._bounds.bind_to_storage_buffer(4)
+        self._ensure_edges(count)
         begin = 0
         for path, members in batches:
             program = self._frame_program(quadrature, aovs, path)
@@ -815,8 +842,8 @@ class Renderer:
             _set(program, "panels", quadrature.panels)
             _set(program, "scan", path.quadrature(quadrature).scan)
             _set(program, "halvings", path.quadrature(quadrature).halvings)
-            _set(program, "shadow_blocks", 3)
-            _set(program, "blocks2_row", self._blocks2_row)
+            _set(program, "bounds_width", self._bounds_width)
+            _set(program, "walk", self._walk(path, quadrature))
             program["pixel_count"] = count
             end = begin + len(members)
             _set(program, "light_begin", begin)
@@ -1090,6 +1117,18 @@ class Renderer:
         self._gbuffer[0].use(0)
         self._gbuffer[1].use(1)
         self._atlas.use(2)
+
+    def _ensure_edges(self, count: int):
+        """scan.glsl's scratch buffers, bound: the edges (MAX_EDGES floats per pixel of a dispatch)
+        and the undecided cells of a coarse group (BLOCK * BLOCK2 pairs of floats per pixel)."""
+        for k, per_pixel in enumerate((_MAX_EDGES * 4, BLOCK * BLOCK2 * 8)):
+            size = max(1, count) * per_pixel
+            if self._scratch[k] is None or self._scratch[k].size < size:
+                if self._scratch[k] is not None:
+                    self._resources.remove(self._scratch[k])
+                    self._scratch[k].release()
+                self._scratch[k] = self._keep(self.ctx.buffer(reserve=size))
+            self._scratch[k].bind_to_storage_buffer(5 + k)
 
     def _ensure_buffers(self, count: int, floats_per_pixel: int) -> bool:
         """Grow the pixel and output buffers when a dispatch needs more (they are reused); True when
