@@ -141,7 +141,7 @@ def test_a_fog_box_lit_by_a_point_light_is_the_path_tracers_multiple_scattering(
     """usdfog's render with multiple scattering against Mitsuba 3 (volpath, max_depth 64): a fog box of
     optical depth tau across, lit by a point light just above it (inside fog, a path tracer's samples
     near a point light have unbounded variance: one render's mean then scatters by several per cent),
-    whole-image means. Measured: +0.0%, +0.0%, +1.8% (single scattering alone: -5%, -38%, -64%)."""
+    whole-image means. Measured: +0.2%, +0.1%, +1.9% (single scattering alone: -4%, -32%, -76%)."""
     scene = _box_scene(stage_file, tau)
     with Renderer(scene, 48, 32, RenderOptions(tolerance=0.03)) as renderer:
         ours = renderer.render().reshape(16, 2, 24, 2, 3).mean(axis=(1, 3)).mean()
@@ -165,13 +165,13 @@ def _infinite_medium_collided(r, sigma_t, albedo):
                      for x in r])
 
 
-@pytest.mark.parametrize("tau, half", [(0.1, 400.0), (5.0, 40.0)])
+@pytest.mark.parametrize("tau, half", [(0.1, 400.0), (1.0, 40.0), (5.0, 40.0)])
 def test_a_point_light_in_unbounded_fog_is_the_exact_multiple_scattering(stage_file, tau, half):
     """A point light inside a fog box reaching 10 and more optical depths beyond the view (unbounded, in
     effect): the multiply scattered light at every pixel against the exact infinite-medium solution,
     rho sigma_t I integral exp(-sigma_t t) G_c(|x(t) - light|) dt; the whole image's mean (single
-    scattering, exact in usdfog, added to both) within 3%. Measured: -2.3% and -1.8%; at tau 1 usdfog's
-    is 7% below (benchmarks/multiple.py: the second scattering near the lamp, finer than its grid)."""
+    scattering, exact in usdfog, added to both) within 3%. Measured: -0.03%, -2.6% and +0.3% (with the
+    first scattering alone in closed form near the lamp: -2.3%, -7.2% and -1.8%; benchmarks/multiple.py)."""
     scene = _box_scene(stage_file, tau, half=half, lamp=(0, 1.7, 1.5))
     sigma_t, albedo = scene.medium.extinction, scene.medium.albedo
     W, H = 32, 22
@@ -183,7 +183,8 @@ def test_a_point_light_in_unbounded_fog_is_the_exact_multiple_scattering(stage_f
     from usdfog import camera as cam
     light = scene.lights[0]
     radii = np.geomspace(1e-4, 60 / sigma_t, 300)
-    table = np.log(_infinite_medium_collided(radii, sigma_t, albedo))
+    # far out the oscillatory quadrature's last digits can dip below zero, where the fluence is nil anyway
+    table = np.log(np.maximum(_infinite_medium_collided(radii, sigma_t, albedo), np.finfo(float).tiny))
     origins, directions = cam.primary_rays(scene.camera, W, H, pixels + 0.5)
     exact = np.zeros(len(origins))
     for i, (o, d) in enumerate(zip(origins, directions)):
@@ -262,3 +263,33 @@ def test_auto_traces_no_multiple_scattering_in_fog_too_thin_for_it(tmp_path, cap
     assert scattering["model"] == "multiple" and "too thin to scatter light twice" in scattering["why"]
     assert "solves" not in scattering
     assert read_scene(stage, layers=[tmp_path / "street_lamps.fogfit.usda"]).medium.ambient == 0.0
+
+
+def test_the_stencil_interpolates_the_solve_and_a_moved_one_reuses_its_nodes(stage_file):
+    """indirect/stencil.py: between its nodes the stencil is the solve to within its interpolation
+    error, its derivatives are the solve's, and a stencil moved one step in sigma_t solves only the
+    node it does not share with the last (the centres lie on a lattice)."""
+    from usdfog.indirect.stencil import SIGMA_STEP, Stencil
+    ground = quad_usda("Ground", [(-5, -1.5, -5), (5, -1.5, -5), (5, -1.5, 5), (-5, -1.5, 5)], color=(0.5, 0.4, 0.3))
+    scene = _box_scene(stage_file, 1.0, half=4.0, lamp=(0, 1.7, 1.5), body=ground)
+    with Renderer(scene, 24, 16) as renderer:
+        ys, xs = np.mgrid[0:16:3, 0:24:3]
+        sigma, rho = math.exp(-6 * SIGMA_STEP), 0.7      # on the lattice: the stencil centred on it
+        receivers = renderer.indirect(sigma).receivers(np.stack([xs.ravel(), ys.ravel()], 1))
+        stencil = Stencil(receivers, sigma, rho)
+        assert stencil.solves == 3
+        s, r = sigma * 1.07, rho - 0.06                 # between the nodes, inside the stencil
+        assert stencil.inside(s, r)
+        value, d_sigma, d_rho = stencil(s, r)
+        exact = receivers.at(s, r, 1.0)
+        scale = np.abs(exact).max()
+        # Measured: 7.8e-4 of the largest value (the cubic in rho and the quadratic in ln sigma_t).
+        assert np.abs(value - exact).max() <= 2e-3 * scale
+        h = 1e-3
+        fd_sigma = (receivers.at(s * (1 + h), r, 1.0) - receivers.at(s * (1 - h), r, 1.0)) / (2 * h * s)
+        fd_rho = (receivers.at(s, r + h, 1.0) - receivers.at(s, r - h, 1.0)) / (2 * h)
+        assert np.abs(d_sigma - fd_sigma).max() <= 2e-2 * np.abs(fd_sigma).max()
+        assert np.abs(d_rho - fd_rho).max() <= 2e-2 * np.abs(fd_rho).max()
+        moved = Stencil(receivers, sigma * math.exp(SIGMA_STEP), rho)
+        assert moved.solves == 1 and moved.bounds[0] == pytest.approx(stencil.bounds[0] * math.exp(SIGMA_STEP))
+        assert Stencil(receivers, sigma, rho).solves == 0

@@ -26,7 +26,7 @@ from scipy import sparse
 from .. import camera as cam
 from .grid import MAX_CELLS, Grid, ray_nodes
 from .kernels import Convolution
-from .nearfield import Core, view as core_view
+from .nearfield import ORDERS, Core, Views
 from .surfels import Surfels
 from .transport import OFFSET, Orders, SurfelMaps, solve
 
@@ -55,6 +55,8 @@ class Indirect:
                             renderer.near_field)
         self.core_owner = owner[self.core.emitters]
         self._tables: dict[float, np.ndarray] = {}
+        self._orders: dict[float, tuple[float, Orders]] = {}
+        self.solves = 0
         self._surfels = (renderer.direct_light(self.surfels.position, self.surfels.normal)
                          if len(self.surfels) else None)
         self._grey = bool(np.all(cells[..., 0] == cells[..., 1]) and np.all(cells[..., 1] == cells[..., 2]))
@@ -90,7 +92,7 @@ class Indirect:
         return phi0, E0
 
     def table(self, sigma_t: float) -> np.ndarray:
-        """The cores' r phi_1(r) table at sigma_t (nearfield.Core.table), made once per sigma_t."""
+        """The cores' r phi_k(r) tables at sigma_t (nearfield.Core.table), made once per sigma_t."""
         key = float(sigma_t)
         if key not in self._tables:
             if len(self._tables) > 8:
@@ -99,15 +101,29 @@ class Indirect:
         return self._tables[key]
 
     def solve(self, sigma_t: float, rho_max: float = 1.0) -> Orders:
-        """The orders of the indirect light of every scene light at sigma_t (transport.solve)."""
-        phi0, E0 = self.direct(sigma_t)
+        """The orders of the indirect light of every scene light at sigma_t (transport.solve), made
+        once per sigma_t: a solve for a larger albedo serves every smaller one (its sum only runs on)."""
+        key = float(sigma_t)
+        if key in self._orders and self._orders[key][0] >= rho_max:
+            return self._orders[key][1]
+        if len(self._orders) > 8:
+            self._orders.clear()
+        phi0, E0 = self.direct(key)
         near = None
-        if len(self.core):
-            table, centres = self.table(sigma_t), self.grid.centres()
-            near = np.zeros((len(self.scene.lights), 1, self.grid.count))
-            for light, position in zip(self.core_owner, self.core.position):
-                near[light, 0] += self.core.fluence(table, np.linalg.norm(centres - position, axis=1))
-        return solve(self.convolution(sigma_t), phi0, self.surfels, self.maps, E0, rho_max, near=near)
+        if len(self.core):      # the cores' scatterings in closed form (nearfield.py), per order
+            table, centres = self.table(key), self.grid.centres()
+            near = np.zeros((ORDERS, 2, len(self.scene.lights), 1, self.grid.count))   # (order, add / keep out)
+            for n, (light, position) in enumerate(zip(self.core_owner, self.core.position)):
+                r = np.linalg.norm(centres - position, axis=1)
+                for k in range(ORDERS):
+                    phi = self.core.fluence(table[n, k], r)
+                    near[k, 0, light, 0] += phi
+                    if k + 1 < ORDERS:   # within the limit its next scattering is the next order's: the grid scatters the rest
+                        near[k, 1, light, 0] += np.where(r < self.core.limit[n], phi, 0.0)
+        orders = solve(self.convolution(key), phi0, self.surfels, self.maps, E0, rho_max, near=near)
+        self.solves += 1
+        self._orders[key] = (rho_max, orders)
+        return orders
 
     def receivers(self, pixels: np.ndarray) -> "Receivers":
         return Receivers.of(self, pixels)
@@ -131,7 +147,9 @@ class Receivers:
     kd: np.ndarray              # (H, 3)
     path: np.ndarray            # (H,) the view ray's fog length to the hit
     cells: int
-    rays: tuple                 # (origins, directions, t0, t1, fog start) per pixel, for the cores' correction
+    views: Views | None         # what the rays add near the cores (nearfield.py)
+    _cores: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
+    _radiance: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def of(cls, indirect: Indirect, pixels: np.ndarray) -> "Receivers":
@@ -158,9 +176,30 @@ class Receivers:
         n = normal[seen] * np.where(np.einsum("ij,ij->i", normal[seen], directions[seen]) > 0, -1.0, 1.0)[:, None]
         path = np.maximum(np.minimum(t_hit, leave)[seen] - enter[seen], 0.0)
         t0, t1 = grid.span(origins, directions)
-        rays = (origins, directions, np.maximum(t0, enter), np.minimum(t1, leave), enter)
+        views = (Views(indirect.core, grid, origins, directions, np.maximum(t0, enter), np.minimum(t1, leave), enter)
+                 if len(indirect.core) else None)
         return cls(indirect, len(pixels), index.ravel(), indptr, base, fog, seen,
-                   grid.gather(position[seen] + OFFSET * grid.spacing * n), n, kd[seen], path, grid.count, rays)
+                   grid.gather(position[seen] + OFFSET * grid.spacing * n), n, kd[seen], path, grid.count, views)
+
+    def core(self, sigma_t: float) -> np.ndarray:
+        """(pixels, cores, orders): nearfield.Views at sigma_t, per unit albedo squared, once per sigma_t."""
+        key = float(sigma_t)
+        if key not in self._cores:
+            if len(self._cores) > 8:
+                self._cores.clear()
+            self._cores[key] = self.views(self.indirect.table(key), key)
+        return self._cores[key]
+
+    def at(self, sigma_t: float, rho: float, rho_max: float | None = None) -> np.ndarray:
+        """`radiance` at (sigma_t, rho) from the indirect light's solve there (for albedos up to
+        `rho_max`, which one solve then serves), made once per (sigma_t, rho)."""
+        key = (float(sigma_t), float(rho))
+        if key not in self._radiance:
+            if len(self._radiance) > 64:
+                self._radiance.clear()
+            orders = self.indirect.solve(key[0], max(key[1], rho_max or 0.0))
+            self._radiance[key] = self.radiance(orders.fields(key[1]), *key)
+        return self._radiance[key]
 
     def view(self, sigma_t: float) -> sparse.csr_matrix:
         data = self.base * np.exp(-sigma_t * self.fog)
@@ -174,12 +213,11 @@ class Receivers:
         view = (self.view(sigma_t) @ phi.reshape(L * ch, C).T) * (rho * sigma_t / (4.0 * math.pi))   # (P, L*ch)
         out = np.zeros((self.count, L, 3))
         out += view.reshape(self.count, L, ch)
-        core = self.indirect.core
-        if len(core):       # what the grid's cells leave of the cores' first scattering (nearfield.py)
-            table = self.indirect.table(sigma_t)
-            near = core_view(core, table, self.indirect.grid, *self.rays, sigma_t)                  # (P, cores)
-            for k, light in enumerate(self.indirect.core_owner):
-                out[:, light, :] += (rho * rho * sigma_t / (4.0 * math.pi)) * near[:, k, None]
+        if len(self.indirect.core):      # what the grid's cells leave of the cores' scatterings
+            near = self.core(sigma_t)                                                  # (P, cores, orders)
+            for n, light in enumerate(self.indirect.core_owner):
+                for k in range(ORDERS):    # order k + 1 of rho, seen: rho^(k + 2) sigma_t / (4 pi)
+                    out[:, light, :] += (rho ** (k + 2) * sigma_t / (4.0 * math.pi)) * near[:, n, k, None]
         if self.hit.any():
             E = (self.surface @ fog.reshape(L * ch, C).T) / 4.0
             for k in range(3):
