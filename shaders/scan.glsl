@@ -40,9 +40,9 @@ uniform int scan;                  // equal cells across the ray's span in the f
 uniform int halvings;              // bisection steps per shadow edge (EXACT 0)
 uniform int walk;                  // the most texels a cell's image crosses (render.py `walk_steps`)
 // render.py `_bounds_buffer`: level m of the pyramid holds, per block of 2^(m+1) x 2^(m+1) texels of
-// the atlas, the nearest (x) and farthest (y) occluder over it; the levels lie side by side in a
-// grid bounds_width wide, level m from column bounds_width - bounds_width / 2^m, stored in tiles of
-// 8 x 8.
+// the atlas, the nearest (x) and farthest (y) occluder over the 2 x 2 blocks from it on (x and y
+// up); the levels lie side by side in a grid bounds_width wide, level m from column
+// bounds_width - bounds_width / 2^m, stored in tiles of 8 x 8.
 layout(std430, binding = 4) readonly buffer Bounds { vec2 bounds[]; };
 uniform int bounds_width;
 
@@ -138,17 +138,17 @@ ScanPoint point_at(vec2 cs, float u, ScanRay r) {
 // 1 where every point of the stretch from a to b is lit, 0 where every one is shadowed, -1 where
 // the bounds cannot tell. Within one face (or a distant light's map) the stretch's image is a
 // straight line (a gnomonic or orthographic projection of a segment), inside the box of its end
-// texels; a box whose sides span fewer than 2^L texels lies in the 2 x 2 blocks of 2^L texels that
-// hold its corners, which the pyramid's level L - 1 bounds with four lookups (tighter than one
-// lookup of a block and its 8 neighbours, which decided far fewer cells).
+// texels; a box whose sides span fewer than 2^L texels lies in the 2 x 2 blocks of 2^L texels from
+// the block of its lowest corner on, which the pyramid's level L - 1 bounds with one lookup (as
+// tight as four lookups of the blocks the box's corners fall in where it straddles both ways;
+// 3 x 3 blocks around its midpoint's decided far fewer cells).
 float stretch_test(ScanPoint a, ScanPoint b, ScanRay r, int least) {
     ivec2 lo = min(a.texel, b.texel), hi = max(a.texel, b.texel);
     int spread = max(hi.x - lo.x, hi.y - lo.y);
     int level = clamp(findMSB(spread) + 1, least, BOUND_LEVELS);
     ivec2 first = ivec2(bounds_width - (bounds_width >> (level - 1)), 0);
-    ivec2 b0 = (lo >> level) + first, b1 = (hi >> level) + first;
-    vec2 c00 = bound_at(b0), c10 = bound_at(ivec2(b1.x, b0.y)), c01 = bound_at(ivec2(b0.x, b1.y)), c11 = bound_at(b1);
-    vec2 occluders = vec2(min(min(c00.x, c10.x), min(c01.x, c11.x)), max(max(c00.y, c10.y), max(c01.y, c11.y)));
+    ivec2 b0 = (lo >> level) + first;
+    vec2 occluders = bound_at(b0);
 #if LIGHT_KIND == 0
     // the nearest point of the stretch to the light: its closest point b where it lies inside
     float near = r.b > a.t && r.b < b.t ? r.h : min(a.depth, b.depth);
@@ -181,7 +181,12 @@ struct Piece { float t1; float a; float b; bool lit; };
 // where the distance from the light is at most the texel's occluder distance / keep_bias(), an
 // interval around b (|t - b| <= sqrt(R^2 - h^2)), or where the depth is at most the texel's plus the
 // bias, a half-line.
-Piece walk_step(float t0, float t_end, float eps, ScanRay r, int i) {
+// `last` is the texel (and face) of the step before: the crossing that ended it, solved in floats,
+// can fall a few ulps short of where the texel's own lookup changes, and the point just after it
+// then is still in that texel; a step that finds the texel it has left looks again 64 times
+// farther on (the piece it passes over is that much shorter than the cell), so that it never takes
+// the texel it has left for the rest of the next one.
+Piece walk_step(float t0, float t_end, float eps, ScanRay r, int i, inout ivec3 last) {
     float ta = t0 + eps;
     float texel_side = 2.0 / float(shadow_size);
 #if LIGHT_KIND == 0
@@ -189,6 +194,12 @@ Piece walk_step(float t0, float t_end, float eps, ScanRay r, int i) {
     vec3 v = r.from_light + ta * r.d;
     int face;
     ivec2 texel = face_texel(v, face);
+    if (ivec3(texel, face) == last) {
+        ta = t0 + 64.0 * eps;
+        v = r.from_light + ta * r.d;
+        texel = face_texel(v, face);
+    }
+    last = ivec3(texel, face);
     float occluder = texelFetch(shadow_atlas, texel + ivec2(face, slot) * shadow_size, 0).r;
     // the face's (right, up, forward) components, as cube_visibility selects them, of the ray's
     // origin from the light (f) and of its direction (g)
@@ -215,6 +226,12 @@ Piece walk_step(float t0, float t_end, float eps, ScanRay r, int i) {
     vec3 m = r.p0 + ta * r.dp;
     float scale = 0.999999 * float(shadow_size);
     ivec2 texel = ivec2(floor(m.xy * scale));
+    if (ivec3(texel, 0) == last) {
+        ta = t0 + 64.0 * eps;
+        m = r.p0 + ta * r.dp;
+        texel = ivec2(floor(m.xy * scale));
+    }
+    last = ivec3(texel, 0);
     bool on_map = all(greaterThanEqual(m.xy, vec2(0.0))) && all(lessThanEqual(m.xy, vec2(1.0)));
     ivec2 inside = clamp(texel, ivec2(0), ivec2(shadow_size - 1));
     float occluder = on_map ? texelFetch(shadow_atlas, inside + r.corner, 0).r : FAR_AWAY;
@@ -324,9 +341,10 @@ int scan_edges(int i, vec3 o, vec3 d, Nodes q, float ua, float ub, out float v0)
         for (int c = 0; c < undecided; ++c) {
             vec2 span = PENDING(c);
             float t = span.x, eps = max(1e-4 * (span.y - span.x), 2e-7 * abs(span.x));
+            ivec3 last = ivec3(-1, -1, -2);
             for (int s = 0; s < walk && t < span.y; ++s) {
                 STAT(2)
-                Piece piece = walk_step(t, span.y, eps, r, i);
+                Piece piece = walk_step(t, span.y, eps, r, i, last);
                 CHANGE_TO(piece.lit && piece.a <= t ? 1.0 : 0.0, t)
                 if (piece.lit && piece.a > t) CHANGE_TO(1.0, piece.a)
                 if (piece.lit && piece.b < piece.t1) CHANGE_TO(0.0, piece.b)

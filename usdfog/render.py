@@ -510,7 +510,9 @@ class Renderer:
     def _bounds_buffer(self, atlas: np.ndarray, n: int):
         """scan.glsl's `Bounds`: levels m = 0, 1, ... of a pyramid over the whole atlas, where level m
         holds, per block of 2^(m+1) x 2^(m+1) texels, the nearest and the farthest occluder distance
-        over the block (scan.glsl reads 2 x 2 of them), up to blocks of 2^L >= n texels (a stretch's image
+        over the 2 x 2 blocks from it on (a box of texels narrower than a block lies in the 2 x 2
+        blocks from its corner's: one lookup; that decided the street's cells as four lookups of
+        single blocks did, in 0.8x the time), up to blocks of 2^L >= n texels (a stretch's image
         within one face spans fewer than n texels a side). The atlas is padded to whole blocks of
         the coarsest level with the clear value (FLT_MAX: no occluder), so that every level covers
         all of it. The levels lie side by side in a grid of the padded atlas's width, level m from
@@ -531,8 +533,13 @@ class Renderer:
             lo = lo.reshape(h, 2, w, 2).min(axis=(1, 3))
             hi = hi.reshape(h, 2, w, 2).max(axis=(1, 3))
             first = width - (width >> m)
-            packed[:h, first:first + w, 0] = lo
-            packed[:h, first:first + w, 1] = hi
+            # each block's entry: the 2 x 2 blocks from it on (one lookup for a box's 2 x 2 blocks)
+            lo_p = np.pad(lo, ((0, 1), (0, 1)), constant_values=big)
+            hi_p = np.pad(hi, ((0, 1), (0, 1)), constant_values=big)
+            packed[:h, first:first + w, 0] = np.minimum(np.minimum(lo_p[:-1, :-1], lo_p[1:, :-1]),
+                                                        np.minimum(lo_p[:-1, 1:], lo_p[1:, 1:]))
+            packed[:h, first:first + w, 1] = np.maximum(np.maximum(hi_p[:-1, :-1], hi_p[1:, :-1]),
+                                                        np.maximum(hi_p[:-1, 1:], hi_p[1:, 1:]))
         tiled = packed.reshape(packed.shape[0] // 8, 8, width // 8, 8, 2).transpose(0, 2, 1, 3, 4)
         buffer = self._keep(self.ctx.buffer(np.ascontiguousarray(tiled).tobytes()))
         return buffer, levels, width
@@ -671,11 +678,12 @@ class Renderer:
         return quadrature, change
 
     def map_scan(self) -> int:
-        """The visibility scan that resolves the shadow maps: samples no farther apart than two
-        texels at a face's centre (2 / shadow_size radians each) across the widest span, pi, as a
-        power of two (at least BLOCK * BLOCK2). A shadow thinner than that is below what the map
-        itself resolves reliably; the scan's other error, where edges are, is the halvings'."""
-        need = math.pi / (4.0 / self._shadow_size)
+        """The visibility scan's cells: one per eight texels at a face's centre (2 / shadow_size
+        radians each) across the widest span, pi, as a power of two (at least BLOCK * BLOCK2). The
+        scan finds the maps' visibility exactly at any count (scan.glsl): the count only trades
+        stretches decided at once against texels walked, and on the street 128 to 512 cells took
+        the same time, 1024 (two texels a cell) 1.3x that."""
+        need = math.pi / (16.0 / self._shadow_size)
         return max(BLOCK * BLOCK2, 1 << math.ceil(math.log2(need)))
 
     def render_frame_pixels(self, pixels: np.ndarray, quadrature: Quadrature, lights=None, medium=True,
