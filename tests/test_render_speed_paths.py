@@ -132,3 +132,44 @@ def test_thin_occluders_are_not_stepped_over(stage_file):
     assert np.abs(_display(open_fog) - _display(fine)).max() > 1.0      # the shadows show
     err = np.abs(_display(fast) - _display(fine)).max()
     assert err <= DEFAULT_TOLERANCE, err
+
+
+def test_progressive_render_ends_on_the_frame_at_the_tolerance(scene):
+    """Renderer.progressive (render --preview, the draw page): a coarse frame of one ray per 4 x 4
+    pixels first, each block its ray's value, then the frame render() gives, bit-identical."""
+    with Renderer(scene, W, H, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as renderer:
+        frames = list(renderer.progressive(DEFAULT_TOLERANCE))
+        assert [f.level for f in frames] == ["coarse", "full"]
+        coarse, full = frames
+        assert coarse.seconds <= full.seconds and coarse.stats is None
+        assert full.stats.tolerance == DEFAULT_TOLERANCE and full.stats.change <= DEFAULT_TOLERANCE
+        assert np.array_equal(full.image, renderer.render())
+        centres = np.array([[x, y] for y in range(2, H, 4) for x in range(2, W, 4)], np.int32)
+        ray = renderer.render_frame_pixels(centres, Quadrature(scan=renderer.map_scan()), cull=DEFAULT_TOLERANCE)
+    assert coarse.image.shape == full.image.shape
+    assert np.array_equal(coarse.image[::4, ::4].reshape(-1, 3), ray)
+    assert np.array_equal(coarse.image[3::4, 3::4], coarse.image[::4, ::4])   # blocks of one value
+    assert np.abs(coarse.image - full.image).max() > 0                       # it is a preview
+    with Renderer(scene, W + 1, H + 2) as odd:                                # a part block at the edges
+        coarse = next(odd.progressive(DEFAULT_TOLERANCE))
+        edge = odd.render_frame_pixels(np.array([[W, H + 1]], np.int32), Quadrature(scan=odd.map_scan()),
+                                       cull=DEFAULT_TOLERANCE)
+    assert coarse.image.shape == (H + 2, W + 1, 3) and np.array_equal(coarse.image[-1, -1], edge[0])
+
+
+def test_render_preview_writes_the_frame_at_the_tolerance(scene, tmp_path, capfd):
+    """`render --preview` writes the coarse frame, then over it the frame `render` writes; with
+    --steps it is a usage error naming --preview."""
+    from usdfog.cli import main
+    from usdfog.images import read_exr
+
+    stage, plain, preview = scene.source, tmp_path / "plain.exr", tmp_path / "preview.exr"
+    assert main(["render", str(stage), "-o", str(plain), "--resolution", f"{W}x{H}"]) == 0
+    assert main(["render", str(stage), "-o", str(preview), "--resolution", f"{W}x{H}", "--preview"]) == 0
+    err = capfd.readouterr().err
+    assert "wrote the coarse frame" in err and "wrote the full frame" in err
+    assert np.array_equal(read_exr(preview), read_exr(plain))
+    assert main(["render", str(stage), "-o", str(tmp_path / "x.exr"), "--preview", "--steps", "8"]) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("usdfog: error: ") and "--preview" in err[0]
+    assert not (tmp_path / "x.exr").exists()

@@ -93,7 +93,8 @@ def aov_channels(parts: FrameParts, scene: Scene) -> dict[str, np.ndarray]:
 def metadata(scene: Scene, stats: FrameStats | None, steps: int | None, width: int, height: int) -> dict:
     """The render's EXR header: how it was made, and the camera as Nuke reads it (worldToCamera,
     worldToNDC: row-vector matrices, so the transposes of usdfog's column-vector ones)."""
-    quadrature = stats.describe() if stats is not None else f"{steps} fixed steps"
+    quadrature = (stats.describe() if stats is not None else f"{steps} fixed steps" if steps is not None
+                  else "a coarse preview (render --preview), not the frame at the tolerance")
     data = {"usdfogVersion": __version__, "usdfogStage": printable(scene.source), "usdfogCamera": scene.camera.path,
             "usdfogTime": "Default" if scene.time is None else f"{scene.time:g}", "usdfogQuadrature": quadrature,
             "worldToCamera": np.linalg.inv(scene.camera.world_from_camera).T.astype(np.float32),

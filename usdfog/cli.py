@@ -26,7 +26,7 @@ from .patterns import OBJECTIVES, SCATTERING_MODELS
 from .blender import Settings as BlenderSettings
 from .camera import MAX_SIDE
 from .emitters import AREA_SAMPLES, DOME_SAMPLES
-from .render import DEFAULT_TOLERANCE, RenderOptions
+from .render import DEFAULT_TOLERANCE, PREVIEW_STRIDE, RenderOptions
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Make a USD shot's fog and lights look like a reference image.")
@@ -148,6 +148,9 @@ def render(
                                               "emitter with its own shadow map (benchmarks/results/area_lights.md).")] = AREA_SAMPLES,
     dome_samples: Annotated[int, typer.Option(min=1, help="Directions a dome light is rendered as, each a distant "
                                               "emitter with its own shadow map.")] = DOME_SAMPLES,
+    preview: Annotated[bool, typer.Option("--preview", help="Progressive: write a coarse frame (a ray per "
+                                          f"{PREVIEW_STRIDE} x {PREVIEW_STRIDE} pixels) at once, then the frame at "
+                                          "--tolerance over it; the time of each on stderr.")] = False,
 ):
     """Render STAGE's fog and lights with usdfog's ray caster."""
     from . import aovs as frames
@@ -161,6 +164,8 @@ def render(
         raise typer.BadParameter("give --steps or --tolerance, not both", param_hint="--tolerance")
     if aovs and (steps is not None or output.suffix.lower() != ".exr"):
         raise typer.BadParameter("--aovs writes .exr with the quadrature to a tolerance (no --steps)", param_hint="--aovs")
+    if preview and (steps is not None or aovs):
+        raise typer.BadParameter("--preview refines to a tolerance, without --steps or --aovs", param_hint="--preview")
     check_output(output)
     started = time.perf_counter()
     scene = read_scene(stage, layers=layer, camera=camera, time=time_code)
@@ -172,6 +177,15 @@ def render(
     width, height = size or cam.default_resolution(scene.camera)
     options = RenderOptions(**({} if steps is None else {"steps": steps}), shadows=shadows, area_samples=area_samples,
                             dome_samples=dome_samples)
+    exr = output.suffix.lower() == ".exr"
+    if preview:
+        with Renderer(scene, width, height, options) as renderer:
+            for frame in renderer.progressive(DEFAULT_TOLERANCE if tolerance is None else tolerance):
+                write_image(output, frame.image, view=view,
+                            metadata=frames.metadata(scene, frame.stats, None, width, height) if exr else None)
+                _note(f"wrote the {frame.level} frame to {output} after {frame.seconds:.2f} s"
+                      + (f" ({frame.stats.describe()})" if frame.stats is not None else ""))
+        return
     with Renderer(scene, width, height, options) as renderer:
         result = frames.render_frame(renderer, steps=steps, tolerance=tolerance, aovs=aovs,
                                      progress=frames.Progress() if _Verbosity.level >= 0 else None)

@@ -48,6 +48,7 @@ _KINDS = {"sphere": 0, "distant": 1}
 LOBE_CELL, LOBE_DOME = 1.0, 2.0   # common.glsl's Light.lobe.w: an area light's cell, a dome's direction
 DEFAULT_TOLERANCE = 0.03    # display steps (of 255): the largest change the last doubling of the nodes may make
 TILE_PIXELS = 1 << 16       # pixels per dispatch of a frame render (bounded GPU buffers)
+PREVIEW_STRIDE = 4          # a progressive render's first frame: a ray per 4 x 4 pixels (`Renderer.progressive`)
 _LOOP_BUDGET = 60000        # loop iterations a frame dispatch may plan for, under LLVMPIPE_LOOP_LIMIT
 # scan.glsl's constants, passed to it as defines:
 _MAX_EDGES = 32             # shadow edges a ray keeps per light
@@ -285,6 +286,17 @@ def _atlas_cells(lights) -> list[tuple[int, int]]:
 
 class _EmitterLights(tuple):
     """A light table already in emitters (Renderer._emitted), passed between the public methods."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Refinement:
+    """One frame of `Renderer.progressive`: `level` "coarse" (a ray per block of pixels) or "full"
+    (the frame at the tolerance, with its `stats`), and the seconds since the render began."""
+
+    level: str
+    image: np.ndarray
+    seconds: float
+    stats: "FrameStats | None"
 
 
 def _tiles(width: int, height: int, tile_pixels: int) -> list[tuple[int, int, int, int]]:
@@ -590,6 +602,30 @@ class Renderer:
             quadrature, change = self.choose_quadrature(self.options.tolerance, lights, medium)
             return self.render_frame(quadrature, lights, medium, change=change, cull=self.options.tolerance).beauty
         return self.march_frame(lights, medium, steps)
+
+    def progressive(self, tolerance: float = DEFAULT_TOLERANCE, stride: int = PREVIEW_STRIDE):
+        """The frame at `tolerance` (display steps), coarse first: yields a `Refinement` per frame,
+        (1) a ray at the centre of every `stride` x `stride` block of pixels, by Quadrature()'s
+        panels at the maps' scan (no choice of nodes: a preview), each block filled with its ray's
+        value, then (2) the frame `render()` gives, bit-identical: the quadrature chosen for
+        `tolerance` and render_frame. A caller that stops iterating (an edit came) skips what is left.
+        """
+        started = time.perf_counter()
+        if stride > 1:
+            centres = lambda n: np.minimum(np.arange(-(-n // stride)) * stride + stride // 2, n - 1)
+            ys, xs = np.meshgrid(centres(self.height), centres(self.width), indexing="ij")   # a block's, or the edge's
+            pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+            coarse = dataclasses.replace(Quadrature(), scan=self.map_scan())
+            values = np.empty((len(pixels), 3), np.float32)
+            for k in range(0, len(pixels), TILE_PIXELS):
+                values[k:k + TILE_PIXELS] = self.render_frame_pixels(pixels[k:k + TILE_PIXELS], coarse, cull=tolerance)
+            blocks = values.reshape(xs.shape + (3,))
+            image = np.repeat(np.repeat(blocks, stride, axis=0), stride, axis=1)[:self.height, :self.width]
+            yield Refinement("coarse", np.ascontiguousarray(image), time.perf_counter() - started, None)
+        quadrature, change = self.choose_quadrature(tolerance)
+        image = self.render_frame(quadrature, change=change, cull=tolerance).beauty
+        yield Refinement("full", image, time.perf_counter() - started,
+                         dataclasses.replace(self.last_frame, tolerance=tolerance))
 
     def march_frame(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True,
                     steps: int | None = None, tile_pixels: int = TILE_PIXELS) -> np.ndarray:

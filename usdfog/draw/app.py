@@ -41,7 +41,7 @@ from starlette.staticfiles import StaticFiles
 
 from ..errors import UsdFogError
 from .session import Conflict, RequestError, Session
-from .worker import FINE, PREVIEW, GLProcess, Worker, png_bytes
+from .worker import GLProcess, Worker, png_bytes
 
 STATIC = pathlib.Path(__file__).parent / "static"
 PROGRESS_INTERVAL = 0.1      # seconds between fit progress events
@@ -137,23 +137,26 @@ class DrawServer:
             layers = [session.layer] if session.layer is not None and session.layer.exists() else []
             return session.stage, layers, session.scene.camera.path, session.size
 
-    def _render_scene(self, quality: str):
+    def _render_scene(self):
+        """The scene image, progressively (worker `_render_progressive`): the coarse frame as
+        `scene_preview`, then the frame at the default tolerance as `scene_fine`."""
         stage, layers, camera, size = self._scene_inputs()
+
+        def on_frame(level, png):
+            self.timings["scene_preview_s"] = round(time.perf_counter() - self.started, 3)
+            self._store("scene_preview", png)
         try:
-            if quality == "preview":
-                png = self.gl.call("render", stage, layers, camera, size, PREVIEW.steps, 0.5)
-            else:
-                png = self.gl.call("render", stage, layers, camera, size, FINE.steps, 1.0)
+            png = self.gl.call("render_progressive", stage, layers, camera, size, progress=on_frame)
         except UsdFogError as exc:
             self.render_error = f"usdfog: error: {_line(exc)}"
             self.publish("error", {"error": self.render_error})
             return
-        self.timings[f"scene_{quality}_s"] = round(time.perf_counter() - self.started, 3)
-        self._store(f"scene_{quality}", png)
+        if png is not None:
+            self.timings["scene_fine_s"] = round(time.perf_counter() - self.started, 3)
+            self._store("scene_fine", png)
 
     def start_renders(self):
-        self.worker.submit(self._render_scene, "preview")
-        self.worker.submit(self._render_scene, "fine")
+        self.worker.submit(self._render_scene)
 
     # -- fit (on the worker) -------------------------------------------------------------------------
 
@@ -185,17 +188,28 @@ class DrawServer:
             with self.lock:
                 self.fit.update(state="rendering", summary=summary, fit_seconds=round(fitted, 3))
             self.publish("fit", self.fit_json())
-            # The after image: a quick one to compare at once, then one as fine as the scene image.
+            # The after image as the scene image is made: the coarse frame to compare at once (the
+            # fit is done then), then the frame at the default tolerance.
             after = (stage, [out, *layers], camera, size)
             with self.lock:
                 if "scene_fine" in self.images:
                     self.images["before"] = self.images["scene_fine"]
-            self._store("after", self.gl.call("render", *after, PREVIEW.steps, 0.5))
-            with self.lock:
-                self.fit.update(state="done", seconds=round(time.perf_counter() - started, 3), layer=str(out))
-                self.timings["fit_s"] = round(fitted, 3)
-                self.timings["fit_to_after_preview_s"] = self.fit["seconds"]
+            shown = []
+
+            def on_frame(level, png):
+                self._store("after", png)
+                with self.lock:
+                    self.fit.update(state="done", seconds=round(time.perf_counter() - started, 3), layer=str(out))
+                    self.timings["fit_s"] = round(fitted, 3)
+                    self.timings["fit_to_after_preview_s"] = self.fit["seconds"]
+                self.publish("fit", self.fit_json())
+                shown.append(level)
+            png = self.gl.call("render_progressive", *after, progress=on_frame)
         except UsdFogError as exc:
+            if shown:     # the fit is done; only its finer after image failed
+                self.render_error = f"usdfog: error: {_line(exc)}"
+                self.publish("error", {"error": self.render_error})
+                return
             with self.lock:
                 self.fit.update(state="error", error=f"usdfog: error: {_line(exc)}")
             self.publish("fit", self.fit_json())
@@ -205,13 +219,9 @@ class DrawServer:
                 self.fit.update(state="error", error=f"usdfog: internal error: {type(exc).__name__}: {_line(exc)}")
             self.publish("fit", self.fit_json())
             return
-        self.publish("fit", self.fit_json())
-        try:
-            self._store("after", self.gl.call("render", *after, FINE.steps, 1.0))
+        if png is not None:
+            self._store("after", png)
             self.timings["fit_to_after_fine_s"] = round(time.perf_counter() - started, 3)
-        except UsdFogError as exc:
-            self.render_error = f"usdfog: error: {_line(exc)}"
-            self.publish("error", {"error": self.render_error})
 
     def fit_json(self) -> dict:
         with self.lock:

@@ -23,8 +23,6 @@ import numpy as np
 from .. import processes
 from ..render import RenderOptions
 
-PREVIEW = RenderOptions(steps=16)      # the first, quick scene image (rendered at half size)
-FINE = RenderOptions(steps=64)         # the finer one, and before and after a fit
 
 
 class Worker:
@@ -131,17 +129,25 @@ def _serve():
             send.send(("error", exc))
 
 
-def _render(stage, layers, camera, size, steps, scale, *, results, cancel) -> bytes:
-    """The stage (with `layers`) rendered at `size` times `scale`, display-encoded, as PNG bytes."""
+def _render_progressive(stage, layers, camera, size, *, results, cancel) -> bytes | None:
+    """The scene image and a fit's after image: the stage (with `layers`) at `size` as
+    `render --preview` renders it (Renderer.progressive): the coarse frame goes
+    back as progress ("coarse", PNG bytes) as soon as it is made, the frame at the default tolerance
+    is returned (None when `cancel` was set in between: the page no longer wants it)."""
     from ..images import display_encode
-    from ..render import Renderer
+    from ..render import DEFAULT_TOLERANCE, Renderer
     from ..usd.read import read_scene
 
     scene = read_scene(stage, layers=layers, camera=camera)
-    width, height = max(1, round(size[0] * scale)), max(1, round(size[1] * scale))
-    with Renderer(scene, width, height, RenderOptions(steps=steps)) as renderer:
-        linear = renderer.render()
-    return png_bytes(display_encode(linear))
+    with Renderer(scene, size[0], size[1], RenderOptions(tolerance=DEFAULT_TOLERANCE)) as renderer:
+        for frame in renderer.progressive(DEFAULT_TOLERANCE):
+            png = png_bytes(display_encode(frame.image))
+            if frame.level == "full":
+                return png
+            results.send(("progress", (frame.level, png)))
+            if cancel.is_set():
+                return None
+    return None
 
 
 def _fit(fields, *, results, cancel) -> dict:
@@ -156,7 +162,7 @@ def _fit(fields, *, results, cancel) -> dict:
     return run_fit(job_from_fields(fields), progress=progress).to_json()
 
 
-_TASKS = {"render": _render, "fit": _fit}
+_TASKS = {"render_progressive": _render_progressive, "fit": _fit}
 
 
 def png_bytes(display: np.ndarray) -> bytes:
