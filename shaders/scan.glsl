@@ -318,12 +318,16 @@ int scan_edges(int i, vec3 o, vec3 d, Nodes q, float ua, float ub, out float v0)
         int undecided = 0;
         uint ends_lit0 = 0u, ends_lit1 = 0u;   // bit c: the lookup at undecided cell c's end says lit
         ScanPoint pg = p0;
-        for (int g = 0; g < (stretch_test(p0, p1, r, LEAST_COARSE) >= 0.0 ? 0 : BLOCK2); ++g) {
+        // (each loop's count decided once, before it: a loop's condition is evaluated at every
+        // iteration)
+        int groups = stretch_test(p0, p1, r, LEAST_COARSE) >= 0.0 ? 0 : BLOCK2;
+        for (int g = 0; g < groups; ++g) {
             float ug = u0 + float(g * BLOCK) * cell;
             STAT(0)
             ScanPoint ph = g == BLOCK2 - 1 ? p1 : point_at(turn_by(pg.cs, turn_group), ug + float(BLOCK) * cell, r);
             ScanPoint pk = pg;
-            for (int k = 0; k < (stretch_test(pg, ph, r, LEAST_GROUP) >= 0.0 ? 0 : BLOCK); ++k) {
+            int cells = stretch_test(pg, ph, r, LEAST_GROUP) >= 0.0 ? 0 : BLOCK;
+            for (int k = 0; k < cells; ++k) {
                 STAT(1)
                 ScanPoint pl = k == BLOCK - 1 ? ph : point_at(turn_by(pk.cs, turn1), ug + float(k + 1) * cell, r);
                 if (stretch_test(pk, pl, r, LEAST_CELL) < 0.0) {
