@@ -48,6 +48,7 @@ _KINDS = {"sphere": 0, "distant": 1}
 LOBE_CELL, LOBE_DOME = 1.0, 2.0   # common.glsl's Light.lobe.w: an area light's cell, a dome's direction
 DEFAULT_TOLERANCE = 0.03    # display steps (of 255): the largest change the last doubling of the nodes may make
 TILE_PIXELS = 1 << 16       # pixels per dispatch of a frame render (bounded GPU buffers)
+PREVIEW_STRIDE = 4          # a progressive render's first frame: a ray per 4 x 4 pixels (`Renderer.progressive`)
 _LOOP_BUDGET = 60000        # loop iterations a frame dispatch may plan for, under LLVMPIPE_LOOP_LIMIT
 # scan.glsl's constants, passed to it as defines:
 _MAX_EDGES = 32             # shadow edges a ray keeps per light
@@ -141,8 +142,8 @@ class Quadrature:
     |---|---|
     | panels   | Gauss-Legendre panels across the ray's span in the fog; a lit interval gets at least one |
     | order    | Gauss-Legendre nodes per panel (2, 3, 4 or 6) |
-    | scan     | visibility samples across the span, for lights that something shadows |
-    | halvings | bisection steps per shadow edge found by the scan (to 1/2^halvings of a scan cell) |
+    | scan     | cells of the visibility scan across the span, for lights that something shadows: it finds the shadow maps' visibility exactly whatever their number (scan.glsl), which sets only how much is decided at once |
+    | halvings | bisection steps per shadow edge of the coarse scan of a dome's directions (`COARSE_SCAN`, to 1/2^halvings of a cell) |
     """
 
     panels: int = 1
@@ -157,18 +158,35 @@ class Quadrature:
             raise ValueError(f"panels must be at least 1, scan a multiple of {BLOCK * BLOCK2}, halvings at least 0")
 
 
-    def loop_iterations(self, scanned: bool) -> int:
+    def loop_iterations(self, scanned: bool, walk: int = 0) -> int:
         """An upper bound on frame.glsl's loop iterations per light (the Gauss-Legendre loop counted
         as if not unrolled): its panels, and for a light whose visibility is scanned scan.glsl's
-        walk (a step per cell, group or coarse group) and halvings."""
+        stretches (a step per coarse group, group and cell) and, with `walk` (the exact scan's steps
+        per cell, `walk_steps`), a walk of every cell, else the coarse scan's cells and halvings."""
         panels = 16 * self.panels + (_MAX_EDGES // 2 + 1 if scanned else 1)
         work = panels * (self.order + 1) + 1
-        walk = self.scan + self.scan // BLOCK + self.scan // (BLOCK * BLOCK2) + 1
-        return work + (walk + _MAX_EDGES * (self.halvings + 1) + 1 if scanned else 0)
+        if not scanned:
+            return work
+        if walk:
+            return work + self.scan // (BLOCK * BLOCK2) + self.scan // BLOCK + self.scan * (1 + walk) + _MAX_EDGES + 1
+        return work + self.scan + _MAX_EDGES * (self.halvings + 1) + 1
 
     def describe(self) -> str:
         return (f"Gauss-Legendre {self.panels} panels x {self.order} nodes, "
-                f"visibility scan {self.scan} + {self.halvings} halvings per edge")
+                f"visibility scan {self.scan} cells (exact to the shadow maps' texels)")
+
+
+def walk_steps(kind: int, scan: int, shadow_size: int) -> int:
+    """The most texels one cell of scan.glsl's exact scan crosses: its steps per walk. A sphere
+    light's cell subtends at most pi / scan (the scan goes in the angle seen from the light), and a
+    cube face's gnomonic map stretches an angle by at most 3 (radially at a corner), of which
+    3 / sqrt(2) along one axis: at most 2.12 pi / scan * shadow_size / 2 texel lines of each axis,
+    one more for each of the three faces it can touch, and one to start. A distant light's cell is at
+    most the scene's diameter / scan long, and its map's texels 1.01 of the scene's diameter /
+    shadow_size wide: at most shadow_size / scan + 1 lines of each axis."""
+    if kind == _KINDS["sphere"]:
+        return math.ceil(2.12 * math.pi * shadow_size / scan) + 7
+    return 2 * math.ceil(shadow_size / scan) + 3
 
 
 # A dome's direction stands for a cell of 4 pi / 64 sr: its shadow in the fog is blurred over that
@@ -244,7 +262,7 @@ class LightPath:
 
     def defines(self) -> dict[str, int]:
         return {"LIGHT_KIND": self.kind, "SCAN": int(self.scan), "SHAPING": int(self.shaping),
-                "IN_FOG": int(self.in_fog), "CLOSED": int(self.closed)}
+                "IN_FOG": int(self.in_fog), "CLOSED": int(self.closed), "EXACT": int(self.scan and not self.coarse)}
 
     def name(self) -> str:
         return "closed form" if self.closed else "visibility scan" if self.scan else "quadrature"
@@ -268,6 +286,17 @@ def _atlas_cells(lights) -> list[tuple[int, int]]:
 
 class _EmitterLights(tuple):
     """A light table already in emitters (Renderer._emitted), passed between the public methods."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Refinement:
+    """One frame of `Renderer.progressive`: `level` "coarse" (a ray per block of pixels) or "full"
+    (the frame at the tolerance, with its `stats`), and the seconds since the render began."""
+
+    level: str
+    image: np.ndarray
+    seconds: float
+    stats: "FrameStats | None"
 
 
 def _tiles(width: int, height: int, tile_pixels: int) -> list[tuple[int, int, int, int]]:
@@ -329,6 +358,7 @@ class Renderer:
         self._pixel_buffer = None
         self._pixels = np.zeros((0, 2), dtype=np.int32)
         self._out_buffer = None
+        self._scratch = [None, None]   # scan.glsl's scratch buffers: edges, undecided cells
         self._indirect = None          # usdfog/indirect's model of this scene, made on first need
         self._indirect_fields = None   # (key, SSBO) of the last values' fields
         self._core_tables = None       # the cores' tables (SSBO) of the last render
@@ -428,12 +458,11 @@ class Renderer:
         still look it up). Measured once, on the first frame render."""
         medium = self._gpu.medium
         lights = self._gpu.lights
-        self._blocks = self._keep(self.ctx.texture((1, 1), 2, dtype="f4"))
-        self._blocks2_row = 0
+        self._bounds, self._bound_levels, self._bounds_width = self._keep(self.ctx.buffer(reserve=8)), 1, 8
         if not self._shadowed or medium is None:
             return [False] * len(lights)
-        self._resources.remove(self._blocks)
-        self._blocks.release()
+        self._resources.remove(self._bounds)
+        self._bounds.release()
         n = self._shadow_size
         rows = self._atlas_rows
         atlas = np.frombuffer(self._atlas.read(), dtype=np.float32).reshape(n * rows, 6 * n)
@@ -460,35 +489,9 @@ class Renderer:
         edges = np.minimum(np.arange(m + 1) * block, n) / n * 2 - 1        # block edges in s
         corners = [(edges[:-1], edges[:-1]), (edges[1:], edges[:-1]), (edges[:-1], edges[1:]), (edges[1:], edges[1:]),
                    ((edges[:-1] + edges[1:]) / 2, (edges[:-1] + edges[1:]) / 2)]
-        # frame.glsl's scan: per BLOCK x BLOCK texels of a sphere light's face, the nearest and the
-        # farthest occluder over the block and its 8 neighbours in the face (a ray segment whose ends
-        # fall within one block of each other stays inside them: the cube's faces are gnomonic).
-        nb = -(-n // BLOCK)
-        nb2 = -(-nb // BLOCK2)
-        bounds = np.zeros((nb * rows, 6 * nb, 2), dtype=np.float32)
-        bounds2 = np.zeros((nb2 * rows, 6 * nb2, 2), dtype=np.float32)
-
-        def dilate(lo_b, hi_b, size):
-            lo_p = np.pad(lo_b, ((1, 1), (0, 0), (1, 1)), mode="edge")
-            hi_p = np.pad(hi_b, ((1, 1), (0, 0), (1, 1)), mode="edge")
-            lo_d = np.min([lo_p[1 + a:1 + a + size, :, 1 + c:1 + c + size] for a in (-1, 0, 1) for c in (-1, 0, 1)], axis=0)
-            hi_d = np.max([hi_p[1 + a:1 + a + size, :, 1 + c:1 + c + size] for a in (-1, 0, 1) for c in (-1, 0, 1)], axis=0)
-            return lo_d.reshape(size, 6 * size), hi_d.reshape(size, 6 * size)
         big = np.finfo(np.float32).max
         shadowed = []
         for i, (light, (row, column)) in enumerate(zip(lights, self._cells)):
-            if light.kind == "sphere":
-                faces_v = np.full((nb * BLOCK, 6, nb * BLOCK), big, dtype=np.float32)
-                faces_v[:n, :, :n] = atlas[row * n:(row + 1) * n].reshape(n, 6, n)
-                blocks = faces_v.reshape(nb, BLOCK, 6, nb, BLOCK)
-                lo_b, hi_b = blocks.min(axis=(1, 4)), blocks.max(axis=(1, 4))       # (v, face, u)
-                bounds[row * nb:(row + 1) * nb, :, 0], bounds[row * nb:(row + 1) * nb, :, 1] = dilate(lo_b, hi_b, nb)
-                lo_2 = np.full((nb2 * BLOCK2, 6, nb2 * BLOCK2), big, dtype=np.float32)
-                hi_2 = np.full((nb2 * BLOCK2, 6, nb2 * BLOCK2), big, dtype=np.float32)
-                lo_2[:nb, :, :nb], hi_2[:nb, :, :nb] = lo_b, hi_b
-                lo_2 = lo_2.reshape(nb2, BLOCK2, 6, nb2, BLOCK2).min(axis=(1, 4))
-                hi_2 = hi_2.reshape(nb2, BLOCK2, 6, nb2, BLOCK2).max(axis=(1, 4))
-                bounds2[row * nb2:(row + 1) * nb2, :, 0], bounds2[row * nb2:(row + 1) * nb2, :, 1] = dilate(lo_2, hi_2, nb2)
             count = 6 if light.kind == "sphere" else 1
             first = column * n
             maps = atlas[row * n:(row + 1) * n, first:first + count * n].reshape(n, count, n)   # (v, face, u); clear: FLT_MAX
@@ -513,14 +516,45 @@ class Renderer:
                         leave = exits(origins, np.broadcast_to(light.axis, origins.shape))
                     farthest[f] = np.maximum(farthest[f], leave.reshape(m, m))
             shadowed.append(bool((nearest < farthest * 1.01 + 1e-6 * self._radius).any()))
-        # One texture, the coarse blocks below the fine ones: scan.glsl reads either with one lookup.
-        stacked = np.zeros((nb * rows + nb2 * rows, 6 * nb, 2), dtype=np.float32)
-        stacked[:nb * rows] = bounds
-        stacked[nb * rows:, :6 * nb2] = bounds2
-        self._blocks2_row = nb * rows
-        self._blocks = self._keep(self.ctx.texture((6 * nb, len(stacked)), 2, stacked.tobytes(), dtype="f4"))
-        self._blocks.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self._bounds, self._bound_levels, self._bounds_width = self._bounds_buffer(atlas, n)
         return shadowed
+
+    def _bounds_buffer(self, atlas: np.ndarray, n: int):
+        """scan.glsl's `Bounds`: levels m = 0, 1, ... of a pyramid over the whole atlas, where level m
+        holds, per block of 2^(m+1) x 2^(m+1) texels, the nearest and the farthest occluder distance
+        over the 2 x 2 blocks from it on (a box of texels narrower than a block lies in the 2 x 2
+        blocks from its corner's: one lookup; that decided the street's cells as four lookups of
+        single blocks did, in 0.8x the time), up to blocks of 2^L >= n texels (a stretch's image
+        within one face spans fewer than n texels a side). The atlas is padded to whole blocks of
+        the coarsest level with the clear value (FLT_MAX: no occluder), so that every level covers
+        all of it. The levels lie side by side in a grid of the padded atlas's width, level m from
+        column width - width / 2^m on, stored in tiles of 8 x 8 (2 x 2 neighbours are then mostly one
+        cache line: on llvmpipe a lookup that misses the cache costs several that do not). Returns
+        the buffer, L and the grid's width."""
+        levels = max(1, (n - 1).bit_length())
+        unit = max(1 << levels, 16)
+        rows, columns = atlas.shape
+        big = np.finfo(np.float32).max
+        lo = np.full((-(-rows // unit) * unit, -(-columns // unit) * unit), big, np.float32)
+        lo[:rows, :columns] = atlas
+        hi = lo
+        width = lo.shape[1]
+        packed = np.zeros((lo.shape[0] // 2, width, 2), np.float32)
+        for m in range(levels):
+            h, w = lo.shape[0] // 2, lo.shape[1] // 2
+            lo = lo.reshape(h, 2, w, 2).min(axis=(1, 3))
+            hi = hi.reshape(h, 2, w, 2).max(axis=(1, 3))
+            first = width - (width >> m)
+            # each block's entry: the 2 x 2 blocks from it on (one lookup for a box's 2 x 2 blocks)
+            lo_p = np.pad(lo, ((0, 1), (0, 1)), constant_values=big)
+            hi_p = np.pad(hi, ((0, 1), (0, 1)), constant_values=big)
+            packed[:h, first:first + w, 0] = np.minimum(np.minimum(lo_p[:-1, :-1], lo_p[1:, :-1]),
+                                                        np.minimum(lo_p[:-1, 1:], lo_p[1:, 1:]))
+            packed[:h, first:first + w, 1] = np.maximum(np.maximum(hi_p[:-1, :-1], hi_p[1:, :-1]),
+                                                        np.maximum(hi_p[:-1, 1:], hi_p[1:, 1:]))
+        tiled = packed.reshape(packed.shape[0] // 8, 8, width // 8, 8, 2).transpose(0, 2, 1, 3, 4)
+        buffer = self._keep(self.ctx.buffer(np.ascontiguousarray(tiled).tobytes()))
+        return buffer, levels, width
 
     def _distant_frame(self, light: Light) -> tuple[np.ndarray, float]:
         """World -> (u, v, depth) for a distant light's orthographic shadow map, and its half width."""
@@ -568,6 +602,30 @@ class Renderer:
             quadrature, change = self.choose_quadrature(self.options.tolerance, lights, medium)
             return self.render_frame(quadrature, lights, medium, change=change, cull=self.options.tolerance).beauty
         return self.march_frame(lights, medium, steps)
+
+    def progressive(self, tolerance: float = DEFAULT_TOLERANCE, stride: int = PREVIEW_STRIDE):
+        """The frame at `tolerance` (display steps), coarse first: yields a `Refinement` per frame,
+        (1) a ray at the centre of every `stride` x `stride` block of pixels, by Quadrature()'s
+        panels at the maps' scan (no choice of nodes: a preview), each block filled with its ray's
+        value, then (2) the frame `render()` gives, bit-identical: the quadrature chosen for
+        `tolerance` and render_frame. A caller that stops iterating (an edit came) skips what is left.
+        """
+        started = time.perf_counter()
+        if stride > 1:
+            centres = lambda n: np.minimum(np.arange(-(-n // stride)) * stride + stride // 2, n - 1)
+            ys, xs = np.meshgrid(centres(self.height), centres(self.width), indexing="ij")   # a block's, or the edge's
+            pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+            coarse = dataclasses.replace(Quadrature(), scan=self.map_scan())
+            values = np.empty((len(pixels), 3), np.float32)
+            for k in range(0, len(pixels), TILE_PIXELS):
+                values[k:k + TILE_PIXELS] = self.render_frame_pixels(pixels[k:k + TILE_PIXELS], coarse, cull=tolerance)
+            blocks = values.reshape(xs.shape + (3,))
+            image = np.repeat(np.repeat(blocks, stride, axis=0), stride, axis=1)[:self.height, :self.width]
+            yield Refinement("coarse", np.ascontiguousarray(image), time.perf_counter() - started, None)
+        quadrature, change = self.choose_quadrature(tolerance)
+        image = self.render_frame(quadrature, change=change, cull=tolerance).beauty
+        yield Refinement("full", image, time.perf_counter() - started,
+                         dataclasses.replace(self.last_frame, tolerance=tolerance))
 
     def march_frame(self, lights: tuple[Light, ...] | None = None, medium: Medium | None | bool = True,
                     steps: int | None = None, tile_pixels: int = TILE_PIXELS) -> np.ndarray:
@@ -656,11 +714,12 @@ class Renderer:
         return quadrature, change
 
     def map_scan(self) -> int:
-        """The visibility scan that resolves the shadow maps: samples no farther apart than two
-        texels at a face's centre (2 / shadow_size radians each) across the widest span, pi, as a
-        power of two (at least BLOCK * BLOCK2). A shadow thinner than that is below what the map
-        itself resolves reliably; the scan's other error, where edges are, is the halvings'."""
-        need = math.pi / (4.0 / self._shadow_size)
+        """The visibility scan's cells: one per eight texels at a face's centre (2 / shadow_size
+        radians each) across the widest span, pi, as a power of two (at least BLOCK * BLOCK2). The
+        scan finds the maps' visibility exactly at any count (scan.glsl): the count only trades
+        stretches decided at once against texels walked, and on the street 128 to 512 cells took
+        the same time, 1024 (two texels a cell) 1.3x that."""
+        need = math.pi / (16.0 / self._shadow_size)
         return max(BLOCK * BLOCK2, 1 << math.ceil(math.log2(need)))
 
     def render_frame_pixels(self, pixels: np.ndarray, quadrature: Quadrature, lights=None, medium=True,
@@ -766,7 +825,7 @@ class Renderer:
         most = (_AOV_RECORD_LIMIT - 1) // 2 if aovs else len(paths)
         batches = []
         for path in dict.fromkeys(p for i, p in enumerate(paths) if i not in culled):
-            cost = path.quadrature(quadrature).loop_iterations(path.scan) + (CLOSED_FORM_LOOPS if path.closed else 0)
+            cost = self._light_cost(path, quadrature)
             if cost >= limit:
                 raise RenderError(f"{self._gpu.source}: {quadrature.describe()} needs {cost} loop iterations "
                                   f"per light, over llvmpipe's {LLVMPIPE_LOOP_LIMIT}; use a larger tolerance")
@@ -775,11 +834,22 @@ class Renderer:
             batches += [(path, members[k:k + per_batch]) for k in range(0, len(members), per_batch)]
         return batches
 
+    def _light_cost(self, path: LightPath, quadrature: Quadrature) -> int:
+        """frame.glsl's loop iterations per light of this path at most (llvmpipe's limit counts them)."""
+        return (path.quadrature(quadrature).loop_iterations(path.scan, self._walk(path, quadrature))
+                + (CLOSED_FORM_LOOPS if path.closed else 0))
+
+    def _walk(self, path: LightPath, quadrature: Quadrature) -> int:
+        """scan.glsl's steps per walk for this light's batches (0: no walk, the coarse scan or none)."""
+        if not path.scan or path.coarse:
+            return 0
+        return walk_steps(path.kind, path.quadrature(quadrature).scan, self._shadow_size)
+
     def _frame_program(self, quadrature: Quadrature, aovs: bool, path: LightPath):
         key = (quadrature.order, aovs, tuple(sorted(path.defines().items())))   # the program is its defines
         if key not in self._frame_programs:
             defines = {"ORDER": quadrature.order, **path.defines(), "MAX_EDGES": _MAX_EDGES,
-                       "BLOCK_SHIFT": BLOCK_SHIFT, "BLOCK2_SHIFT": BLOCK2_SHIFT, **({"AOVS": 1} if aovs else {})}
+                       "BOUND_LEVELS": self._bound_levels, "BLOCK_SHIFT": BLOCK_SHIFT, "BLOCK2_SHIFT": BLOCK2_SHIFT, **({"AOVS": 1} if aovs else {})}
             self._frame_programs[key] = self._keep(gl.compute(self.ctx, "frame.glsl", defines))
         return self._frame_programs[key]
 
@@ -812,7 +882,8 @@ class Renderer:
         order = [i for _, members in batches for i in members]
         self._lights_buffer.write(self._light_table(lights)[order or [0]].tobytes())
         self._bind()
-        self._blocks.use(3)
+        self._bounds.bind_to_storage_buffer(4)
+        self._ensure_edges(count)
         begin = 0
         for path, members in batches:
             program = self._frame_program(quadrature, aovs, path)
@@ -821,8 +892,8 @@ class Renderer:
             _set(program, "panels", quadrature.panels)
             _set(program, "scan", path.quadrature(quadrature).scan)
             _set(program, "halvings", path.quadrature(quadrature).halvings)
-            _set(program, "shadow_blocks", 3)
-            _set(program, "blocks2_row", self._blocks2_row)
+            _set(program, "bounds_width", self._bounds_width)
+            _set(program, "walk", self._walk(path, quadrature))
             program["pixel_count"] = count
             end = begin + len(members)
             _set(program, "light_begin", begin)
@@ -1102,6 +1173,18 @@ class Renderer:
         self._gbuffer[0].use(0)
         self._gbuffer[1].use(1)
         self._atlas.use(2)
+
+    def _ensure_edges(self, count: int):
+        """scan.glsl's scratch buffers, bound: the edges (MAX_EDGES floats per pixel of a dispatch)
+        and the undecided cells of a coarse group (BLOCK * BLOCK2 pairs of floats per pixel)."""
+        for k, per_pixel in enumerate((_MAX_EDGES * 4, BLOCK * BLOCK2 * 8)):
+            size = max(1, count) * per_pixel
+            if self._scratch[k] is None or self._scratch[k].size < size:
+                if self._scratch[k] is not None:
+                    self._resources.remove(self._scratch[k])
+                    self._scratch[k].release()
+                self._scratch[k] = self._keep(self.ctx.buffer(reserve=size))
+            self._scratch[k].bind_to_storage_buffer(5 + k)
 
     def _ensure_buffers(self, count: int, floats_per_pixel: int) -> bool:
         """Grow the pixel and output buffers when a dispatch needs more (they are reused); True when
