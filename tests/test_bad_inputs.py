@@ -240,14 +240,15 @@ class Case:
     code: int
     names: tuple[str, ...] = ()
     unprivileged: bool = False   # run as `nobody` in a subprocess (root reads files whatever their mode)
+    env: Callable[[Path], dict] | None = None     # environment variables the case sets, from its directory
 
 
 CASES: list[Case] = []
 
 
-def case(id: str, build, code: int, *names: str, unprivileged: bool = False):
+def case(id: str, build, code: int, *names: str, unprivileged: bool = False, env=None):
     assert id not in {c.id for c in CASES}, id
-    CASES.append(Case(id, build, code, names, unprivileged))
+    CASES.append(Case(id, build, code, names, unprivileged, env))
 
 
 def files(d: Path, spec: dict):
@@ -1044,7 +1045,7 @@ for name, args, code, names, more in [
     ("out-equals-into", ["--out", "main.usda", "--into", "main.usda"], OUTPUT, ("main.usda",),
      {"main.usda": '#usda 1.0\n(\n    subLayers = [@./shot.usda@]\n)\n'}),
     ("into-missing", ["--into", "main.usda"], INPUT, ("main.usda",), {}),
-    ("into-is-the-stage", ["--into", "shot.usda"], INPUT, ("shot.usda",), {}),
+    ("into-is-the-stage", ["--into", "shot.usda"], OUTPUT, ("shot.usda",), {}),
     ("into-not-composing", ["--into", "main.usda"], INPUT, ("main.usda",), {"main.usda": GOOD_LAYER}),
     ("into-read-only", ["--into", "main.usda"], OUTPUT, ("main.usda",),
      {"main.usda": lambda p: (p.write_text('#usda 1.0\n(\n    subLayers = [@./shot.usda@]\n)\n'), p.chmod(0o444))}),
@@ -1058,6 +1059,82 @@ for name, args, code, names, more in [
         files(d, {**FIT_READY, **more})
         return ["fit", d / "shot.usda", *FIT_FAST, *[a if a.startswith("--") else d / a for a in args]]
     case(f"fit-{name}", build, code, *names)
+
+# --- limits on what sizes memory or time (usdfog/limits.py) ----------------------------------------
+
+for name, args in [("samples-huge", ("--samples", "100000000")), ("samples-beyond-int32", ("--samples", "3000000000")),
+                   ("rings-huge", ("--rings", "100000"))]:
+    add_case(name, USAGE, args[0], kind="glow", args=args)
+add_case("glow-too-many-points", USAGE, "--samples", "4096", kind="glow", args=("--rings", "64", "--samples", "128"))
+add_case("name-trailing-newline", SCENE, "--name", args=("--name", "ok\n"))
+case("remove-name-trailing-newline", lambda d: (files(d, {"shot.usda": shot(root=settings())}),
+                                                ["pattern", "remove", d / "shot.usda", "fog1\n"])[-1], SCENE, "fog1")
+
+
+def many_patterns(count: int, samples: int = 4) -> str:
+    return "".join(pattern(f"fog{k}", samples=f"uniform int usdfog:pattern:samples = {samples}") for k in range(count))
+
+
+for command in ("list", "fit"):
+    stage_case(f"pattern-samples-huge-{command}", shot(root=settings(pattern(samples="uniform int usdfog:pattern:samples "
+                                                                              "= 100000000"))),
+               SCENE, "/UsdFogFit/fog1.usdfog:pattern:samples", "1024", command=command,
+               more={"target.png": lambda p: image(p, "good")})
+    stage_case(f"pattern-rings-huge-{command}", shot(root=settings(pattern(
+        kind='uniform token usdfog:pattern:kind = "glow"', rings="uniform int usdfog:pattern:rings = 100000"))),
+        SCENE, "/UsdFogFit/fog1.usdfog:pattern:rings", command=command, more={"target.png": lambda p: image(p, "good")})
+stage_case("pattern-glow-too-many-points", shot(root=settings(pattern(
+    kind='uniform token usdfog:pattern:kind = "glow"', rings="uniform int usdfog:pattern:rings = 64",
+    samples="uniform int usdfog:pattern:samples = 128"))), SCENE, "/UsdFogFit/fog1", "8192", command="list")
+stage_case("patterns-too-many", shot(root=settings(many_patterns(257))), SCENE, "/UsdFogFit", "257", command="fit",
+           more={"target.png": lambda p: image(p, "good")})
+stage_case("patterns-too-many-points", shot(root=settings(many_patterns(17, 1024))), SCENE, "/UsdFogFit", "17408",
+           command="list")
+stage_case("add-to-a-full-stage", shot(root=settings(many_patterns(256))), SCENE, "/UsdFogFit", "257", command="add")
+option_case("fit-target-padding-huge", lambda d: ["fit", d / "shot.usda", "--target", d / "plate.%0999999999d.exr",
+                                                  "--frames", "1-3", *FIT_FAST], USAGE, "--target", "999999999",
+            text=shot(root=settings()))
+option_case("fit-target-padding-hashes", lambda d: ["fit", d / "shot.usda", "--target", d / ("plate." + "#" * 33 + ".exr"),
+                                                    "--frames", "1-3", *FIT_FAST], USAGE, "--target", "33 digits",
+            text=shot(root=settings()))
+stage_case("settings-target-padding-huge", shot(root=settings(target="asset usdfog:fit:target = @./p.%0999999999d.png@")),
+           SCENE, "/UsdFogFit.usdfog:fit:target", command="fit", extra=("--frames", "1-3"))
+
+# --- every path read as a file: regular, and text that decodes ----------------------------------
+
+stage_case("sublayer-fifo", with_header(shot(), "subLayers = [@./sub.usda@]"), INPUT, "sub.usda", "shot.usda",
+           command="inspect", more={"sub.usda": lambda p: os.mkfifo(p)})
+stage_case("reference-fifo", shot(geometry='    def Xform "Prop" (\n        references = @./prop.usda@\n    )\n    {\n    }\n'),
+           INPUT, "prop.usda", command="render", more={"prop.usda": lambda p: os.mkfifo(p)})
+stage_case("sublayer-of-a-layer-fifo", shot(), INPUT, "deep.usda", command="render",
+           extra=("--layer", lambda d: d / "extra.usda"),
+           more={"extra.usda": '#usda 1.0\n(\n    subLayers = [@./deep.usda@]\n)\n', "deep.usda": lambda p: os.mkfifo(p)})
+BAD_CONFIG = b"ocio_profile_version: 2\nroles:\n  default: raw\ncolorspaces:\n  - !<ColorSpace>\n    name: r\xffaw\n"
+for name, content in [("fifo", lambda p: os.mkfifo(p)), ("not-utf8", BAD_CONFIG), ("directory", lambda p: p.mkdir()),
+                      ("missing", None)]:
+    def build(d, content=content):
+        files(d, {"shot.usda": shot(), **({"cfg.ocio": content} if content is not None else {})})
+        return ["--ocio-config", d / "cfg.ocio", *render_argv(d)]
+    case(f"ocio-config-{name}", build, INPUT, "OCIO config", "cfg.ocio", "--ocio-config")
+case("ocio-env-fifo", lambda d: (files(d, {"shot.usda": shot(), "cfg.ocio": lambda p: os.mkfifo(p)}), render_argv(d))[-1],
+     INPUT, "OCIO config", "cfg.ocio", "$OCIO", env=lambda d: {"OCIO": d / "cfg.ocio"})
+case("ocio-env-not-utf8-fit", lambda d: (files(d, {**FIT_READY, "cfg.ocio": BAD_CONFIG}),
+                                         ["fit", d / "shot.usda", *FIT_FAST])[-1],
+     INPUT, "OCIO config", "cfg.ocio", "$OCIO", env=lambda d: {"OCIO": d / "cfg.ocio"})
+
+# --- lock files that cannot be used ----------------------------------------------------------------
+
+add_case("lock-file-a-directory", OUTPUT, ".patterns.usda.usdfog-lock", "a directory",
+         more={".patterns.usda.usdfog-lock/keep": "x"})
+add_case("lock-file-a-symlink", OUTPUT, ".patterns.usda.usdfog-lock", "symbolic link",
+         more={".patterns.usda.usdfog-lock": lambda p: os.symlink("elsewhere", p)})
+add_case("lock-file-a-symlink-loop", OUTPUT, ".patterns.usda.usdfog-lock",
+         more={".patterns.usda.usdfog-lock": lambda p: os.symlink(p.name, p)})
+case("into-lock-file-a-directory", lambda d: (files(d, {**FIT_READY, "main.usda": '#usda 1.0\n(\n    subLayers = [@./shot.usda@]\n)\n',
+                                                        ".main.usda.usdfog-lock/keep": "x"}),
+                                              ["fit", d / "shot.usda", *FIT_FAST, "--into", d / "main.usda"])[-1],
+     OUTPUT, ".main.usda.usdfog-lock")
+
 
 # -- the runner ------------------------------------------------------------------------------------
 
@@ -1094,8 +1171,10 @@ def case_dir():
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
-def test_bad_input(case: Case, case_dir: Path, capfd):
+def test_bad_input(case: Case, case_dir: Path, capfd, monkeypatch):
     argv = [str(a) for a in case.build(case_dir)]
+    for key, value in (case.env(case_dir) if case.env else {}).items():
+        monkeypatch.setenv(key, str(value))
     before = snapshot(case_dir)
     capfd.readouterr()
     if case.unprivileged:

@@ -5,6 +5,7 @@ with targets rendered from known values, small enough that a fit takes about a s
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pathlib
@@ -12,6 +13,7 @@ import pty
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -75,11 +77,14 @@ def _shots(templates, folder: pathlib.Path, count: int, options: dict) -> list[d
 
 
 def _broken(folder: pathlib.Path) -> list[dict]:
-    """Two shots broken in different ways: a stage that is not there (exit 3), and an example stage
-    without its fit.usda, so without patterns (exit 4)."""
-    bare = folder / "bare"
+    """Two shots broken in different ways: a stage that is not USD (exit 3; a stage that is not
+    there is refused with the manifest, before any cluster), and an example stage without its
+    fit.usda, so without patterns (exit 4)."""
+    bare, gone = folder / "bare", folder / "gone"
     bare.mkdir()
+    gone.mkdir()
     shutil.copyfile(REPO / "examples/street_lamps/street_lamps.usda", bare / "street_lamps.usda")
+    (gone / "street_lamps.usda").write_bytes(b"\x00 not a stage")
     return [{"stage": "gone/street_lamps.usda"}, {"stage": "bare/street_lamps.usda", **FAST}]
 
 
@@ -110,7 +115,7 @@ def _check_eight(folder: pathlib.Path, entries: list[dict], results: list[dict])
             assert pathlib.Path(result["output"]).is_file() and result["status"] == "converged"
             assert result["objective"]["final"] < result["objective"]["initial"]
     gone, bare = by_line[len(entries) - 1], by_line[len(entries)]
-    assert gone["exit_code"] == 3 and gone["error"] == f"{folder / 'gone/street_lamps.usda'}: no such stage file"
+    assert gone["exit_code"] == 3 and gone["error"].startswith(f"{folder / 'gone/street_lamps.usda'}: not a readable USD file")
     assert bare["exit_code"] == 4 and "no control patterns" in bare["error"]
 
 
@@ -152,9 +157,17 @@ def test_a_bad_manifest_is_refused_whole_before_anything_runs(tmp_path, capsys, 
     assert not results.exists()       # opened after the manifest is read, before the cluster starts
 
 
+def _stage(path: pathlib.Path) -> pathlib.Path:
+    """A stage file that is there (what the manifest's checks before the cluster need)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("#usda 1.0\n")
+    return path
+
+
 def test_other_refusals(tmp_path, capsys):
     code, _, err = run(capsys, "batch", tmp_path / "none.jsonl")
     assert code == 3 and err == f"usdfog: error: {tmp_path}/none.jsonl: no such manifest file\n"
+    _stage(tmp_path / "a.usda")
     manifest = _manifest(tmp_path / "shots.jsonl", [{"stage": "a.usda"}])
     code, _, err = run(capsys, "batch", manifest, "--workers", 2, "--scheduler", "tcp://127.0.0.1:1")
     assert code == 2 and "--workers: a cluster at --scheduler has the workers it has" in err
@@ -169,7 +182,185 @@ def test_other_refusals(tmp_path, capsys):
     assert code == 5 and err == f"usdfog: error: --results {results}: another usdfog batch is writing it\n"
 
 
+# -- across the manifest's shots: nothing one shot writes is another's, checked before any cluster ----
+
+def _show(folder: pathlib.Path) -> dict[str, pathlib.Path]:
+    """Two shots' files as a show has them: s1 with its stage and the layer its fit writes, s2 with
+    its stage (which sublayers s2/base.usda), a hand-made patterns layer and a shot it fits into."""
+    files = {"s1": _stage(folder / "s1/street_lamps.usda"), "s1 fit": folder / "s1/fit.usda",
+             "s2 base": _stage(folder / "s2/base.usda"), "s2 patterns": folder / "s2/fit.usda",
+             "s2 shot": folder / "s2/shot.usda"}
+    files["s2"] = folder / "s2/foggy_pier.usda"
+    files["s2"].write_text('#usda 1.0\n(\n    subLayers = [@./base.usda@]\n)\n')
+    files["s2 patterns"].write_text("#usda 1.0\n# the patterns, drawn by hand\n")
+    files["s2 shot"].write_text('#usda 1.0\n(\n    subLayers = [@./foggy_pier.usda@]\n)\n')
+    return files
+
+
+def _snapshot(folder: pathlib.Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("entries, results, code, line", [
+    # an output that is another shot's input: the issue's shot 2 lost its hand-made patterns layer
+    ([{"stage": "s1/street_lamps.usda", "out": "s2/fit.usda"}, {"stage": "s2/foggy_pier.usda", "layers": ["s2/fit.usda"]}],
+     None, 2, 'shots.jsonl:2: reads {d}/s2/fit.usda (a layer it names), which line 1 writes (its "out"); usdfog '
+              'never overwrites an input'),
+    ([{"stage": "s2/foggy_pier.usda", "layers": ["s2/fit.usda"]}, {"stage": "s1/street_lamps.usda", "out": "s2/fit.usda"}],
+     None, 2, 'shots.jsonl:2: writes {d}/s2/fit.usda (its "out"), which line 1 reads (a layer it names); usdfog '
+              'never overwrites an input'),
+    # ... one its stage composes without the manifest naming it
+    ([{"stage": "s1/street_lamps.usda", "out": "s2/base.usda"}, {"stage": "s2/foggy_pier.usda"}],
+     None, 2, 'shots.jsonl:2: reads {d}/s2/base.usda (a layer its stage composes), which line 1 writes (its "out")'),
+    # ... the stage of another, edited as an --into shot
+    ([{"stage": "s1/street_lamps.usda", "into": "s2/foggy_pier.usda"}, {"stage": "s2/foggy_pier.usda"}],
+     None, 2, 'shots.jsonl:2: reads {d}/s2/foggy_pier.usda (its stage), which line 1 writes (its "into" shot)'),
+    # two shots writing one file: the layer (as before), a report, an out that is another's --into shot
+    ([{"stage": "s1/street_lamps.usda", "report": "r"}, {"stage": "s2/foggy_pier.usda", "report": "r"}],
+     None, 2, "shots.jsonl:2: writes {d}/r/contact_sheet.png (its report's contact_sheet.png), which line 1 writes too"),
+    ([{"stage": "s1/street_lamps.usda", "into": "s2/shot.usda"}, {"stage": "s2/foggy_pier.usda", "out": "s2/shot.usda"}],
+     None, 2, 'shots.jsonl:2: writes {d}/s2/shot.usda (its "out"), which line 1 writes too (its "into" shot)'),
+    # a stage that is not there: refused with the manifest (README), not after a cluster started
+    ([{"stage": "s1/street_lamps.usda"}, {"stage": "s3/gone.usda"}],
+     None, 2, 'shots.jsonl:2: field "stage": {d}/s3/gone.usda: no such stage file'),
+    # the results file: an input appended to, an --into shot or a shot's layer (which the layer's rename
+    # would have replaced, its lines going to an unlinked file)
+    ([{"stage": "s2/foggy_pier.usda", "layers": ["s2/fit.usda"]}], "s2/fit.usda", 5,
+     "--results {d}/s2/fit.usda: line 1 of the manifest reads it (a layer it names); the results file must be a "
+     "file of its own"),
+    ([{"stage": "s2/foggy_pier.usda", "into": "s2/shot.usda"}], "s2/shot.usda", 5,
+     '--results {d}/s2/shot.usda: line 1 of the manifest writes it (its "into" shot)'),
+    ([{"stage": "s1/street_lamps.usda", "out": "s1/fit.usda"}], "s1/fit.usda", 5,
+     '--results {d}/s1/fit.usda: line 1 of the manifest writes it (its "out")'),
+    ([{"stage": "s1/street_lamps.usda"}], "s1/street_lamps.usda", 5,
+     "--results {d}/s1/street_lamps.usda: line 1 of the manifest reads it (its stage)"),
+])
+def test_a_file_two_shots_share_is_refused_before_any_cluster(tmp_path, capsys, entries, results, code, line):
+    """Every shot's inputs and outputs against every other's and the results file, before anything
+    runs: one line naming both shots (or the results file and the shot) and the file; every file
+    as it was, no results file made, no lock left."""
+    _show(tmp_path)
+    manifest = _manifest(tmp_path / "shots.jsonl", entries)
+    before = _snapshot(tmp_path)
+    extra = ["--resume", "--results", tmp_path / results] if results else []
+    code_, out, err = run(capsys, "batch", manifest, *extra)
+    assert (code_, out) == (code, "")
+    assert err.count("\n") == 1 and err.startswith("usdfog: error: "), err
+    expected = line.format(d=tmp_path)
+    assert expected in err, (expected, err)
+    if not expected.startswith("--results"):
+        assert err.startswith(f"usdfog: error: {tmp_path}/{expected.split(':')[0]}:"), err
+    assert _snapshot(tmp_path) == before
+    assert sorted(p.name for p in tmp_path.rglob(".*")) == []      # no lock, no temporary file
+
+
+def test_shots_may_fit_into_one_shot_and_read_one_target(tmp_path):
+    """What two shots may share: the --into shot (each edit is made under its lock) and inputs."""
+    _show(tmp_path)
+    manifest = _manifest(tmp_path / "shots.jsonl", [
+        {"stage": "s1/street_lamps.usda", "into": "s2/shot.usda", "out": "s2/one.usda", "target": "plate.exr"},
+        {"stage": "s2/foggy_pier.usda", "into": "s2/shot.usda", "out": "s2/two.usda", "target": "plate.exr",
+         "layers": ["s2/fit.usda"]}])
+    assert [shot.line for shot in read_manifest(manifest)] == [1, 2]
+
+
+def test_a_manifest_that_cannot_be_read_safely_is_refused(tmp_path, capsys):
+    """A FIFO (its reader would block), a line nested deeper than the JSON limit (Python's parser
+    recurses: exit 1 once), NaN (not JSON), TOML nested too deep, a results file that is a FIFO."""
+    os.mkfifo(tmp_path / "fifo.jsonl")
+    code, out, err = run(capsys, "batch", tmp_path / "fifo.jsonl")
+    assert (code, out) == (3, "") and err == (f"usdfog: error: {tmp_path}/fifo.jsonl: is not a regular file (a "
+                                               "manifest file must be one)\n")
+    for name, text, problem in [
+        ("deep.jsonl", '{"stage": ' + "[" * 100000 + "\n", "shots.jsonl:1: nested deeper than 32 levels"),
+        ("deep2.jsonl", '{"stage": "a.usda", "layers": ' + "[" * 40 + "]" * 40 + "}\n",
+         "shots.jsonl:1: nested deeper than 32 levels"),
+        ("nan.jsonl", '{"stage": "a.usda", "time": NaN}\n', "shots.jsonl:1: NaN is not JSON (a number must be finite)"),
+        ("deep.toml", "[[shot]]\nstage = " + "[" * 100000 + "\n", "shots.toml: not TOML"),
+        ("deep2.toml", '[[shot]]\nstage = "a.usda"\nlayers = ' + "[" * 40 + "]" * 40 + "\n",
+         "shots.toml: nested deeper than 32 levels"),
+    ]:
+        manifest = tmp_path / f"shots{pathlib.Path(name).suffix}"
+        manifest.write_text(text)
+        code, out, err = run(capsys, "batch", manifest)
+        assert (code, out) == (2, ""), (name, err)
+        assert err.count("\n") == 1 and err.startswith(f"usdfog: error: {tmp_path}/{problem}"), (name, err)
+    _stage(tmp_path / "a.usda")
+    manifest = _manifest(tmp_path / "shots.jsonl", [{"stage": "a.usda"}])
+    os.mkfifo(tmp_path / "results.jsonl")
+    code, out, err = run(capsys, "batch", manifest, "--results", tmp_path / "results.jsonl")
+    assert (code, out) == (5, "") and err == f"usdfog: error: --results {tmp_path}/results.jsonl: is not a regular file\n"
+
+
+class _Answering:
+    """A TCP server on 127.0.0.1 that is not Dask: `reply(connection)` for each connection."""
+
+    def __init__(self, reply):
+        self.socket = socket.create_server(("127.0.0.1", 0))
+        self.address = f"tcp://127.0.0.1:{self.socket.getsockname()[1]}"
+        self.connections, self.reply = [], reply
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self):
+        while True:
+            try:
+                connection, _ = self.socket.accept()
+            except OSError:
+                return
+            self.connections.append(connection)
+            threading.Thread(target=self._one, args=(connection,), daemon=True).start()
+
+    def _one(self, connection):
+        with contextlib.suppress(OSError):
+            self.reply(connection)
+
+    def close(self):
+        self.socket.close()
+        for connection in self.connections:
+            connection.close()
+
+
+@pytest.mark.parametrize("name, reply, why", [
+    ("an HTTP server answering 400", lambda c: (c.recv(4096), c.sendall(b"HTTP/1.1 400 Bad Request\r\n"
+                                                                           b"Content-Length: 0\r\n\r\n")),
+     "cannot connect (MemoryError: "),
+    ("64 bytes of 0xff", lambda c: c.sendall(b"\xff" * 64), "cannot connect (ValueError: "),
+    ("a port that accepts and never speaks", lambda c: None, "no Dask scheduler answered in 2 s"),
+])
+def test_a_scheduler_address_where_no_dask_answers_exits_9(tmp_path, capsys, name, reply, why):
+    """Whatever answers at --scheduler, the batch ends with exit 9 within Dask's connect timeout
+    (distributed.comm.timeouts.connect, here 2 s; at most usdfog.limits.CONNECT_TIMEOUT)."""
+    _stage(tmp_path / "a.usda")
+    manifest = _manifest(tmp_path / "shots.jsonl", [{"stage": "a.usda"}])
+    peer = _Answering(reply)
+    try:
+        with dask.config.set({"distributed.comm.timeouts.connect": "2s"}):
+            code, out, err = run(capsys, "batch", manifest, "--scheduler", peer.address)
+    finally:
+        peer.close()
+    assert (code, out) == (9, ""), err
+    assert err.startswith(f"usdfog: error: --scheduler {peer.address}: {why}") and err.count("\n") == 1, err
+
+
+def test_a_scheduler_address_of_a_web_server_exits_9(tmp_path, capsys):
+    """`python3 -m http.server` at --scheduler (it held a batch for good)."""
+    _stage(tmp_path / "a.usda")
+    manifest = _manifest(tmp_path / "shots.jsonl", [{"stage": "a.usda"}])
+    web = subprocess.Popen([sys.executable, "-m", "http.server", "0", "--bind", "127.0.0.1"], cwd=tmp_path,
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        port = re.search(r"port (\d+)", web.stdout.readline()).group(1)
+        with dask.config.set({"distributed.comm.timeouts.connect": "2s"}):
+            code, out, err = run(capsys, "batch", manifest, "--scheduler", f"tcp://127.0.0.1:{port}")
+    finally:
+        web.kill()
+        web.wait()
+    assert (code, out) == (9, "") and err.startswith(f"usdfog: error: --scheduler tcp://127.0.0.1:{port}: "), err
+    assert err.count("\n") == 1
+
+
 def test_a_cluster_that_cannot_be_used_exits_9(tmp_path, capsys):
+    _stage(tmp_path / "a.usda")
     manifest = _manifest(tmp_path / "shots.jsonl", [{"stage": "a.usda"}])
     with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):   # nothing listens on port 1
         code, _, err = run(capsys, "batch", manifest, "--scheduler", "tcp://127.0.0.1:1")
@@ -186,13 +377,14 @@ def test_a_cluster_that_cannot_be_used_exits_9(tmp_path, capsys):
 
 def test_a_toml_manifest_names_its_shots_by_their_lines_with_paths_from_its_folder(tmp_path):
     manifest = tmp_path / "show" / "shots.toml"
-    manifest.parent.mkdir()
+    _stage(tmp_path / "show/sh010/shot.usda")
+    absolute = _stage(tmp_path / "abs/sh020.usda")
     manifest.write_text('# the show\n[[shot]]\nstage = "sh010/shot.usda"\nlayers = ["sh010/fit.usda"]\n\n'
-                        '[[shot]]\nstage = "/abs/sh020.usda"\nout = "../out/sh020.fogfit.usda"\nsteps = 64\n')
+                        f'[[shot]]\nstage = "{absolute}"\nout = "../out/sh020.fogfit.usda"\nsteps = 64\n')
     first, second = read_manifest(manifest)
     assert (first.line, second.line) == (2, 6)
     assert first.job.stage == tmp_path / "show/sh010/shot.usda" and first.job.layers == (tmp_path / "show/sh010/fit.usda",)
-    assert second.job.stage == pathlib.Path("/abs/sh020.usda") and second.job.out == tmp_path / "out/sh020.fogfit.usda"
+    assert second.job.stage == absolute and second.job.out == tmp_path / "out/sh020.fogfit.usda"
     assert second.job.trials.steps == 64
 
 

@@ -37,7 +37,7 @@ def test_ocio_is_honoured_and_ocio_config_overrides_it(tmp_path, capsys, monkeyp
     assert code == 2 and "'Nope' is not a view of the display 'Studio Monitor'" in err
     monkeypatch.setenv("OCIO", str(tmp_path / "missing.ocio"))
     code, _, err = run(capsys, *RENDER, "-o", tmp_path / "y.png")
-    assert code == 3 and err.startswith(f"usdfog: error: OCIO config {tmp_path / 'missing.ocio'} ($OCIO): cannot be read")
+    assert code == 3 and err == f"usdfog: error: OCIO config {tmp_path / 'missing.ocio'} ($OCIO): no such OCIO config file\n"
     code, _, err = run(capsys, "--ocio-config", "ocio://cg-config-latest", *RENDER, "-o", tmp_path / "z.png")
     assert code == 0, err
     assert np.array_equal(_pixels(tmp_path / "z.png"), _pixels(tmp_path / "builtin.png"))

@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import queue
+import re
 import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import urllib.error
@@ -66,15 +69,18 @@ def snapshot(directory: Path) -> dict[str, str]:
 
 
 class Server:
-    """`serve` in a subprocess; its first stdout line is the page's URL."""
+    """`serve` in a subprocess; its first stdout line is the page's URL. `browser`: a command that
+    stands for the user's browser ($BROWSER, which Python's webbrowser runs with the URL)."""
 
-    def __init__(self, stage: Path, layer: Path, log: Path):
+    def __init__(self, stage: Path, layer: Path, log: Path, browser: str | None = None):
         code = ("import sys; from pathlib import Path; from usdfog.draw import serve; "
-                "sys.exit(serve(Path(sys.argv[1]), layer=Path(sys.argv[2]), port=0, open_browser=False))")
+                "sys.exit(serve(Path(sys.argv[1]), layer=Path(sys.argv[2]), port=0, open_browser=sys.argv[3] == '1'))")
+        self.log_path = log
         self.log = open(log, "w")
         self.started = time.perf_counter()
-        self.proc = subprocess.Popen([sys.executable, "-c", code, str(stage), str(layer)], stdout=subprocess.PIPE,
-                                     stderr=self.log, text=True)
+        env = {**os.environ, **({"BROWSER": browser} if browser else {})}
+        self.proc = subprocess.Popen([sys.executable, "-c", code, str(stage), str(layer), "1" if browser else "0"],
+                                     stdout=subprocess.PIPE, stderr=self.log, text=True, env=env)
         lines: queue.Queue = queue.Queue()
         threading.Thread(target=lambda: lines.put(self.proc.stdout.readline()), daemon=True).start()
         try:
@@ -88,9 +94,11 @@ class Server:
         self.host = parts.netloc
         self.token = urllib.parse.parse_qs(parts.query)["token"][0]
 
-    def request(self, method: str, path: str, body=None, *, token: str | None = "header", host: str | None = None):
+    def request(self, method: str, path: str, body=None, *, token: str | None = "header", host: str | None = None,
+                headers: dict | None = None, data: bytes | None = None, full: bool = False):
+        """(status, JSON or bytes) of one request; `full`: (status, body, response headers)."""
         url = self.base + path
-        headers = {}
+        headers = dict(headers or {})
         if token == "header":
             headers["Authorization"] = f"Bearer {self.token}"
         elif token == "query":
@@ -99,17 +107,18 @@ class Server:
             headers["Authorization"] = f"Bearer {token}"
         if host is not None:
             headers["Host"] = host
-        data = None
         if body is not None:
             data = json.dumps(body).encode()
+        if data is not None:
             headers["Content-Type"] = "application/json"
         req = urllib.request.Request(url, data=data, method=method, headers=headers)
         try:
             with urllib.request.urlopen(req, timeout=30) as response:
-                raw, status, kind = response.read(), response.status, response.headers.get("Content-Type", "")
+                raw, status, got = response.read(), response.status, response.headers
         except urllib.error.HTTPError as exc:
-            raw, status, kind = exc.read(), exc.code, exc.headers.get("Content-Type", "")
-        return status, (json.loads(raw) if "json" in kind else raw)
+            raw, status, got = exc.read(), exc.code, exc.headers
+        decoded = json.loads(raw) if "json" in got.get("Content-Type", "") else raw
+        return (status, decoded, got) if full else (status, decoded)
 
     def close(self) -> int:
         """Ctrl-C, as a user stops it; its exit status."""
@@ -254,6 +263,8 @@ def test_page_draw_save_fit_compare(server, tmp_path, capsys):
             page.wait_for_function("window.usdfog && window.usdfog.ready && window.usdfog.timings.firstScene > 0",
                                    timeout=30000)
             first_preview_ms = page.evaluate("window.usdfog.timings.firstScene")
+            # The token has left the address bar (the page's cookie lets it in from here on).
+            assert page.url == server.base + "/" and page.evaluate("document.cookie") == "", page.url
             page.screenshot(path=str(shots / "1-opened.png"))
             state = page.evaluate("window.usdfog.state")
             scale = state["target"]["size"][0] / state["scene"]["size"][0]
@@ -389,10 +400,185 @@ def test_the_gl_process_ends_with_the_server_and_never_holds_its_output(tmp_path
         assert [" ".join(c.cmdline()[1:3]) for c in children] == ["-m usdfog.draw.worker"]
         time.sleep(1.0)                   # the scene image is rendering in the GL process
         draw.send_signal(signum)
-        draw.communicate(timeout=60)      # both pipes at their end: nothing else holds them
+        _, err = draw.communicate(timeout=60)      # both pipes at their end: nothing else holds them
     finally:
         draw.kill()
         draw.wait()
     assert draw.returncode == (130 if signum == signal.SIGINT else -signal.SIGKILL)
     assert _ended(children, timeout=30) == []
+    left = list(Path(tempfile.gettempdir()).glob(f"usdfog-draw-{draw.pid}-*"))
+    if signum == signal.SIGINT:
+        # Its one line and nothing else (no resource tracker's warning after it), its directory gone.
+        assert err == (f"usdfog: drawing on {stage} (Save writes {layer}); Ctrl-C to stop\n"
+                       "usdfog: interrupted (SIGINT)\n"), err
+        assert left == []
+        return
+    # Killed outright, it could not remove its temporary directory: the next `usdfog draw` does.
+    assert len(left) == 1 and left[0].is_dir()
+    again = subprocess.Popen([sys.executable, "-m", "usdfog", "draw", str(stage), "--layer", str(layer), "--no-browser"],
+                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert again.stdout.readline().startswith("http://127.0.0.1:")
+        assert not left[0].exists()
+        again.send_signal(signal.SIGINT)
+        again.communicate(timeout=60)
+    finally:
+        again.kill()
+        again.wait()
 
+
+
+# -- limits, bodies that cannot be taken, and the session left whole -----------------------------------
+
+FOG = {"kind": "fog", "scene": [[10, 70], [60, 40]], "target": [[50, 350], [300, 200]]}
+
+
+def _raw(server, method, path, data: bytes, **kwargs):
+    return server.request(method, path, data=data, **kwargs)
+
+
+def test_requests_beyond_the_limits_are_refused_and_leave_the_session_whole(server, capsys):
+    """What held the session lock for minutes, kept a draft that broke every later state, or ended in
+    a 500 with a traceback on the server's stderr (issue 20): each is a 400 or 413 with one line, the
+    CLI's where the CLI has the same option, and the session answers as before."""
+    stage, layer = str(server.stage), str(server.layer)
+    add = ["pattern", "add", stage, "--layer", layer]
+    for extra, argv in [
+        ({"samples": 100000000}, ["fog", "--samples", "100000000"]),
+        ({"samples": 3000000}, ["fog", "--samples", "3000000"]),
+        ({"samples": 9223372036854775808}, ["fog", "--samples", "9223372036854775808"]),
+        ({"kind": "glow", "rings": 100000, "samples": 100000}, ["glow", "--rings", "100000", "--samples", "100000"]),
+        ({"kind": "glow", "rings": 64, "samples": 128}, ["glow", "--rings", "64", "--samples", "128"]),
+        ({"name": "ok\n"}, ["fog", "--name", "ok\n"]),
+    ]:
+        body = {**FOG, **extra}
+        status, answer = server.request("POST", "/api/patterns", body)
+        assert status == 400, (extra, answer)
+        points = [f"{p[0]:g},{p[1]:g}" for p in (body["scene"], body["target"]) for p in [p[0], p[1]]]
+        cli_argv = [*add[:3], argv[0], "--scene", ":".join(points[:2]), "--target", ":".join(points[2:]),
+                    *add[3:], *argv[1:]]
+        assert answer["error"] == cli_error(capsys, cli_argv), extra
+    for data, status, said in [
+        (json.dumps({**FOG, "samples": 1e308}).encode(), 400, "--samples: Input should be less than or equal to 1024"),
+        (json.dumps(FOG)[:-1].encode() + b', "samples": NaN}', 400, "request body: NaN is not JSON"),
+        (json.dumps(FOG)[:-1].encode() + b', "samples": 1e400}', 400, "--samples: Input should be a valid integer"),
+        (b"[" * 100000, 400, "request body: nested deeper than 32 levels"),
+        (json.dumps({**FOG, "name": json.loads("[" * 900 + "]" * 900)}).encode(), 400,
+         "request body: nested deeper than 32 levels"),
+        (b" " * (1 << 20) + b"{}", 413, "request body: larger than 1048576 bytes"),
+        (b"\xff\xfe{}", 400, "request body: not UTF-8 text"),
+    ]:
+        got, answer = _raw(server, "POST", "/api/patterns", data)
+        assert got == status and answer["error"].startswith(f"usdfog: error: {said}"), (data[:60], answer)
+    got, answer = _raw(server, "PUT", "/api/settings", b'{"a":' * 50000 + b"1" + b"}" * 50000)
+    assert got == 400 and answer["error"] == "usdfog: error: request body: nested deeper than 32 levels"
+    status, state = server.request("GET", "/api/state")
+    assert status == 200 and state["patterns"] == [] and state["limits"]["samples"] == 1024
+
+    # The stage's limits: sample points in all, then patterns.
+    for k in range(16):
+        assert server.request("POST", "/api/patterns", {**FOG, "samples": 1024})[0] == 201
+    status, answer = server.request("POST", "/api/patterns", {**FOG, "samples": 1})
+    assert status == 400 and answer["error"] == ("usdfog: error: /UsdFogFit: with this pattern, its patterns make "
+                                                 "16385 sample points in all: at most 16384")
+    assert server.request("DELETE", "/api/patterns/fog16")[0] == 200
+    for k in range(241):
+        assert server.request("POST", "/api/patterns", {**FOG, "samples": 4})[0] == 201
+    status, answer = server.request("POST", "/api/patterns", {**FOG, "samples": 4})
+    assert status == 400 and answer["error"] == ("usdfog: error: /UsdFogFit: with this pattern, 257 control "
+                                                 "patterns: at most 256")
+    status, state = server.request("GET", "/api/state")
+    assert status == 200 and len(state["patterns"]) == 256
+    assert server.close() == 0
+    said = server.log_path.read_text().splitlines()
+    assert len(said) == 1 and said[0].startswith("usdfog: drawing on "), said    # no traceback, nothing else
+
+
+def test_a_slow_save_does_not_hold_the_other_requests(server):
+    """Save writes the layer outside the session lock: the page's state is answered meanwhile, and
+    an edit made while it writes stays on the page (it is not saved yet)."""
+    for k in range(30):
+        assert server.request("POST", "/api/patterns", {**FOG, "name": f"p{k}"})[0] == 201
+    saved = {}
+    saving = threading.Thread(target=lambda: saved.update(answer=server.request("POST", "/api/save")))
+    saving.start()
+    answered_during = 0
+    while saving.is_alive():
+        status, state = server.request("GET", "/api/state")
+        assert status == 200
+        answered_during += saving.is_alive()
+    saving.join()
+    assert saved["answer"][0] == 200 and len(saved["answer"][1]["added"]) == 30
+    assert answered_during >= 1, "no state was answered while Save wrote"
+    state = server.request("GET", "/api/state")[1]
+    assert len(state["patterns"]) == 30 and all(p["saved"] for p in state["patterns"]) and not state["dirty"]
+
+
+# -- the token: never on a command line, never left in the address ------------------------------------
+
+RECORDER = """#!/bin/sh
+printf '%s\\n' "$@" >> "$(dirname "$0")/argv.txt"
+"""
+
+
+def test_the_browser_gets_a_one_time_code_in_a_private_file_and_the_page_a_cookie(tmp_path):
+    """The browser is opened with a file only this user can read (its command line, which every
+    local user can read in /proc, holds neither the token nor a code that still works); the file
+    leads to the page with a one-time code, which sets an HttpOnly, SameSite=Strict cookie and leaves
+    the address bar; changes need the page's own Origin."""
+    if not CHROMIUM.exists():
+        pytest.fail("no /usr/bin/chromium: `./run.sh test` installs it (apt-get install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    stage, layer = example(tmp_path / "shot")
+    recorder = tmp_path / "browser.sh"
+    recorder.write_text(RECORDER)
+    recorder.chmod(0o755)
+    server = Server(stage, layer, tmp_path / "server.log", browser=str(recorder))
+    try:
+        argv = tmp_path / "argv.txt"
+        deadline = time.monotonic() + 60
+        while not argv.exists():
+            assert time.monotonic() < deadline, "the browser was not opened"
+            time.sleep(0.05)
+        time.sleep(0.2)
+        opened = argv.read_text().splitlines()
+        assert len(opened) == 1 and opened[0].startswith("file:///"), opened
+        assert server.token not in opened[0] and "once" not in opened[0] and "token" not in opened[0]
+        page_file = Path(urllib.parse.urlsplit(opened[0]).path)
+        assert page_file.stat().st_mode & 0o777 == 0o600 and page_file.parent.stat().st_mode & 0o777 == 0o700
+        once = re.search(r"\?once=([A-Za-z0-9_-]+)", page_file.read_text()).group(1)
+
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+            try:
+                context = browser.new_context()
+                page = context.new_page()
+                page.goto(opened[0])
+                page.wait_for_function("window.usdfog && window.usdfog.ready", timeout=30000)
+                assert page.url == server.base + "/", page.url          # no code left in the address
+                assert page.evaluate("document.cookie") == ""             # HttpOnly
+                cookie = next(c for c in context.cookies() if c["name"] == f"usdfog-draw-{server.host.split(':')[1]}")
+                assert cookie["httpOnly"] and cookie["sameSite"] == "Strict"
+            finally:
+                browser.close()
+        jar = {"Cookie": f"{cookie['name']}={cookie['value']}"}
+        assert server.request("GET", f"/?once={once}", token=None)[0] == 403, "a spent code let a second one in"
+        assert server.request("GET", "/api/state", token=None, headers=jar)[0] == 200
+        assert server.request("GET", "/api/state", token=None, headers={"Cookie": f"{cookie['name']}=x"})[0] == 403
+        origin = {"Origin": server.base}
+        assert server.request("POST", "/api/patterns", FOG, token=None, headers={**jar, **origin})[0] == 201
+        for headers, why in [(jar, "a change by cookie without an Origin"),
+                             ({**jar, "Origin": "http://evil.example"}, "Origin 'http://evil.example': not this page"),
+                             ({**jar, **origin, "Sec-Fetch-Site": "cross-site"}, "Sec-Fetch-Site 'cross-site'")]:
+            status, answer = server.request("POST", "/api/patterns", FOG, token=None, headers=headers)
+            assert status == 403 and answer["error"].startswith(f"usdfog: error: {why}"), answer
+        status, answer = server.request("POST", "/api/save", headers={"Origin": "http://evil.example"})
+        assert status == 403, "the token does not let another site's page change anything"
+        assert server.request("POST", "/api/patterns", FOG)[0] == 201, "scripts: the token, no Origin"
+        status, _, headers = server.request("GET", "/", full=True, token="query")
+        assert status == 200 and headers["Referrer-Policy"] == "no-referrer"
+        assert re.fullmatch(rf"usdfog-draw-\d+=[A-Za-z0-9_-]+; HttpOnly; SameSite=Strict; Path=/", headers["Set-Cookie"])
+    finally:
+        server.close()
+    assert not page_file.parent.exists(), "the server's temporary directory is removed when it ends"

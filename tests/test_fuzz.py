@@ -28,3 +28,27 @@ def test_fuzzed_inputs_keep_the_error_contract(tmp_path):
     assert set(tally.by_code) <= fuzz.DOCUMENTED, tally.summary()["by_exit_code"]
     # The cases reach past the reader: some succeed, some fail in each way the contract knows.
     assert {0, 2, 3, 4} <= set(tally.by_code), tally.summary()["by_exit_code"]
+
+
+_spec = importlib.util.spec_from_file_location("usdfog_fuzz_surfaces", REPO / "benchmarks" / "fuzz_surfaces.py")
+surfaces = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = surfaces
+_spec.loader.exec_module(surfaces)
+
+
+def test_fuzzed_draw_requests_are_all_answered_by_the_contract(tmp_path):
+    """A seeded sample of benchmarks/fuzz_surfaces.py's draw requests (`--draw 10000` runs the long
+    one): every one answered with a documented status and one JSON error line, never a 500, and the
+    server's stderr clean at the end."""
+    tally = surfaces.fuzz_draw(200, derandomize=True, root=tmp_path)
+    assert tally.failures == [], json.dumps(tally.failures[:3], indent=1, default=str)
+    outcomes = set(tally.by_outcome)
+    assert {"200", "201", "400", "403", "404"} <= outcomes, tally.summary()["by_outcome"]
+
+
+def test_fuzzed_manifests_keep_the_error_contract(tmp_path):
+    """A seeded sample of the manifest fuzzer: every batch refused before any shot runs, or ended at
+    the cluster (exit 9), with one line and no file of the show changed."""
+    tally = surfaces.fuzz_manifests(100, derandomize=True, root=tmp_path)
+    assert tally.failures == [], json.dumps(tally.failures[:3], indent=1, default=str)
+    assert {"2", "9"} <= set(tally.by_outcome), tally.summary()["by_outcome"]

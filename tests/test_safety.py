@@ -127,3 +127,43 @@ def test_a_rerun_writes_the_same_layer_but_its_timing(case, tmp_path):
         return [l for l in (tmp_path / "fit.usda").read_text().splitlines() if not l.strip().startswith(timing)]
 
     assert layer_text() == layer_text()
+
+
+_EXPORTER = """
+import pathlib, sys
+from pxr import Sdf
+from usdfog.outputs import temporary_sibling
+layer = Sdf.Layer.CreateAnonymous(".usda")
+for i in range(300000):
+    Sdf.PrimSpec(layer, f"p{i}", Sdf.SpecifierDef, "Xform")
+tmp = temporary_sibling(pathlib.Path(sys.argv[1]))
+print(tmp, flush=True)
+layer.Export(str(tmp))
+"""
+
+
+def test_the_next_write_removes_what_usd_left_of_a_killed_write(tmp_path):
+    """SIGKILL while USD writes a layer to usdfog's temporary sibling leaves USD's own temporary file
+    beside it (TfSafeOutputFile: `.<stem>.usdfog-<pid>-<random>.<6 random>`, renamed over the sibling
+    when whole); the next write of that layer removes it with ours. A live process's are kept."""
+    out = tmp_path / "shot.fogfit.usda"
+    writer = subprocess.Popen([sys.executable, "-c", _EXPORTER, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        ours = pathlib.Path(writer.stdout.readline().strip()).name
+        deadline = time.monotonic() + 120
+        while not [p for p in tmp_path.iterdir() if p.name != ours]:     # USD's file, mid-write
+            assert writer.poll() is None and time.monotonic() < deadline, "USD wrote no temporary file of its own"
+            time.sleep(0.001)
+        writer.kill()
+    finally:
+        writer.kill()
+        writer.wait()
+    left = _temporaries(tmp_path)
+    usds = [name for name in left if name != ours]
+    assert ours in left and usds and all(n.startswith(ours.rsplit(".", 1)[0] + ".") for n in usds), left
+    alive = tmp_path / f".shot.fogfit.usdfog-{1}-abcdefgh.Zq12Xy"    # init's: a live process
+    alive.write_text("")
+    from usdfog.outputs import atomic_path
+    with atomic_path(out) as tmp:
+        pathlib.Path(tmp).write_text("#usda 1.0\n")
+    assert _temporaries(tmp_path) == [alive.name] and out.read_text() == "#usda 1.0\n"

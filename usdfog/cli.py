@@ -26,6 +26,7 @@ from .patterns import OBJECTIVES, SCATTERING_MODELS
 from .blender import Settings as BlenderSettings
 from .camera import MAX_SIDE
 from .emitters import AREA_SAMPLES, DOME_SAMPLES
+from .limits import MAX_PATTERN_POINTS, MAX_RINGS, MAX_SAMPLES, MAX_WORKERS, pattern_size
 from .render import DEFAULT_TOLERANCE, RenderOptions
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -261,10 +262,12 @@ def pattern_add(
     target: Annotated[str, typer.Option("--target", help="Target-image pixels: CX,CY:EX,EY or X0,Y0:X1,Y1.",
                                         show_default=False)],
     light: Annotated[Optional[str], typer.Option("--light", help="ray: the light prim the ray starts from.")] = None,
-    rings: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="glow: concentric circles "
-                                                 "(default: the schema's, 4).")] = None,
-    samples: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="Samples per circle (glow) or "
-                                                   "along the line (default: the schema's, 16).")] = None,
+    rings: Annotated[Optional[int], typer.Option(min=1, max=MAX_RINGS, show_default=False, help="glow: concentric "
+                                                 f"circles (default: the schema's, 4; at most {MAX_RINGS}).")] = None,
+    samples: Annotated[Optional[int], typer.Option(min=1, max=MAX_SAMPLES, show_default=False, help="Samples per "
+                                                   "circle (glow) or along the line (default: the schema's, 16; at "
+                                                   f"most {MAX_SAMPLES}, and {MAX_PATTERN_POINTS} in a glow's "
+                                                   "rings together).")] = None,
     weight: Annotated[Optional[float], typer.Option(min=0.0, callback=_finite, show_default=False,
                                                     help="Relative weight of the pattern's samples (default: the "
                                                     "schema's, 1).")] = None,
@@ -287,6 +290,10 @@ def pattern_add(
     side = coinciding(kind.value, scene_points, target_points)
     if side is not None:
         raise typer.BadParameter(f"{scene if side == 'scene' else target!r}: {NO_LENGTH}", param_hint=f"--{side}")
+    if rings is not None and samples is not None:
+        problem = pattern_size(kind.value, rings, samples)
+        if problem:
+            raise typer.BadParameter(problem, param_hint="--samples")
     path = add_pattern(stage, kind.value, scene_points, target_points, light=light, rings=rings, samples=samples,
                        weight=weight, name=name, layer=_pattern_layer(stage, layer, in_root))
     print(path)
@@ -488,8 +495,9 @@ def batch(
     manifest: Annotated[Path, typer.Argument(help="The shots: a .jsonl file (a JSON object per line) or a .toml "
                                              "file ([[shot]] tables), with fit's options as fields.",
                                              metavar="MANIFEST", show_default=False, readable=False)],
-    workers: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="Worker processes of the "
-                                                   "LocalCluster on this machine (default: the CPU count).")] = None,
+    workers: Annotated[Optional[int], typer.Option(min=1, max=MAX_WORKERS, show_default=False, help="Worker "
+                                                   "processes of the LocalCluster on this machine (default: the "
+                                                   f"CPU count; at most {MAX_WORKERS}).")] = None,
     scheduler: Annotated[Optional[str], typer.Option(help="Run on an existing Dask cluster: its scheduler's "
                                                      "address, tcp://HOST:PORT.")] = None,
     results: Annotated[Optional[Path], typer.Option("--results", readable=False, help="Append a JSON line per "

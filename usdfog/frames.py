@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import re
 
+from .limits import MAX_FRAMES, MAX_PADDING
+
 _TOKEN = re.compile(r"#+|%(0\d+)?d")
 _RANGE = re.compile(r"^(-?\d+)(?:-(-?\d+)(?:x(\d+))?)?$")
-MAX_FRAMES = 100_000
 
 
 def parse(spec: str) -> tuple[int, ...]:
@@ -42,10 +43,30 @@ def numbered(name: str) -> bool:
     return _TOKEN.search(name) is not None
 
 
+def _width(match: re.Match) -> int:
+    token = match.group(0)
+    if token.startswith("#"):
+        return len(token)
+    digits = (match.group(1) or "0").lstrip("0") or "0"
+    return int(digits) if len(digits) <= 9 else 10 ** 9     # int() refuses thousands of digits
+
+
+def padding_problem(name: str) -> str | None:
+    """What is wrong with the name's frame tokens, else None: a width above MAX_PADDING digits
+    (`%0999999999d` would make every name a gigabyte)."""
+    widest = max((_width(m) for m in _TOKEN.finditer(name)), default=0)
+    if widest > MAX_PADDING:
+        return f"a frame number padded to {widest} digits: at most {MAX_PADDING}"
+    return None
+
+
 def path_for(name: str, frame: int) -> str:
-    """`name` with every frame token replaced by `frame`."""
+    """`name` with every frame token replaced by `frame` (its width checked: padding_problem)."""
+    problem = padding_problem(name)
+    if problem:
+        raise ValueError(problem)
+
     def one(match: re.Match) -> str:
-        token = match.group(0)
-        width = len(token) if token.startswith("#") else int(match.group(1) or "0")
+        width = _width(match)
         return f"{frame:0{width}d}" if frame >= 0 else f"-{-frame:0{width}d}"
     return _TOKEN.sub(one, name)

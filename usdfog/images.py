@@ -85,12 +85,53 @@ def _config() -> ocio.Config:
     return _load(*config_source())
 
 
+MAX_CONFIG_BYTES = 16 << 20      # an OCIO config is YAML text: studio configs are tens of kilobytes
+
+
 @functools.cache
 def _load(name: str, where: str) -> ocio.Config:
+    """The config `name` (a file, or an ocio:// URI); a file goes through the checks every file
+    usdfog reads does (paths.check_file: a FIFO would block OCIO's reader) and must be UTF-8 text,
+    as YAML is (OCIO hands back names that are not as bytes Python cannot decode). What OCIO logs
+    while it reads goes into the error, not onto stderr."""
+    def refused(problem: str) -> InputError:
+        return InputError(f"OCIO config {name} ({where}): {' '.join(problem.split())[:200]}")
+
+    if not name.startswith("ocio://"):
+        try:
+            paths.check_file(paths.library_path(name), "OCIO config")
+        except InputError as exc:
+            raise refused(str(exc).split(": ", 1)[-1]) from None
+        except ValueError as exc:          # a file name that is not UTF-8
+            raise refused(f"cannot be read ({exc})".replace(f"{os.path.abspath(name)}: ", "")) from None
+        try:
+            with open(paths.library_path(name), "rb") as f:
+                data = f.read(MAX_CONFIG_BYTES + 1)
+        except OSError as exc:
+            raise refused(f"cannot be read ({exc.strerror})") from None
+        if len(data) > MAX_CONFIG_BYTES:
+            raise refused(f"is larger than {MAX_CONFIG_BYTES >> 20} MiB: not an OCIO config")
+        try:
+            data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise refused(f"not UTF-8 text (byte {exc.start}), as a config must be") from None
+    said: list[str] = []
+    # A Python logging function only while OCIO reads: one left installed is called back during the
+    # interpreter's teardown, which then never ends.
+    ocio.SetLoggingLevel(ocio.LOGGING_LEVEL_WARNING)
+    ocio.SetLoggingFunction(said.append)
     try:
-        return ocio.Config.CreateFromFile(name)
-    except (ocio.Exception, ocio.ExceptionMissingFile) as exc:
-        raise InputError(f"OCIO config {name} ({where}): cannot be read ({' '.join(str(exc).split())[:200]})") from None
+        return ocio.Config.CreateFromFile(name if name.startswith("ocio://") else paths.library_path(name))
+    except Exception as exc:       # OCIO's own exceptions, and what its bindings raise for bad text
+        raise refused(f"cannot be read ({' '.join([str(exc), *said][:2])})") from None
+    finally:
+        ocio.ResetToDefaultLoggingFunction()
+        ocio.SetLoggingLevel(ocio.LOGGING_LEVEL_NONE)
+
+
+# OCIO's own log (a config key it does not know) is no error of the job's, and a line of it on
+# stderr would break the one-line contract: _load folds what it says into its error.
+ocio.SetLoggingLevel(ocio.LOGGING_LEVEL_NONE)
 
 
 @functools.cache

@@ -18,7 +18,7 @@ import pathlib
 import time
 
 from . import frames, images
-from .errors import FieldError, InputError, OutputError, SceneError
+from .errors import FieldError, InputError, OutputError, SceneError, UsageError
 from .fit.evaluator import MODES, Evaluator, TrialOptions
 from .fit.optimize import METHODS
 from .fit.polish import POLISHES, PolishOptions, PolishResult, apply, polish
@@ -75,6 +75,8 @@ class FitJob:
             raise FieldError("polish", f"{self.polish!r} is not one of {', '.join(POLISHES)}")
         if self.polish is not None and self.frames:
             raise FieldError("polish", "polishes one frame (leave out frames)")
+        if self.target is not None and (problem := frames.padding_problem(os.fspath(self.target))):
+            raise FieldError("target", problem)
 
 
 OPTION_FIELDS = {"method": ("options", "method"), "max_evals": ("options", "max_evals"),
@@ -387,9 +389,13 @@ class _Fitted:
     target: object
 
 
-def _plates(job: FitJob, stage, name: str) -> list[_Frame]:
+def _plates(job: FitJob, stage, name: str, where: str) -> list[_Frame]:
     """The frames to fit and each one's target: one at the fit's time, or `job.frames` with the
-    target name's frame token filled in."""
+    target name's frame token filled in. `where`: what named the target (for messages)."""
+    problem = frames.padding_problem(name)
+    if problem:     # before any name is made: the limit is on memory
+        error = UsageError if where == "--target" else SceneError
+        raise error(f"{where} {name}: {problem}")
     if not job.frames:
         if frames.numbered(name):
             raise InputError(f"--target {name}: names a numbered sequence; give --frames to fit it")
@@ -423,7 +429,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
     name = str(job.target) if job.target else settings.target
     if name is None:
         raise InputError(f"{stage_path}: no target image: give --target or set it with `usdfog pattern settings`")
-    plates = _plates(job, stage, name)
+    plates = _plates(job, stage, name, "--target" if job.target else f"{settings.path}.usdfog:fit:target")
     for plate in plates:
         check_target_file(plate.path)
         inputs.setdefault(os.path.realpath(plate.path), "a target image")

@@ -13,17 +13,17 @@ whose process is gone.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import pathlib
 import re
+import shutil
 import tempfile
 
 import filelock
 
 from .errors import OutputError
 from .paths import library_path, utf8_name
-
-_OWNER = re.compile(r"\.usdfog-(\d+)-")
 
 
 def _alive(pid: int) -> bool:
@@ -40,16 +40,25 @@ def _prefix(path: pathlib.Path) -> str:
     return f".{utf8_name(path.stem)}.usdfog-"
 
 
+def _stale_names(path: pathlib.Path) -> re.Pattern:
+    """The names of `path`'s temporary siblings: ours, `.<stem>.usdfog-<pid>-<random><suffix>`,
+    and USD's own of those, which its writer makes beside the file it writes and renames over it
+    (TfSafeOutputFile: the name without its suffix, a dot and 6 random characters): `.<stem>.usdfog-
+    <pid>-<random>.<random>`. Group 1 is the pid."""
+    stem, suffix = re.escape(_prefix(path)), re.escape(utf8_name(path.suffix))
+    return re.compile(rf"{stem}(\d+)-[A-Za-z0-9_]+(?:{suffix}|\.[A-Za-z0-9_]+)")
+
+
 def clean_stale(path: pathlib.Path):
-    """Remove temporary siblings of `path` left by processes that no longer run."""
-    prefix, suffix = _prefix(path), utf8_name(path.suffix)
+    """Remove temporary siblings of `path` (ours and USD's: _stale_names) left by processes that
+    no longer run."""
+    names = _stale_names(path)
     with contextlib.suppress(OSError):
         for entry in os.scandir(path.parent if str(path.parent) else "."):
-            if entry.name.startswith(prefix) and entry.name.endswith(suffix):
-                owner = _OWNER.match(entry.name[len(prefix) - len(".usdfog-"):])
-                if owner and not _alive(int(owner.group(1))):
-                    with contextlib.suppress(OSError):
-                        os.unlink(entry.path)
+            owner = names.fullmatch(entry.name)
+            if owner and not _alive(int(owner.group(1))) and entry.is_file(follow_symlinks=False):
+                with contextlib.suppress(OSError):
+                    os.unlink(entry.path)
 
 
 def temporary_sibling(path: pathlib.Path) -> pathlib.Path:
@@ -140,9 +149,54 @@ class Outputs:
         self._made.clear()
 
 
-def edit_lock(path) -> filelock.FileLock:
+class EditLock:
+    """A file's edit lock (edit_lock): filelock's, with a lock file that cannot be used (a directory
+    or a symlink in its place, a folder that cannot be written) an OutputError naming it, and
+    filelock.Timeout as it is. A `with` block waits for it; `acquire(timeout=0)` refuses at once."""
+
+    def __init__(self, path: pathlib.Path):
+        self.path = path
+        self._lock = filelock.FileLock(str(path))
+
+    def acquire(self, timeout: float = -1):
+        try:
+            self._lock.acquire(timeout=timeout)
+        except filelock.Timeout:
+            raise
+        except OSError as exc:
+            why = {errno.ELOOP: "a symbolic link is in its place", errno.EISDIR: "a directory is in its place"}.get(
+                exc.errno, exc.strerror)
+            raise OutputError(f"{self.path}: cannot take the lock ({why}); remove it") from None
+
+    def release(self):
+        self._lock.release()
+
+    def __enter__(self) -> "EditLock":
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+def private_directory(prefix: str) -> tempfile.TemporaryDirectory:
+    """A directory of this process's own in the system's temporary folder, `<prefix><pid>-<random>`
+    (mode 0700), removed when it is cleaned up; the ones of this prefix that processes of ours
+    which no longer run left behind (a SIGKILL) are removed first, as clean_stale does for files."""
+    pattern = re.compile(rf"{re.escape(prefix)}(\d+)-[A-Za-z0-9_]+")
+    folder = tempfile.gettempdir()
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(folder):
+            owner = pattern.fullmatch(entry.name)
+            if (owner and not _alive(int(owner.group(1))) and entry.is_dir(follow_symlinks=False)
+                    and entry.stat(follow_symlinks=False).st_uid == os.getuid()):
+                shutil.rmtree(entry.path, ignore_errors=True)
+    return tempfile.TemporaryDirectory(prefix=f"{prefix}{os.getpid()}-", ignore_cleanup_errors=True)
+
+
+def edit_lock(path) -> EditLock:
     """The lock every usdfog writer of this file (an `--into` shot, a pattern layer, a batch's
     results) takes while it re-reads, edits and replaces or appends to it: a hidden sibling,
     `.<name>.usdfog-lock` (it stays; holding it is what counts)."""
     path = pathlib.Path(os.path.realpath(path))
-    return filelock.FileLock(str(path.with_name(f".{path.name}.usdfog-lock")))
+    return EditLock(path.with_name(f".{path.name}.usdfog-lock"))

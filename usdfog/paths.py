@@ -12,6 +12,7 @@ real path; the CLI prints it escaped.
 from __future__ import annotations
 
 import os
+import stat
 
 _FOLDERS: dict[str, int] = {}       # a folder whose name is not UTF-8 -> an O_PATH descriptor open on it
 
@@ -65,3 +66,24 @@ def real(path: str) -> str:
         if path.startswith(prefix):
             return f"{folder}/{path[len(prefix):]}"
     return path
+
+
+def check_file(path: str | os.PathLike, what: str, error=None):
+    """A regular, readable file, or `error` (usdfog.errors.InputError by default) naming it: a FIFO
+    or a device would block its reader (or never end), a directory is not a file. Every file usdfog
+    reads by path goes through this first: stages and their layers, manifests, OCIO configs."""
+    if error is None:
+        from .errors import InputError as error
+    article = "an" if what[:1].lower() in "aeiou" or what.startswith("OCIO") else "a"
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what} file") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot read the {what} file ({exc.strerror})") from None
+    if stat.S_ISDIR(mode):
+        raise error(f"{path}: is a directory, not {article} {what} file")
+    if not stat.S_ISREG(mode):
+        raise error(f"{path}: is not a regular file ({article} {what} file must be one)")
+    if not os.access(path, os.R_OK):
+        raise error(f"{path}: {what} file is not readable")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 
@@ -50,6 +51,15 @@ class FitSettings:
 
 
 NO_LENGTH = "the two points coincide (a pattern needs a length)"
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+BAD_NAME = "not a valid prim name (letters, digits, _; not starting with a digit)"
+
+
+def valid_name(name) -> bool:
+    """Whether `name` can be a pattern's prim name: the whole string (a trailing newline is not
+    part of a name) of letters, digits and _, not starting with a digit. `pattern add`, `pattern
+    remove` and the draw page ask this, and word the refusal with BAD_NAME."""
+    return isinstance(name, str) and _NAME.fullmatch(name) is not None
 
 
 def coinciding(kind: str, scene: tuple, target: tuple) -> str | None:

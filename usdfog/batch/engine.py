@@ -27,14 +27,19 @@ import logging
 import os
 import pathlib
 import signal
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
 
+import dask
+from dask.utils import parse_timedelta
 from distributed import Client, KilledWorker, as_completed
+from distributed.comm import get_address_host_port
 
 from .. import images
-from ..errors import ClusterError, OutputError, UsageError, UsdFogError
+from ..errors import ClusterError, UsageError, UsdFogError
+from ..limits import CONNECT_TIMEOUT, MAX_WORKERS
 from .local import ALLOWED_FAILURES, CONFIG, local_cluster, one_line as _one_line, sealed
 from .manifest import Shot, read_manifest
 from .results import ResultsFile, Tally
@@ -57,8 +62,21 @@ class BatchOptions:
     def __post_init__(self):
         if self.workers is not None and self.scheduler is not None:
             raise UsageError("--workers: a cluster at --scheduler has the workers it has; give one or the other")
-        if self.workers is not None and self.workers < 1:
-            raise UsageError(f"--workers {self.workers}: at least 1")
+        if self.workers is not None and not 1 <= self.workers <= MAX_WORKERS:
+            raise UsageError(f"--workers {self.workers}: at least 1 and at most {MAX_WORKERS}")
+        if self.scheduler is not None:
+            scheduler_address(self.scheduler)
+
+
+def scheduler_address(scheduler: str) -> tuple[str, int]:
+    """(host, port) of a `--scheduler` address, or a UsageError: checked before anything runs."""
+    try:
+        host, port = get_address_host_port(scheduler)
+    except ValueError as exc:
+        raise UsageError(f"--scheduler {scheduler}: not a scheduler address ({_one_line(exc)})") from None
+    if not 0 < port < 65536:
+        raise UsageError(f"--scheduler {scheduler}: not a scheduler address (port {port} is not 1-65535)")
+    return host, port
 
 
 def cpu_count() -> int:
@@ -78,12 +96,8 @@ def connect(scheduler: str | None = None, workers: int | None = None,
             address = stack.enter_context(local_cluster(workers or cpu_count(), logs))
             client = Client(address)
         else:
-            try:
-                client = Client(scheduler)
-            except ValueError as exc:
-                raise UsageError(f"--scheduler {scheduler}: not a scheduler address ({_one_line(exc)})") from None
-            except (OSError, TimeoutError) as exc:
-                raise ClusterError(f"--scheduler {scheduler}: cannot connect ({_one_line(exc)})") from None
+            scheduler_address(scheduler)
+            client = _client(scheduler)
         # Closed before the LocalCluster ends (the stack unwinds in turn, even past an interrupt here),
         # and in bounded time: Client's own exit waits twice its connect timeout.
         stack.callback(_close, client)
@@ -94,6 +108,36 @@ def connect(scheduler: str | None = None, workers: int | None = None,
         except Exception as exc:      # a worker that cannot even load usdfog's plugin
             raise ClusterError(f"the workers cannot run usdfog ({type(exc).__name__}: {exc})") from None
         yield client
+
+
+def _client(scheduler: str) -> Client:
+    """A client of the scheduler at `scheduler`, or a ClusterError within Dask's connect timeout
+    (distributed.comm.timeouts.connect, at most CONNECT_TIMEOUT) and 3 s more, whatever answers
+    there: Dask's timeout bounds the connection, not the
+    handshake after it (an HTTP server, or a port that accepts and never speaks, held a batch for
+    good), and what a peer that is not Dask sends can make Dask fail in any way (an HTTP reply read
+    as a frame length: MemoryError). The attempt runs in a thread of its own, left behind when it
+    is late: the batch exits."""
+    timeout = min(CONNECT_TIMEOUT, parse_timedelta(dask.config.get("distributed.comm.timeouts.connect"), "s"))
+    outcome: dict = {}
+
+    def attempt():
+        try:
+            outcome["client"] = Client(scheduler, timeout=timeout)
+        except BaseException as exc:      # anything at all: it is said in the batch's thread below
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=attempt, daemon=True, name="usdfog: connecting to the scheduler")
+    thread.start()
+    thread.join(timeout + 3.0)        # Dask's own timeout first, where it fires (nothing listening)
+    if thread.is_alive():
+        raise ClusterError(f"--scheduler {scheduler}: no Dask scheduler answered in {timeout:g} s")
+    if "error" in outcome:
+        exc = outcome["error"]
+        if isinstance(exc, KeyboardInterrupt):
+            raise exc
+        raise ClusterError(f"--scheduler {scheduler}: cannot connect ({type(exc).__name__}: {_one_line(exc)})")
+    return outcome["client"]
 
 
 def _close(client: Client):
@@ -145,9 +189,7 @@ def run_batch(manifest, options: BatchOptions = BatchOptions(), emit: Callable[[
     `progress` sees the progress line; returns the tally. The manifest is checked whole first: a bad
     one raises ManifestError before any cluster starts."""
     tally_started = time.monotonic()
-    shots = read_manifest(manifest)
-    if options.results is not None and os.path.realpath(options.results) == os.path.realpath(manifest):
-        raise OutputError(f"--results {options.results}: is the manifest")
+    shots = read_manifest(manifest, options.results)
     with contextlib.ExitStack() as stack:
         results = stack.enter_context(ResultsFile(options.results)) if options.results is not None else None
         client = stack.enter_context(connect(options.scheduler, options.workers, options.logs))

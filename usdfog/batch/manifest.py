@@ -21,8 +21,11 @@ import pathlib
 import re
 import tomllib
 
-from ..errors import FieldError, InputError, ManifestError
-from ..job import FitJob, job_from_fields
+from .. import frames, paths
+from ..errors import FieldError, InputError, ManifestError, OutputError
+from ..job import REPORT_FILES, FitJob, job_from_fields
+from ..usd.stage import stage_files
+from ..limits import MAX_JSON_DEPTH, MAX_MANIFEST_BYTES, MAX_SHOTS, JSONError, depth, load_json
 from .resume import output_of
 
 FORMATS = (".jsonl", ".toml")
@@ -38,16 +41,18 @@ class Shot:
 
 
 def _read_text(path: pathlib.Path) -> str:
+    paths.check_file(path, "manifest")        # a FIFO would block the reader
     try:
-        return path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such manifest file") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a directory, not a manifest file") from None
-    except UnicodeDecodeError as exc:
-        raise ManifestError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+        with open(path, "rb") as f:
+            data = f.read(MAX_MANIFEST_BYTES + 1)
     except OSError as exc:
         raise InputError(f"{path}: cannot read the manifest ({exc.strerror})") from None
+    if len(data) > MAX_MANIFEST_BYTES:
+        raise ManifestError(f"{path}: larger than {MAX_MANIFEST_BYTES >> 20} MiB; split it into several manifests")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ManifestError(f"{path}: not UTF-8 text (byte {exc.start})") from None
 
 
 def _jsonl(path: pathlib.Path, text: str) -> list[tuple[int, dict, dict[str, int]]]:
@@ -56,12 +61,14 @@ def _jsonl(path: pathlib.Path, text: str) -> list[tuple[int, dict, dict[str, int
         if not line.strip():
             continue
         try:
-            fields = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ManifestError(f"{path}:{number}: not JSON ({exc.msg} at column {exc.colno})") from None
+            fields = load_json(line)
+        except JSONError as exc:
+            raise ManifestError(f"{path}:{number}: {exc}") from None
         if not isinstance(fields, dict):
             raise ManifestError(f"{path}:{number}: expected a JSON object, got {type(fields).__name__}")
         entries.append((number, fields, {}))
+        if len(entries) > MAX_SHOTS:
+            raise ManifestError(f"{path}:{number}: more than {MAX_SHOTS} shots; split it into several manifests")
     return entries
 
 
@@ -70,12 +77,18 @@ def _toml(path: pathlib.Path, text: str) -> list[tuple[int, dict, dict[str, int]
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ManifestError(f"{path}: not TOML ({exc})") from None
+    except RecursionError:         # tomllib's parser recurses into nested arrays and tables
+        raise ManifestError(f"{path}: not TOML this reader takes (nested deeper than Python can parse)") from None
+    if depth(data) > MAX_JSON_DEPTH:
+        raise ManifestError(f"{path}: nested deeper than {MAX_JSON_DEPTH} levels")
     other = sorted(set(data) - {"shot"})
     if other:
         raise ManifestError(f"{path}: unknown key {json.dumps(other[0])} (a manifest holds [[shot]] tables)")
     shots = data.get("shot", [])
     if not isinstance(shots, list) or not all(isinstance(s, dict) for s in shots):
         raise ManifestError(f"{path}: \"shot\" must be [[shot]] tables")
+    if len(shots) > MAX_SHOTS:
+        raise ManifestError(f"{path}: more than {MAX_SHOTS} shots; split it into several manifests")
     # tomllib keeps no positions: find each [[shot]] header, and each key's line inside its table,
     # so that errors name a line as they do for .jsonl.
     lines = text.splitlines()
@@ -102,17 +115,22 @@ def _anchored(job: FitJob, base: pathlib.Path) -> FitJob:
                                layers=tuple(absolute(p) for p in job.layers))
 
 
-def read_manifest(path) -> list[Shot]:
-    """Every shot of the manifest at `path`, checked; a ManifestError at the first fault."""
+def read_manifest(path, results=None) -> list[Shot]:
+    """Every shot of the manifest at `path`, checked whole before anything runs: each shot's fields,
+    then the files (every stage there, and no file one shot writes that another shot reads or
+    writes: _check_files); a ManifestError at the first fault. `results`: the batch's results file,
+    which must be none of those files either (an OutputError)."""
     path = pathlib.Path(path)
     if path.suffix.lower() not in FORMATS:
         raise ManifestError(f"{path}: not a manifest ({' or '.join(FORMATS)})")
+    if results is not None and os.path.realpath(results) == os.path.realpath(path):
+        raise OutputError(f"--results {results}: is the manifest")
     text = _read_text(path)
     entries = (_jsonl if path.suffix.lower() == ".jsonl" else _toml)(path, text)
     if not entries:
         raise ManifestError(f"{path}: no shots")
     base = path.resolve().parent
-    shots, writes = [], {}
+    shots, names, writes = [], [], {}
     for index, (line, fields, key_lines) in enumerate(entries, start=1):
         where = f"{path}:{line}" if line else f"{path}: shot {index}"
         try:
@@ -125,4 +143,78 @@ def read_manifest(path) -> list[Shot]:
             raise ManifestError(f"{where}: writes the same layer as {writes[out]} ({out}); give each shot its own \"out\"")
         writes[out] = f"line {line}" if line else f"shot {index}"
         shots.append(Shot(line=line or index, job=job))
+        names.append((where, writes[out]))
+    _check_files(shots, names, results)
     return shots
+
+
+# -- what each shot reads and writes, across the manifest -----------------------------------------
+
+@dataclasses.dataclass
+class _Files:
+    """One shot's files, real path -> what the file is to the shot."""
+
+    reads: dict[str, str]
+    writes: dict[str, str]
+
+
+def _files(job: FitJob) -> _Files:
+    """What the shot's fit reads (its stage and every file that composes, at layer level; its
+    target, every frame of a sequence) and writes (its layer, its report's images, its `--into`
+    shot, which it edits)."""
+    reads = {real: "a layer its stage composes" for real in stage_files(job.stage, job.layers)}
+    reads.update({os.path.realpath(p): "a layer it names" for p in job.layers})
+    reads[os.path.realpath(job.stage)] = "its stage"
+    if job.target is not None:
+        folder, name = os.path.split(os.fspath(job.target))
+        folder = os.path.realpath(folder)
+        try:
+            targets = [frames.path_for(name, f) for f in job.frames] if job.frames else [name]
+        except ValueError:        # the fit refuses the name itself
+            targets = [name]
+        reads.update({os.path.join(folder, t): "its target" for t in targets})
+    writes = {os.path.realpath(output_of(job)): 'its "out"'}
+    if job.report is not None:
+        writes.update({os.path.realpath(job.report / n): f"its report's {n}" for n in REPORT_FILES})
+    if job.into is not None:
+        writes[os.path.realpath(job.into)] = 'its "into" shot'
+    return _Files(reads, writes)
+
+
+def _check_files(shots: list[Shot], names: list[tuple[str, str]], results) -> None:
+    """Every stage there, and across shots no file written by one shot and read or written by
+    another (two shots may fit into one `into` shot: that edit is made under the shot's lock), and
+    no results file among them: one shot's output replacing another's input, or the results file
+    appended to a layer, would lose what the other held."""
+    for shot, (where, _) in zip(shots, names):
+        stage = shot.job.stage
+        if not os.path.lexists(stage):
+            raise ManifestError(f'{where}: field "stage": {stage}: no such stage file')
+        if os.path.isdir(stage):
+            raise ManifestError(f'{where}: field "stage": {stage}: is a directory, not a stage file')
+    files = [_files(shot.job) for shot in shots]
+    writers: dict[str, tuple[int, str]] = {}      # real path -> (shot index, what it is to it)
+    for k, used in enumerate(files):
+        for real, what in used.writes.items():
+            other = writers.get(real)
+            if other is not None and not (what == other[1] == 'its "into" shot'):
+                raise ManifestError(f"{names[k][0]}: writes {real} ({what}), which {names[other[0]][1]} writes too "
+                                    f"({other[1]})")
+            writers.setdefault(real, (k, what))
+    for k, used in enumerate(files):
+        for real, what in used.reads.items():
+            other = writers.get(real)
+            if other is not None and other[0] != k:
+                j, written = other
+                first, second = sorted((j, k))
+                doing = (f"reads {real} ({what}), which {names[j][1]} writes ({written})" if k == second else
+                         f"writes {real} ({written}), which {names[k][1]} reads ({what})")
+                raise ManifestError(f"{names[second][0]}: {doing}; usdfog never overwrites an input")
+    if results is None:
+        return
+    real = os.path.realpath(results)
+    for k, used in enumerate(files):
+        for verb, mine in (("writes", used.writes), ("reads", used.reads)):
+            if real in mine:
+                raise OutputError(f"--results {results}: {names[k][1]} of the manifest {verb} it ({mine[real]}); "
+                                  "the results file must be a file of its own")

@@ -32,6 +32,9 @@ class ResultsFile:
         self._fd = None
 
     def __enter__(self) -> "ResultsFile":
+        if os.path.lexists(self.path) and not os.path.isfile(self.path) and not os.path.isdir(self.path):
+            # a FIFO would take the lines and keep none of them; a device is no file either
+            raise OutputError(f"--results {self.path}: is not a regular file")
         try:
             self._lock.acquire(timeout=self.wait)
         except filelock.Timeout:

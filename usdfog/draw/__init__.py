@@ -2,7 +2,8 @@
 samples the fit reads, save them, fit and compare.
 
 `serve` is the whole command: it reads the stage, listens on 127.0.0.1, prints the page's URL (with
-its token) as the first line on stdout, opens the browser and serves until Ctrl-C. The server is in
+its token, for scripts) as the first line on stdout, opens the browser (with a one-time code, never
+the token: app.py) and serves until Ctrl-C. The server is in
 `app.py`, what the page holds and how Save writes it in `session.py`, the GL thread in `worker.py`,
 the page in `static/` (plain HTML, CSS and JavaScript modules).
 """
@@ -40,9 +41,11 @@ def listen(port: int) -> socket.socket:
 
 
 def browse(url: str) -> None:
-    """Open `url` in the user's browser. The browser is the user's and outlives the server, so it
-    must hold none of our standard streams (a caller waiting for our output to end would wait for
-    the browser): Python's webbrowser runs in a helper process whose streams are /dev/null, in a
+    """Open `url` in the user's browser. The URL is on the command lines of the helper and the
+    browser, which every local user can read (/proc/PID/cmdline): it must hold no secret (serve
+    gives a file that only this user can read). The browser is the user's and outlives the server,
+    so it must hold none of our standard streams (a caller waiting for our output to end would wait
+    for the browser): Python's webbrowser runs in a helper process whose streams are /dev/null, in a
     session of its own, and the browser it starts inherits those. The helper is reaped here."""
     helper = subprocess.Popen([sys.executable, "-c", "import sys, webbrowser; webbrowser.open(sys.argv[1])", url],
                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -74,13 +77,15 @@ def serve(stage: pathlib.Path, *, target: pathlib.Path | None = None, layer: pat
         print(f"usdfog: drawing on {stage} (Save writes {session.writes}); Ctrl-C to stop", file=sys.stderr,
               flush=True)
         if open_browser:
-            browse(server.url)
+            browse(server.browser_page().as_uri())
         if ready is not None:
             ready(server.url)
 
     server.on_ready = on_ready
-    config = uvicorn.Config(build_app(server), log_level="warning", access_log=False, lifespan="on",
-                            timeout_graceful_shutdown=2)
+    # uvicorn's own lines (a request it cannot parse) are not usdfog's to print; the app answers
+    # every error it meets itself (app.Guard).
+    config = uvicorn.Config(build_app(server), log_level="critical", access_log=False, lifespan="on",
+                            timeout_graceful_shutdown=2, h11_max_incomplete_event_size=64 * 1024)
     try:
         uvicorn.Server(config).run(sockets=[sock])
     except KeyboardInterrupt as exc:   # Ctrl-C is how a server stops (uvicorn re-raises it once shut down)

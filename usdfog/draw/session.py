@@ -8,32 +8,37 @@ the root layer) in a temporary sibling, under that layer's lock, through `add_pa
 layer changes whole or not at all, and no other file is touched.
 
 A fit from the page fits what the page holds, saved or not: the same edits go to a layer in a
-temporary directory, composed over the stage (see `Session.fit_layers`).
+temporary directory, composed over the stage (see `Session.fit_edits` and `write_fit_layers`).
+
+Every request may come at any time from any thread, and none waits on another's files: the session
+lock guards what is in memory and is held only for work bounded by the limits (usdfog.limits: a
+pattern's sample points, the patterns of a stage); reading the stage or the target and writing a
+layer happen outside it, and their result is swapped in under it. Save and a change of the
+target's colour space each run one at a time (their own locks).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import pathlib
-import re
 import shutil
 import threading
 
 import numpy as np
 
 from .. import camera as cam
+from .. import limits
 from ..errors import InputError, UsdFogError
 from ..images import read_target
 from ..outputs import check_writable, edit_lock, temporary_sibling
-from ..patterns import KINDS, NO_LENGTH, FitSettings, Pattern, coinciding, inside, sample_points
+from ..patterns import (BAD_NAME, KINDS, NO_LENGTH, FitSettings, Pattern, coinciding, inside, sample_points,
+                        valid_name)
 from ..scene import LOCAL_KINDS
 from ..usd import read as usd_read
 from ..usd import write as usd_write
 from ..usd.stage import open_stage
 
-NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")     # a prim name, as usd/write.py checks it
 SETTINGS_PATH = usd_read.SETTINGS_PATH
 
 
@@ -48,23 +53,6 @@ class Conflict(UsdFogError):
     """A request that cannot be served in the session's present state (HTTP 409)."""
 
     exit_code = 4
-
-
-def schema_fallbacks() -> dict[str, object]:
-    """rings, samples and weight of a FogControlPattern that does not author them: the schema's
-    fallbacks (schemas/generatedSchema.usda), the one place these defaults live."""
-    from pxr import Usd  # the schema registry only; importing usdfog.usd registered the plugin
-
-    definition = Usd.SchemaRegistry().FindConcretePrimDefinition(usd_read.PATTERN_TYPE)
-    out = {}
-    for key in ("rings", "samples", "weight"):
-        name = f"usdfog:pattern:{key}"
-        if hasattr(definition, "GetAttributeFallbackValue"):
-            value = definition.GetAttributeFallbackValue(name)
-        else:
-            value = definition.GetAttributeDefinition(name).GetFallbackValue()
-        out[key] = float(value) if key == "weight" else int(value)
-    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,9 +106,16 @@ class LightInfo:
 
 # -- checks, with the CLI's messages -----------------------------------------------------------------
 
-def _range_message(option: str, low) -> str:
-    # typer's wording for a value below an option's `min`, as `usdfog pattern add` prints it
-    return f"{option}: Input should be greater than or equal to {low:g}"
+def _range_message(option: str, low, above: bool = False) -> str:
+    # typer's wording for a value outside an option's `min` or `max`, as `usdfog pattern add` prints it
+    return f"{option}: Input should be {'less' if above else 'greater'} than or equal to {low:g}"
+
+
+def shown(value, width: int = 80) -> str:
+    """A request's value in a message: its repr, cut to `width` characters (a body may hold a
+    megabyte, a message is one line)."""
+    text = repr(value)
+    return text if len(text) <= width else text[:width - 3] + "..."
 
 
 def _points(value, count: int, option: str) -> tuple[tuple[float, float], ...]:
@@ -128,8 +123,7 @@ def _points(value, count: int, option: str) -> tuple[tuple[float, float], ...]:
     if value is None:
         raise RequestError(f"{option}: missing (see --help)")
     ok = isinstance(value, (list, tuple)) and len(value) == count and all(
-        isinstance(p, (list, tuple)) and len(p) == 2 and all(
-            isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in p) for p in value)
+        isinstance(p, (list, tuple)) and len(p) == 2 and all(limits.finite_number(c) for c in p) for p in value)
     if not ok:
         raise RequestError(f"{option}: {_cli_points(value)!r} is not {shape} (pixels)")
     return tuple((float(p[0]), float(p[1])) for p in value)
@@ -138,30 +132,53 @@ def _points(value, count: int, option: str) -> tuple[tuple[float, float], ...]:
 def _cli_points(value) -> str:
     """A JSON point list written as the CLI's option value, for messages."""
     try:
-        return ":".join(",".join(f"{c:g}" for c in p) for p in value)
+        text = ":".join(",".join(f"{c:g}" for c in p) for p in value)
     except (TypeError, ValueError):
-        return str(value)
+        text = str(value)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
-def _int(body: dict, key: str, low: int, default: int) -> int:
+def _int(body: dict, key: str, low: int, high: int, default: int) -> int:
     value = body.get(key)
     if value is None:
         return default
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
+    if not limits.finite_number(value) or value != int(value):
         raise RequestError(f"--{key}: Input should be a valid integer")
     if value < low:
         raise RequestError(_range_message(f"--{key}", low))
+    if value > high:
+        raise RequestError(_range_message(f"--{key}", high, above=True))
     return int(value)
 
 
 def _float(value, option: str, low: float, default: float) -> float:
     if value is None:
         return default
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if not limits.finite_number(value):
         raise RequestError(f"{option}: Input should be a valid number")
     if value < low:
         raise RequestError(_range_message(option, low))
     return float(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Read:
+    """What Session._read takes from the files: the stage, its settings and saved patterns, the
+    target. Made without the session lock, swapped in under it (Session._assign)."""
+
+    scene: object
+    size: tuple[int, int]
+    resolution_saved: bool
+    target_path: pathlib.Path
+    target_saved: str | None
+    saved_settings: dict
+    camera_saved: str | None
+    saved: dict
+    drafts: dict
+    lights: tuple
+    target: object
+    target_png: bytes
+    colorspace: str          # the colour space `target` was read in (the page's, or the saved one)
 
 
 class Session:
@@ -172,8 +189,12 @@ class Session:
         self.layer = pathlib.Path(layer) if layer is not None else None
         self.target_arg = pathlib.Path(target) if target is not None else None
         self.camera_arg = camera
-        self.lock = threading.RLock()
-        self.defaults = schema_fallbacks()
+        self.lock = threading.RLock()          # what is in memory; never held over reading or writing files
+        self._saving = threading.Lock()        # one Save at a time
+        self._recolouring = threading.Lock()   # one change of the target's colour space at a time
+        self._edits = 0                        # draft and setting edits so far (Save keeps those made meanwhile)
+        self._json: dict = {}                  # Draft -> its pattern_json (sample points), for the state
+        self.defaults = usd_read.pattern_fallbacks()
         self.load()
 
     # -- reading ----------------------------------------------------------------------------------
@@ -189,32 +210,53 @@ class Session:
     def load(self):
         """(Re)read the stage: scene, lights, target, saved patterns and settings. The drafts become
         the saved state."""
+        self._assign(self._read(), keep_drafts=False)
+
+    def _read(self, colorspace: str | None = None) -> _Read:
+        """Read the files (no lock held): the stage with its layer, its settings, the target in
+        `colorspace` (None: the saved one), reusing the target in memory where it is the same."""
+        composed = self._composed()
+        settings = usd_read.read_fit_settings(composed)
+        camera = self.camera_arg or (settings.camera if settings else None)
+        scene = usd_read.read_stage(composed, camera=camera)
+        del composed
+        size = (settings.scene_resolution if settings and settings.scene_resolution
+                else cam.default_resolution(scene.camera))
+        target = self.target_arg or (pathlib.Path(settings.target) if settings and settings.target else None)
+        if target is None:
+            raise InputError(f"{self.stage}: no target image: give --target or set it with "
+                             "`usdfog pattern settings --target-image`")
+        held = settings or FitSettings(path=SETTINGS_PATH, target=None)   # none yet: the defaults
+        saved_settings = {"target_colorspace": held.target_colorspace, "lights": list(held.lights),
+                          "alpha": held.alpha, "beta": held.beta}
+        patterns = settings.patterns if settings else ()
+        own = self._own_names({p.name for p in patterns})
+        lights = tuple(_light_info(scene, size, l) for l in scene.lights)
+        colorspace = saved_settings["target_colorspace"] if colorspace is None else colorspace
+        current = getattr(self, "target", None)
+        if current is not None and self.target_path == target and getattr(self, "_target_colorspace", None) == colorspace:
+            image, png = current, self.target_png
+        else:
+            image, png = _read_target(target, colorspace)
+        return _Read(scene=scene, size=size, resolution_saved=bool(settings and settings.scene_resolution),
+                     target_path=target, target_saved=settings.target if settings else None,
+                     saved_settings=saved_settings, camera_saved=settings.camera if settings else None,
+                     saved={p.name: _draft(p) for p in patterns if p.name in own},
+                     drafts={p.name: _draft(p, locked=p.name not in own) for p in patterns},
+                     lights=lights, target=image, target_png=png, colorspace=colorspace)
+
+    def _assign(self, read: _Read, keep_drafts: bool):
+        """What `_read` found becomes the session's; with `keep_drafts`, the drafts and settings the
+        page holds stay (they were edited while it was read)."""
         with self.lock:
-            composed = self._composed()
-            settings = usd_read.read_fit_settings(composed)
-            camera = self.camera_arg or (settings.camera if settings else None)
-            self.scene = usd_read.read_stage(composed, camera=camera)
-            del composed
-            self.size = (settings.scene_resolution if settings and settings.scene_resolution
-                         else cam.default_resolution(self.scene.camera))
-            self.resolution_saved = bool(settings and settings.scene_resolution)
-            target = self.target_arg or (pathlib.Path(settings.target) if settings and settings.target else None)
-            if target is None:
-                raise InputError(f"{self.stage}: no target image: give --target or set it with "
-                                 "`usdfog pattern settings --target-image`")
-            self.target_path = target
-            self.target_saved = settings.target if settings else None
-            held = settings or FitSettings(path=SETTINGS_PATH, target=None)   # none yet: the defaults
-            self.saved_settings = {"target_colorspace": held.target_colorspace, "lights": list(held.lights),
-                                   "alpha": held.alpha, "beta": held.beta}
-            self.settings = dict(self.saved_settings, lights=list(self.saved_settings["lights"]))
-            self.camera_saved = settings.camera if settings else None
-            patterns = settings.patterns if settings else ()
-            own = self._own_names({p.name for p in patterns})
-            self.saved = {p.name: _draft(p) for p in patterns if p.name in own}
-            self.drafts = {p.name: _draft(p, locked=p.name not in own) for p in patterns}
-            self.lights = tuple(self._light_info(l) for l in self.scene.lights)
-            self.read_target_image()
+            self.scene, self.size, self.resolution_saved = read.scene, read.size, read.resolution_saved
+            self.target_path, self.target_saved, self.camera_saved = read.target_path, read.target_saved, read.camera_saved
+            self.saved_settings, self.saved, self.lights = read.saved_settings, read.saved, read.lights
+            if not keep_drafts:
+                self.drafts = read.drafts
+                self.settings = dict(read.saved_settings, lights=list(read.saved_settings["lights"]))
+            self.target, self.target_png, self._target_colorspace = read.target, read.target_png, read.colorspace
+            self._json = {}
 
     def _own_names(self, composed: set[str]) -> set[str]:
         """Names of the patterns Save can edit: with `--layer`, those the stage alone does not
@@ -223,16 +265,6 @@ class Session:
             return composed if self.layer is None else set()
         settings = usd_read.read_fit_settings(open_stage(self.stage))
         return composed - {p.name for p in (settings.patterns if settings else ())}
-
-    def read_target_image(self):
-        with self.lock:
-            self.target = read_target(self.target_path, self.settings["target_colorspace"])
-
-    def _light_info(self, light) -> LightInfo:
-        if not light.local:
-            return LightInfo(light.path, light.kind, None)
-        pixel, in_front = cam.project(self.scene.camera, *self.size, light.position[None])
-        return LightInfo(light.path, light.kind, tuple(float(c) for c in pixel[0]) if in_front[0] else None)
 
     def light_start(self, path: str | None) -> tuple[float, float] | None:
         for light in self.lights:
@@ -243,11 +275,19 @@ class Session:
     # -- what the page shows ------------------------------------------------------------------------
 
     def pattern_json(self, d: Draft) -> dict:
+        """The pattern as the page shows it, with its sample points (at most MAX_PATTERN_POINTS;
+        kept per draft until the stage or the target is read again)."""
+        with self.lock:
+            cached = self._json.get(d)
+            if cached is None:
+                cached = self._json[d] = self._pattern_json(d)
+            return dict(cached, saved=d.name in self.saved and self.saved[d.name].same(d))
+
+    def _pattern_json(self, d: Draft) -> dict:
         start = self.light_start(d.light) if d.kind == "ray" else None
         out = {"name": d.name, "kind": d.kind, "scene": [list(p) for p in d.scene], "target": [list(p) for p in d.target],
                "light": d.light, "rings": d.rings, "samples": d.samples, "weight": d.weight, "locked": d.locked,
-               "scene_start": list(start) if start else (list(d.scene[0]) if d.kind != "ray" else None),
-               "saved": d.name in self.saved and self.saved[d.name].same(d)}
+               "scene_start": list(start) if start else (list(d.scene[0]) if d.kind != "ray" else None)}
         if d.kind == "ray" and start is None:
             out["sample_points"] = {"scene": [], "target": [], "kept": []}
             return out
@@ -271,12 +311,17 @@ class Session:
                 "patterns": [self.pattern_json(d) for d in self.drafts.values()],
                 "settings": dict(self.settings, lights=list(self.settings["lights"])),
                 "defaults": dict(self.defaults),
+                "limits": {"rings": limits.MAX_RINGS, "samples": limits.MAX_SAMPLES,
+                           "pattern_points": limits.MAX_PATTERN_POINTS, "patterns": limits.MAX_PATTERNS,
+                           "points": limits.MAX_POINTS},
                 "dirty": self.dirty(),
             }
 
     def dirty(self) -> bool:
         """Whether Save would write anything."""
-        return bool(self._pattern_edits()[0] or self._pattern_edits()[1] or self._settings_edits())
+        with self.lock:
+            remove, add = self._pattern_edits()
+            return bool(remove or add or self._settings_edits())
 
     # -- editing (memory only) ----------------------------------------------------------------------
 
@@ -286,19 +331,19 @@ class Session:
             raise RequestError("request body: not a JSON object")
         unknown = sorted(set(body) - {"kind", "name", "scene", "target", "light", "rings", "samples", "weight"})
         if unknown:
-            raise RequestError(f"{unknown[0]}: no such field (known: kind, name, scene, target, light, rings, "
-                               "samples, weight)")
+            raise RequestError(f"{shown(unknown[0])[1:-1]}: no such field (known: kind, name, scene, target, light, "
+                               "rings, samples, weight)")
         kind = body.get("kind")
         if kind is None:
             raise RequestError("kind: missing (see --help)")
-        if kind not in KINDS:
-            raise RequestError(f"kind: Value error, {kind!r} is not one of {', '.join(repr(k) for k in KINDS)}.")
+        if not isinstance(kind, str) or kind not in KINDS:
+            raise RequestError(f"kind: Value error, {shown(kind)} is not one of {', '.join(repr(k) for k in KINDS)}.")
         light = body.get("light")
         if kind == "ray":
             if light is None:
                 raise RequestError("--light: a ray pattern needs --light PRIM")
             if not isinstance(light, str):
-                raise RequestError(f"--light {light}: no such prim")
+                raise RequestError(f"--light {shown(light)}: no such prim")
             scene = _points(body.get("scene"), 1, "--scene")
         else:
             light = None
@@ -307,22 +352,29 @@ class Session:
         side = coinciding(kind, (scene[0], scene[-1]), target)
         if side is not None:
             raise RequestError(f"--{side}: {_cli_points(body.get(side))!r}: {NO_LENGTH}")
-        rings = _int(body, "rings", 1, self.defaults["rings"])
-        samples = _int(body, "samples", 1, self.defaults["samples"])
+        rings = _int(body, "rings", 1, limits.MAX_RINGS, self.defaults["rings"])
+        samples = _int(body, "samples", 1, limits.MAX_SAMPLES, self.defaults["samples"])
+        problem = limits.pattern_size(kind, rings, samples)
+        if problem:
+            raise RequestError(f"--samples: {problem}")
         weight = _float(body.get("weight"), "--weight", 0.0, self.defaults["weight"])
         with self.lock:
             name = body.get("name")
             taken = set(self.drafts) - {replacing}
             if name is None or name == "":
                 name = next(f"{kind}{i}" for i in range(1, 10000) if f"{kind}{i}" not in taken)
-            elif not isinstance(name, str) or not NAME.match(name):
-                raise RequestError(f"--name {name!r}: not a valid prim name (letters, digits, _; not starting "
-                                   "with a digit)")
+            elif not valid_name(name):
+                raise RequestError(f"--name {shown(name)}: {BAD_NAME}")
             if name in taken:
                 raise RequestError(f"{SETTINGS_PATH}/{name}: a pattern of that name exists; remove it first or "
                                    "choose another --name")
             if kind == "ray":
                 self._check_light(light, name)
+            others = [d for n, d in self.drafts.items() if n != replacing]
+            problem = limits.stage_size(len(others) + 1, limits.pattern_points(kind, rings, samples) + sum(
+                limits.pattern_points(d.kind, d.rings, d.samples) for d in others))
+            if problem:
+                raise RequestError(f"{SETTINGS_PATH}: with this pattern, {problem}")
         return Draft(name, kind, scene, target, light, rings, samples, weight)
 
     def _check_light(self, light: str, name: str):
@@ -331,7 +383,7 @@ class Session:
             skipped = {s.path: s.reason for s in self.scene.skipped}
             if light in skipped:
                 raise RequestError(f"--light {light}: not a light usdfog renders ({skipped[light]})")
-            raise RequestError(f"--light {light}: no such prim")
+            raise RequestError(f"--light {shown(light)[1:-1]}: no such prim")
         info = kinds[light]
         if info.kind not in LOCAL_KINDS:
             raise RequestError(f"{SETTINGS_PATH}/{name}: a ray pattern needs a light with a position, "
@@ -340,10 +392,13 @@ class Session:
             raise RequestError(f"{SETTINGS_PATH}/{name}: light {light} is behind the camera")
 
     def add(self, body) -> dict:
+        """Add the pattern `body`; it is kept only when the page can show it (its JSON made first)."""
         with self.lock:
             draft = self.check(body)
+            shown_json = self.pattern_json(draft)
             self.drafts[draft.name] = draft
-            return self.pattern_json(draft)
+            self._edits += 1
+            return shown_json
 
     def replace(self, name: str, body) -> dict:
         """Replace pattern `name` (a rename when the body names another)."""
@@ -357,68 +412,83 @@ class Session:
                         body[key] = getattr(old, key) if key not in ("scene", "target") else \
                             [list(p) for p in getattr(old, key)]
             draft = self.check(body, replacing=name)
+            shown_json = self.pattern_json(draft)
             drafts = {}
             for key, value in self.drafts.items():   # keep the list's order
                 drafts[draft.name if key == name else key] = draft if key == name else value
             self.drafts = drafts
-            return self.pattern_json(draft)
+            self._edits += 1
+            return shown_json
 
     def delete(self, name: str) -> str:
         with self.lock:
             self._editable(name)
             del self.drafts[name]
+            self._edits += 1
             return f"{SETTINGS_PATH}/{name}"
 
     def _editable(self, name: str) -> Draft:
         draft = self.drafts.get(name)
         if draft is None:
-            raise LookupError(f"{self.writes}: no pattern {name!r} under {SETTINGS_PATH}")
+            raise LookupError(f"{self.writes}: no pattern {shown(name)} under {SETTINGS_PATH}")
         if draft.locked:
             raise RequestError(f"{SETTINGS_PATH}/{name}: is composed from a layer this session does not write "
                                f"({self.writes} is the one it writes)")
         return draft
 
     def configure(self, body) -> dict:
-        """Change the fit settings the page holds: target_colorspace, lights, alpha, beta."""
+        """Change the fit settings the page holds: target_colorspace, lights, alpha, beta. A new
+        colour space reads the target again, outside the session lock."""
         if not isinstance(body, dict):
             raise RequestError("request body: not a JSON object")
         unknown = sorted(set(body) - {"target_colorspace", "lights", "alpha", "beta"})
         if unknown:
-            raise RequestError(f"{unknown[0]}: no such setting (known: target_colorspace, lights, alpha, beta)")
-        with self.lock:
-            new = dict(self.settings, lights=list(self.settings["lights"]))
-            if "alpha" in body:
-                new["alpha"] = _float(body["alpha"], "--alpha", 0.0, new["alpha"])
-            if "beta" in body:
-                new["beta"] = _float(body["beta"], "--beta", 0.0, new["beta"])
-            if new["alpha"] + new["beta"] == 0:
-                raise RequestError(f"{SETTINGS_PATH}: usdfog:fit:alpha and usdfog:fit:beta must be >= 0, not both 0")
-            if "lights" in body:
-                lights = body["lights"]
-                if not isinstance(lights, list) or not all(isinstance(l, str) for l in lights):
-                    raise RequestError(f"--fit-light: {lights!r} is not a list of light prim paths")
-                known = {l.path for l in self.lights}
-                for path in lights:
-                    if path not in known:
-                        raise RequestError(f"{SETTINGS_PATH}.usdfog:fit:lights: {path} is not a light usdfog renders")
-                new["lights"] = list(dict.fromkeys(lights))
-            recolour = False
-            if "target_colorspace" in body:
-                value = body["target_colorspace"]
-                if not isinstance(value, str):
-                    raise RequestError(f"--target-colorspace: {value!r} is not a colour space name")
-                recolour = value != new["target_colorspace"]
-                new["target_colorspace"] = value
-            old = self.settings
-            self.settings = new
+            raise RequestError(f"{shown(unknown[0])[1:-1]}: no such setting (known: target_colorspace, lights, "
+                               "alpha, beta)")
+        with self._recolouring:
+            with self.lock:
+                new = self._configured(body)
+                recolour = new["target_colorspace"] != self._target_colorspace
+                path = self.target_path
             if recolour:
                 try:
-                    self.read_target_image()
+                    image, png = _read_target(path, new["target_colorspace"])
                 except UsdFogError as exc:
-                    self.settings = old
-                    self.read_target_image()
                     raise RequestError(str(exc)) from None
-            return dict(new, lights=list(new["lights"]))
+            with self.lock:
+                new = self._configured(body)     # again: an edit may have come in meanwhile
+                self.settings = new
+                if recolour:
+                    self.target, self.target_png, self._target_colorspace = image, png, new["target_colorspace"]
+                    self._json = {}
+                self._edits += 1
+                return dict(new, lights=list(new["lights"]))
+
+    def _configured(self, body: dict) -> dict:
+        """The settings with `body`'s changes, checked (under the lock)."""
+        new = dict(self.settings, lights=list(self.settings["lights"]))
+        if "alpha" in body:
+            new["alpha"] = _float(body["alpha"], "--alpha", 0.0, new["alpha"])
+        if "beta" in body:
+            new["beta"] = _float(body["beta"], "--beta", 0.0, new["beta"])
+        if new["alpha"] + new["beta"] == 0:
+            raise RequestError(f"{SETTINGS_PATH}: usdfog:fit:alpha and usdfog:fit:beta must be >= 0, not both 0")
+        if "lights" in body:
+            lights = body["lights"]
+            if not isinstance(lights, list) or not all(isinstance(l, str) for l in lights):
+                raise RequestError(f"--fit-light: {shown(lights)} is not a list of light prim paths")
+            known = {l.path for l in self.lights}
+            for path in lights:
+                if path not in known:
+                    raise RequestError(f"{SETTINGS_PATH}.usdfog:fit:lights: {shown(path)[1:-1]} is not a light "
+                                       "usdfog renders")
+            new["lights"] = list(dict.fromkeys(lights))
+        if "target_colorspace" in body:
+            value = body["target_colorspace"]
+            if not isinstance(value, str):
+                raise RequestError(f"--target-colorspace: {shown(value)} is not a colour space name")
+            new["target_colorspace"] = value
+        return new
 
     # -- writing ------------------------------------------------------------------------------------
 
@@ -448,24 +518,29 @@ class Session:
         return edits
 
     def _apply(self, stage, layer, remove, add, settings):
-        """The page's edits through `pattern remove`, `pattern add` and `pattern settings`' code,
-        without their locks: they edit a staged copy of this session's own (Save holds the lock)."""
-        for name in remove:
-            usd_write.remove_pattern.__wrapped__(stage, name, layer=layer)
-        for d in add:
-            scene = [d.scene[0], d.scene[0]] if d.kind == "ray" else list(d.scene)
-            usd_write.add_pattern.__wrapped__(stage, d.kind, scene, list(d.target), light=d.light,
-                                              rings=d.rings if d.kind == "glow" else None, samples=d.samples,
-                                              weight=d.weight, name=d.name, layer=layer)
+        """The page's edits through `pattern remove`, `pattern add` and `pattern settings`' code (each
+        kind in one write), without their locks: they edit a staged copy of this session's own (Save
+        holds the lock)."""
+        if remove:
+            usd_write.remove_patterns.__wrapped__(stage, list(remove), layer=layer)
+        if add:
+            usd_write.add_patterns.__wrapped__(stage, [dict(
+                kind=d.kind, scene=[d.scene[0], d.scene[0]] if d.kind == "ray" else list(d.scene),
+                target=list(d.target), light=d.light, rings=d.rings if d.kind == "glow" else None,
+                samples=d.samples, weight=d.weight, name=d.name) for d in add], layer=layer)
         if settings:
             usd_write.configure.__wrapped__(stage, layer=layer, **settings)
 
     def save(self) -> dict:
         """Write the page's patterns and settings to the layer the page writes (the sidecar, `--layer`
-        or the root layer), whole or not at all; returns what was done."""
-        with self.lock:
-            remove, add = self._pattern_edits()
-            settings = self._settings_edits()
+        or the root layer), whole or not at all; returns what was done. What the page holds is taken
+        under the session lock; the layer is written and read back without it (requests meanwhile are
+        answered, and edits made meanwhile stay on the page)."""
+        with self._saving:
+            with self.lock:
+                remove, add = self._pattern_edits()
+                settings = self._settings_edits()
+                edits, colorspace = self._edits, self.settings["target_colorspace"]
             real = self.writes
             if not (remove or add or settings):
                 return {"written": None, "removed": [], "added": [], "settings": []}
@@ -474,7 +549,9 @@ class Session:
             # Under the layer's lock, as `pattern` commands take it: an edit of theirs meanwhile is kept.
             with edit_lock(real):
                 self._write(real, staged, remove, add, settings)
-            self.load_keeping_target()
+            read = self._read(colorspace)
+            with self.lock:
+                self._assign(read, keep_drafts=self._edits != edits)
             return {"written": str(real.resolve()), "removed": remove, "added": [d.name for d in add],
                     "settings": sorted(settings)}
 
@@ -495,31 +572,45 @@ class Session:
             if staged.exists():
                 staged.unlink()
 
-    def load_keeping_target(self):
-        colorspace = self.settings["target_colorspace"]
-        self.load()
-        if self.settings["target_colorspace"] != colorspace:   # cannot differ after a save; kept safe
-            self.settings["target_colorspace"] = colorspace
-            self.read_target_image()
-
-    def fit_layers(self, directory: pathlib.Path) -> list[pathlib.Path]:
-        """Layers that make the stage hold exactly the page's patterns and settings, written in
-        `directory`, strongest first: what a fit from the page composes instead of `--layer`."""
+    def fit_edits(self) -> tuple[list[str], list[Draft], dict]:
+        """What a fit from the page writes over the stage (taken under the lock, cheaply): a Conflict
+        where the page's changes are to patterns of the stage's root layer, which only Save edits."""
         with self.lock:
             remove, add = self._pattern_edits()
             settings = self._settings_edits()
-            settings.pop("target", None)     # the job names the target itself
-            page = pathlib.Path(directory) / "page.usda"
-            if self.layer is not None:
-                # The written layer's copy with the page's edits replaces it (its relative asset
-                # paths are not read: the job gives the target).
-                if self.layer.exists():
-                    shutil.copyfile(self.layer, page)
-                self._apply(self.stage, page, remove, add, settings)
-                return [page] if page.exists() else []
-            if remove:
-                raise Conflict(f"{self.stage}: patterns changed or deleted on the page ({', '.join(remove)}) are "
-                               "stored in the stage's root layer: Save first, or draw into a --layer")
-            if add or settings:
-                self._apply(self.stage, page, [], add, settings)
-            return [page] if page.exists() else []
+        settings.pop("target", None)     # the job names the target itself
+        if self.layer is None and remove:
+            raise Conflict(f"{self.stage}: patterns changed or deleted on the page ({', '.join(remove)}) are "
+                           "stored in the stage's root layer: Save first, or draw into a --layer")
+        return remove, add, settings
+
+    def write_fit_layers(self, directory: pathlib.Path, edits) -> list[pathlib.Path]:
+        """Layers that make the stage hold exactly `edits` (fit_edits), written in `directory`,
+        strongest first: what a fit from the page composes instead of `--layer`. No lock is held."""
+        remove, add, settings = edits
+        page = pathlib.Path(directory) / "page.usda"
+        if self.layer is not None:
+            # The written layer's copy with the page's edits replaces it (its relative asset
+            # paths are not read: the job gives the target).
+            if self.layer.exists():
+                shutil.copyfile(self.layer, page)
+            self._apply(self.stage, page, remove, add, settings)
+        elif add or settings:
+            self._apply(self.stage, page, [], add, settings)
+        return [page] if page.exists() else []
+
+
+def _light_info(scene, size, light) -> LightInfo:
+    if not light.local:
+        return LightInfo(light.path, light.kind, None)
+    pixel, in_front = cam.project(scene.camera, *size, light.position[None])
+    return LightInfo(light.path, light.kind, tuple(float(c) for c in pixel[0]) if in_front[0] else None)
+
+
+def _read_target(path, colorspace: str):
+    """The target in `colorspace` and its display-encoded PNG (what the page shows), read without
+    the session lock."""
+    from .worker import png_bytes
+
+    target = read_target(path, colorspace)
+    return target, png_bytes(target.display)

@@ -28,6 +28,7 @@ import math
 import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdVol
 
+from .. import limits
 from ..camera import CONFORM_POLICIES, MAX_SIDE
 from ..errors import SceneError
 from ..patterns import KINDS, NO_LENGTH, FitSettings, Pattern, coinciding
@@ -862,6 +863,21 @@ SETTINGS_TYPE = "FogFitSettings"
 PATTERN_TYPE = "FogControlPattern"
 
 
+def pattern_fallbacks() -> dict[str, object]:
+    """rings, samples and weight of a FogControlPattern that does not author them: the schema's
+    fallbacks (schemas/generatedSchema.usda), the one place these defaults live."""
+    definition = Usd.SchemaRegistry().FindConcretePrimDefinition(PATTERN_TYPE)
+    out = {}
+    for key in ("rings", "samples", "weight"):
+        name = f"usdfog:pattern:{key}"
+        if hasattr(definition, "GetAttributeFallbackValue"):
+            value = definition.GetAttributeFallbackValue(name)
+        else:
+            value = definition.GetAttributeDefinition(name).GetFallbackValue()
+        out[key] = float(value) if key == "weight" else int(value)
+    return out
+
+
 def _schema_properties(prim: Usd.Prim) -> set[str]:
     """The `usdfog:` properties the prim's schema defines (schemas/ holds them, once)."""
     return {name for name in prim.GetPrimDefinition().GetPropertyNames() if name.startswith("usdfog:")}
@@ -937,8 +953,12 @@ def _fit_settings(stage: Usd.Stage, trap) -> FitSettings | None:
     problem = _diagnostic(trap)
     if problem:
         raise SceneError(f"{where}: {problem}")
+    children = prim.GetChildren()
+    problem = limits.stage_size(len(children), 0)
+    if problem:        # refused before 10^6 prims are read
+        raise SceneError(f"{where}: {problem}")
     patterns = []
-    for child in prim.GetChildren():
+    for child in children:
         if child.GetTypeName() != PATTERN_TYPE:
             raise SceneError(f"{child.GetPath()}: is a {child.GetTypeName() or 'typeless prim'}, not a "
                              f"{PATTERN_TYPE} (the children of {SETTINGS_PATH} are its patterns)")
@@ -946,6 +966,10 @@ def _fit_settings(stage: Usd.Stage, trap) -> FitSettings | None:
         problem = _diagnostic(trap)
         if problem:
             raise SceneError(f"{child.GetPath()}: {problem}")
+    problem = limits.stage_size(len(patterns), sum(limits.pattern_points(p.kind, p.rings, p.samples)
+                                                   for p in patterns))
+    if problem:
+        raise SceneError(f"{where}: {problem}")
     return FitSettings(
         path=where, target=target, target_colorspace=colorspace, camera=cameras[0] if cameras else None,
         scene_resolution=None if resolution == (0, 0) else resolution,
@@ -977,6 +1001,13 @@ def _pattern(prim, stage: Usd.Stage) -> Pattern:
         raise SceneError(f"{where}.usdfog:pattern:rings: needs at least one ring (is {rings})")
     if samples < 1:
         raise SceneError(f"{where}.usdfog:pattern:samples: needs at least one sample (is {samples})")
+    if rings > limits.MAX_RINGS:
+        raise SceneError(f"{where}.usdfog:pattern:rings: at most {limits.MAX_RINGS} (is {rings})")
+    if samples > limits.MAX_SAMPLES:
+        raise SceneError(f"{where}.usdfog:pattern:samples: at most {limits.MAX_SAMPLES} (is {samples})")
+    problem = limits.pattern_size(kind, rings, samples)
+    if problem:
+        raise SceneError(f"{where}: {problem}")
     if weight < 0:
         raise SceneError(f"{where}.usdfog:pattern:weight: must be >= 0 (is {_fmt(weight)})")
     light = None

@@ -12,12 +12,11 @@ import contextlib
 import os
 import pathlib
 import re
-import stat
 
 from pxr import Ar, Sdf, Tf, Usd
 
 from .. import paths
-from ..errors import InputError, UsageError
+from ..errors import InputError, UsageError, UsdFogError
 
 
 def _first_line(exc: Exception) -> str:
@@ -64,19 +63,8 @@ def quiet():
 
 
 def check_readable(path: pathlib.Path, what: str):
-    """A regular, readable file, or an InputError naming it (a FIFO would block the reader)."""
-    try:
-        mode = path.stat().st_mode
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such {what} file") from None
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read the {what} file ({exc.strerror})") from None
-    if stat.S_ISDIR(mode):
-        raise InputError(f"{path}: is a directory, not a {what} file")
-    if not stat.S_ISREG(mode):
-        raise InputError(f"{path}: is not a regular file (a {what} file must be one)")
-    if not os.access(path, os.R_OK):
-        raise InputError(f"{path}: {what} file is not readable")
+    """A regular, readable file, or an InputError naming it (paths.check_file)."""
+    paths.check_file(path, what)
 
 
 def resolve(path: str | os.PathLike | None) -> pathlib.Path | None:
@@ -159,6 +147,71 @@ def sidecar_path(stage_path: str | os.PathLike) -> pathlib.Path:
     return path.with_name(path.name.rsplit(".", 1)[0] + SIDECAR)
 
 
+def _resolved(layer: Sdf.Layer, asset: str) -> str | None:
+    """The file an asset path of `layer` names, as composition finds it (anchored to the layer,
+    then the resolver), None where it names none."""
+    with quiet():
+        return str(Ar.GetResolver().Resolve(Sdf.ComputeAssetPathRelativeToLayer(layer, asset))) or None
+
+
+def composed_files(layers, held: list | None = None) -> dict[str, str]:
+    """Every file that the layers compose, at any depth (sublayers, references and payloads, in
+    every variant), real path -> identifier, each checked as a file first (paths.check_file: a
+    FIFO among them would block USD's reader for good): an InputError names it and the layer that
+    composes it. A file that is missing or does not open is left to the composition, which names
+    it. The layers opened here go into `held`, where given: while they are held, composition finds
+    them in USD's registry instead of reading them again."""
+    found, todo = {}, list(layers)
+    for layer in todo:
+        found[os.path.realpath(named(layer.realPath or layer.identifier))] = layer.identifier
+    while todo:
+        layer = todo.pop()
+        for asset in layer.GetCompositionAssetDependencies():
+            resolved = _resolved(layer, asset) if asset else None
+            if resolved is None or not os.path.lexists(resolved):
+                continue
+            real = os.path.realpath(named(resolved))
+            if real in found:
+                continue
+            try:
+                paths.check_file(resolved, "layer")
+            except InputError as exc:
+                raise InputError(f"{named(layer.realPath or layer.identifier)}: composes "
+                                 f"{str(exc).replace(resolved, named(resolved))}") from None
+            with quiet():
+                try:
+                    opened = Sdf.Layer.FindOrOpen(resolved)
+                except Tf.ErrorException:
+                    opened = None
+            found[real] = resolved
+            if opened is not None:
+                todo.append(opened)
+                if held is not None:
+                    held.append(opened)
+    return found
+
+
+def stage_files(path: str | os.PathLike, layers=()) -> set[str]:
+    """The real paths of the files a stage opened with `layers` (and its sidecar) would compose, as
+    far as they can be read: what cannot be is left out (opening the stage will name it). For a
+    batch's checks before any shot runs, so at layer level only: no prim is composed."""
+    found = {os.path.realpath(p) for p in (path, *layers)}
+    side = sidecar_path(path)
+    if side.exists():
+        found.add(os.path.realpath(side))
+    opened = []
+    for name in (path, *layers, *([side] if side.exists() else [])):
+        try:
+            opened.append(open_layer(name))
+        except UsdFogError:
+            continue
+    try:
+        found.update(composed_files(opened))
+    except UsdFogError:
+        pass
+    return found
+
+
 def open_stage(path: str | os.PathLike, layers=(), sidecar: bool = True) -> Usd.Stage:
     """The stage at `path`, with `layers` as the strongest sublayers of an anonymous session layer
     (first is strongest), then its sidecar where it exists and `sidecar` (sidecar_path). Payloads
@@ -166,14 +219,18 @@ def open_stage(path: str | os.PathLike, layers=(), sidecar: bool = True) -> Usd.
     errors) is an InputError."""
     root = open_layer(path)
     session = Sdf.Layer.CreateAnonymous("usdfog-session")
+    opened = [root]        # held: USD's registry keeps a layer only while someone holds it
     for extra in layers:
-        identifier = open_layer(extra, "layer").identifier
+        opened.append(open_layer(extra, "layer"))
+        identifier = opened[-1].identifier
         if identifier in session.subLayerPaths or identifier == root.identifier:
             raise UsageError(f"--layer {extra}: given twice (or it is the stage)")
         session.subLayerPaths.append(identifier)
     side = sidecar_path(path)
     if sidecar and side.exists() and os.path.realpath(side) not in {os.path.realpath(p) for p in layers}:
-        session.subLayerPaths.append(open_layer(side, "pattern layer").identifier)
+        opened.append(open_layer(side, "pattern layer"))
+        session.subLayerPaths.append(opened[-1].identifier)
+    composed_files(opened, held=opened)
     with quiet():
         try:
             stage = Usd.Stage.Open(root, session, Usd.Stage.LoadAll)

@@ -10,19 +10,18 @@ import datetime
 import getpass
 import os
 import pathlib
-import re
 import socket
 
 import numpy as np
 from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdLux, Vt
 
-from .. import paths
+from .. import limits, paths
 from ..errors import InputError, OutputError, SceneError, UsageError
 from ..outputs import atomic_path, check_writable, edit_lock
-from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE
+from ..patterns import BAD_NAME, valid_name
+from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE, pattern_fallbacks, read_fit_settings
 from .stage import check_readable, named, open_layer, open_stage, quiet, reload, used_files
 
-_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _F = Sdf.ValueTypeNames
 
 
@@ -115,71 +114,130 @@ def add_pattern(stage_path, kind: str, scene, target, *, light: str | None = Non
                 samples: int | None = None, weight: float | None = None, name: str | None = None, layer=None) -> str:
     """Author a FogControlPattern under /UsdFogFit; returns its prim path. rings, samples and weight
     are authored only when given: otherwise the schema's fallbacks apply."""
+    return add_patterns.__wrapped__(stage_path, [dict(kind=kind, scene=scene, target=target, light=light, rings=rings,
+                                                      samples=samples, weight=weight, name=name)], layer=layer)[0]
+
+
+@_locked
+def add_patterns(stage_path, patterns: list[dict], layer=None) -> list[str]:
+    """Author several FogControlPatterns at once (each as add_pattern's keyword arguments, with
+    `kind`, `scene` and `target`), checked one after the other as add_pattern checks one, in one
+    write of the layer: the draw page's Save of many patterns reads the stage once, not once each."""
     edit, path, new = _edit_layer(stage_path, layer)
     composed = _composed(stage_path, layer, new)
-    if name is None:
-        taken = {p.GetName() for p in composed.GetPrimAtPath(SETTINGS_PATH).GetChildren()} \
-            if composed.GetPrimAtPath(SETTINGS_PATH) else set()
-        name = next(f"{kind}{i}" for i in range(1, 10000) if f"{kind}{i}" not in taken)
-    elif not _NAME.match(name):
-        raise SceneError(f"--name {name!r}: not a valid prim name (letters, digits, _; not starting with a digit)")
-    prim_path = f"{SETTINGS_PATH}/{name}"
-    if composed.GetPrimAtPath(prim_path):
-        raise SceneError(f"{prim_path}: a pattern of that name exists; remove it first or choose another --name")
-    if kind == "ray":
-        _light_prim(composed, light, "--light")
-    _check_inside(composed, scene[1:] if kind == "ray" else scene, target)
-    settings = _settings_spec(edit, composed)
-    spec = Sdf.PrimSpec(settings, name, Sdf.SpecifierDef, PATTERN_TYPE)
-    _set(spec, "usdfog:pattern:kind", _F.Token, kind)
-    if kind != "ray":
-        _set(spec, "usdfog:pattern:scene:start", _F.Float2, tuple(scene[0]))
-    _set(spec, "usdfog:pattern:scene:end", _F.Float2, tuple(scene[1]))
-    _set(spec, "usdfog:pattern:target:start", _F.Float2, tuple(target[0]))
-    _set(spec, "usdfog:pattern:target:end", _F.Float2, tuple(target[1]))
-    if kind == "glow" and rings is not None:
-        _set(spec, "usdfog:pattern:rings", _F.Int, int(rings))
-    if samples is not None:
-        _set(spec, "usdfog:pattern:samples", _F.Int, int(samples))
-    if weight is not None:
-        _set(spec, "usdfog:pattern:weight", _F.Float, float(weight))
-    if kind == "ray":
-        _set_targets(spec, "usdfog:pattern:light", [light])
+    held = read_fit_settings(composed)
+    taken = {p.GetName() for p in composed.GetPrimAtPath(SETTINGS_PATH).GetChildren()} \
+        if composed.GetPrimAtPath(SETTINGS_PATH) else set()
+    room = _Room(held.patterns if held else ())
+    inside = _Inside(composed, held)
+    settings = None
+    written = []
+    for p in patterns:
+        kind, scene, target, light, name = p["kind"], p["scene"], p["target"], p.get("light"), p.get("name")
+        rings, samples, weight = p.get("rings"), p.get("samples"), p.get("weight")
+        if name is None:
+            name = next(f"{kind}{i}" for i in range(1, 10000) if f"{kind}{i}" not in taken)
+        elif not valid_name(name):
+            raise SceneError(f"--name {name!r}: {BAD_NAME}")
+        prim_path = f"{SETTINGS_PATH}/{name}"
+        if name in taken or composed.GetPrimAtPath(prim_path):
+            raise SceneError(f"{prim_path}: a pattern of that name exists; remove it first or choose another --name")
+        if kind == "ray":
+            _light_prim(composed, light, "--light")
+        inside.check(scene[1:] if kind == "ray" else scene, target)
+        room.add(kind, rings, samples)
+        if settings is None:
+            settings = _settings_spec(edit, composed)
+        spec = Sdf.PrimSpec(settings, name, Sdf.SpecifierDef, PATTERN_TYPE)
+        _set(spec, "usdfog:pattern:kind", _F.Token, kind)
+        if kind != "ray":
+            _set(spec, "usdfog:pattern:scene:start", _F.Float2, tuple(scene[0]))
+        _set(spec, "usdfog:pattern:scene:end", _F.Float2, tuple(scene[1]))
+        _set(spec, "usdfog:pattern:target:start", _F.Float2, tuple(target[0]))
+        _set(spec, "usdfog:pattern:target:end", _F.Float2, tuple(target[1]))
+        if kind == "glow" and rings is not None:
+            _set(spec, "usdfog:pattern:rings", _F.Int, int(rings))
+        if samples is not None:
+            _set(spec, "usdfog:pattern:samples", _F.Int, int(samples))
+        if weight is not None:
+            _set(spec, "usdfog:pattern:weight", _F.Float, float(weight))
+        if kind == "ray":
+            _set_targets(spec, "usdfog:pattern:light", [light])
+        taken.add(name)
+        written.append(prim_path)
     _save(edit, path, new)
-    return prim_path
+    return written
 
 
-def _check_inside(composed: Usd.Stage, scene, target):
+class _Room:
+    """The stage's patterns, and those being added, within the limits (usdfog.limits: how many, and
+    their sample points in all), as the reader will check them."""
+
+    def __init__(self, held):
+        self.fallback = pattern_fallbacks()
+        self.count = len(held)
+        self.points = sum(limits.pattern_points(p.kind, p.rings, p.samples) for p in held)
+
+    def add(self, kind: str, rings: int | None, samples: int | None):
+        rings, samples = rings or self.fallback["rings"], samples or self.fallback["samples"]
+        problem = limits.pattern_size(kind, rings, samples)
+        if problem:
+            raise UsageError(f"--samples: {problem}")
+        problem = limits.stage_size(self.count + 1, self.points + limits.pattern_points(kind, rings, samples))
+        if problem:
+            raise SceneError(f"{SETTINGS_PATH}: with this pattern, {problem}")
+        self.count += 1
+        self.points += limits.pattern_points(kind, rings, samples)
+
+
+class _Inside:
     """Pattern points inside their images: the scene image at the fit's scene resolution (or the
     camera's default), the target when the settings name one that can be read."""
-    from .. import camera as cam
-    from ..images import image_size
-    from .read import read_fit_settings, read_stage
-    settings = read_fit_settings(composed)
-    size = settings.scene_resolution if settings and settings.scene_resolution else \
-        cam.default_resolution(read_stage(composed, camera=settings.camera if settings else None).camera)
-    sides = [("--scene", scene, size)]
-    if settings and settings.target and os.path.isfile(settings.target):
-        target_size = image_size(settings.target)
-        if target_size is not None:
-            sides.append(("--target", target, target_size))
-    for option, points, (w, h) in sides:
-        for x, y in points:
-            if not (0 <= x <= w and 0 <= y <= h):
-                raise UsageError(f"{option}: point {x:g},{y:g} lies outside its image ({w}x{h})")
+
+    def __init__(self, composed: Usd.Stage, settings):
+        from .. import camera as cam
+        from ..images import image_size
+        from .read import read_stage
+        self.composed, self.settings = composed, settings
+        self._size = settings.scene_resolution if settings and settings.scene_resolution else None
+        self.target_size = None
+        if settings and settings.target and os.path.isfile(settings.target):
+            self.target_size = image_size(settings.target)
+        self._camera = lambda: cam.default_resolution(
+            read_stage(composed, camera=settings.camera if settings else None).camera)
+
+    def check(self, scene, target):
+        if self._size is None:          # the scene is read only when a pattern needs its size
+            self._size = self._camera()
+        sides = [("--scene", scene, self._size)]
+        if self.target_size is not None:
+            sides.append(("--target", target, self.target_size))
+        for option, points, (w, h) in sides:
+            for x, y in points:
+                if not (0 <= x <= w and 0 <= y <= h):
+                    raise UsageError(f"{option}: point {x:g},{y:g} lies outside its image ({w}x{h})")
 
 
 @_locked
 def remove_pattern(stage_path, name: str, layer=None) -> str:
+    return remove_patterns.__wrapped__(stage_path, [name], layer=layer)[0]
+
+
+@_locked
+def remove_patterns(stage_path, names: list[str], layer=None) -> list[str]:
+    """Remove control patterns from the layer, in one write of it."""
     edit, path, new = _edit_layer(stage_path, layer)
-    prim_path = Sdf.Path(f"{SETTINGS_PATH}/{name}") if _NAME.match(name) else None
-    spec = edit.GetPrimAtPath(prim_path) if prim_path and not new else None
-    if not spec:
-        where = path if layer is not None else stage_path
-        raise SceneError(f"{where}: no pattern {name!r} under {SETTINGS_PATH}")
-    del edit.GetPrimAtPath(SETTINGS_PATH).nameChildren[name]
+    removed = []
+    for name in names:
+        prim_path = Sdf.Path(f"{SETTINGS_PATH}/{name}") if valid_name(name) else None
+        spec = edit.GetPrimAtPath(prim_path) if prim_path and not new else None
+        if not spec:
+            where = path if layer is not None else stage_path
+            raise SceneError(f"{where}: no pattern {name!r} under {SETTINGS_PATH}")
+        del edit.GetPrimAtPath(SETTINGS_PATH).nameChildren[name]
+        removed.append(str(prim_path))
     _save(edit, path, new)
-    return str(prim_path)
+    return removed
 
 
 @_locked
@@ -503,7 +561,7 @@ def check_shot(shot_path, stage: Usd.Stage) -> tuple[Sdf.Layer, dict[str, str], 
     shot = open_layer(shot_path, "shot")
     stage_real = os.path.realpath(stage.GetRootLayer().realPath)
     if os.path.realpath(shot.realPath) == stage_real:
-        raise InputError(f"--into {shot_path}: is the stage itself; usdfog never modifies its input stage")
+        raise OutputError(f"--into {shot_path}: is the stage itself; usdfog never modifies its input stage")
     try:
         check_writable(pathlib.Path(shot.realPath))
     except OutputError:

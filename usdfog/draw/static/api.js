@@ -1,11 +1,13 @@
-// The draw server's JSON API (README, "Drawing patterns"), with the page's token.
+// The draw server's JSON API (README, "Drawing patterns"). The page is let in by its cookie
+// (HttpOnly, SameSite=Strict), which the server set when the page was opened with the printed URL's
+// token or the browser's one-time code; neither stays in the address bar or the history.
 
-export const token = new URLSearchParams(location.search).get("token") || "";
+if (location.search) history.replaceState(null, "", location.pathname);
 
 export class ApiError extends Error {}
 
 export async function api(method, path, body) {
-  const options = { method, headers: { Authorization: `Bearer ${token}` } };
+  const options = { method, headers: {}, credentials: "same-origin" };
   if (body !== undefined) {
     options.headers["Content-Type"] = "application/json";
     options.body = JSON.stringify(body);
@@ -17,7 +19,7 @@ export async function api(method, path, body) {
 }
 
 export function imageUrl(name, version, quality) {
-  const q = new URLSearchParams({ token, v: String(version ?? 0) });
+  const q = new URLSearchParams({ v: String(version ?? 0) });
   if (quality) q.set("quality", quality);
   return `/api/images/${name}.png?${q}`;
 }
@@ -32,7 +34,7 @@ export function loadImage(url) {
 }
 
 export function events(handlers) {
-  const source = new EventSource(`/api/events?token=${encodeURIComponent(token)}`);
+  const source = new EventSource("/api/events");
   for (const [name, fn] of Object.entries(handlers)) {
     source.addEventListener(name, (e) => fn(JSON.parse(e.data)));
   }

@@ -317,6 +317,7 @@ function renderPanels() {
     const fields = p.kind === "glow" ? ["rings", "samples", "weight"] : ["samples", "weight"];
     for (const f of fields) {
       const input = el("input", { type: "number", class: f, min: f === "weight" ? "0" : "1", step: f === "weight" ? "0.1" : "1", value: String(p[f]) });
+      if (f !== "weight") input.max = String(S.limits[f]);   // the server's limits (usdfog.limits)
       input.disabled = p.locked;
       input.addEventListener("change", () => edit(p.name, { [f]: Number(input.value) }, input, p[f]));
       row.append(el("label", {}, f, input));
@@ -400,13 +401,14 @@ async function refresh() {
   views.target.setSize(S.target.size);
   renderPanels();
   if (S.render_error) { $("#scene-quality").textContent = "render failed"; toast(S.render_error, true); }
-  await loadImages();
+  // The patterns, settings and target show at once; the scene image comes when it is rendered.
+  await Promise.all([loadScene(), loadTarget()]);
   showFit(S.fit);
   redraw();
   window.usdfog.state = S;
 }
 
-async function loadImages() {
+async function loadScene() {
   const wants = [["scene_fine", "scene", "fine"], ["scene_preview", "scene", "preview"]];
   for (const [key, name, quality] of wants) {
     const v = S.images[key];
@@ -422,6 +424,9 @@ async function loadImages() {
     }
     break;
   }
+}
+
+async function loadTarget() {
   if (!loaded.target || loaded.target !== S.target.colorspace) {
     const img = await loadImage(imageUrl("target", S.target.colorspace));
     loaded.target = S.target.colorspace;
