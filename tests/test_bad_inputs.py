@@ -1091,6 +1091,8 @@ stage_case("patterns-too-many", shot(root=settings(many_patterns(257))), SCENE, 
 stage_case("patterns-too-many-points", shot(root=settings(many_patterns(17, 1024))), SCENE, "/UsdFogFit", "17408",
            command="list")
 stage_case("add-to-a-full-stage", shot(root=settings(many_patterns(256))), SCENE, "/UsdFogFit", "257", command="add")
+for option in ("--area-samples", "--dome-samples"):
+    option_case(f"render{option[1:]}-huge", lambda d, o=option: render_argv(d) + [o, "100000000"], USAGE, option)
 option_case("fit-target-padding-huge", lambda d: ["fit", d / "shot.usda", "--target", d / "plate.%0999999999d.exr",
                                                   "--frames", "1-3", *FIT_FAST], USAGE, "--target", "999999999",
             text=shot(root=settings()))

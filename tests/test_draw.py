@@ -65,7 +65,8 @@ def example(directory: Path) -> tuple[Path, Path]:
 
 
 def snapshot(directory: Path) -> dict[str, str]:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(directory.iterdir())}
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "directory"
+            for p in sorted(directory.iterdir())}
 
 
 class Server:
@@ -582,3 +583,21 @@ def test_the_browser_gets_a_one_time_code_in_a_private_file_and_the_page_a_cooki
     finally:
         server.close()
     assert not page_file.parent.exists(), "the server's temporary directory is removed when it ends"
+
+
+def test_save_when_the_layer_cannot_be_locked(server):
+    """A directory where the layer's lock file goes: Save is refused with one line (exit 5's in the
+    CLI), writes nothing and leaves no temporary file; the page keeps its pattern, and saves it once
+    the lock can be taken."""
+    lock = server.layer.with_name(f".{server.layer.name}.usdfog-lock")
+    lock.unlink(missing_ok=True)          # the lock file `pattern settings` left (it stays by design)
+    lock.mkdir()
+    before = snapshot(server.stage.parent)
+    assert server.request("POST", "/api/patterns", FOG)[0] == 201
+    status, answer = server.request("POST", "/api/save")
+    assert status == 400 and answer["error"] == (f"usdfog: error: {lock}: cannot take the lock (a directory is in "
+                                                 "its place); remove it")
+    assert snapshot(server.stage.parent) == before
+    lock.rmdir()
+    assert server.request("GET", "/api/state")[1]["dirty"]
+    assert server.request("POST", "/api/save")[0] == 200

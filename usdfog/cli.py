@@ -26,7 +26,7 @@ from .patterns import OBJECTIVES, SCATTERING_MODELS
 from .blender import Settings as BlenderSettings
 from .camera import MAX_SIDE
 from .emitters import AREA_SAMPLES, DOME_SAMPLES
-from .limits import MAX_PATTERN_POINTS, MAX_RINGS, MAX_SAMPLES, MAX_WORKERS, pattern_size
+from .limits import MAX_EMITTER_SAMPLES, MAX_PATTERN_POINTS, MAX_RINGS, MAX_SAMPLES, MAX_WORKERS, pattern_size
 from .render import DEFAULT_TOLERANCE, RenderOptions
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -145,10 +145,11 @@ def render(
                                                 "default view where it has none such).")] = None,
     aovs: Annotated[bool, typer.Option("--aovs", help="Write a multi-layer .exr: beauty, surface, fog (per light "
                                        "and ambient), transmittance.")] = False,
-    area_samples: Annotated[int, typer.Option(min=1, help="Cells a rect or disk light is rendered as, each a point "
-                                              "emitter with its own shadow map (benchmarks/results/area_lights.md).")] = AREA_SAMPLES,
-    dome_samples: Annotated[int, typer.Option(min=1, help="Directions a dome light is rendered as, each a distant "
-                                              "emitter with its own shadow map.")] = DOME_SAMPLES,
+    area_samples: Annotated[int, typer.Option(min=1, max=MAX_EMITTER_SAMPLES, help="Cells a rect or disk light is "
+                                              "rendered as, each a point emitter with its own shadow map "
+                                              "(benchmarks/results/area_lights.md).")] = AREA_SAMPLES,
+    dome_samples: Annotated[int, typer.Option(min=1, max=MAX_EMITTER_SAMPLES, help="Directions a dome light is "
+                                              "rendered as, each a distant emitter with its own shadow map.")] = DOME_SAMPLES,
 ):
     """Render STAGE's fog and lights with usdfog's ray caster."""
     from . import aovs as frames

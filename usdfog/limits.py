@@ -14,6 +14,7 @@ schema's docs state the pattern limits).
 | MAX_SHOTS            | 100000  | the shots of one batch manifest |
 | MAX_MANIFEST_BYTES   | 64 MiB  | a batch manifest file |
 | MAX_WORKERS          | 256     | `batch --workers` (a LocalCluster's processes on this machine) |
+| MAX_EMITTER_SAMPLES  | 1024    | `render --area-samples` and `--dome-samples` (a shadow map each, per light) |
 | MAX_BODY_BYTES       | 1 MiB   | a draw server request's body (HTTP 413 above it) |
 | MAX_JSON_DEPTH       | 32      | nesting of a JSON value (a draw request body, a manifest line) |
 | CONNECT_TIMEOUT      | 30 s    | `batch --scheduler`: connecting and Dask's handshake, whatever answers |
@@ -43,6 +44,7 @@ MAX_PADDING = 32
 MAX_SHOTS = 100_000
 MAX_MANIFEST_BYTES = 64 << 20
 MAX_WORKERS = 256
+MAX_EMITTER_SAMPLES = 1024
 MAX_BODY_BYTES = 1 << 20
 MAX_JSON_DEPTH = 32
 CONNECT_TIMEOUT = 30.0

@@ -546,9 +546,12 @@ class Session:
                 return {"written": None, "removed": [], "added": [], "settings": []}
             check_writable(real)
             staged = temporary_sibling(real)    # a hidden sibling: relative asset paths resolve as in `real`
-            # Under the layer's lock, as `pattern` commands take it: an edit of theirs meanwhile is kept.
-            with edit_lock(real):
-                self._write(real, staged, remove, add, settings)
+            try:
+                # Under the layer's lock, as `pattern` commands take it: an edit of theirs meanwhile is kept.
+                with edit_lock(real):
+                    self._write(real, staged, remove, add, settings)
+            finally:
+                staged.unlink(missing_ok=True)    # the lock could not be taken: nothing was written
             read = self._read(colorspace)
             with self.lock:
                 self._assign(read, keep_drafts=self._edits != edits)
