@@ -21,6 +21,7 @@ has a row per case: held or broken, and what happened.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import hashlib
 import http.client
@@ -517,6 +518,77 @@ def case_token_stays_in_the_address(world):
                                            f"{'?token=...' if 'token' in address else ''}")
 
 
+def case_page_waits_on_the_render(world):
+    """A held-out 600x400 stage with two saved patterns, opened while the scene cannot render (the
+    GL process stopped as soon as it starts Python: a machine loaded enough that the first render
+    takes minutes): within 10 s the page shows the patterns, the target, the lights and the fit
+    settings, the scene as "rendering…"."""
+    if not CHROMIUM.exists():
+        return Outcome(False, "no /usr/bin/chromium to open the page with")
+    from playwright.sync_api import sync_playwright
+    d = world.dir("page")
+    stage = _example(d, "street_lamps")
+    layer = d / "held_out.usda"
+    for args in (["settings", "--scene-resolution", "600x400", "--target-image", d / "target.jpg"],
+                 ["add", "glow", "--scene", "200,150:230,150", "--target", "200,150:230,150", "--name", "halo"],
+                 ["add", "fog", "--scene", "10,370:300,200", "--target", "20,370:300,200", "--name", "haze"]):
+        got = world.usdfog("pattern", args[0], stage, *args[1:], "--layer", layer)
+        if got[0] != 0:
+            return Outcome(False, f"pattern {args[0]}: {got[2].strip()[:120]}")
+    proc = subprocess.Popen([sys.executable, "-m", "usdfog", "draw", str(stage), "--layer", str(layer), "--no-browser"],
+                            env=world.env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True, preexec_fn=_limited)
+    gl = None
+    try:
+        deadline = time.monotonic() + 60
+        while gl is None and time.monotonic() < deadline:
+            for child in _descendants(proc.pid):
+                try:
+                    if "usdfog.draw.worker" in child.cmdline():
+                        child.send_signal(signal.SIGSTOP)
+                        gl = child
+                except psutil.Error:
+                    pass
+            time.sleep(0.005)
+        url = proc.stdout.readline().strip()
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True,
+                                        args=["--no-sandbox", "--headless", "--disable-gpu"])
+            try:
+                page = browser.new_page()
+                opened = time.perf_counter()
+                page.goto(url)
+                try:
+                    page.wait_for_function("window.usdfog && window.usdfog.ready && window.usdfog.shown('target')",
+                                           timeout=10000)
+                except Exception:
+                    pass
+                seconds = time.perf_counter() - opened
+                seen = page.evaluate("""() => ({
+                    patterns: [...document.querySelectorAll('#patterns li.pattern')].map(e => e.dataset.name),
+                    target: Boolean(window.usdfog && window.usdfog.shown && window.usdfog.shown('target')),
+                    lights: document.querySelectorAll('#lights li').length,
+                    alpha: document.querySelector('#alpha').value,
+                    scene: document.querySelector('#scene-quality').textContent})""")
+            finally:
+                browser.close()
+    finally:
+        if gl is not None:
+            with contextlib.suppress(psutil.Error):
+                gl.send_signal(signal.SIGCONT)
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    held = (gl is not None and seen["patterns"] == ["halo", "haze"] and seen["target"] and seen["lights"] > 0
+            and seen["alpha"] != "" and seen["scene"] == "rendering…" and seconds < 10)
+    return Outcome(held, f"{'GL process stopped; ' if gl else 'no GL process seen; '}after {seconds:.1f} s the page "
+                         f"showed patterns {seen['patterns']}, target {'shown' if seen['target'] else 'not shown'}, "
+                         f"{seen['lights']} lights, alpha {seen['alpha']!r}, the scene {seen['scene']!r}")
+
+
 def _descendants(pid: int) -> list[psutil.Process]:
     try:
         return psutil.Process(pid).children(recursive=True)
@@ -628,6 +700,7 @@ CASES = [
     ("a lock file that is a symlink", case_lock_file_a_symlink),
     ("the token on the browser's command line", case_token_on_the_browsers_command_line),
     ("the token left in the address bar", case_token_stays_in_the_address),
+    ("the page waits on the preview render (600x400, two saved patterns)", case_page_waits_on_the_render),
     ("Origin not checked", case_draw_origin_not_checked),
     ("SIGKILL of draw: its GL process and temporary directory", case_draw_sigkill_leaves_nothing),
     ("USD's temporary file after a SIGKILL mid-write", case_usd_temporary_after_sigkill),

@@ -323,8 +323,8 @@ class _Answering:
 @pytest.mark.parametrize("name, reply, why", [
     ("an HTTP server answering 400", lambda c: (c.recv(4096), c.sendall(b"HTTP/1.1 400 Bad Request\r\n"
                                                                            b"Content-Length: 0\r\n\r\n")),
-     "cannot connect (MemoryError: "),
-    ("64 bytes of 0xff", lambda c: c.sendall(b"\xff" * 64), "cannot connect (ValueError: "),
+     "what answers there is not a Dask scheduler (MemoryError: "),
+    ("64 bytes of 0xff", lambda c: c.sendall(b"\xff" * 64), "what answers there is not a Dask scheduler (ValueError: "),
     ("a port that accepts and never speaks", lambda c: None, "no Dask scheduler answered in 2 s"),
 ])
 def test_a_scheduler_address_where_no_dask_answers_exits_9(tmp_path, capsys, name, reply, why):

@@ -7,6 +7,7 @@ of 127.0.0.1, over a copy of the street-lamps example with a 120x80 scene image.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -601,3 +602,75 @@ def test_save_when_the_layer_cannot_be_locked(server):
     lock.rmdir()
     assert server.request("GET", "/api/state")[1]["dirty"]
     assert server.request("POST", "/api/save")[0] == 200
+
+
+def _stop_the_gl_process(proc: subprocess.Popen, timeout: float = 60.0) -> psutil.Process:
+    """SIGSTOP the GL process of the server `proc` as soon as it has started Python (before it can
+    render anything): it stands for a machine so loaded that the first render takes minutes."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for child in psutil.Process(proc.pid).children():
+            try:
+                if "usdfog.draw.worker" in child.cmdline():
+                    child.send_signal(signal.SIGSTOP)
+                    return child
+            except psutil.Error:
+                pass
+        time.sleep(0.005)
+    raise AssertionError("the server started no GL process")
+
+
+def test_the_page_shows_patterns_target_and_settings_before_any_render(tmp_path):
+    """A stage with two saved patterns, its scene image not rendered yet (the GL process stopped
+    before it could render): the page shows the patterns, the target image, the lights and the fit
+    settings at once, the scene as "rendering…"; the scene image comes when the render does."""
+    if not CHROMIUM.exists():
+        pytest.fail("no /usr/bin/chromium: `./run.sh test` installs it (apt-get install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    stage, layer = example(tmp_path / "shot")
+    for argv in (["glow", "--scene", "40,30:52,30", "--target", "200,150:260,150", "--name", "halo"],
+                 ["fog", "--scene", "10,70:60,40", "--target", "50,350:300,200", "--name", "haze"]):
+        assert cli(["pattern", "add", str(stage), argv[0], *argv[1:], "--layer", str(layer)]) == 0
+    code = ("import sys; from pathlib import Path; from usdfog.draw import serve; "
+            "sys.exit(serve(Path(sys.argv[1]), layer=Path(sys.argv[2]), port=0, open_browser=False))")
+    log = tmp_path / "server.log"
+    proc = subprocess.Popen([sys.executable, "-c", code, str(stage), str(layer)], stdout=subprocess.PIPE,
+                            stderr=open(log, "w"), text=True)
+    gl = None
+    try:
+        gl = _stop_the_gl_process(proc)
+        url = proc.stdout.readline().strip()
+        assert url.startswith("http://127.0.0.1:"), log.read_text()
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+            try:
+                page = browser.new_page()
+                page.goto(url)
+                page.wait_for_function("window.usdfog && window.usdfog.ready", timeout=30000)
+                state = page.evaluate("window.usdfog.state")
+                assert not any(k.startswith("scene") for k in state["images"]), "the GL process rendered"
+                assert page.eval_on_selector_all("#patterns li.pattern", "l => l.map(e => e.dataset.name)") == \
+                    ["halo", "haze"]
+                assert page.evaluate("window.usdfog.shown('target')") is True
+                assert page.evaluate("window.usdfog.shown('scene')") is False
+                assert page.text_content("#scene-quality") == "rendering…"
+                assert page.input_value("#alpha") != "" and page.input_value("#beta") != ""
+                assert page.eval_on_selector_all("#lights li", "l => l.length") == len(state["lights"]) > 0
+                gl.send_signal(signal.SIGCONT)
+                page.wait_for_function("window.usdfog.shown('scene')", timeout=60000)
+                assert page.text_content("#scene-quality") in ("quick preview", "fine")
+            finally:
+                browser.close()
+    finally:
+        if gl is not None:
+            with contextlib.suppress(psutil.Error):
+                gl.send_signal(signal.SIGCONT)
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    said = log.read_text().splitlines()
+    assert proc.returncode == 0 and len(said) == 1 and said[0].startswith("usdfog: drawing on "), said

@@ -136,7 +136,12 @@ def _client(scheduler: str) -> Client:
         exc = outcome["error"]
         if isinstance(exc, KeyboardInterrupt):
             raise exc
-        raise ClusterError(f"--scheduler {scheduler}: cannot connect ({type(exc).__name__}: {_one_line(exc)})")
+        if isinstance(exc, OSError):       # refused, reset, unreachable (Dask's CommClosedError is one)
+            raise ClusterError(f"--scheduler {scheduler}: cannot connect ({type(exc).__name__}: {_one_line(exc)})")
+        # Anything else is what a peer that is not Dask made of Dask's reading (an HTTP reply read
+        # as frame lengths: MemoryError, ValueError): name that, not the symptom alone.
+        raise ClusterError(f"--scheduler {scheduler}: what answers there is not a Dask scheduler "
+                           f"({type(exc).__name__}: {_one_line(exc)[:200]})")
     return outcome["client"]
 
 

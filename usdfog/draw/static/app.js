@@ -569,6 +569,7 @@ window.usdfog = {
   toScreen: (side, x, y) => views[side].toScreen(x, y),
   toImage: (side, cx, cy) => views[side].toImage(cx, cy),
   view: (side) => ({ zoom: views[side].zoom, offset: views[side].offset, size: views[side].size }),
+  shown: (side) => Boolean(views[side].image),     // whether the side shows its image yet
   ready: false,
 };
 
