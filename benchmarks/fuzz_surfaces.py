@@ -18,7 +18,7 @@
   timeout 0.2 s: a manifest that passes every check ends at the cluster, exit 9). Each run: a
   documented exit code (2, 3, 5 or 9; never 1), one stderr line `usdfog: error: ...`, no traceback,
   nothing on stdout, within MAX_SECONDS, and no file of the show changed (the results file may be
-  made, empty: it is locked before the cluster is reached).
+  made, empty, and the folders it is in: it is locked before the cluster is reached).
 
 It prints the counts by status and exit code, the slowest request or run, and writes
 `<results>/draw_summary.json`, `manifest_summary.json` and the failures (`*_failures.jsonl`).
@@ -485,18 +485,28 @@ def run_manifest(case, root: pathlib.Path, number: int) -> tuple[str, object, fl
     after = base.snapshot(root)
     # What a run may leave: its manifest; a results file it made (empty: locked before the cluster
     # is reached) and that file's lock, which stays by design (outputs.edit_lock).
-    made = {manifest.name}
+    made, folders = {manifest.name}, []
     if results is not None:
         named = os.path.relpath(os.path.normpath(root / results), root)
         made |= {named, os.path.join(os.path.dirname(named), f".{os.path.basename(named)}.usdfog-lock")}
+        # and the folders it is in that were not there (the lock makes them, as for any output)
+        folder = os.path.dirname(named)
+        while folder and not folder.startswith(".."):
+            if folder not in before:
+                folders.append(folder)
+            folder = os.path.dirname(folder)
+        made |= set(folders)
     changed = sorted(k for k in set(before) | set(after)
                      if before.get(k) != after.get(k) and not (k in made and k not in before))
     if changed:
         problems.append(f"files: {changed}")
     for name in made:                      # the next case starts from the same show
         path = root / name
-        if name not in before and path.is_file() and not path.is_symlink():
-            path.unlink()
+        if (name not in before or name == manifest.name) and path.is_file() and not path.is_symlink():
+            path.unlink()                  # (and every snapshot hashes the show only, not past manifests)
+    for folder in folders:                 # deepest first
+        with contextlib.suppress(OSError):
+            (root / folder).rmdir()
     record = {"manifest": (raw.decode("latin-1") if raw is not None else text)[:600], "kind": kind,
               "results": results, "stderr": capture.err[-400:]}
     return f"{kind} {'--results ' if results else ''}", code, seconds, problems, record

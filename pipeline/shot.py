@@ -4,7 +4,8 @@
     python -m pipeline.shot MANIFEST N [--results FILE] [--resume]
 
 N is the shot's position in the manifest, 1 to the number of shots (a job's frame range 1-K runs them
-all). The manifest is checked whole, as `usdfog batch` checks it, and the shot runs in this process
+all). The manifest is checked whole, as `usdfog batch` checks it (a stage that is missing is its own
+shot's failure, exit 3, not every task's), and the shot runs in this process
 through the same task as on a Dask worker (usdfog.batch.worker.fit_shot): its result line goes to
 standard output (and is appended to --results, under the file's lock, waiting for the other tasks'
 lines), and the exit code is the shot's, as `usdfog fit` exits: 0 done, 2-7 the shot's own input or
@@ -35,7 +36,7 @@ def main(argv=None) -> int:
     from usdfog.errors import UsdFogError
 
     try:
-        shots = read_manifest(args.manifest)
+        shots = read_manifest(args.manifest, args.results, stages=False)     # a missing stage: its shot's exit 3
         if not 1 <= args.n <= len(shots):
             print(f"pipeline.shot: error: {args.manifest}: no shot {args.n} (it has {len(shots)})", file=sys.stderr)
             return 2

@@ -47,6 +47,12 @@ def test_a_task_per_shot_fits_its_shot_and_exits_with_its_code(tmp_path, capsys)
     bad = _shot(manifest, 1)
     assert bad.returncode == 2
     assert bad.stderr == f'pipeline.shot: error: {manifest}:1: field "steps": expected an integer of at least 1, got 0\n'
+    # The checks across shots hold for a task too: shot 1's layer would replace shot 2's input.
+    manifest.write_text('{"stage": "a.usda", "out": "b.usda"}\n{"stage": "c.usda", "layers": ["b.usda"]}\n')
+    crossed = _shot(manifest, 1)
+    assert (crossed.returncode, crossed.stdout) == (2, "")
+    assert crossed.stderr == (f"pipeline.shot: error: {manifest}:2: reads {tmp_path / 'b.usda'} (a layer it names), "
+                              "which line 1 writes (its \"out\"); usdfog never overwrites an input\n")
 
 
 def test_the_readme_shows_farm_py_commands():

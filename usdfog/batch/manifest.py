@@ -115,11 +115,13 @@ def _anchored(job: FitJob, base: pathlib.Path) -> FitJob:
                                layers=tuple(absolute(p) for p in job.layers))
 
 
-def read_manifest(path, results=None) -> list[Shot]:
+def read_manifest(path, results=None, *, stages: bool = True) -> list[Shot]:
     """Every shot of the manifest at `path`, checked whole before anything runs: each shot's fields,
     then the files (every stage there, and no file one shot writes that another shot reads or
     writes: _check_files); a ManifestError at the first fault. `results`: the batch's results file,
-    which must be none of those files either (an OutputError)."""
+    which must be none of those files either (an OutputError). `stages=False` leaves a missing
+    stage to its own shot (pipeline.shot: a farm's task per shot, where shot 2's missing stage is
+    shot 2's failure, exit 3, not every task's); the checks across shots hold all the same."""
     path = pathlib.Path(path)
     if path.suffix.lower() not in FORMATS:
         raise ManifestError(f"{path}: not a manifest ({' or '.join(FORMATS)})")
@@ -144,7 +146,7 @@ def read_manifest(path, results=None) -> list[Shot]:
         writes[out] = f"line {line}" if line else f"shot {index}"
         shots.append(Shot(line=line or index, job=job))
         names.append((where, writes[out]))
-    _check_files(shots, names, results)
+    _check_files(shots, names, results, stages)
     return shots
 
 
@@ -181,12 +183,12 @@ def _files(job: FitJob) -> _Files:
     return _Files(reads, writes)
 
 
-def _check_files(shots: list[Shot], names: list[tuple[str, str]], results) -> None:
+def _check_files(shots: list[Shot], names: list[tuple[str, str]], results, stages: bool = True) -> None:
     """Every stage there, and across shots no file written by one shot and read or written by
     another (two shots may fit into one `into` shot: that edit is made under the shot's lock), and
     no results file among them: one shot's output replacing another's input, or the results file
     appended to a layer, would lose what the other held."""
-    for shot, (where, _) in zip(shots, names):
+    for shot, (where, _) in zip(shots, names) if stages else ():
         stage = shot.job.stage
         if not os.path.lexists(stage):
             raise ManifestError(f'{where}: field "stage": {stage}: no such stage file')
