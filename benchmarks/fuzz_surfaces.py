@@ -512,6 +512,21 @@ def run_manifest(case, root: pathlib.Path, number: int) -> tuple[str, object, fl
     return f"{kind} {'--results ' if results else ''}", code, seconds, problems, record
 
 
+def _warm_up(root: pathlib.Path):
+    """One untimed run of each way through the batch's checks before the timed cases: the first
+    run in this process imports what each needs (usdfog's CLI, the manifest readers, pxr, Dask's
+    client), 1.6 s on an idle machine and up to 16 s at a load of 16, which a `usdfog batch`
+    process spends at its start, not on its manifest."""
+    import dask
+    from usdfog.cli import main
+    shots = '{"stage": "s1/street_lamps.usda", "into": "s2/shot.usda", "target": "plate.png"}\n'
+    with dask.config.set({"distributed.comm.timeouts.connect": "0.2s"}), base._Capture():
+        for name, text in (("w.jsonl", ""), ("w.jsonl", shots), ("w.toml", '[[shot]]\nstage = "s2/pier.usda"\n')):
+            (root / name).write_text(text)
+            main(["batch", str(root / name), "--scheduler", "tcp://127.0.0.1:1"])
+            (root / name).unlink()
+
+
 def fuzz_manifests(cases: int, *, seed: int | None = None, derandomize: bool = False,
                    root: pathlib.Path | None = None, progress=None) -> Tally:
     import dask
@@ -521,6 +536,7 @@ def fuzz_manifests(cases: int, *, seed: int | None = None, derandomize: bool = F
     own = root is None
     root = pathlib.Path(tempfile.mkdtemp(prefix="usdfog-fuzz-manifests-")) if own else root
     _show(root)
+    _warm_up(root)
     started = time.perf_counter()
 
     @settings(max_examples=cases, database=None, deadline=None, derandomize=derandomize, phases=[Phase.generate],

@@ -266,7 +266,8 @@ def test_shots_may_fit_into_one_shot_and_read_one_target(tmp_path):
 
 def test_a_manifest_that_cannot_be_read_safely_is_refused(tmp_path, capsys):
     """A FIFO (its reader would block), a line nested deeper than the JSON limit (Python's parser
-    recurses: exit 1 once), NaN (not JSON), TOML nested too deep, a results file that is a FIFO."""
+    recurses: exit 1 once), NaN (not JSON), TOML nested too deep, a results file that is a FIFO or
+    a file no batch wrote."""
     os.mkfifo(tmp_path / "fifo.jsonl")
     code, out, err = run(capsys, "batch", tmp_path / "fifo.jsonl")
     assert (code, out) == (3, "") and err == (f"usdfog: error: {tmp_path}/fifo.jsonl: is not a regular file (a "
@@ -290,6 +291,14 @@ def test_a_manifest_that_cannot_be_read_safely_is_refused(tmp_path, capsys):
     os.mkfifo(tmp_path / "results.jsonl")
     code, out, err = run(capsys, "batch", manifest, "--results", tmp_path / "results.jsonl")
     assert (code, out) == (5, "") and err == f"usdfog: error: --results {tmp_path}/results.jsonl: is not a regular file\n"
+    # A file no batch wrote (an image beside the shots): not one byte of it changed, no cluster.
+    picture = tmp_path / "plate.png"
+    picture.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)))
+    before = picture.read_bytes()
+    code, out, err = run(capsys, "batch", manifest, "--results", picture)
+    assert (code, out) == (5, "") and err == (f"usdfog: error: --results {picture}: not a results file (it does not "
+                                              "start with a JSON line); give a new file or one a batch wrote\n")
+    assert picture.read_bytes() == before and not (tmp_path / ".plate.png.usdfog-lock").exists()
 
 
 class _Answering:

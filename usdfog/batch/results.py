@@ -35,6 +35,11 @@ class ResultsFile:
         if os.path.lexists(self.path) and not os.path.isfile(self.path) and not os.path.isdir(self.path):
             # a FIFO would take the lines and keep none of them; a device is no file either
             raise OutputError(f"--results {self.path}: is not a regular file")
+        if _foreign(self.path):
+            # Lines appended to a file a batch did not write (an image, a text of the user's) would
+            # change it, and even the first line's repair below would: refused before anything.
+            raise OutputError(f"--results {self.path}: not a results file (it does not start with a JSON line); "
+                              "give a new file or one a batch wrote")
         try:
             self._lock.acquire(timeout=self.wait)
         except filelock.Timeout:
@@ -125,3 +130,14 @@ def shot_line(result: dict) -> str:
     warned = f", {len(result['warnings'])} warnings" if result.get("warnings") else ""
     return (f"done    {where}: {result['status']}, objective {result['objective']['final']:.3g} in "
             f"{result['evaluations']} evaluations, {result['seconds']:.1f} s{warned} -> {result['output']}")
+
+
+def _foreign(path: pathlib.Path) -> bool:
+    """Whether `path` is a file that is not empty and whose first byte is not a JSON line's `{`:
+    every line a ResultsFile writes is a JSON object, and a line cut short starts as one too."""
+    try:
+        with open(path, "rb") as f:
+            first = f.read(1)
+    except OSError:            # missing, a directory: said where it is opened
+        return False
+    return first not in (b"", b"{")
