@@ -470,7 +470,9 @@ def fit(
         print(f"{where}: objective {summary.objective_initial:.6g} -> {summary.objective_final:.6g} in "
               f"{summary.evaluations} evaluations, {summary.seconds:.2f} s ({summary.status})")
         for name, value in summary.parameters.items():
-            print(f"  {name} = {value}")
+            given = summary.conditional.get(name)
+            print(f"  {name} = {value}" + ("" if given is None else " (given " + ", ".join(
+                f"the held {n} = {v:g}" for n, v in given.given.items()) + ")"))
         for name, held in summary.undetermined.items():
             print(f"  {name}: undetermined by the patterns{held.trade_note}; kept at {held.value:g} ({held.kept} value)")
         if summary.polish is not None:

@@ -13,7 +13,7 @@ import OpenImageIO as oiio
 import PyOpenColorIO as ocio
 from scipy import ndimage
 
-from . import paths
+from . import jpeg, paths
 from .errors import InputError, OutputError
 from .outputs import atomic_path, check_writable
 
@@ -272,6 +272,7 @@ class Target:
     hdr: bool
     subsampling: str | None = None   # a JPEG's chroma layout ("4:2:0", ...); None for other files
     noise: float = 0.0               # estimated per-pixel noise of `display` (noise_level)
+    jpeg: "jpeg.Tables | None" = None   # a JPEG's quantisation tables and sampling (usdfog/jpeg.py)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -475,7 +476,8 @@ def read_target(path: str | os.PathLike, colorspace: str = "", view: str | None 
                          f"({' '.join(str(exc).split())[:160]})") from None
     processor.applyRGB(display)
     display = np.clip(display, 0.0, 1.0)
-    return Target(str(path), display, clipped, source, hdr, subsampling, noise_level(display, clipped))
+    tables = jpeg.read_tables(path) if subsampling is not None else None
+    return Target(str(path), display, clipped, source, hdr, subsampling, noise_level(display, clipped), tables)
 
 
 def noise_level(display: np.ndarray, clipped: np.ndarray | None = None) -> float:

@@ -22,8 +22,8 @@ from .errors import FieldError, InputError, OutputError, SceneError
 from .fit.evaluator import MODES, Evaluator, TrialOptions
 from .fit.optimize import METHODS
 from .fit.polish import POLISHES, PolishOptions, PolishResult, apply, polish
-from .fit.problem import Problem
-from .fit.solve import STARTS, FitOptions, FitResult, Held, Prior, Uncertainty, fit
+from .fit.problem import JPEG_MODELS, Problem
+from .fit.solve import STARTS, Conditional, FitOptions, FitResult, Held, Prior, Uncertainty, fit
 from .images import check_output, check_target_file, read_target
 from .outputs import Outputs, check_writable, edit_lock
 from .patterns import OBJECTIVES, SCATTERING_MODELS, filter_orders
@@ -56,6 +56,8 @@ class FitJob:
     frames: tuple[int, ...] = ()     # a sequence: frame F at time code F, the target's frame token filled in
     smooth: float = 0.0              # a sequence's temporal smoothness (solve.Prior's weight); 0: none
     polish: str | None = None        # "pathtrace": refit with a path tracer in the loop (fit/polish.py); None: none
+    jpeg_model: str = JPEG_MODELS[0]  # a JPEG target's error model (fit/problem.py's JPEG_MODELS); "filter"
+                                     # is the model before issue 19, for benchmarks/references.py to measure against
     options: FitOptions = FitOptions()
     trials: TrialOptions = TrialOptions()
     polish_options: PolishOptions = PolishOptions()
@@ -75,6 +77,8 @@ class FitJob:
             raise FieldError("polish", f"{self.polish!r} is not one of {', '.join(POLISHES)}")
         if self.polish is not None and self.frames:
             raise FieldError("polish", "polishes one frame (leave out frames)")
+        if self.jpeg_model not in JPEG_MODELS:
+            raise FieldError("jpeg_model", f"{self.jpeg_model!r} is not one of {', '.join(JPEG_MODELS)}")
 
 
 OPTION_FIELDS = {"method": ("options", "method"), "max_evals": ("options", "max_evals"),
@@ -218,6 +222,9 @@ class FitSummary:
     warnings: tuple[str, ...]
     polish: PolishResult | None = None         # the path-traced polish, when the job asked for one:
     fast: dict[str, object] | None = None      # then `parameters` are its values, these the fast fit's
+    conditional: dict[str, Conditional] = dataclasses.field(default_factory=dict)
+                                               # determined values that hold only given held ones
+    misfit: tuple[float, float] = (0.0, math.inf)   # chi-square per degree of freedom, and its limit
 
     @property
     def converged(self) -> bool:
@@ -233,13 +240,16 @@ class FitSummary:
             "message": self.message,
             "method": self.method,
             "objective": {"initial": self.objective_initial, "final": self.objective_final,
-                          "threshold": self.threshold},
+                          "threshold": self.threshold,
+                          "misfit": {"chiSquarePerDof": self.misfit[0],
+                                     "limit": self.misfit[1] if math.isfinite(self.misfit[1]) else None}},
             "evaluations": self.evaluations,
             "seconds": self.seconds,
             "parameters": self.parameters,
             "undetermined": {n: {"value": h.value, "kept": h.kept, "with": list(h.trades)}
                              for n, h in self.undetermined.items()},
             "uncertainty": {n: {"sigma": u.sigma, "relative": u.relative} for n, u in self.uncertainty.items()},
+            "conditional": {n: {"given": dict(c.given), "slope": dict(c.slope)} for n, c in self.conditional.items()},
             "model": self.model.to_json(),
             "into": None if self.into is None else str(self.into),
             "report": None if self.report is None else str(self.report),
@@ -451,7 +461,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 frame_started = time.perf_counter()     # a frame's time: its reading and set-up too
                 scene = usd_read.read_stage(stage, camera=settings.camera, time=plate.time)
                 target = read_target(plate.path, job.target_colorspace or settings.target_colorspace)
-                problem = Problem(scene, settings, target)
+                problem = Problem(scene, settings, target, jpeg_model=job.jpeg_model)
                 if evaluator is None or not evaluator.rebind(problem):
                     if evaluator is not None:
                         evaluator.close()
@@ -518,6 +528,7 @@ def _summary(job: FitJob, stage_path, out, report, problem: Problem, evaluator: 
              seconds: float, polished: PolishResult | None = None, fast: dict | None = None) -> FitSummary:
     warnings = [f"{s.path}: {s.reason}; not in the fit" for s in problem.scene.skipped if s.changes_image]
     warnings += [_held_warning(name, held) for name, held in result.held.items()]
+    warnings += [c.note(name) + ": its value and sigma are for that value" for name, c in result.conditional.items()]
     warnings += [f"{name}: the target's noise ({255 * problem.pixel_noise:.2g}/255 per pixel) leaves it uncertain "
                  f"by about {100 * u.relative:.2g}% (1 sigma)" for name, u in result.uncertainty.items()
                  if u.relative > UNCERTAIN]
@@ -531,4 +542,4 @@ def _summary(job: FitJob, stage_path, out, report, problem: Problem, evaluator: 
         threshold=result.threshold, evaluations=result.evaluations, seconds=seconds,
         parameters=result.x, undetermined=result.held, uncertainty=result.uncertainty,
         model=model_choice(problem, evaluator, result), into=job.into, report=report, warnings=tuple(warnings),
-        polish=polished, fast=fast)
+        polish=polished, fast=fast, conditional=result.conditional, misfit=result.misfit)

@@ -16,6 +16,7 @@ from scipy import ndimage, sparse
 from .. import camera as cam
 from ..errors import RenderError, SceneError
 from ..images import Target, display_decode, display_encode
+from ..jpeg import BlockError
 from ..patterns import BT601, FitSettings, Pattern, Sampler, filter_orders, inside, sample_points
 from ..scene import Scene
 from .objective import Objective
@@ -27,7 +28,23 @@ NOISE_CLIP_SHARE = 0.5       # noise-filtered samples with this share of clipped
 # The samples' noise floor: float targets carry the model's own error (float32, the step count),
 # 8-bit ones at least their quantisation (1/sqrt(12) of a step).
 NOISE_FLOOR = {"hdr": 0.01 / 255, "ldr": NOISE / np.sqrt(12)}
-JPEG_GOOD_ENOUGH = 10 * NOISE ** 2   # JPEG's block errors leave this much where the fit is right
+JPEG_GOOD_ENOUGH = 10 * NOISE ** 2   # the "filter" model's threshold: what JPEG's blocks leave where the fit is right
+# How a JPEG target's compression error is modelled (jpeg_model):
+# - "blocks": the file's quantisation tables and each block's coefficients (usdfog/jpeg.py) give the
+#   covariance of the target samples' error, which the uncertainty, the threshold and the residual
+#   check carry (the default);
+# - "filter": the samples' error taken as white 8-bit quantisation after the pre-filter, with the fixed
+#   threshold JPEG_GOOD_ENOUGH (usdfog before issue 19; kept to measure against).
+JPEG_MODELS = ("blocks", "filter")
+# The residual check (Problem.misfit): a fit's residuals, whitened by their covariance under the
+# target's error model, sum to chi-square with (residuals - parameters) degrees of freedom; more than
+# this many sigma of that distribution above its mean is structure the error model does not explain.
+MISFIT_SIGMA = 3.0
+# A JPEG's residuals carry what the block model leaves out (the chroma planes' resampling, the
+# quantiser's pull of each coefficient towards zero): at fits within their sigma of the truth on the
+# six families of benchmarks/references.py, chi-square per degree of freedom was 1.0-4.4 (quality 75
+# to 95). Its limit is this many times the white one; the sigmas still grow by the whole excess.
+JPEG_UNMODELLED = 5.0
 
 
 def display_slope(linear: np.ndarray, view: str | None = None) -> np.ndarray:
@@ -61,7 +78,10 @@ class Problem:
     """The scene, the target and the patterns, with everything that does not depend on the fitted
     values computed once."""
 
-    def __init__(self, scene: Scene, settings: FitSettings, target: Target, view: str | None = None):
+    def __init__(self, scene: Scene, settings: FitSettings, target: Target, view: str | None = None,
+                 jpeg_model: str = JPEG_MODELS[0]):
+        if jpeg_model not in JPEG_MODELS:
+            raise ValueError(f"unknown JPEG model {jpeg_model!r} ({', '.join(JPEG_MODELS)})")
         if not settings.patterns:
             raise SceneError(f"{settings.path}: no control patterns (add some with `usdfog pattern add`)")
         self.scene, self.settings, self.target, self.view = scene, settings, target, view
@@ -95,6 +115,16 @@ class Problem:
         target_samples = target_sampler.sample(target.display)
         self._target_weights = _weight_matrices(target_sampler)
         self.pixel_noise = max(target.noise, NOISE_FLOOR["hdr" if target.hdr else "ldr"])
+        # A JPEG's own error (jpeg_model "blocks"): per plane its colour and the covariance (N, N) of
+        # its error in the target samples. The white part left is the decoder's rounding to 8 bits:
+        # any noise the original had went into the coefficients, which the blocks' variances hold.
+        # A JPEG whose tables cannot be read (not baseline or progressive) keeps the "filter" model.
+        self.jpeg_model = None if not jpeg else "blocks" if jpeg_model == "blocks" and target.jpeg else "filter"
+        self.jpeg_error = None
+        if self.jpeg_model == "blocks":
+            block_error = BlockError(target.jpeg, target.display)
+            self.jpeg_error = block_error.covariance(tap_pixels(target_sampler)[0], *self._target_weights)
+            self.pixel_noise = NOISE_FLOOR["ldr"]
         # A sample that reads a clipped pixel only says "at least this bright". JPEG rings around a
         # clipped core for a few pixels, so there the pixels near one count too. Noise clips pixels
         # just under the ceiling at random, which would make a wide noise filter's samples near every
@@ -171,13 +201,18 @@ class Problem:
         per_sample = self.objective.sample_derivatives(self.samples(radiance))             # (R, 3)
         return np.einsum("rc,rck->rk", per_sample, d_samples[self.objective.owners])
 
-    def residual_noise(self, radiance: np.ndarray) -> np.ndarray:
-        """The covariance (R, R) of the residuals that the target's pixel noise causes, at the fit
-        whose radiance at `pixels` this is: white noise of `pixel_noise` per pixel and channel, through
-        the target's sampler (whose filters overlap, so neighbouring samples share noise) and each
-        residual's derivative by its target sample (to first order the negative of its derivative by
-        the scene sample where the two agree)."""
-        G = -self.objective.sample_derivatives(self.samples(radiance))                    # (R, 3)
+    def residual_noise(self, radiance: np.ndarray, step_error: float = 0.0) -> np.ndarray:
+        """The covariance (R, R) of the residuals that the target's error causes, at the fit whose
+        radiance at `pixels` this is: white noise of `pixel_noise` per pixel and channel, through the
+        target's sampler (whose filters overlap, so neighbouring samples share noise), a JPEG's block
+        error (jpeg_error) where it is modelled, and `step_error` per sample and channel (the trials'
+        quadrature against the target's), each through the residual's derivative by its target
+        sample (to first order the negative of its derivative by the scene sample where the two
+        agree)."""
+        return self._residual_noise(self.samples(radiance), step_error)
+
+    def _residual_noise(self, samples: np.ndarray, step_error: float = 0.0) -> np.ndarray:
+        G = -self.objective.sample_derivatives(samples)                                   # (R, 3)
         owners = self.objective.owners
         luma, chroma = self._target_weights
         one_filter = luma is chroma
@@ -191,7 +226,34 @@ class Problem:
             u, s = G @ BT601, G.sum(axis=1)
             cross = np.outer(u, s) * gram(chroma, D)
             cov += cross + cross.T + (BT601 @ BT601) * np.outer(s, s) * gram(D, D)
-        return self.pixel_noise ** 2 * cov
+        cov *= self.pixel_noise ** 2
+        if self.jpeg_error is not None:
+            for colour, K in self.jpeg_error:
+                g = G @ colour
+                cov += np.outer(g, g) * K[np.ix_(owners, owners)]
+        if step_error:
+            cov += step_error ** 2 * (G @ G.T) * (owners[:, None] == owners[None, :])
+        return cov
+
+    def misfit(self, residuals: np.ndarray, covariance: np.ndarray, parameters: int) -> tuple[float, float]:
+        """How far the residuals at a fit are from what the target's error explains: (chi-square per
+        degree of freedom, the most that counts as explained). Chi-square is r^T C^-1 r over the
+        residuals the error reaches (a clipped sample's one-sided residual at its bound reaches none),
+        with (those residuals - parameters) degrees of freedom; the limit is MISFIT_SIGMA of that
+        distribution above its mean. A float target's noise floor is the model's own precision, not
+        an error model to test against, and the "filter" JPEG model has none: (0, inf) there."""
+        if self.target.hdr or self.jpeg_model == "filter":     # "filter": usdfog before issue 19
+            return 0.0, float("inf")
+        seen = np.diag(covariance) > 0
+        dof = int(seen.sum()) - parameters
+        if dof < 1:
+            return 0.0, float("inf")
+        C = covariance[np.ix_(seen, seen)]
+        r = residuals[seen]
+        ridge = 1e-9 * float(np.mean(np.diag(C)))
+        chi2 = float(r @ np.linalg.solve(C + ridge * np.eye(len(C)), r))
+        limit = 1.0 + MISFIT_SIGMA * float(np.sqrt(2.0 / dof))
+        return chi2 / dof, limit * (JPEG_UNMODELLED if self.jpeg_error is not None else 1.0)
 
     def linear_samples(self, values: np.ndarray) -> np.ndarray:
         """Per-pixel values (P, ...) at the samples, through the luma filter: a linear map, so the
@@ -205,8 +267,13 @@ class Problem:
         """The objective the target's noise and the step error explain: a fit above it does not fit.
         At the truth each term of the objective is a weighted mean over about three components (V and
         the chroma vector) of sigma^2 each, sigma the samples' noise: this allows three sigma in each."""
-        if self.target.subsampling is not None:
+        if self.jpeg_model == "filter":
             return JPEG_GOOD_ENOUGH
+        if self.jpeg_error is not None:
+            # The objective the model's error leaves at the truth is the trace of the residuals'
+            # covariance there; three sigma per component, as below, is nine times it.
+            expected = float(np.trace(self._residual_noise(self.objective.target, step_error)))
+            return 9.0 * expected
         floor = NOISE_FLOOR["hdr" if self.target.hdr else "ldr"]
         sigma = max(self.sample_noise, step_error, floor)
         return float((self.objective.alpha + self.objective.beta) * 3 * (3 * sigma) ** 2)

@@ -43,6 +43,10 @@ STATUS = {   # status -> message; formatted with the fit's numbers
     "local-minimum": "{method} stopped at an objective of {final:.3g}, above the {threshold:.3g} that the "
                      "target's noise and the step error explain: a local minimum, or a look the model "
                      "cannot reproduce",
+    "unexplained": "{method} reached an objective of {final:.3g}, within the {threshold:.3g} that the "
+                   "target's noise and the step error explain, but its residuals are not that noise: "
+                   "chi-square {misfit:.3g} per degree of freedom under the target's error model, above "
+                   "the {misfit_limit:.3g} that noise reaches (structure the model does not reproduce)",
     "budget": "the evaluation budget ({max_evals}) is spent, at an objective of {final:.3g} "
               "(a fit is at most {threshold:.3g})",
     "stopped": "stopped by the callback at an objective of {final:.3g}",
@@ -101,6 +105,21 @@ class Uncertainty:
 
     sigma: float
     relative: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Conditional:
+    """A determined parameter whose value holds only given held ones: what the samples fix is a
+    combination with them (the product rho sigma_t in thin fog), so its value and sigma are those
+    given the held values. `slope` is d value / d held along that combination (physical units)."""
+
+    given: dict[str, float]
+    slope: dict[str, float]
+
+    def note(self, name: str) -> str:
+        given = " and ".join(f"the held {n} = {v:g}" for n, v in self.given.items())
+        slopes = ", ".join(f"{s:+.3g} per unit of {n}" for n, s in self.slope.items())
+        return f"{name}: determined only given {given} (it moves by {slopes})"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,6 +192,10 @@ class FitResult:
     uncertainty: dict[str, "Uncertainty"]    # per determined parameter, from the target's noise
     residual_noise: float            # the residuals' mean noise variance there (a Prior's `noise`)
     scattering: "Scattering | None" = None   # the transport the values are for, and how it was fitted
+    conditional: dict[str, "Conditional"] = dataclasses.field(default_factory=dict)
+                                     # determined parameters whose values hold only given held ones
+    misfit: tuple[float, float] = (0.0, float("inf"))   # the residuals' chi-square per degree of freedom
+                                     # under the target's error model, and its limit (Problem.misfit)
 
     @property
     def converged(self) -> bool:
@@ -271,6 +294,7 @@ class _Fit:
         stage = problem.space()
         self.stage_values = stage.values()
         space, outcome, status, sigma, noise = stage, None, "stopped", {}, 0.0
+        self.conditional, self.misfit = {}, (0.0, float("inf"))
         f0 = np.nan
         try:
             f0 = self.trials.objective(stage)
@@ -283,7 +307,8 @@ class _Fit:
             if options.determinacy:
                 space, outcome, sigma, noise = self._settle(space, outcome)
             final = outcome.fun if self.trials.prior is None else self.trials.objective(space)
-            status = "converged" if final <= self.threshold else "local-minimum"
+            status = ("local-minimum" if final > self.threshold else
+                      "unexplained" if self.misfit[0] > self.misfit[1] else "converged")
             values = space.values()
         except Stop as stop:
             status = "budget" if stop.reason == "budget" else "stopped"
@@ -291,7 +316,10 @@ class _Fit:
         medium, lights = stage.scene_values(values)
         stage_kept = {n for n, h in self.held.items() if h.kept == "stage"}
         message = STATUS[status].format(method=options.method, final=final, threshold=self.threshold,
-                                        max_evals=options.max_evals)
+                                        max_evals=options.max_evals, misfit=self.misfit[0],
+                                        misfit_limit=self.misfit[1])
+        if self.conditional:     # what was fitted, said with the status
+            message += "; " + "; ".join(c.note(n) for n, c in self.conditional.items())
         written = _attributes(stage, values, medium, lights, stage_kept)
         if medium is not None and medium.multiple:
             # What a renderer of multiple scattering needs: no ambient, and the transport said.
@@ -303,7 +331,8 @@ class _Fit:
             initial_objective=float(f0), threshold=self.threshold, evaluations=self.trials.count, status=status,
             message=message, history=tuple(self.trials.history), seconds=time.perf_counter() - started,
             medium=medium, lights=lights, candidates=self.candidates, uncertainty=sigma, residual_noise=noise,
-            scattering=Scattering(self.scattering, self.scattering_reason, tuple(self.stencils)))
+            scattering=Scattering(self.scattering, self.scattering_reason, tuple(self.stencils)),
+            conditional=dict(self.conditional), misfit=self.misfit)
 
     def _scattering(self, space: ParameterSpace) -> tuple[str, bool]:
         """The transport the values are fitted for (usdfog:fit:scattering, or `--scattering`), whether
@@ -440,11 +469,50 @@ class _Fit:
         # solution's, unless the held set did not settle within MAX_ROUNDS: then the one before).
         z = dict(zip(free.names, free.initial()))
         varying = [p for p in free.varying if p.name not in hold]
-        noise = self.problem.residual_noise(self.trials.radiance(free, free.initial(), budget=False))
-        sigma = noise_uncertainty(J[:, [free.names.index(p.name) for p in varying]], noise)
+        radiance = self.trials.radiance(free, free.initial(), budget=False)
+        noise = self.problem.residual_noise(radiance, self.evaluator.step_error)
+        J_d = J[:, [free.names.index(p.name) for p in varying]]
+        # Residuals with more in them than the error model explains (a look the model misses, an
+        # error the model leaves out): the status says so, and the sigmas grow by the square root of
+        # the excess (chi-square per degree of freedom, the Birge ratio), so that they cover it.
+        self.misfit = self.problem.misfit(self.problem.residuals(radiance), noise, len(varying))
+        excess = float(np.sqrt(max(self.misfit[0], 1.0)))
+        sigma = excess * noise_uncertainty(J_d, noise)
         physical = [float(s * p.derivative(z[p.name])) for p, s in zip(varying, sigma)]
+        self.conditional = _conditional(free, z, varying, [p for p in free.varying if p.name in hold], J, sigma)
         return (space, outcome, {p.name: Uncertainty(s, p.relative(s)) for p, s in zip(varying, physical)},
                 float(np.mean(np.diag(noise))) if noise.size else 0.0)
+
+
+HELD_RANGE = 2.0             # how far (working units, within its bounds) a held parameter may be off
+
+
+def _conditional(free: ParameterSpace, z: dict, varying, held, J: np.ndarray, sigma: np.ndarray) -> dict:
+    """The determined parameters whose value depends on a held one: at the solution, moving held h
+    by dz_h moves the least-squares solution of the rest by S dz_h, S = -J_d^+ J_h (working units).
+    A value that moves by more than three of its sigmas, and by more than UNDETERMINED, when h moves
+    across HELD_RANGE of its range is only determined given h (Conditional)."""
+    from .determinacy import UNDETERMINED
+    if not held or not varying:
+        return {}
+    names = free.names
+    J_d = J[:, [names.index(p.name) for p in varying]]
+    J_h = J[:, [names.index(p.name) for p in held]]
+    S = -np.linalg.pinv(J_d) @ J_h
+    lo, hi = free.bounds()
+    span = [min(HELD_RANGE, float(hi[names.index(p.name)] - lo[names.index(p.name)])) for p in held]
+    values = free.values()
+    out = {}
+    for i, p in enumerate(varying):
+        on = [k for k, h in enumerate(held)
+              if abs(S[i, k]) * span[k] > max(3.0 * sigma[i], UNDETERMINED)]
+        if on:
+            dx = p.derivative(z[p.name])
+            out[p.name] = Conditional(
+                given={held[k].name: values[held[k].name] for k in on},
+                slope={held[k].name: float(S[i, k] * dx / (held[k].derivative(z[held[k].name]) or np.inf))
+                       for k in on})
+    return out
 
 
 def _attributes(space, values, medium, lights, excluded) -> dict[str, object]:

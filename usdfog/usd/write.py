@@ -310,6 +310,8 @@ def provenance(summary, scene, target, job, hashes: dict[str, str], out: pathlib
         "message": summary.message,
         "undetermined": {k: f"{h.value:.9g} (kept at the {h.kept} value){h.trade_note}"
                          for k, h in summary.undetermined.items()},
+        "conditional": {k: c.note(k) for k, c in summary.conditional.items()},
+        "misfit": summary.misfit[0],
         "lightUnits": LIGHT_UNITS,
         "model": summary.model.to_json(),
         **polish,       # the path-traced polish's record, the fast fit's values among it

@@ -1,0 +1,168 @@
+"""8-bit and JPEG targets (issue 19): the JPEG's own tables, the block error model against the known
+error of real files, a status that needs residuals the error model explains, and values that hold
+only given a held one said as such."""
+
+import json
+
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+from scipy import sparse
+
+from usdfog import images, jpeg
+from usdfog.patterns import Sampler, filter_orders
+
+from conftest import HEADER, camera_usda, fog_usda, quad_usda, render, sphere_light_usda
+from fitting import add, run
+
+# libjpeg's standard tables (ITU-T T.81 Annex K), natural order, and its quality scaling.
+K1 = np.array([16, 11, 10, 16, 24, 40, 51, 61, 12, 12, 14, 19, 26, 58, 60, 55, 14, 13, 16, 24, 40, 57, 69, 56,
+               14, 17, 22, 29, 51, 87, 80, 62, 18, 22, 37, 56, 68, 109, 103, 77, 24, 35, 55, 64, 81, 104, 113, 92,
+               49, 64, 78, 87, 103, 121, 120, 101, 72, 92, 95, 98, 112, 100, 103, 99]).reshape(8, 8)
+
+
+def standard(base, quality):
+    scale = 5000 / quality if quality < 50 else 200 - 2 * quality
+    return np.clip((base * scale + 50) // 100, 1, 255)
+
+
+def write_jpeg(path, display, quality):
+    buf = oiio.ImageBuf(oiio.ImageSpec(display.shape[1], display.shape[0], 3, oiio.FLOAT))
+    buf.set_pixels(oiio.ROI(), np.ascontiguousarray(display, dtype=np.float32))
+    buf.specmod().attribute("Compression", f"jpeg:{quality}")
+    assert buf.write(str(path), "uint8"), buf.geterror()
+    return path
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    """A display-referred render with coloured glows, fog and a lit floor (what a JPEG plate shows)."""
+    path = tmp_path_factory.mktemp("jpeg") / "scene.usda"
+    body = (camera_usda(translate=(0, 1, 4)) + fog_usda(0.15, 0.8, 0.05, (-10, -1, -20), (10, 8, 6))
+            + sphere_light_usda("Lamp", (-1.0, 1.5, -3.0), 200, color=(1, 0.5, 0.2))
+            + sphere_light_usda("Blue", (1.5, 1.0, -5.0), 150, color=(0.2, 0.5, 1.0))
+            + quad_usda("Floor", [(-10, -1, -20), (10, -1, -20), (10, -1, 5), (-10, -1, 5)]))
+    path.write_text(HEADER + 'def Xform "World" {\n' + body + "\n}\n")
+    _, linear = render(path, 192, 128, steps=48)
+    return images.display_encode(linear)
+
+
+@pytest.mark.parametrize("quality", [75, 95])
+def test_the_tables_are_read_from_the_file(tmp_path, clean, quality):
+    path = write_jpeg(tmp_path / "t.jpg", clean, quality)
+    tables = jpeg.read_tables(path)
+    assert np.array_equal(tables.luma, standard(K1, quality))     # zig-zag undone
+    assert tables.chroma is not None and tables.chroma_step == (2, 2)       # OpenImageIO writes 4:2:0
+    target = images.read_target(path)
+    assert target.jpeg is not None and np.array_equal(target.jpeg.luma, tables.luma)
+
+
+def test_files_without_tables_have_none(tmp_path, clean):
+    png = images.write_image(tmp_path / "t.png", images.display_decode(clean))
+    assert jpeg.read_tables(png) is None and images.read_target(png).jpeg is None
+    whole = write_jpeg(tmp_path / "t.jpg", clean, 85).read_bytes()
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(whole[:150])          # inside the tables: no model, never an exception
+    assert jpeg.read_tables(cut) is None
+
+
+@pytest.mark.parametrize("quality", [75, 85])
+def test_the_block_model_predicts_the_error_of_filtered_samples(tmp_path, clean, quality):
+    """The decoded file against the image it was made from (the known error): through the fit's JPEG
+    filter at 300 points, the measured error's variance over the model's (rounding to 8 bits
+    included) is near 1 per channel, where the white-noise model of the rounding alone is far below."""
+    path = write_jpeg(tmp_path / "t.jpg", clean, quality)
+    decoded = images.read_target(path).display
+    rng = np.random.default_rng(quality)
+    points = rng.uniform(4, (188, 124), (300, 2))
+    sampler = Sampler.build(points, (192, 128), filter_orders(0.0, jpeg=True))
+    error = sampler.sample(decoded.astype(np.float64)) - sampler.sample(np.round(clean * 255) / 255)
+    pixels, inverse = np.unique(sampler.taps.reshape(-1, 2), axis=0, return_inverse=True)
+    n, k = sampler.luma.shape
+    rows, cols = np.repeat(np.arange(n), k), inverse.ravel()
+    luma = sparse.csr_matrix((sampler.luma.ravel(), (rows, cols)), shape=(n, len(pixels)))
+    chroma = sparse.csr_matrix((sampler.chroma.ravel(), (rows, cols)), shape=(n, len(pixels)))
+    model = jpeg.BlockError(jpeg.read_tables(path), decoded)
+    variance = sum(np.outer(np.diag(K), colour ** 2) for colour, K in model.covariance(pixels, luma, chroma))
+    ratio = (error ** 2).mean(axis=0) / variance.mean(axis=0)
+    assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+    white = (1 / 255) ** 2 / 12 * float((sampler.chroma ** 2).sum(axis=1).mean())   # rounding, filtered
+    assert np.all((error ** 2).mean(axis=0) > 3 * white)
+
+
+def _thin_fog(tmp_path, capsys, target="target.png"):
+    """Thin fog (optical depth about 0.02 along the view): the samples see rho sigma_t, not each."""
+    lamps = (sphere_light_usda("Lamp", (-1.0, 0.8, -6.0), 3000, radius=0.05)
+             + sphere_light_usda("Warm", (1.2, 0.5, -8.0), 2500, radius=0.05, color=(1, 0.8, 0.6)))
+    floor = quad_usda("Floor", [(-20, -1, -30), (20, -1, -30), (20, -1, 5), (-20, -1, 5)])
+    start = HEADER + 'def Xform "World" {\n' + camera_usda(translate=(0, 0.3, 2)) + lamps + floor + """
+    def Volume "Fog" (prepend apiSchemas = ["FogMediumAPI"]) {
+        float3[] extent = [(-20, -1, -30), (20, 10, 5)]
+    }
+}
+"""
+    stage = tmp_path / "thin.usda"
+    stage.write_text(start)
+    (tmp_path / "truth.usda").write_text("#usda 1.0\nover \"World\" {\n over \"Fog\" {\n"
+                                         "  float usdfog:extinction = 0.0006\n  float usdfog:albedo = 0.7\n"
+                                         "  float usdfog:ambient = 2\n }\n}\n")
+    code, _, err = run(capsys, "render", stage, "--layer", tmp_path / "truth.usda", "-o", tmp_path / target,
+                       "--resolution", "96x64")
+    assert code == 0, err
+    code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", tmp_path / target,
+                       "--scene-resolution", "96x64")
+    assert code == 0, err
+    for y in (60, 8):
+        add(capsys, stage, "fog", [(2, y), (94, y)], None, "--samples", "24")
+    add(capsys, stage, "fog", [(48, 63), (48, 30)], None, "--samples", "16")
+    return stage
+
+
+def test_a_value_determined_only_given_a_held_one_says_so(tmp_path, capsys):
+    """Thin fog: one of extinction and albedo is held, and the other is reported conditional on it
+    (in the JSON, the warnings, the message and the provenance), never as a bare value."""
+    stage = _thin_fog(tmp_path, capsys)
+    layer = tmp_path / "fit.usda"
+    code, out, err = run(capsys, "fit", stage, "--json", "--out", layer)
+    assert code == 0, err
+    result = json.loads(out)
+    fog = ("/World/Fog.usdfog:extinction", "/World/Fog.usdfog:albedo")
+    held = [n for n in fog if n in result["undetermined"]]
+    assert len(held) == 1, result["undetermined"]
+    other = fog[1 - fog.index(held[0])]
+    conditional = result["conditional"][other]
+    assert held[0] in conditional["given"] and set(conditional["given"]) <= set(result["undetermined"])
+    assert conditional["given"][held[0]] == pytest.approx(result["undetermined"][held[0]]["value"])
+    assert conditional["slope"][held[0]] < 0        # rho sigma_t is what the samples see
+    note = f"{other}: determined only given the held {next(iter(conditional['given']))} = "
+    assert note in result["message"]
+    assert any(w.startswith(note) for w in result["warnings"]) and f"usdfog: warning: {note}" in err
+    from pxr import Sdf
+    record = Sdf.Layer.FindOrOpen(str(layer)).customLayerData["usdfog"]
+    assert record["conditional"][other].startswith(note)
+
+
+def test_residuals_the_noise_does_not_explain_are_not_converged(tmp_path, capsys):
+    """An 8-bit target with a soft bump of 3/255 the scene cannot make: the objective is within its
+    threshold, but the residuals are not the target's noise, so the status is `unexplained` (with
+    the numbers), and --require-converged exits 7 writing nothing."""
+    stage = _thin_fog(tmp_path, capsys)
+    code, out, _ = run(capsys, "fit", stage, "--json", "--out", tmp_path / "clean.usda")
+    clean = json.loads(out)["objective"]["misfit"]["chiSquarePerDof"]
+    assert code == 0 and clean < 2
+    target = images.read_target(tmp_path / "target.png")
+    y, x = np.mgrid[0:64, 0:96]
+    bump = 3 / 255 * np.exp(-((x - 30) ** 2 + (y - 60) ** 2) / 50.0)
+    images.write_image(tmp_path / "bump.png", images.display_decode(np.clip(target.display + bump[..., None], 0, 1)))
+    code, out, err = run(capsys, "fit", stage, "--target", tmp_path / "bump.png", "--json", "--out", tmp_path / "b.usda")
+    result = json.loads(out)
+    misfit = result["objective"]["misfit"]
+    assert code == 0 and result["status"] == "unexplained", result["message"]
+    assert result["objective"]["final"] <= result["objective"]["threshold"]
+    assert misfit["chiSquarePerDof"] > max(misfit["limit"], 2 * clean)
+    assert f"chi-square {misfit['chiSquarePerDof']:.3g} per degree of freedom" in result["message"]
+    assert f"usdfog: warning: not converged (unexplained): {result['message']}" in err.splitlines()
+    layer = tmp_path / "gated.usda"
+    code, out, err = run(capsys, "fit", stage, "--target", tmp_path / "bump.png", "--out", layer, "--require-converged")
+    assert code == 7 and not layer.exists()
+    assert err.splitlines()[-1].endswith("(status unexplained; --require-converged: nothing written)")
