@@ -1,8 +1,9 @@
 """8-bit and JPEG references: six scene families that no other suite contains, each with known truth,
 fitted from the schema fallbacks with the defaults, on EXR, 8-bit PNG and JPEG targets.
 
-    python benchmarks/references.py [--seeds 10] [--families f1,f2] [--formats exr,png,jpeg75,jpeg95]
-                                    [--compare jpeg85] [--jobs 2] [--out benchmarks/results/references.md]
+    python benchmarks/references.py [--seeds 10] [--first-seed 0] [--families f1,f2] [--formats exr,png,jpeg75,jpeg95]
+                                    [--compare jpeg85] [--jobs 2] [--json RECORDS] [--out benchmarks/results/references.md]
+    python benchmarks/references.py --from-json RECORDS [RECORDS ...]      # the report of saved runs, merged
 
 Families (FAMILIES; every case drawn fresh from its own seed, salted apart from the stability
 suite's draws in scenes.py, on a scene of its own):
@@ -397,7 +398,15 @@ def main(argv=None) -> int:
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--json", type=pathlib.Path, help="also write every record here")
     parser.add_argument("--out", type=pathlib.Path)
+    parser.add_argument("--from-json", type=pathlib.Path, nargs="+", help="report these runs' records (merged) instead")
     args = parser.parse_args(argv)
+    if args.from_json:
+        records = [r for path in args.from_json for r in json.loads(path.read_text())]
+        text = report(records, math.nan, (math.nan,), (math.nan,), args, argv)
+        if args.out:
+            args.out.write_text(text)
+        print(text)
+        return 0
     work = [(f, s, tuple(args.formats.split(",")), args.compare or None)
             for f in args.families.split(",") for s in range(args.first_seed, args.first_seed + args.seeds)]
     started = time.perf_counter()

@@ -336,7 +336,7 @@ def test_page_draw_save_fit_compare(server, tmp_path, capsys):
             page.screenshot(path=str(shots / "4-fitted.png"))
             fit = page.evaluate("window.usdfog.state.fit")
             assert fit["state"] == "done", fit
-            assert fit["summary"]["parameters"] and fit["summary"]["status"] in ("converged", "local-minimum", "budget")
+            assert fit["summary"]["parameters"] and fit["summary"]["status"] in ("converged", "unexplained", "local-minimum", "budget")
             assert fit["summary"]["objective"]["final"] <= fit["summary"]["objective"]["initial"]
             page.keyboard.press("Escape")
             page.screenshot(path=str(shots / "5-back-to-drawing.png"))

@@ -166,3 +166,66 @@ def test_residuals_the_noise_does_not_explain_are_not_converged(tmp_path, capsys
     code, out, err = run(capsys, "fit", stage, "--target", tmp_path / "bump.png", "--out", layer, "--require-converged")
     assert code == 7 and not layer.exists()
     assert err.splitlines()[-1].endswith("(status unexplained; --require-converged: nothing written)")
+
+
+def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsys):
+    """Coloured lamps in fog, the target a quality-75 JPEG (benchmarks/references.py's first family,
+    small): with the block model every determined value is within 3 of its reported sigma of the
+    truth (or the fit is not called converged); the white-noise model before it (`filter`) called
+    the same fit converged with errors of many of its sigmas, on the same estimates."""
+    import dataclasses
+
+    from usdfog.fit.params import emission_names, medium_names, ratios
+    from usdfog.job import FitJob, run_fit
+    from usdfog.usd.read import read_scene
+
+    def lamps(red, blue, white=False):
+        return (sphere_light_usda("Red", (-1.2, 1.2, -4.0), red, radius=0.03, color=(1, 1, 1) if white else (1, 0.25, 0.1))
+                + sphere_light_usda("Blue", (1.2, 0.9, -5.0), blue, radius=0.03,
+                                    color=(1, 1, 1) if white else (0.15, 0.4, 1.0)))
+    floor = quad_usda("Floor", [(-10, -1, -20), (10, -1, -20), (10, -1, 5), (-10, -1, 5)])
+    truth_fog = fog_usda(0.12, 0.75, 0.04, (-10, -1, -20), (10, 8, 6))
+    camera = camera_usda(translate=(0, 1, 4))
+    truth = tmp_path / "truth.usda"
+    truth.write_text(HEADER + 'def Xform "World" {\n' + camera + lamps(600, 500) + floor + truth_fog + "\n}\n")
+    stage = tmp_path / "scene.usda"
+    stage.write_text(HEADER + 'def Xform "World" {\n' + camera + lamps(200, 200, white=True) + floor + """
+    def Volume "Fog" (prepend apiSchemas = ["FogMediumAPI"]) {
+        float3[] extent = [(-10, -1, -20), (10, 8, 6)]
+    }
+}
+""")
+    size = (128, 80)
+    _, linear = render(truth, *size)
+    target = write_jpeg(tmp_path / "target.jpg", images.display_encode(linear), 75)
+    code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", target, "--scene-resolution", "128x80")
+    assert code == 0, err
+    from fitting import light_pixels
+    for (x, y) in light_pixels(stage, size).values():
+        add(capsys, stage, "glow", [(x, y), (x + 14, y)], None, "--rings", "5", "--samples", "12")
+    for y in (76, 6):
+        add(capsys, stage, "fog", [(3, y), (125, y)], None, "--samples", "24")
+    add(capsys, stage, "fog", [(64, 79), (64, 45)], None, "--samples", "16")
+    scene = read_scene(truth)
+    want = dict(zip(medium_names(scene.medium.path), (0.12, 0.75, 0.04)))
+    for light in scene.lights:
+        want.update(zip(emission_names(light.path), ratios(light.emission)))
+
+    def z_scores(model):
+        job = dataclasses.replace(FitJob(stage=stage, out=tmp_path / f"{model}.usda"), jpeg_model=model)
+        summary = run_fit(job)
+        fitted = read_scene(stage, layers=[tmp_path / f"{model}.usda"])
+        got = dict(zip(medium_names(fitted.medium.path),
+                       (fitted.medium.extinction, fitted.medium.albedo, fitted.medium.ambient)))
+        for light in fitted.lights:
+            got.update(zip(emission_names(light.path), ratios(light.emission)))
+        # What holds only given a held value is scored by the conditional test above, not here.
+        return summary, {n: (got[n] - want[n]) / u.sigma for n, u in summary.uncertainty.items()
+                         if n not in summary.conditional}, got
+
+    new, z_new, got_new = z_scores("blocks")
+    old, z_old, got_old = z_scores("filter")
+    assert z_new and set(z_new) == set(z_old)
+    assert new.status != "converged" or max(map(abs, z_new.values())) <= 3, z_new
+    assert old.status == "converged" and max(map(abs, z_old.values())) > 3 * max(map(abs, z_new.values())), z_old
+    assert all(abs(got_new[n] - got_old[n]) <= 1e-3 * max(abs(want[n]), 1e-3) for n in want)   # the same estimates

@@ -491,7 +491,8 @@ def _conditional(free: ParameterSpace, z: dict, varying, held, J: np.ndarray, si
     """The determined parameters whose value depends on a held one: at the solution, moving held h
     by dz_h moves the least-squares solution of the rest by S dz_h, S = -J_d^+ J_h (working units).
     A value that moves by more than three of its sigmas, and by more than UNDETERMINED, when h moves
-    across HELD_RANGE of its range is only determined given h (Conditional)."""
+    across HELD_RANGE of its range is only determined given h (Conditional), and so is every other
+    number of a light whose colour ratio or scale is held."""
     from .determinacy import UNDETERMINED
     if not held or not varying:
         return {}
@@ -503,9 +504,14 @@ def _conditional(free: ParameterSpace, z: dict, varying, held, J: np.ndarray, si
     span = [min(HELD_RANGE, float(hi[names.index(p.name)] - lo[names.index(p.name)])) for p in held]
     values = free.values()
     out = {}
+    # A light's emission is one colour: with one of its numbers held, the others are given it,
+    # however weakly they move at the solution (a mean fitted to a glow's brightness for the held
+    # colour is that colour's mean; measured 76% off at 11 sigma where the linear test missed it).
+    light = lambda name: name.rsplit(".emission", 1)[0] if ".emission" in name else None
     for i, p in enumerate(varying):
         on = [k for k, h in enumerate(held)
-              if abs(S[i, k]) * span[k] > max(3.0 * sigma[i], UNDETERMINED)]
+              if abs(S[i, k]) * span[k] > max(3.0 * sigma[i], UNDETERMINED)
+              or (light(p.name) is not None and light(p.name) == light(h.name))]
         if on:
             dx = p.derivative(z[p.name])
             out[p.name] = Conditional(
