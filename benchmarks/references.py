@@ -22,9 +22,9 @@ fit's fixed-step trials never reproduce its quadrature), writes the target in ev
 OpenImageIO as `usdfog render -o x.jpg` writes it), and fits each with `run_fit` from the stage as
 a user leaves it: no `usdfog:` value on the fog (the schema's fallbacks), every fitted lamp white at
 one intensity. Reported per family and format: status, the largest relative error, and the errors
-over their reported sigma (z), for every parameter the fit reports determined (conditional ones
-against the value the same fit gives on the clean target with the same parameters held, which is
-what their sigma is about).
+over their reported sigma (z), for every parameter the fit reports determined and not conditional
+(a conditional value's sigma is for the held value it names, not the truth's: those are counted
+apart, with their errors against the truth).
 
 `--compare jpegQ` fits that format twice, with the JPEG error model and with the earlier white-noise
 pre-filter (`FitJob.jpeg_model = "filter"`), in turn on the same targets in one process, and reports
@@ -357,10 +357,11 @@ def score(case: Case, summary: dict, reference: dict | None = None) -> dict:
         rows[name] = dict(error=relative_error(name, values[name], want), z=err / u["sigma"] if u["sigma"] > 0 else math.inf,
                           conditional=name in conditional)
     held = sorted(summary["undetermined"])
-    return dict(status=summary["status"], held=held, rows=rows,
+    bare = {n: r for n, r in rows.items() if not r["conditional"]}
+    return dict(status=summary["status"], held=held, rows=bare, conditional_rows={n: r for n, r in rows.items() if r["conditional"]},
                 misfit=summary["objective"].get("misfit", {}).get("chiSquarePerDof", math.nan),
-                max_error=max((r["error"] for r in rows.values()), default=math.nan),
-                max_z=max((abs(r["z"]) for r in rows.values()), default=math.nan),
+                max_error=max((r["error"] for r in bare.values()), default=math.nan),
+                max_z=max((abs(r["z"]) for r in bare.values()), default=math.nan),
                 seconds=summary["seconds"], wall=summary["wall"])
 
 
@@ -442,8 +443,9 @@ def report(records, elapsed, load0, load1, args, argv) -> str:
     lines = [f"`{command}`", "",
              f"{len(records)} fits, {elapsed / 60:.1f} min on {platform.node()} ({os.cpu_count()} cores; load "
              f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end), {args.jobs} processes.", "",
-             "z = (fitted - truth) / reported sigma over every determined parameter; a conditional one "
-             "(determined only given a held one) against the clean EXR target's fit, which holds the same.", "",
+             "z = (fitted - truth) / reported sigma over every determined parameter that is not conditional "
+             "(a conditional one is determined only given a held value, which its sigma is for: counted in the "
+             "last column, with the median of their errors against the truth).", "",
              "| family | format | model | fits | converged | converged, max abs z > 3 | other statuses | RMS z | "
              "max abs z | median max error | median chi2/dof | median s | conditional |",
              "|---|---|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---|"]
@@ -464,17 +466,20 @@ def report(records, elapsed, load0, load1, args, argv) -> str:
                 key = f"{name.rsplit('.', 1)[-1]} given {', '.join(n.rsplit('.', 1)[-1] for n in c['given'])}"
                 conditional[key] = conditional.get(key, 0) + 1
         rms = float(np.sqrt(np.mean(np.square(zs)))) if zs else math.nan
+        cond = [c["error"] for r in rows for c in r.get("conditional_rows", {}).values()]
+        cond_error = f"; their median error {100 * _median(cond):.1f}%" if cond else ""
         lines.append(
             f"| {family} | {fmt} | {model} | {len(rows)} | {len(converged)} | {len(bad)} | "
             f"{', '.join(f'{k} {v}' for k, v in sorted(others.items())) or '-'} | {rms:.2f} | "
             f"{max((abs(z) for z in zs), default=math.nan):.1f} | {100 * _median([r['max_error'] for r in rows]):.2f}% | "
             f"{_median([r['misfit'] for r in rows]):.2f} | {_median([r['wall'] for r in rows]):.1f} | "
-            f"{', '.join(f'{k} ({v})' for k, v in conditional.items()) or '-'} |")
+            f"{', '.join(f'{k} ({v})' for k, v in conditional.items()) or '-'}{cond_error} |")
     compare = args.compare or None
     if compare:
         lines += ["", f"{compare}, the same targets fitted with the error model before issue 19 (`filter`: "
                   "white noise after the pre-filter, threshold 10/255^2) and with the new one (`blocks`), in "
-                  "turn in one process:", "",
+                  "turn in one process; errors against the truth over every parameter the fit determined, "
+                  "conditional ones included:", "",
                   "| family | median max error, old | new | median error over parameters, old | new | "
                   "median s, old | new | time new / old |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
         for family in dict.fromkeys(r["family"] for r in records):
@@ -483,11 +488,12 @@ def report(records, elapsed, load0, load1, args, argv) -> str:
             if not old or not new:
                 continue
             t_old, t_new = _median([r["wall"] for r in old]), _median([r["wall"] for r in new])
+            every = lambda r: [x["error"] for x in {**r["rows"], **r.get("conditional_rows", {})}.values()]
             lines.append(
-                f"| {family} | {100 * _median([r['max_error'] for r in old]):.2f}% | "
-                f"{100 * _median([r['max_error'] for r in new]):.2f}% | "
-                f"{100 * _median([row['error'] for r in old for row in r['rows'].values()]):.3f}% | "
-                f"{100 * _median([row['error'] for r in new for row in r['rows'].values()]):.3f}% | "
+                f"| {family} | {100 * _median([max(every(r), default=math.nan) for r in old]):.2f}% | "
+                f"{100 * _median([max(every(r), default=math.nan) for r in new]):.2f}% | "
+                f"{100 * _median([e for r in old for e in every(r)]):.3f}% | "
+                f"{100 * _median([e for r in new for e in every(r)]):.3f}% | "
                 f"{t_old:.1f} | {t_new:.1f} | {t_new / t_old:.2f} |")
     lines += ["", "Cases converged with max abs z > 3:", ""]
     worst = [r for r in records if r["status"] == "converged" and r["max_z"] > 3 and r["model"] == "new"]

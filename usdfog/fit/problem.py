@@ -209,9 +209,15 @@ class Problem:
         quadrature against the target's), each through the residual's derivative by its target
         sample (to first order the negative of its derivative by the scene sample where the two
         agree)."""
-        return self._residual_noise(self.samples(radiance), step_error)
+        return sum(self.noise_components(radiance, step_error))
 
-    def _residual_noise(self, samples: np.ndarray, step_error: float = 0.0) -> np.ndarray:
+    def noise_components(self, radiance: np.ndarray, step_error: float = 0.0) -> list[np.ndarray]:
+        """residual_noise in its parts (R, R) each: the white part (pixel noise and step error) first,
+        then a JPEG's Y, Cb and Cr planes' (where modelled), for a fit to scale apart
+        (solve.py: what the block model leaves out is not the same share in every plane)."""
+        return self._residual_noise(self.samples(radiance), step_error, parts=True)
+
+    def _residual_noise(self, samples: np.ndarray, step_error: float = 0.0, parts: bool = False):
         G = -self.objective.sample_derivatives(samples)                                   # (R, 3)
         owners = self.objective.owners
         luma, chroma = self._target_weights
@@ -227,13 +233,14 @@ class Problem:
             cross = np.outer(u, s) * gram(chroma, D)
             cov += cross + cross.T + (BT601 @ BT601) * np.outer(s, s) * gram(D, D)
         cov *= self.pixel_noise ** 2
+        if step_error:
+            cov += step_error ** 2 * (G @ G.T) * (owners[:, None] == owners[None, :])
+        out = [cov]
         if self.jpeg_error is not None:
             for colour, K in self.jpeg_error:
                 g = G @ colour
-                cov += np.outer(g, g) * K[np.ix_(owners, owners)]
-        if step_error:
-            cov += step_error ** 2 * (G @ G.T) * (owners[:, None] == owners[None, :])
-        return cov
+                out.append(np.outer(g, g) * K[np.ix_(owners, owners)])
+        return out if parts else sum(out)
 
     def misfit(self, residuals: np.ndarray, covariance: np.ndarray, parameters: int) -> tuple[float, float]:
         """How far the residuals at a fit are from what the target's error explains: (chi-square per

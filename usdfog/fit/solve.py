@@ -470,13 +470,18 @@ class _Fit:
         z = dict(zip(free.names, free.initial()))
         varying = [p for p in free.varying if p.name not in hold]
         radiance = self.trials.radiance(free, free.initial(), budget=False)
-        noise = self.problem.residual_noise(radiance, self.evaluator.step_error)
+        parts = self.problem.noise_components(radiance, self.evaluator.step_error)
+        noise = sum(parts)
         J_d = J[:, [free.names.index(p.name) for p in varying]]
+        r = self.problem.residuals(radiance)
         # Residuals with more in them than the error model explains (a look the model misses, an
-        # error the model leaves out): the status says so, and the sigmas grow by the square root of
-        # the excess (chi-square per degree of freedom, the Birge ratio), so that they cover it.
-        self.misfit = self.problem.misfit(self.problem.residuals(radiance), noise, len(varying))
-        excess = float(np.sqrt(max(self.misfit[0], 1.0)))
+        # error the model leaves out): the status says so, and the sigmas grow to cover it: a JPEG's
+        # planes each by the excess its own part shows (scaled_noise), then all by what is left
+        # (the square root of chi-square per degree of freedom, the Birge ratio).
+        self.misfit = self.problem.misfit(r, noise, len(varying))
+        if len(parts) > 1:
+            noise = scaled_noise(parts, r)
+        excess = float(np.sqrt(max(self.problem.misfit(r, noise, len(varying))[0], 1.0)))
         sigma = excess * noise_uncertainty(J_d, noise)
         physical = [float(s * p.derivative(z[p.name])) for p, s in zip(varying, sigma)]
         self.conditional = _conditional(free, z, varying, [p for p in free.varying if p.name in hold], J, sigma)
@@ -484,7 +489,27 @@ class _Fit:
                 float(np.mean(np.diag(noise))) if noise.size else 0.0)
 
 
-HELD_RANGE = 2.0             # how far (working units, within its bounds) a held parameter may be off
+def scaled_noise(parts: list[np.ndarray], r: np.ndarray) -> np.ndarray:
+    """The residuals' covariance C = C_0 + sum_k a_k C_k with each modelled part's scale a_k >= 1 (never
+    below the model) estimated from the residuals r: one scoring step of restricted maximum
+    likelihood from a = 1, r^T V C_k V r = sum_j a_j tr(V C_k V C_j) + tr(V C_k V C_0), V = C^-1 at a = 1
+    (the fitted parameters' few degrees of freedom left out)."""
+    base = sum(parts)
+    scale = float(np.mean(np.diag(base))) or 1.0
+    V = np.linalg.inv(base + 1e-9 * scale * np.eye(len(base)))
+    Vr = V @ r
+    VC = [V @ C for C in parts]
+    k = len(parts) - 1
+    F = np.array([[np.sum(VC[i + 1] * VC[j + 1].T) for j in range(k)] for i in range(k)])
+    b = np.array([float(Vr @ parts[i + 1] @ Vr) - np.sum(VC[i + 1] * VC[0].T) for i in range(k)])
+    a, *_ = np.linalg.lstsq(F, b, rcond=None)
+    a = np.maximum(a, 1.0)
+    return parts[0] + sum(s * C for s, C in zip(a, parts[1:]))
+
+
+HELD_RANGE = 10.0            # how far (working units, within its bounds) a held parameter may be off: a
+                             # held value is one the samples do not fix, so anywhere in its range (albedo's
+                             # is 2 units; L_m's 9.9 from 0: a factor e per unit above its scale)
 
 
 def _conditional(free: ParameterSpace, z: dict, varying, held, J: np.ndarray, sigma: np.ndarray) -> dict:
