@@ -2,13 +2,19 @@
 400-step march it replaces for full frames, both measured in one run on one machine.
 
     python benchmarks/render_speed.py [--quick] [--no-street] [--baseline TREE] [--out FILE.md]
+    python benchmarks/render_speed.py --accuracy --baseline TODAY [--references DIR] [--out FILE.md]
 
 `--baseline TREE` is a checkout of the commit to compare with (`git archive 98a75f6 | tar -x -C
 /tmp/render-base`, or a worktree): its renderer runs in a subprocess with TREE first on
 PYTHONPATH, on the same stages, in the same run. Without it the "before" columns are this tree's
 own fixed-step march.
 
-Three parts:
+`--accuracy` runs part 0 only: every stage (the analytic ones at 1 and 3 lights, the street, the
+thin-occluder stages of benchmarks/thin.py) at the default tolerance, TODAY's `render` default (a
+checkout of the commit before) and this tree's in turn, both against a FINE_STEPS march in display
+steps (max, 99.9th percentile, pixels above the tolerance), and `render --preview`'s times.
+
+Three parts otherwise:
 1. Analytic scenes (camera inside a fog box, 1, 3, 10 and 100 point-like sphere lights, shadows
    off and on; the shadows-on stages add a Cube behind the camera that shadows no camera ray, so
    the shadow maps are built and scanned yet the closed form stays exact), at 600x400 and
@@ -147,6 +153,8 @@ def worker(spec: dict) -> dict:
     scene = read_scene(spec["stage"])
     w, h = spec["size"]
     ctx = gl.default_context()
+    if spec.get("tolerance"):
+        return _default_render(scene, w, h, spec.get("save"))
     with Renderer(scene, w, h, RenderOptions(steps=spec["steps"], shadows=spec["shadows"]), ctx=ctx) as r:
         y0, y1 = spec.get("rows", (0, h))
         ys, xs = np.mgrid[y0:y1, 0:w]
@@ -162,6 +170,24 @@ def worker(spec: dict) -> dict:
         if spec.get("save"):
             np.save(spec["save"], image.reshape(y1 - y0, w, 3))
     return {"seconds": seconds, "cpu": cpu, "scaled": (y1 - y0) != h}
+
+
+def _default_render(scene, w, h, save=None) -> dict:
+    """`render`'s default frame (choose_quadrature, then render_frame with the lights below the
+    tolerance left out), timed after a warm-up dispatch that compiles the programs; the image saved
+    to `save` (.npy). Both trees have this API, so the baseline's runs here in its subprocess."""
+    from usdfog.render import DEFAULT_TOLERANCE, Quadrature, Renderer, RenderOptions
+
+    with Renderer(scene, w, h, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as r:
+        r.render_frame_pixels(r.probe_pixels(64), Quadrature())      # llvmpipe compiles here
+        started, cpu = time.perf_counter(), sum(os.times()[:2])
+        q, change = r.choose_quadrature(DEFAULT_TOLERANCE)
+        image = r.render_frame(q, change=change, cull=DEFAULT_TOLERANCE).beauty
+        out = {"seconds": time.perf_counter() - started, "cpu": sum(os.times()[:2]) - cpu,
+               "quadrature": r.last_frame.describe()}
+    if save:
+        np.save(save, image)
+    return out
 
 
 def run_worker(spec: dict, tree: Path | None) -> dict:
@@ -412,6 +438,154 @@ def part2(folder: Path, tree: Path | None, log, big=True) -> dict:
     return out
 
 
+# -- part 0: today's default against this tree's, and both against a 4096-step march ------------------
+
+ACCURACY_ROUNDS = 2      # today's and this tree's default render, in turn
+THIN_SIZE = (300, 200)   # the thin-occluder stages: every pixel against the march
+ANALYTIC_ROW_STRIDE = 4  # the analytic stages (600x400): every 4th row against the march, all columns
+STREET_ROW_STRIDE = 2    # the street (600x400): every 2nd row
+
+
+def display(linear):
+    """choose_quadrature's display values: sRGB in steps of 1/255 of the radiance clipped at DISPLAY_CLIP."""
+    from usdfog.render import DISPLAY_CLIP
+
+    x = np.clip(np.asarray(linear, dtype=np.float64), 0.0, DISPLAY_CLIP)
+    return 255.0 * np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+
+
+def march_reference(scene, stage: Path, width, height, row_stride, cache: Path | None, log):
+    """A FINE_STEPS march on every `row_stride`-th row (all columns): (pixels, radiance, seconds).
+    With `cache`, kept there under a hash of the stage's text, the size, the rows, the step count and
+    the march's shaders (the reference depends on nothing else)."""
+    import hashlib
+    from usdfog import shaders
+
+    ys, xs = np.mgrid[0:height:row_stride, 0:width]
+    pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+    key = hashlib.sha1(stage.read_bytes() + f"{width}x{height}/{row_stride}/{FINE_STEPS}".encode()
+                       + b"".join((Path(shaders.__file__).parent / name).read_bytes()
+                                  for name in ("march.glsl", "raycast.glsl", "medium.glsl", "common.glsl"))).hexdigest()
+    path = cache / f"march-{key[:16]}.npy" if cache else None
+    if path is not None and path.exists():
+        return pixels, np.load(path), 0.0
+    started = time.perf_counter()
+    reference = fine_march(scene, width, height, pixels)
+    seconds = time.perf_counter() - started
+    log(f"reference {stage.name} {width}x{height}: {seconds:.0f} s")
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, reference)
+    return pixels, reference, seconds
+
+
+def _errors(image, pixels, reference) -> dict:
+    from usdfog.render import DEFAULT_TOLERANCE
+
+    err = np.abs(display(image[pixels[:, 1], pixels[:, 0]]) - display(reference)).max(axis=1)
+    worst = int(np.argmax(err))
+    return dict(max=float(err.max()), p999=float(np.percentile(err, 99.9)), over=int((err > DEFAULT_TOLERANCE).sum()),
+                worst=(int(pixels[worst, 0]), int(pixels[worst, 1])), scored=len(err))
+
+
+def part0(folder: Path, tree: Path | None, log, cache: Path | None, quick=False, street=True) -> list[dict]:
+    """Every stage at the default tolerance, today's renderer (the baseline tree, in a subprocess)
+    and this tree's in turn, ACCURACY_ROUNDS times (the best of each kept), and both frames against
+    a FINE_STEPS march: the analytic stages (1 and 3 lights, shadows off and on), the street, and
+    the thin-occluder stages of benchmarks/thin.py."""
+    import importlib.util
+    from usdfog.usd.read import read_scene
+
+    spec = importlib.util.spec_from_file_location("thin", Path(__file__).with_name("thin.py"))
+    thin = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(thin)
+    stages = [(f"analytic, {c} light{'s' if c > 1 else ''}, shadows {'on' if on else 'off'}",
+               write_stage(folder, c, on), (600, 400), ANALYTIC_ROW_STRIDE) for c in LIGHT_COUNTS[:2] for on in (False, True)]
+    stages += [] if not street else [("street (examples/street_lamps)", ROOT / "examples/street_lamps/street_lamps.usda", (600, 400),
+                   STREET_ROW_STRIDE)]
+    stages += [(f"thin: {name}", thin.write(folder, name), THIN_SIZE, 1) for name in thin.STAGES]
+    if quick:     # the street and the thin-occluder stages
+        stages = [s for s in stages if not s[0].startswith("analytic")]
+    rows = []
+    for label, stage, (w, h), stride in stages:
+        scene = read_scene(stage)
+        pixels, reference, ref_seconds = march_reference(scene, stage, w, h, stride, cache, log)
+        rounds = []
+        for k in range(ACCURACY_ROUNDS):
+            before = run_worker({"stage": str(stage), "size": [w, h], "tolerance": True,
+                                 "save": str(folder / "today.npy")}, tree)
+            after = _default_render(scene, w, h, str(folder / "after.npy"))
+            rounds.append((before, after))
+            log(f"{label}: today {before['seconds']:.2f} s ({before['cpu']:.2f} CPU s), "
+                f"this tree {after['seconds']:.2f} s ({after['cpu']:.2f} CPU s)")
+        best = lambda side, key: min(r[side][key] for r in rounds)
+        row = dict(label=label, size=f"{w}x{h}", stride=stride, scored=len(pixels),
+                   today=best(0, "seconds"), today_cpu=best(0, "cpu"), after=best(1, "seconds"), after_cpu=best(1, "cpu"),
+                   today_q=rounds[-1][0]["quadrature"], after_q=rounds[-1][1]["quadrature"],
+                   today_err=_errors(np.load(folder / "today.npy"), pixels, reference),
+                   after_err=_errors(np.load(folder / "after.npy"), pixels, reference))
+        log(f"{label}: {row}")
+        rows.append(row)
+    return rows
+
+
+def preview_timing(log) -> dict:
+    """The street as `render --preview` renders it, twice in one process (the first compiles the
+    programs): the renderer's set-up (G-buffer, shadow maps), then the coarse frame and the frame at
+    the tolerance, each timed from the start of the progressive render."""
+    from usdfog import camera as cam
+    from usdfog.render import DEFAULT_TOLERANCE, Renderer, RenderOptions
+    from usdfog.usd.read import read_scene
+
+    scene = read_scene(ROOT / "examples/street_lamps/street_lamps.usda")
+    w, h = cam.default_resolution(scene.camera)
+    out = []
+    for k in range(2):
+        started = time.perf_counter()
+        with Renderer(scene, w, h, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as r:
+            setup = time.perf_counter() - started
+            frames = {f.level: f.seconds for f in r.progressive(DEFAULT_TOLERANCE)}
+        out.append(dict(setup=setup, coarse=frames["coarse"], full=frames["full"]))
+        log(f"preview round {k + 1}: {out[-1]}")
+    return {"size": f"{w}x{h}", "rounds": out}
+
+
+def accuracy_table(rows, preview, tree) -> list[str]:
+    from usdfog.render import DEFAULT_TOLERANCE
+
+    lines = [
+        "## Every stage at the default tolerance: today's renderer and this one, against a 4096-step march",
+        "",
+        f"- today: the baseline tree {tree}'s `render` default, in a subprocess; this tree: the same call "
+        f"(`choose_quadrature`, then `render_frame` with the lights below the tolerance left out, a warm-up "
+        f"dispatch first); in turn, {ACCURACY_ROUNDS} rounds in one run, the best of each",
+        f"- errors: per pixel the largest difference over R, G, B of the display values (sRGB, 8-bit steps, "
+        f"the radiance clipped at DISPLAY_CLIP, as the tolerance is stated) from a {FINE_STEPS}-step march, "
+        f"on every pixel of the rows scored (every {ANALYTIC_ROW_STRIDE}th row of the analytic stages, every "
+        f"{STREET_ROW_STRIDE}nd of the street, all of the thin-occluder stages at {THIN_SIZE[0]}x{THIN_SIZE[1]}); "
+        f"over: pixels above the tolerance, {DEFAULT_TOLERANCE}/255",
+        "",
+        "| stage | size | pixels scored | today s | today CPU s | this s | this CPU s | speed-up (wall) | speed-up (CPU) "
+        "| today max | today 99.9% | today over | this max | this 99.9% | this over | this worst pixel |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in rows:
+        a, b = r["today_err"], r["after_err"]
+        lines.append(f"| {r['label']} | {r['size']} | {r['scored']} | {r['today']:.2f} | {r['today_cpu']:.2f} "
+                     f"| {r['after']:.2f} | {r['after_cpu']:.2f} | {r['today'] / r['after']:.2f}x "
+                     f"| {r['today_cpu'] / r['after_cpu']:.2f}x | {a['max']:.4f} | {a['p999']:.4f} | {a['over']} "
+                     f"| {b['max']:.4f} | {b['p999']:.4f} | {b['over']} | {b['worst']} |")
+    lines += ["", "Quadratures: " + "; ".join(f"{r['label']}: today {r['today_q']}, this {r['after_q']}" for r in rows)]
+    if preview:
+        rounds = "; ".join(f"round {k + 1}: set-up {p['setup']:.2f} s, coarse frame {p['coarse']:.2f} s, "
+                           f"frame at the tolerance {p['full']:.2f} s" for k, p in enumerate(preview["rounds"]))
+        lines += ["", f"### `render --preview` on the street ({preview['size']})", "",
+                  f"- the renderer's set-up (G-buffer, shadow maps), then `Renderer.progressive` (a coarse frame "
+                  f"of a ray per 4 x 4 pixels, then the frame at the default tolerance), times from its start, "
+                  f"twice in one process (the first compiles the programs): {rounds}"]
+    return lines + [""]
+
+
 def table(rows, closed, street, tree, info, command) -> str:
     lines = [
         f"<!-- {command} -->",
@@ -509,6 +683,9 @@ def main(argv=None) -> int:
     parser.add_argument("--no-street", action="store_true")
     parser.add_argument("--lights", default=",".join(map(str, LIGHT_COUNTS)), help="light counts of part 1")
     parser.add_argument("--big-lights", type=int, default=BIG_LIGHTS, help="largest light count run at 2048x1080")
+    parser.add_argument("--accuracy", action="store_true", help="only part 0: today's default against this "
+                        "tree's (needs --baseline), both against a 4096-step march, and the preview's times")
+    parser.add_argument("--references", type=Path, help="keep the 4096-step references in this folder")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
@@ -519,6 +696,19 @@ def main(argv=None) -> int:
     resolutions = RESOLUTIONS[:1] if args.quick else RESOLUTIONS
     counts = LIGHT_COUNTS[:2] if args.quick else tuple(int(c) for c in args.lights.split(","))
     globals()["BIG_LIGHTS"] = args.big_lights
+    if args.accuracy:
+        with tempfile.TemporaryDirectory(prefix="usdfog-bench-") as tmp:
+            rows = part0(Path(tmp), args.baseline, log, args.references, quick=args.quick)
+        preview = preview_timing(log)
+        command = "python benchmarks/render_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        info = gl.default_context().info
+        text = "\n".join([f"<!-- {command} -->",
+                          f"- GL_RENDERER: `{info['GL_RENDERER']}`; CPUs: {os.cpu_count()}; other engineers' work "
+                          "shared the machine", ""] + accuracy_table(rows, preview, args.baseline))
+        print(text, end="")
+        if args.out:
+            args.out.write_text(text)
+        return 0
     with tempfile.TemporaryDirectory(prefix="usdfog-bench-") as tmp:
         rows = part1(Path(tmp), args.baseline, resolutions, counts, log)
         closed = closed_form_rows(Path(tmp), counts, log)

@@ -11,7 +11,9 @@ Two quadratures of the same integral (README, "Rendering model"):
 - fixed steps (`RenderOptions.steps`, march.glsl and decompose.glsl): what the fits use, the
   trials reproducing the full render to float precision;
 - to a tolerance (`RenderOptions.tolerance`, frame.glsl, `Quadrature`): each ray's lit intervals,
-  located by a visibility scan (scan.glsl) and halvings, integrated by Gauss-Legendre panels, or
+  located exactly as the shadow maps' lookup has them by a visibility scan (scan.glsl: stretches
+  bounded by a min/max pyramid of the maps, cells it cannot decide walked texel by texel),
+  integrated by Gauss-Legendre panels, or
   in closed form (airlight.glsl) where that is exact (`LightPath`); the node counts are the fewest
   whose doubling changes a sparse probe of the frame by less than the tolerance, and lights that
   cannot change the image by more than half of it are left out (usdfog/reach.py). A frame
