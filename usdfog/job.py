@@ -93,7 +93,7 @@ FIELD_KINDS = {**dict.fromkeys(PATH_FIELDS, "path"), "layers": "paths", "target_
                "time": "number", "require_converged": "flag", "fog_material": "flag", "max_evals": "count",
                "steps": "count", "method": tuple(METHODS), "start": STARTS, "trials": tuple(MODES),
                "objective": OBJECTIVES, "scattering": SCATTERING_MODELS, "frames": "frames", "smooth": "number",
-               "polish": tuple(POLISHES)}
+               "polish": tuple(POLISHES), "jpeg_model": tuple(JPEG_MODELS)}
 _EXPECTED = {"path": "a path (a string)", "paths": "a list of paths", "text": "a string", "number": "a number",
              "flag": "true or false", "count": "an integer",
              "frames": "frames as FIRST-LAST[xSTEP] (a string) or a list of frame numbers"}
