@@ -27,7 +27,7 @@ over their reported sigma (z), for every parameter the fit reports determined an
 apart, with their errors against the truth).
 
 `--compare jpegQ` fits that format twice, with the JPEG error model and with the earlier white-noise
-pre-filter (`FitJob.jpeg_model = "filter"`), in turn on the same targets in one process, and reports
+pre-filter (`FitOptions.jpeg_model = "filter"`), in turn on the same targets in one process, and reports
 both medians of the error and of the fit time side by side.
 """
 
@@ -334,7 +334,7 @@ def fit_case(paths: dict, fmt: str, folder: pathlib.Path, jpeg_model: str | None
     out = folder / f"fit_{fmt}{'_' + jpeg_model if jpeg_model else ''}.usda"
     job = job_from_fields(dict(stage=paths["stage"], target=paths["targets"][fmt], out=out))
     if jpeg_model is not None:
-        job = dataclasses.replace(job, jpeg_model=jpeg_model)
+        job = dataclasses.replace(job, options=dataclasses.replace(job.options, jpeg_model=jpeg_model))
     started = time.perf_counter()
     summary = run_fit(job).to_json()
     summary["wall"] = time.perf_counter() - started

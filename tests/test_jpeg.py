@@ -173,9 +173,8 @@ def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsy
     small): with the block model every determined value is within 3 of its reported sigma of the
     truth (or the fit is not called converged); the white-noise model before it (`filter`) called
     the same fit converged with errors of many of its sigmas, on the same estimates."""
-    import dataclasses
-
     from usdfog.fit.params import emission_names, medium_names, ratios
+    from usdfog.fit.solve import FitOptions
     from usdfog.job import FitJob, run_fit
     from usdfog.usd.read import read_scene
 
@@ -212,7 +211,7 @@ def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsy
         want.update(zip(emission_names(light.path), ratios(light.emission)))
 
     def z_scores(model):
-        job = dataclasses.replace(FitJob(stage=stage, out=tmp_path / f"{model}.usda"), jpeg_model=model)
+        job = FitJob(stage=stage, out=tmp_path / f"{model}.usda", options=FitOptions(jpeg_model=model))
         summary = run_fit(job)
         fitted = read_scene(stage, layers=[tmp_path / f"{model}.usda"])
         got = dict(zip(medium_names(fitted.medium.path),

@@ -22,7 +22,7 @@ from .errors import FieldError, InputError, OutputError, SceneError
 from .fit.evaluator import MODES, Evaluator, TrialOptions
 from .fit.optimize import METHODS
 from .fit.polish import POLISHES, PolishOptions, PolishResult, apply, polish
-from .fit.problem import JPEG_MODELS, Problem
+from .fit.problem import Problem
 from .fit.solve import STARTS, Conditional, FitOptions, FitResult, Held, Prior, Uncertainty, fit
 from .images import check_output, check_target_file, read_target
 from .outputs import Outputs, check_writable, edit_lock
@@ -56,8 +56,6 @@ class FitJob:
     frames: tuple[int, ...] = ()     # a sequence: frame F at time code F, the target's frame token filled in
     smooth: float = 0.0              # a sequence's temporal smoothness (solve.Prior's weight); 0: none
     polish: str | None = None        # "pathtrace": refit with a path tracer in the loop (fit/polish.py); None: none
-    jpeg_model: str = JPEG_MODELS[0]  # a JPEG target's error model (fit/problem.py's JPEG_MODELS); "filter"
-                                     # is the model before issue 19, for benchmarks/references.py to measure against
     options: FitOptions = FitOptions()
     trials: TrialOptions = TrialOptions()
     polish_options: PolishOptions = PolishOptions()
@@ -77,8 +75,6 @@ class FitJob:
             raise FieldError("polish", f"{self.polish!r} is not one of {', '.join(POLISHES)}")
         if self.polish is not None and self.frames:
             raise FieldError("polish", "polishes one frame (leave out frames)")
-        if self.jpeg_model not in JPEG_MODELS:
-            raise FieldError("jpeg_model", f"{self.jpeg_model!r} is not one of {', '.join(JPEG_MODELS)}")
 
 
 OPTION_FIELDS = {"method": ("options", "method"), "max_evals": ("options", "max_evals"),
@@ -461,7 +457,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 frame_started = time.perf_counter()     # a frame's time: its reading and set-up too
                 scene = usd_read.read_stage(stage, camera=settings.camera, time=plate.time)
                 target = read_target(plate.path, job.target_colorspace or settings.target_colorspace)
-                problem = Problem(scene, settings, target, jpeg_model=job.jpeg_model)
+                problem = Problem(scene, settings, target, jpeg_model=job.options.jpeg_model)
                 if evaluator is None or not evaluator.rebind(problem):
                     if evaluator is not None:
                         evaluator.close()

@@ -28,7 +28,7 @@ from .determinacy import jacobian, noise_uncertainty, to_hold
 from .evaluator import Evaluator
 from .optimize import METHODS, Outcome, Stop
 from .params import ParameterSpace, emission_names, medium_names
-from .problem import NOISE, Problem
+from .problem import JPEG_MODELS, NOISE, Problem
 from .scan import scan
 from ..scene import Light, Medium
 
@@ -66,6 +66,7 @@ class FitOptions:
     | step        | 0.5           | Nelder-Mead's initial simplex and Powell's first steps (internal units); least squares ignores it |
     | xatol       | 1e-4          | step size at convergence (internal units, ~relative) |
     | fatol       | 1e-3 / 255^2  | objective changes that do not matter (Nelder-Mead): a thousandth of an 8-bit step squared |
+    | jpeg_model  | blocks        | a JPEG target's error model (problem.JPEG_MODELS); "filter" is usdfog's before issue 19, for benchmarks/references.py |
     """
 
     method: str = "least-squares"
@@ -75,6 +76,7 @@ class FitOptions:
     step: float = 0.5
     xatol: float = 1e-4
     fatol: float = 1e-3 * NOISE ** 2
+    jpeg_model: str = JPEG_MODELS[0]
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -83,6 +85,8 @@ class FitOptions:
             raise ValueError(f"unknown start {self.start!r} ({', '.join(STARTS)})")
         if self.max_evals < 1:
             raise ValueError("max_evals must be at least 1")
+        if self.jpeg_model not in JPEG_MODELS:
+            raise ValueError(f"unknown JPEG model {self.jpeg_model!r} ({', '.join(JPEG_MODELS)})")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -515,10 +519,9 @@ HELD_RANGE = 10.0            # how far (working units, within its bounds) a held
 def _conditional(free: ParameterSpace, z: dict, varying, held, J: np.ndarray, sigma: np.ndarray) -> dict:
     """The determined parameters whose value depends on a held one: at the solution, moving held h
     by dz_h moves the least-squares solution of the rest by S dz_h, S = -J_d^+ J_h (working units).
-    A value that moves by more than three of its sigmas, and by more than UNDETERMINED, when h moves
-    across HELD_RANGE of its range is only determined given h (Conditional), and so is every other
+    A value that moves by more than three of its sigmas when h moves across its range (HELD_RANGE
+    at most) is only determined given h: its sigma holds only there (Conditional), and so is every other
     number of a light whose colour ratio or scale is held."""
-    from .determinacy import UNDETERMINED
     if not held or not varying:
         return {}
     names = free.names
@@ -535,7 +538,7 @@ def _conditional(free: ParameterSpace, z: dict, varying, held, J: np.ndarray, si
     light = lambda name: name.rsplit(".emission", 1)[0] if ".emission" in name else None
     for i, p in enumerate(varying):
         on = [k for k, h in enumerate(held)
-              if abs(S[i, k]) * span[k] > max(3.0 * sigma[i], UNDETERMINED)
+              if abs(S[i, k]) * span[k] > 3.0 * sigma[i]
               or (light(p.name) is not None and light(p.name) == light(h.name))]
         if on:
             dx = p.derivative(z[p.name])
