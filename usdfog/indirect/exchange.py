@@ -26,7 +26,7 @@ import dataclasses
 import math
 
 import numpy as np
-from scipy import sparse
+from scipy import sparse, spatial
 
 TOLERANCE = 1e-2            # a bounce's share of the total at which the exchange stops (the rest: its geometric tail)
 MAX_BOUNCES = 8
@@ -39,7 +39,7 @@ class Exchange:
     """The clusters of a set of surfels on a grid and what does not depend on sigma_t (module
     docstring): `member` (clusters, S) the area-weighted mean over a cluster's surfels, `of` each
     surfel's cluster, `form` (senders, receivers) the form factors without the fog, `distance`
-    between clusters, `kd` (clusters, 3), and the per-cell fit of a + n . b (`fit`, `design`)."""
+    between clusters, `kd` (clusters, 3), and the per-cell fit of a + n . b (`design`, `inverse`)."""
 
     member: sparse.csr_matrix
     of: np.ndarray
@@ -48,7 +48,7 @@ class Exchange:
     kd: np.ndarray
     gather_t: sparse.csr_matrix      # (cells, clusters) trilinear weights, transposed
     design: np.ndarray               # (clusters, 4): 1 and the normal
-    solve: np.ndarray                # (cells, 4, 4) inverse normal equations (zero where no cluster)
+    inverse: np.ndarray              # (cells, 4, 4) inverse normal equations (zero where no cluster)
 
     def __len__(self) -> int:
         return len(self.kd)
@@ -77,13 +77,13 @@ class Exchange:
         normal = member @ surfels.normal
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
         kd = member @ surfels.kd
-        offsets = position[None, :, :] - position[:, None, :]                   # sender i -> receiver j
-        distance = np.linalg.norm(offsets, axis=2)
+        # Pairs as (clusters, clusters) matrices only: (x_j - x_i) . n = x_j . n - x_i . n.
+        distance = spatial.distance.cdist(position, position)                   # sender i, receiver j
+        along = normal @ position.T                                             # [i, j] = x_j . n_i, so [j, i] = x_i . n_j
+        own = np.einsum("ck,ck->c", position, normal)
         with np.errstate(invalid="ignore", divide="ignore"):
-            u = offsets / distance[..., None]
-        u = np.nan_to_num(u)
-        cos_i = np.maximum(np.einsum("ijk,ik->ij", u, normal), 0.0)
-        cos_j = np.maximum(-np.einsum("ijk,jk->ij", u, normal), 0.0)
+            cos_i = np.nan_to_num(np.maximum((along - own[:, None]) / distance, 0.0))
+            cos_j = np.nan_to_num(np.maximum((along.T - own[None, :]) / distance, 0.0))
         form = area[:, None] * cos_i * cos_j / (math.pi * distance ** 2 + area[:, None])
         np.fill_diagonal(form, 0.0)
         gather = grid.gather(position + offset * grid.spacing * normal)
@@ -93,9 +93,9 @@ class Exchange:
         total = normal_eq[:, 0, 0]
         empty = (total <= 0)[:, None, None]
         ridge = RIDGE * total[:, None, None] * np.diag([0.0, 1.0, 1.0, 1.0]) + empty * np.eye(4)
-        solve = np.linalg.inv(normal_eq + ridge) * ~empty
+        inverse = np.linalg.inv(normal_eq + ridge) * ~empty
         return cls(member, of, form.astype(np.float32), distance.astype(np.float32), kd,
-                   gather.T.tocsr(), design, solve)
+                   gather.T.tocsr(), design, inverse)
 
     def at(self, sigma_t: float) -> np.ndarray:
         """(senders, receivers) transfer with the fog's transmittance at sigma_t."""
@@ -121,5 +121,5 @@ class Exchange:
             last, b = size, np.ascontiguousarray(kd * E, np.float32)
         gained = kd[:, self.of] * total[:, self.of]                                        # (rows, S)
         rhs = self.gather_t @ np.einsum("rc,ca->cra", total, self.design).reshape(len(self), -1)
-        coef = self.solve @ rhs.reshape(-1, rows, 4).transpose(0, 2, 1)                   # (cells, 4, rows)
+        coef = self.inverse @ rhs.reshape(-1, rows, 4).transpose(0, 2, 1)                   # (cells, 4, rows)
         return gained, coef[:, 0].T, np.transpose(coef[:, 1:], (1, 2, 0))
