@@ -38,10 +38,10 @@ void main() {
     int stride = 1 + light_count + light_count * PER_LIGHT;
     int base = index * stride;
     vec3 o, d;
-    camera_ray(pixel, o, d);
-    vec4 hit = texelFetch(gbuffer_position, pixel, 0);
-    float t_hit = hit.w > 0.5 ? dot(hit.xyz - o, d) : 1e30;
-    vec2 span = medium_span(o, d, t_hit);
+    vec4 hit;
+    float t_hit;
+    vec2 span;
+    view_ray(pixel, o, d, hit, t_hit, span);
     float D = max(span.y - span.x, 0.0);
     parts[base] = vec4(D, hit.w, 0.0, 0.0);
 

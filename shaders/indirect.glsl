@@ -128,10 +128,10 @@ void main() {
     if (index >= pixel_count) return;
     ivec2 pixel = pixels[index];
     vec3 o, d;
-    camera_ray(pixel, o, d);
-    vec4 hit = texelFetch(gbuffer_position, pixel, 0);
-    float t_hit = hit.w > 0.5 ? dot(hit.xyz - o, d) : 1e30;
-    vec2 span = medium_span(o, d, t_hit);
+    vec4 hit;
+    float t_hit;
+    vec2 span;
+    view_ray(pixel, o, d, hit, t_hit, span);
     vec2 g = grid_interval(o, d);
     float t0 = max(span.x, g.x), t1 = min(span.y, g.y);
     vec3 view = vec3(0.0);

@@ -33,6 +33,15 @@ vec2 medium_span(vec3 o, vec3 d, float t_hit) {
     return vec2(max(span.x, 0.0), min(span.y, t_hit));
 }
 
+// A pixel's view ray: origin and direction, the G-buffer's hit there and its distance (1e30 where
+// none), and the fog's span on the ray before it. Every per-pixel program starts here.
+void view_ray(ivec2 pixel, out vec3 o, out vec3 d, out vec4 hit, out float t_hit, out vec2 span) {
+    camera_ray(pixel, o, d);
+    hit = texelFetch(gbuffer_position, pixel, 0);
+    t_hit = hit.w > 0.5 ? dot(hit.xyz - o, d) : 1e30;
+    span = medium_span(o, d, t_hit);
+}
+
 // GGX microfacet lobe of roughness a, UsdPreviewSurface's (scene.Material): D G / (4 cos_i cos_o)
 // with Smith's separable masking-shadowing, as Mitsuba's roughconductor evaluates it.
 float ggx_lobe(vec3 n, vec3 wi, vec3 wo, float a) {
