@@ -168,6 +168,33 @@ def test_residuals_the_noise_does_not_explain_are_not_converged(tmp_path, capsys
     assert err.splitlines()[-1].endswith("(status unexplained; --require-converged: nothing written)")
 
 
+def test_a_noisy_float_target_is_held_to_its_noise_as_an_8_bit_one_is(tmp_path, capsys):
+    """A float target with 2/255 of white noise (as a path tracer's samples have): a clean render's
+    model precision is not its floor; its residuals are tested against its noise. With only the noise
+    the fit is `converged` (chi-square near 1); with a soft bump of 4/255 the scene cannot make it is
+    `unexplained`. (A path-traced street fitted within its threshold with every lamp 12-15% off had
+    been called converged: float targets were never tested.)"""
+    stage = _thin_fog(tmp_path, capsys)
+    clean = images.read_target(tmp_path / "target.png").display
+    rng = np.random.default_rng(3)
+    y, x = np.mgrid[0:64, 0:96]
+    bump = 4 / 255 * np.exp(-((x - 30) ** 2 + (y - 60) ** 2) / 50.0)
+    results = {}
+    for name, extra in (("noise", 0.0), ("bump", bump)):
+        display = np.clip(clean + rng.normal(0.0, 2 / 255, clean.shape) + np.asarray(extra)[..., None], 0, 1)
+        target = images.write_image(tmp_path / f"{name}.exr", images.display_decode(display))
+        assert images.read_target(target).hdr
+        code, out, err = run(capsys, "fit", stage, "--target", target, "--json", "--out", tmp_path / f"{name}.usda")
+        assert code == 0, err
+        results[name] = json.loads(out)
+    noise, bumped = results["noise"], results["bump"]
+    assert 1.5 / 255 < noise["model"]["targetNoise"] < 2.5 / 255
+    assert noise["status"] == "converged", noise["message"]
+    assert noise["objective"]["misfit"]["chiSquarePerDof"] < noise["objective"]["misfit"]["limit"]
+    assert bumped["status"] == "unexplained", bumped["message"]
+    assert bumped["objective"]["misfit"]["chiSquarePerDof"] > bumped["objective"]["misfit"]["limit"]
+
+
 def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsys):
     """Coloured lamps in fog, the target a quality-75 JPEG (benchmarks/references.py's first family,
     small): with the block model every determined value is within 3 of its reported sigma of the

@@ -247,9 +247,12 @@ class Problem:
         degree of freedom, the most that counts as explained). Chi-square is r^T C^-1 r over the
         residuals the error reaches (a clipped sample's one-sided residual at its bound reaches none),
         with (those residuals - parameters) degrees of freedom; the limit is MISFIT_SIGMA of that
-        distribution above its mean. A float target's noise floor is the model's own precision, not
-        an error model to test against, and the "filter" JPEG model has none: (0, inf) there."""
-        if self.target.hdr or self.jpeg_model == "filter":     # "filter": usdfog before issue 19
+        distribution above its mean. A float target with less noise than 8-bit quantisation adds (a
+        clean render) has the model's own precision for a floor, not an error model to test against,
+        and the "filter" JPEG model has none: (0, inf) there. A noisier float target (a path tracer's
+        samples, a scanned plate) is tested as an 8-bit one is: a path-traced street whose fit was
+        within its threshold with every lamp 12-15% off had a chi-square of 6.7 per degree of freedom."""
+        if (self.target.hdr and self.target.noise < NOISE_FLOOR["ldr"]) or self.jpeg_model == "filter":
             return 0.0, float("inf")
         seen = np.diag(covariance) > 0
         dof = int(seen.sum()) - parameters
