@@ -265,10 +265,11 @@ def test_auto_traces_no_multiple_scattering_in_fog_too_thin_for_it(tmp_path, cap
     assert read_scene(stage, layers=[tmp_path / "street_lamps.fogfit.usda"]).medium.ambient == 0.0
 
 
-def test_the_stencil_interpolates_the_solve_and_a_moved_one_reuses_its_nodes(stage_file):
-    """indirect/stencil.py: between its nodes the stencil is the solve to within its interpolation
-    error, its derivatives are the solve's, and a stencil moved one step in sigma_t solves only the
-    node it does not share with the last (the centres lie on a lattice)."""
+def test_the_stencil_is_the_solve_in_the_albedo_and_a_moved_one_reuses_its_nodes(stage_file):
+    """indirect/stencil.py: at any albedo up to its ceiling the stencil is the solve's series (the
+    orders compressed to the fields their SVD keeps), between its extinction nodes the solve to
+    within the interpolation in ln sigma_t, its derivatives are the solve's, and a stencil moved one
+    step in sigma_t solves only the node it does not share with the last (the centres lie on a lattice)."""
     from usdfog.indirect.stencil import SIGMA_STEP, Stencil
     ground = quad_usda("Ground", [(-5, -1.5, -5), (5, -1.5, -5), (5, -1.5, 5), (-5, -1.5, 5)], color=(0.5, 0.4, 0.3))
     scene = _box_scene(stage_file, 1.0, half=4.0, lamp=(0, 1.7, 1.5), body=ground)
@@ -277,19 +278,23 @@ def test_the_stencil_interpolates_the_solve_and_a_moved_one_reuses_its_nodes(sta
         sigma, rho = math.exp(-6 * SIGMA_STEP), 0.7      # on the lattice: the stencil centred on it
         receivers = renderer.indirect(sigma).receivers(np.stack([xs.ravel(), ys.ravel()], 1))
         stencil = Stencil(receivers, sigma, rho)
-        assert stencil.solves == 3
+        assert stencil.solves == 3 and stencil.bounds[2:] == (0.0, pytest.approx(0.9))
+        for r in (0.9, 0.64, 0.2):                     # on a node in sigma_t: the series alone
+            exact = receivers.at(sigma, r, 0.9)
+            assert np.abs(stencil(sigma, r)[0] - exact).max() <= 1e-5 * np.abs(exact).max(), r
         s, r = sigma * 1.07, rho - 0.06                 # between the nodes, inside the stencil
-        assert stencil.inside(s, r)
+        assert stencil.inside(s, r) and stencil.inside(s, 0.05) and not stencil.inside(s, 0.88)
         value, d_sigma, d_rho = stencil(s, r)
         exact = receivers.at(s, r, 1.0)
         scale = np.abs(exact).max()
-        # Measured: 7.8e-4 of the largest value (the cubic in rho and the quadratic in ln sigma_t).
-        assert np.abs(value - exact).max() <= 2e-3 * scale
+        # Measured: 6.6e-4 of the largest value (the quadratic in ln sigma_t; 7.8e-4 when rho was
+        # interpolated too), and on a node 5e-8 (the SVD's truncation).
+        assert np.abs(value - exact).max() <= 1e-3 * scale
         h = 1e-3
         fd_sigma = (receivers.at(s * (1 + h), r, 1.0) - receivers.at(s * (1 - h), r, 1.0)) / (2 * h * s)
         fd_rho = (receivers.at(s, r + h, 1.0) - receivers.at(s, r - h, 1.0)) / (2 * h)
         assert np.abs(d_sigma - fd_sigma).max() <= 2e-2 * np.abs(fd_sigma).max()
-        assert np.abs(d_rho - fd_rho).max() <= 2e-2 * np.abs(fd_rho).max()
+        assert np.abs(d_rho - fd_rho).max() <= 2e-3 * np.abs(fd_rho).max()
         moved = Stencil(receivers, sigma * math.exp(SIGMA_STEP), rho)
         assert moved.solves == 1 and moved.bounds[0] == pytest.approx(stencil.bounds[0] * math.exp(SIGMA_STEP))
         assert Stencil(receivers, sigma, rho).solves == 0

@@ -81,9 +81,11 @@ class Exchange:
         distance = spatial.distance.cdist(position, position)                   # sender i, receiver j
         along = normal @ position.T                                             # [i, j] = x_j . n_i, so [j, i] = x_i . n_j
         own = np.einsum("ck,ck->c", position, normal)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            cos_i = np.nan_to_num(np.maximum((along - own[:, None]) / distance, 0.0))
-            cos_j = np.nan_to_num(np.maximum((along.T - own[None, :]) / distance, 0.0))
+        # Clusters at one point (a cell's two normals on a corner) pass each other nothing; the
+        # cosines of clusters nearly at one point are rounding's, kept within [0, 1].
+        apart = distance > 0
+        cos_i = np.divide(along - own[:, None], distance, out=np.zeros_like(distance), where=apart).clip(0.0, 1.0)
+        cos_j = np.divide(along.T - own[None, :], distance, out=np.zeros_like(distance), where=apart).clip(0.0, 1.0)
         form = area[:, None] * cos_i * cos_j / (math.pi * distance ** 2 + area[:, None])
         np.fill_diagonal(form, 0.0)
         gather = grid.gather(position + offset * grid.spacing * normal)

@@ -28,6 +28,7 @@ from .exchange import Exchange
 from .grid import MAX_CELLS, Grid, ray_nodes
 from .kernels import Convolution
 from .nearfield import ORDERS, Core, Views
+from .stencil import Series
 from .surfels import Surfels
 from .transport import OFFSET, Orders, SurfelMaps, solve
 
@@ -153,6 +154,7 @@ class Receivers:
     views: Views | None         # what the rays add near the cores (nearfield.py)
     _cores: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
     _radiance: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
+    _series: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def of(cls, indirect: Indirect, pixels: np.ndarray) -> "Receivers":
@@ -204,27 +206,52 @@ class Receivers:
             self._radiance[key] = self.radiance(orders.fields(key[1]), *key)
         return self._radiance[key]
 
+    def series(self, sigma_t: float, rho_max: float) -> Series:
+        """The radiance at sigma_t as a series in the albedo (stencil.Series), exact for albedos up
+        to `rho_max`, made once per sigma_t (a series for a larger albedo serves every smaller one)."""
+        key = float(sigma_t)
+        if key not in self._series or self._series[key].rho_max < rho_max:
+            if len(self._series) > 6:
+                self._series.clear()
+            self._series[key] = Series.of(self, self.indirect.solve(key, rho_max), key, rho_max)
+        return self._series[key]
+
     def view(self, sigma_t: float) -> sparse.csr_matrix:
         data = self.base * np.exp(-sigma_t * self.fog)
         return sparse.csr_matrix((data, self.indices, self.indptr), shape=(self.count, self.cells))
 
+    def parts(self, phi: np.ndarray, fog: np.ndarray, flux: np.ndarray, sigma_t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The radiance (n, pixels, lights, 3) per unit radiant intensity of n sets of fields (phi
+        and fog (n, lights, channels, ...), flux (n, 3, lights, channels, ...)) in its two parts:
+        the fog's along the view ray per unit albedo, and the surfaces'. Radiance at albedo rho is
+        rho times the first plus the second plus the cores' (`radiance`)."""
+        n, L, ch = phi.shape[:3]
+        C, rows = self.cells, n * L * ch
+        view = (self.view(sigma_t) @ phi.reshape(rows, C).T) * (sigma_t / (4.0 * math.pi))          # (P, rows)
+        V = np.zeros((n, self.count, L, 3))
+        V += np.moveaxis(view.reshape(self.count, n, L, ch), 1, 0)
+        S = np.zeros_like(V)
+        if self.hit.any():
+            E = (self.surface @ fog.reshape(rows, C).T) / 4.0
+            for k in range(3):
+                E += 0.5 * self.normal[:, k:k + 1] * (self.surface @ flux[:, k].reshape(rows, C).T)
+            E = np.moveaxis(E.reshape(-1, n, L, ch), 1, 0)
+            S[:, self.hit] = (np.exp(-sigma_t * self.path)[:, None, None] * self.kd[:, None, :] / math.pi) * E
+        return V, S
+
+    def cores(self, sigma_t: float) -> np.ndarray:
+        """(orders, pixels, lights, 3): what the grid's cells leave of the cores' scatterings
+        (nearfield.py), order k + 1 of the albedo seen, per unit albedo^(k + 2)."""
+        near = np.zeros((ORDERS, self.count, len(self.indirect.scene.lights), 3))
+        if len(self.indirect.core):
+            seen = self.core(sigma_t)                                                   # (P, cores, orders)
+            for n, light in enumerate(self.indirect.core_owner):
+                near[:, :, light, :] += (sigma_t / (4.0 * math.pi)) * np.moveaxis(seen[:, n, :], 1, 0)[..., None]
+        return near
+
     def radiance(self, fields: tuple[np.ndarray, np.ndarray, np.ndarray], sigma_t: float, rho: float) -> np.ndarray:
         """(pixels, lights, 3) per unit radiant intensity of each light, from Orders.fields(rho)."""
         phi, fog, flux = fields
-        L, ch = phi.shape[:2]
-        C = self.cells
-        view = (self.view(sigma_t) @ phi.reshape(L * ch, C).T) * (rho * sigma_t / (4.0 * math.pi))   # (P, L*ch)
-        out = np.zeros((self.count, L, 3))
-        out += view.reshape(self.count, L, ch)
-        if len(self.indirect.core):      # what the grid's cells leave of the cores' scatterings
-            near = self.core(sigma_t)                                                  # (P, cores, orders)
-            for n, light in enumerate(self.indirect.core_owner):
-                for k in range(ORDERS):    # order k + 1 of rho, seen: rho^(k + 2) sigma_t / (4 pi)
-                    out[:, light, :] += (rho ** (k + 2) * sigma_t / (4.0 * math.pi)) * near[:, n, k, None]
-        if self.hit.any():
-            E = (self.surface @ fog.reshape(L * ch, C).T) / 4.0
-            for k in range(3):
-                E += 0.5 * self.normal[:, k:k + 1] * (self.surface @ flux[k].reshape(L * ch, C).T)
-            E = E.reshape(-1, L, ch)
-            out[self.hit] += (np.exp(-sigma_t * self.path)[:, None, None] * self.kd[:, None, :] / math.pi) * E
-        return out
+        V, S = self.parts(phi[None], fog[None], flux[None], sigma_t)
+        powers = rho ** (np.arange(ORDERS) + 2.0)
+        return rho * V[0] + S[0] + np.tensordot(powers, self.cores(sigma_t), axes=(0, 0))
