@@ -300,6 +300,25 @@ def test_the_stencil_is_the_solve_in_the_albedo_and_a_moved_one_reuses_its_nodes
         assert Stencil(receivers, sigma, rho).solves == 0
 
 
+def test_a_solve_run_on_to_a_larger_albedo_is_the_solve_for_it(stage_file):
+    """transport.Orders.extend: the orders do not depend on the albedo the sum stops at, so a solve
+    for a larger one runs the last on from where it stopped, to the same orders as a fresh solve."""
+    ground = quad_usda("Ground", [(-5, -1.5, -5), (5, -1.5, -5), (5, -1.5, 5), (-5, -1.5, 5)], color=(0.5, 0.4, 0.3))
+    scene = _box_scene(stage_file, 1.0, half=4.0, lamp=(0, 1.7, 1.5), body=ground)
+    with Renderer(scene, 24, 16) as renderer:
+        sigma = 0.25
+        indirect = renderer.indirect(sigma)
+        low = indirect.solve(sigma, 0.5)
+        high = indirect.solve(sigma, 0.95)
+        assert indirect.solves == 1 and len(high.psi) > len(low.psi) and high.rho_max == 0.95
+        assert indirect.solve(sigma, 0.7) is high
+        indirect._orders.clear()
+        fresh = indirect.solve(sigma, 0.95)
+        assert indirect.solves == 2 and len(fresh.psi) == len(high.psi)
+        for a, b in ((fresh.psi, high.psi), (fresh.fog, high.fog), (fresh.flux, high.flux), (fresh.ratio, high.ratio)):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_surfaces_exchange_the_form_factor_of_parallel_plates():
     """exchange.py against the closed form: two 4 x 4 plates 2 apart, the lower of radiosity 1; the
     irradiance at the upper's centre is the point-to-square form factor (four corner rectangles)."""

@@ -58,7 +58,7 @@ class Indirect:
                             renderer.near_field)
         self.core_owner = owner[self.core.emitters]
         self._tables: dict[float, np.ndarray] = {}
-        self._orders: dict[float, tuple[float, Orders]] = {}
+        self._orders: dict[float, Orders] = {}
         self.solves = 0
         self._surfels = (renderer.direct_light(self.surfels.position, self.surfels.normal)
                          if len(self.surfels) else None)
@@ -105,10 +105,13 @@ class Indirect:
 
     def solve(self, sigma_t: float, rho_max: float = 1.0) -> Orders:
         """The orders of the indirect light of every scene light at sigma_t (transport.solve), made
-        once per sigma_t: a solve for a larger albedo serves every smaller one (its sum only runs on)."""
+        once per sigma_t: a solve for a larger albedo serves every smaller one, and one for a
+        smaller albedo is run on from where it stopped (Orders.extend)."""
         key = float(sigma_t)
-        if key in self._orders and self._orders[key][0] >= rho_max:
-            return self._orders[key][1]
+        if key in self._orders:
+            orders = self._orders[key].extend(rho_max)
+            self._orders[key] = orders
+            return orders
         if len(self._orders) > 8:
             self._orders.clear()
         phi0, E0 = self.direct(key)
@@ -126,7 +129,7 @@ class Indirect:
         orders = solve(self.convolution(key), phi0, self.surfels, self.maps, E0, rho_max, near=near,
                        exchange=self.exchange)
         self.solves += 1
-        self._orders[key] = (rho_max, orders)
+        self._orders[key] = orders
         return orders
 
     def receivers(self, pixels: np.ndarray) -> "Receivers":

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Iterator
 
 import numpy as np
 from scipy import sparse
@@ -51,12 +52,15 @@ class Orders:
     emission alone plus the surfaces' inter-reflection, what surfaces receive (order k holds
     rho^k's part; order 0 the inter-reflection of the direct light only). `ratio`:
     (lights, channels) the last orders' ratio, for the geometric tail. Channels are 3 with surfaces
-    (their albedos colour the light) and 1 without (grey)."""
+    (their albedos colour the light) and 1 without (grey). `rho_max`: the albedo the sum was taken
+    to TOLERANCE for; `extend` takes it further from where it stopped."""
 
     psi: np.ndarray
     fog: np.ndarray
     flux: np.ndarray
     ratio: np.ndarray
+    rho_max: float = 1.0
+    more: Iterator | None = dataclasses.field(default=None, repr=False, compare=False)   # the next orders
 
     def fields(self, rho: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """phi, phi_v and F_v (3, ...) at albedo rho: (lights, channels, nx, ny, nz) each."""
@@ -69,6 +73,44 @@ class Orders:
         fog = np.tensordot(powers, self.fog, axes=(0, 0)) + tail * self.fog[-1]
         flux = np.tensordot(powers, self.flux, axes=(0, 0)) + tail[None] * self.flux[-1]
         return phi, fog, flux
+
+    def extend(self, rho_max: float, tolerance: float = TOLERANCE) -> "Orders":
+        """These orders, taken on until the sum is within `tolerance` at albedo `rho_max` (the
+        orders do not depend on it: a larger one only runs the sum on)."""
+        if rho_max <= self.rho_max or self.more is None:
+            return self
+        psi, fog, flux = list(self.psi), list(self.fog), list(self.flux)
+        total = np.tensordot(rho_max ** np.arange(len(psi), dtype=np.float64), self.psi, axes=(0, 0))
+        previous = _norm(psi[-1])
+        ratio = self.ratio
+        done = len(psi) > 2 and _converged(len(psi) - 1, _norm(psi[-1]), ratio, total, rho_max, tolerance)
+        while not done:
+            order = next(self.more, None)
+            if order is None:
+                break
+            for kept, part in zip((psi, fog, flux), order):
+                kept.append(part)
+            k = len(psi) - 1
+            total += rho_max ** k * psi[-1]
+            norm = _norm(psi[-1])
+            if previous is not None:
+                ratio = np.where(previous > 0, norm / np.maximum(previous, 1e-300), 0.0)
+            previous = norm
+            done = k > 2 and _converged(k, norm, ratio, total, rho_max, tolerance)
+        return Orders(np.stack(psi), np.stack(fog), np.stack(flux), np.minimum(ratio, 0.999), rho_max, self.more)
+
+
+def _norm(order: np.ndarray) -> np.ndarray:
+    """(lights, channels): an order's size."""
+    return np.sqrt(np.sum(np.square(order, dtype=np.float64), axis=(2, 3, 4)))
+
+
+def _converged(k: int, norm, ratio, total, rho_max: float, tolerance: float) -> bool:
+    """Whether the orders after k, a geometric tail of `ratio`, add under `tolerance` of the sum at rho_max."""
+    size = np.sqrt(np.sum(np.square(total), axis=(2, 3, 4)))
+    q = np.clip(rho_max * ratio, 0.0, 0.999)
+    left = rho_max ** k * norm * q / (1.0 - q)
+    return bool(np.all(left <= tolerance * np.maximum(size, 1e-300)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,11 +134,20 @@ def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMap
           exchange: Exchange | None = None) -> Orders:
     """The orders for lights whose direct fluence at the cells is phi0 (lights, 1 or 3 channels,
     cells) and whose direct irradiance at the surfels is E0 (lights, channels, surfels), both per
-    unit radiant intensity at conv's sigma_t (module docstring). `near` (orders, 2, lights, 1, cells):
-    scatterings taken in closed form (nearfield.py; phi0 lacks their source): near[k, 0] is added to
-    order k + 1, and near[k, 1], the part of it whose next scattering is in near[k + 1], is kept out of
-    that order's emission. `exchange`: the surfaces' inter-reflection (exchange.py), added to every
-    order's surface radiosity and to what surfaces receive."""
+    unit radiant intensity at conv's sigma_t (module docstring), summed to `tolerance` at `rho_max`.
+    `near` (orders, 2, lights, 1, cells): scatterings taken in closed form (nearfield.py; phi0 lacks
+    their source): near[k, 0] is added to order k + 1, and near[k, 1], the part of it whose next
+    scattering is in near[k + 1], is kept out of that order's emission. `exchange`: the surfaces'
+    inter-reflection (exchange.py), added to every order's surface radiosity and to what surfaces
+    receive."""
+    more = _scatterings(conv, phi0, surfels, maps, E0, near, exchange)
+    first = [part[None] for part in next(more)]
+    L, channels = first[0].shape[1:3]
+    return Orders(*first, np.zeros((L, channels)), 0.0, more).extend(rho_max, tolerance)
+
+
+def _scatterings(conv, phi0, surfels, maps, E0, near, exchange) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(psi_k, fog_k, flux_k) for k = 0, 1, ... MAX_ORDERS - 1: each one more scattering (`solve`)."""
     grid, sigma_t = conv.grid, conv.sigma_t
     L, c0, C = phi0.shape
     a1 = sigma_t / (4.0 * math.pi)                  # rho sigma_t / (4 pi) per unit albedo
@@ -128,19 +179,18 @@ def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMap
         return B + gained, (4.0 * a).reshape(shape), (2.0 * b).reshape((3,) + shape)
 
     zero = np.zeros(shape, np.float32)
-    psi, fog, flux = [zero], [zero], [np.zeros((3,) + shape, np.float32)]
+    last, fog0, flux0 = zero, zero, np.zeros((3,) + shape, np.float32)
     if surfaces:
         kd = np.tile(surfels.kd.T, (L, 1))                                   # (rows, S): light-major
-        B0, fog0, flux0 = reflected(kd * np.broadcast_to(E0, (L, channels, len(surfels))).reshape(rows, -1))
-        psi[0] = conv.fluence(*emission(B0)).astype(np.float32)
-        fog[0], flux[0] = (zero + fog0).astype(np.float32), (flux[0] + flux0).astype(np.float32)
+        B0, received, received_flux = reflected(kd * np.broadcast_to(E0, (L, channels, len(surfels))).reshape(rows, -1))
+        last = conv.fluence(*emission(B0)).astype(np.float32)
+        fog0, flux0 = (zero + received).astype(np.float32), (flux0 + received_flux).astype(np.float32)
+    yield last, fog0, flux0
     direct = np.broadcast_to(phi0.reshape((L, c0) + tuple(grid.shape)), shape)
-    total = psi[0].astype(np.float64)
-    previous, ratio = None, np.zeros((L, channels))
     grid_shape = (L, 1) + tuple(grid.shape)
     for k in range(1, MAX_ORDERS):
         kept_out = near[k - 2, 1].reshape(grid_shape) if near is not None and 2 <= k <= len(near) + 1 else 0.0
-        j = a1 * (psi[-1] - kept_out + (direct if k == 1 else 0.0))
+        j = a1 * (last - kept_out + (direct if k == 1 else 0.0))
         spectrum = conv.spectrum(j)
         phi_v, F_v = conv.fluence(spectrum), conv.flux(spectrum)
         extra = near[k - 1, 0].reshape(grid_shape) if near is not None and k <= len(near) else 0.0
@@ -153,18 +203,5 @@ def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMap
             order = conv.fluence(spectrum + iso, dip) + extra
         else:
             order = phi_v
-        psi.append(order.astype(np.float32))
-        fog.append((phi_v + received).astype(np.float32))
-        flux.append((F_v + received_flux).astype(np.float32))
-        weight = rho_max ** k
-        total += weight * order
-        norm = np.sqrt(np.sum(np.square(order, dtype=np.float64), axis=(2, 3, 4)))
-        if previous is not None:
-            ratio = np.where(previous > 0, norm / np.maximum(previous, 1e-300), 0.0)
-        previous = norm
-        size = np.sqrt(np.sum(np.square(total), axis=(2, 3, 4)))
-        q = np.clip(rho_max * ratio, 0.0, 0.999)
-        left = weight * norm * q / (1.0 - q)
-        if k > 2 and np.all(left <= tolerance * np.maximum(size, 1e-300)):
-            break
-    return Orders(np.stack(psi), np.stack(fog), np.stack(flux), np.minimum(ratio, 0.999))
+        last = order.astype(np.float32)
+        yield last, (phi_v + received).astype(np.float32), (F_v + received_flux).astype(np.float32)
