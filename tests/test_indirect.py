@@ -288,7 +288,7 @@ def test_the_stencil_is_the_solve_in_the_albedo_and_a_moved_one_reuses_its_nodes
         exact = receivers.at(s, r, 1.0)
         scale = np.abs(exact).max()
         # Measured: 6.6e-4 of the largest value (the quadratic in ln sigma_t; 7.8e-4 when rho was
-        # interpolated too), and on a node 5e-8 (the SVD's truncation).
+        # interpolated too), and on a node 2e-7 (the rows' float32 and the SVD's truncation).
         assert np.abs(value - exact).max() <= 1e-3 * scale
         h = 1e-3
         fd_sigma = (receivers.at(s * (1 + h), r, 1.0) - receivers.at(s * (1 - h), r, 1.0)) / (2 * h * s)

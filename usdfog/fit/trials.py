@@ -147,12 +147,12 @@ class Trials:
                     J[:, c, 3 + 3 * a + c] += lights[i].geometry_factor * unit[:, i, c]
         return radiance, J
 
-    def _indirect(self, medium: Medium | None):
-        """The stencil's radiance per unit intensity and its derivatives, for a medium that traces
+    def _indirect(self, medium: Medium | None, derivatives: bool = True):
+        """The stencil's radiance per unit intensity (and its derivatives), for a medium that traces
         multiple scattering (None otherwise, or without fog)."""
         if self.stencil is None or medium is None or not medium.multiple or medium.extinction <= 0:
             return None
-        return self.stencil(medium.extinction, medium.albedo)
+        return self.stencil(medium.extinction, medium.albedo, derivatives)
 
     def _intensities(self, lights: tuple[Light, ...]) -> tuple[np.ndarray, np.ndarray]:
         """The radiant intensities for the scene's `lights` of each emitter (E, 3) and of each
@@ -168,10 +168,10 @@ class Trials:
         surface = p.surface * np.exp(-sigma_t * p.surface_path)[..., None]            # (P, E, 3)
         sums = self.inscatter_sums(sigma_t) if sigma_t != 0 else None
         radiance = self._radiance(surface, emitted, sums, intensity, sigma_t, rho, L_m)
-        indirect = self._indirect(medium)
+        indirect = self._indirect(medium, derivatives=False)
         if indirect is not None:
             scene_intensity = np.array([l.radiant_intensity for l in lights]).reshape(-1, 3)
-            radiance += np.einsum("plc,lc->pc", indirect[0], scene_intensity)
+            radiance += np.einsum("plc,lc->pc", indirect, scene_intensity)
         return radiance
 
     def _radiance(self, surface, emitted, sums, intensity, sigma_t, rho, L_m) -> np.ndarray:

@@ -68,18 +68,23 @@ class Series:
     def of(cls, receivers, orders, sigma_t: float, rho_max: float) -> "Series":
         K = len(orders.psi)
         shapes = (orders.psi.shape[1:], orders.fog.shape[1:], orders.flux.shape[1:])
-        X = np.concatenate([orders.psi.reshape(K, -1), orders.fog.reshape(K, -1), orders.flux.reshape(K, -1)],
-                           axis=1).astype(np.float64)
-        U, s, Vt = np.linalg.svd(X, full_matrices=False)
-        r = max(int(np.sum(s > RANK * s[0])), 1) if s.size and s[0] > 0 else 1
-        fields = Vt[:r]
+        X = np.concatenate([orders.psi.reshape(K, -1), orders.fog.reshape(K, -1), orders.flux.reshape(K, -1)], axis=1)
+        # The SVD through the orders' Gram matrix (K x K): its eigenvalues are the squared singular
+        # values, resolved in float64 well below RANK^2 of the largest.
+        gram = X.astype(np.float64) @ X.T.astype(np.float64)
+        eigenvalues, U = np.linalg.eigh(gram)
+        eigenvalues, U = eigenvalues[::-1], U[:, ::-1]
+        s = np.sqrt(np.clip(eigenvalues, 0.0, None))
+        r = max(int(np.sum(s > RANK * s[0])), 1) if s[0] > 0 else 1
+        fields = (U[:, :r] / np.maximum(s[:r], 1e-300)).T @ X                 # (r, M): V^T = S^-1 U^T X
         cut = np.cumsum([int(np.prod(shape)) for shape in shapes])
         phi, fog, flux = (part.reshape((r,) + shape) for part, shape in zip(np.split(fields, cut[:2], axis=1), shapes))
         V, S = receivers.parts(phi, fog, flux, sigma_t)                       # (r, P, L, 3) each
         C = U[:, :r] * s[:r]
         last = np.stack([np.tensordot(C[-1], V, axes=(0, 0)), np.tensordot(C[-1], S, axes=(0, 0))])
         cores = receivers.cores(sigma_t)
-        rows = np.concatenate([V.reshape(r, -1), S.reshape(r, -1), cores.reshape(len(cores), -1)])
+        # float32: a trial reads every row, and it is the memory it reads that it waits for.
+        rows = np.concatenate([V.reshape(r, -1), S.reshape(r, -1), cores.reshape(len(cores), -1)]).astype(np.float32)
         return cls(float(rho_max), C, rows, last, np.asarray(orders.ratio, np.float64))
 
     def weights(self, rho: float) -> tuple[np.ndarray, np.ndarray]:
@@ -133,18 +138,20 @@ class Stencil:
         rho_in = rho <= rho_max - (1.0 - INSIDE) * RHO_HEADROOM or rho_max == 1.0
         return abs(np.log(max(sigma_t, 1e-30)) - self.u[len(self.u) // 2]) <= INSIDE * half and rho_in
 
-    def __call__(self, sigma_t: float, rho: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The radiance and its derivatives in sigma_t and in rho at (sigma_t, rho)."""
+    def __call__(self, sigma_t: float, rho: float, derivatives: bool = True):
+        """The radiance and its derivatives in sigma_t and in rho at (sigma_t, rho) (the radiance
+        alone without `derivatives`)."""
         sigma_t = max(sigma_t, 1e-30)
         a, da = _lagrange(self.u, np.log(sigma_t))
-        weights, tails = [], np.zeros((3,) + self._shape)
+        n_out = 3 if derivatives else 1
+        weights, tails = [], np.zeros((n_out,) + self._shape)
         for n, series in enumerate(self.series):
             w, dw = series.weights(rho)
-            weights.append(np.stack([a[n] * w, da[n] / sigma_t * w, a[n] * dw]))
             t, dt = series.tail(rho)
-            tails += np.stack([a[n] * t, da[n] / sigma_t * t, a[n] * dt])
-        flat = (np.concatenate(weights, axis=1) @ self._rows).reshape((3,) + self._shape) + tails
-        return flat[0], flat[1], flat[2]
+            weights.append(np.stack([a[n] * w, da[n] / sigma_t * w, a[n] * dw][:n_out]))
+            tails += np.stack([a[n] * t, da[n] / sigma_t * t, a[n] * dt][:n_out])
+        flat = (np.concatenate(weights, axis=1).astype(np.float32) @ self._rows).reshape((n_out,) + self._shape) + tails
+        return (flat[0], flat[1], flat[2]) if derivatives else flat[0]
 
     def describe(self) -> str:
         s0, s1, r0, r1 = self.bounds
