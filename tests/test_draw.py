@@ -235,6 +235,13 @@ def test_api_needs_token_and_own_host_and_writes_only_on_save(server, capsys):
     assert listed["alpha"] == 0.5 and listed["scene_resolution"] == [120, 80]
     halo = listed["patterns"][1]
     assert halo["rings"] == 2 and halo["scene_start"] == [20, 20] and halo["target_end"] == [150, 100]
+    # A ray's scene start is its light's pixel, the page's, `pattern list`'s and `inspect`'s alike
+    # (camera.light_pixel; issue 21: the list showed [0, 0]).
+    assert listed["patterns"][0]["scene_start"] == pytest.approx(lamp["pixel"], abs=1e-9)
+    assert cli(["inspect", stage, "--layer", layer, "--json"]) == 0
+    inspected = {l["path"]: l for l in json.loads(capsys.readouterr().out)["lights"]}
+    assert inspected[lamp["path"]]["pixel"] == pytest.approx(lamp["pixel"], abs=1e-9)
+    assert inspected[lamp["path"]]["inFrame"] is True
     assert server.close() == 0, "Ctrl-C stops the server with status 0"
 
 

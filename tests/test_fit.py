@@ -5,6 +5,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 import OpenImageIO as oiio
 from pxr import Sdf, Usd
 
@@ -284,6 +285,76 @@ def test_ray_lines_recover_the_light_and_extinction(tmp_path, capsys):
     assert f"{light}.inputs:intensity" in result["parameters"]
     assert np.allclose(fitted[light], truth[light], rtol=0.02), fitted[light] / truth[light] - 1
     assert math.isclose(result["parameters"]["/World/Fog.usdfog:extinction"], 0.13, rel_tol=0.02)
+
+
+_RAY_ENDS = [(90, 280), (150, 280), (215, 282), (300, 285), (480, 292), (120, 300), (260, 300), (590, 200),
+             (590, 90), (420, 330)]       # on a 600 x 400 render, as _ray_patterns's
+
+
+def _truth_errors(stage, tmp_path, result) -> dict[str, float]:
+    """Each reported parameter's actual error, in its uncertainty's terms: the fog's values, and a
+    light's mean emission and log colour ratios (params.ratios)."""
+    from usdfog.fit.params import emission_names, ratios
+    truth = tmp_path / "truth.usda"
+    errors = {}
+    want_m, got_m = read_scene(stage, layers=[truth]).medium, read_scene(stage, layers=[result["output"]]).medium
+    for name in ("extinction", "albedo", "ambient"):
+        errors[f"{want_m.path}.usdfog:{name}"] = getattr(got_m, name) - getattr(want_m, name)
+    fitted = emissions(stage, [result["output"]])
+    for path, e in emissions(stage, [truth]).items():
+        (m0, rg0, bg0), (m1, rg1, bg1) = ratios(e), ratios(fitted[path])
+        for name, error in zip(emission_names(path), (m1 - m0, rg1 - rg0, bg1 - bg0)):
+            errors[name] = error
+    return errors
+
+
+def test_a_ray_line_added_without_the_lights_pixel_fits_the_truth(tmp_path, capsys):
+    """Issue 21, point 3: `pattern add ray` without the target start starts the line at the light's
+    projected pixel (the target shows the scene's own view); no pixel typed, every value within 0.1%."""
+    stage = setup(tmp_path, "god_rays", RAYS_TRUTH, capsys)
+    light, s = "/World/Lights/Spot", W / 600
+    for x, y in _RAY_ENDS:
+        code, _, err = run(capsys, "pattern", "add", stage, "ray", "--light", light, "--scene", f"{x * s},{y * s}",
+                           "--target", f"{x * s},{y * s}", "--samples", 24)
+        assert code == 0, err
+    code, out, err = run(capsys, "pattern", "list", stage, "--json")
+    pixel = light_pixels(stage)[light]
+    for p in json.loads(out)["patterns"]:
+        assert p["scene_start"] == pytest.approx(pixel, abs=1e-9)          # not [0, 0]
+        assert p["target_start"] == pytest.approx(pixel, abs=1e-4)         # a float2 in the layer
+    result = fit(capsys, stage)
+    assert result["status"] == "converged", result["message"]
+    truth, fitted = emissions(stage, [tmp_path / "truth.usda"]), emissions(stage, [result["output"]])
+    assert np.allclose(fitted[light], truth[light], rtol=1e-3), fitted[light] / truth[light] - 1
+    assert math.isclose(result["parameters"]["/World/Fog.usdfog:extinction"], 0.13, rel_tol=1e-3)
+    # Where the target is not the scene image's size it cannot be the shot's own view: refused.
+    code, _, err = run(capsys, "pattern", "settings", stage, "--scene-resolution", "60x40")
+    assert code == 0, err
+    code, _, err = run(capsys, "pattern", "add", stage, "ray", "--light", light, "--scene", "10,30", "--target", "10,30")
+    assert (code, err.strip()) == (2, "usdfog: error: --target: /UsdFogFit/ray11: without a start it starts at "
+                                   f"{light}'s pixel, which needs the target image to show the scene's own view; "
+                                   f"the target is {W}x{H}, the scene image 60x40: give X0,Y0:X1,Y1")
+
+
+def test_a_ray_start_2px_off_is_not_converged_and_says_how_uncertain_it_is(tmp_path, capsys):
+    """Issue 21, point 3: ray lines started 2 px off the light's pixel (at 120 px wide: 10 px at
+    600) gave values 13-67% off with status local-minimum and 1-sigmas 500 times smaller than their
+    errors. Above what the noise explains, the uncertainty is what the residuals say (solve.py
+    UNCERTAINTY_BASES "misfit"): every 1-sigma at least a third of its actual error."""
+    stage = setup(tmp_path, "god_rays", RAYS_TRUTH, capsys)
+    light, s = "/World/Lights/Spot", W / 600
+    lx, ly = light_pixels(stage)[light]
+    for x, y in _RAY_ENDS:
+        code, _, err = run(capsys, "pattern", "add", stage, "ray", "--light", light, "--scene", f"{x * s},{y * s}",
+                           "--target", f"{lx + 2},{ly}:{x * s},{y * s}", "--samples", 24)
+        assert code == 0, err
+    result = fit(capsys, stage)
+    assert result["status"] != "converged", result["message"]
+    errors = _truth_errors(stage, tmp_path, result)
+    assert set(result["uncertainty"]) <= set(errors)
+    for name, u in result["uncertainty"].items():
+        assert u["basis"] == "misfit" and u["sigma"] >= abs(errors[name]) / 3, (name, u, errors[name])
+    assert abs(errors["/World/Fog.usdfog:extinction"]) > 0.1 * 0.13     # the case is the one it claims
 
 
 def _from_fallbacks(stage):

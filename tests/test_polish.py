@@ -196,3 +196,75 @@ def test_polish_without_mitsuba_fails_before_the_fit(shot, tmp_path):
     assert done.returncode == 6, done.stderr
     assert done.stderr.strip().splitlines()[-1] == f"usdfog: error: {pathtrace.MISSING}"
     assert not out.exists()
+
+
+def test_a_polish_for_a_single_scattering_target_is_judged_and_its_colour_moves_are_warned(tmp_path, capsys):
+    """Issue 21, point 4: the polish made the held-out error worse and swung the lights' colours,
+    with no warning, and those values were written. Against a target of the fast model's own look
+    (usdfog's single scattering, no ambient) the path tracer's values trade colour for the multiply
+    scattered light: each ratio that moves more than COLOUR_SIGMAS of the fast fit's 1-sigma is
+    named, and the layer gets the fast fit's values wherever the polish's measures are worse."""
+    from usdfog.fit.evaluator import Evaluator, TrialOptions
+    from usdfog.fit.polish import COLOUR_SIGMAS, judge
+    from usdfog.fit.solve import fit
+    from usdfog.job import run_fit
+
+    stage = tmp_path / "scene.usda"
+    stage.write_text(HEADER + 'def Xform "World" {\n' + textwrap.indent(textwrap.dedent(BODY), "    ") + "\n}\n")
+    _cli("render", stage, "-o", tmp_path / "target.exr", "--resolution", f"{W}x{H}", "--steps", 48)
+    _cli("pattern", "settings", stage, "--target-image", tmp_path / "target.exr", "--scene-resolution", f"{W}x{H}")
+    truth = read_scene(stage)
+    for light in (light for light in truth.lights if light.kind == "sphere"):
+        (x, y), = cam.project(truth.camera, W, H, light.position[None])[0]
+        c = f"{x:.2f},{y:.2f}:{x + 14:.2f},{y:.2f}"
+        _cli("pattern", "add", stage, "glow", "--scene", c, "--target", c, "--rings", 3, "--samples", 16)
+    for line in ("48,63:48,34", "4,4:92,4"):
+        _cli("pattern", "add", stage, "fog", "--scene", line, "--target", line, "--samples", 16)
+    options = PolishOptions(width=48, spp=8, max_renders=40)
+
+    # The judgement, on the fit's own result and the polish's.
+    problem = _problem(stage)
+    evaluator = Evaluator(problem, TrialOptions(steps=48))
+    try:
+        result = fit(problem, evaluator)
+    finally:
+        evaluator.close()
+    assert result.converged
+    polished = polish(problem, result.parameters, result.held, options)
+    judged = judge(result, polished)
+    ratios = [n for n in polished.varied if n.endswith((":r/g", ":b/g")) and n in result.uncertainty]
+    moved = [n for n in ratios if abs(polished.parameters[n] - result.parameters[n])
+             > COLOUR_SIGMAS * result.uncertainty[n].sigma]
+    print(json.dumps(judged.to_json(), indent=1))
+    assert moved, "the single-scattering target makes the path tracer move some colour"
+    lights = {n.rsplit(".emission:", 1)[0] for n in moved}      # one note per light, its moved ratios in it
+    colour_notes = [n for n in judged.notes if "'s colour moved (" in n]
+    assert len(colour_notes) == len(lights)
+    for name in moved:
+        light, ratio = name.rsplit(".emission:", 1)
+        assert any(note.startswith(f"path-traced polish: {light}'s colour moved (") and f"{ratio} " in note
+                   for note in colour_notes), (name, colour_notes)
+    worse = polished.held_out_final > polished.held_out_initial or polished.objective_final > polished.objective_initial
+    assert judged.kept == ("fast" if worse else "polish")
+    # Worse held-out pixels (here made so): the fast fit's values are kept, and said to be.
+    spoilt = judge(result, dataclasses.replace(polished, held_out_final=2 * polished.held_out_initial + 1e-3,
+                                               objective_final=polished.objective_initial))
+    assert spoilt.kept == "fast" and spoilt.notes[0].startswith(
+        "path-traced polish: its values are worse than the fast fit's rendered the same way (held-out error ")
+    assert spoilt.notes[0].endswith("): the fast fit's values are kept and written")
+    assert spoilt.message.endswith("; worse than the fast fit's values: they are kept")
+
+    # The job writes what the judgement says, and reports it.
+    out = tmp_path / "fit.usda"
+    job = dataclasses.replace(job_from_fields(dict(stage=stage, out=out, polish="pathtrace", steps=48)),
+                              polish_options=options)
+    summary = run_fit(job)
+    p = summary.polish
+    assert p.kept in ("fast", "polish") and summary.to_json()["polish"]["kept"] == p.kept
+    assert all(note in summary.warnings for note in p.notes)
+    written = read_scene(stage, layers=[out]).medium
+    if p.kept == "fast":     # single scattering's values, its ambient included
+        assert written.extinction == pytest.approx(summary.fast["/World/Fog.usdfog:extinction"], rel=1e-6)
+        assert written.scattering != "multiple"
+    else:
+        assert written.ambient == 0.0 and written.extinction == pytest.approx(p.medium.extinction, rel=1e-6)

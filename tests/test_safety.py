@@ -53,7 +53,10 @@ def case(tmp_path, capsys):
     return stage, inputs
 
 
-def test_eight_fits_into_one_shot_at_once_all_land(case, tmp_path):
+def test_eight_fits_into_one_shot_at_once_all_land_one_after_the_other(case, tmp_path):
+    """Each edit of the shot is made under its lock on the shot as it is then: each re-fit of the
+    stage replaces the earlier one's entry (issue 21: never stacked), so the shot ends whole, byte
+    for byte as it was but for one fit's entry, and every fit's layer is whole."""
     stage, inputs = case
     shot = tmp_path / "shot.usda"
     before = _hashes(inputs)
@@ -62,7 +65,9 @@ def test_eight_fits_into_one_shot_at_once_all_land(case, tmp_path):
         _, err = job.communicate(timeout=300)
         assert job.returncode == 0, err
     listed = _sublayers(shot)
-    assert sorted(listed[:-1]) == sorted(f"./fit{k}.usda" for k in range(8)) and listed[-1] == "./street_lamps.usda"
+    assert len(listed) == 2 and listed[0] in {f"./fit{k}.usda" for k in range(8)} and listed[1] == "./street_lamps.usda"
+    assert shot.read_text() == SHOT.replace("[@./street_lamps.usda@]", f"[@{listed[0]}@, @./street_lamps.usda@]")
+    assert all(_layer_is_whole(tmp_path / f"fit{k}.usda") for k in range(8))
     assert _hashes(inputs) == before and _temporaries(tmp_path) == []
 
 

@@ -92,6 +92,20 @@ def project(camera: Camera, width: int, height: int, points: np.ndarray):
     return np.stack([px, py], axis=1), in_front
 
 
+def light_pixel(camera: Camera, width: int, height: int, light) -> tuple[tuple[float, float] | None, bool]:
+    """A light's projected pixel in a width x height image of `camera` (None: a light without a
+    position, a distant or dome light, or one behind the camera), and whether it lies in the frame.
+    The one place a ray line's start comes from: the fit (fit/problem.py), `inspect`, `pattern add
+    ray` and `pattern list`, and the draw page."""
+    if not light.local:
+        return None, False
+    pixel, in_front = project(camera, width, height, light.position[None])
+    if not in_front[0]:
+        return None, False
+    x, y = (float(c) for c in pixel[0])
+    return (x, y), bool(0 <= x <= width and 0 <= y <= height)
+
+
 def clip_from_world(camera: Camera, width: int, height: int) -> np.ndarray:
     """GL clip matrix whose NDC y runs down the image, so framebuffer row j is image row j."""
     return np.diag([1.0, -1.0, 1.0, 1.0]) @ ndc_from_world(camera, width, height)

@@ -26,6 +26,7 @@ from .patterns import OBJECTIVES, SCATTERING_MODELS
 from .blender import Settings as BlenderSettings
 from .camera import MAX_SIDE
 from .emitters import AREA_SAMPLES, DOME_SAMPLES
+from .frames import TIME_RULE
 from .limits import MAX_EMITTER_SAMPLES, MAX_PATTERN_POINTS, MAX_RINGS, MAX_SAMPLES, MAX_WORKERS, pattern_size
 from .render import DEFAULT_TOLERANCE, PREVIEW_STRIDE, RenderOptions
 
@@ -87,7 +88,9 @@ def _finite(value: Optional[float]) -> Optional[float]:
 
 
 TimeOpt = Annotated[Optional[float], typer.Option("--time", callback=_finite,
-                                                  help="Time code to read every value at (default: Default).")]
+                                                  help=f"Time code to read every value at (default: {TIME_RULE}).")]
+# Commands without --time read at the same time, and say so in their help (this sentence).
+AT_TIME = f"The stage is read at {TIME_RULE}."
 
 
 def _resolution(value: Optional[str], option: str) -> Optional[tuple[int, int]]:
@@ -208,12 +211,28 @@ def inspect(
     time_code: TimeOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ):
-    """Show what usdfog reads from STAGE: camera, lights and their emission, medium, what it skips."""
+    """Show what usdfog reads from STAGE: camera, lights with their emission and projected pixel (at
+    the fit settings' scene resolution, else the camera's default), medium, what it skips."""
     from . import report
-    from .usd.read import read_scene
+    from .usd.read import read_stage
+    from .usd.stage import open_stage
 
-    scene = read_scene(stage, layers=layer, camera=camera, time=time_code)
-    print(json.dumps(report.describe(scene), indent=2) if as_json else report.text(scene))
+    composed = open_stage(stage, layer)
+    scene = read_stage(composed, camera=camera, time=time_code)
+    size = _scene_size(composed)
+    print(json.dumps(report.describe(scene, size), indent=2) if as_json else report.text(scene, size))
+
+
+def _scene_size(composed) -> Optional[tuple[int, int]]:
+    """The fit settings' scene resolution (what patterns are drawn on), None where unset or unreadable
+    (`pattern list` reports a broken set-up; inspect shows the scene)."""
+    from .usd.read import read_fit_settings
+
+    try:
+        settings = read_fit_settings(composed)
+    except UsdFogError:
+        return None
+    return settings.scene_resolution if settings else None
 
 
 pattern_app = typer.Typer(no_args_is_help=True, help="Control patterns stored in the stage (or a layer).")
@@ -268,13 +287,15 @@ def _pattern_layer(stage: Path, layer: Optional[Path], in_root: bool) -> Optiona
     return None if in_root else layer or sidecar_path(stage)
 
 
-@pattern_app.command("add")
+@pattern_app.command("add", help="Add a control pattern pair (scene image, target image). " + AT_TIME)
 def pattern_add(
     stage: StageArg,
     kind: Annotated[Kind, typer.Argument(help="glow, fog or ray.")],
     scene: Annotated[str, typer.Option("--scene", help="Scene-image pixels: CX,CY:EX,EY (glow), X0,Y0:X1,Y1 "
                                        "(fog), EX,EY (ray: it starts at the light).", show_default=False)],
-    target: Annotated[str, typer.Option("--target", help="Target-image pixels: CX,CY:EX,EY or X0,Y0:X1,Y1.",
+    target: Annotated[str, typer.Option("--target", help="Target-image pixels: CX,CY:EX,EY or X0,Y0:X1,Y1; a "
+                                        "ray's EX,EY alone starts at the light's projected pixel (`inspect` "
+                                        "shows it), where the target shows the scene's own view (its size).",
                                         show_default=False)],
     light: Annotated[Optional[str], typer.Option("--light", help="ray: the light prim the ray starts from.")] = None,
     rings: Annotated[Optional[int], typer.Option(min=1, max=MAX_RINGS, show_default=False, help="glow: concentric "
@@ -290,7 +311,6 @@ def pattern_add(
     layer: PatternLayerOpt = None,
     in_root: InRootOpt = False,
 ):
-    """Add a control pattern pair (scene image, target image)."""
     from .patterns import NO_LENGTH, coinciding
     from .usd.write import add_pattern
 
@@ -301,8 +321,11 @@ def pattern_add(
         scene_points = [end, end]
     else:
         scene_points = _points(scene, 2, "--scene")
-    target_points = _points(target, 2, "--target")
-    side = coinciding(kind.value, scene_points, target_points)
+    if kind is Kind.ray and ":" not in target:      # the start: the light's pixel (usd/write.py)
+        target_points = [None, _points(target, 1, "--target")[0]]
+    else:
+        target_points = _points(target, 2, "--target")
+    side = coinciding(kind.value, scene_points, target_points) if target_points[0] is not None else None
     if side is not None:
         raise typer.BadParameter(f"{scene if side == 'scene' else target!r}: {NO_LENGTH}", param_hint=f"--{side}")
     if rings is not None and samples is not None:
@@ -314,14 +337,18 @@ def pattern_add(
     print(path)
 
 
-@pattern_app.command("list")
+@pattern_app.command("list", help="List the stage's fit settings and control patterns (a ray's scene start: "
+                                  "its light's projected pixel). " + AT_TIME)
 def pattern_list(stage: StageArg, layer: LayerOpt = [],
                  as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False):
-    """List the stage's fit settings and control patterns."""
-    from .usd.read import read_fit_settings
+    from .patterns import with_ray_starts
+    from .usd.read import read_fit_settings, read_stage
     from .usd.stage import open_stage
 
-    settings = read_fit_settings(open_stage(stage, layer))
+    composed = open_stage(stage, layer)
+    settings = read_fit_settings(composed)
+    if settings is not None and any(p.kind == "ray" for p in settings.patterns):
+        settings = with_ray_starts(settings, read_stage(composed, camera=settings.camera))
     data = dataclasses.asdict(settings) if settings else {"patterns": []}
     if as_json:
         print(json.dumps(data, indent=2))
@@ -335,7 +362,8 @@ def pattern_list(stage: StageArg, layer: LayerOpt = [],
         return f"{point[0]:g},{point[1]:g}"
 
     for p in settings.patterns:
-        scene = xy(p.scene_end) if p.kind == "ray" else f"{xy(p.scene_start)}:{xy(p.scene_end)}"
+        start = "(no pixel)" if p.scene_start is None else xy(p.scene_start)
+        scene = f"{start}:{xy(p.scene_end)}"
         extra = f"  light {p.light}" if p.light else ""
         print(f"{p.name:12s} {p.kind:4s}  scene {scene}  target {xy(p.target_start)}:{xy(p.target_end)}  "
               f"rings {p.rings}  samples {p.samples}  weight {p.weight:g}{extra}")
@@ -382,7 +410,9 @@ DrawStageArg = Annotated[Path, typer.Argument(help="The USD stage (Save writes i
                                               metavar="STAGE", show_default=False, readable=False)]
 
 
-@app.command()
+@app.command(help="Draw the control patterns on the scene image and the target in a browser: save, fit, "
+             "compare.\n\nServes a page on 127.0.0.1 until Ctrl-C; the first line printed is its URL (with its "
+             "token). " + AT_TIME)
 def draw(
     stage: DrawStageArg,
     target: Annotated[Optional[Path], typer.Option("--target", readable=False, callback=_resolved, help="Target image (default: the "
@@ -393,9 +423,6 @@ def draw(
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port on 127.0.0.1 (0: a free one).")] = 0,
     no_browser: Annotated[bool, typer.Option("--no-browser", help="Only print the page's URL.")] = False,
 ):
-    """Draw the control patterns on the scene image and the target in a browser: save, fit, compare.
-
-    Serves a page on 127.0.0.1 until Ctrl-C; the first line printed is its URL (with its token)."""
     from .draw import serve
 
     return serve(stage, target=target, layer=_pattern_layer(stage, layer, in_root), camera=camera, port=port,
@@ -501,8 +528,9 @@ def fit(
             p = summary.polish
             held_out = ("" if p.held_out_initial is None else
                         f", held-out error {255 * p.held_out_initial:.1f}/255 -> {255 * p.held_out_final:.1f}/255")
+            kept = "" if p.kept == "polish" else "; worse: the fast fit's values are kept"
             print(f"  path-traced polish: objective {p.objective_initial:.4g} -> {p.objective_final:.4g}{held_out}, "
-                  f"{p.renders} renders ({p.resolution[0]}x{p.resolution[1]}, {p.spp} spp), {p.seconds:.1f} s")
+                  f"{p.renders} renders ({p.resolution[0]}x{p.resolution[1]}, {p.spp} spp), {p.seconds:.1f} s{kept}")
     if job.require_converged and not summary.converged:
         raise NotConverged(f"{stage}: {summary.message} (status {summary.status}; --require-converged: nothing written)")
 
@@ -523,7 +551,8 @@ def batch(
                                          "inputs as they are now.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print a JSON line per shot and one with the summary.")] = False,
 ):
-    """Fit every shot of MANIFEST on Dask: a result per shot as it finishes, then a summary."""
+    """Fit every shot of MANIFEST on Dask: a result per shot as it finishes, then a summary (a shot without
+    a time field is read as fit reads it)."""
     import logging
 
     from .batch import BatchOptions, run_batch, shot_line

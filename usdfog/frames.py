@@ -12,6 +12,12 @@ import re
 
 from .limits import MAX_FRAMES, MAX_PADDING
 
+# The one time rule: the time code every command reads a stage at when --time is not given
+# (usd/read.py read_time applies it; every --help states it from here). A shot that authors a
+# frame range is meant to be seen at its frames, and its Default opinions may be only fallbacks.
+TIME_RULE = ("the stage's startTimeCode where it authors a time range (startTimeCode and endTimeCode), "
+             "else the Default time")
+
 _TOKEN = re.compile(r"#+|%(0\d+)?d")
 _RANGE = re.compile(r"^(-?\d+)(?:-(-?\d+)(?:x(\d+))?)?$")
 

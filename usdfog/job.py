@@ -21,7 +21,7 @@ from . import frames, images
 from .errors import FieldError, InputError, OutputError, SceneError, UsageError
 from .fit.evaluator import MODES, Evaluator, TrialOptions
 from .fit.optimize import METHODS
-from .fit.polish import POLISHES, PolishOptions, PolishResult, apply, polish
+from .fit.polish import POLISHES, PolishOptions, PolishResult, apply, judge, polish
 from .fit.problem import Problem
 from .fit.solve import STARTS, Conditional, FitOptions, FitResult, Held, Prior, Uncertainty, fit
 from .images import check_output, check_target_file, read_target
@@ -246,7 +246,8 @@ class FitSummary:
             "parameters": self.parameters,
             "undetermined": {n: {"value": h.value, "kept": h.kept, "with": list(h.trades)}
                              for n, h in self.undetermined.items()},
-            "uncertainty": {n: {"sigma": u.sigma, "relative": u.relative} for n, u in self.uncertainty.items()},
+            "uncertainty": {n: {"sigma": u.sigma, "relative": u.relative, "basis": u.basis}
+                            for n, u in self.uncertainty.items()},
             "conditional": {n: {"given": dict(c.given), "slope": dict(c.slope)} for n, c in self.conditional.items()},
             "model": self.model.to_json(),
             "into": None if self.into is None else str(self.into),
@@ -428,7 +429,13 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
     started = time.perf_counter()
     stage_path = pathlib.Path(job.stage)
     stage = open_stage(stage_path, job.layers)
+    # A stage that is its own --into shot: its root layer is the output, its earlier fits are not read.
+    own = job.into is not None and os.path.realpath(job.into) == os.path.realpath(stage.GetRootLayer().realPath)
+    if own:
+        usd_write.own_fits_muted(stage)
     inputs = {real: "a layer of the stage" for real in used_files(stage)}
+    if own:
+        inputs.pop(os.path.realpath(job.into))
     settings = usd_read.read_fit_settings(stage)
     if settings is None or not settings.patterns:
         raise SceneError(f"{stage_path}: no control patterns (add some with `usdfog pattern add`)")
@@ -478,7 +485,9 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 if job.polish is not None:
                     polished, fast = polish(problem, result.parameters, result.held, job.polish_options,
                                             callback=progress), result.x
-                    result = apply(problem, result, polished)
+                    polished = judge(result, polished)
+                    if polished.kept == "polish":
+                        result = apply(problem, result, polished)
                 summary = _summary(job, stage_path, out, report, problem, evaluator, result,
                                    time.perf_counter() - frame_started, polished, fast)
                 done.append(_Fitted(plate, summary, result, scene, target))
@@ -507,7 +516,8 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
             else:   # re-read, edit and replace the shot under its lock: no other job's edit is lost
                 with edit_lock(job.into):
                     fitted = sorted({place.map(n) for d in done for n in d.result.written})
-                    extra += usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)), out, fitted)
+                    extra += usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)), out, fitted,
+                                                       stage.GetRootLayer().realPath)
                     outputs.commit()
                 for d in done:
                     usd_write.check_applied(job.into, d.result.written, place, d.plate.time)
@@ -538,6 +548,8 @@ def _summary(job: FitJob, stage_path, out, report, problem: Problem, evaluator: 
         warnings.append(f"not converged ({result.status}): {result.message}")
     if polished is not None and polished.status != "done":
         warnings.append(f"path-traced polish: {polished.message}")
+    if polished is not None:
+        warnings += polished.notes
     return FitSummary(
         stage=stage_path, output=out, method=job.options.method, status=result.status,
         message=result.message, objective_initial=result.initial_objective, objective_final=result.objective,

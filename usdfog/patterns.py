@@ -50,6 +50,23 @@ class FitSettings:
     patterns: tuple[Pattern, ...] = ()
 
 
+def with_ray_starts(settings: FitSettings, scene) -> FitSettings:
+    """`settings` with each ray pattern's scene start the light's projected pixel in the scene image
+    (camera.light_pixel, as the fit puts it there), or None where the light has no pixel (not a light
+    `scene` renders, no position, behind the camera): what `pattern list` shows."""
+    from . import camera as cam
+
+    size = settings.scene_resolution or cam.default_resolution(scene.camera)
+    lights = {l.path: l for l in scene.lights}
+    def start(p: Pattern):
+        if p.kind != "ray":
+            return p
+        light = lights.get(p.light)
+        pixel = cam.light_pixel(scene.camera, *size, light)[0] if light is not None else None
+        return dataclasses.replace(p, scene_start=pixel)
+    return dataclasses.replace(settings, patterns=tuple(start(p) for p in settings.patterns))
+
+
 NO_LENGTH = "the two points coincide (a pattern needs a length)"
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 BAD_NAME = "not a valid prim name (letters, digits, _; not starting with a digit)"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from . import camera as cam
 from . import reach
 from .emitters import Emitters
 from .scene import AREA_KINDS, Scene
@@ -25,12 +26,15 @@ def _culled(scene: Scene) -> dict:
             for i, r in reach.culled(scene, DEFAULT_TOLERANCE).items()}
 
 
-def _light(l, culled, samples: int) -> dict:
+def _light(l, culled, samples: int, pixel) -> dict:
     size = {"rect": {"width": l.width, "height": l.height}, "disk": {"radius": l.radius},
             "cylinder": {"radius": l.radius, "length": l.length}}.get(l.kind)
     return {
         "path": l.path, "kind": l.kind,
         "position": _round(l.position) if l.local else None,
+        # where it projects in the scene image (a ray line's start; camera.light_pixel): None for a
+        # light without a position or behind the camera
+        "pixel": None if pixel[0] is None else list(pixel[0]), "inFrame": pixel[1],
         "axis": _round(l.axis),
         "radius": l.radius if l.kind == "sphere" else None,
         "size": size, "area": l.area if size else None,
@@ -47,8 +51,10 @@ def _light(l, culled, samples: int) -> dict:
     }
 
 
-def describe(scene: Scene) -> dict:
+def describe(scene: Scene, size: tuple[int, int] | None = None) -> dict:
+    """`size`: the scene image the lights' pixels are in (default: the camera's default resolution)."""
     c = scene.camera
+    size = tuple(size) if size else cam.default_resolution(c)
     culled = _culled(scene)
     samples = Emitters.of(scene.lights).sampled(scene.lights)
     return {
@@ -62,8 +68,10 @@ def describe(scene: Scene) -> dict:
             "apertureOffset": [c.horizontal_aperture_offset, c.vertical_aperture_offset],
             "clippingRange": list(c.clipping_range), "conformPolicy": c.conform_policy,
             "position": _round(c.world_from_camera[:3, 3]),
+            "resolution": list(size),
         },
-        "lights": [_light(l, culled.get(i), samples.get(l.path, 1)) for i, l in enumerate(scene.lights)],
+        "lights": [_light(l, culled.get(i), samples.get(l.path, 1), cam.light_pixel(c, *size, l))
+                   for i, l in enumerate(scene.lights)],
         "medium": None if scene.medium is None else {
             "path": scene.medium.path, "extinction": scene.medium.extinction,
             "albedo": scene.medium.albedo, "ambient": scene.medium.ambient,
@@ -77,8 +85,8 @@ def describe(scene: Scene) -> dict:
     }
 
 
-def text(scene: Scene) -> str:
-    d = describe(scene)
+def text(scene: Scene, size: tuple[int, int] | None = None) -> str:
+    d = describe(scene, size)
     c = d["camera"]
     lines = [f"stage     {d['stage']}  at time " + ("Default" if d["time"] is None else f"{d['time']:g}")
              + f", metersPerUnit {d['metersPerUnit']:g}, upAxis {d['upAxis']}",
@@ -91,6 +99,11 @@ def text(scene: Scene) -> str:
         sampled = (f", rendered as {l['emitters']} {'directions' if l['kind'] == 'dome' else 'cells'}"
                    if l["size"] or l["kind"] == "dome" else "")
         lines.append(f"light     {l['path']}  {l['kind']}, {size}L = {l['emission']} nits, {what} = {l[key]}{spot}{sampled}")
+        if l["position"] is not None:
+            w, h = c["resolution"]
+            where = ("behind the camera" if l["pixel"] is None else
+                     f"{l['pixel'][0]:.2f},{l['pixel'][1]:.2f}" + ("" if l["inFrame"] else " (outside the frame)"))
+            lines.append(f"pixel     {l['path']}  {where} in the {w}x{h} scene image")
         if l["culled"]:
             lines.append(f"culled    {l['path']}: left out of renders at tolerance {l['culled']['tolerance']:g}/255: "
                          f"{l['culled']['reason']}")

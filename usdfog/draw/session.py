@@ -97,11 +97,11 @@ class LightInfo:
     path: str
     kind: str
     pixel: tuple[float, float] | None   # projected position in scene-image pixels (None: behind the camera)
+    in_frame: bool                      # camera.light_pixel's, as `inspect` says it
 
-    def to_json(self, size) -> dict:
-        inside_frame = self.pixel is not None and 0 <= self.pixel[0] <= size[0] and 0 <= self.pixel[1] <= size[1]
+    def to_json(self) -> dict:
         return {"path": self.path, "kind": self.kind, "pixel": None if self.pixel is None else list(self.pixel),
-                "in_frame": inside_frame}
+                "in_frame": self.in_frame}
 
 
 # -- checks, with the CLI's messages -----------------------------------------------------------------
@@ -307,7 +307,7 @@ class Session:
                 "scene": {"size": list(self.size), "resolution_saved": self.resolution_saved},
                 "target": {"path": str(pathlib.Path(self.target_path).resolve()), "size": list(self.target.size),
                            "colorspace": self.target.colorspace},
-                "lights": [l.to_json(self.size) for l in self.lights],
+                "lights": [l.to_json() for l in self.lights],
                 "patterns": [self.pattern_json(d) for d in self.drafts.values()],
                 "settings": dict(self.settings, lights=list(self.settings["lights"])),
                 "defaults": dict(self.defaults),
@@ -604,10 +604,7 @@ class Session:
 
 
 def _light_info(scene, size, light) -> LightInfo:
-    if not light.local:
-        return LightInfo(light.path, light.kind, None)
-    pixel, in_front = cam.project(scene.camera, *size, light.position[None])
-    return LightInfo(light.path, light.kind, tuple(float(c) for c in pixel[0]) if in_front[0] else None)
+    return LightInfo(light.path, light.kind, *cam.light_pixel(scene.camera, *size, light))
 
 
 def _read_target(path, colorspace: str):

@@ -53,6 +53,8 @@ from .solve import _attributes as attributes   # the fit's own mapping of values
 
 POLISHES = ("pathtrace",)
 HELD_OUT_DISTANCE = 8.0      # scene pixels from the nearest pattern sample (benchmarks/stability.py's)
+COLOUR_SIGMAS = 3.0          # a polished colour ratio further than this many of the fast fit's 1-sigma
+                             # from its value is warned about (issue 21: (1, .70, .40) -> (1, .25, .14))
 
 STATUS = {   # status -> message; formatted with the polish's numbers
     "done": "the path-traced polish stopped at an objective of {final:.3g} (from {initial:.3g}) "
@@ -117,6 +119,9 @@ class PolishResult:
     spp: int
     max_depth: int
     history: tuple[tuple[int, float], ...]   # (renders, best objective so far) at improvements
+    kept: str = "polish"             # whose values the layer gets: "polish", or "fast" where the polish's
+                                     # are worse (judge)
+    notes: tuple[str, ...] = ()      # judge's warnings: why the fast fit's values are kept, colours that moved
 
     def to_json(self) -> dict:
         held = (None if self.held_out_initial is None else
@@ -125,7 +130,7 @@ class PolishResult:
                 "objective": {"initial": self.objective_initial, "final": self.objective_final},
                 "heldOut": held, "renders": self.renders, "trials": self.trials, "seconds": self.seconds,
                 "resolution": list(self.resolution), "spp": self.spp, "maxDepth": self.max_depth,
-                "varied": list(self.varied)}
+                "varied": list(self.varied), "kept": self.kept, "notes": list(self.notes)}
 
 
 class _Budget(Exception):
@@ -406,6 +411,40 @@ def polish(problem: Problem, values: dict[str, float], held=(), options: PolishO
                         trials=len(trials.cache), seconds=time.perf_counter() - started, status=status,
                         message=message, resolution=(trials.width, trials.height), spp=options.spp,
                         max_depth=options.max_depth, history=tuple(trials.history))
+
+
+def judge(result: FitResult, polished: PolishResult) -> PolishResult:
+    """`polished` with what the layer should get: the fast fit's values (kept "fast") where the polish
+    made either measure worse than the path-traced render of the fast fit's values it started from
+    (the held-out pixels' error, the objective on the loop's grid), else its own; and notes (warnings)
+    saying so, and naming each fitted light whose colour the polish moved more than COLOUR_SIGMAS of
+    the fast fit's 1-sigma (an exchange of colour for fog that the patterns do not support)."""
+    notes, worse = [], []
+    if polished.held_out_final is not None and polished.held_out_final > polished.held_out_initial:
+        worse.append(f"held-out error {255 * polished.held_out_initial:.3g}/255 -> "
+                     f"{255 * polished.held_out_final:.3g}/255")
+    if polished.objective_final > polished.objective_initial:
+        worse.append(f"objective {polished.objective_initial:.4g} -> {polished.objective_final:.4g}")
+    kept = "fast" if worse else "polish"
+    if worse:
+        notes.append(f"path-traced polish: its values are worse than the fast fit's rendered the same way "
+                     f"({', '.join(worse)}): the fast fit's values are kept and written")
+    moves: dict[str, list[tuple[str, float, float, float]]] = {}     # light -> (ratio, before, after, sigmas)
+    for name in polished.varied:
+        if not name.endswith((":r/g", ":b/g")) or name not in result.parameters or name not in result.uncertainty:
+            continue
+        before, after, sigma = result.parameters[name], polished.parameters[name], result.uncertainty[name].sigma
+        if abs(after - before) > COLOUR_SIGMAS * sigma:
+            light, ratio = name.rsplit(".emission:", 1)
+            moves.setdefault(light, []).append((ratio, before, after, abs(after - before) / sigma if sigma > 0
+                                                else float("inf")))
+    for light, moved in moves.items():
+        ratios = ", ".join(f"{r} {np.exp(b):.3g} -> {np.exp(a):.3g}" for r, b, a, _ in moved)
+        notes.append(f"path-traced polish: {light}'s colour moved ({ratios}), up to "
+                     f"{max(s for *_, s in moved):.3g} sigma of the fast fit's uncertainty"
+                     + (" (not written: the fast fit's values are kept)" if worse else ""))
+    message = polished.message + ("" if not worse else "; worse than the fast fit's values: they are kept")
+    return dataclasses.replace(polished, kept=kept, notes=tuple(notes), message=message)
 
 
 def apply(problem: Problem, result: FitResult, polished: PolishResult) -> FitResult:

@@ -164,10 +164,10 @@ class Problem:
             if not light.local:
                 raise SceneError(f"{pattern.path}: a ray pattern needs a light with a position, "
                                  f"{light.path} is a {light.kind} light")
-            start, in_front = cam.project(self.scene.camera, w, h, light.position[None])
-            if not in_front[0]:
+            start, _ = cam.light_pixel(self.scene.camera, w, h, light)
+            if start is None:
                 raise SceneError(f"{pattern.path}: light {light.path} is behind the camera")
-            pattern = dataclasses.replace(pattern, scene_start=tuple(float(c) for c in start[0]))
+            pattern = dataclasses.replace(pattern, scene_start=start)
         marks = [("scene", pattern.scene_end, (w, h)), ("target", pattern.target_start, (tw, th)),
                  ("target", pattern.target_end, (tw, th))]
         if pattern.kind != "ray":

@@ -104,11 +104,22 @@ class Held:
 
 @dataclasses.dataclass(frozen=True)
 class Uncertainty:
-    """What the target's own noise leaves of a fitted parameter: its 1-sigma in the parameter's
-    units, and as a fraction of its value (a colour log-ratio's sigma is one already)."""
+    """A fitted parameter's 1-sigma in the parameter's units, and as a fraction of its value (a
+    colour log-ratio's sigma is one already), and what it is (a key of UNCERTAINTY_BASES)."""
 
     sigma: float
     relative: float
+    basis: str = "noise"
+
+
+UNCERTAINTY_BASES = {   # Uncertainty.basis -> what the sigma says
+    "noise": "what the target's noise (and the trials' step error) leaves",
+    "noise-scaled": "the target's noise scaled by the residuals' excess over it (the Birge ratio, "
+                    "the square root of chi-square per degree of freedom)",
+    "misfit": "what the residuals say of a fit that does not reproduce the target: the larger of the noise's "
+              "sigma scaled by the square root of the objective over its threshold, and the cluster-robust "
+              "sandwich with each pattern a cluster (how far the patterns' samples pull the values apart)",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -299,6 +310,7 @@ class _Fit:
         self.stage_values = stage.values()
         space, outcome, status, sigma, noise = stage, None, "stopped", {}, 0.0
         self.conditional, self.misfit = {}, (0.0, float("inf"))
+        self.misfit_bound: dict[str, Uncertainty] = {}
         f0 = np.nan
         try:
             f0 = self.trials.objective(stage)
@@ -313,6 +325,10 @@ class _Fit:
             final = outcome.fun if self.trials.prior is None else self.trials.objective(space)
             status = ("local-minimum" if final > self.threshold else
                       "unexplained" if self.misfit[0] > self.misfit[1] else "converged")
+            if status == "local-minimum":
+                # Above what the noise explains, the noise's sigma says nothing of the error (700
+                # times too small, issue 21): report what the residuals can do to each value.
+                sigma = {n: max(u, self.misfit_bound.get(n, u), key=lambda v: v.sigma) for n, u in sigma.items()}
             values = space.values()
         except Stop as stop:
             status = "budget" if stop.reason == "budget" else "stopped"
@@ -489,8 +505,33 @@ class _Fit:
         sigma = excess * noise_uncertainty(J_d, noise)
         physical = [float(s * p.derivative(z[p.name])) for p, s in zip(varying, sigma)]
         self.conditional = _conditional(free, z, varying, [p for p in free.varying if p.name in hold], J, sigma)
-        return (space, outcome, {p.name: Uncertainty(s, p.relative(s)) for p, s in zip(varying, physical)},
+        # What the residuals say, for a fit that does not reproduce the target (local-minimum, run):
+        # the larger of the noise's sigma scaled by the objective's excess over what the noise
+        # explains (a Birge ratio that needs no error model: any target's, HDR ones included), and
+        # the cluster-robust sandwich with each pattern a cluster: a mark off by a pixel or a look
+        # the model misses moves a pattern's samples together, which noise-like scaling averages
+        # away; how far the patterns pull apart does not.
+        final = float(r @ r)
+        scaled = np.sqrt(max(final / self.threshold, 1.0)) * sigma if self.threshold > 0 else sigma
+        clusters = self.problem.owner[self.problem.objective.owners]
+        robust = np.maximum(scaled, _clustered(J_d, r, clusters)) if J_d.size else scaled
+        self.misfit_bound = {p.name: Uncertainty(s, p.relative(s), "misfit") for p, s in
+                             zip(varying, (float(b * p.derivative(z[p.name])) for p, b in zip(varying, robust)))}
+        basis = "noise-scaled" if excess > 1.0 else "noise"
+        return (space, outcome, {p.name: Uncertainty(s, p.relative(s), basis) for p, s in zip(varying, physical)},
                 float(np.mean(np.diag(noise))) if noise.size else 0.0)
+
+
+def _clustered(J: np.ndarray, r: np.ndarray, clusters: np.ndarray) -> np.ndarray:
+    """The cluster-robust (Liang-Zeger) sandwich's 1-sigma: sqrt(diag(H^-1 M H^-1)), H = J^T J,
+    M = G/(G-1) sum_k g_k g_k^T over the G clusters' gradients g_k = J_k^T r_k (which sum to 0 at a
+    minimum: M measures how far the clusters disagree). G/(G-1): the few-clusters correction."""
+    H_inv = np.linalg.pinv(J.T @ J)
+    ids = np.unique(clusters)
+    g = np.stack([J[clusters == k].T @ r[clusters == k] for k in ids])
+    G = len(ids)
+    meat = g.T @ g * (G / (G - 1) if G > 1 else 1.0)
+    return np.sqrt(np.clip(np.diag(H_inv @ meat @ H_inv), 0.0, None))
 
 
 def scaled_noise(parts: list[np.ndarray], r: np.ndarray) -> np.ndarray:

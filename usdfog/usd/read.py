@@ -233,7 +233,17 @@ def read_scene(path, *, layers=(), camera: str | None = None, time: float | None
     return read_stage(stage_io.open_stage(path, layers), camera=camera, time=time)
 
 
+def read_time(stage: Usd.Stage, time: float | None) -> float | None:
+    """The time code every command reads `stage` at (frames.TIME_RULE): `time`, else the stage's start
+    time code where it authors a time range, else None (the Default time)."""
+    if time is None and stage.HasAuthoredTimeCodeRange():
+        return stage.GetStartTimeCode()
+    return time
+
+
 def read_stage(stage: Usd.Stage, *, camera: str | None = None, time: float | None = None) -> Scene:
+    """The scene at `time`, or where none is given at the time the one rule picks (read_time)."""
+    time = read_time(stage, time)
     reader = _Reader(stage, Usd.TimeCode(time) if time is not None else Usd.TimeCode.Default())
     with stage_io.quiet() as trap:
         reader.trap = trap

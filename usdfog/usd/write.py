@@ -18,8 +18,8 @@ from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdLux, Vt
 from .. import limits, paths
 from ..errors import InputError, OutputError, SceneError, UsageError
 from ..outputs import atomic_path, check_writable, edit_lock
-from ..patterns import BAD_NAME, valid_name
-from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE, pattern_fallbacks, read_fit_settings
+from ..patterns import BAD_NAME, NO_LENGTH, coinciding, valid_name
+from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE, pattern_fallbacks, read_fit_settings, read_time
 from .stage import check_readable, named, open_layer, open_stage, quiet, reload, used_files
 
 _F = Sdf.ValueTypeNames
@@ -144,6 +144,10 @@ def add_patterns(stage_path, patterns: list[dict], layer=None) -> list[str]:
             raise SceneError(f"{prim_path}: a pattern of that name exists; remove it first or choose another --name")
         if kind == "ray":
             _light_prim(composed, light, "--light")
+            if target[0] is None:       # the start left out: the light's pixel
+                target = [inside.ray_start(light, prim_path), target[1]]
+                if coinciding(kind, scene, target) is not None:
+                    raise UsageError(f"--target: {prim_path}: its end is the light's pixel; {NO_LENGTH}")
         inside.check(scene[1:] if kind == "ray" else scene, target)
         room.add(kind, rings, samples)
         if settings is None:
@@ -195,7 +199,6 @@ class _Inside:
     camera's default), the target when the settings name one that can be read."""
 
     def __init__(self, composed: Usd.Stage, settings):
-        from .. import camera as cam
         from ..images import image_size
         from .read import read_stage
         self.composed, self.settings = composed, settings
@@ -203,12 +206,47 @@ class _Inside:
         self.target_size = None
         if settings and settings.target and os.path.isfile(settings.target):
             self.target_size = image_size(settings.target)
-        self._camera = lambda: cam.default_resolution(
-            read_stage(composed, camera=settings.camera if settings else None).camera)
+        self._scene = None
+        self._read = lambda: read_stage(composed, camera=settings.camera if settings else None)
+
+    @property
+    def scene(self):
+        if self._scene is None:         # the scene is read only when a pattern needs it
+            self._scene = self._read()
+        return self._scene
+
+    @property
+    def size(self) -> tuple[int, int]:
+        from .. import camera as cam
+        if self._size is None:
+            self._size = cam.default_resolution(self.scene.camera)
+        return self._size
+
+    def ray_start(self, light: str, name: str) -> tuple[float, float]:
+        """A ray line's target start where none is given: the light's projected pixel in the scene
+        image (camera.light_pixel, as the fit computes the scene start), which is the target's pixel
+        only where the target shows the shot's own view: a target of the scene image's size."""
+        from .. import camera as cam
+        if self.target_size is None:
+            raise UsageError(f"--target: {name}: without a start it starts at {light}'s pixel, which needs "
+                             "the target image to show the scene's own view; no readable target image is "
+                             "set (`usdfog pattern settings --target-image`): give X0,Y0:X1,Y1")
+        if tuple(self.target_size) != tuple(self.size):
+            raise UsageError(f"--target: {name}: without a start it starts at {light}'s pixel, which needs "
+                             f"the target image to show the scene's own view; the target is "
+                             f"{self.target_size[0]}x{self.target_size[1]}, the scene image {self.size[0]}x"
+                             f"{self.size[1]}: give X0,Y0:X1,Y1")
+        lights = {l.path: l for l in self.scene.lights}
+        if light not in lights:
+            raise SceneError(f"--light {light}: not a light usdfog renders")
+        pixel, _ = cam.light_pixel(self.scene.camera, *self.size, lights[light])
+        if pixel is None:
+            why = "is behind the camera" if lights[light].local else f"is a {lights[light].kind} light, without a position"
+            raise SceneError(f"--light {light}: {why}; a ray line starts at a light's pixel")
+        return pixel
 
     def check(self, scene, target):
-        if self._size is None:          # the scene is read only when a pattern needs its size
-            self._size = self._camera()
+        self._size = self.size
         sides = [("--scene", scene, self._size)]
         if self.target_size is not None:
             sides.append(("--target", target, self.target_size))
@@ -393,11 +431,8 @@ def sequence_provenance(frames, smooth: float, seconds: float) -> dict:
 
 
 def fit_time(stage: Usd.Stage, time: float | None) -> float | None:
-    """The time code a fit reads and writes at: `time`, else the stage's start time code where it
-    authors a time range, else None (Default)."""
-    if time is None and stage.HasAuthoredTimeCodeRange():
-        return stage.GetStartTimeCode()
-    return time
+    """The time code a fit reads and writes at: every command's (read.read_time)."""
+    return read_time(stage, time)
 
 
 def fit_layer(stage: Usd.Stage, frames: dict[float | None, dict[str, dict[str, object]]], provenance: dict,
@@ -409,7 +444,8 @@ def fit_layer(stage: Usd.Stage, frames: dict[float | None, dict[str, dict[str, o
     writes a default value, unless the stage animates the attribute: then the stage's time samples
     with the one at the fit's time replaced (a single sample in a stronger layer would hold for every
     frame); without a time such an attribute gets a default, which does (warned). A sequence writes a
-    time sample at every frame it fitted, over the stage's own samples where it has them. Lights
+    time sample at every frame it fitted, over the stage's own samples where it has them, and the
+    first frame's value as the default (what a reader at the Default time sees). Lights
     inside instances get `instanceable = false` on their instance root, since opinions under an
     instance are ignored (warned). The stage's metersPerUnit and upAxis are written where it authors
     them.
@@ -449,6 +485,10 @@ def fit_layer(stage: Usd.Stage, frames: dict[float | None, dict[str, dict[str, o
                         layer.SetTimeSample(attr_spec.path, t, source.Get(t))
                     for t, v in values.items():
                         layer.SetTimeSample(attr_spec.path, t, convert(v))
+                    if sequence:
+                        # A reader at the Default time (an application without a frame, a
+                        # stage with no time range) sees the fitted look: the first frame's.
+                        attr_spec.default = convert(value)
                 else:
                     attr_spec.default = convert(value)
                     if samples:
@@ -558,12 +598,11 @@ def _shot_place(composed: Usd.Stage, stage: Usd.Stage, shot_path) -> ShotPlace:
 
 def check_shot(shot_path, stage: Usd.Stage) -> tuple[Sdf.Layer, dict[str, str], ShotPlace]:
     """The shot layer `--into` will edit, the files it composes (real path -> identifier) but earlier
-    fit layers, and where the stage's prims appear in it; refuse a shot that is the stage, cannot be
-    written, or does not compose the stage."""
+    fit layers, and where the stage's prims appear in it; refuse a shot that cannot be written or
+    does not compose the stage. The shot may be the stage's own root layer (a stage that is its
+    shot takes its own fit: only its sublayer list changes; own_fits_muted first)."""
     shot = open_layer(shot_path, "shot")
     stage_real = os.path.realpath(stage.GetRootLayer().realPath)
-    if os.path.realpath(shot.realPath) == stage_real:
-        raise OutputError(f"--into {shot_path}: is the stage itself; usdfog never modifies its input stage")
     try:
         check_writable(pathlib.Path(shot.realPath))
     except OutputError:
@@ -578,6 +617,23 @@ def check_shot(shot_path, stage: Usd.Stage) -> tuple[Sdf.Layer, dict[str, str], 
         fits = {os.path.realpath(l.realPath) for l in composed.GetUsedLayers()
                 if l.realPath and "usdfog" in l.customLayerData}
     return shot, {real: name for real, name in used.items() if real not in fits}, _shot_place(composed, stage, shot_path)
+
+
+def own_fits_muted(stage: Usd.Stage) -> list[str]:
+    """Mute, in `stage`, the fit layers of its own that its root layer sublayers (a stage that took
+    its own fit with `--into` itself): a re-fit reads the shot without them, as it was before any
+    fit, and writes one of them anew. Returns their real paths."""
+    root = stage.GetRootLayer()
+    stage_real = os.path.realpath(root.realPath)
+    muted = []
+    for entry in root.subLayerPaths:
+        real = os.path.realpath(os.path.join(os.path.dirname(stage_real), entry))
+        if _fit_of(real, stage_real):
+            with quiet():
+                layer = Sdf.Layer.FindOrOpen(paths.library_path(real))
+            stage.MuteLayer(layer.identifier)
+            muted.append(real)
+    return muted
 
 
 def check_applied(shot_path, fitted: dict[str, object], place: ShotPlace, time: float | None):
@@ -602,25 +658,70 @@ def _flat(value):
     return list(value) if hasattr(value, "__len__") else [value]
 
 
-def insert_sublayer(shot_path, staged: pathlib.Path, layer_path, fitted: list[str]) -> list[str]:
+def insert_sublayer(shot_path, staged: pathlib.Path, layer_path, fitted: list[str], stage_path) -> list[str]:
     """Write to `staged` the shot as it is on disk now (call it under `edit_lock`) with `layer_path` as
-    its strongest sublayer (idempotent); return warnings about opinions in the shot's root layer that
-    still win over fitted attributes (`fitted`: "prim.attr" paths)."""
+    its strongest sublayer: in the place of an earlier fit layer of the same stage (`stage_path`),
+    never stacked on it, else first; return warnings, about opinions in the shot's root layer that
+    still win over fitted attributes (`fitted`: "prim.attr" paths) among them. A .usda shot is edited
+    in its text (header.py): only the sublayer list changes, every other byte is kept. Any other
+    (a crate file) goes through Sdf, which writes it anew (warned)."""
+    from . import header
     shot_real = os.path.realpath(shot_path)
     with quiet():
         # Fresh from disk, not the registry's copy; its name is UTF-8 (check_recordable), its folder may not be.
         shot = Sdf.Layer.OpenAsAnonymous(paths.library_path(shot_real))
     if shot is None:
         raise InputError(f"--into {shot_path}: not a readable USD file")
+    base = os.path.dirname(shot_real)
     layer_real = os.path.realpath(layer_path)
-    relative = _dot_relative(os.path.relpath(layer_real, os.path.dirname(shot_real)))
-    keep = [p for p in shot.subLayerPaths
-            if os.path.realpath(os.path.join(os.path.dirname(shot_real), p)) != layer_real]
-    shot.subLayerPaths = [relative] + keep
-    export(shot, staged, pathlib.Path(shot_path))
+    relative = _dot_relative(os.path.relpath(layer_real, base))
+    stage_real = os.path.realpath(stage_path)
+
+    def replaces(entry: str) -> bool:
+        real = os.path.realpath(os.path.join(base, entry))
+        return real == layer_real or _fit_of(real, stage_real)
+
+    keep = [p for p in shot.subLayerPaths if not replaces(p)]
     warnings = []
+    with open(shot_real, "rb") as f:
+        raw = f.read()
+    edited = None
+    if raw.startswith(b"#usda"):
+        try:
+            text = header.with_sublayer(raw.decode("utf-8"), relative, replaces)
+            check = Sdf.Layer.CreateAnonymous(".usda")
+            with quiet():
+                parsed = check.ImportFromString(text)
+            if parsed and list(check.subLayerPaths) == [relative] + keep:
+                edited = text.encode("utf-8")
+        except (header.HeaderError, UnicodeDecodeError):
+            pass
+        if edited is None:
+            warnings.append(f"{shot_real}: its header could not be edited in place; its sublayer list was "
+                            "edited through USD, which writes the whole file anew (comments and layout go)")
+    else:
+        warnings.append(f"{shot_real}: not a .usda text file; its sublayer list was edited through USD, "
+                        "which writes the whole file anew")
+    if edited is not None:
+        with open(staged, "wb") as f:
+            f.write(edited)
+    else:
+        shot.subLayerPaths = [relative] + keep
+        export(shot, staged, pathlib.Path(shot_path))
     for attr_path in fitted:
         spec = shot.GetAttributeAtPath(attr_path)
         if spec and (spec.HasDefaultValue() or shot.GetNumTimeSamplesForPath(attr_path)):
             warnings.append(f"{shot_real}: its own opinion on {attr_path} still wins over the fitted value")
     return warnings
+
+
+def _fit_of(layer_real: str, stage_real: str) -> bool:
+    """Whether the file `layer_real` is a fit layer (usdfog's provenance) of the stage `stage_real`."""
+    if not os.path.isfile(layer_real):
+        return False
+    with quiet():
+        layer = Sdf.Layer.FindOrOpen(paths.library_path(layer_real))
+    record = layer.customLayerData.get("usdfog") if layer else None
+    fitted = record.get("stage") if isinstance(record, dict) else None
+    return isinstance(fitted, str) and os.path.realpath(
+        os.path.join(os.path.dirname(layer_real), fitted)) == stage_real

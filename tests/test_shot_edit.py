@@ -1,0 +1,156 @@
+"""`fit --into` edits the shot's root layer as a person would (issue 21, point 2): only the header's
+sublayer list changes, an earlier fit layer's entry is replaced rather than stacked, and a stage that
+is its own shot takes its own fit."""
+
+import json
+import shutil
+
+import pytest
+from pxr import Sdf
+
+from fitting import REPO, W, H, run
+from usdfog.usd.header import HeaderError, sublayers, with_sublayer
+
+NEW = "./shot.fogfit.usda"
+
+
+def _fit_entry(path: str) -> bool:
+    return path.endswith(".fogfit.usda") or path == "./other.usda"
+
+
+def _parsed(text: str) -> list[str]:
+    layer = Sdf.Layer.CreateAnonymous(".usda")
+    assert layer.ImportFromString(text), text
+    return list(layer.subLayerPaths)
+
+
+def _outside_list(text: str) -> tuple[str, str]:
+    """The text before the sublayer list's "[" and after its "]" (there is one list)."""
+    start = text.index("subLayers = [") + len("subLayers = [")
+    return text[:start], text[text.index("]", start):]
+
+
+HEADERS = {
+    # a header with comments, a doc string holding brackets, a dictionary with a "subLayers" key of
+    # its own, several entries with a layer offset and comments among them, an earlier fit
+    "several": ('#usda 1.0\n(\n    # shot 010: fx over lighting over the set\n    doc = """Shot (010) ] [ the pier"""\n'
+                '    customLayerData = {\n        string subLayers = "not the list"\n    }\n'
+                '    subLayers = [\n        # fit first\n        @./old.fogfit.usda@,\n'
+                '        @./fx.usda@ (offset = 10; scale = 2),  // fx, retimed\n        @./lgt.usda@\n    ]\n'
+                '    metersPerUnit = 0.01\n    upAxis = "Z"\n)\n\n# the set comes in by payload\n'
+                'def Xform "Set" (payload = @./set.usda@) {}\n'),
+    "one": '#usda 1.0\n(\n    upAxis = "Z"\n    subLayers = [@./lgt.usda@]\n)\n',
+    "stacked": '#usda 1.0\n(\n    subLayers = [@./a.fogfit.usda@, @./lgt.usda@, @./other.usda@, @./cam.usda@]\n)\n',
+    "empty": '#usda 1.0\n(\n    subLayers = []\n)\n',
+}
+
+
+@pytest.mark.parametrize("name", sorted(HEADERS))
+def test_the_sublayer_list_is_edited_in_the_text(name):
+    text = HEADERS[name]
+    before = _parsed(text)
+    edited = with_sublayer(text, NEW, _fit_entry)
+    kept = [p for p in before if not _fit_entry(p)]
+    assert _parsed(edited) == sublayers(edited) == [NEW] + kept
+    if name == "several":
+        # Every byte outside the list kept; inside it, only the old fit's path changed.
+        assert _outside_list(edited) == _outside_list(text)
+        assert edited == text.replace("@./old.fogfit.usda@", f"@{NEW}@")
+        assert Sdf.Layer.CreateAnonymous(".usda").ImportFromString(edited)
+    if name == "one":
+        assert edited == text.replace("[@./lgt.usda@]", f"[@{NEW}@, @./lgt.usda@]")
+    if name == "stacked":       # two earlier fits: one entry left, in the first one's place
+        assert edited == text.replace("@./a.fogfit.usda@", f"@{NEW}@").replace("@./other.usda@, ", "")
+    assert with_sublayer(edited, NEW, _fit_entry) == edited        # idempotent
+
+
+def test_a_header_without_a_list_gets_one_and_the_rest_stays():
+    bare = '#usda 1.0\n\n# no metadata\ndef Xform "World" {}\n'
+    edited = with_sublayer(bare, NEW, _fit_entry)
+    assert _parsed(edited) == [NEW] and edited.endswith(bare[len("#usda 1.0\n"):])
+    meta = '#usda 1.0\n(\n    # the shot\n    defaultPrim = "World"\n)\ndef Xform "World" {}\n'
+    edited = with_sublayer(meta, NEW, _fit_entry)
+    assert _parsed(edited) == [NEW]
+    assert edited == meta.replace(')\n', f'    subLayers = [\n        @{NEW}@\n    ]\n)\n', 1)
+    for bad in ('#usda 1.0\n(\n    subLayers = [@./a.usda@ @./b.usda@]\n)\n', '#usda 1.0\n(\n    doc = "open\n)\n'):
+        with pytest.raises(HeaderError):
+            with_sublayer(bad, NEW, _fit_entry)
+
+
+SHOT = """#usda 1.0
+(
+    # Shot 010. Lighting is in lgt.usda; keep this header tidy, it is reviewed.
+    doc = \"\"\"The pier at dusk (see the [wiki])\"\"\"
+    startTimeCode = 1001
+    endTimeCode = 1001
+    subLayers = [
+        # lighting and set
+        @./lgt.usda@
+    ]
+    metersPerUnit = 1
+)
+
+# The shot adds nothing of its own yet.
+over "World" (
+    doc = "kept as written"
+)
+{
+}
+"""
+
+
+def _shot(tmp_path, capsys):
+    """god_rays as the lighting sublayer of a commented shot, its own target and three ray lines
+    started at the spot's pixel."""
+    shutil.copyfile(REPO / "examples/god_rays/god_rays.usda", tmp_path / "lgt.usda")
+    shot = tmp_path / "shot.usda"
+    shot.write_text(SHOT)
+    code, _, err = run(capsys, "render", shot, "-o", tmp_path / "t.exr", "--resolution", f"{W}x{H}", "--steps", 16)
+    assert code == 0, err
+    code, _, err = run(capsys, "pattern", "settings", shot, "--target-image", tmp_path / "t.exr",
+                       "--scene-resolution", f"{W}x{H}")
+    assert code == 0, err
+    for end in ("30,60", "60,70", "100,75"):
+        code, _, err = run(capsys, "pattern", "add", shot, "ray", "--light", "/World/Lights/Spot", "--scene", end,
+                           "--target", end)
+        assert code == 0, err
+    return shot
+
+
+def test_a_stage_that_is_its_own_shot_takes_its_own_fit_and_keeps_its_bytes(tmp_path, capsys):
+    shot = _shot(tmp_path, capsys)
+    for out, entry in ((None, "./shot.fogfit.usda"), (tmp_path / "other.usda", "./other.usda"),
+                       (None, "./shot.fogfit.usda")):
+        extra = [] if out is None else ["--out", out]
+        code, stdout, err = run(capsys, "fit", shot, "--into", shot, "--steps", 16, "--json", *extra)
+        assert code == 0, err
+        result = json.loads(stdout)
+        assert result["into"] == str(shot) and result["output"] == str(out or tmp_path / "shot.fogfit.usda")
+        text = shot.read_text()
+        # One entry, the latest fit's, in the place of the earlier one: no stacking, no other byte.
+        assert text == SHOT.replace("        @./lgt.usda@\n", f"        @{entry}@,\n        @./lgt.usda@\n"), text
+        layer = Sdf.Layer.FindOrOpen(str(shot))
+        layer.Reload()
+        assert list(layer.subLayerPaths) == [entry, "./lgt.usda"]
+    # The composed shot shows the fit, at its start time code.
+    code, stdout, err = run(capsys, "inspect", shot, "--json")
+    assert code == 0, err
+    fitted = Sdf.Layer.FindOrOpen(str(tmp_path / "shot.fogfit.usda"))
+    fitted.Reload()
+    extinction = fitted.GetAttributeAtPath("/World/Fog.usdfog:extinction").default
+    assert json.loads(stdout)["medium"]["extinction"] == pytest.approx(extinction, rel=1e-6)
+
+
+def test_a_crate_shot_is_edited_through_usd_and_says_so(tmp_path, capsys):
+    shot = _shot(tmp_path, capsys)
+    crate = tmp_path / "seq.usdc"          # a sequence-level layer over the shot, in crate form
+    layer = Sdf.Layer.CreateNew(str(crate))
+    layer.subLayerPaths = ["./shot.usda"]
+    assert layer.Save()
+    code, stdout, err = run(capsys, "fit", shot, "--into", crate, "--steps", 16, "--json")
+    assert code == 0, err
+    assert f"usdfog: warning: {crate}: not a .usda text file; its sublayer list was edited through USD, which " \
+           "writes the whole file anew" in err
+    layer = Sdf.Layer.FindOrOpen(str(crate))
+    layer.Reload()
+    assert list(layer.subLayerPaths) == ["./shot.fogfit.usda", "./shot.usda"]
