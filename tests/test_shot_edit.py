@@ -5,11 +5,13 @@ is its own shot takes its own fit."""
 import json
 import shutil
 
+import numpy as np
 import pytest
 from pxr import Sdf
 
 from fitting import REPO, W, H, run
 from usdfog.usd.header import HeaderError, sublayers, with_sublayer
+from usdfog.usd.read import read_scene
 
 NEW = "./shot.fogfit.usda"
 
@@ -154,3 +156,109 @@ def test_a_crate_shot_is_edited_through_usd_and_says_so(tmp_path, capsys):
     layer = Sdf.Layer.FindOrOpen(str(crate))
     layer.Reload()
     assert list(layer.subLayerPaths) == ["./shot.fogfit.usda", "./shot.usda"]
+
+
+TD_SHOT = """#usda 1.0
+(
+    # Shot 020 as a pipeline builds it: the set by payload, lighting and camera in sublayers.
+    # Reviewed in version control: keep the order of this header.
+    doc = \"\"\"Shot 020, the hall (centimetres, Z up)\"\"\"
+    metersPerUnit = 0.01
+    upAxis = "Z"
+    startTimeCode = 1001
+    endTimeCode = 1001
+    subLayers = [
+        @./lgt.usda@,  # the lighting department's
+        @./cam.usda@   # layout's camera, with its film-back offset
+    ]
+)
+
+def Xform "World" (
+    payload = @./set.usda@</World>
+)
+{
+}
+"""
+LGT = """#usda 1.0
+over "World" {
+    over "Lights" {
+        def RectLight "Panel" {
+            float inputs:intensity = 30
+            float inputs:width = 1
+            float inputs:height = 0.5
+            color3f inputs:color = (0.8, 0.9, 1.0)
+            double3 xformOp:translate = (4, 5, 6)
+            float3 xformOp:rotateXYZ = (-90, 0, 0)
+            uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
+        }
+        def DistantLight "Sky" {
+            float inputs:intensity = 0.05
+            color3f inputs:color = (0.6, 0.7, 1.0)
+            float3 xformOp:rotateXYZ = (-60, 20, 0)
+            uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
+        }
+    }
+}
+"""
+CAM = """#usda 1.0
+over "World" {
+    over "Camera" {
+        float horizontalApertureOffset = 1.5
+        float verticalApertureOffset = -0.8
+    }
+}
+"""
+
+
+def test_a_pipeline_shot_takes_its_own_fit_from_ray_lines_nobody_typed(tmp_path, capsys):
+    """Issue 21's acceptance, for one frame: a shot in centimetres and Z up, its set by payload, its
+    lights (a spot, a rect, a distant) and camera (a film-back offset) in sublayers, its root layer
+    commented. Ray lines added without the light's pixel, `fit shot.usda --into shot.usda`: the
+    spot and the fog within 0.1% of the truth, the root layer byte for byte as it was but for one
+    sublayer entry, and `inspect` and `render` without --time showing the fitted values."""
+    from test_fit import RAYS_TRUTH, _RAY_ENDS
+    from usdfog.images import read_exr
+
+    shutil.copyfile(REPO / "examples/god_rays/god_rays.usda", tmp_path / "set.usda")
+    for name, text in (("lgt.usda", LGT), ("cam.usda", CAM), ("shot.usda", TD_SHOT)):
+        (tmp_path / name).write_text(text)
+    (tmp_path / "truth.usda").write_text("#usda 1.0\n" + RAYS_TRUTH)
+    shot, spot = tmp_path / "shot.usda", "/World/Lights/Spot"
+    code, _, err = run(capsys, "render", shot, "--layer", tmp_path / "truth.usda", "-o", tmp_path / "target.exr",
+                       "--resolution", f"{W}x{H}", "--steps", 48)
+    assert code == 0, err
+    code, _, err = run(capsys, "pattern", "settings", shot, "--target-image", tmp_path / "target.exr",
+                       "--scene-resolution", f"{W}x{H}", "--fit-light", spot)
+    assert code == 0, err
+    s = W / 600
+    for x, y in _RAY_ENDS:
+        end = f"{x * s},{y * s}"
+        code, _, err = run(capsys, "pattern", "add", shot, "ray", "--light", spot, "--scene", end, "--target", end,
+                           "--samples", 24)
+        assert code == 0, err
+    code, out, err = run(capsys, "inspect", shot, "--json")
+    seen = json.loads(out)
+    assert seen["time"] == 1001 and seen["metersPerUnit"] == 0.01 and seen["upAxis"] == "Z"
+    assert seen["camera"]["apertureOffset"] == pytest.approx([1.5, -0.8])
+    assert sorted(l["kind"] for l in seen["lights"]) == ["distant", "rect", "sphere"]
+
+    code, out, err = run(capsys, "fit", shot, "--into", shot, "--steps", 48, "--json")
+    assert code == 0, err
+    result = json.loads(out)
+    assert result["status"] == "converged", result["message"]
+    assert shot.read_text() == TD_SHOT.replace("        @./lgt.usda@,", "        @./shot.fogfit.usda@,\n"
+                                               "        @./lgt.usda@,")
+    truth = read_scene(shot, layers=[tmp_path / "truth.usda"])
+    fitted = read_scene(shot)                       # at its start time code, the fit composed
+    assert fitted.time == 1001
+    want, got = ({l.path: l.emission for l in scene.lights} for scene in (truth, fitted))
+    assert np.allclose(got[spot], want[spot], rtol=1e-3), got[spot] / want[spot] - 1
+    assert fitted.medium.extinction == pytest.approx(truth.medium.extinction, rel=1e-3)
+    code, out, err = run(capsys, "inspect", shot, "--json")
+    shown = json.loads(out)
+    assert shown["medium"]["extinction"] == pytest.approx(fitted.medium.extinction, rel=1e-6)
+    assert {l["path"]: l["emission"] for l in shown["lights"]}[spot] == pytest.approx(list(got[spot]), rel=1e-5)
+    code, _, err = run(capsys, "render", shot, "-o", tmp_path / "after.exr", "--resolution", f"{W}x{H}", "--steps", 48)
+    assert code == 0, err
+    after, target = read_exr(tmp_path / "after.exr"), read_exr(tmp_path / "target.exr")
+    assert np.abs(after - target).max() <= 2e-3 * target.max()
