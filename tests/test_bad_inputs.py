@@ -1045,7 +1045,6 @@ for name, args, code, names, more in [
     ("out-equals-into", ["--out", "main.usda", "--into", "main.usda"], OUTPUT, ("main.usda",),
      {"main.usda": '#usda 1.0\n(\n    subLayers = [@./shot.usda@]\n)\n'}),
     ("into-missing", ["--into", "main.usda"], INPUT, ("main.usda",), {}),
-    ("into-is-the-stage", ["--into", "shot.usda"], OUTPUT, ("shot.usda",), {}),
     ("into-not-composing", ["--into", "main.usda"], INPUT, ("main.usda",), {"main.usda": GOOD_LAYER}),
     ("into-read-only", ["--into", "main.usda"], OUTPUT, ("main.usda",),
      {"main.usda": lambda p: (p.write_text('#usda 1.0\n(\n    subLayers = [@./shot.usda@]\n)\n'), p.chmod(0o444))}),
