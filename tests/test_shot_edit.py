@@ -43,6 +43,8 @@ HEADERS = {
                 'def Xform "Set" (payload = @./set.usda@) {}\n'),
     "one": '#usda 1.0\n(\n    upAxis = "Z"\n    subLayers = [@./lgt.usda@]\n)\n',
     "stacked": '#usda 1.0\n(\n    subLayers = [@./a.fogfit.usda@, @./lgt.usda@, @./other.usda@, @./cam.usda@]\n)\n',
+    "stacked-at-the-end": ('#usda 1.0\n(\n    subLayers = [\n        @./lgt.usda@,\n        @./a.fogfit.usda@,\n'
+                           '        @./b.fogfit.usda@,  # an older one\n        @./other.usda@\n    ]\n)\n'),
     "empty": '#usda 1.0\n(\n    subLayers = []\n)\n',
 }
 
@@ -52,8 +54,10 @@ def test_the_sublayer_list_is_edited_in_the_text(name):
     text = HEADERS[name]
     before = _parsed(text)
     edited = with_sublayer(text, NEW, _fit_entry)
-    kept = [p for p in before if not _fit_entry(p)]
-    assert _parsed(edited) == sublayers(edited) == [NEW] + kept
+    first = next((k for k, p in enumerate(before) if _fit_entry(p)), None)    # an earlier fit's place
+    wanted = [NEW] + before if first is None else \
+        [NEW if k == first else p for k, p in enumerate(before) if k == first or not _fit_entry(p)]
+    assert _parsed(edited) == sublayers(edited) == wanted
     if name == "several":
         # Every byte outside the list kept; inside it, only the old fit's path changed.
         assert _outside_list(edited) == _outside_list(text)
@@ -63,6 +67,9 @@ def test_the_sublayer_list_is_edited_in_the_text(name):
         assert edited == text.replace("[@./lgt.usda@]", f"[@{NEW}@, @./lgt.usda@]")
     if name == "stacked":       # two earlier fits: one entry left, in the first one's place
         assert edited == text.replace("@./a.fogfit.usda@", f"@{NEW}@").replace("@./other.usda@, ", "")
+    if name == "stacked-at-the-end":     # the first earlier fit's place; the run after it goes whole
+        assert edited == ('#usda 1.0\n(\n    subLayers = [\n        @./lgt.usda@,\n        @./shot.fogfit.usda@\n'
+                          '    ]\n)\n')
     assert with_sublayer(edited, NEW, _fit_entry) == edited        # idempotent
 
 

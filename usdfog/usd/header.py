@@ -184,14 +184,22 @@ def with_sublayer(text: str, path: str, replaces) -> str:
     if old:
         s, _, _ = entries[old[0]]
         edits.append((s, _skip(text, s), _asset(path)))       # its layer offset, if any, stays
-        for n in old[1:]:           # stacked earlier fits: their entries and what follows them go
-            s, e, _ = entries[n]
-            nxt = entries[n + 1][0] if n + 1 < len(entries) else None
-            if nxt is not None:
-                edits.append((s, nxt, ""))
+        # Stacked earlier fits go, each run of them with what follows it up to the next entry (a
+        # run at the end: from the entry before it, which stays, so that no comma dangles).
+        gone = set(old[1:])
+        n = 0
+        while n < len(entries):
+            if n not in gone:
+                n += 1
+                continue
+            last = n
+            while last + 1 in gone:
+                last += 1
+            if last + 1 < len(entries):
+                edits.append((entries[n][0], entries[last + 1][0], ""))
             else:
-                prev_end = entries[n - 1][1]
-                edits.append((prev_end, e, ""))
+                edits.append((entries[n - 1][1], entries[last][1], ""))
+            n = last + 1
     elif entries:
         first = entries[0][0]
         between = text[open_ + 1:first]

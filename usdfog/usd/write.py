@@ -660,8 +660,8 @@ def _flat(value):
 
 def insert_sublayer(shot_path, staged: pathlib.Path, layer_path, fitted: list[str], stage_path) -> list[str]:
     """Write to `staged` the shot as it is on disk now (call it under `edit_lock`) with `layer_path` as
-    its strongest sublayer: in the place of an earlier fit layer of the same stage (`stage_path`),
-    never stacked on it, else first; return warnings, about opinions in the shot's root layer that
+    its sublayer: in the place of an earlier fit layer of the same stage (`stage_path`), never
+    stacked on it, else first (the strongest); return warnings, about opinions in the shot's root layer that
     still win over fitted attributes (`fitted`: "prim.attr" paths) among them. A .usda shot is edited
     in its text (header.py): only the sublayer list changes, every other byte is kept. Any other
     (a crate file) goes through Sdf, which writes it anew (warned)."""
@@ -681,7 +681,12 @@ def insert_sublayer(shot_path, staged: pathlib.Path, layer_path, fitted: list[st
         real = os.path.realpath(os.path.join(base, entry))
         return real == layer_real or _fit_of(real, stage_real)
 
-    keep = [p for p in shot.subLayerPaths if not replaces(p)]
+    # The layer in the first earlier fit's place (where a person may have moved it), the other
+    # earlier fits gone; else first: as header.with_sublayer edits the text.
+    listed = list(shot.subLayerPaths)
+    first = next((k for k, p in enumerate(listed) if replaces(p)), None)
+    wanted = [relative] + listed if first is None else \
+        [relative if k == first else p for k, p in enumerate(listed) if k == first or not replaces(p)]
     warnings = []
     with open(shot_real, "rb") as f:
         raw = f.read()
@@ -692,7 +697,7 @@ def insert_sublayer(shot_path, staged: pathlib.Path, layer_path, fitted: list[st
             check = Sdf.Layer.CreateAnonymous(".usda")
             with quiet():
                 parsed = check.ImportFromString(text)
-            if parsed and list(check.subLayerPaths) == [relative] + keep:
+            if parsed and list(check.subLayerPaths) == wanted:
                 edited = text.encode("utf-8")
         except (header.HeaderError, UnicodeDecodeError):
             pass
@@ -706,7 +711,7 @@ def insert_sublayer(shot_path, staged: pathlib.Path, layer_path, fitted: list[st
         with open(staged, "wb") as f:
             f.write(edited)
     else:
-        shot.subLayerPaths = [relative] + keep
+        shot.subLayerPaths = wanted
         export(shot, staged, pathlib.Path(shot_path))
     for attr_path in fitted:
         spec = shot.GetAttributeAtPath(attr_path)
