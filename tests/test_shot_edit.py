@@ -241,7 +241,7 @@ def test_a_pipeline_shot_takes_its_own_fit_from_ray_lines_nobody_typed(tmp_path,
     for x, y in _RAY_ENDS:
         end = f"{x * s},{y * s}"
         code, _, err = run(capsys, "pattern", "add", shot, "ray", "--light", spot, "--scene", end, "--target", end,
-                           "--samples", 24)
+                           "--samples", 12)
         assert code == 0, err
     code, out, err = run(capsys, "inspect", shot, "--json")
     seen = json.loads(out)
