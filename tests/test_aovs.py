@@ -100,3 +100,33 @@ def test_the_fog_of_a_layer_named_on_the_command_line_as_an_element_over_a_plate
     assert (m.extinction, m.albedo, m.ambient) == pytest.approx((0.3, 0.7, 0.2))
     assert np.allclose(c["fog_ambient.G"], m.albedo * m.ambient * (1 - T), rtol=1e-5, atol=1e-8)
     assert (T <= _channels(plain)["transmittance.Y"] + 1e-7).all() and T.min() < _channels(plain)["transmittance.Y"].min()
+
+
+def test_the_aov_file_has_the_beauty_exr_s_camera_matrices_chromaticities_and_colour_space(stage, tmp_path):
+    """One header for both EXRs. worldToCamera and worldToNDC in OpenEXR's layout (Imath M44f,
+    row-vector: p_row @ M, the translation in the last row; Nuke reads them so): the camera's
+    position maps to the origin, a point on its axis ahead to NDC (0, 0) shifted by the window's
+    offset, in the AOV file as in the beauty (the AOV file once stored them transposed)."""
+    from usdfog import camera as cam
+    from usdfog.images import REC709_CHROMATICITIES
+
+    beauty, layered = tmp_path / "beauty.exr", tmp_path / "aovs.exr"
+    assert main(["render", str(stage), "-o", str(beauty), "--resolution", "48x32"]) == 0
+    assert main(["render", str(stage), "--aovs", "-o", str(layered), "--resolution", "48x32"]) == 0
+    headers = [OpenEXR.File(str(p), header_only=True).header() for p in (beauty, layered)]
+    camera = read_scene(stage).camera
+    eye = np.append(camera.world_from_camera[:3, 3], 1.0)
+    ahead = camera.world_from_camera @ np.array([0.0, 0.0, -7.0, 1.0])
+    x0, x1, y0, y1 = cam.window(camera, 48, 32)
+    for header in headers:
+        to_camera, to_ndc = np.asarray(header["worldToCamera"]), np.asarray(header["worldToNDC"])
+        assert to_camera.shape == to_ndc.shape == (4, 4)
+        assert np.allclose(eye @ to_camera, [0, 0, 0, 1], atol=1e-5)
+        assert np.allclose(to_camera[3, :3], -eye[:3] @ to_camera[:3, :3], atol=1e-5)  # the translation's row
+        x, y, _, w = ahead @ to_ndc
+        assert np.allclose([x / w, y / w], [-(x1 + x0) / (x1 - x0), -(y1 + y0) / (y1 - y0)], atol=1e-5)
+        assert np.allclose(header["chromaticities"], REC709_CHROMATICITIES)
+    for key in ("worldToCamera", "worldToNDC", "chromaticities"):
+        assert np.array_equal(np.asarray(headers[0][key]), np.asarray(headers[1][key])), key
+    assert headers[0]["colorInteropID"] == headers[1]["colorInteropID"] == "lin_rec709_scene"
+    assert headers[0]["usdfogCamera"] == headers[1]["usdfogCamera"] == "/World/Camera"

@@ -33,12 +33,11 @@ import time
 from typing import Callable, TextIO
 
 import numpy as np
-import OpenEXR
 
 from . import __version__
 from . import camera as cam
 from .errors import OutputError, RenderError
-from .outputs import atomic_path
+from .images import write_exr_layers
 from .paths import printable
 from .render import DEFAULT_TOLERANCE, FrameParts, FrameStats, Renderer
 from .scene import Scene
@@ -106,17 +105,13 @@ def metadata(scene: Scene, stats: FrameStats | None, steps: int | None, width: i
 
 def write_aovs(path: str | os.PathLike, parts: FrameParts, scene: Scene, stats: FrameStats | None,
                steps: int | None = None) -> pathlib.Path:
-    """The multi-layer OpenEXR of the module's table, atomically."""
+    """The multi-layer OpenEXR of the module's table, atomically, with the beauty EXR's header (the
+    same camera matrices, chromaticities and colour space: images.write_exr_layers)."""
     path = pathlib.Path(path)
     if path.suffix.lower() != ".exr":
         raise OutputError(f"{path}: --aovs writes OpenEXR (.exr), not {path.suffix or '(none)'}")
     height, width = parts.beauty.shape[:2]
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    header.update(metadata(scene, stats, steps, width, height))
-    with atomic_path(path) as tmp:
-        with OpenEXR.File(header, aov_channels(parts, scene)) as exr:
-            exr.write(tmp)
-    return path
+    return write_exr_layers(path, aov_channels(parts, scene), metadata(scene, stats, steps, width, height))
 
 
 class Progress:

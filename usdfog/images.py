@@ -1,4 +1,4 @@
-"""Image files: linear EXR through OpenEXR, display-referred PNG through OpenColorIO, atomically."""
+"""Image files: linear EXR (written through OpenImageIO, one header for the beauty and the AOVs), display-referred PNG through OpenColorIO, atomically."""
 
 from __future__ import annotations
 
@@ -240,31 +240,31 @@ _DISPLAY_FORMATS = {".png": (oiio.UINT8, 8), ".jpg": (oiio.UINT8, 8), ".jpeg": (
 REC709_CHROMATICITIES = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)   # R, G, B, white (D65) x, y
 
 
-def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, view: str | None = None,
-                metadata: dict | None = None) -> pathlib.Path:
-    """Write (H, W, 3) scene-linear RGB through OpenImageIO, atomically: EXR as linear 32-bit float
-    with its chromaticities and colour space, the other formats (OUTPUT_FORMATS) display-referred
-    through the display's `view`. `metadata`: attributes (strings, numbers; 4x4 arrays as matrices,
-    as EXR's worldToCamera and worldToNDC are)."""
-    path = check_output(path)
-    suffix = path.suffix.lower()
-    rgb = np.ascontiguousarray(linear_rgb, dtype=np.float32)
-    if suffix == ".exr":
-        pixels, spec = rgb, oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 3, oiio.FLOAT)
-        spec.attribute("compression", "zip")
-        spec.attribute("chromaticities", oiio.TypeDesc("float[8]"), REC709_CHROMATICITIES)
-        spec.attribute("oiio:ColorSpace", scene_linear())
-    else:
-        kind, bits = _DISPLAY_FORMATS[suffix]
-        pixels, spec = display_encode(rgb, view), oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 3, kind)
-        if bits != 8 * (2 if kind == oiio.UINT16 else 1):
-            spec.attribute("oiio:BitsPerSample", bits)
-        spec.attribute("oiio:ColorSpace", f"{display()} / {view or default_view()}")
+def _exr_spec(width: int, height: int, channels: list[str], metadata: dict | None) -> "oiio.ImageSpec":
+    """The one EXR header every EXR usdfog writes has (the beauty and the AOV file alike): 32-bit
+    float channels, zip, Rec.709 chromaticities, the colour space, and `metadata` (strings,
+    numbers; 4x4 arrays as matrices in OpenEXR's layout, M[i][j] row-major: a row-vector matrix
+    such as worldToCamera stores its translation in the last row)."""
+    spec = oiio.ImageSpec(width, height, len(channels), oiio.FLOAT)
+    spec.channelnames = tuple(channels)
+    spec.attribute("compression", "zip")
+    spec.attribute("chromaticities", oiio.TypeDesc("float[8]"), REC709_CHROMATICITIES)
+    spec.attribute("oiio:ColorSpace", scene_linear())
+    _put_metadata(spec, metadata)
+    return spec
+
+
+def _put_metadata(spec, metadata: dict | None):
     for key, value in (metadata or {}).items():
         if isinstance(value, np.ndarray):
-            spec.attribute(key, oiio.TypeMatrix, tuple(float(v) for v in np.asarray(value).ravel()))
+            # Read in C order whatever the array's strides (a transposed view is still row-major here).
+            spec.attribute(key, oiio.TypeMatrix, tuple(float(v) for v in np.asarray(value).reshape(-1)))
         else:
             spec.attribute(key, value)
+
+
+def _write(path: pathlib.Path, spec, pixels: np.ndarray):
+    suffix = path.suffix.lower()
     with atomic_path(path) as tmp:
         out = oiio.ImageOutput.create(suffix.lstrip("."))
         if out is None or not out.open(str(tmp), spec):
@@ -273,6 +273,37 @@ def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, view: str | 
         out.close()
         if not ok:
             raise OutputError(f"{path}: cannot write ({oiio.geterror()})")
+
+
+def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, view: str | None = None,
+                metadata: dict | None = None) -> pathlib.Path:
+    """Write (H, W, 3) scene-linear RGB through OpenImageIO, atomically: EXR as linear 32-bit float
+    with its chromaticities and colour space (_exr_spec), the other formats (OUTPUT_FORMATS)
+    display-referred through the display's `view`. `metadata`: attributes (strings, numbers; 4x4
+    arrays as matrices, as EXR's worldToCamera and worldToNDC are)."""
+    path = check_output(path)
+    suffix = path.suffix.lower()
+    rgb = np.ascontiguousarray(linear_rgb, dtype=np.float32)
+    if suffix == ".exr":
+        pixels, spec = rgb, _exr_spec(rgb.shape[1], rgb.shape[0], ["R", "G", "B"], metadata)
+    else:
+        kind, bits = _DISPLAY_FORMATS[suffix]
+        pixels, spec = display_encode(rgb, view), oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 3, kind)
+        if bits != 8 * (2 if kind == oiio.UINT16 else 1):
+            spec.attribute("oiio:BitsPerSample", bits)
+        spec.attribute("oiio:ColorSpace", f"{display()} / {view or default_view()}")
+        _put_metadata(spec, metadata)
+    _write(path, spec, pixels)
+    return path
+
+
+def write_exr_layers(path: pathlib.Path, channels: dict[str, np.ndarray], metadata: dict | None = None) -> pathlib.Path:
+    """Write the (H, W) float32 `channels` ("layer.R" ...: a multi-layer EXR) as one scanline part,
+    atomically, with the header write_image gives the beauty (_exr_spec)."""
+    names = list(channels)
+    height, width = channels[names[0]].shape
+    pixels = np.stack([np.asarray(channels[n], dtype=np.float32) for n in names], axis=-1)
+    _write(path, _exr_spec(width, height, names, metadata), np.ascontiguousarray(pixels))
     return path
 
 
