@@ -51,13 +51,20 @@ def test_aov_layers_add_up_to_the_beauty(scene, tmp_path):
     assert np.allclose(channels["fog_ambient.R"], expected, rtol=1e-5, atol=1e-8)
 
 
-def test_progress_is_quiet_off_a_terminal(scene, capsys):
+def test_progress_off_a_terminal_is_log_lines_not_a_bar(scene):
+    """No terminal: lines of percent and elapsed time (every `every` s; 0 here: every tile), never the
+    bar's carriage returns and escape codes."""
     import io
     stream = io.StringIO()
-    progress = aovs.Progress(stream, after=0.0)
+    progress = aovs.Progress(stream, after=0.0, every=0.0)
     with Renderer(scene, 48, 32) as renderer:
         renderer.render_frame(Quadrature(), progress=progress, tile_pixels=48 * 4)
-    assert stream.getvalue() == ""
+    progress.close()
+    text = stream.getvalue()
+    assert "\r" not in text and "\033" not in text
+    lines = text.splitlines()
+    assert lines[0].startswith("usdfog: render: setting up (shadow maps, the quadrature), ")
+    assert lines[-1].startswith("usdfog: render: 8/8 tiles, 100%, ") and lines[-1].endswith(" s elapsed")
 
 
 FIT = """#usda 1.0

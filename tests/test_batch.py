@@ -403,6 +403,16 @@ def test_the_manifest_knows_every_field_of_the_job():
     assert set(job.FIELD_KINDS) == fields | set(job.OPTION_FIELDS)
 
 
+_PROGRESS = re.compile(r"^usdfog: batch: [#-]+ \d+/\d+ shots, \d+ failed, [\d.]+ shots/min(, dashboard "
+                       r"http://127\.0\.0\.1:\d+/status)?, \d+%, [\d.]+ s elapsed(, about \d+ s left)?\n", re.M)
+
+
+def _without_progress(err: str) -> str:
+    """A batch's stderr without its progress lines (a line every LOG_EVERY s in a log: how many depends
+    on the machine's load)."""
+    return _PROGRESS.sub("", err)
+
+
 # -- on a LocalCluster ---------------------------------------------------------------------------------
 
 def test_a_batch_on_a_local_cluster_fits_the_good_shots_and_reports_the_broken(templates, tmp_path):
@@ -414,8 +424,13 @@ def test_a_batch_on_a_local_cluster_fits_the_good_shots_and_reports_the_broken(t
     out, err = batch.communicate(timeout=300)
     seconds = time.perf_counter() - started
     assert batch.returncode == 8, err
-    # Quiet without a terminal: no progress, none of Dask's log lines; only the error saying so.
-    assert err == f"usdfog: error: {manifest}: 2 of 8 shots failed (exit codes in their lines)\n"
+    # Without a terminal: progress lines every few seconds (however many the machine's load makes),
+    # none of Dask's log lines (its nannies' warnings failed this test under load), then the error.
+    *progress, last = err.splitlines()
+    assert last == f"usdfog: error: {manifest}: 2 of 8 shots failed (exit codes in their lines)", err
+    assert all(_PROGRESS.fullmatch(line + "\n") for line in progress), err
+    elapsed = [float(re.search(r"([\d.]+) s elapsed", line).group(1)) for line in progress]
+    assert all(b - a >= 5.0 - 0.11 for a, b in zip(elapsed, elapsed[1:])), err     # LOG_EVERY apart at least
     lines = [json.loads(l) for l in out.splitlines()]
     assert lines[:8] == _lines(results)       # the file has what stdout streamed, in the same order
     _check_eight(tmp_path, entries, lines[:8])
@@ -510,7 +525,7 @@ def test_a_batch_under_load_returns_to_a_caller_that_captures_its_output_and_lea
         done = subprocess.run([sys.executable, "-m", "usdfog", "batch", str(manifest), "--workers", "1", "--json"],
                               capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert done.returncode == 8, done.stderr
-    assert done.stderr == f"usdfog: error: {manifest}: 1 of 3 shots failed (exit codes in their lines)\n"
+    assert _without_progress(done.stderr) == f"usdfog: error: {manifest}: 1 of 3 shots failed (exit codes in their lines)\n"
     lines = [json.loads(line) for line in done.stdout.splitlines()]
     assert sorted(r["line"] for r in lines[:3]) == [1, 2, 3] and lines[3]["summary"]["done"] == 2
     assert any("multiprocessing.spawn" in command for _, command in batch.seen.values()), batch.seen
@@ -531,7 +546,7 @@ def test_an_interrupted_batch_leaves_no_process(templates, tmp_path, signum, cod
         finally:
             process.kill()
             process.wait()
-    assert process.returncode == code and err == line + "\n", err
+    assert process.returncode == code and _without_progress(err) == line + "\n", err
     assert batch.alive() == []
 
 

@@ -3,7 +3,9 @@ as JSON objects under --json."""
 
 import io
 import json
+import re
 import shutil
+import time
 
 import numpy as np
 import OpenImageIO as oiio
@@ -42,13 +44,60 @@ def test_quiet_leaves_only_the_result_and_verbose_adds_the_model(capsys, tmp_pat
 def test_progress_in_a_log_is_a_line_every_few_seconds():
     log = io.StringIO()
     progress = Progress("fit", stream=log, every=0.0)
-    progress.update("10 evaluations, objective 0.5")
+    progress.update("10 evaluations (budget 40), objective 0.5", 0.25, bound=True)
     progress.close()
     line = log.getvalue().strip()
-    assert line.startswith("usdfog: fit: 10 evaluations, objective 0.5, ") and line.endswith(" s")
+    assert re.fullmatch(r"usdfog: fit: 10 evaluations \(budget 40\), objective 0\.5, 25%, [\d.]+ s elapsed, "
+                        r"at most \d+ s left", line), line
     quiet = io.StringIO()
     Progress("fit", quiet=True, stream=quiet, every=0.0).update("x")
     assert quiet.getvalue() == ""
+
+
+def _elapsed(err: str, label: str) -> list[float]:
+    """The elapsed seconds of each `usdfog: LABEL: ...` progress line of a log."""
+    return [float(m.group(1)) for m in re.finditer(rf"^usdfog: {label}: .*?, ([\d.]+) s elapsed", err, re.M)]
+
+
+def test_a_fit_in_a_log_says_how_far_it_is_at_the_promised_interval(capsys, tmp_path, monkeypatch):
+    """Off a terminal (capsys), a fit of several seconds prints a progress line every LOG_EVERY s (here
+    0.3 s, to keep the test short): its evaluations against the budget, percent, elapsed and the time
+    left at most, from a heartbeat however long a phase goes without a trial. The gaps are checked
+    against the interval loosely (never an absolute time: the machine is shared)."""
+    from usdfog import progress
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
+    _lamp_patterns(capsys, stage, fog=False)
+    monkeypatch.setattr(progress, "LOG_EVERY", 0.3)
+    started = time.monotonic()
+    code, out, err = run(capsys, "fit", stage, "--steps", 48)
+    seconds = time.monotonic() - started
+    assert code == 0, err
+    lines = [l for l in err.splitlines() if l.startswith("usdfog: fit: ")]
+    assert lines and all(re.fullmatch(r"usdfog: fit: \d+ evaluations \(budget 6000\), objective \S+, \d+%, "
+                                      r"[\d.]+ s elapsed(, at most \d+ s left)?", l) for l in lines), lines
+    elapsed = _elapsed(err, "fit")
+    gaps = np.diff(elapsed)
+    assert (gaps >= 0.3 - 0.11).all(), elapsed            # never more often than the interval (printed to 0.1 s)
+    # About one line per interval of the fit's time (loosely: a loaded machine delays the heartbeat).
+    assert len(lines) >= 0.25 * seconds / 0.3 - 2, (len(lines), seconds)
+    assert gaps.size == 0 or gaps.max() < max(3.0, 0.5 * seconds), elapsed
+
+
+def test_render_in_a_log_says_how_far_it_is_and_ends_with_its_line(capsys, tmp_path, monkeypatch):
+    """`render` off a terminal: progress lines (percent of the tiles, elapsed) and its final line."""
+    from usdfog import progress
+    monkeypatch.setattr(progress, "LOG_EVERY", 0.25)
+    out_path = tmp_path / "a.exr"
+    code, _, err = run(capsys, "render", REPO / "examples/street_lamps/street_lamps.usda", "-o", out_path,
+                       "--resolution", "120x80")
+    assert code == 0, err
+    assert re.search(r"^usdfog: render: (setting up \(shadow maps, the quadrature\)|\d+/\d+ tiles, \d+%), "
+                     r"[\d.]+ s elapsed", err, re.M), err
+    assert (np.diff(_elapsed(err, "render")) >= 0.25 - 0.11).all(), err   # (printed to 0.1 s)
+    assert re.search(rf"^usdfog: wrote {re.escape(str(out_path))} \(120x80 at time Default, .* s\)$", err, re.M), err
+    code, _, err = run(capsys, "-q", "render", REPO / "examples/street_lamps/street_lamps.usda", "-o", out_path,
+                       "--resolution", "60x40")
+    assert code == 0 and err == ""
 
 
 def test_a_light_usdfog_cannot_render_is_named_in_a_warning(capsys, tmp_path):

@@ -39,6 +39,7 @@ from . import camera as cam
 from .errors import OutputError, RenderError
 from .images import write_exr_layers
 from .paths import printable
+from .progress import Progress as LogProgress
 from .render import DEFAULT_TOLERANCE, FrameParts, FrameStats, Renderer
 from .scene import Scene
 
@@ -115,15 +116,23 @@ def write_aovs(path: str | os.PathLike, parts: FrameParts, scene: Scene, stats: 
 
 
 class Progress:
-    """A one-line progress bar on `stream` (tiles done, time left), shown only on a terminal and
-    only once the render has run for PROGRESS_AFTER seconds; erased when done."""
+    """The render's progress on `stream`: on a terminal a one-line bar (tiles done, time left), shown
+    once the render has run for PROGRESS_AFTER seconds and erased when done; in a log (no terminal)
+    a line every `every` seconds (default progress.LOG_EVERY; progress.Progress: percent of the tiles, elapsed, time left).
+    `close()` when the render has ended, however it ended."""
 
-    def __init__(self, stream: TextIO | None = None, after: float = PROGRESS_AFTER):
+    def __init__(self, stream: TextIO | None = None, after: float = PROGRESS_AFTER, every: float | None = None):
         self.stream = sys.stderr if stream is None else stream
         self.after, self.started, self.shown = after, time.perf_counter(), False
         self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.log = None if self.enabled else LogProgress("render", stream=self.stream, every=every)
+        if self.log is not None:
+            self.log.update("setting up (shadow maps, the quadrature)")
 
     def __call__(self, done: int, total: int):
+        if self.log is not None:
+            self.log.update(f"{done}/{total} tiles", done / total)
+            return
         elapsed = time.perf_counter() - self.started
         if not self.enabled or elapsed < self.after or done >= total:
             if self.shown and done >= total:
@@ -135,6 +144,10 @@ class Progress:
         self.stream.write(f"\rusdfog: rendering [{bar:30s}] {done}/{total} tiles, {left:.0f} s left\033[K")
         self.stream.flush()
         self.shown = True
+
+    def close(self):
+        if self.log is not None:
+            self.log.close()
 
 
 @dataclasses.dataclass(frozen=True)

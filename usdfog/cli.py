@@ -188,16 +188,19 @@ def render(
                 _note(f"wrote the {frame.level} frame to {output} after {frame.seconds:.2f} s"
                       + (f" ({frame.stats.describe()})" if frame.stats is not None else ""))
         return
-    with Renderer(scene, width, height, options) as renderer:
-        result = frames.render_frame(renderer, steps=steps, tolerance=tolerance, aovs=aovs,
-                                     progress=frames.Progress() if _Verbosity.level >= 0 else None)
+    progress = frames.Progress() if _Verbosity.level >= 0 else None
+    try:
+        with Renderer(scene, width, height, options) as renderer:
+            result = frames.render_frame(renderer, steps=steps, tolerance=tolerance, aovs=aovs, progress=progress)
+    finally:
+        if progress is not None:
+            progress.close()
     if aovs:
         frames.write_aovs(output, result.parts, scene, result.stats)
     else:
         write_image(output, result.image, view=view, metadata=frames.metadata(scene, result.stats, steps, width, height)
                     if output.suffix.lower() == ".exr" else None)
-    if sys.stderr.isatty():
-        _note(frames.summary(output, width, height, result, time.perf_counter() - started, scene.time))
+    _note(frames.summary(output, width, height, result, time.perf_counter() - started, scene.time))   # in a log too
 
 
 @app.command()
@@ -472,7 +475,7 @@ def fit(
 
     progress = Progress("fit", quiet=_Verbosity.level < 0)
     try:
-        summary = run_fit(job, progress=lambda n, f: progress.update(f"{n} evaluations, objective {f:.6g}"))
+        summary = run_fit(job, progress=lambda step: progress.update(step.text(), step.fraction, bound=True))
     finally:
         progress.close()
     for warning in summary.warnings:
@@ -531,8 +534,10 @@ def batch(
     from .progress import Progress
 
     options = BatchOptions(workers=workers, scheduler=scheduler, results=results, resume=resume,
-                           logs={-1: logging.ERROR, 0: logging.WARNING}.get(_Verbosity.level, logging.INFO))
-    progress = Progress("batch", quiet=_Verbosity.level < 0 or not sys.stderr.isatty())
+                           # Dask's own warnings (a nanny's "restarting", "still alive after") are its business:
+                           # only with -v; a worker lost is in the shot's line.
+                           logs={-1: logging.ERROR, 0: logging.ERROR}.get(_Verbosity.level, logging.INFO))
+    progress = Progress("batch", quiet=_Verbosity.level < 0)     # a live line on a terminal, a line every 5 s in a log
     try:
         tally = run_batch(manifest, options, emit=lambda r: print(json.dumps(r) if as_json else shot_line(r), flush=True),
                           progress=progress.update)

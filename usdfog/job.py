@@ -418,8 +418,42 @@ def _prior(job: FitJob, previous: FitResult | None) -> Prior | None:
                  previous.residual_noise)
 
 
+@dataclasses.dataclass(frozen=True)
+class FitProgress:
+    """Where a fit is, as run_fit's `progress` sees it after every trial (and every polish render)."""
+    step: str                # "fit" or "polish"
+    count: int               # trials (fit) or path-traced renders (polish) of this frame so far
+    objective: float         # the best objective of this frame so far (inf before the first)
+    frame: int               # 0-based index of the frame
+    frames: int              # frames of the job (1 for a single fit)
+    budget: int              # the step's hard cap on `count` (max_evals, the polish's max_renders)
+
+    @property
+    def fraction(self) -> float:
+        """Of the job's budget: an upper bound on the work done (a fit stops where it converges)."""
+        return (self.frame + min(self.count / self.budget, 1.0)) / self.frames
+
+    def text(self) -> str:
+        where = f"frame {self.frame + 1} of {self.frames}, " if self.frames > 1 else ""
+        what = "evaluations" if self.step == "fit" else "path-traced renders (polish)"
+        return f"{where}{self.count} {what} (budget {self.budget}), objective {self.objective:.6g}"
+
+
+def _progress(progress, index: int, frames: int, job: FitJob):
+    """The fit's and the polish's callbacks for frame `index` of `frames`, each calling
+    `progress(FitProgress)` and passing on what it returns (False stops the fit)."""
+    if progress is None:
+        return None, None
+    budgets = {"fit": job.options.max_evals, "polish": job.polish_options.max_renders}
+
+    def callback(step: str):
+        return lambda n, f: progress(FitProgress(step, int(n), float(f), index, frames, budgets[step]))
+
+    return callback("fit"), callback("polish")
+
+
 def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
-    """Read, fit, write. `progress(n, objective)` sees each improvement. Every file the stage
+    """Read, fit, write. `progress(FitProgress)` sees every trial and polish render. Every file the stage
     composes, the targets, and the `--into` shot with what it composes are inputs: never written,
     hashed before and checked after. Every output is checked before the fit and written after it,
     all together (outputs.Outputs). A sequence (`job.frames`) fits frame after frame, each from the
@@ -459,7 +493,8 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
     evaluator = None
     with Outputs() as outputs:
         try:
-            for plate in plates:
+            for index, plate in enumerate(plates):
+                fitting, polishing = _progress(progress, index, len(plates), job)
                 frame_started = time.perf_counter()     # a frame's time: its reading and set-up too
                 scene = usd_read.read_stage(stage, camera=settings.camera, time=plate.time)
                 target = read_target(plate.path, job.target_colorspace or settings.target_colorspace)
@@ -469,7 +504,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                         evaluator.close()
                     evaluator = Evaluator(problem, job.trials)
                 previous = done[-1].result if done else None
-                result = fit(problem, evaluator, job.options, callback=progress,
+                result = fit(problem, evaluator, job.options, callback=fitting,
                              warm=previous.parameters if previous else None, prior=_prior(job, previous))
                 if report is not None and not done:     # the fast fit's (its renders are usdfog's)
                     from .fit.report import write_report
@@ -477,7 +512,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 polished = fast = None
                 if job.polish is not None:
                     polished, fast = polish(problem, result.parameters, result.held, job.polish_options,
-                                            callback=progress), result.x
+                                            callback=polishing), result.x
                     result = apply(problem, result, polished)
                 summary = _summary(job, stage_path, out, report, problem, evaluator, result,
                                    time.perf_counter() - frame_started, polished, fast)

@@ -12,7 +12,7 @@ worker`s; see pipeline/README.md). Each worker is one process with one thread an
 | scheduler | None            | address of an existing cluster's scheduler, e.g. tcp://farm01:8786 |
 | results   | None            | results file: a JSON line per shot appended as each finishes (results.ResultsFile) |
 | resume    | False           | skip shots whose layer is up to date with their inputs (resume.py) |
-| logs      | logging.WARNING | level of Dask's own log messages (distributed's logger) |
+| logs      | logging.ERROR   | level of Dask's own log messages (distributed's logger; `batch -v`: INFO) |
 
 Retries: a shot whose worker dies under it (killed, out of memory) runs again on another worker, up
 to ALLOWED_FAILURES deaths; after that it is reported with exit code 137. On a LocalCluster usdfog
@@ -57,7 +57,7 @@ class BatchOptions:
     scheduler: str | None = None
     results: pathlib.Path | None = None
     resume: bool = False
-    logs: int = logging.WARNING
+    logs: int = logging.ERROR
 
     def __post_init__(self):
         if self.workers is not None and self.scheduler is not None:
@@ -86,7 +86,7 @@ def cpu_count() -> int:
 
 @contextlib.contextmanager
 def connect(scheduler: str | None = None, workers: int | None = None,
-            logs: int = logging.WARNING) -> Iterator[Client]:
+            logs: int = logging.ERROR) -> Iterator[Client]:
     """A client of the cluster at `scheduler`, or of a LocalCluster of `workers` processes (default: the
     CPU count) made for the batch and ended after it (local.local_cluster: every process of it ended
     and reaped, whatever ends the block); every worker has its GL context."""
@@ -189,9 +189,9 @@ def stream(client: Client, shots: list[Shot], resume: bool = False) -> Iterator[
 
 
 def run_batch(manifest, options: BatchOptions = BatchOptions(), emit: Callable[[dict], None] = lambda r: None,
-              progress: Callable[[str], None] | None = None) -> Tally:
+              progress: Callable[[str, float], None] | None = None) -> Tally:
     """Fit every shot of `manifest`: each result goes to `emit` (and the results file) as it finishes,
-    `progress` sees the progress line; returns the tally. The manifest is checked whole first: a bad
+    `progress(line, fraction)` sees the progress line and the fraction of the shots finished; returns the tally. The manifest is checked whole first: a bad
     one raises ManifestError before any cluster starts."""
     tally_started = time.monotonic()
     shots = read_manifest(manifest, options.results)
@@ -201,12 +201,12 @@ def run_batch(manifest, options: BatchOptions = BatchOptions(), emit: Callable[[
         tally = Tally(len(shots), started=tally_started, ready=time.monotonic())
         link = dashboard(client)
         if progress is not None:
-            progress(tally.progress(link))
+            progress(tally.progress(link), tally.finished / tally.shots)
         for result in stack.enter_context(contextlib.closing(stream(client, shots, options.resume))):
             tally.add(result)
             if results is not None:
                 results.write(result)
             emit(result)
             if progress is not None:
-                progress(tally.progress(link))
+                progress(tally.progress(link), tally.finished / tally.shots)
     return tally

@@ -17,6 +17,7 @@ import io
 import pickle
 import queue
 import threading
+import time
 
 import numpy as np
 
@@ -155,8 +156,13 @@ def _fit(fields, *, results, cancel) -> dict:
     the fit stops when `cancel` is set. Returns the summary as `fit --json` prints it."""
     from ..job import job_from_fields, run_fit
 
-    def progress(n, objective):
-        results.send(("progress", (int(n), float(objective))))
+    last = [0.0]
+
+    def progress(step):
+        now = time.monotonic()
+        if now - last[0] >= 0.05:   # every trial comes here: a message per 50 ms is enough for the page
+            last[0] = now
+            results.send(("progress", (step.count, step.objective)))
         return False if cancel.is_set() else None
 
     return run_fit(job_from_fields(fields), progress=progress).to_json()

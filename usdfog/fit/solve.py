@@ -229,6 +229,11 @@ class TrialCounter:
         self.count += 1
         return radiance
 
+    def _tell(self):
+        # Every trial, not only improvements: a log's progress line then counts what was done.
+        if self.callback is not None and self.callback(self.count, self.best_f) is False:
+            raise Stop("callback")
+
     def residual_function(self, space: ParameterSpace, prior: bool = True):
         """The optimiser's residuals: the objective's, then the prior's (with `prior` and a Prior)."""
         def residuals(z) -> np.ndarray:
@@ -238,8 +243,7 @@ class TrialCounter:
             if f < self.best_f:
                 self.best_f, self.best_values = f, values
                 self.history.append((self.count, f))
-                if self.callback is not None and self.callback(self.count, f) is False:
-                    raise Stop("callback")
+            self._tell()
             if prior and self.prior is not None:
                 r = np.concatenate([r, self.prior.residuals(space, z)])
             return r
@@ -258,6 +262,7 @@ class TrialCounter:
             medium, lights = space.scene_values(space.values(z))
             radiance, d_radiance = self.evaluator.trials.radiance_and_jacobian(medium, lights, space.fitted_lights)
             self.count += 1
+            self._tell()
             J = self.problem.residual_jacobian(radiance, d_radiance) @ space.quantity_jacobian(z)
             return J if not prior or self.prior is None else np.vstack([J, self.prior.jacobian(space, z)])
         return jacobian
@@ -271,7 +276,7 @@ class TrialCounter:
 def fit(problem: Problem, evaluator: Evaluator, options: FitOptions = FitOptions(), callback=None, *,
         warm: dict[str, float] | None = None, prior: Prior | None = None) -> FitResult:
     """Fit the scene's fog and the chosen lights to the target (module docstring). `callback(n, f)`
-    sees each improvement; returning False stops the fit. `warm`: values to polish from first (a
+    sees every trial (n trials so far, f the best objective so far); returning False stops the fit. `warm`: values to polish from first (a
     sequence's previous frame); the scan runs only if that polish does not converge. `prior`: a
     temporal smoothness penalty; the status judges the objective without it."""
     # The fit's matrices are small (samples x 3 + 3L): BLAS threads only cost there, up to 200x
