@@ -613,7 +613,7 @@ def test_the_same_batch_on_a_dask_scheduler_and_two_workers(templates, tmp_path,
     out, err = batch.communicate(timeout=300)
     assert batch.returncode == 8, err
     _check_eight(tmp_path, entries, _lines(results))
-    assert out.splitlines()[-1].startswith("usdfog: batch: 8 shots: 6 done (0 not converged, 0 skipped), 2 failed")
+    assert out.splitlines()[-1].startswith("usdfog: batch: 8 shots: 6 done (0 not converged, 0 skipped), 0 overridden by the shot, 2 failed")
     # One GL context per worker process, made once (by the plugin) and reused by every shot there.
     ran = {}
     for r in _lines(results):
@@ -623,6 +623,69 @@ def test_the_same_batch_on_a_dask_scheduler_and_two_workers(templates, tmp_path,
     assert set(ran) <= set(made) and max(ran.values()) >= 2
     for address, shots in ran.items():
         assert made[address]["misses"] == 1 and made[address]["hits"] >= shots, (address, made, ran)
+
+
+OWN_OPINION = """#usda 1.0
+(
+    subLayers = [@./street_lamps.usda@]
+)
+
+over "World" {
+    over "Lights" {
+        over "LampLeft" {
+            float inputs:intensity = 2000
+        }
+    }
+}
+"""
+
+
+def test_a_shot_whose_own_opinion_overrides_the_fit_is_its_own_category_and_fails_under_strict(
+        templates, tmp_path, cluster):
+    """A shot fitted --into a shot file whose root layer authors the lamp's intensity itself (a
+    stronger opinion than any sublayer): the layer is written, but the composed shot keeps 2000, so
+    the shot is "overridden" (its line and the summary say so, naming the attribute), not done; with
+    --strict it fails with exit code 5 and the batch exits 8. The plain shot beside it is done."""
+    entries = _shots(templates, tmp_path, 2, FAST)
+    entries = [{**entries[0], "into": "shot0/shot.usda"}, {**entries[1]}]
+    (tmp_path / "shot0" / "shot.usda").write_text(OWN_OPINION)
+    manifest = _manifest(tmp_path / "shots.jsonl", entries)
+    batch = _usdfog("batch", manifest, "--scheduler", cluster, "--json")
+    out, err = batch.communicate(timeout=300)
+    assert batch.returncode == 0, err
+    lines = [json.loads(l) for l in out.splitlines()]
+    by_line = {r["line"]: r for r in lines[:2]}
+    lamp = "/World/Lights/LampLeft.inputs:intensity"
+    assert by_line[1]["overridden"] == [lamp] and "error" not in by_line[1]
+    assert by_line[2]["overridden"] == [] and by_line[2]["status"] == "converged"
+    summary = lines[2]["summary"]
+    assert (summary["shots"], summary["done"], summary["overridden"], summary["failed"]) == (2, 1, 1, 0)
+    fitted = by_line[1]["parameters"][lamp]
+    assert abs(fitted - 420) < 5                                # the fit found the truth ...
+    from usdfog.usd.read import read_scene
+    light = next(l for l in read_scene(tmp_path / "shot0" / "shot.usda").lights if l.path == "/World/Lights/LampLeft")
+    assert light.intensity == 2000                              # ... and the shot still shows its own
+    # The text result line and summary: the category, with the attribute named.
+    batch = _usdfog("batch", manifest, "--scheduler", cluster)
+    out, err = batch.communicate(timeout=300)
+    assert batch.returncode == 0, err
+    text = out.splitlines()
+    assert any(l.startswith(f"overridden {tmp_path / entries[0]['stage']} (line 1): converged") and
+               l.endswith(f"; the shot {tmp_path / 'shot0/shot.usda'} keeps its own opinion on {lamp} (not the "
+                          "fitted value)") for l in text), text
+    assert text[-1].startswith("usdfog: batch: 2 shots: 1 done (0 not converged, 0 skipped), 1 overridden by the "
+                               "shot, 0 failed"), text
+    # --strict: a failure of its own, exit code 5, named; the batch exits 8.
+    batch = _usdfog("batch", manifest, "--scheduler", cluster, "--json", "--strict")
+    out, err = batch.communicate(timeout=300)
+    assert batch.returncode == 8, err
+    lines = [json.loads(l) for l in out.splitlines()]
+    failed = next(r for r in lines[:2] if r["line"] == 1)
+    assert failed["exit_code"] == 5 and failed["error"] == (
+        f"--into {tmp_path / 'shot0/shot.usda'}: its own opinion on {lamp} wins over the fitted value (--strict; "
+        f"the layer {failed['output']} is written)")
+    assert (lines[2]["summary"]["done"], lines[2]["summary"]["overridden"], lines[2]["summary"]["failed"]) == (1, 0, 1)
+    assert _without_progress(err) == f"usdfog: error: {manifest}: 1 of 2 shots failed (exit codes in their lines)\n"
 
 
 def _executing(client: Client) -> dict[str, list[str]]:
@@ -714,7 +777,7 @@ def test_resume_after_a_killed_batch_redoes_only_the_unfinished_shots(templates,
     assert all("error" not in r and pathlib.Path(r["output"]).is_file() for r in rerun_lines)
     text = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", screen.decode(errors="replace"))    # without rich's colours
     assert re.search(r"usdfog: batch: #+-* \d/6 shots, 0 failed, [\d.]+ shots/min, dashboard http://127\.0\.0\.1:\d+/status", text), text
-    assert re.match(rf"usdfog: batch: 6 shots: 6 done \(\d not converged, {len(skipped)} skipped\), 0 failed", out.splitlines()[-1])
+    assert re.match(rf"usdfog: batch: 6 shots: 6 done \(\d not converged, {len(skipped)} skipped\), 0 overridden by the shot, 0 failed", out.splitlines()[-1])
 
 
 def _drain(fd: int, into: bytearray):

@@ -430,6 +430,43 @@ def test_the_gl_process_ends_with_the_server_and_never_holds_its_output(tmp_path
 
 
 
+def test_the_patterns_of_the_default_sidecar_can_be_edited_and_deleted(tmp_path, capsys):
+    """`usdfog draw STAGE` without --layer saves to the stage's sidecar: the patterns already in it
+    (`pattern add`'s) are the page's own, not locked, and PUT and DELETE on them work; Save writes
+    the sidecar alone (the stage's file byte-identical)."""
+    directory = tmp_path / "shot"
+    directory.mkdir()
+    for name in ("street_lamps.usda", "look.usda", "target.jpg"):
+        shutil.copy(EXAMPLE / name, directory / name)
+    stage = directory / "street_lamps.usda"
+    sidecar = directory / "street_lamps.patterns.usda"
+    assert cli(["pattern", "settings", str(stage), "--scene-resolution", "120x80",
+                "--target-image", str(directory / "target.jpg")]) == 0
+    for name, scene in (("f1", "10,70:60,40"), ("f2", "20,70:70,40")):
+        assert cli(["pattern", "add", str(stage), "fog", "--scene", scene, "--target", "50,350:300,200",
+                    "--name", name]) == 0
+    before = stage.read_bytes()
+    server = Server(stage, sidecar, tmp_path / "server.log")      # the layer `usdfog draw STAGE` saves to
+    try:
+        state = server.request("GET", "/api/state")[1]
+        assert state["writes"] == str(sidecar.resolve())
+        assert {p["name"]: p["locked"] for p in state["patterns"]} == {"f1": False, "f2": False}
+        edited = {"kind": "fog", "scene": [[12, 72], [62, 42]], "target": [[50, 350], [300, 200]]}
+        status, body = server.request("PUT", "/api/patterns/f1", edited)
+        assert status == 200 and body["name"] == "f1" and body["scene"] == edited["scene"], body
+        status, body = server.request("DELETE", "/api/patterns/f2")
+        assert (status, body) == (200, {"deleted": "/UsdFogFit/f2"})
+        status, body = server.request("POST", "/api/save")
+        assert status == 200, body
+    finally:
+        server.close()
+    capsys.readouterr()
+    assert cli(["pattern", "list", str(stage), "--json"]) == 0
+    patterns = json.loads(capsys.readouterr().out)["patterns"]
+    assert [(p["path"], p["scene_start"], p["scene_end"]) for p in patterns] == [("/UsdFogFit/f1", [12, 72], [62, 42])]
+    assert stage.read_bytes() == before
+
+
 # -- limits, bodies that cannot be taken, and the session left whole -----------------------------------
 
 FOG = {"kind": "fog", "scene": [[10, 70], [60, 40]], "target": [[50, 350], [300, 200]]}

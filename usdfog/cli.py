@@ -525,6 +525,8 @@ def batch(
     resume: Annotated[bool, typer.Option("--resume", help="Skip shots whose layer exists and was made from the "
                                          "inputs as they are now.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print a JSON line per shot and one with the summary.")] = False,
+    strict: Annotated[bool, typer.Option("--strict", help="A shot whose --into shot's own opinions win over fitted "
+                                         "values fails (exit code 5 in its line; its layer is written).")] = False,
 ):
     """Fit every shot of MANIFEST on Dask: a result per shot as it finishes, then a summary."""
     import logging
@@ -533,7 +535,7 @@ def batch(
     from .errors import ShotsFailed
     from .progress import Progress
 
-    options = BatchOptions(workers=workers, scheduler=scheduler, results=results, resume=resume,
+    options = BatchOptions(workers=workers, scheduler=scheduler, results=results, resume=resume, strict=strict,
                            # Dask's own warnings (a nanny's "restarting", "still alive after") are its business:
                            # only with -v; a worker lost is in the shot's line.
                            logs={-1: logging.ERROR, 0: logging.ERROR}.get(_Verbosity.level, logging.INFO))

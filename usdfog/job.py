@@ -223,6 +223,7 @@ class FitSummary:
     conditional: dict[str, Conditional] = dataclasses.field(default_factory=dict)
                                                # determined values that hold only given held ones
     misfit: tuple[float, float] = (0.0, math.inf)   # chi-square per degree of freedom, and its limit
+    overridden: tuple[str, ...] = ()           # the --into shot's "prim.attr" whose own opinions win over the fit
 
     @property
     def converged(self) -> bool:
@@ -252,6 +253,7 @@ class FitSummary:
             "into": None if self.into is None else str(self.into),
             "report": None if self.report is None else str(self.report),
             "polish": self.polish_json(),
+            "overridden": list(self.overridden),
             "warnings": list(self.warnings),
         }
 
@@ -369,6 +371,11 @@ class SequenceSummary:
     def evaluations(self) -> int:
         return sum(s.evaluations for _, s in self.frames)
 
+    @property
+    def overridden(self) -> tuple[str, ...]:
+        """The --into shot's attributes whose own opinions win over the fit, at any frame."""
+        return tuple(dict.fromkeys(a for _, s in self.frames for a in s.overridden))
+
     def to_json(self) -> dict:
         shared = ("output", "into", "report")
         return {"output": None if self.output is None else str(self.output), "status": self.status,
@@ -376,7 +383,7 @@ class SequenceSummary:
                 "smooth": self.smooth, "into": None if self.into is None else str(self.into),
                 "frames": [{"frame": f, **{k: v for k, v in s.to_json().items() if k not in shared}}
                            for f, s in self.frames],
-                "warnings": list(self.warnings)}
+                "overridden": list(self.overridden), "warnings": list(self.warnings)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -544,8 +551,9 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                     fitted = sorted({place.map(n) for d in done for n in d.result.written})
                     extra += usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)), out, fitted)
                     outputs.commit()
-                for d in done:
-                    usd_write.check_applied(job.into, d.result.written, place, d.plate.time)
+                for k, d in enumerate(done):
+                    overridden = usd_write.check_applied(job.into, d.result.written, place, d.plate.time)
+                    summaries[k] = dataclasses.replace(summaries[k], overridden=tuple(overridden))
             # The layer's and the shot's warnings go with the last frame (the only one, for one fit).
             summaries[-1] = dataclasses.replace(summaries[-1], warnings=summaries[-1].warnings + tuple(extra))
     for real, digest in hashes.items():

@@ -12,6 +12,7 @@ worker`s; see pipeline/README.md). Each worker is one process with one thread an
 | scheduler | None            | address of an existing cluster's scheduler, e.g. tcp://farm01:8786 |
 | results   | None            | results file: a JSON line per shot appended as each finishes (results.ResultsFile) |
 | resume    | False           | skip shots whose layer is up to date with their inputs (resume.py) |
+| strict    | False           | a shot whose `into` shot's own opinions win over fitted values fails (exit code 5 in its line) |
 | logs      | logging.ERROR   | level of Dask's own log messages (distributed's logger; `batch -v`: INFO) |
 
 Retries: a shot whose worker dies under it (killed, out of memory) runs again on another worker, up
@@ -38,7 +39,7 @@ from distributed import Client, KilledWorker, as_completed
 from distributed.comm import get_address_host_port
 
 from .. import images
-from ..errors import ClusterError, UsageError, UsdFogError
+from ..errors import ClusterError, OutputError, UsageError, UsdFogError
 from ..limits import CONNECT_TIMEOUT, MAX_WORKERS
 from .local import ALLOWED_FAILURES, CONFIG, local_cluster, one_line as _one_line, sealed
 from .manifest import Shot, read_manifest
@@ -58,6 +59,7 @@ class BatchOptions:
     results: pathlib.Path | None = None
     resume: bool = False
     logs: int = logging.ERROR
+    strict: bool = False
 
     def __post_init__(self):
         if self.workers is not None and self.scheduler is not None:
@@ -188,6 +190,16 @@ def stream(client: Client, shots: list[Shot], resume: bool = False) -> Iterator[
             client.cancel(list(futures))
 
 
+def strict(result: dict) -> dict:
+    """`batch --strict`: a shot whose --into shot keeps its own opinions over fitted values is a
+    failure (exit code 5: the output does not show the fit), naming them; its layer stays written."""
+    if "error" in result or not result.get("overridden"):
+        return result
+    return {**result, "exit_code": OutputError.exit_code,
+            "error": (f"--into {result['into']}: its own opinion on {', '.join(result['overridden'])} wins over the "
+                      f"fitted value (--strict; the layer {result['output']} is written)")}
+
+
 def run_batch(manifest, options: BatchOptions = BatchOptions(), emit: Callable[[dict], None] = lambda r: None,
               progress: Callable[[str, float], None] | None = None) -> Tally:
     """Fit every shot of `manifest`: each result goes to `emit` (and the results file) as it finishes,
@@ -203,6 +215,8 @@ def run_batch(manifest, options: BatchOptions = BatchOptions(), emit: Callable[[
         if progress is not None:
             progress(tally.progress(link), tally.finished / tally.shots)
         for result in stack.enter_context(contextlib.closing(stream(client, shots, options.resume))):
+            if options.strict:
+                result = strict(result)
             tally.add(result)
             if results is not None:
                 results.write(result)

@@ -79,7 +79,8 @@ class Tally:
 
     shots: int
     done: int = 0              # fitted and written (or skipped by --resume: done before)
-    failed: int = 0            # with an "error" and its exit code
+    overridden: int = 0        # fitted and written, but the --into shot's own opinions win over fitted values
+    failed: int = 0            # with an "error" and its exit code (--strict: an overridden shot too)
     not_converged: int = 0     # a status other than "converged", written or (--require-converged) not
     skipped: int = 0           # --resume: done before, from the same inputs
     started: float = dataclasses.field(default_factory=time.monotonic)
@@ -88,6 +89,8 @@ class Tally:
     def add(self, result: dict):
         if "error" in result:
             self.failed += 1
+        elif result.get("overridden"):
+            self.overridden += 1
         else:
             self.done += 1
         self.skipped += "skipped" in result
@@ -95,7 +98,7 @@ class Tally:
 
     @property
     def finished(self) -> int:
-        return self.done + self.failed
+        return self.done + self.overridden + self.failed
 
     @property
     def rate(self) -> float:
@@ -110,26 +113,34 @@ class Tally:
         return f"{bar} {self.finished}/{self.shots} shots, {self.failed} failed, {self.rate:.1f} shots/min{where}"
 
     def to_json(self) -> dict:
-        return {"shots": self.shots, "done": self.done, "failed": self.failed, "notConverged": self.not_converged,
+        return {"shots": self.shots, "done": self.done, "overridden": self.overridden, "failed": self.failed,
+                "notConverged": self.not_converged,
                 "skipped": self.skipped, "seconds": round(time.monotonic() - self.started, 3),
                 "shotsPerMinute": round(self.rate, 3)}
 
     def text(self) -> str:
         s = self.to_json()
         return (f"{s['shots']} shots: {s['done']} done ({s['notConverged']} not converged, {s['skipped']} skipped), "
-                f"{s['failed']} failed, {s['seconds']:.1f} s, {s['shotsPerMinute']:.1f} shots/min")
+                f"{s['overridden']} overridden by the shot, {s['failed']} failed, {s['seconds']:.1f} s, "
+                f"{s['shotsPerMinute']:.1f} shots/min")
 
 
 def shot_line(result: dict) -> str:
     """One shot's result for a person (without --json)."""
     where = f"{result['stage']} (line {result['line']})"
     if "error" in result:
-        return f"failed  {where}: exit {result['exit_code']}: {result['error']}"
+        return f"failed     {where}: exit {result['exit_code']}: {result['error']}"
     if "skipped" in result:
-        return f"skipped {where}: {result['output']} is up to date (--resume)"
+        return f"skipped    {where}: {result['output']} is up to date (--resume)"
     warned = f", {len(result['warnings'])} warnings" if result.get("warnings") else ""
-    return (f"done    {where}: {result['status']}, objective {result['objective']['final']:.3g} in "
+    overridden = result.get("overridden") or []
+    kind = "overridden" if overridden else "done      "
+    line = (f"{kind} {where}: {result['status']}, objective {result['objective']['final']:.3g} in "
             f"{result['evaluations']} evaluations, {result['seconds']:.1f} s{warned} -> {result['output']}")
+    if overridden:
+        line += (f"; the shot {result['into']} keeps its own opinion on {', '.join(overridden)} "
+                 "(not the fitted value)")
+    return line
 
 
 def _foreign(path: pathlib.Path) -> bool:

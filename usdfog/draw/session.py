@@ -37,7 +37,7 @@ from ..patterns import (BAD_NAME, KINDS, NO_LENGTH, FitSettings, Pattern, coinci
 from ..scene import LOCAL_KINDS
 from ..usd import read as usd_read
 from ..usd import write as usd_write
-from ..usd.stage import open_stage
+from ..usd.stage import open_stage, sidecar_path
 
 SETTINGS_PATH = usd_read.SETTINGS_PATH
 
@@ -258,12 +258,17 @@ class Session:
             self.target, self.target_png, self._target_colorspace = read.target, read.target_png, read.colorspace
             self._json = {}
 
+    def _writes_sidecar(self) -> bool:
+        return self.layer is not None and os.path.realpath(self.layer) == os.path.realpath(sidecar_path(self.stage))
+
     def _own_names(self, composed: set[str]) -> set[str]:
-        """Names of the patterns Save can edit: with `--layer`, those the stage alone does not
-        compose (the layer's own); without, every one (the root layer's, as `pattern remove` sees it)."""
+        """Names of the patterns Save can edit: with a layer (`--layer`, or the stage's sidecar, the
+        default), those the stage alone does not compose (the layer's own); without, every one (the
+        root layer's, as `pattern remove` sees it). The stage alone is without its sidecar where
+        the sidecar is the layer Save writes: its patterns are the layer's own."""
         if self.layer is None or not self.layer.exists():
             return composed if self.layer is None else set()
-        settings = usd_read.read_fit_settings(open_stage(self.stage))
+        settings = usd_read.read_fit_settings(open_stage(self.stage, sidecar=not self._writes_sidecar()))
         return composed - {p.name for p in (settings.patterns if settings else ())}
 
     def light_start(self, path: str | None) -> tuple[float, float] | None:
@@ -521,15 +526,16 @@ class Session:
         """The page's edits through `pattern remove`, `pattern add` and `pattern settings`' code (each
         kind in one write), without their locks: they edit a staged copy of this session's own (Save
         holds the lock)."""
+        sidecar = not self._writes_sidecar()     # a staged copy of the sidecar stands in for it
         if remove:
             usd_write.remove_patterns.__wrapped__(stage, list(remove), layer=layer)
         if add:
             usd_write.add_patterns.__wrapped__(stage, [dict(
                 kind=d.kind, scene=[d.scene[0], d.scene[0]] if d.kind == "ray" else list(d.scene),
                 target=list(d.target), light=d.light, rings=d.rings if d.kind == "glow" else None,
-                samples=d.samples, weight=d.weight, name=d.name) for d in add], layer=layer)
+                samples=d.samples, weight=d.weight, name=d.name) for d in add], layer=layer, sidecar=sidecar)
         if settings:
-            usd_write.configure.__wrapped__(stage, layer=layer, **settings)
+            usd_write.configure.__wrapped__(stage, layer=layer, sidecar=sidecar, **settings)
 
     def save(self) -> dict:
         """Write the page's patterns and settings to the layer the page writes (the sidecar, `--layer`
@@ -585,6 +591,10 @@ class Session:
         if self.layer is None and remove:
             raise Conflict(f"{self.stage}: patterns changed or deleted on the page ({', '.join(remove)}) are "
                            "stored in the stage's root layer: Save first, or draw into a --layer")
+        if self._writes_sidecar() and remove:
+            # Every command composes the sidecar itself: a stronger copy cannot take its patterns away.
+            raise Conflict(f"{self.layer}: patterns changed or deleted on the page ({', '.join(remove)}) are "
+                           "stored in the stage's sidecar, which every fit composes: Save first")
         return remove, add, settings
 
     def write_fit_layers(self, directory: pathlib.Path, edits) -> list[pathlib.Path]:

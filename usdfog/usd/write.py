@@ -105,8 +105,10 @@ def _set_targets(spec: Sdf.PrimSpec, name: str, paths):
     rel.targetPathList.explicitItems = [Sdf.Path(p) for p in paths]
 
 
-def _composed(stage_path, layer_path, new: bool) -> Usd.Stage:
-    return open_stage(stage_path, [] if (layer_path is None or new) else [layer_path])
+def _composed(stage_path, layer_path, new: bool, sidecar: bool = True) -> Usd.Stage:
+    """The stage with the layer being edited; `sidecar` False where that layer is a staged copy of
+    the stage's sidecar (the draw page's Save), which stands in for the sidecar."""
+    return open_stage(stage_path, [] if (layer_path is None or new) else [layer_path], sidecar=sidecar)
 
 
 @_locked
@@ -119,12 +121,12 @@ def add_pattern(stage_path, kind: str, scene, target, *, light: str | None = Non
 
 
 @_locked
-def add_patterns(stage_path, patterns: list[dict], layer=None) -> list[str]:
+def add_patterns(stage_path, patterns: list[dict], layer=None, sidecar: bool = True) -> list[str]:
     """Author several FogControlPatterns at once (each as add_pattern's keyword arguments, with
     `kind`, `scene` and `target`), checked one after the other as add_pattern checks one, in one
     write of the layer: the draw page's Save of many patterns reads the stage once, not once each."""
     edit, path, new = _edit_layer(stage_path, layer)
-    composed = _composed(stage_path, layer, new)
+    composed = _composed(stage_path, layer, new, sidecar)
     held = read_fit_settings(composed)
     taken = {p.GetName() for p in composed.GetPrimAtPath(SETTINGS_PATH).GetChildren()} \
         if composed.GetPrimAtPath(SETTINGS_PATH) else set()
@@ -242,10 +244,10 @@ def remove_patterns(stage_path, names: list[str], layer=None) -> list[str]:
 
 @_locked
 def configure(stage_path, *, layer=None, target=None, colorspace=None, camera=None, scene_resolution=None,
-              alpha=None, beta=None, objective=None, scattering=None, lights=None) -> str:
+              alpha=None, beta=None, objective=None, scattering=None, lights=None, sidecar: bool = True) -> str:
     """Author the /UsdFogFit settings that are given (others are left as they are)."""
     edit, path, new = _edit_layer(stage_path, layer)
-    composed = _composed(stage_path, layer, new)
+    composed = _composed(stage_path, layer, new, sidecar)
     if camera is not None:
         prim = composed.GetPrimAtPath(camera) if Sdf.Path.IsValidPathString(camera) else None
         if not prim:
@@ -580,22 +582,28 @@ def check_shot(shot_path, stage: Usd.Stage) -> tuple[Sdf.Layer, dict[str, str], 
     return shot, {real: name for real, name in used.items() if real not in fits}, _shot_place(composed, stage, shot_path)
 
 
-def check_applied(shot_path, fitted: dict[str, object], place: ShotPlace, time: float | None):
+def check_applied(shot_path, fitted: dict[str, object], place: ShotPlace, time: float | None) -> list[str]:
     """After writing: the composed shot shows the fitted values at `time` (`fitted`: the stage's
-    "prim.attr" -> value), but where its root layer has an opinion of its own (warned), or an
+    "prim.attr" -> value), but where its root layer has an opinion of its own: those attributes (the
+    shot's "prim.attr" paths) are returned, the shot's own opinions overriding the fit. Elsewhere an
     OutputError names the first attribute where it does not."""
     composed = open_stage(shot_path)
     with quiet():
         composed.Reload()            # this process may hold the shot and an earlier layer as they were
     own = composed.GetRootLayer()
+    overridden = []
     for name, value in fitted.items():
-        if own.GetAttributeAtPath(place.map(name)):
-            continue
         attr = composed.GetAttributeAtPath(place.map(name))
         got = attr.Get(Usd.TimeCode.Default() if time is None else time) if attr else None
-        if got is None or not all(abs(float(a) - float(b)) <= 1e-5 * max(1.0, abs(float(b)))
-                                  for a, b in zip(_flat(got), _flat(value))):
+        shown = got is not None and all(abs(float(a) - float(b)) <= 1e-5 * max(1.0, abs(float(b)))
+                                        for a, b in zip(_flat(got), _flat(value)))
+        if own.GetAttributeAtPath(place.map(name)):
+            if not shown:
+                overridden.append(place.map(name))
+            continue
+        if not shown:
             raise OutputError(f"--into {shot_path}: {place.map(name)} composes to {got}, not the fitted {value}")
+    return overridden
 
 
 def _flat(value):
