@@ -397,3 +397,23 @@ def test_an_animated_light_keeps_its_animation_and_units_are_written_only_where_
     assert layer.QueryTimeSample(path, 1) == 250 and layer.QueryTimeSample(path, 24) == 350
     assert math.isclose(layer.QueryTimeSample(path, 12), result["parameters"][str(path)], rel_tol=1e-6)
     assert layer.customLayerData["usdfog"]["time"] == 12
+
+
+def test_a_fit_writes_a_light_s_colour_in_its_own_colour_space(tmp_path, capsys):
+    """The lamps' colours authored in ACEScg (UsdColorSpaceAPI on their Scope, inherited): the fit
+    works in linear Rec.709 and writes the colours back in ACEScg, so the layer holds the truth's own
+    numbers and the shot composed with it renders the truth's look."""
+    def acescg(text):
+        return text.replace('def Scope "Lights"\n    {\n', 'def Scope "Lights" (prepend apiSchemas = ["ColorSpaceAPI"])\n'
+                            '    {\n        uniform token colorSpace:name = "lin_ap1_scene"\n', 1)
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys, edit=acescg)
+    assert "colorSpace:name" in stage.read_text()
+    _lamp_patterns(capsys, stage)
+    result = fit(capsys, stage)
+    truth, fitted = emissions(stage, [tmp_path / "truth.usda"]), emissions(stage, [result["output"]])
+    for path in truth:
+        assert np.allclose(fitted[path], truth[path], rtol=0.02), (path, fitted[path], truth[path])
+    layer = Sdf.Layer.FindOrOpen(result["output"])
+    written = layer.GetAttributeAtPath("/World/Lights/LampLeft.inputs:color").default
+    colour = np.array(written) / max(written)
+    assert np.allclose(colour, [1.0, 0.55, 0.3], atol=0.02), written     # the truth's ACEScg numbers

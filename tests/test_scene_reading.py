@@ -286,3 +286,50 @@ def test_fog_box_follows_the_volume_transform(stage_file):
     medium = read_scene(stage_file(body)).medium
     corner = medium.world_from_box @ np.array([1.0, 1.0, 1.0, 1.0])
     assert np.allclose(corner[:3], (2, 1, -4))
+
+
+LINKED = """
+    def SphereLight "Linked" (prepend apiSchemas = ["ColorSpaceAPI"]) {
+        float inputs:intensity = 50
+        float inputs:radius = 0.01
+        color3f inputs:color = (1, 0.5, 0.25)
+        uniform token colorSpace:name = "lin_ap1_scene"
+        rel collection:lightLink:excludes = </World/Floor>
+        uniform bool collection:shadowLink:includeRoot = 0
+        double3 xformOp:translate = (0, 3, -5)
+        uniform token[] xformOpOrder = ["xformOp:translate"]
+    }"""
+
+# ACEScg (AP1, D60 adapted to D65 as OCIO's built-in config does) to linear Rec.709: the matrix of
+# the ACES documentation (S-2014-004's AP1 with the Bradford CAT), independent of OCIO.
+AP1_TO_REC709 = np.array([[1.70505, -0.62179, -0.08326],
+                          [-0.13026, 1.14080, -0.01055],
+                          [-0.02400, -0.12897, 1.15297]])
+
+
+def test_light_and_shadow_linking_are_warned_about_and_light_colour_spaces_read_through_ocio(stage_file, capsys):
+    """A light whose collection:lightLink or collection:shadowLink says anything but "everything" is
+    read as if it included everything, and every command that renders or fits it says so in one line
+    naming the collection (the default collections, as on the plain light, say nothing). A light's
+    colour authored in ACEScg (UsdColorSpaceAPI colorSpace:name lin_ap1_scene) is read into the
+    rendering space, linear Rec.709, through OCIO."""
+    from usdfog.cli import main
+    stage = stage_file(camera_usda() + LINKED + sphere_light_usda("Plain", (1, 3, -5), 50)
+                       + '\n    def Mesh "Floor" {\n        int[] faceVertexCounts = [4]\n'
+                       '        int[] faceVertexIndices = [0, 1, 2, 3]\n'
+                       '        point3f[] points = [(-5, 0, -9), (5, 0, -9), (5, 0, 1), (-5, 0, 1)]\n    }')
+    scene = read_scene(stage)
+    linked, plain = (next(l for l in scene.lights if l.path.endswith(n)) for n in ("Linked", "Plain"))
+    assert [a.path for a in scene.approximated] == ["/World/Linked.collection:lightLink",
+                                                    "/World/Linked.collection:shadowLink"]
+    assert np.allclose(linked.color, AP1_TO_REC709 @ [1, 0.5, 0.25], atol=2e-3), linked.color
+    assert linked.color_space == "ACEScg" and plain.color_space is None and plain.color == (1, 1, 1)
+    capsys.readouterr()
+    assert main(["render", str(stage), "-o", str(stage.with_suffix(".exr")), "--resolution", "16x12",
+                 "--steps", "4"]) == 0
+    warnings = [l for l in capsys.readouterr().err.splitlines() if "warning" in l]
+    assert warnings == [
+        "usdfog: warning: /World/Linked.collection:lightLink: the light illuminates only what it includes; usdfog "
+        "renders neither light nor shadow linking: as if it included everything",
+        "usdfog: warning: /World/Linked.collection:shadowLink: only what it includes casts the light's shadows; "
+        "usdfog renders neither light nor shadow linking: as if it included everything"]

@@ -176,6 +176,8 @@ def render(
     for skipped in scene.skipped:    # a light or geometry usdfog cannot render: never silently
         if skipped.changes_image:
             _note(f"warning: {skipped.path}: {skipped.reason}; not rendered")
+    for approximated in scene.approximated:
+        _note(f"warning: {approximated.path}: {approximated.reason}")
     width, height = size or cam.default_resolution(scene.camera)
     options = RenderOptions(**({} if steps is None else {"steps": steps}), shadows=shadows, area_samples=area_samples,
                             dome_samples=dome_samples)
@@ -599,6 +601,8 @@ def blender(
     for skipped in scene.skipped:
         if skipped.changes_image:
             _note(f"warning: {skipped.path}: {skipped.reason}; not built")
+    for approximated in scene.approximated:
+        _note(f"warning: {approximated.path}: {approximated.reason}")
     look = shot.scattering_for(scene) if scattering is Scattering.auto else scattering.value
     width, height = size or cam.default_resolution(scene.camera)
     with atomic_path(output) as tmp:

@@ -578,3 +578,16 @@ def display_decode(display_rgb: np.ndarray, view: str | None = None) -> np.ndarr
     pixels = np.ascontiguousarray(display_rgb, dtype=np.float32).copy()
     _processor((config_source(), display()), view, None, True).applyRGB(pixels)
     return pixels
+
+
+def light_colour_space(name: str) -> str | None:
+    """The config's colour space for a USD colour space name (UsdColorSpaceAPI's `colorSpace:name`,
+    such as lin_ap1_scene for ACEScg: the names of OCIO's built-in config, identified in the config
+    in use as scene_linear is); None where the config has none such."""
+    return as_config_space(name)
+
+
+def convert_rgb(rgb, source: str, target: str) -> tuple[float, float, float]:
+    """One linear RGB triple from the config's colour space `source` to `target`."""
+    processor = _config().getProcessor(source, target).getDefaultCPUProcessor()
+    return tuple(float(c) for c in processor.applyRGB([float(c) for c in rgb]))

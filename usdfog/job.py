@@ -300,6 +300,15 @@ def _check_outputs(job: FitJob, inputs: dict[str, str]) -> tuple[pathlib.Path, p
     return out, report
 
 
+def _as_written(written: dict[str, object], scene: "Scene") -> dict[str, object]:
+    """The fit's "prim.attr" -> value as the layer writes them: a light's colour in its own colour
+    space (UsdColorSpaceAPI; the fit's values are in the rendering one), as the stage reads it."""
+    from .images import convert_rgb, scene_linear
+    spaces = {f"{l.path}.inputs:color": l.color_space for l in scene.lights if l.color_space}
+    return {name: convert_rgb(value, scene_linear(), spaces[name]) if name in spaces else value
+            for name, value in written.items()}
+
+
 def _overrides(written: dict[str, object]) -> dict[str, dict[str, object]]:
     """prim path -> {attribute: value} for what the layer writes."""
     out: dict[str, dict[str, object]] = {}
@@ -538,7 +547,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 record.update(usd_write.sequence_provenance([(d.plate.frame, d.summary) for d in done], job.smooth,
                                                             time.perf_counter() - started))
             layer, layer_warnings = usd_write.fit_layer(
-                stage, {d.plate.time: _overrides(d.result.written) for d in done}, record, place)
+                stage, {d.plate.time: _overrides(_as_written(d.result.written, d.scene)) for d in done}, record, place)
             if job.fog_material and first.result.medium is not None:
                 usd_write.add_fog_material(layer, stage, {d.plate.time: d.result.medium for d in done},
                                            first.scene.meters_per_unit, place)
@@ -552,7 +561,8 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                     extra += usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)), out, fitted)
                     outputs.commit()
                 for k, d in enumerate(done):
-                    overridden = usd_write.check_applied(job.into, d.result.written, place, d.plate.time)
+                    overridden = usd_write.check_applied(job.into, _as_written(d.result.written, d.scene), place,
+                                                         d.plate.time)
                     summaries[k] = dataclasses.replace(summaries[k], overridden=tuple(overridden))
             # The layer's and the shot's warnings go with the last frame (the only one, for one fit).
             summaries[-1] = dataclasses.replace(summaries[-1], warnings=summaries[-1].warnings + tuple(extra))
@@ -572,6 +582,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
 def _summary(job: FitJob, stage_path, out, report, problem: Problem, evaluator: Evaluator, result: FitResult,
              seconds: float, polished: PolishResult | None = None, fast: dict | None = None) -> FitSummary:
     warnings = [f"{s.path}: {s.reason}; not in the fit" for s in problem.scene.skipped if s.changes_image]
+    warnings += [f"{s.path}: {s.reason}" for s in problem.scene.approximated]
     warnings += [_held_warning(name, held) for name, held in result.held.items()]
     warnings += [c.note(name) + ": its value and sigma are for that value" for name, c in result.conditional.items()]
     warnings += [f"{name}: the target's noise ({255 * problem.pixel_noise:.2g}/255 per pixel) leaves it uncertain "

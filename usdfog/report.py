@@ -74,6 +74,7 @@ def describe(scene: Scene) -> dict:
         },
         "geometry": {"meshes": len(scene.meshes), "triangles": scene.triangle_count},
         "skipped": [{"path": s.path, "reason": s.reason} for s in scene.skipped],
+        "approximated": [{"path": s.path, "reason": s.reason} for s in scene.approximated],
     }
 
 
@@ -104,4 +105,6 @@ def text(scene: Scene) -> str:
     lines.append(f"geometry  {d['geometry']['meshes']} meshes, {d['geometry']['triangles']} triangles")
     for s in d["skipped"]:
         lines.append(f"skipped   {s['path']}: {s['reason']}")
+    for s in d["approximated"]:
+        lines.append(f"warning   {s['path']}: {s['reason']}")
     return "\n".join(lines)

@@ -79,6 +79,8 @@ class Light:
     lobe: np.ndarray | None = None         # a cell of an area light: its surface's world normal
                                            # (emission falls off as the cosine to it, none behind)
     background: bool = False               # a direction of a dome: seen where view rays meet no geometry
+    color_space: str | None = None         # inputs:color's colour space (UsdColorSpaceAPI) where it is not the
+                                           # rendering one: the config's name; `color` is converted from it
 
     @property
     def local(self) -> bool:
@@ -185,6 +187,7 @@ class Scene:
     meshes: tuple[Mesh, ...]
     medium: Medium | None
     skipped: tuple[Skipped, ...] = ()
+    approximated: tuple[Skipped, ...] = ()   # read, but not as the stage means it (light linking): warned
     meters_per_unit: float = 0.01
     up_axis: str = "Y"
 

@@ -247,6 +247,8 @@ class _Reader:
         self.xforms = UsdGeom.XformCache(time)
         self.checked_xforms: set = set()
         self.skipped: list[Skipped] = []
+        self.approximated: list[Skipped] = []
+        self.colour_spaces = Usd.ColorSpaceHashCache()
         self.cameras, self.lights, self.meshes, self.volumes = [], [], [], []
 
     @property
@@ -346,7 +348,8 @@ class _Reader:
             raise SceneError(f"{self.root}: metersPerUnit must be > 0 (is {_fmt(meters_per_unit)})")
         return Scene(
             source=self.root, time=time, camera=camera, lights=tuple(lights), meshes=tuple(meshes),
-            medium=medium, skipped=tuple(self.skipped), meters_per_unit=meters_per_unit, up_axis=up_axis)
+            medium=medium, skipped=tuple(self.skipped), approximated=tuple(self.approximated),
+            meters_per_unit=meters_per_unit, up_axis=up_axis)
 
     def _traverse(self):
         it = iter(Usd.PrimRange.Stage(self.stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
@@ -524,8 +527,47 @@ class _Reader:
             if self.get(api_s.GetShapingIesFileAttr()):
                 self.skip(prim, "inputs:shaping:ies:file is not supported; the cone and focus are used")
         _float32(world[:3, 3], where, "position")
+        self._links(prim, api)
+        color, color_space = self._light_colour(prim, api, color)
         return Light(path=where, kind=kind, position=world[:3, 3].copy(), axis=axis, intensity=intensity,
-                     exposure=exposure, color=color, temperature_rgb=temperature_rgb, **shape, **shaping)
+                     exposure=exposure, color=color, temperature_rgb=temperature_rgb, color_space=color_space,
+                     **shape, **shaping)
+
+    def _links(self, prim, api):
+        """Light linking and shadow linking are not rendered: a light lights, and every object shadows,
+        everything. A collection that says otherwise (anything authored but includeRoot = true) is
+        warned about, named."""
+        for collection, what in ((api.GetLightLinkCollectionAPI(), "the light illuminates only what it includes"),
+                                 (api.GetShadowLinkCollectionAPI(), "only what it includes casts the light's shadows")):
+            include_root = collection.GetIncludeRootAttr()
+            expression = collection.GetMembershipExpressionAttr()
+            authored = (collection.GetIncludesRel().GetTargets() or collection.GetExcludesRel().GetTargets()
+                        or (include_root.HasAuthoredValue() and not include_root.Get())
+                        or (expression.HasAuthoredValue() and str(expression.Get() or "")))
+            if authored:
+                self.approximated.append(Skipped(
+                    f"{prim.GetPath()}.collection:{collection.GetName()}",
+                    f"{what}; usdfog renders neither light nor shadow linking: as if it included everything",
+                    True))
+
+    def _light_colour(self, prim, api, color) -> tuple[tuple[float, float, float], str | None]:
+        """inputs:color in the rendering colour space: converted through the OCIO config from the
+        colour space UsdColorSpaceAPI gives it (the attribute's, else the nearest ancestor's
+        colorSpace:name), where that is not the rendering one; the config's name of it, or None."""
+        from .. import images
+        attr = api.GetColorAttr()
+        name = str(Usd.ColorSpaceAPI.ComputeColorSpaceName(attr, self.colour_spaces) or "")
+        if not name:
+            return color, None
+        space = images.light_colour_space(name)
+        if space is None:
+            self.approximated.append(Skipped(
+                str(attr.GetPath()), f"its colour space {name!r} (UsdColorSpaceAPI colorSpace:name) is not one "
+                "the OCIO config has; read as linear Rec.709", True))
+            return color, None
+        if space == images.scene_linear():
+            return color, None
+        return images.convert_rgb(color, space, images.scene_linear()), space
 
     def _light_shape(self, prim, kind: str, world: np.ndarray, normalize: bool) -> dict | None:
         """The light's size and geometry_factor (scene.Light), per its kind (module docstring); None
