@@ -171,8 +171,11 @@ find_python() {
 # pip's "Location ... is ignored" lines (missing local indexes of this machine's pip config) are noise.
 filter_pip() { grep -Ev "^WARNING: (Location|Url) .* is ignored" "$1" >&2 || true; }
 
+# ensure_venv [EXTRA]: .venv with usdfog installed editable, with the extra EXTRA ("test": pytest,
+# Playwright, bpy's wheel, 1.2 GB in all) or without one (what `./run.sh example` needs).
 ensure_venv() {
-    local py version log want
+    local extra="${1:-}" spec=. py version log base want have
+    [ -z "$extra" ] || spec=".[$extra]"
     if [ -x "$VENV/bin/python" ] && ! "$VENV/bin/python" -c 'import sys' >/dev/null 2>&1; then
         say "$VENV is broken (its Python is gone); re-creating it"
         rm -rf "$VENV"
@@ -188,17 +191,23 @@ ensure_venv() {
         rm -rf "$VENV"
         "$py" -m venv "$VENV" || die "could not create $VENV with $py"
     fi
-    want="$(sha256sum pyproject.toml | cut -d' ' -f1) $("$VENV/bin/python" -c 'import sys; print(sys.version)' | head -n1)"
-    if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ]; then
-        return 0
+    base="$(sha256sum pyproject.toml | cut -d' ' -f1) $("$VENV/bin/python" -c 'import sys; print(sys.version)' | head -n1)"
+    want="$base [$extra]"
+    if [ -f "$STAMP" ]; then
+        have="$(cat "$STAMP")"
+        # The test extra has everything the plain install has (a stamp without brackets: an older
+        # run.sh's, which always installed it).
+        if [ "$have" = "$want" ] || [ "$have" = "$base [test]" ] || [ "$have" = "$base" ]; then
+            return 0
+        fi
     fi
-    say "installing usdfog and its dependencies into .venv (pip install -e '.[test]')"
+    say "installing usdfog and its dependencies into .venv (pip install -e '$spec')"
     log="$(mktemp)"
     rm -f "$STAMP"
-    if ! "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e ".[test]" </dev/null >"$log" 2>&1; then
+    if ! "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e "$spec" </dev/null >"$log" 2>&1; then
         filter_pip "$log"
         rm -f "$log"
-        die "pip install -e '.[test]' failed"
+        die "pip install -e '$spec' failed"
     fi
     filter_pip "$log"
     rm -f "$log"
@@ -214,9 +223,9 @@ ensure_chromium() {
     [ -x /usr/bin/chromium ] || die "still no /usr/bin/chromium after installing chromium"
 }
 
-setup() {
+setup() {   # setup [EXTRA]
     ensure_mesa
-    ensure_venv
+    ensure_venv "${1:-}"
 }
 
 # --- commands -----------------------------------------------------------------------------------
@@ -236,7 +245,7 @@ case "$command" in
         echo "wrote $ROOT/$OUT/: street_lamps.fogfit.usda (the override layer), fitted.png, report/"
         ;;
     test)
-        setup
+        setup test
         ensure_chromium
         ensure_bpy_libs
         ensure_blender_venv

@@ -1,6 +1,7 @@
 """What a TD expects of a command-line tool: --version, -q and -v, progress in a farm log, and errors
 as JSON objects under --json."""
 
+import dataclasses
 import io
 import json
 import re
@@ -132,3 +133,48 @@ def test_inspect_names_an_area_lights_cells_and_render_takes_other_counts(capsys
         images[cells] = oiio.ImageBuf(str(out_path)).get_pixels(oiio.FLOAT)
     # One cell is a point light at the panel's centre: brighter right under it, dimmer to the sides.
     assert not np.allclose(images[1], images[64], rtol=0.02)
+
+
+def test_help_texts_keep_the_extras_in_their_pip_lines():
+    """Rich markup took `[pathtrace]` for a tag: `fit --help` printed pip install 'usdfog'."""
+    import subprocess
+    import sys
+    env = {**__import__("os").environ, "COLUMNS": "400"}
+    for command, extra in (("fit", "pathtrace"), ("blender", "blender")):
+        done = subprocess.run([sys.executable, "-m", "usdfog", command, "--help"], capture_output=True, text=True,
+                              env=env, timeout=120)
+        assert done.returncode == 0 and f"pip install 'usdfog[{extra}]'" in done.stdout, done.stdout
+
+
+def test_pattern_list_shows_every_setting_and_the_report_labels_its_panels_and_counts_every_evaluation(
+        capsys, tmp_path):
+    """`pattern list` names the objective, the scattering and the lights to fit besides the target;
+    `fit --report`'s contact sheet has a label strip over its three panels, and the convergence curve
+    runs to the evaluations the fit reports (it stopped at the last improvement)."""
+    from usdfog.fit import report
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys)
+    _lamp_patterns(capsys, stage, fog=False)
+    assert run(capsys, "pattern", "settings", stage, "--fit-light", "/World/Lights/LampLeft",
+               "--objective", "rgb")[0] == 0
+    code, out, _ = run(capsys, "pattern", "list", stage)
+    assert code == 0
+    assert "objective rgb  scattering single  alpha 1 beta 1  lights to fit /World/Lights/LampLeft" in out, out
+    assert re.search(r"scene resolution (\d+x\d+|\(default\))", out), out
+    code, out, err = run(capsys, "fit", stage, "--steps", 48, "--json", "--report", tmp_path / "report")
+    assert code == 0, err
+    result = json.loads(out)
+    sheet = oiio.ImageInput.open(str(tmp_path / "report/contact_sheet.png"))
+    pixels = sheet.read_image(oiio.FLOAT)
+    sheet.close()
+    strip = pixels[:report.LABEL_HEIGHT]
+    assert pixels.shape[0] == 80 + report.LABEL_HEIGHT            # the scene image's height and the strip
+    width = pixels.shape[1]
+    thirds = [strip[:, : width // 3], strip[:, width // 3: 2 * width // 3], strip[:, 2 * width // 3:]]
+    assert all((t > 0.5).any() for t in thirds)                    # text over each panel
+    assert (pixels[report.LABEL_HEIGHT:] > 0).any()
+
+    # The issue's case: the last improvement at evaluation 20 of the 23 the fit counts.
+    record = dataclasses.make_dataclass("Record", ["history", "evaluations", "objective"])
+    evals, values = report.curve(record(((1, 4.0), (5, 2.0), (20, 1.0)), 23, 1.0))
+    assert evals == (1, 5, 20, 23) and values == (4.0, 2.0, 1.0, 1.0)
+    assert result["evaluations"] > 0

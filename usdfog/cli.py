@@ -146,8 +146,9 @@ def render(
     aovs: Annotated[bool, typer.Option("--aovs", help="Write a multi-layer .exr: beauty, surface, fog (per light "
                                        "and ambient), transmittance.")] = False,
     area_samples: Annotated[int, typer.Option(min=1, max=MAX_EMITTER_SAMPLES, help="Cells a rect or disk light is "
-                                              "rendered as, each a point emitter with its own shadow map "
-                                              "(benchmarks/results/area_lights.md).")] = AREA_SAMPLES,
+                                              "rendered as (a rect: the nearest grid of near-square cells; "
+                                              "inspect prints the count), each a point emitter with its own "
+                                              "shadow map (benchmarks/results/area_lights.md).")] = AREA_SAMPLES,
     dome_samples: Annotated[int, typer.Option(min=1, max=MAX_EMITTER_SAMPLES, help="Directions a dome light is "
                                               "rendered as, each a distant emitter with its own shadow map.")] = DOME_SAMPLES,
     preview: Annotated[bool, typer.Option("--preview", help="Progressive: write a coarse frame (a ray per "
@@ -334,8 +335,11 @@ def pattern_list(stage: StageArg, layer: LayerOpt = [],
     if settings is None:
         print("no fit settings and no patterns")
         return
-    print(f"target {settings.target or '(none)'}  camera {settings.camera or '(the only one)'}  "
-          f"scene resolution {settings.scene_resolution or '(default)'}  alpha {settings.alpha:g} beta {settings.beta:g}")
+    size = settings.scene_resolution
+    print(f"target {settings.target or '(none)'}  colour space {settings.target_colorspace or '(from the file)'}  "
+          f"camera {settings.camera or '(the only one)'}  scene resolution {f'{size[0]}x{size[1]}' if size else '(default)'}")
+    print(f"objective {settings.objective}  scattering {settings.scattering}  alpha {settings.alpha:g} "
+          f"beta {settings.beta:g}  lights to fit {', '.join(settings.lights) or '(every light the patterns see)'}")
     def xy(point):
         return f"{point[0]:g},{point[1]:g}"
 
@@ -448,7 +452,7 @@ def fit(
                                                     "weighs as this many frames of evidence (default 0: none).")] = None,
     polish: Annotated[Optional[Polish], typer.Option(show_default=False, help="Then refit with a path tracer in "
                                                      "the loop, for renderers that trace multiple scattering: "
-                                                     "pathtrace (Mitsuba 3, pip install 'usdfog[pathtrace]'); "
+                                                     "pathtrace (Mitsuba 3, pip install 'usdfog\\[pathtrace]'); "   # \\[: rich markup
                                                      "writes ambient 0 (default: none).")] = None,
     require_converged: Annotated[bool, typer.Option("--require-converged", help="Exit 7 and write nothing when the "
                                                     "fit does not converge.")] = False,
@@ -585,7 +589,7 @@ def blender(
     samples: Annotated[int, typer.Option(min=1, help="Cycles' samples per pixel (adaptive).")] = BlenderSettings.samples,
 ):
     """Build STAGE as a Blender shot for Cycles: geometry, camera, lights, materials, the fog box with its
-    volume material and the render settings the fit needs (bpy: pip install 'usdfog[blender]')."""
+    volume material and the render settings the fit needs (bpy: pip install 'usdfog\\[blender]')."""
     from . import blender as shot
     from . import camera as cam
     from .images import check_output

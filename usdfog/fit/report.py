@@ -1,4 +1,5 @@
-"""`--report DIR`: a contact sheet (initial | target | fitted, patterns drawn) and the convergence curve."""
+"""`--report DIR`: a contact sheet (initial | target | fitted, patterns drawn, each panel labelled)
+and the convergence curve (the best objective so far, up to the fit's last evaluation)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ from ..images import display_encode
 from ..patterns import sample_points
 
 COLORS = {"glow": (1.0, 0.85, 0.1), "fog": (0.2, 0.9, 1.0), "ray": (1.0, 0.3, 0.9)}
+LABELS = ("initial (the stage)", "target", "fitted")
+LABEL_HEIGHT = 18        # pixels of the strip above the panels that names them
 
 
 def _buf(display: np.ndarray) -> oiio.ImageBuf:
@@ -46,12 +49,23 @@ def contact_sheet(problem, evaluator, result) -> np.ndarray:
     panels[1] = oiio.ImageBufAlgo.resize(panels[1], roi=oiio.ROI(0, width_t, 0, h, 0, 1, 0, 3))
     gap = 8
     sheet_w = initial.shape[1] * 2 + width_t + 2 * gap
-    sheet = oiio.ImageBuf(oiio.ImageSpec(sheet_w, h, 3, oiio.FLOAT))
+    sheet = oiio.ImageBuf(oiio.ImageSpec(sheet_w, h + LABEL_HEIGHT, 3, oiio.FLOAT))
     x = 0
-    for panel in panels:
-        oiio.ImageBufAlgo.paste(sheet, x, 0, 0, 0, panel)
+    for panel, label in zip(panels, LABELS):
+        oiio.ImageBufAlgo.paste(sheet, x, LABEL_HEIGHT, 0, 0, panel)
+        # A strip above the panel, not over it: the image and its patterns stay whole.
+        oiio.ImageBufAlgo.render_text(sheet, x + 2, LABEL_HEIGHT - 5, label, LABEL_HEIGHT - 6, "", (1.0, 1.0, 1.0))
         x += panel.spec().width + gap
     return sheet.get_pixels(oiio.FLOAT)
+
+
+def curve(result) -> tuple[tuple[int, ...], tuple[float, ...]]:
+    """The convergence plot's steps: (evaluations, best objective so far) at each improvement, and
+    the best held to the last evaluation the fit counts (result.evaluations, as `fit` reports it)."""
+    evals, values = zip(*result.history) if result.history else ((0,), (result.objective,))
+    if evals[-1] < result.evaluations:
+        evals, values = (*evals, result.evaluations), (*values, values[-1])
+    return tuple(evals), tuple(values)
 
 
 def write_report(outputs, directory: pathlib.Path, problem, evaluator, result):
@@ -66,11 +80,11 @@ def write_report(outputs, directory: pathlib.Path, problem, evaluator, result):
     out.set_pixels(oiio.ROI(), np.ascontiguousarray(sheet))
     if not out.write(str(outputs.stage(directory / "contact_sheet.png")), "uint8"):
         raise OutputError(f"{directory / 'contact_sheet.png'}: cannot write ({out.geterror()})")
-    evals, values = zip(*result.history) if result.history else ((0,), (result.objective,))
+    evals, values = curve(result)
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
     ax.step(evals, values, where="post")
     ax.set_yscale("log")
-    ax.set_xlabel("evaluations")
+    ax.set_xlabel(f"evaluations ({result.evaluations} in all)")
     ax.set_ylabel("objective O (best so far)")
     ax.set_title("usdfog fit: convergence")
     ax.grid(True, which="both", alpha=0.3)

@@ -307,8 +307,11 @@ def _vt(value):
     return "none" if value is None else value
 
 
-LIGHT_UNITS = ("SphereLight: radiant intensity I = pi r^2 L (L/4 with inputs:normalize), "
-               "L = intensity * 2^exposure * color; DistantLight: illuminance E = L (normalize or angle 0)")
+LIGHT_UNITS = ("L = intensity * 2^exposure * color (in linear Rec.709); SphereLight: radiant intensity "
+               "I = pi r^2 L (L/4 with inputs:normalize); DistantLight: illuminance E = L (normalize or angle 0, "
+               "else pi sin^2(angle/2) L); RectLight, DiskLight, CylinderLight: L times the emitting area A "
+               "(L with inputs:normalize), shared out among point cells of the surface; DomeLight: 4 pi L, "
+               "shared out among directions")
 
 
 def _relative(path, base: pathlib.Path) -> str:
