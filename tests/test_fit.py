@@ -90,7 +90,9 @@ def test_fit_layer_is_a_clean_override(tmp_path, capsys):
                                                                          result["objective"]["final"])
     # Paths relative to the layer, with who made it, where and when, and the medium's units.
     assert info["stage"] == "./street_lamps.usda" and "./street_lamps.usda" in info["sha256"]
-    assert "lightUnits" in info and info["user"] and info["host"] and info["date"].endswith("+00:00")
+    assert info["user"] and info["host"] and info["date"].endswith("+00:00")
+    assert all(kind in info["lightUnits"] for kind in ("SphereLight", "DistantLight", "RectLight", "DiskLight",
+                                                       "CylinderLight", "DomeLight")), info["lightUnits"]
     assert info["mediumUnits"]["usdfog:extinction"] == "per scene unit (metersPerUnit 1: x / 1 per metre)"
 
 
