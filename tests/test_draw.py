@@ -388,11 +388,13 @@ def _ended(processes: list[psutil.Process], timeout: float) -> list[str]:
         time.sleep(0.05)
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGKILL])
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
 def test_the_gl_process_ends_with_the_server_and_never_holds_its_output(tmp_path, signum):
     """`usdfog draw` as a wrapper runs it, its stdout and stderr read to their end: stopped with
-    Ctrl-C, or killed outright in the middle of the first render (SIGKILL: nothing of ours runs),
-    its GL process goes with it (the kernel's parent-death signal) and the pipes close at once."""
+    Ctrl-C or SIGTERM (a farm's or a terminal's end; its one line, no resource tracker's "leaked
+    semaphore" warning), or killed outright in the middle of the first render (SIGKILL: nothing of
+    ours runs), its GL process goes with it (the kernel's parent-death signal) and the pipes close
+    at once."""
     stage, layer = example(tmp_path / "shot")
     draw = subprocess.Popen([sys.executable, "-m", "usdfog", "draw", str(stage), "--layer", str(layer), "--no-browser"],
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -406,13 +408,13 @@ def test_the_gl_process_ends_with_the_server_and_never_holds_its_output(tmp_path
     finally:
         draw.kill()
         draw.wait()
-    assert draw.returncode == (130 if signum == signal.SIGINT else -signal.SIGKILL)
+    assert draw.returncode == {signal.SIGINT: 130, signal.SIGTERM: 143}.get(signum, -signal.SIGKILL)
     assert _ended(children, timeout=30) == []
     left = list(Path(tempfile.gettempdir()).glob(f"usdfog-draw-{draw.pid}-*"))
-    if signum == signal.SIGINT:
+    if signum != signal.SIGKILL:
         # Its one line and nothing else (no resource tracker's warning after it), its directory gone.
-        assert err == (f"usdfog: drawing on {stage} (Save writes {layer}); Ctrl-C to stop\n"
-                       "usdfog: interrupted (SIGINT)\n"), err
+        last = "usdfog: interrupted (SIGINT)" if signum == signal.SIGINT else "usdfog: terminated (SIGTERM)"
+        assert err == f"usdfog: drawing on {stage} (Save writes {layer}); Ctrl-C to stop\n{last}\n", err
         assert left == []
         return
     # Killed outright, it could not remove its temporary directory: the next `usdfog draw` does.

@@ -445,8 +445,11 @@ class FitProgress:
     budget: int              # the step's hard cap on `count` (max_evals, the polish's max_renders)
 
     @property
-    def fraction(self) -> float:
-        """Of the job's budget: an upper bound on the work done (a fit stops where it converges)."""
+    def fraction(self) -> float | None:
+        """Of the job's evaluation budget: an upper bound on the work done (a fit stops where it
+        converges); None in the polish (its renders are of another budget)."""
+        if self.step != "fit":
+            return None
         return (self.frame + min(self.count / self.budget, 1.0)) / self.frames
 
     def text(self) -> str:
