@@ -85,17 +85,21 @@ def test_a_fit_in_a_log_says_how_far_it_is_at_the_promised_interval(capsys, tmp_
 
 
 def test_render_in_a_log_says_how_far_it_is_and_ends_with_its_line(capsys, tmp_path, monkeypatch):
-    """`render` off a terminal: progress lines (percent of the tiles, elapsed) and its final line."""
+    """`render` off a terminal: progress lines (percent of the tiles, elapsed) for a frame of more than
+    one tile (300x240: 2), none for one tile (an error then stays one line), and the final line."""
     from usdfog import progress
     monkeypatch.setattr(progress, "LOG_EVERY", 0.25)
     out_path = tmp_path / "a.exr"
     code, _, err = run(capsys, "render", REPO / "examples/street_lamps/street_lamps.usda", "-o", out_path,
-                       "--resolution", "120x80")
+                       "--resolution", "300x240", "--steps", "8")
     assert code == 0, err
     assert re.search(r"^usdfog: render: (setting up \(shadow maps, the quadrature\)|\d+/\d+ tiles, \d+%), "
                      r"[\d.]+ s elapsed", err, re.M), err
     assert (np.diff(_elapsed(err, "render")) >= 0.25 - 0.11).all(), err   # (printed to 0.1 s)
-    assert re.search(rf"^usdfog: wrote {re.escape(str(out_path))} \(120x80 at time Default, .* s\)$", err, re.M), err
+    assert re.search(rf"^usdfog: wrote {re.escape(str(out_path))} \(300x240 at time Default, .* s\)$", err, re.M), err
+    code, _, err = run(capsys, "render", REPO / "examples/street_lamps/street_lamps.usda", "-o", out_path,
+                       "--resolution", "120x80", "--steps", "8")
+    assert code == 0 and "usdfog: render: " not in err and err.startswith("usdfog: wrote "), err
     code, _, err = run(capsys, "-q", "render", REPO / "examples/street_lamps/street_lamps.usda", "-o", out_path,
                        "--resolution", "60x40")
     assert code == 0 and err == ""

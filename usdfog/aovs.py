@@ -118,14 +118,16 @@ def write_aovs(path: str | os.PathLike, parts: FrameParts, scene: Scene, stats: 
 class Progress:
     """The render's progress on `stream`: on a terminal a one-line bar (tiles done, time left), shown
     once the render has run for PROGRESS_AFTER seconds and erased when done; in a log (no terminal)
-    a line every `every` seconds (default progress.LOG_EVERY; progress.Progress: percent of the tiles, elapsed, time left).
-    `close()` when the render has ended, however it ended."""
+    a line every `every` seconds (default progress.LOG_EVERY; progress.Progress: percent of the tiles, elapsed, time left),
+    with `log` (the CLI: frames of more than one tile; a small frame that fails keeps its one error
+    line). `close()` when the render has ended, however it ended."""
 
-    def __init__(self, stream: TextIO | None = None, after: float = PROGRESS_AFTER, every: float | None = None):
+    def __init__(self, stream: TextIO | None = None, after: float = PROGRESS_AFTER, every: float | None = None,
+                 log: bool = True):
         self.stream = sys.stderr if stream is None else stream
         self.after, self.started, self.shown = after, time.perf_counter(), False
         self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.log = None if self.enabled else LogProgress("render", stream=self.stream, every=every)
+        self.log = None if self.enabled or not log else LogProgress("render", stream=self.stream, every=every)
         if self.log is not None:
             self.log.update("setting up (shadow maps, the quadrature)")
 

@@ -159,7 +159,7 @@ def render(
     from . import aovs as frames
     from . import camera as cam
     from .images import check_output, write_image
-    from .render import Renderer
+    from .render import TILE_PIXELS, Renderer
     from .usd.read import read_scene
 
     size = _resolution(resolution, "--resolution")
@@ -191,7 +191,7 @@ def render(
                 _note(f"wrote the {frame.level} frame to {output} after {frame.seconds:.2f} s"
                       + (f" ({frame.stats.describe()})" if frame.stats is not None else ""))
         return
-    progress = frames.Progress() if _Verbosity.level >= 0 else None
+    progress = frames.Progress(log=width * height > TILE_PIXELS) if _Verbosity.level >= 0 else None
     try:
         with Renderer(scene, width, height, options) as renderer:
             result = frames.render_frame(renderer, steps=steps, tolerance=tolerance, aovs=aovs, progress=progress)
