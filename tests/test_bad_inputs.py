@@ -1222,7 +1222,9 @@ def test_a_stage_whose_name_is_not_utf8_renders(case_dir, capfd):
     stage = case_dir / LATIN1
     for name, out in ((LATIN1, "latin1.png"), ("stage.usda", "utf8.png")):
         assert main(["render", str(case_dir / name), "-o", str(case_dir / out), *FAST]) == 0
-    assert capfd.readouterr() == ("", "")
+    out, err = capfd.readouterr()     # render's final line, in a log too, and nothing else
+    assert out == "" and [l.split(" (")[0] for l in err.splitlines()] == [
+        f"usdfog: wrote {case_dir / 'latin1.png'}", f"usdfog: wrote {case_dir / 'utf8.png'}"], err
     assert np.array_equal(_pixels(case_dir / "latin1.png"), _pixels(case_dir / "utf8.png"))
     assert main(["inspect", str(stage)]) == 0
     assert capfd.readouterr().out.splitlines()[0].startswith(f"stage     {case_dir}/st\\udcffage.usda  at time")
@@ -1253,7 +1255,10 @@ def test_render_steps_beyond_one_dispatch(case_dir, capfd):
     files(case_dir, {"shot.usda": shot()})
     assert main(["render", str(case_dir / "shot.usda"), "-o", str(case_dir / "big.jpg"), "--resolution", "3000x2000",
                  "--steps", "1"]) == 0
-    assert capfd.readouterr() == ("", "")
+    out, err = capfd.readouterr()     # progress lines in a log (however many its time makes), then the final one
+    *progress, last = err.splitlines()
+    assert out == "" and last.startswith(f"usdfog: wrote {case_dir / 'big.jpg'} (3000x2000 at time Default, "), err
+    assert all(line.startswith("usdfog: render: ") for line in progress), err
     assert _pixels(case_dir / "big.jpg").shape == (2000, 3000, 3)
 
 
