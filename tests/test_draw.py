@@ -395,11 +395,13 @@ def _ended(processes: list[psutil.Process], timeout: float) -> list[str]:
         time.sleep(0.05)
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGKILL])
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
 def test_the_gl_process_ends_with_the_server_and_never_holds_its_output(tmp_path, signum):
     """`usdfog draw` as a wrapper runs it, its stdout and stderr read to their end: stopped with
-    Ctrl-C, or killed outright in the middle of the first render (SIGKILL: nothing of ours runs),
-    its GL process goes with it (the kernel's parent-death signal) and the pipes close at once."""
+    Ctrl-C or SIGTERM (a farm's or a terminal's end; its one line, no resource tracker's "leaked
+    semaphore" warning), or killed outright in the middle of the first render (SIGKILL: nothing of
+    ours runs), its GL process goes with it (the kernel's parent-death signal) and the pipes close
+    at once."""
     stage, layer = example(tmp_path / "shot")
     draw = subprocess.Popen([sys.executable, "-m", "usdfog", "draw", str(stage), "--layer", str(layer), "--no-browser"],
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -413,13 +415,13 @@ def test_the_gl_process_ends_with_the_server_and_never_holds_its_output(tmp_path
     finally:
         draw.kill()
         draw.wait()
-    assert draw.returncode == (130 if signum == signal.SIGINT else -signal.SIGKILL)
+    assert draw.returncode == {signal.SIGINT: 130, signal.SIGTERM: 143}.get(signum, -signal.SIGKILL)
     assert _ended(children, timeout=30) == []
     left = list(Path(tempfile.gettempdir()).glob(f"usdfog-draw-{draw.pid}-*"))
-    if signum == signal.SIGINT:
+    if signum != signal.SIGKILL:
         # Its one line and nothing else (no resource tracker's warning after it), its directory gone.
-        assert err == (f"usdfog: drawing on {stage} (Save writes {layer}); Ctrl-C to stop\n"
-                       "usdfog: interrupted (SIGINT)\n"), err
+        last = "usdfog: interrupted (SIGINT)" if signum == signal.SIGINT else "usdfog: terminated (SIGTERM)"
+        assert err == f"usdfog: drawing on {stage} (Save writes {layer}); Ctrl-C to stop\n{last}\n", err
         assert left == []
         return
     # Killed outright, it could not remove its temporary directory: the next `usdfog draw` does.
@@ -435,6 +437,43 @@ def test_the_gl_process_ends_with_the_server_and_never_holds_its_output(tmp_path
         again.kill()
         again.wait()
 
+
+
+def test_the_patterns_of_the_default_sidecar_can_be_edited_and_deleted(tmp_path, capsys):
+    """`usdfog draw STAGE` without --layer saves to the stage's sidecar: the patterns already in it
+    (`pattern add`'s) are the page's own, not locked, and PUT and DELETE on them work; Save writes
+    the sidecar alone (the stage's file byte-identical)."""
+    directory = tmp_path / "shot"
+    directory.mkdir()
+    for name in ("street_lamps.usda", "look.usda", "target.jpg"):
+        shutil.copy(EXAMPLE / name, directory / name)
+    stage = directory / "street_lamps.usda"
+    sidecar = directory / "street_lamps.patterns.usda"
+    assert cli(["pattern", "settings", str(stage), "--scene-resolution", "120x80",
+                "--target-image", str(directory / "target.jpg")]) == 0
+    for name, scene in (("f1", "10,70:60,40"), ("f2", "20,70:70,40")):
+        assert cli(["pattern", "add", str(stage), "fog", "--scene", scene, "--target", "50,350:300,200",
+                    "--name", name]) == 0
+    before = stage.read_bytes()
+    server = Server(stage, sidecar, tmp_path / "server.log")      # the layer `usdfog draw STAGE` saves to
+    try:
+        state = server.request("GET", "/api/state")[1]
+        assert state["writes"] == str(sidecar.resolve())
+        assert {p["name"]: p["locked"] for p in state["patterns"]} == {"f1": False, "f2": False}
+        edited = {"kind": "fog", "scene": [[12, 72], [62, 42]], "target": [[50, 350], [300, 200]]}
+        status, body = server.request("PUT", "/api/patterns/f1", edited)
+        assert status == 200 and body["name"] == "f1" and body["scene"] == edited["scene"], body
+        status, body = server.request("DELETE", "/api/patterns/f2")
+        assert (status, body) == (200, {"deleted": "/UsdFogFit/f2"})
+        status, body = server.request("POST", "/api/save")
+        assert status == 200, body
+    finally:
+        server.close()
+    capsys.readouterr()
+    assert cli(["pattern", "list", str(stage), "--json"]) == 0
+    patterns = json.loads(capsys.readouterr().out)["patterns"]
+    assert [(p["path"], p["scene_start"], p["scene_end"]) for p in patterns] == [("/UsdFogFit/f1", [12, 72], [62, 42])]
+    assert stage.read_bytes() == before
 
 
 # -- limits, bodies that cannot be taken, and the session left whole -----------------------------------

@@ -33,13 +33,13 @@ import time
 from typing import Callable, TextIO
 
 import numpy as np
-import OpenEXR
 
 from . import __version__
 from . import camera as cam
 from .errors import OutputError, RenderError
-from .outputs import atomic_path
+from .images import write_exr_layers
 from .paths import printable
+from .progress import Progress as LogProgress
 from .render import DEFAULT_TOLERANCE, FrameParts, FrameStats, Renderer
 from .scene import Scene
 
@@ -106,29 +106,35 @@ def metadata(scene: Scene, stats: FrameStats | None, steps: int | None, width: i
 
 def write_aovs(path: str | os.PathLike, parts: FrameParts, scene: Scene, stats: FrameStats | None,
                steps: int | None = None) -> pathlib.Path:
-    """The multi-layer OpenEXR of the module's table, atomically."""
+    """The multi-layer OpenEXR of the module's table, atomically, with the beauty EXR's header (the
+    same camera matrices, chromaticities and colour space: images.write_exr_layers)."""
     path = pathlib.Path(path)
     if path.suffix.lower() != ".exr":
         raise OutputError(f"{path}: --aovs writes OpenEXR (.exr), not {path.suffix or '(none)'}")
     height, width = parts.beauty.shape[:2]
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    header.update(metadata(scene, stats, steps, width, height))
-    with atomic_path(path) as tmp:
-        with OpenEXR.File(header, aov_channels(parts, scene)) as exr:
-            exr.write(tmp)
-    return path
+    return write_exr_layers(path, aov_channels(parts, scene), metadata(scene, stats, steps, width, height))
 
 
 class Progress:
-    """A one-line progress bar on `stream` (tiles done, time left), shown only on a terminal and
-    only once the render has run for PROGRESS_AFTER seconds; erased when done."""
+    """The render's progress on `stream`: on a terminal a one-line bar (tiles done, time left), shown
+    once the render has run for PROGRESS_AFTER seconds and erased when done; in a log (no terminal)
+    a line every `every` seconds (default progress.LOG_EVERY; progress.Progress: percent of the tiles, elapsed, time left),
+    with `log` (the CLI: frames of more than one tile; a small frame that fails keeps its one error
+    line). `close()` when the render has ended, however it ended."""
 
-    def __init__(self, stream: TextIO | None = None, after: float = PROGRESS_AFTER):
+    def __init__(self, stream: TextIO | None = None, after: float = PROGRESS_AFTER, every: float | None = None,
+                 log: bool = True):
         self.stream = sys.stderr if stream is None else stream
         self.after, self.started, self.shown = after, time.perf_counter(), False
         self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.log = None if self.enabled or not log else LogProgress("render", stream=self.stream, every=every)
+        if self.log is not None:
+            self.log.update("setting up (shadow maps, the quadrature)")
 
     def __call__(self, done: int, total: int):
+        if self.log is not None:
+            self.log.update(f"{done}/{total} tiles", done / total)
+            return
         elapsed = time.perf_counter() - self.started
         if not self.enabled or elapsed < self.after or done >= total:
             if self.shown and done >= total:
@@ -140,6 +146,10 @@ class Progress:
         self.stream.write(f"\rusdfog: rendering [{bar:30s}] {done}/{total} tiles, {left:.0f} s left\033[K")
         self.stream.flush()
         self.shown = True
+
+    def close(self):
+        if self.log is not None:
+            self.log.close()
 
 
 @dataclasses.dataclass(frozen=True)

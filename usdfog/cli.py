@@ -149,8 +149,9 @@ def render(
     aovs: Annotated[bool, typer.Option("--aovs", help="Write a multi-layer .exr: beauty, surface, fog (per light "
                                        "and ambient), transmittance.")] = False,
     area_samples: Annotated[int, typer.Option(min=1, max=MAX_EMITTER_SAMPLES, help="Cells a rect or disk light is "
-                                              "rendered as, each a point emitter with its own shadow map "
-                                              "(benchmarks/results/area_lights.md).")] = AREA_SAMPLES,
+                                              "rendered as (a rect: the nearest grid of near-square cells; "
+                                              "inspect prints the count), each a point emitter with its own "
+                                              "shadow map (benchmarks/results/area_lights.md).")] = AREA_SAMPLES,
     dome_samples: Annotated[int, typer.Option(min=1, max=MAX_EMITTER_SAMPLES, help="Directions a dome light is "
                                               "rendered as, each a distant emitter with its own shadow map.")] = DOME_SAMPLES,
     preview: Annotated[bool, typer.Option("--preview", help="Progressive: write a coarse frame (a ray per "
@@ -161,7 +162,7 @@ def render(
     from . import aovs as frames
     from . import camera as cam
     from .images import check_output, write_image
-    from .render import Renderer
+    from .render import TILE_PIXELS, Renderer
     from .usd.read import read_scene
 
     size = _resolution(resolution, "--resolution")
@@ -179,6 +180,8 @@ def render(
     for skipped in scene.skipped:    # a light or geometry usdfog cannot render: never silently
         if skipped.changes_image:
             _note(f"warning: {skipped.path}: {skipped.reason}; not rendered")
+    for approximated in scene.approximated:
+        _note(f"warning: {approximated.path}: {approximated.reason}")
     width, height = size or cam.default_resolution(scene.camera)
     options = RenderOptions(**({} if steps is None else {"steps": steps}), shadows=shadows, area_samples=area_samples,
                             dome_samples=dome_samples)
@@ -191,16 +194,19 @@ def render(
                 _note(f"wrote the {frame.level} frame to {output} after {frame.seconds:.2f} s"
                       + (f" ({frame.stats.describe()})" if frame.stats is not None else ""))
         return
-    with Renderer(scene, width, height, options) as renderer:
-        result = frames.render_frame(renderer, steps=steps, tolerance=tolerance, aovs=aovs,
-                                     progress=frames.Progress() if _Verbosity.level >= 0 else None)
+    progress = frames.Progress(log=width * height > TILE_PIXELS) if _Verbosity.level >= 0 else None
+    try:
+        with Renderer(scene, width, height, options) as renderer:
+            result = frames.render_frame(renderer, steps=steps, tolerance=tolerance, aovs=aovs, progress=progress)
+    finally:
+        if progress is not None:
+            progress.close()
     if aovs:
         frames.write_aovs(output, result.parts, scene, result.stats)
     else:
         write_image(output, result.image, view=view, metadata=frames.metadata(scene, result.stats, steps, width, height)
                     if output.suffix.lower() == ".exr" else None)
-    if sys.stderr.isatty():
-        _note(frames.summary(output, width, height, result, time.perf_counter() - started, scene.time))
+    _note(frames.summary(output, width, height, result, time.perf_counter() - started, scene.time))   # in a log too
 
 
 @app.command()
@@ -356,8 +362,11 @@ def pattern_list(stage: StageArg, layer: LayerOpt = [],
     if settings is None:
         print("no fit settings and no patterns")
         return
-    print(f"target {settings.target or '(none)'}  camera {settings.camera or '(the only one)'}  "
-          f"scene resolution {settings.scene_resolution or '(default)'}  alpha {settings.alpha:g} beta {settings.beta:g}")
+    size = settings.scene_resolution
+    print(f"target {settings.target or '(none)'}  colour space {settings.target_colorspace or '(from the file)'}  "
+          f"camera {settings.camera or '(the only one)'}  scene resolution {f'{size[0]}x{size[1]}' if size else '(default)'}")
+    print(f"objective {settings.objective}  scattering {settings.scattering}  alpha {settings.alpha:g} "
+          f"beta {settings.beta:g}  lights to fit {', '.join(settings.lights) or '(every light the patterns see)'}")
     def xy(point):
         return f"{point[0]:g},{point[1]:g}"
 
@@ -470,7 +479,7 @@ def fit(
                                                     "weighs as this many frames of evidence (default 0: none).")] = None,
     polish: Annotated[Optional[Polish], typer.Option(show_default=False, help="Then refit with a path tracer in "
                                                      "the loop, for renderers that trace multiple scattering: "
-                                                     "pathtrace (Mitsuba 3, pip install 'usdfog[pathtrace]'); "
+                                                     "pathtrace (Mitsuba 3, pip install 'usdfog\\[pathtrace]'); "   # \\[: rich markup
                                                      "writes ambient 0 (default: none).")] = None,
     require_converged: Annotated[bool, typer.Option("--require-converged", help="Exit 7 and write nothing when the "
                                                     "fit does not converge.")] = False,
@@ -499,7 +508,7 @@ def fit(
 
     progress = Progress("fit", quiet=_Verbosity.level < 0)
     try:
-        summary = run_fit(job, progress=lambda n, f: progress.update(f"{n} evaluations, objective {f:.6g}"))
+        summary = run_fit(job, progress=lambda step: progress.update(step.text(), step.fraction, bound=True))
     finally:
         progress.close()
     for warning in summary.warnings:
@@ -550,6 +559,8 @@ def batch(
     resume: Annotated[bool, typer.Option("--resume", help="Skip shots whose layer exists and was made from the "
                                          "inputs as they are now.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print a JSON line per shot and one with the summary.")] = False,
+    strict: Annotated[bool, typer.Option("--strict", help="A shot whose --into shot's own opinions win over fitted "
+                                         "values fails (exit code 5 in its line; its layer is written).")] = False,
 ):
     """Fit every shot of MANIFEST on Dask: a result per shot as it finishes, then a summary (a shot without
     a time field is read as fit reads it)."""
@@ -559,9 +570,11 @@ def batch(
     from .errors import ShotsFailed
     from .progress import Progress
 
-    options = BatchOptions(workers=workers, scheduler=scheduler, results=results, resume=resume,
-                           logs={-1: logging.ERROR, 0: logging.WARNING}.get(_Verbosity.level, logging.INFO))
-    progress = Progress("batch", quiet=_Verbosity.level < 0 or not sys.stderr.isatty())
+    options = BatchOptions(workers=workers, scheduler=scheduler, results=results, resume=resume, strict=strict,
+                           # Dask's own warnings (a nanny's "restarting", "still alive after") are its business:
+                           # only with -v; a worker lost is in the shot's line.
+                           logs={-1: logging.ERROR, 0: logging.ERROR}.get(_Verbosity.level, logging.INFO))
+    progress = Progress("batch", quiet=_Verbosity.level < 0)     # a live line on a terminal, a line every 5 s in a log
     try:
         tally = run_batch(manifest, options, emit=lambda r: print(json.dumps(r) if as_json else shot_line(r), flush=True),
                           progress=progress.update)
@@ -605,7 +618,7 @@ def blender(
     samples: Annotated[int, typer.Option(min=1, help="Cycles' samples per pixel (adaptive).")] = BlenderSettings.samples,
 ):
     """Build STAGE as a Blender shot for Cycles: geometry, camera, lights, materials, the fog box with its
-    volume material and the render settings the fit needs (bpy: pip install 'usdfog[blender]')."""
+    volume material and the render settings the fit needs (bpy: pip install 'usdfog\\[blender]')."""
     from . import blender as shot
     from . import camera as cam
     from .images import check_output
@@ -621,6 +634,8 @@ def blender(
     for skipped in scene.skipped:
         if skipped.changes_image:
             _note(f"warning: {skipped.path}: {skipped.reason}; not built")
+    for approximated in scene.approximated:
+        _note(f"warning: {approximated.path}: {approximated.reason}")
     look = shot.scattering_for(scene) if scattering is Scattering.auto else scattering.value
     width, height = size or cam.default_resolution(scene.camera)
     with atomic_path(output) as tmp:

@@ -223,6 +223,7 @@ class FitSummary:
     conditional: dict[str, Conditional] = dataclasses.field(default_factory=dict)
                                                # determined values that hold only given held ones
     misfit: tuple[float, float] = (0.0, math.inf)   # chi-square per degree of freedom, and its limit
+    overridden: tuple[str, ...] = ()           # the --into shot's "prim.attr" whose own opinions win over the fit
 
     @property
     def converged(self) -> bool:
@@ -253,6 +254,7 @@ class FitSummary:
             "into": None if self.into is None else str(self.into),
             "report": None if self.report is None else str(self.report),
             "polish": self.polish_json(),
+            "overridden": list(self.overridden),
             "warnings": list(self.warnings),
         }
 
@@ -297,6 +299,15 @@ def _check_outputs(job: FitJob, inputs: dict[str, str]) -> tuple[pathlib.Path, p
         except OutputError:
             raise OutputError(f"--report {report}: not writable") from None
     return out, report
+
+
+def _as_written(written: dict[str, object], scene: "Scene") -> dict[str, object]:
+    """The fit's "prim.attr" -> value as the layer writes them: a light's colour in its own colour
+    space (UsdColorSpaceAPI; the fit's values are in the rendering one), as the stage reads it."""
+    from .images import convert_rgb, scene_linear
+    spaces = {f"{l.path}.inputs:color": l.color_space for l in scene.lights if l.color_space}
+    return {name: convert_rgb(value, scene_linear(), spaces[name]) if name in spaces else value
+            for name, value in written.items()}
 
 
 def _overrides(written: dict[str, object]) -> dict[str, dict[str, object]]:
@@ -370,6 +381,11 @@ class SequenceSummary:
     def evaluations(self) -> int:
         return sum(s.evaluations for _, s in self.frames)
 
+    @property
+    def overridden(self) -> tuple[str, ...]:
+        """The --into shot's attributes whose own opinions win over the fit, at any frame."""
+        return tuple(dict.fromkeys(a for _, s in self.frames for a in s.overridden))
+
     def to_json(self) -> dict:
         shared = ("output", "into", "report")
         return {"output": None if self.output is None else str(self.output), "status": self.status,
@@ -377,7 +393,7 @@ class SequenceSummary:
                 "smooth": self.smooth, "into": None if self.into is None else str(self.into),
                 "frames": [{"frame": f, **{k: v for k, v in s.to_json().items() if k not in shared}}
                            for f, s in self.frames],
-                "warnings": list(self.warnings)}
+                "overridden": list(self.overridden), "warnings": list(self.warnings)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -419,8 +435,45 @@ def _prior(job: FitJob, previous: FitResult | None) -> Prior | None:
                  previous.residual_noise)
 
 
+@dataclasses.dataclass(frozen=True)
+class FitProgress:
+    """Where a fit is, as run_fit's `progress` sees it after every trial (and every polish render)."""
+    step: str                # "fit" or "polish"
+    count: int               # trials (fit) or path-traced renders (polish) of this frame so far
+    objective: float         # the best objective of this frame so far (inf before the first)
+    frame: int               # 0-based index of the frame
+    frames: int              # frames of the job (1 for a single fit)
+    budget: int              # the step's hard cap on `count` (max_evals, the polish's max_renders)
+
+    @property
+    def fraction(self) -> float | None:
+        """Of the job's evaluation budget: an upper bound on the work done (a fit stops where it
+        converges); None in the polish (its renders are of another budget)."""
+        if self.step != "fit":
+            return None
+        return (self.frame + min(self.count / self.budget, 1.0)) / self.frames
+
+    def text(self) -> str:
+        where = f"frame {self.frame + 1} of {self.frames}, " if self.frames > 1 else ""
+        what = "evaluations" if self.step == "fit" else "path-traced renders (polish)"
+        return f"{where}{self.count} {what} (budget {self.budget}), objective {self.objective:.6g}"
+
+
+def _progress(progress, index: int, frames: int, job: FitJob):
+    """The fit's and the polish's callbacks for frame `index` of `frames`, each calling
+    `progress(FitProgress)` and passing on what it returns (False stops the fit)."""
+    if progress is None:
+        return None, None
+    budgets = {"fit": job.options.max_evals, "polish": job.polish_options.max_renders}
+
+    def callback(step: str):
+        return lambda n, f: progress(FitProgress(step, int(n), float(f), index, frames, budgets[step]))
+
+    return callback("fit"), callback("polish")
+
+
 def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
-    """Read, fit, write. `progress(n, objective)` sees each improvement. Every file the stage
+    """Read, fit, write. `progress(FitProgress)` sees every trial and polish render. Every file the stage
     composes, the targets, and the `--into` shot with what it composes are inputs: never written,
     hashed before and checked after. Every output is checked before the fit and written after it,
     all together (outputs.Outputs). A sequence (`job.frames`) fits frame after frame, each from the
@@ -466,7 +519,8 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
     evaluator = None
     with Outputs() as outputs:
         try:
-            for plate in plates:
+            for index, plate in enumerate(plates):
+                fitting, polishing = _progress(progress, index, len(plates), job)
                 frame_started = time.perf_counter()     # a frame's time: its reading and set-up too
                 scene = usd_read.read_stage(stage, camera=settings.camera, time=plate.time)
                 target = read_target(plate.path, job.target_colorspace or settings.target_colorspace)
@@ -476,7 +530,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                         evaluator.close()
                     evaluator = Evaluator(problem, job.trials)
                 previous = done[-1].result if done else None
-                result = fit(problem, evaluator, job.options, callback=progress,
+                result = fit(problem, evaluator, job.options, callback=fitting,
                              warm=previous.parameters if previous else None, prior=_prior(job, previous))
                 if report is not None and not done:     # the fast fit's (its renders are usdfog's)
                     from .fit.report import write_report
@@ -484,7 +538,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 polished = fast = None
                 if job.polish is not None:
                     polished, fast = polish(problem, result.parameters, result.held, job.polish_options,
-                                            callback=progress), result.x
+                                            callback=polishing), result.x
                     polished = judge(result, polished)
                     if polished.kept == "polish":
                         result = apply(problem, result, polished)
@@ -505,7 +559,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 record.update(usd_write.sequence_provenance([(d.plate.frame, d.summary) for d in done], job.smooth,
                                                             time.perf_counter() - started))
             layer, layer_warnings = usd_write.fit_layer(
-                stage, {d.plate.time: _overrides(d.result.written) for d in done}, record, place)
+                stage, {d.plate.time: _overrides(_as_written(d.result.written, d.scene)) for d in done}, record, place)
             if job.fog_material and first.result.medium is not None:
                 usd_write.add_fog_material(layer, stage, {d.plate.time: d.result.medium for d in done},
                                            first.scene.meters_per_unit, place)
@@ -519,8 +573,10 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                     extra += usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)), out, fitted,
                                                        stage.GetRootLayer().realPath)
                     outputs.commit()
-                for d in done:
-                    usd_write.check_applied(job.into, d.result.written, place, d.plate.time)
+                for k, d in enumerate(done):
+                    overridden = usd_write.check_applied(job.into, _as_written(d.result.written, d.scene), place,
+                                                         d.plate.time)
+                    summaries[k] = dataclasses.replace(summaries[k], overridden=tuple(overridden))
             # The layer's and the shot's warnings go with the last frame (the only one, for one fit).
             summaries[-1] = dataclasses.replace(summaries[-1], warnings=summaries[-1].warnings + tuple(extra))
     for real, digest in hashes.items():
@@ -539,6 +595,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
 def _summary(job: FitJob, stage_path, out, report, problem: Problem, evaluator: Evaluator, result: FitResult,
              seconds: float, polished: PolishResult | None = None, fast: dict | None = None) -> FitSummary:
     warnings = [f"{s.path}: {s.reason}; not in the fit" for s in problem.scene.skipped if s.changes_image]
+    warnings += [f"{s.path}: {s.reason}" for s in problem.scene.approximated]
     warnings += [_held_warning(name, held) for name, held in result.held.items()]
     warnings += [c.note(name) + ": its value and sigma are for that value" for name, c in result.conditional.items()]
     warnings += [f"{name}: the target's noise ({255 * problem.pixel_noise:.2g}/255 per pixel) leaves it uncertain "

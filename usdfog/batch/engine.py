@@ -12,7 +12,8 @@ worker`s; see pipeline/README.md). Each worker is one process with one thread an
 | scheduler | None            | address of an existing cluster's scheduler, e.g. tcp://farm01:8786 |
 | results   | None            | results file: a JSON line per shot appended as each finishes (results.ResultsFile) |
 | resume    | False           | skip shots whose layer is up to date with their inputs (resume.py) |
-| logs      | logging.WARNING | level of Dask's own log messages (distributed's logger) |
+| strict    | False           | a shot whose `into` shot's own opinions win over fitted values fails (exit code 5 in its line) |
+| logs      | logging.ERROR   | level of Dask's own log messages (distributed's logger; `batch -v`: INFO) |
 
 Retries: a shot whose worker dies under it (killed, out of memory) runs again on another worker, up
 to ALLOWED_FAILURES deaths; after that it is reported with exit code 137. On a LocalCluster usdfog
@@ -38,7 +39,7 @@ from distributed import Client, KilledWorker, as_completed
 from distributed.comm import get_address_host_port
 
 from .. import images
-from ..errors import ClusterError, UsageError, UsdFogError
+from ..errors import ClusterError, OutputError, UsageError, UsdFogError
 from ..limits import CONNECT_TIMEOUT, MAX_WORKERS
 from .local import ALLOWED_FAILURES, CONFIG, local_cluster, one_line as _one_line, sealed
 from .manifest import Shot, read_manifest
@@ -57,7 +58,8 @@ class BatchOptions:
     scheduler: str | None = None
     results: pathlib.Path | None = None
     resume: bool = False
-    logs: int = logging.WARNING
+    logs: int = logging.ERROR
+    strict: bool = False
 
     def __post_init__(self):
         if self.workers is not None and self.scheduler is not None:
@@ -86,7 +88,7 @@ def cpu_count() -> int:
 
 @contextlib.contextmanager
 def connect(scheduler: str | None = None, workers: int | None = None,
-            logs: int = logging.WARNING) -> Iterator[Client]:
+            logs: int = logging.ERROR) -> Iterator[Client]:
     """A client of the cluster at `scheduler`, or of a LocalCluster of `workers` processes (default: the
     CPU count) made for the batch and ended after it (local.local_cluster: every process of it ended
     and reaped, whatever ends the block); every worker has its GL context."""
@@ -188,10 +190,20 @@ def stream(client: Client, shots: list[Shot], resume: bool = False) -> Iterator[
             client.cancel(list(futures))
 
 
+def strict(result: dict) -> dict:
+    """`batch --strict`: a shot whose --into shot keeps its own opinions over fitted values is a
+    failure (exit code 5: the output does not show the fit), naming them; its layer stays written."""
+    if "error" in result or not result.get("overridden"):
+        return result
+    return {**result, "exit_code": OutputError.exit_code,
+            "error": (f"--into {result['into']}: its own opinion on {', '.join(result['overridden'])} wins over the "
+                      f"fitted value (--strict; the layer {result['output']} is written)")}
+
+
 def run_batch(manifest, options: BatchOptions = BatchOptions(), emit: Callable[[dict], None] = lambda r: None,
-              progress: Callable[[str], None] | None = None) -> Tally:
+              progress: Callable[[str, float], None] | None = None) -> Tally:
     """Fit every shot of `manifest`: each result goes to `emit` (and the results file) as it finishes,
-    `progress` sees the progress line; returns the tally. The manifest is checked whole first: a bad
+    `progress(line, fraction)` sees the progress line and the fraction of the shots finished; returns the tally. The manifest is checked whole first: a bad
     one raises ManifestError before any cluster starts."""
     tally_started = time.monotonic()
     shots = read_manifest(manifest, options.results)
@@ -201,12 +213,14 @@ def run_batch(manifest, options: BatchOptions = BatchOptions(), emit: Callable[[
         tally = Tally(len(shots), started=tally_started, ready=time.monotonic())
         link = dashboard(client)
         if progress is not None:
-            progress(tally.progress(link))
+            progress(tally.progress(link), tally.finished / tally.shots)
         for result in stack.enter_context(contextlib.closing(stream(client, shots, options.resume))):
+            if options.strict:
+                result = strict(result)
             tally.add(result)
             if results is not None:
                 results.write(result)
             emit(result)
             if progress is not None:
-                progress(tally.progress(link))
+                progress(tally.progress(link), tally.finished / tally.shots)
     return tally
