@@ -146,8 +146,10 @@ class Untouched:
     """Snapshots the stage's bytes and the output directory's listing; `check()` asserts that the
     failed command changed neither and wrote no output file."""
 
-    def __init__(self, stage: Path, output: Path | None):
-        self.stage, self.output = stage, output
+    def __init__(self, stage: Path, output: Path | None, volatile: bool = False):
+        # volatile: a directory whose entries others change (/proc lists every process): only entries
+        # named after the output (the file itself, temporary siblings) are compared.
+        self.stage, self.output, self.volatile = stage, output, volatile
         self.stage_bytes = stage.read_bytes() if stage.is_file() else None
         self.stage_kind = "file" if stage.is_file() else "dir" if stage.is_dir() else "missing"
         self.out_dir = output.parent if output is not None else None
@@ -168,8 +170,10 @@ class Untouched:
             assert self.output.is_dir() and listing(self.output) == self.out_dir_listing
         else:
             assert not self.output.exists(), f"{self.output} was written"
-        assert listing(self.out_dir) == self.out_listing, \
-            f"stray files in {self.out_dir}: {set(listing(self.out_dir)) - set(self.out_listing)}"
+        now, before = listing(self.out_dir), self.out_listing
+        if self.volatile:
+            now, before = ([n for n in names if self.output.stem in n] for names in (now, before))
+        assert now == before, f"stray files in {self.out_dir}: {set(now) - set(before)}"
 
 
 @pytest.fixture
@@ -377,7 +381,7 @@ def test_output_in_read_only_directory(shared_dir):
 def test_output_on_unwritable_filesystem(capfd, base, output):
     """/proc and /sys refuse new files even to root, whatever os.access says."""
     output = Path(output)
-    guard = Untouched(base, output)
+    guard = Untouched(base, output, volatile=True)
     assert_one_line_error(*run(capfd, "render", base, "-o", output, *FAST), OutputError.exit_code, str(output))
     guard.check()
 
