@@ -124,7 +124,7 @@ def run(size: tuple[int, int], samples: int) -> list[dict]:
             out = folder / f"{example}.nogloss.png"
             blender.render(scene, blender.settings("single", w, h, samples=samples, adaptive_threshold=0,
                                                    filter_width=0.01), out)
-            with Renderer(scene, w, h) as renderer:
+            with Renderer(scene, w, h, aovs.render_options()) as renderer:     # as `usdfog render` renders
                 write_image(folder / f"{example}.nogloss.usdfog.png", aovs.render_frame(renderer).image)
             nogloss = _compare(_pixels(out), _pixels(folder / f"{example}.nogloss.usdfog.png"))
             rows.append(dict(example=example, status=fit["status"], fit_seconds=fit_seconds, imported=imported,

@@ -28,7 +28,7 @@ def scene(stage):
 
 
 def test_aov_layers_add_up_to_the_beauty(scene, tmp_path):
-    with Renderer(scene, 48, 32) as renderer:
+    with Renderer(scene, 48, 32, aovs.render_options()) as renderer:      # the `render` command's quadrature
         result = aovs.render_frame(renderer, aovs=True)
         plain = renderer.render_frame(result.stats.quadrature).beauty
     path = aovs.write_aovs(tmp_path / "fog.exr", result.parts, scene, result.stats)
@@ -100,3 +100,30 @@ def test_the_fog_of_a_layer_named_on_the_command_line_as_an_element_over_a_plate
     assert (m.extinction, m.albedo, m.ambient) == pytest.approx((0.3, 0.7, 0.2))
     assert np.allclose(c["fog_ambient.G"], m.albedo * m.ambient * (1 - T), rtol=1e-5, atol=1e-8)
     assert (T <= _channels(plain)["transmittance.Y"] + 1e-7).all() and T.min() < _channels(plain)["transmittance.Y"].min()
+
+
+def test_the_render_command_s_quadrature_is_one_value_from_the_option_to_the_renderer(stage, scene, tmp_path, capsys):
+    """`--steps` and `--tolerance` each go into RenderOptions once (aovs.render_options) and nowhere
+    else: what `render` writes is, bit for bit, the renderer's own frame for those options (the
+    fixed-step march; the quadrature chosen for the tolerance, with that tolerance in the header)."""
+    from usdfog.images import read_exr
+    from usdfog.render import RenderOptions
+
+    def written(*options) -> tuple[np.ndarray, dict]:
+        out = tmp_path / f"{len(list(tmp_path.iterdir()))}.exr"
+        assert main(["render", str(stage), "--resolution", "48x32", *options, "-o", str(out)]) == 0
+        with OpenEXR.File(str(out), header_only=True) as exr:
+            header = dict(exr.header())
+        return read_exr(out), header
+
+    with Renderer(scene, 48, 32, RenderOptions(steps=12)) as renderer:
+        fixed = renderer.march_frame()
+    image, header = written("--steps", "12")
+    assert np.array_equal(image, fixed) and header["usdfogQuadrature"] == "12 fixed steps"
+    with Renderer(scene, 48, 32, RenderOptions(tolerance=0.1)) as renderer:
+        quadrature, change = renderer.choose_quadrature(0.1)
+        to_tolerance = renderer.render_frame(quadrature, change=change, cull=0.1).beauty
+    image, header = written("--tolerance", "0.1")
+    assert np.array_equal(image, to_tolerance) and header["usdfogTolerance"].startswith("0.1/255 display")
+    assert main(["render", str(stage), "--steps", "4", "--tolerance", "0.1", "-o", str(tmp_path / "x.exr")]) == 2
+    assert capsys.readouterr().err == "usdfog: error: --tolerance: give --steps or --tolerance, not both\n"

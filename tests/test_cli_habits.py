@@ -83,3 +83,26 @@ def test_inspect_names_an_area_lights_cells_and_render_takes_other_counts(capsys
         images[cells] = oiio.ImageBuf(str(out_path)).get_pixels(oiio.FLOAT)
     # One cell is a point light at the panel's centre: brighter right under it, dimmer to the sides.
     assert not np.allclose(images[1], images[64], rtol=0.02)
+
+
+def test_the_readme_s_exit_codes_are_the_error_classes_codes():
+    """README's table is the one list of exit codes (errors.py had a second one that nothing read and
+    that had drifted from it): every code an error class carries is in the table, and every code in
+    the table is one of those, success, a bug (1) or a signal's (130, 143)."""
+    import re
+
+    from usdfog import errors
+
+    # Every module that defines an error class, imported, so that its subclasses are found.
+    import usdfog.batch.engine  # noqa: F401
+    import usdfog.draw.session  # noqa: F401
+
+    text = (REPO / "README.md").read_text()
+    table = text.split("### Exit codes", 1)[1].split("\n\n", 2)[1]
+    listed = {int(m) for m in re.findall(r"^\| (\d+) \|", table, flags=re.M)}
+
+    def classes(cls):
+        return {cls, *(c for sub in cls.__subclasses__() for c in classes(sub))}
+
+    carried = {c.exit_code for c in classes(errors.UsdFogError)}
+    assert listed == carried | {0, 1, 130, 143}, (sorted(listed), sorted(carried))

@@ -74,15 +74,19 @@ class Server:
     """`serve` in a subprocess; its first stdout line is the page's URL. `browser`: a command that
     stands for the user's browser ($BROWSER, which Python's webbrowser runs with the URL)."""
 
-    def __init__(self, stage: Path, layer: Path, log: Path, browser: str | None = None):
+    def __init__(self, stage: Path, layer: Path, log: Path, browser: str | None = None, cli: list[str] | None = None):
+        """`cli`: run `usdfog [cli] draw STAGE --layer LAYER --no-browser` instead (its global options)."""
         code = ("import sys; from pathlib import Path; from usdfog.draw import serve; "
                 "sys.exit(serve(Path(sys.argv[1]), layer=Path(sys.argv[2]), port=0, open_browser=sys.argv[3] == '1'))")
+        argv = ["-c", code, str(stage), str(layer), "1" if browser else "0"]
+        if cli is not None:
+            argv = ["-m", "usdfog", *cli, "draw", str(stage), "--layer", str(layer), "--port", "0", "--no-browser"]
         self.log_path = log
         self.log = open(log, "w")
         self.started = time.perf_counter()
         env = {**os.environ, **({"BROWSER": browser} if browser else {})}
-        self.proc = subprocess.Popen([sys.executable, "-c", code, str(stage), str(layer), "1" if browser else "0"],
-                                     stdout=subprocess.PIPE, stderr=self.log, text=True, env=env)
+        self.proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.PIPE, stderr=self.log, text=True,
+                                     env=env)
         lines: queue.Queue = queue.Queue()
         threading.Thread(target=lambda: lines.put(self.proc.stdout.readline()), daemon=True).start()
         try:
@@ -195,6 +199,14 @@ def test_api_needs_token_and_own_host_and_writes_only_on_save(server, capsys):
          add + ["glow", "--scene", "3,4:3,4", "--target", "1,2:3,4", "--layer", layer]),
         ({"kind": "fog", "scene": [[1, 2], [3, 4]], "target": [[6, 6], [6, 6]]},
          add + ["fog", "--scene", "1,2:3,4", "--target", "6,6:6,6", "--layer", layer]),
+        # The rest of usdfog.rules: a point outside its image (either image), too many sample points.
+        ({"kind": "glow", "scene": [[0, 0], [130, 0]], "target": [[0, 0], [10, 0]]},
+         add + ["glow", "--scene", "0,0:130,0", "--target", "0,0:10,0", "--layer", layer]),
+        ({"kind": "fog", "scene": [[1, 2], [3, 4]], "target": [[1, 2], [601, 4]]},
+         add + ["fog", "--scene", "1,2:3,4", "--target", "1,2:601,4", "--layer", layer]),
+        ({"kind": "glow", "scene": [[1, 2], [3, 4]], "target": [[1, 2], [3, 4]], "rings": 64, "samples": 100},
+         add + ["glow", "--scene", "1,2:3,4", "--target", "1,2:3,4", "--rings", "64", "--samples", "100",
+                "--layer", layer]),
     ]
     for pattern, argv in cases:
         status, body = server.request("POST", "/api/patterns", pattern)
@@ -215,7 +227,8 @@ def test_api_needs_token_and_own_host_and_writes_only_on_save(server, capsys):
     status, body = server.request("POST", "/api/patterns", {"kind": "glow", "scene": [[20, 20], [30, 20]],
                                                             "target": [[100, 100], [150, 100]], "name": "halo"})
     assert status == 201 and len(body["sample_points"]["kept"]) == 4 * 16
-    assert server.request("POST", "/api/patterns", {"kind": "glow", "scene": [[0, 0], [130, 0]],
+    # A glow's circles may reach beyond the image (its points may not): those samples are not kept.
+    assert server.request("POST", "/api/patterns", {"kind": "glow", "scene": [[10, 10], [30, 10]],
                                                     "target": [[0, 0], [10, 0]]})[1]["sample_points"]["kept"].count(False) > 0
     assert server.request("PUT", "/api/patterns/halo", {"name": "halo2", "rings": 2})[0] == 200
     assert server.request("DELETE", "/api/patterns/glow1")[0] == 200
@@ -674,3 +687,59 @@ def test_the_page_shows_patterns_target_and_settings_before_any_render(tmp_path)
             proc.wait()
     said = log.read_text().splitlines()
     assert proc.returncode == 0 and len(said) == 1 and said[0].startswith("usdfog: drawing on "), said
+
+
+def _png(data: bytes) -> np.ndarray:
+    import io
+
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"), dtype=np.float64) / 255.0
+
+
+def _fine_scene(server: Server, timeout: float = 300.0) -> np.ndarray:
+    """The page's scene image at the default tolerance, once its GL process has made it."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        status, body = server.request("GET", "/api/images/scene.png?quality=fine")
+        if status == 200:
+            return _png(body)
+        time.sleep(0.5)
+    raise AssertionError(f"no fine scene image in {timeout:.0f} s; the server's log: {server.log_path.read_text()}")
+
+
+def test_the_page_renders_and_shows_the_target_for_the_display_the_command_line_chose(tmp_path, capsys):
+    """`usdfog --display ... draw` (issue 22): the page's GL process renders the scene image, and the
+    page shows the target, for that display, as `usdfog --display ... render` writes it; before, the
+    choice was a global of the CLI's process that the GL process never had, and the page stayed sRGB."""
+    from usdfog import images
+
+    stage, layer = example(tmp_path / "shot")
+    p3 = ["--display", "Display P3 - Display"]
+    page, cli_render = {}, {}
+    for name, options in (("default", []), ("p3", p3)):
+        server = Server(stage, layer, tmp_path / f"{name}.log", cli=options)
+        try:
+            page[name] = _fine_scene(server)
+            status, target = server.request("GET", "/api/images/target.png")
+            assert status == 200
+            page[name + " target"] = _png(target)
+        finally:
+            server.close()      # Ctrl-C: `usdfog` says "interrupted", exit 130
+        out = tmp_path / f"{name}.png"      # what `render --preview` writes last: the same frame
+        assert cli([*options, "render", str(stage), "--layer", str(layer), "--resolution", "120x80", "--preview",
+                    "-o", str(out)]) == 0
+        from PIL import Image
+
+        cli_render[name] = np.asarray(Image.open(out).convert("RGB"), dtype=np.float64) / 255.0
+    # The CLI's two renders differ (P3's wider primaries: other, less saturated values) ...
+    assert np.abs(cli_render["p3"] - cli_render["default"]).max() > 4 / 255
+    # ... and the page's are the CLI's, display for display (8-bit rounding apart).
+    for name in ("default", "p3"):
+        assert np.abs(page[name] - cli_render[name]).max() <= 1 / 255 + 1e-9, name
+    # The target the page shows is read for the display too (what the fit compares the scene with).
+    target = tmp_path / "shot" / "target.jpg"
+    for name, colour in (("default", images.DEFAULT), ("p3", images.chosen(display_name="Display P3 - Display"))):
+        expected = np.clip(np.floor(images.read_target(target, colour=colour).display * 255 + 0.5), 0, 255) / 255
+        assert np.abs(page[name + " target"] - expected).max() <= 1e-6, name     # float32 against /255
+    assert np.abs(page["p3 target"] - page["default target"]).max() > 4 / 255

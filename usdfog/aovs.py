@@ -37,10 +37,10 @@ import OpenEXR
 
 from . import __version__
 from . import camera as cam
-from .errors import OutputError, RenderError
+from .errors import OutputError, RenderError, UsageError
 from .outputs import atomic_path
 from .paths import printable
-from .render import DEFAULT_TOLERANCE, FrameParts, FrameStats, Renderer
+from .render import DEFAULT_TOLERANCE, FrameParts, FrameStats, Renderer, RenderOptions
 from .scene import Scene
 
 PROGRESS_AFTER = 1.0            # seconds before a progress bar appears on a terminal
@@ -151,17 +151,29 @@ class FrameResult:
     seconds: float
 
 
-def render_frame(renderer: Renderer, steps: int | None = None, tolerance: float | None = None, aovs: bool = False,
-                 progress: Callable[[int, int], None] | None = None) -> FrameResult:
-    """The `render` command's frame: with `steps`, the fits' fixed-step march (no AOVs); else the
-    quadrature chosen for `tolerance` (display steps, DEFAULT_TOLERANCE when None), in tiles."""
-    started = time.perf_counter()
+def render_options(steps: int | None = None, tolerance: float | None = None, **options) -> RenderOptions:
+    """The `render` command's quadrature as the one value it travels in, RenderOptions: `steps`
+    fixed ray-march steps (tolerance None: the fits' march), else the quadrature to `tolerance`
+    display steps (DEFAULT_TOLERANCE when None). `options`: the rest of RenderOptions."""
+    if steps is not None and tolerance is not None:
+        raise UsageError("--tolerance: give --steps or --tolerance, not both")
     if steps is not None:
+        return RenderOptions(steps=steps, tolerance=None, **options)
+    return RenderOptions(tolerance=DEFAULT_TOLERANCE if tolerance is None else tolerance, **options)
+
+
+def render_frame(renderer: Renderer, aovs: bool = False, progress: Callable[[int, int], None] | None = None
+                 ) -> FrameResult:
+    """The `render` command's frame by the renderer's own quadrature (`renderer.options`, see
+    render_options): with no tolerance, the fits' fixed-step march (no AOVs); else the quadrature
+    chosen for the tolerance, in tiles."""
+    started = time.perf_counter()
+    tolerance = renderer.options.tolerance
+    if tolerance is None:
         if aovs:
             raise RenderError("--aovs needs the quadrature to a tolerance: leave out --steps")
-        image = renderer.render(steps=steps)
-        return FrameResult(image, None, None, steps, time.perf_counter() - started)
-    tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
+        image = renderer.render()
+        return FrameResult(image, None, None, renderer.options.steps, time.perf_counter() - started)
     if aovs:
         pixels = renderer.width * renderer.height
         need = 2 * len(renderer.scene.lights) * pixels * 12
@@ -171,8 +183,7 @@ def render_frame(renderer: Renderer, steps: int | None = None, tolerance: float 
                               f"{AOV_MEMORY_LIMIT / 2**30:.0f} GiB); render a smaller plate or fewer lights")
     quadrature, change = renderer.choose_quadrature(tolerance)
     parts = renderer.render_frame(quadrature, aovs=aovs, progress=progress, change=change, cull=tolerance)
-    stats = dataclasses.replace(renderer.last_frame, tolerance=tolerance)
-    return FrameResult(parts.beauty, parts if aovs else None, stats, None, time.perf_counter() - started)
+    return FrameResult(parts.beauty, parts if aovs else None, renderer.last_frame, None, time.perf_counter() - started)
 
 
 def summary(output, width: int, height: int, result: FrameResult, seconds: float, result_time=None) -> str:

@@ -26,8 +26,8 @@ from .patterns import OBJECTIVES, SCATTERING_MODELS
 from .blender import Settings as BlenderSettings
 from .camera import MAX_SIDE
 from .emitters import AREA_SAMPLES, DOME_SAMPLES
-from .limits import MAX_EMITTER_SAMPLES, MAX_PATTERN_POINTS, MAX_RINGS, MAX_SAMPLES, MAX_WORKERS, pattern_size
-from .render import DEFAULT_TOLERANCE, PREVIEW_STRIDE, RenderOptions
+from .limits import MAX_EMITTER_SAMPLES, MAX_PATTERN_POINTS, MAX_RINGS, MAX_SAMPLES, MAX_WORKERS
+from .render import DEFAULT_TOLERANCE, PREVIEW_STRIDE
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Make a USD shot's fog and lights look like a reference image.")
@@ -37,6 +37,13 @@ class _Verbosity:
     """-q / -v for this invocation (main resets it)."""
 
     level = 0           # -1 quiet: errors only; 0: warnings and notes; 1: more
+
+
+class _Colour:
+    """--ocio-config and --display of this invocation, checked (main resets it): the commands put it
+    into what they hand on (the render's output, FitJob.colour, the batch's jobs, the draw page)."""
+
+    choice = None       # an images.Colour once the callback ran
 
 
 def _print_version(value: bool):
@@ -58,11 +65,10 @@ def _options(
                                                    "display-referred images (.png, .jpg, .tif, .dpx, targets) are for "
                                                    "(default: 'sRGB - Display', else the config's default).")] = None,
 ):
-    from .images import use_config, use_display
+    from .images import chosen
 
     _Verbosity.level = -1 if quiet else 1 if verbose else 0
-    use_config(ocio_config)
-    use_display(display)
+    _Colour.choice = chosen(ocio_config, display)
 
 def _resolved(value):
     """Paths as the asset resolver finds them (usd.stage.resolve: search paths too), one or a list."""
@@ -107,7 +113,7 @@ def _resolution(value: Optional[str], option: str) -> Optional[tuple[int, int]]:
 def _colorspace(value: Optional[str]) -> Optional[str]:
     """Option callback: a colour space of the OCIO config."""
     from .images import is_colorspace
-    if value is not None and not is_colorspace(value):
+    if value is not None and not is_colorspace(value, _Colour.choice):
         raise typer.BadParameter(f"{value!r} is not a colour space of the OCIO config")
     return value
 
@@ -115,8 +121,10 @@ def _colorspace(value: Optional[str]) -> Optional[str]:
 def _view(value: Optional[str]) -> Optional[str]:
     """Option callback: a view of the OCIO config's display."""
     from .images import display, views
-    if value is not None and value not in views():
-        raise typer.BadParameter(f"{value!r} is not a view of the display {display()!r} ({', '.join(views())})")
+    colour = _Colour.choice
+    if value is not None and value not in views(colour):
+        raise typer.BadParameter(f"{value!r} is not a view of the display {display(colour)!r} "
+                                 f"({', '.join(views(colour))})")
     return value
 
 
@@ -155,18 +163,19 @@ def render(
                                           "--tolerance over it; the time of each on stderr.")] = False,
 ):
     """Render STAGE's fog and lights with usdfog's ray caster."""
-    from . import aovs as frames
     from . import camera as cam
+    from .aovs import Progress as TileProgress
+    from .aovs import metadata, render_frame, render_options, summary, write_aovs
     from .images import check_output, write_image
     from .render import Renderer
     from .usd.read import read_scene
 
     size = _resolution(resolution, "--resolution")
-    if steps is not None and tolerance is not None:
-        raise typer.BadParameter("give --steps or --tolerance, not both", param_hint="--tolerance")
-    if aovs and (steps is not None or output.suffix.lower() != ".exr"):
+    # The quadrature: --steps or --tolerance, one value (RenderOptions) from here to the renderer.
+    options = render_options(steps, tolerance, shadows=shadows, area_samples=area_samples, dome_samples=dome_samples)
+    if aovs and (options.tolerance is None or output.suffix.lower() != ".exr"):
         raise typer.BadParameter("--aovs writes .exr with the quadrature to a tolerance (no --steps)", param_hint="--aovs")
-    if preview and (steps is not None or aovs):
+    if preview and (options.tolerance is None or aovs):
         raise typer.BadParameter("--preview refines to a tolerance, without --steps or --aovs", param_hint="--preview")
     check_output(output)
     started = time.perf_counter()
@@ -177,27 +186,25 @@ def render(
         if skipped.changes_image:
             _note(f"warning: {skipped.path}: {skipped.reason}; not rendered")
     width, height = size or cam.default_resolution(scene.camera)
-    options = RenderOptions(**({} if steps is None else {"steps": steps}), shadows=shadows, area_samples=area_samples,
-                            dome_samples=dome_samples)
     exr = output.suffix.lower() == ".exr"
+    colour = dataclasses.replace(_Colour.choice, view=view)
     if preview:
         with Renderer(scene, width, height, options) as renderer:
-            for frame in renderer.progressive(DEFAULT_TOLERANCE if tolerance is None else tolerance):
-                write_image(output, frame.image, view=view,
-                            metadata=frames.metadata(scene, frame.stats, None, width, height) if exr else None)
+            for frame in renderer.progressive(options.tolerance):
+                write_image(output, frame.image, colour=colour,
+                            metadata=metadata(scene, frame.stats, None, width, height) if exr else None)
                 _note(f"wrote the {frame.level} frame to {output} after {frame.seconds:.2f} s"
                       + (f" ({frame.stats.describe()})" if frame.stats is not None else ""))
         return
     with Renderer(scene, width, height, options) as renderer:
-        result = frames.render_frame(renderer, steps=steps, tolerance=tolerance, aovs=aovs,
-                                     progress=frames.Progress() if _Verbosity.level >= 0 else None)
+        result = render_frame(renderer, aovs=aovs, progress=TileProgress() if _Verbosity.level >= 0 else None)
     if aovs:
-        frames.write_aovs(output, result.parts, scene, result.stats)
+        write_aovs(output, result.parts, scene, result.stats)
     else:
-        write_image(output, result.image, view=view, metadata=frames.metadata(scene, result.stats, steps, width, height)
+        write_image(output, result.image, colour=colour, metadata=metadata(scene, result.stats, result.steps, width, height)
                     if output.suffix.lower() == ".exr" else None)
     if sys.stderr.isatty():
-        _note(frames.summary(output, width, height, result, time.perf_counter() - started, scene.time))
+        _note(summary(output, width, height, result, time.perf_counter() - started, scene.time))
 
 
 @app.command()
@@ -291,7 +298,6 @@ def pattern_add(
     in_root: InRootOpt = False,
 ):
     """Add a control pattern pair (scene image, target image)."""
-    from .patterns import NO_LENGTH, coinciding
     from .usd.write import add_pattern
 
     if kind is Kind.ray:
@@ -302,13 +308,8 @@ def pattern_add(
     else:
         scene_points = _points(scene, 2, "--scene")
     target_points = _points(target, 2, "--target")
-    side = coinciding(kind.value, scene_points, target_points)
-    if side is not None:
-        raise typer.BadParameter(f"{scene if side == 'scene' else target!r}: {NO_LENGTH}", param_hint=f"--{side}")
-    if rings is not None and samples is not None:
-        problem = pattern_size(kind.value, rings, samples)
-        if problem:
-            raise typer.BadParameter(problem, param_hint="--samples")
+    # What makes a pattern valid (a length, inside its images, a name, a ray's light) is usdfog.rules',
+    # which add_pattern asks.
     path = add_pattern(stage, kind.value, scene_points, target_points, light=light, rings=rings, samples=samples,
                        weight=weight, name=name, layer=_pattern_layer(stage, layer, in_root))
     print(path)
@@ -399,7 +400,7 @@ def draw(
     from .draw import serve
 
     return serve(stage, target=target, layer=_pattern_layer(stage, layer, in_root), camera=camera, port=port,
-                 open_browser=not no_browser)
+                 open_browser=not no_browser, colour=_Colour.choice)
 
 
 @app.command()
@@ -464,7 +465,7 @@ def fit(
                                method=method and method.value, max_evals=max_evals, start=start and start.value,
                                trials=trials and trials.value, steps=steps, polish=polish and polish.value)
     try:
-        job = job_from_fields(fields)
+        job = job_from_fields(fields, colour=_Colour.choice)
     except FieldError as exc:   # the field is the option of the same name
         raise UsageError(f"--{exc.field.replace('_', '-')}: {exc.problem}") from None
 
@@ -531,7 +532,7 @@ def batch(
     from .progress import Progress
 
     options = BatchOptions(workers=workers, scheduler=scheduler, results=results, resume=resume,
-                           logs={-1: logging.ERROR, 0: logging.WARNING}.get(_Verbosity.level, logging.INFO))
+                           colour=_Colour.choice, logs={-1: logging.ERROR, 0: logging.WARNING}.get(_Verbosity.level, logging.INFO))
     progress = Progress("batch", quiet=_Verbosity.level < 0 or not sys.stderr.isatty())
     try:
         tally = run_batch(manifest, options, emit=lambda r: print(json.dumps(r) if as_json else shot_line(r), flush=True),
@@ -665,7 +666,7 @@ def main(argv: list[str] | None = None) -> int:
     # would have pxr print a traceback of its own.
     from . import job, render  # noqa: F401
     from .usd import read, write  # noqa: F401
-    _Verbosity.level = 0
+    _Verbosity.level, _Colour.choice = 0, None
     handlers = {}
     if threading.current_thread() is threading.main_thread():
         handlers = {signal.SIGTERM: signal.signal(signal.SIGTERM, _terminate),

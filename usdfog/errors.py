@@ -73,17 +73,3 @@ class ClusterError(UsdFogError):
     """The Dask cluster cannot be started or reached, or its workers cannot run usdfog's shots."""
 
     exit_code = 9
-
-
-EXIT_CODES = {
-    0: "success",
-    1: "unexpected internal error (a bug: please report it)",
-    2: "usage error: unknown option, malformed value, a batch manifest that cannot be run as written",
-    InputError.exit_code: "input file missing, unreadable or not a USD file",
-    SceneError.exit_code: "stage content unusable: camera, lights or fog medium",
-    OutputError.exit_code: "output cannot be written",
-    RenderError.exit_code: "GL device, path tracer or Blender unavailable, or render not finite",
-    NotConverged.exit_code: "the fit did not converge and --require-converged was given (nothing written)",
-    ShotsFailed.exit_code: "some shots of the batch failed (the others were fitted)",
-    ClusterError.exit_code: "the Dask cluster cannot be started or reached, or its workers cannot run usdfog",
-}

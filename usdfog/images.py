@@ -17,72 +17,71 @@ from . import jpeg, paths
 from .errors import InputError, OutputError
 from .outputs import atomic_path, check_writable
 
-# Colour goes through one OCIO config: `--ocio-config` (use_config), else $OCIO, else OCIO's built-in
-# CG config. usdfog renders in linear Rec.709 (UsdLux colours are Rec.709 primaries): the config's
-# colour space that is the built-in one's SCENE_LINEAR. Display-referred values are the config's
-# `--display` (use_display), else DISPLAY where it has one, else its default display, through `--view`,
-# else DEFAULT_VIEW where that display has it, else the display's default view.
+# Colour goes through one OCIO config: `--ocio-config`, else $OCIO, else OCIO's built-in CG config.
+# usdfog renders in linear Rec.709 (UsdLux colours are Rec.709 primaries): the config's colour space
+# that is the built-in one's SCENE_LINEAR. Display-referred values are the config's `--display`,
+# else DISPLAY where it has one, else its default display, through `--view`, else DEFAULT_VIEW where
+# that display has it, else the display's default view. Which of these the user chose is a Colour
+# value that goes with the request (below); every conversion is given one.
 BUILTIN_CONFIG = "ocio://cg-config-latest"
 SCENE_LINEAR = "Linear Rec.709 (sRGB)"      # the built-in config's name for the rendering colour space
 DISPLAY = "sRGB - Display"
 DEFAULT_VIEW = "Un-tone-mapped"             # the plain sRGB encoding; "ACES 2.0 - SDR 100 nits (Rec.709)" tone-maps
 OUTPUT_FORMATS = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff", ".dpx")
-_CHOSEN: list[tuple[str, str] | None] = [None]     # (config, where it came from), set by use_config
-_DISPLAY: list[str | None] = [None]                  # `--display`, set by use_display
 
 
-def use_config(config: str | None):
-    """Make `config` (a file path or an ocio:// URI; None: $OCIO, else the built-in config) the one
-    every colour conversion uses; a given one is checked now (InputError naming it), $OCIO when a
-    conversion first needs it."""
-    _CHOSEN[0] = (config, "--ocio-config") if config else None
+@dataclasses.dataclass(frozen=True)
+class Colour:
+    """The colour choice: the OCIO config (`--ocio-config`: a file or an ocio:// URI; None: $OCIO
+    where the converting process has it, else the built-in), the display (`--display`; None: DISPLAY
+    where the config has it, else its default) and the view (`--view`; None: DEFAULT_VIEW where the
+    display has it, else its default). A plain value: the CLI makes one from its options (`chosen`
+    checks it), and it travels with the request (FitJob.colour: to batch workers and the draw page's
+    GL process; Problem.colour: to every comparison); no process keeps one in a global."""
+
+    config: str | None = None
+    display: str | None = None
+    view: str | None = None
+
+
+DEFAULT = Colour()      # $OCIO or the built-in config, its default display and view
+
+
+def chosen(config: str | None = None, display_name: str | None = None, view: str | None = None) -> Colour:
+    """The Colour of `--ocio-config`, `--display` and `--view`, checked now: an InputError names a
+    config that cannot be read or has no linear Rec.709 space, or a display it does not have (a
+    view: OutputError, as writing through it would fail)."""
+    colour = Colour(config or None, display_name, None)
     if config:
-        scene_linear()
-
-
-def use_display(name: str | None):
-    """Make `name` (a display of the config in use; None: DISPLAY, else the config's default) the
-    display every display-referred value is for; checked now (InputError naming the config)."""
-    _DISPLAY[0] = None
-    if name is not None:
-        displays = tuple(_config().getDisplays())
-        if name not in displays:
-            config, where = config_source()
-            raise InputError(f"--display {name!r}: not a display of the OCIO config {config} ({where}: "
+        scene_linear(colour)
+    if display_name is not None:
+        displays = tuple(_config(colour).getDisplays())
+        if display_name not in displays:
+            source, where = config_source(colour)
+            raise InputError(f"--display {display_name!r}: not a display of the OCIO config {source} ({where}: "
                              f"{', '.join(displays)})")
-        _DISPLAY[0] = name
+    if view is not None and view not in views(colour):
+        raise OutputError(f"--view {view!r}: not a view of {display(colour)!r} ({', '.join(views(colour))})")
+    return dataclasses.replace(colour, view=view)
 
 
-def colour_choice() -> tuple[str | None, str | None]:
-    """The `--ocio-config` and `--display` this process was given (None where not), for the worker
-    processes of a batch to use the same (usdfog/batch/worker.py)."""
-    return (_CHOSEN[0][0] if _CHOSEN[0] else None), _DISPLAY[0]
-
-
-def colour_used(view: str | None = None) -> dict[str, str]:
+def colour_used(colour: Colour = DEFAULT) -> dict[str, str]:
     """The config (and where it came from), display and view that display-referred values are in."""
-    config, where = config_source()
-    return {"config": f"{config} ({where})", "display": display(), "view": view or default_view()}
+    config, where = config_source(colour)
+    return {"config": f"{config} ({where})", "display": display(colour), "view": colour.view or default_view(colour)}
 
 
-def use_colour_choice(choice: tuple[str | None, str | None]):
-    """Use another process's colour_choice(): its config (None: this process's $OCIO, else the
-    built-in), then its display."""
-    use_config(choice[0])
-    use_display(choice[1])
-
-
-def config_source() -> tuple[str, str]:
-    """(the config in use, where it came from: --ocio-config, $OCIO or built-in)."""
-    if _CHOSEN[0] is not None:
-        return _CHOSEN[0]
+def config_source(colour: Colour = DEFAULT) -> tuple[str, str]:
+    """(the config `colour` uses, where it came from: --ocio-config, $OCIO or built-in)."""
+    if colour.config:
+        return colour.config, "--ocio-config"
     if os.environ.get("OCIO"):
         return os.environ["OCIO"], "$OCIO"
     return BUILTIN_CONFIG, "built-in"
 
 
-def _config() -> ocio.Config:
-    return _load(*config_source())
+def _config(colour: Colour = DEFAULT) -> ocio.Config:
+    return _load(*config_source(colour))
 
 
 MAX_CONFIG_BYTES = 16 << 20      # an OCIO config is YAML text: studio configs are tens of kilobytes
@@ -139,10 +138,10 @@ def _builtin() -> ocio.Config:
     return ocio.Config.CreateFromFile(BUILTIN_CONFIG)
 
 
-def as_config_space(builtin_name: str) -> str | None:
+def as_config_space(builtin_name: str, colour: Colour = DEFAULT) -> str | None:
     """The config's name for a colour space of the built-in config (the same one by name, else the
     one OCIO identifies as equivalent), None where it has none."""
-    config = _config()
+    config = _config(colour)
     if config.getColorSpace(builtin_name) is not None:
         return config.getColorSpace(builtin_name).getName()
     try:
@@ -151,25 +150,25 @@ def as_config_space(builtin_name: str) -> str | None:
         return None
 
 
-def scene_linear() -> str:
+def scene_linear(colour: Colour = DEFAULT) -> str:
     """The config's linear Rec.709 colour space, which renders are in."""
-    name = as_config_space(SCENE_LINEAR)
+    name = as_config_space(SCENE_LINEAR, colour)
     if name is None:
-        config, where = config_source()
+        config, where = config_source(colour)
         raise InputError(f"OCIO config {config} ({where}): has no linear Rec.709 colour space (usdfog renders "
                          f"in one; OCIO identifies none as the built-in {SCENE_LINEAR!r})")
     return name
 
 
-def display() -> str:
-    config = _config()
-    if _DISPLAY[0] is not None:
-        return _DISPLAY[0]
+def display(colour: Colour = DEFAULT) -> str:
+    if colour.display is not None:
+        return colour.display
+    config = _config(colour)
     return DISPLAY if DISPLAY in config.getDisplays() else config.getDefaultDisplay()
 
 
-def default_view() -> str:
-    return DEFAULT_VIEW if DEFAULT_VIEW in views() else _config().getDefaultView(display())
+def default_view(colour: Colour = DEFAULT) -> str:
+    return DEFAULT_VIEW if DEFAULT_VIEW in views(colour) else _config(colour).getDefaultView(display(colour))
 
 
 def image_size(path) -> tuple[int, int] | None:
@@ -186,26 +185,34 @@ def image_size(path) -> tuple[int, int] | None:
     return spec.width, spec.height
 
 
-def is_colorspace(name: str) -> bool:
+def is_colorspace(name: str, colour: Colour = DEFAULT) -> bool:
     """Whether the OCIO config knows the colour space `name`."""
-    return _config().getColorSpace(name) is not None
+    return _config(colour).getColorSpace(name) is not None
 
 
-def views() -> tuple[str, ...]:
+def views(colour: Colour = DEFAULT) -> tuple[str, ...]:
     """The views of the display (display()) in the OCIO config."""
-    return tuple(_config().getViews(display()))
+    return tuple(_config(colour).getViews(display(colour)))
 
 
-def _display_processor(view: str | None, source: str | None = None):
-    return _processor((config_source(), display()), view, source, False)
+def _display_processor(colour: Colour, source: str | None = None):
+    return _processor(_key(colour), source, False)
+
+
+def _key(colour: Colour) -> tuple:
+    """What a processor depends on: the config as found now ($OCIO may differ between processes),
+    the display and the view as chosen."""
+    return config_source(colour), colour.display, colour.view
 
 
 @functools.cache
-def _processor(config_key, view: str | None, source: str | None, inverse: bool):
-    """A CPU processor from `source` (default: scene_linear()) to the display's `view` (default:
-    default_view()), or back; cached per config and display."""
-    config, shown = _config(), display()
-    view, source = view or default_view(), source or scene_linear()
+def _processor(key, source: str | None, inverse: bool):
+    """A CPU processor from `source` (default: scene_linear()) to the display's view, or back; cached
+    per config, display and view (`key`, _key's)."""
+    (config_name, where), shown, view = key
+    colour = Colour(config_name if where == "--ocio-config" else None, shown, view)
+    config, shown = _config(colour), display(colour)
+    view, source = view or default_view(colour), source or scene_linear(colour)
     if view not in config.getViews(shown):
         raise OutputError(f"--view {view!r}: not a view of {shown!r} ({', '.join(config.getViews(shown))})")
     transform = ocio.DisplayViewTransform(src=source, display=shown, view=view,
@@ -213,10 +220,10 @@ def _processor(config_key, view: str | None, source: str | None, inverse: bool):
     return config.getProcessor(transform).getDefaultCPUProcessor()
 
 
-def display_encode(linear_rgb: np.ndarray, view: str | None = None) -> np.ndarray:
-    """Scene-linear RGB -> display-referred RGB in [0, 1] for the display (default: its view)."""
+def display_encode(linear_rgb: np.ndarray, colour: Colour = DEFAULT) -> np.ndarray:
+    """Scene-linear RGB -> display-referred RGB in [0, 1] for `colour`'s display and view."""
     pixels = np.ascontiguousarray(linear_rgb, dtype=np.float32).copy()
-    _display_processor(view).applyRGB(pixels)
+    _display_processor(colour).applyRGB(pixels)
     return np.clip(pixels, 0.0, 1.0)
 
 
@@ -240,11 +247,11 @@ _DISPLAY_FORMATS = {".png": (oiio.UINT8, 8), ".jpg": (oiio.UINT8, 8), ".jpeg": (
 REC709_CHROMATICITIES = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)   # R, G, B, white (D65) x, y
 
 
-def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, view: str | None = None,
+def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, colour: Colour = DEFAULT,
                 metadata: dict | None = None) -> pathlib.Path:
     """Write (H, W, 3) scene-linear RGB through OpenImageIO, atomically: EXR as linear 32-bit float
     with its chromaticities and colour space, the other formats (OUTPUT_FORMATS) display-referred
-    through the display's `view`. `metadata`: attributes (strings, numbers; 4x4 arrays as matrices,
+    for `colour`'s display and view. `metadata`: attributes (strings, numbers; 4x4 arrays as matrices,
     as EXR's worldToCamera and worldToNDC are)."""
     path = check_output(path)
     suffix = path.suffix.lower()
@@ -253,13 +260,13 @@ def write_image(path: str | os.PathLike, linear_rgb: np.ndarray, *, view: str | 
         pixels, spec = rgb, oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 3, oiio.FLOAT)
         spec.attribute("compression", "zip")
         spec.attribute("chromaticities", oiio.TypeDesc("float[8]"), REC709_CHROMATICITIES)
-        spec.attribute("oiio:ColorSpace", scene_linear())
+        spec.attribute("oiio:ColorSpace", scene_linear(colour))
     else:
         kind, bits = _DISPLAY_FORMATS[suffix]
-        pixels, spec = display_encode(rgb, view), oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 3, kind)
+        pixels, spec = display_encode(rgb, colour), oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 3, kind)
         if bits != 8 * (2 if kind == oiio.UINT16 else 1):
             spec.attribute("oiio:BitsPerSample", bits)
-        spec.attribute("oiio:ColorSpace", f"{display()} / {view or default_view()}")
+        spec.attribute("oiio:ColorSpace", f"{display(colour)} / {colour.view or default_view(colour)}")
     for key, value in (metadata or {}).items():
         if isinstance(value, np.ndarray):
             spec.attribute(key, oiio.TypeMatrix, tuple(float(v) for v in np.asarray(value).ravel()))
@@ -424,7 +431,7 @@ def _damaged(text: str) -> bool:
     return any(word in re.sub(_EXTRANEOUS, "", text.lower()) for word in _DAMAGED)
 
 
-def _read_exr_pixels(path: pathlib.Path, colorspace: str):
+def _read_exr_pixels(path: pathlib.Path, colorspace: str, colour: Colour):
     try:
         with OpenEXR.File(paths.library_path(path), header_only=True) as exr:
             low, high = (np.asarray(v, dtype=np.int64) for v in exr.header()["dataWindow"])
@@ -440,11 +447,11 @@ def _read_exr_pixels(path: pathlib.Path, colorspace: str):
         if pixels is None:
             names = ", ".join(channels)
             raise _Unreadable(f"no RGB or Y channels ({names[:120]})")
-    source = colorspace or _exr_colorspace(header) or scene_linear()
+    source = colorspace or _exr_colorspace(header) or scene_linear(colour)
     return pixels, source, np.zeros(pixels.shape[:2], dtype=bool), None
 
 
-def _read_ldr_pixels(path: pathlib.Path, colorspace: str):
+def _read_ldr_pixels(path: pathlib.Path, colorspace: str, colour: Colour):
     oiio.geterror()                      # a stale message from an earlier call must not be this file's
     image = oiio.ImageInput.open(paths.library_path(path))
     if image is None:
@@ -470,11 +477,11 @@ def _read_ldr_pixels(path: pathlib.Path, colorspace: str):
     pixels = np.repeat(data[..., :1], 3, -1) if spec.nchannels < 3 else data[..., :3]
     integer = spec.format.basetype in (oiio.UINT8, oiio.UINT16, oiio.UINT32, oiio.INT8, oiio.INT16)
     clipped = (pixels >= CLIP_LEVEL).any(axis=-1) if integer else np.zeros(pixels.shape[:2], bool)
-    return pixels, colorspace or as_config_space(DEFAULT_LDR_COLORSPACE) or DEFAULT_LDR_COLORSPACE, clipped, subsampling
+    return pixels, colorspace or as_config_space(DEFAULT_LDR_COLORSPACE, colour) or DEFAULT_LDR_COLORSPACE, clipped, subsampling
 
 
-def read_target(path: str | os.PathLike, colorspace: str = "", view: str | None = None) -> Target:
-    """Read a target image and bring it to the display encoding renders are compared in.
+def read_target(path: str | os.PathLike, colorspace: str = "", colour: Colour = DEFAULT) -> Target:
+    """Read a target image and bring it to the display encoding renders are compared in (`colour`'s).
 
     A file that is missing, not a regular file, empty, damaged (a truncated PNG, EXR or JPEG:
     libjpeg returns a truncated file's missing rows grey without failing), all black, non-finite or
@@ -486,7 +493,7 @@ def read_target(path: str | os.PathLike, colorspace: str = "", view: str | None 
     c_stderr = _CStderr()
     try:
         with c_stderr:
-            pixels, source, clipped, subsampling = (_read_exr_pixels if hdr else _read_ldr_pixels)(path, colorspace)
+            pixels, source, clipped, subsampling = (_read_exr_pixels if hdr else _read_ldr_pixels)(path, colorspace, colour)
     except (InputError, KeyboardInterrupt):
         raise
     except _Unreadable as exc:
@@ -505,13 +512,13 @@ def read_target(path: str | os.PathLike, colorspace: str = "", view: str | None 
         raise InputError(f"target image {path}: contains non-finite pixel values")
     if not (pixels > 0).any():
         raise InputError(f"target image {path}: is all black")
-    if not _config().getColorSpace(source):
-        config, where = config_source()
+    if not _config(colour).getColorSpace(source):
+        config, where = config_source(colour)
         raise InputError(f"target image {path}: unknown colour space {source!r} (a colour space of the OCIO "
-                         f"config {config} ({where}), e.g. {scene_linear()!r})")
+                         f"config {config} ({where}), e.g. {scene_linear(colour)!r})")
     display = np.ascontiguousarray(pixels, dtype=np.float32).copy()
     try:
-        processor = _display_processor(view, source)
+        processor = _display_processor(colour, source)
     except ocio.Exception as exc:
         raise InputError(f"target image {path}: cannot convert colour space {source!r} to the display "
                          f"({' '.join(str(exc).split())[:160]})") from None
@@ -542,8 +549,8 @@ def noise_level(display: np.ndarray, clipped: np.ndarray | None = None) -> float
     return float(np.median(levels))
 
 
-def display_decode(display_rgb: np.ndarray, view: str | None = None) -> np.ndarray:
+def display_decode(display_rgb: np.ndarray, colour: Colour = DEFAULT) -> np.ndarray:
     """Display-referred RGB back to scene-linear (the inverse of `display_encode` below its clip)."""
     pixels = np.ascontiguousarray(display_rgb, dtype=np.float32).copy()
-    _processor((config_source(), display()), view, None, True).applyRGB(pixels)
+    _processor(_key(colour), None, True).applyRGB(pixels)
     return pixels

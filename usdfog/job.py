@@ -59,6 +59,7 @@ class FitJob:
     options: FitOptions = FitOptions()
     trials: TrialOptions = TrialOptions()
     polish_options: PolishOptions = PolishOptions()
+    colour: images.Colour = images.DEFAULT     # OCIO config and display: --ocio-config, --display (not a field)
 
     def __post_init__(self):
         if self.objective is not None and self.objective not in OBJECTIVES:
@@ -140,10 +141,11 @@ def _field_value(name: str, value):
     raise FieldError(name, f"expected {_EXPECTED[kind]}, got {_shown(value)}")
 
 
-def job_from_fields(fields: dict) -> FitJob:
-    """A job from flat fields, as `usdfog fit` names its options (manifests use the same names).
-    None means "the default". Every field is checked here, before anything runs: an unknown field, a
-    wrong type or value, or no stage raises FieldError (a UsageError and a ValueError) naming it."""
+def job_from_fields(fields: dict, colour: images.Colour | None = None) -> FitJob:
+    """A job from flat fields, as `usdfog fit` names its options (manifests use the same names),
+    comparing in `colour` (None: images.DEFAULT). None means "the default". Every field is checked
+    here, before anything runs: an unknown field, a wrong type or value, or no stage raises
+    FieldError (a UsageError and a ValueError) naming it."""
     unknown = sorted(set(fields) - set(FIELD_KINDS))
     if unknown:
         close = difflib.get_close_matches(unknown[0], FIELD_KINDS, n=1)
@@ -161,7 +163,8 @@ def job_from_fields(fields: dict) -> FitJob:
             nested[group][key] = value
         else:
             direct[name] = value
-    return FitJob(**direct, options=FitOptions(**nested["options"]), trials=TrialOptions(**nested["trials"]))
+    return FitJob(**direct, options=FitOptions(**nested["options"]), trials=TrialOptions(**nested["trials"]),
+                  colour=colour or images.DEFAULT)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -324,7 +327,7 @@ def model_choice(problem: Problem, evaluator: Evaluator, result: FitResult) -> M
     return ModelChoice(trials=evaluator.options.mode, steps=evaluator.steps, step_error=evaluator.step_error,
                        shadows=evaluator.renderer.shadowed, lights_used=evaluator.lights_used,
                        emitters=evaluator.renderer.emitters.sampled(problem.scene.lights),
-                       colour=images.colour_used(problem.view),
+                       colour=images.colour_used(problem.colour_choice),
                        pixels=int(len(problem.pixels)), samples=int(problem.objective.size),
                        target_noise=problem.target.noise, filter=_filter_name(problem),
                        objective=f"{problem.colour} ({problem.colour_reason})", starts=result.candidates,
@@ -462,8 +465,8 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
             for plate in plates:
                 frame_started = time.perf_counter()     # a frame's time: its reading and set-up too
                 scene = usd_read.read_stage(stage, camera=settings.camera, time=plate.time)
-                target = read_target(plate.path, job.target_colorspace or settings.target_colorspace)
-                problem = Problem(scene, settings, target, jpeg_model=job.options.jpeg_model)
+                target = read_target(plate.path, job.target_colorspace or settings.target_colorspace, job.colour)
+                problem = Problem(scene, settings, target, job.colour, jpeg_model=job.options.jpeg_model)
                 if evaluator is None or not evaluator.rebind(problem):
                     if evaluator is not None:
                         evaluator.close()

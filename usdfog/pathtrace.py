@@ -4,8 +4,8 @@ Optional (`pip install 'usdfog[pathtrace]'`); mitsuba is imported only inside th
 this module never imports pxr: its one input is the frozen records of usdfog/scene.py. The variant
 is `scalar_rgb` unless the environment variable `USDFOG_MITSUBA_VARIANT` names another (e.g.
 `llvm_ad_rgb`); the integrator is `volpath`, the sampler `independent`. Without Mitsuba,
-`render` and `scene_dict` raise RenderError (errors.py has no usage-error class; a missing
-renderer is closest to "GL device unavailable") with the message `MISSING`.
+`render` and `scene_dict` raise RenderError with the message `MISSING` (a missing renderer is not
+the user's usage error but a missing device, as README's exit code 6 says).
 
 What maps exactly onto Mitsuba:
 

@@ -588,7 +588,7 @@ class Renderer:
             table[i, 8:12] = (*light.radiant_intensity, self._slots[i])
             table[i, 12:16] = (math.radians(light.cone_angle), light.cone_softness, light.focus,
                                1.0 if light.shaping else 0.0)
-            # w: whether anything in the light's shadow map can shadow the fog (frame.glsl only)
+            # w: unused (common.glsl's focus_tint is an rgb)
             table[i, 16:20] = (*light.focus_tint, 0.0)
             table[i, 20:24] = ((*light.lobe, LOBE_CELL) if light.lobe is not None else
                                (0.0, 0.0, 0.0, LOBE_DOME if light.background else 0.0))

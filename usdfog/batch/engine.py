@@ -58,6 +58,7 @@ class BatchOptions:
     results: pathlib.Path | None = None
     resume: bool = False
     logs: int = logging.WARNING
+    colour: images.Colour | None = None     # --ocio-config and --display: every job carries it to its worker
 
     def __post_init__(self):
         if self.workers is not None and self.scheduler is not None:
@@ -174,8 +175,7 @@ def stream(client: Client, shots: list[Shot], resume: bool = False) -> Iterator[
     """Submit every shot at once (the scheduler queues them); yield each result line as it finishes."""
     # Keys name the manifest line (the dashboard groups them as "fit"); the uuid keeps two batches of
     # one manifest on one cluster apart.
-    colour = images.colour_choice()     # the workers convert colour as this process was told to
-    futures = {client.submit(*sealed(fit_shot, shot.job, resume, colour), key=f"fit-{shot.line}-{uuid.uuid4().hex}"): shot
+    futures = {client.submit(*sealed(fit_shot, shot.job, resume), key=f"fit-{shot.line}-{uuid.uuid4().hex}"): shot
                for shot in shots}
     finished = as_completed(futures, with_results=True, raise_errors=False)
     try:
@@ -194,7 +194,7 @@ def run_batch(manifest, options: BatchOptions = BatchOptions(), emit: Callable[[
     `progress` sees the progress line; returns the tally. The manifest is checked whole first: a bad
     one raises ManifestError before any cluster starts."""
     tally_started = time.monotonic()
-    shots = read_manifest(manifest, options.results)
+    shots = read_manifest(manifest, options.results, colour=options.colour)
     with contextlib.ExitStack() as stack:
         results = stack.enter_context(ResultsFile(options.results)) if options.results is not None else None
         client = stack.enter_context(connect(options.scheduler, options.workers, options.logs))

@@ -115,13 +115,15 @@ def _anchored(job: FitJob, base: pathlib.Path) -> FitJob:
                                layers=tuple(absolute(p) for p in job.layers))
 
 
-def read_manifest(path, results=None, *, stages: bool = True) -> list[Shot]:
+def read_manifest(path, results=None, *, stages: bool = True, colour=None) -> list[Shot]:
     """Every shot of the manifest at `path`, checked whole before anything runs: each shot's fields,
     then the files (every stage there, and no file one shot writes that another shot reads or
     writes: _check_files); a ManifestError at the first fault. `results`: the batch's results file,
     which must be none of those files either (an OutputError). `stages=False` leaves a missing
     stage to its own shot (pipeline.shot: a farm's task per shot, where shot 2's missing stage is
-    shot 2's failure, exit 3, not every task's); the checks across shots hold all the same."""
+    shot 2's failure, exit 3, not every task's); the checks across shots hold all the same. Every
+    job compares in `colour` (images.Colour; None: the default), the batch's --ocio-config and
+    --display: the workers get it with the job."""
     path = pathlib.Path(path)
     if path.suffix.lower() not in FORMATS:
         raise ManifestError(f"{path}: not a manifest ({' or '.join(FORMATS)})")
@@ -136,7 +138,7 @@ def read_manifest(path, results=None, *, stages: bool = True) -> list[Shot]:
     for index, (line, fields, key_lines) in enumerate(entries, start=1):
         where = f"{path}:{line}" if line else f"{path}: shot {index}"
         try:
-            job = _anchored(job_from_fields(fields), base)
+            job = _anchored(job_from_fields(fields, colour), base)
         except FieldError as exc:
             at = key_lines.get(exc.field)
             raise ManifestError(f"{path}:{at}: {exc}" if at else f"{where}: {exc}") from None

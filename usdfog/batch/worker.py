@@ -14,7 +14,7 @@ import traceback
 
 from distributed import WorkerPlugin, get_worker
 
-from .. import __version__, images
+from .. import __version__
 from ..errors import ClusterError, NotConverged, UsdFogError
 from ..job import FitJob, run_fit
 from .resume import done_before, output_of
@@ -45,13 +45,12 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-def fit_shot(job: FitJob, resume: bool = False, colour: tuple[str | None, str | None] = (None, None)) -> dict:
+def fit_shot(job: FitJob, resume: bool = False) -> dict:
     """Fit one shot where this worker runs; its result line (without "line"): the `fit --json` object
-    with "stage", or "stage", "error" and "exit_code"; "skipped" when --resume found it done.
-    `colour`: the submitter's --ocio-config and --display (images.colour_choice)."""
+    with "stage", or "stage", "error" and "exit_code"; "skipped" when --resume found it done. The job
+    carries the submitter's --ocio-config and --display (FitJob.colour)."""
     head = {"stage": str(job.stage), "worker": _worker_address()}
     try:
-        images.use_colour_choice(colour)
         if resume and (record := done_before(job)) is not None:
             return {**head, "output": str(output_of(job)), "status": record.get("status"), "skipped": "resume"}
         summary = run_fit(job)

@@ -54,21 +54,23 @@ def browse(url: str) -> None:
 
 
 def serve(stage: pathlib.Path, *, target: pathlib.Path | None = None, layer: pathlib.Path | None = None,
-          camera: str | None = None, port: int = 0, open_browser: bool = True, ready=None) -> int:
+          camera: str | None = None, port: int = 0, open_browser: bool = True, ready=None, colour=None) -> int:
     """Serve the draw page for `stage` until interrupted; returns the exit status (0).
 
     target: the target image (default: the stage's usdfog:fit:target; Save then stores it).
     layer: the layer Save writes (created when missing) instead of the stage's root layer; it is
     composed over the stage, as `pattern list --layer` does. camera: the camera prim (default: the
     settings' camera, else the stage's only one). port: 0 picks a free one. `ready(url)` is called
-    once the server accepts requests (after the URL is printed).
+    once the server accepts requests (after the URL is printed). colour: the images.Colour the page
+    shows and fits in (`usdfog --ocio-config ... --display ... draw`; None: the default); it goes
+    with every task to the page's GL process.
     Errors reading the stage or the target are raised (usdfog.errors) before anything listens."""
     import uvicorn
 
     from .app import DrawServer, build_app
     from .session import Session
 
-    session = Session(stage, target=target, layer=layer, camera=camera)
+    session = Session(stage, target=target, layer=layer, camera=camera, colour=colour)
     sock = listen(port)
     server = DrawServer(session, secrets.token_urlsafe(24), sock.getsockname()[1])
 

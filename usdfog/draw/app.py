@@ -246,18 +246,18 @@ class DrawServer:
         session = self.session
         with session.lock:
             layers = [session.layer] if session.layer is not None and session.layer.exists() else []
-            return session.stage, layers, session.scene.camera.path, session.size
+            return session.stage, layers, session.scene.camera.path, session.size, session.colour
 
     def _render_scene(self):
         """The scene image, progressively (worker `_render_progressive`): the coarse frame as
         `scene_preview`, then the frame at the default tolerance as `scene_fine`."""
-        stage, layers, camera, size = self._scene_inputs()
+        stage, layers, camera, size, colour = self._scene_inputs()
 
         def on_frame(level, png):
             self.timings["scene_preview_s"] = round(time.perf_counter() - self.started, 3)
             self._store("scene_preview", png)
         try:
-            png = self.gl.call("render_progressive", stage, layers, camera, size, progress=on_frame)
+            png = self.gl.call("render_progressive", stage, layers, camera, size, colour, progress=on_frame)
         except UsdFogError as exc:
             self.render_error = f"usdfog: error: {_line(exc)}"
             self.publish("error", {"error": self.render_error})
@@ -295,14 +295,14 @@ class DrawServer:
             out = directory / "fit.usda"
             fields = dict(stage=stage, layers=[str(p) for p in layers], target=target,
                           target_colorspace=colorspace, out=out)
-            summary = self.gl.call("fit", fields, progress=self._progress)
+            summary = self.gl.call("fit", fields, session.colour, progress=self._progress)
             fitted = time.perf_counter() - started
             with self.lock:
                 self.fit.update(state="rendering", summary=summary, fit_seconds=round(fitted, 3))
             self.publish("fit", self.fit_json())
             # The after image as the scene image is made: the coarse frame to compare at once (the
             # fit is done then), then the frame at the default tolerance.
-            after = (stage, [out, *layers], camera, size)
+            after = (stage, [out, *layers], camera, size, session.colour)
             with self.lock:
                 if "scene_fine" in self.images:
                     self.images["before"] = self.images["scene_fine"]

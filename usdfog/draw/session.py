@@ -28,13 +28,11 @@ import threading
 import numpy as np
 
 from .. import camera as cam
-from .. import limits
+from .. import limits, rules
 from ..errors import InputError, UsdFogError
-from ..images import read_target
+from ..images import DEFAULT, Colour, read_target
 from ..outputs import check_writable, edit_lock, temporary_sibling
-from ..patterns import (BAD_NAME, KINDS, NO_LENGTH, FitSettings, Pattern, coinciding, inside, sample_points,
-                        valid_name)
-from ..scene import LOCAL_KINDS
+from ..patterns import KINDS, FitSettings, Pattern, inside, sample_points
 from ..usd import read as usd_read
 from ..usd import write as usd_write
 from ..usd.stage import open_stage
@@ -184,8 +182,9 @@ class _Read:
 class Session:
     """One stage, its target and the page's drafts; every method may be called from any thread."""
 
-    def __init__(self, stage, *, target=None, layer=None, camera: str | None = None):
+    def __init__(self, stage, *, target=None, layer=None, camera: str | None = None, colour: Colour | None = None):
         self.stage = pathlib.Path(stage)
+        self.colour = colour or DEFAULT        # what the target is shown in, and the GL process renders and fits in
         self.layer = pathlib.Path(layer) if layer is not None else None
         self.target_arg = pathlib.Path(target) if target is not None else None
         self.camera_arg = camera
@@ -237,7 +236,7 @@ class Session:
         if current is not None and self.target_path == target and getattr(self, "_target_colorspace", None) == colorspace:
             image, png = current, self.target_png
         else:
-            image, png = _read_target(target, colorspace)
+            image, png = _read_target(target, colorspace, self.colour)
         return _Read(scene=scene, size=size, resolution_saved=bool(settings and settings.scene_resolution),
                      target_path=target, target_saved=settings.target if settings else None,
                      saved_settings=saved_settings, camera_saved=settings.camera if settings else None,
@@ -349,47 +348,21 @@ class Session:
             light = None
             scene = _points(body.get("scene"), 2, "--scene")
         target = _points(body.get("target"), 2, "--target")
-        side = coinciding(kind, (scene[0], scene[-1]), target)
-        if side is not None:
-            raise RequestError(f"--{side}: {_cli_points(body.get(side))!r}: {NO_LENGTH}")
         rings = _int(body, "rings", 1, limits.MAX_RINGS, self.defaults["rings"])
         samples = _int(body, "samples", 1, limits.MAX_SAMPLES, self.defaults["samples"])
-        problem = limits.pattern_size(kind, rings, samples)
-        if problem:
-            raise RequestError(f"--samples: {problem}")
         weight = _float(body.get("weight"), "--weight", 0.0, self.defaults["weight"])
+        request = rules.Request(kind, (scene[0], scene[-1]), target, rings, samples, light, body.get("name"))
         with self.lock:
-            name = body.get("name")
-            taken = set(self.drafts) - {replacing}
-            if name is None or name == "":
-                name = next(f"{kind}{i}" for i in range(1, 10000) if f"{kind}{i}" not in taken)
-            elif not valid_name(name):
-                raise RequestError(f"--name {shown(name)}: {BAD_NAME}")
-            if name in taken:
-                raise RequestError(f"{SETTINGS_PATH}/{name}: a pattern of that name exists; remove it first or "
-                                   "choose another --name")
-            if kind == "ray":
-                self._check_light(light, name)
             others = [d for n, d in self.drafts.items() if n != replacing]
-            problem = limits.stage_size(len(others) + 1, limits.pattern_points(kind, rings, samples) + sum(
-                limits.pattern_points(d.kind, d.rings, d.samples) for d in others))
-            if problem:
-                raise RequestError(f"{SETTINGS_PATH}: with this pattern, {problem}")
+            setup = rules.Setup(scene_size=tuple(self.size), target_size=tuple(self.target.size),
+                                lights=rules.lights_of(self.scene, self.size) if kind == "ray" else {},
+                                taken=frozenset(d.name for d in others), count=len(others),
+                                points=sum(limits.pattern_points(d.kind, d.rings, d.samples) for d in others))
+            try:
+                name = rules.check_pattern(request, setup)
+            except UsdFogError as exc:      # the CLI's line, as the page's 400
+                raise RequestError(str(exc)) from None
         return Draft(name, kind, scene, target, light, rings, samples, weight)
-
-    def _check_light(self, light: str, name: str):
-        kinds = {l.path: l for l in self.lights}
-        if light not in kinds:
-            skipped = {s.path: s.reason for s in self.scene.skipped}
-            if light in skipped:
-                raise RequestError(f"--light {light}: not a light usdfog renders ({skipped[light]})")
-            raise RequestError(f"--light {shown(light)[1:-1]}: no such prim")
-        info = kinds[light]
-        if info.kind not in LOCAL_KINDS:
-            raise RequestError(f"{SETTINGS_PATH}/{name}: a ray pattern needs a light with a position, "
-                               f"{light} is a {info.kind} light")
-        if info.pixel is None:
-            raise RequestError(f"{SETTINGS_PATH}/{name}: light {light} is behind the camera")
 
     def add(self, body) -> dict:
         """Add the pattern `body`; it is kept only when the page can show it (its JSON made first)."""
@@ -452,7 +425,7 @@ class Session:
                 path = self.target_path
             if recolour:
                 try:
-                    image, png = _read_target(path, new["target_colorspace"])
+                    image, png = _read_target(path, new["target_colorspace"], self.colour)
                 except UsdFogError as exc:
                     raise RequestError(str(exc)) from None
             with self.lock:
@@ -610,10 +583,10 @@ def _light_info(scene, size, light) -> LightInfo:
     return LightInfo(light.path, light.kind, tuple(float(c) for c in pixel[0]) if in_front[0] else None)
 
 
-def _read_target(path, colorspace: str):
+def _read_target(path, colorspace: str, colour: Colour):
     """The target in `colorspace` and its display-encoded PNG (what the page shows), read without
     the session lock."""
     from .worker import png_bytes
 
-    target = read_target(path, colorspace)
+    target = read_target(path, colorspace, colour)
     return target, png_bytes(target.display)

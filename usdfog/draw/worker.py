@@ -21,7 +21,6 @@ import threading
 import numpy as np
 
 from .. import processes
-from ..render import RenderOptions
 
 
 
@@ -129,19 +128,21 @@ def _serve():
             send.send(("error", exc))
 
 
-def _render_progressive(stage, layers, camera, size, *, results, cancel) -> bytes | None:
+def _render_progressive(stage, layers, camera, size, colour, *, results, cancel) -> bytes | None:
     """The scene image and a fit's after image: the stage (with `layers`) at `size` as
     `render --preview` renders it (Renderer.progressive): the coarse frame goes
     back as progress ("coarse", PNG bytes) as soon as it is made, the frame at the default tolerance
-    is returned (None when `cancel` was set in between: the page no longer wants it)."""
+    is returned (None when `cancel` was set in between: the page no longer wants it). The PNGs are
+    for `colour` (images.Colour: the server's --ocio-config and --display)."""
+    from ..aovs import render_options
     from ..images import display_encode
-    from ..render import DEFAULT_TOLERANCE, Renderer
+    from ..render import Renderer
     from ..usd.read import read_scene
 
     scene = read_scene(stage, layers=layers, camera=camera)
-    with Renderer(scene, size[0], size[1], RenderOptions(tolerance=DEFAULT_TOLERANCE)) as renderer:
-        for frame in renderer.progressive(DEFAULT_TOLERANCE):
-            png = png_bytes(display_encode(frame.image))
+    with Renderer(scene, size[0], size[1], render_options()) as renderer:     # `render`'s default tolerance
+        for frame in renderer.progressive(renderer.options.tolerance):
+            png = png_bytes(display_encode(frame.image, colour))
             if frame.level == "full":
                 return png
             results.send(("progress", (frame.level, png)))
@@ -150,8 +151,9 @@ def _render_progressive(stage, layers, camera, size, *, results, cancel) -> byte
     return None
 
 
-def _fit(fields, *, results, cancel) -> dict:
-    """`usdfog fit` of the job `fields` (job_from_fields' names); progress goes back as it comes, and
+def _fit(fields, colour, *, results, cancel) -> dict:
+    """`usdfog fit` of the job `fields` (job_from_fields' names) in `colour` (images.Colour, the
+    server's); progress goes back as it comes, and
     the fit stops when `cancel` is set. Returns the summary as `fit --json` prints it."""
     from ..job import job_from_fields, run_fit
 
@@ -159,7 +161,7 @@ def _fit(fields, *, results, cancel) -> dict:
         results.send(("progress", (int(n), float(objective))))
         return False if cancel.is_set() else None
 
-    return run_fit(job_from_fields(fields), progress=progress).to_json()
+    return run_fit(job_from_fields(fields, colour), progress=progress).to_json()
 
 
 _TASKS = {"render_progressive": _render_progressive, "fit": _fit}

@@ -142,7 +142,7 @@ class Evaluator:
         if medium is None:
             return None
         pixels = self.problem.pixels[::-(-len(self.problem.pixels) // PROBE_PIXELS)]
-        return display_encode(self.renderer.render_pixels(pixels, None, visible(medium), steps))
+        return display_encode(self.renderer.render_pixels(pixels, None, visible(medium), steps), self.problem.colour_choice)
 
     def _step_error(self, steps: int) -> float:
         """The quadrature error of `steps` (for the fit's threshold): its RMS difference from twice as

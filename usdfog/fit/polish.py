@@ -158,20 +158,20 @@ class Grid:
 
     def __init__(self, problem: Problem, width: int, height: int):
         self.problem, self.width, self.height = problem, int(width), int(height)
-        self.view = {"view": problem.view} if problem.view else {}
+        self.colour = problem.colour_choice
         W, H = problem.size
         sx, sy = self.width / W, self.height / H
         self.sampler = Sampler.build(problem.scene_points * (sx, sy), (self.width, self.height))
         self.pixels, self.tap_pixels = tap_pixels(self.sampler)
         tw, th = problem.target.size
         tw_, th_ = max(1, round(tw * sx)), max(1, round(th * sy))
-        self.target = self._encode(area_resample(display_decode(problem.target.display, **self.view), tw_, th_))
+        self.target = self._encode(area_resample(display_decode(problem.target.display, self.colour), tw_, th_))
         target_samples = Sampler.build(problem.target_points * (tw_ / tw, th_ / th), (tw_, th_)).sample(self.target)
         self.objective = dataclasses.replace(problem.objective, target=target_samples)
         self.held_out = HeldOut(problem, self.width, self.height, self.target) if _same_view(problem) else None
 
     def _encode(self, linear: np.ndarray) -> np.ndarray:
-        return display_encode(linear, **self.view).astype(np.float64)
+        return display_encode(linear, self.colour).astype(np.float64)
 
     def at_pixels(self, image: np.ndarray) -> np.ndarray:
         """A (h, w, ...) image's values at the pixels the samples read: (P, ...)."""
@@ -186,7 +186,7 @@ class Grid:
 
     def jacobian(self, radiance: np.ndarray, basis: np.ndarray) -> np.ndarray:
         """d residuals / d c for radiance F + basis @ c at `pixels` (basis (P, 3, M)): (R, M)."""
-        d_display = display_slope(radiance, self.problem.view)[..., None] * basis
+        d_display = display_slope(radiance, self.problem.colour_choice)[..., None] * basis
         d_samples = self.sampler.apply(d_display[self.tap_pixels])
         per_sample = self.objective.sample_derivatives(self.samples(radiance))
         return np.einsum("rc,rcm->rm", per_sample, d_samples[self.objective.owners])
@@ -199,10 +199,10 @@ class HeldOut:
     through a 3x3 median per channel (the target as it is)."""
 
     def __init__(self, problem: Problem, width: int, height: int, target: np.ndarray | None = None):
-        self.view = {"view": problem.view} if problem.view else {}
+        self.colour = problem.colour_choice
         if target is None:
-            target = display_encode(area_resample(display_decode(problem.target.display, **self.view), width, height),
-                                    **self.view)
+            target = display_encode(area_resample(display_decode(problem.target.display, self.colour), width, height),
+                                    self.colour)
         self.target = np.asarray(target, dtype=np.float64)
         W, H = problem.size
         ys, xs = np.mgrid[0:height, 0:width]
@@ -212,7 +212,7 @@ class HeldOut:
 
     def error(self, radiance: np.ndarray) -> float:
         """The error (0-1 display units) of a linear (h, w, 3) render."""
-        display = ndimage.median_filter(display_encode(radiance, **self.view), size=(3, 3, 1))
+        display = ndimage.median_filter(display_encode(radiance, self.colour), size=(3, 3, 1))
         return float(np.sqrt(np.mean((display[self.mask] - self.target[self.mask]) ** 2)))
 
 

@@ -14,8 +14,9 @@ import numpy as np
 from scipy import ndimage, sparse
 
 from .. import camera as cam
+from .. import rules
 from ..errors import RenderError, SceneError
-from ..images import Target, display_decode, display_encode
+from ..images import DEFAULT, Colour, Target, display_decode, display_encode
 from ..jpeg import BlockError
 from ..patterns import BT601, FitSettings, Pattern, Sampler, filter_orders, inside, sample_points
 from ..scene import Scene
@@ -47,13 +48,12 @@ MISFIT_SIGMA = 3.0
 JPEG_UNMODELLED = 5.0
 
 
-def display_slope(linear: np.ndarray, view: str | None = None) -> np.ndarray:
-    """d(display)/d(linear) per value, by central differences through the display transform (0 where
-    the display clips)."""
-    kw = {"view": view} if view else {}
+def display_slope(linear: np.ndarray, colour: Colour = DEFAULT) -> np.ndarray:
+    """d(display)/d(linear) per value, by central differences through `colour`'s display transform
+    (0 where the display clips)."""
     h = np.maximum(1e-3 * np.abs(linear), 1e-6)
     low = np.maximum(linear - h, 0.0)
-    return (display_encode(linear + h, **kw) - display_encode(low, **kw)) / (linear + h - low)
+    return (display_encode(linear + h, colour) - display_encode(low, colour)) / (linear + h - low)
 
 
 def tap_pixels(sampler: Sampler) -> tuple[np.ndarray, np.ndarray]:
@@ -78,20 +78,23 @@ class Problem:
     """The scene, the target and the patterns, with everything that does not depend on the fitted
     values computed once."""
 
-    def __init__(self, scene: Scene, settings: FitSettings, target: Target, view: str | None = None,
+    def __init__(self, scene: Scene, settings: FitSettings, target: Target, colour: Colour = DEFAULT,
                  jpeg_model: str = JPEG_MODELS[0]):
         if jpeg_model not in JPEG_MODELS:
             raise ValueError(f"unknown JPEG model {jpeg_model!r} ({', '.join(JPEG_MODELS)})")
         if not settings.patterns:
             raise SceneError(f"{settings.path}: no control patterns (add some with `usdfog pattern add`)")
-        self.scene, self.settings, self.target, self.view = scene, settings, target, view
+        # The OCIO config, display and view the samples compare in (the target was read for it);
+        # `self.colour` is the objective's colour space (rgb or hsv).
+        self.scene, self.settings, self.target, self.colour_choice = scene, settings, target, colour
         self.size = settings.scene_resolution or cam.default_resolution(scene.camera)
         light_paths = {l.path: i for i, l in enumerate(scene.lights)}
         for path in settings.lights:
             if path not in light_paths:
                 raise SceneError(f"{settings.path}.usdfog:fit:lights: {path} is not a light usdfog renders")
         self.fit_lights = settings.lights or tuple(light_paths)
-        self.patterns = tuple(self._resolve(p, light_paths) for p in settings.patterns)
+        lights = rules.lights_of(scene, self.size)
+        self.patterns = tuple(self._resolve(p, lights) for p in settings.patterns)
         scene_pts, target_pts, fog, weights, owner = [], [], [], [], []
         for k, pattern in enumerate(self.patterns):
             s, t = sample_points(pattern)
@@ -154,27 +157,18 @@ class Problem:
             return "rgb", "auto: the target shows the scene's own view (every pattern's marks agree)"
         return "hsv", "auto: the target is another view (the patterns' marks differ between the images)"
 
-    def _resolve(self, pattern: Pattern, light_paths) -> Pattern:
-        w, h = self.size
-        tw, th = self.target.size
+    def _resolve(self, pattern: Pattern, lights) -> Pattern:
+        """The pattern with a ray's start at its light's projection, checked by usdfog.rules as
+        `pattern add` checks it (the reader could not: the rendered lights and the image sizes)."""
+        wording = rules.attributes(pattern.path)
         if pattern.kind == "ray":
-            if pattern.light not in light_paths:
-                raise SceneError(f"{pattern.path}.usdfog:pattern:light: {pattern.light} is not a light usdfog renders")
-            light = self.scene.lights[light_paths[pattern.light]]
-            if not light.local:
-                raise SceneError(f"{pattern.path}: a ray pattern needs a light with a position, "
-                                 f"{light.path} is a {light.kind} light")
-            start, in_front = cam.project(self.scene.camera, w, h, light.position[None])
-            if not in_front[0]:
-                raise SceneError(f"{pattern.path}: light {light.path} is behind the camera")
-            pattern = dataclasses.replace(pattern, scene_start=tuple(float(c) for c in start[0]))
-        marks = [("scene", pattern.scene_end, (w, h)), ("target", pattern.target_start, (tw, th)),
-                 ("target", pattern.target_end, (tw, th))]
-        if pattern.kind != "ray":
-            marks.append(("scene", pattern.scene_start, (w, h)))
-        for side, point, (iw, ih) in marks:
-            if not (0 <= point[0] <= iw and 0 <= point[1] <= ih):
-                raise SceneError(f"{pattern.path}: {side} point {point} lies outside the {side} image ({iw}x{ih})")
+            # The reader saw that the relationship targets a light prim.
+            setup = rules.Setup(lights=lights, prim_type=lambda path: rules.LIGHT)
+            light = rules.check_light(pattern.light, setup, wording, option=f"{pattern.path}.usdfog:pattern:light")
+            pattern = dataclasses.replace(pattern, scene_start=light.pixel)
+        rules.check_inside(pattern.kind, (pattern.scene_start, pattern.scene_end),
+                           (pattern.target_start, pattern.target_end),
+                           rules.Setup(scene_size=tuple(self.size), target_size=tuple(self.target.size)), wording)
         return pattern
 
     # -- trials ------------------------------------------------------------------------------------
@@ -185,7 +179,7 @@ class Problem:
         if not np.isfinite(radiance).all() or np.abs(radiance).max(initial=0.0) > np.finfo(np.float32).max:
             raise RenderError(f"{self.scene.source}: a trial render produced non-finite values "
                               "(an emission beyond float range?)")
-        display = display_encode(radiance, **({"view": self.view} if self.view else {}))
+        display = display_encode(radiance, self.colour_choice)
         return self.sampler.apply(display[self.tap_pixels])
 
     def residuals(self, radiance: np.ndarray) -> np.ndarray:
@@ -196,7 +190,7 @@ class Problem:
         """d residuals / d q for radiance at `pixels` and its derivative d_radiance (P, 3, K) by K
         quantities q: through the display encoding's slope, the (linear) sampler and each residual's
         derivative by its own sample's colour. (R, K)."""
-        d_display = display_slope(radiance, self.view)[..., None] * d_radiance
+        d_display = display_slope(radiance, self.colour_choice)[..., None] * d_radiance
         d_samples = self.sampler.apply(d_display[self.tap_pixels])                         # (N, 3, K)
         per_sample = self.objective.sample_derivatives(self.samples(radiance))             # (R, 3)
         return np.einsum("rc,rck->rk", per_sample, d_samples[self.objective.owners])
@@ -298,4 +292,4 @@ class Problem:
 
     def ambient_scale(self) -> float:
         """L_m's working scale: 1% of the target's mean linear brightness at the samples."""
-        return max(float(display_decode(self.objective.target).mean()) * 1e-2, 1e-6)
+        return max(float(display_decode(self.objective.target, self.colour_choice).mean()) * 1e-2, 1e-6)

@@ -33,8 +33,8 @@ def _draw(buf: oiio.ImageBuf, problem, side: str):
 
 
 def contact_sheet(problem, evaluator, result) -> np.ndarray:
-    initial = display_encode(evaluator.render())
-    fitted = display_encode(evaluator.render(result.medium, result.lights))
+    initial = display_encode(evaluator.render(), problem.colour_choice)
+    fitted = display_encode(evaluator.render(result.medium, result.lights), problem.colour_choice)
     h = initial.shape[0]
     target = problem.target.display
     # The target is shown at the scene image's height, so the three panels line up.

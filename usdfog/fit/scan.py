@@ -45,14 +45,13 @@ def scan(problem: Problem, trials: Trials, space: ParameterSpace) -> list[Candid
     # Samples at the display's ceiling (an LDR target's clipped ones, or an HDR target's beyond the
     # display range) say only "at least this bright": the linear solve leaves them out.
     keep = ~objective.clipped & (objective.target.max(axis=1) < CEILING)
-    kw = {"view": problem.view} if problem.view else {}
-    target = display_decode(objective.target[keep], **kw).astype(np.float64)          # (N, 3)
+    target = display_decode(objective.target[keep], problem.colour_choice).astype(np.float64)          # (N, 3)
     # Row weights: the objective's term weights (alpha, beta over their patterns' weights) times the
     # display encoding's slope, so that a linear residual costs about what its display difference does.
     fog = objective.fog[keep]
     w = objective.weights[keep]
     term = np.where(fog, objective.alpha / max(w[fog].sum(), 1e-30), objective.beta / max(w[~fog].sum(), 1e-30))
-    rows = np.sqrt(w * term)[:, None] * display_slope(target, problem.view)             # (N, 3)
+    rows = np.sqrt(w * term)[:, None] * display_slope(target, problem.colour_choice)             # (N, 3)
 
     geometry = np.array([scene.lights[i].geometry_factor for i in active])               # (L,)
     fixed_intensity = np.array([scene.lights[active[k]].radiant_intensity for k in fixed]).reshape(-1, 3)

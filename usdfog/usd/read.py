@@ -28,10 +28,10 @@ import math
 import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdVol
 
-from .. import limits
+from .. import limits, rules
 from ..camera import CONFORM_POLICIES, MAX_SIDE
 from ..errors import SceneError
-from ..patterns import KINDS, NO_LENGTH, FitSettings, Pattern, coinciding
+from ..patterns import KINDS, FitSettings, Pattern
 from ..scene import DEFAULT_MATERIAL, Camera, Light, Material, Medium, Mesh, Scene, Skipped
 from . import stage as stage_io
 
@@ -857,7 +857,7 @@ def _cylinder(radius: float, height: float, axis: str):
 
 # -- fit settings and control patterns ---------------------------------------------------------------
 
-SETTINGS_PATH = "/UsdFogFit"
+SETTINGS_PATH = rules.SETTINGS_PATH
 SETTINGS_TYPE = "FogFitSettings"
 PATTERN_TYPE = "FogControlPattern"
 
@@ -939,8 +939,7 @@ def _fit_settings(stage: Usd.Stage, trap) -> FitSettings | None:
     for name, weight in (("alpha", alpha), ("beta", beta)):
         if weight < 0:
             raise SceneError(f"{where}.usdfog:fit:{name}: must be >= 0 (is {_fmt(weight)})")
-    if alpha + beta == 0:
-        raise SceneError(f"{where}: usdfog:fit:alpha and usdfog:fit:beta must not both be 0")
+    rules.check_weights(alpha, beta, where)
     cameras = targets("usdfog:fit:camera", UsdGeom.Camera)
     if len(cameras) > 1:
         raise SceneError(f"{where}.usdfog:fit:camera: names {len(cameras)} cameras ({', '.join(cameras)}); "
@@ -993,7 +992,7 @@ def _pattern(prim, stage: Usd.Stage) -> Pattern:
         return _read(prim.GetAttribute("usdfog:pattern:" + name), time, required=True)
 
     kind = str(get("kind"))
-    if kind not in KINDS:
+    if kind not in KINDS:       # before the attributes that depend on it are read
         raise SceneError(f"{where}.usdfog:pattern:kind: {kind!r} is not one of {', '.join(KINDS)}")
     rings, samples, weight = int(get("rings")), int(get("samples")), _short(float(get("weight")))
     if rings < 1:
@@ -1004,9 +1003,6 @@ def _pattern(prim, stage: Usd.Stage) -> Pattern:
         raise SceneError(f"{where}.usdfog:pattern:rings: at most {limits.MAX_RINGS} (is {rings})")
     if samples > limits.MAX_SAMPLES:
         raise SceneError(f"{where}.usdfog:pattern:samples: at most {limits.MAX_SAMPLES} (is {samples})")
-    problem = limits.pattern_size(kind, rings, samples)
-    if problem:
-        raise SceneError(f"{where}: {problem}")
     if weight < 0:
         raise SceneError(f"{where}.usdfog:pattern:weight: must be >= 0 (is {_fmt(weight)})")
     light = None
@@ -1027,10 +1023,9 @@ def _pattern(prim, stage: Usd.Stage) -> Pattern:
         return tuple(_short(float(c)) for c in get(name))
 
     points = {name: point(name) for name in ("scene:start", "scene:end", "target:start", "target:end")}
-    side = coinciding(kind, (points["scene:start"], points["scene:end"]), (points["target:start"], points["target:end"]))
-    if side is not None:       # as `pattern add` refuses it
-        raise SceneError(f"{where}: usdfog:pattern:{side}:start and usdfog:pattern:{side}:end are both "
-                         f"{_fmt(points[side + ':start'])}: {NO_LENGTH}")
+    # As `pattern add` refuses it (the image sizes and the light's facts are the fit's to check).
+    rules.check_shape(kind, (points["scene:start"], points["scene:end"]), (points["target:start"], points["target:end"]),
+                      rings, samples, rules.attributes(where))
     return Pattern(path=where, kind=kind, scene_start=points["scene:start"], scene_end=points["scene:end"],
                    target_start=points["target:start"], target_end=points["target:end"],
                    rings=rings, samples=samples, weight=weight, light=light)

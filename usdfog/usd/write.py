@@ -15,10 +15,10 @@ import socket
 import numpy as np
 from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdLux, Vt
 
-from .. import limits, paths
-from ..errors import InputError, OutputError, SceneError, UsageError
+from .. import limits, paths, rules
+from ..errors import InputError, OutputError, SceneError
 from ..outputs import atomic_path, check_writable, edit_lock
-from ..patterns import BAD_NAME, valid_name
+from ..patterns import valid_name
 from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE, pattern_fallbacks, read_fit_settings
 from .stage import check_readable, named, open_layer, open_stage, quiet, reload, used_files
 
@@ -125,27 +125,19 @@ def add_patterns(stage_path, patterns: list[dict], layer=None) -> list[str]:
     write of the layer: the draw page's Save of many patterns reads the stage once, not once each."""
     edit, path, new = _edit_layer(stage_path, layer)
     composed = _composed(stage_path, layer, new)
-    held = read_fit_settings(composed)
-    taken = {p.GetName() for p in composed.GetPrimAtPath(SETTINGS_PATH).GetChildren()} \
-        if composed.GetPrimAtPath(SETTINGS_PATH) else set()
-    room = _Room(held.patterns if held else ())
-    inside = _Inside(composed, held)
+    setup = _setup(composed, any(p["kind"] == "ray" for p in patterns))
+    fallback = pattern_fallbacks()
     settings = None
     written = []
     for p in patterns:
-        kind, scene, target, light, name = p["kind"], p["scene"], p["target"], p.get("light"), p.get("name")
+        kind, scene, target, light = p["kind"], p["scene"], p["target"], p.get("light")
         rings, samples, weight = p.get("rings"), p.get("samples"), p.get("weight")
-        if name is None:
-            name = next(f"{kind}{i}" for i in range(1, 10000) if f"{kind}{i}" not in taken)
-        elif not valid_name(name):
-            raise SceneError(f"--name {name!r}: {BAD_NAME}")
+        request = rules.Request(kind, tuple(map(tuple, scene)), tuple(map(tuple, target)),
+                                rings or fallback["rings"], samples or fallback["samples"], light, p.get("name"))
+        name = rules.check_pattern(request, setup)
         prim_path = f"{SETTINGS_PATH}/{name}"
-        if name in taken or composed.GetPrimAtPath(prim_path):
-            raise SceneError(f"{prim_path}: a pattern of that name exists; remove it first or choose another --name")
-        if kind == "ray":
-            _light_prim(composed, light, "--light")
-        inside.check(scene[1:] if kind == "ray" else scene, target)
-        room.add(kind, rings, samples)
+        setup = dataclasses.replace(setup, taken=setup.taken | {name}, count=setup.count + 1, points=setup.points +
+                                    limits.pattern_points(kind, request.rings, request.samples))
         if settings is None:
             settings = _settings_spec(edit, composed)
         spec = Sdf.PrimSpec(settings, name, Sdf.SpecifierDef, PATTERN_TYPE)
@@ -163,59 +155,41 @@ def add_patterns(stage_path, patterns: list[dict], layer=None) -> list[str]:
             _set(spec, "usdfog:pattern:weight", _F.Float, float(weight))
         if kind == "ray":
             _set_targets(spec, "usdfog:pattern:light", [light])
-        taken.add(name)
         written.append(prim_path)
     _save(edit, path, new)
     return written
 
 
-class _Room:
-    """The stage's patterns, and those being added, within the limits (usdfog.limits: how many, and
-    their sample points in all), as the reader will check them."""
+def _setup(composed: Usd.Stage, rays: bool) -> rules.Setup:
+    """What new patterns are checked against (usdfog.rules): the stage's patterns and their names,
+    the scene image at the fit's scene resolution (or the camera's default), the target when the
+    settings name one that can be read, and (for `rays`) the lights as usdfog reads them. The scene
+    is read only where a size or a light needs it."""
+    from .. import camera as cam
+    from ..images import image_size
+    from .read import read_stage
 
-    def __init__(self, held):
-        self.fallback = pattern_fallbacks()
-        self.count = len(held)
-        self.points = sum(limits.pattern_points(p.kind, p.rings, p.samples) for p in held)
+    held = read_fit_settings(composed)
+    taken = {p.GetName() for p in composed.GetPrimAtPath(SETTINGS_PATH).GetChildren()} \
+        if composed.GetPrimAtPath(SETTINGS_PATH) else set()
+    patterns = held.patterns if held else ()
+    size = held.scene_resolution if held and held.scene_resolution else None
+    target_size = image_size(held.target) if held and held.target and os.path.isfile(held.target) else None
+    lights = {}
+    if size is None or rays:
+        scene = read_stage(composed, camera=held.camera if held else None)
+        size = size or cam.default_resolution(scene.camera)
+        lights = rules.lights_of(scene, size) if rays else {}
 
-    def add(self, kind: str, rings: int | None, samples: int | None):
-        rings, samples = rings or self.fallback["rings"], samples or self.fallback["samples"]
-        problem = limits.pattern_size(kind, rings, samples)
-        if problem:
-            raise UsageError(f"--samples: {problem}")
-        problem = limits.stage_size(self.count + 1, self.points + limits.pattern_points(kind, rings, samples))
-        if problem:
-            raise SceneError(f"{SETTINGS_PATH}: with this pattern, {problem}")
-        self.count += 1
-        self.points += limits.pattern_points(kind, rings, samples)
+    def prim_type(path: str) -> str | None:
+        prim = composed.GetPrimAtPath(path) if Sdf.Path.IsValidPathString(path) and path.startswith("/") else None
+        if not prim:
+            return None
+        return rules.LIGHT if prim.HasAPI(UsdLux.LightAPI) else prim.GetTypeName()
 
-
-class _Inside:
-    """Pattern points inside their images: the scene image at the fit's scene resolution (or the
-    camera's default), the target when the settings name one that can be read."""
-
-    def __init__(self, composed: Usd.Stage, settings):
-        from .. import camera as cam
-        from ..images import image_size
-        from .read import read_stage
-        self.composed, self.settings = composed, settings
-        self._size = settings.scene_resolution if settings and settings.scene_resolution else None
-        self.target_size = None
-        if settings and settings.target and os.path.isfile(settings.target):
-            self.target_size = image_size(settings.target)
-        self._camera = lambda: cam.default_resolution(
-            read_stage(composed, camera=settings.camera if settings else None).camera)
-
-    def check(self, scene, target):
-        if self._size is None:          # the scene is read only when a pattern needs its size
-            self._size = self._camera()
-        sides = [("--scene", scene, self._size)]
-        if self.target_size is not None:
-            sides.append(("--target", target, self.target_size))
-        for option, points, (w, h) in sides:
-            for x, y in points:
-                if not (0 <= x <= w and 0 <= y <= h):
-                    raise UsageError(f"{option}: point {x:g},{y:g} lies outside its image ({w}x{h})")
+    return rules.Setup(scene_size=size, target_size=target_size, lights=lights, prim_type=prim_type,
+                       taken=frozenset(taken), count=len(patterns),
+                       points=sum(limits.pattern_points(p.kind, p.rings, p.samples) for p in patterns))
 
 
 @_locked
