@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import re
 
 import numpy as np
 
@@ -48,30 +47,6 @@ class FitSettings:
     scattering: str = "single"              # a key of SCATTERING_MODELS (the schema's fallback)
     lights: tuple[str, ...] = ()            # empty: every light
     patterns: tuple[Pattern, ...] = ()
-
-
-NO_LENGTH = "the two points coincide (a pattern needs a length)"
-_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
-BAD_NAME = "not a valid prim name (letters, digits, _; not starting with a digit)"
-
-
-def valid_name(name) -> bool:
-    """Whether `name` can be a pattern's prim name: the whole string (a trailing newline is not
-    part of a name) of letters, digits and _, not starting with a digit. `pattern add`, `pattern
-    remove` and the draw page ask this, and word the refusal with BAD_NAME."""
-    return isinstance(name, str) and _NAME.fullmatch(name) is not None
-
-
-def coinciding(kind: str, scene: tuple, target: tuple) -> str | None:
-    """The rule that a pattern has a length on each image: "scene" or "target", the first side whose
-    two points are one point (a glow's centre and edge, a fog or ray line's ends), else None. A ray's
-    scene line starts at its light's projection, which the fit puts there, so only its end is its
-    own: its scene side is not checked. `pattern add` and the stage reader (usd/read.py) both ask
-    this, and word the refusal with NO_LENGTH."""
-    for side, (start, end) in (("scene", scene), ("target", target)):
-        if not (side == "scene" and kind == "ray") and tuple(map(float, start)) == tuple(map(float, end)):
-            return side
-    return None
 
 
 def _line(start, end, count: int) -> np.ndarray:

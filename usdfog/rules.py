@@ -22,13 +22,24 @@ answers both as its 400, the reader as a SceneError.
 from __future__ import annotations
 
 import dataclasses
+import re
 from typing import Callable, Mapping
 
 from . import limits
 from .errors import SceneError, UsageError
-from .patterns import BAD_NAME, KINDS, NO_LENGTH, valid_name
+from .patterns import KINDS
 
 SETTINGS_PATH = "/UsdFogFit"     # the FogFitSettings prim (usd/read.py and usd/write.py use this one)
+NO_LENGTH = "the two points coincide (a pattern needs a length)"
+BAD_NAME = "not a valid prim name (letters, digits, _; not starting with a digit)"
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
+def valid_name(name) -> bool:
+    """Whether `name` can be a pattern's prim name: the whole string (a trailing newline is not
+    part of a name) of letters, digits and _, not starting with a digit (check_name; `pattern
+    remove` asks it too)."""
+    return isinstance(name, str) and _NAME.fullmatch(name) is not None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,12 +50,11 @@ class Wording:
     prim: str | None = None
 
     def field(self, name: str) -> str:
-        """'--scene' or '/UsdFogFit/fog1.usdfog:pattern:scene:end' (`name`: scene, target, light,
-        name, samples)."""
+        """'--light' or '/UsdFogFit/ray1.usdfog:pattern:light' (`name`: light, samples; name: the
+        option --name, or the prim itself)."""
         if self.prim is None:
             return f"--{name}"
-        attribute = {"scene": "scene:end", "target": "target:start", "name": ""}.get(name, name)
-        return f"{self.prim}.usdfog:pattern:{attribute}" if attribute else self.prim
+        return self.prim if name == "name" else f"{self.prim}.usdfog:pattern:{name}"
 
     def points(self, points) -> str:
         """Points as the command line writes them ('3,4:3,4'), or as the stage holds them."""
@@ -141,12 +151,12 @@ def check_pattern(request: Request, setup: Setup, wording: Wording = OPTIONS) ->
 
 
 def check_shape(kind: str, scene, target, rings: int, samples: int, wording: Wording = OPTIONS):
-    """The rules a pattern keeps on its own: a known kind, a length on each image (a glow's centre
+    """The rules a pattern keeps on its own: a length on each image (a glow's centre
     and edge, a fog or ray line's ends: not one point; a ray's scene line starts at its light's
     projection, which the fit puts there, so only its end is its own), and no more sample points
     than usdfog.limits allows."""
-    if kind not in KINDS:
-        raise wording.error(f"{wording.field('kind')}: {kind!r} is not one of {', '.join(KINDS)}")
+    if kind not in KINDS:       # every front-end parsed it as one (typer's Enum, the page, the reader)
+        raise ValueError(f"unknown pattern kind {kind!r}")
     for side, (start, end) in (("scene", scene), ("target", target)):
         if side == "scene" and kind == "ray":
             continue

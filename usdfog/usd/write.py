@@ -18,7 +18,6 @@ from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdLux, Vt
 from .. import limits, paths, rules
 from ..errors import InputError, OutputError, SceneError
 from ..outputs import atomic_path, check_writable, edit_lock
-from ..patterns import valid_name
 from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE, pattern_fallbacks, read_fit_settings
 from .stage import check_readable, named, open_layer, open_stage, quiet, reload, used_files
 
@@ -203,7 +202,7 @@ def remove_patterns(stage_path, names: list[str], layer=None) -> list[str]:
     edit, path, new = _edit_layer(stage_path, layer)
     removed = []
     for name in names:
-        prim_path = Sdf.Path(f"{SETTINGS_PATH}/{name}") if valid_name(name) else None
+        prim_path = Sdf.Path(f"{SETTINGS_PATH}/{name}") if rules.valid_name(name) else None
         spec = edit.GetPrimAtPath(prim_path) if prim_path and not new else None
         if not spec:
             where = path if layer is not None else stage_path
