@@ -398,8 +398,9 @@ def test_a_toml_manifest_names_its_shots_by_their_lines_with_paths_from_its_fold
 
 
 def test_the_manifest_knows_every_field_of_the_job():
-    """A field added to FitJob (part 2's frames) must say what it takes, or manifests refuse it."""
-    fields = {f.name for f in job.dataclasses.fields(job.FitJob)} - {"options", "trials", "polish_options"}
+    """A field added to FitJob (part 2's frames) must say what it takes, or manifests refuse it. The
+    colour choice is the command line's (`usdfog --display ... batch`), the same for every shot."""
+    fields = {f.name for f in job.dataclasses.fields(job.FitJob)} - {"options", "trials", "polish_options", "colour"}
     assert set(job.FIELD_KINDS) == fields | set(job.OPTION_FIELDS)
 
 

@@ -54,11 +54,11 @@ def _blocks(image, size):
     return image.reshape(h // size, size, w // size, size, -1).mean(axis=(1, 3))
 
 
-def _single_scattering_agreement(scene, width, height, spp, steps, seeds):
-    """Two Mitsuba renders at SINGLE_SCATTER_DEPTH against usdfog 4x supersampled: RMS and tail of the
-    per-pixel z-scores, relative errors of the channel means and of the 8x8-pixel blocks, the
-    median relative noise."""
-    ref, _ = _usdfog(scene, width, height, 4, steps)
+def _single_scattering_agreement(scene, width, height, spp, steps, seeds, factor=4):
+    """Two Mitsuba renders at SINGLE_SCATTER_DEPTH against usdfog `factor` x supersampled: RMS and
+    tail of the per-pixel z-scores, relative errors of the channel means and of the 8x8-pixel blocks,
+    the median relative noise."""
+    ref, _ = _usdfog(scene, width, height, factor, steps)
     a, b = (pathtrace.render(scene, width, height, spp=spp, max_depth=pathtrace.SINGLE_SCATTER_DEPTH, seed=s)
             for s in seeds)
     assert a.shape == (height, width, 3) and a.dtype == np.float32
@@ -119,7 +119,11 @@ def test_area_lights_and_the_dome_match_usdfog(stage_file):
               + dome_usda(0.2))
     scene = read_scene(stage_file(camera_usda(**CAMERA) + GROUND + lights + fog_usda(0.1, 0.8, 0.0, FOG_LO, FOG_HI)))
     assert [l.kind for l in scene.lights] == ["rect", "disk", "cylinder", "dome"]
-    rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, 48, 32, 256, 100, (3, 4))
+    # 2x supersampled, not 4x: this scene's emitters (three area lights' cells, the dome's 64
+    # directions) made usdfog's fixed-step march at 4x the slowest step of the suite (336 s on the
+    # loaded machine, 79 s at 2x, Mitsuba's render 4 s); the checks below are on whole-image means
+    # and 8x8-pixel blocks, which a 2x2 box already resolves.
+    rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, 48, 32, 256, 100, (3, 4), factor=2)
     print(f"area lights and dome in fog: RMS z {rms_z:.3f}, |z| > 4 at {beyond:.2%}, means {means}, "
           f"worst 8x8 block {np.abs(blocks).max():.4f}, median noise {noise:.4f}")
     # usdfog's cells and 64 directions are approximations (test_area_lights.py measures them
