@@ -98,8 +98,25 @@ def test_a_ramp_is_fitted_frame_by_frame_into_one_layer_of_time_samples(tmp_path
     assert provenance["frameRange"] == "1-12 (12 frames)" and provenance["status"] == "converged"
 
 
-def test_sequence_options_are_checked_before_any_work(tmp_path, capsys, ramp):
-    stage, _ = ramp
+@pytest.fixture
+def numbered(tmp_path, capsys):
+    """The street example set up as `ramp` is, with 12 numbered plates that are one render copied:
+    what the option checks look at is the names and the files, not the frames' pixels."""
+    stage = tmp_path / "street_lamps.usda"
+    stage.write_text((REPO / "examples/street_lamps/street_lamps.usda").read_text())
+    first = tmp_path / "plate.0001.exr"
+    code, _, err = run(capsys, "render", stage, "-o", first, "--resolution", f"{W}x{H}", "--steps", STEPS)
+    assert code == 0, err
+    for f in FRAMES[1:]:
+        (tmp_path / f"plate.{f:04d}.exr").write_bytes(first.read_bytes())
+    code, _, err = run(capsys, "pattern", "settings", stage, "--scene-resolution", f"{W}x{H}")
+    assert code == 0, err
+    _lamp_patterns(capsys, stage)
+    return stage
+
+
+def test_sequence_options_are_checked_before_any_work(tmp_path, capsys, numbered):
+    stage = numbered
     cases = [
         (["--frames", "1-x"], 2, "--frames: '1-x' is not a frame, FIRST-LAST or FIRST-LASTxSTEP"),
         (["--frames", "1-3", "--time", "2"], 2, "--time: a sequence's frames give its times (leave time out with frames)"),
