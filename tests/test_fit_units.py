@@ -2,6 +2,7 @@
 variable-projection start on a problem whose radiance parts are written out by hand."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -21,13 +22,13 @@ from usdfog.scene import Camera, Light, Medium, Scene
 
 # -- parameters ------------------------------------------------------------------------------------
 
-def test_asinh_parameters_leave_zero_and_their_working_scale_does_not_vanish_there():
+def test_asinh_parameters_leave_zero_and_their_scale_does_not_vanish_there():
     p = Parameter("x", 0.0, 0.0, 10.0, "asinh", scale=0.01)
     lo, hi = p.bounds
     assert lo == 0.0 and hi == pytest.approx(np.arcsinh(1000))
-    # dx/dz at 0 is the working scale: a step inwards from the bound moves the value.
+    # dx/dz at 0 is the scale: a step inwards from the bound moves the value.
     assert p.from_internal(1e-3) == pytest.approx(1e-5, rel=1e-3)
-    assert p.working_scale(0.0) == 0.01 and p.working_scale(5.0) == pytest.approx(5.0, rel=1e-5)
+    assert p.from_internal(p.to_internal(5.0) + 1e-6) - 5.0 == pytest.approx(math.hypot(5.0, 0.01) * 1e-6, rel=1e-3)
     for x in (0.0, 1e-4, 0.3, 10.0):
         assert p.from_internal(p.to_internal(x)) == pytest.approx(x, abs=1e-15, rel=1e-12)
     assert p.from_internal(50.0) == 10.0      # beyond the bound clamps

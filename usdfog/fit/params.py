@@ -85,9 +85,6 @@ class Parameter:
         """The bounds in internal coordinates."""
         return self.to_internal(self.lower), self.to_internal(self.upper)
 
-    def working_scale(self, x: float) -> float:
-        return math.hypot(x, self.scale) if self.transform == "asinh" else self.scale
-
 
 def ratios(emission: np.ndarray) -> tuple[float, float, float]:
     """(mean, log r/g, log b/g) of an RGB emission; channels floored at COLOR_FLOOR of the largest."""
