@@ -216,6 +216,9 @@ def test_api_needs_token_and_own_host_and_writes_only_on_save(server, capsys):
     status, body = server.request("PUT", "/api/settings", {"alpha": -1})
     assert status == 400 and body["error"] == cli_error(capsys, ["pattern", "settings", stage, "--alpha", "-1",
                                                                  "--layer", layer])
+    status, body = server.request("PUT", "/api/settings", {"alpha": 0, "beta": 0})    # usdfog.rules.check_weights
+    assert status == 400 and body["error"] == cli_error(capsys, ["pattern", "settings", stage, "--alpha", "0",
+                                                                 "--beta", "0", "--layer", layer])
     assert snapshot(directory) == before     # the CLI's refusals wrote nothing either
 
     # Good edits stay in the page until Save.

@@ -444,8 +444,10 @@ class Session:
             new["alpha"] = _float(body["alpha"], "--alpha", 0.0, new["alpha"])
         if "beta" in body:
             new["beta"] = _float(body["beta"], "--beta", 0.0, new["beta"])
-        if new["alpha"] + new["beta"] == 0:
-            raise RequestError(f"{SETTINGS_PATH}: usdfog:fit:alpha and usdfog:fit:beta must be >= 0, not both 0")
+        try:
+            rules.check_weights(new["alpha"], new["beta"])
+        except UsdFogError as exc:      # the line of `pattern settings --alpha ... --beta ...`
+            raise RequestError(str(exc)) from None
         if "lights" in body:
             lights = body["lights"]
             if not isinstance(lights, list) or not all(isinstance(l, str) for l in lights):

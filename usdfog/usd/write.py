@@ -227,6 +227,12 @@ def configure(stage_path, *, layer=None, target=None, colorspace=None, camera=No
             raise SceneError(f"--camera {camera}: is a {prim.GetTypeName() or 'typeless prim'}, not a Camera")
     for light in lights or ():
         _light_prim(composed, light, "--fit-light")
+    if alpha is not None or beta is not None:     # with the weight left as the stage has it
+        held = composed.GetPrimAtPath(SETTINGS_PATH)
+        stage_value = lambda name: held.GetAttribute(f"usdfog:fit:{name}").Get() if held else None
+        weights = [given if given is not None else stage_value(name) for name, given in (("alpha", alpha), ("beta", beta))]
+        if None not in weights:
+            rules.check_weights(*map(float, weights))
     if target is not None:
         check_readable(pathlib.Path(target), "target image")
     settings = _settings_spec(edit, composed)
