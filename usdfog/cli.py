@@ -27,8 +27,8 @@ from .blender import Settings as BlenderSettings
 from .camera import MAX_SIDE
 from .emitters import AREA_SAMPLES, DOME_SAMPLES
 from .frames import TIME_RULE
-from .limits import MAX_EMITTER_SAMPLES, MAX_PATTERN_POINTS, MAX_RINGS, MAX_SAMPLES, MAX_WORKERS, pattern_size
-from .render import DEFAULT_TOLERANCE, PREVIEW_STRIDE, RenderOptions
+from .limits import MAX_EMITTER_SAMPLES, MAX_PATTERN_POINTS, MAX_RINGS, MAX_SAMPLES, MAX_WORKERS
+from .render import DEFAULT_TOLERANCE, PREVIEW_STRIDE
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Make a USD shot's fog and lights look like a reference image.")
@@ -38,6 +38,13 @@ class _Verbosity:
     """-q / -v for this invocation (main resets it)."""
 
     level = 0           # -1 quiet: errors only; 0: warnings and notes; 1: more
+
+
+class _Colour:
+    """--ocio-config and --display of this invocation, checked (main resets it): the commands put it
+    into what they hand on (the render's output, FitJob.colour, the batch's jobs, the draw page)."""
+
+    choice = None       # an images.Colour once the callback ran
 
 
 def _print_version(value: bool):
@@ -59,11 +66,10 @@ def _options(
                                                    "display-referred images (.png, .jpg, .tif, .dpx, targets) are for "
                                                    "(default: 'sRGB - Display', else the config's default).")] = None,
 ):
-    from .images import use_config, use_display
+    from .images import chosen
 
     _Verbosity.level = -1 if quiet else 1 if verbose else 0
-    use_config(ocio_config)
-    use_display(display)
+    _Colour.choice = chosen(ocio_config, display)
 
 def _resolved(value):
     """Paths as the asset resolver finds them (usd.stage.resolve: search paths too), one or a list."""
@@ -110,7 +116,7 @@ def _resolution(value: Optional[str], option: str) -> Optional[tuple[int, int]]:
 def _colorspace(value: Optional[str]) -> Optional[str]:
     """Option callback: a colour space of the OCIO config."""
     from .images import is_colorspace
-    if value is not None and not is_colorspace(value):
+    if value is not None and not is_colorspace(value, _Colour.choice):
         raise typer.BadParameter(f"{value!r} is not a colour space of the OCIO config")
     return value
 
@@ -118,8 +124,10 @@ def _colorspace(value: Optional[str]) -> Optional[str]:
 def _view(value: Optional[str]) -> Optional[str]:
     """Option callback: a view of the OCIO config's display."""
     from .images import display, views
-    if value is not None and value not in views():
-        raise typer.BadParameter(f"{value!r} is not a view of the display {display()!r} ({', '.join(views())})")
+    colour = _Colour.choice
+    if value is not None and value not in views(colour):
+        raise typer.BadParameter(f"{value!r} is not a view of the display {display(colour)!r} "
+                                 f"({', '.join(views(colour))})")
     return value
 
 
@@ -159,18 +167,19 @@ def render(
                                           "--tolerance over it; the time of each on stderr.")] = False,
 ):
     """Render STAGE's fog and lights with usdfog's ray caster."""
-    from . import aovs as frames
     from . import camera as cam
+    from .aovs import Progress as TileProgress
+    from .aovs import metadata, render_frame, render_options, summary, write_aovs
     from .images import check_output, write_image
     from .render import TILE_PIXELS, Renderer
     from .usd.read import read_scene
 
     size = _resolution(resolution, "--resolution")
-    if steps is not None and tolerance is not None:
-        raise typer.BadParameter("give --steps or --tolerance, not both", param_hint="--tolerance")
-    if aovs and (steps is not None or output.suffix.lower() != ".exr"):
+    # The quadrature: --steps or --tolerance, one value (RenderOptions) from here to the renderer.
+    options = render_options(steps, tolerance, shadows=shadows, area_samples=area_samples, dome_samples=dome_samples)
+    if aovs and (options.tolerance is None or output.suffix.lower() != ".exr"):
         raise typer.BadParameter("--aovs writes .exr with the quadrature to a tolerance (no --steps)", param_hint="--aovs")
-    if preview and (steps is not None or aovs):
+    if preview and (options.tolerance is None or aovs):
         raise typer.BadParameter("--preview refines to a tolerance, without --steps or --aovs", param_hint="--preview")
     check_output(output)
     started = time.perf_counter()
@@ -183,30 +192,29 @@ def render(
     for approximated in scene.approximated:
         _note(f"warning: {approximated.path}: {approximated.reason}")
     width, height = size or cam.default_resolution(scene.camera)
-    options = RenderOptions(**({} if steps is None else {"steps": steps}), shadows=shadows, area_samples=area_samples,
-                            dome_samples=dome_samples)
     exr = output.suffix.lower() == ".exr"
+    colour = dataclasses.replace(_Colour.choice, view=view)
     if preview:
         with Renderer(scene, width, height, options) as renderer:
-            for frame in renderer.progressive(DEFAULT_TOLERANCE if tolerance is None else tolerance):
-                write_image(output, frame.image, view=view,
-                            metadata=frames.metadata(scene, frame.stats, None, width, height) if exr else None)
+            for frame in renderer.progressive(options.tolerance):
+                write_image(output, frame.image, colour=colour,
+                            metadata=metadata(scene, frame.stats, None, width, height) if exr else None)
                 _note(f"wrote the {frame.level} frame to {output} after {frame.seconds:.2f} s"
                       + (f" ({frame.stats.describe()})" if frame.stats is not None else ""))
         return
-    progress = frames.Progress(log=width * height > TILE_PIXELS) if _Verbosity.level >= 0 else None
+    progress = TileProgress(log=width * height > TILE_PIXELS) if _Verbosity.level >= 0 else None
     try:
         with Renderer(scene, width, height, options) as renderer:
-            result = frames.render_frame(renderer, steps=steps, tolerance=tolerance, aovs=aovs, progress=progress)
+            result = render_frame(renderer, aovs=aovs, progress=progress)
     finally:
         if progress is not None:
             progress.close()
     if aovs:
-        frames.write_aovs(output, result.parts, scene, result.stats)
+        write_aovs(output, result.parts, scene, result.stats)
     else:
-        write_image(output, result.image, view=view, metadata=frames.metadata(scene, result.stats, steps, width, height)
+        write_image(output, result.image, colour=colour, metadata=metadata(scene, result.stats, result.steps, width, height)
                     if output.suffix.lower() == ".exr" else None)
-    _note(frames.summary(output, width, height, result, time.perf_counter() - started, scene.time))   # in a log too
+    _note(summary(output, width, height, result, time.perf_counter() - started, scene.time))   # in a log too
 
 
 @app.command()
@@ -317,7 +325,7 @@ def pattern_add(
     layer: PatternLayerOpt = None,
     in_root: InRootOpt = False,
 ):
-    from .patterns import NO_LENGTH, coinciding
+    """Add a control pattern pair (scene image, target image)."""
     from .usd.write import add_pattern
 
     if kind is Kind.ray:
@@ -327,17 +335,12 @@ def pattern_add(
         scene_points = [end, end]
     else:
         scene_points = _points(scene, 2, "--scene")
-    if kind is Kind.ray and ":" not in target:      # the start: the light's pixel (usd/write.py)
+    if kind is Kind.ray and ":" not in target:      # the start: the light's pixel (usdfog.rules)
         target_points = [None, _points(target, 1, "--target")[0]]
     else:
         target_points = _points(target, 2, "--target")
-    side = coinciding(kind.value, scene_points, target_points) if target_points[0] is not None else None
-    if side is not None:
-        raise typer.BadParameter(f"{scene if side == 'scene' else target!r}: {NO_LENGTH}", param_hint=f"--{side}")
-    if rings is not None and samples is not None:
-        problem = pattern_size(kind.value, rings, samples)
-        if problem:
-            raise typer.BadParameter(problem, param_hint="--samples")
+    # What makes a pattern valid (a length, inside its images, a name, a ray's light) is usdfog.rules',
+    # which add_pattern asks.
     path = add_pattern(stage, kind.value, scene_points, target_points, light=light, rings=rings, samples=samples,
                        weight=weight, name=name, layer=_pattern_layer(stage, layer, in_root))
     print(path)
@@ -435,7 +438,7 @@ def draw(
     from .draw import serve
 
     return serve(stage, target=target, layer=_pattern_layer(stage, layer, in_root), camera=camera, port=port,
-                 open_browser=not no_browser)
+                 open_browser=not no_browser, colour=_Colour.choice)
 
 
 @app.command()
@@ -500,7 +503,7 @@ def fit(
                                method=method and method.value, max_evals=max_evals, start=start and start.value,
                                trials=trials and trials.value, steps=steps, polish=polish and polish.value)
     try:
-        job = job_from_fields(fields)
+        job = job_from_fields(fields, colour=_Colour.choice)
     except FieldError as exc:   # the field is the option of the same name
         raise UsageError(f"--{exc.field.replace('_', '-')}: {exc.problem}") from None
 
@@ -571,6 +574,7 @@ def batch(
     from .progress import Progress
 
     options = BatchOptions(workers=workers, scheduler=scheduler, results=results, resume=resume, strict=strict,
+                           colour=_Colour.choice,
                            # Dask's own warnings (a nanny's "restarting", "still alive after") are its business:
                            # only with -v; a worker lost is in the shot's line.
                            logs={-1: logging.ERROR, 0: logging.ERROR}.get(_Verbosity.level, logging.INFO))
@@ -709,7 +713,7 @@ def main(argv: list[str] | None = None) -> int:
     # would have pxr print a traceback of its own.
     from . import job, render  # noqa: F401
     from .usd import read, write  # noqa: F401
-    _Verbosity.level = 0
+    _Verbosity.level, _Colour.choice = 0, None
     handlers = {}
     if threading.current_thread() is threading.main_thread():
         handlers = {signal.SIGTERM: signal.signal(signal.SIGTERM, _terminate),
