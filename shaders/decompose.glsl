@@ -43,14 +43,15 @@ void main() {
     vec2 span;
     view_ray(pixel, o, d, hit, t_hit, span);
     float D = max(span.y - span.x, 0.0);
-    parts[base] = vec4(D, hit.w, 0.0, 0.0);
+    float depth = span_depth(o, d, span);         // the fog path (D in uniform fog)
+    parts[base] = vec4(depth, hit.w, 0.0, 0.0);
 
     vec4 nm = texelFetch(gbuffer_normal, pixel, 0);
     Material m = materials[int(nm.w)];
     for (int i = light_begin; i < light_end; ++i) {
         float light_path;
         vec3 s = view_term(i, hit, nm, m, -d, light_path);
-        parts[base + 1 + i] = vec4(s, D + light_path);
+        parts[base + 1 + i] = vec4(s, depth + light_path);
         int out_base = base + 1 + light_count + i * PER_LIGHT;
 #ifdef TABULATE
         vec4 r[12], g[12], b[12], rt[12], gt[12], bt[12];

@@ -63,14 +63,19 @@ vec3 smooth_part(int i, vec3 o, vec3 d, float ta, float t) {
 #if LIGHT_KIND == 0   // LIGHT_SPHERE
     vec3 to_x = x - lights[i].position_kind.xyz;
     float dist = length(to_x);
+#ifdef HEIGHT_FOG     // the fog paths' integrals of density, and sigma_s(x) / sigma_s
+    float path = view_depth(o, d, ta, t) + length_in_box(x, lights[i].position_kind.xyz);
+    return density(x) * shaping_factor(lights[i], to_x / dist) * exp(-sigma_t * path);
+#else
 #if IN_FOG            // the light inside the fog box: its path to x lies wholly in the fog
     float path = (t - ta) + dist;
 #else
     float path = (t - ta) + min(ray_length_in_box(x, -to_x / dist), dist);
 #endif
     return shaping_factor(lights[i], to_x / dist) * exp(-sigma_t * path);
+#endif
 #else
-    return vec3(exp(-sigma_t * ((t - ta) + ray_length_in_box(x, -lights[i].axis_radius.xyz))));
+    return vec3(density(x) * exp(-sigma_t * (view_depth(o, d, ta, t) + ray_length_in_box(x, -lights[i].axis_radius.xyz))));
 #endif
 }
 
@@ -176,19 +181,20 @@ void main() {
     vec2 span;
     view_ray(pixel, o, d, hit, t_hit, span);
     float D = max(span.y - span.x, 0.0);          // the view ray's length in the fog
+    float depth = span_depth(o, d, span);         // and its fog path (D in uniform fog)
     vec4 nm = texelFetch(gbuffer_normal, pixel, 0);
     Material m = materials[int(nm.w)];
 
-    vec3 ambient = light_begin == 0 && D > 0.0 ? vec3(rho * L_m * (1.0 - exp(-sigma_t * D))) : vec3(0.0);
+    vec3 ambient = light_begin == 0 && D > 0.0 ? vec3(rho * L_m * (1.0 - exp(-sigma_t * depth))) : vec3(0.0);
 #ifdef AOVS
     int stride = 1 + 2 * (light_end - light_begin);
-    radiance[index * stride] = vec4(ambient, exp(-sigma_t * D));
+    radiance[index * stride] = vec4(ambient, exp(-sigma_t * depth));
 #endif
     vec3 L = ambient;
     for (int i = light_begin; i < light_end; ++i) {
         float light_path;
         vec3 surface = lights[i].intensity_slot.rgb * view_term(i, hit, nm, m, -d, light_path)
-                       * exp(-sigma_t * (D + light_path));
+                       * exp(-sigma_t * (depth + light_path));
         vec3 fog = vec3(0.0);
         if (D > 0.0)
             fog = rho * sigma_t * lights[i].intensity_slot.rgb * inscatter(i, o, d, span.x, span.y);

@@ -28,6 +28,7 @@ void main() {
     vec2 span;
     view_ray(pixel, o, d, hit, t_hit, span);
     float D = max(span.y - span.x, 0.0);          // the view ray's length in the fog
+    float depth = span_depth(o, d, span);         // and its fog path (D in uniform fog)
 
     vec3 L = vec3(0.0);
     vec4 nm = texelFetch(gbuffer_normal, pixel, 0);
@@ -35,10 +36,10 @@ void main() {
     for (int i = light_begin; i < light_end; ++i) {
         float light_path;
         vec3 s = view_term(i, hit, nm, m, -d, light_path);
-        L += lights[i].intensity_slot.rgb * s * exp(-sigma_t * (D + light_path));
+        L += lights[i].intensity_slot.rgb * s * exp(-sigma_t * (depth + light_path));
     }
     if (D > 0.0) {
-        if (light_begin == 0) L += rho * L_m * (1.0 - exp(-sigma_t * D));
+        if (light_begin == 0) L += rho * L_m * (1.0 - exp(-sigma_t * depth));
         for (int i = light_begin; i < light_end; ++i) {
             Nodes q = nodes(i, o, d, span.x, span.y);
             vec3 sum = vec3(0.0);

@@ -1,4 +1,8 @@
-// The homogeneous fog box and light visibility.
+// The fog box and light visibility. The fog is uniform, or with HEIGHT_FOG defined (render.py, for
+// a medium with a height falloff) height fog: sigma_t(x) = sigma_t density(x),
+// density(x) = exp(-(up . x - h0) / H) (scene.Medium). Everywhere a path's length meets sigma_t,
+// height fog puts the path's integral of density instead (its optical depth per unit sigma_t), so
+// exp(-sigma_t path) stays the transmittance and the callers are the same for both.
 
 uniform bool has_medium;
 uniform mat4 box_from_world;
@@ -12,6 +16,39 @@ uniform bool shadows;
 uniform sampler2D shadow_atlas;   // 6 columns of square maps: a row per sphere light (its cube faces),
                                   // a row per six distant lights (render.py `_atlas_cells`)
 uniform int shadow_size;          // texels per face side
+
+#ifdef HEIGHT_FOG
+uniform vec3 up;                  // the stage's up axis, world unit vector
+uniform float height_origin;      // h0, where density is 1
+uniform float inverse_falloff;    // 1 / H
+
+float density(vec3 x) {
+    return exp(-(dot(x, up) - height_origin) * inverse_falloff);
+}
+
+// The integral of density along the segment a -> b, in closed form: with x = (h_b - h_a) / (2 H),
+// |b - a| density(midpoint) sinh(x) / x (the series below |x| = 0.05, scene.SINHC_SERIES, where
+// sinh cancels). Exact for any direction: the exponent is linear along a straight path.
+float segment_depth(vec3 a, vec3 b) {
+    float x = 0.5 * dot(b - a, up) * inverse_falloff;
+    float x2 = x * x;
+    float sinhc = abs(x) < 0.05 ? 1.0 + x2 / 6.0 + x2 * x2 / 120.0 : sinh(x) / x;
+    return length(b - a) * density(0.5 * (a + b)) * sinhc;
+}
+#else
+float density(vec3 x) { return 1.0; }
+float segment_depth(vec3 a, vec3 b) { return length(b - a); }
+#endif
+
+// The fog path of the view ray o + s d (|d| = 1) from s = ta to s = t, both inside the box: its
+// length, in height fog its integral of density.
+float view_depth(vec3 o, vec3 d, float ta, float t) {
+#ifdef HEIGHT_FOG
+    return segment_depth(o + ta * d, o + t * d);
+#else
+    return t - ta;
+#endif
+}
 
 // Parametric interval [enter, exit] of the line o + t d inside the box (empty when enter > exit).
 // Affine maps keep the line parameter, so d need not be unit length in box space.
@@ -27,18 +64,29 @@ vec2 box_interval(vec3 o, vec3 d) {
     return vec2(max(max(lo.x, lo.y), lo.z), min(min(hi.x, hi.y), hi.z));
 }
 
-// Length of the segment a -> b that lies inside the fog box.
+// Length of the segment a -> b that lies inside the fog box (in height fog its integral of density).
 float length_in_box(vec3 a, vec3 b) {
     if (!has_medium) return 0.0;
     vec2 s = box_interval(a, b - a);
+#ifdef HEIGHT_FOG
+    float s0 = max(s.x, 0.0), s1 = min(s.y, 1.0);
+    return s1 > s0 ? segment_depth(a + s0 * (b - a), a + s1 * (b - a)) : 0.0;
+#else
     return max(min(s.y, 1.0) - max(s.x, 0.0), 0.0) * length(b - a);
+#endif
 }
 
-// Length of the half-line a + s w (s >= 0, w unit) inside the fog box.
+// Length of the half-line a + s w (s >= 0, w unit) inside the fog box (in height fog its integral
+// of density).
 float ray_length_in_box(vec3 a, vec3 w) {
     if (!has_medium) return 0.0;
     vec2 s = box_interval(a, w);
+#ifdef HEIGHT_FOG
+    float s0 = max(s.x, 0.0);
+    return s.y > s0 ? segment_depth(a + s0 * w, a + s.y * w) : 0.0;
+#else
     return max(s.y - max(s.x, 0.0), 0.0);
+#endif
 }
 
 // UsdLux.ShapingAPI: cone with smoothstep softness, and focus with its tint; and an area light's

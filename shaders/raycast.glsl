@@ -42,6 +42,16 @@ void view_ray(ivec2 pixel, out vec3 o, out vec3 d, out vec4 hit, out float t_hit
     span = medium_span(o, d, t_hit);
 }
 
+// The view ray's fog path over its span: its length D, in height fog its integral of density (the
+// optical depth per unit sigma_t that the transmittance and the ambient term take).
+float span_depth(vec3 o, vec3 d, vec2 span) {
+#ifdef HEIGHT_FOG
+    return span.y > span.x ? view_depth(o, d, span.x, span.y) : 0.0;
+#else
+    return max(span.y - span.x, 0.0);
+#endif
+}
+
 // GGX microfacet lobe of roughness a, UsdPreviewSurface's (scene.Material): D G / (4 cos_i cos_o)
 // with Smith's separable masking-shadowing, as Mitsuba's roughconductor evaluates it.
 float ggx_lobe(vec3 n, vec3 wi, vec3 wo, float a) {
@@ -141,8 +151,9 @@ float shadow_edge(int i, vec3 o, vec3 d, Nodes q, float u_a, float v_a, float u_
     return 0.5 * (lo + hi);
 }
 
-// Node k: the integrand's colour factor V * shaping, and the fog path length the light travels
-// to the camera through it, (t - ta) + (the light path inside the box).
+// Node k: the integrand's colour factor V * shaping (times the density there: sigma_s(x) / sigma_s
+// in height fog), and the fog path length the light travels to the camera through it,
+// (t - ta) + (the light path inside the box) (in height fog their integrals of density).
 // V is the lit fraction of the node's cell, not the visibility at the node: visibility is a step
 // along the ray, which the midpoint rule integrates only to half a cell, so a few pixels along
 // every shadow edge would set the step count. It is looked up at the cell's ends instead (v_lo
@@ -168,12 +179,19 @@ vec3 node(int i, vec3 o, vec3 d, float ta, Nodes q, int k, inout float v_lo, out
         }
         v_lo = v_hi;
     }
+#ifdef HEIGHT_FOG
+    V *= density(x);
+#endif
     if (light_kind(i) == LIGHT_SPHERE) {
         vec3 to_x = x - light.position_kind.xyz;
         float dist = length(to_x);
+#ifdef HEIGHT_FOG
+        path = view_depth(o, d, ta, t) + length_in_box(x, light.position_kind.xyz);
+#else
         path = (t - ta) + min(ray_length_in_box(x, -to_x / dist), dist);
+#endif
         return V * shaping_factor(light, to_x / dist);
     }
-    path = (t - ta) + ray_length_in_box(x, -light.axis_radius.xyz);
+    path = view_depth(o, d, ta, t) + ray_length_in_box(x, -light.axis_radius.xyz);
     return vec3(V);
 }

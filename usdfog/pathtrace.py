@@ -42,7 +42,10 @@ What maps exactly onto Mitsuba:
   medium when the camera is inside the box. Opaque meshes declare no media of their own: volpath
   then keeps the medium a ray is in when it scatters off them (it changes media only at shapes
   with interior/exterior declarations, here the null cube), so surfaces inside the fog are lit
-  through the fog and their bounces and shadow rays are attenuated (tested).
+  through the fog and their bounces and shadow rays are attenuated (tested). Height fog is a
+  `heterogeneous` medium instead, `scale` = extinction and `sigma_t` a `gridvolume` of the density
+  baked over the box (`_height_grid`); it renders only with the heights' grid (not with a new
+  falloff in `Loaded.render`).
 - Diffuse surfaces: `twosided` `diffuse` with reflectance kd (f = kd/pi), two-sided like usdfog.
 - Depth: `max_depth = SINGLE_SCATTER_DEPTH` (2) is exactly usdfog's single-scattering model:
   volpath counts one depth per real scattering event (medium or non-null surface; null crossings
@@ -288,6 +291,30 @@ def _fog_box(mi, scene: Scene) -> dict:
             "interior": {"type": "ref", "id": _FOG_ID}}
 
 
+HEIGHT_GRID_CELLS = 512     # a height fog's grid cells along each box axis the density varies on
+
+
+def _height_grid(mi, medium: Medium) -> dict:
+    """Height fog as a `gridvolume` over the fog box: the density (scene.Medium.density, the
+    heterogeneous medium's `scale` is the extinction) at the cell centres, HEIGHT_GRID_CELLS along
+    each box axis the height changes on and one along the others. Mitsuba interpolates it
+    trilinearly: exact where the density is constant, relative error (dh / H)^2 / 8 with dh a
+    cell's height, and constant in the half cells at the box's faces."""
+    lo, hi = np.asarray(medium.box_min, dtype=np.float64), np.asarray(medium.box_max, dtype=np.float64)
+    # the height's change across the box along each of its local axes, in units of H
+    slope = np.abs(np.asarray(medium.up) @ medium.world_from_box[:3, :3]) * (hi - lo) * medium.inverse_falloff
+    cells = [HEIGHT_GRID_CELLS if s > 1e-6 else 1 for s in slope]
+    axes = [lo[k] + (np.arange(n) + 0.5) / n * (hi[k] - lo[k]) for k, n in enumerate(cells)]
+    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")           # VolumeGrid is (z, y, x, c)
+    local = np.stack([x, y, z, np.ones_like(x)], axis=-1)
+    density = medium.density((local @ np.asarray(medium.world_from_box, dtype=np.float64).T)[..., :3])
+    unit = np.eye(4)                                                          # the grid's [0, 1]^3 -> box
+    unit[:3, :3] = np.diag(hi - lo)
+    unit[:3, 3] = lo
+    return {"type": "gridvolume", "grid": mi.VolumeGrid(density[..., None].astype(np.float32)),
+            "to_world": _transform(mi, np.asarray(medium.world_from_box, dtype=np.float64) @ unit)}
+
+
 # -- the scene and the render -----------------------------------------------------------------------
 
 def scene_dict(scene: Scene, width: int, height: int, *, spp: int = 64, max_depth: int = 64,
@@ -312,6 +339,10 @@ def scene_dict(scene: Scene, width: int, height: int, *, spp: int = 64, max_dept
     if medium is not None:
         result[_FOG_ID] = {"type": "homogeneous", "sigma_t": float(medium.extinction),
                            "albedo": float(medium.albedo), "phase": {"type": "isotropic"}}
+        if medium.height:
+            result[_FOG_ID] = {"type": "heterogeneous", "sigma_t": _height_grid(mi, medium),
+                               "scale": float(medium.extinction), "albedo": float(medium.albedo),
+                               "phase": {"type": "isotropic"}}
         result["fog_box"] = _fog_box(mi, scene)
     # One environment emitter at most (Mitsuba): the domes' radiance, and L_m where asked for.
     environment = sum((l.radiant_intensity / (4.0 * math.pi) for l in scene.lights if l.kind == "dome"), np.zeros(3))
@@ -345,10 +376,16 @@ class Loaded:
         params = self._mi.traverse(self._loaded)
         self._fog = {name: next((k for k in params.keys() if k.endswith(f"{name}.value.value")), None)
                      for name in ("sigma_t", "albedo")}
+        if scene.medium is not None and scene.medium.height:     # a heterogeneous medium's extinction
+            self._fog["sigma_t"] = next((k for k in params.keys() if k == "scale" or k.endswith(".scale")), None)
         self._params = params
 
     def render(self, medium: Medium | None = None) -> np.ndarray:
         """Linear RGB radiance as `render()`, with `medium`'s extinction and albedo (None: the scene's)."""
+        own = self.scene.medium
+        if medium is not None and own is not None and (medium.height_falloff, medium.height_origin) != (
+                own.height_falloff, own.height_origin):
+            raise ValueError("the height fog's grid is the loaded scene's: its falloff and origin stay")
         if medium is not None and self._fog["sigma_t"] is not None:
             self._params[self._fog["sigma_t"]] = float(medium.extinction)
             self._params[self._fog["albedo"]] = float(medium.albedo)

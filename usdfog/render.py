@@ -351,7 +351,7 @@ class Renderer:
         self._lights_buffer = self._keep(self.ctx.buffer(self._light_table(self._gpu.lights).tobytes()))
         self._render_shadows()
         self._fog_shadowed_measured = False
-        self._march = self._keep(gl.compute(self.ctx, "march.glsl"))
+        self._marches: dict = {}        # height fog or not -> march.glsl
         self._frame_programs: dict = {}   # (order, aovs, LightPath's defines) -> frame.glsl
         self._core: dict[int, bool] = {}   # light index -> whether pixel rays pass through its sphere
         self._culls: dict = {}             # the last culling's key -> culled lights
@@ -652,7 +652,10 @@ class Renderer:
         `steps` overrides the options' step count.
         """
         lights = self._emitted(lights)
-        out = self._dispatch(self._march, pixels, 4, lights, medium, steps, accumulate=True)
+        height = _height(self._medium(medium))
+        if height not in self._marches:
+            self._marches[height] = self._keep(gl.compute(self.ctx, "march.glsl", _height_defines(height)))
+        out = self._dispatch(self._marches[height], pixels, 4, lights, medium, steps, accumulate=True)
         radiance = out.reshape(-1, 4)[:, :3].copy()
         indirect = self.indirect_radiance(pixels, lights, medium)
         if indirect is not None:
@@ -796,7 +799,8 @@ class Renderer:
                                    shaping=sphere and (light.shaping or light.lobe is not None),
                                    in_fog=sphere and medium is not None and reach.inside_box(light.position, medium),
                                    coarse=light.background and self.options.coarse_dome))
-            if self.options.closed_form and medium is not None and medium.extinction > 0:
+            # Sun et al.'s closed form is for uniform fog.
+            if self.options.closed_form and medium is not None and medium.extinction > 0 and not medium.height:
                 path = paths[-1]
                 if sphere and path.in_fog and not (path.scan or path.shaping) and not self._core_rays(i):
                     paths[-1] = dataclasses.replace(path, closed=True)
@@ -847,11 +851,12 @@ class Renderer:
             return 0
         return walk_steps(path.kind, path.quadrature(quadrature).scan, self._shadow_size)
 
-    def _frame_program(self, quadrature: Quadrature, aovs: bool, path: LightPath):
-        key = (quadrature.order, aovs, tuple(sorted(path.defines().items())))   # the program is its defines
+    def _frame_program(self, quadrature: Quadrature, aovs: bool, path: LightPath, height: bool = False):
+        key = (quadrature.order, aovs, tuple(sorted(path.defines().items())), height)   # the program is its defines
         if key not in self._frame_programs:
             defines = {"ORDER": quadrature.order, **path.defines(), "MAX_EDGES": _MAX_EDGES,
-                       "BOUND_LEVELS": self._bound_levels, "BLOCK_SHIFT": BLOCK_SHIFT, "BLOCK2_SHIFT": BLOCK2_SHIFT, **({"AOVS": 1} if aovs else {})}
+                       "BOUND_LEVELS": self._bound_levels, "BLOCK_SHIFT": BLOCK_SHIFT, "BLOCK2_SHIFT": BLOCK2_SHIFT,
+                       **({"AOVS": 1} if aovs else {}), **_height_defines(height)}
             self._frame_programs[key] = self._keep(gl.compute(self.ctx, "frame.glsl", defines))
         return self._frame_programs[key]
 
@@ -888,7 +893,7 @@ class Renderer:
         self._ensure_edges(count)
         begin = 0
         for path, members in batches:
-            program = self._frame_program(quadrature, aovs, path)
+            program = self._frame_program(quadrature, aovs, path, _height(medium))
             self._set_uniforms(program, medium, len(lights))
             _set(program, "steps", 1)
             _set(program, "panels", quadrature.panels)
@@ -931,10 +936,11 @@ class Renderer:
         node, or with `sigma` (a grid of sigma_t values) the in-scatter sums tabulated on it."""
         n_lights, steps = len(self._gpu.lights), steps or self.options.steps
         tabulate = sigma is not None
-        if tabulate not in self._decompose:
-            defines = {"TABULATE": 1} if tabulate else {}
-            self._decompose[tabulate] = self._keep(gl.compute(self.ctx, "decompose.glsl", defines))
-        program = self._decompose[tabulate]
+        key = (tabulate, _height(self._medium(medium)))
+        if key not in self._decompose:
+            defines = {**({"TABULATE": 1} if tabulate else {}), **_height_defines(key[1])}
+            self._decompose[key] = self._keep(gl.compute(self.ctx, "decompose.glsl", defines))
+        program = self._decompose[key]
         if tabulate:
             if len(sigma) != TABLE_SIZE:
                 raise ValueError(f"the sigma_t grid has {TABLE_SIZE} values (shaders/decompose.glsl)")
@@ -1225,6 +1231,9 @@ class Renderer:
             _set(prog, "box_from_world", medium.box_from_world.T.astype("f4").tobytes())
             _set(prog, "box_min", tuple(medium.box_min))
             _set(prog, "box_max", tuple(medium.box_max))
+            _set(prog, "up", tuple(float(c) for c in medium.up))
+            _set(prog, "height_origin", float(medium.height_origin))
+            _set(prog, "inverse_falloff", float(medium.inverse_falloff))
         _set(prog, "sigma_t", medium.extinction if medium else 0.0)
         _set(prog, "rho", medium.albedo if medium else 0.0)
         _set(prog, "L_m", medium.ambient_term if medium else 0.0)
@@ -1239,6 +1248,16 @@ class Renderer:
 
     def __exit__(self, *exc):
         self.release()
+
+
+def _height(medium: Medium | None) -> bool:
+    """Whether a call renders height fog (its programs built with HEIGHT_FOG, shaders/medium.glsl):
+    uniform fog keeps the programs without it, so its renders and fits cost what they did."""
+    return medium is not None and medium.height
+
+
+def _height_defines(height: bool) -> dict[str, int]:
+    return {"HEIGHT_FOG": 1} if height else {}
 
 
 def _set(prog, name, value):

@@ -130,9 +130,23 @@ BOX_POINTS = tuple((2.0 * (i & 1) - 1.0, 1.0 * (i & 2) - 1.0, 0.5 * (i & 4) - 1.
 BOX_FACES = ((0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5))
 
 
+UP_AXES = {"Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}   # UsdGeom upAxis -> world unit vector
+SINHC_SERIES = 0.05      # |x| below which sinh(x) / x is its series (shaders/medium.glsl uses the same)
+
+
+def sinhc(x):
+    """sinh(x) / x, 1 at 0, without the cancellation of sinh near 0."""
+    x = np.asarray(x, dtype=np.float64)
+    small = np.abs(x) < SINHC_SERIES
+    safe = np.where(small, 1.0, x)
+    return np.where(small, 1.0 + x * x / 6.0 + x ** 4 / 120.0, np.sinh(safe) / safe)
+
+
 @dataclasses.dataclass(frozen=True)
 class Medium:
-    """A homogeneous fog box: `box_min`..`box_max` in the Volume's local space.
+    """A fog box: `box_min`..`box_max` in the Volume's local space, uniform, or height fog where
+    `height_falloff` H > 0: sigma_t(x) = extinction * exp(-(up . x - height_origin) / H) (`density`
+    is the factor), up the stage's up axis in world space, lengths in scene units.
 
     `scattering` is the light transport its values are for: "single", single scattering plus the
     thesis' ambient L_m for the light scattered more than once; "multiple", that light traced
@@ -146,6 +160,31 @@ class Medium:
     box_min: np.ndarray
     box_max: np.ndarray
     scattering: str = "single"             # a key of SCATTERING
+    height_falloff: float = 0.0            # H, scene units; 0: uniform (H infinite)
+    height_origin: float = 0.0             # h0, scene units along `up`: where sigma_t is `extinction`
+    up: tuple[float, float, float] = (0.0, 1.0, 0.0)   # the stage's up axis, world unit vector
+
+    @property
+    def height(self) -> bool:
+        """Whether the fog falls off with height (else it is uniform)."""
+        return self.height_falloff > 0.0
+
+    @property
+    def inverse_falloff(self) -> float:
+        """1 / H per scene unit, 0 in uniform fog (what the shaders take)."""
+        return 1.0 / self.height_falloff if self.height else 0.0
+
+    def density(self, points) -> np.ndarray:
+        """sigma_t / extinction at world points (..., 3): 1 in uniform fog (inside the box or not)."""
+        h = np.asarray(points, dtype=np.float64) @ np.asarray(self.up)
+        return np.exp(-(h - self.height_origin) * self.inverse_falloff)
+
+    def segment_depth(self, a, b) -> np.ndarray:
+        """The integral of `density` along the straight segment a -> b (world, (..., 3)), in closed
+        form: |b - a| density(midpoint) sinh(x) / x, x = (h_b - h_a) / (2 H) (the box not applied)."""
+        a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+        x = ((b - a) @ np.asarray(self.up)) * self.inverse_falloff * 0.5
+        return np.linalg.norm(b - a, axis=-1) * self.density(0.5 * (a + b)) * sinhc(x)
 
     @property
     def box_from_world(self) -> np.ndarray:
@@ -167,6 +206,10 @@ class Medium:
 
     def with_scattering(self, scattering: str) -> "Medium":
         return dataclasses.replace(self, scattering=scattering)
+
+    def with_height(self, falloff: float) -> "Medium":
+        """The medium with height falloff H (0: uniform)."""
+        return dataclasses.replace(self, height_falloff=float(falloff))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -32,7 +32,7 @@ from .. import limits
 from ..camera import CONFORM_POLICIES, MAX_SIDE
 from ..errors import SceneError
 from ..patterns import KINDS, NO_LENGTH, FitSettings, Pattern, coinciding
-from ..scene import DEFAULT_MATERIAL, Camera, Light, Material, Medium, Mesh, Scene, Skipped
+from ..scene import DEFAULT_MATERIAL, UP_AXES, Camera, Light, Material, Medium, Mesh, Scene, Skipped
 from . import stage as stage_io
 
 FOG_CONTAINER = "usdfog:fogContainer"   # usd/materialx.py's box: the medium in renderers' terms
@@ -41,6 +41,8 @@ FOG_PROPERTIES = {  # name: (low, high) of the valid range
     "usdfog:extinction": (0.0, math.inf),
     "usdfog:albedo": (0.0, 1.0),
     "usdfog:ambient": (0.0, math.inf),
+    "usdfog:height:falloff": (0.0, math.inf),
+    "usdfog:height:origin": (-np.finfo(np.float32).max, np.finfo(np.float32).max),
 }
 FOG_SCATTERING = "usdfog:scattering"     # the transport the values are for (scene.SCATTERING)
 SPHERE_SEGMENTS = (48, 24)      # longitude x latitude of tessellated Sphere gprims
@@ -788,8 +790,16 @@ class _Reader:
             raise SceneError(f"{where}: the fog Volume's transform is singular")
         _float32(world, where, "transform")
         _float32(extent, where + ".extent", "the fog box")
+        falloff = values["usdfog:height:falloff"]
+        if falloff > 0 and scattering == "multiple":
+            # usdfog/indirect/ traces multiple scattering in uniform fog only (for now).
+            raise SceneError(f"{where}.{FOG_SCATTERING}: multiple scattering is not rendered in height fog "
+                             f"(usdfog:height:falloff {_fmt(falloff)}); use single")
         return Medium(where, values["usdfog:extinction"], values["usdfog:albedo"], values["usdfog:ambient"],
-                      world, extent[0].copy(), extent[1].copy(), scattering)
+                      world, extent[0].copy(), extent[1].copy(), scattering,
+                      height_falloff=falloff if math.isfinite(falloff) else 0.0,
+                      height_origin=values["usdfog:height:origin"],
+                      up=UP_AXES.get(str(UsdGeom.GetStageUpAxis(self.stage)), UP_AXES["Y"]))
 
 
 # -- tessellation of implicit gprims (local space, outward normals, counter-clockwise) --------------

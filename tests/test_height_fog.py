@@ -1,0 +1,192 @@
+"""Height fog (FogMediumAPI's usdfog:height:*): sigma_t(h) = extinction exp(-(h - h0) / H).
+
+The references integrate the density numerically (scipy's quad, a dense trapezoid), never with the
+closed form the renderer uses.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import quad, trapezoid
+
+from usdfog.render import DEFAULT_TOLERANCE
+from usdfog.scene import Medium
+from usdfog.usd.read import read_scene
+
+import conftest
+from conftest import camera_usda, pixel_rays, quad_usda, sphere_light_usda
+
+W, H = 40, 28
+INV_4PI = 1.0 / (4.0 * math.pi)
+
+
+def height_fog_usda(extinction, albedo, falloff, origin, ambient=0.0, lo=(-10, -10, -10), hi=(10, 10, 10),
+                    scattering=None):
+    extra = f'uniform token usdfog:scattering = "{scattering}"' if scattering else ""
+    return f"""
+    def Volume "Fog" (prepend apiSchemas = ["FogMediumAPI"]) {{
+        float usdfog:extinction = {extinction}
+        float usdfog:albedo = {albedo}
+        float usdfog:ambient = {ambient}
+        float usdfog:height:falloff = {falloff}
+        float usdfog:height:origin = {origin}
+        {extra}
+        float3[] extent = [{tuple(map(float, lo))}, {tuple(map(float, hi))}]
+    }}"""
+
+
+def _density(x, falloff, origin):
+    return math.exp(-(x[1] - origin) / falloff)
+
+
+def depth_numeric(a, b, falloff, origin, lo, hi, n=801):
+    """The integral of the density along a -> b inside the box lo..hi: a trapezoid on n points."""
+    s = np.linspace(0.0, 1.0, n)
+    x = a[None, :] + s[:, None] * (b - a)[None, :]
+    inside = np.all((x >= lo) & (x <= hi), axis=1)
+    f = np.exp(-(x[:, 1] - origin) / falloff) * inside
+    return float(trapezoid(f, s) * np.linalg.norm(b - a))
+
+
+def test_closed_form_depth_against_quadrature():
+    """Medium.segment_depth (the closed form shaders/medium.glsl evaluates) against scipy's quad of
+    the density, for rays up, down, level and nearly level, and falloffs from 0.05 to 1e4 units."""
+    rng = np.random.default_rng(3)
+    for falloff in (0.05, 0.7, 3.0, 40.0, 1e4):
+        medium = Medium("/Fog", 0.3, 0.8, 0.0, np.eye(4), -np.ones(3), np.ones(3),
+                        height_falloff=falloff, height_origin=0.4)
+        for k in range(12):
+            a, b = rng.uniform(-2, 2, 3), rng.uniform(-2, 2, 3)
+            if k == 0:
+                b[1] = a[1]                       # level: sinh(x) / x at 0
+            if k == 1:
+                b[1] = a[1] + 1e-4 * falloff      # within the series
+            w = b - a
+            length = float(np.linalg.norm(w))
+            expected = quad(lambda s: math.exp(-((a + s * w / length)[1] - 0.4) / falloff), 0.0, length,
+                            epsabs=0, epsrel=1e-12)[0]
+            got = float(medium.segment_depth(a, b))
+            assert got == pytest.approx(expected, rel=1e-9), (falloff, k)
+    uniform = Medium("/Fog", 0.3, 0.8, 0.0, np.eye(4), -np.ones(3), np.ones(3))
+    assert float(uniform.segment_depth(np.zeros(3), np.array([3.0, 4.0, 0.0]))) == 5.0
+
+
+def _scene(stage_file, falloff, origin, lo, hi, ambient=0.0):
+    body = (camera_usda(translate=(0, 3, 6), rotate=(-20, 0, 0))
+            + quad_usda("Ground", [(-6, 0, -8), (6, 0, -8), (6, 0, 4), (-6, 0, 4)], color=(0.5, 0.4, 0.3))
+            + height_fog_usda(0.35, 0.8, falloff, origin, ambient, lo, hi)
+            + sphere_light_usda("Lamp", (0.8, 2.0, -2.5), 600, extra="bool inputs:normalize = 1"))
+    return stage_file(body)
+
+
+KD = np.array([0.5, 0.4, 0.3])
+
+
+@pytest.mark.parametrize("quadrature", ["steps", "tolerance"])
+def test_height_fog_render_against_integral(stage_file, quadrature):
+    """Camera in height fog (H = 1.5, h0 = 1) over a lit ground plane, a point light in the fog and
+    an ambient L_m: in-scatter sigma_s(x) f I exp(-tau_view - tau_light) / d^2, the surface's
+    kd / pi I cos / d^2 exp(-tau), and rho L_m (1 - exp(-tau_D)), with every tau a numeric integral of
+    the density, against both quadratures (the fits' 400 steps, the render's tolerance)."""
+    falloff, origin, sigma_t, albedo, ambient = 1.5, 1.0, 0.35, 0.8, 0.04
+    lo, hi = np.array([-20.0, -1.0, -20.0]), np.array([20.0, 12.0, 20.0])
+    path = _scene(stage_file, falloff, origin, lo, hi, ambient)
+    options = {"tolerance": DEFAULT_TOLERANCE} if quadrature == "tolerance" else {}
+    scene, image = conftest.render(path, W, H, **options)
+    assert scene.medium.height and scene.medium.height_falloff == pytest.approx(falloff)
+    light = scene.lights[0]
+    p = light.position
+    o, w = pixel_rays(scene, W, H)
+    rendered = image.reshape(-1, 3)
+    worst, checked = 0.0, 0
+    for i in range(0, len(o), 5):
+        t_hit = -o[i, 1] / w[i, 1] if w[i, 1] < 0 else math.inf
+        x_hit = o[i] + t_hit * w[i]
+        on_ground = math.isfinite(t_hit) and abs(x_hit[0]) < 5.9 and -7.9 < x_hit[2] < 3.9
+        tb = t_hit if on_ground else conftest.box_exit(o[i:i + 1], w[i:i + 1], lo, hi)[0]
+        b = float(np.dot(p - o[i], w[i]))
+        if np.linalg.norm(o[i] + b * w[i] - p) < 0.2:
+            continue
+
+        def integrand(t):
+            x = o[i] + t * w[i]
+            d = np.linalg.norm(x - p)
+            tau = depth_numeric(o[i], x, falloff, origin, lo, hi, 201) + depth_numeric(x, p, falloff, origin, lo, hi, 201)
+            return _density(x, falloff, origin) * math.exp(-sigma_t * tau) / (d * d)
+
+        points = [b] if 0 < b < tb else None
+        fog = albedo * sigma_t * INV_4PI * quad(integrand, 0.0, tb, points=points, epsrel=1e-7, limit=200)[0]
+        tau_view = depth_numeric(o[i], o[i] + tb * w[i], falloff, origin, lo, hi)
+        expected = fog * light.radiant_intensity + albedo * ambient * (1 - math.exp(-sigma_t * tau_view))
+        if on_ground:
+            to_light = p - x_hit
+            d = np.linalg.norm(to_light)
+            tau = tau_view + depth_numeric(x_hit, p, falloff, origin, lo, hi)
+            expected = expected + KD / math.pi * light.radiant_intensity * to_light[1] / d ** 3 * math.exp(-sigma_t * tau)
+        worst = max(worst, float(np.max(np.abs(rendered[i] / expected - 1))))
+        checked += 1
+    assert checked > 150
+    assert worst < 0.005, f"worst relative error {worst:.2e} over {checked} pixels"
+
+
+@pytest.mark.parametrize("quadrature", ["steps", "tolerance"])
+def test_a_long_falloff_renders_the_uniform_fog(stage_file, quadrature):
+    """H far beyond the box (1e6 units, density within 1e-5 of 1 in it) renders what the uniform fog
+    of the same extinction renders, through the height-fog programs."""
+    lo, hi = np.array([-20.0, -1.0, -20.0]), np.array([20.0, 12.0, 20.0])
+    options = {"tolerance": DEFAULT_TOLERANCE} if quadrature == "tolerance" else {}
+    _, height = conftest.render(_scene(stage_file, 1e6, 0.0, lo, hi, 0.03), W, H, **options)
+    _, uniform = conftest.render(_scene(stage_file, 0.0, 0.0, lo, hi, 0.03), W, H, **options)
+    assert np.abs(height / uniform - 1).max() < 2e-4
+
+
+def test_fallbacks_mean_uniform_fog(stage_file):
+    path = stage_file(camera_usda() + conftest.fog_usda(0.2, 0.9) + sphere_light_usda("Lamp", (0, 0, -3), 10))
+    medium = read_scene(path).medium
+    assert not medium.height and medium.height_falloff == 0.0 and medium.height_origin == 0.0
+    assert medium.inverse_falloff == 0.0
+
+
+def test_up_axis_z_is_the_height(tmp_path):
+    text = conftest.HEADER.replace('upAxis = "Y"', 'upAxis = "Z"') + 'def Xform "World" {\n' + \
+        camera_usda() + height_fog_usda(0.2, 0.9, 2.0, 1.0) + sphere_light_usda("Lamp", (0, 0, -3), 10) + "\n}\n"
+    path = tmp_path / "z.usda"
+    path.write_text(text)
+    medium = read_scene(path).medium
+    assert medium.up == (0.0, 0.0, 1.0)
+    assert medium.density(np.array([5.0, 7.0, 3.0])) == pytest.approx(math.exp(-1.0))
+
+
+def test_height_fog_matches_mitsuba_heterogeneous_medium(stage_file):
+    """usdfog's height fog against Mitsuba's `heterogeneous` medium on the density grid the adapter
+    bakes (usdfog.pathtrace), single scattering: camera in the fog, a point light, a lit ground."""
+    from test_pathtrace import CAMERA, GROUND, LAMP, _single_scattering_agreement
+    lo, hi = (-10, -1, -10), (10, 10, 10)
+    scene = read_scene(stage_file(camera_usda(**CAMERA) + GROUND + LAMP
+                                  + height_fog_usda(0.25, 0.8, 1.5, 1.0, 0.0, lo, hi)))
+    assert pathtrace_dict(scene)["fog"]["type"] == "heterogeneous"
+    rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, 48, 32, 256, 200, (1, 2))
+    print(f"height fog against Mitsuba: RMS z {rms_z:.3f}, |z| > 4 at {beyond:.2%}, means {means}, "
+          f"worst 8x8 block {np.abs(blocks).max():.4f}, median noise {noise:.4f}")
+    assert np.abs(means).max() < 0.01
+    assert rms_z < 1.3
+    assert beyond < 0.01
+
+
+def pathtrace_dict(scene):
+    from usdfog import pathtrace
+    return pathtrace.scene_dict(scene, 8, 6)
+
+
+def test_multiple_scattering_in_height_fog_is_refused(capfd, stage_file, tmp_path):
+    """usdfog/indirect/ traces multiple scattering in uniform fog only: a height-fog Volume that asks
+    for it is refused, one line naming the attribute, exit 4, nothing written."""
+    from test_cli_errors import Untouched, assert_one_line_error, run
+    path = stage_file(camera_usda() + height_fog_usda(0.2, 0.9, 2.0, 0.0, scattering="multiple")
+                      + sphere_light_usda("Lamp", (0, 0, -3), 10))
+    out = tmp_path / "out.png"
+    guard = Untouched(path, out)
+    code, stdout, stderr = run(capfd, "render", path, "-o", out, "--resolution", "8x6")
+    assert_one_line_error(code, stdout, stderr, 4, "/World/Fog.usdfog:scattering", "height fog")
+    guard.check()
