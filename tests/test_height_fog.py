@@ -4,6 +4,7 @@ The references integrate the density numerically (scipy's quad, a dense trapezoi
 closed form the renderer uses.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -190,3 +191,162 @@ def test_multiple_scattering_in_height_fog_is_refused(capfd, stage_file, tmp_pat
     code, stdout, stderr = run(capfd, "render", path, "-o", out, "--resolution", "8x6")
     assert_one_line_error(code, stdout, stderr, 4, "/World/Fog.usdfog:scattering", "height fog")
     guard.check()
+
+
+HEIGHT_TRUTH = """
+over "World" {
+    over "Lights" {
+        over "LampLeft" {
+            float inputs:intensity = 420
+            color3f inputs:color = (1.0, 0.55, 0.3)
+        }
+        over "LampCentre" {
+            float inputs:intensity = 220
+            color3f inputs:color = (0.6, 0.8, 1.0)
+        }
+    }
+    over "Fog" {
+        float usdfog:extinction = 0.12
+        float usdfog:albedo = 0.75
+        float usdfog:ambient = 0.05
+        float usdfog:height:falloff = %s
+    }
+}
+"""
+
+
+def _fit_from_fallbacks(tmp_path, capsys, falloff):
+    from test_fit import _from_fallbacks, _lamp_patterns
+    from fitting import fit, setup
+    stage = setup(tmp_path, "street_lamps", HEIGHT_TRUTH % falloff, capsys)
+    _from_fallbacks(stage)
+    _lamp_patterns(capsys, stage)
+    return stage, fit(capsys, stage)
+
+
+@pytest.mark.parametrize("falloff", [3.0])
+def test_height_fog_fitted_from_the_fallbacks(tmp_path, capsys, falloff):
+    """A target of height fog (H = 3, about the lamps' height of 4.5; h0 the fallback 0) fitted from
+    the schema's fallbacks (extinction 0, uniform): the fit finds uniform fog does not explain it,
+    keeps the height model and recovers sigma_t0 and H within 2%, the rest as for uniform fog."""
+    from fitting import emissions
+    stage, result = _fit_from_fallbacks(tmp_path, capsys, falloff)
+    fog = result["model"]["fog"]
+    assert fog["model"] == "height", fog
+    out = tmp_path / "street_lamps.fogfit.usda"
+    fitted, truth = read_scene(stage, layers=[out]).medium, read_scene(stage, layers=[tmp_path / "truth.usda"]).medium
+    assert fitted.height_falloff == pytest.approx(falloff, rel=0.02)
+    assert fitted.extinction == pytest.approx(truth.extinction, rel=0.02)
+    assert fitted.albedo == pytest.approx(truth.albedo, rel=0.02)
+    assert result["parameters"]["/World/Fog.usdfog:height:falloff"] == pytest.approx(fitted.height_falloff, rel=1e-6)
+    truth_e = emissions(stage, [tmp_path / "truth.usda"])
+    for path, e in emissions(stage, [out]).items():
+        assert np.allclose(e, truth_e[path], rtol=0.02), path
+    assert fog["objective"]["height"] < fog["objective"]["uniform"]
+    assert result["status"] == "converged" and result["undetermined"] == {}
+    assert "/World/Fog.usdfog:height:falloff" in result["uncertainty"]
+    _check_density_network(stage, out, fitted)
+
+
+def _check_density_network(stage, layer, medium):
+    """The fit layer's fog material carries the height fog's density as a MaterialX network of
+    standard nodes: exp(-(up . P_world - h0) / H) scaling the three coefficients."""
+    import MaterialX as mx
+    from pxr import Usd, UsdShade
+    from usdfog.usd import materialx
+    from fitting import validation_errors
+    composed = Usd.Stage.Open(str(stage))
+    composed.GetSessionLayer().subLayerPaths.append(str(layer))
+    root = f"/World/{materialx.MATERIAL}"
+    shader = lambda name: UsdShade.Shader(composed.GetPrimAtPath(f"{root}/{name}"))
+    assert shader("position").GetInput("space").Get() == "world"
+    assert tuple(shader("height").GetInput("in2").Get()) == pytest.approx(medium.up)
+    assert shader("rate").GetInput("in2").Get() == pytest.approx(-1.0 / medium.height_falloff, rel=1e-6)
+    scattering = shader("scattering").GetInput("scattering").GetConnectedSources()[0][0].source
+    assert scattering.GetPath() == f"{root}/scattering_density"
+    assert np.allclose(shader("scattering_density").GetInput("in1").Get(), medium.albedo * medium.extinction, rtol=1e-5)
+    assert validation_errors(composed) == []
+    library = mx.createDocument()
+    mx.loadLibraries(mx.getDefaultDataLibraryFolders(), mx.getDefaultDataSearchPath(), library)
+    material = UsdShade.Material(composed.GetPrimAtPath(root))
+    for s in (UsdShade.Shader(p) for p in material.GetPrim().GetChildren()):
+        node = s.GetIdAttr().Get()
+        definition = library.getNodeDef("ND_UsdPreviewSurface_surfaceshader" if node == "UsdPreviewSurface" else node)
+        assert definition is not None, node
+        for put in s.GetInputs():
+            assert definition.getActiveInput(put.GetBaseName()) is not None, (node, put.GetBaseName())
+    valid, message = materialx.document(medium, 1.0).validate()
+    assert valid, message
+
+
+def test_a_uniform_target_keeps_the_uniform_model(tmp_path, capsys):
+    """A uniform target, and a stage that authors height fog (H = 5): the fit tries both models, the
+    height model lowers the objective by no more than noise, and the uniform fog is what it writes
+    (falloff 0 over the stage's 5), with the truth's values."""
+    from test_fit import LAMPS_TRUTH, _lamp_patterns
+    from fitting import fit, medium, setup
+    edit = lambda text: text.replace("float usdfog:ambient = 0.03", "float usdfog:ambient = 0.03\n"
+                                     "        float usdfog:height:falloff = 5")
+    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH.replace("float usdfog:ambient = 0.05", "float usdfog:ambient = 0.05\n"
+                  "        float usdfog:height:falloff = 0"), capsys, edit=edit)
+    assert read_scene(stage).medium.height_falloff == 5.0
+    _lamp_patterns(capsys, stage)
+    result = fit(capsys, stage)
+    fog = result["model"]["fog"]
+    assert fog["model"] == "uniform", fog
+    assert len(fog["profile"]) >= 7
+    out = tmp_path / "street_lamps.fogfit.usda"
+    assert read_scene(stage, layers=[out]).medium.height_falloff == 0.0
+    assert np.allclose(medium(stage, [out]), [0.09, 0.75, 0.05], rtol=0.01)
+
+
+VDB_FIELD = """
+        rel field:density = </World/Fog/density>
+        def OpenVDBAsset "density" {
+            asset filePath = @./cloud.vdb@
+            token fieldName = "density"
+        }"""
+
+
+def test_a_density_grid_is_refused_naming_the_field(capfd, stage_file, tmp_path):
+    """No OpenVDB reader runs in usdfog's environment (README, "Fog"): a fog Volume whose density is
+    an OpenVDBAsset is refused, one line naming the field and the asset, exit 4, nothing written."""
+    from test_cli_errors import Untouched, assert_one_line_error, run
+    fog = conftest.fog_usda(0.2, 0.9).rstrip().rstrip("}") + VDB_FIELD + "\n    }"
+    path = stage_file(camera_usda() + fog + sphere_light_usda("Lamp", (0, 0, -3), 10))
+    out = tmp_path / "out.png"
+    guard = Untouched(path, out)
+    code, stdout, stderr = run(capfd, "render", path, "-o", out, "--resolution", "8x6")
+    assert_one_line_error(code, stdout, stderr, 4, "/World/Fog.field:density", "/World/Fog/density (OpenVDBAsset)",
+                          "density grids are not read")
+    guard.check()
+
+
+def test_height_fog_in_blender_renders_as_usdfog_does(stage_file, tmp_path):
+    """`usdfog blender`'s fog material carries the height fog's density (position, dot product and
+    math nodes): Cycles at single scattering against usdfog's render of a ground and a wall in height
+    fog lit by a point light, image mean within 2%, as the uniform mappings (tests/test_blender.py)."""
+    from usdfog import blender
+    from usdfog.images import write_image
+    from usdfog.render import Renderer
+    from test_blender import SAMPLES, SIZE, _pixels
+    body = (camera_usda(translate=(0, 2, 6), rotate=(-12, 0, 0))
+            + quad_usda("Ground", [(-6, 0, -12), (6, 0, -12), (6, 0, 4), (-6, 0, 4)])
+            + quad_usda("Wall", [(-6, 0, -8), (6, 0, -8), (6, 5, -8), (-6, 5, -8)], color=(0.4, 0.45, 0.5))
+            + sphere_light_usda("Lamp", (0.5, 3.0, -3.0), 300, extra="bool inputs:normalize = 1")
+            + height_fog_usda(0.3, 0.8, 1.5, 0.0, 0.0, (-8, -1, -14), (8, 8, 8)))
+    scene = read_scene(stage_file(body))
+    cycles = tmp_path / "cycles.png"
+    blender.render(scene, blender.settings("single", *SIZE, samples=SAMPLES, filter_width=0.01), cycles)
+    with Renderer(scene, *SIZE) as renderer:
+        write_image(tmp_path / "usdfog.png", renderer.render(steps=64))
+    a, b = _pixels(cycles), _pixels(tmp_path / "usdfog.png")
+    uniform = dataclasses.replace(scene, medium=scene.medium.with_height(0.0))
+    with Renderer(uniform, *SIZE) as renderer:
+        write_image(tmp_path / "uniform.png", renderer.render(steps=64))
+    c = _pixels(tmp_path / "uniform.png")
+    mean = a.mean() / b.mean() - 1
+    print(f"height fog: Cycles image mean {a.mean():.2f}, usdfog's {b.mean():.2f} ({100 * mean:+.2f}%), "
+          f"uniform fog's {c.mean():.2f}; mean absolute error {np.abs(a - b).mean():.2f}/255")
+    assert abs(mean) <= 0.02 and np.abs(a - b).mean() <= 3.0
+    assert abs(c.mean() / b.mean() - 1) > 0.1       # the test tells height fog from uniform

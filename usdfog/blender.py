@@ -23,7 +23,7 @@ and illuminance do not change.
 | dome light (uniform) | the world's Background | colour L, strength 1 (seen as the background, as in usdfog) |
 | Material (Lambert plus GGX) | Diffuse BSDF (kd, roughness 0) + Glossy BSDF | Glossy: GGX, colour ks, Roughness sqrt(alpha) (Blender squares it; the UsdPreviewSurface roughness); ks = 0: the Diffuse BSDF alone |
 | Mesh | mesh object per prim | usdfog's world-space triangles (gprims tessellated as usdfog renders them) in metres, per-corner normals as custom normals, named by the prim (custom property `usdfog_prim`: its path) |
-| Medium | a box mesh `UsdFogBox` with a volume-only material `UsdFogMaterial` | Volume Scatter (white, density rho sigma_t / mpu, anisotropy 0) + Volume Absorption (BLACK: Cycles absorbs density x (1 - colour), so density (1 - rho) sigma_t / mpu) + Emission (white, strength rho sigma_t L_m / mpu, radiance per metre; measured) when `Settings.emission`; no surface, so the box itself is invisible |
+| Medium | a box mesh `UsdFogBox` with a volume-only material `UsdFogMaterial` | Volume Scatter (white, density rho sigma_t / mpu, anisotropy 0) + Volume Absorption (BLACK: Cycles absorbs density x (1 - colour), so density (1 - rho) sigma_t / mpu) + Emission (white, strength rho sigma_t L_m / mpu, radiance per metre; measured) when `Settings.emission`; no surface, so the box itself is invisible. Height fog: all three times exp(-(h - h0) / H), h = up . Position / mpu (Geometry, dot product, math nodes; Cycles ray-marches it as a heterogeneous volume) |
 
 Render settings (`Settings`; `SCATTERING` names the two that usdfog's layers need):
 
@@ -454,6 +454,14 @@ class _Builder:
         links.new(scatter.outputs[0], add.inputs[0])
         links.new(absorb.outputs[0], add.inputs[1])
         volume = add.outputs[0]
+        density = self.height_density(nodes, links, medium) if medium.height else None
+        if density is not None:
+            for shader, value in ((scatter, medium.albedo * per_metre), (absorb, (1.0 - medium.albedo) * per_metre)):
+                scaled = nodes.new("ShaderNodeMath")
+                scaled.operation = "MULTIPLY"
+                scaled.inputs[1].default_value = value
+                links.new(density, scaled.inputs[0])
+                links.new(scaled.outputs[0], shader.inputs["Density"])
         if o.emission:
             # On view rays only: usdfog's L_m is light already scattered, added along the view ray
             # and never scattered again; Cycles would scatter a volume's own glow once more where any
@@ -465,6 +473,12 @@ class _Builder:
             strength.operation = "MULTIPLY"
             strength.inputs[1].default_value = medium.albedo * per_metre * medium.ambient
             links.new(path.outputs["Is Camera Ray"], strength.inputs[0])
+            if density is not None:
+                local = nodes.new("ShaderNodeMath")
+                local.operation = "MULTIPLY"
+                links.new(strength.outputs[0], local.inputs[0])
+                links.new(density, local.inputs[1])
+                strength = local
             links.new(strength.outputs[0], emit.inputs["Strength"])
             total = nodes.new("ShaderNodeAddShader")
             links.new(volume, total.inputs[0])
@@ -477,6 +491,27 @@ class _Builder:
         m["usdfog_prim"] = medium.path
         data.materials.append(m)
         self.link("UsdFogBox", data, self.to_metres @ medium.world_from_box, medium.path)
+
+    def height_density(self, nodes, links, medium: Medium):
+        """Height fog's density exp(-(h - h0) / H) at the shading point, h = up . P / metres (Blender's
+        world is the stage's in metres, the same axes): the socket of a node chain."""
+        position = nodes.new("ShaderNodeNewGeometry")
+        height = nodes.new("ShaderNodeVectorMath")
+        height.operation = "DOT_PRODUCT"
+        height.inputs[1].default_value = tuple(float(c) / self.metres for c in medium.up)
+        links.new(position.outputs["Position"], height.inputs[0])
+        above = nodes.new("ShaderNodeMath")
+        above.operation = "SUBTRACT"
+        above.inputs[1].default_value = float(medium.height_origin)
+        links.new(height.outputs["Value"], above.inputs[0])
+        rate = nodes.new("ShaderNodeMath")
+        rate.operation = "MULTIPLY"
+        rate.inputs[1].default_value = -float(medium.inverse_falloff)
+        links.new(above.outputs[0], rate.inputs[0])
+        density = nodes.new("ShaderNodeMath")
+        density.operation = "EXPONENT"
+        links.new(rate.outputs[0], density.inputs[0])
+        return density.outputs[0]
 
     # -- render settings -----------------------------------------------------------------------------
 

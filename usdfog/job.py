@@ -185,6 +185,7 @@ class ModelChoice:
     reused: bool = False             # the decomposition was a sequence's earlier frame's
     scattering: dict | None = None   # the transport the values are for, why, and the indirect light's
                                      # model (fit/solve.Scattering)
+    fog: dict | None = None          # uniform or height fog, why, and the profile over H (fit/height.py)
 
     def to_json(self) -> dict:
         return {"trials": self.trials, "steps": self.steps, "stepError": self.step_error, "shadows": self.shadows,
@@ -193,7 +194,7 @@ class ModelChoice:
                 "samples": self.samples,
                 "targetNoise": self.target_noise, "filter": self.filter,
                 "objective": self.objective, "starts": self.starts, "reused": self.reused,
-                "scattering": self.scattering}
+                "scattering": self.scattering, "fog": self.fog}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -329,7 +330,8 @@ def model_choice(problem: Problem, evaluator: Evaluator, result: FitResult) -> M
                        target_noise=problem.target.noise, filter=_filter_name(problem),
                        objective=f"{problem.colour} ({problem.colour_reason})", starts=result.candidates,
                        reused=evaluator.reused,
-                       scattering=result.scattering.to_json() if result.scattering is not None else None)
+                       scattering=result.scattering.to_json() if result.scattering is not None else None,
+                       fog=result.height.to_json() if result.height is not None else None)
 
 
 def _held_warning(name: str, held: Held) -> str:
@@ -471,6 +473,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 previous = done[-1].result if done else None
                 result = fit(problem, evaluator, job.options, callback=progress,
                              warm=previous.parameters if previous else None, prior=_prior(job, previous))
+                problem = evaluator.problem     # the fog the values are for (a fitted height falloff's)
                 if report is not None and not done:     # the fast fit's (its renders are usdfog's)
                     from .fit.report import write_report
                     write_report(outputs, report, problem, evaluator, result)

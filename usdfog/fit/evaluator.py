@@ -81,13 +81,28 @@ class Evaluator:
                 tolerance = options.tolerance or STEP_TOLERANCE["hdr" if problem.target.hdr else "ldr"]
                 self.steps, self.step_error = self._choose_steps(tolerance)
             # The decomposition: the trials themselves, and the variable-projection start's model.
-            scale, upper = extinction_range(scene.medium) if scene.medium else (1.0, 1.0)
-            grid = sigma_grid(upper, scale) if options.mode != "exact" else None
-            self.trials = Trials(self.renderer.decompose(problem.pixels, steps=self.steps, sigma=grid),
-                                 sigma_scale=scale)
+            self.trials = self._decompose(scene.medium)
         except BaseException:
             self.renderer.release()
             raise
+
+    def _decompose(self, medium: Medium | None) -> Trials:
+        scale, upper = extinction_range(medium) if medium else (1.0, 1.0)
+        grid = sigma_grid(upper, scale) if self.options.mode != "exact" else None
+        return Trials(self.renderer.decompose(self.problem.pixels, medium=medium if medium else None,
+                                              steps=self.steps, sigma=grid), sigma_scale=scale)
+
+    def use_falloff(self, falloff: float):
+        """Serve the problem with the medium's height falloff H set to `falloff` (0: uniform): the
+        decomposition again, for that density (fit/height.py); the renderer and step count stay."""
+        medium = self.problem.scene.medium
+        if medium.height_falloff == falloff:
+            return
+        if not self.decomposed:
+            raise ValueError("a height falloff is fitted from the decomposition (trials table or exact)")
+        problem = self.problem.with_medium(medium.with_height(falloff))
+        self.trials = self._decompose(problem.scene.medium)
+        self.problem = problem
 
     def rebind(self, problem: Problem) -> bool:
         """Serve another frame's problem with what this evaluator has built (the renderer, the step

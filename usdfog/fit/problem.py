@@ -291,6 +291,19 @@ class Problem:
         other.scene = dataclasses.replace(self.scene, medium=self.scene.medium.with_scattering(scattering))
         return other
 
+    def with_medium(self, medium) -> "Problem":
+        """The same problem for another medium of the same box (a height fog's falloff, fit/height.py)."""
+        other = copy.copy(self)
+        other.scene = dataclasses.replace(self.scene, medium=medium)
+        return other
+
+    def with_single_scattering(self) -> "Problem":
+        """The same problem with the fit's scattering setting single (fit/height.py: height fog is
+        fitted with single scattering only)."""
+        other = copy.copy(self)
+        other.settings = dataclasses.replace(self.settings, scattering="single")
+        return other
+
     def space(self, emission_scales: dict[str, float] | None = None) -> ParameterSpace:
         """The fit's parameters at the stage's values (params.ParameterSpace), L_m at ambient_scale."""
         return ParameterSpace.build(self.scene, self.fit_lights, ambient_scale=self.ambient_scale(),

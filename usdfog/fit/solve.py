@@ -24,12 +24,15 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from . import height
 from .determinacy import jacobian, noise_uncertainty, to_hold
+from .height import HeightChoice
 from .evaluator import Evaluator
 from .optimize import METHODS, Outcome, Stop
 from .params import ParameterSpace, emission_names, medium_names
 from .problem import JPEG_MODELS, NOISE, Problem
 from .scan import scan
+from ..errors import SceneError
 from ..scene import Light, Medium
 
 STARTS = ("scan", "stage")
@@ -200,6 +203,7 @@ class FitResult:
                                      # determined parameters whose values hold only given held ones
     misfit: tuple[float, float] = (0.0, float("inf"))   # the residuals' chi-square per degree of freedom
                                      # under the target's error model, and its limit (Problem.misfit)
+    height: "HeightChoice | None" = None   # uniform or height fog, and why (fit/height.py)
 
     @property
     def converged(self) -> bool:
@@ -277,7 +281,14 @@ def fit(problem: Problem, evaluator: Evaluator, options: FitOptions = FitOptions
     # The fit's matrices are small (samples x 3 + 3L): BLAS threads only cost there, up to 200x
     # for an SVD when the cores are busy (measured on the 2-core machine).
     with threadpool_limits(limits=1, user_api="blas"):
-        return _Fit(problem, evaluator, options, callback, warm, prior).run()
+        run = lambda p, e, o, w: _Fit(p, e, o, callback, w, prior).run()
+        medium = problem.scene.medium
+        if medium is None or not evaluator.decomposed:
+            return run(problem, evaluator, options, warm)
+        if medium.height and problem.settings.scattering == "multiple":
+            raise SceneError(f"{problem.settings.path}.usdfog:fit:scattering: multiple scattering is not fitted in "
+                             f"height fog ({medium.path}.usdfog:height:falloff {medium.height_falloff:g}); use single")
+        return height.select(problem, evaluator, options, run, warm=warm)
 
 
 class _Fit:
@@ -348,6 +359,10 @@ class _Fit:
         medium = self.problem.scene.medium
         if medium is None:
             self.scattering_reason = "no fog"
+            return "single", False
+        if medium.height:
+            self.scattering_reason = "height fog: the thesis' single scattering plus ambient L_m (multiple " \
+                                     "scattering is traced in uniform fog only)"
             return "single", False
         if choice == "single":
             self.scattering_reason = "usdfog:fit:scattering single: the thesis' single scattering plus ambient L_m"

@@ -7,6 +7,10 @@ with a bound UsdShade material whose MaterialX network is the same homogeneous m
             <anisotropic_vdf scattering = rho sigma_t, anisotropy = 0>   (isotropic, as usdfog's model)
         edf: <uniform_edf color = rho sigma_t L_m>                       (L_m as emission, below)
 
+Height fog (scene.Medium.height) scales all three by the density as a function of position, in the
+network: <position space=world> -> <dotproduct with the up axis> -> <subtract h0> -> <multiply by
+-1/H> -> <exp>, and each coefficient a <multiply> of its constant by that density (`_DENSITY`).
+
 MaterialX's coefficients are rates per metre (MaterialX PBR spec, "Volumes"); usdfog's sigma_t is per
 scene unit, so all three are divided by metersPerUnit. usdfog's ambient term L_m, the multiply
 scattered light, adds sigma_s L_m per unit length along a view ray, attenuated on the way to the
@@ -49,6 +53,20 @@ _NODES = (  # name, MaterialX node definition, inputs from the coefficients (set
     ("medium", "ND_add_vdf"),
     ("emission", "ND_uniform_edf"),
     ("volume", "ND_volume"),
+)
+# Height fog's density network (module docstring): name, node definition, inputs (value or the node it
+# reads), and the three coefficients' multiplies of their constant (in1) by the density (in2).
+_DENSITY = (
+    ("position", "ND_position_vector3"),
+    ("height", "ND_dotproduct_vector3"),
+    ("above", "ND_subtract_float"),
+    ("rate", "ND_multiply_float"),
+    ("density", "ND_exp_float"),
+)
+_SCALED = (  # multiply node, its definition, the coefficient node and input it feeds
+    ("absorption_density", "ND_multiply_vector3FA", "absorption", "absorption"),
+    ("scattering_density", "ND_multiply_vector3FA", "scattering", "scattering"),
+    ("emission_density", "ND_multiply_color3FA", "emission", "color"),
 )
 SURFACE = "surface"              # the UsdPreviewSurface that renders as nothing (module docstring)
 # The box is the extent grown by this fraction of its largest half-size on every side, so that no face
@@ -96,6 +114,8 @@ def author(stage: Usd.Stage, medium: Medium, meters_per_unit: float, volume_path
     shaders["volume"].CreateInput("edf", vdf).ConnectToSource(shaders["emission"].GetOutput("out"))
     out = shaders["volume"].CreateOutput("out", vdf)
     material.CreateVolumeOutput("mtlx").ConnectToSource(out)
+    if medium.height:
+        _author_density(stage, material, shaders, medium, (absorption, scattering, emission))
     # The surface that renders as nothing, for importers that read only surfaces.
     surface = UsdShade.Shader.Define(stage, material.GetPath().AppendChild(SURFACE))
     surface.CreateIdAttr("UsdPreviewSurface")
@@ -105,13 +125,45 @@ def author(stage: Usd.Stage, medium: Medium, meters_per_unit: float, volume_path
     return box, material
 
 
+def _author_density(stage, material, shaders, medium: Medium, constants):
+    """Height fog's density network (module docstring) in the material, feeding the coefficients."""
+    F, V3, C3 = Sdf.ValueTypeNames.Float, Sdf.ValueTypeNames.Vector3f, Sdf.ValueTypeNames.Color3f
+    node = {}
+    for name, definition in _DENSITY:
+        node[name] = UsdShade.Shader.Define(stage, material.GetPath().AppendChild(name))
+        node[name].CreateIdAttr(definition)
+        node[name].CreateOutput("out", V3 if name == "position" else F)
+    node["position"].CreateInput("space", Sdf.ValueTypeNames.String).Set("world")
+    node["height"].CreateInput("in1", V3).ConnectToSource(node["position"].GetOutput("out"))
+    node["height"].CreateInput("in2", V3).Set(Gf.Vec3f(*medium.up))
+    node["above"].CreateInput("in1", F).ConnectToSource(node["height"].GetOutput("out"))
+    node["above"].CreateInput("in2", F).Set(float(medium.height_origin))
+    node["rate"].CreateInput("in1", F).ConnectToSource(node["above"].GetOutput("out"))
+    node["rate"].CreateInput("in2", F).Set(-float(medium.inverse_falloff))
+    node["density"].CreateInput("in", F).ConnectToSource(node["rate"].GetOutput("out"))
+    for (name, definition, target, port), constant in zip(_SCALED, constants):
+        kind = C3 if port == "color" else V3
+        scaled = UsdShade.Shader.Define(stage, material.GetPath().AppendChild(name))
+        scaled.CreateIdAttr(definition)
+        scaled.CreateInput("in1", kind).Set(Gf.Vec3f(*constant))
+        scaled.CreateInput("in2", F).ConnectToSource(node["density"].GetOutput("out"))
+        scaled.CreateOutput("out", kind)
+        shaders[target].GetInput(port).ConnectToSource(scaled.GetOutput("out"))
+
+
 def animate(stage: Usd.Stage, volume_path: str, media: dict, meters_per_unit: float):
     """Time samples of the coefficients that `author` set, one per time code of `media` (time code ->
     Medium): a sequence's fitted fog."""
     material = Sdf.Path(volume_path).GetParentPath().AppendChild(MATERIAL)
-    absorption = UsdShade.Shader.Get(stage, material.AppendChild("absorption")).GetInput("absorption")
-    scattering = UsdShade.Shader.Get(stage, material.AppendChild("scattering")).GetInput("scattering")
-    emission = UsdShade.Shader.Get(stage, material.AppendChild("emission")).GetInput("color")
+    def constant(node: str, port: str):
+        # height fog: the constant is the density multiply's in1 (_author_density)
+        scaled = UsdShade.Shader.Get(stage, material.AppendChild(f"{node}_density"))
+        if scaled:
+            return scaled.GetInput("in1")
+        return UsdShade.Shader.Get(stage, material.AppendChild(node)).GetInput(port)
+
+    absorption, scattering, emission = constant("absorption", "absorption"), constant("scattering", "scattering"), \
+        constant("emission", "color")
     for time, medium in media.items():
         a, s, e = coefficients(medium, meters_per_unit)
         absorption.Set(Gf.Vec3f(*a), time)
@@ -138,6 +190,21 @@ def document(medium: Medium, meters_per_unit: float):
     nodes["medium"].setConnectedNode("in2", nodes["scattering"])
     nodes["volume"].setConnectedNode("vdf", nodes["medium"])
     nodes["volume"].setConnectedNode("edf", nodes["emission"])
+    if medium.height:
+        density = {name: doc.addNodeInstance(doc.getNodeDef(node), name) for name, node in _DENSITY}
+        density["position"].setInputValue("space", "world")
+        density["height"].setConnectedNode("in1", density["position"])
+        density["height"].setInputValue("in2", mx.Vector3(*medium.up))
+        density["above"].setConnectedNode("in1", density["height"])
+        density["above"].setInputValue("in2", float(medium.height_origin))
+        density["rate"].setConnectedNode("in1", density["above"])
+        density["rate"].setInputValue("in2", -float(medium.inverse_falloff))
+        density["density"].setConnectedNode("in", density["rate"])
+        for (name, node, target, port), constant in zip(_SCALED, (absorption, scattering, emission)):
+            scaled = doc.addNodeInstance(doc.getNodeDef(node), name)
+            scaled.setInputValue("in1", (mx.Color3 if port == "color" else mx.Vector3)(*constant))
+            scaled.setConnectedNode("in2", density["density"])
+            nodes[target].setConnectedNode(port, scaled)
     material = doc.addMaterialNode("usdfog_fog", None)
     material.setCategory("volumematerial")
     material.setType("material")

@@ -762,6 +762,11 @@ class _Reader:
             if ours:
                 raise SceneError(f"{prim.GetPath()}.{ours[0]}: the Volume does not apply {FOG_API} "
                                  f"(prepend apiSchemas = [\"{FOG_API}\"])")
+            grid = _density_field(prim)
+            if grid is not None:
+                self.skip(prim, f"Volume without {FOG_API} whose density is the field {grid}: density grids "
+                                "are not read", changes_image=True)
+                continue
             self.skip(prim, f"Volume without {FOG_API}: not a fog medium")
         if not fog:
             return None
@@ -770,6 +775,11 @@ class _Reader:
                              "usdfog renders one homogeneous medium")
         prim = fog[0]
         where = str(prim.GetPath())
+        grid = _density_field(prim)
+        if grid is not None:
+            # No OpenVDB reader here (README, "Fog"): Debian's python3-openvdb needs numpy < 2.
+            raise SceneError(f"{where}.{DENSITY_FIELD}: density grids are not read ({grid}); usdfog renders "
+                             f"uniform or height fog ({FOG_API} on the Volume's extent box)")
         with self.reading(where):
             _check_namespace(prim, "usdfog:", FOG_API, (*FOG_PROPERTIES, FOG_SCATTERING))
             scattering = str(self.get(prim.GetAttribute(FOG_SCATTERING), required=True))   # allowedTokens checked
@@ -800,6 +810,19 @@ class _Reader:
                       height_falloff=falloff if math.isfinite(falloff) else 0.0,
                       height_origin=values["usdfog:height:origin"],
                       up=UP_AXES.get(str(UsdGeom.GetStageUpAxis(self.stage)), UP_AXES["Y"]))
+
+
+DENSITY_FIELD = "field:density"     # UsdVol.Volume's field relationship for the density
+
+
+def _density_field(prim) -> str | None:
+    """The field a Volume names as its density ("<path> (<its type>)"), or None where it names none."""
+    path = UsdVol.Volume(prim).GetFieldPath("density")
+    if not path:
+        return None
+    target = prim.GetStage().GetPrimAtPath(path)
+    kind = target.GetTypeName() if target else "no prim"
+    return f"{path} ({kind})"
 
 
 # -- tessellation of implicit gprims (local space, outward normals, counter-clockwise) --------------
