@@ -5,6 +5,7 @@ closed form the renderer uses.
 """
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -291,6 +292,13 @@ def test_a_uniform_target_keeps_the_uniform_model(tmp_path, capsys):
                   "        float usdfog:height:falloff = 0"), capsys, edit=edit)
     assert read_scene(stage).medium.height_falloff == 5.0
     _lamp_patterns(capsys, stage)
+    # Multiple scattering is traced in uniform fog only: asked for over height fog, refused in one line.
+    from fitting import run
+    code, out, err = run(capsys, "fit", stage, "--steps", 48, "--scattering", "multiple")
+    assert code == 4 and out == "" and len(err.strip().splitlines()) == 1, err
+    assert err.startswith("usdfog: error: /UsdFogFit.usdfog:fit:scattering: multiple scattering is not fitted in "
+                          "height fog (/World/Fog.usdfog:height:falloff 5)"), err
+    assert not (tmp_path / "street_lamps.fogfit.usda").exists()
     result = fit(capsys, stage)
     fog = result["model"]["fog"]
     assert fog["model"] == "uniform", fog
@@ -350,3 +358,14 @@ def test_height_fog_in_blender_renders_as_usdfog_does(stage_file, tmp_path):
           f"uniform fog's {c.mean():.2f}; mean absolute error {np.abs(a - b).mean():.2f}/255")
     assert abs(mean) <= 0.02 and np.abs(a - b).mean() <= 3.0
     assert abs(c.mean() / b.mean() - 1) > 0.1       # the test tells height fog from uniform
+
+
+def test_inspect_states_the_height_fog_with_its_units(capfd, stage_file):
+    from test_cli_errors import run
+    path = stage_file(camera_usda() + height_fog_usda(0.2, 0.9, 2.5, 1.0) + sphere_light_usda("Lamp", (0, 0, -3), 10))
+    code, out, err = run(capfd, "inspect", path)
+    assert code == 0, err
+    assert "height fog: sigma_t falls off as exp(-(h - 1) / 2.5), h the height along upAxis Y in scene units" in out
+    code, out, err = run(capfd, "inspect", path, "--json")
+    assert json.loads(out)["medium"]["height"] == {"falloff": 2.5, "origin": 1.0, "up": [0.0, 1.0, 0.0],
+                                                   "units": "scene units along the up axis"}

@@ -71,6 +71,10 @@ def describe(scene: Scene) -> dict:
             "units": {"extinction": "per scene unit", "extinctionPerMetre": f"per metre (metersPerUnit "
                       f"{scene.meters_per_unit:g})", "albedo": "ratio", "ambient": "nits"},
             "extent": [_round(scene.medium.box_min), _round(scene.medium.box_max)],
+            # height fog: sigma_t(h) = extinction exp(-(h - origin) / falloff); None: uniform
+            "height": {"falloff": scene.medium.height_falloff, "origin": scene.medium.height_origin,
+                       "up": list(scene.medium.up), "units": "scene units along the up axis"}
+            if scene.medium.height else None,
         },
         "geometry": {"meshes": len(scene.meshes), "triangles": scene.triangle_count},
         "skipped": [{"path": s.path, "reason": s.reason} for s in scene.skipped],
@@ -99,6 +103,10 @@ def text(scene: Scene) -> str:
         lines.append(f"medium    {m['path']}  sigma_t {m['extinction']:g} per scene unit ({m['extinctionPerMetre']:g} "
                      f"per metre), albedo {m['albedo']:g}, L_m {m['ambient']:g} nits, box "
                      f"{m['extent'][0]}..{m['extent'][1]}")
+        if m["height"]:
+            lines.append(f"          height fog: sigma_t falls off as exp(-(h - {m['height']['origin']:g}) / "
+                         f"{m['height']['falloff']:g}), h the height along upAxis {d['upAxis']} in scene units "
+                         "(sigma_t above is at the origin)")
     else:
         lines.append("medium    none: no Volume with FogMediumAPI, rendering without fog")
     lines.append(f"geometry  {d['geometry']['meshes']} meshes, {d['geometry']['triangles']} triangles")
