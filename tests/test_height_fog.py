@@ -247,6 +247,12 @@ def test_height_fog_fitted_from_the_fallbacks(tmp_path, capsys, falloff):
     assert result["status"] == "converged" and result["undetermined"] == {}
     assert "/World/Fog.usdfog:height:falloff" in result["uncertainty"]
     _check_density_network(stage, out, fitted)
+    # A callback that stops the fit in the profile (below anything uniform fog reaches here) stops it
+    # there: "stopped", the uniform fit's values.
+    from usdfog.job import job_from_fields, run_fit
+    stopped = run_fit(job_from_fields(dict(stage=stage, out=tmp_path / "stopped.usda", steps=48)),
+                      progress=lambda n, f: f > 0.5 * fog["objective"]["uniform"])
+    assert stopped.status == "stopped" and stopped.model.fog["model"] == "uniform", stopped.model.fog
 
 
 def _check_density_network(stage, layer, medium):

@@ -89,11 +89,15 @@ def select(problem, evaluator, options, run, warm=None):
             raise _Spent()
         result = run(evaluator.problem, evaluator, dataclasses.replace(fit_options, max_evals=left), start)
         spent[0] += result.evaluations
+        if result.status == "stopped" and fit_options is not options:    # the callback stopped the profile
+            raise _Spent("stopped")
         return result
 
     uniform = fit_once(options, warm)
     done = lambda result, choice: dataclasses.replace(result, height=choice, evaluations=spent[0],
                                                       seconds=time.perf_counter() - started)
+    if uniform.status == "stopped":         # the callback stopped the fit: nothing more is tried
+        return done(uniform, HeightChoice("uniform", "stopped by the callback; height fog not tried", 0.0))
     if stage_falloff == 0 and uniform.converged:
         return done(uniform, HeightChoice(
             "uniform", "uniform fog explains the samples within the target's noise; height fog not tried", 0.0))
@@ -119,12 +123,18 @@ def select(problem, evaluator, options, run, warm=None):
     try:
         return done(*_profile(problem, evaluator, options, uniform, stage_falloff, noise, at, fit_once, best_values,
                               profile))
-    except _Spent:
-        # The uniform fit stands as it ended (its status and values): the budget is the fit's whole.
+    except _Spent as spent_out:
+        # The uniform fit stands as it ended (its values; its status, or "stopped" where the callback
+        # stopped the profile): the budget is the fit's whole.
         evaluator.use_falloff(0.0)
-        return done(_uniform(uniform, stage_falloff, falloff_name(medium.path)), HeightChoice(
-            "uniform", f"the evaluation budget ({options.max_evals}) ran out while height fog was fitted; "
-                       "the uniform fit's values", 0.0, tuple(sorted((h, f) for h, (f, _) in profile.items()))))
+        result = _uniform(uniform, stage_falloff, falloff_name(medium.path))
+        if spent_out.args == ("stopped",):
+            from .solve import STATUS
+            result = dataclasses.replace(result, status="stopped", message=STATUS["stopped"].format(final=result.objective))
+        return done(result, HeightChoice(
+            "uniform", f"the evaluation budget ({options.max_evals}) ran out, or the callback stopped the fit, "
+                       "while height fog was fitted; the uniform fit's values", 0.0,
+            tuple(sorted((h, f) for h, (f, _) in profile.items()))))
 
 
 def _uniform(uniform, stage_falloff: float, name: str, held: dict | None = None):
