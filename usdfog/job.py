@@ -478,12 +478,19 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                     from .fit.report import write_report
                     write_report(outputs, report, problem, evaluator, result)
                 polished = fast = None
-                if job.polish is not None:
+                skipped_polish = job.polish is not None and result.height is not None and result.height.model == "height"
+                if skipped_polish:
+                    pass        # height fog is single scattering only (fit/height.py); the polish is multiple
+                elif job.polish is not None:
                     polished, fast = polish(problem, result.parameters, result.held, job.polish_options,
                                             callback=progress), result.x
                     result = apply(problem, result, polished)
                 summary = _summary(job, stage_path, out, report, problem, evaluator, result,
                                    time.perf_counter() - frame_started, polished, fast)
+                if skipped_polish:
+                    summary = dataclasses.replace(summary, warnings=summary.warnings + (
+                        f"{problem.scene.medium.path}: path-traced polish not run: the fit chose height fog, whose "
+                        "values are for single scattering (multiple scattering is traced in uniform fog only)",))
                 done.append(_Fitted(plate, summary, result, scene, target))
         finally:
             if evaluator is not None:

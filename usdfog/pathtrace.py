@@ -291,19 +291,23 @@ def _fog_box(mi, scene: Scene) -> dict:
             "interior": {"type": "ref", "id": _FOG_ID}}
 
 
-HEIGHT_GRID_CELLS = 512     # a height fog's grid cells along each box axis the density varies on
+HEIGHT_GRID_CELLS = 512     # a height fog's grid cells along each box axis the density varies on,
+HEIGHT_GRID_TOTAL = 1 << 21  # and at most this many in all (a box turned off the up axis: 128^3)
 
 
 def _height_grid(mi, medium: Medium) -> dict:
     """Height fog as a `gridvolume` over the fog box: the density (scene.Medium.density, the
     heterogeneous medium's `scale` is the extinction) at the cell centres, HEIGHT_GRID_CELLS along
-    each box axis the height changes on and one along the others. Mitsuba interpolates it
+    each box axis the height changes on (fewer where it changes on several: HEIGHT_GRID_TOTAL) and
+    one along the others. Mitsuba interpolates it
     trilinearly: exact where the density is constant, relative error (dh / H)^2 / 8 with dh a
     cell's height, and constant in the half cells at the box's faces."""
     lo, hi = np.asarray(medium.box_min, dtype=np.float64), np.asarray(medium.box_max, dtype=np.float64)
     # the height's change across the box along each of its local axes, in units of H
     slope = np.abs(np.asarray(medium.up) @ medium.world_from_box[:3, :3]) * (hi - lo) * medium.inverse_falloff
-    cells = [HEIGHT_GRID_CELLS if s > 1e-6 else 1 for s in slope]
+    varying = int(sum(s > 1e-6 for s in slope))
+    n = min(HEIGHT_GRID_CELLS, int(round(HEIGHT_GRID_TOTAL ** (1.0 / max(varying, 1)))))
+    cells = [n if s > 1e-6 else 1 for s in slope]
     axes = [lo[k] + (np.arange(n) + 0.5) / n * (hi[k] - lo[k]) for k, n in enumerate(cells)]
     z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")           # VolumeGrid is (z, y, x, c)
     local = np.stack([x, y, z, np.ones_like(x)], axis=-1)

@@ -89,7 +89,7 @@ class Evaluator:
     def _decompose(self, medium: Medium | None) -> Trials:
         scale, upper = extinction_range(medium) if medium else (1.0, 1.0)
         grid = sigma_grid(upper, scale) if self.options.mode != "exact" else None
-        return Trials(self.renderer.decompose(self.problem.pixels, medium=medium if medium else None,
+        return Trials(self.renderer.decompose(self.problem.pixels, medium=medium,
                                               steps=self.steps, sigma=grid), sigma_scale=scale)
 
     def use_falloff(self, falloff: float):

@@ -12,7 +12,9 @@ Model selection ("model no more than the scene needs"): the uniform model is fit
 without height fog. Where it explains the samples (the fit converges) and the stage authors no
 falloff, nothing more is tried: a uniform scene's fit costs what it did. Otherwise the height model
 is fitted and kept only where it lowers the objective by more than SELECT_SIGMA^2 residual noise
-variances (one parameter more lowers it by about one at the noise); else the uniform values stand.
+variances (one parameter more lowers it by about one at the noise) and its fit converges (explains
+the samples within the noise: more freedom that still does not is fitting what neither model
+reproduces, such as a path tracer's multiple scattering); else the uniform values stand.
 H is undetermined, held and named, where the profile does not rise by that much on either side of
 its least value within the range (the patterns do not see the density change with height).
 """
@@ -182,6 +184,14 @@ def _profile(problem, evaluator, options, uniform, stage_falloff, noise, at, fit
         falloff = stage_falloff
     evaluator.use_falloff(falloff)
     final = fit_once(options, best_values[0])
+    if seen and not final.converged:
+        # More freedom that lowers the objective but still does not explain the samples is fitting
+        # what neither model reproduces (multiple scattering a path tracer rendered, say): uniform.
+        evaluator.use_falloff(0.0)
+        reason = (f"height fog (H {falloff:.4g}) lowers the objective from {f_uniform:.3g} to {final.objective:.3g} "
+                  f"but does not explain the samples either ({final.status}): uniform fog kept")
+        return _uniform(uniform, stage_falloff, name), HeightChoice("uniform", reason, 0.0, trace, f_uniform,
+                                                                     final.objective)
     extra = {"parameters": {**final.parameters, name: falloff}, "x": dict(final.x),
              "written": dict(final.written), "held": dict(final.held), "uncertainty": dict(final.uncertainty)}
     if seen:
