@@ -1,7 +1,7 @@
 """Height fog (issue 24): fits over a decade of H from the schema fallbacks, a uniform target, and the
 forward render against Mitsuba's heterogeneous medium at single scattering.
 
-    python benchmarks/height_fog.py [--falloffs 1.5,4.5,15] [--spp 4096] [--out FILE.md]
+    python benchmarks/height_fog.py [--falloffs 1.5,4.5,15] [--spp 4096] [--size 48x32] [--forward-only] [--out FILE.md]
 
 1. The street example (tests/test_height_fog.py's truth: sigma_t0 0.12, albedo 0.75, L_m 0.05, two
    lamps recoloured; h0 0) rendered at 120x80 with H in --falloffs (the lamps hang at 4.5), fitted
@@ -81,7 +81,7 @@ def fits(falloffs) -> list[str]:
     return lines
 
 
-def forward(spp: int) -> list[str]:
+def forward(spp: int, size=(48, 32)) -> list[str]:
     import numpy as np
     from usdfog import pathtrace
     from usdfog.images import display_encode
@@ -94,7 +94,7 @@ def forward(spp: int) -> list[str]:
         path.write_text(conftest.HEADER + 'def Xform "World" {\n' + conftest.camera_usda(**CAMERA) + GROUND + LAMP
                         + height_fog_usda(0.25, 0.8, 1.5, 1.0, 0.0, (-10, -1, -10), (10, 10, 10)) + "\n}\n")
         scene = read_scene(path)
-        w, h = 48, 32
+        w, h = size
         started = time.perf_counter()
         ref, _ = _usdfog(scene, w, h, 4, 400)
         a, b = (pathtrace.render(scene, w, h, spp=spp, max_depth=pathtrace.SINGLE_SCATTER_DEPTH, seed=s)
@@ -114,13 +114,16 @@ def main(argv=None):
     parser = argparse.ArgumentParser()
     parser.add_argument("--falloffs", default="1.5,4.5,15")
     parser.add_argument("--spp", type=int, default=4096)
+    parser.add_argument("--size", default="48x32", help="the forward test's resolution")
+    parser.add_argument("--forward-only", action="store_true")
     parser.add_argument("--out", type=pathlib.Path)
     args = parser.parse_args(argv)
     falloffs = [float(x) for x in args.falloffs.split(",")]
-    lines = ["## Height fog (benchmarks/height_fog.py)", "", "### Fits from the fallbacks", ""]
-    lines += fits(falloffs)
+    lines = ["## Height fog (benchmarks/height_fog.py)", ""]
+    if not args.forward_only:
+        lines += ["### Fits from the fallbacks", ""] + fits(falloffs)
     lines += ["", "### Forward: usdfog against Mitsuba's heterogeneous medium, single scattering", ""]
-    lines += forward(args.spp)
+    lines += forward(args.spp, tuple(int(v) for v in args.size.split("x")))
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:
