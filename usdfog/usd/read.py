@@ -32,7 +32,7 @@ from .. import limits, rules
 from ..camera import CONFORM_POLICIES, MAX_SIDE
 from ..errors import SceneError
 from ..patterns import KINDS, FitSettings, Pattern
-from ..scene import DEFAULT_MATERIAL, Camera, Light, Material, Medium, Mesh, Scene, Skipped
+from ..scene import DEFAULT_MATERIAL, UP_AXES, Camera, Light, Material, Medium, Mesh, Scene, Skipped
 from . import stage as stage_io
 
 FOG_CONTAINER = "usdfog:fogContainer"   # usd/materialx.py's box: the medium in renderers' terms
@@ -41,6 +41,8 @@ FOG_PROPERTIES = {  # name: (low, high) of the valid range
     "usdfog:extinction": (0.0, math.inf),
     "usdfog:albedo": (0.0, 1.0),
     "usdfog:ambient": (0.0, math.inf),
+    "usdfog:height:falloff": (0.0, math.inf),
+    "usdfog:height:origin": (-np.finfo(np.float32).max, np.finfo(np.float32).max),
 }
 FOG_SCATTERING = "usdfog:scattering"     # the transport the values are for (scene.SCATTERING)
 SPHERE_SEGMENTS = (48, 24)      # longitude x latitude of tessellated Sphere gprims
@@ -812,6 +814,11 @@ class _Reader:
             if ours:
                 raise SceneError(f"{prim.GetPath()}.{ours[0]}: the Volume does not apply {FOG_API} "
                                  f"(prepend apiSchemas = [\"{FOG_API}\"])")
+            grid = _density_field(prim)
+            if grid is not None:
+                self.skip(prim, f"Volume without {FOG_API} whose density is the field {grid}: density grids "
+                                "are not read", changes_image=True)
+                continue
             self.skip(prim, f"Volume without {FOG_API}: not a fog medium")
         if not fog:
             return None
@@ -820,6 +827,11 @@ class _Reader:
                              "usdfog renders one homogeneous medium")
         prim = fog[0]
         where = str(prim.GetPath())
+        grid = _density_field(prim)
+        if grid is not None:
+            # No OpenVDB reader here (README, "Fog"): Debian's python3-openvdb needs numpy < 2.
+            raise SceneError(f"{where}.{DENSITY_FIELD}: density grids are not read ({grid}); usdfog renders "
+                             f"uniform or height fog ({FOG_API} on the Volume's extent box)")
         with self.reading(where):
             _check_namespace(prim, "usdfog:", FOG_API, (*FOG_PROPERTIES, FOG_SCATTERING))
             scattering = str(self.get(prim.GetAttribute(FOG_SCATTERING), required=True))   # allowedTokens checked
@@ -840,8 +852,29 @@ class _Reader:
             raise SceneError(f"{where}: the fog Volume's transform is singular")
         _float32(world, where, "transform")
         _float32(extent, where + ".extent", "the fog box")
+        falloff = values["usdfog:height:falloff"]
+        if falloff > 0 and scattering == "multiple":
+            # usdfog/indirect/ traces multiple scattering in uniform fog only (for now).
+            raise SceneError(f"{where}.{FOG_SCATTERING}: multiple scattering is not rendered in height fog "
+                             f"(usdfog:height:falloff {_fmt(falloff)}); use single")
         return Medium(where, values["usdfog:extinction"], values["usdfog:albedo"], values["usdfog:ambient"],
-                      world, extent[0].copy(), extent[1].copy(), scattering)
+                      world, extent[0].copy(), extent[1].copy(), scattering,
+                      height_falloff=falloff if math.isfinite(falloff) else 0.0,
+                      height_origin=values["usdfog:height:origin"],
+                      up=UP_AXES.get(str(UsdGeom.GetStageUpAxis(self.stage)), UP_AXES["Y"]))
+
+
+DENSITY_FIELD = "field:density"     # UsdVol.Volume's field relationship for the density
+
+
+def _density_field(prim) -> str | None:
+    """The field a Volume names as its density ("<path> (<its type>)"), or None where it names none."""
+    path = UsdVol.Volume(prim).GetFieldPath("density")
+    if not path:
+        return None
+    target = prim.GetStage().GetPrimAtPath(path)
+    kind = target.GetTypeName() if target else "no prim"
+    return f"{path} ({kind})"
 
 
 # -- tessellation of implicit gprims (local space, outward normals, counter-clockwise) --------------
