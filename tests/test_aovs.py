@@ -162,5 +162,6 @@ def test_the_render_command_s_quadrature_is_one_value_from_the_option_to_the_ren
         to_tolerance = renderer.render_frame(quadrature, change=change, cull=0.1).beauty
     image, header = written("--tolerance", "0.1")
     assert np.array_equal(image, to_tolerance) and header["usdfogTolerance"].startswith("0.1/255 display")
+    capsys.readouterr()         # the renders' own lines ("wrote ...")
     assert main(["render", str(stage), "--steps", "4", "--tolerance", "0.1", "-o", str(tmp_path / "x.exr")]) == 2
     assert capsys.readouterr().err == "usdfog: error: --tolerance: give --steps or --tolerance, not both\n"
