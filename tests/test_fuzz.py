@@ -46,6 +46,19 @@ def test_fuzzed_draw_requests_are_all_answered_by_the_contract(tmp_path):
     assert {"200", "201", "400", "403", "404"} <= outcomes, tally.summary()["by_outcome"]
 
 
+def test_a_path_with_a_slash_too_many_is_no_route_not_a_redirect(tmp_path):
+    """The long draw fuzz found DELETE /api/patterns/..%2F answered 307 (Starlette's redirect to the
+    path without its slash): such a path is no route, a 404 with the one JSON error line."""
+    server = surfaces.DrawServer(tmp_path)
+    try:
+        for method, path in (("DELETE", "/api/patterns/..%2F"), ("GET", "/api/state/"), ("PUT", "/api/patterns/a/")):
+            key, status, _, problems, record = surfaces.run_draw_request(
+                server, ("pattern", method, path, None, None, "token", None))
+            assert status == 404 and problems == [], record
+    finally:
+        assert server.close() == 130          # Ctrl-C's exit code (README)
+
+
 def test_fuzzed_manifests_keep_the_error_contract(tmp_path):
     """A seeded sample of the manifest fuzzer: every batch refused before any shot runs, or ended at
     the cluster (exit 9), with one line and no file of the show changed."""

@@ -532,6 +532,9 @@ def build_app(server: DrawServer) -> Guard:
     ]
     app = Starlette(routes=routes, lifespan=lifespan,
                     exception_handlers={_Http: http_error, HTTPException: starlette_error, Exception: internal_error})
+    # A path with a slash too many is no route (404), not a redirect to a guess at one (307, which the
+    # fuzzer found: DELETE /api/patterns/..%2F).
+    app.router.redirect_slashes = False
     return Guard(app, server)
 
 
