@@ -326,6 +326,9 @@ def test_a_ray_line_added_without_the_lights_pixel_fits_the_truth(tmp_path, caps
         assert p["target_start"] == pytest.approx(pixel, abs=1e-4)         # a float2 in the layer
     result = fit(capsys, stage)
     assert result["status"] == "converged", result["message"]
+    # At the pixel (to the float2's precision) the marks agree, and nothing says otherwise.
+    assert result["model"]["objective"] == "rgb (auto: the target shows the scene's own view (every pattern's marks agree))"
+    assert not any("px off" in w for w in result["warnings"]), result["warnings"]
     truth, fitted = emissions(stage, [tmp_path / "truth.usda"]), emissions(stage, [result["output"]])
     assert np.allclose(fitted[light], truth[light], rtol=1e-3), fitted[light] / truth[light] - 1
     assert math.isclose(result["parameters"]["/World/Fog.usdfog:extinction"], 0.13, rel_tol=1e-3)
@@ -357,6 +360,18 @@ def test_a_ray_start_2px_off_is_not_converged_and_says_how_uncertain_it_is(tmp_p
     for name, u in result["uncertainty"].items():
         assert u["basis"] == "misfit" and u["sigma"] >= abs(errors[name]) / 3, (name, u, errors[name])
     assert abs(errors["/World/Fog.usdfog:extinction"]) > 0.1 * 0.13     # the case is the one it claims
+    # `auto` checks the ray marks it compares: the other marks agree, so the view is the scene's own
+    # and the objective stays rgb (hsv lost the acceptance above), but no message may say "every
+    # pattern's marks agree": model.objective and a warning name each ray, its start and the offset.
+    objective = result["model"]["objective"]
+    assert objective.startswith("rgb (auto: the target shows the scene's own view (the other marks agree), but ")
+    assert "every pattern's marks agree" not in json.dumps(result)
+    start = f"({lx + 2:.4g}, {ly:.4g}) is 2 px off {light}'s pixel ({lx:.4g}, {ly:.4g})"
+    for k in range(1, len(_RAY_ENDS) + 1):
+        note = (f"/UsdFogFit/ray{k}'s target start {start}, where its scene start is: its samples compare "
+                "different points (`pattern add ray --target X1,Y1`, the end alone, starts it at the light's pixel)")
+        assert note in objective
+        assert f"{note}; the values fit those marks" in result["warnings"], result["warnings"]
 
 
 def _from_fallbacks(stage):

@@ -206,11 +206,13 @@ def check_light(light, setup: Setup, wording: Wording, option: str):
     return facts
 
 
-def ray_target_start(light, setup: Setup) -> tuple[float, float]:
+def ray_target_start(light, setup: Setup, prim: str) -> tuple[float, float]:
     """A ray line's target start where none is given (`pattern add ray --target EX,EY`): its light's
     pixel in the scene image (camera.light_pixel, where the fit puts the scene start), which is the
-    target's pixel only where the target shows the shot's own view: a target of the scene image's size."""
-    need = f"--target: without a start it starts at {light}'s pixel, which needs the target image to show the scene's own view"
+    target's pixel only where the target shows the shot's own view: a target of the scene image's size.
+    `prim` is the pattern's prim path, which a refusal names."""
+    need = (f"--target: {prim}: without a start it starts at {light}'s pixel, which needs the target image to "
+            "show the scene's own view")
     if setup.target_size is None:
         raise UsageError(f"{need}; no readable target image is set (`usdfog pattern settings --target-image`): "
                          "give X0,Y0:X1,Y1")

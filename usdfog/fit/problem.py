@@ -46,6 +46,35 @@ MISFIT_SIGMA = 3.0
 # six families of benchmarks/references.py, chi-square per degree of freedom was 1.0-4.4 (quality 75
 # to 95). Its limit is this many times the white one; the sigmas still grow by the whole excess.
 JPEG_UNMODELLED = 5.0
+# How far (pixels) a ray's target start may lie from its light's projected pixel and still be at it,
+# where the target shows the scene's own view: the layer stores the start as a float2 (float32: 1e-4
+# px at 2k). A start 2 px off at 120 px wide gave the spot 13.5% low (issue 21).
+MARK_TOLERANCE = 0.01
+
+
+@dataclasses.dataclass(frozen=True)
+class OffRay:
+    """A ray pattern whose target start is not at its light's pixel (the scene start the fit puts
+    there), in a target that shows the scene's own view: its samples compare different points."""
+
+    path: str                               # the FogControlPattern prim
+    light: str | None                       # the light it starts from
+    pixel: tuple[float, float]              # the light's projected pixel (the scene start)
+    target_start: tuple[float, float]       # where the pattern starts it in the target
+
+    @staticmethod
+    def distance_of(pattern: Pattern) -> float:
+        return float(np.hypot(*np.subtract(pattern.target_start, pattern.scene_start)))
+
+    @property
+    def distance(self) -> float:
+        return float(np.hypot(*np.subtract(self.target_start, self.pixel)))
+
+    def note(self) -> str:
+        (x, y), (lx, ly) = self.target_start, self.pixel
+        return (f"{self.path}'s target start ({x:.4g}, {y:.4g}) is {self.distance:.3g} px off {self.light}'s "
+                f"pixel ({lx:.4g}, {ly:.4g}), where its scene start is: its samples compare different points "
+                "(`pattern add ray --target X1,Y1`, the end alone, starts it at the light's pixel)")
 
 
 def display_slope(linear: np.ndarray, colour: Colour = DEFAULT) -> np.ndarray:
@@ -136,6 +165,7 @@ class Problem:
         mask = ndimage.binary_dilation(target.clipped, iterations=CLIP_MARGIN) if jpeg else target.clipped
         share = target_sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0]
         clipped = share >= NOISE_CLIP_SHARE if self.filter[0] and not jpeg else share > 0
+        self.off_rays: tuple[OffRay, ...] = ()
         self.colour, self.colour_reason = self._colour()
         self.objective = Objective(np.concatenate(fog), np.concatenate(weights), target_samples, clipped,
                                    settings.alpha, settings.beta, self.colour)
@@ -149,13 +179,22 @@ class Problem:
         chosen = self.settings.objective
         if chosen != "auto":
             return chosen, "usdfog:fit:objective"
-        # A ray pattern's scene start is the light's projection, computed: its end marks must agree.
+        # A ray pattern's scene start is the light's projection, computed: the view is told by the
+        # other marks. A ray's target start is then checked apart (off_rays): where the view is the
+        # scene's own, a start off the light's pixel is a misplaced mark, not another view. Counting
+        # it as another view (hsv) hid the misplacement and lost the rgb comparison that lets the
+        # fit say it is not converged (tests/test_fit.py, the ray start 2 px off).
         same = self.target.size == tuple(self.size) and all(
             p.target_end == p.scene_end and (p.kind == "ray" or p.target_start == p.scene_start)
             for p in self.patterns)
-        if same:
+        if not same:
+            return "hsv", "auto: the target is another view (the patterns' marks differ between the images)"
+        self.off_rays = tuple(OffRay(p.path, p.light, p.scene_start, p.target_start) for p in self.patterns
+                              if p.kind == "ray" and OffRay.distance_of(p) > MARK_TOLERANCE)
+        if not self.off_rays:
             return "rgb", "auto: the target shows the scene's own view (every pattern's marks agree)"
-        return "hsv", "auto: the target is another view (the patterns' marks differ between the images)"
+        return "rgb", ("auto: the target shows the scene's own view (the other marks agree), but "
+                       + "; ".join(r.note() for r in self.off_rays))
 
     def _resolve(self, pattern: Pattern, lights) -> Pattern:
         """The pattern with a ray's start at its light's projection, checked by usdfog.rules as

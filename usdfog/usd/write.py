@@ -134,7 +134,9 @@ def add_patterns(stage_path, patterns: list[dict], layer=None, sidecar: bool = T
         kind, scene, target, light = p["kind"], p["scene"], p["target"], p.get("light")
         rings, samples, weight = p.get("rings"), p.get("samples"), p.get("weight")
         if kind == "ray" and target[0] is None:       # the start left out: the light's pixel
-            target = [rules.ray_target_start(light, setup), target[1]]
+            # The refusal names the pattern it would have made (check_pattern names it again, the same).
+            prim = f"{SETTINGS_PATH}/{rules.check_name(p.get('name'), kind, setup.taken)}"
+            target = [rules.ray_target_start(light, setup, prim), target[1]]
         request = rules.Request(kind, tuple(map(tuple, scene)), tuple(map(tuple, target)),
                                 rings or fallback["rings"], samples or fallback["samples"], light, p.get("name"))
         name = rules.check_pattern(request, setup)
