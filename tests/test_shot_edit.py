@@ -186,6 +186,8 @@ def Xform "World" (
 {
 }
 """
+# The shot's root layer after its own fit: one sublayer entry added, every other byte as it was.
+TD_FITTED = TD_SHOT.replace("        @./lgt.usda@,", "        @./shot.fogfit.usda@,\n        @./lgt.usda@,")
 LGT = """#usda 1.0
 over "World" {
     over "Lights" {
@@ -217,24 +219,27 @@ over "World" {
 """
 
 
-def test_a_pipeline_shot_takes_its_own_fit_from_ray_lines_nobody_typed(tmp_path, capsys):
-    """Issue 21's acceptance, for one frame: a shot in centimetres and Z up, its set by payload, its
+def _td_shot(folder, capsys, truth_text: str, frames=(None,)):
+    """The TD's shot of issue 21 in `folder`: a shot in centimetres and Z up, its set by payload, its
     lights (a spot, a rect, a distant) and camera (a film-back offset) in sublayers, its root layer
-    commented. Ray lines added without the light's pixel, `fit shot.usda --into shot.usda`: the
-    spot and the fog within 0.1% of the truth, the root layer byte for byte as it was but for one
-    sublayer entry, and `inspect` and `render` without --time showing the fitted values."""
-    from test_fit import RAYS_TRUTH, _RAY_ENDS
-    from usdfog.images import read_exr
+    commented; a target rendered from `truth_text` at each of `frames` (None: one target.exr at the
+    shot's time, else target.<frame>.exr at that time), the fit set up with ray lines added without
+    the light's pixel. Returns the shot and the spot's path."""
+    from test_fit import _RAY_ENDS
 
-    shutil.copyfile(REPO / "examples/god_rays/god_rays.usda", tmp_path / "set.usda")
+    shutil.copyfile(REPO / "examples/god_rays/god_rays.usda", folder / "set.usda")
     for name, text in (("lgt.usda", LGT), ("cam.usda", CAM), ("shot.usda", TD_SHOT)):
-        (tmp_path / name).write_text(text)
-    (tmp_path / "truth.usda").write_text("#usda 1.0\n" + RAYS_TRUTH)
-    shot, spot = tmp_path / "shot.usda", "/World/Lights/Spot"
-    code, _, err = run(capsys, "render", shot, "--layer", tmp_path / "truth.usda", "-o", tmp_path / "target.exr",
-                       "--resolution", f"{W}x{H}", "--steps", 48)
-    assert code == 0, err
-    code, _, err = run(capsys, "pattern", "settings", shot, "--target-image", tmp_path / "target.exr",
+        (folder / name).write_text(text)
+    (folder / "truth.usda").write_text("#usda 1.0\n" + truth_text)
+    shot, spot = folder / "shot.usda", "/World/Lights/Spot"
+    for frame in frames:
+        at = [] if frame is None else ["--time", frame]
+        code, _, err = run(capsys, "render", shot, "--layer", folder / "truth.usda", "-o",
+                           folder / ("target.exr" if frame is None else f"target.{frame}.exr"),
+                           "--resolution", f"{W}x{H}", "--steps", 48, *at)
+        assert code == 0, err
+    target = folder / ("target.exr" if frames[0] is None else f"target.{frames[0]}.exr")
+    code, _, err = run(capsys, "pattern", "settings", shot, "--target-image", target,
                        "--scene-resolution", f"{W}x{H}", "--fit-light", spot)
     assert code == 0, err
     s = W / 600
@@ -243,6 +248,41 @@ def test_a_pipeline_shot_takes_its_own_fit_from_ray_lines_nobody_typed(tmp_path,
         code, _, err = run(capsys, "pattern", "add", shot, "ray", "--light", spot, "--scene", end, "--target", end,
                            "--samples", 12)
         assert code == 0, err
+    return shot, spot
+
+
+def _shows_the_fit(capsys, shot, fitted, spot, folder, target):
+    """`inspect` and `render` without --time show the composed values `fitted` (a read Scene), the
+    render matching `target` (an EXR rendered from the truth) as one at the truth does."""
+    from usdfog.images import read_exr
+
+    code, out, err = run(capsys, "inspect", shot, "--json")
+    assert code == 0, err
+    shown = json.loads(out)
+    assert shown["time"] == 1001            # the shot's startTimeCode
+    assert shown["medium"]["extinction"] == pytest.approx(fitted.medium.extinction, rel=1e-6)
+    got = {l.path: l.emission for l in fitted.lights}
+    assert {l["path"]: l["emission"] for l in shown["lights"]}[spot] == pytest.approx(list(got[spot]), rel=1e-5)
+    code, _, err = run(capsys, "render", shot, "-o", folder / "after.exr", "--resolution", f"{W}x{H}", "--steps", 48)
+    assert code == 0, err
+    after, want = read_exr(folder / "after.exr"), read_exr(target)
+    assert np.abs(after - want).max() <= 2e-3 * want.max()
+
+
+def _within_truth(fitted, truth, spot):
+    want, got = ({l.path: l.emission for l in scene.lights} for scene in (truth, fitted))
+    assert np.allclose(got[spot], want[spot], rtol=1e-3), got[spot] / want[spot] - 1
+    assert fitted.medium.extinction == pytest.approx(truth.medium.extinction, rel=1e-3)
+
+
+def test_a_pipeline_shot_takes_its_own_fit_from_ray_lines_nobody_typed(tmp_path, capsys):
+    """Issue 21's acceptance, for one frame: ray lines added without the light's pixel, `fit
+    shot.usda --into shot.usda`: the spot and the fog within 0.1% of the truth, the root layer byte
+    for byte as it was but for one sublayer entry, and `inspect` and `render` without --time showing
+    the fitted values."""
+    from test_fit import RAYS_TRUTH
+
+    shot, spot = _td_shot(tmp_path, capsys, RAYS_TRUTH)
     code, out, err = run(capsys, "inspect", shot, "--json")
     seen = json.loads(out)
     assert seen["time"] == 1001 and seen["metersPerUnit"] == 0.01 and seen["upAxis"] == "Z"
@@ -253,19 +293,82 @@ def test_a_pipeline_shot_takes_its_own_fit_from_ray_lines_nobody_typed(tmp_path,
     assert code == 0, err
     result = json.loads(out)
     assert result["status"] == "converged", result["message"]
-    assert shot.read_text() == TD_SHOT.replace("        @./lgt.usda@,", "        @./shot.fogfit.usda@,\n"
-                                               "        @./lgt.usda@,")
+    assert shot.read_text() == TD_FITTED
     truth = read_scene(shot, layers=[tmp_path / "truth.usda"])
     fitted = read_scene(shot)                       # at its start time code, the fit composed
     assert fitted.time == 1001
-    want, got = ({l.path: l.emission for l in scene.lights} for scene in (truth, fitted))
-    assert np.allclose(got[spot], want[spot], rtol=1e-3), got[spot] / want[spot] - 1
-    assert fitted.medium.extinction == pytest.approx(truth.medium.extinction, rel=1e-3)
-    code, out, err = run(capsys, "inspect", shot, "--json")
-    shown = json.loads(out)
-    assert shown["medium"]["extinction"] == pytest.approx(fitted.medium.extinction, rel=1e-6)
-    assert {l["path"]: l["emission"] for l in shown["lights"]}[spot] == pytest.approx(list(got[spot]), rel=1e-5)
-    code, _, err = run(capsys, "render", shot, "-o", tmp_path / "after.exr", "--resolution", f"{W}x{H}", "--steps", 48)
+    _within_truth(fitted, truth, spot)
+    _shows_the_fit(capsys, shot, fitted, spot, tmp_path, tmp_path / "target.exr")
+
+
+# The spot brightening and the fog thinning over frames 1001-1003 (linear between the samples).
+TD_RAMP = """
+over "World" {
+    over "Lights" {
+        over "Spot" {
+            float inputs:intensity.timeSamples = {1001: 8500, 1003: 9500}
+            color3f inputs:color = (1.0, 0.8, 0.6)
+        }
+    }
+    over "Fog" {
+        float usdfog:extinction.timeSamples = {1001: 0.13, 1003: 0.12}
+    }
+}
+"""
+TD_FRAMES = (1001, 1002, 1003)
+
+
+def test_a_pipeline_shot_takes_its_own_fit_as_a_sequence(tmp_path, capsys):
+    """Issue 21's acceptance, for a 3-frame sequence (`fit --frames`) of the same shot: the root
+    layer byte for byte as it was but for one sublayer entry, every frame within 0.1% of the truth
+    at its time, and `inspect` and `render` without --time (the shot's startTimeCode, 1001) showing
+    the fitted values."""
+    shot, spot = _td_shot(tmp_path, capsys, TD_RAMP, TD_FRAMES)
+    code, out, err = run(capsys, "fit", shot, "--into", shot, "--target", tmp_path / "target.####.exr",
+                         "--frames", "1001-1003", "--steps", 48, "--json")
     assert code == 0, err
-    after, target = read_exr(tmp_path / "after.exr"), read_exr(tmp_path / "target.exr")
-    assert np.abs(after - target).max() <= 2e-3 * target.max()
+    result = json.loads(out)
+    assert result["status"] == "converged" and [f["frame"] for f in result["frames"]] == list(TD_FRAMES)
+    assert shot.read_text() == TD_FITTED
+    for frame in TD_FRAMES:
+        _within_truth(read_scene(shot, time=frame), read_scene(shot, layers=[tmp_path / "truth.usda"], time=frame), spot)
+    fitted = read_scene(shot)
+    assert fitted.time == 1001
+    _shows_the_fit(capsys, shot, fitted, spot, tmp_path, tmp_path / "target.1001.exr")
+
+
+def test_a_pipeline_shot_takes_its_own_fit_in_a_batch(tmp_path, capsys):
+    """Issue 21's acceptance, in a 3-shot batch (`usdfog batch`, its own process, real Dask workers
+    on 127.0.0.1) of the same shot, each fitted into itself: each root layer byte for byte as it was
+    but for one sublayer entry, each within 0.1% of the truth, and `inspect` and `render` without
+    --time showing the fitted values."""
+    import subprocess
+    import sys
+
+    from test_fit import RAYS_TRUTH
+
+    template = tmp_path / "template"
+    template.mkdir()
+    _td_shot(template, capsys, RAYS_TRUTH)
+    entries = []
+    for k in range(3):
+        shutil.copytree(template, tmp_path / f"shot{k}")
+        entries.append({"stage": f"shot{k}/shot.usda", "into": f"shot{k}/shot.usda", "steps": 48})
+    shutil.rmtree(template)           # nothing of a shot may read the template's files
+    manifest = tmp_path / "shots.jsonl"
+    manifest.write_text("".join(json.dumps(e) + "\n" for e in entries))
+    batch = subprocess.run([sys.executable, "-m", "usdfog", "batch", str(manifest), "--workers", "2", "--results",
+                            str(tmp_path / "results.jsonl"), "--json"], capture_output=True, text=True, timeout=600)
+    assert batch.returncode == 0, batch.stderr
+    assert all(line.startswith("usdfog: ") for line in batch.stderr.splitlines()), batch.stderr   # no Dask lines
+    lines = [json.loads(line) for line in batch.stdout.splitlines()]
+    assert sorted(r["line"] for r in lines[:3]) == [1, 2, 3]
+    assert lines[3]["summary"]["done"] == 3, lines[3]
+    for result in lines[:3]:
+        folder = tmp_path / f"shot{result['line'] - 1}"
+        shot, spot = folder / "shot.usda", "/World/Lights/Spot"
+        assert result["status"] == "converged" and result["overridden"] == [], result
+        assert shot.read_text() == TD_FITTED
+        fitted = read_scene(shot)
+        _within_truth(fitted, read_scene(shot, layers=[folder / "truth.usda"]), spot)
+        _shows_the_fit(capsys, shot, fitted, spot, folder, folder / "target.exr")
