@@ -373,12 +373,14 @@ def test_a_cluster_that_cannot_be_used_exits_9(tmp_path, capsys):
     manifest = _manifest(tmp_path / "shots.jsonl", [{"stage": "a.usda"}])
     with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):   # nothing listens on port 1
         code, _, err = run(capsys, "batch", manifest, "--scheduler", "tcp://127.0.0.1:1")
+    err = _without_progress(err)        # a loaded machine may take the 5 s of a progress line first
     assert code == 9 and err.startswith("usdfog: error: --scheduler tcp://127.0.0.1:1: cannot connect (")
     assert err.count("\n") == 1
     # A worker of two threads would share the process's one GL context between them: refused.
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp", host="127.0.0.1",
                       dashboard_address=None) as cluster:
         code, _, err = run(capsys, "batch", manifest, "--scheduler", cluster.scheduler_address)
+    err = _without_progress(err)
     assert code == 9 and err.startswith("usdfog: error: worker tcp://127.0.0.1:") and err.count("\n") == 1
     assert "has 2 threads; usdfog's GL context is one per process and not thread-safe: start workers with " \
            "--nthreads 1" in err
