@@ -396,3 +396,50 @@ def test_the_trials_reproduce_the_height_fog_march(stage_file):
             march = renderer.render_pixels(pixels, None, medium, steps=64)
             assert np.abs(exact.radiance(medium, scene.lights) / march - 1).max() < 1e-4
             assert np.abs(table.radiance(medium, scene.lights) / march - 1).max() < 2e-3
+
+
+def test_h_is_held_and_named_where_the_patterns_see_one_height(tmp_path, capsys):
+    """A lamp at the camera's height, a wall it lights, and one fog line along the horizon row through
+    the lamp's glow onto the wall: every sample's ray is level (the row's pixel centres are the
+    principal point's height) and the lamp lies at that height too, so every optical depth the samples
+    read is a length times the density at that one height, h0 here: sigma_t0 whatever H. The profile
+    over H is flat (exactly: no edge of the range is reached through a bound either), so the fit keeps
+    the stage's H (the truth's), names it in `undetermined` (kept at the stage's value, in no valley
+    with another), and `model.fog` says the patterns do not see the density change with height. One
+    line of 48 samples is little to judge the rest by under the determinacy check's 8-bit noise, so
+    the albedo and the lamp's emission are held too, where the fit left them: at the truth."""
+    from fitting import add, fit, run
+    from usdfog import images
+    size = (64, 41)                       # odd: row 20's centre (y 20.5) is the horizon
+    falloff, level = 2.0, 1.0
+    camera = camera_usda(translate=(0, level, 4))
+    wall = quad_usda("Wall", [(-10, -1, -12), (10, -1, -12), (10, 8, -12), (-10, 8, -12)], color=(0.5, 0.45, 0.4))
+
+    def stage_text(extinction, albedo, ambient, intensity):
+        return (conftest.HEADER + 'def Xform "World" {\n' + camera + wall
+                + sphere_light_usda("Lamp", (1.0, level, -8.0), intensity)
+                + height_fog_usda(extinction, albedo, falloff, level, ambient, (-10, -1, -20), (10, 8, 6)) + "\n}\n")
+    truth, stage = tmp_path / "truth.usda", tmp_path / "scene.usda"
+    truth.write_text(stage_text(0.06, 0.8, 0.03, 40.0))
+    stage.write_text(stage_text(0.02, 0.6, 0.01, 15.0))
+    _, linear = conftest.render(truth, *size)
+    target = images.write_image(tmp_path / "target.exr", linear)
+    code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", target,
+                       "--scene-resolution", f"{size[0]}x{size[1]}")
+    assert code == 0, err
+    add(capsys, stage, "fog", [(1.0, 20.5), (63.0, 20.5)], None, "--samples", "48")
+    result = fit(capsys, stage)
+    fog = result["model"]["fog"]
+    name = "/World/Fog.usdfog:height:falloff"
+    assert fog["model"] == "height" and fog["falloff"] == falloff, fog
+    assert "the patterns do not see the density change with height" in fog["why"], fog["why"]
+    assert result["undetermined"][name] == {"value": falloff, "kept": "stage", "with": []}
+    assert all(name not in held["with"] for held in result["undetermined"].values())
+    assert all(held["kept"] == "fit" for n, held in result["undetermined"].items() if n != name)
+    assert name not in result["uncertainty"] and result["status"] == "converged"
+    assert abs(fog["objective"]["height"] - fog["objective"]["uniform"]) < 1e-12
+    fitted = read_scene(stage, layers=[tmp_path / "scene.fogfit.usda"])
+    assert fitted.medium.height_falloff == falloff
+    assert [fitted.medium.extinction, fitted.medium.albedo, fitted.medium.ambient] == pytest.approx([0.06, 0.8, 0.03],
+                                                                                                    rel=0.02)
+    assert np.allclose(fitted.lights[0].emission, read_scene(truth).lights[0].emission, rtol=0.02)
