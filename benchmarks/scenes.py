@@ -52,6 +52,15 @@ FAMILIES = {
     # 11/255 (thick), with fireflies (point lights in a multiply scattering medium have unbounded
     # variance, so more samples help slowly), which the fit's noise filter averages.
     "pathtraced": dict(lights=3, target="pathtrace", spp=512, max_depth=64, truth_known=False),
+    # Height fog (FogMediumAPI's usdfog:height:falloff, h0 the fallback 0): the truth's H drawn
+    # log-uniform over a decade around the scene's heights (the ground at -1.6, the lamps at 0.2-0.5,
+    # the sky's fog line looking up through the box to 12), the start every usdfog: value at its
+    # schema fallback (uniform fog of extinction 0): the fit must find that uniform fog does not
+    # explain the target and fit H. Clean (float), 8-bit with 1/255 Gaussian noise, and JPEG 85.
+    "height-fog": dict(lights=3, start="fallbacks", start_intensity=300.0, falloff=(1.0, 10.0)),
+    "height-fog-noise": dict(lights=3, start="fallbacks", start_intensity=300.0, falloff=(1.0, 10.0),
+                             ldr=True, noise=1 / 255),
+    "height-fog-jpeg": dict(lights=3, start="fallbacks", start_intensity=300.0, falloff=(1.0, 10.0), jpeg=85),
 }
 
 HEADER = """#usda 1.0
@@ -87,6 +96,7 @@ class Values:
     albedo: float | None
     ambient: float | None
     lights: tuple[tuple[float, tuple[float, float, float]], ...]   # (intensity, colour) per lamp
+    falloff: float | None = None  # usdfog:height:falloff H (None: not authored, uniform fog)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,7 +176,8 @@ def stage_text(values: Values, count: int, depth: float = DEPTH, lamps: tuple[La
                          for k, ((intensity, color), lamp) in enumerate(zip(values.lights, lamps)))
     fog = "".join(f"\n        float usdfog:{name} = {value!r}"
                   for name, value in (("extinction", values.extinction), ("albedo", values.albedo),
-                                      ("ambient", values.ambient)) if value is not None)
+                                      ("ambient", values.ambient), ("height:falloff", values.falloff))
+                  if value is not None)
     boxes = ""
     for k, (pos, color) in enumerate(BOXES):
         boxes += f"""
@@ -257,7 +268,9 @@ def write_case(folder: pathlib.Path, start: Values, truth: Values, count: int,
     truth_layer.write_text('#usda 1.0\nover "World" {\n' + overs +
                            f'    over "Fog" {{\n        float usdfog:extinction = {truth.extinction!r}\n'
                            f"        float usdfog:albedo = {truth.albedo!r}\n"
-                           f"        float usdfog:ambient = {truth.ambient!r}\n    }}\n}}\n")
+                           f"        float usdfog:ambient = {truth.ambient!r}\n"
+                           + (f"        float usdfog:height:falloff = {truth.falloff!r}\n" if truth.falloff is not None
+                              else "") + "    }\n}\n")
     return stage, truth_layer
 
 
@@ -303,6 +316,20 @@ def special_start(rng: np.random.Generator, spec: dict, seed: int, truth: Values
     raise ValueError(f"start {kind!r}")
 
 
+def write_jpeg(path: pathlib.Path, display: np.ndarray, quality: int) -> pathlib.Path:
+    """An 8-bit JPEG of `display` at `quality` (4:2:0), through OpenImageIO as `usdfog render -o x.jpg`
+    writes one (benchmarks/references.py)."""
+    import OpenImageIO as oiio
+    h, w = display.shape[:2]
+    buf = oiio.ImageBuf(oiio.ImageSpec(w, h, 3, oiio.FLOAT))
+    buf.set_pixels(oiio.ROI(), np.ascontiguousarray(np.clip(display, 0.0, 1.0), dtype=np.float32))
+    buf.specmod().attribute("Compression", f"jpeg:{int(quality)}")
+    buf.specmod().attribute("oiio:ColorSpace", "srgb_rec709_scene")
+    if not buf.write(str(path), "uint8"):
+        raise RuntimeError(buf.geterror())
+    return path
+
+
 def fog_patterns(samples: int = 24):
     w, h = WIDTH, HEIGHT
     return [("fog", [(0.3 * w, 0.98 * h), (0.55 * w, 0.55 * h)], 1, samples),     # the boxes, near to far
@@ -335,6 +362,8 @@ def build_case(folder: pathlib.Path, family: str, spec: dict, seed: int):
         start = with_moon(rng, start, lamps, brightness)
     if spec.get("target") == "pathtrace":   # a path tracer has no ambient term
         truth = dataclasses.replace(truth, ambient=0.0)
+    if spec.get("falloff"):                 # drawn last: the other families' draws stay as they were
+        truth = dataclasses.replace(truth, falloff=float(np.exp(rng.uniform(*np.log(spec["falloff"])))))
     start = special_start(rng, spec, seed, truth, start)
     stage, truth_layer = write_case(folder, start, truth, count, lamps)
     truth_scene = read_scene(stage, layers=[truth_layer])
@@ -349,6 +378,8 @@ def build_case(folder: pathlib.Path, family: str, spec: dict, seed: int):
         display = images.display_encode(linear) + rng.normal(0.0, spec.get("noise", 0.0), linear.shape)
         target = folder / "target.png"
         images.write_image(target, images.display_decode(np.clip(display, 0, 1).astype(np.float32)))
+    elif spec.get("jpeg"):
+        target = write_jpeg(folder / "target.jpg", images.display_encode(linear), spec["jpeg"])
     else:
         target = folder / "target.exr"
         images.write_image(target, linear)

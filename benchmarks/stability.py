@@ -1,6 +1,7 @@
 """Stability where methods fail: many randomised fit problems per family, each optimiser on each.
 
     python benchmarks/stability.py [--cases N] [--other-cases N] [--jobs N] [--methods m1,m2] [--families f1,f2] [--out-dir docs]
+                                   [--name stability]
 
 A case draws hidden values (the truth) and different starting values for a row of lamps in fog
 (benchmarks/scenes.py, which lists the families), renders the target from the truth, draws glow and
@@ -12,7 +13,8 @@ ShapingAPI, a distant moon); very thin and very thick fog; starts as users leave
 `usdfog:` value at its schema fallback, the lamps alike), on each bound, and far off (extinction over
 three decades, intensities 0.1x to 10x); patterns that leave parameters undetermined (glow lines
 against the sky only, where albedo scales every light alike; fog lines only, which cannot see the
-lamps' brightness); and targets from an independent path tracer with multiple scattering
+lamps' brightness); height fog (H over a decade) fitted from the fallbacks, on clean, noisy and
+JPEG targets; and targets from an independent path tracer with multiple scattering
 (usdfog.pathtrace on Mitsuba 3), where no parameter is "true".
 
 Whether a case is determined is decided at the truth, not by the fit: the Jacobian there, with the
@@ -23,9 +25,10 @@ reports nothing undetermined and every fog parameter and every light's emission 
 the truth's check holds too, held or as one it trades against (a valley of albedo and a lamp's
 brightness is named whichever of the two the fit holds). A truth-free case is solved when the fit
 lowers the held-out pixels' error (pixels 8 px or more from every sample) below the stage's as it
-started. Every case records the fit's status, and the report counts the cases that say "converged"
+started. A height-fog case also records the model the fit chose and sigma_t0's and H's errors
+beside the 1-sigma it reports. Every case records the fit's status, and the report counts the cases that say "converged"
 with an error above 2%. Writes stability.md (success rate, median evaluations and seconds per method
-and family) and stability.json (every case) into --out-dir.
+and family) and stability.json (every case) into --out-dir (NAME.md and NAME.json with --name).
 """
 from __future__ import annotations
 
@@ -110,26 +113,48 @@ def run_seed(family: str, seed: int, methods: list[str]) -> list[dict]:
                     consistent = not held and error <= max(TOLERANCE, 3 * sigma)
                 record.update(max_error=float(error), success=bool(success), consistent=bool(consistent),
                               max_z=max_z(fitted, truth_scene, summary["uncertainty"]))
+                if truth_scene.medium.height:
+                    record.update(height_record(fitted, truth_scene, summary))
             records.append(record)
     return records
 
 
 def max_error(fitted, truth) -> float:
-    """The largest relative error over the fog's three values and every light's emission channels."""
+    """The largest relative error over the fog's three values (and its height falloff H, where the
+    truth is height fog) and every light's emission channels."""
     errors = [abs(getattr(fitted.medium, a) / getattr(truth.medium, a) - 1) for a in ("extinction", "albedo", "ambient")]
+    if truth.medium.height:
+        errors.append(abs(fitted.medium.height_falloff / truth.medium.height_falloff - 1))
     for got, want in zip(fitted.lights, truth.lights):
         errors += list(np.abs(got.emission / want.emission - 1))
     return float(max(errors))
 
 
+def height_record(fitted, truth, summary: dict) -> dict:
+    """A height-fog case's model choice, and sigma_t0's and H's errors beside the 1-sigma the fit
+    reports for them (relative; None where it reports none: H held, or uniform fog kept)."""
+    from usdfog.fit.height import falloff_name
+    from usdfog.fit.params import medium_names
+    fog = summary["model"].get("fog") or {}
+    sigma = lambda name: summary["uncertainty"].get(name, {}).get("relative")
+    h = falloff_name(truth.medium.path)
+    return dict(fog_model=fog.get("model"), fog_why=fog.get("why"), falloff_truth=truth.medium.height_falloff,
+                falloff_fitted=fitted.medium.height_falloff,
+                falloff_error=fitted.medium.height_falloff / truth.medium.height_falloff - 1, falloff_sigma=sigma(h),
+                extinction_error=fitted.medium.extinction / truth.medium.extinction - 1,
+                extinction_sigma=sigma(medium_names(truth.medium.path)[0]))
+
+
 def max_z(fitted, truth, uncertainty: dict) -> float:
     """The largest |fitted - truth| / sigma over the fitted parameters, sigma as the fit reports it
     from the target's noise (in each parameter's own terms: emission mean and colour log-ratios)."""
+    from usdfog.fit.height import falloff_name
     from usdfog.fit.params import emission_names, medium_names, ratios
 
     def values(scene):
         out = dict(zip(medium_names(scene.medium.path), (scene.medium.extinction, scene.medium.albedo,
                                                            scene.medium.ambient)))
+        out[falloff_name(scene.medium.path)] = scene.medium.height_falloff
         for light in scene.lights:
             out.update(zip(emission_names(light.path), ratios(light.emission)))
         return out
@@ -211,6 +236,7 @@ def main(argv=None) -> int:
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--families", default=",".join(FAMILIES))
     parser.add_argument("--out-dir", type=pathlib.Path, default=pathlib.Path("docs"))
+    parser.add_argument("--name", default="stability", help="the files' stem: NAME.md and NAME.json")
     args = parser.parse_args(argv)
     methods, families = args.methods.split(","), args.families.split(",")
     from usdfog.fit.solve import FitOptions
@@ -226,9 +252,9 @@ def main(argv=None) -> int:
         results = [r for records in pool.map(_run, work) for r in records]
     elapsed = time.perf_counter() - started
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    (args.out_dir / "stability.json").write_text(json.dumps(results, indent=1) + "\n")
+    (args.out_dir / f"{args.name}.json").write_text(json.dumps(results, indent=1) + "\n")
     text = report(results, methods, families, elapsed, args)
-    (args.out_dir / "stability.md").write_text(text)
+    (args.out_dir / f"{args.name}.md").write_text(text)
     print(text)
     return 0
 
@@ -303,6 +329,21 @@ def report(results, methods, families, elapsed, args) -> str:
             if "held_out_after" in r:
                 lines.append(f"| {r['seed']} | {r['method']} | {255 * r['held_out_before']:.2f} "
                              f"| {255 * r['held_out_after']:.2f} | {r['status']} |")
+    height = [r for r in results if "fog_model" in r]
+    if height:
+        pct = lambda v: "-" if v is None else f"{100 * v:+.3f}%"
+        sig = lambda v: "-" if v is None else f"{100 * v:.3f}%"
+        lines += ["", "## Height fog: errors beside the reported 1-sigma", "",
+                  "Targets of height fog (H drawn over a decade), fitted from the schema fallbacks (uniform fog of "
+                  "extinction 0). model: what the fit chose (`model.fog`); sigma: the relative 1-sigma it reports "
+                  "(H's from the profile's curvature); max error / z: over every fitted value, H included.", "",
+                  "| family | seed | method | H truth | model | H error | H sigma | sigma_t0 error | sigma_t0 sigma "
+                  "| max error | max z | status |", "|---|---:|---|---:|---|---:|---:|---:|---:|---:|---:|---|"]
+        for r in height:
+            lines.append(f"| {r['family']} | {r['seed']} | {r['method']} | {r['falloff_truth']:.3g} | {r['fog_model']} "
+                         f"| {pct(r['falloff_error'])} | {sig(r['falloff_sigma'])} | {pct(r['extinction_error'])} "
+                         f"| {sig(r['extinction_sigma'])} | {100 * r['max_error']:.3f}% | {r['max_z']:.2f} "
+                         f"| {r['status']} |")
     failures = [r for r in results if not r["success"]]
     lines += ["", f"## Failures ({len(failures)})", "",
               "| family | seed | method | case | max error | fit held (trades against) | truth holds | status |",

@@ -140,3 +140,23 @@ def test_a_noisy_plate_of_the_shot_s_own_view_is_fitted_within_2_percent(tmp_pat
             assert error < most and sigma < most / 3
         else:
             assert error > 0.02 and error < 3 * sigma
+
+
+@pytest.mark.parametrize("family, seed", [("height-fog", 0), ("height-fog-noise", 0)])
+def test_height_fog_is_found_from_the_schema_fallbacks(tmp_path, family, seed):
+    """The height-fog families' first seeds (H 4.3 and 4.4; clean float, and 8-bit with 1/255 noise),
+    fitted from a stage that authors no usdfog: value (uniform fog of extinction 0): uniform fog does
+    not explain the target, the fit keeps the height model, and every value, sigma_t0 and H included,
+    is within 2% of the truth and within 3 of the sigmas the fit reports for sigma_t0 and H."""
+    stage, truth = _case(tmp_path, family, seed)
+    assert truth.medium.height and not read_scene(stage).medium.height
+    out = tmp_path / "fit.usda"
+    summary = _fit(stage=stage, steps=scenes.STEPS, out=out)
+    fog = summary["model"]["fog"]
+    assert fog["model"] == "height" and fog["objective"]["height"] < fog["objective"]["uniform"], fog
+    assert summary["status"] == "converged" and summary["undetermined"] == {}
+    fitted = read_scene(stage, layers=[out])
+    assert stability.max_error(fitted, truth) < 0.02
+    record = stability.height_record(fitted, truth, summary)
+    for value in ("falloff", "extinction"):
+        assert abs(record[f"{value}_error"]) < 3 * record[f"{value}_sigma"], record
