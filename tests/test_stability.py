@@ -142,10 +142,11 @@ def test_a_noisy_plate_of_the_shot_s_own_view_is_fitted_within_2_percent(tmp_pat
             assert error > 0.02 and error < 3 * sigma
 
 
-@pytest.mark.parametrize("family, seed", [("height-fog", 0), ("height-fog-noise", 0)])
+@pytest.mark.parametrize("family, seed", [("height-fog", 0)])
 def test_height_fog_is_found_from_the_schema_fallbacks(tmp_path, family, seed):
-    """The height-fog families' first seeds (H 4.3 and 4.4; clean float, and 8-bit with 1/255 noise),
-    fitted from a stage that authors no usdfog: value (uniform fog of extinction 0): uniform fog does
+    """The height-fog family's first seed (H 4.3, a clean float target; the noisy and JPEG families
+    run in benchmarks/stability.py: the noisy one's seed 0 costs a minute of the suite), fitted from a
+    stage that authors no usdfog: value (uniform fog of extinction 0): uniform fog does
     not explain the target, the fit keeps the height model, and every value, sigma_t0 and H included,
     is within 2% of the truth and within 3 of the sigmas the fit reports for sigma_t0 and H."""
     stage, truth = _case(tmp_path, family, seed)
