@@ -251,7 +251,7 @@ def test_height_fog_fitted_from_the_fallbacks(tmp_path, capsys, falloff):
     # there: "stopped", the uniform fit's values.
     from usdfog.job import job_from_fields, run_fit
     stopped = run_fit(job_from_fields(dict(stage=stage, out=tmp_path / "stopped.usda", steps=48)),
-                      progress=lambda n, f: f > 0.5 * fog["objective"]["uniform"])
+                      progress=lambda p: p.objective > 0.5 * fog["objective"]["uniform"])
     assert stopped.status == "stopped" and stopped.model.fog["model"] == "uniform", stopped.model.fog
 
 
