@@ -27,6 +27,7 @@ from .fit.solve import STARTS, Conditional, FitOptions, FitResult, Held, Prior, 
 from .images import check_output, check_target_file, read_target
 from .outputs import Outputs, check_writable, edit_lock
 from .patterns import OBJECTIVES, SCATTERING_MODELS, filter_orders
+from .scene import Scene
 from .usd import read as usd_read
 from .usd import write as usd_write
 from .usd.stage import open_stage, used_files
@@ -305,7 +306,7 @@ def _check_outputs(job: FitJob, inputs: dict[str, str]) -> tuple[pathlib.Path, p
     return out, report
 
 
-def _as_written(written: dict[str, object], scene: "Scene") -> dict[str, object]:
+def _as_written(written: dict[str, object], scene: Scene) -> dict[str, object]:
     """The fit's "prim.attr" -> value as the layer writes them: a light's colour in its own colour
     space (UsdColorSpaceAPI; the fit's values are in the rendering one), as the stage reads it."""
     from .images import convert_rgb, scene_linear
