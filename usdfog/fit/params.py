@@ -200,7 +200,7 @@ class ParameterSpace:
 
     def quantity_jacobian(self, z: np.ndarray) -> np.ndarray:
         """d (sigma_t, rho, L_m, then each fitted light's emission R, G, B) / dz, the quantities
-        trials.Trials.jacobian differentiates the radiance by: (3 + 3 len(fitted_lights), len(z))."""
+        trials.Trials.radiance_and_jacobian differentiates the radiance by: (3 + 3 len(fitted_lights), len(z))."""
         values = self.values(z)
         column = {p.name: k for k, p in enumerate(self.varying)}
         dx = {p.name: p.derivative(zi) for p, zi in zip(self.varying, z)}

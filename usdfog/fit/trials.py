@@ -106,15 +106,11 @@ class Trials:
         p = self.parts
         return -self.per_light(np.einsum("plkc,plk->plc", p.nodes, p.node_path * np.exp(-sigma_t * p.node_path)))
 
-    def jacobian(self, medium: Medium | None, lights: tuple[Light, ...], fitted: tuple[int, ...]) -> np.ndarray:
-        """d radiance / d (sigma_t, rho, L_m, then per light of `fitted` (scene indices) its emission
-        R, G, B): (P, 3, 3 + 3 len(fitted)). The radiance is linear in all but sigma_t (module docstring)."""
-        return self.radiance_and_jacobian(medium, lights, fitted)[1]
-
     def radiance_and_jacobian(self, medium: Medium | None, lights: tuple[Light, ...],
                               fitted: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-        """`radiance` and `jacobian` at one point, from the terms they share (the fit's analytic
-        Jacobian trials need both)."""
+        """`radiance` and d radiance / d (sigma_t, rho, L_m, then per light of `fitted` (scene indices)
+        its emission R, G, B): (P, 3, 3 + 3 len(fitted)), from the terms they share. The radiance is
+        linear in all but sigma_t (module docstring)."""
         p = self.parts
         sigma_t, rho, L_m = (medium.extinction, medium.albedo, medium.ambient_term) if medium else (0.0, 0.0, 0.0)
         emitted, intensity = self._intensities(lights)                                           # (E, 3), (L, 3)

@@ -156,7 +156,6 @@ class Receivers:
     cells: int
     views: Views | None         # what the rays add near the cores (nearfield.py)
     _cores: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
-    _radiance: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
     _series: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
@@ -199,15 +198,10 @@ class Receivers:
         return self._cores[key]
 
     def at(self, sigma_t: float, rho: float, rho_max: float | None = None) -> np.ndarray:
-        """`radiance` at (sigma_t, rho) from the indirect light's solve there (for albedos up to
-        `rho_max`, which one solve then serves), made once per (sigma_t, rho)."""
-        key = (float(sigma_t), float(rho))
-        if key not in self._radiance:
-            if len(self._radiance) > 64:
-                self._radiance.clear()
-            orders = self.indirect.solve(key[0], max(key[1], rho_max or 0.0))
-            self._radiance[key] = self.radiance(orders.fields(key[1]), *key)
-        return self._radiance[key]
+        """`radiance` at (sigma_t, rho) straight from the solve's fields there (for albedos up to
+        `rho_max`): what a stencil's series must reproduce (tests/test_indirect.py holds it to this)."""
+        orders = self.indirect.solve(float(sigma_t), max(float(rho), rho_max or 0.0))
+        return self.radiance(orders.fields(float(rho)), float(sigma_t), float(rho))
 
     def series(self, sigma_t: float, rho_max: float) -> Series:
         """The radiance at sigma_t as a series in the albedo (stencil.Series), exact for albedos up
