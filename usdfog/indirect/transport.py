@@ -93,8 +93,7 @@ class Orders:
             k = len(psi) - 1
             total += rho_max ** k * psi[-1]
             norm = _norm(psi[-1])
-            if previous is not None:
-                ratio = np.where(previous > 0, norm / np.maximum(previous, 1e-300), 0.0)
+            ratio = np.where(previous > 0, norm / np.maximum(previous, 1e-300), 0.0)
             previous = norm
             done = k > 2 and _converged(k, norm, ratio, total, rho_max, tolerance)
         return Orders(np.stack(psi), np.stack(fog), np.stack(flux), np.minimum(ratio, 0.999), rho_max, self.more)
