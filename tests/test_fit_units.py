@@ -241,7 +241,7 @@ def test_the_analytic_jacobian_matches_finite_differences():
 
     medium, fitted = space.scene_values(space.values(z))
     analytic = problem.residual_jacobian(trials.radiance(medium, fitted),
-                                         trials.jacobian(medium, fitted, space.fitted_lights)) @ space.quantity_jacobian(z)
+                                         trials.radiance_and_jacobian(medium, fitted, space.fitted_lights)[1]) @ space.quantity_jacobian(z)
     numeric = jacobian(residuals, z, space.bounds())
     scale_k = np.abs(numeric).max(axis=0)
     bad = (np.abs(analytic - numeric) > 0.01 * scale_k).any(axis=1)
@@ -279,7 +279,7 @@ def test_the_reported_uncertainty_is_the_spread_that_noise_draws_give(objective)
     space = ParameterSpace.build(truth, problem.fit_lights, ambient_scale=problem.ambient_scale())
     z = space.initial()
     radiance = trials.radiance(*space.scene_values(space.values(z)))
-    J = problem.residual_jacobian(radiance, trials.jacobian(truth_medium, lights, space.fitted_lights)) @ \
+    J = problem.residual_jacobian(radiance, trials.radiance_and_jacobian(truth_medium, lights, space.fitted_lights)[1]) @ \
         space.quantity_jacobian(z)
     predicted = noise_uncertainty(J, problem.residual_noise(radiance))
     steps = []
@@ -292,7 +292,7 @@ def test_the_reported_uncertainty_is_the_spread_that_noise_draws_give(objective)
     assert 0.8 < np.median(ratio) < 1.25 and ((0.6 < ratio) & (ratio < 1.6)).all(), ratio
     if objective == "rgb":
         hsv_problem = _noisy_problem(truth, clean, noise, "hsv")
-        J_hsv = hsv_problem.residual_jacobian(radiance, trials.jacobian(truth_medium, lights, space.fitted_lights)) @ \
+        J_hsv = hsv_problem.residual_jacobian(radiance, trials.radiance_and_jacobian(truth_medium, lights, space.fitted_lights)[1]) @ \
             space.quantity_jacobian(z)
         assert (predicted < noise_uncertainty(J_hsv, hsv_problem.residual_noise(radiance))).mean() > 0.7
 
