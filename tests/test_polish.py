@@ -49,6 +49,16 @@ def _cli(*args):
     assert code == 0
 
 
+def _patterns(stage, truth):
+    """A glow around each sphere light, a fog line down the ground and one across the sky."""
+    for light in (light for light in truth.lights if light.kind == "sphere"):
+        (x, y), = cam.project(truth.camera, W, H, light.position[None])[0]
+        c = f"{x:.2f},{y:.2f}:{x + 14:.2f},{y:.2f}"
+        _cli("pattern", "add", stage, "glow", "--scene", c, "--target", c, "--rings", 3, "--samples", 16)
+    for line in ("48,63:48,34", "4,4:92,4"):
+        _cli("pattern", "add", stage, "fog", "--scene", line, "--target", line, "--samples", 16)
+
+
 @pytest.fixture(scope="module")
 def shot(tmp_path_factory):
     """A stage with the truth's values (a lamp and a moon in fog), its target path traced from them
@@ -59,12 +69,7 @@ def shot(tmp_path_factory):
     truth = read_scene(stage)
     write_image(folder / "target.exr", pathtrace.render(truth, W, H, spp=512, max_depth=64, seed=1))
     _cli("pattern", "settings", stage, "--target-image", folder / "target.exr", "--scene-resolution", f"{W}x{H}")
-    for light in (light for light in truth.lights if light.kind == "sphere"):
-        (x, y), = cam.project(truth.camera, W, H, light.position[None])[0]
-        c = f"{x:.2f},{y:.2f}:{x + 14:.2f},{y:.2f}"
-        _cli("pattern", "add", stage, "glow", "--scene", c, "--target", c, "--rings", 3, "--samples", 16)
-    for line in ("48,63:48,34", "4,4:92,4"):
-        _cli("pattern", "add", stage, "fog", "--scene", line, "--target", line, "--samples", 16)
+    _patterns(stage, truth)
     return stage, truth
 
 
@@ -214,12 +219,7 @@ def test_a_polish_for_a_single_scattering_target_is_judged_and_its_colour_moves_
     _cli("render", stage, "-o", tmp_path / "target.exr", "--resolution", f"{W}x{H}", "--steps", 48)
     _cli("pattern", "settings", stage, "--target-image", tmp_path / "target.exr", "--scene-resolution", f"{W}x{H}")
     truth = read_scene(stage)
-    for light in (light for light in truth.lights if light.kind == "sphere"):
-        (x, y), = cam.project(truth.camera, W, H, light.position[None])[0]
-        c = f"{x:.2f},{y:.2f}:{x + 14:.2f},{y:.2f}"
-        _cli("pattern", "add", stage, "glow", "--scene", c, "--target", c, "--rings", 3, "--samples", 16)
-    for line in ("48,63:48,34", "4,4:92,4"):
-        _cli("pattern", "add", stage, "fog", "--scene", line, "--target", line, "--samples", 16)
+    _patterns(stage, truth)
     options = PolishOptions(width=48, spp=8, max_renders=40)
 
     # The judgement, on the fit's own result and the polish's.

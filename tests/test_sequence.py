@@ -48,20 +48,25 @@ def test_frame_ranges_and_numbered_names():
     assert frames.numbered("plate.##.exr") and not frames.numbered("plate.exr")
 
 
+def _plates(capsys, folder, stage, truth, frames):
+    """The ramp layer as `truth`, its plates rendered with `usdfog render --time F`, and the patterns."""
+    truth.write_text(RAMP)
+    for f in frames:
+        code, _, err = run(capsys, "render", stage, "--layer", truth, "-o", folder / f"plate.{f:04d}.exr",
+                           "--resolution", f"{W}x{H}", "--steps", STEPS, "--time", f)
+        assert code == 0, err
+    code, _, err = run(capsys, "pattern", "settings", stage, "--scene-resolution", f"{W}x{H}")
+    assert code == 0, err
+    _lamp_patterns(capsys, stage)
+
+
 @pytest.fixture
 def ramp(tmp_path, capsys):
     """The street example with a ramp layer and its 12 plates, rendered with `usdfog render --time F`."""
     stage = tmp_path / "street_lamps.usda"
     stage.write_text((REPO / "examples/street_lamps/street_lamps.usda").read_text())
     truth = tmp_path / "ramp.usda"
-    truth.write_text(RAMP)
-    for f in FRAMES:
-        code, _, err = run(capsys, "render", stage, "--layer", truth, "-o", tmp_path / f"plate.{f:04d}.exr",
-                           "--resolution", f"{W}x{H}", "--steps", STEPS, "--time", f)
-        assert code == 0, err
-    code, _, err = run(capsys, "pattern", "settings", stage, "--scene-resolution", f"{W}x{H}")
-    assert code == 0, err
-    _lamp_patterns(capsys, stage)
+    _plates(capsys, tmp_path, stage, truth, FRAMES)
     return stage, truth
 
 
@@ -144,14 +149,7 @@ def test_without_a_time_every_command_shows_a_sequence_fit(tmp_path, capsys):
     stage = tmp_path / "street_lamps.usda"
     stage.write_text((REPO / "examples/street_lamps/street_lamps.usda").read_text())
     truth = tmp_path / "ramp.usda"
-    truth.write_text(RAMP)
-    for f in (1, 2, 3):
-        code, _, err = run(capsys, "render", stage, "--layer", truth, "-o", tmp_path / f"plate.{f:04d}.exr",
-                           "--resolution", f"{W}x{H}", "--steps", STEPS, "--time", f)
-        assert code == 0, err
-    code, _, err = run(capsys, "pattern", "settings", stage, "--scene-resolution", f"{W}x{H}")
-    assert code == 0, err
-    _lamp_patterns(capsys, stage)
+    _plates(capsys, tmp_path, stage, truth, (1, 2, 3))
     code, out, err = run(capsys, "fit", stage, "--target", tmp_path / "plate.####.exr", "--frames", "1-3",
                          "--steps", STEPS, "--json")
     assert code == 0, err
