@@ -314,28 +314,6 @@ def test_a_uniform_target_keeps_the_uniform_model(tmp_path, capsys):
     assert np.allclose(medium(stage, [out]), [0.09, 0.75, 0.05], rtol=0.01)
 
 
-VDB_FIELD = """
-        rel field:density = </World/Fog/density>
-        def OpenVDBAsset "density" {
-            asset filePath = @./cloud.vdb@
-            token fieldName = "density"
-        }"""
-
-
-def test_a_density_grid_is_refused_naming_the_field(capfd, stage_file, tmp_path):
-    """No OpenVDB reader runs in usdfog's environment (README, "Fog"): a fog Volume whose density is
-    an OpenVDBAsset is refused, one line naming the field and the asset, exit 4, nothing written."""
-    from test_cli_errors import Untouched, assert_one_line_error, run
-    fog = conftest.fog_usda(0.2, 0.9).rstrip().rstrip("}") + VDB_FIELD + "\n    }"
-    path = stage_file(camera_usda() + fog + sphere_light_usda("Lamp", (0, 0, -3), 10))
-    out = tmp_path / "out.png"
-    guard = Untouched(path, out)
-    code, stdout, stderr = run(capfd, "render", path, "-o", out, "--resolution", "8x6")
-    assert_one_line_error(code, stdout, stderr, 4, "/World/Fog.field:density", "/World/Fog/density (OpenVDBAsset)",
-                          "density grids are not read")
-    guard.check()
-
-
 def test_height_fog_in_blender_renders_as_usdfog_does(stage_file, tmp_path):
     """`usdfog blender`'s fog material carries the height fog's density (position, dot product and
     math nodes): Cycles at single scattering against usdfog's render of a ground and a wall in height

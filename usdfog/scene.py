@@ -144,11 +144,61 @@ def sinhc(x):
     return np.where(small, 1.0 + x * x / 6.0 + x ** 4 / 120.0, np.sinh(safe) / safe)
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class DensityGrid:
+    """A density grid: the fog Volume's `field:density`, an OpenVDBAsset (usdfog/vdb.py reads it).
+
+    `values[i, j, k]` is the voxel at index (i, j, k) + `index_min` (x first, OpenVDB's order), its
+    centre at that integer index point; `local_from_index` maps index space to the Volume's local
+    space (OpenVDB's world). The voxels fill the index box [index_min - 0.5, index_min + shape - 0.5],
+    which is the fog box of its Medium (box space = index space). Between voxel centres the density
+    is trilinear, and constant in the outer half voxels (clamped to the edge): the GPU's texture
+    convention (shaders/medium.glsl) and Mitsuba's gridvolume's."""
+
+    path: str                              # the field prim (OpenVDBAsset)
+    file: str                              # the .vdb file as resolved
+    name: str                              # fieldName: the grid's name in the file
+    index: int                             # fieldIndex: which of the grids of that name
+    values: np.ndarray                     # (nx, ny, nz) float32, >= 0, per scene unit
+    index_min: tuple[int, int, int]
+    local_from_index: np.ndarray           # 4x4 affine
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(int(n) for n in self.values.shape)
+
+    @property
+    def box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The voxels' box in index space, (min, max)."""
+        lo = np.asarray(self.index_min, dtype=np.float64) - 0.5
+        return lo, lo + np.asarray(self.shape, dtype=np.float64)
+
+    def sample(self, index_points) -> np.ndarray:
+        """The density at index-space points (..., 3): trilinear between voxel centres, clamped to
+        the edge voxels (0 outside the box)."""
+        p = np.asarray(index_points, dtype=np.float64) - np.asarray(self.index_min, dtype=np.float64)
+        n = np.asarray(self.shape)
+        inside = ((p >= -0.5) & (p <= n - 0.5)).all(axis=-1)
+        p = np.clip(p, 0.0, n - 1.0)
+        i0 = np.minimum(np.floor(p).astype(np.int64), n - 1)
+        i1 = np.minimum(i0 + 1, n - 1)
+        f = p - i0
+        v = self.values.astype(np.float64)
+        out = np.zeros(p.shape[:-1])
+        for corner in range(8):
+            pick = [(i1 if corner >> a & 1 else i0)[..., a] for a in range(3)]
+            w = np.prod([f[..., a] if corner >> a & 1 else 1.0 - f[..., a] for a in range(3)], axis=0)
+            out += w * v[pick[0], pick[1], pick[2]]
+        return np.where(inside, out, 0.0)
+
+
 @dataclasses.dataclass(frozen=True)
 class Medium:
     """A fog box: `box_min`..`box_max` in the Volume's local space, uniform, or height fog where
     `height_falloff` H > 0: sigma_t(x) = extinction * exp(-(up . x - height_origin) / H) (`density`
-    is the factor), up the stage's up axis in world space, lengths in scene units.
+    is the factor), up the stage's up axis in world space, lengths in scene units; or a density
+    grid's voxels, sigma_t(x) = extinction * grid(x), where the box is the grid's index box and
+    `world_from_box` the Volume's world transform times the grid's local_from_index.
 
     `scattering` is the light transport its values are for: "single", single scattering plus the
     thesis' ambient L_m for the light scattered more than once; "multiple", that light traced
@@ -165,6 +215,12 @@ class Medium:
     height_falloff: float = 0.0            # H, scene units; 0: uniform (H infinite)
     height_origin: float = 0.0             # h0, scene units along `up`: where sigma_t is `extinction`
     up: tuple[float, float, float] = (0.0, 1.0, 0.0)   # the stage's up axis, world unit vector
+    grid: DensityGrid | None = None        # a density grid's fog: `extinction` is usdfog:density:scale
+
+    @property
+    def kind(self) -> str:
+        """How sigma_t varies: "uniform", "height" (height fog) or "grid" (a density grid)."""
+        return "grid" if self.grid is not None else "height" if self.height else "uniform"
 
     @property
     def height(self) -> bool:
@@ -177,13 +233,20 @@ class Medium:
         return 1.0 / self.height_falloff if self.height else 0.0
 
     def density(self, points) -> np.ndarray:
-        """sigma_t / extinction at world points (..., 3): 1 in uniform fog (inside the box or not)."""
+        """sigma_t / extinction at world points (..., 3): 1 in uniform fog (inside the box or not),
+        a grid's trilinear value (0 outside its voxels)."""
+        if self.grid is not None:
+            p = np.asarray(points, dtype=np.float64)
+            index = p @ self.box_from_world[:3, :3].T + self.box_from_world[:3, 3]
+            return self.grid.sample(index)
         h = np.asarray(points, dtype=np.float64) @ np.asarray(self.up)
         return np.exp(-(h - self.height_origin) * self.inverse_falloff)
 
     def segment_depth(self, a, b) -> np.ndarray:
         """The integral of `density` along the straight segment a -> b (world, (..., 3)), in closed
         form: |b - a| density(midpoint) sinh(x) / x, x = (h_b - h_a) / (2 H) (the box not applied)."""
+        if self.grid is not None:
+            raise ValueError("a grid's optical depth has no closed form: shaders/medium.glsl marches it")
         a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
         x = ((b - a) @ np.asarray(self.up)) * self.inverse_falloff * 0.5
         return np.linalg.norm(b - a, axis=-1) * self.density(0.5 * (a + b)) * sinhc(x)

@@ -28,11 +28,11 @@ import math
 import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdVol
 
-from .. import limits, rules
+from .. import limits, rules, vdb
 from ..camera import CONFORM_POLICIES, MAX_SIDE
-from ..errors import SceneError
+from ..errors import InputError, SceneError
 from ..patterns import KINDS, FitSettings, Pattern
-from ..scene import DEFAULT_MATERIAL, UP_AXES, Camera, Light, Material, Medium, Mesh, Scene, Skipped
+from ..scene import DEFAULT_MATERIAL, UP_AXES, Camera, DensityGrid, Light, Material, Medium, Mesh, Scene, Skipped
 from . import stage as stage_io
 
 FOG_CONTAINER = "usdfog:fogContainer"   # usd/materialx.py's box: the medium in renderers' terms
@@ -816,8 +816,8 @@ class _Reader:
                                  f"(prepend apiSchemas = [\"{FOG_API}\"])")
             grid = _density_field(prim)
             if grid is not None:
-                self.skip(prim, f"Volume without {FOG_API} whose density is the field {grid}: density grids "
-                                "are not read", changes_image=True)
+                self.skip(prim, f"Volume without {FOG_API} whose density is the field {grid}: not a fog medium "
+                                f"(apply {FOG_API} to render its grid)", changes_image=True)
                 continue
             self.skip(prim, f"Volume without {FOG_API}: not a fog medium")
         if not fog:
@@ -827,20 +827,22 @@ class _Reader:
                              "usdfog renders one homogeneous medium")
         prim = fog[0]
         where = str(prim.GetPath())
-        grid = _density_field(prim)
-        if grid is not None:
-            # No OpenVDB reader here (README, "Fog"): Debian's python3-openvdb needs numpy < 2.
-            raise SceneError(f"{where}.{DENSITY_FIELD}: density grids are not read ({grid}); usdfog renders "
-                             f"uniform or height fog ({FOG_API} on the Volume's extent box)")
         with self.reading(where):
-            _check_namespace(prim, "usdfog:", FOG_API, (*FOG_PROPERTIES, FOG_SCATTERING))
+            _check_namespace(prim, "usdfog:", FOG_API, (*FOG_PROPERTIES, FOG_SCATTERING, DENSITY_SCALE))
             scattering = str(self.get(prim.GetAttribute(FOG_SCATTERING), required=True))   # allowedTokens checked
             values = {}
-            for name, (low, high) in FOG_PROPERTIES.items():
+            for name, (low, high) in {**FOG_PROPERTIES, DENSITY_SCALE: (0.0, math.inf)}.items():
                 value = self.number(prim.GetAttribute(name))
                 if not low <= value <= high:
                     raise SceneError(f"{where}.{name}: {_fmt(value)} is outside [{low:g}, {high:g}]")
                 values[name] = value
+        grid = self._density_grid(prim)
+        if grid is not None:
+            return self._grid_medium(prim, grid, values, scattering)
+        if prim.GetAttribute(DENSITY_SCALE).HasAuthoredValue():
+            raise SceneError(f"{where}.{DENSITY_SCALE}: scales a density grid, and the Volume has none "
+                             f"({DENSITY_FIELD}); uniform and height fog take usdfog:extinction")
+        with self.reading(where):
             extent_attr = UsdGeom.Boundable(prim).GetExtentAttr()
             if not extent_attr.HasAuthoredValue():
                 raise SceneError(f"{where}: fog Volume has no authored extent (the fog box)")
@@ -864,7 +866,80 @@ class _Reader:
                       up=UP_AXES.get(str(UsdGeom.GetStageUpAxis(self.stage)), UP_AXES["Y"]))
 
 
+    def _density_grid(self, prim) -> DensityGrid | None:
+        """The fog Volume's `field:density` as a DensityGrid (an OpenVDBAsset, read by usdfog/vdb.py),
+        None where it names no field. Every error names the field prim and attribute, or the file."""
+        where = f"{prim.GetPath()}.{DENSITY_FIELD}"
+        with self.reading(where):
+            paths = UsdVol.Volume(prim).GetFieldPaths()
+        if "density" not in paths:
+            return None
+        path = paths["density"]
+        field = self.stage.GetPrimAtPath(path)
+        if not field:
+            raise SceneError(f"{where}: target {path} is not a prim of the stage")
+        if not field.IsA(UsdVol.OpenVDBAsset):
+            raise SceneError(f"{where}: the field {path} is a {field.GetTypeName() or 'typeless prim'}; usdfog reads "
+                             "density grids from an OpenVDBAsset")
+        asset_api = UsdVol.OpenVDBAsset(field)
+        at = str(path)
+        with self.reading(at):
+            asset = self.get(asset_api.GetFilePathAttr())
+            name = self.get(asset_api.GetFieldNameAttr())
+            index_attr = asset_api.GetFieldIndexAttr()
+            index = int(self.get(index_attr)) if index_attr.HasAuthoredValue() else 0
+        if asset is None or not asset.path:
+            raise SceneError(f"{at}.filePath: no file named (the OpenVDB file of {where})")
+        if not name:
+            raise SceneError(f"{at}.fieldName: no grid named (the grid of the OpenVDB file {asset.path})")
+        if index < 0:
+            raise SceneError(f"{at}.fieldIndex: must be >= 0 (is {index})")
+        file = asset.resolvedPath or _anchor(asset_api.GetFilePathAttr(), asset.path)
+        try:
+            read = vdb.read(file, str(name), index)
+        except vdb.GridError as exc:
+            if exc.kind in ("missing", "unreadable"):
+                raise InputError(f"{file}: {exc} (the OpenVDB file of {at}.filePath)") from None
+            if exc.kind == "no-reader":
+                # the refusal before a reader was found here (README, "Fog"), with the reason
+                raise SceneError(f"{where}: density grids are not read ({path} ({field.GetTypeName()})): "
+                                 f"{exc}") from None
+            attr = "fieldIndex" if exc.kind == "no-grid" and index else "fieldName"
+            raise SceneError(f"{at}.{attr}: {file}: {exc}") from None
+        values = read.values
+        if not np.isfinite(values).all():
+            raise SceneError(f"{at}.fieldName: {file}: the grid \"{name}\" has non-finite values")
+        if values.min() < 0:
+            raise SceneError(f"{at}.fieldName: {file}: the grid \"{name}\" has negative densities "
+                             f"(least {_fmt(float(values.min()))})")
+        return DensityGrid(at, file, str(name), index, values, read.index_min, read.local_from_index)
+
+    def _grid_medium(self, prim, grid: DensityGrid, values: dict, scattering: str) -> Medium:
+        """A density grid's fog: sigma_t = usdfog:density:scale * the grid, in the grid's voxels (its
+        index box under the Volume's transform times the grid's); usdfog:extinction and the height
+        fog's attributes do not apply, so an authored one is an error naming it."""
+        where = str(prim.GetPath())
+        for name in ("usdfog:extinction", "usdfog:height:falloff", "usdfog:height:origin"):
+            if prim.GetAttribute(name).HasAuthoredValue():
+                raise SceneError(f"{where}.{name}: does not apply to a density grid's fog ({DENSITY_FIELD} "
+                                 f"{grid.path}); its extinction is {DENSITY_SCALE} times the grid")
+        if scattering == "multiple":
+            # usdfog/indirect/ traces multiple scattering in uniform fog only (for now).
+            raise SceneError(f"{where}.{FOG_SCATTERING}: multiple scattering is not rendered in a density grid's "
+                             f"fog ({DENSITY_FIELD} {grid.path}); use single")
+        with self.reading(where):
+            world = self.world_from(prim) @ grid.local_from_index
+        if abs(np.linalg.det(world[:3, :3])) < 1e-12:
+            raise SceneError(f"{where}: the fog Volume's transform times the grid's ({grid.path}) is singular")
+        _float32(world, where, "transform")
+        lo, hi = grid.box
+        return Medium(where, values[DENSITY_SCALE], values["usdfog:albedo"], values["usdfog:ambient"],
+                      world, lo, hi, scattering,
+                      up=UP_AXES.get(str(UsdGeom.GetStageUpAxis(self.stage)), UP_AXES["Y"]), grid=grid)
+
+
 DENSITY_FIELD = "field:density"     # UsdVol.Volume's field relationship for the density
+DENSITY_SCALE = "usdfog:density:scale"   # a density grid's sigma_t = scale * the grid
 
 
 def _density_field(prim) -> str | None:
