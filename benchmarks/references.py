@@ -303,7 +303,9 @@ def truth_values(case: Case) -> dict[str, float]:
     """The truth as the fit's parameter names (usdfog.fit.params): fog values and each fitted light's
     emission mean and colour log-ratios."""
     from usdfog.fit.params import emission_names, medium_names, ratios
-    out = dict(zip(medium_names("/World/Fog"), (case.extinction, case.albedo, case.ambient)))
+    from usdfog.scene import Medium
+    fog = Medium("/World/Fog", case.extinction, case.albedo, case.ambient, np.eye(4), np.zeros(3), np.ones(3))
+    out = dict(zip(medium_names(fog), (case.extinction, case.albedo, case.ambient)))
     for lamp in case.lamps:
         if lamp.fitted:
             out.update(zip(emission_names(f"/World/{lamp.name}"), ratios(lamp.intensity * np.asarray(lamp.color))))
@@ -315,7 +317,7 @@ def fitted_values(stage, layer) -> dict[str, float]:
     from usdfog.usd.read import read_scene
     scene = read_scene(stage, layers=[layer])
     m = scene.medium
-    out = dict(zip(medium_names(m.path), (m.extinction, m.albedo, m.ambient)))
+    out = dict(zip(medium_names(m), (m.extinction, m.albedo, m.ambient)))
     for light in scene.lights:
         out.update(zip(emission_names(light.path), ratios(light.emission)))
     return out

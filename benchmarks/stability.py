@@ -142,7 +142,7 @@ def height_record(fitted, truth, summary: dict) -> dict:
                 falloff_fitted=fitted.medium.height_falloff,
                 falloff_error=fitted.medium.height_falloff / truth.medium.height_falloff - 1, falloff_sigma=sigma(h),
                 extinction_error=fitted.medium.extinction / truth.medium.extinction - 1,
-                extinction_sigma=sigma(medium_names(truth.medium.path)[0]))
+                extinction_sigma=sigma(medium_names(truth.medium)[0]))
 
 
 def max_z(fitted, truth, uncertainty: dict) -> float:
@@ -152,7 +152,7 @@ def max_z(fitted, truth, uncertainty: dict) -> float:
     from usdfog.fit.params import emission_names, medium_names, ratios
 
     def values(scene):
-        out = dict(zip(medium_names(scene.medium.path), (scene.medium.extinction, scene.medium.albedo,
+        out = dict(zip(medium_names(scene.medium), (scene.medium.extinction, scene.medium.albedo,
                                                            scene.medium.ambient)))
         out[falloff_name(scene.medium.path)] = scene.medium.height_falloff
         for light in scene.lights:

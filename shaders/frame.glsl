@@ -63,7 +63,7 @@ vec3 smooth_part(int i, vec3 o, vec3 d, float ta, float t) {
 #if LIGHT_KIND == 0   // LIGHT_SPHERE
     vec3 to_x = x - lights[i].position_kind.xyz;
     float dist = length(to_x);
-#ifdef HEIGHT_FOG     // the fog paths' integrals of density, and sigma_s(x) / sigma_s
+#ifdef VARYING_DENSITY     // the fog paths' integrals of density, and sigma_s(x) / sigma_s
     float path = view_depth(o, d, ta, t) + length_in_box(x, lights[i].position_kind.xyz);
     return density(x) * shaping_factor(lights[i], to_x / dist) * exp(-sigma_t * path);
 #else

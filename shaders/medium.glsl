@@ -1,6 +1,7 @@
 // The fog box and light visibility. The fog is uniform, or with HEIGHT_FOG defined (render.py, for
 // a medium with a height falloff) height fog: sigma_t(x) = sigma_t density(x),
-// density(x) = exp(-(up . x - h0) / H) (scene.Medium). Everywhere a path's length meets sigma_t,
+// density(x) = exp(-(up . x - h0) / H) (scene.Medium), or with GRID_FOG a density grid's
+// trilinear density (sigma_t its scale, usdfog:density:scale). Everywhere a path's length meets sigma_t,
 // height fog puts the path's integral of density instead (its optical depth per unit sigma_t), so
 // exp(-sigma_t path) stays the transmittance and the callers are the same for both.
 
@@ -35,15 +36,59 @@ float segment_depth(vec3 a, vec3 b) {
     float sinhc = abs(x) < 0.05 ? 1.0 + x2 / 6.0 + x2 * x2 / 120.0 : sinh(x) / x;
     return length(b - a) * density(0.5 * (a + b)) * sinhc;
 }
+#elif defined(GRID_FOG)
+// A density grid (scene.DensityGrid): box space is the grid's index space, voxel centres at
+// integer points, the voxels filling [box_min, box_max]; the texture holds them with texel
+// (0, 0, 0) the voxel at box_min + 0.5. Trilinear between voxel centres, written out with
+// texelFetch (full float weights on every GPU: hardware filtering interpolates with 8-bit
+// fractions on some), clamped to the edge voxels in the outer half voxels, 0 outside the box.
+uniform sampler3D density_grid;   // R32F, per scene unit (render.py uploads the voxels x fastest)
+
+float grid_at(vec3 b) {           // b: a box-space (index-space) point inside the box
+    ivec3 n = textureSize(density_grid, 0);
+    vec3 p = clamp(b - box_min - 0.5, vec3(0.0), vec3(n - 1));
+    ivec3 i0 = min(ivec3(floor(p)), n - 1);
+    ivec3 i1 = min(i0 + 1, n - 1);
+    vec3 f = p - vec3(i0);
+    float c00 = mix(texelFetch(density_grid, i0, 0).r, texelFetch(density_grid, ivec3(i1.x, i0.y, i0.z), 0).r, f.x);
+    float c10 = mix(texelFetch(density_grid, ivec3(i0.x, i1.y, i0.z), 0).r, texelFetch(density_grid, ivec3(i1.x, i1.y, i0.z), 0).r, f.x);
+    float c01 = mix(texelFetch(density_grid, ivec3(i0.x, i0.y, i1.z), 0).r, texelFetch(density_grid, ivec3(i1.x, i0.y, i1.z), 0).r, f.x);
+    float c11 = mix(texelFetch(density_grid, ivec3(i0.x, i1.y, i1.z), 0).r, texelFetch(density_grid, i1, 0).r, f.x);
+    return mix(mix(c00, c10, f.y), mix(c01, c11, f.y), f.z);
+}
+
+float density(vec3 x) {
+    vec3 b = (box_from_world * vec4(x, 1.0)).xyz;
+    if (any(lessThan(b, box_min)) || any(greaterThan(b, box_max))) return 0.0;
+    return grid_at(b);
+}
+
+// The integral of density along a -> b (both inside the box): the midpoint rule with
+// GRID_STEPS_PER_VOXEL nodes per voxel the segment crosses (its length in index space), at most
+// GRID_MAX_STEPS (render.py counts them in llvmpipe's loop budget). The trilinear density is
+// smooth inside a voxel and continuous across its faces, so the rule's error falls as the
+// square of the node spacing.
+float segment_depth(vec3 a, vec3 b) {
+    vec3 ab = (box_from_world * vec4(a, 1.0)).xyz;
+    vec3 bb = (box_from_world * vec4(b, 1.0)).xyz;
+    int n = clamp(int(ceil(length(bb - ab) * float(GRID_STEPS_PER_VOXEL))), 1, GRID_MAX_STEPS);
+    float sum = 0.0;
+    for (int k = 0; k < n; ++k)
+        sum += grid_at(clamp(mix(ab, bb, (float(k) + 0.5) / float(n)), box_min, box_max));
+    return sum * length(b - a) / float(n);
+}
 #else
 float density(vec3 x) { return 1.0; }
 float segment_depth(vec3 a, vec3 b) { return length(b - a); }
+#endif
+#if defined(HEIGHT_FOG) || defined(GRID_FOG)
+#define VARYING_DENSITY 1       // sigma_t varies: paths take segment_depth, the integrand density(x)
 #endif
 
 // The fog path of the view ray o + s d (|d| = 1) from s = ta to s = t, both inside the box: its
 // length, in height fog its integral of density.
 float view_depth(vec3 o, vec3 d, float ta, float t) {
-#ifdef HEIGHT_FOG
+#ifdef VARYING_DENSITY
     return segment_depth(o + ta * d, o + t * d);
 #else
     return t - ta;
@@ -68,7 +113,7 @@ vec2 box_interval(vec3 o, vec3 d) {
 float length_in_box(vec3 a, vec3 b) {
     if (!has_medium) return 0.0;
     vec2 s = box_interval(a, b - a);
-#ifdef HEIGHT_FOG
+#ifdef VARYING_DENSITY
     float s0 = max(s.x, 0.0), s1 = min(s.y, 1.0);
     return s1 > s0 ? segment_depth(a + s0 * (b - a), a + s1 * (b - a)) : 0.0;
 #else
@@ -81,7 +126,7 @@ float length_in_box(vec3 a, vec3 b) {
 float ray_length_in_box(vec3 a, vec3 w) {
     if (!has_medium) return 0.0;
     vec2 s = box_interval(a, w);
-#ifdef HEIGHT_FOG
+#ifdef VARYING_DENSITY
     float s0 = max(s.x, 0.0);
     return s.y > s0 ? segment_depth(a + s0 * w, a + s.y * w) : 0.0;
 #else

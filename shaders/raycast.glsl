@@ -45,7 +45,7 @@ void view_ray(ivec2 pixel, out vec3 o, out vec3 d, out vec4 hit, out float t_hit
 // The view ray's fog path over its span: its length D, in height fog its integral of density (the
 // optical depth per unit sigma_t that the transmittance and the ambient term take).
 float span_depth(vec3 o, vec3 d, vec2 span) {
-#ifdef HEIGHT_FOG
+#ifdef VARYING_DENSITY
     return span.y > span.x ? view_depth(o, d, span.x, span.y) : 0.0;
 #else
     return max(span.y - span.x, 0.0);
@@ -179,13 +179,13 @@ vec3 node(int i, vec3 o, vec3 d, float ta, Nodes q, int k, inout float v_lo, out
         }
         v_lo = v_hi;
     }
-#ifdef HEIGHT_FOG
+#ifdef VARYING_DENSITY
     V *= density(x);
 #endif
     if (light_kind(i) == LIGHT_SPHERE) {
         vec3 to_x = x - light.position_kind.xyz;
         float dist = length(to_x);
-#ifdef HEIGHT_FOG
+#ifdef VARYING_DENSITY
         path = view_depth(o, d, ta, t) + length_in_box(x, light.position_kind.xyz);
 #else
         path = (t - ta) + min(ray_length_in_box(x, -to_x / dist), dist);

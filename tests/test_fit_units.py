@@ -191,7 +191,7 @@ def test_the_scan_finds_the_truth_from_any_start():
     problem = _problem(stage, display)
     space = ParameterSpace.build(stage, problem.fit_lights, ambient_scale=problem.ambient_scale())
     best = scan(problem, trials, space)[0]
-    ext, alb, amb = medium_names("/Fog")
+    ext, alb, amb = medium_names(stage.medium)
     assert best.values[ext] == sigma_t and best.values[alb] == rho
     assert best.values[amb] == pytest.approx(L_m, rel=2e-3)
     for light, emission in zip(stage.lights, emissions):

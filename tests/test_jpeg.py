@@ -233,7 +233,7 @@ def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsy
         add(capsys, stage, "fog", [(3, y), (125, y)], None, "--samples", "24")
     add(capsys, stage, "fog", [(64, 79), (64, 45)], None, "--samples", "16")
     scene = read_scene(truth)
-    want = dict(zip(medium_names(scene.medium.path), (0.12, 0.75, 0.04)))
+    want = dict(zip(medium_names(scene.medium), (0.12, 0.75, 0.04)))
     for light in scene.lights:
         want.update(zip(emission_names(light.path), ratios(light.emission)))
 
@@ -241,7 +241,7 @@ def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsy
         job = FitJob(stage=stage, out=tmp_path / f"{model}.usda", options=FitOptions(jpeg_model=model))
         summary = run_fit(job)
         fitted = read_scene(stage, layers=[tmp_path / f"{model}.usda"])
-        got = dict(zip(medium_names(fitted.medium.path),
+        got = dict(zip(medium_names(fitted.medium),
                        (fitted.medium.extinction, fitted.medium.albedo, fitted.medium.ambient)))
         for light in fitted.lights:
             got.update(zip(emission_names(light.path), ratios(light.emission)))

@@ -83,7 +83,7 @@ def test_polish_brings_the_look_back_from_a_start_well_off(shot):
     stage, truth = shot
     problem = _problem(stage)
     space = ParameterSpace.build(truth, problem.fit_lights, ambient_scale=problem.ambient_scale())
-    ext, alb, amb = medium_names(truth.medium.path)
+    ext, alb, amb = medium_names(truth.medium)
     a, b = (emission_names(light.path)[0] for light in truth.lights)
     truth_values = space.values()
     # A fast fit's kind of answer: the fog 60% thick, albedo low, the lamp twice too bright and the

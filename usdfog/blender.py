@@ -196,6 +196,9 @@ def check(scene: Scene, options: Settings) -> None:
         raise SceneError(f"{camera.path}: non-square pixels (conform policy {camera.conform_policy!r} with "
                          f"aperture aspect {camera.aperture_aspect:.4g} at {options.width}x{options.height}); the "
                          "Blender shot is built for square pixels")
+    if scene.medium is not None and scene.medium.grid is not None:
+        raise SceneError(f"{scene.medium.path}.field:density: a density grid's fog ({scene.medium.grid.path}) is not "
+                         "built in Blender yet")
     for light in scene.lights:
         if light.kind == "cylinder":
             raise SceneError(f"{light.path}: a CylinderLight is not built in Blender (it has no light of that shape)")

@@ -543,9 +543,11 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                     from .fit.report import write_report
                     write_report(outputs, report, problem, evaluator, result)
                 polished = fast = None
-                skipped_polish = job.polish is not None and result.height is not None and result.height.model == "height"
+                grid = problem.scene.medium is not None and problem.scene.medium.grid is not None
+                skipped_polish = job.polish is not None and (grid or result.height is not None
+                                                             and result.height.model == "height")
                 if skipped_polish:
-                    pass        # height fog is single scattering only (fit/height.py); the polish is multiple
+                    pass        # height fog and grids are single scattering only; the polish is multiple
                 elif job.polish is not None:
                     polished, fast = polish(problem, result.parameters, result.held, job.polish_options,
                                             callback=polishing), result.x
@@ -555,8 +557,9 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 summary = _summary(job, stage_path, out, report, problem, evaluator, result,
                                    time.perf_counter() - frame_started, polished, fast)
                 if skipped_polish:
+                    chose = "the fog is a density grid's" if grid else "the fit chose height fog"
                     summary = dataclasses.replace(summary, warnings=summary.warnings + (
-                        f"{problem.scene.medium.path}: path-traced polish not run: the fit chose height fog, whose "
+                        f"{problem.scene.medium.path}: path-traced polish not run: {chose}, whose "
                         "values are for single scattering (multiple scattering is traced in uniform fog only)",))
                 done.append(_Fitted(plate, summary, result, scene, target))
         finally:
@@ -574,10 +577,15 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                                                             time.perf_counter() - started))
             layer, layer_warnings = usd_write.fit_layer(
                 stage, {d.plate.time: _overrides(_as_written(d.result.written, d.scene)) for d in done}, record, place)
-            if job.fog_material and first.result.medium is not None:
+            extra = list(layer_warnings)
+            grid_fog = first.result.medium is not None and first.result.medium.grid is not None
+            if job.fog_material and grid_fog:
+                # materialx.py's box and network are for uniform and height fog (README, "Density grids")
+                extra.append(f"{first.result.medium.path}: no fog material written: a density grid's fog is not "
+                             "exported to MaterialX (the Volume and its field carry it)")
+            elif job.fog_material and first.result.medium is not None:
                 usd_write.add_fog_material(layer, stage, {d.plate.time: d.result.medium for d in done},
                                            first.scene.meters_per_unit, place)
-            extra = list(layer_warnings)
             usd_write.export(layer, outputs.stage(out), out)
             if job.into is None:
                 outputs.commit()

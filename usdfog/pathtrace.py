@@ -45,7 +45,9 @@ What maps exactly onto Mitsuba:
   through the fog and their bounces and shadow rays are attenuated (tested). Height fog is a
   `heterogeneous` medium instead, `scale` = extinction and `sigma_t` a `gridvolume` of the density
   baked over the box (`_height_grid`); it renders only with the heights' grid (not with a new
-  falloff in `Loaded.render`).
+  falloff in `Loaded.render`). A density grid's fog is the same `heterogeneous` medium, `scale` =
+  usdfog:density:scale and `sigma_t` a `gridvolume` of the grid's own voxels (`_density_grid`: the
+  same array, over the same index box, both interpolating trilinearly between voxel centres).
 - Diffuse surfaces: `twosided` `diffuse` with reflectance kd (f = kd/pi), two-sided like usdfog.
 - Depth: `max_depth = SINGLE_SCATTER_DEPTH` (2) is exactly usdfog's single-scattering model:
   volpath counts one depth per real scattering event (medium or non-null surface; null crossings
@@ -319,6 +321,20 @@ def _height_grid(mi, medium: Medium) -> dict:
             "to_world": _transform(mi, np.asarray(medium.world_from_box, dtype=np.float64) @ unit)}
 
 
+def _density_grid(mi, medium: Medium) -> dict:
+    """A density grid (scene.DensityGrid) as a `gridvolume` of its voxels: VolumeGrid of the same
+    array ((z, y, x, 1), Mitsuba's order), its [0, 1]^3 the grid's index box under the fog's
+    transform. Mitsuba's texture puts values at cell centres, interpolates trilinearly and clamps
+    to the edge, as usdfog's shaders do (shaders/medium.glsl)."""
+    lo, hi = np.asarray(medium.box_min, dtype=np.float64), np.asarray(medium.box_max, dtype=np.float64)
+    unit = np.eye(4)
+    unit[:3, :3] = np.diag(hi - lo)
+    unit[:3, 3] = lo
+    values = np.ascontiguousarray(medium.grid.values.transpose(2, 1, 0)[..., None], dtype=np.float32)
+    return {"type": "gridvolume", "grid": mi.VolumeGrid(values),
+            "to_world": _transform(mi, np.asarray(medium.world_from_box, dtype=np.float64) @ unit)}
+
+
 # -- the scene and the render -----------------------------------------------------------------------
 
 def scene_dict(scene: Scene, width: int, height: int, *, spp: int = 64, max_depth: int = 64,
@@ -343,8 +359,9 @@ def scene_dict(scene: Scene, width: int, height: int, *, spp: int = 64, max_dept
     if medium is not None:
         result[_FOG_ID] = {"type": "homogeneous", "sigma_t": float(medium.extinction),
                            "albedo": float(medium.albedo), "phase": {"type": "isotropic"}}
-        if medium.height:
-            result[_FOG_ID] = {"type": "heterogeneous", "sigma_t": _height_grid(mi, medium),
+        if medium.kind != "uniform":
+            grid = _density_grid(mi, medium) if medium.grid is not None else _height_grid(mi, medium)
+            result[_FOG_ID] = {"type": "heterogeneous", "sigma_t": grid,
                                "scale": float(medium.extinction), "albedo": float(medium.albedo),
                                "phase": {"type": "isotropic"}}
         result["fog_box"] = _fog_box(mi, scene)
@@ -380,7 +397,7 @@ class Loaded:
         params = self._mi.traverse(self._loaded)
         self._fog = {name: next((k for k in params.keys() if k.endswith(f"{name}.value.value")), None)
                      for name in ("sigma_t", "albedo")}
-        if scene.medium is not None and scene.medium.height:     # a heterogeneous medium's extinction
+        if scene.medium is not None and scene.medium.kind != "uniform":    # a heterogeneous medium's extinction
             self._fog["sigma_t"] = next((k for k in params.keys() if k == "scale" or k.endswith(".scale")), None)
         self._params = params
 
@@ -390,6 +407,8 @@ class Loaded:
         if medium is not None and own is not None and (medium.height_falloff, medium.height_origin) != (
                 own.height_falloff, own.height_origin):
             raise ValueError("the height fog's grid is the loaded scene's: its falloff and origin stay")
+        if medium is not None and own is not None and medium.grid is not own.grid:
+            raise ValueError("the density grid is the loaded scene's: only its scale and albedo change")
         if medium is not None and self._fog["sigma_t"] is not None:
             self._params[self._fog["sigma_t"]] = float(medium.extinction)
             self._params[self._fog["albedo"]] = float(medium.albedo)

@@ -172,6 +172,11 @@ def reach(scene: Scene, light: Light, medium: Medium | None | bool = True, facts
             # its attenuation (its density may be as low as the thinnest corner's).
             sigma_t *= float(medium.density(_box_corners(medium)).max())
             fog_path = surface_path = 0.0
+        elif medium.grid is not None:
+            # A density grid: its densest voxel bounds sigma_s, and no path is credited with
+            # attenuation (a path may cross no voxel with any density).
+            sigma_t *= float(medium.grid.values.max())
+            fog_path = surface_path = 0.0
         fog = (medium.albedo * sigma_t * intensity * shaping
                * math.exp(-medium.extinction * fog_path) / (4.0 * clamp))
     surface = (intensity * shaping * f * math.exp(-(medium.extinction if medium else 0.0) * surface_path)

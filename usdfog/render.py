@@ -52,6 +52,11 @@ DEFAULT_TOLERANCE = 0.03    # display steps (of 255): the largest change the las
 TILE_PIXELS = 1 << 16       # pixels per dispatch of a frame render (bounded GPU buffers)
 PREVIEW_STRIDE = 4          # a progressive render's first frame: a ray per 4 x 4 pixels (`Renderer.progressive`)
 _LOOP_BUDGET = 60000        # loop iterations a frame dispatch may plan for, under LLVMPIPE_LOOP_LIMIT
+# A density grid's optical depth along a path is marched (shaders/medium.glsl segment_depth): nodes
+# per voxel the path crosses, and at most this many per path (each a trilinear lookup; llvmpipe's
+# loop limit counts them, `_grid_loops`).
+GRID_STEPS_PER_VOXEL = 2
+GRID_MAX_STEPS = 64
 # scan.glsl's constants, passed to it as defines:
 _MAX_EDGES = 32             # shadow edges a ray keeps per light
 BLOCK_SHIFT = 3             # log2 of the texels per side of its shadow blocks (and cells per group)
@@ -160,13 +165,14 @@ class Quadrature:
             raise ValueError(f"panels must be at least 1, scan a multiple of {BLOCK * BLOCK2}, halvings at least 0")
 
 
-    def loop_iterations(self, scanned: bool, walk: int = 0) -> int:
+    def loop_iterations(self, scanned: bool, walk: int = 0, node_loops: int = 1) -> int:
         """An upper bound on frame.glsl's loop iterations per light (the Gauss-Legendre loop counted
         as if not unrolled): its panels, and for a light whose visibility is scanned scan.glsl's
         stretches (a step per coarse group, group and cell) and, with `walk` (the exact scan's steps
-        per cell, `walk_steps`), a walk of every cell, else the coarse scan's cells and halvings."""
+        per cell, `walk_steps`), a walk of every cell, else the coarse scan's cells and halvings.
+        `node_loops`: what a node costs (`_grid_loops`: a density grid marches its paths)."""
         panels = 16 * self.panels + (_MAX_EDGES // 2 + 1 if scanned else 1)
-        work = panels * (self.order + 1) + 1
+        work = panels * (self.order * node_loops + 1) + 1 + 2 * (node_loops - 1)
         if not scanned:
             return work
         if walk:
@@ -351,7 +357,8 @@ class Renderer:
         self._lights_buffer = self._keep(self.ctx.buffer(self._light_table(self._gpu.lights).tobytes()))
         self._render_shadows()
         self._fog_shadowed_measured = False
-        self._marches: dict = {}        # height fog or not -> march.glsl
+        self._marches: dict = {}        # Medium.kind -> march.glsl
+        self._grid_texture = self._upload_grid(scene.medium)
         self._frame_programs: dict = {}   # (order, aovs, LightPath's defines) -> frame.glsl
         self._core: dict[int, bool] = {}   # light index -> whether pixel rays pass through its sphere
         self._culls: dict = {}             # the last culling's key -> culled lights
@@ -417,6 +424,21 @@ class Renderer:
         ctx.disable(moderngl.CULL_FACE)
         vao.render(moderngl.TRIANGLES)
         ctx.disable(moderngl.DEPTH_TEST)
+
+    def _upload_grid(self, medium: Medium | None):
+        """A density grid's voxels as a 3D R32F texture (shaders/medium.glsl: texelFetch, so no
+        filtering), None without a grid. The voxels go x fastest: values[i, j, k] is texel (i, j, k)."""
+        if medium is None or medium.grid is None:
+            return None
+        values = medium.grid.values
+        limit = self.ctx.info.get("GL_MAX_3D_TEXTURE_SIZE", 2048)
+        if max(values.shape) > limit:
+            raise RenderError(f"{medium.grid.path}: the grid spans {'x'.join(map(str, values.shape))} voxels, over "
+                              f"this GL device's 3D texture side ({limit})")
+        texture = self._keep(self.ctx.texture3d(values.shape, 1, np.ascontiguousarray(values.transpose(2, 1, 0)).tobytes(),
+                                                dtype="f4"))
+        texture.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        return texture
 
     def _render_shadows(self):
         """The atlas (`_atlas_cells`): a row of 6 cube faces of distance per sphere light, one map of
@@ -652,10 +674,10 @@ class Renderer:
         `steps` overrides the options' step count.
         """
         lights = self._emitted(lights)
-        height = _height(self._medium(medium))
-        if height not in self._marches:
-            self._marches[height] = self._keep(gl.compute(self.ctx, "march.glsl", _height_defines(height)))
-        out = self._dispatch(self._marches[height], pixels, 4, lights, medium, steps, accumulate=True)
+        density = _density(self._medium(medium))
+        if density not in self._marches:
+            self._marches[density] = self._keep(gl.compute(self.ctx, "march.glsl", _density_defines(density)))
+        out = self._dispatch(self._marches[density], pixels, 4, lights, medium, steps, accumulate=True)
         radiance = out.reshape(-1, 4)[:, :3].copy()
         indirect = self.indirect_radiance(pixels, lights, medium)
         if indirect is not None:
@@ -707,7 +729,10 @@ class Renderer:
             change = 0.0
             for _ in range(LEVELS - 1):
                 candidate = finer(quadrature)
-                shown = display(candidate)
+                try:
+                    shown = display(candidate)
+                except OverLoopBudget:     # llvmpipe: the finest quadrature it runs is kept (a grid's
+                    break                  # marched paths make each node cost more)
                 change = float(np.abs(shown - current).max()) if len(pixels) else 0.0
                 quadrature, current = candidate, shown
                 if change <= tolerance:
@@ -800,7 +825,7 @@ class Renderer:
                                    in_fog=sphere and medium is not None and reach.inside_box(light.position, medium),
                                    coarse=light.background and self.options.coarse_dome))
             # Sun et al.'s closed form is for uniform fog.
-            if self.options.closed_form and medium is not None and medium.extinction > 0 and not medium.height:
+            if self.options.closed_form and medium is not None and medium.extinction > 0 and medium.kind == "uniform":
                 path = paths[-1]
                 if sphere and path.in_fog and not (path.scan or path.shaping) and not self._core_rays(i):
                     paths[-1] = dataclasses.replace(path, closed=True)
@@ -833,7 +858,7 @@ class Renderer:
         for path in dict.fromkeys(p for i, p in enumerate(paths) if i not in culled):
             cost = self._light_cost(path, quadrature)
             if cost >= limit:
-                raise RenderError(f"{self._gpu.source}: {quadrature.describe()} needs {cost} loop iterations "
+                raise OverLoopBudget(f"{self._gpu.source}: {quadrature.describe()} needs {cost} loop iterations "
                                   f"per light, over llvmpipe's {LLVMPIPE_LOOP_LIMIT}; use a larger tolerance")
             members = [i for i, p in enumerate(paths) if p == path and i not in culled]
             per_batch = max(1, min(most, int((limit - 1) // cost) if limit < math.inf else most))
@@ -842,7 +867,8 @@ class Renderer:
 
     def _light_cost(self, path: LightPath, quadrature: Quadrature) -> int:
         """frame.glsl's loop iterations per light of this path at most (llvmpipe's limit counts them)."""
-        return (path.quadrature(quadrature).loop_iterations(path.scan, self._walk(path, quadrature))
+        return (path.quadrature(quadrature).loop_iterations(path.scan, self._walk(path, quadrature),
+                                                             _grid_loops(self._gpu.medium))
                 + (CLOSED_FORM_LOOPS if path.closed else 0))
 
     def _walk(self, path: LightPath, quadrature: Quadrature) -> int:
@@ -851,12 +877,12 @@ class Renderer:
             return 0
         return walk_steps(path.kind, path.quadrature(quadrature).scan, self._shadow_size)
 
-    def _frame_program(self, quadrature: Quadrature, aovs: bool, path: LightPath, height: bool = False):
-        key = (quadrature.order, aovs, tuple(sorted(path.defines().items())), height)   # the program is its defines
+    def _frame_program(self, quadrature: Quadrature, aovs: bool, path: LightPath, density: str = "uniform"):
+        key = (quadrature.order, aovs, tuple(sorted(path.defines().items())), density)   # the program is its defines
         if key not in self._frame_programs:
             defines = {"ORDER": quadrature.order, **path.defines(), "MAX_EDGES": _MAX_EDGES,
                        "BOUND_LEVELS": self._bound_levels, "BLOCK_SHIFT": BLOCK_SHIFT, "BLOCK2_SHIFT": BLOCK2_SHIFT,
-                       **({"AOVS": 1} if aovs else {}), **_height_defines(height)}
+                       **({"AOVS": 1} if aovs else {}), **_density_defines(density)}
             self._frame_programs[key] = self._keep(gl.compute(self.ctx, "frame.glsl", defines))
         return self._frame_programs[key]
 
@@ -893,7 +919,7 @@ class Renderer:
         self._ensure_edges(count)
         begin = 0
         for path, members in batches:
-            program = self._frame_program(quadrature, aovs, path, _height(medium))
+            program = self._frame_program(quadrature, aovs, path, _density(medium))
             self._set_uniforms(program, medium, len(lights))
             _set(program, "steps", 1)
             _set(program, "panels", quadrature.panels)
@@ -936,9 +962,9 @@ class Renderer:
         node, or with `sigma` (a grid of sigma_t values) the in-scatter sums tabulated on it."""
         n_lights, steps = len(self._gpu.lights), steps or self.options.steps
         tabulate = sigma is not None
-        key = (tabulate, _height(self._medium(medium)))
+        key = (tabulate, _density(self._medium(medium)))
         if key not in self._decompose:
-            defines = {**({"TABULATE": 1} if tabulate else {}), **_height_defines(key[1])}
+            defines = {**({"TABULATE": 1} if tabulate else {}), **_density_defines(key[1])}
             self._decompose[key] = self._keep(gl.compute(self.ctx, "decompose.glsl", defines))
         program = self._decompose[key]
         if tabulate:
@@ -1140,7 +1166,8 @@ class Renderer:
         steps = steps or self.options.steps
         per_batch = max(1, len(lights))
         if self._loop_limited:
-            per_batch = min(per_batch, LLVMPIPE_LOOP_LIMIT // (steps + 64))
+            loops = _grid_loops(medium)    # a grid: its view and surface paths marched too
+            per_batch = min(per_batch, LLVMPIPE_LOOP_LIMIT // (steps * loops + 64 + loops - 1))
             if per_batch < 1:
                 raise RenderError(f"{self._gpu.source}: {steps} steps exceed llvmpipe's {LLVMPIPE_LOOP_LIMIT} "
                                   "loop iterations per ray; use fewer steps")
@@ -1181,6 +1208,8 @@ class Renderer:
         self._gbuffer[0].use(0)
         self._gbuffer[1].use(1)
         self._atlas.use(2)
+        if self._grid_texture is not None:
+            self._grid_texture.use(3)
 
     def _ensure_edges(self, count: int):
         """scan.glsl's scratch buffers, bound: the edges (MAX_EDGES floats per pixel of a dispatch)
@@ -1217,6 +1246,7 @@ class Renderer:
         _set(prog, "gbuffer_position", 0)
         _set(prog, "gbuffer_normal", 1)
         _set(prog, "shadow_atlas", 2)
+        _set(prog, "density_grid", 3)
         _set(prog, "world_from_camera", c.world_from_camera.T.astype("f4").tobytes())
         _set(prog, "window", cam.window(c, self.width, self.height))
         _set(prog, "resolution", (self.width, self.height))
@@ -1227,6 +1257,9 @@ class Renderer:
         _set(prog, "shadows", self._shadowed)
         _set(prog, "shadow_size", self._shadow_size)
         _set(prog, "has_medium", medium is not None)
+        if medium is not None and medium.grid is not None and (self.scene.medium is None
+                                                                or medium.grid is not self.scene.medium.grid):
+            raise ValueError("a density grid's fog renders with the scene's own grid (Medium.with_values)")
         if medium is not None:
             _set(prog, "box_from_world", medium.box_from_world.T.astype("f4").tobytes())
             _set(prog, "box_min", tuple(medium.box_min))
@@ -1250,14 +1283,27 @@ class Renderer:
         self.release()
 
 
-def _height(medium: Medium | None) -> bool:
-    """Whether a call renders height fog (its programs built with HEIGHT_FOG, shaders/medium.glsl):
-    uniform fog keeps the programs without it, so its renders and fits cost what they did."""
-    return medium is not None and medium.height
+class OverLoopBudget(RenderError):
+    """A frame quadrature whose loops per light exceed llvmpipe's limit."""
 
 
-def _height_defines(height: bool) -> dict[str, int]:
-    return {"HEIGHT_FOG": 1} if height else {}
+def _density(medium: Medium | None) -> str:
+    """How a call's fog varies (scene.Medium.kind): its programs are built with HEIGHT_FOG or GRID_FOG
+    (shaders/medium.glsl) for height fog or a density grid; uniform fog keeps the programs without
+    either, so its renders and fits cost what they did."""
+    return "uniform" if medium is None else medium.kind
+
+
+def _density_defines(density: str) -> dict[str, int]:
+    if density == "grid":
+        return {"GRID_FOG": 1, "GRID_STEPS_PER_VOXEL": GRID_STEPS_PER_VOXEL, "GRID_MAX_STEPS": GRID_MAX_STEPS}
+    return {"HEIGHT_FOG": 1} if density == "height" else {}
+
+
+def _grid_loops(medium: Medium | None) -> int:
+    """The loop iterations a quadrature node costs: 1, and in a density grid's fog the marches of
+    its view and light paths (shaders/medium.glsl segment_depth), GRID_MAX_STEPS each at most."""
+    return 1 + 2 * GRID_MAX_STEPS if _density(medium) == "grid" else 1
 
 
 def _set(prog, name, value):

@@ -60,17 +60,32 @@ def python() -> str:
     return blender.python()
 
 
+_CACHE: dict = {}     # (path, mtime, size, name, index) -> Grid: a command reads its stage several times
+_CACHE_SIZE = 4
+
+
 def read(path: str, name: str, index: int = 0) -> Grid:
-    """The `index`-th grid called `name` in the .vdb file `path` (GridError otherwise)."""
+    """The `index`-th grid called `name` in the .vdb file `path` (GridError otherwise). A file read
+    before, unchanged since (its modification time and size), is not read again; its values are
+    read-only."""
     if not os.path.exists(path):
         raise GridError("missing", "no such file")
     if not os.path.isfile(path):
         raise GridError("unreadable", "not a regular file")
+    stat = os.stat(path)
+    key = (os.path.realpath(path), stat.st_mtime_ns, stat.st_size, name, int(index))
+    if key in _CACHE:
+        return _CACHE[key]
     with tempfile.TemporaryDirectory(prefix="usdfog-vdb-") as folder:
         result = _run({"task": "read", "path": path, "name": name, "index": int(index), "out": folder})
-        values = np.load(os.path.join(folder, "values.npy"))
-    return Grid(np.ascontiguousarray(values, dtype=np.float32), tuple(result["index_min"]),
-                np.asarray(result["local_from_index"], dtype=np.float64), result["value_type"])
+        values = np.ascontiguousarray(np.load(os.path.join(folder, "values.npy")), dtype=np.float32)
+    values.flags.writeable = False
+    grid = Grid(values, tuple(result["index_min"]), np.asarray(result["local_from_index"], dtype=np.float64),
+                result["value_type"])
+    while len(_CACHE) >= _CACHE_SIZE:
+        _CACHE.pop(next(iter(_CACHE)))
+    _CACHE[key] = grid
+    return grid
 
 
 def write(path: str, grids: dict[str, tuple[np.ndarray, np.ndarray]], index_min=(0, 0, 0)) -> None:

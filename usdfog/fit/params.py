@@ -35,9 +35,12 @@ AMBIENT_RANGE = 1e4             # the same for L_m (its scale: 1% of the target'
 
 def extinction_range(medium: Medium) -> tuple[float, float]:
     """(working scale, upper bound) of sigma_t for a fog box: optical depth 0.1 and 50 across its
-    diagonal, so the map is the same whatever the scene's units."""
+    diagonal, so the map is the same whatever the scene's units. A density grid's sigma_t is a scale
+    on its density: the depths are for its mean density (1 where the grid is all 0)."""
     corners = medium.world_from_box[:3, :3] @ (medium.box_max - medium.box_min)
     diagonal = float(np.linalg.norm(corners))
+    if medium.grid is not None:
+        diagonal *= float(np.mean(medium.grid.values, dtype=np.float64)) or 1.0
     return 0.1 / diagonal, 50.0 / diagonal
 
 
@@ -118,8 +121,11 @@ def emission_names(light_path: str) -> tuple[str, str, str]:
     return f"{light_path}.emission", f"{light_path}.emission:r/g", f"{light_path}.emission:b/g"
 
 
-def medium_names(medium_path: str) -> tuple[str, str, str]:
-    return tuple(f"{medium_path}.usdfog:{a}" for a in ("extinction", "albedo", "ambient"))
+def medium_names(medium: Medium) -> tuple[str, str, str]:
+    """The fog's three parameters as the attributes they are written to: sigma_t is
+    usdfog:extinction, or in a density grid's fog the grid's scale, usdfog:density:scale."""
+    sigma_t = "density:scale" if medium.grid is not None else "extinction"
+    return tuple(f"{medium.path}.usdfog:{a}" for a in (sigma_t, "albedo", "ambient"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,7 +148,7 @@ class ParameterSpace:
         medium = scene.medium
         if medium is not None:
             scale, upper = extinction_range(medium)
-            ext, alb, amb = medium_names(medium.path)
+            ext, alb, amb = medium_names(medium)
             params += [Parameter(ext, medium.extinction, 0.0, upper, "asinh", scale),
                        Parameter(alb, medium.albedo, 0.0, 1.0, "linear", 0.5)]
             if not medium.multiple:
@@ -206,7 +212,7 @@ class ParameterSpace:
         dx = {p.name: p.derivative(zi) for p, zi in zip(self.varying, z)}
         J = np.zeros((3 + 3 * len(self.fitted_lights), len(z)))
         if self.scene.medium is not None:
-            for row, name in enumerate(medium_names(self.scene.medium.path)):
+            for row, name in enumerate(medium_names(self.scene.medium)):
                 if name in column:
                     J[row, column[name]] = dx[name]
         for a, i in enumerate(self.fitted_lights):
@@ -221,7 +227,7 @@ class ParameterSpace:
         """The medium and the lights the renderer takes, for physical parameter values."""
         medium = self.scene.medium
         if medium is not None:
-            ext, alb, amb = medium_names(medium.path)
+            ext, alb, amb = medium_names(medium)
             medium = medium.with_values(values[ext], values[alb], values.get(amb, 0.0 if medium.multiple else medium.ambient))
         lights = list(self.scene.lights)
         for i in self.fitted_lights:

@@ -343,7 +343,7 @@ class _Trials:
                 lights[g.light] = with_emission(lights[g.light], c[k] * lights[g.light].emission)
                 k += 1
         values = self.space.values()
-        ext, alb, amb = medium_names(medium.path)
+        ext, alb, amb = medium_names(medium)
         values.update({ext: medium.extinction, alb: medium.albedo, amb: 0.0})
         for i in self.space.fitted_lights:
             values.update(zip(emission_names(lights[i].path), ratios(lights[i].emission)))
@@ -363,7 +363,7 @@ def polish(problem: Problem, values: dict[str, float], held=(), options: PolishO
     space = problem.space()
     space = space.with_values(values)
     trials = _Trials(problem, space, space.values(), held, options, callback)
-    ext, alb, _ = medium_names(problem.scene.medium.path)
+    ext, alb, _ = medium_names(problem.scene.medium)
     outer = [p for p in space.parameters if p.name in (ext, alb) and p.name not in held]
     start = {p.name: p.value for p in space.parameters if p.name in (ext, alb)}
 
@@ -452,7 +452,7 @@ def apply(problem: Problem, result: FitResult, polished: PolishResult) -> FitRes
     multiple included: the values are for a renderer that traces multiple scattering) and reports. The fast fit's objective and
     status stay (they are its own); its uncertainty goes (it was the fast model's); L_m is no longer
     held (the polish sets it)."""
-    ambient = medium_names(problem.scene.medium.path)[2]
+    ambient = medium_names(problem.scene.medium)[2]
     held = {n: h for n, h in result.held.items() if n != ambient}
     stage = problem.space()
     values, lights = polished.parameters, polished.lights

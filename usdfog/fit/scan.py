@@ -103,7 +103,7 @@ def _candidate(space, problem, active, fitted, sigma, rho, x, cost) -> Candidate
     values = space.values()
     medium = problem.scene.medium
     if medium is not None:
-        ext, alb, amb = medium_names(medium.path)
+        ext, alb, amb = medium_names(medium)
         values[ext], values[alb], values[amb] = float(sigma), float(rho), float(x[-1])
     for a, k in enumerate(fitted):
         light = problem.scene.lights[active[k]]

@@ -304,6 +304,13 @@ def fit(problem: Problem, evaluator: Evaluator, options: FitOptions = FitOptions
         if medium.height and problem.settings.scattering == "multiple":
             raise SceneError(f"{problem.settings.path}.usdfog:fit:scattering: multiple scattering is not fitted in "
                              f"height fog ({medium.path}.usdfog:height:falloff {medium.height_falloff:g}); use single")
+        if medium.grid is not None:
+            # A density grid's fog: its scale, albedo and ambient are fitted as uniform fog's values
+            # (the trials' optical depths are the grid's); there is no model to choose.
+            if problem.settings.scattering == "multiple":
+                raise SceneError(f"{problem.settings.path}.usdfog:fit:scattering: multiple scattering is not fitted "
+                                 f"in a density grid's fog ({medium.path}.field:density {medium.grid.path}); use single")
+            return run(problem, evaluator, options, warm)
         return height.select(problem, evaluator, options, run, warm=warm)
 
 
@@ -385,6 +392,10 @@ class _Fit:
             self.scattering_reason = "height fog: the thesis' single scattering plus ambient L_m (multiple " \
                                      "scattering is traced in uniform fog only)"
             return "single", False
+        if medium.grid is not None:
+            self.scattering_reason = "a density grid's fog: the thesis' single scattering plus ambient L_m " \
+                                     "(multiple scattering is traced in uniform fog only)"
+            return "single", False
         if choice == "single":
             self.scattering_reason = "usdfog:fit:scattering single: the thesis' single scattering plus ambient L_m"
             return "single", False
@@ -392,7 +403,7 @@ class _Fit:
             self.scattering_reason = "usdfog:fit:scattering multiple: multiple scattering traced, as path tracers render it"
             return "multiple", True
         from ..indirect.grid import Grid
-        sigma_t = space.values()[medium_names(medium.path)[0]]
+        sigma_t = space.values()[medium_names(medium)[0]]
         grid = Grid.for_scene(self.problem.scene, sigma_t=sigma_t or None)
         depth = sigma_t * float(np.linalg.norm(grid.edges @ np.asarray(grid.shape, float)))
         if depth < MULTIPLE_DEPTH:
@@ -413,7 +424,7 @@ class _Fit:
         values = space.values()
         self.problem = self.problem.with_scattering("multiple")
         self.trials.problem = self.problem
-        ext, alb, _ = medium_names(self.problem.scene.medium.path)
+        ext, alb, _ = medium_names(self.problem.scene.medium)
         space = self._scaled(values).with_values(values)
         if not trace:
             return self._polish(space)
@@ -616,7 +627,7 @@ def _attributes(space, values, medium, lights, excluded) -> dict[str, object]:
     to a largest channel of 1, so both depend on all three of its emission parameters)."""
     out: dict[str, object] = {}
     if medium is not None:
-        for name in medium_names(medium.path):
+        for name in medium_names(medium):
             if name in values and name not in excluded:
                 out[name] = values[name]
     for i in space.fitted_lights:
