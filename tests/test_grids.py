@@ -418,3 +418,18 @@ def test_exports_refuse_a_grid_in_one_line(capfd, stage_file, tmp_path, command)
     got, stdout, stderr = run(capfd, command, path, "-o", out, *(["--resolution", "8x6"] if command == "blender" else []))
     assert_one_line_error(got, stdout, stderr, 4, "/World/Fog.field:density", "/World/Fog/density")
     guard.check()
+
+
+def test_inspect_states_the_grid(capfd, stage_file, tmp_path):
+    """`inspect` names the grid, its file, voxels and density range, and what sigma_t means there."""
+    from test_cli_errors import run
+    write_blob(tmp_path / "cloud.vdb", density=ramp)
+    path = stage_file(camera_usda() + grid_fog_usda(scale=1.5) + sphere_light_usda("Lamp", (0, 0, -3), 10))
+    code, stdout, stderr = run(capfd, "inspect", path)
+    assert code == 0, stderr
+    assert f'density grid /World/Fog/density: "density" of {tmp_path / "cloud.vdb"}, 24x24x24 voxels' in stdout
+    code, stdout, stderr = run(capfd, "inspect", path, "--json")
+    import json
+    medium = json.loads(stdout)["medium"]
+    assert medium["extinction"] == 1.5 and medium["grid"]["voxels"] == [N, N, N]
+    assert medium["grid"]["density"]["max"] == pytest.approx(float(ramp(np.array([HI[0], LO[1], HI[2]]))), rel=1e-6)

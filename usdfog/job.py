@@ -529,6 +529,9 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 fitting, polishing = _progress(progress, index, len(plates), job)
                 frame_started = time.perf_counter()     # a frame's time: its reading and set-up too
                 scene = usd_read.read_stage(stage, camera=settings.camera, time=plate.time)
+                if scene.medium is not None and scene.medium.grid is not None:
+                    # the density grid's file is an input as the layers are: hashed, recorded, checked
+                    hashes.setdefault(os.path.realpath(scene.medium.grid.file), _sha256(scene.medium.grid.file))
                 target = read_target(plate.path, job.target_colorspace or settings.target_colorspace, job.colour)
                 problem = Problem(scene, settings, target, job.colour, jpeg_model=job.options.jpeg_model)
                 if evaluator is None or not evaluator.rebind(problem):

@@ -83,11 +83,24 @@ def describe(scene: Scene, size: tuple[int, int] | None = None) -> dict:
             "height": {"falloff": scene.medium.height_falloff, "origin": scene.medium.height_origin,
                        "up": list(scene.medium.up), "units": "scene units along the up axis"}
             if scene.medium.height else None,
+            # a density grid: sigma_t(x) = extinction (usdfog:density:scale) x the grid; None: none
+            "grid": _grid(scene.medium.grid),
         },
         "geometry": {"meshes": len(scene.meshes), "triangles": scene.triangle_count},
         "skipped": [{"path": s.path, "reason": s.reason} for s in scene.skipped],
         "approximated": [{"path": s.path, "reason": s.reason} for s in scene.approximated],
     }
+
+
+def _grid(grid) -> dict | None:
+    if grid is None:
+        return None
+    values = grid.values
+    return {"field": grid.path, "file": grid.file, "fieldName": grid.name, "fieldIndex": grid.index,
+            "voxels": list(grid.shape), "indexMin": list(grid.index_min),
+            "density": {"min": float(values.min()), "max": float(values.max()), "mean": float(values.mean())},
+            "units": "the grid's values per scene unit; extinction is usdfog:density:scale, a factor on them; "
+                     "extent is the voxels' box in index space"}
 
 
 def text(scene: Scene, size: tuple[int, int] | None = None) -> str:
@@ -121,6 +134,12 @@ def text(scene: Scene, size: tuple[int, int] | None = None) -> str:
             lines.append(f"          height fog: sigma_t falls off as exp(-(h - {m['height']['origin']:g}) / "
                          f"{m['height']['falloff']:g}), h the height along upAxis {d['upAxis']} in scene units "
                          "(sigma_t above is at the origin)")
+        if m["grid"]:
+            g = m["grid"]
+            lines.append(f"          density grid {g['field']}: \"{g['fieldName']}\" of {g['file']}, "
+                         f"{'x'.join(map(str, g['voxels']))} voxels, density {g['density']['min']:g}.."
+                         f"{g['density']['max']:g} (mean {g['density']['mean']:g}) per scene unit; sigma_t above "
+                         "is usdfog:density:scale, a factor on it, and the box is in the grid's index space")
     else:
         lines.append("medium    none: no Volume with FogMediumAPI, rendering without fog")
     lines.append(f"geometry  {d['geometry']['meshes']} meshes, {d['geometry']['triangles']} triangles")

@@ -343,7 +343,10 @@ def provenance(summary, scene, target, job, hashes: dict[str, str], out: pathlib
         "sha256": {_relative(p, base): digest for p, digest in hashes.items()},
         "camera": scene.camera.path,
         "time": "default" if time is None else time,
-        "mediumUnits": {"usdfog:extinction": f"per scene unit (metersPerUnit {mpu:g}: x / {mpu:g} per metre)",
+        "mediumUnits": {**({"usdfog:density:scale": "a factor on the density grid's values, which are per scene unit "
+                                                     f"(metersPerUnit {mpu:g}: x / {mpu:g} per metre)"}
+                           if scene.medium is not None and scene.medium.grid is not None else
+                           {"usdfog:extinction": f"per scene unit (metersPerUnit {mpu:g}: x / {mpu:g} per metre)"}),
                         "usdfog:albedo": "ratio", "usdfog:ambient": "nits"},
         "method": summary.method,
         "start": job.options.start,
