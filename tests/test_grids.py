@@ -406,18 +406,40 @@ def test_grid_scale_albedo_and_lamp_fitted(tmp_path, capsys):
     assert not layer.GetPrimAtPath("/World/UsdFogMaterial") and not layer.GetPrimAtPath("/World/UsdFogBox")
 
 
-@pytest.mark.parametrize("command", ["export", "blender"])
-def test_exports_refuse_a_grid_in_one_line(capfd, stage_file, tmp_path, command):
-    """The MaterialX fog material and the Blender shot are built for uniform and height fog: a grid's
-    fog is refused, exit 4 naming the field, nothing written."""
+def test_export_refuses_a_grid_in_one_line(capfd, stage_file, tmp_path):
+    """The MaterialX fog material is built for uniform and height fog: `usdfog export` of a grid's fog
+    is refused, exit 4 naming the field, nothing written."""
     from test_cli_errors import Untouched, assert_one_line_error, run
     write_blob(tmp_path / "cloud.vdb", n=4)
     path = stage_file(camera_usda() + grid_fog_usda() + sphere_light_usda("Lamp", (0, 0, -3), 10))
-    out = tmp_path / ("fog.usda" if command == "export" else "shot.blend")
+    out = tmp_path / "fog.usda"
     guard = Untouched(path, out)
-    got, stdout, stderr = run(capfd, command, path, "-o", out, *(["--resolution", "8x6"] if command == "blender" else []))
+    got, stdout, stderr = run(capfd, "export", path, "-o", out)
     assert_one_line_error(got, stdout, stderr, 4, "/World/Fog.field:density", "/World/Fog/density")
     guard.check()
+
+
+@pytest.mark.parametrize("reference", ["ramp"], indirect=True)
+def test_grid_in_blender_renders_as_usdfog_does(reference, tmp_path):
+    """`usdfog blender` builds a grid's fog as a Volume object of the same .vdb file (its density the
+    grid's attribute times scale / metersPerUnit in the fog material): Cycles at single scattering
+    against usdfog's render, image mean within 2% (as the uniform and height fog mappings)."""
+    from usdfog import blender
+    from usdfog.images import write_image
+    from usdfog.render import Renderer
+    from test_blender import SAMPLES, _pixels
+    _, path, _ = reference
+    scene = read_scene(path)
+    cycles = tmp_path / "cycles.png"
+    blender.render(scene, blender.settings("single", W, H, samples=SAMPLES, filter_width=0.01), cycles)
+    with Renderer(scene, W, H) as renderer:
+        write_image(tmp_path / "usdfog.png", renderer.render(steps=64))
+    a, b = _pixels(cycles), _pixels(tmp_path / "usdfog.png")
+    mean = a.mean() / b.mean() - 1
+    print(f"grid: Cycles image mean {a.mean():.2f}, usdfog's {b.mean():.2f} ({100 * mean:+.2f}%); "
+          f"mean absolute error {np.abs(a - b).mean():.2f}/255")
+    # Measured: mean +0.00%, mean absolute error 2.90/255 (Cycles' noise at 64 samples; -0.25% and 2.93 at 60x40)
+    assert abs(mean) <= 0.02 and np.abs(a - b).mean() <= 4.0
 
 
 def test_inspect_states_the_grid(capfd, stage_file, tmp_path):

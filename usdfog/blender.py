@@ -23,7 +23,7 @@ and illuminance do not change.
 | dome light (uniform) | the world's Background | colour L, strength 1 (seen as the background, as in usdfog) |
 | Material (Lambert plus GGX) | Diffuse BSDF (kd, roughness 0) + Glossy BSDF | Glossy: GGX, colour ks, Roughness sqrt(alpha) (Blender squares it; the UsdPreviewSurface roughness); ks = 0: the Diffuse BSDF alone |
 | Mesh | mesh object per prim | usdfog's world-space triangles (gprims tessellated as usdfog renders them) in metres, per-corner normals as custom normals, named by the prim (custom property `usdfog_prim`: its path) |
-| Medium | a box mesh `UsdFogBox` with a volume-only material `UsdFogMaterial` | Volume Scatter (white, density rho sigma_t / mpu, anisotropy 0) + Volume Absorption (BLACK: Cycles absorbs density x (1 - colour), so density (1 - rho) sigma_t / mpu) + Emission (white, strength rho sigma_t L_m / mpu, radiance per metre; measured) when `Settings.emission`; no surface, so the box itself is invisible. Height fog: all three times exp(-(h - h0) / H), h = up . Position / mpu (Geometry, dot product, math nodes; Cycles ray-marches it as a heterogeneous volume) |
+| Medium | a box mesh `UsdFogBox` with a volume-only material `UsdFogMaterial` | Volume Scatter (white, density rho sigma_t / mpu, anisotropy 0) + Volume Absorption (BLACK: Cycles absorbs density x (1 - colour), so density (1 - rho) sigma_t / mpu) + Emission (white, strength rho sigma_t L_m / mpu, radiance per metre; measured) when `Settings.emission`; no surface, so the box itself is invisible. Height fog: all three times exp(-(h - h0) / H), h = up . Position / mpu (Geometry, dot product, math nodes; Cycles ray-marches it as a heterogeneous volume). A density grid's fog: a Volume object `UsdFogGrid` of the same .vdb file (transform the Volume prim's, in metres; the file's own voxel transform inside it) instead of the box, all three times the grid's attribute (Attribute node, the grid's name); fieldIndex > 0: SceneError (Blender reads the first grid of a name) |
 
 Render settings (`Settings`; `SCATTERING` names the two that usdfog's layers need):
 
@@ -196,9 +196,9 @@ def check(scene: Scene, options: Settings) -> None:
         raise SceneError(f"{camera.path}: non-square pixels (conform policy {camera.conform_policy!r} with "
                          f"aperture aspect {camera.aperture_aspect:.4g} at {options.width}x{options.height}); the "
                          "Blender shot is built for square pixels")
-    if scene.medium is not None and scene.medium.grid is not None:
-        raise SceneError(f"{scene.medium.path}.field:density: a density grid's fog ({scene.medium.grid.path}) is not "
-                         "built in Blender yet")
+    if scene.medium is not None and scene.medium.grid is not None and scene.medium.grid.index != 0:
+        raise SceneError(f"{scene.medium.grid.path}.fieldIndex: {scene.medium.grid.index}: Blender reads a file's "
+                         "grids by name, the first of a name only")
     for light in scene.lights:
         if light.kind == "cylinder":
             raise SceneError(f"{light.path}: a CylinderLight is not built in Blender (it has no light of that shape)")
@@ -438,10 +438,17 @@ class _Builder:
 
     def fog(self, medium: Medium):
         o, per_metre = self.options, medium.extinction / self.metres
-        lo, hi = np.asarray(medium.box_min, dtype=np.float64), np.asarray(medium.box_max, dtype=np.float64)
-        data = self.bpy.data.meshes.new("UsdFogBox")
-        corners = (lo + hi) / 2 + np.asarray(BOX_POINTS) * (hi - lo) / 2
-        data.from_pydata(corners.tolist(), [], [list(f) for f in BOX_FACES])
+        grid = medium.grid
+        if grid is not None:
+            # a density grid: a Volume object of the same .vdb file (its voxels' transform is the
+            # file's, in the Volume prim's space), the density its grid's attribute
+            data = self.bpy.data.volumes.new("UsdFogGrid")
+            data.filepath = grid.file
+        else:
+            lo, hi = np.asarray(medium.box_min, dtype=np.float64), np.asarray(medium.box_max, dtype=np.float64)
+            data = self.bpy.data.meshes.new("UsdFogBox")
+            corners = (lo + hi) / 2 + np.asarray(BOX_POINTS) * (hi - lo) / 2
+            data.from_pydata(corners.tolist(), [], [list(f) for f in BOX_FACES])
         m = self.bpy.data.materials.new("UsdFogMaterial")
         nodes, links = m.node_tree.nodes, m.node_tree.links
         nodes.clear()
@@ -458,6 +465,11 @@ class _Builder:
         links.new(absorb.outputs[0], add.inputs[1])
         volume = add.outputs[0]
         density = self.height_density(nodes, links, medium) if medium.height else None
+        if grid is not None:
+            attribute = nodes.new("ShaderNodeAttribute")
+            attribute.attribute_type = "GEOMETRY"
+            attribute.attribute_name = grid.name
+            density = attribute.outputs["Fac"]
         if density is not None:
             for shader, value in ((scatter, medium.albedo * per_metre), (absorb, (1.0 - medium.albedo) * per_metre)):
                 scaled = nodes.new("ShaderNodeMath")
@@ -493,7 +505,11 @@ class _Builder:
         links.new(volume, out.inputs["Volume"])       # no surface: the box's faces are not seen
         m["usdfog_prim"] = medium.path
         data.materials.append(m)
-        self.link("UsdFogBox", data, self.to_metres @ medium.world_from_box, medium.path)
+        if grid is not None:
+            world_from_volume = np.asarray(medium.world_from_box) @ np.linalg.inv(grid.local_from_index)
+            self.link("UsdFogGrid", data, self.to_metres @ world_from_volume, medium.path)
+        else:
+            self.link("UsdFogBox", data, self.to_metres @ medium.world_from_box, medium.path)
 
     def height_density(self, nodes, links, medium: Medium):
         """Height fog's density exp(-(h - h0) / H) at the shading point, h = up . P / metres (Blender's
