@@ -401,22 +401,43 @@ def test_grid_scale_albedo_and_lamp_fitted(tmp_path, capsys):
     truth_e = emissions(stage, [tmp_path / "truth.usda"])
     for path, e in emissions(stage, [out]).items():
         assert np.allclose(e, truth_e[path], rtol=0.02), path
-    # the fog material (materialx.py) is for uniform and height fog: not written, and said so
-    assert any("no fog material written: a density grid's fog" in w for w in result["warnings"]), result["warnings"]
-    assert not layer.GetPrimAtPath("/World/UsdFogMaterial") and not layer.GetPrimAtPath("/World/UsdFogBox")
+    _check_grid_material(stage, out, fitted)
 
 
-def test_export_refuses_a_grid_in_one_line(capfd, stage_file, tmp_path):
-    """The MaterialX fog material is built for uniform and height fog: `usdfog export` of a grid's fog
-    is refused, exit 4 naming the field, nothing written."""
-    from test_cli_errors import Untouched, assert_one_line_error, run
+def _check_grid_material(stage, layer_path, medium):
+    """The layer's fog material for a grid: no box; the MaterialX volume network bound to the fog
+    Volume itself, each coefficient its constant (the fitted scale's) times the `density` geometric
+    property, which renderers bind to the Volume's field (the same OpenVDBAsset usdfog reads);
+    UsdValidation and MaterialX find nothing wrong."""
+    from pxr import Usd, UsdShade
+    from usdfog.usd import materialx
+    from fitting import validation_errors
+    composed = Usd.Stage.Open(str(stage))
+    composed.GetSessionLayer().subLayerPaths.append(str(layer_path))
+    root = f"/World/{materialx.MATERIAL}"
+    assert not composed.GetPrimAtPath(f"/World/{materialx.BOX}")
+    bound, _ = UsdShade.MaterialBindingAPI(composed.GetPrimAtPath("/World/Fog")).ComputeBoundMaterial()
+    assert bound and str(bound.GetPath()) == root
+    shader = lambda name: UsdShade.Shader(composed.GetPrimAtPath(f"{root}/{name}"))
+    assert shader("density").GetIdAttr().Get() == "ND_geompropvalue_float"
+    assert shader("density").GetInput("geomprop").Get() == "density"
+    scattering = shader("scattering").GetInput("scattering").GetConnectedSources()[0][0].source
+    assert scattering.GetPath() == f"{root}/scattering_density"
+    assert np.allclose(shader("scattering_density").GetInput("in1").Get(), medium.albedo * medium.extinction, rtol=1e-5)
+    assert validation_errors(composed) == []
+    valid, message = materialx.document(medium, 1.0).validate()
+    assert valid, message
+
+
+def test_export_writes_the_grid_material(capfd, stage_file, tmp_path):
+    """`usdfog export` of a grid's fog: the material bound to the Volume, reading its field."""
+    from test_cli_errors import run
     write_blob(tmp_path / "cloud.vdb", n=4)
-    path = stage_file(camera_usda() + grid_fog_usda() + sphere_light_usda("Lamp", (0, 0, -3), 10))
+    path = stage_file(camera_usda() + grid_fog_usda(scale=1.5) + sphere_light_usda("Lamp", (0, 0, -3), 10))
     out = tmp_path / "fog.usda"
-    guard = Untouched(path, out)
-    got, stdout, stderr = run(capfd, "export", path, "-o", out)
-    assert_one_line_error(got, stdout, stderr, 4, "/World/Fog.field:density", "/World/Fog/density")
-    guard.check()
+    code, stdout, stderr = run(capfd, "export", path, "-o", out)
+    assert code == 0, stderr
+    _check_grid_material(path, out, read_scene(path).medium)
 
 
 @pytest.mark.parametrize("reference", ["ramp"], indirect=True)

@@ -580,15 +580,10 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                                                             time.perf_counter() - started))
             layer, layer_warnings = usd_write.fit_layer(
                 stage, {d.plate.time: _overrides(_as_written(d.result.written, d.scene)) for d in done}, record, place)
-            extra = list(layer_warnings)
-            grid_fog = first.result.medium is not None and first.result.medium.grid is not None
-            if job.fog_material and grid_fog:
-                # materialx.py's box and network are for uniform and height fog (README, "Density grids")
-                extra.append(f"{first.result.medium.path}: no fog material written: a density grid's fog is not "
-                             "exported to MaterialX (the Volume and its field carry it)")
-            elif job.fog_material and first.result.medium is not None:
+            if job.fog_material and first.result.medium is not None:
                 usd_write.add_fog_material(layer, stage, {d.plate.time: d.result.medium for d in done},
                                            first.scene.meters_per_unit, place)
+            extra = list(layer_warnings)
             usd_write.export(layer, outputs.stage(out), out)
             if job.into is None:
                 outputs.commit()

@@ -11,6 +11,10 @@ Height fog (scene.Medium.height) scales all three by the density as a function o
 network: <position space=world> -> <dotproduct with the up axis> -> <subtract h0> -> <multiply by
 -1/H> -> <exp>, and each coefficient a <multiply> of its constant by that density (`_DENSITY`).
 
+A density grid's fog (scene.Medium.grid) has no box: the same network, each coefficient a <multiply>
+of its constant (the scale's) by <geompropvalue geomprop="density">, the field the Volume names as
+its density as renderers bind it, is bound to the fog Volume itself (`_author_grid`).
+
 MaterialX's coefficients are rates per metre (MaterialX PBR spec, "Volumes"); usdfog's sigma_t is per
 scene unit, so all three are divided by metersPerUnit. usdfog's ambient term L_m, the multiply
 scattered light, adds sigma_s L_m per unit length along a view ray, attenuated on the way to the
@@ -79,9 +83,12 @@ def author(stage: Usd.Stage, medium: Medium, meters_per_unit: float, volume_path
            parent_from_volume: np.ndarray):
     """Define the box and its material beside the fog Volume `volume_path` (a gprim may not hold
     another) in `stage`'s edit target: the box carries the Volume's transform `parent_from_volume`
-    (4x4, column vectors) and spans its extent (and BOX_MARGIN)."""
+    (4x4, column vectors) and spans its extent (and BOX_MARGIN). A density grid's fog has no box: the
+    material is bound to the Volume itself, whose field renderers read (`_author_grid`)."""
     parent = Sdf.Path(volume_path).GetParentPath()
     absorption, scattering, emission = coefficients(medium, meters_per_unit)
+    if medium.grid is not None:
+        return None, _author_grid(stage, medium, volume_path, (absorption, scattering, emission))
     lo, hi = np.asarray(medium.box_min, float), np.asarray(medium.box_max, float)
     box = UsdGeom.Mesh.Define(stage, parent.AppendChild(BOX))
     box.CreatePointsAttr([Gf.Vec3f(*p) for p in BOX_POINTS])
@@ -94,7 +101,22 @@ def author(stage: Usd.Stage, medium: Medium, meters_per_unit: float, volume_path
     box.AddScaleOp().Set(Gf.Vec3f(*(half + BOX_MARGIN * half.max())))
     box.CreateExtentAttr([(-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)])
     box.GetPrim().CreateAttribute(FOG_CONTAINER, Sdf.ValueTypeNames.Bool, custom=False).Set(True)  # usdfog skips it
-    material = UsdShade.Material.Define(stage, parent.AppendChild(MATERIAL))
+    material, shaders = _network(stage, parent.AppendChild(MATERIAL), (absorption, scattering, emission))
+    if medium.height:
+        _author_density(stage, material, shaders, medium, (absorption, scattering, emission))
+    # The surface that renders as nothing, for importers that read only surfaces.
+    surface = UsdShade.Shader.Define(stage, material.GetPath().AppendChild(SURFACE))
+    surface.CreateIdAttr("UsdPreviewSurface")
+    surface.CreateInput("opacity", Sdf.ValueTypeNames.Float).Set(0.0)
+    material.CreateSurfaceOutput().ConnectToSource(surface.CreateOutput("surface", Sdf.ValueTypeNames.Token))
+    UsdShade.MaterialBindingAPI.Apply(box.GetPrim()).Bind(material)
+    return box, material
+
+
+def _network(stage, material_path: Sdf.Path, constants):
+    """The material's volume network (module docstring) at `material_path`: its shaders by name."""
+    absorption, scattering, emission = constants
+    material = UsdShade.Material.Define(stage, material_path)
     shaders = {}
     for name, node in _NODES:
         shader = UsdShade.Shader.Define(stage, material.GetPath().AppendChild(name))
@@ -112,17 +134,37 @@ def author(stage: Usd.Stage, medium: Medium, meters_per_unit: float, volume_path
     shaders["medium"].CreateInput("in2", vdf).ConnectToSource(shaders["scattering"].GetOutput("out"))
     shaders["volume"].CreateInput("vdf", vdf).ConnectToSource(shaders["medium"].GetOutput("out"))
     shaders["volume"].CreateInput("edf", vdf).ConnectToSource(shaders["emission"].GetOutput("out"))
-    out = shaders["volume"].CreateOutput("out", vdf)
-    material.CreateVolumeOutput("mtlx").ConnectToSource(out)
-    if medium.height:
-        _author_density(stage, material, shaders, medium, (absorption, scattering, emission))
-    # The surface that renders as nothing, for importers that read only surfaces.
-    surface = UsdShade.Shader.Define(stage, material.GetPath().AppendChild(SURFACE))
-    surface.CreateIdAttr("UsdPreviewSurface")
-    surface.CreateInput("opacity", Sdf.ValueTypeNames.Float).Set(0.0)
-    material.CreateSurfaceOutput().ConnectToSource(surface.CreateOutput("surface", Sdf.ValueTypeNames.Token))
-    UsdShade.MaterialBindingAPI.Apply(box.GetPrim()).Bind(material)
-    return box, material
+    material.CreateVolumeOutput("mtlx").ConnectToSource(shaders["volume"].CreateOutput("out", vdf))
+    return material, shaders
+
+
+GRID_DENSITY = ("density", "ND_geompropvalue_float")   # a density grid's field, read by the renderer
+
+
+def _author_grid(stage, medium: Medium, volume_path: str, constants):
+    """A density grid's fog: the volume network with each coefficient multiplied by the field the
+    Volume names as its density, read as the geometric property `density` (MaterialX's
+    `geompropvalue`: what renderers bind a Volume's `field:density` to; the grid itself stays the
+    Volume's OpenVDBAsset, the same file usdfog renders), the material bound to the Volume."""
+    material, shaders = _network(stage, Sdf.Path(volume_path).GetParentPath().AppendChild(MATERIAL), constants)
+    F, V3, C3 = Sdf.ValueTypeNames.Float, Sdf.ValueTypeNames.Vector3f, Sdf.ValueTypeNames.Color3f
+    name, definition = GRID_DENSITY
+    density = UsdShade.Shader.Define(stage, material.GetPath().AppendChild(name))
+    density.CreateIdAttr(definition)
+    density.CreateInput("geomprop", Sdf.ValueTypeNames.String).Set("density")
+    density.CreateInput("default", F).Set(0.0)
+    density.CreateOutput("out", F)
+    for (scaled_name, node, target, port), constant in zip(_SCALED, constants):
+        kind = C3 if port == "color" else V3
+        scaled = UsdShade.Shader.Define(stage, material.GetPath().AppendChild(scaled_name))
+        scaled.CreateIdAttr(node)
+        scaled.CreateInput("in1", kind).Set(Gf.Vec3f(*constant))
+        scaled.CreateInput("in2", F).ConnectToSource(density.GetOutput("out"))
+        scaled.CreateOutput("out", kind)
+        shaders[target].GetInput(port).ConnectToSource(scaled.GetOutput("out"))
+    volume = stage.OverridePrim(volume_path)
+    UsdShade.MaterialBindingAPI.Apply(volume).Bind(material)
+    return material
 
 
 def _author_density(stage, material, shaders, medium: Medium, constants):
@@ -190,6 +232,16 @@ def document(medium: Medium, meters_per_unit: float):
     nodes["medium"].setConnectedNode("in2", nodes["scattering"])
     nodes["volume"].setConnectedNode("vdf", nodes["medium"])
     nodes["volume"].setConnectedNode("edf", nodes["emission"])
+    if medium.grid is not None:
+        name, node = GRID_DENSITY
+        field = doc.addNodeInstance(doc.getNodeDef(node), name)
+        field.setInputValue("geomprop", "density")
+        field.setInputValue("default", 0.0)
+        for (scaled_name, node, target, port), constant in zip(_SCALED, (absorption, scattering, emission)):
+            scaled = doc.addNodeInstance(doc.getNodeDef(node), scaled_name)
+            scaled.setInputValue("in1", (mx.Color3 if port == "color" else mx.Vector3)(*constant))
+            scaled.setConnectedNode("in2", field)
+            nodes[target].setConnectedNode(port, scaled)
     if medium.height:
         density = {name: doc.addNodeInstance(doc.getNodeDef(node), name) for name, node in _DENSITY}
         density["position"].setInputValue("space", "world")

@@ -494,9 +494,6 @@ def export_fog(stage_path, layers, out: pathlib.Path, time: float | None = None)
     scene = read_stage(stage, time=fit_time(stage, time))
     if scene.medium is None:
         raise SceneError(f"{stage_path}: no Volume with FogMediumAPI to export")
-    if scene.medium.grid is not None:
-        raise SceneError(f"{scene.medium.path}.field:density: a density grid's fog ({scene.medium.grid.path}) is not "
-                         "exported to MaterialX; the Volume and its field carry it")
     layer = Sdf.Layer.CreateAnonymous(".usda")
     layer.comment = "usdfog export: the fog medium as a box with a MaterialX volume material; sublayer it."
     add_fog_material(layer, stage, {fit_time(stage, time): scene.medium}, scene.meters_per_unit)
