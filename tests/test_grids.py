@@ -383,6 +383,12 @@ def test_grid_scale_albedo_and_lamp_fitted(tmp_path, capsys):
     add(capsys, stage, "glow", [centre, centre + (12, 0)], None, "--rings", 3, "--samples", 12)
     for line in ([(2, 6), (w - 2, 6)], [(w / 2, h - 2), (w / 2, 4)], [(2, h - 4), (w - 2, h * 0.6)]):
         add(capsys, stage, "fog", line, None, "--samples", 16)
+    # multiple scattering is traced in uniform fog only: asked for over a grid, refused in one line
+    code, out, err = run(capsys, "fit", stage, "--steps", 48, "--scattering", "multiple")
+    assert code == 4 and out == "" and len(err.strip().splitlines()) == 1, err
+    assert err.startswith("usdfog: error: /UsdFogFit.usdfog:fit:scattering: multiple scattering is not fitted in a "
+                          "density grid's fog (/World/Fog.field:density /World/Fog/density)"), err
+    assert not (tmp_path / "grid.fogfit.usda").exists()
     result = fit(capsys, stage)
     print({k: v for k, v in result["parameters"].items()}, result["status"], result["evaluations"], result["seconds"])
     assert result["status"] == "converged" and result["undetermined"] == {}, result

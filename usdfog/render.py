@@ -726,7 +726,7 @@ class Renderer:
             linear = np.clip(self.render_frame_pixels(pixels, q, lights, medium, cull=tolerance), 0.0, DISPLAY_CLIP)
             return 255.0 * np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
         def refine(quadrature, current, finer):
-            change = 0.0
+            change = math.inf           # no doubling measured (llvmpipe's loop limit stopped the first)
             for _ in range(LEVELS - 1):
                 candidate = finer(quadrature)
                 try:
