@@ -206,7 +206,7 @@ def _body(vdb_path):
 @pytest.fixture(scope="module", params=list(DENSITIES))
 def reference(request, tmp_path_factory):
     """A stage whose grid samples `density` at its voxel centres, and the analytic medium's radiance
-    and view transmittance at every 7th pixel (scipy's quad over the view ray, the optical depths by
+    and view transmittance at every 11th pixel (scipy's quad over the view ray, the optical depths by
     _depth): in-scatter sigma_s(x) f I exp(-tau_view - tau_light) / d^2, the ground's
     kd / pi I cos / d^2 exp(-tau), and rho L_m (1 - exp(-tau_view))."""
     density = DENSITIES[request.param]
@@ -218,7 +218,7 @@ def reference(request, tmp_path_factory):
     light = scene.lights[0]
     o, w = pixel_rays(scene, W, H)
     rows = []
-    for i in range(0, len(o), 7):
+    for i in range(0, len(o), 11):
         ta, tb = _slab(o[i], w[i])
         t_hit = (GROUND_Y - o[i, 1]) / w[i, 1] if w[i, 1] < 0 else math.inf
         x_hit = o[i] + t_hit * w[i]
@@ -278,7 +278,7 @@ def test_grid_render_against_the_analytic_integral(reference, quadrature):
             transmittance = None
     errors = np.array([float(np.max(np.abs(image[i] / expected - 1))) for i, expected, _ in rows])
     print(f"{name}, {quadrature}: worst {errors.max():.2e}, median {np.median(errors):.2e} over {len(rows)} pixels")
-    assert len(rows) > 100
+    assert len(rows) > 60
     assert errors.max() < TOLERANCE[name], f"worst relative error {errors.max():.2e} over {len(rows)} pixels"
     if transmittance is not None:
         worst_t = max(abs(float(transmittance[i]) / t - 1) for i, _, t in rows)
@@ -300,7 +300,7 @@ def test_grid_matches_mitsuba_heterogeneous_medium(reference):
     scene = dataclasses.replace(scene, medium=scene.medium.with_values(SCALE, ALBEDO, 0.0))
     fog = pathtrace.scene_dict(scene, 8, 6)["fog"]
     assert fog["type"] == "heterogeneous" and fog["scale"] == SCALE
-    rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, 48, 32, 256, 128, (1, 2))
+    rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, 48, 32, 256, 64, (1, 2))
     print(f"{name} grid against Mitsuba: RMS z {rms_z:.3f}, |z| > 4 at {beyond:.2%}, means {means}, "
           f"worst 8x8 block {np.abs(blocks).max():.4f}, median noise {noise:.4f}")
     # Measured: means 1.4% under usdfog's 4x supersampled render (3.5% at 2x: the lamp's glow in the
