@@ -482,3 +482,30 @@ def test_inspect_states_the_grid(capfd, stage_file, tmp_path):
     medium = json.loads(stdout)["medium"]
     assert medium["extinction"] == 1.5 and medium["grid"]["voxels"] == [N, N, N]
     assert medium["grid"]["density"]["max"] == pytest.approx(float(ramp(np.array([HI[0], LO[1], HI[2]]))), rel=1e-6)
+
+
+@pytest.mark.parametrize("reference", ["ramp"], indirect=True)
+def test_the_same_grid_read_again_renders_with_one_renderer(reference, tmp_path):
+    """A sequence's next frame reads its stage again: a new record of the same voxels, which the
+    renderer built for the first takes (the fits' rebind); another grid it refuses."""
+    from usdfog.render import Renderer
+    _, path, _ = reference
+    first, again = read_scene(path), read_scene(path)
+    assert again.medium.grid is not first.medium.grid and again.medium.grid.same(first.medium.grid)
+    pixels = np.array([[20, 14], [5, 20], [33, 3]], dtype=np.int32)
+    with Renderer(first, W, H) as renderer:
+        a = renderer.render_pixels(pixels, None, first.medium, steps=16)
+        b = renderer.render_pixels(pixels, None, again.medium.with_values(SCALE, ALBEDO, AMBIENT), steps=16)
+        assert np.array_equal(a, b)
+        other = write_blob(tmp_path / "other.vdb", density=blob)
+        changed = read_scene(path, layers=[_over_file(tmp_path, other)]).medium
+        assert not changed.grid.same(first.medium.grid)
+        with pytest.raises(ValueError, match="the scene's own grid"):
+            renderer.render_pixels(pixels, None, changed, steps=16)
+
+
+def _over_file(folder, vdb_path):
+    layer = folder / "other.usda"
+    layer.write_text(f'#usda 1.0\nover "World" {{\n over "Fog" {{\n  over "density" {{\n   asset filePath = @{vdb_path}@\n'
+                     '  }\n }\n}\n')
+    return layer

@@ -407,7 +407,7 @@ class Loaded:
         if medium is not None and own is not None and (medium.height_falloff, medium.height_origin) != (
                 own.height_falloff, own.height_origin):
             raise ValueError("the height fog's grid is the loaded scene's: its falloff and origin stay")
-        if medium is not None and own is not None and medium.grid is not own.grid:
+        if medium is not None and own is not None and own.grid is not None and not own.grid.same(medium.grid):
             raise ValueError("the density grid is the loaded scene's: only its scale and albedo change")
         if medium is not None and self._fog["sigma_t"] is not None:
             self._params[self._fog["sigma_t"]] = float(medium.extinction)

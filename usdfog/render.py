@@ -1257,8 +1257,8 @@ class Renderer:
         _set(prog, "shadows", self._shadowed)
         _set(prog, "shadow_size", self._shadow_size)
         _set(prog, "has_medium", medium is not None)
-        if medium is not None and medium.grid is not None and (self.scene.medium is None
-                                                                or medium.grid is not self.scene.medium.grid):
+        if medium is not None and medium.grid is not None and not medium.grid.same(
+                self.scene.medium.grid if self.scene.medium is not None else None):
             raise ValueError("a density grid's fog renders with the scene's own grid (Medium.with_values)")
         if medium is not None:
             _set(prog, "box_from_world", medium.box_from_world.T.astype("f4").tobytes())

@@ -167,6 +167,13 @@ class DensityGrid:
     def shape(self) -> tuple[int, int, int]:
         return tuple(int(n) for n in self.values.shape)
 
+    def same(self, other: "DensityGrid | None") -> bool:
+        """Whether `other` holds the same voxels over the same box (a stage read again, another frame
+        of a sequence: a new record, usually of the very array usdfog/vdb.py cached)."""
+        return other is not None and (other is self or (
+            self.index_min == other.index_min and np.array_equal(self.local_from_index, other.local_from_index)
+            and (other.values is self.values or np.array_equal(other.values, self.values))))
+
     @property
     def box(self) -> tuple[np.ndarray, np.ndarray]:
         """The voxels' box in index space, (min, max)."""
