@@ -9,7 +9,8 @@ lit ground; the density the Gaussian blob on a floor (its grid) or the multiline
 
 1. Fits (`usdfog fit`'s defaults, 96x64, 48 steps) of targets rendered at each scale in --scales with
    albedo 0.7, L_m 0.03 and the lamp recoloured, from the fallbacks (scale 1, albedo 1, L_m 0, a white
-   lamp): each value's relative error, evaluations and seconds.
+   lamp): each value's relative error, evaluations and seconds, and what the fit names undetermined
+   (held at the stage's value; the values determined only given it are off by what that costs).
 2. Render time at 96x64: the grid against uniform fog of the grid's mean density, the fits' march
    (48 steps) and the frame at the default tolerance, each the median of 3 in turn.
 3. The ramp grid against Mitsuba (two seeds of --spp, single scattering, no L_m) at 48x32, usdfog
@@ -60,8 +61,8 @@ def fits(scales, lines):
     from fitting import add, light_pixels, run
     from usdfog.usd.read import read_scene
     lines += ["## Fits from the fallbacks", "",
-              "| scale | scale error | albedo error | L_m error | worst lamp channel | evaluations | seconds | status |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| scale | scale error | albedo error | L_m error | worst lamp channel | evaluations | seconds | status | undetermined (held) |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for scale in scales:
         with tempfile.TemporaryDirectory() as tmp:
             folder = pathlib.Path(tmp)
@@ -95,7 +96,8 @@ def fits(scales, lines):
             lines.append(f"| {scale:g} | {rel(fitted.medium.extinction, truth.medium.extinction):.2e} | "
                          f"{rel(fitted.medium.albedo, truth.medium.albedo):.2e} | "
                          f"{rel(fitted.medium.ambient, truth.medium.ambient):.2e} | {lamp:.2e} | "
-                         f"{result['evaluations']} | {result['seconds']:.2f} | {result['status']} |")
+                         f"{result['evaluations']} | {result['seconds']:.2f} | {result['status']} | "
+                         f"{', '.join(n.split('.', 1)[1] for n in result['undetermined']) or 'none'} |")
             print(lines[-1], flush=True)
     lines.append("")
 
