@@ -529,6 +529,9 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 fitting, polishing = _progress(progress, index, len(plates), job)
                 frame_started = time.perf_counter()     # a frame's time: its reading and set-up too
                 scene = usd_read.read_stage(stage, camera=settings.camera, time=plate.time)
+                if scene.medium is not None and scene.medium.grid is not None:
+                    # the density grid's file is an input as the layers are: hashed, recorded, checked
+                    hashes.setdefault(os.path.realpath(scene.medium.grid.file), _sha256(scene.medium.grid.file))
                 target = read_target(plate.path, job.target_colorspace or settings.target_colorspace, job.colour)
                 problem = Problem(scene, settings, target, job.colour, jpeg_model=job.options.jpeg_model)
                 if evaluator is None or not evaluator.rebind(problem):
@@ -543,9 +546,11 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                     from .fit.report import write_report
                     write_report(outputs, report, problem, evaluator, result)
                 polished = fast = None
-                skipped_polish = job.polish is not None and result.height is not None and result.height.model == "height"
+                grid = problem.scene.medium is not None and problem.scene.medium.grid is not None
+                skipped_polish = job.polish is not None and (grid or result.height is not None
+                                                             and result.height.model == "height")
                 if skipped_polish:
-                    pass        # height fog is single scattering only (fit/height.py); the polish is multiple
+                    pass        # height fog and grids are single scattering only; the polish is multiple
                 elif job.polish is not None:
                     polished, fast = polish(problem, result.parameters, result.held, job.polish_options,
                                             callback=polishing), result.x
@@ -555,8 +560,9 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 summary = _summary(job, stage_path, out, report, problem, evaluator, result,
                                    time.perf_counter() - frame_started, polished, fast)
                 if skipped_polish:
+                    chose = "the fog is a density grid's" if grid else "the fit chose height fog"
                     summary = dataclasses.replace(summary, warnings=summary.warnings + (
-                        f"{problem.scene.medium.path}: path-traced polish not run: the fit chose height fog, whose "
+                        f"{problem.scene.medium.path}: path-traced polish not run: {chose}, whose "
                         "values are for single scattering (multiple scattering is traced in uniform fog only)",))
                 done.append(_Fitted(plate, summary, result, scene, target))
         finally:
