@@ -61,6 +61,15 @@ FAMILIES = {
     "height-fog-noise": dict(lights=3, start="fallbacks", start_intensity=300.0, falloff=(1.0, 10.0),
                              ldr=True, noise=1 / 255),
     "height-fog-jpeg": dict(lights=3, start="fallbacks", start_intensity=300.0, falloff=(1.0, 10.0), jpeg=85),
+    # A density grid (the fog Volume's field:density, an OpenVDBAsset written here from the analytic
+    # `bank`; needs $USDFOG_BLENDER_PYTHON, whose OpenVDB writes and reads it): the truth's
+    # usdfog:density:scale drawn log-uniform over a decade (sigma_t 0.012-0.12 on the bank's floor,
+    # 0.05-0.48 at its core: the thin to the thick families' fog), albedo, ambient and lamps as the
+    # other families draw them; the start every usdfog: value at its schema fallback (scale 1, albedo
+    # 1, ambient 0), every lamp alike. Clean (float), 8-bit with 1/255 Gaussian noise, and JPEG 85.
+    "grid": dict(lights=3, start="fallbacks", start_intensity=300.0, grid=(0.4, 4.0)),
+    "grid-noise": dict(lights=3, start="fallbacks", start_intensity=300.0, grid=(0.4, 4.0), ldr=True, noise=1 / 255),
+    "grid-jpeg": dict(lights=3, start="fallbacks", start_intensity=300.0, grid=(0.4, 4.0), jpeg=85),
 }
 
 HEADER = """#usda 1.0
@@ -76,6 +85,33 @@ BOXES = [((-3.0, -1.0, -6.0), (1, 0.1, 0.1)), ((2.5, -1.0, -9.0), (0.1, 0.8, 0.1
 
 DEPTH = 40.0     # the ground and the fog box reach this far into -Z (stage_text's default)
 GROUND_Y = -1.6  # the ground plane's height (stage_text)
+
+
+# The grid families' voxels: GRID_SHAPE voxels filling GRID_LO..GRID_HI (scene units, the Volume has no
+# transform), 2 x 1 x 2 units each; the camera (z 2) and the lamps inside, the boxes and 32 m of ground.
+GRID_LO, GRID_HI = np.array([-20.0, -2.0, -32.0]), np.array([20.0, 8.0, 4.0])
+GRID_SHAPE = (20, 10, 18)
+
+
+def bank(x):
+    """The grid families' density (per scene unit, times usdfog:density:scale): a floor of 0.03 and a
+    bank of 0.09 more, a Gaussian lying over the lamps' row (at x 3, 0.3 m up, 10 m ahead; 5 m wide,
+    2 m high, 7 m deep), so that sigma_t varies 4x across the view."""
+    x = np.asarray(x, dtype=np.float64)
+    d = (x - (3.0, 0.3, -10.0)) / (5.0, 2.0, 7.0)
+    return 0.03 + 0.09 * np.exp(-0.5 * np.sum(d * d, axis=-1))
+
+
+def write_grid(path: pathlib.Path) -> pathlib.Path:
+    """`bank` sampled at the voxel centres of GRID_SHAPE over GRID_LO..GRID_HI, as the float grid
+    "density" of the .vdb `path` (usdfog.vdb, OpenVDB through $USDFOG_BLENDER_PYTHON)."""
+    from usdfog import vdb
+    size = (GRID_HI - GRID_LO) / GRID_SHAPE
+    local_from_index = np.diag([*size, 1.0])
+    local_from_index[:3, 3] = GRID_LO + 0.5 * size
+    ijk = np.stack(np.meshgrid(*map(np.arange, GRID_SHAPE), indexing="ij"), axis=-1)
+    vdb.write(str(path), {"density": (bank(GRID_LO + (ijk + 0.5) * size).astype(np.float32), local_from_index)})
+    return path
 
 
 def fog_box(depth: float = DEPTH) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
@@ -170,13 +206,17 @@ def lamp_text(k: int, intensity: float, color, lamp: Lamp) -> str:
     raise ValueError(f"lamp kind {lamp.kind!r}")
 
 
-def stage_text(values: Values, count: int, depth: float = DEPTH, lamps: tuple[Lamp, ...] | None = None) -> str:
+def stage_text(values: Values, count: int, depth: float = DEPTH, lamps: tuple[Lamp, ...] | None = None,
+               grid: pathlib.Path | None = None) -> str:
+    """The stage at `values`; with `grid` (a .vdb file, write_grid's) the fog's density is that grid and
+    `values.extinction` its usdfog:density:scale (the Volume has no extent: the grid's voxels are the box)."""
     lamps = sphere_lamps(count) if lamps is None else lamps
     lamp_block = "".join(lamp_text(k, intensity, color, lamp)
                          for k, ((intensity, color), lamp) in enumerate(zip(values.lights, lamps)))
     fog = "".join(f"\n        float usdfog:{name} = {value!r}"
-                  for name, value in (("extinction", values.extinction), ("albedo", values.albedo),
-                                      ("ambient", values.ambient), ("height:falloff", values.falloff))
+                  for name, value in (("density:scale" if grid else "extinction", values.extinction),
+                                      ("albedo", values.albedo), ("ambient", values.ambient),
+                                      ("height:falloff", values.falloff))
                   if value is not None)
     boxes = ""
     for k, (pos, color) in enumerate(BOXES):
@@ -187,6 +227,13 @@ def stage_text(values: Values, count: int, depth: float = DEPTH, lamps: tuple[La
         double3 xformOp:translate = {(pos[0], pos[1] + 0.1, pos[2])}
         uniform token[] xformOpOrder = ["xformOp:translate"]
     }}"""
+    density = (f"""
+        rel field:density = </World/Fog/density>
+        def OpenVDBAsset "density" {{
+            asset filePath = @{grid}@
+            token fieldName = "density"
+        }}""" if grid else f"""
+        float3[] extent = [(-30, -2, -{depth}), (30, 12, 5)]""")
     return HEADER + f"""def Xform "World" {{
     def Camera "Camera" {{
         float focalLength = 18
@@ -202,8 +249,7 @@ def stage_text(values: Values, count: int, depth: float = DEPTH, lamps: tuple[La
         point3f[] points = [(-30, -1.6, 5), (30, -1.6, 5), (30, -1.6, -{depth}), (-30, -1.6, -{depth})]
         color3f[] primvars:displayColor = [(0.35, 0.33, 0.3)]
     }}{boxes}{lamp_block}
-    def Volume "Fog" (prepend apiSchemas = ["FogMediumAPI"]) {{{fog}
-        float3[] extent = [(-30, -2, -{depth}), (30, 12, 5)]
+    def Volume "Fog" (prepend apiSchemas = ["FogMediumAPI"]) {{{fog}{density}
     }}
 }}
 """
@@ -255,18 +301,19 @@ def with_moon(rng: np.random.Generator, values: Values, lamps: tuple[Lamp, ...],
 
 
 def write_case(folder: pathlib.Path, start: Values, truth: Values, count: int,
-               lamps: tuple[Lamp, ...] | None = None) -> tuple[pathlib.Path, pathlib.Path]:
-    """The stage (start values; `lamps`, SphereLights by default) and a truth layer of the hidden
-    values: intensity and colour per lamp whatever its kind, and the three fog values."""
+               lamps: tuple[Lamp, ...] | None = None, grid: pathlib.Path | None = None) -> tuple[pathlib.Path, pathlib.Path]:
+    """The stage (start values; `lamps`, SphereLights by default; `grid`, stage_text's) and a truth
+    layer of the hidden values: intensity and colour per lamp whatever its kind, and the three fog
+    values (with a grid, its scale in place of the extinction)."""
     folder.mkdir(parents=True, exist_ok=True)
     stage = folder / "scene.usda"
-    stage.write_text(stage_text(start, count, lamps=lamps))
+    stage.write_text(stage_text(start, count, lamps=lamps, grid=grid))
     overs = "".join(f'    over "Lamp{k}" {{\n        float inputs:intensity = {i!r}\n'
                     f"        color3f inputs:color = {tuple(map(float, c))}\n    }}\n"
                     for k, (i, c) in enumerate(truth.lights))
     truth_layer = folder / "truth.usda"
     truth_layer.write_text('#usda 1.0\nover "World" {\n' + overs +
-                           f'    over "Fog" {{\n        float usdfog:extinction = {truth.extinction!r}\n'
+                           f'    over "Fog" {{\n        float usdfog:{"density:scale" if grid else "extinction"} = {truth.extinction!r}\n'
                            f"        float usdfog:albedo = {truth.albedo!r}\n"
                            f"        float usdfog:ambient = {truth.ambient!r}\n"
                            + (f"        float usdfog:height:falloff = {truth.falloff!r}\n" if truth.falloff is not None
@@ -364,8 +411,12 @@ def build_case(folder: pathlib.Path, family: str, spec: dict, seed: int):
         truth = dataclasses.replace(truth, ambient=0.0)
     if spec.get("falloff"):                 # drawn last: the other families' draws stay as they were
         truth = dataclasses.replace(truth, falloff=float(np.exp(rng.uniform(*np.log(spec["falloff"])))))
+    if spec.get("grid"):                    # the grid's scale, drawn last likewise
+        truth = dataclasses.replace(truth, extinction=float(np.exp(rng.uniform(*np.log(spec["grid"])))))
     start = special_start(rng, spec, seed, truth, start)
-    stage, truth_layer = write_case(folder, start, truth, count, lamps)
+    folder.mkdir(parents=True, exist_ok=True)
+    grid = write_grid(folder / "fog.vdb") if spec.get("grid") else None
+    stage, truth_layer = write_case(folder, start, truth, count, lamps, grid)
     truth_scene = read_scene(stage, layers=[truth_layer])
     if spec.get("target") == "pathtrace":
         from usdfog import pathtrace

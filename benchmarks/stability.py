@@ -14,7 +14,8 @@ ShapingAPI, a distant moon); very thin and very thick fog; starts as users leave
 three decades, intensities 0.1x to 10x); patterns that leave parameters undetermined (glow lines
 against the sky only, where albedo scales every light alike; fog lines only, which cannot see the
 lamps' brightness); height fog (H over a decade) fitted from the fallbacks, on clean, noisy and
-JPEG targets; and targets from an independent path tracer with multiple scattering
+JPEG targets; density grids (an OpenVDB grid of a known analytic density, its scale over a decade)
+fitted from the fallbacks likewise; and targets from an independent path tracer with multiple scattering
 (usdfog.pathtrace on Mitsuba 3), where no parameter is "true".
 
 Whether a case is determined is decided at the truth, not by the fit: the Jacobian there, with the
@@ -26,7 +27,8 @@ the truth's check holds too, held or as one it trades against (a valley of albed
 brightness is named whichever of the two the fit holds). A truth-free case is solved when the fit
 lowers the held-out pixels' error (pixels 8 px or more from every sample) below the stage's as it
 started. A height-fog case also records the model the fit chose and sigma_t0's and H's errors
-beside the 1-sigma it reports. Every case records the fit's status, and the report counts the cases that say "converged"
+beside the 1-sigma it reports; a grid case the scale's error beside its 1-sigma, and whether a case
+that says "converged" is off by more than 3 of the sigmas it reports. Every case records the fit's status, and the report counts the cases that say "converged"
 with an error above 2%. Writes stability.md (success rate, median evaluations and seconds per method
 and family) and stability.json (every case) into --out-dir (NAME.md and NAME.json with --name).
 """
@@ -115,6 +117,8 @@ def run_seed(family: str, seed: int, methods: list[str]) -> list[dict]:
                               max_z=max_z(fitted, truth_scene, summary["uncertainty"]))
                 if truth_scene.medium.height:
                     record.update(height_record(fitted, truth_scene, summary))
+                if truth_scene.medium.grid is not None:
+                    record.update(grid_record(fitted, truth_scene, summary))
             records.append(record)
     return records
 
@@ -143,6 +147,15 @@ def height_record(fitted, truth, summary: dict) -> dict:
                 falloff_error=fitted.medium.height_falloff / truth.medium.height_falloff - 1, falloff_sigma=sigma(h),
                 extinction_error=fitted.medium.extinction / truth.medium.extinction - 1,
                 extinction_sigma=sigma(medium_names(truth.medium)[0]))
+
+
+def grid_record(fitted, truth, summary: dict) -> dict:
+    """A density-grid case's scale (usdfog:density:scale, the fitted sigma_t) and its error beside the
+    1-sigma the fit reports for it (relative; None where it reports none: the scale held)."""
+    from usdfog.fit.params import medium_names
+    u = summary["uncertainty"].get(medium_names(truth.medium)[0], {})
+    return dict(scale_truth=truth.medium.extinction, scale_fitted=fitted.medium.extinction,
+                scale_error=fitted.medium.extinction / truth.medium.extinction - 1, scale_sigma=u.get("relative"))
 
 
 def max_z(fitted, truth, uncertainty: dict) -> float:
@@ -344,6 +357,29 @@ def report(results, methods, families, elapsed, args) -> str:
                          f"| {pct(r['falloff_error'])} | {sig(r['falloff_sigma'])} | {pct(r['extinction_error'])} "
                          f"| {sig(r['extinction_sigma'])} | {100 * r['max_error']:.3f}% | {r['max_z']:.2f} "
                          f"| {r['status']} |")
+    grid = [r for r in results if "scale_truth" in r]
+    if grid:
+        pct = lambda v: "-" if v is None else f"{100 * v:+.4f}%"
+        sig = lambda v: "-" if v is None else f"{100 * v:.4f}%"
+        z = lambda r: r.get("max_z") if r.get("max_z") is not None and np.isfinite(r["max_z"]) else None
+        within = lambda r: (r["max_error"] or 0) <= TOLERANCE
+        wrong = [r for r in grid if r["status"] == "converged" and z(r) is not None and z(r) > 3]
+        lines += ["", "## Density grids: errors beside the reported 1-sigma", "",
+                  "Targets of a density grid (benchmarks/scenes.py `bank`, usdfog:density:scale drawn "
+                  "log-uniform over 0.4-4), fitted from the schema fallbacks (scale 1, albedo 1, ambient 0, white "
+                  "lamps). sigma: the relative 1-sigma the fit reports for the scale; max error / max z: over every "
+                  "fitted value (max z: |fitted - truth| / sigma, the largest over the parameters).", "",
+                  f"{sum(map(within, grid))}/{len(grid)} within {TOLERANCE:.0%} (every value); "
+                  f"{sum(1 for r in grid if z(r) is not None and z(r) <= 3)}/{len(grid)} within 3 sigma (every "
+                  f"fitted value); converged with an error above 3 sigma: {len(wrong)}"
+                  + (" (" + ", ".join(f"{r['family']} seed {r['seed']}" for r in wrong) + ")" if wrong else "") + ".", "",
+                  "| family | seed | method | scale truth | scale error | scale sigma | max error | max z "
+                  "| undetermined | status |", "|---|---:|---|---:|---:|---:|---:|---:|---|---|"]
+        for r in grid:
+            lines.append(f"| {r['family']} | {r['seed']} | {r['method']} | {r['scale_truth']:.3g} "
+                         f"| {pct(r['scale_error'])} | {sig(r['scale_sigma'])} | {100 * r['max_error']:.4f}% "
+                         f"| {'-' if z(r) is None else f'{z(r):.2f}'} "
+                         f"| {', '.join(n.replace('/World/', '') for n in r['undetermined']) or '-'} | {r['status']} |")
     failures = [r for r in results if not r["success"]]
     lines += ["", f"## Failures ({len(failures)})", "",
               "| family | seed | method | case | max error | fit held (trades against) | truth holds | status |",
