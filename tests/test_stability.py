@@ -161,3 +161,21 @@ def test_height_fog_is_found_from_the_schema_fallbacks(tmp_path, family, seed):
     record = stability.height_record(fitted, truth, summary)
     for value in ("falloff", "extinction"):
         assert abs(record[f"{value}_error"]) < 3 * record[f"{value}_sigma"], record
+
+
+def test_a_density_grid_s_scale_is_found_from_the_schema_fallbacks(tmp_path):
+    """The grid family's first seed (a clean float target; the noisy and JPEG families run in
+    benchmarks/stability.py), fitted from a stage that authors no usdfog: value (the grid at scale 1,
+    albedo 1, ambient 0, white lamps): every value, the scale included, within 2% of the truth, and
+    the scale within 3 of the sigmas the fit reports for it."""
+    stage, truth = _case(tmp_path, "grid", 0)
+    start = read_scene(stage).medium
+    assert start.kind == "grid" and (start.extinction, start.albedo, start.ambient) == (1.0, 1.0, 0.0)
+    assert truth.medium.kind == "grid" and truth.medium.extinction != 1.0
+    out = tmp_path / "fit.usda"
+    summary = _fit(stage=stage, steps=scenes.STEPS, out=out)
+    assert summary["status"] == "converged" and summary["undetermined"] == {}
+    fitted = read_scene(stage, layers=[out])
+    assert fitted.medium.kind == "grid" and stability.max_error(fitted, truth) < 0.02
+    record = stability.grid_record(fitted, truth, summary)
+    assert abs(record["scale_error"]) < 3 * record["scale_sigma"], record
