@@ -301,7 +301,8 @@ def with_moon(rng: np.random.Generator, values: Values, lamps: tuple[Lamp, ...],
 
 
 def write_case(folder: pathlib.Path, start: Values, truth: Values, count: int,
-               lamps: tuple[Lamp, ...] | None = None, grid: pathlib.Path | None = None) -> tuple[pathlib.Path, pathlib.Path]:
+               lamps: tuple[Lamp, ...] | None = None,
+               grid: pathlib.Path | None = None) -> tuple[pathlib.Path, pathlib.Path]:
     """The stage (start values; `lamps`, SphereLights by default; `grid`, stage_text's) and a truth
     layer of the hidden values: intensity and colour per lamp whatever its kind, and the three fog
     values (with a grid, its scale in place of the extinction)."""
@@ -311,9 +312,10 @@ def write_case(folder: pathlib.Path, start: Values, truth: Values, count: int,
     overs = "".join(f'    over "Lamp{k}" {{\n        float inputs:intensity = {i!r}\n'
                     f"        color3f inputs:color = {tuple(map(float, c))}\n    }}\n"
                     for k, (i, c) in enumerate(truth.lights))
+    sigma_t = "density:scale" if grid else "extinction"
     truth_layer = folder / "truth.usda"
     truth_layer.write_text('#usda 1.0\nover "World" {\n' + overs +
-                           f'    over "Fog" {{\n        float usdfog:{"density:scale" if grid else "extinction"} = {truth.extinction!r}\n'
+                           f'    over "Fog" {{\n        float usdfog:{sigma_t} = {truth.extinction!r}\n'
                            f"        float usdfog:albedo = {truth.albedo!r}\n"
                            f"        float usdfog:ambient = {truth.ambient!r}\n"
                            + (f"        float usdfog:height:falloff = {truth.falloff!r}\n" if truth.falloff is not None

@@ -28,9 +28,10 @@ brightness is named whichever of the two the fit holds). A truth-free case is so
 lowers the held-out pixels' error (pixels 8 px or more from every sample) below the stage's as it
 started. A height-fog case also records the model the fit chose and sigma_t0's and H's errors
 beside the 1-sigma it reports; a grid case the scale's error beside its 1-sigma, and whether a case
-that says "converged" is off by more than 3 of the sigmas it reports. Every case records the fit's status, and the report counts the cases that say "converged"
-with an error above 2%. Writes stability.md (success rate, median evaluations and seconds per method
-and family) and stability.json (every case) into --out-dir (NAME.md and NAME.json with --name).
+that says "converged" is off by more than 3 of the sigmas it reports. Every case records the fit's
+status, and the report counts the cases that say "converged" with an error above 2%. Writes
+stability.md (success rate, median evaluations and seconds per method and family) and stability.json
+(every case) into --out-dir (NAME.md and NAME.json with --name).
 """
 from __future__ import annotations
 
@@ -372,7 +373,8 @@ def report(results, methods, families, elapsed, args) -> str:
                   f"{sum(map(within, grid))}/{len(grid)} within {TOLERANCE:.0%} (every value); "
                   f"{sum(1 for r in grid if z(r) is not None and z(r) <= 3)}/{len(grid)} within 3 sigma (every "
                   f"fitted value); converged with an error above 3 sigma: {len(wrong)}"
-                  + (" (" + ", ".join(f"{r['family']} seed {r['seed']}" for r in wrong) + ")" if wrong else "") + ".", "",
+                  + (" (" + ", ".join(f"{r['family']} seed {r['seed']}" for r in wrong) + ")" if wrong else "")
+                  + ".", "",
                   "| family | seed | method | scale truth | scale error | scale sigma | max error | max z "
                   "| undetermined | status |", "|---|---:|---|---:|---:|---:|---:|---:|---|---|"]
         for r in grid:
