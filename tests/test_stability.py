@@ -165,7 +165,8 @@ def test_height_fog_is_found_from_the_schema_fallbacks(tmp_path, family, seed):
 
 def test_a_density_grid_s_scale_is_found_from_the_schema_fallbacks(tmp_path):
     """The grid family's first seed (a clean float target; the noisy and JPEG families run in
-    benchmarks/stability.py), fitted from a stage that authors no usdfog: value (the grid at scale 1,
+    benchmarks/stability.py; this one cost 5.5 s at load 6, under 9 s in the whole file at load 12-18,
+    26-35 s at load 22-24, most of it the grid target's render), fitted from a stage that authors no usdfog: value (the grid at scale 1,
     albedo 1, ambient 0, white lamps): every value, the scale included, within 2% of the truth, and
     the scale within 3 of the sigmas the fit reports for it."""
     stage, truth = _case(tmp_path, "grid", 0)
