@@ -253,6 +253,16 @@ def main(argv=None) -> int:
     parser.add_argument("--name", default="stability", help="the files' stem: NAME.md and NAME.json")
     args = parser.parse_args(argv)
     methods, families = args.methods.split(","), args.families.split(",")
+    if any(FAMILIES[f].get("grid") for f in families):
+        # The grid families write their grids with OpenVDB ($USDFOG_BLENDER_PYTHON): found missing
+        # here, not by every worker's case after the others' minutes.
+        from usdfog.vdb import GridError
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                scenes.write_grid(pathlib.Path(tmp) / "probe.vdb")
+            except GridError as exc:
+                print(f"stability.py: error: the grid families need OpenVDB: {exc}", file=sys.stderr)
+                return 2
     from usdfog.fit.solve import FitOptions
     default = FitOptions().method
     def runs(method, family, seed):
