@@ -128,7 +128,9 @@ vec3 inscatter(int i, vec3 o, vec3 d, float ta, float tb) {
 #endif
 #if IN_W
     float wa = asinh((ta - q.b) / q.h), wb = asinh((tb - q.b) / q.h);
+#if SCAN
     for (int e = 0; e < n; ++e) EDGE(e) = asinh(tan(EDGE(e)));
+#endif
 #else
     float wa = ua, wb = ub;
 #endif

@@ -36,6 +36,10 @@ const float FAR_AWAY = 3.0e38;
 #define LEAST_CELL 1
 #endif
 
+// Built with SCAN 0 (lights with nothing in their shadow maps in front of the fog) the program has
+// no edges: none of what follows is compiled, and the host binds no scratch buffers.
+#if SCAN
+
 uniform int scan;                  // equal cells across the ray's span in the fog
 uniform int halvings;              // bisection steps per shadow edge (EXACT 0)
 uniform int walk;                  // the most texels a cell's image crosses (render.py `walk_steps`)
@@ -392,3 +396,9 @@ int scan_edges(int i, vec3 o, vec3 d, Nodes q, float ua, float ub, out float v0)
 #endif
     return n;
 }
+#else
+#define EDGE(e) 0.0
+#ifdef SCAN_STATS
+vec4 scan_stats = vec4(0.0);
+#endif
+#endif

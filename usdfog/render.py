@@ -54,9 +54,14 @@ PREVIEW_STRIDE = 4          # a progressive render's first frame: a ray per 4 x 
 _LOOP_BUDGET = 60000        # loop iterations a frame dispatch may plan for, under LLVMPIPE_LOOP_LIMIT
 # scan.glsl's constants, passed to it as defines:
 _MAX_EDGES = 32             # shadow edges a ray keeps per light
-BLOCK_SHIFT = 3             # log2 of the texels per side of its shadow blocks (and cells per group)
-BLOCK2_SHIFT = 3            # log2 of the blocks per side of its coarse blocks (and groups per coarse group)
+# The exact scan's stretches: cells in groups of BLOCK, groups in coarse groups of BLOCK2. On the
+# street (256 cells, 3 lamps) a 64-cell coarse group was decided at once in 7% of cases, so nearly
+# every 8-cell group was looked at too: 4 x 4 did 179 stretch tests a pixel against 8 x 8's 234 (the
+# same 108 texels walked, the same frame to 1.2e-7), 0.8x the frame's time (issue 25).
+BLOCK_SHIFT = 2             # log2 of the cells per group
+BLOCK2_SHIFT = 2            # log2 of the groups per coarse group
 BLOCK, BLOCK2 = 1 << BLOCK_SHIFT, 1 << BLOCK2_SHIFT
+LEAST_SCAN = 64             # the fewest cells a scan takes: a dome's coarse scan, and map_scan's floor
 _AOV_RECORD_LIMIT = 129     # vec4 records per pixel of an AOV dispatch (1 + 2 lights each)
 ATLAS_TEXELS = 1 << 25      # the shadow atlas's most texels (128 MiB of float32, and as much depth)
 
@@ -194,7 +199,7 @@ def walk_steps(kind: int, scan: int, shadow_size: int) -> int:
 # A dome's direction stands for a cell of 4 pi / 64 sr: its shadow in the fog is blurred over that
 # cell in truth, so finding its hard edge finely buys nothing: the error against 256 directions is
 # the same at the frame's scan and at this one, which is 3-4x faster (benchmarks/area_lights.py).
-COARSE_SCAN = {"scan": BLOCK * BLOCK2, "halvings": 2}
+COARSE_SCAN = {"scan": LEAST_SCAN, "halvings": 2}
 CLOSED_FORM_LOOPS = 2 * (12 + 20) + 1   # airlight.glsl's loop iterations per light (two U(z), if not unrolled)
 LEVELS = 7                  # quadratures a tolerance is sought among: Quadrature(), doubled 6 times
 DISPLAY_CLIP = 8.0          # radiance above which choose_quadrature compares no more (3 stops over white)
@@ -720,12 +725,12 @@ class Renderer:
 
     def map_scan(self) -> int:
         """The visibility scan's cells: one per eight texels at a face's centre (2 / shadow_size
-        radians each) across the widest span, pi, as a power of two (at least BLOCK * BLOCK2). The
+        radians each) across the widest span, pi, as a power of two (at least LEAST_SCAN). The
         scan finds the maps' visibility exactly at any count (scan.glsl): the count only trades
         stretches decided at once against texels walked, and on the street 128 to 512 cells took
         the same time, 1024 (two texels a cell) 1.3x that."""
         need = math.pi / (16.0 / self._shadow_size)
-        return max(BLOCK * BLOCK2, 1 << math.ceil(math.log2(need)))
+        return max(LEAST_SCAN, 1 << math.ceil(math.log2(need)))
 
     def render_frame_pixels(self, pixels: np.ndarray, quadrature: Quadrature, lights=None, medium=True,
                             cull: float | None = None) -> np.ndarray:
@@ -890,7 +895,8 @@ class Renderer:
         self._lights_buffer.write(self._light_table(lights)[order or [0]].tobytes())
         self._bind()
         self._bounds.bind_to_storage_buffer(4)
-        self._ensure_edges(count)
+        if any(path.scan for path, _ in batches):     # only scan.glsl has them (SCAN 1)
+            self._ensure_edges(count)
         begin = 0
         for path, members in batches:
             program = self._frame_program(quadrature, aovs, path, _height(medium))
