@@ -151,10 +151,12 @@ def worker(spec: dict) -> dict:
         # PYTHONPATH says: read the baseline's own.
         gl.shader_dir = lambda: Path(spec["shaders"])
     scene = read_scene(spec["stage"])
+    if spec.get("many"):
+        scene = many_lamps(scene)
     w, h = spec["size"]
     ctx = gl.default_context()
     if spec.get("tolerance"):
-        return _default_render(scene, w, h, spec.get("save"))
+        return _default_render(scene, w, h, spec.get("save"), spec.get("scored"), spec.get("budget"))
     with Renderer(scene, w, h, RenderOptions(steps=spec["steps"], shadows=spec["shadows"]), ctx=ctx) as r:
         y0, y1 = spec.get("rows", (0, h))
         ys, xs = np.mgrid[y0:y1, 0:w]
@@ -172,19 +174,49 @@ def worker(spec: dict) -> dict:
     return {"seconds": seconds, "cpu": cpu, "scaled": (y1 - y0) != h}
 
 
-def _default_render(scene, w, h, save=None) -> dict:
+def _default_render(scene, w, h, save=None, scored=None, budget=None) -> dict:
     """`render`'s default frame (choose_quadrature, then render_frame with the lights below the
     tolerance left out), timed after a warm-up dispatch that compiles the programs; the image saved
-    to `save` (.npy). Both trees have this API, so the baseline's runs here in its subprocess."""
+    to `save` (.npy). Both trees have this API, so the baseline's runs here in its subprocess.
+    With `budget` (seconds) and `scored` (pixels, (N, 2)): where the probe pixels say the frame would
+    take longer, a band of rows through the middle is timed and scaled to the frame (`scaled`), and
+    the image saved has the scored pixels only (render_frame_pixels there: a pixel's value does not
+    depend on what else is rendered), zeros elsewhere."""
     from usdfog.render import DEFAULT_TOLERANCE, Quadrature, Renderer, RenderOptions
 
     with Renderer(scene, w, h, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as r:
         r.render_frame_pixels(r.probe_pixels(64), Quadrature())      # llvmpipe compiles here
         started, cpu = time.perf_counter(), sum(os.times()[:2])
         q, change = r.choose_quadrature(DEFAULT_TOLERANCE)
-        image = r.render_frame(q, change=change, cull=DEFAULT_TOLERANCE).beauty
-        out = {"seconds": time.perf_counter() - started, "cpu": sum(os.times()[:2]) - cpu,
-               "quadrature": r.last_frame.describe()}
+        estimate = 0.0
+        if budget is not None:
+            probe = r.probe_pixels()
+            t0, c0 = time.perf_counter(), sum(os.times()[:2])
+            r.render_frame_pixels(probe, q, cull=DEFAULT_TOLERANCE)
+            estimate = (time.perf_counter() - t0) * w * h / len(probe)
+            # the probe's render is not the frame's
+            started, cpu = started + (time.perf_counter() - t0), cpu + (sum(os.times()[:2]) - c0)
+        if budget is None or estimate <= budget:
+            image = r.render_frame(q, change=change, cull=DEFAULT_TOLERANCE).beauty
+            out = {"seconds": time.perf_counter() - started, "cpu": sum(os.times()[:2]) - cpu, "scaled": False,
+                   "quadrature": r.last_frame.describe()}
+        else:
+            choose, choose_cpu = time.perf_counter() - started, sum(os.times()[:2]) - cpu
+            band = max(1, int(h * budget / estimate))
+            y0 = h // 2 - band // 2
+            ys, xs = np.mgrid[y0:y0 + band, 0:w]
+            pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+            t0, c0 = time.perf_counter(), sum(os.times()[:2])
+            for k in range(0, len(pixels), 1 << 16):
+                r.render_frame_pixels(pixels[k:k + (1 << 16)], q, cull=DEFAULT_TOLERANCE)
+            out = {"seconds": choose + (time.perf_counter() - t0) * h / band,
+                   "cpu": choose_cpu + (sum(os.times()[:2]) - c0) * h / band, "scaled": True,
+                   "quadrature": f"{q.describe()} (a band of {band} rows timed)"}
+            scored = np.load(scored) if isinstance(scored, str) else np.asarray(scored, dtype=np.int32)
+            image = np.zeros((h, w, 3), np.float32)
+            for k in range(0, len(scored), 1 << 16):
+                part = scored[k:k + (1 << 16)]
+                image[part[:, 1], part[:, 0]] = r.render_frame_pixels(part, q, cull=DEFAULT_TOLERANCE)
     if save:
         np.save(save, image)
     return out
@@ -369,6 +401,20 @@ def closed_form_rows(folder: Path, counts, log, size=(600, 400)) -> list[dict]:
     return out
 
 
+def many_lamps(scene):
+    """The street's scene with MANY[0] lamps scattered in its fog box (copies of its own, 1/20 as
+    bright), shadowed by its geometry: the same for every run and either tree."""
+    rng = np.random.default_rng(5)
+    lo, hi = scene.medium.box_min, scene.medium.box_max
+    lamps = tuple(dataclasses.replace(scene.lights[i % len(scene.lights)],
+                                      path=f"/World/Lights/Lamp{i}",
+                                      position=np.array([rng.uniform(lo[0], hi[0]), rng.uniform(lo[1], hi[1]),
+                                                         rng.uniform(lo[2], hi[2])]),
+                                      intensity=scene.lights[i % len(scene.lights)].intensity / 20)
+                  for i in range(MANY[0]))
+    return dataclasses.replace(scene, lights=lamps)
+
+
 # -- part 2 ------------------------------------------------------------------------------------------
 
 def part2(folder: Path, tree: Path | None, log, big=True) -> dict:
@@ -418,15 +464,7 @@ def part2(folder: Path, tree: Path | None, log, big=True) -> dict:
             out["4k_tiles"] = r.last_frame.tiles
         log(f"4096x2160: {out['4k']:.1f} s")
     # 200 lamps along the street's fog, shadowed by its geometry
-    rng = np.random.default_rng(5)
-    lo, hi = scene.medium.box_min, scene.medium.box_max
-    lamps = tuple(dataclasses.replace(scene.lights[i % len(scene.lights)],
-                                      path=f"/World/Lights/Lamp{i}",
-                                      position=np.array([rng.uniform(lo[0], hi[0]), rng.uniform(lo[1], hi[1]),
-                                                         rng.uniform(lo[2], hi[2])]),
-                                      intensity=scene.lights[i % len(scene.lights)].intensity / 20)
-                  for i in range(MANY[0]))
-    many = dataclasses.replace(scene, lights=lamps[:MANY[0]])
+    many = many_lamps(scene)
     with Renderer(many, MANY[1], MANY[2], RenderOptions(tolerance=DEFAULT_TOLERANCE)) as r:
         started = time.perf_counter()
         image = r.render()
@@ -442,8 +480,15 @@ def part2(folder: Path, tree: Path | None, log, big=True) -> dict:
 
 ACCURACY_ROUNDS = 2      # today's and this tree's default render, in turn
 THIN_SIZE = (300, 200)   # the thin-occluder stages: every pixel against the march
-ANALYTIC_ROW_STRIDE = 4  # the analytic stages (600x400): every 4th row against the march, all columns
-STREET_ROW_STRIDE = 2    # the street (600x400): every 2nd row
+ANALYTIC_ROW_STRIDE = 4  # the analytic stages (600x400, 1 and 3 lights): every 4th row against the march, all columns
+STREET_ROW_STRIDE = 4    # the street (600x400): every 4th row
+# The pixels scored (every n-th row, m-th column) where the march would take minutes otherwise
+# (it costs about pixels x lights x FINE_STEPS): about 1e5 pixel-lights each at 600x400, 3e4 above.
+ANALYTIC_GRID = {(600, 1): (4, 1), (600, 3): (4, 1), (600, 10): (4, 6), (600, 100): (16, 16),
+                 (2048, 1): (8, 8), (2048, 3): (16, 16), (2048, 10): (24, 32), (2048, 100): (96, 96)}
+STREET_4K_GRID = (32, 32)
+MANY_GRID = (40, 40)
+FRAME_BUDGET = 30.0      # seconds: a frame the probe says would take longer is timed on a band of rows (~)
 
 
 def display(linear):
@@ -454,16 +499,19 @@ def display(linear):
     return 255.0 * np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
 
 
-def march_reference(scene, stage: Path, width, height, row_stride, cache: Path | None, log):
-    """A FINE_STEPS march on every `row_stride`-th row (all columns): (pixels, radiance, seconds).
-    With `cache`, kept there under a hash of the stage's text, the size, the rows, the step count and
-    the march's shaders (the reference depends on nothing else)."""
+def march_reference(scene, stage: Path, width, height, row_stride, cache: Path | None, log, col_stride=1,
+                    salt=""):
+    """A FINE_STEPS march on every `row_stride`-th row and `col_stride`-th column: (pixels, radiance,
+    seconds). With `cache`, kept there under a hash of the stage's text (and `salt`, for a scene
+    changed in code), the size, the pixels, the step count and the march's shaders (the reference
+    depends on nothing else)."""
     import hashlib
     from usdfog import shaders
 
-    ys, xs = np.mgrid[0:height:row_stride, 0:width]
+    ys, xs = np.mgrid[0:height:row_stride, 0:width:col_stride]
     pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
-    key = hashlib.sha1(stage.read_bytes() + f"{width}x{height}/{row_stride}/{FINE_STEPS}".encode()
+    grid = f"{row_stride}" if col_stride == 1 else f"{row_stride}x{col_stride}"
+    key = hashlib.sha1(stage.read_bytes() + salt.encode() + f"{width}x{height}/{grid}/{FINE_STEPS}".encode()
                        + b"".join((Path(shaders.__file__).parent / name).read_bytes()
                                   for name in ("march.glsl", "raycast.glsl", "medium.glsl", "common.glsl"))).hexdigest()
     path = cache / f"march-{key[:16]}.npy" if cache else None
@@ -472,7 +520,7 @@ def march_reference(scene, stage: Path, width, height, row_stride, cache: Path |
     started = time.perf_counter()
     reference = fine_march(scene, width, height, pixels)
     seconds = time.perf_counter() - started
-    log(f"reference {stage.name} {width}x{height}: {seconds:.0f} s")
+    log(f"reference {stage.name}{salt} {width}x{height} ({len(pixels)} pixels): {seconds:.0f} s")
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         np.save(path, reference)
@@ -488,7 +536,8 @@ def _errors(image, pixels, reference) -> dict:
                 worst=(int(pixels[worst, 0]), int(pixels[worst, 1])), scored=len(err))
 
 
-def part0(folder: Path, tree: Path | None, log, cache: Path | None, quick=False, street=True) -> list[dict]:
+def part0(folder: Path, tree: Path | None, log, cache: Path | None, quick=False, street=True, only=(),
+          references_only=False) -> list[dict]:
     """Every stage at the default tolerance, today's renderer (the baseline tree, in a subprocess)
     and this tree's in turn, ACCURACY_ROUNDS times (the best of each kept), and both frames against
     a FINE_STEPS march: the analytic stages (1 and 3 lights, shadows off and on), the street, and
@@ -499,27 +548,46 @@ def part0(folder: Path, tree: Path | None, log, cache: Path | None, quick=False,
     spec = importlib.util.spec_from_file_location("thin", Path(__file__).with_name("thin.py"))
     thin = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(thin)
-    stages = [(f"analytic, {c} light{'s' if c > 1 else ''}, shadows {'on' if on else 'off'}",
-               write_stage(folder, c, on), (600, 400), ANALYTIC_ROW_STRIDE) for c in LIGHT_COUNTS[:2] for on in (False, True)]
-    stages += [] if not street else [("street (examples/street_lamps)", ROOT / "examples/street_lamps/street_lamps.usda", (600, 400),
-                   STREET_ROW_STRIDE)]
-    stages += [(f"thin: {name}", thin.write(folder, name), THIN_SIZE, 1) for name in thin.STAGES]
+    street_stage = ROOT / "examples/street_lamps/street_lamps.usda"
+    # (label, stage, size, (row stride, column stride) of the pixels scored, rounds, many lamps)
+    analytic = [(f"analytic, {c} light{'s' if c > 1 else ''}, shadows {'on' if on else 'off'}",
+                 write_stage(folder, c, on), (w, h), ANALYTIC_GRID[(w, c)],
+                 ACCURACY_ROUNDS if w * h * c <= 240000 * 3 else 1, False)
+                for (w, h) in RESOLUTIONS for c in LIGHT_COUNTS for on in (False, True)]
+    # the thin-occluder stages and the street first, then the analytic ones, then the largest frames
+    stages = [(f"thin: {name}", thin.write(folder, name), THIN_SIZE, (1, 1), ACCURACY_ROUNDS, False) for name in thin.STAGES]
+    if street:
+        stages += [("street (examples/street_lamps)", street_stage, (600, 400), (STREET_ROW_STRIDE, 1), ACCURACY_ROUNDS, False)]
+    stages += analytic
+    if street:
+        stages += [("street (examples/street_lamps)", street_stage, (4096, 2160), STREET_4K_GRID, 1, False),
+                   (f"street, {MANY[0]} lamps", street_stage, MANY[1:], MANY_GRID, 1, True)]
     if quick:     # the street and the thin-occluder stages
-        stages = [s for s in stages if not s[0].startswith("analytic")]
+        stages = [s for s in stages if not s[0].startswith("analytic") and s[2] == (600, 400) or s[0].startswith("thin")]
+    if only:
+        stages = [s for s in stages if any(o in f"{s[0]} {s[2][0]}x{s[2][1]}" for o in only)]
     rows = []
-    for label, stage, (w, h), stride in stages:
+    for label, stage, (w, h), (row_stride, col_stride), rounds_wanted, many in stages:
         scene = read_scene(stage)
-        pixels, reference, ref_seconds = march_reference(scene, stage, w, h, stride, cache, log)
+        if many:
+            scene = many_lamps(scene)
+        pixels, reference, ref_seconds = march_reference(scene, stage, w, h, row_stride, cache, log, col_stride,
+                                                         f"/many{MANY[0]}" if many else "")
+        if references_only:
+            continue
         rounds = []
-        for k in range(ACCURACY_ROUNDS):
-            before = run_worker({"stage": str(stage), "size": [w, h], "tolerance": True,
-                                 "save": str(folder / "today.npy")}, tree)
-            after = _default_render(scene, w, h, str(folder / "after.npy"))
+        np.save(folder / "scored.npy", pixels)
+        for k in range(rounds_wanted):
+            before = run_worker({"stage": str(stage), "size": [w, h], "tolerance": True, "many": many,
+                                 "save": str(folder / "today.npy"), "budget": FRAME_BUDGET,
+                                 "scored": str(folder / "scored.npy")}, tree)
+            after = _default_render(scene, w, h, str(folder / "after.npy"), pixels, FRAME_BUDGET)
             rounds.append((before, after))
-            log(f"{label}: today {before['seconds']:.2f} s ({before['cpu']:.2f} CPU s), "
+            log(f"{label} {w}x{h}: today {before['seconds']:.2f} s ({before['cpu']:.2f} CPU s), "
                 f"this tree {after['seconds']:.2f} s ({after['cpu']:.2f} CPU s)")
         best = lambda side, key: min(r[side][key] for r in rounds)
-        row = dict(label=label, size=f"{w}x{h}", stride=stride, scored=len(pixels),
+        row = dict(label=label, size=f"{w}x{h}", stride=(row_stride, col_stride), scored=len(pixels), rounds=rounds_wanted,
+                   today_scaled=rounds[-1][0]["scaled"], after_scaled=rounds[-1][1]["scaled"],
                    today=best(0, "seconds"), today_cpu=best(0, "cpu"), after=best(1, "seconds"), after_cpu=best(1, "cpu"),
                    today_q=rounds[-1][0]["quadrature"], after_q=rounds[-1][1]["quadrature"],
                    today_err=_errors(np.load(folder / "today.npy"), pixels, reference),
@@ -529,25 +597,60 @@ def part0(folder: Path, tree: Path | None, log, cache: Path | None, quick=False,
     return rows
 
 
-def preview_timing(log) -> dict:
-    """The street as `render --preview` renders it, twice in one process (the first compiles the
-    programs): the renderer's set-up (G-buffer, shadow maps), then the coarse frame and the frame at
-    the tolerance, each timed from the start of the progressive render."""
-    from usdfog import camera as cam
-    from usdfog.render import DEFAULT_TOLERANCE, Renderer, RenderOptions
-    from usdfog.usd.read import read_scene
+def preview_timing(log, tree: Path | None = None, rounds: int = 2) -> dict:
+    """Time to the first image and to the frame at the tolerance on the street (600x400), for this
+    tree and `tree` (today's) in turn, `rounds` times, each from the launch of a fresh process:
+    - `usdfog render --preview` (to a PNG): when it says it wrote the coarse and the full frame (its
+      stderr read as it comes), and the progressive render's own times (from its start, after the
+      set-up);
+    - the draw page (`usdfog draw --no-browser`, benchmarks/draw_load.py's server): when its URL is
+      printed, and when /api/images/scene.png?quality=preview and ?quality=fine first answer 200
+      (polled every 0.05 s)."""
+    import importlib.util
+    import queue
+    import re
+    import threading
 
-    scene = read_scene(ROOT / "examples/street_lamps/street_lamps.usda")
-    w, h = cam.default_resolution(scene.camera)
-    out = []
-    for k in range(2):
-        started = time.perf_counter()
-        with Renderer(scene, w, h, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as r:
-            setup = time.perf_counter() - started
-            frames = {f.level: f.seconds for f in r.progressive(DEFAULT_TOLERANCE)}
-        out.append(dict(setup=setup, coarse=frames["coarse"], full=frames["full"]))
-        log(f"preview round {k + 1}: {out[-1]}")
-    return {"size": f"{w}x{h}", "rounds": out}
+    spec = importlib.util.spec_from_file_location("draw_load", Path(__file__).with_name("draw_load.py"))
+    draw_load = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(draw_load)
+    stage = ROOT / "examples/street_lamps/street_lamps.usda"
+    sides = [("this", None)] + ([("today", tree)] if tree is not None else [])
+    out = {"size": "600x400", "rounds": []}
+    for k in range(rounds):
+        for side, where in sides:
+            env = dict(os.environ)
+            if where is not None:
+                env["PYTHONPATH"] = str(where) + os.pathsep + env.get("PYTHONPATH", "")
+            with tempfile.TemporaryDirectory(prefix="usdfog-preview-") as tmp:
+                started = time.perf_counter()
+                proc = subprocess.Popen([sys.executable, "-m", "usdfog", "render", str(stage), "-o",
+                                         str(Path(tmp) / "street.png"), "--preview"], env=env, cwd=where or ROOT,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                seen = {}
+                for line in proc.stderr:
+                    m = re.search(r"wrote the (\w+) frame .* after ([0-9.]+) s", line)
+                    if m:
+                        seen[m.group(1)] = (time.perf_counter() - started, float(m.group(2)))
+                proc.wait()
+                launched = time.perf_counter()
+                draw = draw_load.Draw(Path(tmp), where)
+                url = draw.started - launched
+                first = {}
+                while len(first) < 2 and time.perf_counter() - started < 600:
+                    for quality in ("preview", "fine"):
+                        if quality not in first:
+                            status, _ = draw.request("GET", f"/api/images/scene.png?quality={quality}")
+                            if status == 200:
+                                first[quality] = time.perf_counter() - draw.started
+                    time.sleep(0.05)
+                draw.close()
+            row = dict(side=side, round=k + 1, cli_coarse=seen.get("coarse", (None, None)),
+                       cli_full=seen.get("full", (None, None)), draw_url=url, draw_preview=first.get("preview"),
+                       draw_fine=first.get("fine"))
+            out["rounds"].append(row)
+            log(f"preview {row}")
+    return out
 
 
 def accuracy_table(rows, preview, tree) -> list[str]:
@@ -558,31 +661,43 @@ def accuracy_table(rows, preview, tree) -> list[str]:
         "",
         f"- today: the baseline tree {tree}'s `render` default, in a subprocess; this tree: the same call "
         f"(`choose_quadrature`, then `render_frame` with the lights below the tolerance left out, a warm-up "
-        f"dispatch first); in turn, {ACCURACY_ROUNDS} rounds in one run, the best of each",
+        f"dispatch first); in turn, {ACCURACY_ROUNDS} rounds in one run (the best of each) where the frame "
+        f"is at most 600x400 x 3 lights, else one; ~: the probe pixels said the frame would take over "
+        f"{FRAME_BUDGET:.0f} s, so a band of rows through the middle was timed and scaled to the frame, and the "
+        f"pixels scored were rendered on their own (a pixel's value does not depend on the others)",
         f"- errors: per pixel the largest difference over R, G, B of the display values (sRGB, 8-bit steps, "
         f"the radiance clipped at DISPLAY_CLIP, as the tolerance is stated) from a {FINE_STEPS}-step march, "
-        f"on every pixel of the rows scored (every {ANALYTIC_ROW_STRIDE}th row of the analytic stages, every "
-        f"{STREET_ROW_STRIDE}nd of the street, all of the thin-occluder stages at {THIN_SIZE[0]}x{THIN_SIZE[1]}); "
+        f"on the pixels scored (grid: every n-th row and m-th column, n x m; the march costs about pixels x "
+        f"lights x {FINE_STEPS}, so the larger frames and light counts are scored on sparser grids); "
         f"over: pixels above the tolerance, {DEFAULT_TOLERANCE}/255",
         "",
-        "| stage | size | pixels scored | today s | today CPU s | this s | this CPU s | speed-up (wall) | speed-up (CPU) "
-        "| today max | today 99.9% | today over | this max | this 99.9% | this over | this worst pixel |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| stage | size | grid | pixels scored | rounds | today s | today CPU s | this s | this CPU s | speed-up (wall) "
+        "| speed-up (CPU) | today max | today 99.9% | today over | this max | this 99.9% | this over | this worst pixel |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         a, b = r["today_err"], r["after_err"]
-        lines.append(f"| {r['label']} | {r['size']} | {r['scored']} | {r['today']:.2f} | {r['today_cpu']:.2f} "
-                     f"| {r['after']:.2f} | {r['after_cpu']:.2f} | {r['today'] / r['after']:.2f}x "
+        ta, tb = "~" if r["today_scaled"] else "", "~" if r["after_scaled"] else ""
+        lines.append(f"| {r['label']} | {r['size']} | {r['stride'][0]} x {r['stride'][1]} | {r['scored']} | {r['rounds']} | {ta}{r['today']:.2f} | {ta}{r['today_cpu']:.2f} "
+                     f"| {tb}{r['after']:.2f} | {tb}{r['after_cpu']:.2f} | {r['today'] / r['after']:.2f}x "
                      f"| {r['today_cpu'] / r['after_cpu']:.2f}x | {a['max']:.4f} | {a['p999']:.4f} | {a['over']} "
                      f"| {b['max']:.4f} | {b['p999']:.4f} | {b['over']} | {b['worst']} |")
     lines += ["", "Quadratures: " + "; ".join(f"{r['label']}: today {r['today_q']}, this {r['after_q']}" for r in rows)]
     if preview:
-        rounds = "; ".join(f"round {k + 1}: set-up {p['setup']:.2f} s, coarse frame {p['coarse']:.2f} s, "
-                           f"frame at the tolerance {p['full']:.2f} s" for k, p in enumerate(preview["rounds"]))
-        lines += ["", f"### `render --preview` on the street ({preview['size']})", "",
-                  f"- the renderer's set-up (G-buffer, shadow maps), then `Renderer.progressive` (a coarse frame "
-                  f"of a ray per 4 x 4 pixels, then the frame at the default tolerance), times from its start, "
-                  f"twice in one process (the first compiles the programs): {rounds}"]
+        f = lambda v: "-" if v is None else f"{v:.2f}"
+        lines += ["", f"### Time to the first image and to the tolerance: `render --preview` and the draw page, "
+                      f"the street ({preview['size']})", "",
+                  "- each from the launch of a fresh process, this tree and today's in turn; `render --preview`: "
+                  "when it said it wrote the coarse frame (a ray per 4 x 4 pixels) and the frame at the tolerance "
+                  "(in brackets the progressive render's own times, from its start after the set-up); the draw page: "
+                  "its URL printed, then the first 200 of `scene.png?quality=preview` and `?quality=fine` (polled "
+                  "every 0.05 s, times from the URL)", "",
+                  "| tree | round | render --preview: coarse s | full s | draw: URL s | preview s (after URL) | fine s (after URL) |",
+                  "|---|---:|---:|---:|---:|---:|---:|"]
+        for p in preview["rounds"]:
+            c, u = p["cli_coarse"], p["cli_full"]
+            lines.append(f"| {p['side']} | {p['round']} | {f(c[0])} ({f(c[1])}) | {f(u[0])} ({f(u[1])}) "
+                         f"| {f(p['draw_url'])} | {f(p['draw_preview'])} | {f(p['draw_fine'])} |")
     return lines + [""]
 
 
@@ -686,6 +801,11 @@ def main(argv=None) -> int:
     parser.add_argument("--accuracy", action="store_true", help="only part 0: today's default against this "
                         "tree's (needs --baseline), both against a 4096-step march, and the preview's times")
     parser.add_argument("--references", type=Path, help="keep the 4096-step references in this folder")
+    parser.add_argument("--only", action="append", default=[], help="with --accuracy: only the rows whose label "
+                        "and size (\"street (examples/street_lamps) 600x400\") contain this (repeatable)")
+    parser.add_argument("--references-only", action="store_true", help="with --accuracy and --references: "
+                        "compute the missing 4096-step references into the folder, and stop")
+    parser.add_argument("--no-preview", action="store_true", help="with --accuracy: no preview timing")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
@@ -698,8 +818,11 @@ def main(argv=None) -> int:
     globals()["BIG_LIGHTS"] = args.big_lights
     if args.accuracy:
         with tempfile.TemporaryDirectory(prefix="usdfog-bench-") as tmp:
-            rows = part0(Path(tmp), args.baseline, log, args.references, quick=args.quick)
-        preview = preview_timing(log)
+            rows = part0(Path(tmp), args.baseline, log, args.references, quick=args.quick, only=args.only,
+                         references_only=args.references_only)
+        if args.references_only:
+            return 0
+        preview = None if args.no_preview else preview_timing(log, args.baseline)
         command = "python benchmarks/render_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
         info = gl.default_context().info
         text = "\n".join([f"<!-- {command} -->",
