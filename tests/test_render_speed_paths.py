@@ -173,3 +173,19 @@ def test_render_preview_writes_the_frame_at_the_tolerance(scene, tmp_path, capfd
     err = capfd.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("usdfog: error: ") and "--preview" in err[0]
     assert not (tmp_path / "x.exr").exists()
+
+
+def test_frames_without_a_scan_allocate_no_scan_buffers(scene):
+    """scan.glsl's scratch buffers (edges and undecided cells, 16 MB for a full tile) belong to
+    the lights whose visibility is scanned: a frame without shadows, the same frame's lights
+    unscanned, never makes them; a shadowed one does, at its dispatch's size."""
+    with Renderer(scene, W, H, RenderOptions(shadows=False)) as renderer:
+        assert not any(path.scan for path in renderer.light_paths())
+        assert renderer.render_frame(Quadrature(panels=4, scan=64)).beauty.max() > 0
+        assert renderer._scratch == [None, None]
+    with Renderer(scene, W, H) as renderer:
+        assert any(path.scan for path in renderer.light_paths())
+        renderer.render_frame(Quadrature(panels=4, scan=64))
+        edges, pending = renderer._scratch
+        assert edges.size == W * H * render_module._MAX_EDGES * 4
+        assert pending.size == W * H * render_module.BLOCK * render_module.BLOCK2 * 8
