@@ -176,7 +176,7 @@ def test_render_preview_writes_the_frame_at_the_tolerance(scene, tmp_path, capfd
 
 
 def test_frames_without_a_scan_allocate_no_scan_buffers(scene):
-    """scan.glsl's scratch buffers (edges and undecided cells, 16 MB for a full tile) belong to
+    """scan.glsl's scratch buffers (edges and undecided cells, 42 MB for a full tile) belong to
     the lights whose visibility is scanned: a frame without shadows, the same frame's lights
     unscanned, never makes them; a shadowed one does, at its dispatch's size."""
     with Renderer(scene, W, H, RenderOptions(shadows=False)) as renderer:

@@ -54,12 +54,13 @@ PREVIEW_STRIDE = 4          # a progressive render's first frame: a ray per 4 x 
 _LOOP_BUDGET = 60000        # loop iterations a frame dispatch may plan for, under LLVMPIPE_LOOP_LIMIT
 # scan.glsl's constants, passed to it as defines:
 _MAX_EDGES = 32             # shadow edges a ray keeps per light
-# The exact scan's stretches: cells in groups of BLOCK, groups in coarse groups of BLOCK2. On the
-# street (256 cells, 3 lamps) a 64-cell coarse group was decided at once in 7% of cases, so nearly
-# every 8-cell group was looked at too: 4 x 4 did 179 stretch tests a pixel against 8 x 8's 234 (the
-# same 108 texels walked, the same frame to 1.2e-7), 0.8x the frame's time (issue 25).
-BLOCK_SHIFT = 2             # log2 of the cells per group
-BLOCK2_SHIFT = 2            # log2 of the groups per coarse group
+# The exact scan's stretches: cells in groups of BLOCK, groups in coarse groups of BLOCK2. 4 x 4
+# did 24% fewer stretch tests on the street (a 64-cell coarse group was decided at once in 7% of
+# cases there), yet took as long (4.57 CPU s against 4.66, in turn in one run), and 1.15x as long
+# where the coarse groups decide everything (the analytic stages with a shadow map but no shadow in
+# the fog: four times the coarse tests): benchmarks/results/render_speed.md, issue 25.
+BLOCK_SHIFT = 3             # log2 of the cells per group
+BLOCK2_SHIFT = 3            # log2 of the groups per coarse group
 BLOCK, BLOCK2 = 1 << BLOCK_SHIFT, 1 << BLOCK2_SHIFT
 LEAST_SCAN = 64             # the fewest cells a scan takes: a dome's coarse scan, and map_scan's floor
 _AOV_RECORD_LIMIT = 129     # vec4 records per pixel of an AOV dispatch (1 + 2 lights each)
