@@ -398,6 +398,35 @@ def test_the_trials_reproduce_the_height_fog_march(stage_file):
             assert np.abs(table.radiance(medium, scene.lights) / march - 1).max() < 2e-3
 
 
+def test_the_selection_statistic_is_chi_square_with_one_degree_of_freedom():
+    """fit/height.py's likelihood ratio against known truth: a linear model and one with a column
+    more, both fitted by unweighted least squares (as the fit's objective is) to data of the smaller
+    one plus noise of a known covariance with correlated neighbours and unequal variances (a
+    filter's overlapping samples, a weighted mean's residuals). Over 4000 draws the statistic has
+    chi-square(1)'s mean 1, and 5% of the draws above its 95% point 3.84; the drop in units of the
+    residuals' mean noise variance (the rule before issue 24's round 3) is not that distribution."""
+    from usdfog.fit.height import chi2_drop
+    rng = np.random.default_rng(24)
+    n = 120
+    t = np.linspace(0.0, 1.0, n)
+    less = np.column_stack([np.ones(n), t])
+    more = np.column_stack([less, np.exp(-3.0 * t)])
+    scale = np.sqrt(np.linspace(0.5, 2.0, n)) * 1e-3
+    C = np.exp(-np.abs(t[:, None] - t[None, :]) / 0.05) * np.outer(scale, scale)
+    noise = rng.standard_normal((4000, n)) @ np.linalg.cholesky(C).T
+    y = less @ np.array([0.3, 0.2]) + noise
+    residual = lambda X, y: y - X @ np.linalg.lstsq(X, y, rcond=None)[0]
+    stats, units = [], []
+    for row in y:
+        r_less, r_more = residual(less, row), residual(more, row)
+        stats.append(chi2_drop(r_more, r_less, C))
+        units.append((r_less @ r_less - r_more @ r_more) / np.mean(np.diag(C)))
+    stats = np.array(stats)
+    assert stats.mean() == pytest.approx(1.0, abs=0.07)            # sigma of the mean: sqrt(2 / 4000) = 0.022
+    assert np.mean(stats > 3.841) == pytest.approx(0.05, abs=0.01)
+    assert np.mean(units) > 4.0                                      # the old unit: several times too small here
+
+
 def test_h_is_held_and_named_where_the_patterns_see_one_height(tmp_path, capsys):
     """A lamp at the camera's height, a wall it lights, and one fog line along the horizon row through
     the lamp's glow onto the wall: every sample's ray is level (the row's pixel centres are the

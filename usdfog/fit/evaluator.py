@@ -30,6 +30,7 @@ STEP_TOLERANCE = {           # step counts are chosen so that doubling them move
     "hdr": 0.1 / 255,        # and by a tenth of one for a float target, which can tell finer ones
 }
 MIN_STEPS, MAX_STEPS = 128, 1024
+KEPT_FALLOFFS = 2            # decompositions for other height falloffs kept (Evaluator.use_falloff)
 PROBE_PIXELS = 256           # the step choice looks at this many of the samples' pixels, evenly spread
 
 
@@ -71,6 +72,7 @@ class Evaluator:
         self.problem, self.options = problem, options
         self.reused = False          # serving a later frame with what an earlier one built (rebind)
         self._receivers = None       # (indirect model, its receivers at the problem's pixels)
+        self._kept: dict[float, Trials] = {}     # height falloff -> its decomposition (use_falloff)
         scene = problem.scene
         self.renderer = Renderer(scene, *problem.size)
         try:
@@ -94,14 +96,20 @@ class Evaluator:
 
     def use_falloff(self, falloff: float):
         """Serve the problem with the medium's height falloff H set to `falloff` (0: uniform): the
-        decomposition again, for that density (fit/height.py); the renderer and step count stay."""
+        decomposition again, for that density (fit/height.py); the renderer and step count stay. The
+        last KEPT_FALLOFFS decompositions are kept, so that going back (to the uniform fog, or to the
+        fitted H after its derivative's neighbours) costs no GPU pass."""
         medium = self.problem.scene.medium
         if medium.height_falloff == falloff:
             return
         if not self.decomposed:
             raise ValueError("a height falloff is fitted from the decomposition (trials table or exact)")
         problem = self.problem.with_medium(medium.with_height(falloff))
-        self.trials = self._decompose(problem.scene.medium)
+        self._kept[medium.height_falloff] = self.trials
+        while len(self._kept) > KEPT_FALLOFFS:
+            self._kept.pop(next(iter(self._kept)))
+        kept = self._kept.pop(falloff, None)
+        self.trials = kept if kept is not None else self._decompose(problem.scene.medium)
         self.problem = problem
 
     def rebind(self, problem: Problem) -> bool:

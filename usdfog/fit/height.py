@@ -9,14 +9,20 @@ the fog box's height along the up axis) and refined by bounded Brent. sigma_t0 i
 the stage's height origin h0 (which stays: with it free, sigma_t0 and h0 are one valley).
 
 Model selection ("model no more than the scene needs"): the uniform model is fitted first, as
-without height fog. Where it explains the samples (the fit converges) and the stage authors no
-falloff, nothing more is tried: a uniform scene's fit costs what it did. Otherwise the height model
-is fitted and kept only where it lowers the objective by more than SELECT_SIGMA^2 residual noise
-variances (one parameter more lowers it by about one at the noise) and its fit converges (explains
-the samples within the noise: more freedom that still does not is fitting what neither model
-reproduces, such as a path tracer's multiple scattering); else the uniform values stand.
-H is undetermined, held and named, where the profile does not rise by that much on either side of
-its least value within the range (the patterns do not see the density change with height).
+without height fog. Where the stage authors no falloff and the uniform fit explains the samples (it
+converges), a score test at that fit asks whether the samples pull towards a density that changes
+with height at all (`score`: one decomposition more, for the derivative along 1/H at 0; SCORE_CHI2);
+only where they do is the height model fitted. Otherwise (the uniform fit does not explain the samples, or the
+stage authors height fog) the height model is fitted and kept where it lowers the objective by more
+than the target's noise allows, by a likelihood-ratio test with one degree of freedom (`chi2_drop`:
+the drop over the noise variance along the direction the residuals moved, chi-square with one
+degree of freedom under uniform fog, SELECT_CHI2 of it), and its fit converges (explains the samples
+within the noise: more freedom that still does not is fitting what neither model reproduces, such as
+a path tracer's multiple scattering); else the uniform values stand.
+H is undetermined, held and named, where the profile does not rise by that test on either side of
+its least value within the range (the patterns do not see the density change with height). Where H
+is fitted, every sigma is the joint one with H's (the final fit's Jacobian carries d residuals /
+d log H, solve._Fit's `columns`): a sigma_t0 with H held is too small by what it trades against H.
 """
 
 from __future__ import annotations
@@ -28,13 +34,19 @@ import time
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from .problem import NOISE_FLOOR
-
 FALLOFF_RANGE = (0.02, 50.0)     # H searched, in units of the fog box's height along the up axis
-GRID = 7                         # the profile's first points, geometric over FALLOFF_RANGE
+GRID = 13                        # the profile's first points, geometric over FALLOFF_RANGE (a factor 1.9 apart)
 LOG_TOLERANCE = 2e-3             # Brent's tolerance in log H (0.2% in H)
-SELECT_SIGMA = 5.0               # the height model must lower the objective by this^2 noise variances
-CURVATURE_STEP = 0.02            # log H step of the profile's curvature at its least value (H's sigma)
+# The likelihood ratio (chi-square, one degree of freedom) the height model must reach to be kept, and
+# the score test to be tried: 5 sigma of a one-parameter test (false alarm 6e-7 per fit).
+SELECT_CHI2 = 25.0
+DERIVATIVE_STEP = 0.02           # log H step of d residuals / d log H at the fitted H (its joint sigma)
+NEWTON_STEPS = 3                 # joint Gauss-Newton refinements of H after the profile, at most
+NEWTON_TOLERANCE = 0.1           # ... until a step is below this many of H's sigma
+# The score test's: 3 sigma. A false alarm costs only the profile's time (the likelihood ratio then
+# decides), a miss a wrong answer reported converged (a JPEG's uniform fit 11 sigma off scored 20).
+SCORE_CHI2 = 9.0
+SCORE_FALLOFF = 100.0            # H (in fog box heights) of the score test's derivative along 1/H at 0
 
 
 def falloff_name(medium_path: str) -> str:
@@ -68,15 +80,61 @@ class HeightChoice:
         return out
 
 
-def noise_variance(problem, result) -> float:
-    """A residual's noise variance at a fit (its residual_noise, floored at the target's encoding)."""
-    floor = NOISE_FLOOR["hdr" if problem.target.hdr else "ldr"]
-    return max(float(result.residual_noise), floor ** 2)
+def residuals(evaluator, result) -> np.ndarray:
+    """The objective's residuals at a fit's values, from the evaluator's current decomposition."""
+    return evaluator.problem.residuals(evaluator.radiance(result.medium, result.lights))
+
+
+def noise_covariance(problem, evaluator, radiance: np.ndarray, r: np.ndarray, parameters: int) -> np.ndarray:
+    """The residuals' noise covariance (R, R) at a fit whose radiance and residuals these are, as the
+    fit's sigmas take it (solve._Fit._settle): the target's error model, a JPEG's planes scaled by
+    what their residuals show, and all by the Birge ratio where the residuals exceed it."""
+    from .solve import scaled_noise
+    parts = problem.noise_components(radiance, evaluator.step_error)
+    C = scaled_noise(parts, r) if len(parts) > 1 else sum(parts)
+    return C * max(problem.misfit(r, C, parameters)[0], 1.0)
+
+
+def chi2_drop(r_more: np.ndarray, r_less: np.ndarray, C: np.ndarray) -> float:
+    """The likelihood-ratio statistic of one parameter more: (O_less - O_more) / v, O = r.r, v the
+    noise variance along the direction d = r_less - r_more the residuals moved (d C d / d d). Linearised,
+    under the smaller model the larger one's freedom removes the noise's component along the unit
+    vector q = d / |d| (O_less - O_more = (q.e)^2), whose variance is q C q: chi-square with one degree
+    of freedom. The objective is a weighted mean (objective.py), so its residuals' variances are each
+    sample's over the number of samples; a per-sample floor (1/255 / sqrt(12)) as the unit was too
+    large by that number (issue 24: height kept out at 14 of those units, thousands of these).""" 
+    d = r_less - r_more
+    dd = float(d @ d)
+    if dd <= 0.0:
+        return 0.0
+    return (float(r_less @ r_less) - float(r_more @ r_more)) * dd / float(d @ C @ d)
+
+
+def score(problem, evaluator, uniform) -> float:
+    """The score (Lagrange multiplier) test for height fog at a uniform fit: the residuals' component
+    along the derivative by 1/H at 0 that the uniform model's own parameters cannot absorb, squared over
+    its noise variance (chi-square with one degree of freedom under uniform fog). The derivative is
+    the residuals' change to a falloff of SCORE_FALLOFF fog box heights (a density change of 1% across
+    the box: linear), the uniform model's from the trials' Jacobian."""
+    space = problem.space()
+    radiance, d_radiance = evaluator.trials.radiance_and_jacobian(uniform.medium, uniform.lights, space.fitted_lights)
+    r = problem.residuals(radiance)
+    J = problem.residual_jacobian(radiance, d_radiance)
+    evaluator.use_falloff(SCORE_FALLOFF * box_height(problem.scene.medium))
+    try:
+        j = residuals(evaluator, uniform) - r
+    finally:
+        evaluator.use_falloff(0.0)
+    q = j - J @ np.linalg.lstsq(J, j, rcond=None)[0]
+    C = noise_covariance(problem, evaluator, radiance, r, J.shape[1])
+    v = float(q @ C @ q)
+    return float(q @ r) ** 2 / v if v > 0 else 0.0
 
 
 def select(problem, evaluator, options, run, warm=None):
-    """The fit with the model chosen (module docstring): `run(problem, evaluator, options, warm)` is
-    one fit of solve.py at the evaluator's current falloff. Returns the FitResult, its `height` set."""
+    """The fit with the model chosen (module docstring): `run(problem, evaluator, options, warm,
+    columns=None)` is one fit of solve.py at the evaluator's current falloff. Returns the FitResult,
+    its `height` set."""
     started = time.perf_counter()
     medium = problem.scene.medium
     stage_falloff = medium.height_falloff
@@ -85,11 +143,12 @@ def select(problem, evaluator, options, run, warm=None):
         evaluator.problem = evaluator.problem.with_single_scattering()
     spent = [0]                 # evaluations of every fit here, against the one budget
 
-    def fit_once(fit_options, start):
+    def fit_once(fit_options, start, columns=None):
         left = options.max_evals - spent[0]
         if left < 1:
             raise _Spent()
-        result = run(evaluator.problem, evaluator, dataclasses.replace(fit_options, max_evals=left), start)
+        result = run(evaluator.problem, evaluator, dataclasses.replace(fit_options, max_evals=left), start,
+                     columns=columns)
         spent[0] += result.evaluations
         if result.status == "stopped" and fit_options is not options:    # the callback stopped the profile
             raise _Spent("stopped")
@@ -100,31 +159,41 @@ def select(problem, evaluator, options, run, warm=None):
                                                       seconds=time.perf_counter() - started)
     if uniform.status == "stopped":         # the callback stopped the fit: nothing more is tried
         return done(uniform, HeightChoice("uniform", "stopped by the callback; height fog not tried", 0.0))
-    if stage_falloff == 0 and uniform.converged:
-        return done(uniform, HeightChoice(
-            "uniform", "uniform fog explains the samples within the target's noise; height fog not tried", 0.0))
     if stage_falloff == 0 and uniform.scattering is not None and uniform.scattering.model == "multiple":
         return done(uniform, HeightChoice(
             "uniform", "the values are for multiple scattering, which is traced in uniform fog only; "
                        "height fog not tried", 0.0))
-    noise = noise_variance(problem, uniform)
+    if stage_falloff == 0 and uniform.converged:
+        # Within the threshold is not within the noise along every direction: a JPEG's threshold
+        # let uniform fog 17% off a height fog's sigma_t0 "converge" (issue 24). The score test asks.
+        t = score(evaluator.problem, evaluator, uniform)
+        if t <= SCORE_CHI2:
+            return done(uniform, HeightChoice(
+                "uniform", f"uniform fog explains the samples within the target's noise, and they do not pull "
+                           f"towards a density that changes with height (score test {t:.3g}, chi-square with one "
+                           f"degree of freedom, at most {SCORE_CHI2:g}); height fog not tried", 0.0))
     quick = dataclasses.replace(options, determinacy=False)
-    profile: dict[float, tuple[float, object]] = {}
+    r_uniform = residuals(evaluator, uniform)
+    profile: dict[float, tuple[float, object, np.ndarray, np.ndarray]] = {}   # H -> (objective, fit, r, radiance)
     best_values = [uniform.parameters]
 
     def at(log_h: float) -> float:
         falloff = float(math.exp(log_h))
         if falloff not in profile:
             evaluator.use_falloff(falloff)
-            result = fit_once(quick, best_values[0])
-            profile[falloff] = (result.objective, result)
-            if result.objective <= min(f for f, _ in profile.values()):
+            # From the nearest H's values (the uniform fit's at first): a Brent step in one valley
+            # from the values of the other valley's least stops there (continuation in H).
+            near = min(profile, key=lambda h: abs(math.log(h) - log_h), default=None)
+            result = fit_once(quick, best_values[0] if near is None else profile[near][1].parameters)
+            radiance = evaluator.radiance(result.medium, result.lights)
+            profile[falloff] = (result.objective, result, evaluator.problem.residuals(radiance), radiance)
+            if result.objective <= min(f for f, *_ in profile.values()):
                 best_values[0] = result.parameters
         return profile[falloff][0]
 
     try:
-        return done(*_profile(problem, evaluator, options, uniform, stage_falloff, noise, at, fit_once, best_values,
-                              profile))
+        return done(*_profile(problem, evaluator, options, uniform, r_uniform, stage_falloff, at, fit_once,
+                              best_values, profile))
     except _Spent as spent_out:
         # The uniform fit stands as it ended (its values; its status, or "stopped" where the callback
         # stopped the profile): the budget is the fit's whole.
@@ -136,7 +205,7 @@ def select(problem, evaluator, options, run, warm=None):
         return done(result, HeightChoice(
             "uniform", f"the evaluation budget ({options.max_evals}) ran out, or the callback stopped the fit, "
                        "while height fog was fitted; the uniform fit's values", 0.0,
-            tuple(sorted((h, f) for h, (f, _) in profile.items()))))
+            tuple(sorted((h, f) for h, (f, *_) in profile.items()))))
 
 
 def _uniform(uniform, stage_falloff: float, name: str, held: dict | None = None):
@@ -152,7 +221,7 @@ class _Spent(Exception):
     """The evaluation budget is spent (between the fits of a profile)."""
 
 
-def _profile(problem, evaluator, options, uniform, stage_falloff, noise, at, fit_once, best_values, profile):
+def _profile(problem, evaluator, options, uniform, r_uniform, stage_falloff, at, fit_once, best_values, profile):
     """The height model from the profile `at` (select): (FitResult, HeightChoice)."""
     medium = problem.scene.medium
 
@@ -160,22 +229,36 @@ def _profile(problem, evaluator, options, uniform, stage_falloff, noise, at, fit
     lo, hi = (math.log(scale * r) for r in FALLOFF_RANGE)
     grid = np.linspace(lo, hi, GRID)
     values = [at(g) for g in grid]
-    k = int(np.argmin(values))
-    a, b = grid[max(k - 1, 0)], grid[min(k + 1, GRID - 1)]
-    refined = minimize_scalar(at, bounds=(a, b), method="bounded", options={"xatol": LOG_TOLERANCE})
-    log_best = float(refined.x) if refined.fun <= values[k] else float(grid[k])
-    f_best = at(log_best)
+    # Brent from every local least of the grid, not the least alone: the profile can have two
+    # valleys, the height fog's and uniform fog's at the top of the range, and a grid point on each
+    # side of the first can both lie above the second (issue 24: H 1.03 and 3.8 around the truth's
+    # 2.16 at 0.0024 and 0.0013, H 700 at 0.00065; the truth's values reach 5.4e-5).
+    least = [k for k in range(GRID) if values[k] <= min(values[max(k - 1, 0)], values[min(k + 1, GRID - 1)])]
+    log_best, f_least = float(grid[int(np.argmin(values))]), min(values)
+    for k in least:
+        refined = minimize_scalar(at, bounds=(grid[max(k - 1, 0)], grid[min(k + 1, GRID - 1)]), method="bounded",
+                                  options={"xatol": LOG_TOLERANCE})
+        if refined.fun < f_least:
+            log_best, f_least = float(refined.x), float(refined.fun)
+    at(log_best)
     falloff = float(math.exp(log_best))
+    f_best, best, r_best, radiance = profile[falloff]
     f_uniform = uniform.objective
-    edges = (at(lo), at(hi))
-    seen = max(edges[0], edges[1], f_uniform) - f_best > SELECT_SIGMA ** 2 * noise
-    better = f_uniform - f_best > SELECT_SIGMA ** 2 * noise
-    trace = tuple(sorted((h, f) for h, (f, _) in profile.items()))
+    # The noise as the fit's sigmas take it, at the height model's best (its residuals are noise
+    # under either model: the larger model's, as an F test's denominator).
+    C = noise_covariance(evaluator.problem, evaluator, radiance, r_best, len(best.parameters))
+    for edge in (lo, hi):
+        at(edge)
+    drop = chi2_drop(r_best, r_uniform, C)
+    rise = max(chi2_drop(r_best, profile[float(math.exp(edge))][2], C) for edge in (lo, hi))
+    seen = max(rise, drop) > SELECT_CHI2
+    better = drop > SELECT_CHI2
+    trace = tuple(sorted((h, f) for h, (f, *_) in profile.items()))
     name = falloff_name(medium.path)
+    test = f"likelihood ratio {drop:.3g}, chi-square with one degree of freedom, {SELECT_CHI2:g} needed"
     if not better and (seen or stage_falloff == 0):
         reason = (f"height fog's least objective {f_best:.3g} (H {falloff:.3g}) is not below uniform fog's "
-                  f"{f_uniform:.3g} by more than the target's noise allows ({SELECT_SIGMA:g}^2 x {noise:.3g}): "
-                  "uniform fog kept")
+                  f"{f_uniform:.3g} by more than the target's noise allows ({test}): uniform fog kept")
         evaluator.use_falloff(0.0)
         return (_uniform(uniform, stage_falloff, name, {name: _held(0.0, "stage")} if not seen else {}),
                 HeightChoice("uniform", reason, 0.0, trace, f_uniform, f_best))
@@ -183,7 +266,17 @@ def _profile(problem, evaluator, options, uniform, stage_falloff, noise, at, fit
     if not seen:
         falloff = stage_falloff
     evaluator.use_falloff(falloff)
-    final = fit_once(options, best_values[0])
+    final = fit_once(options, best_values[0], columns=_falloff_column(evaluator, falloff, name) if seen else None)
+    for _ in range(NEWTON_STEPS if seen else 0):
+        # Brent's H is the profile's least within LOG_TOLERANCE, which can be more than H's sigma
+        # (0.2% against 0.17%: 3.5 sigma off, issue 24): Gauss-Newton steps of all the values
+        # together, H's with them, to the joint least squares.
+        step = _newton_step(evaluator, final, falloff)
+        if abs(step) <= NEWTON_TOLERANCE * final.uncertainty.get(name, _uncertainty(0.0, 1.0)).relative:
+            break
+        falloff *= math.exp(step)
+        evaluator.use_falloff(falloff)
+        final = fit_once(options, final.parameters, columns=_falloff_column(evaluator, falloff, name))
     if seen and not final.converged:
         # More freedom that lowers the objective but still does not explain the samples is fitting
         # what neither model reproduces (multiple scattering a path tracer rendered, say): uniform.
@@ -193,31 +286,43 @@ def _profile(problem, evaluator, options, uniform, stage_falloff, noise, at, fit
         return _uniform(uniform, stage_falloff, name), HeightChoice("uniform", reason, 0.0, trace, f_uniform,
                                                                      final.objective)
     extra = {"parameters": {**final.parameters, name: falloff}, "x": dict(final.x),
-             "written": dict(final.written), "held": dict(final.held), "uncertainty": dict(final.uncertainty)}
+             "written": dict(final.written), "held": dict(final.held)}
     if seen:
         extra["x"][name] = extra["written"][name] = falloff
-        sigma = _log_sigma(at, log_best, noise)
-        if sigma is not None:
-            extra["uncertainty"][name] = _uncertainty(sigma * falloff, sigma)
         reason = (f"height fog (H {falloff:.4g}) lowers the objective from {f_uniform:.3g} (uniform) to "
-                  f"{final.objective:.3g}, by more than the target's noise allows ({SELECT_SIGMA:g}^2 x {noise:.3g})")
+                  f"{final.objective:.3g}, by more than the target's noise allows ({test})")
     else:
         extra["held"][name] = _held(falloff, "stage")
         reason = (f"height fog of the stage's H {falloff:.4g}: the patterns do not see the density change with "
-                  f"height (the objective moves by at most {max(edges) - f_best:.3g} over H from "
-                  f"{math.exp(lo):.3g} to {math.exp(hi):.3g})")
+                  f"height (over H from {math.exp(lo):.3g} to {math.exp(hi):.3g} the objective rises from its "
+                  f"least by at most a likelihood ratio of {max(rise, drop):.3g}, {SELECT_CHI2:g} needed)")
     return (dataclasses.replace(final, **extra),
             HeightChoice("height", reason, falloff, trace, f_uniform, final.objective))
 
 
-def _log_sigma(at, log_h: float, noise: float) -> float | None:
-    """1-sigma of log H from the profile's curvature: the objective r.r rises by one noise variance
-    there (white noise: chi-square by one)."""
-    h = CURVATURE_STEP
-    curvature = (at(log_h + h) - 2.0 * at(log_h) + at(log_h - h)) / (h * h)
-    if curvature <= 0:
-        return None
-    return math.sqrt(2.0 * noise / curvature)
+def _newton_step(evaluator, result, falloff: float) -> float:
+    """The Gauss-Newton step in log H from a fit at `falloff`: the least-squares step of every value
+    (the trials' Jacobian in their quantities) and log H (central differences) together."""
+    problem = evaluator.problem
+    space = problem.space()
+    radiance, d_radiance = evaluator.trials.radiance_and_jacobian(result.medium, result.lights, space.fitted_lights)
+    r = problem.residuals(radiance)
+    J = problem.residual_jacobian(radiance, d_radiance)
+    column = _falloff_column(evaluator, falloff, "")(result.medium, result.lights)[""][0]
+    return float(np.linalg.lstsq(np.column_stack([J, column]), -r, rcond=None)[0][-1])
+
+
+def _falloff_column(evaluator, falloff: float, name: str):
+    """solve._Fit's `columns` for H at `falloff`: d residuals / d log H by central differences over
+    DERIVATIVE_STEP, each side its own decomposition (the evaluator goes back to `falloff`'s, kept)."""
+    def columns(medium, lights):
+        sides = []
+        for step in (DERIVATIVE_STEP, -DERIVATIVE_STEP):
+            evaluator.use_falloff(falloff * math.exp(step))
+            sides.append(evaluator.problem.residuals(evaluator.radiance(medium, lights)))
+        evaluator.use_falloff(falloff)
+        return {name: ((sides[0] - sides[1]) / (2.0 * DERIVATIVE_STEP), falloff)}
+    return columns
 
 
 def _held(value: float, kept: str):

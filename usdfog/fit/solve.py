@@ -297,7 +297,7 @@ def fit(problem: Problem, evaluator: Evaluator, options: FitOptions = FitOptions
     # The fit's matrices are small (samples x 3 + 3L): BLAS threads only cost there, up to 200x
     # for an SVD when the cores are busy (measured on the 2-core machine).
     with threadpool_limits(limits=1, user_api="blas"):
-        run = lambda p, e, o, w: _Fit(p, e, o, callback, w, prior).run()
+        run = lambda p, e, o, w, columns=None: _Fit(p, e, o, callback, w, prior, columns).run()
         medium = problem.scene.medium
         if medium is None or not evaluator.decomposed:
             return run(problem, evaluator, options, warm)
@@ -308,8 +308,12 @@ def fit(problem: Problem, evaluator: Evaluator, options: FitOptions = FitOptions
 
 
 class _Fit:
-    def __init__(self, problem, evaluator, options: FitOptions, callback, warm=None, prior=None):
+    def __init__(self, problem, evaluator, options: FitOptions, callback, warm=None, prior=None, columns=None):
         self.problem, self.evaluator, self.options, self.warm = problem, evaluator, options, warm
+        # `columns(medium, lights) -> {name: (d residuals / d log value, value)}`: parameters fitted
+        # outside this fit (a height fog's H, by its profile: fit/height.py) whose uncertainty is the
+        # joint one with the rest, so that each sigma carries theirs.
+        self.columns = columns
         self.method = METHODS[options.method]
         self.trials = TrialCounter(problem, evaluator, options.max_evals, callback, prior)
         self.threshold = problem.threshold(evaluator.step_error)
@@ -448,15 +452,19 @@ class _Fit:
     def _start_and_polish(self, stage: ParameterSpace) -> tuple[ParameterSpace, Outcome]:
         if self.options.start == "stage":
             return self._polish(stage)
+        result = None
         if self.warm is not None:
             warm = self._polish(self._scaled(self.warm).with_values(self.warm))
             if self._fits(warm):
                 return warm
+            # It competes with the scan's: a height fog profile's fit at H 700 from the uniform fit's
+            # values (a JPEG's local minimum, 0.00063) lost to the scan's worse one (0.000649), and
+            # every H looked worse than uniform fog (issue 24).
+            result = warm
         candidates = scan(self.problem, self.evaluator.trials, stage)
         self.candidates = len(candidates)
         space = self._scaled(candidates[0].values)
         starts = sorted((space.with_values(c.values) for c in candidates), key=self.trials.objective)
-        result = None
         for start in starts:
             polished = self._polish(start)
             if result is None or polished[1].fun < result[1].fun:
@@ -512,19 +520,25 @@ class _Fit:
         radiance = self.trials.radiance(free, free.initial(), budget=False)
         parts = self.problem.noise_components(radiance, self.evaluator.step_error)
         noise = sum(parts)
-        J_d = J[:, [free.names.index(p.name) for p in varying]]
+        # The parameters fitted outside (self.columns) join the Jacobian: a sigma with one of them
+        # fixed is the conditional one, too small by what it trades against them (a height fog's
+        # sigma_t0 against H: 6.6 of its sigma off, issue 24).
+        extra = self.columns(*free.scene_values(free.values())) if self.columns is not None else {}
+        J_d = np.column_stack([J[:, [free.names.index(p.name) for p in varying]]]
+                              + [np.asarray(c, np.float64)[:, None] for c, _ in extra.values()])
+        n_d, dof_used = len(varying), len(varying) + len(extra)
         r = self.problem.residuals(radiance)
         # Residuals with more in them than the error model explains (a look the model misses, an
         # error the model leaves out): the status says so, and the sigmas grow to cover it: a JPEG's
         # planes each by the excess its own part shows (scaled_noise), then all by what is left
         # (the square root of chi-square per degree of freedom, the Birge ratio).
-        self.misfit = self.problem.misfit(r, noise, len(varying))
+        self.misfit = self.problem.misfit(r, noise, dof_used)
         if len(parts) > 1:
             noise = scaled_noise(parts, r)
-        excess = float(np.sqrt(max(self.problem.misfit(r, noise, len(varying))[0], 1.0)))
+        excess = float(np.sqrt(max(self.problem.misfit(r, noise, dof_used)[0], 1.0)))
         sigma = excess * noise_uncertainty(J_d, noise)
         physical = [float(s * p.derivative(z[p.name])) for p, s in zip(varying, sigma)]
-        self.conditional = _conditional(free, z, varying, [p for p in free.varying if p.name in hold], J, sigma)
+        self.conditional = _conditional(free, z, varying, [p for p in free.varying if p.name in hold], J, sigma[:n_d])
         # What the residuals say, for a fit that does not reproduce the target (local-minimum, run):
         # the larger of the noise's sigma scaled by the objective's excess over what the noise
         # explains (a Birge ratio that needs no error model: any target's, HDR ones included), and
@@ -538,8 +552,11 @@ class _Fit:
         self.misfit_bound = {p.name: Uncertainty(s, p.relative(s), "misfit") for p, s in
                              zip(varying, (float(b * p.derivative(z[p.name])) for p, b in zip(varying, robust)))}
         basis = "noise-scaled" if excess > 1.0 else "noise"
-        return (space, outcome, {p.name: Uncertainty(s, p.relative(s), basis) for p, s in zip(varying, physical)},
-                float(np.mean(np.diag(noise))) if noise.size else 0.0)
+        uncertainty = {p.name: Uncertainty(s, p.relative(s), basis) for p, s in zip(varying, physical)}
+        for (name, (_, value)), s, b in zip(extra.items(), sigma[n_d:], robust[n_d:]):   # log units: relative
+            uncertainty[name] = Uncertainty(float(s * value), float(s), basis)
+            self.misfit_bound[name] = Uncertainty(float(b * value), float(b), "misfit")
+        return space, outcome, uncertainty, float(np.mean(np.diag(noise))) if noise.size else 0.0
 
 
 def _clustered(J: np.ndarray, r: np.ndarray, clusters: np.ndarray) -> np.ndarray:
