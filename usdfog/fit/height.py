@@ -5,7 +5,9 @@ but the decomposition is for one density field: H changes the nodes' weights and
 (shaders/medium.glsl). So H is fitted as a profile: for each H the evaluator decomposes once more
 (Evaluator.use_falloff, one GPU pass at the samples' pixels) and the fit of solve.py fits the rest;
 the profile's least objective over log H is found on a geometric grid over FALLOFF_RANGE (in units of
-the fog box's height along the up axis) and refined by bounded Brent. sigma_t0 is the extinction at
+the fog box's height along the up axis), each H's fit from the nearest H's values, refined by bounded
+Brent from every local least of the grid, then by Gauss-Newton steps of H with the rest (the
+derivative by log H from two decompositions more; NEWTON_STEPS). sigma_t0 is the extinction at
 the stage's height origin h0 (which stays: with it free, sigma_t0 and h0 are one valley).
 
 Model selection ("model no more than the scene needs"): the uniform model is fitted first, as
@@ -172,7 +174,9 @@ def select(problem, evaluator, options, run, warm=None):
                 "uniform", f"uniform fog explains the samples within the target's noise, and they do not pull "
                            f"towards a density that changes with height (score test {t:.3g}, chi-square with one "
                            f"degree of freedom, at most {SCORE_CHI2:g}); height fog not tried", 0.0))
-    quick = dataclasses.replace(options, determinacy=False)
+    # The profile's fits: no determinacy rounds, and from the nearest H's values alone (a scan per H,
+    # where most H do not explain the samples, spent the 6000 evaluations on a noisy target).
+    quick = dataclasses.replace(options, determinacy=False, scan=False)
     r_uniform = residuals(evaluator, uniform)
     profile: dict[float, tuple[float, object, np.ndarray, np.ndarray]] = {}   # H -> (objective, fit, r, radiance)
     best_values = [uniform.parameters]
@@ -228,11 +232,14 @@ def _profile(problem, evaluator, options, uniform, r_uniform, stage_falloff, at,
     scale = box_height(medium)
     lo, hi = (math.log(scale * r) for r in FALLOFF_RANGE)
     grid = np.linspace(lo, hi, GRID)
-    values = [at(g) for g in grid]
+    # From the top of the range down: there the density is all but uniform, and the uniform fit's
+    # values are the first start; each lower H starts from the one above.
+    values = [at(g) for g in grid[::-1]][::-1]
     # Brent from every local least of the grid, not the least alone: the profile can have two
     # valleys, the height fog's and uniform fog's at the top of the range, and a grid point on each
-    # side of the first can both lie above the second (issue 24: H 1.03 and 3.8 around the truth's
-    # 2.16 at 0.0024 and 0.0013, H 700 at 0.00065; the truth's values reach 5.4e-5).
+    # side of the first can both lie above the second (issue 24, a JPEG target on the 7-point grid
+    # before: H 1.03 and 3.8 around the truth's 2.16 at 0.0024 and 0.0013, H 700 at 0.00065, where
+    # the truth's values reach 5.4e-5; the grid's points are now a factor 1.9 apart, not 3.7).
     least = [k for k in range(GRID) if values[k] <= min(values[max(k - 1, 0)], values[min(k + 1, GRID - 1)])]
     log_best, f_least = float(grid[int(np.argmin(values))]), min(values)
     for k in least:

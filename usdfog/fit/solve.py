@@ -70,6 +70,7 @@ class FitOptions:
     | xatol       | 1e-4          | step size at convergence (internal units, ~relative) |
     | fatol       | 1e-3 / 255^2  | objective changes that do not matter (Nelder-Mead): a thousandth of an 8-bit step squared |
     | jpeg_model  | blocks        | a JPEG target's error model (problem.JPEG_MODELS); "filter" is usdfog's before issue 19, for benchmarks/references.py |
+    | scan        | True          | a warm start that does not converge goes on to the scan's starts; False: the warm polish is the fit (height.py's profile, which steps in H from the nearest H's values) |
     """
 
     method: str = "least-squares"
@@ -80,6 +81,7 @@ class FitOptions:
     xatol: float = 1e-4
     fatol: float = 1e-3 * NOISE ** 2
     jpeg_model: str = JPEG_MODELS[0]
+    scan: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -455,7 +457,7 @@ class _Fit:
         result = None
         if self.warm is not None:
             warm = self._polish(self._scaled(self.warm).with_values(self.warm))
-            if self._fits(warm):
+            if self._fits(warm) or not self.options.scan:
                 return warm
             # It competes with the scan's: a height fog profile's fit at H 700 from the uniform fit's
             # values (a JPEG's local minimum, 0.00063) lost to the scan's worse one (0.000649), and
