@@ -336,7 +336,7 @@ def report(results, methods, families, elapsed, args) -> str:
         lines += ["", "## Height fog: errors beside the reported 1-sigma", "",
                   "Targets of height fog (H drawn over a decade), fitted from the schema fallbacks (uniform fog of "
                   "extinction 0). model: what the fit chose (`model.fog`); sigma: the relative 1-sigma it reports "
-                  "(H's from the profile's curvature); max error / z: over every fitted value, H included.", "",
+                  "(the joint one, H's with the rest); max error / z: over every fitted value, H included.", "",
                   "| family | seed | method | H truth | model | H error | H sigma | sigma_t0 error | sigma_t0 sigma "
                   "| max error | max z | status |", "|---|---:|---|---:|---|---:|---:|---:|---:|---:|---:|---|"]
         for r in height:
@@ -344,6 +344,22 @@ def report(results, methods, families, elapsed, args) -> str:
                          f"| {pct(r['falloff_error'])} | {sig(r['falloff_sigma'])} | {pct(r['extinction_error'])} "
                          f"| {sig(r['extinction_sigma'])} | {100 * r['max_error']:.3f}% | {r['max_z']:.2f} "
                          f"| {r['status']} |")
+        lines += ["", "Per family: the RMS of error / sigma (1 where the sigmas are right) for sigma_t0 and H over the "
+                  "cases that report both, and the cases that say \"converged\" with a value more than 3 of its "
+                  "sigmas off (max z > 3) or more than 2% off.", "",
+                  "| family | cases | height kept | within 2% | converged, max z > 3 | converged, error > 2% "
+                  "| RMS z sigma_t0 | RMS z H | RMS max z |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for family in dict.fromkeys(r["family"] for r in height):
+            rs = [r for r in height if r["family"] == family]
+            both = [r for r in rs if r["extinction_sigma"] and r["falloff_sigma"]]
+            rms = lambda zs: f"{float(np.sqrt(np.mean(np.square(zs)))):.2f}" if len(zs) else "-"
+            lines.append(f"| {family} | {len(rs)} | {sum(r['fog_model'] == 'height' for r in rs)} "
+                         f"| {sum(r['max_error'] <= TOLERANCE for r in rs)} "
+                         f"| {sum(r['status'] == 'converged' and r['max_z'] > 3 for r in rs)} "
+                         f"| {sum(r['status'] == 'converged' and r['max_error'] > TOLERANCE for r in rs)} "
+                         f"| {rms([r['extinction_error'] / r['extinction_sigma'] for r in both])} "
+                         f"| {rms([r['falloff_error'] / r['falloff_sigma'] for r in both])} "
+                         f"| {rms([r['max_z'] for r in rs if np.isfinite(r['max_z'])])} |")
     failures = [r for r in results if not r["success"]]
     lines += ["", f"## Failures ({len(failures)})", "",
               "| family | seed | method | case | max error | fit held (trades against) | truth holds | status |",

@@ -472,3 +472,66 @@ def test_h_is_held_and_named_where_the_patterns_see_one_height(tmp_path, capsys)
     assert [fitted.medium.extinction, fitted.medium.albedo, fitted.medium.ambient] == pytest.approx([0.06, 0.8, 0.03],
                                                                                                     rel=0.02)
     assert np.allclose(fitted.lights[0].emission, read_scene(truth).lights[0].emission, rtol=0.02)
+
+
+def _small_height_fog_case(tmp_path, capsys, kind):
+    """The street example's height fog (HEIGHT_TRUTH, H 3) at 64x41, its target rendered from the
+    truth as an 8-bit PNG with 1/255 Gaussian noise (`kind` "noise") or a JPEG of quality 85
+    ("jpeg"), fitted from the schema's fallbacks with the lamp patterns of test_fit.py."""
+    from test_fit import _from_fallbacks, _lamp_patterns
+    from test_jpeg import write_jpeg
+    from fitting import run, setup
+    from usdfog import images
+    size = (64, 41)
+    stage = setup(tmp_path, "street_lamps", HEIGHT_TRUTH % 3.0, capsys, target_name="clean.exr", size=size)
+    display = images.display_encode(images.read_exr(tmp_path / "clean.exr"))
+    if kind == "jpeg":
+        target = write_jpeg(tmp_path / "target.jpg", display, 85)
+    else:
+        noisy = display + np.random.default_rng(24).normal(0.0, 1.0 / 255, display.shape)
+        target = images.write_image(tmp_path / "target.png",
+                                    images.display_decode(np.clip(noisy, 0, 1).astype(np.float32)))
+    code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", target)
+    assert code == 0, err
+    _from_fallbacks(stage)
+    _lamp_patterns(capsys, stage, size=size)
+    return stage, read_scene(stage, layers=[tmp_path / "truth.usda"])
+
+
+def test_a_noisy_height_fog_target_is_found_within_its_sigma(tmp_path, capsys):
+    """Issue 24's wrong answers reported as right ones, on a 64x41 case: a noisy 8-bit target of
+    height fog fitted from the fallbacks keeps the height model (by the likelihood ratio in the
+    residuals' own noise, not a per-sample floor), converges, and every value, sigma_t0 and H
+    included, lies within 3 of the sigmas it reports, H's among them (the joint sigma: sigma_t0's
+    with H held was 6.6 of its sigma off on the stability suite's noisy seed 8)."""
+    from fitting import fit
+    from test_stability import stability
+    stage, truth = _small_height_fog_case(tmp_path, capsys, "noise")
+    result = fit(capsys, stage)
+    fog = result["model"]["fog"]
+    assert fog["model"] == "height" and "likelihood ratio" in fog["why"], fog
+    assert result["status"] == "converged" and result["undetermined"] == {}, result["message"]
+    fitted = read_scene(stage, layers=[tmp_path / "street_lamps.fogfit.usda"])
+    sigma = result["uncertainty"]
+    assert "/World/Fog.usdfog:height:falloff" in sigma
+    assert stability.max_z(fitted, truth, sigma) < 3.0, (fitted.medium, truth.medium, sigma)
+
+
+def test_a_jpeg_height_fog_target_is_not_reported_right_where_it_is_wrong(tmp_path, capsys):
+    """The same case as a JPEG of quality 85: height fog is tried (the uniform fit's JPEG threshold
+    let uniform fog "converge" 17% off a height fog's sigma_t0 on the stability suite's JPEG seed 8,
+    height fog never tried), and whatever the fit keeps, it does not say "converged" with a value
+    more than 3 of its sigmas off (at 64x41 the height model lowers the objective 20-fold, H within
+    5%, but its residuals stay above what the block model explains: uniform fog is kept, not
+    converged)."""
+    from fitting import fit
+    from test_stability import stability
+    stage, truth = _small_height_fog_case(tmp_path, capsys, "jpeg")
+    result = fit(capsys, stage)
+    fog = result["model"]["fog"]
+    assert fog["profile"] and fog["objective"]["height"] < fog["objective"]["uniform"], fog
+    fitted = read_scene(stage, layers=[tmp_path / "street_lamps.fogfit.usda"])
+    if result["status"] == "converged":
+        assert stability.max_z(fitted, truth, result["uncertainty"]) < 3.0, (fitted.medium, result["uncertainty"])
+    else:
+        assert fog["model"] == "uniform" and "does not explain the samples either" in fog["why"], fog
