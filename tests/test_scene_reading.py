@@ -333,3 +333,81 @@ def test_light_and_shadow_linking_are_warned_about_and_light_colour_spaces_read_
         "renders neither light nor shadow linking: as if it included everything",
         "usdfog: warning: /World/Linked.collection:shadowLink: only what it includes casts the light's shadows; "
         "usdfog renders neither light nor shadow linking: as if it included everything"]
+
+
+
+# A studio's own colour space, defined in the stage (UsdColorSpaceDefinitionAPI: linear, Adobe RGB
+# (1998) primaries, D65) under a name OCIO's built-in config does not have.
+WARM = """
+    def Scope "Set" (prepend apiSchemas = ["ColorSpaceDefinitionAPI:warm"]) {
+        uniform token colorSpaceDefinition:warm:name = "Studio Warm"
+        uniform float2 colorSpaceDefinition:warm:redChroma = (0.64, 0.33)
+        uniform float2 colorSpaceDefinition:warm:greenChroma = (0.21, 0.71)
+        uniform float2 colorSpaceDefinition:warm:blueChroma = (0.15, 0.06)
+        uniform float2 colorSpaceDefinition:warm:whitePoint = (0.3127, 0.329)
+        uniform float colorSpaceDefinition:warm:gamma = 1
+        uniform float colorSpaceDefinition:warm:linearBias = 0
+        def SphereLight "Warm" (prepend apiSchemas = ["ColorSpaceAPI"]) {
+            float inputs:intensity = 50
+            float inputs:radius = 0.01
+            color3f inputs:color = (1, 0.5, 0.25)
+            uniform token colorSpace:name = "Studio Warm"
+            double3 xformOp:translate = (0, 3, -5)
+            uniform token[] xformOpOrder = ["xformOp:translate"]
+        }
+    }"""
+
+
+def _rgb_to_xyz(red, green, blue, white=(0.3127, 0.3290)) -> np.ndarray:
+    """The RGB -> XYZ matrix of a linear space from its primaries and white point (chromaticities)."""
+    xyz = np.array([[x / y, 1.0, (1 - x - y) / y] for x, y in (red, green, blue)]).T
+    scale = np.linalg.solve(xyz, np.array([white[0] / white[1], 1.0, (1 - white[0] - white[1]) / white[1]]))
+    return xyz * scale
+
+
+# Linear Adobe RGB (1998) to linear Rec.709, both D65: from the primaries, independent of OCIO.
+ADOBE_TO_REC709 = (np.linalg.inv(_rgb_to_xyz((0.64, 0.33), (0.30, 0.60), (0.15, 0.06)))
+                   @ _rgb_to_xyz((0.64, 0.33), (0.21, 0.71), (0.15, 0.06)))
+
+
+def _studio_config(path: pathlib.Path) -> pathlib.Path:
+    """OCIO's built-in CG config and one colour space more, the studio's "Studio Warm" (the same
+    space as the stage defines it: the config's linear Adobe RGB under the studio's name)."""
+    import PyOpenColorIO as ocio
+    config = ocio.Config.CreateFromFile("ocio://cg-config-latest")
+    warm = ocio.ColorSpace(ocio.REFERENCE_SPACE_SCENE, name="Studio Warm")
+    warm.setTransform(ocio.ColorSpaceTransform(src="lin_adobergb_scene", dst="ACES2065-1"),
+                      ocio.COLORSPACE_DIR_TO_REFERENCE)
+    config.addColorSpace(warm)
+    path.write_text(config.serialize())
+    return path
+
+
+def test_a_light_colour_space_only_the_chosen_config_has_is_read_through_it(stage_file, capsys, monkeypatch):
+    """A light's colour space is looked up in the request's OCIO config (`usdfog --ocio-config`,
+    the value every command hands the reader), not in OCIO's built-in one: through the studio's
+    config the colour is converted into linear Rec.709; without it, one warning line names the
+    attribute, the colour space and the config that lacks it, and the colour is read as it is."""
+    import json
+
+    from usdfog import images
+    from usdfog.cli import main
+    monkeypatch.delenv("OCIO", raising=False)
+    stage = stage_file(camera_usda() + WARM)
+    config = _studio_config(stage.parent / "studio.ocio")
+    expected = ADOBE_TO_REC709 @ [1, 0.5, 0.25]
+    light = read_scene(stage, colour=images.chosen(str(config))).lights[0]
+    assert np.allclose(light.color, expected, atol=2e-3) and light.color_space == "Studio Warm", (light.color, expected)
+    render = ["render", str(stage), "-o", str(stage.with_suffix(".exr")), "--resolution", "16x12", "--steps", "4"]
+    capsys.readouterr()
+    assert main(["--ocio-config", str(config), "inspect", str(stage), "--json"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert np.allclose(shown["lights"][0]["color"], expected, atol=2e-3) and shown["approximated"] == []
+    assert main(["--ocio-config", str(config), *render]) == 0
+    assert "warning" not in capsys.readouterr().err
+    # Without it: OCIO's built-in config has no "Studio Warm".
+    assert read_scene(stage).lights[0].color == (1, 0.5, 0.25)
+    assert main(render) == 0
+    assert [l for l in capsys.readouterr().err.splitlines() if "warning" in l] == [
+        "usdfog: warning: /World/Set/Warm.inputs:color: its colour space 'Studio Warm' (UsdColorSpaceAPI "
+        "colorSpace:name) is not one the OCIO config ocio://cg-config-latest (built-in) has; read as linear Rec.709"]

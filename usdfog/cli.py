@@ -183,7 +183,7 @@ def render(
         raise typer.BadParameter("--preview refines to a tolerance, without --steps or --aovs", param_hint="--preview")
     check_output(output)
     started = time.perf_counter()
-    scene = read_scene(stage, layers=layer, camera=camera, time=time_code)
+    scene = read_scene(stage, layers=layer, camera=camera, time=time_code, colour=_Colour.choice)
     if scene.medium is None:
         _note(f"{stage}: no Volume with FogMediumAPI; rendering without fog")
     for skipped in scene.skipped:    # a light or geometry usdfog cannot render: never silently
@@ -232,7 +232,7 @@ def inspect(
     from .usd.stage import open_stage
 
     composed = open_stage(stage, layer)
-    scene = read_stage(composed, camera=camera, time=time_code)
+    scene = read_stage(composed, camera=camera, time=time_code, colour=_Colour.choice)
     size = _scene_size(composed)
     print(json.dumps(report.describe(scene, size), indent=2) if as_json else report.text(scene, size))
 
@@ -342,7 +342,7 @@ def pattern_add(
     # What makes a pattern valid (a length, inside its images, a name, a ray's light) is usdfog.rules',
     # which add_pattern asks.
     path = add_pattern(stage, kind.value, scene_points, target_points, light=light, rings=rings, samples=samples,
-                       weight=weight, name=name, layer=_pattern_layer(stage, layer, in_root))
+                       weight=weight, name=name, layer=_pattern_layer(stage, layer, in_root), colour=_Colour.choice)
     print(path)
 
 
@@ -357,7 +357,7 @@ def pattern_list(stage: StageArg, layer: LayerOpt = [],
     composed = open_stage(stage, layer)
     settings = read_fit_settings(composed)
     if settings is not None and any(p.kind == "ray" for p in settings.patterns):
-        settings = with_ray_starts(settings, read_stage(composed, camera=settings.camera))
+        settings = with_ray_starts(settings, read_stage(composed, camera=settings.camera, colour=_Colour.choice))
     data = dataclasses.asdict(settings) if settings else {"patterns": []}
     if as_json:
         print(json.dumps(data, indent=2))
@@ -603,7 +603,7 @@ def export(
     from .usd.write import export_fog
 
     check_output(output, LAYER_FORMATS)
-    print(export_fog(stage, layer, output, time_code))
+    print(export_fog(stage, layer, output, time_code, colour=_Colour.choice))
 
 
 @app.command()
@@ -634,7 +634,7 @@ def blender(
     shot.require()       # before any work: exit 6 without bpy
     check_output(output, (".blend",))
     composed = open_stage(stage, layer)
-    scene = read_stage(composed, camera=camera, time=time_code)
+    scene = read_stage(composed, camera=camera, time=time_code, colour=_Colour.choice)
     for skipped in scene.skipped:
         if skipped.changes_image:
             _note(f"warning: {skipped.path}: {skipped.reason}; not built")

@@ -360,7 +360,7 @@ class Target:
         return self.display.shape[1], self.display.shape[0]
 
 
-def _exr_colorspace(header: dict) -> str | None:
+def _exr_colorspace(header: dict, colour: Colour) -> str | None:
     for key in ("colorSpace", "oiio:ColorSpace", "colorspace"):
         value = header.get(key)
         if isinstance(value, bytes):
@@ -372,7 +372,7 @@ def _exr_colorspace(header: dict) -> str | None:
         red = tuple(round(float(c), 4) for c in list(chroma)[:2])
         for key, name in _CHROMATICITIES.items():
             if abs(red[0] - key[0]) < 2e-3 and abs(red[1] - key[1]) < 2e-3:
-                return as_config_space(name) or name
+                return as_config_space(name, colour) or name
     return None
 
 
@@ -480,7 +480,7 @@ def _read_exr_pixels(path: pathlib.Path, colorspace: str, colour: Colour):
         if pixels is None:
             names = ", ".join(channels)
             raise _Unreadable(f"no RGB or Y channels ({names[:120]})")
-    source = colorspace or _exr_colorspace(header) or scene_linear(colour)
+    source = colorspace or _exr_colorspace(header, colour) or scene_linear(colour)
     return pixels, source, np.zeros(pixels.shape[:2], dtype=bool), None
 
 
@@ -589,14 +589,14 @@ def display_decode(display_rgb: np.ndarray, colour: Colour = DEFAULT) -> np.ndar
     return pixels
 
 
-def light_colour_space(name: str) -> str | None:
-    """The config's colour space for a USD colour space name (UsdColorSpaceAPI's `colorSpace:name`,
-    such as lin_ap1_scene for ACEScg: the names of OCIO's built-in config, identified in the config
-    in use as scene_linear is); None where the config has none such."""
-    return as_config_space(name)
+def light_colour_space(name: str, colour: Colour = DEFAULT) -> str | None:
+    """The config's colour space for a USD colour space name (UsdColorSpaceAPI's `colorSpace:name`:
+    one of the config's own names, or of OCIO's built-in config such as lin_ap1_scene for ACEScg,
+    identified in `colour`'s config as scene_linear is); None where the config has none such."""
+    return as_config_space(name, colour)
 
 
-def convert_rgb(rgb, source: str, target: str) -> tuple[float, float, float]:
-    """One linear RGB triple from the config's colour space `source` to `target`."""
-    processor = _config().getProcessor(source, target).getDefaultCPUProcessor()
+def convert_rgb(rgb, source: str, target: str, colour: Colour = DEFAULT) -> tuple[float, float, float]:
+    """One linear RGB triple from `colour`'s config's colour space `source` to `target`."""
+    processor = _config(colour).getProcessor(source, target).getDefaultCPUProcessor()
     return tuple(float(c) for c in processor.applyRGB([float(c) for c in rgb]))

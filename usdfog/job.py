@@ -306,12 +306,13 @@ def _check_outputs(job: FitJob, inputs: dict[str, str]) -> tuple[pathlib.Path, p
     return out, report
 
 
-def _as_written(written: dict[str, object], scene: Scene) -> dict[str, object]:
+def _as_written(written: dict[str, object], scene: Scene, colour: images.Colour) -> dict[str, object]:
     """The fit's "prim.attr" -> value as the layer writes them: a light's colour in its own colour
-    space (UsdColorSpaceAPI; the fit's values are in the rendering one), as the stage reads it."""
+    space (UsdColorSpaceAPI, in `colour`'s config as the scene was read; the fit's values are in the
+    rendering one), as the stage reads it."""
     from .images import convert_rgb, scene_linear
     spaces = {f"{l.path}.inputs:color": l.color_space for l in scene.lights if l.color_space}
-    return {name: convert_rgb(value, scene_linear(), spaces[name]) if name in spaces else value
+    return {name: convert_rgb(value, scene_linear(colour), spaces[name], colour) if name in spaces else value
             for name, value in written.items()}
 
 
@@ -528,7 +529,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
             for index, plate in enumerate(plates):
                 fitting, polishing = _progress(progress, index, len(plates), job)
                 frame_started = time.perf_counter()     # a frame's time: its reading and set-up too
-                scene = usd_read.read_stage(stage, camera=settings.camera, time=plate.time)
+                scene = usd_read.read_stage(stage, camera=settings.camera, time=plate.time, colour=job.colour)
                 target = read_target(plate.path, job.target_colorspace or settings.target_colorspace, job.colour)
                 problem = Problem(scene, settings, target, job.colour, jpeg_model=job.options.jpeg_model)
                 if evaluator is None or not evaluator.rebind(problem):
@@ -573,7 +574,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 record.update(usd_write.sequence_provenance([(d.plate.frame, d.summary) for d in done], job.smooth,
                                                             time.perf_counter() - started))
             layer, layer_warnings = usd_write.fit_layer(
-                stage, {d.plate.time: _overrides(_as_written(d.result.written, d.scene)) for d in done}, record, place)
+                stage, {d.plate.time: _overrides(_as_written(d.result.written, d.scene, job.colour)) for d in done}, record, place)
             if job.fog_material and first.result.medium is not None:
                 usd_write.add_fog_material(layer, stage, {d.plate.time: d.result.medium for d in done},
                                            first.scene.meters_per_unit, place)
@@ -588,7 +589,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                                                        stage.GetRootLayer().realPath)
                     outputs.commit()
                 for k, d in enumerate(done):
-                    overridden = usd_write.check_applied(job.into, _as_written(d.result.written, d.scene), place,
+                    overridden = usd_write.check_applied(job.into, _as_written(d.result.written, d.scene, job.colour), place,
                                                          d.plate.time)
                     summaries[k] = dataclasses.replace(summaries[k], overridden=tuple(overridden))
             # The layer's and the shot's warnings go with the last frame (the only one, for one fit).

@@ -217,7 +217,7 @@ class Session:
         composed = self._composed()
         settings = usd_read.read_fit_settings(composed)
         camera = self.camera_arg or (settings.camera if settings else None)
-        scene = usd_read.read_stage(composed, camera=camera)
+        scene = usd_read.read_stage(composed, camera=camera, colour=self.colour)
         del composed
         size = (settings.scene_resolution if settings and settings.scene_resolution
                 else cam.default_resolution(scene.camera))
@@ -508,7 +508,8 @@ class Session:
             usd_write.add_patterns.__wrapped__(stage, [dict(
                 kind=d.kind, scene=[d.scene[0], d.scene[0]] if d.kind == "ray" else list(d.scene),
                 target=list(d.target), light=d.light, rings=d.rings if d.kind == "glow" else None,
-                samples=d.samples, weight=d.weight, name=d.name) for d in add], layer=layer, sidecar=sidecar)
+                samples=d.samples, weight=d.weight, name=d.name) for d in add], layer=layer, sidecar=sidecar,
+                colour=self.colour)
         if settings:
             usd_write.configure.__wrapped__(stage, layer=layer, sidecar=sidecar, **settings)
 

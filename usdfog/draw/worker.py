@@ -140,7 +140,7 @@ def _render_progressive(stage, layers, camera, size, colour, *, results, cancel)
     from ..render import Renderer
     from ..usd.read import read_scene
 
-    scene = read_scene(stage, layers=layers, camera=camera)
+    scene = read_scene(stage, layers=layers, camera=camera, colour=colour)
     with Renderer(scene, size[0], size[1], render_options()) as renderer:     # `render`'s default tolerance
         for frame in renderer.progressive(renderer.options.tolerance):
             png = png_bytes(display_encode(frame.image, colour))

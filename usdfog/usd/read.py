@@ -28,7 +28,7 @@ import math
 import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdVol
 
-from .. import limits, rules
+from .. import images, limits, rules
 from ..camera import CONFORM_POLICIES, MAX_SIDE
 from ..errors import SceneError
 from ..patterns import KINDS, FitSettings, Pattern
@@ -230,9 +230,10 @@ def _check_namespace(prim: Usd.Prim, namespace: str, kind: str, allowed):
                 raise SceneError(f"{where}.{name}: must be an attribute, is a relationship in {_layer_name(spec.layer)}")
 
 
-def read_scene(path, *, layers=(), camera: str | None = None, time: float | None = None) -> Scene:
+def read_scene(path, *, layers=(), camera: str | None = None, time: float | None = None,
+               colour: images.Colour = images.DEFAULT) -> Scene:
     """Open `path` (with `layers` composed over it in a session layer) and read its scene."""
-    return read_stage(stage_io.open_stage(path, layers), camera=camera, time=time)
+    return read_stage(stage_io.open_stage(path, layers), camera=camera, time=time, colour=colour)
 
 
 def read_time(stage: Usd.Stage, time: float | None) -> float | None:
@@ -243,18 +244,21 @@ def read_time(stage: Usd.Stage, time: float | None) -> float | None:
     return time
 
 
-def read_stage(stage: Usd.Stage, *, camera: str | None = None, time: float | None = None) -> Scene:
-    """The scene at `time`, or where none is given at the time the one rule picks (read_time)."""
+def read_stage(stage: Usd.Stage, *, camera: str | None = None, time: float | None = None,
+               colour: images.Colour = images.DEFAULT) -> Scene:
+    """The scene at `time`, or where none is given at the time the one rule picks (read_time).
+    `colour` is the request's colour choice (--ocio-config): lights' UsdColorSpaceAPI colour spaces
+    are found and converted in its config."""
     time = read_time(stage, time)
-    reader = _Reader(stage, Usd.TimeCode(time) if time is not None else Usd.TimeCode.Default())
+    reader = _Reader(stage, Usd.TimeCode(time) if time is not None else Usd.TimeCode.Default(), colour)
     with stage_io.quiet() as trap:
         reader.trap = trap
         return reader.scene(camera, time)
 
 
 class _Reader:
-    def __init__(self, stage: Usd.Stage, time: Usd.TimeCode):
-        self.stage, self.time = stage, time
+    def __init__(self, stage: Usd.Stage, time: Usd.TimeCode, colour: images.Colour):
+        self.stage, self.time, self.colour = stage, time, colour
         self.trap = None
         self.xforms = UsdGeom.XformCache(time)
         self.checked_xforms: set = set()
@@ -565,21 +569,23 @@ class _Reader:
     def _light_colour(self, prim, api, color) -> tuple[tuple[float, float, float], str | None]:
         """inputs:color in the rendering colour space: converted through the OCIO config from the
         colour space UsdColorSpaceAPI gives it (the attribute's, else the nearest ancestor's
-        colorSpace:name), where that is not the rendering one; the config's name of it, or None."""
-        from .. import images
+        colorSpace:name), where that is not the rendering one; the config's name of it, or None.
+        The config is the request's (self.colour), as every other colour of the command is."""
         attr = api.GetColorAttr()
         name = str(Usd.ColorSpaceAPI.ComputeColorSpaceName(attr, self.colour_spaces) or "")
         if not name:
             return color, None
-        space = images.light_colour_space(name)
+        space = images.light_colour_space(name, self.colour)
         if space is None:
+            config, where = images.config_source(self.colour)
             self.approximated.append(Skipped(
                 str(attr.GetPath()), f"its colour space {name!r} (UsdColorSpaceAPI colorSpace:name) is not one "
-                "the OCIO config has; read as linear Rec.709", True))
+                f"the OCIO config {config} ({where}) has; read as linear Rec.709", True))
             return color, None
-        if space == images.scene_linear():
+        rendering = images.scene_linear(self.colour)
+        if space == rendering:
             return color, None
-        return images.convert_rgb(color, space, images.scene_linear()), space
+        return images.convert_rgb(color, space, rendering, self.colour), space
 
     def _light_shape(self, prim, kind: str, world: np.ndarray, normalize: bool) -> dict | None:
         """The light's size and geometry_factor (scene.Light), per its kind (module docstring); None

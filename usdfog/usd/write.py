@@ -15,7 +15,7 @@ import socket
 import numpy as np
 from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdLux, Vt
 
-from .. import limits, paths, rules
+from .. import images, limits, paths, rules
 from ..errors import InputError, OutputError, SceneError
 from ..outputs import atomic_path, check_writable, edit_lock
 from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE, pattern_fallbacks, read_fit_settings, read_time
@@ -112,21 +112,25 @@ def _composed(stage_path, layer_path, new: bool, sidecar: bool = True) -> Usd.St
 
 @_locked
 def add_pattern(stage_path, kind: str, scene, target, *, light: str | None = None, rings: int | None = None,
-                samples: int | None = None, weight: float | None = None, name: str | None = None, layer=None) -> str:
+                samples: int | None = None, weight: float | None = None, name: str | None = None, layer=None,
+                colour: images.Colour = images.DEFAULT) -> str:
     """Author a FogControlPattern under /UsdFogFit; returns its prim path. rings, samples and weight
     are authored only when given: otherwise the schema's fallbacks apply."""
     return add_patterns.__wrapped__(stage_path, [dict(kind=kind, scene=scene, target=target, light=light, rings=rings,
-                                                      samples=samples, weight=weight, name=name)], layer=layer)[0]
+                                                      samples=samples, weight=weight, name=name)], layer=layer,
+                                   colour=colour)[0]
 
 
 @_locked
-def add_patterns(stage_path, patterns: list[dict], layer=None, sidecar: bool = True) -> list[str]:
+def add_patterns(stage_path, patterns: list[dict], layer=None, sidecar: bool = True,
+                 colour: images.Colour = images.DEFAULT) -> list[str]:
     """Author several FogControlPatterns at once (each as add_pattern's keyword arguments, with
     `kind`, `scene` and `target`), checked one after the other as add_pattern checks one, in one
-    write of the layer: the draw page's Save of many patterns reads the stage once, not once each."""
+    write of the layer: the draw page's Save of many patterns reads the stage once, not once each.
+    `colour`: the request's colour choice, which the scene is read in (read.read_stage)."""
     edit, path, new = _edit_layer(stage_path, layer)
     composed = _composed(stage_path, layer, new, sidecar)
-    setup = _setup(composed, any(p["kind"] == "ray" for p in patterns))
+    setup = _setup(composed, any(p["kind"] == "ray" for p in patterns), colour)
     fallback = pattern_fallbacks()
     settings = None
     written = []
@@ -165,7 +169,7 @@ def add_patterns(stage_path, patterns: list[dict], layer=None, sidecar: bool = T
     return written
 
 
-def _setup(composed: Usd.Stage, rays: bool) -> rules.Setup:
+def _setup(composed: Usd.Stage, rays: bool, colour: images.Colour) -> rules.Setup:
     """What new patterns are checked against (usdfog.rules): the stage's patterns and their names,
     the scene image at the fit's scene resolution (or the camera's default), the target when the
     settings name one that can be read, and (for `rays`) the lights as usdfog reads them. The scene
@@ -182,7 +186,7 @@ def _setup(composed: Usd.Stage, rays: bool) -> rules.Setup:
     target_size = image_size(held.target) if held and held.target and os.path.isfile(held.target) else None
     lights = {}
     if size is None or rays:
-        scene = read_stage(composed, camera=held.camera if held else None)
+        scene = read_stage(composed, camera=held.camera if held else None, colour=colour)
         size = size or cam.default_resolution(scene.camera)
         lights = rules.lights_of(scene, size) if rays else {}
 
@@ -482,13 +486,15 @@ def add_fog_material(layer: Sdf.Layer, stage: Usd.Stage, media: dict, meters_per
         layer.GetPrimAtPath(ancestor).specifier = Sdf.SpecifierOver
 
 
-def export_fog(stage_path, layers, out: pathlib.Path, time: float | None = None) -> pathlib.Path:
-    """`usdfog export`: a layer with the stage's medium as a box and a MaterialX volume material."""
+def export_fog(stage_path, layers, out: pathlib.Path, time: float | None = None,
+               colour: images.Colour = images.DEFAULT) -> pathlib.Path:
+    """`usdfog export`: a layer with the stage's medium as a box and a MaterialX volume material
+    (the stage read in `colour`, the request's colour choice)."""
     from .read import read_stage
     stage = open_stage(stage_path, layers)
     if os.path.realpath(out) in used_files(stage):
         raise OutputError(f"{out}: is a layer of the stage; usdfog never overwrites its inputs")
-    scene = read_stage(stage, time=fit_time(stage, time))
+    scene = read_stage(stage, time=fit_time(stage, time), colour=colour)
     if scene.medium is None:
         raise SceneError(f"{stage_path}: no Volume with FogMediumAPI to export")
     layer = Sdf.Layer.CreateAnonymous(".usda")
