@@ -6,6 +6,7 @@ with targets rendered from known values, small enough that a fit takes about a s
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import os
 import pathlib
@@ -29,7 +30,7 @@ from test_fit import LAMPS_TRUTH, PIER_TRUTH, W, _lamp_patterns
 
 from pipeline import farm
 from usdfog import job
-from usdfog.batch import read_manifest
+from usdfog.batch import engine, read_manifest
 from usdfog.batch.results import ResultsFile
 
 FAST = {"steps": 32, "max_evals": 300}
@@ -338,7 +339,8 @@ class _Answering:
 ])
 def test_a_scheduler_address_where_no_dask_answers_exits_9(tmp_path, capsys, name, reply, why):
     """Whatever answers at --scheduler, the batch ends with exit 9 within Dask's connect timeout
-    (distributed.comm.timeouts.connect, here 2 s; at most usdfog.limits.CONNECT_TIMEOUT)."""
+    (distributed.comm.timeouts.connect, here 2 s; at most usdfog.limits.CONNECT_TIMEOUT), and
+    leaves no client behind (_no_client_left)."""
     _stage(tmp_path / "a.usda")
     manifest = _manifest(tmp_path / "shots.jsonl", [{"stage": "a.usda"}])
     peer = _Answering(reply)
@@ -349,6 +351,7 @@ def test_a_scheduler_address_where_no_dask_answers_exits_9(tmp_path, capsys, nam
         peer.close()
     assert (code, out) == (9, ""), err
     assert err.startswith(f"usdfog: error: --scheduler {peer.address}: {why}") and err.count("\n") == 1, err
+    _no_client_left()
 
 
 def test_a_scheduler_address_of_a_web_server_exits_9(tmp_path, capsys):
@@ -366,6 +369,24 @@ def test_a_scheduler_address_of_a_web_server_exits_9(tmp_path, capsys):
         web.wait()
     assert (code, out) == (9, "") and err.startswith(f"usdfog: error: --scheduler tcp://127.0.0.1:{port}: "), err
     assert err.count("\n") == 1
+    _no_client_left()
+
+
+def _no_client_left(timeout: float = 30.0):
+    """Every Dask client this process made is closed and its IO loop thread gone, within `timeout`
+    (a client left behind by a handshake that never ends goes once its peer has closed). Dask left a
+    client whose handshake a peer that is not Dask broke half made, its IO loop running; the garbage
+    collector closed it later from whatever thread allocated, and where that thread held
+    LoopRunner's class-wide lock (a new Client starting) it waited on itself for good: the module's
+    next in-process Client hung for 17 minutes (usdfog.batch.engine._Client)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        unclosed = [c.status for c in gc.get_objects() if isinstance(c, Client) and c.status != "closed"]
+        loops = [t.name for t in threading.enumerate() if t.name == "IO loop"]
+        if not unclosed and not loops:
+            return
+        assert time.monotonic() < deadline, f"left behind: clients {unclosed}, {len(loops)} IO loop threads"
+        time.sleep(0.1)
 
 
 def test_a_cluster_that_cannot_be_used_exits_9(tmp_path, capsys):
@@ -378,7 +399,7 @@ def test_a_cluster_that_cannot_be_used_exits_9(tmp_path, capsys):
     assert err.count("\n") == 1
     # A worker of two threads would share the process's one GL context between them: refused.
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp", host="127.0.0.1",
-                      dashboard_address=None) as cluster:
+                      dashboard_address="127.0.0.1:0") as cluster:      # None would be Dask's :8787, every interface
         code, _, err = run(capsys, "batch", manifest, "--scheduler", cluster.scheduler_address)
     err = _without_progress(err)
     assert code == 9 and err.startswith("usdfog: error: worker tcp://127.0.0.1:") and err.count("\n") == 1
@@ -467,6 +488,14 @@ class _Busy:
             process.wait()
 
 
+def _left_to_init(process: psutil.Process) -> bool:
+    """An exited process (a zombie) that init now has to reap."""
+    try:
+        return process.status() == psutil.STATUS_ZOMBIE and process.ppid() == 1
+    except psutil.NoSuchProcess:
+        return True
+
+
 class _Descendants:
     """Every process descended from the batch (this process's child whose command line names
     `manifest`) while the block runs, polled every 50 ms: {pid: its start time}."""
@@ -497,12 +526,15 @@ class _Descendants:
         self._thread.join()
 
     def alive(self) -> list[str]:
-        """Those still there (zombies too: a process nobody reaped is left over as well)."""
+        """Those still there: running, or zombies of a process of ours that nobody reaped. A zombie
+        whose parent is init is not ours to reap: it has exited, holds nothing, and init reaps it
+        when it runs (processes.Child.end leaves a worker the kernel had not finished freeing after
+        END_TIMEOUT to init; at load 22 this machine's init took over 20 s to reap one)."""
         left = []
         for pid, (created, command) in self.seen.items():
             try:
                 process = psutil.Process(pid)
-                if process.create_time() == created:
+                if process.create_time() == created and not _left_to_init(process):
                     left.append(f"{pid} {process.status()} {command}")
             except psutil.NoSuchProcess:
                 pass
@@ -586,16 +618,24 @@ def cluster(tmp_path_factory):
             processes.append(subprocess.Popen(_dask(farm.scheduler_command(
                 "127.0.0.1", port=0, dashboard_port=0, scheduler_file=str(address_file))), env=env,
                 stdout=log, stderr=log, stdin=subprocess.DEVNULL))
+        logs = lambda: "; ".join(f"{p.name}: {' | '.join(p.read_text().splitlines()[-5:])}"
+                                 for p in sorted(folder.glob("*.log")))
         deadline = time.monotonic() + 60
-        while not address_file.exists() and time.monotonic() < deadline:
+        address = None
+        while address is None:       # written by the scheduler once it listens (not atomically: retried)
+            assert time.monotonic() < deadline, f"dask scheduler: no address in {address_file} after 60 s ({logs()})"
+            with contextlib.suppress(OSError, ValueError, KeyError):
+                address = json.loads(address_file.read_text())["address"]
             time.sleep(0.1)
-        address = json.loads(address_file.read_text())["address"]
         for k in range(2):
             with open(folder / f"worker{k}.log", "w") as log:
                 processes.append(subprocess.Popen(_dask(farm.worker_command(address, "127.0.0.1")),
                                                   stdout=log, stderr=log, stdin=subprocess.DEVNULL))
-        with Client(address, timeout=60) as client:
-            client.wait_for_workers(2, timeout=120)
+        with _connected(address) as client:
+            try:
+                client.wait_for_workers(2, timeout=120)
+            except TimeoutError as exc:
+                pytest.fail(f"the dask workers at {address}: {exc} ({logs()})")
         yield address
     finally:
         for process in reversed(processes):
@@ -606,6 +646,18 @@ def cluster(tmp_path_factory):
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()
+
+
+@contextlib.contextmanager
+def _connected(address: str):
+    """An in-process client of the module's cluster, made as the batch makes its own
+    (engine._client: within a deadline that names what it waited for, a client that failed closed
+    at once) and closed in bounded time after (engine._close)."""
+    client = engine._client(address, f"the module's dask scheduler {address}")
+    try:
+        yield client
+    finally:
+        engine._close(client)
 
 
 def test_the_same_batch_on_a_dask_scheduler_and_two_workers(templates, tmp_path, cluster):
@@ -621,7 +673,7 @@ def test_the_same_batch_on_a_dask_scheduler_and_two_workers(templates, tmp_path,
     ran = {}
     for r in _lines(results):
         ran[r["worker"]] = ran.get(r["worker"], 0) + ("error" not in r)
-    with Client(cluster) as client:
+    with _connected(cluster) as client:
         made = client.run(lambda: __import__("usdfog.gl").gl.default_context.cache_info()._asdict())
     assert set(ran) <= set(made) and max(ran.values()) >= 2
     for address, shots in ran.items():
@@ -701,7 +753,7 @@ def test_a_worker_killed_during_a_shot_has_the_shot_retried_and_the_batch_comple
     results = tmp_path / "results.jsonl"
     batch = _usdfog("batch", manifest, "--scheduler", cluster, "--results", results)
     try:
-        with Client(cluster) as client:
+        with _connected(cluster) as client:
             deadline, victim = time.monotonic() + 120, None
             while victim is None and time.monotonic() < deadline:
                 for address, keys in _executing(client).items():
@@ -755,7 +807,7 @@ def test_resume_after_a_killed_batch_redoes_only_the_unfinished_shots(templates,
     assert listening and set(listening) == {"127.0.0.1"}
     # The workers went with the batch: no shot goes on fitting (and writing) behind the rerun's back.
     _, alive = psutil.wait_procs(workers, timeout=20)
-    assert alive == []
+    assert [p for p in alive if not _left_to_init(p)] == []      # a zombie is fitting nothing
 
     layers = {line for line, e in enumerate(entries, start=1) if job.default_output(tmp_path / e["stage"]).exists()}
     assert {r["line"] for r in finished} <= layers

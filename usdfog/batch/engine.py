@@ -48,6 +48,7 @@ from .worker import GLContext, fit_shot
 
 LOST_SHOT = 128 + signal.SIGKILL   # a shot's exit code when its workers kept dying, as a SIGKILLed fit's
 CLOSE_TIMEOUT = 5.0        # seconds the client may take to say goodbye to the scheduler
+PLUGIN_TIMEOUT = 300.0     # seconds every worker may take to make its GL context (llvmpipe, a loaded machine)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,7 +98,7 @@ def connect(scheduler: str | None = None, workers: int | None = None,
     with contextlib.ExitStack() as stack:
         if scheduler is None:
             address = stack.enter_context(local_cluster(workers or cpu_count(), logs))
-            client = Client(address)
+            client = _client(address, "the LocalCluster's scheduler")
         else:
             scheduler_address(scheduler)
             client = _client(scheduler)
@@ -105,7 +106,8 @@ def connect(scheduler: str | None = None, workers: int | None = None,
         # and in bounded time: Client's own exit waits twice its connect timeout.
         stack.callback(_close, client)
         try:
-            client.register_plugin(GLContext())
+            _within(PLUGIN_TIMEOUT, "usdfog: the workers' GL contexts", lambda: client.register_plugin(GLContext()),
+                    f"the workers made no GL context in {PLUGIN_TIMEOUT:g} s (usdfog's worker plugin)")
         except UsdFogError:
             raise
         except Exception as exc:      # a worker that cannot even load usdfog's plugin
@@ -113,39 +115,73 @@ def connect(scheduler: str | None = None, workers: int | None = None,
         yield client
 
 
-def _client(scheduler: str) -> Client:
-    """A client of the scheduler at `scheduler`, or a ClusterError within Dask's connect timeout
-    (distributed.comm.timeouts.connect, at most CONNECT_TIMEOUT) and 3 s more, whatever answers
-    there: Dask's timeout bounds the connection, not the
-    handshake after it (an HTTP server, or a port that accepts and never speaks, held a batch for
-    good), and what a peer that is not Dask sends can make Dask fail in any way (an HTTP reply read
-    as a frame length: MemoryError). The attempt runs in a thread of its own, left behind when it
-    is late: the batch exits."""
-    timeout = min(CONNECT_TIMEOUT, parse_timedelta(dask.config.get("distributed.comm.timeouts.connect"), "s"))
+class _Client(Client):
+    """A Client that, when its start fails, closes itself there and then. Dask's own leaves a client
+    whose handshake raised anything but OSError (a peer that is not Dask: MemoryError, ValueError)
+    half made: status "connecting", its IO loop thread running. The cyclic garbage collector later
+    closes it from Client.__del__, in whatever thread allocates then; where that is a thread inside
+    LoopRunner.start or stop (a new Client, a LocalCluster), the close takes LoopRunner's class-wide
+    lock that the thread already holds, and it waits for good (no timeout applies; a forced
+    collection there shows it). tests/test_batch.py's cluster fixture, whose in-process Client made
+    no connection and outlived its 60 s timeout by 17 minutes on a loaded machine, after the tests
+    of peers that are not Dask, hung so."""
+
+    def start(self, **kwargs):
+        try:
+            super().start(**kwargs)
+        except BaseException:
+            with contextlib.suppress(Exception):
+                self.close(timeout=CLOSE_TIMEOUT)
+            # A start that failed with OSError is "closed" by Dask, its IO loop thread left running.
+            with contextlib.suppress(Exception):
+                self._loop_runner.stop()
+            raise
+
+
+def _within(seconds: float, name: str, call: Callable, late: str):
+    """`call()` in a thread of its own (named `name`), its result or its exception; a ClusterError
+    saying `late` when it has not returned in `seconds` (the thread is left behind: the batch exits)."""
     outcome: dict = {}
 
     def attempt():
         try:
-            outcome["client"] = Client(scheduler, timeout=timeout)
-        except BaseException as exc:      # anything at all: it is said in the batch's thread below
+            outcome["value"] = call()
+        except BaseException as exc:      # anything at all: it is raised in the caller's thread below
             outcome["error"] = exc
 
-    thread = threading.Thread(target=attempt, daemon=True, name="usdfog: connecting to the scheduler")
+    thread = threading.Thread(target=attempt, daemon=True, name=name)
     thread.start()
-    thread.join(timeout + 3.0)        # Dask's own timeout first, where it fires (nothing listening)
+    thread.join(seconds)
     if thread.is_alive():
-        raise ClusterError(f"--scheduler {scheduler}: no Dask scheduler answered in {timeout:g} s")
+        raise ClusterError(late)
     if "error" in outcome:
-        exc = outcome["error"]
-        if isinstance(exc, KeyboardInterrupt):
-            raise exc
-        if isinstance(exc, OSError):       # refused, reset, unreachable (Dask's CommClosedError is one)
-            raise ClusterError(f"--scheduler {scheduler}: cannot connect ({type(exc).__name__}: {_one_line(exc)})")
+        raise outcome["error"]
+    return outcome["value"]
+
+
+def _client(scheduler: str, what: str | None = None) -> Client:
+    """A client of the scheduler at `scheduler` (`what`: how errors name it; default --scheduler and
+    the address), or a ClusterError within Dask's connect timeout (distributed.comm.timeouts.connect,
+    at most CONNECT_TIMEOUT) and 3 s more, whatever answers there: Dask's timeout bounds the
+    connection, not the handshake after it (an HTTP server, or a port that accepts and never speaks,
+    held a batch for good), and what a peer that is not Dask sends can make Dask fail in any way (an
+    HTTP reply read as a frame length: MemoryError). The attempt runs in a thread of its own, left
+    behind when it is late: the batch exits. A client that failed is closed (_Client)."""
+    timeout = min(CONNECT_TIMEOUT, parse_timedelta(dask.config.get("distributed.comm.timeouts.connect"), "s"))
+    what = what or f"--scheduler {scheduler}"
+    try:
+        # Dask's own timeout first, where it fires (nothing listening)
+        return _within(timeout + 3.0, "usdfog: connecting to the scheduler", lambda: _Client(scheduler, timeout=timeout),
+                       f"{what}: no Dask scheduler answered in {timeout:g} s")
+    except (KeyboardInterrupt, UsdFogError):
+        raise
+    except OSError as exc:       # refused, reset, unreachable (Dask's CommClosedError is one)
+        raise ClusterError(f"{what}: cannot connect ({type(exc).__name__}: {_one_line(exc)})") from None
+    except BaseException as exc:
         # Anything else is what a peer that is not Dask made of Dask's reading (an HTTP reply read
         # as frame lengths: MemoryError, ValueError): name that, not the symptom alone.
-        raise ClusterError(f"--scheduler {scheduler}: what answers there is not a Dask scheduler "
-                           f"({type(exc).__name__}: {_one_line(exc)[:200]})")
-    return outcome["client"]
+        raise ClusterError(f"{what}: what answers there is not a Dask scheduler "
+                           f"({type(exc).__name__}: {_one_line(exc)[:200]})") from None
 
 
 def _close(client: Client):
@@ -187,7 +223,10 @@ def stream(client: Client, shots: list[Shot], resume: bool = False) -> Iterator[
     finally:
         if futures:     # interrupted: cancel the rest first, so that nothing still waits on a closing cluster
             finished.clear()
-            client.cancel(list(futures))
+            # Within a deadline: a scheduler that no longer answers must not keep an interrupted batch.
+            with contextlib.suppress(ClusterError):
+                _within(CLOSE_TIMEOUT, "usdfog: cancelling the shots", lambda: client.cancel(list(futures)),
+                        f"the scheduler did not cancel the shots in {CLOSE_TIMEOUT:g} s")
 
 
 def strict(result: dict) -> dict:
