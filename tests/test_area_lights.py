@@ -122,7 +122,8 @@ def test_disk_light_on_a_plane_is_the_area_integral(stage_file):
     on_axis = surface_irradiance(np.zeros((1, 3)), up, cells, down, areas, 1.0)[0]
     assert on_axis == pytest.approx(math.pi * r * r / (h * h + r * r), rel=1e-4)
     x, on_ground = ground_points(scene)
-    expected = surface_irradiance(x, up, cells, down, areas, 5.0)[:, None] * KD / math.pi
+    expected = np.ones((len(x), 3))       # the integral where it is checked only (20000 cells a pixel)
+    expected[on_ground] = surface_irradiance(x[on_ground], up, cells, down, areas, 5.0)[:, None] * KD / math.pi
     check(image.reshape(-1, 3), expected, on_ground, 0.03, "disk light")
 
 
@@ -138,7 +139,9 @@ def test_cylinder_light_on_a_plane_is_the_area_integral(stage_file):
     cells = np.stack([s.ravel() * length, np.full(a.size, y0), np.zeros(a.size)], axis=1) + r * normals
     areas = np.full(a.size, length / 100 * r * 2 * math.pi / 120)
     x, on_ground = ground_points(scene)
-    expected = surface_irradiance(x, np.array([0.0, 1.0, 0.0]), cells, normals, areas, 5.0)[:, None] * KD / math.pi
+    expected = np.ones((len(x), 3))       # the integral where it is checked only (12000 cells a pixel)
+    expected[on_ground] = surface_irradiance(x[on_ground], np.array([0.0, 1.0, 0.0]), cells, normals, areas,
+                                             5.0)[:, None] * KD / math.pi
     check(image.reshape(-1, 3), expected, on_ground, 0.04, "cylinder light")
 
 
@@ -175,9 +178,10 @@ def test_rect_light_inscatter_in_fog_is_the_volume_integral(stage_file):
     dA = 2.0 / u.size
     rendered = image.reshape(-1, 3)[:, 0]
     checked, worst = 0, 0.0
+    # The nodes once (an eigenproblem of 240: made per ray it was 94% of this test, 3.5 min under load).
+    nodes, weights = np.polynomial.legendre.leggauss(240)
     for i in range(0, len(o), 5):
         t_exit = conftest.box_exit(o[i:i + 1], w[i:i + 1], (-6, -6, -6), (6, 6, 6))[0]
-        nodes, weights = np.polynomial.legendre.leggauss(240)
         t = (nodes + 1) / 2 * t_exit
         x = o[i] + t[:, None] * w[i]
         nearest = np.stack([np.clip(x[:, 0], -1, 1), np.full(len(x), 1.5), np.clip(x[:, 2], -5.5, -4.5)], axis=1)
