@@ -3,7 +3,7 @@ them; tests/test_batch.py runs them on 127.0.0.1).
 
     python -m pipeline.farm HOST [--port 8786]      print the scheduler's and a worker's command lines
 
-The scheduler's environment sets what usdfog sets on its own LocalCluster (usdfog.batch.engine.CONFIG):
+The scheduler's environment sets what usdfog sets on its own LocalCluster (usdfog.batch.local.CONFIG):
 a shot survives ALLOWED_FAILURES deaths of its worker, and each worker holds one shot at a time. Each
 worker is one process with one thread: its GL context is one per process and not thread-safe.
 """
@@ -14,11 +14,11 @@ import argparse
 import shlex
 import sys
 
-from usdfog.batch.engine import CONFIG
+from usdfog.batch.local import CONFIG
 
 
 def scheduler_env() -> dict[str, str]:
-    """engine.CONFIG as Dask reads it from the environment (DASK_ + the key, "." as "__")."""
+    """local.CONFIG as Dask reads it from the environment (DASK_ + the key, "." as "__")."""
     return {"DASK_" + key.upper().replace(".", "__").replace("-", "_"): str(value) for key, value in CONFIG.items()}
 
 

@@ -23,7 +23,6 @@ tables are in 8-bit units.
 from __future__ import annotations
 
 import dataclasses
-import math
 import pathlib
 
 import numpy as np

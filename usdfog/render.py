@@ -519,7 +519,6 @@ class Renderer:
         edges = np.minimum(np.arange(m + 1) * block, n) / n * 2 - 1        # block edges in s
         corners = [(edges[:-1], edges[:-1]), (edges[1:], edges[:-1]), (edges[:-1], edges[1:]), (edges[1:], edges[1:]),
                    ((edges[:-1] + edges[1:]) / 2, (edges[:-1] + edges[1:]) / 2)]
-        big = np.finfo(np.float32).max
         shadowed = []
         for i, (light, (row, column)) in enumerate(zip(lights, self._cells)):
             count = 6 if light.kind == "sphere" else 1

@@ -41,7 +41,7 @@ from distributed.comm import get_address_host_port
 from .. import images
 from ..errors import ClusterError, OutputError, UsageError, UsdFogError
 from ..limits import CONNECT_TIMEOUT, MAX_WORKERS
-from .local import ALLOWED_FAILURES, CONFIG, local_cluster, one_line as _one_line, sealed
+from .local import local_cluster, one_line as _one_line, sealed
 from .manifest import Shot, read_manifest
 from .results import ResultsFile, Tally
 from .worker import GLContext, fit_shot

@@ -60,7 +60,7 @@ from ..errors import UsdFogError
 from ..limits import MAX_BODY_BYTES, JSONError, load_json
 from ..outputs import private_directory
 from .session import Conflict, RequestError, Session
-from .worker import GLProcess, Worker, png_bytes
+from .worker import GLProcess, Worker
 
 STATIC = pathlib.Path(__file__).parent / "static"
 PROGRESS_INTERVAL = 0.1      # seconds between fit progress events
