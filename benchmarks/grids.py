@@ -32,19 +32,6 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 
-class _Capture:
-    """What tests/fitting.py's helpers want of pytest's capsys: the CLI's printed output."""
-
-    def __init__(self):
-        import io
-        self.out, self.err = io.StringIO(), io.StringIO()
-
-    def readouterr(self):
-        out, err = self.out.getvalue(), self.err.getvalue()
-        self.out.seek(0), self.out.truncate(), self.err.seek(0), self.err.truncate()
-        return out, err
-
-
 def _stage(folder: pathlib.Path, density) -> pathlib.Path:
     import conftest
     import test_grids as g
@@ -58,7 +45,7 @@ def fits(scales, lines):
     import contextlib
     import json
     import test_grids as g
-    from fitting import add, light_pixels, run
+    from fitting import Capture, run
     from usdfog.usd.read import read_scene
     lines += ["## Fits from the fallbacks", "",
               "| scale | scale error | albedo error | L_m error | worst lamp channel | evaluations | seconds | status | undetermined (held) |",
@@ -73,19 +60,9 @@ def fits(scales, lines):
                 text = text.replace(line, "")       # the schema's fallbacks
             stage.write_text(text)
             (folder / "truth.usda").write_text("#usda 1.0\n" + g.GRID_TRUTH.replace("1.6", repr(scale)))
-            capsys = _Capture()
-            w, h = 96, 64
+            capsys = Capture()
             with contextlib.redirect_stdout(capsys.out), contextlib.redirect_stderr(capsys.err):
-                code, _, err = run(capsys, "render", stage, "--layer", folder / "truth.usda", "-o",
-                                   folder / "target.exr", "--resolution", f"{w}x{h}", "--steps", 48)
-                assert code == 0, err
-                code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", folder / "target.exr",
-                                   "--scene-resolution", f"{w}x{h}")
-                assert code == 0, err
-                centre = light_pixels(stage, (w, h))["/World/Lamp"]
-                add(capsys, stage, "glow", [centre, centre + (12, 0)], None, "--rings", 3, "--samples", 12)
-                for line in ([(2, 6), (w - 2, 6)], [(w / 2, h - 2), (w / 2, 4)], [(2, h - 4), (w - 2, h * 0.6)]):
-                    add(capsys, stage, "fog", line, None, "--samples", 16)
+                g.fit_setup(capsys, stage, folder / "truth.usda")
                 code, out, err = run(capsys, "fit", stage, "--steps", 48, "--json")
             assert code == 0, err
             result = json.loads(out)

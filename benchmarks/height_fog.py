@@ -26,19 +26,6 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 
-class _Capture:
-    """What tests/fitting.py's helpers want of pytest's capsys: the CLI's printed output."""
-
-    def __init__(self):
-        import io
-        self.out, self.err = io.StringIO(), io.StringIO()
-
-    def readouterr(self):
-        out, err = self.out.getvalue(), self.err.getvalue()
-        self.out.seek(0), self.out.truncate(), self.err.seek(0), self.err.truncate()
-        return out, err
-
-
 def _fit(tmp: pathlib.Path, falloff: float, capture) -> dict:
     import contextlib
     from fitting import fit, setup
@@ -56,14 +43,14 @@ def _fit(tmp: pathlib.Path, falloff: float, capture) -> dict:
 
 def fits(falloffs) -> list[str]:
     import numpy as np
-    from fitting import emissions
+    from fitting import Capture, emissions
     from usdfog.usd.read import read_scene
     lines = ["| H (truth) | model | sigma_t0 | error | H fitted | error | H 1-sigma | worst light channel | "
              "evaluations | fit s |", "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for falloff in [*falloffs, 0.0]:
         with tempfile.TemporaryDirectory() as tmp:
             tmp = pathlib.Path(tmp)
-            stage, result = _fit(tmp, falloff, _Capture())
+            stage, result = _fit(tmp, falloff, Capture())
             out = tmp / "street_lamps.fogfit.usda"
             fitted = read_scene(stage, layers=[out]).medium
             truth = read_scene(stage, layers=[tmp / "truth.usda"]).medium

@@ -15,6 +15,40 @@ W, H = 120, 80          # the scene image and the target, small to keep the suit
 STEPS = 48
 
 
+class Capture:
+    """What these helpers want of pytest's capsys, outside pytest (the benchmarks): the CLI's output,
+    printed while sys.stdout and sys.stderr are redirected to `out` and `err`."""
+
+    def __init__(self):
+        import io
+        self.out, self.err = io.StringIO(), io.StringIO()
+
+    def readouterr(self):
+        out, err = self.out.getvalue(), self.err.getvalue()
+        self.out.seek(0), self.out.truncate(), self.err.seek(0), self.err.truncate()
+        return out, err
+
+
+def check_trials_against_march(scene, size: tuple[int, int], steps: int, values) -> None:
+    """The decomposition's trials, exact and tabulated in sigma_t, against the renderer's march at
+    every 4th pixel of an image of `size`, at each (sigma_t, albedo) of `values` (ambient 0.04)."""
+    w, h = size
+    from usdfog.fit.params import extinction_range
+    from usdfog.fit.trials import Trials, sigma_grid
+    from usdfog.render import Renderer
+    ys, xs = np.mgrid[0:h:4, 0:w:4]
+    pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+    scale, upper = extinction_range(scene.medium)
+    with Renderer(scene, w, h) as renderer:
+        exact = Trials(renderer.decompose(pixels, steps=steps))
+        table = Trials(renderer.decompose(pixels, steps=steps, sigma=sigma_grid(upper, scale)), sigma_scale=scale)
+        for sigma_t, albedo in values:
+            medium = scene.medium.with_values(sigma_t, albedo, 0.04)
+            march = renderer.render_pixels(pixels, None, medium, steps=steps)
+            assert np.abs(exact.radiance(medium, scene.lights) / march - 1).max() < 1e-4
+            assert np.abs(table.radiance(medium, scene.lights) / march - 1).max() < 2e-3
+
+
 def run(capsys, *args) -> tuple[int, str, str]:
     code = main([str(a) for a in args])
     out, err = capsys.readouterr()

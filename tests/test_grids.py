@@ -318,22 +318,25 @@ def test_the_trials_reproduce_the_grid_march(reference):
     """The decomposition (shaders/decompose.glsl) of a grid's fog: the trials' radiance, exact and
     tabulated, at other scales and albedos than the stage's, against the march itself at those values:
     the optical depths it records are the grid's integrals per unit scale."""
-    from usdfog.fit.params import extinction_range
-    from usdfog.fit.trials import Trials, sigma_grid
-    from usdfog.render import Renderer
+    from fitting import check_trials_against_march
     _, path, _ = reference
-    scene = read_scene(path)
-    ys, xs = np.mgrid[0:H:4, 0:W:4]
-    pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
-    scale, upper = extinction_range(scene.medium)
-    with Renderer(scene, W, H) as renderer:
-        exact = Trials(renderer.decompose(pixels, steps=48))
-        table = Trials(renderer.decompose(pixels, steps=48, sigma=sigma_grid(upper, scale)), sigma_scale=scale)
-        for sigma_t, albedo in ((0.7, 0.6), (3.5, 0.9)):
-            medium = scene.medium.with_values(sigma_t, albedo, 0.04)
-            march = renderer.render_pixels(pixels, None, medium, steps=48)
-            assert np.abs(exact.radiance(medium, scene.lights) / march - 1).max() < 1e-4
-            assert np.abs(table.radiance(medium, scene.lights) / march - 1).max() < 2e-3
+    check_trials_against_march(read_scene(path), (W, H), 48, ((0.7, 0.6), (3.5, 0.9)))
+
+
+def fit_setup(capsys, stage, truth, size=(96, 64)):
+    """A target rendered from `truth` beside `stage`, the fit's settings, a glow line about the lamp
+    and three fog lines (the sky, the ground near to far, across the ground)."""
+    from fitting import add, light_pixels, run
+    w, h = size
+    target = stage.parent / "target.exr"
+    code, _, err = run(capsys, "render", stage, "--layer", truth, "-o", target, "--resolution", f"{w}x{h}", "--steps", 48)
+    assert code == 0, err
+    code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", target, "--scene-resolution", f"{w}x{h}")
+    assert code == 0, err
+    centre = light_pixels(stage, (w, h))["/World/Lamp"]
+    add(capsys, stage, "glow", [centre, centre + (12, 0)], None, "--rings", 3, "--samples", 12)
+    for line in ([(2, 6), (w - 2, 6)], [(w / 2, h - 2), (w / 2, 4)], [(2, h - 4), (w - 2, h * 0.6)]):
+        add(capsys, stage, "fog", line, None, "--samples", 16)
 
 
 GRID_TRUTH = """
@@ -355,7 +358,7 @@ def test_grid_scale_albedo_and_lamp_fitted(tmp_path, capsys):
     """A target rendered from a known scale (1.6), albedo, ambient and lamp, fitted from the schema's
     fallbacks (scale 1, albedo 1, ambient 0; the lamp white at 600): every value within 2%, written as
     usdfog:density:scale (never usdfog:extinction) and read back as the grid's scale."""
-    from fitting import add, emissions, fit, light_pixels, run
+    from fitting import emissions, fit, run
     write_blob(tmp_path / "cloud.vdb")
     body = (camera_usda()
             + quad_usda("Ground", [(-6, GROUND_Y, -14), (6, GROUND_Y, -14), (6, GROUND_Y, -2), (-6, GROUND_Y, -2)],
@@ -372,17 +375,7 @@ def test_grid_scale_albedo_and_lamp_fitted(tmp_path, capsys):
     stage = tmp_path / "grid.usda"
     stage.write_text(conftest.HEADER + 'def Xform "World" {\n' + body + "\n}\n")
     (tmp_path / "truth.usda").write_text("#usda 1.0\n" + GRID_TRUTH)
-    w, h = 96, 64
-    code, _, err = run(capsys, "render", stage, "--layer", tmp_path / "truth.usda", "-o", tmp_path / "target.exr",
-                       "--resolution", f"{w}x{h}", "--steps", 48)
-    assert code == 0, err
-    code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", tmp_path / "target.exr",
-                       "--scene-resolution", f"{w}x{h}")
-    assert code == 0, err
-    centre = light_pixels(stage, (w, h))["/World/Lamp"]
-    add(capsys, stage, "glow", [centre, centre + (12, 0)], None, "--rings", 3, "--samples", 12)
-    for line in ([(2, 6), (w - 2, 6)], [(w / 2, h - 2), (w / 2, 4)], [(2, h - 4), (w - 2, h * 0.6)]):
-        add(capsys, stage, "fog", line, None, "--samples", 16)
+    fit_setup(capsys, stage, tmp_path / "truth.usda")
     # multiple scattering is traced in uniform fog only: asked for over a grid, refused in one line
     code, out, err = run(capsys, "fit", stage, "--steps", 48, "--scattering", "multiple")
     assert code == 4 and out == "" and len(err.strip().splitlines()) == 1, err

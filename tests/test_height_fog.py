@@ -358,22 +358,9 @@ def test_inspect_states_the_height_fog_with_its_units(capfd, stage_file):
 def test_the_trials_reproduce_the_height_fog_march(stage_file):
     """The decomposition (shaders/decompose.glsl) of height fog: the trials' radiance, exact and tabulated,
     at other extinctions and albedos than the stage's, against the march itself at those values."""
-    from usdfog.fit.params import extinction_range
-    from usdfog.fit.trials import Trials, sigma_grid
-    from usdfog.render import Renderer
+    from fitting import check_trials_against_march
     lo, hi = np.array([-20.0, -1.0, -20.0]), np.array([20.0, 12.0, 20.0])
-    scene = read_scene(_scene(stage_file, 1.5, 1.0, lo, hi, 0.04))
-    ys, xs = np.mgrid[0:H:4, 0:W:4]
-    pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
-    scale, upper = extinction_range(scene.medium)
-    with Renderer(scene, W, H) as renderer:
-        exact = Trials(renderer.decompose(pixels, steps=64))
-        table = Trials(renderer.decompose(pixels, steps=64, sigma=sigma_grid(upper, scale)), sigma_scale=scale)
-        for sigma_t, albedo in ((0.2, 0.6), (0.55, 0.9)):
-            medium = scene.medium.with_values(sigma_t, albedo, 0.04)
-            march = renderer.render_pixels(pixels, None, medium, steps=64)
-            assert np.abs(exact.radiance(medium, scene.lights) / march - 1).max() < 1e-4
-            assert np.abs(table.radiance(medium, scene.lights) / march - 1).max() < 2e-3
+    check_trials_against_march(read_scene(_scene(stage_file, 1.5, 1.0, lo, hi, 0.04)), (W, H), 64, ((0.2, 0.6), (0.55, 0.9)))
 
 
 def test_the_selection_statistic_is_chi_square_with_one_degree_of_freedom():
