@@ -383,6 +383,23 @@ class Renderer:
         """Whether shadow maps were made (shadows asked for, and geometry to cast them)."""
         return self._shadowed
 
+    @property
+    def shadow_size(self) -> int:
+        """Texels per side of each light's shadow-map faces: options.shadow_size, or fewer where
+        many lights share the atlas (GL's texture side and ATLAS_TEXELS)."""
+        return self._shadow_size
+
+    def shadow_maps(self, index: int) -> np.ndarray | None:
+        """Emitter `index`'s shadow maps as made (`self.emitters`: a sphere or distant light is its own): (faces, shadow_size, shadow_size) float32, the
+        occluder distance per texel (6 faces for a sphere light, 1 depth map for a distant one;
+        float32's max where nothing is in front). None without shadow maps."""
+        if not self._shadowed:
+            return None
+        n, (row, column) = self._shadow_size, self._cells[index]
+        count = 6 if self._gpu.lights[index].kind == "sphere" else 1
+        atlas = np.frombuffer(self._atlas.read(), dtype=np.float32).reshape(n * self._atlas_rows, 6 * n)
+        return atlas[row * n:(row + 1) * n, column * n:(column + count) * n].reshape(n, count, n).transpose(1, 0, 2).copy()
+
     # -- set-up, once per scene -------------------------------------------------------------------
 
     def _keep(self, resource):
