@@ -58,7 +58,7 @@ REFERENCE_BUDGET = 4e6  # pixel x light closed-form evaluations per row; above, 
 STREET_STRIDE = 3
 STREET_ROUNDS = 2       # the street's before and after, in turn
 FINE_STEPS = 4096
-MARCH_GROUP = max(1, 60000 // (FINE_STEPS + 64))   # lights a FINE_STEPS march takes at once (llvmpipe's loop limit)
+MARCH_GROUP = max(1, 60000 // (FINE_STEPS + 64))   # lights a FINE_STEPS march's renderer took at once before (fine_march)
 RESOLUTIONS = ((600, 400), (2048, 1080))
 LIGHT_COUNTS = (1, 3, 10, 100)
 BIG_LIGHTS = 100        # light counts above this are not run at 2048x1080
@@ -259,30 +259,21 @@ def closed_form(scene, width, height, index=None):
 
 
 def fine_march(scene, width, height, pixels, shadows=True):
-    """A FINE_STEPS fixed-step march at `pixels`, in groups of lights under llvmpipe's loop limit.
-    Every group's shadow maps are the frame's: made at the side the whole scene's renderer gives
-    them (a group of 14 lights alone would get larger maps, 632 texels a side where the frame's 200
-    lamps share the atlas at 81: other shadows, so not the frame's scene), and checked texel for
-    texel against that renderer's (SystemExit where one differs): the same scene, marched finely."""
+    """A FINE_STEPS fixed-step march at `pixels`, by one renderer of the whole scene: its shadow
+    maps are the frame's (Renderer batches the march's lights under llvmpipe's loop limit itself).
+    Lights marched in groups of MARCH_GROUP by renderers of their own, as before, got other maps
+    where many share the atlas (a group of 14 lamps 632 texels a face, the frame's 200 lamps 81):
+    other shadows, not the frame's scene. The maps are checked against a default renderer's, texel
+    for texel (SystemExit where one differs): the same scene, marched finely."""
     from usdfog.render import Renderer, RenderOptions
 
-    total = np.zeros((len(pixels), 3))
-    group = MARCH_GROUP
-    with Renderer(scene, width, height, RenderOptions(shadows=shadows)) as whole:
-        for k in range(0, max(1, len(scene.lights)), group):
-            part = dataclasses.replace(scene, lights=scene.lights[k:k + group])
-            medium = scene.medium if k == 0 else scene.medium.with_values(scene.medium.extinction,
-                                                                          scene.medium.albedo, 0.0)
-            with Renderer(part, width, height, RenderOptions(steps=FINE_STEPS, shadows=shadows,
-                                                             shadow_size=whole.shadow_size)) as r:
-                first = int((whole.emitters.owner < k).sum())     # the group's first emitter in the whole's
-                for e in range(len(r.emitters.lights)):
-                    mine, frame = r.shadow_maps(e), whole.shadow_maps(first + e)
-                    if (mine is None) != (frame is None) or mine is not None and not np.array_equal(mine, frame):
-                        raise SystemExit(f"fine_march: {part.lights[r.emitters.owner[e]].path}'s shadow maps "
-                                         f"are not the frame's")
-                total += r.render_pixels(pixels, medium=medium)
-    return total
+    with Renderer(scene, width, height, RenderOptions(shadows=shadows)) as frame, \
+            Renderer(scene, width, height, RenderOptions(steps=FINE_STEPS, shadows=shadows)) as march:
+        for e in range(len(march.emitters.lights)):
+            mine, theirs = march.shadow_maps(e), frame.shadow_maps(e)
+            if (mine is None) != (theirs is None) or mine is not None and not np.array_equal(mine, theirs):
+                raise SystemExit(f"fine_march: {march.emitters.lights[e].path}'s shadow maps are not the frame's")
+        return march.render_pixels(pixels).astype(np.float64)
 
 
 # -- part 1 ------------------------------------------------------------------------------------------
@@ -528,8 +519,8 @@ def march_reference(scene, stage: Path, width, height, row_stride, cache: Path |
                        + b"".join((Path(shaders.__file__).parent / name).read_bytes()
                                   for name in ("march.glsl", "raycast.glsl", "medium.glsl", "common.glsl"))).hexdigest()
     if len(scene.lights) > MARCH_GROUP:
-        # marched in groups, each with the frame's map size (fine_march): references made before
-        # had each group's own maps, and are not reused
+        # marched with the frame's maps (fine_march): references made before, in groups of
+        # MARCH_GROUP lights with maps of their own, are not reused
         key = hashlib.sha1(f"{key}/frame-maps".encode()).hexdigest()
     path = cache / f"march-{key[:16]}.npy" if cache else None
     if path is not None and path.exists():
