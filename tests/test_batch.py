@@ -175,6 +175,13 @@ def test_other_refusals(tmp_path, capsys):
     code, _, err = run(capsys, "batch", manifest, "--scheduler", "farm01")
     assert code == 2 and err == ("usdfog: error: --scheduler farm01: not a scheduler address (missing port number "
                                  "in address 'farm01')\n")
+    code, _, err = run(capsys, "batch", manifest, "--worker-timeout", 1)
+    assert code == 2 and err == ("usdfog: error: --worker-timeout: only with --scheduler (a LocalCluster starts its "
+                                 "own workers)\n")
+    for seconds in ("0", "-1", "inf", "nan"):
+        code, _, err = run(capsys, "batch", manifest, "--scheduler", "tcp://127.0.0.1:1", "--worker-timeout", seconds)
+        assert code == 2 and err == (f"usdfog: error: --worker-timeout {float(seconds):g}: a number of seconds "
+                                     "above 0\n"), seconds
     code, _, err = run(capsys, "batch", manifest, "--results", manifest)
     assert code == 5 and err == f"usdfog: error: --results {manifest}: is the manifest\n"
     results = tmp_path / "results.jsonl"
@@ -405,6 +412,26 @@ def test_a_cluster_that_cannot_be_used_exits_9(tmp_path, capsys):
     assert code == 9 and err.startswith("usdfog: error: worker tcp://127.0.0.1:") and err.count("\n") == 1
     assert "has 2 threads; usdfog's GL context is one per process and not thread-safe: start workers with " \
            "--nthreads 1" in err
+
+
+def test_a_scheduler_that_no_worker_joins_exits_9_after_the_worker_timeout(tmp_path, capsys):
+    """A real scheduler on 127.0.0.1 without workers: the GL plugin registers at once on no worker,
+    and the batch's shots waited there for good. --worker-timeout 1: exit 9 saying what it waited
+    for, nothing written, no client left."""
+    _stage(tmp_path / "a.usda")
+    results = tmp_path / "results.jsonl"
+    manifest = _manifest(tmp_path / "shots.jsonl", [{"stage": "a.usda"}])
+    with LocalCluster(n_workers=0, processes=False, protocol="tcp", host="127.0.0.1",
+                      dashboard_address="127.0.0.1:0") as cluster:
+        address = cluster.scheduler_address
+        code, out, err = run(capsys, "batch", manifest, "--scheduler", address, "--worker-timeout", "1",
+                             "--results", results)
+        assert not cluster.scheduler.tasks            # no shot was submitted
+    err = _without_progress(err)
+    assert (code, out) == (9, "")
+    assert err == f"usdfog: error: --scheduler {address}: no worker joined the cluster in 1 s (--worker-timeout)\n"
+    assert not results.exists() or results.read_bytes() == b""
+    _no_client_left()
 
 
 def test_a_toml_manifest_names_its_shots_by_their_lines_with_paths_from_its_folder(tmp_path):

@@ -27,7 +27,7 @@ from .blender import Settings as BlenderSettings
 from .camera import MAX_SIDE
 from .emitters import AREA_SAMPLES, DOME_SAMPLES
 from .frames import TIME_RULE
-from .limits import MAX_EMITTER_SAMPLES, MAX_PATTERN_POINTS, MAX_RINGS, MAX_SAMPLES, MAX_WORKERS
+from .limits import MAX_EMITTER_SAMPLES, MAX_PATTERN_POINTS, MAX_RINGS, MAX_SAMPLES, MAX_WORKERS, WORKER_TIMEOUT
 from .render import DEFAULT_TOLERANCE, PREVIEW_STRIDE
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -557,6 +557,10 @@ def batch(
                                                    f"CPU count; at most {MAX_WORKERS}).")] = None,
     scheduler: Annotated[Optional[str], typer.Option(help="Run on an existing Dask cluster: its scheduler's "
                                                      "address, tcp://HOST:PORT.")] = None,
+    worker_timeout: Annotated[Optional[float], typer.Option("--worker-timeout", metavar="SECONDS", show_default=False,
+                                                            help="With --scheduler: how long to wait for the "
+                                                            f"cluster's first worker (default: {WORKER_TIMEOUT:g} s); exit 9 "
+                                                            "when none joined.")] = None,
     results: Annotated[Optional[Path], typer.Option("--results", readable=False, help="Append a JSON line per "
                                                     "shot to this file as each finishes.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Skip shots whose layer exists and was made from the "
@@ -573,7 +577,7 @@ def batch(
     from .errors import ShotsFailed
     from .progress import Progress
 
-    options = BatchOptions(workers=workers, scheduler=scheduler, results=results, resume=resume, strict=strict,
+    options = BatchOptions(workers=workers, scheduler=scheduler, worker_timeout=worker_timeout, results=results, resume=resume, strict=strict,
                            colour=_Colour.choice,
                            # Dask's own warnings (a nanny's "restarting", "still alive after") are its business:
                            # only with -v; a worker lost is in the shot's line.

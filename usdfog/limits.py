@@ -18,6 +18,7 @@ schema's docs state the pattern limits).
 | MAX_BODY_BYTES       | 1 MiB   | a draw server request's body (HTTP 413 above it) |
 | MAX_JSON_DEPTH       | 32      | nesting of a JSON value (a draw request body, a manifest line) |
 | CONNECT_TIMEOUT      | 30 s    | `batch --scheduler`: connecting and Dask's handshake, whatever answers |
+| WORKER_TIMEOUT       | 300 s   | `batch --scheduler`: the wait for the cluster's first worker (`--worker-timeout`) |
 
 A sample point costs the fit its filter's taps (up to 324 pixels each: an 8th-order binomial
 around a bilinear sample), so MAX_POINTS keeps a fit's samplers to about 170 MB at the widest
@@ -48,6 +49,9 @@ MAX_EMITTER_SAMPLES = 1024
 MAX_BODY_BYTES = 1 << 20
 MAX_JSON_DEPTH = 32
 CONNECT_TIMEOUT = 30.0
+# A farm's workers may join after its scheduler started (a queue's slots), but a scheduler without
+# any would hold a batch's shots for good.
+WORKER_TIMEOUT = 300.0
 
 
 def pattern_points(kind: str, rings: int, samples: int) -> int:

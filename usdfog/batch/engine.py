@@ -10,6 +10,7 @@ worker`s; see pipeline/README.md). Each worker is one process with one thread an
 |-----------|-----------------|---------|
 | workers   | the CPU count   | LocalCluster worker processes (not with `scheduler`) |
 | scheduler | None            | address of an existing cluster's scheduler, e.g. tcp://farm01:8786 |
+| worker_timeout | None        | with `scheduler`: seconds to wait for its first worker (None: limits.WORKER_TIMEOUT) |
 | results   | None            | results file: a JSON line per shot appended as each finishes (results.ResultsFile) |
 | resume    | False           | skip shots whose layer is up to date with their inputs (resume.py) |
 | strict    | False           | a shot whose `into` shot's own opinions win over fitted values fails (exit code 5 in its line) |
@@ -25,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import math
 import os
 import pathlib
 import signal
@@ -40,7 +42,7 @@ from distributed.comm import get_address_host_port
 
 from .. import images
 from ..errors import ClusterError, OutputError, UsageError, UsdFogError
-from ..limits import CONNECT_TIMEOUT, MAX_WORKERS
+from ..limits import CONNECT_TIMEOUT, MAX_WORKERS, WORKER_TIMEOUT
 from .local import local_cluster, one_line as _one_line, sealed
 from .manifest import Shot, read_manifest
 from .results import ResultsFile, Tally
@@ -57,6 +59,7 @@ class BatchOptions:
 
     workers: int | None = None
     scheduler: str | None = None
+    worker_timeout: float | None = None
     results: pathlib.Path | None = None
     resume: bool = False
     logs: int = logging.ERROR
@@ -70,6 +73,11 @@ class BatchOptions:
             raise UsageError(f"--workers {self.workers}: at least 1 and at most {MAX_WORKERS}")
         if self.scheduler is not None:
             scheduler_address(self.scheduler)
+        if self.worker_timeout is not None:
+            if self.scheduler is None:
+                raise UsageError("--worker-timeout: only with --scheduler (a LocalCluster starts its own workers)")
+            if not 0 < self.worker_timeout < math.inf:
+                raise UsageError(f"--worker-timeout {self.worker_timeout:g}: a number of seconds above 0")
 
 
 def scheduler_address(scheduler: str) -> tuple[str, int]:
@@ -90,10 +98,11 @@ def cpu_count() -> int:
 
 @contextlib.contextmanager
 def connect(scheduler: str | None = None, workers: int | None = None,
-            logs: int = logging.ERROR) -> Iterator[Client]:
-    """A client of the cluster at `scheduler`, or of a LocalCluster of `workers` processes (default: the
-    CPU count) made for the batch and ended after it (local.local_cluster: every process of it ended
-    and reaped, whatever ends the block); every worker has its GL context."""
+            logs: int = logging.ERROR, worker_timeout: float | None = None) -> Iterator[Client]:
+    """A client of the cluster at `scheduler`, once it has a worker (a ClusterError after
+    `worker_timeout` seconds, default WORKER_TIMEOUT, without one), or of a LocalCluster of `workers`
+    processes (default: the CPU count) made for the batch and ended after it (local.local_cluster:
+    every process of it ended and reaped, whatever ends the block); every worker has its GL context."""
     logging.getLogger("distributed").setLevel(logs)
     with contextlib.ExitStack() as stack:
         if scheduler is None:
@@ -105,6 +114,8 @@ def connect(scheduler: str | None = None, workers: int | None = None,
         # Closed before the LocalCluster ends (the stack unwinds in turn, even past an interrupt here),
         # and in bounded time: Client's own exit waits twice its connect timeout.
         stack.callback(_close, client)
+        if scheduler is not None:
+            _wait_for_a_worker(client, scheduler, WORKER_TIMEOUT if worker_timeout is None else worker_timeout)
         try:
             _within(PLUGIN_TIMEOUT, "usdfog: the workers' GL contexts", lambda: client.register_plugin(GLContext()),
                     f"the workers made no GL context in {PLUGIN_TIMEOUT:g} s (usdfog's worker plugin)")
@@ -136,6 +147,23 @@ class _Client(Client):
             with contextlib.suppress(Exception):
                 self._loop_runner.stop()
             raise
+
+
+def _wait_for_a_worker(client: Client, scheduler: str, seconds: float):
+    """Return once the cluster has a worker, or raise a ClusterError after `seconds`: the GL plugin
+    registers at once on a cluster without workers, and the shots would then wait for good."""
+    late = f"--scheduler {scheduler}: no worker joined the cluster in {seconds:g} s (--worker-timeout)"
+    try:
+        # Dask's own timeout, and ours a little after it, in case the scheduler stops answering
+        _within(seconds + CLOSE_TIMEOUT, "usdfog: waiting for a worker",
+                lambda: client.wait_for_workers(1, timeout=seconds), late)
+    except UsdFogError:
+        raise
+    except TimeoutError:
+        raise ClusterError(late) from None
+    except Exception as exc:      # the scheduler went away meanwhile
+        raise ClusterError(f"--scheduler {scheduler}: lost while waiting for a worker "
+                           f"({type(exc).__name__}: {_one_line(exc)})") from None
 
 
 def _within(seconds: float, name: str, call: Callable, late: str):
@@ -248,7 +276,7 @@ def run_batch(manifest, options: BatchOptions = BatchOptions(), emit: Callable[[
     shots = read_manifest(manifest, options.results, colour=options.colour)
     with contextlib.ExitStack() as stack:
         results = stack.enter_context(ResultsFile(options.results)) if options.results is not None else None
-        client = stack.enter_context(connect(options.scheduler, options.workers, options.logs))
+        client = stack.enter_context(connect(options.scheduler, options.workers, options.logs, options.worker_timeout))
         tally = Tally(len(shots), started=tally_started, ready=time.monotonic())
         link = dashboard(client)
         if progress is not None:
