@@ -613,11 +613,23 @@ def preview_timing(log, tree: Path | None = None, rounds: int = 2) -> dict:
       set-up);
     - the draw page (`usdfog draw --no-browser`, benchmarks/draw_load.py's server): when its URL is
       printed, and when /api/images/scene.png?quality=preview and ?quality=fine first answer 200
-      (polled every 0.05 s)."""
+      (polled every 0.05 s).
+    With each time the CPU seconds the process had used by then, its children with it (the draw
+    page's GL worker), and the load average when the process was launched."""
     import importlib.util
     import queue
     import re
     import threading
+
+    import psutil
+
+    def cpu(pid) -> float | None:
+        """User + system seconds of `pid` and its living children (threads included)."""
+        try:
+            root = psutil.Process(pid)
+            return sum(sum(q.cpu_times()[:2]) for q in [root, *root.children(recursive=True)])
+        except psutil.Error:
+            return None
 
     spec = importlib.util.spec_from_file_location("draw_load", Path(__file__).with_name("draw_load.py"))
     draw_load = importlib.util.module_from_spec(spec)
@@ -631,6 +643,7 @@ def preview_timing(log, tree: Path | None = None, rounds: int = 2) -> dict:
             if where is not None:
                 env["PYTHONPATH"] = str(where) + os.pathsep + env.get("PYTHONPATH", "")
             with tempfile.TemporaryDirectory(prefix="usdfog-preview-") as tmp:
+                load = os.getloadavg()[0]
                 started = time.perf_counter()
                 proc = subprocess.Popen([sys.executable, "-m", "usdfog", "render", str(stage), "-o",
                                          str(Path(tmp) / "street.png"), "--preview"], env=env, cwd=where or ROOT,
@@ -639,23 +652,25 @@ def preview_timing(log, tree: Path | None = None, rounds: int = 2) -> dict:
                 for line in proc.stderr:
                     m = re.search(r"wrote the (\w+) frame .* after ([0-9.]+) s", line)
                     if m:
-                        seen[m.group(1)] = (time.perf_counter() - started, float(m.group(2)))
+                        seen[m.group(1)] = (time.perf_counter() - started, float(m.group(2)), cpu(proc.pid))
                 proc.wait()
+                draw_load_avg = os.getloadavg()[0]
                 launched = time.perf_counter()
                 draw = draw_load.Draw(Path(tmp), where)
-                url = draw.started - launched
+                url, url_cpu = draw.started - launched, cpu(draw.proc.pid)
                 first = {}
                 while len(first) < 2 and time.perf_counter() - started < 600:
                     for quality in ("preview", "fine"):
                         if quality not in first:
                             status, _ = draw.request("GET", f"/api/images/scene.png?quality={quality}")
                             if status == 200:
-                                first[quality] = time.perf_counter() - draw.started
+                                first[quality] = (time.perf_counter() - draw.started, cpu(draw.proc.pid))
                     time.sleep(0.05)
                 draw.close()
-            row = dict(side=side, round=k + 1, cli_coarse=seen.get("coarse", (None, None)),
-                       cli_full=seen.get("full", (None, None)), draw_url=url, draw_preview=first.get("preview"),
-                       draw_fine=first.get("fine"))
+            row = dict(side=side, round=k + 1, load=load, cli_coarse=seen.get("coarse", (None, None, None)),
+                       cli_full=seen.get("full", (None, None, None)), draw_load=draw_load_avg, draw_url=url,
+                       draw_url_cpu=url_cpu, draw_preview=first.get("preview", (None, None)),
+                       draw_fine=first.get("fine", (None, None)))
             out["rounds"].append(row)
             log(f"preview {row}")
     return out
@@ -699,13 +714,18 @@ def accuracy_table(rows, preview, tree) -> list[str]:
                   "when it said it wrote the coarse frame (a ray per 4 x 4 pixels) and the frame at the tolerance "
                   "(in brackets the progressive render's own times, from its start after the set-up); the draw page: "
                   "its URL printed, then the first 200 of `scene.png?quality=preview` and `?quality=fine` (polled "
-                  "every 0.05 s, times from the URL)", "",
-                  "| tree | round | render --preview: coarse s | full s | draw: URL s | preview s (after URL) | fine s (after URL) |",
-                  "|---|---:|---:|---:|---:|---:|---:|"]
+                  "every 0.05 s, times from the URL); CPU s: the process's (and its children's: the draw page's "
+                  "GL worker) user + system seconds since its launch, read at that moment; load: the 1-minute "
+                  "load average at the launch", "",
+                  "| tree | round | load | render --preview: coarse s | CPU s | full s | CPU s | draw: load | URL s "
+                  "| CPU s | preview s (after URL) | CPU s | fine s (after URL) | CPU s |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for p in preview["rounds"]:
             c, u = p["cli_coarse"], p["cli_full"]
-            lines.append(f"| {p['side']} | {p['round']} | {f(c[0])} ({f(c[1])}) | {f(u[0])} ({f(u[1])}) "
-                         f"| {f(p['draw_url'])} | {f(p['draw_preview'])} | {f(p['draw_fine'])} |")
+            lines.append(f"| {p['side']} | {p['round']} | {f(p['load'])} | {f(c[0])} ({f(c[1])}) | {f(c[2])} "
+                         f"| {f(u[0])} ({f(u[1])}) | {f(u[2])} | {f(p['draw_load'])} | {f(p['draw_url'])} "
+                         f"| {f(p['draw_url_cpu'])} | {f(p['draw_preview'][0])} | {f(p['draw_preview'][1])} "
+                         f"| {f(p['draw_fine'][0])} | {f(p['draw_fine'][1])} |")
     return lines + [""]
 
 

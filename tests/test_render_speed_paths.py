@@ -136,24 +136,29 @@ def test_thin_occluders_are_not_stepped_over(stage_file):
 
 def test_progressive_render_ends_on_the_frame_at_the_tolerance(scene):
     """Renderer.progressive (render --preview, the draw page): a coarse frame of one ray per 4 x 4
-    pixels first, each block its ray's value, then the frame render() gives, bit-identical."""
+    pixels first, each block its ray's value by the PREVIEW_STEPS march (a small program, not the
+    frame's), then the frame a fresh renderer's render() gives, bit-identical."""
+    with Renderer(scene, W, H, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as fresh:
+        today = fresh.render()
     with Renderer(scene, W, H, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as renderer:
         frames = list(renderer.progressive(DEFAULT_TOLERANCE))
         assert [f.level for f in frames] == ["coarse", "full"]
         coarse, full = frames
         assert coarse.seconds <= full.seconds and coarse.stats is None
         assert full.stats.tolerance == DEFAULT_TOLERANCE and full.stats.change <= DEFAULT_TOLERANCE
-        assert np.array_equal(full.image, renderer.render())
+        assert np.array_equal(full.image, today)
         centres = np.array([[x, y] for y in range(2, H, 4) for x in range(2, W, 4)], np.int32)
-        ray = renderer.render_frame_pixels(centres, Quadrature(scan=renderer.map_scan()), cull=DEFAULT_TOLERANCE)
+        ray = renderer.render_pixels(centres, steps=render_module.PREVIEW_STEPS)
     assert coarse.image.shape == full.image.shape
-    assert np.array_equal(coarse.image[::4, ::4].reshape(-1, 3), ray)
+    assert np.array_equal(coarse.image[2::4, 2::4].reshape(-1, 3), ray)
     assert np.array_equal(coarse.image[3::4, 3::4], coarse.image[::4, ::4])   # blocks of one value
     assert np.abs(coarse.image - full.image).max() > 0                       # it is a preview
+    # ... close to the frame at its rays: the march's own error (measured: max 1.52, mean 0.038 display steps)
+    at_rays = np.abs(_display(ray) - _display(full.image[2::4, 2::4].reshape(-1, 3))).max(axis=1)
+    assert at_rays.max() < 3.0 and at_rays.mean() < 0.2, (at_rays.max(), at_rays.mean())
     with Renderer(scene, W + 1, H + 2) as odd:                                # a part block at the edges
         coarse = next(odd.progressive(DEFAULT_TOLERANCE))
-        edge = odd.render_frame_pixels(np.array([[W, H + 1]], np.int32), Quadrature(scan=odd.map_scan()),
-                                       cull=DEFAULT_TOLERANCE)
+        edge = odd.render_pixels(np.array([[W, H + 1]], np.int32), steps=render_module.PREVIEW_STEPS)
     assert coarse.image.shape == (H + 2, W + 1, 3) and np.array_equal(coarse.image[-1, -1], edge[0])
 
 

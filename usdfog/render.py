@@ -51,6 +51,11 @@ LOBE_CELL, LOBE_DOME = 1.0, 2.0   # common.glsl's Light.lobe.w: an area light's 
 DEFAULT_TOLERANCE = 0.03    # display steps (of 255): the largest change the last doubling of the nodes may make
 TILE_PIXELS = 1 << 16       # pixels per dispatch of a frame render (bounded GPU buffers)
 PREVIEW_STRIDE = 4          # a progressive render's first frame: a ray per 4 x 4 pixels (`Renderer.progressive`)
+# ... each by march.glsl at this many steps per light: a small program that compiles in a fraction of
+# frame.glsl's time (whose compile was most of the first image: 1.7-2.5 CPU s on the street); on the
+# street its rays are within 2.8 display steps of the final frame's, 0.024 on average (the block
+# fill's own error, 1.2 on average, is the preview's: benchmarks/results/render_speed.md)
+PREVIEW_STEPS = 24
 _LOOP_BUDGET = 60000        # loop iterations a frame dispatch may plan for, under LLVMPIPE_LOOP_LIMIT
 # A density grid's optical depth along a path is marched (shaders/medium.glsl segment_depth): nodes
 # per voxel the path crosses, and at most this many per path (each a trilinear lookup; llvmpipe's
@@ -651,20 +656,20 @@ class Renderer:
 
     def progressive(self, tolerance: float = DEFAULT_TOLERANCE, stride: int = PREVIEW_STRIDE):
         """The frame at `tolerance` (display steps), coarse first: yields a `Refinement` per frame,
-        (1) a ray at the centre of every `stride` x `stride` block of pixels, by Quadrature()'s
-        panels at the maps' scan (no choice of nodes: a preview), each block filled with its ray's
-        value, then (2) the frame `render()` gives, bit-identical: the quadrature chosen for
-        `tolerance` and render_frame. A caller that stops iterating (an edit came) skips what is left.
+        (1) a ray at the centre of every `stride` x `stride` block of pixels, by the fixed-step march
+        at PREVIEW_STEPS (march.glsl: it compiles in a fraction of frame.glsl's time, which the
+        frame's quadrature then spends), each block filled with its ray's value, then (2) the frame
+        `render()` gives, bit-identical: the quadrature chosen for `tolerance` and render_frame. A
+        caller that stops iterating (an edit came) skips what is left.
         """
         started = time.perf_counter()
         if stride > 1:
             centres = lambda n: np.minimum(np.arange(-(-n // stride)) * stride + stride // 2, n - 1)
             ys, xs = np.meshgrid(centres(self.height), centres(self.width), indexing="ij")   # a block's, or the edge's
             pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
-            coarse = dataclasses.replace(Quadrature(), scan=self.map_scan())
             values = np.empty((len(pixels), 3), np.float32)
             for k in range(0, len(pixels), TILE_PIXELS):
-                values[k:k + TILE_PIXELS] = self.render_frame_pixels(pixels[k:k + TILE_PIXELS], coarse, cull=tolerance)
+                values[k:k + TILE_PIXELS] = self.render_pixels(pixels[k:k + TILE_PIXELS], steps=PREVIEW_STEPS)
             blocks = values.reshape(xs.shape + (3,))
             image = np.repeat(np.repeat(blocks, stride, axis=0), stride, axis=1)[:self.height, :self.width]
             yield Refinement("coarse", np.ascontiguousarray(image), time.perf_counter() - started, None)
