@@ -1,6 +1,8 @@
 """The quadrature to a tolerance (shaders/frame.glsl): tiles, light batches, the choice of nodes, and
 its accuracy against a very fine fixed-step march."""
 
+import dataclasses
+
 import numpy as np
 
 import usdfog.render as render_module
@@ -194,3 +196,34 @@ def test_frames_without_a_scan_allocate_no_scan_buffers(scene):
         edges, pending = renderer._scratch
         assert edges.size == W * H * render_module._MAX_EDGES * 4
         assert pending.size == W * H * render_module.BLOCK * render_module.BLOCK2 * 8
+
+
+def _floor_distances(n: int) -> np.ndarray:
+    """From 2 above a floor, the distance to it through the texel centres of a cube map's -Y face
+    of n x n texels (common.glsl's FACE_NEG_Y: forward -Y, right +X, up +Z): 2 |d| / |d_y|."""
+    s = (np.arange(n) + 0.5) / n * 2 - 1
+    sv, su = np.meshgrid(s, s, indexing="ij")
+    return 2 * np.sqrt(1 + su ** 2 + sv ** 2)
+
+
+def test_shadow_maps_hold_each_texels_distance_to_the_occluder(stage_file):
+    """Renderer.shadow_maps (what benchmarks/render_speed.py's reference checks against the frame's):
+    a lamp 2 above a 100 x 100 floor sees it through its -Y face at each texel's distance, and
+    nothing through its +Y face; 300 lamps share the atlas at a smaller side, their maps the same."""
+    path = stage_file(camera_usda(translate=(0, 1, 8)) + fog_usda(0.1, 0.8)
+                      + sphere_light_usda("Lamp", (0, 2, 0), 50)
+                      + quad_usda("Floor", [(-50, 0, -50), (50, 0, -50), (50, 0, 50), (-50, 0, 50)]))
+    scene = read_scene(path)
+    with Renderer(scene, 8, 6, RenderOptions(shadow_size=32)) as renderer:
+        maps = renderer.shadow_maps(0)
+    assert maps.shape == (6, 32, 32)
+    assert np.abs(maps[3] / _floor_distances(32) - 1).max() < 1e-5
+    assert (maps[2] == np.finfo(np.float32).max).all()
+    with Renderer(dataclasses.replace(scene, lights=scene.lights * 300), 8, 6) as crowded:
+        n = crowded.shadow_size
+        last = crowded.shadow_maps(299)
+    assert n < 1024 and last.shape == (6, n, n)
+    # its row is 299 faces up the atlas: the rasteriser's float32 rounds there (measured 1.02e-5)
+    assert np.abs(last[3] / _floor_distances(n) - 1).max() < 1e-4
+    with Renderer(scene, 8, 6, RenderOptions(shadows=False)) as unshadowed:
+        assert unshadowed.shadow_maps(0) is None
