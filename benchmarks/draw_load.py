@@ -65,7 +65,9 @@ class Draw:
         self.log = folder / "draw.log"
         self.proc = subprocess.Popen([sys.executable, "-m", "usdfog", "draw", str(shot / "street_lamps.usda"),
                                       "--layer", str(shot / "fit.usda"), "--no-browser"], env=env,
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=open(self.log, "w"),
+                                     # `-m` puts the working directory first on sys.path, before
+                                     # PYTHONPATH: run in the tree, or another tree's usdfog answers
+                                     cwd=tree or ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=open(self.log, "w"),
                                      text=True)
         lines: queue.Queue = queue.Queue()
         threading.Thread(target=lambda: lines.put(self.proc.stdout.readline()), daemon=True).start()

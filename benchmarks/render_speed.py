@@ -676,6 +676,51 @@ def preview_timing(log, tree: Path | None = None, rounds: int = 2) -> dict:
     return out
 
 
+PREVIEW_ERROR_STEPS = (8, 16, 24, 32, 64)
+
+
+def preview_error(log) -> list[str]:
+    """The coarse frame's error against the final one on the street (600x400), in display steps:
+    at its rays (the centre of each PREVIEW_STRIDE block: the coarse pass's own error) and over the
+    image (each block filled with its ray's value: what the page shows), for the fixed-step march
+    at PREVIEW_ERROR_STEPS and for the frame quadrature's coarse pass before it (Quadrature()'s
+    panels at the maps' scan); with each pass's CPU seconds, its programs already compiled but the
+    march's (the first march below compiles it)."""
+    from usdfog.render import DEFAULT_TOLERANCE, PREVIEW_STEPS, PREVIEW_STRIDE, Quadrature, Renderer, RenderOptions
+    from usdfog.usd.read import read_scene
+
+    scene = read_scene(ROOT / "examples/street_lamps/street_lamps.usda")
+    w, h, stride = 600, 400, PREVIEW_STRIDE
+    centres = lambda n: np.minimum(np.arange(-(-n // stride)) * stride + stride // 2, n - 1)
+    ys, xs = np.meshgrid(centres(h), centres(w), indexing="ij")
+    pixels = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
+    lines = ["", f"### The coarse frame's error against the final one: the street ({w}x{h})", "",
+             f"- display steps (as above) of the coarse frame against the frame at the tolerance: at its rays (one per "
+             f"{stride} x {stride} block) and over the image (each block its ray's value); CPU s: the coarse pass's, "
+             f"the frame program already compiled, the march's compile in the first march row "
+             f"(the default: {PREVIEW_STEPS} steps)", "",
+             "| coarse pass | CPU s | at the rays: max | 99% | mean | image: max | 99% | mean |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    with Renderer(scene, w, h, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as r:
+        final = r.render()
+        at = final[pixels[:, 1], pixels[:, 0]]
+        ways = [("frame quadrature, Quadrature() at the maps' scan (before)",
+                 lambda: r.render_frame_pixels(pixels, dataclasses.replace(Quadrature(), scan=r.map_scan()),
+                                               cull=DEFAULT_TOLERANCE))]
+        ways += [(f"march, {n} steps", lambda n=n: r.render_pixels(pixels, steps=n)) for n in PREVIEW_ERROR_STEPS]
+        for name, call in ways:
+            cpu = sum(os.times()[:2])
+            values = call()
+            cpu = sum(os.times()[:2]) - cpu
+            rays = np.abs(display(values) - display(at)).max(axis=1)
+            image = np.repeat(np.repeat(values.reshape(xs.shape + (3,)), stride, 0), stride, 1)[:h, :w]
+            whole = np.abs(display(image) - display(final)).max(axis=2)
+            lines.append(f"| {name} | {cpu:.2f} | {rays.max():.3f} | {np.percentile(rays, 99):.3f} | {rays.mean():.4f} "
+                         f"| {whole.max():.2f} | {np.percentile(whole, 99):.2f} | {whole.mean():.3f} |")
+            log(lines[-1])
+    return lines + [""]
+
+
 def accuracy_table(rows, preview, tree) -> list[str]:
     from usdfog.render import DEFAULT_TOLERANCE
 
@@ -834,6 +879,8 @@ def main(argv=None) -> int:
     parser.add_argument("--references-only", action="store_true", help="with --accuracy and --references: "
                         "compute the missing 4096-step references into the folder, and stop")
     parser.add_argument("--no-preview", action="store_true", help="with --accuracy: no preview timing")
+    parser.add_argument("--preview-error", action="store_true", help="only the coarse frame's error against the "
+                        "final one on the street, per coarse pass")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
@@ -844,6 +891,12 @@ def main(argv=None) -> int:
     resolutions = RESOLUTIONS[:1] if args.quick else RESOLUTIONS
     counts = LIGHT_COUNTS[:2] if args.quick else tuple(int(c) for c in args.lights.split(","))
     globals()["BIG_LIGHTS"] = args.big_lights
+    if args.preview_error:
+        text = "\n".join(preview_error(log))
+        print(text, end="")
+        if args.out:
+            args.out.write_text(text)
+        return 0
     if args.accuracy:
         with tempfile.TemporaryDirectory(prefix="usdfog-bench-") as tmp:
             rows = part0(Path(tmp), args.baseline, log, args.references, quick=args.quick, only=args.only,

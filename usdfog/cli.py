@@ -28,7 +28,7 @@ from .camera import MAX_SIDE
 from .emitters import AREA_SAMPLES, DOME_SAMPLES
 from .frames import TIME_RULE
 from .limits import MAX_EMITTER_SAMPLES, MAX_PATTERN_POINTS, MAX_RINGS, MAX_SAMPLES, MAX_WORKERS, WORKER_TIMEOUT
-from .render import DEFAULT_TOLERANCE, PREVIEW_STRIDE
+from .render import DEFAULT_TOLERANCE, PREVIEW_STEPS, PREVIEW_STRIDE
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Make a USD shot's fog and lights look like a reference image.")
@@ -163,7 +163,7 @@ def render(
     dome_samples: Annotated[int, typer.Option(min=1, max=MAX_EMITTER_SAMPLES, help="Directions a dome light is "
                                               "rendered as, each a distant emitter with its own shadow map.")] = DOME_SAMPLES,
     preview: Annotated[bool, typer.Option("--preview", help="Progressive: write a coarse frame (a ray per "
-                                          f"{PREVIEW_STRIDE} x {PREVIEW_STRIDE} pixels) at once, then the frame at "
+                                          f"{PREVIEW_STRIDE} x {PREVIEW_STRIDE} pixels, a {PREVIEW_STEPS}-step march) at once, then the frame at "
                                           "--tolerance over it; the time of each on stderr.")] = False,
 ):
     """Render STAGE's fog and lights with usdfog's ray caster."""
