@@ -163,8 +163,9 @@ def render(
     dome_samples: Annotated[int, typer.Option(min=1, max=MAX_EMITTER_SAMPLES, help="Directions a dome light is "
                                               "rendered as, each a distant emitter with its own shadow map.")] = DOME_SAMPLES,
     preview: Annotated[bool, typer.Option("--preview", help="Progressive: write a coarse frame (a ray per "
-                                          f"{PREVIEW_STRIDE} x {PREVIEW_STRIDE} pixels, a {PREVIEW_STEPS}-step march) at once, then the frame at "
-                                          "--tolerance over it; the time of each on stderr.")] = False,
+                                          f"{PREVIEW_STRIDE} x {PREVIEW_STRIDE} pixels, a {PREVIEW_STEPS}-step march) "
+                                          "at once, then the frame at --tolerance over it; the time of each on "
+                                          "stderr.")] = False,
 ):
     """Render STAGE's fog and lights with usdfog's ray caster."""
     from . import camera as cam
@@ -559,8 +560,8 @@ def batch(
                                                      "address, tcp://HOST:PORT.")] = None,
     worker_timeout: Annotated[Optional[float], typer.Option("--worker-timeout", metavar="SECONDS", show_default=False,
                                                             help="With --scheduler: how long to wait for the "
-                                                            f"cluster's first worker (default: {WORKER_TIMEOUT:g} s); exit 9 "
-                                                            "when none joined.")] = None,
+                                                            f"cluster's first worker (default: {WORKER_TIMEOUT:g} "
+                                                            "s); exit 9 when none joined.")] = None,
     results: Annotated[Optional[Path], typer.Option("--results", readable=False, help="Append a JSON line per "
                                                     "shot to this file as each finishes.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Skip shots whose layer exists and was made from the "
@@ -577,8 +578,8 @@ def batch(
     from .errors import ShotsFailed
     from .progress import Progress
 
-    options = BatchOptions(workers=workers, scheduler=scheduler, worker_timeout=worker_timeout, results=results, resume=resume, strict=strict,
-                           colour=_Colour.choice,
+    options = BatchOptions(workers=workers, scheduler=scheduler, worker_timeout=worker_timeout, results=results,
+                           resume=resume, strict=strict, colour=_Colour.choice,
                            # Dask's own warnings (a nanny's "restarting", "still alive after") are its business:
                            # only with -v; a worker lost is in the shot's line.
                            logs={-1: logging.ERROR, 0: logging.ERROR}.get(_Verbosity.level, logging.INFO))
