@@ -395,15 +395,18 @@ class Renderer:
         return self._shadow_size
 
     def shadow_maps(self, index: int) -> np.ndarray | None:
-        """Emitter `index`'s shadow maps as made (`self.emitters`: a sphere or distant light is its own): (faces, shadow_size, shadow_size) float32, the
-        occluder distance per texel (6 faces for a sphere light, 1 depth map for a distant one;
-        float32's max where nothing is in front). None without shadow maps."""
+        """Emitter `index`'s shadow maps as made (`self.emitters`: a sphere or distant light is its
+        own emitter): (faces, shadow_size, shadow_size) float32, rows from the bottom of the atlas
+        as GL has them, the occluder's distance per texel (6 cube faces for a sphere light, in
+        common.glsl's FACE_* order; 1 depth map for a distant one), float32's max where nothing is
+        in front. None without shadow maps."""
         if not self._shadowed:
             return None
         n, (row, column) = self._shadow_size, self._cells[index]
         count = 6 if self._gpu.lights[index].kind == "sphere" else 1
         atlas = np.frombuffer(self._atlas.read(), dtype=np.float32).reshape(n * self._atlas_rows, 6 * n)
-        return atlas[row * n:(row + 1) * n, column * n:(column + count) * n].reshape(n, count, n).transpose(1, 0, 2).copy()
+        maps = atlas[row * n:(row + 1) * n, column * n:(column + count) * n]      # (v, face, u)
+        return maps.reshape(n, count, n).transpose(1, 0, 2).copy()
 
     # -- set-up, once per scene -------------------------------------------------------------------
 
