@@ -349,6 +349,25 @@ def test_surfaces_exchange_the_form_factor_of_parallel_plates():
                                                       @ exchange.at(0.3))[0, centre] < E[0, centre] * math.exp(-0.3 * gap)
 
 
+def test_the_outside_of_a_wall_the_fog_ends_at_lights_no_fog(stage_file):
+    """A lamp behind a wall that closes the fog box's back face (an open quad, lit on its outside at
+    0.5 units): no light path reaches the fog but through the wall, so multiple scattering adds
+    nothing to the single scattering's render (which holds the shadow maps' bias at the wall: at most
+    0.003). The wall's outside reflects into clear air; before surfels facing out of the grid were
+    left out, the grid took that light in at its edge cells, through the wall (here up to 0.47;
+    god_rays: the hall's indirect light 1.9x Mitsuba's)."""
+    wall = quad_usda("Wall", [(-3, -3, -2), (3, -3, -2), (3, 3, -2), (-3, 3, -2)], color=(0.6, 0.6, 0.6))
+    light = sphere_light_usda("Lamp", (0, 0, -2.5), 400, extra="bool inputs:normalize = 1")
+    scene = read_scene(stage_file(camera_usda(**CAMERA) + light + wall + fog_usda(0.5, 0.9, 0.0, (-2,) * 3, (2,) * 3)))
+    scene = dataclasses.replace(scene, medium=scene.medium.with_scattering("multiple"))
+    with Renderer(scene, 24, 16) as renderer:
+        surfels = renderer.indirect(scene.medium.extinction).surfels
+        multiple = renderer.render()
+        single = renderer.render(medium=scene.medium.with_scattering("single"))
+    assert len(surfels) and np.all(surfels.normal[:, 2] > 0.99)      # the inside only
+    assert np.array_equal(multiple, single) and single.max() < 0.01
+
+
 def test_a_wall_lights_the_ground_as_the_path_tracers_inter_reflection(stage_file):
     """A lamp between a wall and the ground (kd 0.6, no specular) in fog too thin to scatter: the
     ground's light from the wall (exchange.py) against Mitsuba 3's inter-reflection (max_depth 64).

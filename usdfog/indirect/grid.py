@@ -109,6 +109,11 @@ class Grid:
         return np.asarray(world_points, np.float64) @ box_from_world[:3, :3].T + box_from_world[:3, 3]
 
 
+    def contains(self, world_points: np.ndarray) -> np.ndarray:
+        """Whether each world point (N, 3) lies in the grid's region."""
+        f = (self.box(world_points) - self.lo) / self.cell
+        return np.all((f >= 0.0) & (f <= np.asarray(self.shape)), axis=1)
+
     def subsamples(self, per_axis: int) -> np.ndarray:
         """World positions of per_axis^3 points spread evenly over each cell (the midpoint rule of a
         cell average), (count, per_axis^3, 3)."""

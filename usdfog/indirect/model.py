@@ -29,8 +29,8 @@ from .grid import MAX_CELLS, Grid, ray_nodes
 from .kernels import Convolution
 from .nearfield import ORDERS, Core, Views
 from .stencil import Series
-from .surfels import Surfels
-from .transport import OFFSET, Orders, SurfelMaps, solve
+from .surfels import OFFSET, Surfels
+from .transport import Orders, SurfelMaps, solve
 
 SUBSAMPLES = 2              # per axis: a cell's direct fluence is the mean of 2^3 points
 RESERVE = 2.0               # a grid serves extinctions within this factor of the one it was placed for

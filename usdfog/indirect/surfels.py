@@ -3,7 +3,10 @@
 Each surfel stands for an equal share of the surface area around it and reflects diffusely (kd / pi)
 what reaches it: the lights' direct irradiance (from the GPU, usdfog/render.py `direct_light`) and
 the light the fog scatters onto it (transport.py). A closed mesh reflects on its outside only (its
-normals' side); an open one, a ground quad, on both sides, each side a surfel of its own.
+normals' side); an open one, a ground quad, on both sides, each side a surfel of its own. A side
+whose reflection leaves the grid's region (the outside of a wall the fog box ends at, a ground's
+underside) has no fog to light and is left out: the grid would take its light in at its edge cells,
+through the wall.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from .grid import Grid
 
 PER_CELL_FACE = 4.0         # surfels per cell face of area (grid spacing^2)
 MOST = 24000
+OFFSET = 0.5                # cells out from a surface at which it meets the grid (transport.SurfelMaps)
 _SEED = 20261221            # deterministic: the same scene gives the same surfels
 
 
@@ -84,7 +88,8 @@ class Surfels:
         normal = np.concatenate([normal, -normal[two]])
         albedo = np.concatenate([albedo, albedo[two]])
         each = np.concatenate([each, each[two]])
-        return cls(position, normal, albedo, each)
+        faces_fog = grid.contains(position + OFFSET * grid.spacing * normal)
+        return cls(position[faces_fog], normal[faces_fog], albedo[faces_fog], each[faces_fog])
 
 
 def _closed(positions: np.ndarray) -> bool:

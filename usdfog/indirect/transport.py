@@ -38,11 +38,10 @@ from scipy import sparse
 
 from .exchange import Exchange
 from .kernels import Convolution
-from .surfels import Surfels
+from .surfels import OFFSET, Surfels
 
 TOLERANCE = 3e-4            # an order's share of the total at which the sum stops
 MAX_ORDERS = 80
-OFFSET = 0.5                # cells out from a surface at which it meets the grid (SurfelMaps)
 
 
 @dataclasses.dataclass
