@@ -307,6 +307,22 @@ def test_multiple_scattering_adds_light(stage_file):
     assert blocks.min() > 1.05
 
 
+def test_a_ground_on_the_fog_box_face_keeps_the_fog_in_its_bounces(stage_file):
+    """A diffuse ground (kd 0.6) lit through a fog slab whose bottom face it lies on, against the same
+    slab with its bottom 0.5 below the ground (fog there is under an opaque ground: unseen, unlit),
+    both with every bounce (max_depth 64): the same image. A fog cube whose face coincided with the
+    ground lost the fog from the ground's bounces: 13.5% dark (0.600 against 0.694)."""
+    ground = quad_usda("Ground", [(-6, -1.5, -6), (-6, -1.5, 6), (6, -1.5, 6), (6, -1.5, -6)], color=(0.6, 0.6, 0.6))
+    body = camera_usda(translate=(0, 0.5, 8), focal=35) + ground + sphere_light_usda(
+        "Lamp", (0, 2.4, 0.5), 400, extra="bool inputs:normalize = 1")
+    means = []
+    for bottom in (-1.5, -2.0):
+        scene = read_scene(stage_file(body + fog_usda(0.25, 0.9, 0.0, (-4, bottom, -4), (4, 2, 4)), f"b{-bottom}.usda"))
+        means.append(np.mean([pathtrace.render(scene, 24, 16, spp=1024, max_depth=64, seed=s).mean() for s in range(2)]))
+    print(f"the ground on the box's face: {means[0]:.5f}, the box's face below it: {means[1]:.5f}")
+    assert means[0] == pytest.approx(means[1], rel=0.01)
+
+
 def test_scene_dict_media_ambient_and_refusals(stage_file):
     scene = _fog_scene(stage_file)
     moved = scene.camera.world_from_camera.copy()
