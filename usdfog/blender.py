@@ -445,7 +445,7 @@ class _Builder:
             data = self.bpy.data.volumes.new("UsdFogGrid")
             data.filepath = grid.file
         else:
-            lo, hi = np.asarray(medium.box_min, dtype=np.float64), np.asarray(medium.box_max, dtype=np.float64)
+            lo, hi = medium.boundary()          # with a margin: a ground on the box's face keeps its fog
             data = self.bpy.data.meshes.new("UsdFogBox")
             corners = (lo + hi) / 2 + np.asarray(BOX_POINTS) * (hi - lo) / 2
             data.from_pydata(corners.tolist(), [], [list(f) for f in BOX_FACES])

@@ -36,9 +36,8 @@ What maps exactly onto Mitsuba:
   ShapingAPI on them raises SceneError (an area emitter has no cone).
 - Dome lights: a `constant` environment of radiance L (with `ambient`, L_m added to it: Mitsuba
   takes one environment emitter).
-- Fog: a `cube` mapped onto the fog box (`world_from_box` @ box_min..box_max, BOX_MARGIN of its
-  size larger on every side: a ground on the box's bottom face, a wall on its back face, otherwise
-  lost the fog in its bounces, the image 13.5% dark in tests/test_pathtrace.py) with a `null` BSDF
+- Fog: a `cube` mapped onto the fog box (`world_from_box` @ `Medium.boundary()`, the box with a
+  margin, so that a surface the box ends at keeps the fog in its bounces) with a `null` BSDF
   and `interior` = a `homogeneous` medium (`sigma_t` = extinction, `albedo` = albedo, `isotropic`
   phase, i.e. sigma_s = albedo * sigma_t and 1/(4 pi), as shaders/march.glsl). The sensor gets the
   medium when the camera is inside the box. Opaque meshes declare no media of their own: volpath
@@ -278,16 +277,13 @@ def _mesh(mi, mesh: Mesh, name: str, bsdfs: dict):
     return shape
 
 
-BOX_MARGIN = 1e-3           # the fog cube's faces this share of its size outside the fog box (_fog_box)
-
-
 def _fog_box(mi, scene: Scene) -> dict:
     medium = scene.medium
-    lo, hi = np.asarray(medium.box_min, dtype=np.float64), np.asarray(medium.box_max, dtype=np.float64)
+    lo, hi = medium.boundary()
     if np.any(hi <= lo):
         raise SceneError(f"{medium.path}: the fog box is empty")
     box = np.eye(4)
-    box[:3, :3] = np.diag((hi - lo) / 2 * (1.0 + BOX_MARGIN))
+    box[:3, :3] = np.diag((hi - lo) / 2)
     box[:3, 3] = (hi + lo) / 2
     world_from_cube = np.asarray(medium.world_from_box, dtype=np.float64) @ box
     if np.linalg.det(world_from_cube[:3, :3]) < 0:

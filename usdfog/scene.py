@@ -199,6 +199,9 @@ class DensityGrid:
         return np.where(inside, out, 0.0)
 
 
+BOUNDARY_MARGIN = 1e-3      # Medium.boundary: an exported fog boundary's margin, a share of the box's size
+
+
 @dataclasses.dataclass(frozen=True)
 class Medium:
     """A fog box: `box_min`..`box_max` in the Volume's local space, uniform, or height fog where
@@ -261,6 +264,16 @@ class Medium:
     @property
     def box_from_world(self) -> np.ndarray:
         return np.linalg.inv(self.world_from_box)
+
+    def boundary(self) -> tuple[np.ndarray, np.ndarray]:
+        """The box (box space) that a path tracer's fog boundary spans: `box_min`..`box_max` widened
+        by BOUNDARY_MARGIN of its size on every side. Mitsuba and Cycles lose the fog from the bounces
+        of a surface that lies on the boundary (a ground on the box's bottom face: 13.5% and 11% dark,
+        tests/test_pathtrace.py and test_blender.py); the fog the margin adds is behind the surfaces
+        the box ends at, where nothing sees it."""
+        lo, hi = np.asarray(self.box_min, np.float64), np.asarray(self.box_max, np.float64)
+        pad = BOUNDARY_MARGIN * (hi - lo)
+        return lo - pad, hi + pad
 
     @property
     def multiple(self) -> bool:
