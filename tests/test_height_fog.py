@@ -500,3 +500,55 @@ def test_a_jpeg_height_fog_target_is_not_reported_right_where_it_is_wrong(tmp_pa
         assert stability.max_z(fitted, truth, result["uncertainty"]) < 3.0, (fitted.medium, result["uncertainty"])
     else:
         assert fog["model"] == "uniform" and "does not explain the samples either" in fog["why"], fog
+
+
+def test_the_score_test_reads_the_height_from_two_short_marches(tmp_path, capsys):
+    """The score test's derivative along 1/H (height.height_direction: two marches of SCORE_STEPS,
+    with and without a falloff of SCORE_FALLOFF box heights) against the one it replaced, from the
+    decomposition at that falloff at the fit's steps (issue 24: 5.5 of the street example's 13.5 CPU
+    s): at the uniform fog of the truth's sigma_t0 on the 64x41 JPEG height fog target the two
+    derivatives agree within 5% and so do the scores (8.16 against 8.10 when written: the residuals'
+    excess over the noise scales the noise there), and on that fog's own uniform render, where nothing
+    pulls towards height fog, both scores are 0 to rounding."""
+    import types
+    from usdfog.fit import height
+    from usdfog.fit.evaluator import Evaluator, TrialOptions
+    from usdfog.fit.problem import Problem
+    from usdfog.images import read_target, write_image
+    from usdfog.usd.read import read_fit_settings, read_stage
+    from usdfog.usd.stage import open_stage
+    stage, truth = _small_height_fog_case(tmp_path, capsys, "jpeg")
+    composed = open_stage(stage)
+    settings = read_fit_settings(composed)
+    scene = read_stage(composed)
+    flat = types.SimpleNamespace(medium=truth.medium.with_height(0.0), lights=truth.lights, noise=None)
+
+    def scores(target):
+        problem = Problem(scene, settings, target)
+        with Evaluator(problem, TrialOptions(steps=48)) as evaluator:
+            marched = height.score(problem, evaluator, flat)
+            r = height.residuals(evaluator, flat)
+            evaluator.use_falloff(height.SCORE_FALLOFF * height.box_height(scene.medium))
+            decomposed = height.residuals(evaluator, flat) - r
+            evaluator.use_falloff(0.0)
+            j = height.height_direction(problem, evaluator, flat, height.SCORE_STEPS)
+        # The replaced test's statistic from the decomposition's derivative, the same noise and Jacobian.
+        original = height.height_direction
+        height.height_direction = lambda *_: decomposed
+        try:
+            with Evaluator(problem, TrialOptions(steps=48)) as evaluator:
+                reference = height.score(problem, evaluator, flat)
+        finally:
+            height.height_direction = original
+        return marched, reference, j, decomposed
+
+    marched, reference, j, decomposed = scores(read_target(settings.target))
+    assert marched == pytest.approx(reference, rel=0.05) and marched > 1.0, (marched, reference)
+    assert np.linalg.norm(j - decomposed) < 0.05 * np.linalg.norm(decomposed)
+    # The uniform fog's own render as the target: the residuals are the trials' quadrature against
+    # the target's (48 steps each), nothing along height fog.
+    from usdfog.render import Renderer, RenderOptions
+    with Renderer(dataclasses.replace(truth, medium=flat.medium), 64, 41, RenderOptions(steps=48)) as renderer:
+        write_image(tmp_path / "uniform.exr", renderer.render())
+    marched, reference, *_ = scores(read_target(tmp_path / "uniform.exr"))
+    assert marched < 1e-3 * height.SCORE_CHI2 and reference < 1e-3 * height.SCORE_CHI2, (marched, reference)

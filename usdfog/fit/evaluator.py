@@ -154,6 +154,11 @@ class Evaluator:
         pixels = self.problem.pixels
         return self.render(medium, lights)[pixels[:, 1], pixels[:, 0]]
 
+    def march(self, medium: Medium | None, lights: tuple[Light, ...], steps: int) -> np.ndarray:
+        """Linear radiance at the problem's pixels by the GL march at `steps` (one GPU pass, for any
+        density the renderer draws, a height falloff included: no decomposition)."""
+        return self.renderer.render_pixels(self.problem.pixels, lights, medium, steps)
+
     def render(self, medium: Medium | None | bool = True, lights: tuple[Light, ...] | None = None) -> np.ndarray:
         """The whole scene image at the fit's step count (True: the stage's medium)."""
         return self.renderer.render(lights, medium, self.steps)

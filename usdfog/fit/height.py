@@ -13,7 +13,7 @@ the stage's height origin h0 (which stays: with it free, sigma_t0 and h0 are one
 Model selection ("model no more than the scene needs"): the uniform model is fitted first, as
 without height fog. Where the stage authors no falloff and the uniform fit explains the samples (it
 converges), a score test at that fit asks whether the samples pull towards a density that changes
-with height at all (`score`: one decomposition more, for the derivative along 1/H at 0; SCORE_CHI2);
+with height at all (`score`: two short marches more, for the derivative along 1/H at 0; SCORE_CHI2);
 only where they do is the height model fitted. Otherwise (the uniform fit does not explain the samples, or the
 stage authors height fog) the height model is fitted and kept where it lowers the objective by more
 than the target's noise allows, by a likelihood-ratio test with one degree of freedom (`chi2_drop`:
@@ -49,6 +49,7 @@ NEWTON_TOLERANCE = 0.1           # ... until a step is below this many of H's si
 # decides), a miss a wrong answer reported converged (a JPEG's uniform fit 11 sigma off scored 20).
 SCORE_CHI2 = 9.0
 SCORE_FALLOFF = 100.0            # H (in fog box heights) of the score test's derivative along 1/H at 0
+SCORE_STEPS = 16                 # ... and the march steps of its two passes (height_direction)
 
 
 def falloff_name(medium_path: str) -> str:
@@ -112,25 +113,37 @@ def chi2_drop(r_more: np.ndarray, r_less: np.ndarray, C: np.ndarray) -> float:
     return (float(r_less @ r_less) - float(r_more @ r_more)) * dd / float(d @ C @ d)
 
 
-def score(problem, evaluator, uniform) -> float:
+def score(problem, evaluator, uniform, steps: int = None) -> float:
     """The score (Lagrange multiplier) test for height fog at a uniform fit: the residuals' component
     along the derivative by 1/H at 0 that the uniform model's own parameters cannot absorb, squared over
     its noise variance (chi-square with one degree of freedom under uniform fog). The derivative is
     the residuals' change to a falloff of SCORE_FALLOFF fog box heights (a density change of 1% across
-    the box: linear), the uniform model's from the trials' Jacobian."""
+    the box: linear), the uniform model's from the trials' Jacobian, and the noise the uniform fit's
+    sigmas took (FitResult.noise) where it has it."""
     space = problem.space()
     radiance, d_radiance = evaluator.trials.radiance_and_jacobian(uniform.medium, uniform.lights, space.fitted_lights)
     r = problem.residuals(radiance)
     J = problem.residual_jacobian(radiance, d_radiance)
-    evaluator.use_falloff(SCORE_FALLOFF * box_height(problem.scene.medium))
-    try:
-        j = residuals(evaluator, uniform) - r
-    finally:
-        evaluator.use_falloff(0.0)
+    j = height_direction(problem, evaluator, uniform, steps or SCORE_STEPS)
     q = j - J @ np.linalg.lstsq(J, j, rcond=None)[0]
-    C = noise_covariance(problem, evaluator, radiance, r, J.shape[1])
+    C = uniform.noise if uniform.noise is not None else noise_covariance(problem, evaluator, radiance, r, J.shape[1])
     v = float(q @ C @ q)
     return float(q @ r) ** 2 / v if v > 0 else 0.0
+
+
+def height_direction(problem, evaluator, uniform, steps: int) -> np.ndarray:
+    """d residuals along 1/H at the uniform fit, times SCORE_FALLOFF fog box heights: the difference of
+    two marches of the uniform fit's values at the samples' pixels (shaders/march.glsl, one GPU pass
+    each), with and without that falloff, at `steps`. A decomposition for that falloff (as the
+    profile's), its sigma_t table included, for one radiance cost the street example about 4 of its
+    13.5 CPU s; the two passes at SCORE_STEPS cost it about 0.4. Both marches share their nodes, so
+    the quadrature's error cancels in the difference but for its own change with H, which is smooth:
+    the test reads a direction, not the fit's precision (issue 24, against the decomposition at the
+    fit's steps: street 0.033 against 0.008, pier 1.07 against 1.06, god rays 2.00 against 2.07, the
+    JPEG height fog that must be caught 20.01 against 20.16)."""
+    falloff = SCORE_FALLOFF * box_height(problem.scene.medium)
+    flat, tilted = (evaluator.march(uniform.medium.with_height(h), uniform.lights, steps) for h in (0.0, falloff))
+    return problem.residuals(tilted) - problem.residuals(flat)
 
 
 def select(problem, evaluator, options, run, warm=None):

@@ -217,6 +217,9 @@ class FitResult:
     misfit: tuple[float, float] = (0.0, float("inf"))   # the residuals' chi-square per degree of freedom
                                      # under the target's error model, and its limit (Problem.misfit)
     height: "HeightChoice | None" = None   # uniform or height fog, and why (fit/height.py)
+    # The residuals' noise covariance (R, R) as the sigmas took it (a JPEG's planes scaled, the Birge
+    # ratio), for height.select's score test; fit() drops it (R^2 floats a result need not carry).
+    noise: "np.ndarray | None" = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def converged(self) -> bool:
@@ -300,20 +303,25 @@ def fit(problem: Problem, evaluator: Evaluator, options: FitOptions = FitOptions
     # for an SVD when the cores are busy (measured on the 2-core machine).
     with threadpool_limits(limits=1, user_api="blas"):
         run = lambda p, e, o, w, columns=None: _Fit(p, e, o, callback, w, prior, columns).run()
-        medium = problem.scene.medium
-        if medium is None or not evaluator.decomposed:
-            return run(problem, evaluator, options, warm)
-        if medium.height and problem.settings.scattering == "multiple":
-            raise SceneError(f"{problem.settings.path}.usdfog:fit:scattering: multiple scattering is not fitted in "
-                             f"height fog ({medium.path}.usdfog:height:falloff {medium.height_falloff:g}); use single")
-        if medium.grid is not None:
-            # A density grid's fog: its scale, albedo and ambient are fitted as uniform fog's values
-            # (the trials' optical depths are the grid's); there is no model to choose.
-            if problem.settings.scattering == "multiple":
-                raise SceneError(f"{problem.settings.path}.usdfog:fit:scattering: multiple scattering is not fitted "
-                                 f"in a density grid's fog ({medium.path}.field:density {medium.grid.path}); use single")
-            return run(problem, evaluator, options, warm)
-        return height.select(problem, evaluator, options, run, warm=warm)
+        return dataclasses.replace(_fit(problem, evaluator, options, run, warm), noise=None)
+
+
+def _fit(problem, evaluator, options, run, warm):
+    """fit's choice of what is fitted: uniform fog, a density grid's, or the model chosen (height.select)."""
+    medium = problem.scene.medium
+    if medium is None or not evaluator.decomposed:
+        return run(problem, evaluator, options, warm)
+    if medium.height and problem.settings.scattering == "multiple":
+        raise SceneError(f"{problem.settings.path}.usdfog:fit:scattering: multiple scattering is not fitted in "
+                         f"height fog ({medium.path}.usdfog:height:falloff {medium.height_falloff:g}); use single")
+    if medium.grid is not None:
+        # A density grid's fog: its scale, albedo and ambient are fitted as uniform fog's values
+        # (the trials' optical depths are the grid's); there is no model to choose.
+        if problem.settings.scattering == "multiple":
+            raise SceneError(f"{problem.settings.path}.usdfog:fit:scattering: multiple scattering is not fitted "
+                             f"in a density grid's fog ({medium.path}.field:density {medium.grid.path}); use single")
+        return run(problem, evaluator, options, warm)
+    return height.select(problem, evaluator, options, run, warm=warm)
 
 
 class _Fit:
@@ -338,7 +346,7 @@ class _Fit:
         stage = problem.space()
         self.stage_values = stage.values()
         space, outcome, status, sigma, noise = stage, None, "stopped", {}, 0.0
-        self.conditional, self.misfit = {}, (0.0, float("inf"))
+        self.conditional, self.misfit, self.noise = {}, (0.0, float("inf")), None
         self.misfit_bound: dict[str, Uncertainty] = {}
         f0 = np.nan
         try:
@@ -381,7 +389,7 @@ class _Fit:
             message=message, history=tuple(self.trials.history), seconds=time.perf_counter() - started,
             medium=medium, lights=lights, candidates=self.candidates, uncertainty=sigma, residual_noise=noise,
             scattering=Scattering(self.scattering, self.scattering_reason, tuple(self.stencils)),
-            conditional=dict(self.conditional), misfit=self.misfit)
+            conditional=dict(self.conditional), misfit=self.misfit, noise=self.noise)
 
     def _scattering(self, space: ParameterSpace) -> tuple[str, bool]:
         """The transport the values are fitted for (usdfog:fit:scattering, or `--scattering`), whether
@@ -549,6 +557,7 @@ class _Fit:
         if len(parts) > 1:
             noise = scaled_noise(parts, r)
         excess = float(np.sqrt(max(self.problem.misfit(r, noise, dof_used)[0], 1.0)))
+        self.noise = excess ** 2 * noise
         sigma = excess * noise_uncertainty(J_d, noise)
         physical = [float(s * p.derivative(z[p.name])) for p, s in zip(varying, sigma)]
         self.conditional = _conditional(free, z, varying, [p for p in free.varying if p.name in hold], J, sigma[:n_d])
