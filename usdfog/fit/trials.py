@@ -46,7 +46,12 @@ class SigmaTable:
         """From A (P, L, J, 3) and dA/dsigma_t at the grid `sigma` (J,)."""
         u = np.arcsinh(sigma / scale)
         slope = slope * (scale * np.cosh(u))[:, None]                  # dA/du = dA/dsigma dsigma/du
-        return cls(scale, float(sigma[-1]), CubicHermiteSpline(u, table, slope, axis=2))
+        # The grid's axis first, contiguous: scipy moves the interpolated axis to the front and
+        # copies, which took 1.06 s of the street example's 15220 pixels against 0.30 s for this
+        # transpose and the spline (the same values, bit for bit; issue 24: the decompositions are
+        # half a height fit's time, one per H of its profile).
+        front = lambda a: np.ascontiguousarray(np.moveaxis(a, 2, 0))
+        return cls(scale, float(sigma[-1]), CubicHermiteSpline(u, front(table), front(slope), axis=0))
 
     def __call__(self, sigma_t: float) -> np.ndarray:
         # Beyond the grid (the fit's upper bound) the sums stay at the edge.
