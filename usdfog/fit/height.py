@@ -113,13 +113,13 @@ def chi2_drop(r_more: np.ndarray, r_less: np.ndarray, C: np.ndarray) -> float:
     return (float(r_less @ r_less) - float(r_more @ r_more)) * dd / float(d @ C @ d)
 
 
-def score(problem, evaluator, uniform, steps: int = None) -> float:
+def score(problem, evaluator, uniform, steps: int | None = None) -> float:
     """The score (Lagrange multiplier) test for height fog at a uniform fit: the residuals' component
     along the derivative by 1/H at 0 that the uniform model's own parameters cannot absorb, squared over
     its noise variance (chi-square with one degree of freedom under uniform fog). The derivative is
     the residuals' change to a falloff of SCORE_FALLOFF fog box heights (a density change of 1% across
     the box: linear), the uniform model's from the trials' Jacobian, and the noise the uniform fit's
-    sigmas took (FitResult.noise) where it has it."""
+    sigmas took (FitResult.noise) where it has it. `steps`: the marches' (SCORE_STEPS)."""
     space = problem.space()
     radiance, d_radiance = evaluator.trials.radiance_and_jacobian(uniform.medium, uniform.lights, space.fitted_lights)
     r = problem.residuals(radiance)
