@@ -27,7 +27,7 @@ from .fit.solve import STARTS, Conditional, FitOptions, FitResult, Held, Prior, 
 from .images import check_output, check_target_file, read_target
 from .outputs import Outputs, check_writable, edit_lock
 from .patterns import OBJECTIVES, SCATTERING_MODELS, filter_orders
-from .scene import Scene
+from .scene import Override, Scene
 from .usd import read as usd_read
 from .usd import write as usd_write
 from .usd.stage import open_stage, used_files
@@ -306,23 +306,14 @@ def _check_outputs(job: FitJob, inputs: dict[str, str]) -> tuple[pathlib.Path, p
     return out, report
 
 
-def _as_written(written: dict[str, object], scene: Scene, colour: images.Colour) -> dict[str, object]:
-    """The fit's "prim.attr" -> value as the layer writes them: a light's colour in its own colour
-    space (UsdColorSpaceAPI, in `colour`'s config as the scene was read; the fit's values are in the
+def _as_written(written: tuple[Override, ...], scene: Scene, colour: images.Colour) -> tuple[Override, ...]:
+    """The fit's overrides as the layer writes them: a light's colour in its own colour space
+    (UsdColorSpaceAPI, in `colour`'s config as the scene was read; the fit's values are in the
     rendering one), as the stage reads it."""
     from .images import convert_rgb, scene_linear
-    spaces = {f"{l.path}.inputs:color": l.color_space for l in scene.lights if l.color_space}
-    return {name: convert_rgb(value, scene_linear(colour), spaces[name], colour) if name in spaces else value
-            for name, value in written.items()}
-
-
-def _overrides(written: dict[str, object]) -> dict[str, dict[str, object]]:
-    """prim path -> {attribute: value} for what the layer writes."""
-    out: dict[str, dict[str, object]] = {}
-    for name, value in written.items():
-        prim, attr = name.split(".", 1)
-        out.setdefault(prim, {})[attr] = value
-    return out
+    spaces = {l.path: l.color_space for l in scene.lights if l.color_space}
+    return tuple(dataclasses.replace(o, value=tuple(convert_rgb(o.value, scene_linear(colour), spaces[o.prim], colour)))
+                 if o.attribute.written == "light colour" and o.prim in spaces else o for o in written)
 
 
 def _filter_name(problem: Problem) -> str:
@@ -580,7 +571,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 record.update(usd_write.sequence_provenance([(d.plate.frame, d.summary) for d in done], job.smooth,
                                                             time.perf_counter() - started))
             layer, layer_warnings = usd_write.fit_layer(
-                stage, {d.plate.time: _overrides(_as_written(d.result.written, d.scene, job.colour)) for d in done}, record, place)
+                stage, {d.plate.time: _as_written(d.result.written, d.scene, job.colour) for d in done}, record, place)
             if job.fog_material and first.result.medium is not None:
                 usd_write.add_fog_material(layer, stage, {d.plate.time: d.result.medium for d in done},
                                            first.scene.meters_per_unit, place)
@@ -590,7 +581,7 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
                 outputs.commit()
             else:   # re-read, edit and replace the shot under its lock: no other job's edit is lost
                 with edit_lock(job.into):
-                    fitted = sorted({place.map(n) for d in done for n in d.result.written})
+                    fitted = sorted({place.map(o.path) for d in done for o in d.result.written})
                     extra += usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)), out, fitted,
                                                        stage.GetRootLayer().realPath)
                     outputs.commit()

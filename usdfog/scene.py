@@ -132,6 +132,65 @@ BOX_POINTS = tuple((2.0 * (i & 1) - 1.0, 1.0 * (i & 2) - 1.0, 0.5 * (i & 4) - 1.
 BOX_FACES = ((0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5))
 
 
+# -- the fitted attributes ---------------------------------------------------------------------------
+# What a fit writes, one table for the reader (usd/read.py), the parameters (fit/params.py), the result
+# (fit/solve.py) and the override layer (usd/write.py).
+
+@dataclasses.dataclass(frozen=True)
+class Fitted:
+    """One attribute a fit writes: its USD name, on which prim, its value type, and how the override
+    layer writes it: "sampled" (a default, or time samples where the stage animates it or a sequence
+    fits it), "uniform" (one value for every frame), "light colour" (sampled, converted from the
+    rendering colour space to the light's own, UsdColorSpaceAPI)."""
+
+    name: str                              # the USD attribute
+    on: str                                # "fog" | "light"
+    type: str                              # "float" | "color3f" | "token" (Sdf value type names)
+    written: str                           # "sampled" | "uniform" | "light colour"
+
+    def parameter(self, prim: str) -> str:
+        """The fit's name for this attribute of `prim` (its named map's key, its JSON's): "<prim>.<name>"."""
+        return f"{prim}.{self.name}"
+
+
+EXTINCTION = Fitted("usdfog:extinction", "fog", "float", "sampled")          # sigma_t, per scene unit
+DENSITY_SCALE = Fitted("usdfog:density:scale", "fog", "float", "sampled")    # a density grid's sigma_t = scale * grid
+ALBEDO = Fitted("usdfog:albedo", "fog", "float", "sampled")
+AMBIENT = Fitted("usdfog:ambient", "fog", "float", "sampled")                # L_m
+HEIGHT_FALLOFF = Fitted("usdfog:height:falloff", "fog", "float", "sampled")  # H (fit/height.py)
+FOG_SCATTERING = Fitted("usdfog:scattering", "fog", "token", "uniform")      # SCATTERING
+INTENSITY = Fitted("inputs:intensity", "light", "float", "sampled")
+COLOR = Fitted("inputs:color", "light", "color3f", "light colour")
+FITTED = {a.name: a for a in (EXTINCTION, DENSITY_SCALE, ALBEDO, AMBIENT, HEIGHT_FALLOFF, FOG_SCATTERING,
+                              INTENSITY, COLOR)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Override:
+    """A fitted value for one attribute of one prim (a colour as an RGB tuple, a token as a str)."""
+
+    prim: str
+    attribute: Fitted
+    value: float | tuple[float, float, float] | str
+
+    @property
+    def path(self) -> str:
+        """The attribute's path, "<prim>.<attribute>"."""
+        return self.attribute.parameter(self.prim)
+
+    def plain(self):
+        """The value as JSON writes it (a colour as a list)."""
+        return list(self.value) if self.attribute.type == "color3f" else self.value
+
+
+def overridden(overrides: tuple[Override, ...], *new: Override) -> tuple[Override, ...]:
+    """`overrides` with each of `new` in place of the one for the same prim and attribute, else after them."""
+    key = lambda o: (o.prim, o.attribute.name)
+    replaced = {key(o): o for o in new}
+    out = tuple(replaced.pop(key(o), o) for o in overrides)
+    return out + tuple(replaced.values())
+
+
 UP_AXES = {"Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}   # UsdGeom upAxis -> world unit vector
 SINHC_SERIES = 0.05      # |x| below which sinh(x) / x is its series (shaders/medium.glsl uses the same)
 

@@ -36,6 +36,8 @@ import time
 import numpy as np
 from scipy.optimize import minimize_scalar
 
+from ..scene import HEIGHT_FALLOFF, Override, overridden
+
 FALLOFF_RANGE = (0.02, 50.0)     # H searched, in units of the fog box's height along the up axis
 GRID = 13                        # the profile's first points, geometric over FALLOFF_RANGE (a factor 1.9 apart)
 LOG_TOLERANCE = 2e-3             # Brent's tolerance in log H (0.2% in H)
@@ -52,7 +54,7 @@ SCORE_FALLOFF = 100.0            # H (in fog box heights) of the score test's de
 
 
 def falloff_name(medium_path: str) -> str:
-    return f"{medium_path}.usdfog:height:falloff"
+    return HEIGHT_FALLOFF.parameter(medium_path)
 
 
 def box_height(medium) -> float:
@@ -214,9 +216,9 @@ def select(problem, evaluator, options, run, warm=None):
 
 def _uniform(uniform, stage_falloff: float, name: str, held: dict | None = None):
     """The uniform fit's result as the fit's, over a stage's height fog (its falloff written 0)."""
-    x, written = dict(uniform.x), dict(uniform.written)
+    x, written = dict(uniform.x), uniform.written
     if stage_falloff > 0:
-        x[name] = written[name] = 0.0
+        x[name], written = 0.0, overridden(written, Override(uniform.medium.path, HEIGHT_FALLOFF, 0.0))
     return dataclasses.replace(uniform, held={**uniform.held, **(held or {})}, x=x, written=written,
                                parameters={**uniform.parameters, name: 0.0})
 
@@ -293,9 +295,10 @@ def _profile(problem, evaluator, options, uniform, r_uniform, stage_falloff, at,
         return _uniform(uniform, stage_falloff, name), HeightChoice("uniform", reason, 0.0, trace, f_uniform,
                                                                      final.objective)
     extra = {"parameters": {**final.parameters, name: falloff}, "x": dict(final.x),
-             "written": dict(final.written), "held": dict(final.held)}
+             "written": final.written, "held": dict(final.held)}
     if seen:
-        extra["x"][name] = extra["written"][name] = falloff
+        extra["x"][name] = falloff
+        extra["written"] = overridden(final.written, Override(final.medium.path, HEIGHT_FALLOFF, falloff))
         reason = (f"height fog (H {falloff:.4g}) lowers the objective from {f_uniform:.3g} (uniform) to "
                   f"{final.objective:.3g}, by more than the target's noise allows ({test})")
     else:

@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from ..scene import Light, Medium, Scene
+from ..scene import ALBEDO, AMBIENT, DENSITY_SCALE, EXTINCTION, Fitted, Light, Medium, Scene
 
 RATIO_BOUND = math.log(1e4)     # colour channels within 1e4 of each other
 COLOR_FLOOR = 1e-4              # a zero channel is taken as this fraction of the largest
@@ -121,11 +121,15 @@ def emission_names(light_path: str) -> tuple[str, str, str]:
     return f"{light_path}.emission", f"{light_path}.emission:r/g", f"{light_path}.emission:b/g"
 
 
+def medium_attributes(medium: Medium) -> tuple[Fitted, Fitted, Fitted]:
+    """The attributes the fog's three parameters are written to: sigma_t is usdfog:extinction, or
+    in a density grid's fog the grid's scale, usdfog:density:scale."""
+    return (DENSITY_SCALE if medium.grid is not None else EXTINCTION), ALBEDO, AMBIENT
+
+
 def medium_names(medium: Medium) -> tuple[str, str, str]:
-    """The fog's three parameters as the attributes they are written to: sigma_t is
-    usdfog:extinction, or in a density grid's fog the grid's scale, usdfog:density:scale."""
-    sigma_t = "density:scale" if medium.grid is not None else "extinction"
-    return tuple(f"{medium.path}.usdfog:{a}" for a in (sigma_t, "albedo", "ambient"))
+    """The fog's three parameters' names (medium_attributes)."""
+    return tuple(a.parameter(medium.path) for a in medium_attributes(medium))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -45,11 +45,12 @@ from scipy.spatial import cKDTree
 from .. import pathtrace
 from ..images import display_decode, display_encode
 from ..patterns import Sampler
-from ..scene import Light, Medium, Scene
+from ..scene import FOG_SCATTERING, Light, Medium, Override, Scene, overridden
 from .params import ParameterSpace, emission_names, medium_names, ratios, with_emission
 from .problem import Problem, display_slope, tap_pixels
 from .solve import FitResult
 from .solve import _attributes as attributes   # the fit's own mapping of values to USD attributes
+from .solve import as_json
 
 POLISHES = ("pathtrace",)
 HELD_OUT_DISTANCE = 8.0      # scene pixels from the nearest pattern sample (benchmarks/stability.py's)
@@ -458,8 +459,7 @@ def apply(problem: Problem, result: FitResult, polished: PolishResult) -> FitRes
     values, lights = polished.parameters, polished.lights
     medium = polished.medium.with_scattering("multiple")      # the path tracer's transport, L_m 0
     kept = {n for n, h in held.items() if h.kept == "stage"}
-    written = attributes(stage, values, medium, lights, kept)
-    written[f"{medium.path}.usdfog:scattering"] = "multiple"
+    written = overridden(attributes(stage, values, medium, lights, kept), Override(medium.path, FOG_SCATTERING, "multiple"))
     return dataclasses.replace(
-        result, x=attributes(stage, values, medium, lights, set(held)), parameters=dict(values), held=held,
+        result, x=as_json(attributes(stage, values, medium, lights, set(held))), parameters=dict(values), held=held,
         written=written, medium=medium, lights=lights, uncertainty={})

@@ -29,11 +29,11 @@ from .determinacy import jacobian, noise_uncertainty, to_hold
 from .height import HeightChoice
 from .evaluator import Evaluator
 from .optimize import METHODS, Outcome, Stop
-from .params import ParameterSpace, emission_names, medium_names
+from .params import ParameterSpace, emission_names, medium_attributes, medium_names
 from .problem import JPEG_MODELS, NOISE, Problem
 from .scan import scan
 from ..errors import SceneError
-from ..scene import Light, Medium
+from ..scene import AMBIENT, COLOR, FOG_SCATTERING, INTENSITY, Light, Medium, Override, overridden
 
 STARTS = ("scan", "stage")
 MAX_ROUNDS = 3               # determinacy rounds at the solution (hold, refit, re-test)
@@ -193,10 +193,10 @@ class Scattering:
 
 @dataclasses.dataclass(frozen=True)
 class FitResult:
-    x: dict[str, object]             # USD attribute -> value, for what the patterns determine
+    x: dict[str, object]             # "<prim>.<attribute>" -> value (JSON's), for what the patterns determine
     parameters: dict[str, float]     # every parameter's physical value at the solution
     held: dict[str, Held]
-    written: dict[str, object]       # what the override layer gets: x, plus held values kept where the
+    written: tuple[Override, ...]    # what the override layer gets: x, plus held values kept where the
                                      # fit left them (the look needs them)
     objective: float
     initial_objective: float
@@ -372,10 +372,10 @@ class _Fit:
         written = _attributes(stage, values, medium, lights, stage_kept)
         if medium is not None and medium.multiple:
             # What a renderer of multiple scattering needs: no ambient, and the transport said.
-            written[f"{medium.path}.usdfog:ambient"] = 0.0
-            written[f"{medium.path}.usdfog:scattering"] = "multiple"
+            written = overridden(written, Override(medium.path, AMBIENT, 0.0),
+                                 Override(medium.path, FOG_SCATTERING, "multiple"))
         return FitResult(
-            x=_attributes(stage, values, medium, lights, set(self.held)), parameters=values, held=dict(self.held),
+            x=as_json(_attributes(stage, values, medium, lights, set(self.held))), parameters=values, held=dict(self.held),
             written=written, objective=float(final),
             initial_objective=float(f0), threshold=self.threshold, evaluations=self.trials.count, status=status,
             message=message, history=tuple(self.trials.history), seconds=time.perf_counter() - started,
@@ -640,18 +640,23 @@ def _conditional(free: ParameterSpace, z: dict, varying, held, J: np.ndarray, si
     return out
 
 
-def _attributes(space, values, medium, lights, excluded) -> dict[str, object]:
-    """USD attributes for the fitted values, leaving out what depends on an `excluded` parameter:
+def _attributes(space, values, medium, lights, excluded) -> tuple[Override, ...]:
+    """The overrides for the fitted values, leaving out what depends on an `excluded` parameter:
     fog attributes one to one, and a light's intensity and colour together (its colour is normalised
     to a largest channel of 1, so both depend on all three of its emission parameters)."""
-    out: dict[str, object] = {}
+    out: list[Override] = []
     if medium is not None:
-        for name in medium_names(medium):
+        for attribute in medium_attributes(medium):
+            name = attribute.parameter(medium.path)
             if name in values and name not in excluded:
-                out[name] = values[name]
+                out.append(Override(medium.path, attribute, values[name]))
     for i in space.fitted_lights:
         light = lights[i]
         if not set(emission_names(light.path)) & excluded:
-            out[f"{light.path}.inputs:intensity"] = light.intensity
-            out[f"{light.path}.inputs:color"] = list(light.color)
-    return out
+            out += [Override(light.path, INTENSITY, light.intensity), Override(light.path, COLOR, tuple(light.color))]
+    return tuple(out)
+
+
+def as_json(overrides: tuple[Override, ...]) -> dict[str, object]:
+    """"<prim>.<attribute>" -> value, as a result's JSON reports overrides."""
+    return {o.path: o.plain() for o in overrides}

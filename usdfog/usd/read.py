@@ -32,19 +32,20 @@ from .. import images, limits, rules, vdb
 from ..camera import CONFORM_POLICIES, MAX_SIDE
 from ..errors import InputError, SceneError
 from ..patterns import KINDS, FitSettings, Pattern
+from .. import scene as fitted
 from ..scene import DEFAULT_MATERIAL, UP_AXES, Camera, DensityGrid, Light, Material, Medium, Mesh, Scene, Skipped
 from . import stage as stage_io
 
 FOG_CONTAINER = "usdfog:fogContainer"   # usd/materialx.py's box: the medium in renderers' terms
 FOG_API = "FogMediumAPI"
-FOG_PROPERTIES = {  # name: (low, high) of the valid range
-    "usdfog:extinction": (0.0, math.inf),
-    "usdfog:albedo": (0.0, 1.0),
-    "usdfog:ambient": (0.0, math.inf),
-    "usdfog:height:falloff": (0.0, math.inf),
+FOG_PROPERTIES = {  # name: (low, high) of the valid range; the fitted ones are scene.FITTED's
+    fitted.EXTINCTION.name: (0.0, math.inf),
+    fitted.ALBEDO.name: (0.0, 1.0),
+    fitted.AMBIENT.name: (0.0, math.inf),
+    fitted.HEIGHT_FALLOFF.name: (0.0, math.inf),
     "usdfog:height:origin": (-np.finfo(np.float32).max, np.finfo(np.float32).max),
 }
-FOG_SCATTERING = "usdfog:scattering"     # the transport the values are for (scene.SCATTERING)
+FOG_SCATTERING = fitted.FOG_SCATTERING.name     # the transport the values are for (scene.SCATTERING)
 SPHERE_SEGMENTS = (48, 24)      # longitude x latitude of tessellated Sphere gprims
 CYLINDER_SEGMENTS = 48
 
@@ -860,12 +861,12 @@ class _Reader:
             raise SceneError(f"{where}: the fog Volume's transform is singular")
         _float32(world, where, "transform")
         _float32(extent, where + ".extent", "the fog box")
-        falloff = values["usdfog:height:falloff"]
+        falloff = values[fitted.HEIGHT_FALLOFF.name]
         if falloff > 0 and scattering == "multiple":
             # usdfog/indirect/ traces multiple scattering in uniform fog only (for now).
             raise SceneError(f"{where}.{FOG_SCATTERING}: multiple scattering is not rendered in height fog "
                              f"(usdfog:height:falloff {_fmt(falloff)}); use single")
-        return Medium(where, values["usdfog:extinction"], values["usdfog:albedo"], values["usdfog:ambient"],
+        return Medium(where, values[fitted.EXTINCTION.name], values[fitted.ALBEDO.name], values[fitted.AMBIENT.name],
                       world, extent[0].copy(), extent[1].copy(), scattering,
                       height_falloff=falloff if math.isfinite(falloff) else 0.0,
                       height_origin=values["usdfog:height:origin"],
@@ -925,7 +926,7 @@ class _Reader:
         index box under the Volume's transform times the grid's); usdfog:extinction and the height
         fog's attributes do not apply, so an authored one is an error naming it."""
         where = str(prim.GetPath())
-        for name in ("usdfog:extinction", "usdfog:height:falloff", "usdfog:height:origin"):
+        for name in (fitted.EXTINCTION.name, fitted.HEIGHT_FALLOFF.name, "usdfog:height:origin"):
             if prim.GetAttribute(name).HasAuthoredValue():
                 raise SceneError(f"{where}.{name}: does not apply to a density grid's fog ({DENSITY_FIELD} "
                                  f"{grid.path}); its extinction is {DENSITY_SCALE} times the grid")
@@ -939,13 +940,13 @@ class _Reader:
             raise SceneError(f"{where}: the fog Volume's transform times the grid's ({grid.path}) is singular")
         _float32(world, where, "transform")
         lo, hi = grid.box
-        return Medium(where, values[DENSITY_SCALE], values["usdfog:albedo"], values["usdfog:ambient"],
+        return Medium(where, values[DENSITY_SCALE], values[fitted.ALBEDO.name], values[fitted.AMBIENT.name],
                       world, lo, hi, scattering,
                       up=UP_AXES.get(str(UsdGeom.GetStageUpAxis(self.stage)), UP_AXES["Y"]), grid=grid)
 
 
 DENSITY_FIELD = "field:density"     # UsdVol.Volume's field relationship for the density
-DENSITY_SCALE = "usdfog:density:scale"   # a density grid's sigma_t = scale * the grid
+DENSITY_SCALE = fitted.DENSITY_SCALE.name   # a density grid's sigma_t = scale * the grid
 
 
 def _density_field(prim) -> str | None:

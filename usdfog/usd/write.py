@@ -18,6 +18,7 @@ from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdLux, Vt
 from .. import images, limits, paths, rules
 from ..errors import InputError, OutputError, SceneError
 from ..outputs import atomic_path, check_writable, edit_lock
+from ..scene import ALBEDO, AMBIENT, DENSITY_SCALE, EXTINCTION, Fitted, Override
 from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE, pattern_fallbacks, read_fit_settings, read_time
 from .stage import check_readable, named, open_layer, open_stage, quiet, reload, used_files
 
@@ -281,8 +282,8 @@ def _dot_relative(relative: str) -> str:
 
 # -- the fit's override layer -----------------------------------------------------------------------
 
-# The fitted attributes' schema types; anything else the fit writes is a float.
-_FIT_TYPES = {"inputs:color": _F.Color3f, "usdfog:scattering": _F.Token}
+# The fitted attributes' value types (scene.Fitted.type) as Sdf's.
+_SDF_TYPES = {"float": _F.Float, "color3f": _F.Color3f, "token": _F.Token}
 
 
 def _vt(value):
@@ -347,11 +348,11 @@ def provenance(summary, scene, target, job, hashes: dict[str, str], out: pathlib
         "sha256": {_relative(p, base): digest for p, digest in hashes.items()},
         "camera": scene.camera.path,
         "time": "default" if time is None else time,
-        "mediumUnits": {**({"usdfog:density:scale": "a factor on the density grid's values, which are per scene unit "
-                                                     f"(metersPerUnit {mpu:g}: x / {mpu:g} per metre)"}
+        "mediumUnits": {**({DENSITY_SCALE.name: "a factor on the density grid's values, which are per scene unit "
+                                                f"(metersPerUnit {mpu:g}: x / {mpu:g} per metre)"}
                            if scene.medium is not None and scene.medium.grid is not None else
-                           {"usdfog:extinction": f"per scene unit (metersPerUnit {mpu:g}: x / {mpu:g} per metre)"}),
-                        "usdfog:albedo": "ratio", "usdfog:ambient": "nits"},
+                           {EXTINCTION.name: f"per scene unit (metersPerUnit {mpu:g}: x / {mpu:g} per metre)"}),
+                        ALBEDO.name: "ratio", AMBIENT.name: "nits"},
         "method": summary.method,
         "start": job.options.start,
         "objectiveInitial": summary.objective_initial,
@@ -392,11 +393,11 @@ def fit_time(stage: Usd.Stage, time: float | None) -> float | None:
     return read_time(stage, time)
 
 
-def fit_layer(stage: Usd.Stage, frames: dict[float | None, dict[str, dict[str, object]]], provenance: dict,
+def fit_layer(stage: Usd.Stage, frames: dict[float | None, tuple[Override, ...]], provenance: dict,
               place: "ShotPlace | None" = None) -> tuple[Sdf.Layer, list[str]]:
     """An anonymous layer of `over` opinions (`export` writes it), and warnings.
 
-    frames: time code (None: Default) -> prim path -> {attribute name: value}, authored where `place`
+    frames: time code (None: Default) -> the overrides (scene.Fitted says how each is written), authored where `place`
     puts the stage's prims (a shot that references the stage under another prim). One fit at one time
     writes a default value, unless the stage animates the attribute: then the stage's time samples
     with the one at the fit's time replaced (a single sample in a stronger layer would hold for every
@@ -410,11 +411,10 @@ def fit_layer(stage: Usd.Stage, frames: dict[float | None, dict[str, dict[str, o
     layer = Sdf.Layer.CreateAnonymous(".usda")
     where = place.map if place is not None else (lambda path: path)
     warnings = []
-    by_attribute: dict[str, dict[str, dict[float | None, object]]] = {}
+    by_attribute: dict[str, dict[Fitted, dict[float | None, object]]] = {}
     for time, overrides in frames.items():
-        for prim_path, attrs in overrides.items():
-            for name, value in attrs.items():
-                by_attribute.setdefault(prim_path, {}).setdefault(name, {})[time] = value
+        for o in overrides:
+            by_attribute.setdefault(o.prim, {}).setdefault(o.attribute, {})[time] = o.value
     sequence = len(frames) > 1
     with Sdf.ChangeBlock():
         for prim_path, attrs in by_attribute.items():
@@ -427,10 +427,10 @@ def fit_layer(stage: Usd.Stage, frames: dict[float | None, dict[str, dict[str, o
                 warnings.append(f"{root.GetPath()}: is instanceable; the layer sets instanceable = false on it "
                                 f"so that the fitted values under it ({prim_path}) apply")
             spec = Sdf.CreatePrimInLayer(layer, where(prim_path))
-            for name, values in attrs.items():
-                type_name = _FIT_TYPES.get(name, _F.Float)
+            for attribute, values in attrs.items():
+                name, type_name = attribute.name, _SDF_TYPES[attribute.type]
                 time, value = next(iter(values.items()))
-                if type_name == _F.Token:      # uniform: one value for every frame
+                if attribute.written == "uniform":      # one value for every frame
                     Sdf.AttributeSpec(spec, name, type_name, Sdf.VariabilityUniform).default = value
                     continue
                 convert = (lambda v: Gf.Vec3f(*v)) if type_name == _F.Color3f else float
@@ -595,9 +595,9 @@ def own_fits_muted(stage: Usd.Stage) -> list[str]:
     return muted
 
 
-def check_applied(shot_path, fitted: dict[str, object], place: ShotPlace, time: float | None) -> list[str]:
+def check_applied(shot_path, fitted: tuple[Override, ...], place: ShotPlace, time: float | None) -> list[str]:
     """After writing: the composed shot shows the fitted values at `time` (`fitted`: the stage's
-    "prim.attr" -> value), but where its root layer has an opinion of its own: those attributes (the
+    overrides), but where its root layer has an opinion of its own: those attributes (the
     shot's "prim.attr" paths) are returned, the shot's own opinions overriding the fit. Elsewhere an
     OutputError names the first attribute where it does not."""
     composed = open_stage(shot_path)
@@ -605,7 +605,8 @@ def check_applied(shot_path, fitted: dict[str, object], place: ShotPlace, time: 
         composed.Reload()            # this process may hold the shot and an earlier layer as they were
     own = composed.GetRootLayer()
     overridden = []
-    for name, value in fitted.items():
+    for o in fitted:
+        name, value = o.path, o.value
         attr = composed.GetAttributeAtPath(place.map(name))
         got = attr.Get(Usd.TimeCode.Default() if time is None else time) if attr else None
         shown = got is not None and all(abs(float(a) - float(b)) <= 1e-5 * max(1.0, abs(float(b)))
