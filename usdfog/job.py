@@ -26,7 +26,7 @@ from .fit.problem import Problem
 from .fit.solve import STARTS, Conditional, FitOptions, FitResult, Held, Prior, Uncertainty, fit
 from .images import check_output, check_target_file, read_target
 from .outputs import Outputs, check_writable, edit_lock
-from .patterns import OBJECTIVES, SCATTERING_MODELS, filter_orders
+from .patterns import OBJECTIVES, SCATTERING_MODELS, FitSettings, filter_orders
 from .scene import Override, Scene
 from .usd import read as usd_read
 from .usd import write as usd_write
@@ -470,14 +470,27 @@ def _progress(progress, index: int, frames: int, job: FitJob):
     return callback("fit"), callback("polish")
 
 
-def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
-    """Read, fit, write. `progress(FitProgress)` sees every trial and polish render. Every file the stage
-    composes, the targets, and the `--into` shot with what it composes are inputs: never written,
-    hashed before and checked after. Every output is checked before the fit and written after it,
-    all together (outputs.Outputs). A sequence (`job.frames`) fits frame after frame, each from the
-    one before (warm: the scan runs only where that does not converge) and, where the scene differs
-    only in the fitted values, with the same decomposition; it writes one layer of time samples."""
-    started = time.perf_counter()
+@dataclasses.dataclass
+class FitPlan:
+    """What a fit reads and writes, checked before any work (plan_fit): the stage and its settings,
+    the frames with their targets, the outputs, and every input's digest (`hashes`, real path ->
+    sha256; the fit adds a density grid's file when it reads one)."""
+
+    job: FitJob
+    stage_path: pathlib.Path
+    stage: object                       # the opened Usd.Stage
+    settings: FitSettings
+    plates: list[_Frame]
+    place: object                       # usd_write.ShotPlace of --into, else None
+    out: pathlib.Path
+    report: pathlib.Path | None
+    hashes: dict[str, str]
+
+
+def plan_fit(job: FitJob) -> FitPlan:
+    """The fit's inputs and outputs, before any work: every file the stage composes, the targets, and
+    the `--into` shot with what it composes are inputs (never written, hashed now and checked after);
+    every output is checked here (OutputError) and written after the fit."""
     stage_path = pathlib.Path(job.stage)
     stage = open_stage(stage_path, job.layers)
     # A stage that is its own --into shot: its root layer is the output, its earlier fits are not read.
@@ -512,92 +525,127 @@ def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
         settings = dataclasses.replace(settings, objective=job.objective)
     if job.scattering is not None:
         settings = dataclasses.replace(settings, scattering=job.scattering)
+    return FitPlan(job, stage_path, stage, settings, plates, place, out, report, hashes)
 
+
+def fit_frames(plan: FitPlan, outputs: Outputs, progress=None) -> list[_Fitted]:
+    """Fit each frame of the plan, each from the one before (warm: the scan runs only where that does
+    not converge) and, where the scene differs only in the fitted values, with the same
+    decomposition; the report (the first frame's) is staged in `outputs`."""
+    job, settings = plan.job, plan.settings
     done: list[_Fitted] = []
     evaluator = None
+    try:
+        for index, plate in enumerate(plan.plates):
+            fitting, polishing = _progress(progress, index, len(plan.plates), job)
+            frame_started = time.perf_counter()     # a frame's time: its reading and set-up too
+            scene = usd_read.read_stage(plan.stage, camera=settings.camera, time=plate.time, colour=job.colour)
+            if scene.medium is not None and scene.medium.grid is not None:
+                # the density grid's file is an input as the layers are: hashed, recorded, checked
+                plan.hashes.setdefault(os.path.realpath(scene.medium.grid.file), _sha256(scene.medium.grid.file))
+            target = read_target(plate.path, job.target_colorspace or settings.target_colorspace, job.colour)
+            problem = Problem(scene, settings, target, job.colour, jpeg_model=job.options.jpeg_model)
+            if evaluator is None or not evaluator.rebind(problem):
+                if evaluator is not None:
+                    evaluator.close()
+                evaluator = Evaluator(problem, job.trials)
+            previous = done[-1].result if done else None
+            result = fit(problem, evaluator, job.options, callback=fitting,
+                         warm=previous.parameters if previous else None, prior=_prior(job, previous))
+            problem = evaluator.problem     # the fog the values are for (a fitted height falloff's)
+            if plan.report is not None and not done:     # the fast fit's (its renders are usdfog's)
+                from .fit.report import write_report
+                write_report(outputs, plan.report, problem, evaluator, result)
+            polished = fast = None
+            grid = problem.scene.medium is not None and problem.scene.medium.grid is not None
+            skipped_polish = job.polish is not None and (grid or result.height is not None
+                                                         and result.height.model == "height")
+            if skipped_polish:
+                pass        # height fog and grids are single scattering only; the polish is multiple
+            elif job.polish is not None:
+                polished, fast = polish(problem, result.parameters, result.held, job.polish_options,
+                                        callback=polishing), result.x
+                polished = judge(result, polished)
+                if polished.kept == "polish":
+                    result = apply(problem, result, polished)
+            summary = _summary(job, plan.stage_path, plan.out, plan.report, problem, evaluator, result,
+                               time.perf_counter() - frame_started, polished, fast)
+            if skipped_polish:
+                chose = "the fog is a density grid's" if grid else "the fit chose height fog"
+                summary = dataclasses.replace(summary, warnings=summary.warnings + (
+                    f"{problem.scene.medium.path}: path-traced polish not run: {chose}, whose "
+                    "values are for single scattering (multiple scattering is traced in uniform fog only)",))
+            done.append(_Fitted(plate, summary, result, scene, target))
+    finally:
+        if evaluator is not None:
+            evaluator.close()
+    return done
+
+
+def write_layer(plan: FitPlan, done: list[_Fitted], seconds: float):
+    """The override layer of the fitted frames (an anonymous Sdf layer: usd_write.export writes it)
+    with its provenance (`seconds`: the fit's time so far, a sequence's record), and its warnings."""
+    job, first = plan.job, done[0]
+    record = usd_write.provenance(first.summary, first.scene, first.target, job, plan.hashes, plan.out,
+                                  first.plate.time)
+    if job.frames:
+        record.update(usd_write.sequence_provenance([(d.plate.frame, d.summary) for d in done], job.smooth, seconds))
+    layer, warnings = usd_write.fit_layer(
+        plan.stage, {d.plate.time: _as_written(d.result.written, d.scene, job.colour) for d in done}, record, plan.place)
+    if job.fog_material and first.result.medium is not None:
+        usd_write.add_fog_material(layer, plan.stage, {d.plate.time: d.result.medium for d in done},
+                                   first.scene.meters_per_unit, plan.place)
+    return layer, list(warnings)
+
+
+def insert_into_shot(plan: FitPlan, done: list[_Fitted], outputs: Outputs) -> tuple[list[str], list[tuple[str, ...]]]:
+    """Re-read, edit and replace the --into shot under its lock (no other job's edit is lost), with the
+    staged layer as its sublayer, and commit `outputs`; then check that the shot composes each frame's
+    values. Returns the shot's warnings, and per frame the attributes whose own opinions in the
+    shot win over the fit."""
+    job = plan.job
+    with edit_lock(job.into):
+        fitted = sorted({plan.place.map(o.path) for d in done for o in d.result.written})
+        warnings = usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)), plan.out, fitted,
+                                             plan.stage.GetRootLayer().realPath)
+        outputs.commit()
+    overridden = [tuple(usd_write.check_applied(job.into, _as_written(d.result.written, d.scene, job.colour),
+                                                plan.place, d.plate.time)) for d in done]
+    return warnings, overridden
+
+
+def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
+    """Read, fit, write, in the four steps: plan_fit (every input and output checked, the inputs
+    hashed), fit_frames, write_layer, and insert_into_shot where there is one. `progress(FitProgress)`
+    sees every trial and polish render. Every output is written after the fit, all together
+    (outputs.Outputs), and only where every frame converged or `require_converged` is off; the inputs
+    are checked unchanged at the end. A sequence (`job.frames`) writes one layer of time samples."""
+    started = time.perf_counter()
+    plan = plan_fit(job)
     with Outputs() as outputs:
-        try:
-            for index, plate in enumerate(plates):
-                fitting, polishing = _progress(progress, index, len(plates), job)
-                frame_started = time.perf_counter()     # a frame's time: its reading and set-up too
-                scene = usd_read.read_stage(stage, camera=settings.camera, time=plate.time, colour=job.colour)
-                if scene.medium is not None and scene.medium.grid is not None:
-                    # the density grid's file is an input as the layers are: hashed, recorded, checked
-                    hashes.setdefault(os.path.realpath(scene.medium.grid.file), _sha256(scene.medium.grid.file))
-                target = read_target(plate.path, job.target_colorspace or settings.target_colorspace, job.colour)
-                problem = Problem(scene, settings, target, job.colour, jpeg_model=job.options.jpeg_model)
-                if evaluator is None or not evaluator.rebind(problem):
-                    if evaluator is not None:
-                        evaluator.close()
-                    evaluator = Evaluator(problem, job.trials)
-                previous = done[-1].result if done else None
-                result = fit(problem, evaluator, job.options, callback=fitting,
-                             warm=previous.parameters if previous else None, prior=_prior(job, previous))
-                problem = evaluator.problem     # the fog the values are for (a fitted height falloff's)
-                if report is not None and not done:     # the fast fit's (its renders are usdfog's)
-                    from .fit.report import write_report
-                    write_report(outputs, report, problem, evaluator, result)
-                polished = fast = None
-                grid = problem.scene.medium is not None and problem.scene.medium.grid is not None
-                skipped_polish = job.polish is not None and (grid or result.height is not None
-                                                             and result.height.model == "height")
-                if skipped_polish:
-                    pass        # height fog and grids are single scattering only; the polish is multiple
-                elif job.polish is not None:
-                    polished, fast = polish(problem, result.parameters, result.held, job.polish_options,
-                                            callback=polishing), result.x
-                    polished = judge(result, polished)
-                    if polished.kept == "polish":
-                        result = apply(problem, result, polished)
-                summary = _summary(job, stage_path, out, report, problem, evaluator, result,
-                                   time.perf_counter() - frame_started, polished, fast)
-                if skipped_polish:
-                    chose = "the fog is a density grid's" if grid else "the fit chose height fog"
-                    summary = dataclasses.replace(summary, warnings=summary.warnings + (
-                        f"{problem.scene.medium.path}: path-traced polish not run: {chose}, whose "
-                        "values are for single scattering (multiple scattering is traced in uniform fog only)",))
-                done.append(_Fitted(plate, summary, result, scene, target))
-        finally:
-            if evaluator is not None:
-                evaluator.close()
+        done = fit_frames(plan, outputs, progress)
         summaries = [d.summary for d in done]
         write = all(s.converged for s in summaries) or not job.require_converged
         if not write:
             summaries = [dataclasses.replace(s, output=None, into=None, report=None) for s in summaries]
         else:
-            first = done[0]
-            record = usd_write.provenance(first.summary, first.scene, first.target, job, hashes, out, first.plate.time)
-            if job.frames:
-                record.update(usd_write.sequence_provenance([(d.plate.frame, d.summary) for d in done], job.smooth,
-                                                            time.perf_counter() - started))
-            layer, layer_warnings = usd_write.fit_layer(
-                stage, {d.plate.time: _as_written(d.result.written, d.scene, job.colour) for d in done}, record, place)
-            if job.fog_material and first.result.medium is not None:
-                usd_write.add_fog_material(layer, stage, {d.plate.time: d.result.medium for d in done},
-                                           first.scene.meters_per_unit, place)
-            extra = list(layer_warnings)
-            usd_write.export(layer, outputs.stage(out), out)
+            layer, extra = write_layer(plan, done, time.perf_counter() - started)
+            usd_write.export(layer, outputs.stage(plan.out), plan.out)
             if job.into is None:
                 outputs.commit()
-            else:   # re-read, edit and replace the shot under its lock: no other job's edit is lost
-                with edit_lock(job.into):
-                    fitted = sorted({place.map(o.path) for d in done for o in d.result.written})
-                    extra += usd_write.insert_sublayer(job.into, outputs.stage(pathlib.Path(job.into)), out, fitted,
-                                                       stage.GetRootLayer().realPath)
-                    outputs.commit()
-                for k, d in enumerate(done):
-                    overridden = usd_write.check_applied(job.into, _as_written(d.result.written, d.scene, job.colour), place,
-                                                         d.plate.time)
-                    summaries[k] = dataclasses.replace(summaries[k], overridden=tuple(overridden))
+            else:
+                warnings, overridden = insert_into_shot(plan, done, outputs)
+                extra += warnings
+                summaries = [dataclasses.replace(s, overridden=o) for s, o in zip(summaries, overridden)]
             # The layer's and the shot's warnings go with the last frame (the only one, for one fit).
             summaries[-1] = dataclasses.replace(summaries[-1], warnings=summaries[-1].warnings + tuple(extra))
-    for real, digest in hashes.items():
+    for real, digest in plan.hashes.items():
         if _sha256(real) != digest:  # a bug, never expected: say so loudly
             raise RuntimeError(f"input {real} changed during the fit")
     seconds = time.perf_counter() - started
     if not job.frames:
         return dataclasses.replace(summaries[0], seconds=seconds)
-    return SequenceSummary(stage=stage_path, output=out if write else None,
+    return SequenceSummary(stage=plan.stage_path, output=plan.out if write else None,
                            frames=tuple((d.plate.frame, s) for d, s in zip(done, summaries)), smooth=job.smooth,
                            seconds=seconds, into=job.into if write else None,
                            warnings=tuple(f"frame {d.plate.frame}: {w}" for d, s in zip(done, summaries)
