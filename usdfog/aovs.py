@@ -194,15 +194,3 @@ def render_frame(renderer: Renderer, aovs: bool = False, progress: Callable[[int
     quadrature, change = renderer.choose_quadrature(tolerance)
     parts = renderer.render_frame(quadrature, aovs=aovs, progress=progress, change=change, cull=tolerance)
     return FrameResult(parts.beauty, parts if aovs else None, renderer.last_frame, None, time.perf_counter() - started)
-
-
-def summary(output, width: int, height: int, result: FrameResult, seconds: float, result_time=None) -> str:
-    """The `render` command's final line."""
-    if result.stats is None:
-        how = f"{result.steps} fixed steps"
-    else:
-        s = result.stats
-        how = (f"{s.describe()} (tolerance {s.tolerance:g}/255, doubling changes "
-               f"{s.change:.2g}/255), {s.tiles} tiles x {s.batches} light batches")
-    time = "Default" if result_time is None else f"{result_time:g}"
-    return f"wrote {output} ({width}x{height} at time {time}, {how}, {seconds:.2f} s)"

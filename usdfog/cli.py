@@ -169,7 +169,8 @@ def render(
     """Render STAGE's fog and lights with usdfog's ray caster."""
     from . import camera as cam
     from .aovs import Progress as TileProgress
-    from .aovs import metadata, render_frame, render_options, summary, write_aovs
+    from . import text
+    from .aovs import metadata, render_frame, render_options, write_aovs
     from .images import check_output, write_image
     from .render import TILE_PIXELS, Renderer
     from .usd.read import read_scene
@@ -214,7 +215,7 @@ def render(
     else:
         write_image(output, result.image, colour=colour, metadata=metadata(scene, result.stats, result.steps, width, height)
                     if output.suffix.lower() == ".exr" else None)
-    _note(summary(output, width, height, result, time.perf_counter() - started, scene.time))   # in a log too
+    _note(text.render(output, width, height, result, time.perf_counter() - started, scene.time))   # in a log too
 
 
 @app.command()
@@ -493,6 +494,7 @@ def fit(
                                                    help="Write a contact sheet and the convergence curve here.")] = None,
 ):
     """Fit STAGE's fog and lights to a target image; write the result as an override layer."""
+    from . import text
     from .job import job_from_fields, run_fit
 
     fields = dict(stage=stage, target=target, target_colorspace=target_colorspace, layers=layer, out=out,
@@ -520,29 +522,8 @@ def fit(
         _note(f"model: {json.dumps(summary.model.to_json())}")
     if as_json:
         print(json.dumps(summary.to_json(), indent=2))
-    elif job.frames:
-        where = summary.output if summary.output is not None else "nothing written"
-        print(f"{where}: {summary.message}, {summary.evaluations} evaluations, {summary.seconds:.2f} s ({summary.status})")
-        for frame, s in summary.frames:
-            print(f"  frame {frame}: objective {s.objective_final:.3g} in {s.evaluations} evaluations, "
-                  f"{s.seconds:.2f} s ({s.status})")
     else:
-        where = summary.output if summary.output is not None else "nothing written"
-        print(f"{where}: objective {summary.objective_initial:.6g} -> {summary.objective_final:.6g} in "
-              f"{summary.evaluations} evaluations, {summary.seconds:.2f} s ({summary.status})")
-        for name, value in summary.parameters.items():
-            given = summary.conditional.get(name)
-            print(f"  {name} = {value}" + ("" if given is None else " (given " + ", ".join(
-                f"the held {n} = {v:g}" for n, v in given.given.items()) + ")"))
-        for name, held in summary.undetermined.items():
-            print(f"  {name}: undetermined by the patterns{held.trade_note}; kept at {held.value:g} ({held.kept} value)")
-        if summary.polish is not None:
-            p = summary.polish
-            held_out = ("" if p.held_out_initial is None else
-                        f", held-out error {255 * p.held_out_initial:.1f}/255 -> {255 * p.held_out_final:.1f}/255")
-            kept = "" if p.kept == "polish" else "; worse: the fast fit's values are kept"
-            print(f"  path-traced polish: objective {p.objective_initial:.4g} -> {p.objective_final:.4g}{held_out}, "
-                  f"{p.renders} renders ({p.resolution[0]}x{p.resolution[1]}, {p.spp} spp), {p.seconds:.1f} s{kept}")
+        print(text.fit(summary))
     if job.require_converged and not summary.converged:
         raise NotConverged(f"{stage}: {summary.message} (status {summary.status}; --require-converged: nothing written)")
 
@@ -569,7 +550,8 @@ def batch(
     a time field is read as fit reads it)."""
     import logging
 
-    from .batch import BatchOptions, run_batch, shot_line
+    from . import text
+    from .batch import BatchOptions, run_batch
     from .errors import ShotsFailed
     from .progress import Progress
 
@@ -580,7 +562,7 @@ def batch(
                            logs={-1: logging.ERROR, 0: logging.ERROR}.get(_Verbosity.level, logging.INFO))
     progress = Progress("batch", quiet=_Verbosity.level < 0)     # a live line on a terminal, a line every 5 s in a log
     try:
-        tally = run_batch(manifest, options, emit=lambda r: print(json.dumps(r) if as_json else shot_line(r), flush=True),
+        tally = run_batch(manifest, options, emit=lambda r: print(json.dumps(r) if as_json else text.shot(r), flush=True),
                           progress=progress.update)
     finally:
         progress.close()

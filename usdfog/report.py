@@ -104,47 +104,6 @@ def _grid(grid) -> dict | None:
 
 
 def text(scene: Scene, size: tuple[int, int] | None = None) -> str:
-    d = describe(scene, size)
-    c = d["camera"]
-    lines = [f"stage     {d['stage']}  at time " + ("Default" if d["time"] is None else f"{d['time']:g}")
-             + f", metersPerUnit {d['metersPerUnit']:g}, upAxis {d['upAxis']}",
-             f"camera    {c['path']}  {c['projection']}, focal {c['focalLength']:g}, aperture "
-             f"{c['aperture'][0]:g} x {c['aperture'][1]:g}, clipping {c['clippingRange'][0]:g}..{c['clippingRange'][1]:g}"]
-    for l in d["lights"]:
-        key, what = MEASURES[l["kind"]]
-        spot = f", spot cone {l['spot']['coneAngle']:g} deg softness {l['spot']['coneSoftness']:g}" if l["spot"] else ""
-        size = " x ".join(f"{k} {v:g}" for k, v in l["size"].items()) + f", area {l['area']:g}; " if l["size"] else ""
-        sampled = (f", rendered as {l['emitters']} {'directions' if l['kind'] == 'dome' else 'cells'}"
-                   if l["size"] or l["kind"] == "dome" else "")
-        lines.append(f"light     {l['path']}  {l['kind']}, {size}L = {l['emission']} nits, {what} = {l[key]}{spot}{sampled}")
-        if l["position"] is not None:
-            w, h = c["resolution"]
-            where = ("behind the camera" if l["pixel"] is None else
-                     f"{l['pixel'][0]:.2f},{l['pixel'][1]:.2f}" + ("" if l["inFrame"] else " (outside the frame)"))
-            lines.append(f"pixel     {l['path']}  {where} in the {w}x{h} scene image")
-        if l["culled"]:
-            lines.append(f"culled    {l['path']}: left out of renders at tolerance {l['culled']['tolerance']:g}/255: "
-                         f"{l['culled']['reason']}")
-    m = d["medium"]
-    if m:
-        lines.append(f"medium    {m['path']}  sigma_t {m['extinction']:g} per scene unit ({m['extinctionPerMetre']:g} "
-                     f"per metre), albedo {m['albedo']:g}, L_m {m['ambient']:g} nits, box "
-                     f"{m['extent'][0]}..{m['extent'][1]}")
-        if m["height"]:
-            lines.append(f"          height fog: sigma_t falls off as exp(-(h - {m['height']['origin']:g}) / "
-                         f"{m['height']['falloff']:g}), h the height along upAxis {d['upAxis']} in scene units "
-                         "(sigma_t above is at the origin)")
-        if m["grid"]:
-            g = m["grid"]
-            lines.append(f"          density grid {g['field']}: \"{g['fieldName']}\" of {g['file']}, "
-                         f"{'x'.join(map(str, g['voxels']))} voxels, density {g['density']['min']:g}.."
-                         f"{g['density']['max']:g} (mean {g['density']['mean']:g}) per scene unit; sigma_t above "
-                         "is usdfog:density:scale, a factor on it, and the box is in the grid's index space")
-    else:
-        lines.append("medium    none: no Volume with FogMediumAPI, rendering without fog")
-    lines.append(f"geometry  {d['geometry']['meshes']} meshes, {d['geometry']['triangles']} triangles")
-    for s in d["skipped"]:
-        lines.append(f"skipped   {s['path']}: {s['reason']}")
-    for s in d["approximated"]:
-        lines.append(f"warning   {s['path']}: {s['reason']}")
-    return "\n".join(lines)
+    """The scene as `usdfog inspect` prints it (usdfog/text.py formats it)."""
+    from . import text
+    return text.scene(describe(scene, size))

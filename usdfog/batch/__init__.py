@@ -10,7 +10,7 @@ import importlib
 
 _NAMES = {"ALLOWED_FAILURES": "local", "LOST_SHOT": "engine", "BatchOptions": "engine", "connect": "engine",
           "run_batch": "engine", "stream": "engine", "Shot": "manifest", "read_manifest": "manifest",
-          "Tally": "results", "shot_line": "results"}
+          "Tally": "results"}
 
 __all__ = sorted(_NAMES)
 

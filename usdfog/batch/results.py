@@ -125,24 +125,6 @@ class Tally:
                 f"{s['shotsPerMinute']:.1f} shots/min")
 
 
-def shot_line(result: dict) -> str:
-    """One shot's result for a person (without --json)."""
-    where = f"{result['stage']} (line {result['line']})"
-    if "error" in result:
-        return f"failed     {where}: exit {result['exit_code']}: {result['error']}"
-    if "skipped" in result:
-        return f"skipped    {where}: {result['output']} is up to date (--resume)"
-    warned = f", {len(result['warnings'])} warnings" if result.get("warnings") else ""
-    overridden = result.get("overridden") or []
-    kind = "overridden" if overridden else "done      "
-    line = (f"{kind} {where}: {result['status']}, objective {result['objective']['final']:.3g} in "
-            f"{result['evaluations']} evaluations, {result['seconds']:.1f} s{warned} -> {result['output']}")
-    if overridden:
-        line += (f"; the shot {result['into']} keeps its own opinion on {', '.join(overridden)} "
-                 "(not the fitted value)")
-    return line
-
-
 def _foreign(path: pathlib.Path) -> bool:
     """Whether `path` is a file that is not empty and whose first byte is not a JSON line's `{`:
     every line a ResultsFile writes is a JSON object, and a line cut short starts as one too."""
