@@ -192,6 +192,8 @@ def test_api_needs_token_and_own_host_and_writes_only_on_save(server, capsys):
          add + ["fog", "--scene", "1,2", "--target", "1,2:3,4", "--layer", layer]),
         ({"kind": "ray", "scene": [[5, 5]], "target": [[1, 2], [3, 4]], "light": "/World/Lights/Nope"},
          add + ["ray", "--light", "/World/Lights/Nope", "--scene", "5,5", "--target", "1,2:3,4", "--layer", layer]),
+        ({"kind": "ray", "scene": [[5, 5]], "target": [[1, 2], [3, 4]], "light": "/World/Geometry/Road"},
+         add + ["ray", "--light", "/World/Geometry/Road", "--scene", "5,5", "--target", "1,2:3,4", "--layer", layer]),
         ({"kind": "ray", "scene": [[5, 5]], "target": [[1, 2], [3, 4]]},
          add + ["ray", "--scene", "5,5", "--target", "1,2:3,4", "--layer", layer]),
         # No length: what the stage reader refuses too (patterns.coinciding).
@@ -219,6 +221,11 @@ def test_api_needs_token_and_own_host_and_writes_only_on_save(server, capsys):
     status, body = server.request("PUT", "/api/settings", {"alpha": 0, "beta": 0})    # usdfog.rules.check_weights
     assert status == 400 and body["error"] == cli_error(capsys, ["pattern", "settings", stage, "--alpha", "0",
                                                                  "--beta", "0", "--layer", layer])
+    for light in ("/World/Geometry/Road", "/World/Lights/Nope"):     # usdfog.rules.check_fit_lights
+        status, body = server.request("PUT", "/api/settings", {"lights": [lamps[0]["path"], light]})
+        assert status == 400 and body["error"] == cli_error(capsys, ["pattern", "settings", stage, "--fit-light",
+                                                                     lamps[0]["path"], "--fit-light", light,
+                                                                     "--layer", layer]), light
     assert snapshot(directory) == before     # the CLI's refusals wrote nothing either
 
     # Good edits stay in the page until Save.

@@ -188,6 +188,18 @@ def check_light(light, setup: Setup, wording: Wording, option: str):
         raise UsageError(f"{option}: a ray pattern needs --light PRIM")
     if not isinstance(light, str):
         raise UsageError(f"{option} {_shown(light)}: no such prim")
+    facts = rendered_light(light, setup, option)
+    if not facts.local:
+        raise SceneError(f"{wording.prim}: a ray pattern needs a light with a position, {light} is a "
+                         f"{facts.kind} light")
+    if facts.pixel is None:
+        raise SceneError(f"{wording.prim}: light {light} is behind the camera")
+    return facts
+
+
+def rendered_light(light: str, setup: Setup, option: str) -> Light:
+    """A light usdfog renders (`setup.lights`), for a ray (check_light) or to fit (check_fit_lights):
+    otherwise refused, naming `option` and what `light` is (`setup.prim_type`)."""
     facts = setup.lights.get(light)
     if facts is None:
         kind = setup.prim_type(light)
@@ -198,12 +210,15 @@ def check_light(light, setup: Setup, wording: Wording, option: str):
         raise SceneError(f"{option} {light}: is a {kind or 'typeless prim'}, not a light")
     if facts.skipped is not None:
         raise SceneError(f"{option} {light}: not a light usdfog renders ({facts.skipped})")
-    if not facts.local:
-        raise SceneError(f"{wording.prim}: a ray pattern needs a light with a position, {light} is a "
-                         f"{facts.kind} light")
-    if facts.pixel is None:
-        raise SceneError(f"{wording.prim}: light {light} is behind the camera")
     return facts
+
+
+def check_fit_lights(lights, setup: Setup, option: str = "--fit-light") -> tuple[str, ...]:
+    """The lights a fit fits (`pattern settings --fit-light`, the page's, usdfog:fit:lights): each a
+    light usdfog renders; returned once each, in order. `option` names them in a refusal."""
+    for light in lights:
+        rendered_light(light, setup, option)
+    return tuple(dict.fromkeys(lights))
 
 
 def ray_target_start(light, setup: Setup, prim: str) -> tuple[float, float]:

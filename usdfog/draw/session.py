@@ -177,6 +177,7 @@ class _Read:
     target: object
     target_png: bytes
     colorspace: str          # the colour space `target` was read in (the page's, or the saved one)
+    prim_types: dict         # path -> what the prim is (usd_read.prim_types), for a light that is not one
 
 
 class Session:
@@ -218,6 +219,7 @@ class Session:
         settings = usd_read.read_fit_settings(composed)
         camera = self.camera_arg or (settings.camera if settings else None)
         scene = usd_read.read_stage(composed, camera=camera, colour=self.colour)
+        prim_types = usd_read.prim_types(composed)
         del composed
         size = (settings.scene_resolution if settings and settings.scene_resolution
                 else cam.default_resolution(scene.camera))
@@ -242,7 +244,7 @@ class Session:
                      saved_settings=saved_settings, camera_saved=settings.camera if settings else None,
                      saved={p.name: _draft(p) for p in patterns if p.name in own},
                      drafts={p.name: _draft(p, locked=p.name not in own) for p in patterns},
-                     lights=lights, target=image, target_png=png, colorspace=colorspace)
+                     lights=lights, target=image, target_png=png, colorspace=colorspace, prim_types=prim_types)
 
     def _assign(self, read: _Read, keep_drafts: bool):
         """What `_read` found becomes the session's; with `keep_drafts`, the drafts and settings the
@@ -251,6 +253,7 @@ class Session:
             self.scene, self.size, self.resolution_saved = read.scene, read.size, read.resolution_saved
             self.target_path, self.target_saved, self.camera_saved = read.target_path, read.target_saved, read.camera_saved
             self.saved_settings, self.saved, self.lights = read.saved_settings, read.saved, read.lights
+            self.prim_types = read.prim_types
             if not keep_drafts:
                 self.drafts = read.drafts
                 self.settings = dict(read.saved_settings, lights=list(read.saved_settings["lights"]))
@@ -361,6 +364,7 @@ class Session:
             others = [d for n, d in self.drafts.items() if n != replacing]
             setup = rules.Setup(scene_size=tuple(self.size), target_size=tuple(self.target.size),
                                 lights=rules.lights_of(self.scene, self.size) if kind == "ray" else {},
+                                prim_type=self.prim_types.get,
                                 taken=frozenset(d.name for d in others), count=len(others),
                                 points=sum(limits.pattern_points(d.kind, d.rings, d.samples) for d in others))
             try:
@@ -457,12 +461,11 @@ class Session:
             lights = body["lights"]
             if not isinstance(lights, list) or not all(isinstance(l, str) for l in lights):
                 raise RequestError(f"--fit-light: {shown(lights)} is not a list of light prim paths")
-            known = {l.path for l in self.lights}
-            for path in lights:
-                if path not in known:
-                    raise RequestError(f"{SETTINGS_PATH}.usdfog:fit:lights: {shown(path)[1:-1]} is not a light "
-                                       "usdfog renders")
-            new["lights"] = list(dict.fromkeys(lights))
+            setup = rules.Setup(lights=rules.lights_of(self.scene, self.size), prim_type=self.prim_types.get)
+            try:
+                new["lights"] = list(rules.check_fit_lights(lights, setup))
+            except UsdFogError as exc:      # the line of `pattern settings --fit-light ...`
+                raise RequestError(str(exc)) from None
         if "target_colorspace" in body:
             value = body["target_colorspace"]
             if not isinstance(value, str):

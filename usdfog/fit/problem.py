@@ -118,11 +118,12 @@ class Problem:
         self.scene, self.settings, self.target, self.colour_choice = scene, settings, target, colour
         self.size = settings.scene_resolution or cam.default_resolution(scene.camera)
         light_paths = {l.path: i for i, l in enumerate(scene.lights)}
-        for path in settings.lights:
-            if path not in light_paths:
-                raise SceneError(f"{settings.path}.usdfog:fit:lights: {path} is not a light usdfog renders")
-        self.fit_lights = settings.lights or tuple(light_paths)
         lights = rules.lights_of(scene, self.size)
+        # The fit has only the scene: whatever it does not render is not a light it renders (where the
+        # lights are set, pattern settings and the page name the prim's type).
+        rules.check_fit_lights(settings.lights, rules.Setup(lights=lights, prim_type=lambda path: rules.LIGHT),
+                               option=f"{settings.path}.usdfog:fit:lights")
+        self.fit_lights = settings.lights or tuple(light_paths)
         self.patterns = tuple(self._resolve(p, lights) for p in settings.patterns)
         scene_pts, target_pts, fog, weights, owner = [], [], [], [], []
         for k, pattern in enumerate(self.patterns):

@@ -1202,3 +1202,23 @@ def _check_side(where: str, resolution) -> None:
     """A stage's resolution within what usdfog renders (camera.MAX_SIDE), as `--resolution` is."""
     if max(resolution) > MAX_SIDE:
         raise SceneError(f"{where}: a side above {MAX_SIDE} pixels (is {resolution[0]}x{resolution[1]})")
+
+
+def prim_type(composed: Usd.Stage):
+    """What a path of `composed` is, as rules.Setup.prim_type says it (for a ray's light and the
+    lights to fit): rules.LIGHT for a light prim, else its type name ("" typeless), None where there
+    is no such prim."""
+    def of(path: str) -> str | None:
+        prim = composed.GetPrimAtPath(path) if Sdf.Path.IsValidPathString(path) and path.startswith("/") else None
+        if not prim:
+            return None
+        return rules.LIGHT if prim.HasAPI(UsdLux.LightAPI) else prim.GetTypeName()
+    return of
+
+
+def prim_types(composed: Usd.Stage) -> dict[str, str]:
+    """prim_type's answer for every prim of `composed` (instance proxies too), to keep after the
+    stage is closed (the draw page's session): path -> what it is."""
+    of = prim_type(composed)
+    return {str(p.GetPath()): of(str(p.GetPath()))
+            for p in Usd.PrimRange.Stage(composed, Usd.TraverseInstanceProxies(Usd.PrimAllPrimsPredicate))}

@@ -19,7 +19,7 @@ from .. import images, limits, paths, rules
 from ..errors import InputError, OutputError, SceneError
 from ..outputs import atomic_path, check_writable, edit_lock
 from ..scene import ALBEDO, AMBIENT, DENSITY_SCALE, EXTINCTION, Fitted, Override
-from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE, pattern_fallbacks, read_fit_settings, read_time
+from .read import PATTERN_TYPE, SETTINGS_PATH, SETTINGS_TYPE, pattern_fallbacks, prim_type, read_fit_settings, read_time
 from .stage import check_readable, named, open_layer, open_stage, quiet, reload, used_files
 
 _F = Sdf.ValueTypeNames
@@ -83,15 +83,6 @@ def _settings_spec(layer: Sdf.Layer, composed: Usd.Stage) -> Sdf.PrimSpec:
         raise SceneError(f"{SETTINGS_PATH}: is a {exists.GetTypeName() or 'typeless prim'}, not a {SETTINGS_TYPE}")
     specifier = Sdf.SpecifierOver if exists else Sdf.SpecifierDef
     return Sdf.PrimSpec(layer, SETTINGS_PATH.lstrip("/"), specifier, "" if exists else SETTINGS_TYPE)
-
-
-def _light_prim(composed: Usd.Stage, path: str | None, option: str) -> Usd.Prim:
-    prim = composed.GetPrimAtPath(path) if path and Sdf.Path.IsValidPathString(path) else None
-    if not prim:
-        raise SceneError(f"{option} {path}: no such prim")
-    if not prim.HasAPI(UsdLux.LightAPI):
-        raise SceneError(f"{option} {path}: is a {prim.GetTypeName() or 'typeless prim'}, not a light")
-    return prim
 
 
 def _set(spec: Sdf.PrimSpec, name: str, type_name, value, uniform: bool = True):
@@ -191,13 +182,7 @@ def _setup(composed: Usd.Stage, rays: bool, colour: images.Colour) -> rules.Setu
         size = size or cam.default_resolution(scene.camera)
         lights = rules.lights_of(scene, size) if rays else {}
 
-    def prim_type(path: str) -> str | None:
-        prim = composed.GetPrimAtPath(path) if Sdf.Path.IsValidPathString(path) and path.startswith("/") else None
-        if not prim:
-            return None
-        return rules.LIGHT if prim.HasAPI(UsdLux.LightAPI) else prim.GetTypeName()
-
-    return rules.Setup(scene_size=size, target_size=target_size, lights=lights, prim_type=prim_type,
+    return rules.Setup(scene_size=size, target_size=target_size, lights=lights, prim_type=prim_type(composed),
                        taken=frozenset(taken), count=len(patterns),
                        points=sum(limits.pattern_points(p.kind, p.rings, p.samples) for p in patterns))
 
@@ -236,8 +221,8 @@ def configure(stage_path, *, layer=None, target=None, colorspace=None, camera=No
             raise SceneError(f"--camera {camera}: no such prim")
         if not prim.IsA(UsdGeom.Camera):
             raise SceneError(f"--camera {camera}: is a {prim.GetTypeName() or 'typeless prim'}, not a Camera")
-    for light in lights or ():
-        _light_prim(composed, light, "--fit-light")
+    if lights:      # the lights usdfog renders, as the page and the fit check them
+        rules.check_fit_lights(lights, _setup(composed, True, images.DEFAULT))
     if alpha is not None or beta is not None:     # with the weight left as the stage has it
         held = composed.GetPrimAtPath(SETTINGS_PATH)
         stage_value = lambda name: held.GetAttribute(f"usdfog:fit:{name}").Get() if held else None
