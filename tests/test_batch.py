@@ -856,3 +856,20 @@ def test_the_workers_compare_colour_as_the_batch_was_told(templates, tmp_path, c
     assert batch.returncode == 0, err
     assert json.loads(out.splitlines()[0])["model"]["colour"] == {
         "config": "ocio://cg-config-latest (built-in)", "display": "Display P3 - Display", "view": "Un-tone-mapped"}
+
+
+def test_a_manifest_s_every_path_field_is_relative_to_its_folder(tmp_path):
+    # The field table (job.FIELD_KINDS) says which fields are paths: each is anchored, none forgotten.
+    from usdfog.job import FIELD_KINDS
+    folder = tmp_path / "shots"
+    shutil.copytree(REPO / "examples" / "street_lamps", folder / "a")
+    (folder / "a" / "shot.usda").write_text("#usda 1.0\n(\n    subLayers = [@./street_lamps.usda@]\n)\n")
+    values = {"stage": "a/street_lamps.usda", "target": "a/target.jpg", "out": "a/fit.fogfit.usda",
+              "into": "a/shot.usda", "report": "a/report", "layers": ["a/fit.usda"]}
+    assert set(values) == {n for n, kind in FIELD_KINDS.items() if kind in ("path", "paths")}
+    manifest = folder / "shots.jsonl"
+    manifest.write_text(json.dumps(values) + "\n")
+    (shot,) = read_manifest(manifest)
+    for name, value in values.items():
+        expected = tuple(folder / v for v in value) if isinstance(value, list) else folder / value
+        assert getattr(shot.job, name) == expected, name

@@ -23,7 +23,7 @@ import tomllib
 
 from .. import frames, paths
 from ..errors import FieldError, InputError, ManifestError, OutputError
-from ..job import REPORT_FILES, FitJob, job_from_fields
+from ..job import FIELD_KINDS, REPORT_FILES, FitJob, job_from_fields
 from ..usd.stage import stage_files
 from ..limits import MAX_JSON_DEPTH, MAX_MANIFEST_BYTES, MAX_SHOTS, JSONError, depth, load_json
 from .resume import output_of
@@ -108,11 +108,12 @@ def _toml(path: pathlib.Path, text: str) -> list[tuple[int, dict, dict[str, int]
 
 
 def _anchored(job: FitJob, base: pathlib.Path) -> FitJob:
+    """`job` with every path field (the field table's "path" and "paths", job.FIELD_KINDS) relative to `base`."""
     def absolute(p):
         return None if p is None else pathlib.Path(os.path.normpath(base / p))
-    return dataclasses.replace(job, stage=absolute(job.stage), target=absolute(job.target), out=absolute(job.out),
-                               into=absolute(job.into), report=absolute(job.report),
-                               layers=tuple(absolute(p) for p in job.layers))
+    return dataclasses.replace(job, **{
+        name: tuple(absolute(p) for p in getattr(job, name)) if kind == "paths" else absolute(getattr(job, name))
+        for name, kind in FIELD_KINDS.items() if kind in ("path", "paths")})
 
 
 def read_manifest(path, results=None, *, stages: bool = True, colour=None) -> list[Shot]:
