@@ -46,7 +46,11 @@ class SigmaTable:
         """From A (P, L, J, 3) and dA/dsigma_t at the grid `sigma` (J,)."""
         u = np.arcsinh(sigma / scale)
         slope = slope * (scale * np.cosh(u))[:, None]                  # dA/du = dA/dsigma dsigma/du
-        return cls(scale, float(sigma[-1]), CubicHermiteSpline(u, table, slope, axis=2))
+        # The grid's axis first and contiguous, where scipy works on it: given axis=2 it makes the
+        # same coefficients (bit for bit) through strided copies, 3-4 times slower (0.14-0.19 s
+        # against 0.03-0.05 s for 1500 pixels, 3 lights); a height-fog fit builds one per falloff tried.
+        table, slope = (np.ascontiguousarray(np.moveaxis(a, 2, 0)) for a in (table, slope))
+        return cls(scale, float(sigma[-1]), CubicHermiteSpline(u, table, slope, axis=0))
 
     def __call__(self, sigma_t: float) -> np.ndarray:
         # Beyond the grid (the fit's upper bound) the sums stay at the edge.
