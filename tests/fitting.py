@@ -1,8 +1,11 @@
 """Synthetic fit set-ups: a copy of an example stage, a target rendered from hidden values, patterns."""
 
+import atexit
 import json
+import os
 import pathlib
 import shutil
+import tempfile
 
 import numpy as np
 
@@ -55,19 +58,49 @@ def run(capsys, *args) -> tuple[int, str, str]:
     return code, out, err
 
 
+# What setup made, by its arguments (edits aside), in a folder of its own: a later call with the same
+# arguments copies those files instead of rendering the target again (17 tests ask for the same one).
+_PREPARED: dict[tuple, pathlib.Path] = {}
+
+
+def _forget_prepared():
+    for folder in _PREPARED.values():
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+atexit.register(_forget_prepared)
+
+
 def setup(tmp_path, example: str, truth: str, capsys, target_name="target.exr", size=(W, H), edit=None) -> pathlib.Path:
     """Copy examples/<example> (its text through `edit`, when given), write the truth layer, render
-    the target from it, set the fit up."""
+    the target from it, set the fit up. Without `edit`, the second set-up of the same arguments
+    copies the first one's files (the stage, its sidecar, the truth, the target: the settings name
+    the target relative to the stage)."""
+    key = None if edit is not None else (example, truth, target_name, tuple(size))
+    if key in _PREPARED:
+        for name in os.listdir(_PREPARED[key]):
+            if os.path.isfile(_PREPARED[key] / name):
+                shutil.copyfile(_PREPARED[key] / name, tmp_path / name)
+        return tmp_path / f"{example}.usda"
+    folder = tmp_path if key is None else pathlib.Path(tempfile.mkdtemp(prefix="usdfog-setup-"))
+    stage = _prepare(folder, example, truth, capsys, target_name, size, edit)
+    if key is None:
+        return stage
+    _PREPARED[key] = folder
+    return setup(tmp_path, example, truth, capsys, target_name, size)
+
+
+def _prepare(folder, example, truth, capsys, target_name, size, edit) -> pathlib.Path:
     src = REPO / "examples" / example / f"{example}.usda"
-    stage = tmp_path / src.name
+    stage = folder / src.name
     shutil.copyfile(src, stage)
     if edit is not None:
         stage.write_text(edit(stage.read_text()))
-    (tmp_path / "truth.usda").write_text("#usda 1.0\n" + truth)
-    code, _, err = run(capsys, "render", stage, "--layer", tmp_path / "truth.usda", "-o", tmp_path / target_name,
+    (folder / "truth.usda").write_text("#usda 1.0\n" + truth)
+    code, _, err = run(capsys, "render", stage, "--layer", folder / "truth.usda", "-o", folder / target_name,
                        "--resolution", f"{size[0]}x{size[1]}", "--steps", STEPS)
     assert code == 0, err
-    code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", tmp_path / target_name,
+    code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", folder / target_name,
                        "--scene-resolution", f"{size[0]}x{size[1]}")
     assert code == 0, err
     return stage

@@ -224,7 +224,7 @@ def test_fog_lines_alone_fit_the_fog_and_hold_what_they_cannot_see(tmp_path, cap
 
 def test_jpeg_target_with_clipped_lamp_cores(tmp_path, capsys):
     """A JPEG (quality 90, 4:2:0 chroma) of the target at half the default 600-pixel width (300x200,
-    a quarter of the pixels: 35 s under load 17 where 600x400 took 91 s; every value within 1.1%):
+    a quarter of the pixels: 36 s at load about 15, where 600x400 took 91 s at load 20-26; every value within 1.1%):
     clipped lamp cores, 8-bit quantisation and block artefacts. Every parameter within 5% of the truth."""
     size = (300, 200)
     stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH, capsys, size=size)
