@@ -3,12 +3,11 @@ pass each other, against independent integrals, its own fixed point, the GL pass
 multiple scattering; and the fits it serves (`usdfog:scattering` multiple)."""
 
 import dataclasses
-import json
 import math
 
 import numpy as np
 import pytest
-from scipy import integrate, special
+from scipy import integrate
 
 from usdfog import pathtrace
 from usdfog.emitters import fibonacci_sphere
@@ -21,7 +20,7 @@ from usdfog.render import Renderer, RenderOptions
 from usdfog.usd.read import read_scene
 
 from conftest import camera_usda, fog_usda, quad_usda, sphere_light_usda
-from fitting import REPO, run
+from fitting import run
 
 
 def _grid(shape=(9, 7, 8), cell=(0.5, 0.5, 0.5), lo=(-2.0, -1.5, -2.0)):

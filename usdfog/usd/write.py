@@ -13,7 +13,7 @@ import pathlib
 import socket
 
 import numpy as np
-from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdLux, Vt
+from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, Vt
 
 from .. import images, limits, paths, rules
 from ..errors import InputError, OutputError, SceneError
