@@ -82,6 +82,18 @@ def quad_usda(name, corners, color=(0.5, 0.5, 0.5)):
     }}"""
 
 
+def ground_slab_scenes(stage_file):
+    """Two stages of one scene for a path tracer: a diffuse ground (kd 0.6) under a lamp, lit through a
+    fog slab whose bottom face it lies on, and the same slab with its bottom 0.5 below the ground (fog
+    under an opaque ground is unseen and unlit). A path tracer whose fog boundary coincides with the
+    ground loses the fog from the ground's bounces (scene.Medium.boundary)."""
+    ground = quad_usda("Ground", [(-6, -1.5, -6), (-6, -1.5, 6), (6, -1.5, 6), (6, -1.5, -6)], color=(0.6, 0.6, 0.6))
+    body = camera_usda(translate=(0, 0.5, 8), focal=35) + ground + sphere_light_usda(
+        "Lamp", (0, 2.4, 0.5), 400, extra="bool inputs:normalize = 1")
+    return [read_scene(stage_file(body + fog_usda(0.25, 0.9, 0.0, (-4, bottom, -4), (4, 2, 4)), f"slab{-bottom}.usda"))
+            for bottom in (-1.5, -2.0)]
+
+
 @pytest.fixture
 def stage_file(tmp_path):
     """write(body, name='scene.usda') -> path of a stage whose /World holds `body`."""

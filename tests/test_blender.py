@@ -27,7 +27,7 @@ from usdfog.images import read_exr, write_image
 from usdfog.render import Renderer
 from usdfog.usd.read import read_scene
 
-from conftest import camera_usda, distant_light_usda, fog_usda, quad_usda, sphere_light_usda
+from conftest import camera_usda, distant_light_usda, fog_usda, ground_slab_scenes, quad_usda
 from fitting import fit, run, setup
 from test_fit import LAMPS_TRUTH, PIER_TRUTH, RAYS_TRUTH, _lamp_patterns, _pier_patterns, _ray_patterns
 
@@ -307,13 +307,9 @@ def test_a_ground_on_the_fog_box_face_keeps_the_fog_in_its_bounces_in_cycles(sta
     ground on a fog slab's bottom face against the slab with its bottom 0.5 below the ground, the same
     image. A fog box whose face coincided with the ground lost the fog from the ground's bounces: 11%
     dark (0.618 against 0.695)."""
-    ground = quad_usda("Ground", [(-6, -1.5, -6), (-6, -1.5, 6), (6, -1.5, 6), (6, -1.5, -6)], color=(0.6, 0.6, 0.6))
-    body = camera_usda(translate=(0, 0.5, 8), focal=35) + ground + sphere_light_usda(
-        "Lamp", (0, 2.4, 0.5), 400, extra="bool inputs:normalize = 1")
     means = []
-    for bottom in (-1.5, -2.0):
-        scene = read_scene(stage_file(body + fog_usda(0.25, 0.9, 0.0, (-4, bottom, -4), (4, 2, 4)), f"b{-bottom}.usda"))
-        out = tmp_path / f"b{-bottom}.exr"
+    for k, scene in enumerate(ground_slab_scenes(stage_file)):
+        out = tmp_path / f"slab{k}.exr"
         blender.render(scene, blender.settings("multiple", 24, 16, samples=1024, filter_width=0.01), out)
         means.append(float(read_exr(out)[..., :3].mean()))
     print(f"Cycles, the ground on the box's face: {means[0]:.5f}, the box's face below it: {means[1]:.5f}")

@@ -23,7 +23,7 @@ from usdfog.errors import RenderError, SceneError
 from usdfog.render import Renderer, RenderOptions
 from usdfog.usd.read import read_scene
 
-from conftest import camera_usda, fog_usda, pixel_rays, quad_usda, sphere_light_usda
+from conftest import camera_usda, fog_usda, ground_slab_scenes, pixel_rays, quad_usda, sphere_light_usda
 from test_render_physics import DISTANT
 
 KD = np.array([0.5, 0.4, 0.3])
@@ -312,13 +312,8 @@ def test_a_ground_on_the_fog_box_face_keeps_the_fog_in_its_bounces(stage_file):
     slab with its bottom 0.5 below the ground (fog there is under an opaque ground: unseen, unlit),
     both with every bounce (max_depth 64): the same image. A fog cube whose face coincided with the
     ground lost the fog from the ground's bounces: 13.5% dark (0.600 against 0.694)."""
-    ground = quad_usda("Ground", [(-6, -1.5, -6), (-6, -1.5, 6), (6, -1.5, 6), (6, -1.5, -6)], color=(0.6, 0.6, 0.6))
-    body = camera_usda(translate=(0, 0.5, 8), focal=35) + ground + sphere_light_usda(
-        "Lamp", (0, 2.4, 0.5), 400, extra="bool inputs:normalize = 1")
-    means = []
-    for bottom in (-1.5, -2.0):
-        scene = read_scene(stage_file(body + fog_usda(0.25, 0.9, 0.0, (-4, bottom, -4), (4, 2, 4)), f"b{-bottom}.usda"))
-        means.append(np.mean([pathtrace.render(scene, 24, 16, spp=1024, max_depth=64, seed=s).mean() for s in range(2)]))
+    means = [np.mean([pathtrace.render(scene, 24, 16, spp=1024, max_depth=64, seed=s).mean() for s in range(2)])
+             for scene in ground_slab_scenes(stage_file)]
     print(f"the ground on the box's face: {means[0]:.5f}, the box's face below it: {means[1]:.5f}")
     assert means[0] == pytest.approx(means[1], rel=0.01)
 
