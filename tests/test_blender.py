@@ -202,7 +202,7 @@ def test_the_shot_holds_the_fit_in_blender_units_and_the_settings_it_needs(capsy
         assert fog["ShaderNodeMath"]["factor"] == pytest.approx(per_metre * m.albedo * m.ambient, rel=1e-5)
         assert not fog["surface_linked"]
         box = held["meshes"]["UsdFogBox"]
-        corners = (m.world_from_box[:3, :3] @ np.stack([m.box_min, m.box_max], axis=1)).T + m.world_from_box[:3, 3]
+        corners = (m.world_from_box[:3, :3] @ np.stack(m.boundary(), axis=1)).T + m.world_from_box[:3, 3]   # with its margin
         assert np.allclose([box["min"], box["max"]], np.sort(corners, axis=0) * k, atol=1e-4)
         road = held["meshes"]["Road"]
         mesh = next(x for x in scene.meshes if x.path.endswith("/Road"))
