@@ -7,7 +7,11 @@ within a block it is a sum of the 64 DCT basis images, each with its own coeffic
 blocks are independent of one another. This module reads the tables from the file (`read_tables`)
 and estimates every block's coefficient error variances from the decoded image (`BlockError`):
 
-- a coefficient that decoded non-zero was rounded to its step: its error is uniform, q^2 / 12;
+- a coefficient that decoded non-zero was rounded to its step: its error is uniform, q^2 / 12. It is
+  not independent between blocks: where the image is smooth, neighbouring blocks hold nearly the same
+  coefficient, and the same value rounds to the same error. Over the blocks whose same frequency
+  decoded to the same non-zero index and that touch across or down (`shared_groups`), SHARED of
+  that variance is one error they all share, the rest each block's own;
 - one that decoded to zero was smaller than q / 2, and such coefficients cluster near zero: their
   error is the coefficient itself. Its variance is the Laplacian model's (DCT coefficients are
   close to Laplacian, Lam and Goodman 2000) truncated to |c| < q / 2, with the Laplacian's scale
@@ -27,6 +31,7 @@ import pathlib
 
 import numpy as np
 from scipy import ndimage, sparse
+from scipy.sparse import csgraph
 
 # Zig-zag order: ZIGZAG[k] is the natural (row-major) index of the k-th coefficient in the file.
 ZIGZAG = np.array([0, 1, 8, 16, 9, 2, 3, 10, 17, 24, 32, 25, 18, 11, 4, 5, 12, 19, 26, 33, 40, 48, 41, 34, 27,
@@ -36,6 +41,14 @@ ZIGZAG = np.array([0, 1, 8, 16, 9, 2, 3, 10, 17, 24, 32, 25, 18, 11, 4, 5, 12, 1
 CB = np.array([0.0, -0.344136, 1.772])
 CR = np.array([1.402, -0.714136, 0.0])
 NEIGHBOURHOOD = 5            # blocks each way over which a frequency's share of non-zero coefficients is counted
+# The share of a non-zero coefficient's rounding error that the blocks of its group share (module
+# docstring). Measured on benchmarks/references.py's targets (four families, quality 75 to 95: each
+# decoded file's coefficients against the encoder's input): between blocks of the same non-zero
+# index, the errors' correlation was 0.29-0.77 one block apart across and down (most near 0.5), and
+# 0.03-0.59 three apart; between blocks of different indices within 0.25 of 0. With every block's
+# error independent, a value that many blocks see had too small a sigma: a colour ratio converged at
+# 3.5 of it, the ambient at 3.3 (issue 19).
+SHARED = 0.5
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
@@ -134,9 +147,10 @@ def _truncated_variance(b: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.clip(var, 0.0, t ** 2 / 3)
 
 
-def _block_variances(plane: np.ndarray, q: np.ndarray) -> np.ndarray:
+def _block_variances(plane: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per block (BY, BX) and coefficient (64, row-major (v, u)) the variance of the decoded
-    coefficient's error, in 8-bit units squared, for a decoded plane (8-bit units, level-shifted).
+    coefficient's error, in 8-bit units squared, for a decoded plane (8-bit units, level-shifted),
+    and the decoded index (coefficient / q) there.
 
     A zero coefficient's variance is the truncated Laplacian's whose scale b is the most likely
     given that frequency's coefficients in the NEIGHBOURHOOD x NEIGHBOURHOOD blocks around: Z of them
@@ -163,12 +177,32 @@ def _block_variances(plane: np.ndarray, q: np.ndarray) -> np.ndarray:
         better = ll > best_ll
         best, best_ll = np.where(better, b, best), np.where(better, ll, best_ll)
     var = np.where(nonzero, q ** 2 / 12, _truncated_variance(best, t))
-    return var.reshape(*var.shape[:2], 64)
+    return var.reshape(*var.shape[:2], 64), index.reshape(*index.shape[:2], 64)
+
+
+def shared_groups(index: np.ndarray) -> np.ndarray:
+    """For a plane's decoded indices (BY, BX, 64), every coefficient's group (same shape): the blocks
+    that hold the same non-zero index at that frequency, connected through neighbours across or down
+    that hold it too, are one group (numbered from 0); -1 where the coefficient decoded to zero."""
+    node = np.arange(index.size).reshape(index.shape)
+    rows, cols = [], []
+    for a, b in ((np.s_[:, :-1], np.s_[:, 1:]), (np.s_[:-1, :], np.s_[1:, :])):
+        same = (index[a] == index[b]) & (index[a] != 0)
+        rows.append(node[a][same])
+        cols.append(node[b][same])
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    graph = sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(index.size, index.size))
+    labels = csgraph.connected_components(graph, directed=False)[1].reshape(index.shape)
+    nonzero = index != 0
+    groups = np.full(index.shape, -1)
+    groups[nonzero] = np.unique(labels[nonzero], return_inverse=True)[1]
+    return groups
 
 
 class BlockError:
     """The error a JPEG's compression left in its decoded pixels, per block and coefficient (module
-    docstring), from the file's tables and its decoded RGB (H, W, 3) in [0, 1]."""
+    docstring), from the file's tables and its decoded RGB (H, W, 3) in [0, 1]: per plane (`luma`,
+    and `chroma` Cb and Cr or None) its variances and decoded indices, each (BY, BX, 64)."""
 
     def __init__(self, tables: Tables, rgb: np.ndarray):
         self.tables = tables
@@ -215,9 +249,20 @@ class BlockError:
                                  shape=(len(x), blocks * 64))
 
     @staticmethod
-    def _plane_covariance(projected: sparse.spmatrix, variances: np.ndarray) -> np.ndarray:
-        v = sparse.diags(variances.reshape(-1) / 255.0 ** 2)
-        return np.asarray((projected @ v @ projected.T).todense())
+    def _plane_covariance(projected: sparse.spmatrix, plane: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """P V P^T for the plane's coefficient errors V (display units squared): each coefficient's
+        own part on the diagonal, and each shared group's one error (SHARED of its coefficients'
+        variance) through the group's summed projection."""
+        variances, index = plane
+        groups = shared_groups(index).reshape(-1)
+        var = variances.reshape(-1) / 255.0 ** 2
+        grouped = np.flatnonzero(groups >= 0)
+        own = var.copy()
+        own[grouped] *= 1.0 - SHARED
+        U = sparse.csr_matrix((np.sqrt(SHARED * var[grouped]), (grouped, groups[grouped])),
+                              shape=(len(var), int(groups.max(initial=-1)) + 1))
+        PU = projected @ U
+        return np.asarray((projected @ sparse.diags(own) @ projected.T + PU @ PU.T).todense())
 
 
 def _downsample(plane: np.ndarray, sx: int, sy: int) -> np.ndarray:
