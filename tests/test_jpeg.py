@@ -255,3 +255,30 @@ def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsy
     assert new.status != "converged" or max(map(abs, z_new.values())) <= 3, z_new
     assert old.status == "converged" and max(map(abs, z_old.values())) > 3 * max(map(abs, z_new.values())), z_old
     assert all(abs(got_new[n] - got_old[n]) <= 1e-3 * max(abs(want[n]), 1e-3) for n in want)   # the same estimates
+
+
+@pytest.mark.parametrize("quality", [75, 85])
+def test_blocks_of_the_same_index_share_their_error(tmp_path, clean, quality):
+    """The decoded file's luma coefficients against the encoder's input's (the known error): between
+    neighbouring blocks that decoded the same frequency to the same non-zero index, the errors are
+    correlated about as the shared groups say (SHARED, where independent blocks gave 0). (Between
+    different indices they are anti-correlated, -0.4 to -0.6 here: a smooth coefficient across a
+    step's boundary rounds down on one side and up on the other. The groups leave that out, which
+    over-states the error of a mean over a ramp of indices.)"""
+    path = write_jpeg(tmp_path / "t.jpg", clean, quality)
+    decoded = images.read_target(path).display.astype(np.float64)
+    model = jpeg.BlockError(jpeg.read_tables(path), decoded)
+
+    def coefficients(rgb):
+        y = 255.0 * rgb @ np.array([0.299, 0.587, 0.114])      # JPEG's luma (T.871)
+        blocks = y.reshape(y.shape[0] // 8, 8, y.shape[1] // 8, 8).transpose(0, 2, 1, 3)
+        return np.einsum("vy,abyx,ux->abvu", jpeg.DCT, blocks, jpeg.DCT).reshape(*blocks.shape[:2], 64)
+
+    error = coefficients(decoded) - coefficients(np.round(clean * 255) / 255)
+    index = model.luma[1]
+    groups = jpeg.shared_groups(index)
+    a, b = np.s_[:, :-1], np.s_[:, 1:]                 # each block and the one to its right
+    same = (groups[a] == groups[b]) & (groups[a] >= 0)
+    corr = lambda m: float(np.sum(error[a][m] * error[b][m]) / np.sqrt(np.sum(error[a][m] ** 2) * np.sum(error[b][m] ** 2)))
+    assert same.sum() > 100
+    assert 0.5 * jpeg.SHARED < corr(same) < 1.0, corr(same)
