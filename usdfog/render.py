@@ -1027,13 +1027,10 @@ class Renderer:
         hold something closer than `distance` in (0 without maps)."""
         if not self._shadowed or self._gpu.lights[i].kind != "sphere":
             return 0.0
-        n = self._shadow_size
-        atlas = np.frombuffer(self._atlas.read(), dtype=np.float32).reshape(n * self._atlas_rows, 6 * n)
-        row = self._cells[i][0]
-        faces = atlas[row * n:(row + 1) * n].reshape(n, 6, n)
+        faces, n = self.shadow_maps(i), self._shadow_size
         s = (np.arange(n) + 0.5) / n * 2.0 - 1.0
         solid = (1.0 + s[:, None] ** 2 + s[None, :] ** 2) ** -1.5          # a cube texel's solid angle, relative
-        return float((solid[:, None, :] * (faces < distance)).sum() / (6.0 * solid.sum()))
+        return float((solid * (faces < distance)).sum() / (6.0 * solid.sum()))
 
     def indirect(self, sigma_t: float):
         """usdfog/indirect's model of this scene (grid, surfels, the direct light at both) for fog of

@@ -150,14 +150,14 @@ class Evaluator:
         if self.decomposed:
             return self.trials.radiance(medium, lights)
         if self.options.mode == "pixels":
-            return self.renderer.render_pixels(self.problem.pixels, lights, medium, self.steps)
+            return self.march(medium, lights)
         pixels = self.problem.pixels
         return self.render(medium, lights)[pixels[:, 1], pixels[:, 0]]
 
-    def march(self, medium: Medium | None, lights: tuple[Light, ...], steps: int) -> np.ndarray:
-        """Linear radiance at the problem's pixels by the GL march at `steps` (one GPU pass, for any
-        density the renderer draws, a height falloff included: no decomposition)."""
-        return self.renderer.render_pixels(self.problem.pixels, lights, medium, steps)
+    def march(self, medium: Medium | None, lights: tuple[Light, ...], steps: int | None = None) -> np.ndarray:
+        """Linear radiance at the problem's pixels by the GL march at `steps` (the fit's by default; one
+        GPU pass, for any density the renderer draws, a height falloff included: no decomposition)."""
+        return self.renderer.render_pixels(self.problem.pixels, lights, medium, steps or self.steps)
 
     def render(self, medium: Medium | None | bool = True, lights: tuple[Light, ...] | None = None) -> np.ndarray:
         """The whole scene image at the fit's step count (True: the stage's medium)."""
