@@ -300,9 +300,8 @@ def test_grid_matches_mitsuba_heterogeneous_medium(reference):
     scene = dataclasses.replace(scene, medium=scene.medium.with_values(SCALE, ALBEDO, 0.0))
     fog = pathtrace.scene_dict(scene, 8, 6)["fog"]
     assert fog["type"] == "heterogeneous" and fog["scale"] == SCALE
-    rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, 48, 32, 256, 64, (1, 2))
-    print(f"{name} grid against Mitsuba: RMS z {rms_z:.3f}, |z| > 4 at {beyond:.2%}, means {means}, "
-          f"worst 8x8 block {np.abs(blocks).max():.4f}, median noise {noise:.4f}")
+    rms_z, beyond, means, blocks, noise = _single_scattering_agreement(f"{name} grid against Mitsuba",
+                                                                       scene, 48, 32, 256, 64, (1, 2))
     # Measured: means 1.4% under usdfog's 4x supersampled render (3.5% at 2x: the lamp's glow in the
     # pixels around it, which supersampling resolves; a uniform fog of the same set-up: 1.6% at 2x),
     # worst 8x8 block 4.1%, RMS z 1.15.

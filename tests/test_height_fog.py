@@ -168,9 +168,8 @@ def test_height_fog_matches_mitsuba_heterogeneous_medium(stage_file):
     scene = read_scene(stage_file(camera_usda(**CAMERA) + GROUND + LAMP
                                   + height_fog_usda(0.25, 0.8, 1.5, 1.0, 0.0, lo, hi)))
     assert pathtrace_dict(scene)["fog"]["type"] == "heterogeneous"
-    rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, 48, 32, 256, 200, (1, 2))
-    print(f"height fog against Mitsuba: RMS z {rms_z:.3f}, |z| > 4 at {beyond:.2%}, means {means}, "
-          f"worst 8x8 block {np.abs(blocks).max():.4f}, median noise {noise:.4f}")
+    rms_z, beyond, means, blocks, noise = _single_scattering_agreement("height fog against Mitsuba",
+                                                                       scene, 48, 32, 256, 200, (1, 2))
     assert np.abs(means).max() < 0.01
     assert rms_z < 1.3
     assert beyond < 0.01

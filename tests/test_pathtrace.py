@@ -54,10 +54,10 @@ def _blocks(image, size):
     return image.reshape(h // size, size, w // size, size, -1).mean(axis=(1, 3))
 
 
-def _single_scattering_agreement(scene, width, height, spp, steps, seeds, factor=4):
+def _single_scattering_agreement(label, scene, width, height, spp, steps, seeds, factor=4):
     """Two Mitsuba renders at SINGLE_SCATTER_DEPTH against usdfog `factor` x supersampled: RMS and
     tail of the per-pixel z-scores, relative errors of the channel means and of the 8x8-pixel blocks,
-    the median relative noise."""
+    the median relative noise; printed under `label`."""
     ref, _ = _usdfog(scene, width, height, factor, steps)
     a, b = (pathtrace.render(scene, width, height, spp=spp, max_depth=pathtrace.SINGLE_SCATTER_DEPTH, seed=s)
             for s in seeds)
@@ -68,9 +68,12 @@ def _single_scattering_agreement(scene, width, height, spp, steps, seeds, factor
     # usdfog's own quadrature and supersampling error is added in quadrature.
     var = uniform_filter(((a - b) / 2) ** 2, size=(3, 3, 1), mode="nearest")
     z = (m - ref) / np.sqrt(var + (5e-3 * ref) ** 2)
-    return (float(np.sqrt(np.mean(z ** 2))), float(np.mean(np.abs(z) > 4)),
-            m.mean(axis=(0, 1)) / ref.mean(axis=(0, 1)) - 1, _blocks(m, 8) / _blocks(ref, 8) - 1,
-            float(np.median(np.sqrt(var) / ref)))
+    rms_z, beyond = float(np.sqrt(np.mean(z ** 2))), float(np.mean(np.abs(z) > 4))
+    means, blocks = m.mean(axis=(0, 1)) / ref.mean(axis=(0, 1)) - 1, _blocks(m, 8) / _blocks(ref, 8) - 1
+    noise = float(np.median(np.sqrt(var) / ref))
+    print(f"{label}: RMS z {rms_z:.3f}, |z| > 4 at {beyond:.2%}, means {means}, "
+          f"worst 8x8 block {np.abs(blocks).max():.4f}, median noise {noise:.4f}")
+    return rms_z, beyond, means, blocks, noise
 
 
 def test_single_scattering_matches_usdfog(stage_file):
@@ -79,9 +82,8 @@ def test_single_scattering_matches_usdfog(stage_file):
     scene = _fog_scene(stage_file)
     assert scene.lights[0].radiant_intensity == pytest.approx([100.0] * 3)  # normalize: 400 / 4
     assert pathtrace.scene_dict(scene, W, H)["sensor"]["medium"] == {"type": "ref", "id": "fog"}
-    rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, W, H, 256, 200, (1, 2))
-    print(f"single scattering: RMS z {rms_z:.3f}, |z| > 4 at {beyond:.2%}, means {means}, "
-          f"worst 8x8 block {np.abs(blocks).max():.4f}, median noise {noise:.4f}")
+    rms_z, beyond, means, blocks, noise = _single_scattering_agreement("single scattering",
+                                                                       scene, W, H, 256, 200, (1, 2))
     # At these 512 samples the noise is about 3.8% of a pixel (median). Measured over seeds: RMS z
     # 1.12-1.16, under 0.5% of the pixels beyond 4, whole-image means within 0.12%, 8x8-pixel blocks
     # within 1.9% (a block's noise is about 0.5%).
@@ -96,9 +98,8 @@ def test_distant_light_in_fog_matches_usdfog(stage_file):
     the box's side, single-scattered towards the camera, and the lit ground behind the fog."""
     sun = DISTANT.replace("(-60, 0, 0)", "(-60, 20, 0)")    # the sun of test_render_physics, turned
     scene = read_scene(stage_file(camera_usda(**CAMERA) + GROUND + sun + fog_usda(0.15, 0.9, 0.0, FOG_LO, FOG_HI)))
-    rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, 48, 32, 512, 100, (7, 8))
-    print(f"distant light in fog: RMS z {rms_z:.3f}, |z| > 4 at {beyond:.2%}, means {means}, "
-          f"worst 8x8 block {np.abs(blocks).max():.4f}, median noise {noise:.4f}")
+    rms_z, beyond, means, blocks, noise = _single_scattering_agreement("distant light in fog",
+                                                                       scene, 48, 32, 512, 100, (7, 8))
     # Noise about 6% of a pixel (median) at 1024 samples; measured: means within 0.1%, blocks 1.6%.
     assert np.abs(means).max() < 0.01
     assert np.abs(blocks).max() < 0.04
@@ -123,9 +124,8 @@ def test_area_lights_and_the_dome_match_usdfog(stage_file):
     # directions) made usdfog's fixed-step march at 4x the slowest step of the suite (336 s on the
     # loaded machine, 79 s at 2x, Mitsuba's render 4 s); the checks below are on whole-image means
     # and 8x8-pixel blocks, which a 2x2 box already resolves.
-    rms_z, beyond, means, blocks, noise = _single_scattering_agreement(scene, 48, 32, 256, 100, (3, 4), factor=2)
-    print(f"area lights and dome in fog: RMS z {rms_z:.3f}, |z| > 4 at {beyond:.2%}, means {means}, "
-          f"worst 8x8 block {np.abs(blocks).max():.4f}, median noise {noise:.4f}")
+    rms_z, beyond, means, blocks, noise = _single_scattering_agreement("area lights and dome in fog",
+                                                                       scene, 48, 32, 256, 100, (3, 4), factor=2)
     # usdfog's cells and 64 directions are approximations (test_area_lights.py measures them
     # against the integrals): the whole image within 1.5%, blocks within 4%.
     assert np.abs(means).max() < 0.015
