@@ -2,8 +2,9 @@
 // way on the CPU): the fog's in-scatter of the indirect fluence along the view ray,
 //   rho sigma_t / (4 pi) sum_nodes dt exp(-sigma_t (t - t_fog)) phi(x(t)),
 // midpoints at about two nodes per cell of the grid's part of the ray's fog span, and the diffuse
-// reflection of the fog's light at the surface the ray meets,
-//   exp(-sigma_t D) kd / pi (phi_v / 4 + n . F_v / 2)(x + offset n),
+// reflection of the fog's light at the surface the ray meets, as light from every direction alike,
+//   exp(-sigma_t D) (kd + ks A(mu_o)) / pi (phi_v / 4 + n . F_v / 2)(x + offset n),
+// A the GGX lobe's directional albedo towards the eye (view_albedo),
 // the fields read by trilinear interpolation of the cell values (clamped at the grid's edge cells).
 //   record (pixel): vec4(in-scatter rgb, 0), vec4(surface rgb, 0)
 
@@ -12,6 +13,32 @@
 #include "raycast.glsl"
 
 layout(local_size_x = 64) in;
+
+// The GGX lobe's directional albedo (ks = 1) seen from cos theta_o mu: half-vectors at the midpoints
+// of VIEW_NODES steps of its cdf and of the azimuth over [0, pi] (usdfog/indirect/glossy.py
+// view_albedo, the same nodes).
+const int VIEW_NODES = 16;
+float view_albedo(float mu, float a) {
+    mu = clamp(mu, 1e-4, 1.0);
+    float a2 = max(a, 1e-4) * max(a, 1e-4);
+    float s = sqrt(1.0 - mu * mu);
+    float gi = 2.0 * mu / (mu + sqrt(a2 + (1.0 - a2) * mu * mu));
+    float total = 0.0;
+    for (int i = 0; i < VIEW_NODES; ++i) {
+        float u = (float(i) + 0.5) / float(VIEW_NODES);
+        float cos_h = 1.0 / sqrt(1.0 + a2 * u / (1.0 - u));
+        float sin_h = sqrt(max(1.0 - cos_h * cos_h, 0.0));
+        for (int j = 0; j < VIEW_NODES; ++j) {
+            float ih = sin_h * cos(PI * (float(j) + 0.5) / float(VIEW_NODES)) * s + cos_h * mu;
+            float o = 2.0 * ih * cos_h - mu;
+            if (o > 0.0 && ih > 0.0) {
+                o = max(o, 1e-12);
+                total += gi * 2.0 * o / (o + sqrt(a2 + (1.0 - a2) * o * o)) * ih / (mu * cos_h);
+            }
+        }
+    }
+    return total / float(VIEW_NODES * VIEW_NODES);
+}
 
 layout(std430, binding = 0) readonly buffer Pixels { ivec2 pixels[]; };
 layout(std430, binding = 3) writeonly buffer Radiance { vec4 radiance[]; };
@@ -153,7 +180,9 @@ void main() {
         vec3 x = hit.xyz + offset * n;
         vec3 E = 0.25 * field(1, x) + 0.5 * (n.x * field(2, x) + n.y * field(3, x) + n.z * field(4, x));
         float D = max(min(t_hit, span.y) - span.x, 0.0);
-        surface = exp(-sigma_t * D) * materials[int(nm.w)].kd.rgb / PI * E;
+        Material m = materials[int(nm.w)];
+        vec3 albedo = m.kd.rgb + m.ks_alpha.rgb * view_albedo(dot(n, -d), m.ks_alpha.w);
+        surface = exp(-sigma_t * D) * albedo / PI * E;
     }
     radiance[2 * index] = vec4(view, 0.0);
     radiance[2 * index + 1] = vec4(surface, 0.0);

@@ -115,18 +115,55 @@ def _box_scene(stage_file, tau, half=2.0, lamp=(0, 2.4, 0.5), body=""):
     return dataclasses.replace(scene, medium=scene.medium.with_scattering("multiple"))
 
 
+def _glossy_quad(name, corners, kd, ks, roughness):
+    """A quad bound to a UsdPreviewSurface of diffuse kd and specular ks (grey) and `roughness`."""
+    pts = ", ".join(str(tuple(c)) for c in corners)
+    return f"""
+    def Mesh "{name}" (prepend apiSchemas = ["MaterialBindingAPI"]) {{
+        int[] faceVertexCounts = [4]
+        int[] faceVertexIndices = [0, 1, 2, 3]
+        point3f[] points = [{pts}]
+        rel material:binding = </World/{name}Look>
+    }}
+    def Material "{name}Look" {{
+        token outputs:surface.connect = </World/{name}Look/Surface.outputs:surface>
+        def Shader "Surface" {{
+            uniform token info:id = "UsdPreviewSurface"
+            color3f inputs:diffuseColor = ({kd}, {kd}, {kd})
+            int inputs:useSpecularWorkflow = 1
+            color3f inputs:specularColor = ({ks}, {ks}, {ks})
+            float inputs:roughness = {roughness}
+            token outputs:surface
+        }}
+    }}"""
+
+
+GLOSSY_FLOOR = [(-6, -1.5, -6), (-6, -1.5, 6), (6, -1.5, 6), (6, -1.5, -6)]
+
+
+def _glossy_slab(stage_file):
+    """A glossy floor (kd 0.05, ks 0.6, roughness 0.5) on the bottom face of a fog slab under a lamp."""
+    light = sphere_light_usda("Lamp", (0, 2.4, 0.5), 400, extra="bool inputs:normalize = 1")
+    body = (camera_usda(translate=(0, 0.5, 8), focal=35) + light + _glossy_quad("Floor", GLOSSY_FLOOR, 0.05, 0.6, 0.5)
+            + fog_usda(0.25, 0.9, 0.0, (-4, -1.5, -4), (4, 2, 4)))
+    scene = read_scene(stage_file(body))
+    return dataclasses.replace(scene, medium=scene.medium.with_scattering("multiple"))
+
+
 def test_the_gl_pass_is_what_the_trials_read(stage_file):
     """shaders/indirect.glsl against the CPU's Receivers (what a fit's trials read), a ground and a
-    wall in the fog and the lamp's core in closed form, to float32 precision."""
+    glossy wall (its beams, glossy.py, and its directional albedo towards the eye) in the fog and the
+    lamp's core in closed form, to float32 precision."""
     ground = quad_usda("Ground", [(-5, -1.5, -5), (5, -1.5, -5), (5, -1.5, 5), (-5, -1.5, 5)], color=(0.5, 0.4, 0.3))
-    scene = _box_scene(stage_file, 1.0, half=4.0, lamp=(0, 1.7, 1.5), body=ground)
+    wall = _glossy_quad("Wall", [(-4, -1.5, -3), (4, -1.5, -3), (4, 3, -3), (-4, 3, -3)], 0.1, 0.5, 0.6)
+    scene = _box_scene(stage_file, 1.0, half=4.0, lamp=(0, 1.7, 1.5), body=ground + wall)
     with Renderer(scene, 40, 28) as renderer:
         ys, xs = np.mgrid[0:28, 0:40]
         pixels = np.stack([xs.ravel(), ys.ravel()], 1)
         gl = renderer.indirect_radiance(pixels).sum(axis=0)
         medium = scene.medium
         indirect = renderer.indirect(medium.extinction)
-        assert len(indirect.core) == 1 and len(indirect.surfels) > 0
+        assert len(indirect.core) == 1 and len(indirect.surfels) > 0 and len(indirect.glossy) > 0
         receivers = indirect.receivers(pixels)
         per_unit = receivers.radiance(indirect.solve(medium.extinction, medium.albedo).fields(medium.albedo),
                                       medium.extinction, medium.albedo)
@@ -386,3 +423,85 @@ def test_a_wall_lights_the_ground_as_the_path_tracers_inter_reflection(stage_fil
           f"{direct.mean() / reference.mean() - 1:+.2%}")
     assert ours.mean() == pytest.approx(float(reference.mean()), rel=0.03)
     assert direct.mean() < 0.95 * reference.mean()
+
+
+def test_the_ggx_lobes_directional_albedo_is_its_integral_over_the_hemisphere():
+    """glossy.view_albedo (the 16 x 16 nodes the GL pass also uses) and lobe_albedo against the lobe
+    (shaders/raycast.glsl ggx_lobe) integrated over 200k Fibonacci directions. Measured: within 2.1%
+    (the midpoints converge slowly where the reflected direction leaves the hemisphere: at mu 0.1,
+    -3.4%)."""
+    from usdfog.indirect.glossy import ggx, lobe_albedo, view_albedo
+
+    d = fibonacci_sphere(200_000)
+    for alpha in (0.25, 0.5, 1.0):
+        mus = np.array([1.0, 0.7, 0.25])
+        exact = []
+        for mu in mus:
+            wi = np.array([math.sqrt(1 - mu * mu), 0.0, mu])
+            h = d + wi
+            h /= np.linalg.norm(h, axis=1, keepdims=True)
+            lobe = np.where(d[:, 2] > 0, ggx(h[:, 2], mu, np.maximum(d[:, 2], 1e-9), alpha ** 2) / (4 * mu), 0.0)
+            exact.append(4 * math.pi * lobe.mean())
+        assert view_albedo(mus, alpha) == pytest.approx(exact, rel=0.025)
+        # The hemispherical albedo is the cosine-weighted mean of the directional one.
+        mu = np.linspace(0.0, 1.0, 2001)[1:]
+        assert lobe_albedo(alpha) == pytest.approx(2 * np.mean(mu * view_albedo(mu, alpha)), rel=0.015)
+
+
+def test_the_glossy_beams_are_the_lobes_integral_over_the_floor(stage_file):
+    """The fluence of a glossy floor's beams (glossy.py) at cell centres 1 to 3.3 m above it, along
+    the grid's middle line, against the lobe's integral over the floor: ks E(x) D G1 G1 / (4 cos_i)
+    exp(-sigma_t r) / r^2, E the lamp's irradiance through the fog, by the midpoint rule on 600 x
+    600 points. Measured: their mean +11.8%, cell by cell -15% to +34% (one cluster of surfels per
+    cell samples a lobe whose footprint is a few cells wide); a lobe off by its 1 / (4 cos_i) or a
+    pi would be off by a factor."""
+    from usdfog.indirect.glossy import ggx
+
+    scene = _glossy_slab(stage_file)
+    sigma_t = scene.medium.extinction
+    with Renderer(scene, 24, 16) as renderer:
+        indirect = renderer.indirect(sigma_t)
+        beams = indirect.beams(sigma_t)[0, 0]
+        irradiance = renderer.direct_light(np.array([[0.3, -1.5, 0.2]]), np.array([[0.0, 1.0, 0.0]]))[0, 0, 0]
+    grid, lamp = indirect.grid, np.asarray(scene.lights[0].position, float)
+    to_lamp = lamp - np.array([0.3, -1.5, 0.2])
+    scale = irradiance / (to_lamp[1] / np.linalg.norm(to_lamp) ** 3)       # the lamp's intensity per unit
+    hi = grid.lo + grid.cell * np.asarray(grid.shape)
+    n = 600
+    x = grid.lo[0] + (np.arange(n) + 0.5) / n * (hi[0] - grid.lo[0])
+    z = grid.lo[2] + (np.arange(n) + 0.5) / n * (hi[2] - grid.lo[2])
+    X, Z = np.meshgrid(x, z, indexing="ij")
+    floor = np.stack([X.ravel(), np.full(X.size, -1.5), Z.ravel()], 1)
+    area = (x[1] - x[0]) * (z[1] - z[0])
+    d1 = np.linalg.norm(lamp - floor, axis=1)
+    wi = (lamp - floor) / d1[:, None]
+    E = scale * wi[:, 1] / d1 ** 2 * np.exp(-sigma_t * d1)
+    centres = grid.centres()
+    index = np.stack(np.unravel_index(np.arange(grid.count), grid.shape), 1)
+    ratios = []
+    for j in (3, 5, 7, 9):
+        for i in range(1, grid.shape[0] - 1, 2):
+            c = np.flatnonzero((index[:, 0] == i) & (index[:, 1] == j) & (index[:, 2] == grid.shape[2] // 2))[0]
+            r = np.linalg.norm(centres[c] - floor, axis=1)
+            wo = (centres[c] - floor) / r[:, None]
+            h = wo + wi
+            h /= np.linalg.norm(h, axis=1, keepdims=True)
+            lobe = ggx(h[:, 1], wi[:, 1], np.maximum(wo[:, 1], 1e-9), 0.25 ** 2) / (4 * wi[:, 1])
+            ratios.append(beams[c] / (float(np.sum(0.6 * E * lobe * np.exp(-sigma_t * r) / r ** 2)) * area))
+    print(f"beams / integral: mean {np.mean(ratios):.3f}, from {min(ratios):.3f} to {max(ratios):.3f}")
+    assert np.mean(ratios) == pytest.approx(1.0, abs=0.15)
+    assert 0.75 < min(ratios) and max(ratios) < 1.5
+
+
+def test_a_glossy_floor_under_a_fog_slab_is_the_path_tracers(stage_file):
+    """A glossy floor (kd 0.05, ks 0.6, roughness 0.5) under a lamp in a fog slab against Mitsuba 3
+    (max_depth 64): its lobe sends each light's reflection up along the mirror direction (glossy.py)
+    and reflects the fog's light towards the eye with kd + ks A(mu_o). Measured: +1.4% of Mitsuba's
+    image mean (kd only, before: -13.5%; the lobe's energy re-emitted diffusely: +10.7% against a
+    reference that lost the fog in the floor's bounces, pathtrace.py's margin)."""
+    scene = _glossy_slab(stage_file)
+    with Renderer(scene, 48, 32) as renderer:
+        ours = renderer.render().reshape(16, 2, 24, 2, 3).mean(axis=(1, 3))
+    reference = np.mean([pathtrace.render(scene, 24, 16, spp=512, max_depth=64, seed=s) for s in range(2)], axis=0)
+    print(f"usdfog {ours.mean() / reference.mean() - 1:+.2%} of Mitsuba's mean")
+    assert ours.mean() == pytest.approx(float(reference.mean()), rel=0.03)

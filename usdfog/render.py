@@ -1128,10 +1128,10 @@ class Renderer:
         world_from_grid[:3, 3] = grid.world_from_box[:3, :3] @ grid.lo + grid.world_from_box[:3, 3]
         _set(program, "world_from_grid", world_from_grid.T.astype("f4").tobytes())
 
-    def surfaces(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def surfaces(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """What the G-buffer holds at integer pixels (N, 2) as (x, y): whether a surface is hit, its
-        world position (N, 3), its unit normal as rasterised (N, 3; either side) and its diffuse
-        albedo kd (N, 3)."""
+        world position (N, 3), its unit normal as rasterised (N, 3; either side), its diffuse
+        albedo kd (N, 3) and its material's index in `materials` (N,)."""
         if self._gbuffer_data is None:
             read = lambda t: np.frombuffer(t.read(), np.float32).reshape(self.height, self.width, 4)
             self._gbuffer_data = (read(self._gbuffer[0]), read(self._gbuffer[1]))
@@ -1140,7 +1140,7 @@ class Renderer:
         p, n = position[pixels[:, 1], pixels[:, 0]], normal[pixels[:, 1], pixels[:, 0]]
         kd = np.array([m.kd for m in self.materials], np.float64)[n[:, 3].astype(np.int64)]
         unit = n[:, :3] / np.maximum(np.linalg.norm(n[:, :3], axis=1, keepdims=True), 1e-30)
-        return p[:, 3] > 0.5, p[:, :3].astype(np.float64), unit.astype(np.float64), kd
+        return p[:, 3] > 0.5, p[:, :3].astype(np.float64), unit.astype(np.float64), kd, n[:, 3].astype(np.int64)
 
     def direct_light(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
         """Each emitter's direct light at world `points` (N, 3), per unit of its intensity

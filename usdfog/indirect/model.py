@@ -7,10 +7,11 @@ rho_max)` then gives the orders of transport.py for every scene light per unit o
 intensity, and `Receivers` turn fields into radiance at pixels:
 
     L_indirect = rho sigma_t / (4 pi) integral T(x_o, x_t) phi(x_t) dt           (the view ray in the fog)
-               + T(x_o, x_s) kd / pi (phi_v / 4 + n . F_v / 2)(x_s)                 (the surface it meets)
+               + T(x_o, x_s) (kd + ks A(mu_o)) / pi (phi_v / 4 + n . F_v / 2)(x_s)  (the surface it meets)
 
-the second the diffuse reflection of the light the fog scatters onto the surface the pixel shows
-and of what other surfaces reflect onto it (exchange.py; its specular part is left out). The view integral is the midpoint rule at about two nodes per
+the second the reflection of the light the fog scatters onto the surface the pixel shows and of
+what other surfaces reflect onto it (exchange.py), as light from every direction alike: kd / pi
+becomes (kd + ks A(mu_o)) / pi, A the GGX lobe's directional albedo towards the eye (glossy.py). The view integral is the midpoint rule at about two nodes per
 cell, reading the field by trilinear interpolation: what the renders and the fits' trials both
 evaluate, so that they agree.
 """
@@ -25,6 +26,7 @@ from scipy import sparse
 
 from .. import camera as cam
 from .exchange import Exchange
+from .glossy import Glossy, view_albedo
 from .grid import MAX_CELLS, Grid, ray_nodes
 from .kernels import Convolution
 from .nearfield import ORDERS, Core, Views
@@ -62,6 +64,10 @@ class Indirect:
         self.solves = 0
         self._surfels = (renderer.direct_light(self.surfels.position, self.surfels.normal)
                          if len(self.surfels) else None)
+        # The glossy part of the surfaces' reflection of direct light, beams along each light's
+        # mirror direction (glossy.py).
+        self.glossy = (Glossy.of(self.grid, self.surfels, renderer.emitters, self._to_light, self._surfels)
+                       if self._surfels is not None else None)
         self._grey = bool(np.all(cells[..., 0] == cells[..., 1]) and np.all(cells[..., 1] == cells[..., 2]))
         self._convolutions: dict[float, Convolution] = {}
 
@@ -93,6 +99,25 @@ class Indirect:
             per_emitter = s[..., :channels] * np.exp(-sigma_t * s[..., 3])[..., None]      # (S, E, ch)
             E0 = np.einsum("le,sek->lks", self._to_light, per_emitter)
         return phi0, E0
+
+    def beams(self, sigma_t: float) -> np.ndarray | None:
+        """(lights, 3, cells): the uncollided fluence of the surfaces' glossy reflection of direct
+        light (glossy.py) per unit of each scene light's radiant intensity at sigma_t, or None."""
+        if self.glossy is None:
+            return None
+        s = self._surfels
+        per_emitter = s[..., :3] * (np.exp(-sigma_t * s[..., 3]) * self.glossy.emitters)[..., None]   # (S, E, 3)
+        return self.glossy.fluence(np.einsum("le,sek->lks", self._to_light, per_emitter), sigma_t)
+
+    def sky(self, sigma_t: float) -> np.ndarray | None:
+        """(lights, 3, surfels): the direct irradiance from domes' emitters (lights from every
+        direction alike, reflected with kd + ks A: surfels.diffuse_albedo) at sigma_t, or None."""
+        domes = np.array([bool(getattr(l, "background", False)) for l in self.renderer.emitters.lights])
+        if self._surfels is None or not domes.any() or not self.surfels.ks.any():
+            return None
+        s = self._surfels
+        per_emitter = s[..., :3] * (np.exp(-sigma_t * s[..., 3]) * domes)[..., None]
+        return np.einsum("le,sek->lks", self._to_light, per_emitter)
 
     def table(self, sigma_t: float) -> np.ndarray:
         """The cores' r phi_k(r) tables at sigma_t (nearfield.Core.table), made once per sigma_t."""
@@ -127,7 +152,7 @@ class Indirect:
                     if k + 1 < ORDERS:   # within the limit its next scattering is the next order's: the grid scatters the rest
                         near[k, 1, light, 0] += np.where(r < self.core.limit[n], phi, 0.0)
         orders = solve(self.convolution(key), phi0, self.surfels, self.maps, E0, rho_max, near=near,
-                       exchange=self.exchange)
+                       exchange=self.exchange, beams=self.beams(key), sky=self.sky(key))
         self.solves += 1
         self._orders[key] = orders
         return orders
@@ -151,7 +176,7 @@ class Receivers:
     hit: np.ndarray             # (P,) bool: a surface is hit inside (or behind) the fog
     surface: sparse.csr_matrix  # (H, cells) trilinear weights at the hit points
     normal: np.ndarray          # (H, 3) facing the camera
-    kd: np.ndarray              # (H, 3)
+    kd: np.ndarray              # (H, 3) what the surface reflects the fog's light with: kd + ks A(mu_o)
     path: np.ndarray            # (H,) the view ray's fog length to the hit
     cells: int
     views: Views | None         # what the rays add near the cores (nearfield.py)
@@ -163,7 +188,7 @@ class Receivers:
         r, grid, medium = indirect.renderer, indirect.grid, indirect.scene.medium
         pixels = np.asarray(pixels, np.int64).reshape(-1, 2)
         origins, directions = cam.primary_rays(indirect.scene.camera, r.width, r.height, pixels + 0.5)
-        hit, position, normal, kd = r.surfaces(pixels)
+        hit, position, normal, kd, material = r.surfaces(pixels)
         t_hit = np.where(hit, np.einsum("ij,ij->i", position - origins, directions), np.inf)
         # The fog's span on the ray (shaders/raycast.glsl medium_span).
         box_from_world = medium.box_from_world
@@ -182,11 +207,17 @@ class Receivers:
         seen = hit & (t_hit > 0)
         n = normal[seen] * np.where(np.einsum("ij,ij->i", normal[seen], directions[seen]) > 0, -1.0, 1.0)[:, None]
         path = np.maximum(np.minimum(t_hit, leave)[seen] - enter[seen], 0.0)
+        # The fog's light arrives from every direction: the surface reflects it towards the eye with
+        # kd + ks A(mu_o), A the GGX lobe's directional albedo (glossy.view_albedo).
+        ks = np.array([m.ks for m in r.materials], np.float64).reshape(-1, 3)[material[seen]]
+        alpha = np.array([m.alpha for m in r.materials], np.float64)[material[seen]]
+        mu = -np.einsum("ij,ij->i", n, directions[seen])
+        albedo = kd[seen] + ks * view_albedo(mu, alpha)[:, None]
         t0, t1 = grid.span(origins, directions)
         views = (Views(indirect.core, grid, origins, directions, np.maximum(t0, enter), np.minimum(t1, leave), enter)
                  if len(indirect.core) else None)
         return cls(indirect, len(pixels), index.ravel(), indptr, base, fog, seen,
-                   grid.gather(position[seen] + OFFSET * grid.spacing * n), n, kd[seen], path, grid.count, views)
+                   grid.gather(position[seen] + OFFSET * grid.spacing * n), n, albedo, path, grid.count, views)
 
     def core(self, sigma_t: float) -> np.ndarray:
         """(pixels, cores, orders): nearfield.Views at sigma_t, per unit albedo squared, once per sigma_t."""

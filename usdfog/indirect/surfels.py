@@ -16,6 +16,7 @@ import dataclasses
 import numpy as np
 
 from ..scene import Scene
+from .glossy import lobe_albedo
 from .grid import Grid
 
 PER_CELL_FACE = 4.0         # surfels per cell face of area (grid spacing^2)
@@ -30,9 +31,27 @@ class Surfels:
     normal: np.ndarray      # (S, 3) world unit normal of the side it reflects on
     kd: np.ndarray          # (S, 3) diffuse albedo
     area: np.ndarray        # (S,) world area it stands for
+    ks: np.ndarray | None = None      # (S, 3) the GGX lobe's albedo at normal incidence (glossy.py); None: 0
+    alpha: np.ndarray | None = None   # (S,) its roughness
+
+    def __post_init__(self):
+        if self.ks is None:
+            object.__setattr__(self, "ks", np.zeros_like(self.kd))
+        if self.alpha is None:
+            object.__setattr__(self, "alpha", np.ones(len(self.area)))
 
     def __len__(self) -> int:
         return len(self.area)
+
+    def diffuse_albedo(self) -> np.ndarray:
+        """(S, 3) the albedo for light that arrives from every direction, the fog's: kd + ks A(alpha),
+        A the GGX lobe's hemispherical albedo (glossy.lobe_albedo). The lights' direct light is
+        reflected by kd alone here: its glossy part leaves along the mirror direction (glossy.py)."""
+        albedo = np.array(self.kd, np.float64)
+        for a in np.unique(self.alpha[self.ks.max(axis=1) > 0]) if len(self) else ():
+            pick = self.alpha == a
+            albedo[pick] += self.ks[pick] * lobe_albedo(float(a))
+        return albedo
 
     @classmethod
     def none(cls) -> "Surfels":
@@ -42,7 +61,7 @@ class Surfels:
     @classmethod
     def of(cls, scene: Scene, grid: Grid, most: int = MOST) -> "Surfels":
         """Area-uniform samples of every triangle that lies in the grid's region."""
-        tris, normals, kd, sides = [], [], [], []
+        tris, normals, kd, ks, alpha, sides = [], [], [], [], [], []
         # Within half a cell of the grid (a ground it starts at, whose fog region may end just
         # above it): the grid's edge cells hold their light.
         margin = 0.5 * grid.cell
@@ -60,10 +79,12 @@ class Surfels:
             tris.append(t)
             normals.append(n)
             kd.append(np.broadcast_to(np.asarray(mesh.material.kd, np.float64), (len(t), 3)))
+            ks.append(np.broadcast_to(np.asarray(mesh.material.ks, np.float64), (len(t), 3)))
+            alpha.append(np.full(len(t), float(mesh.material.alpha)))
             sides.append(np.full(len(t), 1 if _closed(mesh.positions) else 2))
         if not tris:
             return cls.none()
-        tris, normals, kd, sides = map(np.concatenate, (tris, normals, kd, sides))
+        tris, normals, kd, ks, alpha, sides = map(np.concatenate, (tris, normals, kd, ks, alpha, sides))
         area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
         total = float(area.sum())
         if total <= 0:
@@ -83,13 +104,16 @@ class Surfels:
         position = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
         each = np.full(len(which), total / max(len(which), 1))
         normal, albedo, two = normals[which], kd[which], sides[which] == 2
+        lobe, roughness = ks[which], alpha[which]
         # The second side of open meshes: the same points, facing the other way.
         position = np.concatenate([position, position[two]])
         normal = np.concatenate([normal, -normal[two]])
         albedo = np.concatenate([albedo, albedo[two]])
+        lobe, roughness = np.concatenate([lobe, lobe[two]]), np.concatenate([roughness, roughness[two]])
         each = np.concatenate([each, each[two]])
         faces_fog = grid.contains(position + OFFSET * grid.spacing * normal)
-        return cls(position[faces_fog], normal[faces_fog], albedo[faces_fog], each[faces_fog])
+        return cls(position[faces_fog], normal[faces_fog], albedo[faces_fog], each[faces_fog],
+                   lobe[faces_fog], roughness[faces_fog])
 
 
 def _closed(positions: np.ndarray) -> bool:

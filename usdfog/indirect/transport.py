@@ -129,7 +129,8 @@ class SurfelMaps:
 
 def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMaps | None, E0: np.ndarray | None,
           rho_max: float = 1.0, tolerance: float = TOLERANCE, near: np.ndarray | None = None,
-          exchange: Exchange | None = None) -> Orders:
+          exchange: Exchange | None = None, beams: np.ndarray | None = None,
+          sky: np.ndarray | None = None) -> Orders:
     """The orders for lights whose direct fluence at the cells is phi0 (lights, 1 or 3 channels,
     cells) and whose direct irradiance at the surfels is E0 (lights, channels, surfels), both per
     unit radiant intensity at conv's sigma_t (module docstring), summed to `tolerance` at `rho_max`.
@@ -137,14 +138,16 @@ def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMap
     their source): near[k, 0] is added to order k + 1, and near[k, 1], the part of it whose next
     scattering is in near[k + 1], is kept out of that order's emission. `exchange`: the surfaces'
     inter-reflection (exchange.py), added to every order's surface radiosity and to what surfaces
-    receive."""
-    more = _scatterings(conv, phi0, surfels, maps, E0, near, exchange)
+    receive. `beams` (lights, 3, cells): the uncollided fluence of the surfaces' glossy reflection of
+    direct light (glossy.py), added to psi_0; `sky` (lights, 3, S): the part of E0 from domes, light
+    from every direction alike, which surfaces reflect with kd + ks A as they do the fog's."""
+    more = _scatterings(conv, phi0, surfels, maps, E0, near, exchange, beams, sky)
     first = [part[None] for part in next(more)]
     L, channels = first[0].shape[1:3]
     return Orders(*first, np.zeros((L, channels)), 0.0, more).extend(rho_max, tolerance)
 
 
-def _scatterings(conv, phi0, surfels, maps, E0, near, exchange) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def _scatterings(conv, phi0, surfels, maps, E0, near, exchange, beams=None, sky=None) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(psi_k, fog_k, flux_k) for k = 0, 1, ... MAX_ORDERS - 1: each one more scattering (`solve`)."""
     grid, sigma_t = conv.grid, conv.sigma_t
     L, c0, C = phi0.shape
@@ -180,8 +183,15 @@ def _scatterings(conv, phi0, surfels, maps, E0, near, exchange) -> Iterator[tupl
     last, fog0, flux0 = zero, zero, np.zeros((3,) + shape, np.float32)
     if surfaces:
         kd = np.tile(surfels.kd.T, (L, 1))                                   # (rows, S): light-major
-        B0, received, received_flux = reflected(kd * np.broadcast_to(E0, (L, channels, len(surfels))).reshape(rows, -1))
-        last = conv.fluence(*emission(B0)).astype(np.float32)
+        albedo = np.tile(surfels.diffuse_albedo().T, (L, 1))                 # the fog's light: kd + ks A
+        B0 = kd * np.broadcast_to(E0, (L, channels, len(surfels))).reshape(rows, -1)
+        if sky is not None:     # the domes' glossy part, as the fog's light (kd is in B0 already)
+            B0 = B0 + (albedo - kd) * sky.reshape(rows, -1)
+        B0, received, received_flux = reflected(B0)
+        last = conv.fluence(*emission(B0))
+        if beams is not None:
+            last = last + beams.reshape(shape)
+        last = last.astype(np.float32)
         fog0, flux0 = (zero + received).astype(np.float32), (flux0 + received_flux).astype(np.float32)
     yield last, fog0, flux0
     direct = np.broadcast_to(phi0.reshape((L, c0) + tuple(grid.shape)), shape)
@@ -196,7 +206,7 @@ def _scatterings(conv, phi0, surfels, maps, E0, near, exchange) -> Iterator[tupl
         received, received_flux = 0.0, 0.0
         if surfaces:
             E = at_surfels(phi_v) / 4.0 + 0.5 * sum(surfels.normal[:, m] * at_surfels(F_v[m]) for m in range(3))
-            B, received, received_flux = reflected(kd * E)
+            B, received, received_flux = reflected(albedo * E)
             iso, dip = emission(B)
             order = conv.fluence(spectrum + iso, dip) + extra
         else:
