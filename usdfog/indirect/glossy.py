@@ -30,7 +30,7 @@ import numpy as np
 from scipy import sparse, spatial
 
 MOST_PAIRS = 48_000_000      # lights * clusters * cells kept as a table (float32: 192 MB); beyond it made per solve
-CHUNK = 1_000_000            # cluster-cell pairs at a time while making it
+CHUNK = 1_000_000            # cluster-cell pairs at a time while measuring their distances
 
 
 def ggx(n_h: np.ndarray, cos_i: np.ndarray, cos_o: np.ndarray, a2: np.ndarray) -> np.ndarray:
@@ -157,23 +157,19 @@ class Glossy:
         return glossy_set
 
     def _lobe(self, light: int) -> np.ndarray:
-        """(G, cells) I / (ks A E) / (r^2 + A / pi) of one light (module docstring)."""
-        out = np.zeros(self.distance.shape, np.float32)
-        step = max(1, CHUNK // max(len(self.centres), 1))
-        for g0 in range(0, len(self), step):
-            g = slice(g0, g0 + step)
-            r = self.distance[g].astype(np.float64)
-            w_o = (self.centres[None, :, :] - self.position[g, None, :]) / np.maximum(r, 1e-30)[..., None]
-            n, w_i = self.normal[g, None, :], self.incident[light, g, None, :]
-            cos_o = np.einsum("gck,gck->gc", w_o, np.broadcast_to(n, w_o.shape))
-            cos_i = np.broadcast_to(np.einsum("gk,gk->g", self.incident[light, g], self.normal[g])[:, None], cos_o.shape)
-            h = w_o + w_i
-            h /= np.maximum(np.linalg.norm(h, axis=2, keepdims=True), 1e-30)
-            n_h = np.einsum("gck,gck->gc", h, np.broadcast_to(n, h.shape))
-            lit = (cos_o > 0) & (cos_i > 0)
-            value = ggx(n_h, np.maximum(cos_i, 1e-6), np.maximum(cos_o, 1e-6), self.a2[g, None]) / (4.0 * np.maximum(cos_i, 1e-6))
-            out[g] = np.where(lit, value / (r * r + self.area[g, None] / math.pi), 0.0)
-        return out
+        """(G, cells) I / (ks A E) / (r^2 + A / pi) of one light (module docstring), from dot
+        products only: with w_o = (c - x) / r, cos_o = (c . n - x . n) / r, w_o . w_i likewise, and
+        n . h = (cos_o + cos_i) / |w_o + w_i|, |w_o + w_i|^2 = 2 + 2 w_o . w_i."""
+        n, w_i = self.normal, self.incident[light]
+        r = np.maximum(self.distance, np.float32(1e-6))
+        cos_o = ((self.centres @ n.T).T - np.einsum("gk,gk->g", self.position, n)[:, None]).astype(np.float32) / r
+        oi = ((self.centres @ w_i.T).T - np.einsum("gk,gk->g", self.position, w_i)[:, None]).astype(np.float32) / r
+        cos_i = np.einsum("gk,gk->g", w_i, n).astype(np.float32)[:, None]
+        n_h = (cos_o + cos_i) / np.sqrt(np.maximum(2.0 + 2.0 * oi, 1e-12))
+        lit = (cos_o > 0) & (cos_i > 0)
+        c_i = np.maximum(cos_i, np.float32(1e-6))
+        value = ggx(n_h, c_i, np.maximum(cos_o, np.float32(1e-6)), self.a2[:, None].astype(np.float32)) / (4.0 * c_i)
+        return np.where(lit, value / (r * r + (self.area[:, None] / math.pi).astype(np.float32)), 0.0).astype(np.float32)
 
     def fluence(self, E0: np.ndarray, sigma_t: float) -> np.ndarray:
         """(lights, 3, cells): the beams' uncollided fluence at the cell centres for direct
