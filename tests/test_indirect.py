@@ -452,7 +452,7 @@ def test_the_glossy_beams_are_the_lobes_integral_over_the_floor(stage_file):
     """The fluence of a glossy floor's beams (glossy.py) at cell centres 1 to 3.3 m above it, along
     the grid's middle line, against the lobe's integral over the floor: ks E(x) D G1 G1 / (4 cos_i)
     exp(-sigma_t r) / r^2, E the lamp's irradiance through the fog, by the midpoint rule on 600 x
-    600 points. Measured: their mean +11.8%, cell by cell -15% to +34% (one cluster of surfels per
+    600 points. Measured: their mean +10.0%, cell by cell -15% to +26% (one cluster of surfels per
     cell samples a lobe whose footprint is a few cells wide); a lobe off by its 1 / (4 cos_i) or a
     pi would be off by a factor."""
     from usdfog.indirect.glossy import ggx
@@ -496,7 +496,7 @@ def test_the_glossy_beams_are_the_lobes_integral_over_the_floor(stage_file):
 def test_a_glossy_floor_under_a_fog_slab_is_the_path_tracers(stage_file):
     """A glossy floor (kd 0.05, ks 0.6, roughness 0.5) under a lamp in a fog slab against Mitsuba 3
     (max_depth 64): its lobe sends each light's reflection up along the mirror direction (glossy.py)
-    and reflects the fog's light towards the eye with kd + ks A(mu_o). Measured: +1.4% of Mitsuba's
+    and reflects the fog's light towards the eye with kd + ks A(mu_o). Measured: +0.9% of Mitsuba's
     image mean (kd only, before: -13.5%; the lobe's energy re-emitted diffusely: +10.7% against a
     reference that lost the fog in the floor's bounces, pathtrace.py's margin)."""
     scene = _glossy_slab(stage_file)

@@ -14,7 +14,10 @@ direct irradiance E radiates the intensity
 whose uncollided fluence at each cell centre, I exp(-sigma_t r) / (r^2 + A / pi) (the disc form of
 exchange.py, finite as r -> 0), joins the first flight of the surfaces' reflection
 (transport.py's psi_0): the fog scatters it from there, and the renders' and trials' view integrals
-read it. It is linear in each light's emission for a fixed sigma_t (E is per unit of it). What it
+read it; D's alpha^2 is widened by (SPREAD h / r)^2, h a cell's width, so that a lobe is never
+narrower than the cells that sample it (a roughness-0.15 floor: +2.9% of Mitsuba's image mean
+without, +2.6% with; benchmarks/results/multiple.md). It is linear in each light's emission for a
+fixed sigma_t (E is per unit of it). What it
 leaves out: the beams light no other surface (they pass through geometry as the rest of the
 indirect light does), and a dome's reflection, diffuse incident light, is left to the diffuse
 albedo kd + ks A (`lobe_albedo`) with the fog's light (surfels.py).
@@ -30,6 +33,7 @@ import numpy as np
 from scipy import sparse, spatial
 
 MOST_PAIRS = 48_000_000      # lights * clusters * cells kept as a table (float32: 192 MB); beyond it made per solve
+SPREAD = 0.5                 # of a cell's width: the least spread of a beam, per unit distance
 CHUNK = 1_000_000            # cluster-cell pairs at a time while measuring their distances
 
 
@@ -104,6 +108,7 @@ class Glossy:
     centres: np.ndarray             # (cells, 3)
     distance: np.ndarray            # (G, cells) float32
     lobe: np.ndarray | None         # (lights, G, cells) float32
+    width: float = 0.0              # half a cell's width: the least spread of a beam at distance r is width / r
 
     def __len__(self) -> int:
         return len(self.area)
@@ -151,7 +156,8 @@ class Glossy:
         step = max(1, CHUNK // max(len(centres), 1))
         for g0 in range(0, G, step):
             distance[g0:g0 + step] = spatial.distance.cdist(position[g0:g0 + step], centres)
-        glossy_set = cls(weight, beams, position, normal, incident, a2, area, centres, distance, None)
+        glossy_set = cls(weight, beams, position, normal, incident, a2, area, centres, distance, None,
+                         SPREAD * grid.spacing)
         if len(to_light) * G * len(centres) <= MOST_PAIRS:
             glossy_set = dataclasses.replace(glossy_set, lobe=np.stack([glossy_set._lobe(l) for l in range(len(to_light))]))
         return glossy_set
@@ -168,7 +174,10 @@ class Glossy:
         n_h = (cos_o + cos_i) / np.sqrt(np.maximum(2.0 + 2.0 * oi, 1e-12))
         lit = (cos_o > 0) & (cos_i > 0)
         c_i = np.maximum(cos_i, np.float32(1e-6))
-        value = ggx(n_h, c_i, np.maximum(cos_o, np.float32(1e-6)), self.a2[:, None].astype(np.float32)) / (4.0 * c_i)
+        # The lobe no narrower than the cell at r looks from the cluster (half its width): a cell
+        # centre samples the lobe, and a lobe narrower than a cell would be missed or caught whole.
+        a2 = self.a2[:, None].astype(np.float32) + np.float32(self.width) ** 2 / (r * r)
+        value = ggx(n_h, c_i, np.maximum(cos_o, np.float32(1e-6)), np.minimum(a2, np.float32(1.0))) / (4.0 * c_i)
         return np.where(lit, value / (r * r + (self.area[:, None] / math.pi).astype(np.float32)), 0.0).astype(np.float32)
 
     def fluence(self, E0: np.ndarray, sigma_t: float) -> np.ndarray:
