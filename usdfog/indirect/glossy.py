@@ -1,10 +1,10 @@
 """The glossy part of the surfaces' reflection of direct light: beams along each light's mirror direction.
 
 A surface's GGX lobe (scene.Material: ks D G / (4 cos_i cos_o), Smith's separable masking, no
-Fresnel) sends a light's reflection along the light's mirror direction with the lobe's spread. A
-diffuse re-emission of the lobe's energy sends most of it along the surface instead (a glossy floor
-under a lamp above a fog slab: +10.7% of Mitsuba's image mean, where the lobe sends it up and out of
-the slab). So the surfels' glossy reflection of every light's direct light is a light of its own:
+Fresnel) sends a light's reflection along the light's mirror direction with the lobe's spread; a
+diffuse re-emission of the lobe's energy would send most of it along the surface instead (under a
+lamp above a fog slab the lobe sends it up and out of the slab). So the surfels' glossy reflection
+of every light's direct light is a light of its own:
 the surfels of one grid cell and one normal direction are a cluster (as in exchange.py), each lit
 from the light's irradiance-weighted mean direction over its emitters, and a cluster of area A and
 direct irradiance E radiates the intensity
