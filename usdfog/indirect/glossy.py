@@ -34,7 +34,7 @@ from scipy import sparse, spatial
 
 MOST_PAIRS = 48_000_000      # lights * clusters * cells kept as a table (float32: 192 MB); beyond it made per solve
 SPREAD = 0.5                 # of a cell's width: the least spread of a beam, per unit distance
-CHUNK = 1_000_000            # cluster-cell pairs at a time while measuring their distances
+CHUNK = 1_000_000            # cluster-cell pairs at a time (their distances, the lobe's table)
 
 
 def ggx(n_h: np.ndarray, cos_i: np.ndarray, cos_o: np.ndarray, a2: np.ndarray) -> np.ndarray:
@@ -163,22 +163,31 @@ class Glossy:
         return glossy_set
 
     def _lobe(self, light: int) -> np.ndarray:
-        """(G, cells) I / (ks A E) / (r^2 + A / pi) of one light (module docstring), from dot
-        products only: with w_o = (c - x) / r, cos_o = (c . n - x . n) / r, w_o . w_i likewise, and
-        n . h = (cos_o + cos_i) / |w_o + w_i|, |w_o + w_i|^2 = 2 + 2 w_o . w_i."""
-        n, w_i = self.normal, self.incident[light]
-        r = np.maximum(self.distance, np.float32(1e-6))
-        cos_o = ((self.centres @ n.T).T - np.einsum("gk,gk->g", self.position, n)[:, None]).astype(np.float32) / r
-        oi = ((self.centres @ w_i.T).T - np.einsum("gk,gk->g", self.position, w_i)[:, None]).astype(np.float32) / r
+        """(G, cells) I / (ks A E) / (r^2 + A / pi) of one light (module docstring), CHUNK pairs at
+        a time."""
+        out = np.empty(self.distance.shape, np.float32)
+        step = max(1, CHUNK // max(len(self.centres), 1))
+        for g0 in range(0, len(self), step):
+            out[g0:g0 + step] = self._lobe_part(light, slice(g0, g0 + step))
+        return out
+
+    def _lobe_part(self, light: int, g: slice) -> np.ndarray:
+        """`_lobe` of clusters g, from dot products only: with w_o = (c - x) / r, cos_o = (c . n -
+        x . n) / r, w_o . w_i likewise, and n . h = (cos_o + cos_i) / |w_o + w_i|, |w_o + w_i|^2 =
+        2 + 2 w_o . w_i."""
+        n, w_i, x = self.normal[g], self.incident[light, g], self.position[g]
+        r = np.maximum(self.distance[g], np.float32(1e-6))
+        cos_o = ((self.centres @ n.T).T - np.einsum("gk,gk->g", x, n)[:, None]).astype(np.float32) / r
+        oi = ((self.centres @ w_i.T).T - np.einsum("gk,gk->g", x, w_i)[:, None]).astype(np.float32) / r
         cos_i = np.einsum("gk,gk->g", w_i, n).astype(np.float32)[:, None]
         n_h = (cos_o + cos_i) / np.sqrt(np.maximum(2.0 + 2.0 * oi, 1e-12))
         lit = (cos_o > 0) & (cos_i > 0)
         c_i = np.maximum(cos_i, np.float32(1e-6))
         # The lobe no narrower than the cell at r looks from the cluster (half its width): a cell
         # centre samples the lobe, and a lobe narrower than a cell would be missed or caught whole.
-        a2 = self.a2[:, None].astype(np.float32) + np.float32(self.width) ** 2 / (r * r)
+        a2 = self.a2[g, None].astype(np.float32) + np.float32(self.width) ** 2 / (r * r)
         value = ggx(n_h, c_i, np.maximum(cos_o, np.float32(1e-6)), np.minimum(a2, np.float32(1.0))) / (4.0 * c_i)
-        return np.where(lit, value / (r * r + (self.area[:, None] / math.pi).astype(np.float32)), 0.0).astype(np.float32)
+        return np.where(lit, value / (r * r + (self.area[g, None] / math.pi).astype(np.float32)), 0.0)
 
     def fluence(self, E0: np.ndarray, sigma_t: float) -> np.ndarray:
         """(lights, 3, cells): the beams' uncollided fluence at the cell centres for direct
