@@ -62,13 +62,6 @@ def inside_box(point: np.ndarray, medium: Medium) -> bool:
     return bool(np.all(p > lo + margin) and np.all(p < hi - margin))
 
 
-def _box_corners(medium: Medium) -> np.ndarray:
-    """The fog box's eight corners in world space."""
-    lo, hi = np.asarray(medium.box_min, np.float64), np.asarray(medium.box_max, np.float64)
-    local = np.array([[(hi if i & (1 << k) else lo)[k] for k in range(3)] + [1.0] for i in range(8)])
-    return (local @ medium.world_from_box.T)[:, :3]
-
-
 def _box_coordinates(points: np.ndarray, medium: Medium) -> np.ndarray:
     return np.asarray(points, np.float64) @ medium.box_from_world[:3, :3].T + medium.box_from_world[:3, 3]
 
@@ -170,7 +163,7 @@ def reach(scene: Scene, light: Light, medium: Medium | None | bool = True, facts
         if medium.height:
             # Height fog: the densest corner of the box bounds sigma_s, and no path is credited with
             # its attenuation (its density may be as low as the thinnest corner's).
-            sigma_t *= float(medium.density(_box_corners(medium)).max())
+            sigma_t *= float(medium.density(medium.corners()).max())
             fog_path = surface_path = 0.0
         elif medium.grid is not None:
             # A density grid: its densest voxel bounds sigma_s, and no path is credited with

@@ -324,6 +324,23 @@ class Medium:
     def box_from_world(self) -> np.ndarray:
         return np.linalg.inv(self.world_from_box)
 
+    def interval(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where world rays (N, 3) enter and leave the box, as distances along them: the slab test of
+        shaders/raycast.glsl's medium_span, unclamped (enter < 0 from inside; leave < enter: a miss)."""
+        box_from_world = self.box_from_world
+        o = origins @ box_from_world[:3, :3].T + box_from_world[:3, 3]
+        d = directions @ box_from_world[:3, :3].T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a, b = (self.box_min - o) / d, (self.box_max - o) / d
+        a, b = np.nan_to_num(a, nan=-np.inf), np.nan_to_num(b, nan=np.inf)
+        return np.minimum(a, b).max(axis=1), np.maximum(a, b).min(axis=1)
+
+    def corners(self) -> np.ndarray:
+        """The box's eight corners, world space (8, 3)."""
+        lo, hi = np.asarray(self.box_min, np.float64), np.asarray(self.box_max, np.float64)
+        local = np.array([[(hi if i & (1 << k) else lo)[k] for k in range(3)] + [1.0] for i in range(8)])
+        return (local @ np.asarray(self.world_from_box, np.float64).T)[:, :3]
+
     def boundary(self) -> tuple[np.ndarray, np.ndarray]:
         """The box (box space) that a path tracer's fog boundary spans: `box_min`..`box_max` widened
         by BOUNDARY_MARGIN of its size on every side. Mitsuba and Cycles lose the fog from the bounces

@@ -60,9 +60,7 @@ def falloff_name(medium_path: str) -> str:
 
 def box_height(medium) -> float:
     """The fog box's extent along the up axis, world scene units."""
-    lo, hi = np.asarray(medium.box_min, np.float64), np.asarray(medium.box_max, np.float64)
-    corners = np.array([[(hi if i & (1 << k) else lo)[k] for k in range(3)] + [1.0] for i in range(8)])
-    heights = (corners @ np.asarray(medium.world_from_box, np.float64).T)[:, :3] @ np.asarray(medium.up)
+    heights = medium.corners() @ np.asarray(medium.up)
     return float(heights.max() - heights.min())
 
 

@@ -248,13 +248,8 @@ def _seen(scene: Scene, reach: float = np.inf, rays: int = 9) -> np.ndarray:
     s = (np.arange(rays) + 0.5) / rays
     pixels = np.stack(np.meshgrid(s * width, s * height), -1).reshape(-1, 2)
     origins, directions = cam.primary_rays(camera, width, height, pixels)
-    box_from_world = medium.box_from_world
-    o = origins @ box_from_world[:3, :3].T + box_from_world[:3, 3]
-    d = directions @ box_from_world[:3, :3].T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a, b = (medium.box_min - o) / d, (medium.box_max - o) / d
-    a, b = np.nan_to_num(a, nan=-np.inf), np.nan_to_num(b, nan=np.inf)
-    t0, t1 = np.maximum(np.minimum(a, b).max(axis=1), 0.0), np.maximum(a, b).min(axis=1)
+    enter, t1 = medium.interval(origins, directions)
+    t0 = np.maximum(enter, 0.0)
     t1 = np.minimum(t1, t0 + reach)
     hit = t1 > t0
     ends = np.concatenate([origins[hit] + t0[hit, None] * directions[hit], origins[hit] + t1[hit, None] * directions[hit]])

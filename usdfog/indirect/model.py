@@ -166,14 +166,8 @@ class Receivers:
         hit, position, normal, kd = r.surfaces(pixels)
         t_hit = np.where(hit, np.einsum("ij,ij->i", position - origins, directions), np.inf)
         # The fog's span on the ray (shaders/raycast.glsl medium_span).
-        box_from_world = medium.box_from_world
-        o = origins @ box_from_world[:3, :3].T + box_from_world[:3, 3]
-        d = directions @ box_from_world[:3, :3].T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            a, b = (medium.box_min - o) / d, (medium.box_max - o) / d
-        a, b = np.nan_to_num(a, nan=-np.inf), np.nan_to_num(b, nan=np.inf)
-        enter = np.maximum(np.minimum(a, b).max(axis=1), 0.0)
-        leave = np.minimum(np.maximum(a, b).min(axis=1), t_hit)
+        enter, leave = medium.interval(origins, directions)
+        enter, leave = np.maximum(enter, 0.0), np.minimum(leave, t_hit)
         ray, t, dt = ray_nodes(grid, origins, directions, enter, leave)
         index, weight = grid.trilinear(origins[ray] + t[:, None] * directions[ray])      # nodes in ray order
         indptr = np.concatenate([[0], np.cumsum(8 * np.bincount(ray, minlength=len(pixels)))])

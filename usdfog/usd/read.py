@@ -342,21 +342,11 @@ class _Reader:
     def scene(self, camera_path: str | None, time: float | None) -> Scene:
         with self.reading(self.root):
             self._traverse()
-        lights = []
-        for prim in self.lights:
-            with self.reading(str(prim.GetPath())):
-                light = self._light(prim)
-            if light is not None:
-                lights.append(light)
+        lights = self._each(self.lights, self._light)
         if not lights:
             raise SceneError(f"{self.root}: no supported light (usdfog renders {SUPPORTED_LIGHTS})")
         camera = self._camera(camera_path)
-        meshes = []
-        for prim in self.meshes:
-            with self.reading(str(prim.GetPath())):
-                mesh = self._mesh(prim)
-            if mesh is not None:
-                meshes.append(mesh)
+        meshes = self._each(self.meshes, self._mesh)
         medium = self._medium()
         with self.reading(self.root):
             meters_per_unit = UsdGeom.GetStageMetersPerUnit(self.stage)
@@ -367,6 +357,16 @@ class _Reader:
             source=self.root, time=time, camera=camera, lights=tuple(lights), meshes=tuple(meshes),
             medium=medium, skipped=tuple(self.skipped), approximated=tuple(self.approximated),
             meters_per_unit=meters_per_unit, up_axis=up_axis)
+
+    def _each(self, prims, read) -> list:
+        """`read(prim)` of each prim that reads as something (None: skipped), its errors naming it."""
+        records = []
+        for prim in prims:
+            with self.reading(str(prim.GetPath())):
+                record = read(prim)
+            if record is not None:
+                records.append(record)
+        return records
 
     def _traverse(self):
         it = iter(Usd.PrimRange.Stage(self.stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
