@@ -24,13 +24,17 @@ import dataclasses
 import math
 
 import numpy as np
+from scipy import ndimage
 
-from .scene import AREA_KINDS, Light
+from . import camera as cam
+from .scene import AREA_KINDS, Light, Scene
 
 AREA_SAMPLES = 16           # cells of a rect or disk light
 AROUND = 12                 # cells around a cylinder light: its far field within 2% (module tests)
 MAX_ALONG = 8               # cells along a cylinder light, at most
 DOME_SAMPLES = 64           # directions of a dome light: irradiance within 1.6% of pi L for any normal
+SURFACE_SPACING = 0.5       # pixels between the points a light's surface is projected as (seen_surfaces)
+MAX_SURFACE_POINTS = 1 << 22
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,3 +133,64 @@ def _area_cells(light: Light, count: int) -> tuple[np.ndarray, np.ndarray]:
     world_normals = normals @ np.linalg.inv(m[:3, :3])
     world_normals /= np.linalg.norm(world_normals, axis=1, keepdims=True)
     return points, world_normals
+
+
+def seen_surfaces(scene: Scene, width: int, height: int) -> dict[str, np.ndarray]:
+    """The pixels of a width x height image of the scene's camera that may show an area light's
+    emitting surface, with the pixels around them, per light path ((H, W) bool; lights the image does
+    not show are left out).
+
+    usdfog draws no light's surface, and renderers differ: Mitsuba draws an area emitter's surface,
+    Blender's export hides it (blender.py), a photo shows the lamp, often clipped. A target pixel there
+    is the fog's light plus whatever the lamp adds, so it says only "at least this bright"
+    (fit/problem.py compares it one-sided). Both sides of the surface count, and geometry in front of
+    it is not tested: a pixel marked that shows no lamp only loses a sample's upper bound. The ring
+    of one pixel around holds a target's antialiased edge and a filter's or a JPEG's spread of it."""
+    found = {}
+    for light in scene.lights:
+        if light.kind not in AREA_KINDS:
+            continue
+        mask = np.zeros((height, width), bool)
+        pixels = _surface_pixels(light, scene.camera, width, height)
+        inside = (pixels[:, 0] >= 0) & (pixels[:, 0] < width) & (pixels[:, 1] >= 0) & (pixels[:, 1] < height)
+        if not inside.any():
+            continue
+        mask[pixels[inside, 1], pixels[inside, 0]] = True
+        found[light.path] = ndimage.binary_dilation(mask, np.ones((3, 3), bool))
+    return found
+
+
+def _surface_pixels(light: Light, camera, width: int, height: int) -> np.ndarray:
+    """The pixels (N, 2 int) that points of `light`'s surface project into, the points spaced at most
+    SURFACE_SPACING pixels apart on the image (points behind the camera left out)."""
+    def project(nu: int, nv: int):
+        u, v = np.meshgrid(np.linspace(0.0, 1.0, nu), np.linspace(0.0, 1.0, nv), indexing="ij")
+        xy, front = cam.project(camera, width, height, _surface_points(light, u.ravel(), v.ravel()))
+        return xy.reshape(nu, nv, 2), front.reshape(nu, nv)
+
+    coarse, front = project(9, 9)
+    if not front.any():
+        return np.zeros((0, 2), int)
+    with np.errstate(invalid="ignore"):
+        du = np.nanmax(np.linalg.norm(np.diff(coarse, axis=0), axis=-1), initial=0.0)
+        dv = np.nanmax(np.linalg.norm(np.diff(coarse, axis=1), axis=-1), initial=0.0)
+    # 8 coarse steps per side; a side spanning the camera plane projects to huge steps: capped
+    nu, nv = (int(min(np.ceil(8 * d / SURFACE_SPACING) + 1, math.sqrt(MAX_SURFACE_POINTS))) for d in (du, dv))
+    xy, front = project(max(nu, 2), max(nv, 2))
+    xy = xy[front]
+    return np.floor(xy[np.isfinite(xy).all(axis=1)]).astype(int)
+
+
+def _surface_points(light: Light, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """World points of `light`'s emitting surface at parameters u, v in [0, 1] (UsdLux's local frames:
+    a rect and a disk in XY, a cylinder along X)."""
+    if light.kind == "rect":
+        local = np.stack([(u - 0.5) * light.width, (v - 0.5) * light.height, np.zeros_like(u)], axis=1)
+    elif light.kind == "disk":
+        a, r = 2 * math.pi * u, light.radius * np.sqrt(v)
+        local = np.stack([r * np.cos(a), r * np.sin(a), np.zeros_like(u)], axis=1)
+    else:
+        a = 2 * math.pi * v
+        local = np.stack([(u - 0.5) * light.length, light.radius * np.cos(a), light.radius * np.sin(a)], axis=1)
+    m = light.world_from_light
+    return local @ m[:3, :3].T + m[:3, 3]

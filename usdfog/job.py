@@ -661,6 +661,8 @@ def _summary(job: FitJob, stage_path, out, report, problem: Problem, evaluator: 
     warnings += [f"{name}: the target's noise ({255 * problem.pixel_noise:.2g}/255 per pixel) leaves it uncertain "
                  f"by about {100 * u.relative:.2g}% (1 sigma)" for name, u in result.uncertainty.items()
                  if u.relative > UNCERTAIN]
+    warnings += [f"{path}: {n} samples may show its surface, which usdfog does not draw; they count as at "
+                 "least as bright as the fit's image" for path, n in problem.on_surfaces.items()]
     # A misplaced ray start is said whatever the status: the objective may still explain it.
     warnings += [f"{r.note()}; the values fit those marks" for r in problem.off_rays]
     if not result.converged:

@@ -14,6 +14,7 @@ import numpy as np
 from scipy import ndimage, sparse
 
 from .. import camera as cam
+from .. import emitters
 from .. import rules
 from ..errors import RenderError, SceneError
 from ..images import DEFAULT, Colour, Target, display_decode, display_encode
@@ -166,11 +167,19 @@ class Problem:
         mask = ndimage.binary_dilation(target.clipped, iterations=CLIP_MARGIN) if jpeg else target.clipped
         share = target_sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0]
         clipped = share >= NOISE_CLIP_SHARE if self.filter[0] and not jpeg else share > 0
+        self.sampler = Sampler.build(self.scene_points, self.size, self.filter)
+        # A sample that may show an area light's surface (which usdfog does not draw) also says only
+        # "at least this bright" (emitters.seen_surfaces).
+        self.on_surfaces: dict[str, int] = {}
+        for path, mask in emitters.seen_surfaces(scene, *self.size).items():
+            seen = self.sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0] > 0
+            if seen.any():
+                self.on_surfaces[path] = int(seen.sum())
+                clipped = clipped | seen
         self.off_rays: tuple[OffRay, ...] = ()
         self.colour, self.colour_reason = self._colour()
         self.objective = Objective(np.concatenate(fog), np.concatenate(weights), target_samples, clipped,
                                    settings.alpha, settings.beta, self.colour)
-        self.sampler = Sampler.build(self.scene_points, self.size, self.filter)
         # The pixels a trial renders, and where each of the sampler's taps reads among them.
         self.pixels, self.tap_pixels = tap_pixels(self.sampler)
         self._luma = _weight_matrices(self.sampler)[0]
