@@ -634,6 +634,23 @@ class Tally:
                 "failure_kinds": dict(collections.Counter(p for f in self.failures for p in f["problems"]))}
 
 
+def explore(strategy, cases: int, run, *, seed: int | None = None, derandomize: bool = False):
+    """`run(value)` for `cases` values that hypothesis draws from `strategy`: generation only (no
+    shrinking, no example database), seeded where asked, derandomized for the suite."""
+    done = 0
+
+    @settings(max_examples=cases, database=None, deadline=None, derandomize=derandomize, phases=[Phase.generate],
+              suppress_health_check=list(HealthCheck))
+    @given(value=strategy)
+    def each(value):
+        nonlocal done
+        if done < cases:
+            done += 1
+            run(value)
+
+    (each if seed is None else hypothesis_seed(seed)(each))()
+
+
 def fuzz(cases: int, *, seed: int | None = None, derandomize: bool = False, root: pathlib.Path | None = None,
          progress=None, record=()) -> Tally:
     """Generate and run `cases` cases; the tally of what they did (with the cases whose exit code is
@@ -644,20 +661,13 @@ def fuzz(cases: int, *, seed: int | None = None, derandomize: bool = False, root
     root = pathlib.Path(tempfile.mkdtemp(prefix="usdfog-fuzz-")) if own_root else root
     started = time.perf_counter()
 
-    @settings(max_examples=cases, database=None, deadline=None, derandomize=derandomize, phases=[Phase.generate],
-              suppress_health_check=list(HealthCheck))
-    @given(case=fuzz_cases())
-    def explore(case):
-        if tally.cases >= cases:
-            return
+    def run(case):
         tally.add(case, run_case(case, root))
         if progress and tally.cases % 250 == 0:
             progress(tally)
 
-    if seed is not None:
-        explore = hypothesis_seed(seed)(explore)
     try:
-        explore()
+        explore(fuzz_cases(), cases, run, seed=seed, derandomize=derandomize)
     finally:
         tally.seconds = time.perf_counter() - started
         if own_root:

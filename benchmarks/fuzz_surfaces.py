@@ -46,7 +46,7 @@ import threading
 import time
 import urllib.parse
 
-from hypothesis import HealthCheck, Phase, given, seed as hypothesis_seed, settings, strategies as st
+from hypothesis import strategies as st
 
 HERE = pathlib.Path(__file__).resolve().parent
 REPO = HERE.parent
@@ -271,9 +271,9 @@ def run_draw_request(server: DrawServer, request) -> tuple[str, object, float, l
     problems = []
     started = time.perf_counter()
     try:
-        status, answer, kind = server.request(method, path, data, headers)
+        status, answer, _ = server.request(method, path, data, headers)
     except (OSError, http.client.HTTPException) as exc:
-        status, answer, kind = f"no answer ({type(exc).__name__})", b"", ""
+        status, answer = f"no answer ({type(exc).__name__})", b""
     seconds = time.perf_counter() - started
     if status not in DRAW_STATUSES:
         problems.append(f"status: {status}")
@@ -305,22 +305,15 @@ def fuzz_draw(cases: int, *, seed: int | None = None, derandomize: bool = False,
     server = DrawServer(root)
     started = time.perf_counter()
 
-    @settings(max_examples=cases, database=None, deadline=None, derandomize=derandomize, phases=[Phase.generate],
-              suppress_health_check=list(HealthCheck))
-    @given(request=draw_request())
-    def explore(request):
-        if tally.cases >= cases:
-            return
+    def run(request):
         if tally.cases % 200 == 199:     # room for new patterns again (the stage's limits are reached)
             server.reset()
         tally.add(*run_draw_request(server, request))
         if progress and tally.cases % 500 == 0:
             progress("draw", tally)
 
-    if seed is not None:
-        explore = hypothesis_seed(seed)(explore)
     try:
-        explore()
+        base.explore(draw_request(), cases, run, seed=seed, derandomize=derandomize)
         # Afterwards: the server answers, and said nothing but its start-up line.
         status, _, _ = server.request("GET", "/api/state", None, {"Host": f"127.0.0.1:{server.port}",
                                                                    "Authorization": f"Bearer {server.token}"})
@@ -539,21 +532,14 @@ def fuzz_manifests(cases: int, *, seed: int | None = None, derandomize: bool = F
     _warm_up(root)
     started = time.perf_counter()
 
-    @settings(max_examples=cases, database=None, deadline=None, derandomize=derandomize, phases=[Phase.generate],
-              suppress_health_check=list(HealthCheck))
-    @given(case=manifest_case())
-    def explore(case):
-        if tally.cases >= cases:
-            return
+    def run(case):
         tally.add(*run_manifest(case, root, tally.cases))
         if progress and tally.cases % 500 == 0:
             progress("manifests", tally)
 
-    if seed is not None:
-        explore = hypothesis_seed(seed)(explore)
     try:
         with dask.config.set({"distributed.comm.timeouts.connect": "0.2s"}):
-            explore()
+            base.explore(manifest_case(), cases, run, seed=seed, derandomize=derandomize)
     finally:
         tally.seconds = time.perf_counter() - started
         if own:
