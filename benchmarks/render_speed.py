@@ -307,7 +307,7 @@ def after_row(scene, width, height, shadows, options=None, patch=None):
             image = r.render_frame_pixels(pixels, q, cull=DEFAULT_TOLERANCE).reshape(band, width, 3)
         seconds = (time.perf_counter() - started) * scale
         cpu += (sum(os.times()[:2]) - cpu0) * scale
-        culled = r._culled(DEFAULT_TOLERANCE, None, True)
+        culled = r._culled(DEFAULT_TOLERANCE, None, r.scene.medium)
         paths = r.light_paths()
         stats = dict(methods=tuple("culled" if i in culled else p.name() for i, p in enumerate(paths)),
                      batches=len(r._frame_batches(q, False, paths, culled)))

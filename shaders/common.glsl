@@ -6,7 +6,7 @@ const float INV_4PI = 0.0795774715459477;  // isotropic phase function f
 
 const int LIGHT_SPHERE = 0;
 const int LIGHT_DISTANT = 1;
-const float LOBE_CELL = 1.0;    // Light.lobe.w (render.py LOBE_CELL, LOBE_DOME)
+const float LOBE_CELL = 1.0;    // Light.lobe.w (render/lighttable.py LOBE_CELL, LOBE_DOME)
 const float LOBE_DOME = 2.0;
 
 struct Light {

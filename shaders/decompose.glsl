@@ -20,7 +20,7 @@ layout(std430, binding = 0) readonly buffer Pixels { ivec2 pixels[]; };
 layout(std430, binding = 3) writeonly buffer Parts { vec4 parts[]; };
 
 uniform int pixel_count;
-uniform int light_begin;      // this dispatch's lights, whose records it writes (render.py batches them)
+uniform int light_begin;      // this dispatch's lights, whose records it writes (usdfog/render batches them)
 uniform int light_end;
 #ifdef TABULATE
 const int PER_LIGHT = 96;

@@ -1,4 +1,4 @@
-// Full-frame renders to a tolerance (usdfog/render.py `Quadrature`): the radiance of march.glsl,
+// Full-frame renders to a tolerance (usdfog/render/quadrature.py `Quadrature`): the radiance of march.glsl,
 // README "Rendering model", with a quadrature whose cost follows the lit intervals a ray crosses
 // instead of a fixed step count. The fits keep march.glsl and decompose.glsl.
 //
@@ -8,17 +8,17 @@
 //   1. scan (scan.glsl, lights built with SCAN 1): the cells of `scan` where V changes, each
 //      halved `halvings` times, to where V changes (at most MAX_EDGES edges);
 //   2. the lit intervals between edges, in panels of ORDER Gauss-Legendre nodes (inscatter).
-// A light with nothing in its shadow maps in front of the fog (render.py) is built with SCAN 0:
+// A light with nothing in its shadow maps in front of the fog (usdfog/render) is built with SCAN 0:
 // no step 1, one lit interval.
 //
 // llvmpipe runs every instruction of the shader for every SIMD lane, both sides of every `if`
 // (on a uniform too) and a loop until its slowest lane is done. So a program is built for one
-// kind of light (render.py `LightPath`: LIGHT_KIND, SCAN, SHAPING, IN_FOG) and what those lights do
+// kind of light (render/quadrature.py `LightPath`: LIGHT_KIND, SCAN, SHAPING, IN_FOG) and what those lights do
 // not need is compiled out, and loops run over what a ray needs, not over fixed maxima.
 //
 // Each record is written once per dispatch over a batch of lights [light_begin, light_end) of the
 // light table, which the host uploads in batch order (llvmpipe stops an invocation's loops after
-// 65535 iterations in all, render.py); the host adds the batches in order, so a pixel's value does
+// 65535 iterations in all, usdfog/render); the host adds the batches in order, so a pixel's value does
 // not depend on the tile it was in.
 // With AOVS the record is, per pixel: (ambient rgb, view transmittance), then per light of the
 // batch (in-scatter rgb, 0) and (surface rgb, 0); else one vec4: the batch's radiance.
@@ -81,7 +81,7 @@ vec3 smooth_part(int i, vec3 o, vec3 d, float ta, float t) {
 
 #if CLOSED
 // The same integral in closed form (airlight.glsl), for an isotropic sphere light inside the fog
-// box that nothing shadows in the fog, and through whose sphere no pixel's ray passes (render.py
+// box that nothing shadows in the fog, and through whose sphere no pixel's ray passes (usdfog/render
 // `LightPath.closed`: then h is the ray's true distance from the light, as the closed form needs).
 vec3 inscatter(int i, vec3 o, vec3 d, float ta, float tb) {
     vec3 p = lights[i].position_kind.xyz;
@@ -105,7 +105,7 @@ vec3 inscatter(int i, vec3 o, vec3 d, float ta, float tb) {
 //   towards u = +-pi/2 in u, on the scale 1 / sigma_t in t);
 // - distant lights: t.
 // A panel is at least width / 16 wide (width = the span / `panels`), so the lit intervals take at
-// most 16 panels, plus one cut short at each interval's end (render.py's loop bound).
+// most 16 panels, plus one cut short at each interval's end (render/quadrature.py's loop bound).
 #if LIGHT_KIND == 0 && SHAPING == 0
 #define IN_W 1
 #else

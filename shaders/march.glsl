@@ -15,7 +15,7 @@ layout(std430, binding = 0) readonly buffer Pixels { ivec2 pixels[]; };
 layout(std430, binding = 3) writeonly buffer Radiance { vec4 radiance[]; };
 
 uniform int pixel_count;
-uniform int light_begin;      // this dispatch's lights (render.py batches them under llvmpipe's loop limit)
+uniform int light_begin;      // this dispatch's lights (usdfog/render batches them under llvmpipe's loop limit)
 uniform int light_end;
 
 void main() {

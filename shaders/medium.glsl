@@ -1,4 +1,4 @@
-// The fog box and light visibility. The fog is uniform, or with HEIGHT_FOG defined (render.py, for
+// The fog box and light visibility. The fog is uniform, or with HEIGHT_FOG defined (usdfog/render, for
 // a medium with a height falloff) height fog: sigma_t(x) = sigma_t density(x),
 // density(x) = exp(-(up . x - h0) / H) (scene.Medium), or with GRID_FOG a density grid's
 // trilinear density (sigma_t its scale, usdfog:density:scale). Everywhere a path's length meets sigma_t,
@@ -15,7 +15,7 @@ uniform float L_m;
 
 uniform bool shadows;
 uniform sampler2D shadow_atlas;   // 6 columns of square maps: a row per sphere light (its cube faces),
-                                  // a row per six distant lights (render.py `_atlas_cells`)
+                                  // a row per six distant lights (render/shadows.py `atlas_cells`)
 uniform int shadow_size;          // texels per face side
 
 #ifdef HEIGHT_FOG
@@ -42,7 +42,7 @@ float segment_depth(vec3 a, vec3 b) {
 // (0, 0, 0) the voxel at box_min + 0.5. Trilinear between voxel centres, written out with
 // texelFetch (full float weights on every GPU: hardware filtering interpolates with 8-bit
 // fractions on some), clamped to the edge voxels in the outer half voxels, 0 outside the box.
-uniform sampler3D density_grid;   // R32F, per scene unit (render.py uploads the voxels x fastest)
+uniform sampler3D density_grid;   // R32F, per scene unit (usdfog/render uploads the voxels x fastest)
 
 float grid_at(vec3 b) {           // b: a box-space (index-space) point inside the box
     ivec3 n = textureSize(density_grid, 0);
@@ -65,7 +65,7 @@ float density(vec3 x) {
 
 // The integral of density along a -> b (both inside the box): the midpoint rule with
 // GRID_STEPS_PER_VOXEL nodes per voxel the segment crosses (its length in index space), at most
-// GRID_MAX_STEPS (render.py counts them in llvmpipe's loop budget). The trilinear density is
+// GRID_MAX_STEPS (usdfog/render counts them in llvmpipe's loop budget). The trilinear density is
 // smooth inside a voxel and continuous across its faces, so the rule's error falls as the
 // square of the node spacing.
 float segment_depth(vec3 a, vec3 b) {

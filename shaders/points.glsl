@@ -16,7 +16,7 @@ layout(std430, binding = 3) writeonly buffer Direct { vec4 direct[]; };
 
 uniform int point_count;
 uniform int light_count;
-uniform int light_begin;      // this dispatch's emitters (render.py batches them under llvmpipe's loop limit)
+uniform int light_begin;      // this dispatch's emitters (usdfog/render batches them under llvmpipe's loop limit)
 uniform int light_end;
 uniform float near_field;
 

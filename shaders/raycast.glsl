@@ -143,7 +143,7 @@ float node_t(int i, Nodes q, float u) {
 }
 
 // Where visibility changes between u_a (visibility v_a) and u_b: 4 halvings, to 1/16 of the span.
-// Written out, not looped: llvmpipe counts every loop iteration of an invocation (render.py).
+// Written out, not looped: llvmpipe counts every loop iteration of an invocation (usdfog/render).
 #define HALVE { float um = 0.5 * (lo + hi); if (visibility(i, o + node_t(i, q, um) * d) == v_a) lo = um; else hi = um; }
 float shadow_edge(int i, vec3 o, vec3 d, Nodes q, float u_a, float v_a, float u_b) {
     float lo = u_a, hi = u_b;

@@ -1,5 +1,5 @@
 // Where a light's visibility changes along a camera ray, for frame.glsl's lit intervals (built
-// with SCAN 1, for lights with something in their shadow maps in front of the fog, render.py).
+// with SCAN 1, for lights with something in their shadow maps in front of the fog, usdfog/render).
 // Needs common.glsl, medium.glsl and raycast.glsl.
 //
 // llvmpipe runs every instruction of a loop body for all its SIMD lanes, whatever the branches
@@ -7,7 +7,7 @@
 // loops whose every iteration does the same work, one step, and lanes that are done sooner only
 // wait.
 //
-// Built with EXACT 1 (every light but a dome's directions, render.py `LightPath.coarse`), the scan
+// Built with EXACT 1 (every light but a dome's directions, render/quadrature.py `LightPath.coarse`), the scan
 // finds the visibility of the shadow-map lookup (medium.glsl `visibility`) exactly: every texel the
 // ray's shadow-map image crosses is looked at or bounded, so no occluder is stepped over however thin:
 //   1. stretches: the span in `scan` equal cells (in raycast.glsl's u), looked at as stretches of
@@ -25,7 +25,7 @@
 // the scan looks up visibility at the ends of `scan` equal cells and halves each cell whose ends
 // differ `halvings` times: a shadow thinner than a cell can be missed there.
 
-// render.py defines MAX_EDGES, EXACT, BOUND_LEVELS (the mip levels of shadow_bounds) and
+// usdfog/render defines MAX_EDGES, EXACT, BOUND_LEVELS (the mip levels of shadow_bounds) and
 // BLOCK_SHIFT, BLOCK2_SHIFT (log2 of the cells per group and groups per coarse group).
 const int BLOCK = 1 << BLOCK_SHIFT;
 const int BLOCK2 = 1 << BLOCK2_SHIFT;
@@ -42,8 +42,8 @@ const float FAR_AWAY = 3.0e38;
 
 uniform int scan;                  // equal cells across the ray's span in the fog
 uniform int halvings;              // bisection steps per shadow edge (EXACT 0)
-uniform int walk;                  // the most texels a cell's image crosses (render.py `walk_steps`)
-// render.py `_bounds_buffer`: level m of the pyramid holds, per block of 2^(m+1) x 2^(m+1) texels of
+uniform int walk;                  // the most texels a cell's image crosses (render/quadrature.py `walk_steps`)
+// render/shadows.py `bounds_pyramid`: level m of the pyramid holds, per block of 2^(m+1) x 2^(m+1) texels of
 // the atlas, the nearest (x) and farthest (y) occluder over the 2 x 2 blocks from it on (x and y
 // up); the levels lie side by side in a grid bounds_width wide, level m from column
 // bounds_width - bounds_width / 2^m, stored in tiles of 8 x 8.
@@ -89,7 +89,7 @@ vec2 turn_by(vec2 cs, vec2 turn) {   // (cos, sin) of u + du from those of u and
 // (from_light = o - light), its closest point b, the square of its true distance h2 there (not
 // raycast.glsl's h, which is clamped to the light's radius) and the h the scan's angle is measured
 // with (t = b + hs tan(theta): hs is the true h, clamped to near_field only, so that a cell subtends
-// at most its angle at the light, render.py `walk_steps`); for a distant light, the ray in the
+// at most its angle at the light, render/quadrature.py `walk_steps`); for a distant light, the ray in the
 // map's coordinates, p0 + t dp (x, y in [0, 1] across the map, z the depth along the axis), and the
 // lookup's depth bias. corner: the light's first atlas texel.
 struct ScanRay { vec3 from_light; vec3 d; float b; float h2; float h; float hs; vec3 p0; vec3 dp; float bias; ivec2 corner; };

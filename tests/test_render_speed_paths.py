@@ -46,7 +46,7 @@ def test_light_batches_add_up_to_one_batch(scene, monkeypatch):
         one = renderer.render_frame(q).beauty
         assert renderer.last_frame.batches == len(set(renderer.light_paths()))   # a batch per kind of light
         most = max(renderer._light_cost(path, q) for path in renderer.light_paths())
-        monkeypatch.setattr(render_module, "_LOOP_BUDGET", most + 1)  # a light per batch
+        monkeypatch.setattr(render_module.renderer, "LOOP_BUDGET", most + 1)  # a light per batch
         split = renderer.render_frame(q).beauty
         assert renderer.last_frame.batches == len(scene.lights)
     assert np.allclose(split, one, rtol=1e-6, atol=1e-7 * one.max())
@@ -189,12 +189,12 @@ def test_frames_without_a_scan_allocate_no_scan_buffers(scene):
     with Renderer(scene, W, H, RenderOptions(shadows=False)) as renderer:
         assert not any(path.scan for path in renderer.light_paths())
         assert renderer.render_frame(Quadrature(panels=4, scan=64)).beauty.max() > 0
-        assert renderer._scratch == [None, None]
+        assert renderer._dispatcher.scratch == [None, None]
     with Renderer(scene, W, H) as renderer:
         assert any(path.scan for path in renderer.light_paths())
         renderer.render_frame(Quadrature(panels=4, scan=64))
-        edges, pending = renderer._scratch
-        assert edges.size == W * H * render_module._MAX_EDGES * 4
+        edges, pending = renderer._dispatcher.scratch
+        assert edges.size == W * H * render_module.MAX_EDGES * 4
         assert pending.size == W * H * render_module.BLOCK * render_module.BLOCK2 * 8
 
 

@@ -1,6 +1,6 @@
 """What a light can reach on screen, from the plain scene alone (no GL): an upper bound on the
 radiance it adds to any pixel, so that a render may leave out lights that cannot change the image
-by more than its tolerance (render.py, `usdfog inspect`), and whether any pixel's ray passes
+by more than its tolerance (usdfog/render, `usdfog inspect`), and whether any pixel's ray passes
 through its sphere (where the renderer's quadrature treats rays as grazing it, which the closed
 form does not reproduce).
 
@@ -145,12 +145,21 @@ class _SceneFacts:
         return cls(scene_bounds(scene)[1], f, enclosed)
 
 
-def reach(scene: Scene, light: Light, medium: Medium | None | bool = True, facts: _SceneFacts | None = None) -> Reach | None:
-    """The bound of the module's docstring for a sphere light, None for a distant light (`facts`:
-    the scene's, when the caller has them for all its lights)."""
+def fog_medium(scene: Scene, medium: Medium | None = None, fog: bool = True) -> Medium | None:
+    """The medium a render or a bound is for: `medium` (the scene's with other values), else the
+    scene's own; none with `fog` False (clear air). The renderer's `medium=` and `fog=` mean this."""
+    if not fog:
+        if medium is not None:
+            raise ValueError("a medium given with fog=False")
+        return None
+    return scene.medium if medium is None else medium
+
+
+def reach(scene: Scene, light: Light, medium: Medium | None, facts: _SceneFacts | None = None) -> Reach | None:
+    """The bound of the module's docstring for a sphere light in `medium` (None: clear air), None
+    for a distant light (`facts`: the scene's, when the caller has them for all its lights)."""
     if light.kind != "sphere":
         return None
-    medium = scene.medium if medium is True else medium
     facts = facts or _SceneFacts.of(scene, medium)
     clamp = max(light.radius, NEAR_FIELD * facts.radius)
     intensity = float(np.max(light.radiant_intensity))
@@ -185,11 +194,13 @@ def reach(scene: Scene, light: Light, medium: Medium | None | bool = True, facts
 
 
 def culled(scene: Scene, tolerance: float, lights: tuple[Light, ...] | None = None,
-           medium: Medium | None | bool = True) -> dict[int, Reach]:
+           medium: Medium | None = None, *, fog: bool = True) -> dict[int, Reach]:
     """The lights to leave out of a render at `tolerance` display steps: the least bounds first,
-    while together they stay within half of it (the other half is the quadrature's)."""
+    while together they stay within half of it (the other half is the quadrature's). `medium`,
+    `fog`: as the renderer's (`fog_medium`)."""
     lights = scene.lights if lights is None else lights
-    facts = _SceneFacts.of(scene, scene.medium if medium is True else medium)
+    medium = fog_medium(scene, medium, fog)
+    facts = _SceneFacts.of(scene, medium)
     bounds = [(r.bound, i, r) for i, r in ((i, reach(scene, l, medium, facts)) for i, l in enumerate(lights))
               if r is not None]
     out, spent = {}, 0.0

@@ -11,8 +11,8 @@ from .scene import AREA_KINDS, Scene
 MEASURES = {"sphere": ("radiantIntensity", "I"), "distant": ("illuminance", "E"), "dome": ("emissionOverSphere", "4 pi L"),
             **{k: ("emissionTimesArea", "L A") for k in AREA_KINDS}}
 
-# the render command's default tolerance, in display steps (usdfog/render.py DEFAULT_TOLERANCE;
-# render.py imports moderngl, which inspect does not need)
+# the render command's default tolerance, in display steps (usdfog/render/quadrature.py DEFAULT_TOLERANCE;
+# usdfog.render imports moderngl, which inspect does not need)
 from .render import DEFAULT_TOLERANCE  # noqa: E402
 
 

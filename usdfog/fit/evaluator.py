@@ -159,8 +159,8 @@ class Evaluator:
         GPU pass, for any density the renderer draws, a height falloff included: no decomposition)."""
         return self.renderer.render_pixels(self.problem.pixels, lights, medium, steps or self.steps)
 
-    def render(self, medium: Medium | None | bool = True, lights: tuple[Light, ...] | None = None) -> np.ndarray:
-        """The whole scene image at the fit's step count (True: the stage's medium)."""
+    def render(self, medium: Medium | None = None, lights: tuple[Light, ...] | None = None) -> np.ndarray:
+        """The whole scene image at the fit's step count (medium None: the stage's)."""
         return self.renderer.render(lights, medium, self.steps)
 
     def _look(self, steps: int) -> np.ndarray | None:
