@@ -204,3 +204,23 @@ def test_the_dispatcher_checks_pixels_the_same_on_every_path(scene):
             with pytest.raises(RenderError, match=rf"^{MOST_PIXELS + 64} pixels exceed one dispatch \({MOST_PIXELS}\); "
                                                   "render in tiles$"):
                 call(np.zeros((MOST_PIXELS + 64, 2), np.int32))
+
+
+def test_frame_batches_group_lights_by_path_under_the_loop_budget(monkeypatch):
+    """quadrature.frame_batches: a batch per LightPath in order of first appearance (lights in scene
+    order), culled lights in none, split under llvmpipe's budget and at 64 lights with AOVs; a path
+    whose one light is over the budget is refused with the stage's name."""
+    a, b = quadrature.LightPath(0, False, False, False), quadrature.LightPath(1, False, False, False)
+    q = Quadrature()
+    batches = lambda paths, **kw: quadrature.frame_batches(paths, q, 64, None, **{"aovs": False, **kw})
+    assert batches([a, b, a, a], loop_limited=False) == [(a, [0, 2, 3]), (b, [1])]
+    assert batches([a, b, a, a], loop_limited=False, culled={2}) == [(a, [0, 3]), (b, [1])]
+    assert [len(m) for _, m in batches([a] * 70, loop_limited=False, aovs=True)] == [64, 6]
+    cost = a.cost(q, 64, None)
+    assert cost == q.loop_iterations(False)             # no scan, no grid: the panels alone
+    monkeypatch.setattr(quadrature, "LOOP_BUDGET", 2 * cost + 1)
+    assert batches([a, b, a, a]) == [(a, [0, 2]), (a, [3]), (b, [1])]
+    monkeypatch.setattr(quadrature, "LOOP_BUDGET", cost)
+    with pytest.raises(OverLoopBudget, match="^" + re.escape(f"/stage.usda: {q.describe()} needs {cost} loop iterations "
+                                                             "per light, over llvmpipe's 65535; use a larger tolerance") + "$"):
+        batches([a], source="/stage.usda")

@@ -46,7 +46,7 @@ def test_light_batches_add_up_to_one_batch(scene, monkeypatch):
         one = renderer.render_frame(q).beauty
         assert renderer.last_frame.batches == len(set(renderer.light_paths()))   # a batch per kind of light
         most = max(renderer._light_cost(path, q) for path in renderer.light_paths())
-        monkeypatch.setattr(render_module.renderer, "LOOP_BUDGET", most + 1)  # a light per batch
+        monkeypatch.setattr(render_module.quadrature, "LOOP_BUDGET", most + 1)  # a light per batch
         split = renderer.render_frame(q).beauty
         assert renderer.last_frame.batches == len(scene.lights)
     assert np.allclose(split, one, rtol=1e-6, atol=1e-7 * one.max())

@@ -4,7 +4,7 @@ from `usdfog.render`:
 | module        | what it holds |
 |---|---|
 | renderer.py   | `Renderer`: set-up once per scene, the entry points (render, march_frame, render_pixels, decompose, render_frame, progressive, indirect_radiance, direct_light) |
-| quadrature.py | `Quadrature`, `LightPath`, walk_steps, choose (the doubling search), loop costs, density defines: no GL |
+| quadrature.py | `Quadrature`, `LightPath`, walk_steps, choose (the doubling search), loop costs and frame_batches, density defines: no GL |
 | lighttable.py | the std430 light table (`light_table`, its `FIELDS` as common.glsl's `struct Light`), distant lights' frames: no GL |
 | shadows.py    | the shadow atlas (`ShadowAtlas`) and, as numpy over the atlas read back, the shadows that reach the fog and scan.glsl's bounds |
 | resources.py  | GL objects and programs (`Resources`), the one `Dispatcher` of pixel passes |

@@ -36,6 +36,8 @@ BLOCK_SHIFT = 3             # log2 of the cells per group
 BLOCK2_SHIFT = 3            # log2 of the groups per coarse group
 BLOCK, BLOCK2 = 1 << BLOCK_SHIFT, 1 << BLOCK2_SHIFT
 LEAST_SCAN = 64             # the fewest cells a scan takes: a dome's coarse scan, and map_scan's floor
+LOOP_BUDGET = 60000         # loop iterations a frame dispatch may plan for, under LLVMPIPE_LOOP_LIMIT
+AOV_RECORD_LIMIT = 129      # vec4 records per pixel of an AOV dispatch (1 + 2 lights each)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,6 +191,27 @@ class LightPath:
         """frame.glsl's loop iterations per light of this path at most (llvmpipe's limit counts them)."""
         return (self.quadrature(frame).loop_iterations(self.scan, self.walk(frame, shadow_size), grid_loops(medium))
                 + (CLOSED_FORM_LOOPS if self.closed else 0))
+
+
+def frame_batches(paths: list[LightPath], quadrature: Quadrature, shadow_size: int, medium: Medium | None,
+                  aovs: bool, culled=(), loop_limited: bool = True, source: str = "") -> list[tuple[LightPath, list[int]]]:
+    """frame.glsl's batches: the lights (indices of `paths`) that share a LightPath, in order of
+    first appearance and in scene order within one, each batch under llvmpipe's loop budget where
+    `loop_limited` (`LightPath.cost` per light, with the scene's `medium`), at most
+    (AOV_RECORD_LIMIT - 1) / 2 lights with `aovs`; the `culled` lights in none. A path whose one
+    light is over the budget raises OverLoopBudget (`source`: the stage, for the message)."""
+    limit = LOOP_BUDGET if loop_limited else math.inf
+    most = (AOV_RECORD_LIMIT - 1) // 2 if aovs else len(paths)
+    batches = []
+    for path in dict.fromkeys(p for i, p in enumerate(paths) if i not in culled):
+        cost = path.cost(quadrature, shadow_size, medium)
+        if cost >= limit:
+            raise OverLoopBudget(f"{source}: {quadrature.describe()} needs {cost} loop iterations "
+                                 f"per light, over llvmpipe's {LLVMPIPE_LOOP_LIMIT}; use a larger tolerance")
+        members = [i for i, p in enumerate(paths) if p == path and i not in culled]
+        per_batch = max(1, min(most, int((limit - 1) // cost) if limit < math.inf else most))
+        batches += [(path, members[k:k + per_batch]) for k in range(0, len(members), per_batch)]
+    return batches
 
 
 def density(medium: Medium | None) -> str:

@@ -45,8 +45,8 @@ from ..scene import DEFAULT_MATERIAL, Light, Medium, Scene
 from . import shadows
 from .lighttable import distant_frame, light_table
 from .quadrature import (BLOCK, BLOCK2, BLOCK2_SHIFT, BLOCK_SHIFT, DEFAULT_TOLERANCE, KINDS, LLVMPIPE_LOOP_LIMIT,
-                         MAX_EDGES, LightPath, OverLoopBudget, Quadrature, choose, density, density_defines,
-                         display_steps, march_batch, map_scan)
+                         MAX_EDGES, LightPath, Quadrature, choose, density, density_defines, display_steps,
+                         frame_batches, march_batch, map_scan)
 from .records import FrameParts, FrameStats, Parts, Refinement, RenderOptions
 from .resources import GROUP, MOST_PIXELS, Batch, Dispatcher, Resources, set_uniform
 
@@ -58,8 +58,6 @@ PREVIEW_STRIDE = 4          # a progressive render's first frame: a ray per 4 x 
 # street its rays are within 2.8 display steps of the final frame's, 0.024 on average (the block
 # fill's own error, 1.2 on average, is the preview's: benchmarks/results/render_speed.md)
 PREVIEW_STEPS = 24
-LOOP_BUDGET = 60000         # loop iterations a frame dispatch may plan for, under LLVMPIPE_LOOP_LIMIT
-AOV_RECORD_LIMIT = 129      # vec4 records per pixel of an AOV dispatch (1 + 2 lights each)
 
 
 class _EmitterLights(tuple):
@@ -435,20 +433,9 @@ class Renderer:
 
     def _frame_batches(self, quadrature: Quadrature, aovs: bool, paths: list[LightPath],
                        culled=()) -> list[tuple[LightPath, list[int]]]:
-        """Batches of lights that share a LightPath (in order of first appearance, lights in scene
-        order within one), each under llvmpipe's loop limit; the `culled` lights in none."""
-        limit = LOOP_BUDGET if self._loop_limited else math.inf
-        most = (AOV_RECORD_LIMIT - 1) // 2 if aovs else len(paths)
-        batches = []
-        for path in dict.fromkeys(p for i, p in enumerate(paths) if i not in culled):
-            cost = self._light_cost(path, quadrature)
-            if cost >= limit:
-                raise OverLoopBudget(f"{self._gpu.source}: {quadrature.describe()} needs {cost} loop iterations "
-                                     f"per light, over llvmpipe's {LLVMPIPE_LOOP_LIMIT}; use a larger tolerance")
-            members = [i for i, p in enumerate(paths) if p == path and i not in culled]
-            per_batch = max(1, min(most, int((limit - 1) // cost) if limit < math.inf else most))
-            batches += [(path, members[k:k + per_batch]) for k in range(0, len(members), per_batch)]
-        return batches
+        """frame.glsl's batches of these lights (quadrature.frame_batches)."""
+        return frame_batches(paths, quadrature, self.shadow_size, self._gpu.medium, aovs, culled,
+                             self._loop_limited, self._gpu.source)
 
     def _light_cost(self, path: LightPath, quadrature: Quadrature) -> int:
         """frame.glsl's loop iterations per light of this path at most (llvmpipe's limit counts them)."""
