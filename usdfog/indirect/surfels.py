@@ -1,7 +1,7 @@
 """Surface samples for the indirect light: points spread over the scene's geometry inside the grid.
 
 Each surfel stands for an equal share of the surface area around it and reflects diffusely (kd / pi)
-what reaches it: the lights' direct irradiance (from the GPU, usdfog/render.py `direct_light`) and
+what reaches it: the lights' direct irradiance (from the GPU, usdfog/render/renderer.py `direct_light`) and
 the light the fog scatters onto it (transport.py). A closed mesh reflects on its outside only (its
 normals' side); an open one, a ground quad, on both sides, each side a surfel of its own. A side
 whose reflection leaves the grid's region (the outside of a wall the fog box ends at, a ground's
