@@ -249,7 +249,11 @@ case "$command" in
         ensure_chromium
         ensure_bpy_libs
         ensure_blender_venv
-        exec "$VENV/bin/python" -m pytest -q "$@"
+        # Two worker processes, each running whole modules (a module's fixtures, such as
+        # test_batch's Dask cluster, are made once, in one process): the suite keeps about 1.15
+        # cores busy in one process, so on the 2-core CI machine two processes fill both.
+        # USDFOG_TEST_WORKERS=0 runs it in this process; a later -n on the command line wins.
+        exec "$VENV/bin/python" -m pytest -q -n "${USDFOG_TEST_WORKERS:-2}" --dist loadfile "$@"
         ;;
     -h|--help|help)
         usage

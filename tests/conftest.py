@@ -104,6 +104,39 @@ def stage_file(tmp_path):
     return write
 
 
+# -- the closing note: figures a test prints after the summary (screenshots, timings) -------------
+# A test's own print is captured, and under pytest-xdist (./run.sh test runs the suite in two
+# worker processes) a plugin registered in a worker never reaches the terminal. So a note travels
+# as a user property of the test's report, which xdist sends to the controller, and the
+# controller's terminal summary prints the notes, one section per title.
+
+_NOTE = "usdfog closing note"
+_NOTES: dict[str, list[str]] = {}
+
+
+@pytest.fixture
+def closing_note(record_property):
+    """closing_note(title, line): `line` under the section `title` at the end of the run."""
+    def note(title: str, line: str):
+        record_property(_NOTE, (title, line))
+    return note
+
+
+def pytest_runtest_logreport(report):
+    if report.when == "call":
+        for key, value in report.user_properties:
+            if key == _NOTE:
+                title, line = value
+                _NOTES.setdefault(title, []).append(line)
+
+
+def pytest_terminal_summary(terminalreporter):
+    for title, lines in _NOTES.items():
+        terminalreporter.section(title)
+        for line in lines:
+            terminalreporter.write_line(line)
+
+
 def render(path, width, height, layers=(), **options):
     scene = read_scene(path, layers=layers)
     with Renderer(scene, width, height, RenderOptions(**options)) as renderer:

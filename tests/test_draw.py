@@ -36,23 +36,6 @@ EXAMPLE = ROOT / "examples" / "street_lamps"
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
-NOTES: list[str] = []        # the closing note: screenshots and timings
-
-
-@pytest.fixture(scope="module", autouse=True)
-def closing_note(request):
-    class Note:
-        def pytest_terminal_summary(self, terminalreporter):
-            if NOTES:
-                terminalreporter.section("usdfog draw")
-                for line in NOTES:
-                    terminalreporter.write_line(line)
-
-    if not request.config.pluginmanager.has_plugin("usdfog-draw-note"):
-        request.config.pluginmanager.register(Note(), "usdfog-draw-note")
-    yield
-
-
 def example(directory: Path) -> tuple[Path, Path]:
     """The street-lamps stage copied to `directory`, with a fit set-up layer (no patterns) whose
     scene image is 120x80."""
@@ -277,7 +260,7 @@ def not_blank(path: Path) -> float:
     return spread
 
 
-def test_page_draw_save_fit_compare(server, tmp_path, capsys):
+def test_page_draw_save_fit_compare(server, tmp_path, capsys, closing_note):
     if not CHROMIUM.exists():
         pytest.fail("no /usr/bin/chromium: `./run.sh test` installs it (apt-get install chromium)")
     from playwright.sync_api import sync_playwright
@@ -388,8 +371,8 @@ def test_page_draw_save_fit_compare(server, tmp_path, capsys):
             browser.close()
     spreads = {path.name: not_blank(path) for path in sorted(shots.iterdir())}
     timings = server.request("GET", "/api/state")[1]["timings"]
-    NOTES.append(f"screenshots: {', '.join(str(shots / name) for name in spreads)}")
-    NOTES.append(f"first preview on the page {first_preview_ms / 1000:.2f} s after navigation "
+    closing_note("usdfog draw", f"screenshots: {', '.join(str(shots / name) for name in spreads)}")
+    closing_note("usdfog draw", f"first preview on the page {first_preview_ms / 1000:.2f} s after navigation "
                  f"(server: quick preview {timings.get('scene_preview_s')} s, fine {timings.get('scene_fine_s')} s "
                  f"after start); fit from the page to the after image shown {fit_seconds:.2f} s "
                  f"(the fit itself {fit['fit_seconds']} s, status {fit['summary']['status']})")
