@@ -515,6 +515,7 @@ def plan_fit(job: FitJob) -> FitPlan:
         _, shot_files, place = usd_write.check_shot(job.into, stage)
         shot_files.pop(os.path.realpath(job.into), None)
         inputs.update({real: "a layer of the --into shot" for real in shot_files if real not in inputs})
+        edit_lock(job.into).check()
     out, report = _check_outputs(job, inputs)
     usd_write.check_recordable(out, [*inputs, *(p.path for p in plates), job.stage, *job.layers], job.into)
     if job.polish is not None:       # before any work: the path tracer must be there

@@ -171,6 +171,15 @@ class EditLock:
     def release(self):
         self._lock.release()
 
+    def check(self):
+        """Fail now where the lock file cannot be used, as `acquire` would after the work; a lock
+        another job holds is fine (the writer waits for it then)."""
+        try:
+            self.acquire(timeout=0)
+        except filelock.Timeout:
+            return
+        self.release()
+
     def __enter__(self) -> "EditLock":
         self.acquire()
         return self

@@ -43,7 +43,7 @@ from distributed.comm import get_address_host_port
 from .. import images
 from ..errors import ClusterError, OutputError, UsageError, UsdFogError
 from ..limits import CONNECT_TIMEOUT, MAX_WORKERS, WORKER_TIMEOUT
-from .local import local_cluster, one_line as _one_line, sealed
+from .local import local_cluster, one_line as _one_line, sealed, set_log_level
 from .manifest import Shot, read_manifest
 from .results import ResultsFile, Tally
 from .worker import GLContext, fit_shot
@@ -103,7 +103,7 @@ def connect(scheduler: str | None = None, workers: int | None = None,
     `worker_timeout` seconds, default WORKER_TIMEOUT, without one), or of a LocalCluster of `workers`
     processes (default: the CPU count) made for the batch and ended after it (local.local_cluster:
     every process of it ended and reaped, whatever ends the block); every worker has its GL context."""
-    logging.getLogger("distributed").setLevel(logs)
+    set_log_level(logs)
     with contextlib.ExitStack() as stack:
         if scheduler is None:
             address = stack.enter_context(local_cluster(workers or cpu_count(), logs))

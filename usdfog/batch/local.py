@@ -12,6 +12,7 @@ ended. Only distributed is imported here; the workers import usdfog as their tas
 from __future__ import annotations
 
 import contextlib
+import logging
 import pickle
 import sys
 import threading
@@ -28,6 +29,15 @@ CONFIG = {
     "distributed.scheduler.worker-saturation": 1.0,
 }
 START_TIMEOUT = 300.0      # seconds the cluster may take to start (its workers' imports, on a loaded machine)
+
+
+def set_log_level(level: int):
+    """Dask's log messages from `level` up; below `batch -v`'s INFO, not those of the event loops
+    under it either: asyncio's "Future exception was never retrieved" for a close that timed out
+    on a loaded machine, which nothing the user does can act on (with -v they show)."""
+    logging.getLogger("distributed").setLevel(level)
+    for loop in ("asyncio", "tornado"):
+        logging.getLogger(loop).setLevel(level if level <= logging.INFO else logging.CRITICAL + 1)
 
 
 def one_line(exc: BaseException) -> str:
@@ -69,12 +79,10 @@ def main(argv: list[str]) -> int:
     processes.lifeline(receive)       # the batch gone: this process group goes too
     workers, level = int(argv[0]), int(argv[1])
 
-    import logging
-
     import dask
     from distributed import LocalCluster
 
-    logging.getLogger("distributed").setLevel(level)
+    set_log_level(level)
     dask.config.set(CONFIG)
     try:
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
