@@ -335,7 +335,7 @@ def _held_out(stage, layers, target_path: pathlib.Path, width: int, spp: int) ->
 
 
 def _errors(stage, fitted_layer, truth_layer, result) -> dict[str, float]:
-    """Relative errors of the determined fog values and every fitted light's emission (largest channel)."""
+    """Relative errors of the determined fog values and every fitted light's emission (its largest channel, signed)."""
     fitted, truth = read_scene(stage, layers=[fitted_layer]), read_scene(stage, layers=[truth_layer])
     out = {}
     undetermined = result.get("undetermined", {})
@@ -345,12 +345,13 @@ def _errors(stage, fitted_layer, truth_layer, result) -> dict[str, float]:
             out[name] = f / t - 1
     for fl, tl in zip(fitted.lights, truth.lights):
         if not any(k.startswith(fl.path + ".emission") for k in undetermined):
-            out[fl.path.rsplit("/", 1)[-1]] = float(np.max(np.abs(fl.emission / tl.emission - 1)))
+            ratio = np.asarray(fl.emission) / np.asarray(tl.emission) - 1
+            out[fl.path.rsplit("/", 1)[-1]] = float(ratio[np.argmax(np.abs(ratio))])    # signed
     return out
 
 
-def targets(folder: pathlib.Path, width: int, spp: int, names) -> list[str]:
-    rows = ["| scene | model | status | largest parameter error (which; its reported 1-sigma) | extinction, albedo errors | held-out error (/255, noise) | fit s |",
+def targets(folder: pathlib.Path, width: int, spp: int, names, models=("multiple", "single")) -> list[str]:
+    rows = ["| scene | model | status | largest parameter error (which; its reported 1-sigma) | every determined parameter's error (its 1-sigma) | held-out error (/255, noise) | fit s |",
             "|---|---|---|---|---|---:|---:|"]
     for name in names:
         case = folder / name
@@ -368,7 +369,7 @@ def targets(folder: pathlib.Path, width: int, spp: int, names) -> list[str]:
             "--scene-resolution", f"{size[0]}x{size[1]}")
         start = case / "fallbacks.usda"
         start.write_text(_fallbacks(read_scene(stage)))
-        for model in ("multiple", "single"):
+        for model in models:
             out = case / f"fit_{model}.usda"
             started = time.perf_counter()
             from usdfog.job import job_from_fields, run_fit
@@ -377,10 +378,12 @@ def targets(folder: pathlib.Path, width: int, spp: int, names) -> list[str]:
             result = summary.to_json()
             errors = _errors(stage, out, truth, result)
             worst = max(errors.items(), key=lambda kv: abs(kv[1]))
-            sigma = max((u["relative"] for n, u in result.get("uncertainty", {}).items() if worst[0] in n), default=0.0)
+            sigmas = {k: max((u["relative"] for n, u in result.get("uncertainty", {}).items() if k in n), default=0.0)
+                      for k in errors}
             error, noise = _held_out(stage, [out, start, patterns], target, width, spp // 2)
-            rows.append(f"| {name} | {model} | {result['status']} | {abs(worst[1]):.1%} ({worst[0]}; {sigma:.1%}) | "
-                        f"{errors.get('extinction', float('nan')):+.1%}, {errors.get('albedo', float('nan')):+.1%} | "
+            every = ", ".join(f"{k} {v:+.1%} ({sigmas[k]:.1%})" for k, v in errors.items())
+            rows.append(f"| {name} | {model} | {result['status']} | {abs(worst[1]):.1%} ({worst[0]}; {sigmas[worst[0]]:.1%}) | "
+                        f"{every} | "
                         f"{error:.1f} ({noise:.1f}) | {seconds:.1f} |")
             print(rows[-1], file=sys.stderr, flush=True)
     return rows
@@ -439,6 +442,7 @@ def main(argv=None) -> int:
     parser.add_argument("--spp", type=int, default=2048)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--scenes", default="street_lamps,foggy_pier,god_rays,courtyard")
+    parser.add_argument("--models", default="multiple,single", help="the targets' fits, in turn")
     parser.add_argument("--cache", type=pathlib.Path, default=pathlib.Path(tempfile.gettempdir()) / "usdfog-multiple")
     parser.add_argument("--out", type=pathlib.Path, default=ROOT / "benchmarks" / "results" / "multiple.md")
     args = parser.parse_args(argv)
@@ -456,7 +460,8 @@ def main(argv=None) -> int:
         sections += ["## Forward: image means\n"] + forward(args.cache) + [""]
     if "targets" in parts:
         sections += ["## Path-traced targets of known values, fitted from the schema's fallbacks\n"]
-        sections += targets(args.cache / "targets", args.width, args.spp, args.scenes.split(",")) + [""]
+        sections += targets(args.cache / "targets", args.width, args.spp, args.scenes.split(","),
+                            args.models.split(",")) + [""]
     if "examples" in parts:
         sections += ["## The examples as bundled (targets: single scattering plus L_m looks)\n"]
         sections += examples(args.cache, args.width, args.spp // 4) + [""]
