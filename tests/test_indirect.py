@@ -505,3 +505,45 @@ def test_a_glossy_floor_under_a_fog_slab_is_the_path_tracers(stage_file):
     reference = np.mean([pathtrace.render(scene, 24, 16, spp=512, max_depth=64, seed=s) for s in range(2)], axis=0)
     print(f"usdfog {ours.mean() / reference.mean() - 1:+.2%} of Mitsuba's mean")
     assert ours.mean() == pytest.approx(float(reference.mean()), rel=0.03)
+
+
+BLOCK = '''
+    def Cube "Block" {
+        double size = 1
+        double3 xformOp:translate = (0, 0.2, -0.4)
+        double3 xformOp:scale = (2.4, 2.4, 2.4)
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:scale"]
+        color3f[] primvars:displayColor = [(0.3, 0.3, 0.3)]
+    }
+'''
+
+
+def test_the_inside_of_a_closed_mesh_is_no_fog(stage_file):
+    """solids.fog_share: the cells' solid volume (their subsample points inside the closed block) is
+    the block's volume, to the subsamples' resolution; an open quad bounds no inside."""
+    from usdfog.indirect import solids
+    floor = quad_usda("Floor", [(-2, -1.9, -2), (2, -1.9, -2), (2, -1.9, 2), (-2, -1.9, 2)])
+    light = sphere_light_usda("Lamp", (0, 2.4, 0.5), 400)
+    scene = read_scene(stage_file(camera_usda(**CAMERA) + light + BLOCK + floor + fog_usda(0.5, 0.9, 0.0, (-2,) * 3, (2,) * 3)))
+    block, quad = (next(m for m in scene.meshes if m.path.endswith(name)) for name in ("Block", "Floor"))
+    assert solids.closed(block.positions) and not solids.closed(quad.positions)
+    grid = Grid.for_scene(scene, 2000)
+    share = solids.fog_share(grid, scene.meshes, per_axis=4)
+    solid = float(np.sum(1.0 - share)) * grid.volume
+    print(f"solid volume {solid:.3f} of the block's {2.4 ** 3:.3f} ({grid.describe()})")
+    assert solid == pytest.approx(2.4 ** 3, rel=0.05)
+    assert solids.fog_share(grid, [quad]) is None
+
+
+def test_a_block_in_the_fog_scatters_no_light_inside_it(stage_file):
+    """A closed block (kd 0.3, 2.4 units wide) under a lamp in a fog box of optical depth 5 across,
+    against Mitsuba 3 (max_depth 64): cells inside the block scatter nothing (solids.py). Measured:
+    +11.2% of Mitsuba's image mean (+27.2% with the block's inside scattering as fog); what is left is
+    the transport through the block, which geometry does not occlude (transport.py); at optical depth
+    1, +4.9% (+5.9%)."""
+    scene = _box_scene(stage_file, 5.0, body=BLOCK)
+    with Renderer(scene, 48, 32, RenderOptions(tolerance=0.03)) as renderer:
+        ours = renderer.render().reshape(16, 2, 24, 2, 3).mean(axis=(1, 3))
+    reference = np.mean([pathtrace.render(scene, 24, 16, spp=512, max_depth=64, seed=s) for s in range(2)], axis=0)
+    print(f"usdfog {ours.mean() / reference.mean() - 1:+.2%} of Mitsuba's mean")
+    assert ours.mean() == pytest.approx(float(reference.mean()), rel=0.15)

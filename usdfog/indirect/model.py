@@ -30,6 +30,7 @@ from .glossy import Glossy, view_albedo
 from .grid import MAX_CELLS, Grid, ray_nodes
 from .kernels import Convolution
 from .nearfield import ORDERS, Core, Views
+from .solids import fog_share
 from .stencil import Series
 from .surfels import OFFSET, Surfels
 from .transport import Orders, SurfelMaps, solve
@@ -48,6 +49,7 @@ class Indirect:
         self.surfels = Surfels.of(scene, self.grid)
         self.maps = SurfelMaps.of(self.grid, self.surfels) if len(self.surfels) else None
         self.exchange = Exchange.of_surfels(self.grid, self.surfels, OFFSET)
+        self.fog_share = fog_share(self.grid, scene.meshes, SUBSAMPLES)     # solids scatter nothing
         owner, share = renderer.emitters.owner, renderer.emitters.share
         # Emitter -> scene light, with the emitter's share of the light's radiant intensity.
         self._to_light = np.zeros((len(scene.lights), len(owner)))
@@ -152,7 +154,8 @@ class Indirect:
                     if k + 1 < ORDERS:   # within the limit its next scattering is the next order's: the grid scatters the rest
                         near[k, 1, light, 0] += np.where(r < self.core.limit[n], phi, 0.0)
         orders = solve(self.convolution(key), phi0, self.surfels, self.maps, E0, rho_max, near=near,
-                       exchange=self.exchange, beams=self.beams(key), sky=self.sky(key))
+                       exchange=self.exchange, beams=self.beams(key), sky=self.sky(key),
+                       fog_share=self.fog_share)
         self.solves += 1
         self._orders[key] = orders
         return orders

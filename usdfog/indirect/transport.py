@@ -130,7 +130,7 @@ class SurfelMaps:
 def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMaps | None, E0: np.ndarray | None,
           rho_max: float = 1.0, tolerance: float = TOLERANCE, near: np.ndarray | None = None,
           exchange: Exchange | None = None, beams: np.ndarray | None = None,
-          sky: np.ndarray | None = None) -> Orders:
+          sky: np.ndarray | None = None, fog_share: np.ndarray | None = None) -> Orders:
     """The orders for lights whose direct fluence at the cells is phi0 (lights, 1 or 3 channels,
     cells) and whose direct irradiance at the surfels is E0 (lights, channels, surfels), both per
     unit radiant intensity at conv's sigma_t (module docstring), summed to `tolerance` at `rho_max`.
@@ -140,18 +140,22 @@ def solve(conv: Convolution, phi0: np.ndarray, surfels: Surfels, maps: SurfelMap
     inter-reflection (exchange.py), added to every order's surface radiosity and to what surfaces
     receive. `beams` (lights, 3, cells): the uncollided fluence of the surfaces' glossy reflection of
     direct light (glossy.py), added to psi_0; `sky` (lights, 3, S): the part of E0 from domes, light
-    from every direction alike, which surfaces reflect with kd + ks A as they do the fog's."""
-    more = _scatterings(conv, phi0, surfels, maps, E0, near, exchange, beams, sky)
+    from every direction alike, which surfaces reflect with kd + ks A as they do the fog's.
+    `fog_share` (cells,): the share of each cell that is fog (solids.py), which its emission is
+    weighted by (None: all fog)."""
+    more = _scatterings(conv, phi0, surfels, maps, E0, near, exchange, beams, sky, fog_share)
     first = [part[None] for part in next(more)]
     L, channels = first[0].shape[1:3]
     return Orders(*first, np.zeros((L, channels)), 0.0, more).extend(rho_max, tolerance)
 
 
-def _scatterings(conv, phi0, surfels, maps, E0, near, exchange, beams=None, sky=None) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def _scatterings(conv, phi0, surfels, maps, E0, near, exchange, beams=None, sky=None,
+                 fog_share=None) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(psi_k, fog_k, flux_k) for k = 0, 1, ... MAX_ORDERS - 1: each one more scattering (`solve`)."""
     grid, sigma_t = conv.grid, conv.sigma_t
     L, c0, C = phi0.shape
-    a1 = sigma_t / (4.0 * math.pi)                  # rho sigma_t / (4 pi) per unit albedo
+    # rho sigma_t / (4 pi) per unit albedo, where the cell is fog (solids scatter nothing)
+    a1 = sigma_t / (4.0 * math.pi) * (1.0 if fog_share is None else fog_share.reshape(grid.shape))
     surfaces = maps is not None and len(surfels) > 0 and E0 is not None
     channels = 3 if surfaces or c0 == 3 else 1
     shape = (L, channels) + tuple(grid.shape)
