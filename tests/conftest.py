@@ -82,6 +82,18 @@ def quad_usda(name, corners, color=(0.5, 0.5, 0.5)):
     }}"""
 
 
+def cube_usda(name, centre, size, color=(0.5, 0.5, 0.5)):
+    """A closed UsdGeom Cube `size` (x, y, z) wide about `centre`."""
+    return f"""
+    def Cube "{name}" {{
+        double size = 1
+        double3 xformOp:translate = {_t(centre)}
+        double3 xformOp:scale = {_t(size)}
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:scale"]
+        color3f[] primvars:displayColor = [{tuple(color)}]
+    }}"""
+
+
 def ground_slab_scenes(stage_file):
     """Two stages of one scene for a path tracer: a diffuse ground (kd 0.6) under a lamp, lit through a
     fog slab whose bottom face it lies on, and the same slab with its bottom 0.5 below the ground (fog

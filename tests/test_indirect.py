@@ -19,7 +19,7 @@ from usdfog.indirect.transport import solve
 from usdfog.render import Renderer, RenderOptions
 from usdfog.usd.read import read_scene
 
-from conftest import camera_usda, fog_usda, quad_usda, sphere_light_usda
+from conftest import camera_usda, cube_usda, fog_usda, quad_usda, sphere_light_usda
 from fitting import run
 
 
@@ -507,15 +507,7 @@ def test_a_glossy_floor_under_a_fog_slab_is_the_path_tracers(stage_file):
     assert ours.mean() == pytest.approx(float(reference.mean()), rel=0.03)
 
 
-BLOCK = '''
-    def Cube "Block" {
-        double size = 1
-        double3 xformOp:translate = (0, 0.2, -0.4)
-        double3 xformOp:scale = (2.4, 2.4, 2.4)
-        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:scale"]
-        color3f[] primvars:displayColor = [(0.3, 0.3, 0.3)]
-    }
-'''
+BLOCK = cube_usda("Block", (0, 0.2, -0.4), (2.4, 2.4, 2.4), color=(0.3, 0.3, 0.3))
 
 
 def test_the_inside_of_a_closed_mesh_is_no_fog(stage_file):

@@ -23,7 +23,7 @@ order's surface radiosity bounces between them before it enters the grid, and wh
 it joins the fields they read.
 
 What this leaves out: geometry does not occlude the indirect light (it passes through walls as the
-fog does not). benchmarks/multiple.py measures the
+fog does not); only the inside of a closed mesh scatters nothing (solids.py, `fog_share`). benchmarks/multiple.py measures the
 model against Mitsuba 3's multiple scattering.
 """
 
