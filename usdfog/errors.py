@@ -6,15 +6,19 @@ The exit codes are part of the CLI contract (README, "Exit codes").
 
 
 class UsdFogError(Exception):
-    """Base class. `exit_code` is what `usdfog` exits with."""
+    """Base class. `exit_code` is what `usdfog` exits with; a subclass gives its own on its class
+    line (`class SceneError(UsdFogError, exit_code=4)`), so the codes read as one table."""
 
     exit_code = 1
 
+    def __init_subclass__(cls, exit_code: int | None = None, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if exit_code is not None:
+            cls.exit_code = exit_code
 
-class UsageError(UsdFogError):
+
+class UsageError(UsdFogError, exit_code=2):
     """A malformed command line that only the inputs reveal (the same --layer twice)."""
-
-    exit_code = 2
 
 
 class FieldError(UsageError, ValueError):
@@ -33,43 +37,29 @@ class ManifestError(UsageError):
     """A batch manifest that cannot be run as written: refused whole, before any shot runs."""
 
 
-class InputError(UsdFogError):
+class InputError(UsdFogError, exit_code=3):
     """A stage or layer that cannot be opened: missing, unreadable, not USD."""
 
-    exit_code = 3
 
-
-class SceneError(UsdFogError):
+class SceneError(UsdFogError, exit_code=4):
     """The stage opened but its content is unusable: camera, lights, medium."""
 
-    exit_code = 4
 
-
-class OutputError(UsdFogError):
+class OutputError(UsdFogError, exit_code=5):
     """An output that cannot be written: unknown format, unwritable path."""
 
-    exit_code = 5
 
-
-class RenderError(UsdFogError):
+class RenderError(UsdFogError, exit_code=6):
     """The GL device failed, a renderer (Mitsuba, Blender) is missing, or a render produced non-finite values."""
 
-    exit_code = 6
 
-
-class NotConverged(UsdFogError):
+class NotConverged(UsdFogError, exit_code=7):
     """A fit that did not converge, where the job required it (`--require-converged`)."""
 
-    exit_code = 7
 
-
-class ShotsFailed(UsdFogError):
+class ShotsFailed(UsdFogError, exit_code=8):
     """A batch in which some shots failed; every other shot was fitted (`usdfog batch`)."""
 
-    exit_code = 8
 
-
-class ClusterError(UsdFogError):
+class ClusterError(UsdFogError, exit_code=9):
     """The Dask cluster cannot be started or reached, or its workers cannot run usdfog's shots."""
-
-    exit_code = 9

@@ -20,10 +20,8 @@ import threading
 from ..errors import UsdFogError
 
 
-class PortError(UsdFogError):
+class PortError(UsdFogError, exit_code=2):
     """The port cannot be listened on (in use, or not allowed)."""
-
-    exit_code = 2
 
 
 def listen(port: int) -> socket.socket:

@@ -40,17 +40,13 @@ from ..usd.stage import open_stage, sidecar_path
 SETTINGS_PATH = usd_read.SETTINGS_PATH
 
 
-class RequestError(UsdFogError):
+class RequestError(UsdFogError, exit_code=2):
     """A request the page or a script sent that `usdfog pattern ...` would refuse (HTTP 400): its
     message is the CLI's line for the same input."""
 
-    exit_code = 2
 
-
-class Conflict(UsdFogError):
+class Conflict(UsdFogError, exit_code=4):
     """A request that cannot be served in the session's present state (HTTP 409)."""
-
-    exit_code = 4
 
 
 @dataclasses.dataclass(frozen=True)
