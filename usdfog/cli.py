@@ -93,6 +93,14 @@ def _finite(value: Optional[float]) -> Optional[float]:
     return value
 
 
+ResolutionOpt = Annotated[Optional[str], typer.Option(help="WxH (default: 600 wide at the camera's aperture aspect).")]
+
+
+def _output(help: str):
+    """The -o option of a command that writes one file (readable=False: usdfog's checks give the error)."""
+    return typer.Option("-o", "--output", help=help, show_default=False, readable=False)
+
+
 TimeOpt = Annotated[Optional[float], typer.Option("--time", callback=_finite,
                                                   help=f"Time code to read every value at (default: {TIME_RULE}).")]
 # Commands without --time read at the same time, and say so in their help (this sentence).
@@ -136,14 +144,22 @@ def _note(message: str):
         print(f"usdfog: {message}", file=sys.stderr)
 
 
+def _warn_skipped(scene, outcome: str):
+    """A light or geometry usdfog cannot render or only approximates: never silently."""
+    for skipped in scene.skipped:
+        if skipped.changes_image:
+            _note(f"warning: {skipped.path}: {skipped.reason}; {outcome}")
+    for approximated in scene.approximated:
+        _note(f"warning: {approximated.path}: {approximated.reason}")
+
+
 @app.command()
 def render(
     stage: StageArg,
-    output: Annotated[Path, typer.Option("-o", "--output", help="Image to write: .exr (linear) or .png (sRGB display).",
-                                         show_default=False, readable=False)],
+    output: Annotated[Path, _output("Image to write: .exr (linear) or .png (sRGB display).")],
     layer: LayerOpt = [],
     camera: CameraOpt = None,
-    resolution: Annotated[Optional[str], typer.Option(help="WxH (default: 600 wide at the camera's aperture aspect).")] = None,
+    resolution: ResolutionOpt = None,
     steps: Annotated[Optional[int], typer.Option(min=1, show_default=False, help="Fixed ray-march samples per light "
                                                  "per ray, as the fits use (default: the quadrature to --tolerance).")] = None,
     tolerance: Annotated[Optional[float], typer.Option(min=1e-6, show_default=False, help="Largest change, in display "
@@ -188,11 +204,7 @@ def render(
     scene = read_scene(stage, layers=layer, camera=camera, time=time_code, colour=_Colour.choice)
     if scene.medium is None:
         _note(f"{stage}: no Volume with FogMediumAPI; rendering without fog")
-    for skipped in scene.skipped:    # a light or geometry usdfog cannot render: never silently
-        if skipped.changes_image:
-            _note(f"warning: {skipped.path}: {skipped.reason}; not rendered")
-    for approximated in scene.approximated:
-        _note(f"warning: {approximated.path}: {approximated.reason}")
+    _warn_skipped(scene, "not rendered")
     width, height = size or cam.default_resolution(scene.camera)
     exr = output.suffix.lower() == ".exr"
     colour = dataclasses.replace(_Colour.choice, view=view)
@@ -579,8 +591,7 @@ def batch(
 @app.command()
 def export(
     stage: StageArg,
-    output: Annotated[Path, typer.Option("-o", "--output", help="Layer to write (.usda, .usdc, .usd).",
-                                         show_default=False, readable=False)],
+    output: Annotated[Path, _output("Layer to write (.usda, .usdc, .usd).")],
     layer: LayerOpt = [],
     time_code: TimeOpt = None,
 ):
@@ -596,11 +607,10 @@ def export(
 @app.command()
 def blender(
     stage: StageArg,
-    output: Annotated[Path, typer.Option("-o", "--output", help="The Blender file to write (.blend).",
-                                         show_default=False, readable=False)],
+    output: Annotated[Path, _output("The Blender file to write (.blend).")],
     layer: LayerOpt = [],
     camera: CameraOpt = None,
-    resolution: Annotated[Optional[str], typer.Option(help="WxH (default: as render's).")] = None,
+    resolution: ResolutionOpt = None,
     time_code: TimeOpt = None,
     scattering: Annotated[Scattering, typer.Option(help="What the fog's values are for: single (usdfog's model: "
                                                    "volume bounces 0, L_m as emission), multiple (a path "
@@ -622,11 +632,7 @@ def blender(
     check_output(output, (".blend",))
     composed = open_stage(stage, layer)
     scene = read_stage(composed, camera=camera, time=time_code, colour=_Colour.choice)
-    for skipped in scene.skipped:
-        if skipped.changes_image:
-            _note(f"warning: {skipped.path}: {skipped.reason}; not built")
-    for approximated in scene.approximated:
-        _note(f"warning: {approximated.path}: {approximated.reason}")
+    _warn_skipped(scene, "not built")
     look = shot.scattering_for(scene) if scattering is Scattering.auto else scattering.value
     width, height = size or cam.default_resolution(scene.camera)
     with atomic_path(output) as tmp:
