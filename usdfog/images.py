@@ -104,16 +104,11 @@ def _load(name: str, where: str) -> ocio.Config:
         except ValueError as exc:          # a file name that is not UTF-8
             raise refused(f"cannot be read ({exc})".replace(f"{os.path.abspath(name)}: ", "")) from None
         try:
-            with open(paths.library_path(name), "rb") as f:
-                data = f.read(MAX_CONFIG_BYTES + 1)
+            paths.read_text(paths.library_path(name), MAX_CONFIG_BYTES, "not an OCIO config")
         except OSError as exc:
             raise refused(f"cannot be read ({exc.strerror})") from None
-        if len(data) > MAX_CONFIG_BYTES:
-            raise refused(f"is larger than {MAX_CONFIG_BYTES >> 20} MiB: not an OCIO config")
-        try:
-            data.decode("utf-8")
-        except UnicodeDecodeError as exc:
-            raise refused(f"not UTF-8 text (byte {exc.start}), as a config must be") from None
+        except ValueError as exc:
+            raise refused(str(exc)) from None
     said: list[str] = []
     # A Python logging function only while OCIO reads: one left installed is called back during the
     # interpreter's teardown, which then never ends.

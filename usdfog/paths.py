@@ -87,3 +87,17 @@ def check_file(path: str | os.PathLike, what: str, error=None):
         raise error(f"{path}: is not a regular file ({article} {what} file must be one)")
     if not os.access(path, os.R_OK):
         raise error(f"{path}: {what} file is not readable")
+
+
+def read_text(path: str | os.PathLike, limit: int, too_large: str) -> str:
+    """A file usdfog reads whole (a manifest, an OCIO config) as UTF-8 text of at most `limit` bytes:
+    OSError where it cannot be read; ValueError with the problem where it is larger ("larger than N
+    MiB; `too_large`") or not UTF-8 ("not UTF-8 text (byte N)"): each caller names the file its way."""
+    with open(path, "rb") as f:
+        data = f.read(limit + 1)      # one byte more says "larger" without reading a huge file
+    if len(data) > limit:
+        raise ValueError(f"larger than {limit >> 20} MiB; {too_large}")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"not UTF-8 text (byte {exc.start})") from None

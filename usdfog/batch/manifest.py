@@ -43,16 +43,11 @@ class Shot:
 def _read_text(path: pathlib.Path) -> str:
     paths.check_file(path, "manifest")        # a FIFO would block the reader
     try:
-        with open(path, "rb") as f:
-            data = f.read(MAX_MANIFEST_BYTES + 1)
+        return paths.read_text(path, MAX_MANIFEST_BYTES, "split it into several manifests")
     except OSError as exc:
         raise InputError(f"{path}: cannot read the manifest ({exc.strerror})") from None
-    if len(data) > MAX_MANIFEST_BYTES:
-        raise ManifestError(f"{path}: larger than {MAX_MANIFEST_BYTES >> 20} MiB; split it into several manifests")
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ManifestError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    except ValueError as exc:
+        raise ManifestError(f"{path}: {exc}") from None
 
 
 def _jsonl(path: pathlib.Path, text: str) -> list[tuple[int, dict, dict[str, int]]]:
