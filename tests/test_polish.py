@@ -228,7 +228,7 @@ def test_a_polish_for_a_single_scattering_target_is_judged_and_its_colour_moves_
     try:
         result = fit(problem, evaluator)
     finally:
-        evaluator.close()
+        evaluator.release()
     assert result.converged
     polished = polish(problem, result.parameters, result.held, options)
     judged = judge(result, polished)

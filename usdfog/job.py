@@ -547,7 +547,7 @@ def fit_frames(plan: FitPlan, outputs: Outputs, progress=None) -> list[_Fitted]:
             problem = Problem(scene, settings, target, job.colour, jpeg_model=job.options.jpeg_model)
             if evaluator is None or not evaluator.rebind(problem):
                 if evaluator is not None:
-                    evaluator.close()
+                    evaluator.release()
                 evaluator = Evaluator(problem, job.trials)
             previous = done[-1].result if done else None
             result = fit(problem, evaluator, job.options, callback=fitting,
@@ -578,7 +578,7 @@ def fit_frames(plan: FitPlan, outputs: Outputs, progress=None) -> list[_Fitted]:
             done.append(_Fitted(plate, summary, result, scene, target))
     finally:
         if evaluator is not None:
-            evaluator.close()
+            evaluator.release()
     return done
 
 

@@ -13,7 +13,7 @@ import pickle
 import numpy as np
 
 from ..images import display_encode
-from ..render import Renderer, RenderOptions
+from ..render import Releasing, Renderer, RenderOptions
 from ..scene import Light, Medium, Scene
 from .params import extinction_range, visible
 from .problem import Problem
@@ -65,7 +65,7 @@ def static_key(scene: Scene) -> bytes:
     return pickle.dumps(dataclasses.replace(scene, medium=medium, lights=lights, source="", time=None))
 
 
-class Evaluator:
+class Evaluator(Releasing):
     """Renders trials of a problem's scene at its pixels."""
 
     def __init__(self, problem: Problem, options: TrialOptions = TrialOptions()):
@@ -193,11 +193,5 @@ class Evaluator:
                 return 2 * n, error
             previous, n = current, 2 * n
 
-    def close(self):
+    def release(self):
         self.renderer.release()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

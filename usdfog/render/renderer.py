@@ -48,7 +48,7 @@ from .quadrature import (BLOCK, BLOCK2, BLOCK2_SHIFT, BLOCK_SHIFT, DEFAULT_TOLER
                          MAX_EDGES, LightPath, Quadrature, choose, density, density_defines, display_steps,
                          frame_batches, march_batch, map_scan)
 from .records import FrameParts, FrameStats, Parts, Refinement, RenderOptions
-from .resources import GROUP, MOST_PIXELS, Batch, Dispatcher, Resources, set_uniform
+from .resources import GROUP, MOST_PIXELS, Batch, Dispatcher, Releasing, Resources, set_uniform
 
 TABLE_SIZE = 48             # sigma_t values a tabulating decompose.glsl sums at (fixed there)
 TILE_PIXELS = 1 << 16       # pixels per dispatch of a frame render (bounded GPU buffers)
@@ -78,7 +78,7 @@ def _tile_pixels(y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
     return np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.int32)
 
 
-class Renderer:
+class Renderer(Releasing):
     def __init__(self, scene: Scene, width: int, height: int,
                  options: RenderOptions = RenderOptions(), ctx: moderngl.Context | None = None):
         if width < 1 or height < 1:
@@ -746,9 +746,3 @@ class Renderer:
 
     def release(self):
         self._resources.release()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.release()

@@ -29,6 +29,16 @@ def set_uniform(prog, name, value):
         prog[name].value = value
 
 
+class Releasing:
+    """What holds GL objects (the Renderer, the fit's Evaluator): a `with` block ends in `release()`."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+
 class Resources:
     """The GL objects of one renderer, released together (`release`), and its compute programs,
     one per shader file and defines (`compute`)."""
