@@ -16,10 +16,8 @@
 
 layout(local_size_x = 64) in;
 
-layout(std430, binding = 0) readonly buffer Pixels { ivec2 pixels[]; };
 layout(std430, binding = 3) writeonly buffer Parts { vec4 parts[]; };
 
-uniform int pixel_count;
 uniform int light_begin;      // this dispatch's lights, whose records it writes (usdfog/render batches them)
 uniform int light_end;
 #ifdef TABULATE
@@ -32,16 +30,10 @@ uniform vec4 sigma_grid[12];
 #endif
 
 void main() {
-    int index = int(gl_GlobalInvocationID.x);
-    if (index >= pixel_count) return;
-    ivec2 pixel = pixels[index];
+    int index; ivec2 pixel; vec3 o, d; vec4 hit; float t_hit; vec2 span;
+    if (!pixel_ray(index, pixel, o, d, hit, t_hit, span)) return;
     int stride = 1 + light_count + light_count * PER_LIGHT;
     int base = index * stride;
-    vec3 o, d;
-    vec4 hit;
-    float t_hit;
-    vec2 span;
-    view_ray(pixel, o, d, hit, t_hit, span);
     float D = max(span.y - span.x, 0.0);
     float depth = span_depth(o, d, span);         // the fog path (D in uniform fog)
     parts[base] = vec4(depth, hit.w, 0.0, 0.0);

@@ -40,11 +40,9 @@ float view_albedo(float mu, float a) {
     return total / float(VIEW_NODES * VIEW_NODES);
 }
 
-layout(std430, binding = 0) readonly buffer Pixels { ivec2 pixels[]; };
 layout(std430, binding = 3) writeonly buffer Radiance { vec4 radiance[]; };
 layout(std430, binding = 4) readonly buffer Fields { vec4 fields[]; };   // per cell: phi, phi_v, F_v x, y, z (rgb)
 
-uniform int pixel_count;
 uniform mat4 grid_from_world;     // world -> the grid's index space (cell i spans [i, i + 1])
 uniform ivec3 grid_shape;
 uniform float spacing;            // the longest world edge of a cell
@@ -151,14 +149,8 @@ vec2 grid_interval(vec3 o, vec3 d) {
 }
 
 void main() {
-    int index = int(gl_GlobalInvocationID.x);
-    if (index >= pixel_count) return;
-    ivec2 pixel = pixels[index];
-    vec3 o, d;
-    vec4 hit;
-    float t_hit;
-    vec2 span;
-    view_ray(pixel, o, d, hit, t_hit, span);
+    int index; ivec2 pixel; vec3 o, d; vec4 hit; float t_hit; vec2 span;
+    if (!pixel_ray(index, pixel, o, d, hit, t_hit, span)) return;
     vec2 g = grid_interval(o, d);
     float t0 = max(span.x, g.x), t1 = min(span.y, g.y);
     vec3 view = vec3(0.0);

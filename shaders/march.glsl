@@ -11,22 +11,14 @@
 
 layout(local_size_x = 64) in;
 
-layout(std430, binding = 0) readonly buffer Pixels { ivec2 pixels[]; };
 layout(std430, binding = 3) writeonly buffer Radiance { vec4 radiance[]; };
 
-uniform int pixel_count;
 uniform int light_begin;      // this dispatch's lights (usdfog/render batches them under llvmpipe's loop limit)
 uniform int light_end;
 
 void main() {
-    int index = int(gl_GlobalInvocationID.x);
-    if (index >= pixel_count) return;
-    ivec2 pixel = pixels[index];
-    vec3 o, d;
-    vec4 hit;
-    float t_hit;
-    vec2 span;
-    view_ray(pixel, o, d, hit, t_hit, span);
+    int index; ivec2 pixel; vec3 o, d; vec4 hit; float t_hit; vec2 span;
+    if (!pixel_ray(index, pixel, o, d, hit, t_hit, span)) return;
     float D = max(span.y - span.x, 0.0);          // the view ray's length in the fog
     float depth = span_depth(o, d, span);         // and its fog path (D in uniform fog)
 

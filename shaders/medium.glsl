@@ -17,6 +17,8 @@ uniform bool shadows;
 uniform sampler2D shadow_atlas;   // 6 columns of square maps: a row per sphere light (its cube faces),
                                   // a row per six distant lights (render/shadows.py `atlas_cells`)
 uniform int shadow_size;          // texels per face side
+uniform float near_field;         // smallest light distance the 1/d^2 law is evaluated at, for lights
+                                  // of zero radius
 
 #ifdef HEIGHT_FOG
 uniform vec3 up;                  // the stage's up axis, world unit vector
@@ -157,6 +159,26 @@ vec3 shaping_factor(Light light, vec3 emission_dir) {
         focus = mix(light.focus_tint.rgb, vec3(1.0), f);
     }
     return lobe * focus * cone;
+}
+
+// Light i seen from x, per unit of its intensity: returns its falloff, shaping / d^2 (a sphere
+// light) or 1 (a distant one); wl the unit direction to it, path the light path's length in the fog,
+// texel the world size of a shadow-map texel at x (the scale of a surface's normal offset). The
+// surfaces (raycast.glsl) and the indirect light's points (points.glsl) are lit by this one.
+vec3 light_from(int i, vec3 x, out vec3 wl, out float path, out float texel) {
+    Light light = lights[i];
+    if (light_kind(i) == LIGHT_SPHERE) {
+        vec3 to_light = light.position_kind.xyz - x;
+        float dist = max(length(to_light), max(light.axis_radius.w, near_field));
+        wl = to_light / max(length(to_light), 1e-30);
+        path = length_in_box(x, light.position_kind.xyz);
+        texel = 2.0 * dist / float(shadow_size);
+        return shaping_factor(light, -wl) / (dist * dist);
+    }
+    wl = -light.axis_radius.xyz;
+    path = ray_length_in_box(x, wl);
+    texel = 2.0 * light.axis_radius.w / float(shadow_size);
+    return vec3(1.0);
 }
 
 // Cube-map visibility of the point at v from a sphere light whose maps are in atlas row `slot`.

@@ -18,7 +18,6 @@ uniform int point_count;
 uniform int light_count;
 uniform int light_begin;      // this dispatch's emitters (usdfog/render batches them under llvmpipe's loop limit)
 uniform int light_end;
-uniform float near_field;
 
 void main() {
     int index = int(gl_GlobalInvocationID.x);
@@ -28,23 +27,9 @@ void main() {
     bool surface = normal.w > 0.5;
     vec3 n = normal.xyz;
     for (int i = light_begin; i < light_end; ++i) {
-        Light light = lights[i];
         vec3 wl;
-        vec3 g;
         float path, texel;
-        if (light_kind(i) == LIGHT_SPHERE) {
-            vec3 to_light = light.position_kind.xyz - x;
-            float dist = max(length(to_light), max(light.axis_radius.w, near_field));
-            wl = to_light / max(length(to_light), 1e-30);
-            g = shaping_factor(light, -wl) / (dist * dist);
-            path = length_in_box(x, light.position_kind.xyz);
-            texel = 2.0 * dist / float(shadow_size);
-        } else {
-            wl = -light.axis_radius.xyz;
-            g = vec3(1.0);
-            path = ray_length_in_box(x, wl);
-            texel = 2.0 * light.axis_radius.w / float(shadow_size);
-        }
+        vec3 g = light_from(i, x, wl, path, texel);
         if (surface) {
             float cos_l = dot(n, wl);
             g *= cos_l > 0.0 ? cos_l * visibility(i, x + n * 1.5 * texel) : 0.0;

@@ -2,6 +2,9 @@
 // and the in-scatter integrand at one quadrature node. Both passes call these same functions, so
 // the decomposition reproduces the march exactly.
 
+layout(std430, binding = 0) readonly buffer Pixels { ivec2 pixels[]; };   // the dispatch's pixels
+uniform int pixel_count;
+
 uniform sampler2D gbuffer_position;   // xyz, w 1 on a hit
 uniform sampler2D gbuffer_normal;     // xyz, w material index
 uniform mat4 world_from_camera;
@@ -10,8 +13,6 @@ uniform ivec2 resolution;
 uniform bool orthographic;
 uniform int light_count;
 uniform int steps;
-uniform float near_field;             // smallest light distance the 1/d^2 law is evaluated at,
-                                      // for lights of zero radius
 
 // Camera ray through the centre of `pixel`.
 void camera_ray(ivec2 pixel, out vec3 o, out vec3 d) {
@@ -42,6 +43,17 @@ void view_ray(ivec2 pixel, out vec3 o, out vec3 d, out vec4 hit, out float t_hit
     span = medium_span(o, d, t_hit);
 }
 
+// The start of every per-pixel main(): this invocation's index into the dispatch's pixels, its pixel
+// and the pixel's view ray (view_ray's). False for an invocation past the last pixel (a dispatch runs
+// whole groups), which returns.
+bool pixel_ray(out int index, out ivec2 pixel, out vec3 o, out vec3 d, out vec4 hit, out float t_hit, out vec2 span) {
+    index = int(gl_GlobalInvocationID.x);
+    if (index >= pixel_count) return false;
+    pixel = pixels[index];
+    view_ray(pixel, o, d, hit, t_hit, span);
+    return true;
+}
+
 // The view ray's fog path over its span: its length D, in height fog its integral of density (the
 // optical depth per unit sigma_t that the transmittance and the ambient term take).
 float span_depth(vec3 o, vec3 d, vec2 span) {
@@ -70,23 +82,9 @@ float ggx_lobe(vec3 n, vec3 wi, vec3 wo, float a) {
 // light_path: the light path's length in the fog.
 vec3 surface_term(int i, vec3 x, vec3 n, vec3 wo, Material m, out float light_path) {
     if (dot(n, wo) < 0.0) n = -n;
-    Light light = lights[i];
     vec3 wl;          // unit direction to the light
-    vec3 E;           // irradiance per unit intensity on a surface facing the light
     float texel;      // world size of a shadow-map texel at x, for the normal offset
-    if (light_kind(i) == LIGHT_SPHERE) {
-        vec3 to_light = light.position_kind.xyz - x;
-        float dist = max(length(to_light), max(light.axis_radius.w, near_field));
-        wl = to_light / length(to_light);
-        E = shaping_factor(light, -wl) / (dist * dist);
-        light_path = length_in_box(x, light.position_kind.xyz);
-        texel = 2.0 * dist / float(shadow_size);
-    } else {
-        wl = -light.axis_radius.xyz;
-        E = vec3(1.0);
-        light_path = ray_length_in_box(x, wl);
-        texel = 2.0 * light.axis_radius.w / float(shadow_size);
-    }
+    vec3 E = light_from(i, x, wl, light_path, texel);   // irradiance per unit intensity facing the light
     float cos_l = dot(n, wl);
     if (cos_l <= 0.0) return vec3(0.0);
     float V = visibility(i, x + n * 1.5 * texel);
