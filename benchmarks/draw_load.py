@@ -37,7 +37,6 @@ import platform
 import queue
 import random
 import shutil
-import signal
 import statistics
 import subprocess
 import sys
@@ -49,6 +48,9 @@ import urllib.parse
 import psutil
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))   # the suite's helpers
+from children import interrupt  # noqa: E402
+
 SLOW = 5.0
 MIX = [("state", 35), ("preview", 15), ("target", 10), ("edit", 40)]
 
@@ -108,13 +110,7 @@ class Draw:
             connection.close()
 
     def close(self) -> list[str]:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        interrupt(self.proc, 60)
         return self.log.read_text().splitlines()
 
 

@@ -38,7 +38,6 @@ import os
 import pathlib
 import queue
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -53,6 +52,9 @@ REPO = HERE.parent
 MAX_SECONDS = 5.0
 DRAW_STATUSES = {200, 201, 202, 400, 403, 404, 405, 409, 413}
 BATCH_CODES = {2, 3, 5, 9}
+
+sys.path.insert(0, str(REPO / "tests"))   # the suite's helpers
+from children import interrupt  # noqa: E402
 
 _spec = importlib.util.spec_from_file_location("usdfog_fuzz_base", HERE / "fuzz.py")
 base = importlib.util.module_from_spec(_spec)
@@ -246,14 +248,7 @@ class DrawServer:
                 self.request("DELETE", f"/api/patterns/{urllib.parse.quote(p['name'], safe='')}", None, headers)
 
     def close(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
+        return interrupt(self.proc, 30)
 
 
 def run_draw_request(server: DrawServer, request) -> tuple[str, object, float, list[str], dict]:

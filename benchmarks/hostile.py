@@ -21,7 +21,6 @@ has a row per case: held or broken, and what happened.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import hashlib
 import http.client
@@ -33,7 +32,6 @@ import re
 import resource
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -44,6 +42,9 @@ import urllib.parse
 import psutil
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))   # the suite's helpers
+from children import Answering, interrupt, kill_mid_write, stop_the_gl_process  # noqa: E402
+
 LIMIT = 4 << 30            # address space of every process a case starts
 CHROMIUM = pathlib.Path("/usr/bin/chromium")
 
@@ -296,34 +297,6 @@ def case_ocio_config_not_utf8_fit(world):
 
 # -- --scheduler at something that is not Dask ----------------------------------------------------
 
-class _Peer:
-    def __init__(self, reply):
-        self.socket = socket.create_server(("127.0.0.1", 0))
-        self.address = f"tcp://127.0.0.1:{self.socket.getsockname()[1]}"
-        self.reply, self.connections = reply, []
-        threading.Thread(target=self._serve, daemon=True).start()
-
-    def _serve(self):
-        while True:
-            try:
-                c, _ = self.socket.accept()
-            except OSError:
-                return
-            self.connections.append(c)
-            threading.Thread(target=self._one, args=(c,), daemon=True).start()
-
-    def _one(self, c):
-        try:
-            self.reply(c)
-        except OSError:
-            pass
-
-    def close(self):
-        self.socket.close()
-        for c in self.connections:
-            c.close()
-
-
 def _scheduler_case(world, address: str) -> Outcome:
     d = _show(world)
     manifest = d / "shots.jsonl"
@@ -334,7 +307,7 @@ def _scheduler_case(world, address: str) -> Outcome:
 
 
 def case_scheduler_http_400(world):
-    peer = _Peer(lambda c: (c.recv(4096), c.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n"),
+    peer = Answering(lambda c: (c.recv(4096), c.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n"),
                             time.sleep(120)))
     try:
         return _scheduler_case(world, peer.address)
@@ -354,7 +327,7 @@ def case_scheduler_http_server(world):
 
 
 def case_scheduler_bytes_ff(world):
-    peer = _Peer(lambda c: (c.sendall(b"\xff" * 64), time.sleep(120)))
+    peer = Answering(lambda c: (c.sendall(b"\xff" * 64), time.sleep(120)))
     try:
         return _scheduler_case(world, peer.address)
     finally:
@@ -396,13 +369,7 @@ class Draw:
             c.close()
 
     def close(self):
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        interrupt(self.proc, 30)
         return self.log.read_text(errors="replace")
 
 
@@ -540,16 +507,7 @@ def case_page_waits_on_the_render(world):
                             stderr=subprocess.DEVNULL, text=True, preexec_fn=_limited)
     gl = None
     try:
-        deadline = time.monotonic() + 60
-        while gl is None and time.monotonic() < deadline:
-            for child in _descendants(proc.pid):
-                try:
-                    if "usdfog.draw.worker" in child.cmdline():
-                        child.send_signal(signal.SIGSTOP)
-                        gl = child
-                except psutil.Error:
-                    pass
-            time.sleep(0.005)
+        gl = stop_the_gl_process(proc, 60)
         url = proc.stdout.readline().strip()
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True,
@@ -573,15 +531,7 @@ def case_page_waits_on_the_render(world):
             finally:
                 browser.close()
     finally:
-        if gl is not None:
-            with contextlib.suppress(psutil.Error):
-                gl.send_signal(signal.SIGCONT)
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        interrupt(proc, 30, stopped=gl)
     held = (gl is not None and seen["patterns"] == ["halo", "haze"] and seen["target"] and seen["lights"] > 0
             and seen["alpha"] != "" and seen["scene"] == "rendering…" and seconds < 10)
     return Outcome(held, f"{'GL process stopped; ' if gl else 'no GL process seen; '}after {seconds:.1f} s the page "
@@ -639,30 +589,10 @@ def case_draw_shutdown_says_one_line(world):
     return Outcome(not extra, f"lines besides usdfog's own: {extra[:2]}" if extra else "only usdfog's own lines")
 
 
-_EXPORTER = """
-import pathlib, sys
-from pxr import Sdf
-from usdfog.outputs import temporary_sibling
-layer = Sdf.Layer.CreateAnonymous(".usda")
-for i in range(300000):
-    Sdf.PrimSpec(layer, f"p{i}", Sdf.SpecifierDef, "Xform")
-tmp = temporary_sibling(pathlib.Path(sys.argv[1]))
-print(tmp, flush=True)
-layer.Export(str(tmp))
-"""
-
-
 def case_usd_temporary_after_sigkill(world):
     d = world.dir("usd-temporary")
     out = d / "shot.fogfit.usda"
-    writer = subprocess.Popen([sys.executable, "-c", _EXPORTER, str(out)], env=world.env, stdout=subprocess.PIPE,
-                              text=True)
-    ours = pathlib.Path(writer.stdout.readline().strip()).name
-    deadline = time.monotonic() + 120
-    while not [p for p in d.iterdir() if p.name != ours] and time.monotonic() < deadline and writer.poll() is None:
-        time.sleep(0.001)
-    writer.kill()
-    writer.wait()
+    ours, _ = kill_mid_write(out, env=world.env)
     usd = [p.name for p in d.iterdir() if p.name != ours]
     subprocess.run([sys.executable, "-c", "import pathlib, sys; from usdfog.outputs import atomic_path\n"
                     "with atomic_path(pathlib.Path(sys.argv[1])) as t: pathlib.Path(t).write_text('#usda 1.0\\n')",

@@ -14,7 +14,6 @@ import pty
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -25,6 +24,7 @@ import pytest
 import dask
 from distributed import Client, LocalCluster
 
+from children import Answering
 from fitting import REPO, add, run, setup
 from test_fit import LAMPS_TRUTH, PIER_TRUTH, W, _lamp_patterns
 
@@ -309,34 +309,6 @@ def test_a_manifest_that_cannot_be_read_safely_is_refused(tmp_path, capsys):
     assert picture.read_bytes() == before and not (tmp_path / ".plate.png.usdfog-lock").exists()
 
 
-class _Answering:
-    """A TCP server on 127.0.0.1 that is not Dask: `reply(connection)` for each connection."""
-
-    def __init__(self, reply):
-        self.socket = socket.create_server(("127.0.0.1", 0))
-        self.address = f"tcp://127.0.0.1:{self.socket.getsockname()[1]}"
-        self.connections, self.reply = [], reply
-        threading.Thread(target=self._serve, daemon=True).start()
-
-    def _serve(self):
-        while True:
-            try:
-                connection, _ = self.socket.accept()
-            except OSError:
-                return
-            self.connections.append(connection)
-            threading.Thread(target=self._one, args=(connection,), daemon=True).start()
-
-    def _one(self, connection):
-        with contextlib.suppress(OSError):
-            self.reply(connection)
-
-    def close(self):
-        self.socket.close()
-        for connection in self.connections:
-            connection.close()
-
-
 @pytest.mark.parametrize("name, reply, why", [
     ("an HTTP server answering 400", lambda c: (c.recv(4096), c.sendall(b"HTTP/1.1 400 Bad Request\r\n"
                                                                            b"Content-Length: 0\r\n\r\n")),
@@ -350,7 +322,7 @@ def test_a_scheduler_address_where_no_dask_answers_exits_9(tmp_path, capsys, nam
     leaves no client behind (_no_client_left)."""
     _stage(tmp_path / "a.usda")
     manifest = _manifest(tmp_path / "shots.jsonl", [{"stage": "a.usda"}])
-    peer = _Answering(reply)
+    peer = Answering(reply)
     try:
         with dask.config.set({"distributed.comm.timeouts.connect": "2s"}):
             code, out, err = run(capsys, "batch", manifest, "--scheduler", peer.address)

@@ -7,7 +7,6 @@ of 127.0.0.1, over a copy of the street-lamps example with a 120x80 scene image.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
@@ -29,6 +28,7 @@ import numpy as np
 import psutil
 import pytest
 
+from children import interrupt, stop_the_gl_process
 from usdfog.cli import main as cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,16 +111,10 @@ class Server:
 
     def close(self) -> int:
         """Ctrl-C, as a user stops it; its exit status."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        code = interrupt(self.proc, 15)
         if not self.log.closed:
             self.log.close()
-        return self.proc.returncode
+        return code
 
 
 @pytest.fixture
@@ -656,22 +650,6 @@ def test_save_when_the_layer_cannot_be_locked(server):
     assert server.request("POST", "/api/save")[0] == 200
 
 
-def _stop_the_gl_process(proc: subprocess.Popen, timeout: float = 60.0) -> psutil.Process:
-    """SIGSTOP the GL process of the server `proc` as soon as it has started Python (before it can
-    render anything): it stands for a machine so loaded that the first render takes minutes."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        for child in psutil.Process(proc.pid).children():
-            try:
-                if "usdfog.draw.worker" in child.cmdline():
-                    child.send_signal(signal.SIGSTOP)
-                    return child
-            except psutil.Error:
-                pass
-        time.sleep(0.005)
-    raise AssertionError("the server started no GL process")
-
-
 def test_the_page_shows_patterns_target_and_settings_before_any_render(tmp_path):
     """A stage with two saved patterns, its scene image not rendered yet (the GL process stopped
     before it could render): the page shows the patterns, the target image, the lights and the fit
@@ -691,7 +669,8 @@ def test_the_page_shows_patterns_target_and_settings_before_any_render(tmp_path)
                             stderr=open(log, "w"), text=True)
     gl = None
     try:
-        gl = _stop_the_gl_process(proc)
+        gl = stop_the_gl_process(proc)
+        assert gl is not None, "the server started no GL process"
         url = proc.stdout.readline().strip()
         assert url.startswith("http://127.0.0.1:"), log.read_text()
         with sync_playwright() as p:
@@ -715,15 +694,7 @@ def test_the_page_shows_patterns_target_and_settings_before_any_render(tmp_path)
             finally:
                 browser.close()
     finally:
-        if gl is not None:
-            with contextlib.suppress(psutil.Error):
-                gl.send_signal(signal.SIGCONT)
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        interrupt(proc, 30, stopped=gl)
     said = log.read_text().splitlines()
     assert proc.returncode == 0 and len(said) == 1 and said[0].startswith("usdfog: drawing on "), said
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from pxr import Sdf
 
+from children import kill_mid_write
 from fitting import setup
 from test_fit import LAMPS_TRUTH, _lamp_patterns
 
@@ -134,35 +135,13 @@ def test_a_rerun_writes_the_same_layer_but_its_timing(case, tmp_path):
     assert layer_text() == layer_text()
 
 
-_EXPORTER = """
-import pathlib, sys
-from pxr import Sdf
-from usdfog.outputs import temporary_sibling
-layer = Sdf.Layer.CreateAnonymous(".usda")
-for i in range(300000):
-    Sdf.PrimSpec(layer, f"p{i}", Sdf.SpecifierDef, "Xform")
-tmp = temporary_sibling(pathlib.Path(sys.argv[1]))
-print(tmp, flush=True)
-layer.Export(str(tmp))
-"""
-
-
 def test_the_next_write_removes_what_usd_left_of_a_killed_write(tmp_path):
     """SIGKILL while USD writes a layer to usdfog's temporary sibling leaves USD's own temporary file
     beside it (TfSafeOutputFile: `.<stem>.usdfog-<pid>-<random>.<6 random>`, renamed over the sibling
     when whole); the next write of that layer removes it with ours. A live process's are kept."""
     out = tmp_path / "shot.fogfit.usda"
-    writer = subprocess.Popen([sys.executable, "-c", _EXPORTER, str(out)], stdout=subprocess.PIPE, text=True)
-    try:
-        ours = pathlib.Path(writer.stdout.readline().strip()).name
-        deadline = time.monotonic() + 120
-        while not [p for p in tmp_path.iterdir() if p.name != ours]:     # USD's file, mid-write
-            assert writer.poll() is None and time.monotonic() < deadline, "USD wrote no temporary file of its own"
-            time.sleep(0.001)
-        writer.kill()
-    finally:
-        writer.kill()
-        writer.wait()
+    ours, seen = kill_mid_write(out)
+    assert seen, "USD wrote no temporary file of its own"
     left = _temporaries(tmp_path)
     usds = [name for name in left if name != ours]
     assert ours in left and usds and all(n.startswith(ours.rsplit(".", 1)[0] + ".") for n in usds), left
