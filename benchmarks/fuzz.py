@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import dataclasses
 import hashlib
 import io
@@ -528,11 +529,26 @@ def _target(path: pathlib.Path):
 _TARGET_BYTES: bytes | None = None
 
 
+def run_main(argv: list[str]) -> tuple[object, _Capture, float]:
+    """usdfog.cli.main(argv) in this process, its output captured: its exit code (for an exception
+    that escaped main, "escaped <type>: <message>"), the capture, and the seconds it took."""
+    from usdfog.cli import main
+
+    capture = _Capture()
+    started = time.perf_counter()
+    with capture:
+        try:
+            code = main(argv)
+        except BaseException as exc:     # noqa: BLE001 - anything escaping main is a bug
+            if isinstance(exc, KeyboardInterrupt):
+                raise
+            code = f"escaped {type(exc).__name__}: {exc}"
+    return code, capture, time.perf_counter() - started
+
+
 def run_case(case: Case, root: pathlib.Path) -> list[dict]:
     """Run each argv of `case` in a fresh directory; one result per run."""
     global _TARGET_BYTES
-    from usdfog.cli import main
-
     d = pathlib.Path(tempfile.mkdtemp(dir=root))
     try:
         for name, text in case.files:
@@ -546,16 +562,7 @@ def run_case(case: Case, root: pathlib.Path) -> list[dict]:
             argv = [a.replace("{d}", str(d)) for a in argv]
             before = snapshot(d)
             problems = []
-            capture = _Capture()
-            started = time.perf_counter()
-            with capture:
-                try:
-                    code = main(argv)
-                except BaseException as exc:     # noqa: BLE001 - anything escaping main is a bug
-                    if isinstance(exc, KeyboardInterrupt):
-                        raise
-                    code = f"escaped {type(exc).__name__}: {exc}"
-            seconds = time.perf_counter() - started
+            code, capture, seconds = run_main(argv)
             err, out = capture.err, capture.out
             if code == 1:
                 problems.append("exit 1")
@@ -651,27 +658,43 @@ def explore(strategy, cases: int, run, *, seed: int | None = None, derandomize: 
     (each if seed is None else hypothesis_seed(seed)(each))()
 
 
+@contextlib.contextmanager
+def scratch(root: pathlib.Path | None, prefix: str):
+    """The cases' folder: `root`, or where it is None a temporary one, removed afterwards."""
+    if root is not None:
+        yield root
+        return
+    folder = pathlib.Path(tempfile.mkdtemp(prefix=prefix))
+    try:
+        yield folder
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def timed(tally):
+    """The block's time in tally.seconds, a case that raised included."""
+    started = time.perf_counter()
+    try:
+        yield
+    finally:
+        tally.seconds = time.perf_counter() - started
+
+
 def fuzz(cases: int, *, seed: int | None = None, derandomize: bool = False, root: pathlib.Path | None = None,
          progress=None, record=()) -> Tally:
     """Generate and run `cases` cases; the tally of what they did (with the cases whose exit code is
     in `record` kept whole)."""
     os.environ.pop("USDFOG_DEBUG", None)
     tally = Tally(record=frozenset(record))
-    own_root = root is None
-    root = pathlib.Path(tempfile.mkdtemp(prefix="usdfog-fuzz-")) if own_root else root
-    started = time.perf_counter()
 
     def run(case):
         tally.add(case, run_case(case, root))
         if progress and tally.cases % 250 == 0:
             progress(tally)
 
-    try:
+    with scratch(root, "usdfog-fuzz-") as root, timed(tally):
         explore(fuzz_cases(), cases, run, seed=seed, derandomize=derandomize)
-    finally:
-        tally.seconds = time.perf_counter() - started
-        if own_root:
-            shutil.rmtree(root, ignore_errors=True)
     return tally
 
 

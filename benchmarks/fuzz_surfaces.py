@@ -295,10 +295,6 @@ def run_draw_request(server: DrawServer, request) -> tuple[str, object, float, l
 def fuzz_draw(cases: int, *, seed: int | None = None, derandomize: bool = False, root: pathlib.Path | None = None,
               progress=None) -> Tally:
     tally = Tally()
-    own = root is None
-    root = pathlib.Path(tempfile.mkdtemp(prefix="usdfog-fuzz-draw-")) if own else root
-    server = DrawServer(root)
-    started = time.perf_counter()
 
     def run(request):
         if tally.cases % 200 == 199:     # room for new patterns again (the stage's limits are reached)
@@ -307,23 +303,23 @@ def fuzz_draw(cases: int, *, seed: int | None = None, derandomize: bool = False,
         if progress and tally.cases % 500 == 0:
             progress("draw", tally)
 
-    try:
-        base.explore(draw_request(), cases, run, seed=seed, derandomize=derandomize)
-        # Afterwards: the server answers, and said nothing but its start-up line.
-        status, _, _ = server.request("GET", "/api/state", None, {"Host": f"127.0.0.1:{server.port}",
-                                                                   "Authorization": f"Bearer {server.token}"})
-        problems = [] if status == 200 else [f"status: the state after the run: {status}"]
-        code = server.close()
-        said = server.log.read_text().splitlines()
-        if (len(said) != 2 or not said[0].startswith("usdfog: drawing on ") or said[1] != "usdfog: interrupted (SIGINT)"
-                or code != 130):
-            problems.append(f"server: exit {code}, stderr {said[:5]}")
-        tally.add("the server, after the run", status, 0.0, problems, {"stderr": said[:20]})
-    finally:
-        server.close()
-        tally.seconds = time.perf_counter() - started
-        if own:
-            shutil.rmtree(root, ignore_errors=True)
+    with base.scratch(root, "usdfog-fuzz-draw-") as root:
+        server = DrawServer(root)
+        with base.timed(tally):
+            try:
+                base.explore(draw_request(), cases, run, seed=seed, derandomize=derandomize)
+                # Afterwards: the server answers, and said nothing but its start-up line.
+                status, _, _ = server.request("GET", "/api/state", None, {"Host": f"127.0.0.1:{server.port}",
+                                                                           "Authorization": f"Bearer {server.token}"})
+                problems = [] if status == 200 else [f"status: the state after the run: {status}"]
+                code = server.close()
+                said = server.log.read_text().splitlines()
+                if (len(said) != 2 or not said[0].startswith("usdfog: drawing on ")
+                        or said[1] != "usdfog: interrupted (SIGINT)" or code != 130):
+                    problems.append(f"server: exit {code}, stderr {said[:5]}")
+                tally.add("the server, after the run", status, 0.0, problems, {"stderr": said[:20]})
+            finally:
+                server.close()
     return tally
 
 
@@ -437,7 +433,6 @@ def _show(root: pathlib.Path):
 
 
 def run_manifest(case, root: pathlib.Path, number: int) -> tuple[str, object, float, list[str], dict]:
-    from usdfog.cli import main
     kind, text, raw, results = case
     manifest = root / f"m{number}{kind}"
     if raw is not None:
@@ -449,16 +444,7 @@ def run_manifest(case, root: pathlib.Path, number: int) -> tuple[str, object, fl
         argv += ["--results", str(root / results)]
     before = base.snapshot(root)
     problems = []
-    capture = base._Capture()
-    started = time.perf_counter()
-    with capture:
-        try:
-            code = main(argv)
-        except BaseException as exc:     # noqa: BLE001 - anything escaping main is a bug
-            if isinstance(exc, KeyboardInterrupt):
-                raise
-            code = f"escaped {type(exc).__name__}"
-    seconds = time.perf_counter() - started
+    code, capture, seconds = base.run_main(argv)
     if code not in BATCH_CODES:
         problems.append(f"exit: {code}")
     if "Traceback" in capture.err:
@@ -521,24 +507,17 @@ def fuzz_manifests(cases: int, *, seed: int | None = None, derandomize: bool = F
 
     os.environ.pop("USDFOG_DEBUG", None)
     tally = Tally()
-    own = root is None
-    root = pathlib.Path(tempfile.mkdtemp(prefix="usdfog-fuzz-manifests-")) if own else root
-    _show(root)
-    _warm_up(root)
-    started = time.perf_counter()
 
     def run(case):
         tally.add(*run_manifest(case, root, tally.cases))
         if progress and tally.cases % 500 == 0:
             progress("manifests", tally)
 
-    try:
-        with dask.config.set({"distributed.comm.timeouts.connect": "0.2s"}):
+    with base.scratch(root, "usdfog-fuzz-manifests-") as root:
+        _show(root)
+        _warm_up(root)      # untimed
+        with base.timed(tally), dask.config.set({"distributed.comm.timeouts.connect": "0.2s"}):
             base.explore(manifest_case(), cases, run, seed=seed, derandomize=derandomize)
-    finally:
-        tally.seconds = time.perf_counter() - started
-        if own:
-            shutil.rmtree(root, ignore_errors=True)
     return tally
 
 
