@@ -30,9 +30,9 @@ def _fit(tmp: pathlib.Path, falloff: float, capture) -> dict:
     import contextlib
     from fitting import fit, setup
     from test_fit import _from_fallbacks, _lamp_patterns
-    from test_height_fog import HEIGHT_TRUTH
+    from test_height_fog import height_truth
     with contextlib.redirect_stdout(capture.out), contextlib.redirect_stderr(capture.err):
-        stage = setup(tmp, "street_lamps", HEIGHT_TRUTH % falloff, capture)
+        stage = setup(tmp, "street_lamps", height_truth(falloff), capture)
         _from_fallbacks(stage)
         _lamp_patterns(capture, stage)
         started = time.perf_counter()

@@ -71,6 +71,40 @@ def _forget_prepared():
 atexit.register(_forget_prepared)
 
 
+def _usd_value(value) -> tuple[str, str]:
+    """An attribute's name suffix and value as a layer writes them: a dict is time samples."""
+    if isinstance(value, dict):
+        return ".timeSamples", "{" + ", ".join(f"{t}: {v}" for t, v in value.items()) + "}"
+    return "", f'"{value}"' if isinstance(value, str) else str(value)
+
+
+def overs(lights: dict[str, tuple] = {}, sublayer: str | None = None, **fog) -> str:
+    """A layer of opinions over an example's lights and fog (a target's truth, a shot's own): per
+    light under /World/Lights its (intensity, colour) or (intensity,), and the fog's usdfog: attributes
+    by name (height_falloff: usdfog:height:falloff; scattering is a token). A number, a tuple, a
+    string or a dict of time samples. With `sublayer`, a whole layer over it; else the body that
+    setup's `truth` and _td_shot's take (they write the header)."""
+    text = ""
+    if sublayer is not None:
+        text = f"#usda 1.0\n(\n    subLayers = [@{sublayer}@]\n)\n\n"
+    text += 'over "World" {\n'
+    if lights:
+        text += '    over "Lights" {\n'
+        for name, (intensity, *color) in lights.items():
+            suffix, value = _usd_value(intensity)
+            text += f'        over "{name}" {{\n            float inputs:intensity{suffix} = {value}\n'
+            text += "".join(f"            color3f inputs:color = {c}\n" for c in color) + "        }\n"
+        text += "    }\n"
+    if fog:
+        text += '    over "Fog" {\n'
+        for name, v in fog.items():
+            suffix, value = _usd_value(v)
+            kind = "uniform token" if name == "scattering" else "float"
+            text += f"        {kind} usdfog:{name.replace('_', ':')}{suffix} = {value}\n"
+        text += "    }\n"
+    return text + "}\n"
+
+
 def setup(tmp_path, example: str, truth: str, capsys, target_name="target.exr", size=(W, H), edit=None) -> pathlib.Path:
     """Copy examples/<example> (its text through `edit`, when given), write the truth layer, render
     the target from it, set the fit up. Without `edit`, the second set-up of the same arguments
@@ -104,6 +138,17 @@ def _prepare(folder, example, truth, capsys, target_name, size, edit) -> pathlib
                        "--scene-resolution", f"{size[0]}x{size[1]}")
     assert code == 0, err
     return stage
+
+
+def refuses_multiple_scattering(capsys, stage: pathlib.Path, fog: str):
+    """`usdfog fit STAGE --scattering multiple` over fog that is not uniform (`fog`: what the error
+    says it is) is refused in one line, exit 4, and writes no layer: multiple scattering is traced in
+    uniform fog only."""
+    code, out, err = run(capsys, "fit", stage, "--steps", 48, "--scattering", "multiple")
+    assert code == 4 and out == "" and len(err.strip().splitlines()) == 1, err
+    assert err.startswith("usdfog: error: /UsdFogFit.usdfog:fit:scattering: multiple scattering is not fitted in "
+                          + fog), err
+    assert not stage.with_suffix(".fogfit.usda").exists()
 
 
 def light_pixels(stage, size=(W, H)) -> dict[str, np.ndarray]:

@@ -25,7 +25,7 @@ import dask
 from distributed import Client, LocalCluster
 
 from children import Answering
-from fitting import REPO, add, run, setup
+from fitting import REPO, add, overs, run, setup
 from test_fit import LAMPS_TRUTH, PIER_TRUTH, W, _lamp_patterns
 
 from pipeline import farm
@@ -679,19 +679,7 @@ def test_the_same_batch_on_a_dask_scheduler_and_two_workers(templates, tmp_path,
         assert made[address]["misses"] == 1 and made[address]["hits"] >= shots, (address, made, ran)
 
 
-OWN_OPINION = """#usda 1.0
-(
-    subLayers = [@./street_lamps.usda@]
-)
-
-over "World" {
-    over "Lights" {
-        over "LampLeft" {
-            float inputs:intensity = 2000
-        }
-    }
-}
-"""
+OWN_OPINION = overs({"LampLeft": (2000,)}, sublayer="./street_lamps.usda")
 
 
 def test_a_shot_whose_own_opinion_overrides_the_fit_is_its_own_category_and_fails_under_strict(

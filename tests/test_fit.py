@@ -12,27 +12,10 @@ from pxr import Sdf, Usd
 from usdfog import images
 from usdfog.usd.read import read_scene
 
-from fitting import W, H, add, emissions, fit, light_pixels, medium, run, setup, validation_errors
+from fitting import W, H, add, emissions, fit, light_pixels, medium, overs, run, setup, validation_errors
 
-LAMPS_TRUTH = """
-over "World" {
-    over "Lights" {
-        over "LampLeft" {
-            float inputs:intensity = 420
-            color3f inputs:color = (1.0, 0.55, 0.3)
-        }
-        over "LampCentre" {
-            float inputs:intensity = 220
-            color3f inputs:color = (0.6, 0.8, 1.0)
-        }
-    }
-    over "Fog" {
-        float usdfog:extinction = 0.09
-        float usdfog:albedo = 0.75
-        float usdfog:ambient = 0.05
-    }
-}
-"""
+LAMPS = {"LampLeft": (420, (1.0, 0.55, 0.3)), "LampCentre": (220, (0.6, 0.8, 1.0))}   # intensity, colour
+LAMPS_TRUTH = overs(LAMPS, extinction=0.09, albedo=0.75, ambient=0.05)
 
 
 def _lamp_patterns(capsys, stage, glow=True, fog=True, size=(W, H), rings=3, samples=12):
@@ -187,13 +170,7 @@ def test_glow_lines_against_the_sky_leave_albedo_undetermined(tmp_path, capsys, 
     assert math.isclose(medium(stage, [out])[0], 0.12, rel_tol=0.02)
 
 
-PIER_TRUTH = """
-over "World" {
-    over "Fog" {
-        float usdfog:extinction = 0.032
-    }
-}
-"""
+PIER_TRUTH = overs(extinction=0.032)
 
 
 def _pier_patterns(capsys, stage):
@@ -247,19 +224,7 @@ def test_jpeg_target_with_clipped_lamp_cores(tmp_path, capsys):
     assert np.allclose(got, want, rtol=0.05), got / want - 1
 
 
-RAYS_TRUTH = """
-over "World" {
-    over "Lights" {
-        over "Spot" {
-            float inputs:intensity = 8500
-            color3f inputs:color = (1.0, 0.8, 0.6)
-        }
-    }
-    over "Fog" {
-        float usdfog:extinction = 0.13
-    }
-}
-"""
+RAYS_TRUTH = overs({"Spot": (8500, (1.0, 0.8, 0.6))}, extinction=0.13)
 
 
 def _ray_patterns(capsys, stage) -> str:

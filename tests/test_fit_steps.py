@@ -12,20 +12,9 @@ from usdfog.job import fit_frames, insert_into_shot, job_from_fields, plan_fit, 
 from usdfog.outputs import Outputs
 from usdfog.usd import write as usd_write
 
-from fitting import Capture, add, light_pixels, setup
+from fitting import Capture, add, light_pixels, overs, setup
 
-SHOT = """#usda 1.0
-(
-    subLayers = [@./street_lamps.usda@]
-)
-over "World" {
-    over "Lights" {
-        over "LampLeft" {
-            float inputs:intensity = 1
-        }
-    }
-}
-"""
+SHOT = overs({"LampLeft": (1,)}, sublayer="./street_lamps.usda")
 
 
 @pytest.fixture(scope="module")

@@ -357,7 +357,7 @@ def test_grid_scale_albedo_and_lamp_fitted(tmp_path, capsys):
     """A target rendered from a known scale (1.6), albedo, ambient and lamp, fitted from the schema's
     fallbacks (scale 1, albedo 1, ambient 0; the lamp white at 600): every value within 2%, written as
     usdfog:density:scale (never usdfog:extinction) and read back as the grid's scale."""
-    from fitting import emissions, fit, run
+    from fitting import emissions, fit, refuses_multiple_scattering
     write_blob(tmp_path / "cloud.vdb")
     body = (camera_usda()
             + quad_usda("Ground", [(-6, GROUND_Y, -14), (6, GROUND_Y, -14), (6, GROUND_Y, -2), (-6, GROUND_Y, -2)],
@@ -375,12 +375,7 @@ def test_grid_scale_albedo_and_lamp_fitted(tmp_path, capsys):
     stage.write_text(conftest.HEADER + 'def Xform "World" {\n' + body + "\n}\n")
     (tmp_path / "truth.usda").write_text("#usda 1.0\n" + GRID_TRUTH)
     fit_setup(capsys, stage, tmp_path / "truth.usda")
-    # multiple scattering is traced in uniform fog only: asked for over a grid, refused in one line
-    code, out, err = run(capsys, "fit", stage, "--steps", 48, "--scattering", "multiple")
-    assert code == 4 and out == "" and len(err.strip().splitlines()) == 1, err
-    assert err.startswith("usdfog: error: /UsdFogFit.usdfog:fit:scattering: multiple scattering is not fitted in a "
-                          "density grid's fog (/World/Fog.field:density /World/Fog/density)"), err
-    assert not (tmp_path / "grid.fogfit.usda").exists()
+    refuses_multiple_scattering(capsys, stage, "a density grid's fog (/World/Fog.field:density /World/Fog/density)")
     result = fit(capsys, stage)
     print({k: v for k, v in result["parameters"].items()}, result["status"], result["evaluations"], result["seconds"])
     assert result["status"] == "converged" and result["undetermined"] == {}, result

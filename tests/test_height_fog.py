@@ -193,32 +193,17 @@ def test_multiple_scattering_in_height_fog_is_refused(capfd, stage_file, tmp_pat
     guard.check()
 
 
-HEIGHT_TRUTH = """
-over "World" {
-    over "Lights" {
-        over "LampLeft" {
-            float inputs:intensity = 420
-            color3f inputs:color = (1.0, 0.55, 0.3)
-        }
-        over "LampCentre" {
-            float inputs:intensity = 220
-            color3f inputs:color = (0.6, 0.8, 1.0)
-        }
-    }
-    over "Fog" {
-        float usdfog:extinction = 0.12
-        float usdfog:albedo = 0.75
-        float usdfog:ambient = 0.05
-        float usdfog:height:falloff = %s
-    }
-}
-"""
+def height_truth(falloff) -> str:
+    """The street's lamps as test_fit's truth has them, in denser height fog of `falloff`."""
+    from test_fit import LAMPS
+    from fitting import overs
+    return overs(LAMPS, extinction=0.12, albedo=0.75, ambient=0.05, height_falloff=falloff)
 
 
 def _fit_from_fallbacks(tmp_path, capsys, falloff):
     from test_fit import _from_fallbacks, _lamp_patterns
     from fitting import fit, setup
-    stage = setup(tmp_path, "street_lamps", HEIGHT_TRUTH % falloff, capsys)
+    stage = setup(tmp_path, "street_lamps", height_truth(falloff), capsys)
     _from_fallbacks(stage)
     _lamp_patterns(capsys, stage)
     return stage, fit(capsys, stage)
@@ -289,21 +274,15 @@ def test_a_uniform_target_keeps_the_uniform_model(tmp_path, capsys):
     """A uniform target, and a stage that authors height fog (H = 5): the fit tries both models, the
     height model lowers the objective by no more than noise, and the uniform fog is what it writes
     (falloff 0 over the stage's 5), with the truth's values."""
-    from test_fit import LAMPS_TRUTH, _lamp_patterns
-    from fitting import fit, medium, setup
+    from test_fit import LAMPS, _lamp_patterns
+    from fitting import fit, medium, overs, refuses_multiple_scattering, setup
     edit = lambda text: text.replace("float usdfog:ambient = 0.03", "float usdfog:ambient = 0.03\n"
                                      "        float usdfog:height:falloff = 5")
-    stage = setup(tmp_path, "street_lamps", LAMPS_TRUTH.replace("float usdfog:ambient = 0.05", "float usdfog:ambient = 0.05\n"
-                  "        float usdfog:height:falloff = 0"), capsys, edit=edit)
+    stage = setup(tmp_path, "street_lamps", overs(LAMPS, extinction=0.09, albedo=0.75, ambient=0.05, height_falloff=0),
+                  capsys, edit=edit)
     assert read_scene(stage).medium.height_falloff == 5.0
     _lamp_patterns(capsys, stage)
-    # Multiple scattering is traced in uniform fog only: asked for over height fog, refused in one line.
-    from fitting import run
-    code, out, err = run(capsys, "fit", stage, "--steps", 48, "--scattering", "multiple")
-    assert code == 4 and out == "" and len(err.strip().splitlines()) == 1, err
-    assert err.startswith("usdfog: error: /UsdFogFit.usdfog:fit:scattering: multiple scattering is not fitted in "
-                          "height fog (/World/Fog.usdfog:height:falloff 5)"), err
-    assert not (tmp_path / "street_lamps.fogfit.usda").exists()
+    refuses_multiple_scattering(capsys, stage, "height fog (/World/Fog.usdfog:height:falloff 5)")
     result = fit(capsys, stage)
     fog = result["model"]["fog"]
     assert fog["model"] == "uniform", fog
@@ -439,7 +418,7 @@ def test_h_is_held_and_named_where_the_patterns_see_one_height(tmp_path, capsys)
 
 
 def _small_height_fog_case(tmp_path, capsys, kind):
-    """The street example's height fog (HEIGHT_TRUTH, H 3) at 64x41, its target rendered from the
+    """The street example's height fog (height_truth(3.0)) at 64x41, its target rendered from the
     truth as an 8-bit PNG with 1/255 Gaussian noise (`kind` "noise") or a JPEG of quality 85
     ("jpeg"), fitted from the schema's fallbacks with the lamp patterns of test_fit.py."""
     from test_fit import _from_fallbacks, _lamp_patterns
@@ -447,7 +426,7 @@ def _small_height_fog_case(tmp_path, capsys, kind):
     from fitting import run, setup
     from usdfog import images
     size = (64, 41)
-    stage = setup(tmp_path, "street_lamps", HEIGHT_TRUTH % 3.0, capsys, target_name="clean.exr", size=size)
+    stage = setup(tmp_path, "street_lamps", height_truth(3.0), capsys, target_name="clean.exr", size=size)
     display = images.display_encode(images.read_exr(tmp_path / "clean.exr"))
     if kind == "jpeg":
         target = write_jpeg(tmp_path / "target.jpg", display, 85)

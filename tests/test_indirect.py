@@ -238,22 +238,8 @@ def test_a_point_light_in_unbounded_fog_is_the_exact_multiple_scattering(stage_f
 
 def _fit_stage(tmp_path, capsys, scattering):
     """The street example at 120x80 with its target rendered with multiple scattering from the truth."""
-    from fitting import setup
-    truth = """over "World" {
-    over "Lights" {
-        over "LampLeft" {
-            float inputs:intensity = 420
-            color3f inputs:color = (1, 0.55, 0.3)
-        }
-    }
-    over "Fog" {
-        float usdfog:extinction = 0.09
-        float usdfog:albedo = 0.75
-        float usdfog:ambient = 0
-        uniform token usdfog:scattering = "multiple"
-    }
-}
-"""
+    from fitting import overs, setup
+    truth = overs({"LampLeft": (420, (1, 0.55, 0.3))}, extinction=0.09, albedo=0.75, ambient=0, scattering="multiple")
     stage = setup(tmp_path, "street_lamps", truth, capsys)
     code, _, err = run(capsys, "pattern", "settings", stage, "--scattering", scattering)
     assert code == 0, err

@@ -6,32 +6,15 @@ import numpy as np
 import pytest
 from pxr import Sdf, Usd
 
-from fitting import REPO, H, STEPS, W, run
-from test_fit import _lamp_patterns
+from fitting import REPO, H, STEPS, W, overs, run
+from test_fit import LAMPS, _lamp_patterns
 
 from usdfog import frames
 from usdfog.usd.read import read_scene
 
 # A lamp that brightens and fog that thickens over frames 1-12 (linear between the samples).
-RAMP = """#usda 1.0
-over "World" {
-    over "Lights" {
-        over "LampLeft" {
-            float inputs:intensity.timeSamples = { 1: 300, 12: 520 }
-            color3f inputs:color = (1.0, 0.55, 0.3)
-        }
-        over "LampCentre" {
-            float inputs:intensity = 220
-            color3f inputs:color = (0.6, 0.8, 1.0)
-        }
-    }
-    over "Fog" {
-        float usdfog:extinction.timeSamples = { 1: 0.06, 12: 0.12 }
-        float usdfog:albedo = 0.75
-        float usdfog:ambient = 0.05
-    }
-}
-"""
+RAMP = "#usda 1.0\n" + overs({**LAMPS, "LampLeft": ({1: 300, 12: 520}, (1.0, 0.55, 0.3))},
+                               extinction={1: 0.06, 12: 0.12}, albedo=0.75, ambient=0.05)
 FRAMES = range(1, 13)
 
 

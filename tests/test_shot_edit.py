@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pxr import Sdf
 
-from fitting import REPO, W, H, run
+from fitting import REPO, W, H, overs, run
 from usdfog.usd.header import HeaderError, sublayers, with_sublayer
 from usdfog.usd.read import read_scene
 
@@ -302,19 +302,7 @@ def test_a_pipeline_shot_takes_its_own_fit_from_ray_lines_nobody_typed(tmp_path,
 
 
 # The spot brightening and the fog thinning over frames 1001-1003 (linear between the samples).
-TD_RAMP = """
-over "World" {
-    over "Lights" {
-        over "Spot" {
-            float inputs:intensity.timeSamples = {1001: 8500, 1003: 9500}
-            color3f inputs:color = (1.0, 0.8, 0.6)
-        }
-    }
-    over "Fog" {
-        float usdfog:extinction.timeSamples = {1001: 0.13, 1003: 0.12}
-    }
-}
-"""
+TD_RAMP = overs({"Spot": ({1001: 8500, 1003: 9500}, (1.0, 0.8, 0.6))}, extinction={1001: 0.13, 1003: 0.12})
 TD_FRAMES = (1001, 1002, 1003)
 
 
