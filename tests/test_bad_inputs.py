@@ -18,9 +18,7 @@ import dataclasses
 import hashlib
 import json
 import os
-import shutil
 import stat
-import tempfile
 from pathlib import Path
 from typing import Callable
 
@@ -31,7 +29,7 @@ import pytest
 
 from usdfog.cli import main
 
-from test_cli_errors import TEXTURED_DOME, run_unprivileged
+from test_cli_errors import TEXTURED_DOME, directory_for_nobody, run_unprivileged
 
 USAGE, INPUT, SCENE, OUTPUT, RENDER = 2, 3, 4, 5, 6
 FAST = ["--resolution", "16x12", "--steps", "4"]
@@ -1162,13 +1160,7 @@ def snapshot(d: Path) -> dict[str, str]:
 @pytest.fixture
 def case_dir():
     """A directory `nobody` can read and write too (unprivileged cases), removed afterwards."""
-    directory = Path(tempfile.mkdtemp(prefix="usdfog-bad-"))
-    directory.chmod(0o777)
-    yield directory
-    for path in directory.rglob("*"):
-        if not path.is_symlink():
-            path.chmod(0o755 if path.is_dir() else 0o644)
-    shutil.rmtree(directory)
+    yield from directory_for_nobody("usdfog-bad-", 0o777)
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])

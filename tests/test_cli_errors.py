@@ -176,6 +176,14 @@ class Untouched:
         assert now == before, f"stray files in {self.out_dir}: {set(now) - set(before)}"
 
 
+def render_refused(capfd, stage: Path, output: Path, code: int, *names: str, args=(), volatile: bool = False):
+    """`usdfog render STAGE ARGS -o OUTPUT` fails with exit `code` and one error line naming `names`,
+    and leaves the stage and the output's directory as they were (Untouched)."""
+    guard = Untouched(stage, output, volatile)
+    assert_one_line_error(*run(capfd, "render", stage, *args, "-o", output, *FAST), code, *names)
+    guard.check()
+
+
 @pytest.fixture
 def base(tmp_path) -> Path:
     return write(tmp_path / "shot.usda", stage_text())
@@ -209,15 +217,22 @@ def run_unprivileged(*args, cwd: Path) -> tuple[int, str, str]:
     return proc.returncode, proc.stdout, proc.stderr
 
 
-@pytest.fixture
-def shared_dir():
-    """A temporary directory `nobody` can traverse and read (pytest's tmp_path is 0700)."""
-    directory = Path(tempfile.mkdtemp(prefix="usdfog-cli-errors-"))
-    directory.chmod(0o755)
+def directory_for_nobody(prefix: str, mode: int):
+    """For a fixture to yield from: a temporary directory of `mode`, so that `nobody` can use it
+    (pytest's tmp_path is 0700); afterwards what the test left in it made removable, and removed."""
+    directory = Path(tempfile.mkdtemp(prefix=prefix))
+    directory.chmod(mode)
     yield directory
     for path in directory.rglob("*"):
-        path.chmod(0o755 if path.is_dir() else 0o644)
+        if not path.is_symlink():
+            path.chmod(0o755 if path.is_dir() else 0o644)
     shutil.rmtree(directory)
+
+
+@pytest.fixture
+def shared_dir():
+    """A temporary directory `nobody` can traverse and read."""
+    yield from directory_for_nobody("usdfog-cli-errors-", 0o755)
 
 
 # -- the stage file --------------------------------------------------------------------------------
@@ -225,17 +240,13 @@ def shared_dir():
 
 def test_missing_stage(capfd, tmp_path, out):
     stage = tmp_path / "nope.usda"
-    guard = Untouched(stage, out)
-    assert_one_line_error(*run(capfd, "render", stage, "-o", out, *FAST), InputError.exit_code, "nope.usda")
-    guard.check()
+    render_refused(capfd, stage, out, InputError.exit_code, "nope.usda")
 
 
 def test_stage_is_a_directory(capfd, tmp_path, out):
     stage = tmp_path / "shot.usda"
     stage.mkdir()
-    guard = Untouched(stage, out)
-    assert_one_line_error(*run(capfd, "render", stage, "-o", out, *FAST), InputError.exit_code, str(stage))
-    guard.check()
+    render_refused(capfd, stage, out, InputError.exit_code, str(stage))
 
 
 @pytest.mark.parametrize("which", ["stage", "layer"])
@@ -264,17 +275,12 @@ def test_unreadable_input(shared_dir, which):
 ], ids=["text-named-usda", "truncated-usda", "unknown-extension"])
 def test_not_a_usd_file(capfd, tmp_path, out, name, text, expected):
     stage = write(tmp_path / name, text)
-    guard = Untouched(stage, out)
-    assert_one_line_error(*run(capfd, "render", stage, "-o", out, *FAST), InputError.exit_code, expected)
-    guard.check()
+    render_refused(capfd, stage, out, InputError.exit_code, expected)
 
 
 def test_missing_layer(capfd, base, tmp_path, out):
     layer = tmp_path / "grade_override.usda"
-    guard = Untouched(base, out)
-    result = run(capfd, "render", base, "--layer", layer, "-o", out, *FAST)
-    assert_one_line_error(*result, InputError.exit_code, "grade_override.usda")
-    guard.check()
+    render_refused(capfd, base, out, InputError.exit_code, "grade_override.usda", args=["--layer", layer])
 
 
 # -- camera ----------------------------------------------------------------------------------------
@@ -289,9 +295,7 @@ def test_missing_layer(capfd, base, tmp_path, out):
 ], ids=["no-camera", "two-cameras", "missing-prim", "xform-not-camera", "cube-not-camera"])
 def test_camera_errors(capfd, tmp_path, out, cameras, args, names):
     stage = write(tmp_path / "shot.usda", stage_text(cameras=cameras))
-    guard = Untouched(stage, out)
-    assert_one_line_error(*run(capfd, "render", stage, *args, "-o", out, *FAST), SceneError.exit_code, *names)
-    guard.check()
+    render_refused(capfd, stage, out, SceneError.exit_code, *names, args=args)
 
 
 # -- the fog medium --------------------------------------------------------------------------------
@@ -312,10 +316,7 @@ def test_camera_errors(capfd, tmp_path, out, cameras, args, names):
         "inf-extinction", "double-extinction", "misspelt-extinction", "no-extent", "inverted-extent"])
 def test_fog_medium_errors(capfd, tmp_path, out, override, attribute):
     stage = write(tmp_path / "shot.usda", stage_text(fog_block=fog(**override)))
-    guard = Untouched(stage, out)
-    assert_one_line_error(*run(capfd, "render", stage, "-o", out, *FAST), SceneError.exit_code,
-                          "/World/Fog", attribute)
-    guard.check()
+    render_refused(capfd, stage, out, SceneError.exit_code, "/World/Fog", attribute)
 
 
 def test_fog_medium_errors_in_inspect_too(capfd, tmp_path):
@@ -331,10 +332,7 @@ def test_fog_medium_errors_in_inspect_too(capfd, tmp_path):
 @pytest.mark.parametrize("lights", ["", TEXTURED_DOME], ids=["no-light", "only-textured-dome"])
 def test_no_supported_light(capfd, tmp_path, out, lights):
     stage = write(tmp_path / "shot.usda", stage_text(lights=lights))
-    guard = Untouched(stage, out)
-    assert_one_line_error(*run(capfd, "render", stage, "-o", out, *FAST), SceneError.exit_code,
-                          "shot.usda", "no supported light")
-    guard.check()
+    render_refused(capfd, stage, out, SceneError.exit_code, "shot.usda", "no supported light")
 
 
 # -- the output ------------------------------------------------------------------------------------
@@ -342,25 +340,18 @@ def test_no_supported_light(capfd, tmp_path, out, lights):
 
 def test_unknown_output_format(capfd, base, tmp_path):
     output = tmp_path / "out.bmp"
-    guard = Untouched(base, output)
-    assert_one_line_error(*run(capfd, "render", base, "-o", output, *FAST), OutputError.exit_code, "out.bmp")
-    guard.check()
+    render_refused(capfd, base, output, OutputError.exit_code, "out.bmp")
 
 
 def test_output_is_a_directory(capfd, base, tmp_path):
     output = tmp_path / "render.png"
     output.mkdir()
-    guard = Untouched(base, output)
-    assert_one_line_error(*run(capfd, "render", base, "-o", output, *FAST), OutputError.exit_code, "render.png")
-    guard.check()
+    render_refused(capfd, base, output, OutputError.exit_code, "render.png")
 
 
 def test_output_in_missing_directory(capfd, base, tmp_path):
     output = tmp_path / "renders" / "out.png"
-    guard = Untouched(base, output)
-    assert_one_line_error(*run(capfd, "render", base, "-o", output, *FAST), OutputError.exit_code,
-                          str(output))
-    guard.check()
+    render_refused(capfd, base, output, OutputError.exit_code, str(output))
     assert not output.parent.exists()
 
 
@@ -381,9 +372,7 @@ def test_output_in_read_only_directory(shared_dir):
 def test_output_on_unwritable_filesystem(capfd, base, output):
     """/proc and /sys refuse new files even to root, whatever os.access says."""
     output = Path(output)
-    guard = Untouched(base, output, volatile=True)
-    assert_one_line_error(*run(capfd, "render", base, "-o", output, *FAST), OutputError.exit_code, str(output))
-    guard.check()
+    render_refused(capfd, base, output, OutputError.exit_code, str(output), volatile=True)
 
 
 # -- usage errors (typer's) ------------------------------------------------------------------------

@@ -17,54 +17,9 @@ from pathlib import Path
 
 from packaging.requirements import Requirement
 
+from test_cli_errors import stage_text
+
 ROOT = Path(__file__).resolve().parents[1]
-
-STAGE = """#usda 1.0
-(
-    defaultPrim = "World"
-    metersPerUnit = 1
-    upAxis = "Y"
-)
-
-def Xform "World"
-{
-    def Camera "Camera"
-    {
-        float focalLength = 35
-        float horizontalAperture = 36
-        float verticalAperture = 24
-        float2 clippingRange = (0.1, 100)
-        double3 xformOp:translate = (0, 1.5, 6)
-        uniform token[] xformOpOrder = ["xformOp:translate"]
-    }
-
-    def SphereLight "Lamp"
-    {
-        float inputs:intensity = 500
-        float inputs:radius = 0.05
-        double3 xformOp:translate = (0, 2, 0)
-        uniform token[] xformOpOrder = ["xformOp:translate"]
-    }
-
-    def Cube "Ground"
-    {
-        double size = 1
-        double3 xformOp:translate = (0, -0.05, 0)
-        float3 xformOp:scale = (20, 0.1, 20)
-        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:scale"]
-    }
-
-    def Volume "Fog" (
-        prepend apiSchemas = ["FogMediumAPI"]
-    )
-    {
-        float usdfog:extinction = 0.2
-        float usdfog:albedo = 0.9
-        float usdfog:ambient = 0.01
-        float3[] extent = [(-5, 0, -5), (5, 4, 5)]
-    }
-}
-"""
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 WHEEL_FILES = ("usdfog/shaders/march.glsl", "usdfog/schemas/plugInfo.json",
@@ -211,7 +166,7 @@ def test_wheel_installs_and_renders_outside_the_repository(tmp_path):
     assert (Path(lines[1]) / "plugInfo.json").is_file()
 
     stage = work / "small.usda"
-    stage.write_text(STAGE)
+    stage.write_text(stage_text())      # test_cli_errors' valid stage: a camera, a lamp, a ground, fog
     render = _run([env_dir / "bin" / "usdfog", "render", stage.name, "-o", "out.png",
                    "--resolution", "64x48", "--steps", "16"], cwd=work)
     _check(render, "usdfog render")
