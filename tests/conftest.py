@@ -59,6 +59,19 @@ def sphere_light_usda(name, position, intensity, radius=0.01, color=(1, 1, 1), e
     }}"""
 
 
+def spot_light_usda(name, position, intensity, rotate, shaping: dict):
+    """A normalized sphere light with ShapingAPI, its -Z (the cone's axis) turned by `rotate` (XYZ
+    degrees), `shaping` its inputs:shaping: values by name ("cone:angle": 35; a tuple is a colour)."""
+    lines = "".join(f"\n        {'color3f' if isinstance(v, tuple) else 'float'} inputs:shaping:{k} = {v}"
+                    for k, v in shaping.items())
+    light = sphere_light_usda(name, position, intensity, extra=f"""bool inputs:normalize = 1{lines}
+        float3 xformOp:rotateXYZ = {tuple(rotate)}
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]""")
+    light = light.replace(f'def SphereLight "{name}" {{',
+                          f'def SphereLight "{name}" (prepend apiSchemas = ["ShapingAPI"]) {{')
+    return light.replace('uniform token[] xformOpOrder = ["xformOp:translate"]\n', "", 1)
+
+
 def distant_light_usda(name, intensity, color, rotate):
     """A normalized DistantLight along its -Z turned by `rotate` (XYZ degrees)."""
     return f"""

@@ -23,7 +23,8 @@ from usdfog.errors import RenderError, SceneError
 from usdfog.render import Renderer, RenderOptions
 from usdfog.usd.read import read_scene
 
-from conftest import camera_usda, fog_usda, ground_slab_scenes, pixel_rays, quad_usda, sphere_light_usda
+from conftest import (camera_usda, fog_usda, ground_slab_scenes, pixel_rays, quad_usda, sphere_light_usda,
+                      spot_light_usda)
 from test_render_physics import DISTANT
 
 KD = np.array([0.5, 0.4, 0.3])
@@ -235,13 +236,7 @@ def test_spot_cone_maps_cutoff_and_full_beam(stage_file):
     """ShapingAPI -> spot: full strength inside cone*(1 - softness), dark outside the cone, and within
     the linear-vs-smoothstep difference (0.096 of full strength) on the ramp."""
     angle, softness = 35.0, 0.4
-    light = sphere_light_usda("Spot", (0.3, 2.0, -0.5), 400, extra="""bool inputs:normalize = 1
-        float inputs:shaping:cone:angle = 35
-        float inputs:shaping:cone:softness = 0.4
-        float3 xformOp:rotateXYZ = (-90, 0, 0)
-        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]""")
-    light = light.replace('def SphereLight "Spot" {', 'def SphereLight "Spot" (prepend apiSchemas = ["ShapingAPI"]) {')
-    light = light.replace('uniform token[] xformOpOrder = ["xformOp:translate"]\n', "", 1)
+    light = spot_light_usda("Spot", (0.3, 2.0, -0.5), 400, (-90, 0, 0), {"cone:angle": 35, "cone:softness": 0.4})
     scene = read_scene(stage_file(camera_usda(**CAMERA) + GROUND + light))
     assert scene.lights[0].shaping
     spot = pathtrace.scene_dict(scene, W, H)["light_0"]

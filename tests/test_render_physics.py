@@ -15,7 +15,8 @@ from usdfog.render import DEFAULT_TOLERANCE, Renderer, RenderOptions
 from usdfog.usd.read import read_scene
 
 import conftest
-from conftest import box_exit, camera_usda, distant_light_usda, fog_usda, pixel_rays, quad_usda, sphere_light_usda
+from conftest import (box_exit, camera_usda, distant_light_usda, fog_usda, pixel_rays, quad_usda, sphere_light_usda,
+                      spot_light_usda)
 
 W, H = 48, 32
 INV_4PI = 1.0 / (4.0 * math.pi)
@@ -255,16 +256,8 @@ def _smoothstep(e0, e1, x):
                                                         (60, 0.2, 3.0, (0.2, 0.1, 0.0))])
 def test_spot_cone_on_a_plane(stage_file, angle, softness, focus, tint):
     """ShapingAPI: cone, smoothstep softness, and focus with its tint, as the UsdLux docs define them."""
-    shaping = f"""
-        float inputs:shaping:cone:angle = {angle}
-        float inputs:shaping:cone:softness = {softness}
-        float inputs:shaping:focus = {focus}
-        color3f inputs:shaping:focusTint = {tint}
-        float3 xformOp:rotateXYZ = (-90, 0, 0)
-        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]"""
-    light = sphere_light_usda("Spot", (0.3, 2.0, -0.5), 400, extra="bool inputs:normalize = 1" + shaping)
-    light = light.replace('def SphereLight "Spot" {', 'def SphereLight "Spot" (prepend apiSchemas = ["ShapingAPI"]) {')
-    light = light.replace('uniform token[] xformOpOrder = ["xformOp:translate"]\n', "", 1)
+    light = spot_light_usda("Spot", (0.3, 2.0, -0.5), 400, (-90, 0, 0),
+                            {"cone:angle": angle, "cone:softness": softness, "focus": focus, "focusTint": tint})
     path, _, _ = _ground_scene(stage_file, None, 0.0, light)
     scene, image = render(path, W, H)
     o, w, t, x, on_ground = _ground_hits(scene)

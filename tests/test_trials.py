@@ -9,7 +9,7 @@ from usdfog.render import Renderer, RenderOptions
 from usdfog.fit.trials import Trials, sigma_grid
 from usdfog.usd.read import read_scene
 
-from conftest import camera_usda, fog_usda, quad_usda, sphere_light_usda
+from conftest import camera_usda, fog_usda, quad_usda, sphere_light_usda, spot_light_usda
 
 W, H, STEPS = 64, 40, 64
 
@@ -17,13 +17,7 @@ W, H, STEPS = 64, 40, 64
 @pytest.fixture
 def scene(stage_file):
     """A spot light, a point light, a distant light, an occluder casting god rays, a floor."""
-    spot = sphere_light_usda("Spot", (1.0, 3.0, -6.0), 900, extra="""bool inputs:normalize = 1
-        float inputs:shaping:cone:angle = 35
-        float inputs:shaping:cone:softness = 0.3
-        float3 xformOp:rotateXYZ = (-70, 0, 0)
-        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]""")
-    spot = spot.replace('def SphereLight "Spot" {', 'def SphereLight "Spot" (prepend apiSchemas = ["ShapingAPI"]) {')
-    spot = spot.replace('uniform token[] xformOpOrder = ["xformOp:translate"]\n', "", 1)
+    spot = spot_light_usda("Spot", (1.0, 3.0, -6.0), 900, (-70, 0, 0), {"cone:angle": 35, "cone:softness": 0.3})
     body = (camera_usda(translate=(0, 1, 2)) + fog_usda(0.15, 0.8, 0.05, (-10, -1, -20), (10, 8, 5)) + spot
             + sphere_light_usda("Lamp", (-2.0, 1.5, -8.0), 300, color=(1, 0.7, 0.4), extra="bool inputs:normalize = 1")
             + """
