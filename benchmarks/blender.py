@@ -27,7 +27,6 @@ import dataclasses
 import json
 import pathlib
 import platform
-import re
 import subprocess
 import sys
 import tempfile
@@ -43,7 +42,7 @@ from usdfog.usd.read import read_scene
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
-from test_blender import IMPORT  # noqa: E402
+from test_blender import IMPORT, importer_shots  # noqa: E402
 
 EXAMPLES = ("street_lamps", "foggy_pier", "god_rays")
 IMPORT_SEEDS = (0, 1, 2)
@@ -83,18 +82,8 @@ def run(size: tuple[int, int], samples: int) -> list[dict]:
             fit_seconds = time.perf_counter() - started
             # Blender's importer on the fit layer over the stage: the box as written, as a Cube gprim
             # (the old writer), exactly on the extent (no margin); the importer's bounces, three seeds.
-            text = layer.read_text()
-            medium = read_scene(stage, layers=[layer]).medium
-            scale = re.search(r"float3 xformOp:scale = \(.*\)", text).group(0)
-            bodies = {"fit": text, "cube": text.replace('def Mesh "UsdFogBox"', 'def Cube "UsdFogBox"'),
-                      "exact": text.replace(scale, "float3 xformOp:scale = ({}, {}, {})".format(
-                          *(medium.box_max - medium.box_min) / 2))}
-            head = '#usda 1.0\n(\n    metersPerUnit = 1\n    upAxis = "Y"\n    subLayers = [@{}@, @{}@]\n)\n'
-            shots = []
-            for name, body in bodies.items():
-                (folder / f"{example}.{name}_fit.usda").write_text(body)
-                (folder / f"{example}.{name}.usda").write_text(head.format(folder / f"{example}.{name}_fit.usda", stage))
-                shots.append(f"{name}={folder / f'{example}.{name}.usda'}")
+            shots = importer_shots(folder, stage, layer.read_text(), read_scene(stage, layers=[layer]).medium,
+                                   prefix=f"{example}.")
             imported = {n: [] for n in ("fit", "none", "cube", "exact")}
             for seed in IMPORT_SEEDS:
                 images = folder / f"{example}.{seed}"

@@ -863,6 +863,14 @@ def table(rows, closed, street, tree, info, command) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _report(text: str, out: Path | None) -> int:
+    """The markdown on stdout, and in `out` where given; main's exit status."""
+    print(text, end="")
+    if out:
+        out.write_text(text)
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="600x400, 1 and 3 lights, no 4096x2160")
@@ -893,10 +901,7 @@ def main(argv=None) -> int:
     globals()["BIG_LIGHTS"] = args.big_lights
     if args.preview_error:
         text = "\n".join(preview_error(log))
-        print(text, end="")
-        if args.out:
-            args.out.write_text(text)
-        return 0
+        return _report(text, args.out)
     if args.accuracy:
         with tempfile.TemporaryDirectory(prefix="usdfog-bench-") as tmp:
             rows = part0(Path(tmp), args.baseline, log, args.references, quick=args.quick, only=args.only,
@@ -909,20 +914,14 @@ def main(argv=None) -> int:
         text = "\n".join([f"<!-- {command} -->",
                           f"- GL_RENDERER: `{info['GL_RENDERER']}`; CPUs: {os.cpu_count()}; other engineers' work "
                           "shared the machine", ""] + accuracy_table(rows, preview, args.baseline))
-        print(text, end="")
-        if args.out:
-            args.out.write_text(text)
-        return 0
+        return _report(text, args.out)
     with tempfile.TemporaryDirectory(prefix="usdfog-bench-") as tmp:
         rows = part1(Path(tmp), args.baseline, resolutions, counts, log)
         closed = closed_form_rows(Path(tmp), counts, log)
         street = None if args.no_street else part2(Path(tmp), args.baseline, log, big=not args.quick)
     command = "python benchmarks/render_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
     text = table(rows, closed, street, args.baseline, gl.default_context().info, command)
-    print(text, end="")
-    if args.out:
-        args.out.write_text(text)
-    return 0
+    return _report(text, args.out)
 
 
 if __name__ == "__main__":

@@ -97,6 +97,21 @@ IMPORT = textwrap.dedent('''
 ''')
 
 
+def importer_shots(folder, stage, text: str, medium, prefix: str = "") -> list[str]:
+    """IMPORT's NAME=SHOT arguments for the fit layer `text` over `stage`: as written ("fit"), its box
+    a Cube gprim (the writer's old way, "cube") and exactly on the extent ("exact"), each in a shot as
+    a user writes one (the fit layer over the stage): its root layer says the units, which the importer
+    takes from the root layer alone. The files go into `folder`, their names after `prefix`."""
+    scale = re.search(r"float3 xformOp:scale = \(.*\)", text).group(0)
+    layers = {"fit": text, "cube": text.replace('def Mesh "UsdFogBox"', 'def Cube "UsdFogBox"'),
+              "exact": text.replace(scale, "float3 xformOp:scale = ({}, {}, {})".format(*(medium.box_max - medium.box_min) / 2))}
+    head = '#usda 1.0\n(\n    metersPerUnit = 1\n    upAxis = "Y"\n    subLayers = [@{}@, @{}@]\n)\n'
+    shots = []
+    for name, body in layers.items():
+        (folder / f"{prefix}{name}_fit.usda").write_text(body)
+        (folder / f"{prefix}{name}.usda").write_text(head.format(folder / f"{prefix}{name}_fit.usda", stage))
+        shots.append(f"{name}={folder / f'{prefix}{name}.usda'}")
+    return shots
 
 
 @pytest.mark.parametrize("example, bounces", [("street_lamps", "default"), ("god_rays", "0")])
@@ -114,18 +129,7 @@ def test_blenders_usd_importer_sees_the_fog_box_as_nothing(example, bounces, cap
     stage, layer = _fast_fit(example, capsys, tmp_path_factory)
     text = open(layer).read()
     assert 'def Mesh "UsdFogBox"' in text
-    medium = read_scene(stage, layers=[layer]).medium
-    scale = re.search(r"float3 xformOp:scale = \(.*\)", text).group(0)
-    layers = {"fit": text, "cube": text.replace('def Mesh "UsdFogBox"', 'def Cube "UsdFogBox"'),
-              "exact": text.replace(scale, "float3 xformOp:scale = ({}, {}, {})".format(*(medium.box_max - medium.box_min) / 2))}
-    # A shot as a user writes one (the fit layer over the stage): its root layer says the units, which
-    # the importer takes from the root layer alone.
-    head = '#usda 1.0\n(\n    metersPerUnit = 1\n    upAxis = "Y"\n    subLayers = [@{}@, @{}@]\n)\n'
-    shots = []
-    for name, body in layers.items():
-        (tmp_path / f"{name}_fit.usda").write_text(body)
-        (tmp_path / f"{name}.usda").write_text(head.format(tmp_path / f"{name}_fit.usda", stage))
-        shots.append(f"{name}={tmp_path / f'{name}.usda'}")
+    shots = importer_shots(tmp_path, stage, text, read_scene(stage, layers=[layer]).medium)
     done = subprocess.run([blender.python(), "-c", IMPORT, str(tmp_path), bounces, "16", "0", *shots],
                           capture_output=True, text=True, timeout=300)
     lines = [l for l in done.stdout.splitlines() if l.startswith("RESULT ")]
