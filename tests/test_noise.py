@@ -2,6 +2,7 @@
 and a noisy target's fit against the truth."""
 
 import numpy as np
+import OpenImageIO as oiio
 import pytest
 
 from usdfog import images
@@ -28,6 +29,8 @@ def clean(tmp_path_factory):
 def test_a_clean_render_has_no_noise(clean):
     assert images.noise_level(clean) < 0.05 / 255
     assert images.noise_level(np.round(clean * 255) / 255) < 0.3 / 255    # quantisation alone
+    # Told the step, the rounding is not noise (0.008/255 measured).
+    assert images.noise_level(np.round(clean * 255) / 255, step=1 / 255) < 0.05 / 255
 
 
 @pytest.mark.parametrize("sigma", [0.5, 1.0, 2.0, 4.0])
@@ -39,6 +42,29 @@ def test_noise_of_known_level_is_estimated_within_10_percent(clean, sigma):
     assert images.noise_level(noisy) == pytest.approx(sigma / 255, rel=0.1)
     # Quantised, between the added noise and the total (the median counts exact zeros too).
     assert 0.9 * sigma / 255 <= images.noise_level(eight_bit) <= 1.1 * total
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.25, 0.5, 1.0, 2.0, 4.0])
+def test_an_8_bit_targets_error_is_its_noise_and_rounding_against_the_truth(clean, tmp_path, sigma):
+    """An 8-bit PNG of the render with Gaussian noise of `sigma` steps: the error the fit takes for a
+    pixel (Target.error) against the file's own error, its values against the clean render's (the
+    truth), within 3%; the noise part against `sigma`. Reading the noise without the rounding said
+    0.494, 0.988 and 1.977 where these errors were 0.577, 1.041 and 2.021 (issue 19)."""
+    rng = np.random.default_rng(100 + int(sigma * 10))
+    values = np.round(np.clip(clean + rng.normal(0.0, sigma / 255, clean.shape), 0, 1) * 255).astype(np.uint8)
+    path = tmp_path / "noisy.png"
+    out = oiio.ImageOutput.create(str(path))
+    out.open(str(path), oiio.ImageSpec(values.shape[1], values.shape[0], 3, oiio.UINT8))
+    out.write_image(values)
+    out.close()
+    target = images.read_target(path)
+    assert target.step == 1 / 255
+    unclipped = ~(values >= 250).any(axis=-1)
+    truth = np.sqrt(np.mean((values / 255.0 - clean)[unclipped] ** 2))
+    # Without noise the file's rounding error is 0.280/255, where step/sqrt(12) is 0.289/255: the
+    # render's values are not quite evenly spread within a step (flat sky).
+    assert target.error == pytest.approx(truth, rel=0.04 if sigma == 0 else 0.03)
+    assert target.noise == pytest.approx(sigma / 255, rel=0.1, abs=0.05 / 255)
 
 
 def test_filters_follow_the_noise_and_jpeg():

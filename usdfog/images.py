@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import os
 import pathlib
 
@@ -11,7 +12,7 @@ import numpy as np
 import OpenEXR
 import OpenImageIO as oiio
 import PyOpenColorIO as ocio
-from scipy import ndimage
+from scipy import ndimage, optimize
 
 from . import jpeg, paths
 from .errors import InputError, OutputError
@@ -352,12 +353,22 @@ class Target:
     colorspace: str
     hdr: bool
     subsampling: str | None = None   # a JPEG's chroma layout ("4:2:0", ...); None for other files
-    noise: float = 0.0               # estimated per-pixel noise of `display` (noise_level)
+    noise: float = 0.0               # estimated per-pixel noise of `display` before any rounding (noise_level)
     jpeg: "jpeg.Tables | None" = None   # a JPEG's quantisation tables and sampling (usdfog/jpeg.py)
+    step: float = 0.0                # the file's quantisation step in `display` (1/255 for 8 bits); 0: none modelled
 
     @property
     def size(self) -> tuple[int, int]:
         return self.display.shape[1], self.display.shape[0]
+
+    @property
+    def error(self) -> float:
+        """The standard deviation of a pixel's value against the truth: the noise and the rounding to
+        `step` together. The rounding error of a value is uniform over a step and independent of the
+        noise whenever the truth's place within a step is spread evenly over the image (the noise
+        then moves a value across steps without changing that spread), so the two add in quadrature
+        at every noise level: step^2/12 alone where the noise is small against a step."""
+        return float(np.hypot(self.noise, self.step / np.sqrt(12.0)))
 
 
 def _exr_colorspace(header: dict, colour: Colour) -> str | None:
@@ -481,7 +492,7 @@ def _read_exr_pixels(path: pathlib.Path, colorspace: str, colour: Colour):
             names = ", ".join(channels)
             raise _Unreadable(f"no RGB or Y channels ({names[:120]})")
     source = colorspace or _exr_colorspace(header, colour) or scene_linear(colour)
-    return pixels, source, np.zeros(pixels.shape[:2], dtype=bool), None
+    return pixels, source, np.zeros(pixels.shape[:2], dtype=bool), None, 0.0
 
 
 def _read_ldr_pixels(path: pathlib.Path, colorspace: str, colour: Colour):
@@ -510,7 +521,11 @@ def _read_ldr_pixels(path: pathlib.Path, colorspace: str, colour: Colour):
     pixels = np.repeat(data[..., :1], 3, -1) if spec.nchannels < 3 else data[..., :3]
     integer = spec.format.basetype in (oiio.UINT8, oiio.UINT16, oiio.UINT32, oiio.INT8, oiio.INT16)
     clipped = (pixels >= CLIP_LEVEL).any(axis=-1) if integer else np.zeros(pixels.shape[:2], bool)
-    return pixels, colorspace or as_config_space(DEFAULT_LDR_COLORSPACE, colour) or DEFAULT_LDR_COLORSPACE, clipped, subsampling
+    # An integer file's values are whole steps of 1/(2^bits - 1). A JPEG's rounding and noise are
+    # jpeg.py's model (the noise went into the coefficients), so it has none here.
+    bits = {oiio.UINT8: 8, oiio.INT8: 7, oiio.UINT16: 16, oiio.INT16: 15, oiio.UINT32: 32}.get(spec.format.basetype)
+    step = 1.0 / (2 ** bits - 1) if integer and bits and not jpeg else 0.0
+    return pixels, colorspace or as_config_space(DEFAULT_LDR_COLORSPACE, colour) or DEFAULT_LDR_COLORSPACE, clipped, subsampling, step
 
 
 def read_target(path: str | os.PathLike, colorspace: str = "", colour: Colour = DEFAULT) -> Target:
@@ -526,7 +541,7 @@ def read_target(path: str | os.PathLike, colorspace: str = "", colour: Colour = 
     c_stderr = _CStderr()
     try:
         with c_stderr:
-            pixels, source, clipped, subsampling = (_read_exr_pixels if hdr else _read_ldr_pixels)(path, colorspace, colour)
+            pixels, source, clipped, subsampling, step = (_read_exr_pixels if hdr else _read_ldr_pixels)(path, colorspace, colour)
     except (InputError, KeyboardInterrupt):
         raise
     except _Unreadable as exc:
@@ -556,18 +571,32 @@ def read_target(path: str | os.PathLike, colorspace: str = "", colour: Colour = 
         raise InputError(f"target image {path}: cannot convert colour space {source!r} to the display "
                          f"({' '.join(str(exc).split())[:160]})") from None
     processor.applyRGB(display)
+    # The file's steps are steps of the display only where the colour conversion leaves its values as
+    # they are (an sRGB file against the sRGB display, to the processor's float precision: 0.001 of a
+    # step); elsewhere they are not one size (step 0: the fit's floor for 8-bit targets stands in).
+    if step and np.abs(display - pixels).max() > 0.01 * step:
+        step = 0.0
     display = np.clip(display, 0.0, 1.0)
     tables = jpeg.read_tables(path) if subsampling is not None else None
-    return Target(str(path), display, clipped, source, hdr, subsampling, noise_level(display, clipped), tables)
+    return Target(str(path), display, clipped, source, hdr, subsampling, noise_level(display, clipped, step), tables,
+                  step)
 
 
-def noise_level(display: np.ndarray, clipped: np.ndarray | None = None) -> float:
-    """The standard deviation of the per-pixel noise in a display-referred image, Immerkaer's
-    estimator made robust: the image through the 3x3 mask [1 -2 1; -2 4 -2; 1 -2 1], which cancels
-    every locally planar or quadratic image and keeps white noise with gain 6, then the median
-    absolute response (0.6745 sigma for Gaussian noise) instead of the mean, so that edges and glow
-    cores do not count. Unclipped pixels, the median over the channels. 0 for a clean render, about
-    0.3/255 or less for 8-bit quantisation alone (many responses are exactly 0)."""
+def noise_level(display: np.ndarray, clipped: np.ndarray | None = None, step: float = 0.0) -> float:
+    """The standard deviation of the per-pixel noise in a display-referred image, before any rounding
+    to `step` (Target.error adds the rounding): Immerkaer's estimator made robust. The image goes
+    through the 3x3 mask [1 -2 1; -2 4 -2; 1 -2 1], which cancels every locally planar or quadratic
+    image and keeps white noise with gain 6. Unclipped pixels, the median over the channels. 0 for a
+    clean render.
+
+    Without a step, the median absolute response (0.6745 sigma for Gaussian noise), so that edges and
+    glow cores do not count. With one (an integer file's values, whole steps), the responses are whole
+    steps too and rounding's error is in them: the median of such values is off by up to half a step
+    (an 8-bit image of 1/255 noise read 0.988/255), so the scale is their variance within
+    NOISE_TRIM of a robust first guess (the steps' interquartile range, read as grouped data), which
+    is the noise's plus the rounding's white part. Where the noise is small against a step, the
+    rounding of neighbouring pixels of a smooth image is one error (no mask sees it): its white part
+    is 1 - _rounding_shared of step^2/12, and the noise is what solves that sum."""
     mask = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]])
     if min(display.shape[:2]) < 3:
         return 0.0
@@ -577,9 +606,48 @@ def noise_level(display: np.ndarray, clipped: np.ndarray | None = None) -> float
         return 0.0
     levels = []
     for c in range(display.shape[2]):
-        response = ndimage.correlate(display[..., c].astype(np.float64), mask, mode="nearest")[1:-1, 1:-1]
-        levels.append(np.median(np.abs(response[keep])) / (0.6745 * 6.0))
+        response = ndimage.correlate(display[..., c].astype(np.float64), mask, mode="nearest")[1:-1, 1:-1][keep]
+        if step:
+            levels.append(_rounded_level(response / step) * step)
+        else:
+            levels.append(np.median(np.abs(response)) / (0.6745 * 6.0))
     return float(np.median(levels))
+
+
+NOISE_TRIM = 4.0        # robust sigmas of the mask's response that count towards its variance (edges beyond)
+
+
+def _grouped_quantile(values: np.ndarray, counts: np.ndarray, p: float) -> float:
+    """Quantile p of whole numbers read as grouped data: each value spread over [value - 1/2, value + 1/2]."""
+    cdf = np.cumsum(counts) / counts.sum()
+    i = int(np.searchsorted(cdf, p))
+    below = cdf[i - 1] if i else 0.0
+    return float(values[i] - 0.5 + (p - below) * counts.sum() / counts[i])
+
+
+def _rounded_level(steps: np.ndarray) -> float:
+    """The noise before rounding, in steps, from the mask's responses in steps (whole numbers)."""
+    steps = np.rint(steps)
+    values, counts = np.unique(steps, return_counts=True)
+    guess = max((_grouped_quantile(values, counts, 0.75) - _grouped_quantile(values, counts, 0.25))
+                / 1.349, 0.5)
+    t = NOISE_TRIM
+    # A Gaussian's variance within +-t of its sigma, as a share of the whole.
+    share = 1.0 - 2.0 * t * np.exp(-t * t / 2) / np.sqrt(2 * np.pi) / math.erf(t / np.sqrt(2))
+    inside = np.abs(steps) <= t * guess
+    white = np.sqrt(np.mean(steps[inside] ** 2) / share) / 6.0          # noise and rounding's white part
+    excess = lambda s: s * s + (1.0 - _rounding_shared(s)) / 12.0 - white * white
+    if excess(0.0) >= 0.0:
+        return 0.0
+    return float(optimize.brentq(excess, 0.0, white + 1.0))
+
+
+def _rounding_shared(noise: float) -> float:
+    """The correlation of the rounding errors of two pixels of one value, each with its own Gaussian
+    noise (in steps), over values spread evenly within a step: the rounding error's Fourier series
+    (a sawtooth, coefficient 1/(pi k)) through both noises' characteristic functions."""
+    k = np.arange(1, 64)
+    return float(np.sum(6.0 / (np.pi * k) ** 2 * np.exp(-(2.0 * np.pi * k * noise) ** 2)))
 
 
 def display_decode(display_rgb: np.ndarray, colour: Colour = DEFAULT) -> np.ndarray:

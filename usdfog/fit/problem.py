@@ -141,13 +141,16 @@ class Problem:
         self.owner = np.concatenate(owner)
         jpeg = target.subsampling is not None
         # The filter both sides are sampled through: JPEG's, and/or one that averages the noise away.
+        # The filter follows the noise (which it averages); the sigmas are a pixel's whole error against
+        # the truth, the file's rounding in it (images.Target.error: white once the noise is a quarter
+        # step or more, which every filter needs; below that, no filter and the rounding floors it).
         self.filter = filter_orders(target.noise, jpeg)
         order = min(self.filter)
-        self.sample_noise = target.noise / np.sqrt(np.pi * order) if order else target.noise
+        self.sample_noise = target.error / np.sqrt(np.pi * order) if order else target.error
         target_sampler = Sampler.build(self.target_points, target.size, self.filter)
         target_samples = target_sampler.sample(target.display)
         self._target_weights = _weight_matrices(target_sampler)
-        self.pixel_noise = max(target.noise, NOISE_FLOOR["hdr" if target.hdr else "ldr"])
+        self.pixel_noise = max(target.error, NOISE_FLOOR["hdr" if target.hdr else "ldr"])
         # A JPEG's own error (jpeg_model "blocks"): per plane its colour and the covariance (N, N) of
         # its error in the target samples. The white part left is the decoder's rounding to 8 bits:
         # any noise the original had went into the coefficients, which the blocks' variances hold.
