@@ -87,3 +87,27 @@ def test_the_filter_brings_white_noise_to_the_goal():
     samples = Sampler.build(points, (300, 300), orders).sample(image)
     bilinear = Sampler.build(points, (300, 300)).sample(image)
     assert np.std(samples) <= NOISE_GOAL * 1.15 < np.std(bilinear)
+
+
+def test_the_stability_suites_noisy_height_fog_target_has_its_error_as_its_sigma(tmp_path):
+    """The stability suite's height-fog-noise seed 8 (1/255 Gaussian noise on its display values,
+    written as an 8-bit PNG): the per-pixel sigma the fit takes (Problem.pixel_noise, from
+    Target.error) against the file's own error, its values against the truth's render, within 3%.
+    With the noise alone (0.988/255 there) the fit's values converged at 3.50 of their sigmas
+    (benchmarks/results/stability_height_fog.md, issue 19)."""
+    import pathlib
+    import sys
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    import scenes
+    from usdfog.render import Renderer, RenderOptions
+    stage, _, truth = scenes.build_case(tmp_path, "height-fog-noise", scenes.FAMILIES["height-fog-noise"], 8)
+    with Renderer(truth, scenes.WIDTH, scenes.HEIGHT, RenderOptions(steps=scenes.STEPS)) as renderer:
+        display = np.clip(images.display_encode(renderer.render()), 0, 1)
+    target = images.read_target(tmp_path / "target.png")
+    unclipped = ~target.clipped
+    truth_error = float(np.sqrt(np.mean((target.display.astype(np.float64) - display)[unclipped] ** 2)))
+    print(f"height-fog-noise seed 8: the file's error {255 * truth_error:.3f}/255, Target.error {255 * target.error:.3f}, "
+          f"its noise {255 * target.noise:.3f}, the median's reading {255 * images.noise_level(target.display, target.clipped):.3f}")
+    assert target.step == 1 / 255
+    assert target.error == pytest.approx(truth_error, rel=0.03), (255 * target.error, 255 * truth_error)
+    assert images.noise_level(target.display, target.clipped) < 0.97 * truth_error     # the median's reading
