@@ -448,9 +448,9 @@ def report(records, elapsed, load0, load1, args, argv) -> str:
              "z = (fitted - truth) / reported sigma over every determined parameter that is not conditional "
              "(a conditional one is determined only given a held value, which its sigma is for: counted in the "
              "last column, with the median of their errors against the truth).", "",
-             "| family | format | model | fits | converged | converged, max abs z > 3 | other statuses | RMS z | "
-             "max abs z | median max error | median chi2/dof | median s | conditional |",
-             "|---|---|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---|"]
+             "| family | format | model | fits | converged | max abs z > 3 | converged, max abs z > 3 | other statuses | "
+             "RMS z | max abs z | median max error | median chi2/dof | median s | conditional |",
+             "|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---|"]
     groups = {}
     for r in records:
         groups.setdefault((r["family"], r["format"], r["model"]), []).append(r)
@@ -471,7 +471,8 @@ def report(records, elapsed, load0, load1, args, argv) -> str:
         cond = [c["error"] for r in rows for c in r.get("conditional_rows", {}).values()]
         cond_error = f"; their median error {100 * _median(cond):.1f}%" if cond else ""
         lines.append(
-            f"| {family} | {fmt} | {model} | {len(rows)} | {len(converged)} | {len(bad)} | "
+            f"| {family} | {fmt} | {model} | {len(rows)} | {len(converged)} | "
+            f"{sum(r['max_z'] > 3 for r in rows)} | {len(bad)} | "
             f"{', '.join(f'{k} {v}' for k, v in sorted(others.items())) or '-'} | {rms:.2f} | "
             f"{max((abs(z) for z in zs), default=math.nan):.1f} | {100 * _median([r['max_error'] for r in rows]):.2f}% | "
             f"{_median([r['misfit'] for r in rows]):.2f} | {_median([r['wall'] for r in rows]):.1f} | "
