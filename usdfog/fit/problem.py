@@ -47,6 +47,14 @@ MISFIT_SIGMA = 3.0
 # six families of benchmarks/references.py, chi-square per degree of freedom was 1.0-4.4 (quality 75
 # to 95). Its limit is this many times the white one; the sigmas still grow by the whole excess.
 JPEG_UNMODELLED = 5.0
+# The share of a JPEG sample's error (the block model's variance there, as its plane is scaled) that
+# every sample of its pattern shares (Problem.jpeg_shared). A glow's mean is off by 4.7-8.1 of the
+# model's sigma for it (benchmarks/results/jpeg_error_parts.md), which a share of 0.5-1 would give,
+# a fog line's by up to 3.4 (about 0.1). Tried at 0.1, 0.25 and 0.5 on benchmarks/references.py's
+# outside fog seed 2 jpeg85 (a colour ratio at 3.3 sigma without: 1.7, 1.2, 0.9), seed 0 jpeg75 (the
+# fog's values at 3.2 together: 3.0, 2.7, 2.5; what they share is not a pattern's) and coloured
+# lamps seed 0 jpeg75-95 (RMS z 0.55-0.71, 0.43-0.62, 0.34-0.52: larger sigmas than needed there).
+JPEG_PATTERN_SHARED = 0.25
 # How far (pixels) a ray's target start may lie from its light's projected pixel and still be at it,
 # where the target shows the scene's own view: the layer stores the start as a float2 (float32: 1e-4
 # px at 2k). A start 2 px off at 120 px wide gave the spot 13.5% low (issue 21).
@@ -102,6 +110,12 @@ def _weight_matrices(sampler: Sampler) -> tuple[sparse.csr_matrix, sparse.csr_ma
     if sampler.chroma is None:
         return luma, luma
     return luma, sparse.csr_matrix((sampler.chroma.ravel(), (rows, cols)), shape=luma.shape)
+
+
+def _shared(G: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """(R, R): one error of unit variance per channel shared by the residuals of a group (G: each
+    residual's derivative by its sample's colour, (R, 3))."""
+    return (G @ G.T) * (groups[:, None] == groups[None, :])
 
 
 class Problem:
@@ -280,13 +294,42 @@ class Problem:
             cov += cross + cross.T + (BT601 @ BT601) * np.outer(s, s) * gram(D, D)
         cov *= self.pixel_noise ** 2
         if step_error:
-            cov += step_error ** 2 * (G @ G.T) * (owners[:, None] == owners[None, :])
+            cov += step_error ** 2 * _shared(G, owners)
         out = [cov]
         if self.jpeg_error is not None:
             for colour, K in self.jpeg_error:
                 g = G @ colour
                 out.append(np.outer(g, g) * K[np.ix_(owners, owners)])
         return out if parts else sum(out)
+
+    def pattern_noise(self, radiance: np.ndarray) -> np.ndarray:
+        """U (R, 3 patterns) with U U^T the covariance of an error of unit variance per channel that
+        every sample of a pattern shares (one draw per pattern), through each residual's derivative
+        by its target sample, for a fit to estimate its variance from the residuals
+        (solve.shared_variance)."""
+        G = -self.objective.sample_derivatives(self.samples(radiance))
+        one_hot = self.owner[self.objective.owners][:, None] == np.arange(len(self.patterns))
+        return (one_hot[:, :, None] * G[:, None, :]).reshape(len(G), -1)
+
+    def jpeg_shared(self, radiance: np.ndarray) -> list[np.ndarray]:
+        """Per JPEG plane (as noise_components' parts after the first; none without the block model),
+        the covariance (R, R) of one error per pattern that all its samples share, of the variance
+        the model gives one of its samples there (their mean): what a JPEG's blocks err the same way
+        over a whole glow (benchmarks/results/jpeg_error_parts.md), which the model's independent
+        blocks leave out and which the residuals cannot show (the glow's lamp absorbs it)."""
+        if self.jpeg_error is None:
+            return []
+        samples = self.samples(radiance)
+        G = -self.objective.sample_derivatives(samples)
+        owners = self.objective.owners
+        pattern = self.owner
+        out = []
+        for colour, K in self.jpeg_error:
+            per_sample = np.diag(K)
+            mean = np.bincount(pattern, per_sample) / np.bincount(pattern)
+            g = (G @ colour) * np.sqrt(JPEG_PATTERN_SHARED * mean[pattern[owners]])
+            out.append(_shared(g[:, None], pattern[owners]))
+        return out
 
     def misfit(self, residuals: np.ndarray, covariance: np.ndarray, parameters: int) -> tuple[float, float]:
         """How far the residuals at a fit are from what the target's error explains: (chi-square per

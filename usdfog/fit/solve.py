@@ -22,6 +22,8 @@ import dataclasses
 import time
 
 import numpy as np
+from scipy import linalg
+from scipy.optimize import brentq
 from threadpoolctl import threadpool_limits
 
 from . import height
@@ -121,6 +123,9 @@ UNCERTAINTY_BASES = {   # Uncertainty.basis -> what the sigma says
     "noise": "what the target's noise (and the trials' step error) leaves",
     "noise-scaled": "the target's noise scaled by the residuals' excess over it (the Birge ratio, "
                     "the square root of chi-square per degree of freedom)",
+    "noise-shared": "the target's noise (scaled as for noise-scaled) plus an error that every sample of a "
+                    "pattern shares: a JPEG's share of its block error per pattern, and the variance that the "
+                    "residuals' pattern means show beyond the noise (restricted maximum likelihood)",
     "misfit": "what the residuals say of a fit that does not reproduce the target: the larger of the noise's "
               "sigma scaled by the square root of the objective over its threshold, and the cluster-robust "
               "sandwich with each pattern a cluster (how far the patterns' samples pull the values apart)",
@@ -551,13 +556,30 @@ class _Fit:
         r = self.problem.residuals(radiance)
         # Residuals with more in them than the error model explains (a look the model misses, an
         # error the model leaves out): the status says so, and the sigmas grow to cover it: a JPEG's
-        # planes each by the excess its own part shows (scaled_noise), then all by what is left
+        # planes each by the excess its own part shows (plane_scales), then all by what is left
         # (the square root of chi-square per degree of freedom, the Birge ratio).
         self.misfit = self.problem.misfit(r, noise, dof_used)
-        if len(parts) > 1:
-            noise = scaled_noise(parts, r)
+        scales = plane_scales(parts, r) if len(parts) > 1 else np.ones(0)
+        noise = parts[0] + sum(a * C for a, C in zip(scales, parts[1:]))
         excess = float(np.sqrt(max(self.problem.misfit(r, noise, dof_used)[0], 1.0)))
         self.noise = excess ** 2 * noise
+        # An error that every sample of a pattern shares is not a larger variance per sample, and the
+        # scaling above, per sample, averages it away (a glow's mean off by 4.7-8.1 of the sigma the
+        # model gives it, benchmarks/results/jpeg_error_parts.md: a colour ratio at 3.3 sigma). Only
+        # where there is an error model (not a clean render's, whose sigmas stay as they were): a
+        # JPEG's share of its planes' error per pattern (Problem.jpeg_shared, scaled as its plane),
+        # which the residuals cannot show where the pattern's own lamp absorbs it, and an error
+        # shared per pattern of the variance the residuals' pattern means show (shared_variance).
+        basis = "noise-scaled" if excess > 1.0 else "noise"
+        if np.isfinite(self.misfit[1]) and J_d.size:
+            jpeg = self.problem.jpeg_shared(radiance)
+            noise = noise + sum(a * C for a, C in zip(scales, jpeg))
+            U = self.problem.pattern_noise(radiance)
+            shared = shared_variance(noise, U, J_d, r)
+            noise = noise + shared * (U @ U.T)
+            if jpeg or shared > 0:
+                excess = float(np.sqrt(max(self.problem.misfit(r, noise, dof_used)[0], 1.0)))
+                basis = "noise-shared"
         sigma = excess * noise_uncertainty(J_d, noise)
         physical = [float(s * p.derivative(z[p.name])) for p, s in zip(varying, sigma)]
         self.conditional = _conditional(free, z, varying, [p for p in free.varying if p.name in hold], J, sigma[:n_d])
@@ -573,7 +595,6 @@ class _Fit:
         robust = np.maximum(scaled, _clustered(J_d, r, clusters)) if J_d.size else scaled
         self.misfit_bound = {p.name: Uncertainty(s, p.relative(s), "misfit") for p, s in
                              zip(varying, (float(b * p.derivative(z[p.name])) for p, b in zip(varying, robust)))}
-        basis = "noise-scaled" if excess > 1.0 else "noise"
         uncertainty = {p.name: Uncertainty(s, p.relative(s), basis) for p, s in zip(varying, physical)}
         for (name, (_, value)), s, b in zip(extra.items(), sigma[n_d:], robust[n_d:]):   # log units: relative
             uncertainty[name] = Uncertainty(float(s * value), float(s), basis)
@@ -593,9 +614,9 @@ def _clustered(J: np.ndarray, r: np.ndarray, clusters: np.ndarray) -> np.ndarray
     return np.sqrt(np.clip(np.diag(H_inv @ meat @ H_inv), 0.0, None))
 
 
-def scaled_noise(parts: list[np.ndarray], r: np.ndarray) -> np.ndarray:
-    """The residuals' covariance C = C_0 + sum_k a_k C_k with each modelled part's scale a_k >= 1 (never
-    below the model) estimated from the residuals r: one scoring step of restricted maximum
+def plane_scales(parts: list[np.ndarray], r: np.ndarray) -> np.ndarray:
+    """The scales a_k >= 1 (never below the model) of the residuals' covariance C = C_0 + sum_k a_k C_k,
+    each modelled part's estimated from the residuals r: one scoring step of restricted maximum
     likelihood from a = 1, r^T V C_k V r = sum_j a_j tr(V C_k V C_j) + tr(V C_k V C_0), V = C^-1 at a = 1
     (the fitted parameters' few degrees of freedom left out)."""
     base = sum(parts)
@@ -607,8 +628,47 @@ def scaled_noise(parts: list[np.ndarray], r: np.ndarray) -> np.ndarray:
     F = np.array([[np.sum(VC[i + 1] * VC[j + 1].T) for j in range(k)] for i in range(k)])
     b = np.array([float(Vr @ parts[i + 1] @ Vr) - np.sum(VC[i + 1] * VC[0].T) for i in range(k)])
     a, *_ = np.linalg.lstsq(F, b, rcond=None)
-    a = np.maximum(a, 1.0)
-    return parts[0] + sum(s * C for s, C in zip(a, parts[1:]))
+    return np.maximum(a, 1.0)
+
+
+def scaled_noise(parts: list[np.ndarray], r: np.ndarray) -> np.ndarray:
+    """The residuals' covariance with each modelled part scaled by plane_scales."""
+    return parts[0] + sum(s * C for s, C in zip(plane_scales(parts, r), parts[1:]))
+
+
+def shared_variance(C0: np.ndarray, U: np.ndarray, J: np.ndarray, r: np.ndarray) -> float:
+    """The variance t >= 0 of a low-rank component U U^T of the residuals' covariance C = C0 + t U U^T,
+    by restricted maximum likelihood: the likelihood of the residuals' part that the fitted
+    parameters (Jacobian J) cannot absorb. Whitened by C0 (L L^T) and with J's columns projected
+    out, the residuals' components u_i along the singular vectors of the projected L^-1 U (singular
+    values s_i) have variances 1 + t s_i^2 and the rest 1: t is where sum_i s_i^2 (u_i^2 / (1 + t s_i^2)
+    - 1) / (1 + t s_i^2) = 0, or 0 where that is below 0 at t = 0. A shared error that the
+    parameters absorb whole (a glow's mean, which its lamp's emission takes) shows nothing; what the
+    other patterns' means show is the estimate. Over the residuals the error reaches (C0's diagonal
+    above 0), as Problem.misfit."""
+    seen = np.diag(C0) > 0
+    C0, U, J, r = C0[np.ix_(seen, seen)], U[seen], J[seen], r[seen]
+    ridge = 1e-9 * float(np.mean(np.diag(C0)))
+    L = linalg.cholesky(C0 + ridge * np.eye(len(C0)), lower=True)
+    W, Jw, rw = (linalg.solve_triangular(L, a, lower=True) for a in (U, J, r))
+    Q, sj, _ = np.linalg.svd(Jw, full_matrices=False)
+    Q = Q[:, sj > 1e-10 * sj.max(initial=0.0)]
+    y, B = rw - Q @ (Q.T @ rw), W - Q @ (Q.T @ W)
+    V, s, _ = np.linalg.svd(B, full_matrices=False)
+    s2 = s ** 2
+    keep = s2 > 1e-12 * s2.max(initial=0.0)
+    s2, u2 = s2[keep], (V[:, keep].T @ y) ** 2
+
+    def score(t: float) -> float:
+        d = 1.0 + t * s2
+        return float(np.sum(s2 * (u2 / d - 1.0) / d))
+
+    if not s2.size or score(0.0) <= 0:
+        return 0.0
+    hi = 1.0 / s2.max()
+    while score(hi) > 0:
+        hi *= 4.0
+    return float(brentq(score, 0.0, hi, xtol=1e-6 * hi))
 
 
 HELD_RANGE = 10.0            # how far (working units, within its bounds) a held parameter may be off: a
