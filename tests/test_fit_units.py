@@ -309,3 +309,27 @@ def test_auto_compares_rgb_only_where_the_target_shows_the_scene_s_own_view():
     # rgb compares each fog sample's three channels, hsv its saturation.
     assert same.objective.size == other.objective.size
     assert len(same.objective.owners) == 3 * 36 + 3 * 24 and len(forced.objective.owners) == 3 * 36 + 24
+
+
+def test_a_shared_error_per_pattern_is_estimated_from_what_the_parameters_leave():
+    """solve.shared_variance on residuals drawn with covariance C0 + t U U^T: 8 patterns of 30
+    samples, one error per pattern and channel shared by its samples (U, as Problem.pattern_noise
+    builds it), C0 white, 4 fitted parameters. Over 200 draws its mean is within 15% of t, and
+    without the shared part it is 0 in most draws and small in the rest; where the parameters can
+    absorb each pattern's shared error whole (J spans U: a glow's mean, which its lamp's emission
+    takes) it sees nothing, whatever t."""
+    from usdfog.fit.solve import shared_variance
+    rng = np.random.default_rng(5)
+    patterns, per, t = 8, 30, 0.5
+    G = rng.uniform(0.5, 1.5, (patterns * per, 3))
+    groups = np.repeat(np.arange(patterns), per)
+    U = ((groups[:, None] == np.arange(patterns))[:, :, None] * G[:, None, :]).reshape(len(G), -1)
+    C0 = np.eye(len(G))
+    J = rng.normal(size=(len(G), 4))
+    L = np.linalg.cholesky(C0 + t * U @ U.T)
+    with_shared = [shared_variance(C0, U, J, L @ rng.normal(size=len(G))) for _ in range(100)]
+    without = np.array([shared_variance(C0, U, J, rng.normal(size=len(G))) for _ in range(100)])
+    assert np.mean(with_shared) == pytest.approx(t, rel=0.15), np.mean(with_shared)
+    assert (without == 0).mean() > 0.5 and without.max() < 0.1 * t, without.max()
+    absorbed = np.column_stack([J, U])
+    assert all(shared_variance(C0, U, absorbed, L @ rng.normal(size=len(G))) < 1e-9 for _ in range(20))

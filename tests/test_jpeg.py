@@ -282,3 +282,24 @@ def test_blocks_of_the_same_index_share_their_error(tmp_path, clean, quality):
     corr = lambda m: float(np.sum(error[a][m] * error[b][m]) / np.sqrt(np.sum(error[a][m] ** 2) * np.sum(error[b][m] ** 2)))
     assert same.sum() > 100
     assert 0.5 * jpeg.SHARED < corr(same) < 1.0, corr(same)
+
+
+def test_a_glows_shared_jpeg_error_is_in_its_lamps_sigma(tmp_path):
+    """benchmarks/references.py's outside-fog seed 2 at quality 85: Lamp0's glow is off the same way
+    over the whole pattern (its Y-plane mean 8 of the block model's sigma for it,
+    benchmarks/results/jpeg_error_parts.md), which its lamp's colour takes and no residual shows. With
+    the block model alone the fit converged with Lamp0's r/g 3.32 of its sigma off; with each
+    pattern's share of its error (Problem.jpeg_shared) every value is within 3 of its sigma, and the
+    estimates are the same (3.50% off for that ratio)."""
+    import pathlib
+    import sys
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    import references
+    case = references.draw("outside-fog", 2)
+    paths = references.build(tmp_path, case, ("jpeg85",))
+    scored = references.score(case, references.fit_case(paths, "jpeg85", tmp_path))
+    ratio = scored["rows"]["/World/Lamp0.emission:r/g"]
+    print({n: round(r["z"], 2) for n, r in scored["rows"].items()})
+    assert scored["status"] == "converged" and not scored["conditional_rows"]
+    assert ratio["error"] == pytest.approx(0.0350, abs=0.001)
+    assert scored["max_z"] <= 3.0, scored["rows"]
