@@ -4,6 +4,7 @@ fitted from the schema fallbacks with the defaults, on EXR, 8-bit PNG and JPEG t
     python benchmarks/references.py [--seeds 10] [--first-seed 0] [--families f1,f2] [--formats exr,png,jpeg75,jpeg95]
                                     [--compare jpeg85] [--jobs 2] [--json RECORDS] [--out benchmarks/results/references.md]
     python benchmarks/references.py --from-json RECORDS [RECORDS ...]      # the report of saved runs, merged
+    python benchmarks/references.py --from-json AFTER ... --before BEFORE ...   # two runs' reports side by side
 
 Families (FAMILIES; every case drawn fresh from its own seed, salted apart from the stability
 suite's draws in scenes.py, on a scene of its own):
@@ -402,10 +403,13 @@ def main(argv=None) -> int:
     parser.add_argument("--json", type=pathlib.Path, help="also write every record here")
     parser.add_argument("--out", type=pathlib.Path)
     parser.add_argument("--from-json", type=pathlib.Path, nargs="+", help="report these runs' records (merged) instead")
+    parser.add_argument("--before", type=pathlib.Path, nargs="+", help="with --from-json: these runs' records beside them")
     args = parser.parse_args(argv)
     if args.from_json:
-        records = [r for path in args.from_json for r in json.loads(path.read_text())]
-        text = report(records, math.nan, (math.nan,), (math.nan,), args, argv)
+        load = lambda paths: [r for path in paths for r in json.loads(path.read_text())]
+        records = load(args.from_json)
+        text = (side_by_side(load(args.before), records) if args.before else
+                report(records, math.nan, (math.nan,), (math.nan,), args, argv))
         if args.out:
             args.out.write_text(text)
         print(text)
@@ -435,6 +439,34 @@ def main(argv=None) -> int:
 def _median(values):
     values = [v for v in values if v == v]
     return float(np.median(values)) if values else math.nan
+
+
+def _summary(rows) -> dict:
+    """A group's RMS z, its converged cases beyond 3 sigma, median largest error and fit seconds."""
+    zs = [row["z"] for r in rows for row in r["rows"].values()]
+    return dict(fits=len(rows), rms=float(np.sqrt(np.mean(np.square(zs)))) if zs else math.nan,
+                bad=sum(r["status"] == "converged" and r["max_z"] > 3 for r in rows),
+                error=_median([r["max_error"] for r in rows]), wall=_median([r["wall"] for r in rows]))
+
+
+def side_by_side(before, after) -> str:
+    """Per family and format, and per format over the families: two runs' summaries (_summary), over
+    the cases (family, seed) that both ran."""
+    both = {(r["family"], r["seed"]) for r in before} & {(r["family"], r["seed"]) for r in after}
+    before, after = ([r for r in records if (r["family"], r["seed"]) in both] for records in (before, after))
+    lines = ["| family | format | fits | RMS z, before | after | converged > 3 sigma, before | after | "
+             "median max error, before | after | median s, before | after |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    keys = list(dict.fromkeys((r["family"], r["format"]) for r in after))
+    formats = list(dict.fromkeys(f for _, f in keys))
+    groups = keys + [("all", f) for f in formats]
+    for family, fmt in groups:
+        pick = lambda records: [r for r in records if r["format"] == fmt and family in ("all", r["family"])
+                                and r["model"] == "new"]
+        b, a = _summary(pick(before)), _summary(pick(after))
+        lines.append(f"| {family} | {fmt} | {a['fits']} | {b['rms']:.2f} | {a['rms']:.2f} | {b['bad']} | {a['bad']} | "
+                     f"{100 * b['error']:.2f}% | {100 * a['error']:.2f}% | {b['wall']:.1f} | {a['wall']:.1f} |")
+    return "\n".join(lines) + "\n"
 
 
 def report(records, elapsed, load0, load1, args, argv) -> str:
