@@ -284,6 +284,28 @@ def test_blocks_of_the_same_index_share_their_error(tmp_path, clean, quality):
     assert 0.5 * jpeg.SHARED < corr(same) < 1.0, corr(same)
 
 
+def _references_case(tmp_path, family, seed, fmt):
+    """benchmarks/references.py's case, its target in `fmt` alone, fitted and scored against the truth."""
+    import pathlib
+    import sys
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    import references
+    case = references.draw(family, seed)
+    paths = references.build(tmp_path, case, (fmt,))
+    scored = references.score(case, references.fit_case(paths, fmt, tmp_path))
+    print({n: round(r["z"], 2) for n, r in scored["rows"].items()})
+    return scored
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="issue 19: converged with Lamp2's b/g 3.10 of its sigma off (5.2%); "
+                                       "the pattern share moved it from 3.20 only")
+def test_centimetre_dense_seed_3_at_quality_75_is_within_its_sigma(tmp_path):
+    """benchmarks/references.py's centimetre-dense seed 3 at quality 75: every value that is not
+    conditional within 3 of its sigma of the truth where the fit converges."""
+    scored = _references_case(tmp_path, "centimetre-dense", 3, "jpeg75")
+    assert scored["status"] != "converged" or scored["max_z"] <= 3.0, scored["rows"]
+
+
 def test_a_glows_shared_jpeg_error_is_in_its_lamps_sigma(tmp_path):
     """benchmarks/references.py's outside-fog seed 2 at quality 85: Lamp0's glow is off the same way
     over the whole pattern (its Y-plane mean 8 of the block model's sigma for it,
@@ -291,15 +313,8 @@ def test_a_glows_shared_jpeg_error_is_in_its_lamps_sigma(tmp_path):
     the block model alone the fit converged with Lamp0's r/g 3.32 of its sigma off; with each
     pattern's share of its error (Problem.jpeg_shared) every value is within 3 of its sigma, and the
     estimates are the same (3.50% off for that ratio)."""
-    import pathlib
-    import sys
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
-    import references
-    case = references.draw("outside-fog", 2)
-    paths = references.build(tmp_path, case, ("jpeg85",))
-    scored = references.score(case, references.fit_case(paths, "jpeg85", tmp_path))
+    scored = _references_case(tmp_path, "outside-fog", 2, "jpeg85")
     ratio = scored["rows"]["/World/Lamp0.emission:r/g"]
-    print({n: round(r["z"], 2) for n, r in scored["rows"].items()})
     assert scored["status"] == "converged" and not scored["conditional_rows"]
     assert ratio["error"] == pytest.approx(0.0350, abs=0.001)
     assert scored["max_z"] <= 3.0, scored["rows"]
