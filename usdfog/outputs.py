@@ -18,6 +18,7 @@ import os
 import pathlib
 import re
 import shutil
+import stat
 import tempfile
 
 import filelock
@@ -164,21 +165,23 @@ class EditLock:
         except filelock.Timeout:
             raise
         except OSError as exc:
-            why = {errno.ELOOP: "a symbolic link is in its place", errno.EISDIR: "a directory is in its place"}.get(
-                exc.errno, exc.strerror)
-            raise OutputError(f"{self.path}: cannot take the lock ({why}); remove it") from None
+            raise self._unusable(exc.errno, exc.strerror) from None
+
+    def _unusable(self, code: int, strerror: str = "") -> OutputError:
+        why = {errno.ELOOP: "a symbolic link is in its place", errno.EISDIR: "a directory is in its place"}.get(
+            code, strerror)
+        return OutputError(f"{self.path}: cannot take the lock ({why}); remove it")
 
     def release(self):
         self._lock.release()
 
     def check(self):
-        """Fail now where the lock file cannot be used, as `acquire` would after the work; a lock
-        another job holds is fine (the writer waits for it then)."""
-        try:
-            self.acquire(timeout=0)
-        except filelock.Timeout:
-            return
-        self.release()
+        """Fail now, creating nothing, where `acquire` would fail after the work: a directory or a
+        symbolic link in the lock file's place."""
+        with contextlib.suppress(FileNotFoundError):
+            mode = os.lstat(self.path).st_mode
+            if stat.S_ISLNK(mode) or stat.S_ISDIR(mode):
+                raise self._unusable(errno.ELOOP if stat.S_ISLNK(mode) else errno.EISDIR)
 
     def __enter__(self) -> "EditLock":
         self.acquire()
