@@ -83,7 +83,7 @@ def test_a_noisy_target_is_filtered_and_its_glows_stay_two_sided(tmp_path):
     out = tmp_path / "fit.usda"
     summary = _fit(stage=stage, steps=scenes.STEPS, out=out)
     model = summary["model"]
-    assert 0.9 / 255 < model["targetNoise"] < 1.1 / 255 and model["filter"] == "noise 0.99/255: 7x7 binomial"
+    assert 0.9 / 255 < model["targetNoise"] < 1.1 / 255 and model["filter"] == "noise 1/255: 7x7 binomial"
     assert summary["undetermined"] == {}
     assert _errors(stage, out, truth) < 0.02
 
