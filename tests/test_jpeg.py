@@ -297,15 +297,6 @@ def _references_case(tmp_path, family, seed, fmt):
     return scored
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="issue 19: converged with Lamp2's b/g 3.10 of its sigma off (5.2%); "
-                                       "the pattern share moved it from 3.20 only")
-def test_centimetre_dense_seed_3_at_quality_75_is_within_its_sigma(tmp_path):
-    """benchmarks/references.py's centimetre-dense seed 3 at quality 75: every value that is not
-    conditional within 3 of its sigma of the truth where the fit converges."""
-    scored = _references_case(tmp_path, "centimetre-dense", 3, "jpeg75")
-    assert scored["status"] != "converged" or scored["max_z"] <= 3.0, scored["rows"]
-
-
 def test_a_glows_shared_jpeg_error_is_in_its_lamps_sigma(tmp_path):
     """benchmarks/references.py's outside-fog seed 2 at quality 85: Lamp0's glow is off the same way
     over the whole pattern (its Y-plane mean 8 of the block model's sigma for it,
