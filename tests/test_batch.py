@@ -497,7 +497,7 @@ def _left_to_init(process: psutil.Process) -> bool:
 
 class _Descendants:
     """Every process descended from the batch (this process's child whose command line names
-    `manifest`) while the block runs, polled every 50 ms: {pid: its start time}."""
+    `manifest`) while the block runs, polled every 50 ms: {pid: (its start time, its command)}."""
 
     def __init__(self, manifest: pathlib.Path):
         self.manifest, self.seen, self.batch = str(manifest), {}, None
@@ -511,7 +511,9 @@ class _Descendants:
                                        if self.manifest in c.cmdline() and "batch" in c.cmdline()), None)
                 if self.batch is not None:
                     for child in self.batch.children(recursive=True):
-                        self.seen.setdefault(child.pid, (child.create_time(), " ".join(child.cmdline()[2:4])))
+                        # The latest command line: a spawned process polled between its fork and its
+                        # exec still shows its parent's.
+                        self.seen[child.pid] = (child.create_time(), " ".join(child.cmdline()[2:4]))
             except psutil.Error:        # exited meanwhile: the next round sees what is left
                 pass
 
