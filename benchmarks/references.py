@@ -315,10 +315,13 @@ def truth_values(case: Case) -> dict[str, float]:
 
 def fitted_values(stage, layer) -> dict[str, float]:
     from usdfog.fit.params import emission_names, medium_names, ratios
+    from usdfog.scene import HEIGHT_FALLOFF
     from usdfog.usd.read import read_scene
     scene = read_scene(stage, layers=[layer])
     m = scene.medium
     out = dict(zip(medium_names(m), (m.extinction, m.albedo, m.ambient)))
+    if m.height:
+        out[HEIGHT_FALLOFF.parameter(m.path)] = m.height_falloff
     for light in scene.lights:
         out.update(zip(emission_names(light.path), ratios(light.emission)))
     return out
@@ -348,11 +351,18 @@ def fit_case(paths: dict, fmt: str, folder: pathlib.Path, jpeg_model: str | None
 def score(case: Case, summary: dict, reference: dict | None = None) -> dict:
     """Errors and z-scores of a fit's determined parameters against the truth (conditional ones
     against `reference`, the clean target's fit with the same parameters held, where given)."""
+    from usdfog.scene import HEIGHT_FALLOFF
     truth = truth_values(case)
     values = summary["values"]
     conditional = summary.get("conditional", {})
     rows = {}
     for name, u in summary["uncertainty"].items():
+        if name.endswith(HEIGHT_FALLOFF.name) and name not in truth:
+            # The fit chose height fog where the truth is uniform (H infinite): its rate 1/H against 0,
+            # sigma(1/H) = sigma_H / H^2, so z = H / sigma_H; no relative error exists for it.
+            rows[name] = dict(error=math.nan, z=values[name] / u["sigma"] if u["sigma"] > 0 else math.inf,
+                              conditional=False)
+            continue
         want = truth[name]
         if name in conditional and reference is not None:
             want = reference["values"][name]
@@ -363,7 +373,7 @@ def score(case: Case, summary: dict, reference: dict | None = None) -> dict:
     bare = {n: r for n, r in rows.items() if not r["conditional"]}
     return dict(status=summary["status"], held=held, rows=bare, conditional_rows={n: r for n, r in rows.items() if r["conditional"]},
                 misfit=summary["objective"].get("misfit", {}).get("chiSquarePerDof", math.nan),
-                max_error=max((r["error"] for r in bare.values()), default=math.nan),
+                max_error=max((r["error"] for r in bare.values() if r["error"] == r["error"]), default=math.nan),
                 max_z=max((abs(r["z"]) for r in bare.values()), default=math.nan),
                 seconds=summary["seconds"], wall=summary["wall"])
 
