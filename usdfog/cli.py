@@ -522,11 +522,11 @@ def fit(
     except FieldError as exc:   # the field is the option of the same name
         raise UsageError(f"--{exc.field.replace('_', '-')}: {exc.problem}") from None
 
-    from .progress import Progress
+    from .progress import Phases
 
-    progress = Progress("fit", quiet=_Verbosity.level < 0)
+    progress = Phases(quiet=_Verbosity.level < 0)       # the fit's line, then the report's
     try:
-        summary = run_fit(job, progress=lambda step: progress.update(step.text(), step.fraction, bound=True))
+        summary = run_fit(job, progress=lambda step: progress.update(step.label, step.text(), step.fraction, step.bound))
     finally:
         progress.close()
     for warning in summary.warnings:

@@ -442,6 +442,8 @@ class FitProgress:
     frame: int               # 0-based index of the frame
     frames: int              # frames of the job (1 for a single fit)
     budget: int              # the step's hard cap on `count` (max_evals, the polish's max_renders)
+    label = "fit"            # the progress line's label (the report's: fit/report.py ReportProgress)
+    bound = True             # the fraction is of the budget (an upper bound)
 
     @property
     def fraction(self) -> float | None:
@@ -556,7 +558,7 @@ def fit_frames(plan: FitPlan, outputs: Outputs, progress=None) -> list[_Fitted]:
             problem = evaluator.problem     # the fog the values are for (a fitted height falloff's)
             if plan.report is not None and not done:     # the fast fit's (its renders are usdfog's)
                 from .fit.report import write_report
-                write_report(outputs, plan.report, problem, evaluator, result)
+                write_report(outputs, plan.report, problem, evaluator, result, progress)
             polished = fast = None
             grid = problem.scene.medium is not None and problem.scene.medium.grid is not None
             skipped_polish = job.polish is not None and (grid or result.height is not None
@@ -618,7 +620,7 @@ def insert_into_shot(plan: FitPlan, done: list[_Fitted], outputs: Outputs) -> tu
 def run_fit(job: FitJob, progress=None) -> "FitSummary | SequenceSummary":
     """Read, fit, write, in the four steps: plan_fit (every input and output checked, the inputs
     hashed), fit_frames, write_layer, and insert_into_shot where there is one. `progress(FitProgress)`
-    sees every trial and polish render. Every output is written after the fit, all together
+    sees every trial and polish render, and `progress(ReportProgress)` the report's renders. Every output is written after the fit, all together
     (outputs.Outputs), and only where every frame converged or `require_converged` is off; the inputs
     are checked unchanged at the end. A sequence (`job.frames`) writes one layer of time samples."""
     started = time.perf_counter()

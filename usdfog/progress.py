@@ -34,11 +34,13 @@ class Progress:
     """`update(text, fraction)` as often as wanted (`fraction`: of the work done, None where not
     known; `bound`: a fraction of a budget); `close()` at the end. Quiet: nothing at all."""
 
-    def __init__(self, label: str, quiet: bool = False, stream=None, every: float | None = None):
+    def __init__(self, label: str, quiet: bool = False, stream=None, every: float | None = None,
+                 started: float | None = None):
         every = LOG_EVERY if every is None else every     # read here: a test may set the module's value
         self.label, self.quiet, self.every = label, quiet, every
         self.stream = stream or sys.stderr
-        self.started = self._last = time.monotonic()
+        # `started` (time.monotonic()'s): a phase's first start (Phases); no line yet since then.
+        self.started = self._last = time.monotonic() if started is None else started
         self._state: tuple[str, float | None, bool] | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -89,3 +91,31 @@ class Progress:
         if self._live is not None:
             self._live.stop()
             self._live = None
+
+
+class Phases:
+    """Progress through a command's phases, each its own `Progress` with its own label (a fit, then
+    its report, then the fit again for a polish or the next frame): `update(label, text, fraction,
+    bound)`; a new label closes the line before it, so that nothing of a phase prints once the next
+    has begun. The first phase starts with the Phases (as a Progress made then would: its elapsed
+    time includes the set-up before its first update), a later one at its first update; a phase that
+    comes back keeps its first start (its elapsed time, and the estimate from its fraction of a
+    budget, are of the phase as a whole). `close()` at the end."""
+
+    def __init__(self, quiet: bool = False, stream=None, every: float | None = None):
+        self.quiet, self.stream, self.every = quiet, stream, every
+        self._begun = time.monotonic()
+        self._started: dict[str, float] = {}
+        self._current: Progress | None = None
+
+    def update(self, label: str, text: str, fraction: float | None = None, bound: bool = False):
+        if self._current is None or self._current.label != label:
+            self.close()
+            started = self._started.setdefault(label, time.monotonic() if self._started else self._begun)
+            self._current = Progress(label, self.quiet, self.stream, self.every, started)
+        self._current.update(text, fraction, bound)
+
+    def close(self):
+        if self._current is not None:
+            self._current.close()
+            self._current = None

@@ -2,7 +2,8 @@
 trials at the problem's pixels.
 
 The step count is settled first (as asked, or from the tolerance), and then every render this
-evaluator makes uses it: the decomposition, pixel and full-frame trials, and the report's images.
+evaluator makes for the fit uses it: the decomposition, pixel and full-frame trials. Pictures (the
+report's panels) are rendered by the frame quadrature to a tolerance instead (`render_frame`).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import pickle
 import numpy as np
 
 from ..images import display_encode
-from ..render import Releasing, Renderer, RenderOptions
+from ..render import DEFAULT_TOLERANCE, Releasing, Renderer, RenderOptions
 from ..scene import Light, Medium, Scene
 from .params import extinction_range, visible
 from .problem import Problem
@@ -162,6 +163,16 @@ class Evaluator(Releasing):
     def render(self, medium: Medium | None = None, lights: tuple[Light, ...] | None = None) -> np.ndarray:
         """The whole scene image at the fit's step count (medium None: the stage's)."""
         return self.renderer.render(lights, medium, self.steps)
+
+    def render_frame(self, medium: Medium | None = None, lights: tuple[Light, ...] | None = None,
+                     tolerance: float = DEFAULT_TOLERANCE, progress=None) -> np.ndarray:
+        """The whole scene image by the frame quadrature to `tolerance` display steps, as `usdfog
+        render` makes it (medium None: the stage's; `progress(done, total)` after each tile): for
+        pictures, where the fit's step count would march every pixel at it (on the street a fifth
+        of the time, benchmarks/results/report_speed.md)."""
+        quadrature, change = self.renderer.choose_quadrature(tolerance, lights, medium)
+        return self.renderer.render_frame(quadrature, lights, medium, progress=progress, change=change,
+                                          cull=tolerance).beauty
 
     def _look(self, steps: int) -> np.ndarray | None:
         """Display values at (at most PROBE_PIXELS of) the samples' pixels at `steps`, with the fog made

@@ -3,6 +3,7 @@ and the convergence curve (the best objective so far, up to the fit's last evalu
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 
 import numpy as np
@@ -35,9 +36,39 @@ def _draw(buf: oiio.ImageBuf, problem, side: str):
             oiio.ImageBufAlgo.render_line(buf, int(x0), int(y0), int(x1), int(y1), color)
 
 
-def contact_sheet(problem, evaluator, result) -> np.ndarray:
-    initial = display_encode(evaluator.render(), problem.colour_choice)
-    fitted = display_encode(evaluator.render(result.medium, result.lights), problem.colour_choice)
+@dataclasses.dataclass(frozen=True)
+class ReportProgress:
+    """Where the report is, as run_fit's `progress` sees it (as job.FitProgress for the fit)."""
+    what: str                   # what is being done: the panel and its tiles
+    fraction: float | None      # of the report's renders done
+    label = "report"            # the progress line's label
+    bound = False               # the fraction is of the work itself, not of a budget
+
+    def text(self) -> str:
+        return self.what
+
+
+def _panels(problem, evaluator, result, progress=None) -> tuple[np.ndarray, np.ndarray]:
+    """The initial and fitted panels' display values, by the frame quadrature at the render
+    command's default tolerance: the fitted panel is the frame `usdfog render` makes of the fitted layer,
+    where the written values round-trip. Not the fit's fixed-step march: at 128 steps that took 46 s
+    a panel on the street against 8-11 s, on 2 loaded cores, and the two differ by at most one 8-bit
+    step, 0.04 RMS (benchmarks/results/report_speed.md)."""
+    images = []
+    for index, (name, medium, lights) in enumerate((("initial", None, None),
+                                                     ("fitted", result.medium, result.lights))):
+        where = f"the {name} panel ({index + 1} of 2)"
+        tiles = None
+        if progress is not None:
+            progress(ReportProgress(f"{where}: choosing the quadrature", index / 2))
+            tiles = lambda done, total: progress(ReportProgress(f"{where}: {done}/{total} tiles",
+                                                                (index + done / total) / 2))
+        images.append(display_encode(evaluator.render_frame(medium, lights, progress=tiles), problem.colour_choice))
+    return images[0], images[1]
+
+
+def contact_sheet(problem, evaluator, result, progress=None) -> np.ndarray:
+    initial, fitted = _panels(problem, evaluator, result, progress)
     h = initial.shape[0]
     target = problem.target.display
     # The target is shown at the scene image's height, so the three panels line up.
@@ -68,14 +99,17 @@ def curve(result) -> tuple[tuple[int, ...], tuple[float, ...]]:
     return tuple(evals), tuple(values)
 
 
-def write_report(outputs, directory: pathlib.Path, problem, evaluator, result):
-    """The report's files (job.REPORT_FILES), staged in `outputs` (usdfog.outputs.Outputs)."""
+def write_report(outputs, directory: pathlib.Path, problem, evaluator, result, progress=None):
+    """The report's files (job.REPORT_FILES), staged in `outputs` (usdfog.outputs.Outputs);
+    `progress(ReportProgress)` as the panels render."""
+    outputs.directory(directory)
+    sheet = contact_sheet(problem, evaluator, result, progress)
+    if progress is not None:
+        progress(ReportProgress("writing the contact sheet and the convergence curve", None))
     import matplotlib
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    outputs.directory(directory)
-    sheet = contact_sheet(problem, evaluator, result)
     out = oiio.ImageBuf(oiio.ImageSpec(sheet.shape[1], sheet.shape[0], 3, oiio.FLOAT))
     out.set_pixels(oiio.ROI(), np.ascontiguousarray(sheet))
     if not out.write(str(outputs.stage(directory / "contact_sheet.png")), "uint8"):
