@@ -47,7 +47,7 @@ def measure(name: str, tolerances: list[float], reference: int | None) -> list[s
         march, first = {}, {}
         for panel, (medium, lights) in values.items():
             started = time.perf_counter()
-            march[panel] = eight_bit(evaluator.render(medium, lights), problem.colour_choice)
+            march[panel] = eight_bit(evaluator.renderer.render(lights, medium, evaluator.steps), problem.colour_choice)
             rows.append(_row(name, panel, f"march, {evaluator.steps} steps", time.perf_counter() - started,
                              march[panel], None))
         for tolerance in tolerances:

@@ -160,10 +160,6 @@ class Evaluator(Releasing):
         GPU pass, for any density the renderer draws, a height falloff included: no decomposition)."""
         return self.renderer.render_pixels(self.problem.pixels, lights, medium, steps or self.steps)
 
-    def render(self, medium: Medium | None = None, lights: tuple[Light, ...] | None = None) -> np.ndarray:
-        """The whole scene image at the fit's step count (medium None: the stage's)."""
-        return self.renderer.render(lights, medium, self.steps)
-
     def render_frame(self, medium: Medium | None = None, lights: tuple[Light, ...] | None = None,
                      tolerance: float = DEFAULT_TOLERANCE, progress=None) -> np.ndarray:
         """The whole scene image by the frame quadrature to `tolerance` display steps, as `usdfog
