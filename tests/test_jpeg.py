@@ -309,3 +309,14 @@ def test_a_glows_shared_jpeg_error_is_in_its_lamps_sigma(tmp_path):
     assert scored["status"] == "converged" and not scored["conditional_rows"]
     assert ratio["error"] == pytest.approx(0.0350, abs=0.001)
     assert scored["max_z"] <= 3.0, scored["rows"]
+
+
+def test_a_jpegs_shared_error_is_not_taken_for_height_fog(tmp_path):
+    """benchmarks/references.py's thin-fog seed 3 at quality 95, uniform fog: the model-selection tests
+    took the noise without each pattern's shared error (which the sigmas have), the score test tried
+    height fog and the likelihood ratio kept it (28.7, 25 needed: H 162, 11.6 fog box heights), and the
+    fit converged with H 4.4 of its sigma from uniform. With the sigmas' noise in both tests uniform
+    fog is kept, and every determined value is within 3 of its sigma."""
+    scored = _references_case(tmp_path, "thin-fog", 3, "jpeg95")
+    assert not any(name.endswith("usdfog:height:falloff") for name in scored["rows"]), scored["rows"]
+    assert scored["max_z"] <= 3.0, scored["rows"]

@@ -88,14 +88,23 @@ def residuals(evaluator, result) -> np.ndarray:
     return evaluator.problem.residuals(evaluator.radiance(result.medium, result.lights))
 
 
-def noise_covariance(problem, evaluator, radiance: np.ndarray, r: np.ndarray, parameters: int) -> np.ndarray:
-    """The residuals' noise covariance (R, R) at a fit whose radiance and residuals these are, as the
-    fit's sigmas take it (solve._Fit._settle): the target's error model, a JPEG's planes scaled by
-    what their residuals show, and all by the Birge ratio where the residuals exceed it."""
-    from .solve import scaled_noise
-    parts = problem.noise_components(radiance, evaluator.step_error)
-    C = scaled_noise(parts, r) if len(parts) > 1 else sum(parts)
-    return C * max(problem.misfit(r, C, parameters)[0], 1.0)
+def noise_covariance(problem, evaluator, result) -> np.ndarray:
+    """The residuals' noise covariance (R, R) at a fit's values as its sigmas take it (solve.sigma_noise,
+    from the fit's Jacobian at them): a JPEG's shared error per pattern in it, which a test with the
+    per-sample noise alone took for a density that changes with height (thin uniform fog, a JPEG at
+    quality 95: height fog kept at a likelihood ratio of 28.7, 4.4 sigma from uniform, "converged")."""
+    from .solve import sigma_noise
+    radiance, r, J = _linearised(problem, evaluator, result)
+    noise, excess, _ = sigma_noise(problem, problem.noise_components(radiance, evaluator.step_error), radiance, r, J,
+                                   J.shape[1])
+    return excess * noise
+
+
+def _linearised(problem, evaluator, result) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(radiance, residuals, their Jacobian by every fitted value) at a fit's values, from the trials."""
+    radiance, d_radiance = evaluator.trials.radiance_and_jacobian(result.medium, result.lights,
+                                                                  problem.space().fitted_lights)
+    return radiance, problem.residuals(radiance), problem.residual_jacobian(radiance, d_radiance)
 
 
 def chi2_drop(r_more: np.ndarray, r_less: np.ndarray, C: np.ndarray) -> float:
@@ -120,13 +129,10 @@ def score(problem, evaluator, uniform, steps: int | None = None) -> float:
     the residuals' change to a falloff of SCORE_FALLOFF fog box heights (a density change of 1% across
     the box: linear), the uniform model's from the trials' Jacobian, and the noise the uniform fit's
     sigmas took (FitResult.noise) where it has it. `steps`: the marches' (SCORE_STEPS)."""
-    space = problem.space()
-    radiance, d_radiance = evaluator.trials.radiance_and_jacobian(uniform.medium, uniform.lights, space.fitted_lights)
-    r = problem.residuals(radiance)
-    J = problem.residual_jacobian(radiance, d_radiance)
+    _, r, J = _linearised(problem, evaluator, uniform)
     j = height_direction(problem, evaluator, uniform, steps or SCORE_STEPS)
     q = j - J @ np.linalg.lstsq(J, j, rcond=None)[0]
-    C = uniform.noise if uniform.noise is not None else noise_covariance(problem, evaluator, radiance, r, J.shape[1])
+    C = uniform.noise if uniform.noise is not None else noise_covariance(problem, evaluator, uniform)
     v = float(q @ C @ q)
     return float(q @ r) ** 2 / v if v > 0 else 0.0
 
@@ -191,7 +197,7 @@ def select(problem, evaluator, options, run, warm=None):
     # where most H do not explain the samples, spent the 6000 evaluations on a noisy target).
     quick = dataclasses.replace(options, determinacy=False, scan=False)
     r_uniform = residuals(evaluator, uniform)
-    profile: dict[float, tuple[float, object, np.ndarray, np.ndarray]] = {}   # H -> (objective, fit, r, radiance)
+    profile: dict[float, tuple[float, object, np.ndarray]] = {}   # H -> (objective, fit, residuals)
     best_values = [uniform.parameters]
 
     def at(log_h: float) -> float:
@@ -202,8 +208,7 @@ def select(problem, evaluator, options, run, warm=None):
             # from the values of the other valley's least stops there (continuation in H).
             near = min(profile, key=lambda h: abs(math.log(h) - log_h), default=None)
             result = fit_once(quick, best_values[0] if near is None else profile[near][1].parameters)
-            radiance = evaluator.radiance(result.medium, result.lights)
-            profile[falloff] = (result.objective, result, evaluator.problem.residuals(radiance), radiance)
+            profile[falloff] = (result.objective, result, residuals(evaluator, result))
             if result.objective <= min(f for f, *_ in profile.values()):
                 best_values[0] = result.parameters
         return profile[falloff][0]
@@ -262,11 +267,11 @@ def _profile(problem, evaluator, options, uniform, r_uniform, stage_falloff, at,
             log_best, f_least = float(refined.x), float(refined.fun)
     at(log_best)
     falloff = float(math.exp(log_best))
-    f_best, best, r_best, radiance = profile[falloff]
+    f_best, best, r_best = profile[falloff]
     f_uniform = uniform.objective
     # The noise as the fit's sigmas take it, at the height model's best (its residuals are noise
     # under either model: the larger model's, as an F test's denominator).
-    C = noise_covariance(evaluator.problem, evaluator, radiance, r_best, len(best.parameters))
+    C = noise_covariance(evaluator.problem, evaluator, best)
     for edge in (lo, hi):
         at(edge)
     drop = chi2_drop(r_best, r_uniform, C)
@@ -324,11 +329,7 @@ def _profile(problem, evaluator, options, uniform, r_uniform, stage_falloff, at,
 def _newton_step(evaluator, result, falloff: float) -> float:
     """The Gauss-Newton step in log H from a fit at `falloff`: the least-squares step of every value
     (the trials' Jacobian in their quantities) and log H (central differences) together."""
-    problem = evaluator.problem
-    space = problem.space()
-    radiance, d_radiance = evaluator.trials.radiance_and_jacobian(result.medium, result.lights, space.fitted_lights)
-    r = problem.residuals(radiance)
-    J = problem.residual_jacobian(radiance, d_radiance)
+    _, r, J = _linearised(evaluator.problem, evaluator, result)
     column = _falloff_column(evaluator, falloff, "")(result.medium, result.lights)[""][0]
     return float(np.linalg.lstsq(np.column_stack([J, column]), -r, rcond=None)[0][-1])
 

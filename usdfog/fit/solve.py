@@ -555,32 +555,11 @@ class _Fit:
         n_d, dof_used = len(varying), len(varying) + len(extra)
         r = self.problem.residuals(radiance)
         # Residuals with more in them than the error model explains (a look the model misses, an
-        # error the model leaves out): the status says so, and the sigmas grow to cover it: a JPEG's
-        # planes each by the excess its own part shows (plane_scales), then all by what is left
-        # (the square root of chi-square per degree of freedom, the Birge ratio).
+        # error the model leaves out): the status says so, and the sigmas grow to cover it (sigma_noise).
         self.misfit = self.problem.misfit(r, noise, dof_used)
-        scales = plane_scales(parts, r) if len(parts) > 1 else np.ones(0)
-        noise = parts[0] + sum(a * C for a, C in zip(scales, parts[1:]))
-        excess = float(np.sqrt(max(self.problem.misfit(r, noise, dof_used)[0], 1.0)))
-        self.noise = excess ** 2 * noise
-        # An error that every sample of a pattern shares is not a larger variance per sample, and the
-        # scaling above, per sample, averages it away (a glow's mean off by 4.7-8.1 of the sigma the
-        # model gives it, benchmarks/results/jpeg_error_parts.md: a colour ratio at 3.3 sigma). Only
-        # where there is an error model (not a clean render's, whose sigmas stay as they were): a
-        # JPEG's share of its planes' error per pattern (Problem.jpeg_shared, scaled as its plane),
-        # which the residuals cannot show where the pattern's own lamp absorbs it, and an error
-        # shared per pattern of the variance the residuals' pattern means show (shared_variance).
-        basis = "noise-scaled" if excess > 1.0 else "noise"
-        if np.isfinite(self.misfit[1]) and J_d.size:
-            jpeg = self.problem.jpeg_shared(radiance)
-            noise = noise + sum(a * C for a, C in zip(scales, jpeg))
-            U = self.problem.pattern_noise(radiance)
-            shared = shared_variance(noise, U, J_d, r)
-            noise = noise + shared * (U @ U.T)
-            if jpeg or shared > 0:
-                excess = float(np.sqrt(max(self.problem.misfit(r, noise, dof_used)[0], 1.0)))
-                basis = "noise-shared"
-        sigma = excess * noise_uncertainty(J_d, noise)
+        noise, excess, basis = sigma_noise(self.problem, parts, radiance, r, J_d, dof_used)
+        self.noise = excess * noise
+        sigma = noise_uncertainty(J_d, self.noise)
         physical = [float(s * p.derivative(z[p.name])) for p, s in zip(varying, sigma)]
         self.conditional = _conditional(free, z, varying, [p for p in free.varying if p.name in hold], J, sigma[:n_d])
         # What the residuals say, for a fit that does not reproduce the target (local-minimum, run):
@@ -631,9 +610,33 @@ def plane_scales(parts: list[np.ndarray], r: np.ndarray) -> np.ndarray:
     return np.maximum(a, 1.0)
 
 
-def scaled_noise(parts: list[np.ndarray], r: np.ndarray) -> np.ndarray:
-    """The residuals' covariance with each modelled part scaled by plane_scales."""
-    return parts[0] + sum(s * C for s, C in zip(plane_scales(parts, r), parts[1:]))
+def sigma_noise(problem, parts: list[np.ndarray], radiance: np.ndarray, r: np.ndarray, J: np.ndarray,
+                dof_used: int) -> tuple[np.ndarray, float, str]:
+    """The residuals' covariance as a fit's sigmas take it, excess * C: (C, excess, its basis for
+    Uncertainty.basis), from the error model's parts (Problem.noise_components) at a fit whose
+    radiance, residuals r and Jacobian J (the determined parameters' columns) these are. A JPEG's
+    planes each scaled by the excess its own part shows (plane_scales). An error that every sample of
+    a pattern shares, which per-sample scaling averages away (a glow's mean off by 4.7-8.1 of the
+    sigma the model gives it, benchmarks/results/jpeg_error_parts.md: a colour ratio at 3.3 sigma),
+    only where there is an error model (not a clean render's): a JPEG's share of its planes' error
+    per pattern (Problem.jpeg_shared, scaled as its plane), which the residuals cannot show where the
+    pattern's own lamp absorbs it, and a shared error of the variance the residuals' pattern means
+    show (shared_variance). excess: what is left, chi-square per degree of freedom (the Birge ratio
+    squared), at least 1."""
+    scales = plane_scales(parts, r) if len(parts) > 1 else np.ones(0)
+    noise = parts[0] + sum(a * C for a, C in zip(scales, parts[1:]))
+    excess = max(problem.misfit(r, noise, dof_used)[0], 1.0)
+    basis = "noise-scaled" if excess > 1.0 else "noise"
+    if np.isfinite(problem.misfit(r, sum(parts), dof_used)[1]) and J.size:
+        jpeg = problem.jpeg_shared(radiance)
+        noise = noise + sum(a * C for a, C in zip(scales, jpeg))
+        U = problem.pattern_noise(radiance)
+        shared = shared_variance(noise, U, J, r)
+        noise = noise + shared * (U @ U.T)
+        if jpeg or shared > 0:
+            excess = max(problem.misfit(r, noise, dof_used)[0], 1.0)
+            basis = "noise-shared"
+    return noise, excess, basis
 
 
 def shared_variance(C0: np.ndarray, U: np.ndarray, J: np.ndarray, r: np.ndarray) -> float:
