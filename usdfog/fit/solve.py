@@ -40,6 +40,8 @@ from ..scene import AMBIENT, COLOR, FOG_SCATTERING, INTENSITY, Light, Medium, Ov
 STARTS = ("scan", "stage")
 MAX_ROUNDS = 3               # determinacy rounds at the solution (hold, refit, re-test)
 MAX_CENTRES = 4              # stencils of the indirect light a fit may move through
+RESTART_MOVING = False       # whether the polish in a stencil that may yet move runs the optimiser's
+                             # restarts too (benchmarks/multiple.py --parts time compares both)
 MULTIPLE_DEPTH = 0.02        # optical depth across the image's fog below which auto does not trace multiple scattering
 
 STATUS = {   # status -> message; formatted with the fit's numbers
@@ -447,20 +449,25 @@ class _Fit:
         space = self._scaled(values).with_values(values)
         if not trace:
             return self._polish(space)
-        outcome = None
         for _ in range(MAX_CENTRES):
             stencil = self.evaluator.stencil(values[ext], values[alb])
             self.stencils.append(stencil)
             self.limits = {ext: stencil.bounds[:2], alb: stencil.bounds[2:]}
-            space, outcome = self._polish(space)
+            # Where the stencil may yet move, one run of the optimiser (with the stencil's analytic
+            # derivatives, no restarts from finite differences) says where it goes; the restarts
+            # polish in the stencil that stays only (the street: 243 trials to 147, the same values).
+            space, outcome = self._polish(space, restarts=RESTART_MOVING)
             values = space.values()
             if stencil.inside(values[ext], values[alb]):
                 break
-        return space, outcome
+        if RESTART_MOVING or outcome.fun <= self.threshold:     # the restarts would not run
+            return space, outcome
+        return self._polish(space)
 
-    def _polish(self, space: ParameterSpace) -> tuple[ParameterSpace, Outcome]:
+    def _polish(self, space: ParameterSpace, restarts: bool = True) -> tuple[ParameterSpace, Outcome]:
         """The optimiser from `space`'s values, within `self.limits` (the stencil's box, where one
-        is set); the space moved to where it ended."""
+        is set); the space moved to where it ended. Without `restarts`, the method's first run only
+        (optimize.least_squares runs again from where it stopped while above its good_enough)."""
         o = self.options
         lo, hi = (b.copy() for b in space.bounds())
         for k, p in enumerate(space.varying):
@@ -470,7 +477,8 @@ class _Fit:
         bounds = (lo, hi)
         outcome = self.method(self.trials.residual_function(space), space.initial(), bounds,
                               max_evals=max(self.trials.left, 1), step=o.step, xatol=o.xatol, fatol=o.fatol,
-                              good_enough=self.threshold, jacobian=self.trials.jacobian_function(space))
+                              good_enough=self.threshold if restarts else np.inf,
+                              jacobian=self.trials.jacobian_function(space))
         if outcome.ended != "done":
             raise Stop(outcome.ended)
         return space.with_values(space.values(outcome.z)), outcome
