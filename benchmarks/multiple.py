@@ -22,8 +22,10 @@ Parts:
 - examples: the examples as bundled (their JPEG targets: the thesis' single scattering plus L_m
   looks), the fast fit for multiple scattering and for single scattering, each layer path traced
   (held-out error as above), beside the polish's figures in docs/polish.md.
-- time: each example's default fit, for single and for multiple scattering, in turn in this process
-  (the GL context warm), the median of --repeats runs each.
+- time: each example's fit for single scattering and for multiple scattering (main's walk of the
+  stencil, this code's, and one twice as wide: WALKS), interleaved in this process (the GL context
+  warm), the median of --repeats runs each, their evaluations and solves, and what the faster walks
+  cost: the fitted values' change and the stencil's error at them in 8-bit steps.
 - cells: the grid's cell budget (RenderOptions.indirect_cells) against the forward cases, the street
   example's look path traced at 90x60 (with its surfaces, and with them black), and the solve's time.
 """
@@ -31,6 +33,7 @@ Parts:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
 import json
@@ -414,24 +417,102 @@ def examples(folder: pathlib.Path, width: int, spp: int) -> list[str]:
 
 # -- time ----------------------------------------------------------------------------------------------
 
+# The multiple-scattering fit's ways of walking its stencil, measured side by side (fit/solve.py
+# RESTART_MOVING, indirect/stencil.py SIGMA_STEP): main's (restarts in every stencil), this code's
+# default, and a stencil twice as wide in ln sigma_t.
+WALKS = {"multiple, main's walk": (True, 0.25), "multiple": (False, 0.25), "multiple, step 0.5": (False, 0.5)}
+
+
+def _walk(restart: bool, step: float):
+    from usdfog.fit import solve
+    from usdfog.indirect import stencil
+
+    @contextlib.contextmanager
+    def walking():
+        kept = solve.RESTART_MOVING, stencil.SIGMA_STEP
+        solve.RESTART_MOVING, stencil.SIGMA_STEP = restart, step
+        try:
+            yield
+        finally:
+            solve.RESTART_MOVING, stencil.SIGMA_STEP = kept
+    return walking()
+
+
+def _term_error(seen: dict, out: pathlib.Path, stage: pathlib.Path) -> tuple[float, float]:
+    """The fit's last stencil at its fitted values against a solve there (Receivers.at): the samples'
+    pixels' display values, whole radiance, max and RMS difference in 8-bit steps."""
+    from usdfog.images import display_encode
+    evaluator, stencil = seen["evaluator"], seen["stencil"]
+    scene = read_scene(stage, layers=[out])
+    medium, lights = scene.medium.with_scattering("multiple"), scene.lights
+    receivers = evaluator._receivers[1]
+    intensity = np.array([l.radiant_intensity for l in lights]).reshape(-1, 3)
+    evaluator.trials.stencil = stencil
+    ours = evaluator.trials.radiance(medium, lights)
+    exact = ours + np.einsum("plc,lc->pc", receivers.at(medium.extinction, medium.albedo)
+                             - stencil(medium.extinction, medium.albedo, False), intensity)
+    colour = evaluator.problem.colour_choice
+    d = 255 * (display_encode(ours, colour) - display_encode(exact, colour))
+    return float(np.abs(d).max()), float(np.sqrt(np.mean(d ** 2)))
+
+
 def fit_time(folder: pathlib.Path, repeats: int) -> list[str]:
+    """Each example's fit with the single-scattering model (the thesis' L_m) and with the multiple-
+    scattering one in each of WALKS, interleaved in this process (the GL context warm; a first round
+    discarded as a warm-up): every run's wall seconds (and CPU seconds, which other programs on the
+    machine inflate less), evaluations and solves; for the multiple fits of the last round the
+    fitted values against main's walk's, and the last stencil's error at them (_term_error)."""
+    from usdfog.fit.evaluator import Evaluator
     from usdfog.job import job_from_fields, run_fit
-    rows = ["| example | single (s, median) | multiple (s, median) | ratio | multiple: solves |", "|---|---:|---:|---:|---:|"]
-    for name in EXAMPLES:
-        example = ROOT / "examples" / name
-        stage, patterns = example / f"{name}.usda", example / "fit.usda"
-        runs = {"single": [], "multiple": []}
-        solves = 0
-        for _ in range(repeats + 1):           # the first of each discarded (warm-up)
-            for model in runs:
-                summary = run_fit(job_from_fields(dict(stage=stage, layers=[patterns], out=folder / "t.usda",
-                                                       scattering=model)))
-                runs[model].append(summary.seconds)
-                if model == "multiple":
-                    solves = (summary.model.scattering or {}).get("solves", 0)
-        single, multiple = (statistics.median(v[1:]) for v in runs.values())
-        rows.append(f"| {name} | {single:.2f} | {multiple:.2f} | {multiple / single:.1f}x | {solves} |")
-        print(rows[-1], file=sys.stderr, flush=True)
+    rows = ["| example | model | wall s, median (runs) | CPU s, median | evaluations | solves | x single (wall, CPU) | "
+            "largest change of a fitted value from main's walk | stencil against a solve at the values: max, RMS (8-bit steps) |",
+            "|---|---|---|---:|---:|---:|---|---|---|"]
+    original = Evaluator.stencil
+    seen: dict = {}
+
+    def stencil(self, sigma_t, rho):
+        seen["evaluator"], seen["stencil"] = self, original(self, sigma_t, rho)
+        return seen["stencil"]
+    Evaluator.stencil = stencil
+    try:
+        for name in EXAMPLES:
+            example = ROOT / "examples" / name
+            stage, patterns = example / f"{name}.usda", example / "fit.usda"
+            models = {"single": None, **WALKS}
+            runs = {m: [] for m in models}
+            accuracy = {}
+            for round_ in range(repeats + 1):           # the first discarded (warm-up)
+                for model, walk in models.items():
+                    out = folder / f"t_{name}_{len(runs[model])}_{list(models).index(model)}.usda"
+                    seen.clear()
+                    cpu = time.process_time()
+                    with _walk(*walk) if walk else contextlib.nullcontext():
+                        summary = run_fit(job_from_fields(dict(stage=stage, layers=[patterns], out=out,
+                                                               scattering="single" if walk is None else "multiple")))
+                    cpu = time.process_time() - cpu
+                    runs[model].append((summary.seconds, cpu, summary.evaluations,
+                                        (summary.model.scattering or {}).get("solves", 0)))
+                    if round_ == repeats and walk is not None:
+                        accuracy[model] = (summary.parameters, _term_error(seen, out, stage))
+            single = runs["single"][1:]
+            base = accuracy["multiple, main's walk"][0]
+            for model, kept in runs.items():
+                kept = kept[1:]
+                wall, cpu = statistics.median(k[0] for k in kept), statistics.median(k[1] for k in kept)
+                ratio = (f"{wall / statistics.median(k[0] for k in single):.2f}x, "
+                         f"{cpu / statistics.median(k[1] for k in single):.2f}x")
+                change = term = "–"
+                if model in accuracy:
+                    values, (worst, rms) = accuracy[model]
+                    diffs = {k: abs(v / base[k] - 1) for k, v in values.items() if isinstance(v, float) and base.get(k)}
+                    which = max(diffs, key=diffs.get)
+                    change, term = f"{diffs[which]:.3%} ({which.rsplit('/', 1)[-1]})", f"{worst:.3f}, {rms:.3f}"
+                rows.append(f"| {name} | {model} | {wall:.2f} ({', '.join(f'{k[0]:.2f}' for k in kept)}) | {cpu:.2f} | "
+                            f"{'/'.join(sorted({str(k[2]) for k in kept}))} | {'/'.join(sorted({str(k[3]) for k in kept}))} | "
+                            f"{ratio} | {change} | {term} |")
+                print(rows[-1], file=sys.stderr, flush=True)
+    finally:
+        Evaluator.stencil = original
     return rows
 
 
