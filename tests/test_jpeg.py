@@ -13,7 +13,7 @@ from usdfog import images, jpeg
 from usdfog.patterns import Sampler, filter_orders
 
 from conftest import HEADER, camera_usda, fog_usda, quad_usda, render, sphere_light_usda
-from fitting import add, run
+from fitting import STEPS, add, run
 
 # libjpeg's standard tables (ITU-T T.81 Annex K), natural order, and its quality scaling.
 K1 = np.array([16, 11, 10, 16, 24, 40, 51, 61, 12, 12, 14, 19, 26, 58, 60, 55, 14, 13, 16, 24, 40, 57, 69, 56,
@@ -90,7 +90,7 @@ def test_the_block_model_predicts_the_error_of_filtered_samples(tmp_path, clean,
     assert np.all((error ** 2).mean(axis=0) > 3 * white)
 
 
-def _thin_fog(tmp_path, capsys, target="target.png"):
+def _thin_fog(tmp_path, capsys):
     """Thin fog (optical depth about 0.02 along the view): the samples see rho sigma_t, not each."""
     lamps = (sphere_light_usda("Lamp", (-1.0, 0.8, -6.0), 3000, radius=0.05)
              + sphere_light_usda("Warm", (1.2, 0.5, -8.0), 2500, radius=0.05, color=(1, 0.8, 0.6)))
@@ -106,10 +106,10 @@ def _thin_fog(tmp_path, capsys, target="target.png"):
     (tmp_path / "truth.usda").write_text("#usda 1.0\nover \"World\" {\n over \"Fog\" {\n"
                                          "  float usdfog:extinction = 0.0006\n  float usdfog:albedo = 0.7\n"
                                          "  float usdfog:ambient = 2\n }\n}\n")
-    code, _, err = run(capsys, "render", stage, "--layer", tmp_path / "truth.usda", "-o", tmp_path / target,
+    code, _, err = run(capsys, "render", stage, "--layer", tmp_path / "truth.usda", "-o", tmp_path / "target.png",
                        "--resolution", "96x64")
     assert code == 0, err
-    code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", tmp_path / target,
+    code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", tmp_path / "target.png",
                        "--scene-resolution", "96x64")
     assert code == 0, err
     for y in (60, 8):
@@ -118,12 +118,23 @@ def _thin_fog(tmp_path, capsys, target="target.png"):
     return stage
 
 
-def test_a_value_determined_only_given_a_held_one_says_so(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def thin_fog(tmp_path_factory):
+    """_thin_fog's stage and its fit to its own clean target, once for the three tests that read them
+    (the same inputs gave the same fit in each): (stage, the fit's layer, its exit code, stdout, stderr)."""
+    import contextlib
+    from fitting import Capture
+    folder, capture = tmp_path_factory.mktemp("thin"), Capture()
+    with contextlib.redirect_stdout(capture.out), contextlib.redirect_stderr(capture.err):
+        stage = _thin_fog(folder, capture)
+        layer = folder / "fit.usda"
+        return (stage, layer, *run(capture, "fit", stage, "--json", "--out", layer))
+
+
+def test_a_value_determined_only_given_a_held_one_says_so(thin_fog):
     """Thin fog: one of extinction and albedo is held, and the other is reported conditional on it
     (in the JSON, the warnings, the message and the provenance), never as a bare value."""
-    stage = _thin_fog(tmp_path, capsys)
-    layer = tmp_path / "fit.usda"
-    code, out, err = run(capsys, "fit", stage, "--json", "--out", layer)
+    stage, layer, code, out, err = thin_fog
     assert code == 0, err
     result = json.loads(out)
     fog = ("/World/Fog.usdfog:extinction", "/World/Fog.usdfog:albedo")
@@ -142,15 +153,14 @@ def test_a_value_determined_only_given_a_held_one_says_so(tmp_path, capsys):
     assert record["conditional"][other].startswith(note)
 
 
-def test_residuals_the_noise_does_not_explain_are_not_converged(tmp_path, capsys):
+def test_residuals_the_noise_does_not_explain_are_not_converged(tmp_path, capsys, thin_fog):
     """An 8-bit target with a soft bump of 3/255 the scene cannot make: the objective is within its
     threshold, but the residuals are not the target's noise, so the status is `unexplained` (with
     the numbers), and --require-converged exits 7 writing nothing."""
-    stage = _thin_fog(tmp_path, capsys)
-    code, out, _ = run(capsys, "fit", stage, "--json", "--out", tmp_path / "clean.usda")
+    stage, _, code, out, _ = thin_fog
     clean = json.loads(out)["objective"]["misfit"]["chiSquarePerDof"]
     assert code == 0 and clean < 2
-    target = images.read_target(tmp_path / "target.png")
+    target = images.read_target(stage.parent / "target.png")
     y, x = np.mgrid[0:64, 0:96]
     bump = 3 / 255 * np.exp(-((x - 30) ** 2 + (y - 60) ** 2) / 50.0)
     images.write_image(tmp_path / "bump.png", images.display_decode(np.clip(target.display + bump[..., None], 0, 1)))
@@ -168,14 +178,14 @@ def test_residuals_the_noise_does_not_explain_are_not_converged(tmp_path, capsys
     assert err.splitlines()[-1].endswith("(status unexplained; --require-converged: nothing written)")
 
 
-def test_a_noisy_float_target_is_held_to_its_noise_as_an_8_bit_one_is(tmp_path, capsys):
+def test_a_noisy_float_target_is_held_to_its_noise_as_an_8_bit_one_is(tmp_path, capsys, thin_fog):
     """A float target with 2/255 of white noise (as a path tracer's samples have): a clean render's
     model precision is not its floor; its residuals are tested against its noise. With only the noise
     the fit is `converged` (chi-square near 1); with a soft bump of 4/255 the scene cannot make it is
     `unexplained`. (A path-traced street fitted within its threshold with every lamp 12-15% off had
     been called converged: float targets were never tested.)"""
-    stage = _thin_fog(tmp_path, capsys)
-    clean = images.read_target(tmp_path / "target.png").display
+    stage = thin_fog[0]
+    clean = images.read_target(stage.parent / "target.png").display
     rng = np.random.default_rng(3)
     y, x = np.mgrid[0:64, 0:96]
     bump = 4 / 255 * np.exp(-((x - 30) ** 2 + (y - 60) ** 2) / 50.0)
@@ -200,6 +210,7 @@ def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsy
     small): with the block model every determined value is within 3 of its reported sigma of the
     truth (or the fit is not called converged); the white-noise model before it (`filter`) called
     the same fit converged with errors of many of its sigmas, on the same estimates."""
+    from usdfog.fit.evaluator import TrialOptions
     from usdfog.fit.params import emission_names, medium_names, ratios
     from usdfog.fit.solve import FitOptions
     from usdfog.job import FitJob, run_fit
@@ -238,7 +249,11 @@ def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsy
         want.update(zip(emission_names(light.path), ratios(light.emission)))
 
     def z_scores(model):
-        job = FitJob(stage=stage, out=tmp_path / f"{model}.usda", options=FitOptions(jpeg_model=model))
+        # The suite's 48 steps (fitting.STEPS), not the 128 the step tolerance chooses here: every z
+        # of both models the same to 0.06 (the block model's to 0.01), both statuses and the
+        # estimates the same, at 0.4 of the marches' time (measured).
+        job = FitJob(stage=stage, out=tmp_path / f"{model}.usda", options=FitOptions(jpeg_model=model),
+                     trials=TrialOptions(steps=STEPS))
         summary = run_fit(job)
         fitted = read_scene(stage, layers=[tmp_path / f"{model}.usda"])
         got = dict(zip(medium_names(fitted.medium),
