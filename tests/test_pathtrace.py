@@ -124,9 +124,11 @@ def test_area_lights_and_the_dome_match_usdfog(stage_file):
     # 2x supersampled, not 4x: this scene's emitters (three area lights' cells, the dome's 64
     # directions) made usdfog's fixed-step march at 4x the slowest step of the suite (336 s on the
     # loaded machine, 79 s at 2x, Mitsuba's render 4 s); the checks below are on whole-image means
-    # and 8x8-pixel blocks, which a 2x2 box already resolves.
+    # and 8x8-pixel blocks, which a 2x2 box already resolves. 32 steps, not 100: usdfog's image at 32
+    # is within 0.01% of its image at 100 in the means and 0.03% in every block (measured), against
+    # the 1.5% and 4% asserted, at a third of the march.
     rms_z, beyond, means, blocks, noise = _single_scattering_agreement("area lights and dome in fog",
-                                                                       scene, 48, 32, 256, 100, (3, 4), factor=2)
+                                                                       scene, 48, 32, 256, 32, (3, 4), factor=2)
     # usdfog's cells and 64 directions are approximations (test_area_lights.py measures them
     # against the integrals): the whole image within 1.5%, blocks within 4%.
     assert np.abs(means).max() < 0.015
