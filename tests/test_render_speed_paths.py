@@ -53,11 +53,13 @@ def test_light_batches_add_up_to_one_batch(scene, monkeypatch):
 
 
 def test_tolerance_render_matches_a_fine_march(scene):
-    """At the default tolerance the frame is as close to a 4096-step march as the 400-step one is."""
+    """At the default tolerance the frame is as close to a 2048-step march as the 400-step one is.
+    (2048 is within 5.9e-5 of 4096 here, a quarter of the 400-step march's error of 2.3e-4 and a
+    tenth of the 1e-4 floor's 6.8e-4; the tolerance's frame was 1.3e-5 from 4096, 5.7e-5 from 2048.)"""
     with Renderer(scene, W, H, RenderOptions(tolerance=DEFAULT_TOLERANCE)) as renderer:
         fast = renderer.render()
         chosen = renderer.last_frame
-        fine = renderer.render(steps=4096)
+        fine = renderer.render(steps=2048)
         default = renderer.render(steps=400)
     assert chosen.change <= DEFAULT_TOLERANCE
     err_fast, err_default = np.abs(fast - fine).max(), np.abs(default - fine).max()
