@@ -30,6 +30,7 @@ from usdfog.usd.read import read_fit_settings, read_scene, read_stage
 from usdfog.usd.stage import open_stage
 
 from conftest import HEADER, camera_usda, distant_light_usda, fog_usda, quad_usda, sphere_light_usda
+from fitting import STEPS
 
 W, H = 96, 64
 NORMALIZE = "bool inputs:normalize = 1"
@@ -138,7 +139,9 @@ def test_fit_polish_writes_the_polished_values_and_records_them(shot, tmp_path, 
     stage, truth = shot
     out = tmp_path / "fit.usda"
     capsys.readouterr()
-    code = main(["fit", str(stage), "--out", str(out), "--polish", "pathtrace", "--json"])
+    # The fast fit at the suite's 48 steps (fitting.STEPS), not the 128 the step tolerance chooses:
+    # the same status, held-out error 17.71 -> 5.27 against 17.73 -> 5.19, Cycles 4.69 against 4.58.
+    code = main(["fit", str(stage), "--out", str(out), "--polish", "pathtrace", "--json", "--steps", str(STEPS)])
     captured = capsys.readouterr()
     assert code == 0, captured.err
     summary = json.loads(captured.out)
