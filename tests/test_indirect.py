@@ -98,8 +98,9 @@ def test_the_first_scattering_near_a_lamp_is_the_volume_integral(sigma_t):
         def integrand(s, mu):   # source at distance s from the receiver, direction cosine mu to the lamp
             r1 = math.sqrt(max(r * r + s * s - 2 * r * s * mu, 1e-300))
             return 2 * math.pi * taper(r1, R) * math.exp(-sigma_t * (r1 + s)) / (r1 * r1)
-        # To 1e-5, 200 times finer than the check (nquad's default 1.5e-8 cost three times the time)
-        opts = {"limit": 200, "epsrel": 1e-5, "epsabs": 0}
+        # To 1e-4, 20 times finer than the check (measured: within 2e-5 of the integral to 1e-5, at
+        # 0.7 of its time; nquad's default 1.5e-8 cost three times the time of 1e-5)
+        opts = {"limit": 200, "epsrel": 1e-4, "epsabs": 0}
         value, _ = integrate.nquad(integrand, [[0, r + R], [-1, 1]], opts=[{"points": [r], **opts}, opts])
         expected = sigma_t / (4 * math.pi) * value
         assert first_scattering(np.array([r]), R, sigma_t)[0] == pytest.approx(expected, rel=2e-3, abs=1e-12)
