@@ -1,5 +1,6 @@
 """Shared helpers: real .usda stages written to tmp_path, and renders through the real GL context."""
 
+import functools
 import textwrap
 
 import numpy as np
@@ -119,14 +120,17 @@ def ground_slab_scenes(stage_file):
             for bottom in (-1.5, -2.0)]
 
 
+def write_stage(folder, body: str, name: str = "scene.usda"):
+    """The path of a stage written in `folder` whose /World holds `body`."""
+    path = folder / name
+    path.write_text(HEADER + 'def Xform "World" {\n' + textwrap.indent(textwrap.dedent(body), "    ") + "\n}\n")
+    return path
+
+
 @pytest.fixture
 def stage_file(tmp_path):
     """write(body, name='scene.usda') -> path of a stage whose /World holds `body`."""
-    def write(body: str, name: str = "scene.usda"):
-        path = tmp_path / name
-        path.write_text(HEADER + 'def Xform "World" {\n' + textwrap.indent(textwrap.dedent(body), "    ") + "\n}\n")
-        return path
-    return write
+    return functools.partial(write_stage, tmp_path)
 
 
 # -- the closing note: figures a test prints after the summary (screenshots, timings) -------------

@@ -5,6 +5,7 @@ closed form the renderer uses.
 """
 
 import dataclasses
+import functools
 import json
 import math
 
@@ -85,23 +86,19 @@ def _scene(stage_file, falloff, origin, lo, hi, ambient=0.0):
 KD = np.array([0.5, 0.4, 0.3])
 
 
-@pytest.mark.parametrize("quadrature", ["steps", "tolerance"])
-def test_height_fog_render_against_integral(stage_file, quadrature):
-    """Camera in height fog (H = 1.5, h0 = 1) over a lit ground plane, a point light in the fog and
-    an ambient L_m: in-scatter sigma_s(x) f I exp(-tau_view - tau_light) / d^2, the surface's
-    kd / pi I cos / d^2 exp(-tau), and rho L_m (1 - exp(-tau_D)), with every tau a numeric integral of
-    the density, against both quadratures (the fits' 400 steps, the render's tolerance)."""
+@pytest.fixture(scope="module")
+def height_integral(tmp_path_factory):
+    """test_height_fog_render_against_integral's stage and its reference at every 5th pixel away from
+    the lamp, the same for both quadratures and so integrated once: (stage, [(pixel, expected)])."""
     falloff, origin, sigma_t, albedo, ambient = 1.5, 1.0, 0.35, 0.8, 0.04
     lo, hi = np.array([-20.0, -1.0, -20.0]), np.array([20.0, 12.0, 20.0])
-    path = _scene(stage_file, falloff, origin, lo, hi, ambient)
-    options = {"tolerance": DEFAULT_TOLERANCE} if quadrature == "tolerance" else {}
-    scene, image = conftest.render(path, W, H, **options)
-    assert scene.medium.height and scene.medium.height_falloff == pytest.approx(falloff)
+    path = _scene(functools.partial(conftest.write_stage, tmp_path_factory.mktemp("height")),
+                  falloff, origin, lo, hi, ambient)
+    scene = read_scene(path)
     light = scene.lights[0]
     p = light.position
     o, w = pixel_rays(scene, W, H)
-    rendered = image.reshape(-1, 3)
-    worst, checked = 0.0, 0
+    references = []
     for i in range(0, len(o), 5):
         t_hit = -o[i, 1] / w[i, 1] if w[i, 1] < 0 else math.inf
         x_hit = o[i] + t_hit * w[i]
@@ -126,10 +123,24 @@ def test_height_fog_render_against_integral(stage_file, quadrature):
             d = np.linalg.norm(to_light)
             tau = tau_view + depth_numeric(x_hit, p, falloff, origin, lo, hi)
             expected = expected + KD / math.pi * light.radiant_intensity * to_light[1] / d ** 3 * math.exp(-sigma_t * tau)
-        worst = max(worst, float(np.max(np.abs(rendered[i] / expected - 1))))
-        checked += 1
-    assert checked > 150
-    assert worst < 0.005, f"worst relative error {worst:.2e} over {checked} pixels"
+        references.append((i, expected))
+    return path, references
+
+
+@pytest.mark.parametrize("quadrature", ["steps", "tolerance"])
+def test_height_fog_render_against_integral(height_integral, quadrature):
+    """Camera in height fog (H = 1.5, h0 = 1) over a lit ground plane, a point light in the fog and
+    an ambient L_m: in-scatter sigma_s(x) f I exp(-tau_view - tau_light) / d^2, the surface's
+    kd / pi I cos / d^2 exp(-tau), and rho L_m (1 - exp(-tau_D)), with every tau a numeric integral of
+    the density, against both quadratures (the fits' 400 steps, the render's tolerance)."""
+    path, references = height_integral
+    options = {"tolerance": DEFAULT_TOLERANCE} if quadrature == "tolerance" else {}
+    scene, image = conftest.render(path, W, H, **options)
+    assert scene.medium.height and scene.medium.height_falloff == pytest.approx(1.5)
+    rendered = image.reshape(-1, 3)
+    worst = max(float(np.max(np.abs(rendered[i] / expected - 1))) for i, expected in references)
+    assert len(references) > 150
+    assert worst < 0.005, f"worst relative error {worst:.2e} over {len(references)} pixels"
 
 
 @pytest.mark.parametrize("quadrature", ["steps", "tolerance"])
