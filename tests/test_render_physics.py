@@ -78,28 +78,37 @@ def inscatter_quad(o, w, p, sigma_t, albedo, ta, tb, lo, hi, visible=None):
     return albedo * sigma_t * INV_4PI * value
 
 
-def test_single_scattering_camera_inside_fog(stage_file):
-    """Camera inside a fog box, one point light, no geometry: within 0.5% of the integral."""
+@pytest.fixture(scope="module")
+def inside_fog(tmp_path_factory):
+    """test_single_scattering_camera_inside_fog's stage and its integral at every pixel away from the
+    lamp, the same for both quadratures and so integrated once: (stage, [(pixel, expected)])."""
     sigma_t, albedo, ambient = 0.3, 0.8, 0.05
     lo, hi = (-10, -10, -10), (10, 10, 10)
-    path = stage_file(camera_usda() + fog_usda(sigma_t, albedo, ambient, lo, hi) + sphere_light_usda(
+    path = conftest.write_stage(tmp_path_factory.mktemp("inside"), camera_usda() + fog_usda(
+        sigma_t, albedo, ambient, lo, hi) + sphere_light_usda(
         "Lamp", (1.0, 0.5, -4.0), 500, color=(1, 0.6, 0.3), extra="bool inputs:normalize = 1"))
-    scene, image = render(path, W, H)  # default step count
+    scene = read_scene(path)
     light = scene.lights[0]
     o, w = pixel_rays(scene, W, H)
-    rendered = image.reshape(-1, 3)
-    checked, worst = 0, 0.0
+    references = []
     for i in range(len(o)):
         b = np.dot(light.position - o[i], w[i])
         if np.linalg.norm(o[i] + b * w[i] - light.position) < 0.1:
             continue
         t1 = box_exit(o[i:i + 1], w[i:i + 1], lo, hi)[0]
         scatter = inscatter_quad(o[i], w[i], light.position, sigma_t, albedo, 0.0, t1, lo, hi)
-        expected = scatter * light.radiant_intensity + albedo * ambient * (1 - math.exp(-sigma_t * t1))
-        worst = max(worst, float(np.max(np.abs(rendered[i] / expected - 1))))
-        checked += 1
-    assert checked > 0.9 * W * H
-    assert worst < 0.005, f"worst relative error {worst:.2e} over {checked} pixels"
+        references.append((i, scatter * light.radiant_intensity + albedo * ambient * (1 - math.exp(-sigma_t * t1))))
+    return path, references
+
+
+def test_single_scattering_camera_inside_fog(inside_fog):
+    """Camera inside a fog box, one point light, no geometry: within 0.5% of the integral."""
+    path, references = inside_fog
+    _, image = render(path, W, H)  # default step count
+    rendered = image.reshape(-1, 3)
+    worst = max(float(np.max(np.abs(rendered[i] / expected - 1))) for i, expected in references)
+    assert len(references) > 0.9 * W * H
+    assert worst < 0.005, f"worst relative error {worst:.2e} over {len(references)} pixels"
 
 
 def test_single_scattering_camera_and_light_outside_fog(stage_file):
