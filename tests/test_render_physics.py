@@ -384,7 +384,9 @@ def test_a_single_large_triangle_casts_its_whole_shadow(stage_file):
     assert lit[below].min() > 0 and np.all(shadowed[below] == 0.0)
 
 
-def test_inscatter_converges_across_shadow_edges_like_without_them(stage_file):
+# Its renders fix their steps (no render() here): the autouse quadrature's two cases ran it twice alike.
+@pytest.mark.parametrize("quadrature", ["steps"])
+def test_inscatter_converges_across_shadow_edges_like_without_them(stage_file, quadrature):
     """The march weighs each node by the lit fraction of its cell (edges found by bisection), not by
     the visibility at the node, which the midpoint rule integrates to only half a cell per edge. On
     every ray that crosses the shadow volume's edge: at 24 steps within 1% of the quadrature with
