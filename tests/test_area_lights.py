@@ -108,41 +108,70 @@ def test_rect_and_disk_lights_emit_from_one_side(stage_file):
         assert image.max() == 0.0, kind      # facing up, away from the ground and the camera
 
 
-def test_disk_light_on_a_plane_is_the_area_integral(stage_file):
-    """A DiskLight of radius 0.8 at 1.0 above the ground: a 100 x 200 polar quadrature of the area
-    integral, itself checked against the on-axis closed form pi r^2 / (h^2 + r^2)."""
-    r, h = 0.8, 1.0
-    scene, image = render(stage_file(CAMERA + GROUND + light_usda("DiskLight", (0.0, h, 0.0), radius=r)))
-    assert scene.lights[0].area == pytest.approx(math.pi * r * r)
+# The references below depend on the stage alone, not on the quadrature: each is integrated once per
+# module (a fixture), and both quadratures' renders are checked against it.
+
+@pytest.fixture(scope="module")
+def disk_integral(tmp_path_factory):
+    """test_disk_light_on_a_plane_is_the_area_integral's stage, its quadrature's on-axis value and
+    its reference per pixel: (stage, on_axis, expected)."""
+    r, h = DISK
+    path = conftest.write_stage(tmp_path_factory.mktemp("disk"),
+                                CAMERA + GROUND + light_usda("DiskLight", (0.0, h, 0.0), radius=r))
     rho, phi = np.meshgrid((np.arange(100) + 0.5) / 100 * r, (np.arange(200) + 0.5) / 200 * 2 * math.pi)
     cells = np.stack([rho.ravel() * np.cos(phi.ravel()), np.full(rho.size, h), rho.ravel() * np.sin(phi.ravel())], axis=1)
     areas = (r / 100) * (2 * math.pi / 200) * rho.ravel()
     down = np.broadcast_to([0.0, -1.0, 0.0], cells.shape)
     up = np.array([0.0, 1.0, 0.0])
     on_axis = surface_irradiance(np.zeros((1, 3)), up, cells, down, areas, 1.0)[0]
-    assert on_axis == pytest.approx(math.pi * r * r / (h * h + r * r), rel=1e-4)
-    x, on_ground = ground_points(scene)
+    x, on_ground = ground_points(read_scene(path))
     expected = np.ones((len(x), 3))       # the integral where it is checked only (20000 cells a pixel)
     expected[on_ground] = surface_irradiance(x[on_ground], up, cells, down, areas, 5.0)[:, None] * KD / math.pi
-    check(image.reshape(-1, 3), expected, on_ground, 0.03, "disk light")
+    return path, on_axis, expected
 
 
-def test_cylinder_light_on_a_plane_is_the_area_integral(stage_file):
-    """A CylinderLight (length 2 along X, radius 0.15) 0.8 above the ground, its side emitting
-    outwards: a 100 x 120 midpoint rule over the side."""
-    r, length, y0 = 0.15, 2.0, 0.8
-    scene, image = render(stage_file(CAMERA + GROUND + light_usda("CylinderLight", (0.0, y0, 0.0), rotate="(0, 0, 0)",
-                                                                  radius=r, length=length)))
-    assert scene.lights[0].area == pytest.approx(2 * math.pi * r * length)
+DISK = (0.8, 1.0)       # the disk light's radius and height above the ground
+
+
+def test_disk_light_on_a_plane_is_the_area_integral(disk_integral):
+    """A DiskLight of radius 0.8 at 1.0 above the ground: a 100 x 200 polar quadrature of the area
+    integral, itself checked against the on-axis closed form pi r^2 / (h^2 + r^2)."""
+    r, h = DISK
+    path, on_axis, expected = disk_integral
+    scene, image = render(path)
+    assert scene.lights[0].area == pytest.approx(math.pi * r * r)
+    assert on_axis == pytest.approx(math.pi * r * r / (h * h + r * r), rel=1e-4)
+    check(image.reshape(-1, 3), expected, ground_points(scene)[1], 0.03, "disk light")
+
+
+@pytest.fixture(scope="module")
+def cylinder_integral(tmp_path_factory):
+    """test_cylinder_light_on_a_plane_is_the_area_integral's stage and its reference per pixel."""
+    r, length, y0 = CYLINDER
+    path = conftest.write_stage(tmp_path_factory.mktemp("cylinder"), CAMERA + GROUND + light_usda(
+        "CylinderLight", (0.0, y0, 0.0), rotate="(0, 0, 0)", radius=r, length=length))
     s, a = np.meshgrid((np.arange(100) + 0.5) / 100 - 0.5, (np.arange(120) + 0.5) / 120 * 2 * math.pi)
     normals = np.stack([np.zeros(a.size), np.cos(a.ravel()), np.sin(a.ravel())], axis=1)
     cells = np.stack([s.ravel() * length, np.full(a.size, y0), np.zeros(a.size)], axis=1) + r * normals
     areas = np.full(a.size, length / 100 * r * 2 * math.pi / 120)
-    x, on_ground = ground_points(scene)
+    x, on_ground = ground_points(read_scene(path))
     expected = np.ones((len(x), 3))       # the integral where it is checked only (12000 cells a pixel)
     expected[on_ground] = surface_irradiance(x[on_ground], np.array([0.0, 1.0, 0.0]), cells, normals, areas,
                                              5.0)[:, None] * KD / math.pi
-    check(image.reshape(-1, 3), expected, on_ground, 0.04, "cylinder light")
+    return path, expected
+
+
+CYLINDER = (0.15, 2.0, 0.8)     # the cylinder light's radius, length and height above the ground
+
+
+def test_cylinder_light_on_a_plane_is_the_area_integral(cylinder_integral):
+    """A CylinderLight (length 2 along X, radius 0.15) 0.8 above the ground, its side emitting
+    outwards: a 100 x 120 midpoint rule over the side."""
+    r, length, _ = CYLINDER
+    path, expected = cylinder_integral
+    scene, image = render(path)
+    assert scene.lights[0].area == pytest.approx(2 * math.pi * r * length)
+    check(image.reshape(-1, 3), expected, ground_points(scene)[1], 0.04, "cylinder light")
 
 
 def test_normalize_divides_by_the_world_area(stage_file):
@@ -164,20 +193,19 @@ def test_normalize_divides_by_the_world_area(stage_file):
 NEAR = 1.0     # three of the light's cells (2/6 x 1/3)
 
 
-def test_rect_light_inscatter_in_fog_is_the_volume_integral(stage_file):
-    """Camera in fog, a RectLight above the view facing down, no geometry: the single-scattered light
-    along each ray, rho sigma_t / (4 pi) int e^(-sigma_t t) int L cos_l e^(-sigma_t d) / d^2 dA dt, by
-    a 32 x 16 midpoint rule over the light and 240 Gauss-Legendre nodes along the ray."""
+@pytest.fixture(scope="module")
+def rect_fog_integral(tmp_path_factory):
+    """test_rect_light_inscatter_in_fog_is_the_volume_integral's stage and its reference at every 5th
+    pixel whose ray passes no nearer the light than NEAR: (stage, [(pixel, expected)])."""
     sigma_t, albedo = 0.2, 0.8
     body = (camera_usda() + fog_usda(sigma_t, albedo, 0.0, (-6, -6, -6), (6, 6, 6))
             + light_usda("RectLight", (0.0, 1.5, -5.0), width=2, height=1))
-    scene, image = render(stage_file(body))
-    o, w = pixel_rays(scene, W, H)
+    path = conftest.write_stage(tmp_path_factory.mktemp("rect"), body)
+    o, w = pixel_rays(read_scene(path), W, H)
     u, v = np.meshgrid((np.arange(32) + 0.5) / 32 * 2 - 1, (np.arange(16) + 0.5) / 16 - 0.5)
     cells = np.stack([u.ravel(), np.full(u.size, 1.5), -5.0 - v.ravel()], axis=1)
     dA = 2.0 / u.size
-    rendered = image.reshape(-1, 3)[:, 0]
-    checked, worst = 0, 0.0
+    references = []
     # The nodes once (an eigenproblem of 240: made per ray it was 94% of this test, 3.5 min under load).
     nodes, weights = np.polynomial.legendre.leggauss(240)
     for i in range(0, len(o), 5):
@@ -191,7 +219,20 @@ def test_rect_light_inscatter_in_fog_is_the_volume_integral(stage_file):
         r2 = (d ** 2).sum(axis=2)
         cos_l = np.maximum(-d[..., 1], 0.0) / np.sqrt(r2)
         per_t = (5.0 * cos_l * np.exp(-sigma_t * np.sqrt(r2)) / r2).sum(axis=1) * dA
-        expected = albedo * sigma_t / (4 * math.pi) * (weights * np.exp(-sigma_t * t) * per_t).sum() * t_exit / 2
+        references.append((i, albedo * sigma_t / (4 * math.pi) * (weights * np.exp(-sigma_t * t) * per_t).sum()
+                           * t_exit / 2))
+    return path, references
+
+
+def test_rect_light_inscatter_in_fog_is_the_volume_integral(rect_fog_integral):
+    """Camera in fog, a RectLight above the view facing down, no geometry: the single-scattered light
+    along each ray, rho sigma_t / (4 pi) int e^(-sigma_t t) int L cos_l e^(-sigma_t d) / d^2 dA dt, by
+    a 32 x 16 midpoint rule over the light and 240 Gauss-Legendre nodes along the ray."""
+    path, references = rect_fog_integral
+    _, image = render(path)
+    rendered = image.reshape(-1, 3)[:, 0]
+    checked, worst = 0, 0.0
+    for i, expected in references:
         if expected < 1e-4:
             assert rendered[i] < 1e-4
             continue
