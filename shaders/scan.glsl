@@ -25,7 +25,7 @@
 // the scan looks up visibility at the ends of `scan` equal cells and halves each cell whose ends
 // differ `halvings` times: a shadow thinner than a cell can be missed there.
 
-// usdfog/render defines MAX_EDGES, EXACT, BOUND_LEVELS (the mip levels of shadow_bounds) and
+// usdfog/render defines MAX_EDGES (COARSE_EDGES with EXACT 0), EXACT, BOUND_LEVELS (the mip levels of shadow_bounds) and
 // BLOCK_SHIFT, BLOCK2_SHIFT (log2 of the cells per group and groups per coarse group).
 const int BLOCK = 1 << BLOCK_SHIFT;
 const int BLOCK2 = 1 << BLOCK2_SHIFT;
@@ -378,10 +378,10 @@ int scan_edges(int i, vec3 o, vec3 d, Nodes q, float ua, float ub, out float v0)
     v0 = visibility(i, o + node_t(i, q, ua) * d);
     float v_prev = v0;
     float cell = (ub - ua) / float(scan);
-    int cells[MAX_EDGES];
+    int cells[COARSE_EDGES];
     for (int k = 0; k < scan; ++k) {
         float v = visibility(i, o + node_t(i, q, ua + float(k + 1) * cell) * d);
-        if (v != v_prev && n < MAX_EDGES) { cells[n] = k; ++n; }
+        if (v != v_prev && n < COARSE_EDGES) { cells[n] = k; ++n; }
         v_prev = v;
     }
     for (int e = 0; e < n; ++e) {

@@ -26,7 +26,13 @@ LLVMPIPE_LOOP_LIMIT = 65535
 GRID_STEPS_PER_VOXEL = 2
 GRID_MAX_STEPS = 64
 # scan.glsl's constants, passed to it as defines:
-MAX_EDGES = 32              # shadow edges a ray keeps per light
+# Shadow edges a ray keeps per light (the exact scan's). A ray that runs along a shadow sheet seen
+# nearly edge-on crosses the staircase of the map's texels over and over: on examples/god_rays at
+# 600 x 400 one ray has 212 edges, 474 rays more than 32 (scan.glsl's SCAN_STATS). With 32 the scan
+# dropped the rest, the ray's lit intervals after its 32nd edge with them: up to 57 display steps
+# darker than a 4096-step march along a shaft's edge, which no doubling of the panels changes.
+MAX_EDGES = 256
+COARSE_EDGES = 32           # the coarse scan's (a dome's direction): its LEAST_SCAN cells, in a local array
 # The exact scan's stretches: cells in groups of BLOCK, groups in coarse groups of BLOCK2. 4 x 4
 # did 24% fewer stretch tests on the street (a 64-cell coarse group was decided at once in 7% of
 # cases there), yet took as long (4.57 CPU s against 4.66, in turn in one run), and 1.15x as long
@@ -70,13 +76,14 @@ class Quadrature:
         stretches (a step per coarse group, group and cell) and, with `walk` (the exact scan's steps
         per cell, `walk_steps`), a walk of every cell, else the coarse scan's cells and halvings.
         `node_loops`: what a node costs (`grid_loops`: a density grid marches its paths)."""
-        panels = 16 * self.panels + (MAX_EDGES // 2 + 1 if scanned else 1)
+        edges = MAX_EDGES if walk else COARSE_EDGES
+        panels = 16 * self.panels + (edges // 2 + 1 if scanned else 1)
         work = panels * (self.order * node_loops + 1) + 1 + 2 * (node_loops - 1)
         if not scanned:
             return work
         if walk:
             return work + self.scan // (BLOCK * BLOCK2) + self.scan // BLOCK + self.scan * (1 + walk) + MAX_EDGES + 1
-        return work + self.scan + MAX_EDGES * (self.halvings + 1) + 1
+        return work + self.scan + COARSE_EDGES * (self.halvings + 1) + 1
 
     def describe(self) -> str:
         return (f"Gauss-Legendre {self.panels} panels x {self.order} nodes, "

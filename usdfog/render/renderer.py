@@ -45,7 +45,7 @@ from ..scene import DEFAULT_MATERIAL, Light, Medium, Scene
 from . import shadows
 from .lighttable import distant_frame, light_table
 from .quadrature import (BLOCK, BLOCK2, BLOCK2_SHIFT, BLOCK_SHIFT, DEFAULT_TOLERANCE, KINDS, LLVMPIPE_LOOP_LIMIT,
-                         MAX_EDGES, LightPath, Quadrature, choose, density, density_defines, display_steps,
+                         MAX_EDGES, COARSE_EDGES, LightPath, Quadrature, choose, density, density_defines, display_steps,
                          frame_batches, march_batch, map_scan)
 from .records import FrameParts, FrameStats, Parts, Refinement, RenderOptions
 from .resources import GROUP, MOST_PIXELS, Batch, Dispatcher, Releasing, Resources, set_uniform
@@ -442,7 +442,7 @@ class Renderer(Releasing):
         return path.cost(quadrature, self.shadow_size, self._gpu.medium)
 
     def _frame_program(self, quadrature: Quadrature, aovs: bool, path: LightPath, kind: str = "uniform"):
-        defines = {"ORDER": quadrature.order, **path.defines(), "MAX_EDGES": MAX_EDGES,
+        defines = {"ORDER": quadrature.order, **path.defines(), "MAX_EDGES": MAX_EDGES, "COARSE_EDGES": COARSE_EDGES,
                    "BOUND_LEVELS": self._bound_levels, "BLOCK_SHIFT": BLOCK_SHIFT, "BLOCK2_SHIFT": BLOCK2_SHIFT,
                    **({"AOVS": 1} if aovs else {}), **density_defines(kind)}
         return self._resources.compute("frame.glsl", defines)

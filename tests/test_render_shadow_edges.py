@@ -1,0 +1,31 @@
+"""A ray with many shadow edges (shaders/scan.glsl): the frame quadrature keeps them all.
+
+Along the left edge of examples/god_rays' leftmost shaft a camera ray runs nearly within the
+shaft's shadow sheet and crosses the staircase of the shadow map's texels 40 to 60 times. The scan
+kept 32 edges per ray and light and dropped the rest with the lit intervals after them: these
+pixels rendered up to 57 display steps darker than a 4096-step march (issue: stop 34, helper F).
+"""
+
+from pathlib import Path
+
+import numpy as np
+
+from usdfog import camera
+from usdfog.render import Quadrature, Renderer
+from usdfog.render.quadrature import display_steps
+from usdfog.usd.read import read_scene
+
+STAGE = Path(__file__).resolve().parents[1] / "examples" / "god_rays" / "god_rays.usda"
+# (x, y) at the stage's 600 x 400: the pixels that were farthest off (57 to 20 display steps)
+EDGE_PIXELS = np.array([[125, 114], [120, 138], [115, 162], [117, 153], [112, 177], [110, 186], [107, 201],
+                        [102, 225], [109, 192], [104, 216]], np.int32)
+
+
+def test_a_ray_along_a_shadow_sheet_keeps_all_its_edges():
+    scene = read_scene(STAGE)
+    with Renderer(scene, *camera.default_resolution(scene.camera)) as renderer:
+        # the quadrature choose_quadrature takes there at the default tolerance
+        frame = renderer.render_frame_pixels(EDGE_PIXELS, Quadrature(panels=2, scan=renderer.map_scan()))
+        fine = renderer.render_pixels(EDGE_PIXELS, steps=4096)
+    # the march's own error here: 0.7 display steps at 1024 steps, about a quarter of that at 4096
+    assert np.abs(display_steps(frame) - display_steps(fine)).max() < 0.5
