@@ -3,7 +3,7 @@
 Along the left edge of examples/god_rays' leftmost shaft a camera ray runs nearly within the
 shaft's shadow sheet and crosses the staircase of the shadow map's texels 40 to 60 times. The scan
 kept 32 edges per ray and light and dropped the rest with the lit intervals after them: these
-pixels rendered up to 57 display steps darker than a 4096-step march (issue: stop 34, helper F).
+pixels rendered up to 57 display steps darker than a 4096-step march.
 """
 
 from pathlib import Path
@@ -27,5 +27,6 @@ def test_a_ray_along_a_shadow_sheet_keeps_all_its_edges():
         # the quadrature choose_quadrature takes there at the default tolerance
         frame = renderer.render_frame_pixels(EDGE_PIXELS, Quadrature(panels=2, scan=renderer.map_scan()))
         fine = renderer.render_pixels(EDGE_PIXELS, steps=4096)
-    # the march's own error here: 0.7 display steps at 1024 steps, about a quarter of that at 4096
+    # the march's own error here: 1024 steps are 0.7 display steps off 4096, and 4096 steps 0.1 off
+    # 16384, from which the frame is 0.003 off at the three pixels farthest from the 4096-step march
     assert np.abs(display_steps(frame) - display_steps(fine)).max() < 0.5

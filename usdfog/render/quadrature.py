@@ -54,7 +54,7 @@ class Quadrature:
     |---|---|
     | panels   | Gauss-Legendre panels across the ray's span in the fog; a lit interval gets at least one |
     | order    | Gauss-Legendre nodes per panel (2, 3, 4 or 6) |
-    | scan     | cells of the visibility scan across the span, for lights that something shadows: it finds the shadow maps' visibility exactly whatever their number (scan.glsl), which sets only how much is decided at once |
+    | scan     | cells of the visibility scan across the span, for lights that something shadows: it finds the shadow maps' visibility exactly whatever their number (scan.glsl), which sets only how much is decided at once; a ray keeps MAX_EDGES edges per light, and drops any after them |
     | halvings | bisection steps per shadow edge of the coarse scan of a dome's directions (`COARSE_SCAN`, to 1/2^halvings of a cell) |
     """
 
