@@ -24,7 +24,7 @@ import dataclasses
 import math
 
 import numpy as np
-from scipy import ndimage
+import scipy   # its submodules load on first use: commands that end early start without them
 
 from . import camera as cam
 from .scene import AREA_KINDS, Light, Scene
@@ -156,7 +156,7 @@ def seen_surfaces(scene: Scene, width: int, height: int) -> dict[str, np.ndarray
         if not inside.any():
             continue
         mask[pixels[inside, 1], pixels[inside, 0]] = True
-        found[light.path] = ndimage.binary_dilation(mask, np.ones((3, 3), bool))
+        found[light.path] = scipy.ndimage.binary_dilation(mask, np.ones((3, 3), bool))
     return found
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import OpenEXR
 import OpenImageIO as oiio
 import PyOpenColorIO as ocio
-from scipy import ndimage, optimize
+import scipy   # its submodules load on first use: commands that end early start without them
 
 from . import jpeg, paths
 from .errors import InputError, OutputError
@@ -595,13 +595,13 @@ def noise_level(display: np.ndarray, clipped: np.ndarray | None = None, step: fl
     mask = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]])
     if min(display.shape[:2]) < 3:
         return 0.0
-    keep = np.ones(display.shape[:2], bool) if clipped is None else ~ndimage.binary_dilation(clipped, iterations=1)
+    keep = np.ones(display.shape[:2], bool) if clipped is None else ~scipy.ndimage.binary_dilation(clipped, iterations=1)
     keep = keep[1:-1, 1:-1]
     if not keep.any():
         return 0.0
     levels = []
     for c in range(display.shape[2]):
-        response = ndimage.correlate(display[..., c].astype(np.float64), mask, mode="nearest")[1:-1, 1:-1][keep]
+        response = scipy.ndimage.correlate(display[..., c].astype(np.float64), mask, mode="nearest")[1:-1, 1:-1][keep]
         if step:
             levels.append(_rounded_level(response / step) * step)
         else:
@@ -634,7 +634,7 @@ def _rounded_level(steps: np.ndarray) -> float:
     excess = lambda s: s * s + (1.0 - _rounding_shared(s)) / 12.0 - white * white
     if excess(0.0) >= 0.0:
         return 0.0
-    return float(optimize.brentq(excess, 0.0, white + 1.0))
+    return float(scipy.optimize.brentq(excess, 0.0, white + 1.0))
 
 
 def _rounding_shared(noise: float) -> float:

@@ -30,8 +30,7 @@ import dataclasses
 import pathlib
 
 import numpy as np
-from scipy import ndimage, sparse
-from scipy.sparse import csgraph
+import scipy   # its submodules load on first use: commands that end early start without them
 
 # Zig-zag order: ZIGZAG[k] is the natural (row-major) index of the k-th coefficient in the file.
 ZIGZAG = np.array([0, 1, 8, 16, 9, 2, 3, 10, 17, 24, 32, 25, 18, 11, 4, 5, 12, 19, 26, 33, 40, 48, 41, 34, 27,
@@ -165,7 +164,7 @@ def _block_variances(plane: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.n
     n = NEIGHBOURHOOD
 
     def summed(a):
-        return ndimage.uniform_filter(a.astype(np.float64), size=(n, n, 1, 1), mode="nearest") * n * n
+        return scipy.ndimage.uniform_filter(a.astype(np.float64), size=(n, n, 1, 1), mode="nearest") * n * n
 
     count, total = summed(nonzero), summed(np.abs(index) * q)
     zeros = n * n - count
@@ -191,8 +190,8 @@ def shared_groups(index: np.ndarray) -> np.ndarray:
         rows.append(node[a][same])
         cols.append(node[b][same])
     rows, cols = np.concatenate(rows), np.concatenate(cols)
-    graph = sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(index.size, index.size))
-    labels = csgraph.connected_components(graph, directed=False)[1].reshape(index.shape)
+    graph = scipy.sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(index.size, index.size))
+    labels = scipy.sparse.csgraph.connected_components(graph, directed=False)[1].reshape(index.shape)
     nonzero = index != 0
     groups = np.full(index.shape, -1)
     groups[nonzero] = np.unique(labels[nonzero], return_inverse=True)[1]
@@ -217,7 +216,7 @@ class BlockError:
             cr = rgb8 @ np.array([0.5, -0.418688, -0.081312])
             self.chroma = tuple(_block_variances(_downsample(c, sx, sy), q) for c, q in zip((cb, cr), tables.chroma))
 
-    def covariance(self, pixels: np.ndarray, luma: sparse.spmatrix, chroma: sparse.spmatrix) -> list[tuple[np.ndarray, np.ndarray]]:
+    def covariance(self, pixels: np.ndarray, luma: scipy.sparse.spmatrix, chroma: scipy.sparse.spmatrix) -> list[tuple[np.ndarray, np.ndarray]]:
         """The compression error of N combinations of the image's `pixels` (P, 2: x, y), through
         `luma` (N, P) for the Y plane and `chroma` (N, P) for the chroma planes (patterns.Sampler's
         weights): per plane, its colour in RGB (3,) and the (N, N) covariance of its error in those
@@ -228,7 +227,7 @@ class BlockError:
             out += [(colour, self._plane_covariance(projected, var)) for colour, var in zip((CB, CR), self.chroma)]
         return out
 
-    def _projection(self, pixels: np.ndarray, step: tuple[int, int]) -> sparse.csr_matrix:
+    def _projection(self, pixels: np.ndarray, step: tuple[int, int]) -> scipy.sparse.csr_matrix:
         """(P, blocks x 64): each image pixel's value as the plane's DCT coefficients (through the
         decoder's upsampling where the plane is subsampled), on the plane's blocks (row-major)."""
         sx, sy = step
@@ -245,11 +244,11 @@ class BlockError:
                 cols.append((block[:, None] * 64 + np.arange(64)).ravel())
                 vals.append(((wx * wy)[:, None] * BASIS[m]).ravel())
         blocks = -(-ch // 8) * bw
-        return sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                                 shape=(len(x), blocks * 64))
+        return scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                                       shape=(len(x), blocks * 64))
 
     @staticmethod
-    def _plane_covariance(projected: sparse.spmatrix, plane: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    def _plane_covariance(projected: scipy.sparse.spmatrix, plane: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         """P V P^T for the plane's coefficient errors V (display units squared): each coefficient's
         own part on the diagonal, and each shared group's one error (SHARED of its coefficients'
         variance) through the group's summed projection."""
@@ -259,10 +258,10 @@ class BlockError:
         grouped = np.flatnonzero(groups >= 0)
         own = var.copy()
         own[grouped] *= 1.0 - SHARED
-        U = sparse.csr_matrix((np.sqrt(SHARED * var[grouped]), (grouped, groups[grouped])),
-                              shape=(len(var), int(groups.max(initial=-1)) + 1))
+        U = scipy.sparse.csr_matrix((np.sqrt(SHARED * var[grouped]), (grouped, groups[grouped])),
+                                    shape=(len(var), int(groups.max(initial=-1)) + 1))
         PU = projected @ U
-        return np.asarray((projected @ sparse.diags(own) @ projected.T + PU @ PU.T).todense())
+        return np.asarray((projected @ scipy.sparse.diags(own) @ projected.T + PU @ PU.T).todense())
 
 
 def _downsample(plane: np.ndarray, sx: int, sy: int) -> np.ndarray:

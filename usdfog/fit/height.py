@@ -34,7 +34,7 @@ import math
 import time
 
 import numpy as np
-from scipy.optimize import minimize_scalar
+import scipy   # its submodules load on first use: commands that end early start without them
 
 from ..scene import HEIGHT_FALLOFF, Override, overridden
 
@@ -256,8 +256,8 @@ def _profile(problem, evaluator, options, uniform, r_uniform, stage_falloff, at,
     least = [k for k in range(GRID) if values[k] <= min(values[max(k - 1, 0)], values[min(k + 1, GRID - 1)])]
     log_best, f_least = float(grid[int(np.argmin(values))]), min(values)
     for k in least:
-        refined = minimize_scalar(at, bounds=(grid[max(k - 1, 0)], grid[min(k + 1, GRID - 1)]), method="bounded",
-                                  options={"xatol": LOG_TOLERANCE})
+        refined = scipy.optimize.minimize_scalar(at, bounds=(grid[max(k - 1, 0)], grid[min(k + 1, GRID - 1)]),
+                                                 method="bounded", options={"xatol": LOG_TOLERANCE})
         if refined.fun < f_least:
             log_best, f_least = float(refined.x), float(refined.fun)
     at(log_best)

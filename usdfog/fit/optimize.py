@@ -23,7 +23,7 @@ import dataclasses
 from typing import Callable
 
 import numpy as np
-from scipy import optimize
+import scipy   # its submodules load on first use: commands that end early start without them
 
 
 class Stop(Exception):
@@ -115,7 +115,8 @@ def nelder_mead(residuals: Residuals, z0, bounds, *, max_evals: int, step: float
                 direction = np.where(centre + size > hi, -1.0, 1.0)
                 options["initial_simplex"] = np.vstack([centre, centre + size * np.diag(direction)])
             try:
-                optimize.minimize(counter, centre, method="Nelder-Mead", bounds=list(zip(lo, hi)), options=options)
+                scipy.optimize.minimize(counter, centre, method="Nelder-Mead", bounds=list(zip(lo, hi)),
+                                        options=options)
             except _Stagnated:
                 pass
             improved = previous - counter.best_f
@@ -152,8 +153,8 @@ def powell(residuals, z0, bounds, *, max_evals: int, step: float = 0.5, xatol: f
         if len(z0) == 0:
             counter(z0)
             return
-        optimize.minimize(counter, z0, method="Powell", bounds=list(zip(lo, hi)),
-                          options=dict(xtol=xatol, ftol=1e-10, maxfev=max_evals, direc=step * np.eye(len(z0))))
+        scipy.optimize.minimize(counter, z0, method="Powell", bounds=list(zip(lo, hi)),
+                                options=dict(xtol=xatol, ftol=1e-10, maxfev=max_evals, direc=step * np.eye(len(z0))))
 
     return counter.outcome(z0, _run(body))
 
@@ -186,9 +187,9 @@ def least_squares(residuals, z0, bounds, *, max_evals: int, step: float = 0.5, x
             return
         start, previous = np.clip(z0, lo, hi), np.inf
         for jac, diff_step in runs:
-            optimize.least_squares(counter.residuals, start, bounds=(lo, hi), method="trf", jac=jac,
-                                   diff_step=diff_step, x_scale=1.0, xtol=xatol * 1e-4, ftol=1e-12, gtol=1e-14,
-                                   max_nfev=max_evals)
+            scipy.optimize.least_squares(counter.residuals, start, bounds=(lo, hi), method="trf", jac=jac,
+                                         diff_step=diff_step, x_scale=1.0, xtol=xatol * 1e-4, ftol=1e-12, gtol=1e-14,
+                                         max_nfev=max_evals)
             if counter.best_f <= good_enough or counter.best_f > 0.5 * previous:
                 return
             start, previous = counter.best_z, counter.best_f

@@ -39,8 +39,7 @@ import dataclasses
 import time
 
 import numpy as np
-from scipy import ndimage, optimize
-from scipy.spatial import cKDTree
+import scipy   # its submodules load on first use: commands that end early start without them
 
 from .. import pathtrace
 from ..images import display_decode, display_encode
@@ -213,12 +212,12 @@ class HeldOut:
         W, H = problem.size
         ys, xs = np.mgrid[0:height, 0:width]
         centres = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1) * (W / width, H / height)
-        distance, _ = cKDTree(problem.scene_points).query(centres)
+        distance, _ = scipy.spatial.cKDTree(problem.scene_points).query(centres)
         self.mask = (distance >= HELD_OUT_DISTANCE).reshape(height, width)
 
     def error(self, radiance: np.ndarray) -> float:
         """The error (0-1 display units) of a linear (h, w, 3) render."""
-        display = ndimage.median_filter(display_encode(radiance, self.colour), size=(3, 3, 1))
+        display = scipy.ndimage.median_filter(display_encode(radiance, self.colour), size=(3, 3, 1))
         return float(np.sqrt(np.mean((display[self.mask] - self.target[self.mask]) ** 2)))
 
 
@@ -327,8 +326,8 @@ class _Trials:
         jacobian = lambda c: self.grid.jacobian(fixed + basis @ c, basis)
         top = np.abs(start).max(initial=0.0)
         scale = np.maximum(np.abs(start), 1e-3 * top) if top > 0 else "jac"
-        solved = optimize.least_squares(residuals, np.maximum(start, 0.0), jac=jacobian,
-                                        bounds=(0.0, np.inf), x_scale=scale, method="trf")
+        solved = scipy.optimize.least_squares(residuals, np.maximum(start, 0.0), jac=jacobian,
+                                              bounds=(0.0, np.inf), x_scale=scale, method="trf")
         return solved.x
 
     def values(self, key, c: np.ndarray) -> tuple[dict[str, float], Medium, tuple[Light, ...]]:
@@ -390,8 +389,8 @@ def polish(problem: Problem, values: dict[str, float], held=(), options: PolishO
                     dz[k] = h
                     J[:, k] = (fun(z + dz) - r) / h
                 return J
-            optimize.least_squares(fun, z0, jac=jac, bounds=(lo, hi), method="trf", ftol=options.ftol,
-                                   xtol=1e-3, x_scale=1.0)
+            scipy.optimize.least_squares(fun, z0, jac=jac, bounds=(lo, hi), method="trf", ftol=options.ftol,
+                                         xtol=1e-3, x_scale=1.0)
     except _Budget:
         status = "budget"
         if trials.best is None:

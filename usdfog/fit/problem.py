@@ -11,7 +11,7 @@ import copy
 import dataclasses
 
 import numpy as np
-from scipy import ndimage, sparse
+import scipy   # its submodules load on first use: commands that end early start without them
 
 from .. import camera as cam
 from .. import emitters
@@ -100,16 +100,16 @@ def tap_pixels(sampler: Sampler) -> tuple[np.ndarray, np.ndarray]:
     return pixels, inverse.reshape(sampler.taps.shape[:2])
 
 
-def _weight_matrices(sampler: Sampler) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
+def _weight_matrices(sampler: Sampler) -> tuple[scipy.sparse.csr_matrix, scipy.sparse.csr_matrix]:
     """The sampler's luma and chroma weights as sparse (samples x pixels) matrices (the same object
     twice where one filter serves the whole colour)."""
     n, k = sampler.luma.shape
     pixels, taps = tap_pixels(sampler)
     rows, cols = np.repeat(np.arange(n), k), taps.ravel()
-    luma = sparse.csr_matrix((sampler.luma.ravel(), (rows, cols)), shape=(n, len(pixels)))
+    luma = scipy.sparse.csr_matrix((sampler.luma.ravel(), (rows, cols)), shape=(n, len(pixels)))
     if sampler.chroma is None:
         return luma, luma
-    return luma, sparse.csr_matrix((sampler.chroma.ravel(), (rows, cols)), shape=luma.shape)
+    return luma, scipy.sparse.csr_matrix((sampler.chroma.ravel(), (rows, cols)), shape=luma.shape)
 
 
 def _shared(G: np.ndarray, groups: np.ndarray) -> np.ndarray:
@@ -181,7 +181,7 @@ class Problem:
         # just under the ceiling at random, which would make a wide noise filter's samples near every
         # glow one-sided: there a sample counts as clipped when half its filter weight is, and
         # otherwise compares as it is (the scene's display values clip at the same ceiling).
-        mask = ndimage.binary_dilation(target.clipped, iterations=CLIP_MARGIN) if jpeg else target.clipped
+        mask = scipy.ndimage.binary_dilation(target.clipped, iterations=CLIP_MARGIN) if jpeg else target.clipped
         share = target_sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0]
         clipped = share >= NOISE_CLIP_SHARE if self.filter[0] and not jpeg else share > 0
         self.sampler = Sampler.build(self.scene_points, self.size, self.filter)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy.optimize import nnls
+import scipy   # its submodules load on first use: commands that end early start without them
 
 from ..images import display_decode
 from .params import ParameterSpace, emission_names, extinction_range, medium_names, ratios
@@ -79,7 +79,7 @@ def scan(problem: Problem, trials: Trials, space: ParameterSpace) -> list[Candid
                 for c in range(3):
                     design[:, c, 3 * a + c] = geometry[k] * basis[:, k, c]
             design[:, :, -1] = rho * ambient[:, j, None]
-            x, residual = nnls((design * rows[..., None]).reshape(3 * n, -1), (rhs * rows).ravel())
+            x, residual = scipy.optimize.nnls((design * rows[..., None]).reshape(3 * n, -1), (rhs * rows).ravel())
             cost[j, i] = residual ** 2
             solutions[j, i] = x
     return [_candidate(space, problem, active, fitted, sigmas[j], rhos[i], solutions[j, i], cost[j, i])

@@ -22,8 +22,7 @@ import dataclasses
 import time
 
 import numpy as np
-from scipy import linalg
-from scipy.optimize import brentq
+import scipy   # its submodules load on first use: commands that end early start without them
 from threadpoolctl import threadpool_limits
 
 from . import height
@@ -649,8 +648,8 @@ def shared_variance(C0: np.ndarray, U: np.ndarray, J: np.ndarray, r: np.ndarray)
     seen = np.diag(C0) > 0
     C0, U, J, r = C0[np.ix_(seen, seen)], U[seen], J[seen], r[seen]
     ridge = 1e-9 * float(np.mean(np.diag(C0)))
-    L = linalg.cholesky(C0 + ridge * np.eye(len(C0)), lower=True)
-    W, Jw, rw = (linalg.solve_triangular(L, a, lower=True) for a in (U, J, r))
+    L = scipy.linalg.cholesky(C0 + ridge * np.eye(len(C0)), lower=True)
+    W, Jw, rw = (scipy.linalg.solve_triangular(L, a, lower=True) for a in (U, J, r))
     Q, sj, _ = np.linalg.svd(Jw, full_matrices=False)
     Q = Q[:, sj > 1e-10 * sj.max(initial=0.0)]
     y, B = rw - Q @ (Q.T @ rw), W - Q @ (Q.T @ W)
@@ -668,7 +667,7 @@ def shared_variance(C0: np.ndarray, U: np.ndarray, J: np.ndarray, r: np.ndarray)
     hi = 1.0 / s2.max()
     while score(hi) > 0:
         hi *= 4.0
-    return float(brentq(score, 0.0, hi, xtol=1e-6 * hi))
+    return float(scipy.optimize.brentq(score, 0.0, hi, xtol=1e-6 * hi))
 
 
 HELD_RANGE = 10.0            # how far (working units, within its bounds) a held parameter may be off: a

@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy.interpolate import CubicHermiteSpline
+import scipy   # its submodules load on first use: commands that end early start without them
 
 from ..render import TABLE_SIZE, Parts
 from ..scene import Light, Medium
@@ -39,7 +39,7 @@ class SigmaTable:
 
     scale: float
     upper: float
-    spline: CubicHermiteSpline
+    spline: scipy.interpolate.CubicHermiteSpline
 
     @classmethod
     def build(cls, sigma: np.ndarray, table: np.ndarray, slope: np.ndarray, scale: float) -> "SigmaTable":
@@ -51,7 +51,7 @@ class SigmaTable:
         # against 0.03-0.05 s for 1500 pixels, 3 lights; 1.06 against 0.30 s at the street's 15220 pixels);
         # a height-fog fit builds one per falloff tried.
         table, slope = (np.ascontiguousarray(np.moveaxis(a, 2, 0)) for a in (table, slope))
-        return cls(scale, float(sigma[-1]), CubicHermiteSpline(u, table, slope, axis=0))
+        return cls(scale, float(sigma[-1]), scipy.interpolate.CubicHermiteSpline(u, table, slope, axis=0))
 
     def __call__(self, sigma_t: float) -> np.ndarray:
         # Beyond the grid (the fit's upper bound) the sums stay at the edge.

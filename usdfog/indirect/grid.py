@@ -18,7 +18,7 @@ import dataclasses
 import math
 
 import numpy as np
-from scipy import sparse
+import scipy   # its submodules load on first use: commands that end early start without them
 
 from .. import camera as cam
 from ..scene import Scene
@@ -138,11 +138,11 @@ class Grid:
         w = weight[0][:, None, None] * weight[1][None, :, None] * weight[2][None, None, :]
         return flat.reshape(8, -1).T, w.reshape(8, -1).T
 
-    def gather(self, world_points: np.ndarray) -> sparse.csr_matrix:
+    def gather(self, world_points: np.ndarray) -> scipy.sparse.csr_matrix:
         """(N, count) trilinear interpolation weights at the points (`trilinear`)."""
         index, weight = self.trilinear(world_points)
-        return sparse.csr_matrix((weight.ravel(), index.ravel(), np.arange(0, 8 * len(index) + 1, 8)),
-                                 shape=(len(index), self.count))
+        return scipy.sparse.csr_matrix((weight.ravel(), index.ravel(), np.arange(0, 8 * len(index) + 1, 8)),
+                                       shape=(len(index), self.count))
 
     def cell_of(self, world_points: np.ndarray) -> np.ndarray:
         """The flat index of the cell each point lies in (clamped to the grid)."""
