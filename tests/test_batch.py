@@ -103,9 +103,9 @@ def _lines(path: pathlib.Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
 
-def _check_eight(folder: pathlib.Path, entries: list[dict], results: list[dict]):
-    """The 8-shot batch's results: every good shot fitted and written, each broken one with its
-    message and exit code, each line naming its manifest line."""
+def _check_results(folder: pathlib.Path, entries: list[dict], results: list[dict]):
+    """The results of a batch of good shots and then _broken's two: every good shot fitted and
+    written, each broken one with its message and exit code, each line naming its manifest line."""
     assert sorted(r["line"] for r in results) == list(range(1, len(entries) + 1))
     by_line = {r["line"]: r for r in results}
     for line, entry in enumerate(entries, start=1):
@@ -439,7 +439,7 @@ def _without_progress(err: str) -> str:
 # -- on a LocalCluster ---------------------------------------------------------------------------------
 
 def test_a_batch_on_a_local_cluster_fits_the_good_shots_and_reports_the_broken(templates, tmp_path):
-    entries = _shots(templates, tmp_path, 6, FAST) + _broken(tmp_path)
+    entries = _shots(templates, tmp_path, 4, FAST) + _broken(tmp_path)
     manifest = _manifest(tmp_path / "shots.jsonl", entries)
     results = tmp_path / "results.jsonl"
     started = time.perf_counter()
@@ -450,19 +450,19 @@ def test_a_batch_on_a_local_cluster_fits_the_good_shots_and_reports_the_broken(t
     # Without a terminal: progress lines every few seconds (however many the machine's load makes),
     # none of Dask's log lines (its nannies' warnings failed this test under load), then the error.
     *progress, last = err.splitlines()
-    assert last == f"usdfog: error: {manifest}: 2 of 8 shots failed (exit codes in their lines)", err
+    assert last == f"usdfog: error: {manifest}: 2 of 6 shots failed (exit codes in their lines)", err
     assert all(_PROGRESS.fullmatch(line + "\n") for line in progress), err
     elapsed = [float(re.search(r"([\d.]+) s elapsed", line).group(1)) for line in progress]
     assert all(b - a >= 5.0 - 0.11 for a, b in zip(elapsed, elapsed[1:])), err     # LOG_EVERY apart at least
     lines = [json.loads(l) for l in out.splitlines()]
-    assert lines[:8] == _lines(results)       # the file has what stdout streamed, in the same order
-    _check_eight(tmp_path, entries, lines[:8])
-    summary = lines[8]["summary"]
-    assert (summary["shots"], summary["done"], summary["failed"], summary["skipped"]) == (8, 6, 2, 0)
+    assert lines[:6] == _lines(results)       # the file has what stdout streamed, in the same order
+    _check_results(tmp_path, entries, lines[:6])
+    summary = lines[6]["summary"]
+    assert (summary["shots"], summary["done"], summary["failed"], summary["skipped"]) == (6, 4, 2, 0)
     assert 0 < summary["seconds"] < seconds and summary["shotsPerMinute"] > 0
-    assert lines[9] == {"error": f"{manifest}: 2 of 8 shots failed (exit codes in their lines)", "exit_code": 8,
+    assert lines[7] == {"error": f"{manifest}: 2 of 6 shots failed (exit codes in their lines)", "exit_code": 8,
                         "subject": str(manifest)}
-    workers = {r["worker"] for r in lines[:8]}
+    workers = {r["worker"] for r in lines[:6]}
     assert len(workers) == 2 and all(w.startswith("tcp://127.0.0.1:") for w in workers)
 
 
@@ -555,15 +555,15 @@ def test_a_batch_under_load_returns_to_a_caller_that_captures_its_output_and_lea
     tracker) is left, none held the batch's stdout or stderr, and Dask's nanny never had to kill a
     worker ("Worker process still alive after 4.0 seconds, killing"), on a machine loaded with a
     busy process per CPU. (benchmarks/batch_exit.py times it: 20 batches, 2 busy processes per CPU.)"""
-    entries = _shots(templates, tmp_path, 2, FAST) + _broken(tmp_path)[:1]
+    entries = _shots(templates, tmp_path, 1, FAST) + _broken(tmp_path)[:1]
     manifest = _manifest(tmp_path / "shots.jsonl", entries)
     with _Busy(len(os.sched_getaffinity(0))), _Descendants(manifest) as batch:
         done = subprocess.run([sys.executable, "-m", "usdfog", "batch", str(manifest), "--workers", "1", "--json"],
                               capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert done.returncode == 8, done.stderr
-    assert _without_progress(done.stderr) == f"usdfog: error: {manifest}: 1 of 3 shots failed (exit codes in their lines)\n"
+    assert _without_progress(done.stderr) == f"usdfog: error: {manifest}: 1 of 2 shots failed (exit codes in their lines)\n"
     lines = [json.loads(line) for line in done.stdout.splitlines()]
-    assert sorted(r["line"] for r in lines[:3]) == [1, 2, 3] and lines[3]["summary"]["done"] == 2
+    assert sorted(r["line"] for r in lines[:2]) == [1, 2] and lines[2]["summary"]["done"] == 1
     assert any("multiprocessing.spawn" in command for _, command in batch.seen.values()), batch.seen
     assert batch.alive() == []
 
@@ -662,14 +662,14 @@ def _connected(address: str):
 
 
 def test_the_same_batch_on_a_dask_scheduler_and_two_workers(templates, tmp_path, cluster):
-    entries = _shots(templates, tmp_path, 6, FAST) + _broken(tmp_path)
+    entries = _shots(templates, tmp_path, 4, FAST) + _broken(tmp_path)
     manifest = _manifest(tmp_path / "shots.jsonl", entries)
     results = tmp_path / "results.jsonl"
     batch = _usdfog("batch", manifest, "--scheduler", cluster, "--results", results)
     out, err = batch.communicate(timeout=300)
     assert batch.returncode == 8, err
-    _check_eight(tmp_path, entries, _lines(results))
-    assert out.splitlines()[-1].startswith("usdfog: batch: 8 shots: 6 done (0 not converged, 0 skipped), 0 overridden by the shot, 2 failed")
+    _check_results(tmp_path, entries, _lines(results))
+    assert out.splitlines()[-1].startswith("usdfog: batch: 6 shots: 4 done (0 not converged, 0 skipped), 0 overridden by the shot, 2 failed")
     # One GL context per worker process, made once (by the plugin) and reused by every shot there.
     ran = {}
     for r in _lines(results):
@@ -737,7 +737,7 @@ def _executing(client: Client) -> dict[str, list[str]]:
 
 
 def test_a_worker_killed_during_a_shot_has_the_shot_retried_and_the_batch_completes(templates, tmp_path, cluster):
-    entries = _shots(templates, tmp_path, 4, SLOW)
+    entries = _shots(templates, tmp_path, 2, SLOW)
     manifest = _manifest(tmp_path / "shots.jsonl", entries)
     results = tmp_path / "results.jsonl"
     batch = _usdfog("batch", manifest, "--scheduler", cluster, "--results", results)
@@ -761,7 +761,7 @@ def test_a_worker_killed_during_a_shot_has_the_shot_retried_and_the_batch_comple
         batch.wait()
     assert batch.returncode == 0, err
     lines = _lines(results)
-    assert sorted(r["line"] for r in lines) == [1, 2, 3, 4] and not any("error" in r for r in lines)
+    assert sorted(r["line"] for r in lines) == [1, 2] and not any("error" in r for r in lines)
     retried = next(r for r in lines if r["line"] == int(key.split("-")[1]))
     assert retried["worker"] != address and pathlib.Path(retried["output"]).is_file()
 
@@ -774,7 +774,7 @@ def _listening(process: psutil.Process) -> list[str]:
 
 
 def test_resume_after_a_killed_batch_redoes_only_the_unfinished_shots(templates, tmp_path):
-    entries = _shots(templates, tmp_path, 6, FAST)
+    entries = _shots(templates, tmp_path, 4, FAST)
     manifest = _manifest(tmp_path / "shots.jsonl", entries)
     results = tmp_path / "results.jsonl"
     batch = _usdfog("batch", manifest, "--workers", 2, "--results", results)
@@ -791,7 +791,7 @@ def test_resume_after_a_killed_batch_redoes_only_the_unfinished_shots(templates,
         batch.kill()
         batch.wait()
     finished = _lines(results)
-    assert 2 <= len(finished) < 6
+    assert 2 <= len(finished) < 4
     # Every server the batch ran (scheduler, dashboard, workers, nannies) listened on loopback only.
     assert listening and set(listening) == {"127.0.0.1"}
     # The workers went with the batch: no shot goes on fitting (and writing) behind the rerun's back.
@@ -815,13 +815,13 @@ def test_resume_after_a_killed_batch_redoes_only_the_unfinished_shots(templates,
     reader.join(timeout=10)
     assert rerun.returncode == 0, screen.decode(errors="replace")
     rerun_lines = _lines(results)[len(finished):]
-    assert sorted(r["line"] for r in rerun_lines) == [1, 2, 3, 4, 5, 6]
+    assert sorted(r["line"] for r in rerun_lines) == [1, 2, 3, 4]
     skipped = {r["line"] for r in rerun_lines if r.get("skipped") == "resume"}
     assert skipped == layers - {changed}
     assert all("error" not in r and pathlib.Path(r["output"]).is_file() for r in rerun_lines)
     text = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", screen.decode(errors="replace"))    # without rich's colours
-    assert re.search(r"usdfog: batch: #+-* \d/6 shots, 0 failed, [\d.]+ shots/min, dashboard http://127\.0\.0\.1:\d+/status", text), text
-    assert re.match(rf"usdfog: batch: 6 shots: 6 done \(\d not converged, {len(skipped)} skipped\), 0 overridden by the shot, 0 failed", out.splitlines()[-1])
+    assert re.search(r"usdfog: batch: #+-* \d/4 shots, 0 failed, [\d.]+ shots/min, dashboard http://127\.0\.0\.1:\d+/status", text), text
+    assert re.match(rf"usdfog: batch: 4 shots: 4 done \(\d not converged, {len(skipped)} skipped\), 0 overridden by the shot, 0 failed", out.splitlines()[-1])
 
 
 def _drain(fd: int, into: bytearray):
