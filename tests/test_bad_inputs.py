@@ -1241,16 +1241,16 @@ def test_a_fit_in_a_folder_whose_name_is_not_utf8(case_dir, capfd):
 
 
 def test_render_steps_beyond_one_dispatch(case_dir, capfd):
-    """`--steps` at 3000x2000 (6,000,000 pixels, more than one dispatch's 4,194,240): the fixed-step
+    """`--steps` at 2100x2000 (4,200,000 pixels, more than one dispatch's 4,194,240): the fixed-step
     march goes in tiles, as the quadrature's frame does (test_render_speed_paths: bit-identical)."""
     files(case_dir, {"shot.usda": shot()})
-    assert main(["render", str(case_dir / "shot.usda"), "-o", str(case_dir / "big.jpg"), "--resolution", "3000x2000",
+    assert main(["render", str(case_dir / "shot.usda"), "-o", str(case_dir / "big.jpg"), "--resolution", "2100x2000",
                  "--steps", "1"]) == 0
     out, err = capfd.readouterr()     # progress lines in a log (however many its time makes), then the final one
     *progress, last = err.splitlines()
-    assert out == "" and last.startswith(f"usdfog: wrote {case_dir / 'big.jpg'} (3000x2000 at time Default, "), err
+    assert out == "" and last.startswith(f"usdfog: wrote {case_dir / 'big.jpg'} (2100x2000 at time Default, "), err
     assert all(line.startswith("usdfog: render: ") for line in progress), err
-    assert _pixels(case_dir / "big.jpg").shape == (2000, 3000, 3)
+    assert _pixels(case_dir / "big.jpg").shape == (2000, 2100, 3)
 
 
 def test_the_corpus_is_large_and_covers_every_exit_code():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -697,6 +698,13 @@ def _error(message: str, code: int, argv) -> int:
     return code
 
 
+@functools.cache
+def _command():
+    """The click command that typer makes of `app`, made once: typer makes it anew at each call
+    (0.04-0.1 s of reading every command's signature), and tests call main() by the thousand."""
+    return typer.main.get_command(app)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; the one place where errors become exit codes (README, "Exit codes")."""
     for stream in (sys.stdout, sys.stderr):   # file names that are not UTF-8 print escaped
@@ -713,7 +721,7 @@ def main(argv: list[str] | None = None) -> int:
                     signal.SIGINT: signal.signal(signal.SIGINT, _interrupt)}
     _SIGNALLED.clear()
     try:
-        result = app(args=argv, prog_name="usdfog", standalone_mode=False)
+        result = _command().main(args=argv, prog_name="usdfog", standalone_mode=False)
         if _SIGNALLED:     # typer (0.2x) turned the interrupt into a plain exit status 130
             raise Terminated() if _SIGNALLED[0] == signal.SIGTERM else KeyboardInterrupt()
         return result if isinstance(result, int) else 0
