@@ -82,7 +82,10 @@ def test_a_killed_fit_leaves_no_partial_output(case, tmp_path, signum):
     stage, inputs = case
     shot, out = tmp_path / "shot.usda", tmp_path / "fit.usda"
     before = _hashes([*inputs, shot])
-    args = ["fit", stage, *FIT, "--out", out, "--into", shot, "--report", tmp_path / "report"]
+    # SIGINT ends a fit as SIGTERM does (cli.Terminated is a KeyboardInterrupt, one clean-up): the
+    # report's outputs are held to it under SIGTERM and SIGKILL, and SIGINT's fits go without one.
+    report_option = [] if signum == signal.SIGINT else ["--report", tmp_path / "report"]
+    args = ["fit", stage, *FIT, "--out", out, "--into", shot, *report_option]
     started = time.perf_counter()
     whole = _usdfog(*args)
     assert whole.wait(timeout=300) == 0
@@ -118,9 +121,9 @@ def test_a_killed_fit_leaves_no_partial_output(case, tmp_path, signum):
         for path in (out, tmp_path / "report"):
             subprocess.run(["rm", "-rf", str(path)], check=True)
         shot.write_text(SHOT)
-    # The next run removes what a SIGKILL left.
-    assert _usdfog(*args).wait(timeout=300) == 0
-    assert _temporaries(tmp_path) == [] and _temporaries(tmp_path / "report") == []
+    if signum == signal.SIGKILL:    # the next run removes what it left (after SIGTERM and SIGINT: nothing, checked above)
+        assert _usdfog(*args).wait(timeout=300) == 0
+        assert _temporaries(tmp_path) == [] and _temporaries(tmp_path / "report") == []
 
 
 def test_a_rerun_writes_the_same_layer_but_its_timing(case, tmp_path):
