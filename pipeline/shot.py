@@ -32,7 +32,6 @@ def main(argv=None) -> int:
 
     from usdfog.batch import read_manifest
     from usdfog.batch.results import ResultsFile
-    from usdfog.batch.worker import fit_shot
     from usdfog.errors import UsdFogError
 
     try:
@@ -41,6 +40,8 @@ def main(argv=None) -> int:
             print(f"pipeline.shot: error: {args.manifest}: no shot {args.n} (it has {len(shots)})", file=sys.stderr)
             return 2
         shot = shots[args.n - 1]
+        from usdfog.batch.worker import fit_shot     # here: Dask comes with it, and a refused task needs none
+
         result = {"line": shot.line, **fit_shot(shot.job, args.resume)}
         result.pop("worker")                  # no Dask worker here
         if args.results:

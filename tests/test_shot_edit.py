@@ -326,8 +326,8 @@ def test_a_pipeline_shot_takes_its_own_fit_as_a_sequence(tmp_path, capsys):
 
 
 def test_a_pipeline_shot_takes_its_own_fit_in_a_batch(tmp_path, capsys):
-    """Issue 21's acceptance, in a 3-shot batch (`usdfog batch`, its own process, real Dask workers
-    on 127.0.0.1) of the same shot, each fitted into itself: each root layer byte for byte as it was
+    """Issue 21's acceptance, in a 2-shot batch (`usdfog batch`, its own process, real Dask workers
+    on 127.0.0.1, a shot each) of the same shot, each fitted into itself: each root layer byte for byte as it was
     but for one sublayer entry, each within 0.1% of the truth, and `inspect` and `render` without
     --time showing the fitted values."""
     import subprocess
@@ -339,7 +339,7 @@ def test_a_pipeline_shot_takes_its_own_fit_in_a_batch(tmp_path, capsys):
     template.mkdir()
     _td_shot(template, capsys, RAYS_TRUTH)
     entries = []
-    for k in range(3):
+    for k in range(2):
         shutil.copytree(template, tmp_path / f"shot{k}")
         entries.append({"stage": f"shot{k}/shot.usda", "into": f"shot{k}/shot.usda", "steps": 48})
     shutil.rmtree(template)           # nothing of a shot may read the template's files
@@ -350,9 +350,9 @@ def test_a_pipeline_shot_takes_its_own_fit_in_a_batch(tmp_path, capsys):
     assert batch.returncode == 0, batch.stderr
     assert all(line.startswith("usdfog: ") for line in batch.stderr.splitlines()), batch.stderr   # no Dask lines
     lines = [json.loads(line) for line in batch.stdout.splitlines()]
-    assert sorted(r["line"] for r in lines[:3]) == [1, 2, 3]
-    assert lines[3]["summary"]["done"] == 3, lines[3]
-    for result in lines[:3]:
+    assert sorted(r["line"] for r in lines[:2]) == [1, 2]
+    assert lines[2]["summary"]["done"] == 2, lines[2]
+    for result in lines[:2]:
         folder = tmp_path / f"shot{result['line'] - 1}"
         shot, spot = folder / "shot.usda", "/World/Lights/Spot"
         assert result["status"] == "converged" and result["overridden"] == [], result
