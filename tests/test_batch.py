@@ -512,8 +512,11 @@ class _Descendants:
                 if self.batch is not None:
                     for child in self.batch.children(recursive=True):
                         # The latest command line: a spawned process polled between its fork and its
-                        # exec still shows its parent's.
-                        self.seen[child.pid] = (child.create_time(), " ".join(child.cmdline()[2:4]))
+                        # exec still shows its parent's. An exited one (a zombie) shows none: it keeps
+                        # the one it ran.
+                        created, command = child.create_time(), " ".join(child.cmdline()[2:4])
+                        if command or self.seen.get(child.pid, (None,))[0] != created:
+                            self.seen[child.pid] = (created, command)
             except psutil.Error:        # exited meanwhile: the next round sees what is left
                 pass
 
@@ -709,11 +712,14 @@ def test_a_shot_whose_own_opinion_overrides_the_fit_is_its_own_category_and_fail
     from usdfog.usd.read import read_scene
     light = next(l for l in read_scene(tmp_path / "shot0" / "shot.usda").lights if l.path == "/World/Lights/LampLeft")
     assert light.intensity == 2000                              # ... and the shot still shows its own
-    # The text result line and summary: the category, with the attribute named.
-    batch = _usdfog("batch", manifest, "--scheduler", cluster)
-    out, err = batch.communicate(timeout=300)
-    assert batch.returncode == 0, err
-    text = out.splitlines()
+    # The text result line and summary, as `batch` without --json prints these results (text.shot,
+    # Tally.text; the scheduler and resume tests run that path): the category, with the attribute named.
+    from usdfog import text as results_text
+    from usdfog.batch.results import Tally
+    tally = Tally(2)
+    for result in lines[:2]:
+        tally.add(result)
+    text = [results_text.shot(r) for r in lines[:2]] + [f"usdfog: batch: {tally.text()}"]
     assert any(l.startswith(f"overridden {tmp_path / entries[0]['stage']} (line 1): converged") and
                l.endswith(f"; the shot {tmp_path / 'shot0/shot.usda'} keeps its own opinion on {lamp} (not the "
                           "fitted value)") for l in text), text
