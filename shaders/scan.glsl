@@ -79,6 +79,10 @@ layout(std430, binding = 5) buffer Edges { float edges[]; };
 // and the undecided cells of a coarse group (their t at both ends), BLOCK * BLOCK2 per invocation
 layout(std430, binding = 6) buffer Pending { vec2 pending[]; };
 #define PENDING(c) pending[int(gl_GlobalInvocationID.x) * (BLOCK * BLOCK2) + (c)]
+// per light of the table, the rays whose scan found more edges than it keeps (MAX_EDGES, COARSE_EDGES)
+// and dropped the rest: past the last kept edge the ray keeps the visibility there, and the host says so
+// (usdfog/render `FrameStats.overflows`)
+layout(std430, binding = 7) buffer Overflows { uint overflows[]; };
 
 vec2 turn_by(vec2 cs, vec2 turn) {   // (cos, sin) of u + du from those of u and du
     return vec2(cs.x * turn.x - cs.y * turn.y, cs.y * turn.x + cs.x * turn.y);
@@ -171,7 +175,8 @@ bool lit_at(ScanPoint p, ScanRay r) {
 
 // A change of visibility to v at t: an edge (kept as t until the scan ends), where visibility was
 // not v already. A macro, not a function: an array argument is copied in and out.
-#define CHANGE_TO(v, t) { float v_ = (v); if (v_ != v_prev && n < MAX_EDGES) { EDGE(n) = (t); ++n; } v_prev = v_; }
+// An edge past MAX_EDGES is dropped (with the changes of visibility after it): `dropped` says so.
+#define CHANGE_TO(v, t) { float v_ = (v); if (v_ != v_prev) { if (n < MAX_EDGES) { EDGE(n) = (t); ++n; } else dropped = true; } v_prev = v_; }
 
 // The piece of a walk step: the ray from the step's start to t1 lies in one texel, and is lit
 // over [a, b] of it when `lit`, shadowed elsewhere.
@@ -293,6 +298,7 @@ vec4 scan_stats = vec4(0.0);   // groups looked at, cells looked at, walk steps,
 #endif
 int scan_edges(int i, vec3 o, vec3 d, Nodes q, float ua, float ub, out float v0) {
     int n = 0;
+    bool dropped = false;
 #if EXACT
     ScanRay r = scan_ray(i, o, d, q);
 #if LIGHT_KIND == 0
@@ -381,7 +387,7 @@ int scan_edges(int i, vec3 o, vec3 d, Nodes q, float ua, float ub, out float v0)
     int cells[COARSE_EDGES];
     for (int k = 0; k < scan; ++k) {
         float v = visibility(i, o + node_t(i, q, ua + float(k + 1) * cell) * d);
-        if (v != v_prev && n < COARSE_EDGES) { cells[n] = k; ++n; }
+        if (v != v_prev) { if (n < COARSE_EDGES) { cells[n] = k; ++n; } else dropped = true; }
         v_prev = v;
     }
     for (int e = 0; e < n; ++e) {
@@ -394,6 +400,7 @@ int scan_edges(int i, vec3 o, vec3 d, Nodes q, float ua, float ub, out float v0)
         EDGE(e) = 0.5 * (lo + hi);
     }
 #endif
+    if (dropped) atomicAdd(overflows[i], 1u);
     return n;
 }
 #else

@@ -3,15 +3,21 @@
 Along the left edge of examples/god_rays' leftmost shaft a camera ray runs nearly within the
 shaft's shadow sheet and crosses the staircase of the shadow map's texels 40 to 60 times. The scan
 kept 32 edges per ray and light and dropped the rest with the lit intervals after them: these
-pixels rendered up to 57 display steps darker than a 4096-step march.
+pixels rendered up to 57 display steps darker than a 4096-step march. A ray with more edges than
+the scan keeps is counted, and the render says so: here with the scan's cap set back to 32 (the
+MAX_EDGES define the renderer passes frame.glsl).
 """
 
+import re
 from pathlib import Path
 
 import numpy as np
+import OpenEXR
 
 from usdfog import camera
+from usdfog.cli import main
 from usdfog.render import Quadrature, Renderer
+from usdfog.render import renderer as renderer_module
 from usdfog.render.quadrature import display_steps
 from usdfog.usd.read import read_scene
 
@@ -30,3 +36,31 @@ def test_a_ray_along_a_shadow_sheet_keeps_all_its_edges():
     # the march's own error here: 1024 steps are 0.7 display steps off 4096, and 4096 steps 0.1 off
     # 16384, from which the frame is 0.003 off at the three pixels farthest from the 4096-step march
     assert np.abs(display_steps(frame) - display_steps(fine)).max() < 0.5
+
+
+def test_a_frame_counts_the_rays_whose_scan_dropped_edges(monkeypatch):
+    scene = read_scene(STAGE)
+    with Renderer(scene, *camera.default_resolution(scene.camera)) as renderer:
+        quadrature = Quadrature(panels=2, scan=renderer.map_scan())
+        renderer.render_frame(quadrature)
+        assert renderer.last_frame.overflows == () and "dropped" not in renderer.last_frame.describe()
+        monkeypatch.setattr(renderer_module, "MAX_EDGES", 32)
+        renderer.render_frame(quadrature)
+    # 474 rays of this frame cross more than 32 edges, as scan.glsl's SCAN_STATS counted them
+    # (usdfog/render/quadrature.py, MAX_EDGES): each is one ray of the one light
+    assert renderer.last_frame.overflows == (("/World/Lights/Spot", 474),)
+    assert "; 474 rays dropped shadow edges" in renderer.last_frame.describe()
+
+
+def test_render_warns_of_dropped_edges_and_writes_them_in_the_exr(monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(renderer_module, "MAX_EDGES", 32)
+    out = tmp_path / "god_rays.exr"
+    assert main(["render", str(STAGE), "-o", str(out), "--resolution", "150x100"]) == 0
+    err = capsys.readouterr().err
+    warned = re.search(r"^usdfog: warning: /World/Lights/Spot: (\d+) rays \(pixel x emitter\) crossed more shadow "
+                       r"edges than the visibility scan keeps", err, re.M)
+    assert warned and int(warned[1]) > 0, err
+    summary = f"; {warned[1]} rays dropped shadow edges"
+    assert summary in err          # the summary line
+    header = OpenEXR.File(str(out), header_only=True).header()
+    assert summary in header["usdfogQuadrature"]

@@ -215,6 +215,7 @@ def render(
                             metadata=metadata(scene, frame.stats, None, width, height) if exr else None)
                 _note(f"wrote the {frame.level} frame to {output} after {frame.seconds:.2f} s"
                       + (f" ({frame.stats.describe()})" if frame.stats is not None else ""))
+                _warn_dropped(frame.stats)
         return
     progress = TileProgress(log=width * height > TILE_PIXELS) if _Verbosity.level >= 0 else None
     try:
@@ -229,6 +230,13 @@ def render(
         write_image(output, result.image, colour=colour, metadata=metadata(scene, result.stats, result.steps, width, height)
                     if output.suffix.lower() == ".exr" else None)
     _note(text.render(output, width, height, result, time.perf_counter() - started, scene.time))   # in a log too
+    _warn_dropped(result.stats)
+
+
+def _warn_dropped(stats) -> None:
+    """A warning per light whose rays dropped shadow edges (FrameStats.warnings)."""
+    for line in stats.warnings() if stats is not None else ():
+        _note(f"warning: {line}")
 
 
 @app.command()

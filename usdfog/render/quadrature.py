@@ -31,6 +31,7 @@ GRID_MAX_STEPS = 64
 # 600 x 400 one ray has 212 edges, 474 rays more than 32 (scan.glsl's SCAN_STATS). With 32 the scan
 # dropped the rest, the ray's lit intervals after its 32nd edge with them: up to 57 display steps
 # darker than a 4096-step march along a shaft's edge, which no doubling of the panels changes.
+# A ray that still has more is counted (scan.glsl `Overflows`, FrameStats.overflows) and warned of.
 MAX_EDGES = 256
 COARSE_EDGES = 32           # the coarse scan's (a dome's direction): its LEAST_SCAN cells, in a local array
 # The exact scan's stretches: cells in groups of BLOCK, groups in coarse groups of BLOCK2. 4 x 4
@@ -54,7 +55,7 @@ class Quadrature:
     |---|---|
     | panels   | Gauss-Legendre panels across the ray's span in the fog; a lit interval gets at least one |
     | order    | Gauss-Legendre nodes per panel (2, 3, 4 or 6) |
-    | scan     | cells of the visibility scan across the span, for lights that something shadows: it finds the shadow maps' visibility exactly whatever their number (scan.glsl), which sets only how much is decided at once; a ray keeps MAX_EDGES edges per light, and drops any after them |
+    | scan     | cells of the visibility scan across the span, for lights that something shadows: it finds the shadow maps' visibility exactly whatever their number (scan.glsl), which sets only how much is decided at once; a ray keeps MAX_EDGES edges per light, and drops any after them (counted: FrameStats.overflows) |
     | halvings | bisection steps per shadow edge of the coarse scan of a dome's directions (`COARSE_SCAN`, to 1/2^halvings of a cell) |
     """
 

@@ -117,12 +117,24 @@ class FrameStats:
     unshadowed: tuple[int, ...]  # lights that skip visibility (nothing in their shadow maps reaches the fog)
     methods: tuple[str, ...] = ()   # per light: "visibility scan", "quadrature", "closed form" or "culled"
     culled: tuple[int, ...] = ()    # lights left out: below the tolerance everywhere on screen (reach.py)
+    # per scene light with any: (prim path, rays (pixel x emitter) whose visibility scan found more shadow
+    # edges than it keeps, quadrature.MAX_EDGES or COARSE_EDGES): past its last kept edge each takes the
+    # visibility there for the rest of the ray, too dark or too bright where that changes again
+    overflows: tuple[tuple[str, int], ...] = ()
 
     def describe(self) -> str:
-        """The quadrature, and how many lights took each way."""
+        """The quadrature, how many lights took each way, and the rays that dropped shadow edges."""
         counts = {m: self.methods.count(m) for m in dict.fromkeys(self.methods)}
         ways = ", ".join(f"{n} {m}" for m, n in counts.items())
-        return self.quadrature.describe() + (f"; emitters: {ways}" if ways else "")
+        dropped = sum(n for _, n in self.overflows)
+        return (self.quadrature.describe() + (f"; emitters: {ways}" if ways else "")
+                + (f"; {dropped} rays dropped shadow edges (too many to keep)" if dropped else ""))
+
+    def warnings(self) -> list[str]:
+        """A line per light whose rays dropped shadow edges (`overflows`): those pixels are wrong."""
+        return [f"{path}: {n} rays (pixel x emitter) crossed more shadow edges than the visibility scan keeps; past "
+                "the last kept edge their fog is lit or shadowed as there, not as the shadow maps say"
+                for path, n in self.overflows]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -364,9 +364,11 @@ class Renderer(Releasing):
                 parts.update(fog_indirect=np.zeros((h, w, 3), np.float32), surface_indirect=np.zeros((h, w, 3), np.float32))
         tiles = _tiles(w, h, tile_pixels)
         batches = 0
+        overflows = np.zeros(len(lights), np.int64)
         for done, (y0, y1, x0, x1) in enumerate(tiles, start=1):
-            radiance, tile_parts, batches = self._frame_dispatch(_tile_pixels(y0, y1, x0, x1), quadrature, lights,
-                                                                 medium, aovs, cull)
+            radiance, tile_parts, batches, dropped = self._frame_dispatch(_tile_pixels(y0, y1, x0, x1), quadrature,
+                                                                          lights, medium, aovs, cull)
+            overflows += dropped
             beauty[y0:y1, x0:x1] = radiance.reshape(y1 - y0, x1 - x0, 3)
             if aovs:
                 parts["ambient"][y0:y1, x0:x1] = tile_parts["ambient"].reshape(y1 - y0, x1 - x0, 3)
@@ -384,11 +386,17 @@ class Renderer(Releasing):
         self.last_frame = FrameStats(quadrature, change, self.options.tolerance, len(tiles), batches,
                                      time.perf_counter() - started,
                                      tuple(i for i, s in enumerate(self._fog_shadowed) if not s), methods,
-                                     tuple(sorted(culled)))
+                                     tuple(sorted(culled)), self._overflows(overflows))
         if aovs:
             return FrameParts(beauty=beauty, **parts)
         empty = np.zeros((0,), np.float32)
         return FrameParts(beauty, empty, empty, empty, empty)
+
+    def _overflows(self, per_emitter: np.ndarray) -> tuple[tuple[str, int], ...]:
+        """FrameStats.overflows: per scene light with any, its prim path and the rays (pixel x
+        emitter) whose scan dropped edges."""
+        per_light = np.bincount(self.emitters.owner, per_emitter, len(self.scene.lights)).astype(np.int64)
+        return tuple((self.scene.lights[l].path, int(c)) for l, c in enumerate(per_light) if c)
 
     def light_paths(self, lights: tuple[Light, ...] | None = None, medium: Medium | None = None, *,
                     fog: bool = True) -> list[LightPath]:
@@ -449,7 +457,8 @@ class Renderer(Releasing):
 
     def _frame_dispatch(self, pixels, quadrature: Quadrature, lights, medium: Medium | None, aovs: bool,
                         cull: float | None = None):
-        """(radiance (N, 3), parts or None, batch count) at pixels by frame.glsl, batch after batch.
+        """(radiance (N, 3), parts or None, batch count, the rays per emitter whose scan dropped
+        edges (scan.glsl `Overflows`)) at pixels by frame.glsl, batch after batch.
         The light table is uploaded in batch order, so that each batch is a range of it."""
         pixels = self._dispatcher.checked(pixels)
         count = len(pixels)
@@ -464,7 +473,7 @@ class Renderer(Releasing):
             parts = dict(ambient=np.zeros((count, 3), np.float32), transmittance=np.zeros((count,), np.float32),
                          fog=np.zeros((n, count, 3), np.float32), surface=np.zeros((n, count, 3), np.float32))
         if count == 0:
-            return radiance, parts, len(batches)
+            return radiance, parts, len(batches), np.zeros(n, np.int64)
         common = self._uniforms(medium, n)
         runs, begin = [], 0
         for path, members in batches:
@@ -477,11 +486,13 @@ class Renderer(Releasing):
                                begin + len(members), 4 * records, uniforms), members))
             begin += len(members)
         order = [i for _, members in batches for i in members]
+        scans = any(path.scan for path, _ in batches)
 
         def bind():
             self._bounds.bind_to_storage_buffer(4)
-            if any(path.scan for path, _ in batches):     # only scan.glsl has them (SCAN 1)
+            if scans:     # only scan.glsl has them (SCAN 1)
                 self._dispatcher.bind_scratch(count, (MAX_EDGES * 4, BLOCK * BLOCK2 * 8))
+                self._dispatcher.bind_overflows(len(order))
 
         dispatches = self._dispatcher.run(pixels, [b for b, _ in runs], self._table(lights)[order or [0]], bind)
         for (batch, members), (_, read) in zip(runs, dispatches):
@@ -497,6 +508,9 @@ class Renderer(Releasing):
                     parts["fog"][light] = out[:, 1 + 2 * j, :3]
                     parts["surface"][light] = out[:, 2 + 2 * j, :3]
                     radiance += out[:, 2 + 2 * j, :3] + out[:, 1 + 2 * j, :3]   # L += surface + fog, as the shader
+        overflows = np.zeros(n, np.int64)      # per emitter: rays whose scan dropped edges (scan.glsl)
+        if scans:
+            overflows[order] = self._dispatcher.read_overflows(len(order))
         indirect = self._indirect_radiance(pixels, lights, medium)
         if indirect is not None:
             radiance += indirect.sum(axis=0)
@@ -504,7 +518,7 @@ class Renderer(Releasing):
                 parts["fog_indirect"], parts["surface_indirect"] = indirect
         if not np.isfinite(radiance).all():
             raise RenderError(f"{self._gpu.source}: the render produced non-finite values")
-        return radiance, parts, len(batches)
+        return radiance, parts, len(batches), overflows
 
     def decompose(self, pixels: np.ndarray, medium: Medium | None = None, steps: int | None = None,
                   sigma: np.ndarray | None = None, *, fog: bool = True) -> "Parts":

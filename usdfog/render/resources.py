@@ -96,6 +96,7 @@ class Dispatcher:
         self.pixel_buffer = self.out_buffer = None
         self.pixels = np.zeros((0, 2), dtype=np.int32)     # what the pixel buffer holds
         self.scratch = [None, None]   # scan.glsl's scratch buffers: edges, undecided cells
+        self.overflows = None         # and its count of rays per light that dropped edges
 
     def checked(self, pixels) -> np.ndarray:
         """`pixels` as (N, 2) int32 (x, y), each inside the image (ValueError if not)."""
@@ -147,6 +148,19 @@ class Dispatcher:
                 self.resources.drop(self.scratch[k])
                 self.scratch[k] = self.resources.keep(self.resources.ctx.buffer(reserve=size))
             self.scratch[k].bind_to_storage_buffer(5 + k)
+
+    def bind_overflows(self, lights: int):
+        """scan.glsl's `Overflows`, bound at 7: a count per light of the table, zeroed."""
+        size = 4 * max(1, lights)
+        if self.overflows is None or self.overflows.size < size:
+            self.resources.drop(self.overflows)
+            self.overflows = self.resources.keep(self.resources.ctx.buffer(reserve=size))
+        self.overflows.write(np.zeros(max(1, lights), np.uint32).tobytes())
+        self.overflows.bind_to_storage_buffer(7)
+
+    def read_overflows(self, lights: int) -> np.ndarray:
+        """What scan.glsl counted in `Overflows` since bind_overflows: (lights,) rays per light."""
+        return np.frombuffer(self.overflows.read(4 * lights), np.uint32).astype(np.int64)
 
     def _ensure(self, count: int, floats_per_pixel: int) -> bool:
         """Grow the pixel and output buffers when a dispatch needs more (they are reused); True when
