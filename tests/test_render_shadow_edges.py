@@ -14,12 +14,14 @@ from pathlib import Path
 import numpy as np
 import OpenEXR
 
-from usdfog import camera
+from usdfog import aovs, camera
 from usdfog.cli import main
 from usdfog.render import Quadrature, Renderer
 from usdfog.render import renderer as renderer_module
 from usdfog.render.quadrature import display_steps
 from usdfog.usd.read import read_scene
+
+from conftest import camera_usda, fog_usda, quad_usda
 
 STAGE = Path(__file__).resolve().parents[1] / "examples" / "god_rays" / "god_rays.usda"
 # (x, y) at the stage's 600 x 400: the pixels that were farthest off (57 to 20 display steps)
@@ -64,3 +66,20 @@ def test_render_warns_of_dropped_edges_and_writes_them_in_the_exr(monkeypatch, c
     assert summary in err          # the summary line
     header = OpenEXR.File(str(out), header_only=True).header()
     assert summary in header["usdfogQuadrature"]
+
+
+def test_a_dome_counts_its_rays_past_the_coarse_scans_cap(monkeypatch, stage_file):
+    """The coarse scan of a dome's directions (COARSE_EDGES) counts its dropped edges as the exact one."""
+    ground = quad_usda("Ground", [(-6, -1.5, -6), (-6, -1.5, 6), (6, -1.5, 6), (6, -1.5, -6)])
+    blocker = quad_usda("Blocker", [(-0.6, 0.8, -0.6), (0.6, 0.8, -0.6), (0.6, 0.8, 0.6), (-0.6, 0.8, 0.6)])
+    dome = '\n    def DomeLight "Sky" {\n        float inputs:intensity = 0.3\n    }'
+    scene = read_scene(stage_file(camera_usda(translate=(0, 0.5, 8), focal=28) + ground + blocker + dome
+                                  + fog_usda(0.1, 0.8, 0.0, (-5, -1.5, -5), (5, 3, 5))))
+    with Renderer(scene, 48, 32, aovs.render_options()) as renderer:
+        renderer.render_frame()
+        assert renderer.last_frame.overflows == ()
+        # a ray into the blocker's shadow and out again has two edges: one is kept
+        monkeypatch.setattr(renderer_module, "COARSE_EDGES", 1)
+        renderer.render_frame()
+    (path, rays), = renderer.last_frame.overflows
+    assert path == "/World/Sky" and 0 < rays <= 48 * 32 * len(renderer.emitters.lights)
