@@ -4,8 +4,8 @@ Along the left edge of examples/god_rays' leftmost shaft a camera ray runs nearl
 shaft's shadow sheet and crosses the staircase of the shadow map's texels 40 to 60 times. The scan
 kept 32 edges per ray and light and dropped the rest with the lit intervals after them: these
 pixels rendered up to 57 display steps darker than a 4096-step march. A ray with more edges than
-the scan keeps is counted, and the render says so: here with the scan's cap set back to 32 (the
-MAX_EDGES define the renderer passes frame.glsl).
+the scan keeps is counted, and the render says so: here with the scan's cap set back to 32
+(quadrature.MAX_EDGES, the define the renderer passes frame.glsl).
 """
 
 import re
@@ -17,6 +17,7 @@ import OpenEXR
 from usdfog import aovs, camera
 from usdfog.cli import main
 from usdfog.render import Quadrature, Renderer
+from usdfog.render import quadrature as quadrature_module
 from usdfog.render import renderer as renderer_module
 from usdfog.render.quadrature import display_steps
 from usdfog.usd.read import read_scene
@@ -46,7 +47,7 @@ def test_a_frame_counts_the_rays_whose_scan_dropped_edges(monkeypatch):
         quadrature = Quadrature(panels=2, scan=renderer.map_scan())
         renderer.render_frame(quadrature)
         assert renderer.last_frame.overflows == () and "dropped" not in renderer.last_frame.describe()
-        monkeypatch.setattr(renderer_module, "MAX_EDGES", 32)
+        monkeypatch.setattr(quadrature_module, "MAX_EDGES", 32)
         renderer.render_frame(quadrature)
     # 474 rays of this frame cross more than 32 edges, as scan.glsl's SCAN_STATS counted them
     # (usdfog/render/quadrature.py, MAX_EDGES): each is one ray of the one light
@@ -55,7 +56,7 @@ def test_a_frame_counts_the_rays_whose_scan_dropped_edges(monkeypatch):
 
 
 def test_render_warns_of_dropped_edges_and_writes_them_in_the_exr(monkeypatch, capsys, tmp_path):
-    monkeypatch.setattr(renderer_module, "MAX_EDGES", 32)
+    monkeypatch.setattr(quadrature_module, "MAX_EDGES", 32)
     out = tmp_path / "god_rays.exr"
     assert main(["render", str(STAGE), "-o", str(out), "--resolution", "150x100"]) == 0
     err = capsys.readouterr().err

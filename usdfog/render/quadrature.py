@@ -33,6 +33,9 @@ GRID_MAX_STEPS = 64
 # darker than a 4096-step march along a shaft's edge, which no doubling of the panels changes.
 # A ray that still has more is counted (scan.glsl `Overflows`, FrameStats.overflows) and warned of.
 MAX_EDGES = 256
+# In a density grid's fog each panel's nodes march the grid, and the panels of 256 edges are over
+# llvmpipe's loop limit (84475 iterations for a point light): 32 there, as before (max_edges).
+GRID_MAX_EDGES = 32
 COARSE_EDGES = 32           # the coarse scan's (a dome's direction): its LEAST_SCAN cells, in a local array
 # The exact scan's stretches: cells in groups of BLOCK, groups in coarse groups of BLOCK2. 4 x 4
 # did 24% fewer stretch tests on the street (a 64-cell coarse group was decided at once in 7% of
@@ -55,7 +58,7 @@ class Quadrature:
     |---|---|
     | panels   | Gauss-Legendre panels across the ray's span in the fog; a lit interval gets at least one |
     | order    | Gauss-Legendre nodes per panel (2, 3, 4 or 6) |
-    | scan     | cells of the visibility scan across the span, for lights that something shadows: it finds the shadow maps' visibility exactly whatever their number (scan.glsl), which sets only how much is decided at once; a ray keeps MAX_EDGES edges per light, and drops any after them (counted: FrameStats.overflows) |
+    | scan     | cells of the visibility scan across the span, for lights that something shadows: it finds the shadow maps' visibility exactly whatever their number (scan.glsl), which sets only how much is decided at once; a ray keeps `max_edges` edges per light (256; 32 in a density grid's fog), and drops any after them (counted: FrameStats.overflows) |
     | halvings | bisection steps per shadow edge of the coarse scan of a dome's directions (`COARSE_SCAN`, to 1/2^halvings of a cell) |
     """
 
@@ -71,19 +74,21 @@ class Quadrature:
             raise ValueError(f"panels must be at least 1, scan a multiple of {BLOCK * BLOCK2}, halvings at least 0")
 
 
-    def loop_iterations(self, scanned: bool, walk: int = 0, node_loops: int = 1) -> int:
+    def loop_iterations(self, scanned: bool, walk: int = 0, node_loops: int = 1, edges: int | None = None) -> int:
         """An upper bound on frame.glsl's loop iterations per light (the Gauss-Legendre loop counted
         as if not unrolled): its panels, and for a light whose visibility is scanned scan.glsl's
         stretches (a step per coarse group, group and cell) and, with `walk` (the exact scan's steps
         per cell, `walk_steps`), a walk of every cell, else the coarse scan's cells and halvings.
-        `node_loops`: what a node costs (`grid_loops`: a density grid marches its paths)."""
-        edges = MAX_EDGES if walk else COARSE_EDGES
+        `node_loops`: what a node costs (`grid_loops`: a density grid marches its paths); `edges`: the
+        exact scan's cap (max_edges; MAX_EDGES)."""
+        exact = MAX_EDGES if edges is None else edges
+        edges = exact if walk else COARSE_EDGES
         panels = 16 * self.panels + (edges // 2 + 1 if scanned else 1)
         work = panels * (self.order * node_loops + 1) + 1 + 2 * (node_loops - 1)
         if not scanned:
             return work
         if walk:
-            return work + self.scan // (BLOCK * BLOCK2) + self.scan // BLOCK + self.scan * (1 + walk) + MAX_EDGES + 1
+            return work + self.scan // (BLOCK * BLOCK2) + self.scan // BLOCK + self.scan * (1 + walk) + exact + 1
         return work + self.scan + COARSE_EDGES * (self.halvings + 1) + 1
 
     def describe(self) -> str:
@@ -197,7 +202,8 @@ class LightPath:
 
     def cost(self, frame: "Quadrature", shadow_size: int, medium: Medium | None) -> int:
         """frame.glsl's loop iterations per light of this path at most (llvmpipe's limit counts them)."""
-        return (self.quadrature(frame).loop_iterations(self.scan, self.walk(frame, shadow_size), grid_loops(medium))
+        return (self.quadrature(frame).loop_iterations(self.scan, self.walk(frame, shadow_size), grid_loops(medium),
+                                                       max_edges(density(medium)))
                 + (CLOSED_FORM_LOOPS if self.closed else 0))
 
 
@@ -233,6 +239,11 @@ def density_defines(kind: str) -> dict[str, int]:
     if kind == "grid":
         return {"GRID_FOG": 1, "GRID_STEPS_PER_VOXEL": GRID_STEPS_PER_VOXEL, "GRID_MAX_STEPS": GRID_MAX_STEPS}
     return {"HEIGHT_FOG": 1} if kind == "height" else {}
+
+
+def max_edges(kind: str) -> int:
+    """The shadow edges the exact scan keeps per ray and light in fog of this `density`."""
+    return GRID_MAX_EDGES if kind == "grid" else MAX_EDGES
 
 
 def grid_loops(medium: Medium | None) -> int:

@@ -45,8 +45,8 @@ from ..scene import DEFAULT_MATERIAL, Light, Medium, Scene
 from . import shadows
 from .lighttable import distant_frame, light_table
 from .quadrature import (BLOCK, BLOCK2, BLOCK2_SHIFT, BLOCK_SHIFT, DEFAULT_TOLERANCE, KINDS, LLVMPIPE_LOOP_LIMIT,
-                         MAX_EDGES, COARSE_EDGES, LightPath, Quadrature, choose, density, density_defines, display_steps,
-                         frame_batches, march_batch, map_scan)
+                         COARSE_EDGES, LightPath, Quadrature, choose, density, density_defines, display_steps,
+                         frame_batches, march_batch, map_scan, max_edges)
 from .records import FrameParts, FrameStats, Parts, Refinement, RenderOptions
 from .resources import GROUP, MOST_PIXELS, Batch, Dispatcher, Releasing, Resources, set_uniform
 
@@ -450,7 +450,7 @@ class Renderer(Releasing):
         return path.cost(quadrature, self.shadow_size, self._gpu.medium)
 
     def _frame_program(self, quadrature: Quadrature, aovs: bool, path: LightPath, kind: str = "uniform"):
-        defines = {"ORDER": quadrature.order, **path.defines(), "MAX_EDGES": MAX_EDGES, "COARSE_EDGES": COARSE_EDGES,
+        defines = {"ORDER": quadrature.order, **path.defines(), "MAX_EDGES": max_edges(kind), "COARSE_EDGES": COARSE_EDGES,
                    "BOUND_LEVELS": self._bound_levels, "BLOCK_SHIFT": BLOCK_SHIFT, "BLOCK2_SHIFT": BLOCK2_SHIFT,
                    **({"AOVS": 1} if aovs else {}), **density_defines(kind)}
         return self._resources.compute("frame.glsl", defines)
@@ -491,7 +491,7 @@ class Renderer(Releasing):
         def bind():
             self._bounds.bind_to_storage_buffer(4)
             if scans:     # only scan.glsl has them (SCAN 1)
-                self._dispatcher.bind_scratch(count, (MAX_EDGES * 4, BLOCK * BLOCK2 * 8))
+                self._dispatcher.bind_scratch(count, (max_edges(density(medium)) * 4, BLOCK * BLOCK2 * 8))
                 self._dispatcher.bind_overflows(len(order))
 
         dispatches = self._dispatcher.run(pixels, [b for b, _ in runs], self._table(lights)[order or [0]], bind)
