@@ -540,6 +540,14 @@ def report(records, elapsed, load0, load1, args, argv) -> str:
                 f"{100 * _median([e for r in old for e in every(r)]):.3f}% | "
                 f"{100 * _median([e for r in new for e in every(r)]):.3f}% | "
                 f"{t_old:.1f} | {t_new:.1f} | {t_new / t_old:.2f} |")
+    lines += ["", "Per family over its JPEG and PNG fits (issue 19's acceptance: RMS z between 0.7 and 1.5), "
+              "every determined value that is not conditional:", "",
+              "| family | fits | values | RMS z |", "|---|---:|---:|---:|"]
+    for family in dict.fromkeys(r["family"] for r in records):
+        rows = [r for r in records if r["family"] == family and r["format"] != "exr" and r["model"] == "new"]
+        zs = [row["z"] for r in rows for row in r["rows"].values()]
+        lines.append(f"| {family} | {len(rows)} | {len(zs)} | "
+                     f"{float(np.sqrt(np.mean(np.square(zs)))) if zs else math.nan:.2f} |")
     lines += ["", "Cases converged with max abs z > 3:", ""]
     worst = [r for r in records if r["status"] == "converged" and r["max_z"] > 3 and r["model"] == "new"]
     lines += [f"- {r['family']} seed {r['seed']} {r['format']}: max abs z {r['max_z']:.1f}, error "
