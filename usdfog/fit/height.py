@@ -95,9 +95,8 @@ def noise_covariance(problem, evaluator, result) -> np.ndarray:
     quality 95: height fog kept at a likelihood ratio of 28.7, 4.4 sigma from uniform, "converged")."""
     from .solve import sigma_noise
     radiance, r, J = _linearised(problem, evaluator, result)
-    noise, excess, _ = sigma_noise(problem, problem.noise_components(radiance, evaluator.step_error), radiance, r, J,
-                                   J.shape[1])
-    return excess * noise
+    return sigma_noise(problem, problem.noise_components(radiance, evaluator.step_error), radiance, r, J,
+                       J.shape[1]).covariance
 
 
 def _linearised(problem, evaluator, result) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

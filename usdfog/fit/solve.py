@@ -552,7 +552,6 @@ class _Fit:
         varying = [p for p in free.varying if p.name not in hold]
         radiance = self.trials.radiance(free, free.initial(), budget=False)
         parts = self.problem.noise_components(radiance, self.evaluator.step_error)
-        noise = sum(parts)
         # The parameters fitted outside (self.columns) join the Jacobian: a sigma with one of them
         # fixed is the conditional one, too small by what it trades against them (a height fog's
         # sigma_t0 against H: 6.6 of its sigma off, issue 24).
@@ -563,9 +562,8 @@ class _Fit:
         r = self.problem.residuals(radiance)
         # Residuals with more in them than the error model explains (a look the model misses, an
         # error the model leaves out): the status says so, and the sigmas grow to cover it (sigma_noise).
-        self.misfit = self.problem.misfit(r, noise, dof_used)
-        noise, excess, basis = sigma_noise(self.problem, parts, radiance, r, J_d, dof_used)
-        self.noise = excess * noise
+        taken = sigma_noise(self.problem, parts, radiance, r, J_d, dof_used)
+        self.misfit, self.noise, basis = taken.misfit, taken.covariance, taken.basis
         sigma = noise_uncertainty(J_d, self.noise)
         physical = [float(s * p.derivative(z[p.name])) for p, s in zip(varying, sigma)]
         self.conditional = _conditional(free, z, varying, [p for p in free.varying if p.name in hold], J, sigma[:n_d])
@@ -585,7 +583,7 @@ class _Fit:
         for (name, (_, value)), s, b in zip(extra.items(), sigma[n_d:], robust[n_d:]):   # log units: relative
             uncertainty[name] = Uncertainty(float(s * value), float(s), basis)
             self.misfit_bound[name] = Uncertainty(float(b * value), float(b), "misfit")
-        return space, outcome, uncertainty, float(np.mean(np.diag(noise))) if noise.size else 0.0
+        return space, outcome, uncertainty, float(np.mean(np.diag(taken.noise))) if taken.noise.size else 0.0
 
 
 def _clustered(J: np.ndarray, r: np.ndarray, clusters: np.ndarray) -> np.ndarray:
@@ -617,24 +615,37 @@ def plane_scales(parts: list[np.ndarray], r: np.ndarray) -> np.ndarray:
     return np.maximum(a, 1.0)
 
 
+@dataclasses.dataclass(frozen=True)
+class SigmaNoise:
+    """The residuals' noise as a fit's sigmas take it (sigma_noise)."""
+    noise: np.ndarray                 # C (R, R): the error model, its parts scaled, the shared errors added
+    excess: float                     # what C leaves: chi-square per degree of freedom, at least 1
+    basis: str                        # Uncertainty.basis
+    misfit: tuple[float, float]       # Problem.misfit against the error model as it is (the status's test)
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.excess * self.noise
+
+
 def sigma_noise(problem, parts: list[np.ndarray], radiance: np.ndarray, r: np.ndarray, J: np.ndarray,
-                dof_used: int) -> tuple[np.ndarray, float, str]:
-    """The residuals' covariance as a fit's sigmas take it, excess * C: (C, excess, its basis for
-    Uncertainty.basis), from the error model's parts (Problem.noise_components) at a fit whose
-    radiance, residuals r and Jacobian J (the determined parameters' columns) these are. A JPEG's
-    planes each scaled by the excess its own part shows (plane_scales). An error that every sample of
-    a pattern shares, which per-sample scaling averages away (a glow's mean off by 4.7-8.1 of the
-    sigma the model gives it, benchmarks/results/jpeg_error_parts.md: a colour ratio at 3.3 sigma),
-    only where there is an error model (not a clean render's): a JPEG's share of its planes' error
-    per pattern (Problem.jpeg_shared, scaled as its plane), which the residuals cannot show where the
-    pattern's own lamp absorbs it, and a shared error of the variance the residuals' pattern means
-    show (shared_variance). excess: what is left, chi-square per degree of freedom (the Birge ratio
-    squared), at least 1."""
+                dof_used: int) -> SigmaNoise:
+    """The residuals' covariance as a fit's sigmas take it, excess * C, from the error model's parts
+    (Problem.noise_components) at a fit whose radiance, residuals r and Jacobian J (the determined
+    parameters' columns) these are. A JPEG's planes each scaled by the excess its own part shows
+    (plane_scales). An error that every sample of a pattern shares, which per-sample scaling averages
+    away (a glow's mean off by 4.7-8.1 of the sigma the model gives it,
+    benchmarks/results/jpeg_error_parts.md: a colour ratio at 3.3 sigma), only where there is an
+    error model (not a clean render's): a JPEG's share of its planes' error per pattern
+    (Problem.jpeg_shared, scaled as its plane), which the residuals cannot show where the pattern's
+    own lamp absorbs it, and a shared error of the variance the residuals' pattern means show
+    (shared_variance). The misfit is the error model's as it is, before any scaling."""
+    misfit = problem.misfit(r, sum(parts), dof_used)
     scales = plane_scales(parts, r) if len(parts) > 1 else np.ones(0)
     noise = parts[0] + sum(a * C for a, C in zip(scales, parts[1:]))
     excess = max(problem.misfit(r, noise, dof_used)[0], 1.0)
     basis = "noise-scaled" if excess > 1.0 else "noise"
-    if np.isfinite(problem.misfit(r, sum(parts), dof_used)[1]) and J.size:
+    if np.isfinite(misfit[1]) and J.size:
         jpeg = problem.jpeg_shared(radiance)
         noise = noise + sum(a * C for a, C in zip(scales, jpeg))
         U = problem.pattern_noise(radiance)
@@ -643,7 +654,7 @@ def sigma_noise(problem, parts: list[np.ndarray], radiance: np.ndarray, r: np.nd
         if jpeg or shared > 0:
             excess = max(problem.misfit(r, noise, dof_used)[0], 1.0)
             basis = "noise-shared"
-    return noise, excess, basis
+    return SigmaNoise(noise, excess, basis, misfit)
 
 
 def shared_variance(C0: np.ndarray, U: np.ndarray, J: np.ndarray, r: np.ndarray) -> float:
