@@ -118,7 +118,7 @@ class FrameStats:
     methods: tuple[str, ...] = ()   # per light: "visibility scan", "quadrature", "closed form" or "culled"
     culled: tuple[int, ...] = ()    # lights left out: below the tolerance everywhere on screen (reach.py)
     # per scene light with any: (prim path, rays (pixel x emitter) whose visibility scan found more shadow
-    # edges than it keeps, quadrature.MAX_EDGES or COARSE_EDGES): past its last kept edge each takes the
+    # edges than it keeps, quadrature.max_edges or COARSE_EDGES): past its last kept edge each takes the
     # visibility there for the rest of the ray, too dark or too bright where that changes again
     overflows: tuple[tuple[str, int], ...] = ()
 
