@@ -34,7 +34,8 @@ from scipy import sparse, spatial
 
 MOST_PAIRS = 48_000_000      # lights * clusters * cells kept as a table (float32: 192 MB); beyond it made per solve
 SPREAD = 0.5                 # of a cell's width: the least spread of a beam, per unit distance
-CHUNK = 1_000_000            # cluster-cell pairs at a time (their distances, the lobe's table)
+CHUNK = 65_536               # cluster-cell pairs at a time (their distances, the lobe's table): 256 KB of
+                             # float32, so that the lobe's temporaries stay in the cache (1M pairs: 1.5-2x the time)
 
 
 def ggx(n_h: np.ndarray, cos_i: np.ndarray, cos_o: np.ndarray, a2: np.ndarray) -> np.ndarray:
@@ -165,13 +166,17 @@ class Glossy:
     def _lobe(self, light: int) -> np.ndarray:
         """(G, cells) I / (ks A E) / (r^2 + A / pi) of one light (module docstring), CHUNK pairs at
         a time."""
-        out = np.empty(self.distance.shape, np.float32)
+        out = np.zeros(self.distance.shape, np.float32)
+        # A cluster the light is behind reflects none of it: its row stays 0 (on the street 65% of
+        # the pairs, in god_rays' hall 95%).
+        facing = np.flatnonzero(np.einsum("gk,gk->g", self.incident[light], self.normal).astype(np.float32) > 0)
         step = max(1, CHUNK // max(len(self.centres), 1))
-        for g0 in range(0, len(self), step):
-            out[g0:g0 + step] = self._lobe_part(light, slice(g0, g0 + step))
+        for g0 in range(0, len(facing), step):
+            rows = facing[g0:g0 + step]
+            out[rows] = self._lobe_part(light, rows)
         return out
 
-    def _lobe_part(self, light: int, g: slice) -> np.ndarray:
+    def _lobe_part(self, light: int, g: np.ndarray) -> np.ndarray:
         """`_lobe` of clusters g, from dot products only: with w_o = (c - x) / r, cos_o = (c . n -
         x . n) / r, w_o . w_i likewise, and n . h = (cos_o + cos_i) / |w_o + w_i|, |w_o + w_i|^2 =
         2 + 2 w_o . w_i."""

@@ -76,28 +76,31 @@ def first_scattering(r: np.ndarray, R: float, sigma_t: float) -> np.ndarray:
     return sigma_t / (4.0 * math.pi) * 2.0 * math.pi / np.maximum(r, 1e-300) * total
 
 
-def next_scattering(r: np.ndarray, radii: np.ndarray, first: np.ndarray, limit: float, sigma_t: float) -> np.ndarray:
-    """phi_(k+1)(r), the next scattering per unit radiant intensity and unit albedo to the k + 1, of
-    the k-th r1 phi_k(r1) = `first` (tabulated at `radii`) within `limit` of the light: the same
-    bipolar integral with the source rho sigma_t / (4 pi) phi_k (module docstring)."""
+def next_scattering(r: np.ndarray, radii: np.ndarray, limit: float, sigma_t: float) -> np.ndarray:
+    """(len(r), len(radii)): the linear map from the k-th r1 phi_k(r1) (tabulated at `radii`) to
+    phi_(k+1)(r), the next scattering per unit radiant intensity and unit albedo to the k + 1 within
+    `limit` of the light: the same bipolar integral with the source rho sigma_t / (4 pi) phi_k
+    (module docstring), the table read by linear interpolation. It depends on no order: made once,
+    it serves them all (its exponential integrals were most of a solve's table)."""
     r = np.asarray(r, np.float64)
     u, w = np.polynomial.legendre.leggauss(QUADRATURE)
     u, w = (u + 1) / 2, w / 2
-
-    def integrand(r1, radius):
-        near, far = sigma_t * np.abs(radius - r1), sigma_t * (radius + r1)
-        log = special.exp1(np.maximum(near, 1e-300)) - special.exp1(far)
-        return np.interp(r1, radii, first) * log
-
-    total = np.zeros(len(r))
+    out = np.zeros((len(r), len(radii)))
+    rows = np.broadcast_to(np.arange(len(r))[:, None], (len(r), QUADRATURE))
     for lo, hi in ((np.zeros_like(r), np.minimum(r, limit)), (np.minimum(r, limit), np.full_like(r, limit))):
         width = hi - lo
         lower = lo == 0
         r1 = np.where(lower[:, None], hi[:, None] - width[:, None] * u ** 2, lo[:, None] + width[:, None] * u ** 2)
+        near, far = sigma_t * np.abs(r[:, None] - r1), sigma_t * (r[:, None] + r1)
         with np.errstate(invalid="ignore", over="ignore"):
-            piece = np.sum(w * 2 * width[:, None] * u * integrand(r1, r[:, None]), axis=1)
-        total += np.where(width > 0, piece, 0.0)
-    return sigma_t / (4.0 * math.pi) * 2.0 * math.pi / np.maximum(r, 1e-300) * total
+            weight = w * 2 * width[:, None] * u * (special.exp1(np.maximum(near, 1e-300)) - special.exp1(far))
+        weight = np.where(width[:, None] > 0, weight, 0.0)
+        # np.interp's weights: the bracketing radii, clamped at the table's ends
+        i = np.clip(np.searchsorted(radii, r1, side="right") - 1, 0, len(radii) - 2)
+        f = np.clip((r1 - radii[i]) / (radii[i + 1] - radii[i]), 0.0, 1.0)
+        np.add.at(out, (rows, i), weight * (1.0 - f))
+        np.add.at(out, (rows, i + 1), weight * f)
+    return sigma_t / (4.0 * math.pi) * 2.0 * math.pi / np.maximum(r, 1e-300)[:, None] * out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,7 +128,7 @@ class Core:
         pick, clamp, limit = [], [], []
         lo, hi = grid.lo, grid.lo + grid.cell * np.asarray(grid.shape)
         for i, light in enumerate(emitters):
-            if light.kind != "sphere" or light.shaping or light.lobe is not None or occluded(i, R) > OCCLUDED:
+            if light.kind != "sphere" or light.shaping or light.lobe is not None:
                 continue
             # Its core inside the fog box (box space: the grid's axes), so that what scatters there is
             # fog and reaches any point of the box in a straight line through fog, and the part of it
@@ -134,7 +137,9 @@ class Core:
             half = R / np.linalg.norm(grid.world_from_box[:3, :3], axis=0)
             inside = (np.all(centre - half >= medium.box_min) and np.all(centre + half <= medium.box_max)
                       and np.all(centre - half / 2 >= lo) and np.all(centre + half / 2 <= hi))
-            if inside:
+            # Its shadow maps read back only where the rest qualifies (the pier's lamps lie outside the
+            # box: 0.18 CPU s of its fit's 3.6 read them for nothing).
+            if inside and occluded(i, R) <= OCCLUDED:
                 pick.append(i)
                 clamp.append(max(light.radius, near_field))
                 stretch = np.linalg.norm(grid.world_from_box[:3, :3], axis=0)
@@ -172,9 +177,12 @@ class Core:
         first[0] = 2.0 * first[1] - first[2]          # the limit at 0
         out = np.zeros((len(self), ORDERS, len(r)))
         out[:, 0] = first
+        maps: dict[float, np.ndarray] = {}          # cores of one limit share the map
         for n, limit in enumerate(self.limit):
+            if float(limit) not in maps:
+                maps[float(limit)] = r[:, None] * next_scattering(r, r, limit, sigma_t)
             for k in range(1, ORDERS):
-                nxt = r * next_scattering(r, r, out[n, k - 1], limit, sigma_t)
+                nxt = maps[float(limit)] @ out[n, k - 1]
                 nxt[0] = nxt[1]                       # r phi_k -> 0 for k >= 2 (phi_2 is logarithmic at 0)
                 out[n, k] = nxt
         return out
@@ -235,6 +243,7 @@ class Views:
         for n, (rays, exact, trilinear, cells, dt, depth) in enumerate(self.parts):
             if len(rays):
                 nodes = exact @ table[n].T - trilinear @ (cells @ table[n].T)
-                nodes *= (dt * np.exp(-sigma_t * depth))[:, None]
-                out[rays, n] = nodes.reshape(len(rays), VIEW_NODES, ORDERS).sum(axis=1)
+                weight = (dt * np.exp(-sigma_t * depth)).reshape(len(rays), VIEW_NODES)
+                # the weighted sum over each ray's nodes in one pass (the street: 25% of the call)
+                out[rays, n] = np.einsum("rjk,rj->rk", nodes.reshape(len(rays), VIEW_NODES, ORDERS), weight)
         return out
