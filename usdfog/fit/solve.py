@@ -41,6 +41,8 @@ MAX_ROUNDS = 3               # determinacy rounds at the solution (hold, refit, 
 MAX_CENTRES = 4              # stencils of the indirect light a fit may move through
 RESTART_MOVING = False       # whether the polish in a stencil that may yet move runs the optimiser's
                              # restarts too (benchmarks/multiple.py --parts time compares both)
+WALK_XATOL = 10.0            # its xatol there (least-squares: steps of 1e-3, internal units): where it
+                             # ends only places the next stencil, within 60% of a 0.25 half-width
 MULTIPLE_DEPTH = 0.02        # optical depth across the image's fog below which auto does not trace multiple scattering
 
 STATUS = {   # status -> message; formatted with the fit's numbers
@@ -453,20 +455,23 @@ class _Fit:
             self.stencils.append(stencil)
             self.limits = {ext: stencil.bounds[:2], alb: stencil.bounds[2:]}
             # Where the stencil may yet move, one run of the optimiser (with the stencil's analytic
-            # derivatives, no restarts from finite differences) says where it goes; the restarts
-            # polish in the stencil that stays only (the street: 243 trials to 147, the same values).
-            space, outcome = self._polish(space, restarts=RESTART_MOVING)
+            # derivatives, no restarts from finite differences) to WALK_XATOL says where it goes; the
+            # stencil that stays gets the full polish (the street: 243 trials to 103, the same values).
+            if RESTART_MOVING:
+                space, outcome = self._polish(space)
+            else:
+                space, outcome = self._polish(space, restarts=False, xatol=WALK_XATOL)
             values = space.values()
             if stencil.inside(values[ext], values[alb]):
                 break
-        if RESTART_MOVING or outcome.fun <= self.threshold:     # the restarts would not run
-            return space, outcome
-        return self._polish(space)
+        return (space, outcome) if RESTART_MOVING else self._polish(space)
 
-    def _polish(self, space: ParameterSpace, restarts: bool = True) -> tuple[ParameterSpace, Outcome]:
+    def _polish(self, space: ParameterSpace, restarts: bool = True,
+                xatol: float | None = None) -> tuple[ParameterSpace, Outcome]:
         """The optimiser from `space`'s values, within `self.limits` (the stencil's box, where one
         is set); the space moved to where it ended. Without `restarts`, the method's first run only
-        (optimize.least_squares runs again from where it stopped while above its good_enough)."""
+        (optimize.least_squares runs again from where it stopped while above its good_enough);
+        `xatol` in place of the options' (a coarser end where only its place matters)."""
         o = self.options
         lo, hi = (b.copy() for b in space.bounds())
         for k, p in enumerate(space.varying):
@@ -475,7 +480,7 @@ class _Fit:
                 lo[k], hi[k] = max(lo[k], p.to_internal(a)), min(hi[k], p.to_internal(b))
         bounds = (lo, hi)
         outcome = self.method(self.trials.residual_function(space), space.initial(), bounds,
-                              max_evals=max(self.trials.left, 1), step=o.step, xatol=o.xatol, fatol=o.fatol,
+                              max_evals=max(self.trials.left, 1), step=o.step, xatol=xatol or o.xatol, fatol=o.fatol,
                               good_enough=self.threshold if restarts else np.inf,
                               jacobian=self.trials.jacobian_function(space))
         if outcome.ended != "done":
