@@ -22,8 +22,8 @@ Parts:
 - examples: the examples as bundled (their JPEG targets: the thesis' single scattering plus L_m
   looks), the fast fit for multiple scattering and for single scattering, each layer path traced
   (held-out error as above), beside the polish's figures in docs/polish.md.
-- time: each example's fit for single scattering and for multiple scattering (main's walk of the
-  stencil, this code's, and one twice as wide: WALKS), interleaved in this process (the GL context
+- time: each example's fit for single scattering and for multiple scattering (the default walk of
+  the stencil, and one that runs the optimiser's restarts in every stencil: WALKS), interleaved in this process (the GL context
   warm), the median of --repeats runs each, their evaluations and solves, and what the faster walks
   cost: the fitted values' change and the stencil's error at them in 8-bit steps.
 - cells: the grid's cell budget (RenderOptions.indirect_cells) against the forward cases, the street
@@ -418,9 +418,10 @@ def examples(folder: pathlib.Path, width: int, spp: int) -> list[str]:
 # -- time ----------------------------------------------------------------------------------------------
 
 # The multiple-scattering fit's ways of walking its stencil, measured side by side (fit/solve.py
-# RESTART_MOVING, indirect/stencil.py SIGMA_STEP): main's (restarts in every stencil), this code's
-# default, and a stencil twice as wide in ln sigma_t.
-WALKS = {"multiple, main's walk": (True, 0.25), "multiple": (False, 0.25), "multiple, step 0.5": (False, 0.5)}
+# RESTART_MOVING, indirect/stencil.py SIGMA_STEP): the default (one coarse run of the optimiser in a
+# stencil that may yet move), and stop 33's (the restarts in every stencil: the values to compare with).
+# A stencil twice as wide (SIGMA_STEP 0.5) was measured at stop 34 and not taken (results/multiple.md).
+WALKS = {"multiple, restarts in every stencil": (True, 0.25), "multiple": (False, 0.25)}
 
 
 def _walk(restart: bool, step: float):
@@ -461,11 +462,11 @@ def fit_time(folder: pathlib.Path, repeats: int) -> list[str]:
     scattering one in each of WALKS, interleaved in this process (the GL context warm; a first round
     discarded as a warm-up): every run's wall seconds (and CPU seconds, which other programs on the
     machine inflate less), evaluations and solves; for the multiple fits of the last round the
-    fitted values against main's walk's, and the last stencil's error at them (_term_error)."""
+    fitted values against the restarts-everywhere walk's, and the last stencil's error at them (_term_error)."""
     from usdfog.fit.evaluator import Evaluator
     from usdfog.job import job_from_fields, run_fit
     rows = ["| example | model | wall s, median (runs) | CPU s, median | evaluations | solves | x single (wall, CPU) | "
-            "largest change of a fitted value from main's walk | stencil against a solve at the values: max, RMS (8-bit steps) |",
+            "largest change of a fitted value from the restarts-everywhere walk | stencil against a solve at the values: max, RMS (8-bit steps) |",
             "|---|---|---|---:|---:|---:|---|---|---|"]
     original = Evaluator.stencil
     seen: dict = {}
@@ -495,7 +496,7 @@ def fit_time(folder: pathlib.Path, repeats: int) -> list[str]:
                     if round_ == repeats and walk is not None:
                         accuracy[model] = (summary.parameters, _term_error(seen, out, stage))
             single = runs["single"][1:]
-            base = accuracy["multiple, main's walk"][0]
+            base = accuracy["multiple, restarts in every stencil"][0]
             for model, kept in runs.items():
                 kept = kept[1:]
                 wall, cpu = statistics.median(k[0] for k in kept), statistics.median(k[1] for k in kept)
