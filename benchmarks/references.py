@@ -2,7 +2,7 @@
 fitted from the schema fallbacks with the defaults, on EXR, 8-bit PNG and JPEG targets.
 
     python benchmarks/references.py [--seeds 10] [--first-seed 0] [--families f1,f2] [--formats exr,png,jpeg75,jpeg95]
-                                    [--compare jpeg85] [--jobs 2] [--json RECORDS] [--out benchmarks/results/references.md]
+                                    [--compare jpeg85] [--residual] [--jobs 2] [--json RECORDS] [--out benchmarks/results/references.md]
     python benchmarks/references.py --from-json RECORDS [RECORDS ...]      # the report of saved runs, merged
     python benchmarks/references.py --from-json AFTER ... --before BEFORE ...   # two runs' reports side by side
 
@@ -27,9 +27,11 @@ over their reported sigma (z), for every parameter the fit reports determined an
 (a conditional value's sigma is for the held value it names, not the truth's: those are counted
 apart, with their errors against the truth).
 
-`--compare jpegQ` fits that format twice, with the JPEG error model and with the earlier white-noise
-pre-filter (`FitOptions.jpeg_model = "filter"`), in turn on the same targets in one process, and reports
-both medians of the error and of the fit time side by side.
+`--compare jpegQ[,jpegQ...]` fits those formats twice, with the JPEG error model and with the earlier
+white-noise pre-filter (`FitOptions.jpeg_model = "filter"`), in turn on the same targets in one process,
+and reports both medians of the error and of the fit time side by side; with `--residual`, "old" is
+today's residuals (the pre-filtered samples) and "new" the JPEG's own domain (`FitOptions.jpeg_residual
+= "ycbcr"`, both with the block model).
 """
 
 from __future__ import annotations
@@ -334,13 +336,19 @@ def relative_error(name: str, got: float, want: float) -> float:
     return abs(got / want - 1) if want else abs(got)
 
 
-def fit_case(paths: dict, fmt: str, folder: pathlib.Path, jpeg_model: str | None = None, held=None) -> dict:
-    """Fit one format's target; returns the summary with the fitted values and seconds."""
+# What --compare's "old" and "new" fits change in FitOptions: against the white-noise model, or (--residual)
+# today's pre-filtered residuals against the JPEG's own domain.
+AGAINST = {"model": ({"jpeg_model": "filter"}, {}), "residual": ({}, {"jpeg_residual": "ycbcr"})}
+
+
+def fit_case(paths: dict, fmt: str, folder: pathlib.Path, options: dict | None = None) -> dict:
+    """Fit one format's target, with these FitOptions changed; returns the summary with the fitted
+    values and seconds."""
     from usdfog.job import job_from_fields, run_fit
-    out = folder / f"fit_{fmt}{'_' + jpeg_model if jpeg_model else ''}.usda"
+    options = options or {}
+    out = folder / f"fit_{fmt}{''.join('_' + str(v) for v in options.values())}.usda"
     job = job_from_fields(dict(stage=paths["stage"], target=paths["targets"][fmt], out=out))
-    if jpeg_model is not None:
-        job = dataclasses.replace(job, options=dataclasses.replace(job.options, jpeg_model=jpeg_model))
+    job = dataclasses.replace(job, options=dataclasses.replace(job.options, **options))
     started = time.perf_counter()
     summary = run_fit(job).to_json()
     summary["wall"] = time.perf_counter() - started
@@ -378,20 +386,21 @@ def score(case: Case, summary: dict, reference: dict | None = None) -> dict:
                 seconds=summary["seconds"], wall=summary["wall"])
 
 
-def run_seed(family: str, seed: int, formats: tuple[str, ...], compare: str | None) -> list[dict]:
+def run_seed(family: str, seed: int, formats: tuple[str, ...], compare: tuple[str, ...], against: str = "model") -> list[dict]:
     case = draw(family, seed)
     records = []
+    old, new = AGAINST[against]
     with tempfile.TemporaryDirectory() as tmp:
         folder = pathlib.Path(tmp)
-        every = tuple(dict.fromkeys(("exr",) + formats + ((compare,) if compare else ())))
+        every = tuple(dict.fromkeys(("exr",) + formats + compare))
         paths = build(folder, case, every)
         exr = fit_case(paths, "exr", folder)
         for fmt in every:
-            runs = [(None, "new")] if fmt != compare else [("filter", "old"), (None, "new")]
-            if fmt == compare and seed % 2:
+            runs = [({}, "new")] if fmt not in compare else [(old, "old"), (new, "new")]
+            if fmt in compare and seed % 2:
                 runs.reverse()         # alternate the order, so both see the same machine load
-            for model, label in runs:
-                summary = exr if fmt == "exr" and model is None else fit_case(paths, fmt, folder, model)
+            for options, label in runs:
+                summary = exr if fmt == "exr" and not options else fit_case(paths, fmt, folder, options)
                 record = dict(family=family, seed=seed, format=fmt, model=label, **score(case, summary, exr))
                 record["conditional"] = summary.get("conditional", {})
                 records.append(record)
@@ -408,7 +417,9 @@ def main(argv=None) -> int:
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--families", default=",".join(FAMILIES))
     parser.add_argument("--formats", default=",".join(FORMATS))
-    parser.add_argument("--compare", default="jpeg85", help="a format fitted with the old and the new model ('' for none)")
+    parser.add_argument("--compare", default="jpeg85", help="formats fitted with the old and the new model ('' for none)")
+    parser.add_argument("--residual", action="store_true",
+                        help="--compare today's residuals (old) with the JPEG domain's (new) instead of the models")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--json", type=pathlib.Path, help="also write every record here")
     parser.add_argument("--out", type=pathlib.Path)
@@ -424,7 +435,8 @@ def main(argv=None) -> int:
             args.out.write_text(text)
         print(text)
         return 0
-    work = [(f, s, tuple(args.formats.split(",")), args.compare or None)
+    compare = tuple(args.compare.split(",")) if args.compare else ()
+    work = [(f, s, tuple(args.formats.split(",")), compare, "residual" if args.residual else "model")
             for f in args.families.split(",") for s in range(args.first_seed, args.first_seed + args.seeds)]
     started = time.perf_counter()
     load = os.getloadavg()
@@ -519,38 +531,49 @@ def report(records, elapsed, load0, load1, args, argv) -> str:
             f"{max((abs(z) for z in zs), default=math.nan):.1f} | {100 * _median([r['max_error'] for r in rows]):.2f}% | "
             f"{_median([r['misfit'] for r in rows]):.2f} | {_median([r['wall'] for r in rows]):.1f} | "
             f"{', '.join(f'{k} ({v})' for k, v in conditional.items()) or '-'}{cond_error} |")
-    compare = args.compare or None
+    compare = tuple(args.compare.split(",")) if args.compare else ()
     if compare:
-        lines += ["", f"{compare}, the same targets fitted with the error model before issue 19 (`filter`: "
-                  "white noise after the pre-filter, threshold 10/255^2) and with the new one (`blocks`), in "
-                  "turn in one process; errors against the truth over every parameter the fit determined, "
-                  "conditional ones included:", "",
-                  "| family | median max error, old | new | median error over parameters, old | new | "
-                  "median s, old | new | time new / old |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
-        for family in dict.fromkeys(r["family"] for r in records):
-            old = groups.get((family, compare, "old"), [])
-            new = groups.get((family, compare, "new"), [])
-            if not old or not new:
-                continue
-            t_old, t_new = _median([r["wall"] for r in old]), _median([r["wall"] for r in new])
-            every = lambda r: [x["error"] for x in {**r["rows"], **r.get("conditional_rows", {})}.values()]
-            lines.append(
-                f"| {family} | {100 * _median([max(every(r), default=math.nan) for r in old]):.2f}% | "
-                f"{100 * _median([max(every(r), default=math.nan) for r in new]):.2f}% | "
-                f"{100 * _median([e for r in old for e in every(r)]):.3f}% | "
-                f"{100 * _median([e for r in new for e in every(r)]):.3f}% | "
-                f"{t_old:.1f} | {t_new:.1f} | {t_new / t_old:.2f} |")
+        what = ("today's residuals (`filtered`: the samples through the JPEG pre-filter, in RGB) and the JPEG's "
+                "own domain (`ycbcr`: luma per sample, chroma per chroma block, each over its block-model sigma), "
+                "both with the block model," if getattr(args, "residual", False) else
+                "the error model before issue 19 (`filter`: white noise after the pre-filter, threshold "
+                "10/255^2) and with the new one (`blocks`),")
+        lines += ["", f"{', '.join(compare)}, the same targets fitted with {what} in turn in one process; errors "
+                  "against the truth over every parameter the fit determined, conditional ones included; RMS z "
+                  "and the converged cases beyond 3 sigma over the determined values that are not conditional:", "",
+                  "| family | format | fits | median max error, old | new | median error over parameters, old | new | "
+                  "RMS z, old | new | converged > 3 sigma, old | new | median s, old | new | time new / old |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        every = lambda r: [x["error"] for x in {**r["rows"], **r.get("conditional_rows", {})}.values()]
+        families = list(dict.fromkeys(r["family"] for r in records))
+        for fmt in compare:
+            for family in families + ["all"]:
+                pick = lambda model: [r for key, rows in groups.items() for r in rows
+                                      if key[1:] == (fmt, model) and family in ("all", key[0])]
+                old, new = pick("old"), pick("new")
+                if not old or not new:
+                    continue
+                o, n = _summary(old), _summary(new)
+                lines.append(
+                    f"| {family} | {fmt} | {len(new)} | {100 * _median([max(every(r), default=math.nan) for r in old]):.2f}% | "
+                    f"{100 * _median([max(every(r), default=math.nan) for r in new]):.2f}% | "
+                    f"{100 * _median([e for r in old for e in every(r)]):.3f}% | "
+                    f"{100 * _median([e for r in new for e in every(r)]):.3f}% | "
+                    f"{o['rms']:.2f} | {n['rms']:.2f} | {o['bad']} | {n['bad']} | "
+                    f"{o['wall']:.1f} | {n['wall']:.1f} | {n['wall'] / o['wall']:.2f} |")
     lines += ["", "Per family over its JPEG and PNG fits (issue 19's acceptance: RMS z between 0.7 and 1.5), "
               "every determined value that is not conditional:", "",
-              "| family | fits | values | RMS z |", "|---|---:|---:|---:|"]
+              "| family | model | fits | values | RMS z |", "|---|---|---:|---:|---:|"]
+    models = [m for m in ("new", "old") if any(r["model"] == m for r in records)]
     for family in dict.fromkeys(r["family"] for r in records):
-        rows = [r for r in records if r["family"] == family and r["format"] != "exr" and r["model"] == "new"]
-        zs = [row["z"] for r in rows for row in r["rows"].values()]
-        lines.append(f"| {family} | {len(rows)} | {len(zs)} | "
-                     f"{float(np.sqrt(np.mean(np.square(zs)))) if zs else math.nan:.2f} |")
+        for model in models:
+            rows = [r for r in records if r["family"] == family and r["format"] != "exr" and r["model"] == model]
+            zs = [row["z"] for r in rows for row in r["rows"].values()]
+            lines.append(f"| {family} | {model} | {len(rows)} | {len(zs)} | "
+                         f"{float(np.sqrt(np.mean(np.square(zs)))) if zs else math.nan:.2f} |")
     lines += ["", "Cases converged with max abs z > 3:", ""]
-    worst = [r for r in records if r["status"] == "converged" and r["max_z"] > 3 and r["model"] == "new"]
-    lines += [f"- {r['family']} seed {r['seed']} {r['format']}: max abs z {r['max_z']:.1f}, error "
+    worst = [r for r in records if r["status"] == "converged" and r["max_z"] > 3]
+    lines += [f"- {r['family']} seed {r['seed']} {r['format']} ({r['model']}): max abs z {r['max_z']:.1f}, error "
               f"{100 * r['max_error']:.2f}%" for r in worst] or ["- none"]
     return "\n".join(lines) + "\n"
 

@@ -190,6 +190,7 @@ class ModelChoice:
     scattering: dict | None = None   # the transport the values are for, why, and the indirect light's
                                      # model (fit/solve.Scattering)
     fog: dict | None = None          # uniform or height fog, why, and the profile over H (fit/height.py)
+    residual: str = ""               # what a JPEG target's residuals compare, and why (Problem._residual)
 
     def to_json(self) -> dict:
         return {"trials": self.trials, "steps": self.steps, "stepError": self.step_error, "shadows": self.shadows,
@@ -198,7 +199,7 @@ class ModelChoice:
                 "samples": self.samples,
                 "targetNoise": self.target_noise, "filter": self.filter,
                 "objective": self.objective, "starts": self.starts, "reused": self.reused,
-                "scattering": self.scattering, "fog": self.fog}
+                "scattering": self.scattering, "fog": self.fog, "residual": self.residual}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -339,7 +340,8 @@ def model_choice(problem: Problem, evaluator: Evaluator, result: FitResult) -> M
                        objective=f"{problem.colour} ({problem.colour_reason})", starts=result.candidates,
                        reused=evaluator.reused,
                        scattering=result.scattering.to_json() if result.scattering is not None else None,
-                       fog=result.height.to_json() if result.height is not None else None)
+                       fog=result.height.to_json() if result.height is not None else None,
+                       residual=f"{problem.residual} ({problem.residual_reason})")
 
 
 def _held_warning(name: str, held: Held) -> str:
@@ -547,7 +549,8 @@ def fit_frames(plan: FitPlan, outputs: Outputs, progress=None) -> list[_Fitted]:
                 # the density grid's file is an input as the layers are: hashed, recorded, checked
                 plan.hashes.setdefault(os.path.realpath(scene.medium.grid.file), _sha256(scene.medium.grid.file))
             target = read_target(plate.path, job.target_colorspace or settings.target_colorspace, job.colour)
-            problem = Problem(scene, settings, target, job.colour, jpeg_model=job.options.jpeg_model)
+            problem = Problem(scene, settings, target, job.colour, jpeg_model=job.options.jpeg_model,
+                              jpeg_residual=job.options.jpeg_residual)
             if evaluator is None or not evaluator.rebind(problem):
                 if evaluator is not None:
                     evaluator.release()

@@ -23,6 +23,7 @@ from ..patterns import BT601, FitSettings, Pattern, Sampler, filter_orders, insi
 from ..scene import Scene
 from .objective import Objective
 from .params import ParameterSpace
+from . import ycbcr
 
 NOISE = 1.0 / 255.0          # one 8-bit display step
 CLIP_MARGIN = 2              # pixels around a JPEG target's clipped pixels that count as clipped
@@ -38,6 +39,13 @@ JPEG_GOOD_ENOUGH = 10 * NOISE ** 2   # the "filter" model's threshold: what JPEG
 # - "filter": the samples' error taken as white 8-bit quantisation after the pre-filter, with the fixed
 #   threshold JPEG_GOOD_ENOUGH (usdfog before issue 19; kept to measure against).
 JPEG_MODELS = ("blocks", "filter")
+# What a JPEG target's residuals compare (jpeg_residual):
+# - "filtered": the samples through the JPEG pre-filter (patterns.JPEG_ORDERS), in the objective's
+#   colour (the default);
+# - "ycbcr": bilinear samples in the file's own planes, luma per sample and chroma per chroma block,
+#   each over its sigma under the block model (fit/ycbcr.py); needs the block model and the rgb
+#   objective (else "filtered", said in `residual_reason`).
+JPEG_RESIDUALS = ("filtered", "ycbcr")
 # The residual check (Problem.misfit): a fit's residuals, whitened by their covariance under the
 # target's error model, sum to chi-square with (residuals - parameters) degrees of freedom; more than
 # this many sigma of that distribution above its mean is structure the error model does not explain.
@@ -123,9 +131,11 @@ class Problem:
     values computed once."""
 
     def __init__(self, scene: Scene, settings: FitSettings, target: Target, colour: Colour = DEFAULT,
-                 jpeg_model: str = JPEG_MODELS[0]):
+                 jpeg_model: str = JPEG_MODELS[0], jpeg_residual: str = JPEG_RESIDUALS[0]):
         if jpeg_model not in JPEG_MODELS:
             raise ValueError(f"unknown JPEG model {jpeg_model!r} ({', '.join(JPEG_MODELS)})")
+        if jpeg_residual not in JPEG_RESIDUALS:
+            raise ValueError(f"unknown JPEG residual {jpeg_residual!r} ({', '.join(JPEG_RESIDUALS)})")
         if not settings.patterns:
             raise SceneError(f"{settings.path}: no control patterns (add some with `usdfog pattern add`)")
         # The OCIO config, display and view the samples compare in (the target was read for it);
@@ -155,11 +165,16 @@ class Problem:
         self.target_points = np.concatenate(target_pts)
         self.owner = np.concatenate(owner)
         jpeg = target.subsampling is not None
+        self.off_rays: tuple[OffRay, ...] = ()
+        self.colour, self.colour_reason = self._colour()
+        # A JPEG whose tables cannot be read (not baseline or progressive) keeps the "filter" model.
+        self.jpeg_model = None if not jpeg else "blocks" if jpeg_model == "blocks" and target.jpeg else "filter"
+        self.residual, self.residual_reason = self._residual(jpeg_residual)
         # The filter both sides are sampled through: JPEG's, and/or one that averages the noise away.
         # The filter follows the noise (which it averages); the sigmas are a pixel's whole error against
         # the truth, the file's rounding in it (images.Target.error: white once the noise is a quarter
         # step or more, which every filter needs; below that, no filter and the rounding floors it).
-        self.filter = filter_orders(target.noise, jpeg)
+        self.filter = filter_orders(target.noise, jpeg and self.residual == "filtered")
         order = min(self.filter)
         self.sample_noise = target.error / np.sqrt(np.pi * order) if order else target.error
         target_sampler = Sampler.build(self.target_points, target.size, self.filter)
@@ -169,8 +184,6 @@ class Problem:
         # A JPEG's own error (jpeg_model "blocks"): per plane its colour and the covariance (N, N) of
         # its error in the target samples. The white part left is the decoder's rounding to 8 bits:
         # any noise the original had went into the coefficients, which the blocks' variances hold.
-        # A JPEG whose tables cannot be read (not baseline or progressive) keeps the "filter" model.
-        self.jpeg_model = None if not jpeg else "blocks" if jpeg_model == "blocks" and target.jpeg else "filter"
         self.jpeg_error = None
         if self.jpeg_model == "blocks":
             block_error = BlockError(target.jpeg, target.display)
@@ -193,13 +206,34 @@ class Problem:
             if seen.any():
                 self.on_surfaces[path] = int(seen.sum())
                 clipped = clipped | seen
-        self.off_rays: tuple[OffRay, ...] = ()
-        self.colour, self.colour_reason = self._colour()
         self.objective = Objective(np.concatenate(fog), np.concatenate(weights), target_samples, clipped,
                                    settings.alpha, settings.beta, self.colour)
         # The pixels a trial renders, and where each of the sampler's taps reads among them.
         self.pixels, self.tap_pixels = tap_pixels(self.sampler)
         self._luma = _weight_matrices(self.sampler)[0]
+        # The "ycbcr" residuals' map of the objective's (None: the objective's own), and each
+        # residual's pattern (the cluster-robust sigma's clusters).
+        self.transform = None
+        self.residual_patterns = self.owner[self.objective.owners]
+        if self.residual == "ycbcr":
+            tables = target.jpeg
+            groups = None if tables.chroma is None else ycbcr.chroma_groups(self.target_points, tables.chroma_step, self.owner)
+            owners = self.objective.owners
+            one_sided = (self.objective.clipped & ~self.objective.fog)[owners[::3]]
+            self.transform, first = ycbcr.transform(owners, one_sided, groups, self._residual_noise(self.objective.target))
+            self.residual_patterns = self.owner[first]
+
+    def _residual(self, chosen: str) -> tuple[str, str]:
+        """What a JPEG target's residuals compare (JPEG_RESIDUALS), and why."""
+        if self.target.subsampling is None:
+            return "filtered", "not a JPEG target: the objective's residuals"
+        if chosen == "filtered":
+            return chosen, "jpeg_residual: the samples through the JPEG pre-filter, in the objective's colour"
+        if self.jpeg_model != "blocks" or self.colour != "rgb":
+            why = "the block model" if self.jpeg_model != "blocks" else "the rgb objective"
+            return "filtered", f"jpeg_residual ycbcr needs {why}: the samples through the JPEG pre-filter"
+        return chosen, ("jpeg_residual: the file's YCbCr, luma per sample, chroma per chroma block, each over "
+                        "its block-model sigma (fit/ycbcr.py)")
 
     def _colour(self) -> tuple[str, str]:
         """What the objective compares (usdfog:fit:objective), and why."""
@@ -250,7 +284,15 @@ class Problem:
 
     def residuals(self, radiance: np.ndarray) -> np.ndarray:
         """The objective's residuals (O = |r|^2) for linear radiance at `pixels`."""
-        return self.objective.residuals(self.samples(radiance))
+        return self._mapped(self.objective.residuals(self.samples(radiance)))
+
+    def _mapped(self, a: np.ndarray, both: bool = False) -> np.ndarray:
+        """Residuals (or their derivatives, (R, ...)) in the residual space: through `transform`
+        where there is one (`both`: a covariance, A a A^T)."""
+        if self.transform is None:
+            return a
+        out = self.transform @ a
+        return np.asarray(self.transform @ out.T) if both else out
 
     def residual_jacobian(self, radiance: np.ndarray, d_radiance: np.ndarray) -> np.ndarray:
         """d residuals / d q for radiance at `pixels` and its derivative d_radiance (P, 3, K) by K
@@ -259,7 +301,7 @@ class Problem:
         d_display = display_slope(radiance, self.colour_choice)[..., None] * d_radiance
         d_samples = self.sampler.apply(d_display[self.tap_pixels])                         # (N, 3, K)
         per_sample = self.objective.sample_derivatives(self.samples(radiance))             # (R, 3)
-        return np.einsum("rc,rck->rk", per_sample, d_samples[self.objective.owners])
+        return self._mapped(np.einsum("rc,rck->rk", per_sample, d_samples[self.objective.owners]))
 
     def residual_noise(self, radiance: np.ndarray, step_error: float = 0.0) -> np.ndarray:
         """The covariance (R, R) of the residuals that the target's error causes, at the fit whose
@@ -300,6 +342,7 @@ class Problem:
             for colour, K in self.jpeg_error:
                 g = G @ colour
                 out.append(np.outer(g, g) * K[np.ix_(owners, owners)])
+        out = [self._mapped(C, both=True) for C in out]
         return out if parts else sum(out)
 
     def pattern_noise(self, radiance: np.ndarray) -> np.ndarray:
@@ -309,7 +352,7 @@ class Problem:
         (solve.shared_variance)."""
         G = -self.objective.sample_derivatives(self.samples(radiance))
         one_hot = self.owner[self.objective.owners][:, None] == np.arange(len(self.patterns))
-        return (one_hot[:, :, None] * G[:, None, :]).reshape(len(G), -1)
+        return self._mapped((one_hot[:, :, None] * G[:, None, :]).reshape(len(G), -1))
 
     def jpeg_shared(self, radiance: np.ndarray) -> list[np.ndarray]:
         """Per JPEG plane (as noise_components' parts after the first; none without the block model),
@@ -328,7 +371,7 @@ class Problem:
             per_sample = np.diag(K)
             mean = np.bincount(pattern, per_sample) / np.bincount(pattern)
             g = (G @ colour) * np.sqrt(JPEG_PATTERN_SHARED * mean[pattern[owners]])
-            out.append(_shared(g[:, None], pattern[owners]))
+            out.append(self._mapped(_shared(g[:, None], pattern[owners]), both=True))
         return out
 
     def misfit(self, residuals: np.ndarray, covariance: np.ndarray, parameters: int) -> tuple[float, float]:

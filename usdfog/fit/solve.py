@@ -31,7 +31,7 @@ from .height import HeightChoice
 from .evaluator import Evaluator
 from .optimize import METHODS, Outcome, Stop
 from .params import ParameterSpace, emission_names, medium_attributes, medium_names
-from .problem import JPEG_MODELS, NOISE, Problem
+from .problem import JPEG_MODELS, JPEG_RESIDUALS, NOISE, Problem
 from .scan import scan
 from ..errors import SceneError
 from ..scene import AMBIENT, COLOR, FOG_SCATTERING, INTENSITY, Light, Medium, Override, overridden
@@ -73,6 +73,7 @@ class FitOptions:
     | xatol       | 1e-4          | step size at convergence (internal units, ~relative) |
     | fatol       | 1e-3 / 255^2  | objective changes that do not matter (Nelder-Mead): a thousandth of an 8-bit step squared |
     | jpeg_model  | blocks        | a JPEG target's error model (problem.JPEG_MODELS); "filter" is usdfog's before issue 19, for benchmarks/references.py |
+    | jpeg_residual | filtered    | what a JPEG target's residuals compare (problem.JPEG_RESIDUALS): "ycbcr" the file's own planes, each residual over its block-model sigma (fit/ycbcr.py) |
     | scan        | True          | a warm start that does not converge goes on to the scan's starts; False: the warm polish is the fit (height.py's profile, which steps in H from the nearest H's values) |
     """
 
@@ -84,6 +85,7 @@ class FitOptions:
     xatol: float = 1e-4
     fatol: float = 1e-3 * NOISE ** 2
     jpeg_model: str = JPEG_MODELS[0]
+    jpeg_residual: str = JPEG_RESIDUALS[0]
     scan: bool = True
 
     def __post_init__(self):
@@ -95,6 +97,8 @@ class FitOptions:
             raise ValueError("max_evals must be at least 1")
         if self.jpeg_model not in JPEG_MODELS:
             raise ValueError(f"unknown JPEG model {self.jpeg_model!r} ({', '.join(JPEG_MODELS)})")
+        if self.jpeg_residual not in JPEG_RESIDUALS:
+            raise ValueError(f"unknown JPEG residual {self.jpeg_residual!r} ({', '.join(JPEG_RESIDUALS)})")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -575,7 +579,7 @@ class _Fit:
         # away; how far the patterns pull apart does not.
         final = float(r @ r)
         scaled = np.sqrt(max(final / self.threshold, 1.0)) * sigma if self.threshold > 0 else sigma
-        clusters = self.problem.owner[self.problem.objective.owners]
+        clusters = self.problem.residual_patterns
         robust = np.maximum(scaled, _clustered(J_d, r, clusters)) if J_d.size else scaled
         self.misfit_bound = {p.name: Uncertainty(s, p.relative(s), "misfit") for p, s in
                              zip(varying, (float(b * p.derivative(z[p.name])) for p, b in zip(varying, robust)))}
