@@ -205,17 +205,10 @@ def test_a_noisy_float_target_is_held_to_its_noise_as_an_8_bit_one_is(tmp_path, 
     assert bumped["objective"]["misfit"]["chiSquarePerDof"] > bumped["objective"]["misfit"]["limit"]
 
 
-def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsys):
-    """Coloured lamps in fog, the target a quality-75 JPEG (benchmarks/references.py's first family,
-    small): with the block model every determined value is within 3 of its reported sigma of the
-    truth (or the fit is not called converged); the white-noise model before it (`filter`) called
-    the same fit converged with errors of many of its sigmas, on the same estimates."""
-    from usdfog.fit.evaluator import TrialOptions
-    from usdfog.fit.params import emission_names, medium_names, ratios
-    from usdfog.fit.solve import FitOptions
-    from usdfog.job import FitJob, run_fit
-    from usdfog.usd.read import read_scene
-
+def _coloured_lamps(tmp_path, capsys, quality):
+    """Coloured lamps in fog (benchmarks/references.py's first family, small), 128x80: the truth
+    stage, the start stage (white lamps, the fog at the schema's fallbacks) with glow and fog
+    patterns, the truth's linear render and its JPEG of `quality` (the target)."""
     def lamps(red, blue, white=False):
         return (sphere_light_usda("Red", (-1.2, 1.2, -4.0), red, radius=0.03, color=(1, 1, 1) if white else (1, 0.25, 0.1))
                 + sphere_light_usda("Blue", (1.2, 0.9, -5.0), blue, radius=0.03,
@@ -234,7 +227,7 @@ def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsy
 """)
     size = (128, 80)
     _, linear = render(truth, *size)
-    target = write_jpeg(tmp_path / "target.jpg", images.display_encode(linear), 75)
+    target = write_jpeg(tmp_path / "target.jpg", images.display_encode(linear), quality)
     code, _, err = run(capsys, "pattern", "settings", stage, "--target-image", target, "--scene-resolution", "128x80")
     assert code == 0, err
     from fitting import light_pixels
@@ -243,6 +236,21 @@ def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsy
     for y in (76, 6):
         add(capsys, stage, "fog", [(3, y), (125, y)], None, "--samples", "24")
     add(capsys, stage, "fog", [(64, 79), (64, 45)], None, "--samples", "16")
+    return truth, stage, linear, target
+
+
+def test_a_jpeg_fit_reports_an_uncertainty_that_covers_its_error(tmp_path, capsys):
+    """Coloured lamps in fog, the target a quality-75 JPEG (benchmarks/references.py's first family,
+    small): with the block model every determined value is within 3 of its reported sigma of the
+    truth (or the fit is not called converged); the white-noise model before it (`filter`) called
+    the same fit converged with errors of many of its sigmas, on the same estimates."""
+    from usdfog.fit.evaluator import TrialOptions
+    from usdfog.fit.params import emission_names, medium_names, ratios
+    from usdfog.fit.solve import FitOptions
+    from usdfog.job import FitJob, run_fit
+    from usdfog.usd.read import read_scene
+
+    truth, stage, _, _ = _coloured_lamps(tmp_path, capsys, 75)
     scene = read_scene(truth)
     want = dict(zip(medium_names(scene.medium), (0.12, 0.75, 0.04)))
     for light in scene.lights:
@@ -335,3 +343,36 @@ def test_a_jpegs_shared_error_is_not_taken_for_height_fog(tmp_path):
     scored = _references_case(tmp_path, "thin-fog", 3, "jpeg95")
     assert not any(name.endswith("usdfog:height:falloff") for name in scored["rows"]), scored["rows"]
     assert scored["max_z"] <= 3.0, scored["rows"]
+
+
+def test_the_jpeg_domain_residuals_are_whitened_and_fit_end_to_end(tmp_path, capsys):
+    """FitOptions.jpeg_residual "ycbcr" (usdfog/fit/ycbcr.py) on a quality-85 JPEG of _coloured_lamps: at
+    the truth (the uncompressed render) the residuals are the file's error in its own YCbCr, each
+    over its block-model sigma, so their RMS is near 1 (1.36 here; the block model's variances
+    are within 0.5-2 of the measured error, test above); and a fit in that domain runs end to end, its
+    provenance saying which residuals it compared."""
+    from usdfog.fit.evaluator import TrialOptions
+    from usdfog.fit.problem import Problem
+    from usdfog.fit.solve import FitOptions
+    from usdfog.job import FitJob, run_fit
+    from usdfog.usd.read import read_fit_settings, read_stage
+    from usdfog.usd.stage import open_stage
+
+    _, stage, linear, target = _coloured_lamps(tmp_path, capsys, 85)
+
+    composed = open_stage(stage)
+    problem = Problem(read_stage(composed), read_fit_settings(composed), images.read_target(target), jpeg_residual="ycbcr")
+    assert problem.residual == "ycbcr" and problem.filter == (0, 0), problem.residual_reason
+    radiance = linear[problem.pixels[:, 1], problem.pixels[:, 0]]
+    r = problem.residuals(radiance)
+    sigma = np.sqrt(np.diag(problem.residual_noise(radiance)))
+    assert np.allclose(sigma, 1.0, atol=0.05)        # whitened at the target, and the truth is close to it
+    rms = float(np.sqrt(np.mean(r ** 2)))
+    assert 0.6 < rms < 1.6, rms         # measured 1.36: what the block model leaves out (Problem.JPEG_UNMODELLED)
+
+    job = FitJob(stage=stage, out=tmp_path / "fit.usda", options=FitOptions(jpeg_residual="ycbcr"),
+                 trials=TrialOptions(steps=STEPS))
+    summary = run_fit(job)
+    assert summary.model.residual.startswith("ycbcr ("), summary.model.residual
+    assert summary.status in ("converged", "unexplained"), summary.message
+    assert "ycbcr (" in (tmp_path / "fit.usda").read_text()        # the provenance says so
