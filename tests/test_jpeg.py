@@ -352,7 +352,7 @@ def test_the_jpeg_domain_residuals_are_whitened_and_fit_end_to_end(tmp_path, cap
     are within 0.5-2 of the measured error, test above); and a fit in that domain runs end to end, its
     provenance saying which residuals it compared."""
     from usdfog.fit.evaluator import TrialOptions
-    from usdfog.fit.problem import Problem
+    from usdfog.fit.problem import NOISE, Problem
     from usdfog.fit.solve import FitOptions
     from usdfog.job import FitJob, run_fit
     from usdfog.usd.read import read_fit_settings, read_stage
@@ -366,8 +366,10 @@ def test_the_jpeg_domain_residuals_are_whitened_and_fit_end_to_end(tmp_path, cap
     radiance = linear[problem.pixels[:, 1], problem.pixels[:, 0]]
     r = problem.residuals(radiance)
     sigma = np.sqrt(np.diag(problem.residual_noise(radiance)))
-    assert np.allclose(sigma, 1.0, atol=0.05)        # whitened at the target, and the truth is close to it
-    rms = float(np.sqrt(np.mean(r ** 2)))
+    # One sigma for all (whitened at the target, and the truth is close to it), on the objective's scale
+    # (determinacy.uncertainty's): an 8-bit step over the root of the residuals' count.
+    assert np.allclose(sigma, NOISE / np.sqrt(len(r)), rtol=0.05)
+    rms = float(np.sqrt(np.mean((r / sigma) ** 2)))
     assert 0.6 < rms < 1.6, rms         # measured 1.36: what the block model leaves out (Problem.JPEG_UNMODELLED)
 
     job = FitJob(stage=stage, out=tmp_path / "fit.usda", options=FitOptions(jpeg_residual="ycbcr"),

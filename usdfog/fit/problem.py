@@ -220,7 +220,11 @@ class Problem:
             groups = None if tables.chroma is None else ycbcr.chroma_groups(self.target_points, tables.chroma_step, self.owner)
             owners = self.objective.owners
             one_sided = (self.objective.clipped & ~self.objective.fog)[owners[::3]]
-            self.transform, first = ycbcr.transform(owners, one_sided, groups, self._residual_noise(self.objective.target))
+            whitened, first = ycbcr.transform(owners, one_sided, groups, self._residual_noise(self.objective.target))
+            # Each residual's sigma NOISE / sqrt(count), the scale the objective's residuals have and
+            # the determinacy test assumes (determinacy.uncertainty): at unit sigma every parameter
+            # looked determined (thin fog's albedo held by none of 15 fits, 40-99% off).
+            self.transform = NOISE / np.sqrt(whitened.shape[0]) * whitened
             self.residual_patterns = self.owner[first]
 
     def _residual(self, chosen: str) -> tuple[str, str]:
