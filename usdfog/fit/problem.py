@@ -44,7 +44,9 @@ JPEG_MODELS = ("blocks", "filter")
 #   colour (the default);
 # - "ycbcr": bilinear samples in the file's own planes, luma per sample and chroma per chroma block,
 #   each over its sigma under the block model (fit/ycbcr.py); needs the block model and the rgb
-#   objective (else "filtered", said in `residual_reason`).
+#   objective (else "filtered", said in `residual_reason`). Measured worse than "filtered"
+#   (benchmarks/results/references_ycbcr.md: median largest error at quality 85 worse in four of
+#   five families), so kept as an option.
 JPEG_RESIDUALS = ("filtered", "ycbcr")
 # The residual check (Problem.misfit): a fit's residuals, whitened by their covariance under the
 # target's error model, sum to chi-square with (residuals - parameters) degrees of freedom; more than

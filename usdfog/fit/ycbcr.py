@@ -18,7 +18,12 @@ that combination, the white 8-bit rounding included), so that least squares weig
 by its inverse variance in the domain where the errors are nearly independent. The samples are read
 bilinearly (no pre-filter: the chroma blocks average instead). The map is fixed (linear in the RGB
 objective's residuals, built once), so Problem applies it to residuals, Jacobians and the error
-model's covariances alike, and the uncertainty, threshold and residual check follow.
+model's covariances alike (scaled to the objective's residuals' size, which the determinacy test
+assumes), and the uncertainty, threshold and residual check follow.
+
+Measured against the pre-filter on five of benchmarks/references.py's families (quality 85, seeds
+0-4: benchmarks/results/references_ycbcr.md): a third of the fit time and its sigmas hold, but the
+median largest error is worse in four families of five, so it is not the default.
 """
 
 from __future__ import annotations
