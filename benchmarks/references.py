@@ -3,6 +3,7 @@ fitted from the schema fallbacks with the defaults, on EXR, 8-bit PNG and JPEG t
 
     python benchmarks/references.py [--seeds 10] [--first-seed 0] [--families f1,f2] [--formats exr,png,jpeg75,jpeg95]
                                     [--compare jpeg85] [--jobs 2] [--json RECORDS] [--out benchmarks/results/references.md]
+                                    [--cases DIR]     # each case built once there, reused by later runs
     python benchmarks/references.py --from-json RECORDS [RECORDS ...]      # the report of saved runs, merged
     python benchmarks/references.py --from-json AFTER ... --before BEFORE ...   # two runs' reports side by side
 
@@ -378,13 +379,35 @@ def score(case: Case, summary: dict, reference: dict | None = None) -> dict:
                 seconds=summary["seconds"], wall=summary["wall"])
 
 
-def run_seed(family: str, seed: int, formats: tuple[str, ...], compare: str | None) -> list[dict]:
+def built(cases: pathlib.Path | None, case: Case, formats: tuple[str, ...], tmp: pathlib.Path) -> tuple[dict, float]:
+    """The case's stage, truth and targets (`build`) and the seconds building took: in `tmp`, or with
+    `cases` in cases/FAMILY-SEED, built there once (its truth render is what a spot-rect-dome case
+    costs most, 7 CPU minutes) and read back by later runs. The marker is written last, so a build
+    that was cut short is built again."""
+    folder = tmp if cases is None else cases / f"{case.family}-{case.seed}"
+    marker = folder / "built.json"
+    if cases is not None and marker.exists():
+        kept = json.loads(marker.read_text())
+        if set(formats) <= set(kept["targets"]):
+            paths = {k: pathlib.Path(v) for k, v in kept["paths"].items()}
+            return dict(paths, targets={f: pathlib.Path(t) for f, t in kept["targets"].items()}), kept["seconds"]
+    started = time.perf_counter()
+    paths = build(folder, case, formats)
+    seconds = time.perf_counter() - started
+    if cases is not None:
+        marker.write_text(json.dumps(dict(paths={k: str(paths[k]) for k in ("stage", "truth")},
+                                          targets={f: str(t) for f, t in paths["targets"].items()}, seconds=seconds)))
+    return paths, seconds
+
+
+def run_seed(family: str, seed: int, formats: tuple[str, ...], compare: str | None,
+             cases: pathlib.Path | None = None) -> list[dict]:
     case = draw(family, seed)
     records = []
     with tempfile.TemporaryDirectory() as tmp:
         folder = pathlib.Path(tmp)
         every = tuple(dict.fromkeys(("exr",) + formats + ((compare,) if compare else ())))
-        paths = build(folder, case, every)
+        paths, build_seconds = built(cases, case, every, folder)
         exr = fit_case(paths, "exr", folder)
         for fmt in every:
             runs = [(None, "new")] if fmt != compare else [("filter", "old"), (None, "new")]
@@ -394,6 +417,11 @@ def run_seed(family: str, seed: int, formats: tuple[str, ...], compare: str | No
                 summary = exr if fmt == "exr" and model is None else fit_case(paths, fmt, folder, model)
                 record = dict(family=family, seed=seed, format=fmt, model=label, **score(case, summary, exr))
                 record["conditional"] = summary.get("conditional", {})
+                # Where the time went: the truth render (once per case) and height fog's profile, one
+                # decomposition per H tried, run where the uniform fit is not `converged` (fit/height.py).
+                fog = summary["model"].get("fog") or {}
+                record.update(build=build_seconds, steps=summary["model"]["steps"], fog=fog.get("model"),
+                              falloffs=len(fog.get("profile", [])))
                 records.append(record)
     return records
 
@@ -411,6 +439,8 @@ def main(argv=None) -> int:
     parser.add_argument("--compare", default="jpeg85", help="a format fitted with the old and the new model ('' for none)")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--json", type=pathlib.Path, help="also write every record here")
+    parser.add_argument("--cases", type=pathlib.Path,
+                        help="build each case here once (FAMILY-SEED) and reuse it: one seed's formats in parallel runs")
     parser.add_argument("--out", type=pathlib.Path)
     parser.add_argument("--from-json", type=pathlib.Path, nargs="+", help="report these runs' records (merged) instead")
     parser.add_argument("--before", type=pathlib.Path, nargs="+", help="with --from-json: these runs' records beside them")
@@ -424,7 +454,7 @@ def main(argv=None) -> int:
             args.out.write_text(text)
         print(text)
         return 0
-    work = [(f, s, tuple(args.formats.split(",")), args.compare or None)
+    work = [(f, s, tuple(args.formats.split(",")), args.compare or None, args.cases)
             for f in args.families.split(",") for s in range(args.first_seed, args.first_seed + args.seeds)]
     started = time.perf_counter()
     load = os.getloadavg()
@@ -548,6 +578,20 @@ def report(records, elapsed, load0, load1, args, argv) -> str:
         zs = [row["z"] for r in rows for row in r["rows"].values()]
         lines.append(f"| {family} | {len(rows)} | {len(zs)} | "
                      f"{float(np.sqrt(np.mean(np.square(zs)))) if zs else math.nan:.2f} |")
+    if all("build" in r for r in records):
+        lines += ["", "Where the time went, per family: the truth render (once per case, `build`) and the fits "
+                  "that ran height fog's profile (fit/height.py: one decomposition per H tried, where the "
+                  "uniform fit is not `converged`):", "",
+                  "| family | median truth render s | fits | with a profile | median H tried | "
+                  "median s with a profile | without |", "|---|---:|---:|---:|---:|---:|---:|"]
+        for family in dict.fromkeys(r["family"] for r in records):
+            rows = [r for r in records if r["family"] == family]
+            cases = {r["seed"]: r["build"] for r in rows}
+            profiled = [r for r in rows if r["falloffs"]]
+            shown = lambda values: f"{_median(values):.0f}" if values else "-"
+            lines.append(f"| {family} | {shown(list(cases.values()))} | {len(rows)} | {len(profiled)} | "
+                         f"{shown([r['falloffs'] for r in profiled])} | {shown([r['wall'] for r in profiled])} | "
+                         f"{shown([r['wall'] for r in rows if not r['falloffs']])} |")
     lines += ["", "Cases converged with max abs z > 3:", ""]
     worst = [r for r in records if r["status"] == "converged" and r["max_z"] > 3 and r["model"] == "new"]
     lines += [f"- {r['family']} seed {r['seed']} {r['format']}: max abs z {r['max_z']:.1f}, error "
