@@ -11,10 +11,11 @@ derivative by log H from two decompositions more; NEWTON_STEPS). sigma_t0 is the
 the stage's height origin h0 (which stays: with it free, sigma_t0 and h0 are one valley).
 
 Model selection ("model no more than the scene needs"): the uniform model is fitted first, as
-without height fog. Where the stage authors no falloff and the uniform fit explains the samples (it
-converges), a score test at that fit asks whether the samples pull towards a density that changes
+without height fog. Where the stage authors no falloff and the uniform fit reaches the threshold (it
+converges, or is unexplained: residuals beyond the error model, which the test's noise then leaves
+out), a score test at that fit asks whether the samples pull towards a density that changes
 with height at all (`score`: two short marches more, for the derivative along 1/H at 0; SCORE_CHI2);
-only where they do is the height model fitted. Otherwise (the uniform fit does not explain the samples, or the
+only where they do is the height model fitted. Otherwise (the uniform fit is above the threshold, or the
 stage authors height fog) the height model is fitted and kept where it lowers the objective by more
 than the target's noise allows, by a likelihood-ratio test with one degree of freedom (`chi2_drop`:
 the drop over the noise variance along the direction the residuals moved, chi-square with one
@@ -88,15 +89,16 @@ def residuals(evaluator, result) -> np.ndarray:
     return evaluator.problem.residuals(evaluator.radiance(result.medium, result.lights))
 
 
-def noise_covariance(problem, evaluator, result) -> np.ndarray:
+def noise_covariance(problem, evaluator, result, scaled: bool = True) -> np.ndarray:
     """The residuals' noise covariance (R, R) at a fit's values as its sigmas take it (solve.sigma_noise,
     from the fit's Jacobian at them): a JPEG's shared error per pattern in it, which a test with the
     per-sample noise alone took for a density that changes with height (thin uniform fog, a JPEG at
-    quality 95: height fog kept at a likelihood ratio of 28.7, 4.4 sigma from uniform, "converged")."""
+    quality 95: height fog kept at a likelihood ratio of 28.7, 4.4 sigma from uniform, "converged").
+    `scaled` False: without the residuals' excess over it (SigmaNoise.noise)."""
     from .solve import sigma_noise
     radiance, r, J = _linearised(problem, evaluator, result)
-    return sigma_noise(problem, problem.noise_components(radiance, evaluator.step_error), radiance, r, J,
-                       J.shape[1]).covariance
+    taken = sigma_noise(problem, problem.noise_components(radiance, evaluator.step_error), radiance, r, J, J.shape[1])
+    return taken.covariance if scaled else taken.noise
 
 
 def _linearised(problem, evaluator, result) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -121,17 +123,18 @@ def chi2_drop(r_more: np.ndarray, r_less: np.ndarray, C: np.ndarray) -> float:
     return (float(r_less @ r_less) - float(r_more @ r_more)) * dd / float(d @ C @ d)
 
 
-def score(problem, evaluator, uniform, steps: int | None = None) -> float:
+def score(problem, evaluator, uniform, steps: int | None = None, noise: np.ndarray | None = None) -> float:
     """The score (Lagrange multiplier) test for height fog at a uniform fit: the residuals' component
     along the derivative by 1/H at 0 that the uniform model's own parameters cannot absorb, squared over
     its noise variance (chi-square with one degree of freedom under uniform fog). The derivative is
     the residuals' change to a falloff of SCORE_FALLOFF fog box heights (a density change of 1% across
     the box: linear), the uniform model's from the trials' Jacobian, and the noise the uniform fit's
-    sigmas took (FitResult.noise) where it has it. `steps`: the marches' (SCORE_STEPS)."""
+    sigmas took (FitResult.noise) where it has it, or `noise`. `steps`: the marches' (SCORE_STEPS)."""
     _, r, J = _linearised(problem, evaluator, uniform)
     j = height_direction(problem, evaluator, uniform, steps or SCORE_STEPS)
     q = j - J @ np.linalg.lstsq(J, j, rcond=None)[0]
-    C = uniform.noise if uniform.noise is not None else noise_covariance(problem, evaluator, uniform)
+    C = noise if noise is not None else uniform.noise if uniform.noise is not None else \
+        noise_covariance(problem, evaluator, uniform)
     v = float(q @ C @ q)
     return float(q @ r) ** 2 / v if v > 0 else 0.0
 
@@ -183,15 +186,23 @@ def select(problem, evaluator, options, run, warm=None):
         return done(uniform, HeightChoice(
             "uniform", "the values are for multiple scattering, which is traced in uniform fog only; "
                        "height fog not tried", 0.0))
-    if stage_falloff == 0 and uniform.converged:
+    if stage_falloff == 0 and uniform.status in ("converged", "unexplained"):
         # Within the threshold is not within the noise along every direction: a JPEG's threshold
         # let uniform fog 17% off a height fog's sigma_t0 "converge" (issue 24). The score test asks.
-        t = score(evaluator.problem, evaluator, uniform)
+        # An unexplained fit is at uniform fog's least too, with residuals beyond the error model:
+        # the test asks whether they pull towards height fog, in the error model's noise without
+        # that excess (which height fog's own residuals would swell, hiding it). A profile per such
+        # fit cost a spot-rect-dome JPEG 20-30 decompositions of its 83 emitters, 40 minutes
+        # (benchmarks/results/references_spot_rect_dome.md).
+        noise = None if uniform.converged else noise_covariance(evaluator.problem, evaluator, uniform, scaled=False)
+        t = score(evaluator.problem, evaluator, uniform, noise=noise)
         if t <= SCORE_CHI2:
+            explains = ("explains the samples within the target's noise" if uniform.converged else
+                        "reaches the threshold with residuals the error model does not explain (unexplained)")
             return done(uniform, HeightChoice(
-                "uniform", f"uniform fog explains the samples within the target's noise, and they do not pull "
-                           f"towards a density that changes with height (score test {t:.3g}, chi-square with one "
-                           f"degree of freedom, at most {SCORE_CHI2:g}); height fog not tried", 0.0))
+                "uniform", f"uniform fog {explains}, and they do not pull towards a density that changes with "
+                           f"height (score test {t:.3g}, chi-square with one degree of freedom, at most "
+                           f"{SCORE_CHI2:g}); height fog not tried", 0.0))
     # The profile's fits: no determinacy rounds, and from the nearest H's values alone (a scan per H,
     # where most H do not explain the samples, spent the 6000 evaluations on a noisy target).
     quick = dataclasses.replace(options, determinacy=False, scan=False)
