@@ -509,6 +509,24 @@ def side_by_side(before, after) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _time_table(records) -> list[str]:
+    """Where the time went, per family: the truth render (once per case) and the fits that ran
+    height fog's profile (one decomposition per H tried)."""
+    shown = lambda values: f"{_median(values):.0f}" if values else "-"
+    out = ["", "Where the time went, per family: the truth render (once per case, `build`) and the fits that ran "
+           "height fog's profile (fit/height.py: one decomposition per H tried):", "",
+           "| family | median truth render s | fits | with a profile | median H tried | median s with a profile | "
+           "without |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for family in dict.fromkeys(r["family"] for r in records):
+        rows = [r for r in records if r["family"] == family]
+        profiled, plain = [r for r in rows if r["falloffs"]], [r for r in rows if not r["falloffs"]]
+        builds = list({r["seed"]: r["build"] for r in rows}.values())
+        out.append(f"| {family} | {shown(builds)} | {len(rows)} | {len(profiled)} | "
+                   f"{shown([r['falloffs'] for r in profiled])} | {shown([r['wall'] for r in profiled])} | "
+                   f"{shown([r['wall'] for r in plain])} |")
+    return out
+
+
 def report(records, elapsed, load0, load1, args, argv) -> str:
     """The markdown: per family and format, the statuses, the cases "converged" with an error above 3
     sigma, the RMS of error/sigma, the median largest error, chi-square per degree of freedom and the
@@ -579,19 +597,7 @@ def report(records, elapsed, load0, load1, args, argv) -> str:
         lines.append(f"| {family} | {len(rows)} | {len(zs)} | "
                      f"{float(np.sqrt(np.mean(np.square(zs)))) if zs else math.nan:.2f} |")
     if all("build" in r for r in records):
-        lines += ["", "Where the time went, per family: the truth render (once per case, `build`) and the fits "
-                  "that ran height fog's profile (fit/height.py: one decomposition per H tried, where the "
-                  "uniform fit is not `converged`):", "",
-                  "| family | median truth render s | fits | with a profile | median H tried | "
-                  "median s with a profile | without |", "|---|---:|---:|---:|---:|---:|---:|"]
-        for family in dict.fromkeys(r["family"] for r in records):
-            rows = [r for r in records if r["family"] == family]
-            cases = {r["seed"]: r["build"] for r in rows}
-            profiled = [r for r in rows if r["falloffs"]]
-            shown = lambda values: f"{_median(values):.0f}" if values else "-"
-            lines.append(f"| {family} | {shown(list(cases.values()))} | {len(rows)} | {len(profiled)} | "
-                         f"{shown([r['falloffs'] for r in profiled])} | {shown([r['wall'] for r in profiled])} | "
-                         f"{shown([r['wall'] for r in rows if not r['falloffs']])} |")
+        lines += _time_table(records)
     lines += ["", "Cases converged with max abs z > 3:", ""]
     worst = [r for r in records if r["status"] == "converged" and r["max_z"] > 3 and r["model"] == "new"]
     lines += [f"- {r['family']} seed {r['seed']} {r['format']}: max abs z {r['max_z']:.1f}, error "

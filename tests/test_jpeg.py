@@ -299,17 +299,37 @@ def test_blocks_of_the_same_index_share_their_error(tmp_path, clean, quality):
     assert 0.5 * jpeg.SHARED < corr(same) < 1.0, corr(same)
 
 
-def _references_case(tmp_path, family, seed, fmt):
-    """benchmarks/references.py's case, its target in `fmt` alone, fitted and scored against the truth."""
+def _references_fit(tmp_path, family, seed, fmt):
+    """benchmarks/references.py's case and its target in `fmt` alone, fitted: (case, summary)."""
     import pathlib
     import sys
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
     import references
     case = references.draw(family, seed)
     paths = references.build(tmp_path, case, (fmt,))
-    scored = references.score(case, references.fit_case(paths, fmt, tmp_path))
+    return case, references.fit_case(paths, fmt, tmp_path)
+
+
+def _references_case(tmp_path, family, seed, fmt):
+    """benchmarks/references.py's case, its target in `fmt` alone, fitted and scored against the truth."""
+    case, summary = _references_fit(tmp_path, family, seed, fmt)
+    import references             # on the path from _references_fit
+    scored = references.score(case, summary)
     print({n: round(r["z"], 2) for n, r in scored["rows"].items()})
     return scored
+
+
+def test_an_unexplained_uniform_fit_takes_the_score_test_not_the_profile(tmp_path):
+    """benchmarks/references.py's centimetre-dense seed 3 as an 8-bit PNG: the uniform fit reaches
+    the threshold with residuals beyond the error model (unexplained). Height fog's whole profile ran
+    for every such fit (26 decompositions here, 194 s against 14 at load 28; a spot-rect-dome JPEG's
+    83 emitters made it 40 minutes); the score test now asks first, and nothing pulls towards
+    height fog: uniform fog, not tried, the status and values as the profile left them (1.32% off
+    at most, 0.31 sigma)."""
+    case, summary = _references_fit(tmp_path, "centimetre-dense", 3, "png")
+    fog = summary["model"]["fog"]
+    assert summary["status"] == "unexplained", summary["message"]
+    assert fog["model"] == "uniform" and "height fog not tried" in fog["why"] and "profile" not in fog, fog
 
 
 def test_a_glows_shared_jpeg_error_is_in_its_lamps_sigma(tmp_path):
