@@ -307,45 +307,73 @@ def test_blocks_of_the_same_index_share_their_error(tmp_path, clean, quality):
     assert 0.5 * jpeg.SHARED < corr(same) < 1.0, corr(same)
 
 
-def _references_case(tmp_path, family, seed, fmt):
-    """benchmarks/references.py's case, its target in `fmt` alone, fitted and scored against the truth."""
+@pytest.fixture(scope="module")
+def references_fit(tmp_path_factory):
+    """fit(family, seed, fmt): benchmarks/references.py's case and its target in `fmt`, fitted: (case,
+    summary). Each case is built (its truth rendered) once for the module's tests, every format with it."""
     import pathlib
     import sys
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
     import references
-    case = references.draw(family, seed)
-    paths = references.build(tmp_path, case, (fmt,))
-    scored = references.score(case, references.fit_case(paths, fmt, tmp_path))
+    built = {}
+
+    def fit(family, seed, fmt):
+        if (family, seed) not in built:
+            case = references.draw(family, seed)
+            built[family, seed] = case, references.build(tmp_path_factory.mktemp(f"{family}-{seed}"), case)
+        case, paths = built[family, seed]
+        return case, references.fit_case(paths, fmt, paths["stage"].parent)
+    return fit
+
+
+def _references_case(references_fit, family, seed, fmt):
+    """benchmarks/references.py's case, its target in `fmt`, fitted and scored against the truth."""
+    case, summary = references_fit(family, seed, fmt)
+    import references             # on the path from the fixture
+    scored = references.score(case, summary)
     print({n: round(r["z"], 2) for n, r in scored["rows"].items()})
     return scored
 
 
-def test_a_glows_shared_jpeg_error_is_in_its_lamps_sigma(tmp_path):
+def test_an_unexplained_uniform_fit_takes_the_score_test_not_the_profile(references_fit):
+    """benchmarks/references.py's centimetre-dense seed 3 as an 8-bit PNG: the uniform fit reaches
+    the threshold with residuals beyond the error model (unexplained). Height fog's whole profile ran
+    for every such fit (26 decompositions here, 194 s against 14 at load 28; a spot-rect-dome JPEG's
+    83 emitters made it 40 minutes); the score test now asks first, and nothing pulls towards
+    height fog: uniform fog, not tried, the status and values as the profile left them (1.32% off
+    at most, 0.31 sigma)."""
+    case, summary = references_fit("centimetre-dense", 3, "png")
+    fog = summary["model"]["fog"]
+    assert summary["status"] == "unexplained", summary["message"]
+    assert fog["model"] == "uniform" and "height fog not tried" in fog["why"] and "profile" not in fog, fog
+
+
+def test_a_glows_shared_jpeg_error_is_in_its_lamps_sigma(references_fit):
     """benchmarks/references.py's outside-fog seed 2 at quality 85: Lamp0's glow is off the same way
     over the whole pattern (its Y-plane mean 8 of the block model's sigma for it,
     benchmarks/results/jpeg_error_parts.md), which its lamp's colour takes and no residual shows. With
     the block model alone the fit converged with Lamp0's r/g 3.32 of its sigma off; with each
     pattern's share of its error (Problem.jpeg_shared) every value is within 3 of its sigma, and the
     estimates are the same (3.50% off for that ratio)."""
-    scored = _references_case(tmp_path, "outside-fog", 2, "jpeg85")
+    scored = _references_case(references_fit, "outside-fog", 2, "jpeg85")
     ratio = scored["rows"]["/World/Lamp0.emission:r/g"]
     assert scored["status"] == "converged" and not scored["conditional_rows"]
     assert ratio["error"] == pytest.approx(0.0350, abs=0.001)
     assert scored["max_z"] <= 3.0, scored["rows"]
 
 
-def test_a_jpegs_shared_error_is_not_taken_for_height_fog(tmp_path):
+def test_a_jpegs_shared_error_is_not_taken_for_height_fog(references_fit):
     """benchmarks/references.py's thin-fog seed 3 at quality 95, uniform fog: the model-selection tests
     took the noise without each pattern's shared error (which the sigmas have), the score test tried
     height fog and the likelihood ratio kept it (28.7, 25 needed: H 162, 11.6 fog box heights), and the
     fit converged with H 4.4 of its sigma from uniform. With the sigmas' noise in both tests uniform
     fog is kept, and every determined value is within 3 of its sigma."""
-    scored = _references_case(tmp_path, "thin-fog", 3, "jpeg95")
+    scored = _references_case(references_fit, "thin-fog", 3, "jpeg95")
     assert not any(name.endswith("usdfog:height:falloff") for name in scored["rows"]), scored["rows"]
     assert scored["max_z"] <= 3.0, scored["rows"]
 
 
-def test_a_lamps_colour_seen_through_a_fog_line_is_within_its_sigma(tmp_path):
+def test_a_lamps_colour_seen_through_a_fog_line_is_within_its_sigma(references_fit):
     """benchmarks/references.py's centimetre-dense seed 3 at quality 75: Lamp2's colour ratios are fixed
     mostly by the sky's fog line (the file's measured error, carried linearly to the values, puts
     2.4 of their 2.6 sigma there), an error along the line that Lamp2's colour takes and no residual
@@ -353,7 +381,7 @@ def test_a_lamps_colour_seen_through_a_fog_line_is_within_its_sigma(tmp_path):
     of its per-sample excess the fit converged with b/g 3.10 of its sigma off; with the 4:2:0
     resampling's white error apart from it (Problem.jpeg_white) every value is within 3 of its sigma
     (2.9, offline) or the fit is not called converged."""
-    scored = _references_case(tmp_path, "centimetre-dense", 3, "jpeg75")
+    scored = _references_case(references_fit, "centimetre-dense", 3, "jpeg75")
     assert scored["status"] != "converged" or scored["max_z"] <= 3.0, scored["rows"]
 
 
