@@ -316,11 +316,12 @@ def references_fit(tmp_path_factory):
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
     import references
     built = {}
+    formats = references.FORMATS + ("jpeg85",)
 
     def fit(family, seed, fmt):
         if (family, seed) not in built:
             case = references.draw(family, seed)
-            built[family, seed] = case, references.build(tmp_path_factory.mktemp(f"{family}-{seed}"), case)
+            built[family, seed] = case, references.build(tmp_path_factory.mktemp(f"{family}-{seed}"), case, formats)
         case, paths = built[family, seed]
         return case, references.fit_case(paths, fmt, paths["stage"].parent)
     return fit
