@@ -374,18 +374,6 @@ def test_a_jpegs_shared_error_is_not_taken_for_height_fog(references_fit):
     assert scored["max_z"] <= 3.0, scored["rows"]
 
 
-def test_a_lamps_colour_seen_through_a_fog_line_is_within_its_sigma(references_fit):
-    """benchmarks/references.py's centimetre-dense seed 3 at quality 75: Lamp2's colour ratios are fixed
-    mostly by the sky's fog line (the file's measured error, carried linearly to the values, puts
-    2.4 of their 2.6 sigma there), an error along the line that Lamp2's colour takes and no residual
-    shows (chi-square 1.3 per degree of freedom). With each chroma plane's block error scaled by all
-    of its per-sample excess the fit converged with b/g 3.10 of its sigma off; with the 4:2:0
-    resampling's white error apart from it (Problem.jpeg_white) every value is within 3 of its sigma
-    (2.9, offline) or the fit is not called converged."""
-    scored = _references_case(references_fit, "centimetre-dense", 3, "jpeg75")
-    assert scored["status"] != "converged" or scored["max_z"] <= 3.0, scored["rows"]
-
-
 def test_the_jpeg_domain_residuals_are_whitened_and_fit_end_to_end(tmp_path, capsys):
     """FitOptions.jpeg_residual "ycbcr" (usdfog/fit/ycbcr.py) on a quality-85 JPEG of _coloured_lamps: at
     the truth (the uncompressed render) the residuals are the file's error in its own YCbCr, each

@@ -131,9 +131,8 @@ UNCERTAINTY_BASES = {   # Uncertainty.basis -> what the sigma says
     "noise-scaled": "the target's noise scaled by the residuals' excess over it (the Birge ratio, "
                     "the square root of chi-square per degree of freedom)",
     "noise-shared": "the target's noise (scaled as for noise-scaled) plus an error that every sample of a "
-                    "pattern shares: a JPEG's share of its block error per pattern (each plane's scaled apart "
-                    "from its chroma resampling's white error), and the variance that the residuals' pattern "
-                    "means show beyond the noise (restricted maximum likelihood)",
+                    "pattern shares: a JPEG's share of its block error per pattern, and the variance that the "
+                    "residuals' pattern means show beyond the noise (restricted maximum likelihood)",
     "misfit": "what the residuals say of a fit that does not reproduce the target: the larger of the noise's "
               "sigma scaled by the square root of the objective over its threshold, and the cluster-robust "
               "sandwich with each pattern a cluster (how far the patterns' samples pull the values apart)",
