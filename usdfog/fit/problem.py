@@ -380,20 +380,6 @@ class Problem:
             out.append(self._mapped(_shared(g[:, None], pattern[owners]), both=True))
         return out
 
-    def jpeg_white(self, radiance: np.ndarray) -> list[np.ndarray]:
-        """Per subsampled chroma plane (Cb, Cr; none without the block model or at full chroma
-        resolution), the covariance (R, R) of a white error of `pixel_noise` per pixel in that plane,
-        through the target's chroma weights: the 4:2:0 resampling, which the block model leaves out
-        (0.15-1.0/255 per sample, its pattern means within 0.14-0.85 of the model's sigma,
-        benchmarks/results/jpeg_error_parts.md), for a fit to scale apart from the block error
-        (solve.sigma_noise)."""
-        if self.jpeg_error is None or len(self.jpeg_error) < 3 or self.target.jpeg.chroma_step == (1, 1):
-            return []
-        G = -self.objective.sample_derivatives(self.samples(radiance))
-        chroma = self._target_weights[1][self.objective.owners]
-        gram = (chroma @ chroma.T).toarray() * self.pixel_noise ** 2
-        return [self._mapped(np.outer(G @ colour, G @ colour) * gram, both=True) for colour, _ in self.jpeg_error[1:]]
-
     def misfit(self, residuals: np.ndarray, covariance: np.ndarray, parameters: int) -> tuple[float, float]:
         """How far the residuals at a fit are from what the target's error explains: (chi-square per
         degree of freedom, the most that counts as explained). Chi-square is r^T C^-1 r over the

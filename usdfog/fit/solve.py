@@ -607,22 +607,21 @@ def _clustered(J: np.ndarray, r: np.ndarray, clusters: np.ndarray) -> np.ndarray
     return np.sqrt(np.clip(np.diag(H_inv @ meat @ H_inv), 0.0, None))
 
 
-def plane_scales(parts: list[np.ndarray], r: np.ndarray, floors: np.ndarray | None = None) -> np.ndarray:
-    """The scales a_k >= floors_k (1 unless given: never below the model) of the residuals' covariance
-    C = C_0 + sum_k a_k C_k, each modelled part's estimated from the residuals r: one scoring step of
-    restricted maximum likelihood from a = floors, r^T V C_k V r = sum_j a_j tr(V C_k V C_j) +
-    tr(V C_0 V C_k), V = C^-1 there (the fitted parameters' few degrees of freedom left out)."""
-    floors = np.ones(len(parts) - 1) if floors is None else np.asarray(floors, np.float64)
-    start = parts[0] + sum(f * C for f, C in zip(floors, parts[1:]))
-    scale = float(np.mean(np.diag(start))) or 1.0
-    V = np.linalg.inv(start + 1e-9 * scale * np.eye(len(start)))
+def plane_scales(parts: list[np.ndarray], r: np.ndarray) -> np.ndarray:
+    """The scales a_k >= 1 (never below the model) of the residuals' covariance C = C_0 + sum_k a_k C_k,
+    each modelled part's estimated from the residuals r: one scoring step of restricted maximum
+    likelihood from a = 1, r^T V C_k V r = sum_j a_j tr(V C_k V C_j) + tr(V C_k V C_0), V = C^-1 at a = 1
+    (the fitted parameters' few degrees of freedom left out)."""
+    base = sum(parts)
+    scale = float(np.mean(np.diag(base))) or 1.0
+    V = np.linalg.inv(base + 1e-9 * scale * np.eye(len(base)))
     Vr = V @ r
     VC = [V @ C for C in parts]
     k = len(parts) - 1
     F = np.array([[np.sum(VC[i + 1] * VC[j + 1].T) for j in range(k)] for i in range(k)])
     b = np.array([float(Vr @ parts[i + 1] @ Vr) - np.sum(VC[i + 1] * VC[0].T) for i in range(k)])
     a, *_ = np.linalg.lstsq(F, b, rcond=None)
-    return np.maximum(a, floors)
+    return np.maximum(a, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -642,32 +641,26 @@ def sigma_noise(problem, parts: list[np.ndarray], radiance: np.ndarray, r: np.nd
                 dof_used: int) -> SigmaNoise:
     """The residuals' covariance as a fit's sigmas take it, excess * C, from the error model's parts
     (Problem.noise_components) at a fit whose radiance, residuals r and Jacobian J (the determined
-    parameters' columns) these are. A JPEG's planes: each plane's block error with its pattern-shared
-    part (Problem.jpeg_shared: what a JPEG's blocks err the same way over a whole glow, a glow's mean
-    off by 4.7-8.1 of the sigma the block model gives it, benchmarks/results/jpeg_error_parts.md,
-    which the residuals cannot show where the pattern's own lamp absorbs it), scaled by the excess
-    the residuals show in it, and apart from it a chroma plane's white error (Problem.jpeg_white:
-    the 4:2:0 resampling, which a pattern's mean averages away), both estimated together
-    (plane_scales, from the white parts at 0). Scaling a chroma plane's block error by all of its
-    per-sample excess grew its shared parts, and with them the sigmas of what the patterns' means
-    fix (a lamp's colour), by what the resampling adds per sample (issue 19: thin fog's JPEG
-    sigmas 1.6-2.8x its errors' spread). Then, where there is an error model (not a clean
-    render's), a shared error of the variance the residuals' pattern means show (shared_variance).
-    The misfit is the error model's as it is, before any scaling."""
+    parameters' columns) these are. A JPEG's planes each scaled by the excess its own part shows
+    (plane_scales). An error that every sample of a pattern shares, which per-sample scaling averages
+    away (a glow's mean off by 4.7-8.1 of the sigma the model gives it,
+    benchmarks/results/jpeg_error_parts.md: a colour ratio at 3.3 sigma), only where there is an
+    error model (not a clean render's): a JPEG's share of its planes' error per pattern
+    (Problem.jpeg_shared, scaled as its plane), which the residuals cannot show where the pattern's
+    own lamp absorbs it, and a shared error of the variance the residuals' pattern means show
+    (shared_variance). The misfit is the error model's as it is, before any scaling."""
     misfit = problem.misfit(r, sum(parts), dof_used)
-    noise = sum(parts)
-    if len(parts) > 1:
-        blocks = [C + S for C, S in zip(parts[1:], problem.jpeg_shared(radiance))]
-        white = problem.jpeg_white(radiance)
-        scales = plane_scales([parts[0]] + blocks + white, r, np.r_[np.ones(len(blocks)), np.zeros(len(white))])
-        noise = parts[0] + sum(a * C for a, C in zip(scales, blocks + white))
+    scales = plane_scales(parts, r) if len(parts) > 1 else np.ones(0)
+    noise = parts[0] + sum(a * C for a, C in zip(scales, parts[1:]))
     excess = max(problem.misfit(r, noise, dof_used)[0], 1.0)
     basis = "noise-scaled" if excess > 1.0 else "noise"
     if np.isfinite(misfit[1]) and J.size:
+        jpeg = problem.jpeg_shared(radiance)
+        noise = noise + sum(a * C for a, C in zip(scales, jpeg))
         U = problem.pattern_noise(radiance)
         shared = shared_variance(noise, U, J, r)
         noise = noise + shared * (U @ U.T)
-        if len(parts) > 1 or shared > 0:
+        if jpeg or shared > 0:
             excess = max(problem.misfit(r, noise, dof_used)[0], 1.0)
             basis = "noise-shared"
     return SigmaNoise(noise, excess, basis, misfit)
