@@ -89,14 +89,15 @@ def residuals(evaluator, result) -> np.ndarray:
     return evaluator.problem.residuals(evaluator.radiance(result.medium, result.lights))
 
 
-def noise_covariance(problem, evaluator, result, scaled: bool = True) -> np.ndarray:
+def noise_covariance(problem, evaluator, result, scaled: bool = True, linearised=None) -> np.ndarray:
     """The residuals' noise covariance (R, R) at a fit's values as its sigmas take it (solve.sigma_noise,
     from the fit's Jacobian at them): a JPEG's shared error per pattern in it, which a test with the
     per-sample noise alone took for a density that changes with height (thin uniform fog, a JPEG at
     quality 95: height fog kept at a likelihood ratio of 28.7, 4.4 sigma from uniform, "converged").
-    `scaled` False: without the residuals' excess over it (SigmaNoise.noise)."""
+    `scaled` False: without the residuals' excess over it (SigmaNoise.noise); `linearised`: the fit's
+    _linearised where the caller has it."""
     from .solve import sigma_noise
-    radiance, r, J = _linearised(problem, evaluator, result)
+    radiance, r, J = linearised or _linearised(problem, evaluator, result)
     taken = sigma_noise(problem, problem.noise_components(radiance, evaluator.step_error), radiance, r, J, J.shape[1])
     return taken.covariance if scaled else taken.noise
 
@@ -123,18 +124,20 @@ def chi2_drop(r_more: np.ndarray, r_less: np.ndarray, C: np.ndarray) -> float:
     return (float(r_less @ r_less) - float(r_more @ r_more)) * dd / float(d @ C @ d)
 
 
-def score(problem, evaluator, uniform, steps: int | None = None, noise: np.ndarray | None = None) -> float:
+def score(problem, evaluator, uniform, steps: int | None = None, scaled: bool = True) -> float:
     """The score (Lagrange multiplier) test for height fog at a uniform fit: the residuals' component
     along the derivative by 1/H at 0 that the uniform model's own parameters cannot absorb, squared over
     its noise variance (chi-square with one degree of freedom under uniform fog). The derivative is
     the residuals' change to a falloff of SCORE_FALLOFF fog box heights (a density change of 1% across
     the box: linear), the uniform model's from the trials' Jacobian, and the noise the uniform fit's
-    sigmas took (FitResult.noise) where it has it, or `noise`. `steps`: the marches' (SCORE_STEPS)."""
-    _, r, J = _linearised(problem, evaluator, uniform)
+    sigmas took (FitResult.noise) where it has it; `scaled` False: the error model's without the
+    residuals' excess over it (noise_covariance). `steps`: the marches' (SCORE_STEPS)."""
+    at = _linearised(problem, evaluator, uniform)
+    _, r, J = at
     j = height_direction(problem, evaluator, uniform, steps or SCORE_STEPS)
     q = j - J @ np.linalg.lstsq(J, j, rcond=None)[0]
-    C = noise if noise is not None else uniform.noise if uniform.noise is not None else \
-        noise_covariance(problem, evaluator, uniform)
+    C = uniform.noise if scaled and uniform.noise is not None else \
+        noise_covariance(problem, evaluator, uniform, scaled, at)
     v = float(q @ C @ q)
     return float(q @ r) ** 2 / v if v > 0 else 0.0
 
@@ -194,8 +197,7 @@ def select(problem, evaluator, options, run, warm=None):
         # that excess (which height fog's own residuals would swell, hiding it). A profile per such
         # fit cost a spot-rect-dome JPEG 20-30 decompositions of its 83 emitters, 40 minutes
         # (benchmarks/results/references_spot_rect_dome.md).
-        noise = None if uniform.converged else noise_covariance(evaluator.problem, evaluator, uniform, scaled=False)
-        t = score(evaluator.problem, evaluator, uniform, noise=noise)
+        t = score(evaluator.problem, evaluator, uniform, scaled=uniform.converged)
         if t <= SCORE_CHI2:
             explains = ("explains the samples within the target's noise" if uniform.converged else
                         "reaches the threshold with residuals the error model does not explain (unexplained)")
