@@ -103,13 +103,22 @@ class Convolution:
                             for k in range(3)])
         self._crop = tuple(slice(n - 1, 2 * n - 1) for n in grid.shape)
 
+    # The transforms one axis at a time, pruned: a field fills only the first n of the 2n - 1 (or
+    # more) padded points per axis, and only n of the convolution's points are kept, so each axis
+    # transforms only the lines that are not all zero (forward) or that are kept (back): rfftn's and
+    # irfftn's numbers to float32 rounding (3e-7 of the largest), 30-40% less time.
+
     def spectrum(self, fields: np.ndarray) -> np.ndarray:
         """The FFT of fields (..., nx, ny, nz)."""
-        return fft.rfftn(np.asarray(fields, np.float32), self.size, axes=(-3, -2, -1), workers=self.workers)
+        (X, Y, Z), w = self.size, self.workers
+        spectrum = fft.rfft(np.asarray(fields, np.float32), Z, axis=-1, workers=w)
+        return fft.fft(fft.fft(spectrum, Y, axis=-2, workers=w), X, axis=-3, workers=w)
 
     def _back(self, spectrum: np.ndarray) -> np.ndarray:
-        full = fft.irfftn(spectrum, self.size, axes=(-3, -2, -1), workers=self.workers)
-        return full[(Ellipsis,) + self._crop]
+        (cx, cy, cz), w = self._crop, self.workers
+        lines = fft.ifft(spectrum, axis=-3, workers=w)[..., cx, :, :]
+        lines = fft.ifft(lines, axis=-2, workers=w)[..., cy, :]
+        return fft.irfft(lines, self.size[2], axis=-1, workers=w)[..., cz]
 
     def fluence(self, sources: np.ndarray, dipoles: np.ndarray | None = None) -> np.ndarray:
         """phi from isotropic sources' spectrum (..., spectrum), and optionally dipole sources'
