@@ -160,13 +160,16 @@ class Glossy:
         glossy_set = cls(weight, beams, position, normal, incident, a2, area, centres, distance, None,
                          SPREAD * grid.spacing)
         if len(to_light) * G * len(centres) <= MOST_PAIRS:
-            glossy_set = dataclasses.replace(glossy_set, lobe=np.stack([glossy_set._lobe(l) for l in range(len(to_light))]))
+            lobe = np.zeros((len(to_light), G, len(centres)), np.float32)   # filled in place: no stacked copy
+            for light in range(len(to_light)):
+                glossy_set._lobe(light, lobe[light])
+            glossy_set = dataclasses.replace(glossy_set, lobe=lobe)
         return glossy_set
 
-    def _lobe(self, light: int) -> np.ndarray:
+    def _lobe(self, light: int, out: np.ndarray | None = None) -> np.ndarray:
         """(G, cells) I / (ks A E) / (r^2 + A / pi) of one light (module docstring), CHUNK pairs at
-        a time."""
-        out = np.zeros(self.distance.shape, np.float32)
+        a time, into `out` (zeros of that shape) where given."""
+        out = np.zeros(self.distance.shape, np.float32) if out is None else out
         # A cluster the light is behind reflects none of it: its row stays 0 (on the street 65% of
         # the pairs, in god_rays' hall 95%).
         facing = np.flatnonzero(np.einsum("gk,gk->g", self.incident[light], self.normal).astype(np.float32) > 0)
