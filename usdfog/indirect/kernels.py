@@ -106,7 +106,8 @@ class Convolution:
     # The transforms one axis at a time, pruned: a field fills only the first n of the 2n - 1 (or
     # more) padded points per axis, and only n of the convolution's points are kept, so each axis
     # transforms only the lines that are not all zero (forward) or that are kept (back): rfftn's and
-    # irfftn's numbers to float32 rounding (3e-7 of the largest), 30-40% less time.
+    # irfftn's numbers to float32 rounding (1e-7-5e-7 of the largest), 13-59% less time on the
+    # examples' grids (benchmarks/results/multiple.md, stop 36).
 
     def spectrum(self, fields: np.ndarray) -> np.ndarray:
         """The FFT of fields (..., nx, ny, nz)."""
