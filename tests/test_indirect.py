@@ -389,7 +389,7 @@ def test_the_outside_of_a_wall_the_fog_ends_at_lights_no_fog(stage_file):
         surfels = renderer.indirect(scene.medium.extinction).surfels
         multiple = renderer.render()
         single = renderer.render(medium=scene.medium.with_scattering("single"))
-    assert len(surfels) and np.all(surfels.normal[:, 2] > 0.99)      # the inside only
+    assert len(surfels) and np.all(surfels.sample_normal[:, 2] > 0.99)      # the inside only
     assert np.array_equal(multiple, single) and single.max() < 0.01
 
 
@@ -528,3 +528,58 @@ def test_a_block_in_the_fog_scatters_no_light_inside_it(stage_file):
     reference = np.mean([pathtrace.render(scene, 24, 16, spp=512, max_depth=64, seed=s) for s in range(2)], axis=0)
     print(f"usdfog {ours.mean() / reference.mean() - 1:+.2%} of Mitsuba's mean")
     assert ours.mean() == pytest.approx(float(reference.mean()), rel=0.15)
+
+
+def test_a_surfels_direct_light_is_the_mean_over_the_surface_it_stands_for(stage_file):
+    """Surfels.irradiance against the closed form: a lamp 0.25 above the centre of a 6 x 6 floor,
+    whose irradiance falls 16-fold within a surfel's width of the point below it. The surfels'
+    direct light times their areas sums to I times the solid angle the floor subtends,
+    4 asin(a^2 / (a^2 + 4 h^2)), per unit intensity. Measured: +0.11% with the mean of each surfel's
+    FINE samples; -11.5% with one sample a surfel at the same (Halton) points, and +55.6% with
+    main's one random point a surfel before stop 36 (one landed next to the lamp)."""
+    from usdfog.indirect import surfels as surfels_module
+    floor = quad_usda("Floor", [(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)], color=(0.6, 0.6, 0.6))
+    light = sphere_light_usda("Lamp", (0, 0.25, 0), 400, extra="bool inputs:normalize = 1")
+    scene = read_scene(stage_file(camera_usda(translate=(0, 3, 8), focal=30) + light + floor
+                                  + fog_usda(1e-5, 0.9, 0.0, (-4, -1, -4), (4, 4, 4))))
+    exact = 4 * math.asin(36 / (36 + 4 * 0.25 ** 2))
+    with Renderer(scene, 24, 16) as renderer:
+        grid = Grid.for_scene(scene, 2000)
+        surfels = Surfels.of(scene, grid)
+        up = surfels.normal[:, 1] > 0
+        E = surfels.irradiance(renderer.direct_light(surfels.samples, surfels.sample_normal))
+        ours = float(np.sum(E[up, 0, 1] * surfels.area[up]))
+        one = Surfels.of(scene, grid, samples=1)
+        single_point = float(np.sum((renderer.direct_light(one.position, one.normal)[:, 0, 1] * one.area)[one.normal[:, 1] > 0]))
+    print(f"{surfels_module.FINE} samples a surfel: {ours / exact - 1:+.2%}, one: {single_point / exact - 1:+.2%} "
+          f"({int(up.sum())} surfels)")
+    assert ours == pytest.approx(exact, rel=0.01)
+
+
+def _window_scene(stage_file, tau):
+    """A lamp 0.7 behind a wall (kd 0.6, 0.3 thick) that closes a fog box's back face, its light
+    entering through a 1.2 x 1.2 opening whose reveals it lights at close range: god_rays' window."""
+    grey = (0.6, 0.6, 0.6)
+    wall = (cube_usda("Left", (-1.55, 0, -0.15), (1.9, 5, 0.3), grey) + cube_usda("Right", (1.55, 0, -0.15), (1.9, 5, 0.3), grey)
+            + cube_usda("Below", (0, -1.55, -0.15), (1.2, 1.9, 0.3), grey) + cube_usda("Above", (0, 1.55, -0.15), (1.2, 1.9, 0.3), grey))
+    light = sphere_light_usda("Lamp", (0, 0, -0.7), 400, extra="bool inputs:normalize = 1")
+    scene = read_scene(stage_file(camera_usda(translate=(0, 0, 9), focal=30) + light + wall
+                                  + fog_usda(tau / 5, 0.9, 0.0, (-2.5, -2.5, 0), (2.5, 2.5, 5))))
+    return dataclasses.replace(scene, medium=scene.medium.with_scattering("multiple"))
+
+
+def test_the_light_a_windows_reveals_reflect_into_the_fog_is_the_path_tracers(stage_file):
+    """The window (optical depth 2 across the box): the reveals lie outside the fog box, so their
+    reflection meets the grid through its face, with the view factor (1 + n . u) / 2 of that face
+    (surfels._into_grid). The indirect light (usdfog's multiple less its single scattering) against
+    Mitsuba 3's (max_depth 64 less 2). Measured: 0.933 of Mitsuba's (stop 36; 0.821 when the reveals
+    were left out). At optical depth 5: 0.992 (0.890); at 0.5: 0.820 (0.659)."""
+    scene = _window_scene(stage_file, 2.0)
+    with Renderer(scene, 48, 32, RenderOptions(tolerance=0.03)) as renderer:
+        ours = renderer.render().reshape(16, 2, 24, 2, 3).mean(axis=(1, 3))
+        single = renderer.render(medium=scene.medium.with_scattering("single")).reshape(16, 2, 24, 2, 3).mean(axis=(1, 3))
+    full, direct = (np.mean([pathtrace.render(scene, 24, 16, spp=512, max_depth=d, seed=s) for s in range(2)], axis=0)
+                    for d in (64, 2))
+    ratio = float((ours - single).mean() / (full - direct).mean())
+    print(f"indirect light {ratio:.3f} of Mitsuba's; whole image {ours.mean() / full.mean() - 1:+.2%}")
+    assert ratio == pytest.approx(1.0, abs=0.10)

@@ -36,6 +36,7 @@ from .surfels import OFFSET, Surfels
 from .transport import Orders, SurfelMaps, solve
 
 SUBSAMPLES = 2              # per axis: a cell's direct fluence is the mean of 2^3 points
+MOST_PAIRS = 1 << 20       # the surfels' direct-light samples times the emitters, at most (16 MiB of float32 x 4)
 RESERVE = 2.0               # a grid serves extinctions within this factor of the one it was placed for
 
 
@@ -46,7 +47,8 @@ class Indirect:
         scene = renderer.scene
         self.renderer, self.scene, self.sigma_t = renderer, scene, sigma_t
         self.grid = Grid.for_scene(scene, max_cells, sigma_t)
-        self.surfels = Surfels.of(scene, self.grid)
+        # Direct-light samples of the surfels: at most MOST_PAIRS sample-emitter pairs (renderer.direct_light's output).
+        self.surfels = Surfels.of(scene, self.grid, samples=MOST_PAIRS // max(len(renderer.emitters.owner), 1))
         self.maps = SurfelMaps.of(self.grid, self.surfels) if len(self.surfels) else None
         self.exchange = Exchange.of_surfels(self.grid, self.surfels, OFFSET)
         self.fog_share = fog_share(self.grid, scene.meshes, SUBSAMPLES)     # solids scatter nothing
@@ -64,7 +66,7 @@ class Indirect:
         self._tables: dict[float, np.ndarray] = {}
         self._orders: dict[float, Orders] = {}
         self.solves = 0
-        self._surfels = (renderer.direct_light(self.surfels.position, self.surfels.normal)
+        self._surfels = (self.surfels.irradiance(renderer.direct_light(self.surfels.samples, self.surfels.sample_normal))
                          if len(self.surfels) else None)
         # The glossy part of the surfaces' reflection of direct light, beams along each light's
         # mirror direction (glossy.py).

@@ -42,24 +42,38 @@ def inside(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
     candidate = np.all((points >= lo) & (points <= hi), axis=1)     # outside the bounds: outside
     out = np.zeros(len(points), bool)
     p = points[candidate]
-    if not len(p):
-        return out
-    v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    h = np.cross(DIRECTION, e2)
-    a = np.einsum("tk,tk->t", e1, h)
-    ok = np.abs(a) > 1e-12 * np.maximum(np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-300)
-    v0, e1, e2, h, f = v0[ok], e1[ok], e2[ok], h[ok], 1.0 / a[ok]
-    crossings = np.zeros(len(p), np.int64)
-    step = max(1, CHUNK // max(len(v0), 1))
-    for start in range(0, len(p), step):
-        s = p[start:start + step, None, :] - v0[None]                          # (n, T, 3)
-        u = f * np.einsum("ntk,tk->nt", s, h)
-        q = np.cross(s, e1[None])
-        v = f * np.einsum("k,ntk->nt", DIRECTION, q)
-        t = f * np.einsum("tk,ntk->nt", e2, q)
-        crossings[start:start + step] = np.sum((u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0), axis=1)
-    out[candidate] = crossings % 2 == 1
+    if len(p):
+        out[candidate] = _crossings(tri, p, np.broadcast_to(DIRECTION, p.shape), np.inf) % 2 == 1
     return out
+
+
+def blocked(triangles: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Whether each segment from starts (N, 3) to ends (N, 3) crosses a triangle of (T, 3, 3)."""
+    starts = np.asarray(starts, np.float64)
+    if not len(triangles) or not len(starts):
+        return np.zeros(len(starts), bool)
+    return _crossings(np.asarray(triangles, np.float64), starts, np.asarray(ends, np.float64) - starts, 1.0) > 0
+
+
+def _crossings(tri: np.ndarray, origins: np.ndarray, directions: np.ndarray, t_max: float) -> np.ndarray:
+    """(N,) how many triangles each ray o + t d meets at 0 < t < t_max (Moller-Trumbore)."""
+    v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    scale = np.maximum(np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-300)
+    crossings = np.zeros(len(origins), np.int64)
+    step = max(1, CHUNK // max(len(v0), 1))
+    for start in range(0, len(origins), step):
+        d = directions[start:start + step, None, :]                             # (n, 1, 3)
+        h = np.cross(d, e2[None])                                              # (n, T, 3)
+        a = np.einsum("tk,ntk->nt", e1, h)
+        ok = np.abs(a) > 1e-12 * scale
+        f = np.where(ok, 1.0, 0.0) / np.where(ok, a, 1.0)
+        s = origins[start:start + step, None, :] - v0[None]                    # (n, T, 3)
+        u = f * np.einsum("ntk,ntk->nt", s, h)
+        q = np.cross(s, e1[None])
+        v = f * np.einsum("nk,ntk->nt", d[:, 0], q)
+        t = f * np.einsum("tk,ntk->nt", e2, q)
+        crossings[start:start + step] = np.sum(ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0) & (t < t_max), axis=1)
+    return crossings
 
 
 def fog_share(grid, meshes, per_axis: int = 2) -> np.ndarray | None:

@@ -6,7 +6,14 @@ the light the fog scatters onto it (transport.py). A closed mesh reflects on its
 normals' side); an open one, a ground quad, on both sides, each side a surfel of its own. A side
 whose reflection leaves the grid's region (the outside of a wall the fog box ends at, a ground's
 underside) has no fog to light and is left out: the grid would take its light in at its edge cells,
-through the wall.
+through the wall. A side outside the region whose light reaches it through an opening (a window's
+reveal, the sides of its bars) is kept with the share that crosses the region's face (`_into_grid`).
+
+A surfel's direct light is the mean over up to FINE area-uniform samples of the surface around it
+(each sample goes to the nearest surfel of its side and material): the lights' direct irradiance
+varies on a surfel's scale (a window's shafts and the bars' shadows on a floor, a spot's cone on a
+reveal), and one point per surfel put 35% too much light on god_rays' floor, where 4 per cell face
+sample the sunburst (benchmarks/results/multiple.md, stop 36).
 """
 
 from __future__ import annotations
@@ -14,13 +21,17 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scipy import sparse, spatial
 
 from ..scene import Scene
 from .glossy import lobe_albedo
 from .grid import Grid
+from .solids import blocked
 
 PER_CELL_FACE = 4.0         # surfels per cell face of area (grid spacing^2)
 MOST = 24000
+FINE = 16                   # direct-light samples per surfel, at most
+MOST_SAMPLES = 1 << 18      # direct-light samples in all, at most (times the emitters: Indirect's budget)
 OFFSET = 0.5                # cells out from a surface at which it meets the grid (transport.SurfelMaps)
 _SEED = 20261221            # deterministic: the same scene gives the same surfels
 
@@ -28,17 +39,26 @@ _SEED = 20261221            # deterministic: the same scene gives the same surfe
 @dataclasses.dataclass(frozen=True)
 class Surfels:
     position: np.ndarray    # (S, 3) world
-    normal: np.ndarray      # (S, 3) world unit normal of the side it reflects on
+    normal: np.ndarray      # (S, 3) world unit normal of the side it reflects on (of the grid face its light enters by: `_into_grid`)
     kd: np.ndarray          # (S, 3) diffuse albedo
     area: np.ndarray        # (S,) world area it stands for
     ks: np.ndarray | None = None      # (S, 3) the GGX lobe's albedo at normal incidence (glossy.py); None: 0
     alpha: np.ndarray | None = None   # (S,) its roughness
+    samples: np.ndarray | None = None         # (F, 3) world points its direct light is the mean of; None: position
+    sample_normal: np.ndarray | None = None   # (F, 3)
+    sample_area: np.ndarray | None = None     # (F,) the area each stands for (its share in its surfel's mean)
+    owner: np.ndarray | None = None           # (F,) the surfel each sample belongs to
 
     def __post_init__(self):
         if self.ks is None:
             object.__setattr__(self, "ks", np.zeros_like(self.kd))
         if self.alpha is None:
             object.__setattr__(self, "alpha", np.ones(len(self.area)))
+        if self.samples is None:
+            object.__setattr__(self, "samples", self.position)
+            object.__setattr__(self, "sample_normal", self.normal)
+            object.__setattr__(self, "sample_area", self.area)
+            object.__setattr__(self, "owner", np.arange(len(self.area)))
 
     def __len__(self) -> int:
         return len(self.area)
@@ -53,14 +73,32 @@ class Surfels:
             albedo[pick] += self.ks[pick] * lobe_albedo(float(a))
         return albedo
 
+    def irradiance(self, direct: np.ndarray) -> np.ndarray:
+        """(S, E, 4) the surfels' direct light from `direct` (F, E, 4) at the samples (renderer.direct_light):
+        rgb the area-weighted mean, w (the fog path's length) the irradiance-weighted mean, so that
+        E exp(-sigma_t w) is the mean of the samples' to first order in sigma_t times their spread."""
+        S = len(self)
+        weight = sparse.csr_matrix((self.sample_area / np.maximum(self.area[self.owner], 1e-300),
+                                    (self.owner, np.arange(len(self.owner)))), shape=(S, len(self.owner)))
+        F, E = direct.shape[:2]
+        rgb = direct[..., :3].astype(np.float64)
+        out = np.empty((S, E, 4), np.float32)
+        out[..., :3] = (weight @ rgb.reshape(F, -1)).reshape(S, E, 3)
+        power = rgb.sum(axis=2)                                                   # (F, E)
+        lit = weight @ power
+        length = (weight @ (power * direct[..., 3])) / np.maximum(lit, 1e-300)
+        out[..., 3] = np.where(lit > 0, length, weight @ direct[..., 3].astype(np.float64))
+        return out
+
     @classmethod
     def none(cls) -> "Surfels":
         empty = np.zeros((0, 3))
         return cls(empty, empty, empty, np.zeros(0))
 
     @classmethod
-    def of(cls, scene: Scene, grid: Grid, most: int = MOST) -> "Surfels":
-        """Area-uniform samples of every triangle that lies in the grid's region."""
+    def of(cls, scene: Scene, grid: Grid, most: int = MOST, samples: int = MOST_SAMPLES) -> "Surfels":
+        """Area-uniform samples of every triangle that lies in the grid's region, each with up to
+        FINE (and `samples` in all) points of the surface around it for its direct light."""
         tris, normals, kd, ks, alpha, sides = [], [], [], [], [], []
         # Within half a cell of the grid (a ground it starts at, whose fog region may end just
         # above it): the grid's edge cells hold their light.
@@ -84,36 +122,97 @@ class Surfels:
             sides.append(np.full(len(t), 1 if _closed(mesh.positions) else 2))
         if not tris:
             return cls.none()
+        group = np.repeat(np.arange(len(tris)), [len(t) for t in tris])      # a mesh's samples join its surfels only
         tris, normals, kd, ks, alpha, sides = map(np.concatenate, (tris, normals, kd, ks, alpha, sides))
         area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
         total = float(area.sum())
         if total <= 0:
             return cls.none()
         count = int(np.clip(PER_CELL_FACE * total / grid.spacing ** 2, 64, most))
+        fine = int(np.clip(samples // count, 1, FINE))
         rng = np.random.default_rng(_SEED)
         # Stratified by area: each triangle gets floor(its share) samples, the remainder by chance.
-        share = area / total * count
+        share = area / total * count * fine
         per = np.floor(share).astype(np.int64)
         extra = rng.random(len(share)) < share - per
         per += extra
         which = np.repeat(np.arange(len(tris)), per)
-        u, v = rng.random(len(which)), rng.random(len(which))
+        j = np.arange(len(which)) - np.repeat(np.cumsum(per) - per, per)          # the sample's index in its triangle
+        # Spread evenly over each triangle (a shifted Halton sequence, folded onto the triangle): iid
+        # points would leave a share of the irradiance that varies on their scale to chance.
+        u, v = ((_radical_inverse(j + 1, b) + rng.random()) % 1.0 for b in (2, 3))
         flip = u + v > 1.0
         u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
+        # A triangle's first per / fine points (the remainder by chance) are its surfels.
+        heads_per = per // fine + (rng.random(len(per)) < per / fine - per // fine)
+        head = j < heads_per[which]
         t = tris[which]
         position = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
         each = np.full(len(which), total / max(len(which), 1))
-        normal, albedo, two = normals[which], kd[which], sides[which] == 2
-        lobe, roughness = ks[which], alpha[which]
+        two = sides[which] == 2
         # The second side of open meshes: the same points, facing the other way.
+        which, head = np.concatenate([which, which[two]]), np.concatenate([head, head[two]])
         position = np.concatenate([position, position[two]])
-        normal = np.concatenate([normal, -normal[two]])
-        albedo = np.concatenate([albedo, albedo[two]])
-        lobe, roughness = np.concatenate([lobe, lobe[two]]), np.concatenate([roughness, roughness[two]])
-        each = np.concatenate([each, each[two]])
-        faces_fog = grid.contains(position + OFFSET * grid.spacing * normal)
-        return cls(position[faces_fog], normal[faces_fog], albedo[faces_fog], each[faces_fog],
-                   lobe[faces_fog], roughness[faces_fog])
+        normal = np.concatenate([normals[which[:len(two)]], -normals[which[len(two):]]])
+        into, facing = _into_grid(scene, grid, position, normal)
+        each = np.concatenate([each, each[two]]) * into
+        kept = np.flatnonzero(each > 0)
+        if not len(kept):
+            return cls.none()
+        # Each sample belongs to the nearest surfel of its mesh and side.
+        heads = kept[head[kept]]
+        if not len(heads):
+            heads = kept[:1]
+        key = lambda i: np.concatenate([position[i], 4.0 * grid.spacing * normal[i],
+                                        1e3 * grid.spacing * group[which[i], None]], axis=1)
+        _, nearest = spatial.cKDTree(key(heads)).query(key(kept))
+        surfel_area = np.bincount(nearest, each[kept], minlength=len(heads))
+        w = which[heads]
+        return cls(position[heads], facing[heads], kd[w], surfel_area, ks[w], alpha[w],
+                   position[kept], normal[kept], each[kept], nearest)
+
+
+def _into_grid(scene: Scene, grid: Grid, position: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(S,) the share of each side's diffuse reflection that reaches the grid's fog, and (S, 3) the
+    normal it enters with. A side that meets the grid half a cell out: 1 and its own normal. A side
+    outside the grid's region (a window's reveal, a bar in a wall the fog box ends at): the view
+    factor (1 + n . u) / 2 of the region's face, u the face's inward normal (the share of a Lambertian
+    emitter's flux that crosses a plane tilted by acos(n . u) from it), entering through that face as
+    a surface facing u, where the side lies within a cell of the face and the way to it is clear of
+    geometry; 0 where it is not (the outside of that wall, a ground's underside: the grid would take
+    their light in at its edge cells, through the wall)."""
+    meet = position + OFFSET * grid.spacing * normal
+    share, facing = grid.contains(meet).astype(np.float64), np.array(normal, np.float64)
+    out = np.flatnonzero(share == 0)
+    if not len(out):
+        return share, facing
+    # The nearest point of the region (just inside it), and the inward direction to it.
+    edge = 1e-3 * grid.cell
+    face = np.clip(grid.box(meet[out]), grid.lo + edge, grid.lo + grid.cell * np.asarray(grid.shape) - edge)
+    world = face @ grid.world_from_box[:3, :3].T + grid.world_from_box[:3, 3]
+    inward = world - meet[out]
+    inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-30)
+    factor = 0.5 * (1.0 + np.einsum("ij,ij->i", normal[out], inward))
+    # Only a side within a cell of the region: farther out (a ground beyond the region the grid
+    # covers) its light would cross fog the grid does not hold.
+    near = (factor > 1e-3) & (np.linalg.norm(world - position[out], axis=1) <= grid.spacing)
+    if near.any():
+        triangles = np.concatenate([m.positions for m in scene.meshes if len(m.positions)]).astype(np.float64)
+        start = position[out[near]] + 1e-4 * grid.spacing * normal[out[near]]     # off its own surface
+        clear = ~blocked(triangles, start, world[near])
+        share[out[near]] = np.where(clear, factor[near], 0.0)
+        facing[out[near]] = inward[near]
+    return share, facing
+
+
+def _radical_inverse(index: np.ndarray, base: int) -> np.ndarray:
+    """The van der Corput sequence in `base` at integer indices: Halton's coordinate."""
+    out, scale, i = np.zeros(len(index)), 1.0 / base, np.asarray(index, np.int64).copy()
+    while i.any():
+        out += scale * (i % base)
+        i //= base
+        scale /= base
+    return out
 
 
 def _closed(positions: np.ndarray) -> bool:
