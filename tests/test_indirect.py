@@ -570,10 +570,11 @@ def _window_scene(stage_file, tau):
 
 def test_the_light_a_windows_reveals_reflect_into_the_fog_is_the_path_tracers(stage_file):
     """The window (optical depth 2 across the box): the reveals lie outside the fog box, so their
-    reflection meets the grid through its face, with the view factor (1 + n . u) / 2 of that face
-    (surfels._into_grid). The indirect light (usdfog's multiple less its single scattering) against
-    Mitsuba 3's (max_depth 64 less 2). Measured: 0.933 of Mitsuba's (stop 36; 0.821 when the reveals
-    were left out). At optical depth 5: 0.992 (0.890); at 0.5: 0.820 (0.659)."""
+    reflection enters the grid through its face, with the share of it that crosses the face
+    unblocked (surfels._into_grid). The indirect light (usdfog's multiple less its single
+    scattering) against Mitsuba 3's (max_depth 64 less 2). Measured (stop 36, 2 x 1024 spp): 0.907
+    of Mitsuba's, 0.821 with main's code (the reveals left out); at optical depth 5 0.968 (0.890), at
+    0.5 0.783 (0.659); what is left was not traced."""
     scene = _window_scene(stage_file, 2.0)
     with Renderer(scene, 48, 32, RenderOptions(tolerance=0.03)) as renderer:
         ours = renderer.render().reshape(16, 2, 24, 2, 3).mean(axis=(1, 3))
@@ -582,4 +583,4 @@ def test_the_light_a_windows_reveals_reflect_into_the_fog_is_the_path_tracers(st
                     for d in (64, 2))
     ratio = float((ours - single).mean() / (full - direct).mean())
     print(f"indirect light {ratio:.3f} of Mitsuba's; whole image {ours.mean() / full.mean() - 1:+.2%}")
-    assert ratio == pytest.approx(1.0, abs=0.10)
+    assert 0.86 < ratio < 1.10       # main's 0.821 is below

@@ -17,6 +17,7 @@ import numpy as np
 
 DIRECTION = np.array([0.8017, 0.4279, 0.4173])     # the parity rays' direction: off every axis and diagonal
 CHUNK = 1 << 20                                     # point-triangle pairs per block of the parity test
+SEGMENTS = 256                                      # segments per group of `blocked`
 
 
 def closed(triangles: np.ndarray) -> bool:
@@ -48,11 +49,24 @@ def inside(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def blocked(triangles: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """Whether each segment from starts (N, 3) to ends (N, 3) crosses a triangle of (T, 3, 3)."""
-    starts = np.asarray(starts, np.float64)
+    """Whether each segment from starts (N, 3) to ends (N, 3) crosses a triangle of (T, 3, 3).
+    Short segments: they are tested in spatially sorted groups of SEGMENTS, each against the
+    triangles whose bounds meet the group's."""
+    starts, ends = np.asarray(starts, np.float64), np.asarray(ends, np.float64)
+    out = np.zeros(len(starts), bool)
     if not len(triangles) or not len(starts):
-        return np.zeros(len(starts), bool)
-    return _crossings(np.asarray(triangles, np.float64), starts, np.asarray(ends, np.float64) - starts, 1.0) > 0
+        return out
+    tri = np.asarray(triangles, np.float64)
+    t_lo, t_hi = tri.min(axis=1), tri.max(axis=1)
+    order = np.lexsort(np.round(starts / max(float(np.ptp(starts, axis=0).max()), 1e-30) * 16).T)
+    for begin in range(0, len(order), SEGMENTS):
+        group = order[begin:begin + SEGMENTS]
+        lo = np.minimum(starts[group], ends[group]).min(axis=0)
+        hi = np.maximum(starts[group], ends[group]).max(axis=0)
+        near = np.all((t_hi >= lo) & (t_lo <= hi), axis=1)
+        if near.any():
+            out[group] = _crossings(tri[near], starts[group], ends[group] - starts[group], 1.0) > 0
+    return out
 
 
 def _crossings(tri: np.ndarray, origins: np.ndarray, directions: np.ndarray, t_max: float) -> np.ndarray:

@@ -9,16 +9,17 @@ underside) has no fog to light and is left out: the grid would take its light in
 through the wall. A side outside the region whose light reaches it through an opening (a window's
 reveal, the sides of its bars) is kept with the share that crosses the region's face (`_into_grid`).
 
-A surfel's direct light is the mean over up to FINE area-uniform samples of the surface around it
-(each sample goes to the nearest surfel of its side and material): the lights' direct irradiance
-varies on a surfel's scale (a window's shafts and the bars' shadows on a floor, a spot's cone on a
-reveal), and one point per surfel put 35% too much light on god_rays' floor, where 4 per cell face
-sample the sunburst (benchmarks/results/multiple.md, stop 36).
+A surfel's direct light is the mean over up to FINE samples of the surface around it (spread evenly
+over each triangle; each sample goes to the nearest surfel of its mesh and side): the lights' direct
+irradiance varies on a surfel's scale (a window's shafts and the bars' shadows on a floor, a spot's
+cone on a reveal, the floor under a lamp), which one point per surfel leaves to chance
+(tests/test_indirect.py: +55.6% of the closed form under a lamp 0.25 above a floor, +0.1% now).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 from scipy import sparse, spatial
@@ -30,6 +31,7 @@ from .solids import blocked
 
 PER_CELL_FACE = 4.0         # surfels per cell face of area (grid spacing^2)
 MOST = 24000
+RAYS = 32                   # directions a side outside the grid's region tests its way into it by
 FINE = 16                   # direct-light samples per surfel, at most
 MOST_SAMPLES = 1 << 18      # direct-light samples in all, at most (times the emitters: Indirect's budget)
 OFFSET = 0.5                # cells out from a surface at which it meets the grid (transport.SurfelMaps)
@@ -39,7 +41,7 @@ _SEED = 20261221            # deterministic: the same scene gives the same surfe
 @dataclasses.dataclass(frozen=True)
 class Surfels:
     position: np.ndarray    # (S, 3) world
-    normal: np.ndarray      # (S, 3) world unit normal of the side it reflects on (of the grid face its light enters by: `_into_grid`)
+    normal: np.ndarray      # (S, 3) world unit normal of the side it reflects on
     kd: np.ndarray          # (S, 3) diffuse albedo
     area: np.ndarray        # (S,) world area it stands for
     ks: np.ndarray | None = None      # (S, 3) the GGX lobe's albedo at normal incidence (glossy.py); None: 0
@@ -48,12 +50,15 @@ class Surfels:
     sample_normal: np.ndarray | None = None   # (F, 3)
     sample_area: np.ndarray | None = None     # (F,) the area each stands for (its share in its surfel's mean)
     owner: np.ndarray | None = None           # (F,) the surfel each sample belongs to
+    entry: np.ndarray | None = None           # (S, 3) the normal its light enters the grid with (`_into_grid`); None: normal
 
     def __post_init__(self):
         if self.ks is None:
             object.__setattr__(self, "ks", np.zeros_like(self.kd))
         if self.alpha is None:
             object.__setattr__(self, "alpha", np.ones(len(self.area)))
+        if self.entry is None:
+            object.__setattr__(self, "entry", self.normal)
         if self.samples is None:
             object.__setattr__(self, "samples", self.position)
             object.__setattr__(self, "sample_normal", self.normal)
@@ -168,19 +173,18 @@ class Surfels:
         _, nearest = spatial.cKDTree(key(heads)).query(key(kept))
         surfel_area = np.bincount(nearest, each[kept], minlength=len(heads))
         w = which[heads]
-        return cls(position[heads], facing[heads], kd[w], surfel_area, ks[w], alpha[w],
-                   position[kept], normal[kept], each[kept], nearest)
+        return cls(position[heads], normal[heads], kd[w], surfel_area, ks[w], alpha[w],
+                   position[kept], normal[kept], each[kept], nearest, facing[heads])
 
 
 def _into_grid(scene: Scene, grid: Grid, position: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(S,) the share of each side's diffuse reflection that reaches the grid's fog, and (S, 3) the
     normal it enters with. A side that meets the grid half a cell out: 1 and its own normal. A side
-    outside the grid's region (a window's reveal, a bar in a wall the fog box ends at): the view
-    factor (1 + n . u) / 2 of the region's face, u the face's inward normal (the share of a Lambertian
-    emitter's flux that crosses a plane tilted by acos(n . u) from it), entering through that face as
-    a surface facing u, where the side lies within a cell of the face and the way to it is clear of
-    geometry; 0 where it is not (the outside of that wall, a ground's underside: the grid would take
-    their light in at its edge cells, through the wall)."""
+    outside the grid's region (a window's reveal, a bar in a wall the fog box ends at), within a
+    cell of the region's face: the share of its Lambertian emission that crosses the face unblocked
+    by geometry (`_through_face`: the view factor (1 + n . u) / 2 of the face, u its inward normal,
+    where nothing is in the way), entering as a surface facing u (`Surfels.entry`); 0 for the
+    outside of that wall and a ground's underside, whose light would reach the grid only through them."""
     meet = position + OFFSET * grid.spacing * normal
     share, facing = grid.contains(meet).astype(np.float64), np.array(normal, np.float64)
     out = np.flatnonzero(share == 0)
@@ -198,11 +202,42 @@ def _into_grid(scene: Scene, grid: Grid, position: np.ndarray, normal: np.ndarra
     near = (factor > 1e-3) & (np.linalg.norm(world - position[out], axis=1) <= grid.spacing)
     if near.any():
         triangles = np.concatenate([m.positions for m in scene.meshes if len(m.positions)]).astype(np.float64)
-        start = position[out[near]] + 1e-4 * grid.spacing * normal[out[near]]     # off its own surface
-        clear = ~blocked(triangles, start, world[near])
-        share[out[near]] = np.where(clear, factor[near], 0.0)
+        share[out[near]] = _through_face(grid, triangles, position[out[near]], normal[out[near]], world[near],
+                                         inward[near])
         facing[out[near]] = inward[near]
     return share, facing
+
+
+def _through_face(grid: Grid, triangles, position, normal, face, inward) -> np.ndarray:
+    """(N,) the share of each point's Lambertian emission about `normal` that crosses the plane
+    through `face` with normal `inward` into the grid's region within two cells, unblocked by
+    `triangles` (the view factor (1 + n . u) / 2 where nothing is in the way): RAYS
+    cosine-distributed directions (Malley's method on a Fibonacci disc), each of weight 1 / RAYS."""
+    reach = grid.spacing
+    i = np.arange(RAYS) + 0.5
+    r, phi = np.sqrt(i / RAYS), math.pi * (1.0 + math.sqrt(5.0)) * i
+    local = np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(1.0 - r * r)], axis=1)        # (K, 3)
+    # An orthonormal frame about each normal (Duff et al. 2017).
+    sign = np.where(normal[:, 2] >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + normal[:, 2])
+    b = normal[:, 0] * normal[:, 1] * a
+    t1 = np.stack([1.0 + sign * normal[:, 0] ** 2 * a, sign * b, -sign * normal[:, 0]], axis=1)
+    t2 = np.stack([b, sign + normal[:, 1] ** 2 * a, -normal[:, 1]], axis=1)
+    w = (local[None, :, 0:1] * t1[:, None] + local[None, :, 1:2] * t2[:, None]
+         + local[None, :, 2:3] * normal[:, None])                                                # (N, K, 3)
+    start = position + 1e-4 * reach * normal                                                     # off its own surface
+    towards = np.einsum("nkj,nj->nk", w, inward)
+    depth = np.einsum("nj,nj->n", face - start, inward)                                         # to the face's plane
+    t = np.where(towards > 1e-6, depth[:, None] / np.maximum(towards, 1e-6), np.inf)
+    crosses = t <= 2.0 * reach
+    at = start[:, None] + np.where(crosses, t, 0.0)[..., None] * w + 1e-3 * reach * inward[:, None]
+    crosses &= grid.contains(at.reshape(-1, 3)).reshape(crosses.shape)      # onto the face, not past its edge
+    pick = np.flatnonzero(crosses.ravel())
+    hit = np.zeros(crosses.size, bool)
+    if len(pick):
+        n, k = np.divmod(pick, RAYS)
+        hit[pick] = blocked(triangles, start[n], start[n] + t.ravel()[pick, None] * w[n, k])
+    return (crosses & ~hit.reshape(crosses.shape)).mean(axis=1)
 
 
 def _radical_inverse(index: np.ndarray, base: int) -> np.ndarray:

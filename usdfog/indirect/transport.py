@@ -7,7 +7,8 @@ least once. Surfels (surfels.py) reflect what reaches them diffusely: their radi
 B = kd (E_0 + E), E_0 the lights' direct irradiance and E the fog's, in the P1 approximation
 E = phi_v / 4 + n . F_v / 2 of the field phi_v, F_v that the fog's emission alone makes
 (kernels.py); their emission (B / pi) max(n.w, 0) enters the grid as its P1 part,
-(B / pi)(1/4 + n.w / 2). phi is the field of both emissions, and
+(B / pi)(1/4 + n.w / 2) (n the face's inward normal for a side outside the grid's region whose light
+enters through it: surfels.py). phi is the field of both emissions, and
 
     phi = sum_k rho^k psi_k,
 
@@ -166,7 +167,7 @@ def _scatterings(conv, phi0, surfels, maps, E0, near, exchange, beams=None, sky=
         the dipoles' (3, ...)."""
         A = surfels.area
         iso = maps.splat @ (B * (A / (4.0 * math.pi))).T                   # (cells, rows)
-        dip = [maps.splat @ (B * (A * surfels.normal[:, k] / (2.0 * math.pi))).T for k in range(3)]
+        dip = [maps.splat @ (B * (A * surfels.entry[:, k] / (2.0 * math.pi))).T for k in range(3)]
         as_grid = lambda f: np.ascontiguousarray(f.T).reshape(shape)
         return conv.spectrum(as_grid(iso)), conv.spectrum(np.stack([as_grid(d) for d in dip]))
 
