@@ -449,7 +449,7 @@ def main(argv=None) -> int:
     parser.add_argument("--residual", action="store_true",
                         help="--compare today's residuals (old) with the JPEG domain's (new) instead of the models")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--json", type=pathlib.Path, help="also write every record here")
+    parser.add_argument("--json", type=pathlib.Path, help="also write every record here (rewritten after each case)")
     parser.add_argument("--cases", type=pathlib.Path,
                         help="build each case here once (FAMILY-SEED) and reuse it: one seed's formats in parallel runs")
     parser.add_argument("--out", type=pathlib.Path)
@@ -476,11 +476,13 @@ def main(argv=None) -> int:
             records += batch
             r = batch[-1]
             print(f"{r['family']} {r['seed']}: " + ", ".join(f"{b['format']}/{b['model']} {b['status']} "
-                                                           f"{100 * b['max_error']:.2f}% z {b['max_z']:.1f}"
+                                                           f"{100 * b['max_error']:.2f}% z {b['max_z']:.1f} {b['seconds']:.1f} s"
                                                            for b in batch), file=sys.stderr, flush=True)
+            if args.json:      # after every case: a run stopped halfway keeps what it measured
+                partial = args.json.with_name(args.json.name + ".part")
+                partial.write_text(json.dumps(records, indent=1) + "\n")
+                partial.replace(args.json)
     elapsed = time.perf_counter() - started
-    if args.json:
-        args.json.write_text(json.dumps(records, indent=1) + "\n")
     text = report(records, elapsed, load, os.getloadavg(), args, argv)
     if args.out:
         args.out.write_text(text)
