@@ -1,5 +1,5 @@
-"""The pixels that may show an area light's surface, which usdfog does not draw, and the fit's
-samples there: marked against independent ray-shape intersections, compared one-sided."""
+"""The pixels that show an area light's surface, which usdfog does not draw, and the fit's samples
+there: marked against independent ray-shape intersections, left out of the fit."""
 
 import numpy as np
 import pytest
@@ -9,9 +9,11 @@ from usdfog import camera as cam
 from usdfog import emitters
 from usdfog.fit.problem import Problem
 from usdfog.images import Target
-from usdfog.patterns import FitSettings, Pattern
+from usdfog.errors import SceneError
+from usdfog.patterns import FitSettings, Pattern, Sampler, inside, sample_points
 from usdfog.usd.read import read_scene
 
+from conftest import quad_usda
 from test_area_lights import CAMERA, GROUND, H, W, light_usda
 
 
@@ -65,19 +67,59 @@ def test_a_light_behind_the_camera_or_out_of_the_frame_shows_no_surface(stage_fi
         assert emitters.seen_surfaces(scene, W, H) == {}
 
 
-def test_samples_on_a_light_surface_say_only_at_least_this_bright(stage_file):
-    """Glow rings around a panel's middle: the samples that may show the panel count as clipped
-    (one-sided), the rest as they are, and the problem says how many per light."""
-    scene = read_scene(stage_file(CAMERA + GROUND + light_usda("RectLight", (0.3, 1.0, -0.5), rotate="(-30, 0, 0)",
-                                                               width=1.5, height=0.6)))
+PANEL = light_usda("RectLight", (0.3, 1.0, -0.5), rotate="(-30, 0, 0)", width=1.5, height=0.6)
+
+
+def _problem(scene, *patterns):
+    settings = FitSettings("/UsdFogFit", None, scene_resolution=(W, H), patterns=patterns)
+    target = Target("target.exr", np.full((H, W, 3), 0.5), np.zeros((H, W), bool), "lin", True)
+    return Problem(scene, settings, target)
+
+
+def _on_panel(scene):
+    """A pixel position in the middle of the panel's pixels (the middle row's middle)."""
     seen = emitters.seen_surfaces(scene, W, H)["/World/Light"]
     ys, xs = np.nonzero(seen)
-    y, start = float(np.median(ys)) + 0.5, float(np.median(xs[ys == int(np.median(ys))])) + 0.5
-    glow = Pattern("/UsdFogFit/glow", "glow", (start, y), (start + 9, y), (start, y), (start + 9, y), 3, 16, 1.0)
-    settings = FitSettings("/UsdFogFit", None, scene_resolution=(W, H), patterns=(glow,))
-    target = Target("target.exr", np.full((H, W, 3), 0.5), np.zeros((H, W), bool), "lin", True)
-    problem = Problem(scene, settings, target)
-    on = seen[problem.scene_points[:, 1].astype(int), problem.scene_points[:, 0].astype(int)]
+    y = int(np.median(ys))
+    return seen, float(np.median(xs[ys == y])) + 0.5, y + 0.5
+
+
+def test_samples_that_see_a_light_surface_are_left_out_and_reported(stage_file):
+    """Glow rings around a panel's middle, reaching past it: the samples whose pixels show the panel
+    are the lamp, not glow, and are left out; the rest stay, and the problem says how many it left
+    out of which pattern, for which light."""
+    scene = read_scene(stage_file(CAMERA + GROUND + PANEL))
+    seen, x, y = _on_panel(scene)
+    glow = Pattern("/UsdFogFit/glow", "glow", (x, y), (x + 9, y), (x, y), (x + 9, y), 3, 16, 1.0)
+    fog = Pattern("/UsdFogFit/fog", "fog", (2, H - 2), (W - 2, H - 2), (2, H - 2), (W - 2, H - 2), 1, 8, 1.0)
+    every = sample_points(glow)[0]
+    every = every[inside(every, (W, H))]
+    on = seen[every[:, 1].astype(int), every[:, 0].astype(int)]
     assert on.any() and not on.all()
-    assert (problem.objective.clipped[on]).all()
-    assert problem.on_surfaces == {"/World/Light": int(problem.objective.clipped.sum())}
+    problem = _problem(scene, glow, fog)
+    kept = problem.scene_points
+    # no kept sample reads a pixel that shows the panel (bilinear: the pixels of weight around the point)
+    sampler = Sampler.build(kept, (W, H))
+    assert not (seen[sampler.taps[..., 1], sampler.taps[..., 0]] & (sampler.luma > 0)).any()
+    lost = problem.on_light_surfaces
+    assert list(lost) == ["/UsdFogFit/glow"]
+    assert lost["/UsdFogFit/glow"]["/World/Light"] == len(every) - int(np.sum(problem.owner == 0)) >= on.sum()
+    assert np.sum(problem.owner == 1) == 8              # the fog line, off the panel, keeps all of its
+    assert len(problem.objective.target) == len(kept)
+
+
+def test_a_pattern_wholly_on_a_light_surface_fails_naming_it(stage_file):
+    scene = read_scene(stage_file(CAMERA + GROUND + PANEL))
+    _, x, y = _on_panel(scene)
+    line = Pattern("/UsdFogFit/onPanel", "fog", (x - 1, y), (x + 1, y), (x - 1, y), (x + 1, y), 1, 4, 1.0)
+    with pytest.raises(SceneError, match=r"^/UsdFogFit/onPanel: every sample sees the emitting surface of "
+                                         r"/World/Light, which is not fog or glow"):
+        _problem(scene, line)
+
+
+def test_a_light_surface_behind_a_mesh_is_not_seen(stage_file):
+    """A wall between the camera and the panel hides it: no pixel shows its surface, so no sample is
+    left out (the camera ray meets the wall first)."""
+    wall = quad_usda("Wall", [(-3, -1, 1), (3, -1, 1), (3, 4, 1), (-3, 4, 1)])
+    scene = read_scene(stage_file(CAMERA + GROUND + PANEL + wall))
+    assert emitters.seen_surfaces(scene, W, H) == {}

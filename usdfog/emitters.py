@@ -27,6 +27,7 @@ import numpy as np
 import scipy   # its submodules load on first use: commands that end early start without them
 
 from . import camera as cam
+from .indirect.solids import blocked
 from .scene import AREA_KINDS, Light, Scene
 
 AREA_SAMPLES = 16           # cells of a rect or disk light
@@ -35,6 +36,7 @@ MAX_ALONG = 8               # cells along a cylinder light, at most
 DOME_SAMPLES = 64           # directions of a dome light: irradiance within 1.6% of pi L for any normal
 SURFACE_SPACING = 0.5       # pixels between the points a light's surface is projected as (seen_surfaces)
 MAX_SURFACE_POINTS = 1 << 22
+SUBPIXELS = 8               # camera rays per pixel side that test whether it shows a light's surface
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,17 +138,18 @@ def _area_cells(light: Light, count: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def seen_surfaces(scene: Scene, width: int, height: int) -> dict[str, np.ndarray]:
-    """The pixels of a width x height image of the scene's camera that may show an area light's
-    emitting surface, with the pixels around them, per light path ((H, W) bool; lights the image does
-    not show are left out).
+    """The pixels of a width x height image of the scene's camera that show an area light's emitting
+    surface, with the pixels around them, per light path ((H, W) bool; lights the image does not show
+    are left out).
 
     usdfog draws no light's surface, and renderers differ: Mitsuba draws an area emitter's surface,
     Blender's export hides it (blender.py), a photo shows the lamp, often clipped. A target pixel there
-    is the fog's light plus whatever the lamp adds, so it says only "at least this bright"
-    (fit/problem.py compares it one-sided). Both sides of the surface count, and geometry in front of
-    it is not tested: a pixel marked that shows no lamp only loses a sample's upper bound. The ring
-    of one pixel around holds a target's antialiased edge and a filter's or a JPEG's spread of it."""
+    is the fog's light plus whatever the lamp adds, so it is not fog or glow (fit/problem.py leaves
+    its samples out). A pixel shows the surface where one of its SUBPIXELS^2 camera rays meets the
+    surface (either side) nearer than any mesh; the ring of one pixel around holds a target's
+    antialiased edge and a filter's or a JPEG's spread of it."""
     found = {}
+    triangles = np.concatenate([m.positions for m in scene.meshes]) if scene.meshes else np.zeros((0, 3, 3))
     for light in scene.lights:
         if light.kind not in AREA_KINDS:
             continue
@@ -156,8 +159,55 @@ def seen_surfaces(scene: Scene, width: int, height: int) -> dict[str, np.ndarray
         if not inside.any():
             continue
         mask[pixels[inside, 1], pixels[inside, 0]] = True
+        # the candidates: the surface's projection and its ring (a point grid can miss a pixel's corner)
+        ys, xs = np.nonzero(scipy.ndimage.binary_dilation(mask, np.ones((3, 3), bool)))
+        shown = _shown(light, scene, width, height, np.stack([xs, ys], axis=1), triangles)
+        if not shown.any():
+            continue
+        mask[:] = False
+        mask[ys[shown], xs[shown]] = True
         found[light.path] = scipy.ndimage.binary_dilation(mask, np.ones((3, 3), bool))
     return found
+
+
+def _shown(light: Light, scene: Scene, width: int, height: int, pixels: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Whether each pixel (N, 2 int) has a camera ray, of SUBPIXELS^2 spread over it, that meets
+    `light`'s surface with no triangle nearer."""
+    offsets = (np.arange(SUBPIXELS) + 0.5) / SUBPIXELS
+    ox, oy = np.meshgrid(offsets, offsets)
+    points = (pixels[:, None, :] + np.stack([ox.ravel(), oy.ravel()], axis=1)[None]).reshape(-1, 2)
+    origins, directions = cam.primary_rays(scene.camera, width, height, points)
+    t = _surface_distance(light, origins, directions)
+    hit = np.isfinite(t)
+    if hit.any() and len(triangles):
+        # stop just short of the surface, so that a mesh the light lies on does not hide it
+        ends = origins[hit] + (t[hit] * (1.0 - 1e-6))[:, None] * directions[hit]
+        hit[np.flatnonzero(hit)] = ~blocked(triangles, origins[hit], ends)
+    return hit.reshape(len(pixels), -1).any(axis=1)
+
+
+def _surface_distance(light: Light, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """The distance (N,) along each ray to `light`'s surface, either side (inf where it misses):
+    the ray in the light's frame (UsdLux's: a rect and a disk in XY, a cylinder along X)."""
+    light_from_world = np.linalg.inv(light.world_from_light)
+    o = origins @ light_from_world[:3, :3].T + light_from_world[:3, 3]
+    d = directions @ light_from_world[:3, :3].T       # affine: t is the same in both frames
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if light.kind == "cylinder":                   # y^2 + z^2 = r^2, |x| <= length / 2
+            a, b = d[:, 1] ** 2 + d[:, 2] ** 2, 2 * (o[:, 1] * d[:, 1] + o[:, 2] * d[:, 2])
+            c = o[:, 1] ** 2 + o[:, 2] ** 2 - light.radius ** 2
+            disc = b * b - 4 * a * c
+            root = np.sqrt(np.maximum(disc, 0.0))
+            best = np.full(len(o), np.inf)
+            for t in ((-b + root) / (2 * a), (-b - root) / (2 * a)):     # the nearer root last, so it wins
+                ok = (disc >= 0) & (t > 0) & (np.abs(o[:, 0] + t * d[:, 0]) <= light.length / 2)
+                best = np.where(ok, t, best)
+            return best
+        t = -o[:, 2] / d[:, 2]                         # the plane z = 0
+        x, y = o[:, 0] + t * d[:, 0], o[:, 1] + t * d[:, 1]
+        on = ((np.abs(x) <= light.width / 2) & (np.abs(y) <= light.height / 2) if light.kind == "rect"
+              else x * x + y * y <= light.radius ** 2)
+        return np.where(on & (t > 0), t, np.inf)
 
 
 def _surface_pixels(light: Light, camera, width: int, height: int) -> np.ndarray:

@@ -230,6 +230,8 @@ class FitSummary:
                                                # determined values that hold only given held ones
     misfit: tuple[float, float] = (0.0, math.inf)   # chi-square per degree of freedom, and its limit
     overridden: tuple[str, ...] = ()           # the --into shot's "prim.attr" whose own opinions win over the fit
+    on_light_surfaces: dict[str, dict[str, int]] = dataclasses.field(default_factory=dict)
+                                               # pattern -> light -> samples left out: they see its surface
 
     @property
     def converged(self) -> bool:
@@ -261,6 +263,7 @@ class FitSummary:
             "report": None if self.report is None else str(self.report),
             "polish": self.polish_json(),
             "overridden": list(self.overridden),
+            "onLightSurfaces": self.on_light_surfaces,
             "warnings": list(self.warnings),
         }
 
@@ -347,6 +350,13 @@ def model_choice(problem: Problem, evaluator: Evaluator, result: FitResult) -> M
 def _held_warning(name: str, held: Held) -> str:
     where = "the stage value" if held.kept == "stage" else "where the fit left it, written"
     return f"{name}: the patterns do not determine it{held.trade_note}; kept at {held.value:g} ({where})"
+
+
+def _on_surfaces_warning(lost: dict[str, dict[str, int]]) -> str:
+    total = sum(n for per_light in lost.values() for n in per_light.values())
+    each = "; ".join(f"{pattern} {n} ({light})" for pattern, per_light in lost.items() for light, n in per_light.items())
+    return (f"{total} samples left out: they see an area light's emitting surface, which is the lamp, not fog "
+            f"or glow (usdfog draws no light's surface): {each}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -667,8 +677,8 @@ def _summary(job: FitJob, stage_path, out, report, problem: Problem, evaluator: 
     warnings += [f"{name}: the target's noise ({255 * problem.pixel_noise:.2g}/255 per pixel) leaves it uncertain "
                  f"by about {100 * u.relative:.2g}% (1 sigma)" for name, u in result.uncertainty.items()
                  if u.relative > UNCERTAIN]
-    warnings += [f"{path}: {n} samples may show its surface, which usdfog does not draw; they count as at "
-                 "least as bright as the fit's image" for path, n in problem.on_surfaces.items()]
+    if problem.on_light_surfaces:
+        warnings.append(_on_surfaces_warning(problem.on_light_surfaces))
     # A misplaced ray start is said whatever the status: the objective may still explain it.
     warnings += [f"{r.note()}; the values fit those marks" for r in problem.off_rays]
     if not result.converged:
@@ -683,4 +693,5 @@ def _summary(job: FitJob, stage_path, out, report, problem: Problem, evaluator: 
         threshold=result.threshold, evaluations=result.evaluations, seconds=seconds,
         parameters=result.x, undetermined=result.held, uncertainty=result.uncertainty,
         model=model_choice(problem, evaluator, result), into=job.into, report=report, warnings=tuple(warnings),
-        polish=polished, fast=fast, conditional=result.conditional, misfit=result.misfit)
+        polish=polished, fast=fast, conditional=result.conditional, misfit=result.misfit,
+        on_light_surfaces=problem.on_light_surfaces)

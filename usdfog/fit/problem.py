@@ -157,20 +157,6 @@ class Problem:
                                option=f"{settings.path}.usdfog:fit:lights")
         self.fit_lights = settings.lights or tuple(light_paths)
         self.patterns = tuple(self._resolve(p, lights) for p in settings.patterns)
-        scene_pts, target_pts, fog, weights, owner = [], [], [], [], []
-        for k, pattern in enumerate(self.patterns):
-            s, t = sample_points(pattern)
-            keep = inside(s, self.size) & inside(t, target.size)
-            if not keep.any():
-                raise SceneError(f"{pattern.path}: none of its samples lies inside both images")
-            scene_pts.append(s[keep])
-            target_pts.append(t[keep])
-            fog.append(np.full(keep.sum(), pattern.kind == "fog"))
-            weights.append(np.full(keep.sum(), pattern.weight))
-            owner.append(np.full(keep.sum(), k))
-        self.scene_points = np.concatenate(scene_pts)
-        self.target_points = np.concatenate(target_pts)
-        self.owner = np.concatenate(owner)
         jpeg = target.subsampling is not None
         self.off_rays: tuple[OffRay, ...] = ()
         self.colour, self.colour_reason = self._colour()
@@ -184,6 +170,21 @@ class Problem:
         self.filter = filter_orders(target.noise, jpeg and self.residual == "filtered")
         order = min(self.filter)
         self.sample_noise = target.error / np.sqrt(np.pi * order) if order else target.error
+        scene_pts, target_pts, owner = [], [], []
+        for k, pattern in enumerate(self.patterns):
+            s, t = sample_points(pattern)
+            keep = inside(s, self.size) & inside(t, target.size)
+            if not keep.any():
+                raise SceneError(f"{pattern.path}: none of its samples lies inside both images")
+            scene_pts.append(s[keep])
+            target_pts.append(t[keep])
+            owner.append(np.full(keep.sum(), k))
+        self.scene_points = np.concatenate(scene_pts)
+        self.target_points = np.concatenate(target_pts)
+        self.owner = np.concatenate(owner)
+        self.on_light_surfaces = self._leave_out_light_surfaces()
+        fog = np.array([p.kind == "fog" for p in self.patterns])[self.owner]
+        weights = np.array([p.weight for p in self.patterns], float)[self.owner]
         target_sampler = Sampler.build(self.target_points, target.size, self.filter)
         target_samples = target_sampler.sample(target.display)
         self._target_weights = _weight_matrices(target_sampler)
@@ -205,15 +206,7 @@ class Problem:
         share = target_sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0]
         clipped = share >= NOISE_CLIP_SHARE if self.filter[0] and not jpeg else share > 0
         self.sampler = Sampler.build(self.scene_points, self.size, self.filter)
-        # A sample that may show an area light's surface (which usdfog does not draw) also says only
-        # "at least this bright" (emitters.seen_surfaces).
-        self.on_surfaces: dict[str, int] = {}
-        for path, mask in emitters.seen_surfaces(scene, *self.size).items():
-            seen = self.sampler.sample(np.repeat(mask[..., None], 3, -1).astype(np.float64))[:, 0] > 0
-            if seen.any():
-                self.on_surfaces[path] = int(seen.sum())
-                clipped = clipped | seen
-        self.objective = Objective(np.concatenate(fog), np.concatenate(weights), target_samples, clipped,
+        self.objective = Objective(fog, weights, target_samples, clipped,
                                    settings.alpha, settings.beta, self.colour)
         # The pixels a trial renders, and where each of the sampler's taps reads among them.
         self.pixels, self.tap_pixels = tap_pixels(self.sampler)
@@ -233,6 +226,28 @@ class Problem:
             # looked determined (thin fog's albedo held by none of 15 fits, 40-99% off).
             self.transform = NOISE / np.sqrt(whitened.shape[0]) * whitened
             self.residual_patterns = self.owner[first]
+
+    def _leave_out_light_surfaces(self) -> dict[str, dict[str, int]]:
+        """Drop the samples whose filter reads a pixel that shows an area light's emitting surface in
+        the scene's view (emitters.seen_surfaces): such a pixel is the lamp, not fog or glow, whatever
+        the target's renderer draws there (usdfog draws nothing; a path tracer or a photo the lamp).
+        Returns how many each pattern lost, per light; a pattern left with none is an error."""
+        sampler = Sampler.build(self.scene_points, self.size, self.filter)
+        weight = sampler.luma if sampler.chroma is None else np.maximum(sampler.luma, sampler.chroma)
+        reads = weight > 0
+        out = np.zeros(len(self.scene_points), bool)
+        lost: dict[str, dict[str, int]] = {}
+        for light, mask in emitters.seen_surfaces(self.scene, *self.size).items():
+            seen = (mask[sampler.taps[..., 1], sampler.taps[..., 0]] & reads).any(axis=1)
+            for k in np.unique(self.owner[seen]):
+                lost.setdefault(self.patterns[k].path, {})[light] = int(np.sum(seen & (self.owner == k)))
+            out |= seen
+        for k, pattern in enumerate(self.patterns):
+            if not np.any(~out & (self.owner == k)):
+                raise SceneError(f"{pattern.path}: every sample sees the emitting surface of "
+                                 f"{', '.join(lost[pattern.path])}, which is not fog or glow; move the pattern off the light")
+        self.scene_points, self.target_points, self.owner = self.scene_points[~out], self.target_points[~out], self.owner[~out]
+        return lost
 
     def _residual(self, chosen: str) -> tuple[str, str]:
         """What a JPEG target's residuals compare (JPEG_RESIDUALS), and why."""

@@ -351,6 +351,7 @@ def provenance(summary, scene, target, job, hashes: dict[str, str], out: pathlib
                          for k, h in summary.undetermined.items()},
         "conditional": {k: c.note(k) for k, c in summary.conditional.items()},
         "misfit": summary.misfit[0],
+        "onLightSurfaces": summary.on_light_surfaces,   # pattern -> light -> samples left out
         "lightUnits": LIGHT_UNITS,
         "model": summary.model.to_json(),
         **polish,       # the path-traced polish's record, the fast fit's values among it
