@@ -389,6 +389,15 @@ def test_a_fit_finds_an_area_lights_emission(tmp_path, capsys):
     result = fit(capsys, stage)
     assert result["status"] == "converged"
     assert result["model"]["emitters"] == {"/World/Lights/LampCentre": 14}     # 7 x 2 cells of 0.17 x 0.2
+    # what it left out for seeing the panel's surface, in the JSON and the layer's provenance alike
+    info = Sdf.Layer.FindOrOpen(result["output"]).customLayerData["usdfog"]
+    lost = result["onLightSurfaces"]
+    assert list(lost) == ["/UsdFogFit/glow2"] and lost["/UsdFogFit/glow2"]["/World/Lights/LampCentre"] > 0
+    assert {k: dict(v) for k, v in info["onLightSurfaces"].items()} == lost
+    count = lost["/UsdFogFit/glow2"]["/World/Lights/LampCentre"]
+    assert [w for w in result["warnings"] if "emitting surface" in w] == [
+        f"{count} samples left out: they see an area light's emitting surface, which is the lamp, not fog or glow "
+        f"(usdfog draws no light's surface): /UsdFogFit/glow2 {count} (/World/Lights/LampCentre)"]
     out = tmp_path / "street_lamps.fogfit.usda"
     truth_e = emissions(stage, [tmp_path / "truth.usda"])
     for path, e in emissions(stage, [out]).items():
