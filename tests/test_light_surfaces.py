@@ -17,12 +17,13 @@ from conftest import quad_usda
 from test_area_lights import CAMERA, GROUND, H, W, light_usda
 
 
-def _covered(scene, light, supersample=8):
-    """Pixels any of whose supersample x supersample rays meets `light`'s surface (either side): the
-    ray-shape intersections in the light's frame."""
+def _covered(scene, light, supersample=8, hidden=None):
+    """Pixels any of whose supersample x supersample rays meets `light`'s surface (either side), and
+    is not `hidden(origins, directions)` (world rays): the ray-shape intersections in the light's frame."""
     ys, xs = np.mgrid[0:H * supersample, 0:W * supersample]
     points = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1) / supersample
     o, d = cam.primary_rays(scene.camera, W, H, points)
+    clear = np.ones(len(o), bool) if hidden is None else ~hidden(o, d)
     light_from_world = np.linalg.inv(light.world_from_light)
     o = o @ light_from_world[:3, :3].T + light_from_world[:3, 3]
     d = d @ light_from_world[:3, :3].T
@@ -40,6 +41,7 @@ def _covered(scene, light, supersample=8):
         inside = ((np.abs(x) <= light.width / 2) & (np.abs(y) <= light.height / 2) if light.kind == "rect"
                   else x * x + y * y <= light.radius ** 2)
         hit = (t > 0) & inside
+    hit &= clear
     return hit.reshape(H, supersample, W, supersample).any(axis=(1, 3))
 
 
@@ -123,3 +125,17 @@ def test_a_light_surface_behind_a_mesh_is_not_seen(stage_file):
     wall = quad_usda("Wall", [(-3, -1, 1), (3, -1, 1), (3, 4, 1), (-3, 4, 1)])
     scene = read_scene(stage_file(CAMERA + GROUND + PANEL + wall))
     assert emitters.seen_surfaces(scene, W, H) == {}
+
+
+def test_a_wall_over_half_a_light_surface_hides_that_half(stage_file):
+    """The wall's left part (x < 0.3 in the plane z = 1, between the camera and the panel) hides the
+    panel's pixels whose rays cross it there: marked are the pixels with a ray that misses it, and
+    their ring."""
+    wall = quad_usda("Wall", [(-3, -1, 1), (0.3, -1, 1), (0.3, 4, 1), (-3, 4, 1)])
+    scene = read_scene(stage_file(CAMERA + GROUND + PANEL + wall))
+    behind = lambda o, d: o[:, 0] + (1 - o[:, 2]) / d[:, 2] * d[:, 0] < 0.3
+    clear = _covered(scene, scene.lights[0], hidden=behind)
+    whole = _covered(scene, scene.lights[0])
+    assert 10 < clear.sum() < whole.sum() - 10
+    seen = emitters.seen_surfaces(scene, W, H)["/World/Light"]
+    assert (seen >= clear).all() and (seen <= ndimage.binary_dilation(clear, np.ones((3, 3), bool))).all()

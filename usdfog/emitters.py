@@ -177,13 +177,29 @@ def _shown(light: Light, scene: Scene, width: int, height: int, pixels: np.ndarr
     ox, oy = np.meshgrid(offsets, offsets)
     points = (pixels[:, None, :] + np.stack([ox.ravel(), oy.ravel()], axis=1)[None]).reshape(-1, 2)
     origins, directions = cam.primary_rays(scene.camera, width, height, points)
-    t = _surface_distance(light, origins, directions)
+    t = _surface_distance(light, origins, directions).reshape(len(pixels), -1)
     hit = np.isfinite(t)
-    if hit.any() and len(triangles):
-        # stop just short of the surface, so that a mesh the light lies on does not hide it
-        ends = origins[hit] + (t[hit] * (1.0 - 1e-6))[:, None] * directions[hit]
-        hit[np.flatnonzero(hit)] = ~blocked(triangles, origins[hit], ends)
-    return hit.reshape(len(pixels), -1).any(axis=1)
+    shown = hit.any(axis=1)
+    if not len(triangles):
+        return shown
+    # One hitting ray per pixel is tested against the meshes first, the pixel's others only where it
+    # is hidden: a pixel needs one clear ray, and the test costs rays x triangles.
+    first = np.argmax(hit, axis=1)
+    clear = np.zeros(len(pixels), bool)
+    clear[shown] = ~_hidden(origins, directions, t, np.flatnonzero(shown) * t.shape[1] + first[shown], triangles)
+    rest = hit & ~clear[:, None]
+    rest[np.arange(len(pixels)), first] = False
+    rays = np.flatnonzero(rest)
+    if len(rays):
+        np.logical_or.at(clear, rays // t.shape[1], ~_hidden(origins, directions, t, rays, triangles))
+    return clear
+
+
+def _hidden(origins: np.ndarray, directions: np.ndarray, t: np.ndarray, rays: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Whether a triangle lies between the camera and the surface on each of `rays` (flat indices)."""
+    # stop just short of the surface, so that a mesh the light lies on does not hide it
+    ends = origins[rays] + (t.ravel()[rays] * (1.0 - 1e-6))[:, None] * directions[rays]
+    return blocked(triangles, origins[rays], ends)
 
 
 def _surface_distance(light: Light, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
