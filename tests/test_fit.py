@@ -396,8 +396,8 @@ def test_a_fit_finds_an_area_lights_emission(tmp_path, capsys):
     assert {k: dict(v) for k, v in info["onLightSurfaces"].items()} == lost
     count = lost["/UsdFogFit/glow2"]["/World/Lights/LampCentre"]
     assert [w for w in result["warnings"] if "emitting surface" in w] == [
-        f"{count} samples left out: they see an area light's emitting surface, which is the lamp, not fog or glow "
-        f"(usdfog draws no light's surface): /UsdFogFit/glow2 {count} (/World/Lights/LampCentre)"]
+        "samples left out, as they see an area light's emitting surface, which is the lamp, not fog or glow "
+        f"(usdfog draws no light's surface), per pattern (light): /UsdFogFit/glow2 {count} (/World/Lights/LampCentre)"]
     out = tmp_path / "street_lamps.fogfit.usda"
     truth_e = emissions(stage, [tmp_path / "truth.usda"])
     for path, e in emissions(stage, [out]).items():

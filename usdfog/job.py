@@ -353,10 +353,9 @@ def _held_warning(name: str, held: Held) -> str:
 
 
 def _on_surfaces_warning(lost: dict[str, dict[str, int]]) -> str:
-    total = sum(n for per_light in lost.values() for n in per_light.values())
     each = "; ".join(f"{pattern} {n} ({light})" for pattern, per_light in lost.items() for light, n in per_light.items())
-    return (f"{total} samples left out: they see an area light's emitting surface, which is the lamp, not fog "
-            f"or glow (usdfog draws no light's surface): {each}")
+    return ("samples left out, as they see an area light's emitting surface, which is the lamp, not fog or glow "
+            f"(usdfog draws no light's surface), per pattern (light): {each}")
 
 
 @dataclasses.dataclass(frozen=True)
