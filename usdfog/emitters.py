@@ -27,7 +27,7 @@ import numpy as np
 import scipy   # its submodules load on first use: commands that end early start without them
 
 from . import camera as cam
-from .indirect.solids import blocked
+from .triangles import blocked
 from .scene import AREA_KINDS, Light, Scene
 
 AREA_SAMPLES = 16           # cells of a rect or disk light

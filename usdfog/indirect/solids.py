@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..triangles import crossings
+
 DIRECTION = np.array([0.8017, 0.4279, 0.4173])     # the parity rays' direction: off every axis and diagonal
-CHUNK = 1 << 20                                     # point-triangle pairs per block of the parity test
-SEGMENTS = 256                                      # segments per group of `blocked`
 
 
 def closed(triangles: np.ndarray) -> bool:
@@ -44,50 +44,8 @@ def inside(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
     out = np.zeros(len(points), bool)
     p = points[candidate]
     if len(p):
-        out[candidate] = _crossings(tri, p, np.broadcast_to(DIRECTION, p.shape), np.inf) % 2 == 1
+        out[candidate] = crossings(tri, p, np.broadcast_to(DIRECTION, p.shape), np.inf) % 2 == 1
     return out
-
-
-def blocked(triangles: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """Whether each segment from starts (N, 3) to ends (N, 3) crosses a triangle of (T, 3, 3).
-    Short segments: they are tested in spatially sorted groups of SEGMENTS, each against the
-    triangles whose bounds meet the group's."""
-    starts, ends = np.asarray(starts, np.float64), np.asarray(ends, np.float64)
-    out = np.zeros(len(starts), bool)
-    if not len(triangles) or not len(starts):
-        return out
-    tri = np.asarray(triangles, np.float64)
-    t_lo, t_hi = tri.min(axis=1), tri.max(axis=1)
-    order = np.lexsort(np.round(starts / max(float(np.ptp(starts, axis=0).max()), 1e-30) * 16).T)
-    for begin in range(0, len(order), SEGMENTS):
-        group = order[begin:begin + SEGMENTS]
-        lo = np.minimum(starts[group], ends[group]).min(axis=0)
-        hi = np.maximum(starts[group], ends[group]).max(axis=0)
-        near = np.all((t_hi >= lo) & (t_lo <= hi), axis=1)
-        if near.any():
-            out[group] = _crossings(tri[near], starts[group], ends[group] - starts[group], 1.0) > 0
-    return out
-
-
-def _crossings(tri: np.ndarray, origins: np.ndarray, directions: np.ndarray, t_max: float) -> np.ndarray:
-    """(N,) how many triangles each ray o + t d meets at 0 < t < t_max (Moller-Trumbore)."""
-    v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    scale = np.maximum(np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-300)
-    crossings = np.zeros(len(origins), np.int64)
-    step = max(1, CHUNK // max(len(v0), 1))
-    for start in range(0, len(origins), step):
-        d = directions[start:start + step, None, :]                             # (n, 1, 3)
-        h = np.cross(d, e2[None])                                              # (n, T, 3)
-        a = np.einsum("tk,ntk->nt", e1, h)
-        ok = np.abs(a) > 1e-12 * scale
-        f = np.where(ok, 1.0, 0.0) / np.where(ok, a, 1.0)
-        s = origins[start:start + step, None, :] - v0[None]                    # (n, T, 3)
-        u = f * np.einsum("ntk,ntk->nt", s, h)
-        q = np.cross(s, e1[None])
-        v = f * np.einsum("nk,ntk->nt", d[:, 0], q)
-        t = f * np.einsum("tk,ntk->nt", e2, q)
-        crossings[start:start + step] = np.sum(ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0) & (t < t_max), axis=1)
-    return crossings
 
 
 def fog_share(grid, meshes, per_axis: int = 2) -> np.ndarray | None:

@@ -27,7 +27,7 @@ from scipy import sparse, spatial
 from ..scene import Scene
 from .glossy import lobe_albedo
 from .grid import Grid
-from .solids import blocked
+from ..triangles import blocked
 
 PER_CELL_FACE = 4.0         # surfels per cell face of area (grid spacing^2)
 MOST = 24000
