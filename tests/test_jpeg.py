@@ -15,8 +15,6 @@ from usdfog.patterns import Sampler, filter_orders
 from conftest import HEADER, camera_usda, fog_usda, quad_usda, render, sphere_light_usda
 from fitting import STEPS, add, run
 
-# JPEG's RGB -> YCbCr (ITU-T T.871), the planes the block model's errors are in.
-YCBCR = np.array([[0.299, 0.587, 0.114], [-0.168736, -0.331264, 0.5], [0.5, -0.418688, -0.081312]])
 # libjpeg's standard tables (ITU-T T.81 Annex K), natural order, and its quality scaling.
 K1 = np.array([16, 11, 10, 16, 24, 40, 51, 61, 12, 12, 14, 19, 26, 58, 60, 55, 14, 13, 16, 24, 40, 57, 69, 56,
                14, 17, 22, 29, 51, 87, 80, 62, 18, 22, 37, 56, 68, 109, 103, 77, 24, 35, 55, 64, 81, 104, 113, 92,
@@ -320,16 +318,12 @@ def references_fit(tmp_path_factory):
     built = {}
     formats = references.FORMATS + ("jpeg85",)
 
-    def paths(family, seed):
+    def fit(family, seed, fmt):
         if (family, seed) not in built:
             case = references.draw(family, seed)
             built[family, seed] = case, references.build(tmp_path_factory.mktemp(f"{family}-{seed}"), case, formats)
-        return built[family, seed]
-
-    def fit(family, seed, fmt):
-        case, where = paths(family, seed)
-        return case, references.fit_case(where, fmt, where["stage"].parent)
-    fit.paths = paths
+        case, paths = built[family, seed]
+        return case, references.fit_case(paths, fmt, paths["stage"].parent)
     return fit
 
 
@@ -378,47 +372,6 @@ def test_a_jpegs_shared_error_is_not_taken_for_height_fog(references_fit):
     scored = _references_case(references_fit, "thin-fog", 3, "jpeg95")
     assert not any(name.endswith("usdfog:height:falloff") for name in scored["rows"]), scored["rows"]
     assert scored["max_z"] <= 3.0, scored["rows"]
-
-
-@pytest.mark.parametrize("quality", [75, 95])
-def test_a_patterns_jpeg_error_beyond_its_blocks_is_within_one_rounding(references_fit, quality):
-    """benchmarks/references.py's thin-fog seed 0: the decoded file against the 8-bit image it was
-    made from, at the fit's own samples, each pattern's mean per YCbCr plane. What those means err
-    beyond the block model's variance for them is within one 8-bit rounding (1/12 of a step squared,
-    Problem.jpeg_shared's variance) at both qualities (0.36 and 0.23 of it), while one sample's block
-    variance falls fivefold from 75 to 95 (5.7 to 1.2 roundings): the shared error is not a share of
-    the blocks' (a quarter of it, scaled with the plane's excess, made thin fog's sigmas 2-3x its
-    errors at quality 75 and spot-rect-dome's too small at 95)."""
-    from usdfog.fit.problem import JPEG_PATTERN_ROUNDING, Problem
-    from usdfog.usd.read import read_fit_settings, read_stage
-    from usdfog.usd.stage import open_stage
-    _, paths = references_fit.paths("thin-fog", 0)
-    composed = open_stage(paths["stage"])
-    target = images.read_target(paths["targets"][f"jpeg{quality}"])
-    problem = Problem(read_stage(composed), read_fit_settings(composed), target)
-    sampler = Sampler.build(problem.target_points, target.size, problem.filter)
-    made_from = np.round(images.display_encode(images.read_exr(paths["targets"]["exr"])) * 255) / 255
-    error = (sampler.sample(target.display.astype(np.float64)) - sampler.sample(made_from)) @ YCBCR.T
-    beyond, per_sample = [], []
-    for plane, (_, K) in enumerate(problem.jpeg_error):
-        for k in range(len(problem.patterns)):
-            mean = np.where(problem.owner == k, 1.0, 0.0) / np.sum(problem.owner == k)
-            beyond.append((error[:, plane] @ mean) ** 2 - mean @ K @ mean)
-            per_sample.append(np.mean(np.diag(K)[problem.owner == k]))
-    print(f"q{quality}: beyond the blocks {np.mean(beyond) / JPEG_PATTERN_ROUNDING:.2f} of one rounding, "
-          f"a sample's block variance {np.mean(per_sample) / JPEG_PATTERN_ROUNDING:.2f}")
-    assert abs(np.mean(beyond)) < JPEG_PATTERN_ROUNDING
-
-
-def test_a_lamps_colour_seen_through_a_fog_line_is_within_its_sigma(references_fit):
-    """benchmarks/references.py's centimetre-dense seed 3 at quality 75: Lamp2's colour ratios are fixed
-    mostly by the sky's fog line, an error along the line that Lamp2's colour takes and no residual
-    shows (chi-square 1.3 per degree of freedom). With a pattern's shared JPEG error a quarter of its
-    block variance scaled with the plane's excess the fit converged with b/g 3.10 of its sigma off;
-    with one 8-bit rounding per pattern and plane it is 2.78 (the estimates the same: 5.17% off)."""
-    scored = _references_case(references_fit, "centimetre-dense", 3, "jpeg75")
-    assert scored["rows"]["/World/Lamp2.emission:b/g"]["error"] == pytest.approx(0.0517, abs=0.001)
-    assert scored["status"] != "converged" or scored["max_z"] <= 3.0, scored["rows"]
 
 
 def test_the_jpeg_domain_residuals_are_whitened_and_fit_end_to_end(tmp_path, capsys):

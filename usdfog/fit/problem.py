@@ -57,19 +57,14 @@ MISFIT_SIGMA = 3.0
 # six families of benchmarks/references.py, chi-square per degree of freedom was 1.0-4.4 (quality 75
 # to 95). Its limit is this many times the white one; the sigmas still grow by the whole excess.
 JPEG_UNMODELLED = 5.0
-# What a JPEG's pattern means err beyond the block model, per plane: one 8-bit rounding (variance
-# 1/12 of a step squared) that every sample of a pattern shares (Problem.jpeg_shared). Measured at
-# the fit's samples against the file's known error (benchmarks/results/references_calibration.md):
-# the pattern means' mean square beyond the block model's is 0.04-0.85 of one rounding on thin fog,
-# centimetre-dense and spot-rect-dome, about the same at quality 75 and 95 (spot-rect-dome's Y 0.72,
-# 0.73, 0.56 of it at 75, 85, 95) while a sample's block variance falls fivefold, and it is in the
-# coefficients that decoded non-zero (pattern means 0.13-0.25 of a step, those that decoded to zero
-# 0.02-0.08), an error that does not follow the quantiser's steps, as the codec's 8-bit integer
-# arithmetic does not (the encoder's Y rounded to 8 bits alone gives spot-rect-dome's pattern means
-# 0.12 of a step). Taken as a quarter of a sample's block
-# variance scaled with its plane's excess (mostly the chroma resampling, which a mean averages away)
-# it made thin fog's sigmas 2-3x its errors at quality 75 and spot-rect-dome's too small at 95.
-JPEG_PATTERN_ROUNDING = (1 / 255) ** 2 / 12
+# The share of a JPEG sample's error (the block model's variance there, as its plane is scaled) that
+# every sample of its pattern shares (Problem.jpeg_shared). A glow's mean is off by 4.7-8.1 of the
+# model's sigma for it (benchmarks/results/jpeg_error_parts.md), which a share of 0.5-1 would give,
+# a fog line's by up to 3.4 (about 0.1). Tried at 0.1, 0.25 and 0.5 on benchmarks/references.py's
+# outside fog seed 2 jpeg85 (a colour ratio at 3.3 sigma without: 1.7, 1.2, 0.9), seed 0 jpeg75 (the
+# fog's values at 3.2 together: 3.0, 2.7, 2.5; what they share is not a pattern's) and coloured
+# lamps seed 0 jpeg75-95 (RMS z 0.55-0.71, 0.43-0.62, 0.34-0.52: larger sigmas than needed there).
+JPEG_PATTERN_SHARED = 0.25
 # How far (pixels) a ray's target start may lie from its light's projected pixel and still be at it,
 # where the target shows the scene's own view: the layer stores the start as a float2 (float32: 1e-4
 # px at 2k). A start 2 px off at 120 px wide gave the spot 13.5% low (issue 21).
@@ -382,16 +377,23 @@ class Problem:
 
     def jpeg_shared(self, radiance: np.ndarray) -> list[np.ndarray]:
         """Per JPEG plane (as noise_components' parts after the first; none without the block model),
-        the covariance (R, R) of one error per pattern that all its samples share, of one 8-bit
-        rounding's variance in that plane (JPEG_PATTERN_ROUNDING): what a JPEG errs the same way over
-        a whole pattern beyond its blocks' model, which the residuals cannot show where the
-        pattern's own lamp absorbs it (a glow's mean)."""
+        the covariance (R, R) of one error per pattern that all its samples share, of the variance
+        the model gives one of its samples there (their mean): what a JPEG's blocks err the same way
+        over a whole glow (benchmarks/results/jpeg_error_parts.md), which the model's independent
+        blocks leave out and which the residuals cannot show (the glow's lamp absorbs it)."""
         if self.jpeg_error is None:
             return []
-        G = -self.objective.sample_derivatives(self.samples(radiance))
-        pattern = self.owner[self.objective.owners]
-        return [self._mapped(_shared((G @ colour)[:, None] * np.sqrt(JPEG_PATTERN_ROUNDING), pattern), both=True)
-                for colour, _ in self.jpeg_error]
+        samples = self.samples(radiance)
+        G = -self.objective.sample_derivatives(samples)
+        owners = self.objective.owners
+        pattern = self.owner
+        out = []
+        for colour, K in self.jpeg_error:
+            per_sample = np.diag(K)
+            mean = np.bincount(pattern, per_sample) / np.bincount(pattern)
+            g = (G @ colour) * np.sqrt(JPEG_PATTERN_SHARED * mean[pattern[owners]])
+            out.append(self._mapped(_shared(g[:, None], pattern[owners]), both=True))
+        return out
 
     def misfit(self, residuals: np.ndarray, covariance: np.ndarray, parameters: int) -> tuple[float, float]:
         """How far the residuals at a fit are from what the target's error explains: (chi-square per

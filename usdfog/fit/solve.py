@@ -131,7 +131,7 @@ UNCERTAINTY_BASES = {   # Uncertainty.basis -> what the sigma says
     "noise-scaled": "the target's noise scaled by the residuals' excess over it (the Birge ratio, "
                     "the square root of chi-square per degree of freedom)",
     "noise-shared": "the target's noise (scaled as for noise-scaled) plus an error that every sample of a "
-                    "pattern shares: a JPEG's 8-bit rounding per pattern and plane, and the variance that the "
+                    "pattern shares: a JPEG's share of its block error per pattern, and the variance that the "
                     "residuals' pattern means show beyond the noise (restricted maximum likelihood)",
     "misfit": "what the residuals say of a fit that does not reproduce the target: the larger of the noise's "
               "sigma scaled by the square root of the objective over its threshold, and the cluster-robust "
@@ -645,10 +645,9 @@ def sigma_noise(problem, parts: list[np.ndarray], radiance: np.ndarray, r: np.nd
     (plane_scales). An error that every sample of a pattern shares, which per-sample scaling averages
     away (a glow's mean off by 4.7-8.1 of the sigma the model gives it,
     benchmarks/results/jpeg_error_parts.md: a colour ratio at 3.3 sigma), only where there is an
-    error model (not a clean render's): a JPEG's one 8-bit rounding per pattern and plane
-    (Problem.jpeg_shared; not scaled with its plane, whose excess is per-sample error that a
-    pattern's mean averages away), which the residuals cannot show where the pattern's own lamp
-    absorbs it, and a shared error of the variance the residuals' pattern means show
+    error model (not a clean render's): a JPEG's share of its planes' error per pattern
+    (Problem.jpeg_shared, scaled as its plane), which the residuals cannot show where the pattern's
+    own lamp absorbs it, and a shared error of the variance the residuals' pattern means show
     (shared_variance). The misfit is the error model's as it is, before any scaling."""
     misfit = problem.misfit(r, sum(parts), dof_used)
     scales = plane_scales(parts, r) if len(parts) > 1 else np.ones(0)
@@ -657,7 +656,7 @@ def sigma_noise(problem, parts: list[np.ndarray], radiance: np.ndarray, r: np.nd
     basis = "noise-scaled" if excess > 1.0 else "noise"
     if np.isfinite(misfit[1]) and J.size:
         jpeg = problem.jpeg_shared(radiance)
-        noise = noise + sum(jpeg)
+        noise = noise + sum(a * C for a, C in zip(scales, jpeg))
         U = problem.pattern_noise(radiance)
         shared = shared_variance(noise, U, J, r)
         noise = noise + shared * (U @ U.T)
