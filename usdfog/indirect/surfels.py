@@ -145,7 +145,9 @@ class Surfels:
         j = np.arange(len(which)) - np.repeat(np.cumsum(per) - per, per)          # the sample's index in its triangle
         # Spread evenly over each triangle (a shifted Halton sequence, folded onto the triangle): iid
         # points would leave a share of the irradiance that varies on their scale to chance.
-        u, v = ((_radical_inverse(j + 1, b) + rng.random()) % 1.0 for b in (2, 3))
+        from scipy.stats import qmc     # scipy.stats is slow to import: only where surfels are made
+        halton = qmc.Halton(2, scramble=False).random(int(j.max(initial=0)) + 2)[j + 1]
+        u, v = ((halton[:, k] + rng.random()) % 1.0 for k in range(2))
         flip = u + v > 1.0
         u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
         # A triangle's first per / fine points (the remainder by chance) are its surfels.
@@ -238,16 +240,6 @@ def _through_face(grid: Grid, triangles, position, normal, face, inward) -> np.n
         n, k = np.divmod(pick, RAYS)
         hit[pick] = blocked(triangles, start[n], start[n] + t.ravel()[pick, None] * w[n, k])
     return (crosses & ~hit.reshape(crosses.shape)).mean(axis=1)
-
-
-def _radical_inverse(index: np.ndarray, base: int) -> np.ndarray:
-    """The van der Corput sequence in `base` at integer indices: Halton's coordinate."""
-    out, scale, i = np.zeros(len(index)), 1.0 / base, np.asarray(index, np.int64).copy()
-    while i.any():
-        out += scale * (i % base)
-        i //= base
-        scale /= base
-    return out
 
 
 def _closed(positions: np.ndarray) -> bool:
